@@ -1,0 +1,1 @@
+"""giveway calibration: fitting channel and vehicle models from logs."""

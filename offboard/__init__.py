@@ -1,0 +1,1 @@
+"""giveway offboard: the ground side (scenarios, bench launcher, campaigns, analysis, CLI)."""

@@ -353,14 +353,18 @@ class RunLogger:
             if self._closed:
                 raise ValueError(f"log {self.path} is closed; cannot log on {topic}")
             channel = self._channels.get(topic)
-            if channel is None:
+            new_channel = channel is None
+            if new_channel:
                 channel = self._register(topic)
             log_time = round(t * 1e9)
             self._writer.add_message(channel, log_time, data, log_time, self.message_count)
             self.message_count += 1
             self.nonfinite_count += n_bad
             self._t_max = max(self._t_max, t)
-            if self._t_max - self._t_last_close >= self.chunk_close_s:
+            # The writer stores a channel's definition once, in the chunk where it first
+            # appears; closing that chunk at once keeps it tiny, so damage to the bulk of
+            # the file rarely orphans every later message of the topic.
+            if new_channel or self._t_max - self._t_last_close >= self.chunk_close_s:
                 self._close_chunk()
 
     def _register(self, topic: str) -> int:

@@ -81,7 +81,7 @@ _ATTEMPT_SHIFT = 4
 _HKDF_SALT = b"giveway inter-agent link v1"
 
 _SSD_HEAD = struct.Struct("<IB3d3f3fB")  # reply_to, flags, p_m, v_mps, a_mps2, n_segments
-_SEG_HEAD = struct.Struct("<ffB")  # t0 - t_send, t1 - t_send, degree
+_SEG_HEAD = struct.Struct("<ddB")  # t0_s, t1_s, degree
 _ACK = struct.Struct("<BIQ")  # acked kind, acked seq, acked counter
 _HEARTBEAT = struct.Struct("<H")  # status bits
 _F32_MAX = float(np.finfo(np.float32).max)
@@ -356,13 +356,6 @@ Message = StandOnData | Request | Ack | Heartbeat
 # --------------------------------------------------------------------- payload format
 
 
-def _f32_offsets(values: list[float], ref: float, name: str) -> list[float]:
-    out = [v - ref for v in values]
-    if any(abs(v) > _F32_MAX for v in out):
-        raise ValueError(f"{name} too far from t_send_s for a float32 offset")
-    return out
-
-
 def encode_payload(msg: Message) -> bytes:
     """Plaintext payload of ``msg`` (header fields excluded); docs/messages.md, table 2."""
     if isinstance(msg, StandOnData):
@@ -374,15 +367,14 @@ def encode_payload(msg: Message) -> bytes:
             )
         ]
         for s in msg.segments:
-            t0, t1 = _f32_offsets([s.t0_s, s.t1_s], msg.t_send_s, "segment time")
-            parts.append(_SEG_HEAD.pack(t0, t1, s.degree))
+            parts.append(_SEG_HEAD.pack(s.t0_s, s.t1_s, s.degree))
             # Relative to p_m so float32 keeps ~1e-7 of the distance, not of the coordinate,
             # and two equal float64 join points stay exactly equal after decoding.
             parts.append((s.points_m - p).astype("<f4").tobytes())
         return b"".join(parts)
     if isinstance(msg, Request):
-        offs = _f32_offsets(list(msg.schedule_s), msg.t_send_s, "schedule_s entry")
-        return struct.pack(f"<B{len(offs)}f", len(offs), *offs)
+        n = len(msg.schedule_s)
+        return struct.pack(f"<B{n}d", n, *msg.schedule_s)
     if isinstance(msg, Ack):
         return _ACK.pack(int(msg.acked_kind), msg.acked_seq, msg.acked_counter)
     if isinstance(msg, Heartbeat):
@@ -399,6 +391,8 @@ def decode_payload(kind: MessageKind, sender_id: int, seq: int, t_send_s: float,
         if flags & ~1:
             raise ValueError("unknown StandOnData flag bits")
         p = np.array(head[2:5])
+        if not np.all(np.isfinite(p)):
+            raise ValueError("p_m not finite")
         off = _SSD_HEAD.size
         segs = []
         for _ in range(n_seg):
@@ -409,17 +403,16 @@ def decode_payload(kind: MessageKind, sender_id: int, seq: int, t_send_s: float,
                 raise ValueError("segment points truncated")
             rel = np.frombuffer(payload, dtype="<f4", count=n, offset=off).reshape(-1, 3)
             off += 4 * n
-            segs.append(TrajectorySegment(t_send_s + t0, t_send_s + t1, rel + p))
+            segs.append(TrajectorySegment(t0, t1, rel + p))
         if off != len(payload):
             raise ValueError("trailing bytes after the last segment")
         return StandOnData(sender_id, seq, t_send_s, p, head[5:8], head[8:11],
                            tuple(segs), reply_to, bool(flags & 1))
     if kind is MessageKind.REQUEST:
         n = payload[0]
-        if len(payload) != 1 + 4 * n:
+        if len(payload) != 1 + 8 * n:
             raise ValueError("schedule length does not match the payload size")
-        offs = struct.unpack_from(f"<{n}f", payload, 1)
-        return Request(sender_id, seq, t_send_s, tuple(t_send_s + o for o in offs))
+        return Request(sender_id, seq, t_send_s, struct.unpack_from(f"<{n}d", payload, 1))
     if kind is MessageKind.ACK:
         if len(payload) != _ACK.size:
             raise ValueError("Ack payload size")

@@ -1,0 +1,420 @@
+"""Inter-agent messages: round trips, authentication, replay window, key files."""
+
+from __future__ import annotations
+
+import base64
+import os
+import struct
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.stateful import RuleBasedStateMachine, invariant, rule
+
+from onboard.messages import (
+    FLOAT32_REL_ERROR,
+    HEADER_BYTES,
+    MAX_DATAGRAM_BYTES,
+    MIN_DATAGRAM_BYTES,
+    REPLAY_WINDOW,
+    Ack,
+    Codec,
+    DecodeError,
+    Heartbeat,
+    KeyFileError,
+    LinkKeys,
+    MessageKind,
+    MessageTooLarge,
+    NoKeyError,
+    ReplayWindow,
+    Request,
+    StandOnData,
+    TrajectorySegment,
+    counter_start_from_unix_ns,
+    derive_direction_key,
+    load_psk,
+    write_psk,
+)
+
+PSK = bytes(range(1, 33))
+SO, GW = 1, 2  # stand-on and give-way agent ids
+# float32 carries 24 significant bits: relative rounding 2**-24 of the value sent
+# (FLOAT32_REL_ERROR); 4x covers the float64 subtraction/addition around it.
+F32_REL = 4 * FLOAT32_REL_ERROR
+F32_TINY = float(np.finfo(np.float32).tiny)
+
+
+def pair(counter_start: int = 0, **kw) -> tuple[Codec, Codec]:
+    """Codecs of the stand-on and give-way agents sharing PSK."""
+    return (Codec(LinkKeys.from_psk(PSK, SO, GW), counter_start=counter_start, **kw),
+            Codec(LinkKeys.from_psk(PSK, GW, SO), **kw))
+
+
+def degree9_segments(rng: np.random.Generator, n: int, t0: float = 100.0,
+                     scale_m: float = 300.0) -> tuple[TrajectorySegment, ...]:
+    """n contiguous degree-9 segments whose join points are exactly equal."""
+    segs, start = [], rng.uniform(-scale_m, scale_m, 3)
+    for i in range(n):
+        pts = start + rng.uniform(-20.0, 20.0, (10, 3))
+        pts[0] = start
+        segs.append(TrajectorySegment(t0 + 2.0 * i, t0 + 2.0 * (i + 1), pts))
+        start = pts[-1]
+    return tuple(segs)
+
+
+def stand_on_data(rng: np.random.Generator, n_segments: int = 5) -> StandOnData:
+    return StandOnData(SO, 42, 99.25, rng.uniform(-300, 300, 3), rng.normal(size=3),
+                       rng.normal(size=3), degree9_segments(rng, n_segments), 7, True)
+
+
+def all_messages(rng: np.random.Generator) -> list:
+    return [
+        stand_on_data(rng),
+        StandOnData(SO, 1, 0.0, [0, 0, 10], [0, 0, 0], [0, 0, 0]),  # no trajectory, push
+        Request(SO, 3, 12.5, (13.0, 14.25, 20.0)),
+        Request(SO, 4, 12.5, ()),
+        Ack(SO, 5, 1.0, MessageKind.REQUEST, 77, 2**63 + 5),
+        Heartbeat(SO, 6, 2.0, 0xBEEF),
+    ]
+
+
+def assert_same(a, b, scale_m: float = 1.0) -> None:
+    assert type(a) is type(b)
+    for name in a.__slots__:
+        x, y = getattr(a, name), getattr(b, name)
+        if name == "segments":
+            assert len(x) == len(y)
+            for s, r in zip(x, y, strict=True):
+                assert (s.t0_s, s.t1_s) == (r.t0_s, r.t1_s)  # times travel as float64
+                np.testing.assert_allclose(s.points_m, r.points_m, rtol=0, atol=F32_REL * scale_m)
+        elif isinstance(x, np.ndarray):
+            np.testing.assert_allclose(x, y, rtol=F32_REL)
+        else:
+            assert x == y, name
+
+
+def test_round_trip_every_kind():
+    rng = np.random.default_rng(1)
+    tx, rx = pair()
+    for msg in all_messages(rng):
+        res = rx.decode(tx.encode(msg), now_s=0.0)
+        assert res.ok, res.error
+        assert res.src == SO and res.kind == msg.kind
+        # positions travel relative to p_m: the bound scales with the spread of the points
+        assert_same(res.msg, msg, scale_m=2000.0)
+    assert rx.accepted == len(all_messages(rng)) and not rx.error_counts
+
+
+def test_position_state_is_float64_exact_and_joins_stay_equal():
+    rng = np.random.default_rng(2)
+    tx, rx = pair()
+    msg = stand_on_data(rng)
+    got = rx.decode(tx.encode(msg), 0.0).msg
+    np.testing.assert_array_equal(got.p_m, msg.p_m)  # p_m travels as float64
+    for a, b in zip(got.segments, got.segments[1:], strict=False):
+        assert a.t1_s == b.t0_s
+        np.testing.assert_array_equal(a.points_m[-1], b.points_m[0])
+
+
+def test_stand_on_data_with_five_degree9_segments_fits_one_datagram():
+    tx, _ = pair()
+    data = tx.encode(stand_on_data(np.random.default_rng(3)))
+    # 27 header + 54 state + 5 * (17 + 120) segments + 16 tag
+    assert len(data) == HEADER_BYTES + 54 + 5 * 137 + 16 == 782
+
+
+def test_oversized_message_is_refused_at_encode():
+    tx, _ = pair()
+    with pytest.raises(MessageTooLarge, match="exceeds"):
+        tx.encode(stand_on_data(np.random.default_rng(4), n_segments=11))
+
+
+def test_ack_requested_and_attempt_travel_in_the_header():
+    tx, rx = pair()
+    res = rx.decode(tx.encode(Heartbeat(SO, 1, 0.0), ack_requested=True, attempt=3), 0.0)
+    assert res.ack_requested and res.attempt == 3
+
+
+@pytest.mark.parametrize("make, match", [
+    (lambda: Heartbeat(SO, -1, 0.0), "seq"),
+    (lambda: Heartbeat(70000, 1, 0.0), "sender_id"),
+    (lambda: Heartbeat(SO, 1, float("nan")), "t_send_s"),
+    (lambda: StandOnData(SO, 1, 0.0, [0, 0], [0, 0, 0], [0, 0, 0]), "p_m"),
+    (lambda: StandOnData(SO, 1, 0.0, [0, 0, np.inf], [0, 0, 0], [0, 0, 0]), "p_m"),
+    (lambda: TrajectorySegment(1.0, 1.0, np.zeros((10, 3))), "t0_s < t1_s"),
+    (lambda: TrajectorySegment(0.0, 1.0, np.zeros((1, 3))), "degree"),
+    (lambda: Request(SO, 1, 0.0, (2.0, 1.0)), "increasing"),
+    (lambda: Ack(SO, 1, 0.0, 9, 1), "acked_kind"),
+])
+def test_bad_fields_are_named(make, match):
+    with pytest.raises(ValueError, match=match):
+        make()
+
+
+def test_message_arrays_are_copies_and_read_only():
+    p = np.array([1.0, 2.0, 3.0])
+    msg = StandOnData(SO, 1, 0.0, p, [0, 0, 0], [0, 0, 0])
+    p[0] = 99.0
+    assert msg.p_m[0] == 1.0
+    with pytest.raises(ValueError):
+        msg.p_m[0] = 5.0
+
+
+# ----------------------------------------------------------------- rejection cases
+
+
+def test_forged_with_another_key_is_rejected_and_counted():
+    forger = Codec(LinkKeys.from_psk(bytes(range(2, 34)), SO, GW))
+    _, rx = pair()
+    res = rx.decode(forger.encode(Heartbeat(SO, 1, 0.0)), 0.0)
+    assert res.error is DecodeError.AUTH_FAILED and res.msg is None
+    assert rx.error_counts["auth_failed"] == 1 and rx.accepted == 0
+
+
+def test_forged_high_counter_does_not_advance_the_window():
+    tx, rx = pair()
+    good = tx.encode(Heartbeat(SO, 1, 0.0))
+    forged = bytearray(good)
+    struct.pack_into("<Q", forged, 11, 2**60)  # counter field of the header
+    assert rx.decode(bytes(forged), 0.0).error is DecodeError.AUTH_FAILED
+    assert rx.decode(good, 0.0).ok  # a window moved by the forgery would call this a replay
+
+
+def test_replayed_datagram_is_rejected_and_counted():
+    tx, rx = pair()
+    data = tx.encode(Request(SO, 1, 0.0, (1.0,)))
+    assert rx.decode(data, 0.0).ok
+    for _ in range(3):
+        assert rx.decode(data, 0.1).error is DecodeError.REPLAY
+    assert rx.error_counts["replay"] == 3 and rx.accepted == 1
+
+
+def test_reflected_datagram_fails_at_its_sender():
+    tx, _ = pair()
+    data = tx.encode(Heartbeat(SO, 1, 0.0))
+    assert tx.decode(data, 0.0).error is DecodeError.WRONG_DESTINATION
+    # Rewriting src/dst to look like it came from the peer breaks the tag: direction keys.
+    swapped = bytearray(data)
+    struct.pack_into("<HH", swapped, 3, GW, SO)
+    assert tx.decode(bytes(swapped), 0.0).error is DecodeError.AUTH_FAILED
+    assert tx.accepted == 0
+
+
+def test_direction_keys_differ_and_depend_on_both_ids():
+    keys = {derive_direction_key(PSK, a, b) for a, b in [(1, 2), (2, 1), (1, 3), (3, 1)]}
+    assert len(keys) == 4
+
+
+def test_truncated_datagrams_are_rejected():
+    tx, rx = pair()
+    data = tx.encode(stand_on_data(np.random.default_rng(5)))
+    for cut in range(len(data)):
+        res = rx.decode(data[:cut], 0.0)
+        expected = DecodeError.TOO_SHORT if cut < MIN_DATAGRAM_BYTES else DecodeError.AUTH_FAILED
+        assert res.error is expected, cut
+    assert rx.accepted == 0
+    assert rx.error_counts["too_short"] == MIN_DATAGRAM_BYTES
+
+
+def test_oversized_datagram_is_rejected():
+    _, rx = pair()
+    assert rx.decode(bytes(MAX_DATAGRAM_BYTES + 1), 0.0).error is DecodeError.TOO_LONG
+
+
+def test_every_single_bit_flip_is_rejected():
+    tx, rx = pair()
+    data = tx.encode(Request(SO, 9, 5.0, (6.0, 7.0)), ack_requested=True)
+    for bit in range(8 * len(data)):
+        flipped = bytearray(data)
+        flipped[bit // 8] ^= 1 << (bit % 8)
+        assert not rx.decode(bytes(flipped), 5.0).ok, bit
+    assert rx.accepted == 0
+    assert rx.decode(data, 5.0).ok  # the original still goes through afterwards
+
+
+def test_bad_version_and_type_are_typed():
+    tx, rx = pair()
+    data = bytearray(tx.encode(Heartbeat(SO, 1, 0.0)))
+    v = bytearray(data)
+    v[0] = 2
+    assert rx.decode(bytes(v), 0.0).error is DecodeError.BAD_VERSION
+    k = bytearray(data)
+    k[1] = 200
+    assert rx.decode(bytes(k), 0.0).error is DecodeError.BAD_TYPE
+
+
+def test_unknown_source_is_rejected():
+    third = Codec(LinkKeys.from_psk(PSK, 3, GW))
+    _, rx = pair()
+    assert rx.decode(third.encode(Heartbeat(3, 1, 0.0)), 0.0).error is DecodeError.UNKNOWN_SOURCE
+
+
+def test_reordered_datagrams_within_the_window_are_all_accepted():
+    rng = np.random.default_rng(6)
+    tx, rx = pair()
+    data = [tx.encode(Heartbeat(SO, i, float(i))) for i in range(REPLAY_WINDOW)]
+    order = rng.permutation(len(data))
+    assert all(rx.decode(data[i], 0.0).ok for i in order)
+    assert rx.accepted == REPLAY_WINDOW
+    assert not any(rx.decode(data[i], 0.0).ok for i in order)  # and each only once
+
+
+def test_datagram_older_than_the_window_is_refused():
+    tx, rx = pair()
+    old = tx.encode(Heartbeat(SO, 0, 0.0))
+    for i in range(REPLAY_WINDOW):
+        assert rx.decode(tx.encode(Heartbeat(SO, i + 1, 0.0)), 0.0).ok
+    assert rx.decode(old, 0.0).error is DecodeError.REPLAY
+
+
+def test_stale_datagrams_are_refused_when_clocks_are_shared():
+    tx, rx = pair(max_clock_offset_s=0.5)
+    assert rx.decode(tx.encode(Heartbeat(SO, 1, 10.0)), 10.4).ok
+    assert rx.decode(tx.encode(Heartbeat(SO, 2, 10.0)), 10.6).error is DecodeError.STALE
+
+
+def test_counter_continues_after_a_reboot_from_the_boot_time():
+    psk_keys = LinkKeys.from_psk(PSK, SO, GW)
+    _, rx = pair()
+    boot1 = Codec(psk_keys, counter_start=counter_start_from_unix_ns(1_700_000_000_000_000_000))
+    for i in range(3):
+        assert rx.decode(boot1.encode(Heartbeat(SO, i, 0.0)), 0.0).ok
+    boot2 = Codec(psk_keys, counter_start=counter_start_from_unix_ns(1_700_000_000_500_000_000))
+    assert rx.decode(boot2.encode(Heartbeat(SO, 0, 0.0)), 0.0).ok
+
+
+# ------------------------------------------------------------------- fail closed
+
+
+def test_codec_without_key_accepts_and_sends_nothing():
+    tx, _ = pair()
+    closed = Codec(LinkKeys.closed(GW, SO))
+    res = closed.decode(tx.encode(Heartbeat(SO, 1, 0.0)), 0.0)
+    assert res.error is DecodeError.NO_KEY and closed.accepted == 0
+    with pytest.raises(NoKeyError):
+        closed.encode(Heartbeat(GW, 1, 0.0))
+
+
+def test_all_zero_key_is_refused():
+    with pytest.raises(ValueError, match="all zero"):
+        LinkKeys.from_psk(bytes(32), SO, GW)
+    with pytest.raises(ValueError, match="not all zero"):
+        LinkKeys(SO, GW, bytes(32), bytes(32))
+
+
+def test_equal_ids_are_refused():
+    with pytest.raises(ValueError, match="must differ"):
+        LinkKeys.from_psk(PSK, 1, 1)
+
+
+def test_key_repr_hides_key_bytes():
+    text = repr(LinkKeys.from_psk(PSK, SO, GW))
+    assert "tx_key" not in text and PSK.hex() not in text
+
+
+def test_wrong_sender_id_is_refused_at_encode():
+    tx, _ = pair()
+    with pytest.raises(ValueError, match="sender_id"):
+        tx.encode(Heartbeat(GW, 1, 0.0))
+
+
+# ------------------------------------------------------------------------ key files
+
+
+def test_key_file_round_trip_hex_and_base64(tmp_path):
+    path = tmp_path / "link.key"
+    write_psk(path, PSK)
+    assert os.stat(path).st_mode & 0o777 == 0o600
+    assert load_psk(path) == PSK
+    b64 = tmp_path / "b64.key"
+    b64.write_text("# comment\n" + base64.b64encode(PSK).decode() + "\n")
+    b64.chmod(0o600)
+    assert load_psk(b64) == PSK
+    with pytest.raises(FileExistsError):
+        write_psk(path, PSK)
+
+
+def test_key_file_readable_by_others_is_refused(tmp_path):
+    path = tmp_path / "link.key"
+    write_psk(path, PSK)
+    path.chmod(0o644)
+    with pytest.raises(KeyFileError, match="chmod 600"):
+        load_psk(path)
+    assert load_psk(path, allow_insecure_permissions=True) == PSK
+
+
+@pytest.mark.parametrize("text, match", [
+    ("00" * 32, "all zero"),
+    (base64.b64encode(bytes(range(1, 32))).decode(), "32 bytes"),
+    ("not a key!", "hex or base64"),
+])
+def test_bad_key_files_are_refused(tmp_path, text, match):
+    path = tmp_path / "bad.key"
+    path.write_text(text)
+    path.chmod(0o600)
+    with pytest.raises(KeyFileError, match=match):
+        load_psk(path)
+
+
+def test_missing_key_file_is_a_key_file_error(tmp_path):
+    with pytest.raises(KeyFileError, match="cannot read"):
+        load_psk(tmp_path / "absent.key")
+
+
+# ------------------------------------------------- replay window against a reference
+
+
+class ReplayWindowMachine(RuleBasedStateMachine):
+    """The bitmap window against a plain set model of the same acceptance rule."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.window = ReplayWindow()
+        self.seen: set[int] = set()
+
+    def _expected(self, c: int) -> bool:
+        top = max(self.seen, default=-1)
+        return c not in self.seen and (c > top or top - c < REPLAY_WINDOW)
+
+    @rule(delta=st.integers(-80, 80))
+    def near_top(self, delta: int) -> None:
+        self._offer(max(0, self.window.top + delta))
+
+    @rule(c=st.integers(0, 2**64 - 1))
+    def anywhere(self, c: int) -> None:
+        self._offer(c)
+
+    def _offer(self, c: int) -> None:
+        ok = self.window.accepts(c)
+        assert ok == self._expected(c)
+        if ok:
+            self.window = self.window.update(c)
+            self.seen.add(c)
+
+    @invariant()
+    def top_is_max_seen(self) -> None:
+        assert self.window.top == max(self.seen, default=-1)
+
+
+TestReplayWindow = ReplayWindowMachine.TestCase
+TestReplayWindow.settings = settings(max_examples=200, stateful_step_count=60, deadline=None)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    p=st.lists(st.floats(-1e4, 1e4), min_size=3, max_size=3),
+    sched=st.lists(st.floats(0, 1e3), max_size=20, unique=True),
+    seq=st.integers(0, 2**32 - 1),
+    t=st.floats(-1e6, 1e6),
+)
+def test_round_trip_property(p, sched, seq, t):
+    tx, rx = pair()
+    req = Request(SO, seq, t, tuple(sorted({t + s for s in sched})))
+    got = rx.decode(tx.encode(req), t).msg
+    assert (got.seq, got.t_send_s, got.schedule_s) == (seq, t, req.schedule_s)
+    ssd = StandOnData(SO, seq, t, p, p, p)
+    got = rx.decode(tx.encode(ssd), t).msg
+    np.testing.assert_array_equal(got.p_m, ssd.p_m)
+    # float32 flushes values below its smallest normal (1.2e-38) towards zero
+    np.testing.assert_allclose(got.v_mps, ssd.v_mps, rtol=F32_REL, atol=F32_TINY)

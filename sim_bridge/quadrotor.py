@@ -1,0 +1,498 @@
+"""Software quadrotor: rigid body, four lagged and saturated rotors, wind, drag, ground plane.
+
+State (all world ENU / body FLU, see docs/conventions.md)::
+
+    p (3) position [m], v (3) velocity [m/s], q (4) attitude (w, x, y, z) body->world,
+    w (3) body rates [rad/s], n (4) rotor speeds [rad/s]
+
+Dynamics (thesis (1.9) for the rotor limits; allocation in ``onboard.vehicle_params``)::
+
+    m dv/dt = R e3 T(n) + F_wind(t, p, v) + F_drag - m g e3
+    J dw/dt = tau(n) - w x J w
+    dq/dt   = q * (0, w) / 2
+    dn/dt   = (sat(n_cmd) - n) / tau_m
+
+integrated with a fixed-step RK4 (1 kHz by default) with the command held over a step. The
+integrator works on plain Python floats: at this size numpy's per-call overhead is larger
+than the arithmetic (see docs/vehicle.md for the measured step cost).
+
+Two command types fly the vehicle:
+
+* :class:`RotorCommand` sets the rotor speed commands directly (the bench vehicle's mixer);
+* :class:`AttitudeCommand` (attitude, normalised collective thrust, body-rate feed-forward)
+  goes through a built-in PX4-like attitude and rate controller (:class:`AttitudeGains`),
+  evaluated every physics step as PX4's rate loop runs at gyro rate.
+
+The ground is the plane z = 0: the vehicle cannot sink below it. Touching down faster than
+``crash_speed_mps`` or tilted more than ``crash_tilt_deg`` sets ``crashed=True``; a crashed
+vehicle stays where it is with its rotors at ``n_min`` (the state is sticky).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from onboard.vehicle_params import GRAVITY_MPS2, VehicleParams, _allocate_scalar
+from sim_bridge.wind import Wind
+
+__all__ = [
+    "QuadState",
+    "RotorCommand",
+    "AttitudeCommand",
+    "Command",
+    "AttitudeGains",
+    "Quadrotor",
+    "SensorNoise",
+]
+
+_ABS_TOL_DT = 1e-9  # durations within this of a whole number of steps count as whole [s]
+
+
+def _frozen_array(name: str, value: ArrayLike, shape: tuple[int, ...]) -> NDArray[np.float64]:
+    arr = np.array(value, dtype=float)
+    if arr.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite, got {arr}")
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True, slots=True)
+class QuadState:
+    """True state of the simulated quadrotor.
+
+    Attributes
+    ----------
+    p_m : ndarray, shape (3,)
+        Position [m, world ENU].
+    v_mps : ndarray, shape (3,)
+        Velocity [m/s, world ENU].
+    q_wxyz : ndarray, shape (4,)
+        Attitude quaternion (w, x, y, z), body FLU -> world ENU (normalised on construction).
+    w_radps : ndarray, shape (3,)
+        Body rates [rad/s, body FLU].
+    rotor_radps : ndarray, shape (4,)
+        Rotor speeds ``n_i`` [rad/s], rotor order of ``onboard.vehicle_params``.
+    crashed : bool
+        The vehicle hit the ground too hard or too tilted (sticky).
+    on_ground : bool
+        Resting on the ground plane z = 0.
+    """
+
+    p_m: NDArray[np.float64]
+    v_mps: NDArray[np.float64]
+    q_wxyz: NDArray[np.float64]
+    w_radps: NDArray[np.float64]
+    rotor_radps: NDArray[np.float64]
+    crashed: bool = False
+    on_ground: bool = False
+
+    def __post_init__(self) -> None:
+        for name, shape in (("p_m", (3,)), ("v_mps", (3,)), ("w_radps", (3,)),
+                            ("rotor_radps", (4,))):
+            object.__setattr__(self, name, _frozen_array(name, getattr(self, name), shape))
+        q = np.array(self.q_wxyz, dtype=float)
+        if q.shape != (4,) or not np.all(np.isfinite(q)) or np.linalg.norm(q) < 0.5:
+            raise ValueError(f"q_wxyz must be a finite (near-)unit quaternion (4,), got {q}")
+        object.__setattr__(self, "q_wxyz", _frozen_array("q_wxyz", q / np.linalg.norm(q), (4,)))
+        if np.any(self.rotor_radps < 0.0):
+            raise ValueError(f"rotor_radps must be >= 0, got {self.rotor_radps}")
+
+    @classmethod
+    def hover_at(cls, p_m: ArrayLike, params: VehicleParams, yaw_rad: float = 0.0) -> QuadState:
+        """Level, at rest at ``p_m`` with every rotor at the hover speed (an equilibrium)."""
+        h = 0.5 * yaw_rad
+        return cls(np.asarray(p_m, dtype=float), np.zeros(3),
+                   np.array([math.cos(h), 0.0, 0.0, math.sin(h)]), np.zeros(3),
+                   np.full(4, params.hover_rotor_radps))
+
+    @classmethod
+    def landed_at(cls, p_m: ArrayLike, params: VehicleParams, yaw_rad: float = 0.0) -> QuadState:
+        """Resting on the ground below ``p_m`` (z is set to 0), rotors at ``n_min``."""
+        p = np.array(p_m, dtype=float)
+        if p.shape != (3,):
+            raise ValueError(f"p_m must have shape (3,), got {p.shape}")
+        p[2] = 0.0
+        h = 0.5 * yaw_rad
+        return cls(p, np.zeros(3), np.array([math.cos(h), 0.0, 0.0, math.sin(h)]), np.zeros(3),
+                   np.full(4, params.rotor_min_radps), on_ground=True)
+
+
+@dataclass(frozen=True, slots=True)
+class RotorCommand:
+    """Rotor speed commands ``n_cmd`` (4,) [rad/s]; saturated to ``[n_min, n_max]`` (1.9)."""
+
+    rotor_radps: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "rotor_radps",
+                           _frozen_array("rotor_radps", self.rotor_radps, (4,)))
+
+
+@dataclass(frozen=True, slots=True)
+class AttitudeCommand:
+    """Attitude + collective thrust setpoint, as MAVLink SET_ATTITUDE_TARGET (in ENU/FLU).
+
+    Attributes
+    ----------
+    q_wxyz : ndarray, shape (4,)
+        Attitude setpoint, body FLU -> world ENU.
+    thrust_norm : float
+        Collective thrust / ``params.thrust_max_n``, in [0, 1] (PX4's normalised thrust).
+    body_rates_ff_radps : ndarray, shape (3,)
+        Body-rate feed-forward [rad/s, FLU]; the rate setpoint if ``ignore_attitude``.
+    ignore_attitude : bool
+        Fly body rates only (MAVLink type_mask bit 128).
+    """
+
+    q_wxyz: NDArray[np.float64]
+    thrust_norm: float
+    body_rates_ff_radps: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
+    ignore_attitude: bool = False
+
+    def __post_init__(self) -> None:
+        q = _frozen_array("q_wxyz", self.q_wxyz, (4,))
+        n = float(np.linalg.norm(q))
+        if n < 0.5:
+            raise ValueError(f"q_wxyz must be a (near-)unit quaternion, got {q}")
+        object.__setattr__(self, "q_wxyz", _frozen_array("q_wxyz", q / n, (4,)))
+        tn = float(self.thrust_norm)
+        if not (math.isfinite(tn) and 0.0 <= tn <= 1.0):
+            raise ValueError(f"thrust_norm must be in [0, 1], got {self.thrust_norm!r}")
+        object.__setattr__(self, "thrust_norm", tn)
+        object.__setattr__(self, "body_rates_ff_radps",
+                           _frozen_array("body_rates_ff_radps", self.body_rates_ff_radps, (3,)))
+
+
+Command = RotorCommand | AttitudeCommand
+
+
+@dataclass(frozen=True, slots=True)
+class AttitudeGains:
+    """The built-in PX4-like attitude and rate controller of the simulated vehicle.
+
+    Attitude: ``w_sp = 2 att_p * sign(qe_w) qe_xyz + w_ff`` with the error quaternion
+    ``qe = q^-1 * q_sp`` (PX4 ``AttitudeControl``; MC_ROLL_P, MC_PITCH_P, MC_YAW_P defaults).
+    Rate: the desired angular acceleration is ``kp (w_sp - w) - kd dw/dt`` with
+    ``kp = omega_r^2 tau_m`` and ``kd = 2 zeta omega_r tau_m - 1`` (floored at 0), which
+    places the rate loop around the first-order rotor lag ``tau_m`` at natural frequency
+    ``omega_r`` and damping ``zeta``. ``dw/dt`` is taken from the current rotor speeds, the
+    noise-free counterpart of PX4's differentiated, filtered gyro (MC_*RATE_D).
+
+    Attributes
+    ----------
+    att_p : tuple of 3 float
+        Attitude gains (roll, pitch, yaw) [1/s].
+    rate_bandwidth_radps : float
+        ``omega_r`` [rad/s].
+    rate_damping : float
+        ``zeta`` [-].
+    """
+
+    att_p: tuple[float, float, float] = (6.5, 6.5, 2.8)
+    rate_bandwidth_radps: float = 25.0
+    rate_damping: float = 0.7
+
+    def __post_init__(self) -> None:
+        if len(self.att_p) != 3 or not all(math.isfinite(g) and g > 0 for g in self.att_p):
+            raise ValueError(f"att_p must be 3 positive gains [1/s], got {self.att_p!r}")
+        if not (math.isfinite(self.rate_bandwidth_radps) and self.rate_bandwidth_radps > 0):
+            raise ValueError(f"rate_bandwidth_radps must be > 0, got {self.rate_bandwidth_radps}")
+        if not (math.isfinite(self.rate_damping) and self.rate_damping > 0):
+            raise ValueError(f"rate_damping must be > 0, got {self.rate_damping}")
+
+
+@dataclass(frozen=True, slots=True)
+class SensorNoise:
+    """White Gaussian position/velocity measurement noise (a motion-capture or GNSS fix).
+
+    Attributes
+    ----------
+    pos_sigma_m : float
+        Standard deviation per axis of the position measurement [m] (>= 0).
+    vel_sigma_mps : float
+        Standard deviation per axis of the velocity measurement [m/s] (>= 0).
+    """
+
+    pos_sigma_m: float
+    vel_sigma_mps: float
+
+    def __post_init__(self) -> None:
+        for name in ("pos_sigma_m", "vel_sigma_mps"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"{name} must be >= 0, got {v!r}")
+            object.__setattr__(self, name, v)
+
+    def measure(
+        self, state: QuadState, rng: np.random.Generator
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Noisy ``(p_meas (3,) [m], v_meas (3,) [m/s])`` of the true ``state`` (ENU)."""
+        noise = rng.standard_normal(6)
+        return (state.p_m + self.pos_sigma_m * noise[:3],
+                state.v_mps + self.vel_sigma_mps * noise[3:])
+
+
+class Quadrotor:
+    """Simulated quadrotor (pure: holds parameters only, never state).
+
+    Parameters
+    ----------
+    params : VehicleParams
+    wind : Wind or None
+        Disturbance model; None for no air interaction at all.
+    drag : bool
+        Add body-frame linear rotor drag ``-R diag(params.drag_n_per_mps) R^T (v - w)``.
+    dt_s : float
+        RK4 step [s] (1e-5 .. 0.01).
+    attitude_gains : AttitudeGains
+        Built-in attitude/rate controller for :class:`AttitudeCommand`.
+    crash_speed_mps : float
+        Touchdown speed above which the landing is a crash [m/s].
+    crash_tilt_deg : float
+        Touchdown tilt above which the landing is a crash [deg].
+    """
+
+    def __init__(
+        self,
+        params: VehicleParams,
+        wind: Wind | None = None,
+        drag: bool = False,
+        dt_s: float = 1e-3,
+        attitude_gains: AttitudeGains | None = None,
+        crash_speed_mps: float = 1.0,
+        crash_tilt_deg: float = 30.0,
+    ) -> None:
+        if not isinstance(params, VehicleParams):
+            raise TypeError("params must be a VehicleParams")
+        if not (math.isfinite(dt_s) and 1e-5 <= dt_s <= 1e-2):
+            raise ValueError(f"dt_s must be in [1e-5, 1e-2] s, got {dt_s!r}")
+        if not (math.isfinite(crash_speed_mps) and crash_speed_mps > 0):
+            raise ValueError(f"crash_speed_mps must be > 0, got {crash_speed_mps!r}")
+        if not (0.0 < crash_tilt_deg <= 180.0):
+            raise ValueError(f"crash_tilt_deg must be in (0, 180], got {crash_tilt_deg!r}")
+        self.params = params
+        self.wind = wind
+        self.drag = bool(drag)
+        self.dt_s = float(dt_s)
+        self.attitude_gains = attitude_gains or AttitudeGains()
+        self.crash_speed_mps = float(crash_speed_mps)
+        self.crash_tilt_deg = float(crash_tilt_deg)
+        g = self.attitude_gains
+        tau = params.tau_m_s
+        self._rate_kp = g.rate_bandwidth_radps**2 * tau
+        self._rate_kd = max(0.0, 2.0 * g.rate_damping * g.rate_bandwidth_radps * tau - 1.0)
+        self._cos_crash_tilt = math.cos(math.radians(crash_tilt_deg))
+        # Python floats for the hot loop: numpy scalars make the arithmetic ~3x slower.
+        self._k_eta = float(params.k_eta)
+        self._lever = float(params.lever_m)
+        self._kappa = float(params.k_m / params.k_eta)
+        self._mass = float(params.mass_kg)
+        self._inertia = tuple(float(j) for j in params.inertia_kgm2)
+        self._drag = tuple(float(c) for c in params.drag_n_per_mps)
+        self._inv_tau = 1.0 / float(params.tau_m_s)
+        self._wind_k = float(wind.drag_n_per_mps) if wind is not None else 0.0
+
+    # ---- public API ----------------------------------------------------------------------
+    def step(self, state: QuadState, command: Command, t: float) -> QuadState:
+        """One RK4 step of ``dt_s`` from time ``t`` [s] under ``command``."""
+        return self._run(state, command, float(t), 1)
+
+    def advance(self, state: QuadState, command: Command, t: float, duration: float) -> QuadState:
+        """Hold ``command`` for ``duration`` [s] (a whole number of steps) from time ``t``."""
+        n = round(duration / self.dt_s)
+        if n < 0 or abs(n * self.dt_s - duration) > _ABS_TOL_DT + 1e-9 * abs(duration):
+            raise ValueError(
+                f"duration must be a non-negative multiple of dt_s={self.dt_s} s, got {duration!r}"
+            )
+        return self._run(state, command, float(t), n)
+
+    def rotor_command_for(self, state: QuadState, command: Command) -> NDArray[np.float64]:
+        """Rotor speed commands (4,) [rad/s] the vehicle would apply to ``command`` now."""
+        x = _to_list(state)
+        return np.array(self._rotor_cmd(x, command))
+
+    def derivative(self, state: QuadState, command: Command, t: float) -> NDArray[np.float64]:
+        """State derivative (17,) in the order p, v, q, w, n (for tests and analysis)."""
+        x = _to_list(state)
+        w_air = self._air(t, x)
+        return np.array(self._f(x, self._rotor_cmd(x, command), w_air))
+
+    # ---- internals -----------------------------------------------------------------------
+    def _air(self, t: float, x: list[float]) -> tuple[float, float, float]:
+        if self.wind is None:
+            return (0.0, 0.0, 0.0)
+        w = self.wind.air_velocity_mps(t, x[0:3])
+        return (float(w[0]), float(w[1]), float(w[2]))
+
+    def _run(self, state: QuadState, command: Command, t: float, n: int) -> QuadState:
+        if state.crashed or n == 0:
+            return state
+        p = self.params
+        x = _to_list(state)
+        on_ground = state.on_ground
+        crashed = False
+        dt = self.dt_s
+        n_lo, n_hi = p.rotor_min_radps, p.rotor_max_radps
+        rotor_fixed = None
+        if isinstance(command, RotorCommand):
+            rotor_fixed = [min(max(float(c), n_lo), n_hi) for c in command.rotor_radps]
+        elif not isinstance(command, AttitudeCommand):
+            raise TypeError(f"command must be RotorCommand or AttitudeCommand, got {command!r}")
+        f = self._f
+        for k in range(n):
+            tk = t + k * dt
+            u = rotor_fixed if rotor_fixed is not None else self._rotor_cmd(x, command)
+            w_air = self._air(tk, x)
+            k1 = f(x, u, w_air)
+            x2 = [a + 0.5 * dt * b for a, b in zip(x, k1, strict=True)]
+            k2 = f(x2, u, w_air)
+            x3 = [a + 0.5 * dt * b for a, b in zip(x, k2, strict=True)]
+            k3 = f(x3, u, w_air)
+            x4 = [a + dt * b for a, b in zip(x, k3, strict=True)]
+            k4 = f(x4, u, w_air)
+            x = [a + dt / 6.0 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+                 for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=True)]
+            qn = 1.0 / math.sqrt(x[6] * x[6] + x[7] * x[7] + x[8] * x[8] + x[9] * x[9])
+            x[6] *= qn
+            x[7] *= qn
+            x[8] *= qn
+            x[9] *= qn
+            for i in range(13, 17):
+                x[i] = min(max(x[i], n_lo), n_hi)
+            if x[2] <= 0.0:
+                crashed = self._touch_down(x, on_ground)
+                on_ground = True
+                if crashed:
+                    break
+            else:
+                on_ground = False
+        return _from_list(x, crashed, on_ground)
+
+    def _touch_down(self, x: list[float], was_on_ground: bool) -> bool:
+        """Put the vehicle on the ground plane; True if this touchdown is a crash."""
+        qw, qx, qy, qz = x[6:10]
+        cos_tilt = 1.0 - 2.0 * (qx * qx + qy * qy)
+        speed = math.sqrt(x[3] * x[3] + x[4] * x[4] + x[5] * x[5])
+        crashed = (not was_on_ground) and (
+            speed > self.crash_speed_mps or cos_tilt < self._cos_crash_tilt
+        )
+        # Resting on its legs: level with the heading kept, no motion (friction holds it).
+        yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+        if not crashed:
+            x[6:10] = [math.cos(0.5 * yaw), 0.0, 0.0, math.sin(0.5 * yaw)]
+        x[2] = 0.0
+        x[3:6] = [0.0, 0.0, 0.0]
+        x[10:13] = [0.0, 0.0, 0.0]
+        if crashed:
+            x[13:17] = [self.params.rotor_min_radps] * 4
+        return crashed
+
+    def _f(self, x: list[float], u: list[float], w_air: tuple[float, float, float]) -> list[float]:
+        """Right-hand side of the dynamics on plain floats (the hot path)."""
+        _, _, _, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, n1, n2, n3, n4 = x
+        k_eta = self._k_eta
+        f1, f2, f3, f4 = k_eta * n1 * n1, k_eta * n2 * n2, k_eta * n3 * n3, k_eta * n4 * n4
+        thrust = f1 + f2 + f3 + f4
+        d = self._lever
+        tx = d * (-f1 + f2 + f3 - f4)
+        ty = d * (-f1 + f2 - f3 + f4)
+        tz = self._kappa * (-f1 - f2 + f3 + f4)
+        # Rotation matrix entries; the third column is the body z axis in the world.
+        r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
+        r01 = 2.0 * (qx * qy - qw * qz)
+        r02 = 2.0 * (qx * qz + qw * qy)
+        r10 = 2.0 * (qx * qy + qw * qz)
+        r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
+        r12 = 2.0 * (qy * qz - qw * qx)
+        r20 = 2.0 * (qx * qz - qw * qy)
+        r21 = 2.0 * (qy * qz + qw * qx)
+        r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+        m = self._mass
+        fx, fy, fz = thrust * r02, thrust * r12, thrust * r22 - m * GRAVITY_MPS2
+        k = self._wind_k
+        if k > 0.0:
+            fx += k * (w_air[0] - vx)
+            fy += k * (w_air[1] - vy)
+            fz += k * (w_air[2] - vz)
+        if self.drag:
+            ax_, ay_, az_ = vx - w_air[0], vy - w_air[1], vz - w_air[2]
+            dx, dy, dz = self._drag
+            bx = dx * (r00 * ax_ + r10 * ay_ + r20 * az_)
+            by = dy * (r01 * ax_ + r11 * ay_ + r21 * az_)
+            bz = dz * (r02 * ax_ + r12 * ay_ + r22 * az_)
+            fx -= r00 * bx + r01 * by + r02 * bz
+            fy -= r10 * bx + r11 * by + r12 * bz
+            fz -= r20 * bx + r21 * by + r22 * bz
+        jx, jy, jz = self._inertia
+        # Euler's equation: J dw/dt = tau - w x (J w).
+        dwx = (tx - (wy * jz * wz - wz * jy * wy)) / jx
+        dwy = (ty - (wz * jx * wx - wx * jz * wz)) / jy
+        dwz = (tz - (wx * jy * wy - wy * jx * wx)) / jz
+        inv_tau = self._inv_tau
+        return [
+            vx, vy, vz,
+            fx / m, fy / m, fz / m,
+            0.5 * (-qx * wx - qy * wy - qz * wz),
+            0.5 * (qw * wx + qy * wz - qz * wy),
+            0.5 * (qw * wy - qx * wz + qz * wx),
+            0.5 * (qw * wz + qx * wy - qy * wx),
+            dwx, dwy, dwz,
+            (u[0] - n1) * inv_tau, (u[1] - n2) * inv_tau,
+            (u[2] - n3) * inv_tau, (u[3] - n4) * inv_tau,
+        ]
+
+    def _rotor_cmd(self, x: list[float], command: Command) -> list[float]:
+        """Rotor speed commands for ``command`` in state ``x`` (the built-in autopilot)."""
+        p = self.params
+        if isinstance(command, RotorCommand):
+            lo, hi = p.rotor_min_radps, p.rotor_max_radps
+            return [min(max(float(c), lo), hi) for c in command.rotor_radps]
+        qw, qx, qy, qz = x[6:10]
+        wx, wy, wz = x[10:13]
+        ff = command.body_rates_ff_radps
+        if command.ignore_attitude:
+            sx, sy, sz = float(ff[0]), float(ff[1]), float(ff[2])
+        else:
+            dw, dx, dy, dz = (float(c) for c in command.q_wxyz)
+            # Error quaternion qe = q^-1 * q_sp, in the body frame.
+            ew = qw * dw + qx * dx + qy * dy + qz * dz
+            ex = qw * dx - qx * dw - qy * dz + qz * dy
+            ey = qw * dy + qx * dz - qy * dw - qz * dx
+            ez = qw * dz - qx * dy + qy * dx - qz * dw
+            sgn = 2.0 if ew >= 0.0 else -2.0  # shortest way round
+            kr, kp_, ky = self.attitude_gains.att_p
+            sx = sgn * kr * ex + float(ff[0])
+            sy = sgn * kp_ * ey + float(ff[1])
+            sz = sgn * ky * ez + float(ff[2])
+        # Angular acceleration now, from the rotor speeds in the state (D term of the rate loop).
+        k_eta, d = self._k_eta, self._lever
+        f1, f2, f3, f4 = (k_eta * n * n for n in x[13:17])
+        jx, jy, jz = self._inertia
+        gx = wy * jz * wz - wz * jy * wy  # gyroscopic term (w x J w), per axis
+        gy = wz * jx * wx - wx * jz * wz
+        gz = wx * jy * wy - wy * jx * wx
+        alpha_x = (d * (-f1 + f2 + f3 - f4) - gx) / jx
+        alpha_y = (d * (-f1 + f2 - f3 + f4) - gy) / jy
+        alpha_z = (self._kappa * (-f1 - f2 + f3 + f4) - gz) / jz
+        kp, kd = self._rate_kp, self._rate_kd
+        tx = jx * (kp * (sx - wx) - kd * alpha_x) + gx
+        ty = jy * (kp * (sy - wy) - kd * alpha_y) + gy
+        tz = jz * (kp * (sz - wz) - kd * alpha_z) + gz
+        rotor, _ = _allocate_scalar(p, command.thrust_norm * p.thrust_max_n, tx, ty, tz)
+        return rotor
+
+
+def _to_list(s: QuadState) -> list[float]:
+    return [*s.p_m.tolist(), *s.v_mps.tolist(), *s.q_wxyz.tolist(), *s.w_radps.tolist(),
+            *s.rotor_radps.tolist()]
+
+
+def _from_list(x: list[float], crashed: bool, on_ground: bool) -> QuadState:
+    return QuadState(np.array(x[0:3]), np.array(x[3:6]), np.array(x[6:10]),
+                     np.array(x[10:13]), np.array(x[13:17]), crashed, on_ground)

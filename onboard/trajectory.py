@@ -1,0 +1,664 @@
+"""Piecewise Bézier trajectories in time, their distance extrema, cylindrical trajectories.
+
+A :class:`Trajectory` ``w(t)`` is a sequence of :class:`~onboard.bezier.BezierCurve`
+segments on contiguous intervals ``[t_i, t_i+1]`` (thesis Assumption 1.4). It gives position
+and derivatives up to snap at any time, and holds outside its interval: before ``t0`` it
+stays at the start point, after ``t1`` at the end point, with all derivatives zero (the
+vehicle hovers; a planned trajectory that should start moving is joined C4-continuously to
+the current one instead of relying on the hold).
+
+:func:`distance_extrema` gives the time-synchronised minimum and maximum of
+``s(t) = ||a(t) - b(t)||`` over an interval with the times where they occur (method.md
+section 1): both trajectories are cut at the union of their breakpoints, elevated to one
+degree and subtracted; ``||d(t)||^2`` is a Bernstein polynomial of degree ``2m`` on every
+piece, and branch-and-bound on its coefficients gives both extrema to a tolerance in metres.
+
+:class:`CylindricalTrajectory` maps a 2-D trajectory ``(phi(t), z(t))`` to
+``p(t) = (x_m + r cos phi, y_m + r sin phi, z)`` with derivatives through snap; the phase of
+a position and the angle between two agents follow (2.3)-(2.4).
+"""
+
+from __future__ import annotations
+
+from bisect import bisect_right
+from collections.abc import Sequence
+from dataclasses import dataclass
+from math import comb, factorial
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from onboard.bezier import (
+    BezierCurve,
+    FloatArray,
+    bernstein_basis,
+    bernstein_product,
+    elevation_matrix,
+    hodograph_points,
+    refine_extremum,
+    restrict_points_batch,
+)
+
+#: Highest derivative returned by ``flat_outputs``: p, v, a, jerk, snap (differential
+#: flatness of the quadrotor needs the trajectory through snap).
+FLAT_ORDER = 4
+
+#: Segments closer in time than this [s] are taken as contiguous. Planning adds durations
+#: in floating point (t0 + T1 + T2 ...), so exact equality would reject sound input;
+#: 1 ns is far below any control period.
+CONTIGUITY_TOL_S = 1e-9
+
+
+def _validate_times(t: FloatArray, name: str = "t") -> None:
+    if not np.all(np.isfinite(t)):
+        raise ValueError(f"{name} must be finite (no NaN/inf)")
+
+
+
+def _monomial_matrix(m: int) -> FloatArray:
+    """``M`` with ``c = M @ b``: monomial coefficients ``w(u) = sum_j c_j u^j`` of a Bézier curve.
+
+    ``c_j = C(m, j) sum_{i<=j} (-1)^(j-i) C(j, i) b_i``. Only used for the fast scalar
+    ``flat_outputs``; it is applied to ``b - b_0`` so that the alternating sums cancel on
+    the spread of a segment (metres), not on its absolute position.
+    """
+    mono = np.zeros((m + 1, m + 1))
+    for j in range(m + 1):
+        for i in range(j + 1):
+            mono[j, i] = comb(m, j) * comb(j, i) * (-1.0) ** (j - i)
+    return mono
+
+
+class Trajectory:
+    """Piecewise Bézier trajectory ``w(t)`` on ``[t0, t1]`` in R^n (ENU metres for positions).
+
+    Immutable value object. Segments may have different degrees; internally they are
+    elevated to the largest degree ``m`` (same curve) so that evaluation is batched.
+
+    Parameters
+    ----------
+    segments : sequence of BezierCurve
+        Contiguous in time (``seg[i].t1 == seg[i+1].t0`` within ``CONTIGUITY_TOL_S``), all
+        of the same dimension ``n``.
+
+    Notes
+    -----
+    Outside ``[t0, t1]`` the trajectory holds: the start point before ``t0``, the end point
+    after ``t1``, every derivative zero.
+    """
+
+    __slots__ = (
+        "_segments", "_bp", "_bp_list", "_dur", "_m", "_n", "_ctrl", "_flat", "_exps",
+        "_start", "_end",
+    )
+
+    def __init__(self, segments: Sequence[BezierCurve]) -> None:
+        segs = tuple(segments)
+        if not segs:
+            raise ValueError("segments must hold at least one BezierCurve")
+        for i, s in enumerate(segs):
+            if not isinstance(s, BezierCurve):
+                raise ValueError(f"segments[{i}] must be a BezierCurve, got {type(s).__name__}")
+        n = segs[0].dim
+        for i, s in enumerate(segs):
+            if s.dim != n:
+                raise ValueError(f"segments[{i}] has dimension {s.dim}, segments[0] has {n}")
+        for i in range(len(segs) - 1):
+            gap = segs[i + 1].t0 - segs[i].t1
+            if abs(gap) > CONTIGUITY_TOL_S:
+                raise ValueError(
+                    f"segments must be contiguous: segments[{i}].t1={segs[i].t1} but "
+                    f"segments[{i + 1}].t0={segs[i + 1].t0}"
+                )
+        self._segments = segs
+        self._n = n
+        self._m = m = max(s.degree for s in segs)
+        bp = np.array([s.t0 for s in segs] + [segs[-1].t1])
+        if np.any(np.diff(bp) <= 0.0):
+            raise ValueError("segment start times must be strictly increasing")
+        self._bp = bp
+        self._bp_list = bp.tolist()
+        self._dur = np.diff(bp)
+        elevated = np.stack(
+            [elevation_matrix(s.degree, m - s.degree) @ s.points for s in segs]
+        )
+        # Hodograph control points per derivative order for the batched Bernstein path.
+        self._ctrl = tuple(
+            np.stack([hodograph_points(e, d, k) for e, d in zip(elevated, self._dur, strict=True)])
+            for k in range(m + 1)
+        )
+        for c in self._ctrl:
+            c.setflags(write=False)
+        self._flat = self._flat_matrices(elevated)
+        self._exps = np.arange(m + 1, dtype=float)
+        self._start = elevated[0, 0].copy()
+        self._end = elevated[-1, -1].copy()
+
+    def _flat_matrices(self, elevated: FloatArray) -> FloatArray:
+        """Per segment ``F`` of shape ``(5 n, m + 1)`` with ``flat = (F @ u^j).reshape(5, n)``."""
+        m, n = self._m, self._n
+        mono = _monomial_matrix(m)
+        out = np.zeros((len(self._segments), FLAT_ORDER + 1, n, m + 1))
+        for s, (b, dur) in enumerate(zip(elevated, self._dur, strict=True)):
+            c = mono @ (b - b[0])
+            c[0] += b[0]
+            for k in range(min(FLAT_ORDER, m) + 1):
+                j = np.arange(k, m + 1)
+                scale = np.array([factorial(jj) / factorial(jj - k) for jj in j]) / dur**k
+                out[s, k, :, : m + 1 - k] = (c[k:] * scale[:, None]).T
+        return out.reshape(len(self._segments), (FLAT_ORDER + 1) * n, m + 1)
+
+    # -- constructors ---------------------------------------------------------------------
+    @classmethod
+    def from_points(cls, points: Sequence[ArrayLike], times: ArrayLike) -> Trajectory:
+        """Trajectory from per-segment control points and breakpoints.
+
+        Parameters
+        ----------
+        points : sequence of array_like, each shape (m_i + 1, n)
+        times : array_like, shape (len(points) + 1,)
+            Strictly increasing breakpoints [s].
+        """
+        times = np.asarray(times, dtype=float)
+        if times.ndim != 1 or times.shape[0] != len(points) + 1:
+            raise ValueError(
+                f"times must have shape ({len(points) + 1},) for {len(points)} segments, "
+                f"got {times.shape}"
+            )
+        _validate_times(times, "times")
+        if np.any(np.diff(times) <= 0.0):
+            raise ValueError("times must be strictly increasing")
+        return cls([BezierCurve(p, a, b) for p, a, b in zip(points, times[:-1], times[1:],
+                                                             strict=True)])
+
+    @classmethod
+    def hover(cls, p: ArrayLike, t0: float, t1: float, degree: int = 9) -> Trajectory:
+        """Constant trajectory at point ``p`` (shape ``(n,)``) on ``[t0, t1]``."""
+        p = np.asarray(p, dtype=float)
+        if p.ndim != 1:
+            raise ValueError(f"p must have shape (n,), got {p.shape}")
+        return cls([BezierCurve(np.tile(p, (degree + 1, 1)), t0, t1)])
+
+    # -- properties -----------------------------------------------------------------------
+    @property
+    def segments(self) -> tuple[BezierCurve, ...]:
+        """The segments as given (not elevated)."""
+        return self._segments
+
+    @property
+    def breakpoints(self) -> FloatArray:
+        """Segment boundaries ``t_0 < t_1 < ... < t_S`` [s], shape ``(S + 1,)`` (a copy)."""
+        return self._bp.copy()
+
+    @property
+    def t0(self) -> float:
+        """Start time [s]."""
+        return self._bp_list[0]
+
+    @property
+    def t1(self) -> float:
+        """End time [s]."""
+        return self._bp_list[-1]
+
+    @property
+    def dim(self) -> int:
+        """Dimension ``n``."""
+        return self._n
+
+    @property
+    def degree(self) -> int:
+        """Largest segment degree ``m``."""
+        return self._m
+
+    def segment_index(self, t: float) -> int:
+        """Index of the segment containing ``t`` (clamped to the first/last segment)."""
+        i = bisect_right(self._bp_list, float(t)) - 1
+        return min(max(i, 0), len(self._segments) - 1)
+
+    # -- evaluation -----------------------------------------------------------------------
+    def eval(self, t: ArrayLike, order: int = 0) -> FloatArray:
+        """``d^order w / dt^order`` at time(s) ``t`` [s] (Bernstein basis, batched).
+
+        Parameters
+        ----------
+        t : float or array_like, shape (N,)
+        order : int
+            0 position [m], 1 velocity [m/s], 2 acceleration [m/s^2], 3 jerk, 4 snap, ...
+
+        Returns
+        -------
+        ndarray, shape (n,) for scalar ``t``, (N, n) for an array
+        """
+        if order < 0:
+            raise ValueError(f"order must be >= 0, got {order}")
+        t_arr = np.asarray(t, dtype=float)
+        tt = t_arr.reshape(-1)
+        _validate_times(tt)
+        if order > self._m:
+            out = np.zeros((tt.shape[0], self._n))
+            return out[0] if t_arr.ndim == 0 else out
+        s = np.searchsorted(self._bp, tt, side="right") - 1
+        np.clip(s, 0, len(self._segments) - 1, out=s)
+        u = (tt - self._bp[s]) / self._dur[s]
+        pts = self._ctrl[order]
+        basis = bernstein_basis(pts.shape[1] - 1, u)
+        out = np.einsum("ik,ikd->id", basis, pts[s])
+        before = tt < self._bp_list[0]
+        after = tt > self._bp_list[-1]
+        if order == 0:
+            out[before] = self._start
+            out[after] = self._end
+        else:
+            out[before | after] = 0.0
+        return out[0] if t_arr.ndim == 0 else out
+
+    def flat_outputs(self, t: float) -> FloatArray:
+        """Flat outputs at one time: rows position, velocity, acceleration, jerk, snap.
+
+        The hot path of the 250 Hz controller: one bisection, one ``u^j`` power vector and
+        one ``(5n, m+1)`` matrix-vector product on cached monomial coefficients.
+
+        Parameters
+        ----------
+        t : float
+            Time [s]; outside ``[t0, t1]`` the trajectory holds (zero derivatives).
+
+        Returns
+        -------
+        ndarray, shape (5, n)
+        """
+        t = float(t)
+        bp = self._bp_list
+        if not bp[0] <= t <= bp[-1]:
+            if t != t:
+                raise ValueError("t must be finite, got nan")
+            out = np.zeros((FLAT_ORDER + 1, self._n))
+            out[0] = self._start if t < bp[0] else self._end
+            return out
+        i = bisect_right(bp, t) - 1
+        if i == len(bp) - 1:
+            i -= 1
+        u = (t - bp[i]) / (bp[i + 1] - bp[i])
+        return (self._flat[i] @ (u**self._exps)).reshape(FLAT_ORDER + 1, self._n)
+
+    # -- structure ------------------------------------------------------------------------
+    def split(self, t: float) -> tuple[Trajectory, Trajectory]:
+        """Split at ``t`` with ``t0 < t < t1`` into trajectories on ``[t0, t]`` and ``[t, t1]``."""
+        t = float(t)
+        if not self.t0 < t < self.t1:
+            raise ValueError(f"split time t must be in ({self.t0}, {self.t1}), got {t}")
+        i = self.segment_index(t)
+        segs = self._segments
+        if t == self._bp_list[i]:
+            return Trajectory(segs[:i]), Trajectory(segs[i:])
+        left, right = segs[i].split(t)
+        return Trajectory(segs[:i] + (left,)), Trajectory((right,) + segs[i + 1 :])
+
+    def join(self, other: Trajectory) -> Trajectory:
+        """Concatenation ``self`` then ``other``; needs ``other.t0 == self.t1``.
+
+        Continuity is not enforced here (see :meth:`is_c4`).
+        """
+        if abs(other.t0 - self.t1) > CONTIGUITY_TOL_S:
+            raise ValueError(f"other.t0={other.t0} must equal self.t1={self.t1} to join")
+        return Trajectory(self._segments + other._segments)
+
+    def splice(self, other: Trajectory) -> Trajectory:
+        """``self`` up to ``other.t0``, then ``other`` (a replanned tail).
+
+        If ``other`` starts after ``self.t1`` the gap is filled by hovering at the end
+        point; if it starts at or before ``self.t0`` the result is ``other``.
+        """
+        if other.t0 <= self.t0 + CONTIGUITY_TOL_S:
+            return other
+        if other.t0 >= self.t1 - CONTIGUITY_TOL_S:
+            head = self
+            if other.t0 > self.t1 + CONTIGUITY_TOL_S:
+                head = self.join(Trajectory.hover(self._end, self.t1, other.t0, self._m))
+            return Trajectory(head._segments + other._segments)
+        return self.split(other.t0)[0].join(other)
+
+    def join_mismatch(self) -> FloatArray:
+        """``||w^(k)(t_i^-) - w^(k)(t_i^+)||`` at every interior join, shape ``(S - 1, 5)``.
+
+        Columns are orders 0..4 (m, m/s, m/s^2, m/s^3, m/s^4).
+        """
+        out = np.zeros((len(self._segments) - 1, FLAT_ORDER + 1))
+        for k in range(min(FLAT_ORDER, self._m) + 1):
+            c = self._ctrl[k]
+            out[:, k] = np.linalg.norm(c[:-1, -1] - c[1:, 0], axis=1)
+        return out
+
+    def is_c4(self, tol: float = 1e-6) -> bool:
+        """True if position through snap are continuous at every join within ``tol``.
+
+        ``tol`` is absolute, in the unit of each order; a single segment is C4.
+        """
+        return bool(np.all(self.join_mismatch() <= tol))
+
+    def max_norm_bound(
+        self, order: int = 0, t0: float | None = None, t1: float | None = None,
+        tol: float | None = None,
+    ) -> float:
+        """Upper bound of ``max ||w^(order)(t)||`` over ``[t0, t1]`` (default: whole span).
+
+        Convex-hull bound per segment (restricted to the window), tightened by subdivision
+        to ``tol`` when given (see :meth:`BezierCurve.norm_bound`). Holding regions add
+        the end points for ``order == 0`` and nothing for derivatives.
+        """
+        a = self.t0 if t0 is None else float(t0)
+        b = self.t1 if t1 is None else float(t1)
+        if not b >= a:
+            raise ValueError(f"need t1 >= t0, got t0={a}, t1={b}")
+        best = 0.0
+        if order == 0 and a < self.t0:
+            best = float(np.linalg.norm(self._start))
+        if order == 0 and b > self.t1:
+            best = max(best, float(np.linalg.norm(self._end)))
+        for seg in self._segments:
+            lo, hi = max(a, seg.t0), min(b, seg.t1)
+            if hi <= lo:
+                continue
+            piece = seg if (lo == seg.t0 and hi == seg.t1) else seg.restrict(lo, hi)
+            best = max(best, piece.norm_bound(order, tol))
+        if a == b:
+            best = max(best, float(np.linalg.norm(self.eval(a, order))))
+        return best
+
+    # -- serialisation --------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        """JSON-able form ``{"segments": [{"t0", "t1", "points": [[...], ...]}, ...]}``."""
+        return {
+            "segments": [
+                {"t0": s.t0, "t1": s.t1, "points": s.points.tolist()} for s in self._segments
+            ]
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict) -> Trajectory:
+        """Inverse of :meth:`to_dict`; raises ValueError on malformed input."""
+        try:
+            segs = data["segments"]
+            return cls([BezierCurve(s["points"], s["t0"], s["t1"]) for s in segs])
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f"malformed trajectory dict: {exc!r}") from exc
+
+    def __repr__(self) -> str:
+        return (
+            f"Trajectory(segments={len(self._segments)}, degree={self._m}, dim={self._n}, "
+            f"t=[{self.t0}, {self.t1}])"
+        )
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Trajectory):
+            return NotImplemented
+        return self._segments == other._segments
+
+    __hash__ = None  # type: ignore[assignment]  # value equality over arrays: unhashable
+
+
+# -- distance between two trajectories ---------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class DistanceExtrema:
+    """Extrema of ``s(t) = ||a(t) - b(t)||`` over ``[t0, t1]``.
+
+    Attributes
+    ----------
+    d_min_m, d_max_m : float
+        Attained distances [m] at ``t_min``/``t_max`` [s], within ``tol`` of the extrema.
+    d_min_lower_m, d_max_upper_m : float
+        Rigorous bounds [m]: ``d_min_lower_m <= min s <= d_min_m`` and
+        ``d_max_m <= max s <= d_max_upper_m`` (use these for safety checks).
+    """
+
+    d_min_m: float
+    t_min: float
+    d_max_m: float
+    t_max: float
+    d_min_lower_m: float
+    d_max_upper_m: float
+
+
+def _window_pieces(traj: Trajectory, edges: FloatArray):
+    """Where each piece ``[edges[i], edges[i+1]]`` lies in ``traj``.
+
+    Returns the segment control points ``(P, m+1, n)``, the parameter interval ``u_a, u_b``
+    of every piece in its segment, and the masks of the pieces held at the start and end.
+    The pieces must not straddle a breakpoint of ``traj``.
+    """
+    a, b = edges[:-1], edges[1:]
+    mid = 0.5 * (a + b)
+    s = np.searchsorted(traj._bp, mid, side="right") - 1
+    np.clip(s, 0, len(traj._segments) - 1, out=s)
+    t_seg = traj._bp[s]
+    dur = traj._dur[s]
+    u_a = np.clip((a - t_seg) / dur, 0.0, 1.0)
+    u_b = np.clip((b - t_seg) / dur, 0.0, 1.0)
+    return traj._ctrl[0][s], u_a, u_b, mid <= traj.t0, mid >= traj.t1
+
+
+def _relative_curve(a: Trajectory, b: Trajectory, edges: FloatArray) -> FloatArray:
+    """Control points of ``a - b`` on every piece between ``edges``, shape (P, m+1, n)."""
+    m = max(a._m, b._m)
+    pieces = []
+    for traj in (a, b):
+        pts, u_a, u_b, before, after = _window_pieces(traj, edges)
+        if traj._m < m:
+            pts = np.einsum("ij,pjd->pid", elevation_matrix(traj._m, m - traj._m), pts)
+        pieces.append((pts, u_a, u_b, before, after, traj))
+    # One batched de Casteljau call for both trajectories: its cost is per call, not per piece.
+    pts = np.concatenate([p[0] for p in pieces])
+    u_a = np.concatenate([p[1] for p in pieces])
+    u_b = np.concatenate([p[2] for p in pieces])
+    restricted = restrict_points_batch(pts, u_a, u_b)
+    count = len(edges) - 1
+    out = []
+    for i, (_, _, _, before, after, traj) in enumerate(pieces):
+        r = restricted[i * count : (i + 1) * count]
+        r[before] = traj._start
+        r[after] = traj._end
+        out.append(r)
+    return out[0] - out[1]
+
+
+def distance_extrema_bounds(
+    a: Trajectory, b: Trajectory, t0: float, t1: float, tol: float = 1e-6
+) -> DistanceExtrema:
+    """Minimum and maximum of ``||a(t) - b(t)||`` over ``[t0, t1]`` with bounds.
+
+    Parameters
+    ----------
+    a, b : Trajectory
+        Same dimension; each holds outside its own interval.
+    t0, t1 : float
+        Window [s], ``t0 <= t1``.
+    tol : float
+        Accuracy [m] of the returned distances, > 0.
+
+    Returns
+    -------
+    DistanceExtrema
+    """
+    if a.dim != b.dim:
+        raise ValueError(f"a and b must have the same dimension, got {a.dim} and {b.dim}")
+    t0, t1, tol = float(t0), float(t1), float(tol)
+    _validate_times(np.array([t0, t1]), "t0, t1")
+    if not t1 >= t0:
+        raise ValueError(f"need t1 >= t0, got t0={t0}, t1={t1}")
+    if not tol > 0.0:
+        raise ValueError(f"tol must be > 0, got {tol}")
+    if t1 == t0:
+        d = float(np.linalg.norm(a.eval(t0) - b.eval(t0)))
+        return DistanceExtrema(d, t0, d, t0, d, d)
+    inner = np.concatenate([a._bp, b._bp])
+    edges = np.unique(np.concatenate([[t0, t1], inner[(inner > t0) & (inner < t1)]]))
+    d = _relative_curve(a, b, edges)
+    sq = bernstein_product(d, d)
+    d_min, t_min, lower = refine_extremum(sq, edges[:-1], edges[1:], tol)
+    d_max, t_max, upper = refine_extremum(sq, edges[:-1], edges[1:], tol, maximize=True)
+    return DistanceExtrema(d_min, t_min, d_max, t_max, lower, upper)
+
+
+def distance_extrema(
+    a: Trajectory, b: Trajectory, t0: float, t1: float, tol: float = 1e-6
+) -> tuple[float, float, float, float]:
+    """``(d_min, t_at_min, d_max, t_at_max)`` of ``||a(t) - b(t)||`` over ``[t0, t1]``.
+
+    Distances [m] are attained values within ``tol`` [m] of the true extrema; times [s].
+    See :func:`distance_extrema_bounds` for the rigorous bounds.
+    """
+    r = distance_extrema_bounds(a, b, t0, t1, tol)
+    return r.d_min_m, r.t_min, r.d_max_m, r.t_max
+
+
+# -- cylindrical trajectories and phases (2.3)-(2.4) -------------------------------------
+def _circle_derivatives(phi: FloatArray, radius_m: float) -> FloatArray:
+    """Derivatives of ``r e^{i phi(t)}`` given ``phi`` and its time derivatives.
+
+    Parameters
+    ----------
+    phi : ndarray, shape (5, N)
+        ``phi, phi', phi'', phi''', phi''''`` [rad, rad/s, ...].
+
+    Returns
+    -------
+    ndarray, shape (5, N, 2)
+        x, y offsets from the centre and their derivatives through snap. With
+        ``q = r e^{i phi}``: ``q' = i f1 q``, ``q'' = (i f2 - f1^2) q``,
+        ``q''' = (i f3 - 3 f1 f2 - i f1^3) q``,
+        ``q'''' = (i f4 - 3 f2^2 - 4 f1 f3 - 6 i f1^2 f2 + f1^4) q`` (chain rule).
+    """
+    f0, f1, f2, f3, f4 = phi
+    re = [np.ones_like(f0), np.zeros_like(f0), -f1 * f1, -3.0 * f1 * f2,
+          f1**4 - 3.0 * f2 * f2 - 4.0 * f1 * f3]
+    im = [np.zeros_like(f0), f1, f2, f3 - f1**3, f4 - 6.0 * f1 * f1 * f2]
+    c = radius_m * np.cos(f0)
+    s = radius_m * np.sin(f0)
+    out = np.empty((FLAT_ORDER + 1,) + f0.shape + (2,))
+    for k in range(FLAT_ORDER + 1):
+        out[k, ..., 0] = re[k] * c - im[k] * s
+        out[k, ..., 1] = re[k] * s + im[k] * c
+    return out
+
+
+class CylindricalTrajectory:
+    """Circular movement ``p(t) = (x_m + r cos phi(t), y_m + r sin phi(t), z(t))``.
+
+    Parameters
+    ----------
+    phase_z : Trajectory
+        2-D trajectory with columns ``phi`` [rad] (mathematically positive about ``+z``,
+        ENU) and the height ``z`` [m] (absolute, ENU up).
+    radius_m : float
+        Circle radius ``r`` > 0 [m].
+    center_m : array_like, shape (2,) or (3,)
+        Centre ``p_m`` [m]; only ``x_m, y_m`` are used (the height comes from ``z(t)``).
+    """
+
+    __slots__ = ("_pz", "_r", "_c")
+
+    def __init__(self, phase_z: Trajectory, radius_m: float, center_m: ArrayLike) -> None:
+        if not isinstance(phase_z, Trajectory) or phase_z.dim != 2:
+            raise ValueError("phase_z must be a 2-D Trajectory (columns phi [rad], z [m])")
+        r = float(radius_m)
+        if not (np.isfinite(r) and r > 0.0):
+            raise ValueError(f"radius_m must be finite and > 0, got {radius_m}")
+        c = np.asarray(center_m, dtype=float).reshape(-1)
+        if c.shape not in ((2,), (3,)) or not np.all(np.isfinite(c)):
+            raise ValueError(f"center_m must be finite with shape (2,) or (3,), got {c.shape}")
+        self._pz = phase_z
+        self._r = r
+        self._c = c[:2].copy()
+
+    @property
+    def phase_z(self) -> Trajectory:
+        return self._pz
+
+    @property
+    def radius_m(self) -> float:
+        return self._r
+
+    @property
+    def center_m(self) -> FloatArray:
+        """Centre ``(x_m, y_m)`` [m] (a copy)."""
+        return self._c.copy()
+
+    @property
+    def t0(self) -> float:
+        return self._pz.t0
+
+    @property
+    def t1(self) -> float:
+        return self._pz.t1
+
+    dim = 3
+
+    def _cartesian(self, pz: FloatArray) -> FloatArray:
+        """``pz`` of shape (5, N, 2) (phi, z derivatives) to (5, N, 3) cartesian."""
+        out = np.empty(pz.shape[:2] + (3,))
+        out[..., :2] = _circle_derivatives(pz[..., 0], self._r)
+        out[0, :, :2] += self._c
+        out[..., 2] = pz[..., 1]
+        return out
+
+    def flat_outputs(self, t: float) -> FloatArray:
+        """Rows p, v, a, j, s in ENU at one time ``t`` [s], shape ``(5, 3)``."""
+        return self._cartesian(self._pz.flat_outputs(t)[:, None, :])[:, 0, :]
+
+    def eval(self, t: ArrayLike, order: int = 0) -> FloatArray:
+        """Cartesian derivative of order 0..4 at ``t``: shape ``(3,)`` or ``(N, 3)``."""
+        if not 0 <= order <= FLAT_ORDER:
+            raise ValueError(f"order must be in 0..{FLAT_ORDER}, got {order}")
+        t_arr = np.asarray(t, dtype=float)
+        tt = t_arr.reshape(-1)
+        pz = np.stack([self._pz.eval(tt, k) for k in range(FLAT_ORDER + 1)])
+        out = self._cartesian(pz)[order]
+        return out[0] if t_arr.ndim == 0 else out
+
+    def to_dict(self) -> dict:
+        """JSON-able form ``{"kind": "cylindrical", "radius_m", "center_m", "phase_z"}``."""
+        return {"kind": "cylindrical", "radius_m": self._r, "center_m": self._c.tolist(),
+                "phase_z": self._pz.to_dict()}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> CylindricalTrajectory:
+        try:
+            return cls(Trajectory.from_dict(data["phase_z"]), data["radius_m"], data["center_m"])
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f"malformed cylindrical trajectory dict: {exc!r}") from exc
+
+
+def phase_of(p: ArrayLike, center: ArrayLike) -> FloatArray | float:
+    """Phase ``Phi(p)`` of (2.3) in radians, in ``(-pi, pi]``.
+
+    The angle of ``p' = p - p_m`` in the xy-plane (the cases of (2.3) are those of
+    ``atan2``). Undefined on the axis of the circle, which raises ValueError.
+
+    Parameters
+    ----------
+    p : array_like, shape (2,), (3,) or (N, 2|3)
+        Position(s) [m, ENU].
+    center : array_like, shape (2,) or (3,)
+        Centre ``p_m`` [m].
+    """
+    p = np.asarray(p, dtype=float)
+    c = np.asarray(center, dtype=float).reshape(-1)
+    dx = p[..., 0] - c[0]
+    dy = p[..., 1] - c[1]
+    if np.any((dx == 0.0) & (dy == 0.0)):
+        raise ValueError("phase undefined: p lies on the vertical axis through center")
+    phi = np.arctan2(dy, dx)
+    return float(phi) if phi.ndim == 0 else phi
+
+
+def phase_difference_deg(phi1: ArrayLike, phi2: ArrayLike) -> FloatArray | float:
+    """Angle between two agents ``mod(Phi_1 - Phi_2, 360 deg)`` of (2.4), in ``[0, 360)``.
+
+    Inputs are phases in **radians** (as returned by :func:`phase_of`); the result is in
+    degrees, as in the thesis.
+    """
+    diff = np.degrees(np.asarray(phi1, dtype=float) - np.asarray(phi2, dtype=float))
+    out = diff - np.floor(diff / 360.0) * 360.0
+    # floor can leave exactly 360.0 for tiny negative inputs; fold it back into [0, 360).
+    out = np.where(out >= 360.0, out - 360.0, out)
+    return float(out) if out.ndim == 0 else out

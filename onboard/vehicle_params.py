@@ -108,7 +108,7 @@ def _check_vec3(name: str, value: Any) -> NDArray[np.float64]:
     return arr
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)
 class VehicleParams:
     """Physical parameters of an X-layout quadrotor (SI units, body frame FLU).
 
@@ -242,7 +242,7 @@ class VehicleParams:
         return out
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)
 class MixerResult:
     """Output of :func:`allocate`.
 

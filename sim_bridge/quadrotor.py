@@ -62,7 +62,7 @@ def _frozen_array(name: str, value: ArrayLike, shape: tuple[int, ...]) -> NDArra
     return arr
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)
 class QuadState:
     """True state of the simulated quadrotor.
 
@@ -123,7 +123,7 @@ class QuadState:
                    np.full(4, params.rotor_min_radps), on_ground=True)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)
 class RotorCommand:
     """Rotor speed commands ``n_cmd`` (4,) [rad/s]; saturated to ``[n_min, n_max]`` (1.9)."""
 
@@ -134,7 +134,7 @@ class RotorCommand:
                            _frozen_array("rotor_radps", self.rotor_radps, (4,)))
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)
 class AttitudeCommand:
     """Attitude + collective thrust setpoint, as MAVLink SET_ATTITUDE_TARGET (in ENU/FLU).
 

@@ -61,7 +61,7 @@ def _check_drag(k: float) -> float:
     return k
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)
 class ConstantWind:
     """Uniform, steady wind.
 
@@ -87,7 +87,7 @@ class ConstantWind:
         return drag_force_n(self.drag_n_per_mps, self.velocity_mps, v_mps)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)
 class GustWind:
     """A steady wind plus "1 - cosine" discrete gusts (MIL-F-8785C gust shape).
 
@@ -144,7 +144,7 @@ class GustWind:
         return drag_force_n(self.drag_n_per_mps, self.air_velocity_mps(t, p_m), v_mps)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)
 class TurbulentWind:
     """Steady wind plus Dryden-like turbulence, uniform in space.
 

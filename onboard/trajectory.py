@@ -23,7 +23,7 @@ from __future__ import annotations
 from bisect import bisect_right
 from collections.abc import Sequence
 from dataclasses import dataclass
-from math import comb, factorial
+from math import factorial, isfinite
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -31,8 +31,8 @@ from numpy.typing import ArrayLike
 from onboard.bezier import (
     BezierCurve,
     FloatArray,
-    bernstein_basis,
     bernstein_product,
+    de_casteljau,
     elevation_matrix,
     hodograph_points,
     refine_extremum,
@@ -55,18 +55,28 @@ def _validate_times(t: FloatArray, name: str = "t") -> None:
 
 
 
-def _monomial_matrix(m: int) -> FloatArray:
-    """``M`` with ``c = M @ b``: monomial coefficients ``w(u) = sum_j c_j u^j`` of a Bézier curve.
+def _taylor_rows(points: FloatArray, duration: float, orders: int) -> FloatArray:
+    """Taylor coefficients about the segment midpoint, for the fast evaluation paths.
 
-    ``c_j = C(m, j) sum_{i<=j} (-1)^(j-i) C(j, i) b_i``. Only used for the fast scalar
-    ``flat_outputs``; it is applied to ``b - b_0`` so that the alternating sums cancel on
-    the spread of a segment (metres), not on its absolute position.
+    With ``x = u - 1/2`` the k-th time derivative is ``sum_i C[k, :, i] x^i`` where
+    ``C[k, :, i] = w_u^(i+k)(1/2) / (i! T^k)`` and ``w_u^(j)(1/2)`` is the j-th parameter
+    derivative at the midpoint (de Casteljau on the hodograph, i.e. convex combinations).
+    Expanding about the midpoint keeps ``|x| <= 1/2``, so the powers shrink and the sum is
+    well conditioned: measured agreement with de Casteljau is ~1e-13 relative for
+    degree 9 (tests/test_trajectory.py).
+
+    Returns
+    -------
+    ndarray, shape (orders * n, m + 1)
+        Rows ordered (order k, coordinate).
     """
-    mono = np.zeros((m + 1, m + 1))
-    for j in range(m + 1):
-        for i in range(j + 1):
-            mono[j, i] = comb(m, j) * comb(j, i) * (-1.0) ** (j - i)
-    return mono
+    m, n = points.shape[0] - 1, points.shape[1]
+    mid = np.array([de_casteljau(hodograph_points(points, 1.0, j), 0.5) for j in range(m + 1)])
+    out = np.zeros((orders, n, m + 1))
+    for k in range(min(orders - 1, m) + 1):
+        for i in range(m + 1 - k):
+            out[k, :, i] = mid[i + k] / (factorial(i) * duration**k)
+    return out.reshape(orders * n, m + 1)
 
 
 class Trajectory:
@@ -88,7 +98,7 @@ class Trajectory:
     """
 
     __slots__ = (
-        "_segments", "_bp", "_bp_list", "_dur", "_m", "_n", "_ctrl", "_flat", "_exps",
+        "_segments", "_bp", "_bp_list", "_dur", "_m", "_n", "_ctrl", "_taylor", "_exps",
         "_start", "_end",
     )
 
@@ -129,24 +139,15 @@ class Trajectory:
         )
         for c in self._ctrl:
             c.setflags(write=False)
-        self._flat = self._flat_matrices(elevated)
+        # Taylor rows for orders 0..max(m, 4): flat outputs need snap even for low degrees.
+        orders = max(m, FLAT_ORDER) + 1
+        self._taylor = np.stack(
+            [_taylor_rows(e, d, orders) for e, d in zip(elevated, self._dur, strict=True)]
+        )
+        self._taylor.setflags(write=False)
         self._exps = np.arange(m + 1, dtype=float)
         self._start = elevated[0, 0].copy()
         self._end = elevated[-1, -1].copy()
-
-    def _flat_matrices(self, elevated: FloatArray) -> FloatArray:
-        """Per segment ``F`` of shape ``(5 n, m + 1)`` with ``flat = (F @ u^j).reshape(5, n)``."""
-        m, n = self._m, self._n
-        mono = _monomial_matrix(m)
-        out = np.zeros((len(self._segments), FLAT_ORDER + 1, n, m + 1))
-        for s, (b, dur) in enumerate(zip(elevated, self._dur, strict=True)):
-            c = mono @ (b - b[0])
-            c[0] += b[0]
-            for k in range(min(FLAT_ORDER, m) + 1):
-                j = np.arange(k, m + 1)
-                scale = np.array([factorial(jj) / factorial(jj - k) for jj in j]) / dur**k
-                out[s, k, :, : m + 1 - k] = (c[k:] * scale[:, None]).T
-        return out.reshape(len(self._segments), (FLAT_ORDER + 1) * n, m + 1)
 
     # -- constructors ---------------------------------------------------------------------
     @classmethod
@@ -217,7 +218,11 @@ class Trajectory:
 
     # -- evaluation -----------------------------------------------------------------------
     def eval(self, t: ArrayLike, order: int = 0) -> FloatArray:
-        """``d^order w / dt^order`` at time(s) ``t`` [s] (Bernstein basis, batched).
+        """``d^order w / dt^order`` at time(s) ``t`` [s].
+
+        Times are sorted once (a no-op for the usual increasing grid); each segment's run
+        of times is then one ``(n, m+1) @ (m+1, N_i)`` product with the midpoint Taylor
+        rows, so the cost is a handful of numpy calls per segment, not per time.
 
         Parameters
         ----------
@@ -231,32 +236,63 @@ class Trajectory:
         """
         if order < 0:
             raise ValueError(f"order must be >= 0, got {order}")
+        if np.ndim(t) == 0:
+            return self._eval_scalar(float(t), order)
         t_arr = np.asarray(t, dtype=float)
         tt = t_arr.reshape(-1)
         _validate_times(tt)
-        if order > self._m:
-            out = np.zeros((tt.shape[0], self._n))
-            return out[0] if t_arr.ndim == 0 else out
-        s = np.searchsorted(self._bp, tt, side="right") - 1
-        np.clip(s, 0, len(self._segments) - 1, out=s)
-        u = (tt - self._bp[s]) / self._dur[s]
-        pts = self._ctrl[order]
-        basis = bernstein_basis(pts.shape[1] - 1, u)
-        out = np.einsum("ik,ikd->id", basis, pts[s])
-        before = tt < self._bp_list[0]
-        after = tt > self._bp_list[-1]
-        if order == 0:
-            out[before] = self._start
-            out[after] = self._end
-        else:
-            out[before | after] = 0.0
-        return out[0] if t_arr.ndim == 0 else out
+        n = self._n
+        out = np.zeros((n, tt.shape[0]))
+        if order <= self._m and tt.shape[0]:
+            order_idx = None
+            if tt.shape[0] > 1 and np.any(tt[1:] < tt[:-1]):
+                order_idx = np.argsort(tt, kind="stable")
+                tt = tt[order_idx]
+            cuts = np.searchsorted(tt, self._bp, side="left")
+            cuts[-1] = np.searchsorted(tt, self._bp_list[-1], side="right")
+            x = np.empty(tt.shape[0])
+            rows = slice(order * n, (order + 1) * n)
+            for i in range(len(self._segments)):
+                lo, hi = int(cuts[i]), int(cuts[i + 1])
+                if hi > lo:
+                    x[lo:hi] = (tt[lo:hi] - self._bp[i]) / self._dur[i] - 0.5
+            span = slice(int(cuts[0]), int(cuts[-1]))
+            powers = np.empty((self._m + 1, tt.shape[0]))
+            powers[0, span] = 1.0
+            for j in range(1, self._m + 1):
+                np.multiply(powers[j - 1, span], x[span], out=powers[j, span])
+            for i in range(len(self._segments)):
+                lo, hi = int(cuts[i]), int(cuts[i + 1])
+                if hi > lo:
+                    np.matmul(self._taylor[i, rows], powers[:, lo:hi], out=out[:, lo:hi])
+            if order == 0:
+                out[:, : cuts[0]] = self._start[:, None]
+                out[:, cuts[-1] :] = self._end[:, None]
+            if order_idx is not None:
+                unsorted = np.empty_like(out)
+                unsorted[:, order_idx] = out
+                out = unsorted
+        return out.T
+
+    def _eval_scalar(self, t: float, order: int) -> FloatArray:
+        bp = self._bp_list
+        if not bp[0] <= t <= bp[-1] or order > self._m:
+            if not isfinite(t):
+                raise ValueError(f"t must be finite, got {t}")
+            if order > 0:
+                return np.zeros(self._n)
+            return (self._start if t < bp[0] else self._end).copy()
+        i = bisect_right(bp, t) - 1
+        if i == len(bp) - 1:
+            i -= 1
+        x = (t - bp[i]) / (bp[i + 1] - bp[i]) - 0.5
+        return self._taylor[i, order * self._n : (order + 1) * self._n] @ (x**self._exps)
 
     def flat_outputs(self, t: float) -> FloatArray:
         """Flat outputs at one time: rows position, velocity, acceleration, jerk, snap.
 
-        The hot path of the 250 Hz controller: one bisection, one ``u^j`` power vector and
-        one ``(5n, m+1)`` matrix-vector product on cached monomial coefficients.
+        The hot path of the 250 Hz controller: one bisection, one ``x^j`` power vector and
+        one ``(5n, m+1)`` matrix-vector product on the cached midpoint Taylor rows.
 
         Parameters
         ----------
@@ -270,16 +306,17 @@ class Trajectory:
         t = float(t)
         bp = self._bp_list
         if not bp[0] <= t <= bp[-1]:
-            if t != t:
-                raise ValueError("t must be finite, got nan")
+            if not isfinite(t):
+                raise ValueError(f"t must be finite, got {t}")
             out = np.zeros((FLAT_ORDER + 1, self._n))
             out[0] = self._start if t < bp[0] else self._end
             return out
         i = bisect_right(bp, t) - 1
         if i == len(bp) - 1:
             i -= 1
-        u = (t - bp[i]) / (bp[i + 1] - bp[i])
-        return (self._flat[i] @ (u**self._exps)).reshape(FLAT_ORDER + 1, self._n)
+        x = (t - bp[i]) / (bp[i + 1] - bp[i]) - 0.5
+        rows = self._taylor[i, : (FLAT_ORDER + 1) * self._n]
+        return (rows @ (x**self._exps)).reshape(FLAT_ORDER + 1, self._n)
 
     # -- structure ------------------------------------------------------------------------
     def split(self, t: float) -> tuple[Trajectory, Trajectory]:

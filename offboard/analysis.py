@@ -1,0 +1,761 @@
+"""Post-flight analysis of a run folder: metrics, plots, report (``giveway analyze``).
+
+``analyze(run_dir)`` reads the run (``onboard.flightlog.read_run``), recomputes every
+``summary.json`` quantity from the MCAP logs alone and checks it against the summary, and
+adds what the summary does not hold: violations with their times, messages against the
+10 Hz periodic baseline, the event timeline, the delay estimate ``tau_max`` against the
+measured delays and losses, tracking error, tilt and thrust use against the limits, loop
+timing. ``write_outputs`` adds PNG figures (``offboard.analysis_plots``), a Markdown report
+(``offboard.report``) and ``metrics.json``.
+
+The metric functions are pure: arrays in, numbers out. A damaged log is analysed as far as
+it reads, the loss is reported; a missing topic is named in ``Metrics.notes`` and the
+metrics that need it are None, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+from collections import Counter
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.special import comb
+
+from onboard.flightlog import AgentLog, MissingTopicError, Run, read_run
+
+__all__ = [
+    "PERIODIC_BASELINE_RATE_HZ",
+    "Check",
+    "Metrics",
+    "add_cli",
+    "analyze",
+    "band_violations",
+    "phase_difference_deg",
+    "run",
+    "separation_series",
+    "tilt_deg",
+]
+
+#: Rate of the periodic-broadcast baseline the event-based scheme is measured against
+#: (issue 5: "messages per run against the 10 Hz periodic baseline").
+PERIODIC_BASELINE_RATE_HZ = 10.0
+# Summary values recomputed from the same logged samples differ only by the order of
+# floating-point operations: a few ulps of metres. 1e-9 m is far above that and far below
+# any physical meaning.
+SUMMARY_ABS_TOL = 1e-9
+SUMMARY_REL_TOL = 1e-9
+STAND_ON, GIVE_WAY = "stand_on", "give_way"
+
+
+# --------------------------------------------------------------------------- results
+
+
+@dataclass(frozen=True, slots=True)
+class Check:
+    """One ``summary.json`` quantity against its recomputation from the logs."""
+
+    name: str
+    summary: Any
+    recomputed: Any
+    tolerance: float
+    ok: bool
+
+
+@dataclass(frozen=True, slots=True)
+class Metrics:
+    """Everything ``analyze`` found; plain JSON-able values (``to_dict``).
+
+    Groups are dicts of named quantities (units in the key names) or None when the topics
+    they need are missing (``notes`` says which).
+    """
+
+    run_dir: str
+    scenario: str | None
+    seed: int | None
+    roles: dict[str, str]
+    losses: dict[str, dict[str, Any]]
+    notes: list[str]
+    separation: dict[str, Any] | None
+    messages: dict[str, Any] | None
+    events: dict[str, Any] | None
+    delay: dict[str, Any] | None
+    tracking: dict[str, Any] | None
+    actuation: dict[str, Any] | None
+    loop: dict[str, Any] | None
+    checks: list[Check] = field(default_factory=list)
+    ulog: list[dict[str, Any]] = field(default_factory=list)
+    series: dict[str, Any] = field(default_factory=dict)
+    """Plot data (positions per agent, prediction sets at event times); not in the JSON."""
+
+    @property
+    def summary_consistent(self) -> bool:
+        return all(c.ok for c in self.checks)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+# --------------------------------------------------------------------------- pure metrics
+
+
+def separation_series(
+    t_g: np.ndarray, p_g: np.ndarray, t_s: np.ndarray, p_s: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Separation ``s(t) = |p_S(t) - p_G(t)|`` on the give-way's sample times.
+
+    Parameters
+    ----------
+    t_g, p_g : (n,), (n, 3)
+        Give-way sample times [s] and positions [m, ENU].
+    t_s, p_s : (m,), (m, 3)
+        Stand-on sample times [s] (increasing) and positions; linearly interpolated onto
+        ``t_g`` (exact where the times coincide, as in lockstep runs).
+
+    Returns
+    -------
+    t, s : (k,), (k,)
+        The give-way times inside the stand-on's time span, and the separation [m].
+    """
+    if len(t_s) == 0 or len(t_g) == 0:
+        return np.empty(0), np.empty(0)
+    inside = (t_g >= t_s[0]) & (t_g <= t_s[-1])
+    t = t_g[inside]
+    p_s_on_g = np.column_stack([np.interp(t, t_s, p_s[:, k]) for k in range(3)])
+    return t, np.linalg.norm(p_s_on_g - p_g[inside], axis=1)
+
+
+def intervals(t: np.ndarray, mask: np.ndarray) -> list[tuple[float, float]]:
+    """Maximal runs of consecutive True samples as ``(t_first, t_last)`` [s]."""
+    if not mask.any():
+        return []
+    m = mask.astype(np.int8)
+    edges = np.diff(np.concatenate([[0], m, [0]]))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
+    return [(float(t[a]), float(t[b])) for a, b in zip(starts, ends, strict=True)]
+
+
+def band_violations(
+    t: np.ndarray, s: np.ndarray, s_min_m: float | None, s_max_m: float | None
+) -> dict[str, Any]:
+    """Extremes of ``s`` and the control steps outside ``[s_min, s_max]`` (strict).
+
+    Returns counts ``violations_min`` (``s < s_min``), ``violations_max`` (``s > s_max``)
+    and the time intervals of each.
+    """
+    i_min, i_max = int(np.argmin(s)), int(np.argmax(s))
+    low = s < s_min_m if s_min_m is not None else np.zeros(len(s), bool)
+    high = s > s_max_m if s_max_m is not None else np.zeros(len(s), bool)
+    return {
+        "s_min_m": s_min_m,
+        "s_max_m": s_max_m,
+        "min_separation_m": float(s[i_min]),
+        "t_min_separation_s": float(t[i_min]),
+        "max_separation_m": float(s[i_max]),
+        "t_max_separation_s": float(t[i_max]),
+        "violations_min": int(low.sum()),
+        "violations_max": int(high.sum()),
+        "violation_intervals_min_s": intervals(t, low),
+        "violation_intervals_max_s": intervals(t, high),
+    }
+
+
+def phase_difference_deg(p_a: np.ndarray, p_b: np.ndarray, center_m: Sequence[float]) -> np.ndarray:
+    """Phase of ``p_b`` minus phase of ``p_a`` about the circle centre, in ``[0, 360)`` deg.
+
+    Phases are the ENU azimuths ``atan2(y - c_y, x - c_x)`` of the horizontal positions.
+    """
+    c = np.asarray(center_m, dtype=float)
+    phi_a = np.arctan2(p_a[:, 1] - c[1], p_a[:, 0] - c[0])
+    phi_b = np.arctan2(p_b[:, 1] - c[1], p_b[:, 0] - c[0])
+    return np.mod(np.degrees(phi_b - phi_a), 360.0)
+
+
+def tilt_deg(q: np.ndarray) -> np.ndarray:
+    """Tilt [deg]: angle between body z (FLU) and world up, from quaternions (w, x, y, z).
+
+    ``cos(tilt)`` is the z component of the body z axis in world, ``1 - 2 (x^2 + y^2)``
+    for a unit quaternion. ``q`` has shape (n, 4); it is normalised first.
+    """
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    return np.degrees(np.arccos(np.clip(1.0 - 2.0 * (q[:, 1] ** 2 + q[:, 2] ** 2), -1.0, 1.0)))
+
+
+def bezier_eval(points: np.ndarray, t0: float, t1: float, t: np.ndarray) -> np.ndarray:
+    """Evaluate one Bézier segment at times ``t`` (held constant outside ``[t0, t1]``).
+
+    Bernstein form ``sum_i C(n, i) u^i (1 - u)^(n - i) P_i`` with ``u = (t - t0)/(t1 - t0)``;
+    written here from the definition so the analysis does not rely on the code it checks.
+    ``points`` (n+1, d) -> (len(t), d).
+    """
+    n = len(points) - 1
+    u = np.clip((np.asarray(t, float) - t0) / (t1 - t0), 0.0, 1.0)[:, None]
+    i = np.arange(n + 1)[None, :]
+    basis = comb(n, i) * u**i * (1.0 - u) ** (n - i)
+    return basis @ np.asarray(points, float)
+
+
+def reference_from_trajectories(records: Sequence[Mapping[str, Any]], t: np.ndarray) -> np.ndarray:
+    """The logged trajectory in force at each time ``t`` evaluated there, ``(len(t), 3)``.
+
+    The record in force is the last one logged at or before ``t``; before the first, the
+    first. Times outside all segments hold the nearest end (``onboard.trajectory``'s rule).
+    """
+    out = np.full((len(t), 3), np.nan)
+    starts = np.array([r["t"] for r in records])
+    which = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, len(records) - 1)
+    for k, rec in enumerate(records):
+        sel = np.flatnonzero(which == k)
+        segs = rec["segments"]
+        if len(sel) == 0 or not segs:
+            continue
+        seg_t1 = np.array([s["t1"] for s in segs])
+        seg_idx = np.clip(np.searchsorted(seg_t1, t[sel], side="left"), 0, len(segs) - 1)
+        for j in np.unique(seg_idx):
+            s = segs[j]
+            rows = sel[seg_idx == j]
+            out[rows] = bezier_eval(np.asarray(s["points"], float)[:, :3], s["t0"], s["t1"],
+                                    t[rows])
+    return out
+
+
+def _quantiles(x: np.ndarray, qs: Iterable[float] = (0.5, 0.95, 0.99)) -> dict[str, float]:
+    x = x[np.isfinite(x)]
+    if len(x) == 0:
+        return {}
+    return {f"p{round(q * 100)}": float(np.quantile(x, q)) for q in qs} | {"max": float(x.max())}
+
+
+def _count_nested(records: Iterable[Mapping[str, Any]], outer: str, inner: str) -> dict:
+    counts: dict[str, Counter] = {}
+    for r in records:
+        counts.setdefault(str(r.get(outer)), Counter())[str(r.get(inner))] += 1
+    return {k: dict(sorted(v.items())) for k, v in sorted(counts.items())}
+
+
+# --------------------------------------------------------------------------- the run
+
+
+@dataclass(frozen=True, slots=True)
+class _Context:
+    run: Run
+    summary: Mapping[str, Any]
+    stand_on: AgentLog | None
+    give_way: AgentLog | None
+    notes: list[str]
+
+    def param(self, key: str) -> Any:
+        """A run parameter from the summary, else from either log's format metadata."""
+        if self.summary.get(key) is not None:
+            return self.summary[key]
+        for log in (self.give_way, self.stand_on):
+            if log is not None:
+                v = log.metadata.get("giveway.format", {}).get(key)
+                if v is not None:
+                    try:
+                        return json.loads(v)
+                    except ValueError:
+                        return v
+        return None
+
+    def logs(self) -> list[AgentLog]:
+        return list(self.run.agents.values())
+
+
+def _assign_roles(run: Run) -> tuple[AgentLog | None, AgentLog | None]:
+    """Stand-on and give-way logs: by a ``role`` metadata key, else by name, else by topic."""
+    by_role: dict[str, AgentLog] = {}
+    for log in run.agents.values():
+        role = log.metadata.get("giveway.format", {}).get("role")
+        name = log.agent.lower().replace("-", "_")
+        if role in (STAND_ON, GIVE_WAY):
+            by_role.setdefault(role, log)
+        elif "stand" in name:
+            by_role.setdefault(STAND_ON, log)
+        elif "give" in name or log.has("/prediction"):
+            by_role.setdefault(GIVE_WAY, log)
+    return by_role.get(STAND_ON), by_role.get(GIVE_WAY)
+
+
+def _series(log: AgentLog | None, topic: str, name: str, ctx: _Context):
+    """``(t, values)`` of one field, or None with a note naming what is missing."""
+    if log is None:
+        return None
+    try:
+        return log.column(topic, "t"), log.column(topic, name)
+    except MissingTopicError as exc:
+        note = str(exc)
+    except KeyError as exc:
+        note = str(exc.args[0])
+    if note not in ctx.notes:
+        ctx.notes.append(note)
+    return None
+
+
+def _separation(ctx: _Context) -> dict[str, Any] | None:
+    g = _series(ctx.give_way, "/state", "p", ctx)
+    s = _series(ctx.stand_on, "/state", "p", ctx)
+    if g is None or s is None:
+        return None
+    t, sep = separation_series(g[0], g[1], s[0], s[1])
+    if len(t) == 0:
+        ctx.notes.append("the two agents' /state logs do not overlap in time")
+        return None
+    out = band_violations(t, sep, ctx.param("s_min_m"), ctx.param("s_max_m"))
+    out["series"] = {"t_s": t, "separation_m": sep}
+    gamma, center = ctx.param("gamma_deg"), ctx.param("center_m")
+    if gamma is not None and center is not None:
+        inside = (g[0] >= s[0][0]) & (g[0] <= s[0][-1])
+        p_s = np.column_stack([np.interp(t, s[0], s[1][:, k]) for k in range(3)])
+        dphi = phase_difference_deg(p_s, g[1][inside], center)
+        off = np.abs(dphi - 180.0)
+        bad = off > float(gamma)
+        out |= {
+            "gamma_deg": float(gamma),
+            "center_m": list(map(float, center)),
+            "max_phase_error_deg": float(off.max()),
+            "violations_phase": int(bad.sum()),
+            "violation_intervals_phase_s": intervals(t, bad),
+        }
+        out["series"]["phase_difference_deg"] = dphi
+    return out
+
+
+def _messages(ctx: _Context, duration_s: float | None) -> dict[str, Any] | None:
+    radio = [r for log in ctx.logs() for r in log.topics.get("/radio", [])]
+    if not radio:
+        ctx.notes.append("no /radio records in any log: message counts unavailable")
+        return None
+    tx = [r for r in radio if r.get("direction") == "tx"]
+    delivered = [r.get("delivered") for r in tx]
+    n_tx = len(tx)
+    baseline = PERIODIC_BASELINE_RATE_HZ * duration_s if duration_s else None
+    return {
+        "by_direction_kind": _count_nested(radio, "direction", "kind"),
+        "tx_total": n_tx,
+        "rx_total": len(radio) - n_tx,
+        "tx_delivered": sum(1 for d in delivered if d is True),
+        "tx_lost": sum(1 for d in delivered if d is False),
+        "tx_bytes": int(sum(r.get("bytes", 0) for r in tx)),
+        "baseline_rate_hz": PERIODIC_BASELINE_RATE_HZ,
+        "baseline_count": baseline,
+        "ratio_to_baseline": n_tx / baseline if baseline else None,
+        "timeline": [
+            (float(r["t"]), agent, r.get("direction"), r.get("kind"), r.get("delivered"))
+            for agent, log in ctx.run.agents.items() for r in log.topics.get("/radio", [])
+        ],
+    }
+
+
+def _events(ctx: _Context) -> dict[str, Any] | None:
+    timeline = sorted(
+        (float(r["t"]), agent, str(r.get("type")))
+        for agent, log in ctx.run.agents.items() for r in log.topics.get("/events", [])
+    )
+    if not timeline:
+        ctx.notes.append("no /events records in any log")
+    give_way = ctx.give_way.agent if ctx.give_way is not None else None
+    # The minimum inter-event time is a property of the give-way's generator E (no Zeno).
+    gaps = np.diff([t for t, agent, _ in timeline if agent == give_way])
+    return {
+        "by_type": dict(sorted(Counter(e[2] for e in timeline).items())),
+        "total": len(timeline),
+        "min_inter_event_s_give_way": float(gaps.min()) if len(gaps) else None,
+        "timeline": timeline,
+    }
+
+
+def _delay(ctx: _Context) -> dict[str, Any] | None:
+    tau = [(r["t"], r.get("tau_max_s")) for log in ctx.logs() for r in log.topics.get("/delay", [])]
+    rx = [(r["t"], r["delay_s"]) for log in ctx.logs() for r in log.topics.get("/radio", [])
+          if r.get("direction") == "rx" and r.get("delay_s") is not None]
+    tx = [r for log in ctx.logs() for r in log.topics.get("/radio", [])
+          if r.get("direction") == "tx" and r.get("delivered") is not None]
+    if not tau and not rx:
+        ctx.notes.append("no /delay records and no measured delays (/radio rx delay_s)")
+        return None
+    out: dict[str, Any] = {"n_tau_updates": len(tau)}
+    tau_t = np.array([t for t, _ in sorted(tau)], float)
+    tau_v = np.array([np.nan if v is None else v for _, v in sorted(tau)], float)
+    if len(tau):
+        out["tau_max_s"] = _quantiles(tau_v, (0.5,)) | {"final": float(tau_v[-1])}
+    if rx:
+        rt = np.array([t for t, _ in rx], float)
+        rd = np.array([d for _, d in rx], float)
+        out["measured_delay_s"] = _quantiles(rd)
+        if len(tau):
+            k = np.searchsorted(tau_t, rt, side="right") - 1
+            ok = k >= 0
+            exceed = rd[ok] > tau_v[k[ok]]
+            out["delays_exceeding_tau_max"] = int(exceed.sum())
+            out["delays_compared"] = int(ok.sum())
+        out["series"] = {"rx_t_s": rt, "rx_delay_s": rd}
+    if len(tau):
+        out.setdefault("series", {}).update(tau_t_s=tau_t, tau_max_s=tau_v)
+    if tx:
+        lost = sum(1 for r in tx if r["delivered"] is False)
+        out["loss_rate"] = lost / len(tx)
+    return out
+
+
+def _tracking(ctx: _Context) -> dict[str, Any] | None:
+    out: dict[str, Any] = {}
+    for role, log in ((STAND_ON, ctx.stand_on), (GIVE_WAY, ctx.give_way)):
+        if log is None or not log.has("/state"):
+            continue
+        t, p = log.column("/state", "t"), log.column("/state", "p")
+        ref = None
+        if log.has("/setpoint") and any("p_ref" in r for r in log.topics["/setpoint"][:10]):
+            ts, pr = log.column("/setpoint", "t"), log.column("/setpoint", "p_ref")
+            ref = np.column_stack([np.interp(t, ts, pr[:, k]) for k in range(3)])
+            source = "/setpoint p_ref"
+        elif log.has("/trajectory"):
+            ref = reference_from_trajectories(log.records("/trajectory"), t)
+            source = "/trajectory"
+        if ref is None:
+            ctx.notes.append(f"{log.agent}: no /setpoint p_ref nor /trajectory: no tracking error")
+            continue
+        err = np.linalg.norm(p - ref, axis=1)
+        i = int(np.nanargmax(err))
+        out[role] = {"reference": source, "max_m": float(err[i]), "t_max_s": float(t[i]),
+                     "rms_m": float(np.sqrt(np.nanmean(err**2))),
+                     "series": {"t_s": t, "error_m": err}}
+    if not out:
+        return None
+    out["max_tracking_error_m"] = max(v["max_m"] for v in out.values())
+    return out
+
+
+def _actuation(ctx: _Context) -> dict[str, Any] | None:
+    tilt_limit = ctx.param("tilt_max_deg")
+    out: dict[str, Any] = {}
+    for log in ctx.logs():
+        entry: dict[str, Any] = {}
+        if log.has("/state") and any("q" in r for r in log.topics["/state"][:10]):
+            tilt = tilt_deg(log.column("/state", "q"))
+            entry["tilt_deg"] = _quantiles(tilt)
+            entry["tilt_limit_deg"] = tilt_limit
+            if tilt_limit is not None:
+                entry["tilt_over_limit_steps"] = int((tilt > float(tilt_limit)).sum())
+        if log.has("/setpoint"):
+            recs = log.topics["/setpoint"][:10]
+            for name in ("thrust_norm", "thrust_n"):
+                if any(name in r for r in recs):
+                    thrust = log.column("/setpoint", name)
+                    entry[name] = _quantiles(thrust)
+                    if name == "thrust_norm":
+                        # 1 is the SET_ATTITUDE_TARGET maximum: commands at it are saturated.
+                        entry["thrust_saturated_steps"] = int((thrust >= 1.0).sum())
+        if entry:
+            out[log.agent] = entry
+    if not out:
+        ctx.notes.append("no attitude (/state q) and no thrust (/setpoint) logged")
+        return None
+    return out
+
+
+def _loop(ctx: _Context) -> dict[str, Any] | None:
+    out: dict[str, Any] = {}
+    for log in ctx.logs():
+        recs = log.topics.get("/loop")
+        if not recs:
+            continue
+        entry: dict[str, Any] = {"steps": len(recs)}
+        for name in ("dt_s", "compute_s"):
+            if any(name in r for r in recs[:10]):
+                entry[name] = _quantiles(log.column("/loop", name)) | {
+                    "mean": float(np.nanmean(log.column("/loop", name)))}
+        entry["overruns"] = sum(1 for r in recs if r.get("overrun"))
+        out[log.agent] = entry
+    return out or None
+
+
+def _duration(ctx: _Context) -> float | None:
+    spans = [(log.records("/state")[0]["t"], log.records("/state")[-1]["t"])
+             for log in ctx.logs() if log.has("/state")]
+    if not spans:
+        return None
+    return max(b for _, b in spans) - min(a for a, _ in spans)
+
+
+def _checks(ctx: _Context, m: dict[str, Any]) -> list[Check]:
+    """Compare each summary quantity present with its recomputation from the logs."""
+    checks: list[Check] = []
+    summ = ctx.summary
+
+    def close(name: str, got: Any, tol_abs: float = SUMMARY_ABS_TOL) -> None:
+        if name not in summ or got is None:
+            return
+        want = summ[name]
+        ok = (want is not None and math.isclose(float(want), float(got), rel_tol=SUMMARY_REL_TOL,
+                                                abs_tol=tol_abs))
+        checks.append(Check(name, want, got, tol_abs, ok))
+
+    def equal(name: str, got: Any, want: Any) -> None:
+        if name in summ and got is not None:
+            checks.append(Check(name, want, got, 0.0, want == got))
+
+    sep = m["separation"]
+    if sep is not None:
+        for key in ("min_separation_m", "max_separation_m"):
+            close(key, sep[key])
+        for key in ("violations_min", "violations_max"):
+            equal(key, sep[key], summ.get(key))
+    if m["tracking"] is not None:
+        close("max_tracking_error_m", m["tracking"]["max_tracking_error_m"])
+    if m["messages"] is not None:
+        equal("messages", m["messages"]["by_direction_kind"],
+              _normalise_counts(summ.get("messages")))
+    if m["events"] is not None:
+        want = summ.get("events")
+        equal("events", m["events"]["by_type"],
+              {k: v for k, v in want.items() if v} if isinstance(want, dict) else want)
+    dt = _state_step(ctx)
+    if m["duration_s"] is not None and dt is not None:
+        # The logs hold samples, not the end time: the span can fall short of the scenario
+        # duration by up to one control step.
+        close("duration_s", m["duration_s"], tol_abs=1.5 * dt)
+    return checks
+
+
+def _state_step(ctx: _Context) -> float | None:
+    log = ctx.give_way or ctx.stand_on
+    if log is None or len(log.topics.get("/state", [])) < 2:
+        return None
+    return float(np.median(np.diff(log.column("/state", "t"))))
+
+
+def _normalise_counts(counts: Any) -> Any:
+    """Messages in the summary as ``{direction: {kind: n}}`` whichever nesting it used."""
+    if not isinstance(counts, dict):
+        return counts
+    if set(counts) <= {"tx", "rx"}:
+        return {d: {k: n for k, n in sorted(v.items()) if n} for d, v in sorted(counts.items())
+                if any(v.values())}
+    flipped: dict[str, dict[str, int]] = {}
+    for kind, by_dir in counts.items():
+        if isinstance(by_dir, dict):
+            for d, n in by_dir.items():
+                if n:
+                    flipped.setdefault(d, {})[kind] = n
+    return {d: dict(sorted(v.items())) for d, v in sorted(flipped.items())}
+
+
+def analyze(run_dir: str | Path, ulogs: Sequence[str | Path] = ()) -> Metrics:
+    """Metrics of one run folder, recomputed from its logs and checked against its summary.
+
+    Parameters
+    ----------
+    run_dir : path
+        A run folder (docs/run-folder.md).
+    ulogs : paths
+        PX4 ULog files of the same flight; aligned in time to the run (``offboard.ulog``
+        section of the report).
+
+    Returns
+    -------
+    Metrics
+        Time series used for plots are kept under ``series`` keys (numpy arrays); they are
+        dropped from ``metrics.json``.
+    """
+    run = read_run(run_dir)
+    stand_on, give_way = _assign_roles(run)
+    notes: list[str] = []
+    if run.summary_error:
+        notes.append(run.summary_error)
+    for role, log in ((STAND_ON, stand_on), (GIVE_WAY, give_way)):
+        if log is None:
+            notes.append(f"no {role} log (.mcap) in {run.path}")
+    ctx = _Context(run, run.summary or {}, stand_on, give_way, notes)
+    m: dict[str, Any] = {"separation": _separation(ctx)}
+    m["duration_s"] = _duration(ctx)
+    duration = ctx.param("duration_s") or m["duration_s"]
+    m |= {"messages": _messages(ctx, duration), "events": _events(ctx), "delay": _delay(ctx),
+          "tracking": _tracking(ctx), "actuation": _actuation(ctx), "loop": _loop(ctx)}
+    checks = _checks(ctx, m)
+    ulog_results = []
+    if ulogs:
+        for path in ulogs:
+            ulog_results.append(align_ulog(path, give_way or stand_on, notes))
+    roles = {r: log.agent for r, log in ((STAND_ON, stand_on), (GIVE_WAY, give_way)) if log}
+    series = {"paths": {a: (log.column("/state", "t"), log.column("/state", "p"))
+                        for a, log in run.agents.items() if log.has("/state")},
+              "prediction_at_events": _predictions_at_events(give_way, m["events"])}
+    return Metrics(
+        run_dir=str(run.path),
+        scenario=ctx.param("scenario"),
+        seed=ctx.param("seed"),
+        roles=roles,
+        losses={a: dataclasses.asdict(log.lost) | {"describe": log.lost.describe()}
+                for a, log in run.agents.items()},
+        notes=notes,
+        separation=m["separation"],
+        messages=m["messages"],
+        events=m["events"],
+        delay=m["delay"],
+        tracking=m["tracking"],
+        actuation=m["actuation"],
+        loop=m["loop"],
+        checks=checks,
+        ulog=ulog_results,
+        series=series,
+    )
+
+
+#: At most this many prediction sets are drawn (one per event, the earliest first).
+MAX_PREDICTIONS_DRAWN = 12
+
+
+def _predictions_at_events(log: AgentLog | None, events: dict[str, Any] | None) -> list:
+    """``(t, ellipsoids)`` of the give-way's ``/prediction`` record at (or just before) events."""
+    if log is None or not log.has("/prediction") or not events:
+        return []
+    recs = log.topics["/prediction"]
+    ts = np.array([r["t"] for r in recs])
+    out = []
+    for t, agent, _ in events["timeline"]:
+        if agent != log.agent:
+            continue
+        k = int(np.searchsorted(ts, t, side="right")) - 1
+        if k >= 0 and (not out or out[-1][0] != ts[k]):
+            out.append((float(ts[k]), recs[k]["ellipsoids"]))
+        if len(out) >= MAX_PREDICTIONS_DRAWN:
+            break
+    return out
+
+
+# --------------------------------------------------------------------------- ULog
+
+#: PX4 topics overlaid on the run (mavlink-vehicle.md: Flight Review's standard plots).
+ULOG_TOPICS = ("vehicle_local_position", "vehicle_attitude", "vehicle_attitude_setpoint",
+               "vehicle_rates_setpoint")
+_ALIGN_GRID_S = 0.05  # 20 Hz: finer than the altitude dynamics the alignment uses
+
+
+def estimate_time_offset(
+    t_ref: np.ndarray, x_ref: np.ndarray, t_other: np.ndarray, x_other: np.ndarray,
+    grid_s: float = _ALIGN_GRID_S, min_overlap: float = 0.5,
+) -> tuple[float, float]:
+    """Offset ``d`` [s] with ``t_ref = t_other + d``, by windowed cross-correlation.
+
+    Both signals are resampled on a uniform grid of ``grid_s``; for every lag whose overlap
+    covers at least ``min_overlap`` of the shorter signal, the Pearson correlation over the
+    overlap is computed (cross terms by FFT, window sums by cumulative sums: O(N log N)),
+    and the best lag wins. Returns ``(d, r)``; ``r`` near 0 means the signals share no
+    shape (e.g. a constant altitude) and ``d`` is then only the offset of the starts.
+    """
+    from scipy.signal import correlate
+
+    a = np.interp(np.arange(t_ref[0], t_ref[-1], grid_s), t_ref, x_ref)
+    b = np.interp(np.arange(t_other[0], t_other[-1], grid_s), t_other, x_other)
+    start_offset = float(t_ref[0] - t_other[0])
+    if len(a) < 3 or len(b) < 3:
+        return start_offset, 0.0
+    na, nb = len(a), len(b)
+    lags = np.arange(-(nb - 1), na)  # a[n + lag] pairs with b[n]
+    a_lo, a_hi = np.maximum(0, lags), np.minimum(na, nb + lags)
+    b_lo, b_hi = np.maximum(0, -lags), np.minimum(nb, na - lags)
+    n = (a_hi - a_lo).astype(float)
+    ca, ca2 = np.concatenate([[0], np.cumsum(a)]), np.concatenate([[0], np.cumsum(a * a)])
+    cb, cb2 = np.concatenate([[0], np.cumsum(b)]), np.concatenate([[0], np.cumsum(b * b)])
+    sa, saa = ca[a_hi] - ca[a_lo], ca2[a_hi] - ca2[a_lo]
+    sb, sbb = cb[b_hi] - cb[b_lo], cb2[b_hi] - cb2[b_lo]
+    sab = correlate(a, b, mode="full", method="fft")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = (sab - sa * sb / n) / np.sqrt((saa - sa**2 / n) * (sbb - sb**2 / n))
+    r[(n < max(3.0, min_overlap * min(na, nb))) | ~np.isfinite(r)] = -np.inf
+    k = int(np.argmax(r))
+    if not np.isfinite(r[k]):
+        return start_offset, 0.0
+    return start_offset + float(lags[k]) * grid_s, float(r[k])
+
+
+def align_ulog(path: str | Path, log: AgentLog | None, notes: list[str]) -> dict[str, Any]:
+    """Read a PX4 ULog and align its clock to the run by the altitude history.
+
+    The ULog's ``vehicle_local_position.z`` (NED, down) is matched against the agent's
+    ``/state`` ``p[2]`` (ENU, up). Returns the offset, its correlation and the overlaid
+    series (ULog topics on the run's time base, ENU positions, quaternions as logged).
+    """
+    from pyulog import ULog  # only when asked for
+
+    path = Path(path)
+    out: dict[str, Any] = {"path": str(path), "topics": [], "offset_s": None}
+    try:
+        ulog = ULog(str(path), list(ULOG_TOPICS))
+    except Exception as exc:  # noqa: BLE001 - pyulog raises many types on a bad file
+        notes.append(f"{path.name}: not a readable ULog ({type(exc).__name__}: {exc})")
+        return out
+    data = {d.name: d.data for d in ulog.data_list if d.multi_id == 0}
+    out["topics"] = sorted(data)
+    for name in ULOG_TOPICS:
+        if name not in data:
+            notes.append(f"{path.name}: ULog topic {name} missing")
+    if "vehicle_local_position" not in data or log is None or not log.has("/state"):
+        notes.append(f"{path.name}: cannot align (needs vehicle_local_position and /state)")
+        return out
+    lp = data["vehicle_local_position"]
+    t_u = lp["timestamp"] * 1e-6
+    t_s, p = log.column("/state", "t"), log.column("/state", "p")
+    offset, corr = estimate_time_offset(t_s, p[:, 2], t_u, -lp["z"].astype(float))
+    out |= {"offset_s": offset, "correlation": corr, "agent": log.agent}
+    if corr < 0.5:
+        notes.append(f"{path.name}: weak time alignment (correlation {corr:.2f})")
+    series: dict[str, Any] = {
+        # NED -> ENU: (x_e, y_n, z_u) = (y, x, -z)
+        "position": {"t_s": t_u + offset,
+                     "p_enu_m": np.column_stack([lp["y"], lp["x"], -lp["z"]]).astype(float)},
+    }
+    for name, fields in (("vehicle_attitude", "q"), ("vehicle_attitude_setpoint", "q_d")):
+        if name in data and f"{fields}[0]" in data[name]:
+            d = data[name]
+            series[name] = {"t_s": d["timestamp"] * 1e-6 + offset,
+                            "q_ned_frd": np.column_stack([d[f"{fields}[{i}]"] for i in range(4)])}
+    out["series"] = series
+    return out
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def add_cli(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("analyze", help="metrics, plots and a report of a run folder")
+    p.add_argument("run_dir", type=Path, metavar="RUN_DIR")
+    p.add_argument("--ulog", type=Path, action="append", default=[], metavar="FILE",
+                   help="PX4 ULog of the same flight to align and overlay (repeatable)")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR",
+                   help="output folder (default RUN_DIR/analysis)")
+    p.add_argument("--no-plots", action="store_true", help="metrics and report only")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        metrics = analyze(args.run_dir, args.ulog)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"giveway analyze: {exc}", file=sys.stderr)
+        return 2
+    from offboard.report import write_outputs
+
+    report = write_outputs(metrics, args.out or args.run_dir / "analysis", plots=not args.no_plots)
+    sep = metrics.separation
+    if sep is not None:
+        print(f"separation {sep['min_separation_m']:.3f} .. {sep['max_separation_m']:.3f} m, "
+              f"violations min/max {sep['violations_min']}/{sep['violations_max']}")
+    for agent, lost in metrics.losses.items():
+        if lost["describe"] != "complete":
+            print(f"{agent}: {lost['describe']}")
+    for note in metrics.notes:
+        print(f"note: {note}")
+    bad = [c for c in metrics.checks if not c.ok]
+    for c in bad:
+        print(f"summary mismatch: {c.name}: summary {c.summary!r} vs logs {c.recomputed!r}")
+    print(f"report: {report}")
+    return 1 if bad else 0

@@ -1,0 +1,718 @@
+"""Channel model of the inter-agent radio link: path loss, Rice fading, Gilbert-Elliott chain.
+
+The link is the thesis' unreliable network (Problem 1.1, Part IV). A packet is lost while the
+normalised Rice envelope ``|h|`` of the channel is below the threshold ``rho`` set by the fade
+margin (threshold model, Zorzi, Rao & Milstein 1998): loss probability ``e_G = 0`` in the Good
+state, ``e_B = 1`` in Bad. Sampled once per slot of length ``T`` (``slot_s``), the Good/Bad
+process is approximated by a two-state Markov chain (Gilbert-Elliott) with per-slot
+transition probabilities ``p = p_GB`` and ``r = p_BG`` and stationary ``pi_B = p / (p + r)``.
+
+Chain of computations (``docs/channel.md`` has the formulas and the worked example)::
+
+    d --path_loss_db--> PL(d) --fade_margin_db--> F(d) --rho_threshold--> rho
+    (K, rho) --pi_bad--> pi_B ;  (K, rho, f_D) --level_crossing_rate--> N_R
+    (pi_B, N_R, T) --ge_params_lcr--> GilbertElliott     (valid for f_D T <~ 0.02)
+    (K, rho, J0(2 pi f_D T)) --ge_params_exact--> GilbertElliott   (any f_D T)
+
+The channel file (:class:`ChannelParams`, :func:`load_channel`) is read here too. Every other
+function is pure: parameters in, numbers out; no clock, file or RNG. The attempt-count
+distribution and the delay bound built on this chain are in :mod:`onboard.delay`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy import special
+
+__all__ = [
+    "CHANNEL_DIR",
+    "ChannelParams",
+    "ChannelParamsError",
+    "SPEED_OF_LIGHT_MPS",
+    "load_channel",
+    "GilbertElliott",
+    "doppler_hz",
+    "fade_margin_db",
+    "ge_params",
+    "ge_params_exact",
+    "ge_params_lcr",
+    "level_crossing_rate",
+    "marcum_q1",
+    "path_loss_db",
+    "pi_bad",
+    "received_power_dbm",
+    "rho_threshold",
+]
+
+
+SPEED_OF_LIGHT_MPS = 299_792_458.0
+CHANNEL_DIR = Path(__file__).resolve().parent / "data"
+CHANNEL_FORMAT_VERSION = 1
+
+# IEEE 802.11-2016 Table 17-18: minimum receiver sensitivity of the OFDM (802.11a/g) rates in a
+# 20 MHz channel; the lowest rate's -82 dBm is the link threshold of channel.md.
+_RATES_80211G_BPS = (6e6, 9e6, 12e6, 18e6, 24e6, 36e6, 48e6, 54e6)
+_SENS_80211G_DBM = (-82.0, -81.0, -79.0, -77.0, -74.0, -70.0, -66.0, -65.0)
+
+# Allowed ranges (inclusive) of the scalar fields: wide on purpose, they catch unit slips
+# (ms for s, dBW for dBm, dB for linear), not design choices.
+_RANGES: dict[str, tuple[float, float]] = {
+    "tx_power_dbm": (-30.0, 40.0),
+    "sensitivity_dbm": (-130.0, -20.0),
+    "carrier_hz": (1e8, 1e11),
+    "path_loss_exponent": (1.5, 6.0),
+    "path_loss_ref_m": (1e-2, 1e3),
+    "path_loss_excess_db": (-20.0, 80.0),
+    "rice_k_db": (-40.0, 40.0),
+    "v_rel_floor_mps": (0.0, 100.0),
+    "slot_s": (1e-6, 1.0),
+    "retry_limit": (1, 1000),
+    "retry_spacing_s": (1e-6, 10.0),
+    "t_success_s": (1e-7, 10.0),
+    "t_timeout_s": (1e-7, 10.0),
+    "tau_c_s": (0.0, 10.0),
+    "epsilon": (1e-12, 0.5),
+    "distance_band_m": (1e-3, 1e5),
+}
+_GE_MODELS = ("exact", "lcr")
+_TEXT_FIELDS = ("name", "description", "source")
+
+
+class ChannelParamsError(ValueError):
+    """A channel parameter (file) is invalid; ``field`` names the offending field."""
+
+    def __init__(self, field_name: str, message: str, path: str | None = None) -> None:
+        where = f"{path}: " if path else ""
+        super().__init__(f"{where}{field_name}: {message}")
+        self.field = field_name
+        self.path = path
+
+
+def _check_number(name: str, value: Any) -> float:
+    lo, hi = _RANGES[name]
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise ChannelParamsError(name, f"must be a number in [{lo:g}, {hi:g}], got {value!r}")
+    v = float(value)
+    if not (math.isfinite(v) and lo <= v <= hi):
+        raise ChannelParamsError(name, f"must be in [{lo:g}, {hi:g}], got {value!r}")
+    return v
+
+
+@dataclass(frozen=True, slots=True)
+class ChannelParams:
+    """Parameters of the radio link model and of the delay bound (one channel file).
+
+    Parameters
+    ----------
+    tx_power_dbm : float
+        Transmit power ``P_t`` [dBm], antenna gains included.
+    sensitivity_dbm : float
+        Receiver sensitivity ``P_th`` [dBm]: the envelope threshold of the loss model.
+    carrier_hz : float
+        Carrier frequency ``f_c`` [Hz]; sets the wavelength of Doppler and free-space loss.
+    path_loss_exponent : float
+        Log-distance exponent ``n`` (2: free space; measured air-to-air 2.0-2.6).
+    path_loss_ref_m : float
+        Reference distance ``d0`` [m] of the log-distance law; shorter distances are held at it.
+    path_loss_excess_db : float
+        Loss at ``d0`` above free space, ``L_x`` [dB] (cables, antenna pattern, body).
+    rice_k_db : float
+        Rice factor ``K`` [dB] (LOS over scattered power); -40 dB is practically Rayleigh.
+    v_rel_floor_mps : float
+        Smallest relative speed used for Doppler [m/s]: scatterers and hover motion keep the
+        channel from freezing when the agents are still relative to each other.
+    ge_model : {"exact", "lcr"}
+        How the per-slot Gilbert-Elliott chain is computed (:func:`ge_params`).
+    slot_s : float
+        Slot ``T`` [s]: the airtime of one transmission attempt, the chain's time step.
+    retry_limit : int
+        ``M``: attempts per packet, first one included.
+    retry_spacing_s : float
+        ``Delta`` [s]: start-to-start time of consecutive attempts of one packet; the chain
+        advances ``Delta / T`` slots between them (``P^(Delta/T)``). Spacing retries by about
+        the coherence time (0.2-0.4 / f_D) decorrelates them.
+    t_success_s : float
+        ``T_succ`` [s]: one-way delay of an attempt that gets through (airtime and stack).
+    t_timeout_s : float
+        ``T_to`` [s]: how long the sender waits for the ACK before it counts an attempt lost
+        (used by the transport; ``T_succ <= T_to <= Delta``).
+    tau_c_s : float
+        Computation delay ``tau_c`` [s] added to every delivery (encoding, decoding, the step
+        that answers).
+    epsilon : float
+        ``epsilon``: allowed probability of a delay above ``tau_max`` (loss included).
+    distance_band_m : float
+        ``delta_d`` [m] of Assumption 8.1: the statistics are taken as constant while the
+        distance stays within this of the distance of the last estimate.
+    rates_bps : tuple of float
+        PHY rates [bit/s], increasing, for the authors' rate-based bound.
+    rate_sensitivities_dbm : tuple of float
+        Minimum received power [dBm] of each rate (same length as ``rates_bps``).
+    name, description, source : str
+        Free text: what link this is, where the numbers come from.
+    """
+
+    tx_power_dbm: float = 16.0
+    sensitivity_dbm: float = -82.0
+    carrier_hz: float = 2.4e9
+    path_loss_exponent: float = 2.0
+    path_loss_ref_m: float = 1.0
+    path_loss_excess_db: float = 0.0
+    rice_k_db: float = 10.0
+    v_rel_floor_mps: float = 0.2
+    ge_model: str = "exact"
+    slot_s: float = 1e-3
+    retry_limit: int = 7
+    retry_spacing_s: float = 5e-3
+    t_success_s: float = 0.4e-3
+    t_timeout_s: float = 2e-3
+    tau_c_s: float = 4e-3
+    epsilon: float = 1e-3
+    distance_band_m: float = 10.0
+    rates_bps: tuple[float, ...] = _RATES_80211G_BPS
+    rate_sensitivities_dbm: tuple[float, ...] = _SENS_80211G_DBM
+    name: str = "default"
+    description: str = ""
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        for name in _RANGES:
+            value = _check_number(name, getattr(self, name))
+            if name == "retry_limit":
+                if not float(getattr(self, name)).is_integer():
+                    raise ChannelParamsError(name, f"must be an integer, got {value!r}")
+                value = int(value)
+            object.__setattr__(self, name, value)
+        if self.ge_model not in _GE_MODELS:
+            raise ChannelParamsError("ge_model", f"must be one of {_GE_MODELS}, got "
+                                     f"{self.ge_model!r}")
+        for name in _TEXT_FIELDS:
+            if not isinstance(getattr(self, name), str):
+                raise ChannelParamsError(name, f"must be a string, got {getattr(self, name)!r}")
+        if not self.slot_s <= self.retry_spacing_s:
+            raise ChannelParamsError(
+                "retry_spacing_s", f"must be >= slot_s={self.slot_s!r}, got "
+                f"{self.retry_spacing_s!r} (an attempt lasts one slot)")
+        if not self.t_success_s <= self.t_timeout_s:
+            raise ChannelParamsError(
+                "t_timeout_s", f"must be >= t_success_s={self.t_success_s!r}, got "
+                f"{self.t_timeout_s!r}")
+        if not self.t_timeout_s <= self.retry_spacing_s:
+            raise ChannelParamsError(
+                "retry_spacing_s", f"must be >= t_timeout_s={self.t_timeout_s!r}, got "
+                f"{self.retry_spacing_s!r} (a retry follows the timeout)")
+        rates = self._check_table("rates_bps", self.rates_bps, 1e3, 1e11)
+        sens = self._check_table("rate_sensitivities_dbm", self.rate_sensitivities_dbm,
+                                 -130.0, -20.0)
+        if len(rates) != len(sens):
+            raise ChannelParamsError(
+                "rate_sensitivities_dbm", f"needs one entry per rate ({len(rates)}), got "
+                f"{len(sens)}")
+        if any(b <= a for a, b in zip(rates, rates[1:], strict=False)):
+            raise ChannelParamsError("rates_bps", f"must be strictly increasing, got {rates}")
+        object.__setattr__(self, "rates_bps", rates)
+        object.__setattr__(self, "rate_sensitivities_dbm", sens)
+
+    @staticmethod
+    def _check_table(name: str, value: Any, lo: float, hi: float) -> tuple[float, ...]:
+        try:
+            vals = tuple(float(v) for v in value if not isinstance(v, bool))
+            ok = len(vals) == len(value) and len(vals) > 0
+        except (TypeError, ValueError):
+            ok = False
+        if not ok or not all(math.isfinite(v) and lo <= v <= hi for v in vals):
+            raise ChannelParamsError(
+                name, f"must be a non-empty list of numbers in [{lo:g}, {hi:g}], got {value!r}")
+        return vals
+
+    @property
+    def rice_k(self) -> float:
+        """Rice factor ``K`` (linear)."""
+        return 10.0 ** (self.rice_k_db / 10.0)
+
+    @property
+    def wavelength_m(self) -> float:
+        """Carrier wavelength ``lambda = c / f_c`` [m] (0.125 m at 2.4 GHz)."""
+        return SPEED_OF_LIGHT_MPS / self.carrier_hz
+
+    def replace(self, **changes: Any) -> ChannelParams:
+        """A copy with ``changes`` applied and validated (unknown names raise)."""
+        unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
+        if unknown:
+            name = sorted(unknown)[0]
+            raise ChannelParamsError(name, "is not a channel parameter")
+        return dataclasses.replace(self, **changes)
+
+    def to_toml(self) -> str:
+        """The channel file text of these parameters (what :func:`load_channel` reads)."""
+        lines = [f"format_version = {CHANNEL_FORMAT_VERSION}"]
+        for f in dataclasses.fields(self):
+            lines.append(f"{f.name} = {_toml_value(getattr(self, f.name))}")
+        return "\n".join(lines) + "\n"
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
+    if isinstance(v, tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, int):
+        return str(v)
+    return repr(float(v))
+
+
+def _channel_path(path_or_name: str | Path | None) -> Path:
+    if path_or_name is None:
+        return CHANNEL_DIR / "channel_default.toml"
+    text = str(path_or_name)
+    if isinstance(path_or_name, str) and "/" not in text and not text.endswith(".toml"):
+        return CHANNEL_DIR / f"channel_{text}.toml"
+    return Path(path_or_name)
+
+
+def load_channel(path_or_name: str | Path | None = None) -> ChannelParams:
+    """Read and validate a channel file (TOML; ``docs/channel.md`` lists every field).
+
+    Parameters
+    ----------
+    path_or_name : str or Path, optional
+        A file path, or a name ``X`` for ``onboard/data/channel_X.toml``; default
+        ``onboard/data/channel_default.toml``. Missing fields take the defaults of
+        :class:`ChannelParams`; unknown fields are refused (a typo would otherwise be silently
+        ignored).
+
+    Raises
+    ------
+    FileNotFoundError
+        No such file.
+    ChannelParamsError
+        Bad TOML, unknown or out-of-range field; the message names the field and the range.
+    """
+    path = _channel_path(path_or_name)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise ChannelParamsError("<file>", f"not valid TOML: {exc}", str(path)) from exc
+    version = data.pop("format_version", CHANNEL_FORMAT_VERSION)
+    if version != CHANNEL_FORMAT_VERSION:
+        raise ChannelParamsError(
+            "format_version", f"must be {CHANNEL_FORMAT_VERSION}, got {version!r}", str(path))
+    known = {f.name for f in dataclasses.fields(ChannelParams)}
+    for key in data:
+        if key not in known:
+            raise ChannelParamsError(key, "is not a channel parameter", str(path))
+    for key in ("rates_bps", "rate_sensitivities_dbm"):
+        if key in data and isinstance(data[key], list):
+            data[key] = tuple(data[key])
+    try:
+        return ChannelParams(**data)
+    except ChannelParamsError as exc:
+        raise ChannelParamsError(exc.field, str(exc).split(": ", 1)[1], str(path)) from exc
+
+
+# ---------------------------------------------------------------------------------------------
+# Gilbert-Elliott chain
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class GilbertElliott:
+    """Two-state Markov chain Good/Bad per step (one slot, or one retry interval).
+
+    Parameters
+    ----------
+    p_gb : float
+        ``p``: probability Good -> Bad in one step, in [0, 1].
+    p_bg : float
+        ``r``: probability Bad -> Good in one step, in [0, 1]; ``1 / r`` is the mean Bad
+        sojourn in steps.
+    pi_b : float
+        Stationary Bad probability ``pi_B``, in [0, 1]. Equals ``p / (p + r)`` when
+        ``p + r > 0``; it is carried explicitly because a frozen channel (``f_D = 0``,
+        ``p = r = 0``) still has a Bad probability.
+
+    Notes
+    -----
+    Transition matrix (rows from, columns to; state order Good, Bad)::
+
+        P = [[1 - p, p],
+             [r, 1 - r]]
+    """
+
+    p_gb: float
+    p_bg: float
+    pi_b: float
+
+    def __post_init__(self) -> None:
+        for name in ("p_gb", "p_bg", "pi_b"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
+                raise ValueError(f"GilbertElliott.{name} must be in [0, 1], got {v!r}")
+        s = self.p_gb + self.p_bg
+        # 1e-9 absolute: the constructors below derive pi_b and p from each other in double
+        # precision; anything larger is an inconsistent hand-made chain.
+        if s > 0.0 and abs(self.p_gb / s - self.pi_b) > 1e-9:
+            raise ValueError(
+                f"GilbertElliott.pi_b={self.pi_b!r} is not p_gb/(p_gb+p_bg)={self.p_gb / s!r}"
+            )
+
+    @classmethod
+    def from_pi_b(cls, pi_b: float, p_bg: float) -> GilbertElliott:
+        """Chain with stationary Bad probability ``pi_b`` and exit rate ``r = p_bg``.
+
+        ``p = r pi_B / (1 - pi_B)`` follows from stationarity; it is clipped to 1, in which
+        case ``r`` is reduced so that ``pi_B`` still holds (bursts then as short as possible).
+        """
+        if not 0.0 <= pi_b <= 1.0:
+            raise ValueError(f"pi_b must be in [0, 1], got {pi_b!r}")
+        if not 0.0 <= p_bg <= 1.0:
+            raise ValueError(f"p_bg must be in [0, 1], got {p_bg!r}")
+        if pi_b >= 1.0:
+            return cls(1.0 if p_bg > 0 else 0.0, 0.0, 1.0)
+        p = p_bg * pi_b / (1.0 - pi_b)
+        if p > 1.0:
+            p, p_bg = 1.0, (1.0 - pi_b) / pi_b
+        if p + p_bg > 0.0:
+            pi_b = p / (p + p_bg)
+        return cls(p, p_bg, pi_b)
+
+    @property
+    def eigenvalue(self) -> float:
+        """Second eigenvalue ``lambda = 1 - p - r`` of ``P``: the per-step state correlation."""
+        return 1.0 - self.p_gb - self.p_bg
+
+    @property
+    def mean_bad_steps(self) -> float:
+        """Mean length of a Bad run in steps, ``1 / r`` (inf if ``r = 0``)."""
+        return math.inf if self.p_bg == 0.0 else 1.0 / self.p_bg
+
+    def matrix(self) -> NDArray[np.float64]:
+        """Transition matrix ``P``, shape (2, 2), state order (Good, Bad)."""
+        p, r = self.p_gb, self.p_bg
+        return np.array([[1.0 - p, p], [r, 1.0 - r]])
+
+    def advanced(self, k: float) -> GilbertElliott:
+        """The chain over ``k`` steps, ``P^k``, again a Gilbert-Elliott chain.
+
+        ``P^k = 1 pi + lambda^k (I - 1 pi)``, so ``p_k = pi_B (1 - lambda^k)`` and
+        ``r_k = pi_G (1 - lambda^k)``; the stationary distribution is unchanged. A real ``k``
+        is allowed when ``lambda >= 0`` (the chain as a sampled continuous-time process);
+        with ``lambda < 0`` (``p + r > 1``) ``k`` is rounded to an integer.
+
+        Parameters
+        ----------
+        k : float
+            Number of steps, ``>= 0`` (e.g. retry spacing / slot length).
+        """
+        if not (math.isfinite(k) and k >= 0.0):
+            raise ValueError(f"k must be a finite number of steps >= 0, got {k!r}")
+        lam = self.eigenvalue
+        if lam < 0.0:
+            k = float(round(k))
+        decay = 1.0 - lam**k if k > 0.0 else 0.0
+        pi_b = self.pi_b
+        # Computed from (pi_B, decay) rather than by matrix power so that pi_B is exact.
+        p_k = pi_b * decay
+        r_k = (1.0 - pi_b) * decay
+        return GilbertElliott(p_k, r_k, pi_b if p_k + r_k == 0.0 else p_k / (p_k + r_k))
+
+
+# ---------------------------------------------------------------------------------------------
+# Link budget
+# ---------------------------------------------------------------------------------------------
+
+
+def _distance(d_m: ArrayLike, params: ChannelParams) -> NDArray[np.float64] | float:
+    d = np.asarray(d_m, dtype=float)
+    if np.any(~np.isfinite(d)) or np.any(d < 0.0):
+        raise ValueError(f"d_m must be finite distances >= 0 m, got {d_m!r}")
+    # Below the reference distance the log-distance law is not valid (near field, two-ray
+    # below ~5 m); the margin there is large anyway, so hold the value at d0.
+    d = np.maximum(d, params.path_loss_ref_m)
+    return float(d) if d.ndim == 0 else d
+
+
+def path_loss_db(d_m: ArrayLike, params: ChannelParams) -> NDArray[np.float64] | float:
+    """Mean path loss ``PL(d)`` [dB] of the log-distance law.
+
+    ``PL(d) = FSPL(d0) + L_x + 10 n log10(d / d0)`` with the free-space loss
+    ``FSPL(d0) = 20 log10(4 pi d0 f_c / c)`` at the carrier ``f_c``, excess loss ``L_x``
+    (``path_loss_excess_db``) and exponent ``n``. With ``n = 2``, ``L_x = 0`` this is free
+    space: ``40.05 + 20 log10(d)`` at 2.4 GHz.
+
+    Parameters
+    ----------
+    d_m : float or array_like
+        Distance between the antennas [m], ``>= 0``; values below ``path_loss_ref_m`` are
+        held at it.
+    params : ChannelParams
+    """
+    d = _distance(d_m, params)
+    d0 = params.path_loss_ref_m
+    fspl_d0 = 20.0 * math.log10(4.0 * math.pi * d0 * params.carrier_hz / SPEED_OF_LIGHT_MPS)
+    return fspl_d0 + params.path_loss_excess_db + 10.0 * params.path_loss_exponent * np.log10(
+        d / d0
+    )
+
+
+def received_power_dbm(d_m: ArrayLike, params: ChannelParams) -> NDArray[np.float64] | float:
+    """Local-mean received power ``P_r(d) = P_t - PL(d)`` [dBm] (mean over the fading)."""
+    return params.tx_power_dbm - path_loss_db(d_m, params)
+
+
+def fade_margin_db(d_m: ArrayLike, params: ChannelParams) -> NDArray[np.float64] | float:
+    """Fade margin ``F(d) = P_r(d) - P_th`` [dB], ``P_th`` the receiver sensitivity."""
+    return received_power_dbm(d_m, params) - params.sensitivity_dbm
+
+
+def rho_threshold(fade_margin_db: ArrayLike) -> NDArray[np.float64] | float:
+    """Normalised envelope threshold ``rho = 10^(-F/20)`` (envelope with ``E|h|^2 = 1``)."""
+    f = np.asarray(fade_margin_db, dtype=float)
+    rho = 10.0 ** (-f / 20.0)
+    return float(rho) if rho.ndim == 0 else rho
+
+
+def doppler_hz(v_rel_mps: float, carrier_hz: float) -> float:
+    """Maximum Doppler shift ``f_D = v_rel / lambda`` [Hz], ``lambda = c / f_c``.
+
+    About 8 Hz per m/s at 2.4 GHz. ``v_rel_mps`` is the relative speed of the two antennas.
+    """
+    if not (math.isfinite(v_rel_mps) and v_rel_mps >= 0.0):
+        raise ValueError(f"v_rel_mps must be a finite speed >= 0 m/s, got {v_rel_mps!r}")
+    return v_rel_mps * carrier_hz / SPEED_OF_LIGHT_MPS
+
+
+# ---------------------------------------------------------------------------------------------
+# Rice fading statistics
+# ---------------------------------------------------------------------------------------------
+
+
+def marcum_q1(a: ArrayLike, b: ArrayLike) -> NDArray[np.float64] | float:
+    """Marcum Q-function ``Q1(a, b) = P(|X| > b)``, ``X`` complex Gaussian, ``|E X| = a``.
+
+    Via the noncentral chi-square with 2 degrees of freedom: ``Q1(a, b) = ncx2.sf(b^2, 2, a^2)``.
+    ``scipy.special.chndtr`` is the same distribution's CDF as ``scipy.stats.ncx2`` without the
+    ~90 us of argument handling per call of the ``stats`` method (checked in the tests).
+    """
+    q = 1.0 - special.chndtr(np.square(b), 2.0, np.square(a))
+    return float(q) if np.ndim(q) == 0 else q
+
+
+def _check_k(k_lin: float) -> float:
+    if not (math.isfinite(k_lin) and k_lin >= 0.0):
+        raise ValueError(f"Rice factor K (linear) must be finite and >= 0, got {k_lin!r}")
+    return float(k_lin)
+
+
+def pi_bad(k_lin: float, rho: ArrayLike) -> NDArray[np.float64] | float:
+    """Stationary Bad probability ``pi_B = P(|h| < rho) = 1 - Q1(sqrt(2K), rho sqrt(2(K+1)))``.
+
+    Parameters
+    ----------
+    k_lin : float
+        Rice factor ``K`` (linear, LOS power / scattered power), ``>= 0`` (0: Rayleigh).
+    rho : float or array_like
+        Normalised envelope threshold, ``>= 0``.
+    """
+    k = _check_k(k_lin)
+    rho_a = np.asarray(rho, dtype=float)
+    # The CDF directly: 1 - Q1 loses all digits when pi_B is below ~1e-16.
+    p = special.chndtr(2.0 * (k + 1.0) * np.square(rho_a), 2.0, 2.0 * k)
+    return float(p) if p.ndim == 0 else p
+
+
+def level_crossing_rate(k_lin: float, rho: float, f_d_hz: float) -> float:
+    """Rate ``N_R`` [1/s] at which the Rice envelope crosses ``rho`` downwards (Stüber).
+
+    ``N_R = sqrt(2 pi (K+1)) f_D rho exp(-K - (K+1) rho^2) I0(2 rho sqrt(K (K+1)))``
+    (isotropic scattering), evaluated as ``exp(x) I0(y) = exp(x + y) i0e(y)`` so that large
+    ``K`` does not overflow.
+    """
+    k = _check_k(k_lin)
+    if not (math.isfinite(rho) and rho >= 0.0):
+        raise ValueError(f"rho must be finite and >= 0, got {rho!r}")
+    if not (math.isfinite(f_d_hz) and f_d_hz >= 0.0):
+        raise ValueError(f"f_d_hz must be finite and >= 0, got {f_d_hz!r}")
+    y = 2.0 * rho * math.sqrt(k * (k + 1.0))
+    x = -k - (k + 1.0) * rho * rho
+    return math.sqrt(2.0 * math.pi * (k + 1.0)) * f_d_hz * rho * math.exp(x + y) * float(
+        special.i0e(y)
+    )
+
+
+def _slot_inputs(
+    d_m: float, v_rel_mps: float, params: ChannelParams, slot_s: float | None
+) -> tuple[float, float, float, float]:
+    """(K, rho, f_D T, T) for one link geometry; ``v_rel`` floored by ``v_rel_floor_mps``."""
+    if not (isinstance(d_m, (int, float)) and math.isfinite(d_m) and d_m >= 0.0):
+        raise ValueError(f"d_m must be a finite distance >= 0 m, got {d_m!r}")
+    if not (isinstance(v_rel_mps, (int, float)) and math.isfinite(v_rel_mps) and v_rel_mps >= 0):
+        raise ValueError(f"v_rel_mps must be a finite speed >= 0 m/s, got {v_rel_mps!r}")
+    t_slot = params.slot_s if slot_s is None else float(slot_s)
+    if not (math.isfinite(t_slot) and t_slot > 0.0):
+        raise ValueError(f"slot_s must be > 0 s, got {slot_s!r}")
+    rho = rho_threshold(float(fade_margin_db(d_m, params)))
+    v = max(float(v_rel_mps), params.v_rel_floor_mps)
+    return params.rice_k, float(rho), doppler_hz(v, params.carrier_hz) * t_slot, t_slot
+
+
+def ge_params_lcr(
+    d_m: float, v_rel_mps: float, params: ChannelParams, slot_s: float | None = None
+) -> GilbertElliott:
+    """Per-slot Gilbert-Elliott chain from the level-crossing rate (Wang & Moayeri 1995).
+
+    ``p_GB = N_R T / (1 - pi_B)``, ``p_BG = N_R T / pi_B``: one crossing per slot at most.
+    Good to about 5 % for ``f_D T <= 0.02``, 10-20 % high at 0.08 and above 1 by
+    ``f_D T ~ 0.4`` (where ``p_BG`` is clipped to 1, see :meth:`GilbertElliott.from_pi_b`);
+    ``tests/test_channel_model.py`` maps the error against :func:`ge_params_exact`.
+
+    Parameters
+    ----------
+    d_m : float
+        Antenna distance [m].
+    v_rel_mps : float
+        Relative speed of the antennas [m/s] (sets ``f_D``), floored at ``v_rel_floor_mps``.
+    params : ChannelParams
+    slot_s : float, optional
+        Slot length ``T`` [s]; default ``params.slot_s``.
+    """
+    k, rho, fdt, t_slot = _slot_inputs(d_m, v_rel_mps, params, slot_s)
+    pb = float(pi_bad(k, rho))
+    if pb <= 0.0:
+        return GilbertElliott(0.0, 1.0, 0.0)
+    n_r_t = level_crossing_rate(k, rho, fdt / t_slot) * t_slot
+    return GilbertElliott.from_pi_b(pb, min(1.0, n_r_t / pb))
+
+
+# Quadrature of the exact slot-transition integral: Gauss-Legendre nodes on [-1, 1]. Node
+# counts chosen against a scipy.integrate.dblquad reference over K 0-20 dB, F 0-20 dB and
+# f_D T 1e-3-1 (tests/test_channel_model.py pins the relative error of the joint mass).
+_GL_INNER = np.polynomial.legendre.leggauss(6)
+_GL_LAYER = np.polynomial.legendre.leggauss(16)
+_GL_ANGLE = np.polynomial.legendre.leggauss(16)
+# The kernel P(|h2| > rho | h1) falls like a Gaussian tail of std w = sqrt(c2 / 2) inside the
+# Bad disc: 9 w in from the edge it is below 1e-18, so the inner part needs few nodes.
+_LAYER_WIDTHS = 9.0
+# In angle the density of h1 on the circle of radius r goes as exp(-kappa_r (1 - cos theta)),
+# kappa_r = 2 r mu / s^2: past kappa_r (1 - cos theta) = 36 it is below 2e-16 of its peak.
+_ANGLE_EXPONENT = 36.0
+# chndtr sums a series whose length grows with the noncentrality (2 us per point at 2000): when
+# the kernel is narrow (b = rho / sigma above this) use the Gauss-Hermite form below instead.
+_NARROW_B = 10.0
+_GH_X, _GH_W = np.polynomial.hermite_e.hermegauss(24)  # weight exp(-x^2 / 2)
+_GH_HALF = _GH_X >= 0.0
+_GH_X_POS = _GH_X[_GH_HALF]
+# Even integrand: fold the negative nodes onto the positive ones (the middle node counts once).
+_GH_W_POS = np.where(_GH_X_POS > 0.0, 2.0, 1.0) * _GH_W[_GH_HALF] / math.sqrt(2.0 * math.pi)
+
+
+def _gl_on(nodes_weights: tuple[NDArray, NDArray], a: Any, b: Any) -> tuple[NDArray, NDArray]:
+    """Gauss-Legendre nodes and weights on ``[a, b]`` (``a``, ``b`` may be column arrays)."""
+    x, w = nodes_weights
+    half = 0.5 * (b - a)
+    return a + half * (x + 1.0), half * w
+
+
+def _marcum_q1_gh(a: NDArray, b: float) -> NDArray:
+    """``Q1(a, b)`` for large ``b`` (``b >= _NARROW_B``) at a cost independent of ``a``.
+
+    With ``X = (a + n_1) + i n_2``, ``n_1, n_2 ~ N(0, 1)``:
+    ``Q1(a, b) = P(|X| > b) = E_{n_2}[Q(s - a) + Q(s + a)]``, ``s = sqrt(b^2 - n_2^2)``
+    (exact; ``Q`` the standard normal tail), and the expectation over ``n_2`` is a smooth
+    Gaussian integral done by Gauss-Hermite quadrature. ``n_2^2 < b^2`` at every node because
+    the largest node (6.9) is below ``_NARROW_B``.
+    """
+    s = np.sqrt(b * b - _GH_X_POS * _GH_X_POS)
+    aa = a[..., None]
+    tail = special.ndtr(aa - s) + special.ndtr(-(s + aa))
+    return tail @ _GH_W_POS
+
+
+def bad_to_good_joint(k_lin: float, rho: float, rho_c: float) -> float:
+    """Joint probability ``P(|h_1| < rho, |h_2| > rho)`` of two slots with correlation ``rho_c``.
+
+    ``h_1 ~ CN(mu, s^2)`` with ``mu = sqrt(K/(K+1))``, ``s^2 = 1/(K+1)``; given ``h_1`` the
+    next slot is ``h_2 ~ CN(mu + rho_c (h_1 - mu), (1 - rho_c^2) s^2)`` (jointly Gaussian
+    scattered parts with correlation ``rho_c = J0(2 pi f_D T)``, Clarke/Jakes). Then
+    ``P(|h_2| > rho | h_1) = Q1(|m_2| / c, rho / c)``, ``c^2 = (1 - rho_c^2) s^2 / 2``, and the
+    integral over the Bad disc ``|h_1| < rho`` is done in polar coordinates by Gauss-Legendre
+    quadrature, radial nodes packed into the boundary layer where the kernel varies and the
+    angular range of each circle cut where the density has vanished. Computing the Bad->Good
+    mass directly (not ``pi_B - P_BB``) keeps its digits when ``f_D T`` is small.
+    """
+    k = _check_k(k_lin)
+    if not (0.0 <= rho and math.isfinite(rho)):
+        raise ValueError(f"rho must be finite and >= 0, got {rho!r}")
+    if not -1.0 <= rho_c <= 1.0:
+        raise ValueError(f"rho_c must be in [-1, 1], got {rho_c!r}")
+    s2 = 1.0 / (k + 1.0)
+    mu = math.sqrt(k * s2)
+    c2 = (1.0 - rho_c * rho_c) * s2  # conditional complex variance of h2
+    if rho == 0.0 or c2 <= 0.0:
+        return 0.0
+    sigma = math.sqrt(0.5 * c2)
+    narrow = rho / sigma >= _NARROW_B
+    # The conditional mean m2 lies up to (1 - rho_c)(rho + mu) farther out than h1.
+    r_split = rho - _LAYER_WIDTHS * sigma - (1.0 - rho_c) * (rho + mu)
+    if r_split > 0.0 and narrow:
+        # Inside r_split the kernel is below Q(9) ~ 1e-19: only the layer contributes.
+        r, wr = _gl_on(_GL_LAYER, r_split, rho)
+    elif r_split > 0.0:
+        r_in, wr_in = _gl_on(_GL_INNER, 0.0, r_split)
+        r_out, wr_out = _gl_on(_GL_LAYER, r_split, rho)
+        r = np.concatenate((r_in, r_out))
+        wr = np.concatenate((wr_in, wr_out))
+    else:
+        r, wr = _gl_on(_GL_LAYER, 0.0, rho)
+    rr = r[:, None]
+    kappa = 2.0 * rr * mu / s2
+    with np.errstate(divide="ignore"):
+        cos_hi = np.maximum(-1.0, 1.0 - _ANGLE_EXPONENT / kappa)
+    th, wth = _gl_on(_GL_ANGLE, 0.0, np.arccos(cos_hi))  # (n_r, n_theta), (n_r, 1) x (n_theta,)
+    cos_th = np.cos(th)
+    # |h1 - mu|^2 and |m2|^2 with h1 = r e^{i theta}; the mean mu is real.
+    d1_sq = rr * rr + mu * mu - 2.0 * rr * mu * cos_th
+    re_m2 = mu + rho_c * (rr * cos_th - mu)
+    im_m2 = rho_c * rr * np.sin(th)
+    m2_sq = re_m2 * re_m2 + im_m2 * im_m2
+    if narrow:
+        kernel = _marcum_q1_gh(np.sqrt(m2_sq) / sigma, rho / sigma)
+    else:
+        kernel = 1.0 - special.chndtr(2.0 * rho * rho / c2, 2.0, 2.0 * m2_sq / c2)
+    density = np.exp(-d1_sq / s2) / (math.pi * s2)
+    # Factor 2: the integrand is even in theta (mu real), integrated over [0, theta_hi(r)].
+    return float(2.0 * np.sum((wr * r)[:, None] * wth * density * kernel))
+
+
+def ge_params_exact(
+    d_m: float, v_rel_mps: float, params: ChannelParams, slot_s: float | None = None
+) -> GilbertElliott:
+    """Per-slot Gilbert-Elliott chain from the exact slot-correlation integral (any ``f_D T``).
+
+    ``p_BG = P_BG / pi_B`` and ``p_GB = P_BG / (1 - pi_B)``, with the joint mass ``P_BG`` of
+    :func:`bad_to_good_joint` (the pair of slots is exchangeable, so Good->Bad and Bad->Good
+    joint masses are equal). Arguments as :func:`ge_params_lcr`.
+    """
+    k, rho, fdt, _ = _slot_inputs(d_m, v_rel_mps, params, slot_s)
+    pb = float(pi_bad(k, rho))
+    if pb <= 0.0:
+        return GilbertElliott(0.0, 1.0, 0.0)
+    joint = bad_to_good_joint(k, rho, float(special.j0(2.0 * math.pi * fdt)))
+    return GilbertElliott.from_pi_b(pb, min(1.0, joint / pb))
+
+
+def ge_params(
+    d_m: float, v_rel_mps: float, params: ChannelParams, slot_s: float | None = None
+) -> GilbertElliott:
+    """Per-slot chain by the method the channel file selects (``ge_model``: exact or lcr)."""
+    if params.ge_model == "lcr":
+        return ge_params_lcr(d_m, v_rel_mps, params, slot_s)
+    return ge_params_exact(d_m, v_rel_mps, params, slot_s)

@@ -490,7 +490,8 @@ def _tick(s: CommanderState, ev: Tick, t: float, config: CommanderConfig) -> Tra
     # Navigator progress.
     if s.armed and s.mode is FlightMode.TAKEOFF and s.nav_target_m is not None:
         if z >= s.nav_target_m[2] - _TAKEOFF_DONE_TOL_M:
-            s = _enter_mode(s, FlightMode.HOLD)
+            # Hold at the takeoff altitude, not wherever the acceptance radius was crossed.
+            s = replace(_enter_mode(s, FlightMode.HOLD), nav_target_m=s.nav_target_m)
             texts.append(_info("Takeoff complete: HOLD"))
     if s.mode is FlightMode.RTL and not s.rtl_descending and math.hypot(x, y) < _RTL_ARRIVED_TOL_M:
         s = replace(s, rtl_descending=True)

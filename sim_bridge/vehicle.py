@@ -1,0 +1,526 @@
+"""``giveway sim-bridge``: the software quadrotor as a MAVLink 2 vehicle with a PX4 personality.
+
+This is the socket shell around :class:`sim_bridge.px4_vehicle.Px4Vehicle`: it owns the UDP
+socket, the wall clock, MAVLink 2 framing and signing, and the process lifetime; every
+decision is in the pure core. See docs/sim-bridge.md for what a client sees.
+
+Ports as PX4 SITL: the vehicle with sysid ``N`` sends to ``127.0.0.1:(14539 + N)`` (so
+sysid 1 talks to 14540, where MAVSDK, pymavlink and ``giveway onboard`` listen) from an
+ephemeral port, and answers whoever talks to it. ``--mavlink`` overrides:
+
+* ``udpout:HOST:PORT`` / ``udpout://HOST:PORT``: send to HOST:PORT (the default form);
+* ``udpin:HOST:PORT`` / ``udpin://HOST:PORT`` / ``udp://HOST:PORT``: bind HOST:PORT and
+  talk to whoever sends to it.
+
+For tests and the bench, :func:`start_vehicle` runs ``giveway sim-bridge`` as a real
+subprocess in a context manager.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import math
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+from onboard.vehicle_params import load_vehicle
+from sim_bridge.mavlink_io import GeoOrigin, split_frames
+from sim_bridge.px4_vehicle import UNSIGNED_ALLOWED_MSG_IDS, Px4Vehicle
+
+__all__ = [
+    "LinkSpec",
+    "parse_mavlink_url",
+    "default_url",
+    "LinkCounters",
+    "MavlinkShell",
+    "VehicleProcess",
+    "start_vehicle",
+    "add_cli",
+    "run",
+]
+
+_SIGNING_EPOCH_UNIX_S = 1420070400  # 2015-01-01, origin of MAVLink 2 signing timestamps
+_TRUTH_RATE_HZ = 50.0
+_MAX_PEERS = 8  # clients remembered; the oldest is forgotten first
+_MAX_CATCH_UP_S = 0.1  # at most this much vehicle time per loop turn, so input is served
+_MAX_DATAGRAMS_PER_TURN = 256
+_READY_PREFIX = "sim-bridge ready"
+
+
+@dataclass(frozen=True, slots=True)
+class LinkSpec:
+    """A parsed ``--mavlink`` URL: ``mode`` "udpout" (send to host:port) or "udpin" (bind)."""
+
+    mode: str
+    host: str
+    port: int
+
+
+def default_url(sysid: int) -> str:
+    """PX4 SITL's offboard-API port for vehicle ``sysid``: ``udpout:127.0.0.1:(14539+sysid)``."""
+    return f"udpout:127.0.0.1:{14539 + sysid}"
+
+
+def parse_mavlink_url(url: str) -> LinkSpec:
+    """Parse ``udpout:H:P``, ``udpin:H:P``, ``udp://H:P`` (= udpin), ``udpout://H:P``.
+
+    Raises
+    ------
+    ValueError
+        Unknown scheme, missing host for udpout, or a port outside 0..65535 (0 = any, udpin).
+    """
+    scheme, sep, rest = url.partition("://")
+    if not sep:
+        scheme, sep, rest = url.partition(":")
+    if not sep or scheme not in ("udp", "udpin", "udpout"):
+        raise ValueError(
+            f"--mavlink {url!r}: expected udpout:HOST:PORT, udpin:HOST:PORT or udp://HOST:PORT"
+        )
+    host, _, port_text = rest.rpartition(":")
+    try:
+        port = int(port_text)
+    except ValueError:
+        raise ValueError(f"--mavlink {url!r}: port {port_text!r} is not an integer") from None
+    mode = "udpout" if scheme == "udpout" else "udpin"
+    if not 0 <= port <= 65535 or (mode == "udpout" and port == 0):
+        raise ValueError(f"--mavlink {url!r}: port must be in 1..65535, got {port}")
+    if mode == "udpout" and not host:
+        raise ValueError(f"--mavlink {url!r}: udpout needs a host")
+    return LinkSpec(mode, host or "0.0.0.0", port)
+
+
+@dataclass(slots=True)
+class LinkCounters:
+    """What arrived on the link (statistics of the shell, printed at exit)."""
+
+    datagrams: int = 0
+    frames: int = 0
+    garbage_bytes: int = 0
+    bad_frames: int = 0
+    unsigned_rejected: int = 0
+    unknown_messages: int = 0
+    handler_errors: int = 0
+    sent: int = 0
+    send_errors: int = 0
+
+
+class MavlinkShell:
+    """UDP + MAVLink 2 around a :class:`Px4Vehicle`, paced by an injected clock.
+
+    Parameters
+    ----------
+    vehicle : Px4Vehicle
+    link : LinkSpec
+    signing_key : bytes or None
+        32-byte MAVLink 2 key: outgoing frames are signed and incoming signatures checked.
+    require_signing : bool
+        Drop unsigned messages except HEARTBEAT, RADIO_STATUS, ADSB_VEHICLE, COLLISION (PX4).
+    speed : float
+        Vehicle seconds per wall second (> 0).
+    truth_to : (host, port) or None
+        Where to send true position/velocity datagrams at 50 Hz (``radio_emulator.pack_truth``).
+    clock : callable
+        Monotonic wall clock (s); the shell is the only place that reads it.
+
+    Nothing is opened in ``__init__``; :meth:`open` binds the socket.
+    """
+
+    def __init__(
+        self,
+        vehicle: Px4Vehicle,
+        link: LinkSpec,
+        signing_key: bytes | None = None,
+        require_signing: bool = False,
+        speed: float = 1.0,
+        truth_to: tuple[str, int] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        if not (math.isfinite(speed) and 0.0 < speed <= 1000.0):
+            raise ValueError(f"speed must be in (0, 1000], got {speed}")
+        if signing_key is not None and len(signing_key) != 32:
+            raise ValueError(f"signing key must be 32 bytes, got {len(signing_key)}")
+        if require_signing and signing_key is None:
+            raise ValueError("require_signing needs a signing key")
+        self.vehicle = vehicle
+        self.link = link
+        self.speed = float(speed)
+        self.truth_to = truth_to
+        self.clock = clock
+        self.counters = LinkCounters()
+        self.mav = mavlink2.MAVLink(None, srcSystem=vehicle.sysid, srcComponent=1)
+        if signing_key is not None:
+            sg = self.mav.signing
+            sg.secret_key = signing_key
+            sg.sign_outgoing = True
+            sg.link_id = 0
+            sg.timestamp = int((time.time() - _SIGNING_EPOCH_UNIX_S) * 1e5)
+            if require_signing:
+                sg.allow_unsigned_callback = _allow_unsigned_px4
+            else:
+                sg.allow_unsigned_callback = _allow_any
+        self.peers: OrderedDict[tuple[str, int], None] = OrderedDict()
+        self.sock: socket.socket | None = None
+        self.truth_sock: socket.socket | None = None
+        self._pack_truth: Callable | None = None
+        self._next_truth_s = 0.0
+        self._wall0 = 0.0
+
+    # --- lifetime -----------------------------------------------------------------------------
+    def open(self) -> tuple[str, int]:
+        """Bind the socket(s); returns the local address. ``OSError`` if the port is taken."""
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        if self.link.mode == "udpin":
+            sock.bind((self.link.host, self.link.port))
+        else:
+            sock.bind(("0.0.0.0" if self.link.host not in ("127.0.0.1", "localhost")
+                       else "127.0.0.1", 0))
+            self.peers[(self.link.host, self.link.port)] = None
+        sock.setblocking(False)
+        self.sock = sock
+        if self.truth_to is not None:
+            from sim_bridge.radio_emulator import pack_truth  # engineer D's wire format
+
+            self._pack_truth = pack_truth
+            self.truth_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._wall0 = self.clock()
+        return sock.getsockname()
+
+    def close(self) -> None:
+        """Say goodbye on the link and close the sockets (idempotent)."""
+        if self.sock is not None:
+            self._send([self.vehicle.goodbye(), self.vehicle.build("HEARTBEAT")])
+            self.sock.close()
+            self.sock = None
+        if self.truth_sock is not None:
+            self.truth_sock.close()
+            self.truth_sock = None
+
+    # --- bytes --------------------------------------------------------------------------------
+    def _send(self, msgs: Sequence[mavlink2.MAVLink_message]) -> None:
+        if not msgs or self.sock is None:
+            return
+        for msg in msgs:
+            buf = msg.pack(self.mav)
+            self.mav.seq = (self.mav.seq + 1) % 256
+            for peer in self.peers:
+                try:
+                    self.sock.sendto(buf, peer)
+                    self.counters.sent += 1
+                except OSError:
+                    # Nobody listening yet (ICMP port unreachable) is normal before a client.
+                    self.counters.send_errors += 1
+
+    def handle_datagram(self, data: bytes, addr: tuple[str, int]) -> None:
+        """Decode one datagram, feed its messages to the vehicle, send the replies."""
+        c = self.counters
+        c.datagrams += 1
+        frames, skipped = split_frames(data)
+        c.garbage_bytes += skipped
+        t = self.vehicle.t_s
+        valid = False
+        for frame in frames:
+            c.frames += 1
+            try:
+                msg = self.mav.decode(frame)
+            except mavlink2.MAVError as exc:
+                if "signature" in str(exc):
+                    c.unsigned_rejected += 1
+                else:
+                    c.bad_frames += 1
+                continue
+            except Exception:  # noqa: BLE001 - a hostile frame must never stop the vehicle
+                c.bad_frames += 1
+                continue
+            if isinstance(msg, mavlink2.MAVLink_unknown):
+                c.unknown_messages += 1
+                continue
+            valid = True
+            try:
+                replies = self.vehicle.receive(msg, t)
+            except Exception:  # noqa: BLE001 - same: count it, keep flying
+                c.handler_errors += 1
+                continue
+            if addr not in self.peers:
+                self.peers[addr] = None
+                while len(self.peers) > _MAX_PEERS:
+                    self.peers.popitem(last=False)
+            self._send(replies)
+        if valid:
+            self.peers.move_to_end(addr) if addr in self.peers else None
+
+    def _send_truth(self) -> None:
+        v = self.vehicle
+        if self.truth_sock is None or v.t_s < self._next_truth_s:
+            return
+        self._next_truth_s = v.t_s + 1.0 / _TRUTH_RATE_HZ
+        try:
+            data = self._pack_truth(v.sysid, v.t_s, v.state.p_m, v.state.v_mps)
+            self.truth_sock.sendto(data, self.truth_to)
+        except OSError:
+            self.counters.send_errors += 1
+
+    # --- the loop -----------------------------------------------------------------------------
+    def vehicle_time_now(self) -> float:
+        """Vehicle time the wall clock asks for (s)."""
+        return (self.clock() - self._wall0) * self.speed
+
+    def turn(self) -> None:
+        """One loop turn: catch the vehicle up with the wall clock, then serve the socket
+        until the next control period is due."""
+        v = self.vehicle
+        target = min(self.vehicle_time_now(), v.t_s + _MAX_CATCH_UP_S)
+        while v.next_step_time() <= target + 1e-12:
+            self._send(v.control_step())
+            self._send_truth()
+        wait = (v.next_step_time() / self.speed + self._wall0) - self.clock()
+        ready, _, _ = select.select([self.sock], [], [], max(0.0, wait))
+        if not ready:
+            return
+        for _ in range(_MAX_DATAGRAMS_PER_TURN):
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                # Linux reports an earlier ICMP "port unreachable" on the next recvfrom.
+                continue
+            self.handle_datagram(data, addr)
+
+    def serve(self, should_stop: Callable[[], bool]) -> None:
+        """Run turns until ``should_stop()``."""
+        while not should_stop():
+            self.turn()
+
+
+def _allow_unsigned_px4(_mav: object, msg_id: int) -> bool:
+    return msg_id in UNSIGNED_ALLOWED_MSG_IDS
+
+
+def _allow_any(_mav: object, _msg_id: int) -> bool:
+    return True
+
+
+# --- command line -----------------------------------------------------------------------------
+def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{what}: expected {n} comma-separated numbers") from None
+    if len(values) != n or not all(math.isfinite(x) for x in values):
+        raise argparse.ArgumentTypeError(f"{what}: expected {n} finite comma-separated numbers")
+    return values
+
+
+def _host_port(text: str) -> tuple[str, int]:
+    host, _, port = text.rpartition(":")
+    if not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT with port 1..65535, got {text!r}")
+    return host, int(port)
+
+
+def add_cli(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``giveway sim-bridge``."""
+    p = subparsers.add_parser(
+        "sim-bridge",
+        help="run a software quadrotor as a MAVLink vehicle with a PX4 personality",
+        description=(
+            "A MAVLink 2 vehicle with a PX4 personality around the software quadrotor, in real "
+            "time (or --speed X). Sends to 127.0.0.1:(14539+SYSID) like PX4 SITL and answers "
+            "whoever talks to it. Stop with Ctrl-C / SIGTERM."
+        ),
+    )
+    p.add_argument("--sysid", type=int, required=True, help="MAVLink system id, 1..254")
+    p.add_argument("--vehicle", default="crazyflie",
+                   help="vehicle file: crazyflie, px4_sih_quad or a TOML path (default crazyflie)")
+    p.add_argument("--mavlink", default=None, metavar="URL",
+                   help="udpout:HOST:PORT (default udpout:127.0.0.1:14539+SYSID), "
+                        "udpin:HOST:PORT or udp://HOST:PORT")
+    p.add_argument("--home", default="47.397742,8.545594,488.0", metavar="LAT,LON,ALT",
+                   help="geodetic position (deg, deg, m AMSL) of the vehicle's home/local origin "
+                        "(default PX4 SITL's Zurich home)")
+    p.add_argument("--spawn-enu", default="0,0", metavar="E,N",
+                   help="home in the shared world ENU frame, m (for --truth-to and multi-vehicle "
+                        "benches; the onboard's autopilot.origin_enu_m)")
+    p.add_argument("--signing-key", default=None, metavar="FILE",
+                   help="32-byte MAVLink 2 signing key file (64 hex digits, mode 0600)")
+    p.add_argument("--require-signing", action="store_true",
+                   help="ignore unsigned messages except HEARTBEAT/RADIO_STATUS/ADSB/COLLISION")
+    p.add_argument("--truth-to", default=None, type=_host_port, metavar="HOST:PORT",
+                   help="send true position/velocity at 50 Hz (radio emulator's truth datagrams)")
+    p.add_argument("--speed", type=float, default=1.0,
+                   help="vehicle seconds per wall second, (0, 1000] (default 1)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the vehicle until SIGINT/SIGTERM; exit code 0 on a clean stop, 2 on bad arguments."""
+    try:
+        if not 1 <= args.sysid <= 254:
+            raise ValueError(f"--sysid must be in 1..254, got {args.sysid}")
+        lat, lon, alt = _floats(args.home, 3, "--home")
+        east, north = _floats(args.spawn_enu, 2, "--spawn-enu")
+        link = parse_mavlink_url(args.mavlink or default_url(args.sysid))
+        key = None
+        if args.signing_key:
+            from onboard.messages import load_psk
+
+            key = load_psk(args.signing_key)
+        params = load_vehicle(args.vehicle)
+        vehicle = Px4Vehicle(args.sysid, params, GeoOrigin(lat, lon, alt), (east, north),
+                             unix_time_at_boot_s=time.time())
+        shell = MavlinkShell(vehicle, link, key, args.require_signing, args.speed, args.truth_to)
+    except (ValueError, OSError, argparse.ArgumentTypeError) as exc:
+        print(f"giveway sim-bridge: {exc}", file=sys.stderr)
+        return 2
+
+    stop = {"signal": None}
+
+    def _on_signal(signum: int, _frame: object) -> None:
+        stop["signal"] = signum
+
+    old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        try:
+            host, port = shell.open()
+        except OSError as exc:
+            print(f"giveway sim-bridge: cannot open {link.mode} {link.host}:{link.port}: {exc}",
+                  file=sys.stderr)
+            return 2
+        print(f"{_READY_PREFIX} sysid={vehicle.sysid} local={host}:{port} "
+              f"mode={link.mode} remote={link.host}:{link.port} vehicle={params.name}",
+              flush=True)
+        shell.serve(lambda: stop["signal"] is not None)
+    finally:
+        shell.close()
+        for s, h in old.items():
+            signal.signal(s, h)
+    counts = dataclasses.asdict(shell.counters) | dataclasses.asdict(vehicle.counters)
+    print("sim-bridge stopped " + " ".join(f"{k}={v}" for k, v in counts.items()), flush=True)
+    return 0
+
+
+# --- launcher for tests and the bench ---------------------------------------------------------
+@dataclass
+class VehicleProcess:
+    """A running ``giveway sim-bridge`` subprocess (see :func:`start_vehicle`).
+
+    Attributes
+    ----------
+    proc : subprocess.Popen
+    sysid : int
+    local_addr : (host, port)
+        The vehicle's own UDP address (talk to it there, e.g. in udpin mode).
+    ready_line : str
+    stderr_path : Path
+    """
+
+    proc: subprocess.Popen
+    sysid: int
+    local_addr: tuple[str, int]
+    ready_line: str
+    stderr_path: Path
+
+    def stop(self, timeout_s: float = 10.0) -> tuple[int, str]:
+        """SIGINT, wait; SIGKILL if it does not exit. Returns (exit code, last stdout line)."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout_s)
+        tail = self.proc.stdout.read() if self.proc.stdout else ""
+        lines = [ln for ln in tail.splitlines() if ln.strip()]
+        return self.proc.returncode, lines[-1] if lines else ""
+
+    def stderr_text(self) -> str:
+        return self.stderr_path.read_text(errors="replace")
+
+
+@contextlib.contextmanager
+def start_vehicle(
+    sysid: int,
+    port: int | None = None,
+    *,
+    url: str | None = None,
+    vehicle: str = "crazyflie",
+    extra_args: Sequence[str] = (),
+    ready_timeout_s: float = 20.0,
+) -> Iterator[VehicleProcess]:
+    """Run ``giveway sim-bridge`` as a real subprocess for the duration of a ``with`` block.
+
+    Parameters
+    ----------
+    sysid : int
+    port : int or None
+        Client port the vehicle sends to (``udpout:127.0.0.1:PORT``); ignored with ``url``.
+        ``None`` and no ``url``: PX4 SITL's default ``14539 + sysid``.
+    url : str or None
+        Full ``--mavlink`` URL.
+    vehicle : str
+        ``--vehicle`` value.
+    extra_args : sequence of str
+        More command-line arguments (``--speed``, ``--signing-key`` ...).
+    ready_timeout_s : float
+        How long to wait for the vehicle to report its socket open.
+
+    Yields
+    ------
+    VehicleProcess
+        Stopped (SIGINT, then SIGKILL) when the block exits, however it exits.
+    """
+    if url is None:
+        url = f"udpout:127.0.0.1:{port}" if port is not None else default_url(sysid)
+    cmd = [sys.executable, "-m", "offboard.cli", "sim-bridge", "--sysid", str(sysid),
+           "--mavlink", url, "--vehicle", vehicle, *extra_args]
+    fd, err_name = tempfile.mkstemp(prefix=f"sim_bridge_{sysid}_", suffix=".stderr")
+    err = os.fdopen(fd, "w")
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    err.close()
+    handle = None
+    try:
+        deadline = time.monotonic() + ready_timeout_s
+        line = ""
+        while time.monotonic() < deadline:
+            r, _, _ = select.select([proc.stdout], [], [], 0.1)
+            if r:
+                line = proc.stdout.readline()
+                if line.startswith(_READY_PREFIX) or not line:
+                    break
+            if proc.poll() is not None:
+                break
+        if not line.startswith(_READY_PREFIX):
+            proc.kill()
+            proc.wait()
+            raise RuntimeError(
+                f"sim-bridge sysid {sysid} did not start: {Path(err_name).read_text()[-2000:]}"
+            )
+        local = line.split("local=", 1)[1].split()[0]
+        host, _, lport = local.rpartition(":")
+        handle = VehicleProcess(proc, sysid, (host, int(lport)), line.strip(), Path(err_name))
+        yield handle
+    finally:
+        if handle is not None:
+            handle.stop()
+        elif proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        if proc.stdout:
+            proc.stdout.close()
+        with contextlib.suppress(OSError):
+            os.unlink(err_name)

@@ -1,0 +1,611 @@
+"""Flatness-based two-degrees-of-freedom trajectory controller (thesis aims A2, A3).
+
+Feedforward is the exact differential-flatness map of the reference (position through snap,
+yaw through yaw acceleration) to attitude, collective thrust, body rates and angular
+accelerations (Mellinger & Kumar, ICRA 2011; the yaw rate without Mellinger's
+simplification, see /work/shared/design/quadrotor.md). Feedback closes position/velocity
+with a PID on the desired acceleration (integral action, so a constant wind (A3) leaves no
+steady error) and attitude/rate with Lee's geometric law on SO(3) (Lee, Leok & McClamroch,
+CDC 2010). With ``g e3`` gravity (ENU, z up)::
+
+    a_des = a_ref + Kp e_p + Kd e_v + Ki int(e_p)           e_p = p_ref - p, e_v = v_ref - v
+    t     = a_des + g e3, projected into the tilt cone ||t_xy|| <= t_z tan(phi_max)  (1.8)
+            and into the thrust range [thrust_min_n, thrust_max_n] / m
+    R_d   = [x_B y_B z_B] with z_B = t / ||t|| and Mellinger's yaw construction
+    f     = m t . R e3                                      (thrust along the actual body z)
+    tau   = J (-K_R e_R - K_w e_w - w^ R^T R_d w_d + R^T R_d dw_d) + w x J w
+            e_R = (R_d^T R - R^T R_d)^v / 2,   e_w = w - R^T R_d w_d
+
+and the rotor speeds come from the inverse allocation with roll/pitch protected first
+(``onboard.vehicle_params.allocate``), so they never leave ``[n_min, n_max]`` (1.9).
+
+Rotor lag. The rotors follow their commands with the first-order lag ``tau_m`` (72 ms on a
+Crazyflie); an attitude loop of ~20 rad/s would lose most of its phase margin to it. The
+controller therefore carries a model of its own rotors (the exact first-order response to
+the commands it sent) and commands ``n_cmd = n_hat + (n_des - n_hat) G`` with ``G`` chosen
+so that, over one control period, the rotors respond as if their time constant were
+``gains.rotor_lag_target_s``. The model needs no measurement: rotors and model are two
+stable filters of the same input, so a wrong initial guess decays with ``tau_m``.
+
+Two outputs are produced each step: rotor speeds (for a vehicle without an autopilot) and
+attitude + normalised thrust + body-rate feed-forward (for SET_ATTITUDE_TARGET through an
+autopilot, which handles the rotor lag itself).
+
+The core is pure: :meth:`FlatnessController.step` maps ``(t, ref, est, ctrl_state)`` to
+``(ctrl_state, output)``; :meth:`FlatnessController.update` is the same call holding the state.
+Scalar Python on purpose: small numpy calls cost ~1 us each and this runs at 250 Hz on a
+companion computer (see benchmarks/bench_quadrotor.py).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from onboard.vehicle_params import GRAVITY_MPS2, VehicleParams, _allocate_scalar
+
+__all__ = [
+    "TRACKING_ERROR_BOUND_M",
+    "ControllerGains",
+    "ControllerState",
+    "VehicleEstimate",
+    "ControlOutput",
+    "FlatState",
+    "FlatnessController",
+    "flat_map",
+]
+
+#: Bound on the position tracking error ||p - p_ref|| [m] that the prediction unit adds to
+#: its inclusion margin, for trajectories within the planner's limits (speed up to v_max,
+#: tilt within phi_max) and winds up to 3 m/s, with position measured to 2 cm (1 sigma).
+#: Provenance: tests/test_closed_loop.py flies both shipped vehicles (physics at 1 kHz,
+#: controller and filter at 250 Hz) on 3-D Bézier trajectories at 1 m/s and near v_max and
+#: in constant wind and gusts; the largest max error measured there is reported in
+#: docs/vehicle.md and this bound keeps a factor of >= 2 above it. The tests assert it.
+TRACKING_ERROR_BOUND_M = 0.15
+
+_C_EPS_MPS2 = 1e-3  # below this |a + g e3| [m/s^2] the flat map has no defined attitude
+_AXIS_EPS = 1e-9  # |z_B x x_C| below this: body z along the heading, use the fallback axis
+
+
+@dataclass(frozen=True, slots=True)
+class ControllerGains:
+    """Gains of :class:`FlatnessController` (acceleration units: independent of the mass).
+
+    Attributes
+    ----------
+    kp_xy, kp_z : float
+        Position gains [1/s^2].
+    kd_xy, kd_z : float
+        Velocity gains [1/s].
+    ki_xy, ki_z : float
+        Integral gains [1/s^3] (stable while ``ki < kp kd``, Routh).
+    k_att_rp, k_att_yaw : float
+        Attitude gains ``K_R`` [1/s^2] (inertia-scaled: torque = J x gain x error).
+    k_rate_rp, k_rate_yaw : float
+        Rate gains ``K_w`` [1/s].
+    e_p_max_xy_m, e_p_max_z_m : float
+        Position error clamp (horizontal norm / vertical) [m].
+    e_v_max_xy_mps, e_v_max_z_mps : float
+        Velocity error clamp [m/s].
+    int_max_mps2 : float
+        Largest integral contribution ``|Ki int(e_p)|`` per axis [m/s^2] (anti-windup).
+    dt_max_s : float
+        Longer gaps between steps are not integrated (the estimate may have jumped) [s].
+    min_thrust_accel_mps2 : float
+        Floor of the collective thrust per mass, so attitude stays controllable [m/s^2].
+    thrust_headroom : float
+        Fraction of ``thrust_max_n`` the position loop may ask for; the rest is left to the
+        attitude loop's differential thrust (0 < headroom <= 1).
+    rotor_lag_target_s : float or None
+        Apparent rotor time constant after compensation [s]; None sends ``n_des`` as is.
+    control_period_s : float
+        Nominal step period used by the rotor-lag compensation [s].
+    """
+
+    kp_xy: float = 6.5
+    kd_xy: float = 4.0
+    ki_xy: float = 1.5
+    kp_z: float = 15.0
+    kd_z: float = 7.0
+    ki_z: float = 4.0
+    k_att_rp: float = 400.0
+    k_att_yaw: float = 60.0
+    k_rate_rp: float = 36.0
+    k_rate_yaw: float = 12.0
+    e_p_max_xy_m: float = 0.6
+    e_p_max_z_m: float = 0.6
+    e_v_max_xy_mps: float = 1.0
+    e_v_max_z_mps: float = 1.0
+    int_max_mps2: float = 3.0
+    dt_max_s: float = 0.05
+    min_thrust_accel_mps2: float = 1.0
+    thrust_headroom: float = 0.9
+    rotor_lag_target_s: float | None = 0.015
+    control_period_s: float = 0.004
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name == "rotor_lag_target_s" and v is None:
+                continue
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"ControllerGains.{f.name} must be finite and >= 0, got {v!r}")
+        for name in ("kp_xy", "kp_z", "kd_xy", "kd_z", "k_att_rp", "k_att_yaw", "k_rate_rp",
+                     "k_rate_yaw", "dt_max_s", "control_period_s"):
+            if getattr(self, name) <= 0.0:
+                raise ValueError(f"ControllerGains.{name} must be > 0, got {getattr(self, name)}")
+        if not 0.0 < self.thrust_headroom <= 1.0:
+            raise ValueError(f"thrust_headroom must be in (0, 1], got {self.thrust_headroom}")
+        if self.rotor_lag_target_s is not None and self.rotor_lag_target_s <= 0.0:
+            raise ValueError(f"rotor_lag_target_s must be > 0 or None, got "
+                             f"{self.rotor_lag_target_s}")
+        for ki, kp, kd, axis in ((self.ki_xy, self.kp_xy, self.kd_xy, "xy"),
+                                 (self.ki_z, self.kp_z, self.kd_z, "z")):
+            if ki >= kp * kd:
+                raise ValueError(f"ki_{axis}={ki} must be < kp_{axis} * kd_{axis} = {kp * kd} "
+                                 "(Routh: the PID loop on a double integrator is unstable)")
+
+
+def _vec(name: str, value: ArrayLike, n: int) -> NDArray[np.float64]:
+    arr = np.array(value, dtype=float)
+    if arr.shape != (n,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be {n} finite numbers, got {value!r}")
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class VehicleEstimate:
+    """What the controller knows of the vehicle (world ENU, body FLU).
+
+    Attributes
+    ----------
+    p_m : ndarray (3,)   position [m].
+    v_mps : ndarray (3,)   velocity [m/s].
+    q_wxyz : ndarray (4,)   attitude body FLU -> ENU (autopilot telemetry).
+    w_radps : ndarray (3,)   body rates [rad/s] (autopilot telemetry).
+    """
+
+    p_m: NDArray[np.float64]
+    v_mps: NDArray[np.float64]
+    q_wxyz: NDArray[np.float64]
+    w_radps: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "p_m", _vec("p_m", self.p_m, 3))
+        object.__setattr__(self, "v_mps", _vec("v_mps", self.v_mps, 3))
+        q = _vec("q_wxyz", self.q_wxyz, 4)
+        n = float(np.linalg.norm(q))
+        if n < 0.5:
+            raise ValueError(f"q_wxyz must be a (near-)unit quaternion, got {q}")
+        object.__setattr__(self, "q_wxyz", _vec("q_wxyz", q / n, 4))
+        object.__setattr__(self, "w_radps", _vec("w_radps", self.w_radps, 3))
+
+    @classmethod
+    def from_state(cls, state) -> VehicleEstimate:
+        """Perfect estimate from anything with ``p_m, v_mps, q_wxyz, w_radps`` (a QuadState)."""
+        return cls(state.p_m, state.v_mps, state.q_wxyz, state.w_radps)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class ControllerState:
+    """Memory of the controller between steps.
+
+    Attributes
+    ----------
+    t_s : float or None
+        Time of the last step [s]; None before the first.
+    int_e_p_ms : ndarray (3,)
+        Integral of the position error [m s].
+    rotor_model_radps : ndarray (4,) or None
+        Modelled rotor speeds at ``t_s`` [rad/s]; None until the first step.
+    rotor_cmd_radps : ndarray (4,) or None
+        Rotor commands sent at ``t_s`` [rad/s].
+    limited : bool
+        The last output was saturated or tilt-limited (freezes integral growth).
+    """
+
+    t_s: float | None = None
+    int_e_p_ms: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
+    rotor_model_radps: NDArray[np.float64] | None = None
+    rotor_cmd_radps: NDArray[np.float64] | None = None
+    limited: bool = False
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class ControlOutput:
+    """One controller step's commands and flags (ENU/FLU).
+
+    Attributes
+    ----------
+    rotor_radps : ndarray (4,)
+        Rotor speed commands in ``[n_min, n_max]`` (rotor-lag compensated) [rad/s].
+    q_sp_wxyz : ndarray (4,)
+        Attitude setpoint body FLU -> ENU.
+    thrust_norm : float
+        Collective thrust / ``thrust_max_n`` in [0, 1] (SET_ATTITUDE_TARGET thrust).
+    body_rates_ff_radps : ndarray (3,)
+        Body-rate feed-forward of the flat map [rad/s, FLU].
+    thrust_n : float
+        Collective thrust command [N].
+    tilt_deg : float
+        Tilt of the commanded thrust vector from vertical [deg] (<= phi_max, (1.8)).
+    saturated : bool
+        The rotor allocation had to reduce thrust or torque (rotor limits (1.9) bind).
+    tilt_limited : bool
+        The thrust vector was projected into the tilt cone or the thrust range.
+    feasible : bool
+        The reference itself is flyable: its flat-map thrust lies within the thrust range,
+        its tilt within ``phi_max`` and its attitude is defined (not free fall).
+    """
+
+    rotor_radps: NDArray[np.float64]
+    q_sp_wxyz: NDArray[np.float64]
+    thrust_norm: float
+    body_rates_ff_radps: NDArray[np.float64]
+    thrust_n: float
+    tilt_deg: float
+    saturated: bool
+    tilt_limited: bool
+    feasible: bool
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class FlatState:
+    """Flat-map image of a reference point (see :func:`flat_map`).
+
+    Attributes
+    ----------
+    R : ndarray (3, 3)   attitude, columns x_B, y_B, z_B in ENU.
+    c_mps2 : float   collective thrust per mass ``c = ||a + g e3||``.
+    w_radps : ndarray (3,)   body rates (p, q, r).
+    dw_radps2 : ndarray (3,)   body angular accelerations.
+    defined : bool   False when ``c`` is ~0 (free fall): attitude and rates are fallbacks.
+    """
+
+    R: NDArray[np.float64]
+    c_mps2: float
+    w_radps: NDArray[np.float64]
+    dw_radps2: NDArray[np.float64]
+    defined: bool
+
+
+# ---- scalar vector helpers (tuples of 3 floats) -------------------------------------------
+def _dot(a, b) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _cross(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _body_axes(zb, psi: float):
+    """Mellinger's x_B, y_B for body z ``zb`` and yaw ``psi``; also x_C, y_C."""
+    cps, sps = math.cos(psi), math.sin(psi)
+    xc, yc = (cps, sps, 0.0), (-sps, cps, 0.0)
+    yb = _cross(zb, xc)
+    n = math.sqrt(_dot(yb, yb))
+    if n < _AXIS_EPS:
+        # Body z points along the heading (a 90 degree tilt): any y_B normal to z_B works;
+        # take the one nearest y_C so the attitude stays continuous with the yaw.
+        yb = _cross(zb, _cross(yc, zb))
+        n = math.sqrt(_dot(yb, yb))
+    yb = (yb[0] / n, yb[1] / n, yb[2] / n)
+    return _cross(yb, zb), yb, xc, yc
+
+
+def _flat_map_scalar(acc, jerk, snap, psi: float, dpsi: float, ddpsi: float):
+    """Scalar flat map: (xb, yb, zb, c, (p, q, r), (dp, dq, dr), defined)."""
+    tx, ty, tz = acc[0], acc[1], acc[2] + GRAVITY_MPS2
+    c = math.sqrt(tx * tx + ty * ty + tz * tz)
+    defined = c >= _C_EPS_MPS2
+    if not defined:
+        # Free fall: no thrust direction. Hold level and drop the rate feedforward rather
+        # than divide by ~0 (the output is then flagged infeasible).
+        xb, yb, xc, yc = _body_axes((0.0, 0.0, 1.0), psi)
+        return xb, yb, (0.0, 0.0, 1.0), c, (0.0, 0.0, dpsi), (0.0, 0.0, ddpsi), False
+    zb = (tx / c, ty / c, tz / c)
+    xb, yb, xc, yc = _body_axes(zb, psi)
+    cdot = _dot(zb, jerk)
+    p = -_dot(yb, jerk) / c
+    q = _dot(xb, jerk) / c
+    # Exact yaw rate: d/dt (y_B . x_C) = 0 with dy_B/dt = p z_B - r x_B, dx_C/dt = dpsi y_C.
+    den = _dot(xb, xc)
+    if abs(den) < _AXIS_EPS:
+        den = math.copysign(_AXIS_EPS, den)
+    zx, yy = _dot(zb, xc), _dot(yb, yc)
+    num = p * zx + dpsi * yy
+    r = num / den
+    dp = (-_dot(yb, snap) - 2.0 * cdot * p + c * q * r) / c
+    dq = (_dot(xb, snap) - 2.0 * cdot * q - c * p * r) / c
+    # dr: differentiate r = num / den with dz_B = -p y_B + q x_B, dy_B = p z_B - r x_B,
+    # dx_B = -q z_B + r y_B, dx_C = dpsi y_C, dy_C = -dpsi x_C.
+    dzb = tuple(-p * yb[i] + q * xb[i] for i in range(3))
+    dyb = tuple(p * zb[i] - r * xb[i] for i in range(3))
+    dxb = tuple(-q * zb[i] + r * yb[i] for i in range(3))
+    dnum = (dp * zx + p * (_dot(dzb, xc) + dpsi * _dot(zb, yc)) + ddpsi * yy
+            + dpsi * (_dot(dyb, yc) - dpsi * _dot(yb, xc)))
+    dden = _dot(dxb, xc) + dpsi * _dot(xb, yc)
+    dr = (dnum * den - num * dden) / (den * den)
+    return xb, yb, zb, c, (p, q, r), (dp, dq, dr), True
+
+
+def flat_map(
+    acc_mps2: ArrayLike,
+    jerk_mps3: ArrayLike,
+    snap_mps4: ArrayLike,
+    yaw_rad: float = 0.0,
+    yaw_rate_radps: float = 0.0,
+    yaw_acc_radps2: float = 0.0,
+) -> FlatState:
+    """Differential-flatness map of a reference point to attitude, rates, angular accelerations.
+
+    Parameters
+    ----------
+    acc_mps2, jerk_mps3, snap_mps4 : array_like (3,)
+        Second to fourth time derivative of the flat output position [ENU].
+    yaw_rad, yaw_rate_radps, yaw_acc_radps2 : float
+        Flat output yaw ``psi`` and its first two derivatives.
+
+    Returns
+    -------
+    FlatState
+    """
+    a, j, s = (_vec(n, v, 3) for n, v in (("acc_mps2", acc_mps2), ("jerk_mps3", jerk_mps3),
+                                          ("snap_mps4", snap_mps4)))
+    xb, yb, zb, c, w, dw, ok = _flat_map_scalar(a.tolist(), j.tolist(), s.tolist(),
+                                                float(yaw_rad), float(yaw_rate_radps),
+                                                float(yaw_acc_radps2))
+    return FlatState(np.array([xb, yb, zb]).T, c, np.array(w), np.array(dw), ok)
+
+
+def _rotmat_to_quat(r00, r01, r02, r10, r11, r12, r20, r21, r22):
+    """Shepperd's method on scalars, w >= 0 (onboard.frames.quat_from_rotmat without checks)."""
+    tr = r00 + r11 + r22
+    if tr > max(r00, r11, r22):
+        s = 2.0 * math.sqrt(1.0 + tr)
+        q = (0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s)
+    elif r00 >= r11 and r00 >= r22:
+        s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)
+        q = ((r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s)
+    elif r11 >= r22:
+        s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)
+        q = ((r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s)
+    else:
+        s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
+        q = ((r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s)
+    return tuple(-c for c in q) if q[0] < 0.0 else q
+
+
+class FlatnessController:
+    """Flatness feedforward + PID/geometric feedback; rotor and attitude outputs.
+
+    Parameters
+    ----------
+    params : VehicleParams
+    gains : ControllerGains, optional
+    tilt_max_deg : float
+        Tilt limit ``phi_max`` of thesis (1.8) for the commanded thrust vector, in (0, 89].
+    """
+
+    def __init__(
+        self,
+        params: VehicleParams,
+        gains: ControllerGains | None = None,
+        tilt_max_deg: float = 35.0,
+    ) -> None:
+        if not isinstance(params, VehicleParams):
+            raise TypeError("params must be a VehicleParams")
+        if not (isinstance(tilt_max_deg, (int, float)) and 0.0 < tilt_max_deg <= 89.0):
+            raise ValueError(f"tilt_max_deg must be in (0, 89] deg, got {tilt_max_deg!r}")
+        self.params = params
+        self.gains = gains or ControllerGains()
+        self.tilt_max_deg = float(tilt_max_deg)
+        g = self.gains
+        m = params.mass_kg
+        self._tan_tilt = math.tan(math.radians(tilt_max_deg))
+        self._c_max = g.thrust_headroom * params.thrust_max_n / m
+        self._c_min = max(params.thrust_min_n / m, g.min_thrust_accel_mps2)
+        if self._c_min >= self._c_max:
+            raise ValueError("min_thrust_accel_mps2 leaves no thrust range below the headroom")
+        self._inertia = tuple(float(j) for j in params.inertia_kgm2)
+        self._decay = math.exp(-g.control_period_s / params.tau_m_s)
+        if g.rotor_lag_target_s is None:
+            self._lag_gain = 1.0
+        else:
+            self._lag_gain = (1.0 - math.exp(-g.control_period_s / g.rotor_lag_target_s)) / (
+                1.0 - self._decay
+            )
+        self._state = ControllerState()
+
+    # ---- stateful convenience --------------------------------------------------------------
+    @property
+    def state(self) -> ControllerState:
+        """Controller memory held by :meth:`update`."""
+        return self._state
+
+    def reset(self) -> None:
+        """Forget integral and rotor model (e.g. after a landing or a mode switch)."""
+        self._state = ControllerState()
+
+    def update(self, t: float, ref: ArrayLike, est: VehicleEstimate, yaw_rad: float = 0.0,
+               yaw_rate_radps: float = 0.0, yaw_acc_radps2: float = 0.0) -> ControlOutput:
+        """:meth:`step` with the state held in the object."""
+        self._state, out = self.step(t, ref, est, self._state, yaw_rad, yaw_rate_radps,
+                                     yaw_acc_radps2)
+        return out
+
+    # ---- pure core -----------------------------------------------------------------------
+    def step(
+        self,
+        t: float,
+        ref: ArrayLike,
+        est: VehicleEstimate,
+        ctrl_state: ControllerState,
+        yaw_rad: float = 0.0,
+        yaw_rate_radps: float = 0.0,
+        yaw_acc_radps2: float = 0.0,
+    ) -> tuple[ControllerState, ControlOutput]:
+        """One control step.
+
+        Parameters
+        ----------
+        t : float
+            Time [s]; not before ``ctrl_state.t_s``.
+        ref : array_like, shape (5, 3)
+            Reference rows p [m], v [m/s], a [m/s^2], jerk [m/s^3], snap [m/s^4] (ENU), as
+            ``Trajectory.flat_outputs(t)``.
+        est : VehicleEstimate
+        ctrl_state : ControllerState
+        yaw_rad, yaw_rate_radps, yaw_acc_radps2 : float
+            Reference yaw ``psi`` (ENU, from east) and its derivatives.
+
+        Returns
+        -------
+        (ControllerState, ControlOutput)
+        """
+        g, prm = self.gains, self.params
+        t = float(t)
+        rows = np.asarray(ref, dtype=float)
+        if rows.shape != (5, 3) or not np.all(np.isfinite(rows)):
+            raise ValueError(f"ref must be a finite (5, 3) array p, v, a, j, s; got {rows.shape}")
+        if not all(math.isfinite(x) for x in (t, yaw_rad, yaw_rate_radps, yaw_acc_radps2)):
+            raise ValueError("t and the yaw reference must be finite")
+        if ctrl_state.t_s is not None and t < ctrl_state.t_s:
+            raise ValueError(f"t={t} is before the last step t_s={ctrl_state.t_s}")
+        (pr, vr, ar, jr, sr) = rows.tolist()
+        p, v = est.p_m.tolist(), est.v_mps.tolist()
+        qw, qx, qy, qz = est.q_wxyz.tolist()
+        wx, wy, wz = est.w_radps.tolist()
+        dt = 0.0 if ctrl_state.t_s is None else t - ctrl_state.t_s
+
+        # -- position loop -------------------------------------------------------------------
+        ep = [pr[i] - p[i] for i in range(3)]
+        ev = [vr[i] - v[i] for i in range(3)]
+        _clamp_xy(ep, g.e_p_max_xy_m)
+        _clamp_xy(ev, g.e_v_max_xy_mps)
+        ep[2] = min(max(ep[2], -g.e_p_max_z_m), g.e_p_max_z_m)
+        ev[2] = min(max(ev[2], -g.e_v_max_z_mps), g.e_v_max_z_mps)
+        integ = ctrl_state.int_e_p_ms.tolist()
+        ki = (g.ki_xy, g.ki_xy, g.ki_z)
+        if 0.0 < dt <= g.dt_max_s:
+            for i in range(3):
+                grow = integ[i] * ep[i] > 0.0
+                # Conditional integration: while the output is limited, only unwinding.
+                if not (ctrl_state.limited and grow) and ki[i] > 0.0:
+                    lim = g.int_max_mps2 / ki[i]
+                    integ[i] = min(max(integ[i] + ep[i] * dt, -lim), lim)
+        kp = (g.kp_xy, g.kp_xy, g.kp_z)
+        kd = (g.kd_xy, g.kd_xy, g.kd_z)
+        tv = [ar[i] + kp[i] * ep[i] + kd[i] * ev[i] + ki[i] * integ[i] for i in range(3)]
+        tv[2] += GRAVITY_MPS2
+
+        # -- thrust cone (1.8) and thrust range, vertical first ------------------------------
+        tilt_limited = False
+        if tv[2] < self._c_min:
+            tv[2] = self._c_min
+            tilt_limited = True
+        h = math.hypot(tv[0], tv[1])
+        h_max = tv[2] * self._tan_tilt
+        if tv[2] > self._c_max:
+            tv[2], h_max = self._c_max, 0.0
+            tilt_limited = True
+        else:
+            h_max = min(h_max, math.sqrt(self._c_max**2 - tv[2] ** 2))
+        if h > h_max:
+            s = h_max / h
+            tv[0] *= s
+            tv[1] *= s
+            tilt_limited = True
+        c_cmd = math.sqrt(tv[0] ** 2 + tv[1] ** 2 + tv[2] ** 2)
+        zd = (tv[0] / c_cmd, tv[1] / c_cmd, tv[2] / c_cmd)
+        xd, yd, _, _ = _body_axes(zd, yaw_rad)
+
+        # -- feedforward: the reference's own flat map ---------------------------------------
+        _, _, zr, c_ref, w_ff, dw_ff, defined = _flat_map_scalar(
+            ar, jr, sr, yaw_rad, yaw_rate_radps, yaw_acc_radps2)
+        m = prm.mass_kg
+        feasible = (defined and prm.thrust_min_n <= m * c_ref <= prm.thrust_max_n
+                    and zr[2] >= math.cos(math.radians(self.tilt_max_deg)) - 1e-12)
+
+        # -- attitude loop (Lee et al.) ------------------------------------------------------
+        r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
+        r01 = 2.0 * (qx * qy - qw * qz)
+        r02 = 2.0 * (qx * qz + qw * qy)
+        r10 = 2.0 * (qx * qy + qw * qz)
+        r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
+        r12 = 2.0 * (qy * qz - qw * qx)
+        r20 = 2.0 * (qx * qz - qw * qy)
+        r21 = 2.0 * (qy * qz + qw * qx)
+        r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+        bx, by, bz = (r00, r10, r20), (r01, r11, r21), (r02, r12, r22)  # actual body axes
+        # E = R_d^T R; e_R = (E - E^T)^vee / 2, entries E_ij = d_i . b_j.
+        e_rx = 0.5 * (_dot(zd, by) - _dot(yd, bz))
+        e_ry = 0.5 * (_dot(xd, bz) - _dot(zd, bx))
+        e_rz = 0.5 * (_dot(yd, bx) - _dot(xd, by))
+        # R^T R_d maps the desired-frame rates into the body: entries b_i . d_j.
+        wd = [_dot(bx, xd) * w_ff[0] + _dot(bx, yd) * w_ff[1] + _dot(bx, zd) * w_ff[2],
+              _dot(by, xd) * w_ff[0] + _dot(by, yd) * w_ff[1] + _dot(by, zd) * w_ff[2],
+              _dot(bz, xd) * w_ff[0] + _dot(bz, yd) * w_ff[1] + _dot(bz, zd) * w_ff[2]]
+        dwd = [_dot(bx, xd) * dw_ff[0] + _dot(bx, yd) * dw_ff[1] + _dot(bx, zd) * dw_ff[2],
+               _dot(by, xd) * dw_ff[0] + _dot(by, yd) * dw_ff[1] + _dot(by, zd) * dw_ff[2],
+               _dot(bz, xd) * dw_ff[0] + _dot(bz, yd) * dw_ff[1] + _dot(bz, zd) * dw_ff[2]]
+        w = (wx, wy, wz)
+        cw = _cross(w, wd)  # w^ R^T R_d w_d
+        jx, jy, jz = self._inertia
+        alpha = (-g.k_att_rp * e_rx - g.k_rate_rp * (wx - wd[0]) - cw[0] + dwd[0],
+                 -g.k_att_rp * e_ry - g.k_rate_rp * (wy - wd[1]) - cw[1] + dwd[1],
+                 -g.k_att_yaw * e_rz - g.k_rate_yaw * (wz - wd[2]) - cw[2] + dwd[2])
+        jw = (jx * wx, jy * wy, jz * wz)
+        gyro = _cross(w, jw)
+        torque = (jx * alpha[0] + gyro[0], jy * alpha[1] + gyro[1], jz * alpha[2] + gyro[2])
+        # Thrust along the actual body z: no push in a direction the vehicle is not facing yet.
+        c_body = max(_dot(tv, bz), self._c_min)
+        thrust_n = m * c_body
+        n_des, saturated = _allocate_scalar(prm, thrust_n, *torque)
+
+        # -- rotor-lag compensation with a model of our own rotors ---------------------------
+        n_lo, n_hi = prm.rotor_min_radps, prm.rotor_max_radps
+        if ctrl_state.rotor_model_radps is None:
+            n_model = list(n_des)
+        else:
+            decay = math.exp(-dt / prm.tau_m_s)
+            n_model = [c + (x - c) * decay for x, c in zip(
+                ctrl_state.rotor_model_radps.tolist(), ctrl_state.rotor_cmd_radps.tolist(),
+                strict=True)]
+        n_cmd = [min(max(x + (d - x) * self._lag_gain, n_lo), n_hi)
+                 for x, d in zip(n_model, n_des, strict=True)]
+
+        q_sp = _rotmat_to_quat(xd[0], yd[0], zd[0], xd[1], yd[1], zd[1], xd[2], yd[2], zd[2])
+        tilt_deg = math.degrees(math.acos(min(1.0, max(-1.0, zd[2]))))
+        new_state = ControllerState(t, _ro(integ), _ro(n_model), _ro(n_cmd),
+                                    saturated or tilt_limited)
+        out = ControlOutput(
+            rotor_radps=_ro(n_cmd),
+            q_sp_wxyz=_ro(q_sp),
+            thrust_norm=min(1.0, thrust_n / prm.thrust_max_n),
+            body_rates_ff_radps=_ro(w_ff),
+            thrust_n=thrust_n,
+            tilt_deg=tilt_deg,
+            saturated=saturated,
+            tilt_limited=tilt_limited,
+            feasible=feasible,
+        )
+        return new_state, out
+
+
+def _clamp_xy(e: list[float], limit: float) -> None:
+    n = math.hypot(e[0], e[1])
+    if n > limit:
+        e[0] *= limit / n
+        e[1] *= limit / n
+
+
+def _ro(values) -> NDArray[np.float64]:
+    arr = np.array(values, dtype=float)
+    arr.setflags(write=False)
+    return arr

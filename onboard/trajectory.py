@@ -23,6 +23,7 @@ from __future__ import annotations
 from bisect import bisect_right
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 from math import factorial, isfinite
 
 import numpy as np
@@ -55,28 +56,39 @@ def _validate_times(t: FloatArray, name: str = "t") -> None:
 
 
 
-def _taylor_rows(points: FloatArray, duration: float, orders: int) -> FloatArray:
-    """Taylor coefficients about the segment midpoint, for the fast evaluation paths.
+@lru_cache(maxsize=32)
+def _taylor_tensor(m: int, orders: int) -> FloatArray:
+    """``W`` of shape ``(orders, m + 1, m + 1)`` mapping control points to midpoint Taylor
+    coefficients in the parameter: ``c_k[i] = sum_l W[k, i, l] b_l``.
 
-    With ``x = u - 1/2`` the k-th time derivative is ``sum_i C[k, :, i] x^i`` where
-    ``C[k, :, i] = w_u^(i+k)(1/2) / (i! T^k)`` and ``w_u^(j)(1/2)`` is the j-th parameter
-    derivative at the midpoint (de Casteljau on the hodograph, i.e. convex combinations).
-    Expanding about the midpoint keeps ``|x| <= 1/2``, so the powers shrink and the sum is
-    well conditioned: measured agreement with de Casteljau is ~1e-13 relative for
-    degree 9 (tests/test_trajectory.py).
-
-    Returns
-    -------
-    ndarray, shape (orders * n, m + 1)
-        Rows ordered (order k, coordinate).
+    With ``x = u - 1/2`` the k-th u-derivative is ``sum_i c_k[i] x^i`` where
+    ``c_k[i] = w_u^(i+k)(1/2) / i!``; row ``w_u^(j)(1/2)`` is de Casteljau at 1/2 on the j-th
+    hodograph of the identity (exact weights). Expanding about the midpoint keeps
+    ``|x| <= 1/2``, so the powers shrink and the sums stay well conditioned: measured
+    agreement with de Casteljau is ~1e-15 relative for degree 9 (tests/test_trajectory.py).
     """
-    m, n = points.shape[0] - 1, points.shape[1]
-    mid = np.array([de_casteljau(hodograph_points(points, 1.0, j), 0.5) for j in range(m + 1)])
-    out = np.zeros((orders, n, m + 1))
+    eye = np.eye(m + 1)
+    mid = np.array([de_casteljau(hodograph_points(eye, 1.0, j), 0.5) for j in range(m + 1)])
+    w = np.zeros((orders, m + 1, m + 1))
     for k in range(min(orders - 1, m) + 1):
         for i in range(m + 1 - k):
-            out[k, :, i] = mid[i + k] / (factorial(i) * duration**k)
-    return out.reshape(orders * n, m + 1)
+            w[k, i] = mid[i + k] / factorial(i)
+    w.setflags(write=False)
+    return w
+
+
+def _taylor_rows(points: FloatArray, durations: FloatArray, orders: int) -> FloatArray:
+    """Midpoint Taylor rows of every segment, in time: shape ``(S, orders * n, m + 1)``.
+
+    Row ``(k, d)`` holds the coefficients of ``x^i`` of the k-th time derivative of
+    coordinate ``d`` (the u-derivative scaled by ``T^-k``).
+    """
+    segs, k1, n = points.shape
+    w = _taylor_tensor(k1 - 1, orders).reshape(orders * k1, k1)
+    coeffs = (w @ points).reshape(segs, orders, k1, n)
+    scale = (durations[:, None] ** -np.arange(orders))[:, :, None, None]
+    out = np.multiply(coeffs.transpose(0, 1, 3, 2), scale)
+    return out.reshape(segs, orders * n, k1)
 
 
 class Trajectory:
@@ -132,18 +144,16 @@ class Trajectory:
         elevated = np.stack(
             [elevation_matrix(s.degree, m - s.degree) @ s.points for s in segs]
         )
-        # Hodograph control points per derivative order for the batched Bernstein path.
-        self._ctrl = tuple(
-            np.stack([hodograph_points(e, d, k) for e, d in zip(elevated, self._dur, strict=True)])
-            for k in range(m + 1)
-        )
+        # Hodograph control points per derivative order (hull bounds, distance pieces).
+        hodo = [elevated]
+        for j in range(m):
+            prev = hodo[-1]
+            hodo.append((m - j) * (prev[:, 1:] - prev[:, :-1]) / self._dur[:, None, None])
+        self._ctrl = tuple(hodo)
         for c in self._ctrl:
             c.setflags(write=False)
         # Taylor rows for orders 0..max(m, 4): flat outputs need snap even for low degrees.
-        orders = max(m, FLAT_ORDER) + 1
-        self._taylor = np.stack(
-            [_taylor_rows(e, d, orders) for e, d in zip(elevated, self._dur, strict=True)]
-        )
+        self._taylor = _taylor_rows(elevated, self._dur, max(m, FLAT_ORDER) + 1)
         self._taylor.setflags(write=False)
         self._exps = np.arange(m + 1, dtype=float)
         self._start = elevated[0, 0].copy()

@@ -117,7 +117,9 @@ def test_derivative_matches_central_differences(c, u, k):
     # Scale the tolerance by the size of the next derivative (truncation) and of the lower one
     # (rounding), both from the convex hull so the test cannot silently pass.
     trunc = c.derivative(k + 2).norm_bound() * h * h / 6
-    rnd = lower.norm_bound() * 1e-15 / h
+    # rounding: of the values (eps |w^(k-1)|) and of the abscissae t +- h (eps |t| |w^(k)|)
+    eps = np.finfo(float).eps
+    rnd = 10 * eps * (lower.norm_bound() + c.derivative(k).norm_bound() * (abs(t) + 1)) / h
     np.testing.assert_allclose(c.derivative(k).eval(t), fd, rtol=0, atol=FD_ATOL + trunc + rnd)
 
 

@@ -221,7 +221,8 @@ def test_max_norm_bound_bounds_sampled_speed():
         tight = traj.max_norm_bound(k, tol=1e-3)
         assert dense - 1e-9 <= tight <= traj.max_norm_bound(k) + 1e-12
     window = traj.max_norm_bound(1, 2.5, 3.5)
-    assert window >= np.linalg.norm(traj.eval(np.linspace(2.5, 3.5, 501), 1), axis=1).max()
+    sampled = np.linalg.norm(traj.eval(np.linspace(2.5, 3.5, 501), 1), axis=1).max()
+    assert window >= sampled - 1e-9  # the window edge is a control point: equal up to rounding
 
 
 def test_cylindrical_uniform_circle_closed_form():

@@ -269,6 +269,29 @@ class CommandRequest:
     label: str
 
 
+def command_long_message(sysid: int, request: CommandRequest) -> mavlink.MAVLink_message:
+    """COMMAND_LONG addressed to the autopilot (compid 1) of system ``sysid``."""
+    return mavlink.MAVLink_command_long_message(sysid, AUTOPILOT_COMPID, request.command, 0,
+                                                *request.params)
+
+
+def attitude_target_message(time_boot_ms: int, sysid: int,
+                            target: AttitudeTarget) -> mavlink.MAVLink_message:
+    """SET_ATTITUDE_TARGET (#82) addressed to the autopilot of system ``sysid``."""
+    q = [float(v) for v in target.q_ned_frd_wxyz]
+    r = target.body_rates_frd_radps
+    return mavlink.MAVLink_set_attitude_target_message(
+        time_boot_ms & 0xFFFFFFFF, sysid, AUTOPILOT_COMPID, target.type_mask, q,
+        float(r[0]), float(r[1]), float(r[2]), float(target.thrust_norm))
+
+
+def companion_heartbeat_message() -> mavlink.MAVLink_message:
+    """Companion HEARTBEAT: type ONBOARD_CONTROLLER, autopilot INVALID, state ACTIVE."""
+    return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+                                             mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                             mavlink.MAV_STATE_ACTIVE, 3)
+
+
 def arm_command(arm: bool = True) -> CommandRequest:
     """MAV_CMD_COMPONENT_ARM_DISARM (400), p1 = 1 arm / 0 disarm, never forced."""
     return CommandRequest(mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
@@ -791,21 +814,14 @@ class AutopilotLink:
         self.counters.frames_out += 1
 
     def send_heartbeat(self) -> None:
-        """Companion HEARTBEAT (type ONBOARD_CONTROLLER, autopilot INVALID), 1 Hz."""
-        self._send(self._tx.heartbeat_encode(mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
-                                             mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
-                                             mavlink.MAV_STATE_ACTIVE))
+        """Companion HEARTBEAT, sent at 1 Hz by the runtime."""
+        self._send(companion_heartbeat_message())
 
     def send_attitude_target(self, time_boot_ms: int, target: AttitudeTarget) -> None:
-        q = [float(v) for v in target.q_ned_frd_wxyz]
-        rates = target.body_rates_frd_radps
-        self._send(self._tx.set_attitude_target_encode(
-            time_boot_ms & 0xFFFFFFFF, self.sysid, AUTOPILOT_COMPID, target.type_mask, q,
-            float(rates[0]), float(rates[1]), float(rates[2]), float(target.thrust_norm)))
+        self._send(attitude_target_message(time_boot_ms, self.sysid, target))
 
     def send_command(self, request: CommandRequest) -> None:
-        self._send(self._tx.command_long_encode(self.sysid, AUTOPILOT_COMPID, request.command,
-                                                0, *request.params))
+        self._send(command_long_message(self.sysid, request))
 
     def close(self) -> None:
         if self._transport is not None:

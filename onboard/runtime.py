@@ -27,14 +27,22 @@ first logged step.
 
 from __future__ import annotations
 
+import argparse
 import math
+import select
+import signal
+import socket
+import sys
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 
 from onboard import autopilot as ap
+from onboard.agent_config import AgentConfig, ConfigError, load_agent_config
 from onboard.bezier import BezierCurve
 from onboard.trajectory import Trajectory
 
@@ -125,3 +133,639 @@ class _Milestones:
 
     items: dict = field(default_factory=dict)
     logged: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class LocalState:
+    """The agent's own estimated state, world frame: position [m, ENU], velocity [m/s],
+    acceleration [m/s^2], attitude ``q_wxyz`` (FLU -> ENU) at time ``t`` [s]."""
+
+    t: float
+    p_enu_m: np.ndarray
+    v_enu_mps: np.ndarray
+    a_enu_mps2: np.ndarray
+    q_wxyz: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class TrackOutput:
+    """Controller output the shell turns into SET_ATTITUDE_TARGET (ENU/FLU).
+
+    ``saturated`` / ``feasible`` come from the controller: the reference asked for more
+    tilt or thrust than the vehicle has and the command was clamped.
+    """
+
+    q_sp_wxyz: np.ndarray
+    thrust_norm: float
+    body_rates_ff_radps: np.ndarray
+    saturated: bool
+    feasible: bool
+    fields: dict
+
+
+class Tracker(Protocol):
+    """Estimation and control of one vehicle: telemetry in, attitude/thrust out."""
+
+    def observe(self, position: ap.LocalPosition | None,
+                attitude: ap.Attitude | None) -> None:
+        """Feed the latest telemetry (world frame ENU, already offset by the origin)."""
+
+    def estimate(self, t: float) -> LocalState | None:
+        """State estimate at ``t`` [s]; None until a position has arrived."""
+
+    def control(self, t: float, ref: np.ndarray, state: LocalState) -> TrackOutput:
+        """Track ``ref`` (5, 3) = position, velocity, acceleration, jerk, snap [ENU]."""
+
+
+@dataclass(frozen=True, slots=True)
+class CoreParams:
+    """Fixed parameters of :class:`OnboardCore`.
+
+    ``origin_enu_m`` (3,) offsets the autopilot's local frame into the world;
+    ``duration_s`` ends the mission (land) at ``t >= duration_s``.
+    """
+
+    supervisor: ap.SupervisorConfig
+    origin_enu_m: np.ndarray
+    duration_s: float
+
+
+class OnboardCore:
+    """The onboard loop body, deterministic over its inputs.
+
+    Parameters
+    ----------
+    params : CoreParams
+    guidance : Guidance
+        Solo follower or control unit; stepped from the mission start on.
+    tracker : Tracker
+        Filter + flatness controller.
+    t_start : float
+        Time [s] of the first step (negative: before the mission start).
+    """
+
+    def __init__(self, params: CoreParams, guidance: Guidance, tracker: Tracker,
+                 t_start: float) -> None:
+        self.params = params
+        self.guidance = guidance
+        self.tracker = tracker
+        self.sup = ap.initial_supervisor_state(t_start)
+        self._position: ap.LocalPosition | None = None
+        self._attitude: ap.Attitude | None = None
+        self._takeoff: Trajectory | None = None
+        self._hold: Trajectory | None = None
+        self._t_mission: float | None = None
+        self._inbox: list[Any] = []
+        self._last_traj: Any = None
+        self._was_saturated = False
+        self._preflight: dict[str, float] = {}
+        self._preflight_logged = False
+        self._events: list[LogRecord] = []
+
+    # -- helpers -------------------------------------------------------------------------
+
+    def _event(self, t: float, kind: str, **details: Any) -> None:
+        if t < 0.0:
+            # Before the mission: keep the first time of each milestone for the preflight
+            # record (the run folder starts at t = 0).
+            self._preflight.setdefault(kind, round(t, 3))
+        else:
+            self._events.append(LogRecord("/events", t, {"type": kind, "details": details}))
+
+    def _to_world(self, item: ap.Telemetry) -> ap.Telemetry:
+        if isinstance(item, ap.LocalPosition):
+            return ap.LocalPosition(item.t, item.time_boot_s, item.p_enu_m
+                                    + self.params.origin_enu_m, item.v_enu_mps)
+        return item
+
+    def _idle_setpoint(self) -> ap.AttitudeTarget:
+        q = np.array([1.0, 0.0, 0.0, 0.0])
+        if self._attitude is not None:
+            from onboard import frames
+            q = frames.quat_from_yaw(frames.yaw_from_quat(self._attitude.q_wxyz))
+        return ap.attitude_target(q, IDLE_THRUST_NORM, np.zeros(3))
+
+    # -- the step ------------------------------------------------------------------------
+
+    def step(self, t: float, telemetry: Sequence[ap.Telemetry], inbox: Sequence[Any],
+             stop_requested: bool) -> CoreOutput:
+        """Advance the agent to ``t`` [s].
+
+        Parameters
+        ----------
+        t : float
+            Now on the common time base [s] (non-decreasing).
+        telemetry : sequence of Telemetry
+            Autopilot messages received since the last step (local frame).
+        inbox : sequence
+            Decoded peer messages received since the last step.
+        stop_requested : bool
+            SIGINT/SIGTERM: land and finish.
+        """
+        self._events = []
+        self.receive(inbox)
+        telemetry = [self._to_world(item) for item in telemetry]
+        for item in telemetry:
+            if isinstance(item, ap.LocalPosition):
+                self._position = item
+            elif isinstance(item, ap.Attitude):
+                self._attitude = item
+            elif isinstance(item, ap.StatusText):
+                self._event(t, "autopilot.statustext", text=item.text, severity=item.severity)
+        stop = stop_requested or t >= self.params.duration_s
+        self.sup, sup_out = ap.supervise(self.sup, t, telemetry, stop, self.params.supervisor)
+        for ev in sup_out.events:
+            self._event(t, ev.kind, detail=ev.detail)
+        self.tracker.observe(self._position, self._attitude)
+        state = self.tracker.estimate(t)
+
+        records: list[LogRecord] = []
+        outbox: tuple[Any, ...] = ()
+        setpoint: ap.AttitudeTarget | None = None
+        if self.sup.streaming:
+            if state is None or not (self.sup.in_control or self.sup.phase is ap.Phase.LANDING):
+                setpoint = self._idle_setpoint()
+            else:
+                ref, outbox, records = self._reference(t, state)
+                track = self.tracker.control(t, ref, state)
+                setpoint = ap.attitude_target(track.q_sp_wxyz, track.thrust_norm,
+                                              track.body_rates_ff_radps)
+                flagged = track.saturated or not track.feasible or setpoint.clamped
+                if flagged and not self._was_saturated:
+                    self._event(t, "setpoint_clamped", saturated=track.saturated,
+                                feasible=track.feasible, clamped=setpoint.clamped)
+                self._was_saturated = flagged
+                if t >= 0.0:
+                    records.append(LogRecord("/setpoint", t, {
+                        "q_sp": track.q_sp_wxyz, "thrust_norm": setpoint.thrust_norm,
+                        "rates_radps": track.body_rates_ff_radps, "p_ref": ref[0],
+                        "v_ref": ref[1], "a_ref": ref[2], "saturated": track.saturated,
+                        "feasible": track.feasible, "clamped": setpoint.clamped,
+                        **track.fields}))
+        if t >= 0.0 and state is not None:
+            p_meas = self._position.p_enu_m if self._position is not None else state.p_enu_m
+            v_meas = self._position.v_enu_mps if self._position is not None else state.v_enu_mps
+            records.insert(0, LogRecord("/state", t, {
+                "p": p_meas, "v": v_meas, "p_est": state.p_enu_m, "v_est": state.v_enu_mps,
+                "a_est": state.a_enu_mps2, "q": state.q_wxyz,
+                "phase": self.sup.phase.value}))
+        if t >= 0.0 and not self._preflight_logged:
+            self._preflight_logged = True
+            self._events.insert(0, LogRecord("/events", t, {"type": "preflight",
+                                                            "details": dict(self._preflight)}))
+        done = self.sup.phase in ap.TERMINAL_PHASES
+        return CoreOutput(commands=sup_out.commands, setpoint=setpoint, outbox=outbox,
+                          records=tuple(self._events + records), done=done,
+                          phase=self.sup.phase)
+
+    def _reference(self, t: float, state: LocalState
+                   ) -> tuple[np.ndarray, tuple[Any, ...], list[LogRecord]]:
+        """Reference (5, 3) for the controller: take-off, then the mission, then hold."""
+        records: list[LogRecord] = []
+        if self.sup.phase is ap.Phase.LANDING:
+            if self._hold is None:
+                self._hold = Trajectory.hover(state.p_enu_m, t, t + 1.0)
+            return self._hold.flat_outputs(t), (), records
+        if self._takeoff is None:
+            start = np.asarray(self.guidance.start_point(), dtype=float)
+            distance = float(np.linalg.norm(start - state.p_enu_m))
+            t_arrive = max(0.0, t + takeoff_duration_s(distance))
+            if t_arrive > 0.0:
+                self._event(t, "late_start", arrive_s=t_arrive, distance_m=distance)
+            self._takeoff = rest_to_rest(state.p_enu_m, start, t, t_arrive if t_arrive > t
+                                         else t + 1.0)
+            self._t_mission = max(0.0, self._takeoff.t1 if t_arrive > 0.0 else 0.0)
+            self._event(t, "takeoff", to=start, arrive_s=self._takeoff.t1)
+        if t < self._t_mission:
+            return self._takeoff.flat_outputs(t), (), records
+        inbox, self._inbox = self._inbox, []
+        step = self.guidance.step(t, state, inbox)
+        if step.trajectory is not self._last_traj:
+            self._last_traj = step.trajectory
+            records.append(LogRecord("/trajectory", t, {"trajectory": step.trajectory}))
+        for kind, details in step.events:
+            self._event(t, kind, **details)
+        if step.prediction is not None:
+            records.append(LogRecord("/prediction", t, {"prediction": step.prediction}))
+        if step.delay is not None:
+            records.append(LogRecord("/delay", t, {"delay": step.delay}))
+        return step.trajectory.flat_outputs(t), tuple(step.outbox), records
+
+    def receive(self, messages: Sequence[Any]) -> None:
+        """Queue peer messages for the guidance (kept until the mission starts)."""
+        self._inbox.extend(messages)
+        del self._inbox[:-256]  # bounded: a flood before the mission must not grow memory
+
+
+
+# --------------------------------------------------------------------------- the shell
+
+
+class RunClock:
+    """Common time base: ``t = 0`` at the UNIX time ``epoch_unix_s``, read from the
+    monotonic clock (offset once here, so NTP steps during the run do not move ``t``)."""
+
+    def __init__(self, epoch_unix_s: float) -> None:
+        self._mono_at_epoch = time.monotonic() - (time.time() - epoch_unix_s)
+
+    def __call__(self) -> float:
+        return time.monotonic() - self._mono_at_epoch
+
+    def monotonic_of(self, t: float) -> float:
+        return t + self._mono_at_epoch
+
+
+@dataclass(slots=True)
+class LoopStats:
+    """Period jitter and overruns of the fixed-rate loop, over the last window."""
+
+    period_s: float
+    jitter_s: list[float] = field(default_factory=list)
+    compute_s: list[float] = field(default_factory=list)
+    overruns: int = 0
+    ticks: int = 0
+    cpu_s0: float = 0.0
+    wall_s0: float = 0.0
+
+    def summary(self, cpu_s: float, wall_s: float) -> dict[str, float]:
+        jit = np.abs(np.asarray(self.jitter_s)) if self.jitter_s else np.zeros(1)
+        comp = np.asarray(self.compute_s) if self.compute_s else np.zeros(1)
+        span = max(wall_s - self.wall_s0, 1e-9)
+        return {"ticks": self.ticks, "overruns": self.overruns,
+                "jitter_p50_s": float(np.percentile(jit, 50)),
+                "jitter_p99_s": float(np.percentile(jit, 99)),
+                "jitter_max_s": float(jit.max()),
+                "compute_p50_s": float(np.percentile(comp, 50)),
+                "compute_p99_s": float(np.percentile(comp, 99)),
+                "cpu_share": (cpu_s - self.cpu_s0) / span}
+
+
+class Runtime:
+    """The onboard process around :class:`OnboardCore`.
+
+    Parameters
+    ----------
+    config : AgentConfig
+    run_dir : Path
+        Where ``<agent>.mcap`` goes (the bench passes the shared run folder).
+
+    Opens nothing in ``__init__``; :meth:`run` owns every socket and file and closes them
+    on the way out (normal end, failsafe, signal or exception).
+    """
+
+    def __init__(self, config: AgentConfig, run_dir: Path) -> None:
+        self.config = config
+        self.run_dir = Path(run_dir)
+        self._stop_signals = 0
+        self._wake_r: socket.socket | None = None
+
+    def request_stop(self, *_: Any) -> None:
+        """Signal handler: first signal lands, a second one abandons the landing wait."""
+        self._stop_signals += 1
+
+    def run(self, core_factory: Any) -> int:
+        """Run the loop until done; return the process exit code.
+
+        ``core_factory(t_start, radio_present) -> OnboardCore`` builds the core (the CLI
+        passes :func:`build_core`; tests may pass their own wiring of the same parts).
+        """
+        from onboard.flightlog import RunLogger
+
+        cfg = self.config
+        epoch = cfg.run_epoch_unix_s or (time.time() + PREFLIGHT_DEFAULT_S)
+        clock = RunClock(epoch)
+        link = ap.AutopilotLink(cfg.autopilot.url, cfg.sysid,
+                                signing_key=_read_signing_key(cfg.autopilot.signing_key_file))
+        logger = RunLogger(self.run_dir, cfg.agent, metadata={
+            "role": cfg.role, "sysid": str(cfg.sysid), "scenario": cfg.scenario,
+            "run_epoch_unix_s": repr(epoch), "loop_rate_hz": repr(cfg.loop_rate_hz)})
+        radio = None
+        wake_r, wake_w = socket.socketpair()
+        wake_r.setblocking(False)
+        wake_w.setblocking(False)
+        old_handlers = {s: signal.signal(s, self.request_stop)
+                        for s in (signal.SIGINT, signal.SIGTERM)}
+        old_wakeup = signal.set_wakeup_fd(wake_w.fileno(), warn_on_full_buffer=False)
+        try:
+            link.open(time.time())
+            if cfg.radio is not None:
+                radio = _open_radio(cfg, clock, logger)
+            core = core_factory(clock(), radio is not None)
+            return self._loop(core, clock, link, radio, logger, wake_r)
+        finally:
+            signal.set_wakeup_fd(old_wakeup)
+            for s, h in old_handlers.items():
+                signal.signal(s, h)
+            wake_r.close()
+            wake_w.close()
+            link.close()
+            if radio is not None:
+                radio.close()
+            logger.close()
+
+    def _loop(self, core: OnboardCore, clock: RunClock, link: ap.AutopilotLink, radio: Any,
+              logger: Any, wake: socket.socket) -> int:
+        cfg = self.config
+        period = cfg.period_s
+        t_first = clock()
+        k = 0
+        stats = LoopStats(period, cpu_s0=time.process_time(), wall_s0=time.monotonic())
+        t_last_tick: float | None = None
+        t_next_heartbeat = t_first
+        t_next_stats = math.floor(t_first) + 1.0
+        boot_mono = time.monotonic()
+        fds = [wake]
+        while True:
+            deadline = t_first + k * period
+            # Sleep until the deadline; the wake-up socket makes a signal end the wait.
+            while (remaining := deadline - clock()) > 0.0:
+                ready, _, _ = select.select(fds, [], [], remaining)
+                if ready:
+                    _drain(wake)
+            t = clock()
+            tick_start = time.perf_counter()
+            telemetry = link.poll(t)
+            inbox = [r.msg for r in radio.poll(t)] if radio is not None else []
+            out = core.step(t, telemetry, inbox, self._stop_signals > 0)
+            for cmd in out.commands:
+                link.send_command(cmd)
+            if out.setpoint is not None:
+                link.send_attitude_target(int((time.monotonic() - boot_mono) * 1e3),
+                                          out.setpoint)
+            if t >= t_next_heartbeat:
+                link.send_heartbeat()
+                t_next_heartbeat = t + 1.0
+            if radio is not None:
+                for msg in out.outbox:
+                    radio.send(msg)
+            for rec in out.records:
+                _write(logger, rec)
+            compute = time.perf_counter() - tick_start
+            overrun = clock() > deadline + period
+            dt = t - t_last_tick if t_last_tick is not None else period
+            t_last_tick = t
+            stats.ticks += 1
+            stats.jitter_s.append(t - deadline)
+            stats.compute_s.append(compute)
+            stats.overruns += overrun
+            if t >= 0.0:
+                logger.log("/loop", t, {"dt_s": dt, "compute_s": compute, "overrun": overrun,
+                                        "jitter_s": t - deadline})
+            if t >= t_next_stats:
+                summary = stats.summary(time.process_time(), time.monotonic())
+                summary.update(frames_in=link.counters.frames_in,
+                               malformed_in=link.counters.malformed_in,
+                               phase=out.phase.value)
+                if t >= 0.0:
+                    logger.log("/loop_stats", t, summary)
+                stats = LoopStats(period, cpu_s0=time.process_time(), wall_s0=time.monotonic())
+                t_next_stats += 1.0
+            if out.done or self._stop_signals > 1:
+                return _exit_code(out.phase, self._stop_signals)
+            # Deadline scheduling: the next deadline is the next multiple of the period
+            # after now, so an overrun skips ticks instead of bursting to catch up.
+            k = max(k + 1, math.ceil((clock() - t_first) / period))
+
+
+def _exit_code(phase: ap.Phase, signals: int) -> int:
+    if phase is ap.Phase.DONE or signals:
+        return 0
+    return {ap.Phase.CONTROL_TAKEN: 3, ap.Phase.LINK_LOST: 4}.get(phase, 2)
+
+
+def _drain(sock: socket.socket) -> None:
+    try:
+        while sock.recv(512):
+            pass
+    except (BlockingIOError, InterruptedError):
+        pass
+
+
+def _write(logger: Any, rec: LogRecord) -> None:
+    f = rec.fields
+    if rec.topic == "/state":
+        logger.state(rec.t, f["p"], f["v"], f["p_est"], f["v_est"],
+                     **{k: v for k, v in f.items() if k not in ("p", "v", "p_est", "v_est")})
+    elif rec.topic == "/events":
+        logger.event(rec.t, f["type"], **f["details"])
+    elif rec.topic == "/trajectory":
+        logger.trajectory(rec.t, f["trajectory"])
+    elif rec.topic == "/prediction":
+        logger.prediction(rec.t, _ellipsoids(f["prediction"]))
+    elif rec.topic == "/delay":
+        logger.log("/delay", rec.t, _delay_record(f["delay"]))
+    else:
+        logger.log(rec.topic, rec.t, f)
+
+
+def _ellipsoids(prediction: Any) -> list[Any]:
+    if hasattr(prediction, "ellipsoids"):
+        return list(prediction.ellipsoids)
+    return list(prediction) if isinstance(prediction, list | tuple) else [prediction]
+
+
+def _delay_record(delay: Any) -> dict:
+    if isinstance(delay, dict):
+        return delay
+    return {"tau_max_s": float(getattr(delay, "tau_max_s", float("nan")))}
+
+
+def _read_signing_key(path: Path | None) -> bytes | None:
+    if path is None:
+        return None
+    from onboard.messages import load_psk
+
+    return load_psk(path)
+
+
+def _open_radio(cfg: AgentConfig, clock: RunClock, logger: Any) -> Any:
+    from onboard.messages import Codec, LinkKeys, counter_start_from_unix_ns, load_psk
+    from onboard.radio import UdpRadio
+
+    keys = LinkKeys.from_psk(load_psk(cfg.radio.key_file), cfg.sysid, cfg.radio.peer_sysid)
+    codec = Codec(keys, counter_start=counter_start_from_unix_ns(time.time_ns()))
+
+    def on_packet(record: dict) -> None:
+        if record.get("t", -1.0) >= 0.0:
+            rec = dict(record)
+            logger.radio(rec.pop("t"), rec.pop("direction"), rec.pop("kind"), rec.pop("seq"),
+                         rec.pop("nbytes"), rec.pop("delivered", None), **rec)
+
+    # The jitter of the retry spacing only de-correlates retries; its seed need not be
+    # secret, but two agents must not share it.
+    rng = np.random.default_rng([cfg.sysid, time.time_ns()])
+    return UdpRadio(cfg.radio.local, cfg.radio.peer, codec, clock=clock, rng=rng,
+                    on_packet=on_packet)
+
+
+# ----------------------------------------------------------------------- the wiring
+
+
+def _shift_trajectory(traj: Trajectory, dt_s: float) -> Trajectory:
+    return Trajectory([BezierCurve(s.points, s.t0 + dt_s, s.t1 + dt_s) for s in traj.segments])
+
+
+class SoloGuidance:
+    """Fly one desired trajectory alone (no peer, no radio): ``role = "solo"``."""
+
+    def __init__(self, trajectory: Any) -> None:
+        self.trajectory = trajectory
+
+    def start_point(self) -> np.ndarray:
+        return np.asarray(self.trajectory.flat_outputs(self.trajectory.t0)[0], dtype=float)
+
+    def step(self, t: float, local: Any, inbox: Sequence[Any]) -> GuidanceStep:
+        return GuidanceStep(trajectory=self.trajectory)
+
+
+def add_cli(sub: Any) -> None:
+    """``giveway onboard --config FILE``: the onboard process of one agent."""
+    p = sub.add_parser("onboard", help="run the onboard process of one agent (bench or flight)",
+                       description=__doc__.split("\n\n")[0])
+    p.add_argument("--config", required=True, type=Path, help="agent config file (TOML)")
+    p.add_argument("--run-dir", type=Path, default=None,
+                   help="run folder (default: <log_dir>/<run_name or date-time>)")
+    p.add_argument("--epoch", type=float, default=None,
+                   help="override run_epoch_unix_s: UNIX time of t = 0 (the mission start)")
+    p.add_argument("--check", action="store_true",
+                   help="validate the config, key files, scenario and vehicle, then exit")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        cfg = load_agent_config(args.config)
+    except ConfigError as exc:
+        print(f"giveway onboard: {exc}", file=sys.stderr)
+        return 2
+    if args.epoch is not None:
+        from dataclasses import replace
+
+        cfg = replace(cfg, run_epoch_unix_s=float(args.epoch))
+    try:
+        parts = load_parts(cfg)
+    except (ValueError, OSError) as exc:
+        print(f"giveway onboard: {args.config}: {exc}", file=sys.stderr)
+        return 2
+    if args.check:
+        print(f"{args.config}: ok: role {cfg.role}, sysid {cfg.sysid}, autopilot "
+              f"{cfg.autopilot.url}, scenario {parts.scenario_name}, "
+              f"{cfg.loop_rate_hz:g} Hz, mission {parts.duration_s:g} s")
+        return 0
+    run_dir = args.run_dir or (cfg.log_dir / (cfg.run_name or time.strftime(
+        "%Y%m%d-%H%M%S", time.gmtime()) + f"-{parts.scenario_name}"))
+    rt = Runtime(cfg, run_dir)
+    code = rt.run(lambda t0, _radio: build_core(cfg, parts, t0))
+    print(f"giveway onboard: {cfg.agent}: finished with code {code}; log in {run_dir}",
+          file=sys.stderr)
+    return code
+
+
+@dataclass(frozen=True, slots=True)
+class Parts:
+    """Everything the core is built from, loaded and validated before any socket opens."""
+
+    scenario: Any
+    scenario_name: str
+    vehicle: Any
+    duration_s: float
+    role_spec: Any
+
+
+def load_parts(cfg: AgentConfig) -> Parts:
+    """Load scenario, vehicle and keys named by ``cfg``; raise ValueError/OSError naming them.
+
+    The scenario loader lives in ``offboard.scenarios`` (the ground side writes scenarios);
+    the onboard process needs the same file, so it imports that one module lazily.
+    """
+    from offboard.scenarios import load_scenario
+    from onboard.vehicle_params import load_vehicle
+
+    scenario = load_scenario(cfg.scenario)
+    vehicle = load_vehicle(cfg.vehicle)
+    if cfg.radio is not None:
+        from onboard.messages import load_psk
+
+        load_psk(cfg.radio.key_file)
+    _read_signing_key(cfg.autopilot.signing_key_file)
+    spec = scenario.giveway if cfg.role == "give_way" else scenario.standon
+    duration = cfg.duration_s if cfg.duration_s is not None else float(scenario.duration_s)
+    return Parts(scenario=scenario, scenario_name=scenario.name, vehicle=vehicle,
+                 duration_s=duration, role_spec=spec)
+
+
+class FlightTracker:
+    """:class:`Tracker` from the autopilot's telemetry and the flatness controller.
+
+    The estimate is the autopilot's own (EKF2 on PX4: LOCAL_POSITION_NED, ATTITUDE_
+    QUATERNION), extrapolated to ``t`` at constant velocity over the telemetry age so the
+    controller sees the state of now, not of the last 30 Hz sample.
+    """
+
+    # Beyond this age [s] the extrapolation is not trusted further (PX4 sends 30 Hz).
+    MAX_EXTRAPOLATION_S = 0.1
+
+    def __init__(self, vehicle: Any) -> None:
+        from onboard.controller import ControllerState, FlatnessController
+
+        self.controller = FlatnessController(vehicle)
+        self.ctrl_state = ControllerState()
+        self._pos: ap.LocalPosition | None = None
+        self._att: ap.Attitude | None = None
+
+    def observe(self, position: ap.LocalPosition | None, attitude: ap.Attitude | None) -> None:
+        self._pos, self._att = position, attitude
+
+    def estimate(self, t: float) -> LocalState | None:
+        if self._pos is None:
+            return None
+        age = min(max(t - self._pos.t, 0.0), self.MAX_EXTRAPOLATION_S)
+        q = self._att.q_wxyz if self._att is not None else np.array([1.0, 0.0, 0.0, 0.0])
+        return LocalState(t=t, p_enu_m=self._pos.p_enu_m + age * self._pos.v_enu_mps,
+                          v_enu_mps=self._pos.v_enu_mps, a_enu_mps2=np.zeros(3), q_wxyz=q)
+
+    def control(self, t: float, ref: np.ndarray, state: LocalState) -> TrackOutput:
+        from onboard.controller import VehicleEstimate
+
+        w = self._att.rates_flu_radps if self._att is not None else np.zeros(3)
+        est = VehicleEstimate(state.p_enu_m, state.v_enu_mps, state.q_wxyz, w)
+        self.ctrl_state, out = self.controller.step(t, ref, est, self.ctrl_state)
+        return TrackOutput(q_sp_wxyz=out.q_sp_wxyz, thrust_norm=out.thrust_norm,
+                           body_rates_ff_radps=out.body_rates_ff_radps,
+                           saturated=bool(out.saturated or out.tilt_limited),
+                           feasible=bool(out.feasible),
+                           fields={"thrust_n": out.thrust_n, "tilt_deg": out.tilt_deg})
+
+
+def waypoint_trajectory(times_s: np.ndarray, points_m: np.ndarray) -> Trajectory:
+    """Rest-to-rest degree-9 segments through timed waypoints (the solo mission path).
+
+    Stopping at every waypoint keeps each segment within the hull of its two end points,
+    so the path never leaves the polyline the scenario drew.
+    """
+    segs = []
+    for k in range(len(times_s) - 1):
+        p0, p1 = np.asarray(points_m[k], float), np.asarray(points_m[k + 1], float)
+        pts = np.vstack([np.tile(p0, (5, 1)), np.tile(p1, (5, 1))])
+        segs.append(BezierCurve(pts, float(times_s[k]), float(times_s[k + 1])))
+    return Trajectory(segs)
+
+
+def build_core(cfg: AgentConfig, parts: Parts, t_start: float) -> OnboardCore:
+    """Wire guidance, tracker and supervisor for ``cfg.role``."""
+    spec = parts.role_spec
+    if cfg.role == "solo":
+        if spec.path is None:
+            raise ValueError("role 'solo' needs a waypoint path in the scenario's standon")
+        guidance: Any = SoloGuidance(waypoint_trajectory(spec.path.times_s, spec.path.points_m))
+    else:
+        guidance = unit_guidance(cfg, parts)
+    sup = ap.SupervisorConfig(heartbeat_timeout_s=cfg.autopilot.heartbeat_timeout_s)
+    params = CoreParams(supervisor=sup, origin_enu_m=cfg.autopilot.origin_enu_m,
+                        duration_s=parts.duration_s)
+    return OnboardCore(params, guidance, FlightTracker(parts.vehicle), t_start)
+
+
+def unit_guidance(cfg: AgentConfig, parts: Parts) -> Guidance:
+    """The thesis' control unit for the role (``onboard.control_unit``)."""
+    raise NotImplementedError("control units (onboard/control_unit.py) are not wired yet")

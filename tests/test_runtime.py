@@ -109,3 +109,117 @@ def test_takeoff_segment_respects_its_caps():
     flat = traj.flat_outputs(dur)
     np.testing.assert_allclose(flat[0], p1, atol=1e-9)
     np.testing.assert_allclose(flat[1:], 0.0, atol=1e-9)
+
+
+# ------------------------------------------------- the pure core against the real vehicle
+
+class WireHarness:
+    """OnboardCore and sim_bridge's Px4Vehicle in one process on a simulated clock,
+    every message packed to bytes and parsed again (the real MAVLink codec both ways)."""
+
+    def __init__(self, core, vehicle, sysid=1):
+        from pymavlink.dialects.v20 import common as mavlink
+
+        self.core, self.vehicle = core, vehicle
+        self.to_vehicle = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=191)
+        self.to_core = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
+        self.rx_vehicle = mavlink.MAVLink(None)
+        self.rx_core = mavlink.MAVLink(None)
+        self.pending: list = []
+        self.outputs: list = []
+        self.t = self.t0 = core.sup.t_phase  # vehicle time 0 = the core's first step
+
+    def _through(self, msg, tx, rx):
+        return rx.parse_buffer(msg.pack(tx)) or []
+
+    def run(self, t_end, period=0.01, stop_at=None, on_step=None):
+        from onboard import autopilot as ap
+
+        while self.t < t_end:
+            self.t = t = round(self.t + period, 9)
+            replies = []
+            for msg in self.vehicle.advance(t - self.t0) + self.pending:
+                replies += self._through(msg, self.to_core, self.rx_core)
+            self.pending = []
+            telemetry = [x for x in (ap.parse_message(m, t) for m in replies) if x is not None]
+            out = self.core.step(t, telemetry, [], stop_at is not None and t >= stop_at)
+            self.outputs.append((t, out))
+            wire = [ap.command_long_message(1, c) for c in out.commands]
+            if out.setpoint is not None:
+                wire.append(ap.attitude_target_message(int(t * 1e3), 1, out.setpoint))
+            for msg in wire:
+                for parsed in self._through(msg, self.to_vehicle, self.rx_vehicle):
+                    self.pending += self.vehicle.receive(parsed, t - self.t0)
+            if on_step is not None:
+                on_step(t, out)
+            if out.done:
+                return out
+        return out
+
+
+def _solo_core(t_start, duration_s, hover_m=(0.0, 0.0, 2.0)):
+    from onboard import autopilot as ap
+    from onboard.vehicle_params import load_vehicle
+
+    vehicle = load_vehicle("crazyflie")
+    traj = runtime.Trajectory.hover(np.array(hover_m), 0.0, duration_s)
+    params = runtime.CoreParams(supervisor=ap.SupervisorConfig(), origin_enu_m=np.zeros(3),
+                                duration_s=duration_s)
+    return runtime.OnboardCore(params, runtime.SoloGuidance(traj), runtime.FlightTracker(vehicle),
+                               t_start), vehicle
+
+
+# Hover tracking on the software PX4 (no wind, 1 cm sensor noise at most): the flatness
+# controller of issue 4 holds a hover within a few centimetres; 0.15 m is the take-off
+# acceptance radius PX4's navigator uses (sim_bridge/px4_modes.py), a loose, outside bound.
+HOVER_TOL_M = 0.15
+
+
+def test_core_flies_the_software_px4_from_ground_to_hover_and_lands_on_stop():
+    from onboard import autopilot as ap
+    from sim_bridge.px4_vehicle import Px4Vehicle
+
+    core, params = _solo_core(t_start=-12.0, duration_s=8.0)
+    vehicle = Px4Vehicle(1, params)
+    harness = WireHarness(core, vehicle)
+    errors = []
+
+    def check(t, out):
+        if t > 4.0 and out.phase is ap.Phase.OFFBOARD:
+            errors.append(np.linalg.norm(np.array(vehicle.local_p_m()) - [0, 0, 2.0]))
+
+    out = harness.run(20.0, on_step=check)
+    phases = [o.phase for _, o in harness.outputs]
+    assert ap.Phase.OFFBOARD in phases and out.phase is ap.Phase.DONE
+    assert phases.index(ap.Phase.OFFBOARD) < phases.index(ap.Phase.LANDING)
+    # Before OFFBOARD every streamed setpoint is the idle proof-of-life one.
+    first_offboard = phases.index(ap.Phase.OFFBOARD)
+    for _, o in harness.outputs[:first_offboard]:
+        if o.setpoint is not None:
+            assert o.setpoint.thrust_norm == pytest.approx(runtime.IDLE_THRUST_NORM)
+    assert errors and max(errors) < HOVER_TOL_M
+    # The log begins at t = 0 with the preflight milestones, all at t < 0.
+    records = [r for _, o in harness.outputs for r in o.records]
+    assert all(r.t >= 0.0 for r in records)
+    pre = [r for r in records if r.topic == "/events" and r.fields["type"] == "preflight"]
+    assert len(pre) == 1 and all(v < 0 for v in pre[0].fields["details"].values())
+
+
+def test_mode_taken_away_mid_flight_stops_streaming_for_good():
+    from onboard import autopilot as ap
+    from pymavlink.dialects.v20 import common as mavlink
+    from sim_bridge.px4_vehicle import Px4Vehicle
+
+    core, params = _solo_core(t_start=-12.0, duration_s=30.0)
+    vehicle = Px4Vehicle(1, params)
+    harness = WireHarness(core, vehicle)
+    harness.run(2.0)
+    assert core.sup.phase is ap.Phase.OFFBOARD
+    # A ground station (sysid 255) switches the vehicle to AUTO.LOITER (hold).
+    gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    cmd = mavlink.MAVLink_command_long_message(1, 1, 176, 0, 1, 4, 3, 0, 0, 0, 0)
+    parsed = mavlink.MAVLink(None).parse_buffer(cmd.pack(gcs))
+    vehicle.receive(parsed[0], 2.0 - harness.t0)
+    out = harness.run(6.0)
+    assert out.phase is ap.Phase.CONTROL_TAKEN and out.done
+    assert out.setpoint is None and not out.commands

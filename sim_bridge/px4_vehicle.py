@@ -376,15 +376,14 @@ class Px4Vehicle:
         if cmd == _M.MAV_CMD_COMPONENT_ARM_DISARM:
             if p[0] not in (0.0, 1.0):
                 return R.DENIED, []
-            ev = pm.ArmCommand(arm=p[0] == 1.0, force=int(p[1]) == FORCE_ARM_MAGIC)
+            ev = pm.ArmCommand(arm=p[0] == 1.0, force=_int(p[1]) == FORCE_ARM_MAGIC)
             return self._apply(pm.transition(self.commander, ev, t, cfg), out), [
                 self.build("HEARTBEAT")
             ]
         if cmd == _M.MAV_CMD_DO_SET_MODE:
-            if not (math.isfinite(p[0]) and int(p[0]) & _M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED):
+            if not _int(p[0], 0) & _M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 return R.DENIED, []  # PX4 only takes custom (PX4) modes this way
-            main = int(p[1]) if math.isfinite(p[1]) else -1
-            sub = int(p[2]) if math.isfinite(p[2]) else 0
+            main, sub = _int(p[1]), _int(p[2], 0)
             mode = pm.FlightMode.from_main_sub(main, sub)
             if mode is None:
                 out.append(statustext(pm.Severity.WARNING, f"Unknown mode {main}/{sub}"))
@@ -405,14 +404,14 @@ class Px4Vehicle:
                 self.build("HEARTBEAT")
             ]
         if cmd == _M.MAV_CMD_REQUEST_MESSAGE:
-            reply = self._requested(int(p[0]) if math.isfinite(p[0]) else -1, p[1])
+            reply = self._requested(_int(p[0]), p[1])
             return (R.ACCEPTED, reply) if reply else (R.DENIED, [])
         if cmd in (_M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,):
             return R.ACCEPTED, [autopilot_version(self.ctx)]
         if cmd == _M.MAV_CMD_GET_HOME_POSITION:
             return R.ACCEPTED, [self.build("HOME_POSITION")]
         if cmd == _M.MAV_CMD_SET_MESSAGE_INTERVAL:
-            name = _STREAM_BY_ID.get(int(p[0]) if math.isfinite(p[0]) else -1)
+            name = _STREAM_BY_ID.get(_int(p[0]))
             if name is None:
                 return R.DENIED, []
             try:
@@ -426,8 +425,8 @@ class Px4Vehicle:
     def _requested(self, msg_id: int, param2: float) -> list:
         if msg_id == _M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return [autopilot_version(self.ctx)]
-        if msg_id == _M.MAVLINK_MSG_ID_PARAM_VALUE and math.isfinite(param2):
-            i = int(param2)
+        if msg_id == _M.MAVLINK_MSG_ID_PARAM_VALUE:
+            i = _int(param2)
             return [self.param_value(i)] if 0 <= i < len(self.store) else []
         name = _STREAM_BY_ID.get(msg_id)
         return [self.build(name)] if name else []
@@ -435,6 +434,11 @@ class Px4Vehicle:
     def goodbye(self) -> mavlink2.MAVLink_statustext_message:
         """The last STATUSTEXT before the shell closes the link."""
         return statustext(pm.Severity.NOTICE, "sim_bridge vehicle shutting down")
+
+
+def _int(x: float, default: int = -1) -> int:
+    """A command parameter as an integer; clients send nan for "unused" (MAVSDK does)."""
+    return int(x) if math.isfinite(x) and abs(x) < 2**31 else default
 
 
 _HANDLERS = {

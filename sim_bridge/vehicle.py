@@ -59,6 +59,7 @@ _MAX_PEERS = 8  # clients remembered; the oldest is forgotten first
 _MAX_CATCH_UP_S = 0.1  # at most this much vehicle time per loop turn, so input is served
 _MAX_DATAGRAMS_PER_TURN = 256
 _READY_PREFIX = "sim-bridge ready"
+_MAX_LOGGED_ERRORS = 20  # handler errors written to stderr; all are counted
 
 
 @dataclass(frozen=True, slots=True)
@@ -251,8 +252,11 @@ class MavlinkShell:
             valid = True
             try:
                 replies = self.vehicle.receive(msg, t)
-            except Exception:  # noqa: BLE001 - same: count it, keep flying
+            except Exception as exc:  # noqa: BLE001 - same: count it, keep flying
                 c.handler_errors += 1
+                if c.handler_errors <= _MAX_LOGGED_ERRORS:
+                    print(f"sim-bridge: error handling {msg.get_type()}: {exc!r}",
+                          file=sys.stderr, flush=True)
                 continue
             if addr not in self.peers:
                 self.peers[addr] = None

@@ -431,6 +431,11 @@ class GilbertElliott:
 
 
 def _distance(d_m: ArrayLike, params: ChannelParams) -> NDArray[np.float64] | float:
+    if isinstance(d_m, (int, float)) and not isinstance(d_m, bool):
+        # Scalar fast path (the estimator's recompute): numpy costs microseconds per call.
+        if not (math.isfinite(d_m) and d_m >= 0.0):
+            raise ValueError(f"d_m must be a finite distance >= 0 m, got {d_m!r}")
+        return max(float(d_m), params.path_loss_ref_m)
     d = np.asarray(d_m, dtype=float)
     if np.any(~np.isfinite(d)) or np.any(d < 0.0):
         raise ValueError(f"d_m must be finite distances >= 0 m, got {d_m!r}")
@@ -458,9 +463,8 @@ def path_loss_db(d_m: ArrayLike, params: ChannelParams) -> NDArray[np.float64] |
     d = _distance(d_m, params)
     d0 = params.path_loss_ref_m
     fspl_d0 = 20.0 * math.log10(4.0 * math.pi * d0 * params.carrier_hz / SPEED_OF_LIGHT_MPS)
-    return fspl_d0 + params.path_loss_excess_db + 10.0 * params.path_loss_exponent * np.log10(
-        d / d0
-    )
+    log_ratio = math.log10(d / d0) if isinstance(d, float) else np.log10(d / d0)
+    return fspl_d0 + params.path_loss_excess_db + 10.0 * params.path_loss_exponent * log_ratio
 
 
 def received_power_dbm(d_m: ArrayLike, params: ChannelParams) -> NDArray[np.float64] | float:
@@ -475,6 +479,8 @@ def fade_margin_db(d_m: ArrayLike, params: ChannelParams) -> NDArray[np.float64]
 
 def rho_threshold(fade_margin_db: ArrayLike) -> NDArray[np.float64] | float:
     """Normalised envelope threshold ``rho = 10^(-F/20)`` (envelope with ``E|h|^2 = 1``)."""
+    if isinstance(fade_margin_db, float):
+        return 10.0 ** (-fade_margin_db / 20.0)
     f = np.asarray(fade_margin_db, dtype=float)
     rho = 10.0 ** (-f / 20.0)
     return float(rho) if rho.ndim == 0 else rho
@@ -523,6 +529,8 @@ def pi_bad(k_lin: float, rho: ArrayLike) -> NDArray[np.float64] | float:
         Normalised envelope threshold, ``>= 0``.
     """
     k = _check_k(k_lin)
+    if isinstance(rho, float):
+        return float(special.chndtr(2.0 * (k + 1.0) * rho * rho, 2.0, 2.0 * k))
     rho_a = np.asarray(rho, dtype=float)
     # The CDF directly: 1 - Q1 loses all digits when pi_B is below ~1e-16.
     p = special.chndtr(2.0 * (k + 1.0) * np.square(rho_a), 2.0, 2.0 * k)

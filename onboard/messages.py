@@ -148,10 +148,10 @@ def _frozen_array(name: str, value: Any, shape: tuple[int | None, ...]) -> np.nd
     if arr.ndim != len(shape) or any(
             s is not None and s != n for s, n in zip(shape, arr.shape, strict=True)):
         raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be finite")
-    if np.any(np.abs(arr) > _F32_MAX):
-        raise ValueError(f"{name} must be within the float32 range (|x| <= {_F32_MAX:.3g})")
+    # one reduction for both checks (NaN fails the comparison): this runs per decoded segment
+    if arr.size and not np.abs(arr).max() <= _F32_MAX:
+        raise ValueError(f"{name} must be finite and within the float32 range "
+                         f"(|x| <= {_F32_MAX:.3g})")
     arr.flags.writeable = False
     return arr
 

@@ -604,7 +604,7 @@ class _Transport(Protocol):
     datagrams: bool
 
     def fileno(self) -> int: ...
-    def read(self) -> list[bytes]: ...
+    def read(self, max_chunks: int) -> list[bytes]: ...
     def write(self, data: bytes) -> None: ...
     def close(self) -> None: ...
 
@@ -628,9 +628,9 @@ class _UdpTransport:
     def fileno(self) -> int:
         return self._sock.fileno()
 
-    def read(self) -> list[bytes]:
-        chunks = []
-        while True:
+    def read(self, max_chunks: int) -> list[bytes]:
+        chunks: list[bytes] = []
+        while len(chunks) < max_chunks:
             try:
                 data, addr = self._sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError):
@@ -640,6 +640,7 @@ class _UdpTransport:
             if not self._fixed_peer:
                 self._peer = addr
             chunks.append(data)
+        return chunks
 
     def write(self, data: bytes) -> None:
         if self._peer is None:
@@ -672,9 +673,9 @@ class _SerialTransport:
     def fileno(self) -> int:
         return self._fd
 
-    def read(self) -> list[bytes]:
-        chunks = []
-        while True:
+    def read(self, max_chunks: int) -> list[bytes]:
+        chunks: list[bytes] = []
+        while len(chunks) < max_chunks:
             try:
                 data = os.read(self._fd, 4096)
             except (BlockingIOError, InterruptedError):
@@ -682,6 +683,7 @@ class _SerialTransport:
             if not data:
                 return chunks
             chunks.append(data)
+        return chunks
 
     def write(self, data: bytes) -> None:
         try:
@@ -747,6 +749,9 @@ class AutopilotLink:
         self._rx.robust_parsing = True
         self._transport: _Transport | None = None
         self.counters = LinkCounters()
+        # A flood (or a fuzzer) must not hold the control loop: at most this many
+        # datagrams are read per poll; the kernel buffer drops the excess.
+        self.max_chunks_per_poll = 512
 
     def open(self, unix_time_s: float) -> None:
         """Open the socket or device; ``unix_time_s`` seeds the signing timestamp."""
@@ -769,7 +774,7 @@ class AutopilotLink:
         if self._transport is None:
             raise RuntimeError("AutopilotLink.open() has not been called")
         out: list[Telemetry] = []
-        for chunk in self._transport.read():
+        for chunk in self._transport.read(self.max_chunks_per_poll):
             for msg in self._decode(chunk):
                 if msg.get_srcSystem() != self.sysid or msg.get_srcComponent() != AUTOPILOT_COMPID:
                     self.counters.foreign_in += 1

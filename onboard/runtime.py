@@ -28,6 +28,7 @@ first logged step.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import select
 import signal
@@ -352,7 +353,8 @@ class OnboardCore:
         return step.trajectory.flat_outputs(t), tuple(step.outbox), records
 
     def receive(self, messages: Sequence[Any]) -> None:
-        """Queue peer messages for the guidance (kept until the mission starts)."""
+        """Queue received peer messages (``onboard.radio.Received``, with ``.msg`` and
+        ``.t_rx_s``) for the guidance; kept until the mission starts."""
         self._inbox.extend(messages)
         del self._inbox[:-256]  # bounded: a flood before the mission must not grow memory
 
@@ -413,9 +415,11 @@ class Runtime:
     on the way out (normal end, failsafe, signal or exception).
     """
 
-    def __init__(self, config: AgentConfig, run_dir: Path) -> None:
+    def __init__(self, config: AgentConfig, run_dir: Path,
+                 metadata: dict[str, str] | None = None) -> None:
         self.config = config
         self.run_dir = Path(run_dir)
+        self.metadata = dict(metadata or {})
         self._stop_signals = 0
         self._wake_r: socket.socket | None = None
 
@@ -438,7 +442,9 @@ class Runtime:
                                 signing_key=_read_signing_key(cfg.autopilot.signing_key_file))
         logger = RunLogger(self.run_dir, cfg.agent, metadata={
             "role": cfg.role, "sysid": str(cfg.sysid), "scenario": cfg.scenario,
-            "run_epoch_unix_s": repr(epoch), "loop_rate_hz": repr(cfg.loop_rate_hz)})
+            "run_epoch_unix_s": repr(epoch), "loop_rate_hz": repr(cfg.loop_rate_hz),
+            "shell": "bench" if cfg.autopilot.url.startswith("udp") else "flight",
+            **self.metadata})
         radio = None
         wake_r, wake_w = socket.socketpair()
         wake_r.setblocking(False)
@@ -485,7 +491,7 @@ class Runtime:
             t = clock()
             tick_start = time.perf_counter()
             telemetry = link.poll(t)
-            inbox = [r.msg for r in radio.poll(t)] if radio is not None else []
+            inbox = radio.poll(t) if radio is not None else []
             out = core.step(t, telemetry, inbox, self._stop_signals > 0)
             for cmd in out.commands:
                 link.send_command(cmd)
@@ -513,7 +519,8 @@ class Runtime:
                                         "jitter_s": t - deadline})
             if t >= t_next_stats:
                 summary = stats.summary(time.process_time(), time.monotonic())
-                summary.update(frames_in=link.counters.frames_in,
+                summary.update(chunks_in=link.counters.chunks_in,
+                               frames_in=link.counters.frames_in,
                                malformed_in=link.counters.malformed_in,
                                phase=out.phase.value)
                 if t >= 0.0:
@@ -654,7 +661,12 @@ def run(args: argparse.Namespace) -> int:
         return 0
     run_dir = args.run_dir or (cfg.log_dir / (cfg.run_name or time.strftime(
         "%Y%m%d-%H%M%S", time.gmtime()) + f"-{parts.scenario_name}"))
-    rt = Runtime(cfg, run_dir)
+    sc = parts.scenario
+    rt = Runtime(cfg, run_dir, metadata={
+        "s_min_m": repr(float(sc.separation.s_min_m)),
+        "s_max_m": repr(float(sc.separation.s_max_m)),
+        "seed": str(int(sc.seed)), "duration_s": repr(parts.duration_s),
+        "scenario": json.dumps(sc.name)})
     code = rt.run(lambda t0, _radio: build_core(cfg, parts, t0))
     print(f"giveway onboard: {cfg.agent}: finished with code {code}; log in {run_dir}",
           file=sys.stderr)

@@ -1,0 +1,357 @@
+"""``giveway bench [SCENARIO]``: a bench run on loopback, the README's main command.
+
+Starts, as separate processes on this machine, two ``giveway sim-bridge`` vehicles (the
+PX4-like MAVLink vehicles), the radio emulator (``sim_bridge.radio_emulator``, the
+channel model between the agents, fed with the vehicles' true positions) and two
+``giveway onboard`` processes (stand-on and give-way) configured exactly as on a
+companion computer; flies the scenario in real time; stops everything; writes
+``summary.json`` computed from the agents' MCAP logs with ``offboard.analysis.analyze``
+and prints the analysis summary.
+
+Lifetimes: every child gets its own process group and ``PR_SET_PDEATHSIG`` (SIGTERM when
+the bench dies, even by SIGKILL), and the bench stops every group it started on the way
+out (normal end, Ctrl-C, SIGTERM, a crash of one part), SIGTERM first and SIGKILL after
+a grace period, so no orphan keeps a port.  A vehicle or the emulator that dies aborts
+the run; an onboard process that dies is reported and the other agent flies on (its
+control unit's reactive fallback is what the kill test checks).
+
+Time base: one epoch (UNIX time of ``t = 0``, the mission start) is passed to both
+onboard processes, so their logs align; pre-flight (arm, OFFBOARD, take-off) uses the
+``PREFLIGHT_S`` before it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from onboard.agent_config import dump_agent_config
+
+PREFLIGHT_S = 12.0          # connect + arm + 1 s pre-stream + OFFBOARD + take-off to ~2 m
+SHUTDOWN_GRACE_S = 8.0      # onboard lands and closes its log within this after SIGTERM
+MAVLINK_BASE_PORT = 14540   # vehicle N sends to MAVLINK_BASE_PORT + N - 1 (PX4 SITL ports)
+RADIO_BASE_PORT = 15100
+STAND_ON_SYSID, GIVE_WAY_SYSID = 1, 2
+_PR_SET_PDEATHSIG = 1
+
+
+class PortTaken(RuntimeError):
+    """A UDP port the bench needs is in use; the message names it."""
+
+
+@dataclass(frozen=True, slots=True)
+class BenchPorts:
+    """UDP ports of one bench run on 127.0.0.1."""
+
+    mavlink: tuple[int, int]        # onboard processes listen; vehicles send here
+    emulator_in: tuple[int, int]    # agents' radios send to these emulator ports
+    radio: tuple[int, int]          # agents' radios listen here
+    truth: int                      # vehicles send true states to the emulator here
+
+    @classmethod
+    def from_bases(cls, mavlink_base: int, radio_base: int) -> BenchPorts:
+        return cls(mavlink=(mavlink_base + STAND_ON_SYSID - 1, mavlink_base + GIVE_WAY_SYSID - 1),
+                   emulator_in=(radio_base, radio_base + 1),
+                   radio=(radio_base + 2, radio_base + 3), truth=radio_base + 4)
+
+    def all(self) -> list[tuple[str, int]]:
+        return [("onboard MAVLink (stand-on)", self.mavlink[0]),
+                ("onboard MAVLink (give-way)", self.mavlink[1]),
+                ("radio emulator (stand-on side)", self.emulator_in[0]),
+                ("radio emulator (give-way side)", self.emulator_in[1]),
+                ("stand-on radio", self.radio[0]), ("give-way radio", self.radio[1]),
+                ("radio emulator truth", self.truth)]
+
+
+def check_ports_free(ports: BenchPorts, host: str = "127.0.0.1") -> None:
+    """Raise :class:`PortTaken` naming the first UDP port that cannot be bound."""
+    for what, port in ports.all():
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            try:
+                s.bind((host, port))
+            except OSError as exc:
+                raise PortTaken(
+                    f"UDP port {port} ({what}) is taken ({exc.strerror}): another bench, PX4 "
+                    f"SITL or QGroundControl may be running; stop it or pass "
+                    f"--mavlink-base-port / --radio-base-port") from None
+
+
+def _set_pdeathsig() -> None:
+    """In the child before exec: die with SIGTERM when the bench process dies."""
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:
+        pass  # not Linux: the process-group cleanup in the bench still applies
+
+
+@dataclass
+class Child:
+    name: str
+    proc: subprocess.Popen
+    critical: bool
+    log_path: Path
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+
+@dataclass
+class Launcher:
+    """Starts children in their own process groups and stops every one of them."""
+
+    log_dir: Path
+    children: list[Child] = field(default_factory=list)
+
+    def start(self, name: str, argv: Sequence[str], critical: bool) -> Child:
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        log_path = self.log_dir / f"{name}.log"
+        with open(log_path, "wb") as log:
+            proc = subprocess.Popen(list(argv), stdin=subprocess.DEVNULL, stdout=log,
+                                    stderr=subprocess.STDOUT, start_new_session=True,
+                                    preexec_fn=_set_pdeathsig)
+        child = Child(name, proc, critical, log_path)
+        self.children.append(child)
+        return child
+
+    def stop(self, names: Sequence[str] | None = None, grace_s: float = SHUTDOWN_GRACE_S
+             ) -> None:
+        """SIGTERM the process groups (all, or ``names``), SIGKILL what outlives ``grace_s``."""
+        chosen = [c for c in self.children if names is None or c.name in names]
+        for c in chosen:
+            _signal_group(c.proc, signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        for c in chosen:
+            try:
+                c.proc.wait(timeout=max(deadline - time.monotonic(), 0.05))
+            except subprocess.TimeoutExpired:
+                pass
+        for c in chosen:
+            # Also the group: a grandchild must not survive its parent.
+            _signal_group(c.proc, signal.SIGKILL)
+            if c.proc.poll() is None:
+                c.proc.wait(timeout=5.0)
+
+
+def _signal_group(proc: subprocess.Popen, sig: int) -> None:
+    try:
+        os.killpg(proc.pid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "offboard.cli", *args]
+
+
+def _start_xy(spec: Any, t: float = 0.0) -> np.ndarray:
+    path = spec.path
+    if path is None:
+        raise ValueError("the bench flies waypoint scenarios (relay kind) only for now")
+    return np.asarray(path.points_m[0], dtype=float)
+
+
+def write_configs(run_dir: Path, scenario_arg: str, scenario: Any, ports: BenchPorts,
+                  epoch: float, loop_rate_hz: float, duration_s: float) -> dict[str, Path]:
+    """Agent configs, emulator config and the shared key, in ``run_dir/bench/``."""
+    from onboard.messages import generate_psk, write_psk
+
+    cfg_dir = run_dir / "bench"
+    cfg_dir.mkdir(parents=True, exist_ok=True)
+    key = cfg_dir / "link.psk"
+    if not key.exists():
+        write_psk(key, generate_psk())
+    paths: dict[str, Path] = {}
+    roles = (("stand_on", STAND_ON_SYSID, GIVE_WAY_SYSID, scenario.standon, 0),
+             ("give_way", GIVE_WAY_SYSID, STAND_ON_SYSID, scenario.giveway, 1))
+    for role, sysid, peer, spec, i in roles:
+        start = _start_xy(spec)
+        values = {
+            "role": role, "sysid": sysid, "scenario": scenario_arg, "vehicle": spec.vehicle,
+            "loop_rate_hz": float(loop_rate_hz), "log_dir": str(run_dir),
+            "run_epoch_unix_s": float(epoch), "duration_s": float(duration_s),
+            "autopilot": {"url": f"udp://127.0.0.1:{ports.mavlink[i]}",
+                          "origin_enu_m": [float(start[0]), float(start[1]), 0.0]},
+            "radio": {"local": f"127.0.0.1:{ports.radio[i]}",
+                      "peer": f"127.0.0.1:{ports.emulator_in[i]}", "peer_sysid": peer,
+                      "key_file": str(key)},
+        }
+        paths[role] = cfg_dir / f"{role}.toml"
+        paths[role].write_text(dump_agent_config(values))
+    emulator = {
+        "host": "127.0.0.1", "truth_port": ports.truth, "seed": int(scenario.seed),
+        "channel": scenario.channel.file, "out_dir": str(cfg_dir),
+        "extra_delay_s": float(scenario.channel.extra_delay_s),
+    }
+    lines = [f"{k} = {json.dumps(v)}" for k, v in emulator.items()]
+    for role, sysid, _, _, i in roles:
+        lines += ["", "[[agents]]", f'name = "{role}"', f"sysid = {sysid}",
+                  f"listen_port = {ports.emulator_in[i]}",
+                  f'forward_to = "127.0.0.1:{ports.radio[i]}"']
+    paths["emulator"] = cfg_dir / "emulator.toml"
+    paths["emulator"].write_text("\n".join(lines) + "\n")
+    return paths
+
+
+def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
+              duration_s: float | None = None, loop_rate_hz: float = 100.0,
+              mavlink_base_port: int = MAVLINK_BASE_PORT,
+              radio_base_port: int = RADIO_BASE_PORT, preflight_s: float = PREFLIGHT_S,
+              kill: tuple[str, float] | None = None, echo: Any = print) -> dict[str, Any]:
+    """Fly one bench run; return the summary written to ``summary.json``.
+
+    ``kill = (role, t)`` SIGKILLs that agent's onboard process at mission time ``t`` [s]
+    (the kill test).  Raises :class:`PortTaken` before starting anything if a port is in
+    use, ``RuntimeError`` if a vehicle or the radio emulator dies.
+    """
+    from offboard.scenarios import load_scenario
+
+    if speed != 1.0:
+        raise ValueError("--speed: the onboard processes and the radio emulator run on the "
+                         "wall clock, so the bench runs in real time only (speed 1)")
+    scenario = load_scenario(scenario_arg)
+    duration = float(duration_s if duration_s is not None else scenario.duration_s)
+    ports = BenchPorts.from_bases(mavlink_base_port, radio_base_port)
+    check_ports_free(ports)
+    run_dir = out or Path("flight_logs") / (time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+                                             + f"-bench-{scenario.name}")
+    run_dir = Path(run_dir).resolve()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    wall0 = time.monotonic()
+    epoch = time.time() + preflight_s
+    paths = write_configs(run_dir, scenario_arg, scenario, ports, epoch, loop_rate_hz, duration)
+    launcher = Launcher(run_dir / "bench")
+    stopped: list[str] = []
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    old_term = signal.signal(signal.SIGTERM, on_signal)
+    try:
+        launcher.start("radio_emulator", [sys.executable, "-m", "sim_bridge.radio_emulator",
+                                          "--config", str(paths["emulator"])], critical=True)
+        for role, sysid, spec, i in (("stand_on", STAND_ON_SYSID, scenario.standon, 0),
+                                     ("give_way", GIVE_WAY_SYSID, scenario.giveway, 1)):
+            start = _start_xy(spec)
+            launcher.start(f"vehicle_{role}", _cli(
+                "sim-bridge", "--sysid", str(sysid), "--vehicle", spec.vehicle,
+                "--mavlink", f"udpout:127.0.0.1:{ports.mavlink[i]}",
+                "--spawn-enu", f"{start[0]},{start[1]}",
+                "--truth-to", f"127.0.0.1:{ports.truth}"), critical=True)
+        for role in ("stand_on", "give_way"):
+            launcher.start(f"onboard_{role}", _cli(
+                "onboard", "--config", str(paths[role]), "--run-dir", str(run_dir)),
+                critical=False)
+        echo(f"bench: {scenario.name}, {duration:g} s mission after {preflight_s:g} s "
+             f"pre-flight; run folder {run_dir}")
+        _supervise(launcher, epoch, duration, kill, echo)
+    finally:
+        signal.signal(signal.SIGTERM, old_term)
+        # Onboard first (they land and close their logs), then vehicles and emulator.
+        launcher.stop([c.name for c in launcher.children if c.name.startswith("onboard")])
+        launcher.stop()
+        stopped = [f"{c.name}={c.proc.returncode}" for c in launcher.children]
+    summary = summarize(run_dir, scenario, duration, time.monotonic() - wall0)
+    summary["processes"] = stopped
+    from onboard.flightlog import write_summary
+
+    write_summary(run_dir, summary)
+    return summary
+
+
+def _supervise(launcher: Launcher, epoch: float, duration: float,
+               kill: tuple[str, float] | None, echo: Any) -> None:
+    """Wait for both onboard processes to finish; abort when a critical part dies."""
+    end = epoch + duration + SHUTDOWN_GRACE_S + 10.0
+    onboard = [c for c in launcher.children if c.name.startswith("onboard")]
+    reported: set[str] = set()
+    while time.time() < end:
+        for c in launcher.children:
+            if c.critical and not c.alive():
+                raise RuntimeError(f"{c.name} exited with code {c.proc.returncode}; see "
+                                   f"{c.log_path}")
+            if not c.critical and not c.alive() and c.name not in reported:
+                reported.add(c.name)
+                t = time.time() - epoch
+                if t < duration - 0.5:
+                    echo(f"bench: {c.name} exited at t = {t:.1f} s with code "
+                         f"{c.proc.returncode}; the other agent flies on")
+        if kill is not None and time.time() - epoch >= kill[1]:
+            victim = next(c for c in onboard if c.name == f"onboard_{kill[0]}")
+            _signal_group(victim.proc, signal.SIGKILL)
+            kill = None
+        if all(not c.alive() for c in onboard):
+            return
+        time.sleep(0.1)
+    echo("bench: onboard processes did not finish in time; stopping them")
+
+
+def summarize(run_dir: Path, scenario: Any, duration_s: float, wall_s: float) -> dict:
+    """``summary.json`` from the MCAP logs via ``offboard.analysis.analyze``."""
+    from offboard.analysis import analyze
+
+    m = analyze(run_dir)
+    sep = m.separation or {}
+    tracking = m.tracking or {}
+    track_max = [v.get("max_m") for v in tracking.values() if isinstance(v, dict)]
+    msgs = (m.messages or {}).get("by_direction_kind", {})
+    return {
+        "scenario": scenario.name, "seed": int(scenario.seed), "duration_s": duration_s,
+        "s_min_m": scenario.separation.s_min_m, "s_max_m": scenario.separation.s_max_m,
+        "min_separation_m": sep.get("min_separation_m"),
+        "max_separation_m": sep.get("max_separation_m"),
+        "violations_min": sep.get("violations_min"), "violations_max": sep.get("violations_max"),
+        "messages": msgs, "events": (m.events or {}).get("by_type", {}),
+        "max_tracking_error_m": max((v for v in track_max if v is not None), default=None),
+        "wall_s": wall_s, "shell": "bench", "notes": m.notes,
+        "loop": m.loop,
+    }
+
+
+def add_cli(sub: Any) -> None:
+    p = sub.add_parser("bench", help="fly a scenario on loopback: 2 sim vehicles, radio "
+                       "emulator, 2 onboard processes", description=__doc__.split("\n\n")[0])
+    p.add_argument("scenario", nargs="?", default="relay", help="scenario name or path")
+    p.add_argument("--out", type=Path, default=None, help="run folder")
+    p.add_argument("--speed", type=float, default=1.0,
+                   help="time factor (only 1: the onboard processes run on the wall clock)")
+    p.add_argument("--duration", type=float, default=None,
+                   help="fly only the first DURATION s of the scenario")
+    p.add_argument("--loop-rate", type=float, default=100.0, help="onboard loop rate [Hz]")
+    p.add_argument("--mavlink-base-port", type=int, default=MAVLINK_BASE_PORT)
+    p.add_argument("--radio-base-port", type=int, default=RADIO_BASE_PORT)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        summary = run_bench(args.scenario, args.out, speed=args.speed,
+                            duration_s=args.duration, loop_rate_hz=args.loop_rate,
+                            mavlink_base_port=args.mavlink_base_port,
+                            radio_base_port=args.radio_base_port)
+    except PortTaken as exc:
+        print(f"giveway bench: {exc}", file=sys.stderr)
+        return 3
+    except (ValueError, RuntimeError, OSError) as exc:
+        print(f"giveway bench: {exc}", file=sys.stderr)
+        return 2
+    keys = ("scenario", "duration_s", "s_min_m", "s_max_m", "min_separation_m",
+            "max_separation_m", "violations_min", "violations_max", "max_tracking_error_m",
+            "wall_s")
+    for k in keys:
+        print(f"{k:>22}: {summary.get(k)}")
+    ok = summary.get("violations_min") == 0 and summary.get("min_separation_m") is not None
+    return 0 if ok else 1

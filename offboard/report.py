@@ -10,30 +10,26 @@ from __future__ import annotations
 import base64
 import html
 import json
-import math
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from offboard.analysis import Metrics
+from onboard.flightlog import jsonable
 
 __all__ = ["to_json_ready", "write_outputs", "write_report"]
 
 
+def _drop_series(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {k: _drop_series(v) for k, v in obj.items() if k != "series"}
+    if isinstance(obj, list | tuple):
+        return [_drop_series(v) for v in obj]
+    return obj
+
+
 def to_json_ready(obj: Any) -> Any:
     """Drop ``series`` (plot data) and turn numpy and non-finite values into JSON values."""
-    if isinstance(obj, dict):
-        return {str(k): to_json_ready(v) for k, v in obj.items() if k != "series"}
-    if isinstance(obj, list | tuple):
-        return [to_json_ready(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return to_json_ready(obj.tolist())
-    if isinstance(obj, np.generic):
-        return to_json_ready(obj.item())
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
+    return jsonable(_drop_series(obj))
 
 
 def write_outputs(metrics: Metrics, out_dir: str | Path, *, plots: bool = True) -> Path:

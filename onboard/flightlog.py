@@ -56,6 +56,7 @@ __all__ = [
     "UnsupportedFormatError",
     "read_agent_log",
     "read_run",
+    "jsonable",
     "write_summary",
 ]
 
@@ -199,6 +200,12 @@ def _sanitize(obj: Any) -> tuple[Any, int]:
         items = [_sanitize(v) for v in obj]
         return [v for v, _ in items], sum(m for _, m in items)
     return _sanitize(_json_default(obj))
+
+
+def jsonable(obj: Any) -> Any:
+    """``obj`` as plain JSON values: numpy arrays/scalars and dataclasses converted,
+    non-finite floats as ``None`` (the run folder's rule, shared by summaries and results)."""
+    return _sanitize(obj)[0]
 
 
 def _encode(record: Mapping[str, Any]) -> tuple[bytes, int]:

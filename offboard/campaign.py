@@ -1,0 +1,427 @@
+"""Monte Carlo campaigns over seeds and a scenario's ``[campaign]`` ranges (``giveway campaign``).
+
+Run ``i`` of a campaign is fully determined by ``(scenario, base_seed, i)``: its simulator
+seed is ``base_seed + i`` and its parameter values are drawn from the scenario's ranges by
+a generator seeded with ``SeedSequence([base_seed, i])``, so the results do not depend on
+how many jobs run, in which order they finish, or on resuming. Each run is one call of the
+lockstep simulator ``sim_bridge.lockstep.run(scenario, seed, out_dir=...) -> summary``.
+
+Results are appended to ``OUT/results.jsonl`` as each run ends (one JSON object per line,
+flushed); a rerun with the same campaign skips the indices already there (resumable; a
+line cut by a kill is ignored and its run redone). ``OUT/campaign.json`` records the
+configuration, and a rerun with a different one is refused. At the end, an aggregate
+table (``aggregate.json``, ``aggregate.md``) and plots are written.
+
+Engines: ``local`` (a process pool; in-process for one job) and ``ray`` (imported only
+when asked; ``ray.init()`` joins the cluster named by ``RAY_ADDRESS`` or starts a local one).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from onboard.flightlog import jsonable
+
+__all__ = [
+    "DEFAULT_RUNNER",
+    "CampaignConfig",
+    "RunSpec",
+    "add_cli",
+    "aggregate",
+    "plan_runs",
+    "read_results",
+    "run",
+    "run_campaign",
+]
+
+#: ``module:function`` of the simulator entry point; a string so workers import it.
+DEFAULT_RUNNER = "sim_bridge.lockstep:run"
+RESULTS_FILE = "results.jsonl"
+CONFIG_FILE = "campaign.json"
+PERIODIC_BASELINE_RATE_HZ = 10.0  # the baseline of issue 5 (offboard.analysis uses the same)
+ENGINES = ("local", "ray")
+
+
+@dataclass(frozen=True, slots=True)
+class CampaignConfig:
+    """What defines a campaign's runs (stored in ``campaign.json``; a resume must match).
+
+    Attributes
+    ----------
+    scenario : str
+        Scenario name or path, as given to ``offboard.scenarios.load_scenario``.
+    base_seed : int
+        Run ``i`` uses simulator seed ``base_seed + i``.
+    ranges : dict
+        ``{"dotted.path": [lo, hi]}`` sampled uniformly per run (the scenario's
+        ``[campaign]`` table).
+    keep_runs : bool
+        Write each run's folder under ``OUT/runs/``.
+    """
+
+    scenario: str
+    base_seed: int
+    ranges: dict[str, list[float]]
+    keep_runs: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class RunSpec:
+    """One run: index, simulator seed, parameter overrides, output folder (or None)."""
+
+    index: int
+    seed: int
+    overrides: dict[str, float]
+    out_dir: str | None = None
+
+
+def plan_runs(config: CampaignConfig, n_runs: int, out: Path | None = None) -> list[RunSpec]:
+    """The first ``n_runs`` runs of ``config`` (pure: same inputs, same specs)."""
+    if not (isinstance(n_runs, int) and n_runs >= 1):
+        raise ValueError(f"runs must be an integer >= 1, got {n_runs!r}")
+    specs = []
+    for i in range(n_runs):
+        rng = np.random.default_rng(np.random.SeedSequence([config.base_seed, i]))
+        overrides = {k: float(rng.uniform(lo, hi)) for k, (lo, hi) in sorted(config.ranges.items())}
+        run_dir = str(out / "runs" / f"run_{i:05d}") if (out and config.keep_runs) else None
+        specs.append(RunSpec(i, config.base_seed + i, overrides, run_dir))
+    return specs
+
+
+# --------------------------------------------------------------------------- one run
+
+_SCENARIO_CACHE: dict[str, Any] = {}
+
+
+def _resolve(ref: str) -> Callable[..., Any]:
+    module, _, name = ref.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def execute(scenario: str, spec: RunSpec, runner: str = DEFAULT_RUNNER) -> dict[str, Any]:
+    """Run one spec in this process; returns its result record (never raises for a run).
+
+    A run that raises is recorded with ``error`` (type and message) so the campaign goes
+    on and the failure is counted; its index is redone on resume.
+    """
+    from offboard.scenarios import apply_overrides, load_scenario
+
+    base = _SCENARIO_CACHE.get(scenario)
+    if base is None:
+        base = _SCENARIO_CACHE[scenario] = load_scenario(scenario)
+    wall0 = time.perf_counter()  # shell code: timing the run is the point here
+    record: dict[str, Any] = {"index": spec.index, "seed": spec.seed, "overrides": spec.overrides}
+    try:
+        scen = apply_overrides(base, spec.overrides)
+        summary = _resolve(runner)(scen, spec.seed, out_dir=spec.out_dir)
+        record["summary"] = jsonable(dict(summary))
+        record["error"] = None
+    except Exception as exc:  # noqa: BLE001 - one failing run must not end the campaign
+        record["summary"] = None
+        record["error"] = f"{type(exc).__name__}: {exc}"
+    record["wall_s"] = time.perf_counter() - wall0
+    return record
+
+
+def _execute_packed(args: tuple[str, RunSpec, str]) -> dict[str, Any]:
+    return execute(*args)
+
+
+def _local(scenario: str, specs: list[RunSpec], jobs: int, runner: str) -> Iterator[dict]:
+    if jobs == 1:
+        for spec in specs:
+            yield execute(scenario, spec, runner)
+        return
+    import multiprocessing
+
+    # spawn: workers start clean (no inherited locks, RNG or file handles from the parent).
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+        futures = [pool.submit(_execute_packed, (scenario, s, runner)) for s in specs]
+        for f in as_completed(futures):
+            yield f.result()
+
+
+def _ray(scenario: str, specs: list[RunSpec], jobs: int, runner: str) -> Iterator[dict]:
+    try:
+        import ray
+    except ImportError:
+        raise ValueError("engine 'ray' needs the optional dependency: pip install "
+                         "'giveway[ray]'") from None
+    if not ray.is_initialized():
+        ray.init(num_cpus=jobs if "RAY_ADDRESS" not in os.environ else None,
+                 include_dashboard=False, log_to_driver=False)
+    remote = ray.remote(_execute_packed)
+    pending = [remote.remote((scenario, s, runner)) for s in specs]
+    while pending:
+        done, pending = ray.wait(pending, num_returns=1)
+        yield ray.get(done[0])
+
+
+# --------------------------------------------------------------------------- campaign
+
+
+def read_results(out: Path) -> list[dict[str, Any]]:
+    """Records of ``out/results.jsonl``; a line cut short by a kill is skipped."""
+    path = Path(out) / RESULTS_FILE
+    if not path.exists():
+        return []
+    records = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(rec, dict) and "index" in rec:
+            records.append(rec)
+    return records
+
+
+def _check_config(out: Path, config: CampaignConfig) -> None:
+    path = out / CONFIG_FILE
+    mine = json.loads(json.dumps(asdict(config)))
+    if path.exists():
+        theirs = json.loads(path.read_text(encoding="utf-8"))
+        if theirs != mine:
+            raise ValueError(
+                f"{out} holds a different campaign ({CONFIG_FILE}: {theirs}); use another --out "
+                f"to run {mine}")
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(mine, indent=2) + "\n", encoding="utf-8")
+
+
+def run_campaign(
+    config: CampaignConfig,
+    n_runs: int,
+    out: str | Path,
+    *,
+    jobs: int = 1,
+    engine: str = "local",
+    runner: str = DEFAULT_RUNNER,
+    progress: bool = True,
+) -> list[dict[str, Any]]:
+    """Run (or resume) a campaign; returns every record of runs ``0 .. n_runs-1`` by index.
+
+    Parameters
+    ----------
+    config : CampaignConfig
+    n_runs : int
+        Number of runs (indices ``0 .. n_runs-1``); raising it later extends the campaign.
+    out : path
+        Campaign folder (``results.jsonl``, ``campaign.json``, aggregate outputs).
+    jobs : int
+        Parallel workers, >= 1.
+    engine : {"local", "ray"}
+    runner : str
+        ``module:function`` with the lockstep signature (default the simulator).
+    progress : bool
+        Show a tqdm progress bar with ETA on stderr.
+    """
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
+    if not (isinstance(jobs, int) and jobs >= 1):
+        raise ValueError(f"jobs must be an integer >= 1, got {jobs!r}")
+    out = Path(out)
+    _check_config(out, config)
+    done = {r["index"]: r for r in read_results(out) if r.get("error") is None}
+    specs = [s for s in plan_runs(config, n_runs, out) if s.index not in done]
+    from tqdm import tqdm
+
+    bar = tqdm(total=n_runs, initial=n_runs - len(specs), unit="run", disable=not progress,
+               desc=f"campaign {Path(config.scenario).stem}", file=sys.stderr)
+    source = _local if engine == "local" else _ray
+    with open(out / RESULTS_FILE, "a", encoding="utf-8") as f, bar:
+        for rec in source(config.scenario, specs, jobs, runner):
+            f.write(json.dumps(rec, allow_nan=False) + "\n")
+            f.flush()  # a killed campaign keeps every finished run
+            done[rec["index"]] = rec
+            bar.update(1)
+            if rec["error"]:
+                bar.write(f"run {rec['index']} (seed {rec['seed']}) failed: {rec['error']}")
+    return [done[i] for i in sorted(done) if i < n_runs]
+
+
+# --------------------------------------------------------------------------- aggregate
+
+
+def _q(x: Iterable[float], qs=(0.0, 0.01, 0.05, 0.5, 0.95, 1.0)) -> dict[str, float] | None:
+    a = np.array([v for v in x if v is not None and math.isfinite(v)], float)
+    if len(a) == 0:
+        return None
+    return {("min" if q == 0 else "max" if q == 1 else f"p{round(q * 100)}"):
+            float(np.quantile(a, q)) for q in qs}
+
+
+def _tx_total(summary: Mapping[str, Any]) -> int | None:
+    msgs = summary.get("messages")
+    if not isinstance(msgs, dict):
+        return None
+    if "tx" in msgs and isinstance(msgs["tx"], dict):
+        return int(sum(msgs["tx"].values()))
+    return int(sum(v.get("tx", 0) for v in msgs.values() if isinstance(v, dict)))
+
+
+@dataclass(frozen=True, slots=True)
+class Aggregate:
+    """Campaign totals (see ``aggregate``); ``table`` rows are (quantity, value) strings."""
+
+    runs: int
+    failed: int
+    runs_violating_min: int
+    runs_violating_max: int
+    failure_rate_upper_95: float | None
+    min_separation_m: dict[str, float] | None
+    messages_per_run: dict[str, float] | None
+    baseline_messages_per_run: float | None
+    events_per_run: dict[str, float]
+    wall_s: dict[str, float] | None
+    rows: list[dict[str, Any]] = field(default_factory=list)
+
+
+def aggregate(records: list[dict[str, Any]]) -> Aggregate:
+    """Violations, minimum-separation quantiles, messages against the baseline, events, wall.
+
+    ``failure_rate_upper_95`` is the exact one-sided 95 % Clopper-Pearson bound on the rate
+    of runs with ``s < s_min`` (``1 - 0.05^(1/N)`` when none is seen: the "3/N" rule).
+    """
+    from scipy.stats import beta
+
+    ok = [r for r in records if r.get("error") is None and r.get("summary")]
+    sums = [r["summary"] for r in ok]
+    n = len(ok)
+    v_min = sum(1 for s in sums if (s.get("violations_min") or 0) > 0)
+    v_max = sum(1 for s in sums if (s.get("violations_max") or 0) > 0)
+    upper = float(beta.ppf(0.95, v_min + 1, n - v_min)) if n and v_min < n else (
+        1.0 if n else None)
+    events: dict[str, list[int]] = {}
+    for s in sums:
+        for k, v in (s.get("events") or {}).items():
+            events.setdefault(k, []).append(int(v))
+    durations = [s.get("duration_s") for s in sums if s.get("duration_s")]
+    rows = [{"index": r["index"], "seed": r["seed"], **r["overrides"],
+             "violations_min": r["summary"].get("violations_min"),
+             "violations_max": r["summary"].get("violations_max"),
+             "min_separation_m": r["summary"].get("min_separation_m"),
+             "messages_tx": _tx_total(r["summary"]), "wall_s": r.get("wall_s")} for r in ok]
+    return Aggregate(
+        runs=n,
+        failed=len(records) - n,
+        runs_violating_min=v_min,
+        runs_violating_max=v_max,
+        failure_rate_upper_95=upper,
+        min_separation_m=_q(s.get("min_separation_m") for s in sums),
+        messages_per_run=_q(_tx_total(s) for s in sums),
+        baseline_messages_per_run=(PERIODIC_BASELINE_RATE_HZ * float(np.mean(durations))
+                                   if durations else None),
+        events_per_run={k: float(np.sum(v)) / n for k, v in sorted(events.items())} if n else {},
+        wall_s=_q(r.get("wall_s") for r in ok),
+        rows=rows,
+    )
+
+
+def write_aggregate(agg: Aggregate, out: Path, *, plots: bool = True) -> Path:
+    """``aggregate.json``, ``aggregate.md`` and (if ``plots``) histograms; returns the .md."""
+    data = jsonable(asdict(agg))
+    (out / "aggregate.json").write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
+
+    def f(d: Mapping[str, float] | None) -> str:
+        return ", ".join(f"{k} {v:.4g}" for k, v in d.items()) if d else "n/a"
+
+    lines = ["# Campaign aggregate", "", "| quantity | value |", "|---|---|",
+             f"| runs (failed) | {agg.runs} ({agg.failed}) |",
+             f"| runs with s < s_min | {agg.runs_violating_min} |",
+             f"| runs with s > s_max | {agg.runs_violating_max} |",
+             f"| 95 % upper bound, rate of s < s_min | {agg.failure_rate_upper_95} |",
+             f"| min separation [m] | {f(agg.min_separation_m)} |",
+             f"| messages sent per run | {f(agg.messages_per_run)} |",
+             f"| periodic 10 Hz baseline per run | {agg.baseline_messages_per_run} |",
+             f"| events per run | {f(agg.events_per_run)} |",
+             f"| wall time per run [s] | {f(agg.wall_s)} |", ""]
+    if plots and agg.rows:
+        lines += [f"![{p.stem}]({p.name})" for p in _plots(agg, out)]
+    path = out / "aggregate.md"
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return path
+
+
+def _plots(agg: Aggregate, out: Path) -> list[Path]:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    paths = []
+    seps = [r["min_separation_m"] for r in agg.rows if r["min_separation_m"] is not None]
+    fig = Figure(figsize=(6, 3.5))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    ax.hist(seps, bins=30, color="tab:blue")
+    ax.set(xlabel="minimum separation [m]", ylabel="runs", title="Minimum separation per run")
+    fig.savefig(out / "min_separation_hist.png", dpi=110, bbox_inches="tight")
+    paths.append(out / "min_separation_hist.png")
+    loss_key = next((k for k in agg.rows[0] if k.endswith("loss")), None)
+    if loss_key is not None:
+        fig = Figure(figsize=(6, 3.5))
+        FigureCanvasAgg(fig)
+        ax = fig.add_subplot()
+        x = [r[loss_key] for r in agg.rows]
+        ax.plot(x, [r["violations_min"] for r in agg.rows], "o", ms=3, label="steps s < s_min")
+        ax.plot(x, [r["violations_max"] for r in agg.rows], "x", ms=3, label="steps s > s_max")
+        ax.set(xlabel=loss_key, ylabel="violating control steps", title="Loss rate vs violations")
+        ax.legend(fontsize=7)
+        fig.savefig(out / "loss_vs_violations.png", dpi=110, bbox_inches="tight")
+        paths.append(out / "loss_vs_violations.png")
+    return paths
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def add_cli(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("campaign", help="Monte Carlo runs over seeds and the scenario's ranges")
+    p.add_argument("scenario", metavar="SCENARIO", help="scenario name or TOML path")
+    p.add_argument("--runs", type=int, required=True, help="number of runs (>= 1)")
+    p.add_argument("--jobs", type=int, default=1, help="parallel workers (default 1)")
+    p.add_argument("--engine", choices=ENGINES, default="local")
+    p.add_argument("--seed", type=int, default=None,
+                   help="base seed (default the scenario's seed); run i uses seed + i")
+    p.add_argument("--out", type=Path, default=None,
+                   help="campaign folder (default flight_logs/campaign_<scenario>)")
+    p.add_argument("--keep-runs", action="store_true", help="write every run's folder")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-plots", action="store_true")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from offboard.scenarios import campaign_ranges, load_scenario
+
+    try:
+        scen = load_scenario(args.scenario)
+        base_seed = args.seed if args.seed is not None else int(getattr(scen, "seed", 0))
+        config = CampaignConfig(
+            scenario=str(args.scenario), base_seed=base_seed,
+            ranges={k: [float(lo), float(hi)] for k, (lo, hi) in campaign_ranges(scen).items()},
+            keep_runs=bool(args.keep_runs))
+        out = args.out or Path("flight_logs") / f"campaign_{Path(args.scenario).stem}"
+        records = run_campaign(config, args.runs, out, jobs=args.jobs, engine=args.engine,
+                               progress=not args.no_progress)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"giveway campaign: {exc}", file=sys.stderr)
+        return 2
+    agg = aggregate(records)
+    report = write_aggregate(agg, out, plots=not args.no_plots)
+    print(report.read_text(encoding="utf-8").split("\n\n![")[0])
+    return 1 if agg.failed else 0

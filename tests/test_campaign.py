@@ -1,0 +1,142 @@
+"""Monte Carlo campaigns: deterministic plans, resumable results, jobs-independent outcomes."""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+from offboard import campaign
+from offboard.campaign import CampaignConfig, aggregate, plan_runs, read_results, run_campaign
+from offboard.scenarios import campaign_ranges, load_scenario
+
+HAVE_LOCKSTEP = importlib.util.find_spec("sim_bridge.lockstep") is not None
+needs_lockstep = pytest.mark.skipif(not HAVE_LOCKSTEP,
+                                    reason="sim_bridge.lockstep (engineer E) not there yet")
+
+
+def _config(scenario: str = "relay", seed: int = 5) -> CampaignConfig:
+    ranges = campaign_ranges(load_scenario(scenario))
+    return CampaignConfig(scenario, seed, {k: list(v) for k, v in ranges.items()})
+
+
+def test_plan_is_pure_and_within_ranges() -> None:
+    cfg = _config()
+    a, b = plan_runs(cfg, 20), plan_runs(cfg, 20)
+    assert a == b
+    assert plan_runs(cfg, 5) == a[:5]  # extending a campaign keeps its first runs
+    assert [s.seed for s in a] == list(range(5, 25))
+    for spec in a:
+        for key, value in spec.overrides.items():
+            lo, hi = cfg.ranges[key]
+            assert lo <= value <= hi
+    assert a[0].overrides != a[1].overrides
+    assert plan_runs(_config(seed=6), 1)[0].overrides != a[0].overrides
+
+
+@pytest.mark.parametrize("bad", [0, -1, 2.5])
+def test_bad_run_counts_are_rejected(bad) -> None:
+    with pytest.raises(ValueError, match="runs must be"):
+        plan_runs(_config(), bad)
+
+
+def test_bad_engine_and_jobs_are_rejected(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="engine"):
+        run_campaign(_config(), 1, tmp_path, engine="slurm")
+    with pytest.raises(ValueError, match="jobs"):
+        run_campaign(_config(), 1, tmp_path, jobs=0)
+
+
+def test_a_different_campaign_in_the_same_folder_is_refused(tmp_path: Path) -> None:
+    campaign._check_config(tmp_path, _config(seed=1))
+    campaign._check_config(tmp_path, _config(seed=1))  # same: fine (resume)
+    with pytest.raises(ValueError, match="different campaign"):
+        campaign._check_config(tmp_path, _config(seed=2))
+
+
+def test_results_reader_skips_a_line_cut_by_a_kill(tmp_path: Path) -> None:
+    good = {"index": 0, "seed": 1, "overrides": {}, "summary": {}, "error": None}
+    (tmp_path / "results.jsonl").write_text(json.dumps(good) + "\n" + '{"index": 1, "se')
+    assert read_results(tmp_path) == [good]
+
+
+def test_aggregate_counts_and_bounds() -> None:
+    """Aggregation on given records (no simulation): counts, quantiles, Clopper-Pearson."""
+    recs = [{"index": i, "seed": i, "overrides": {"channel.loss": i / 10}, "wall_s": 1.0,
+             "error": None,
+             "summary": {"min_separation_m": 2.0 + i, "violations_min": int(i == 3),
+                         "violations_max": 0, "duration_s": 60.0,
+                         "messages": {"tx": {"request": 10, "stand_on_data": 9}},
+                         "events": {"request": 10}}} for i in range(10)]
+    recs.append({"index": 10, "seed": 10, "overrides": {}, "error": "RuntimeError: x",
+                 "summary": None, "wall_s": 0.1})
+    agg = aggregate(recs)
+    assert (agg.runs, agg.failed, agg.runs_violating_min) == (10, 1, 1)
+    assert agg.min_separation_m["min"] == 2.0 and agg.min_separation_m["max"] == 11.0
+    assert agg.messages_per_run["p50"] == 19 and agg.baseline_messages_per_run == 600.0
+    assert agg.events_per_run == {"request": 10.0}
+    # Exact binomial: P(X <= 1 | n=10, p) = 0.05 at p = 0.3942 (scipy.stats.binom check).
+    from scipy.stats import binom
+
+    assert binom.cdf(1, 10, agg.failure_rate_upper_95) == pytest.approx(0.05, rel=1e-6)
+    none_seen = aggregate([r for r in recs if r["index"] != 3 and r["error"] is None])
+    assert none_seen.failure_rate_upper_95 == pytest.approx(1 - 0.05 ** (1 / 9))
+
+
+# ------------------------------------------------------------------ with the simulator
+
+
+@pytest.fixture(scope="module")
+def short_relay() -> str:
+    """The shipped 60-s relay (a lockstep run takes about a second at the 50x target)."""
+    return "relay"
+
+
+def _strip_wall(records: list[dict]) -> list[dict]:
+    out = []
+    for r in records:
+        r = dict(r)
+        r.pop("wall_s")
+        if r["summary"]:
+            r["summary"] = {k: v for k, v in r["summary"].items() if k != "wall_s"}
+        out.append(r)
+    return out
+
+
+@needs_lockstep
+@pytest.mark.slow
+def test_same_results_whatever_the_jobs_count_and_resume(short_relay: str, tmp_path: Path):
+    cfg = CampaignConfig(short_relay, 11, _config().ranges)
+    one = run_campaign(cfg, 4, tmp_path / "j1", jobs=1, progress=False)
+    two = run_campaign(cfg, 4, tmp_path / "j2", jobs=2, progress=False)
+    assert all(r["error"] is None for r in one), [r["error"] for r in one]
+    assert _strip_wall(one) == _strip_wall(two)
+    # Resume: a larger campaign in the same folder runs only the new indices.
+    lines_before = len(read_results(tmp_path / "j1"))
+    more = run_campaign(cfg, 5, tmp_path / "j1", jobs=1, progress=False)
+    assert len(read_results(tmp_path / "j1")) == lines_before + 1
+    assert _strip_wall(more[:4]) == _strip_wall(one)
+
+
+@needs_lockstep
+def test_cli_runs_and_aggregates(short_relay: str, tmp_path: Path, capsys) -> None:
+    parser = argparse.ArgumentParser()
+    campaign.add_cli(parser.add_subparsers())
+    args = parser.parse_args(["campaign", short_relay, "--runs", "2", "--out",
+                              str(tmp_path), "--no-progress"])
+    assert args.func(args) == 0
+    assert "runs (failed) | 2 (0)" in capsys.readouterr().out
+    assert (tmp_path / "aggregate.json").exists()
+    assert (tmp_path / "min_separation_hist.png").exists()
+
+
+@needs_lockstep
+def test_ray_engine_gives_the_same_results(short_relay: str, tmp_path: Path) -> None:
+    pytest.importorskip("ray", reason="ray is an optional extra, not installed here")
+    cfg = CampaignConfig(short_relay, 11, _config().ranges)
+    local = run_campaign(cfg, 2, tmp_path / "l", progress=False)
+    ray_ = run_campaign(cfg, 2, tmp_path / "r", engine="ray", jobs=2, progress=False)
+    assert _strip_wall(local) == _strip_wall(ray_)

@@ -707,34 +707,54 @@ def load_parts(cfg: AgentConfig) -> Parts:
 
 
 class FlightTracker:
-    """:class:`Tracker` from the autopilot's telemetry and the flatness controller.
+    """:class:`Tracker` from autopilot telemetry, the position filter and the flatness
+    controller.
 
-    The estimate is the autopilot's own (EKF2 on PX4: LOCAL_POSITION_NED, ATTITUDE_
-    QUATERNION), extrapolated to ``t`` at constant velocity over the telemetry age so the
-    controller sees the state of now, not of the last 30 Hz sample.
+    Every new LOCAL_POSITION_NED (position and velocity, 30 Hz on PX4's onboard link) is
+    fused by ``onboard.estimation.PositionFilter``; between fixes the filter predicts to
+    the control step's time, so the controller sees the state of now, and the control unit
+    gets the estimate with its acceleration.  Attitude and body rates come straight from
+    ATTITUDE_QUATERNION (the autopilot's EKF already filtered them).
+
+    Parameters
+    ----------
+    vehicle : VehicleParams
+    dt_s : float
+        Control period [s] (the filter's nominal step).
+    pos_sigma_m, vel_sigma_mps : float
+        Noise of the autopilot's position [m] and velocity [m/s] estimates per axis.
+    accel_noise : float
+        Jerk noise intensity of the filter [m/s^2 per sqrt(s)]: a quadrotor changes its
+        acceleration by several m/s^2 within a second.
     """
 
-    # Beyond this age [s] the extrapolation is not trusted further (PX4 sends 30 Hz).
-    MAX_EXTRAPOLATION_S = 0.1
-
-    def __init__(self, vehicle: Any) -> None:
+    def __init__(self, vehicle: Any, dt_s: float, pos_sigma_m: float = 0.02,
+                 vel_sigma_mps: float = 0.05, accel_noise: float = 5.0) -> None:
         from onboard.controller import ControllerState, FlatnessController
+        from onboard.estimation import PositionFilter
 
         self.controller = FlatnessController(vehicle)
         self.ctrl_state = ControllerState()
+        self.filter = PositionFilter(dt_s, accel_noise, pos_sigma_m, vel_sigma_mps)
         self._pos: ap.LocalPosition | None = None
         self._att: ap.Attitude | None = None
+        self.rejected = 0
 
     def observe(self, position: ap.LocalPosition | None, attitude: ap.Attitude | None) -> None:
-        self._pos, self._att = position, attitude
+        if position is not None and position is not self._pos:
+            if self.filter.t is None or position.t >= self.filter.t:
+                _, report = self.filter.update(position.t, position.p_enu_m, position.v_enu_mps)
+                self.rejected += not report.accepted
+            self._pos = position
+        self._att = attitude
 
     def estimate(self, t: float) -> LocalState | None:
         if self._pos is None:
             return None
-        age = min(max(t - self._pos.t, 0.0), self.MAX_EXTRAPOLATION_S)
+        est = self.filter.predict(max(t, self.filter.t))
         q = self._att.q_wxyz if self._att is not None else np.array([1.0, 0.0, 0.0, 0.0])
-        return LocalState(t=t, p_enu_m=self._pos.p_enu_m + age * self._pos.v_enu_mps,
-                          v_enu_mps=self._pos.v_enu_mps, a_enu_mps2=np.zeros(3), q_wxyz=q)
+        return LocalState(t=t, p_enu_m=est.p_m, v_enu_mps=est.v_mps, a_enu_mps2=est.a_mps2,
+                          q_wxyz=q)
 
     def control(self, t: float, ref: np.ndarray, state: LocalState) -> TrackOutput:
         from onboard.controller import VehicleEstimate
@@ -775,7 +795,7 @@ def build_core(cfg: AgentConfig, parts: Parts, t_start: float) -> OnboardCore:
     sup = ap.SupervisorConfig(heartbeat_timeout_s=cfg.autopilot.heartbeat_timeout_s)
     params = CoreParams(supervisor=sup, origin_enu_m=cfg.autopilot.origin_enu_m,
                         duration_s=parts.duration_s)
-    return OnboardCore(params, guidance, FlightTracker(parts.vehicle), t_start)
+    return OnboardCore(params, guidance, FlightTracker(parts.vehicle, cfg.period_s), t_start)
 
 
 def unit_guidance(cfg: AgentConfig, parts: Parts) -> Guidance:

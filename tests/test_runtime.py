@@ -165,8 +165,8 @@ def _solo_core(t_start, duration_s, hover_m=(0.0, 0.0, 2.0)):
     traj = runtime.Trajectory.hover(np.array(hover_m), 0.0, duration_s)
     params = runtime.CoreParams(supervisor=ap.SupervisorConfig(), origin_enu_m=np.zeros(3),
                                 duration_s=duration_s)
-    return runtime.OnboardCore(params, runtime.SoloGuidance(traj), runtime.FlightTracker(vehicle),
-                               t_start), vehicle
+    tracker = runtime.FlightTracker(vehicle, 0.01)
+    return runtime.OnboardCore(params, runtime.SoloGuidance(traj), tracker, t_start), vehicle
 
 
 # Hover tracking on the software PX4 (no wind, 1 cm sensor noise at most): the flatness
@@ -206,8 +206,9 @@ def test_core_flies_the_software_px4_from_ground_to_hover_and_lands_on_stop():
 
 
 def test_mode_taken_away_mid_flight_stops_streaming_for_good():
-    from onboard import autopilot as ap
     from pymavlink.dialects.v20 import common as mavlink
+
+    from onboard import autopilot as ap
     from sim_bridge.px4_vehicle import Px4Vehicle
 
     core, params = _solo_core(t_start=-12.0, duration_s=30.0)

@@ -323,7 +323,11 @@ class EstimatorConfig:
         Weight of the model's mean round trip in observed round trips (pseudo-count).
     change_factor : float
         Recompute when the blended ``pi_B`` or ``r`` moves by more than this factor from the
-        values of the last estimate (``> 1``).
+        values of the last estimate (``> 1``) ...
+    surprise_sigmas : float
+        ... and the observed count is that many binomial standard deviations away from what
+        the values of the last estimate predict (so that a handful of observations cannot
+        trigger it by chance).
     speed_factor : float
         Recompute when the relative speed falls below ``v_ref / speed_factor`` (``> 1``).
     """
@@ -334,9 +338,11 @@ class EstimatorConfig:
     prior_rtts: float = 20.0
     change_factor: float = 1.5
     speed_factor: float = 2.0
+    surprise_sigmas: float = 3.0
 
     def __post_init__(self) -> None:
-        for name in ("forget_s", "prior_attempts", "prior_retries", "prior_rtts"):
+        for name in ("forget_s", "prior_attempts", "prior_retries", "prior_rtts",
+                     "surprise_sigmas"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0.0):
                 raise ValueError(f"EstimatorConfig.{name} must be finite and > 0, got {v!r}")
@@ -491,9 +497,16 @@ def _blend(
     return pi_b, r
 
 
-def _moved(a: float, b: float, factor: float) -> bool:
-    lo, hi = min(a, b), max(a, b)
-    return hi > factor * lo if lo > 0.0 else hi > 0.0
+def _changed(
+    blended: float, used: float, hits_w: float, n_w: float, cfg: EstimatorConfig
+) -> bool:
+    """Blended probability moved by ``change_factor`` and the hit count is a surprise for it."""
+    lo, hi = min(blended, used), max(blended, used)
+    moved = hi > cfg.change_factor * lo if lo > 0.0 else hi > 0.0
+    # Binomial z-score of the (forgotten) hit count under the used probability; the +1 keeps
+    # it finite for used = 0 or 1.
+    sd = math.sqrt(n_w * used * (1.0 - used) + 1.0)
+    return moved and abs(hits_w - n_w * used) > cfg.surprise_sigmas * sd
 
 
 def estimate(
@@ -541,7 +554,9 @@ def estimate(
     elif s.first_w > 0.0 or s.retry_w > 0.0:
         assert s.used_model is not None
         pi_b, r = _blend(s, s.used_model, cfg)
-        if _moved(pi_b, s.used_pi_b, cfg.change_factor) or _moved(r, s.used_r, cfg.change_factor):
+        if _changed(pi_b, s.used_pi_b, s.first_lost_w, s.first_w, cfg) or _changed(
+            r, s.used_r, s.retry_ok_w, s.retry_w, cfg
+        ):
             reason = "model_change"
     if not reason:
         assert cur is not None

@@ -157,8 +157,11 @@ class EmulatorConfig:
         Distance used until both vehicles have sent truth [m].
     extra_delay_s : float
         Constant delay added to every delivered datagram [s].
-    loss_override : (p_loss, mean_burst_len) or None
-        Forced loss of the scenario studies, passed to the link as ``LossOverride``.
+    loss_override : (p_loss, mean_burst_len, replace) or None
+        Forced per-attempt loss of the scenario studies, passed to the link as
+        ``sim_bridge.channel_sim.LossOverride`` (``replace``: ignore the physical channel).
+    reciprocal : bool
+        One link for both directions (see :func:`default_links`).
     max_in_flight : int
         Datagrams held for delayed forwarding; beyond it new ones are dropped (counted).
     """
@@ -171,7 +174,8 @@ class EmulatorConfig:
     out_dir: Path | None = None
     default_distance_m: float = 10.0
     extra_delay_s: float = 0.0
-    loss_override: tuple[float, float] | None = None
+    loss_override: tuple[float, float, bool] | None = None
+    reciprocal: bool = True
     max_in_flight: int = 4096
 
     def __post_init__(self) -> None:
@@ -189,10 +193,11 @@ class EmulatorConfig:
             if not (isinstance(v, int | float) and lo <= v <= hi):
                 raise EmulatorConfigError(f"{name} must be in [{lo}, {hi}], got {v!r}")
         if self.loss_override is not None:
-            p, burst = self.loss_override
-            if not (0.0 <= p <= 1.0 and burst >= 1.0):
+            p, burst, _ = self.loss_override
+            # LossOverride itself checks that a chain with this burst length exists
+            if not (0.0 <= p < 1.0 and burst >= 1.0):
                 raise EmulatorConfigError(
-                    f"loss_override needs p_loss in [0, 1] and mean_burst_len >= 1, "
+                    f"loss_override needs p_loss in [0, 1) and mean_burst_len >= 1, "
                     f"got {self.loss_override}")
         if not 1 <= self.max_in_flight <= 1_000_000:
             raise EmulatorConfigError(f"max_in_flight must be in [1, 1e6], got "
@@ -215,7 +220,7 @@ def _host_port(text: Any, name: str) -> tuple[str, int]:
 
 
 _KNOWN = {"agents", "host", "truth_port", "channel", "seed", "out_dir", "default_distance_m",
-          "extra_delay_s", "loss_override", "max_in_flight"}
+          "extra_delay_s", "loss_override", "reciprocal", "max_in_flight"}
 
 
 def config_from_dict(data: dict[str, Any], base: Path | None = None) -> EmulatorConfig:
@@ -232,17 +237,18 @@ def config_from_dict(data: dict[str, Any], base: Path | None = None) -> Emulator
             raise EmulatorConfigError(f"agents[{i}].{exc.args[0]} is required") from None
     kw: dict[str, Any] = {k: data[k] for k in ("host", "truth_port", "channel", "seed",
                                                "default_distance_m", "extra_delay_s",
-                                               "max_in_flight") if k in data}
+                                               "reciprocal", "max_in_flight") if k in data}
     if "out_dir" in data:
         out = Path(data["out_dir"])
         kw["out_dir"] = out if out.is_absolute() or base is None else base / out
     if "loss_override" in data:
         lo = data["loss_override"]
         try:
-            kw["loss_override"] = (float(lo["p_loss"]), float(lo.get("mean_burst_len", 1.0)))
-        except (KeyError, TypeError, ValueError):
-            raise EmulatorConfigError(
-                "loss_override must be a table with p_loss (and mean_burst_len)") from None
+            kw["loss_override"] = (float(lo["p_loss"]), float(lo.get("mean_burst_len", 1.0)),
+                                   bool(lo.get("replace", False)))
+        except (KeyError, TypeError, ValueError, AttributeError):
+            raise EmulatorConfigError("loss_override must be a table with p_loss (and "
+                                      "mean_burst_len, replace)") from None
     return EmulatorConfig(tuple(agents), **kw)
 
 
@@ -257,19 +263,33 @@ def load_config(path: str | os.PathLike[str]) -> EmulatorConfig:
 
 
 def default_links(config: EmulatorConfig) -> tuple[Link, Link]:
-    """The two direction links of ``config``: independent seeded streams of one channel."""
+    """The links of the two directions (``agents[0] -> agents[1]`` first).
+
+    Reciprocal (default): one link object serves both directions, as fading is the same
+    both ways on one frequency (a datagram and its ACK see the same fade); otherwise two
+    independent links on spawned seed streams. Computation delay is not added: on the bench
+    computation takes real time.
+    """
     if config.channel == "ideal":
-        return IdealLink(), IdealLink()
+        link = IdealLink()
+        return link, link
     # Imported here: the truth helpers above are used by the vehicles and should not need
     # the channel stack.
     from onboard.channel_model import load_channel
     from sim_bridge.channel_sim import GilbertElliottLink, LossOverride
 
     params = load_channel(config.channel)
-    rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(config.seed).spawn(2)]
-    override = (LossOverride(*config.loss_override) if config.loss_override is not None
-                else None)
-    return tuple(GilbertElliottLink(params, rng, override=override) for rng in rngs)
+    override = LossOverride(*config.loss_override) if config.loss_override is not None else None
+
+    def make(rng: np.random.Generator) -> Link:
+        return GilbertElliottLink(params, rng, override=override,
+                                  include_computation_delay=False)
+
+    if config.reciprocal:
+        link = make(np.random.default_rng(config.seed))
+        return link, link
+    a, b = np.random.SeedSequence(config.seed).spawn(2)
+    return make(np.random.default_rng(a)), make(np.random.default_rng(b))
 
 
 # --------------------------------------------------------------------------- the relay

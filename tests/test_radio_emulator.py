@@ -170,7 +170,7 @@ forward_to = "127.0.0.1:14720"
 """)
     cfg = load_config(path)
     assert cfg == config_from_dict(GOOD, tmp_path)
-    assert cfg.out_dir == tmp_path / "emu" and cfg.loss_override == (0.3, 2.0)
+    assert cfg.out_dir == tmp_path / "emu" and cfg.loss_override == (0.3, 2.0, False)
     assert cfg.agents[1].forward_to == ("127.0.0.1", 14720)
 
 
@@ -178,7 +178,8 @@ forward_to = "127.0.0.1:14720"
     ({"colour": 1}, "unknown fields"),
     ({"truth_port": 70000}, "truth_port"),
     ({"default_distance_m": -1.0}, "default_distance_m"),
-    ({"loss_override": {"p_loss": 1.5}}, "loss_override"),
+    ({"loss_override": {"p_loss": 1.0}}, "loss_override"),
+    ({"loss_override": 0.5}, "loss_override must be a table"),
     ({"agents": GOOD["agents"][:1]}, "exactly 2"),
     ({"agents": [GOOD["agents"][0], {**GOOD["agents"][1], "sysid": 1}]}, "sysid must differ"),
     ({"agents": [GOOD["agents"][0], {**GOOD["agents"][1], "forward_to": "nohost"}]},
@@ -291,3 +292,134 @@ forward_to = "{b.addr[0]}:{b.addr[1]}"
                 proc.kill()
     stats = json.loads((tmp_path / "out" / "emulator_stats.json").read_text())
     assert stats["seed"] == 5 and stats["directions"]["stand_on->give_way"]["delivered"] == 1
+
+
+# ------------------------------------------------------- the channel model behind it
+
+# Geometry of the model check: 900 m apart, 30 m/s relative speed across the line of sight.
+# There the default channel (docs/channel.md) loses 78 % of first attempts and, after 7
+# attempts 5 ms apart, 17.6 % of packets (onboard.delay.delay_bound); fast fading (30 m/s)
+# decorrelates packets 30 ms apart, so the packets are nearly independent samples.
+MODEL_D_M, MODEL_V_MPS = 900.0, 30.0
+N_MODEL_PACKETS, MODEL_GAP_S = 250, 0.03
+# Statistical tolerances for 250 packets: 4 standard deviations of the estimate over 100
+# offline replicas of this send pattern with GilbertElliottLink (sd 0.026 for the loss
+# rate, 0.65 ms for the mean delay, 0.026 for the share of retried packets).
+LOSS_TOL, MEAN_DELAY_TOL_S, RETRIED_TOL = 0.10, 2.6e-3, 0.10
+
+
+def _truth_sender(port: int, stop: threading.Event) -> threading.Thread:
+    """Vehicles holding the model geometry: truth every 50 ms (the extrapolation over 50 ms
+    moves the distance by < 2 mm)."""
+
+    def body():
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            while not stop.is_set():
+                s.sendto(pack_truth(1, 0.0, [0, 0, 10], [0, 0, 0]), ("127.0.0.1", port))
+                s.sendto(pack_truth(2, 0.0, [MODEL_D_M, 0, 10], [0, MODEL_V_MPS, 0]),
+                         ("127.0.0.1", port))
+                stop.wait(0.05)
+
+    th = threading.Thread(target=body, daemon=True)
+    th.start()
+    return th
+
+
+def test_loss_and_delay_match_the_channel_model(tmp_path, ends):
+    from onboard.channel_model import load_channel
+    from onboard.delay import delay_bound
+    from sim_bridge.channel_sim import GilbertElliottLink
+
+    a, b = ends
+    seed = 21
+    cfg = config_for(a, b, tmp_path, channel="default", seed=seed)
+    stop_truth = threading.Event()
+    with emulator(cfg) as (ports, result):
+        th = _truth_sender(ports["truth"], stop_truth)
+        time.sleep(0.1)
+        sent_at = {}
+        for i in range(N_MODEL_PACKETS):
+            sent_at[i] = time.monotonic()
+            a.sock.sendto(i.to_bytes(4, "little"), ("127.0.0.1", ports["stand_on"]))
+            time.sleep(MODEL_GAP_S)
+        time.sleep(0.1)
+        stop_truth.set()
+        th.join()
+    trace = [json.loads(x) for x in (tmp_path / "packets.jsonl").read_text().splitlines()]
+    assert len(trace) == N_MODEL_PACKETS
+    params = load_channel("default")
+
+    # 1. The relay applied exactly the link's decisions: replaying the trace's times and
+    #    geometry through a fresh link with the same seed gives the same outcomes.
+    replay = GilbertElliottLink(params, np.random.default_rng(seed),
+                                include_computation_delay=False)
+    for rec in trace:
+        out = replay.transmit(rec["t"], rec["d_m"], rec["v_rel_mps"])
+        assert out.delivered == rec["delivered"]
+        if out.delivered:
+            assert out.delay_s == rec["delay_s"]
+        assert rec["d_m"] == pytest.approx(MODEL_D_M, abs=0.01)
+
+    # 2. What arrived is what the trace says was delivered, no earlier than the model
+    #    delay and late by at most the forwarding tolerance (loopback keeps send order).
+    arrivals = {int.from_bytes(d, "little"): t for t, d in b.arrivals}
+    delivered = [i for i, rec in enumerate(trace) if rec["delivered"]]
+    assert sorted(arrivals) == delivered
+    late = np.array([arrivals[i] - sent_at[i] - trace[i]["delay_s"] for i in delivered])
+    assert late.min() > 0.0 and np.median(late) < FORWARD_LATE_P50_S
+
+    # 3. The statistics are the model's.
+    bound = delay_bound(MODEL_D_M, MODEL_V_MPS, params)
+    loss = 1.0 - len(delivered) / N_MODEL_PACKETS
+    mean_delay = np.mean([trace[i]["delay_s"] for i in delivered])
+    retried = np.mean([rec["attempts"] > 1 for rec in trace])
+    pi_b = replay.chain(MODEL_D_M, MODEL_V_MPS).pi_b
+    assert loss == pytest.approx(bound.p_loss, abs=LOSS_TOL)
+    assert mean_delay == pytest.approx(bound.tau_mean_s - params.tau_c_s, abs=MEAN_DELAY_TOL_S)
+    assert retried == pytest.approx(pi_b, abs=RETRIED_TOL)
+    fwd = result["stats"]["directions"]["stand_on->give_way"]
+    assert fwd["loss_rate"] == pytest.approx(loss)
+
+
+def test_udp_radios_through_a_half_loss_emulator_deliver_within_budget():
+    from onboard.channel_model import load_channel
+    from onboard.messages import Codec, LinkKeys, StandOnData
+    from onboard.radio import RetryPolicy, UdpRadio
+    from sim_bridge.channel_sim import GilbertElliottLink, LossOverride
+
+    psk = bytes(range(9, 41))
+    budget, n = 15, 40
+    # one attempt per packet, so the override's 50 % is the packet loss; mean burst 2 with
+    # p_loss 0.5 is the iid case (r = 1 / 2 = 1 - p_loss)
+    params = load_channel("default").replace(retry_limit=1)
+    link = GilbertElliottLink(params, np.random.default_rng(4), include_computation_delay=False,
+                              override=LossOverride(0.5, 2.0, replace=True))
+    policy = RetryPolicy(spacing_s=0.02, max_attempts=budget, max_pending=64, supersede=False)
+    so = UdpRadio(("127.0.0.1", 0), ("127.0.0.1", 9), Codec(LinkKeys.from_psk(psk, 1, 2)),
+                  rng=np.random.default_rng(1), policy=policy)
+    gw = UdpRadio(("127.0.0.1", 0), ("127.0.0.1", 9), Codec(LinkKeys.from_psk(psk, 2, 1)),
+                  rng=np.random.default_rng(2), policy=policy)
+    cfg = EmulatorConfig(agents=(AgentPort("stand_on", 1, 0, so.local_addr),
+                                 AgentPort("give_way", 2, 0, gw.local_addr)), truth_port=0)
+    with so, gw, emulator(cfg, links=(link, link)) as (ports, result):
+        so.peer_addr = ("127.0.0.1", ports["stand_on"])
+        gw.peer_addr = ("127.0.0.1", ports["give_way"])
+        got: list[int] = []
+        start, sent = time.monotonic(), 0
+        while time.monotonic() - start < 10.0:
+            if sent < n and time.monotonic() - start > 0.01 * sent:
+                so.send(StandOnData(1, sent, 0.0, [0, 0, 10], [0, 0, 0], [0, 0, 0]))
+                sent += 1
+            so.poll()
+            got.extend(r.msg.seq for r in gw.poll())
+            if sent == n and so.core.pending == 0:
+                break
+            time.sleep(0.001)
+        stats = so.stats()
+    assert sorted(got) == list(range(n))
+    assert stats.retries > 0 and stats.acked + stats.gave_up == n
+    directions = result["stats"]["directions"]
+    total = sum(d["sent"] for d in directions.values())
+    dropped = sum(d["dropped"] for d in directions.values())
+    # binomial: sd of the loss share over ~200 datagrams is 0.035; 4 sd
+    assert dropped / total == pytest.approx(0.5, abs=0.14)

@@ -604,13 +604,16 @@ class _Transport(Protocol):
     datagrams: bool
 
     def fileno(self) -> int: ...
-    def read(self, max_chunks: int) -> list[bytes]: ...
+    def read(self, max_chunks: int) -> list[tuple[bytes, object]]: ...
+    def reply_to(self, source: object) -> None: ...
     def write(self, data: bytes) -> None: ...
     def close(self) -> None: ...
 
 
 class _UdpTransport:
-    """Non-blocking UDP; in listen mode replies go to the last sender."""
+    """Non-blocking UDP; in listen mode replies go to the autopilot's address, learnt
+    from the last datagram that carried a valid frame of our autopilot (never from
+    garbage: a datagram from anyone must not redirect our setpoints)."""
 
     datagrams = True
 
@@ -628,8 +631,8 @@ class _UdpTransport:
     def fileno(self) -> int:
         return self._sock.fileno()
 
-    def read(self, max_chunks: int) -> list[bytes]:
-        chunks: list[bytes] = []
+    def read(self, max_chunks: int) -> list[tuple[bytes, object]]:
+        chunks: list[tuple[bytes, object]] = []
         while len(chunks) < max_chunks:
             try:
                 data, addr = self._sock.recvfrom(65535)
@@ -637,10 +640,12 @@ class _UdpTransport:
                 return chunks
             except OSError:  # e.g. ECONNREFUSED surfaced by an ICMP error: nothing to read
                 return chunks
-            if not self._fixed_peer:
-                self._peer = addr
-            chunks.append(data)
+            chunks.append((data, addr))
         return chunks
+
+    def reply_to(self, source: object) -> None:
+        if not self._fixed_peer:
+            self._peer = source  # type: ignore[assignment]
 
     def write(self, data: bytes) -> None:
         if self._peer is None:
@@ -673,8 +678,8 @@ class _SerialTransport:
     def fileno(self) -> int:
         return self._fd
 
-    def read(self, max_chunks: int) -> list[bytes]:
-        chunks: list[bytes] = []
+    def read(self, max_chunks: int) -> list[tuple[bytes, object]]:
+        chunks: list[tuple[bytes, object]] = []
         while len(chunks) < max_chunks:
             try:
                 data = os.read(self._fd, 4096)
@@ -682,8 +687,11 @@ class _SerialTransport:
                 return chunks
             if not data:
                 return chunks
-            chunks.append(data)
+            chunks.append((data, None))
         return chunks
+
+    def reply_to(self, source: object) -> None:
+        pass  # a serial line has one peer
 
     def write(self, data: bytes) -> None:
         try:
@@ -774,17 +782,21 @@ class AutopilotLink:
         if self._transport is None:
             raise RuntimeError("AutopilotLink.open() has not been called")
         out: list[Telemetry] = []
-        for chunk in self._transport.read(self.max_chunks_per_poll):
+        for chunk, source in self._transport.read(self.max_chunks_per_poll):
+            ours = False
             for msg in self._decode(chunk):
                 if msg.get_srcSystem() != self.sysid or msg.get_srcComponent() != AUTOPILOT_COMPID:
                     self.counters.foreign_in += 1
                     continue
+                ours = True
                 if msg.get_type() == "COMMAND_ACK" and getattr(msg, "target_system", 0) not in (
                         0, self.sysid):
                     continue
                 item = parse_message(msg, t)
                 if item is not None:
                     out.append(item)
+            if ours:
+                self._transport.reply_to(source)
         return out
 
     def _decode(self, chunk: bytes) -> list[mavlink.MAVLink_message]:

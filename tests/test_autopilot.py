@@ -356,10 +356,11 @@ def test_link_talks_to_a_real_mavlink_endpoint_with_companion_ids():
         pos = [g for g in got if isinstance(g, ap.LocalPosition)]
         np.testing.assert_allclose(pos[0].p_enu_m, [2.0, 1.0, 3.0])
         assert link.counters.foreign_in == 1
-        # Replies go to whoever talked last (the foreign endpoint here would be wrong),
-        # so talk again from the autopilot before checking what comes back.
-        peer.send(peer.mav.heartbeat_encode(2, 12, 129, OFFBOARD, 4))
-        _poll_until(link, lambda g: len(g) >= 1)
+        # Garbage and foreign systems from other addresses must not redirect the replies:
+        # they go to where our autopilot's last valid frame came from.
+        foreign.sock.sendto(b"\xfd garbage", peer.dest)
+        foreign.send(foreign.mav.heartbeat_encode(2, 12, 129, POSCTL, 4))
+        _poll_until(link, lambda g: False, timeout=0.2)
         link.send_heartbeat()
         link.send_command(ap.set_mode_command(ap.PX4_MAIN_OFFBOARD))
         link.send_attitude_target(5, ap.attitude_target(np.array([1.0, 0, 0, 0]), 0.6,

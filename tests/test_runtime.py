@@ -224,3 +224,150 @@ def test_mode_taken_away_mid_flight_stops_streaming_for_good():
     out = harness.run(6.0)
     assert out.phase is ap.Phase.CONTROL_TAKEN and out.done
     assert out.setpoint is None and not out.commands
+
+
+# ------------------------------------------------------- the real process on loopback
+
+import os  # noqa: E402
+import signal  # noqa: E402
+import socket  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+
+
+def _free_udp_port():
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _cli(*args):
+    return [sys.executable, "-m", "offboard.cli", *args]
+
+
+def _solo_config(tmp_path, port, duration_s):
+    path = tmp_path / "solo.toml"
+    path.write_text(cfgmod.dump_agent_config({
+        "role": "solo", "sysid": 1, "scenario": "relay", "vehicle": "crazyflie",
+        "loop_rate_hz": 100, "log_dir": str(tmp_path / "logs"), "duration_s": duration_s,
+        "autopilot": {"url": f"udp://127.0.0.1:{port}"}}))
+    return path
+
+
+class Procs:
+    """Child processes of a test, each in its own process group, always stopped."""
+
+    def __init__(self):
+        self.procs = []
+
+    def start(self, argv, log):
+        p = subprocess.Popen(argv, stdout=open(log, "wb"), stderr=subprocess.STDOUT,
+                             start_new_session=True, cwd=REPO)
+        self.procs.append(p)
+        return p
+
+    def stop(self):
+        for p in self.procs:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGTERM)
+        for p in self.procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+
+
+@pytest.fixture
+def procs():
+    p = Procs()
+    yield p
+    p.stop()
+
+
+# How long pre-flight takes on the bench vehicle: connect, arm, 1 s pre-stream, OFFBOARD,
+# take-off to 2 m (3.5 s by takeoff_duration_s); 8 s leaves margin on a loaded CI machine.
+PREFLIGHT_S = 8.0
+
+
+def test_solo_process_flies_sim_bridge_and_stops_cleanly_on_sigterm(tmp_path, procs):
+    from onboard.flightlog import read_agent_log
+
+    port = _free_udp_port()
+    procs.start(_cli("sim-bridge", "--sysid", "1", "--mavlink", f"udpout:127.0.0.1:{port}"),
+                tmp_path / "vehicle.log")
+    cfg = _solo_config(tmp_path, port, duration_s=60.0)
+    epoch = time.time() + PREFLIGHT_S
+    onboard = procs.start(_cli("onboard", "--config", str(cfg), "--epoch", repr(epoch),
+                               "--run-dir", str(tmp_path / "run")), tmp_path / "onboard.log")
+    time.sleep(max(epoch + 3.0 - time.time(), 0.0))
+    assert onboard.poll() is None, (tmp_path / "onboard.log").read_text()
+    os.killpg(onboard.pid, signal.SIGTERM)
+    assert onboard.wait(timeout=15) == 0, (tmp_path / "onboard.log").read_text()
+    log = read_agent_log(tmp_path / "run" / "solo.mcap")
+    assert log.lost.complete  # closed cleanly: summary section and close record present
+    events = [r["type"] for r in log.topics["/events"]]
+    assert events[0] == "preflight" and "autopilot.landing" in events
+    assert "autopilot.done" in events
+    p = np.array([r["p"] for r in log.topics["/state"]])
+    assert np.all(np.linalg.norm(p - [0.0, 0.0, 2.0], axis=1) < HOVER_TOL_M)
+    assert len(log.topics["/loop"]) >= 250  # 3 s at 100 Hz, allowing for a slow start
+
+
+FUZZ_DATAGRAMS = 100_000
+
+
+def test_garbage_datagrams_at_the_onboard_process_do_not_crash_it(tmp_path, procs):
+    """100,000 datagrams (random bytes, truncated and bit-flipped MAVLink frames, frames
+    from foreign systems) at the onboard's autopilot port while it flies: it keeps
+    flying, keeps its loop rate, and ends cleanly."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from onboard.flightlog import read_agent_log
+
+    port = _free_udp_port()
+    procs.start(_cli("sim-bridge", "--sysid", "1", "--mavlink", f"udpout:127.0.0.1:{port}"),
+                tmp_path / "vehicle.log")
+    cfg = _solo_config(tmp_path, port, duration_s=60.0)
+    epoch = time.time() + PREFLIGHT_S
+    onboard = procs.start(_cli("onboard", "--config", str(cfg), "--epoch", repr(epoch),
+                               "--run-dir", str(tmp_path / "run")), tmp_path / "onboard.log")
+    time.sleep(max(epoch - time.time(), 0.0))
+    rng = np.random.default_rng(7)
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    foreign = mavlink.MAVLink(None, srcSystem=9, srcComponent=1)
+    valid = [mav.heartbeat_encode(2, 12, 29, 0, 4).pack(mav),
+             mav.local_position_ned_encode(1, 50.0, 50.0, -50.0, 0, 0, 0).pack(foreign),
+             mav.command_ack_encode(176, 2, 0, 0, 1, 191).pack(foreign)]
+    sent = 0
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        while sent < FUZZ_DATAGRAMS:
+            for _ in range(200):
+                kind = rng.integers(3)
+                if kind == 0:
+                    data = rng.bytes(int(rng.integers(1, 400)))
+                else:
+                    frame = bytearray(valid[rng.integers(len(valid))])
+                    if kind == 1:
+                        frame = frame[: rng.integers(1, len(frame))]
+                    else:
+                        frame[rng.integers(len(frame))] ^= 1 << int(rng.integers(8))
+                    data = bytes(frame)
+                s.sendto(data, ("127.0.0.1", port))
+                sent += 1
+            time.sleep(0.004)  # let the 100 Hz loop drain the socket (no kernel drops)
+    assert onboard.poll() is None, (tmp_path / "onboard.log").read_text()
+    os.killpg(onboard.pid, signal.SIGTERM)
+    assert onboard.wait(timeout=15) == 0
+    log = read_agent_log(tmp_path / "run" / "solo.mcap")
+    assert log.lost.complete
+    stats = log.topics["/loop_stats"]
+    # The flood arrived (most of it: UDP on loopback may still drop under load) and was
+    # counted as malformed, never as telemetry of our vehicle.
+    assert stats[-1]["chunks_in"] > FUZZ_DATAGRAMS // 2
+    assert stats[-1]["malformed_in"] > FUZZ_DATAGRAMS // 4
+    p = np.array([r["p"] for r in log.topics["/state"]])
+    assert np.all(np.linalg.norm(p - [0.0, 0.0, 2.0], axis=1) < HOVER_TOL_M)
+    types = [r["type"] for r in log.topics["/events"]]
+    assert "autopilot.control_taken" not in types and "autopilot.failed" not in types

@@ -396,7 +396,10 @@ def run(args: argparse.Namespace) -> int:
     def _on_signal(signum: int, _frame: object) -> None:
         stop["signal"] = signum
 
-    old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    # The handlers stay installed until exit: a second Ctrl-C during shutdown must not kill
+    # the process between the goodbye and the socket close.
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, _on_signal)
     try:
         try:
             host, port = shell.open()
@@ -410,8 +413,6 @@ def run(args: argparse.Namespace) -> int:
         shell.serve(lambda: stop["signal"] is not None)
     finally:
         shell.close()
-        for s, h in old.items():
-            signal.signal(s, h)
     counts = dataclasses.asdict(shell.counters) | dataclasses.asdict(vehicle.counters)
     print("sim-bridge stopped " + " ".join(f"{k}={v}" for k, v in counts.items()), flush=True)
     return 0

@@ -359,7 +359,8 @@ class RadioEmulator:
             raise
         a, b = config.agents
         self.directions = (_Direction(f"{a.name}->{b.name}"), _Direction(f"{b.name}->{a.name}"))
-        self._truth: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
+        # sysid -> (p_m, v_mps, emulator receive time), as float tuples
+        self._truth: dict[int, tuple[tuple[float, ...], tuple[float, ...], float]] = {}
         self.counters = {"truth_received": 0, "truth_malformed": 0, "truth_unknown_sysid": 0,
                          "packets_without_truth": 0, "rx_errors": 0, "tx_errors": 0,
                          "in_flight_at_stop": 0}
@@ -381,13 +382,15 @@ class RadioEmulator:
     def geometry(self, t: float) -> tuple[float, float]:
         """Distance [m] and relative speed [m/s] of the agents at ``t``, from their truth
         extrapolated with its velocity; the default distance until both are known."""
-        states = [self._truth.get(ag.sysid) for ag in self.config.agents]
-        if states[0] is None or states[1] is None:
+        a = self._truth.get(self.config.agents[0].sysid)
+        b = self._truth.get(self.config.agents[1].sysid)
+        if a is None or b is None:
             self.counters["packets_without_truth"] += 1
             return self.config.default_distance_m, 0.0
-        (pa, va, ta), (pb, vb, tb) = states
-        rel = (pb + vb * (t - tb)) - (pa + va * (t - ta))
-        return float(np.linalg.norm(rel)), float(np.linalg.norm(vb - va))
+        # scalar maths: this runs per datagram, where small numpy calls cost microseconds
+        (pa, va, ta), (pb, vb, tb) = a, b
+        rel = [(pb[i] + vb[i] * (t - tb)) - (pa[i] + va[i] * (t - ta)) for i in range(3)]
+        return math.hypot(*rel), math.hypot(*(vb[i] - va[i] for i in range(3)))
 
     def run(self, stop_event: threading.Event) -> dict[str, Any]:
         """Relay until ``stop_event`` is set; returns (and writes) the stats."""
@@ -454,7 +457,8 @@ class RadioEmulator:
             return
         self.counters["truth_received"] += 1
         # stamped with the emulator's own receive time: vehicle clocks need not match ours
-        self._truth[truth.sysid] = (truth.p_m, truth.v_mps, self.now())
+        self._truth[truth.sysid] = (tuple(truth.p_m.tolist()), tuple(truth.v_mps.tolist()),
+                                    self.now())
 
     def _on_packet(self, src: int, data: bytes) -> None:
         t = self.now()

@@ -70,6 +70,7 @@ class Ellipsoid:
 
     center: np.ndarray
     shape: np.ndarray
+    axis_bounds_m: tuple[float, float] | None = None
 
     @staticmethod
     def ball(center, radius_m: float) -> Ellipsoid:
@@ -77,7 +78,31 @@ class Ellipsoid:
         # A zero radius would make Q singular; a nanometre is far below every error in
         # the system and keeps Q invertible for the containment check.
         r = max(_check_nonneg("radius_m", radius_m), 1e-9)
-        return Ellipsoid(_check_vec3("center", center), np.eye(3) * r * r)
+        return Ellipsoid(_check_vec3("center", center), np.eye(3) * r * r, (r, r))
+
+    def _bounds(self) -> tuple[float, float]:
+        """``(a_lo, a_hi)`` with ``a_lo <= a_min`` and ``a_hi >= a_max`` [m] (semi-axes)."""
+        if self.axis_bounds_m is not None:
+            return self.axis_bounds_m
+        w = np.linalg.eigvalsh(self.shape)
+        return math.sqrt(max(float(w[0]), 0.0)), math.sqrt(max(float(w[-1]), 0.0))
+
+    def min_distance_exceeds(self, x, threshold_m: float) -> bool:
+        """``min_distance(x) > threshold_m``, from the cheap bounds where they decide.
+
+        The inscribed ball ``B(c, a_min)`` and the enclosing ball ``B(c, a_max)`` bracket the
+        distance: ``||x - c|| - a_max <= dist <= ||x - c|| - a_min``; only in between is the
+        exact (Newton) distance computed.
+        """
+        c = self.center
+        dx, dy, dz = float(x[0]) - float(c[0]), float(x[1]) - float(c[1]), float(x[2]) - float(c[2])
+        n = math.sqrt(dx * dx + dy * dy + dz * dz)
+        lo, hi = self._bounds()
+        if n - hi > threshold_m:
+            return True
+        if n - lo <= threshold_m:
+            return False
+        return self.min_distance(x) > threshold_m
 
     def contains(self, x, tol_m: float = 0.0) -> bool:
         """True if ``x`` lies in the ellipsoid grown by ``tol_m`` (along its largest axis)."""
@@ -130,10 +155,17 @@ class Ellipsoid:
         d2 = lam * z2 / (a2_ + lam)
         return math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
 
+    def min_distance_lower(self, x) -> float:
+        """Cheap lower bound [m] on :meth:`min_distance`: ``||x - c|| - a_max`` (>= 0)."""
+        c = self.center
+        dx, dy, dz = float(x[0]) - float(c[0]), float(x[1]) - float(c[1]), float(x[2]) - float(c[2])
+        return max(math.sqrt(dx * dx + dy * dy + dz * dz) - self._bounds()[1], 0.0)
+
     def max_distance_bound(self, x) -> float:
         """Upper bound [m] on the farthest point from ``x``: ``||x - c|| + a_max``."""
-        a_max = math.sqrt(max(float(np.linalg.eigvalsh(self.shape)[-1]), 0.0))
-        return float(np.linalg.norm(np.asarray(x, dtype=float) - self.center)) + a_max
+        c = self.center
+        dx, dy, dz = float(x[0]) - float(c[0]), float(x[1]) - float(c[1]), float(x[2]) - float(c[2])
+        return math.sqrt(dx * dx + dy * dy + dz * dz) + self._bounds()[1]
 
     def to_dict(self) -> dict:
         """The log form of ``/prediction``: ``{"center": [x, y, z], "shape": 3x3 row-major Q}``."""
@@ -323,6 +355,10 @@ class InclusionSet:
         """
         return max(e.min_distance(x) for e in self.ellipsoids)
 
+    def min_distance_exceeds(self, x, threshold_m: float) -> bool:
+        """``min_distance(x) > threshold_m`` (any member deciding it suffices)."""
+        return any(e.min_distance_exceeds(x, threshold_m) for e in reversed(self.ellipsoids))
+
     def max_distance(self, x) -> float:
         """Upper bound [m] on ``dist_max(x, P_S) = max_{p in P_S} ||x - p||`` (least member)."""
         return min(e.max_distance_bound(x) for e in self.ellipsoids)
@@ -339,11 +375,16 @@ def _elapsed(sample: StandOnSample, t: float) -> tuple[float, float]:
     return max(t - sample.t_hi_s, 0.0), t - sample.t_lo_s
 
 
+_EYE3 = np.eye(3)
+_EYE3.setflags(write=False)
+
+
 def speed_ball(sample: StandOnSample, limits: MotionLimits, t: float) -> Ellipsoid:
     """Baseline ``B(p, v_max tau_hi + e_p)``: nested in ``tau``, so its largest member covers."""
     _, tau_hi = _elapsed(sample, t)
-    return Ellipsoid.ball(sample.position_m,
-                          limits.v_max_mps * tau_hi + sample.position_error_m)
+    # Sample fields are validated on construction; skip Ellipsoid.ball's checks (hot path).
+    r = max(limits.v_max_mps * tau_hi + sample.position_error_m, 1e-9)
+    return Ellipsoid(sample.position_m, _EYE3 * (r * r), (r, r))
 
 
 def acceleration_ellipsoid(sample: StandOnSample, limits: MotionLimits, t: float) -> Ellipsoid:
@@ -354,28 +395,62 @@ def acceleration_ellipsoid(sample: StandOnSample, limits: MotionLimits, t: float
     union lies in ``chord + (tau_hi^2/2) E_A + B(||a_c|| Delta^2 / 8)`` (the arc strays at most
     ``||a_c|| Delta^2/8`` from its chord). The chord is a degenerate ellipsoid
     ``(L/2)^2 u u^T`` around its midpoint. Errors: ``e_p + e_v tau_hi`` as a ball.
+
+    Both trace-optimal sums keep the form ``Q = diag(d) + w w^T``, computed here in scalar
+    arithmetic (this runs for every window of every event search); Weyl's inequalities
+    then bound the semi-axes: ``min(d) <= lambda_min``, ``lambda_max <= max(d) + ||w||^2``.
     """
     tau_lo, tau_hi = _elapsed(sample, t)
     p, v = sample.position_m, sample.velocity_mps
     az = limits.a_z_center_mps2
-    c_lo = p + v * tau_lo
-    c_lo[2] += 0.5 * az * tau_lo * tau_lo
-    c_hi = p + v * tau_hi
-    c_hi[2] += 0.5 * az * tau_hi * tau_hi
-    center = 0.5 * (c_lo + c_hi)
-    s = 0.5 * tau_hi * tau_hi
-    q = limits.acceleration_shape() * (s * s)
-    chord = c_hi - c_lo
-    q = minkowski_outer(q, 0.25 * np.outer(chord, chord))
-    dt = tau_hi - tau_lo
-    r = (abs(az) * dt * dt / 8.0 + sample.position_error_m
+    px, py, pz = float(p[0]), float(p[1]), float(p[2])
+    vx, vy, vz = float(v[0]), float(v[1]), float(v[2])
+    dtau = tau_hi - tau_lo
+    # Chord from c(tau_lo) to c(tau_hi) and its midpoint.
+    hx, hy = vx * dtau, vy * dtau
+    hz = vz * dtau + 0.5 * az * (tau_hi * tau_hi - tau_lo * tau_lo)
+    tm = 0.5 * (tau_lo + tau_hi)
+    cx, cy = px + vx * tm, py + vy * tm
+    cz = pz + vz * tm + 0.25 * az * (tau_lo * tau_lo + tau_hi * tau_hi)
+    s2 = (0.5 * tau_hi * tau_hi) ** 2
+    r_h2 = limits.a_h_max_mps2 ** 2
+    h_z = 0.5 * (limits.a_z_max_mps2 - limits.a_z_min_mps2)
+    d0 = d1 = 1.5 * r_h2 * s2
+    d2 = 3.0 * h_z * h_z * s2
+    wx = wy = wz = 0.0
+    tr1 = d0 + d1 + d2
+    tr2 = 0.25 * (hx * hx + hy * hy + hz * hz)
+    if tr2 > 0.0:
+        if tr1 > 0.0:
+            beta = math.sqrt(tr1 / tr2)
+            f1, f2 = 1.0 + 1.0 / beta, 1.0 + beta
+        else:
+            f1, f2 = 0.0, 1.0
+        d0, d1, d2 = f1 * d0, f1 * d1, f1 * d2
+        k = math.sqrt(0.25 * f2)
+        wx, wy, wz = k * hx, k * hy, k * hz
+    r = (abs(az) * dtau * dtau / 8.0 + sample.position_error_m
          + sample.velocity_error_mps * tau_hi)
     if r > 0.0:
-        q = minkowski_ball(q, r)
-    if float(np.trace(q)) <= 0.0:
+        tr = d0 + d1 + d2 + wx * wx + wy * wy + wz * wz
+        rr = r * r
+        if tr > 0.0:
+            beta = math.sqrt(tr / (3.0 * rr))
+            f1, f2 = 1.0 + 1.0 / beta, 1.0 + beta
+        else:
+            f1, f2 = 0.0, 1.0
+        d0, d1, d2 = f1 * d0 + f2 * rr, f1 * d1 + f2 * rr, f1 * d2 + f2 * rr
+        k = math.sqrt(f1)
+        wx, wy, wz = k * wx, k * wy, k * wz
+    if d0 + d1 + d2 + wx * wx + wy * wy + wz * wz <= 0.0:
         # tau_hi = 0 and no error: the set is the point itself; keep Q invertible.
-        q = np.eye(3) * 1e-18
-    return Ellipsoid(center, q)
+        d0 = d1 = d2 = 1e-18
+    q = np.array([[d0 + wx * wx, wx * wy, wx * wz],
+                  [wx * wy, d1 + wy * wy, wy * wz],
+                  [wx * wz, wy * wz, d2 + wz * wz]])
+    lo = math.sqrt(min(d0, d1, d2))
+    hi = math.sqrt(max(d0, d1, d2) + wx * wx + wy * wy + wz * wz)
+    return Ellipsoid(np.array([cx, cy, cz]), q, (lo, hi))
 
 
 def predict(sample: StandOnSample, limits: MotionLimits, t: float) -> InclusionSet:
@@ -409,11 +484,18 @@ def predict_over(sample: StandOnSample, limits: MotionLimits, t_a: float, t_b: f
     """
     if t_b < t_a:
         raise ValueError(f"predict_over needs t_a <= t_b, got [{t_a}, {t_b}]")
-    widened = StandOnSample(sample.position_m, sample.velocity_mps, sample.t_lo_s,
-                            sample.t_hi_s + (t_b - t_a), sample.position_error_m,
-                            sample.velocity_error_mps)
+    widened = _widened(sample, t_b - t_a)
     s = predict(widened, limits, t_b)
     return InclusionSet(float(t_a), s.ellipsoids)
+
+
+def _widened(sample: StandOnSample, dt: float) -> StandOnSample:
+    """``sample`` with ``t_hi_s`` later by ``dt >= 0`` (skips re-validation: hot path)."""
+    w = object.__new__(StandOnSample)
+    for name in StandOnSample.__slots__:
+        object.__setattr__(w, name, getattr(sample, name))
+    object.__setattr__(w, "t_hi_s", sample.t_hi_s + dt)
+    return w
 
 
 def distance_extrema_over(sample: StandOnSample, limits: MotionLimits, path, t0: float,
@@ -449,19 +531,49 @@ def distance_extrema_over(sample: StandOnSample, limits: MotionLimits, path, t0:
 
 
 def first_crossing(sample: StandOnSample, limits: MotionLimits, path, t0: float, t1: float,
-                   dt_s: float, lower_m: float, upper_m: float) -> float | None:
+                   dt_s: float, lower_m: float, upper_m: float, dt_max_s: float | None = None
+                   ) -> float | None:
     """First time in ``[t0, t1]`` at which ``P_S`` may come within ``lower_m`` of ``path`` or
     reach beyond ``upper_m``; ``None`` if it cannot on the interval.
 
-    Conservative: the start of the first window whose sound bounds (see
-    :func:`distance_extrema_over`) cross a threshold, so never later than the true crossing.
+    Windows are checked with the sound bounds of :func:`distance_extrema_over` and the
+    answer is the start of the first failing window of length ``dt_s``, so it is never later
+    than the true crossing. Far from the thresholds the windows grow (up to ``dt_max_s``,
+    default ``dt_s``): a window of length ``L`` is tried with ``L`` set by the current
+    margin and halved down to ``dt_s`` when its check fails. Step sizes are a heuristic;
+    only checked windows are ever skipped, which keeps the answer sound.
     """
-    for ta, tb in _windows(t0, t1, dt_s):
-        w, v_path = path(0.5 * (ta + tb))
-        s = predict_over(sample, limits, ta, tb)
-        slack = 0.5 * (tb - ta) * v_path
-        if s.min_distance(w) - slack <= lower_m or s.max_distance(w) + slack >= upper_m:
-            return ta
+    if not (dt_s > 0.0 and t1 >= t0):
+        raise ValueError(f"need dt_s > 0 and t1 >= t0, got dt_s={dt_s}, [{t0}, {t1}]")
+    dt_max = dt_s if dt_max_s is None else max(dt_max_s, dt_s)
+    v0 = float(np.linalg.norm(sample.velocity_mps))
+    check_lo, check_hi = math.isfinite(lower_m), math.isfinite(upper_m)
+    t = t0
+    while t < t1 - 1e-12:
+        w, v_path = path(t)
+        s = predict(sample, limits, t)
+        # The margin guess uses the cheap member bounds (speed ball and outer radius).
+        margin = math.inf
+        if check_lo:
+            margin = max(e.min_distance_lower(w) for e in s.ellipsoids) - lower_m
+        if check_hi:
+            margin = min(margin, upper_m - s.max_distance(w))
+        # Rough rate at which the margin can shrink now, for the step-size guess only.
+        rate = limits.v_max_mps + v0 + limits.a_norm_max_mps2 * (t - sample.t_lo_s)
+        length = min(max(margin / (rate + v_path), dt_s), dt_max, t1 - t)
+        while True:
+            tb = t + length
+            w, v_path = path(0.5 * (t + tb))
+            sw = predict_over(sample, limits, t, tb)
+            slack = 0.5 * length * v_path
+            ok = ((not check_lo or sw.min_distance_exceeds(w, lower_m + slack))
+                  and (not check_hi or sw.max_distance(w) + slack < upper_m))
+            if ok:
+                break
+            if length <= dt_s * (1.0 + 1e-9):
+                return t
+            length = max(0.5 * length, dt_s)
+        t = tb
     return None
 
 

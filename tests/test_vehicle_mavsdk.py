@@ -1,0 +1,128 @@
+"""MAVSDK (a real client nobody here wrote) flies a ``giveway sim-bridge`` process.
+
+MAVSDK-Python 4.1.0, the native binding (``libcmavsdk.so`` in the wheel, no
+``mavsdk_server``), with its asyncio API ``mavsdk.asyncio``. Chosen over ``mavsdk<4`` +
+gRPC server because it is what ``pip install mavsdk`` gives and needs no extra binary.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+
+import pytest
+
+mavsdk = pytest.importorskip("mavsdk")
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
+from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
+from mavsdk.asyncio.plugins.offboard import OffboardAsync  # noqa: E402
+from mavsdk.asyncio.plugins.telemetry import TelemetryAsync  # noqa: E402
+from mavsdk.plugins.action import ActionError  # noqa: E402
+from mavsdk.plugins.offboard import Attitude  # noqa: E402
+from mavsdk.plugins.telemetry import FlightMode  # noqa: E402
+
+from onboard.messages import write_psk  # noqa: E402
+from sim_bridge.vehicle import start_vehicle  # noqa: E402
+
+pytestmark = pytest.mark.bench
+
+DEADLINE_S = 30.0  # per step; generous for a shared 2-core machine
+CLIMB_THRUST = 0.65  # crazyflie hovers near 0.51 of its maximum thrust
+CLIMB_TO_M = 1.0
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+async def _first(agen, pred=lambda _x: True):
+    async for item in agen:
+        if pred(item):
+            return item
+    return None
+
+
+async def _connect(m: Mavsdk, port: int):
+    await m.add_any_connection(f"udpin://127.0.0.1:{port}")
+    system = await m.first_autopilot(timeout_s=DEADLINE_S)
+    assert system is not None, "MAVSDK did not discover the autopilot"
+    return system
+
+
+def _config() -> Configuration:
+    return Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+
+
+async def _offboard_flight(port: int) -> dict:
+    seen: dict = {}
+    async with Mavsdk(_config()) as m:
+        system = await _connect(m, port)
+        seen["sysid"] = await system.get_system_id()
+        tel, act, off = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
+        wait = asyncio.wait_for
+        seen["health"] = await wait(
+            _first(tel.subscribe_health(), lambda h: h.is_armable and h.is_global_position_ok),
+            DEADLINE_S)
+        seen["position"] = await wait(_first(tel.subscribe_position()), DEADLINE_S)
+        await act.arm()
+        seen["armed"] = await wait(_first(tel.subscribe_armed(), bool), DEADLINE_S)
+        await off.set_attitude(Attitude(0.0, 0.0, 0.0, 0.0))
+        await off.start()
+        seen["mode"] = await wait(
+            _first(tel.subscribe_flight_mode(), lambda f: f == FlightMode.OFFBOARD), DEADLINE_S)
+        await off.set_attitude(Attitude(0.0, 0.0, 0.0, CLIMB_THRUST))
+        seen["climbed"] = await wait(
+            _first(tel.subscribe_position(), lambda p: p.relative_altitude_m > CLIMB_TO_M),
+            DEADLINE_S)
+        await off.set_attitude(Attitude(0.0, 0.0, 0.0, 0.5))
+        await off.stop()
+        seen["after_stop"] = await wait(
+            _first(tel.subscribe_flight_mode(), lambda f: f != FlightMode.OFFBOARD), DEADLINE_S)
+        await act.land()
+        seen["landed"] = await wait(_first(tel.subscribe_in_air(), lambda a: not a), DEADLINE_S)
+        await act.disarm()
+        seen["disarmed"] = await wait(_first(tel.subscribe_armed(), lambda a: not a), DEADLINE_S)
+    return seen
+
+
+def test_mavsdk_connects_arms_flies_offboard_attitude_and_disarms():
+    port = free_port()
+    with start_vehicle(1, port) as v:
+        seen = asyncio.run(_offboard_flight(port))
+        code, summary = v.stop()
+    assert seen["sysid"] == 1
+    h = seen["health"]
+    assert h.is_local_position_ok and h.is_home_position_ok and h.is_gyrometer_calibration_ok
+    assert seen["position"].latitude_deg == pytest.approx(47.397742, abs=1e-7)
+    assert seen["position"].relative_altitude_m == pytest.approx(0.0, abs=0.01)
+    assert seen["armed"] and seen["mode"] == FlightMode.OFFBOARD
+    assert seen["climbed"].relative_altitude_m > CLIMB_TO_M
+    assert seen["after_stop"] == FlightMode.HOLD  # MAVSDK's offboard.stop() asks for Hold
+    assert seen["landed"] is False and seen["disarmed"] is False
+    assert code == 0 and "handler_errors=0" in summary, summary
+
+
+async def _arm_unsigned(port: int) -> tuple[bool, str]:
+    async with Mavsdk(_config()) as m:
+        system = await _connect(m, port)
+        tel, act = TelemetryAsync(system), ActionAsync(system)
+        await asyncio.wait_for(_first(tel.subscribe_position()), DEADLINE_S)  # telemetry flows
+        try:
+            await act.arm()
+        except ActionError as exc:
+            return False, str(exc)
+        return True, ""
+
+
+def test_mavsdk_commands_go_unanswered_when_signing_is_required(tmp_path):
+    key_path = tmp_path / "mavlink.key"
+    write_psk(key_path, bytes(range(32)))
+    port = free_port()
+    args = ("--signing-key", str(key_path), "--require-signing")
+    with start_vehicle(1, port, extra_args=args) as v:
+        armed, error = asyncio.run(_arm_unsigned(port))
+        _, summary = v.stop()
+    assert not armed and "TIMEOUT" in error
+    assert "unsigned_rejected=0" not in summary, summary

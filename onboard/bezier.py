@@ -219,6 +219,30 @@ def _subdivision_matrix(m: int, parts: int) -> FloatArray:
     return _readonly(np.hstack(cols))
 
 
+def subdivide_points(points: ArrayLike, parts: int) -> FloatArray:
+    """Control points of curve(s) cut into ``parts`` equal pieces.
+
+    The union of the pieces' control polygons is a tighter hull of the same curve.
+
+    Parameters
+    ----------
+    points : array_like, shape (m + 1, n) or (P, m + 1, n)
+    parts : int, >= 1
+
+    Returns
+    -------
+    ndarray, shape (parts, m + 1, n) or (P, parts, m + 1, n)
+    """
+    b = np.asarray(points, dtype=float)
+    if parts < 1:
+        raise ValueError(f"parts must be >= 1, got {parts}")
+    k, n = b.shape[-2], b.shape[-1]
+    if parts == 1:
+        return b[..., None, :, :]
+    sub = _subdivision_matrix(k - 1, parts).T @ b
+    return sub.reshape(b.shape[:-2] + (parts, k, n))
+
+
 def refine_extremum(
     coeffs: ArrayLike,
     t_lo: ArrayLike,

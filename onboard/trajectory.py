@@ -136,28 +136,91 @@ class Trajectory:
         self._n = n
         self._m = m = max(s.degree for s in segs)
         bp = np.array([s.t0 for s in segs] + [segs[-1].t1])
-        if np.any(np.diff(bp) <= 0.0):
+        self._dur = bp[1:] - bp[:-1]
+        if np.any(self._dur <= 0.0):
             raise ValueError("segment start times must be strictly increasing")
         self._bp = bp
         self._bp_list = bp.tolist()
-        self._dur = np.diff(bp)
         elevated = np.stack(
-            [elevation_matrix(s.degree, m - s.degree) @ s.points for s in segs]
+            [s.points if s.degree == m else elevation_matrix(s.degree, m - s.degree) @ s.points
+             for s in segs]
         )
-        # Hodograph control points per derivative order (hull bounds, distance pieces).
-        hodo = [elevated]
-        for j in range(m):
-            prev = hodo[-1]
-            hodo.append((m - j) * (prev[:, 1:] - prev[:, :-1]) / self._dur[:, None, None])
-        self._ctrl = tuple(hodo)
-        for c in self._ctrl:
-            c.setflags(write=False)
-        # Taylor rows for orders 0..max(m, 4): flat outputs need snap even for low degrees.
-        self._taylor = _taylor_rows(elevated, self._dur, max(m, FLAT_ORDER) + 1)
-        self._taylor.setflags(write=False)
+        elevated.setflags(write=False)
+        # Hodograph control points per derivative order, extended on demand by _hodo(k):
+        # planning verifies many candidates and only needs orders 1-2 of most of them.
+        self._ctrl = [elevated]
+        # Midpoint Taylor rows for eval/flat_outputs, built on first evaluation.
+        self._taylor = None
         self._exps = np.arange(m + 1, dtype=float)
         self._start = elevated[0, 0].copy()
         self._end = elevated[-1, -1].copy()
+
+    def _hodo(self, k: int) -> FloatArray:
+        """Hodograph control points of order ``k`` of every segment, (S, m - k + 1, n)."""
+        ctrl, m = self._ctrl, self._m
+        while len(ctrl) <= k:
+            j = len(ctrl) - 1
+            prev = ctrl[-1]
+            nxt = (m - j) * (prev[:, 1:] - prev[:, :-1]) / self._dur[:, None, None]
+            nxt.setflags(write=False)
+            ctrl.append(nxt)
+        return ctrl[k]
+
+    def _rows(self) -> FloatArray:
+        if self._taylor is None:
+            # Taylor rows for orders 0..max(m, 4): flat outputs need snap even for low degrees.
+            rows = _taylor_rows(self._ctrl[0], self._dur, max(self._m, FLAT_ORDER) + 1)
+            rows.setflags(write=False)
+            self._taylor = rows
+        return self._taylor
+
+    def start_flat_outputs(self) -> FloatArray:
+        """``flat_outputs(t0)`` from the hodographs' first control points, shape ``(5, n)``.
+
+        Exact (no Taylor rows needed): the planner's C4 check on candidates it may discard.
+        """
+        out = np.zeros((FLAT_ORDER + 1, self._n))
+        for k in range(min(FLAT_ORDER, self._m) + 1):
+            out[k] = self._hodo(k)[0, 0]
+        return out
+
+    def hodograph_pieces(
+        self, order: int, t_a: float | None = None, t_b: float | None = None
+    ) -> FloatArray:
+        """Control points of ``d^order w / dt^order`` on the segments covering ``[t_a, t_b]``.
+
+        Segments straddling a window edge are restricted to the window (de Casteljau), so
+        the union of the returned control polygons is a hull of the derivative on exactly
+        the window (held parts outside ``[t0, t1]`` are not included).
+
+        Returns
+        -------
+        ndarray, shape (P, m - order + 1, n); P = 0 if the window misses the trajectory.
+        """
+        if order < 0 or order > self._m:
+            raise ValueError(f"order must be in 0..{self._m}, got {order}")
+        a = self.t0 if t_a is None else max(float(t_a), self.t0)
+        b = self.t1 if t_b is None else min(float(t_b), self.t1)
+        h = self._hodo(order)
+        if not b > a:
+            return h[:0]
+        first = self.segment_index(a)
+        last = self.segment_index(b)
+        if b == self._bp_list[last] and last > first:
+            last -= 1
+        pieces = h[first : last + 1]
+        if a > self._bp_list[first] or b < self._bp_list[last + 1]:
+            pieces = pieces.copy()
+            u_a = (a - self._bp_list[first]) / self._dur[first]
+            u_b = (b - self._bp_list[last]) / self._dur[last]
+            if first == last:
+                pieces[0] = restrict_points_batch(pieces[:1], np.array([u_a]),
+                                                  np.array([u_b]))[0]
+            else:
+                pieces[0] = restrict_points_batch(pieces[:1], np.array([u_a]), np.ones(1))[0]
+                pieces[-1] = restrict_points_batch(pieces[-1:], np.zeros(1),
+                                                   np.array([u_b]))[0]
+        return pieces
 
     # -- constructors ---------------------------------------------------------------------
     @classmethod
@@ -262,6 +325,7 @@ class Trajectory:
             cuts[-1] = np.searchsorted(tt, self._bp_list[-1], side="right")
             x = np.empty(tt.shape[0])
             rows = slice(order * n, (order + 1) * n)
+            taylor = self._rows()
             for i in range(len(self._segments)):
                 lo, hi = int(cuts[i]), int(cuts[i + 1])
                 if hi > lo:
@@ -274,7 +338,7 @@ class Trajectory:
             for i in range(len(self._segments)):
                 lo, hi = int(cuts[i]), int(cuts[i + 1])
                 if hi > lo:
-                    np.matmul(self._taylor[i, rows], powers[:, lo:hi], out=out[:, lo:hi])
+                    np.matmul(taylor[i, rows], powers[:, lo:hi], out=out[:, lo:hi])
             if order == 0:
                 out[:, : cuts[0]] = self._start[:, None]
                 out[:, cuts[-1] :] = self._end[:, None]
@@ -296,7 +360,7 @@ class Trajectory:
         if i == len(bp) - 1:
             i -= 1
         x = (t - bp[i]) / (bp[i + 1] - bp[i]) - 0.5
-        return self._taylor[i, order * self._n : (order + 1) * self._n] @ (x**self._exps)
+        return self._rows()[i, order * self._n : (order + 1) * self._n] @ (x**self._exps)
 
     def flat_outputs(self, t: float) -> FloatArray:
         """Flat outputs at one time: rows position, velocity, acceleration, jerk, snap.
@@ -325,7 +389,7 @@ class Trajectory:
         if i == len(bp) - 1:
             i -= 1
         x = (t - bp[i]) / (bp[i + 1] - bp[i]) - 0.5
-        rows = self._taylor[i, : (FLAT_ORDER + 1) * self._n]
+        rows = self._rows()[i, : (FLAT_ORDER + 1) * self._n]
         return (rows @ (x**self._exps)).reshape(FLAT_ORDER + 1, self._n)
 
     # -- structure ------------------------------------------------------------------------
@@ -372,7 +436,7 @@ class Trajectory:
         """
         out = np.zeros((len(self._segments) - 1, FLAT_ORDER + 1))
         for k in range(min(FLAT_ORDER, self._m) + 1):
-            c = self._ctrl[k]
+            c = self._hodo(k)
             out[:, k] = np.linalg.norm(c[:-1, -1] - c[1:, 0], axis=1)
         return out
 

@@ -1,0 +1,906 @@
+"""Trajectory planning unit T: planning tasks and the one algorithm that solves them.
+
+A *task* (frozen dataclass) states the boundary conditions, constraints and goal; it builds
+a candidate trajectory for any *stretch* ``x >= 1`` (durations scaled by ``x`` from a
+physical lower bound; for :class:`KeepSeparation` a later rejoin time). The *algorithm*
+:func:`plan` is the same for every task (method.md section 2): try stretches on a
+geometric grid, verify every candidate with convex-hull bounds on its control points
+(speed, tilt, thrust range) and the task's own constraint (e.g. the separation band via
+:func:`onboard.trajectory.distance_extrema_bounds`), take the first that passes and shorten
+it by bisection. A candidate is only ever returned after verification, so a result with
+``feasible=True`` satisfies every bound for all ``t``, not just at samples.
+
+Segments are degree 9 (thesis Assumption 1.4): ten control points fix position through
+snap at both ends. Every candidate starts with the current derivatives at ``t0`` (C4 join
+with the current trajectory); joins between planned segments are at rest in acceleration,
+jerk and snap as in (1.12), or take the full derivatives of the trajectory they rejoin.
+
+Limits (thesis (1.8)-(1.10)), mass-normalised: with ``f = a + g e3`` the collective
+thrust per unit mass, ``||f_xy|| <= f_z tan(phi_max)`` (tilt) and
+``f_min <= ||f|| <= f_max``. The sets ``{||v|| <= v_cap}``, the tilt cone and the thrust
+ball are convex, so a Bézier curve whose control points lie in them stays in them for all
+``t``; ``f_z >= f_min`` (a half-space) is the sufficient check for the lower thrust bound.
+The hull is tightened by subdividing the hodograph (8 pieces) when a check fails.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from math import comb, factorial
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from onboard.bezier import BezierCurve, FloatArray, subdivide_points
+from onboard.trajectory import (
+    CylindricalTrajectory,
+    Trajectory,
+    distance_extrema_bounds,
+)
+from onboard.vehicle_params import GRAVITY_MPS2
+
+#: Degree of planned segments: 5 conditions (p..snap) at each end, Assumption 1.4.
+SEGMENT_DEGREE = 9
+#: Shortest planned segment [s]; below a few control periods (250 Hz) a segment is noise.
+MIN_SEGMENT_S = 0.05
+#: Mismatch of position..snap at the start that still counts as a C4 join (absolute, in
+#: each order's unit): rounding of the forward differences is ~1e-12 here.
+C4_TOL = 1e-6
+#: Hull subdivisions tried before a bound is declared violated (1 = the plain hull). The
+#: finer hull is contained in the coarser one, so intermediate levels could only decide
+#: the same way as 8 pieces at more cost; 8 pieces bring the bound within a few percent of
+#: the true peak of a degree-9 rest-to-rest profile.
+HULL_PARTS = (1, 8)
+
+
+class Infeasible(Exception):
+    """Raised by a task when no candidate exists for the stretch (or at all)."""
+
+
+# -- limits ------------------------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class Limits:
+    """Bounds a planned trajectory must respect (thesis (1.8)-(1.10), Assumption 1.2).
+
+    Attributes
+    ----------
+    v_max_mps : float
+        Speed cap of nominal plans [m/s], > 0.
+    tilt_max_deg : float
+        Tilt limit ``phi_max`` [deg], in (0, 90).
+    thrust_min_mps2, thrust_max_mps2 : float
+        Mass-normalised collective thrust range ``f_min/m, f_max/m`` [m/s^2];
+        ``0 <= thrust_min < g < thrust_max`` (the vehicle must be able to hover).
+    reactive_speed_factor : float
+        Reactive plans may fly at ``reactive_speed_factor * v_max_mps`` (1.5 in the thesis),
+        >= 1.
+    """
+
+    v_max_mps: float
+    tilt_max_deg: float
+    thrust_min_mps2: float
+    thrust_max_mps2: float
+    reactive_speed_factor: float = 1.5
+
+    def __post_init__(self) -> None:
+        for name in ("v_max_mps", "tilt_max_deg", "thrust_min_mps2", "thrust_max_mps2",
+                     "reactive_speed_factor"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value)):
+                raise ValueError(f"Limits.{name} must be a finite number, got {value!r}")
+        if not self.v_max_mps > 0.0:
+            raise ValueError(f"Limits.v_max_mps must be > 0, got {self.v_max_mps}")
+        if not 0.0 < self.tilt_max_deg < 90.0:
+            raise ValueError(f"Limits.tilt_max_deg must be in (0, 90), got {self.tilt_max_deg}")
+        if not 0.0 <= self.thrust_min_mps2 < GRAVITY_MPS2 < self.thrust_max_mps2:
+            raise ValueError(
+                "Limits need 0 <= thrust_min_mps2 < g < thrust_max_mps2 (the vehicle must "
+                f"hover), got thrust_min_mps2={self.thrust_min_mps2}, "
+                f"thrust_max_mps2={self.thrust_max_mps2}, g={GRAVITY_MPS2}"
+            )
+        if not self.reactive_speed_factor >= 1.0:
+            raise ValueError(
+                f"Limits.reactive_speed_factor must be >= 1, got {self.reactive_speed_factor}"
+            )
+
+    def speed_cap_mps(self, reactive: bool = False) -> float:
+        """``v_max`` for nominal plans, ``reactive_speed_factor * v_max`` for reactive ones."""
+        return self.v_max_mps * (self.reactive_speed_factor if reactive else 1.0)
+
+    @property
+    def a_horizontal_max_mps2(self) -> float:
+        """Horizontal acceleration reachable at hover thrust: ``g tan(phi_max)`` [m/s^2]."""
+        return GRAVITY_MPS2 * math.tan(math.radians(self.tilt_max_deg))
+
+    @classmethod
+    def from_vehicle(
+        cls, vehicle: Any, v_max_mps: float, tilt_max_deg: float,
+        reactive_speed_factor: float = 1.5, headroom: float = 0.2,
+    ) -> Limits:
+        """Limits from vehicle parameters (duck-typed: ``mass_kg``, ``thrust_min_n``,
+        ``thrust_max_n``, e.g. :class:`onboard.vehicle_params.VehicleParams`).
+
+        ``headroom`` in [0, 1) reserves that fraction of the maximum thrust for feedback at
+        both ends of the range: ``f_max' = (1 - h) f_max``, ``f_min' = f_min + h f_max``.
+        """
+        if not 0.0 <= headroom < 1.0:
+            raise ValueError(f"headroom must be in [0, 1), got {headroom}")
+        mass = float(vehicle.mass_kg)
+        f_max = float(vehicle.thrust_max_n) / mass
+        f_min = float(vehicle.thrust_min_n) / mass
+        return cls(v_max_mps, tilt_max_deg, f_min + headroom * f_max, (1.0 - headroom) * f_max,
+                   reactive_speed_factor)
+
+
+@dataclass(frozen=True, slots=True)
+class LimitReport:
+    """Hull bounds of a trajectory window and whether they satisfy the limits.
+
+    ``speed_max_mps``, ``tilt_max_deg`` and ``thrust_max_mps2`` are upper bounds over the
+    window, ``thrust_min_mps2`` a lower bound; ``reason`` names the violated bound.
+    """
+
+    ok: bool
+    reason: str
+    speed_max_mps: float
+    tilt_max_deg: float
+    thrust_min_mps2: float
+    thrust_max_mps2: float
+
+
+def _judge(speed: float, tilt: float, f_lo: float, f_hi: float, limits: Limits,
+           reactive: bool) -> LimitReport:
+    cap = limits.speed_cap_mps(reactive)
+    reason = ""
+    if speed > cap:
+        reason = f"speed bound {speed:.3f} m/s exceeds cap {cap:.3f} m/s"
+    elif tilt > limits.tilt_max_deg:
+        reason = f"tilt bound {tilt:.2f} deg exceeds tilt_max_deg {limits.tilt_max_deg}"
+    elif f_hi > limits.thrust_max_mps2:
+        reason = f"thrust bound {f_hi:.3f} m/s^2 exceeds thrust_max {limits.thrust_max_mps2}"
+    elif f_lo < limits.thrust_min_mps2:
+        reason = f"thrust bound {f_lo:.3f} m/s^2 below thrust_min {limits.thrust_min_mps2}"
+    return LimitReport(not reason, reason or "ok", speed, tilt, f_lo, f_hi)
+
+
+def _hover_report(limits: Limits, reactive: bool) -> LimitReport:
+    return _judge(0.0, 0.0, GRAVITY_MPS2, GRAVITY_MPS2, limits, reactive)
+
+
+def check_limits(
+    traj: Trajectory, limits: Limits, t_a: float | None = None, t_b: float | None = None,
+    reactive: bool = False,
+) -> LimitReport:
+    """Verify speed, tilt and thrust of a 3-D ENU trajectory on ``[t_a, t_b]`` by hull bounds.
+
+    Control points of the velocity and acceleration hodographs are tested against the
+    convex limit sets (tilt: ``atan2(||a_xy||, a_z + g)`` is quasi-convex, so its maximum
+    over the hull is at a control point). If a bound fails, all pieces are subdivided
+    (``HULL_PARTS``) before it is declared violated. ``reactive`` selects the reactive cap.
+    """
+    if traj.dim != 3:
+        raise ValueError(f"check_limits needs a 3-D trajectory, got dim {traj.dim}")
+    vel = traj.hodograph_pieces(1, t_a, t_b)
+    acc = traj.hodograph_pieces(2, t_a, t_b)
+    if vel.shape[0] == 0:
+        return _hover_report(limits, reactive)
+    for parts in HULL_PARTS:
+        v = subdivide_points(vel, parts).reshape(-1, 3)
+        a = subdivide_points(acc, parts).reshape(-1, 3)
+        lift = a[:, 2] + GRAVITY_MPS2
+        a_h2 = a[:, 0] ** 2 + a[:, 1] ** 2
+        rep = _judge(math.sqrt(float((v * v).sum(axis=1).max())),
+                     math.degrees(float(np.arctan2(np.sqrt(a_h2), lift).max())),
+                     float(lift.min()), math.sqrt(float((a_h2 + lift * lift).max())),
+                     limits, reactive)
+        if rep.ok:
+            break
+    return rep
+
+
+def check_limits_cylindrical(
+    traj: CylindricalTrajectory, limits: Limits, t_a: float | None = None,
+    t_b: float | None = None, reactive: bool = False,
+) -> LimitReport:
+    """Hull-bound verification of a circular trajectory on ``[t_a, t_b]``.
+
+    With ``p = (r cos phi, r sin phi, z)``: ``||v||^2 = r^2 phi'^2 + z'^2`` is the squared
+    norm of the Bézier curve ``(r phi', z')`` (exact hull test); the horizontal acceleration
+    has tangential ``r phi''`` and centripetal ``r phi'^2`` parts, bounded per piece by
+    ``r sqrt(max|phi''|^2 + max|phi'|^4)``; vertical ``z''`` from its hull.
+    """
+    pz, r = traj.phase_z, traj.radius_m
+    vel = pz.hodograph_pieces(1, t_a, t_b) * np.array([r, 1.0])  # r phi', z'
+    acc = pz.hodograph_pieces(2, t_a, t_b)  # phi'', z''
+    if vel.shape[0] == 0:
+        return _hover_report(limits, reactive)
+    for parts in HULL_PARTS:
+        v = subdivide_points(vel, parts).reshape(-1, vel.shape[1], 2)
+        a = subdivide_points(acc, parts).reshape(-1, acc.shape[1], 2)
+        w = np.abs(v[:, :, 0]).max(axis=1) / r
+        a_h = r * np.sqrt(np.abs(a[:, :, 0]).max(axis=1) ** 2 + w**4)
+        lift_lo = a[:, :, 1].min(axis=1) + GRAVITY_MPS2
+        lift_hi = a[:, :, 1].max(axis=1) + GRAVITY_MPS2
+        rep = _judge(math.sqrt(float((v * v).sum(axis=2).max())),
+                     math.degrees(float(np.arctan2(a_h, lift_lo).max())),
+                     float(lift_lo.min()), math.sqrt(float((a_h**2 + lift_hi**2).max())),
+                     limits, reactive)
+        if rep.ok:
+            break
+    return rep
+
+
+# -- segments ----------------------------------------------------------------------------
+def _check_derivs(name: str, value: ArrayLike, dim: int | None = None) -> FloatArray:
+    arr = np.array(value, dtype=float)
+    if arr.ndim != 2 or arr.shape[0] != 5 or (dim is not None and arr.shape[1] != dim):
+        want = f"(5, {dim})" if dim is not None else "(5, n)"
+        raise ValueError(f"{name} must have shape {want} (rows p, v, a, jerk, snap), "
+                         f"got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite (no NaN/inf)")
+    arr.setflags(write=False)
+    return arr
+
+
+def _check_vec(name: str, value: ArrayLike, dim: int = 3) -> FloatArray:
+    arr = np.array(value, dtype=float).reshape(-1)
+    if arr.shape != (dim,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be {dim} finite numbers, got {value!r}")
+    arr.setflags(write=False)
+    return arr
+
+
+def _check_time(name: str, value: float, positive: bool = False) -> float:
+    v = float(value)
+    if not math.isfinite(v) or (positive and not v > 0.0):
+        raise ValueError(f"{name} must be finite{' and > 0' if positive else ''}, got {value!r}")
+    return v
+
+
+def segment_from_derivatives(
+    start_derivs: ArrayLike, end_derivs: ArrayLike, t0: float, t1: float
+) -> BezierCurve:
+    """Degree-9 segment with given position..snap at both ends.
+
+    With ``T = t1 - t0`` and ``c_i = T^i (9 - i)! / 9!``: the forward differences at the
+    start are ``Delta^i b_0 = c_i d_i`` and the backward differences at the end
+    ``nabla^i b_9 = c_i e_i`` (the hodograph rule of method.md section 1 solved for the
+    points); Newton's formula gives ``b_j = sum_i C(j, i) Delta^i b_0`` and
+    ``b_{9-j} = sum_i C(j, i) (-1)^i nabla^i b_9`` for ``j = 0..4``.
+
+    Parameters
+    ----------
+    start_derivs, end_derivs : array_like, shape (5, n)
+        Rows ``p, v, a, jerk, snap`` at ``t0`` and ``t1``.
+    t0, t1 : float
+        ``t0 < t1`` [s].
+    """
+    d0 = _check_derivs("start_derivs", start_derivs)
+    d1 = _check_derivs("end_derivs", end_derivs, d0.shape[1])
+    t0 = _check_time("t0", t0)
+    t1 = _check_time("t1", t1)
+    if not t1 > t0:
+        raise ValueError(f"t1 must be > t0, got t0={t0}, t1={t1}")
+    return _segment(d0, d1, t0, t1)
+
+
+def _segment(d0: FloatArray, d1: FloatArray, t0: float, t1: float) -> BezierCurve:
+    """:func:`segment_from_derivatives` without the input checks (internal, validated)."""
+    m = SEGMENT_DEGREE
+    pts = np.empty((m + 1, d0.shape[1]))
+    pts[:5] = _newton_points(d0, t1 - t0)
+    pts[m - 4 :] = _newton_points(d1, -(t1 - t0))[::-1]
+    return BezierCurve(pts, t0, t1)
+
+
+#: ``N[j, i] = C(j, i) (9 - i)! / 9!``: Newton's forward formula with the hodograph scaling.
+_NEWTON = np.array([[comb(j, i) * factorial(SEGMENT_DEGREE - i) / factorial(SEGMENT_DEGREE)
+                     if i <= j else 0.0 for i in range(5)] for j in range(5)])
+
+
+def _newton_points(derivs: FloatArray, duration: float) -> FloatArray:
+    """First five control points ``b_0..b_4`` from derivatives at the start, shape (5, n).
+
+    A negative ``duration`` gives the last five points in reverse order from derivatives
+    at the end (``nabla^i b_9 = (-1)^i ...`` is the forward rule with ``T -> -T``).
+    """
+    powers = duration ** np.arange(5.0)
+    return _NEWTON @ (powers[:, None] * derivs)
+
+
+def _rest(p: ArrayLike, v: ArrayLike) -> FloatArray:
+    """Derivative rows ``(p, v, 0, 0, 0)``: an end at rest in a, j, s as in (1.12)."""
+    p = np.asarray(p, dtype=float)
+    out = np.zeros((5, p.shape[0]))
+    out[0], out[1] = p, v
+    return out
+
+
+def rest_segment(p0: ArrayLike, v0: ArrayLike, p1: ArrayLike, v1: ArrayLike, t0: float,
+                 t1: float) -> BezierCurve:
+    """Degree-9 segment from ``(p0, v0)`` to ``(p1, v1)`` with zero a, j, s at both ends (1.12).
+
+    The points are ``b_k = p0 + k v0 T / 9`` and ``b_{9-k} = p1 - k v1 T / 9``, k = 0..4.
+    """
+    return segment_from_derivatives(_rest(p0, v0), _rest(p1, v1), t0, t1)
+
+
+def _line_segment(p: FloatArray, v: FloatArray, t0: float, t1: float) -> BezierCurve:
+    """Constant-velocity segment (rest in a, j, s at both ends)."""
+    k = np.arange(SEGMENT_DEGREE + 1)[:, None] / SEGMENT_DEGREE
+    return BezierCurve(p + k * v * (t1 - t0), t0, t1)
+
+
+# -- tasks -------------------------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class Candidate:
+    """A candidate plan: the trajectory, the end of its newly planned part and its kind.
+
+    Attributes
+    ----------
+    trajectory : Trajectory or CylindricalTrajectory
+        Starts at the task's ``t0`` with the task's start derivatives.
+    planned_until : float
+        Limits are verified on ``[t0, planned_until]`` [s]; after it the trajectory is a
+        given one (the desired trajectory) or the hold at its end point.
+    reactive : bool
+        Verify against the reactive speed cap.
+    t_rejoin : float or None
+        Time [s] from which the trajectory equals the desired one (KeepSeparation).
+    """
+
+    trajectory: Trajectory | CylindricalTrajectory
+    planned_until: float
+    reactive: bool = False
+    t_rejoin: float | None = None
+
+
+class PlanningTask(Protocol):
+    """What :func:`plan` needs from a task (every task class below implements it)."""
+
+    t0: float
+
+    def start_derivatives(self) -> FloatArray:
+        """Rows p..snap at ``t0`` the plan must continue (C4 join), (5, 3) or (5, 2)."""
+
+    def candidate(self, stretch: float, limits: Limits) -> Candidate:
+        """The candidate for stretch ``x >= 1``; raises :class:`Infeasible` past its range."""
+
+    def constraint(self, cand: Candidate) -> str | None:
+        """The task's own constraint: ``None`` if met, else the reason."""
+
+    def direct(self, limits: Limits) -> Candidate | None:
+        """A candidate to try before the search (e.g. keep following), or ``None``."""
+
+
+class _Task:
+    """Defaults for the optional parts of :class:`PlanningTask`."""
+
+    __slots__ = ()
+
+    def start_derivatives(self) -> FloatArray:
+        return self.start  # type: ignore[attr-defined]
+
+    def constraint(self, cand: Candidate) -> str | None:
+        return None
+
+    def direct(self, limits: Limits) -> Candidate | None:
+        return None
+
+
+def _init(task: Any, dim: int = 3, **vectors: int) -> None:
+    """Validate and freeze the common fields of a task (``start``, ``t0``, vectors)."""
+    object.__setattr__(task, "start", _check_derivs("start", task.start, dim))
+    object.__setattr__(task, "t0", _check_time("t0", task.t0))
+    for name, n in vectors.items():
+        object.__setattr__(task, name, _check_vec(name, getattr(task, name), n))
+
+
+#: Peak of ``S'`` and ``S''`` for the degree-9 rest-to-rest profile
+#: ``S(u) = sum_{k>=5} B_k^9(u)``: ``9 B_4^8(1/2) = 2.461`` and ``max 72 (B_3^7 - B_4^7) =
+#: 9.372`` (evaluated on a 1e5 grid). A move of ``d`` in ``T`` peaks at ``2.46 d / T``
+#: speed and ``9.37 d / T^2`` acceleration; a velocity change ``dv`` peaks at ``2.46 dv / T``.
+#: They give each task's first duration guess; the search then goes either way.
+PEAK_SPEED_RATIO = 2.461
+PEAK_ACCEL_RATIO = 9.372
+
+
+def _a_ref(limits: Limits) -> float:
+    """Largest acceleration magnitude any axis allows [m/s^2], for first duration guesses."""
+    return max(limits.a_horizontal_max_mps2, limits.thrust_max_mps2 - GRAVITY_MPS2,
+               GRAVITY_MPS2 - limits.thrust_min_mps2)
+
+
+@dataclass(frozen=True, slots=True)
+class GoTo(_Task):
+    """Fly from the current state to rest at ``goal_m`` (ENU [m]) in one segment."""
+
+    start: FloatArray
+    t0: float
+    goal_m: FloatArray
+    reactive: bool = False
+
+    def __post_init__(self) -> None:
+        _init(self, goal_m=3)
+
+    def candidate(self, stretch: float, limits: Limits) -> Candidate:
+        dist = float(np.linalg.norm(self.goal_m - self.start[0]))
+        base = max(MIN_SEGMENT_S, PEAK_SPEED_RATIO * dist / limits.speed_cap_mps(self.reactive),
+                   math.sqrt(PEAK_ACCEL_RATIO * dist / _a_ref(limits)),
+                   PEAK_SPEED_RATIO * float(np.linalg.norm(self.start[1])) / _a_ref(limits))
+        t1 = self.t0 + base * stretch
+        seg = _segment(self.start, _rest(self.goal_m, np.zeros(3)), self.t0, t1)
+        return Candidate(Trajectory([seg]), t1, self.reactive)
+
+
+@dataclass(frozen=True, slots=True)
+class ViaPoints(_Task):
+    """Pass via ``points_m`` (shape (k, 3), ENU [m]) and stop at the last one.
+
+    Via points are passed at rest in a, j, s (1.12) with chord-length (Catmull-Rom) velocity
+    directions; a stretch scales every duration by ``x`` and every via velocity by ``1/x``,
+    i.e. the same path flown slower (bounds fall as ``1/x`` and ``1/x^2``).
+    """
+
+    start: FloatArray
+    t0: float
+    points_m: FloatArray
+    reactive: bool = False
+
+    def __post_init__(self) -> None:
+        _init(self)
+        pts = np.array(self.points_m, dtype=float)
+        if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] < 1 or not np.all(
+                np.isfinite(pts)):
+            raise ValueError(f"points_m must be finite with shape (k, 3), k >= 1, got {pts.shape}")
+        chain = np.vstack([self.start[0], pts])
+        if np.any(np.linalg.norm(np.diff(chain, axis=0), axis=1) < 1e-6):
+            raise ValueError("points_m must not repeat a point (or the start position)")
+        pts.setflags(write=False)
+        object.__setattr__(self, "points_m", pts)
+
+    def candidate(self, stretch: float, limits: Limits) -> Candidate:
+        cap = limits.speed_cap_mps(self.reactive)
+        chain = np.vstack([self.start[0], self.points_m])
+        chords = np.linalg.norm(np.diff(chain, axis=0), axis=1)
+        durations = np.maximum(MIN_SEGMENT_S, chords / cap) * stretch
+        vel = np.zeros_like(chain)
+        vel[1:-1] = (chain[2:] - chain[:-2]) / (durations[:-1] + durations[1:])[:, None]
+        segs, t = [], self.t0
+        prev = self.start
+        for i, dur in enumerate(durations):
+            end = _rest(chain[i + 1], vel[i + 1])
+            segs.append(_segment(prev, end, t, t + dur))
+            prev, t = end, t + dur
+        return Candidate(Trajectory(segs), t, self.reactive)
+
+
+@dataclass(frozen=True, slots=True)
+class BrakeToHover(_Task):
+    """Stop as soon as the limits allow, without reversing: end at rest at ``b_4``.
+
+    With the end at the fifth control point the velocity control points are the start's
+    four followed by zeros, so the speed never grows beyond what the start implies.
+    Braking uses the reactive speed cap by default (it may start from a reactive plan).
+    """
+
+    start: FloatArray
+    t0: float
+    reactive: bool = True
+
+    def __post_init__(self) -> None:
+        _init(self)
+
+    def candidate(self, stretch: float, limits: Limits) -> Candidate:
+        base = max(MIN_SEGMENT_S,
+                   PEAK_SPEED_RATIO * float(np.linalg.norm(self.start[1])) / _a_ref(limits))
+        dur = base * stretch
+        stop = _newton_points(self.start, dur)[4]
+        seg = _segment(self.start, _rest(stop, np.zeros(3)), self.t0,
+                                       self.t0 + dur)
+        return Candidate(Trajectory([seg]), self.t0 + dur, self.reactive)
+
+
+def _circular_candidate(task: Any, omega1: float, z1: float, stretch: float,
+                        limits: Limits) -> Candidate:
+    """Phase/height change on a circle: one (phi, z) segment, then a constant-omega hold.
+
+    The end phase ``phi1 = phi0 + (omega0 + omega1) T / 2`` makes the angular-rate control
+    points ``w0 x4, (w0 + w1)/2, w1 x4``: phi' stays between the two rates, so a rate
+    within ``[omega_min, omega_max]`` at both ends stays within it throughout.
+    """
+    st, r = task.start, task.radius_m
+    w0 = float(st[1, 0])
+    cap = limits.speed_cap_mps(False)
+    dz = abs(z1 - float(st[0, 1]))
+    base = max(MIN_SEGMENT_S, PEAK_SPEED_RATIO * r * abs(omega1 - w0) / _a_ref(limits),
+               PEAK_SPEED_RATIO * dz / cap, math.sqrt(PEAK_ACCEL_RATIO * dz / _a_ref(limits)))
+    t1 = task.t0 + base * stretch
+    phi1 = float(st[0, 0]) + 0.5 * (w0 + omega1) * (t1 - task.t0)
+    end = _rest([phi1, z1], [omega1, 0.0])
+    seg = _segment(st, end, task.t0, t1)
+    hold = _line_segment(np.array([phi1, z1]), np.array([omega1, 0.0]), t1, t1 + task.hold_s)
+    cyl = CylindricalTrajectory(Trajectory([seg, hold]), r, task.center_m)
+    return Candidate(cyl, t1 + task.hold_s, False)
+
+
+def _init_circular(task: Any) -> None:
+    _init(task, dim=2)
+    r = _check_time("radius_m", task.radius_m, positive=True)
+    object.__setattr__(task, "radius_m", r)
+    c = np.array(task.center_m, dtype=float).reshape(-1)
+    if c.shape not in ((2,), (3,)) or not np.all(np.isfinite(c)):
+        raise ValueError(f"center_m must be 2 or 3 finite numbers, got {task.center_m!r}")
+    object.__setattr__(task, "center_m", c)
+    object.__setattr__(task, "hold_s", _check_time("hold_s", task.hold_s, positive=True))
+
+
+@dataclass(frozen=True, slots=True)
+class CircularSpeedChange(_Task):
+    """Phase correction on a circle: change the angular rate to ``omega_to_radps``.
+
+    ``start`` holds rows p..snap of ``(phi [rad], z [m])`` at ``t0``; the result is a
+    :class:`CylindricalTrajectory` that holds the new rate for ``hold_s`` after the change.
+    """
+
+    start: FloatArray
+    t0: float
+    omega_to_radps: float
+    radius_m: float
+    center_m: FloatArray
+    omega_min_radps: float
+    omega_max_radps: float
+    hold_s: float = 10.0
+
+    def __post_init__(self) -> None:
+        _init_circular(self)
+        lo, hi, w = (float(self.omega_min_radps), float(self.omega_max_radps),
+                     float(self.omega_to_radps))
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+            raise ValueError(f"need finite omega_min_radps <= omega_max_radps, got {lo}, {hi}")
+        if not lo <= w <= hi:
+            raise ValueError(f"omega_to_radps must be in [{lo}, {hi}], got {w}")
+
+    def candidate(self, stretch: float, limits: Limits) -> Candidate:
+        return _circular_candidate(self, float(self.omega_to_radps), float(self.start[0, 1]),
+                                   stretch, limits)
+
+
+@dataclass(frozen=True, slots=True)
+class HeightChange(_Task):
+    """Height change on a circle from ``z_from_m = start[0, 1]`` to ``z_to_m`` (e.g. z_l to z_h)
+    keeping the current angular rate; rows of ``start`` as in :class:`CircularSpeedChange`."""
+
+    start: FloatArray
+    t0: float
+    z_to_m: float
+    radius_m: float
+    center_m: FloatArray
+    hold_s: float = 10.0
+
+    def __post_init__(self) -> None:
+        _init_circular(self)
+        object.__setattr__(self, "z_to_m", _check_time("z_to_m", self.z_to_m))
+
+    @property
+    def z_from_m(self) -> float:
+        return float(self.start[0, 1])
+
+    def candidate(self, stretch: float, limits: Limits) -> Candidate:
+        return _circular_candidate(self, float(self.start[1, 0]), self.z_to_m, stretch, limits)
+
+
+@dataclass(frozen=True, slots=True)
+class KeepSeparation(_Task):
+    """Proactive change: keep ``s_lo_m <= ||w(t) - other(t)|| <= s_hi_m`` on
+    ``[t0, t0 + horizon_s]`` and rejoin ``desired`` as early as possible.
+
+    Candidates shadow the desired trajectory projected into the band around ``other``
+    (via points every ``<= via_step_s``, kept ``band_margin`` of the band width off its
+    edges) and rejoin ``desired`` with its full derivatives at ``t_rejoin``; the stretch
+    pushes the rejoin time later. The band is verified with
+    :func:`~onboard.trajectory.distance_extrema_bounds` (rigorous bounds, ``tol_m``).
+    """
+
+    start: FloatArray
+    t0: float
+    desired: Trajectory
+    other: Trajectory
+    s_lo_m: float
+    s_hi_m: float
+    horizon_s: float
+    via_step_s: float = 1.0
+    band_margin: float = 0.3
+    tol_m: float = 1e-3
+
+    def __post_init__(self) -> None:
+        _init(self)
+        for name in ("desired", "other"):
+            traj = getattr(self, name)
+            if not isinstance(traj, Trajectory) or traj.dim != 3:
+                raise ValueError(f"{name} must be a 3-D Trajectory, got {traj!r}")
+        lo = _check_time("s_lo_m", self.s_lo_m)
+        hi = _check_time("s_hi_m", self.s_hi_m)
+        if not 0.0 <= lo < hi:
+            raise ValueError(f"need 0 <= s_lo_m < s_hi_m, got s_lo_m={lo}, s_hi_m={hi}")
+        _check_time("horizon_s", self.horizon_s, positive=True)
+        _check_time("via_step_s", self.via_step_s, positive=True)
+        _check_time("tol_m", self.tol_m, positive=True)
+        if not 0.0 <= self.band_margin < 0.5:
+            raise ValueError(f"band_margin must be in [0, 0.5), got {self.band_margin}")
+
+    def _tail(self, t: float) -> tuple[BezierCurve, ...]:
+        d = self.desired
+        if t < d.t0 or t >= d.t1:
+            return ()
+        return d.segments if t == d.t0 else d.split(t)[1].segments
+
+    def direct(self, limits: Limits) -> Candidate | None:
+        here = self.desired.flat_outputs(self.t0)
+        if np.abs(here - self.start).max() > C4_TOL:
+            return None
+        tail = self._tail(self.t0)
+        traj = Trajectory(tail) if tail else Trajectory.hover(self.start[0], self.t0,
+                                                              self.t0 + self.horizon_s)
+        return Candidate(traj, self.t0, False, self.t0)
+
+    def constraint(self, cand: Candidate) -> str | None:
+        r = distance_extrema_bounds(cand.trajectory, self.other, self.t0,
+                                    self.t0 + self.horizon_s, self.tol_m)
+        if r.d_min_lower_m < self.s_lo_m:
+            return (f"separation {r.d_min_m:.3f} m at t={r.t_min:.3f} s below "
+                    f"s_lo_m={self.s_lo_m}")
+        if r.d_max_upper_m > self.s_hi_m:
+            return (f"separation {r.d_max_m:.3f} m at t={r.t_max:.3f} s above "
+                    f"s_hi_m={self.s_hi_m}")
+        return None
+
+    def _shadow(self, t: FloatArray) -> FloatArray:
+        """The desired position projected into the inner band around ``other`` (N, 3)."""
+        o = self.other.eval(t)
+        rel = self.desired.eval(t) - o
+        dist = np.linalg.norm(rel, axis=1)
+        width = self.s_hi_m - self.s_lo_m
+        target = np.clip(dist, self.s_lo_m + self.band_margin * width,
+                         self.s_hi_m - self.band_margin * width)
+        away = self.start[0] - o  # fallback direction where desired meets other
+        unit = np.where(dist[:, None] > 1e-9, rel / np.maximum(dist, 1e-9)[:, None],
+                        away / np.maximum(np.linalg.norm(away, axis=1), 1e-9)[:, None])
+        return o + target[:, None] * unit
+
+    def candidate(self, stretch: float, limits: Limits) -> Candidate:
+        cap = limits.speed_cap_mps(False)
+        gap = float(np.linalg.norm(self.desired.eval(self.t0) - self.start[0]))
+        span = max(0.5, gap / cap) * stretch
+        if span > self.horizon_s + self.via_step_s:
+            raise Infeasible(f"no rejoin with desired within horizon_s={self.horizon_s}")
+        t_r = self.t0 + span
+        n_via = max(0, math.ceil(span / self.via_step_s) - 1)
+        tau = self.t0 + span * np.arange(1, n_via + 1) / (n_via + 1)
+        h = 0.05 * min(self.via_step_s, span)  # central-difference step for via velocities
+        q = self._shadow(np.concatenate([tau, tau - h, tau + h])).reshape(3, n_via, 3)
+        ends = [_rest(q[0, i], (q[2, i] - q[1, i]) / (2 * h)) for i in range(n_via)]
+        ends.append(self.desired.flat_outputs(t_r))
+        segs, t, prev = [], self.t0, self.start
+        for i, end in enumerate(ends):
+            t_next = tau[i] if i < n_via else t_r
+            segs.append(_segment(prev, end, t, t_next))
+            prev, t = end, t_next
+        return Candidate(Trajectory(segs + list(self._tail(t_r))), t_r, False, t_r)
+
+
+@dataclass(frozen=True, slots=True)
+class Evade(_Task):
+    """Reactive change: move away from a threat now, at up to ``speed_factor * v_max``.
+
+    The escape velocity ``v`` satisfies ``v - threat_velocity_mps`` parallel to the escape
+    direction (away from ``threat_center_m``, horizontal by default) with ``||v||`` at
+    ``ESCAPE_SPEED_FRACTION`` of the cap; the plan accelerates to it, cruises ``cruise_s``
+    and brakes to hover. ``speed_factor=None`` uses ``limits.reactive_speed_factor``.
+    """
+
+    start: FloatArray
+    t0: float
+    threat_center_m: FloatArray
+    threat_velocity_mps: FloatArray
+    speed_factor: float | None = None
+    cruise_s: float = 2.0
+    horizontal: bool = True
+
+    def __post_init__(self) -> None:
+        _init(self, threat_center_m=3, threat_velocity_mps=3)
+        if self.speed_factor is not None and not (
+                math.isfinite(self.speed_factor) and self.speed_factor > 0.0):
+            raise ValueError(f"speed_factor must be finite and > 0, got {self.speed_factor}")
+        _check_time("cruise_s", self.cruise_s, positive=True)
+
+    def escape_velocity(self, limits: Limits) -> FloatArray:
+        """Target velocity [m/s, ENU] for these limits."""
+        factor = limits.reactive_speed_factor if self.speed_factor is None else self.speed_factor
+        if factor > limits.reactive_speed_factor:
+            raise ValueError(f"speed_factor {factor} exceeds limits.reactive_speed_factor "
+                             f"{limits.reactive_speed_factor}")
+        speed = ESCAPE_SPEED_FRACTION * factor * limits.v_max_mps
+        e = self.start[0] - self.threat_center_m
+        vt = self.threat_velocity_mps.copy()
+        if self.horizontal:
+            e = e * [1.0, 1.0, 0.0]
+            vt[2] = 0.0
+        n = float(np.linalg.norm(e))
+        if n < 1e-9:  # on top of the threat: leave perpendicular to its motion (or east)
+            e = np.array([-vt[1], vt[0], 0.0])
+            n = float(np.linalg.norm(e))
+            e, n = (e, n) if n > 1e-9 else (np.array([1.0, 0.0, 0.0]), 1.0)
+        e = e / n
+        ev = float(e @ vt)
+        disc = ev * ev - float(vt @ vt) + speed * speed
+        lam = -ev + math.sqrt(disc) if disc > 0.0 else speed
+        if lam <= 0.0:
+            lam = speed
+        v = vt + lam * e if disc > 0.0 else speed * e
+        return v
+
+    def candidate(self, stretch: float, limits: Limits) -> Candidate:
+        v = self.escape_velocity(limits)
+        a = _a_ref(limits)
+        speed = float(np.linalg.norm(v))
+        dv = float(np.linalg.norm(v - self.start[1]))
+        t1 = self.t0 + max(MIN_SEGMENT_S, PEAK_SPEED_RATIO * dv / a) * stretch
+        p1 = self.start[0] + 0.5 * (self.start[1] + v) * (t1 - self.t0)
+        t2 = t1 + self.cruise_s
+        p2 = p1 + v * self.cruise_s
+        t3 = t2 + max(MIN_SEGMENT_S, PEAK_SPEED_RATIO * speed / a) * stretch
+        segs = [_segment(self.start, _rest(p1, v), self.t0, t1),
+                _line_segment(p1, v, t1, t2),
+                _segment(_rest(p2, v), _rest(p2 + 0.5 * v * (t3 - t2), np.zeros(3)), t2, t3)]
+        return Candidate(Trajectory(segs), t3, True)
+
+
+#: Evade aims at this fraction of the reactive cap: the hull of the acceleration segment
+#: overshoots the end speed slightly, and a plan at exactly the cap would need long stretches.
+ESCAPE_SPEED_FRACTION = 0.95
+
+
+# -- the algorithm -----------------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class PlanResult:
+    """Outcome of :func:`plan`.
+
+    Attributes
+    ----------
+    trajectory : Trajectory, CylindricalTrajectory or None
+        The verified plan if ``feasible``; otherwise the last candidate tried (violating
+        ``reason``), or ``None`` if none could be built.
+    feasible : bool
+    reason : str
+        ``"ok"`` or why no candidate passed.
+    iterations : int
+        Candidates built and verified.
+    t_rejoin : float or None
+        KeepSeparation: time [s] from which the plan equals the desired trajectory.
+    report : LimitReport or None
+        Hull bounds of the accepted (or last) candidate's planned part.
+    stretch : float or None
+        Stretch of the accepted candidate (1 = the task's physical lower bound).
+    """
+
+    trajectory: Trajectory | CylindricalTrajectory | None
+    feasible: bool
+    reason: str
+    iterations: int
+    t_rejoin: float | None = None
+    report: LimitReport | None = field(default=None, repr=False)
+    stretch: float | None = None
+
+
+def _verify(task: PlanningTask, cand: Candidate, limits: Limits):
+    traj = cand.trajectory
+    base = traj.phase_z if isinstance(traj, CylindricalTrajectory) else traj
+    flat = base.start_flat_outputs() if base.t0 == task.t0 else base.flat_outputs(task.t0)
+    mismatch = float(np.abs(flat - task.start_derivatives()).max())
+    if mismatch > C4_TOL:
+        return f"start derivatives differ by {mismatch:.3g} (not a C4 join)", None
+    report = None
+    if cand.planned_until > task.t0:
+        check = (check_limits_cylindrical if isinstance(traj, CylindricalTrajectory)
+                 else check_limits)
+        report = check(traj, limits, task.t0, cand.planned_until, cand.reactive)
+        if not report.ok:
+            return report.reason, report
+    return task.constraint(cand), report
+
+
+def plan(task: PlanningTask, limits: Limits, *, growth: float = 1.25,
+         max_iterations: int = 32, refine_steps: int = 3) -> PlanResult:
+    """Turn any planning task into a verified trajectory (the one planning algorithm).
+
+    1. Try ``task.direct`` (e.g. keep following the desired trajectory).
+    2. Stretch ``x = 1`` (the task's first guess), then ``growth^-i`` down while candidates
+       pass, or ``growth^i`` up until one passes; each candidate is verified (C4 start, hull
+       bounds of its planned part, the task constraint).
+    3. Bisect (geometrically) between the failing and the passing stretch ``refine_steps``
+       times, keeping only verified candidates: the result is within
+       ``growth^(2^-refine_steps)`` of the shortest passing stretch of the family.
+
+    Parameters
+    ----------
+    task : PlanningTask
+    limits : Limits
+    growth : float
+        Ratio between successive stretches, > 1.
+    max_iterations : int
+        Candidates tried upwards before giving up (down: at most ``MAX_SHRINK_STEPS``).
+    refine_steps : int
+        Bisection steps after bracketing.
+
+    Raises
+    ------
+    ValueError
+        If ``limits`` is not a :class:`Limits`, ``growth <= 1`` or ``max_iterations < 1``.
+    """
+    if not isinstance(limits, Limits):
+        raise ValueError(f"limits must be a Limits, got {type(limits).__name__}")
+    if not (math.isfinite(growth) and growth > 1.0):
+        raise ValueError(f"growth must be finite and > 1, got {growth}")
+    if max_iterations < 1 or refine_steps < 0:
+        raise ValueError("max_iterations must be >= 1 and refine_steps >= 0")
+    count = [0]
+
+    def attempt(x: float):
+        cand = task.candidate(x, limits)
+        count[0] += 1
+        why, rep = _verify(task, cand, limits)
+        return cand, why, rep
+
+    direct = task.direct(limits)
+    if direct is not None:
+        count[0] += 1
+        why, rep = _verify(task, direct, limits)
+        if why is None:
+            return PlanResult(direct.trajectory, True, "ok", count[0], direct.t_rejoin, rep, 0.0)
+    lo = hi = best = best_report = None
+    last, reason, report = None, "no candidate", None
+    try:
+        cand, why, rep = attempt(1.0)
+        last, reason, report = cand, why, rep
+        if why is None:
+            hi, best, best_report = 1.0, cand, rep
+            for i in range(1, MAX_SHRINK_STEPS + 1):
+                x = growth**-i
+                cand, why, rep = attempt(x)
+                if why is not None:
+                    lo = x
+                    break
+                hi, best, best_report = x, cand, rep
+        else:
+            lo = 1.0
+            for i in range(1, max_iterations):
+                x = growth**i
+                cand, why, rep = attempt(x)
+                last, reason, report = cand, why, rep
+                if why is None:
+                    hi, best, best_report = x, cand, rep
+                    break
+                lo = x
+    except Infeasible as exc:
+        reason = f"{exc}; last candidate: {reason}"
+    if best is None:
+        return PlanResult(last.trajectory if last else None, False,
+                          f"infeasible after {count[0]} candidates: {reason}", count[0],
+                          None, report)
+    if lo is not None:
+        for _ in range(refine_steps):
+            mid = math.sqrt(lo * hi)
+            cand, why, rep = attempt(mid)
+            if why is None:
+                hi, best, best_report = mid, cand, rep
+            else:
+                lo = mid
+    return PlanResult(best.trajectory, True, "ok", count[0], best.t_rejoin, best_report, hi)
+
+
+#: Stretches tried below the first guess; 0.8^6 = 0.26 covers guesses up to ~4x too long.
+MAX_SHRINK_STEPS = 6

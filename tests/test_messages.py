@@ -418,3 +418,21 @@ def test_round_trip_property(p, sched, seq, t):
     np.testing.assert_array_equal(got.p_m, ssd.p_m)
     # float32 flushes values below its smallest normal (1.2e-38) towards zero
     np.testing.assert_allclose(got.v_mps, ssd.v_mps, rtol=F32_REL, atol=F32_TINY)
+
+
+def test_trajectory_round_trip_through_the_wire():
+    from onboard.bezier import BezierCurve
+    from onboard.trajectory import Trajectory
+
+    rng = np.random.default_rng(8)
+    segs = degree9_segments(rng, 3, t0=50.0)
+    traj = Trajectory([BezierCurve(s.points_m, s.t0_s, s.t1_s) for s in segs])
+    tx, rx = pair()
+    msg = StandOnData(SO, 1, 50.0, traj.eval(50.0), traj.eval(50.0, 1), traj.eval(50.0, 2),
+                      StandOnData.segments_from(traj))
+    got = rx.decode(tx.encode(msg), 50.0).msg.trajectory()
+    t = np.linspace(traj.t0, traj.t1, 200)
+    # points are within F32_REL * |b_k - p_m| (<= ~400 m here) of the sent ones and the
+    # Bernstein basis sums to 1, so the curve moves by at most as much
+    np.testing.assert_allclose(got.eval(t), traj.eval(t), rtol=0, atol=F32_REL * 400.0)
+    assert (got.t0, got.t1) == (traj.t0, traj.t1)

@@ -8,6 +8,9 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import settings
+from hypothesis import strategies as st
+from hypothesis.stateful import RuleBasedStateMachine, invariant, rule
 
 from onboard.messages import (
     Ack,
@@ -344,3 +347,81 @@ def test_udp_send_to_a_closed_port_does_not_raise():
             a.poll()
             time.sleep(0.01)
         assert a.stats().datagrams_sent >= 3
+
+
+# ----------------------------------------- stateful: an adversarial network in between
+
+
+class RadioPairMachine(RuleBasedStateMachine):
+    """A network that drops, duplicates, reorders and replays datagrams at will.
+
+    Invariants: the application never sees a message twice; an acknowledged message was
+    delivered; the sender's memory stays bounded.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        policy = RetryPolicy(spacing_s=0.05, max_attempts=5, max_pending=4, supersede=False,
+                             dedup_memory=64)
+        self.a, self.b = cores(policy, seed=0)
+        self.t = 0.0
+        self.to_b: list[bytes] = []
+        self.to_a: list[bytes] = []
+        self.history: list[bytes] = []
+        self.next_seq = 0
+        self.delivered: list[int] = []
+
+    @rule()
+    def send(self) -> None:
+        self.to_b += self.a.send(self.t, ssd(self.next_seq, self.t))
+        self.next_seq += 1
+
+    @rule(dt=st.floats(0.0, 0.2))
+    def advance(self, dt: float) -> None:
+        self.t += dt
+        self.to_b += self.a.due(self.t)
+
+    @rule(data=st.data())
+    def deliver_to_b(self, data) -> None:
+        if self.to_b:
+            i = data.draw(st.integers(0, len(self.to_b) - 1))  # any order
+            d = self.to_b.pop(i)
+            self.history.append(d)
+            msgs, acks = self.b.receive(self.t, d)
+            self.delivered += [r.msg.seq for r in msgs]
+            self.to_a += acks
+
+    @rule(data=st.data())
+    def deliver_to_a(self, data) -> None:
+        if self.to_a:
+            i = data.draw(st.integers(0, len(self.to_a) - 1))
+            self.a.receive(self.t, self.to_a.pop(i))
+
+    @rule(data=st.data())
+    def drop(self, data) -> None:
+        queue = data.draw(st.sampled_from([self.to_a, self.to_b]))
+        if queue:
+            queue.pop(data.draw(st.integers(0, len(queue) - 1)))
+
+    @rule(data=st.data())
+    def replay_old(self, data) -> None:
+        if self.history:
+            d = data.draw(st.sampled_from(self.history))
+            msgs, _ = self.b.receive(self.t, d)
+            self.delivered += [r.msg.seq for r in msgs]
+
+    @invariant()
+    def never_twice(self) -> None:
+        assert len(self.delivered) == len(set(self.delivered))
+
+    @invariant()
+    def acked_were_delivered(self) -> None:
+        assert self.a.stats().acked <= len(self.delivered)
+
+    @invariant()
+    def bounded(self) -> None:
+        assert self.a.pending <= 4
+
+
+TestRadioPair = RadioPairMachine.TestCase
+TestRadioPair.settings = settings(max_examples=100, stateful_step_count=50, deadline=None)

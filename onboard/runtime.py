@@ -222,6 +222,10 @@ class OnboardCore:
         self._preflight: dict[str, float] = {}
         self._preflight_logged = False
         self._events: list[LogRecord] = []
+        self._last_delay: Any = None
+        # Retry spacing of the radio, 2 tau_max as in the lockstep simulator (method.md
+        # section 8), capped by control_unit.TAU_CAP_S; None until the unit estimates.
+        self.radio_spacing_s: float | None = None
 
     # -- helpers -------------------------------------------------------------------------
 
@@ -341,14 +345,18 @@ class OnboardCore:
             return self._takeoff.flat_outputs(t), (), records
         inbox, self._inbox = self._inbox, []
         step = self.guidance.step(t, state, inbox)
-        if step.trajectory is not self._last_traj:
+        if self._last_traj is None or step.trajectory_changed \
+                or step.trajectory is not self._last_traj:
             self._last_traj = step.trajectory
             records.append(LogRecord("/trajectory", t, {"trajectory": step.trajectory}))
+        if step.delay is not None:
+            self.radio_spacing_s = max(2.0 * min(float(step.delay["tau_max_s"]), 1.0), 0.02)
         for kind, details in step.events:
             self._event(t, kind, **details)
         if step.prediction is not None:
             records.append(LogRecord("/prediction", t, {"prediction": step.prediction}))
-        if step.delay is not None:
+        if step.delay is not None and step.delay != self._last_delay:
+            self._last_delay = step.delay
             records.append(LogRecord("/delay", t, {"delay": step.delay}))
         return step.trajectory.flat_outputs(t), tuple(step.outbox), records
 
@@ -471,6 +479,8 @@ class Runtime:
 
     def _loop(self, core: OnboardCore, clock: RunClock, link: ap.AutopilotLink, radio: Any,
               logger: Any, wake: socket.socket) -> int:
+        from onboard.messages import MessageKind
+
         cfg = self.config
         period = cfg.period_s
         t_first = clock()
@@ -502,8 +512,12 @@ class Runtime:
                 link.send_heartbeat()
                 t_next_heartbeat = t + 1.0
             if radio is not None:
+                if core.radio_spacing_s is not None:
+                    radio.core.set_spacing(core.radio_spacing_s)
                 for msg in out.outbox:
-                    radio.send(msg)
+                    # S_S is retried by the radio until ACKed; requests are retried by the
+                    # event generator itself (new seq, 2 tau_max), as in the lockstep.
+                    radio.send(msg, reliable=msg.kind is MessageKind.STAND_ON_DATA)
             for rec in out.records:
                 _write(logger, rec)
             compute = time.perf_counter() - tick_start
@@ -558,17 +572,12 @@ def _write(logger: Any, rec: LogRecord) -> None:
     elif rec.topic == "/trajectory":
         logger.trajectory(rec.t, f["trajectory"])
     elif rec.topic == "/prediction":
-        logger.prediction(rec.t, _ellipsoids(f["prediction"]))
+        pred = f["prediction"]
+        logger.prediction(rec.t, pred.to_log(), t_data=pred.t_s)
     elif rec.topic == "/delay":
         logger.log("/delay", rec.t, _delay_record(f["delay"]))
     else:
         logger.log(rec.topic, rec.t, f)
-
-
-def _ellipsoids(prediction: Any) -> list[Any]:
-    if hasattr(prediction, "ellipsoids"):
-        return list(prediction.ellipsoids)
-    return list(prediction) if isinstance(prediction, list | tuple) else [prediction]
 
 
 def _delay_record(delay: Any) -> dict:
@@ -798,6 +807,55 @@ def build_core(cfg: AgentConfig, parts: Parts, t_start: float) -> OnboardCore:
     return OnboardCore(params, guidance, FlightTracker(parts.vehicle, cfg.period_s), t_start)
 
 
+class UnitGuidance:
+    """The thesis' control unit ``A_S`` or ``A_G`` (``onboard.control_unit``) as guidance.
+
+    The unit is the very object the lockstep simulator steps; this adapter only changes
+    the shapes: our :class:`LocalState` to the unit's, received datagrams without the
+    radio's ACKs (the radio consumes them), the unit's events to log records.
+    """
+
+    def __init__(self, unit: Any) -> None:
+        self.unit = unit
+
+    def start_point(self) -> np.ndarray:
+        return np.asarray(self.unit.cfg.desired.eval(0.0), dtype=float)
+
+    def step(self, t: float, local: LocalState, inbox: Sequence[Any]) -> GuidanceStep:
+        from onboard.control_unit import LocalState as UnitLocal
+        from onboard.messages import MessageKind
+
+        items = [r for r in inbox if r.msg.kind is not MessageKind.ACK]
+        out = self.unit.step(t, UnitLocal(local.p_enu_m, local.v_enu_mps), items)
+        events = tuple((str(ev.type), _plain(ev.details)) for ev in out.events)
+        tau = getattr(out.delay_estimate, "tau_max_s", None)
+        return GuidanceStep(
+            trajectory=out.trajectory, outbox=tuple(out.outbox), events=events,
+            prediction=out.prediction, delay=None if tau is None else {"tau_max_s": tau},
+            trajectory_changed=bool(out.trajectory_changed))
+
+
+def _plain(details: Any) -> dict:
+    """Event details as JSON-able values (numpy arrays to lists) for the log."""
+    if not isinstance(details, dict):
+        return {"value": str(details)}
+    return {str(k): (v.tolist() if isinstance(v, np.ndarray) else v)
+            for k, v in details.items()}
+
+
 def unit_guidance(cfg: AgentConfig, parts: Parts) -> Guidance:
-    """The thesis' control unit for the role (``onboard.control_unit``)."""
-    raise NotImplementedError("control units (onboard/control_unit.py) are not wired yet")
+    """Build the control unit of ``cfg.role`` exactly as the lockstep simulator does."""
+    from onboard.channel_model import load_channel
+    from onboard.control_unit import ChannelDelay, GiveWayUnit, build_units
+    from onboard.controller import TRACKING_ERROR_BOUND_M
+
+    scen = parts.scenario
+    params = load_channel(scen.channel.file)
+    if scen.channel.overrides:
+        params = params.replace(**scen.channel.overrides)
+    track_m = (scen.tracking_error_m if scen.tracking_error_m is not None
+               else TRACKING_ERROR_BOUND_M)
+    ids = ((cfg.sysid, cfg.radio.peer_sysid) if cfg.role == "stand_on"
+           else (cfg.radio.peer_sysid, cfg.sysid))
+    units = build_units(scen, GiveWayUnit, ChannelDelay(params), track_m, *ids)
+    return UnitGuidance(units[cfg.role])

@@ -1,0 +1,148 @@
+"""The bench: real processes on loopback (two sim_bridge vehicles, the radio emulator, two
+onboard processes), shortened scenario durations so CI stays within its budget."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from offboard import bench
+
+REPO = Path(__file__).resolve().parent.parent
+
+# CI budget: the relay scenario is 60 s; the bench tests fly its first MISSION_S seconds
+# (hover, then the start of the eastward leg) after a shortened pre-flight.
+MISSION_S = 10.0
+PREFLIGHT_S = 9.0
+
+
+def _free_base(n: int = 5) -> int:
+    """A base port with ``n`` consecutive free UDP ports (the bench checks them again)."""
+    for base in range(21000, 60000, 37):
+        try:
+            bench.check_ports_free(bench.BenchPorts(
+                mavlink=(base, base + 1), emulator_in=(base + 2, base + 3),
+                radio=(base + 4, base + 5), truth=base + 6))
+            return base
+        except bench.PortTaken:
+            continue
+    raise RuntimeError("no free ports")
+
+
+def _run(tmp_path, **kw):
+    base = _free_base()
+    summary = bench.run_bench("relay", tmp_path / "run", duration_s=MISSION_S,
+                              mavlink_base_port=base, radio_base_port=base + 2,
+                              preflight_s=PREFLIGHT_S, echo=lambda *_: None, **kw)
+    return summary, base
+
+
+def _no_children_left(run_dir: Path, base: int) -> None:
+    """No process of this run survives: none names the run folder (onboard, emulator) or
+    the run's MAVLink port (vehicles) on its command line."""
+    out = subprocess.run(["ps", "-eo", "pid,args"], capture_output=True, text=True).stdout
+    assert str(run_dir) not in out, out
+    assert f"127.0.0.1:{base} " not in out + " " and f"127.0.0.1:{base + 1} " not in out, out
+
+
+def test_port_taken_is_reported_before_anything_starts(tmp_path):
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+        res = subprocess.run(
+            [sys.executable, "-m", "offboard.cli", "bench", "relay", "--out",
+             str(tmp_path / "run"), "--mavlink-base-port", str(port)],
+            capture_output=True, text=True, cwd=REPO, timeout=60)
+    assert res.returncode == 3
+    assert f"UDP port {port}" in res.stderr and "taken" in res.stderr
+    assert not (tmp_path / "run").exists()
+
+
+def test_speed_other_than_one_is_refused_with_the_reason(tmp_path):
+    with pytest.raises(ValueError, match="real time"):
+        bench.run_bench("relay", tmp_path / "run", speed=4.0)
+
+
+@pytest.mark.slow
+@pytest.mark.bench
+def test_relay_bench_run_keeps_separation_and_writes_the_run_folder(tmp_path):
+    from offboard.analysis import analyze
+    from onboard.flightlog import read_run
+
+    summary, base = _run(tmp_path)
+    run_dir = tmp_path / "run"
+    _no_children_left(run_dir, base)
+    assert summary["violations_min"] == 0
+    assert summary["min_separation_m"] >= summary["s_min_m"]
+    saved = json.loads((run_dir / "summary.json").read_text())
+    for key in ("scenario", "seed", "duration_s", "s_min_m", "s_max_m", "min_separation_m",
+                "max_separation_m", "violations_min", "violations_max", "messages",
+                "events", "max_tracking_error_m", "wall_s"):
+        assert key in saved, key
+    run = read_run(run_dir)
+    assert set(run.agents) == {"stand_on", "give_way"}
+    for name, log in run.agents.items():
+        assert log.lost.complete, (name, log.lost.describe())
+        for topic in ("/state", "/setpoint", "/trajectory", "/events", "/loop", "/radio"):
+            assert log.has(topic), (name, topic)
+        # The logs share one time base: both start at the mission start t = 0.
+        assert 0.0 <= log.topics["/state"][0]["t"] < 0.1
+    assert run.agents["give_way"].has("/prediction")
+    metrics = analyze(run_dir)
+    assert metrics.summary_consistent, metrics.checks
+    # The command line reads the same folder (docs/deploy.md section 6).
+    res = subprocess.run([sys.executable, "-m", "offboard.cli", "analyze", str(run_dir)],
+                         capture_output=True, text=True, cwd=REPO, timeout=120)
+    assert res.returncode == 0, res.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.bench
+def test_killing_the_stand_on_leaves_the_give_way_safe(tmp_path):
+    from onboard.flightlog import read_agent_log
+
+    kill_t = 4.0
+    summary, base = _run(tmp_path, kill=("stand_on", kill_t))
+    run_dir = tmp_path / "run"
+    _no_children_left(run_dir, base)
+    assert "onboard_stand_on=-9" in summary["processes"]
+    assert "onboard_give_way=0" in summary["processes"]
+    gw = read_agent_log(run_dir / "give_way.mcap")
+    so = read_agent_log(run_dir / "stand_on.mcap")
+    assert gw.lost.complete
+    # The killed log reads up to its last closed chunk (at most ~1 s before the kill).
+    assert so.topics["/state"] and so.lost.last_t >= kill_t - 1.5
+    # The give-way noticed the silence and fell back on its contingency.
+    types = {r["type"] for r in gw.topics["/events"] if r["t"] > kill_t}
+    assert types & {"reactive_change", "request"}, types
+    # True separation, from the emulator's trace (its distances come from the vehicles'
+    # truth datagrams, not from either agent): never below s_min.
+    trace = [json.loads(line) for line in
+             (run_dir / "bench" / "packets.jsonl").read_text().splitlines()]
+    assert trace and min(r["d_m"] for r in trace) >= summary["s_min_m"]
+    p = np.array([r["p"] for r in gw.topics["/state"]])
+    assert np.all(np.isfinite(p))
+
+
+@pytest.mark.slow
+@pytest.mark.bench
+def test_ctrl_c_stops_every_part(tmp_path):
+    base = _free_base()
+    run_dir = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "offboard.cli", "bench", "relay", "--out", str(run_dir),
+         "--mavlink-base-port", str(base), "--radio-base-port", str(base + 2)],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    time.sleep(6.0)
+    os.killpg(proc.pid, signal.SIGINT)
+    proc.wait(timeout=60)
+    _no_children_left(run_dir, base)

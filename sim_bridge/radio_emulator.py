@@ -14,10 +14,10 @@ trace format of docs/channel.md (``t, d_m, delivered, delay_s`` plus ``direction
 ``emulator_stats.json`` (per direction: sent, delivered, dropped, loss rate, model delay
 quantiles and how late the relay forwarded against the model time).
 
-``python -m sim_bridge.radio_emulator --config FILE [--seed N] [--out DIR]`` runs it until
-SIGINT/SIGTERM; :func:`run_emulator` is the same loop for in-process use. The loop never
-blocks on one socket: one ``select`` over all of them with a timeout set by the next due
-forward.
+``python -m sim_bridge.radio_emulator --config FILE [--seed N] [--out DIR] [--epoch T]``
+runs it until SIGINT/SIGTERM; :func:`run_emulator` is the same loop for in-process use.
+The loop never blocks on one socket: one ``select`` over all of them with a timeout set by
+the next due forward.
 """
 
 from __future__ import annotations
@@ -164,6 +164,9 @@ class EmulatorConfig:
         One link for both directions (see :func:`default_links`).
     max_in_flight : int
         Datagrams held for delayed forwarding; beyond it new ones are dropped (counted).
+    run_epoch_unix_s : float or None
+        UNIX time of the run's ``t = 0`` (the bench's common time base, as the onboard
+        processes use it); None: ``t = 0`` when the emulator starts.
     """
 
     agents: tuple[AgentPort, AgentPort]
@@ -177,6 +180,7 @@ class EmulatorConfig:
     loss_override: tuple[float, float, bool] | None = None
     reciprocal: bool = True
     max_in_flight: int = 4096
+    run_epoch_unix_s: float | None = None
 
     def __post_init__(self) -> None:
         if len(self.agents) != 2:
@@ -188,6 +192,11 @@ class EmulatorConfig:
             _port(ag.listen_port, f"agents[{i}].listen_port", allow_zero=True)
             _port(ag.forward_to[1], f"agents[{i}].forward_to")
         _port(self.truth_port, "truth_port", allow_zero=True)
+        if self.run_epoch_unix_s is not None and not (
+                isinstance(self.run_epoch_unix_s, int | float)
+                and math.isfinite(self.run_epoch_unix_s) and self.run_epoch_unix_s >= 0):
+            raise EmulatorConfigError(f"run_epoch_unix_s must be a UNIX time >= 0, got "
+                                      f"{self.run_epoch_unix_s!r}")
         for name, lo, hi in (("default_distance_m", 0.0, 1e6), ("extra_delay_s", 0.0, 60.0)):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and lo <= v <= hi):
@@ -220,7 +229,7 @@ def _host_port(text: Any, name: str) -> tuple[str, int]:
 
 
 _KNOWN = {"agents", "host", "truth_port", "channel", "seed", "out_dir", "default_distance_m",
-          "extra_delay_s", "loss_override", "reciprocal", "max_in_flight"}
+          "extra_delay_s", "loss_override", "reciprocal", "max_in_flight", "run_epoch_unix_s"}
 
 
 def config_from_dict(data: dict[str, Any], base: Path | None = None) -> EmulatorConfig:
@@ -237,7 +246,8 @@ def config_from_dict(data: dict[str, Any], base: Path | None = None) -> Emulator
             raise EmulatorConfigError(f"agents[{i}].{exc.args[0]} is required") from None
     kw: dict[str, Any] = {k: data[k] for k in ("host", "truth_port", "channel", "seed",
                                                "default_distance_m", "extra_delay_s",
-                                               "reciprocal", "max_in_flight") if k in data}
+                                               "reciprocal", "max_in_flight",
+                                               "run_epoch_unix_s") if k in data}
     if "out_dir" in data:
         out = Path(data["out_dir"])
         kw["out_dir"] = out if out.is_absolute() or base is None else base / out
@@ -367,7 +377,10 @@ class RadioEmulator:
         self._heap: list[tuple[float, int, int, bytes]] = []  # (due, tie, to agent, data)
         self._tie = 0
         self._trace = None
-        self._t0 = clock()
+        # the epoch is read off the wall clock once, then time runs on the monotonic clock
+        # (an NTP step during the run does not move t), as onboard.runtime.RunClock does
+        epoch = config.run_epoch_unix_s
+        self._t0 = clock() - (0.0 if epoch is None else time.time() - epoch)
 
     @property
     def ports(self) -> dict[str, int]:
@@ -376,7 +389,8 @@ class RadioEmulator:
         return {n: s.getsockname()[1] for n, s in zip(names, self._socks, strict=True)}
 
     def now(self) -> float:
-        """Emulator time [s] since start: the time base of the links and the trace."""
+        """Emulator time [s] (since start, or since ``run_epoch_unix_s``): the time base of
+        the links and the trace."""
         return self._clock() - self._t0
 
     def geometry(self, t: float) -> tuple[float, float]:
@@ -522,12 +536,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--config", required=True, help="emulator TOML (docs/messages.md)")
     parser.add_argument("--seed", type=int, help="overrides the config's seed")
     parser.add_argument("--out", type=Path, help="overrides the config's out_dir")
+    parser.add_argument("--epoch", type=float, help="overrides run_epoch_unix_s")
     args = parser.parse_args(argv)
     try:
         config = load_config(args.config)
-        if args.seed is not None or args.out is not None:
-            config = replace(config, **({"seed": args.seed} if args.seed is not None else {}),
-                             **({"out_dir": args.out} if args.out is not None else {}))
+        overrides = {k: v for k, v in (("seed", args.seed), ("out_dir", args.out),
+                                       ("run_epoch_unix_s", args.epoch)) if v is not None}
+        config = replace(config, **overrides)
     except EmulatorConfigError as exc:
         print(f"radio emulator: {exc}", file=sys.stderr)
         return 2

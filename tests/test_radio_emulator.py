@@ -423,3 +423,15 @@ def test_udp_radios_through_a_half_loss_emulator_deliver_within_budget():
     dropped = sum(d["dropped"] for d in directions.values())
     # binomial: sd of the loss share over ~200 datagrams is 0.035; 4 sd
     assert dropped / total == pytest.approx(0.5, abs=0.14)
+
+
+def test_trace_time_is_on_the_run_epoch_when_given(tmp_path, ends):
+    a, b = ends
+    epoch = time.time() - 100.0  # the run started 100 s ago
+    cfg = config_for(a, b, tmp_path, channel="ideal", run_epoch_unix_s=epoch)
+    with emulator(cfg) as (ports, _):
+        a.sock.sendto(b"x", ("127.0.0.1", ports["stand_on"]))
+        assert b.wait_for(1, 1.0)
+    rec = json.loads((tmp_path / "packets.jsonl").read_text().splitlines()[0])
+    # the thread start and one relay take well under a second
+    assert 100.0 <= rec["t"] < 101.0

@@ -169,6 +169,17 @@ def _hover_report(limits: Limits, reactive: bool) -> LimitReport:
     return _judge(0.0, 0.0, GRAVITY_MPS2, GRAVITY_MPS2, limits, reactive)
 
 
+def _tilt_bound(a_h: FloatArray, lift: FloatArray) -> float:
+    """``max atan2(a_h, lift)`` [deg], or 180 if any lift is <= 0.
+
+    The tilt cone argument needs the thrust to point upwards: with ``lift <= 0`` somewhere
+    in the hull the vertex maximum is no bound, so report the worst case (always violated).
+    """
+    if float(lift.min()) <= 0.0:
+        return 180.0
+    return math.degrees(float(np.arctan2(a_h, lift).max()))
+
+
 def check_limits(
     traj: Trajectory, limits: Limits, t_a: float | None = None, t_b: float | None = None,
     reactive: bool = False,
@@ -191,8 +202,7 @@ def check_limits(
         a = subdivide_points(acc, parts).reshape(-1, 3)
         lift = a[:, 2] + GRAVITY_MPS2
         a_h2 = a[:, 0] ** 2 + a[:, 1] ** 2
-        rep = _judge(math.sqrt(float((v * v).sum(axis=1).max())),
-                     math.degrees(float(np.arctan2(np.sqrt(a_h2), lift).max())),
+        rep = _judge(math.sqrt(float((v * v).sum(axis=1).max())), _tilt_bound(np.sqrt(a_h2), lift),
                      float(lift.min()), math.sqrt(float((a_h2 + lift * lift).max())),
                      limits, reactive)
         if rep.ok:
@@ -224,8 +234,9 @@ def check_limits_cylindrical(
         lift_lo = a[:, :, 1].min(axis=1) + GRAVITY_MPS2
         lift_hi = a[:, :, 1].max(axis=1) + GRAVITY_MPS2
         rep = _judge(math.sqrt(float((v * v).sum(axis=2).max())),
-                     math.degrees(float(np.arctan2(a_h, lift_lo).max())),
-                     float(lift_lo.min()), math.sqrt(float((a_h**2 + lift_hi**2).max())),
+                     _tilt_bound(a_h, lift_lo),
+                     float(lift_lo.min()),
+                     math.sqrt(float((a_h**2 + np.maximum(lift_hi**2, lift_lo**2)).max())),
                      limits, reactive)
         if rep.ok:
             break
@@ -414,9 +425,34 @@ def _a_ref(limits: Limits) -> float:
                GRAVITY_MPS2 - limits.thrust_min_mps2)
 
 
+def _move_duration(dist: float, cap: float, limits: Limits) -> float:
+    """First duration guess for a rest-to-rest move of ``dist`` [m] (peak ratios above)."""
+    return max(MIN_SEGMENT_S, PEAK_SPEED_RATIO * dist / cap,
+               math.sqrt(PEAK_ACCEL_RATIO * dist / _a_ref(limits)))
+
+
+def _brake_segment(start: FloatArray, t0: float, stretch: float,
+                   limits: Limits) -> BezierCurve:
+    """Stop from ``start`` at its fifth control point ``b_4`` (see :class:`BrakeToHover`)."""
+    dur = max(MIN_SEGMENT_S,
+              PEAK_SPEED_RATIO * float(np.linalg.norm(start[1])) / _a_ref(limits)) * stretch
+    stop = _newton_points(start, dur)[4]
+    return _segment(start, _rest(stop, np.zeros(start.shape[1])), t0, t0 + dur)
+
+
+#: GoTo flies one segment when the start velocity points within 60 deg of the goal. Else a
+#: single segment must loop out ~4/9 v0 T and back, which grows with T, so no stretch can
+#: satisfy the speed cap; it brakes to rest first and then flies rest-to-rest.
+GOTO_HEADING_COS = 0.5
+
+
 @dataclass(frozen=True, slots=True)
 class GoTo(_Task):
-    """Fly from the current state to rest at ``goal_m`` (ENU [m]) in one segment."""
+    """Fly from the current state to rest at ``goal_m`` (ENU [m]).
+
+    One segment if the start velocity heads towards the goal (``GOTO_HEADING_COS``), else a
+    braking segment followed by a rest-to-rest segment, both stretched together.
+    """
 
     start: FloatArray
     t0: float
@@ -427,13 +463,23 @@ class GoTo(_Task):
         _init(self, goal_m=3)
 
     def candidate(self, stretch: float, limits: Limits) -> Candidate:
-        dist = float(np.linalg.norm(self.goal_m - self.start[0]))
-        base = max(MIN_SEGMENT_S, PEAK_SPEED_RATIO * dist / limits.speed_cap_mps(self.reactive),
-                   math.sqrt(PEAK_ACCEL_RATIO * dist / _a_ref(limits)),
-                   PEAK_SPEED_RATIO * float(np.linalg.norm(self.start[1])) / _a_ref(limits))
-        t1 = self.t0 + base * stretch
-        seg = _segment(self.start, _rest(self.goal_m, np.zeros(3)), self.t0, t1)
-        return Candidate(Trajectory([seg]), t1, self.reactive)
+        cap = limits.speed_cap_mps(self.reactive)
+        rel = self.goal_m - self.start[0]
+        v0 = self.start[1]
+        dist, speed = float(np.linalg.norm(rel)), float(np.linalg.norm(v0))
+        goal = _rest(self.goal_m, np.zeros(3))
+        if speed < 1e-9 or float(v0 @ rel) >= GOTO_HEADING_COS * speed * dist:
+            base = max(_move_duration(dist, cap, limits),
+                       PEAK_SPEED_RATIO * speed / _a_ref(limits))
+            t1 = self.t0 + base * stretch
+            return Candidate(Trajectory([_segment(self.start, goal, self.t0, t1)]), t1,
+                             self.reactive)
+        brake = _brake_segment(self.start, self.t0, stretch, limits)
+        stop = brake.points[-1]
+        t2 = brake.t1 + _move_duration(float(np.linalg.norm(self.goal_m - stop)), cap,
+                                       limits) * stretch
+        move = _segment(_rest(stop, np.zeros(3)), goal, brake.t1, t2)
+        return Candidate(Trajectory([brake, move]), t2, self.reactive)
 
 
 @dataclass(frozen=True, slots=True)
@@ -495,13 +541,8 @@ class BrakeToHover(_Task):
         _init(self)
 
     def candidate(self, stretch: float, limits: Limits) -> Candidate:
-        base = max(MIN_SEGMENT_S,
-                   PEAK_SPEED_RATIO * float(np.linalg.norm(self.start[1])) / _a_ref(limits))
-        dur = base * stretch
-        stop = _newton_points(self.start, dur)[4]
-        seg = _segment(self.start, _rest(stop, np.zeros(3)), self.t0,
-                                       self.t0 + dur)
-        return Candidate(Trajectory([seg]), self.t0 + dur, self.reactive)
+        seg = _brake_segment(self.start, self.t0, stretch, limits)
+        return Candidate(Trajectory([seg]), seg.t1, self.reactive)
 
 
 def _circular_candidate(task: Any, omega1: float, z1: float, stretch: float,

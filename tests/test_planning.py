@@ -1,0 +1,381 @@
+"""Planning unit T: segments, limit checks, every task, the algorithm.
+
+Independent references: dense sampling of the planned trajectories (speed, tilt, thrust,
+separation computed pointwise from the evaluated derivatives), closed forms (method.md's
+rest-segment control points), the task goals themselves.
+"""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from onboard.bezier import BezierCurve
+from onboard.planning import (
+    C4_TOL,
+    BrakeToHover,
+    CircularSpeedChange,
+    Evade,
+    GoTo,
+    HeightChange,
+    KeepSeparation,
+    Limits,
+    ViaPoints,
+    _verify,
+    check_limits,
+    check_limits_cylindrical,
+    plan,
+    rest_segment,
+    segment_from_derivatives,
+)
+from onboard.trajectory import CylindricalTrajectory, Trajectory, distance_extrema
+from onboard.vehicle_params import GRAVITY_MPS2, load_vehicle
+
+LIMITS = Limits(v_max_mps=3.0, tilt_max_deg=25.0, thrust_min_mps2=2.0, thrust_max_mps2=18.0)
+# Dense sampling step [s] for the independent checks; sampled values may sit below the true
+# extremum, never above a sound bound, so comparisons against bounds need no slack beyond
+# rounding (1e-9).
+SAMPLE_DT = 2e-3
+ROUND = 1e-9
+SETTINGS = settings(max_examples=30, deadline=None)
+
+
+def sampled(traj, t0, t1):
+    """Pointwise speed, tilt [deg], thrust norm [m/s^2] of a trajectory (cartesian)."""
+    t = np.arange(t0, t1 + SAMPLE_DT / 2, SAMPLE_DT)
+    v = traj.eval(t, 1)
+    a = traj.eval(t, 2)
+    f = a + [0.0, 0.0, GRAVITY_MPS2]
+    tilt = np.degrees(np.arctan2(np.hypot(f[:, 0], f[:, 1]), f[:, 2]))
+    return np.linalg.norm(v, axis=1), tilt, np.linalg.norm(f, axis=1)
+
+
+def assert_within_limits(traj, t0, t1, limits=LIMITS, reactive=False):
+    speed, tilt, thrust = sampled(traj, t0, t1)
+    assert speed.max() <= limits.speed_cap_mps(reactive) + ROUND
+    assert tilt.max() <= limits.tilt_max_deg + ROUND
+    assert limits.thrust_min_mps2 - ROUND <= thrust.min()
+    assert thrust.max() <= limits.thrust_max_mps2 + ROUND
+
+
+def state(p, v=(0.0, 0.0, 0.0), a=(0.0, 0.0, 0.0)):
+    s = np.zeros((5, 3))
+    s[0], s[1], s[2] = p, v, a
+    return s
+
+
+# -- segments ----------------------------------------------------------------------------
+@SETTINGS
+@given(st.integers(0, 2**32 - 1), st.floats(0.1, 10.0), st.integers(1, 3))
+def test_segment_from_derivatives_meets_both_ends(seed, duration, dim):
+    rng = np.random.default_rng(seed)
+    d0, d1 = rng.normal(size=(5, dim)), rng.normal(size=(5, dim))
+    seg = segment_from_derivatives(d0, d1, 2.0, 2.0 + duration)
+    traj = Trajectory([seg])
+    # The k-th derivative is recovered from k-th differences of the points scaled by
+    # 9!/(9-k)!/T^k: rounding of the points (a few eps |b|) is amplified by that factor.
+    eps = np.finfo(float).eps
+    amp = np.array([math.factorial(9) / math.factorial(9 - k) / duration**k for k in range(5)])
+    tol = 1e-9 + 64 * eps * np.abs(seg.points).max() * amp
+    for flat, ref in ((traj.flat_outputs(2.0), d0), (traj.flat_outputs(2.0 + duration), d1)):
+        assert np.all(np.abs(flat - ref).max(axis=1) <= tol)
+
+
+def test_rest_segment_matches_the_closed_form_of_method_md():
+    p0, v0, p1, v1 = np.array([1.0, 2, 3]), np.array([0.5, 0, -1]), np.array([4.0, 0, 2]), \
+        np.array([0.0, 1, 0])
+    dur = 2.5
+    seg = rest_segment(p0, v0, p1, v1, 0.0, dur)
+    for k in range(5):  # b_k = p0 + k v0 T / 9,  b_{9-k} = p1 - k v1 T / 9
+        np.testing.assert_allclose(seg.points[k], p0 + k * v0 * dur / 9, atol=1e-12)
+        np.testing.assert_allclose(seg.points[9 - k], p1 - k * v1 * dur / 9, atol=1e-12)
+    flat = Trajectory([seg]).flat_outputs(0.0)
+    assert np.abs(flat[2:]).max() < 1e-9  # (1.12): a = j = s = 0 at the ends
+
+
+def test_segment_bad_input():
+    good = np.zeros((5, 3))
+    with pytest.raises(ValueError, match="start_derivs"):
+        segment_from_derivatives(np.zeros((4, 3)), good, 0.0, 1.0)
+    with pytest.raises(ValueError, match="end_derivs"):
+        segment_from_derivatives(good, np.zeros((5, 2)), 0.0, 1.0)
+    with pytest.raises(ValueError, match="finite"):
+        segment_from_derivatives(good + np.nan, good, 0.0, 1.0)
+    with pytest.raises(ValueError, match="t1 must be > t0"):
+        segment_from_derivatives(good, good, 1.0, 1.0)
+
+
+# -- limits ------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(v_max_mps=0.0), "v_max_mps"),
+        (dict(v_max_mps=float("nan")), "v_max_mps"),
+        (dict(tilt_max_deg=90.0), "tilt_max_deg"),
+        (dict(thrust_min_mps2=10.0), "hover"),
+        (dict(thrust_max_mps2=9.0), "hover"),
+        (dict(reactive_speed_factor=0.9), "reactive_speed_factor"),
+    ],
+)
+def test_limits_reject_impossible_values(kwargs, match):
+    base = dict(v_max_mps=3.0, tilt_max_deg=25.0, thrust_min_mps2=2.0, thrust_max_mps2=18.0)
+    with pytest.raises(ValueError, match=match):
+        Limits(**{**base, **kwargs})
+
+
+def test_limits_from_vehicle_real_and_duck_typed():
+    cf = load_vehicle("crazyflie")
+    lim = Limits.from_vehicle(cf, 1.0, 20.0, headroom=0.0)
+    assert lim.thrust_max_mps2 == pytest.approx(cf.thrust_max_n / cf.mass_kg)
+    assert lim.thrust_min_mps2 == pytest.approx(cf.thrust_min_n / cf.mass_kg)
+    duck = SimpleNamespace(mass_kg=2.0, thrust_min_n=2.0, thrust_max_n=40.0)
+    lim = Limits.from_vehicle(duck, 2.0, 30.0, headroom=0.2)
+    assert lim.thrust_max_mps2 == pytest.approx(0.8 * 20.0)
+    assert lim.thrust_min_mps2 == pytest.approx(1.0 + 0.2 * 20.0)
+    with pytest.raises(ValueError, match="hover"):  # 50 % headroom leaves no hover thrust
+        Limits.from_vehicle(SimpleNamespace(mass_kg=1.0, thrust_min_n=0.0, thrust_max_n=15.0),
+                            1.0, 20.0, headroom=0.5)
+
+
+@SETTINGS
+@given(st.integers(0, 2**32 - 1))
+def test_check_limits_bounds_dominate_sampled_values(seed):
+    rng = np.random.default_rng(seed)
+    pts = rng.normal(size=(10, 3)) * rng.uniform(0.1, 3.0)
+    traj = Trajectory([BezierCurve(pts, 0.0, rng.uniform(1.0, 6.0))])
+    rep = check_limits(traj, LIMITS)
+    speed, tilt, thrust = sampled(traj, traj.t0, traj.t1)
+    assert rep.speed_max_mps >= speed.max() - ROUND
+    assert rep.tilt_max_deg >= tilt.max() - ROUND
+    assert rep.thrust_min_mps2 <= thrust.min() + ROUND
+    assert rep.thrust_max_mps2 >= thrust.max() - ROUND
+    if rep.ok:
+        assert_within_limits(traj, traj.t0, traj.t1)
+
+
+@SETTINGS
+@given(st.integers(0, 2**32 - 1))
+def test_cylindrical_check_bounds_dominate_sampled_values(seed):
+    rng = np.random.default_rng(seed)
+    pts = np.column_stack([np.cumsum(rng.uniform(-0.5, 1.0, 10)), rng.uniform(1.0, 3.0, 10)])
+    cyl = CylindricalTrajectory(Trajectory([BezierCurve(pts, 0.0, rng.uniform(1.0, 6.0))]),
+                                rng.uniform(0.5, 4.0), [0.0, 0.0])
+    rep = check_limits_cylindrical(cyl, LIMITS)
+    speed, tilt, thrust = sampled(cyl, cyl.t0, cyl.t1)
+    assert rep.speed_max_mps >= speed.max() - ROUND
+    assert rep.tilt_max_deg >= tilt.max() - ROUND
+    assert rep.thrust_min_mps2 <= thrust.min() + ROUND
+    assert rep.thrust_max_mps2 >= thrust.max() - ROUND
+
+
+# -- tasks -------------------------------------------------------------------------------
+def assert_c4_start(result, start, t0):
+    traj = result.trajectory
+    base = traj.phase_z if isinstance(traj, CylindricalTrajectory) else traj
+    np.testing.assert_allclose(base.flat_outputs(t0), start, atol=C4_TOL)
+    assert base.is_c4(C4_TOL)
+
+
+def test_goto_reaches_the_goal_within_limits_and_is_nearly_shortest():
+    task = GoTo(state([0.0, 0.0, 2.0]), 1.0, [10.0, 5.0, 3.0])
+    r = plan(task, LIMITS)
+    assert r.feasible and r.reason == "ok"
+    assert_c4_start(r, task.start, 1.0)
+    np.testing.assert_allclose(r.trajectory.eval(r.trajectory.t1), [10.0, 5.0, 3.0], atol=1e-9)
+    np.testing.assert_allclose(r.trajectory.flat_outputs(r.trajectory.t1)[1:], 0.0, atol=1e-9)
+    assert_within_limits(r.trajectory, 1.0, r.trajectory.t1)
+    # From rest every bound falls with the duration, so feasibility is monotone in the
+    # stretch: slightly below the bracket (3 bisections of growth 1.25) must fail.
+    shorter = task.candidate(r.stretch / 1.25 ** (1 / 8) * 0.999, LIMITS)
+    assert _verify(task, shorter, LIMITS)[0] is not None
+
+
+@pytest.mark.parametrize("goal, segments", [([-3.0, 4.0, 2.0], 2), ([8.0, 3.0, 2.5], 1)])
+def test_goto_from_motion_is_c4_with_the_current_state(goal, segments):
+    # away from the goal: brake, then move (2 segments); towards it: one segment
+    start = state([0.0, 0.0, 2.0], [2.0, 1.0, 0.0], [0.5, -0.3, 0.2])
+    start[3] = [0.1, 0.0, -0.1]
+    start[4] = [0.0, 0.2, 0.0]
+    r = plan(GoTo(start, 0.0, goal), LIMITS)
+    assert r.feasible, r.reason
+    assert len(r.trajectory.segments) == segments
+    assert_c4_start(r, start, 0.0)
+    np.testing.assert_allclose(r.trajectory.eval(r.trajectory.t1), goal, atol=1e-9)
+    assert_within_limits(r.trajectory, 0.0, r.trajectory.t1)
+
+
+def test_via_points_passes_every_point_with_c4_joins():
+    pts = [[5.0, 0.0, 2.0], [5.0, 5.0, 2.0], [0.0, 5.0, 3.0]]
+    task = ViaPoints(state([0.0, 0.0, 2.0], [1.0, 0.0, 0.0]), 0.0, pts)
+    r = plan(task, LIMITS)
+    assert r.feasible
+    assert_c4_start(r, task.start, 0.0)
+    np.testing.assert_allclose(r.trajectory.eval(r.trajectory.breakpoints[1:]), pts, atol=1e-9)
+    assert_within_limits(r.trajectory, 0.0, r.trajectory.t1)
+
+
+def test_brake_to_hover_stops_without_reversing():
+    start = state([1.0, 2.0, 3.0], [4.0, -1.0, 0.5])
+    r = plan(BrakeToHover(start, 5.0), LIMITS)
+    assert r.feasible
+    assert_c4_start(r, start, 5.0)
+    traj = r.trajectory
+    np.testing.assert_allclose(traj.flat_outputs(traj.t1)[1:], 0.0, atol=1e-9)
+    t = np.arange(5.0, traj.t1, SAMPLE_DT)
+    v = traj.eval(t, 1)
+    assert np.all(v @ start[1] >= -ROUND)  # never moves back against the initial velocity
+    assert_within_limits(traj, 5.0, traj.t1, reactive=True)
+
+
+def test_circular_speed_change_reaches_the_rate_within_omega_limits():
+    start = np.zeros((5, 2))
+    start[0], start[1] = [0.3, 2.0], [0.5, 0.0]
+    task = CircularSpeedChange(start, 0.0, 0.8, 2.0, [1.0, 1.0], 0.2, 1.0, hold_s=3.0)
+    r = plan(task, LIMITS)
+    assert r.feasible
+    assert_c4_start(r, start, 0.0)
+    cyl = r.trajectory
+    t = np.arange(0.0, cyl.t1, SAMPLE_DT)
+    omega = cyl.phase_z.eval(t, 1)[:, 0]
+    assert omega.min() >= 0.5 - ROUND and omega.max() <= 0.8 + ROUND
+    assert cyl.phase_z.eval(cyl.t1 - 1e-3, 1)[0] == pytest.approx(0.8, abs=1e-9)
+    radius = np.linalg.norm(cyl.eval(t)[:, :2] - [1.0, 1.0], axis=1)
+    np.testing.assert_allclose(radius, 2.0, atol=1e-12)
+    assert_within_limits(cyl, 0.0, cyl.t1)
+    with pytest.raises(ValueError, match="omega_to_radps"):
+        CircularSpeedChange(start, 0.0, 1.5, 2.0, [1.0, 1.0], 0.2, 1.0)
+
+
+def test_height_change_between_z_l_and_z_h():
+    start = np.zeros((5, 2))
+    start[0], start[1] = [0.0, 1.0], [0.6, 0.0]
+    task = HeightChange(start, 2.0, 2.5, 1.5, [0.0, 0.0, 0.0], hold_s=2.0)
+    assert task.z_from_m == 1.0
+    r = plan(task, LIMITS)
+    assert r.feasible
+    assert_c4_start(r, start, 2.0)
+    cyl = r.trajectory
+    assert cyl.eval(cyl.t1)[2] == pytest.approx(2.5, abs=1e-9)
+    z = cyl.eval(np.arange(2.0, cyl.t1, SAMPLE_DT))[:, 2]
+    assert z.min() >= 1.0 - ROUND and z.max() <= 2.5 + ROUND  # no overshoot past z_h
+    assert_within_limits(cyl, 2.0, cyl.t1)
+
+
+def _line(p0, v, t0, t1):
+    k = np.arange(10)[:, None] / 9
+    return Trajectory([BezierCurve(np.asarray(p0) + k * np.asarray(v) * (t1 - t0), t0, t1)])
+
+
+def _swerving_other():
+    """Flies parallel 3 m beside the desired line, swerving onto it mid-way."""
+    k = np.arange(10)[:, None] / 9
+    pts = np.array([0.0, 3.0, 2.0]) + k * [20.0, 0.0, 0.0]
+    pts[3:7, 1] = 0.0
+    return Trajectory([BezierCurve(pts, 0.0, 20.0)])
+
+
+def test_keep_separation_keeps_the_band_and_rejoins():
+    desired = _line([0.0, 0.0, 2.0], [1.0, 0.0, 0.0], 0.0, 20.0)
+    other = _swerving_other()
+    assert distance_extrema(desired, other, 0.0, 20.0)[0] < 2.0  # desired alone violates
+    start = desired.flat_outputs(0.0)
+    task = KeepSeparation(start, 0.0, desired, other, 2.0, 5.0, horizon_s=20.0)
+    r = plan(task, LIMITS)
+    assert r.feasible, r.reason
+    assert_c4_start(r, start, 0.0)
+    traj = r.trajectory
+    t = np.arange(0.0, 20.0, SAMPLE_DT)
+    s = np.linalg.norm(traj.eval(t) - other.eval(t), axis=1)
+    assert s.min() >= 2.0 and s.max() <= 5.0
+    assert 0.0 < r.t_rejoin < 20.0
+    after = t[t >= r.t_rejoin]
+    np.testing.assert_allclose(traj.eval(after), desired.eval(after), atol=1e-9)
+    assert traj.is_c4(C4_TOL)
+    assert_within_limits(traj, 0.0, r.t_rejoin)
+
+
+def test_keep_separation_follows_desired_when_it_is_already_fine():
+    desired = _line([0.0, 0.0, 2.0], [1.0, 0.0, 0.0], 0.0, 20.0)
+    other = _line([0.0, 3.0, 2.0], [1.0, 0.0, 0.0], 0.0, 20.0)
+    start = desired.flat_outputs(4.0)
+    r = plan(KeepSeparation(start, 4.0, desired, other, 2.0, 5.0, 10.0), LIMITS)
+    assert r.feasible and r.t_rejoin == 4.0 and r.iterations == 1
+    np.testing.assert_allclose(r.trajectory.eval(9.0), desired.eval(9.0), atol=1e-12)
+
+
+def test_keep_separation_reports_an_impossible_band():
+    # The other comes head-on along the desired line faster than v_max allows to dodge
+    # into a 0.2 m band: every candidate fails, with a reason.
+    desired = _line([0.0, 0.0, 2.0], [1.0, 0.0, 0.0], 0.0, 10.0)
+    other = _line([10.0, 0.0, 2.0], [-1.0, 0.0, 0.0], 0.0, 10.0)
+    start = desired.flat_outputs(0.0)
+    r = plan(KeepSeparation(start, 0.0, desired, other, 4.0, 4.2, 10.0), LIMITS)
+    assert not r.feasible
+    assert "infeasible" in r.reason and ("separation" in r.reason or "bound" in r.reason)
+
+
+def test_evade_moves_away_within_the_reactive_cap():
+    start = state([0.0, 0.0, 2.0], [1.0, 0.0, 0.0])
+    center = np.array([1.0, 0.5, 2.0])
+    task = Evade(start, 0.0, center, [1.0, 0.0, 0.0])
+    r = plan(task, LIMITS)
+    assert r.feasible
+    assert_c4_start(r, start, 0.0)
+    traj = r.trajectory
+    assert_within_limits(traj, 0.0, traj.t1, reactive=True)
+    v = task.escape_velocity(LIMITS)
+    assert np.linalg.norm(v) > LIMITS.v_max_mps  # uses the reactive margin
+    # relative to a threat moving at its velocity, the distance grows after the turn
+    t = np.arange(0.0, traj.t1, SAMPLE_DT)
+    threat = center + np.outer(t, [1.0, 0.0, 0.0])
+    d = np.linalg.norm(traj.eval(t) - threat, axis=1)
+    assert d[-1] > d[0] + 3.0
+    with pytest.raises(ValueError, match="speed_factor"):
+        Evade(start, 0.0, center, [0.0, 0.0, 0.0], speed_factor=2.0).escape_velocity(LIMITS)
+
+
+def test_infeasible_start_is_reported_not_raised():
+    start = state([0.0, 0.0, 2.0], [10.0, 0.0, 0.0])  # already above every speed cap
+    r = plan(GoTo(start, 0.0, [5.0, 0.0, 2.0]), LIMITS)
+    assert not r.feasible and "speed bound" in r.reason and r.trajectory is not None
+
+
+@pytest.mark.parametrize(
+    "make, match",
+    [
+        (lambda: GoTo(np.full((5, 3), np.nan), 0.0, [0, 0, 0]), "start"),
+        (lambda: GoTo(np.zeros((5, 2)), 0.0, [0, 0, 0]), "start"),
+        (lambda: GoTo(np.zeros((5, 3)), float("nan"), [0, 0, 0]), "t0"),
+        (lambda: GoTo(np.zeros((5, 3)), 0.0, [0, 0]), "goal_m"),
+        (lambda: ViaPoints(np.zeros((5, 3)), 0.0, [[0, 0, 0]]), "repeat"),
+        (lambda: KeepSeparation(np.zeros((5, 3)), 0.0, _line([0, 0, 0], [1, 0, 0], 0, 1),
+                                _line([0, 0, 0], [1, 0, 0], 0, 1), 3.0, 2.0, 5.0), "s_lo_m"),
+        (lambda: HeightChange(np.zeros((5, 2)), 0.0, 2.0, -1.0, [0, 0]), "radius_m"),
+    ],
+)
+def test_bad_task_input_raises(make, match):
+    with pytest.raises(ValueError, match=match):
+        make()
+
+
+def test_plan_rejects_bad_arguments():
+    task = GoTo(np.zeros((5, 3)), 0.0, [1.0, 0.0, 0.0])
+    with pytest.raises(ValueError, match="limits"):
+        plan(task, {"v_max_mps": 1.0})
+    with pytest.raises(ValueError, match="growth"):
+        plan(task, LIMITS, growth=1.0)
+
+
+def test_plan_is_deterministic():
+    task = ViaPoints(state([0.0, 0.0, 2.0]), 0.0, [[3.0, 1.0, 2.0], [6.0, -1.0, 2.5]])
+    assert plan(task, LIMITS).trajectory.to_dict() == plan(task, LIMITS).trajectory.to_dict()
+
+
+def test_reactive_cap_is_1_5_v_max():
+    assert LIMITS.speed_cap_mps(True) == pytest.approx(1.5 * LIMITS.v_max_mps)
+    assert math.isclose(LIMITS.a_horizontal_max_mps2, GRAVITY_MPS2 * math.tan(math.radians(25)))

@@ -326,6 +326,15 @@ class RadioCore:
         return RadioStats(**self._n, decode_errors=dict(self.codec.error_counts),
                           rtt_samples_s=tuple(self._rtt))
 
+    def abandon_pending(self) -> int:
+        """Forget every unacknowledged message (end of a run), reporting its datagrams
+        with ``outcome="unresolved"`` and ``delivered=None`` so the log holds every
+        transmission; returns how many messages were pending."""
+        keys = list(self._pending)
+        for key in keys:
+            self._resolve(key, "unresolved")
+        return len(keys)
+
     # ------------------------------------------------------------------- internals
 
     def _after(self, t: float) -> float:
@@ -362,8 +371,10 @@ class RadioCore:
     def _resolve(self, key: tuple[int, int], outcome: str, acked_counter: int | None = None,
                  rtt_s: float | None = None) -> None:
         p = self._pending.pop(key)
-        self._n[{"acked": "acked", "gave_up": "gave_up", "superseded": "superseded",
-                 "dropped": "queue_drops"}[outcome]] += 1
+        counter_name = {"acked": "acked", "gave_up": "gave_up", "superseded": "superseded",
+                        "dropped": "queue_drops"}.get(outcome)
+        if counter_name is not None:
+            self._n[counter_name] += 1
         for i, (counter, ts, nbytes) in enumerate(p.attempts):
             if outcome in ("acked", "gave_up"):
                 delivered: bool | None = counter == acked_counter
@@ -477,6 +488,8 @@ class UdpRadio:
         return RadioStats(**s)
 
     def close(self) -> None:
+        """Report still-pending messages (:meth:`RadioCore.abandon_pending`), close."""
+        self.core.abandon_pending()
         self._sock.close()
 
     def __enter__(self) -> UdpRadio:

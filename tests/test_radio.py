@@ -425,3 +425,14 @@ class RadioPairMachine(RuleBasedStateMachine):
 
 TestRadioPair = RadioPairMachine.TestCase
 TestRadioPair.settings = settings(max_examples=100, stateful_step_count=50, deadline=None)
+
+
+def test_abandon_pending_reports_every_transmission():
+    records: list = []
+    a, _ = cores(RetryPolicy(jitter_frac=0.0), records=records)
+    a.send(0.0, ssd(1))
+    a.due(1.0)
+    assert a.abandon_pending() == 1 and a.pending == 0
+    tx = [r for r in records if r["kind"] == "stand_on_data"]
+    assert [(r["attempt"], r["outcome"], r["delivered"]) for r in tx] == [
+        (0, "unresolved", None), (1, "unresolved", None)]

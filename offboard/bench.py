@@ -195,8 +195,13 @@ def write_configs(run_dir: Path, scenario_arg: str, scenario: Any, ports: BenchP
         "host": "127.0.0.1", "truth_port": ports.truth, "seed": int(scenario.seed),
         "channel": scenario.channel.file, "out_dir": str(cfg_dir),
         "extra_delay_s": float(scenario.channel.extra_delay_s),
+        "run_epoch_unix_s": float(epoch),  # the trace's t on the agents' time base
     }
     lines = [f"{k} = {json.dumps(v)}" for k, v in emulator.items()]
+    if scenario.channel.loss > 0.0:
+        # The scenario studies force a loss rate; the emulator applies it like the lockstep.
+        lines.append(f"loss_override = {{ p_loss = {float(scenario.channel.loss)!r}, "
+                     f"mean_burst_len = {float(scenario.channel.burst_len_mean)!r} }}")
     for role, sysid, _, _, i in roles:
         lines += ["", "[[agents]]", f'name = "{role}"', f"sysid = {sysid}",
                   f"listen_port = {ports.emulator_in[i]}",

@@ -334,19 +334,19 @@ class OnboardCore:
         if self._takeoff is None:
             start = np.asarray(self.guidance.start_point(), dtype=float)
             distance = float(np.linalg.norm(start - state.p_enu_m))
+            # Arrive at the mission start t = 0; when OFFBOARD came too late for that,
+            # arrive as soon as the take-off caps allow and start the mission then.
             t_arrive = max(0.0, t + takeoff_duration_s(distance))
             if t_arrive > 0.0:
                 self._event(t, "late_start", arrive_s=t_arrive, distance_m=distance)
-            self._takeoff = rest_to_rest(state.p_enu_m, start, t, t_arrive if t_arrive > t
-                                         else t + 1.0)
-            self._t_mission = max(0.0, self._takeoff.t1 if t_arrive > 0.0 else 0.0)
-            self._event(t, "takeoff", to=start, arrive_s=self._takeoff.t1)
+            self._takeoff = rest_to_rest(state.p_enu_m, start, t, t_arrive)
+            self._t_mission = t_arrive
+            self._event(t, "takeoff", to=start, arrive_s=t_arrive)
         if t < self._t_mission:
             return self._takeoff.flat_outputs(t), (), records
         inbox, self._inbox = self._inbox, []
         step = self.guidance.step(t, state, inbox)
-        if self._last_traj is None or step.trajectory_changed \
-                or step.trajectory is not self._last_traj:
+        if self._last_traj is None or step.trajectory_changed:
             self._last_traj = step.trajectory
             records.append(LogRecord("/trajectory", t, {"trajectory": step.trajectory}))
         if step.delay is not None:
@@ -730,6 +730,9 @@ class FlightTracker:
     vehicle : VehicleParams
     dt_s : float
         Control period [s] (the filter's nominal step).
+    tilt_max_deg : float
+        Tilt limit ``phi_max`` (thesis (1.8)) of the commanded thrust vector [deg]: the
+        agent's planning limit from the scenario.
     pos_sigma_m, vel_sigma_mps : float
         Noise of the autopilot's position [m] and velocity [m/s] estimates per axis.
     accel_noise : float
@@ -737,12 +740,14 @@ class FlightTracker:
         acceleration by several m/s^2 within a second.
     """
 
-    def __init__(self, vehicle: Any, dt_s: float, pos_sigma_m: float = 0.02,
-                 vel_sigma_mps: float = 0.05, accel_noise: float = 5.0) -> None:
-        from onboard.controller import ControllerState, FlatnessController
+    def __init__(self, vehicle: Any, dt_s: float, tilt_max_deg: float = 35.0,
+                 pos_sigma_m: float = 0.02, vel_sigma_mps: float = 0.05,
+                 accel_noise: float = 5.0) -> None:
+        from onboard.controller import ControllerGains, ControllerState, FlatnessController
         from onboard.estimation import PositionFilter
 
-        self.controller = FlatnessController(vehicle)
+        self.controller = FlatnessController(vehicle, ControllerGains(control_period_s=dt_s),
+                                             tilt_max_deg=tilt_max_deg)
         self.ctrl_state = ControllerState()
         self.filter = PositionFilter(dt_s, accel_noise, pos_sigma_m, vel_sigma_mps)
         self._pos: ap.LocalPosition | None = None
@@ -804,7 +809,8 @@ def build_core(cfg: AgentConfig, parts: Parts, t_start: float) -> OnboardCore:
     sup = ap.SupervisorConfig(heartbeat_timeout_s=cfg.autopilot.heartbeat_timeout_s)
     params = CoreParams(supervisor=sup, origin_enu_m=cfg.autopilot.origin_enu_m,
                         duration_s=parts.duration_s)
-    return OnboardCore(params, guidance, FlightTracker(parts.vehicle, cfg.period_s), t_start)
+    tracker = FlightTracker(parts.vehicle, cfg.period_s, spec.limits.tilt_max_deg)
+    return OnboardCore(params, guidance, tracker, t_start)
 
 
 class UnitGuidance:

@@ -371,3 +371,64 @@ def test_garbage_datagrams_at_the_onboard_process_do_not_crash_it(tmp_path, proc
     assert np.all(np.linalg.norm(p - [0.0, 0.0, 2.0], axis=1) < HOVER_TOL_M)
     types = [r["type"] for r in log.topics["/events"]]
     assert "autopilot.control_taken" not in types and "autopilot.failed" not in types
+
+
+def test_autopilot_silent_mid_flight_is_link_lost_and_streaming_stops():
+    from onboard import autopilot as ap
+    from sim_bridge.px4_vehicle import Px4Vehicle
+
+    core, params = _solo_core(t_start=-12.0, duration_s=30.0)
+    vehicle = Px4Vehicle(1, params)
+    harness = WireHarness(core, vehicle)
+    harness.run(2.0)
+    assert core.sup.phase is ap.Phase.OFFBOARD
+    t_silent = harness.t
+    t_heartbeat = core.sup.heartbeat.t
+    outs = []
+    while harness.t < t_silent + 5.0:  # the vehicle is gone: no telemetry any more
+        harness.t = round(harness.t + 0.01, 9)
+        out = core.step(harness.t, [], [], False)
+        outs.append((harness.t, out))
+        if out.done:
+            break
+    t_lost = next(t for t, o in outs if o.phase is ap.Phase.LINK_LOST)
+    # Declared lost at the first 10 ms step at which the last heartbeat is older than the
+    # timeout: not before it, and at most one step (plus float round-off) after.
+    timeout = ap.SupervisorConfig().heartbeat_timeout_s
+    assert timeout < t_lost - t_heartbeat <= timeout + 0.01 + 1e-9
+    lost = next(o for t, o in outs if t == t_lost)
+    assert lost.setpoint is None and [c.label for c in lost.commands] == ["set mode AUTO.LAND"]
+    assert lost.done
+
+
+TILT_MAX_DEG = 30.0  # the relay scenario's agents' tilt limit
+
+
+def test_a_reference_the_vehicle_cannot_fly_is_clamped_and_flagged():
+    """A 20 m step in the reference (a trajectory no quadrotor follows) after take-off:
+    the setpoint stays within the tilt cone and 0..1 thrust, and the run says so."""
+    from onboard import autopilot as ap
+    from onboard.vehicle_params import load_vehicle
+    from sim_bridge.px4_vehicle import Px4Vehicle
+
+    vehicle_params = load_vehicle("crazyflie")
+    jump = runtime.Trajectory([
+        runtime.BezierCurve(np.tile([0.0, 0.0, 2.0], (10, 1)), 0.0, 1.0),
+        runtime.BezierCurve(np.vstack([np.tile([0.0, 0.0, 2.0], (5, 1)),
+                                       np.tile([20.0, 0.0, 2.0], (5, 1))]), 1.0, 1.3)])
+    params = runtime.CoreParams(supervisor=ap.SupervisorConfig(), origin_enu_m=np.zeros(3),
+                                duration_s=3.0)
+    core = runtime.OnboardCore(params, runtime.SoloGuidance(jump),
+                               runtime.FlightTracker(vehicle_params, 0.01, TILT_MAX_DEG),
+                               -12.0)
+    harness = WireHarness(core, Px4Vehicle(1, vehicle_params))
+    harness.run(3.0)
+    records = [r for _, o in harness.outputs for r in o.records]
+    clamped = [r for r in records
+               if r.topic == "/events" and r.fields["type"] == "setpoint_clamped"]
+    assert clamped and 1.0 <= clamped[0].t <= 1.3
+    sps = [r.fields for r in records if r.topic == "/setpoint"]
+    assert any(f["saturated"] or not f["feasible"] for f in sps)
+    assert all(0.0 <= f["thrust_norm"] <= 1.0 for f in sps)
+    # The controller projects into its tilt cone (1.8); allow float round-off only.
+    assert max(f["tilt_deg"] for f in sps) <= TILT_MAX_DEG + 1e-6

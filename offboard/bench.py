@@ -328,7 +328,10 @@ def summarize(run_dir: Path, scenario: Any, duration_s: float, wall_s: float) ->
 
 def add_cli(sub: Any) -> None:
     p = sub.add_parser("bench", help="fly a scenario on loopback: 2 sim vehicles, radio "
-                       "emulator, 2 onboard processes", description=__doc__.split("\n\n")[0])
+                       "emulator, 2 onboard processes",
+                       description="Fly a scenario on loopback with the flight code: two "
+                       "sim_bridge vehicles, the radio emulator and two onboard processes; "
+                       "write the run folder and print its analysis (docs/bench.md).")
     p.add_argument("scenario", nargs="?", default="relay", help="scenario name or path")
     p.add_argument("--out", type=Path, default=None, help="run folder")
     p.add_argument("--speed", type=float, default=1.0,
@@ -336,8 +339,10 @@ def add_cli(sub: Any) -> None:
     p.add_argument("--duration", type=float, default=None,
                    help="fly only the first DURATION s of the scenario")
     p.add_argument("--loop-rate", type=float, default=100.0, help="onboard loop rate [Hz]")
-    p.add_argument("--mavlink-base-port", type=int, default=MAVLINK_BASE_PORT)
-    p.add_argument("--radio-base-port", type=int, default=RADIO_BASE_PORT)
+    p.add_argument("--mavlink-base-port", type=int, default=MAVLINK_BASE_PORT,
+                   help="onboard MAVLink ports: this (stand-on) and the next (give-way)")
+    p.add_argument("--radio-base-port", type=int, default=RADIO_BASE_PORT,
+                   help="first of the 5 radio/emulator ports")
     p.set_defaults(func=run)
 
 

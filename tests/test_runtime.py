@@ -432,3 +432,18 @@ def test_a_reference_the_vehicle_cannot_fly_is_clamped_and_flagged():
     assert all(0.0 <= f["thrust_norm"] <= 1.0 for f in sps)
     # The controller projects into its tilt cone (1.8); allow float round-off only.
     assert max(f["tilt_deg"] for f in sps) <= TILT_MAX_DEG + 1e-6
+
+
+def test_core_against_the_vehicle_is_deterministic():
+    """Same inputs, same outputs: two runs of core + software PX4 agree bit for bit."""
+    from sim_bridge.px4_vehicle import Px4Vehicle
+
+    runs = []
+    for _ in range(2):
+        core, params = _solo_core(t_start=-8.0, duration_s=1.0)
+        harness = WireHarness(core, Px4Vehicle(1, params))
+        harness.run(2.0)
+        runs.append([(t, o.phase, None if o.setpoint is None else
+                      (tuple(o.setpoint.q_ned_frd_wxyz), o.setpoint.thrust_norm))
+                     for t, o in harness.outputs])
+    assert runs[0] == runs[1]

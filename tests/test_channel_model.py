@@ -211,8 +211,8 @@ def test_where_the_level_crossing_approximation_breaks():
     """LCR vs exact over f_D T at K = 10 dB, F = 8.4 dB (300 m of the worked example).
 
     Measured ratios p_BG(lcr)/p_BG(exact): 1.0033 at 0.02, 1.054 at 0.08, 1.22 at 0.16, and
-    the raw N_R T / pi_B exceeds 1 (clipped) by 0.4. Less error than channel.md quotes
-    (5 % at 0.02, 10-20 % at 0.08): those figures are for deeper fades, see docs/channel.md.
+    the raw N_R T / pi_B exceeds 1 (clipped) by 0.4. The error grows with K: at 15 dB it is
+    14 % at 0.08, channel.md's "10-20 %" (docs/channel.md has the K sweep).
     """
     p = _params(slot_s=1e-3)
     lam = p.wavelength_m

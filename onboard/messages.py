@@ -110,6 +110,9 @@ class DecodeError(enum.Enum):
     AUTH_FAILED = "auth_failed"
     STALE = "stale"
     MALFORMED_PAYLOAD = "malformed_payload"
+    INTERNAL = "internal_error"
+    """A bug in the decoder (or input that is not bytes): counted apart so it cannot hide
+    among malformed payloads; the fuzz tests expect none."""
 
 
 class KeyFileError(ValueError):
@@ -403,6 +406,9 @@ def decode_payload(kind: MessageKind, sender_id: int, seq: int, t_send_s: float,
                 raise ValueError("segment points truncated")
             rel = np.frombuffer(payload, dtype="<f4", count=n, offset=off).reshape(-1, 3)
             off += 4 * n
+            # before any arithmetic: a signalling NaN from the wire would raise FE_INVALID
+            if not np.isfinite(rel).all():
+                raise ValueError("segment points not finite")
             segs.append(TrajectorySegment(t0, t1, rel + p))
         if off != len(payload):
             raise ValueError("trailing bytes after the last segment")
@@ -686,8 +692,8 @@ class Codec:
         """
         try:
             return self._decode(data, now_s)
-        except Exception:  # noqa: BLE001 -- the flight loop must never see a decoder exception
-            return self._fail(DecodeError.MALFORMED_PAYLOAD, now_s, -1)
+        except Exception:  # the flight loop must never see a decoder exception
+            return self._fail(DecodeError.INTERNAL, now_s, -1)
 
     def _decode(self, data: bytes, now_s: float) -> DecodeResult:
         n = len(data)

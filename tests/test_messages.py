@@ -217,6 +217,12 @@ def test_truncated_datagrams_are_rejected():
     assert rx.error_counts["too_short"] == MIN_DATAGRAM_BYTES
 
 
+def test_input_that_is_not_bytes_is_an_internal_error_not_an_exception():
+    _, rx = pair()
+    assert rx.decode(None, 0.0).error is DecodeError.INTERNAL  # type: ignore[arg-type]
+    assert rx.error_counts["internal_error"] == 1
+
+
 def test_oversized_datagram_is_rejected():
     _, rx = pair()
     assert rx.decode(bytes(MAX_DATAGRAM_BYTES + 1), 0.0).error is DecodeError.TOO_LONG

@@ -96,6 +96,7 @@ def test_mutated_datagrams_never_raise_and_never_pass():
         if res.ok and data not in valid:
             accepted_forgeries += 1
     assert accepted_forgeries == 0
+    assert "internal_error" not in rx.error_counts
     assert sum(rx.error_counts.values()) + rx.accepted == N_FRAMING
     # the mutations reached every pre-payload check
     for reason in ("too_short", "too_long", "bad_version", "bad_type", "wrong_destination",
@@ -157,4 +158,4 @@ def test_authenticated_random_payloads_never_raise():
 def test_arbitrary_bytes_any_time(data, now_s):
     rx = Codec(LinkKeys.from_psk(PSK, GW, SO), max_clock_offset_s=1.0)
     res = rx.decode(data, now_s)
-    assert not res.ok and res.error in DecodeError
+    assert not res.ok and res.error is not DecodeError.INTERNAL

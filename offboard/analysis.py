@@ -250,6 +250,14 @@ class _Context:
     stand_on: AgentLog | None
     give_way: AgentLog | None
     notes: list[str]
+    _columns: dict[tuple[str, str, str], np.ndarray] = field(default_factory=dict)
+
+    def column(self, log: AgentLog, topic: str, name: str) -> np.ndarray:
+        """``log.column(topic, name)``, built once per analysis (metrics share columns)."""
+        key = (log.agent, topic, name)
+        if key not in self._columns:
+            self._columns[key] = log.column(topic, name)
+        return self._columns[key]
 
     def param(self, key: str) -> Any:
         """A run parameter from the summary, else from either log's format metadata."""
@@ -269,18 +277,21 @@ class _Context:
         return list(self.run.agents.values())
 
 
+def _role_of(text: str | None) -> str | None:
+    """``stand_on``/``give_way`` from a role or agent name ("standon", "give-way", ...)."""
+    t = (text or "").lower()
+    return STAND_ON if "stand" in t else GIVE_WAY if "give" in t else None
+
+
 def _assign_roles(run: Run) -> tuple[AgentLog | None, AgentLog | None]:
-    """Stand-on and give-way logs: by a ``role`` metadata key, else by name, else by topic."""
+    """Stand-on and give-way logs: by the ``role`` metadata, else the name, else by topic."""
     by_role: dict[str, AgentLog] = {}
     for log in run.agents.values():
-        role = log.metadata.get("giveway.format", {}).get("role")
-        name = log.agent.lower().replace("-", "_")
-        if role in (STAND_ON, GIVE_WAY):
+        role = (_role_of(log.metadata.get("giveway.format", {}).get("role"))
+                or _role_of(log.agent)
+                or (GIVE_WAY if log.has("/prediction") else None))
+        if role is not None:
             by_role.setdefault(role, log)
-        elif "stand" in name:
-            by_role.setdefault(STAND_ON, log)
-        elif "give" in name or log.has("/prediction"):
-            by_role.setdefault(GIVE_WAY, log)
     return by_role.get(STAND_ON), by_role.get(GIVE_WAY)
 
 
@@ -289,7 +300,7 @@ def _series(log: AgentLog | None, topic: str, name: str, ctx: _Context):
     if log is None:
         return None
     try:
-        return log.column(topic, "t"), log.column(topic, name)
+        return ctx.column(log, topic, "t"), ctx.column(log, topic, name)
     except MissingTopicError as exc:
         note = str(exc)
     except KeyError as exc:
@@ -410,10 +421,10 @@ def _tracking(ctx: _Context) -> dict[str, Any] | None:
     for role, log in ((STAND_ON, ctx.stand_on), (GIVE_WAY, ctx.give_way)):
         if log is None or not log.has("/state"):
             continue
-        t, p = log.column("/state", "t"), log.column("/state", "p")
+        t, p = ctx.column(log, "/state", "t"), ctx.column(log, "/state", "p")
         ref = None
         if log.has("/setpoint") and any("p_ref" in r for r in log.topics["/setpoint"][:10]):
-            ts, pr = log.column("/setpoint", "t"), log.column("/setpoint", "p_ref")
+            ts, pr = ctx.column(log, "/setpoint", "t"), ctx.column(log, "/setpoint", "p_ref")
             ref = np.column_stack([np.interp(t, ts, pr[:, k]) for k in range(3)])
             source = "/setpoint p_ref"
         elif log.has("/trajectory"):
@@ -439,7 +450,7 @@ def _actuation(ctx: _Context) -> dict[str, Any] | None:
     for log in ctx.logs():
         entry: dict[str, Any] = {}
         if log.has("/state") and any("q" in r for r in log.topics["/state"][:10]):
-            tilt = tilt_deg(log.column("/state", "q"))
+            tilt = tilt_deg(ctx.column(log, "/state", "q"))
             entry["tilt_deg"] = _quantiles(tilt)
             entry["tilt_limit_deg"] = tilt_limit
             if tilt_limit is not None:
@@ -448,7 +459,7 @@ def _actuation(ctx: _Context) -> dict[str, Any] | None:
             recs = log.topics["/setpoint"][:10]
             for name in ("thrust_norm", "thrust_n"):
                 if any(name in r for r in recs):
-                    thrust = log.column("/setpoint", name)
+                    thrust = ctx.column(log, "/setpoint", name)
                     entry[name] = _quantiles(thrust)
                     if name == "thrust_norm":
                         # 1 is the SET_ATTITUDE_TARGET maximum: commands at it are saturated.
@@ -470,8 +481,8 @@ def _loop(ctx: _Context) -> dict[str, Any] | None:
         entry: dict[str, Any] = {"steps": len(recs)}
         for name in ("dt_s", "compute_s"):
             if any(name in r for r in recs[:10]):
-                entry[name] = _quantiles(log.column("/loop", name)) | {
-                    "mean": float(np.nanmean(log.column("/loop", name)))}
+                x = ctx.column(log, "/loop", name)
+                entry[name] = _quantiles(x) | {"mean": float(np.nanmean(x))}
         entry["overruns"] = sum(1 for r in recs if r.get("overrun"))
         out[log.agent] = entry
     return out or None
@@ -529,7 +540,7 @@ def _state_step(ctx: _Context) -> float | None:
     log = ctx.give_way or ctx.stand_on
     if log is None or len(log.topics.get("/state", [])) < 2:
         return None
-    return float(np.median(np.diff(log.column("/state", "t"))))
+    return float(np.median(np.diff(ctx.column(log, "/state", "t"))))
 
 
 def _normalise_counts(counts: Any) -> Any:
@@ -585,7 +596,7 @@ def analyze(run_dir: str | Path, ulogs: Sequence[str | Path] = ()) -> Metrics:
         for path in ulogs:
             ulog_results.append(align_ulog(path, give_way or stand_on, notes))
     roles = {r: log.agent for r, log in ((STAND_ON, stand_on), (GIVE_WAY, give_way)) if log}
-    series = {"paths": {a: (log.column("/state", "t"), log.column("/state", "p"))
+    series = {"paths": {a: (ctx.column(log, "/state", "t"), ctx.column(log, "/state", "p"))
                         for a, log in run.agents.items() if log.has("/state")},
               "prediction_at_events": _predictions_at_events(give_way, m["events"])}
     return Metrics(
@@ -609,7 +620,7 @@ def analyze(run_dir: str | Path, ulogs: Sequence[str | Path] = ()) -> Metrics:
     )
 
 
-#: At most this many prediction sets are drawn (one per event, the earliest first).
+#: At most this many prediction sets are drawn, at events spread evenly over the run.
 MAX_PREDICTIONS_DRAWN = 12
 
 
@@ -619,16 +630,12 @@ def _predictions_at_events(log: AgentLog | None, events: dict[str, Any] | None) 
         return []
     recs = log.topics["/prediction"]
     ts = np.array([r["t"] for r in recs])
-    out = []
-    for t, agent, _ in events["timeline"]:
-        if agent != log.agent:
-            continue
-        k = int(np.searchsorted(ts, t, side="right")) - 1
-        if k >= 0 and (not out or out[-1][0] != ts[k]):
-            out.append((float(ts[k]), recs[k]["ellipsoids"]))
-        if len(out) >= MAX_PREDICTIONS_DRAWN:
-            break
-    return out
+    times = np.array([t for t, agent, _ in events["timeline"] if agent == log.agent])
+    k = np.unique(np.searchsorted(ts, times, side="right") - 1)
+    k = k[k >= 0]
+    if len(k) > MAX_PREDICTIONS_DRAWN:
+        k = k[np.linspace(0, len(k) - 1, MAX_PREDICTIONS_DRAWN).round().astype(int)]
+    return [(float(ts[i]), recs[i]["ellipsoids"]) for i in k]
 
 
 # --------------------------------------------------------------------------- ULog

@@ -39,18 +39,20 @@ def _thin(*arrays: np.ndarray) -> tuple[np.ndarray, ...]:
 
 def _save(fig: Figure, path: Path) -> Path:
     FigureCanvasAgg(fig)
-    fig.savefig(path, dpi=DPI, bbox_inches="tight")
+    fig.savefig(path, dpi=DPI)  # constrained layout: one draw, not two as with "tight"
     return path
 
 
 def _event_marks(ax: Any, metrics: Metrics) -> None:
+    """One vertical line per event, coloured by type (one ``vlines`` call per type)."""
     if not metrics.events:
         return
-    seen: set[str] = set()
+    by_kind: dict[str, list[float]] = {}
     for t, _, kind in metrics.events["timeline"]:
-        colour = _EVENT_COLOURS.get(kind, "black")
-        ax.axvline(t, color=colour, lw=0.6, alpha=0.6, label=None if kind in seen else kind)
-        seen.add(kind)
+        by_kind.setdefault(kind, []).append(t)
+    for kind, ts in by_kind.items():
+        ax.vlines(ts, 0, 1, transform=ax.get_xaxis_transform(), lw=0.6, alpha=0.6,
+                  color=_EVENT_COLOURS.get(kind, "black"), label=kind)
 
 
 def _separation(metrics: Metrics, out: Path) -> list[Path]:
@@ -58,7 +60,7 @@ def _separation(metrics: Metrics, out: Path) -> list[Path]:
     if sep is None:
         return []
     t, s = _thin(sep["series"]["t_s"], sep["series"]["separation_m"])
-    fig = Figure(figsize=(9, 4))
+    fig = Figure(figsize=(9, 4), layout="constrained")
     ax = fig.add_subplot()
     ax.plot(t, s, color="black", lw=1.0, label="separation s(t)")
     for key, style in (("s_min_m", "--"), ("s_max_m", ":")):
@@ -72,7 +74,7 @@ def _separation(metrics: Metrics, out: Path) -> list[Path]:
     paths = [_save(fig, out / "separation.png")]
     if "phase_difference_deg" in sep["series"]:
         t, d = _thin(sep["series"]["t_s"], sep["series"]["phase_difference_deg"])
-        fig = Figure(figsize=(9, 3.5))
+        fig = Figure(figsize=(9, 3.5), layout="constrained")
         ax = fig.add_subplot()
         ax.plot(t, d, color="black", lw=1.0, label="phase difference")
         g = sep["gamma_deg"]
@@ -89,7 +91,7 @@ def _paths(metrics: Metrics, out: Path) -> list[Path]:
     if not paths:
         return []
     preds = metrics.series.get("prediction_at_events", [])
-    fig = Figure(figsize=(7, 7))
+    fig = Figure(figsize=(7, 7), layout="constrained")
     ax = fig.add_subplot()
     for agent, (_, p) in paths.items():
         (p,) = _thin(p)
@@ -110,7 +112,7 @@ def _paths(metrics: Metrics, out: Path) -> list[Path]:
     ax.legend(loc="best", fontsize=7)
     result = [_save(fig, out / "top_view.png")]
 
-    fig = Figure(figsize=(7, 6))
+    fig = Figure(figsize=(7, 6), layout="constrained")
     ax = fig.add_subplot(projection="3d")
     for agent, (_, p) in paths.items():
         (p,) = _thin(p)
@@ -135,7 +137,7 @@ def _delay(metrics: Metrics, out: Path) -> list[Path]:
     d = metrics.delay
     if d is None or "series" not in d:
         return []
-    fig = Figure(figsize=(9, 3.5))
+    fig = Figure(figsize=(9, 3.5), layout="constrained")
     ax = fig.add_subplot()
     ser = d["series"]
     if "rx_t_s" in ser:
@@ -154,7 +156,7 @@ def _messages(metrics: Metrics, out: Path) -> list[Path]:
     if m is None:
         return []
     rows = sorted({(agent, direction, kind) for _, agent, direction, kind, _ in m["timeline"]})
-    fig = Figure(figsize=(9, 0.8 + 0.35 * len(rows)))
+    fig = Figure(figsize=(9, 0.8 + 0.35 * len(rows)), layout="constrained")
     ax = fig.add_subplot()
     for y, row in enumerate(rows):
         ts = [t for t, *rest in m["timeline"] if tuple(rest[:3]) == row and rest[3] is not False]
@@ -171,7 +173,7 @@ def _tracking(metrics: Metrics, out: Path) -> list[Path]:
     tr = metrics.tracking
     if tr is None:
         return []
-    fig = Figure(figsize=(9, 3.5))
+    fig = Figure(figsize=(9, 3.5), layout="constrained")
     ax = fig.add_subplot()
     for role, entry in tr.items():
         if isinstance(entry, dict):
@@ -190,7 +192,7 @@ def _ulog(metrics: Metrics, out: Path) -> list[Path]:
         if not ser or u.get("agent") not in paths:
             continue
         t, p = paths[u["agent"]]
-        fig = Figure(figsize=(9, 3.5))
+        fig = Figure(figsize=(9, 3.5), layout="constrained")
         ax = fig.add_subplot()
         ax.plot(*_thin(t, p[:, 2]), lw=1.0, label=f"{u['agent']} /state z")
         pos = ser["position"]

@@ -18,31 +18,37 @@ crash"). Non-finite floats are written as JSON ``null`` and counted
 
 Reading
 -------
-``read_agent_log(path)`` reads the file sequentially, chunk by chunk (the
-``NonSeekingReader(log_time_order=False)`` path of reliability.md, one level down at
-``StreamReader`` so that byte offsets and each chunk's CRC are visible): a truncated or
-corrupt file yields every complete chunk before the damage, and a ``LossReport`` says what
-was lost. ``read_run(run_dir)`` reads ``summary.json`` and every agent.
+``read_agent_log(path)`` reads the file sequentially, record by record and chunk by chunk
+(the ``NonSeekingReader(log_time_order=False)`` way of reliability.md, parsed directly so
+that byte offsets and each chunk's CRC are visible): a truncated or corrupt file yields
+every intact chunk before the damage, and a ``LossReport`` says what was lost.
+``read_run(run_dir)`` reads ``summary.json`` and every agent.
+
+Both ends speak MCAP themselves (``_McapWriter``, ``_iter_records``): the ``mcap``
+package's record objects cost ~10 us per message each way, which at 250 Hz on three
+topics and two agents was most of a lockstep run's time. Files are checked against the
+``mcap`` package's readers in the tests.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import gc
 import json
 import math
 import os
 import re
+import struct
 import threading
-from collections.abc import Iterable, Mapping
+import zlib
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from mcap.exceptions import McapError
-from mcap.records import Channel, Chunk, DataEnd, Footer, Header, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader, breakup_chunk
-from mcap.writer import CompressionType, Writer
+import orjson
+import zstandard
 
 __all__ = [
     "FORMAT_NAME",
@@ -208,15 +214,16 @@ def jsonable(obj: Any) -> Any:
     return _sanitize(obj)[0]
 
 
+# orjson: ~10x the stdlib's speed on float-heavy records (its shortest round-trip float
+# format is Python's repr), numpy arrays natively, and non-finite floats written as null.
+_ORJSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS
+
+
 def _encode(record: Mapping[str, Any]) -> tuple[bytes, int]:
-    """Compact JSON of ``record`` and the number of non-finite floats replaced by null."""
-    try:
-        # Fast path: almost every record is finite; only a failure pays for the walk.
-        text = json.dumps(record, allow_nan=False, default=_json_default, separators=(",", ":"))
-        return text.encode(), 0
-    except ValueError:
-        clean, n = _sanitize(record)
-        return json.dumps(clean, allow_nan=False, separators=(",", ":")).encode(), n
+    """Compact JSON of ``record`` and the number of non-finite floats written as null."""
+    data = orjson.dumps(record, default=_json_default, option=_ORJSON_OPTIONS)
+    # No "null" in the text means no non-finite value: only then is the walk skipped.
+    return data, (_sanitize(record)[1] if b"null" in data else 0)
 
 
 def _check_t(t: float) -> float:
@@ -224,7 +231,7 @@ def _check_t(t: float) -> float:
         t = float(t)
     except (TypeError, ValueError):
         raise ValueError(f"t must be a number of seconds, got {t!r}") from None
-    if not math.isfinite(t) or t < 0.0:
+    if not 0.0 <= t < math.inf:  # also False for NaN
         raise ValueError(f"t must be finite and >= 0 s (MCAP log_time is unsigned), got {t}")
     return t
 
@@ -237,13 +244,8 @@ def _ellipsoid_record(e: Any) -> dict[str, Any]:
         center, shape = e
     else:
         center, shape = e.center, e.shape
-    c = np.asarray(center, dtype=float)
-    q = np.asarray(shape, dtype=float)
-    if c.shape != (3,) or q.shape != (3, 3):
-        raise ValueError(
-            f"ellipsoid center must have shape (3,) and shape (3, 3), got {c.shape} and {q.shape}"
-        )
-    return {"center": c.tolist(), "shape": q.tolist()}
+    return {"center": _array("ellipsoid center", center, (3,)),
+            "shape": _array("ellipsoid shape", shape, (3, 3))}
 
 
 def _trajectory_record(traj: Any) -> dict[str, Any]:
@@ -269,6 +271,172 @@ def _trajectory_record(traj: Any) -> dict[str, Any]:
             for s in segments
         ]
     }
+
+
+# --------------------------------------------------------------------------- MCAP writer
+
+
+class _McapWriter:
+    """A minimal MCAP writer (https://mcap.dev/spec, version 0): chunked, zstd, indexed.
+
+    Why not ``mcap.writer.Writer``: its per-message cost (a dataclass and a dozen small
+    writes per record) was ~10 us, two thirds of logging a ``/state`` record; here a
+    message is one ``struct.pack`` appended to a bytearray (~1 us). The output is checked
+    against the ``mcap`` package's own readers in tests/test_flightlog.py.
+
+    Layout: magic, Header, then Schema, Channel and Metadata records written directly to
+    the data section (outside chunks, so a damaged chunk never hides a channel), Chunks each
+    followed by its Message Index records, Data End, then the summary section (schemas,
+    channels, statistics, chunk and metadata indexes, summary offsets) and the Footer.
+    """
+
+    MAGIC = b"\x89MCAP0\r\n"
+    _HEADER, _FOOTER, _SCHEMA, _CHANNEL, _MESSAGE, _CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
+    _MESSAGE_INDEX, _CHUNK_INDEX, _STATISTICS, _METADATA = 0x07, 0x08, 0x0B, 0x0C
+    _METADATA_INDEX, _SUMMARY_OFFSET, _DATA_END = 0x0D, 0x0E, 0x0F
+    _MSG_HEAD = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish
+
+    def __init__(self, f: Any, library: str, chunk_size_bytes: int) -> None:
+        self._f = f
+        self._chunk_size = chunk_size_bytes
+        self._zstd = zstandard.ZstdCompressor(level=3)
+        self._chunk = bytearray()
+        self._index: dict[int, list[int]] = {}  # channel -> flat [log_time, offset, ...]
+        self._t_lo = self._t_hi = 0
+        self._schemas: list[bytes] = []
+        self._channels: list[bytes] = []
+        self._chunk_indexes: list[bytes] = []
+        self._metadata_indexes: list[bytes] = []
+        self._counts: dict[int, int] = {}
+        self._n_messages = self._n_chunks = 0
+        self._t_first: int | None = None
+        self._t_last = 0
+        f.write(self.MAGIC)
+        self._pos = len(self.MAGIC)
+        self._emit(self._record(self._HEADER, _s("") + _s(library)))
+
+    @staticmethod
+    def _record(opcode: int, body: bytes) -> bytes:
+        return struct.pack("<BQ", opcode, len(body)) + body
+
+    def _emit(self, data: bytes) -> None:
+        self._f.write(data)
+        self._pos += len(data)
+
+    def add_schema(self, name: str, encoding: str, data: bytes) -> int:
+        sid = len(self._schemas) + 1
+        rec = self._record(self._SCHEMA, struct.pack("<H", sid) + _s(name) + _s(encoding)
+                           + struct.pack("<I", len(data)) + data)
+        self._schemas.append(rec)
+        self._emit(rec)
+        return sid
+
+    def add_channel(self, topic: str, schema_id: int, encoding: str) -> int:
+        cid = len(self._channels) + 1
+        rec = self._record(self._CHANNEL, struct.pack("<HH", cid, schema_id) + _s(topic)
+                           + _s(encoding) + _map({}))
+        self._channels.append(rec)
+        self._counts[cid] = 0
+        self._emit(rec)
+        return cid
+
+    def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        rec = self._record(self._METADATA, _s(name) + _map(data))
+        self._metadata_indexes.append(self._record(
+            self._METADATA_INDEX, struct.pack("<QQ", self._pos, len(rec)) + _s(name)))
+        self._emit(rec)
+
+    def add_message(self, channel: int, sequence: int, log_time: int, data: bytes) -> None:
+        chunk = self._chunk
+        if not chunk:
+            self._t_lo = self._t_hi = log_time
+        elif log_time < self._t_lo:
+            self._t_lo = log_time
+        elif log_time > self._t_hi:
+            self._t_hi = log_time
+        index = self._index.get(channel)
+        if index is None:
+            index = self._index[channel] = []
+        index += (log_time, len(chunk))
+        chunk += self._MSG_HEAD.pack(self._MESSAGE, 22 + len(data), channel, sequence,
+                                     log_time, log_time)
+        chunk += data
+        self._counts[channel] += 1
+        if len(chunk) > self._chunk_size:
+            self.close_chunk()
+
+    def close_chunk(self) -> None:
+        """Compress and write the chunk in progress, then its message indexes."""
+        if not self._chunk:
+            return
+        raw = bytes(self._chunk)
+        packed = self._zstd.compress(raw)
+        chunk_start = self._pos
+        rec = self._record(self._CHUNK, struct.pack("<QQQI", self._t_lo, self._t_hi, len(raw),
+                                                    zlib.crc32(raw))
+                           + _s("zstd") + struct.pack("<Q", len(packed)) + packed)
+        self._emit(rec)
+        offsets: dict[int, int] = {}
+        index_start = self._pos
+        for channel, flat in sorted(self._index.items()):
+            entries = struct.pack(f"<{len(flat)}Q", *flat)
+            offsets[channel] = self._pos
+            self._emit(self._record(self._MESSAGE_INDEX, struct.pack("<HI", channel, len(entries))
+                                    + entries))
+        idx_map = b"".join(struct.pack("<HQ", c, o) for c, o in offsets.items())
+        self._chunk_indexes.append(self._record(self._CHUNK_INDEX, struct.pack(
+            "<QQQQ", self._t_lo, self._t_hi, chunk_start, len(rec))
+            + struct.pack("<I", len(idx_map)) + idx_map
+            + struct.pack("<Q", self._pos - index_start) + _s("zstd")
+            + struct.pack("<QQ", len(packed), len(raw))))
+        self._n_messages += sum(len(v) for v in self._index.values()) // 2
+        self._t_first = self._t_lo if self._t_first is None else min(self._t_first, self._t_lo)
+        self._t_last = max(self._t_last, self._t_hi)
+        self._n_chunks += 1
+        self._chunk.clear()
+        self._index.clear()
+
+    def finish(self) -> None:
+        """Close the chunk, write Data End, the summary section and the footer."""
+        self.close_chunk()
+        self._emit(self._record(self._DATA_END, struct.pack("<I", 0)))
+        summary_start = self._pos
+        groups: list[tuple[int, list[bytes]]] = [
+            (self._SCHEMA, self._schemas), (self._CHANNEL, self._channels),
+            (self._STATISTICS, [self._record(self._STATISTICS, struct.pack(
+                "<QHIIIIQQ", self._n_messages, len(self._schemas), len(self._channels), 0,
+                len(self._metadata_indexes), self._n_chunks, self._t_first or 0, self._t_last)
+                + _counts_map(self._counts))]),
+            (self._CHUNK_INDEX, self._chunk_indexes),
+            (self._METADATA_INDEX, self._metadata_indexes),
+        ]
+        summary = bytearray()
+        offsets = bytearray()
+        for opcode, records in groups:
+            block = b"".join(records)
+            offsets += self._record(self._SUMMARY_OFFSET, struct.pack(
+                "<BQQ", opcode, summary_start + len(summary), len(block)))
+            summary += block
+        offset_start = summary_start + len(summary)
+        summary += offsets
+        footer_head = struct.pack("<BQQQ", self._FOOTER, 20, summary_start, offset_start)
+        crc = zlib.crc32(footer_head, zlib.crc32(summary))
+        self._emit(bytes(summary) + footer_head + struct.pack("<I", crc) + self.MAGIC)
+
+
+def _s(text: str) -> bytes:
+    raw = text.encode()
+    return struct.pack("<I", len(raw)) + raw
+
+
+def _map(d: Mapping[str, str]) -> bytes:
+    body = b"".join(_s(str(k)) + _s(str(v)) for k, v in d.items())
+    return struct.pack("<I", len(body)) + body
+
+
+def _counts_map(counts: Mapping[int, int]) -> bytes:
+    body = b"".join(struct.pack("<HQ", c, n) for c, n in sorted(counts.items()))
+    return struct.pack("<I", len(body)) + body
 
 
 # --------------------------------------------------------------------------- writer
@@ -326,10 +494,8 @@ class RunLogger:
         self._closed = False
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")  # noqa: SIM115 - owned until close()
-        self._writer = Writer(
-            self._file, chunk_size=chunk_size_bytes, compression=CompressionType.ZSTD
-        )
-        self._writer.start(profile="", library=f"{FORMAT_NAME}/{FORMAT_VERSION}")
+        self._writer = _McapWriter(self._file, f"{FORMAT_NAME}/{FORMAT_VERSION}",
+                                   chunk_size_bytes)
         meta = {"format": FORMAT_NAME, "format_version": str(FORMAT_VERSION), "agent": agent}
         for k, v in (metadata or {}).items():
             meta[str(k)] = str(v)
@@ -353,38 +519,35 @@ class RunLogger:
             non-finite floats become null (counted in :attr:`nonfinite_count`).
         """
         t = _check_t(t)
-        if not isinstance(topic, str) or not _TOPIC_RE.match(topic):
+        if topic not in self._channels and (not isinstance(topic, str)
+                                            or not _TOPIC_RE.match(topic)):
             raise ValueError(f"topic must match /[a-z0-9_]+(/...)*, got {topic!r}")
         data, n_bad = _encode({"t": t, **record})
         with self._lock:
             if self._closed:
                 raise ValueError(f"log {self.path} is closed; cannot log on {topic}")
             channel = self._channels.get(topic)
-            new_channel = channel is None
-            if new_channel:
+            if channel is None:
                 channel = self._register(topic)
-            log_time = round(t * 1e9)
-            self._writer.add_message(channel, log_time, data, log_time, self.message_count)
+            self._writer.add_message(channel, self.message_count, round(t * 1e9), data)
             self.message_count += 1
             self.nonfinite_count += n_bad
-            self._t_max = max(self._t_max, t)
-            # The writer stores a channel's definition once, in the chunk where it first
-            # appears; closing that chunk at once keeps it tiny, so damage to the bulk of
-            # the file rarely orphans every later message of the topic.
-            if new_channel or self._t_max - self._t_last_close >= self.chunk_close_s:
+            if t > self._t_max:
+                self._t_max = t
+            if self._t_max - self._t_last_close >= self.chunk_close_s:
                 self._close_chunk()
 
     def _register(self, topic: str) -> int:
         schema = TOPIC_SCHEMAS.get(topic, _GENERIC_SCHEMA)
-        schema_id = self._writer.register_schema(
-            name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode()
-        )
-        channel = self._writer.register_channel(topic, "json", schema_id)
+        schema_id = self._writer.add_schema(schema["title"], "jsonschema",
+                                            json.dumps(schema).encode())
+        channel = self._writer.add_channel(topic, schema_id, "json")
         self._channels[topic] = channel
         return channel
 
     def _close_chunk(self) -> None:
-        self._writer.flush()  # finishes the chunk and flushes the file object to the OS
+        self._writer.close_chunk()
+        self._file.flush()  # to the OS: a killed process loses nothing written so far
         self._t_last_close = self._t_max
 
     def flush(self) -> None:
@@ -405,10 +568,10 @@ class RunLogger:
             "/state",
             t,
             {
-                "p": _vec3("p", p),
-                "v": _vec3("v", v),
-                "p_est": _vec3("p_est", p_est),
-                "v_est": _vec3("v_est", v_est),
+                "p": _array("p", p, (3,)),
+                "v": _array("v", v, (3,)),
+                "p_est": _array("p_est", p_est, (3,)),
+                "v_est": _array("v_est", v_est, (3,)),
                 **extra,
             },
         )
@@ -491,10 +654,12 @@ class RunLogger:
         self.close()
 
 
-def _vec3(name: str, x: Any) -> list[float]:
-    a = np.asarray(x, dtype=float)
-    if a.shape != (3,):
-        raise ValueError(f"{name} must have shape (3,), got {a.shape}")
+def _array(name: str, x: Any, shape: tuple[int, ...]) -> list:
+    """``x`` checked to ``shape`` as nested float lists (orjson writes lists faster than
+    small numpy arrays)."""
+    a = x if type(x) is np.ndarray and x.dtype == np.float64 else np.asarray(x, dtype=float)
+    if a.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {a.shape}")
     return a.tolist()
 
 
@@ -649,10 +814,14 @@ class AgentLog:
         if proto is None:
             raise KeyError(f"{self.path.name}: field {name!r} absent from every {topic} record")
         shape = np.shape(proto)
-        nan = np.full(shape, np.nan)
-        return np.array(
-            [nan if v is None else np.asarray(v, dtype=float) for v in vals], dtype=float
-        ) if shape else np.array([np.nan if v is None else v for v in vals], dtype=float)
+        if shape and any(v is None for v in vals):
+            nan = [np.full(shape, np.nan).tolist()]
+            vals = [nan[0] if v is None else v for v in vals]
+        try:
+            return np.array(vals, dtype=float)  # numpy turns a null (None) into NaN
+        except (ValueError, TypeError):
+            raise ValueError(f"{self.path.name}: field {name!r} of {topic} changes shape or "
+                             f"is not numeric") from None
 
 
 @dataclass(frozen=True, slots=True)
@@ -665,8 +834,87 @@ class Run:
     agents: dict[str, AgentLog] = field(default_factory=dict)
 
 
+class _Truncated(Exception):
+    """The file ends inside a record (or before the footer)."""
+
+
+def _str_at(buf: bytes, off: int) -> tuple[str, int]:
+    (n,) = struct.unpack_from("<I", buf, off)
+    end = off + 4 + n
+    if end > len(buf):
+        raise ValueError("string runs past its record")
+    return buf[off + 4 : end].decode(), end
+
+
+def _map_at(buf: bytes, off: int) -> tuple[dict[str, str], int]:
+    (n,) = struct.unpack_from("<I", buf, off)
+    end, off, out = off + 4 + n, off + 4, {}
+    while off < end:
+        k, off = _str_at(buf, off)
+        v, off = _str_at(buf, off)
+        out[k] = v
+    return out, end
+
+
+def _iter_records(f: Any) -> Iterator[tuple[int, bytes]]:
+    """Top-level ``(opcode, body)`` records after the magic; raises :class:`_Truncated`."""
+    magic = f.read(len(_McapWriter.MAGIC))
+    if magic != _McapWriter.MAGIC:
+        raise _Truncated("no MCAP magic" if len(magic) < 8 else f"not an MCAP file ({magic!r})")
+    while True:
+        head = f.read(9)
+        if len(head) < 9:
+            raise _Truncated("file ends before the footer" if not head else "cut in a record")
+        opcode, length = struct.unpack("<BQ", head)
+        if length > _RECORD_SIZE_LIMIT_BYTES:
+            raise _Truncated(f"record length {length} bytes is implausible (corrupt length)")
+        body = f.read(length)
+        if len(body) < length:
+            raise _Truncated(f"cut in a record (opcode 0x{opcode:02x})")
+        yield opcode, body
+        if opcode == _McapWriter._FOOTER:
+            return
+
+
+def _chunk_payload(body: bytes) -> bytes:
+    """The uncompressed records of a Chunk record; raises on a CRC or codec failure."""
+    _, _, size, crc = struct.unpack_from("<QQQI", body, 0)
+    compression, off = _str_at(body, 28)
+    (n,) = struct.unpack_from("<Q", body, off)
+    data = body[off + 8 : off + 8 + n]
+    if compression == "zstd":
+        data = zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+    elif compression == "lz4":
+        import lz4.frame  # files from other MCAP writers; not a dependency of ours
+
+        data = lz4.frame.decompress(data)
+    elif compression:
+        raise ValueError(f"unsupported chunk compression {compression!r}")
+    if len(data) != size or (crc and zlib.crc32(data) != crc):
+        raise ValueError("chunk CRC or size mismatch")
+    return data
+
+
+def _iter_inner(data: bytes) -> Iterator[tuple[int, int, int]]:
+    """``(opcode, start, end)`` of each record inside an uncompressed chunk."""
+    off, n = 0, len(data)
+    while off < n:
+        opcode, length = struct.unpack_from("<BQ", data, off)
+        end = off + 9 + length
+        if end > n:
+            raise ValueError("record runs past its chunk")
+        yield opcode, off + 9, end
+        off = end
+
+
 def read_agent_log(path: str | os.PathLike[str]) -> AgentLog:
     """Read one agent's MCAP log, recovering what a kill or corruption left.
+
+    The file is read sequentially, record by record, as reliability.md prescribes for a
+    damaged file (the ``NonSeekingReader(log_time_order=False)`` way; parsed here directly,
+    ~10x faster than the ``mcap`` package's record objects, and tested against it). A chunk
+    is taken whole or not at all: one that fails its CRC or decompression is counted and
+    skipped; the first unreadable record ends the reading.
 
     Parameters
     ----------
@@ -687,71 +935,91 @@ def read_agent_log(path: str | os.PathLike[str]) -> AgentLog:
     """
     path = Path(path)
     file_bytes = path.stat().st_size
-    schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
+    topic_of: dict[int, str] = {}  # channel id -> topic
     metadata: dict[str, dict[str, str]] = {}
     raw: dict[str, list[dict[str, Any]]] = {}
-    chunks_read = chunks_corrupt = orphans = undecodable = 0
+    counts = {"chunks": 0, "corrupt": 0, "orphans": 0, "undecodable": 0}
     complete = False
     error: str | None = None
-    last_t: float | None = None
     good_bytes = 0
+    loads = orjson.loads
+    channel_at = struct.Struct("<HH").unpack_from
+    channel_id = struct.Struct("<H").unpack_from
 
-    def take(msg: Message) -> None:
-        nonlocal orphans, undecodable, last_t
-        channel = channels.get(msg.channel_id)
-        if channel is None:
-            orphans += 1
-            return
-        try:
-            rec = json.loads(msg.data)
-            t = float(rec["t"])
-        except (ValueError, KeyError, TypeError):
-            undecodable += 1
-            return
-        raw.setdefault(channel.topic, []).append(rec)
-        last_t = t if last_t is None else max(last_t, t)
+    def append(topic: str, rec: dict[str, Any]) -> None:
+        bucket = raw.get(topic)
+        if bucket is None:
+            bucket = raw[topic] = []
+        bucket.append(rec)
 
-    def take_records(records: Iterable[Any]) -> None:
-        for r in records:
-            if isinstance(r, Schema):
-                schemas[r.id] = r
-            elif isinstance(r, Channel):
-                channels[r.id] = r
-            elif isinstance(r, Message):
-                take(r)
+    def take(buf: bytes, opcode: int, start: int, end: int) -> None:
+        if opcode == _McapWriter._MESSAGE:
+            (cid,) = struct.unpack_from("<H", buf, start)
+            topic = topic_of.get(cid)
+            if topic is None:
+                counts["orphans"] += 1
+                return
+            try:
+                rec = loads(buf[start + 22 : end])
+            except orjson.JSONDecodeError:
+                rec = None
+            if not (type(rec) is dict and type(rec.get("t")) in (float, int)):
+                counts["undecodable"] += 1
+                return
+            append(topic, rec)
+        elif opcode == _McapWriter._CHANNEL:
+            cid, _ = channel_at(buf, start)
+            topic_of[cid] = _str_at(buf, start + 4)[0]
 
+    # Hundreds of thousands of new dicts would trigger the cyclic garbage collector over
+    # and over (it re-walks the growing lists: most of the read time); JSON has no cycles.
+    gc_was_enabled = gc.isenabled()
     with open(path, "rb") as f:
-        reader = StreamReader(
-            f, emit_chunks=True, validate_crcs=True, record_size_limit=_RECORD_SIZE_LIMIT_BYTES
-        )
         try:
-            for record in reader.records:
-                if isinstance(record, Chunk):
+            gc.disable()
+            for opcode, body in _iter_records(f):
+                if opcode == _McapWriter._CHUNK:
                     try:
-                        inner = breakup_chunk(record, validate_crc=True)
+                        data = _chunk_payload(body)
+                        inner = list(_iter_inner(data))
                     except Exception:  # noqa: BLE001 - any decode failure = one bad chunk
-                        chunks_corrupt += 1
+                        counts["corrupt"] += 1
                     else:
-                        chunks_read += 1
-                        take_records(inner)
-                elif isinstance(record, Metadata):
-                    metadata[record.name] = dict(record.metadata)
-                elif isinstance(record, Schema | Channel | Message):
-                    take_records([record])
-                elif isinstance(record, Footer):
+                        counts["chunks"] += 1
+                        for op, a, b in inner:
+                            # The hot loop (one pass per message): messages inline.
+                            if op != _McapWriter._MESSAGE:
+                                take(data, op, a, b)
+                                continue
+                            topic = topic_of.get(channel_id(data, a)[0])
+                            try:
+                                rec = loads(data[a + 22 : b]) if topic is not None else None
+                            except orjson.JSONDecodeError:
+                                rec = None
+                            if type(rec) is dict and type(rec.get("t")) in (float, int):
+                                append(topic, rec)
+                            else:
+                                take(data, op, a, b)  # counts it as orphan or undecodable
+                elif opcode == _McapWriter._METADATA:
+                    name, off = _str_at(body, 0)
+                    metadata[name] = _map_at(body, off)[0]
+                elif opcode == _McapWriter._FOOTER:
                     complete = True
-                elif isinstance(record, Header | DataEnd):
-                    pass
+                else:
+                    take(body, opcode, 0, len(body))  # channels outside chunks
                 good_bytes = f.tell()
-            if complete:
-                good_bytes = file_bytes
-        except (McapError, EOFError) as exc:
-            error = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
-        except Exception as exc:  # noqa: BLE001 - a damaged file may fail in any parser
-            # reliability.md: a truncated record surfaces as struct.error, a damaged one as
-            # UnicodeDecodeError, zstd errors, ... — all mean "no more intact data here".
+            good_bytes = file_bytes
+        except _Truncated as exc:
+            error = str(exc)
+        except Exception as exc:  # noqa: BLE001 - a damaged record may fail in any parser
+            # A garbage length or string surfaces as struct.error, UnicodeDecodeError,
+            # ValueError ...: all mean "no more intact data from here on".
             error = f"{type(exc).__name__}: {exc}"
+        finally:
+            if gc_was_enabled:
+                gc.enable()
+    if not complete and error is None:
+        error = "no footer"
 
     fmt = metadata.get(META_FORMAT)
     version: int | None = None
@@ -768,14 +1036,15 @@ def read_agent_log(path: str | os.PathLike[str]) -> AgentLog:
             )
         agent = fmt.get("agent", agent)
     topics = {k: sorted(v, key=lambda r: r["t"]) for k, v in raw.items()}
+    last_t = max((v[-1]["t"] for v in topics.values()), default=None)
     lost = LossReport(
         complete=complete,
         file_bytes=file_bytes,
         good_bytes=min(good_bytes, file_bytes),
-        chunks_read=chunks_read,
-        chunks_corrupt=chunks_corrupt,
-        orphan_messages=orphans,
-        undecodable_messages=undecodable,
+        chunks_read=counts["chunks"],
+        chunks_corrupt=counts["corrupt"],
+        orphan_messages=counts["orphans"],
+        undecodable_messages=counts["undecodable"],
         last_t=last_t,
         error=error,
     )

@@ -6,9 +6,11 @@ import json
 import math
 import os
 import signal
+import struct
 import subprocess
 import sys
 import textwrap
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -84,21 +86,47 @@ def test_round_trip_is_exact(tmp_path: Path) -> None:
 
 
 def test_file_reads_with_the_mcap_library_and_schemas(tmp_path: Path) -> None:
-    """An independent reader (mcap's seeking reader, as Foxglove uses) sees the same data."""
-    _write_run(tmp_path, 50, np.random.default_rng(2))
-    ours = read_agent_log(tmp_path / "give_way.mcap")
-    with open(tmp_path / "give_way.mcap", "rb") as f:
-        reader = make_reader(f)
+    """The independent reference: the ``mcap`` package's readers (as Foxglove's) agree."""
+    _write_run(tmp_path, 600, np.random.default_rng(2))
+    path = tmp_path / "give_way.mcap"
+    ours = read_agent_log(path)
+    n_ours = {k: len(v) for k, v in ours.topics.items()}
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)  # seeking: footer, summary, chunk indexes
+        summary = reader.get_summary()
         counts: dict[str, int] = {}
-        for schema, channel, message in reader.iter_messages():
+        last_log_time = -1
+        for schema, channel, message in reader.iter_messages(log_time_order=True):
             assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
-            schema_doc = json.loads(schema.data)
             rec = json.loads(message.data)
-            assert set(schema_doc["required"]) <= set(rec), channel.topic
-            assert message.log_time == round(rec["t"] * 1e9)
+            assert set(json.loads(schema.data)["required"]) <= set(rec), channel.topic
+            assert message.log_time == round(rec["t"] * 1e9) >= last_log_time
+            last_log_time = message.log_time
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
-    assert counts == {k: len(v) for k, v in ours.topics.items()}
+        f.seek(0)
+        radio = sum(1 for _ in make_reader(f).iter_messages(topics=["/radio"]))
+        f.seek(0)
+        metadata = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+    assert counts == n_ours and radio == n_ours["/radio"]
     assert set(counts) <= set(TOPIC_SCHEMAS)
+    stats = summary.statistics
+    assert stats.message_count == sum(n_ours.values())
+    assert stats.chunk_count == len(summary.chunk_indexes) == ours.lost.chunks_read
+    by_topic = {summary.channels[c].topic: n for c, n in stats.channel_message_counts.items()}
+    assert by_topic == n_ours
+    assert stats.message_start_time == 0 and stats.message_end_time == round(599 * 4e6)
+    assert metadata[META_FORMAT]["format_version"] == str(FORMAT_VERSION)
+    # Every message index entry points at a message record of its channel and time.
+    with open(path, "rb") as f:
+        data = f.read()
+    for ci in summary.chunk_indexes:
+        assert data[ci.chunk_start_offset] == 0x06  # a Chunk record starts there
+        assert ci.message_index_offsets and ci.compression == "zstd"
+    # The footer's summary CRC covers the summary section and the footer's first fields.
+    footer_at = len(data) - 8 - (1 + 8 + 20)
+    summary_start, offsets_start, crc = struct.unpack_from("<QQI", data, footer_at + 9)
+    assert zlib.crc32(data[summary_start : footer_at + 1 + 8 + 16]) == crc
+    assert offsets_start > summary_start
 
 
 def test_nonfinite_values_become_null_and_are_counted(tmp_path: Path) -> None:

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from dataclasses import dataclass
 from typing import Any
 
@@ -42,6 +43,7 @@ from onboard.channel_model import (
     ChannelParams,
     ChannelParamsError,
     GilbertElliott,
+    check_nonnegative,
     doppler_hz,
     fade_margin_db,
     ge_params,
@@ -423,7 +425,7 @@ class EstimatorState:
 
 
 def _check_time(t: float) -> float:
-    if not (isinstance(t, (int, float)) and math.isfinite(t)):
+    if isinstance(t, bool) or not isinstance(t, numbers.Real) or not math.isfinite(t):
         raise ValueError(f"t must be a finite time in s, got {t!r}")
     return float(t)
 
@@ -537,10 +539,8 @@ def estimate(
         The new state and the estimate; ``recomputed`` says whether event (5) fired.
     """
     t = _check_time(t)
-    if not (isinstance(d_max_m, (int, float)) and math.isfinite(d_max_m) and d_max_m >= 0.0):
-        raise ValueError(f"d_max_m must be a finite distance >= 0 m, got {d_max_m!r}")
-    if not (isinstance(v_rel_mps, (int, float)) and math.isfinite(v_rel_mps) and v_rel_mps >= 0):
-        raise ValueError(f"v_rel_mps must be a finite speed >= 0 m/s, got {v_rel_mps!r}")
+    d_max_m = check_nonnegative("d_max_m", d_max_m, "distance >= 0 m")
+    v_rel_mps = check_nonnegative("v_rel_mps", v_rel_mps, "speed >= 0 m/s")
     s = _forgotten(state, t, cfg)
     cur = s.current
     v_eff = max(float(v_rel_mps), params.v_rel_floor_mps)

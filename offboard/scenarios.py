@@ -390,7 +390,7 @@ def _agent(d: Mapping, role: str, kind: str, duration: float, form: Formation | 
     limits = _limits(_table(d, "limits", path), f"{path}.limits")
     wp, circ = None, None
     if kind == "relay":
-        wp = _waypoints(_get(d, "waypoints", path), f"{path}.waypoints", 0.0, duration)
+        wp = _waypoints(_get(d, "waypoints", path), f"{path}.waypoints", 0.0, DURATION_MAX_S)
     else:
         assert form is not None
         circ = _circle(_table(d, "circle", path), f"{path}.circle", form)
@@ -408,11 +408,11 @@ def _agent(d: Mapping, role: str, kind: str, duration: float, form: Formation | 
         cp = f"{path}.changes.{i}"
         if not isinstance(c, Mapping):
             raise ScenarioError(cp, "must be a table")
-        t_c = _num(c, "t_s", cp, t_prev, duration, lo_open=i > 0)
+        t_c = _num(c, "t_s", cp, t_prev, DURATION_MAX_S, lo_open=i > 0)
         t_prev = t_c
         if kind == "relay":
             _no_extra(c, cp, {"t_s", "waypoints"})
-            wpc = _waypoints(_get(c, "waypoints", cp), f"{cp}.waypoints", 0.0, duration)
+            wpc = _waypoints(_get(c, "waypoints", cp), f"{cp}.waypoints", 0.0, DURATION_MAX_S)
             # Waypoints up to t_s are ignored (the stand-on joins the new path from its
             # state at t_s), but one must lie ahead or there is nothing to join.
             if wpc.times_s[-1] <= t_c:
@@ -485,7 +485,7 @@ def _channel(d: Mapping, duration: float) -> ChannelSpec:
         outages.append(Outage(t0, _num(o, "t1_s", op, t0, duration, lo_open=True),
                               _num(o, "loss", op, 0.0, 1.0, 1.0)))
     return ChannelSpec(
-        file=_str(d, "file", p, "channel_default"),
+        file=_str(d, "file", p, "default"),
         overrides={k: float(v) for k, v in over.items()},
         loss=_num(d, "loss", p, 0.0, 0.95, 0.0),
         burst_len_mean=_num(d, "burst_len_mean", p, 1.0, 1000.0, 1.0),

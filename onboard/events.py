@@ -2,13 +2,16 @@
 
 Events (the ``/events`` topic's ``type``):
 
-1. ``request``: send ``R_G`` at ``t_c,k = t_k - tau_max`` (retries every ``2 tau_max``);
+1. ``request``: send ``R_G`` at ``t_c,k = t_k - tau_rt`` with ``tau_rt = 2 tau_max +
+   latency`` the request-answer bound (``tau_max`` bounds each direction); retry when no
+   answer came within ``tau_rt`` (method.md: ``2 tau_max``);
 2. ``reception``: new ``S_S`` arrived; the set ``P_S`` restarts small;
 3. ``proactive_change``: the communicated ``w_S`` conflicts with ``w_G`` in the future;
 4. ``reactive_change``: ``t_k`` came without data; switch to the verified contingency;
 5. ``delay_update``: the distance left the band of the current channel statistics;
 
-plus ``return`` (back to ``w_G,d``).
+plus ``return`` (back to ``w_G,d``), and on the stand-on ``desired_change`` (its desired
+trajectory changed and it replanned).
 
 **Scheduling** (:func:`schedule_next`). From the last data, ``t_k`` is the latest time at
 which (a) the give-way's planned ``w_G`` keeps ``dist_min(w_G, P_S) > s_min + e_G +
@@ -52,6 +55,8 @@ class EventType(enum.StrEnum):
     REACTIVE = "reactive_change"
     DELAY_UPDATE = "delay_update"
     RETURN = "return"
+    #: The stand-on's own desired trajectory changed and it replanned (its only event).
+    DESIRED_CHANGE = "desired_change"
 
 
 @dataclass(frozen=True, slots=True)
@@ -95,6 +100,11 @@ class EventConfig:
         Step by which ``t_k`` moves earlier while no contingency verifies [s].
     t_min_s : float
         Floor of the minimum inter-event time (with ``tau_max``) [s].
+    latency_s : float
+        Processing latency of one request-answer exchange on top of the two transmissions
+        [s]: the stand-on answers at its next control step and the answer is read at ours
+        (two control periods), so the answer to a request sent at ``t`` arrives by
+        ``t + 2 tau_max + latency_s`` with probability ``>= 1 - epsilon``.
     """
 
     s_min_m: float
@@ -108,12 +118,13 @@ class EventConfig:
     scan_dt_max_s: float = 0.5
     backoff_s: float = 0.2
     t_min_s: float = 0.1
+    latency_s: float = 0.01
 
     def __post_init__(self) -> None:
         if not (0.0 < self.s_min_m < self.s_max_m):
             raise ValueError(f"EventConfig needs 0 < s_min_m < s_max_m, got {self.s_min_m}, "
                              f"{self.s_max_m}")
-        for name in ("own_error_m", "delta_m"):
+        for name in ("own_error_m", "delta_m", "latency_s"):
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f"EventConfig.{name} must be >= 0, got {getattr(self, name)}")
         for name in ("v_own_max_mps", "horizon_s", "verify_horizon_s", "scan_dt_s",
@@ -135,6 +146,11 @@ class EventConfig:
     def request_upper_m(self) -> float:
         """``s_max - e_G - delta``: the threshold that defines ``t_k`` on the upper side."""
         return self.s_max_m - self.own_error_m - self.delta_m
+
+
+def answer_time(cfg: EventConfig, tau_max_s: float) -> float:
+    """Bound [s] on request-to-answer time: ``2 tau_max + latency`` (both directions)."""
+    return 2.0 * float(tau_max_s) + cfg.latency_s
 
 
 def min_inter_event_time(cfg: EventConfig, tau_max_s: float) -> float:
@@ -180,8 +196,8 @@ class Schedule:
     t_event_s : float
         ``t_k``: if no new data has arrived by then, switch to ``contingency``.
     t_request_s : float
-        ``t_c,k = t_k - tau_max`` (not earlier than now, not before ``T_min`` after the
-        previous request).
+        ``t_c,k = t_k - (2 tau_max + latency)``: the answer arrives by ``t_k`` (not
+        earlier than now, not before ``T_min`` after the previous request).
     cause : str
         ``"s_min"``, ``"s_max"`` or ``"horizon"``: which bound defined ``t_k``.
     contingency : object or None
@@ -260,6 +276,6 @@ def schedule_next(sample: StandOnSample, limits: MotionLimits, traj: PathLike, t
         cause = "s_max"
     t_comm = min(t_event, t_hi) if t_hi is not None else t_event
     t_min = min_inter_event_time(cfg, tau_max_s)
-    t_req = max(t_comm - tau_max_s, t_now, t_last_request_s + t_min)
+    t_req = max(t_comm - answer_time(cfg, tau_max_s), t_now, t_last_request_s + t_min)
     return Schedule(t_event_s=t_event, t_request_s=t_req, cause=cause, contingency=contingency,
                     verified=verified, margin_bound_s=bound)

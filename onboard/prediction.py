@@ -336,8 +336,8 @@ class InclusionSet:
     t_s : float
         Give-way time the set is for [s].
     ellipsoids : tuple of Ellipsoid
-        Members; the set is their intersection. Member 0 is the acceleration ellipsoid, the
-        last one the speed ball.
+        Members; the set is their intersection. Members 0 and 1 are the acceleration
+        ellipsoids (minimum-volume and flat cover), the last one the speed ball.
     """
 
     t_s: float
@@ -387,7 +387,16 @@ def speed_ball(sample: StandOnSample, limits: MotionLimits, t: float) -> Ellipso
     return Ellipsoid(sample.position_m, _EYE3 * (r * r), (r, r))
 
 
-def acceleration_ellipsoid(sample: StandOnSample, limits: MotionLimits, t: float) -> Ellipsoid:
+#: Horizontal semi-axis of the "flat" cylinder cover as a multiple of the radius ``R``: its
+#: vertical semi-axis is then ``h / sqrt(1 - 1/FLAT_ALPHA^2)`` (~3.3 h). Intersected with the
+#: minimum-volume cover (``sqrt(3/2) R``, ``sqrt(3) h``) it hugs the cylinder's side, which
+#: is where a give-way beside the stand-on looks.
+FLAT_ALPHA = 1.05
+MIN_VOLUME_ALPHA = math.sqrt(1.5)
+
+
+def acceleration_ellipsoid(sample: StandOnSample, limits: MotionLimits, t: float,
+                           alpha: float = MIN_VOLUME_ALPHA) -> Ellipsoid:
     """Shifted-centre anisotropic ellipsoid covering ``union_tau p + v tau + tau^2/2 A`` (+ errors).
 
     For ``tau in [tau_lo, tau_hi]`` the centres ``c(tau) = p + v tau + tau^2/2 a_c e3`` trace
@@ -395,6 +404,10 @@ def acceleration_ellipsoid(sample: StandOnSample, limits: MotionLimits, t: float
     union lies in ``chord + (tau_hi^2/2) E_A + B(||a_c|| Delta^2 / 8)`` (the arc strays at most
     ``||a_c|| Delta^2/8`` from its chord). The chord is a degenerate ellipsoid
     ``(L/2)^2 u u^T`` around its midpoint. Errors: ``e_p + e_v tau_hi`` as a ball.
+
+    ``E_A`` is any ellipsoid through the rim of the cylinder ``A``: horizontal semi-axis
+    ``alpha R``, vertical ``h / sqrt(1 - 1/alpha^2)`` (``alpha > 1``); the default is the
+    minimum-volume one.
 
     Both trace-optimal sums keep the form ``Q = diag(d) + w w^T``, computed here in scalar
     arithmetic (this runs for every window of every event search); Weyl's inequalities
@@ -415,8 +428,9 @@ def acceleration_ellipsoid(sample: StandOnSample, limits: MotionLimits, t: float
     s2 = (0.5 * tau_hi * tau_hi) ** 2
     r_h2 = limits.a_h_max_mps2 ** 2
     h_z = 0.5 * (limits.a_z_max_mps2 - limits.a_z_min_mps2)
-    d0 = d1 = 1.5 * r_h2 * s2
-    d2 = 3.0 * h_z * h_z * s2
+    a2 = alpha * alpha
+    d0 = d1 = a2 * r_h2 * s2
+    d2 = h_z * h_z / (1.0 - 1.0 / a2) * s2
     wx = wy = wz = 0.0
     tr1 = d0 + d1 + d2
     tr2 = 0.25 * (hx * hx + hy * hy + hz * hz)
@@ -454,7 +468,8 @@ def acceleration_ellipsoid(sample: StandOnSample, limits: MotionLimits, t: float
 
 
 def predict(sample: StandOnSample, limits: MotionLimits, t: float) -> InclusionSet:
-    """``P_S(t)``: acceleration ellipsoid intersected with the speed ball.
+    """``P_S(t)``: two acceleration ellipsoids (minimum-volume and flat cylinder covers)
+    intersected with the speed ball.
 
     Parameters
     ----------
@@ -471,6 +486,7 @@ def predict(sample: StandOnSample, limits: MotionLimits, t: float) -> InclusionS
         Contains the stand-on's true position at ``t`` for every motion within ``limits``.
     """
     return InclusionSet(float(t), (acceleration_ellipsoid(sample, limits, t),
+                                   acceleration_ellipsoid(sample, limits, t, FLAT_ALPHA),
                                    speed_ball(sample, limits, t)))
 
 

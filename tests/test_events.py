@@ -100,7 +100,7 @@ def test_schedule_contingency_keeps_s_min_against_adversaries(tau_max):
                           lambda t, tr: plan(t, tr, predict(sample, LIM, t).ellipsoids[0].center))
     assert sched.verified
     assert 0.1 < sched.t_event_s < 0.1 + CFG.horizon_s
-    assert sched.t_request_s <= sched.t_event_s - tau_max + 1e-12
+    assert sched.t_request_s <= sched.t_event_s - 2 * tau_max - CFG.latency_s + 1e-12
     # The guarantee itself: no stand-on motion within the limits comes within s_min of the
     # give-way's reference plus its error bound (switch to the contingency at t_k).
     flown = sched.contingency
@@ -142,7 +142,8 @@ def test_margin_time_bound_closed_form():
 
 def test_event_type_names_match_run_folder_doc():
     assert {str(e) for e in EventType} == {"request", "reception", "proactive_change",
-                                           "reactive_change", "delay_update", "return"}
+                                           "reactive_change", "delay_update", "return",
+                                           "desired_change"}
 
 
 def test_bad_config_rejected():

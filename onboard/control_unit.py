@@ -1,0 +1,716 @@
+"""Event-based control units ``A_S`` and ``A_G`` (thesis Fig. 1.5, method.md sections 3-4).
+
+Each unit is a pure, time-explicit step ``step(t, local, inbox) -> StepOutput`` over a
+frozen state; the classes hold the state and call the pure functions
+(:func:`standon_step`, :func:`giveway_step`), so the lockstep simulator, the bench runtime
+and flight all run the very same code.
+
+* :class:`StandOnUnit` follows its desired trajectory ``w_S,d`` (which may change at any
+  time: it then replans from its current reference state and may push ``S_S``), and answers
+  every request ``R_G`` with ``S_S``: its *reference* position and velocity now plus its
+  remaining trajectory. Sending the reference (not the estimate) makes the give-way's set
+  grow from the planning limits, with the stand-on's tracking-error bound as the sample's
+  position error.
+* :class:`GiveWayUnit` wires the delay estimator D, the prediction unit G, the event
+  generator E and the planning unit T: it keeps ``P_S`` from the last reply, requests
+  data at ``t_k - tau_max``, plans proactive changes against the communicated ``w_S``,
+  switches to the verified contingency at ``t_k`` when no data came, and returns to
+  ``w_G,d`` when it can.
+* Baselines behind the same interface: :class:`PeriodicGiveWayUnit` (requests at a fixed
+  rate instead of on events) and :class:`IdealGiveWayUnit` (continuous exact knowledge of
+  the stand-on, no radio).
+
+Messages in the outbox are ``onboard.messages`` objects; the shell seals and transports them
+(``onboard.radio.RadioCore``). The inbox holds received items with ``.msg`` and
+``.t_rx_s`` (``onboard.radio.Received``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from onboard.events import (
+    Event,
+    EventConfig,
+    EventType,
+    Schedule,
+    answer_time,
+    check_plan,
+    min_inter_event_time,
+    schedule_next,
+)
+from onboard.messages import Request, StandOnData
+from onboard.prediction import InclusionSet, MotionLimits, StandOnSample, predict
+
+# --------------------------------------------------------------------------- interfaces
+
+
+@dataclass(frozen=True, slots=True)
+class LocalState:
+    """What an agent knows about itself at ``t`` (thesis Assumption 1.1).
+
+    Attributes
+    ----------
+    p_m, v_mps : ndarray, shape (3,)
+        Estimated position [m] and velocity [m/s], ENU.
+    peer_p_m, peer_v_mps : ndarray or None
+        The other agent's *true* state; only the ideal baseline reads it (lockstep only).
+    peer_trajectory : object or None
+        The other agent's current trajectory; ideal baseline only.
+    """
+
+    p_m: np.ndarray
+    v_mps: np.ndarray
+    peer_p_m: np.ndarray | None = None
+    peer_v_mps: np.ndarray | None = None
+    peer_trajectory: Any = None
+
+
+@dataclass(frozen=True, slots=True)
+class StepOutput:
+    """Result of one control step.
+
+    Attributes
+    ----------
+    outbox : tuple of Message
+        Messages to send now.
+    trajectory : Trajectory
+        The agent's current trajectory ``w`` (the controller tracks it).
+    trajectory_changed : bool
+        True when ``trajectory`` differs from the previous step's (log ``/trajectory``).
+    events : tuple of Event
+    prediction : InclusionSet or None
+        ``P_S(t)`` (give-way only).
+    delay_estimate : object or None
+        Current delay estimate (give-way only; has ``tau_max_s``).
+    """
+
+    outbox: tuple
+    trajectory: Any
+    trajectory_changed: bool
+    events: tuple[Event, ...]
+    prediction: InclusionSet | None = None
+    delay_estimate: Any = None
+
+
+@runtime_checkable
+class ControlUnit(Protocol):
+    """A control unit: ``role`` and the pure-by-contract ``step``."""
+
+    role: str
+
+    def step(self, t: float, local: LocalState, inbox: Sequence[Any]) -> StepOutput: ...
+
+
+class GiveWayPlanner(Protocol):
+    """The planning unit T as the give-way uses it (``onboard.planning`` behind it).
+
+    Every method returns a trajectory that starts at ``t0`` from ``traj``'s state there
+    (C4 join) and spans at least the look-ahead, or ``None`` if infeasible.
+    """
+
+    def evade(self, t0: float, traj: Any, threat_center_m: np.ndarray,
+              threat_velocity_mps: np.ndarray) -> Any: ...
+
+    def keep_separation(self, t0: float, traj: Any, desired: Any, other: Any, s_lo_m: float,
+                        s_hi_m: float, horizon_s: float) -> Any: ...
+
+
+class StandOnPlanner(Protocol):
+    """The planning unit T as the stand-on uses it: join a new desired path from ``traj``."""
+
+    def rejoin(self, t0: float, traj: Any, desired: Any) -> Any: ...
+
+
+class DelaySource(Protocol):
+    """The delay estimator D in pure form (``onboard.delay``): state in, state out.
+
+    ``estimate`` returns ``(state, estimate)`` where the estimate has ``tau_max_s`` and
+    ``recomputed`` (event type 5); ``observe_round_trip`` refines the model online.
+    """
+
+    def init(self) -> Any: ...
+
+    def estimate(self, state: Any, t: float, d_max_m: float, v_rel_mps: float
+                 ) -> tuple[Any, Any]: ...
+
+    def observe_round_trip(self, state: Any, t: float, rtt_s: float) -> Any: ...
+
+
+@dataclass(frozen=True, slots=True)
+class FixedDelayEstimate:
+    """Estimate of :class:`FixedDelay`: a constant ``tau_max_s``, never recomputed."""
+
+    tau_max_s: float
+    recomputed: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class FixedDelay:
+    """Null delay estimator: a constant bound ``tau_max_s`` [s] (tests, ideal links)."""
+
+    tau_max_s: float
+
+    def init(self) -> None:
+        return None
+
+    def estimate(self, state: Any, t: float, d_max_m: float, v_rel_mps: float
+                 ) -> tuple[Any, FixedDelayEstimate]:
+        return None, FixedDelayEstimate(self.tau_max_s)
+
+    def observe_round_trip(self, state: Any, t: float, rtt_s: float) -> Any:
+        return None
+
+
+@dataclass(frozen=True, slots=True)
+class ChannelDelay:
+    """The channel-model estimator D of ``onboard.delay`` (pure functions on its state)."""
+
+    params: Any
+    config: Any = None
+
+    def _cfg(self):
+        from onboard.delay import EstimatorConfig
+
+        return self.config if self.config is not None else EstimatorConfig()
+
+    def init(self) -> Any:
+        from onboard.delay import EstimatorState
+
+        return EstimatorState()
+
+    def estimate(self, state: Any, t: float, d_max_m: float, v_rel_mps: float
+                 ) -> tuple[Any, Any]:
+        from onboard.delay import estimate
+
+        return estimate(state, t, d_max_m, v_rel_mps, self.params, self._cfg())
+
+    def observe_round_trip(self, state: Any, t: float, rtt_s: float) -> Any:
+        from onboard.delay import observe_round_trip
+
+        return observe_round_trip(state, t, rtt_s, self._cfg())
+
+
+#: Cap [s] on the delay bound used for retry spacing and ``T_min`` when the estimator
+#: reports that no finite bound meets epsilon (``tau_max = inf``): requests keep going, and
+#: safety rests on the contingency, which does not depend on delivery.
+TAU_CAP_S = 1.0
+
+
+def _tau(est: Any) -> float:
+    return min(float(est.tau_max_s), TAU_CAP_S)
+
+
+def _traj_changed(a: Any, b: Any) -> bool:
+    return a is not b
+
+
+def shift_trajectory(traj: Any, offset_s: float) -> Any:
+    """``traj`` with every segment moved by ``offset_s`` [s] (sender clock -> own clock)."""
+    if offset_s == 0.0:
+        return traj
+    from onboard.bezier import BezierCurve
+    from onboard.trajectory import Trajectory
+
+    return Trajectory([BezierCurve(s.points, s.t0 + offset_s, s.t1 + offset_s)
+                       for s in traj.segments])
+
+
+# ------------------------------------------------------------------------------ stand-on
+
+
+@dataclass(frozen=True, slots=True)
+class StandOnConfig:
+    """Configuration of ``A_S``.
+
+    Attributes
+    ----------
+    agent_id, peer_id : int
+        Own and give-way agent ids.
+    desired : Trajectory
+        Initial desired trajectory ``w_S,d``.
+    changes : tuple of (float, Trajectory)
+        Changes of ``w_S,d`` at given times (the scenario's swerves), increasing in time.
+    planner : StandOnPlanner
+        Replans from the current reference onto a new desired trajectory.
+    push_on_change : bool
+        Push ``S_S`` unasked when the trajectory changes (helps; never relied upon).
+    send_horizon_s : float
+        Segments of ``w_S`` starting within this horizon are sent [s].
+    """
+
+    agent_id: int
+    peer_id: int
+    desired: Any
+    changes: tuple[tuple[float, Any], ...] = ()
+    planner: Any = None
+    push_on_change: bool = True
+    send_horizon_s: float = 30.0
+
+
+@dataclass(frozen=True, slots=True)
+class StandOnState:
+    """State of ``A_S``: its trajectory ``w_S``, next change index, message sequence."""
+
+    trajectory: Any
+    next_change: int = 0
+    seq: int = 0
+
+
+#: Segments of ``w_S`` sent in one ``S_S`` (fits one datagram, docs/messages.md).
+MAX_SEGMENTS_SENT = 8
+
+
+@dataclass(frozen=True, slots=True)
+class _Segments:
+    """Just ``.segments``, what ``StandOnData.segments_from`` reads."""
+
+    segments: tuple
+
+
+def standon_init(cfg: StandOnConfig) -> StandOnState:
+    return StandOnState(trajectory=cfg.desired)
+
+
+def _standon_data(cfg: StandOnConfig, traj: Any, t: float, seq: int, reply_to: int,
+                  changed: bool) -> StandOnData:
+    p, v, a = (np.asarray(traj.eval(t, k), dtype=float) for k in (0, 1, 2))
+    remaining = traj.split(t)[1] if traj.t0 < t < traj.t1 else traj
+    # One datagram holds about ten degree-9 segments; the give-way plans over a horizon,
+    # so the segments starting within it (at most MAX_SEGMENTS_SENT) are enough.
+    segs = [s for s in remaining.segments if s.t0 < t + cfg.send_horizon_s]
+    segs = segs[:MAX_SEGMENTS_SENT]
+    return StandOnData(sender_id=cfg.agent_id, seq=seq, t_send_s=t, p_m=p, v_mps=v, a_mps2=a,
+                       segments=StandOnData.segments_from(_Segments(tuple(segs))),
+                       reply_to=reply_to, changed=changed)
+
+
+def standon_step(cfg: StandOnConfig, state: StandOnState, t: float, local: LocalState,
+                 inbox: Sequence[Any]) -> tuple[StandOnState, StepOutput]:
+    """One step of ``A_S``: apply due trajectory changes, answer requests."""
+    traj, seq, nxt = state.trajectory, state.seq, state.next_change
+    events: list[Event] = []
+    out: list = []
+    changed = False
+    while nxt < len(cfg.changes) and cfg.changes[nxt][0] <= t:
+        t_c, desired = cfg.changes[nxt]
+        new = cfg.planner.rejoin(t, traj, desired) if cfg.planner is not None else desired
+        if new is not None:
+            traj, changed = new, True
+            events.append(Event(t, EventType.DESIRED_CHANGE, {"t_change_s": t_c}))
+        nxt += 1
+    if changed and cfg.push_on_change:
+        seq += 1
+        out.append(_standon_data(cfg, traj, t, seq, 0, True))
+    for item in inbox:
+        msg = item.msg
+        if isinstance(msg, Request):
+            seq += 1
+            out.append(_standon_data(cfg, traj, t, seq, msg.seq, changed))
+    new_state = StandOnState(traj, nxt, seq)
+    return new_state, StepOutput(tuple(out), traj, changed, tuple(events))
+
+
+class StandOnUnit:
+    """``A_S`` as an object: holds :class:`StandOnState`, calls :func:`standon_step`."""
+
+    role = "stand_on"
+
+    def __init__(self, cfg: StandOnConfig) -> None:
+        self.cfg = cfg
+        self.state = standon_init(cfg)
+
+    def step(self, t: float, local: LocalState, inbox: Sequence[Any]) -> StepOutput:
+        self.state, out = standon_step(self.cfg, self.state, t, local, inbox)
+        return out
+
+
+# ------------------------------------------------------------------------------ give-way
+
+
+@dataclass(frozen=True, slots=True)
+class GiveWayConfig:
+    """Configuration of ``A_G``.
+
+    Attributes
+    ----------
+    agent_id, peer_id : int
+    desired : Trajectory
+        ``w_G,d``.
+    standon_limits : MotionLimits
+        The stand-on's limits (its planning bounds): the set ``P_S`` assumes only these.
+    standon_error_m : float
+        Bound on the stand-on's true position vs its communicated reference [m]
+        (its tracking error).
+    events : EventConfig
+    planner : GiveWayPlanner
+    delay : DelaySource
+    initial_sample : StandOnSample
+        What is known before any reply (the briefed start state of the stand-on).
+    request_period_s : float or None
+        Periodic baseline: request every this many seconds regardless of events.
+    ideal : bool
+        Ideal baseline: read the stand-on's true state from ``LocalState`` each step.
+    proactive_margin_m : float
+        Extra margin of proactive plans against the communicated ``w_S`` [m].
+    proactive_horizon_s : float
+        Longest horizon of proactive plans (and their rejoin) [s].
+    """
+
+    agent_id: int
+    peer_id: int
+    desired: Any
+    standon_limits: MotionLimits
+    standon_error_m: float
+    events: EventConfig
+    planner: Any
+    delay: Any
+    initial_sample: StandOnSample
+    request_period_s: float | None = None
+    ideal: bool = False
+    proactive_margin_m: float = 0.3
+    proactive_horizon_s: float = 25.0
+
+
+@dataclass(frozen=True, slots=True)
+class GiveWayState:
+    """State of ``A_G``.
+
+    Attributes
+    ----------
+    trajectory : Trajectory
+        Current plan ``w_G``.
+    mode : str
+        ``"desired"``, ``"proactive"`` or ``"reactive"``.
+    sample : StandOnSample
+        Data the set ``P_S`` grows from.
+    standon_traj : Trajectory or None
+        Communicated ``w_S`` on the own clock.
+    schedule : Schedule or None
+    seq : int
+        Last request sequence number used.
+    requests : tuple of (int, float)
+        Recent requests ``(seq, t_send)``, newest last.
+    outstanding : bool
+        A request is waiting for its reply.
+    delay : object
+        Last delay estimate (``tau_max_s``).
+    """
+
+    trajectory: Any
+    mode: str
+    sample: StandOnSample
+    standon_traj: Any
+    schedule: Schedule | None
+    seq: int
+    requests: tuple[tuple[int, float], ...]
+    outstanding: bool
+    delay: Any
+    delay_state: Any = None
+    reacted_t_s: float = -math.inf
+    reacted_on_s: float = -math.inf
+
+
+_REQUEST_MEMORY = 32
+
+
+def giveway_init(cfg: GiveWayConfig, t0: float = 0.0) -> GiveWayState:
+    ds, est = cfg.delay.estimate(cfg.delay.init(), t0, cfg.events.s_max_m, 0.0)
+    return GiveWayState(trajectory=cfg.desired, mode="desired", sample=cfg.initial_sample,
+                        standon_traj=None, schedule=None, seq=0, requests=(),
+                        outstanding=False, delay=est, delay_state=ds)
+
+
+def _contingency_planner(cfg: GiveWayConfig, sample: StandOnSample):
+    lim = cfg.standon_limits
+
+    def plan(t_sw: float, traj: Any) -> Any:
+        s = predict(sample, lim, t_sw)
+        return cfg.planner.evade(t_sw, traj, s.ellipsoids[0].center, sample.velocity_mps)
+
+    return plan
+
+
+def _schedule(cfg: GiveWayConfig, st: GiveWayState, t: float, traj: Any) -> Schedule:
+    t_last = st.requests[-1][1] if st.requests else -math.inf
+    return schedule_next(st.sample, cfg.standon_limits, traj, t, _tau(st.delay), t_last,
+                         cfg.events, _contingency_planner(cfg, st.sample))
+
+
+def _band_ok(cfg: GiveWayConfig, traj: Any, other: Any, t0: float, t1: float) -> bool:
+    """``traj`` keeps the band (with the proactive margin) against ``other`` on ``[t0, t1]``."""
+    from onboard.trajectory import distance_extrema
+
+    if other is None or t1 <= t0:
+        return True
+    d_min, _, d_max, _ = distance_extrema(traj, other, t0, t1, 1e-3)
+    e = cfg.events.own_error_m + cfg.standon_error_m + cfg.proactive_margin_m
+    # Half the margin as hysteresis: a plan made for the band is not re-planned at once.
+    return d_min >= cfg.events.s_min_m + 0.5 * e and d_max <= cfg.events.s_max_m - 0.5 * e
+
+
+def _accept_sample(cfg: GiveWayConfig, st: GiveWayState, msg: StandOnData, t_rx: float
+                   ) -> StandOnSample | None:
+    req = dict(st.requests)
+    if msg.reply_to not in req:
+        return None  # a push or a reply to a forgotten request: no lower time bound
+    cand = StandOnSample.clock_free(msg.p_m, msg.v_mps, req[msg.reply_to], t_rx,
+                                    cfg.standon_error_m, 0.0)
+    # Reordered replies: keep the sample whose interval starts later (the smaller set).
+    return cand if cand.t_lo_s >= st.sample.t_lo_s else None
+
+
+def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalState,
+                 inbox: Sequence[Any]) -> tuple[GiveWayState, StepOutput]:
+    """One step of ``A_G``: receptions, delay update, proactive/return, reactive, requests."""
+    events: list[Event] = []
+    out: list = []
+    traj0 = st.trajectory
+    traj, mode, sample, w_s = st.trajectory, st.mode, st.sample, st.standon_traj
+    outstanding, requests, seq, sched = st.outstanding, st.requests, st.seq, st.schedule
+    new_data = False
+    dstate = st.delay_state
+
+    # (2) receptions
+    for item in inbox:
+        msg = item.msg
+        if not isinstance(msg, StandOnData):
+            continue
+        if msg.segments:
+            req = dict(requests)
+            # Stand-on clock -> own clock: its stamp lies in [t_req, t_rx] of our clock.
+            off = 0.0
+            if msg.reply_to in req:
+                off = 0.5 * (req[msg.reply_to] + item.t_rx_s) - msg.t_send_s
+            w_s = shift_trajectory(msg.trajectory(), off)
+        acc = _accept_sample(cfg, st, msg, item.t_rx_s)
+        if acc is not None:
+            sample = acc
+            outstanding = False
+            # Request sent to reply received: a round trip on our clock (refines D).
+            dstate = cfg.delay.observe_round_trip(dstate, item.t_rx_s, item.t_rx_s - acc.t_lo_s)
+        new_data = True
+        events.append(Event(t, EventType.RECEPTION, {
+            "seq": msg.seq, "reply_to": msg.reply_to, "changed": msg.changed,
+            "used_for_set": acc is not None,
+            "t_data_lo_s": sample.t_lo_s, "t_data_hi_s": sample.t_hi_s}))
+    if cfg.ideal and local.peer_p_m is not None:
+        sample = StandOnSample(local.peer_p_m, local.peer_v_mps, t, t, 0.0, 0.0)
+        if local.peer_trajectory is not None and (w_s is None or
+                                                  local.peer_trajectory is not w_s):
+            w_s = local.peer_trajectory
+            new_data = True
+
+    st = dataclasses.replace(st, sample=sample, standon_traj=w_s, outstanding=outstanding)
+
+    # (5) delay-estimate update: from the largest distance expected over the next interval.
+    p_set = predict(sample, cfg.standon_limits, t)
+    w_now = np.asarray(traj.eval(t), dtype=float)
+    d_max = max(p_set.max_distance(w_now), cfg.events.s_min_m)
+    v_rel = float(np.linalg.norm(np.asarray(traj.eval(t, 1)) - sample.velocity_mps))
+    dstate, est = cfg.delay.estimate(dstate, t, d_max, v_rel)
+    if est.recomputed:
+        events.append(Event(t, EventType.DELAY_UPDATE, {"tau_max_s": float(est.tau_max_s),
+                                                        "distance_m": d_max}))
+    st = dataclasses.replace(st, delay=est, delay_state=dstate)
+    need_schedule = sched is None or new_data or est.recomputed
+
+    # (3) proactive change / return, only on new data, over the span where w_S is known
+    # (beyond its end a trajectory holds its end point, which the stand-on need not do).
+    if new_data and w_s is not None and w_s.t1 > t + cfg.events.t_min_s:
+        h = min(cfg.proactive_horizon_s, w_s.t1 - t)
+        e = cfg.events.own_error_m + cfg.standon_error_m + cfg.proactive_margin_m
+        lo, hi = cfg.events.s_min_m + e, cfg.events.s_max_m - e
+        if mode != "desired" and _band_ok(cfg, cfg.desired, w_s, t, t + h):
+            cand = cfg.planner.keep_separation(t, traj, cfg.desired, w_s, lo, hi, h)
+            if cand is not None and _safe_now(cfg, st, t, cand):
+                traj, mode = cand, "desired"
+                events.append(Event(t, EventType.RETURN, {}))
+        elif not _band_ok(cfg, traj, w_s, t, t + h):
+            cand = cfg.planner.keep_separation(t, traj, cfg.desired, w_s, lo, hi, h)
+            if cand is not None and _safe_now(cfg, st, t, cand):
+                traj, mode = cand, "proactive"
+                events.append(Event(t, EventType.PROACTIVE, {"cause": "conflict_with_w_S",
+                                                             "horizon_s": h}))
+    if traj is not st.trajectory:
+        need_schedule = True
+    if need_schedule:
+        sched = _schedule(cfg, st, t, traj)
+
+    # (4) reactive change: t_k reached without data. Once per data, or again after half
+    # the contingency's verified horizon (a long blackout): this bounds the event rate.
+    reacted_t, reacted_on = st.reacted_t_s, st.reacted_on_s
+    may_react = (sample.t_lo_s != reacted_on
+                 or t >= reacted_t + 0.5 * cfg.events.verify_horizon_s)
+    if t >= sched.t_event_s and sched.contingency is not None and may_react:
+        traj, mode = sched.contingency, "reactive"
+        reacted_t, reacted_on = t, sample.t_lo_s
+        events.append(Event(t, EventType.REACTIVE, {"verified": sched.verified,
+                                                    "cause": sched.cause}))
+        sched = _schedule(cfg, st, t, traj)
+
+    # (1) requests: event-based at t_c,k, or periodic; retry after 2 tau_max.
+    tau = _tau(est)
+    t_last = requests[-1][1] if requests else -math.inf
+    if cfg.ideal:
+        due = False
+    elif cfg.request_period_s is not None:
+        due = t - t_last >= cfg.request_period_s - 1e-9
+    elif outstanding:
+        due = t - t_last >= answer_time(cfg.events, tau) - 1e-9
+    else:
+        due = t >= sched.t_request_s and t - t_last >= min_inter_event_time(cfg.events, tau)
+    if due:
+        seq += 1
+        out.append(Request(sender_id=cfg.agent_id, seq=seq, t_send_s=t))
+        events.append(Event(t, EventType.REQUEST, {"seq": seq, "retry": outstanding,
+                                                   "t_event_s": sched.t_event_s,
+                                                   "tau_max_s": tau, "cause": sched.cause}))
+        requests = (requests + ((seq, t),))[-_REQUEST_MEMORY:]
+        outstanding = True
+
+    new = GiveWayState(trajectory=traj, mode=mode, sample=sample, standon_traj=w_s,
+                       schedule=sched, seq=seq, requests=requests, outstanding=outstanding,
+                       delay=est, delay_state=dstate, reacted_t_s=reacted_t,
+                       reacted_on_s=reacted_on)
+    return new, StepOutput(tuple(out), traj, _traj_changed(traj, traj0), tuple(events),
+                           p_set, est)
+
+
+def _safe_now(cfg: GiveWayConfig, st: GiveWayState, t: float, cand: Any) -> bool:
+    """A new plan is taken only if the set cannot reach it before data could be renewed."""
+    tau = _tau(st.delay)
+    hold = answer_time(cfg.events, tau) + min_inter_event_time(cfg.events, tau)
+    return check_plan(st.sample, cfg.standon_limits, cand, t, t + hold, cfg.events) is None
+
+
+class GiveWayUnit:
+    """``A_G`` (event-based): holds :class:`GiveWayState`, calls :func:`giveway_step`."""
+
+    role = "give_way"
+
+    def __init__(self, cfg: GiveWayConfig, t0: float = 0.0) -> None:
+        self.cfg = cfg
+        self.state = giveway_init(cfg, t0)
+
+    def step(self, t: float, local: LocalState, inbox: Sequence[Any]) -> StepOutput:
+        self.state, out = giveway_step(self.cfg, self.state, t, local, inbox)
+        return out
+
+
+class PeriodicGiveWayUnit(GiveWayUnit):
+    """Baseline: requests ``S_S`` every ``period_s`` (10 Hz default), same safety logic."""
+
+    def __init__(self, cfg: GiveWayConfig, period_s: float = 0.1, t0: float = 0.0) -> None:
+        super().__init__(dataclasses.replace(cfg, request_period_s=period_s), t0)
+
+
+class IdealGiveWayUnit(GiveWayUnit):
+    """Baseline: continuous exact knowledge of the stand-on (``LocalState.peer_*``), no radio."""
+
+    def __init__(self, cfg: GiveWayConfig, t0: float = 0.0) -> None:
+        super().__init__(dataclasses.replace(cfg, ideal=True), t0)
+
+
+# ------------------------------------------------------------------- planning unit T
+
+
+def timed_trajectory(times_s: Sequence[float], points_m: np.ndarray, limits: Any) -> Any:
+    """Desired trajectory through timed waypoints: degree-9 segments at rest in a, j, s (1.12).
+
+    Via velocities are Catmull-Rom (``(p_{i+1} - p_{i-1}) / (t_{i+1} - t_{i-1})``), the end
+    velocities one-sided chords (zero where the path starts or ends with a hold, i.e. a
+    repeated point); the limits are verified by ``onboard.planning.check_limits``.
+
+    Raises
+    ------
+    ValueError
+        If a segment violates ``limits`` (the message names the segment and the reason).
+    """
+    from onboard.planning import check_limits, rest_segment
+    from onboard.trajectory import Trajectory
+
+    t = np.asarray(times_s, dtype=float)
+    p = np.asarray(points_m, dtype=float)
+    vel = np.zeros_like(p)
+    vel[1:-1] = (p[2:] - p[:-2]) / (t[2:] - t[:-2])[:, None]
+    vel[0] = (p[1] - p[0]) / (t[1] - t[0])
+    vel[-1] = (p[-1] - p[-2]) / (t[-1] - t[-2])
+    # A waypoint repeated (a hold) must be passed at rest, or the path overshoots it.
+    for i in range(1, len(p) - 1):
+        if np.allclose(p[i], p[i - 1]) or np.allclose(p[i], p[i + 1]):
+            vel[i] = 0.0
+    segs = [rest_segment(p[i], vel[i], p[i + 1], vel[i + 1], t[i], t[i + 1])
+            for i in range(len(t) - 1)]
+    traj = Trajectory(segs)
+    rep = check_limits(traj, limits)
+    if not rep.ok:
+        raise ValueError(f"waypoints {t[0]}..{t[-1]} s: desired trajectory violates the limits "
+                         f"({rep.reason})")
+    return traj
+
+
+@dataclass(frozen=True, slots=True)
+class PlanningT:
+    """The planning unit T over ``onboard.planning`` (tasks + the one planning algorithm).
+
+    Implements :class:`GiveWayPlanner` and :class:`StandOnPlanner`; every result starts
+    from the current plan's full state (C4 join) and keeps the plan's past (``splice``).
+
+    Attributes
+    ----------
+    limits : onboard.planning.Limits
+        Speed (nominal and reactive), tilt and thrust limits of this agent.
+    evade_cruise_s : float
+        Cruise time of a reactive escape [s]: long enough to cover the verification horizon.
+    join_min_s : float
+        Shortest join onto a new desired trajectory [s] (stand-on).
+    """
+
+    limits: Any
+    evade_cruise_s: float = 10.0
+    join_min_s: float = 1.5
+
+    def evade(self, t0: float, traj: Any, threat_center_m: np.ndarray,
+              threat_velocity_mps: np.ndarray) -> Any:
+        from onboard.planning import Evade, plan
+
+        task = Evade(traj.flat_outputs(t0), t0, threat_center_m, threat_velocity_mps,
+                     cruise_s=self.evade_cruise_s)
+        res = plan(task, self.limits)
+        return None if res.trajectory is None else traj.splice(res.trajectory)
+
+    def keep_separation(self, t0: float, traj: Any, desired: Any, other: Any, s_lo_m: float,
+                        s_hi_m: float, horizon_s: float) -> Any:
+        from onboard.planning import KeepSeparation, plan
+
+        if not s_lo_m < s_hi_m:
+            return None
+        task = KeepSeparation(traj.flat_outputs(t0), t0, desired, other, s_lo_m, s_hi_m,
+                              horizon_s)
+        res = plan(task, self.limits)
+        return traj.splice(res.trajectory) if res.feasible else None
+
+    def rejoin(self, t0: float, traj: Any, desired: Any) -> Any:
+        """Join ``desired`` at its first breakpoint at least ``join_min_s`` ahead that keeps
+        the limits; ``None`` if none does."""
+        from onboard.planning import check_limits, segment_from_derivatives
+        from onboard.trajectory import Trajectory
+
+        start = traj.flat_outputs(t0)
+        cands = [b for b in desired.breakpoints if b >= t0 + self.join_min_s]
+        if not cands or cands[-1] < desired.t1:
+            cands.append(max(desired.t1, t0 + self.join_min_s))
+        for tj in cands:
+            seg = segment_from_derivatives(start, desired.flat_outputs(tj), t0, tj)
+            tail = desired.split(tj)[1].segments if desired.t0 < tj < desired.t1 else ()
+            new = Trajectory((seg,) + tuple(tail))
+            if check_limits(new, self.limits, t0, tj).ok:
+                return traj.splice(new)
+        return None

@@ -1,0 +1,484 @@
+"""Lockstep simulator: both agents, the channel and the radio stack in one process.
+
+``run(scenario, seed)`` steps, at the scenario's control rate, for each agent: the radio
+(``onboard.radio.RadioCore`` with real ``onboard.messages.Codec`` bytes: encoded,
+authenticated and counted), the control unit (``onboard.control_unit``), the estimator and
+controller, and the vehicle: the full quadrotor physics of ``sim_bridge.quadrotor`` at the
+physics rate (default), or a kinematic stand-in (``vehicle_model="kinematic"``: the reference
+plus a seeded, smooth tracking error within the controller's stated bound) fast enough for
+safety campaigns of hundreds of runs. Datagrams cross the seeded Gilbert-Elliott link of
+``sim_bridge.channel_sim`` (distance- and speed-dependent, with the scenario's loss, burst,
+delay and outage overrides). Everything random comes from one ``numpy.random.SeedSequence``
+of the seed, so a run is reproducible bit for bit.
+
+With ``out_dir`` the run folder of docs/run-folder.md is written (one MCAP per agent and
+``summary.json``); the summary returned is computed from in-memory data, independently of
+the logs (``giveway analyze`` recomputes it from them).
+
+CLI: ``giveway sim SCENARIO --out DIR [--seed N] [--baseline periodic|ideal]
+[--vehicle-model quadrotor|kinematic]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import heapq
+import json
+import math
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from offboard.scenarios import Scenario, load_scenario
+from onboard.control_unit import (
+    ChannelDelay,
+    GiveWayUnit,
+    IdealGiveWayUnit,
+    LocalState,
+    PeriodicGiveWayUnit,
+    StandOnUnit,
+)
+from onboard.messages import LinkKeys, MessageKind
+from onboard.radio import RadioCore, RetryPolicy
+
+STANDON_ID, GIVEWAY_ID = 1, 2
+AGENTS = ("stand_on", "give_way")
+BASELINES = ("event", "periodic", "ideal")
+VEHICLE_MODELS = ("quadrotor", "kinematic")
+#: Pre-shared key of simulated runs (a fixed test key: lockstep runs are not secret).
+SIM_PSK = bytes(range(32))
+#: Share of the controller's tracking-error bound used by the kinematic model's error.
+KINEMATIC_ERROR_SHARE = 0.8
+_KIND = {k: k.name.lower() for k in MessageKind}
+
+
+# ----------------------------------------------------------------------------- vehicles
+
+
+@dataclass
+class _Truth:
+    p: np.ndarray
+    v: np.ndarray
+    p_est: np.ndarray
+    v_est: np.ndarray
+    extra: dict = field(default_factory=dict)
+
+
+class KinematicVehicle:
+    """The reference plus a smooth seeded error ``e(t)`` with ``||e|| <= bound_m``.
+
+    ``e(t) = bound/sqrt(3) * sum_i a_i sin(w_i t + phi_i)`` per axis with ``sum_i a_i = 1``,
+    so each axis stays within ``bound/sqrt(3)`` and the norm within ``bound``. Frequencies
+    0.2-2 Hz mimic the closed loop's error spectrum; measured state = truth + sensor noise.
+    """
+
+    def __init__(self, bound_m: float, pos_std_m: float, vel_std_mps: float,
+                 rng: np.random.Generator, n_terms: int = 3) -> None:
+        self._amp = rng.dirichlet(np.ones(n_terms), size=3) * bound_m / math.sqrt(3.0)
+        self._w = rng.uniform(2 * math.pi * 0.2, 2 * math.pi * 2.0, size=(3, n_terms))
+        self._phi = rng.uniform(0, 2 * math.pi, size=(3, n_terms))
+        self._std = (pos_std_m, vel_std_mps)
+        self._rng = rng
+
+    def sense(self, t: float, traj: Any) -> _Truth:
+        arg = self._w * t + self._phi
+        e = np.sum(self._amp * np.sin(arg), axis=1)
+        de = np.sum(self._amp * self._w * np.cos(arg), axis=1)
+        p = np.asarray(traj.eval(t), dtype=float) + e
+        v = np.asarray(traj.eval(t, 1), dtype=float) + de
+        n = self._rng.standard_normal(6)
+        return _Truth(p, v, p + self._std[0] * n[:3], v + self._std[1] * n[3:])
+
+    def act(self, t: float, traj: Any, dt: float) -> dict:
+        return {}
+
+
+class QuadrotorVehicle:
+    """Full physics: ``sim_bridge.quadrotor`` at the physics rate, filter and controller."""
+
+    def __init__(self, vehicle: str, traj: Any, scen: Scenario, tilt_max_deg: float,
+                 rng: np.random.Generator, wind: Any) -> None:
+        from onboard.controller import FlatnessController
+        from onboard.estimation import PositionFilter
+        from onboard.vehicle_params import load_vehicle
+        from sim_bridge.quadrotor import Quadrotor, QuadState, SensorNoise
+
+        params = load_vehicle(vehicle)
+        self._quad = Quadrotor(params, wind=wind, dt_s=1.0 / scen.physics_hz)
+        self._ctrl = FlatnessController(params, tilt_max_deg=tilt_max_deg)
+        pos_std = max(scen.sensors.position_std_m, 1e-4)
+        vel_std = max(scen.sensors.velocity_std_mps, 1e-4)
+        self._noise = SensorNoise(pos_std, vel_std)
+        self._filter = PositionFilter(1.0 / scen.control_hz, accel_noise=5.0, pos_sigma_m=pos_std,
+                                      vel_sigma_mps=vel_std)
+        p0 = np.asarray(traj.eval(traj.t0), dtype=float)
+        self._state = QuadState.hover_at(p0, params)
+        self._filter.reset(traj.t0, p0, np.zeros(3))
+        self._rng = rng
+        self._est = None
+
+    def sense(self, t: float, traj: Any) -> _Truth:
+        s = self._state
+        p_meas, v_meas = self._noise.measure(s, self._rng)
+        est, _ = self._filter.update(t, p_meas, v_meas)
+        self._est = est
+        return _Truth(np.array(s.p_m), np.array(s.v_mps), np.array(est.p_m),
+                      np.array(est.v_mps), {"q": s.q_wxyz.tolist()})
+
+    def act(self, t: float, traj: Any, dt: float) -> dict:
+        from onboard.controller import VehicleEstimate
+        from sim_bridge.quadrotor import RotorCommand
+
+        s = self._state
+        est = VehicleEstimate(self._est.p_m, self._est.v_mps, s.q_wxyz, s.w_radps)
+        out = self._ctrl.update(t, traj.flat_outputs(t), est)
+        self._state = self._quad.advance(s, RotorCommand(out.rotor_radps), t, dt)
+        return {"rotor_radps": out.rotor_radps.tolist(), "thrust_n": out.thrust_n,
+                "thrust_norm": out.thrust_norm, "q_sp": out.q_sp_wxyz.tolist(),
+                "tilt_deg": out.tilt_deg}
+
+
+# ------------------------------------------------------------------------------ channel
+
+
+class _Channel:
+    """Both directions over one reciprocal link, with outages and an in-flight queue."""
+
+    def __init__(self, scen: Scenario, rng: np.random.Generator) -> None:
+        from onboard.channel_model import load_channel
+        from sim_bridge.channel_sim import GilbertElliottLink, LossOverride
+
+        params = load_channel(scen.channel.file)
+        if scen.channel.overrides:
+            params = params.replace(**scen.channel.overrides)
+        self.params = params
+        ov = None
+        if scen.channel.loss > 0.0:
+            ov = LossOverride(scen.channel.loss, scen.channel.burst_len_mean)
+        self._link = GilbertElliottLink(params, rng, override=ov,
+                                        extra_delay_s=scen.channel.extra_delay_s)
+        self._outages = scen.channel.outages
+        self._rng = rng
+        self._queue: list[tuple[float, int, str, bytes]] = []
+        self._n = 0
+
+    def send(self, t: float, dst: str, data: bytes, d_m: float, v_rel_mps: float) -> bool:
+        dl = self._link.transmit(t, max(d_m, 0.1), v_rel_mps)
+        ok = dl.delivered
+        for o in self._outages:
+            if o.t0_s <= t < o.t1_s and self._rng.random() < o.loss:
+                ok = False
+        if ok:
+            self._n += 1
+            heapq.heappush(self._queue, (t + dl.delay_s, self._n, dst, data))
+        return ok
+
+    def arrivals(self, t: float) -> list[tuple[float, str, bytes]]:
+        out = []
+        while self._queue and self._queue[0][0] <= t + 1e-12:
+            ta, _, dst, data = heapq.heappop(self._queue)
+            out.append((ta, dst, data))
+        return out
+
+
+# ------------------------------------------------------------------------------- runner
+
+
+#: Reactive plans of the give-way fly at up to this factor of its nominal cap (thesis
+#: Assumption 1.2: ``v_G,max = 1.5 v_max``); the scenario's give-way ``v_max_mps`` is the
+#: reactive cap.
+REACTIVE_FACTOR = 1.5
+G_MPS2 = 9.80665
+
+
+def planning_limits(lim: Any, reactive_factor: float = 1.0) -> Any:
+    """``onboard.planning.Limits`` from a scenario agent's limits.
+
+    The thrust range is ``g + [a_z_min, a_z_max]``; the tilt is capped so that the
+    horizontal acceleration ``c_max sin(tilt)`` stays within ``a_h_max_mps2``.
+    """
+    from onboard.planning import Limits
+
+    c_min, c_max = G_MPS2 + lim.a_z_min_mps2, G_MPS2 + lim.a_z_max_mps2
+    tilt = min(lim.tilt_max_deg, math.degrees(math.asin(min(lim.a_h_max_mps2 / c_max, 1.0))))
+    return Limits(v_max_mps=lim.v_max_mps / reactive_factor, tilt_max_deg=tilt,
+                  thrust_min_mps2=c_min, thrust_max_mps2=c_max,
+                  reactive_speed_factor=reactive_factor)
+
+
+def motion_limits(lim: Any) -> Any:
+    """The prediction unit's cylinder of reference accelerations allowed by ``Limits``.
+
+    Thrust ``c in [c_min, c_max]`` tilted at most ``phi``: ``||a_xy|| <= c_max sin(phi)``,
+    ``c_min cos(phi) - g <= a_z <= c_max - g``.
+    """
+    from onboard.prediction import MotionLimits
+
+    phi = math.radians(lim.tilt_max_deg)
+    return MotionLimits(lim.v_max_mps, lim.thrust_max_mps2 * math.sin(phi),
+                        lim.thrust_min_mps2 * math.cos(phi) - G_MPS2,
+                        lim.thrust_max_mps2 - G_MPS2)
+
+
+def build_units(scen: Scenario, baseline: str, channel_params: Any, track_m: float) -> dict:
+    """The two control units of a relay scenario (stand-on, give-way with its baseline)."""
+    from onboard.control_unit import (
+        GiveWayConfig,
+        PlanningT,
+        StandOnConfig,
+        timed_trajectory,
+    )
+    from onboard.events import EventConfig
+    from onboard.prediction import StandOnSample
+
+    if scen.kind != "relay":
+        raise NotImplementedError("formation scenarios are not wired into lockstep yet")
+    lim_s = planning_limits(scen.standon.limits)
+    lim_g = planning_limits(scen.giveway.limits, REACTIVE_FACTOR)
+    w_s = timed_trajectory(scen.standon.path.times_s, scen.standon.path.points_m, lim_s)
+    changes = tuple((c.t_s, timed_trajectory(c.path.times_s, c.path.points_m, lim_s))
+                    for c in scen.standon.changes)
+    w_g = timed_trajectory(scen.giveway.path.times_s, scen.giveway.path.points_m, lim_g)
+    standon = StandOnUnit(StandOnConfig(STANDON_ID, GIVEWAY_ID, w_s, changes, PlanningT(lim_s)))
+    ev = EventConfig(s_min_m=scen.separation.s_min_m, s_max_m=scen.separation.s_max_m,
+                     own_error_m=track_m, v_own_max_mps=lim_g.speed_cap_mps(True))
+    p0 = np.asarray(w_s.eval(w_s.t0), dtype=float)
+    v0 = np.asarray(w_s.eval(w_s.t0, 1), dtype=float)
+    cfg = GiveWayConfig(GIVEWAY_ID, STANDON_ID, w_g, motion_limits(lim_s), track_m, ev,
+                        PlanningT(lim_g), ChannelDelay(channel_params),
+                        StandOnSample(p0, v0, w_s.t0, w_s.t0, track_m, 0.0))
+    gw_cls = {"event": GiveWayUnit, "periodic": PeriodicGiveWayUnit,
+              "ideal": IdealGiveWayUnit}[baseline]
+    return {"stand_on": standon, "give_way": gw_cls(cfg)}
+
+
+def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path | None = None,
+        *, vehicle_model: str = "quadrotor", baseline: str = "event") -> dict:
+    """Simulate one scenario; returns the summary (and writes the run folder if asked).
+
+    Parameters
+    ----------
+    scenario : Scenario or str
+        A scenario or its name/path.
+    seed : int, optional
+        Seed of every random process; default the scenario's.
+    out_dir : path, optional
+        Run folder to write (``summary.json``, ``stand_on.mcap``, ``give_way.mcap``).
+    vehicle_model : {"quadrotor", "kinematic"}
+    baseline : {"event", "periodic", "ideal"}
+        The give-way's communication policy.
+
+    Returns
+    -------
+    dict
+        The ``summary.json`` fields (docs/run-folder.md) plus ``baseline``,
+        ``vehicle_model``, ``messages_total``, ``steps``.
+    """
+    scen = load_scenario(scenario) if isinstance(scenario, str | Path) else scenario
+    if vehicle_model not in VEHICLE_MODELS:
+        raise ValueError(f"vehicle_model must be one of {VEHICLE_MODELS}, got {vehicle_model!r}")
+    if baseline not in BASELINES:
+        raise ValueError(f"baseline must be one of {BASELINES}, got {baseline!r}")
+    seed = scen.seed if seed is None else int(seed)
+    wall0 = time.perf_counter()
+    ss = np.random.SeedSequence(seed)
+    rng_chan, rng_radio_s, rng_radio_g, rng_veh_s, rng_veh_g = (
+        np.random.default_rng(s) for s in ss.spawn(5))
+
+    from onboard.controller import TRACKING_ERROR_BOUND_M
+
+    track_m = scen.tracking_error_m if scen.tracking_error_m is not None \
+        else TRACKING_ERROR_BOUND_M
+    chan = _Channel(scen, rng_chan)
+    units = build_units(scen, baseline, chan.params, track_m)
+    trajs = {a: units[a].cfg.desired for a in AGENTS}
+
+    vehicles: dict[str, Any] = {}
+    for name, spec, rng in (("stand_on", scen.standon, rng_veh_s),
+                            ("give_way", scen.giveway, rng_veh_g)):
+        if vehicle_model == "kinematic":
+            vehicles[name] = KinematicVehicle(KINEMATIC_ERROR_SHARE * track_m,
+                                              scen.sensors.position_std_m,
+                                              scen.sensors.velocity_std_mps, rng)
+        else:
+            vehicles[name] = QuadrotorVehicle(spec.vehicle, trajs[name], scen,
+                                              spec.limits.tilt_max_deg, rng, _wind(scen))
+
+    ids = {"stand_on": STANDON_ID, "give_way": GIVEWAY_ID}
+    peer = {"stand_on": "give_way", "give_way": "stand_on"}
+    msg_count: dict[str, Counter] = {"tx": Counter(), "rx": Counter()}
+    loggers: dict[str, Any] = {}
+    if out_dir is not None:
+        from onboard.flightlog import RunLogger
+
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        meta = {"scenario": scen.name, "seed": str(seed), "baseline": baseline,
+                "vehicle_model": vehicle_model}
+        loggers = {a: RunLogger(out_dir, a, metadata=meta) for a in AGENTS}
+
+    def on_packet(agent: str):
+        def cb(rec: dict) -> None:
+            if rec.get("kind") != "rejected":
+                msg_count[rec["direction"]][rec["kind"]] += 1
+            if agent in loggers:
+                extra = {k: v for k, v in rec.items()
+                         if k not in ("t", "direction", "kind", "seq", "nbytes", "delivered")}
+                loggers[agent].radio(rec["t"], rec["direction"], rec["kind"], rec["seq"],
+                                     rec["nbytes"], rec.get("delivered"), **extra)
+        return cb
+
+    from onboard.messages import Codec
+
+    spacing = 2.0 * 0.05
+    radios = {
+        a: RadioCore(Codec(LinkKeys.from_psk(SIM_PSK, ids[a], ids[peer[a]])),
+                     RetryPolicy(spacing_s=spacing, max_attempts=4),
+                     rng=r, on_packet=on_packet(a))
+        for a, r in (("stand_on", rng_radio_s), ("give_way", rng_radio_g))}
+
+    dt = 1.0 / scen.control_hz
+    n_steps = int(round(scen.duration_s * scen.control_hz))
+    inbox: dict[str, list] = {a: [] for a in AGENTS}
+    s_min, s_max = scen.separation.s_min_m, scen.separation.s_max_m
+    seps = np.empty(n_steps + 1)
+    track_err = 0.0
+    events = Counter()
+    truth: dict[str, _Truth] = {}
+    form = scen.formation
+    phase_diffs, z_diffs = [], []
+
+    def transmit(t: float, src: str, datagrams: list[bytes]) -> None:
+        d = float(np.linalg.norm(truth["stand_on"].p - truth["give_way"].p))
+        vr = float(np.linalg.norm(truth["stand_on"].v - truth["give_way"].v))
+        for data in datagrams:
+            chan.send(t, peer[src], data, d, vr)
+
+    for k in range(n_steps + 1):
+        t = k * dt
+        for a in AGENTS:
+            truth[a] = vehicles[a].sense(t, trajs[a])
+        for ta, dst, data in chan.arrivals(t):
+            got, acks = radios[dst].receive(ta, data)
+            inbox[dst].extend(got)
+            transmit(t, dst, acks)
+        for a in AGENTS:
+            transmit(t, a, radios[a].due(t))
+        for a in AGENTS:
+            o = peer[a]
+            local = LocalState(truth[a].p_est, truth[a].v_est, peer_p_m=truth[o].p,
+                               peer_v_mps=truth[o].v, peer_trajectory=trajs[o])
+            items = [r for r in inbox[a] if r.msg.kind is not MessageKind.ACK]
+            inbox[a] = []
+            out = units[a].step(t, local, items)
+            if a == "give_way" and out.delay_estimate is not None:
+                tau = min(float(out.delay_estimate.tau_max_s), 1.0)
+                for r in radios.values():
+                    r.set_spacing(max(2.0 * tau, 0.02))
+            for msg in out.outbox:
+                # Requests are retried by the event generator itself (new seq, 2 tau_max);
+                # S_S is retried by the radio until the give-way ACKs it.
+                reliable = msg.kind is MessageKind.STAND_ON_DATA
+                transmit(t, a, radios[a].send(t, msg, reliable=reliable))
+            for ev in out.events:
+                events[str(ev.type)] += 1
+                if a in loggers:
+                    loggers[a].event(t, str(ev.type), **_jsonable(ev.details))
+            if out.trajectory_changed or k == 0:
+                trajs[a] = out.trajectory
+                if a in loggers:
+                    loggers[a].trajectory(t, out.trajectory)
+            if a in loggers and out.prediction is not None:
+                loggers[a].prediction(t, out.prediction.to_log(), t_data=out.prediction.t_s)
+        sep = float(np.linalg.norm(truth["stand_on"].p - truth["give_way"].p))
+        seps[k] = sep
+        for a in AGENTS:
+            ref = np.asarray(trajs[a].eval(t), dtype=float)
+            track_err = max(track_err, float(np.linalg.norm(truth[a].p - ref)))
+            sp = vehicles[a].act(t, trajs[a], dt) if k < n_steps else {}
+            if a in loggers:
+                tr = truth[a]
+                loggers[a].state(t, tr.p, tr.v, tr.p_est, tr.v_est, **tr.extra)
+                loggers[a].setpoint(t, p_ref=ref.tolist(),
+                                    v_ref=np.asarray(trajs[a].eval(t, 1)).tolist(), **sp)
+        if form is not None:
+            c = np.array([form.center_m[0], form.center_m[1]])
+            ph = [math.degrees(math.atan2(truth[a].p[1] - c[1], truth[a].p[0] - c[0]))
+                  for a in AGENTS]
+            phase_diffs.append((ph[1] - ph[0]) % 360.0)
+            z_diffs.append(abs(truth["stand_on"].p[2] - truth["give_way"].p[2]))
+
+    summary = {
+        "scenario": scen.name, "seed": seed, "duration_s": scen.duration_s,
+        "s_min_m": s_min, "s_max_m": s_max,
+        "min_separation_m": float(seps.min()), "max_separation_m": float(seps.max()),
+        "violations_min": int(np.sum(seps < s_min)), "violations_max": int(np.sum(seps > s_max)),
+        "messages": {d: dict(sorted(c.items())) for d, c in msg_count.items()},
+        "messages_total": int(sum(msg_count["tx"].values())),
+        "events": dict(sorted(events.items())),
+        "max_tracking_error_m": track_err,
+        "baseline": baseline, "vehicle_model": vehicle_model, "steps": n_steps + 1,
+    }
+    if form is not None:
+        pd = np.asarray(phase_diffs)
+        summary.update(gamma_deg=form.gamma_deg,
+                       center_m=[float(form.center_m[0]), float(form.center_m[1]), 0.0],
+                       min_phase_diff_deg=float(pd.min()), max_phase_diff_deg=float(pd.max()))
+    summary["wall_s"] = time.perf_counter() - wall0
+    if out_dir is not None:
+        from onboard.flightlog import write_summary
+
+        for lg in loggers.values():
+            lg.close()
+        write_summary(out_dir, summary)
+    return summary
+
+
+def _wind(scen: Scenario) -> Any:
+    from sim_bridge import wind as w
+
+    if not np.any(scen.wind.mean_mps) and scen.wind.gust_std_mps == 0.0:
+        return None
+    return w.ConstantWind(np.asarray(scen.wind.mean_mps, dtype=float))
+
+
+def _jsonable(d: Any) -> Any:
+    if isinstance(d, dict):
+        return {str(k): _jsonable(v) for k, v in d.items()}
+    if isinstance(d, list | tuple):
+        return [_jsonable(v) for v in d]
+    if isinstance(d, np.ndarray):
+        return d.tolist()
+    if isinstance(d, np.generic):
+        return d.item()
+    if isinstance(d, float) and not math.isfinite(d):
+        return None
+    return d
+
+
+# ---------------------------------------------------------------------------------- CLI
+
+
+def add_cli(sub: Any) -> None:
+    """``giveway sim SCENARIO --out DIR [--seed N] [--baseline periodic|ideal]``."""
+    p = sub.add_parser("sim", help="lockstep simulation of one scenario",
+                       description="Run both agents, the channel and the radio in lockstep.")
+    p.add_argument("scenario", help="scenario name (scenarios/NAME.toml) or path")
+    p.add_argument("--out", required=True, help="run folder to write")
+    p.add_argument("--seed", type=int, default=None, help="RNG seed (default: the scenario's)")
+    p.add_argument("--baseline", choices=("periodic", "ideal"), default=None,
+                   help="run a baseline give-way instead of the event-based one")
+    p.add_argument("--vehicle-model", choices=VEHICLE_MODELS, default="quadrotor")
+    p.set_defaults(func=_cli_run)
+
+
+def _cli_run(args: argparse.Namespace) -> int:
+    s = run(args.scenario, args.seed, args.out, vehicle_model=args.vehicle_model,
+            baseline=args.baseline or "event")
+    keys = ("scenario", "seed", "baseline", "min_separation_m", "max_separation_m",
+            "violations_min", "violations_max", "messages_total", "events", "wall_s")
+    print(json.dumps({k: s[k] for k in keys}, indent=1))
+    return 0 if s["violations_min"] == 0 else 1

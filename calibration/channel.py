@@ -451,7 +451,8 @@ def fit_link_budget(
     fit : sequence of str, optional
         Which of ``path_loss_exponent``, ``path_loss_excess_db``, ``rice_k_db`` to fit.
         Default: all three when some records carry an RSSI, else ``rice_k_db`` only (from
-        losses alone the level and the spread of the fading cannot be told apart).
+        losses alone the level and the spread of the fading cannot be told apart), and none
+        when there is no RSSI and no loss (or only losses): nothing is identifiable then.
 
     Notes
     -----
@@ -465,8 +466,16 @@ def fit_link_budget(
     lost = np.array([not r.delivered for r in records])
     rssi = np.array([np.nan if r.rssi_dbm is None else r.rssi_dbm for r in records])
     n_rssi = int(np.isfinite(rssi).sum())
+    n_lost = int(lost.sum())
     if fit is None:
-        fit = _LINK_FIELDS if n_rssi else ("rice_k_db",)
+        if n_rssi:
+            fit = _LINK_FIELDS
+        elif 0 < n_lost < len(records):
+            fit = ("rice_k_db",)
+        else:
+            # All delivered (or all lost) and no RSSI: the likelihood is flat in every
+            # parameter near the data; a "fit" would only report where the optimiser stopped.
+            fit = ()
     fit = tuple(fit)
     for name in fit:
         if name not in _LINK_FIELDS:
@@ -478,14 +487,17 @@ def fit_link_budget(
         theta.update(zip(fit, (float(v) for v in x), strict=True))
         return _link_nll(theta, d, lost, rssi, base)
 
-    x0 = np.array([start[n] for n in fit])
-    res = optimize.minimize(nll, x0, method="Nelder-Mead",
-                            bounds=[_LINK_BOUNDS[n] for n in fit],
-                            options={"xatol": 1e-4, "fatol": 1e-6, "maxiter": 4000})
     out = dict(start)
-    out.update(zip(fit, (float(v) for v in res.x), strict=True))
+    if fit:
+        res = optimize.minimize(nll, np.array([start[n] for n in fit]), method="Nelder-Mead",
+                                bounds=[_LINK_BOUNDS[n] for n in fit],
+                                options={"xatol": 1e-4, "fatol": 1e-6, "maxiter": 4000})
+        out.update(zip(fit, (float(v) for v in res.x), strict=True))
+        value = float(res.fun)
+    else:
+        value = nll(np.array([]))
     return LinkFit(out["path_loss_exponent"], out["path_loss_excess_db"], out["rice_k_db"],
-                   fit, len(records), n_rssi, int(lost.sum()), float(res.fun))
+                   fit, len(records), n_rssi, n_lost, value)
 
 
 def distance_table(
@@ -567,7 +579,7 @@ def calibrate_channel(
         path_loss_excess_db=link.path_loss_excess_db, rice_k_db=link.rice_k_db,
         name=name or base.name,
         source=(f"giveway calibrate channel: {link.n_records} records ({link.n_rssi} with RSSI, "
-                f"{link.n_lost} lost); fitted {', '.join(link.fitted)}"),
+                f"{link.n_lost} lost); fitted {', '.join(link.fitted) or 'nothing'}"),
     )
     lost_parts, seg_parts, spacings = [], [], []
     seg_id = 0
@@ -636,7 +648,10 @@ def run(args: argparse.Namespace) -> int:
     lk = cal.link
     print(f"{lk.n_records} records ({lk.n_rssi} with RSSI, {lk.n_lost} lost)")
     print(f"path loss exponent {lk.path_loss_exponent:.3f}, excess {lk.path_loss_excess_db:.2f} "
-          f"dB, Rice K {lk.rice_k_db:.2f} dB (fitted: {', '.join(lk.fitted)})")
+          f"dB, Rice K {lk.rice_k_db:.2f} dB (fitted: {', '.join(lk.fitted) or 'nothing'})")
+    if not lk.fitted:
+        print("no RSSI and no mixture of losses and deliveries: link budget kept from the base "
+              "channel", file=sys.stderr)
     if cal.ge is not None:
         print(f"Gilbert-Elliott per {cal.record_spacing_s:.4g} s: p_GB {cal.ge.p_gb:.4g}, "
               f"p_BG {cal.ge.p_bg:.4g} (mean burst {1 / max(cal.ge.p_bg, 1e-300):.3g}), "

@@ -120,6 +120,13 @@ def test_gilbert_three_parameter_fit_recovers_h():
     assert g.h == pytest.approx(0.3, abs=GILBERT_TOL["h"])
 
 
+def test_nothing_fitted_from_a_trace_without_losses_or_rssi():
+    recs = [TraceRecord(0.1 * i, 50.0 + i, True) for i in range(200)]
+    fit = fit_link_budget(recs, BASE)
+    assert fit.fitted == ()
+    assert (fit.path_loss_exponent, fit.rice_k_db) == (BASE.path_loss_exponent, BASE.rice_k_db)
+
+
 def test_fits_refuse_degenerate_traces():
     with pytest.raises(ValueError, match="both are needed"):
         fit_ge_counting([False] * 100)

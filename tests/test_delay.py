@@ -18,7 +18,9 @@ from onboard.delay import (
     attempts_sf,
     bound_from_chain,
     delay_bound,
+    doppler_hz,
     estimate,
+    fade_margin_db,
     load_channel,
     max_rate_bps,
     mean_attempts,
@@ -27,6 +29,7 @@ from onboard.delay import (
     pi_bad,
     received_power_dbm,
     retry_chain,
+    rho_threshold,
     tau_max,
     tau_max_rate_based,
 )
@@ -348,3 +351,42 @@ def test_estimator_config_and_params_checked():
         DelayEstimator({"epsilon": 0.1})  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="rtt_s"):
         DelayEstimator(ChannelParams()).observe_round_trip(0.0, -1.0)
+
+
+# --------------------------------------------------------------------------- non-Markov channel
+
+
+def _jakes_losses(d: float, v: float, n_pkt: int, rng: np.random.Generator,
+                  n_sin: int = 16) -> np.ndarray:
+    """Loss of each attempt (n_pkt, M) on a Rice channel whose scatter is Zheng & Xiao's (2003)
+    sum-of-sinusoids Clarke model: Jakes' Doppler spectrum, correlation J0 at every lag, not
+    Markov. Attempts Delta apart from a random start; an independent channel per packet."""
+    p = PARAMS
+    k = p.rice_k
+    mu, s = math.sqrt(k / (k + 1)), math.sqrt(1 / (k + 1))
+    fd = doppler_hz(v, p.carrier_hz)
+    rho = rho_threshold(float(fade_margin_db(d, p)))
+    tt = rng.uniform(0, 100, (n_pkt, 1)) + np.arange(p.retry_limit) * p.retry_spacing_s
+    m = np.arange(1, n_sin + 1)
+    alpha = (2 * math.pi * m - math.pi + rng.uniform(-math.pi, math.pi, (n_pkt, 1))) / (4 * n_sin)
+    parts = []
+    for trig in (np.cos, np.sin):
+        w = 2 * math.pi * fd * trig(alpha)[:, :, None]
+        phase = rng.uniform(-math.pi, math.pi, (n_pkt, n_sin, 1))
+        parts.append(np.cos(w * tt[:, None, :] + phase).sum(axis=1) * math.sqrt(2 / n_sin))
+    z = (parts[0] + 1j * parts[1]) * s / math.sqrt(2)
+    return np.abs(mu + z) < rho
+
+
+@pytest.mark.parametrize(("d", "v"), [(450.0, 5.0), (450.0, 2.0), (400.0, 20.0)])
+def test_markov_retry_model_is_conservative_on_a_jakes_channel(d, v):
+    """The P^(Delta/T) chain between retries is an approximation; on a channel with the true
+    Jakes correlation (fades have a typical length, the chain's tail is geometric) the
+    attempt law lies below the model's at every n, so tau_max stays conservative.
+    Measured at 450 m, 5 m/s: P(N>3) 3.9e-4 (Jakes) vs 4.2e-3 (model)."""
+    n_pkt = 30_000
+    lost = _jakes_losses(d, v, n_pkt, np.random.default_rng(int(d + v)))
+    emp = np.cumprod(lost, axis=1).mean(axis=0)  # P(N > n), n = 1..M
+    model = attempts_sf(np.arange(1, PARAMS.retry_limit + 1), retry_chain(d, v, PARAMS))
+    assert abs(emp[0] - model[0]) < _binomial_tol(model[0], n_pkt)  # pi_B: same marginal
+    assert np.all(emp <= model + np.array([_binomial_tol(m, n_pkt) for m in model]))

@@ -126,6 +126,8 @@ def separation_series(
     """
     if len(t_s) == 0 or len(t_g) == 0:
         return np.empty(0), np.empty(0)
+    if len(t_s) == len(t_g) and np.array_equal(t_s, t_g):  # lockstep: same steps, no interp
+        return t_g, np.linalg.norm(p_s - p_g, axis=1)
     inside = (t_g >= t_s[0]) & (t_g <= t_s[-1])
     t = t_g[inside]
     p_s_on_g = np.column_stack([np.interp(t, t_s, p_s[:, k]) for k in range(3)])
@@ -340,10 +342,13 @@ def _separation(ctx: _Context) -> dict[str, Any] | None:
 
 
 def _messages(ctx: _Context, duration_s: float | None) -> dict[str, Any] | None:
-    radio = [r for log in ctx.logs() for r in log.topics.get("/radio", [])]
-    if not radio:
+    records = [r for log in ctx.logs() for r in log.topics.get("/radio", [])]
+    if not records:
         ctx.notes.append("no /radio records in any log: message counts unavailable")
         return None
+    # A datagram that failed decoding or authentication is logged as kind "rejected": it is
+    # not a message of the protocol, so it is counted apart (as the simulator's summary does).
+    radio = [r for r in records if r.get("kind") != "rejected"]
     tx = [r for r in radio if r.get("direction") == "tx"]
     delivered = [r.get("delivered") for r in tx]
     n_tx = len(tx)
@@ -352,8 +357,9 @@ def _messages(ctx: _Context, duration_s: float | None) -> dict[str, Any] | None:
         "by_direction_kind": _count_nested(radio, "direction", "kind"),
         "tx_total": n_tx,
         "rx_total": len(radio) - n_tx,
+        "rx_rejected": len(records) - len(radio),
         "tx_delivered": sum(1 for d in delivered if d is True),
-        "tx_lost": sum(1 for d in delivered if d is False),
+        "tx_not_delivered": sum(1 for d in delivered if d is False),
         "tx_bytes": int(sum(r.get("bytes", 0) for r in tx)),
         "baseline_rate_hz": PERIODIC_BASELINE_RATE_HZ,
         "baseline_count": baseline,
@@ -361,6 +367,7 @@ def _messages(ctx: _Context, duration_s: float | None) -> dict[str, Any] | None:
         "timeline": [
             (float(r["t"]), agent, r.get("direction"), r.get("kind"), r.get("delivered"))
             for agent, log in ctx.run.agents.items() for r in log.topics.get("/radio", [])
+            if r.get("kind") != "rejected"
         ],
     }
 
@@ -383,36 +390,53 @@ def _events(ctx: _Context) -> dict[str, Any] | None:
     }
 
 
+def _measured(ctx: _Context, direction: str, field_name: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(t, value)`` of a measured delay field on ``/radio`` records of ``direction``."""
+    pairs = sorted((r["t"], r[field_name]) for log in ctx.logs()
+                   for r in log.topics.get("/radio", [])
+                   if r.get("direction") == direction and r.get(field_name) is not None)
+    return np.array([p[0] for p in pairs], float), np.array([p[1] for p in pairs], float)
+
+
 def _delay(ctx: _Context) -> dict[str, Any] | None:
-    tau = [(r["t"], r.get("tau_max_s")) for log in ctx.logs() for r in log.topics.get("/delay", [])]
-    rx = [(r["t"], r["delay_s"]) for log in ctx.logs() for r in log.topics.get("/radio", [])
-          if r.get("direction") == "rx" and r.get("delay_s") is not None]
+    """``tau_max`` (``/delay``, or ``tau_max_s`` in event details) against measured delays.
+
+    Measured: one-way ``delay_s`` on rx records (shells that know it) and round trips
+    ``rtt_s`` on acknowledged tx records. Each is compared with the ``tau_max`` in force.
+    """
+    tau = sorted((r["t"], r.get("tau_max_s")) for log in ctx.logs()
+                 for r in log.topics.get("/delay", []))
+    tau += sorted((r["t"], r["details"]["tau_max_s"]) for log in ctx.logs()
+                  for r in log.topics.get("/events", [])
+                  if isinstance(r.get("details"), dict) and "tau_max_s" in r["details"]
+                  and not log.has("/delay"))
+    tau.sort()
     tx = [r for log in ctx.logs() for r in log.topics.get("/radio", [])
           if r.get("direction") == "tx" and r.get("delivered") is not None]
-    if not tau and not rx:
-        ctx.notes.append("no /delay records and no measured delays (/radio rx delay_s)")
+    measured = {"one_way_delay_s": _measured(ctx, "rx", "delay_s"),
+                "round_trip_s": _measured(ctx, "tx", "rtt_s")}
+    if not tau and not any(len(t) for t, _ in measured.values()):
+        ctx.notes.append("no tau_max (/delay) and no measured delays (/radio delay_s, rtt_s)")
         return None
-    out: dict[str, Any] = {"n_tau_updates": len(tau)}
-    tau_t = np.array([t for t, _ in sorted(tau)], float)
-    tau_v = np.array([np.nan if v is None else v for _, v in sorted(tau)], float)
+    tau_t = np.array([t for t, _ in tau], float)
+    tau_v = np.array([np.nan if v is None else v for _, v in tau], float)
+    out: dict[str, Any] = {"n_tau_updates": len(tau), "series": {}}
     if len(tau):
         out["tau_max_s"] = _quantiles(tau_v, (0.5,)) | {"final": float(tau_v[-1])}
-    if rx:
-        rt = np.array([t for t, _ in rx], float)
-        rd = np.array([d for _, d in rx], float)
-        out["measured_delay_s"] = _quantiles(rd)
+        out["series"].update(tau_t_s=tau_t, tau_max_s=tau_v)
+    for name, (t, x) in measured.items():
+        if not len(t):
+            continue
+        entry: dict[str, Any] = _quantiles(x)
         if len(tau):
-            k = np.searchsorted(tau_t, rt, side="right") - 1
+            k = np.searchsorted(tau_t, t, side="right") - 1
             ok = k >= 0
-            exceed = rd[ok] > tau_v[k[ok]]
-            out["delays_exceeding_tau_max"] = int(exceed.sum())
-            out["delays_compared"] = int(ok.sum())
-        out["series"] = {"rx_t_s": rt, "rx_delay_s": rd}
-    if len(tau):
-        out.setdefault("series", {}).update(tau_t_s=tau_t, tau_max_s=tau_v)
+            entry["exceeding_tau_max"] = int((x[ok] > tau_v[k[ok]]).sum())
+            entry["compared"] = int(ok.sum())
+        out[name] = entry
+        out["series"][name] = (t, x)
     if tx:
-        lost = sum(1 for r in tx if r["delivered"] is False)
-        out["loss_rate"] = lost / len(tx)
+        out["not_delivered_rate"] = sum(1 for r in tx if r["delivered"] is False) / len(tx)
     return out
 
 

@@ -135,14 +135,15 @@ def _paths(metrics: Metrics, out: Path) -> list[Path]:
 
 def _delay(metrics: Metrics, out: Path) -> list[Path]:
     d = metrics.delay
-    if d is None or "series" not in d:
+    if d is None or not d["series"]:
         return []
     fig = Figure(figsize=(9, 3.5), layout="constrained")
     ax = fig.add_subplot()
     ser = d["series"]
-    if "rx_t_s" in ser:
-        t, x = _thin(ser["rx_t_s"], ser["rx_delay_s"])
-        ax.plot(t, x, ".", ms=2, color="tab:gray", label="measured delay")
+    for name, marker in (("one_way_delay_s", "."), ("round_trip_s", "x")):
+        if name in ser:
+            t, x = _thin(*ser[name])
+            ax.plot(t, x, marker, ms=3, color="tab:gray", label=f"measured {name}")
     if "tau_t_s" in ser:
         ax.step(ser["tau_t_s"], ser["tau_max_s"], where="post", color="tab:red",
                 label="tau_max estimate")

@@ -106,7 +106,8 @@ def _blocks(m: Metrics, figures: list[Path]) -> list[tuple[str, Any]]:
         rows = [[d, k, n] for d, kinds in msg["by_direction_kind"].items()
                 for k, n in kinds.items()]
         b.append(("table", (["direction", "kind", "count"], rows)))
-        b.append(("p", f"{msg['tx_total']} packets sent ({msg['tx_lost']} lost), against "
+        b.append(("p", f"{msg['tx_total']} packets sent ({msg['tx_not_delivered']} known not "
+                       f"delivered, {msg['rx_rejected']} received packets rejected), against "
                        f"{_fmt(msg['baseline_count'])} for periodic broadcasting at "
                        f"{msg['baseline_rate_hz']:.0f} Hz: "
                        f"ratio {_fmt(msg['ratio_to_baseline'])}."))

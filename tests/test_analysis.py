@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import struct
 from pathlib import Path
@@ -111,12 +112,13 @@ def test_metrics_match_the_closed_form(band_run) -> None:
         for (a, b), centre in zip(ivals, centres, strict=True):
             assert (a + b) / 2 == pytest.approx(centre, abs=DT_S)
     msg = m.messages
-    assert msg["tx_total"] == 21 + 14 and msg["tx_lost"] == 7
+    assert msg["tx_total"] == 21 + 14 and msg["tx_not_delivered"] == 7
     assert msg["baseline_count"] == pytest.approx(PERIODIC_BASELINE_RATE_HZ * DURATION_S)
     assert msg["ratio_to_baseline"] == pytest.approx(35 / 200)
     assert m.events["by_type"] == {"reception": 14, "request": 21}
-    assert m.delay["delays_exceeding_tau_max"] == 0 and m.delay["loss_rate"] == pytest.approx(
-        7 / 35)
+    assert m.delay["one_way_delay_s"]["exceeding_tau_max"] == 0
+    assert m.delay["one_way_delay_s"]["compared"] == 28
+    assert m.delay["not_delivered_rate"] == pytest.approx(7 / 35)
     assert m.tracking["max_tracking_error_m"] == pytest.approx(4.0, abs=1e-6)
     act = m.actuation["giveway"]
     assert act["tilt_deg"]["max"] == pytest.approx(10.0, abs=1e-3)
@@ -274,3 +276,47 @@ def test_ulog_is_aligned_and_overlaid(band_run, tmp_path: Path) -> None:
     junk = tmp_path / "junk.ulg"
     junk.write_bytes(b"not a ulog")
     assert any("junk.ulg" in n for n in analyze(tmp_path, [junk]).notes)
+
+
+# ------------------------------------------------------------ a real lockstep run
+
+HAVE_LOCKSTEP = importlib.util.find_spec("sim_bridge.lockstep") is not None
+# 20 s of the relay with the kinematic vehicle keeps this under ~10 s on the shared CI box;
+# the log format and the summary code paths are those of a full run.
+SIM_DURATION_S = 20.0
+
+
+@pytest.fixture(scope="module")
+def sim_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    if not HAVE_LOCKSTEP:
+        pytest.skip("sim_bridge.lockstep (engineer E) not there yet")
+    from offboard.scenarios import apply_overrides, load_scenario
+    from sim_bridge.lockstep import run as simulate
+
+    run_dir = tmp_path_factory.mktemp("sim")
+    scen = apply_overrides(load_scenario("relay"), {"duration_s": SIM_DURATION_S})
+    return run_dir, simulate(scen, 3, out_dir=run_dir, vehicle_model="kinematic")
+
+
+def test_analysis_reproduces_the_simulators_summary(sim_run) -> None:
+    run_dir, summary = sim_run
+    m = analyze(run_dir)
+    names = {c.name for c in m.checks}
+    assert names >= {"min_separation_m", "max_separation_m", "violations_min",
+                     "violations_max", "messages", "events", "max_tracking_error_m",
+                     "duration_s"}
+    assert m.summary_consistent, [c for c in m.checks if not c.ok]
+    assert m.separation["min_separation_m"] == pytest.approx(summary["min_separation_m"],
+                                                             abs=SEPARATION_TOL_M)
+
+
+def test_a_truncated_real_run_is_analysed(sim_run, tmp_path: Path) -> None:
+    run_dir, _ = sim_run
+    data = (run_dir / "give_way.mcap").read_bytes()
+    (tmp_path / "stand_on.mcap").write_bytes((run_dir / "stand_on.mcap").read_bytes())
+    for cut in np.random.default_rng(12).integers(0, len(data), size=4):
+        (tmp_path / "give_way.mcap").write_bytes(data[:cut])
+        m = analyze(tmp_path)
+        lost = m.losses["give_way"]
+        assert not lost["complete"] and lost["good_bytes"] <= cut
+        write_outputs(m, tmp_path / "out", plots=False)

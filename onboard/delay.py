@@ -361,7 +361,7 @@ class DelayEstimate:
     Attributes
     ----------
     t : float
-        Time of the call [s].
+        Time of the call [s] (the state keeps the estimate of the last recompute).
     d_ref_m : float
         Distance [m] at the last recompute (centre of the band).
     band_m : (float, float)
@@ -541,7 +541,11 @@ def estimate(
     t = _check_time(t)
     d_max_m = check_nonnegative("d_max_m", d_max_m, "distance >= 0 m")
     v_rel_mps = check_nonnegative("v_rel_mps", v_rel_mps, "speed >= 0 m/s")
-    s = _forgotten(state, t, cfg)
+    # Forgetting composes (exp(-a) exp(-b) = exp(-(a+b))), so the decayed weights are a view
+    # for this call only and the state keeps its own time base: a call that does not
+    # recompute returns the state unchanged, which keeps the per-step call cheap.
+    has_obs = state.first_w > 0.0 or state.retry_w > 0.0 or state.rtt_w > 0.0
+    s = _forgotten(state, t, cfg) if has_obs else state
     cur = s.current
     v_eff = max(float(v_rel_mps), params.v_rel_floor_mps)
     reason = ""
@@ -560,8 +564,7 @@ def estimate(
             reason = "model_change"
     if not reason:
         assert cur is not None
-        est = dataclasses.replace(cur, t=t, recomputed=False, reason="")
-        return dataclasses.replace(s, current=est), est
+        return state, dataclasses.replace(cur, t=t, recomputed=False, reason="")
     if reason in ("initial", "band_exit"):
         d_ref, v_ref = float(d_max_m), v_eff
     else:
@@ -578,8 +581,9 @@ def estimate(
         reason=reason, t_computed=t, v_ref_mps=v_ref, p_loss=bound.p_loss,
         latency_excess_s=excess,
     )
-    s = dataclasses.replace(s, current=est, used_model=model, used_pi_b=pi_b, used_r=r)
-    return s, est
+    return dataclasses.replace(
+        state, current=est, used_model=model, used_pi_b=pi_b, used_r=r
+    ), est
 
 
 def _latency_excess(s: EstimatorState, tau_mean_s: float, cfg: EstimatorConfig) -> float:

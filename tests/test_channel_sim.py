@@ -9,6 +9,7 @@ import pytest
 
 from onboard.delay import (
     DelayEstimator,
+    GilbertElliott,
     attempts_sf,
     delay_bound,
     ge_params,
@@ -165,11 +166,18 @@ def test_deterministic_by_seed_and_class_is_the_pure_function():
 
 
 def test_overlapping_transmissions_share_the_state():
-    link = GilbertElliottLink(PARAMS, np.random.default_rng(0))
-    link.transmit(1.0, 600.0, 1.0)
-    t_state = link.state.t_s
-    out = link.transmit(1.0001, 600.0, 1.0)  # while the first may still be retrying
-    assert out.attempts >= 1 and link.state.t_s >= t_state
+    # A packet sent while the last one is still retrying (t < state time) sees the state as it
+    # is, not re-drawn: from Bad its first attempt is always lost.
+    ge = GilbertElliott.from_pi_b(0.01, 0.5)
+    busy = LinkState(t_s=10.0, bad=True)
+    for seed in range(50):
+        state, out = transmit(busy, 9.5, ge, PARAMS, np.random.default_rng(seed))
+        assert out.attempts >= 2
+        assert state.t_s == pytest.approx(10.0 + (out.attempts - 1) * PARAMS.retry_spacing_s)
+    # long after, the state is re-drawn from the chain: mostly Good, delivered first time
+    firsts = [transmit(busy, 20.0, ge, PARAMS, np.random.default_rng(s))[1].attempts == 1
+              for s in range(50)]
+    assert sum(firsts) >= 45
 
 
 def test_bad_inputs():

@@ -59,13 +59,16 @@ __all__ = [
 ]
 
 #: Bound on the position tracking error ||p - p_ref|| [m] that the prediction unit adds to
-#: its inclusion margin, for trajectories within the planner's limits (speed up to v_max,
-#: tilt within phi_max) and winds up to 3 m/s, with position measured to 2 cm (1 sigma).
-#: Provenance: tests/test_closed_loop.py flies both shipped vehicles (physics at 1 kHz,
-#: controller and filter at 250 Hz) on 3-D Bézier trajectories at 1 m/s and near v_max and
-#: in constant wind and gusts; the largest max error measured there is reported in
-#: docs/vehicle.md and this bound keeps a factor of >= 2 above it. The tests assert it.
-TRACKING_ERROR_BOUND_M = 0.15
+#: its inclusion margin. Valid for references the planner accepts (speed <= 3 m/s, tilt
+#: within phi_max = 35 deg, ``feasible`` outputs), winds up to 3 m/s (steady, switched on
+#: at once, or 1-cos gusts of 3 m/s), position fixes of 1 cm (1 sigma) at 250 Hz through
+#: :class:`onboard.estimation.PositionFilter`, default gains, either output (rotor speeds
+#: or attitude + thrust through a PX4-like attitude loop).
+#: Provenance: measured in tests/test_closed_loop.py (physics 1 kHz, controller and filter
+#: 250 Hz, both shipped vehicles), worst max error 9.9 cm (3 m/s wind switched on while
+#: hovering), 8.8 cm (gusts at 1 m/s), 5.4 cm (still air, 3 m/s, attitude output); the
+#: bound keeps a factor of 2 over the worst and the tests assert it. Figures: docs/vehicle.md.
+TRACKING_ERROR_BOUND_M = 0.2
 
 _C_EPS_MPS2 = 1e-3  # below this |a + g e3| [m/s^2] the flat map has no defined attitude
 _AXIS_EPS = 1e-9  # |z_B x x_C| below this: body z along the heading, use the fallback axis
@@ -87,12 +90,19 @@ class ControllerGains:
         Attitude gains ``K_R`` [1/s^2] (inertia-scaled: torque = J x gain x error).
     k_rate_rp, k_rate_yaw : float
         Rate gains ``K_w`` [1/s].
+    rate_max_rp_radps, rate_max_yaw_radps : float
+        Limits of the rate setpoint ``w_d - (K_R / K_w) e_R`` [rad/s] (PX4's MC_*RATE_MAX):
+        with a lagging rotor the vehicle must be able to stop a rotation before it passes
+        the tilt limit.
     e_p_max_xy_m, e_p_max_z_m : float
         Position error clamp (horizontal norm / vertical) [m].
     e_v_max_xy_mps, e_v_max_z_mps : float
         Velocity error clamp [m/s].
     int_max_mps2 : float
         Largest integral contribution ``|Ki int(e_p)|`` per axis [m/s^2] (anti-windup).
+    int_zone_m : float
+        An axis integrates only while its position error is below this [m]: a large error
+        is a transient (take-off, an unflyable reference) for P and D, not a disturbance.
     dt_max_s : float
         Longer gaps between steps are not integrated (the estimate may have jumped) [s].
     min_thrust_accel_mps2 : float
@@ -100,6 +110,10 @@ class ControllerGains:
     thrust_headroom : float
         Fraction of ``thrust_max_n`` the position loop may ask for; the rest is left to the
         attitude loop's differential thrust (0 < headroom <= 1).
+    accel_fb_cutoff_hz : float or None
+        First-order low-pass on the feedback part of the desired acceleration [Hz]: estimate
+        noise above the attitude bandwidth cannot be flown, only turned into rotor noise.
+        None disables it. The feedforward ``a_ref`` is never filtered.
     rotor_lag_target_s : float or None
         Apparent rotor time constant after compensation [s]; None sends ``n_des`` as is.
     control_period_s : float
@@ -108,41 +122,46 @@ class ControllerGains:
 
     kp_xy: float = 6.5
     kd_xy: float = 4.0
-    ki_xy: float = 1.5
+    ki_xy: float = 3.0
     kp_z: float = 15.0
     kd_z: float = 7.0
-    ki_z: float = 4.0
+    ki_z: float = 8.0
     k_att_rp: float = 400.0
     k_att_yaw: float = 60.0
     k_rate_rp: float = 36.0
     k_rate_yaw: float = 12.0
+    rate_max_rp_radps: float = 6.0
+    rate_max_yaw_radps: float = 3.0
     e_p_max_xy_m: float = 0.6
     e_p_max_z_m: float = 0.6
     e_v_max_xy_mps: float = 1.0
     e_v_max_z_mps: float = 1.0
-    int_max_mps2: float = 3.0
+    int_max_mps2: float = 1.5
+    int_zone_m: float = 0.25
     dt_max_s: float = 0.05
     min_thrust_accel_mps2: float = 1.0
     thrust_headroom: float = 0.9
+    accel_fb_cutoff_hz: float | None = 4.0
     rotor_lag_target_s: float | None = 0.015
     control_period_s: float = 0.004
 
     def __post_init__(self) -> None:
         for f in fields(self):
             v = getattr(self, f.name)
-            if f.name == "rotor_lag_target_s" and v is None:
+            if f.name in ("rotor_lag_target_s", "accel_fb_cutoff_hz") and v is None:
                 continue
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"ControllerGains.{f.name} must be finite and >= 0, got {v!r}")
         for name in ("kp_xy", "kp_z", "kd_xy", "kd_z", "k_att_rp", "k_att_yaw", "k_rate_rp",
-                     "k_rate_yaw", "dt_max_s", "control_period_s"):
+                     "k_rate_yaw", "rate_max_rp_radps", "rate_max_yaw_radps", "dt_max_s",
+                     "control_period_s"):
             if getattr(self, name) <= 0.0:
                 raise ValueError(f"ControllerGains.{name} must be > 0, got {getattr(self, name)}")
         if not 0.0 < self.thrust_headroom <= 1.0:
             raise ValueError(f"thrust_headroom must be in (0, 1], got {self.thrust_headroom}")
-        if self.rotor_lag_target_s is not None and self.rotor_lag_target_s <= 0.0:
-            raise ValueError(f"rotor_lag_target_s must be > 0 or None, got "
-                             f"{self.rotor_lag_target_s}")
+        for name in ("rotor_lag_target_s", "accel_fb_cutoff_hz"):
+            if getattr(self, name) is not None and getattr(self, name) <= 0.0:
+                raise ValueError(f"{name} must be > 0 or None, got {getattr(self, name)}")
         for ki, kp, kd, axis in ((self.ki_xy, self.kp_xy, self.kd_xy, "xy"),
                                  (self.ki_z, self.kp_z, self.kd_z, "z")):
             if ki >= kp * kd:
@@ -207,6 +226,8 @@ class ControllerState:
         Rotor commands sent at ``t_s`` [rad/s].
     limited : bool
         The last output was saturated or tilt-limited (freezes integral growth).
+    a_fb_mps2 : ndarray (3,) or None
+        Low-passed feedback acceleration [m/s^2]; None until the first step.
     """
 
     t_s: float | None = None
@@ -214,6 +235,7 @@ class ControllerState:
     rotor_model_radps: NDArray[np.float64] | None = None
     rotor_cmd_radps: NDArray[np.float64] | None = None
     limited: bool = False
+    a_fb_mps2: NDArray[np.float64] | None = None
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -240,7 +262,9 @@ class ControlOutput:
         The thrust vector was projected into the tilt cone or the thrust range.
     feasible : bool
         The reference itself is flyable: its flat-map thrust lies within the thrust range,
-        its tilt within ``phi_max`` and its attitude is defined (not free fall).
+        its tilt within ``phi_max``, its attitude is defined (not free fall), its body rates
+        within the rate limits and its roll/pitch angular acceleration within what the
+        rotors can give around hover. If not, its rate feed-forward is dropped.
     """
 
     rotor_radps: NDArray[np.float64]
@@ -414,6 +438,12 @@ class FlatnessController:
             raise ValueError("min_thrust_accel_mps2 leaves no thrust range below the headroom")
         self._inertia = tuple(float(j) for j in params.inertia_kgm2)
         self._decay = math.exp(-g.control_period_s / params.tau_m_s)
+        # Roll/pitch angular acceleration the rotors give around hover: two rotors up, two
+        # down by the smaller of the margins to n_max and n_min.
+        f_hover = params.mass_kg * GRAVITY_MPS2 / 4.0
+        margin = min(params.rotor_thrust_max_n - f_hover, f_hover - params.rotor_thrust_min_n)
+        self._alpha_avail = 4.0 * params.lever_m * margin / max(self._inertia[0],
+                                                               self._inertia[1])
         if g.rotor_lag_target_s is None:
             self._lag_gain = 1.0
         else:
@@ -496,12 +526,19 @@ class FlatnessController:
             for i in range(3):
                 grow = integ[i] * ep[i] > 0.0
                 # Conditional integration: while the output is limited, only unwinding.
-                if not (ctrl_state.limited and grow) and ki[i] > 0.0:
+                if (not (ctrl_state.limited and grow) and ki[i] > 0.0
+                        and abs(ep[i]) < g.int_zone_m):
                     lim = g.int_max_mps2 / ki[i]
                     integ[i] = min(max(integ[i] + ep[i] * dt, -lim), lim)
         kp = (g.kp_xy, g.kp_xy, g.kp_z)
         kd = (g.kd_xy, g.kd_xy, g.kd_z)
-        tv = [ar[i] + kp[i] * ep[i] + kd[i] * ev[i] + ki[i] * integ[i] for i in range(3)]
+        a_fb = [kp[i] * ep[i] + kd[i] * ev[i] + ki[i] * integ[i] for i in range(3)]
+        if g.accel_fb_cutoff_hz is not None and ctrl_state.a_fb_mps2 is not None:
+            # Exact first-order response over dt (a zero-order-held input).
+            lp = 1.0 - math.exp(-2.0 * math.pi * g.accel_fb_cutoff_hz * dt)
+            prev = ctrl_state.a_fb_mps2.tolist()
+            a_fb = [prev[i] + lp * (a_fb[i] - prev[i]) for i in range(3)]
+        tv = [ar[i] + a_fb[i] for i in range(3)]
         tv[2] += GRAVITY_MPS2
 
         # -- thrust cone (1.8) and thrust range, vertical first ------------------------------
@@ -530,7 +567,14 @@ class FlatnessController:
             ar, jr, sr, yaw_rad, yaw_rate_radps, yaw_acc_radps2)
         m = prm.mass_kg
         feasible = (defined and prm.thrust_min_n <= m * c_ref <= prm.thrust_max_n
-                    and zr[2] >= math.cos(math.radians(self.tilt_max_deg)) - 1e-12)
+                    and zr[2] >= math.cos(math.radians(self.tilt_max_deg)) - 1e-12
+                    and math.hypot(w_ff[0], w_ff[1]) <= g.rate_max_rp_radps
+                    and abs(w_ff[2]) <= g.rate_max_yaw_radps
+                    and math.hypot(dw_ff[0], dw_ff[1]) <= self._alpha_avail)
+        if not feasible or tilt_limited:
+            # The reference's rates belong to an attitude we are not flying: feeding them
+            # forward would rotate the vehicle past the tilt cone. Keep the heading only.
+            w_ff, dw_ff = (0.0, 0.0, yaw_rate_radps), (0.0, 0.0, yaw_acc_radps2)
 
         # -- attitude loop (Lee et al.) ------------------------------------------------------
         r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
@@ -557,9 +601,18 @@ class FlatnessController:
         w = (wx, wy, wz)
         cw = _cross(w, wd)  # w^ R^T R_d w_d
         jx, jy, jz = self._inertia
-        alpha = (-g.k_att_rp * e_rx - g.k_rate_rp * (wx - wd[0]) - cw[0] + dwd[0],
-                 -g.k_att_rp * e_ry - g.k_rate_rp * (wy - wd[1]) - cw[1] + dwd[1],
-                 -g.k_att_yaw * e_rz - g.k_rate_yaw * (wz - wd[2]) - cw[2] + dwd[2])
+        # Lee's law written as a cascade, alpha = K_w (w_sp - w) with the rate setpoint
+        # w_sp = w_d - (K_R / K_w) e_R, so that the rate setpoint can be limited.
+        rmax, ymax = g.rate_max_rp_radps, g.rate_max_yaw_radps
+        sp_x = wd[0] - g.k_att_rp / g.k_rate_rp * e_rx
+        sp_y = wd[1] - g.k_att_rp / g.k_rate_rp * e_ry
+        sp_n = math.hypot(sp_x, sp_y)
+        if sp_n > rmax:
+            sp_x, sp_y = sp_x * rmax / sp_n, sp_y * rmax / sp_n
+        sp_z = min(max(wd[2] - g.k_att_yaw / g.k_rate_yaw * e_rz, -ymax), ymax)
+        alpha = (g.k_rate_rp * (sp_x - wx) - cw[0] + dwd[0],
+                 g.k_rate_rp * (sp_y - wy) - cw[1] + dwd[1],
+                 g.k_rate_yaw * (sp_z - wz) - cw[2] + dwd[2])
         jw = (jx * wx, jy * wy, jz * wz)
         gyro = _cross(w, jw)
         torque = (jx * alpha[0] + gyro[0], jy * alpha[1] + gyro[1], jz * alpha[2] + gyro[2])
@@ -583,7 +636,7 @@ class FlatnessController:
         q_sp = _rotmat_to_quat(xd[0], yd[0], zd[0], xd[1], yd[1], zd[1], xd[2], yd[2], zd[2])
         tilt_deg = math.degrees(math.acos(min(1.0, max(-1.0, zd[2]))))
         new_state = ControllerState(t, _ro(integ), _ro(n_model), _ro(n_cmd),
-                                    saturated or tilt_limited)
+                                    saturated or tilt_limited, _ro(a_fb))
         out = ControlOutput(
             rotor_radps=_ro(n_cmd),
             q_sp_wxyz=_ro(q_sp),

@@ -184,15 +184,17 @@ def test_integral_is_bounded_and_frozen_while_limited():
     gains = ControllerGains()
     ctrl = FlatnessController(SIH, gains)
     ref = np.zeros((5, 3))
-    ref[0] = [0.3, 0.0, 1.0]
+    ref[0] = [0.2, 0.0, 1.0]
     p = np.array([0.0, 0.0, 1.0])
     level = VehicleEstimate(p, np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3))
-    # Level while the setpoint tilts: the torque demand saturates the rotors, so the
-    # integral stops growing after the first steps (conditional integration).
+    # A 0.5 degree tilt cone cannot hold the 7.5 degrees the error asks for: the output is
+    # tilt-limited, so the integral stops growing after the first step (conditional
+    # integration).
+    tight = FlatnessController(SIH, gains, tilt_max_deg=0.5)
     state = ControllerState()
     for k in range(100):
-        state, out = ctrl.step(0.004 * k, ref, level, state)
-    assert out.saturated and state.int_e_p_ms[0] < 0.3 * 0.004 * 20
+        state, out = tight.step(0.004 * k, ref, level, state)
+    assert out.tilt_limited and state.int_e_p_ms[0] == pytest.approx(0.2 * 0.004)
     # With the attitude following the setpoint the integral winds up to its clamp.
     state, est = ControllerState(), level
     for k in range(5000):
@@ -205,7 +207,7 @@ def test_integral_is_bounded_and_frozen_while_limited():
     gap, _ = ctrl.step(state.t_s + 1.0, ref, est, fresh)
     assert np.all(gap.int_e_p_ms == 0.0)
     step, _ = ctrl.step(state.t_s + 0.004, ref, est, fresh)
-    assert step.int_e_p_ms[0] == pytest.approx(0.3 * 0.004)
+    assert step.int_e_p_ms[0] == pytest.approx(0.2 * 0.004)
 
 
 def test_bad_input_raises():

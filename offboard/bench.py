@@ -40,7 +40,9 @@ import numpy as np
 
 from onboard.agent_config import dump_agent_config
 
-PREFLIGHT_S = 12.0          # connect + arm + 1 s pre-stream + OFFBOARD + take-off to ~2 m
+# Process start (imports, unit construction: ~5 s on a loaded 2-core machine) + connect +
+# arm + 1 s pre-stream + OFFBOARD + take-off to ~2 m (3.5 s).
+PREFLIGHT_S = 20.0
 SHUTDOWN_GRACE_S = 8.0      # onboard lands and closes its log within this after SIGTERM
 MAVLINK_BASE_PORT = 14540   # vehicle N sends to MAVLINK_BASE_PORT + N - 1 (PX4 SITL ports)
 RADIO_BASE_PORT = 15100

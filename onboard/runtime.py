@@ -34,6 +34,7 @@ import select
 import signal
 import socket
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -342,8 +343,11 @@ class OnboardCore:
             self._takeoff = rest_to_rest(state.p_enu_m, start, t, t_arrive)
             self._t_mission = t_arrive
             self._event(t, "takeoff", to=start, arrive_s=t_arrive)
-        if t < self._t_mission:
+        if t < 0.0:
             return self._takeoff.flat_outputs(t), (), records
+        # From t = 0 the control unit runs on the mission's clock even if the take-off is
+        # late: its requests and replies keep their schedule; the vehicle joins the unit's
+        # trajectory once it has arrived.
         inbox, self._inbox = self._inbox, []
         step = self.guidance.step(t, state, inbox)
         if self._last_traj is None or step.trajectory_changed:
@@ -358,7 +362,8 @@ class OnboardCore:
         if step.delay is not None and step.delay != self._last_delay:
             self._last_delay = step.delay
             records.append(LogRecord("/delay", t, {"delay": step.delay}))
-        return step.trajectory.flat_outputs(t), tuple(step.outbox), records
+        ref = (self._takeoff if t < self._t_mission else step.trajectory).flat_outputs(t)
+        return ref, tuple(step.outbox), records
 
     def receive(self, messages: Sequence[Any]) -> None:
         """Queue received peer messages (``onboard.radio.Received``, with ``.msg`` and
@@ -461,10 +466,12 @@ class Runtime:
                         for s in (signal.SIGINT, signal.SIGTERM)}
         old_wakeup = signal.set_wakeup_fd(wake_w.fileno(), warn_on_full_buffer=False)
         try:
+            # Build first (the planner and units take seconds on a small computer), then
+            # open the sockets, so nothing queues up unread meanwhile.
+            core = core_factory(clock(), cfg.radio is not None)
             link.open(time.time())
             if cfg.radio is not None:
                 radio = _open_radio(cfg, clock, logger)
-            core = core_factory(clock(), radio is not None)
             return self._loop(core, clock, link, radio, logger, wake_r)
         finally:
             signal.set_wakeup_fd(old_wakeup)
@@ -621,6 +628,77 @@ def _shift_trajectory(traj: Trajectory, dt_s: float) -> Trajectory:
     return Trajectory([BezierCurve(s.points, s.t0 + dt_s, s.t1 + dt_s) for s in traj.segments])
 
 
+class ThreadedGuidance:
+    """Runs a :class:`Guidance` in a worker thread, so that a slow step (a planning or
+    prediction event can take tens of milliseconds in Python) never stalls the 100-250 Hz
+    tracking loop.
+
+    Each loop tick submits ``(t, local, inbox)`` if the worker is idle and takes the last
+    finished result: its outbox and events are handed out exactly once, its trajectory
+    is tracked until a newer one arrives.  The unit so runs at its own pace on the times
+    it was given; the result reaches the controller one or more ticks later, a
+    computation delay the thesis' delay bound already includes.  Peer messages that
+    arrive while the worker is busy are queued for its next step.  The first step is
+    waited for, so there is always a trajectory.  The lockstep and the tests use the
+    guidance synchronously (deterministic); only the process shell wraps it.
+    """
+
+    def __init__(self, inner: Guidance) -> None:
+        self.inner = inner
+        self._cv = threading.Condition()
+        self._request: tuple[float, Any, list] | None = None
+        self._result: GuidanceStep | None = None
+        self._error: BaseException | None = None
+        self._queued: list[Any] = []
+        self._last: GuidanceStep | None = None
+        self._thread: threading.Thread | None = None
+        self.busy_ticks = 0  # ticks that found the worker still busy (for the log)
+
+    def start_point(self) -> np.ndarray:
+        return self.inner.start_point()
+
+    def _work(self) -> None:
+        while True:
+            with self._cv:
+                while self._request is None:
+                    self._cv.wait()
+                t, local, inbox = self._request
+            try:
+                result = self.inner.step(t, local, inbox)
+            except BaseException as exc:  # re-raised in the loop thread, never swallowed
+                with self._cv:
+                    self._error, self._request = exc, None
+                    self._cv.notify_all()
+                return
+            with self._cv:
+                self._result, self._request = result, None
+                self._cv.notify_all()
+
+    def step(self, t: float, local: Any, inbox: Sequence[Any]) -> GuidanceStep:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._work, name="guidance", daemon=True)
+            self._thread.start()
+        with self._cv:
+            if self._error is not None:
+                raise self._error
+            self._queued.extend(inbox)
+            if self._request is None:
+                self._request, self._queued = (t, local, self._queued), []
+                self._cv.notify_all()
+            else:
+                self.busy_ticks += 1
+            if self._last is None:  # the first trajectory: wait for it
+                while self._result is None and self._error is None:
+                    self._cv.wait()
+                if self._error is not None:
+                    raise self._error
+            result, self._result = self._result, None
+        if result is None:
+            return GuidanceStep(trajectory=self._last.trajectory)
+        self._last = result
+        return result
+
+
 class SoloGuidance:
     """Fly one desired trajectory alone (no peer, no radio): ``role = "solo"``."""
 
@@ -664,6 +742,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"giveway onboard: {args.config}: {exc}", file=sys.stderr)
         return 2
     if args.check:
+        try:
+            build_core(cfg, parts, 0.0)  # pure: builds the units and the controller too
+        except (ValueError, NotImplementedError) as exc:
+            print(f"giveway onboard: {args.config}: {exc}", file=sys.stderr)
+            return 2
         print(f"{args.config}: ok: role {cfg.role}, sysid {cfg.sysid}, autopilot "
               f"{cfg.autopilot.url}, scenario {parts.scenario_name}, "
               f"{cfg.loop_rate_hz:g} Hz, mission {parts.duration_s:g} s")
@@ -676,7 +759,10 @@ def run(args: argparse.Namespace) -> int:
         "s_max_m": repr(float(sc.separation.s_max_m)),
         "seed": str(int(sc.seed)), "duration_s": repr(parts.duration_s),
         "scenario": json.dumps(sc.name)})
-    code = rt.run(lambda t0, _radio: build_core(cfg, parts, t0))
+    # The loop thread must get the interpreter back quickly from the guidance worker:
+    # 1 ms instead of CPython's 5 ms switch interval bounds the jitter this adds.
+    sys.setswitchinterval(0.001)
+    code = rt.run(lambda t0, _radio: build_core(cfg, parts, t0, threaded=True))
     print(f"giveway onboard: {cfg.agent}: finished with code {code}; log in {run_dir}",
           file=sys.stderr)
     return code
@@ -783,29 +869,19 @@ class FlightTracker:
                            fields={"thrust_n": out.thrust_n, "tilt_deg": out.tilt_deg})
 
 
-def waypoint_trajectory(times_s: np.ndarray, points_m: np.ndarray) -> Trajectory:
-    """Rest-to-rest degree-9 segments through timed waypoints (the solo mission path).
-
-    Stopping at every waypoint keeps each segment within the hull of its two end points,
-    so the path never leaves the polyline the scenario drew.
-    """
-    segs = []
-    for k in range(len(times_s) - 1):
-        p0, p1 = np.asarray(points_m[k], float), np.asarray(points_m[k + 1], float)
-        pts = np.vstack([np.tile(p0, (5, 1)), np.tile(p1, (5, 1))])
-        segs.append(BezierCurve(pts, float(times_s[k]), float(times_s[k + 1])))
-    return Trajectory(segs)
-
-
-def build_core(cfg: AgentConfig, parts: Parts, t_start: float) -> OnboardCore:
-    """Wire guidance, tracker and supervisor for ``cfg.role``."""
+def build_core(cfg: AgentConfig, parts: Parts, t_start: float,
+               threaded: bool = False) -> OnboardCore:
+    """Wire guidance, tracker and supervisor for ``cfg.role``; ``threaded`` runs the
+    control unit in a worker thread (:class:`ThreadedGuidance`, the process shell)."""
     spec = parts.role_spec
     if cfg.role == "solo":
-        if spec.path is None:
-            raise ValueError("role 'solo' needs a waypoint path in the scenario's standon")
-        guidance: Any = SoloGuidance(waypoint_trajectory(spec.path.times_s, spec.path.points_m))
+        # The stand-on's desired trajectory w_S,d, built as the lockstep builds it, flown
+        # without peer and radio (its scenario changes are the stand-on unit's business).
+        guidance: Any = SoloGuidance(_lockstep_units(parts)["stand_on"].cfg.desired)
     else:
         guidance = unit_guidance(cfg, parts)
+    if threaded and cfg.role != "solo":
+        guidance = ThreadedGuidance(guidance)
     sup = ap.SupervisorConfig(heartbeat_timeout_s=cfg.autopilot.heartbeat_timeout_s)
     params = CoreParams(supervisor=sup, origin_enu_m=cfg.autopilot.origin_enu_m,
                         duration_s=parts.duration_s)
@@ -850,10 +926,27 @@ def _plain(details: Any) -> dict:
 
 
 def unit_guidance(cfg: AgentConfig, parts: Parts) -> Guidance:
-    """Build the control unit of ``cfg.role`` exactly as the lockstep simulator does."""
+    """Build the control unit of ``cfg.role`` exactly as the lockstep simulator does.
+
+    The construction (planning limits, desired trajectories, event and delay settings)
+    lives in ``sim_bridge.lockstep.build_units``; it is imported from there so that the
+    bench and flight fly the very objects the lockstep tests.  Its agent ids are fixed
+    (stand-on 1, give-way 2), so the radio ids (= sysids) must be those.
+    """
+    from sim_bridge.lockstep import GIVEWAY_ID, STANDON_ID
+
+    want = {"stand_on": (STANDON_ID, GIVEWAY_ID), "give_way": (GIVEWAY_ID, STANDON_ID)}
+    if (cfg.sysid, cfg.radio.peer_sysid) != want[cfg.role]:
+        raise ValueError(f"role {cfg.role} needs sysid {want[cfg.role][0]} and "
+                         f"radio.peer_sysid {want[cfg.role][1]} (the control units' agent "
+                         f"ids), got {cfg.sysid} and {cfg.radio.peer_sysid}")
+    return UnitGuidance(_lockstep_units(parts)[cfg.role])
+
+
+def _lockstep_units(parts: Parts) -> dict:
     from onboard.channel_model import load_channel
-    from onboard.control_unit import ChannelDelay, GiveWayUnit, build_units
     from onboard.controller import TRACKING_ERROR_BOUND_M
+    from sim_bridge.lockstep import build_units
 
     scen = parts.scenario
     params = load_channel(scen.channel.file)
@@ -861,7 +954,6 @@ def unit_guidance(cfg: AgentConfig, parts: Parts) -> Guidance:
         params = params.replace(**scen.channel.overrides)
     track_m = (scen.tracking_error_m if scen.tracking_error_m is not None
                else TRACKING_ERROR_BOUND_M)
-    ids = ((cfg.sysid, cfg.radio.peer_sysid) if cfg.role == "stand_on"
-           else (cfg.radio.peer_sysid, cfg.sysid))
-    units = build_units(scen, GiveWayUnit, ChannelDelay(params), track_m, *ids)
-    return UnitGuidance(units[cfg.role])
+    return build_units(scen, "event", params, track_m)
+
+

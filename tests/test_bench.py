@@ -22,7 +22,7 @@ REPO = Path(__file__).resolve().parent.parent
 # CI budget: the relay scenario is 60 s; the bench tests fly its first MISSION_S seconds
 # (hover, then the start of the eastward leg) after a shortened pre-flight.
 MISSION_S = 10.0
-PREFLIGHT_S = 9.0
+PREFLIGHT_S = 15.0  # process start ~8 s on a loaded CI machine + arm + OFFBOARD + take-off
 
 
 def _free_base(n: int = 5) -> int:

@@ -26,7 +26,7 @@ import os
 import sys
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import BrokenExecutor, ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -70,12 +70,18 @@ class CampaignConfig:
         ``[campaign]`` table).
     keep_runs : bool
         Write each run's folder under ``OUT/runs/``.
+    fixed : dict
+        Overrides applied to every run (``{"duration_s": 20.0}``), before the sampled ones.
+    runner_kwargs : dict
+        Keyword arguments of the simulator (``{"vehicle_model": "kinematic"}``).
     """
 
     scenario: str
     base_seed: int
     ranges: dict[str, list[float]]
     keep_runs: bool = False
+    fixed: dict[str, Any] = field(default_factory=dict)
+    runner_kwargs: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, slots=True)
@@ -111,7 +117,8 @@ def _resolve(ref: str) -> Callable[..., Any]:
     return getattr(importlib.import_module(module), name)
 
 
-def execute(scenario: str, spec: RunSpec, runner: str = DEFAULT_RUNNER) -> dict[str, Any]:
+def execute(config: CampaignConfig, spec: RunSpec, runner: str = DEFAULT_RUNNER
+            ) -> dict[str, Any]:
     """Run one spec in this process; returns its result record (never raises for a run).
 
     A run that raises is recorded with ``error`` (type and message) so the campaign goes
@@ -119,14 +126,15 @@ def execute(scenario: str, spec: RunSpec, runner: str = DEFAULT_RUNNER) -> dict[
     """
     from offboard.scenarios import apply_overrides, load_scenario
 
-    base = _SCENARIO_CACHE.get(scenario)
+    base = _SCENARIO_CACHE.get(config.scenario)
     if base is None:
-        base = _SCENARIO_CACHE[scenario] = load_scenario(scenario)
+        base = _SCENARIO_CACHE[config.scenario] = load_scenario(config.scenario)
     wall0 = time.perf_counter()  # shell code: timing the run is the point here
     record: dict[str, Any] = {"index": spec.index, "seed": spec.seed, "overrides": spec.overrides}
     try:
-        scen = apply_overrides(base, spec.overrides)
-        summary = _resolve(runner)(scen, spec.seed, out_dir=spec.out_dir)
+        scen = apply_overrides(base, {**config.fixed, **spec.overrides})
+        summary = _resolve(runner)(scen, spec.seed, out_dir=spec.out_dir,
+                                   **config.runner_kwargs)
         record["summary"] = jsonable(dict(summary))
         record["error"] = None
     except Exception as exc:  # noqa: BLE001 - one failing run must not end the campaign
@@ -136,26 +144,28 @@ def execute(scenario: str, spec: RunSpec, runner: str = DEFAULT_RUNNER) -> dict[
     return record
 
 
-def _execute_packed(args: tuple[str, RunSpec, str]) -> dict[str, Any]:
+def _execute_packed(args: tuple[CampaignConfig, RunSpec, str]) -> dict[str, Any]:
     return execute(*args)
 
 
-def _local(scenario: str, specs: list[RunSpec], jobs: int, runner: str) -> Iterator[dict]:
+def _local(config: CampaignConfig, specs: list[RunSpec], jobs: int, runner: str
+           ) -> Iterator[dict]:
     if jobs == 1:
         for spec in specs:
-            yield execute(scenario, spec, runner)
+            yield execute(config, spec, runner)
         return
     import multiprocessing
 
     # spawn: workers start clean (no inherited locks, RNG or file handles from the parent).
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
-        futures = [pool.submit(_execute_packed, (scenario, s, runner)) for s in specs]
+        futures = [pool.submit(_execute_packed, (config, s, runner)) for s in specs]
         for f in as_completed(futures):
             yield f.result()
 
 
-def _ray(scenario: str, specs: list[RunSpec], jobs: int, runner: str) -> Iterator[dict]:
+def _ray(config: CampaignConfig, specs: list[RunSpec], jobs: int, runner: str
+         ) -> Iterator[dict]:
     try:
         import ray
     except ImportError:
@@ -165,7 +175,7 @@ def _ray(scenario: str, specs: list[RunSpec], jobs: int, runner: str) -> Iterato
         ray.init(num_cpus=jobs if "RAY_ADDRESS" not in os.environ else None,
                  include_dashboard=False, log_to_driver=False)
     remote = ray.remote(_execute_packed)
-    pending = [remote.remote((scenario, s, runner)) for s in specs]
+    pending = [remote.remote((config, s, runner)) for s in specs]
     while pending:
         done, pending = ray.wait(pending, num_returns=1)
         yield ray.get(done[0])
@@ -245,7 +255,7 @@ def run_campaign(
                desc=f"campaign {Path(config.scenario).stem}", file=sys.stderr)
     source = _local if engine == "local" else _ray
     with open(out / RESULTS_FILE, "a", encoding="utf-8") as f, bar:
-        for rec in source(config.scenario, specs, jobs, runner):
+        for rec in source(config, specs, jobs, runner):
             f.write(json.dumps(rec, allow_nan=False) + "\n")
             f.flush()  # a killed campaign keeps every finished run
             done[rec["index"]] = rec
@@ -400,9 +410,26 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=None,
                    help="campaign folder (default flight_logs/campaign_<scenario>)")
     p.add_argument("--keep-runs", action="store_true", help="write every run's folder")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override a scenario field in every run (repeatable; VALUE as JSON)")
+    p.add_argument("--vehicle-model", default=None, help="simulator vehicle model")
+    p.add_argument("--baseline", default=None, help="give-way policy (event|periodic|ideal)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--no-plots", action="store_true")
     p.set_defaults(func=run)
+
+
+def _parse_sets(items: list[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set needs FIELD=VALUE, got {item!r}")
+        try:
+            out[key] = json.loads(value)
+        except ValueError:
+            out[key] = value
+    return out
 
 
 def run(args: argparse.Namespace) -> int:
@@ -411,16 +438,23 @@ def run(args: argparse.Namespace) -> int:
     try:
         scen = load_scenario(args.scenario)
         base_seed = args.seed if args.seed is not None else int(getattr(scen, "seed", 0))
+        runner_kwargs = {k: v for k, v in (("vehicle_model", args.vehicle_model),
+                                           ("baseline", args.baseline)) if v is not None}
         config = CampaignConfig(
             scenario=str(args.scenario), base_seed=base_seed,
             ranges={k: [float(lo), float(hi)] for k, (lo, hi) in campaign_ranges(scen).items()},
-            keep_runs=bool(args.keep_runs))
+            keep_runs=bool(args.keep_runs), fixed=_parse_sets(args.set),
+            runner_kwargs=runner_kwargs)
         out = args.out or Path("flight_logs") / f"campaign_{Path(args.scenario).stem}"
         records = run_campaign(config, args.runs, out, jobs=args.jobs, engine=args.engine,
                                progress=not args.no_progress)
     except (FileNotFoundError, ValueError) as exc:
         print(f"giveway campaign: {exc}", file=sys.stderr)
         return 2
+    except BrokenExecutor as exc:
+        print(f"giveway campaign: a worker process died ({exc}); the finished runs are in "
+              f"{RESULTS_FILE}: run the same command again to resume", file=sys.stderr)
+        return 3
     agg = aggregate(records)
     report = write_aggregate(agg, out, plots=not args.no_plots)
     print(report.read_text(encoding="utf-8").split("\n\n![")[0])

@@ -89,9 +89,17 @@ def test_aggregate_counts_and_bounds() -> None:
 # ------------------------------------------------------------------ with the simulator
 
 
+# Campaign machinery, not flight quality, is under test: 10-s relays with the kinematic
+# vehicle (about 0.5 cpu-s a run) and the ranges that act within 10 s (channel, wind).
+FAST = {"fixed": {"duration_s": 10.0}, "runner_kwargs": {"vehicle_model": "kinematic"}}
+
+
+def _fast_ranges() -> dict[str, list[float]]:
+    return {k: v for k, v in _config().ranges.items() if k.split(".")[0] in ("channel", "wind")}
+
+
 @pytest.fixture(scope="module")
 def short_relay() -> str:
-    """The shipped 60-s relay (a lockstep run takes about a second at the 50x target)."""
     return "relay"
 
 
@@ -109,16 +117,18 @@ def _strip_wall(records: list[dict]) -> list[dict]:
 @needs_lockstep
 @pytest.mark.slow
 def test_same_results_whatever_the_jobs_count_and_resume(short_relay: str, tmp_path: Path):
-    cfg = CampaignConfig(short_relay, 11, _config().ranges)
-    one = run_campaign(cfg, 4, tmp_path / "j1", jobs=1, progress=False)
-    two = run_campaign(cfg, 4, tmp_path / "j2", jobs=2, progress=False)
+    cfg = CampaignConfig(short_relay, 11, _fast_ranges(), **FAST)
+    one = run_campaign(cfg, 2, tmp_path / "j1", jobs=1, progress=False)
+    two = run_campaign(cfg, 2, tmp_path / "j2", jobs=2, progress=False)
     assert all(r["error"] is None for r in one), [r["error"] for r in one]
+    assert [r["index"] for r in two] == [0, 1]
     assert _strip_wall(one) == _strip_wall(two)
-    # Resume: a larger campaign in the same folder runs only the new indices.
+    assert len({json.dumps(r["summary"]["messages"]) for r in one}) > 1  # runs do differ
+    # Resume: a larger campaign in the same folder runs only the new index.
     lines_before = len(read_results(tmp_path / "j1"))
-    more = run_campaign(cfg, 5, tmp_path / "j1", jobs=1, progress=False)
+    more = run_campaign(cfg, 3, tmp_path / "j1", jobs=1, progress=False)
     assert len(read_results(tmp_path / "j1")) == lines_before + 1
-    assert _strip_wall(more[:4]) == _strip_wall(one)
+    assert _strip_wall(more[:2]) == _strip_wall(one)
 
 
 @needs_lockstep
@@ -126,7 +136,8 @@ def test_cli_runs_and_aggregates(short_relay: str, tmp_path: Path, capsys) -> No
     parser = argparse.ArgumentParser()
     campaign.add_cli(parser.add_subparsers())
     args = parser.parse_args(["campaign", short_relay, "--runs", "2", "--out",
-                              str(tmp_path), "--no-progress"])
+                              str(tmp_path), "--no-progress", "--set", "duration_s=10",
+                              "--vehicle-model", "kinematic"])
     assert args.func(args) == 0
     assert "runs (failed) | 2 (0)" in capsys.readouterr().out
     assert (tmp_path / "aggregate.json").exists()
@@ -136,7 +147,7 @@ def test_cli_runs_and_aggregates(short_relay: str, tmp_path: Path, capsys) -> No
 @needs_lockstep
 def test_ray_engine_gives_the_same_results(short_relay: str, tmp_path: Path) -> None:
     pytest.importorskip("ray", reason="ray is an optional extra, not installed here")
-    cfg = CampaignConfig(short_relay, 11, _config().ranges)
+    cfg = CampaignConfig(short_relay, 11, _fast_ranges(), **FAST)
     local = run_campaign(cfg, 2, tmp_path / "l", progress=False)
     ray_ = run_campaign(cfg, 2, tmp_path / "r", engine="ray", jobs=2, progress=False)
     assert _strip_wall(local) == _strip_wall(ray_)

@@ -315,8 +315,12 @@ def summarize(run_dir: Path, scenario: Any, duration_s: float, wall_s: float) ->
     tracking = m.tracking or {}
     track_max = [v.get("max_m") for v in tracking.values() if isinstance(v, dict)]
     msgs = (m.messages or {}).get("by_direction_kind", {})
+    # Flown duration: the agents log until the autopilot confirms the landing, a step or
+    # two past the mission's end, and the analysis measures that span.
+    spans = [float(t[-1]) for t, _ in m.series.get("paths", {}).values() if len(t)]
     return {
-        "scenario": scenario.name, "seed": int(scenario.seed), "duration_s": duration_s,
+        "scenario": scenario.name, "seed": int(scenario.seed),
+        "duration_s": max(spans) if spans else duration_s, "mission_s": duration_s,
         "s_min_m": scenario.separation.s_min_m, "s_max_m": scenario.separation.s_max_m,
         "min_separation_m": sep.get("min_separation_m"),
         "max_separation_m": sep.get("max_separation_m"),

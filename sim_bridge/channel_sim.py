@@ -20,13 +20,19 @@ Scenario studies ("growing losses, bursty") add a second, time-free burst proces
 ``mean_burst_len`` attempts, on top of the physical channel or replacing it.
 
 Reciprocity: fading is the same both ways on one frequency, so one link instance may serve
-both directions of a pair of radios; overlapping transmissions share the state (queueing is
-the transport's business, not the channel's). Deterministic by seed: all randomness comes from
+both directions of a pair of radios. The channel is *one* process in time: every attempt
+samples it at its own time, conditioned on the nearest attempt already sampled (before or
+after it: a stationary two-state chain is reversible, so stepping back in time uses the same
+``P^k``). Overlapping transmissions therefore share fades: a packet sent while an earlier one
+is still retrying through a Bad spell meets that spell too, instead of the earlier packet's
+(future, usually Good) end state. Queueing is the transport's business, not the channel's.
+Deterministic by seed: all randomness comes from
 the ``numpy.random.Generator`` given.
 """
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
 
@@ -103,21 +109,45 @@ class LinkState:
     Attributes
     ----------
     t_s : float or None
-        Time the state refers to [s] (start of the last attempt); None before the first packet.
+        Time of the latest attempt sampled [s]; None before the first packet.
     bad : bool
-        Physical channel in Bad (envelope below threshold).
+        Physical channel in Bad (envelope below threshold) at ``t_s``.
     override_bad : bool
         The extra loss process (if any) in its losing state.
+    samples : tuple of (float, bool)
+        Recent physical samples ``(t_attempt_s, bad)`` sorted by time, so that a later packet
+        whose attempts fall among them is conditioned on the nearest one. Kept to
+        :data:`HISTORY_SAMPLES` entries within :data:`HISTORY_S` of the latest.
     """
 
     t_s: float | None = None
     bad: bool = False
     override_bad: bool = False
+    samples: tuple[tuple[float, bool], ...] = ()
+
+
+HISTORY_SAMPLES = 64
+"""Samples kept: more than the attempts of several overlapping packets (retry limit <= 16)."""
+HISTORY_S = 2.0
+"""Seconds of history kept: far beyond the coherence time (0.2-0.4 / f_D, < 0.1 s above 1 m/s),
+after which a sample carries no information about the state (``lambda^k`` ~ 0)."""
 
 
 def _step(bad: bool, ge: GilbertElliott, u: float) -> bool:
     """One transition of ``ge`` from ``bad`` with the uniform draw ``u``."""
     return u >= ge.p_bg if bad else u < ge.p_gb
+
+
+def _sample(
+    samples: list[tuple[float, bool]], t: float, ge: GilbertElliott, slot_s: float, u: float
+) -> bool:
+    """The physical state at ``t`` given the nearest sample in time (stationary draw if none)."""
+    if not samples:
+        return u < ge.pi_b
+    i = bisect.bisect_left(samples, (t, False))
+    near = [samples[j] for j in (i - 1, i) if 0 <= j < len(samples)]
+    t_near, bad_near = min(near, key=lambda x: abs(x[0] - t))
+    return _step(bad_near, ge.advanced(abs(t - t_near) / slot_s), u)
 
 
 def transmit(
@@ -159,33 +189,29 @@ def transmit(
     if not (math.isfinite(extra_delay_s) and extra_delay_s >= 0.0):
         raise ValueError(f"extra_delay_s must be >= 0 s, got {extra_delay_s!r}")
     ov_chain = override.chain if override is not None else None
-    if state.t_s is None:
-        bad = bool(rng.random() < ge_slot.pi_b)
-        ov_bad = bool(ov_chain is not None and rng.random() < ov_chain.pi_b)
-    else:
-        # A packet sent while the last one is still retrying sees the state as it is.
-        k = max(0.0, t - state.t_s) / params.slot_s
-        bad = _step(state.bad, ge_slot.advanced(k), rng.random())
-        ov_bad = state.override_bad
-        if ov_chain is not None:
-            # The override is time-free: one step per attempt (a burst is counted in attempts).
-            ov_bad = _step(ov_bad, ov_chain, rng.random())
-    ge_retry = ge_slot.advanced(params.retry_spacing_s / params.slot_s)
+    samples = list(state.samples)
+    if not samples and state.t_s is not None:
+        samples.append((state.t_s, state.bad))
+    ov_bad = state.override_bad
     physical = override is None or not override.replace
     attempts = 0
     delivered = False
+    t_attempt = t
+    bad = False
     for attempts in range(1, params.retry_limit + 1):
-        if attempts > 1:
-            bad = _step(bad, ge_retry, rng.random())
-            if ov_chain is not None:
-                ov_bad = _step(ov_bad, ov_chain, rng.random())
+        t_attempt = t + (attempts - 1) * params.retry_spacing_s
+        bad = _sample(samples, t_attempt, ge_slot, params.slot_s, rng.random())
+        bisect.insort(samples, (t_attempt, bad))
+        if ov_chain is not None:
+            # The override is time-free: one step per attempt (a burst is counted in attempts).
+            ov_bad = (rng.random() < ov_chain.pi_b if state.t_s is None and attempts == 1
+                      else _step(ov_bad, ov_chain, rng.random()))
         if not ((physical and bad) or ov_bad):
             delivered = True
             break
-    t_state = max(t, state.t_s if state.t_s is not None else t) + (
-        attempts - 1
-    ) * params.retry_spacing_s
-    new_state = LinkState(t_state, bad, ov_bad)
+    latest_t, latest_bad = samples[-1]
+    kept = tuple(x for x in samples[-HISTORY_SAMPLES:] if x[0] >= latest_t - HISTORY_S)
+    new_state = LinkState(latest_t, latest_bad, ov_bad, kept)
     if not delivered:
         return new_state, Delivery(False, math.inf, attempts)
     delay = (attempts - 1) * params.retry_spacing_s + params.t_success_s + extra_delay_s

@@ -165,19 +165,39 @@ def test_deterministic_by_seed_and_class_is_the_pure_function():
         assert got == expected
 
 
-def test_overlapping_transmissions_share_the_state():
-    # A packet sent while the last one is still retrying (t < state time) sees the state as it
-    # is, not re-drawn: from Bad its first attempt is always lost.
-    ge = GilbertElliott.from_pi_b(0.01, 0.5)
-    busy = LinkState(t_s=10.0, bad=True)
+def test_overlapping_transmissions_share_the_fade():
+    # A packet sent while an earlier one is still retrying through a Bad spell samples the
+    # channel at its own time, next to the earlier attempts: it meets the same fade. (Before,
+    # it took the earlier packet's end state, from the future and usually Good: D measured
+    # 4.5 % loss against the model's 17.6 % at 4 ms spacing.) Slow chain: a Bad spell lasts
+    # 1 / r = 100 slots, so half a slot away the state is still Bad with P ~ 0.995.
+    ge = GilbertElliott.from_pi_b(0.01, 0.01)
+    busy = LinkState(t_s=10.0, bad=True, samples=((10.0, True),))
+    lost_first = 0
     for seed in range(50):
-        state, out = transmit(busy, 9.5, ge, PARAMS, np.random.default_rng(seed))
-        assert out.attempts >= 2
-        assert state.t_s == pytest.approx(10.0 + (out.attempts - 1) * PARAMS.retry_spacing_s)
-    # long after, the state is re-drawn from the chain: mostly Good, delivered first time
+        state, out = transmit(busy, 10.0 - 0.5 * PARAMS.slot_s, ge, PARAMS,
+                              np.random.default_rng(seed))
+        lost_first += out.attempts >= 2
+        assert state.t_s >= 10.0  # history keeps the latest sample
+        assert list(state.samples) == sorted(state.samples)
+    assert lost_first >= 45
+    # long after (>> 1/(p+r) slots) the state is re-drawn from the chain: mostly Good
     firsts = [transmit(busy, 20.0, ge, PARAMS, np.random.default_rng(s))[1].attempts == 1
               for s in range(50)]
     assert sum(firsts) >= 45
+
+
+def test_back_to_back_packets_keep_the_marginal_loss():
+    # Packets 4 ms apart overlap each other's retries. Each one's marginal loss must still be
+    # the model's (correlation changes the variance, not the mean). Tolerance: 25 % relative,
+    # since neighbouring packets share fades (effective sample size ~ packets / burst length).
+    d_m, v_mps = 900.0, 30.0
+    bound = delay_bound(d_m, v_mps, PARAMS)
+    link = GilbertElliottLink(PARAMS, np.random.default_rng(11))
+    n = 20000
+    lost = sum(not link.transmit(0.004 * i, d_m, v_mps).delivered for i in range(n))
+    assert bound.p_loss > 0.05  # the geometry is lossy enough to test anything
+    assert abs(lost / n - bound.p_loss) <= 0.25 * bound.p_loss
 
 
 def test_bad_inputs():

@@ -171,7 +171,8 @@ class ControllerGains:
 
 def _vec(name: str, value: ArrayLike, n: int) -> NDArray[np.float64]:
     arr = np.array(value, dtype=float)
-    if arr.shape != (n,) or not np.all(np.isfinite(arr)):
+    # math.isfinite over a short list is ~5x cheaper than np.isfinite(...).all() here.
+    if arr.shape != (n,) or not all(map(math.isfinite, arr.tolist())):
         raise ValueError(f"{name} must be {n} finite numbers, got {value!r}")
     arr.setflags(write=False)
     return arr
@@ -198,7 +199,7 @@ class VehicleEstimate:
         object.__setattr__(self, "p_m", _vec("p_m", self.p_m, 3))
         object.__setattr__(self, "v_mps", _vec("v_mps", self.v_mps, 3))
         q = _vec("q_wxyz", self.q_wxyz, 4)
-        n = float(np.linalg.norm(q))
+        n = math.sqrt(float(q.dot(q)))
         if n < 0.5:
             raise ValueError(f"q_wxyz must be a (near-)unit quaternion, got {q}")
         object.__setattr__(self, "q_wxyz", _vec("q_wxyz", q / n, 4))
@@ -501,13 +502,14 @@ class FlatnessController:
         g, prm = self.gains, self.params
         t = float(t)
         rows = np.asarray(ref, dtype=float)
-        if rows.shape != (5, 3) or not np.all(np.isfinite(rows)):
-            raise ValueError(f"ref must be a finite (5, 3) array p, v, a, j, s; got {rows.shape}")
-        if not all(math.isfinite(x) for x in (t, yaw_rad, yaw_rate_radps, yaw_acc_radps2)):
-            raise ValueError("t and the yaw reference must be finite")
+        if rows.shape != (5, 3):
+            raise ValueError(f"ref must be a (5, 3) array p, v, a, j, s; got {rows.shape}")
+        (pr, vr, ar, jr, sr) = rows.tolist()
+        if not all(map(math.isfinite, (*pr, *vr, *ar, *jr, *sr, t, yaw_rad, yaw_rate_radps,
+                                       yaw_acc_radps2))):
+            raise ValueError("ref, t and the yaw reference must be finite")
         if ctrl_state.t_s is not None and t < ctrl_state.t_s:
             raise ValueError(f"t={t} is before the last step t_s={ctrl_state.t_s}")
-        (pr, vr, ar, jr, sr) = rows.tolist()
         p, v = est.p_m.tolist(), est.v_mps.tolist()
         qw, qx, qy, qz = est.q_wxyz.tolist()
         wx, wy, wz = est.w_radps.tolist()

@@ -12,9 +12,12 @@ Dynamics (thesis (1.9) for the rotor limits; allocation in ``onboard.vehicle_par
     dq/dt   = q * (0, w) / 2
     dn/dt   = (sat(n_cmd) - n) / tau_m
 
-integrated with a fixed-step RK4 (1 kHz by default) with the command held over a step. The
-integrator works on plain Python floats: at this size numpy's per-call overhead is larger
-than the arithmetic (see docs/vehicle.md for the measured step cost).
+integrated at a fixed step (1 kHz by default) with the command held over the step: the
+rotor lag, linear with a held input, is solved exactly (``n(t) = u + (n0 - u) e^(-t/tau_m)``)
+and the rigid body (p, v, q, w) takes a classic RK4 step with the rotor thrusts and
+moments of that exact solution at the RK4 stage times. The integrator works on plain
+Python floats: at this size numpy's per-call overhead is larger than the arithmetic
+(see docs/vehicle.md for the measured step cost).
 
 Two command types fly the vehicle:
 
@@ -50,13 +53,15 @@ __all__ = [
 ]
 
 _ABS_TOL_DT = 1e-9  # durations within this of a whole number of steps count as whole [s]
+_ZERO13 = [0.0] * 13
 
 
 def _frozen_array(name: str, value: ArrayLike, shape: tuple[int, ...]) -> NDArray[np.float64]:
     arr = np.array(value, dtype=float)
     if arr.shape != shape:
         raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    # math.isfinite over a short list is ~5x cheaper than np.isfinite(...).all() here.
+    if not all(map(math.isfinite, arr.ravel().tolist())):
         raise ValueError(f"{name} must be finite, got {arr}")
     arr.setflags(write=False)
     return arr
@@ -96,11 +101,12 @@ class QuadState:
         for name, shape in (("p_m", (3,)), ("v_mps", (3,)), ("w_radps", (3,)),
                             ("rotor_radps", (4,))):
             object.__setattr__(self, name, _frozen_array(name, getattr(self, name), shape))
-        q = np.array(self.q_wxyz, dtype=float)
-        if q.shape != (4,) or not np.all(np.isfinite(q)) or np.linalg.norm(q) < 0.5:
-            raise ValueError(f"q_wxyz must be a finite (near-)unit quaternion (4,), got {q}")
-        object.__setattr__(self, "q_wxyz", _frozen_array("q_wxyz", q / np.linalg.norm(q), (4,)))
-        if np.any(self.rotor_radps < 0.0):
+        q = _frozen_array("q_wxyz", self.q_wxyz, (4,))
+        n = math.sqrt(float(q.dot(q)))
+        if n < 0.5:
+            raise ValueError(f"q_wxyz must be a (near-)unit quaternion (w, x, y, z), got {q}")
+        object.__setattr__(self, "q_wxyz", _frozen_array("q_wxyz", q / n, (4,)))
+        if min(self.rotor_radps.tolist()) < 0.0:
             raise ValueError(f"rotor_radps must be >= 0, got {self.rotor_radps}")
 
     @classmethod
@@ -296,6 +302,8 @@ class Quadrotor:
         self._inertia = tuple(float(j) for j in params.inertia_kgm2)
         self._drag = tuple(float(c) for c in params.drag_n_per_mps)
         self._inv_tau = 1.0 / float(params.tau_m_s)
+        self._e_half = math.exp(-0.5 * self.dt_s / float(params.tau_m_s))
+        self._e_full = math.exp(-self.dt_s / float(params.tau_m_s))
         self._wind_k = float(wind.drag_n_per_mps) if wind is not None else 0.0
 
     # ---- public API ----------------------------------------------------------------------
@@ -338,33 +346,35 @@ class Quadrotor:
         on_ground = state.on_ground
         crashed = False
         dt = self.dt_s
+        h = 0.5 * dt
+        e_half, e_full = self._e_half, self._e_full
         n_lo, n_hi = p.rotor_min_radps, p.rotor_max_radps
         rotor_fixed = None
         if isinstance(command, RotorCommand):
             rotor_fixed = [min(max(float(c), n_lo), n_hi) for c in command.rotor_radps]
         elif not isinstance(command, AttitudeCommand):
             raise TypeError(f"command must be RotorCommand or AttitudeCommand, got {command!r}")
-        f = self._f
+        g, wrench = self._g, self._wrench
+        r13 = range(13)
+        c = dt / 6.0
         for k in range(n):
-            tk = t + k * dt
             u = rotor_fixed if rotor_fixed is not None else self._rotor_cmd(x, command)
-            w_air = self._air(tk, x)
-            k1 = f(x, u, w_air)
-            x2 = [a + 0.5 * dt * b for a, b in zip(x, k1, strict=True)]
-            k2 = f(x2, u, w_air)
-            x3 = [a + 0.5 * dt * b for a, b in zip(x, k2, strict=True)]
-            k3 = f(x3, u, w_air)
-            x4 = [a + dt * b for a, b in zip(x, k3, strict=True)]
-            k4 = f(x4, u, w_air)
-            x = [a + dt / 6.0 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
-                 for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=True)]
+            w_air = self._air(t + k * dt, x)
+            n0 = x[13:17]
+            n_half = [u[i] + (n0[i] - u[i]) * e_half for i in range(4)]
+            n_full = [u[i] + (n0[i] - u[i]) * e_full for i in range(4)]
+            w_half = wrench(n_half)
+            k1 = g(x, _ZERO13, 0.0, wrench(n0), w_air)
+            k2 = g(x, k1, h, w_half, w_air)
+            k3 = g(x, k2, h, w_half, w_air)
+            k4 = g(x, k3, dt, wrench(n_full), w_air)
+            x = [x[i] + c * (k1[i] + 2.0 * (k2[i] + k3[i]) + k4[i]) for i in r13]
             qn = 1.0 / math.sqrt(x[6] * x[6] + x[7] * x[7] + x[8] * x[8] + x[9] * x[9])
             x[6] *= qn
             x[7] *= qn
             x[8] *= qn
             x[9] *= qn
-            for i in range(13, 17):
-                x[i] = min(max(x[i], n_lo), n_hi)
+            x.extend(min(max(v, n_lo), n_hi) for v in n_full)
             if x[2] <= 0.0:
                 crashed = self._touch_down(x, on_ground)
                 on_ground = True
@@ -393,25 +403,29 @@ class Quadrotor:
             x[13:17] = [self.params.rotor_min_radps] * 4
         return crashed
 
-    def _f(self, x: list[float], u: list[float], w_air: tuple[float, float, float]) -> list[float]:
-        """Right-hand side of the dynamics on plain floats (the hot path)."""
-        _, _, _, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, n1, n2, n3, n4 = x
+    def _wrench(self, rotor: list[float]) -> tuple[float, float, float, float]:
+        """Collective thrust [N] and body torque [N m] of rotor speeds (allocation, FLU)."""
         k_eta = self._k_eta
+        n1, n2, n3, n4 = rotor
         f1, f2, f3, f4 = k_eta * n1 * n1, k_eta * n2 * n2, k_eta * n3 * n3, k_eta * n4 * n4
-        thrust = f1 + f2 + f3 + f4
         d = self._lever
-        tx = d * (-f1 + f2 + f3 - f4)
-        ty = d * (-f1 + f2 - f3 + f4)
-        tz = self._kappa * (-f1 - f2 + f3 + f4)
+        return (f1 + f2 + f3 + f4, d * (-f1 + f2 + f3 - f4), d * (-f1 + f2 - f3 + f4),
+                self._kappa * (-f1 - f2 + f3 + f4))
+
+    def _g(self, x: list[float], k: list[float], h: float,
+           wrench: tuple[float, float, float, float],
+           w_air: tuple[float, float, float]) -> list[float]:
+        """Rigid-body right-hand side (13 states p, v, q, w) at the RK4 stage ``x + h k``.
+
+        Plain floats, the stage formed while unpacking: this is the hot path.
+        """
+        vx, vy, vz = x[3] + h * k[3], x[4] + h * k[4], x[5] + h * k[5]
+        qw, qx, qy, qz = x[6] + h * k[6], x[7] + h * k[7], x[8] + h * k[8], x[9] + h * k[9]
+        wx, wy, wz = x[10] + h * k[10], x[11] + h * k[11], x[12] + h * k[12]
+        thrust, tx, ty, tz = wrench
         # Rotation matrix entries; the third column is the body z axis in the world.
-        r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
-        r01 = 2.0 * (qx * qy - qw * qz)
         r02 = 2.0 * (qx * qz + qw * qy)
-        r10 = 2.0 * (qx * qy + qw * qz)
-        r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
         r12 = 2.0 * (qy * qz - qw * qx)
-        r20 = 2.0 * (qx * qz - qw * qy)
-        r21 = 2.0 * (qy * qz + qw * qx)
         r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
         m = self._mass
         fx, fy, fz = thrust * r02, thrust * r12, thrust * r22 - m * GRAVITY_MPS2
@@ -421,6 +435,12 @@ class Quadrotor:
             fy += k * (w_air[1] - vy)
             fz += k * (w_air[2] - vz)
         if self.drag:
+            r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
+            r01 = 2.0 * (qx * qy - qw * qz)
+            r10 = 2.0 * (qx * qy + qw * qz)
+            r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
+            r20 = 2.0 * (qx * qz - qw * qy)
+            r21 = 2.0 * (qy * qz + qw * qx)
             ax_, ay_, az_ = vx - w_air[0], vy - w_air[1], vz - w_air[2]
             dx, dy, dz = self._drag
             bx = dx * (r00 * ax_ + r10 * ay_ + r20 * az_)
@@ -431,10 +451,6 @@ class Quadrotor:
             fz -= r20 * bx + r21 * by + r22 * bz
         jx, jy, jz = self._inertia
         # Euler's equation: J dw/dt = tau - w x (J w).
-        dwx = (tx - (wy * jz * wz - wz * jy * wy)) / jx
-        dwy = (ty - (wz * jx * wx - wx * jz * wz)) / jy
-        dwz = (tz - (wx * jy * wy - wy * jx * wx)) / jz
-        inv_tau = self._inv_tau
         return [
             vx, vy, vz,
             fx / m, fy / m, fz / m,
@@ -442,10 +458,16 @@ class Quadrotor:
             0.5 * (qw * wx + qy * wz - qz * wy),
             0.5 * (qw * wy - qx * wz + qz * wx),
             0.5 * (qw * wz + qx * wy - qy * wx),
-            dwx, dwy, dwz,
-            (u[0] - n1) * inv_tau, (u[1] - n2) * inv_tau,
-            (u[2] - n3) * inv_tau, (u[3] - n4) * inv_tau,
+            (tx - (wy * jz * wz - wz * jy * wy)) / jx,
+            (ty - (wz * jx * wx - wx * jz * wz)) / jy,
+            (tz - (wx * jy * wy - wy * jx * wx)) / jz,
         ]
+
+    def _f(self, x: list[float], u: list[float], w_air: tuple[float, float, float]) -> list[float]:
+        """Full 17-state right-hand side (rigid body and rotor lag), for :meth:`derivative`."""
+        inv_tau = self._inv_tau
+        return self._g(x, _ZERO13, 0.0, self._wrench(x[13:17]), w_air) + [
+            (u[i] - x[13 + i]) * inv_tau for i in range(4)]
 
     def _rotor_cmd(self, x: list[float], command: Command) -> list[float]:
         """Rotor speed commands for ``command`` in state ``x`` (the built-in autopilot)."""
@@ -494,5 +516,13 @@ def _to_list(s: QuadState) -> list[float]:
 
 
 def _from_list(x: list[float], crashed: bool, on_ground: bool) -> QuadState:
-    return QuadState(np.array(x[0:3]), np.array(x[3:6]), np.array(x[6:10]),
-                     np.array(x[10:13]), np.array(x[13:17]), crashed, on_ground)
+    """QuadState from the integrator's floats, skipping validation (values are its own)."""
+    s = object.__new__(QuadState)
+    for name, a, b in (("p_m", 0, 3), ("v_mps", 3, 6), ("q_wxyz", 6, 10), ("w_radps", 10, 13),
+                       ("rotor_radps", 13, 17)):
+        arr = np.array(x[a:b])
+        arr.setflags(write=False)
+        object.__setattr__(s, name, arr)
+    object.__setattr__(s, "crashed", crashed)
+    object.__setattr__(s, "on_ground", on_ground)
+    return s

@@ -320,3 +320,16 @@ def test_a_truncated_real_run_is_analysed(sim_run, tmp_path: Path) -> None:
         lost = m.losses["give_way"]
         assert not lost["complete"] and lost["good_bytes"] <= cut
         write_outputs(m, tmp_path / "out", plots=False)
+
+
+EXAMPLE_RUN = Path(__file__).resolve().parents[1] / "flight_logs" / "examples" / "relay_6s"
+
+
+@pytest.mark.skipif(not EXAMPLE_RUN.is_dir(), reason="example run not in this checkout")
+def test_the_shipped_example_run_is_consistent(tmp_path: Path) -> None:
+    """The example (written by the simulator) still reads and matches its summary."""
+    m = analyze(EXAMPLE_RUN)
+    assert m.summary_consistent, [c for c in m.checks if not c.ok]
+    assert all(v["describe"] == "complete" for v in m.losses.values())
+    assert m.actuation["give_way"]["thrust_norm"]["max"] < 1.0
+    assert main(["analyze", str(EXAMPLE_RUN), "--out", str(tmp_path), "--no-plots"]) == 0

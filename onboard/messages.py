@@ -30,25 +30,73 @@ an argument.
 
 from __future__ import annotations
 
-import base64
-import binascii
 import enum
 import math
-import os
-import secrets
-import stat
 import struct
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from itertools import pairwise
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from cryptography.exceptions import InvalidTag
-from cryptography.hazmat.primitives import hashes
 from cryptography.hazmat.primitives.ciphers.aead import ChaCha20Poly1305
-from cryptography.hazmat.primitives.kdf.hkdf import HKDF
+
+# The keys and the window are part of this module's link API (listed in __all__ below).
+from onboard.link_crypto import (
+    KEY_BYTES,
+    MAX_COUNTER,
+    MAX_ID,
+    REPLAY_WINDOW,
+    KeyFileError,
+    LinkKeys,
+    ReplayWindow,
+    counter_start_from_unix_ns,
+    derive_direction_key,
+    generate_psk,
+    load_psk,
+    write_psk,
+)
+from onboard.link_crypto import check_int as _check_int
+
+__all__ = [
+    "Ack",
+    "Codec",
+    "DecodeError",
+    "DecodeResult",
+    "FLOAT32_REL_ERROR",
+    "HEADER_BYTES",
+    "Heartbeat",
+    "KEY_BYTES",
+    "KeyFileError",
+    "LinkKeys",
+    "MAX_ATTEMPT",
+    "MAX_COUNTER",
+    "MAX_DATAGRAM_BYTES",
+    "MAX_DEGREE",
+    "MAX_ID",
+    "MAX_SCHEDULE",
+    "MAX_SEQ",
+    "MIN_DATAGRAM_BYTES",
+    "Message",
+    "MessageKind",
+    "MessageTooLarge",
+    "NoKeyError",
+    "REPLAY_WINDOW",
+    "ReplayWindow",
+    "Request",
+    "StandOnData",
+    "TAG_BYTES",
+    "TrajectorySegment",
+    "WIRE_VERSION",
+    "counter_start_from_unix_ns",
+    "decode_payload",
+    "derive_direction_key",
+    "encode_payload",
+    "generate_psk",
+    "load_psk",
+    "write_psk",
+]
 
 if TYPE_CHECKING:  # only for annotations; see StandOnData.trajectory for the runtime import
     from onboard.trajectory import Trajectory
@@ -56,17 +104,13 @@ if TYPE_CHECKING:  # only for annotations; see StandOnData.trajectory for the ru
 WIRE_VERSION = 1
 """Wire format version; a receiver refuses any other (``bad_version``)."""
 
-KEY_BYTES = 32
 TAG_BYTES = 16
 # Ethernet/Wi-Fi MTU 1500 minus IPv4 (20) and UDP (8) headers: a larger datagram would be
 # fragmented, and on a lossy link losing any fragment loses the datagram.
 MAX_DATAGRAM_BYTES = 1472
-REPLAY_WINDOW = 64
 MAX_SCHEDULE = 64
 MAX_DEGREE = 15
-MAX_ID = 0xFFFF
 MAX_SEQ = 0xFFFFFFFF
-MAX_COUNTER = 0xFFFFFFFFFFFFFFFF
 MAX_ATTEMPT = 15
 FLOAT32_REL_ERROR = 2.0**-24
 """Relative rounding error of a float32 field (half an ulp): positions sent relative to
@@ -78,7 +122,6 @@ MIN_DATAGRAM_BYTES = HEADER_BYTES + TAG_BYTES
 _NONCE = struct.Struct(">IQ")  # sender id (4 B) || counter (8 B), the reliability.md nonce
 _FLAG_ACK_REQUESTED = 0x01
 _ATTEMPT_SHIFT = 4
-_HKDF_SALT = b"giveway inter-agent link v1"
 
 _SSD_HEAD = struct.Struct("<IB3d3f3fB")  # reply_to, flags, p_m, v_mps, a_mps2, n_segments
 _SEG_HEAD = struct.Struct("<ddB")  # t0_s, t1_s, degree
@@ -115,10 +158,6 @@ class DecodeError(enum.Enum):
     among malformed payloads; the fuzz tests expect none."""
 
 
-class KeyFileError(ValueError):
-    """A key file is missing, unreadable by policy, or does not hold a usable key."""
-
-
 class MessageTooLarge(ValueError):
     """The encoded message would not fit in :data:`MAX_DATAGRAM_BYTES`."""
 
@@ -128,12 +167,6 @@ class NoKeyError(RuntimeError):
 
 
 # --------------------------------------------------------------------------- messages
-
-
-def _check_int(name: str, value: Any, lo: int, hi: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or not lo <= value <= hi:
-        raise ValueError(f"{name} must be an integer in [{lo}, {hi}], got {value!r}")
-    return int(value)
 
 
 def _check_time(name: str, value: Any) -> float:
@@ -426,151 +459,6 @@ def decode_payload(kind: MessageKind, sender_id: int, seq: int, t_send_s: float,
     if len(payload) != _HEARTBEAT.size:
         raise ValueError("Heartbeat payload size")
     return Heartbeat(sender_id, seq, t_send_s, *_HEARTBEAT.unpack(payload))
-
-
-# ---------------------------------------------------------------- anti-replay window
-
-
-@dataclass(frozen=True, slots=True)
-class ReplayWindow:
-    """Sliding anti-replay window over 64-bit counters (RFC 4303 section 3.4.3 / RFC 6479).
-
-    ``top`` is the highest counter accepted so far (-1 before the first); bit ``i`` of
-    ``bitmap`` is set when counter ``top - i`` was accepted. A counter above ``top`` slides
-    the window; one within ``size`` below it is accepted once; older ones are refused, so
-    reordering by fewer than ``size`` datagrams is tolerated.
-    """
-
-    top: int = -1
-    bitmap: int = 0
-    size: int = REPLAY_WINDOW
-
-    def accepts(self, counter: int) -> bool:
-        """True when ``counter`` is new (neither seen nor older than the window)."""
-        if counter > self.top:
-            return True
-        age = self.top - counter
-        return age < self.size and not (self.bitmap >> age) & 1
-
-    def update(self, counter: int) -> ReplayWindow:
-        """The window after accepting ``counter`` (call only when :meth:`accepts`)."""
-        mask = (1 << self.size) - 1
-        if counter > self.top:
-            shift = counter - self.top
-            bitmap = ((self.bitmap << shift) | 1) & mask if shift < self.size else 1
-            return ReplayWindow(counter, bitmap, self.size)
-        return ReplayWindow(self.top, self.bitmap | (1 << (self.top - counter)), self.size)
-
-
-# ------------------------------------------------------------------------------ keys
-
-
-def derive_direction_key(psk: bytes, src_id: int, dst_id: int) -> bytes:
-    """HKDF-SHA256 key for datagrams from ``src_id`` to ``dst_id`` (32 bytes)."""
-    info = b"direction" + struct.pack(">HH", src_id, dst_id)
-    return HKDF(algorithm=hashes.SHA256(), length=KEY_BYTES, salt=_HKDF_SALT, info=info).derive(psk)
-
-
-@dataclass(frozen=True, slots=True)
-class LinkKeys:
-    """The two direction keys of one agent; ``None`` keys mean the link is closed.
-
-    Build with :meth:`from_psk` (or :meth:`closed`); ``repr`` never shows key bytes.
-    """
-
-    local_id: int
-    peer_id: int
-    tx_key: bytes | None = field(default=None, repr=False)
-    rx_key: bytes | None = field(default=None, repr=False)
-
-    def __post_init__(self) -> None:
-        _check_int("local_id", self.local_id, 0, MAX_ID)
-        _check_int("peer_id", self.peer_id, 0, MAX_ID)
-        if self.local_id == self.peer_id:
-            # Equal ids would give both directions the same key and reopen reflection.
-            raise ValueError(f"local_id and peer_id must differ, both are {self.local_id}")
-        for name in ("tx_key", "rx_key"):
-            key = getattr(self, name)
-            if key is not None and (len(key) != KEY_BYTES or not any(key)):
-                raise ValueError(f"{name} must be {KEY_BYTES} bytes and not all zero")
-
-    @classmethod
-    def from_psk(cls, psk: bytes, local_id: int, peer_id: int) -> LinkKeys:
-        """Direction keys from the pre-shared key; an all-zero key is refused (ValueError)."""
-        if not isinstance(psk, bytes | bytearray) or len(psk) != KEY_BYTES:
-            raise ValueError(f"pre-shared key must be {KEY_BYTES} bytes")
-        if not any(psk):
-            raise ValueError("pre-shared key is all zero: refused (fail closed)")
-        psk = bytes(psk)
-        return cls(local_id, peer_id, derive_direction_key(psk, local_id, peer_id),
-                   derive_direction_key(psk, peer_id, local_id))
-
-    @classmethod
-    def closed(cls, local_id: int, peer_id: int) -> LinkKeys:
-        """Keys of an agent that has none: its codec accepts nothing and sends nothing."""
-        return cls(local_id, peer_id)
-
-    @property
-    def is_open(self) -> bool:
-        return self.tx_key is not None and self.rx_key is not None
-
-
-def generate_psk() -> bytes:
-    """A fresh 32-byte pre-shared key from the operating system's CSPRNG."""
-    return secrets.token_bytes(KEY_BYTES)
-
-
-def _parse_key_text(text: str, where: str) -> bytes:
-    lines = [ln.split("#", 1)[0].strip() for ln in text.splitlines()]
-    body = "".join(ln for ln in lines if ln)
-    try:
-        key = bytes.fromhex(body) if len(body) == 2 * KEY_BYTES else base64.b64decode(
-            body, validate=True)
-    except (ValueError, binascii.Error) as exc:
-        raise KeyFileError(f"{where}: not hex or base64") from exc
-    if len(key) != KEY_BYTES:
-        raise KeyFileError(f"{where}: key must be {KEY_BYTES} bytes, got {len(key)}")
-    if not any(key):
-        raise KeyFileError(f"{where}: key is all zero (refused, fail closed)")
-    return key
-
-
-def load_psk(path: str | os.PathLike[str], *, allow_insecure_permissions: bool = False) -> bytes:
-    """Read a pre-shared key file: 64 hex digits or base64 of 32 bytes; ``#`` comments.
-
-    The file must not be readable or writable by group or others (like ssh keys), unless
-    ``allow_insecure_permissions`` is set. Raises :class:`KeyFileError` naming the path.
-    """
-    p = Path(path)
-    try:
-        st = p.stat()
-        text = p.read_text(encoding="ascii")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise KeyFileError(f"{p}: cannot read key file ({exc})") from exc
-    if not allow_insecure_permissions and os.name == "posix" and st.st_mode & 0o077:
-        raise KeyFileError(
-            f"{p}: permissions {stat.filemode(st.st_mode)} let others read the key; "
-            f"run chmod 600 {p}"
-        )
-    return _parse_key_text(text, str(p))
-
-
-def write_psk(path: str | os.PathLike[str], psk: bytes) -> None:
-    """Write ``psk`` as hex to a new file with mode 0600 (refuses to overwrite)."""
-    _parse_key_text(psk.hex(), "psk")  # same checks as on loading
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-    with os.fdopen(fd, "w", encoding="ascii") as f:
-        f.write("# giveway inter-agent pre-shared key (32 bytes, hex)\n" + psk.hex() + "\n")
-
-
-def counter_start_from_unix_ns(unix_time_ns: int) -> int:
-    """Initial AEAD counter for a boot at ``unix_time_ns`` (e.g. ``time.time_ns()``).
-
-    Counting on from the boot time in nanoseconds never reuses a nonce across reboots as
-    long as the wall clock does not step back and fewer than 1e9 datagrams are sent per
-    second; the receiver's window sees the jump as a forward slide.
-    """
-    return _check_int("unix_time_ns", unix_time_ns, 0, MAX_COUNTER // 2)
 
 
 # ------------------------------------------------------------------------------ codec

@@ -285,6 +285,11 @@ def _role_of(text: str | None) -> str | None:
     return STAND_ON if "stand" in t else GIVE_WAY if "give" in t else None
 
 
+def _has_field(log: AgentLog, topic: str, name: str) -> bool:
+    """Whether the first records of ``topic`` carry ``name`` (fields are per topic, stable)."""
+    return log.has(topic) and any(name in r for r in log.topics[topic][:10])
+
+
 def _assign_roles(run: Run) -> tuple[AgentLog | None, AgentLog | None]:
     """Stand-on and give-way logs: by the ``role`` metadata, else the name, else by topic."""
     by_role: dict[str, AgentLog] = {}
@@ -447,7 +452,7 @@ def _tracking(ctx: _Context) -> dict[str, Any] | None:
             continue
         t, p = ctx.column(log, "/state", "t"), ctx.column(log, "/state", "p")
         ref = None
-        if log.has("/setpoint") and any("p_ref" in r for r in log.topics["/setpoint"][:10]):
+        if _has_field(log, "/setpoint", "p_ref"):
             ts, pr = ctx.column(log, "/setpoint", "t"), ctx.column(log, "/setpoint", "p_ref")
             ref = np.column_stack([np.interp(t, ts, pr[:, k]) for k in range(3)])
             source = "/setpoint p_ref"
@@ -473,7 +478,7 @@ def _actuation(ctx: _Context) -> dict[str, Any] | None:
     out: dict[str, Any] = {}
     for log in ctx.logs():
         entry: dict[str, Any] = {}
-        if log.has("/state") and any("q" in r for r in log.topics["/state"][:10]):
+        if _has_field(log, "/state", "q"):
             tilt = tilt_deg(ctx.column(log, "/state", "q"))
             entry["tilt_deg"] = _quantiles(tilt)
             entry["tilt_limit_deg"] = tilt_limit
@@ -622,6 +627,8 @@ def analyze(run_dir: str | Path, ulogs: Sequence[str | Path] = ()) -> Metrics:
     roles = {r: log.agent for r, log in ((STAND_ON, stand_on), (GIVE_WAY, give_way)) if log}
     series = {"paths": {a: (ctx.column(log, "/state", "t"), ctx.column(log, "/state", "p"))
                         for a, log in run.agents.items() if log.has("/state")},
+              "attitude": {a: (ctx.column(log, "/state", "t"), ctx.column(log, "/state", "q"))
+                           for a, log in run.agents.items() if _has_field(log, "/state", "q")},
               "prediction_at_events": _predictions_at_events(give_way, m["events"])}
     return Metrics(
         run_dir=str(run.path),

@@ -186,6 +186,13 @@ def _tracking(metrics: Metrics, out: Path) -> list[Path]:
 
 
 def _ulog(metrics: Metrics, out: Path) -> list[Path]:
+    """Per ULog: altitude (the alignment signal) and tilt, ours against the autopilot's.
+
+    Tilt is the angle between body z and the vertical, the same in NED/FRD and ENU/FLU,
+    so the ULog quaternions need no frame change for it.
+    """
+    from offboard.analysis import tilt_deg
+
     result = []
     paths = metrics.series.get("paths", {})
     for k, u in enumerate(metrics.ulog):
@@ -193,14 +200,24 @@ def _ulog(metrics: Metrics, out: Path) -> list[Path]:
         if not ser or u.get("agent") not in paths:
             continue
         t, p = paths[u["agent"]]
-        fig = Figure(figsize=(9, 3.5), layout="constrained")
-        ax = fig.add_subplot()
+        fig = Figure(figsize=(9, 6), layout="constrained")
+        ax, ax2 = fig.subplots(2, 1, sharex=True)
         ax.plot(*_thin(t, p[:, 2]), lw=1.0, label=f"{u['agent']} /state z")
         pos = ser["position"]
         ax.plot(*_thin(pos["t_s"], pos["p_enu_m"][:, 2]), lw=1.0, ls="--",
                 label=f"ULog altitude (offset {u['offset_s']:+.3f} s)")
-        ax.set(xlabel="t [s]", ylabel="z up [m]", title=f"ULog {Path(u['path']).name} aligned")
+        ax.set(ylabel="z up [m]", title=f"ULog {Path(u['path']).name} aligned")
         ax.legend(loc="best", fontsize=7)
+        q_ours = metrics.series.get("attitude", {}).get(u["agent"])
+        if q_ours is not None:
+            ax2.plot(*_thin(q_ours[0], tilt_deg(q_ours[1])), lw=1.0, label="ours (/state q)")
+        for name, label in (("vehicle_attitude", "ULog attitude"),
+                            ("vehicle_attitude_setpoint", "ULog setpoint")):
+            if name in ser:
+                ax2.plot(*_thin(ser[name]["t_s"], tilt_deg(ser[name]["q_ned_frd"])), lw=1.0,
+                         ls="--", label=label)
+        ax2.set(xlabel="t [s]", ylabel="tilt [deg]")
+        ax2.legend(loc="best", fontsize=7)
         result.append(_save(fig, out / f"ulog_{k}.png"))
     return result
 

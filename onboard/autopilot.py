@@ -801,6 +801,13 @@ class AutopilotLink:
 
     def _decode(self, chunk: bytes) -> list[mavlink.MAVLink_message]:
         self.counters.chunks_in += 1
+        if self._transport is not None and self._transport.datagrams and (
+                not chunk or chunk[0] not in (mavlink.PROTOCOL_MARKER_V2,
+                                              mavlink.PROTOCOL_MARKER_V1)):
+            # A MAVLink datagram starts with a frame: anything else is garbage, dropped
+            # before the (slow, pure-Python) parser sees it.
+            self.counters.malformed_in += 1
+            return []
         try:
             msgs = self._rx.parse_buffer(chunk) or []
         except (mavlink.MAVError, struct.error, ValueError, TypeError, IndexError) as exc:

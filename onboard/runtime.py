@@ -544,6 +544,10 @@ class Runtime:
                                frames_in=link.counters.frames_in,
                                malformed_in=link.counters.malformed_in,
                                phase=out.phase.value)
+                if radio is not None:
+                    rs = radio.stats()
+                    summary.update(radio_received=rs.received, radio_sent=rs.datagrams_sent,
+                                   radio_rejected=sum(rs.decode_errors.values()))
                 if t >= 0.0:
                     logger.log("/loop_stats", t, summary)
                 stats = LoopStats(period, cpu_s0=time.process_time(), wall_s0=time.monotonic())
@@ -609,7 +613,9 @@ def _open_radio(cfg: AgentConfig, clock: RunClock, logger: Any) -> Any:
     codec = Codec(keys, counter_start=counter_start_from_unix_ns(time.time_ns()))
 
     def on_packet(record: dict) -> None:
-        if record.get("t", -1.0) >= 0.0:
+        # Datagrams that fail authentication are counted (radio_rejected in /loop_stats),
+        # not logged one by one: a flood must not fill the log.
+        if record.get("t", -1.0) >= 0.0 and record.get("kind") != "rejected":
             rec = dict(record)
             logger.radio(rec.pop("t"), rec.pop("direction"), rec.pop("kind"), rec.pop("seq"),
                          rec.pop("nbytes"), rec.pop("delivered", None), **rec)

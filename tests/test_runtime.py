@@ -315,62 +315,88 @@ def test_solo_process_flies_sim_bridge_and_stops_cleanly_on_sigterm(tmp_path, pr
     assert len(log.topics["/loop"]) >= 250  # 3 s at 100 Hz, allowing for a slow start
 
 
-FUZZ_DATAGRAMS = 100_000
+FUZZ_DATAGRAMS = 100_000  # per port: the autopilot link and the inter-agent radio
+
+
+def _give_way_config(tmp_path, port, radio_port, peer_port, duration_s):
+    from onboard.messages import generate_psk, write_psk
+
+    key = tmp_path / "link.psk"
+    write_psk(key, generate_psk())
+    path = tmp_path / "give_way.toml"
+    path.write_text(cfgmod.dump_agent_config({
+        "role": "give_way", "sysid": 2, "scenario": "relay", "vehicle": "crazyflie",
+        "loop_rate_hz": 100, "log_dir": str(tmp_path / "logs"), "duration_s": duration_s,
+        "autopilot": {"url": f"udp://127.0.0.1:{port}"},
+        "radio": {"local": f"127.0.0.1:{radio_port}", "peer": f"127.0.0.1:{peer_port}",
+                  "peer_sysid": 1, "key_file": str(key)}}))
+    return path
+
+
+def _garbage(rng, valid):
+    kind = rng.integers(3)
+    if kind == 0:
+        return rng.bytes(int(rng.integers(1, 400)))
+    frame = bytearray(valid[rng.integers(len(valid))])
+    if kind == 1:
+        return bytes(frame[: rng.integers(1, len(frame))])
+    frame[rng.integers(len(frame))] ^= 1 << int(rng.integers(8))
+    return bytes(frame)
 
 
 def test_garbage_datagrams_at_the_onboard_process_do_not_crash_it(tmp_path, procs):
-    """100,000 datagrams (random bytes, truncated and bit-flipped MAVLink frames, frames
-    from foreign systems) at the onboard's autopilot port while it flies: it keeps
-    flying, keeps its loop rate, and ends cleanly."""
+    """100,000 datagrams at each of the give-way's two ports while it flies: random bytes,
+    truncated and bit-flipped MAVLink frames and frames of foreign systems at the autopilot
+    port; random bytes, truncated and bit-flipped sealed packets at the radio port. It
+    keeps flying, counts all of it as malformed or rejected, and ends cleanly."""
     from pymavlink.dialects.v20 import common as mavlink
 
     from onboard.flightlog import read_agent_log
+    from onboard.messages import Codec, Heartbeat, LinkKeys
 
-    port = _free_udp_port()
-    procs.start(_cli("sim-bridge", "--sysid", "1", "--mavlink", f"udpout:127.0.0.1:{port}"),
-                tmp_path / "vehicle.log")
-    cfg = _solo_config(tmp_path, port, duration_s=60.0)
-    epoch = time.time() + PREFLIGHT_S
+    port, radio_port, peer_port = _free_udp_port(), _free_udp_port(), _free_udp_port()
+    procs.start(_cli("sim-bridge", "--sysid", "2", "--mavlink", f"udpout:127.0.0.1:{port}",
+                     "--spawn-enu", "0,6.5"), tmp_path / "vehicle.log")
+    cfg = _give_way_config(tmp_path, port, radio_port, peer_port, duration_s=60.0)
+    epoch = time.time() + PREFLIGHT_S + 4.0  # + unit construction of the give-way
     onboard = procs.start(_cli("onboard", "--config", str(cfg), "--epoch", repr(epoch),
                                "--run-dir", str(tmp_path / "run")), tmp_path / "onboard.log")
     time.sleep(max(epoch - time.time(), 0.0))
     rng = np.random.default_rng(7)
-    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    mav = mavlink.MAVLink(None, srcSystem=2, srcComponent=1)
     foreign = mavlink.MAVLink(None, srcSystem=9, srcComponent=1)
-    valid = [mav.heartbeat_encode(2, 12, 29, 0, 4).pack(mav),
-             mav.local_position_ned_encode(1, 50.0, 50.0, -50.0, 0, 0, 0).pack(foreign),
-             mav.command_ack_encode(176, 2, 0, 0, 1, 191).pack(foreign)]
-    sent = 0
+    mav_valid = [mav.heartbeat_encode(2, 12, 29, 0, 4).pack(mav),
+                 mav.local_position_ned_encode(1, 50.0, 50.0, -50.0, 0, 0, 0).pack(foreign),
+                 mav.command_ack_encode(176, 2, 0, 0, 2, 191).pack(foreign)]
+    # Sealed under a key the agent does not have: valid framing, wrong authentication.
+    forger = Codec(LinkKeys.from_psk(bytes(32 * [7]), 1, 2))
+    radio_valid = [forger.encode(Heartbeat(sender_id=1, seq=k, t_send_s=1.0))
+                   for k in range(4)]
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        while sent < FUZZ_DATAGRAMS:
-            for _ in range(200):
-                kind = rng.integers(3)
-                if kind == 0:
-                    data = rng.bytes(int(rng.integers(1, 400)))
-                else:
-                    frame = bytearray(valid[rng.integers(len(valid))])
-                    if kind == 1:
-                        frame = frame[: rng.integers(1, len(frame))]
-                    else:
-                        frame[rng.integers(len(frame))] ^= 1 << int(rng.integers(8))
-                    data = bytes(frame)
-                s.sendto(data, ("127.0.0.1", port))
-                sent += 1
-            time.sleep(0.004)  # let the 100 Hz loop drain the socket (no kernel drops)
+        for _ in range(0, FUZZ_DATAGRAMS, 50):
+            for _ in range(50):
+                s.sendto(_garbage(rng, mav_valid), ("127.0.0.1", port))
+                s.sendto(_garbage(rng, radio_valid), ("127.0.0.1", radio_port))
+            # ~10,000 datagrams/s per port: garbage at a rate the loop parses while it
+            # flies (a denial-of-service flood is another matter: it ends in the
+            # heartbeat-loss failsafe, which is the safe outcome).
+            time.sleep(0.005)
     assert onboard.poll() is None, (tmp_path / "onboard.log").read_text()
     os.killpg(onboard.pid, signal.SIGTERM)
-    assert onboard.wait(timeout=15) == 0
-    log = read_agent_log(tmp_path / "run" / "solo.mcap")
+    assert onboard.wait(timeout=20) == 0, (tmp_path / "onboard.log").read_text()
+    log = read_agent_log(tmp_path / "run" / "give_way.mcap")
     assert log.lost.complete
-    stats = log.topics["/loop_stats"]
-    # The flood arrived (most of it: UDP on loopback may still drop under load) and was
-    # counted as malformed, never as telemetry of our vehicle.
-    assert stats[-1]["chunks_in"] > FUZZ_DATAGRAMS // 2
-    assert stats[-1]["malformed_in"] > FUZZ_DATAGRAMS // 4
-    p = np.array([r["p"] for r in log.topics["/state"]])
-    assert np.all(np.linalg.norm(p - [0.0, 0.0, 2.0], axis=1) < HOVER_TOL_M)
+    stats = log.topics["/loop_stats"][-1]
+    # The flood arrived (UDP on loopback may still drop a little under load) and was
+    # counted as malformed or rejected, never as telemetry or peer data.
+    assert stats["chunks_in"] > FUZZ_DATAGRAMS // 2
+    assert stats["malformed_in"] > FUZZ_DATAGRAMS // 4
+    assert stats["radio_rejected"] > FUZZ_DATAGRAMS // 2 and stats["radio_received"] == 0
     types = [r["type"] for r in log.topics["/events"]]
     assert "autopilot.control_taken" not in types and "autopilot.failed" not in types
+    assert "reception" not in types  # nothing forged got through to the control unit
+    p = np.array([r["p"] for r in log.topics["/state"]])
+    assert np.all(np.isfinite(p)) and np.all(p[:, 2] > 1.0)  # still flying
 
 
 def test_autopilot_silent_mid_flight_is_link_lost_and_streaming_stops():

@@ -16,8 +16,8 @@ arrays, which :mod:`onboard.trajectory` calls directly in its batched hot paths:
 - :func:`hodograph_points` - control points of the k-th time derivative;
 - :func:`bernstein_product` - product (or inner product) of Bernstein polynomials, e.g.
   ``||d(u)||^2`` of degree ``2m``;
-- :func:`refine_extremum` - branch-and-bound for the minimum or maximum of ``sqrt(f)`` for a
-  non-negative Bernstein polynomial ``f`` (distances, norms of derivatives) to a tolerance.
+- :func:`refine_extrema` - branch-and-bound for the minimum and maximum of ``sqrt(f)`` for
+  a non-negative Bernstein polynomial ``f`` (distances, norms of derivatives) to a tolerance.
 """
 
 from __future__ import annotations
@@ -252,12 +252,29 @@ def refine_extremum(
 ) -> tuple[float, float, float]:
     """Minimum or maximum of ``sqrt(f(t))`` for non-negative Bernstein polynomials ``f``.
 
+    One side of :func:`refine_extrema`; returns ``(value, t_at, bound)`` as described there.
+    """
+    lo, hi = refine_extrema(coeffs, t_lo, t_hi, tol, find_min=not maximize, find_max=maximize)
+    return hi if maximize else lo  # type: ignore[return-value]
+
+
+def refine_extrema(
+    coeffs: ArrayLike,
+    t_lo: ArrayLike,
+    t_hi: ArrayLike,
+    tol: float,
+    find_min: bool = True,
+    find_max: bool = True,
+) -> tuple[tuple[float, float, float] | None, tuple[float, float, float] | None]:
+    """Minimum and maximum of ``sqrt(f(t))`` for non-negative Bernstein polynomials ``f``.
+
     Branch and bound over a batch of pieces, each a polynomial on its own time interval:
     the Bernstein coefficients of a piece bound it from below and above (convex hull), its
     end coefficients are exact values. A piece is dropped when its bound cannot beat the
     best attained value by more than ``tol`` in the ``sqrt`` metric (metres, for squared
     distances); the others are cut into ``REFINE_FANOUT`` parts (one matrix product for the
-    whole batch) until none remains.
+    whole batch) until none remains. The minimum search (on ``f``) and the maximum search
+    (on ``-f``) share one batch, so each round costs one set of numpy calls for both.
 
     Parameters
     ----------
@@ -266,18 +283,16 @@ def refine_extremum(
     t_lo, t_hi : array_like, shape (P,)
         Time interval [s] of each piece.
     tol : float
-        Tolerance of the result in units of ``sqrt(f)``, > 0.
-    maximize : bool
-        Find the maximum instead of the minimum.
+        Tolerance of the results in units of ``sqrt(f)``, > 0.
+    find_min, find_max : bool
+        Which extrema to compute.
 
     Returns
     -------
-    value : float
-        ``sqrt(f(t_at))``: an attained value, within ``tol`` of the true extremum.
-    t_at : float
-        Time [s] where ``value`` is attained (a subdivision point).
-    bound : float
-        Rigorous bound: ``bound <= true min <= value`` (or ``value <= true max <= bound``).
+    minimum, maximum : (value, t_at, bound) or None
+        ``value = sqrt(f(t_at))`` is attained and within ``tol`` of the extremum; ``bound``
+        is rigorous: ``bound <= true min <= value``, ``value <= true max <= bound``.
+        ``None`` for an extremum not asked for.
 
     Notes
     -----
@@ -290,50 +305,68 @@ def refine_extremum(
     c = np.asarray(coeffs, dtype=float)
     if c.ndim != 2 or c.shape[0] == 0:
         raise ValueError(f"coeffs must have shape (P, K) with P >= 1, got {c.shape}")
-    lo = np.asarray(t_lo, dtype=float).ravel()
-    width = np.asarray(t_hi, dtype=float).ravel() - lo
+    signs = [1.0] * find_min + [-1.0] * find_max
+    if not signs:
+        return None, None
+    # Rows [0, n_min) minimise f, rows [n_min, end) minimise -f.
+    g = np.concatenate([sg * c for sg in signs])
+    lo = np.tile(np.asarray(t_lo, dtype=float).ravel(), len(signs))
+    width = np.tile(np.asarray(t_hi, dtype=float).ravel(), len(signs)) - lo
+    n_min = c.shape[0] if find_min else 0
     k = c.shape[1]
     parts = REFINE_FANOUT
     sub = _subdivision_matrix(k - 1, parts)
-    frac = np.arange(parts) / parts
-    # Minimise g = f or g = -f; thresholds on g follow from the sqrt-metric tolerance.
-    if maximize:
-        c = -c
-    best = np.inf
-    t_best = float(lo[0])
-    leftover = np.inf
+    offsets = np.arange(parts) / parts
+    best = [np.inf, np.inf]
+    t_best = [float(lo[0]), float(lo[0])]
+    leftover = [np.inf, np.inf]
     for _ in range(MAX_REFINE_ROUNDS):
-        e0 = c[:, 0]
-        e1 = c[:, -1]
+        e0, e1 = g[:, 0], g[:, -1]
         ends = np.minimum(e0, e1)
-        j = int(ends.argmin())
-        if ends[j] < best:
-            best = float(ends[j])
-            t_best = float(lo[j] if e0[j] <= e1[j] else lo[j] + width[j])
-        if maximize:
-            thr = -((sqrt(max(-best, 0.0)) + tol) ** 2)
-        else:
-            root = sqrt(max(best, 0.0)) - tol
-            if root <= 0.0:
-                break  # no piece can be below 0, which is within tol of best
-            thr = root * root
-        keep = c.min(axis=1) < thr
+        g_lo = g.min(axis=1)
+        keep = np.zeros(g.shape[0], dtype=bool)
+        for grp, (a, b) in enumerate(((0, n_min), (n_min, g.shape[0]))):
+            if b <= a:
+                continue
+            j = a + int(ends[a:b].argmin())
+            if ends[j] < best[grp]:
+                best[grp] = float(ends[j])
+                t_best[grp] = float(lo[j] if e0[j] <= e1[j] else lo[j] + width[j])
+            if grp == 0:
+                root = sqrt(max(best[0], 0.0)) - tol
+                if root <= 0.0:
+                    continue  # nothing is below 0, which is within tol of best: done
+                thr = root * root
+            else:
+                thr = -((sqrt(max(-best[1], 0.0)) + tol) ** 2)
+            keep[a:b] = g_lo[a:b] < thr
         if not keep.any():
             break
-        c = (c[keep] @ sub).reshape(-1, k)
+        n_min = int(keep[:n_min].sum()) * parts
+        g = (g[keep] @ sub).reshape(-1, k)
         width = width[keep] / parts
-        lo = (lo[keep][:, None] + width[:, None] * (frac * parts)).ravel()
+        lo = (lo[keep][:, None] + width[:, None] * (offsets * parts)).ravel()
         width = np.repeat(width, parts)
     else:
-        leftover = float(c.min())
-    sign = -1.0 if maximize else 1.0
-    value = sqrt(max(sign * best, 0.0))
-    bound = max(value - tol, 0.0) if not maximize else value + tol
-    if leftover < np.inf:
-        # Round cap reached (only for pathological input): fall back on the remaining hull.
-        lb = sqrt(max(sign * leftover, 0.0))
-        bound = min(bound, lb) if not maximize else max(bound, lb)
-    return value, t_best, bound
+        # Round cap reached (only for pathological input): keep the remaining hull.
+        if n_min:
+            leftover[0] = float(g[:n_min].min())
+        if g.shape[0] > n_min:
+            leftover[1] = float(g[n_min:].min())
+    results: list[tuple[float, float, float] | None] = [None, None]
+    if find_min:
+        value = sqrt(max(best[0], 0.0))
+        bound = max(value - tol, 0.0)
+        if leftover[0] < np.inf:
+            bound = min(bound, sqrt(max(leftover[0], 0.0)))
+        results[0] = (value, t_best[0], bound)
+    if find_max:
+        value = sqrt(max(-best[1], 0.0))
+        bound = value + tol
+        if leftover[1] < np.inf:
+            bound = max(bound, sqrt(max(-leftover[1], 0.0)))
+        results[1] = (value, t_best[1], bound)
+    return results[0], results[1]
 
 
 class BezierCurve:

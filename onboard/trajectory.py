@@ -24,7 +24,7 @@ from bisect import bisect_right
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
-from math import factorial, isfinite
+from math import comb, factorial, isfinite
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -36,7 +36,7 @@ from onboard.bezier import (
     de_casteljau,
     elevation_matrix,
     hodograph_points,
-    refine_extremum,
+    refine_extrema,
     restrict_points_batch,
 )
 
@@ -530,45 +530,64 @@ class DistanceExtrema:
     d_max_upper_m: float
 
 
-def _window_pieces(traj: Trajectory, edges: FloatArray):
-    """Where each piece ``[edges[i], edges[i+1]]`` lies in ``traj``.
+@lru_cache(maxsize=32)
+def _composition_tables(m: int) -> tuple[FloatArray, np.ndarray, FloatArray]:
+    """Tables for re-expanding midpoint Taylor rows on a sub-interval in Bernstein form.
 
-    Returns the segment control points ``(P, m+1, n)``, the parameter interval ``u_a, u_b``
-    of every piece in its segment, and the masks of the pieces held at the start and end.
-    The pieces must not straddle a breakpoint of ``traj``.
+    ``binom[i, j] = C(i, j)`` (i >= j), ``diff[i, j] = max(i - j, 0)`` and the
+    power-to-Bernstein matrix ``mb[k, j] = C(k, j) / C(m, j)`` (j <= k).
     """
-    a, b = edges[:-1], edges[1:]
-    mid = 0.5 * (a + b)
+    k = np.arange(m + 1)
+    binom = np.array([[comb(i, j) if i >= j else 0 for j in k] for i in k], dtype=float)
+    diff = np.maximum(k[:, None] - k[None, :], 0)
+    mb = np.array([[comb(kk, j) / comb(m, j) if j <= kk else 0.0 for j in k] for kk in k])
+    for arr in (binom, diff, mb):
+        arr.setflags(write=False)
+    return binom, diff, mb
+
+
+def _window_points(traj: Trajectory, edges: FloatArray) -> FloatArray:
+    """Bernstein control points of ``traj`` on every piece between ``edges``, (P, m+1, n).
+
+    The pieces must not straddle a breakpoint of ``traj``; pieces outside ``[t0, t1]`` are
+    the hold at the start or end point. Instead of two de Casteljau subdivisions (2m numpy
+    steps) the piece is re-expanded from the segment's midpoint Taylor rows: with
+    ``x = u - 1/2 = x_0 + w v`` on the piece, ``a_j = sum_i c_i C(i, j) x_0^(i-j) w^j`` are
+    its power coefficients in ``v`` and ``b = M a`` its Bernstein points, a fixed number of
+    batched products whatever the degree. ``|x_0| <= 1/2`` and ``w <= 1`` keep the
+    expansion as well conditioned as the Taylor evaluation (checked against dense
+    sampling in tests/test_trajectory.py).
+    """
+    lo, hi = edges[:-1], edges[1:]
+    mid = 0.5 * (lo + hi)
     s = np.searchsorted(traj._bp, mid, side="right") - 1
     np.clip(s, 0, len(traj._segments) - 1, out=s)
     t_seg = traj._bp[s]
     dur = traj._dur[s]
-    u_a = np.clip((a - t_seg) / dur, 0.0, 1.0)
-    u_b = np.clip((b - t_seg) / dur, 0.0, 1.0)
-    return traj._ctrl[0][s], u_a, u_b, mid <= traj.t0, mid >= traj.t1
+    u_a = np.clip((lo - t_seg) / dur, 0.0, 1.0)
+    u_b = np.clip((hi - t_seg) / dur, 0.0, 1.0)
+    k1, n = traj._m + 1, traj._n
+    binom, diff, mb = _composition_tables(traj._m)
+    powers = np.arange(k1)
+    x0p = (u_a - 0.5)[:, None] ** powers
+    wp = (u_b - u_a)[:, None] ** powers
+    compose = binom * x0p[:, diff] * wp[:, None, :]
+    coef = traj._rows()[s, :n, :] @ compose  # (P, n, K) power coefficients in v
+    out = np.matmul(coef, mb.T).transpose(0, 2, 1)
+    out[mid <= traj.t0] = traj._start
+    out[mid >= traj.t1] = traj._end
+    return out
 
 
 def _relative_curve(a: Trajectory, b: Trajectory, edges: FloatArray) -> FloatArray:
     """Control points of ``a - b`` on every piece between ``edges``, shape (P, m+1, n)."""
     m = max(a._m, b._m)
-    pieces = []
+    out = []
     for traj in (a, b):
-        pts, u_a, u_b, before, after = _window_pieces(traj, edges)
+        pts = _window_points(traj, edges)
         if traj._m < m:
             pts = np.einsum("ij,pjd->pid", elevation_matrix(traj._m, m - traj._m), pts)
-        pieces.append((pts, u_a, u_b, before, after, traj))
-    # One batched de Casteljau call for both trajectories: its cost is per call, not per piece.
-    pts = np.concatenate([p[0] for p in pieces])
-    u_a = np.concatenate([p[1] for p in pieces])
-    u_b = np.concatenate([p[2] for p in pieces])
-    restricted = restrict_points_batch(pts, u_a, u_b)
-    count = len(edges) - 1
-    out = []
-    for i, (_, _, _, before, after, traj) in enumerate(pieces):
-        r = restricted[i * count : (i + 1) * count]
-        r[before] = traj._start
-        r[after] = traj._end
-        out.append(r)
+        out.append(pts)
     return out[0] - out[1]
 
 
@@ -605,8 +624,8 @@ def distance_extrema_bounds(
     edges = np.unique(np.concatenate([[t0, t1], inner[(inner > t0) & (inner < t1)]]))
     d = _relative_curve(a, b, edges)
     sq = bernstein_product(d, d)
-    d_min, t_min, lower = refine_extremum(sq, edges[:-1], edges[1:], tol)
-    d_max, t_max, upper = refine_extremum(sq, edges[:-1], edges[1:], tol, maximize=True)
+    (d_min, t_min, lower), (d_max, t_max, upper) = refine_extrema(  # type: ignore[misc]
+        sq, edges[:-1], edges[1:], tol)
     return DistanceExtrema(d_min, t_min, d_max, t_max, lower, upper)
 
 

@@ -481,8 +481,8 @@ def _channel(d: Mapping, duration: float) -> ChannelSpec:
         if not isinstance(o, Mapping):
             raise ScenarioError(op, "must be a table")
         _no_extra(o, op, {"t0_s", "t1_s", "loss"})
-        t0 = _num(o, "t0_s", op, 0.0, duration)
-        outages.append(Outage(t0, _num(o, "t1_s", op, t0, duration, lo_open=True),
+        t0 = _num(o, "t0_s", op, 0.0, DURATION_MAX_S)
+        outages.append(Outage(t0, _num(o, "t1_s", op, t0, DURATION_MAX_S, lo_open=True),
                               _num(o, "loss", op, 0.0, 1.0, 1.0)))
     return ChannelSpec(
         file=_str(d, "file", p, "default"),

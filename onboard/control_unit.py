@@ -46,7 +46,7 @@ from onboard.events import (
     schedule_next,
 )
 from onboard.messages import Request, StandOnData
-from onboard.prediction import InclusionSet, MotionLimits, StandOnSample, predict
+from onboard.prediction import InclusionSet, MotionLimits, StandOnSample, predict, speed_ball
 
 # --------------------------------------------------------------------------- interfaces
 
@@ -207,10 +207,6 @@ def _tau(est: Any) -> float:
     return min(float(est.tau_max_s), TAU_CAP_S)
 
 
-def _traj_changed(a: Any, b: Any) -> bool:
-    return a is not b
-
-
 def shift_trajectory(traj: Any, offset_s: float) -> Any:
     """``traj`` with every segment moved by ``offset_s`` [s] (sender clock -> own clock)."""
     if offset_s == 0.0:
@@ -361,6 +357,9 @@ class GiveWayConfig:
         Extra margin of proactive plans against the communicated ``w_S`` [m].
     proactive_horizon_s : float
         Longest horizon of proactive plans (and their rejoin) [s].
+    emit_prediction : bool
+        Put ``P_S(t)`` into every :class:`StepOutput` (for ``/prediction``); off saves
+        ~40 us per step when nothing logs it.
     """
 
     agent_id: int
@@ -376,6 +375,7 @@ class GiveWayConfig:
     ideal: bool = False
     proactive_margin_m: float = 0.3
     proactive_horizon_s: float = 25.0
+    emit_prediction: bool = True
 
 
 @dataclass(frozen=True, slots=True)
@@ -401,6 +401,12 @@ class GiveWayState:
         A request is waiting for its reply.
     delay : object
         Last delay estimate (``tau_max_s``).
+    delay_state : object
+        State of the delay estimator D.
+    rtts_s : tuple of float
+        Last observed request-to-answer times [s] (own clock), newest last.
+    reacted_t_s, reacted_on_s : float
+        Time of the last reactive change and the sample it reacted on.
     """
 
     trajectory: Any
@@ -413,6 +419,7 @@ class GiveWayState:
     outstanding: bool
     delay: Any
     delay_state: Any = None
+    rtts_s: tuple[float, ...] = ()
     reacted_t_s: float = -math.inf
     reacted_on_s: float = -math.inf
 
@@ -437,10 +444,13 @@ def _contingency_planner(cfg: GiveWayConfig, sample: StandOnSample):
     return plan
 
 
-def _schedule(cfg: GiveWayConfig, st: GiveWayState, t: float, traj: Any) -> Schedule:
-    t_last = st.requests[-1][1] if st.requests else -math.inf
-    return schedule_next(st.sample, cfg.standon_limits, traj, t, _tau(st.delay), t_last,
-                         cfg.events, _contingency_planner(cfg, st.sample))
+def _schedule(cfg: GiveWayConfig, sample: StandOnSample, requests: tuple, answer_s: float,
+              t: float, traj: Any) -> Schedule:
+    t_last = requests[-1][1] if requests else -math.inf
+    # schedule_next leads by 2 tau + latency; express the answer bound in that form.
+    tau_eff = max(0.5 * (answer_s - cfg.events.latency_s), 0.0)
+    return schedule_next(sample, cfg.standon_limits, traj, t, tau_eff, t_last,
+                         cfg.events, _contingency_planner(cfg, sample))
 
 
 def _band_ok(cfg: GiveWayConfig, traj: Any, other: Any, t0: float, t1: float) -> bool:
@@ -455,15 +465,34 @@ def _band_ok(cfg: GiveWayConfig, traj: Any, other: Any, t0: float, t1: float) ->
     return d_min >= cfg.events.s_min_m + 0.5 * e and d_max <= cfg.events.s_max_m - 0.5 * e
 
 
-def _accept_sample(cfg: GiveWayConfig, st: GiveWayState, msg: StandOnData, t_rx: float
-                   ) -> StandOnSample | None:
-    req = dict(st.requests)
+def _accept_sample(cfg: GiveWayConfig, current: StandOnSample, requests: tuple,
+                   msg: StandOnData, t_rx: float) -> StandOnSample | None:
+    req = dict(requests)
     if msg.reply_to not in req:
         return None  # a push or a reply to a forgotten request: no lower time bound
     cand = StandOnSample.clock_free(msg.p_m, msg.v_mps, req[msg.reply_to], t_rx,
                                     cfg.standon_error_m, 0.0)
     # Reordered replies: keep the sample whose interval starts later (the smaller set).
-    return cand if cand.t_lo_s >= st.sample.t_lo_s else None
+    return cand if cand.t_lo_s >= current.t_lo_s else None
+
+
+#: Observed round trips kept for the empirical answer bound.
+_RTT_MEMORY = 16
+#: Factor on the largest recent round trip in the empirical answer bound (covers jitter
+#: between the recent maximum and the next answer; the model bound applies as well).
+RTT_BOUND_FACTOR = 1.25
+
+
+def _answer_bound(cfg: GiveWayConfig, est: Any, rtts: tuple[float, ...]) -> float:
+    """Request-to-answer bound [s]: the model's ``2 tau_max + latency`` or, if the link was
+    slower lately (delays the model does not know of), the observed round trips."""
+    model = answer_time(cfg.events, _tau(est))
+    return max(model, RTT_BOUND_FACTOR * max(rtts)) if rtts else model
+
+
+#: The delay estimate is refreshed at least this often [s] (and on every reception and
+#: whenever the distance leaves its band): its cost is ~0.1 ms and it changes slowly.
+DELAY_REFRESH_S = 1.0
 
 
 def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalState,
@@ -471,11 +500,11 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
     """One step of ``A_G``: receptions, delay update, proactive/return, reactive, requests."""
     events: list[Event] = []
     out: list = []
-    traj0 = st.trajectory
-    traj, mode, sample, w_s = st.trajectory, st.mode, st.sample, st.standon_traj
+    traj0 = traj = st.trajectory
+    mode, sample, w_s = st.mode, st.sample, st.standon_traj
     outstanding, requests, seq, sched = st.outstanding, st.requests, st.seq, st.schedule
+    dstate, est, rtts = st.delay_state, st.delay, st.rtts_s
     new_data = False
-    dstate = st.delay_state
 
     # (2) receptions
     for item in inbox:
@@ -489,37 +518,45 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
             if msg.reply_to in req:
                 off = 0.5 * (req[msg.reply_to] + item.t_rx_s) - msg.t_send_s
             w_s = shift_trajectory(msg.trajectory(), off)
-        acc = _accept_sample(cfg, st, msg, item.t_rx_s)
+        acc = _accept_sample(cfg, sample, requests, msg, item.t_rx_s)
         if acc is not None:
             sample = acc
             outstanding = False
             # Request sent to reply received: a round trip on our clock (refines D).
-            dstate = cfg.delay.observe_round_trip(dstate, item.t_rx_s, item.t_rx_s - acc.t_lo_s)
+            rtt = item.t_rx_s - acc.t_lo_s
+            dstate = cfg.delay.observe_round_trip(dstate, item.t_rx_s, rtt)
+            rtts = (rtts + (rtt,))[-_RTT_MEMORY:]
         new_data = True
         events.append(Event(t, EventType.RECEPTION, {
             "seq": msg.seq, "reply_to": msg.reply_to, "changed": msg.changed,
             "used_for_set": acc is not None,
             "t_data_lo_s": sample.t_lo_s, "t_data_hi_s": sample.t_hi_s}))
     if cfg.ideal and local.peer_p_m is not None:
+        # Continuous exact knowledge: fresh data whenever the event generator would ask.
         sample = StandOnSample(local.peer_p_m, local.peer_v_mps, t, t, 0.0, 0.0)
-        if local.peer_trajectory is not None and (w_s is None or
-                                                  local.peer_trajectory is not w_s):
+        if sched is None or t >= sched.t_request_s or local.peer_trajectory is not w_s:
             w_s = local.peer_trajectory
             new_data = True
 
-    st = dataclasses.replace(st, sample=sample, standon_traj=w_s, outstanding=outstanding)
-
-    # (5) delay-estimate update: from the largest distance expected over the next interval.
-    p_set = predict(sample, cfg.standon_limits, t)
-    w_now = np.asarray(traj.eval(t), dtype=float)
-    d_max = max(p_set.max_distance(w_now), cfg.events.s_min_m)
-    v_rel = float(np.linalg.norm(np.asarray(traj.eval(t, 1)) - sample.velocity_mps))
-    dstate, est = cfg.delay.estimate(dstate, t, d_max, v_rel)
-    if est.recomputed:
-        events.append(Event(t, EventType.DELAY_UPDATE, {"tau_max_s": float(est.tau_max_s),
-                                                        "distance_m": d_max}))
-    st = dataclasses.replace(st, delay=est, delay_state=dstate)
-    need_schedule = sched is None or new_data or est.recomputed
+    # (5) delay-estimate update from the largest distance expected now (the speed ball's
+    # far side bounds it), refreshed on data, on leaving the band, and periodically.
+    flat = traj.flat_outputs(t)
+    w_now = flat[0]
+    d_max = max(speed_ball(sample, cfg.standon_limits, t).max_distance_bound(w_now),
+                cfg.events.s_min_m)
+    band = getattr(est, "band_m", None)
+    recomputed = False
+    if (new_data or band is None or not band[0] <= d_max <= band[1]
+            or t - getattr(est, "t", -math.inf) >= DELAY_REFRESH_S):
+        v_rel = float(np.linalg.norm(flat[1] - sample.velocity_mps))
+        dstate, est = cfg.delay.estimate(dstate, t, d_max, v_rel)
+        recomputed = bool(est.recomputed)
+        if recomputed:
+            events.append(Event(t, EventType.DELAY_UPDATE, {
+                "tau_max_s": float(est.tau_max_s), "distance_m": d_max,
+                "reason": getattr(est, "reason", "")}))
+    need_schedule = sched is None or new_data or recomputed
+    answer_s = _answer_bound(cfg, est, rtts)
 
     # (3) proactive change / return, only on new data, over the span where w_S is known
     # (beyond its end a trajectory holds its end point, which the stand-on need not do).
@@ -528,20 +565,22 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
         e = cfg.events.own_error_m + cfg.standon_error_m + cfg.proactive_margin_m
         lo, hi = cfg.events.s_min_m + e, cfg.events.s_max_m - e
         if mode != "desired" and _band_ok(cfg, cfg.desired, w_s, t, t + h):
+            # Back to w_G,d: within the band by a proactive rejoin; from outside it (after
+            # an escape) by a plain join, s_max being restored on the way.
             cand = cfg.planner.keep_separation(t, traj, cfg.desired, w_s, lo, hi, h)
-            if cand is not None and _safe_now(cfg, st, t, cand):
+            if cand is None:
+                cand = cfg.planner.rejoin(t, traj, cfg.desired)
+            if cand is not None and _safe_now(cfg, sample, answer_s, t, cand):
                 traj, mode = cand, "desired"
                 events.append(Event(t, EventType.RETURN, {}))
         elif not _band_ok(cfg, traj, w_s, t, t + h):
             cand = cfg.planner.keep_separation(t, traj, cfg.desired, w_s, lo, hi, h)
-            if cand is not None and _safe_now(cfg, st, t, cand):
+            if cand is not None and _safe_now(cfg, sample, answer_s, t, cand):
                 traj, mode = cand, "proactive"
                 events.append(Event(t, EventType.PROACTIVE, {"cause": "conflict_with_w_S",
                                                              "horizon_s": h}))
-    if traj is not st.trajectory:
-        need_schedule = True
-    if need_schedule:
-        sched = _schedule(cfg, st, t, traj)
+    if need_schedule or traj is not traj0:
+        sched = _schedule(cfg, sample, requests, answer_s, t, traj)
 
     # (4) reactive change: t_k reached without data. Once per data, or again after half
     # the contingency's verified horizon (a long blackout): this bounds the event rate.
@@ -553,9 +592,9 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
         reacted_t, reacted_on = t, sample.t_lo_s
         events.append(Event(t, EventType.REACTIVE, {"verified": sched.verified,
                                                     "cause": sched.cause}))
-        sched = _schedule(cfg, st, t, traj)
+        sched = _schedule(cfg, sample, requests, answer_s, t, traj)
 
-    # (1) requests: event-based at t_c,k, or periodic; retry after 2 tau_max.
+    # (1) requests: event-based at t_c,k, or periodic; retry when the answer is overdue.
     tau = _tau(est)
     t_last = requests[-1][1] if requests else -math.inf
     if cfg.ideal:
@@ -563,7 +602,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
     elif cfg.request_period_s is not None:
         due = t - t_last >= cfg.request_period_s - 1e-9
     elif outstanding:
-        due = t - t_last >= answer_time(cfg.events, tau) - 1e-9
+        due = t - t_last >= answer_s - 1e-9
     else:
         due = t >= sched.t_request_s and t - t_last >= min_inter_event_time(cfg.events, tau)
     if due:
@@ -571,23 +610,24 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
         out.append(Request(sender_id=cfg.agent_id, seq=seq, t_send_s=t))
         events.append(Event(t, EventType.REQUEST, {"seq": seq, "retry": outstanding,
                                                    "t_event_s": sched.t_event_s,
-                                                   "tau_max_s": tau, "cause": sched.cause}))
+                                                   "tau_max_s": tau, "answer_s": answer_s,
+                                                   "cause": sched.cause}))
         requests = (requests + ((seq, t),))[-_REQUEST_MEMORY:]
         outstanding = True
 
     new = GiveWayState(trajectory=traj, mode=mode, sample=sample, standon_traj=w_s,
                        schedule=sched, seq=seq, requests=requests, outstanding=outstanding,
-                       delay=est, delay_state=dstate, reacted_t_s=reacted_t,
+                       delay=est, delay_state=dstate, rtts_s=rtts, reacted_t_s=reacted_t,
                        reacted_on_s=reacted_on)
-    return new, StepOutput(tuple(out), traj, _traj_changed(traj, traj0), tuple(events),
-                           p_set, est)
+    p_set = predict(sample, cfg.standon_limits, t) if cfg.emit_prediction else None
+    return new, StepOutput(tuple(out), traj, traj is not traj0, tuple(events), p_set, est)
 
 
-def _safe_now(cfg: GiveWayConfig, st: GiveWayState, t: float, cand: Any) -> bool:
+def _safe_now(cfg: GiveWayConfig, sample: StandOnSample, answer_s: float, t: float,
+              cand: Any) -> bool:
     """A new plan is taken only if the set cannot reach it before data could be renewed."""
-    tau = _tau(st.delay)
-    hold = answer_time(cfg.events, tau) + min_inter_event_time(cfg.events, tau)
-    return check_plan(st.sample, cfg.standon_limits, cand, t, t + hold, cfg.events) is None
+    hold = answer_s + min_inter_event_time(cfg.events, 0.5 * answer_s)
+    return check_plan(sample, cfg.standon_limits, cand, t, t + hold, cfg.events) is None
 
 
 class GiveWayUnit:
@@ -699,7 +739,21 @@ class PlanningT:
 
     def rejoin(self, t0: float, traj: Any, desired: Any) -> Any:
         """Join ``desired`` at its first breakpoint at least ``join_min_s`` ahead that keeps
-        the limits; ``None`` if none does."""
+        the limits; if none does from the current state (large jerk or snap make long joins
+        swing out), brake to hover first (``BrakeToHover``) and join from rest. ``None`` if
+        neither works."""
+        from onboard.planning import BrakeToHover, plan
+
+        new = self._join(t0, traj, desired)
+        if new is not None:
+            return new
+        res = plan(BrakeToHover(traj.flat_outputs(t0), t0), self.limits)
+        if not res.feasible:
+            return None
+        braked = traj.splice(res.trajectory)
+        return self._join(res.trajectory.t1, braked, desired)
+
+    def _join(self, t0: float, traj: Any, desired: Any) -> Any:
         from onboard.planning import check_limits, segment_from_derivatives
         from onboard.trajectory import Trajectory
 

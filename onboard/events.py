@@ -169,9 +169,27 @@ def margin_time_bound(margin_m: float, v_own_mps: float, v_other_mps: float) -> 
     return math.inf if rate <= 0 else max(margin_m, 0.0) / rate
 
 
-def _path_fn(traj: PathLike, v_bound: float) -> Callable[[float], tuple[np.ndarray, float]]:
-    def path(t: float) -> tuple[np.ndarray, float]:
-        return np.asarray(traj.eval(t), dtype=float), v_bound
+#: Grid step [s] of the sampled path used by the crossing searches.
+PATH_GRID_S = 0.02
+
+
+def _path_fn(traj: PathLike, v_bound: float, t0: float, t1: float
+             ) -> Callable[[float], tuple[np.ndarray, float, float]]:
+    """``path(t) -> (p, v_bound, err)`` read from a grid evaluated in one vectorised call.
+
+    The nearest grid point is at most ``PATH_GRID_S / 2`` away in time, so at most
+    ``v_bound * PATH_GRID_S / 2`` away in space: returned as ``err`` and added to the sound
+    slack (the searches stay sound). One batched evaluation replaces hundreds of scalar ones.
+    """
+    n = max(int(math.ceil((t1 - t0) / PATH_GRID_S)), 1)
+    grid = traj.eval(t0 + PATH_GRID_S * np.arange(n + 1))
+    err = 0.5 * PATH_GRID_S * v_bound
+
+    def path(t: float) -> tuple[np.ndarray, float, float]:
+        i = min(max(int(round((t - t0) / PATH_GRID_S)), 0), n)
+        if t < t0 - 0.5 * PATH_GRID_S or t > t1 + 0.5 * PATH_GRID_S:
+            return np.asarray(traj.eval(t), dtype=float), v_bound, 0.0
+        return grid[i], v_bound, err
 
     return path
 
@@ -183,7 +201,7 @@ def check_plan(sample: StandOnSample, limits: MotionLimits, traj: PathLike, t0: 
     ``None`` means the plan is verified: the true separation stays ``>= s_min`` on the
     interval for every stand-on motion within ``limits`` (sound window bounds).
     """
-    return first_crossing(sample, limits, _path_fn(traj, cfg.v_own_max_mps), t0, t1,
+    return first_crossing(sample, limits, _path_fn(traj, cfg.v_own_max_mps, t0, t1), t0, t1,
                           cfg.scan_dt_s, cfg.safe_lower_m, math.inf, cfg.scan_dt_max_s)
 
 
@@ -244,7 +262,7 @@ def schedule_next(sample: StandOnSample, limits: MotionLimits, traj: PathLike, t
         at ``t_switch``.
     """
     t_end = t_now + cfg.horizon_s
-    path = _path_fn(traj, cfg.v_own_max_mps)
+    path = _path_fn(traj, cfg.v_own_max_mps, t_now, t_end)
     t_lo = first_crossing(sample, limits, path, t_now, t_end, cfg.scan_dt_s,
                           cfg.request_lower_m, math.inf, cfg.scan_dt_max_s)
     t_hi = first_crossing(sample, limits, path, t_now, t_end, cfg.scan_dt_s,

@@ -524,8 +524,9 @@ def distance_extrema_over(sample: StandOnSample, limits: MotionLimits, path, t0:
     Parameters
     ----------
     path : callable
-        ``path(t) -> (p (3,), speed_bound_mps)``: the give-way's planned position [m, ENU]
-        and a bound on its speed [m/s] around ``t``.
+        ``path(t) -> (p (3,), speed_bound_mps)`` or ``(p, speed_bound_mps, err_m)``: the
+        give-way's planned position [m, ENU] (within ``err_m`` of the true planned one,
+        e.g. when read from a grid), and a bound on its speed [m/s] around ``t``.
 
     Returns
     -------
@@ -534,9 +535,9 @@ def distance_extrema_over(sample: StandOnSample, limits: MotionLimits, path, t0:
     """
     d_min, t_min, d_max, t_max = math.inf, t0, -math.inf, t0
     for ta, tb in _windows(t0, t1, dt_s):
-        w, v_path = path(0.5 * (ta + tb))
+        w, v_path, err = _path_at(path, 0.5 * (ta + tb))
         s = predict_over(sample, limits, ta, tb)
-        slack = 0.5 * (tb - ta) * v_path
+        slack = 0.5 * (tb - ta) * v_path + err
         lo = s.min_distance(w) - slack
         hi = s.max_distance(w) + slack
         if lo < d_min:
@@ -566,7 +567,7 @@ def first_crossing(sample: StandOnSample, limits: MotionLimits, path, t0: float,
     check_lo, check_hi = math.isfinite(lower_m), math.isfinite(upper_m)
     t = t0
     while t < t1 - 1e-12:
-        w, v_path = path(t)
+        w, v_path, err = _path_at(path, t)
         s = predict(sample, limits, t)
         # The margin guess uses the cheap member bounds (speed ball and outer radius).
         margin = math.inf
@@ -579,9 +580,9 @@ def first_crossing(sample: StandOnSample, limits: MotionLimits, path, t0: float,
         length = min(max(margin / (rate + v_path), dt_s), dt_max, t1 - t)
         while True:
             tb = t + length
-            w, v_path = path(0.5 * (t + tb))
+            w, v_path, err = _path_at(path, 0.5 * (t + tb))
             sw = predict_over(sample, limits, t, tb)
-            slack = 0.5 * length * v_path
+            slack = 0.5 * length * v_path + err
             ok = ((not check_lo or sw.min_distance_exceeds(w, lower_m + slack))
                   and (not check_hi or sw.max_distance(w) + slack < upper_m))
             if ok:
@@ -591,6 +592,11 @@ def first_crossing(sample: StandOnSample, limits: MotionLimits, path, t0: float,
             length = max(0.5 * length, dt_s)
         t = tb
     return None
+
+
+def _path_at(path, t: float) -> tuple:
+    r = path(t)
+    return (r[0], r[1], 0.0) if len(r) == 2 else r
 
 
 def _windows(t0: float, t1: float, dt_s: float):

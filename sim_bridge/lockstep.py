@@ -53,7 +53,9 @@ VEHICLE_MODELS = ("quadrotor", "kinematic")
 SIM_PSK = bytes(range(32))
 #: Share of the controller's tracking-error bound used by the kinematic model's error.
 KINEMATIC_ERROR_SHARE = 0.8
-_KIND = {k: k.name.lower() for k in MessageKind}
+#: Floor of the radio's S_S retry spacing [s]: the event generator retries requests itself
+#: (after the answer bound), so radio retries only need to beat the next request.
+RADIO_SPACING_MIN_S = 0.1
 
 
 # ----------------------------------------------------------------------------- vehicles
@@ -61,10 +63,14 @@ _KIND = {k: k.name.lower() for k in MessageKind}
 
 @dataclass
 class _Truth:
+    """One agent at one control step: true and estimated state, the reference tracked."""
+
     p: np.ndarray
     v: np.ndarray
     p_est: np.ndarray
     v_est: np.ndarray
+    p_ref: np.ndarray
+    v_ref: np.ndarray
     extra: dict = field(default_factory=dict)
 
 
@@ -78,20 +84,33 @@ class KinematicVehicle:
 
     def __init__(self, bound_m: float, pos_std_m: float, vel_std_mps: float,
                  rng: np.random.Generator, n_terms: int = 3) -> None:
-        self._amp = rng.dirichlet(np.ones(n_terms), size=3) * bound_m / math.sqrt(3.0)
-        self._w = rng.uniform(2 * math.pi * 0.2, 2 * math.pi * 2.0, size=(3, n_terms))
-        self._phi = rng.uniform(0, 2 * math.pi, size=(3, n_terms))
+        amp = rng.dirichlet(np.ones(n_terms), size=3) * bound_m / math.sqrt(3.0)
+        w = rng.uniform(2 * math.pi * 0.2, 2 * math.pi * 2.0, size=(3, n_terms))
+        phi = rng.uniform(0, 2 * math.pi, size=(3, n_terms))
+        # (amplitude, rate, phase) per axis as Python floats: scalar math is ~10x faster
+        # than numpy on arrays this small, and this runs twice per control step.
+        self._terms = [list(zip(amp[i].tolist(), w[i].tolist(), phi[i].tolist(), strict=True))
+                       for i in range(3)]
         self._std = (pos_std_m, vel_std_mps)
         self._rng = rng
 
+    def error(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """Tracking error ``e(t)`` [m] and its rate [m/s] (ENU)."""
+        e, de = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+        for i, terms in enumerate(self._terms):
+            for a, w, ph in terms:
+                x = w * t + ph
+                e[i] += a * math.sin(x)
+                de[i] += a * w * math.cos(x)
+        return np.array(e), np.array(de)
+
     def sense(self, t: float, traj: Any) -> _Truth:
-        arg = self._w * t + self._phi
-        e = np.sum(self._amp * np.sin(arg), axis=1)
-        de = np.sum(self._amp * self._w * np.cos(arg), axis=1)
-        p = np.asarray(traj.eval(t), dtype=float) + e
-        v = np.asarray(traj.eval(t, 1), dtype=float) + de
+        e, de = self.error(t)
+        flat = traj.flat_outputs(t)
+        p_ref, v_ref = flat[0], flat[1]
+        p, v = p_ref + e, v_ref + de
         n = self._rng.standard_normal(6)
-        return _Truth(p, v, p + self._std[0] * n[:3], v + self._std[1] * n[3:])
+        return _Truth(p, v, p + self._std[0] * n[:3], v + self._std[1] * n[3:], p_ref, v_ref)
 
     def act(self, t: float, traj: Any, dt: float) -> dict:
         return {}
@@ -127,7 +146,8 @@ class QuadrotorVehicle:
         est, _ = self._filter.update(t, p_meas, v_meas)
         self._est = est
         return _Truth(np.array(s.p_m), np.array(s.v_mps), np.array(est.p_m),
-                      np.array(est.v_mps), {"q": s.q_wxyz.tolist()})
+                      np.array(est.v_mps), traj.eval(t), traj.eval(t, 1),
+                      {"q": s.q_wxyz.tolist()})
 
     def act(self, t: float, traj: Any, dt: float) -> dict:
         from onboard.controller import VehicleEstimate
@@ -224,7 +244,8 @@ def motion_limits(lim: Any) -> Any:
                         lim.thrust_max_mps2 - G_MPS2)
 
 
-def build_units(scen: Scenario, baseline: str, channel_params: Any, track_m: float) -> dict:
+def build_units(scen: Scenario, baseline: str, channel_params: Any, track_m: float,
+                emit_prediction: bool = True) -> dict:
     """The two control units of a relay scenario (stand-on, give-way with its baseline)."""
     from onboard.control_unit import (
         GiveWayConfig,
@@ -244,13 +265,17 @@ def build_units(scen: Scenario, baseline: str, channel_params: Any, track_m: flo
                     for c in scen.standon.changes)
     w_g = timed_trajectory(scen.giveway.path.times_s, scen.giveway.path.points_m, lim_g)
     standon = StandOnUnit(StandOnConfig(STANDON_ID, GIVEWAY_ID, w_s, changes, PlanningT(lim_s)))
+    # The stand-on answers at its next control step and we read the answer at ours.
+    latency = 2.0 / scen.control_hz + 0.002
     ev = EventConfig(s_min_m=scen.separation.s_min_m, s_max_m=scen.separation.s_max_m,
-                     own_error_m=track_m, v_own_max_mps=lim_g.speed_cap_mps(True))
+                     own_error_m=track_m, v_own_max_mps=lim_g.speed_cap_mps(True),
+                     latency_s=latency)
     p0 = np.asarray(w_s.eval(w_s.t0), dtype=float)
     v0 = np.asarray(w_s.eval(w_s.t0, 1), dtype=float)
     cfg = GiveWayConfig(GIVEWAY_ID, STANDON_ID, w_g, motion_limits(lim_s), track_m, ev,
                         PlanningT(lim_g), ChannelDelay(channel_params),
-                        StandOnSample(p0, v0, w_s.t0, w_s.t0, track_m, 0.0))
+                        StandOnSample(p0, v0, w_s.t0, w_s.t0, track_m, 0.0),
+                        emit_prediction=emit_prediction)
     gw_cls = {"event": GiveWayUnit, "periodic": PeriodicGiveWayUnit,
               "ideal": IdealGiveWayUnit}[baseline]
     return {"stand_on": standon, "give_way": gw_cls(cfg)}
@@ -294,7 +319,7 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
     track_m = scen.tracking_error_m if scen.tracking_error_m is not None \
         else TRACKING_ERROR_BOUND_M
     chan = _Channel(scen, rng_chan)
-    units = build_units(scen, baseline, chan.params, track_m)
+    units = build_units(scen, baseline, chan.params, track_m, emit_prediction=out_dir is not None)
     trajs = {a: units[a].cfg.desired for a in AGENTS}
 
     vehicles: dict[str, Any] = {}
@@ -333,7 +358,7 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
 
     from onboard.messages import Codec
 
-    spacing = 2.0 * 0.05
+    spacing = RADIO_SPACING_MIN_S
     radios = {
         a: RadioCore(Codec(LinkKeys.from_psk(SIM_PSK, ids[a], ids[peer[a]])),
                      RetryPolicy(spacing_s=spacing, max_attempts=4),
@@ -341,6 +366,7 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         for a, r in (("stand_on", rng_radio_s), ("give_way", rng_radio_g))}
 
     dt = 1.0 / scen.control_hz
+    spacing_every = max(int(scen.control_hz), 1)  # refresh the retry spacing once a second
     n_steps = int(round(scen.duration_s * scen.control_hz))
     inbox: dict[str, list] = {a: [] for a in AGENTS}
     s_min, s_max = scen.separation.s_min_m, scen.separation.s_max_m
@@ -374,10 +400,15 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
             items = [r for r in inbox[a] if r.msg.kind is not MessageKind.ACK]
             inbox[a] = []
             out = units[a].step(t, local, items)
-            if a == "give_way" and out.delay_estimate is not None:
+            if a == "give_way" and out.delay_estimate is not None and (
+                    k % spacing_every == 0 or any(ev.type == "reception" for ev in out.events)):
+                # Radio retries ``2 tau_max`` apart (method.md), or slower when the observed
+                # round trips say the link is slower than the model knows.
                 tau = min(float(out.delay_estimate.tau_max_s), 1.0)
                 for r in radios.values():
-                    r.set_spacing(max(2.0 * tau, 0.02))
+                    rtts = r.stats().rtt_samples_s[-16:]
+                    slow = 1.25 * max(rtts) if rtts else 0.0
+                    r.set_spacing(min(max(2.0 * tau, slow, RADIO_SPACING_MIN_S), 1.0))
             for msg in out.outbox:
                 # Requests are retried by the event generator itself (new seq, 2 tau_max);
                 # S_S is retried by the radio until the give-way ACKs it.
@@ -396,14 +427,13 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         sep = float(np.linalg.norm(truth["stand_on"].p - truth["give_way"].p))
         seps[k] = sep
         for a in AGENTS:
-            ref = np.asarray(trajs[a].eval(t), dtype=float)
-            track_err = max(track_err, float(np.linalg.norm(truth[a].p - ref)))
+            tr = truth[a]
+            e = tr.p - tr.p_ref
+            track_err = max(track_err, math.sqrt(float(e @ e)))
             sp = vehicles[a].act(t, trajs[a], dt) if k < n_steps else {}
             if a in loggers:
-                tr = truth[a]
                 loggers[a].state(t, tr.p, tr.v, tr.p_est, tr.v_est, **tr.extra)
-                loggers[a].setpoint(t, p_ref=ref.tolist(),
-                                    v_ref=np.asarray(trajs[a].eval(t, 1)).tolist(), **sp)
+                loggers[a].setpoint(t, p_ref=tr.p_ref.tolist(), v_ref=tr.v_ref.tolist(), **sp)
         if form is not None:
             c = np.array([form.center_m[0], form.center_m[1]])
             ph = [math.degrees(math.atan2(truth[a].p[1] - c[1], truth[a].p[0] - c[0]))

@@ -23,6 +23,7 @@ from onboard.bezier import (
     de_casteljau,
     elevate_points,
     hodograph_points,
+    refine_extrema,
     refine_extremum,
     restrict_points_batch,
     split_points,
@@ -244,3 +245,13 @@ def test_curve_is_immutable():
     c = BezierCurve([[0.0], [1.0]], 0.0, 1.0)
     with pytest.raises(ValueError):
         c.points[0, 0] = 5.0
+
+
+def test_refine_extrema_both_and_neither():
+    coeffs = np.array([[0.34, 0.04, 0.74]])  # (u - 0.3)^2 + 0.25, see the closed form above
+    lo, hi = refine_extrema(coeffs, [0.0], [1.0], 1e-9)
+    assert lo[0] == pytest.approx(0.5, abs=1e-9) and hi[0] == pytest.approx(math.sqrt(0.74))
+    assert refine_extrema(coeffs, [0.0], [1.0], 1e-9, find_min=False, find_max=False) == (
+        None, None)
+    only_max = refine_extrema(coeffs, [0.0], [1.0], 1e-9, find_min=False)
+    assert only_max[0] is None and only_max[1] == hi

@@ -276,3 +276,23 @@ def test_phase_difference_is_mod_360():
     assert phase_difference_deg(-1e-18, 0.0) < 360.0
     np.testing.assert_allclose(phase_difference_deg(np.array([0.0, 1.0]), 0.0),
                                [0.0, math.degrees(1.0)])
+
+
+def test_hodograph_pieces_cover_exactly_the_window():
+    rng = np.random.default_rng(8)
+    traj = random_trajectory(rng, 4, t0=0.0, t1=8.0)
+    for t_a, t_b in ((0.0, 8.0), (1.0, 1.5), (1.0, 5.0), (2.0, 5.5), (-1.0, 3.0), (7.5, 9.0)):
+        for k in (0, 1, 2):
+            pieces = traj.hodograph_pieces(k, t_a, t_b)
+            lo, hi = max(t_a, 0.0), min(t_b, 8.0)
+            # first/last control points are the derivative at the window edges (hull is tight)
+            np.testing.assert_allclose(pieces[0, 0], traj.eval(lo, k), atol=1e-9)
+            np.testing.assert_allclose(pieces[-1, -1], traj.eval(hi, k), atol=1e-9)
+            # every sampled value lies in the box of the control points (a necessary hull test)
+            v = traj.eval(np.linspace(lo, hi, 301), k)
+            box_lo, box_hi = pieces.min(axis=(0, 1)), pieces.max(axis=(0, 1))
+            assert np.all(v >= box_lo - 1e-9) and np.all(v <= box_hi + 1e-9)
+    assert traj.hodograph_pieces(1, 9.0, 10.0).shape[0] == 0
+    # a window ending on a breakpoint takes the left segment only (its left limit)
+    assert traj.hodograph_pieces(1, 2.0, 6.0).shape[0] == 2
+    np.testing.assert_allclose(traj.start_flat_outputs(), traj.flat_outputs(0.0), atol=1e-9)

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 from scipy.special import comb
 
-from onboard.flightlog import AgentLog, MissingTopicError, Run, read_run
+from onboard.flightlog import AgentLog, MissingTopicError, Run, gc_paused, read_run
 
 __all__ = [
     "PERIODIC_BASELINE_RATE_HZ",
@@ -385,8 +385,9 @@ def _events(ctx: _Context) -> dict[str, Any] | None:
     if not timeline:
         ctx.notes.append("no /events records in any log")
     give_way = ctx.give_way.agent if ctx.give_way is not None else None
-    # The minimum inter-event time is a property of the give-way's generator E (no Zeno).
-    gaps = np.diff([t for t, agent, _ in timeline if agent == give_way])
+    # The minimum inter-event time is a property of the give-way's generator E (no Zeno):
+    # between distinct event instants (a request and a reactive change may share a step).
+    gaps = np.diff(np.unique([t for t, agent, _ in timeline if agent == give_way]))
     return {
         "by_type": dict(sorted(Counter(e[2] for e in timeline).items())),
         "total": len(timeline),
@@ -406,8 +407,11 @@ def _measured(ctx: _Context, direction: str, field_name: str) -> tuple[np.ndarra
 def _delay(ctx: _Context) -> dict[str, Any] | None:
     """``tau_max`` (``/delay``, or ``tau_max_s`` in event details) against measured delays.
 
-    Measured: one-way ``delay_s`` on rx records (shells that know it) and round trips
-    ``rtt_s`` on acknowledged tx records. Each is compared with the ``tau_max`` in force.
+    Measured: one-way ``delay_s`` on rx records (shells that know it), compared with the
+    ``tau_max`` in force (method.md 6.4: the share later than ``tau_max`` is at most
+    ``epsilon``); and round trips ``rtt_s`` on acknowledged tx records, compared with
+    ``2 tau_max`` (``onboard.events.answer_time`` without its latency term: a round trip
+    also holds the peer's processing, one control step in lockstep).
     """
     tau = sorted((r["t"], r.get("tau_max_s")) for log in ctx.logs()
                  for r in log.topics.get("/delay", []))
@@ -429,15 +433,17 @@ def _delay(ctx: _Context) -> dict[str, Any] | None:
     if len(tau):
         out["tau_max_s"] = _quantiles(tau_v, (0.5,)) | {"final": float(tau_v[-1])}
         out["series"].update(tau_t_s=tau_t, tau_max_s=tau_v)
-    for name, (t, x) in measured.items():
+    for (name, (t, x)), legs in zip(measured.items(), (1.0, 2.0), strict=True):
         if not len(t):
             continue
         entry: dict[str, Any] = _quantiles(x)
         if len(tau):
             k = np.searchsorted(tau_t, t, side="right") - 1
             ok = k >= 0
-            entry["exceeding_tau_max"] = int((x[ok] > tau_v[k[ok]]).sum())
-            entry["compared"] = int(ok.sum())
+            late = int((x[ok] > legs * tau_v[k[ok]]).sum())
+            entry |= {"bound": "tau_max" if legs == 1.0 else "2 tau_max", "later_than_bound":
+                      late, "compared": int(ok.sum()),
+                      "share_later": late / int(ok.sum()) if ok.any() else None}
         out[name] = entry
         out["series"][name] = (t, x)
     if tx:
@@ -605,6 +611,11 @@ def analyze(run_dir: str | Path, ulogs: Sequence[str | Path] = ()) -> Metrics:
         Time series used for plots are kept under ``series`` keys (numpy arrays); they are
         dropped from ``metrics.json``.
     """
+    with gc_paused():  # see gc_paused: the metrics build large arrays from the records
+        return _analyze(run_dir, ulogs)
+
+
+def _analyze(run_dir: str | Path, ulogs: Sequence[str | Path]) -> Metrics:
     run = read_run(run_dir)
     stand_on, give_way = _assign_roles(run)
     notes: list[str] = []

@@ -115,7 +115,7 @@ def _blocks(m: Metrics, figures: list[Path]) -> list[tuple[str, Any]]:
         ev = m.events
         b.append(("h2", "Events"))
         b.append(("table", (["type", "count"], [[k, n] for k, n in ev["by_type"].items()])))
-        b.append(("p", f"Minimum time between give-way events: "
+        b.append(("p", f"Minimum time between distinct give-way event instants: "
                        f"{_fmt(ev['min_inter_event_s_give_way'])} s."))
         if ev["timeline"]:
             b.append(("table", (["t [s]", "agent", "type"],
@@ -125,7 +125,8 @@ def _blocks(m: Metrics, figures: list[Path]) -> list[tuple[str, Any]]:
         if group:
             b.append(("h2", title))
             b.append(("table", (["item", "value"],
-                                [[k, _fmt(to_json_ready(v))] for k, v in group.items()])))
+                                [[k, _fmt(to_json_ready(v))] for k, v in group.items()
+                                 if k != "series"])))
     for u in m.ulog:
         b.append(("h2", f"ULog {Path(u['path']).name}"))
         b.append(("p", f"topics {', '.join(u['topics']) or 'none'}; time offset "

@@ -32,6 +32,7 @@ topics and two agents was most of a lockstep run's time. Files are checked again
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import gc
 import json
@@ -62,6 +63,7 @@ __all__ = [
     "UnsupportedFormatError",
     "read_agent_log",
     "read_run",
+    "gc_paused",
     "jsonable",
     "write_summary",
 ]
@@ -519,9 +521,11 @@ class RunLogger:
             non-finite floats become null (counted in :attr:`nonfinite_count`).
         """
         t = _check_t(t)
-        if topic not in self._channels and (not isinstance(topic, str)
-                                            or not _TOPIC_RE.match(topic)):
+        if type(topic) is not str or (topic not in self._channels
+                                      and not _TOPIC_RE.match(topic)):
             raise ValueError(f"topic must match /[a-z0-9_]+(/...)*, got {topic!r}")
+        if "t" in record and record["t"] != t:
+            raise ValueError(f"{topic} record has t = {record['t']!r} but is logged at t = {t}")
         data, n_bad = _encode({"t": t, **record})
         with self._lock:
             if self._closed:
@@ -814,7 +818,7 @@ class AgentLog:
         if proto is None:
             raise KeyError(f"{self.path.name}: field {name!r} absent from every {topic} record")
         shape = np.shape(proto)
-        if shape and any(v is None for v in vals):
+        if shape and None in vals:
             nan = [np.full(shape, np.nan).tolist()]
             vals = [nan[0] if v is None else v for v in vals]
         try:
@@ -832,6 +836,24 @@ class Run:
     summary: dict[str, Any] | None
     summary_error: str | None
     agents: dict[str, AgentLog] = field(default_factory=dict)
+
+
+@contextlib.contextmanager
+def gc_paused() -> Iterator[None]:
+    """Pause the cyclic garbage collector while bulk-loading or crunching log records.
+
+    Hundreds of thousands of new dicts and lists trigger collection after collection, each
+    re-walking every record already loaded: quadratic in the log length (measured: a third
+    of the time of a 3-minute analysis). Log records hold no reference cycles, so nothing
+    is lost by collecting once afterwards. Re-entrant.
+    """
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
 
 
 class _Truncated(Exception):
@@ -971,12 +993,8 @@ def read_agent_log(path: str | os.PathLike[str]) -> AgentLog:
             cid, _ = channel_at(buf, start)
             topic_of[cid] = _str_at(buf, start + 4)[0]
 
-    # Hundreds of thousands of new dicts would trigger the cyclic garbage collector over
-    # and over (it re-walks the growing lists: most of the read time); JSON has no cycles.
-    gc_was_enabled = gc.isenabled()
-    with open(path, "rb") as f:
+    with open(path, "rb") as f, gc_paused():
         try:
-            gc.disable()
             for opcode, body in _iter_records(f):
                 if opcode == _McapWriter._CHUNK:
                     try:
@@ -1015,9 +1033,6 @@ def read_agent_log(path: str | os.PathLike[str]) -> AgentLog:
             # A garbage length or string surfaces as struct.error, UnicodeDecodeError,
             # ValueError ...: all mean "no more intact data from here on".
             error = f"{type(exc).__name__}: {exc}"
-        finally:
-            if gc_was_enabled:
-                gc.enable()
     if not complete and error is None:
         error = "no footer"
 

@@ -116,7 +116,7 @@ def test_metrics_match_the_closed_form(band_run) -> None:
     assert msg["baseline_count"] == pytest.approx(PERIODIC_BASELINE_RATE_HZ * DURATION_S)
     assert msg["ratio_to_baseline"] == pytest.approx(35 / 200)
     assert m.events["by_type"] == {"reception": 14, "request": 21}
-    assert m.delay["one_way_delay_s"]["exceeding_tau_max"] == 0
+    assert m.delay["one_way_delay_s"]["later_than_bound"] == 0
     assert m.delay["one_way_delay_s"]["compared"] == 28
     assert m.delay["not_delivered_rate"] == pytest.approx(7 / 35)
     assert m.tracking["max_tracking_error_m"] == pytest.approx(4.0, abs=1e-6)

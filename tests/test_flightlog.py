@@ -151,6 +151,8 @@ def test_nonfinite_values_become_null_and_are_counted(tmp_path: Path) -> None:
         (lambda log: log.radio(0.0, "up", "ack", 1, 3), "direction"),
         (lambda log: log.radio(0.0, "tx", "ack", 1, -3), "nbytes"),
         (lambda log: log.log("State", 0.0, {}), "topic"),
+        (lambda log: log.log(("/x",), 0.0, {}), "topic"),
+        (lambda log: log.log("/loop", 1.0, {"t": 2.0}), "logged at t"),
         (lambda log: log.event(0.0, ""), "event type"),
         (lambda log: log.prediction(0.0, [([0, 0], np.eye(3))]), "ellipsoid"),
         (lambda log: log.trajectory(0.0, {"points": []}), "segments"),

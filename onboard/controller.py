@@ -40,7 +40,7 @@ companion computer (see benchmarks/bench_quadrotor.py).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -219,24 +219,27 @@ class ControllerState:
     ----------
     t_s : float or None
         Time of the last step [s]; None before the first.
-    int_e_p_ms : ndarray (3,)
+    int_e_p_ms : tuple of 3 float
         Integral of the position error [m s].
-    rotor_model_radps : ndarray (4,) or None
+    rotor_model_radps : tuple of 4 float or None
         Modelled rotor speeds at ``t_s`` [rad/s]; None until the first step.
-    rotor_cmd_radps : ndarray (4,) or None
+    rotor_cmd_radps : tuple of 4 float or None
         Rotor commands sent at ``t_s`` [rad/s].
     limited : bool
         The last output was saturated or tilt-limited (freezes integral growth).
-    a_fb_mps2 : ndarray (3,) or None
+    a_fb_mps2 : tuple of 3 float or None
         Low-passed feedback acceleration [m/s^2]; None until the first step.
+
+    Plain tuples, not arrays: the state is rebuilt every step and never computed on as a
+    vector (immutable without the cost of read-only arrays).
     """
 
     t_s: float | None = None
-    int_e_p_ms: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
-    rotor_model_radps: NDArray[np.float64] | None = None
-    rotor_cmd_radps: NDArray[np.float64] | None = None
+    int_e_p_ms: tuple[float, ...] = (0.0, 0.0, 0.0)
+    rotor_model_radps: tuple[float, ...] | None = None
+    rotor_cmd_radps: tuple[float, ...] | None = None
     limited: bool = False
-    a_fb_mps2: NDArray[np.float64] | None = None
+    a_fb_mps2: tuple[float, ...] | None = None
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -349,9 +352,9 @@ def _flat_map_scalar(acc, jerk, snap, psi: float, dpsi: float, ddpsi: float):
     dq = (_dot(xb, snap) - 2.0 * cdot * q - c * p * r) / c
     # dr: differentiate r = num / den with dz_B = -p y_B + q x_B, dy_B = p z_B - r x_B,
     # dx_B = -q z_B + r y_B, dx_C = dpsi y_C, dy_C = -dpsi x_C.
-    dzb = tuple(-p * yb[i] + q * xb[i] for i in range(3))
-    dyb = tuple(p * zb[i] - r * xb[i] for i in range(3))
-    dxb = tuple(-q * zb[i] + r * yb[i] for i in range(3))
+    dzb = (q * xb[0] - p * yb[0], q * xb[1] - p * yb[1], q * xb[2] - p * yb[2])
+    dyb = (p * zb[0] - r * xb[0], p * zb[1] - r * xb[1], p * zb[2] - r * xb[2])
+    dxb = (r * yb[0] - q * zb[0], r * yb[1] - q * zb[1], r * yb[2] - q * zb[2])
     dnum = (dp * zx + p * (_dot(dzb, xc) + dpsi * _dot(zb, yc)) + ddpsi * yy
             + dpsi * (_dot(dyb, yc) - dpsi * _dot(yb, xc)))
     dden = _dot(dxb, xc) + dpsi * _dot(xb, yc)
@@ -522,7 +525,7 @@ class FlatnessController:
         _clamp_xy(ev, g.e_v_max_xy_mps)
         ep[2] = min(max(ep[2], -g.e_p_max_z_m), g.e_p_max_z_m)
         ev[2] = min(max(ev[2], -g.e_v_max_z_mps), g.e_v_max_z_mps)
-        integ = ctrl_state.int_e_p_ms.tolist()
+        integ = list(ctrl_state.int_e_p_ms)
         ki = (g.ki_xy, g.ki_xy, g.ki_z)
         if 0.0 < dt <= g.dt_max_s:
             for i in range(3):
@@ -538,7 +541,7 @@ class FlatnessController:
         if g.accel_fb_cutoff_hz is not None and ctrl_state.a_fb_mps2 is not None:
             # Exact first-order response over dt (a zero-order-held input).
             lp = 1.0 - math.exp(-2.0 * math.pi * g.accel_fb_cutoff_hz * dt)
-            prev = ctrl_state.a_fb_mps2.tolist()
+            prev = ctrl_state.a_fb_mps2
             a_fb = [prev[i] + lp * (a_fb[i] - prev[i]) for i in range(3)]
         tv = [ar[i] + a_fb[i] for i in range(3)]
         tv[2] += GRAVITY_MPS2
@@ -589,17 +592,20 @@ class FlatnessController:
         r21 = 2.0 * (qy * qz + qw * qx)
         r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
         bx, by, bz = (r00, r10, r20), (r01, r11, r21), (r02, r12, r22)  # actual body axes
-        # E = R_d^T R; e_R = (E - E^T)^vee / 2, entries E_ij = d_i . b_j.
-        e_rx = 0.5 * (_dot(zd, by) - _dot(yd, bz))
-        e_ry = 0.5 * (_dot(xd, bz) - _dot(zd, bx))
-        e_rz = 0.5 * (_dot(yd, bx) - _dot(xd, by))
-        # R^T R_d maps the desired-frame rates into the body: entries b_i . d_j.
-        wd = [_dot(bx, xd) * w_ff[0] + _dot(bx, yd) * w_ff[1] + _dot(bx, zd) * w_ff[2],
-              _dot(by, xd) * w_ff[0] + _dot(by, yd) * w_ff[1] + _dot(by, zd) * w_ff[2],
-              _dot(bz, xd) * w_ff[0] + _dot(bz, yd) * w_ff[1] + _dot(bz, zd) * w_ff[2]]
-        dwd = [_dot(bx, xd) * dw_ff[0] + _dot(bx, yd) * dw_ff[1] + _dot(bx, zd) * dw_ff[2],
-               _dot(by, xd) * dw_ff[0] + _dot(by, yd) * dw_ff[1] + _dot(by, zd) * dw_ff[2],
-               _dot(bz, xd) * dw_ff[0] + _dot(bz, yd) * dw_ff[1] + _dot(bz, zd) * dw_ff[2]]
+        # M = R^T R_d, M_ij = b_i . d_j: maps desired-frame vectors into the body frame.
+        m00, m01, m02 = _dot(bx, xd), _dot(bx, yd), _dot(bx, zd)
+        m10, m11, m12 = _dot(by, xd), _dot(by, yd), _dot(by, zd)
+        m20, m21, m22 = _dot(bz, xd), _dot(bz, yd), _dot(bz, zd)
+        # e_R = (R_d^T R - R^T R_d)^vee / 2 = (M^T - M)^vee / 2.
+        e_rx = 0.5 * (m12 - m21)
+        e_ry = 0.5 * (m20 - m02)
+        e_rz = 0.5 * (m01 - m10)
+        w0, w1, w2 = w_ff
+        wd = (m00 * w0 + m01 * w1 + m02 * w2, m10 * w0 + m11 * w1 + m12 * w2,
+              m20 * w0 + m21 * w1 + m22 * w2)
+        a0, a1, a2 = dw_ff
+        dwd = (m00 * a0 + m01 * a1 + m02 * a2, m10 * a0 + m11 * a1 + m12 * a2,
+               m20 * a0 + m21 * a1 + m22 * a2)
         w = (wx, wy, wz)
         cw = _cross(w, wd)  # w^ R^T R_d w_d
         jx, jy, jz = self._inertia
@@ -630,15 +636,15 @@ class FlatnessController:
         else:
             decay = math.exp(-dt / prm.tau_m_s)
             n_model = [c + (x - c) * decay for x, c in zip(
-                ctrl_state.rotor_model_radps.tolist(), ctrl_state.rotor_cmd_radps.tolist(),
+                ctrl_state.rotor_model_radps, ctrl_state.rotor_cmd_radps,
                 strict=True)]
         n_cmd = [min(max(x + (d - x) * self._lag_gain, n_lo), n_hi)
                  for x, d in zip(n_model, n_des, strict=True)]
 
         q_sp = _rotmat_to_quat(xd[0], yd[0], zd[0], xd[1], yd[1], zd[1], xd[2], yd[2], zd[2])
         tilt_deg = math.degrees(math.acos(min(1.0, max(-1.0, zd[2]))))
-        new_state = ControllerState(t, _ro(integ), _ro(n_model), _ro(n_cmd),
-                                    saturated or tilt_limited, _ro(a_fb))
+        new_state = ControllerState(t, tuple(integ), tuple(n_model), tuple(n_cmd),
+                                    saturated or tilt_limited, tuple(a_fb))
         out = ControlOutput(
             rotor_radps=_ro(n_cmd),
             q_sp_wxyz=_ro(q_sp),

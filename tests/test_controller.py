@@ -202,10 +202,10 @@ def test_integral_is_bounded_and_frozen_while_limited():
         est = VehicleEstimate(p, np.zeros(3), out.q_sp_wxyz, np.zeros(3))
     assert gains.ki_xy * state.int_e_p_ms[0] == pytest.approx(gains.int_max_mps2)
     # A gap longer than dt_max_s is not integrated.
-    fresh = ControllerState(state.t_s, np.zeros(3), state.rotor_model_radps,
+    fresh = ControllerState(state.t_s, (0.0, 0.0, 0.0), state.rotor_model_radps,
                             state.rotor_cmd_radps, False)
     gap, _ = ctrl.step(state.t_s + 1.0, ref, est, fresh)
-    assert np.all(gap.int_e_p_ms == 0.0)
+    assert gap.int_e_p_ms == (0.0, 0.0, 0.0)
     step, _ = ctrl.step(state.t_s + 0.004, ref, est, fresh)
     assert step.int_e_p_ms[0] == pytest.approx(0.2 * 0.004)
 

@@ -84,6 +84,13 @@ def main() -> None:
             n *= 2
         grid.append(n)
         samp.append(min(timed(lambda a=a, b=b, n=n: sampled_extrema(a, b, n), 3)))
+    # A grid that *guarantees* 1e-6 m needs dt <= 2 tol / L with L >= max |s'| (Lipschitz),
+    # L bounded by the hull speeds of both trajectories; its time is extrapolated linearly
+    # from the measured cost per grid point.
+    certified = [(a.max_norm_bound(1) + b.max_norm_bound(1)) * 10.0 / (2 * TOL_M)
+                 for a, b in pairs]
+    per_point = np.asarray(samp) / np.asarray(grid)
+    cert_ratio = np.asarray(certified) * per_point / np.asarray(de)
     de_med, de_p99 = stats_us(de)
     sa_med, sa_p99 = stats_us(samp)
     ratio = np.asarray(samp) / np.asarray(de)
@@ -104,6 +111,10 @@ def main() -> None:
           f"{max(grid):10.0f}")
     print(f"{'  speed-up sampling/extrema (median / min over pairs)':58s} "
           f"{np.median(ratio):10.1f} {ratio.min():10.1f}")
+    print(f"{'  certified grid (Lipschitz, 1e-6 m) points, median':58s} "
+          f"{np.median(certified):10.3g}")
+    print(f"{'  speed-up vs certified grid (extrapolated), median':58s} "
+          f"{np.median(cert_ratio):10.3g}")
     print(f"{'Trajectory.eval at 1,000 times (5 segments)':58s} {ev_med:10.1f} {ev_p99:10.1f}")
     print(f"{'Trajectory.flat_outputs at one time':58s} {fo_med:10.2f} {fo_p99:10.2f}")
     print(f"{'Trajectory(5 segments) construction':58s} {co_med:10.1f} {co_p99:10.1f}")

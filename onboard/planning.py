@@ -26,6 +26,7 @@ The hull is tightened by subdividing the hodograph (8 pieces) when a check fails
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass, field
 from math import comb, factorial
 from typing import Any, Protocol
@@ -88,7 +89,7 @@ class Limits:
         for name in ("v_max_mps", "tilt_max_deg", "thrust_min_mps2", "thrust_max_mps2",
                      "reactive_speed_factor"):
             value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value)):
+            if not (isinstance(value, numbers.Real) and math.isfinite(value)):
                 raise ValueError(f"Limits.{name} must be a finite number, got {value!r}")
         if not self.v_max_mps > 0.0:
             raise ValueError(f"Limits.v_max_mps must be > 0, got {self.v_max_mps}")
@@ -776,13 +777,12 @@ class Evade(_Task):
             n = float(np.linalg.norm(e))
             e, n = (e, n) if n > 1e-9 else (np.array([1.0, 0.0, 0.0]), 1.0)
         e = e / n
+        # ||vt + lam e|| = speed: lam = -e.vt + sqrt((e.vt)^2 - |vt|^2 + speed^2). No positive
+        # root means the threat outruns us along e: then simply flee along e at full speed.
         ev = float(e @ vt)
         disc = ev * ev - float(vt @ vt) + speed * speed
-        lam = -ev + math.sqrt(disc) if disc > 0.0 else speed
-        if lam <= 0.0:
-            lam = speed
-        v = vt + lam * e if disc > 0.0 else speed * e
-        return v
+        lam = -ev + math.sqrt(disc) if disc > 0.0 else 0.0
+        return vt + lam * e if lam > 0.0 else speed * e
 
     def candidate(self, stretch: float, limits: Limits) -> Candidate:
         v = self.escape_velocity(limits)

@@ -379,3 +379,46 @@ def test_plan_is_deterministic():
 def test_reactive_cap_is_1_5_v_max():
     assert LIMITS.speed_cap_mps(True) == pytest.approx(1.5 * LIMITS.v_max_mps)
     assert math.isclose(LIMITS.a_horizontal_max_mps2, GRAVITY_MPS2 * math.tan(math.radians(25)))
+
+
+def _circle_start():
+    s = np.zeros((5, 2))
+    s[0], s[1] = [0.3, 2.0], [0.5, 0.0]
+    return s
+
+
+#: One feasible example per task class; the contract test fails when a task is added
+#: to onboard.planning without an entry here.
+EXAMPLES = {
+    "GoTo": lambda: GoTo(state([0, 0, 2], [1, 0, 0]), 0.0, [4, 2, 2]),
+    "ViaPoints": lambda: ViaPoints(state([0, 0, 2]), 0.0, [[2, 0, 2], [2, 2, 2]]),
+    "BrakeToHover": lambda: BrakeToHover(state([0, 0, 2], [2, 0, 0]), 0.0),
+    "CircularSpeedChange": lambda: CircularSpeedChange(_circle_start(), 0.0, 0.7, 2.0, [0, 0],
+                                                       0.2, 1.0, hold_s=2.0),
+    "HeightChange": lambda: HeightChange(_circle_start(), 0.0, 3.0, 2.0, [0, 0], hold_s=2.0),
+    "KeepSeparation": lambda: KeepSeparation(
+        _line([0, 0, 2], [1, 0, 0], 0, 20).flat_outputs(0.0), 0.0,
+        _line([0, 0, 2], [1, 0, 0], 0, 20), _swerving_other(), 2.0, 5.0, 20.0),
+    "Evade": lambda: Evade(state([0, 0, 2], [1, 0, 0]), 0.0, [1, 0, 2], [0, 0, 0]),
+}
+
+
+def test_every_task_meets_the_planning_contract():
+    import onboard.planning as planning
+
+    tasks = {name for name, obj in vars(planning).items()
+             if isinstance(obj, type) and issubclass(obj, planning._Task)
+             and obj is not planning._Task}
+    assert tasks == set(EXAMPLES), "every task needs an example here"
+    for name in sorted(tasks):
+        task = EXAMPLES[name]()
+        for method in ("start_derivatives", "candidate", "constraint", "direct"):
+            assert callable(getattr(task, method))
+        r = plan(task, LIMITS)
+        assert r.feasible, (name, r.reason)
+        assert_c4_start(r, task.start_derivatives(), task.t0)
+        reactive = bool(getattr(task, "reactive", False)) or name == "Evade"
+        end = r.trajectory.t1
+        assert_within_limits(r.trajectory, task.t0, end, reactive=reactive)
+        with pytest.raises(AttributeError):  # frozen
+            task.t0 = 1.0

@@ -286,9 +286,10 @@ def procs():
     p.stop()
 
 
-# How long pre-flight takes on the bench vehicle: connect, arm, 1 s pre-stream, OFFBOARD,
-# take-off to 2 m (3.5 s by takeoff_duration_s); 8 s leaves margin on a loaded CI machine.
-PREFLIGHT_S = 8.0
+# How long pre-flight takes on the bench vehicle: process start (~5 s on a loaded 2-core
+# machine), connect, arm, 1 s pre-stream, OFFBOARD, take-off to 2 m (3.5 s by
+# takeoff_duration_s).
+PREFLIGHT_S = 12.0
 
 
 def test_solo_process_flies_sim_bridge_and_stops_cleanly_on_sigterm(tmp_path, procs):
@@ -310,8 +311,9 @@ def test_solo_process_flies_sim_bridge_and_stops_cleanly_on_sigterm(tmp_path, pr
     events = [r["type"] for r in log.topics["/events"]]
     assert events[0] == "preflight" and "autopilot.landing" in events
     assert "autopilot.done" in events
-    p = np.array([r["p"] for r in log.topics["/state"]])
-    assert np.all(np.linalg.norm(p - [0.0, 0.0, 2.0], axis=1) < HOVER_TOL_M)
+    # Hovering from 1 s into the mission on (a late take-off is allowed to settle).
+    p = np.array([r["p"] for r in log.topics["/state"] if r["t"] >= 1.0])
+    assert len(p) and np.all(np.linalg.norm(p - [0.0, 0.0, 2.0], axis=1) < HOVER_TOL_M)
     assert len(log.topics["/loop"]) >= 250  # 3 s at 100 Hz, allowing for a slow start
 
 
@@ -358,7 +360,7 @@ def test_garbage_datagrams_at_the_onboard_process_do_not_crash_it(tmp_path, proc
     procs.start(_cli("sim-bridge", "--sysid", "2", "--mavlink", f"udpout:127.0.0.1:{port}",
                      "--spawn-enu", "0,6.5"), tmp_path / "vehicle.log")
     cfg = _give_way_config(tmp_path, port, radio_port, peer_port, duration_s=60.0)
-    epoch = time.time() + PREFLIGHT_S + 4.0  # + unit construction of the give-way
+    epoch = time.time() + PREFLIGHT_S + 2.0  # + unit construction of the give-way
     onboard = procs.start(_cli("onboard", "--config", str(cfg), "--epoch", repr(epoch),
                                "--run-dir", str(tmp_path / "run")), tmp_path / "onboard.log")
     time.sleep(max(epoch - time.time(), 0.0))

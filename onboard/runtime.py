@@ -768,7 +768,11 @@ def run(args: argparse.Namespace) -> int:
     # The loop thread must get the interpreter back quickly from the guidance worker:
     # 1 ms instead of CPython's 5 ms switch interval bounds the jitter this adds.
     sys.setswitchinterval(0.001)
-    code = rt.run(lambda t0, _radio: build_core(cfg, parts, t0, threaded=True))
+    try:
+        code = rt.run(lambda t0, _radio: build_core(cfg, parts, t0, threaded=True))
+    except (ValueError, OSError) as exc:  # bad wiring or a port taken: say which, no trace
+        print(f"giveway onboard: {args.config}: {exc}", file=sys.stderr)
+        return 2
     print(f"giveway onboard: {cfg.agent}: finished with code {code}; log in {run_dir}",
           file=sys.stderr)
     return code

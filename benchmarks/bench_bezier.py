@@ -2,7 +2,8 @@
 
     .venv/bin/python benchmarks/bench_bezier.py [--pairs 200] [--seed 0]
 
-Prints median and p99 wall time of
+Prints median and p99 over cases of the wall time (each case: the best of 3 calls, which
+strips preemption by other processes on a shared machine) of
 - ``distance_extrema`` between two 5-segment degree-9 C4 trajectories over 10 s at 1e-6 m
   (a fresh random pair per call, so no cache helps), and of dense sampling at *equal
   accuracy*: for each pair the smallest uniform grid (doubling from 1,000 points) whose
@@ -71,9 +72,7 @@ def main() -> None:
 
     de, samp, grid = [], [], []
     for a, b in pairs:
-        t = time.perf_counter()
-        d_min, _, d_max, _ = distance_extrema(a, b, 0.0, 10.0, TOL_M)
-        de.append(time.perf_counter() - t)
+        de.append(min(timed(lambda a=a, b=b: distance_extrema(a, b, 0.0, 10.0, TOL_M), 3)))
         # Reference 1000x tighter than the tolerance, so "within 1e-6 m" is decidable.
         ref_min, _, ref_max, _ = distance_extrema(a, b, 0.0, 10.0, TOL_M * 1e-3)
         n = 1000
@@ -103,7 +102,7 @@ def main() -> None:
     co_med, co_p99 = stats_us(timed(lambda: Trajectory(segs), 2000))
 
     print(f"{'operation':58s} {'median us':>10s} {'p99 us':>10s}")
-    print(f"{'distance_extrema, 5+5 deg-9 segments, 10 s, tol 1e-6 m':58s} "
+    print(f"{'distance_extrema, 5+5 deg-9 segments, 10 s, tol 1e-6 m (best of 3)':58s} "
           f"{de_med:10.1f} {de_p99:10.1f}")
     print(f"{'dense sampling at equal accuracy (min of 3 runs)':58s} "
           f"{sa_med:10.1f} {sa_p99:10.1f}")

@@ -195,9 +195,10 @@ def bernstein_product(a: ArrayLike, b: ArrayLike) -> FloatArray:
 
 #: Children per subdivision step of :func:`refine_extremum`. The Bernstein bound of a piece
 #: converges quadratically in its width, so reaching a 1e-6 m gap needs the width reduced by
-#: ~10^3-10^4: 4-5 rounds at fan-out 8 instead of ~13 halvings. Each round is one batched
-#: matrix product, so fewer, wider rounds cost less (measured in benchmarks/bench_bezier.py).
-REFINE_FANOUT = 8
+#: ~10^3-10^4: 3-4 rounds at fan-out 16 instead of ~13 halvings. Each round is one batched
+#: matrix product, so fewer, wider rounds cost less (8, 16, 32 measured with
+#: benchmarks/bench_bezier.py pairs: 16 was fastest, by ~10 %).
+REFINE_FANOUT = 16
 
 
 @lru_cache(maxsize=64)

@@ -546,49 +546,63 @@ def _composition_tables(m: int) -> tuple[FloatArray, np.ndarray, FloatArray]:
     return binom, diff, mb
 
 
-def _window_points(traj: Trajectory, edges: FloatArray) -> FloatArray:
-    """Bernstein control points of ``traj`` on every piece between ``edges``, (P, m+1, n).
+def _window_points(trajs: Sequence[Trajectory], edges: FloatArray) -> list[FloatArray]:
+    """Bernstein control points of each trajectory on every piece between ``edges``.
 
-    The pieces must not straddle a breakpoint of ``traj``; pieces outside ``[t0, t1]`` are
-    the hold at the start or end point. Instead of two de Casteljau subdivisions (2m numpy
-    steps) the piece is re-expanded from the segment's midpoint Taylor rows: with
-    ``x = u - 1/2 = x_0 + w v`` on the piece, ``a_j = sum_i c_i C(i, j) x_0^(i-j) w^j`` are
-    its power coefficients in ``v`` and ``b = M a`` its Bernstein points, a fixed number of
-    batched products whatever the degree. ``|x_0| <= 1/2`` and ``w <= 1`` keep the
-    expansion as well conditioned as the Taylor evaluation (checked against dense
-    sampling in tests/test_trajectory.py).
+    Returns one array of shape (P, m_i + 1, n) per trajectory. The pieces must not straddle
+    a breakpoint; pieces outside ``[t0, t1]`` are the hold at the start or end point.
+    Instead of two de Casteljau subdivisions (2m numpy steps) each piece is re-expanded
+    from its segment's midpoint Taylor rows: with ``x = u - 1/2 = x_0 + w v`` on the piece,
+    ``a_j = sum_i c_i C(i, j) x_0^(i-j) w^j`` are its power coefficients in ``v`` and
+    ``b = M a`` its Bernstein points. That is a fixed number of batched products whatever
+    the degree, shared by all trajectories of one degree; ``|x_0| <= 1/2`` and ``w <= 1``
+    keep it as well conditioned as the Taylor evaluation (~1e-13 m against de Casteljau,
+    tests/test_trajectory.py).
     """
     lo, hi = edges[:-1], edges[1:]
     mid = 0.5 * (lo + hi)
-    s = np.searchsorted(traj._bp, mid, side="right") - 1
-    np.clip(s, 0, len(traj._segments) - 1, out=s)
-    t_seg = traj._bp[s]
-    dur = traj._dur[s]
-    u_a = np.clip((lo - t_seg) / dur, 0.0, 1.0)
-    u_b = np.clip((hi - t_seg) / dur, 0.0, 1.0)
-    k1, n = traj._m + 1, traj._n
-    binom, diff, mb = _composition_tables(traj._m)
-    powers = np.arange(k1)
-    x0p = (u_a - 0.5)[:, None] ** powers
-    wp = (u_b - u_a)[:, None] ** powers
-    compose = binom * x0p[:, diff] * wp[:, None, :]
-    coef = traj._rows()[s, :n, :] @ compose  # (P, n, K) power coefficients in v
-    out = np.matmul(coef, mb.T).transpose(0, 2, 1)
-    out[mid <= traj.t0] = traj._start
-    out[mid >= traj.t1] = traj._end
+    rows, x0, width = [], [], []
+    for traj in trajs:
+        s = np.searchsorted(traj._bp, mid, side="right") - 1
+        np.clip(s, 0, len(traj._segments) - 1, out=s)
+        t_seg = traj._bp[s]
+        dur = traj._dur[s]
+        u_a = np.clip((lo - t_seg) / dur, 0.0, 1.0)
+        u_b = np.clip((hi - t_seg) / dur, 0.0, 1.0)
+        rows.append(traj._rows()[s, : traj._n, :])
+        x0.append(u_a - 0.5)
+        width.append(u_b - u_a)
+    degrees = {t._m for t in trajs}
+    if len(degrees) == 1 and len({t._n for t in trajs}) == 1:
+        groups = [(list(range(len(trajs))), np.concatenate(rows), np.concatenate(x0),
+                   np.concatenate(width))]
+    else:
+        groups = [([i], rows[i], x0[i], width[i]) for i in range(len(trajs))]
+    out: list[FloatArray] = [np.empty(0)] * len(trajs)
+    count = len(mid)
+    for members, coef, x_0, w in groups:
+        m = trajs[members[0]]._m
+        binom, diff, mb = _composition_tables(m)
+        powers = np.arange(m + 1)
+        compose = binom * (x_0[:, None] ** powers)[:, diff] * (w[:, None] ** powers)[:, None, :]
+        pts = np.matmul(coef @ compose, mb.T).transpose(0, 2, 1)
+        for j, i in enumerate(members):
+            piece = pts[j * count : (j + 1) * count]
+            piece[mid <= trajs[i].t0] = trajs[i]._start
+            piece[mid >= trajs[i].t1] = trajs[i]._end
+            out[i] = piece
     return out
 
 
 def _relative_curve(a: Trajectory, b: Trajectory, edges: FloatArray) -> FloatArray:
     """Control points of ``a - b`` on every piece between ``edges``, shape (P, m+1, n)."""
     m = max(a._m, b._m)
-    out = []
-    for traj in (a, b):
-        pts = _window_points(traj, edges)
-        if traj._m < m:
-            pts = np.einsum("ij,pjd->pid", elevation_matrix(traj._m, m - traj._m), pts)
-        out.append(pts)
-    return out[0] - out[1]
+    pa, pb = _window_points((a, b), edges)
+    if a._m < m:
+        pa = np.einsum("ij,pjd->pid", elevation_matrix(a._m, m - a._m), pa)
+    if b._m < m:
+        pb = np.einsum("ij,pjd->pid", elevation_matrix(b._m, m - b._m), pb)
+    return pa - pb
 
 
 def distance_extrema_bounds(

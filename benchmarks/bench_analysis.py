@@ -83,6 +83,7 @@ def main() -> None:
         sizes = {p.name: p.stat().st_size for p in run_dir.glob("*.mcap")}
         run, read_wall, read_cpu = _timed(read_run, run_dir)
         n_read = sum(len(v) for log in run.agents.values() for v in log.topics.values())
+        del run  # a second copy of every record alive would slow the garbage collector
         m, an_wall, an_cpu = _timed(analyze, run_dir)
         _, rep_wall, rep_cpu = _timed(write_outputs, m, run_dir / "analysis_noplots", plots=False)
         _, fig_wall, fig_cpu = _timed(write_outputs, m, run_dir / "analysis")

@@ -338,6 +338,8 @@ def _separation(ctx: _Context) -> dict[str, Any] | None:
         out |= {
             "gamma_deg": float(gamma),
             "center_m": list(map(float, center)),
+            "min_phase_diff_deg": float(dphi.min()),
+            "max_phase_diff_deg": float(dphi.max()),
             "max_phase_error_deg": float(off.max()),
             "violations_phase": int(bad.sum()),
             "violation_intervals_phase_s": intervals(t, bad),
@@ -554,6 +556,9 @@ def _checks(ctx: _Context, m: dict[str, Any]) -> list[Check]:
             close(key, sep[key])
         for key in ("violations_min", "violations_max"):
             equal(key, sep[key], summ.get(key))
+        for key in ("min_phase_diff_deg", "max_phase_diff_deg"):
+            if key in sep:
+                close(key, sep[key])
     if m["tracking"] is not None:
         close("max_tracking_error_m", m["tracking"]["max_tracking_error_m"])
     if m["messages"] is not None:
@@ -602,8 +607,8 @@ def analyze(run_dir: str | Path, ulogs: Sequence[str | Path] = ()) -> Metrics:
     run_dir : path
         A run folder (docs/run-folder.md).
     ulogs : paths
-        PX4 ULog files of the same flight; aligned in time to the run (``offboard.ulog``
-        section of the report).
+        PX4 ULog files of the same flight, aligned in time to the run by the altitude
+        history (:func:`align_ulog`) and overlaid in the report.
 
     Returns
     -------

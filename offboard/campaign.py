@@ -33,10 +33,12 @@ from typing import Any
 
 import numpy as np
 
+from offboard.analysis import PERIODIC_BASELINE_RATE_HZ
 from onboard.flightlog import jsonable
 
 __all__ = [
     "DEFAULT_RUNNER",
+    "Aggregate",
     "CampaignConfig",
     "RunSpec",
     "add_cli",
@@ -45,13 +47,13 @@ __all__ = [
     "read_results",
     "run",
     "run_campaign",
+    "write_aggregate",
 ]
 
 #: ``module:function`` of the simulator entry point; a string so workers import it.
 DEFAULT_RUNNER = "sim_bridge.lockstep:run"
 RESULTS_FILE = "results.jsonl"
 CONFIG_FILE = "campaign.json"
-PERIODIC_BASELINE_RATE_HZ = 10.0  # the baseline of issue 5 (offboard.analysis uses the same)
 ENGINES = ("local", "ray")
 
 

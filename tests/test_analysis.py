@@ -194,9 +194,15 @@ def test_formation_phase_against_closed_form(tmp_path: Path) -> None:
             p_g = centre + [3 * np.cos(b), 3 * np.sin(b), 3.0]
             so.state(tk, p_s, np.zeros(3), p_s, np.zeros(3))
             gw.state(tk, p_g, np.zeros(3), p_g, np.zeros(3))
+    dphi = np.degrees(np.pi + err) % 360.0  # giveway phase minus stand-on phase
     write_summary(tmp_path, {"gamma_deg": 8.0, "center_m": centre.tolist(),
-                             "s_min_m": 1.0, "s_max_m": 7.0})
-    sep = analyze(tmp_path).separation
+                             "s_min_m": 1.0, "s_max_m": 7.0,
+                             "min_phase_diff_deg": float(dphi.min()),
+                             "max_phase_diff_deg": float(dphi.max())})
+    m = analyze(tmp_path)
+    sep = m.separation
+    # atan2 differences vs the closed form: a few ulps of a few hundred degrees.
+    assert {c.name for c in m.checks if c.ok} >= {"min_phase_diff_deg", "max_phase_diff_deg"}
     assert sep["max_phase_error_deg"] == pytest.approx(10.0, abs=1e-3)
     assert sep["violations_phase"] == int((np.degrees(np.abs(err)) > 8.0).sum())
 

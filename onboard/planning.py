@@ -378,8 +378,12 @@ class PlanningTask(Protocol):
     def start_derivatives(self) -> FloatArray:
         """Rows p..snap at ``t0`` the plan must continue (C4 join), (5, 3) or (5, 2)."""
 
-    def candidate(self, stretch: float, limits: Limits) -> Candidate:
-        """The candidate for stretch ``x >= 1``; raises :class:`Infeasible` past its range."""
+    def families(self) -> int:
+        """Number of candidate families, tried in order (e.g. direct, then brake first)."""
+
+    def candidate(self, stretch: float, limits: Limits, family: int = 0) -> Candidate:
+        """The candidate for stretch ``x > 0`` (1 = first guess) of a family; raises
+        :class:`Infeasible` past the family's range."""
 
     def constraint(self, cand: Candidate) -> str | None:
         """The task's own constraint: ``None`` if met, else the reason."""
@@ -395,6 +399,9 @@ class _Task:
 
     def start_derivatives(self) -> FloatArray:
         return self.start  # type: ignore[attr-defined]
+
+    def families(self) -> int:
+        return 1
 
     def constraint(self, cand: Candidate) -> str | None:
         return None
@@ -441,9 +448,9 @@ def _brake_segment(start: FloatArray, t0: float, stretch: float,
     return _segment(start, _rest(stop, np.zeros(start.shape[1])), t0, t0 + dur)
 
 
-#: GoTo flies one segment when the start velocity points within 60 deg of the goal. Else a
-#: single segment must loop out ~4/9 v0 T and back, which grows with T, so no stretch can
-#: satisfy the speed cap; it brakes to rest first and then flies rest-to-rest.
+#: GoTo tries one segment only when the start velocity points within 60 deg of the goal.
+#: Otherwise a single segment must loop out ~4/9 v0 T and back, which grows with T, so no
+#: stretch can satisfy the speed cap.
 GOTO_HEADING_COS = 0.5
 
 
@@ -451,8 +458,10 @@ GOTO_HEADING_COS = 0.5
 class GoTo(_Task):
     """Fly from the current state to rest at ``goal_m`` (ENU [m]).
 
-    One segment if the start velocity heads towards the goal (``GOTO_HEADING_COS``), else a
-    braking segment followed by a rest-to-rest segment, both stretched together.
+    Families, in order: one segment (only if the start velocity heads towards the goal,
+    ``GOTO_HEADING_COS``); a braking segment followed by a rest-to-rest segment, both
+    stretched together. The second also covers starts whose acceleration makes every
+    single segment overshoot the speed cap.
     """
 
     start: FloatArray
@@ -463,15 +472,22 @@ class GoTo(_Task):
     def __post_init__(self) -> None:
         _init(self, goal_m=3)
 
-    def candidate(self, stretch: float, limits: Limits) -> Candidate:
-        cap = limits.speed_cap_mps(self.reactive)
+    def _heading_ok(self) -> bool:
         rel = self.goal_m - self.start[0]
-        v0 = self.start[1]
-        dist, speed = float(np.linalg.norm(rel)), float(np.linalg.norm(v0))
+        speed = float(np.linalg.norm(self.start[1]))
+        return speed < 1e-9 or float(self.start[1] @ rel) >= (
+            GOTO_HEADING_COS * speed * float(np.linalg.norm(rel)))
+
+    def families(self) -> int:
+        return 2 if self._heading_ok() else 1
+
+    def candidate(self, stretch: float, limits: Limits, family: int = 0) -> Candidate:
+        cap = limits.speed_cap_mps(self.reactive)
         goal = _rest(self.goal_m, np.zeros(3))
-        if speed < 1e-9 or float(v0 @ rel) >= GOTO_HEADING_COS * speed * dist:
+        if family == 0 and self._heading_ok():
+            dist = float(np.linalg.norm(self.goal_m - self.start[0]))
             base = max(_move_duration(dist, cap, limits),
-                       PEAK_SPEED_RATIO * speed / _a_ref(limits))
+                       PEAK_SPEED_RATIO * float(np.linalg.norm(self.start[1])) / _a_ref(limits))
             t1 = self.t0 + base * stretch
             return Candidate(Trajectory([_segment(self.start, goal, self.t0, t1)]), t1,
                              self.reactive)
@@ -509,7 +525,7 @@ class ViaPoints(_Task):
         pts.setflags(write=False)
         object.__setattr__(self, "points_m", pts)
 
-    def candidate(self, stretch: float, limits: Limits) -> Candidate:
+    def candidate(self, stretch: float, limits: Limits, family: int = 0) -> Candidate:
         cap = limits.speed_cap_mps(self.reactive)
         chain = np.vstack([self.start[0], self.points_m])
         chords = np.linalg.norm(np.diff(chain, axis=0), axis=1)
@@ -541,7 +557,7 @@ class BrakeToHover(_Task):
     def __post_init__(self) -> None:
         _init(self)
 
-    def candidate(self, stretch: float, limits: Limits) -> Candidate:
+    def candidate(self, stretch: float, limits: Limits, family: int = 0) -> Candidate:
         seg = _brake_segment(self.start, self.t0, stretch, limits)
         return Candidate(Trajectory([seg]), seg.t1, self.reactive)
 
@@ -606,7 +622,7 @@ class CircularSpeedChange(_Task):
         if not lo <= w <= hi:
             raise ValueError(f"omega_to_radps must be in [{lo}, {hi}], got {w}")
 
-    def candidate(self, stretch: float, limits: Limits) -> Candidate:
+    def candidate(self, stretch: float, limits: Limits, family: int = 0) -> Candidate:
         return _circular_candidate(self, float(self.omega_to_radps), float(self.start[0, 1]),
                                    stretch, limits)
 
@@ -631,7 +647,7 @@ class HeightChange(_Task):
     def z_from_m(self) -> float:
         return float(self.start[0, 1])
 
-    def candidate(self, stretch: float, limits: Limits) -> Candidate:
+    def candidate(self, stretch: float, limits: Limits, family: int = 0) -> Candidate:
         return _circular_candidate(self, float(self.start[1, 0]), self.z_to_m, stretch, limits)
 
 
@@ -713,7 +729,7 @@ class KeepSeparation(_Task):
                         away / np.maximum(np.linalg.norm(away, axis=1), 1e-9)[:, None])
         return o + target[:, None] * unit
 
-    def candidate(self, stretch: float, limits: Limits) -> Candidate:
+    def candidate(self, stretch: float, limits: Limits, family: int = 0) -> Candidate:
         cap = limits.speed_cap_mps(False)
         gap = float(np.linalg.norm(self.desired.eval(self.t0) - self.start[0]))
         span = max(0.5, gap / cap) * stretch
@@ -784,7 +800,7 @@ class Evade(_Task):
         lam = -ev + math.sqrt(disc) if disc > 0.0 else 0.0
         return vt + lam * e if lam > 0.0 else speed * e
 
-    def candidate(self, stretch: float, limits: Limits) -> Candidate:
+    def candidate(self, stretch: float, limits: Limits, family: int = 0) -> Candidate:
         v = self.escape_velocity(limits)
         a = _a_ref(limits)
         speed = float(np.linalg.norm(v))
@@ -889,58 +905,92 @@ def plan(task: PlanningTask, limits: Limits, *, growth: float = 1.25,
     if max_iterations < 1 or refine_steps < 0:
         raise ValueError("max_iterations must be >= 1 and refine_steps >= 0")
     count = [0]
-
-    def attempt(x: float):
-        cand = task.candidate(x, limits)
-        count[0] += 1
-        why, rep = _verify(task, cand, limits)
-        return cand, why, rep
-
     direct = task.direct(limits)
     if direct is not None:
         count[0] += 1
         why, rep = _verify(task, direct, limits)
         if why is None:
             return PlanResult(direct.trajectory, True, "ok", count[0], direct.t_rejoin, rep, 0.0)
-    lo = hi = best = best_report = None
-    last, reason, report = None, "no candidate", None
+    failures = []
+    last = None
+    for family in range(task.families()):
+        found, last_f, reason, report = _search(task, limits, family, growth, max_iterations,
+                                                refine_steps, count)
+        if found is not None:
+            (cand, rep), x = found
+            return PlanResult(cand.trajectory, True, "ok", count[0], cand.t_rejoin, rep, x)
+        last = last_f if last_f is not None else last
+        failures.append(reason)
+    return PlanResult(last[0].trajectory if last else None, False,
+                      f"infeasible after {count[0]} candidates: {'; '.join(failures)}", count[0],
+                      None, last[1] if last else None)
+
+
+def _search(task: PlanningTask, limits: Limits, family: int, growth: float,
+            max_iterations: int, refine_steps: int, count: list[int]):
+    """One family: bracket the shortest passing stretch, then bisect (see :func:`plan`).
+
+    Returns ``(((candidate, report), stretch) or None, (last candidate, report) or None,
+    reason, report)``.
+    """
+    last = None
+    reason = "no candidate"
+
+    def attempt(x: float):
+        nonlocal last, reason
+        cand = task.candidate(x, limits, family)
+        count[0] += 1
+        why, rep = _verify(task, cand, limits)
+        if why is not None:
+            last, reason = (cand, rep), why
+        return (cand, rep) if why is None else None
+
+    def shrink(x_pass: float, start: int, best):
+        """Walk down from a passing stretch until a candidate fails: (lo, hi, best)."""
+        for i in range(start, start + MAX_SHRINK_STEPS):
+            x = growth**-i
+            ok = attempt(x)
+            if ok is None:
+                return x, x_pass, best
+            x_pass, best = x, ok
+        return None, x_pass, best
+
+    lo = hi = best = None
     try:
-        cand, why, rep = attempt(1.0)
-        last, reason, report = cand, why, rep
-        if why is None:
-            hi, best, best_report = 1.0, cand, rep
-            for i in range(1, MAX_SHRINK_STEPS + 1):
-                x = growth**-i
-                cand, why, rep = attempt(x)
-                if why is not None:
-                    lo = x
-                    break
-                hi, best, best_report = x, cand, rep
+        best = attempt(1.0)
+        if best is not None:
+            lo, hi, best = shrink(1.0, 1, best)
         else:
             lo = 1.0
             for i in range(1, max_iterations):
                 x = growth**i
-                cand, why, rep = attempt(x)
-                last, reason, report = cand, why, rep
-                if why is None:
-                    hi, best, best_report = x, cand, rep
+                best = attempt(x)
+                if best is not None:
+                    hi = x
                     break
                 lo = x
     except Infeasible as exc:
         reason = f"{exc}; last candidate: {reason}"
     if best is None:
-        return PlanResult(last.trajectory if last else None, False,
-                          f"infeasible after {count[0]} candidates: {reason}", count[0],
-                          None, report)
+        # Longer never helped (e.g. a start acceleration whose overshoot grows with T):
+        # try shorter than the first guess.
+        for i in range(1, MAX_SHRINK_STEPS + 1):
+            x = growth**-i
+            best = attempt(x)
+            if best is not None:
+                lo, hi, best = shrink(x, i + 1, best)
+                break
+    if best is None:
+        return None, last, reason, last[1] if last else None
     if lo is not None:
         for _ in range(refine_steps):
             mid = math.sqrt(lo * hi)
-            cand, why, rep = attempt(mid)
-            if why is None:
-                hi, best, best_report = mid, cand, rep
-            else:
+            ok = attempt(mid)
+            if ok is None:
                 lo = mid
-    return PlanResult(best.trajectory, True, "ok", count[0], best.t_rejoin, best_report, hi)
+            else:
+                hi, best = mid, ok
+    return (best, hi), last, "ok", best[1]
 
 
 #: Stretches tried below the first guess; 0.8^6 = 0.26 covers guesses up to ~4x too long.

@@ -35,6 +35,7 @@ def main() -> None:
                             runner_kwargs={"vehicle_model": args.vehicle_model})
     root = Path(tempfile.mkdtemp(prefix="bench_campaign_"))
     rows = []
+    errors: set[str] = set()
     try:
         base = None
         for jobs in args.jobs:
@@ -44,6 +45,8 @@ def main() -> None:
                                    progress=False)
             wall = time.perf_counter() - w0
             failed = sum(1 for r in records if r["error"])
+            if failed:
+                errors.add(next(r["error"] for r in records if r["error"]))
             per_run = sum(r["wall_s"] for r in records) / len(records)
             base = base or wall
             rows.append((jobs, wall, 60.0 * args.runs / wall, base / wall, per_run, failed,
@@ -57,6 +60,8 @@ def main() -> None:
     for jobs, wall, rpm, speed, per_run, failed, load in rows:
         print(f"{jobs:>4} {wall:>9.1f} {rpm:>9.2f} {speed:>9.2f} {per_run:>7.2f} {failed:>6} "
               f"{load:>5.1f}")
+    for e in sorted(errors):
+        print(f"FAILED RUNS (figures above are not throughput): {e}")
 
 
 if __name__ == "__main__":

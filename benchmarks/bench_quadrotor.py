@@ -68,10 +68,13 @@ def physics_rtf(vehicle: str, seconds: float) -> float:
     params = load_vehicle(vehicle)
     quad = Quadrotor(params)
     x = QuadState.hover_at([0.0, 0.0, 50.0], params)
-    cmd = RotorCommand(x.rotor_radps * np.array([1.001, 0.999, 1.0, 1.0]))
+    # Hover (an equilibrium): the vehicle must stay airborne, or a crash would end the run.
+    cmd = RotorCommand(x.rotor_radps)
     t0 = time.perf_counter()
-    quad.advance(x, cmd, 0.0, seconds)
-    return seconds / (time.perf_counter() - t0)
+    out = quad.advance(x, cmd, 0.0, seconds)
+    elapsed = time.perf_counter() - t0
+    assert not out.crashed and not out.on_ground
+    return seconds / elapsed
 
 
 def _percentiles(samples_s: list[float]) -> tuple[float, float]:

@@ -354,6 +354,7 @@ class Quadrotor:
             rotor_fixed = [min(max(float(c), n_lo), n_hi) for c in command.rotor_radps]
         elif not isinstance(command, AttitudeCommand):
             raise TypeError(f"command must be RotorCommand or AttitudeCommand, got {command!r}")
+        x[13:17] = [min(max(v, n_lo), n_hi) for v in x[13:17]]
         g, wrench = self._g, self._wrench
         r13 = range(13)
         c = dt / 6.0
@@ -374,7 +375,8 @@ class Quadrotor:
             x[7] *= qn
             x[8] *= qn
             x[9] *= qn
-            x.extend(min(max(v, n_lo), n_hi) for v in n_full)
+            # The exact lag solution lies between n0 and u, both within the limits.
+            x.extend(n_full)
             if x[2] <= 0.0:
                 crashed = self._touch_down(x, on_ground)
                 on_ground = True

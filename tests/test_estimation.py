@@ -85,9 +85,8 @@ def test_filter_is_consistent_on_its_own_model():
 
 
 def _smooth_reference() -> Trajectory:
-    pts = np.array([[0, 0, 1], [0, 0, 1], [0, 0, 1], [0, 0, 1], [0, 0, 1],
-                    [3, 1, 2], [3, 1, 2], [3, 1, 2], [3, 1, 2], [3, 1, 2]], dtype=float)
-    pts[5:, 0] -= [0.0, 0.0, 0.0, 0.0, 0.0]
+    """Rest to rest to (3, 1, 2) m and back, degree 9 (peak 2.0 m/s, 1.9 m/s^2)."""
+    pts = np.array([[0, 0, 1]] * 5 + [[3, 1, 2]] * 5, dtype=float)
     return Trajectory.from_points([pts, pts[::-1]], [0.0, 4.0, 8.0])
 
 

@@ -184,3 +184,11 @@ def test_infeasible_trajectory_is_flagged_and_flown_within_limits():
     _assert_limits(name, f)
     assert f.any_infeasible
     assert f.final_m < 0.05  # it recovers onto the end hover once the demand is feasible
+
+
+def test_closed_loop_is_deterministic_by_seed():
+    traj = loop_3d(1.0, size_m=0.5).split(2.0)[0]
+    a, b = fly("px4_sih_quad", traj, seed=4), fly("px4_sih_quad", traj, seed=4)
+    c = fly("px4_sih_quad", traj, seed=5)
+    assert a == b
+    assert a.rms_m != c.rms_m

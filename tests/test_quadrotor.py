@@ -337,3 +337,28 @@ def test_sensor_noise_has_the_stated_sigma_and_is_seeded():
 def test_bad_input_raises_value_error(call):
     with pytest.raises(ValueError):
         call()
+
+
+# ---- contract: every wind model --------------------------------------------------------
+WIND_MODELS = [
+    ConstantWind([3.0, -1.0, 0.2], drag_n_per_mps=0.01),
+    GustWind([1.0, 0, 0], [0.0, 3.0, 0.5], t_start_s=0.5, duration_s=1.0, drag_n_per_mps=0.02),
+    TurbulentWind(seed=5, drag_n_per_mps=0.03, mean_mps=[2.0, 0.0, 0.0]),
+]
+
+
+@pytest.mark.parametrize("wind", WIND_MODELS, ids=lambda w: type(w).__name__)
+def test_every_wind_model_honours_the_protocol(wind):
+    from sim_bridge.wind import Wind
+
+    assert isinstance(wind, Wind)
+    p, v = np.array([1.0, 2.0, 3.0]), np.array([0.5, -0.2, 0.1])
+    for t in (0.0, 0.7, 3.3):
+        w = wind.air_velocity_mps(t, p)
+        assert w.shape == (3,) and np.all(np.isfinite(w))
+        assert np.array_equal(w, wind.air_velocity_mps(t, p))  # pure in t
+        assert wind.force_n(t, p, v) == pytest.approx(wind.drag_n_per_mps * (w - v))
+    # The simulator applies the same force: derivative of velocity = thrust + wind - g.
+    s = QuadState.hover_at(p, CF)
+    d = Quadrotor(CF, wind=wind).derivative(s, RotorCommand(s.rotor_radps), 0.7)
+    assert d[3:6] == pytest.approx(wind.force_n(0.7, p, s.v_mps) / CF.mass_kg, abs=1e-12)

@@ -639,26 +639,34 @@ class ThreadedGuidance:
     prediction event can take tens of milliseconds in Python) never stalls the 100-250 Hz
     tracking loop.
 
-    Each loop tick submits ``(t, local, inbox)`` if the worker is idle and takes the last
-    finished result: its outbox and events are handed out exactly once, its trajectory
-    is tracked until a newer one arrives.  The unit so runs at its own pace on the times
-    it was given; the result reaches the controller one or more ticks later, a
-    computation delay the thesis' delay bound already includes.  Peer messages that
-    arrive while the worker is busy are queued for its next step.  The first step is
-    waited for, so there is always a trajectory.  The lockstep and the tests use the
-    guidance synchronously (deterministic); only the process shell wraps it.
+    Each loop tick submits ``(t, local, inbox)`` when the worker is idle and waits for it
+    at most ``budget_s``: a fast step (the usual case, ~1 ms) is used in the same tick; a
+    slow one is picked up at a later tick while the controller keeps tracking the last
+    trajectory.  Every finished step's outbox and events are handed out exactly once.
+    The unit runs on the times it was given, so a late result is a computation delay,
+    which the thesis' delay bound includes.  Peer messages arriving while the worker is
+    busy are queued for its next step.  The first step is always waited for.  The
+    lockstep and the tests use guidance synchronously (deterministic); only the process
+    shell wraps it.
+
+    Parameters
+    ----------
+    inner : Guidance
+    budget_s : float
+        Longest wait [s] for a step within the tick that submitted it.
     """
 
-    def __init__(self, inner: Guidance) -> None:
+    def __init__(self, inner: Guidance, budget_s: float) -> None:
         self.inner = inner
+        self.budget_s = float(budget_s)
         self._cv = threading.Condition()
         self._request: tuple[float, Any, list] | None = None
-        self._result: GuidanceStep | None = None
+        self._done: list[GuidanceStep] = []
         self._error: BaseException | None = None
         self._queued: list[Any] = []
         self._last: GuidanceStep | None = None
         self._thread: threading.Thread | None = None
-        self.busy_ticks = 0  # ticks that found the worker still busy (for the log)
+        self.late_steps = 0  # steps not finished within their tick's budget
 
     def start_point(self) -> np.ndarray:
         return self.inner.start_point()
@@ -677,7 +685,8 @@ class ThreadedGuidance:
                     self._cv.notify_all()
                 return
             with self._cv:
-                self._result, self._request = result, None
+                self._done.append(result)
+                self._request = None
                 self._cv.notify_all()
 
     def step(self, t: float, local: Any, inbox: Sequence[Any]) -> GuidanceStep:
@@ -685,24 +694,29 @@ class ThreadedGuidance:
             self._thread = threading.Thread(target=self._work, name="guidance", daemon=True)
             self._thread.start()
         with self._cv:
-            if self._error is not None:
-                raise self._error
             self._queued.extend(inbox)
-            if self._request is None:
+            submitted = self._request is None and self._error is None
+            if submitted:
                 self._request, self._queued = (t, local, self._queued), []
                 self._cv.notify_all()
-            else:
-                self.busy_ticks += 1
-            if self._last is None:  # the first trajectory: wait for it
-                while self._result is None and self._error is None:
-                    self._cv.wait()
-                if self._error is not None:
-                    raise self._error
-            result, self._result = self._result, None
-        if result is None:
+                budget = None if self._last is None else self.budget_s
+                finished = self._cv.wait_for(
+                    lambda: self._request is None or self._error is not None, budget)
+                self.late_steps += not finished
+            if self._error is not None:
+                raise self._error
+            done, self._done = self._done, []
+        if not done:
             return GuidanceStep(trajectory=self._last.trajectory)
-        self._last = result
-        return result
+        self._last = done[-1]
+        if len(done) == 1:
+            return done[0]
+        return GuidanceStep(
+            trajectory=done[-1].trajectory,
+            outbox=tuple(m for d in done for m in d.outbox),
+            events=tuple(e for d in done for e in d.events),
+            prediction=done[-1].prediction, delay=done[-1].delay,
+            trajectory_changed=any(d.trajectory_changed for d in done))
 
 
 class SoloGuidance:
@@ -891,7 +905,7 @@ def build_core(cfg: AgentConfig, parts: Parts, t_start: float,
     else:
         guidance = unit_guidance(cfg, parts)
     if threaded and cfg.role != "solo":
-        guidance = ThreadedGuidance(guidance)
+        guidance = ThreadedGuidance(guidance, budget_s=0.5 * cfg.period_s)
     sup = ap.SupervisorConfig(heartbeat_timeout_s=cfg.autopilot.heartbeat_timeout_s)
     params = CoreParams(supervisor=sup, origin_enu_m=cfg.autopilot.origin_enu_m,
                         duration_s=parts.duration_s)

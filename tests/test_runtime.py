@@ -475,3 +475,68 @@ def test_core_against_the_vehicle_is_deterministic():
                       (tuple(o.setpoint.q_ned_frd_wxyz), o.setpoint.thrust_norm))
                      for t, o in harness.outputs])
     assert runs[0] == runs[1]
+
+
+# ------------------------------------------------------------ the guidance worker thread
+
+import threading  # noqa: E402
+
+
+class GatedGuidance:
+    """A guidance whose step waits on a gate: it stands for a planning step that takes
+    longer than a tick. Records what it was called with."""
+
+    def __init__(self):
+        self.gate = threading.Event()
+        self.gate.set()
+        self.calls = []
+        self.traj = runtime.Trajectory.hover(np.zeros(3), 0.0, 1.0)
+
+    def start_point(self):
+        return np.zeros(3)
+
+    def step(self, t, local, inbox):
+        self.gate.wait(5.0)
+        self.calls.append((t, list(inbox)))
+        if t < 0:
+            raise RuntimeError("boom")
+        return runtime.GuidanceStep(trajectory=self.traj, outbox=(f"msg@{t}",))
+
+
+BUDGET_S = 0.02  # half a 25 Hz tick: generous for a step that returns at once
+
+
+def test_threaded_guidance_uses_a_fast_step_in_the_same_tick():
+    inner = GatedGuidance()
+    g = runtime.ThreadedGuidance(inner, BUDGET_S)
+    assert g.step(0.0, None, ["a"]).outbox == ("msg@0.0",)
+    assert g.step(0.1, None, []).outbox == ("msg@0.1",)
+    assert g.late_steps == 0
+
+
+def test_threaded_guidance_never_waits_for_a_slow_step_and_loses_nothing():
+    inner = GatedGuidance()
+    g = runtime.ThreadedGuidance(inner, BUDGET_S)
+    g.step(0.0, None, [])
+    inner.gate.clear()  # the next step is slow
+    out = g.step(0.1, None, ["r1"])
+    assert out.outbox == () and out.trajectory is inner.traj  # last trajectory kept
+    out = g.step(0.2, None, ["r2"])  # worker still busy: r2 is queued, nothing blocks
+    assert out.outbox == () and g.late_steps == 1
+    inner.gate.set()
+    outs: list = []
+    deadline = time.monotonic() + 5.0
+    while "msg@0.1" not in outs:
+        outs += g.step(0.3, None, []).outbox
+        assert time.monotonic() < deadline
+    outs += g.step(0.4, None, []).outbox
+    # Every step's outbox came out exactly once, in order; the message queued while the
+    # worker was busy reached the unit with the next submission, exactly once.
+    assert outs == sorted(set(outs), key=outs.index) and outs[0] == "msg@0.1"
+    assert [m for c in inner.calls for m in c[1]] == ["r1", "r2"]
+
+
+def test_threaded_guidance_reraises_the_units_error():
+    g = runtime.ThreadedGuidance(GatedGuidance(), BUDGET_S)
+    with pytest.raises(RuntimeError, match="boom"):
+        g.step(-1.0, None, [])

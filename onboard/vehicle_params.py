@@ -49,6 +49,7 @@ __all__ = [
 ]
 
 GRAVITY_MPS2 = 9.81
+_SQRT_HALF = math.sqrt(0.5)
 VEHICLE_DIR = Path(__file__).resolve().parent / "data" / "vehicles"
 
 # Row signs of the allocation (rotors 1..4) for tau_x, tau_y, tau_z; see the module docstring.
@@ -289,41 +290,48 @@ def allocate(params: VehicleParams, thrust_n: float, torque_nm: ArrayLike) -> Mi
 def _allocate_scalar(
     params: VehicleParams, thrust_n: float, tx: float, ty: float, tz: float
 ) -> tuple[list[float], bool]:
-    """Scalar core of :func:`allocate` (no numpy: it runs in the 1 kHz simulator loop)."""
+    """Scalar core of :func:`allocate`: no numpy and no loops, it runs in the 1 kHz loop.
+
+    Per-rotor thrust = collective/4 + roll/pitch part + yaw part, with the signs of the
+    allocation rows (module docstring): roll/pitch parts (-a-b, a+b, a-b, -a+b) for
+    ``a = tau_x/(4d)``, ``b = tau_y/(4d)``; yaw parts (-y, -y, y, y) for
+    ``y = tau_z/(4 kappa)``.
+    """
     k_eta = params.k_eta
-    f_lo, f_hi = params.rotor_thrust_min_n, params.rotor_thrust_max_n
-    d4 = 4.0 * params.arm_m * math.sqrt(0.5)
-    kappa4 = 4.0 * params.k_m / params.k_eta
-    ax, ay = tx / d4, ty / d4
-    rp = [_SX[i] * ax + _SY[i] * ay for i in range(4)]
-    yaw = [(_SZ[i] * tz / kappa4) if kappa4 > 0.0 else 0.0 for i in range(4)]
+    n_lo, n_hi = params.rotor_min_radps, params.rotor_max_radps
+    f_lo, f_hi = k_eta * n_lo * n_lo, k_eta * n_hi * n_hi
+    d4 = 4.0 * params.arm_m * _SQRT_HALF
+    a, b = tx / d4, ty / d4
+    y = tz * k_eta / (4.0 * params.k_m) if params.k_m > 0.0 else 0.0
+    # The roll/pitch parts come in +- pairs, so their spread is twice the larger magnitude.
+    half = max(abs(a + b), abs(a - b))
     saturated = False
-    span = max(rp) - min(rp)
-    if span > f_hi - f_lo:
-        scale = (f_hi - f_lo) / span
-        rp = [v * scale for v in rp]
+    if 2.0 * half > f_hi - f_lo:
+        s = (f_hi - f_lo) / (2.0 * half)
+        a, b, half = a * s, b * s, half * s
         saturated = True
     col = 0.25 * thrust_n
-    col_lo, col_hi = f_lo - min(rp), f_hi - max(rp)
-    if col < col_lo or col > col_hi:
-        col = min(max(col, col_lo), col_hi)
-        saturated = True
+    if col < f_lo + half:
+        col, saturated = f_lo + half, True
+    elif col > f_hi - half:
+        col, saturated = f_hi - half, True
+    base = (col - a - b, col + a + b, col + a - b, col - a + b)
+    # Largest share lam of the yaw part that keeps every rotor in range.
     lam = 1.0
-    for i in range(4):
-        base, y = col + rp[i], yaw[i]
-        if y > 0.0 and base + y > f_hi:
-            lam = min(lam, max(0.0, (f_hi - base) / y))
-        elif y < 0.0 and base + y < f_lo:
-            lam = min(lam, max(0.0, (f_lo - base) / y))
-    if lam < 1.0:
-        saturated = True
-    n_lo, n_hi = params.rotor_min_radps, params.rotor_max_radps
+    if y != 0.0:
+        for bi, yi in ((base[0], -y), (base[1], -y), (base[2], y), (base[3], y)):
+            if bi + yi > f_hi:
+                lam = min(lam, max(0.0, (f_hi - bi) / yi))
+            elif bi + yi < f_lo:
+                lam = min(lam, max(0.0, (f_lo - bi) / yi))
+        if lam < 1.0:
+            saturated = True
+    ly = lam * y
     out = []
-    for i in range(4):
-        f = col + rp[i] + lam * yaw[i]
+    for f in (base[0] - ly, base[1] - ly, base[2] + ly, base[3] + ly):
         n = math.sqrt(f / k_eta) if f > 0.0 else 0.0
         # Rounding can land a hair outside the range; clamp silently.
-        out.append(min(max(n, n_lo), n_hi))
+        out.append(n_lo if n < n_lo else (n_hi if n > n_hi else n))
     return out, saturated
 
 

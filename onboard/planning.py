@@ -1,13 +1,14 @@
 """Trajectory planning unit T: planning tasks and the one algorithm that solves them.
 
 A *task* (frozen dataclass) states the boundary conditions, constraints and goal; it builds
-a candidate trajectory for any *stretch* ``x >= 1`` (durations scaled by ``x`` from a
-physical lower bound; for :class:`KeepSeparation` a later rejoin time). The *algorithm*
-:func:`plan` is the same for every task (method.md section 2): try stretches on a
-geometric grid, verify every candidate with convex-hull bounds on its control points
-(speed, tilt, thrust range) and the task's own constraint (e.g. the separation band via
-:func:`onboard.trajectory.distance_extrema_bounds`), take the first that passes and shorten
-it by bisection. A candidate is only ever returned after verification, so a result with
+a candidate trajectory for any *stretch* ``x > 0`` (durations scaled by ``x`` from a first
+guess; for :class:`KeepSeparation` a later rejoin time), in one or more candidate
+*families* (e.g. GoTo: one segment, or brake first). The *algorithm* :func:`plan` is the
+same for every task (method.md section 2): walk stretches on a geometric grid from the
+first guess, verify every candidate with convex-hull bounds on its control points (speed,
+tilt, thrust range) and the task's own constraint (e.g. the separation band via
+:func:`onboard.trajectory.distance_extrema_bounds`), bracket the shortest passing stretch
+and bisect. A candidate is only ever returned after verification, so a result with
 ``feasible=True`` satisfies every bound for all ``t``, not just at samples.
 
 Segments are degree 9 (thesis Assumption 1.4): ten control points fix position through
@@ -875,9 +876,10 @@ def plan(task: PlanningTask, limits: Limits, *, growth: float = 1.25,
     """Turn any planning task into a verified trajectory (the one planning algorithm).
 
     1. Try ``task.direct`` (e.g. keep following the desired trajectory).
-    2. Stretch ``x = 1`` (the task's first guess), then ``growth^-i`` down while candidates
-       pass, or ``growth^i`` up until one passes; each candidate is verified (C4 start, hull
-       bounds of its planned part, the task constraint).
+    2. For each family in order: stretch ``x = 1`` (the task's first guess), then
+       ``growth^-i`` down while candidates pass, or ``growth^i`` up until one passes (and,
+       if none does, ``growth^-i`` down); each candidate is verified (C4 start, hull bounds
+       of its planned part, the task constraint).
     3. Bisect (geometrically) between the failing and the passing stretch ``refine_steps``
        times, keeping only verified candidates: the result is within
        ``growth^(2^-refine_steps)`` of the shortest passing stretch of the family.

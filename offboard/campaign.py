@@ -158,8 +158,12 @@ def _local(config: CampaignConfig, specs: list[RunSpec], jobs: int, runner: str
         return
     import multiprocessing
 
-    # spawn: workers start clean (no inherited locks, RNG or file handles from the parent).
-    ctx = multiprocessing.get_context("spawn")
+    # forkserver: workers fork from a clean server process (no inherited locks, RNG state
+    # or file handles of the parent, unlike fork) that has imported the simulator once, so
+    # a worker does not pay the seconds of imports that spawn would cost it.
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload([runner.partition(":")[0], "offboard.scenarios",
+                                "offboard.campaign"])
     with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
         futures = [pool.submit(_execute_packed, (config, s, runner)) for s in specs]
         for f in as_completed(futures):

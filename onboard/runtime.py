@@ -224,6 +224,7 @@ class OnboardCore:
         self._preflight_logged = False
         self._events: list[LogRecord] = []
         self._last_delay: Any = None
+        self.guidance_error: str | None = None  # set when the control unit raised
         # Retry spacing of the radio, 2 tau_max as in the lockstep simulator (method.md
         # section 8), capped by control_unit.TAU_CAP_S; None until the unit estimates.
         self.radio_spacing_s: float | None = None
@@ -278,7 +279,7 @@ class OnboardCore:
                 self._attitude = item
             elif isinstance(item, ap.StatusText):
                 self._event(t, "autopilot.statustext", text=item.text, severity=item.severity)
-        stop = stop_requested or t >= self.params.duration_s
+        stop = stop_requested or t >= self.params.duration_s or self.guidance_error is not None
         self.sup, sup_out = ap.supervise(self.sup, t, telemetry, stop, self.params.supervisor)
         for ev in sup_out.events:
             self._event(t, ev.kind, detail=ev.detail)
@@ -328,7 +329,7 @@ class OnboardCore:
                    ) -> tuple[np.ndarray, tuple[Any, ...], list[LogRecord]]:
         """Reference (5, 3) for the controller: take-off, then the mission, then hold."""
         records: list[LogRecord] = []
-        if self.sup.phase is ap.Phase.LANDING:
+        if self.sup.phase is ap.Phase.LANDING or self.guidance_error is not None:
             if self._hold is None:
                 self._hold = Trajectory.hover(state.p_enu_m, t, t + 1.0)
             return self._hold.flat_outputs(t), (), records
@@ -349,7 +350,15 @@ class OnboardCore:
         # late: its requests and replies keep their schedule; the vehicle joins the unit's
         # trajectory once it has arrived.
         inbox, self._inbox = self._inbox, []
-        step = self.guidance.step(t, state, inbox)
+        try:
+            step = self.guidance.step(t, state, inbox)
+        except Exception as exc:  # any failure of the unit ends its control, never the loop
+            # The control unit's guarantees are gone with it: brake to a hover where the
+            # vehicle is and land (the next step's supervisor call requests AUTO.LAND).
+            self.guidance_error = f"{type(exc).__name__}: {exc}"
+            self._event(t, "guidance_failed", error=self.guidance_error[:500])
+            self._hold = Trajectory.hover(state.p_enu_m, t, t + 1.0)
+            return self._hold.flat_outputs(t), (), records
         if self._last_traj is None or step.trajectory_changed:
             self._last_traj = step.trajectory
             records.append(LogRecord("/trajectory", t, {"trajectory": step.trajectory}))
@@ -553,6 +562,10 @@ class Runtime:
                 stats = LoopStats(period, cpu_s0=time.process_time(), wall_s0=time.monotonic())
                 t_next_stats += 1.0
             if out.done or self._stop_signals > 1:
+                if core.guidance_error is not None:
+                    print(f"giveway onboard: control unit failed: {core.guidance_error}",
+                          file=sys.stderr)
+                    return 5
                 return _exit_code(out.phase, self._stop_signals)
             # Deadline scheduling: the next deadline is the next multiple of the period
             # after now, so an overrun skips ticks instead of bursting to catch up.

@@ -540,3 +540,36 @@ def test_threaded_guidance_reraises_the_units_error():
     g = runtime.ThreadedGuidance(GatedGuidance(), BUDGET_S)
     with pytest.raises(RuntimeError, match="boom"):
         g.step(-1.0, None, [])
+
+
+class FailingGuidance(runtime.SoloGuidance):
+    """Hover guidance that raises at ``t_fail`` (as planning.Infeasible escaped a unit)."""
+
+    def __init__(self, traj, t_fail):
+        super().__init__(traj)
+        self.t_fail = t_fail
+
+    def step(self, t, local, inbox):
+        if t >= self.t_fail:
+            raise ArithmeticError("planner blew up")
+        return super().step(t, local, inbox)
+
+
+def test_a_failing_control_unit_ends_in_hover_and_landing_not_a_crash():
+    from onboard import autopilot as ap
+    from onboard.vehicle_params import load_vehicle
+    from sim_bridge.px4_vehicle import Px4Vehicle
+
+    vehicle_params = load_vehicle("crazyflie")
+    traj = runtime.Trajectory.hover(np.array([0.0, 0.0, 2.0]), 0.0, 30.0)
+    params = runtime.CoreParams(supervisor=ap.SupervisorConfig(), origin_enu_m=np.zeros(3),
+                                duration_s=30.0)
+    core = runtime.OnboardCore(params, FailingGuidance(traj, 1.0),
+                               runtime.FlightTracker(vehicle_params, 0.01, TILT_MAX_DEG), -12.0)
+    harness = WireHarness(core, Px4Vehicle(1, vehicle_params))
+    out = harness.run(5.0)
+    assert out.done and out.phase is ap.Phase.DONE
+    assert core.guidance_error.startswith("ArithmeticError")
+    types = [r.fields["type"] for _, o in harness.outputs for r in o.records
+             if r.topic == "/events"]
+    assert types.index("guidance_failed") < types.index("autopilot.landing")

@@ -10,8 +10,10 @@ Prints a table:
 * median and p99 of one controller step and one filter update in microseconds (targets
   < 50 us and < 30 us), and of ``Trajectory.flat_outputs`` for reference.
 
-Wall times are the best of ``--repeats`` runs: the machine is shared, and the minimum is the
-figure least disturbed by other load (the load average is printed with the table).
+Real-time factors use process CPU time, best of ``--repeats`` runs: the machine is shared,
+and under a load above the core count wall time measures the other jobs as much as this
+one (the load average is printed with the table; wall-time factors are printed too).
+Per-step figures are wall-clock medians and 99th percentiles of single calls.
 """
 
 from __future__ import annotations
@@ -43,7 +45,8 @@ def _loop_trajectory():
     return loop_3d(1.0, size_m=0.5)
 
 
-def closed_loop_rtf(vehicle: str, seconds: float) -> float:
+def closed_loop_rtf(vehicle: str, seconds: float) -> tuple[float, float]:
+    """Real-time factors (CPU time, wall time) of the full loop on the 3-D loop reference."""
     params = load_vehicle(vehicle)
     quad = Quadrotor(params)
     ctrl = FlatnessController(params)
@@ -53,7 +56,7 @@ def closed_loop_rtf(vehicle: str, seconds: float) -> float:
     x = QuadState.hover_at(traj.eval(traj.t0), params)
     filt.reset(0.0, x.p_m)
     n = int(round(seconds / CONTROL_DT))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for k in range(n):
         t = k * CONTROL_DT
         p_meas, _ = NOISE.measure(x, rng)
@@ -61,20 +64,21 @@ def closed_loop_rtf(vehicle: str, seconds: float) -> float:
         out = ctrl.update(t, traj.flat_outputs(t),
                           VehicleEstimate(est.p_m, est.v_mps, x.q_wxyz, x.w_radps))
         x = quad.advance(x, RotorCommand(out.rotor_radps), t, CONTROL_DT)
-    return seconds / (time.perf_counter() - t0)
+    return seconds / (time.process_time() - c0), seconds / (time.perf_counter() - t0)
 
 
-def physics_rtf(vehicle: str, seconds: float) -> float:
+def physics_rtf(vehicle: str, seconds: float) -> tuple[float, float]:
+    """Real-time factors (CPU time, wall time) of the physics alone, hovering."""
     params = load_vehicle(vehicle)
     quad = Quadrotor(params)
     x = QuadState.hover_at([0.0, 0.0, 50.0], params)
     # Hover (an equilibrium): the vehicle must stay airborne, or a crash would end the run.
     cmd = RotorCommand(x.rotor_radps)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     out = quad.advance(x, cmd, 0.0, seconds)
-    elapsed = time.perf_counter() - t0
+    cpu, wall = time.process_time() - c0, time.perf_counter() - t0
     assert not out.crashed and not out.on_ground
-    return seconds / elapsed
+    return seconds / cpu, seconds / wall
 
 
 def _percentiles(samples_s: list[float]) -> tuple[float, float]:
@@ -118,14 +122,15 @@ def main(argv: list[str] | None = None) -> int:
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     print(f"{'figure':58s} {'crazyflie':>12s} {'px4_sih_quad':>12s}")
     rows = {
-        "real-time factor, physics 1 kHz + ctrl/filter 250 Hz [x]":
-            lambda v: max(closed_loop_rtf(v, args.seconds) for _ in range(args.repeats)),
-        "real-time factor, physics alone 1 kHz [x]":
-            lambda v: max(physics_rtf(v, args.seconds) for _ in range(args.repeats)),
+        "RTF physics 1 kHz + ctrl/filter 250 Hz": closed_loop_rtf,
+        "RTF physics alone 1 kHz": physics_rtf,
     }
     for label, fn in rows.items():
-        vals = [fn(v) for v in ("crazyflie", "px4_sih_quad")]
-        print(f"{label:58s} {vals[0]:12.1f} {vals[1]:12.1f}")
+        runs = {v: [fn(v, args.seconds) for _ in range(args.repeats)]
+                for v in ("crazyflie", "px4_sih_quad")}
+        for i, clock in enumerate(("CPU", "wall")):
+            vals = [max(r[i] for r in runs[v]) for v in ("crazyflie", "px4_sih_quad")]
+            print(f"{label + f' ({clock}) [x]':58s} {vals[0]:12.1f} {vals[1]:12.1f}")
     costs = {v: min((step_costs(v) for _ in range(args.repeats)),
                     key=lambda c: c["controller step"][0]) for v in ("crazyflie", "px4_sih_quad")}
     for name in costs["crazyflie"]:

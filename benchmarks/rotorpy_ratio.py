@@ -25,7 +25,6 @@ import argparse
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -61,9 +60,8 @@ def time_rotorpy(python: str, rate_hz: int, seconds: float) -> dict[str, float]:
 def time_giveway(seconds: float) -> dict[str, float]:
     from bench_quadrotor import closed_loop_rtf
 
-    c0, w0 = time.process_time(), time.perf_counter()
-    closed_loop_rtf("crazyflie", seconds)
-    return {"cpu_s": time.process_time() - c0, "wall_s": time.perf_counter() - w0}
+    cpu_rtf, wall_rtf = closed_loop_rtf("crazyflie", seconds)
+    return {"cpu_s": seconds / cpu_rtf, "wall_s": seconds / wall_rtf}
 
 
 def main(argv: list[str] | None = None) -> int:

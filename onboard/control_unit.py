@@ -701,7 +701,8 @@ class PlanningT:
     """The planning unit T over ``onboard.planning`` (tasks + the one planning algorithm).
 
     Implements :class:`GiveWayPlanner` and :class:`StandOnPlanner`; every result starts
-    from the current plan's full state (C4 join) and keeps the plan's past (``splice``).
+    from the current plan's full state at ``t0`` (C4 join); the slower changes keep the
+    plan's past (``splice``), the escape starts at ``t0``.
 
     Attributes
     ----------
@@ -723,8 +724,13 @@ class PlanningT:
 
         task = Evade(traj.flat_outputs(t0), t0, threat_center_m, threat_velocity_mps,
                      cruise_s=self.evade_cruise_s)
-        res = plan(task, self.limits)
-        return None if res.trajectory is None else traj.splice(res.trajectory)
+        # No refinement: the shortest escape matters less than planning it in time, and the
+        # escape is verified against P_S anyway. Not spliced: it is only followed from t0 on
+        # (the event generator switches to it at t0), and a splice costs a Trajectory build.
+        res = plan(task, self.limits, refine_steps=0)
+        # An escape beyond the limits is still the best fallback there is (best effort; the
+        # event generator reports it as unverified).
+        return res.trajectory
 
     def keep_separation(self, t0: float, traj: Any, desired: Any, other: Any, s_lo_m: float,
                         s_hi_m: float, horizon_s: float) -> Any:

@@ -413,6 +413,12 @@ def acceleration_ellipsoid(sample: StandOnSample, limits: MotionLimits, t: float
     arithmetic (this runs for every window of every event search); Weyl's inequalities
     then bound the semi-axes: ``min(d) <= lambda_min``, ``lambda_max <= max(d) + ||w||^2``.
     """
+    return _acceleration_members(sample, limits, t, (alpha,))[0]
+
+
+def _acceleration_members(sample: StandOnSample, limits: MotionLimits, t: float,
+                          alphas: tuple[float, ...]) -> list[Ellipsoid]:
+    """:func:`acceleration_ellipsoid` for several ``alpha``, sharing the common terms."""
     tau_lo, tau_hi = _elapsed(sample, t)
     p, v = sample.position_m, sample.velocity_mps
     az = limits.a_z_center_mps2
@@ -423,48 +429,51 @@ def acceleration_ellipsoid(sample: StandOnSample, limits: MotionLimits, t: float
     hx, hy = vx * dtau, vy * dtau
     hz = vz * dtau + 0.5 * az * (tau_hi * tau_hi - tau_lo * tau_lo)
     tm = 0.5 * (tau_lo + tau_hi)
-    cx, cy = px + vx * tm, py + vy * tm
-    cz = pz + vz * tm + 0.25 * az * (tau_lo * tau_lo + tau_hi * tau_hi)
+    center = np.array([px + vx * tm, py + vy * tm,
+                       pz + vz * tm + 0.25 * az * (tau_lo * tau_lo + tau_hi * tau_hi)])
     s2 = (0.5 * tau_hi * tau_hi) ** 2
     r_h2 = limits.a_h_max_mps2 ** 2
     h_z = 0.5 * (limits.a_z_max_mps2 - limits.a_z_min_mps2)
-    a2 = alpha * alpha
-    d0 = d1 = a2 * r_h2 * s2
-    d2 = h_z * h_z / (1.0 - 1.0 / a2) * s2
-    wx = wy = wz = 0.0
-    tr1 = d0 + d1 + d2
     tr2 = 0.25 * (hx * hx + hy * hy + hz * hz)
-    if tr2 > 0.0:
-        if tr1 > 0.0:
-            beta = math.sqrt(tr1 / tr2)
-            f1, f2 = 1.0 + 1.0 / beta, 1.0 + beta
-        else:
-            f1, f2 = 0.0, 1.0
-        d0, d1, d2 = f1 * d0, f1 * d1, f1 * d2
-        k = math.sqrt(0.25 * f2)
-        wx, wy, wz = k * hx, k * hy, k * hz
     r = (abs(az) * dtau * dtau / 8.0 + sample.position_error_m
          + sample.velocity_error_mps * tau_hi)
-    if r > 0.0:
-        tr = d0 + d1 + d2 + wx * wx + wy * wy + wz * wz
-        rr = r * r
-        if tr > 0.0:
-            beta = math.sqrt(tr / (3.0 * rr))
-            f1, f2 = 1.0 + 1.0 / beta, 1.0 + beta
-        else:
-            f1, f2 = 0.0, 1.0
-        d0, d1, d2 = f1 * d0 + f2 * rr, f1 * d1 + f2 * rr, f1 * d2 + f2 * rr
-        k = math.sqrt(f1)
-        wx, wy, wz = k * wx, k * wy, k * wz
-    if d0 + d1 + d2 + wx * wx + wy * wy + wz * wz <= 0.0:
-        # tau_hi = 0 and no error: the set is the point itself; keep Q invertible.
-        d0 = d1 = d2 = 1e-18
-    q = np.array([[d0 + wx * wx, wx * wy, wx * wz],
-                  [wx * wy, d1 + wy * wy, wy * wz],
-                  [wx * wz, wy * wz, d2 + wz * wz]])
-    lo = math.sqrt(min(d0, d1, d2))
-    hi = math.sqrt(max(d0, d1, d2) + wx * wx + wy * wy + wz * wz)
-    return Ellipsoid(np.array([cx, cy, cz]), q, (lo, hi))
+    out = []
+    for alpha in alphas:
+        a2 = alpha * alpha
+        d0 = d1 = a2 * r_h2 * s2
+        d2 = h_z * h_z / (1.0 - 1.0 / a2) * s2
+        wx = wy = wz = 0.0
+        tr1 = d0 + d1 + d2
+        if tr2 > 0.0:
+            if tr1 > 0.0:
+                beta = math.sqrt(tr1 / tr2)
+                f1, f2 = 1.0 + 1.0 / beta, 1.0 + beta
+            else:
+                f1, f2 = 0.0, 1.0
+            d0, d1, d2 = f1 * d0, f1 * d1, f1 * d2
+            k = math.sqrt(0.25 * f2)
+            wx, wy, wz = k * hx, k * hy, k * hz
+        if r > 0.0:
+            tr = d0 + d1 + d2 + wx * wx + wy * wy + wz * wz
+            rr = r * r
+            if tr > 0.0:
+                beta = math.sqrt(tr / (3.0 * rr))
+                f1, f2 = 1.0 + 1.0 / beta, 1.0 + beta
+            else:
+                f1, f2 = 0.0, 1.0
+            d0, d1, d2 = f1 * d0 + f2 * rr, f1 * d1 + f2 * rr, f1 * d2 + f2 * rr
+            k = math.sqrt(f1)
+            wx, wy, wz = k * wx, k * wy, k * wz
+        if d0 + d1 + d2 + wx * wx + wy * wy + wz * wz <= 0.0:
+            # tau_hi = 0 and no error: the set is the point itself; keep Q invertible.
+            d0 = d1 = d2 = 1e-18
+        q = np.array([[d0 + wx * wx, wx * wy, wx * wz],
+                      [wx * wy, d1 + wy * wy, wy * wz],
+                      [wx * wz, wy * wz, d2 + wz * wz]])
+        lo = math.sqrt(min(d0, d1, d2))
+        hi = math.sqrt(max(d0, d1, d2) + wx * wx + wy * wy + wz * wz)
+        out.append(Ellipsoid(center, q, (lo, hi)))
+    return out
 
 
 def predict(sample: StandOnSample, limits: MotionLimits, t: float) -> InclusionSet:
@@ -485,9 +494,8 @@ def predict(sample: StandOnSample, limits: MotionLimits, t: float) -> InclusionS
     InclusionSet
         Contains the stand-on's true position at ``t`` for every motion within ``limits``.
     """
-    return InclusionSet(float(t), (acceleration_ellipsoid(sample, limits, t),
-                                   acceleration_ellipsoid(sample, limits, t, FLAT_ALPHA),
-                                   speed_ball(sample, limits, t)))
+    e_min, e_flat = _acceleration_members(sample, limits, t, (MIN_VOLUME_ALPHA, FLAT_ALPHA))
+    return InclusionSet(float(t), (e_min, e_flat, speed_ball(sample, limits, t)))
 
 
 def predict_over(sample: StandOnSample, limits: MotionLimits, t_a: float, t_b: float

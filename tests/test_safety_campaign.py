@@ -1,0 +1,95 @@
+"""Safety campaign: s >= s_min in every run of random scenarios and channels (method.md 6.2).
+
+Each run is the relay with a random stand-on swerve towards the give-way (time, depth and
+speed), a random channel (extra loss up to 50 % in bursts of 1-20 packets, extra delay up to
+0.3 s, sometimes a blackout of up to 4 s) and the kinematic vehicle model (the reference plus
+a seeded tracking error within the controller's bound), 10 s at 25 Hz so that a few hundred
+runs fit CI. The full-physics model is exercised by tests/test_lockstep.py.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+
+import numpy as np
+import pytest
+
+from offboard.scenarios import apply_overrides, load_scenario
+from sim_bridge.lockstep import run
+
+#: Runs in CI; GIVEWAY_CAMPAIGN_RUNS overrides (benchmarks/bench_lockstep.py runs 1,000).
+N_RUNS = int(os.environ.get("GIVEWAY_CAMPAIGN_RUNS", "200"))
+DURATION_S = 10.0
+CONTROL_HZ = 25
+
+
+def random_scenario(rng: np.random.Generator, base):
+    """One random encounter: a swerve of the stand-on into the give-way's lane."""
+    t_sw = float(rng.uniform(2.0, 5.0))
+    depth = float(rng.uniform(3.0, 7.0))  # lateral offset towards the give-way at 6.5 m
+    ramp = float(rng.uniform(2.5, 4.0))  # time to reach it [s]
+    x = lambda t: 0.0 if t <= 2 else 2.5 + 1.25 * (t - 6) if t >= 6 else 2.5 * (t - 2) / 4  # noqa: E731
+    rows = [[t_sw, x(t_sw), 0.0, 2.0], [t_sw + ramp, x(t_sw + ramp), depth, 2.0],
+            [t_sw + ramp + 3.0, x(t_sw + ramp + 3.0), depth, 2.0],
+            [t_sw + 2 * ramp + 3.0, x(t_sw + 2 * ramp + 3.0), 0.0, 2.0],
+            [50.0, 55.0, 0.0, 2.0], [60.0, 55.0, 0.0, 2.0]]
+    loss = float(rng.uniform(0.0, 0.5))
+    over = {
+        "duration_s": DURATION_S, "control_hz": CONTROL_HZ,
+        "channel.loss": loss,
+        "channel.burst_len_mean": float(rng.uniform(max(1.0, loss / (1 - loss)), 20.0)),
+        "channel.extra_delay_s": float(rng.uniform(0.0, 0.3)),
+        "standon.changes": [{"t_s": t_sw, "waypoints": rows}],
+    }
+    if rng.uniform() < 0.3:
+        t0 = float(rng.uniform(1.0, 7.0))
+        over["channel.outages"] = [{"t0_s": t0, "t1_s": t0 + float(rng.uniform(0.5, 4.0)),
+                                    "loss": 1.0}]
+    return apply_overrides(base, over)
+
+
+def _kept_limits_ok(s) -> bool:
+    from onboard.control_unit import timed_trajectory
+    from sim_bridge.lockstep import planning_limits
+
+    try:
+        timed_trajectory(s.standon.changes[0].path.times_s, s.standon.changes[0].path.points_m,
+                         planning_limits(s.standon.limits))
+    except ValueError:
+        return False
+    return True
+
+
+def campaign(n_runs: int, master_seed: int):
+    """``n_runs`` valid random encounters: list of (scenario, seed)."""
+    base = load_scenario("relay")
+    rng = np.random.default_rng(master_seed)
+    out = []
+    while len(out) < n_runs:
+        scen = random_scenario(rng, base)
+        if _kept_limits_ok(scen):  # a swerve beyond the stand-on's own limits is no encounter
+            out.append((scen, int(rng.integers(0, 2**31))))
+    return out
+
+
+def _one(job):
+    scen, seed = job
+    s = run(scen, seed, vehicle_model="kinematic")
+    return seed, scen.channel.loss, s["violations_min"], s["min_separation_m"]
+
+
+@pytest.mark.slow
+def test_s_min_kept_in_every_random_run():
+    jobs = campaign(N_RUNS, 20261213)
+    # Two worker processes (the CI machine has two cores); each run is seeded on its own,
+    # so the outcome does not depend on the split.
+    ctx = multiprocessing.get_context("fork")
+    with ctx.Pool(2) as pool:
+        results = pool.map(_one, jobs, chunksize=4)
+    bad = [r for r in results if r[2] != 0]
+    assert not bad, bad
+    s_min = jobs[0][0].separation.s_min_m
+    assert min(r[3] for r in results) >= s_min
+    # The campaign must actually have covered the heavy-loss corner it claims to.
+    assert max(r[1] for r in results) > 0.45

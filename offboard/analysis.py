@@ -705,8 +705,6 @@ def estimate_time_offset(
     and the best lag wins. Returns ``(d, r)``; ``r`` near 0 means the signals share no
     shape (e.g. a constant altitude) and ``d`` is then only the offset of the starts.
     """
-    from scipy.signal import correlate
-
     a = np.interp(np.arange(t_ref[0], t_ref[-1], grid_s), t_ref, x_ref)
     b = np.interp(np.arange(t_other[0], t_other[-1], grid_s), t_other, x_other)
     start_offset = float(t_ref[0] - t_other[0])
@@ -721,7 +719,11 @@ def estimate_time_offset(
     cb, cb2 = np.concatenate([[0], np.cumsum(b)]), np.concatenate([[0], np.cumsum(b * b)])
     sa, saa = ca[a_hi] - ca[a_lo], ca2[a_hi] - ca2[a_lo]
     sb, sbb = cb[b_hi] - cb[b_lo], cb2[b_hi] - cb2[b_lo]
-    sab = correlate(a, b, mode="full", method="fft")
+    # Full cross-correlation sum_n a[n + lag] b[n] by FFT (scipy.signal would cost its
+    # import, slower than the whole alignment): negative lags wrap to the end.
+    size = 1 << (na + nb - 2).bit_length()
+    c = np.fft.irfft(np.fft.rfft(a, size) * np.conj(np.fft.rfft(b, size)), size)
+    sab = np.concatenate([c[size - (nb - 1):], c[:na]])
     with np.errstate(invalid="ignore", divide="ignore"):
         r = (sab - sa * sb / n) / np.sqrt((saa - sa**2 / n) * (sbb - sb**2 / n))
     r[(n < max(3.0, min_overlap * min(na, nb))) | ~np.isfinite(r)] = -np.inf

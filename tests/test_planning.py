@@ -47,7 +47,7 @@ SETTINGS = settings(max_examples=30, deadline=None)
 
 def sampled(traj, t0, t1):
     """Pointwise speed, tilt [deg], thrust norm [m/s^2] of a trajectory (cartesian)."""
-    t = np.arange(t0, t1 + SAMPLE_DT / 2, SAMPLE_DT)
+    t = np.linspace(t0, t1, int(math.ceil((t1 - t0) / SAMPLE_DT)) + 1)  # never past t1
     v = traj.eval(t, 1)
     a = traj.eval(t, 2)
     f = a + [0.0, 0.0, GRAVITY_MPS2]
@@ -422,3 +422,27 @@ def test_every_task_meets_the_planning_contract():
         assert_within_limits(r.trajectory, task.t0, end, reactive=reactive)
         with pytest.raises(AttributeError):  # frozen
             task.t0 = 1.0
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.sampled_from(["GoTo", "BrakeToHover", "Evade"]))
+def test_feasible_means_within_limits_for_random_starts(seed, kind):
+    """Soundness: whatever the start, a plan reported feasible keeps every limit when
+    sampled densely, and starts C4 from the given state."""
+    rng = np.random.default_rng(seed)
+    start = state(rng.uniform(-5, 5, 3) + [0, 0, 5], rng.normal(size=3) * 1.5,
+                  rng.normal(size=3) * 0.5)
+    start[3], start[4] = rng.normal(size=3) * 0.3, rng.normal(size=3) * 0.3
+    if kind == "GoTo":
+        task = GoTo(start, 0.0, start[0] + rng.uniform(-8, 8, 3))
+    elif kind == "BrakeToHover":
+        task = BrakeToHover(start, 0.0)
+    else:
+        task = Evade(start, 0.0, start[0] + rng.normal(size=3), rng.normal(size=3))
+    r = plan(task, LIMITS)
+    if r.feasible:
+        assert_c4_start(r, start, 0.0)
+        reactive = kind != "GoTo"
+        assert_within_limits(r.trajectory, 0.0, r.trajectory.t1, reactive=reactive)
+    else:
+        assert r.reason.startswith("infeasible") and r.iterations > 0

@@ -100,6 +100,20 @@ def test_recovers_known_parameters_from_a_ulog(flight, tmp_path: Path) -> None:
     _check(cal.fit_vehicle(cal.load_flight_data(path)), params)
 
 
+EXAMPLE_RUN = Path(__file__).resolve().parents[1] / "flight_logs" / "examples" / "relay_6s"
+
+
+@pytest.mark.skipif(not EXAMPLE_RUN.is_dir(), reason="example run not in this checkout")
+def test_recovers_the_lockstep_vehicle_from_its_rotor_commands() -> None:
+    """The shipped lockstep run flies crazyflie by rotor-speed commands (RotorCommand)."""
+    params = load_vehicle("crazyflie")
+    fit = cal.fit_vehicle(cal.load_flight_data(EXAMPLE_RUN, "give_way", params.rotor_max_radps))
+    assert fit.hover_thrust_norm == pytest.approx(params.hover_thrust_norm, rel=HOVER_REL_TOL)
+    assert fit.tau_m_s == pytest.approx(params.tau_m_s, rel=TAU_REL_TOL)
+    lo, hi = fit.tau_m_interval_s
+    assert lo < fit.tau_m_s < hi and hi / lo < 1.5
+
+
 def test_cli_writes_a_loadable_vehicle_file(flight, tmp_path: Path) -> None:
     params, run_dir, _ = flight
     parser = argparse.ArgumentParser()

@@ -23,9 +23,11 @@ difference. Horizontal body axes give ``c_x, c_y`` by least squares; for each ``
 ``(K, c_z)`` are linear least squares on the body z axis, and ``tau_m`` is the 1-D minimiser
 of that residual (coarse log grid, then bounded Brent).
 
-Inputs: our run logs (``/state`` with ``v`` and ``q``, ``/setpoint`` with ``thrust_norm``)
-or PX4 ULogs (``vehicle_local_position`` v, ``vehicle_attitude`` q,
-``vehicle_attitude_setpoint`` ``thrust_body[2]``). The result is written as a vehicle
+Inputs: our run logs (``/state`` with ``v`` and ``q``, ``/setpoint`` with ``thrust_norm``,
+and ``rotor_radps`` when the vehicle was flown by rotor speeds: then the per-rotor commands
+are the lag's input and ``T / T_max`` is the rotor mean of ``nhat^2``) or PX4 ULogs
+(``vehicle_local_position`` v, ``vehicle_attitude`` q, ``vehicle_attitude_setpoint``
+``thrust_body[2]``). The result is written as a vehicle
 parameter file in ``onboard.vehicle_params``' format, the base vehicle's other fields kept.
 """
 

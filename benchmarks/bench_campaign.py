@@ -28,10 +28,13 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=4)
     ap.add_argument("--jobs", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--vehicle-model", default="quadrotor")
+    ap.add_argument("--skip-ranges", nargs="*", default=[], metavar="PREFIX",
+                    help="leave out the [campaign] ranges whose field starts with PREFIX")
     args = ap.parse_args()
     scen = load_scenario(args.scenario)
-    config = CampaignConfig(args.scenario, scen.seed,
-                            {k: list(v) for k, v in campaign_ranges(scen).items()},
+    ranges = {k: list(v) for k, v in campaign_ranges(scen).items()
+              if not any(k.startswith(p) for p in args.skip_ranges)}
+    config = CampaignConfig(args.scenario, scen.seed, ranges,
                             runner_kwargs={"vehicle_model": args.vehicle_model})
     root = Path(tempfile.mkdtemp(prefix="bench_campaign_"))
     rows = []
@@ -54,7 +57,7 @@ def main() -> None:
     finally:
         shutil.rmtree(root, ignore_errors=True)
     print(f"{args.scenario} ({scen.duration_s:g} s), vehicle model {args.vehicle_model}, "
-          f"{args.runs} runs per jobs count, {os.cpu_count()} cpus")
+          f"{args.runs} runs per jobs count, {os.cpu_count()} cpus, ranges {sorted(ranges)}")
     print(f"{'jobs':>4} {'wall [s]':>9} {'runs/min':>9} {'speed-up':>9} {'s/run':>7} "
           f"{'failed':>6} {'load':>5}")
     for jobs, wall, rpm, speed, per_run, failed, load in rows:

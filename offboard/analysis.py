@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 from scipy.special import comb
 
-from onboard.flightlog import AgentLog, MissingTopicError, Run, gc_paused, read_run
+from onboard.flightlog import META_FORMAT, AgentLog, MissingTopicError, Run, gc_paused, read_run
 
 __all__ = [
     "PERIODIC_BASELINE_RATE_HZ",
@@ -38,6 +38,7 @@ __all__ = [
     "add_cli",
     "analyze",
     "band_violations",
+    "on_times",
     "phase_difference_deg",
     "run",
     "separation_series",
@@ -126,12 +127,20 @@ def separation_series(
     """
     if len(t_s) == 0 or len(t_g) == 0:
         return np.empty(0), np.empty(0)
-    if len(t_s) == len(t_g) and np.array_equal(t_s, t_g):  # lockstep: same steps, no interp
-        return t_g, np.linalg.norm(p_s - p_g, axis=1)
     inside = (t_g >= t_s[0]) & (t_g <= t_s[-1])
     t = t_g[inside]
-    p_s_on_g = np.column_stack([np.interp(t, t_s, p_s[:, k]) for k in range(3)])
-    return t, np.linalg.norm(p_s_on_g - p_g[inside], axis=1)
+    return t, np.linalg.norm(on_times(t, t_s, p_s) - p_g[inside], axis=1)
+
+
+def on_times(t: np.ndarray, t_src: np.ndarray, x_src: np.ndarray) -> np.ndarray:
+    """``x_src`` (n, k) sampled at ``t_src`` taken at times ``t`` by linear interpolation.
+
+    When the times are the same (lockstep: both agents log every control step) the samples
+    are returned as they are, so recomputed quantities match the simulator's bit for bit.
+    """
+    if len(t) == len(t_src) and np.array_equal(t, t_src):
+        return x_src
+    return np.column_stack([np.interp(t, t_src, x_src[:, k]) for k in range(x_src.shape[1])])
 
 
 def intervals(t: np.ndarray, mask: np.ndarray) -> list[tuple[float, float]]:
@@ -267,7 +276,7 @@ class _Context:
             return self.summary[key]
         for log in (self.give_way, self.stand_on):
             if log is not None:
-                v = log.metadata.get("giveway.format", {}).get(key)
+                v = log.metadata.get(META_FORMAT, {}).get(key)
                 if v is not None:
                     try:
                         return json.loads(v)
@@ -294,7 +303,7 @@ def _assign_roles(run: Run) -> tuple[AgentLog | None, AgentLog | None]:
     """Stand-on and give-way logs: by the ``role`` metadata, else the name, else by topic."""
     by_role: dict[str, AgentLog] = {}
     for log in run.agents.values():
-        role = (_role_of(log.metadata.get("giveway.format", {}).get("role"))
+        role = (_role_of(log.metadata.get(META_FORMAT, {}).get("role"))
                 or _role_of(log.agent)
                 or (GIVE_WAY if log.has("/prediction") else None))
         if role is not None:
@@ -331,8 +340,7 @@ def _separation(ctx: _Context) -> dict[str, Any] | None:
     gamma, center = ctx.param("gamma_deg"), ctx.param("center_m")
     if gamma is not None and center is not None:
         inside = (g[0] >= s[0][0]) & (g[0] <= s[0][-1])
-        p_s = np.column_stack([np.interp(t, s[0], s[1][:, k]) for k in range(3)])
-        dphi = phase_difference_deg(p_s, g[1][inside], center)
+        dphi = phase_difference_deg(on_times(t, s[0], s[1]), g[1][inside], center)
         off = np.abs(dphi - 180.0)
         bad = off > float(gamma)
         out |= {
@@ -462,7 +470,7 @@ def _tracking(ctx: _Context) -> dict[str, Any] | None:
         ref = None
         if _has_field(log, "/setpoint", "p_ref"):
             ts, pr = ctx.column(log, "/setpoint", "t"), ctx.column(log, "/setpoint", "p_ref")
-            ref = np.column_stack([np.interp(t, ts, pr[:, k]) for k in range(3)])
+            ref = on_times(t, ts, pr)
             source = "/setpoint p_ref"
         elif log.has("/trajectory"):
             ref = reference_from_trajectories(log.records("/trajectory"), t)

@@ -58,6 +58,7 @@ _TRUTH_RATE_HZ = 50.0
 _MAX_PEERS = 8  # clients remembered; the oldest is forgotten first
 _MAX_CATCH_UP_S = 0.1  # at most this much vehicle time per loop turn, so input is served
 _MAX_DATAGRAMS_PER_TURN = 256
+_RCVBUF_BYTES = 1 << 20
 _READY_PREFIX = "sim-bridge ready"
 _MAX_LOGGED_ERRORS = 20  # handler errors written to stderr; all are counted
 
@@ -184,6 +185,9 @@ class MavlinkShell:
     def open(self) -> tuple[str, int]:
         """Bind the socket(s); returns the local address. ``OSError`` if the port is taken."""
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        # A large receive buffer rides out bursts while a control period runs (the kernel
+        # caps it at net.core.rmem_max).
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RCVBUF_BYTES)
         if self.link.mode == "udpin":
             sock.bind((self.link.host, self.link.port))
         else:

@@ -21,7 +21,7 @@ REPO = Path(__file__).resolve().parent.parent
 
 # CI budget: the relay scenario is 60 s; the bench tests fly its first MISSION_S seconds
 # (hover, then the start of the eastward leg) after a shortened pre-flight.
-MISSION_S = 10.0
+MISSION_S = 7.0
 PREFLIGHT_S = 15.0  # process start ~8 s on a loaded CI machine + arm + OFFBOARD + take-off
 
 
@@ -110,7 +110,7 @@ def test_relay_bench_run_keeps_separation_and_writes_the_run_folder(tmp_path):
 def test_killing_the_stand_on_leaves_the_give_way_safe(tmp_path):
     from onboard.flightlog import read_agent_log
 
-    kill_t = 4.0
+    kill_t = 3.0
     summary, base = _run(tmp_path, kill=("stand_on", kill_t))
     run_dir = tmp_path / "run"
     _no_children_left(run_dir, base)

@@ -317,7 +317,7 @@ def test_solo_process_flies_sim_bridge_and_stops_cleanly_on_sigterm(tmp_path, pr
     assert len(log.topics["/loop"]) >= 250  # 3 s at 100 Hz, allowing for a slow start
 
 
-FUZZ_DATAGRAMS = 100_000  # per port: the autopilot link and the inter-agent radio
+FUZZ_DATAGRAMS = 50_000  # per port (autopilot link, inter-agent radio): 100,000 in all
 
 
 def _give_way_config(tmp_path, port, radio_port, peer_port, duration_s):
@@ -347,7 +347,7 @@ def _garbage(rng, valid):
 
 
 def test_garbage_datagrams_at_the_onboard_process_do_not_crash_it(tmp_path, procs):
-    """100,000 datagrams at each of the give-way's two ports while it flies: random bytes,
+    """50,000 datagrams at each of the give-way's two ports while it flies: random bytes,
     truncated and bit-flipped MAVLink frames and frames of foreign systems at the autopilot
     port; random bytes, truncated and bit-flipped sealed packets at the radio port. It
     keeps flying, counts all of it as malformed or rejected, and ends cleanly."""

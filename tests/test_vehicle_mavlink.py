@@ -311,3 +311,24 @@ def test_nan_and_garbage_command_params_get_an_answer(vehicle1):
     assert ack.result == _M.MAV_RESULT_DENIED
     ack = c.command(1, _M.MAV_CMD_COMPONENT_ARM_DISARM, 7.0)
     assert ack.result == _M.MAV_RESULT_DENIED
+
+
+def test_truth_datagrams_are_in_the_shared_world_frame():
+    from sim_bridge.radio_emulator import unpack_truth
+
+    port = free_port()
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as truth_sock:
+        truth_sock.bind(("127.0.0.1", 0))
+        truth_sock.settimeout(WAIT_S)
+        truth_port = truth_sock.getsockname()[1]
+        args = ("--truth-to", f"127.0.0.1:{truth_port}", "--spawn-enu", "10,-5")
+        with start_vehicle(3, port, extra_args=args):
+            c = Client(port)
+            try:
+                truth = unpack_truth(truth_sock.recvfrom(1024)[0])
+                local = c.wait(lambda m: m.get_type() == "LOCAL_POSITION_NED")
+            finally:
+                c.close()
+    assert truth.sysid == 3
+    assert tuple(truth.p_m) == (10.0, -5.0, 0.0)  # world ENU: the spawn point, on the ground
+    assert (local.x, local.y, local.z) == (0.0, 0.0, 0.0)  # local frame starts at home

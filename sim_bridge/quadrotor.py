@@ -358,13 +358,17 @@ class Quadrotor:
         g, wrench = self._g, self._wrench
         r13 = range(13)
         c = dt / 6.0
+        w_air = (0.0, 0.0, 0.0)
         for k in range(n):
             u = rotor_fixed if rotor_fixed is not None else self._rotor_cmd(x, command)
-            w_air = self._air(t + k * dt, x)
+            if self.wind is not None:
+                w_air = self._air(t + k * dt, x)
             n0 = x[13:17]
-            n_half = [u[i] + (n0[i] - u[i]) * e_half for i in range(4)]
-            n_full = [u[i] + (n0[i] - u[i]) * e_full for i in range(4)]
-            w_half = wrench(n_half)
+            u1, u2, u3, u4 = u
+            d1, d2, d3, d4 = n0[0] - u1, n0[1] - u2, n0[2] - u3, n0[3] - u4
+            n_full = [u1 + d1 * e_full, u2 + d2 * e_full, u3 + d3 * e_full, u4 + d4 * e_full]
+            w_half = wrench((u1 + d1 * e_half, u2 + d2 * e_half, u3 + d3 * e_half,
+                             u4 + d4 * e_half))
             k1 = g(x, _ZERO13, 0.0, wrench(n0), w_air)
             k2 = g(x, k1, h, w_half, w_air)
             k3 = g(x, k2, h, w_half, w_air)

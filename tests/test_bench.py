@@ -146,3 +146,29 @@ def test_ctrl_c_stops_every_part(tmp_path):
     os.killpg(proc.pid, signal.SIGINT)
     proc.wait(timeout=60)
     _no_children_left(run_dir, base)
+
+
+@pytest.mark.slow
+@pytest.mark.bench
+def test_sigkill_of_the_bench_itself_leaves_no_orphans(tmp_path):
+    """PR_SET_PDEATHSIG: the kernel SIGTERMs every part when the bench dies uncleanly."""
+    base = _free_base()
+    run_dir = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "offboard.cli", "bench", "relay", "--out", str(run_dir),
+         "--mavlink-base-port", str(base), "--radio-base-port", str(base + 2)],
+        cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    time.sleep(6.0)
+    proc.kill()
+    proc.wait(timeout=10)
+    # The onboard processes land (here: give up waiting for a vehicle that also went away)
+    # within the supervisor's land/heartbeat timeouts.
+    deadline = time.monotonic() + 20.0
+    while True:
+        try:
+            _no_children_left(run_dir, base)
+            break
+        except AssertionError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.5)

@@ -39,7 +39,8 @@ def commands():
 
 
 # How each command of the guide is exercised. "run": executed below (paths moved into a
-# temporary folder); "test:<file>": a test that runs the same command; "skip:<reason>".
+# temporary folder); "test:<file>:<code>": a test file that runs the same command, with the
+# code fragment that does it; "skip:<reason>".
 COMMANDS = {
     "python3 -m venv /opt/giveway/.venv": "skip: .ci/run creates the venv the same way",
     "/opt/giveway/.venv/bin/pip install /path/to/giveway": "skip: .ci/run installs it",
@@ -52,10 +53,11 @@ COMMANDS = {
     "scp -p /etc/giveway/link.psk pi@10.42.0.2:/etc/giveway/link.psk":
         "skip: needs the second companion computer",
     "/opt/giveway/.venv/bin/giveway onboard --config /etc/giveway/agent.toml --check": "run",
-    "giveway bench relay --out /tmp/bench-relay": "test:tests/test_bench.py",
-    "giveway analyze /tmp/bench-relay": "test:tests/test_bench.py",
-    "giveway sim-bridge --sysid 1 &": "test:tests/test_runtime.py",
-    "giveway onboard --config configs/solo_sitl.toml": "test:tests/test_runtime.py",
+    "giveway bench relay --out /tmp/bench-relay": 'test:tests/test_bench.py:"bench", "relay"',
+    "giveway analyze /tmp/bench-relay": 'test:tests/test_bench.py:"analyze", str(run_dir)',
+    "giveway sim-bridge --sysid 1 &": 'test:tests/test_runtime.py:"sim-bridge", "--sysid", "1"',
+    "giveway onboard --config configs/solo_sitl.toml":
+        'test:tests/test_runtime.py:"configs" / "solo_sitl.toml"',
     "sudo systemctl daemon-reload": "skip: needs root and systemd",
     "sudo systemctl start giveway-onboard": "skip: needs root and systemd",
     "journalctl -u giveway-onboard -f": "skip: needs systemd",
@@ -71,11 +73,11 @@ def test_every_command_is_accounted_for():
 
 @pytest.mark.parametrize("cmd", [c for c, how in COMMANDS.items() if how.startswith("test:")])
 def test_commands_exercised_elsewhere_really_are(cmd):
-    target = REPO / COMMANDS[cmd].split(":", 1)[1]
-    text = target.read_text()
-    words = shlex.split(cmd.rstrip("&"))
-    sub = words[1]  # the giveway subcommand
-    assert f'"{sub}"' in text, f"{target.name} does not run `giveway {sub}`"
+    _, path, fragment = COMMANDS[cmd].split(":", 2)
+    text = (REPO / path).read_text()
+    assert fragment in text, f"{path} does not contain {fragment!r}"
+    sub = shlex.split(cmd.rstrip("&"))[1]  # the giveway subcommand
+    assert f'"{sub}"' in text, f"{path} does not run `giveway {sub}`"
 
 
 @pytest.fixture

@@ -247,11 +247,15 @@ def _cli(*args):
 
 
 def _solo_config(tmp_path, port, duration_s):
+    """The shipped configs/solo_sitl.toml (docs/deploy.md section 6), moved to a free
+    port and a temporary log folder."""
+    import tomllib
+
+    data = tomllib.loads((REPO / "configs" / "solo_sitl.toml").read_text())
+    data["autopilot"]["url"] = f"udp://127.0.0.1:{port}"
+    data.update(log_dir=str(tmp_path / "logs"), duration_s=duration_s)
     path = tmp_path / "solo.toml"
-    path.write_text(cfgmod.dump_agent_config({
-        "role": "solo", "sysid": 1, "scenario": "relay", "vehicle": "crazyflie",
-        "loop_rate_hz": 100, "log_dir": str(tmp_path / "logs"), "duration_s": duration_s,
-        "autopilot": {"url": f"udp://127.0.0.1:{port}"}}))
+    path.write_text(cfgmod.dump_agent_config(data))
     return path
 
 

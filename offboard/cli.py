@@ -48,6 +48,10 @@ def build_parser() -> argparse.ArgumentParser:
                 raise
             continue
         module.add_cli(sub)
+        if name not in sub.choices:
+            # The table is what --help and the docs promise: a module that registers under
+            # another name would silently break scripts that call the documented one.
+            raise RuntimeError(f"{module_name}.add_cli did not add the '{name}' subcommand")
     return parser
 
 

@@ -273,6 +273,7 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
         stopped = [f"{c.name}={c.proc.returncode}" for c in launcher.children]
     summary = summarize(run_dir, scenario, duration, time.monotonic() - wall0)
     summary["processes"] = stopped
+    summary["run_dir"] = str(run_dir)
     from onboard.flightlog import write_summary
 
     write_summary(run_dir, summary)
@@ -344,7 +345,13 @@ def add_cli(sub: Any) -> None:
                    help="time factor (only 1: the onboard processes run on the wall clock)")
     p.add_argument("--duration", type=float, default=None,
                    help="fly only the first DURATION s of the scenario")
-    p.add_argument("--loop-rate", type=float, default=100.0, help="onboard loop rate [Hz]")
+    p.add_argument("--loop-rate", type=float, default=100.0,
+                   help="onboard loop rate [Hz], 20..250 (the lockstep runs the scenario's "
+                   "control_hz)")
+    p.add_argument("--no-plots", action="store_true", help="report without figures")
+    p.add_argument("--preflight", type=float, default=PREFLIGHT_S,
+                   help="seconds from launch to the mission start (process start, arming, "
+                   "take-off)")
     p.add_argument("--mavlink-base-port", type=int, default=MAVLINK_BASE_PORT,
                    help="onboard MAVLink ports: this (stand-on) and the next (give-way)")
     p.add_argument("--radio-base-port", type=int, default=RADIO_BASE_PORT,
@@ -357,7 +364,7 @@ def run(args: argparse.Namespace) -> int:
         summary = run_bench(args.scenario, args.out, speed=args.speed,
                             duration_s=args.duration, loop_rate_hz=args.loop_rate,
                             mavlink_base_port=args.mavlink_base_port,
-                            radio_base_port=args.radio_base_port)
+                            radio_base_port=args.radio_base_port, preflight_s=args.preflight)
     except PortTaken as exc:
         print(f"giveway bench: {exc}", file=sys.stderr)
         return 3
@@ -366,8 +373,22 @@ def run(args: argparse.Namespace) -> int:
         return 2
     keys = ("scenario", "duration_s", "s_min_m", "s_max_m", "min_separation_m",
             "max_separation_m", "violations_min", "violations_max", "max_tracking_error_m",
-            "wall_s")
+            "wall_s", "processes")
     for k in keys:
         print(f"{k:>22}: {summary.get(k)}")
+    # The same analysis `giveway analyze RUN_DIR` runs: recomputed from the logs, checked
+    # against summary.json, with its report and figures in RUN_DIR/analysis.
+    from offboard.analysis import analyze
+    from offboard.report import write_outputs
+
+    run_dir = Path(summary["run_dir"])
+    metrics = analyze(run_dir)
+    report = write_outputs(metrics, run_dir / "analysis", plots=not args.no_plots)
+    for note in metrics.notes:
+        print(f"note: {note}")
+    bad = [c.name for c in metrics.checks if not c.ok]
+    if bad:
+        print(f"summary and logs disagree on: {', '.join(bad)}")
+    print(f"report: {report}")
     ok = summary.get("violations_min") == 0 and summary.get("min_separation_m") is not None
-    return 0 if ok else 1
+    return 0 if ok and not bad else 1

@@ -75,19 +75,28 @@ def test_speed_other_than_one_is_refused_with_the_reason(tmp_path):
 @pytest.mark.slow
 @pytest.mark.bench
 def test_relay_bench_run_keeps_separation_and_writes_the_run_folder(tmp_path):
+    """`giveway bench relay` as a user types it (shortened), then its run folder."""
     from offboard.analysis import analyze
     from onboard.flightlog import read_run
 
-    summary, base = _run(tmp_path)
+    base = _free_base()
     run_dir = tmp_path / "run"
+    res = subprocess.run(
+        [sys.executable, "-m", "offboard.cli", "bench", "relay", "--out", str(run_dir),
+         "--duration", str(MISSION_S), "--preflight", str(PREFLIGHT_S), "--no-plots",
+         "--mavlink-base-port", str(base), "--radio-base-port", str(base + 2)],
+        capture_output=True, text=True, cwd=REPO, timeout=180)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "violations_min: 0" in res.stdout and "report:" in res.stdout
+    assert (run_dir / "analysis" / "report.md").exists()
     _no_children_left(run_dir, base)
+    summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["violations_min"] == 0
     assert summary["min_separation_m"] >= summary["s_min_m"]
-    saved = json.loads((run_dir / "summary.json").read_text())
     for key in ("scenario", "seed", "duration_s", "s_min_m", "s_max_m", "min_separation_m",
                 "max_separation_m", "violations_min", "violations_max", "messages",
                 "events", "max_tracking_error_m", "wall_s"):
-        assert key in saved, key
+        assert key in summary, key
     run = read_run(run_dir)
     assert set(run.agents) == {"stand_on", "give_way"}
     for name, log in run.agents.items():

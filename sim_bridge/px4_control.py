@@ -17,7 +17,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from onboard.frames import quat_from_rotmat
 from onboard.vehicle_params import GRAVITY_MPS2
 from sim_bridge.px4_modes import CommanderState, FlightMode
 from sim_bridge.vehicle_params_px4 import ParamStore
@@ -33,6 +32,7 @@ __all__ = [
     "gains_from_params",
     "position_control",
     "navigator_setpoint",
+    "thrust_yaw_to_quat",
 ]
 
 _NAN = math.nan
@@ -162,9 +162,37 @@ def _clamp(x: float, lo: float, hi: float) -> float:
     return lo if x < lo else hi if x > hi else x
 
 
-def _cross(a: tuple[float, float, float], b: tuple[float, float, float]
-           ) -> tuple[float, float, float]:
-    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+def thrust_yaw_to_quat(z_b: tuple[float, float, float], yaw_rad: float
+                       ) -> tuple[float, float, float, float]:
+    """Attitude with body z along ``z_b`` (unit, ENU, z_b[2] > 0) and heading ``yaw_rad``.
+
+    Mellinger's construction (docs/quadrotor.md): ``x_C = (cos psi, sin psi, 0)``,
+    ``y_B = z_B x x_C / |.|``, ``x_B = y_B x z_B``. That matrix is exactly the Z-X-Y Euler
+    rotation ``Rz(psi) Rx(phi) Ry(theta)`` (its ``y_B`` is orthogonal to ``x_C``), so the
+    quaternion is the product of three elementary ones: a few scalar operations instead of
+    a matrix-to-quaternion conversion (a test pins the two against each other).
+
+    Returns
+    -------
+    tuple of 4 float
+        ``(w, x, y, z)``, body FLU -> world ENU.
+    """
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    # z_B in the yawed frame: Rx(phi) Ry(theta) e_z = (sin th, -sin ph cos th, cos ph cos th).
+    zx = c * z_b[0] + s * z_b[1]
+    zy = -s * z_b[0] + c * z_b[1]
+    zz = z_b[2]
+    phi = math.atan2(-zy, zz)
+    theta = math.atan2(zx, math.hypot(zy, zz))
+    cz, sz = math.cos(0.5 * yaw_rad), math.sin(0.5 * yaw_rad)
+    cx, sx = math.cos(0.5 * phi), math.sin(0.5 * phi)
+    cy, sy = math.cos(0.5 * theta), math.sin(0.5 * theta)
+    # q = qz(psi) * qx(phi) * qy(theta), Hamilton product written out.
+    w = cz * cx * cy - sz * sx * sy
+    x = cz * sx * cy - sz * cx * sy
+    y = cz * cx * sy + sz * sx * cy
+    z = sz * cx * cy + cz * sx * sy
+    return (w, x, y, z) if w >= 0.0 else (-w, -x, -y, -z)
 
 
 def position_control(
@@ -240,15 +268,7 @@ def position_control(
     thrust = _clamp(gains.thr_hover * f_norm / GRAVITY_MPS2, gains.thr_min, gains.thr_max)
 
     yaw = sp.yaw_rad if sp.yaw_rad == sp.yaw_rad else yaw_now_rad
-    zb = (fx / f_norm, fy / f_norm, fz / f_norm)
-    xc = (math.cos(yaw), math.sin(yaw), 0.0)
-    # y_B = z_B x x_C / |.|, x_B = y_B x z_B (Mellinger's construction, docs/quadrotor.md).
-    yb = _cross(zb, xc)
-    ny = math.sqrt(yb[0] ** 2 + yb[1] ** 2 + yb[2] ** 2)
-    yb = (yb[0] / ny, yb[1] / ny, yb[2] / ny)
-    xb = _cross(yb, zb)
-    rot = ((xb[0], yb[0], zb[0]), (xb[1], yb[1], zb[1]), (xb[2], yb[2], zb[2]))
-    q = tuple(float(c) for c in quat_from_rotmat(rot))
+    q = thrust_yaw_to_quat((fx / f_norm, fy / f_norm, fz / f_norm), yaw)
     rate_ff = sp.yaw_rate_radps if sp.yaw_rate_radps == sp.yaw_rate_radps else 0.0
     return ControllerState((integ[0], integ[1], integ[2])), ThrustAttitude(q, thrust, rate_ff)
 
@@ -257,7 +277,7 @@ def navigator_setpoint(
     cmd: CommanderState,
     offboard: Setpoint | None,
     store: ParamStore,
-) -> tuple[Setpoint | None, float | None]:
+) -> tuple[Setpoint | None, bool]:
     """What the vehicle flies now: the setpoint of the current mode.
 
     Parameters
@@ -267,37 +287,37 @@ def navigator_setpoint(
     offboard : Setpoint or None
         Last offboard setpoint received (ENU/FLU), used in OFFBOARD only.
     store : ParamStore
-        Parameters (MPC_LAND_SPEED, MPC_TKO_SPEED).
+        Parameters (MPC_LAND_SPEED).
 
     Returns
     -------
-    (setpoint, climb_rate_mps)
+    (setpoint, takeoff)
         ``setpoint`` is ``None`` when the rotors must stop (disarmed, terminated) or idle on
-        the ground; ``climb_rate_mps`` overrides the climb-rate limit (takeoff), else
-        ``None``.
+        the ground; ``takeoff`` says the climb rate is limited to MPC_TKO_SPEED instead of
+        MPC_Z_VEL_MAX_UP.
     """
     if not cmd.armed or cmd.terminated:
-        return None, None
+        return None, False
     mode = cmd.mode
     if mode is FlightMode.OFFBOARD:
-        return offboard, None
+        return offboard, False
     target = cmd.nav_target_m
     if target is None:  # mode entered since the last tick; hold still until it latches
-        return PositionSetpoint(v_mps=(0.0, 0.0, 0.0)), None
+        return PositionSetpoint(v_mps=(0.0, 0.0, 0.0)), False
     land_speed = float(store["MPC_LAND_SPEED"])
     if mode is FlightMode.LAND or (mode is FlightMode.RTL and cmd.rtl_descending):
         if cmd.landed:
-            return None, None
+            return None, False
         xy = (0.0, 0.0) if mode is FlightMode.RTL else (target[0], target[1])
-        return PositionSetpoint(p_m=(xy[0], xy[1], _NAN), v_mps=(_NAN, _NAN, -land_speed)), None
+        return PositionSetpoint(p_m=(xy[0], xy[1], _NAN), v_mps=(_NAN, _NAN, -land_speed)), False
     if mode is FlightMode.RTL:
-        return PositionSetpoint(p_m=(0.0, 0.0, target[2])), None
+        return PositionSetpoint(p_m=(0.0, 0.0, target[2])), False
     if mode is FlightMode.TAKEOFF:
-        return PositionSetpoint(p_m=target), float(store["MPC_TKO_SPEED"])
+        return PositionSetpoint(p_m=target), True
     if mode is FlightMode.ALTCTL:
         # Altitude mode without sticks: hold height, brake horizontally, let the wind drift it.
-        return PositionSetpoint(p_m=(_NAN, _NAN, target[2]), v_mps=(0.0, 0.0, _NAN)), None
+        return PositionSetpoint(p_m=(_NAN, _NAN, target[2]), v_mps=(0.0, 0.0, _NAN)), False
     if cmd.landed and not cmd.airborne_since_arming:
         # Armed on the ground in a hold mode: PX4 idles the motors instead of climbing.
-        return None, None
-    return PositionSetpoint(p_m=target), None
+        return None, False
+    return PositionSetpoint(p_m=target), False

@@ -469,16 +469,18 @@ def _set_mode(s: CommanderState, mode: FlightMode, t: float, config: CommanderCo
 def _tick(s: CommanderState, ev: Tick, t: float, config: CommanderConfig) -> Transition:
     texts: list[StatusText] = []
     x, y, z = ev.p_m
-    s = replace(s, healthy=ev.healthy)
+    # Ticks run at 250 Hz and mostly change nothing: replace() only what differs.
+    if s.healthy != ev.healthy or s.landed != ev.landed:
+        s = replace(s, healthy=ev.healthy, landed=ev.landed)
 
     # Land detector bookkeeping.
     if s.armed:
         if not ev.landed:
-            s = replace(s, airborne_since_arming=True, t_landed_s=math.nan)
+            if not s.airborne_since_arming or not math.isnan(s.t_landed_s):
+                s = replace(s, airborne_since_arming=True, t_landed_s=math.nan)
         elif s.airborne_since_arming and math.isnan(s.t_landed_s):
             s = replace(s, t_landed_s=t)
             texts.append(_info("Landing detected"))
-    s = replace(s, landed=ev.landed)
 
     # Latch the target of a position-holding mode once, at its first tick.
     if s.nav_target_m is None:

@@ -131,7 +131,7 @@ class Px4Vehicle:
         self.spawn_enu_m = (float(spawn_enu_m[0]), float(spawn_enu_m[1]), 0.0)
         self.ctx = TelemetryContext(self.sysid, origin, float(unix_time_at_boot_s))
         self.store = px4_param_store(self.sysid, min(max(params.hover_thrust_norm, 0.1), 0.8))
-        self.config = commander_config(self.store)
+        self._configure()
         self.commander = pm.initial_state()
         self.state = QuadState.landed_at(self.spawn_enu_m, params)
         self.schedule = default_schedule(0.0)
@@ -141,6 +141,12 @@ class Px4Vehicle:
         self.target = AttitudeTarget()
         self._last_thrust = self.store["MPC_THR_HOVER"]
         self.counters = VehicleCounters()
+
+    def _configure(self) -> None:
+        """Derive what the loop reads from the parameters (once per PARAM_SET, not per tick)."""
+        self.config = commander_config(self.store)
+        self._gains = gains_from_params(self.store)
+        self._gains_takeoff = gains_from_params(self.store, float(self.store["MPC_TKO_SPEED"]))
 
     # --- views --------------------------------------------------------------------------------
     def local_p_m(self) -> tuple[float, float, float]:
@@ -171,7 +177,7 @@ class Px4Vehicle:
         return tr.result
 
     def _command(self) -> AttitudeCommand | RotorCommand:
-        sp, climb = navigator_setpoint(self.commander, self.offboard, self.store)
+        sp, takeoff = navigator_setpoint(self.commander, self.offboard, self.store)
         st = self.state
         if sp is None:
             self.target = AttitudeTarget(tuple(float(c) for c in st.q_wxyz), (0.0, 0.0, 0.0), 0.0)
@@ -186,7 +192,7 @@ class Px4Vehicle:
             self.target = AttitudeTarget(q, sp.body_rates_radps, thrust, mask)
             return AttitudeCommand(np.asarray(q), thrust, np.asarray(sp.body_rates_radps),
                                    sp.q_wxyz is None)
-        gains = gains_from_params(self.store, climb)
+        gains = self._gains_takeoff if takeoff else self._gains
         v = st.v_mps
         self.ctrl, out = position_control(
             self.ctrl, sp, self.local_p_m(), (float(v[0]), float(v[1]), float(v[2])),
@@ -342,7 +348,7 @@ class Px4Vehicle:
         try:
             value = unpack_param(msg.param_value, d.param_type)
             self.store = self.store.set(d.name, value)
-            self.config = commander_config(self.store)
+            self._configure()
         except ValueError as exc:
             # The param protocol answers a refused set with the unchanged value.
             out.append(statustext(pm.Severity.WARNING, f"{d.name}: {exc}"[:50]))

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from sim_bridge.px4_modes import CommanderConfig
 
@@ -71,6 +71,7 @@ PX4_PARAM_DEFS: tuple[ParamDef, ...] = (
     _i("COM_OBL_RC_ACT", 0, 0, 7, "offboard loss action: 0 pos 1 alt 2 man 3 RTL 4 land "
        "5 hold 6 term 7 disarm"),
     _i("COM_DL_LOSS_T", 10, 5, 300, "data link (GCS heartbeat) timeout (s)"),
+    # 4 is unused in PX4's NAV_DLL_ACT; commander_config treats it as 0 (disabled).
     _i("NAV_DLL_ACT", 0, 0, 6, "data link loss action: 0 off 1 hold 2 RTL 3 land 5 term 6 disarm"),
     _f("COM_DISARM_PRFLT", 10.0, -1.0, 20.0, "auto-disarm without takeoff (s, <= 0 off)"),
     _f("COM_DISARM_LAND", 2.0, -1.0, 20.0, "auto-disarm after landing (s, <= 0 off)"),
@@ -136,22 +137,26 @@ class ParamStore:
 
     defs: tuple[ParamDef, ...]
     values: tuple[float, ...]
+    # name -> index, derived from defs (read at every control period: no linear search)
+    _index: dict[str, int] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if len(self.defs) != len(self.values):
             raise ValueError("defs and values must have the same length")
-        if len({d.name for d in self.defs}) != len(self.defs):
+        index = {d.name: i for i, d in enumerate(self.defs)}
+        if len(index) != len(self.defs):
             raise ValueError("parameter names must be unique")
+        object.__setattr__(self, "_index", index)
 
     def __len__(self) -> int:
         return len(self.defs)
 
     def index(self, name: str) -> int:
         """Index of ``name``; ``KeyError`` if there is no such parameter."""
-        for i, d in enumerate(self.defs):
-            if d.name == name:
-                return i
-        raise KeyError(f"no parameter named {name!r}")
+        try:
+            return self._index[name]
+        except KeyError:
+            raise KeyError(f"no parameter named {name!r}") from None
 
     def __getitem__(self, name: str) -> float:
         return self.values[self.index(name)]

@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink2
 from scipy.spatial.transform import Rotation
 
+from onboard.frames import quat_from_rotmat
 from onboard.mavlink_dialect import decode_rotor_command, rotor_command_message
 from onboard.vehicle_params import load_vehicle
 from sim_bridge import px4_modes as pm
@@ -31,6 +32,7 @@ from sim_bridge.mavlink_io import (
     split_frames,
     with_interval,
 )
+from sim_bridge.px4_control import thrust_yaw_to_quat
 from sim_bridge.px4_vehicle import Px4Vehicle
 from sim_bridge.vehicle_params_px4 import (
     MAV_PARAM_TYPE_INT32,
@@ -269,6 +271,19 @@ def test_attitude_setpoint_ned_frd_to_enu_flu_matches_scipy(roll, pitch, yaw):
     assert min(np.abs(got - expected).max(), np.abs(got + expected).max()) < Q_TOL * 10
     assert sp.body_rates_radps == pytest.approx((0.1, -0.2, 0.0))  # FRD -> FLU, yaw ignored
     assert sp.thrust_norm == 0.5
+
+
+@given(st.floats(-1.0, 1.0), st.floats(-1.0, 1.0), st.floats(0.2, 1.0), st.floats(-3.1, 3.1))
+def test_thrust_yaw_quaternion_equals_mellingers_matrix_construction(ax, ay, az, yaw):
+    # Reference: the rotation matrix [x_B y_B z_B] of docs/quadrotor.md, converted by
+    # onboard.frames.quat_from_rotmat (Shepperd), against the closed Z-X-Y Euler product.
+    z_b = np.array([ax, ay, az]) / math.sqrt(ax * ax + ay * ay + az * az)
+    x_c = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+    y_b = np.cross(z_b, x_c)
+    y_b /= np.linalg.norm(y_b)
+    expected = quat_from_rotmat(np.column_stack([np.cross(y_b, z_b), y_b, z_b]))
+    got = np.array(thrust_yaw_to_quat(tuple(z_b), yaw))
+    assert np.abs(got - expected).max() < 1e-12 or np.abs(got + expected).max() < 1e-12
 
 
 def test_attitude_setpoint_rejects_bad_fields_and_honours_mask():

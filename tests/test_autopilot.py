@@ -458,3 +458,41 @@ def test_fuzzed_datagrams_never_crash_the_link():
     finally:
         link.close()
         peer.sock.close()
+
+
+def test_serial_link_over_a_pty_parses_frames_split_across_reads():
+    """serial:// on a pseudo-terminal: the stream parser keeps partial frames between
+    reads (unlike UDP, where a datagram is whole), and commands go out on the line."""
+    import os
+    import tty
+
+    master, slave = os.openpty()
+    tty.setraw(master)
+    os.set_blocking(master, False)
+    try:
+        link = ap.AutopilotLink(f"serial://{os.ttyname(slave)}:921600", sysid=1)
+        link.open(time.time())
+        mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        frame = mav.heartbeat_encode(2, 12, 129, OFFBOARD, 4).pack(mav)
+        os.write(master, frame[:5])
+        time.sleep(0.05)
+        assert link.poll(0.0) == []  # half a frame: kept, not parsed, not dropped
+        os.write(master, frame[5:] + b"\x00junk" + frame)
+        got = _poll_until(link, lambda g: len(g) >= 2)
+        assert [type(g) for g in got] == [ap.AutopilotHeartbeat, ap.AutopilotHeartbeat]
+        link.send_command(ap.arm_command(True))
+        data = b""
+        end = time.monotonic() + 2.0
+        parser = mavlink.MAVLink(None)
+        msgs = []
+        while not msgs and time.monotonic() < end:
+            try:
+                data = os.read(master, 4096)
+            except BlockingIOError:
+                data = b""
+            msgs = parser.parse_buffer(data) or []
+        assert msgs and msgs[0].get_type() == "COMMAND_LONG" and msgs[0].command == 400
+    finally:
+        link.close()
+        os.close(master)
+        os.close(slave)

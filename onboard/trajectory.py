@@ -13,9 +13,11 @@ section 1): both trajectories are cut at the union of their breakpoints, elevate
 degree and subtracted; ``||d(t)||^2`` is a Bernstein polynomial of degree ``2m`` on every
 piece, and branch-and-bound on its coefficients gives both extrema to a tolerance in metres.
 
-:class:`CylindricalTrajectory` maps a 2-D trajectory ``(phi(t), z(t))`` to
-``p(t) = (x_m + r cos phi, y_m + r sin phi, z)`` with derivatives through snap; the phase of
-a position and the angle between two agents follow (2.3)-(2.4).
+:class:`CylindricalTrajectory`, :func:`phase_of` and :func:`phase_difference_deg` (circles,
+(2.3)-(2.4)) live in :mod:`onboard.cylindrical` and are re-exported here, so
+``from onboard.trajectory import CylindricalTrajectory`` keeps working. The re-export is lazy
+(module ``__getattr__``, PEP 562) because :mod:`onboard.cylindrical` builds on
+:class:`Trajectory`: an eager import here would be circular whichever module is imported first.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 from math import comb, factorial, isfinite
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -39,6 +42,36 @@ from onboard.bezier import (
     refine_extrema,
     restrict_points_batch,
 )
+
+if TYPE_CHECKING:
+    from onboard.cylindrical import CylindricalTrajectory, phase_difference_deg, phase_of
+
+__all__ = [
+    "CONTIGUITY_TOL_S",
+    "FLAT_ORDER",
+    "CylindricalTrajectory",
+    "DistanceExtrema",
+    "Trajectory",
+    "distance_extrema",
+    "distance_extrema_bounds",
+    "phase_difference_deg",
+    "phase_of",
+]
+
+#: Names defined in :mod:`onboard.cylindrical` and served from here by :func:`__getattr__`.
+_CYLINDRICAL = frozenset({"CylindricalTrajectory", "phase_difference_deg", "phase_of"})
+
+
+def __getattr__(name: str) -> object:
+    if name in _CYLINDRICAL:
+        from onboard import cylindrical
+
+        return getattr(cylindrical, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | _CYLINDRICAL)
 
 #: Highest derivative returned by ``flat_outputs``: p, v, a, jerk, snap (differential
 #: flatness of the quadrotor needs the trajectory through snap).
@@ -653,156 +686,3 @@ def distance_extrema(
     """
     r = distance_extrema_bounds(a, b, t0, t1, tol)
     return r.d_min_m, r.t_min, r.d_max_m, r.t_max
-
-
-# -- cylindrical trajectories and phases (2.3)-(2.4) -------------------------------------
-def _circle_derivatives(phi: FloatArray, radius_m: float) -> FloatArray:
-    """Derivatives of ``r e^{i phi(t)}`` given ``phi`` and its time derivatives.
-
-    Parameters
-    ----------
-    phi : ndarray, shape (5, N)
-        ``phi, phi', phi'', phi''', phi''''`` [rad, rad/s, ...].
-
-    Returns
-    -------
-    ndarray, shape (5, N, 2)
-        x, y offsets from the centre and their derivatives through snap. With
-        ``q = r e^{i phi}``: ``q' = i f1 q``, ``q'' = (i f2 - f1^2) q``,
-        ``q''' = (i f3 - 3 f1 f2 - i f1^3) q``,
-        ``q'''' = (i f4 - 3 f2^2 - 4 f1 f3 - 6 i f1^2 f2 + f1^4) q`` (chain rule).
-    """
-    f0, f1, f2, f3, f4 = phi
-    re = [np.ones_like(f0), np.zeros_like(f0), -f1 * f1, -3.0 * f1 * f2,
-          f1**4 - 3.0 * f2 * f2 - 4.0 * f1 * f3]
-    im = [np.zeros_like(f0), f1, f2, f3 - f1**3, f4 - 6.0 * f1 * f1 * f2]
-    c = radius_m * np.cos(f0)
-    s = radius_m * np.sin(f0)
-    out = np.empty((FLAT_ORDER + 1,) + f0.shape + (2,))
-    for k in range(FLAT_ORDER + 1):
-        out[k, ..., 0] = re[k] * c - im[k] * s
-        out[k, ..., 1] = re[k] * s + im[k] * c
-    return out
-
-
-class CylindricalTrajectory:
-    """Circular movement ``p(t) = (x_m + r cos phi(t), y_m + r sin phi(t), z(t))``.
-
-    Parameters
-    ----------
-    phase_z : Trajectory
-        2-D trajectory with columns ``phi`` [rad] (mathematically positive about ``+z``,
-        ENU) and the height ``z`` [m] (absolute, ENU up).
-    radius_m : float
-        Circle radius ``r`` > 0 [m].
-    center_m : array_like, shape (2,) or (3,)
-        Centre ``p_m`` [m]; only ``x_m, y_m`` are used (the height comes from ``z(t)``).
-    """
-
-    __slots__ = ("_pz", "_r", "_c")
-
-    def __init__(self, phase_z: Trajectory, radius_m: float, center_m: ArrayLike) -> None:
-        if not isinstance(phase_z, Trajectory) or phase_z.dim != 2:
-            raise ValueError("phase_z must be a 2-D Trajectory (columns phi [rad], z [m])")
-        r = float(radius_m)
-        if not (np.isfinite(r) and r > 0.0):
-            raise ValueError(f"radius_m must be finite and > 0, got {radius_m}")
-        c = np.asarray(center_m, dtype=float).reshape(-1)
-        if c.shape not in ((2,), (3,)) or not np.all(np.isfinite(c)):
-            raise ValueError(f"center_m must be finite with shape (2,) or (3,), got {c.shape}")
-        self._pz = phase_z
-        self._r = r
-        self._c = c[:2].copy()
-
-    @property
-    def phase_z(self) -> Trajectory:
-        return self._pz
-
-    @property
-    def radius_m(self) -> float:
-        return self._r
-
-    @property
-    def center_m(self) -> FloatArray:
-        """Centre ``(x_m, y_m)`` [m] (a copy)."""
-        return self._c.copy()
-
-    @property
-    def t0(self) -> float:
-        return self._pz.t0
-
-    @property
-    def t1(self) -> float:
-        return self._pz.t1
-
-    dim = 3
-
-    def _cartesian(self, pz: FloatArray) -> FloatArray:
-        """``pz`` of shape (5, N, 2) (phi, z derivatives) to (5, N, 3) cartesian."""
-        out = np.empty(pz.shape[:2] + (3,))
-        out[..., :2] = _circle_derivatives(pz[..., 0], self._r)
-        out[0, :, :2] += self._c
-        out[..., 2] = pz[..., 1]
-        return out
-
-    def flat_outputs(self, t: float) -> FloatArray:
-        """Rows p, v, a, j, s in ENU at one time ``t`` [s], shape ``(5, 3)``."""
-        return self._cartesian(self._pz.flat_outputs(t)[:, None, :])[:, 0, :]
-
-    def eval(self, t: ArrayLike, order: int = 0) -> FloatArray:
-        """Cartesian derivative of order 0..4 at ``t``: shape ``(3,)`` or ``(N, 3)``."""
-        if not 0 <= order <= FLAT_ORDER:
-            raise ValueError(f"order must be in 0..{FLAT_ORDER}, got {order}")
-        t_arr = np.asarray(t, dtype=float)
-        tt = t_arr.reshape(-1)
-        pz = np.stack([self._pz.eval(tt, k) for k in range(FLAT_ORDER + 1)])
-        out = self._cartesian(pz)[order]
-        return out[0] if t_arr.ndim == 0 else out
-
-    def to_dict(self) -> dict:
-        """JSON-able form ``{"kind": "cylindrical", "radius_m", "center_m", "phase_z"}``."""
-        return {"kind": "cylindrical", "radius_m": self._r, "center_m": self._c.tolist(),
-                "phase_z": self._pz.to_dict()}
-
-    @classmethod
-    def from_dict(cls, data: dict) -> CylindricalTrajectory:
-        try:
-            return cls(Trajectory.from_dict(data["phase_z"]), data["radius_m"], data["center_m"])
-        except (KeyError, TypeError) as exc:
-            raise ValueError(f"malformed cylindrical trajectory dict: {exc!r}") from exc
-
-
-def phase_of(p: ArrayLike, center: ArrayLike) -> FloatArray | float:
-    """Phase ``Phi(p)`` of (2.3) in radians, in ``(-pi, pi]``.
-
-    The angle of ``p' = p - p_m`` in the xy-plane (the cases of (2.3) are those of
-    ``atan2``). Undefined on the axis of the circle, which raises ValueError.
-
-    Parameters
-    ----------
-    p : array_like, shape (2,), (3,) or (N, 2|3)
-        Position(s) [m, ENU].
-    center : array_like, shape (2,) or (3,)
-        Centre ``p_m`` [m].
-    """
-    p = np.asarray(p, dtype=float)
-    c = np.asarray(center, dtype=float).reshape(-1)
-    dx = p[..., 0] - c[0]
-    dy = p[..., 1] - c[1]
-    if np.any((dx == 0.0) & (dy == 0.0)):
-        raise ValueError("phase undefined: p lies on the vertical axis through center")
-    phi = np.arctan2(dy, dx)
-    return float(phi) if phi.ndim == 0 else phi
-
-
-def phase_difference_deg(phi1: ArrayLike, phi2: ArrayLike) -> FloatArray | float:
-    """Angle between two agents ``mod(Phi_1 - Phi_2, 360 deg)`` of (2.4), in ``[0, 360)``.
-
-    Inputs are phases in **radians** (as returned by :func:`phase_of`); the result is in
-    degrees, as in the thesis.
-    """
-    diff = np.degrees(np.asarray(phi1, dtype=float) - np.asarray(phi2, dtype=float))
-    out = diff - np.floor(diff / 360.0) * 360.0
-    # floor can leave exactly 360.0 for tiny negative inputs; fold it back into [0, 360).
-    out = np.where(out >= 360.0, out - 360.0, out)
-    return float(out) if out.ndim == 0 else out

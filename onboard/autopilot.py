@@ -575,8 +575,9 @@ _BAUDS = {9600: termios.B9600, 19200: termios.B19200, 38400: termios.B38400,
 def parse_link_url(url: str) -> LinkUrl:
     """Parse an autopilot URL.
 
-    ``udp://[host]:port`` (also ``udpin://``) listens on the port and answers whoever
-    talks to it (PX4 SITL and the bench vehicles); ``udpout://host:port`` sends to a fixed
+    ``udp://[host]:port`` (also ``udpin://``) listens on the port and answers the address
+    the autopilot's frames come from (PX4 SITL and the bench vehicles send first);
+    ``udpout://host:port`` sends to a fixed
     address; ``serial:///dev/ttyACM0:921600`` opens a serial device at that baud rate.
     """
     scheme, sep, rest = url.partition("://")
@@ -619,12 +620,17 @@ class _UdpTransport:
 
     def __init__(self, url: LinkUrl) -> None:
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._sock.setblocking(False)
-        if url.kind == "udpin":
-            self._sock.bind((url.host, url.port))
-            self._peer: tuple[str, int] | None = None
-        else:
-            self._peer = (url.host, url.port)
+        self._peer: tuple[str, int] | None = None
+        try:
+            self._sock.setblocking(False)
+            if url.kind == "udpin":
+                self._sock.bind((url.host, url.port))
+            else:
+                self._peer = (url.host, url.port)
+        except OSError as exc:
+            self._sock.close()
+            raise OSError(exc.errno, f"autopilot link udp {url.host}:{url.port}: "
+                          f"{exc.strerror}") from None
         self._fixed_peer = url.kind == "udpout"
         self.send_errors = 0
 

@@ -496,3 +496,12 @@ def test_serial_link_over_a_pty_parses_frames_split_across_reads():
         link.close()
         os.close(master)
         os.close(slave)
+
+
+def test_taken_port_is_reported_with_the_address():
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+        link = ap.AutopilotLink(f"udp://127.0.0.1:{port}", sysid=1)
+        with pytest.raises(OSError, match=f"127.0.0.1:{port}"):
+            link.open(time.time())

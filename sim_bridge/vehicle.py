@@ -12,8 +12,9 @@ ephemeral port, and answers whoever talks to it. ``--mavlink`` overrides:
 * ``udpin:HOST:PORT`` / ``udpin://HOST:PORT`` / ``udp://HOST:PORT``: bind HOST:PORT and
   talk to whoever sends to it.
 
-For tests and the bench, :func:`start_vehicle` runs ``giveway sim-bridge`` as a real
-subprocess in a context manager.
+For tests and the bench, :func:`start_vehicle` runs the vehicle as a real subprocess in a
+context manager (``python -m sim_bridge.vehicle`` is ``giveway sim-bridge`` without the
+dispatcher).
 """
 
 from __future__ import annotations
@@ -51,6 +52,7 @@ __all__ = [
     "start_vehicle",
     "add_cli",
     "run",
+    "main",
 ]
 
 _SIGNING_EPOCH_UNIX_S = 1420070400  # 2015-01-01, origin of MAVLink 2 signing timestamps
@@ -469,6 +471,7 @@ def start_vehicle(
     vehicle: str = "crazyflie",
     extra_args: Sequence[str] = (),
     ready_timeout_s: float = 20.0,
+    via_cli: bool = False,
 ) -> Iterator[VehicleProcess]:
     """Run ``giveway sim-bridge`` as a real subprocess for the duration of a ``with`` block.
 
@@ -486,6 +489,11 @@ def start_vehicle(
         More command-line arguments (``--speed``, ``--signing-key`` ...).
     ready_timeout_s : float
         How long to wait for the vehicle to report its socket open.
+    via_cli : bool
+        Start through the ``giveway`` dispatcher (``python -m offboard.cli sim-bridge``)
+        instead of ``python -m sim_bridge.vehicle``. Both run :func:`add_cli` and
+        :func:`run`; the direct form does not import every other subcommand's module, so
+        a bench vehicle starts faster and does not depend on unrelated code.
 
     Yields
     ------
@@ -494,8 +502,9 @@ def start_vehicle(
     """
     if url is None:
         url = f"udpout:127.0.0.1:{port}" if port is not None else default_url(sysid)
-    cmd = [sys.executable, "-m", "offboard.cli", "sim-bridge", "--sysid", str(sysid),
-           "--mavlink", url, "--vehicle", vehicle, *extra_args]
+    entry = ["offboard.cli", "sim-bridge"] if via_cli else ["sim_bridge.vehicle"]
+    cmd = [sys.executable, "-m", *entry, "--sysid", str(sysid), "--mavlink", url,
+           "--vehicle", vehicle, *extra_args]
     fd, err_name = tempfile.mkstemp(prefix=f"sim_bridge_{sysid}_", suffix=".stderr")
     err = os.fdopen(fd, "w")
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True,
@@ -533,3 +542,15 @@ def start_vehicle(
             proc.stdout.close()
         with contextlib.suppress(OSError):
             os.unlink(err_name)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m sim_bridge.vehicle ARGS`` = ``giveway sim-bridge ARGS``."""
+    parser = argparse.ArgumentParser(prog="giveway")
+    add_cli(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["sim-bridge", *(sys.argv[1:] if argv is None else argv)])
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -282,7 +282,7 @@ def test_signing_required_ignores_unsigned_commands(tmp_path):
 
 def test_sigterm_stops_cleanly_with_a_final_statustext():
     port = free_port()
-    with start_vehicle(1, port) as v:
+    with start_vehicle(1, port, via_cli=True) as v:  # the real `giveway sim-bridge` entry
         c = Client(port)
         try:
             assert c.heartbeat() is not None

@@ -11,251 +11,84 @@ tilt, thrust range) and the task's own constraint (e.g. the separation band via
 and bisect. A candidate is only ever returned after verification, so a result with
 ``feasible=True`` satisfies every bound for all ``t``, not just at samples.
 
-Segments are degree 9 (thesis Assumption 1.4): ten control points fix position through
-snap at both ends. Every candidate starts with the current derivatives at ``t0`` (C4 join
-with the current trajectory); joins between planned segments are at rest in acceleration,
-jerk and snap as in (1.12), or take the full derivatives of the trajectory they rejoin.
-
-Limits (thesis (1.8)-(1.10)), mass-normalised: with ``f = a + g e3`` the collective
-thrust per unit mass, ``||f_xy|| <= f_z tan(phi_max)`` (tilt) and
-``f_min <= ||f|| <= f_max``. The sets ``{||v|| <= v_cap}``, the tilt cone and the thrust
-ball are convex, so a Bézier curve whose control points lie in them stays in them for all
-``t``; ``f_z >= f_min`` (a half-space) is the sufficient check for the lower thrust bound.
-The hull is tightened by subdividing the hodograph (8 pieces) when a check fails.
+Segments are degree 9 (thesis Assumption 1.4), built in :mod:`onboard.segments`; every
+candidate starts with the current derivatives at ``t0`` (C4 join with the current
+trajectory). Candidates are verified against :class:`Limits` (thesis (1.8)-(1.10)) by the
+convex-hull checks of :mod:`onboard.planning_limits`. Both modules' public names are
+re-exported here.
 """
 
 from __future__ import annotations
 
 import math
-import numbers
 from dataclasses import dataclass, field
-from math import comb, factorial
 from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from onboard.bezier import BezierCurve, FloatArray, subdivide_points
-from onboard.trajectory import (
-    CylindricalTrajectory,
-    Trajectory,
-    distance_extrema_bounds,
+from onboard.bezier import BezierCurve, FloatArray
+from onboard.cylindrical import CylindricalTrajectory
+from onboard.planning_limits import (
+    HULL_PARTS,
+    LimitReport,
+    Limits,
+    check_limits,
+    check_limits_cylindrical,
 )
+from onboard.segments import (
+    SEGMENT_DEGREE,
+    _check_derivs,
+    _check_time,
+    _line_segment,
+    _newton_points,
+    _rest,
+    _segment,
+    rest_segment,
+    segment_from_derivatives,
+)
+from onboard.trajectory import Trajectory, distance_extrema_bounds
 from onboard.vehicle_params import GRAVITY_MPS2
 
-#: Degree of planned segments: 5 conditions (p..snap) at each end, Assumption 1.4.
-SEGMENT_DEGREE = 9
+__all__ = [
+    "C4_TOL",
+    "ESCAPE_SPEED_FRACTION",
+    "GOTO_HEADING_COS",
+    "HULL_PARTS",
+    "MAX_SHRINK_STEPS",
+    "MIN_SEGMENT_S",
+    "PEAK_ACCEL_RATIO",
+    "PEAK_SPEED_RATIO",
+    "SEGMENT_DEGREE",
+    "BrakeToHover",
+    "Candidate",
+    "CircularSpeedChange",
+    "Evade",
+    "GoTo",
+    "HeightChange",
+    "Infeasible",
+    "KeepSeparation",
+    "LimitReport",
+    "Limits",
+    "PlanResult",
+    "PlanningTask",
+    "ViaPoints",
+    "check_limits",
+    "check_limits_cylindrical",
+    "plan",
+    "rest_segment",
+    "segment_from_derivatives",
+]
+
 #: Shortest planned segment [s]; below a few control periods (250 Hz) a segment is noise.
 MIN_SEGMENT_S = 0.05
 #: Mismatch of position..snap at the start that still counts as a C4 join (absolute, in
 #: each order's unit): rounding of the forward differences is ~1e-12 here.
 C4_TOL = 1e-6
-#: Hull subdivisions tried before a bound is declared violated (1 = the plain hull). The
-#: finer hull is contained in the coarser one, so intermediate levels could only decide
-#: the same way as 8 pieces at more cost; 8 pieces bring the bound within a few percent of
-#: the true peak of a degree-9 rest-to-rest profile.
-HULL_PARTS = (1, 8)
 
 
 class Infeasible(Exception):
     """Raised by a task when no candidate exists for the stretch (or at all)."""
-
-
-# -- limits ------------------------------------------------------------------------------
-@dataclass(frozen=True, slots=True)
-class Limits:
-    """Bounds a planned trajectory must respect (thesis (1.8)-(1.10), Assumption 1.2).
-
-    Attributes
-    ----------
-    v_max_mps : float
-        Speed cap of nominal plans [m/s], > 0.
-    tilt_max_deg : float
-        Tilt limit ``phi_max`` [deg], in (0, 90).
-    thrust_min_mps2, thrust_max_mps2 : float
-        Mass-normalised collective thrust range ``f_min/m, f_max/m`` [m/s^2];
-        ``0 <= thrust_min < g < thrust_max`` (the vehicle must be able to hover).
-    reactive_speed_factor : float
-        Reactive plans may fly at ``reactive_speed_factor * v_max_mps`` (1.5 in the thesis),
-        >= 1.
-    """
-
-    v_max_mps: float
-    tilt_max_deg: float
-    thrust_min_mps2: float
-    thrust_max_mps2: float
-    reactive_speed_factor: float = 1.5
-
-    def __post_init__(self) -> None:
-        for name in ("v_max_mps", "tilt_max_deg", "thrust_min_mps2", "thrust_max_mps2",
-                     "reactive_speed_factor"):
-            value = getattr(self, name)
-            if not (isinstance(value, numbers.Real) and math.isfinite(value)):
-                raise ValueError(f"Limits.{name} must be a finite number, got {value!r}")
-        if not self.v_max_mps > 0.0:
-            raise ValueError(f"Limits.v_max_mps must be > 0, got {self.v_max_mps}")
-        if not 0.0 < self.tilt_max_deg < 90.0:
-            raise ValueError(f"Limits.tilt_max_deg must be in (0, 90), got {self.tilt_max_deg}")
-        if not 0.0 <= self.thrust_min_mps2 < GRAVITY_MPS2 < self.thrust_max_mps2:
-            raise ValueError(
-                "Limits need 0 <= thrust_min_mps2 < g < thrust_max_mps2 (the vehicle must "
-                f"hover), got thrust_min_mps2={self.thrust_min_mps2}, "
-                f"thrust_max_mps2={self.thrust_max_mps2}, g={GRAVITY_MPS2}"
-            )
-        if not self.reactive_speed_factor >= 1.0:
-            raise ValueError(
-                f"Limits.reactive_speed_factor must be >= 1, got {self.reactive_speed_factor}"
-            )
-
-    def speed_cap_mps(self, reactive: bool = False) -> float:
-        """``v_max`` for nominal plans, ``reactive_speed_factor * v_max`` for reactive ones."""
-        return self.v_max_mps * (self.reactive_speed_factor if reactive else 1.0)
-
-    @property
-    def a_horizontal_max_mps2(self) -> float:
-        """Horizontal acceleration reachable at hover thrust: ``g tan(phi_max)`` [m/s^2]."""
-        return GRAVITY_MPS2 * math.tan(math.radians(self.tilt_max_deg))
-
-    @classmethod
-    def from_vehicle(
-        cls, vehicle: Any, v_max_mps: float, tilt_max_deg: float,
-        reactive_speed_factor: float = 1.5, headroom: float = 0.2,
-    ) -> Limits:
-        """Limits from vehicle parameters (duck-typed: ``mass_kg``, ``thrust_min_n``,
-        ``thrust_max_n``, e.g. :class:`onboard.vehicle_params.VehicleParams`).
-
-        ``headroom`` in [0, 1) reserves that fraction of the maximum thrust for feedback at
-        both ends of the range: ``f_max' = (1 - h) f_max``, ``f_min' = f_min + h f_max``.
-        """
-        if not 0.0 <= headroom < 1.0:
-            raise ValueError(f"headroom must be in [0, 1), got {headroom}")
-        mass = float(vehicle.mass_kg)
-        f_max = float(vehicle.thrust_max_n) / mass
-        f_min = float(vehicle.thrust_min_n) / mass
-        return cls(v_max_mps, tilt_max_deg, f_min + headroom * f_max, (1.0 - headroom) * f_max,
-                   reactive_speed_factor)
-
-
-@dataclass(frozen=True, slots=True)
-class LimitReport:
-    """Hull bounds of a trajectory window and whether they satisfy the limits.
-
-    ``speed_max_mps``, ``tilt_max_deg`` and ``thrust_max_mps2`` are upper bounds over the
-    window, ``thrust_min_mps2`` a lower bound; ``reason`` names the violated bound.
-    """
-
-    ok: bool
-    reason: str
-    speed_max_mps: float
-    tilt_max_deg: float
-    thrust_min_mps2: float
-    thrust_max_mps2: float
-
-
-def _judge(speed: float, tilt: float, f_lo: float, f_hi: float, limits: Limits,
-           reactive: bool) -> LimitReport:
-    cap = limits.speed_cap_mps(reactive)
-    reason = ""
-    if speed > cap:
-        reason = f"speed bound {speed:.3f} m/s exceeds cap {cap:.3f} m/s"
-    elif tilt > limits.tilt_max_deg:
-        reason = f"tilt bound {tilt:.2f} deg exceeds tilt_max_deg {limits.tilt_max_deg}"
-    elif f_hi > limits.thrust_max_mps2:
-        reason = f"thrust bound {f_hi:.3f} m/s^2 exceeds thrust_max {limits.thrust_max_mps2}"
-    elif f_lo < limits.thrust_min_mps2:
-        reason = f"thrust bound {f_lo:.3f} m/s^2 below thrust_min {limits.thrust_min_mps2}"
-    return LimitReport(not reason, reason or "ok", speed, tilt, f_lo, f_hi)
-
-
-def _hover_report(limits: Limits, reactive: bool) -> LimitReport:
-    return _judge(0.0, 0.0, GRAVITY_MPS2, GRAVITY_MPS2, limits, reactive)
-
-
-def _tilt_bound(a_h: FloatArray, lift: FloatArray) -> float:
-    """``max atan2(a_h, lift)`` [deg], or 180 if any lift is <= 0.
-
-    The tilt cone argument needs the thrust to point upwards: with ``lift <= 0`` somewhere
-    in the hull the vertex maximum is no bound, so report the worst case (always violated).
-    """
-    if float(lift.min()) <= 0.0:
-        return 180.0
-    return math.degrees(float(np.arctan2(a_h, lift).max()))
-
-
-def check_limits(
-    traj: Trajectory, limits: Limits, t_a: float | None = None, t_b: float | None = None,
-    reactive: bool = False,
-) -> LimitReport:
-    """Verify speed, tilt and thrust of a 3-D ENU trajectory on ``[t_a, t_b]`` by hull bounds.
-
-    Control points of the velocity and acceleration hodographs are tested against the
-    convex limit sets (tilt: ``atan2(||a_xy||, a_z + g)`` is quasi-convex, so its maximum
-    over the hull is at a control point). If a bound fails, all pieces are subdivided
-    (``HULL_PARTS``) before it is declared violated. ``reactive`` selects the reactive cap.
-    """
-    if traj.dim != 3:
-        raise ValueError(f"check_limits needs a 3-D trajectory, got dim {traj.dim}")
-    vel = traj.hodograph_pieces(1, t_a, t_b)
-    acc = traj.hodograph_pieces(2, t_a, t_b)
-    if vel.shape[0] == 0:
-        return _hover_report(limits, reactive)
-    for parts in HULL_PARTS:
-        v = subdivide_points(vel, parts).reshape(-1, 3)
-        a = subdivide_points(acc, parts).reshape(-1, 3)
-        lift = a[:, 2] + GRAVITY_MPS2
-        a_h2 = a[:, 0] ** 2 + a[:, 1] ** 2
-        rep = _judge(math.sqrt(float((v * v).sum(axis=1).max())), _tilt_bound(np.sqrt(a_h2), lift),
-                     float(lift.min()), math.sqrt(float((a_h2 + lift * lift).max())),
-                     limits, reactive)
-        if rep.ok:
-            break
-    return rep
-
-
-def check_limits_cylindrical(
-    traj: CylindricalTrajectory, limits: Limits, t_a: float | None = None,
-    t_b: float | None = None, reactive: bool = False,
-) -> LimitReport:
-    """Hull-bound verification of a circular trajectory on ``[t_a, t_b]``.
-
-    With ``p = (r cos phi, r sin phi, z)``: ``||v||^2 = r^2 phi'^2 + z'^2`` is the squared
-    norm of the Bézier curve ``(r phi', z')`` (exact hull test); the horizontal acceleration
-    has tangential ``r phi''`` and centripetal ``r phi'^2`` parts, bounded per piece by
-    ``r sqrt(max|phi''|^2 + max|phi'|^4)``; vertical ``z''`` from its hull.
-    """
-    pz, r = traj.phase_z, traj.radius_m
-    vel = pz.hodograph_pieces(1, t_a, t_b) * np.array([r, 1.0])  # r phi', z'
-    acc = pz.hodograph_pieces(2, t_a, t_b)  # phi'', z''
-    if vel.shape[0] == 0:
-        return _hover_report(limits, reactive)
-    for parts in HULL_PARTS:
-        v = subdivide_points(vel, parts).reshape(-1, vel.shape[1], 2)
-        a = subdivide_points(acc, parts).reshape(-1, acc.shape[1], 2)
-        w = np.abs(v[:, :, 0]).max(axis=1) / r
-        a_h = r * np.sqrt(np.abs(a[:, :, 0]).max(axis=1) ** 2 + w**4)
-        lift_lo = a[:, :, 1].min(axis=1) + GRAVITY_MPS2
-        lift_hi = a[:, :, 1].max(axis=1) + GRAVITY_MPS2
-        rep = _judge(math.sqrt(float((v * v).sum(axis=2).max())),
-                     _tilt_bound(a_h, lift_lo),
-                     float(lift_lo.min()),
-                     math.sqrt(float((a_h**2 + np.maximum(lift_hi**2, lift_lo**2)).max())),
-                     limits, reactive)
-        if rep.ok:
-            break
-    return rep
-
-
-# -- segments ----------------------------------------------------------------------------
-def _check_derivs(name: str, value: ArrayLike, dim: int | None = None) -> FloatArray:
-    arr = np.array(value, dtype=float)
-    if arr.ndim != 2 or arr.shape[0] != 5 or (dim is not None and arr.shape[1] != dim):
-        want = f"(5, {dim})" if dim is not None else "(5, n)"
-        raise ValueError(f"{name} must have shape {want} (rows p, v, a, jerk, snap), "
-                         f"got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be finite (no NaN/inf)")
-    arr.setflags(write=False)
-    return arr
 
 
 def _check_vec(name: str, value: ArrayLike, dim: int = 3) -> FloatArray:
@@ -264,87 +97,6 @@ def _check_vec(name: str, value: ArrayLike, dim: int = 3) -> FloatArray:
         raise ValueError(f"{name} must be {dim} finite numbers, got {value!r}")
     arr.setflags(write=False)
     return arr
-
-
-def _check_time(name: str, value: float, positive: bool = False) -> float:
-    v = float(value)
-    if not math.isfinite(v) or (positive and not v > 0.0):
-        raise ValueError(f"{name} must be finite{' and > 0' if positive else ''}, got {value!r}")
-    return v
-
-
-def segment_from_derivatives(
-    start_derivs: ArrayLike, end_derivs: ArrayLike, t0: float, t1: float
-) -> BezierCurve:
-    """Degree-9 segment with given position..snap at both ends.
-
-    With ``T = t1 - t0`` and ``c_i = T^i (9 - i)! / 9!``: the forward differences at the
-    start are ``Delta^i b_0 = c_i d_i`` and the backward differences at the end
-    ``nabla^i b_9 = c_i e_i`` (the hodograph rule of method.md section 1 solved for the
-    points); Newton's formula gives ``b_j = sum_i C(j, i) Delta^i b_0`` and
-    ``b_{9-j} = sum_i C(j, i) (-1)^i nabla^i b_9`` for ``j = 0..4``.
-
-    Parameters
-    ----------
-    start_derivs, end_derivs : array_like, shape (5, n)
-        Rows ``p, v, a, jerk, snap`` at ``t0`` and ``t1``.
-    t0, t1 : float
-        ``t0 < t1`` [s].
-    """
-    d0 = _check_derivs("start_derivs", start_derivs)
-    d1 = _check_derivs("end_derivs", end_derivs, d0.shape[1])
-    t0 = _check_time("t0", t0)
-    t1 = _check_time("t1", t1)
-    if not t1 > t0:
-        raise ValueError(f"t1 must be > t0, got t0={t0}, t1={t1}")
-    return _segment(d0, d1, t0, t1)
-
-
-def _segment(d0: FloatArray, d1: FloatArray, t0: float, t1: float) -> BezierCurve:
-    """:func:`segment_from_derivatives` without the input checks (internal, validated)."""
-    m = SEGMENT_DEGREE
-    pts = np.empty((m + 1, d0.shape[1]))
-    pts[:5] = _newton_points(d0, t1 - t0)
-    pts[m - 4 :] = _newton_points(d1, -(t1 - t0))[::-1]
-    return BezierCurve(pts, t0, t1)
-
-
-#: ``N[j, i] = C(j, i) (9 - i)! / 9!``: Newton's forward formula with the hodograph scaling.
-_NEWTON = np.array([[comb(j, i) * factorial(SEGMENT_DEGREE - i) / factorial(SEGMENT_DEGREE)
-                     if i <= j else 0.0 for i in range(5)] for j in range(5)])
-
-
-def _newton_points(derivs: FloatArray, duration: float) -> FloatArray:
-    """First five control points ``b_0..b_4`` from derivatives at the start, shape (5, n).
-
-    A negative ``duration`` gives the last five points in reverse order from derivatives
-    at the end (``nabla^i b_9 = (-1)^i ...`` is the forward rule with ``T -> -T``).
-    """
-    powers = duration ** np.arange(5.0)
-    return _NEWTON @ (powers[:, None] * derivs)
-
-
-def _rest(p: ArrayLike, v: ArrayLike) -> FloatArray:
-    """Derivative rows ``(p, v, 0, 0, 0)``: an end at rest in a, j, s as in (1.12)."""
-    p = np.asarray(p, dtype=float)
-    out = np.zeros((5, p.shape[0]))
-    out[0], out[1] = p, v
-    return out
-
-
-def rest_segment(p0: ArrayLike, v0: ArrayLike, p1: ArrayLike, v1: ArrayLike, t0: float,
-                 t1: float) -> BezierCurve:
-    """Degree-9 segment from ``(p0, v0)`` to ``(p1, v1)`` with zero a, j, s at both ends (1.12).
-
-    The points are ``b_k = p0 + k v0 T / 9`` and ``b_{9-k} = p1 - k v1 T / 9``, k = 0..4.
-    """
-    return segment_from_derivatives(_rest(p0, v0), _rest(p1, v1), t0, t1)
-
-
-def _line_segment(p: FloatArray, v: FloatArray, t0: float, t1: float) -> BezierCurve:
-    """Constant-velocity segment (rest in a, j, s at both ends)."""
-    k = np.arange(SEGMENT_DEGREE + 1)[:, None] / SEGMENT_DEGREE
-    return BezierCurve(p + k * v * (t1 - t0), t0, t1)
 
 
 # -- tasks -------------------------------------------------------------------------------

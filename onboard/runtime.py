@@ -980,17 +980,21 @@ def unit_guidance(cfg: AgentConfig, parts: Parts) -> Guidance:
     return UnitGuidance(_lockstep_units(parts)[cfg.role])
 
 
-def _lockstep_units(parts: Parts) -> dict:
+def load_channel_params(scen: Any) -> Any:
+    """The scenario's channel parameters (file plus overrides), as the lockstep reads them."""
     from onboard.channel_model import load_channel
+
+    params = load_channel(scen.channel.file)
+    return params.replace(**scen.channel.overrides) if scen.channel.overrides else params
+
+
+def _lockstep_units(parts: Parts) -> dict:
     from onboard.controller import TRACKING_ERROR_BOUND_M
     from sim_bridge.lockstep import build_units
 
     scen = parts.scenario
-    params = load_channel(scen.channel.file)
-    if scen.channel.overrides:
-        params = params.replace(**scen.channel.overrides)
     track_m = (scen.tracking_error_m if scen.tracking_error_m is not None
                else TRACKING_ERROR_BOUND_M)
-    return build_units(scen, "event", params, track_m)
+    return build_units(scen, "event", load_channel_params(scen), track_m)
 
 

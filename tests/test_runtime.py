@@ -577,3 +577,55 @@ def test_a_failing_control_unit_ends_in_hover_and_landing_not_a_crash():
     types = [r.fields["type"] for _, o in harness.outputs for r in o.records
              if r.topic == "/events"]
     assert types.index("guidance_failed") < types.index("autopilot.landing")
+
+
+# ------------------------------------------------------------ the control units as wired
+
+
+def test_units_are_the_lockstep_units_and_talk_through_the_adapter():
+    """The runtime's guidance for each role is built by the lockstep's build_units; a
+    request of the give-way, handed to the stand-on as the radio would (ACKs filtered
+    out), is answered with S_S."""
+    from offboard.scenarios import load_scenario
+    from onboard.messages import Ack, MessageKind
+    from onboard.radio import Received
+    from sim_bridge import lockstep
+
+    scen = load_scenario("relay")
+    parts = runtime.Parts(scenario=scen, scenario_name="relay", vehicle=None,
+                          duration_s=60.0, role_spec=scen.giveway)
+    cfgs = {role: cfgmod.parse_agent_config(
+        {**BASE, "role": role, "sysid": sid,
+         "radio": {**BASE["radio"], "peer_sysid": 3 - sid}}, REPO / "configs" / "x.toml")
+        for role, sid in (("stand_on", 1), ("give_way", 2))}
+    g = {role: runtime.unit_guidance(cfgs[role], parts) for role in cfgs}
+    ref = lockstep.build_units(scen, "event", runtime.load_channel_params(scen), 0.15)
+    for role in g:
+        np.testing.assert_array_equal(g[role].start_point(),
+                                      np.asarray(ref[role].cfg.desired.eval(0.0)))
+    here = runtime.LocalState(0.0, np.array([0.0, 6.5, 2.5]), np.zeros(3), np.zeros(3),
+                              np.array([1.0, 0, 0, 0]))
+    # Step the give-way until it asks for data (its first request is due within seconds).
+    request, t = None, 0.0
+    while request is None and t < 10.0:
+        out = g["give_way"].step(t, here, [])
+        request = next((m for m in out.outbox if m.kind is MessageKind.REQUEST), None)
+        t = round(t + 0.01, 9)
+    assert request is not None
+    ack = Ack(sender_id=2, seq=1, t_send_s=t, acked_kind=MessageKind.STAND_ON_DATA,
+              acked_seq=0)
+    there = runtime.LocalState(t, np.array([0.0, 0.0, 2.0]), np.zeros(3), np.zeros(3),
+                               np.array([1.0, 0, 0, 0]))
+    out = g["stand_on"].step(t, there, [Received(ack, t, 2), Received(request, t, 2)])
+    assert any(m.kind is MessageKind.STAND_ON_DATA for m in out.outbox)
+
+
+def test_wrong_sysids_for_the_units_are_refused_with_the_reason():
+    from offboard.scenarios import load_scenario
+
+    scen = load_scenario("relay")
+    parts = runtime.Parts(scenario=scen, scenario_name="relay", vehicle=None,
+                          duration_s=60.0, role_spec=scen.giveway)
+    cfg = cfgmod.parse_agent_config({**BASE, "sysid": 7}, REPO / "configs" / "x.toml")
+    with pytest.raises(ValueError, match="needs sysid 2"):
+        runtime.unit_guidance(cfg, parts)

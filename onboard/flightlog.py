@@ -19,37 +19,37 @@ crash"). Non-finite floats are written as JSON ``null`` and counted
 Reading
 -------
 ``read_agent_log(path)`` reads the file sequentially, record by record and chunk by chunk
-(the ``NonSeekingReader(log_time_order=False)`` way of reliability.md, parsed directly so
-that byte offsets and each chunk's CRC are visible): a truncated or corrupt file yields
-every intact chunk before the damage, and a ``LossReport`` says what was lost.
-``read_run(run_dir)`` reads ``summary.json`` and every agent.
+(the ``NonSeekingReader(log_time_order=False)`` way of reliability.md): a truncated or
+corrupt file yields every intact chunk before the damage, and a ``LossReport`` says what
+was lost. ``read_run(run_dir)`` reads ``summary.json`` and every agent.
 
-Both ends speak MCAP themselves (``_McapWriter``, ``_iter_records``): the ``mcap``
-package's record objects cost ~10 us per message each way, which at 250 Hz on three
-topics and two agents was most of a lockstep run's time. Files are checked against the
-``mcap`` package's readers in the tests.
+The MCAP records themselves (framing, chunks, CRC, indexes, the damage-tolerant parser)
+and the JSON encoding of a message are in ``onboard.mcap_io``; ``LossReport``,
+``gc_paused`` and ``jsonable`` are defined there and exported from here too.
 """
 
 from __future__ import annotations
 
-import contextlib
-import dataclasses
-import gc
 import json
 import math
 import os
 import re
-import struct
 import threading
-import zlib
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import orjson
-import zstandard
+
+from onboard.mcap_io import (
+    LossReport,
+    McapWriter,
+    encode_json,
+    gc_paused,
+    jsonable,
+    read_json_messages,
+)
 
 __all__ = [
     "FORMAT_NAME",
@@ -79,9 +79,6 @@ SUMMARY_FILE = "summary.json"
 META_FORMAT = "giveway.format"
 META_CLOSE = "giveway.close"
 
-# A corrupt length field must not make the reader allocate gigabytes: no record we write
-# comes near this (chunks are closed at ~1 MiB).
-_RECORD_SIZE_LIMIT_BYTES = 256 * 2**20
 _TOPIC_RE = re.compile(r"^/[a-z0-9_]+(/[a-z0-9_]+)*$")
 _AGENT_RE = re.compile(r"^[A-Za-z0-9_-]+$")
 _RADIO_DIRECTIONS = ("tx", "rx")
@@ -175,57 +172,7 @@ TOPIC_SCHEMAS: dict[str, dict[str, Any]] = {
 _GENERIC_SCHEMA = _object("giveway.Record", {}, [])
 
 
-# --------------------------------------------------------------------------- encoding
-
-
-def _json_default(obj: Any) -> Any:
-    """Convert what ``json`` does not know; called only for such objects (fast path)."""
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"cannot log a value of type {type(obj).__name__}")
-
-
-def _sanitize(obj: Any) -> tuple[Any, int]:
-    """Return ``obj`` as plain JSON values with non-finite floats as ``None``, and their count."""
-    if isinstance(obj, float):
-        return (obj, 0) if math.isfinite(obj) else (None, 1)
-    if isinstance(obj, str | int | bool) or obj is None:
-        return obj, 0
-    if isinstance(obj, Mapping):
-        out: dict[str, Any] = {}
-        n = 0
-        for k, v in obj.items():
-            out[str(k)], m = _sanitize(v)
-            n += m
-        return out, n
-    if isinstance(obj, list | tuple):
-        items = [_sanitize(v) for v in obj]
-        return [v for v, _ in items], sum(m for _, m in items)
-    return _sanitize(_json_default(obj))
-
-
-def jsonable(obj: Any) -> Any:
-    """``obj`` as plain JSON values: numpy arrays/scalars and dataclasses converted,
-    non-finite floats as ``None`` (the run folder's rule, shared by summaries and results)."""
-    return _sanitize(obj)[0]
-
-
-# orjson: ~10x the stdlib's speed on float-heavy records (its shortest round-trip float
-# format is Python's repr), numpy arrays natively, and non-finite floats written as null.
-_ORJSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS
-
-
-def _encode(record: Mapping[str, Any]) -> tuple[bytes, int]:
-    """Compact JSON of ``record`` and the number of non-finite floats written as null."""
-    data = orjson.dumps(record, default=_json_default, option=_ORJSON_OPTIONS)
-    # No "null" in the text means no non-finite value: only then is the walk skipped.
-    return data, (_sanitize(record)[1] if b"null" in data else 0)
+# --------------------------------------------------------------------------- records
 
 
 def _check_t(t: float) -> float:
@@ -273,172 +220,6 @@ def _trajectory_record(traj: Any) -> dict[str, Any]:
             for s in segments
         ]
     }
-
-
-# --------------------------------------------------------------------------- MCAP writer
-
-
-class _McapWriter:
-    """A minimal MCAP writer (https://mcap.dev/spec, version 0): chunked, zstd, indexed.
-
-    Why not ``mcap.writer.Writer``: its per-message cost (a dataclass and a dozen small
-    writes per record) was ~10 us, two thirds of logging a ``/state`` record; here a
-    message is one ``struct.pack`` appended to a bytearray (~1 us). The output is checked
-    against the ``mcap`` package's own readers in tests/test_flightlog.py.
-
-    Layout: magic, Header, then Schema, Channel and Metadata records written directly to
-    the data section (outside chunks, so a damaged chunk never hides a channel), Chunks each
-    followed by its Message Index records, Data End, then the summary section (schemas,
-    channels, statistics, chunk and metadata indexes, summary offsets) and the Footer.
-    """
-
-    MAGIC = b"\x89MCAP0\r\n"
-    _HEADER, _FOOTER, _SCHEMA, _CHANNEL, _MESSAGE, _CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
-    _MESSAGE_INDEX, _CHUNK_INDEX, _STATISTICS, _METADATA = 0x07, 0x08, 0x0B, 0x0C
-    _METADATA_INDEX, _SUMMARY_OFFSET, _DATA_END = 0x0D, 0x0E, 0x0F
-    _MSG_HEAD = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish
-
-    def __init__(self, f: Any, library: str, chunk_size_bytes: int) -> None:
-        self._f = f
-        self._chunk_size = chunk_size_bytes
-        self._zstd = zstandard.ZstdCompressor(level=3)
-        self._chunk = bytearray()
-        self._index: dict[int, list[int]] = {}  # channel -> flat [log_time, offset, ...]
-        self._t_lo = self._t_hi = 0
-        self._schemas: list[bytes] = []
-        self._channels: list[bytes] = []
-        self._chunk_indexes: list[bytes] = []
-        self._metadata_indexes: list[bytes] = []
-        self._counts: dict[int, int] = {}
-        self._n_messages = self._n_chunks = 0
-        self._t_first: int | None = None
-        self._t_last = 0
-        f.write(self.MAGIC)
-        self._pos = len(self.MAGIC)
-        self._emit(self._record(self._HEADER, _s("") + _s(library)))
-
-    @staticmethod
-    def _record(opcode: int, body: bytes) -> bytes:
-        return struct.pack("<BQ", opcode, len(body)) + body
-
-    def _emit(self, data: bytes) -> None:
-        self._f.write(data)
-        self._pos += len(data)
-
-    def add_schema(self, name: str, encoding: str, data: bytes) -> int:
-        sid = len(self._schemas) + 1
-        rec = self._record(self._SCHEMA, struct.pack("<H", sid) + _s(name) + _s(encoding)
-                           + struct.pack("<I", len(data)) + data)
-        self._schemas.append(rec)
-        self._emit(rec)
-        return sid
-
-    def add_channel(self, topic: str, schema_id: int, encoding: str) -> int:
-        cid = len(self._channels) + 1
-        rec = self._record(self._CHANNEL, struct.pack("<HH", cid, schema_id) + _s(topic)
-                           + _s(encoding) + _map({}))
-        self._channels.append(rec)
-        self._counts[cid] = 0
-        self._emit(rec)
-        return cid
-
-    def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
-        rec = self._record(self._METADATA, _s(name) + _map(data))
-        self._metadata_indexes.append(self._record(
-            self._METADATA_INDEX, struct.pack("<QQ", self._pos, len(rec)) + _s(name)))
-        self._emit(rec)
-
-    def add_message(self, channel: int, sequence: int, log_time: int, data: bytes) -> None:
-        chunk = self._chunk
-        if not chunk:
-            self._t_lo = self._t_hi = log_time
-        elif log_time < self._t_lo:
-            self._t_lo = log_time
-        elif log_time > self._t_hi:
-            self._t_hi = log_time
-        index = self._index.get(channel)
-        if index is None:
-            index = self._index[channel] = []
-        index += (log_time, len(chunk))
-        chunk += self._MSG_HEAD.pack(self._MESSAGE, 22 + len(data), channel, sequence,
-                                     log_time, log_time)
-        chunk += data
-        self._counts[channel] += 1
-        if len(chunk) > self._chunk_size:
-            self.close_chunk()
-
-    def close_chunk(self) -> None:
-        """Compress and write the chunk in progress, then its message indexes."""
-        if not self._chunk:
-            return
-        raw = bytes(self._chunk)
-        packed = self._zstd.compress(raw)
-        chunk_start = self._pos
-        rec = self._record(self._CHUNK, struct.pack("<QQQI", self._t_lo, self._t_hi, len(raw),
-                                                    zlib.crc32(raw))
-                           + _s("zstd") + struct.pack("<Q", len(packed)) + packed)
-        self._emit(rec)
-        offsets: dict[int, int] = {}
-        index_start = self._pos
-        for channel, flat in sorted(self._index.items()):
-            entries = struct.pack(f"<{len(flat)}Q", *flat)
-            offsets[channel] = self._pos
-            self._emit(self._record(self._MESSAGE_INDEX, struct.pack("<HI", channel, len(entries))
-                                    + entries))
-        idx_map = b"".join(struct.pack("<HQ", c, o) for c, o in offsets.items())
-        self._chunk_indexes.append(self._record(self._CHUNK_INDEX, struct.pack(
-            "<QQQQ", self._t_lo, self._t_hi, chunk_start, len(rec))
-            + struct.pack("<I", len(idx_map)) + idx_map
-            + struct.pack("<Q", self._pos - index_start) + _s("zstd")
-            + struct.pack("<QQ", len(packed), len(raw))))
-        self._n_messages += sum(len(v) for v in self._index.values()) // 2
-        self._t_first = self._t_lo if self._t_first is None else min(self._t_first, self._t_lo)
-        self._t_last = max(self._t_last, self._t_hi)
-        self._n_chunks += 1
-        self._chunk.clear()
-        self._index.clear()
-
-    def finish(self) -> None:
-        """Close the chunk, write Data End, the summary section and the footer."""
-        self.close_chunk()
-        self._emit(self._record(self._DATA_END, struct.pack("<I", 0)))
-        summary_start = self._pos
-        groups: list[tuple[int, list[bytes]]] = [
-            (self._SCHEMA, self._schemas), (self._CHANNEL, self._channels),
-            (self._STATISTICS, [self._record(self._STATISTICS, struct.pack(
-                "<QHIIIIQQ", self._n_messages, len(self._schemas), len(self._channels), 0,
-                len(self._metadata_indexes), self._n_chunks, self._t_first or 0, self._t_last)
-                + _counts_map(self._counts))]),
-            (self._CHUNK_INDEX, self._chunk_indexes),
-            (self._METADATA_INDEX, self._metadata_indexes),
-        ]
-        summary = bytearray()
-        offsets = bytearray()
-        for opcode, records in groups:
-            block = b"".join(records)
-            offsets += self._record(self._SUMMARY_OFFSET, struct.pack(
-                "<BQQ", opcode, summary_start + len(summary), len(block)))
-            summary += block
-        offset_start = summary_start + len(summary)
-        summary += offsets
-        footer_head = struct.pack("<BQQQ", self._FOOTER, 20, summary_start, offset_start)
-        crc = zlib.crc32(footer_head, zlib.crc32(summary))
-        self._emit(bytes(summary) + footer_head + struct.pack("<I", crc) + self.MAGIC)
-
-
-def _s(text: str) -> bytes:
-    raw = text.encode()
-    return struct.pack("<I", len(raw)) + raw
-
-
-def _map(d: Mapping[str, str]) -> bytes:
-    body = b"".join(_s(str(k)) + _s(str(v)) for k, v in d.items())
-    return struct.pack("<I", len(body)) + body
-
-
-def _counts_map(counts: Mapping[int, int]) -> bytes:
-    body = b"".join(struct.pack("<HQ", c, n) for c, n in sorted(counts.items()))
-    return struct.pack("<I", len(body)) + body
 
 
 # --------------------------------------------------------------------------- writer
@@ -496,7 +277,7 @@ class RunLogger:
         self._closed = False
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")  # noqa: SIM115 - owned until close()
-        self._writer = _McapWriter(self._file, f"{FORMAT_NAME}/{FORMAT_VERSION}",
+        self._writer = McapWriter(self._file, f"{FORMAT_NAME}/{FORMAT_VERSION}",
                                    chunk_size_bytes)
         meta = {"format": FORMAT_NAME, "format_version": str(FORMAT_VERSION), "agent": agent}
         for k, v in (metadata or {}).items():
@@ -526,7 +307,7 @@ class RunLogger:
             raise ValueError(f"topic must match /[a-z0-9_]+(/...)*, got {topic!r}")
         if "t" in record and record["t"] != t:
             raise ValueError(f"{topic} record has t = {record['t']!r} but is logged at t = {t}")
-        data, n_bad = _encode({"t": t, **record})
+        data, n_bad = encode_json({"t": t, **record})
         with self._lock:
             if self._closed:
                 raise ValueError(f"log {self.path} is closed; cannot log on {topic}")
@@ -677,7 +458,7 @@ def write_summary(run_dir: str | os.PathLike[str], summary: Mapping[str, Any]) -
     """
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    clean, _ = _sanitize(dict(summary))
+    clean = jsonable(dict(summary))
     path = run_dir / SUMMARY_FILE
     tmp = run_dir / f".{SUMMARY_FILE}.{os.getpid()}.tmp"
     with open(tmp, "w", encoding="utf-8") as f:
@@ -707,67 +488,6 @@ class MissingTopicError(KeyError):
 
 class UnsupportedFormatError(ValueError):
     """The file is a newer major version of the run-folder format than this reader."""
-
-
-@dataclass(frozen=True, slots=True)
-class LossReport:
-    """What reading one MCAP file could not recover.
-
-    Attributes
-    ----------
-    complete : bool
-        The footer was reached: the writer closed the file (nothing lost to a kill).
-    file_bytes, good_bytes : int
-        File size and end offset of the last record read intact [bytes].
-    chunks_read, chunks_corrupt : int
-        Chunks decoded; chunks skipped because their CRC or decompression failed.
-    orphan_messages : int
-        Messages whose channel definition was in a lost chunk.
-    undecodable_messages : int
-        Messages whose JSON did not parse.
-    last_t : float or None
-        Largest ``t`` [s] among messages read; None if none.
-    error : str or None
-        What ended reading early (exception type and text); None if complete.
-    """
-
-    complete: bool
-    file_bytes: int
-    good_bytes: int
-    chunks_read: int
-    chunks_corrupt: int
-    orphan_messages: int
-    undecodable_messages: int
-    last_t: float | None
-    error: str | None
-
-    @property
-    def lost_bytes(self) -> int:
-        return self.file_bytes - self.good_bytes
-
-    @property
-    def anything_lost(self) -> bool:
-        return (not self.complete or self.chunks_corrupt > 0 or self.orphan_messages > 0
-                or self.undecodable_messages > 0)
-
-    def describe(self) -> str:
-        """One line for a report."""
-        if not self.anything_lost:
-            return "complete"
-        parts = []
-        if not self.complete:
-            parts.append(
-                f"truncated: {self.lost_bytes} of {self.file_bytes} bytes unread"
-                f" after t = {self.last_t if self.last_t is not None else 'n/a'} s"
-                f" ({self.error})"
-            )
-        if self.chunks_corrupt:
-            parts.append(f"{self.chunks_corrupt} corrupt chunk(s) skipped")
-        if self.orphan_messages:
-            parts.append(f"{self.orphan_messages} message(s) without channel")
-        if self.undecodable_messages:
-            parts.append(f"{self.undecodable_messages} undecodable message(s)")
-        return "; ".join(parts)
 
 
 @dataclass(frozen=True, slots=True)
@@ -838,105 +558,13 @@ class Run:
     agents: dict[str, AgentLog] = field(default_factory=dict)
 
 
-@contextlib.contextmanager
-def gc_paused() -> Iterator[None]:
-    """Pause the cyclic garbage collector while bulk-loading or crunching log records.
-
-    Hundreds of thousands of new dicts and lists trigger collection after collection, each
-    re-walking every record already loaded: quadratic in the log length (measured: a third
-    of the time of a 3-minute analysis). Log records hold no reference cycles, so nothing
-    is lost by collecting once afterwards. Re-entrant.
-    """
-    was_enabled = gc.isenabled()
-    gc.disable()
-    try:
-        yield
-    finally:
-        if was_enabled:
-            gc.enable()
-
-
-class _Truncated(Exception):
-    """The file ends inside a record (or before the footer)."""
-
-
-def _str_at(buf: bytes, off: int) -> tuple[str, int]:
-    (n,) = struct.unpack_from("<I", buf, off)
-    end = off + 4 + n
-    if end > len(buf):
-        raise ValueError("string runs past its record")
-    return buf[off + 4 : end].decode(), end
-
-
-def _map_at(buf: bytes, off: int) -> tuple[dict[str, str], int]:
-    (n,) = struct.unpack_from("<I", buf, off)
-    end, off, out = off + 4 + n, off + 4, {}
-    while off < end:
-        k, off = _str_at(buf, off)
-        v, off = _str_at(buf, off)
-        out[k] = v
-    return out, end
-
-
-def _iter_records(f: Any) -> Iterator[tuple[int, bytes]]:
-    """Top-level ``(opcode, body)`` records after the magic; raises :class:`_Truncated`."""
-    magic = f.read(len(_McapWriter.MAGIC))
-    if magic != _McapWriter.MAGIC:
-        raise _Truncated("no MCAP magic" if len(magic) < 8 else f"not an MCAP file ({magic!r})")
-    while True:
-        head = f.read(9)
-        if len(head) < 9:
-            raise _Truncated("file ends before the footer" if not head else "cut in a record")
-        opcode, length = struct.unpack("<BQ", head)
-        if length > _RECORD_SIZE_LIMIT_BYTES:
-            raise _Truncated(f"record length {length} bytes is implausible (corrupt length)")
-        body = f.read(length)
-        if len(body) < length:
-            raise _Truncated(f"cut in a record (opcode 0x{opcode:02x})")
-        yield opcode, body
-        if opcode == _McapWriter._FOOTER:
-            return
-
-
-def _chunk_payload(body: bytes) -> bytes:
-    """The uncompressed records of a Chunk record; raises on a CRC or codec failure."""
-    _, _, size, crc = struct.unpack_from("<QQQI", body, 0)
-    compression, off = _str_at(body, 28)
-    (n,) = struct.unpack_from("<Q", body, off)
-    data = body[off + 8 : off + 8 + n]
-    if compression == "zstd":
-        data = zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
-    elif compression == "lz4":
-        import lz4.frame  # files from other MCAP writers; not a dependency of ours
-
-        data = lz4.frame.decompress(data)
-    elif compression:
-        raise ValueError(f"unsupported chunk compression {compression!r}")
-    if len(data) != size or (crc and zlib.crc32(data) != crc):
-        raise ValueError("chunk CRC or size mismatch")
-    return data
-
-
-def _iter_inner(data: bytes) -> Iterator[tuple[int, int, int]]:
-    """``(opcode, start, end)`` of each record inside an uncompressed chunk."""
-    off, n = 0, len(data)
-    while off < n:
-        opcode, length = struct.unpack_from("<BQ", data, off)
-        end = off + 9 + length
-        if end > n:
-            raise ValueError("record runs past its chunk")
-        yield opcode, off + 9, end
-        off = end
-
-
 def read_agent_log(path: str | os.PathLike[str]) -> AgentLog:
     """Read one agent's MCAP log, recovering what a kill or corruption left.
 
     The file is read sequentially, record by record, as reliability.md prescribes for a
-    damaged file (the ``NonSeekingReader(log_time_order=False)`` way; parsed here directly,
-    ~10x faster than the ``mcap`` package's record objects, and tested against it). A chunk
-    is taken whole or not at all: one that fails its CRC or decompression is counted and
-    skipped; the first unreadable record ends the reading.
+    damaged file (``onboard.mcap_io.read_json_messages``): a chunk is taken whole or not at
+    all, one that fails its CRC or decompression is counted and skipped, the first
+    unreadable record ends the reading.
 
     Parameters
     ----------
@@ -956,86 +584,7 @@ def read_agent_log(path: str | os.PathLike[str]) -> AgentLog:
         A newer major format version.
     """
     path = Path(path)
-    file_bytes = path.stat().st_size
-    topic_of: dict[int, str] = {}  # channel id -> topic
-    metadata: dict[str, dict[str, str]] = {}
-    raw: dict[str, list[dict[str, Any]]] = {}
-    counts = {"chunks": 0, "corrupt": 0, "orphans": 0, "undecodable": 0}
-    complete = False
-    error: str | None = None
-    good_bytes = 0
-    loads = orjson.loads
-    channel_at = struct.Struct("<HH").unpack_from
-    channel_id = struct.Struct("<H").unpack_from
-
-    def append(topic: str, rec: dict[str, Any]) -> None:
-        bucket = raw.get(topic)
-        if bucket is None:
-            bucket = raw[topic] = []
-        bucket.append(rec)
-
-    def take(buf: bytes, opcode: int, start: int, end: int) -> None:
-        if opcode == _McapWriter._MESSAGE:
-            (cid,) = struct.unpack_from("<H", buf, start)
-            topic = topic_of.get(cid)
-            if topic is None:
-                counts["orphans"] += 1
-                return
-            try:
-                rec = loads(buf[start + 22 : end])
-            except orjson.JSONDecodeError:
-                rec = None
-            if not (type(rec) is dict and type(rec.get("t")) in (float, int)):
-                counts["undecodable"] += 1
-                return
-            append(topic, rec)
-        elif opcode == _McapWriter._CHANNEL:
-            cid, _ = channel_at(buf, start)
-            topic_of[cid] = _str_at(buf, start + 4)[0]
-
-    with open(path, "rb") as f, gc_paused():
-        try:
-            for opcode, body in _iter_records(f):
-                if opcode == _McapWriter._CHUNK:
-                    try:
-                        data = _chunk_payload(body)
-                        inner = list(_iter_inner(data))
-                    except Exception:  # noqa: BLE001 - any decode failure = one bad chunk
-                        counts["corrupt"] += 1
-                    else:
-                        counts["chunks"] += 1
-                        for op, a, b in inner:
-                            # The hot loop (one pass per message): messages inline.
-                            if op != _McapWriter._MESSAGE:
-                                take(data, op, a, b)
-                                continue
-                            topic = topic_of.get(channel_id(data, a)[0])
-                            try:
-                                rec = loads(data[a + 22 : b]) if topic is not None else None
-                            except orjson.JSONDecodeError:
-                                rec = None
-                            if type(rec) is dict and type(rec.get("t")) in (float, int):
-                                append(topic, rec)
-                            else:
-                                take(data, op, a, b)  # counts it as orphan or undecodable
-                elif opcode == _McapWriter._METADATA:
-                    name, off = _str_at(body, 0)
-                    metadata[name] = _map_at(body, off)[0]
-                elif opcode == _McapWriter._FOOTER:
-                    complete = True
-                else:
-                    take(body, opcode, 0, len(body))  # channels outside chunks
-                good_bytes = f.tell()
-            good_bytes = file_bytes
-        except _Truncated as exc:
-            error = str(exc)
-        except Exception as exc:  # noqa: BLE001 - a damaged record may fail in any parser
-            # A garbage length or string surfaces as struct.error, UnicodeDecodeError,
-            # ValueError ...: all mean "no more intact data from here on".
-            error = f"{type(exc).__name__}: {exc}"
-    if not complete and error is None:
-        error = "no footer"
-
+    topics, metadata, lost = read_json_messages(path)
     fmt = metadata.get(META_FORMAT)
     version: int | None = None
     agent = path.stem
@@ -1050,19 +599,6 @@ def read_agent_log(path: str | os.PathLike[str]) -> AgentLog:
                 f"({FORMAT_VERSION}); upgrade giveway"
             )
         agent = fmt.get("agent", agent)
-    topics = {k: sorted(v, key=lambda r: r["t"]) for k, v in raw.items()}
-    last_t = max((v[-1]["t"] for v in topics.values()), default=None)
-    lost = LossReport(
-        complete=complete,
-        file_bytes=file_bytes,
-        good_bytes=min(good_bytes, file_bytes),
-        chunks_read=counts["chunks"],
-        chunks_corrupt=counts["corrupt"],
-        orphan_messages=counts["orphans"],
-        undecodable_messages=counts["undecodable"],
-        last_t=last_t,
-        error=error,
-    )
     return AgentLog(path, agent, version, metadata, topics, lost)
 
 

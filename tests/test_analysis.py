@@ -16,11 +16,11 @@ from offboard.analysis import (
     PERIODIC_BASELINE_RATE_HZ,
     analyze,
     bezier_eval,
-    estimate_time_offset,
     phase_difference_deg,
     tilt_deg,
 )
 from offboard.report import write_outputs
+from offboard.ulog import estimate_time_offset
 from onboard.flightlog import RunLogger, write_summary
 
 DT_S = 1.0 / 250.0  # control step of the lockstep simulator

@@ -61,6 +61,7 @@ from sim_bridge.vehicle_params_px4 import (
 __all__ = ["VehicleCounters", "Px4Vehicle", "FORCE_ARM_MAGIC", "UNSIGNED_ALLOWED_MSG_IDS"]
 
 _M = mavlink2
+_Msg = mavlink2.MAVLink_message
 FORCE_ARM_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2 that skips the checks
 # PX4 (mavlink_receiver / MAVLink signing docs) accepts these unsigned even when signing is on.
 UNSIGNED_ALLOWED_MSG_IDS = frozenset(
@@ -263,25 +264,25 @@ class Px4Vehicle:
         self._apply(pm.transition(self.commander, pm.SetpointArrived(), t, self.config), out)
         return out
 
-    def _on_heartbeat(self, msg, t):
+    def _on_heartbeat(self, msg: _Msg, t: float) -> list[_Msg]:
         if msg.type == _M.MAV_TYPE_GCS:
             out: list = []
             self._apply(pm.transition(self.commander, pm.GcsHeartbeat(), t, self.config), out)
             return out
         return []
 
-    def _on_ping(self, msg, t):
+    def _on_ping(self, msg: _Msg, t: float) -> list[_Msg]:
         if msg.target_system != 0:
             return []  # a reply to someone's ping, not a request
         return [_M.MAVLink_ping_message(msg.time_usec, msg.seq, msg.get_srcSystem(),
                                         msg.get_srcComponent())]
 
-    def _on_timesync(self, msg, t):
+    def _on_timesync(self, msg: _Msg, t: float) -> list[_Msg]:
         if msg.tc1 != 0:
             return []  # an answer to our own request
         return [_M.MAVLink_timesync_message(int(t * 1e9), msg.ts1)]
 
-    def _on_attitude_target(self, msg, t):
+    def _on_attitude_target(self, msg: _Msg, t: float) -> list[_Msg]:
         if not self._for_us(msg):
             self.counters.rx_not_for_us += 1
             return []
@@ -295,7 +296,7 @@ class Px4Vehicle:
             return []
         return self._setpoint(sp, t)
 
-    def _on_position_target(self, msg, t):
+    def _on_position_target(self, msg: _Msg, t: float) -> list[_Msg]:
         if not self._for_us(msg):
             self.counters.rx_not_for_us += 1
             return []
@@ -317,7 +318,7 @@ class Px4Vehicle:
             len(self.store), index,
         )
 
-    def _on_param_request_list(self, msg, t):
+    def _on_param_request_list(self, msg: _Msg, t: float) -> list[_Msg]:
         if not self._for_us(msg):
             return []
         return [self.param_value(i) for i in range(len(self.store))]
@@ -331,13 +332,13 @@ class Px4Vehicle:
         except KeyError:
             return None
 
-    def _on_param_request_read(self, msg, t):
+    def _on_param_request_read(self, msg: _Msg, t: float) -> list[_Msg]:
         if not self._for_us(msg):
             return []
         i = self._param_index(msg.param_id, msg.param_index)
         return [] if i is None else [self.param_value(i)]  # PX4 stays silent on unknown names
 
-    def _on_param_set(self, msg, t):
+    def _on_param_set(self, msg: _Msg, t: float) -> list[_Msg]:
         if not self._for_us(msg):
             return []
         i = self._param_index(msg.param_id, -1)
@@ -356,7 +357,7 @@ class Px4Vehicle:
         return out
 
     # --- commands -----------------------------------------------------------------------------
-    def _on_command(self, msg, t):
+    def _on_command(self, msg: _Msg, t: float) -> list[_Msg]:
         if not self._for_us(msg):
             self.counters.rx_not_for_us += 1
             return []

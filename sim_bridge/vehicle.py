@@ -116,6 +116,7 @@ class LinkCounters:
     garbage_bytes: int = 0
     bad_frames: int = 0
     unsigned_rejected: int = 0
+    bad_signatures: int = 0
     unknown_messages: int = 0
     handler_errors: int = 0
     sent: int = 0
@@ -255,6 +256,12 @@ class MavlinkShell:
             if isinstance(msg, mavlink2.MAVLink_unknown):
                 c.unknown_messages += 1
                 continue
+            if frame[0] == 0xFD and frame[2] & 0x01 and self.mav.signing.secret_key is not None \
+                    and not msg._signed:
+                # pymavlink lets a frame with a *wrong* signature through the unsigned-allowed
+                # callback; a forged signature is worse than none, so it never counts.
+                c.bad_signatures += 1
+                continue
             valid = True
             try:
                 replies = self.vehicle.receive(msg, t)
@@ -269,8 +276,8 @@ class MavlinkShell:
                 while len(self.peers) > _MAX_PEERS:
                     self.peers.popitem(last=False)
             self._send(replies)
-        if valid:
-            self.peers.move_to_end(addr) if addr in self.peers else None
+        if valid and addr in self.peers:
+            self.peers.move_to_end(addr)
 
     def _send_truth(self) -> None:
         v = self.vehicle

@@ -236,6 +236,25 @@ def test_offboard_loss_switches_mode_and_says_so(vehicle1):
     assert hb.custom_mode == FlightMode.POSCTL.custom_mode and hb.base_mode & 128
 
 
+def test_rotor_commands_over_the_wire_fly_in_offboard(vehicle1):
+    from onboard.mavlink_dialect import rotor_command_message
+    from onboard.vehicle_params import load_vehicle
+
+    _, c = vehicle1
+    hover = load_vehicle("crazyflie").hover_rotor_radps
+
+    def rotors(scale: float) -> None:
+        c.conn.mav.send(rotor_command_message(1, (scale * hover,) * 4))
+
+    idle = partial(rotors, 0.0)
+    c.pump(0.3, idle)
+    assert c.command(1, _M.MAV_CMD_DO_SET_MODE, 1, 6, 0, setpoint=idle).result == 0
+    assert c.command(1, _M.MAV_CMD_COMPONENT_ARM_DISARM, 1, setpoint=idle).result == 0
+    up = c.wait(lambda m: m.get_type() == "LOCAL_POSITION_NED" and m.z < -0.3,
+                setpoint=partial(rotors, 1.1))  # 21 % more thrust than hover
+    assert up is not None
+
+
 def test_two_vehicles_with_distinct_sysids():
     p1, p2 = free_port(), free_port()
     with start_vehicle(1, p1), start_vehicle(2, p2, vehicle="px4_sih_quad"):
@@ -332,3 +351,35 @@ def test_truth_datagrams_are_in_the_shared_world_frame():
     assert truth.sysid == 3
     assert tuple(truth.p_m) == (10.0, -5.0, 0.0)  # world ENU: the spawn point, on the ground
     assert (local.x, local.y, local.z) == (0.0, 0.0, 0.0)  # local frame starts at home
+
+
+# --- the shell's decode path in process (no socket: replies are dropped) -------------------------
+def _shell(key: bytes | None, require: bool):
+    from onboard.vehicle_params import load_vehicle
+    from sim_bridge.px4_vehicle import Px4Vehicle
+    from sim_bridge.vehicle import LinkSpec, MavlinkShell
+
+    v = Px4Vehicle(1, load_vehicle("crazyflie"))
+    return MavlinkShell(v, LinkSpec("udpout", "127.0.0.1", 9), key, require)
+
+
+def _arm_frame(key: bytes | None) -> bytes:
+    mav = _M.MAVLink(None, srcSystem=200, srcComponent=191)
+    if key is not None:
+        mav.signing.secret_key = key
+        mav.signing.sign_outgoing = True
+        mav.signing.timestamp = int((time.time() - 1420070400) * 1e5)
+    return _M.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(mav)
+
+
+@pytest.mark.parametrize("require", [False, True])
+def test_a_wrong_signature_never_counts(require):
+    key = bytes(range(32))
+    sh = _shell(key, require)
+    sh.handle_datagram(_arm_frame(bytes(32)), ("127.0.0.1", 5))  # signed with another key
+    assert not sh.vehicle.commander.armed
+    assert sh.counters.bad_signatures + sh.counters.unsigned_rejected == 1
+    sh.handle_datagram(_arm_frame(None), ("127.0.0.1", 5))  # unsigned
+    assert sh.vehicle.commander.armed is (not require)
+    sh.handle_datagram(_arm_frame(key), ("127.0.0.1", 5))  # the right key
+    assert sh.vehicle.commander.armed

@@ -36,11 +36,14 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from onboard.vehicle_params import load_vehicle
 from sim_bridge.mavlink_io import GeoOrigin, split_frames
 from sim_bridge.px4_vehicle import UNSIGNED_ALLOWED_MSG_IDS, Px4Vehicle
+from sim_bridge.quadrotor import Quadrotor
+from sim_bridge.wind import ConstantWind, TurbulentWind, Wind
 
 __all__ = [
     "LinkSpec",
@@ -50,6 +53,7 @@ __all__ = [
     "MavlinkShell",
     "VehicleProcess",
     "start_vehicle",
+    "wind_model",
     "add_cli",
     "run",
     "main",
@@ -349,6 +353,25 @@ def _host_port(text: str) -> tuple[str, int]:
     return host, int(port)
 
 
+def wind_model(mean_mps: Sequence[float], gust_std_mps: float, seed: int,
+               drag_n_per_mps: float) -> Wind | None:
+    """The wind of a scenario's ``[wind]`` table: ``None`` when calm, steady
+    (:class:`ConstantWind`) without gusts, else :class:`TurbulentWind` with ``gust_std_mps``
+    horizontally and half of it vertically (low-altitude turbulence is weaker vertically).
+    """
+    if not (math.isfinite(gust_std_mps) and 0.0 <= gust_std_mps <= 10.0):
+        raise ValueError(f"--gust-std-mps must be in [0, 10] m/s, got {gust_std_mps}")
+    if not all(math.isfinite(x) and abs(x) <= 20.0 for x in mean_mps):
+        raise ValueError(f"--wind-mps components must be in [-20, 20] m/s, got {mean_mps}")
+    if gust_std_mps == 0.0 and not any(mean_mps):
+        return None
+    if gust_std_mps == 0.0:
+        return ConstantWind(np.asarray(mean_mps, dtype=float), drag_n_per_mps)
+    sigma = (gust_std_mps, gust_std_mps, 0.5 * gust_std_mps)
+    return TurbulentWind(seed, drag_n_per_mps, np.asarray(mean_mps, dtype=float),
+                         np.asarray(sigma))
+
+
 def add_cli(subparsers: argparse._SubParsersAction) -> None:
     """Add ``giveway sim-bridge``."""
     p = subparsers.add_parser(
@@ -380,6 +403,15 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
                    help="send true position/velocity at 50 Hz (radio emulator's truth datagrams)")
     p.add_argument("--speed", type=float, default=1.0,
                    help="vehicle seconds per wall second, (0, 1000] (default 1)")
+    p.add_argument("--wind-mps", default=None, metavar="E,N,U",
+                   help="steady wind, m/s ENU (a scenario's wind.mean_mps); default none")
+    p.add_argument("--gust-std-mps", type=float, default=0.0,
+                   help="Dryden-like turbulence standard deviation per horizontal axis, m/s "
+                        "(a scenario's wind.gust_std_mps; vertical gets half)")
+    p.add_argument("--wind-drag", type=float, default=None, metavar="N_PER_MPS",
+                   help="linear drag on the airspeed, N/(m/s) (default: the vehicle file's "
+                        "mean drag_n_per_mps)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the turbulence (default 0)")
     p.set_defaults(func=run)
 
 
@@ -397,8 +429,14 @@ def run(args: argparse.Namespace) -> int:
 
             key = load_psk(args.signing_key)
         params = load_vehicle(args.vehicle)
+        wind = wind_model(
+            _floats(args.wind_mps, 3, "--wind-mps") if args.wind_mps else (0.0, 0.0, 0.0),
+            args.gust_std_mps, args.seed,
+            float(np.mean(params.drag_n_per_mps)) if args.wind_drag is None else args.wind_drag,
+        )
         vehicle = Px4Vehicle(args.sysid, params, GeoOrigin(lat, lon, alt), (east, north),
-                             unix_time_at_boot_s=time.time())
+                             unix_time_at_boot_s=time.time(),
+                             quadrotor=Quadrotor(params, wind=wind))
         shell = MavlinkShell(vehicle, link, key, args.require_signing, args.speed, args.truth_to)
     except (ValueError, OSError, argparse.ArgumentTypeError) as exc:
         print(f"giveway sim-bridge: {exc}", file=sys.stderr)

@@ -50,7 +50,10 @@ DT = 0.004  # the vehicle's 250 Hz control period
 # the conversion chain (float32 in, float64 maths, scipy reference).
 Q_TOL = 1e-6
 GEO_TOL_M = 1e-3  # 1.1 km north: the series' error (1 cm/deg) is 0.1 mm here; 1 mm is slack
-HOVER_TOL_M = 0.1  # position hold error after settling in still air (PX4 accepts 0.1-0.3 m)
+HOVER_TOL_M = 0.1
+# In steady wind the velocity integrator (MPC_XY_VEL_I_ACC) removes the offset; the transient
+# decays with a ~4.5 s time constant (measured: 0.19 m at 5 s, 7 mm at 20 s, 2 mm at 25 s).
+WIND_HOLD_TOL_M = 0.02  # position hold error after settling in still air (PX4 accepts 0.1-0.3 m)
 
 
 def _run(state, events, config=CFG):
@@ -444,3 +447,20 @@ def test_rotor_commands_only_act_in_offboard(crazyflie):
         v.receive(msg, v.t_s)
         v.advance(v.t_s + 0.02)
     assert v.local_p_m()[2] > 0.05  # 21 % more thrust than hover climbs
+
+
+def test_hold_rejects_steady_wind_with_its_integrator(crazyflie):
+    from sim_bridge.quadrotor import Quadrotor
+    from sim_bridge.vehicle import wind_model
+
+    # 2 m/s east on the crazyflie's rotor drag: 0.45 m/s^2 of disturbance, 4.6 % of g.
+    wind = wind_model((2.0, 0.0, 0.0), 0.0, 0, float(np.mean(crazyflie.drag_n_per_mps)))
+    v = Px4Vehicle(1, crazyflie, quadrotor=Quadrotor(crazyflie, wind=wind))
+    _cmd(v, _M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    _cmd(v, _M.MAV_CMD_NAV_TAKEOFF, *[math.nan] * 7)
+    v.advance(25.0)
+    east, north, up = v.local_p_m()
+    assert v.commander.mode is pm.FlightMode.HOLD
+    assert math.hypot(east, north) < WIND_HOLD_TOL_M and abs(up - 2.5) < WIND_HOLD_TOL_M
+    with pytest.raises(ValueError, match="wind-mps"):
+        wind_model((30.0, 0.0, 0.0), 0.0, 0, 0.01)

@@ -12,29 +12,24 @@ ephemeral port, and answers whoever talks to it. ``--mavlink`` overrides:
 * ``udpin:HOST:PORT`` / ``udpin://HOST:PORT`` / ``udp://HOST:PORT``: bind HOST:PORT and
   talk to whoever sends to it.
 
-For tests and the bench, :func:`start_vehicle` runs the vehicle as a real subprocess in a
-context manager (``python -m sim_bridge.vehicle`` is ``giveway sim-bridge`` without the
-dispatcher).
+For tests and the bench, :func:`start_vehicle` (``sim_bridge/vehicle_launcher.py``,
+re-exported here) runs the vehicle as a real subprocess in a context manager
+(``python -m sim_bridge.vehicle`` is ``giveway sim-bridge`` without the dispatcher).
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import math
-import os
 import select
 import signal
 import socket
-import subprocess
 import sys
-import tempfile
 import time
 from collections import OrderedDict
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
@@ -43,6 +38,7 @@ from onboard.vehicle_params import load_vehicle
 from sim_bridge.mavlink_io import GeoOrigin, split_frames
 from sim_bridge.px4_vehicle import UNSIGNED_ALLOWED_MSG_IDS, Px4Vehicle
 from sim_bridge.quadrotor import Quadrotor
+from sim_bridge.vehicle_launcher import READY_PREFIX, VehicleProcess, default_url, start_vehicle
 from sim_bridge.wind import ConstantWind, TurbulentWind, Wind
 
 __all__ = [
@@ -65,7 +61,6 @@ _MAX_PEERS = 8  # clients remembered; the oldest is forgotten first
 _MAX_CATCH_UP_S = 0.1  # at most this much vehicle time per loop turn, so input is served
 _MAX_DATAGRAMS_PER_TURN = 256
 _RCVBUF_BYTES = 1 << 20
-_READY_PREFIX = "sim-bridge ready"
 _MAX_LOGGED_ERRORS = 20  # handler errors written to stderr; all are counted
 
 
@@ -76,11 +71,6 @@ class LinkSpec:
     mode: str
     host: str
     port: int
-
-
-def default_url(sysid: int) -> str:
-    """PX4 SITL's offboard-API port for vehicle ``sysid``: ``udpout:127.0.0.1:(14539+sysid)``."""
-    return f"udpout:127.0.0.1:{14539 + sysid}"
 
 
 def parse_mavlink_url(url: str) -> LinkSpec:
@@ -458,7 +448,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"giveway sim-bridge: cannot open {link.mode} {link.host}:{link.port}: {exc}",
                   file=sys.stderr)
             return 2
-        print(f"{_READY_PREFIX} sysid={vehicle.sysid} local={host}:{port} "
+        print(f"{READY_PREFIX} sysid={vehicle.sysid} local={host}:{port} "
               f"mode={link.mode} remote={link.host}:{link.port} vehicle={params.name}",
               flush=True)
         shell.serve(lambda: stop["signal"] is not None)
@@ -467,126 +457,6 @@ def run(args: argparse.Namespace) -> int:
     counts = dataclasses.asdict(shell.counters) | dataclasses.asdict(vehicle.counters)
     print("sim-bridge stopped " + " ".join(f"{k}={v}" for k, v in counts.items()), flush=True)
     return 0
-
-
-# --- launcher for tests and the bench ---------------------------------------------------------
-@dataclass
-class VehicleProcess:
-    """A running ``giveway sim-bridge`` subprocess (see :func:`start_vehicle`).
-
-    Attributes
-    ----------
-    proc : subprocess.Popen
-    sysid : int
-    local_addr : (host, port)
-        The vehicle's own UDP address (talk to it there, e.g. in udpin mode).
-    ready_line : str
-    stderr_path : Path
-    """
-
-    proc: subprocess.Popen
-    sysid: int
-    local_addr: tuple[str, int]
-    ready_line: str
-    stderr_path: Path
-
-    def stop(self, timeout_s: float = 10.0) -> tuple[int, str]:
-        """SIGINT, wait; SIGKILL if it does not exit. Returns (exit code, last stdout line)."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout_s)
-        tail = self.proc.stdout.read() if self.proc.stdout else ""
-        lines = [ln for ln in tail.splitlines() if ln.strip()]
-        return self.proc.returncode, lines[-1] if lines else ""
-
-    def stderr_text(self) -> str:
-        return self.stderr_path.read_text(errors="replace")
-
-
-@contextlib.contextmanager
-def start_vehicle(
-    sysid: int,
-    port: int | None = None,
-    *,
-    url: str | None = None,
-    vehicle: str = "crazyflie",
-    extra_args: Sequence[str] = (),
-    ready_timeout_s: float = 20.0,
-    via_cli: bool = False,
-) -> Iterator[VehicleProcess]:
-    """Run ``giveway sim-bridge`` as a real subprocess for the duration of a ``with`` block.
-
-    Parameters
-    ----------
-    sysid : int
-    port : int or None
-        Client port the vehicle sends to (``udpout:127.0.0.1:PORT``); ignored with ``url``.
-        ``None`` and no ``url``: PX4 SITL's default ``14539 + sysid``.
-    url : str or None
-        Full ``--mavlink`` URL.
-    vehicle : str
-        ``--vehicle`` value.
-    extra_args : sequence of str
-        More command-line arguments (``--speed``, ``--signing-key`` ...).
-    ready_timeout_s : float
-        How long to wait for the vehicle to report its socket open.
-    via_cli : bool
-        Start through the ``giveway`` dispatcher (``python -m offboard.cli sim-bridge``)
-        instead of ``python -m sim_bridge.vehicle``. Both run :func:`add_cli` and
-        :func:`run`; the direct form does not import every other subcommand's module, so
-        a bench vehicle starts faster and does not depend on unrelated code.
-
-    Yields
-    ------
-    VehicleProcess
-        Stopped (SIGINT, then SIGKILL) when the block exits, however it exits.
-    """
-    if url is None:
-        url = f"udpout:127.0.0.1:{port}" if port is not None else default_url(sysid)
-    entry = ["offboard.cli", "sim-bridge"] if via_cli else ["sim_bridge.vehicle"]
-    cmd = [sys.executable, "-m", *entry, "--sysid", str(sysid), "--mavlink", url,
-           "--vehicle", vehicle, *extra_args]
-    fd, err_name = tempfile.mkstemp(prefix=f"sim_bridge_{sysid}_", suffix=".stderr")
-    err = os.fdopen(fd, "w")
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    err.close()
-    handle = None
-    try:
-        deadline = time.monotonic() + ready_timeout_s
-        line = ""
-        while time.monotonic() < deadline:
-            r, _, _ = select.select([proc.stdout], [], [], 0.1)
-            if r:
-                line = proc.stdout.readline()
-                if line.startswith(_READY_PREFIX) or not line:
-                    break
-            if proc.poll() is not None:
-                break
-        if not line.startswith(_READY_PREFIX):
-            proc.kill()
-            proc.wait()
-            raise RuntimeError(
-                f"sim-bridge sysid {sysid} did not start: {Path(err_name).read_text()[-2000:]}"
-            )
-        local = line.split("local=", 1)[1].split()[0]
-        host, _, lport = local.rpartition(":")
-        handle = VehicleProcess(proc, sysid, (host, int(lport)), line.strip(), Path(err_name))
-        yield handle
-    finally:
-        if handle is not None:
-            handle.stop()
-        elif proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        if proc.stdout:
-            proc.stdout.close()
-        with contextlib.suppress(OSError):
-            os.unlink(err_name)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

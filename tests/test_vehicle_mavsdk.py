@@ -29,6 +29,10 @@ pytestmark = pytest.mark.bench
 DEADLINE_S = 30.0  # per step; generous for a shared 2-core machine
 CLIMB_THRUST = 0.65  # crazyflie hovers near 0.51 of its maximum thrust
 CLIMB_TO_M = 1.0
+TAKEOFF_ALT_M = 1.2
+# Takeoff is "done" within 0.15 m of the target (px4_modes acceptance); the hold then
+# settles on the target itself, so the first position after the switch is within 0.2 m.
+TAKEOFF_TOL_M = 0.2
 
 
 def free_port() -> int:
@@ -126,3 +130,34 @@ def test_mavsdk_commands_go_unanswered_when_signing_is_required(tmp_path):
         _, summary = v.stop()
     assert not armed and "TIMEOUT" in error
     assert "unsigned_rejected=0" not in summary, summary
+
+
+async def _takeoff_and_land(port: int) -> dict:
+    seen: dict = {}
+    async with Mavsdk(_config()) as m:
+        system = await _connect(m, port)
+        tel, act = TelemetryAsync(system), ActionAsync(system)
+        wait = asyncio.wait_for
+        await wait(_first(tel.subscribe_health(), lambda h: h.is_armable), DEADLINE_S)
+        await act.set_takeoff_altitude(TAKEOFF_ALT_M)  # PARAM_SET MIS_TAKEOFF_ALT
+        seen["takeoff_alt"] = await act.get_takeoff_altitude()
+        await act.arm()
+        await act.takeoff()
+        seen["hold"] = await wait(
+            _first(tel.subscribe_flight_mode(), lambda f: f == FlightMode.HOLD), DEADLINE_S)
+        seen["alt"] = (await wait(_first(tel.subscribe_position()), DEADLINE_S)
+                       ).relative_altitude_m
+        await act.land()
+        seen["disarmed"] = await wait(_first(tel.subscribe_armed(), lambda a: not a),
+                                      DEADLINE_S)
+    return seen
+
+
+def test_mavsdk_takeoff_to_its_parameter_altitude_then_land_and_auto_disarm():
+    port = free_port()
+    with start_vehicle(1, port):
+        seen = asyncio.run(_takeoff_and_land(port))
+    assert seen["takeoff_alt"] == pytest.approx(TAKEOFF_ALT_M, abs=1e-6)
+    assert seen["hold"] == FlightMode.HOLD  # PX4 goes to Hold when takeoff is done
+    assert seen["alt"] == pytest.approx(TAKEOFF_ALT_M, abs=TAKEOFF_TOL_M)
+    assert seen["disarmed"] is False  # COM_DISARM_LAND after touchdown

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import math
 import select
 import signal
@@ -234,8 +235,16 @@ class MavlinkShell:
         c.garbage_bytes += skipped
         t = self.vehicle.t_s
         valid = False
+        key = self.mav.signing.secret_key
         for frame in frames:
             c.frames += 1
+            signed = frame[0] == 0xFD and frame[2] & 0x01
+            if signed and key is not None and not _signature_ok(key, frame):
+                # Checked before pymavlink sees it: pymavlink records a frame's timestamp
+                # before verifying its signature, so a forged frame with a future timestamp
+                # would make every genuine frame after it look like a replay.
+                c.bad_signatures += 1
+                continue
             try:
                 msg = self.mav.decode(frame)
             except mavlink2.MAVError as exc:
@@ -250,10 +259,9 @@ class MavlinkShell:
             if isinstance(msg, mavlink2.MAVLink_unknown):
                 c.unknown_messages += 1
                 continue
-            if frame[0] == 0xFD and frame[2] & 0x01 and self.mav.signing.secret_key is not None \
-                    and not msg._signed:
-                # pymavlink lets a frame with a *wrong* signature through the unsigned-allowed
-                # callback; a forged signature is worse than none, so it never counts.
+            if signed and key is not None and not msg._signed:
+                # A correct signature pymavlink refused (old timestamp: a replay) would
+                # otherwise pass through the unsigned-allowed callback.
                 c.bad_signatures += 1
                 continue
             valid = True
@@ -315,6 +323,11 @@ class MavlinkShell:
         """Run turns until ``should_stop()``."""
         while not should_stop():
             self.turn()
+
+
+def _signature_ok(key: bytes, frame: bytearray) -> bool:
+    """MAVLink 2 signature check: the last 6 bytes are SHA-256(key || frame[:-6])[:6]."""
+    return hashlib.sha256(key + bytes(frame[:-6])).digest()[:6] == bytes(frame[-6:])
 
 
 def _allow_unsigned_px4(_mav: object, msg_id: int) -> bool:

@@ -383,3 +383,19 @@ def test_a_wrong_signature_never_counts(require):
     assert sh.vehicle.commander.armed is (not require)
     sh.handle_datagram(_arm_frame(key), ("127.0.0.1", 5))  # the right key
     assert sh.vehicle.commander.armed
+
+
+def test_a_forged_future_timestamp_does_not_lock_out_the_genuine_sender():
+    key = bytes(range(32))
+    sh = _shell(key, True)
+    genuine = _arm_frame(key)
+    forged = bytearray(genuine)
+    # Same stream, timestamp pushed far ahead, signature left as it was (so it is wrong).
+    forged[-12:-6] = (int.from_bytes(genuine[-12:-6], "little") + 10**9).to_bytes(6, "little")
+    sh.handle_datagram(bytes(forged), ("127.0.0.1", 5))
+    assert sh.counters.bad_signatures == 1 and not sh.vehicle.commander.armed
+    sh.handle_datagram(genuine, ("127.0.0.1", 5))
+    assert sh.vehicle.commander.armed
+    sh.vehicle.commander = type(sh.vehicle.commander)()  # disarmed again
+    sh.handle_datagram(genuine, ("127.0.0.1", 5))  # the same frame again: a replay
+    assert not sh.vehicle.commander.armed

@@ -396,6 +396,8 @@ def test_a_forged_future_timestamp_does_not_lock_out_the_genuine_sender():
     assert sh.counters.bad_signatures == 1 and not sh.vehicle.commander.armed
     sh.handle_datagram(genuine, ("127.0.0.1", 5))
     assert sh.vehicle.commander.armed
-    sh.vehicle.commander = type(sh.vehicle.commander)()  # disarmed again
+    from sim_bridge.px4_modes import initial_state
+
+    sh.vehicle.commander = initial_state()  # disarmed again
     sh.handle_datagram(genuine, ("127.0.0.1", 5))  # the same frame again: a replay
     assert not sh.vehicle.commander.armed

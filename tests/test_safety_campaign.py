@@ -1,8 +1,9 @@
 """Safety campaign: s >= s_min in every run of random scenarios and channels (method.md 6.2).
 
-Each run is the relay with a random stand-on swerve towards the give-way (time, depth and
-speed), a random channel (extra loss up to 50 % in bursts of 1-20 packets, extra delay up to
-0.3 s, sometimes a blackout of up to 4 s) and the kinematic vehicle model (the reference plus
+Each run is the relay with the give-way's lane 3-4.5 m beside the stand-on's and a random
+stand-on swerve into it (time, depth and speed), a random channel (extra loss up to 50 % in
+bursts of 1-20 packets, extra delay up to 0.3 s, in half the runs a blackout over the whole
+swerve) and the kinematic vehicle model (the reference plus
 a seeded tracking error within the controller's bound), 10 s at 25 Hz so that a few hundred
 runs fit CI. The full-physics model is exercised by tests/test_lockstep.py.
 """
@@ -24,16 +25,23 @@ DURATION_S = 10.0
 CONTROL_HZ = 25
 
 
+def x(t: float) -> float:
+    """Along-track position [m] of the relay line at ``t`` (scenarios/relay.toml)."""
+    return 0.0 if t <= 2 else 2.5 + 1.25 * (t - 6) if t >= 6 else 2.5 * (t - 2) / 4
+
+
 def random_scenario(rng: np.random.Generator, base):
     """One random encounter: a swerve of the stand-on into the give-way's lane."""
-    t_sw = float(rng.uniform(2.0, 5.0))
-    depth = float(rng.uniform(3.0, 7.0))  # lateral offset towards the give-way at 6.5 m
-    ramp = float(rng.uniform(2.5, 4.0))  # time to reach it [s]
-    x = lambda t: 0.0 if t <= 2 else 2.5 + 1.25 * (t - 6) if t >= 6 else 2.5 * (t - 2) / 4  # noqa: E731
+    y_g = float(rng.uniform(3.0, 4.5))  # the give-way's lane (the stand-on's is y = 0)
+    t_sw = float(rng.uniform(0.5, 1.5))  # from rest (the relay starts moving at 2 s)
+    depth = y_g + float(rng.uniform(-1.5, 1.0))  # into (or past) the give-way's lane
+    ramp = depth / float(rng.uniform(1.0, 1.5))  # time to reach it [s]: 1-1.5 m/s sideways
+    t_back = t_sw + 2 * ramp + 3.0
     rows = [[t_sw, x(t_sw), 0.0, 2.0], [t_sw + ramp, x(t_sw + ramp), depth, 2.0],
-            [t_sw + ramp + 3.0, x(t_sw + ramp + 3.0), depth, 2.0],
-            [t_sw + 2 * ramp + 3.0, x(t_sw + 2 * ramp + 3.0), 0.0, 2.0],
-            [50.0, 55.0, 0.0, 2.0], [60.0, 55.0, 0.0, 2.0]]
+            [t_sw + ramp + 3.0, x(t_sw + ramp + 3.0), depth, 2.0], [t_back, x(t_back), 0.0, 2.0]]
+    # Back on the relay line: its own waypoints (every 4 s) keep the segments short.
+    rows += [[t, x(t), 0.0, 2.0] for t in range(10, 47, 4) if t > t_back + 2.0]
+    rows += [[50.0, 55.0, 0.0, 2.0], [60.0, 55.0, 0.0, 2.0]]
     loss = float(rng.uniform(0.0, 0.5))
     over = {
         "duration_s": DURATION_S, "control_hz": CONTROL_HZ,
@@ -41,11 +49,14 @@ def random_scenario(rng: np.random.Generator, base):
         "channel.burst_len_mean": float(rng.uniform(max(1.0, loss / (1 - loss)), 20.0)),
         "channel.extra_delay_s": float(rng.uniform(0.0, 0.3)),
         "standon.changes": [{"t_s": t_sw, "waypoints": rows}],
+        "giveway.waypoints": [[r[0], r[1], y_g, r[3]] for r in base.raw["giveway"]["waypoints"]],
     }
-    if rng.uniform() < 0.3:
-        t0 = float(rng.uniform(1.0, 7.0))
-        over["channel.outages"] = [{"t0_s": t0, "t1_s": t0 + float(rng.uniform(0.5, 4.0)),
-                                    "loss": 1.0}]
+    if rng.uniform() < 0.5:
+        # The swerve starts inside a blackout: the give-way learns nothing of the new w_S
+        # (not even the stand-on's push) and must rely on P_S and its contingency alone.
+        t0 = max(t_sw - float(rng.uniform(0.1, 0.4)), 0.1)
+        t1 = t_sw + ramp + float(rng.uniform(0.0, 2.0))  # until after the closest approach
+        over["channel.outages"] = [{"t0_s": t0, "t1_s": t1, "loss": 1.0}]
     return apply_overrides(base, over)
 
 

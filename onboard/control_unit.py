@@ -602,7 +602,8 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
     elif cfg.request_period_s is not None:
         due = t - t_last >= cfg.request_period_s - 1e-9
     elif outstanding:
-        due = t - t_last >= answer_s - 1e-9
+        # A retry is a request like any other: it also keeps the minimum spacing T_min.
+        due = t - t_last >= max(answer_s, min_inter_event_time(cfg.events, tau)) - 1e-9
     else:
         due = t >= sched.t_request_s and t - t_last >= min_inter_event_time(cfg.events, tau)
     if due:

@@ -1,0 +1,240 @@
+"""Control units A_S and A_G: the contract over every unit, pure step vs class, event timing.
+
+The units are built from the shipped relay scenario (sim_bridge.lockstep.build_units) and
+driven here in process with an explicit, seeded message exchange, so every assertion is on
+the units themselves (no simulator loop in between).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+import onboard.control_unit as cu
+from offboard.scenarios import apply_overrides, load_scenario
+from onboard.channel_model import load_channel
+from onboard.events import EventType, min_inter_event_time
+from onboard.messages import Request, StandOnData
+from onboard.prediction import predict
+from sim_bridge.lockstep import build_units
+
+TRACK_M = 0.15  # the controller's stated bound (onboard.controller.TRACKING_ERROR_BOUND_M)
+DT_S = 0.02  # 50 Hz control in these in-process runs
+
+
+def _units(baseline="event", **over):
+    scen = apply_overrides(load_scenario("relay"), {"control_hz": 50, **over})
+    return build_units(scen, baseline, load_channel(scen.channel.file), TRACK_M)
+
+
+def _local(unit_traj, t, peer_traj=None):
+    p = unit_traj.eval(t)
+    peer = {} if peer_traj is None else {
+        "peer_p_m": peer_traj.eval(t), "peer_v_mps": peer_traj.eval(t, 1),
+        "peer_trajectory": peer_traj}
+    return cu.LocalState(p, unit_traj.eval(t, 1), **peer)
+
+
+def _exchange(units, t_end, drop=lambda t, msg: False, delay_steps=1):
+    """Step both units with a delay of ``delay_steps`` control steps and a drop rule.
+
+    Returns the give-way's outputs (t, StepOutput) and the stand-on's trajectories.
+    """
+    so, gw = units["stand_on"], units["give_way"]
+    in_flight: list[tuple[int, str, object]] = []
+    outs = []
+    trajs = {"stand_on": so.cfg.desired, "give_way": gw.cfg.desired}
+    n = int(round(t_end / DT_S))
+    for k in range(n + 1):
+        t = k * DT_S
+        due = [m for m in in_flight if m[0] <= k]
+        in_flight = [m for m in in_flight if m[0] > k]
+        box = {"stand_on": [], "give_way": []}
+        for _, dst, msg in due:
+            box[dst].append(SimpleNamespace(msg=msg, t_rx_s=t))
+        o_s = so.step(t, _local(trajs["stand_on"], t), box["stand_on"])
+        o_g = gw.step(t, _local(trajs["give_way"], t, trajs["stand_on"]), box["give_way"])
+        trajs["stand_on"], trajs["give_way"] = o_s.trajectory, o_g.trajectory
+        for msg in o_s.outbox:
+            if not drop(t, msg):
+                in_flight.append((k + delay_steps, "give_way", msg))
+        for msg in o_g.outbox:
+            if not drop(t, msg):
+                in_flight.append((k + delay_steps, "stand_on", msg))
+        outs.append((t, o_g))
+    return outs, trajs
+
+
+# ------------------------------------------------------------------------------ contract
+
+
+def _all_units():
+    """Every ControlUnit class in onboard.control_unit (found, not listed)."""
+    return [c for _, c in inspect.getmembers(cu, inspect.isclass)
+            if c.__module__ == cu.__name__ and hasattr(c, "step") and hasattr(c, "role")]
+
+
+def test_every_control_unit_is_found_and_meets_the_contract():
+    classes = _all_units()
+    names = {c.__name__ for c in classes}
+    assert {"StandOnUnit", "GiveWayUnit", "PeriodicGiveWayUnit", "IdealGiveWayUnit"} <= names
+    for baseline, cls in (("event", cu.GiveWayUnit), ("periodic", cu.PeriodicGiveWayUnit),
+                          ("ideal", cu.IdealGiveWayUnit)):
+        units = _units(baseline)
+        assert type(units["give_way"]) is cls
+        for unit in units.values():
+            assert isinstance(unit, cu.ControlUnit)
+            assert unit.role in ("stand_on", "give_way")
+            traj = unit.cfg.desired
+            out = unit.step(0.0, _local(traj, 0.0, units["stand_on"].cfg.desired), [])
+            assert isinstance(out, cu.StepOutput)
+            assert isinstance(out.outbox, tuple) and isinstance(out.events, tuple)
+            assert out.trajectory.eval(0.0).shape == (3,)
+            # Frozen state: a step returns a new state, never mutates the old one.
+            with pytest.raises(dataclasses.FrozenInstanceError):
+                unit.state.seq = 99  # type: ignore[misc]
+
+
+def test_class_and_pure_function_agree_step_by_step():
+    """GiveWayUnit is giveway_step over its state: same inputs, same outputs (filterpy's
+    procedure-form test, here over a 6-s exchange with losses)."""
+    rng = np.random.default_rng(4)
+    drops = set(np.flatnonzero(rng.uniform(size=400) < 0.3).tolist())
+    drop = lambda t, msg: int(round(t / DT_S)) in drops  # noqa: E731
+    units = _units()
+    outs, _ = _exchange(units, 6.0, drop)
+    # Replay the recorded inboxes through the pure function from the initial state.
+    units2 = _units()
+    gw = units2["give_way"]
+    state = cu.giveway_init(gw.cfg)
+    so = units2["stand_on"]
+    s_state = cu.standon_init(so.cfg)
+    in_flight, trajs = [], {"stand_on": so.cfg.desired, "give_way": gw.cfg.desired}
+    for k, (t, out_ref) in enumerate(outs):
+        due = [m for m in in_flight if m[0] <= k]
+        in_flight = [m for m in in_flight if m[0] > k]
+        box = {"stand_on": [], "give_way": []}
+        for _, dst, msg in due:
+            box[dst].append(SimpleNamespace(msg=msg, t_rx_s=t))
+        s_state, o_s = cu.standon_step(so.cfg, s_state, t, _local(trajs["stand_on"], t),
+                                       box["stand_on"])
+        state, o_g = cu.giveway_step(gw.cfg, state, t, _local(trajs["give_way"], t,
+                                                              trajs["stand_on"]),
+                                     box["give_way"])
+        trajs["stand_on"], trajs["give_way"] = o_s.trajectory, o_g.trajectory
+        assert [e.type for e in o_g.events] == [e.type for e in out_ref.events], t
+        assert len(o_g.outbox) == len(out_ref.outbox)
+        np.testing.assert_array_equal(o_g.trajectory.eval(t + 0.5),
+                                      out_ref.trajectory.eval(t + 0.5))
+        for msg in o_s.outbox:
+            if not drop(t, msg):
+                in_flight.append((k + 1, "give_way", msg))
+        for msg in o_g.outbox:
+            if not drop(t, msg):
+                in_flight.append((k + 1, "stand_on", msg))
+
+
+# --------------------------------------------------------------------------- stand-on
+
+
+def test_stand_on_answers_requests_with_its_reference_and_pushes_changes():
+    units = _units()
+    so = units["stand_on"]
+    traj = so.cfg.desired
+    req = Request(sender_id=so.cfg.peer_id, seq=7, t_send_s=4.0)
+    out = so.step(4.0, _local(traj, 4.0), [SimpleNamespace(msg=req, t_rx_s=4.0)])
+    (reply,) = out.outbox
+    assert isinstance(reply, StandOnData) and reply.reply_to == 7
+    np.testing.assert_allclose(reply.p_m, traj.eval(4.0), atol=1e-6)  # float32 on the wire
+    np.testing.assert_allclose(reply.v_mps, traj.eval(4.0, 1), atol=1e-6)
+    assert 0 < len(reply.segments) <= cu.MAX_SEGMENTS_SENT
+    # At the scenario's change time the stand-on replans and pushes (reply_to 0).
+    t_c = so.cfg.changes[0][0]
+    out = so.step(t_c, _local(traj, t_c), [])
+    assert out.trajectory_changed
+    assert [e.type for e in out.events] == [EventType.DESIRED_CHANGE]
+    (push,) = out.outbox
+    assert push.reply_to == 0 and push.changed
+    assert out.trajectory.is_c4(1e-6)
+
+
+# --------------------------------------------------------------------------- give-way
+
+
+def test_silent_link_requests_in_time_then_switches_to_the_verified_contingency():
+    units = _units()
+    outs, _ = _exchange(units, 8.0, drop=lambda t, msg: True)
+    events = [(t, e) for t, o in outs for e in o.events]
+    reqs = [t for t, e in events if e.type == EventType.REQUEST]
+    reacts = [(t, e) for t, e in events if e.type == EventType.REACTIVE]
+    assert reqs and reacts
+    t_react, ev = reacts[0]
+    assert ev.details["verified"]
+    # The first request went out before t_k by at least the answer bound it assumed.
+    first = next(e for t, e in events if e.type == EventType.REQUEST)
+    assert first.details["t_event_s"] - reqs[0] >= first.details["answer_s"] - DT_S - 1e-9
+    # Retries never come faster than the answer bound (no request storm).
+    gaps = np.diff(reqs)
+    assert gaps.min() >= first.details["answer_s"] - 1e-9
+
+
+def test_reception_resets_the_set_and_uses_clock_free_timing():
+    units = _units()
+    outs, trajs = _exchange(units, 6.0, delay_steps=2)
+    gw = units["give_way"]
+    rec = [e for _, o in outs for e in o.events if e.type == EventType.RECEPTION]
+    assert rec and all(e.details["used_for_set"] for e in rec)
+    s = gw.state.sample
+    # The sample interval is [t_req, t_rx] on the give-way's clock: 2 steps each way + 1.
+    assert 0.0 < s.t_hi_s - s.t_lo_s <= 5 * DT_S + 1e-9
+    # And the true stand-on position is inside the set built from it.
+    t = outs[-1][0]
+    assert predict(s, gw.cfg.standon_limits, t).contains(trajs["stand_on"].eval(t), 1e-9)
+
+
+def test_no_zeno_and_minimum_inter_event_time_under_heavy_loss():
+    rng = np.random.default_rng(11)
+    losses = rng.uniform(size=2000) < 0.5
+    units = _units()
+    outs, _ = _exchange(units, 20.0, drop=lambda t, m: bool(losses[int(round(t / DT_S))]))
+    cfg = units["give_way"].cfg.events
+    reqs = [t for t, o in outs for e in o.events if e.type == EventType.REQUEST]
+    t_min = min_inter_event_time(cfg, 0.0)
+    assert np.diff(reqs).min() >= t_min - 1e-9
+    # Bounded event rate: at most one request and one reception per T_min, one reactive
+    # change per data (or per half verification horizon), changes only on data.
+    per_step = [len(o.events) for _, o in outs]
+    assert max(per_step) <= 4
+    total = sum(per_step)
+    assert total <= 2.5 * 20.0 / t_min
+    reacts = [t for t, o in outs for e in o.events if e.type == EventType.REACTIVE]
+    assert len(reacts) <= len([1 for _, o in outs for e in o.events
+                               if e.type == EventType.RECEPTION]) + 20.0 / (
+        0.5 * cfg.verify_horizon_s) + 1
+
+
+def test_ideal_baseline_sends_nothing_and_periodic_sends_at_its_rate():
+    outs, _ = _exchange(_units("ideal"), 5.0)
+    assert sum(len(o.outbox) for _, o in outs) == 0
+    outs, _ = _exchange(_units("periodic"), 5.0)
+    n_req = sum(isinstance(m, Request) for _, o in outs for m in o.outbox)
+    assert n_req == pytest.approx(5.0 / 0.1 + 1, abs=1)
+
+
+def test_event_based_requests_far_less_than_periodic():
+    ev, _ = _exchange(_units(), 12.0)
+    per, _ = _exchange(_units("periodic"), 12.0)
+    count = lambda outs: sum(isinstance(m, Request) for _, o in outs for m in o.outbox)  # noqa: E731
+    assert count(ev) <= 0.2 * count(per)
+
+
+def test_fixed_delay_is_a_null_estimator():
+    d = cu.FixedDelay(0.05)
+    st, est = d.estimate(d.init(), 0.0, 10.0, 1.0)
+    assert est.tau_max_s == 0.05 and not est.recomputed
+    assert math.isclose(cu._tau(est), 0.05)

@@ -91,10 +91,18 @@ class Client:
                          timeout_s, setpoint)
 
     def command(self, target: int, cmd: int, *params: float, setpoint=None, timeout_s=WAIT_S):
+        """Send COMMAND_LONG, resending every second as MAVLink clients do (the vehicle's
+        handlers are idempotent), until its ACK arrives or ``timeout_s`` passes."""
         p = list(params) + [0.0] * (7 - len(params))
-        self.conn.mav.command_long_send(target, 1, cmd, 0, *p)
-        return self.wait(lambda m: m.get_type() == "COMMAND_ACK" and m.command == cmd
-                         and m.get_srcSystem() == target, timeout_s, setpoint)
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            self.conn.mav.command_long_send(target, 1, cmd, 0, *p)
+            ack = self.wait(lambda m: m.get_type() == "COMMAND_ACK" and m.command == cmd
+                            and m.get_srcSystem() == target,
+                            min(1.0, end - time.monotonic()), setpoint)
+            if ack is not None:
+                return ack
+        return None
 
     def attitude(self, target: int, thrust: float) -> None:
         self.conn.mav.set_attitude_target_send(0, target, 1, 7, [1.0, 0.0, 0.0, 0.0], 0, 0, 0,

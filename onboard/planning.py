@@ -690,9 +690,19 @@ def _search(task: PlanningTask, limits: Limits, family: int, growth: float,
     last = None
     reason = "no candidate"
 
+    past_range = [False]
+
     def attempt(x: float):
+        # Infeasible (no candidate at this stretch, e.g. beyond the horizon) is a failed
+        # attempt like any other: it must never escape plan(), whichever loop asked.
         nonlocal last, reason
-        cand = task.candidate(x, limits, family)
+        try:
+            cand = task.candidate(x, limits, family)
+        except Infeasible as exc:
+            if not past_range[0]:
+                reason = f"{exc}; last candidate: {reason}"
+            past_range[0] = True
+            return None
         count[0] += 1
         why, rep = _verify(task, cand, limits)
         if why is not None:
@@ -710,21 +720,20 @@ def _search(task: PlanningTask, limits: Limits, family: int, growth: float,
         return None, x_pass, best
 
     lo = hi = best = None
-    try:
-        best = attempt(1.0)
-        if best is not None:
-            lo, hi, best = shrink(1.0, 1, best)
-        else:
-            lo = 1.0
-            for i in range(1, max_iterations):
-                x = growth**i
-                best = attempt(x)
-                if best is not None:
-                    hi = x
-                    break
-                lo = x
-    except Infeasible as exc:
-        reason = f"{exc}; last candidate: {reason}"
+    best = attempt(1.0)
+    if best is not None:
+        lo, hi, best = shrink(1.0, 1, best)
+    elif not past_range[0]:
+        lo = 1.0
+        for i in range(1, max_iterations):
+            x = growth**i
+            best = attempt(x)
+            if best is not None:
+                hi = x
+                break
+            if past_range[0]:
+                break  # longer stretches are past the task's range too
+            lo = x
     if best is None:
         # Longer never helped (e.g. a start acceleration whose overshoot grows with T):
         # try shorter than the first guess.

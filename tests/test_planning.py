@@ -319,6 +319,18 @@ def test_keep_separation_reports_an_impossible_band():
     assert "infeasible" in r.reason and ("separation" in r.reason or "bound" in r.reason)
 
 
+def test_keep_separation_far_off_desired_is_reported_not_raised():
+    # The start lies far off the desired trajectory: rejoining takes longer than the horizon
+    # at every stretch the search tries, shorter ones included. The task raises Infeasible for
+    # each; plan() must report that (seen on the 250 Hz bench: it escaped and killed the unit).
+    desired = _line([0.0, 0.0, 2.0], [1.0, 0.0, 0.0], 0.0, 20.0)
+    other = _line([0.0, 3.0, 2.0], [1.0, 0.0, 0.0], 0.0, 20.0)
+    start = state([400.0, 0.0, 2.0], [0.0, 0.0, 0.0])
+    r = plan(KeepSeparation(start, 0.0, desired, other, 2.0, 5.0, horizon_s=1.0), LIMITS)
+    assert not r.feasible
+    assert "no rejoin with desired within horizon_s" in r.reason
+
+
 def test_evade_moves_away_within_the_reactive_cap():
     start = state([0.0, 0.0, 2.0], [1.0, 0.0, 0.0])
     center = np.array([1.0, 0.5, 2.0])

@@ -464,3 +464,36 @@ def test_hold_rejects_steady_wind_with_its_integrator(crazyflie):
     assert math.hypot(east, north) < WIND_HOLD_TOL_M and abs(up - 2.5) < WIND_HOLD_TOL_M
     with pytest.raises(ValueError, match="wind-mps"):
         wind_model((30.0, 0.0, 0.0), 0.0, 0, 0.01)
+
+
+_EVENTS = st.one_of(
+    st.builds(pm.ArmCommand, st.booleans(), st.booleans()),
+    st.builds(pm.ModeCommand, st.sampled_from(list(pm.FlightMode))),
+    st.builds(pm.TakeoffCommand, st.floats(-5.0, 50.0) | st.just(math.nan)),
+    st.just(pm.LandCommand()), st.just(pm.ReturnCommand()), st.just(pm.SetpointArrived()),
+    st.just(pm.GcsHeartbeat()),
+    st.builds(pm.Tick, st.tuples(st.floats(-20, 20), st.floats(-20, 20), st.floats(0, 10)),
+              st.booleans(), st.booleans()),
+)
+
+
+@given(st.lists(st.tuples(st.floats(0.0, 0.5), _EVENTS), max_size=60),
+       st.integers(0, 7), st.sampled_from([0, 1, 2, 3, 5, 6]), st.integers(0, 5))
+def test_commander_invariants_under_random_event_sequences(steps, obl, dll, gf):
+    cfg = pm.CommanderConfig(offboard_loss_action=obl, datalink_loss_action=dll,
+                             geofence_action=gf, geofence_max_hor_m=10.0,
+                             datalink_loss_timeout_s=5.0)
+    s, t = pm.initial_state(), 0.0
+    for dt, ev in steps:
+        t += dt
+        tr = pm.transition(s, ev, t, cfg)
+        is_command = isinstance(ev, (pm.ArmCommand, pm.ModeCommand, pm.TakeoffCommand,
+                                     pm.LandCommand, pm.ReturnCommand))
+        assert (tr.result is not None) == is_command  # every command gets an ACK result
+        s = tr.state
+        assert not (s.terminated and s.armed)
+        assert s.armed == (not math.isnan(s.t_armed_s))
+        assert s.mode in pm.FLYABLE_MODES  # refused modes are never entered
+        if s.mode is pm.FlightMode.OFFBOARD and isinstance(ev, pm.Tick):
+            assert s.offboard_signal_fresh(t, cfg)  # a stale OFFBOARD never survives a tick
+        assert all(len(x.text) <= 50 for x in tr.texts)  # fits STATUSTEXT

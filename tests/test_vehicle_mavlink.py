@@ -409,3 +409,20 @@ def test_a_forged_future_timestamp_does_not_lock_out_the_genuine_sender():
     sh.vehicle.commander = initial_state()  # disarmed again
     sh.handle_datagram(genuine, ("127.0.0.1", 5))  # the same frame again: a replay
     assert not sh.vehicle.commander.armed
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [(["--sysid", "300"], "--sysid must be in 1..254"),
+     (["--sysid", "1", "--mavlink", "tcp:1:2"], "expected udpout:HOST:PORT"),
+     (["--sysid", "1", "--vehicle", "nosuch"], "no vehicle file"),
+     (["--sysid", "1", "--home", "95,0,0"], "lat_deg"),
+     (["--sysid", "1", "--speed", "0"], "speed must be in (0, 1000]")],
+)
+def test_bad_arguments_exit_2_naming_the_field(args, message):
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "sim_bridge.vehicle", *args],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and message in out.stderr, out.stderr

@@ -99,6 +99,17 @@ def test_arm_is_idempotent_and_disarm_in_air_needs_force():
     assert forced.result is pm.MavResult.ACCEPTED and not forced.state.armed
 
 
+def test_retried_mode_and_takeoff_commands_change_nothing():
+    # Clients resend after 0.5 s when an ACK is lost: the retry must be a no-op.
+    s = pm.initial_state()
+    for ev in (pm.ModeCommand(pm.FlightMode.POSCTL), pm.TakeoffCommand(3.0)):
+        first = pm.transition(s, ev, 1.0, CFG)
+        s = pm.transition(first.state, pm.Tick((1.0, 2.0, 0.0), True), 1.004, CFG).state
+        retry = pm.transition(s, ev, 1.5, CFG)
+        assert first.result is retry.result is pm.MavResult.ACCEPTED and first.texts
+        assert retry.state == s and not retry.texts  # latched target kept, no new text
+
+
 def test_offboard_needs_fresh_setpoints():
     s = pm.initial_state()
     tr = pm.transition(s, pm.ModeCommand(pm.FlightMode.OFFBOARD), 5.0, CFG)

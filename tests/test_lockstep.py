@@ -1,0 +1,104 @@
+"""Lockstep simulator: determinism by seed, run folder, containment from the logs, baselines."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from offboard.scenarios import apply_overrides, load_scenario
+from onboard.flightlog import read_agent_log
+from onboard.prediction import Ellipsoid
+from sim_bridge.lockstep import run
+
+SUMMARY_KEYS = {"scenario", "seed", "duration_s", "s_min_m", "s_max_m", "min_separation_m",
+                "max_separation_m", "violations_min", "violations_max", "messages", "events",
+                "max_tracking_error_m", "wall_s", "baseline", "vehicle_model"}
+# Containment from the logs: the sets are logged as float64 JSON; 1e-6 m covers the round
+# trip of the quadratic form at these magnitudes (metres, Q entries up to ~1e2 m^2).
+LOG_CONTAIN_TOL_M = 1e-6
+
+
+def _short(name="relay", **over):
+    return apply_overrides(load_scenario(name), {"duration_s": 12.0, **over})
+
+
+def test_same_seed_same_run_and_other_seed_other_channel():
+    scen = _short("study_loss")
+    a = run(scen, 5, vehicle_model="kinematic")
+    b = run(scen, 5, vehicle_model="kinematic")
+    c = run(scen, 6, vehicle_model="kinematic")
+    strip = lambda s: {k: v for k, v in s.items() if k != "wall_s"}  # noqa: E731
+    assert strip(a) == strip(b)
+    assert strip(a) != strip(c)
+    assert SUMMARY_KEYS <= set(a)
+
+
+@pytest.mark.slow
+def test_full_physics_run_folder_and_containment_from_logs(tmp_path):
+    """One quadrotor run (physics at 1 kHz): summary and MCAP files, and the stand-on's true
+    position inside every logged P_S(t) of the give-way (checkable from the logs alone)."""
+    out = tmp_path / "run"
+    s = run(_short(duration_s=10.0), 2, out)
+    assert s["violations_min"] == 0
+    assert s["vehicle_model"] == "quadrotor"
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["min_separation_m"] == pytest.approx(s["min_separation_m"])
+    so, gw = read_agent_log(out / "stand_on.mcap"), read_agent_log(out / "give_way.mcap")
+    assert so.lost.complete and gw.lost.complete
+    p_true = {round(r["t"], 6): np.asarray(r["p"]) for r in so.records("/state")}
+    preds = gw.records("/prediction")
+    assert len(preds) == len(p_true)
+    for rec in preds:
+        x = p_true[round(rec["t"], 6)]
+        for e in rec["ellipsoids"]:
+            assert Ellipsoid.from_dict(e).contains(x, LOG_CONTAIN_TOL_M), rec["t"]
+    kinds = {r["kind"] for r in gw.records("/radio")}
+    assert {"request", "stand_on_data"} <= kinds
+    assert gw.records("/events") and gw.records("/trajectory")
+    # The measured tracking error stays inside the bound the prediction assumed.
+    from onboard.controller import TRACKING_ERROR_BOUND_M
+    assert s["max_tracking_error_m"] <= TRACKING_ERROR_BOUND_M
+
+
+def test_event_based_far_fewer_messages_than_periodic_at_equal_safety():
+    scen = _short(duration_s=20.0, control_hz=50)
+    ev = run(scen, 1, vehicle_model="kinematic")
+    per = run(scen, 1, vehicle_model="kinematic", baseline="periodic")
+    assert ev["violations_min"] == per["violations_min"] == 0
+    assert ev["violations_max"] == per["violations_max"] == 0
+    assert ev["messages_total"] <= 0.15 * per["messages_total"]
+
+
+def test_ideal_baseline_keeps_the_band_without_messages():
+    s = run(_short(duration_s=20.0, control_hz=50), 1, vehicle_model="kinematic",
+            baseline="ideal")
+    assert s["violations_min"] == 0 and s["violations_max"] == 0
+    assert s["messages_total"] <= 4  # the stand-on's pushes of its two changes at most
+
+
+def test_infeasible_study_keeps_s_min_and_breaches_s_max():
+    s = run(load_scenario("study_infeasible"), 1, vehicle_model="kinematic")
+    assert s["violations_min"] == 0
+    assert s["violations_max"] > 0  # the blackout makes s_max impossible (docs/scenarios.md)
+
+
+def test_bad_arguments_rejected():
+    with pytest.raises(ValueError, match="vehicle_model"):
+        run(_short(), 1, vehicle_model="bicycle")
+    with pytest.raises(ValueError, match="baseline"):
+        run(_short(), 1, baseline="telepathy")
+
+
+def test_cli_prints_summary_and_writes_folder(tmp_path):
+    out = tmp_path / "cli"
+    proc = subprocess.run(
+        [sys.executable, "-m", "offboard.cli", "sim", "relay", "--out", str(out), "--seed", "3",
+         "--vehicle-model", "kinematic"], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    printed = json.loads(proc.stdout)
+    assert printed["seed"] == 3 and printed["violations_min"] == 0
+    assert (out / "summary.json").is_file() and (out / "give_way.mcap").is_file()

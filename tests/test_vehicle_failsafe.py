@@ -508,3 +508,26 @@ def test_commander_invariants_under_random_event_sequences(steps, obl, dll, gf):
         if s.mode is pm.FlightMode.OFFBOARD and isinstance(ev, pm.Tick):
             assert s.offboard_signal_fresh(t, cfg)  # a stale OFFBOARD never survives a tick
         assert all(len(x.text) <= 50 for x in tr.texts)  # fits STATUSTEXT
+
+
+def test_vehicle_commander_state_is_exactly_the_pure_transitions(crazyflie, monkeypatch):
+    # The object holds the state but every change goes through px4_modes.transition:
+    # replaying the recorded events from the initial state gives the object's state.
+    recorded = []
+    real = pm.transition
+
+    def spy(state, event, t, config):
+        recorded.append((event, t, config))
+        return real(state, event, t, config)
+
+    monkeypatch.setattr(pm, "transition", spy)
+    v = Px4Vehicle(1, crazyflie)
+    _cmd(v, _M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    _cmd(v, _M.MAV_CMD_NAV_TAKEOFF, *[math.nan] * 7)
+    v.advance(4.0)
+    _cmd(v, _M.MAV_CMD_NAV_RETURN_TO_LAUNCH)
+    v.advance(6.0)
+    s = pm.initial_state()
+    for event, t, config in recorded:
+        s = real(s, event, t, config).state
+    assert len(recorded) > 1000 and s == v.commander

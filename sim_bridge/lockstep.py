@@ -256,8 +256,8 @@ def build_units(scen: Scenario, baseline: str, channel_params: Any, track_m: flo
     from onboard.events import EventConfig
     from onboard.prediction import StandOnSample
 
-    if scen.kind != "relay":
-        raise NotImplementedError("formation scenarios are not wired into lockstep yet")
+    if scen.kind == "formation":
+        return _formation_units(scen, track_m)
     lim_s = planning_limits(scen.standon.limits)
     lim_g = planning_limits(scen.giveway.limits, REACTIVE_FACTOR)
     w_s = timed_trajectory(scen.standon.path.times_s, scen.standon.path.points_m, lim_s)
@@ -279,6 +279,61 @@ def build_units(scen: Scenario, baseline: str, channel_params: Any, track_m: flo
     gw_cls = {"event": GiveWayUnit, "periodic": PeriodicGiveWayUnit,
               "ideal": IdealGiveWayUnit}[baseline]
     return {"stand_on": standon, "give_way": gw_cls(cfg)}
+
+
+def _circle(circ: Any, form: Any, t_end: float) -> Any:
+    """Constant-rate circle as a CylindricalTrajectory (one straight (phi, z) segment)."""
+    from onboard.cylindrical import CylindricalTrajectory
+    from onboard.planning import segment_from_derivatives
+    from onboard.trajectory import Trajectory
+
+    w = form.direction * circ.speed_mps / form.radius_m
+    phi0 = math.radians(circ.phase0_deg)
+    rows0 = np.zeros((5, 2))
+    rows0[0], rows0[1] = (phi0, circ.z_m), (w, 0.0)
+    rows1 = rows0.copy()
+    rows1[0, 0] = phi0 + w * t_end
+    seg = segment_from_derivatives(rows0, rows1, 0.0, t_end)
+    return CylindricalTrajectory(Trajectory([seg]), form.radius_m, form.center_m)
+
+
+def _omega_range(lim: Any, form: Any) -> tuple[float, float]:
+    lo, hi = sorted((form.direction * lim.v_min_mps / form.radius_m,
+                     form.direction * lim.v_max_mps / form.radius_m))
+    return lo, hi
+
+
+def _formation_units(scen: Scenario, track_m: float) -> dict:
+    """Stand-on and give-way on the formation circle (Fig. 1.4)."""
+    from onboard.control_unit import (
+        CircularStandOnPlanner,
+        FormationConfig,
+        FormationGiveWayUnit,
+        StandOnConfig,
+        _circle_sample,
+    )
+    from onboard.prediction import CircularLimits
+
+    form = scen.formation
+    t_end = scen.duration_s + 600.0
+    lim_s, lim_g = planning_limits(scen.standon.limits), planning_limits(scen.giveway.limits)
+    w_s, w_g = _circle(scen.standon.circle, form, t_end), _circle(scen.giveway.circle, form,
+                                                                   t_end)
+    changes = tuple((c.t_s, ("z", c.z_m) if c.z_m is not None else ("speed", c.speed_mps))
+                    for c in scen.standon.changes)
+    standon = StandOnUnit(StandOnConfig(STANDON_ID, GIVEWAY_ID, w_s, changes,
+                                        CircularStandOnPlanner(lim_s,
+                                                               *_omega_range(scen.standon.limits,
+                                                                             form))))
+    sl = scen.standon.limits
+    circ_lim = CircularLimits(form.radius_m, sl.v_min_mps, sl.v_max_mps, sl.a_h_max_mps2,
+                              sl.v_max_mps, max(-sl.a_z_min_mps2, sl.a_z_max_mps2),
+                              form.z_l_m, form.z_h_m, form.direction)
+    cfg = FormationConfig(GIVEWAY_ID, STANDON_ID, w_g, circ_lim, form.gamma_deg, lim_g,
+                          *_omega_range(scen.giveway.limits, form), standon_error_m=track_m,
+                          latency_s=2.0 / scen.control_hz + 0.002)
+    s0 = _circle_sample(cfg, w_s.eval(0.0), w_s.eval(0.0, 1), 0.0, 0.0)
+    return {"stand_on": standon, "give_way": FormationGiveWayUnit(cfg, s0)}
 
 
 def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path | None = None,
@@ -375,7 +430,7 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
     events = Counter()
     truth: dict[str, _Truth] = {}
     form = scen.formation
-    phase_diffs, z_diffs = [], []
+    phase_diffs, z_diffs, level = [], [], []
 
     def transmit(t: float, src: str, datagrams: list[bytes]) -> None:
         d = float(np.linalg.norm(truth["stand_on"].p - truth["give_way"].p))
@@ -440,6 +495,8 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
                   for a in AGENTS]
             phase_diffs.append((ph[1] - ph[0]) % 360.0)
             z_diffs.append(abs(truth["stand_on"].p[2] - truth["give_way"].p[2]))
+            # (1.7) applies while neither agent changes height: both references level.
+            level.append(all(abs(float(truth[a].v_ref[2])) < 1e-6 for a in AGENTS))
 
     summary = {
         "scenario": scen.name, "seed": seed, "duration_s": scen.duration_s,
@@ -453,10 +510,16 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         "baseline": baseline, "vehicle_model": vehicle_model, "steps": n_steps + 1,
     }
     if form is not None:
-        pd = np.asarray(phase_diffs)
-        summary.update(gamma_deg=form.gamma_deg,
-                       center_m=[float(form.center_m[0]), float(form.center_m[1]), 0.0],
-                       min_phase_diff_deg=float(pd.min()), max_phase_diff_deg=float(pd.max()))
+        pd, zd, lv = np.asarray(phase_diffs), np.asarray(z_diffs), np.asarray(level)
+        z_bar = form.z_h_m - form.z_l_m
+        summary.update(
+            gamma_deg=form.gamma_deg,
+            center_m=[float(form.center_m[0]), float(form.center_m[1]), 0.0],
+            min_phase_diff_deg=float(pd.min()), max_phase_diff_deg=float(pd.max()),
+            violations_phase=int(np.sum(np.abs(pd - 180.0) > form.gamma_deg)),
+            # Height difference off z_h - z_l by more than both tracking bounds, while level.
+            violations_height=int(np.sum(lv & (np.abs(zd - z_bar) > 2.0 * track_m))),
+            level_steps=int(lv.sum()))
     summary["wall_s"] = time.perf_counter() - wall0
     if out_dir is not None:
         from onboard.flightlog import write_summary

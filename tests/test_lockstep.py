@@ -102,3 +102,18 @@ def test_cli_prints_summary_and_writes_folder(tmp_path):
     printed = json.loads(proc.stdout)
     assert printed["seed"] == 3 and printed["violations_min"] == 0
     assert (out / "summary.json").is_file() and (out / "give_way.mcap").is_file()
+
+
+def test_formation_keeps_phase_and_height_difference():
+    """(1.3): phase difference in 180 +- gamma at every step; (1.7): height difference
+    z_h - z_l (within both tracking bounds) whenever neither agent changes height."""
+    s = run(apply_overrides(load_scenario("formation"), {"duration_s": 45.0}), 2,
+            vehicle_model="kinematic")
+    assert s["violations_phase"] == 0
+    assert 180.0 - s["gamma_deg"] <= s["min_phase_diff_deg"] <= s["max_phase_diff_deg"] \
+        <= 180.0 + s["gamma_deg"]
+    assert s["level_steps"] > 0.5 * s["steps"]
+    assert s["violations_height"] == 0
+    # The stand-on changed speed and height; the give-way adapted with few messages.
+    assert s["events"]["desired_change"] == 2
+    assert s["messages_total"] < 0.2 * 3 * s["duration_s"] * 10

@@ -50,7 +50,13 @@ from sim_bridge.px4_telemetry import (
     autopilot_version,
     statustext,
 )
-from sim_bridge.quadrotor import AttitudeCommand, Quadrotor, QuadState, RotorCommand
+from sim_bridge.quadrotor import (
+    AttitudeCommand,
+    Quadrotor,
+    QuadState,
+    RotorCommand,
+    SensorNoise,
+)
 from sim_bridge.vehicle_params_px4 import (
     commander_config,
     pack_param,
@@ -104,6 +110,12 @@ class Px4Vehicle:
         Physics (default: ``Quadrotor(params)``, 1 kHz, no wind).
     control_rate_hz : float
         Rate of the commander tick and the position controller (PX4 runs them near 250 Hz).
+    noise : SensorNoise or None
+        White noise on the *reported* position/velocity (each telemetry message draws its
+        own), for exercising the onboard filter; the vehicle's own controllers use the
+        truth, as PX4's use its EKF. ``None``: telemetry is the truth.
+    rng : numpy.random.Generator or None
+        Source of that noise (required with ``noise``): same seed, same telemetry.
     """
 
     def __init__(
@@ -115,6 +127,8 @@ class Px4Vehicle:
         unix_time_at_boot_s: float = 0.0,
         quadrotor: Quadrotor | None = None,
         control_rate_hz: float = 250.0,
+        noise: SensorNoise | None = None,
+        rng: np.random.Generator | None = None,
     ) -> None:
         if not 1 <= int(sysid) <= 254:
             raise ValueError(f"sysid must be in 1..254, got {sysid}")
@@ -142,6 +156,10 @@ class Px4Vehicle:
         self.target = AttitudeTarget()
         self._last_thrust = self.store["MPC_THR_HOVER"]
         self.counters = VehicleCounters()
+        if noise is not None and rng is None:
+            raise ValueError("noise needs an injected rng (numpy.random.Generator)")
+        self.noise = noise
+        self.rng = rng
 
     def _configure(self) -> None:
         """Derive what the loop reads from the parameters (once per PARAM_SET, not per tick)."""
@@ -157,11 +175,17 @@ class Px4Vehicle:
         return (float(p[0]) - s[0], float(p[1]) - s[1], float(p[2]))
 
     def snapshot(self) -> Snapshot:
+        """What telemetry reports now; position/velocity carry the measurement noise if any."""
         st = self.state
+        p, v = self.local_p_m(), tuple(float(c) for c in st.v_mps)
+        if self.noise is not None:
+            n = self.rng.standard_normal(6)
+            ps, vs = self.noise.pos_sigma_m, self.noise.vel_sigma_mps
+            p = (p[0] + ps * n[0], p[1] + ps * n[1], p[2] + ps * n[2])
+            v = (v[0] + vs * n[3], v[1] + vs * n[4], v[2] + vs * n[5])
         return Snapshot(
-            self.t_s, self.local_p_m(), tuple(float(c) for c in st.v_mps),
-            tuple(float(c) for c in st.q_wxyz), tuple(float(c) for c in st.w_radps),
-            self.commander, self.target,
+            self.t_s, p, v, tuple(float(c) for c in st.q_wxyz),
+            tuple(float(c) for c in st.w_radps), self.commander, self.target,
         )
 
     def build(self, name: str) -> mavlink2.MAVLink_message:

@@ -38,7 +38,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from onboard.vehicle_params import load_vehicle
 from sim_bridge.mavlink_io import GeoOrigin, split_frames
 from sim_bridge.px4_vehicle import UNSIGNED_ALLOWED_MSG_IDS, Px4Vehicle
-from sim_bridge.quadrotor import Quadrotor
+from sim_bridge.quadrotor import Quadrotor, SensorNoise
 from sim_bridge.vehicle_launcher import READY_PREFIX, VehicleProcess, default_url, start_vehicle
 from sim_bridge.wind import ConstantWind, TurbulentWind, Wind
 
@@ -414,7 +414,12 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--wind-drag", type=float, default=None, metavar="N_PER_MPS",
                    help="linear drag on the airspeed, N/(m/s) (default: the vehicle file's "
                         "mean drag_n_per_mps)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the turbulence (default 0)")
+    p.add_argument("--pos-noise-m", type=float, default=0.0,
+                   help="white noise sigma on reported positions, m (default 0: truth)")
+    p.add_argument("--vel-noise-mps", type=float, default=0.0,
+                   help="white noise sigma on reported velocities, m/s (default 0: truth)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the turbulence and the telemetry noise (default 0)")
     p.set_defaults(func=run)
 
 
@@ -437,9 +442,13 @@ def run(args: argparse.Namespace) -> int:
             args.gust_std_mps, args.seed,
             float(np.mean(params.drag_n_per_mps)) if args.wind_drag is None else args.wind_drag,
         )
+        noise = None
+        if args.pos_noise_m or args.vel_noise_mps:
+            noise = SensorNoise(args.pos_noise_m, args.vel_noise_mps)
         vehicle = Px4Vehicle(args.sysid, params, GeoOrigin(lat, lon, alt), (east, north),
                              unix_time_at_boot_s=time.time(),
-                             quadrotor=Quadrotor(params, wind=wind))
+                             quadrotor=Quadrotor(params, wind=wind), noise=noise,
+                             rng=np.random.default_rng([args.seed, args.sysid]))
         shell = MavlinkShell(vehicle, link, key, args.require_signing, args.speed, args.truth_to)
     except (ValueError, OSError, argparse.ArgumentTypeError) as exc:
         print(f"giveway sim-bridge: {exc}", file=sys.stderr)

@@ -531,3 +531,25 @@ def test_vehicle_commander_state_is_exactly_the_pure_transitions(crazyflie, monk
     for event, t, config in recorded:
         s = real(s, event, t, config).state
     assert len(recorded) > 1000 and s == v.commander
+
+
+def test_telemetry_noise_has_its_sigma_and_is_deterministic_by_seed(crazyflie):
+    from sim_bridge.quadrotor import SensorNoise
+
+    # 4000 samples: the sample standard deviation is within 3/sqrt(2 N) = 3.4 % of sigma
+    # with probability > 99.7 % (chi distribution, normal approximation); 5 % leaves slack.
+    n, sigma_p, sigma_v = 4000, 0.05, 0.02
+
+    def samples(seed):
+        v = Px4Vehicle(1, crazyflie, noise=SensorNoise(sigma_p, sigma_v),
+                       rng=np.random.default_rng(seed))
+        msgs = [v.build("LOCAL_POSITION_NED") for _ in range(n)]
+        return np.array([[m.x, m.y, m.z, m.vx, m.vy, m.vz] for m in msgs])
+
+    a, b = samples(7), samples(7)
+    assert np.array_equal(a, b)  # same seed, same telemetry
+    std = a.std(axis=0)
+    assert np.all(np.abs(std[:3] / sigma_p - 1) < 0.05)
+    assert np.all(np.abs(std[3:] / sigma_v - 1) < 0.05)
+    with pytest.raises(ValueError, match="rng"):
+        Px4Vehicle(1, crazyflie, noise=SensorNoise(0.1, 0.1))

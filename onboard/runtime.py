@@ -6,13 +6,17 @@ then runs, at a fixed rate, telemetry -> filter -> control unit -> controller ->
 SET_ATTITUDE_TARGET, talking to the peer agent over the radio and writing the run
 folder (the same MCAP topics as the lockstep simulator).
 
-Split in two:
+Split in three modules; every public name of the first two is re-exported here:
 
-* :class:`OnboardCore` is the loop body as a deterministic object over injected inputs:
-  ``step(t, telemetry, inbox, stop_requested) -> CoreOutput``.  It never reads a clock
-  or a socket; tests drive it with synthetic telemetry on a simulated clock.
-* :class:`Runtime` is the shell: sockets, deadline scheduling, period-jitter and overrun
-  measurement (``/loop``), signals, the flight log.
+* :class:`OnboardCore` (:mod:`onboard.onboard_core`) is the loop body as a deterministic
+  object over injected inputs: ``step(t, telemetry, inbox, stop_requested) -> CoreOutput``.
+  It never reads a clock or a socket; tests drive it with synthetic telemetry on a
+  simulated clock.
+* The guidance adapters (:mod:`onboard.guidance`): solo follower, control unit, and the
+  worker thread the shell runs the control unit in.
+* :class:`Runtime` (this module) is the shell: sockets, deadline scheduling, period-jitter
+  and overrun measurement (``/loop``), signals, the flight log; plus the wiring from an
+  agent config (:func:`build_core`, :func:`load_parts`) and the CLI (:func:`add_cli`).
 
 Time base
 ---------
@@ -34,352 +38,76 @@ import select
 import signal
 import socket
 import sys
-import threading
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
 from onboard import autopilot as ap
 from onboard.agent_config import AgentConfig, ConfigError, load_agent_config
-from onboard.bezier import BezierCurve
-from onboard.trajectory import Trajectory
 
-# Pre-OFFBOARD proof-of-life setpoint: level, idle thrust (what MAVSDK's examples send).
-IDLE_THRUST_NORM = 0.05
-# Take-off: rest-to-rest degree-9 segment (zero a, j, s at both ends, Assumption 1.4).
-# Its peak speed is 9 * C(8, 4) / 2**8 = 2.461 times the mean speed D / T, its peak
-# acceleration 9.372 D / T**2 (max of the second derivative of the 0,0,0,0,0,1,1,1,1,1
-# Bernstein polynomial, at u = 0.311, found by dense sampling with numpy).
-_REST_TO_REST_PEAK_V = 9 * 70 / 256
-_REST_TO_REST_PEAK_A = 9.372
-TAKEOFF_V_MAX_MPS = 1.5
-TAKEOFF_A_MAX_MPS2 = 1.5
+# BezierCurve and Trajectory stay reachable as runtime.BezierCurve / runtime.Trajectory
+# (explicit re-exports; the tests build references that way).
+from onboard.bezier import BezierCurve as BezierCurve
+from onboard.guidance import (
+    Guidance,
+    GuidanceStep,
+    LocalState,
+    SoloGuidance,
+    ThreadedGuidance,
+    UnitGuidance,
+)
+from onboard.onboard_core import (
+    IDLE_THRUST_NORM,
+    TAKEOFF_A_MAX_MPS2,
+    TAKEOFF_V_MAX_MPS,
+    CoreOutput,
+    CoreParams,
+    FlightTracker,
+    LogRecord,
+    OnboardCore,
+    Tracker,
+    TrackOutput,
+    rest_to_rest,
+    takeoff_duration_s,
+)
+from onboard.trajectory import Trajectory as Trajectory
+
+__all__ = [
+    "PREFLIGHT_DEFAULT_S",
+    "RunClock",
+    "LoopStats",
+    "Runtime",
+    "add_cli",
+    "run",
+    "Parts",
+    "load_parts",
+    "build_core",
+    "unit_guidance",
+    "load_channel_params",
+    "LocalState",
+    "Guidance",
+    "GuidanceStep",
+    "SoloGuidance",
+    "UnitGuidance",
+    "ThreadedGuidance",
+    "IDLE_THRUST_NORM",
+    "TAKEOFF_V_MAX_MPS",
+    "TAKEOFF_A_MAX_MPS2",
+    "rest_to_rest",
+    "takeoff_duration_s",
+    "LogRecord",
+    "CoreOutput",
+    "TrackOutput",
+    "Tracker",
+    "CoreParams",
+    "OnboardCore",
+    "FlightTracker",
+]
+
 PREFLIGHT_DEFAULT_S = 15.0
-
-
-def rest_to_rest(p0: np.ndarray, p1: np.ndarray, t0: float, t1: float) -> Trajectory:
-    """Degree-9 Bézier from rest at ``p0`` (time ``t0``) to rest at ``p1`` (``t1``) [m, s]."""
-    pts = np.vstack([np.tile(p0, (5, 1)), np.tile(p1, (5, 1))])
-    return Trajectory([BezierCurve(pts, t0, t1)])
-
-
-def takeoff_duration_s(distance_m: float) -> float:
-    """Shortest rest-to-rest duration [s] within the take-off speed and acceleration caps."""
-    by_v = _REST_TO_REST_PEAK_V * distance_m / TAKEOFF_V_MAX_MPS
-    by_a = math.sqrt(_REST_TO_REST_PEAK_A * distance_m / TAKEOFF_A_MAX_MPS2)
-    return max(by_v, by_a, 1.0)
-
-
-# ----------------------------------------------------------------------- the pure core
-
-
-class Guidance(Protocol):
-    """What produces the agent's reference trajectory once the mission runs (``t >= 0``).
-
-    Implemented by :class:`SoloGuidance` (fly the desired trajectory alone) and
-    :class:`UnitGuidance` (the thesis' control unit ``A_S`` or ``A_G``).
-    """
-
-    def start_point(self) -> np.ndarray:
-        """Position [m, ENU] the agent must be at when the mission starts (t = 0)."""
-
-    def step(self, t: float, local: Any, inbox: Sequence[Any]) -> GuidanceStep:
-        """Advance to ``t`` [s] with the local state and the peer messages received."""
-
-
-@dataclass(frozen=True, slots=True)
-class GuidanceStep:
-    """One guidance step: the trajectory to track (``W``, ENU, flat outputs up to snap),
-    messages to send to the peer, and what to log (events, prediction, delay estimate)."""
-
-    trajectory: Any
-    outbox: tuple[Any, ...] = ()
-    events: tuple[tuple[str, dict], ...] = ()
-    prediction: Any = None
-    delay: Any = None
-    trajectory_changed: bool = False
-
-
-@dataclass(frozen=True, slots=True)
-class LogRecord:
-    """A record for the run folder: ``topic`` of docs/run-folder.md, time ``t`` [s]."""
-
-    topic: str
-    t: float
-    fields: dict
-
-
-@dataclass(frozen=True, slots=True)
-class CoreOutput:
-    """What the shell must do after one :meth:`OnboardCore.step`.
-
-    ``setpoint`` is None when nothing may be streamed (before the autopilot is found,
-    after control was lost or taken away).  ``done`` ends the process.
-    """
-
-    commands: tuple[ap.CommandRequest, ...]
-    setpoint: ap.AttitudeTarget | None
-    outbox: tuple[Any, ...]
-    records: tuple[LogRecord, ...]
-    done: bool
-    phase: ap.Phase
-
-
-@dataclass(slots=True)
-class _Milestones:
-    """Pre-flight times [s, common base, negative before the mission] for the log."""
-
-    items: dict = field(default_factory=dict)
-    logged: bool = False
-
-
-@dataclass(frozen=True, slots=True)
-class LocalState:
-    """The agent's own estimated state, world frame: position [m, ENU], velocity [m/s],
-    acceleration [m/s^2], attitude ``q_wxyz`` (FLU -> ENU) at time ``t`` [s]."""
-
-    t: float
-    p_enu_m: np.ndarray
-    v_enu_mps: np.ndarray
-    a_enu_mps2: np.ndarray
-    q_wxyz: np.ndarray
-
-
-@dataclass(frozen=True, slots=True)
-class TrackOutput:
-    """Controller output the shell turns into SET_ATTITUDE_TARGET (ENU/FLU).
-
-    ``saturated`` / ``feasible`` come from the controller: the reference asked for more
-    tilt or thrust than the vehicle has and the command was clamped.
-    """
-
-    q_sp_wxyz: np.ndarray
-    thrust_norm: float
-    body_rates_ff_radps: np.ndarray
-    saturated: bool
-    feasible: bool
-    fields: dict
-
-
-class Tracker(Protocol):
-    """Estimation and control of one vehicle: telemetry in, attitude/thrust out."""
-
-    def observe(self, position: ap.LocalPosition | None,
-                attitude: ap.Attitude | None) -> None:
-        """Feed the latest telemetry (world frame ENU, already offset by the origin)."""
-
-    def estimate(self, t: float) -> LocalState | None:
-        """State estimate at ``t`` [s]; None until a position has arrived."""
-
-    def control(self, t: float, ref: np.ndarray, state: LocalState) -> TrackOutput:
-        """Track ``ref`` (5, 3) = position, velocity, acceleration, jerk, snap [ENU]."""
-
-
-@dataclass(frozen=True, slots=True)
-class CoreParams:
-    """Fixed parameters of :class:`OnboardCore`.
-
-    ``origin_enu_m`` (3,) offsets the autopilot's local frame into the world;
-    ``duration_s`` ends the mission (land) at ``t >= duration_s``.
-    """
-
-    supervisor: ap.SupervisorConfig
-    origin_enu_m: np.ndarray
-    duration_s: float
-
-
-class OnboardCore:
-    """The onboard loop body, deterministic over its inputs.
-
-    Parameters
-    ----------
-    params : CoreParams
-    guidance : Guidance
-        Solo follower or control unit; stepped from the mission start on.
-    tracker : Tracker
-        Filter + flatness controller.
-    t_start : float
-        Time [s] of the first step (negative: before the mission start).
-    """
-
-    def __init__(self, params: CoreParams, guidance: Guidance, tracker: Tracker,
-                 t_start: float) -> None:
-        self.params = params
-        self.guidance = guidance
-        self.tracker = tracker
-        self.sup = ap.initial_supervisor_state(t_start)
-        self._position: ap.LocalPosition | None = None
-        self._attitude: ap.Attitude | None = None
-        self._takeoff: Trajectory | None = None
-        self._hold: Trajectory | None = None
-        self._t_mission: float | None = None
-        self._inbox: list[Any] = []
-        self._last_traj: Any = None
-        self._was_saturated = False
-        self._preflight: dict[str, float] = {}
-        self._preflight_logged = False
-        self._events: list[LogRecord] = []
-        self._last_delay: Any = None
-        self.guidance_error: str | None = None  # set when the control unit raised
-        # Retry spacing of the radio, 2 tau_max as in the lockstep simulator (method.md
-        # section 8), capped by control_unit.TAU_CAP_S; None until the unit estimates.
-        self.radio_spacing_s: float | None = None
-
-    # -- helpers -------------------------------------------------------------------------
-
-    def _event(self, t: float, kind: str, **details: Any) -> None:
-        if t < 0.0:
-            # Before the mission: keep the first time of each milestone for the preflight
-            # record (the run folder starts at t = 0).
-            self._preflight.setdefault(kind, round(t, 3))
-        else:
-            self._events.append(LogRecord("/events", t, {"type": kind, "details": details}))
-
-    def _to_world(self, item: ap.Telemetry) -> ap.Telemetry:
-        if isinstance(item, ap.LocalPosition):
-            return ap.LocalPosition(item.t, item.time_boot_s, item.p_enu_m
-                                    + self.params.origin_enu_m, item.v_enu_mps)
-        return item
-
-    def _idle_setpoint(self) -> ap.AttitudeTarget:
-        q = np.array([1.0, 0.0, 0.0, 0.0])
-        if self._attitude is not None:
-            from onboard import frames
-            q = frames.quat_from_yaw(frames.yaw_from_quat(self._attitude.q_wxyz))
-        return ap.attitude_target(q, IDLE_THRUST_NORM, np.zeros(3))
-
-    # -- the step ------------------------------------------------------------------------
-
-    def step(self, t: float, telemetry: Sequence[ap.Telemetry], inbox: Sequence[Any],
-             stop_requested: bool) -> CoreOutput:
-        """Advance the agent to ``t`` [s].
-
-        Parameters
-        ----------
-        t : float
-            Now on the common time base [s] (non-decreasing).
-        telemetry : sequence of Telemetry
-            Autopilot messages received since the last step (local frame).
-        inbox : sequence
-            Decoded peer messages received since the last step.
-        stop_requested : bool
-            SIGINT/SIGTERM: land and finish.
-        """
-        self._events = []
-        self.receive(inbox)
-        telemetry = [self._to_world(item) for item in telemetry]
-        for item in telemetry:
-            if isinstance(item, ap.LocalPosition):
-                self._position = item
-            elif isinstance(item, ap.Attitude):
-                self._attitude = item
-            elif isinstance(item, ap.StatusText):
-                self._event(t, "autopilot.statustext", text=item.text, severity=item.severity)
-        stop = stop_requested or t >= self.params.duration_s or self.guidance_error is not None
-        self.sup, sup_out = ap.supervise(self.sup, t, telemetry, stop, self.params.supervisor)
-        for ev in sup_out.events:
-            self._event(t, ev.kind, detail=ev.detail)
-        self.tracker.observe(self._position, self._attitude)
-        state = self.tracker.estimate(t)
-
-        records: list[LogRecord] = []
-        outbox: tuple[Any, ...] = ()
-        setpoint: ap.AttitudeTarget | None = None
-        if self.sup.streaming:
-            if state is None or not (self.sup.in_control or self.sup.phase is ap.Phase.LANDING):
-                setpoint = self._idle_setpoint()
-            else:
-                ref, outbox, records = self._reference(t, state)
-                track = self.tracker.control(t, ref, state)
-                setpoint = ap.attitude_target(track.q_sp_wxyz, track.thrust_norm,
-                                              track.body_rates_ff_radps)
-                flagged = track.saturated or not track.feasible or setpoint.clamped
-                if flagged and not self._was_saturated:
-                    self._event(t, "setpoint_clamped", saturated=track.saturated,
-                                feasible=track.feasible, clamped=setpoint.clamped)
-                self._was_saturated = flagged
-                if t >= 0.0:
-                    records.append(LogRecord("/setpoint", t, {
-                        "q_sp": track.q_sp_wxyz, "thrust_norm": setpoint.thrust_norm,
-                        "rates_radps": track.body_rates_ff_radps, "p_ref": ref[0],
-                        "v_ref": ref[1], "a_ref": ref[2], "saturated": track.saturated,
-                        "feasible": track.feasible, "clamped": setpoint.clamped,
-                        **track.fields}))
-        if t >= 0.0 and state is not None:
-            p_meas = self._position.p_enu_m if self._position is not None else state.p_enu_m
-            v_meas = self._position.v_enu_mps if self._position is not None else state.v_enu_mps
-            records.insert(0, LogRecord("/state", t, {
-                "p": p_meas, "v": v_meas, "p_est": state.p_enu_m, "v_est": state.v_enu_mps,
-                "a_est": state.a_enu_mps2, "q": state.q_wxyz,
-                "phase": self.sup.phase.value}))
-        if t >= 0.0 and not self._preflight_logged:
-            self._preflight_logged = True
-            self._events.insert(0, LogRecord("/events", t, {"type": "preflight",
-                                                            "details": dict(self._preflight)}))
-        done = self.sup.phase in ap.TERMINAL_PHASES
-        return CoreOutput(commands=sup_out.commands, setpoint=setpoint, outbox=outbox,
-                          records=tuple(self._events + records), done=done,
-                          phase=self.sup.phase)
-
-    def _reference(self, t: float, state: LocalState
-                   ) -> tuple[np.ndarray, tuple[Any, ...], list[LogRecord]]:
-        """Reference (5, 3) for the controller: take-off, then the mission, then hold."""
-        records: list[LogRecord] = []
-        if self.sup.phase is ap.Phase.LANDING or self.guidance_error is not None:
-            if self._hold is None:
-                self._hold = Trajectory.hover(state.p_enu_m, t, t + 1.0)
-            return self._hold.flat_outputs(t), (), records
-        if self._takeoff is None:
-            start = np.asarray(self.guidance.start_point(), dtype=float)
-            distance = float(np.linalg.norm(start - state.p_enu_m))
-            # Arrive at the mission start t = 0; when OFFBOARD came too late for that,
-            # arrive as soon as the take-off caps allow and start the mission then.
-            t_arrive = max(0.0, t + takeoff_duration_s(distance))
-            if t_arrive > 0.0:
-                self._event(t, "late_start", arrive_s=t_arrive, distance_m=distance)
-            self._takeoff = rest_to_rest(state.p_enu_m, start, t, t_arrive)
-            self._t_mission = t_arrive
-            self._event(t, "takeoff", to=start, arrive_s=t_arrive)
-        if t < 0.0:
-            return self._takeoff.flat_outputs(t), (), records
-        # From t = 0 the control unit runs on the mission's clock even if the take-off is
-        # late: its requests and replies keep their schedule; the vehicle joins the unit's
-        # trajectory once it has arrived.
-        inbox, self._inbox = self._inbox, []
-        try:
-            step = self.guidance.step(t, state, inbox)
-        except Exception as exc:  # any failure of the unit ends its control, never the loop
-            # The control unit's guarantees are gone with it: brake to a hover where the
-            # vehicle is and land (the next step's supervisor call requests AUTO.LAND).
-            self.guidance_error = f"{type(exc).__name__}: {exc}"
-            self._event(t, "guidance_failed", error=self.guidance_error[:500])
-            self._hold = Trajectory.hover(state.p_enu_m, t, t + 1.0)
-            return self._hold.flat_outputs(t), (), records
-        if self._last_traj is None or step.trajectory_changed:
-            self._last_traj = step.trajectory
-            records.append(LogRecord("/trajectory", t, {"trajectory": step.trajectory}))
-        if step.delay is not None:
-            self.radio_spacing_s = max(2.0 * min(float(step.delay["tau_max_s"]), 1.0), 0.02)
-        for kind, details in step.events:
-            self._event(t, kind, **details)
-        if step.prediction is not None:
-            records.append(LogRecord("/prediction", t, {"prediction": step.prediction}))
-        if step.delay is not None and step.delay != self._last_delay:
-            self._last_delay = step.delay
-            records.append(LogRecord("/delay", t, {"delay": step.delay}))
-        ref = (self._takeoff if t < self._t_mission else step.trajectory).flat_outputs(t)
-        return ref, tuple(step.outbox), records
-
-    def receive(self, messages: Sequence[Any]) -> None:
-        """Queue received peer messages (``onboard.radio.Received``, with ``.msg`` and
-        ``.t_rx_s``) for the guidance; kept until the mission starts."""
-        self._inbox.extend(messages)
-        del self._inbox[:-256]  # bounded: a flood before the mission must not grow memory
-
 
 
 # --------------------------------------------------------------------------- the shell
@@ -643,108 +371,6 @@ def _open_radio(cfg: AgentConfig, clock: RunClock, logger: Any) -> Any:
 # ----------------------------------------------------------------------- the wiring
 
 
-def _shift_trajectory(traj: Trajectory, dt_s: float) -> Trajectory:
-    return Trajectory([BezierCurve(s.points, s.t0 + dt_s, s.t1 + dt_s) for s in traj.segments])
-
-
-class ThreadedGuidance:
-    """Runs a :class:`Guidance` in a worker thread, so that a slow step (a planning or
-    prediction event can take tens of milliseconds in Python) never stalls the 100-250 Hz
-    tracking loop.
-
-    Each loop tick submits ``(t, local, inbox)`` when the worker is idle and waits for it
-    at most ``budget_s``: a fast step (the usual case, ~1 ms) is used in the same tick; a
-    slow one is picked up at a later tick while the controller keeps tracking the last
-    trajectory.  Every finished step's outbox and events are handed out exactly once.
-    The unit runs on the times it was given, so a late result is a computation delay,
-    which the thesis' delay bound includes.  Peer messages arriving while the worker is
-    busy are queued for its next step.  The first step is always waited for.  The
-    lockstep and the tests use guidance synchronously (deterministic); only the process
-    shell wraps it.
-
-    Parameters
-    ----------
-    inner : Guidance
-    budget_s : float
-        Longest wait [s] for a step within the tick that submitted it.
-    """
-
-    def __init__(self, inner: Guidance, budget_s: float) -> None:
-        self.inner = inner
-        self.budget_s = float(budget_s)
-        self._cv = threading.Condition()
-        self._request: tuple[float, Any, list] | None = None
-        self._done: list[GuidanceStep] = []
-        self._error: BaseException | None = None
-        self._queued: list[Any] = []
-        self._last: GuidanceStep | None = None
-        self._thread: threading.Thread | None = None
-        self.late_steps = 0  # steps not finished within their tick's budget
-
-    def start_point(self) -> np.ndarray:
-        return self.inner.start_point()
-
-    def _work(self) -> None:
-        while True:
-            with self._cv:
-                while self._request is None:
-                    self._cv.wait()
-                t, local, inbox = self._request
-            try:
-                result = self.inner.step(t, local, inbox)
-            except BaseException as exc:  # re-raised in the loop thread, never swallowed
-                with self._cv:
-                    self._error, self._request = exc, None
-                    self._cv.notify_all()
-                return
-            with self._cv:
-                self._done.append(result)
-                self._request = None
-                self._cv.notify_all()
-
-    def step(self, t: float, local: Any, inbox: Sequence[Any]) -> GuidanceStep:
-        if self._thread is None:
-            self._thread = threading.Thread(target=self._work, name="guidance", daemon=True)
-            self._thread.start()
-        with self._cv:
-            self._queued.extend(inbox)
-            submitted = self._request is None and self._error is None
-            if submitted:
-                self._request, self._queued = (t, local, self._queued), []
-                self._cv.notify_all()
-                budget = None if self._last is None else self.budget_s
-                finished = self._cv.wait_for(
-                    lambda: self._request is None or self._error is not None, budget)
-                self.late_steps += not finished
-            if self._error is not None:
-                raise self._error
-            done, self._done = self._done, []
-        if not done:
-            return GuidanceStep(trajectory=self._last.trajectory)
-        self._last = done[-1]
-        if len(done) == 1:
-            return done[0]
-        return GuidanceStep(
-            trajectory=done[-1].trajectory,
-            outbox=tuple(m for d in done for m in d.outbox),
-            events=tuple(e for d in done for e in d.events),
-            prediction=done[-1].prediction, delay=done[-1].delay,
-            trajectory_changed=any(d.trajectory_changed for d in done))
-
-
-class SoloGuidance:
-    """Fly one desired trajectory alone (no peer, no radio): ``role = "solo"``."""
-
-    def __init__(self, trajectory: Any) -> None:
-        self.trajectory = trajectory
-
-    def start_point(self) -> np.ndarray:
-        return np.asarray(self.trajectory.flat_outputs(self.trajectory.t0)[0], dtype=float)
-
-    def step(self, t: float, local: Any, inbox: Sequence[Any]) -> GuidanceStep:
-        return GuidanceStep(trajectory=self.trajectory)
-
-
 def add_cli(sub: Any) -> None:
     """``giveway onboard --config FILE``: the onboard process of one agent."""
     p = sub.add_parser("onboard", help="run the onboard process of one agent (bench or flight)",
@@ -838,74 +464,6 @@ def load_parts(cfg: AgentConfig) -> Parts:
                  duration_s=duration, role_spec=spec)
 
 
-class FlightTracker:
-    """:class:`Tracker` from autopilot telemetry, the position filter and the flatness
-    controller.
-
-    Every new LOCAL_POSITION_NED (position and velocity, 30 Hz on PX4's onboard link) is
-    fused by ``onboard.estimation.PositionFilter``; between fixes the filter predicts to
-    the control step's time, so the controller sees the state of now, and the control unit
-    gets the estimate with its acceleration.  Attitude and body rates come straight from
-    ATTITUDE_QUATERNION (the autopilot's EKF already filtered them).
-
-    Parameters
-    ----------
-    vehicle : VehicleParams
-    dt_s : float
-        Control period [s] (the filter's nominal step).
-    tilt_max_deg : float
-        Tilt limit ``phi_max`` (thesis (1.8)) of the commanded thrust vector [deg]: the
-        agent's planning limit from the scenario.
-    pos_sigma_m, vel_sigma_mps : float
-        Noise of the autopilot's position [m] and velocity [m/s] estimates per axis.
-    accel_noise : float
-        Jerk noise intensity of the filter [m/s^2 per sqrt(s)]: a quadrotor changes its
-        acceleration by several m/s^2 within a second.
-    """
-
-    def __init__(self, vehicle: Any, dt_s: float, tilt_max_deg: float = 35.0,
-                 pos_sigma_m: float = 0.02, vel_sigma_mps: float = 0.05,
-                 accel_noise: float = 5.0) -> None:
-        from onboard.controller import ControllerGains, ControllerState, FlatnessController
-        from onboard.estimation import PositionFilter
-
-        self.controller = FlatnessController(vehicle, ControllerGains(control_period_s=dt_s),
-                                             tilt_max_deg=tilt_max_deg)
-        self.ctrl_state = ControllerState()
-        self.filter = PositionFilter(dt_s, accel_noise, pos_sigma_m, vel_sigma_mps)
-        self._pos: ap.LocalPosition | None = None
-        self._att: ap.Attitude | None = None
-        self.rejected = 0
-
-    def observe(self, position: ap.LocalPosition | None, attitude: ap.Attitude | None) -> None:
-        if position is not None and position is not self._pos:
-            if self.filter.t is None or position.t >= self.filter.t:
-                _, report = self.filter.update(position.t, position.p_enu_m, position.v_enu_mps)
-                self.rejected += not report.accepted
-            self._pos = position
-        self._att = attitude
-
-    def estimate(self, t: float) -> LocalState | None:
-        if self._pos is None:
-            return None
-        est = self.filter.predict(max(t, self.filter.t))
-        q = self._att.q_wxyz if self._att is not None else np.array([1.0, 0.0, 0.0, 0.0])
-        return LocalState(t=t, p_enu_m=est.p_m, v_enu_mps=est.v_mps, a_enu_mps2=est.a_mps2,
-                          q_wxyz=q)
-
-    def control(self, t: float, ref: np.ndarray, state: LocalState) -> TrackOutput:
-        from onboard.controller import VehicleEstimate
-
-        w = self._att.rates_flu_radps if self._att is not None else np.zeros(3)
-        est = VehicleEstimate(state.p_enu_m, state.v_enu_mps, state.q_wxyz, w)
-        self.ctrl_state, out = self.controller.step(t, ref, est, self.ctrl_state)
-        return TrackOutput(q_sp_wxyz=out.q_sp_wxyz, thrust_norm=out.thrust_norm,
-                           body_rates_ff_radps=out.body_rates_ff_radps,
-                           saturated=bool(out.saturated or out.tilt_limited),
-                           feasible=bool(out.feasible),
-                           fields={"thrust_n": out.thrust_n, "tilt_deg": out.tilt_deg})
-
-
 def build_core(cfg: AgentConfig, parts: Parts, t_start: float,
                threaded: bool = False) -> OnboardCore:
     """Wire guidance, tracker and supervisor for ``cfg.role``; ``threaded`` runs the
@@ -924,42 +482,6 @@ def build_core(cfg: AgentConfig, parts: Parts, t_start: float,
                         duration_s=parts.duration_s)
     tracker = FlightTracker(parts.vehicle, cfg.period_s, spec.limits.tilt_max_deg)
     return OnboardCore(params, guidance, tracker, t_start)
-
-
-class UnitGuidance:
-    """The thesis' control unit ``A_S`` or ``A_G`` (``onboard.control_unit``) as guidance.
-
-    The unit is the very object the lockstep simulator steps; this adapter only changes
-    the shapes: our :class:`LocalState` to the unit's, received datagrams without the
-    radio's ACKs (the radio consumes them), the unit's events to log records.
-    """
-
-    def __init__(self, unit: Any) -> None:
-        self.unit = unit
-
-    def start_point(self) -> np.ndarray:
-        return np.asarray(self.unit.cfg.desired.eval(0.0), dtype=float)
-
-    def step(self, t: float, local: LocalState, inbox: Sequence[Any]) -> GuidanceStep:
-        from onboard.control_unit import LocalState as UnitLocal
-        from onboard.messages import MessageKind
-
-        items = [r for r in inbox if r.msg.kind is not MessageKind.ACK]
-        out = self.unit.step(t, UnitLocal(local.p_enu_m, local.v_enu_mps), items)
-        events = tuple((str(ev.type), _plain(ev.details)) for ev in out.events)
-        tau = getattr(out.delay_estimate, "tau_max_s", None)
-        return GuidanceStep(
-            trajectory=out.trajectory, outbox=tuple(out.outbox), events=events,
-            prediction=out.prediction, delay=None if tau is None else {"tau_max_s": tau},
-            trajectory_changed=bool(out.trajectory_changed))
-
-
-def _plain(details: Any) -> dict:
-    """Event details as JSON-able values (numpy arrays to lists) for the log."""
-    if not isinstance(details, dict):
-        return {"value": str(details)}
-    return {str(k): (v.tolist() if isinstance(v, np.ndarray) else v)
-            for k, v in details.items()}
 
 
 def unit_guidance(cfg: AgentConfig, parts: Parts) -> Guidance:
@@ -996,5 +518,3 @@ def _lockstep_units(parts: Parts) -> dict:
     track_m = (scen.tracking_error_m if scen.tracking_error_m is not None
                else TRACKING_ERROR_BOUND_M)
     return build_units(scen, "event", load_channel_params(scen), track_m)
-
-

@@ -121,6 +121,10 @@ class GiveWayPlanner(Protocol):
     def keep_separation(self, t0: float, traj: Any, desired: Any, other: Any, s_lo_m: float,
                         s_hi_m: float, horizon_s: float) -> Any: ...
 
+    def rejoin(self, t0: float, traj: Any, desired: Any, reactive: bool = False) -> Any: ...
+
+    def brake(self, t0: float, traj: Any) -> Any: ...
+
 
 class StandOnPlanner(Protocol):
     """The planning unit T as the stand-on uses it: join a new desired path from ``traj``."""
@@ -573,10 +577,17 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
             # an escape) by a plain join, s_max being restored on the way.
             cand = cfg.planner.keep_separation(t, traj, cfg.desired, w_s, lo, hi, h)
             if cand is None:
-                cand = cfg.planner.rejoin(t, traj, cfg.desired)
+                cand = cfg.planner.rejoin(t, traj, cfg.desired, reactive=True)
             if cand is not None and _safe_now(cfg, sample, answer_s, t, cand):
                 traj, mode = cand, "desired"
                 events.append(Event(t, EventType.RETURN, {}))
+            elif mode == "reactive":
+                # No way back yet (too far or too fast): stop escaping once data says it is
+                # safe to, so that the way back stays short.
+                cand = cfg.planner.brake(t, traj)
+                if cand is not None and _safe_now(cfg, sample, answer_s, t, cand):
+                    traj, mode = cand, "proactive"
+                    events.append(Event(t, EventType.PROACTIVE, {"cause": "end_escape"}))
         elif not _band_ok(cfg, traj, w_s, t, t + h):
             cand = cfg.planner.keep_separation(t, traj, cfg.desired, w_s, lo, hi, h)
             if cand is not None and _safe_now(cfg, sample, answer_s, t, cand):
@@ -748,23 +759,33 @@ class PlanningT:
         res = plan(task, self.limits)
         return traj.splice(res.trajectory) if res.feasible else None
 
-    def rejoin(self, t0: float, traj: Any, desired: Any) -> Any:
+    def brake(self, t0: float, traj: Any) -> Any:
+        """Brake to hover from ``traj``'s state at ``t0`` (``BrakeToHover``), or ``None``."""
+        from onboard.planning import BrakeToHover, plan
+
+        if float(np.linalg.norm(traj.eval(t0, 1))) < 0.05:
+            return None  # already at rest
+        res = plan(BrakeToHover(traj.flat_outputs(t0), t0), self.limits)
+        return traj.splice(res.trajectory) if res.feasible else None
+
+    def rejoin(self, t0: float, traj: Any, desired: Any, reactive: bool = False) -> Any:
         """Join ``desired`` at its first breakpoint at least ``join_min_s`` ahead that keeps
-        the limits; if none does from the current state (large jerk or snap make long joins
+        the limits (the reactive speed cap if ``reactive``: a give-way coming back from an
+        escape); if none does from the current state (large jerk or snap make long joins
         swing out), brake to hover first (``BrakeToHover``) and join from rest. ``None`` if
         neither works."""
         from onboard.planning import BrakeToHover, plan
 
-        new = self._join(t0, traj, desired)
+        new = self._join(t0, traj, desired, reactive)
         if new is not None:
             return new
         res = plan(BrakeToHover(traj.flat_outputs(t0), t0), self.limits)
         if not res.feasible:
             return None
         braked = traj.splice(res.trajectory)
-        return self._join(res.trajectory.t1, braked, desired)
+        return self._join(res.trajectory.t1, braked, desired, reactive)
 
-    def _join(self, t0: float, traj: Any, desired: Any) -> Any:
+    def _join(self, t0: float, traj: Any, desired: Any, reactive: bool) -> Any:
         from onboard.planning import check_limits, segment_from_derivatives
         from onboard.trajectory import Trajectory
 
@@ -776,7 +797,7 @@ class PlanningT:
             seg = segment_from_derivatives(start, desired.flat_outputs(tj), t0, tj)
             tail = desired.split(tj)[1].segments if desired.t0 < tj < desired.t1 else ()
             new = Trajectory((seg,) + tuple(tail))
-            if check_limits(new, self.limits, t0, tj).ok:
+            if check_limits(new, self.limits, t0, tj, reactive).ok:
                 return traj.splice(new)
         return None
 

@@ -34,6 +34,7 @@ from typing import Protocol
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from onboard.mavlink_signing import VerifyFirstMAVLink, signing_timestamp
 from onboard.mavlink_translate import (
     ATTITUDE_MASK_YAW_RATE_FF,
     AUTOPILOT_COMPID,
@@ -114,8 +115,6 @@ __all__ = [
     "AutopilotLink",
 ]
 
-# Seconds between 1970-01-01 and 2015-01-01, the MAVLink 2 signing epoch.
-_SIGNING_EPOCH_UNIX_S = 1420070400.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -307,7 +306,8 @@ class AutopilotLink:
         and only listens to the autopilot (compid 1) of that system.
     signing_key : bytes, optional
         32-byte MAVLink 2 signing key: outgoing frames are signed (PX4 with signing
-        enabled ignores unsigned commands).
+        enabled ignores unsigned commands) and incoming frames must carry a valid signature
+        (checked by :class:`onboard.mavlink_signing.VerifyFirstMAVLink`).
 
     Nothing is opened in ``__init__``; call :meth:`open`.
     """
@@ -322,7 +322,7 @@ class AutopilotLink:
         self._signing_key = signing_key
         self._sink = _Sink()
         self._tx = mavlink.MAVLink(self._sink, srcSystem=sysid, srcComponent=COMPANION_COMPID)
-        self._rx = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=COMPANION_COMPID)
+        self._rx = VerifyFirstMAVLink(None, srcSystem=sysid, srcComponent=COMPANION_COMPID)
         self._rx.robust_parsing = True
         self._transport: _Transport | None = None
         self.counters = LinkCounters()
@@ -339,7 +339,13 @@ class AutopilotLink:
             self._tx.signing.secret_key = self._signing_key
             self._tx.signing.sign_outgoing = True
             self._tx.signing.link_id = 0
-            self._tx.signing.timestamp = int((unix_time_s - _SIGNING_EPOCH_UNIX_S) * 1e5)
+            self._tx.signing.timestamp = signing_timestamp(unix_time_s)
+            # With a key, telemetry must authenticate too (PX4 signs everything it sends
+            # once signing is set up): unsigned or forged frames are dropped as malformed,
+            # so a spoofed HEARTBEAT cannot fake a mode change or keep a dead link alive.
+            self._rx.signing.secret_key = self._signing_key
+            self._rx.signing.timestamp = self._tx.signing.timestamp
+            self._rx.signing.allow_unsigned_callback = None
 
     def fileno(self) -> int:
         if self._transport is None:

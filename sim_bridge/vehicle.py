@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import math
 import select
 import signal
@@ -35,6 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from onboard.mavlink_signing import signature_ok, signing_timestamp
 from onboard.vehicle_params import load_vehicle
 from sim_bridge.mavlink_io import GeoOrigin, split_frames
 from sim_bridge.px4_vehicle import UNSIGNED_ALLOWED_MSG_IDS, Px4Vehicle
@@ -56,7 +56,6 @@ __all__ = [
     "main",
 ]
 
-_SIGNING_EPOCH_UNIX_S = 1420070400  # 2015-01-01, origin of MAVLink 2 signing timestamps
 _TRUTH_RATE_HZ = 50.0
 _MAX_PEERS = 8  # clients remembered; the oldest is forgotten first
 _MAX_CATCH_UP_S = 0.1  # at most this much vehicle time per loop turn, so input is served
@@ -167,7 +166,7 @@ class MavlinkShell:
             sg.secret_key = signing_key
             sg.sign_outgoing = True
             sg.link_id = 0
-            sg.timestamp = int((time.time() - _SIGNING_EPOCH_UNIX_S) * 1e5)
+            sg.timestamp = signing_timestamp(time.time())
             if require_signing:
                 sg.allow_unsigned_callback = _allow_unsigned_px4
             else:
@@ -239,7 +238,7 @@ class MavlinkShell:
         for frame in frames:
             c.frames += 1
             signed = frame[0] == 0xFD and frame[2] & 0x01
-            if signed and key is not None and not _signature_ok(key, frame):
+            if signed and key is not None and not signature_ok(key, frame):
                 # Checked before pymavlink sees it: pymavlink records a frame's timestamp
                 # before verifying its signature, so a forged frame with a future timestamp
                 # would make every genuine frame after it look like a replay.
@@ -323,11 +322,6 @@ class MavlinkShell:
         """Run turns until ``should_stop()``."""
         while not should_stop():
             self.turn()
-
-
-def _signature_ok(key: bytes, frame: bytearray) -> bool:
-    """MAVLink 2 signature check: the last 6 bytes are SHA-256(key || frame[:-6])[:6]."""
-    return hashlib.sha256(key + bytes(frame[:-6])).digest()[:6] == bytes(frame[-6:])
 
 
 def _allow_unsigned_px4(_mav: object, msg_id: int) -> bool:

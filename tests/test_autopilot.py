@@ -17,6 +17,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from scipy.spatial.transform import Rotation
 
 from onboard import autopilot as ap
+from onboard.mavlink_signing import signing_timestamp
 
 # Float round-off of a handful of products of unit quaternions (double precision).
 QUAT_TOL = 1e-12
@@ -306,12 +307,16 @@ def _free_udp_port():
 class Px4Endpoint:
     """A bare pymavlink endpoint speaking as an autopilot (sysid 1, compid 1)."""
 
-    def __init__(self, port, sysid=1, compid=1):
+    def __init__(self, port, sysid=1, compid=1, key=None):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.sock.settimeout(1.0)
         self.dest = ("127.0.0.1", port)
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        if key is not None:  # as PX4 with signing set up: every frame it sends is signed
+            self.mav.signing.secret_key = key
+            self.mav.signing.sign_outgoing = True
+            self.mav.signing.timestamp = signing_timestamp(time.time())
 
     def send(self, msg):
         self.sock.sendto(msg.pack(self.mav), self.dest)
@@ -383,10 +388,10 @@ def test_signed_link_produces_frames_a_keyed_receiver_accepts():
     port = _free_udp_port()
     link = ap.AutopilotLink(f"udp://127.0.0.1:{port}", sysid=3, signing_key=key)
     link.open(time.time())
-    peer = Px4Endpoint(port, sysid=3)
+    peer = Px4Endpoint(port, sysid=3, key=key)
     try:
         peer.send(peer.mav.heartbeat_encode(2, 12, 1, 0, 3))
-        _poll_until(link, lambda g: len(g) >= 1)
+        assert _poll_until(link, lambda g: len(g) >= 1)
         link.send_heartbeat()
         data, _ = peer.sock.recvfrom(65535)
         assert data[2] & mavlink.MAVLINK_IFLAG_SIGNED
@@ -397,6 +402,44 @@ def test_signed_link_produces_frames_a_keyed_receiver_accepts():
     finally:
         link.close()
         peer.sock.close()
+
+
+def test_signed_link_accepts_only_authentic_fresh_telemetry():
+    # With a key, telemetry must authenticate: unsigned and wrongly keyed frames are
+    # dropped, a replayed frame is refused, and a forged frame with a far-future timestamp
+    # must not lock out the genuine autopilot (pymavlink 2.4.50 records the timestamp
+    # before checking the signature; onboard.mavlink_signing checks first).
+    key = bytes(range(1, 33))
+    port = _free_udp_port()
+    link = ap.AutopilotLink(f"udp://127.0.0.1:{port}", sysid=3, signing_key=key)
+    link.open(time.time())
+    genuine = Px4Endpoint(port, sysid=3, key=key)
+    forger = Px4Endpoint(port, sysid=3, key=bytes(32 * [7]))
+    unsigned = Px4Endpoint(port, sysid=3)
+    try:
+        def heartbeat(ep, mode):
+            return ep.mav.heartbeat_encode(2, 12, 129, mode, 4).pack(ep.mav)
+
+        def modes():
+            got = _poll_until(link, lambda g: False, timeout=0.3)
+            return [g.custom_mode for g in got if isinstance(g, ap.AutopilotHeartbeat)]
+
+        unsigned.sock.sendto(heartbeat(unsigned, POSCTL), unsigned.dest)
+        forger.mav.signing.timestamp += 10**12  # far future, wrong key
+        forger.sock.sendto(heartbeat(forger, POSCTL), forger.dest)
+        assert modes() == []
+        first = heartbeat(genuine, OFFBOARD)
+        genuine.sock.sendto(first, genuine.dest)
+        assert modes() == [OFFBOARD]  # not locked out by the forged future timestamp
+        genuine.sock.sendto(first, genuine.dest)  # the same frame again: a replay
+        assert modes() == []
+        genuine.sock.sendto(heartbeat(genuine, LOITER), genuine.dest)
+        assert modes() == [LOITER]
+        assert link.counters.malformed_in >= 3
+    finally:
+        link.close()
+        for ep in (genuine, forger, unsigned):
+            ep.sock.close()
 
 
 @pytest.mark.parametrize("url", ["tcp://x:1", "udp://:0", "udp://:99999", "udpout://:14540",

@@ -20,7 +20,7 @@ from offboard.scenarios import apply_overrides, load_scenario
 from sim_bridge.lockstep import run
 
 #: Runs in CI; GIVEWAY_CAMPAIGN_RUNS overrides (benchmarks/bench_lockstep.py runs 1,000).
-N_RUNS = int(os.environ.get("GIVEWAY_CAMPAIGN_RUNS", "100"))
+N_RUNS = int(os.environ.get("GIVEWAY_CAMPAIGN_RUNS", "200"))
 DURATION_S = 10.0
 CONTROL_HZ = 25
 

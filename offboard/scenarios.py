@@ -499,8 +499,11 @@ TOP_LEVEL = {"name", "kind", "description", "seed", "duration_s", "physics_hz", 
              "tracking_error_m", "campaign"}
 
 
-def scenario_from_dict(raw: Mapping[str, Any]) -> Scenario:
+def scenario_from_dict(raw: Mapping[str, Any], *, check_campaign: bool = True) -> Scenario:
     """Validate a scenario table (as read from TOML) and build the :class:`Scenario`.
+
+    ``check_campaign=False`` takes the ``[campaign]`` ranges as given (their own checks,
+    every end applied and validated, cost one validation per end).
 
     Raises
     ------
@@ -559,7 +562,11 @@ def scenario_from_dict(raw: Mapping[str, Any]) -> Scenario:
         campaign={},
         raw=d,
     )
-    ranges = _campaign(_table(d, "campaign", "", {}), scen)
+    table = _table(d, "campaign", "", {})
+    if check_campaign:
+        ranges = _campaign(table, scen)
+    else:
+        ranges = {k: (float(v[0]), float(v[1])) for k, v in table.items()}
     return dataclasses.replace(scen, campaign=ranges)
 
 
@@ -648,6 +655,7 @@ def apply_overrides(scenario: Scenario, overrides: Mapping[str, Any], *,
     overrides : Mapping[str, Any]
         ``{"dotted.path": value}``; list entries by index (``"standon.changes.0.t_s"``,
         ``"wind.mean_mps.0"``). New leaves may be added to existing tables (defaults).
+        The ``[campaign]`` ranges are re-validated only if an override touches them.
     """
     raw = copy.deepcopy(dict(scenario.raw))
     for key, value in overrides.items():
@@ -658,7 +666,10 @@ def apply_overrides(scenario: Scenario, overrides: Mapping[str, Any], *,
         _set_dotted(raw, key, value)
     if not _check_campaign:
         raw.pop("campaign", None)
-    return scenario_from_dict(raw)
+    # The campaign ranges were validated with the scenario; re-checking every end on every
+    # sample would cost ten validations per sample. They are re-checked only when changed.
+    touched = any(str(k).split(".")[0] == "campaign" for k in overrides)
+    return scenario_from_dict(raw, check_campaign=touched)
 
 
 def campaign_ranges(scenario: Scenario) -> dict[str, tuple[float, float]]:

@@ -20,8 +20,9 @@ SHIPPED = ["formation", "relay", "study_delay", "study_infeasible", "study_loss"
 
 
 def test_all_shipped_scenarios_load_and_their_campaign_ends_are_valid():
-    assert shipped_scenarios() == SHIPPED
-    for name in SHIPPED:
+    # Other slices may ship scenarios too (e.g. the bench's acceptance mission): all load.
+    assert set(SHIPPED) <= set(shipped_scenarios())
+    for name in shipped_scenarios():
         s = load_scenario(name)
         assert s.name == name
         assert s.separation.s_min_m < s.separation.s_max_m

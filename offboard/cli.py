@@ -20,6 +20,7 @@ SUBCOMMANDS: dict[str, str] = {
     "bench": "offboard.bench",
     "sim": "sim_bridge.lockstep",
     "analyze": "offboard.analysis",
+    "accept": "offboard.acceptance",
     "campaign": "offboard.campaign",
     "calibrate": "calibration.cli",
     "onboard": "onboard.runtime",

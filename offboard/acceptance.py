@@ -1,0 +1,156 @@
+"""The acceptance mission's pass criterion, read from a run folder alone.
+
+One mission (``scenarios/acceptance.toml``: the stand-on swerves onto the give-way's line)
+and one criterion, applied to whatever shell flew it: the lockstep simulator, the MAVLink
+bench, or a pair of real aircraft whose two onboard run folders were gathered into one.
+Because the criterion only reads ``summary.json`` and the MCAP logs (through
+:func:`offboard.analysis.analyze`, which recomputes every figure from the logs), a pass on
+the bench and a pass in flight mean the same thing.
+
+The criterion (each item a :class:`Criterion` in the report):
+
+1. ``logs_complete`` -- both agents' logs read to the end (no lost chunk);
+2. ``summary_consistent`` -- the summary the shell wrote agrees with the logs;
+3. ``s_min_kept`` -- ``s(t) >= s_min`` at every logged step (thesis (1.1), never relaxed);
+4. ``s_max_kept`` -- ``s(t) <= s_max`` at every logged step ((1.2): the mission is built so
+   that it is physically possible);
+5. ``method_exercised`` -- the give-way changed its trajectory at least once (proactive or
+   reactive): a run where nothing had to happen proves nothing;
+6. ``few_messages`` -- the give-way's requests are at most ``max_request_share`` of what a
+   10 Hz periodic scheme would send over the mission (constraint (C2));
+7. ``tracking_within_bound`` -- the tracking error stays below the bound the prediction
+   unit's margin assumes (:data:`onboard.controller.TRACKING_ERROR_BOUND_M`).
+
+``giveway accept RUN_DIR`` prints the table and exits 0 on a pass, 1 on a fail.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from onboard.controller import TRACKING_ERROR_BOUND_M
+
+PERIODIC_RATE_HZ = 10.0
+"""The periodic baseline of issue 5 (requests at 10 Hz)."""
+
+MAX_REQUEST_SHARE = 0.25
+"""Requests allowed, as a share of the periodic baseline's count. The 60-s relay measured
+7.5 % (benchmarks/bench_lockstep.py); the acceptance mission packs its conflict into 22 s,
+so it gets headroom, while a scheme that asked at every control step would fail by 40x."""
+
+CHANGE_EVENTS = ("proactive_change", "reactive_change")
+
+
+@dataclass(frozen=True, slots=True)
+class Criterion:
+    """One line of the verdict: ``value`` against ``limit`` (units in ``name``/``detail``)."""
+
+    name: str
+    ok: bool
+    value: float | int | str
+    limit: float | int | str
+    detail: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class AcceptanceReport:
+    run_dir: str
+    criteria: tuple[Criterion, ...]
+
+    @property
+    def passed(self) -> bool:
+        return all(c.ok for c in self.criteria)
+
+    def table(self) -> str:
+        rows = [f"{'criterion':<24} {'ok':<4} {'value':>14}  limit"]
+        for c in self.criteria:
+            value = f"{c.value:.4g}" if isinstance(c.value, float) else str(c.value)
+            rows.append(f"{c.name:<24} {'yes' if c.ok else 'NO':<4} {value:>14}  {c.limit}"
+                        + (f"  ({c.detail})" if c.detail else ""))
+        rows.append(f"verdict: {'PASS' if self.passed else 'FAIL'}")
+        return "\n".join(rows)
+
+
+def check_run(run_dir: str | Path, *, tracking_bound_m: float = TRACKING_ERROR_BOUND_M,
+              max_request_share: float = MAX_REQUEST_SHARE) -> AcceptanceReport:
+    """Apply the acceptance criterion to a run folder.
+
+    Parameters
+    ----------
+    run_dir : path
+        A run folder (``summary.json``, ``stand_on.mcap``, ``give_way.mcap``).
+    tracking_bound_m : float
+        Largest tracking error accepted [m].
+    max_request_share : float
+        Largest ratio of the give-way's requests to the periodic baseline's count.
+
+    Raises
+    ------
+    FileNotFoundError, ValueError
+        The folder is not a run folder (named in the message).
+    """
+    from offboard.analysis import analyze
+
+    metrics = analyze(run_dir)
+    crit: list[Criterion] = []
+    incomplete = [name for name, loss in metrics.losses.items() if not loss.get("complete")]
+    crit.append(Criterion("logs_complete", not incomplete and len(metrics.losses) == 2,
+                          len(metrics.losses) - len(incomplete), 2,
+                          "lost: " + ", ".join(incomplete) if incomplete else ""))
+    bad = [c.name for c in metrics.checks if not c.ok]
+    crit.append(Criterion("summary_consistent", metrics.summary_consistent and bool(
+        metrics.checks), len(metrics.checks) - len(bad), len(metrics.checks), ", ".join(bad)))
+    sep = metrics.separation
+    if sep is None:
+        crit.append(Criterion("s_min_kept", False, "missing", 0, "; ".join(metrics.notes)))
+        crit.append(Criterion("s_max_kept", False, "missing", 0, "; ".join(metrics.notes)))
+    else:
+        crit.append(Criterion("s_min_kept", sep["violations_min"] == 0, sep["violations_min"],
+                              0, f"min separation {sep['min_separation_m']:.3f} m, "
+                                 f"s_min {sep['s_min_m']} m"))
+        crit.append(Criterion("s_max_kept", sep["violations_max"] == 0, sep["violations_max"],
+                              0, f"max separation {sep['max_separation_m']:.3f} m, "
+                                 f"s_max {sep['s_max_m']} m"))
+    by_type = (metrics.events or {}).get("by_type", {})
+    changes = sum(int(by_type.get(k, 0)) for k in CHANGE_EVENTS)
+    crit.append(Criterion("method_exercised", changes >= 1, changes, ">= 1",
+                          "proactive + reactive trajectory changes"))
+    msgs = metrics.messages or {}
+    requests = int(msgs.get("by_direction_kind", {}).get("tx", {}).get("request", 0))
+    duration = _duration(metrics)
+    allowed = max_request_share * PERIODIC_RATE_HZ * duration
+    crit.append(Criterion("few_messages", requests <= allowed, requests, round(allowed, 1),
+                          f"give-way requests vs {max_request_share:.0%} of "
+                          f"{PERIODIC_RATE_HZ:g} Hz over {duration:.1f} s"))
+    tracking = (metrics.tracking or {}).get("max_tracking_error_m")
+    crit.append(Criterion("tracking_within_bound",
+                          tracking is not None and tracking <= tracking_bound_m,
+                          float(tracking) if tracking is not None else "missing",
+                          tracking_bound_m, "m, onboard.controller.TRACKING_ERROR_BOUND_M"))
+    return AcceptanceReport(str(run_dir), tuple(crit))
+
+
+def _duration(metrics) -> float:
+    """Mission span covered by the separation series [s]."""
+    sep = metrics.separation or {}
+    t = sep.get("series", {}).get("t_s")
+    return float(t[-1] - t[0]) if t is not None and len(t) else 0.0
+
+
+def add_cli(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("accept", help="apply the acceptance mission's pass criterion to a run")
+    p.add_argument("run_dir", type=Path, metavar="RUN_DIR")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        report = check_run(args.run_dir)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"giveway accept: {exc}", file=sys.stderr)
+        return 2
+    print(report.table())
+    return 0 if report.passed else 1

@@ -29,17 +29,9 @@ SUBCOMMANDS: dict[str, str] = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="giveway",
-        description=(
-            "Event-based stand-on/give-way control of two quadrotors over an unreliable "
-            "radio link: lockstep simulation, MAVLink bench runs, flight, analysis."
-        ),
-    )
-    parser.add_argument("--version", action="version", version=f"giveway {__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name, module_name in SUBCOMMANDS.items():
+def add_subcommands(sub: argparse._SubParsersAction, table: dict[str, str]) -> None:
+    """Let each module of ``table`` (name -> module) add its subcommand to ``sub``."""
+    for name, module_name in table.items():
         try:
             module = importlib.import_module(module_name)
         except ModuleNotFoundError as exc:
@@ -53,6 +45,19 @@ def build_parser() -> argparse.ArgumentParser:
             # The table is what --help and the docs promise: a module that registers under
             # another name would silently break scripts that call the documented one.
             raise RuntimeError(f"{module_name}.add_cli did not add the '{name}' subcommand")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="giveway",
+        description=(
+            "Event-based stand-on/give-way control of two quadrotors over an unreliable "
+            "radio link: lockstep simulation, MAVLink bench runs, flight, analysis."
+        ),
+    )
+    parser.add_argument("--version", action="version", version=f"giveway {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    add_subcommands(sub, SUBCOMMANDS)
     return parser
 
 

@@ -53,7 +53,6 @@ __all__ = [
 ]
 
 _ABS_TOL_DT = 1e-9  # durations within this of a whole number of steps count as whole [s]
-_ZERO13 = [0.0] * 13
 
 
 def _frozen_array(name: str, value: ArrayLike, shape: tuple[int, ...]) -> NDArray[np.float64]:
@@ -299,6 +298,7 @@ class Quadrotor:
         self._lever = float(params.lever_m)
         self._kappa = float(params.k_m / params.k_eta)
         self._mass = float(params.mass_kg)
+        self._weight = self._mass * GRAVITY_MPS2
         self._inertia = tuple(float(j) for j in params.inertia_kgm2)
         self._drag = tuple(float(c) for c in params.drag_n_per_mps)
         self._inv_tau = 1.0 / float(params.tau_m_s)
@@ -342,53 +342,87 @@ class Quadrotor:
         if state.crashed or n == 0:
             return state
         p = self.params
-        x = _to_list(state)
+        n_lo, n_hi = p.rotor_min_radps, p.rotor_max_radps
+        rotor_fixed = None
+        if isinstance(command, RotorCommand):
+            rotor_fixed = [min(max(c, n_lo), n_hi) for c in command.rotor_radps.tolist()]
+        elif not isinstance(command, AttitudeCommand):
+            raise TypeError(f"command must be RotorCommand or AttitudeCommand, got {command!r}")
+        px, py, pz = state.p_m.tolist()
+        vx, vy, vz = state.v_mps.tolist()
+        qw, qx, qy, qz = state.q_wxyz.tolist()
+        wx, wy, wz = state.w_radps.tolist()
+        n1, n2, n3, n4 = (min(max(v, n_lo), n_hi) for v in state.rotor_radps.tolist())
         on_ground = state.on_ground
         crashed = False
         dt = self.dt_s
         h = 0.5 * dt
-        e_half, e_full = self._e_half, self._e_full
-        n_lo, n_hi = p.rotor_min_radps, p.rotor_max_radps
-        rotor_fixed = None
-        if isinstance(command, RotorCommand):
-            rotor_fixed = [min(max(float(c), n_lo), n_hi) for c in command.rotor_radps]
-        elif not isinstance(command, AttitudeCommand):
-            raise TypeError(f"command must be RotorCommand or AttitudeCommand, got {command!r}")
-        x[13:17] = [min(max(v, n_lo), n_hi) for v in x[13:17]]
-        g, wrench = self._g, self._wrench
-        r13 = range(13)
         c = dt / 6.0
+        e_half, e_full = self._e_half, self._e_full
+        rates, wrench = self._rates, self._wrench
+        wind = self.wind
         w_air = (0.0, 0.0, 0.0)
+        # The wrench of the rotor speeds at the start of a step is the one of the exact lag
+        # solution at the end of the previous step: computed once, carried over.
+        w0 = wrench(n1, n2, n3, n4)
         for k in range(n):
-            u = rotor_fixed if rotor_fixed is not None else self._rotor_cmd(x, command)
-            if self.wind is not None:
-                w_air = self._air(t + k * dt, x)
-            n0 = x[13:17]
-            u1, u2, u3, u4 = u
-            d1, d2, d3, d4 = n0[0] - u1, n0[1] - u2, n0[2] - u3, n0[3] - u4
-            n_full = [u1 + d1 * e_full, u2 + d2 * e_full, u3 + d3 * e_full, u4 + d4 * e_full]
-            w_half = wrench((u1 + d1 * e_half, u2 + d2 * e_half, u3 + d3 * e_half,
-                             u4 + d4 * e_half))
-            k1 = g(x, _ZERO13, 0.0, wrench(n0), w_air)
-            k2 = g(x, k1, h, w_half, w_air)
-            k3 = g(x, k2, h, w_half, w_air)
-            k4 = g(x, k3, dt, wrench(n_full), w_air)
-            x = [x[i] + c * (k1[i] + 2.0 * (k2[i] + k3[i]) + k4[i]) for i in r13]
-            qn = 1.0 / math.sqrt(x[6] * x[6] + x[7] * x[7] + x[8] * x[8] + x[9] * x[9])
-            x[6] *= qn
-            x[7] *= qn
-            x[8] *= qn
-            x[9] *= qn
+            if rotor_fixed is not None:
+                u1, u2, u3, u4 = rotor_fixed
+            else:
+                u1, u2, u3, u4 = self._rotor_cmd(
+                    [px, py, pz, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, n1, n2, n3, n4],
+                    command)
+            if wind is not None:
+                w_air = self._air(t + k * dt, [px, py, pz])
+            d1, d2, d3, d4 = n1 - u1, n2 - u2, n3 - u3, n4 - u4
+            n1, n2, n3, n4 = (u1 + d1 * e_full, u2 + d2 * e_full, u3 + d3 * e_full,
+                              u4 + d4 * e_full)
+            w_half = wrench(u1 + d1 * e_half, u2 + d2 * e_half, u3 + d3 * e_half,
+                            u4 + d4 * e_half)
+            w_full = wrench(n1, n2, n3, n4)
+            # Classic RK4 on (p, v, q, w); a stage's position rate is its velocity.
+            a1 = rates(vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, w0, w_air)
+            s2 = (vx + h * a1[0], vy + h * a1[1], vz + h * a1[2], qw + h * a1[3],
+                  qx + h * a1[4], qy + h * a1[5], qz + h * a1[6], wx + h * a1[7],
+                  wy + h * a1[8], wz + h * a1[9])
+            a2 = rates(*s2, w_half, w_air)
+            s3 = (vx + h * a2[0], vy + h * a2[1], vz + h * a2[2], qw + h * a2[3],
+                  qx + h * a2[4], qy + h * a2[5], qz + h * a2[6], wx + h * a2[7],
+                  wy + h * a2[8], wz + h * a2[9])
+            a3 = rates(*s3, w_half, w_air)
+            s4 = (vx + dt * a3[0], vy + dt * a3[1], vz + dt * a3[2], qw + dt * a3[3],
+                  qx + dt * a3[4], qy + dt * a3[5], qz + dt * a3[6], wx + dt * a3[7],
+                  wy + dt * a3[8], wz + dt * a3[9])
+            a4 = rates(*s4, w_full, w_air)
+            px += c * (vx + 2.0 * (s2[0] + s3[0]) + s4[0])
+            py += c * (vy + 2.0 * (s2[1] + s3[1]) + s4[1])
+            pz += c * (vz + 2.0 * (s2[2] + s3[2]) + s4[2])
+            vx += c * (a1[0] + 2.0 * (a2[0] + a3[0]) + a4[0])
+            vy += c * (a1[1] + 2.0 * (a2[1] + a3[1]) + a4[1])
+            vz += c * (a1[2] + 2.0 * (a2[2] + a3[2]) + a4[2])
+            qw += c * (a1[3] + 2.0 * (a2[3] + a3[3]) + a4[3])
+            qx += c * (a1[4] + 2.0 * (a2[4] + a3[4]) + a4[4])
+            qy += c * (a1[5] + 2.0 * (a2[5] + a3[5]) + a4[5])
+            qz += c * (a1[6] + 2.0 * (a2[6] + a3[6]) + a4[6])
+            wx += c * (a1[7] + 2.0 * (a2[7] + a3[7]) + a4[7])
+            wy += c * (a1[8] + 2.0 * (a2[8] + a3[8]) + a4[8])
+            wz += c * (a1[9] + 2.0 * (a2[9] + a3[9]) + a4[9])
+            qn = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+            qw, qx, qy, qz = qw * qn, qx * qn, qy * qn, qz * qn
             # The exact lag solution lies between n0 and u, both within the limits.
-            x.extend(n_full)
-            if x[2] <= 0.0:
+            w0 = w_full
+            if pz <= 0.0:
+                x = [px, py, pz, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, n1, n2, n3, n4]
                 crashed = self._touch_down(x, on_ground)
                 on_ground = True
+                (px, py, pz, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, n1, n2, n3, n4) = x
+                w0 = wrench(n1, n2, n3, n4)
                 if crashed:
                     break
             else:
                 on_ground = False
-        return _from_list(x, crashed, on_ground)
+        return _from_list([px, py, pz, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, n1, n2, n3, n4],
+                          crashed, on_ground)
 
     def _touch_down(self, x: list[float], was_on_ground: bool) -> bool:
         """Put the vehicle on the ground plane; True if this touchdown is a crash."""
@@ -409,32 +443,30 @@ class Quadrotor:
             x[13:17] = [self.params.rotor_min_radps] * 4
         return crashed
 
-    def _wrench(self, rotor: list[float]) -> tuple[float, float, float, float]:
+    def _wrench(self, n1: float, n2: float, n3: float,
+                n4: float) -> tuple[float, float, float, float]:
         """Collective thrust [N] and body torque [N m] of rotor speeds (allocation, FLU)."""
         k_eta = self._k_eta
-        n1, n2, n3, n4 = rotor
         f1, f2, f3, f4 = k_eta * n1 * n1, k_eta * n2 * n2, k_eta * n3 * n3, k_eta * n4 * n4
         d = self._lever
         return (f1 + f2 + f3 + f4, d * (-f1 + f2 + f3 - f4), d * (-f1 + f2 - f3 + f4),
                 self._kappa * (-f1 - f2 + f3 + f4))
 
-    def _g(self, x: list[float], k: list[float], h: float,
-           wrench: tuple[float, float, float, float],
-           w_air: tuple[float, float, float]) -> list[float]:
-        """Rigid-body right-hand side (13 states p, v, q, w) at the RK4 stage ``x + h k``.
+    def _rates(self, vx: float, vy: float, vz: float, qw: float, qx: float, qy: float,
+               qz: float, wx: float, wy: float, wz: float,
+               wrench: tuple[float, float, float, float],
+               w_air: tuple[float, float, float]) -> tuple[float, ...]:
+        """Rigid-body right-hand side without the position rate (which is ``v``).
 
-        Plain floats, the stage formed while unpacking: this is the hot path.
+        Returns the 10 rates ``(dv (3), dq (4), dw (3))`` at one RK4 stage. Plain floats
+        in and out, no containers built but the result: this is the hot path.
         """
-        vx, vy, vz = x[3] + h * k[3], x[4] + h * k[4], x[5] + h * k[5]
-        qw, qx, qy, qz = x[6] + h * k[6], x[7] + h * k[7], x[8] + h * k[8], x[9] + h * k[9]
-        wx, wy, wz = x[10] + h * k[10], x[11] + h * k[11], x[12] + h * k[12]
         thrust, tx, ty, tz = wrench
         # Rotation matrix entries; the third column is the body z axis in the world.
         r02 = 2.0 * (qx * qz + qw * qy)
         r12 = 2.0 * (qy * qz - qw * qx)
         r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
-        m = self._mass
-        fx, fy, fz = thrust * r02, thrust * r12, thrust * r22 - m * GRAVITY_MPS2
+        fx, fy, fz = thrust * r02, thrust * r12, thrust * r22 - self._weight
         k = self._wind_k
         if k > 0.0:
             fx += k * (w_air[0] - vx)
@@ -456,9 +488,9 @@ class Quadrotor:
             fy -= r10 * bx + r11 * by + r12 * bz
             fz -= r20 * bx + r21 * by + r22 * bz
         jx, jy, jz = self._inertia
+        m = self._mass
         # Euler's equation: J dw/dt = tau - w x (J w).
-        return [
-            vx, vy, vz,
+        return (
             fx / m, fy / m, fz / m,
             0.5 * (-qx * wx - qy * wy - qz * wz),
             0.5 * (qw * wx + qy * wz - qz * wy),
@@ -467,12 +499,12 @@ class Quadrotor:
             (tx - (wy * jz * wz - wz * jy * wy)) / jx,
             (ty - (wz * jx * wx - wx * jz * wz)) / jy,
             (tz - (wx * jy * wy - wy * jx * wx)) / jz,
-        ]
+        )
 
     def _f(self, x: list[float], u: list[float], w_air: tuple[float, float, float]) -> list[float]:
         """Full 17-state right-hand side (rigid body and rotor lag), for :meth:`derivative`."""
         inv_tau = self._inv_tau
-        return self._g(x, _ZERO13, 0.0, self._wrench(x[13:17]), w_air) + [
+        return [*x[3:6], *self._rates(*x[3:13], self._wrench(*x[13:17]), w_air)] + [
             (u[i] - x[13 + i]) * inv_tau for i in range(4)]
 
     def _rotor_cmd(self, x: list[float], command: Command) -> list[float]:
@@ -522,13 +554,19 @@ def _to_list(s: QuadState) -> list[float]:
 
 
 def _from_list(x: list[float], crashed: bool, on_ground: bool) -> QuadState:
-    """QuadState from the integrator's floats, skipping validation (values are its own)."""
+    """QuadState from the integrator's floats, skipping validation (values are its own).
+
+    One read-only (17,) array and five views of it: a fifth of the numpy calls of five
+    separate arrays (the views are read-only too, so the state stays immutable).
+    """
     s = object.__new__(QuadState)
-    for name, a, b in (("p_m", 0, 3), ("v_mps", 3, 6), ("q_wxyz", 6, 10), ("w_radps", 10, 13),
-                       ("rotor_radps", 13, 17)):
-        arr = np.array(x[a:b])
-        arr.setflags(write=False)
-        object.__setattr__(s, name, arr)
+    arr = np.array(x)
+    arr.setflags(write=False)
+    object.__setattr__(s, "p_m", arr[0:3])
+    object.__setattr__(s, "v_mps", arr[3:6])
+    object.__setattr__(s, "q_wxyz", arr[6:10])
+    object.__setattr__(s, "w_radps", arr[10:13])
+    object.__setattr__(s, "rotor_radps", arr[13:17])
     object.__setattr__(s, "crashed", crashed)
     object.__setattr__(s, "on_ground", on_ground)
     return s

@@ -572,6 +572,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
         h = min(cfg.proactive_horizon_s, w_s.t1 - t)
         e = cfg.events.own_error_m + cfg.standon_error_m + cfg.proactive_margin_m
         lo, hi = cfg.events.s_min_m + e, cfg.events.s_max_m - e
+        returned = False
         if mode != "desired" and _band_ok(cfg, cfg.desired, w_s, t, t + h):
             # Back to w_G,d: within the band by a proactive rejoin; from outside it (after
             # an escape) by a plain join, s_max being restored on the way.
@@ -579,21 +580,23 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
             if cand is None:
                 cand = cfg.planner.rejoin(t, traj, cfg.desired, reactive=True)
             if cand is not None and _safe_now(cfg, sample, answer_s, t, cand):
-                traj, mode = cand, "desired"
+                traj, mode, returned = cand, "desired", True
                 events.append(Event(t, EventType.RETURN, {}))
+        # An escape ends on the first data that allows it, whether or not w_G,d is clear:
+        # the escape serves s_min only and would otherwise run on, away from the band.
+        if not returned and (mode == "reactive" or not _band_ok(cfg, traj, w_s, t, t + h)):
+            cause = "end_escape" if mode == "reactive" else "conflict_with_w_S"
+            cand = cfg.planner.keep_separation(t, traj, cfg.desired, w_s, lo, hi, h)
+            if cand is not None and _safe_now(cfg, sample, answer_s, t, cand):
+                traj, mode = cand, "proactive"
+                events.append(Event(t, EventType.PROACTIVE, {"cause": cause, "horizon_s": h}))
             elif mode == "reactive":
-                # No way back yet (too far or too fast): stop escaping once data says it is
-                # safe to, so that the way back stays short.
+                # No plan into the band yet (too far or too fast): stop escaping once data
+                # says it is safe to, so that the way back stays short.
                 cand = cfg.planner.brake(t, traj)
                 if cand is not None and _safe_now(cfg, sample, answer_s, t, cand):
                     traj, mode = cand, "proactive"
                     events.append(Event(t, EventType.PROACTIVE, {"cause": "end_escape"}))
-        elif not _band_ok(cfg, traj, w_s, t, t + h):
-            cand = cfg.planner.keep_separation(t, traj, cfg.desired, w_s, lo, hi, h)
-            if cand is not None and _safe_now(cfg, sample, answer_s, t, cand):
-                traj, mode = cand, "proactive"
-                events.append(Event(t, EventType.PROACTIVE, {"cause": "conflict_with_w_S",
-                                                             "horizon_s": h}))
     if need_schedule or traj is not traj0:
         sched = _schedule(cfg, sample, requests, answer_s, t, traj)
 
@@ -712,6 +715,13 @@ def timed_trajectory(times_s: Sequence[float], points_m: np.ndarray, limits: Any
     return traj
 
 
+#: Sampling step [s] of the band projection of ``w_G,d`` (:meth:`PlanningT.band_shadow`).
+SHADOW_STEP_S = 1.0
+#: Share of the band width kept off each edge by the band projection: interpolation between
+#: the 1-s samples cuts corners by much less than this on the shipped scenarios.
+SHADOW_MARGIN = 0.3
+
+
 @dataclass(frozen=True, slots=True)
 class PlanningT:
     """The planning unit T over ``onboard.planning`` (tasks + the one planning algorithm).
@@ -757,7 +767,50 @@ class PlanningT:
         task = KeepSeparation(traj.flat_outputs(t0), t0, desired, other, s_lo_m, s_hi_m,
                               horizon_s)
         res = plan(task, self.limits)
+        if res.feasible:
+            return traj.splice(res.trajectory)
+        # No rejoin with w_G,d inside the horizon: w_G,d itself conflicts with w_S up to the
+        # horizon's end (the stand-on takes the give-way's path or destination). Keep the
+        # band by following w_G,d's projection into it instead, the closest path to w_G,d
+        # the band allows; the return to w_G,d itself follows once data shows it is clear.
+        shadow = self.band_shadow(t0, desired, other, s_lo_m, s_hi_m, horizon_s)
+        if shadow is None:
+            return None
+        res = plan(KeepSeparation(traj.flat_outputs(t0), t0, shadow, other, s_lo_m, s_hi_m,
+                                  horizon_s), self.limits)
         return traj.splice(res.trajectory) if res.feasible else None
+
+    def band_shadow(self, t0: float, desired: Any, other: Any, s_lo_m: float, s_hi_m: float,
+                    horizon_s: float) -> Any:
+        """``desired`` projected into the band around ``other`` on ``[t0, t0 + horizon_s]``.
+
+        Radial projection of ``desired(t)`` onto ``[s_lo + m, s_hi - m]`` around
+        ``other(t)`` at ``SHADOW_STEP_S`` (``m = SHADOW_MARGIN`` of the band width: the
+        interpolation between samples may cut corners), ending at rest: a timed path
+        through those points (:func:`timed_trajectory`). ``None`` if it breaks the limits.
+        """
+        n = max(int(math.ceil(horizon_s / SHADOW_STEP_S)), 1)
+        times = t0 + np.linspace(0.0, horizon_s, n + 1)
+        o = np.asarray(other.eval(times), dtype=float)
+        rel = np.asarray(desired.eval(times), dtype=float) - o
+        dist = np.linalg.norm(rel, axis=1)
+        m = SHADOW_MARGIN * (s_hi_m - s_lo_m)
+        target = np.clip(dist, s_lo_m + m, s_hi_m - m)
+        # Where desired meets other the direction is undefined: keep the previous one.
+        unit = np.empty_like(rel)
+        last = np.array([0.0, 1.0, 0.0])
+        for i in range(len(times)):
+            if dist[i] > 1e-6:
+                last = rel[i] / dist[i]
+            unit[i] = last
+        pts = o + target[:, None] * unit
+        # Repeat the last point: the shadow ends at rest and holds there.
+        times = np.append(times, times[-1] + SHADOW_STEP_S)
+        pts = np.vstack([pts, pts[-1]])
+        try:
+            return timed_trajectory(times, pts, self.limits)
+        except ValueError:
+            return None
 
     def brake(self, t0: float, traj: Any) -> Any:
         """Brake to hover from ``traj``'s state at ``t0`` (``BrakeToHover``), or ``None``."""

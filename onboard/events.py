@@ -21,7 +21,8 @@ a horizon. If no data arrives by ``t_k``, the give-way switches to that continge
 the set only assumes the stand-on's limits, the contingency keeps ``s >= s_min`` for every
 stand-on motion the set allows. ``t_k`` also moves earlier when ``P_S`` reaches beyond
 ``s_max - e_G - delta`` (no fallback exists for the upper bound: it may be breached when both
-cannot hold, and ``s_min`` has priority).
+cannot hold, and ``s_min`` has priority), except when even the nearest position of ``P_S`` is
+already beyond it: then the plan itself breaches ``s_max`` and no data can help.
 
 **Minimum inter-event time** (:func:`min_inter_event_time`): requests are spaced at least
 ``T_min = max(t_min_s, tau_max)`` apart (time regularisation). Receptions answer requests,
@@ -272,6 +273,11 @@ def schedule_next(sample: StandOnSample, limits: MotionLimits, traj: PathLike, t
     margin = min(s_now.min_distance(w_now) - cfg.request_lower_m,
                  cfg.request_upper_m - s_now.max_distance(w_now))
     bound = margin_time_bound(margin, cfg.v_own_max_mps, limits.v_max_mps)
+    if t_hi is not None and s_now.min_distance(w_now) > cfg.request_upper_m:
+        # Even the nearest position the set allows is beyond s_max now: the plan itself
+        # breaches it, and no data can change that (only a new plan can). Requests driven by
+        # s_max would then come every T_min for nothing.
+        t_hi = None
 
     # Latest switch time with a verified contingency, searching back from the crossing.
     t_sw = t_end if t_lo is None else t_lo

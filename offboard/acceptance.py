@@ -31,6 +31,8 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from onboard.controller import TRACKING_ERROR_BOUND_M
 
 PERIODIC_RATE_HZ = 10.0
@@ -74,14 +76,20 @@ class AcceptanceReport:
         return "\n".join(rows)
 
 
-def check_run(run_dir: str | Path, *, tracking_bound_m: float = TRACKING_ERROR_BOUND_M,
+def check_run(run_dir: str | Path, *, scenario: str | None = None,
+              tracking_bound_m: float = TRACKING_ERROR_BOUND_M,
               max_request_share: float = MAX_REQUEST_SHARE) -> AcceptanceReport:
     """Apply the acceptance criterion to a run folder.
 
     Parameters
     ----------
     run_dir : path
-        A run folder (``summary.json``, ``stand_on.mcap``, ``give_way.mcap``).
+        A run folder (``summary.json``, ``stand_on.mcap``, ``give_way.mcap``). A folder
+        gathered after a real flight has the two MCAP files but no ``summary.json``: then
+        ``scenario`` must give the band, and there is no shell summary to cross-check.
+    scenario : str, optional
+        Scenario name or path whose ``[separation]`` band judges the logged separation;
+        required when the folder has no ``summary.json``, and it must agree with one.
     tracking_bound_m : float
         Largest tracking error accepted [m].
     max_request_share : float
@@ -100,20 +108,32 @@ def check_run(run_dir: str | Path, *, tracking_bound_m: float = TRACKING_ERROR_B
     crit.append(Criterion("logs_complete", not incomplete and len(metrics.losses) == 2,
                           len(metrics.losses) - len(incomplete), 2,
                           "lost: " + ", ".join(incomplete) if incomplete else ""))
+    has_summary = (Path(run_dir) / "summary.json").exists()
     bad = [c.name for c in metrics.checks if not c.ok]
-    crit.append(Criterion("summary_consistent", metrics.summary_consistent and bool(
-        metrics.checks), len(metrics.checks) - len(bad), len(metrics.checks), ", ".join(bad)))
-    sep = metrics.separation
-    if sep is None:
-        crit.append(Criterion("s_min_kept", False, "missing", 0, "; ".join(metrics.notes)))
-        crit.append(Criterion("s_max_kept", False, "missing", 0, "; ".join(metrics.notes)))
+    if has_summary:
+        crit.append(Criterion("summary_consistent", metrics.summary_consistent and bool(
+            metrics.checks), len(metrics.checks) - len(bad), len(metrics.checks),
+            ", ".join(bad)))
     else:
-        crit.append(Criterion("s_min_kept", sep["violations_min"] == 0, sep["violations_min"],
-                              0, f"min separation {sep['min_separation_m']:.3f} m, "
-                                 f"s_min {sep['s_min_m']} m"))
-        crit.append(Criterion("s_max_kept", sep["violations_max"] == 0, sep["violations_max"],
-                              0, f"max separation {sep['max_separation_m']:.3f} m, "
-                                 f"s_max {sep['s_max_m']} m"))
+        crit.append(Criterion("summary_consistent", True, "absent", "-",
+                              "flight folder: no shell summary to cross-check"))
+    sep = metrics.separation
+    band = _band(sep, scenario)
+    if sep is None or band is None:
+        why = "; ".join(metrics.notes) if sep is None else (
+            "band unknown: no summary.json and no --scenario")
+        crit.append(Criterion("s_min_kept", False, "missing", "-", why))
+        crit.append(Criterion("s_max_kept", False, "missing", "-", why))
+    else:
+        s_min, s_max = band
+        series = np.asarray(sep["series"]["separation_m"], dtype=float)
+        n_min, n_max = int(np.sum(series < s_min)), int(np.sum(series > s_max))
+        crit.append(Criterion("s_min_kept", n_min == 0, n_min, 0,
+                              f"steps below; min separation {series.min():.3f} m, "
+                              f"s_min {s_min} m"))
+        crit.append(Criterion("s_max_kept", n_max == 0, n_max, 0,
+                              f"steps above; max separation {series.max():.3f} m, "
+                              f"s_max {s_max} m"))
     by_type = (metrics.events or {}).get("by_type", {})
     changes = sum(int(by_type.get(k, 0)) for k in CHANGE_EVENTS)
     crit.append(Criterion("method_exercised", changes >= 1, changes, ">= 1",
@@ -133,6 +153,23 @@ def check_run(run_dir: str | Path, *, tracking_bound_m: float = TRACKING_ERROR_B
     return AcceptanceReport(str(run_dir), tuple(crit))
 
 
+def _band(sep: dict | None, scenario: str | None) -> tuple[float, float] | None:
+    """``(s_min, s_max)`` [m] from the summary, or from the scenario; they must agree."""
+    logged = None
+    if sep is not None and sep.get("s_min_m") is not None and sep.get("s_max_m") is not None:
+        logged = (float(sep["s_min_m"]), float(sep["s_max_m"]))
+    if scenario is None:
+        return logged
+    from offboard.scenarios import load_scenario
+
+    band = load_scenario(scenario).separation
+    given = (band.s_min_m, band.s_max_m)
+    if logged is not None and not np.allclose(logged, given):
+        raise ValueError(f"scenario {scenario!r} has the band {given} m but the run's "
+                         f"summary.json says {logged} m: a different mission")
+    return given
+
+
 def _duration(metrics) -> float:
     """Mission span covered by the separation series [s]."""
     sep = metrics.separation or {}
@@ -143,12 +180,15 @@ def _duration(metrics) -> float:
 def add_cli(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("accept", help="apply the acceptance mission's pass criterion to a run")
     p.add_argument("run_dir", type=Path, metavar="RUN_DIR")
+    p.add_argument("--scenario", default=None, metavar="NAME_OR_PATH",
+                   help="the mission's scenario (needed for a flight folder without "
+                        "summary.json; default: the band in summary.json)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     try:
-        report = check_run(args.run_dir)
+        report = check_run(args.run_dir, scenario=args.scenario)
     except (FileNotFoundError, ValueError) as exc:
         print(f"giveway accept: {exc}", file=sys.stderr)
         return 2

@@ -74,3 +74,30 @@ def test_a_failing_run_fails_the_criterion(tmp_path):
     assert res.returncode == 1 and "verdict: FAIL" in res.stdout
     assert np.isfinite([c.value for c in report.criteria
                         if isinstance(c.value, float)]).all()
+
+
+def test_a_flight_folder_needs_the_scenario_and_is_judged_the_same(tmp_path):
+    # After a real flight the two companion computers' MCAP files are gathered with no
+    # summary.json: the band must come from the scenario (never silently from nowhere), and
+    # the verdict must equal the one on the full run folder.
+    import shutil
+
+    from sim_bridge.lockstep import run
+
+    full = tmp_path / "full"
+    run("relay", out_dir=full, vehicle_model="kinematic")
+    flight = tmp_path / "flight"
+    flight.mkdir()
+    for name in ("stand_on.mcap", "give_way.mcap"):
+        shutil.copy(full / name, flight / name)
+    blind = {c.name: c for c in check_run(flight).criteria}
+    assert not blind["s_min_kept"].ok and "band unknown" in blind["s_min_kept"].detail
+    judged = check_run(flight, scenario="relay")
+    reference = check_run(full)
+    assert judged.passed == reference.passed
+    values = {c.name: c.value for c in reference.criteria}
+    for c in judged.criteria:
+        if c.name != "summary_consistent":
+            assert c.value == values[c.name], c.name
+    with pytest.raises(ValueError, match="different mission"):
+        check_run(full, scenario="study_infeasible")  # s_max 6.5 m, not the run's 13 m

@@ -55,6 +55,9 @@ COMMANDS = {
     "/opt/giveway/.venv/bin/giveway onboard --config /etc/giveway/agent.toml --check": "run",
     "giveway bench relay --out /tmp/bench-relay": 'test:tests/test_bench.py:"bench", "relay"',
     "giveway analyze /tmp/bench-relay": 'test:tests/test_bench.py:"analyze", str(run_dir)',
+    "giveway bench acceptance --out /tmp/bench-acceptance":
+        'test:tests/test_acceptance.py:"bench", "acceptance"',
+    "giveway accept /tmp/bench-acceptance": 'test:tests/test_acceptance.py:"accept", str(run_dir)',
     "giveway sim-bridge --sysid 1 &": 'test:tests/test_runtime.py:"sim-bridge", "--sysid", "1"',
     "giveway onboard --config configs/solo_sitl.toml":
         'test:tests/test_runtime.py:"configs" / "solo_sitl.toml"',

@@ -31,8 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-#: Standard gravity [m/s^2] (ISO 80000-3), used for the thesis' tilt limit ``g tan(phi_max)``.
-G_MPS2 = 9.80665
+from onboard.vehicle_params import GRAVITY_MPS2
 
 # Newton's iteration on the point-ellipsoid secular equation converges quadratically; 40 steps
 # from the left is far beyond what a 3-D problem needs. Stopping early stays sound (see
@@ -244,7 +243,7 @@ class MotionLimits:
         """Thesis form: horizontal bound ``g tan(phi_max)`` (hover thrust tilted to the limit)."""
         if not (0.0 < tilt_max_deg < 90.0):
             raise ValueError(f"tilt_max_deg must be in (0, 90), got {tilt_max_deg!r}")
-        a_h = G_MPS2 * math.tan(math.radians(tilt_max_deg))
+        a_h = GRAVITY_MPS2 * math.tan(math.radians(tilt_max_deg))
         return MotionLimits(v_max_mps, a_h, a_z_min_mps2, a_z_max_mps2)
 
     @property

@@ -448,7 +448,7 @@ def load_parts(cfg: AgentConfig) -> Parts:
     The scenario loader lives in ``offboard.scenarios`` (the ground side writes scenarios);
     the onboard process needs the same file, so it imports that one module lazily.
     """
-    from offboard.scenarios import load_scenario
+    from onboard.scenarios import load_scenario
     from onboard.vehicle_params import load_vehicle
 
     scenario = load_scenario(cfg.scenario)
@@ -492,7 +492,7 @@ def unit_guidance(cfg: AgentConfig, parts: Parts) -> Guidance:
     bench and flight fly the very objects the lockstep tests.  Its agent ids are fixed
     (stand-on 1, give-way 2), so the radio ids (= sysids) must be those.
     """
-    from sim_bridge.lockstep import GIVEWAY_ID, STANDON_ID
+    from onboard.units import GIVEWAY_ID, STANDON_ID
 
     want = {"stand_on": (STANDON_ID, GIVEWAY_ID), "give_way": (GIVEWAY_ID, STANDON_ID)}
     if (cfg.sysid, cfg.radio.peer_sysid) != want[cfg.role]:
@@ -512,7 +512,7 @@ def load_channel_params(scen: Any) -> Any:
 
 def _lockstep_units(parts: Parts) -> dict:
     from onboard.controller import TRACKING_ERROR_BOUND_M
-    from sim_bridge.lockstep import build_units
+    from onboard.units import build_units
 
     scen = parts.scenario
     track_m = (scen.tracking_error_m if scen.tracking_error_m is not None

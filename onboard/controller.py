@@ -49,10 +49,8 @@ from numpy.typing import ArrayLike, NDArray
 from onboard.flatness import (
     FlatState,
     _body_axes,
-    _cross,
-    _dot,
     _flat_map_scalar,
-    _vec,
+    _floats,
     flat_map,
 )
 from onboard.vehicle_params import GRAVITY_MPS2, VehicleParams, _allocate_scalar
@@ -196,14 +194,22 @@ class VehicleEstimate:
     w_radps: NDArray[np.float64]
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "p_m", _vec("p_m", self.p_m, 3))
-        object.__setattr__(self, "v_mps", _vec("v_mps", self.v_mps, 3))
-        q = _vec("q_wxyz", self.q_wxyz, 4)
+        p = _floats("p_m", self.p_m, 3)
+        v = _floats("v_mps", self.v_mps, 3)
+        q = np.asarray(self.q_wxyz, dtype=float)
+        qs = _floats("q_wxyz", q, 4)
+        w = _floats("w_radps", self.w_radps, 3)
         n = math.sqrt(float(q.dot(q)))
         if n < 0.5:
             raise ValueError(f"q_wxyz must be a (near-)unit quaternion, got {q}")
-        object.__setattr__(self, "q_wxyz", _vec("q_wxyz", q / n, 4))
-        object.__setattr__(self, "w_radps", _vec("w_radps", self.w_radps, 3))
+        # One read-only copy of all 13 numbers, the fields are views of it (one numpy
+        # allocation instead of five: this is built at the control rate).
+        arr = np.array((*p, *v, *(c / n for c in qs), *w))
+        arr.setflags(write=False)
+        object.__setattr__(self, "p_m", arr[0:3])
+        object.__setattr__(self, "v_mps", arr[3:6])
+        object.__setattr__(self, "q_wxyz", arr[6:10])
+        object.__setattr__(self, "w_radps", arr[10:13])
 
     @classmethod
     def from_state(cls, state) -> VehicleEstimate:
@@ -347,6 +353,17 @@ class FlatnessController:
             self._lag_gain = (1.0 - math.exp(-g.control_period_s / g.rotor_lag_target_s)) / (
                 1.0 - self._decay
             )
+        # Per-step constants, precomputed with the very operations the step used to repeat.
+        self._kp = (g.kp_xy, g.kp_xy, g.kp_z)
+        self._kd = (g.kd_xy, g.kd_xy, g.kd_z)
+        self._ki = (g.ki_xy, g.ki_xy, g.ki_z)
+        self._att_rate_rp = g.k_att_rp / g.k_rate_rp
+        self._att_rate_yaw = g.k_att_yaw / g.k_rate_yaw
+        self._lp_rate = (None if g.accel_fb_cutoff_hz is None
+                         else -2.0 * math.pi * g.accel_fb_cutoff_hz)
+        self._cos_tilt_tol = math.cos(math.radians(self.tilt_max_deg)) - 1e-12
+        self._thrust_min_n = params.thrust_min_n
+        self._thrust_max_n = params.thrust_max_n
         self._state = ControllerState()
 
     # ---- stateful convenience --------------------------------------------------------------
@@ -395,7 +412,6 @@ class FlatnessController:
         -------
         (ControllerState, ControlOutput)
         """
-        g, prm = self.gains, self.params
         t = float(t)
         rows = np.asarray(ref, dtype=float)
         if rows.shape != (5, 3):
@@ -406,20 +422,28 @@ class FlatnessController:
             raise ValueError("ref, t and the yaw reference must be finite")
         if ctrl_state.t_s is not None and t < ctrl_state.t_s:
             raise ValueError(f"t={t} is before the last step t_s={ctrl_state.t_s}")
-        p, v = est.p_m.tolist(), est.v_mps.tolist()
+        return self._step(t, pr, vr, ar, jr, sr, est, ctrl_state, yaw_rad, yaw_rate_radps,
+                          yaw_acc_radps2)
+
+    def _step(self, t, pr, vr, ar, jr, sr, est, ctrl_state, yaw_rad, yaw_rate_radps,
+              yaw_acc_radps2):
+        """:meth:`step` after validation: plain floats, every per-step constant precomputed."""
+        g, prm = self.gains, self.params
+        px, py, pz = est.p_m.tolist()
+        vx, vy, vz = est.v_mps.tolist()
         qw, qx, qy, qz = est.q_wxyz.tolist()
         wx, wy, wz = est.w_radps.tolist()
         dt = 0.0 if ctrl_state.t_s is None else t - ctrl_state.t_s
 
         # -- position loop -------------------------------------------------------------------
-        ep = [pr[i] - p[i] for i in range(3)]
-        ev = [vr[i] - v[i] for i in range(3)]
+        ep = [pr[0] - px, pr[1] - py, pr[2] - pz]
+        ev = [vr[0] - vx, vr[1] - vy, vr[2] - vz]
         _clamp_xy(ep, g.e_p_max_xy_m)
         _clamp_xy(ev, g.e_v_max_xy_mps)
         ep[2] = min(max(ep[2], -g.e_p_max_z_m), g.e_p_max_z_m)
         ev[2] = min(max(ev[2], -g.e_v_max_z_mps), g.e_v_max_z_mps)
         integ = list(ctrl_state.int_e_p_ms)
-        ki = (g.ki_xy, g.ki_xy, g.ki_z)
+        ki = self._ki
         if 0.0 < dt <= g.dt_max_s:
             for i in range(3):
                 grow = integ[i] * ep[i] > 0.0
@@ -428,44 +452,45 @@ class FlatnessController:
                         and abs(ep[i]) < g.int_zone_m):
                     lim = g.int_max_mps2 / ki[i]
                     integ[i] = min(max(integ[i] + ep[i] * dt, -lim), lim)
-        kp = (g.kp_xy, g.kp_xy, g.kp_z)
-        kd = (g.kd_xy, g.kd_xy, g.kd_z)
-        a_fb = [kp[i] * ep[i] + kd[i] * ev[i] + ki[i] * integ[i] for i in range(3)]
-        if g.accel_fb_cutoff_hz is not None and ctrl_state.a_fb_mps2 is not None:
+        kp, kd = self._kp, self._kd
+        a_fb = (kp[0] * ep[0] + kd[0] * ev[0] + ki[0] * integ[0],
+                kp[1] * ep[1] + kd[1] * ev[1] + ki[1] * integ[1],
+                kp[2] * ep[2] + kd[2] * ev[2] + ki[2] * integ[2])
+        prev = ctrl_state.a_fb_mps2
+        if g.accel_fb_cutoff_hz is not None and prev is not None:
             # Exact first-order response over dt (a zero-order-held input).
-            lp = 1.0 - math.exp(-2.0 * math.pi * g.accel_fb_cutoff_hz * dt)
-            prev = ctrl_state.a_fb_mps2
-            a_fb = [prev[i] + lp * (a_fb[i] - prev[i]) for i in range(3)]
-        tv = [ar[i] + a_fb[i] for i in range(3)]
-        tv[2] += GRAVITY_MPS2
+            lp = 1.0 - math.exp(self._lp_rate * dt)
+            a_fb = (prev[0] + lp * (a_fb[0] - prev[0]), prev[1] + lp * (a_fb[1] - prev[1]),
+                    prev[2] + lp * (a_fb[2] - prev[2]))
+        t0, t1, t2 = ar[0] + a_fb[0], ar[1] + a_fb[1], ar[2] + a_fb[2] + GRAVITY_MPS2
 
         # -- thrust cone (1.8) and thrust range, vertical first ------------------------------
         tilt_limited = False
-        if tv[2] < self._c_min:
-            tv[2] = self._c_min
+        if t2 < self._c_min:
+            t2 = self._c_min
             tilt_limited = True
-        h = math.hypot(tv[0], tv[1])
-        h_max = tv[2] * self._tan_tilt
-        if tv[2] > self._c_max:
-            tv[2], h_max = self._c_max, 0.0
+        h = math.hypot(t0, t1)
+        h_max = t2 * self._tan_tilt
+        if t2 > self._c_max:
+            t2, h_max = self._c_max, 0.0
             tilt_limited = True
         else:
-            h_max = min(h_max, math.sqrt(self._c_max**2 - tv[2] ** 2))
+            h_max = min(h_max, math.sqrt(self._c_max**2 - t2 ** 2))
         if h > h_max:
             s = h_max / h
-            tv[0] *= s
-            tv[1] *= s
+            t0 *= s
+            t1 *= s
             tilt_limited = True
-        c_cmd = math.sqrt(tv[0] ** 2 + tv[1] ** 2 + tv[2] ** 2)
-        zd = (tv[0] / c_cmd, tv[1] / c_cmd, tv[2] / c_cmd)
+        c_cmd = math.sqrt(t0 ** 2 + t1 ** 2 + t2 ** 2)
+        zd = (t0 / c_cmd, t1 / c_cmd, t2 / c_cmd)
         xd, yd, _, _ = _body_axes(zd, yaw_rad)
 
         # -- feedforward: the reference's own flat map ---------------------------------------
         _, _, zr, c_ref, w_ff, dw_ff, defined = _flat_map_scalar(
             ar, jr, sr, yaw_rad, yaw_rate_radps, yaw_acc_radps2)
         m = prm.mass_kg
-        feasible = (defined and prm.thrust_min_n <= m * c_ref <= prm.thrust_max_n
-                    and zr[2] >= math.cos(math.radians(self.tilt_max_deg)) - 1e-12
+        feasible = (defined and self._thrust_min_n <= m * c_ref <= self._thrust_max_n
+                    and zr[2] >= self._cos_tilt_tol
                     and math.hypot(w_ff[0], w_ff[1]) <= g.rate_max_rp_radps
                     and abs(w_ff[2]) <= g.rate_max_yaw_radps
                     and math.hypot(dw_ff[0], dw_ff[1]) <= self._alpha_avail)
@@ -484,65 +509,82 @@ class FlatnessController:
         r20 = 2.0 * (qx * qz - qw * qy)
         r21 = 2.0 * (qy * qz + qw * qx)
         r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
-        bx, by, bz = (r00, r10, r20), (r01, r11, r21), (r02, r12, r22)  # actual body axes
-        # M = R^T R_d, M_ij = b_i . d_j: maps desired-frame vectors into the body frame.
-        m00, m01, m02 = _dot(bx, xd), _dot(bx, yd), _dot(bx, zd)
-        m10, m11, m12 = _dot(by, xd), _dot(by, yd), _dot(by, zd)
-        m20, m21, m22 = _dot(bz, xd), _dot(bz, yd), _dot(bz, zd)
+        # M = R^T R_d, M_ij = b_i . d_j (b_i the actual body axes, the columns of R): maps
+        # desired-frame vectors into the body frame.
+        xd0, xd1, xd2 = xd
+        yd0, yd1, yd2 = yd
+        zd0, zd1, zd2 = zd
+        m00 = r00 * xd0 + r10 * xd1 + r20 * xd2
+        m01 = r00 * yd0 + r10 * yd1 + r20 * yd2
+        m02 = r00 * zd0 + r10 * zd1 + r20 * zd2
+        m10 = r01 * xd0 + r11 * xd1 + r21 * xd2
+        m11 = r01 * yd0 + r11 * yd1 + r21 * yd2
+        m12 = r01 * zd0 + r11 * zd1 + r21 * zd2
+        m20 = r02 * xd0 + r12 * xd1 + r22 * xd2
+        m21 = r02 * yd0 + r12 * yd1 + r22 * yd2
+        m22 = r02 * zd0 + r12 * zd1 + r22 * zd2
         # e_R = (R_d^T R - R^T R_d)^vee / 2 = (M^T - M)^vee / 2.
         e_rx = 0.5 * (m12 - m21)
         e_ry = 0.5 * (m20 - m02)
         e_rz = 0.5 * (m01 - m10)
         w0, w1, w2 = w_ff
-        wd = (m00 * w0 + m01 * w1 + m02 * w2, m10 * w0 + m11 * w1 + m12 * w2,
-              m20 * w0 + m21 * w1 + m22 * w2)
+        wd0 = m00 * w0 + m01 * w1 + m02 * w2
+        wd1 = m10 * w0 + m11 * w1 + m12 * w2
+        wd2 = m20 * w0 + m21 * w1 + m22 * w2
         a0, a1, a2 = dw_ff
-        dwd = (m00 * a0 + m01 * a1 + m02 * a2, m10 * a0 + m11 * a1 + m12 * a2,
-               m20 * a0 + m21 * a1 + m22 * a2)
-        w = (wx, wy, wz)
-        cw = _cross(w, wd)  # w^ R^T R_d w_d
+        dwd0 = m00 * a0 + m01 * a1 + m02 * a2
+        dwd1 = m10 * a0 + m11 * a1 + m12 * a2
+        dwd2 = m20 * a0 + m21 * a1 + m22 * a2
+        # w^ R^T R_d w_d
+        cw0, cw1, cw2 = wy * wd2 - wz * wd1, wz * wd0 - wx * wd2, wx * wd1 - wy * wd0
         jx, jy, jz = self._inertia
         # Lee's law written as a cascade, alpha = K_w (w_sp - w) with the rate setpoint
         # w_sp = w_d - (K_R / K_w) e_R, so that the rate setpoint can be limited.
         rmax, ymax = g.rate_max_rp_radps, g.rate_max_yaw_radps
-        sp_x = wd[0] - g.k_att_rp / g.k_rate_rp * e_rx
-        sp_y = wd[1] - g.k_att_rp / g.k_rate_rp * e_ry
+        sp_x = wd0 - self._att_rate_rp * e_rx
+        sp_y = wd1 - self._att_rate_rp * e_ry
         sp_n = math.hypot(sp_x, sp_y)
         if sp_n > rmax:
             sp_x, sp_y = sp_x * rmax / sp_n, sp_y * rmax / sp_n
-        sp_z = min(max(wd[2] - g.k_att_yaw / g.k_rate_yaw * e_rz, -ymax), ymax)
-        alpha = (g.k_rate_rp * (sp_x - wx) - cw[0] + dwd[0],
-                 g.k_rate_rp * (sp_y - wy) - cw[1] + dwd[1],
-                 g.k_rate_yaw * (sp_z - wz) - cw[2] + dwd[2])
-        jw = (jx * wx, jy * wy, jz * wz)
-        gyro = _cross(w, jw)
-        torque = (jx * alpha[0] + gyro[0], jy * alpha[1] + gyro[1], jz * alpha[2] + gyro[2])
+        sp_z = min(max(wd2 - self._att_rate_yaw * e_rz, -ymax), ymax)
+        alpha0 = g.k_rate_rp * (sp_x - wx) - cw0 + dwd0
+        alpha1 = g.k_rate_rp * (sp_y - wy) - cw1 + dwd1
+        alpha2 = g.k_rate_yaw * (sp_z - wz) - cw2 + dwd2
+        jw0, jw1, jw2 = jx * wx, jy * wy, jz * wz
+        # Gyroscopic term w x J w.
+        gy0, gy1, gy2 = wy * jw2 - wz * jw1, wz * jw0 - wx * jw2, wx * jw1 - wy * jw0
         # Thrust along the actual body z: no push in a direction the vehicle is not facing yet.
-        c_body = max(_dot(tv, bz), self._c_min)
+        c_body = max(t0 * r02 + t1 * r12 + t2 * r22, self._c_min)
         thrust_n = m * c_body
-        n_des, saturated = _allocate_scalar(prm, thrust_n, *torque)
+        n_des, saturated = _allocate_scalar(prm, thrust_n, jx * alpha0 + gy0,
+                                            jy * alpha1 + gy1, jz * alpha2 + gy2)
 
         # -- rotor-lag compensation with a model of our own rotors ---------------------------
         n_lo, n_hi = prm.rotor_min_radps, prm.rotor_max_radps
         if ctrl_state.rotor_model_radps is None:
-            n_model = list(n_des)
+            n_model = tuple(n_des)
         else:
             decay = math.exp(-dt / prm.tau_m_s)
-            n_model = [c + (x - c) * decay for x, c in zip(
-                ctrl_state.rotor_model_radps, ctrl_state.rotor_cmd_radps,
-                strict=True)]
-        n_cmd = [min(max(x + (d - x) * self._lag_gain, n_lo), n_hi)
-                 for x, d in zip(n_model, n_des, strict=True)]
+            x0, x1, x2, x3 = ctrl_state.rotor_model_radps
+            c0, c1, c2, c3 = ctrl_state.rotor_cmd_radps
+            n_model = (c0 + (x0 - c0) * decay, c1 + (x1 - c1) * decay,
+                       c2 + (x2 - c2) * decay, c3 + (x3 - c3) * decay)
+        lag = self._lag_gain
+        n_cmd = tuple(min(max(x + (d - x) * lag, n_lo), n_hi)
+                      for x, d in zip(n_model, n_des, strict=True))
 
-        q_sp = _rotmat_to_quat(xd[0], yd[0], zd[0], xd[1], yd[1], zd[1], xd[2], yd[2], zd[2])
-        tilt_deg = math.degrees(math.acos(min(1.0, max(-1.0, zd[2]))))
-        new_state = ControllerState(t, tuple(integ), tuple(n_model), tuple(n_cmd),
-                                    saturated or tilt_limited, tuple(a_fb))
+        q_sp = _rotmat_to_quat(xd0, yd0, zd0, xd1, yd1, zd1, xd2, yd2, zd2)
+        tilt_deg = math.degrees(math.acos(min(1.0, max(-1.0, zd2))))
+        new_state = ControllerState(t, tuple(integ), n_model, n_cmd,
+                                    saturated or tilt_limited, a_fb)
+        # One read-only array for the three vector outputs, handed out as views of it.
+        arr = np.array((*n_cmd, *q_sp, *w_ff), dtype=float)
+        arr.setflags(write=False)
         out = ControlOutput(
-            rotor_radps=_ro(n_cmd),
-            q_sp_wxyz=_ro(q_sp),
-            thrust_norm=min(1.0, thrust_n / prm.thrust_max_n),
-            body_rates_ff_radps=_ro(w_ff),
+            rotor_radps=arr[0:4],
+            q_sp_wxyz=arr[4:8],
+            thrust_norm=min(1.0, thrust_n / self._thrust_max_n),
+            body_rates_ff_radps=arr[8:11],
             thrust_n=thrust_n,
             tilt_deg=tilt_deg,
             saturated=saturated,
@@ -557,9 +599,3 @@ def _clamp_xy(e: list[float], limit: float) -> None:
     if n > limit:
         e[0] *= limit / n
         e[1] *= limit / n
-
-
-def _ro(values) -> NDArray[np.float64]:
-    arr = np.array(values, dtype=float)
-    arr.setflags(write=False)
-    return arr

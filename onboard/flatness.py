@@ -41,6 +41,15 @@ def _vec(name: str, value: ArrayLike, n: int) -> NDArray[np.float64]:
     return arr
 
 
+def _floats(name: str, value: ArrayLike, n: int) -> list[float]:
+    """``value`` as ``n`` finite Python floats (a list), or a ValueError naming ``name``."""
+    arr = np.asarray(value, dtype=float)
+    vals = arr.tolist()
+    if arr.shape != (n,) or not all(map(math.isfinite, vals)):
+        raise ValueError(f"{name} must be {n} finite numbers, got {value!r}")
+    return vals
+
+
 @dataclass(frozen=True, slots=True, eq=False)
 class FlatState:
     """Flat-map image of a reference point (see :func:`flat_map`).
@@ -97,26 +106,38 @@ def _flat_map_scalar(acc, jerk, snap, psi: float, dpsi: float, ddpsi: float):
         return xb, yb, (0.0, 0.0, 1.0), c, (0.0, 0.0, dpsi), (0.0, 0.0, ddpsi), False
     zb = (tx / c, ty / c, tz / c)
     xb, yb, xc, yc = _body_axes(zb, psi)
-    cdot = _dot(zb, jerk)
-    p = -_dot(yb, jerk) / c
-    q = _dot(xb, jerk) / c
+    # Dot products written out (same operand order as _dot): ~25 calls saved per step.
+    z0, z1, z2 = zb
+    x0, x1, x2 = xb
+    y0, y1, y2 = yb
+    xc0, xc1, _ = xc
+    yc0, yc1, _ = yc
+    j0, j1, j2 = jerk
+    s0, s1, s2 = snap
+    cdot = z0 * j0 + z1 * j1 + z2 * j2
+    p = -(y0 * j0 + y1 * j1 + y2 * j2) / c
+    q = (x0 * j0 + x1 * j1 + x2 * j2) / c
     # Exact yaw rate: d/dt (y_B . x_C) = 0 with dy_B/dt = p z_B - r x_B, dx_C/dt = dpsi y_C.
-    den = _dot(xb, xc)
+    # x_C, y_C have no z component; the ``* 0.0`` terms stay so that a zero sum keeps the
+    # sign _dot gives it (den's sign picks the side of the singular-axis fallback).
+    den = x0 * xc0 + x1 * xc1 + x2 * 0.0
     if abs(den) < _AXIS_EPS:
         den = math.copysign(_AXIS_EPS, den)
-    zx, yy = _dot(zb, xc), _dot(yb, yc)
+    zx, yy = z0 * xc0 + z1 * xc1 + z2 * 0.0, y0 * yc0 + y1 * yc1 + y2 * 0.0
     num = p * zx + dpsi * yy
     r = num / den
-    dp = (-_dot(yb, snap) - 2.0 * cdot * p + c * q * r) / c
-    dq = (_dot(xb, snap) - 2.0 * cdot * q - c * p * r) / c
+    dp = (-(y0 * s0 + y1 * s1 + y2 * s2) - 2.0 * cdot * p + c * q * r) / c
+    dq = ((x0 * s0 + x1 * s1 + x2 * s2) - 2.0 * cdot * q - c * p * r) / c
     # dr: differentiate r = num / den with dz_B = -p y_B + q x_B, dy_B = p z_B - r x_B,
     # dx_B = -q z_B + r y_B, dx_C = dpsi y_C, dy_C = -dpsi x_C.
-    dzb = (q * xb[0] - p * yb[0], q * xb[1] - p * yb[1], q * xb[2] - p * yb[2])
-    dyb = (p * zb[0] - r * xb[0], p * zb[1] - r * xb[1], p * zb[2] - r * xb[2])
-    dxb = (r * yb[0] - q * zb[0], r * yb[1] - q * zb[1], r * yb[2] - q * zb[2])
-    dnum = (dp * zx + p * (_dot(dzb, xc) + dpsi * _dot(zb, yc)) + ddpsi * yy
-            + dpsi * (_dot(dyb, yc) - dpsi * _dot(yb, xc)))
-    dden = _dot(dxb, xc) + dpsi * _dot(xb, yc)
+    dz0, dz1, dz2 = q * x0 - p * y0, q * x1 - p * y1, q * x2 - p * y2
+    dy0, dy1, dy2 = p * z0 - r * x0, p * z1 - r * x1, p * z2 - r * x2
+    dx0, dx1, dx2 = r * y0 - q * z0, r * y1 - q * z1, r * y2 - q * z2
+    dnum = (dp * zx + p * ((dz0 * xc0 + dz1 * xc1 + dz2 * 0.0)
+                           + dpsi * (z0 * yc0 + z1 * yc1 + z2 * 0.0)) + ddpsi * yy
+            + dpsi * ((dy0 * yc0 + dy1 * yc1 + dy2 * 0.0)
+                      - dpsi * (y0 * xc0 + y1 * xc1 + y2 * 0.0)))
+    dden = (dx0 * xc0 + dx1 * xc1 + dx2 * 0.0) + dpsi * (x0 * yc0 + x1 * yc1 + x2 * 0.0)
     dr = (dnum * den - num * dden) / (den * den)
     return xb, yb, zb, c, (p, q, r), (dp, dq, dr), True
 

@@ -253,8 +253,13 @@ class PositionFilter:
         if self._t is None:
             raise FilterNotInitialisedError("no measurement or reset yet")
         P = self._P
-        return Estimate(self._t, np.array(self._x[0]), np.array(self._x[1]),
-                        np.array(self._x[2]), P[0] * _I3, P[4] * _I3, self._t - self._t_meas)
+        (p0, p1, p2), (v0, v1, v2), (a0, a1, a2) = self._x
+        cp, cv = P[0], P[4]
+        # One array, the fields are views of it: this is built at the filter rate.
+        arr = np.array((p0, p1, p2, v0, v1, v2, a0, a1, a2, cp, 0.0, 0.0, 0.0, cp, 0.0,
+                        0.0, 0.0, cp, cv, 0.0, 0.0, 0.0, cv, 0.0, 0.0, 0.0, cv))
+        return Estimate(self._t, arr[0:3], arr[3:6], arr[6:9], arr[9:18].reshape(3, 3),
+                        arr[18:27].reshape(3, 3), self._t - self._t_meas)
 
     def reset(self, t: float, p_m: ArrayLike, v_mps: ArrayLike | None = None,
               a_mps2: ArrayLike | None = None) -> Estimate:
@@ -293,12 +298,14 @@ class PositionFilter:
         else:
             q = _q1(dt, self._q)
         h = 0.5 * dt * dt
-        xp, xv, xa = self._x
-        self._x = [[xp[i] + dt * xv[i] + h * xa[i] for i in range(3)],
-                   [xv[i] + dt * xa[i] for i in range(3)], xa]
-        F = (1.0, dt, h, 0.0, 1.0, dt, 0.0, 0.0, 1.0)
-        fpf = _apat(F, self._P)
-        self._P = tuple(a + b for a, b in zip(fpf, q, strict=True))
+        (p0, p1, p2), (v0, v1, v2), xa = self._x
+        a0, a1, a2 = xa
+        self._x = [[p0 + dt * v0 + h * a0, p1 + dt * v1 + h * a1, p2 + dt * v2 + h * a2],
+                   [v0 + dt * a0, v1 + dt * a1, v2 + dt * a2], xa]
+        c0, c1, c2, c3, c4, c5, c6, c7, c8 = _apat((1.0, dt, h, 0.0, 1.0, dt, 0.0, 0.0, 1.0),
+                                                   self._P)
+        self._P = (c0 + q[0], c1 + q[1], c2 + q[2], c3 + q[3], c4 + q[4], c5 + q[5],
+                   c6 + q[6], c7 + q[7], c8 + q[8])
         self._t = t
 
     def predict(self, t: float) -> Estimate:
@@ -331,7 +338,7 @@ class PositionFilter:
         if len(zp) != 3 or (zv is not None and len(zv) != 3):
             raise ValueError("p_meas and v_meas must have shape (3,)")
         t = float(t)
-        if not all(math.isfinite(c) for c in zp + (zv or [])):
+        if not (all(map(math.isfinite, zp)) and (zv is None or all(map(math.isfinite, zv)))):
             if self._t is None:
                 raise FilterNotInitialisedError("first measurement is not finite")
             return self.predict(t), UpdateReport(False, "rejected: non-finite measurement")
@@ -340,28 +347,31 @@ class PositionFilter:
         self._predict_to(t)
         P = self._P
         xp, xv, xa = self._x
-        yp = [zp[i] - xp[i] for i in range(3)]
+        yp0, yp1, yp2 = zp[0] - xp[0], zp[1] - xp[1], zp[2] - xp[2]
+        r_p = self._r_p
         if zv is None:
             # H1 = [1 0 0]: S = P00 + r_p (scalar, the same for every axis).
-            s = P[0] + self._r_p
-            d = math.sqrt((yp[0] ** 2 + yp[1] ** 2 + yp[2] ** 2) / s)
-            k = (P[0] / s, P[3] / s, P[6] / s)
-            gains = [(k[0], 0.0), (k[1], 0.0), (k[2], 0.0)]
-            kr = [(k[r] * k[c]) * self._r_p for r in range(3) for c in range(3)]
-            innov = (yp, [0.0, 0.0, 0.0])
+            s = P[0] + r_p
+            d = math.sqrt((yp0 ** 2 + yp1 ** 2 + yp2 ** 2) / s)
+            g00, g10, g20 = P[0] / s, P[3] / s, P[6] / s
+            g01 = g11 = g21 = 0.0
+            yv0 = yv1 = yv2 = 0.0
+            kr = tuple((gr * gc) * r_p for gr in (g00, g10, g20) for gc in (g00, g10, g20))
         else:
-            yv = [zv[i] - xv[i] for i in range(3)]
+            yv0, yv1, yv2 = zv[0] - xv[0], zv[1] - xv[1], zv[2] - xv[2]
+            r_v = self._r_v
             # H1 = [[1 0 0], [0 1 0]]: S is 2x2, inverted in closed form.
-            s00, s01, s11 = P[0] + self._r_p, P[1], P[4] + self._r_v
+            s00, s01, s11 = P[0] + r_p, P[1], P[4] + r_v
             det = s00 * s11 - s01 * s01
             i00, i01, i11 = s11 / det, -s01 / det, s00 / det
-            d = math.sqrt(sum(i00 * yp[i] ** 2 + 2.0 * i01 * yp[i] * yv[i] + i11 * yv[i] ** 2
-                              for i in range(3)))
-            gains = [(P[3 * r] * i00 + P[3 * r + 1] * i01, P[3 * r] * i01 + P[3 * r + 1] * i11)
-                     for r in range(3)]
-            kr = [gains[r][0] * gains[c][0] * self._r_p + gains[r][1] * gains[c][1] * self._r_v
-                  for r in range(3) for c in range(3)]
-            innov = (yp, yv)
+            d = math.sqrt((i00 * yp0 ** 2 + 2.0 * i01 * yp0 * yv0 + i11 * yv0 ** 2)
+                          + (i00 * yp1 ** 2 + 2.0 * i01 * yp1 * yv1 + i11 * yv1 ** 2)
+                          + (i00 * yp2 ** 2 + 2.0 * i01 * yp2 * yv2 + i11 * yv2 ** 2))
+            g00, g01 = P[0] * i00 + P[1] * i01, P[0] * i01 + P[1] * i11
+            g10, g11 = P[3] * i00 + P[4] * i01, P[3] * i01 + P[4] * i11
+            g20, g21 = P[6] * i00 + P[7] * i01, P[6] * i01 + P[7] * i11
+            gs = ((g00, g01), (g10, g11), (g20, g21))
+            kr = tuple(ra * ca * r_p + rb * cb * r_v for ra, rb in gs for ca, cb in gs)
         if self.gate_sigma is not None and d > self.gate_sigma:
             self._rejects += 1
             if self._rejects >= self.max_rejects:
@@ -371,15 +381,14 @@ class PositionFilter:
                     True, f"reinitialised: {n} consecutive gated measurements", d)
             return self.estimate(), UpdateReport(
                 False, f"gated: mahalanobis {d:.2f} > {self.gate_sigma:g}", d)
-        rows = (xp, xv, xa)
-        self._x = [[rows[r][i] + gains[r][0] * innov[0][i] + gains[r][1] * innov[1][i]
-                    for i in range(3)] for r in range(3)]
+        self._x = [[x + ga * yp + gb * yv for x, yp, yv in zip(row, (yp0, yp1, yp2),
+                                                               (yv0, yv1, yv2), strict=True)]
+                   for row, ga, gb in ((xp, g00, g01), (xv, g10, g11), (xa, g20, g21))]
         # Joseph form (I - K H) P (I - K H)^T + K R K^T, as filterpy: stays symmetric PSD.
-        a = (1.0 - gains[0][0], -gains[0][1], 0.0,
-             -gains[1][0], 1.0 - gains[1][1], 0.0,
-             -gains[2][0], -gains[2][1], 1.0)
-        apa = _apat(a, P)
-        self._P = tuple(u + w for u, w in zip(apa, kr, strict=True))
+        c0, c1, c2, c3, c4, c5, c6, c7, c8 = _apat(
+            (1.0 - g00, -g01, 0.0, -g10, 1.0 - g11, 0.0, -g20, -g21, 1.0), P)
+        self._P = (c0 + kr[0], c1 + kr[1], c2 + kr[2], c3 + kr[3], c4 + kr[4], c5 + kr[5],
+                   c6 + kr[6], c7 + kr[7], c8 + kr[8])
         self._rejects = 0
         self._t_meas = self._t
         return self.estimate(), UpdateReport(True, "accepted", d)

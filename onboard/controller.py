@@ -196,15 +196,14 @@ class VehicleEstimate:
     def __post_init__(self) -> None:
         p = _floats("p_m", self.p_m, 3)
         v = _floats("v_mps", self.v_mps, 3)
-        q = np.asarray(self.q_wxyz, dtype=float)
-        qs = _floats("q_wxyz", q, 4)
+        qw, qx, qy, qz = _floats("q_wxyz", self.q_wxyz, 4)
         w = _floats("w_radps", self.w_radps, 3)
-        n = math.sqrt(float(q.dot(q)))
+        n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         if n < 0.5:
-            raise ValueError(f"q_wxyz must be a (near-)unit quaternion, got {q}")
+            raise ValueError(f"q_wxyz must be a (near-)unit quaternion, got {self.q_wxyz!r}")
         # One read-only copy of all 13 numbers, the fields are views of it (one numpy
         # allocation instead of five: this is built at the control rate).
-        arr = np.array((*p, *v, *(c / n for c in qs), *w))
+        arr = np.array((*p, *v, qw / n, qx / n, qy / n, qz / n, *w))
         arr.setflags(write=False)
         object.__setattr__(self, "p_m", arr[0:3])
         object.__setattr__(self, "v_mps", arr[3:6])
@@ -570,8 +569,12 @@ class FlatnessController:
             n_model = (c0 + (x0 - c0) * decay, c1 + (x1 - c1) * decay,
                        c2 + (x2 - c2) * decay, c3 + (x3 - c3) * decay)
         lag = self._lag_gain
-        n_cmd = tuple(min(max(x + (d - x) * lag, n_lo), n_hi)
-                      for x, d in zip(n_model, n_des, strict=True))
+        x0, x1, x2, x3 = n_model
+        d0, d1, d2, d3 = n_des
+        n_cmd = (min(max(x0 + (d0 - x0) * lag, n_lo), n_hi),
+                 min(max(x1 + (d1 - x1) * lag, n_lo), n_hi),
+                 min(max(x2 + (d2 - x2) * lag, n_lo), n_hi),
+                 min(max(x3 + (d3 - x3) * lag, n_lo), n_hi))
 
         q_sp = _rotmat_to_quat(xd0, yd0, zd0, xd1, yd1, zd1, xd2, yd2, zd2)
         tilt_deg = math.degrees(math.acos(min(1.0, max(-1.0, zd2))))

@@ -48,7 +48,7 @@ __all__ = [
     "VEHICLE_DIR",
 ]
 
-GRAVITY_MPS2 = 9.81
+GRAVITY_MPS2 = 9.80665  # standard gravity g_n [m/s^2] (CGPM 1901), as the rest of the stack
 _SQRT_HALF = math.sqrt(0.5)
 VEHICLE_DIR = Path(__file__).resolve().parent / "data" / "vehicles"
 

@@ -13,14 +13,15 @@ from typing import Any
 
 import numpy as np
 
-from onboard.control_unit import (
-    ChannelDelay,
-    GiveWayUnit,
-    IdealGiveWayUnit,
-    PeriodicGiveWayUnit,
-    StandOnUnit,
-)
+from onboard.baselines import IdealGiveWayUnit, PeriodicGiveWayUnit
+from onboard.events import EventConfig
+from onboard.formation_unit import FormationConfig, FormationGiveWayUnit, _circle_sample
+from onboard.giveway_unit import GiveWayConfig, GiveWayUnit
+from onboard.planning_t import CircularStandOnPlanner, PlanningT, timed_trajectory
+from onboard.prediction import CircularLimits, StandOnSample
 from onboard.scenarios import Scenario
+from onboard.standon_unit import StandOnConfig, StandOnUnit
+from onboard.unit_interfaces import ChannelDelay
 from onboard.vehicle_params import GRAVITY_MPS2
 
 #: Default agent ids (= MAVLink sysids and radio ids) of the stand-on and the give-way.
@@ -83,15 +84,6 @@ def build_units(scen: Scenario, baseline: str, channel_params: Any, track_m: flo
     """
     if baseline not in ("event", "periodic", "ideal"):
         raise ValueError(f"baseline must be 'event', 'periodic' or 'ideal', got {baseline!r}")
-    from onboard.control_unit import (
-        GiveWayConfig,
-        PlanningT,
-        StandOnConfig,
-        timed_trajectory,
-    )
-    from onboard.events import EventConfig
-    from onboard.prediction import StandOnSample
-
     if scen.kind == "formation":
         return _formation_units(scen, track_m, standon_id, giveway_id)
     lim_s = planning_limits(scen.standon.limits)
@@ -141,15 +133,6 @@ def _omega_range(lim: Any, form: Any) -> tuple[float, float]:
 
 def _formation_units(scen: Scenario, track_m: float, standon_id: int, giveway_id: int) -> dict:
     """Stand-on and give-way on the formation circle (Fig. 1.4)."""
-    from onboard.control_unit import (
-        CircularStandOnPlanner,
-        FormationConfig,
-        FormationGiveWayUnit,
-        StandOnConfig,
-        _circle_sample,
-    )
-    from onboard.prediction import CircularLimits
-
     form = scen.formation
     t_end = scen.duration_s + 600.0
     lim_s, lim_g = planning_limits(scen.standon.limits), planning_limits(scen.giveway.limits)

@@ -74,9 +74,9 @@ def _exchange(units, t_end, drop=lambda t, msg: False, delay_steps=1):
 
 
 def _all_units():
-    """Every ControlUnit class in onboard.control_unit (found, not listed)."""
-    return [c for _, c in inspect.getmembers(cu, inspect.isclass)
-            if c.__module__ == cu.__name__ and hasattr(c, "step") and hasattr(c, "role")]
+    """Every ControlUnit class control_unit exports (found, not listed)."""
+    return [c for name, c in inspect.getmembers(cu, inspect.isclass)
+            if name in cu.__all__ and hasattr(c, "step") and hasattr(c, "role")]
 
 
 def test_every_control_unit_is_found_and_meets_the_contract():

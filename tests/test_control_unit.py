@@ -238,3 +238,58 @@ def test_fixed_delay_is_a_null_estimator():
     st, est = d.estimate(d.init(), 0.0, 10.0, 1.0)
     assert est.tau_max_s == 0.05 and not est.recomputed
     assert math.isclose(cu._tau(est), 0.05)
+
+
+# ------------------------------------------------------------- acceptance-type conflicts
+
+
+def _acceptance_units():
+    scen = load_scenario("acceptance")
+    return scen, build_units(scen, "event", load_channel(scen.channel.file), TRACK_M)
+
+
+def _band(gw):
+    e = gw.cfg.events.own_error_m + gw.cfg.standon_error_m + gw.cfg.proactive_margin_m
+    return gw.cfg.events.s_min_m + e, gw.cfg.events.s_max_m - e
+
+
+def test_keep_separation_follows_the_band_projection_when_desired_conflicts_to_the_end():
+    from onboard.planning import C4_TOL, KeepSeparation, plan
+    from onboard.trajectory import distance_extrema
+
+    scen, units = _acceptance_units()
+    gw = units["give_way"]
+    t0, other = units["stand_on"].cfg.changes[0]
+    w_g, lo, hi = gw.cfg.desired, *_band(gw)
+    h = scen.duration_s - t0
+    # w_G,d meets the new w_S up to the end: no plan that rejoins it keeps the band ...
+    direct = plan(KeepSeparation(w_g.flat_outputs(t0), t0, w_g, other, lo, hi, h),
+                  gw.cfg.planner.limits)
+    assert not direct.feasible
+    # ... but the planning unit keeps the band by following w_G,d's projection into it.
+    new = gw.cfg.planner.keep_separation(t0, w_g, w_g, other, lo, hi, h)
+    assert new is not None
+    d_min, _, d_max, _ = distance_extrema(new, other, t0, t0 + h, 1e-3)
+    assert lo <= d_min and d_max <= hi
+    # A C4 join, to the planner's own join tolerance.
+    assert np.abs(new.flat_outputs(t0) - w_g.flat_outputs(t0)).max() <= C4_TOL
+
+
+def test_an_escape_ends_on_data_even_while_w_G_d_is_still_in_conflict():
+    _, units = _acceptance_units()
+    so, gw = units["stand_on"], units["give_way"]
+    t_req, t_rx = 8.0, 8.02
+    so.step(6.0, _local(so.cfg.desired, 6.0), [])  # the swerve onto the give-way's line
+    reply = so.step(t_req, _local(so.state.trajectory, t_req),
+                    [SimpleNamespace(msg=Request(sender_id=2, seq=1, t_send_s=t_req),
+                                     t_rx_s=t_req)]).outbox[-1]
+    assert isinstance(reply, StandOnData) and reply.reply_to == 1
+    w_s = so.state.trajectory
+    escape = gw.cfg.planner.evade(t_req, gw.cfg.desired, w_s.eval(t_req), w_s.eval(t_req, 1))
+    st = dataclasses.replace(cu.giveway_init(gw.cfg), mode="reactive", trajectory=escape,
+                             requests=((1, t_req),), outstanding=True)
+    st, out = cu.giveway_step(gw.cfg, st, t_rx, _local(escape, t_rx),
+                              [SimpleNamespace(msg=reply, t_rx_s=t_rx)])
+    ends = [ev for ev in out.events if ev.type is EventType.PROACTIVE]
+    assert [ev.details["cause"] for ev in ends] == ["end_escape"]
+    assert st.mode == "proactive" and out.trajectory_changed

@@ -151,3 +151,20 @@ def test_bad_config_rejected():
         EventConfig(s_min_m=5.0, s_max_m=2.0, own_error_m=0.1, v_own_max_mps=3.0)
     with pytest.raises(ValueError, match="v_own_max_mps"):
         EventConfig(s_min_m=1.0, s_max_m=2.0, own_error_m=0.1, v_own_max_mps=0.0)
+
+
+def test_s_max_breached_by_the_plan_itself_does_not_drive_requests():
+    # Fresh data (the set is small) and a plan already 15 m off: the nearest position the
+    # set allows is beyond s_max, so no data can help; only s_min/horizon may time requests.
+    sample = StandOnSample.clock_free([0, 0, 2], [0.0, 0, 0], 0.0, 0.05)
+    plan = _escape_planner(3.0)
+    far = schedule_next(sample, LIM, _hover([15.0, 0, 2], 0.0, 60.0), 0.1, 0.01, -math.inf,
+                        CFG, lambda t, tr: plan(t, tr, sample.position_m))
+    assert far.cause != "s_max"
+    assert far.t_request_s > 0.1 + 1.0
+    # Just inside the band, the set's far side reaches s_max - e_G - delta within a second:
+    # then s_max does move the request earlier.
+    near = schedule_next(sample, LIM, _hover([9.0, 0, 2], 0.0, 60.0), 0.1, 0.01, -math.inf,
+                         CFG, lambda t, tr: plan(t, tr, sample.position_m))
+    assert near.cause == "s_max"
+    assert near.t_request_s < 0.1 + 1.0

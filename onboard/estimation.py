@@ -356,7 +356,10 @@ class PositionFilter:
             g00, g10, g20 = P[0] / s, P[3] / s, P[6] / s
             g01 = g11 = g21 = 0.0
             yv0 = yv1 = yv2 = 0.0
-            kr = tuple((gr * gc) * r_p for gr in (g00, g10, g20) for gc in (g00, g10, g20))
+            # K R K^T, symmetric (a product commutes exactly in floating point).
+            k01, k02, k12 = (g00 * g10) * r_p, (g00 * g20) * r_p, (g10 * g20) * r_p
+            kr = ((g00 * g00) * r_p, k01, k02, k01, (g10 * g10) * r_p, k12,
+                  k02, k12, (g20 * g20) * r_p)
         else:
             yv0, yv1, yv2 = zv[0] - xv[0], zv[1] - xv[1], zv[2] - xv[2]
             r_v = self._r_v
@@ -370,8 +373,13 @@ class PositionFilter:
             g00, g01 = P[0] * i00 + P[1] * i01, P[0] * i01 + P[1] * i11
             g10, g11 = P[3] * i00 + P[4] * i01, P[3] * i01 + P[4] * i11
             g20, g21 = P[6] * i00 + P[7] * i01, P[6] * i01 + P[7] * i11
-            gs = ((g00, g01), (g10, g11), (g20, g21))
-            kr = tuple(ra * ca * r_p + rb * cb * r_v for ra, rb in gs for ca, cb in gs)
+            # K R K^T, symmetric (a product commutes exactly in floating point).
+            k01 = g00 * g10 * r_p + g01 * g11 * r_v
+            k02 = g00 * g20 * r_p + g01 * g21 * r_v
+            k12 = g10 * g20 * r_p + g11 * g21 * r_v
+            kr = (g00 * g00 * r_p + g01 * g01 * r_v, k01, k02, k01,
+                  g10 * g10 * r_p + g11 * g11 * r_v, k12, k02, k12,
+                  g20 * g20 * r_p + g21 * g21 * r_v)
         if self.gate_sigma is not None and d > self.gate_sigma:
             self._rejects += 1
             if self._rejects >= self.max_rejects:
@@ -381,9 +389,12 @@ class PositionFilter:
                     True, f"reinitialised: {n} consecutive gated measurements", d)
             return self.estimate(), UpdateReport(
                 False, f"gated: mahalanobis {d:.2f} > {self.gate_sigma:g}", d)
-        self._x = [[x + ga * yp + gb * yv for x, yp, yv in zip(row, (yp0, yp1, yp2),
-                                                               (yv0, yv1, yv2), strict=True)]
-                   for row, ga, gb in ((xp, g00, g01), (xv, g10, g11), (xa, g20, g21))]
+        self._x = [[xp[0] + g00 * yp0 + g01 * yv0, xp[1] + g00 * yp1 + g01 * yv1,
+                    xp[2] + g00 * yp2 + g01 * yv2],
+                   [xv[0] + g10 * yp0 + g11 * yv0, xv[1] + g10 * yp1 + g11 * yv1,
+                    xv[2] + g10 * yp2 + g11 * yv2],
+                   [xa[0] + g20 * yp0 + g21 * yv0, xa[1] + g20 * yp1 + g21 * yv1,
+                    xa[2] + g20 * yp2 + g21 * yv2]]
         # Joseph form (I - K H) P (I - K H)^T + K R K^T, as filterpy: stays symmetric PSD.
         c0, c1, c2, c3, c4, c5, c6, c7, c8 = _apat(
             (1.0 - g00, -g01, 0.0, -g10, 1.0 - g11, 0.0, -g20, -g21, 1.0), P)

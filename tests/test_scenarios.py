@@ -16,7 +16,7 @@ from offboard.scenarios import (
     shipped_scenarios,
 )
 
-SHIPPED = ["formation", "relay", "study_delay", "study_infeasible", "study_loss"]
+SHIPPED = ["acceptance", "formation", "relay", "study_delay", "study_infeasible", "study_loss"]
 
 
 def test_all_shipped_scenarios_load_and_their_campaign_ends_are_valid():

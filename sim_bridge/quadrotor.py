@@ -238,9 +238,12 @@ class SensorNoise:
         self, state: QuadState, rng: np.random.Generator
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Noisy ``(p_meas (3,) [m], v_meas (3,) [m/s])`` of the true ``state`` (ENU)."""
-        noise = rng.standard_normal(6)
-        return (state.p_m + self.pos_sigma_m * noise[:3],
-                state.v_mps + self.vel_sigma_mps * noise[3:])
+        n0, n1, n2, n3, n4, n5 = rng.standard_normal(6).tolist()
+        sp, sv = self.pos_sigma_m, self.vel_sigma_mps
+        (px, py, pz), (vx, vy, vz) = state.p_m.tolist(), state.v_mps.tolist()
+        # Scalar arithmetic, the same operations as the array expression p + sigma n.
+        return (np.array((px + sp * n0, py + sp * n1, pz + sp * n2)),
+                np.array((vx + sv * n3, vy + sv * n4, vz + sv * n5)))
 
 
 class Quadrotor:
@@ -345,14 +348,18 @@ class Quadrotor:
         n_lo, n_hi = p.rotor_min_radps, p.rotor_max_radps
         rotor_fixed = None
         if isinstance(command, RotorCommand):
-            rotor_fixed = [min(max(c, n_lo), n_hi) for c in command.rotor_radps.tolist()]
+            c1, c2, c3, c4 = command.rotor_radps.tolist()
+            rotor_fixed = (min(max(c1, n_lo), n_hi), min(max(c2, n_lo), n_hi),
+                           min(max(c3, n_lo), n_hi), min(max(c4, n_lo), n_hi))
         elif not isinstance(command, AttitudeCommand):
             raise TypeError(f"command must be RotorCommand or AttitudeCommand, got {command!r}")
         px, py, pz = state.p_m.tolist()
         vx, vy, vz = state.v_mps.tolist()
         qw, qx, qy, qz = state.q_wxyz.tolist()
         wx, wy, wz = state.w_radps.tolist()
-        n1, n2, n3, n4 = (min(max(v, n_lo), n_hi) for v in state.rotor_radps.tolist())
+        n1, n2, n3, n4 = state.rotor_radps.tolist()
+        n1, n2 = min(max(n1, n_lo), n_hi), min(max(n2, n_lo), n_hi)
+        n3, n4 = min(max(n3, n_lo), n_hi), min(max(n4, n_lo), n_hi)
         on_ground = state.on_ground
         crashed = False
         dt = self.dt_s

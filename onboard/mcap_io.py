@@ -400,8 +400,10 @@ def _chunk_payload(body: bytes) -> bytes:
     if compression == "zstd":
         data = zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
     elif compression == "lz4":
-        import lz4.frame  # files from other MCAP writers; not a dependency of ours
-
+        try:  # files from other MCAP writers; lz4 is not a dependency of ours
+            import lz4.frame
+        except ImportError as exc:
+            raise ValueError("lz4-compressed chunk: pip install lz4 to read it") from exc
         data = lz4.frame.decompress(data)
     elif compression:
         raise ValueError(f"unsupported chunk compression {compression!r}")

@@ -1,1 +1,4 @@
-"""giveway sim_bridge: software stand-ins (quadrotor physics, MAVLink vehicle, radio emulator, lockstep simulator)."""
+"""giveway sim_bridge: software stand-ins for the bench.
+
+Quadrotor physics, the PX4-like MAVLink vehicle, the radio emulator, the lockstep simulator.
+"""

@@ -6,7 +6,7 @@ flight uses the same format, so what was benched is what flies.  Example
 
     role = "give_way"            # stand_on | give_way | solo
     sysid = 2                    # MAVLink system id of this vehicle (1..254)
-    scenario = "relay"           # scenario name or path (offboard.scenarios.load_scenario)
+    scenario = "relay"           # scenario name or path (onboard.scenarios.load_scenario)
     vehicle = "px4_sih_quad"     # vehicle name or path (onboard.vehicle_params.load_vehicle)
     loop_rate_hz = 100           # control loop rate, 20..250 Hz
     log_dir = "flight_logs"      # run folders are created here

@@ -2,7 +2,8 @@
 
 The core works in the world frame ENU (x east, y north, z up) with body frame FLU
 (x forward, y left, z up). MAVLink and PX4 speak NED/FRD; the conversions below are the
-only place where the two meet (used by ``onboard/autopilot.py`` and ``sim_bridge/vehicle.py``).
+only place where the two meet (used by ``onboard/mavlink_translate.py`` and
+``sim_bridge/vehicle.py``).
 
 Quaternions are numpy arrays ``(w, x, y, z)`` of unit norm; ``q`` maps body vectors into
 the world frame: ``v_world = R(q) @ v_body``. Composition follows the Hamilton product:

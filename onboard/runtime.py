@@ -445,8 +445,8 @@ class Parts:
 def load_parts(cfg: AgentConfig) -> Parts:
     """Load scenario, vehicle and keys named by ``cfg``; raise ValueError/OSError naming them.
 
-    The scenario loader lives in ``offboard.scenarios`` (the ground side writes scenarios);
-    the onboard process needs the same file, so it imports that one module lazily.
+    The scenario loader is :mod:`onboard.scenarios` (``offboard.scenarios`` re-exports it):
+    the onboard process reads the very scenario file the ground side wrote.
     """
     from onboard.scenarios import load_scenario
     from onboard.vehicle_params import load_vehicle
@@ -488,9 +488,9 @@ def unit_guidance(cfg: AgentConfig, parts: Parts) -> Guidance:
     """Build the control unit of ``cfg.role`` exactly as the lockstep simulator does.
 
     The construction (planning limits, desired trajectories, event and delay settings)
-    lives in ``sim_bridge.lockstep.build_units``; it is imported from there so that the
-    bench and flight fly the very objects the lockstep tests.  Its agent ids are fixed
-    (stand-on 1, give-way 2), so the radio ids (= sysids) must be those.
+    lives in :func:`onboard.units.build_units`, which the lockstep simulator calls too, so
+    bench and flight fly the very objects the lockstep tests. The runtime uses its default
+    agent ids (stand-on 1, give-way 2), so the radio ids (= sysids) must be those.
     """
     from onboard.units import GIVEWAY_ID, STANDON_ID
 

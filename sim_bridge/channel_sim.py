@@ -108,22 +108,27 @@ class LinkState:
 
     Attributes
     ----------
-    t_s : float or None
-        Time of the latest attempt sampled [s]; None before the first packet.
-    bad : bool
-        Physical channel in Bad (envelope below threshold) at ``t_s``.
-    override_bad : bool
-        The extra loss process (if any) in its losing state.
     samples : tuple of (float, bool)
         Recent physical samples ``(t_attempt_s, bad)`` sorted by time, so that a later packet
         whose attempts fall among them is conditioned on the nearest one. Kept to
-        :data:`HISTORY_SAMPLES` entries within :data:`HISTORY_S` of the latest.
+        :data:`HISTORY_SAMPLES` entries within :data:`HISTORY_S` of the latest. Empty before
+        the first packet.
+    override_bad : bool
+        The extra loss process (if any) in its losing state.
     """
 
-    t_s: float | None = None
-    bad: bool = False
-    override_bad: bool = False
     samples: tuple[tuple[float, bool], ...] = ()
+    override_bad: bool = False
+
+    @property
+    def t_s(self) -> float | None:
+        """Time of the latest attempt sampled [s]; None before the first packet."""
+        return self.samples[-1][0] if self.samples else None
+
+    @property
+    def bad(self) -> bool:
+        """Physical channel in Bad (envelope below threshold) at :attr:`t_s`."""
+        return self.samples[-1][1] if self.samples else False
 
 
 HISTORY_SAMPLES = 64
@@ -190,8 +195,6 @@ def transmit(
         raise ValueError(f"extra_delay_s must be >= 0 s, got {extra_delay_s!r}")
     ov_chain = override.chain if override is not None else None
     samples = list(state.samples)
-    if not samples and state.t_s is not None:
-        samples.append((state.t_s, state.bad))
     ov_bad = state.override_bad
     physical = override is None or not override.replace
     attempts = 0
@@ -209,9 +212,9 @@ def transmit(
         if not ((physical and bad) or ov_bad):
             delivered = True
             break
-    latest_t, latest_bad = samples[-1]
+    latest_t = samples[-1][0]
     kept = tuple(x for x in samples[-HISTORY_SAMPLES:] if x[0] >= latest_t - HISTORY_S)
-    new_state = LinkState(latest_t, latest_bad, ov_bad, kept)
+    new_state = LinkState(kept, ov_bad)
     if not delivered:
         return new_state, Delivery(False, math.inf, attempts)
     delay = (attempts - 1) * params.retry_spacing_s + params.t_success_s + extra_delay_s

@@ -172,7 +172,7 @@ def test_overlapping_transmissions_share_the_fade():
     # 4.5 % loss against the model's 17.6 % at 4 ms spacing.) Slow chain: a Bad spell lasts
     # 1 / r = 100 slots, so half a slot away the state is still Bad with P ~ 0.995.
     ge = GilbertElliott.from_pi_b(0.01, 0.01)
-    busy = LinkState(t_s=10.0, bad=True, samples=((10.0, True),))
+    busy = LinkState(samples=((10.0, True),))
     lost_first = 0
     for seed in range(50):
         state, out = transmit(busy, 10.0 - 0.5 * PARAMS.slot_s, ge, PARAMS,

@@ -29,9 +29,7 @@ The thesis' actuator limit (1.9), ``n_min <= n_i <= n_max``, is ``rotor_min_radp
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -43,14 +41,10 @@ __all__ = [
     "VehicleParamsError",
     "MixerResult",
     "allocate",
-    "load_vehicle",
-    "vehicle_names",
-    "VEHICLE_DIR",
 ]
 
 GRAVITY_MPS2 = 9.80665  # standard gravity g_n [m/s^2] (CGPM 1901), as the rest of the stack
 _SQRT_HALF = math.sqrt(0.5)
-VEHICLE_DIR = Path(__file__).resolve().parent / "data" / "vehicles"
 
 # Row signs of the allocation (rotors 1..4) for tau_x, tau_y, tau_z; see the module docstring.
 _SX = (-1.0, 1.0, 1.0, -1.0)
@@ -335,48 +329,5 @@ def _allocate_scalar(
     return out, saturated
 
 
-def vehicle_names() -> list[str]:
-    """Names of the vehicle files shipped in ``onboard/data/vehicles``."""
-    return sorted(p.stem for p in VEHICLE_DIR.glob("*.toml"))
 
 
-def load_vehicle(name_or_path: str | Path) -> VehicleParams:
-    """Read and validate a vehicle TOML file.
-
-    Parameters
-    ----------
-    name_or_path : str or Path
-        A shipped vehicle name (``"crazyflie"``, ``"px4_sih_quad"``) or a path to a file.
-
-    Raises
-    ------
-    FileNotFoundError
-        No such vehicle / file.
-    VehicleParamsError
-        A field is missing, unknown, of the wrong type or out of range (message names it).
-    """
-    p = Path(name_or_path)
-    if not p.suffix and not p.exists():
-        p = VEHICLE_DIR / f"{p.name}.toml"
-    if not p.is_file():
-        raise FileNotFoundError(
-            f"no vehicle file {p} (shipped vehicles: {', '.join(vehicle_names())})"
-        )
-    try:
-        with p.open("rb") as fh:
-            data = tomllib.load(fh)
-    except tomllib.TOMLDecodeError as exc:
-        raise VehicleParamsError("<file>", f"not valid TOML: {exc}", str(p)) from exc
-    table = data.get("vehicle", data)
-    allowed = set(_TEXT_FIELDS) | set(_RANGES) | set(_VEC_RANGES)
-    for key in table:
-        if key not in allowed:
-            raise VehicleParamsError(key, f"unknown field (allowed: {sorted(allowed)})", str(p))
-    required = set(_RANGES) | {"inertia_kgm2", "name"}
-    for key in sorted(required):
-        if key not in table:
-            raise VehicleParamsError(key, "missing", str(p))
-    try:
-        return VehicleParams(**table)
-    except VehicleParamsError as exc:
-        raise VehicleParamsError(exc.field, str(exc).split(": ", 1)[1], str(p)) from exc

@@ -22,9 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-from offboard.analysis import analyze
-from offboard.report import write_outputs
-from onboard.flightlog import RunLogger, read_run, write_summary
+from offboard.analysis.metrics import analyze
+from offboard.analysis.report import write_outputs
+from onboard.logs.flightlog import RunLogger, read_run, write_summary
 
 CONTROL_HZ = 250.0
 

@@ -19,8 +19,8 @@ import time
 
 import numpy as np
 
-from onboard.planning import segment_from_derivatives
-from onboard.trajectory import Trajectory, distance_extrema
+from onboard.trajectories.segments import segment_from_derivatives
+from onboard.trajectories.trajectory import Trajectory, distance_extrema
 
 TOL_M = 1e-6
 #: Largest sampling grid tried (about 4 s per evaluation pair on this machine); a pair that

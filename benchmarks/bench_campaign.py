@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 from offboard.campaign import CampaignConfig, run_campaign
-from offboard.scenarios import campaign_ranges, load_scenario
+from onboard.config.scenarios import campaign_ranges, load_scenario
 
 
 def main() -> None:

@@ -11,8 +11,9 @@ import itertools
 import numpy as np
 import pytest
 
-from onboard.delay import DelayEstimator, load_channel, tau_max
-from sim_bridge.channel_sim import GilbertElliottLink
+from onboard.config.channels import load_channel
+from onboard.units.delay import DelayEstimator, tau_max
+from sim_bridge.radio.channel_sim import GilbertElliottLink
 
 PARAMS = load_channel()
 

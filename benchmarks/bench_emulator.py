@@ -1,7 +1,7 @@
 """Radio emulator throughput on loopback (packets/s relayed), as a separate process.
 
 Run: ``.venv/bin/python benchmarks/bench_emulator.py [--packets N]``. The emulator runs as
-``python -m sim_bridge.radio_emulator`` (as the bench launcher starts it); a sender blasts
+``python -m sim_bridge.radio.emulator`` (as the bench launcher starts it); a sender blasts
 782-byte datagrams (the size of an S_S with 5 degree-9 segments) at it in paced bursts and
 a receiver thread counts arrivals. Throughput = arrivals / (last - first arrival). Two
 channels: ``ideal`` (the relay alone) and ``default`` (the Gilbert-Elliott link at 100 m,
@@ -22,7 +22,7 @@ import threading
 import time
 from pathlib import Path
 
-from sim_bridge.radio_emulator import AgentPort, EmulatorConfig, RadioEmulator, pack_truth
+from sim_bridge.radio.emulator import AgentPort, EmulatorConfig, RadioEmulator, pack_truth
 
 REPO = Path(__file__).resolve().parents[1]
 PAYLOAD = bytes(782)
@@ -61,7 +61,7 @@ sysid = 2
 listen_port = 0
 forward_to = "127.0.0.1:{rx.getsockname()[1]}"
 """)
-        proc = subprocess.Popen([sys.executable, "-m", "sim_bridge.radio_emulator", "--config",
+        proc = subprocess.Popen([sys.executable, "-m", "sim_bridge.radio.emulator", "--config",
                                  str(cfg), "--out", tmp], cwd=REPO, stdout=subprocess.PIPE,
                                 text=True, env={**os.environ, "PYTHONPATH": str(REPO)})
         ports = json.loads(proc.stdout.readline().split("ready", 1)[1])

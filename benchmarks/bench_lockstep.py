@@ -21,15 +21,15 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from offboard.scenarios import load_scenario  # noqa: E402
-from onboard.prediction import (  # noqa: E402
+from onboard.config.scenarios import load_scenario
+from onboard.units.prediction import (
     MotionLimits,
     StandOnSample,
     acceleration_ellipsoid,
     predict,
     speed_ball,
 )
-from sim_bridge.lockstep import run  # noqa: E402
+from sim_bridge.lockstep import run
 
 
 def real_time_factor() -> list[tuple[str, str]]:
@@ -60,7 +60,7 @@ def messages_vs_periodic() -> list[tuple[str, str]]:
 
 def volume_ratio(n_mc: int = 200_000) -> list[tuple[str, str]]:
     """Relay stand-on limits, sample at cruise (1.25 m/s), clock-free interval 12 ms."""
-    from sim_bridge.lockstep import motion_limits, planning_limits
+    from onboard.units.build import motion_limits, planning_limits
 
     lim: MotionLimits = motion_limits(planning_limits(load_scenario("relay").standon.limits))
     sample = StandOnSample([0, 0, 2], [1.25, 0, 0], 0.0, 0.012, 0.15, 0.0)

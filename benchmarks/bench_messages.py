@@ -12,10 +12,9 @@ import time
 
 import numpy as np
 
-from onboard.messages import (
+from onboard.link.crypto import LinkKeys, ReplayWindow
+from onboard.link.messages import (
     Codec,
-    LinkKeys,
-    ReplayWindow,
     StandOnData,
     TrajectorySegment,
     decode_payload,

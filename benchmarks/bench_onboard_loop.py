@@ -30,8 +30,8 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from offboard import bench  # noqa: E402
-from onboard.agent_config import dump_agent_config  # noqa: E402
-from onboard.flightlog import read_agent_log  # noqa: E402
+from onboard.config.agent import dump_agent_config  # noqa: E402
+from onboard.logs.flightlog import read_agent_log  # noqa: E402
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 PREFLIGHT_S = 8.0

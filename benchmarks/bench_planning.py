@@ -17,8 +17,9 @@ import time
 
 import numpy as np
 
-from onboard.planning import BrakeToHover, Evade, GoTo, KeepSeparation, Limits, plan
-from onboard.planning_cli import relay_scene
+from offboard.plan_cli import relay_scene
+from onboard.planning.limits import Limits
+from onboard.planning.planner import BrakeToHover, Evade, GoTo, KeepSeparation, plan
 
 LIMITS = Limits(v_max_mps=3.0, tilt_max_deg=25.0, thrust_min_mps2=2.0, thrust_max_mps2=18.0)
 

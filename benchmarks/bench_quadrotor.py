@@ -28,10 +28,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from onboard.controller import FlatnessController, VehicleEstimate  # noqa: E402
-from onboard.estimation import PositionFilter  # noqa: E402
-from onboard.vehicle_params import load_vehicle  # noqa: E402
-from sim_bridge.quadrotor import Quadrotor, QuadState, RotorCommand, SensorNoise  # noqa: E402
+from onboard.config.vehicles import load_vehicle
+from onboard.control.controller import FlatnessController, VehicleEstimate
+from onboard.control.estimation import PositionFilter
+from sim_bridge.physics.quadrotor import Quadrotor, QuadState, RotorCommand, SensorNoise
 
 CONTROL_DT = 0.004
 NOISE = SensorNoise(pos_sigma_m=0.01, vel_sigma_mps=0.05)

@@ -24,9 +24,9 @@ import time
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from onboard.vehicle_params import load_vehicle
-from sim_bridge.px4_vehicle import Px4Vehicle
-from sim_bridge.vehicle import start_vehicle
+from onboard.config.vehicles import load_vehicle
+from sim_bridge.px4.vehicle import Px4Vehicle
+from sim_bridge.vehicle_launcher import start_vehicle
 
 _M = mavlink2
 _TICK_S = os.sysconf("SC_CLK_TCK")

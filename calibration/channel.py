@@ -12,7 +12,7 @@
   ``P(1)``, ``P(1|1)`` and ``P(111) / (P(101) + P(111))`` (adds ``h``, the chance that a
   packet gets through in Bad),
 
-and writes a channel file that :func:`onboard.channel_model.load_channel` reads. The trace
+and writes a channel file that :func:`onboard.config.channels.load_channel` reads. The trace
 format is in ``docs/channel.md``; so are the recovery tolerances and trace lengths that
 ``tests/test_calibration_channel.py`` shows on synthetic traces of known parameters.
 
@@ -34,17 +34,16 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import optimize, signal, special, stats
 
-from onboard.channel_model import (
-    SPEED_OF_LIGHT_MPS,
-    ChannelParams,
+from onboard.config.channels import load_channel
+from onboard.units.channel_model import (
     GilbertElliott,
     doppler_hz,
     fade_margin_db,
-    load_channel,
     pi_bad,
     received_power_dbm,
     rho_threshold,
 )
+from onboard.units.channel_params import SPEED_OF_LIGHT_MPS, ChannelParams
 
 __all__ = [
     "ChannelCalibration",
@@ -167,7 +166,7 @@ def read_run_radio(path: str | Path) -> list[TraceRecord]:
     the record's ``d_m`` if present, else, in a run folder with two agents, the distance of
     their ``/state`` positions interpolated at the send time.
     """
-    from onboard.flightlog import read_agent_log  # the run-folder reader (docs/run-folder.md)
+    from onboard.logs.flightlog import read_agent_log
 
     path = Path(path)
     logs = [read_agent_log(p) for p in sorted(path.glob("*.mcap"))] if path.is_dir() else [
@@ -227,7 +226,7 @@ def synthetic_trace(
 
     The scattered part is the AR(1) complex Gaussian process ``z_{k+1} = rho_c z_k +
     sqrt(1 - rho_c^2) w_k``, ``rho_c = J0(2 pi f_D dt)``: its one-step joint law is the one
-    :func:`onboard.channel_model.ge_params_exact` integrates, so counting on a trace at fixed
+    :func:`onboard.units.channel_model.ge_params_exact` integrates, so counting on a trace at fixed
     distance recovers that chain. A record is delivered iff ``|h| >= rho(d)``; its RSSI is
     ``P_r(d) + 20 log10 |h|``.
 

@@ -10,9 +10,9 @@ Fits, from logged velocity, attitude and the collective-thrust command:
 * the **motor time constant** ``tau_m`` of the rotor-speed lag;
 * the **linear drag** ``diag(c) = drag_n_per_mps / m`` along body x, y, z.
 
-Model (``sim_bridge.quadrotor``'s, and PX4's to first order): the rotor-speed command is
+Model (``sim_bridge.physics.quadrotor``'s, and PX4's to first order): the rotor-speed command is
 ``n_cmd = n_max sqrt(u)`` for a collective command ``u`` (the allocation of
-``onboard.vehicle_params`` with no differential thrust); the speeds follow
+``onboard.control.vehicle`` with no differential thrust); the speeds follow
 ``dn/dt = (n_cmd - n) / tau_m``; the body-frame specific force is
 
     f_b = R^T (a + g e3) = (0, 0, K nhat^2) - diag(c) R^T v ,     nhat = n / n_max .
@@ -28,7 +28,7 @@ and ``rotor_radps`` when the vehicle was flown by rotor speeds: then the per-rot
 are the lag's input and ``T / T_max`` is the rotor mean of ``nhat^2``) or PX4 ULogs
 (``vehicle_local_position`` v, ``vehicle_attitude`` q, ``vehicle_attitude_setpoint``
 ``thrust_body[2]``). The result is written as a vehicle
-parameter file in ``onboard.vehicle_params``' format, the base vehicle's other fields kept.
+parameter file in ``onboard.control.vehicle``' format, the base vehicle's other fields kept.
 """
 
 from __future__ import annotations
@@ -46,8 +46,9 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import minimize_scalar
 
-from onboard.flightlog import AgentLog, MissingTopicError, read_agent_log
-from onboard.vehicle_params import GRAVITY_MPS2, VehicleParams, load_vehicle
+from onboard.config.vehicles import load_vehicle
+from onboard.control.vehicle import GRAVITY_MPS2, VehicleParams
+from onboard.logs.flightlog import AgentLog, MissingTopicError, read_agent_log
 
 __all__ = [
     "FlightData",
@@ -210,7 +211,7 @@ def flight_data_from_ulog(path: str | Path) -> FlightData:
     """PX4 ULog: velocity (NED), attitude (NED/FRD) and ``-thrust_body[2]``, put in ENU/FLU."""
     from pyulog import ULog
 
-    from onboard.frames import ned_to_enu, quat_ned_frd_to_enu_flu
+    from onboard.control.frames import ned_to_enu, quat_ned_frd_to_enu_flu
 
     topics = ("vehicle_local_position", "vehicle_attitude", "vehicle_attitude_setpoint")
     ulog = ULog(str(path), list(topics))

@@ -4,7 +4,7 @@ One mission (``scenarios/acceptance.toml``: the stand-on swerves onto the give-w
 and one criterion, applied to whatever shell flew it: the lockstep simulator, the MAVLink
 bench, or a pair of real aircraft whose two onboard run folders were gathered into one.
 Because the criterion only reads ``summary.json`` and the MCAP logs (through
-:func:`offboard.analysis.analyze`, which recomputes every figure from the logs), a pass on
+:func:`offboard.analysis.metrics.analyze`, which recomputes every figure from the logs), a pass on
 the bench and a pass in flight mean the same thing.
 
 The criterion (each item a :class:`Criterion` in the report):
@@ -19,7 +19,7 @@ The criterion (each item a :class:`Criterion` in the report):
 6. ``few_messages`` -- the give-way's requests are at most ``max_request_share`` of what a
    10 Hz periodic scheme would send over the mission (constraint (C2));
 7. ``tracking_within_bound`` -- the tracking error stays below the bound the prediction
-   unit's margin assumes (:data:`onboard.controller.TRACKING_ERROR_BOUND_M`).
+   unit's margin assumes (:data:`onboard.control.controller.TRACKING_ERROR_BOUND_M`).
 
 ``giveway accept RUN_DIR`` prints the table and exits 0 on a pass, 1 on a fail.
 """
@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from onboard.controller import TRACKING_ERROR_BOUND_M
+from onboard.control.controller import TRACKING_ERROR_BOUND_M
 
 PERIODIC_RATE_HZ = 10.0
 """The periodic baseline of issue 5 (requests at 10 Hz)."""
@@ -100,7 +100,7 @@ def check_run(run_dir: str | Path, *, scenario: str | None = None,
     FileNotFoundError, ValueError
         The folder is not a run folder (named in the message).
     """
-    from offboard.analysis import analyze
+    from offboard.analysis.metrics import analyze
 
     metrics = analyze(run_dir)
     crit: list[Criterion] = []
@@ -149,7 +149,7 @@ def check_run(run_dir: str | Path, *, scenario: str | None = None,
     crit.append(Criterion("tracking_within_bound",
                           tracking is not None and tracking <= tracking_bound_m,
                           float(tracking) if tracking is not None else "missing",
-                          tracking_bound_m, "m, onboard.controller.TRACKING_ERROR_BOUND_M"))
+                          tracking_bound_m, "m, onboard.control.controller.TRACKING_ERROR_BOUND_M"))
     return AcceptanceReport(str(run_dir), tuple(crit))
 
 
@@ -160,7 +160,7 @@ def _band(sep: dict | None, scenario: str | None) -> tuple[float, float] | None:
         logged = (float(sep["s_min_m"]), float(sep["s_max_m"]))
     if scenario is None:
         return logged
-    from offboard.scenarios import load_scenario
+    from onboard.config.scenarios import load_scenario
 
     band = load_scenario(scenario).separation
     given = (band.s_min_m, band.s_max_m)

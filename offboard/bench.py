@@ -1,11 +1,11 @@
 """``giveway bench [SCENARIO]``: a bench run on loopback, the README's main command.
 
 Starts, as separate processes on this machine, two ``giveway sim-bridge`` vehicles (the
-PX4-like MAVLink vehicles), the radio emulator (``sim_bridge.radio_emulator``, the
+PX4-like MAVLink vehicles), the radio emulator (``sim_bridge.radio.emulator``, the
 channel model between the agents, fed with the vehicles' true positions) and two
 ``giveway onboard`` processes (stand-on and give-way) configured exactly as on a
 companion computer; flies the scenario in real time; stops everything; writes
-``summary.json`` computed from the agents' MCAP logs with ``offboard.analysis.analyze``
+``summary.json`` computed from the agents' MCAP logs with ``offboard.analysis.metrics.analyze``
 and prints the analysis summary.
 
 Lifetimes: every child gets its own process group and ``PR_SET_PDEATHSIG`` (SIGTERM when
@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from onboard.agent_config import dump_agent_config
+from onboard.config.agent import dump_agent_config
 
 # Process start (imports, unit construction: ~5 s on a loaded 2-core machine) + connect +
 # arm + 1 s pre-stream + OFFBOARD + take-off to ~2 m (3.5 s).
@@ -169,7 +169,7 @@ def _start_xy(spec: Any, t: float = 0.0) -> np.ndarray:
 def write_configs(run_dir: Path, scenario_arg: str, scenario: Any, ports: BenchPorts,
                   epoch: float, loop_rate_hz: float, duration_s: float) -> dict[str, Path]:
     """Agent configs, emulator config and the shared key, in ``run_dir/bench/``."""
-    from onboard.messages import generate_psk, write_psk
+    from onboard.config.keys import generate_psk, write_psk
 
     cfg_dir = run_dir / "bench"
     cfg_dir.mkdir(parents=True, exist_ok=True)
@@ -224,7 +224,7 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
     (the kill test).  Raises :class:`PortTaken` before starting anything if a port is in
     use, ``RuntimeError`` if a vehicle or the radio emulator dies.
     """
-    from offboard.scenarios import load_scenario
+    from onboard.config.scenarios import load_scenario
 
     if speed != 1.0:
         raise ValueError("--speed: the onboard processes and the radio emulator run on the "
@@ -248,7 +248,7 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
 
     old_term = signal.signal(signal.SIGTERM, on_signal)
     try:
-        launcher.start("radio_emulator", [sys.executable, "-m", "sim_bridge.radio_emulator",
+        launcher.start("radio_emulator", [sys.executable, "-m", "sim_bridge.radio.emulator",
                                           "--config", str(paths["emulator"])], critical=True)
         for role, sysid, spec, i in (("stand_on", STAND_ON_SYSID, scenario.standon, 0),
                                      ("give_way", GIVE_WAY_SYSID, scenario.giveway, 1)):
@@ -274,7 +274,7 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
     summary = summarize(run_dir, scenario, duration, time.monotonic() - wall0)
     summary["processes"] = stopped
     summary["run_dir"] = str(run_dir)
-    from onboard.flightlog import write_summary
+    from onboard.logs.flightlog import write_summary
 
     write_summary(run_dir, summary)
     return summary
@@ -308,8 +308,8 @@ def _supervise(launcher: Launcher, epoch: float, duration: float,
 
 
 def summarize(run_dir: Path, scenario: Any, duration_s: float, wall_s: float) -> dict:
-    """``summary.json`` from the MCAP logs via ``offboard.analysis.analyze``."""
-    from offboard.analysis import analyze
+    """``summary.json`` from the MCAP logs via ``offboard.analysis.metrics.analyze``."""
+    from offboard.analysis.metrics import analyze
 
     m = analyze(run_dir)
     sep = m.separation or {}
@@ -378,8 +378,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"{k:>22}: {summary.get(k)}")
     # The same analysis `giveway analyze RUN_DIR` runs: recomputed from the logs, checked
     # against summary.json, with its report and figures in RUN_DIR/analysis.
-    from offboard.analysis import analyze
-    from offboard.report import write_outputs
+    from offboard.analysis.metrics import analyze
+    from offboard.analysis.report import write_outputs
 
     run_dir = Path(summary["run_dir"])
     metrics = analyze(run_dir)

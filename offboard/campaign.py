@@ -33,8 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from offboard.analysis import PERIODIC_BASELINE_RATE_HZ
-from onboard.flightlog import jsonable
+from offboard.analysis.metrics import PERIODIC_BASELINE_RATE_HZ
+from onboard.logs.mcap_io import jsonable
 
 __all__ = [
     "DEFAULT_RUNNER",
@@ -64,7 +64,7 @@ class CampaignConfig:
     Attributes
     ----------
     scenario : str
-        Scenario name or path, as given to ``offboard.scenarios.load_scenario``.
+        Scenario name or path, as given to ``onboard.config.scenarios.load_scenario``.
     base_seed : int
         Run ``i`` uses simulator seed ``base_seed + i``.
     ranges : dict
@@ -126,7 +126,7 @@ def execute(config: CampaignConfig, spec: RunSpec, runner: str = DEFAULT_RUNNER
     A run that raises is recorded with ``error`` (type and message) so the campaign goes
     on and the failure is counted; its index is redone on resume.
     """
-    from offboard.scenarios import apply_overrides, load_scenario
+    from onboard.config.scenarios import apply_overrides, load_scenario
 
     base = _SCENARIO_CACHE.get(config.scenario)
     if base is None:
@@ -162,7 +162,7 @@ def _local(config: CampaignConfig, specs: list[RunSpec], jobs: int, runner: str
     # or file handles of the parent, unlike fork) that has imported the simulator once, so
     # a worker does not pay the seconds of imports that spawn would cost it.
     ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload([runner.partition(":")[0], "offboard.scenarios",
+    ctx.set_forkserver_preload([runner.partition(":")[0], "onboard.config.scenarios",
                                 "offboard.campaign"])
     with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
         futures = [pool.submit(_execute_packed, (config, s, runner)) for s in specs]
@@ -439,7 +439,7 @@ def _parse_sets(items: list[str]) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from offboard.scenarios import campaign_ranges, load_scenario
+    from onboard.config.scenarios import campaign_ranges, load_scenario
 
     try:
         scen = load_scenario(args.scenario)

@@ -19,13 +19,13 @@ from onboard import __version__
 SUBCOMMANDS: dict[str, str] = {
     "bench": "offboard.bench",
     "sim": "sim_bridge.lockstep",
-    "analyze": "offboard.analysis",
+    "analyze": "offboard.analysis.cli",
     "accept": "offboard.acceptance",
     "campaign": "offboard.campaign",
     "calibrate": "calibration.cli",
-    "onboard": "onboard.runtime",
+    "onboard": "onboard.runtime.process",
     "sim-bridge": "sim_bridge.vehicle",
-    "plan": "onboard.planning_cli",
+    "plan": "offboard.plan_cli",
 }
 
 

@@ -1,13 +1,13 @@
 """Lockstep simulator: both agents, the channel and the radio stack in one process.
 
 ``run(scenario, seed)`` steps, at the scenario's control rate, for each agent: the radio
-(``onboard.radio.RadioCore`` with real ``onboard.messages.Codec`` bytes: encoded,
+(``onboard.runtime.radio.RadioCore`` with real ``onboard.link.messages.Codec`` bytes: encoded,
 authenticated and counted), the control unit (``onboard.control_unit``), the estimator and
-controller, and the vehicle: the full quadrotor physics of ``sim_bridge.quadrotor`` at the
+controller, and the vehicle: the full quadrotor physics of ``sim_bridge.physics.quadrotor`` at the
 physics rate (default), or a kinematic stand-in (``vehicle_model="kinematic"``: the reference
 plus a seeded, smooth tracking error within the controller's stated bound) fast enough for
 safety campaigns of hundreds of runs. Datagrams cross the seeded Gilbert-Elliott link of
-``sim_bridge.channel_sim`` (distance- and speed-dependent, with the scenario's loss, burst,
+``sim_bridge.radio.channel_sim`` (distance- and speed-dependent, with the scenario's loss, burst,
 delay and outage overrides). Everything random comes from one ``numpy.random.SeedSequence``
 of the seed, so a run is reproducible bit for bit.
 
@@ -33,21 +33,19 @@ from typing import Any
 
 import numpy as np
 
-from onboard.control_unit import LocalState
-from onboard.messages import LinkKeys, MessageKind
-from onboard.radio import RadioCore, RetryPolicy
-from onboard.scenarios import Scenario, load_scenario
+from onboard.config.scenarios import Scenario, load_scenario
+from onboard.link.crypto import LinkKeys
+from onboard.link.messages import MessageKind
+from onboard.runtime.radio import RadioCore, RetryPolicy
 
 # Unit construction lives onboard (the bench and flight build the same units); its names
 # stay importable from here.
-from onboard.units import (  # noqa: F401
+from onboard.units.build import (
     GIVEWAY_ID,
-    REACTIVE_FACTOR,
     STANDON_ID,
     build_units,
-    motion_limits,
-    planning_limits,
 )
+from onboard.units.interfaces import LocalState
 
 AGENTS = ("stand_on", "give_way")
 BASELINES = ("event", "periodic", "ideal")
@@ -120,14 +118,14 @@ class KinematicVehicle:
 
 
 class QuadrotorVehicle:
-    """Full physics: ``sim_bridge.quadrotor`` at the physics rate, filter and controller."""
+    """Full physics: ``sim_bridge.physics.quadrotor`` at the physics rate, filter and controller."""
 
     def __init__(self, vehicle: str, traj: Any, scen: Scenario, tilt_max_deg: float,
                  rng: np.random.Generator, wind: Any) -> None:
-        from onboard.controller import FlatnessController
-        from onboard.estimation import PositionFilter
-        from onboard.vehicle_params import load_vehicle
-        from sim_bridge.quadrotor import Quadrotor, QuadState, SensorNoise
+        from onboard.config.vehicles import load_vehicle
+        from onboard.control.controller import FlatnessController
+        from onboard.control.estimation import PositionFilter
+        from sim_bridge.physics.quadrotor import Quadrotor, QuadState, SensorNoise
 
         params = load_vehicle(vehicle)
         self._quad = Quadrotor(params, wind=wind, dt_s=1.0 / scen.physics_hz)
@@ -153,8 +151,8 @@ class QuadrotorVehicle:
                       {"q": s.q_wxyz.tolist()})
 
     def act(self, t: float, traj: Any, dt: float) -> dict:
-        from onboard.controller import VehicleEstimate
-        from sim_bridge.quadrotor import RotorCommand
+        from onboard.control.controller import VehicleEstimate
+        from sim_bridge.physics.quadrotor import RotorCommand
 
         s = self._state
         est = VehicleEstimate(self._est.p_m, self._est.v_mps, s.q_wxyz, s.w_radps)
@@ -172,8 +170,8 @@ class _Channel:
     """Both directions over one reciprocal link, with outages and an in-flight queue."""
 
     def __init__(self, scen: Scenario, rng: np.random.Generator) -> None:
-        from onboard.channel_model import load_channel
-        from sim_bridge.channel_sim import GilbertElliottLink, LossOverride
+        from onboard.config.channels import load_channel
+        from sim_bridge.radio.channel_sim import GilbertElliottLink, LossOverride
 
         params = load_channel(scen.channel.file)
         if scen.channel.overrides:
@@ -244,7 +242,7 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
     rng_chan, rng_radio_s, rng_radio_g, rng_veh_s, rng_veh_g = (
         np.random.default_rng(s) for s in ss.spawn(5))
 
-    from onboard.controller import TRACKING_ERROR_BOUND_M
+    from onboard.control.controller import TRACKING_ERROR_BOUND_M
 
     track_m = scen.tracking_error_m if scen.tracking_error_m is not None \
         else TRACKING_ERROR_BOUND_M
@@ -268,7 +266,7 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
     msg_count: dict[str, Counter] = {"tx": Counter(), "rx": Counter()}
     loggers: dict[str, Any] = {}
     if out_dir is not None:
-        from onboard.flightlog import RunLogger
+        from onboard.logs.flightlog import RunLogger
 
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         meta = {"scenario": scen.name, "seed": str(seed), "baseline": baseline,
@@ -286,7 +284,7 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
                                      rec["nbytes"], rec.get("delivered"), **extra)
         return cb
 
-    from onboard.messages import Codec
+    from onboard.link.messages import Codec
 
     spacing = RADIO_SPACING_MIN_S
     radios = {
@@ -397,7 +395,7 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
             level_steps=int(lv.sum()))
     summary["wall_s"] = time.perf_counter() - wall0
     if out_dir is not None:
-        from onboard.flightlog import write_summary
+        from onboard.logs.flightlog import write_summary
 
         for lg in loggers.values():
             lg.close()
@@ -406,7 +404,7 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
 
 
 def _wind(scen: Scenario) -> Any:
-    from sim_bridge import wind as w
+    from sim_bridge.physics import wind as w
 
     if not np.any(scen.wind.mean_mps) and scen.wind.gust_std_mps == 0.0:
         return None

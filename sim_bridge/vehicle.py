@@ -1,6 +1,6 @@
 """``giveway sim-bridge``: the software quadrotor as a MAVLink 2 vehicle with a PX4 personality.
 
-This is the socket shell around :class:`sim_bridge.px4_vehicle.Px4Vehicle`: it owns the UDP
+This is the socket shell around :class:`sim_bridge.px4.vehicle.Px4Vehicle`: it owns the UDP
 socket, the wall clock, MAVLink 2 framing and signing, and the process lifetime; every
 decision is in the pure core. See docs/sim-bridge.md for what a client sees.
 
@@ -34,22 +34,19 @@ from dataclasses import dataclass
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from onboard.mavlink_signing import signature_ok, signing_timestamp
-from onboard.vehicle_params import load_vehicle
-from sim_bridge.mavlink_io import GeoOrigin, split_frames
-from sim_bridge.px4_vehicle import UNSIGNED_ALLOWED_MSG_IDS, Px4Vehicle
-from sim_bridge.quadrotor import Quadrotor, SensorNoise
-from sim_bridge.vehicle_launcher import READY_PREFIX, VehicleProcess, default_url, start_vehicle
-from sim_bridge.wind import ConstantWind, TurbulentWind, Wind
+from onboard.autopilot.signing import signature_ok, signing_timestamp
+from onboard.config.vehicles import load_vehicle
+from sim_bridge.physics.quadrotor import Quadrotor, SensorNoise
+from sim_bridge.physics.wind import ConstantWind, TurbulentWind, Wind
+from sim_bridge.px4.mavlink_io import GeoOrigin, split_frames
+from sim_bridge.px4.vehicle import UNSIGNED_ALLOWED_MSG_IDS, Px4Vehicle
+from sim_bridge.vehicle_launcher import READY_PREFIX, default_url
 
 __all__ = [
     "LinkSpec",
     "parse_mavlink_url",
-    "default_url",
     "LinkCounters",
     "MavlinkShell",
-    "VehicleProcess",
-    "start_vehicle",
     "wind_model",
     "add_cli",
     "run",
@@ -194,7 +191,7 @@ class MavlinkShell:
         sock.setblocking(False)
         self.sock = sock
         if self.truth_to is not None:
-            from sim_bridge.radio_emulator import pack_truth  # engineer D's wire format
+            from sim_bridge.radio.emulator import pack_truth
 
             self._pack_truth = pack_truth
             self.truth_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -427,7 +424,7 @@ def run(args: argparse.Namespace) -> int:
         link = parse_mavlink_url(args.mavlink or default_url(args.sysid))
         key = None
         if args.signing_key:
-            from onboard.messages import load_psk
+            from onboard.config.keys import load_psk
 
             key = load_psk(args.signing_key)
         params = load_vehicle(args.vehicle)

@@ -9,11 +9,12 @@ from __future__ import annotations
 
 import pytest
 
-from offboard.scenarios import load_scenario
-from onboard.channel_model import load_channel
-from onboard.controller import TRACKING_ERROR_BOUND_M
-from onboard.trajectory import distance_extrema
-from sim_bridge import lockstep
+from onboard.config.channels import load_channel
+from onboard.config.scenarios import load_scenario
+from onboard.control.controller import TRACKING_ERROR_BOUND_M
+from onboard.trajectories.trajectory import distance_extrema
+from onboard.units.build import build_units
+from sim_bridge.lockstep import run
 
 #: 10 Hz periodic baseline: one request and one answer per 0.1 s over the 22-s mission.
 PERIODIC_MESSAGES_22S = 2 * 10 * 22
@@ -24,12 +25,12 @@ MESSAGE_SHARE_MAX = 0.25
 
 @pytest.fixture(scope="module")
 def summary() -> dict:
-    return lockstep.run("acceptance", vehicle_model="quadrotor")
+    return run("acceptance", vehicle_model="quadrotor")
 
 
 def test_scenario_is_non_trivial():
     scen = load_scenario("acceptance")
-    units = lockstep.build_units(scen, "event", load_channel(scen.channel.file),
+    units = build_units(scen, "event", load_channel(scen.channel.file),
                                  TRACKING_ERROR_BOUND_M, emit_prediction=False)
     t_change, w_s_new = units["stand_on"].cfg.changes[0]
     w_g_d = units["give_way"].cfg.desired

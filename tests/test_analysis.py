@@ -11,17 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from offboard import analysis
-from offboard.analysis import (
-    PERIODIC_BASELINE_RATE_HZ,
-    analyze,
-    bezier_eval,
-    phase_difference_deg,
-    tilt_deg,
-)
-from offboard.report import write_outputs
-from offboard.ulog import estimate_time_offset
-from onboard.flightlog import RunLogger, write_summary
+from offboard.analysis import metrics as analysis
+from offboard.analysis.metrics import PERIODIC_BASELINE_RATE_HZ, analyze
+from offboard.analysis.report import write_outputs
+from offboard.analysis.series import bezier_eval, phase_difference_deg, tilt_deg
+from offboard.analysis.ulog import estimate_time_offset
+from onboard.logs.flightlog import RunLogger, write_summary
 
 DT_S = 1.0 / 250.0  # control step of the lockstep simulator
 DURATION_S = 20.0
@@ -296,7 +291,7 @@ SIM_DURATION_S = 20.0
 def sim_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     if not HAVE_LOCKSTEP:
         pytest.skip("sim_bridge.lockstep (engineer E) not there yet")
-    from offboard.scenarios import apply_overrides, load_scenario
+    from onboard.config.scenarios import apply_overrides, load_scenario
     from sim_bridge.lockstep import run as simulate
 
     run_dir = tmp_path_factory.mktemp("sim")

@@ -76,8 +76,8 @@ def test_speed_other_than_one_is_refused_with_the_reason(tmp_path):
 @pytest.mark.bench
 def test_relay_bench_run_keeps_separation_and_writes_the_run_folder(tmp_path):
     """`giveway bench relay` as a user types it (shortened), then its run folder."""
-    from offboard.analysis import analyze
-    from onboard.flightlog import read_run
+    from offboard.analysis.metrics import analyze
+    from onboard.logs.flightlog import read_run
 
     base = _free_base()
     run_dir = tmp_path / "run"
@@ -117,7 +117,7 @@ def test_relay_bench_run_keeps_separation_and_writes_the_run_folder(tmp_path):
 @pytest.mark.slow
 @pytest.mark.bench
 def test_killing_the_stand_on_leaves_the_give_way_safe(tmp_path):
-    from onboard.flightlog import read_agent_log
+    from onboard.logs.flightlog import read_agent_log
 
     kill_t = 3.0
     summary, base = _run(tmp_path, kill=("stand_on", kill_t))

@@ -1,6 +1,6 @@
 """Bézier maths against slow, independent references (thesis Section 2.3).
 
-References used here share no code with onboard.bezier:
+References used here share no code with onboard.trajectories.bezier:
 - ``_naive_point``: the Bernstein sum (2.5)-(2.6) in plain Python floats with math.comb;
 - ``_slow_casteljau``: textbook recursive de Casteljau on Python lists;
 - central finite differences for derivatives;
@@ -16,7 +16,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from onboard.bezier import (
+from onboard.trajectories.bezier import (
     BezierCurve,
     bernstein_basis,
     bernstein_product,

@@ -27,8 +27,9 @@ from calibration.channel import (
     synthetic_trace,
     write_trace,
 )
-from onboard.delay import ge_params, ge_params_exact, load_channel
-from sim_bridge.channel_sim import GilbertElliottLink
+from onboard.config.channels import load_channel
+from onboard.units.channel_model import ge_params, ge_params_exact
+from sim_bridge.radio.channel_sim import GilbertElliottLink
 
 BASE = load_channel()
 TRUTH = BASE.replace(path_loss_exponent=2.3, path_loss_excess_db=4.0, rice_k_db=8.0)
@@ -165,7 +166,7 @@ def test_trace_file_round_trip_and_errors(tmp_path):
 
 
 def test_run_folder_radio_topic(tmp_path):
-    from onboard.flightlog import RunLogger
+    from onboard.logs.flightlog import RunLogger
 
     with RunLogger(tmp_path, "stand_on") as so, RunLogger(tmp_path, "give_way") as gw:
         for i in range(11):

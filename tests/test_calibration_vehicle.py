@@ -1,4 +1,5 @@
-"""Vehicle calibration recovers the parameters of a simulated flight (sim_bridge.quadrotor)."""
+"""Vehicle calibration recovers the parameters of a simulated flight
+(sim_bridge.physics.quadrotor)."""
 
 from __future__ import annotations
 
@@ -11,10 +12,10 @@ import numpy as np
 import pytest
 
 from calibration import vehicle as cal
-from onboard.flightlog import RunLogger, read_agent_log
-from onboard.frames import enu_to_ned, quat_enu_flu_to_ned_frd
-from onboard.vehicle_params import load_vehicle
-from sim_bridge.quadrotor import AttitudeCommand, Quadrotor, QuadState
+from onboard.config.vehicles import load_vehicle
+from onboard.control.frames import enu_to_ned, quat_enu_flu_to_ned_frd
+from onboard.logs.flightlog import RunLogger, read_agent_log
+from sim_bridge.physics.quadrotor import AttitudeCommand, Quadrotor, QuadState
 
 CONTROL_DT_S = 0.004  # 250 Hz logging, the lockstep control rate
 FLIGHT_S = 20.0

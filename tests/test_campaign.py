@@ -11,7 +11,7 @@ import pytest
 
 from offboard import campaign
 from offboard.campaign import CampaignConfig, aggregate, plan_runs, read_results, run_campaign
-from offboard.scenarios import campaign_ranges, load_scenario
+from onboard.config.scenarios import campaign_ranges, load_scenario
 
 HAVE_LOCKSTEP = importlib.util.find_spec("sim_bridge.lockstep") is not None
 needs_lockstep = pytest.mark.skipif(not HAVE_LOCKSTEP,

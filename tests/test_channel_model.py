@@ -13,10 +13,8 @@ import numpy as np
 import pytest
 from scipy import integrate, special, stats
 
-from onboard.channel_model import (
-    CHANNEL_DIR,
-    ChannelParams,
-    ChannelParamsError,
+from onboard.config.channels import CHANNEL_DIR, load_channel
+from onboard.units.channel_model import (
     GilbertElliott,
     bad_to_good_joint,
     doppler_hz,
@@ -24,12 +22,12 @@ from onboard.channel_model import (
     ge_params_exact,
     ge_params_lcr,
     level_crossing_rate,
-    load_channel,
     marcum_q1,
     path_loss_db,
     pi_bad,
     rho_threshold,
 )
+from onboard.units.channel_params import ChannelParams, ChannelParamsError
 
 # channel.md worked example (free space, Tx 16 dBm, sensitivity -82 dBm, K = 10 dB,
 # v_rel 5 m/s, T = 1 ms): (d, F, pi_B, p_BG). Values are given to 1 decimal (F) and 2

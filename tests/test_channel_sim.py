@@ -7,15 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from onboard.delay import (
-    DelayEstimator,
-    GilbertElliott,
-    attempts_sf,
-    delay_bound,
-    ge_params,
-    load_channel,
-)
-from sim_bridge.channel_sim import (
+from onboard.config.channels import load_channel
+from onboard.units.channel_model import GilbertElliott, ge_params
+from onboard.units.delay import DelayEstimator, attempts_sf, delay_bound
+from sim_bridge.radio.channel_sim import (
     Delivery,
     GilbertElliottLink,
     LinkState,

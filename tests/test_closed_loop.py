@@ -2,7 +2,7 @@
 
 Each flight reports RMS and max tracking error ``||p - p_ref||`` (run with ``-s`` to see the
 figures; docs/vehicle.md quotes them) and asserts it against
-``onboard.controller.TRACKING_ERROR_BOUND_M``, the bound the prediction unit uses.
+``onboard.control.controller.TRACKING_ERROR_BOUND_M``, the bound the prediction unit uses.
 """
 
 from dataclasses import dataclass
@@ -10,19 +10,25 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from onboard.bezier import BezierCurve
-from onboard.controller import (
+from onboard.config.vehicles import load_vehicle
+from onboard.control.controller import (
     TRACKING_ERROR_BOUND_M,
     ControllerGains,
     FlatnessController,
     VehicleEstimate,
 )
-from onboard.estimation import PositionFilter
-from onboard.frames import tilt_angle_rad
-from onboard.trajectory import Trajectory
-from onboard.vehicle_params import load_vehicle
-from sim_bridge.quadrotor import AttitudeCommand, Quadrotor, QuadState, RotorCommand, SensorNoise
-from sim_bridge.wind import ConstantWind, GustWind
+from onboard.control.estimation import PositionFilter
+from onboard.control.frames import tilt_angle_rad
+from onboard.trajectories.bezier import BezierCurve
+from onboard.trajectories.trajectory import Trajectory
+from sim_bridge.physics.quadrotor import (
+    AttitudeCommand,
+    Quadrotor,
+    QuadState,
+    RotorCommand,
+    SensorNoise,
+)
+from sim_bridge.physics.wind import ConstantWind, GustWind
 
 CONTROL_DT = 0.004  # 250 Hz
 TILT_MAX_DEG = 35.0

@@ -15,15 +15,18 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-import onboard.control_unit as cu
-from offboard.scenarios import apply_overrides, load_scenario
-from onboard.channel_model import load_channel
-from onboard.events import EventType, min_inter_event_time
-from onboard.messages import Request, StandOnData
-from onboard.prediction import predict
-from sim_bridge.lockstep import build_units
+from onboard.config.channels import load_channel
+from onboard.config.scenarios import apply_overrides, load_scenario
+from onboard.link.messages import Request, StandOnData
+from onboard.units.baselines import IdealGiveWayUnit, PeriodicGiveWayUnit
+from onboard.units.build import build_units
+from onboard.units.events import EventType, min_inter_event_time
+from onboard.units.giveway import GiveWayUnit, giveway_init, giveway_step
+from onboard.units.interfaces import ControlUnit, FixedDelay, LocalState, StepOutput, _tau
+from onboard.units.prediction import predict
+from onboard.units.standon import MAX_SEGMENTS_SENT, standon_init, standon_step
 
-TRACK_M = 0.15  # the controller's stated bound (onboard.controller.TRACKING_ERROR_BOUND_M)
+TRACK_M = 0.15  # the controller's stated bound (onboard.control.controller.TRACKING_ERROR_BOUND_M)
 DT_S = 0.02  # 50 Hz control in these in-process runs
 
 
@@ -37,7 +40,7 @@ def _local(unit_traj, t, peer_traj=None):
     peer = {} if peer_traj is None else {
         "peer_p_m": peer_traj.eval(t), "peer_v_mps": peer_traj.eval(t, 1),
         "peer_trajectory": peer_traj}
-    return cu.LocalState(p, unit_traj.eval(t, 1), **peer)
+    return LocalState(p, unit_traj.eval(t, 1), **peer)
 
 
 def _exchange(units, t_end, drop=lambda t, msg: False, delay_steps=1):
@@ -74,25 +77,36 @@ def _exchange(units, t_end, drop=lambda t, msg: False, delay_steps=1):
 
 
 def _all_units():
-    """Every ControlUnit class control_unit exports (found, not listed)."""
-    return [c for name, c in inspect.getmembers(cu, inspect.isclass)
-            if name in cu.__all__ and hasattr(c, "step") and hasattr(c, "role")]
+    """Every ControlUnit class defined in the ``onboard.units`` package (found, not listed)."""
+    import importlib
+    import pkgutil
+
+    import onboard.units as package
+
+    found = {}
+    for info in pkgutil.iter_modules(package.__path__):
+        module = importlib.import_module(f"{package.__name__}.{info.name}")
+        for _, c in inspect.getmembers(module, inspect.isclass):
+            if (c.__module__ == module.__name__ and hasattr(c, "step")
+                    and hasattr(c, "role") and not getattr(c, "_is_protocol", False)):
+                found[c.__qualname__] = c
+    return list(found.values())
 
 
 def test_every_control_unit_is_found_and_meets_the_contract():
     classes = _all_units()
     names = {c.__name__ for c in classes}
     assert {"StandOnUnit", "GiveWayUnit", "PeriodicGiveWayUnit", "IdealGiveWayUnit"} <= names
-    for baseline, cls in (("event", cu.GiveWayUnit), ("periodic", cu.PeriodicGiveWayUnit),
-                          ("ideal", cu.IdealGiveWayUnit)):
+    for baseline, cls in (("event", GiveWayUnit), ("periodic", PeriodicGiveWayUnit),
+                          ("ideal", IdealGiveWayUnit)):
         units = _units(baseline)
         assert type(units["give_way"]) is cls
         for unit in units.values():
-            assert isinstance(unit, cu.ControlUnit)
+            assert isinstance(unit, ControlUnit)
             assert unit.role in ("stand_on", "give_way")
             traj = unit.cfg.desired
             out = unit.step(0.0, _local(traj, 0.0, units["stand_on"].cfg.desired), [])
-            assert isinstance(out, cu.StepOutput)
+            assert isinstance(out, StepOutput)
             assert isinstance(out.outbox, tuple) and isinstance(out.events, tuple)
             assert out.trajectory.eval(0.0).shape == (3,)
             # Frozen state: a step returns a new state, never mutates the old one.
@@ -111,9 +125,9 @@ def test_class_and_pure_function_agree_step_by_step():
     # Replay the recorded inboxes through the pure function from the initial state.
     units2 = _units()
     gw = units2["give_way"]
-    state = cu.giveway_init(gw.cfg)
+    state = giveway_init(gw.cfg)
     so = units2["stand_on"]
-    s_state = cu.standon_init(so.cfg)
+    s_state = standon_init(so.cfg)
     in_flight, trajs = [], {"stand_on": so.cfg.desired, "give_way": gw.cfg.desired}
     for k, (t, out_ref) in enumerate(outs):
         due = [m for m in in_flight if m[0] <= k]
@@ -121,9 +135,9 @@ def test_class_and_pure_function_agree_step_by_step():
         box = {"stand_on": [], "give_way": []}
         for _, dst, msg in due:
             box[dst].append(SimpleNamespace(msg=msg, t_rx_s=t))
-        s_state, o_s = cu.standon_step(so.cfg, s_state, t, _local(trajs["stand_on"], t),
+        s_state, o_s = standon_step(so.cfg, s_state, t, _local(trajs["stand_on"], t),
                                        box["stand_on"])
-        state, o_g = cu.giveway_step(gw.cfg, state, t, _local(trajs["give_way"], t,
+        state, o_g = giveway_step(gw.cfg, state, t, _local(trajs["give_way"], t,
                                                               trajs["stand_on"]),
                                      box["give_way"])
         trajs["stand_on"], trajs["give_way"] = o_s.trajectory, o_g.trajectory
@@ -152,7 +166,7 @@ def test_stand_on_answers_requests_with_its_reference_and_pushes_changes():
     assert isinstance(reply, StandOnData) and reply.reply_to == 7
     np.testing.assert_allclose(reply.p_m, traj.eval(4.0), atol=1e-6)  # float32 on the wire
     np.testing.assert_allclose(reply.v_mps, traj.eval(4.0, 1), atol=1e-6)
-    assert 0 < len(reply.segments) <= cu.MAX_SEGMENTS_SENT
+    assert 0 < len(reply.segments) <= MAX_SEGMENTS_SENT
     # At the scenario's change time the stand-on replans and pushes (reply_to 0).
     t_c = so.cfg.changes[0][0]
     out = so.step(t_c, _local(traj, t_c), [])
@@ -234,10 +248,10 @@ def test_event_based_requests_far_less_than_periodic():
 
 
 def test_fixed_delay_is_a_null_estimator():
-    d = cu.FixedDelay(0.05)
+    d = FixedDelay(0.05)
     st, est = d.estimate(d.init(), 0.0, 10.0, 1.0)
     assert est.tau_max_s == 0.05 and not est.recomputed
-    assert math.isclose(cu._tau(est), 0.05)
+    assert math.isclose(_tau(est), 0.05)
 
 
 # ------------------------------------------------------------- acceptance-type conflicts
@@ -254,8 +268,8 @@ def _band(gw):
 
 
 def test_keep_separation_follows_the_band_projection_when_desired_conflicts_to_the_end():
-    from onboard.planning import C4_TOL, KeepSeparation, plan
-    from onboard.trajectory import distance_extrema
+    from onboard.planning.planner import C4_TOL, KeepSeparation, plan
+    from onboard.trajectories.trajectory import distance_extrema
 
     scen, units = _acceptance_units()
     gw = units["give_way"]
@@ -286,9 +300,9 @@ def test_an_escape_ends_on_data_even_while_w_G_d_is_still_in_conflict():
     assert isinstance(reply, StandOnData) and reply.reply_to == 1
     w_s = so.state.trajectory
     escape = gw.cfg.planner.evade(t_req, gw.cfg.desired, w_s.eval(t_req), w_s.eval(t_req, 1))
-    st = dataclasses.replace(cu.giveway_init(gw.cfg), mode="reactive", trajectory=escape,
+    st = dataclasses.replace(giveway_init(gw.cfg), mode="reactive", trajectory=escape,
                              requests=((1, t_req),), outstanding=True)
-    st, out = cu.giveway_step(gw.cfg, st, t_rx, _local(escape, t_rx),
+    st, out = giveway_step(gw.cfg, st, t_rx, _local(escape, t_rx),
                               [SimpleNamespace(msg=reply, t_rx_s=t_rx)])
     ends = [ev for ev in out.events if ev.type is EventType.PROACTIVE]
     assert [ev.details["cause"] for ev in ends] == ["end_escape"]

@@ -5,17 +5,18 @@ import math
 import numpy as np
 import pytest
 
-from onboard.bezier import BezierCurve
-from onboard.controller import (
+from onboard.config.vehicles import load_vehicle
+from onboard.control.controller import (
     ControllerGains,
     ControllerState,
     FlatnessController,
     VehicleEstimate,
-    flat_map,
 )
-from onboard.frames import quat_from_rotmat, quat_to_rotmat
-from onboard.trajectory import Trajectory
-from onboard.vehicle_params import GRAVITY_MPS2, allocate, load_vehicle
+from onboard.control.flatness import flat_map
+from onboard.control.frames import quat_from_rotmat, quat_to_rotmat
+from onboard.control.vehicle import GRAVITY_MPS2, allocate
+from onboard.trajectories.bezier import BezierCurve
+from onboard.trajectories.trajectory import Trajectory
 
 CF = load_vehicle("crazyflie")
 SIH = load_vehicle("px4_sih_quad")

@@ -9,27 +9,29 @@ import numpy as np
 import pytest
 from scipy import special
 
-from onboard.delay import (
-    ChannelParams,
+from onboard.config.channels import load_channel
+from onboard.units.channel_model import (
+    GilbertElliott,
+    doppler_hz,
+    fade_margin_db,
+    pi_bad,
+    received_power_dbm,
+    rho_threshold,
+)
+from onboard.units.channel_params import ChannelParams
+from onboard.units.delay import (
     DelayEstimator,
     EstimatorConfig,
     EstimatorState,
-    GilbertElliott,
     attempts_sf,
     bound_from_chain,
     delay_bound,
-    doppler_hz,
     estimate,
-    fade_margin_db,
-    load_channel,
     max_rate_bps,
     mean_attempts,
     observe_attempt,
     observe_round_trip,
-    pi_bad,
-    received_power_dbm,
     retry_chain,
-    rho_threshold,
     tau_max,
     tau_max_rate_based,
 )

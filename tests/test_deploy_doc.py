@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from onboard import agent_config
+from onboard.config import agent as agent_config
 
 REPO = Path(__file__).resolve().parent.parent
 DOC = REPO / "docs" / "deploy.md"
@@ -46,9 +46,9 @@ COMMANDS = {
     "/opt/giveway/.venv/bin/pip install /path/to/giveway": "skip: .ci/run installs it",
     "/opt/giveway/.venv/bin/giveway onboard --help": "run",
     'sudo install -d -m 700 -o "$USER" /etc/giveway': "run",
-    "/opt/giveway/.venv/bin/python -c \"from onboard.messages import generate_psk, write_psk; "
+    "/opt/giveway/.venv/bin/python -c \"from onboard.link.messages import generate_psk, write_psk; "
     "write_psk('/etc/giveway/link.psk', generate_psk())\"": "run",
-    "/opt/giveway/.venv/bin/python -c \"from onboard.messages import load_psk; "
+    "/opt/giveway/.venv/bin/python -c \"from onboard.link.messages import load_psk; "
     "load_psk('/etc/giveway/link.psk'); print('key ok')\"": "run",
     "scp -p /etc/giveway/link.psk pi@10.42.0.2:/etc/giveway/link.psk":
         "skip: needs the second companion computer",
@@ -173,8 +173,8 @@ def test_failsafe_parameters_take_effect_on_the_sim_vehicle():
     PX4-like vehicle, are echoed back with the value (the MAVLink parameter protocol)."""
     from pymavlink.dialects.v20 import common as mavlink
 
-    from onboard.vehicle_params import load_vehicle
-    from sim_bridge.px4_vehicle import Px4Vehicle
+    from onboard.config.vehicles import load_vehicle
+    from sim_bridge.px4.vehicle import Px4Vehicle
 
     vehicle = Px4Vehicle(1, load_vehicle("crazyflie"))
     gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)

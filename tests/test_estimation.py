@@ -7,13 +7,13 @@ import pytest
 from filterpy.common import Q_continuous_white_noise
 from filterpy.kalman import KalmanFilter
 
-from onboard.estimation import (
+from onboard.control.estimation import (
     FilterNotInitialisedError,
     PositionFilter,
     process_noise,
     transition,
 )
-from onboard.trajectory import Trajectory
+from onboard.trajectories.trajectory import Trajectory
 
 # Same equations in a different association order: round-off ~1e-15 relative per step;
 # 1e-10 after thousands of steps leaves room for accumulation (measured 5e-13).

@@ -7,8 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from onboard.bezier import BezierCurve
-from onboard.events import (
+from onboard.trajectories.bezier import BezierCurve
+from onboard.trajectories.trajectory import Trajectory
+from onboard.units.events import (
     EventConfig,
     EventType,
     check_plan,
@@ -16,8 +17,7 @@ from onboard.events import (
     min_inter_event_time,
     schedule_next,
 )
-from onboard.prediction import MotionLimits, StandOnSample, predict
-from onboard.trajectory import Trajectory
+from onboard.units.prediction import MotionLimits, StandOnSample, predict
 
 LIM = MotionLimits(v_max_mps=2.0, a_h_max_mps2=2.0, a_z_min_mps2=-1.5, a_z_max_mps2=1.5)
 CFG = EventConfig(s_min_m=1.5, s_max_m=10.0, own_error_m=0.15, v_own_max_mps=3.0)

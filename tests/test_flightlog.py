@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from onboard.flightlog import (
+from onboard.logs.flightlog import (
     FORMAT_VERSION,
     META_CLOSE,
     META_FORMAT,
@@ -278,7 +278,7 @@ _WRITER_SCRIPT = textwrap.dedent(
     """
     import sys
     import numpy as np
-    from onboard.flightlog import RunLogger
+    from onboard.logs.flightlog import RunLogger
 
     run_dir, stop_step = sys.argv[1], int(sys.argv[2])
     log = RunLogger(run_dir, "give_way", chunk_close_s=float(sys.argv[3]))

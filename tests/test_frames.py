@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from onboard import frames as fr
+from onboard.control import frames as fr
 
 # Double-precision products of a few unit-norm terms: error ~1e-15; 1e-12 leaves margin.
 TOL = 1e-12

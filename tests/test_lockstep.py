@@ -9,9 +9,9 @@ import sys
 import numpy as np
 import pytest
 
-from offboard.scenarios import apply_overrides, load_scenario
-from onboard.flightlog import read_agent_log
-from onboard.prediction import Ellipsoid
+from onboard.config.scenarios import apply_overrides, load_scenario
+from onboard.logs.flightlog import read_agent_log
+from onboard.units.prediction import Ellipsoid
 from sim_bridge.lockstep import run
 
 SUMMARY_KEYS = {"scenario", "seed", "duration_s", "s_min_m", "s_max_m", "min_separation_m",
@@ -60,7 +60,7 @@ def test_full_physics_run_folder_and_containment_from_logs(tmp_path):
     assert {"request", "stand_on_data"} <= kinds
     assert gw.records("/events") and gw.records("/trajectory")
     # The measured tracking error stays inside the bound the prediction assumed.
-    from onboard.controller import TRACKING_ERROR_BOUND_M
+    from onboard.control.controller import TRACKING_ERROR_BOUND_M
     assert s["max_tracking_error_m"] <= TRACKING_ERROR_BOUND_M
 
 

@@ -12,29 +12,29 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, invariant, rule
 
-from onboard.messages import (
+from onboard.config.keys import KeyFileError, load_psk, write_psk
+from onboard.link.crypto import (
+    REPLAY_WINDOW,
+    LinkKeys,
+    ReplayWindow,
+    counter_start_from_unix_ns,
+    derive_direction_key,
+)
+from onboard.link.messages import (
     FLOAT32_REL_ERROR,
     HEADER_BYTES,
     MAX_DATAGRAM_BYTES,
     MIN_DATAGRAM_BYTES,
-    REPLAY_WINDOW,
     Ack,
     Codec,
     DecodeError,
     Heartbeat,
-    KeyFileError,
-    LinkKeys,
     MessageKind,
     MessageTooLarge,
     NoKeyError,
-    ReplayWindow,
     Request,
     StandOnData,
     TrajectorySegment,
-    counter_start_from_unix_ns,
-    derive_direction_key,
-    load_psk,
-    write_psk,
 )
 
 PSK = bytes(range(1, 33))
@@ -427,8 +427,8 @@ def test_round_trip_property(p, sched, seq, t):
 
 
 def test_trajectory_round_trip_through_the_wire():
-    from onboard.bezier import BezierCurve
-    from onboard.trajectory import Trajectory
+    from onboard.trajectories.bezier import BezierCurve
+    from onboard.trajectories.trajectory import Trajectory
 
     rng = np.random.default_rng(8)
     segs = degree9_segments(rng, 3, t0=50.0)

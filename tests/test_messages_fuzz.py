@@ -16,14 +16,14 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from onboard.messages import (
+from onboard.link.crypto import LinkKeys
+from onboard.link.messages import (
     HEADER_BYTES,
     MAX_DATAGRAM_BYTES,
     Ack,
     Codec,
     DecodeError,
     Heartbeat,
-    LinkKeys,
     MessageKind,
     Request,
     StandOnData,

@@ -15,8 +15,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from onboard.bezier import BezierCurve
-from onboard.planning import (
+from onboard.config.vehicles import load_vehicle
+from onboard.control.vehicle import GRAVITY_MPS2
+from onboard.planning.limits import Limits, check_limits, check_limits_cylindrical
+from onboard.planning.planner import (
     C4_TOL,
     BrakeToHover,
     CircularSpeedChange,
@@ -24,17 +26,14 @@ from onboard.planning import (
     GoTo,
     HeightChange,
     KeepSeparation,
-    Limits,
     ViaPoints,
     _verify,
-    check_limits,
-    check_limits_cylindrical,
     plan,
-    rest_segment,
-    segment_from_derivatives,
 )
-from onboard.trajectory import CylindricalTrajectory, Trajectory, distance_extrema
-from onboard.vehicle_params import GRAVITY_MPS2, load_vehicle
+from onboard.trajectories.bezier import BezierCurve
+from onboard.trajectories.cylindrical import CylindricalTrajectory
+from onboard.trajectories.segments import rest_segment, segment_from_derivatives
+from onboard.trajectories.trajectory import Trajectory, distance_extrema
 
 LIMITS = Limits(v_max_mps=3.0, tilt_max_deg=25.0, thrust_min_mps2=2.0, thrust_max_mps2=18.0)
 # Dense sampling step [s] for the independent checks; sampled values may sit below the true
@@ -400,7 +399,7 @@ def _circle_start():
 
 
 #: One feasible example per task class; the contract test fails when a task is added
-#: to onboard.planning without an entry here.
+#: to onboard.planning.planner without an entry here.
 EXAMPLES = {
     "GoTo": lambda: GoTo(state([0, 0, 2], [1, 0, 0]), 0.0, [4, 2, 2]),
     "ViaPoints": lambda: ViaPoints(state([0, 0, 2]), 0.0, [[2, 0, 2], [2, 2, 2]]),
@@ -416,7 +415,7 @@ EXAMPLES = {
 
 
 def test_every_task_meets_the_planning_contract():
-    import onboard.planning as planning
+    import onboard.planning.planner as planning
 
     tasks = {name for name, obj in vars(planning).items()
              if isinstance(obj, type) and issubclass(obj, planning._Task)

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from onboard.prediction import (
+from onboard.units.prediction import (
     CircularLimits,
     CircularSample,
     Ellipsoid,

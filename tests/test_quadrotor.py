@@ -5,16 +5,15 @@ import math
 import numpy as np
 import pytest
 
-from onboard.frames import quat_from_axis_angle, quat_from_euler_zyx, quat_to_rotmat, tilt_angle_rad
-from onboard.vehicle_params import (
-    GRAVITY_MPS2,
-    VehicleParams,
-    VehicleParamsError,
-    allocate,
-    load_vehicle,
-    vehicle_names,
+from onboard.config.vehicles import load_vehicle, vehicle_names
+from onboard.control.frames import (
+    quat_from_axis_angle,
+    quat_from_euler_zyx,
+    quat_to_rotmat,
+    tilt_angle_rad,
 )
-from sim_bridge.quadrotor import (
+from onboard.control.vehicle import GRAVITY_MPS2, VehicleParams, VehicleParamsError, allocate
+from sim_bridge.physics.quadrotor import (
     AttitudeCommand,
     AttitudeGains,
     Quadrotor,
@@ -22,7 +21,7 @@ from sim_bridge.quadrotor import (
     RotorCommand,
     SensorNoise,
 )
-from sim_bridge.wind import ConstantWind, GustWind, TurbulentWind
+from sim_bridge.physics.wind import ConstantWind, GustWind, TurbulentWind
 
 # RK4 at 1 ms on these dynamics (time constants >= 50 ms): local error ~ (dt/tau)^5, so
 # closed-form comparisons over ~1 s hold to well below 1e-8 relative; 1e-7 leaves margin.
@@ -349,7 +348,7 @@ WIND_MODELS = [
 
 @pytest.mark.parametrize("wind", WIND_MODELS, ids=lambda w: type(w).__name__)
 def test_every_wind_model_honours_the_protocol(wind):
-    from sim_bridge.wind import Wind
+    from sim_bridge.physics.wind import Wind
 
     assert isinstance(wind, Wind)
     p, v = np.array([1.0, 2.0, 3.0]), np.array([0.5, -0.2, 0.1])

@@ -12,22 +12,9 @@ from hypothesis import settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, invariant, rule
 
-from onboard.messages import (
-    Ack,
-    Codec,
-    Heartbeat,
-    LinkKeys,
-    MessageKind,
-    Request,
-    StandOnData,
-)
-from onboard.radio import (
-    RadioCore,
-    Received,
-    RetryPolicy,
-    UdpRadio,
-    advised_spacing_s,
-)
+from onboard.link.crypto import LinkKeys
+from onboard.link.messages import Ack, Codec, Heartbeat, MessageKind, Request, StandOnData
+from onboard.runtime.radio import RadioCore, Received, RetryPolicy, UdpRadio, advised_spacing_s
 
 PSK = bytes(range(40, 72))
 SO, GW = 1, 2

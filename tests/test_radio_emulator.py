@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim_bridge.radio_emulator import (
+from sim_bridge.radio.emulator import (
     TRUTH_BYTES,
     AgentPort,
     EmulatorConfig,
@@ -275,7 +275,7 @@ sysid = 2
 listen_port = 0
 forward_to = "{b.addr[0]}:{b.addr[1]}"
 """)
-    with subprocess.Popen([sys.executable, "-m", "sim_bridge.radio_emulator", "--config",
+    with subprocess.Popen([sys.executable, "-m", "sim_bridge.radio.emulator", "--config",
                            str(path), "--seed", "5"], cwd=REPO, stdout=subprocess.PIPE,
                           stderr=subprocess.PIPE, text=True,
                           env={**os.environ, "PYTHONPATH": str(REPO)}) as proc:
@@ -298,7 +298,7 @@ forward_to = "{b.addr[0]}:{b.addr[1]}"
 
 # Geometry of the model check: 900 m apart, 30 m/s relative speed across the line of sight.
 # There the default channel (docs/channel.md) loses 78 % of first attempts and, after 7
-# attempts 5 ms apart, 17.6 % of packets (onboard.delay.delay_bound); fast fading (30 m/s)
+# attempts 5 ms apart, 17.6 % of packets (onboard.units.delay.delay_bound); fast fading (30 m/s)
 # decorrelates packets 30 ms apart, so the packets are nearly independent samples.
 MODEL_D_M, MODEL_V_MPS = 900.0, 30.0
 N_MODEL_PACKETS, MODEL_GAP_S = 250, 0.03
@@ -326,9 +326,9 @@ def _truth_sender(port: int, stop: threading.Event) -> threading.Thread:
 
 
 def test_loss_and_delay_match_the_channel_model(tmp_path, ends):
-    from onboard.channel_model import load_channel
-    from onboard.delay import delay_bound
-    from sim_bridge.channel_sim import GilbertElliottLink
+    from onboard.config.channels import load_channel
+    from onboard.units.delay import delay_bound
+    from sim_bridge.radio.channel_sim import GilbertElliottLink
 
     a, b = ends
     seed = 21
@@ -382,10 +382,11 @@ def test_loss_and_delay_match_the_channel_model(tmp_path, ends):
 
 
 def test_udp_radios_through_a_half_loss_emulator_deliver_within_budget():
-    from onboard.channel_model import load_channel
-    from onboard.messages import Codec, LinkKeys, StandOnData
-    from onboard.radio import RetryPolicy, UdpRadio
-    from sim_bridge.channel_sim import GilbertElliottLink, LossOverride
+    from onboard.config.channels import load_channel
+    from onboard.link.crypto import LinkKeys
+    from onboard.link.messages import Codec, StandOnData
+    from onboard.runtime.radio import RetryPolicy, UdpRadio
+    from sim_bridge.radio.channel_sim import GilbertElliottLink, LossOverride
 
     psk = bytes(range(9, 41))
     budget, n = 15, 40

@@ -8,8 +8,24 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from onboard import agent_config as cfgmod
-from onboard import runtime
+from onboard.autopilot.supervisor import Phase, SupervisorConfig
+from onboard.autopilot.translate import attitude_target_message, command_long_message, parse_message
+from onboard.config import agent as cfgmod
+from onboard.runtime.guidance import GuidanceStep, LocalState, SoloGuidance, ThreadedGuidance
+from onboard.runtime.loop import (
+    IDLE_THRUST_NORM,
+    TAKEOFF_A_MAX_MPS2,
+    TAKEOFF_V_MAX_MPS,
+    CoreParams,
+    FlightTracker,
+    OnboardCore,
+    rest_to_rest,
+    takeoff_duration_s,
+)
+from onboard.runtime.process import Parts, load_channel_params, unit_guidance
+from onboard.trajectories.bezier import BezierCurve
+from onboard.trajectories.trajectory import Trajectory
+from onboard.units.build import build_units
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -96,16 +112,16 @@ def test_syntax_error_names_the_file(tmp_path):
 
 def test_takeoff_segment_respects_its_caps():
     p0, p1 = np.zeros(3), np.array([3.0, 4.0, 12.0])
-    dur = runtime.takeoff_duration_s(float(np.linalg.norm(p1 - p0)))
-    traj = runtime.rest_to_rest(p0, p1, 0.0, dur)
+    dur = takeoff_duration_s(float(np.linalg.norm(p1 - p0)))
+    traj = rest_to_rest(p0, p1, 0.0, dur)
     t = np.linspace(0.0, dur, 2001)
     v = np.linalg.norm(traj.eval(t, 1), axis=1)
     a = np.linalg.norm(traj.eval(t, 2), axis=1)
     # Dense sampling (2001 points) of a smooth degree-9 polynomial: 1e-3 relative margin.
-    assert v.max() <= runtime.TAKEOFF_V_MAX_MPS * (1 + 1e-3)
-    assert a.max() <= runtime.TAKEOFF_A_MAX_MPS2 * (1 + 1e-3)
+    assert v.max() <= TAKEOFF_V_MAX_MPS * (1 + 1e-3)
+    assert a.max() <= TAKEOFF_A_MAX_MPS2 * (1 + 1e-3)
     # One of the two caps is active (the duration is the shortest allowed).
-    assert max(v.max() / runtime.TAKEOFF_V_MAX_MPS, a.max() / runtime.TAKEOFF_A_MAX_MPS2) > 0.99
+    assert max(v.max() / TAKEOFF_V_MAX_MPS, a.max() / TAKEOFF_A_MAX_MPS2) > 0.99
     flat = traj.flat_outputs(dur)
     np.testing.assert_allclose(flat[0], p1, atol=1e-9)
     np.testing.assert_allclose(flat[1:], 0.0, atol=1e-9)
@@ -133,7 +149,6 @@ class WireHarness:
         return rx.parse_buffer(msg.pack(tx)) or []
 
     def run(self, t_end, period=0.01, stop_at=None, on_step=None):
-        from onboard import autopilot as ap
 
         while self.t < t_end:
             self.t = t = round(self.t + period, 9)
@@ -141,12 +156,12 @@ class WireHarness:
             for msg in self.vehicle.advance(t - self.t0) + self.pending:
                 replies += self._through(msg, self.to_core, self.rx_core)
             self.pending = []
-            telemetry = [x for x in (ap.parse_message(m, t) for m in replies) if x is not None]
+            telemetry = [x for x in (parse_message(m, t) for m in replies) if x is not None]
             out = self.core.step(t, telemetry, [], stop_at is not None and t >= stop_at)
             self.outputs.append((t, out))
-            wire = [ap.command_long_message(1, c) for c in out.commands]
+            wire = [command_long_message(1, c) for c in out.commands]
             if out.setpoint is not None:
-                wire.append(ap.attitude_target_message(int(t * 1e3), 1, out.setpoint))
+                wire.append(attitude_target_message(int(t * 1e3), 1, out.setpoint))
             for msg in wire:
                 for parsed in self._through(msg, self.to_vehicle, self.rx_vehicle):
                     self.pending += self.vehicle.receive(parsed, t - self.t0)
@@ -158,26 +173,24 @@ class WireHarness:
 
 
 def _solo_core(t_start, duration_s, hover_m=(0.0, 0.0, 2.0)):
-    from onboard import autopilot as ap
-    from onboard.vehicle_params import load_vehicle
+    from onboard.config.vehicles import load_vehicle
 
     vehicle = load_vehicle("crazyflie")
-    traj = runtime.Trajectory.hover(np.array(hover_m), 0.0, duration_s)
-    params = runtime.CoreParams(supervisor=ap.SupervisorConfig(), origin_enu_m=np.zeros(3),
+    traj = Trajectory.hover(np.array(hover_m), 0.0, duration_s)
+    params = CoreParams(supervisor=SupervisorConfig(), origin_enu_m=np.zeros(3),
                                 duration_s=duration_s)
-    tracker = runtime.FlightTracker(vehicle, 0.01)
-    return runtime.OnboardCore(params, runtime.SoloGuidance(traj), tracker, t_start), vehicle
+    tracker = FlightTracker(vehicle, 0.01)
+    return OnboardCore(params, SoloGuidance(traj), tracker, t_start), vehicle
 
 
 # Hover tracking on the software PX4 (no wind, 1 cm sensor noise at most): the flatness
 # controller of issue 4 holds a hover within a few centimetres; 0.15 m is the take-off
-# acceptance radius PX4's navigator uses (sim_bridge/px4_modes.py), a loose, outside bound.
+# acceptance radius PX4's navigator uses (sim_bridge/px4/modes.py), a loose, outside bound.
 HOVER_TOL_M = 0.15
 
 
 def test_core_flies_the_software_px4_from_ground_to_hover_and_lands_on_stop():
-    from onboard import autopilot as ap
-    from sim_bridge.px4_vehicle import Px4Vehicle
+    from sim_bridge.px4.vehicle import Px4Vehicle
 
     core, params = _solo_core(t_start=-12.0, duration_s=8.0)
     vehicle = Px4Vehicle(1, params)
@@ -185,18 +198,18 @@ def test_core_flies_the_software_px4_from_ground_to_hover_and_lands_on_stop():
     errors = []
 
     def check(t, out):
-        if t > 4.0 and out.phase is ap.Phase.OFFBOARD:
+        if t > 4.0 and out.phase is Phase.OFFBOARD:
             errors.append(np.linalg.norm(np.array(vehicle.local_p_m()) - [0, 0, 2.0]))
 
     out = harness.run(20.0, on_step=check)
     phases = [o.phase for _, o in harness.outputs]
-    assert ap.Phase.OFFBOARD in phases and out.phase is ap.Phase.DONE
-    assert phases.index(ap.Phase.OFFBOARD) < phases.index(ap.Phase.LANDING)
+    assert Phase.OFFBOARD in phases and out.phase is Phase.DONE
+    assert phases.index(Phase.OFFBOARD) < phases.index(Phase.LANDING)
     # Before OFFBOARD every streamed setpoint is the idle proof-of-life one.
-    first_offboard = phases.index(ap.Phase.OFFBOARD)
+    first_offboard = phases.index(Phase.OFFBOARD)
     for _, o in harness.outputs[:first_offboard]:
         if o.setpoint is not None:
-            assert o.setpoint.thrust_norm == pytest.approx(runtime.IDLE_THRUST_NORM)
+            assert o.setpoint.thrust_norm == pytest.approx(IDLE_THRUST_NORM)
     assert errors and max(errors) < HOVER_TOL_M
     # The log begins at t = 0 with the preflight milestones, all at t < 0.
     records = [r for _, o in harness.outputs for r in o.records]
@@ -208,21 +221,20 @@ def test_core_flies_the_software_px4_from_ground_to_hover_and_lands_on_stop():
 def test_mode_taken_away_mid_flight_stops_streaming_for_good():
     from pymavlink.dialects.v20 import common as mavlink
 
-    from onboard import autopilot as ap
-    from sim_bridge.px4_vehicle import Px4Vehicle
+    from sim_bridge.px4.vehicle import Px4Vehicle
 
     core, params = _solo_core(t_start=-12.0, duration_s=30.0)
     vehicle = Px4Vehicle(1, params)
     harness = WireHarness(core, vehicle)
     harness.run(2.0)
-    assert core.sup.phase is ap.Phase.OFFBOARD
+    assert core.sup.phase is Phase.OFFBOARD
     # A ground station (sysid 255) switches the vehicle to AUTO.LOITER (hold).
     gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
     cmd = mavlink.MAVLink_command_long_message(1, 1, 176, 0, 1, 4, 3, 0, 0, 0, 0)
     parsed = mavlink.MAVLink(None).parse_buffer(cmd.pack(gcs))
     vehicle.receive(parsed[0], 2.0 - harness.t0)
     out = harness.run(6.0)
-    assert out.phase is ap.Phase.CONTROL_TAKEN and out.done
+    assert out.phase is Phase.CONTROL_TAKEN and out.done
     assert out.setpoint is None and not out.commands
 
 
@@ -297,7 +309,7 @@ PREFLIGHT_S = 12.0
 
 
 def test_solo_process_flies_sim_bridge_and_stops_cleanly_on_sigterm(tmp_path, procs):
-    from onboard.flightlog import read_agent_log
+    from onboard.logs.flightlog import read_agent_log
 
     port = _free_udp_port()
     procs.start(_cli("sim-bridge", "--sysid", "1", "--mavlink", f"udpout:127.0.0.1:{port}"),
@@ -325,7 +337,7 @@ FUZZ_DATAGRAMS = 50_000  # per port (autopilot link, inter-agent radio): 100,000
 
 
 def _give_way_config(tmp_path, port, radio_port, peer_port, duration_s):
-    from onboard.messages import generate_psk, write_psk
+    from onboard.config.keys import generate_psk, write_psk
 
     key = tmp_path / "link.psk"
     write_psk(key, generate_psk())
@@ -357,8 +369,9 @@ def test_garbage_datagrams_at_the_onboard_process_do_not_crash_it(tmp_path, proc
     keeps flying, counts all of it as malformed or rejected, and ends cleanly."""
     from pymavlink.dialects.v20 import common as mavlink
 
-    from onboard.flightlog import read_agent_log
-    from onboard.messages import Codec, Heartbeat, LinkKeys
+    from onboard.link.crypto import LinkKeys
+    from onboard.link.messages import Codec, Heartbeat
+    from onboard.logs.flightlog import read_agent_log
 
     port, radio_port, peer_port = _free_udp_port(), _free_udp_port(), _free_udp_port()
     procs.start(_cli("sim-bridge", "--sysid", "2", "--mavlink", f"udpout:127.0.0.1:{port}",
@@ -406,14 +419,13 @@ def test_garbage_datagrams_at_the_onboard_process_do_not_crash_it(tmp_path, proc
 
 
 def test_autopilot_silent_mid_flight_is_link_lost_and_streaming_stops():
-    from onboard import autopilot as ap
-    from sim_bridge.px4_vehicle import Px4Vehicle
+    from sim_bridge.px4.vehicle import Px4Vehicle
 
     core, params = _solo_core(t_start=-12.0, duration_s=30.0)
     vehicle = Px4Vehicle(1, params)
     harness = WireHarness(core, vehicle)
     harness.run(2.0)
-    assert core.sup.phase is ap.Phase.OFFBOARD
+    assert core.sup.phase is Phase.OFFBOARD
     t_silent = harness.t
     t_heartbeat = core.sup.heartbeat.t
     outs = []
@@ -423,10 +435,10 @@ def test_autopilot_silent_mid_flight_is_link_lost_and_streaming_stops():
         outs.append((harness.t, out))
         if out.done:
             break
-    t_lost = next(t for t, o in outs if o.phase is ap.Phase.LINK_LOST)
+    t_lost = next(t for t, o in outs if o.phase is Phase.LINK_LOST)
     # Declared lost at the first 10 ms step at which the last heartbeat is older than the
     # timeout: not before it, and at most one step (plus float round-off) after.
-    timeout = ap.SupervisorConfig().heartbeat_timeout_s
+    timeout = SupervisorConfig().heartbeat_timeout_s
     assert timeout < t_lost - t_heartbeat <= timeout + 0.01 + 1e-9
     lost = next(o for t, o in outs if t == t_lost)
     assert lost.setpoint is None and [c.label for c in lost.commands] == ["set mode AUTO.LAND"]
@@ -439,19 +451,18 @@ TILT_MAX_DEG = 30.0  # the relay scenario's agents' tilt limit
 def test_a_reference_the_vehicle_cannot_fly_is_clamped_and_flagged():
     """A 20 m step in the reference (a trajectory no quadrotor follows) after take-off:
     the setpoint stays within the tilt cone and 0..1 thrust, and the run says so."""
-    from onboard import autopilot as ap
-    from onboard.vehicle_params import load_vehicle
-    from sim_bridge.px4_vehicle import Px4Vehicle
+    from onboard.config.vehicles import load_vehicle
+    from sim_bridge.px4.vehicle import Px4Vehicle
 
     vehicle_params = load_vehicle("crazyflie")
-    jump = runtime.Trajectory([
-        runtime.BezierCurve(np.tile([0.0, 0.0, 2.0], (10, 1)), 0.0, 1.0),
-        runtime.BezierCurve(np.vstack([np.tile([0.0, 0.0, 2.0], (5, 1)),
+    jump = Trajectory([
+        BezierCurve(np.tile([0.0, 0.0, 2.0], (10, 1)), 0.0, 1.0),
+        BezierCurve(np.vstack([np.tile([0.0, 0.0, 2.0], (5, 1)),
                                        np.tile([20.0, 0.0, 2.0], (5, 1))]), 1.0, 1.3)])
-    params = runtime.CoreParams(supervisor=ap.SupervisorConfig(), origin_enu_m=np.zeros(3),
+    params = CoreParams(supervisor=SupervisorConfig(), origin_enu_m=np.zeros(3),
                                 duration_s=3.0)
-    core = runtime.OnboardCore(params, runtime.SoloGuidance(jump),
-                               runtime.FlightTracker(vehicle_params, 0.01, TILT_MAX_DEG),
+    core = OnboardCore(params, SoloGuidance(jump),
+                               FlightTracker(vehicle_params, 0.01, TILT_MAX_DEG),
                                -12.0)
     harness = WireHarness(core, Px4Vehicle(1, vehicle_params))
     harness.run(3.0)
@@ -468,7 +479,7 @@ def test_a_reference_the_vehicle_cannot_fly_is_clamped_and_flagged():
 
 def test_core_against_the_vehicle_is_deterministic():
     """Same inputs, same outputs: two runs of core + software PX4 agree bit for bit."""
-    from sim_bridge.px4_vehicle import Px4Vehicle
+    from sim_bridge.px4.vehicle import Px4Vehicle
 
     runs = []
     for _ in range(2):
@@ -494,7 +505,7 @@ class GatedGuidance:
         self.gate = threading.Event()
         self.gate.set()
         self.calls = []
-        self.traj = runtime.Trajectory.hover(np.zeros(3), 0.0, 1.0)
+        self.traj = Trajectory.hover(np.zeros(3), 0.0, 1.0)
 
     def start_point(self):
         return np.zeros(3)
@@ -504,7 +515,7 @@ class GatedGuidance:
         self.calls.append((t, list(inbox)))
         if t < 0:
             raise RuntimeError("boom")
-        return runtime.GuidanceStep(trajectory=self.traj, outbox=(f"msg@{t}",))
+        return GuidanceStep(trajectory=self.traj, outbox=(f"msg@{t}",))
 
 
 BUDGET_S = 0.02  # half a 25 Hz tick: generous for a step that returns at once
@@ -512,7 +523,7 @@ BUDGET_S = 0.02  # half a 25 Hz tick: generous for a step that returns at once
 
 def test_threaded_guidance_uses_a_fast_step_in_the_same_tick():
     inner = GatedGuidance()
-    g = runtime.ThreadedGuidance(inner, BUDGET_S)
+    g = ThreadedGuidance(inner, BUDGET_S)
     assert g.step(0.0, None, ["a"]).outbox == ("msg@0.0",)
     assert g.step(0.1, None, []).outbox == ("msg@0.1",)
     assert g.late_steps == 0
@@ -520,7 +531,7 @@ def test_threaded_guidance_uses_a_fast_step_in_the_same_tick():
 
 def test_threaded_guidance_never_waits_for_a_slow_step_and_loses_nothing():
     inner = GatedGuidance()
-    g = runtime.ThreadedGuidance(inner, BUDGET_S)
+    g = ThreadedGuidance(inner, BUDGET_S)
     g.step(0.0, None, [])
     inner.gate.clear()  # the next step is slow
     out = g.step(0.1, None, ["r1"])
@@ -541,12 +552,12 @@ def test_threaded_guidance_never_waits_for_a_slow_step_and_loses_nothing():
 
 
 def test_threaded_guidance_reraises_the_units_error():
-    g = runtime.ThreadedGuidance(GatedGuidance(), BUDGET_S)
+    g = ThreadedGuidance(GatedGuidance(), BUDGET_S)
     with pytest.raises(RuntimeError, match="boom"):
         g.step(-1.0, None, [])
 
 
-class FailingGuidance(runtime.SoloGuidance):
+class FailingGuidance(SoloGuidance):
     """Hover guidance that raises at ``t_fail`` (as planning.Infeasible escaped a unit)."""
 
     def __init__(self, traj, t_fail):
@@ -560,19 +571,18 @@ class FailingGuidance(runtime.SoloGuidance):
 
 
 def test_a_failing_control_unit_ends_in_hover_and_landing_not_a_crash():
-    from onboard import autopilot as ap
-    from onboard.vehicle_params import load_vehicle
-    from sim_bridge.px4_vehicle import Px4Vehicle
+    from onboard.config.vehicles import load_vehicle
+    from sim_bridge.px4.vehicle import Px4Vehicle
 
     vehicle_params = load_vehicle("crazyflie")
-    traj = runtime.Trajectory.hover(np.array([0.0, 0.0, 2.0]), 0.0, 30.0)
-    params = runtime.CoreParams(supervisor=ap.SupervisorConfig(), origin_enu_m=np.zeros(3),
+    traj = Trajectory.hover(np.array([0.0, 0.0, 2.0]), 0.0, 30.0)
+    params = CoreParams(supervisor=SupervisorConfig(), origin_enu_m=np.zeros(3),
                                 duration_s=30.0)
-    core = runtime.OnboardCore(params, FailingGuidance(traj, 1.0),
-                               runtime.FlightTracker(vehicle_params, 0.01, TILT_MAX_DEG), -12.0)
+    core = OnboardCore(params, FailingGuidance(traj, 1.0),
+                               FlightTracker(vehicle_params, 0.01, TILT_MAX_DEG), -12.0)
     harness = WireHarness(core, Px4Vehicle(1, vehicle_params))
     out = harness.run(5.0)
-    assert out.done and out.phase is ap.Phase.DONE
+    assert out.done and out.phase is Phase.DONE
     assert core.guidance_error.startswith("ArithmeticError")
     types = [r.fields["type"] for _, o in harness.outputs for r in o.records
              if r.topic == "/events"]
@@ -586,24 +596,23 @@ def test_units_are_the_lockstep_units_and_talk_through_the_adapter():
     """The runtime's guidance for each role is built by the lockstep's build_units; a
     request of the give-way, handed to the stand-on as the radio would (ACKs filtered
     out), is answered with S_S."""
-    from offboard.scenarios import load_scenario
-    from onboard.messages import Ack, MessageKind
-    from onboard.radio import Received
-    from sim_bridge import lockstep
+    from onboard.config.scenarios import load_scenario
+    from onboard.link.messages import Ack, MessageKind
+    from onboard.runtime.radio import Received
 
     scen = load_scenario("relay")
-    parts = runtime.Parts(scenario=scen, scenario_name="relay", vehicle=None,
+    parts = Parts(scenario=scen, scenario_name="relay", vehicle=None,
                           duration_s=60.0, role_spec=scen.giveway)
     cfgs = {role: cfgmod.parse_agent_config(
         {**BASE, "role": role, "sysid": sid,
          "radio": {**BASE["radio"], "peer_sysid": 3 - sid}}, REPO / "configs" / "x.toml")
         for role, sid in (("stand_on", 1), ("give_way", 2))}
-    g = {role: runtime.unit_guidance(cfgs[role], parts) for role in cfgs}
-    ref = lockstep.build_units(scen, "event", runtime.load_channel_params(scen), 0.15)
+    g = {role: unit_guidance(cfgs[role], parts) for role in cfgs}
+    ref = build_units(scen, "event", load_channel_params(scen), 0.15)
     for role in g:
         np.testing.assert_array_equal(g[role].start_point(),
                                       np.asarray(ref[role].cfg.desired.eval(0.0)))
-    here = runtime.LocalState(0.0, np.array([0.0, 6.5, 2.5]), np.zeros(3), np.zeros(3),
+    here = LocalState(0.0, np.array([0.0, 6.5, 2.5]), np.zeros(3), np.zeros(3),
                               np.array([1.0, 0, 0, 0]))
     # Step the give-way until it asks for data (its first request is due within seconds).
     request, t = None, 0.0
@@ -614,18 +623,18 @@ def test_units_are_the_lockstep_units_and_talk_through_the_adapter():
     assert request is not None
     ack = Ack(sender_id=2, seq=1, t_send_s=t, acked_kind=MessageKind.STAND_ON_DATA,
               acked_seq=0)
-    there = runtime.LocalState(t, np.array([0.0, 0.0, 2.0]), np.zeros(3), np.zeros(3),
+    there = LocalState(t, np.array([0.0, 0.0, 2.0]), np.zeros(3), np.zeros(3),
                                np.array([1.0, 0, 0, 0]))
     out = g["stand_on"].step(t, there, [Received(ack, t, 2), Received(request, t, 2)])
     assert any(m.kind is MessageKind.STAND_ON_DATA for m in out.outbox)
 
 
 def test_wrong_sysids_for_the_units_are_refused_with_the_reason():
-    from offboard.scenarios import load_scenario
+    from onboard.config.scenarios import load_scenario
 
     scen = load_scenario("relay")
-    parts = runtime.Parts(scenario=scen, scenario_name="relay", vehicle=None,
+    parts = Parts(scenario=scen, scenario_name="relay", vehicle=None,
                           duration_s=60.0, role_spec=scen.giveway)
     cfg = cfgmod.parse_agent_config({**BASE, "sysid": 7}, REPO / "configs" / "x.toml")
     with pytest.raises(ValueError, match="needs sysid 2"):
-        runtime.unit_guidance(cfg, parts)
+        unit_guidance(cfg, parts)

@@ -16,7 +16,7 @@ import os
 import numpy as np
 import pytest
 
-from offboard.scenarios import apply_overrides, load_scenario
+from onboard.config.scenarios import apply_overrides, load_scenario
 from sim_bridge.lockstep import run
 
 #: Runs in CI; GIVEWAY_CAMPAIGN_RUNS overrides (benchmarks/bench_lockstep.py runs 1,000).
@@ -61,8 +61,8 @@ def random_scenario(rng: np.random.Generator, base):
 
 
 def _kept_limits_ok(s) -> bool:
-    from onboard.control_unit import timed_trajectory
-    from sim_bridge.lockstep import planning_limits
+    from onboard.units.build import planning_limits
+    from onboard.units.planning_unit import timed_trajectory
 
     try:
         timed_trajectory(s.standon.changes[0].path.times_s, s.standon.changes[0].path.points_m,

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from offboard.scenarios import (
+from onboard.config.scenarios import (
     ScenarioError,
     apply_overrides,
     campaign_ranges,
@@ -32,7 +32,7 @@ def test_all_shipped_scenarios_load_and_their_campaign_ends_are_valid():
 
 
 def test_load_by_path_equals_load_by_name(tmp_path):
-    from offboard.scenarios import SCENARIO_DIR
+    from onboard.config.scenarios import SCENARIO_DIR
 
     a = load_scenario("relay")
     b = load_scenario(SCENARIO_DIR / "relay.toml")

@@ -1,6 +1,6 @@
 """Piecewise trajectories, distance extrema and cylindrical trajectories.
 
-References: per-segment de Casteljau on the hodograph (onboard.bezier, itself checked
+References: per-segment de Casteljau on the hodograph (onboard.trajectories.bezier, itself checked
 against naive sums in test_bezier.py), dense sampling, closed forms (straight-line passes,
 uniform circular motion) and central differences.
 """
@@ -15,15 +15,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from onboard.bezier import BezierCurve, de_casteljau, hodograph_points
-from onboard.trajectory import (
-    CylindricalTrajectory,
-    Trajectory,
-    distance_extrema,
-    distance_extrema_bounds,
-    phase_difference_deg,
-    phase_of,
-)
+from onboard.trajectories.bezier import BezierCurve, de_casteljau, hodograph_points
+from onboard.trajectories.cylindrical import CylindricalTrajectory, phase_difference_deg, phase_of
+from onboard.trajectories.trajectory import Trajectory, distance_extrema, distance_extrema_bounds
 
 # Midpoint-Taylor evaluation vs de Casteljau, degree 9, points ~100 m: measured agreement
 # ~1e-15 relative to the derivative's magnitude; 1e-11 relative leaves a wide margin while

@@ -17,11 +17,12 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink2
 from scipy.spatial.transform import Rotation
 
-from onboard.frames import quat_from_rotmat
-from onboard.mavlink_dialect import decode_rotor_command, rotor_command_message
-from onboard.vehicle_params import load_vehicle
-from sim_bridge import px4_modes as pm
-from sim_bridge.mavlink_io import (
+from onboard.autopilot.dialect import decode_rotor_command, rotor_command_message
+from onboard.config.vehicles import load_vehicle
+from onboard.control.frames import quat_from_rotmat
+from sim_bridge.px4 import modes as pm
+from sim_bridge.px4.control import thrust_yaw_to_quat
+from sim_bridge.px4.mavlink_io import (
     GeoOrigin,
     attitude_setpoint_from_wire,
     default_schedule,
@@ -32,9 +33,7 @@ from sim_bridge.mavlink_io import (
     split_frames,
     with_interval,
 )
-from sim_bridge.px4_control import thrust_yaw_to_quat
-from sim_bridge.px4_vehicle import Px4Vehicle
-from sim_bridge.vehicle_params_px4 import (
+from sim_bridge.px4.params import (
     MAV_PARAM_TYPE_INT32,
     MAV_PARAM_TYPE_REAL32,
     commander_config,
@@ -42,6 +41,7 @@ from sim_bridge.vehicle_params_px4 import (
     px4_param_store,
     unpack_param,
 )
+from sim_bridge.px4.vehicle import Px4Vehicle
 
 _M = mavlink2
 CFG = pm.CommanderConfig()  # PX4 defaults: COM_OF_LOSS_T 1 s, COM_OBL_RC_ACT 0 ...
@@ -290,7 +290,7 @@ def test_attitude_setpoint_ned_frd_to_enu_flu_matches_scipy(roll, pitch, yaw):
 @given(st.floats(-1.0, 1.0), st.floats(-1.0, 1.0), st.floats(0.2, 1.0), st.floats(-3.1, 3.1))
 def test_thrust_yaw_quaternion_equals_mellingers_matrix_construction(ax, ay, az, yaw):
     # Reference: the rotation matrix [x_B y_B z_B] of docs/quadrotor.md, converted by
-    # onboard.frames.quat_from_rotmat (Shepperd), against the closed Z-X-Y Euler product.
+    # onboard.control.frames.quat_from_rotmat (Shepperd), against the closed Z-X-Y Euler product.
     z_b = np.array([ax, ay, az]) / math.sqrt(ax * ax + ay * ay + az * az)
     x_c = np.array([math.cos(yaw), math.sin(yaw), 0.0])
     y_b = np.cross(z_b, x_c)
@@ -461,7 +461,7 @@ def test_rotor_commands_only_act_in_offboard(crazyflie):
 
 
 def test_hold_rejects_steady_wind_with_its_integrator(crazyflie):
-    from sim_bridge.quadrotor import Quadrotor
+    from sim_bridge.physics.quadrotor import Quadrotor
     from sim_bridge.vehicle import wind_model
 
     # 2 m/s east on the crazyflie's rotor drag: 0.45 m/s^2 of disturbance, 4.6 % of g.
@@ -534,7 +534,7 @@ def test_vehicle_commander_state_is_exactly_the_pure_transitions(crazyflie, monk
 
 
 def test_telemetry_noise_has_its_sigma_and_is_deterministic_by_seed(crazyflie):
-    from sim_bridge.quadrotor import SensorNoise
+    from sim_bridge.physics.quadrotor import SensorNoise
 
     # 4000 samples: the sample standard deviation is within 3/sqrt(2 N) = 3.4 % of sigma
     # with probability > 99.7 % (chi distribution, normal approximation); 5 % leaves slack.

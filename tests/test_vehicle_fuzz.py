@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sim_bridge.vehicle import start_vehicle
+from sim_bridge.vehicle_launcher import start_vehicle
 
 pytestmark = [pytest.mark.bench, pytest.mark.slow]
 

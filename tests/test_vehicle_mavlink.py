@@ -19,10 +19,10 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
-from onboard.messages import write_psk
-from sim_bridge.px4_modes import FlightMode
-from sim_bridge.vehicle import start_vehicle
-from sim_bridge.vehicle_params_px4 import MAV_PARAM_TYPE_INT32, pack_param, unpack_param
+from onboard.config.keys import write_psk
+from sim_bridge.px4.modes import FlightMode
+from sim_bridge.px4.params import MAV_PARAM_TYPE_INT32, pack_param, unpack_param
+from sim_bridge.vehicle_launcher import start_vehicle
 
 pytestmark = pytest.mark.bench
 
@@ -245,8 +245,8 @@ def test_offboard_loss_switches_mode_and_says_so(vehicle1):
 
 
 def test_rotor_commands_over_the_wire_fly_in_offboard(vehicle1):
-    from onboard.mavlink_dialect import rotor_command_message
-    from onboard.vehicle_params import load_vehicle
+    from onboard.autopilot.dialect import rotor_command_message
+    from onboard.config.vehicles import load_vehicle
 
     _, c = vehicle1
     hover = load_vehicle("crazyflie").hover_rotor_radps
@@ -341,7 +341,7 @@ def test_nan_and_garbage_command_params_get_an_answer(vehicle1):
 
 
 def test_truth_datagrams_are_in_the_shared_world_frame():
-    from sim_bridge.radio_emulator import unpack_truth
+    from sim_bridge.radio.emulator import unpack_truth
 
     port = free_port()
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as truth_sock:
@@ -363,8 +363,8 @@ def test_truth_datagrams_are_in_the_shared_world_frame():
 
 # --- the shell's decode path in process (no socket: replies are dropped) -------------------------
 def _shell(key: bytes | None, require: bool):
-    from onboard.vehicle_params import load_vehicle
-    from sim_bridge.px4_vehicle import Px4Vehicle
+    from onboard.config.vehicles import load_vehicle
+    from sim_bridge.px4.vehicle import Px4Vehicle
     from sim_bridge.vehicle import LinkSpec, MavlinkShell
 
     v = Px4Vehicle(1, load_vehicle("crazyflie"))
@@ -404,7 +404,7 @@ def test_a_forged_future_timestamp_does_not_lock_out_the_genuine_sender():
     assert sh.counters.bad_signatures == 1 and not sh.vehicle.commander.armed
     sh.handle_datagram(genuine, ("127.0.0.1", 5))
     assert sh.vehicle.commander.armed
-    from sim_bridge.px4_modes import initial_state
+    from sim_bridge.px4.modes import initial_state
 
     sh.vehicle.commander = initial_state()  # disarmed again
     sh.handle_datagram(genuine, ("127.0.0.1", 5))  # the same frame again: a replay

@@ -21,8 +21,8 @@ from mavsdk.plugins.action import ActionError  # noqa: E402
 from mavsdk.plugins.offboard import Attitude  # noqa: E402
 from mavsdk.plugins.telemetry import FlightMode  # noqa: E402
 
-from onboard.messages import write_psk  # noqa: E402
-from sim_bridge.vehicle import start_vehicle  # noqa: E402
+from onboard.config.keys import write_psk  # noqa: E402
+from sim_bridge.vehicle_launcher import start_vehicle  # noqa: E402
 
 pytestmark = pytest.mark.bench
 

@@ -1,0 +1,232 @@
+"""Figures of a run's analysis (PNG), drawn from ``offboard.analysis.metrics.Metrics``.
+
+Uses matplotlib's object API with the Agg canvas (``Figure`` + ``FigureCanvasAgg``), so it
+never touches pyplot's global state or needs a display. Long series are decimated for
+drawing only (``MAX_POINTS``); every metric is computed on the full data.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.patches import Ellipse
+
+from offboard.analysis.metrics import Metrics
+
+__all__ = ["make_figures"]
+
+MAX_POINTS = 20_000  # per line: beyond this a PNG shows nothing more, only draws slower
+DPI = 110
+_EVENT_COLOURS = {
+    "request": "tab:blue",
+    "reception": "tab:green",
+    "proactive_change": "tab:orange",
+    "reactive_change": "tab:red",
+    "delay_update": "tab:purple",
+    "return": "tab:gray",
+}
+
+
+def _thin(*arrays: np.ndarray) -> tuple[np.ndarray, ...]:
+    n = len(arrays[0])
+    step = max(1, n // MAX_POINTS)
+    return tuple(a[::step] for a in arrays)
+
+
+def _save(fig: Figure, path: Path) -> Path:
+    FigureCanvasAgg(fig)
+    fig.savefig(path, dpi=DPI)  # constrained layout: one draw, not two as with "tight"
+    return path
+
+
+def _event_marks(ax: Any, metrics: Metrics) -> None:
+    """One vertical line per event, coloured by type (one ``vlines`` call per type)."""
+    if not metrics.events:
+        return
+    by_kind: dict[str, list[float]] = {}
+    for t, _, kind in metrics.events["timeline"]:
+        by_kind.setdefault(kind, []).append(t)
+    for kind, ts in by_kind.items():
+        ax.vlines(ts, 0, 1, transform=ax.get_xaxis_transform(), lw=0.6, alpha=0.6,
+                  color=_EVENT_COLOURS.get(kind, "black"), label=kind)
+
+
+def _separation(metrics: Metrics, out: Path) -> list[Path]:
+    sep = metrics.separation
+    if sep is None:
+        return []
+    t, s = _thin(sep["series"]["t_s"], sep["series"]["separation_m"])
+    fig = Figure(figsize=(9, 4), layout="constrained")
+    ax = fig.add_subplot()
+    ax.plot(t, s, color="black", lw=1.0, label="separation s(t)")
+    for key, style in (("s_min_m", "--"), ("s_max_m", ":")):
+        if sep.get(key) is not None:
+            ax.axhline(sep[key], color="tab:red", ls=style, lw=1.0, label=key)
+    for a, b in sep["violation_intervals_min_s"] + sep["violation_intervals_max_s"]:
+        ax.axvspan(a, b, color="tab:red", alpha=0.2)
+    _event_marks(ax, metrics)
+    ax.set(xlabel="t [s]", ylabel="separation [m]", title="Separation against the band")
+    ax.legend(loc="best", fontsize=7)
+    paths = [_save(fig, out / "separation.png")]
+    if "phase_difference_deg" in sep["series"]:
+        t, d = _thin(sep["series"]["t_s"], sep["series"]["phase_difference_deg"])
+        fig = Figure(figsize=(9, 3.5), layout="constrained")
+        ax = fig.add_subplot()
+        ax.plot(t, d, color="black", lw=1.0, label="phase difference")
+        g = sep["gamma_deg"]
+        ax.axhspan(180.0 - g, 180.0 + g, color="tab:green", alpha=0.15, label="180 ± gamma")
+        _event_marks(ax, metrics)
+        ax.set(xlabel="t [s]", ylabel="phase difference [deg]", title="Formation phase")
+        ax.legend(loc="best", fontsize=7)
+        paths.append(_save(fig, out / "phase.png"))
+    return paths
+
+
+def _paths(metrics: Metrics, out: Path) -> list[Path]:
+    paths = metrics.series.get("paths", {})
+    if not paths:
+        return []
+    preds = metrics.series.get("prediction_at_events", [])
+    fig = Figure(figsize=(7, 7), layout="constrained")
+    ax = fig.add_subplot()
+    for agent, (_, p) in paths.items():
+        (p,) = _thin(p)
+        ax.plot(p[:, 0], p[:, 1], lw=1.0, label=agent)
+    for k, (_, ellipsoids) in enumerate(preds):
+        for e in ellipsoids:
+            c, q = np.asarray(e["center"], float), np.asarray(e["shape"], float)
+            # The top-view shadow of {x: (x-c)^T Q^-1 (x-c) <= 1} is the ellipse of Q's
+            # horizontal 2x2 block (projection of an ellipsoid = ellipse of the sub-matrix).
+            w, v = np.linalg.eigh(q[:2, :2])
+            w = np.sqrt(np.clip(w, 0.0, None))
+            angle = np.degrees(np.arctan2(v[1, 1], v[0, 1]))
+            ax.add_patch(Ellipse(c[:2], 2 * w[1], 2 * w[0], angle=angle, fill=False,
+                                 color="tab:purple", lw=0.7, alpha=0.7,
+                                 label="P_S at events" if k == 0 else None))
+    ax.set(xlabel="x east [m]", ylabel="y north [m]", title="Top view (ENU)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.legend(loc="best", fontsize=7)
+    result = [_save(fig, out / "top_view.png")]
+
+    fig = Figure(figsize=(7, 6), layout="constrained")
+    ax = fig.add_subplot(projection="3d")
+    for agent, (_, p) in paths.items():
+        (p,) = _thin(p)
+        ax.plot(p[:, 0], p[:, 1], p[:, 2], lw=1.0, label=agent)
+    u, v = np.meshgrid(np.linspace(0, 2 * np.pi, 16), np.linspace(0, np.pi, 9))
+    sphere = np.stack([np.cos(u) * np.sin(v), np.sin(u) * np.sin(v), np.cos(v)], axis=-1)
+    for _, ellipsoids in preds:
+        for e in ellipsoids:
+            c, q = np.asarray(e["center"], float), np.asarray(e["shape"], float)
+            w, vecs = np.linalg.eigh(q)
+            a = vecs * np.sqrt(np.clip(w, 0.0, None))  # maps the unit sphere onto the set
+            xyz = sphere @ a.T + c
+            ax.plot_wireframe(xyz[..., 0], xyz[..., 1], xyz[..., 2], color="tab:purple",
+                              lw=0.3, alpha=0.4)
+    ax.set(xlabel="x [m]", ylabel="y [m]", zlabel="z [m]", title="Trajectories (ENU)")
+    ax.legend(loc="best", fontsize=7)
+    result.append(_save(fig, out / "trajectories_3d.png"))
+    return result
+
+
+def _delay(metrics: Metrics, out: Path) -> list[Path]:
+    d = metrics.delay
+    if d is None or not d["series"]:
+        return []
+    fig = Figure(figsize=(9, 3.5), layout="constrained")
+    ax = fig.add_subplot()
+    ser = d["series"]
+    for name, marker in (("one_way_delay_s", "."), ("round_trip_s", "x")):
+        if name in ser:
+            t, x = _thin(*ser[name])
+            ax.plot(t, x, marker, ms=3, color="tab:gray", label=f"measured {name}")
+    if "tau_t_s" in ser:
+        ax.step(ser["tau_t_s"], ser["tau_max_s"], where="post", color="tab:red",
+                label="tau_max estimate")
+    ax.set(xlabel="t [s]", ylabel="delay [s]", title="Delay estimate against measured delays")
+    ax.legend(loc="best", fontsize=7)
+    return [_save(fig, out / "delay.png")]
+
+
+def _messages(metrics: Metrics, out: Path) -> list[Path]:
+    m = metrics.messages
+    if m is None:
+        return []
+    rows = sorted({(agent, direction, kind) for _, agent, direction, kind, _ in m["timeline"]})
+    fig = Figure(figsize=(9, 0.8 + 0.35 * len(rows)), layout="constrained")
+    ax = fig.add_subplot()
+    for y, row in enumerate(rows):
+        ts = [t for t, *rest in m["timeline"] if tuple(rest[:3]) == row and rest[3] is not False]
+        lost = [t for t, *rest in m["timeline"] if tuple(rest[:3]) == row and rest[3] is False]
+        ax.plot(ts, [y] * len(ts), "|", color="tab:blue", ms=8)
+        ax.plot(lost, [y] * len(lost), "x", color="tab:red", ms=5)
+    ax.set_yticks(range(len(rows)), [" ".join(r) for r in rows], fontsize=7)
+    ax.set(xlabel="t [s]", title=f"Messages (x = lost); {m['tx_total']} sent against "
+           f"{m['baseline_count'] or 0:.0f} for the {m['baseline_rate_hz']:.0f} Hz baseline")
+    return [_save(fig, out / "messages.png")]
+
+
+def _tracking(metrics: Metrics, out: Path) -> list[Path]:
+    tr = metrics.tracking
+    if tr is None:
+        return []
+    fig = Figure(figsize=(9, 3.5), layout="constrained")
+    ax = fig.add_subplot()
+    for role, entry in tr.items():
+        if isinstance(entry, dict):
+            t, e = _thin(entry["series"]["t_s"], entry["series"]["error_m"])
+            ax.plot(t, e, lw=1.0, label=f"{role} ({entry['reference']})")
+    ax.set(xlabel="t [s]", ylabel="|p - p_ref| [m]", title="Tracking error")
+    ax.legend(loc="best", fontsize=7)
+    return [_save(fig, out / "tracking.png")]
+
+
+def _ulog(metrics: Metrics, out: Path) -> list[Path]:
+    """Per ULog: altitude (the alignment signal) and tilt, ours against the autopilot's.
+
+    Tilt is the angle between body z and the vertical, the same in NED/FRD and ENU/FLU,
+    so the ULog quaternions need no frame change for it.
+    """
+    from offboard.analysis.series import tilt_deg
+
+    result = []
+    paths = metrics.series.get("paths", {})
+    for k, u in enumerate(metrics.ulog):
+        ser = u.get("series")
+        if not ser or u.get("agent") not in paths:
+            continue
+        t, p = paths[u["agent"]]
+        fig = Figure(figsize=(9, 6), layout="constrained")
+        ax, ax2 = fig.subplots(2, 1, sharex=True)
+        ax.plot(*_thin(t, p[:, 2]), lw=1.0, label=f"{u['agent']} /state z")
+        pos = ser["position"]
+        ax.plot(*_thin(pos["t_s"], pos["p_enu_m"][:, 2]), lw=1.0, ls="--",
+                label=f"ULog altitude (offset {u['offset_s']:+.3f} s)")
+        ax.set(ylabel="z up [m]", title=f"ULog {Path(u['path']).name} aligned")
+        ax.legend(loc="best", fontsize=7)
+        q_ours = metrics.series.get("attitude", {}).get(u["agent"])
+        if q_ours is not None:
+            ax2.plot(*_thin(q_ours[0], tilt_deg(q_ours[1])), lw=1.0, label="ours (/state q)")
+        for name, label in (("vehicle_attitude", "ULog attitude"),
+                            ("vehicle_attitude_setpoint", "ULog setpoint")):
+            if name in ser:
+                ax2.plot(*_thin(ser[name]["t_s"], tilt_deg(ser[name]["q_ned_frd"])), lw=1.0,
+                         ls="--", label=label)
+        ax2.set(xlabel="t [s]", ylabel="tilt [deg]")
+        ax2.legend(loc="best", fontsize=7)
+        result.append(_save(fig, out / f"ulog_{k}.png"))
+    return result
+
+
+def make_figures(metrics: Metrics, out_dir: str | Path) -> list[Path]:
+    """Draw every figure the metrics support into ``out_dir``; returns the PNG paths."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    figures: list[Path] = []
+    for draw in (_separation, _paths, _delay, _messages, _tracking, _ulog):
+        figures += draw(metrics, out)
+    return figures

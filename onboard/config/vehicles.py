@@ -1,0 +1,66 @@
+"""Vehicle files: the shipped vehicle TOML files and the loader that validates one (format:
+``docs/vehicle.md``)."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+from onboard.control.vehicle import (
+    _RANGES,
+    _TEXT_FIELDS,
+    _VEC_RANGES,
+    VehicleParams,
+    VehicleParamsError,
+)
+
+VEHICLE_DIR = Path(__file__).resolve().parents[1] / "data" / "vehicles"
+
+
+def vehicle_names() -> list[str]:
+    """Names of the vehicle files shipped in ``onboard/data/vehicles``."""
+    return sorted(p.stem for p in VEHICLE_DIR.glob("*.toml"))
+
+
+def load_vehicle(name_or_path: str | Path) -> VehicleParams:
+    """Read and validate a vehicle TOML file.
+
+    Parameters
+    ----------
+    name_or_path : str or Path
+        A shipped vehicle name (``"crazyflie"``, ``"px4_sih_quad"``) or a path to a file.
+
+    Raises
+    ------
+    FileNotFoundError
+        No such vehicle / file.
+    VehicleParamsError
+        A field is missing, unknown, of the wrong type or out of range (message names it).
+    """
+    p = Path(name_or_path)
+    if not p.suffix and not p.exists():
+        p = VEHICLE_DIR / f"{p.name}.toml"
+    if not p.is_file():
+        raise FileNotFoundError(
+            f"no vehicle file {p} (shipped vehicles: {', '.join(vehicle_names())})"
+        )
+    try:
+        with p.open("rb") as fh:
+            data = tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise VehicleParamsError("<file>", f"not valid TOML: {exc}", str(p)) from exc
+    table = data.get("vehicle", data)
+    allowed = set(_TEXT_FIELDS) | set(_RANGES) | set(_VEC_RANGES)
+    for key in table:
+        if key not in allowed:
+            raise VehicleParamsError(key, f"unknown field (allowed: {sorted(allowed)})", str(p))
+    required = set(_RANGES) | {"inertia_kgm2", "name"}
+    for key in sorted(required):
+        if key not in table:
+            raise VehicleParamsError(key, "missing", str(p))
+    try:
+        return VehicleParams(**table)
+    except VehicleParamsError as exc:
+        raise VehicleParamsError(exc.field, str(exc).split(": ", 1)[1], str(p)) from exc
+
+

@@ -1,0 +1,609 @@
+"""Inter-agent messages: types, binary wire format, authentication, replay protection, keys.
+
+The stand-on agent ``P_S`` and the give-way agent ``P_G`` exchange four kinds of message
+(method.md sections 4 and 8):
+
+* :class:`StandOnData` -- ``S_S``: the stand-on's state at its send time and its remaining
+  trajectory ``w_S`` as Bezier segments, sent on request, at scheduled times or pushed
+  when its trajectory changes;
+* :class:`Request` -- ``R_G``: the give-way's request, carrying the schedule of future
+  communication times ``t_c,k+j``;
+* :class:`Ack` -- acknowledges one message (kind and sequence number);
+* :class:`Heartbeat` -- liveness.
+
+:class:`Codec` turns them into authenticated datagrams and back. Every datagram is
+
+``header (27 B, associated data) || ChaCha20-Poly1305(payload) || tag (16 B)``
+
+with a 96-bit nonce ``sender id (4 B) || counter (8 B)`` that is never reused: the counter
+starts at a value the shell supplies (:func:`counter_start_from_unix_ns` of the boot time,
+so a reboot never restarts it) and increments per datagram, retransmissions included.
+Keys are per direction (HKDF-SHA256 from one pre-shared key), so a datagram reflected to
+its sender cannot authenticate; a 64-entry sliding window refuses duplicates but accepts
+reordering. Without a key nothing is accepted. docs/messages.md has the field tables.
+
+:meth:`Codec.decode` never raises: every failure is a :class:`DecodeResult` carrying a
+:class:`DecodeError` reason, counted in :attr:`Codec.error_counts`. The codec holds state
+(its counter, the window) but never reads a clock, a socket or an RNG: the receive time is
+an argument.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import struct
+from collections import Counter
+from dataclasses import dataclass
+from itertools import pairwise
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from cryptography.exceptions import InvalidTag
+from cryptography.hazmat.primitives.ciphers.aead import ChaCha20Poly1305
+
+# The keys and the window are part of this module's link API (listed in __all__ below).
+from onboard.link.crypto import (
+    MAX_COUNTER,
+    MAX_ID,
+    LinkKeys,
+    ReplayWindow,
+)
+from onboard.link.crypto import check_int as _check_int
+
+__all__ = [
+    "Ack",
+    "Codec",
+    "DecodeError",
+    "DecodeResult",
+    "FLOAT32_REL_ERROR",
+    "HEADER_BYTES",
+    "Heartbeat",
+    "MAX_ATTEMPT",
+    "MAX_DATAGRAM_BYTES",
+    "MAX_DEGREE",
+    "MAX_SCHEDULE",
+    "MAX_SEQ",
+    "MIN_DATAGRAM_BYTES",
+    "Message",
+    "MessageKind",
+    "MessageTooLarge",
+    "NoKeyError",
+    "Request",
+    "StandOnData",
+    "TAG_BYTES",
+    "TrajectorySegment",
+    "WIRE_VERSION",
+    "decode_payload",
+    "encode_payload",
+]
+
+if TYPE_CHECKING:  # only for annotations; see StandOnData.trajectory for the runtime import
+    from onboard.trajectories.trajectory import Trajectory
+
+WIRE_VERSION = 1
+"""Wire format version; a receiver refuses any other (``bad_version``)."""
+
+TAG_BYTES = 16
+# Ethernet/Wi-Fi MTU 1500 minus IPv4 (20) and UDP (8) headers: a larger datagram would be
+# fragmented, and on a lossy link losing any fragment loses the datagram.
+MAX_DATAGRAM_BYTES = 1472
+MAX_SCHEDULE = 64
+MAX_DEGREE = 15
+MAX_SEQ = 0xFFFFFFFF
+MAX_ATTEMPT = 15
+FLOAT32_REL_ERROR = 2.0**-24
+"""Relative rounding error of a float32 field (half an ulp): positions sent relative to
+``p_m`` are exact to ``|x - p_m| * 2**-24`` (60 um at 1 km)."""
+
+_HEADER = struct.Struct("<BBBHHIQd")  # version, kind, flags, src, dst, seq, counter, t_send_s
+HEADER_BYTES = _HEADER.size
+MIN_DATAGRAM_BYTES = HEADER_BYTES + TAG_BYTES
+_NONCE = struct.Struct(">IQ")  # sender id (4 B) || counter (8 B), the reliability.md nonce
+_FLAG_ACK_REQUESTED = 0x01
+_ATTEMPT_SHIFT = 4
+
+_SSD_HEAD = struct.Struct("<IB3d3f3fB")  # reply_to, flags, p_m, v_mps, a_mps2, n_segments
+_SEG_HEAD = struct.Struct("<ddB")  # t0_s, t1_s, degree
+_ACK = struct.Struct("<BIQ")  # acked kind, acked seq, acked counter
+_HEARTBEAT = struct.Struct("<H")  # status bits
+_F32_MAX = float(np.finfo(np.float32).max)
+
+
+class MessageKind(enum.IntEnum):
+    """Message type byte of the header."""
+
+    STAND_ON_DATA = 1
+    REQUEST = 2
+    ACK = 3
+    HEARTBEAT = 4
+
+
+class DecodeError(enum.Enum):
+    """Why :meth:`Codec.decode` refused a datagram, in the order the checks run."""
+
+    NO_KEY = "no_key"
+    TOO_SHORT = "too_short"
+    TOO_LONG = "too_long"
+    BAD_VERSION = "bad_version"
+    BAD_TYPE = "bad_type"
+    WRONG_DESTINATION = "wrong_destination"
+    UNKNOWN_SOURCE = "unknown_source"
+    REPLAY = "replay"
+    AUTH_FAILED = "auth_failed"
+    STALE = "stale"
+    MALFORMED_PAYLOAD = "malformed_payload"
+    INTERNAL = "internal_error"
+    """A bug in the decoder (or input that is not bytes): counted apart so it cannot hide
+    among malformed payloads; the fuzz tests expect none."""
+
+
+class MessageTooLarge(ValueError):
+    """The encoded message would not fit in :data:`MAX_DATAGRAM_BYTES`."""
+
+
+class NoKeyError(RuntimeError):
+    """Encoding was asked of a codec without keys (fail closed: nothing is sent)."""
+
+
+# --------------------------------------------------------------------------- messages
+
+
+def _check_time(name: str, value: Any) -> float:
+    try:
+        t = float(value)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a finite float in seconds, got {value!r}") from exc
+    if not math.isfinite(t):
+        raise ValueError(f"{name} must be a finite float in seconds, got {value!r}")
+    return t
+
+
+def _frozen_array(name: str, value: Any, shape: tuple[int | None, ...]) -> np.ndarray:
+    arr = np.array(value, dtype=np.float64)  # a copy: the caller's array may change later
+    if arr.ndim != len(shape) or any(
+            s is not None and s != n for s, n in zip(shape, arr.shape, strict=True)):
+        raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
+    # one reduction for both checks (NaN fails the comparison): this runs per decoded segment
+    if arr.size and not np.abs(arr).max() <= _F32_MAX:
+        raise ValueError(f"{name} must be finite and within the float32 range "
+                         f"(|x| <= {_F32_MAX:.3g})")
+    arr.flags.writeable = False
+    return arr
+
+
+def _set(obj: object, name: str, value: Any) -> None:
+    object.__setattr__(obj, name, value)  # normalising fields of a frozen dataclass
+
+
+def _check_common(msg: Any) -> None:
+    _set(msg, "sender_id", _check_int("sender_id", msg.sender_id, 0, MAX_ID))
+    _set(msg, "seq", _check_int("seq", msg.seq, 0, MAX_SEQ))
+    _set(msg, "t_send_s", _check_time("t_send_s", msg.t_send_s))
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class TrajectorySegment:
+    """One Bezier segment ``w(t) = sum_k b_k B_k^m(u)``, ``u = (t - t0_s)/(t1_s - t0_s)``.
+
+    Attributes
+    ----------
+    t0_s, t1_s : float
+        Segment interval [s, sender clock], ``t0_s < t1_s``.
+    points_m : numpy.ndarray, shape (m + 1, 3)
+        Control points ``b_0 .. b_m`` [m, ENU world frame], degree ``1 <= m <= 15``.
+    """
+
+    t0_s: float
+    t1_s: float
+    points_m: np.ndarray
+
+    def __post_init__(self) -> None:
+        _set(self, "t0_s", _check_time("segment t0_s", self.t0_s))
+        _set(self, "t1_s", _check_time("segment t1_s", self.t1_s))
+        if not self.t0_s < self.t1_s:
+            raise ValueError(f"segment needs t0_s < t1_s, got [{self.t0_s}, {self.t1_s}]")
+        pts = _frozen_array("segment points_m", self.points_m, (None, 3))
+        if not 2 <= pts.shape[0] <= MAX_DEGREE + 1:
+            raise ValueError(
+                f"segment points_m needs 2..{MAX_DEGREE + 1} rows (degree 1..{MAX_DEGREE}), "
+                f"got {pts.shape[0]}"
+            )
+        _set(self, "points_m", pts)
+
+    @property
+    def degree(self) -> int:
+        return self.points_m.shape[0] - 1
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class StandOnData:
+    """``S_S``: the stand-on agent's state and remaining trajectory ``w_S``.
+
+    Attributes
+    ----------
+    sender_id : int
+        Sender's agent id (0..65535; the MAVLink system id on the bench).
+    seq : int
+        Message sequence number (0..2**32-1), chosen by the sender's control unit.
+    t_send_s : float
+        Time the state refers to and the message was sent [s, sender clock].
+    p_m, v_mps, a_mps2 : numpy.ndarray, shape (3,)
+        Position [m], velocity [m/s], acceleration [m/s^2], ENU world frame.
+    segments : tuple of TrajectorySegment
+        Remaining trajectory ``w_S`` (may be empty), in time order.
+    reply_to : int
+        Sequence number of the :class:`Request` this answers, 0 for a push.
+    changed : bool
+        True when the stand-on changed its trajectory since its last ``S_S``.
+    """
+
+    sender_id: int
+    seq: int
+    t_send_s: float
+    p_m: np.ndarray
+    v_mps: np.ndarray
+    a_mps2: np.ndarray
+    segments: tuple[TrajectorySegment, ...] = ()
+    reply_to: int = 0
+    changed: bool = False
+
+    kind = MessageKind.STAND_ON_DATA
+
+    def __post_init__(self) -> None:
+        _check_common(self)
+        for name in ("p_m", "v_mps", "a_mps2"):
+            _set(self, name, _frozen_array(name, getattr(self, name), (3,)))
+        segs = tuple(self.segments)
+        if len(segs) > 255:
+            raise ValueError(f"segments: at most 255, got {len(segs)}")
+        if not all(isinstance(s, TrajectorySegment) for s in segs):
+            raise ValueError("segments must be TrajectorySegment instances")
+        if any(b.t0_s < a.t1_s for a, b in pairwise(segs)):
+            raise ValueError("segments must be in time order and must not overlap")
+        _set(self, "segments", segs)
+        _set(self, "reply_to", _check_int("reply_to", self.reply_to, 0, MAX_SEQ))
+        if not isinstance(self.changed, bool | np.bool_):
+            raise ValueError(f"changed must be a bool, got {self.changed!r}")
+        _set(self, "changed", bool(self.changed))
+
+    @staticmethod
+    def segments_from(trajectory: Any) -> tuple[TrajectorySegment, ...]:
+        """Segments of an ``onboard.trajectories.trajectory.Trajectory`` (its ``.segments`` of
+        curves
+        with ``.t0``, ``.t1``, ``.points``)."""
+        return tuple(TrajectorySegment(c.t0, c.t1, c.points) for c in trajectory.segments)
+
+    def trajectory(self) -> Trajectory:
+        """The segments as an ``onboard.trajectories.trajectory.Trajectory`` (needs at least
+        one)."""
+        # Imported here so the decoder (on the receive path of every process) does not pull
+        # in the planning stack, and messages stay importable on their own.
+        from onboard.trajectories.bezier import BezierCurve
+        from onboard.trajectories.trajectory import Trajectory
+
+        if not self.segments:
+            raise ValueError("StandOnData has no trajectory segments")
+        return Trajectory([BezierCurve(s.points_m, s.t0_s, s.t1_s) for s in self.segments])
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Request:
+    """``R_G``: the give-way agent's request for ``S_S``.
+
+    Attributes
+    ----------
+    sender_id, seq, t_send_s
+        As in :class:`StandOnData` (``t_send_s`` on the give-way's clock).
+    schedule_s : tuple of float
+        Future communication times ``t_c,k+j, j = 1..N`` [s, give-way clock] at which the
+        stand-on sends ``S_S`` unasked; increasing, at most 64, may be empty.
+    """
+
+    sender_id: int
+    seq: int
+    t_send_s: float
+    schedule_s: tuple[float, ...] = ()
+
+    kind = MessageKind.REQUEST
+
+    def __post_init__(self) -> None:
+        _check_common(self)
+        sched = tuple(_check_time("schedule_s entry", t) for t in self.schedule_s)
+        if len(sched) > MAX_SCHEDULE:
+            raise ValueError(f"schedule_s: at most {MAX_SCHEDULE} entries, got {len(sched)}")
+        if any(b <= a for a, b in pairwise(sched)):
+            raise ValueError("schedule_s must be strictly increasing")
+        _set(self, "schedule_s", sched)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Ack:
+    """Acknowledgement of one received message.
+
+    Attributes
+    ----------
+    acked_kind : MessageKind
+        Kind of the acknowledged message.
+    acked_seq : int
+        Its sequence number.
+    acked_counter : int
+        AEAD counter of the very datagram that arrived (0..2**64-1): identifies which
+        transmission attempt got through, so the sender's round-trip sample is exact even
+        after retries (Karn's ambiguity does not arise).
+    """
+
+    sender_id: int
+    seq: int
+    t_send_s: float
+    acked_kind: MessageKind
+    acked_seq: int
+    acked_counter: int = 0
+
+    kind = MessageKind.ACK
+
+    def __post_init__(self) -> None:
+        _check_common(self)
+        try:
+            _set(self, "acked_kind", MessageKind(self.acked_kind))
+        except ValueError as exc:
+            raise ValueError(f"acked_kind must be a MessageKind, got {self.acked_kind!r}") from exc
+        _set(self, "acked_seq", _check_int("acked_seq", self.acked_seq, 0, MAX_SEQ))
+        _set(self, "acked_counter", _check_int("acked_counter", self.acked_counter, 0, MAX_COUNTER))
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Heartbeat:
+    """Liveness message; ``status`` is 16 application-defined bits."""
+
+    sender_id: int
+    seq: int
+    t_send_s: float
+    status: int = 0
+
+    kind = MessageKind.HEARTBEAT
+
+    def __post_init__(self) -> None:
+        _check_common(self)
+        _set(self, "status", _check_int("status", self.status, 0, 0xFFFF))
+
+
+Message = StandOnData | Request | Ack | Heartbeat
+
+
+# --------------------------------------------------------------------- payload format
+
+
+def encode_payload(msg: Message) -> bytes:
+    """Plaintext payload of ``msg`` (header fields excluded); docs/messages.md, table 2."""
+    if isinstance(msg, StandOnData):
+        p = msg.p_m
+        parts = [
+            _SSD_HEAD.pack(
+                msg.reply_to, int(msg.changed), *p.tolist(),
+                *msg.v_mps.tolist(), *msg.a_mps2.tolist(), len(msg.segments),
+            )
+        ]
+        for s in msg.segments:
+            parts.append(_SEG_HEAD.pack(s.t0_s, s.t1_s, s.degree))
+            # Relative to p_m so float32 keeps ~1e-7 of the distance, not of the coordinate,
+            # and two equal float64 join points stay exactly equal after decoding.
+            parts.append((s.points_m - p).astype("<f4").tobytes())
+        return b"".join(parts)
+    if isinstance(msg, Request):
+        n = len(msg.schedule_s)
+        return struct.pack(f"<B{n}d", n, *msg.schedule_s)
+    if isinstance(msg, Ack):
+        return _ACK.pack(int(msg.acked_kind), msg.acked_seq, msg.acked_counter)
+    if isinstance(msg, Heartbeat):
+        return _HEARTBEAT.pack(msg.status)
+    raise TypeError(f"not a message: {type(msg).__name__}")
+
+
+def decode_payload(kind: MessageKind, sender_id: int, seq: int, t_send_s: float,
+                   payload: bytes) -> Message:
+    """Inverse of :func:`encode_payload`; raises ValueError or struct.error on bad input."""
+    if kind is MessageKind.STAND_ON_DATA:
+        head = _SSD_HEAD.unpack_from(payload, 0)
+        reply_to, flags, n_seg = head[0], head[1], head[-1]
+        if flags & ~1:
+            raise ValueError("unknown StandOnData flag bits")
+        p = np.array(head[2:5])
+        if not np.all(np.isfinite(p)):
+            raise ValueError("p_m not finite")
+        off = _SSD_HEAD.size
+        segs = []
+        for _ in range(n_seg):
+            t0, t1, degree = _SEG_HEAD.unpack_from(payload, off)
+            off += _SEG_HEAD.size
+            n = 3 * (degree + 1)
+            if off + 4 * n > len(payload):
+                raise ValueError("segment points truncated")
+            rel = np.frombuffer(payload, dtype="<f4", count=n, offset=off).reshape(-1, 3)
+            off += 4 * n
+            # before any arithmetic: a signalling NaN from the wire would raise FE_INVALID
+            if not np.isfinite(rel).all():
+                raise ValueError("segment points not finite")
+            segs.append(TrajectorySegment(t0, t1, rel + p))
+        if off != len(payload):
+            raise ValueError("trailing bytes after the last segment")
+        return StandOnData(sender_id, seq, t_send_s, p, head[5:8], head[8:11],
+                           tuple(segs), reply_to, bool(flags & 1))
+    if kind is MessageKind.REQUEST:
+        n = payload[0]
+        if len(payload) != 1 + 8 * n:
+            raise ValueError("schedule length does not match the payload size")
+        return Request(sender_id, seq, t_send_s, struct.unpack_from(f"<{n}d", payload, 1))
+    if kind is MessageKind.ACK:
+        if len(payload) != _ACK.size:
+            raise ValueError("Ack payload size")
+        return Ack(sender_id, seq, t_send_s, *_ACK.unpack(payload))
+    if len(payload) != _HEARTBEAT.size:
+        raise ValueError("Heartbeat payload size")
+    return Heartbeat(sender_id, seq, t_send_s, *_HEARTBEAT.unpack(payload))
+
+
+# ------------------------------------------------------------------------------ codec
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class DecodeResult:
+    """Outcome of :meth:`Codec.decode`: exactly one of ``msg`` and ``error`` is set.
+
+    Header fields are filled when they could be parsed (authenticated only when ``ok``).
+    ``attempt`` is the sender's transmission attempt (0 first, saturating at 15).
+    """
+
+    msg: Message | None
+    error: DecodeError | None
+    t_rx_s: float
+    nbytes: int
+    src: int = -1
+    kind: int = -1
+    counter: int = -1
+    ack_requested: bool = False
+    attempt: int = 0
+
+    @property
+    def ok(self) -> bool:
+        return self.error is None
+
+
+class Codec:
+    """Encode/authenticate and verify/decode datagrams of one agent towards its peer.
+
+    Parameters
+    ----------
+    keys : LinkKeys
+        Local and peer ids and the direction keys (closed keys: nothing accepted or sent).
+    counter_start : int
+        First AEAD counter; see :func:`counter_start_from_unix_ns`. Never reuse a start
+        with the same key.
+    max_clock_offset_s : float or None
+        When the agents share a time base, refuse (``stale``) datagrams whose ``t_send_s``
+        differs from the receive time by more than this [s]; this also closes the replay of
+        old datagrams after the receiver reboots (its window starts empty). ``None``
+        disables the check (clock-free operation).
+    """
+
+    def __init__(self, keys: LinkKeys, *, counter_start: int = 0,
+                 max_clock_offset_s: float | None = None) -> None:
+        if not isinstance(keys, LinkKeys):
+            raise ValueError("keys must be a LinkKeys")
+        if max_clock_offset_s is not None and not max_clock_offset_s > 0:
+            raise ValueError(f"max_clock_offset_s must be > 0 or None, got {max_clock_offset_s}")
+        self.keys = keys
+        self.max_clock_offset_s = max_clock_offset_s
+        self._counter = _check_int("counter_start", counter_start, 0, MAX_COUNTER)
+        self._tx = ChaCha20Poly1305(keys.tx_key) if keys.is_open else None
+        self._rx = ChaCha20Poly1305(keys.rx_key) if keys.is_open else None
+        self.window = ReplayWindow()
+        self.error_counts: Counter[str] = Counter()
+        self.accepted = 0
+        self.encoded = 0
+
+    @property
+    def local_id(self) -> int:
+        return self.keys.local_id
+
+    @property
+    def peer_id(self) -> int:
+        return self.keys.peer_id
+
+    @property
+    def next_counter(self) -> int:
+        return self._counter
+
+    def encode(self, msg: Message, *, ack_requested: bool = False, attempt: int = 0) -> bytes:
+        """Authenticated datagram for ``msg`` (a fresh counter each call, also on retries).
+
+        Raises :class:`NoKeyError` without keys, ValueError when ``msg.sender_id`` is not
+        the local id, :class:`MessageTooLarge` beyond :data:`MAX_DATAGRAM_BYTES`.
+        """
+        if msg.sender_id != self.local_id:
+            raise ValueError(f"msg.sender_id {msg.sender_id} is not this codec's {self.local_id}")
+        return self.seal(msg.kind, encode_payload(msg), msg.seq, msg.t_send_s,
+                         ack_requested=ack_requested, attempt=attempt)
+
+    def seal(self, kind: int, payload: bytes, seq: int, t_send_s: float, *,
+             ack_requested: bool = False, attempt: int = 0) -> bytes:
+        """Lower level of :meth:`encode`: header + AEAD around raw ``payload`` bytes.
+
+        Public so tools and fuzz tests can put arbitrary authenticated payloads in front
+        of the parser (the flight code uses :meth:`encode`).
+        """
+        if self._tx is None:
+            raise NoKeyError("codec has no key: refusing to send (fail closed)")
+        if self._counter > MAX_COUNTER:
+            raise NoKeyError("AEAD counter exhausted: re-key the link")
+        if len(payload) + MIN_DATAGRAM_BYTES > MAX_DATAGRAM_BYTES:
+            raise MessageTooLarge(
+                f"{MessageKind(kind).name} of {len(payload) + MIN_DATAGRAM_BYTES} B exceeds "
+                f"{MAX_DATAGRAM_BYTES} B (send fewer trajectory segments)"
+            )
+        flags = (_FLAG_ACK_REQUESTED if ack_requested else 0) | (
+            min(max(int(attempt), 0), MAX_ATTEMPT) << _ATTEMPT_SHIFT)
+        header = _HEADER.pack(WIRE_VERSION, int(kind), flags, self.local_id, self.peer_id,
+                              seq, self._counter, t_send_s)
+        nonce = _NONCE.pack(self.local_id, self._counter)
+        self._counter += 1
+        self.encoded += 1
+        return header + self._tx.encrypt(nonce, payload, header)
+
+    def _fail(self, reason: DecodeError, now_s: float, n: int, **hdr: Any) -> DecodeResult:
+        self.error_counts[reason.value] += 1
+        return DecodeResult(None, reason, now_s, n, **hdr)
+
+    def decode(self, data: bytes, now_s: float) -> DecodeResult:
+        """Verify and decode one datagram received at ``now_s`` [s, receiver clock].
+
+        Never raises; checks run in the order of :class:`DecodeError`, cheap ones first, and
+        the replay window advances only for datagrams that authenticate.
+        """
+        try:
+            return self._decode(data, now_s)
+        except Exception:  # the flight loop must never see a decoder exception
+            return self._fail(DecodeError.INTERNAL, now_s, -1)
+
+    def _decode(self, data: bytes, now_s: float) -> DecodeResult:
+        n = len(data)
+        if self._rx is None:
+            return self._fail(DecodeError.NO_KEY, now_s, n)
+        if n < MIN_DATAGRAM_BYTES:
+            return self._fail(DecodeError.TOO_SHORT, now_s, n)
+        if n > MAX_DATAGRAM_BYTES:
+            return self._fail(DecodeError.TOO_LONG, now_s, n)
+        version, kind, flags, src, dst, seq, counter, t_send = _HEADER.unpack_from(data, 0)
+        hdr = {"src": src, "kind": kind, "counter": counter}
+        if version != WIRE_VERSION:
+            return self._fail(DecodeError.BAD_VERSION, now_s, n, **hdr)
+        if kind not in _KINDS:
+            return self._fail(DecodeError.BAD_TYPE, now_s, n, **hdr)
+        if dst != self.local_id:
+            return self._fail(DecodeError.WRONG_DESTINATION, now_s, n, **hdr)
+        if src != self.peer_id:
+            return self._fail(DecodeError.UNKNOWN_SOURCE, now_s, n, **hdr)
+        if not self.window.accepts(counter):
+            return self._fail(DecodeError.REPLAY, now_s, n, **hdr)
+        header = bytes(data[:HEADER_BYTES])
+        try:
+            payload = self._rx.decrypt(_NONCE.pack(src, counter), bytes(data[HEADER_BYTES:]),
+                                       header)
+        except InvalidTag:
+            return self._fail(DecodeError.AUTH_FAILED, now_s, n, **hdr)
+        # Authentic from here on: consume the counter whatever the payload holds, so the
+        # same datagram is never processed twice.
+        self.window = self.window.update(counter)
+        if self.max_clock_offset_s is not None and not (
+                abs(now_s - t_send) <= self.max_clock_offset_s):
+            return self._fail(DecodeError.STALE, now_s, n, **hdr)
+        try:
+            msg = decode_payload(MessageKind(kind), src, seq, t_send, payload)
+        except (ValueError, struct.error, IndexError):
+            return self._fail(DecodeError.MALFORMED_PAYLOAD, now_s, n, **hdr)
+        self.accepted += 1
+        return DecodeResult(msg, None, now_s, n, src, kind, counter,
+                            bool(flags & _FLAG_ACK_REQUESTED), flags >> _ATTEMPT_SHIFT)
+
+
+_KINDS = frozenset(int(k) for k in MessageKind)

@@ -1,0 +1,204 @@
+"""Guidance of the onboard loop: what produces the agent's reference trajectory.
+
+The loop body (:class:`onboard.runtime.loop.OnboardCore`) steps a :class:`Guidance` from
+the mission start on with the agent's :class:`LocalState` and the peer messages received;
+it gets back a :class:`GuidanceStep`.  Adapters:
+
+* :class:`SoloGuidance` flies one desired trajectory alone (``role = "solo"``);
+* :class:`UnitGuidance` wraps the thesis' control unit ``A_S`` or ``A_G``
+  (``onboard.control_unit``), the very object the lockstep simulator steps;
+* :class:`ThreadedGuidance` runs either in a worker thread, for the process shell only.
+
+Everything here is re-exported by :mod:`onboard.runtime.process`.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+__all__ = [
+    "LocalState",
+    "Guidance",
+    "GuidanceStep",
+    "SoloGuidance",
+    "UnitGuidance",
+    "ThreadedGuidance",
+]
+
+
+@dataclass(frozen=True, slots=True)
+class LocalState:
+    """The agent's own estimated state, world frame: position [m, ENU], velocity [m/s],
+    acceleration [m/s^2], attitude ``q_wxyz`` (FLU -> ENU) at time ``t`` [s]."""
+
+    t: float
+    p_enu_m: np.ndarray
+    v_enu_mps: np.ndarray
+    a_enu_mps2: np.ndarray
+    q_wxyz: np.ndarray
+
+
+class Guidance(Protocol):
+    """What produces the agent's reference trajectory once the mission runs (``t >= 0``).
+
+    Implemented by :class:`SoloGuidance` (fly the desired trajectory alone) and
+    :class:`UnitGuidance` (the thesis' control unit ``A_S`` or ``A_G``).
+    """
+
+    def start_point(self) -> np.ndarray:
+        """Position [m, ENU] the agent must be at when the mission starts (t = 0)."""
+
+    def step(self, t: float, local: Any, inbox: Sequence[Any]) -> GuidanceStep:
+        """Advance to ``t`` [s] with the local state and the peer messages received."""
+
+
+@dataclass(frozen=True, slots=True)
+class GuidanceStep:
+    """One guidance step: the trajectory to track (``W``, ENU, flat outputs up to snap),
+    messages to send to the peer, and what to log (events, prediction, delay estimate)."""
+
+    trajectory: Any
+    outbox: tuple[Any, ...] = ()
+    events: tuple[tuple[str, dict], ...] = ()
+    prediction: Any = None
+    delay: Any = None
+    trajectory_changed: bool = False
+
+
+class SoloGuidance:
+    """Fly one desired trajectory alone (no peer, no radio): ``role = "solo"``."""
+
+    def __init__(self, trajectory: Any) -> None:
+        self.trajectory = trajectory
+
+    def start_point(self) -> np.ndarray:
+        return np.asarray(self.trajectory.flat_outputs(self.trajectory.t0)[0], dtype=float)
+
+    def step(self, t: float, local: Any, inbox: Sequence[Any]) -> GuidanceStep:
+        return GuidanceStep(trajectory=self.trajectory)
+
+
+class UnitGuidance:
+    """The thesis' control unit ``A_S`` or ``A_G`` (``onboard.control_unit``) as guidance.
+
+    The unit is the very object the lockstep simulator steps; this adapter only changes
+    the shapes: our :class:`LocalState` to the unit's, received datagrams without the
+    radio's ACKs (the radio consumes them), the unit's events to log records.
+    """
+
+    def __init__(self, unit: Any) -> None:
+        self.unit = unit
+
+    def start_point(self) -> np.ndarray:
+        return np.asarray(self.unit.cfg.desired.eval(0.0), dtype=float)
+
+    def step(self, t: float, local: LocalState, inbox: Sequence[Any]) -> GuidanceStep:
+        from onboard.link.messages import MessageKind
+        from onboard.units.interfaces import LocalState as UnitLocal
+
+        items = [r for r in inbox if r.msg.kind is not MessageKind.ACK]
+        out = self.unit.step(t, UnitLocal(local.p_enu_m, local.v_enu_mps), items)
+        events = tuple((str(ev.type), _plain(ev.details)) for ev in out.events)
+        tau = getattr(out.delay_estimate, "tau_max_s", None)
+        return GuidanceStep(
+            trajectory=out.trajectory, outbox=tuple(out.outbox), events=events,
+            prediction=out.prediction, delay=None if tau is None else {"tau_max_s": tau},
+            trajectory_changed=bool(out.trajectory_changed))
+
+
+def _plain(details: Any) -> dict:
+    """Event details as JSON-able values (numpy arrays to lists) for the log."""
+    if not isinstance(details, dict):
+        return {"value": str(details)}
+    return {str(k): (v.tolist() if isinstance(v, np.ndarray) else v)
+            for k, v in details.items()}
+
+
+class ThreadedGuidance:
+    """Runs a :class:`Guidance` in a worker thread, so that a slow step (a planning or
+    prediction event can take tens of milliseconds in Python) never stalls the 100-250 Hz
+    tracking loop.
+
+    Each loop tick submits ``(t, local, inbox)`` when the worker is idle and waits for it
+    at most ``budget_s``: a fast step (the usual case, ~1 ms) is used in the same tick; a
+    slow one is picked up at a later tick while the controller keeps tracking the last
+    trajectory.  Every finished step's outbox and events are handed out exactly once.
+    The unit runs on the times it was given, so a late result is a computation delay,
+    which the thesis' delay bound includes.  Peer messages arriving while the worker is
+    busy are queued for its next step.  The first step is always waited for.  The
+    lockstep and the tests use guidance synchronously (deterministic); only the process
+    shell wraps it.
+
+    Parameters
+    ----------
+    inner : Guidance
+    budget_s : float
+        Longest wait [s] for a step within the tick that submitted it.
+    """
+
+    def __init__(self, inner: Guidance, budget_s: float) -> None:
+        self.inner = inner
+        self.budget_s = float(budget_s)
+        self._cv = threading.Condition()
+        self._request: tuple[float, Any, list] | None = None
+        self._done: list[GuidanceStep] = []
+        self._error: BaseException | None = None
+        self._queued: list[Any] = []
+        self._last: GuidanceStep | None = None
+        self._thread: threading.Thread | None = None
+        self.late_steps = 0  # steps not finished within their tick's budget
+
+    def start_point(self) -> np.ndarray:
+        return self.inner.start_point()
+
+    def _work(self) -> None:
+        while True:
+            with self._cv:
+                while self._request is None:
+                    self._cv.wait()
+                t, local, inbox = self._request
+            try:
+                result = self.inner.step(t, local, inbox)
+            except BaseException as exc:  # re-raised in the loop thread, never swallowed
+                with self._cv:
+                    self._error, self._request = exc, None
+                    self._cv.notify_all()
+                return
+            with self._cv:
+                self._done.append(result)
+                self._request = None
+                self._cv.notify_all()
+
+    def step(self, t: float, local: Any, inbox: Sequence[Any]) -> GuidanceStep:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._work, name="guidance", daemon=True)
+            self._thread.start()
+        with self._cv:
+            self._queued.extend(inbox)
+            submitted = self._request is None and self._error is None
+            if submitted:
+                self._request, self._queued = (t, local, self._queued), []
+                self._cv.notify_all()
+                budget = None if self._last is None else self.budget_s
+                finished = self._cv.wait_for(
+                    lambda: self._request is None or self._error is not None, budget)
+                self.late_steps += not finished
+            if self._error is not None:
+                raise self._error
+            done, self._done = self._done, []
+        if not done:
+            return GuidanceStep(trajectory=self._last.trajectory)
+        self._last = done[-1]
+        if len(done) == 1:
+            return done[0]
+        return GuidanceStep(
+            trajectory=done[-1].trajectory,
+            outbox=tuple(m for d in done for m in d.outbox),
+            events=tuple(e for d in done for e in d.events),
+            prediction=done[-1].prediction, delay=done[-1].delay,
+            trajectory_changed=any(d.trajectory_changed for d in done))

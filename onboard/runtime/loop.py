@@ -1,0 +1,406 @@
+"""The onboard loop body, pure and time-explicit: :class:`OnboardCore`.
+
+``OnboardCore.step(t, telemetry, inbox, stop_requested) -> CoreOutput`` is one tick of
+telemetry -> filter -> guidance -> controller -> SET_ATTITUDE_TARGET fields, with the
+autopilot supervisor (:mod:`onboard.autopilot.supervisor`) deciding when setpoints stream and when
+to land.  It never reads a clock or a socket; tests drive it with synthetic telemetry on a
+simulated clock, the process shell (:class:`onboard.runtime.process.Runtime`) with the real ones.
+``t`` [s] is the common time base of both agents (``t = 0`` at the mission start, see
+:mod:`onboard.runtime.process`); pre-flight (arm, OFFBOARD, take-off) happens at ``t < 0``.
+
+:class:`FlightTracker` is the :class:`Tracker` of the real vehicle: position filter plus
+flatness controller.  Everything here is re-exported by :mod:`onboard.runtime.process`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from onboard.autopilot.supervisor import (
+    TERMINAL_PHASES,
+    Phase,
+    SupervisorConfig,
+    initial_supervisor_state,
+    supervise,
+)
+from onboard.autopilot.translate import (
+    Attitude,
+    AttitudeTarget,
+    CommandRequest,
+    LocalPosition,
+    StatusText,
+    Telemetry,
+    attitude_target,
+)
+from onboard.runtime.guidance import Guidance, LocalState
+from onboard.trajectories.bezier import BezierCurve
+from onboard.trajectories.trajectory import Trajectory
+
+__all__ = [
+    "IDLE_THRUST_NORM",
+    "TAKEOFF_V_MAX_MPS",
+    "TAKEOFF_A_MAX_MPS2",
+    "rest_to_rest",
+    "takeoff_duration_s",
+    "LogRecord",
+    "CoreOutput",
+    "TrackOutput",
+    "Tracker",
+    "CoreParams",
+    "OnboardCore",
+    "FlightTracker",
+]
+
+# Pre-OFFBOARD proof-of-life setpoint: level, idle thrust (what MAVSDK's examples send).
+IDLE_THRUST_NORM = 0.05
+# Take-off: rest-to-rest degree-9 segment (zero a, j, s at both ends, Assumption 1.4).
+# Its peak speed is 9 * C(8, 4) / 2**8 = 2.461 times the mean speed D / T, its peak
+# acceleration 9.372 D / T**2 (max of the second derivative of the 0,0,0,0,0,1,1,1,1,1
+# Bernstein polynomial, at u = 0.311, found by dense sampling with numpy).
+_REST_TO_REST_PEAK_V = 9 * 70 / 256
+_REST_TO_REST_PEAK_A = 9.372
+TAKEOFF_V_MAX_MPS = 1.5
+TAKEOFF_A_MAX_MPS2 = 1.5
+
+
+def rest_to_rest(p0: np.ndarray, p1: np.ndarray, t0: float, t1: float) -> Trajectory:
+    """Degree-9 Bézier from rest at ``p0`` (time ``t0``) to rest at ``p1`` (``t1``) [m, s]."""
+    pts = np.vstack([np.tile(p0, (5, 1)), np.tile(p1, (5, 1))])
+    return Trajectory([BezierCurve(pts, t0, t1)])
+
+
+def takeoff_duration_s(distance_m: float) -> float:
+    """Shortest rest-to-rest duration [s] within the take-off speed and acceleration caps."""
+    by_v = _REST_TO_REST_PEAK_V * distance_m / TAKEOFF_V_MAX_MPS
+    by_a = math.sqrt(_REST_TO_REST_PEAK_A * distance_m / TAKEOFF_A_MAX_MPS2)
+    return max(by_v, by_a, 1.0)
+
+
+@dataclass(frozen=True, slots=True)
+class LogRecord:
+    """A record for the run folder: ``topic`` of docs/run-folder.md, time ``t`` [s]."""
+
+    topic: str
+    t: float
+    fields: dict
+
+
+@dataclass(frozen=True, slots=True)
+class CoreOutput:
+    """What the shell must do after one :meth:`OnboardCore.step`.
+
+    ``setpoint`` is None when nothing may be streamed (before the autopilot is found,
+    after control was lost or taken away).  ``done`` ends the process.
+    """
+
+    commands: tuple[CommandRequest, ...]
+    setpoint: AttitudeTarget | None
+    outbox: tuple[Any, ...]
+    records: tuple[LogRecord, ...]
+    done: bool
+    phase: Phase
+
+
+@dataclass(frozen=True, slots=True)
+class TrackOutput:
+    """Controller output the shell turns into SET_ATTITUDE_TARGET (ENU/FLU).
+
+    ``saturated`` / ``feasible`` come from the controller: the reference asked for more
+    tilt or thrust than the vehicle has and the command was clamped.
+    """
+
+    q_sp_wxyz: np.ndarray
+    thrust_norm: float
+    body_rates_ff_radps: np.ndarray
+    saturated: bool
+    feasible: bool
+    fields: dict
+
+
+class Tracker(Protocol):
+    """Estimation and control of one vehicle: telemetry in, attitude/thrust out."""
+
+    def observe(self, position: LocalPosition | None,
+                attitude: Attitude | None) -> None:
+        """Feed the latest telemetry (world frame ENU, already offset by the origin)."""
+
+    def estimate(self, t: float) -> LocalState | None:
+        """State estimate at ``t`` [s]; None until a position has arrived."""
+
+    def control(self, t: float, ref: np.ndarray, state: LocalState) -> TrackOutput:
+        """Track ``ref`` (5, 3) = position, velocity, acceleration, jerk, snap [ENU]."""
+
+
+@dataclass(frozen=True, slots=True)
+class CoreParams:
+    """Fixed parameters of :class:`OnboardCore`.
+
+    ``origin_enu_m`` (3,) offsets the autopilot's local frame into the world;
+    ``duration_s`` ends the mission (land) at ``t >= duration_s``.
+    """
+
+    supervisor: SupervisorConfig
+    origin_enu_m: np.ndarray
+    duration_s: float
+
+
+class OnboardCore:
+    """The onboard loop body, deterministic over its inputs.
+
+    Parameters
+    ----------
+    params : CoreParams
+    guidance : Guidance
+        Solo follower or control unit; stepped from the mission start on.
+    tracker : Tracker
+        Filter + flatness controller.
+    t_start : float
+        Time [s] of the first step (negative: before the mission start).
+    """
+
+    def __init__(self, params: CoreParams, guidance: Guidance, tracker: Tracker,
+                 t_start: float) -> None:
+        self.params = params
+        self.guidance = guidance
+        self.tracker = tracker
+        self.sup = initial_supervisor_state(t_start)
+        self._position: LocalPosition | None = None
+        self._attitude: Attitude | None = None
+        self._takeoff: Trajectory | None = None
+        self._hold: Trajectory | None = None
+        self._t_mission: float | None = None
+        self._inbox: list[Any] = []
+        self._last_traj: Any = None
+        self._was_saturated = False
+        self._preflight: dict[str, float] = {}
+        self._preflight_logged = False
+        self._events: list[LogRecord] = []
+        self._last_delay: Any = None
+        self.guidance_error: str | None = None  # set when the control unit raised
+        # Retry spacing of the radio, 2 tau_max as in the lockstep simulator (method.md
+        # section 8), capped by control_unit.TAU_CAP_S; None until the unit estimates.
+        self.radio_spacing_s: float | None = None
+
+    # -- helpers -------------------------------------------------------------------------
+
+    def _event(self, t: float, kind: str, **details: Any) -> None:
+        if t < 0.0:
+            # Before the mission: keep the first time of each milestone for the preflight
+            # record (the run folder starts at t = 0).
+            self._preflight.setdefault(kind, round(t, 3))
+        else:
+            self._events.append(LogRecord("/events", t, {"type": kind, "details": details}))
+
+    def _to_world(self, item: Telemetry) -> Telemetry:
+        if isinstance(item, LocalPosition):
+            return LocalPosition(item.t, item.time_boot_s, item.p_enu_m
+                                    + self.params.origin_enu_m, item.v_enu_mps)
+        return item
+
+    def _idle_setpoint(self) -> AttitudeTarget:
+        q = np.array([1.0, 0.0, 0.0, 0.0])
+        if self._attitude is not None:
+            from onboard.control import frames
+            q = frames.quat_from_yaw(frames.yaw_from_quat(self._attitude.q_wxyz))
+        return attitude_target(q, IDLE_THRUST_NORM, np.zeros(3))
+
+    # -- the step ------------------------------------------------------------------------
+
+    def step(self, t: float, telemetry: Sequence[Telemetry], inbox: Sequence[Any],
+             stop_requested: bool) -> CoreOutput:
+        """Advance the agent to ``t`` [s].
+
+        Parameters
+        ----------
+        t : float
+            Now on the common time base [s] (non-decreasing).
+        telemetry : sequence of Telemetry
+            Autopilot messages received since the last step (local frame).
+        inbox : sequence
+            Decoded peer messages received since the last step.
+        stop_requested : bool
+            SIGINT/SIGTERM: land and finish.
+        """
+        self._events = []
+        self.receive(inbox)
+        telemetry = [self._to_world(item) for item in telemetry]
+        for item in telemetry:
+            if isinstance(item, LocalPosition):
+                self._position = item
+            elif isinstance(item, Attitude):
+                self._attitude = item
+            elif isinstance(item, StatusText):
+                self._event(t, "autopilot.statustext", text=item.text, severity=item.severity)
+        stop = stop_requested or t >= self.params.duration_s or self.guidance_error is not None
+        self.sup, sup_out = supervise(self.sup, t, telemetry, stop, self.params.supervisor)
+        for ev in sup_out.events:
+            self._event(t, ev.kind, detail=ev.detail)
+        self.tracker.observe(self._position, self._attitude)
+        state = self.tracker.estimate(t)
+
+        records: list[LogRecord] = []
+        outbox: tuple[Any, ...] = ()
+        setpoint: AttitudeTarget | None = None
+        if self.sup.streaming:
+            if state is None or not (self.sup.in_control or self.sup.phase is Phase.LANDING):
+                setpoint = self._idle_setpoint()
+            else:
+                ref, outbox, records = self._reference(t, state)
+                track = self.tracker.control(t, ref, state)
+                setpoint = attitude_target(track.q_sp_wxyz, track.thrust_norm,
+                                              track.body_rates_ff_radps)
+                flagged = track.saturated or not track.feasible or setpoint.clamped
+                if flagged and not self._was_saturated:
+                    self._event(t, "setpoint_clamped", saturated=track.saturated,
+                                feasible=track.feasible, clamped=setpoint.clamped)
+                self._was_saturated = flagged
+                if t >= 0.0:
+                    records.append(LogRecord("/setpoint", t, {
+                        "q_sp": track.q_sp_wxyz, "thrust_norm": setpoint.thrust_norm,
+                        "rates_radps": track.body_rates_ff_radps, "p_ref": ref[0],
+                        "v_ref": ref[1], "a_ref": ref[2], "saturated": track.saturated,
+                        "feasible": track.feasible, "clamped": setpoint.clamped,
+                        **track.fields}))
+        if t >= 0.0 and state is not None:
+            p_meas = self._position.p_enu_m if self._position is not None else state.p_enu_m
+            v_meas = self._position.v_enu_mps if self._position is not None else state.v_enu_mps
+            records.insert(0, LogRecord("/state", t, {
+                "p": p_meas, "v": v_meas, "p_est": state.p_enu_m, "v_est": state.v_enu_mps,
+                "a_est": state.a_enu_mps2, "q": state.q_wxyz,
+                "phase": self.sup.phase.value}))
+        if t >= 0.0 and not self._preflight_logged:
+            self._preflight_logged = True
+            self._events.insert(0, LogRecord("/events", t, {"type": "preflight",
+                                                            "details": dict(self._preflight)}))
+        done = self.sup.phase in TERMINAL_PHASES
+        return CoreOutput(commands=sup_out.commands, setpoint=setpoint, outbox=outbox,
+                          records=tuple(self._events + records), done=done,
+                          phase=self.sup.phase)
+
+    def _reference(self, t: float, state: LocalState
+                   ) -> tuple[np.ndarray, tuple[Any, ...], list[LogRecord]]:
+        """Reference (5, 3) for the controller: take-off, then the mission, then hold."""
+        records: list[LogRecord] = []
+        if self.sup.phase is Phase.LANDING or self.guidance_error is not None:
+            if self._hold is None:
+                self._hold = Trajectory.hover(state.p_enu_m, t, t + 1.0)
+            return self._hold.flat_outputs(t), (), records
+        if self._takeoff is None:
+            start = np.asarray(self.guidance.start_point(), dtype=float)
+            distance = float(np.linalg.norm(start - state.p_enu_m))
+            # Arrive at the mission start t = 0; when OFFBOARD came too late for that,
+            # arrive as soon as the take-off caps allow and start the mission then.
+            t_arrive = max(0.0, t + takeoff_duration_s(distance))
+            if t_arrive > 0.0:
+                self._event(t, "late_start", arrive_s=t_arrive, distance_m=distance)
+            self._takeoff = rest_to_rest(state.p_enu_m, start, t, t_arrive)
+            self._t_mission = t_arrive
+            self._event(t, "takeoff", to=start, arrive_s=t_arrive)
+        if t < 0.0:
+            return self._takeoff.flat_outputs(t), (), records
+        # From t = 0 the control unit runs on the mission's clock even if the take-off is
+        # late: its requests and replies keep their schedule; the vehicle joins the unit's
+        # trajectory once it has arrived.
+        inbox, self._inbox = self._inbox, []
+        try:
+            step = self.guidance.step(t, state, inbox)
+        except Exception as exc:  # any failure of the unit ends its control, never the loop
+            # The control unit's guarantees are gone with it: brake to a hover where the
+            # vehicle is and land (the next step's supervisor call requests AUTO.LAND).
+            self.guidance_error = f"{type(exc).__name__}: {exc}"
+            self._event(t, "guidance_failed", error=self.guidance_error[:500])
+            self._hold = Trajectory.hover(state.p_enu_m, t, t + 1.0)
+            return self._hold.flat_outputs(t), (), records
+        if self._last_traj is None or step.trajectory_changed:
+            self._last_traj = step.trajectory
+            records.append(LogRecord("/trajectory", t, {"trajectory": step.trajectory}))
+        if step.delay is not None:
+            self.radio_spacing_s = max(2.0 * min(float(step.delay["tau_max_s"]), 1.0), 0.02)
+        for kind, details in step.events:
+            self._event(t, kind, **details)
+        if step.prediction is not None:
+            records.append(LogRecord("/prediction", t, {"prediction": step.prediction}))
+        if step.delay is not None and step.delay != self._last_delay:
+            self._last_delay = step.delay
+            records.append(LogRecord("/delay", t, {"delay": step.delay}))
+        ref = (self._takeoff if t < self._t_mission else step.trajectory).flat_outputs(t)
+        return ref, tuple(step.outbox), records
+
+    def receive(self, messages: Sequence[Any]) -> None:
+        """Queue received peer messages (``onboard.runtime.radio.Received``, with ``.msg`` and
+        ``.t_rx_s``) for the guidance; kept until the mission starts."""
+        self._inbox.extend(messages)
+        del self._inbox[:-256]  # bounded: a flood before the mission must not grow memory
+
+
+class FlightTracker:
+    """:class:`Tracker` from autopilot telemetry, the position filter and the flatness
+    controller.
+
+    Every new LOCAL_POSITION_NED (position and velocity, 30 Hz on PX4's onboard link) is
+    fused by ``onboard.control.estimation.PositionFilter``; between fixes the filter predicts to
+    the control step's time, so the controller sees the state of now, and the control unit
+    gets the estimate with its acceleration.  Attitude and body rates come straight from
+    ATTITUDE_QUATERNION (the autopilot's EKF already filtered them).
+
+    Parameters
+    ----------
+    vehicle : VehicleParams
+    dt_s : float
+        Control period [s] (the filter's nominal step).
+    tilt_max_deg : float
+        Tilt limit ``phi_max`` (thesis (1.8)) of the commanded thrust vector [deg]: the
+        agent's planning limit from the scenario.
+    pos_sigma_m, vel_sigma_mps : float
+        Noise of the autopilot's position [m] and velocity [m/s] estimates per axis.
+    accel_noise : float
+        Jerk noise intensity of the filter [m/s^2 per sqrt(s)]: a quadrotor changes its
+        acceleration by several m/s^2 within a second.
+    """
+
+    def __init__(self, vehicle: Any, dt_s: float, tilt_max_deg: float = 35.0,
+                 pos_sigma_m: float = 0.02, vel_sigma_mps: float = 0.05,
+                 accel_noise: float = 5.0) -> None:
+        from onboard.control.controller import ControllerGains, ControllerState, FlatnessController
+        from onboard.control.estimation import PositionFilter
+
+        self.controller = FlatnessController(vehicle, ControllerGains(control_period_s=dt_s),
+                                             tilt_max_deg=tilt_max_deg)
+        self.ctrl_state = ControllerState()
+        self.filter = PositionFilter(dt_s, accel_noise, pos_sigma_m, vel_sigma_mps)
+        self._pos: LocalPosition | None = None
+        self._att: Attitude | None = None
+        self.rejected = 0
+
+    def observe(self, position: LocalPosition | None, attitude: Attitude | None) -> None:
+        if position is not None and position is not self._pos:
+            if self.filter.t is None or position.t >= self.filter.t:
+                _, report = self.filter.update(position.t, position.p_enu_m, position.v_enu_mps)
+                self.rejected += not report.accepted
+            self._pos = position
+        self._att = attitude
+
+    def estimate(self, t: float) -> LocalState | None:
+        if self._pos is None:
+            return None
+        est = self.filter.predict(max(t, self.filter.t))
+        q = self._att.q_wxyz if self._att is not None else np.array([1.0, 0.0, 0.0, 0.0])
+        return LocalState(t=t, p_enu_m=est.p_m, v_enu_mps=est.v_mps, a_enu_mps2=est.a_mps2,
+                          q_wxyz=q)
+
+    def control(self, t: float, ref: np.ndarray, state: LocalState) -> TrackOutput:
+        from onboard.control.controller import VehicleEstimate
+
+        w = self._att.rates_flu_radps if self._att is not None else np.zeros(3)
+        est = VehicleEstimate(state.p_enu_m, state.v_enu_mps, state.q_wxyz, w)
+        self.ctrl_state, out = self.controller.step(t, ref, est, self.ctrl_state)
+        return TrackOutput(q_sp_wxyz=out.q_sp_wxyz, thrust_norm=out.thrust_norm,
+                           body_rates_ff_radps=out.body_rates_ff_radps,
+                           saturated=bool(out.saturated or out.tilt_limited),
+                           feasible=bool(out.feasible),
+                           fields={"thrust_n": out.thrust_n, "tilt_deg": out.tilt_deg})

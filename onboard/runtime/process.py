@@ -1,0 +1,495 @@
+"""The onboard process: one per agent, the same code on the bench and in flight.
+
+``giveway onboard --config FILE`` connects to the autopilot, waits for its heartbeat,
+arms, streams setpoints, requests OFFBOARD, takes off to the mission's start point and
+then runs, at a fixed rate, telemetry -> filter -> control unit -> controller ->
+SET_ATTITUDE_TARGET, talking to the peer agent over the radio and writing the run
+folder (the same MCAP topics as the lockstep simulator).
+
+Split in three modules; every public name of the first two is re-exported here:
+
+* :class:`OnboardCore` (:mod:`onboard.runtime.loop`) is the loop body as a deterministic
+  object over injected inputs: ``step(t, telemetry, inbox, stop_requested) -> CoreOutput``.
+  It never reads a clock or a socket; tests drive it with synthetic telemetry on a
+  simulated clock.
+* The guidance adapters (:mod:`onboard.runtime.guidance`): solo follower, control unit, and the
+  worker thread the shell runs the control unit in.
+* :class:`Runtime` (this module) is the shell: sockets, deadline scheduling, period-jitter
+  and overrun measurement (``/loop``), signals, the flight log; plus the wiring from an
+  agent config (:func:`build_core`, :func:`load_parts`) and the CLI (:func:`add_cli`).
+
+Time base
+---------
+``t`` [s] is common to both agents: ``t = 0`` is the mission start, the UNIX time
+``run_epoch_unix_s`` of the config (the bench passes one epoch to both agents; in flight
+the companions' clocks are NTP/chrony-synchronised).  It is read from the monotonic
+clock, offset once at start-up, so a clock step during the flight does not jump ``t``.
+Pre-flight (connect, arm, OFFBOARD, take-off) happens at ``t < 0``; the run folder holds
+the mission, ``t >= 0``, and the pre-flight milestones as one ``preflight`` event at the
+first logged step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import select
+import signal
+import socket
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from onboard.autopilot.link import AutopilotLink
+from onboard.autopilot.supervisor import Phase, SupervisorConfig
+from onboard.config.agent import AgentConfig, ConfigError, load_agent_config
+from onboard.runtime.guidance import (
+    Guidance,
+    SoloGuidance,
+    ThreadedGuidance,
+    UnitGuidance,
+)
+from onboard.runtime.loop import (
+    CoreParams,
+    FlightTracker,
+    LogRecord,
+    OnboardCore,
+)
+
+# BezierCurve and Trajectory stay reachable as runtime.BezierCurve / runtime.Trajectory
+# (explicit re-exports; the tests build references that way).
+from onboard.trajectories.bezier import BezierCurve as BezierCurve
+from onboard.trajectories.trajectory import Trajectory as Trajectory
+
+__all__ = [
+    "PREFLIGHT_DEFAULT_S",
+    "RunClock",
+    "LoopStats",
+    "Runtime",
+    "add_cli",
+    "run",
+    "Parts",
+    "load_parts",
+    "build_core",
+    "unit_guidance",
+    "load_channel_params",
+]
+
+PREFLIGHT_DEFAULT_S = 15.0
+
+
+# --------------------------------------------------------------------------- the shell
+
+
+class RunClock:
+    """Common time base: ``t = 0`` at the UNIX time ``epoch_unix_s``, read from the
+    monotonic clock (offset once here, so NTP steps during the run do not move ``t``)."""
+
+    def __init__(self, epoch_unix_s: float) -> None:
+        self._mono_at_epoch = time.monotonic() - (time.time() - epoch_unix_s)
+
+    def __call__(self) -> float:
+        return time.monotonic() - self._mono_at_epoch
+
+    def monotonic_of(self, t: float) -> float:
+        return t + self._mono_at_epoch
+
+
+@dataclass(slots=True)
+class LoopStats:
+    """Period jitter and overruns of the fixed-rate loop, over the last window."""
+
+    period_s: float
+    jitter_s: list[float] = field(default_factory=list)
+    compute_s: list[float] = field(default_factory=list)
+    overruns: int = 0
+    ticks: int = 0
+    cpu_s0: float = 0.0
+    wall_s0: float = 0.0
+
+    def summary(self, cpu_s: float, wall_s: float) -> dict[str, float]:
+        jit = np.abs(np.asarray(self.jitter_s)) if self.jitter_s else np.zeros(1)
+        comp = np.asarray(self.compute_s) if self.compute_s else np.zeros(1)
+        span = max(wall_s - self.wall_s0, 1e-9)
+        return {"ticks": self.ticks, "overruns": self.overruns,
+                "jitter_p50_s": float(np.percentile(jit, 50)),
+                "jitter_p99_s": float(np.percentile(jit, 99)),
+                "jitter_max_s": float(jit.max()),
+                "compute_p50_s": float(np.percentile(comp, 50)),
+                "compute_p99_s": float(np.percentile(comp, 99)),
+                "cpu_share": (cpu_s - self.cpu_s0) / span}
+
+
+class Runtime:
+    """The onboard process around :class:`OnboardCore`.
+
+    Parameters
+    ----------
+    config : AgentConfig
+    run_dir : Path
+        Where ``<agent>.mcap`` goes (the bench passes the shared run folder).
+
+    Opens nothing in ``__init__``; :meth:`run` owns every socket and file and closes them
+    on the way out (normal end, failsafe, signal or exception).
+    """
+
+    def __init__(self, config: AgentConfig, run_dir: Path,
+                 metadata: dict[str, str] | None = None) -> None:
+        self.config = config
+        self.run_dir = Path(run_dir)
+        self.metadata = dict(metadata or {})
+        self._stop_signals = 0
+        self._wake_r: socket.socket | None = None
+
+    def request_stop(self, *_: Any) -> None:
+        """Signal handler: first signal lands, a second one abandons the landing wait."""
+        self._stop_signals += 1
+
+    def run(self, core_factory: Any) -> int:
+        """Run the loop until done; return the process exit code.
+
+        ``core_factory(t_start, radio_present) -> OnboardCore`` builds the core (the CLI
+        passes :func:`build_core`; tests may pass their own wiring of the same parts).
+        """
+        from onboard.logs.flightlog import RunLogger
+
+        cfg = self.config
+        epoch = cfg.run_epoch_unix_s or (time.time() + PREFLIGHT_DEFAULT_S)
+        clock = RunClock(epoch)
+        link = AutopilotLink(cfg.autopilot.url, cfg.sysid,
+                                signing_key=_read_signing_key(cfg.autopilot.signing_key_file))
+        logger = RunLogger(self.run_dir, cfg.agent, metadata={
+            "role": cfg.role, "sysid": str(cfg.sysid), "scenario": cfg.scenario,
+            "run_epoch_unix_s": repr(epoch), "loop_rate_hz": repr(cfg.loop_rate_hz),
+            "shell": "bench" if cfg.autopilot.url.startswith("udp") else "flight",
+            **self.metadata})
+        radio = None
+        wake_r, wake_w = socket.socketpair()
+        wake_r.setblocking(False)
+        wake_w.setblocking(False)
+        old_handlers = {s: signal.signal(s, self.request_stop)
+                        for s in (signal.SIGINT, signal.SIGTERM)}
+        old_wakeup = signal.set_wakeup_fd(wake_w.fileno(), warn_on_full_buffer=False)
+        try:
+            # Build first (the planner and units take seconds on a small computer), then
+            # open the sockets, so nothing queues up unread meanwhile.
+            core = core_factory(clock(), cfg.radio is not None)
+            link.open(time.time())
+            if cfg.radio is not None:
+                radio = _open_radio(cfg, clock, logger)
+            return self._loop(core, clock, link, radio, logger, wake_r)
+        finally:
+            signal.set_wakeup_fd(old_wakeup)
+            for s, h in old_handlers.items():
+                signal.signal(s, h)
+            wake_r.close()
+            wake_w.close()
+            link.close()
+            if radio is not None:
+                radio.close()
+            logger.close()
+
+    def _loop(self, core: OnboardCore, clock: RunClock, link: AutopilotLink, radio: Any,
+              logger: Any, wake: socket.socket) -> int:
+        from onboard.link.messages import MessageKind
+
+        cfg = self.config
+        period = cfg.period_s
+        t_first = clock()
+        k = 0
+        stats = LoopStats(period, cpu_s0=time.process_time(), wall_s0=time.monotonic())
+        t_last_tick: float | None = None
+        t_next_heartbeat = t_first
+        t_next_stats = math.floor(t_first) + 1.0
+        boot_mono = time.monotonic()
+        fds = [wake]
+        while True:
+            deadline = t_first + k * period
+            # Sleep until the deadline; the wake-up socket makes a signal end the wait.
+            while (remaining := deadline - clock()) > 0.0:
+                ready, _, _ = select.select(fds, [], [], remaining)
+                if ready:
+                    _drain(wake)
+            t = clock()
+            tick_start = time.perf_counter()
+            telemetry = link.poll(t)
+            inbox = radio.poll(t) if radio is not None else []
+            out = core.step(t, telemetry, inbox, self._stop_signals > 0)
+            for cmd in out.commands:
+                link.send_command(cmd)
+            if out.setpoint is not None:
+                link.send_attitude_target(int((time.monotonic() - boot_mono) * 1e3),
+                                          out.setpoint)
+            if t >= t_next_heartbeat:
+                link.send_heartbeat()
+                t_next_heartbeat = t + 1.0
+            if radio is not None:
+                if core.radio_spacing_s is not None:
+                    radio.core.set_spacing(core.radio_spacing_s)
+                for msg in out.outbox:
+                    # S_S is retried by the radio until ACKed; requests are retried by the
+                    # event generator itself (new seq, 2 tau_max), as in the lockstep.
+                    radio.send(msg, reliable=msg.kind is MessageKind.STAND_ON_DATA)
+            for rec in out.records:
+                _write(logger, rec)
+            compute = time.perf_counter() - tick_start
+            overrun = clock() > deadline + period
+            dt = t - t_last_tick if t_last_tick is not None else period
+            t_last_tick = t
+            stats.ticks += 1
+            stats.jitter_s.append(t - deadline)
+            stats.compute_s.append(compute)
+            stats.overruns += overrun
+            if t >= 0.0:
+                logger.log("/loop", t, {"dt_s": dt, "compute_s": compute, "overrun": overrun,
+                                        "jitter_s": t - deadline})
+            if t >= t_next_stats:
+                summary = stats.summary(time.process_time(), time.monotonic())
+                summary.update(chunks_in=link.counters.chunks_in,
+                               frames_in=link.counters.frames_in,
+                               malformed_in=link.counters.malformed_in,
+                               phase=out.phase.value)
+                if radio is not None:
+                    rs = radio.stats()
+                    summary.update(radio_received=rs.received, radio_sent=rs.datagrams_sent,
+                                   radio_rejected=sum(rs.decode_errors.values()))
+                if t >= 0.0:
+                    logger.log("/loop_stats", t, summary)
+                stats = LoopStats(period, cpu_s0=time.process_time(), wall_s0=time.monotonic())
+                t_next_stats += 1.0
+            if out.done or self._stop_signals > 1:
+                if core.guidance_error is not None:
+                    print(f"giveway onboard: control unit failed: {core.guidance_error}",
+                          file=sys.stderr)
+                    return 5
+                return _exit_code(out.phase, self._stop_signals)
+            # Deadline scheduling: the next deadline is the next multiple of the period
+            # after now, so an overrun skips ticks instead of bursting to catch up.
+            k = max(k + 1, math.ceil((clock() - t_first) / period))
+
+
+def _exit_code(phase: Phase, signals: int) -> int:
+    if phase is Phase.DONE or signals:
+        return 0
+    return {Phase.CONTROL_TAKEN: 3, Phase.LINK_LOST: 4}.get(phase, 2)
+
+
+def _drain(sock: socket.socket) -> None:
+    try:
+        while sock.recv(512):
+            pass
+    except (BlockingIOError, InterruptedError):
+        pass
+
+
+def _write(logger: Any, rec: LogRecord) -> None:
+    f = rec.fields
+    if rec.topic == "/state":
+        logger.state(rec.t, f["p"], f["v"], f["p_est"], f["v_est"],
+                     **{k: v for k, v in f.items() if k not in ("p", "v", "p_est", "v_est")})
+    elif rec.topic == "/events":
+        logger.event(rec.t, f["type"], **f["details"])
+    elif rec.topic == "/trajectory":
+        logger.trajectory(rec.t, f["trajectory"])
+    elif rec.topic == "/prediction":
+        pred = f["prediction"]
+        logger.prediction(rec.t, pred.to_log(), t_data=pred.t_s)
+    elif rec.topic == "/delay":
+        logger.log("/delay", rec.t, _delay_record(f["delay"]))
+    else:
+        logger.log(rec.topic, rec.t, f)
+
+
+def _delay_record(delay: Any) -> dict:
+    if isinstance(delay, dict):
+        return delay
+    return {"tau_max_s": float(getattr(delay, "tau_max_s", float("nan")))}
+
+
+def _read_signing_key(path: Path | None) -> bytes | None:
+    if path is None:
+        return None
+    from onboard.config.keys import load_psk
+
+    return load_psk(path)
+
+
+def _open_radio(cfg: AgentConfig, clock: RunClock, logger: Any) -> Any:
+    from onboard.config.keys import load_psk
+    from onboard.link.crypto import LinkKeys, counter_start_from_unix_ns
+    from onboard.link.messages import Codec
+    from onboard.runtime.radio import UdpRadio
+
+    keys = LinkKeys.from_psk(load_psk(cfg.radio.key_file), cfg.sysid, cfg.radio.peer_sysid)
+    codec = Codec(keys, counter_start=counter_start_from_unix_ns(time.time_ns()))
+
+    def on_packet(record: dict) -> None:
+        # Datagrams that fail authentication are counted (radio_rejected in /loop_stats),
+        # not logged one by one: a flood must not fill the log.
+        if record.get("t", -1.0) >= 0.0 and record.get("kind") != "rejected":
+            rec = dict(record)
+            logger.radio(rec.pop("t"), rec.pop("direction"), rec.pop("kind"), rec.pop("seq"),
+                         rec.pop("nbytes"), rec.pop("delivered", None), **rec)
+
+    # The jitter of the retry spacing only de-correlates retries; its seed need not be
+    # secret, but two agents must not share it.
+    rng = np.random.default_rng([cfg.sysid, time.time_ns()])
+    return UdpRadio(cfg.radio.local, cfg.radio.peer, codec, clock=clock, rng=rng,
+                    on_packet=on_packet)
+
+
+# ----------------------------------------------------------------------- the wiring
+
+
+def add_cli(sub: Any) -> None:
+    """``giveway onboard --config FILE``: the onboard process of one agent."""
+    p = sub.add_parser("onboard", help="run the onboard process of one agent (bench or flight)",
+                       description=__doc__.split("\n\n")[0])
+    p.add_argument("--config", required=True, type=Path, help="agent config file (TOML)")
+    p.add_argument("--run-dir", type=Path, default=None,
+                   help="run folder (default: <log_dir>/<run_name or date-time>)")
+    p.add_argument("--epoch", type=float, default=None,
+                   help="override run_epoch_unix_s: UNIX time of t = 0 (the mission start)")
+    p.add_argument("--check", action="store_true",
+                   help="validate the config, key files, scenario and vehicle, then exit")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        cfg = load_agent_config(args.config)
+    except ConfigError as exc:
+        print(f"giveway onboard: {exc}", file=sys.stderr)
+        return 2
+    if args.epoch is not None:
+        from dataclasses import replace
+
+        cfg = replace(cfg, run_epoch_unix_s=float(args.epoch))
+    try:
+        parts = load_parts(cfg)
+    except (ValueError, OSError) as exc:
+        print(f"giveway onboard: {args.config}: {exc}", file=sys.stderr)
+        return 2
+    if args.check:
+        try:
+            build_core(cfg, parts, 0.0)  # pure: builds the units and the controller too
+        except (ValueError, NotImplementedError) as exc:
+            print(f"giveway onboard: {args.config}: {exc}", file=sys.stderr)
+            return 2
+        print(f"{args.config}: ok: role {cfg.role}, sysid {cfg.sysid}, autopilot "
+              f"{cfg.autopilot.url}, scenario {parts.scenario_name}, "
+              f"{cfg.loop_rate_hz:g} Hz, mission {parts.duration_s:g} s")
+        return 0
+    run_dir = args.run_dir or (cfg.log_dir / (cfg.run_name or time.strftime(
+        "%Y%m%d-%H%M%S", time.gmtime()) + f"-{parts.scenario_name}"))
+    sc = parts.scenario
+    rt = Runtime(cfg, run_dir, metadata={
+        "s_min_m": repr(float(sc.separation.s_min_m)),
+        "s_max_m": repr(float(sc.separation.s_max_m)),
+        "seed": str(int(sc.seed)), "duration_s": repr(parts.duration_s),
+        "scenario": json.dumps(sc.name)})
+    # The loop thread must get the interpreter back quickly from the guidance worker:
+    # 1 ms instead of CPython's 5 ms switch interval bounds the jitter this adds.
+    sys.setswitchinterval(0.001)
+    try:
+        code = rt.run(lambda t0, _radio: build_core(cfg, parts, t0, threaded=True))
+    except (ValueError, OSError) as exc:  # bad wiring or a port taken: say which, no trace
+        print(f"giveway onboard: {args.config}: {exc}", file=sys.stderr)
+        return 2
+    print(f"giveway onboard: {cfg.agent}: finished with code {code}; log in {run_dir}",
+          file=sys.stderr)
+    return code
+
+
+@dataclass(frozen=True, slots=True)
+class Parts:
+    """Everything the core is built from, loaded and validated before any socket opens."""
+
+    scenario: Any
+    scenario_name: str
+    vehicle: Any
+    duration_s: float
+    role_spec: Any
+
+
+def load_parts(cfg: AgentConfig) -> Parts:
+    """Load scenario, vehicle and keys named by ``cfg``; raise ValueError/OSError naming them.
+
+    The scenario loader is :mod:`onboard.config.scenarios` (``offboard.scenarios`` re-exports it):
+    the onboard process reads the very scenario file the ground side wrote.
+    """
+    from onboard.config.scenarios import load_scenario
+    from onboard.config.vehicles import load_vehicle
+
+    scenario = load_scenario(cfg.scenario)
+    vehicle = load_vehicle(cfg.vehicle)
+    if cfg.radio is not None:
+        from onboard.config.keys import load_psk
+
+        load_psk(cfg.radio.key_file)
+    _read_signing_key(cfg.autopilot.signing_key_file)
+    spec = scenario.giveway if cfg.role == "give_way" else scenario.standon
+    duration = cfg.duration_s if cfg.duration_s is not None else float(scenario.duration_s)
+    return Parts(scenario=scenario, scenario_name=scenario.name, vehicle=vehicle,
+                 duration_s=duration, role_spec=spec)
+
+
+def build_core(cfg: AgentConfig, parts: Parts, t_start: float,
+               threaded: bool = False) -> OnboardCore:
+    """Wire guidance, tracker and supervisor for ``cfg.role``; ``threaded`` runs the
+    control unit in a worker thread (:class:`ThreadedGuidance`, the process shell)."""
+    spec = parts.role_spec
+    if cfg.role == "solo":
+        # The stand-on's desired trajectory w_S,d, built as the lockstep builds it, flown
+        # without peer and radio (its scenario changes are the stand-on unit's business).
+        guidance: Any = SoloGuidance(_lockstep_units(parts)["stand_on"].cfg.desired)
+    else:
+        guidance = unit_guidance(cfg, parts)
+    if threaded and cfg.role != "solo":
+        guidance = ThreadedGuidance(guidance, budget_s=0.5 * cfg.period_s)
+    sup = SupervisorConfig(heartbeat_timeout_s=cfg.autopilot.heartbeat_timeout_s)
+    params = CoreParams(supervisor=sup, origin_enu_m=cfg.autopilot.origin_enu_m,
+                        duration_s=parts.duration_s)
+    tracker = FlightTracker(parts.vehicle, cfg.period_s, spec.limits.tilt_max_deg)
+    return OnboardCore(params, guidance, tracker, t_start)
+
+
+def unit_guidance(cfg: AgentConfig, parts: Parts) -> Guidance:
+    """Build the control unit of ``cfg.role`` exactly as the lockstep simulator does.
+
+    The construction (planning limits, desired trajectories, event and delay settings)
+    lives in :func:`onboard.units.build.build_units`, which the lockstep simulator calls too, so
+    bench and flight fly the very objects the lockstep tests. The runtime uses its default
+    agent ids (stand-on 1, give-way 2), so the radio ids (= sysids) must be those.
+    """
+    from onboard.units.build import GIVEWAY_ID, STANDON_ID
+
+    want = {"stand_on": (STANDON_ID, GIVEWAY_ID), "give_way": (GIVEWAY_ID, STANDON_ID)}
+    if (cfg.sysid, cfg.radio.peer_sysid) != want[cfg.role]:
+        raise ValueError(f"role {cfg.role} needs sysid {want[cfg.role][0]} and "
+                         f"radio.peer_sysid {want[cfg.role][1]} (the control units' agent "
+                         f"ids), got {cfg.sysid} and {cfg.radio.peer_sysid}")
+    return UnitGuidance(_lockstep_units(parts)[cfg.role])
+
+
+def load_channel_params(scen: Any) -> Any:
+    """The scenario's channel parameters (file plus overrides), as the lockstep reads them."""
+    from onboard.config.channels import load_channel
+
+    params = load_channel(scen.channel.file)
+    return params.replace(**scen.channel.overrides) if scen.channel.overrides else params
+
+
+def _lockstep_units(parts: Parts) -> dict:
+    from onboard.control.controller import TRACKING_ERROR_BOUND_M
+    from onboard.units.build import build_units
+
+    scen = parts.scenario
+    track_m = (scen.tracking_error_m if scen.tracking_error_m is not None
+               else TRACKING_ERROR_BOUND_M)
+    return build_units(scen, "event", load_channel_params(scen), track_m)

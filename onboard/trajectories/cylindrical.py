@@ -1,0 +1,172 @@
+"""Cylindrical trajectories and phases on a circle, thesis (2.3)-(2.4).
+
+:class:`CylindricalTrajectory` maps a 2-D trajectory ``(phi(t), z(t))`` (a
+:class:`~onboard.trajectories.trajectory.Trajectory`) to
+``p(t) = (x_m + r cos phi, y_m + r sin phi, z)`` with derivatives through snap; the phase of
+a position (:func:`phase_of`, (2.3)) and the angle between two agents
+(:func:`phase_difference_deg`, (2.4)) follow.
+
+Every name here is also importable from :mod:`onboard.trajectories.trajectory`, which re-exports it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from onboard.trajectories.bezier import FloatArray
+from onboard.trajectories.trajectory import FLAT_ORDER, Trajectory
+
+__all__ = ["CylindricalTrajectory", "phase_difference_deg", "phase_of"]
+
+
+def _circle_derivatives(phi: FloatArray, radius_m: float) -> FloatArray:
+    """Derivatives of ``r e^{i phi(t)}`` given ``phi`` and its time derivatives.
+
+    Parameters
+    ----------
+    phi : ndarray, shape (5, N)
+        ``phi, phi', phi'', phi''', phi''''`` [rad, rad/s, ...].
+
+    Returns
+    -------
+    ndarray, shape (5, N, 2)
+        x, y offsets from the centre and their derivatives through snap. With
+        ``q = r e^{i phi}``: ``q' = i f1 q``, ``q'' = (i f2 - f1^2) q``,
+        ``q''' = (i f3 - 3 f1 f2 - i f1^3) q``,
+        ``q'''' = (i f4 - 3 f2^2 - 4 f1 f3 - 6 i f1^2 f2 + f1^4) q`` (chain rule).
+    """
+    f0, f1, f2, f3, f4 = phi
+    re = [np.ones_like(f0), np.zeros_like(f0), -f1 * f1, -3.0 * f1 * f2,
+          f1**4 - 3.0 * f2 * f2 - 4.0 * f1 * f3]
+    im = [np.zeros_like(f0), f1, f2, f3 - f1**3, f4 - 6.0 * f1 * f1 * f2]
+    c = radius_m * np.cos(f0)
+    s = radius_m * np.sin(f0)
+    out = np.empty((FLAT_ORDER + 1,) + f0.shape + (2,))
+    for k in range(FLAT_ORDER + 1):
+        out[k, ..., 0] = re[k] * c - im[k] * s
+        out[k, ..., 1] = re[k] * s + im[k] * c
+    return out
+
+
+class CylindricalTrajectory:
+    """Circular movement ``p(t) = (x_m + r cos phi(t), y_m + r sin phi(t), z(t))``.
+
+    Parameters
+    ----------
+    phase_z : Trajectory
+        2-D trajectory with columns ``phi`` [rad] (mathematically positive about ``+z``,
+        ENU) and the height ``z`` [m] (absolute, ENU up).
+    radius_m : float
+        Circle radius ``r`` > 0 [m].
+    center_m : array_like, shape (2,) or (3,)
+        Centre ``p_m`` [m]; only ``x_m, y_m`` are used (the height comes from ``z(t)``).
+    """
+
+    __slots__ = ("_pz", "_r", "_c")
+
+    def __init__(self, phase_z: Trajectory, radius_m: float, center_m: ArrayLike) -> None:
+        if not isinstance(phase_z, Trajectory) or phase_z.dim != 2:
+            raise ValueError("phase_z must be a 2-D Trajectory (columns phi [rad], z [m])")
+        r = float(radius_m)
+        if not (np.isfinite(r) and r > 0.0):
+            raise ValueError(f"radius_m must be finite and > 0, got {radius_m}")
+        c = np.asarray(center_m, dtype=float).reshape(-1)
+        if c.shape not in ((2,), (3,)) or not np.all(np.isfinite(c)):
+            raise ValueError(f"center_m must be finite with shape (2,) or (3,), got {c.shape}")
+        self._pz = phase_z
+        self._r = r
+        self._c = c[:2].copy()
+
+    @property
+    def phase_z(self) -> Trajectory:
+        return self._pz
+
+    @property
+    def radius_m(self) -> float:
+        return self._r
+
+    @property
+    def center_m(self) -> FloatArray:
+        """Centre ``(x_m, y_m)`` [m] (a copy)."""
+        return self._c.copy()
+
+    @property
+    def t0(self) -> float:
+        return self._pz.t0
+
+    @property
+    def t1(self) -> float:
+        return self._pz.t1
+
+    dim = 3
+
+    def _cartesian(self, pz: FloatArray) -> FloatArray:
+        """``pz`` of shape (5, N, 2) (phi, z derivatives) to (5, N, 3) cartesian."""
+        out = np.empty(pz.shape[:2] + (3,))
+        out[..., :2] = _circle_derivatives(pz[..., 0], self._r)
+        out[0, :, :2] += self._c
+        out[..., 2] = pz[..., 1]
+        return out
+
+    def flat_outputs(self, t: float) -> FloatArray:
+        """Rows p, v, a, j, s in ENU at one time ``t`` [s], shape ``(5, 3)``."""
+        return self._cartesian(self._pz.flat_outputs(t)[:, None, :])[:, 0, :]
+
+    def eval(self, t: ArrayLike, order: int = 0) -> FloatArray:
+        """Cartesian derivative of order 0..4 at ``t``: shape ``(3,)`` or ``(N, 3)``."""
+        if not 0 <= order <= FLAT_ORDER:
+            raise ValueError(f"order must be in 0..{FLAT_ORDER}, got {order}")
+        t_arr = np.asarray(t, dtype=float)
+        tt = t_arr.reshape(-1)
+        pz = np.stack([self._pz.eval(tt, k) for k in range(FLAT_ORDER + 1)])
+        out = self._cartesian(pz)[order]
+        return out[0] if t_arr.ndim == 0 else out
+
+    def to_dict(self) -> dict:
+        """JSON-able form ``{"kind": "cylindrical", "radius_m", "center_m", "phase_z"}``."""
+        return {"kind": "cylindrical", "radius_m": self._r, "center_m": self._c.tolist(),
+                "phase_z": self._pz.to_dict()}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> CylindricalTrajectory:
+        try:
+            return cls(Trajectory.from_dict(data["phase_z"]), data["radius_m"], data["center_m"])
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f"malformed cylindrical trajectory dict: {exc!r}") from exc
+
+
+def phase_of(p: ArrayLike, center: ArrayLike) -> FloatArray | float:
+    """Phase ``Phi(p)`` of (2.3) in radians, in ``(-pi, pi]``.
+
+    The angle of ``p' = p - p_m`` in the xy-plane (the cases of (2.3) are those of
+    ``atan2``). Undefined on the axis of the circle, which raises ValueError.
+
+    Parameters
+    ----------
+    p : array_like, shape (2,), (3,) or (N, 2|3)
+        Position(s) [m, ENU].
+    center : array_like, shape (2,) or (3,)
+        Centre ``p_m`` [m].
+    """
+    p = np.asarray(p, dtype=float)
+    c = np.asarray(center, dtype=float).reshape(-1)
+    dx = p[..., 0] - c[0]
+    dy = p[..., 1] - c[1]
+    if np.any((dx == 0.0) & (dy == 0.0)):
+        raise ValueError("phase undefined: p lies on the vertical axis through center")
+    phi = np.arctan2(dy, dx)
+    return float(phi) if phi.ndim == 0 else phi
+
+
+def phase_difference_deg(phi1: ArrayLike, phi2: ArrayLike) -> FloatArray | float:
+    """Angle between two agents ``mod(Phi_1 - Phi_2, 360 deg)`` of (2.4), in ``[0, 360)``.
+
+    Inputs are phases in **radians** (as returned by :func:`phase_of`); the result is in
+    degrees, as in the thesis.
+    """
+    diff = np.degrees(np.asarray(phi1, dtype=float) - np.asarray(phi2, dtype=float))
+    out = diff - np.floor(diff / 360.0) * 360.0
+    # floor can leave exactly 360.0 for tiny negative inputs; fold it back into [0, 360).
+    out = np.where(out >= 360.0, out - 360.0, out)
+    return float(out) if out.ndim == 0 else out

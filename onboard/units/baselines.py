@@ -1,0 +1,25 @@
+"""Baseline give-way units behind the same interface as ``A_G`` (for comparisons):
+periodic requests, and continuous exact knowledge of the stand-on (no radio).
+
+Re-exported by :mod:`onboard.control_unit`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from onboard.units.giveway import GiveWayConfig, GiveWayUnit
+
+
+class PeriodicGiveWayUnit(GiveWayUnit):
+    """Baseline: requests ``S_S`` every ``period_s`` (10 Hz default), same safety logic."""
+
+    def __init__(self, cfg: GiveWayConfig, period_s: float = 0.1, t0: float = 0.0) -> None:
+        super().__init__(dataclasses.replace(cfg, request_period_s=period_s), t0)
+
+
+class IdealGiveWayUnit(GiveWayUnit):
+    """Baseline: continuous exact knowledge of the stand-on (``LocalState.peer_*``), no radio."""
+
+    def __init__(self, cfg: GiveWayConfig, t0: float = 0.0) -> None:
+        super().__init__(dataclasses.replace(cfg, ideal=True), t0)

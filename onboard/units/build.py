@@ -1,0 +1,160 @@
+"""Construction of the two control units from a scenario (shared by every shell).
+
+:func:`build_units` turns a :class:`~onboard.config.scenarios.Scenario` into the stand-on and
+give-way units (planning limits, desired trajectories, event and delay settings): the
+lockstep simulator (``sim_bridge.lockstep``), the bench runtime and flight
+(``onboard.runtime.process``) all fly the very objects built here.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from onboard.control.vehicle import GRAVITY_MPS2
+from onboard.units.baselines import IdealGiveWayUnit, PeriodicGiveWayUnit
+from onboard.units.events import EventConfig
+from onboard.units.formation import FormationConfig, FormationGiveWayUnit, _circle_sample
+from onboard.units.giveway import GiveWayConfig, GiveWayUnit
+from onboard.units.interfaces import ChannelDelay
+from onboard.units.planning_unit import CircularStandOnPlanner, PlanningT, timed_trajectory
+from onboard.units.prediction import CircularLimits, StandOnSample
+from onboard.units.standon import StandOnConfig, StandOnUnit
+
+if TYPE_CHECKING:  # a Scenario comes in as data: the units never read a file
+    from onboard.config.scenarios import Scenario
+
+#: Default agent ids (= MAVLink sysids and radio ids) of the stand-on and the give-way.
+STANDON_ID, GIVEWAY_ID = 1, 2
+
+#: Reactive plans of the give-way fly at up to this factor of its nominal cap (thesis
+#: Assumption 1.2: ``v_G,max = 1.5 v_max``); the scenario's give-way ``v_max_mps`` is the
+#: reactive cap.
+REACTIVE_FACTOR = 1.5
+
+if TYPE_CHECKING:  # a Scenario comes in as data; units never read files
+    from onboard.config.scenarios import Scenario
+
+
+def planning_limits(lim: Any, reactive_factor: float = 1.0) -> Any:
+    """``onboard.planning.limits.Limits`` from a scenario agent's limits.
+
+    The thrust range is ``g + [a_z_min, a_z_max]``; the tilt is capped so that the
+    horizontal acceleration ``c_max sin(tilt)`` stays within ``a_h_max_mps2``.
+    """
+    from onboard.planning.limits import Limits
+
+    c_min, c_max = GRAVITY_MPS2 + lim.a_z_min_mps2, GRAVITY_MPS2 + lim.a_z_max_mps2
+    tilt = min(lim.tilt_max_deg, math.degrees(math.asin(min(lim.a_h_max_mps2 / c_max, 1.0))))
+    return Limits(v_max_mps=lim.v_max_mps / reactive_factor, tilt_max_deg=tilt,
+                  thrust_min_mps2=c_min, thrust_max_mps2=c_max,
+                  reactive_speed_factor=reactive_factor)
+
+
+def motion_limits(lim: Any) -> Any:
+    """The prediction unit's cylinder of reference accelerations allowed by ``Limits``.
+
+    Thrust ``c in [c_min, c_max]`` tilted at most ``phi``: ``||a_xy|| <= c_max sin(phi)``,
+    ``c_min cos(phi) - g <= a_z <= c_max - g``.
+    """
+    from onboard.units.prediction import MotionLimits
+
+    phi = math.radians(lim.tilt_max_deg)
+    return MotionLimits(lim.v_max_mps, lim.thrust_max_mps2 * math.sin(phi),
+                        lim.thrust_min_mps2 * math.cos(phi) - GRAVITY_MPS2,
+                        lim.thrust_max_mps2 - GRAVITY_MPS2)
+
+
+def build_units(scen: Scenario, baseline: str, channel_params: Any, track_m: float,
+                emit_prediction: bool = True, *, standon_id: int = STANDON_ID,
+                giveway_id: int = GIVEWAY_ID) -> dict:
+    """The two control units of a scenario: ``{"stand_on": ..., "give_way": ...}``.
+
+    Parameters
+    ----------
+    scen : Scenario
+        Relay or formation scenario.
+    baseline : {"event", "periodic", "ideal"}
+        The give-way's communication policy (relay only; the formation is event-based).
+    channel_params : onboard.units.channel_params.ChannelParams
+        Channel model of the delay estimator D.
+    track_m : float
+        Tracking-error bound of both agents [m] (``e_S``, ``e_G``).
+    emit_prediction : bool
+        Give-way emits ``P_S(t)`` every step (for ``/prediction``).
+    standon_id, giveway_id : int
+        Agent (sender) ids of the stand-on and the give-way.
+    """
+    if baseline not in ("event", "periodic", "ideal"):
+        raise ValueError(f"baseline must be 'event', 'periodic' or 'ideal', got {baseline!r}")
+    if scen.kind == "formation":
+        return _formation_units(scen, track_m, standon_id, giveway_id)
+    lim_s = planning_limits(scen.standon.limits)
+    lim_g = planning_limits(scen.giveway.limits, REACTIVE_FACTOR)
+    w_s = timed_trajectory(scen.standon.path.times_s, scen.standon.path.points_m, lim_s)
+    changes = tuple((c.t_s, timed_trajectory(c.path.times_s, c.path.points_m, lim_s))
+                    for c in scen.standon.changes)
+    w_g = timed_trajectory(scen.giveway.path.times_s, scen.giveway.path.points_m, lim_g)
+    standon = StandOnUnit(StandOnConfig(standon_id, giveway_id, w_s, changes, PlanningT(lim_s)))
+    # The stand-on answers at its next control step and we read the answer at ours.
+    latency = 2.0 / scen.control_hz + 0.002
+    ev = EventConfig(s_min_m=scen.separation.s_min_m, s_max_m=scen.separation.s_max_m,
+                     own_error_m=track_m, v_own_max_mps=lim_g.speed_cap_mps(True),
+                     latency_s=latency)
+    p0 = np.asarray(w_s.eval(w_s.t0), dtype=float)
+    v0 = np.asarray(w_s.eval(w_s.t0, 1), dtype=float)
+    cfg = GiveWayConfig(giveway_id, standon_id, w_g, motion_limits(lim_s), track_m, ev,
+                        PlanningT(lim_g), ChannelDelay(channel_params),
+                        StandOnSample(p0, v0, w_s.t0, w_s.t0, track_m, 0.0),
+                        emit_prediction=emit_prediction)
+    gw_cls = {"event": GiveWayUnit, "periodic": PeriodicGiveWayUnit,
+              "ideal": IdealGiveWayUnit}[baseline]
+    return {"stand_on": standon, "give_way": gw_cls(cfg)}
+
+
+def _circle(circ: Any, form: Any, t_end: float) -> Any:
+    """Constant-rate circle as a CylindricalTrajectory (one straight (phi, z) segment)."""
+    from onboard.trajectories.cylindrical import CylindricalTrajectory
+    from onboard.trajectories.segments import segment_from_derivatives
+    from onboard.trajectories.trajectory import Trajectory
+
+    w = form.direction * circ.speed_mps / form.radius_m
+    phi0 = math.radians(circ.phase0_deg)
+    rows0 = np.zeros((5, 2))
+    rows0[0], rows0[1] = (phi0, circ.z_m), (w, 0.0)
+    rows1 = rows0.copy()
+    rows1[0, 0] = phi0 + w * t_end
+    seg = segment_from_derivatives(rows0, rows1, 0.0, t_end)
+    return CylindricalTrajectory(Trajectory([seg]), form.radius_m, form.center_m)
+
+
+def _omega_range(lim: Any, form: Any) -> tuple[float, float]:
+    lo, hi = sorted((form.direction * lim.v_min_mps / form.radius_m,
+                     form.direction * lim.v_max_mps / form.radius_m))
+    return lo, hi
+
+
+def _formation_units(scen: Scenario, track_m: float, standon_id: int, giveway_id: int) -> dict:
+    """Stand-on and give-way on the formation circle (Fig. 1.4)."""
+    form = scen.formation
+    t_end = scen.duration_s + 600.0
+    lim_s, lim_g = planning_limits(scen.standon.limits), planning_limits(scen.giveway.limits)
+    w_s, w_g = _circle(scen.standon.circle, form, t_end), _circle(scen.giveway.circle, form,
+                                                                   t_end)
+    changes = tuple((c.t_s, ("z", c.z_m) if c.z_m is not None else ("speed", c.speed_mps))
+                    for c in scen.standon.changes)
+    standon = StandOnUnit(StandOnConfig(standon_id, giveway_id, w_s, changes,
+                                        CircularStandOnPlanner(lim_s,
+                                                               *_omega_range(scen.standon.limits,
+                                                                             form))))
+    sl = scen.standon.limits
+    circ_lim = CircularLimits(form.radius_m, sl.v_min_mps, sl.v_max_mps, sl.a_h_max_mps2,
+                              sl.v_max_mps, max(-sl.a_z_min_mps2, sl.a_z_max_mps2),
+                              form.z_l_m, form.z_h_m, form.direction)
+    cfg = FormationConfig(giveway_id, standon_id, w_g, circ_lim, form.gamma_deg, lim_g,
+                          *_omega_range(scen.giveway.limits, form), standon_error_m=track_m,
+                          latency_s=2.0 / scen.control_hz + 0.002)
+    s0 = _circle_sample(cfg, w_s.eval(0.0), w_s.eval(0.0, 1), 0.0, 0.0)
+    return {"stand_on": standon, "give_way": FormationGiveWayUnit(cfg, s0)}

@@ -1,0 +1,355 @@
+"""The event-based give-way control unit ``A_G`` (method.md section 4): delay estimator D,
+prediction G, event generator E and planning unit T wired in one pure step.
+
+Re-exported by :mod:`onboard.control_unit`; the baselines are in :mod:`onboard.units.baselines`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from onboard.link.messages import Request, StandOnData
+from onboard.units.events import (
+    Event,
+    EventConfig,
+    EventType,
+    Schedule,
+    answer_time,
+    check_plan,
+    min_inter_event_time,
+    schedule_next,
+)
+from onboard.units.interfaces import LocalState, StepOutput, _tau, shift_trajectory
+from onboard.units.prediction import MotionLimits, StandOnSample, predict, speed_ball
+
+# ------------------------------------------------------------------------------ give-way
+
+
+@dataclass(frozen=True, slots=True)
+class GiveWayConfig:
+    """Configuration of ``A_G``.
+
+    Attributes
+    ----------
+    agent_id, peer_id : int
+    desired : Trajectory
+        ``w_G,d``.
+    standon_limits : MotionLimits
+        The stand-on's limits (its planning bounds): the set ``P_S`` assumes only these.
+    standon_error_m : float
+        Bound on the stand-on's true position vs its communicated reference [m]
+        (its tracking error).
+    events : EventConfig
+    planner : GiveWayPlanner
+    delay : DelaySource
+    initial_sample : StandOnSample
+        What is known before any reply (the briefed start state of the stand-on).
+    request_period_s : float or None
+        Periodic baseline: request every this many seconds regardless of events.
+    ideal : bool
+        Ideal baseline: read the stand-on's true state from ``LocalState`` each step.
+    proactive_margin_m : float
+        Extra margin of proactive plans against the communicated ``w_S`` [m].
+    proactive_horizon_s : float
+        Longest horizon of proactive plans (and their rejoin) [s].
+    emit_prediction : bool
+        Put ``P_S(t)`` into every :class:`StepOutput` (for ``/prediction``); off saves
+        ~40 us per step when nothing logs it.
+    """
+
+    agent_id: int
+    peer_id: int
+    desired: Any
+    standon_limits: MotionLimits
+    standon_error_m: float
+    events: EventConfig
+    planner: Any
+    delay: Any
+    initial_sample: StandOnSample
+    request_period_s: float | None = None
+    ideal: bool = False
+    proactive_margin_m: float = 0.3
+    proactive_horizon_s: float = 25.0
+    emit_prediction: bool = True
+
+
+@dataclass(frozen=True, slots=True)
+class GiveWayState:
+    """State of ``A_G``.
+
+    Attributes
+    ----------
+    trajectory : Trajectory
+        Current plan ``w_G``.
+    mode : str
+        ``"desired"``, ``"proactive"`` or ``"reactive"``.
+    sample : StandOnSample
+        Data the set ``P_S`` grows from.
+    standon_traj : Trajectory or None
+        Communicated ``w_S`` on the own clock.
+    schedule : Schedule or None
+    seq : int
+        Last request sequence number used.
+    requests : tuple of (int, float)
+        Recent requests ``(seq, t_send)``, newest last.
+    outstanding : bool
+        A request is waiting for its reply.
+    delay : object
+        Last delay estimate (``tau_max_s``).
+    delay_state : object
+        State of the delay estimator D.
+    rtts_s : tuple of float
+        Last observed request-to-answer times [s] (own clock), newest last.
+    reacted_t_s, reacted_on_s : float
+        Time of the last reactive change and the sample it reacted on.
+    """
+
+    trajectory: Any
+    mode: str
+    sample: StandOnSample
+    standon_traj: Any
+    schedule: Schedule | None
+    seq: int
+    requests: tuple[tuple[int, float], ...]
+    outstanding: bool
+    delay: Any
+    delay_state: Any = None
+    rtts_s: tuple[float, ...] = ()
+    reacted_t_s: float = -math.inf
+    reacted_on_s: float = -math.inf
+
+
+_REQUEST_MEMORY = 32
+
+
+def giveway_init(cfg: GiveWayConfig, t0: float = 0.0) -> GiveWayState:
+    ds, est = cfg.delay.estimate(cfg.delay.init(), t0, cfg.events.s_max_m, 0.0)
+    return GiveWayState(trajectory=cfg.desired, mode="desired", sample=cfg.initial_sample,
+                        standon_traj=None, schedule=None, seq=0, requests=(),
+                        outstanding=False, delay=est, delay_state=ds)
+
+
+def _contingency_planner(cfg: GiveWayConfig, sample: StandOnSample):
+    lim = cfg.standon_limits
+
+    def plan(t_sw: float, traj: Any) -> Any:
+        s = predict(sample, lim, t_sw)
+        return cfg.planner.evade(t_sw, traj, s.ellipsoids[0].center, sample.velocity_mps)
+
+    return plan
+
+
+def _schedule(cfg: GiveWayConfig, sample: StandOnSample, requests: tuple, answer_s: float,
+              t: float, traj: Any) -> Schedule:
+    t_last = requests[-1][1] if requests else -math.inf
+    # schedule_next leads by 2 tau + latency; express the answer bound in that form.
+    tau_eff = max(0.5 * (answer_s - cfg.events.latency_s), 0.0)
+    return schedule_next(sample, cfg.standon_limits, traj, t, tau_eff, t_last,
+                         cfg.events, _contingency_planner(cfg, sample))
+
+
+def _band_ok(cfg: GiveWayConfig, traj: Any, other: Any, t0: float, t1: float) -> bool:
+    """``traj`` keeps the band (with the proactive margin) against ``other`` on ``[t0, t1]``."""
+    from onboard.trajectories.trajectory import distance_extrema
+
+    if other is None or t1 <= t0:
+        return True
+    d_min, _, d_max, _ = distance_extrema(traj, other, t0, t1, 1e-3)
+    e = cfg.events.own_error_m + cfg.standon_error_m + cfg.proactive_margin_m
+    # Half the margin as hysteresis: a plan made for the band is not re-planned at once.
+    return d_min >= cfg.events.s_min_m + 0.5 * e and d_max <= cfg.events.s_max_m - 0.5 * e
+
+
+def _accept_sample(cfg: GiveWayConfig, current: StandOnSample, requests: tuple,
+                   msg: StandOnData, t_rx: float) -> StandOnSample | None:
+    req = dict(requests)
+    if msg.reply_to not in req:
+        return None  # a push or a reply to a forgotten request: no lower time bound
+    cand = StandOnSample.clock_free(msg.p_m, msg.v_mps, req[msg.reply_to], t_rx,
+                                    cfg.standon_error_m, 0.0)
+    # Reordered replies: keep the sample whose interval starts later (the smaller set).
+    return cand if cand.t_lo_s >= current.t_lo_s else None
+
+
+#: Observed round trips kept for the empirical answer bound.
+_RTT_MEMORY = 16
+#: Factor on the largest recent round trip in the empirical answer bound (covers jitter
+#: between the recent maximum and the next answer; the model bound applies as well).
+RTT_BOUND_FACTOR = 1.25
+
+
+def _answer_bound(cfg: GiveWayConfig, est: Any, rtts: tuple[float, ...]) -> float:
+    """Request-to-answer bound [s]: the model's ``2 tau_max + latency`` or, if the link was
+    slower lately (delays the model does not know of), the observed round trips."""
+    model = answer_time(cfg.events, _tau(est))
+    return max(model, RTT_BOUND_FACTOR * max(rtts)) if rtts else model
+
+
+#: The delay estimate is refreshed at least this often [s] (and on every reception and
+#: whenever the distance leaves its band): its cost is ~0.1 ms and it changes slowly.
+DELAY_REFRESH_S = 1.0
+
+
+def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalState,
+                 inbox: Sequence[Any]) -> tuple[GiveWayState, StepOutput]:
+    """One step of ``A_G``: receptions, delay update, proactive/return, reactive, requests."""
+    events: list[Event] = []
+    out: list = []
+    traj0 = traj = st.trajectory
+    mode, sample, w_s = st.mode, st.sample, st.standon_traj
+    outstanding, requests, seq, sched = st.outstanding, st.requests, st.seq, st.schedule
+    dstate, est, rtts = st.delay_state, st.delay, st.rtts_s
+    new_data = False
+
+    # (2) receptions
+    for item in inbox:
+        msg = item.msg
+        if not isinstance(msg, StandOnData):
+            continue
+        if msg.segments:
+            req = dict(requests)
+            # Stand-on clock -> own clock: its stamp lies in [t_req, t_rx] of our clock.
+            off = 0.0
+            if msg.reply_to in req:
+                off = 0.5 * (req[msg.reply_to] + item.t_rx_s) - msg.t_send_s
+            w_s = shift_trajectory(msg.trajectory(), off)
+        acc = _accept_sample(cfg, sample, requests, msg, item.t_rx_s)
+        if acc is not None:
+            sample = acc
+            outstanding = False
+            # Request sent to reply received: a round trip on our clock (refines D).
+            rtt = item.t_rx_s - acc.t_lo_s
+            dstate = cfg.delay.observe_round_trip(dstate, item.t_rx_s, rtt)
+            rtts = (rtts + (rtt,))[-_RTT_MEMORY:]
+        new_data = True
+        events.append(Event(t, EventType.RECEPTION, {
+            "seq": msg.seq, "reply_to": msg.reply_to, "changed": msg.changed,
+            "used_for_set": acc is not None,
+            "t_data_lo_s": sample.t_lo_s, "t_data_hi_s": sample.t_hi_s}))
+    if cfg.ideal and local.peer_p_m is not None:
+        # Continuous exact knowledge: fresh data whenever the event generator would ask.
+        sample = StandOnSample(local.peer_p_m, local.peer_v_mps, t, t, 0.0, 0.0)
+        if sched is None or t >= sched.t_request_s or local.peer_trajectory is not w_s:
+            w_s = local.peer_trajectory
+            new_data = True
+
+    # (5) delay-estimate update from the largest distance expected now (the speed ball's
+    # far side bounds it), refreshed on data, on leaving the band, and periodically.
+    flat = traj.flat_outputs(t)
+    w_now = flat[0]
+    d_max = max(speed_ball(sample, cfg.standon_limits, t).max_distance_bound(w_now),
+                cfg.events.s_min_m)
+    band = getattr(est, "band_m", None)
+    recomputed = False
+    if (new_data or band is None or not band[0] <= d_max <= band[1]
+            or t - getattr(est, "t", -math.inf) >= DELAY_REFRESH_S):
+        v_rel = float(np.linalg.norm(flat[1] - sample.velocity_mps))
+        dstate, est = cfg.delay.estimate(dstate, t, d_max, v_rel)
+        recomputed = bool(est.recomputed)
+        if recomputed:
+            events.append(Event(t, EventType.DELAY_UPDATE, {
+                "tau_max_s": float(est.tau_max_s), "distance_m": d_max,
+                "reason": getattr(est, "reason", "")}))
+    need_schedule = sched is None or new_data or recomputed
+    answer_s = _answer_bound(cfg, est, rtts)
+
+    # (3) proactive change / return, only on new data, over the span where w_S is known
+    # (beyond its end a trajectory holds its end point, which the stand-on need not do).
+    if new_data and w_s is not None and w_s.t1 > t + cfg.events.t_min_s:
+        h = min(cfg.proactive_horizon_s, w_s.t1 - t)
+        e = cfg.events.own_error_m + cfg.standon_error_m + cfg.proactive_margin_m
+        lo, hi = cfg.events.s_min_m + e, cfg.events.s_max_m - e
+        returned = False
+        if mode != "desired" and _band_ok(cfg, cfg.desired, w_s, t, t + h):
+            # Back to w_G,d: within the band by a proactive rejoin; from outside it (after
+            # an escape) by a plain join, s_max being restored on the way.
+            cand = cfg.planner.keep_separation(t, traj, cfg.desired, w_s, lo, hi, h)
+            if cand is None:
+                cand = cfg.planner.rejoin(t, traj, cfg.desired, reactive=True)
+            if cand is not None and _safe_now(cfg, sample, answer_s, t, cand):
+                traj, mode, returned = cand, "desired", True
+                events.append(Event(t, EventType.RETURN, {}))
+        # An escape ends on the first data that allows it, whether or not w_G,d is clear:
+        # the escape serves s_min only and would otherwise run on, away from the band.
+        if not returned and (mode == "reactive" or not _band_ok(cfg, traj, w_s, t, t + h)):
+            cause = "end_escape" if mode == "reactive" else "conflict_with_w_S"
+            cand = cfg.planner.keep_separation(t, traj, cfg.desired, w_s, lo, hi, h)
+            if cand is not None and _safe_now(cfg, sample, answer_s, t, cand):
+                traj, mode = cand, "proactive"
+                events.append(Event(t, EventType.PROACTIVE, {"cause": cause, "horizon_s": h}))
+            elif mode == "reactive":
+                # No plan into the band yet (too far or too fast): stop escaping once data
+                # says it is safe to, so that the way back stays short.
+                cand = cfg.planner.brake(t, traj)
+                if cand is not None and _safe_now(cfg, sample, answer_s, t, cand):
+                    traj, mode = cand, "proactive"
+                    events.append(Event(t, EventType.PROACTIVE, {"cause": "end_escape"}))
+    if need_schedule or traj is not traj0:
+        sched = _schedule(cfg, sample, requests, answer_s, t, traj)
+
+    # (4) reactive change: t_k reached without data. Once per data, or again after half
+    # the contingency's verified horizon (a long blackout): this bounds the event rate.
+    reacted_t, reacted_on = st.reacted_t_s, st.reacted_on_s
+    may_react = (sample.t_lo_s != reacted_on
+                 or t >= reacted_t + 0.5 * cfg.events.verify_horizon_s)
+    if t >= sched.t_event_s and sched.contingency is not None and may_react:
+        traj, mode = sched.contingency, "reactive"
+        reacted_t, reacted_on = t, sample.t_lo_s
+        events.append(Event(t, EventType.REACTIVE, {"verified": sched.verified,
+                                                    "cause": sched.cause}))
+        sched = _schedule(cfg, sample, requests, answer_s, t, traj)
+
+    # (1) requests: event-based at t_c,k, or periodic; retry when the answer is overdue.
+    tau = _tau(est)
+    t_last = requests[-1][1] if requests else -math.inf
+    if cfg.ideal:
+        due = False
+    elif cfg.request_period_s is not None:
+        due = t - t_last >= cfg.request_period_s - 1e-9
+    elif outstanding:
+        # A retry is a request like any other: it also keeps the minimum spacing T_min.
+        due = t - t_last >= max(answer_s, min_inter_event_time(cfg.events, tau)) - 1e-9
+    else:
+        due = t >= sched.t_request_s and t - t_last >= min_inter_event_time(cfg.events, tau)
+    if due:
+        seq += 1
+        out.append(Request(sender_id=cfg.agent_id, seq=seq, t_send_s=t))
+        events.append(Event(t, EventType.REQUEST, {"seq": seq, "retry": outstanding,
+                                                   "t_event_s": sched.t_event_s,
+                                                   "tau_max_s": tau, "answer_s": answer_s,
+                                                   "cause": sched.cause}))
+        requests = (requests + ((seq, t),))[-_REQUEST_MEMORY:]
+        outstanding = True
+
+    new = GiveWayState(trajectory=traj, mode=mode, sample=sample, standon_traj=w_s,
+                       schedule=sched, seq=seq, requests=requests, outstanding=outstanding,
+                       delay=est, delay_state=dstate, rtts_s=rtts, reacted_t_s=reacted_t,
+                       reacted_on_s=reacted_on)
+    p_set = predict(sample, cfg.standon_limits, t) if cfg.emit_prediction else None
+    return new, StepOutput(tuple(out), traj, traj is not traj0, tuple(events), p_set, est)
+
+
+def _safe_now(cfg: GiveWayConfig, sample: StandOnSample, answer_s: float, t: float,
+              cand: Any) -> bool:
+    """A new plan is taken only if the set cannot reach it before data could be renewed."""
+    hold = answer_s + min_inter_event_time(cfg.events, 0.5 * answer_s)
+    return check_plan(sample, cfg.standon_limits, cand, t, t + hold, cfg.events) is None
+
+
+class GiveWayUnit:
+    """``A_G`` (event-based): holds :class:`GiveWayState`, calls :func:`giveway_step`."""
+
+    role = "give_way"
+
+    def __init__(self, cfg: GiveWayConfig, t0: float = 0.0) -> None:
+        self.cfg = cfg
+        self.state = giveway_init(cfg, t0)
+
+    def step(self, t: float, local: LocalState, inbox: Sequence[Any]) -> StepOutput:
+        self.state, out = giveway_step(self.cfg, self.state, t, local, inbox)
+        return out

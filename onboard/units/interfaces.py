@@ -1,0 +1,189 @@
+"""Interfaces shared by the control units (thesis Fig. 1.5): the step's input and output,
+the planner and delay-estimator protocols, the null and channel-model delay sources.
+
+Re-exported by :mod:`onboard.control_unit`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from onboard.units.events import Event
+from onboard.units.prediction import InclusionSet
+
+# --------------------------------------------------------------------------- interfaces
+
+
+@dataclass(frozen=True, slots=True)
+class LocalState:
+    """What an agent knows about itself at ``t`` (thesis Assumption 1.1).
+
+    Attributes
+    ----------
+    p_m, v_mps : ndarray, shape (3,)
+        Estimated position [m] and velocity [m/s], ENU.
+    peer_p_m, peer_v_mps : ndarray or None
+        The other agent's *true* state; only the ideal baseline reads it (lockstep only).
+    peer_trajectory : object or None
+        The other agent's current trajectory; ideal baseline only.
+    """
+
+    p_m: np.ndarray
+    v_mps: np.ndarray
+    peer_p_m: np.ndarray | None = None
+    peer_v_mps: np.ndarray | None = None
+    peer_trajectory: Any = None
+
+
+@dataclass(frozen=True, slots=True)
+class StepOutput:
+    """Result of one control step.
+
+    Attributes
+    ----------
+    outbox : tuple of Message
+        Messages to send now.
+    trajectory : Trajectory
+        The agent's current trajectory ``w`` (the controller tracks it).
+    trajectory_changed : bool
+        True when ``trajectory`` differs from the previous step's (log ``/trajectory``).
+    events : tuple of Event
+    prediction : InclusionSet or None
+        ``P_S(t)`` (give-way only).
+    delay_estimate : object or None
+        Current delay estimate (give-way only; has ``tau_max_s``).
+    """
+
+    outbox: tuple
+    trajectory: Any
+    trajectory_changed: bool
+    events: tuple[Event, ...]
+    prediction: InclusionSet | None = None
+    delay_estimate: Any = None
+
+
+@runtime_checkable
+class ControlUnit(Protocol):
+    """A control unit: ``role`` and the pure-by-contract ``step``."""
+
+    role: str
+
+    def step(self, t: float, local: LocalState, inbox: Sequence[Any]) -> StepOutput: ...
+
+
+class GiveWayPlanner(Protocol):
+    """The planning unit T as the give-way uses it (``onboard.planning.planner`` behind it).
+
+    Every method returns a trajectory that starts at ``t0`` from ``traj``'s state there
+    (C4 join) and spans at least the look-ahead, or ``None`` if infeasible.
+    """
+
+    def evade(self, t0: float, traj: Any, threat_center_m: np.ndarray,
+              threat_velocity_mps: np.ndarray) -> Any: ...
+
+    def keep_separation(self, t0: float, traj: Any, desired: Any, other: Any, s_lo_m: float,
+                        s_hi_m: float, horizon_s: float) -> Any: ...
+
+    def rejoin(self, t0: float, traj: Any, desired: Any, reactive: bool = False) -> Any: ...
+
+    def brake(self, t0: float, traj: Any) -> Any: ...
+
+
+class StandOnPlanner(Protocol):
+    """The planning unit T as the stand-on uses it: join a new desired path from ``traj``."""
+
+    def rejoin(self, t0: float, traj: Any, desired: Any) -> Any: ...
+
+
+class DelaySource(Protocol):
+    """The delay estimator D in pure form (``onboard.units.delay``): state in, state out.
+
+    ``estimate`` returns ``(state, estimate)`` where the estimate has ``tau_max_s`` and
+    ``recomputed`` (event type 5); ``observe_round_trip`` refines the model online.
+    """
+
+    def init(self) -> Any: ...
+
+    def estimate(self, state: Any, t: float, d_max_m: float, v_rel_mps: float
+                 ) -> tuple[Any, Any]: ...
+
+    def observe_round_trip(self, state: Any, t: float, rtt_s: float) -> Any: ...
+
+
+@dataclass(frozen=True, slots=True)
+class FixedDelayEstimate:
+    """Estimate of :class:`FixedDelay`: a constant ``tau_max_s``, never recomputed."""
+
+    tau_max_s: float
+    recomputed: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class FixedDelay:
+    """Null delay estimator: a constant bound ``tau_max_s`` [s] (tests, ideal links)."""
+
+    tau_max_s: float
+
+    def init(self) -> None:
+        return None
+
+    def estimate(self, state: Any, t: float, d_max_m: float, v_rel_mps: float
+                 ) -> tuple[Any, FixedDelayEstimate]:
+        return None, FixedDelayEstimate(self.tau_max_s)
+
+    def observe_round_trip(self, state: Any, t: float, rtt_s: float) -> Any:
+        return None
+
+
+@dataclass(frozen=True, slots=True)
+class ChannelDelay:
+    """The channel-model estimator D of ``onboard.units.delay`` (pure functions on its state)."""
+
+    params: Any
+    config: Any = None
+
+    def _cfg(self):
+        from onboard.units.delay import EstimatorConfig
+
+        return self.config if self.config is not None else EstimatorConfig()
+
+    def init(self) -> Any:
+        from onboard.units.delay import EstimatorState
+
+        return EstimatorState()
+
+    def estimate(self, state: Any, t: float, d_max_m: float, v_rel_mps: float
+                 ) -> tuple[Any, Any]:
+        from onboard.units.delay import estimate
+
+        return estimate(state, t, d_max_m, v_rel_mps, self.params, self._cfg())
+
+    def observe_round_trip(self, state: Any, t: float, rtt_s: float) -> Any:
+        from onboard.units.delay import observe_round_trip
+
+        return observe_round_trip(state, t, rtt_s, self._cfg())
+
+
+#: Cap [s] on the delay bound used for retry spacing and ``T_min`` when the estimator
+#: reports that no finite bound meets epsilon (``tau_max = inf``): requests keep going, and
+#: safety rests on the contingency, which does not depend on delivery.
+TAU_CAP_S = 1.0
+
+
+def _tau(est: Any) -> float:
+    return min(float(est.tau_max_s), TAU_CAP_S)
+
+
+def shift_trajectory(traj: Any, offset_s: float) -> Any:
+    """``traj`` with every segment moved by ``offset_s`` [s] (sender clock -> own clock)."""
+    if offset_s == 0.0:
+        return traj
+    from onboard.trajectories.bezier import BezierCurve
+    from onboard.trajectories.trajectory import Trajectory
+
+    return Trajectory([BezierCurve(s.points, s.t0 + offset_s, s.t1 + offset_s)
+                       for s in traj.segments])

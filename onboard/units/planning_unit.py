@@ -1,0 +1,221 @@
+"""The planning unit T as the control units use it: desired trajectories from timed
+waypoints, and :class:`PlanningT` / :class:`CircularStandOnPlanner` over
+``onboard.planning.planner``.
+
+Re-exported by :mod:`onboard.control_unit`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+# ------------------------------------------------------------------- planning unit T
+
+
+def timed_trajectory(times_s: Sequence[float], points_m: np.ndarray, limits: Any) -> Any:
+    """Desired trajectory through timed waypoints: degree-9 segments at rest in a, j, s (1.12).
+
+    Via velocities are Catmull-Rom (``(p_{i+1} - p_{i-1}) / (t_{i+1} - t_{i-1})``), the end
+    velocities one-sided chords (zero where the path starts or ends with a hold, i.e. a
+    repeated point); the limits are verified by ``onboard.planning.limits.check_limits``.
+
+    Raises
+    ------
+    ValueError
+        If a segment violates ``limits`` (the message names the segment and the reason).
+    """
+    from onboard.planning.limits import check_limits
+    from onboard.trajectories.segments import rest_segment
+    from onboard.trajectories.trajectory import Trajectory
+
+    t = np.asarray(times_s, dtype=float)
+    p = np.asarray(points_m, dtype=float)
+    vel = np.zeros_like(p)
+    vel[1:-1] = (p[2:] - p[:-2]) / (t[2:] - t[:-2])[:, None]
+    vel[0] = (p[1] - p[0]) / (t[1] - t[0])
+    vel[-1] = (p[-1] - p[-2]) / (t[-1] - t[-2])
+    # A waypoint repeated (a hold) must be passed at rest, or the path overshoots it.
+    for i in range(1, len(p) - 1):
+        if np.allclose(p[i], p[i - 1]) or np.allclose(p[i], p[i + 1]):
+            vel[i] = 0.0
+    segs = [rest_segment(p[i], vel[i], p[i + 1], vel[i + 1], t[i], t[i + 1])
+            for i in range(len(t) - 1)]
+    traj = Trajectory(segs)
+    rep = check_limits(traj, limits)
+    if not rep.ok:
+        raise ValueError(f"waypoints {t[0]}..{t[-1]} s: desired trajectory violates the limits "
+                         f"({rep.reason})")
+    return traj
+
+
+#: Sampling step [s] of the band projection of ``w_G,d`` (:meth:`PlanningT.band_shadow`).
+SHADOW_STEP_S = 1.0
+#: Share of the band width kept off each edge by the band projection, as KeepSeparation's own
+#: ``band_margin``: nearer the lower edge the plan sits where ``P_S`` (which dead-reckons the
+#: stand-on and knows nothing of ``w_S``) soon reaches, and requests and a reactive change
+#: follow (0.15 did so in the acceptance mission).
+SHADOW_MARGIN = 0.3
+
+
+@dataclass(frozen=True, slots=True)
+class PlanningT:
+    """The planning unit T over ``onboard.planning.planner`` (tasks + the one planning algorithm).
+
+    Implements :class:`GiveWayPlanner` and :class:`StandOnPlanner`; every result starts
+    from the current plan's full state at ``t0`` (C4 join); the slower changes keep the
+    plan's past (``splice``), the escape starts at ``t0``.
+
+    Attributes
+    ----------
+    limits : onboard.planning.limits.Limits
+        Speed (nominal and reactive), tilt and thrust limits of this agent.
+    evade_cruise_s : float
+        Cruise time of a reactive escape [s]: long enough to cover the verification horizon.
+    join_min_s : float
+        Shortest join onto a new desired trajectory [s] (stand-on).
+    """
+
+    limits: Any
+    evade_cruise_s: float = 10.0
+    join_min_s: float = 1.5
+
+    def evade(self, t0: float, traj: Any, threat_center_m: np.ndarray,
+              threat_velocity_mps: np.ndarray) -> Any:
+        from onboard.planning.planner import Evade, plan
+
+        task = Evade(traj.flat_outputs(t0), t0, threat_center_m, threat_velocity_mps,
+                     cruise_s=self.evade_cruise_s)
+        # No refinement: the shortest escape matters less than planning it in time, and the
+        # escape is verified against P_S anyway. Not spliced: it is only followed from t0 on
+        # (the event generator switches to it at t0), and a splice costs a Trajectory build.
+        res = plan(task, self.limits, refine_steps=0)
+        # An escape beyond the limits is still the best fallback there is (best effort; the
+        # event generator reports it as unverified).
+        return res.trajectory
+
+    def keep_separation(self, t0: float, traj: Any, desired: Any, other: Any, s_lo_m: float,
+                        s_hi_m: float, horizon_s: float) -> Any:
+        from onboard.planning.planner import KeepSeparation, plan
+
+        if not s_lo_m < s_hi_m:
+            return None
+        task = KeepSeparation(traj.flat_outputs(t0), t0, desired, other, s_lo_m, s_hi_m,
+                              horizon_s)
+        res = plan(task, self.limits)
+        if res.feasible:
+            return traj.splice(res.trajectory)
+        # No rejoin with w_G,d inside the horizon: w_G,d itself conflicts with w_S up to the
+        # horizon's end (the stand-on takes the give-way's path or destination). Keep the
+        # band by following w_G,d's projection into it instead, the closest path to w_G,d
+        # the band allows; the return to w_G,d itself follows once data shows it is clear.
+        shadow = self.band_shadow(t0, desired, other, s_lo_m, s_hi_m, horizon_s)
+        if shadow is None:
+            return None
+        res = plan(KeepSeparation(traj.flat_outputs(t0), t0, shadow, other, s_lo_m, s_hi_m,
+                                  horizon_s), self.limits)
+        return traj.splice(res.trajectory) if res.feasible else None
+
+    def band_shadow(self, t0: float, desired: Any, other: Any, s_lo_m: float, s_hi_m: float,
+                    horizon_s: float) -> Any:
+        """``desired`` projected into the band around ``other`` on ``[t0, t0 + horizon_s]``.
+
+        Radial projection of ``desired(t)`` onto ``[s_lo + m, s_hi - m]`` around
+        ``other(t)`` at ``SHADOW_STEP_S`` (``m = SHADOW_MARGIN`` of the band width: the
+        interpolation between samples may cut corners), ending at rest: a timed path
+        through those points (:func:`timed_trajectory`). ``None`` if it breaks the limits.
+        """
+        n = max(int(math.ceil(horizon_s / SHADOW_STEP_S)), 1)
+        times = t0 + np.linspace(0.0, horizon_s, n + 1)
+        o = np.asarray(other.eval(times), dtype=float)
+        rel = np.asarray(desired.eval(times), dtype=float) - o
+        dist = np.linalg.norm(rel, axis=1)
+        m = SHADOW_MARGIN * (s_hi_m - s_lo_m)
+        target = np.clip(dist, s_lo_m + m, s_hi_m - m)
+        # Where desired meets other the direction is undefined: keep the previous one.
+        unit = np.empty_like(rel)
+        last = np.array([0.0, 1.0, 0.0])
+        for i in range(len(times)):
+            if dist[i] > 1e-6:
+                last = rel[i] / dist[i]
+            unit[i] = last
+        pts = o + target[:, None] * unit
+        # Repeat the last point: the shadow ends at rest and holds there.
+        times = np.append(times, times[-1] + SHADOW_STEP_S)
+        pts = np.vstack([pts, pts[-1]])
+        try:
+            return timed_trajectory(times, pts, self.limits)
+        except ValueError:
+            return None
+
+    def brake(self, t0: float, traj: Any) -> Any:
+        """Brake to hover from ``traj``'s state at ``t0`` (``BrakeToHover``), or ``None``."""
+        from onboard.planning.planner import BrakeToHover, plan
+
+        if float(np.linalg.norm(traj.eval(t0, 1))) < 0.05:
+            return None  # already at rest
+        res = plan(BrakeToHover(traj.flat_outputs(t0), t0), self.limits)
+        return traj.splice(res.trajectory) if res.feasible else None
+
+    def rejoin(self, t0: float, traj: Any, desired: Any, reactive: bool = False) -> Any:
+        """Join ``desired`` at its first breakpoint at least ``join_min_s`` ahead that keeps
+        the limits (the reactive speed cap if ``reactive``: a give-way coming back from an
+        escape); if none does from the current state (large jerk or snap make long joins
+        swing out), brake to hover first (``BrakeToHover``) and join from rest. ``None`` if
+        neither works."""
+        from onboard.planning.planner import BrakeToHover, plan
+
+        new = self._join(t0, traj, desired, reactive)
+        if new is not None:
+            return new
+        res = plan(BrakeToHover(traj.flat_outputs(t0), t0), self.limits)
+        if not res.feasible:
+            return None
+        braked = traj.splice(res.trajectory)
+        return self._join(res.trajectory.t1, braked, desired, reactive)
+
+    def _join(self, t0: float, traj: Any, desired: Any, reactive: bool) -> Any:
+        from onboard.planning.limits import check_limits
+        from onboard.trajectories.segments import segment_from_derivatives
+        from onboard.trajectories.trajectory import Trajectory
+
+        start = traj.flat_outputs(t0)
+        cands = [b for b in desired.breakpoints if b >= t0 + self.join_min_s]
+        if not cands or cands[-1] < desired.t1:
+            cands.append(max(desired.t1, t0 + self.join_min_s))
+        for tj in cands:
+            seg = segment_from_derivatives(start, desired.flat_outputs(tj), t0, tj)
+            tail = desired.split(tj)[1].segments if desired.t0 < tj < desired.t1 else ()
+            new = Trajectory((seg,) + tuple(tail))
+            if check_limits(new, self.limits, t0, tj, reactive).ok:
+                return traj.splice(new)
+        return None
+
+
+@dataclass(frozen=True, slots=True)
+class CircularStandOnPlanner:
+    """Stand-on planner on a circle: a change is ``("speed", v_mps)`` or ``("z", z_m)``."""
+
+    limits: Any
+    omega_min_radps: float
+    omega_max_radps: float
+    hold_s: float = 600.0
+
+    def rejoin(self, t0: float, traj: Any, change: tuple[str, float]) -> Any:
+        from onboard.planning.planner import CircularSpeedChange, HeightChange, plan
+
+        start = traj.phase_z.flat_outputs(t0)
+        kind, value = change
+        d = 1.0 if start[1, 0] >= 0 else -1.0
+        if kind == "speed":
+            w = min(max(d * value / traj.radius_m, self.omega_min_radps), self.omega_max_radps)
+            task = CircularSpeedChange(start, t0, w, traj.radius_m, traj.center_m,
+                                       self.omega_min_radps, self.omega_max_radps, self.hold_s)
+        else:
+            task = HeightChange(start, t0, value, traj.radius_m, traj.center_m, self.hold_s)
+        res = plan(task, self.limits)
+        return res.trajectory if res.feasible else None

@@ -1,0 +1,129 @@
+"""The stand-on control unit ``A_S`` (method.md section 3): follows ``w_S,d``, replans on
+its changes, pushes and answers ``S_S`` with its reference state and remaining ``w_S``.
+
+Re-exported by :mod:`onboard.control_unit`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from onboard.link.messages import Request, StandOnData
+from onboard.units.events import Event, EventType
+from onboard.units.interfaces import LocalState, StepOutput
+
+# ------------------------------------------------------------------------------ stand-on
+
+
+@dataclass(frozen=True, slots=True)
+class StandOnConfig:
+    """Configuration of ``A_S``.
+
+    Attributes
+    ----------
+    agent_id, peer_id : int
+        Own and give-way agent ids.
+    desired : Trajectory
+        Initial desired trajectory ``w_S,d``.
+    changes : tuple of (float, Trajectory)
+        Changes of ``w_S,d`` at given times (the scenario's swerves), increasing in time.
+    planner : StandOnPlanner
+        Replans from the current reference onto a new desired trajectory.
+    push_on_change : bool
+        Push ``S_S`` unasked when the trajectory changes (helps; never relied upon).
+    send_horizon_s : float
+        Segments of ``w_S`` starting within this horizon are sent [s].
+    """
+
+    agent_id: int
+    peer_id: int
+    desired: Any
+    changes: tuple[tuple[float, Any], ...] = ()
+    planner: Any = None
+    push_on_change: bool = True
+    send_horizon_s: float = 30.0
+
+
+@dataclass(frozen=True, slots=True)
+class StandOnState:
+    """State of ``A_S``: its trajectory ``w_S``, next change index, message sequence."""
+
+    trajectory: Any
+    next_change: int = 0
+    seq: int = 0
+
+
+#: Segments of ``w_S`` sent in one ``S_S`` (fits one datagram, docs/messages.md).
+MAX_SEGMENTS_SENT = 8
+
+
+@dataclass(frozen=True, slots=True)
+class _Segments:
+    """Just ``.segments``, what ``StandOnData.segments_from`` reads."""
+
+    segments: tuple
+
+
+def standon_init(cfg: StandOnConfig) -> StandOnState:
+    return StandOnState(trajectory=cfg.desired)
+
+
+def _standon_data(cfg: StandOnConfig, traj: Any, t: float, seq: int, reply_to: int,
+                  changed: bool) -> StandOnData:
+    p, v, a = (np.asarray(traj.eval(t, k), dtype=float) for k in (0, 1, 2))
+    if not hasattr(traj, "segments"):
+        # A circle movement is Bezier in (phi, z), not in ENU: send the state only.
+        return StandOnData(sender_id=cfg.agent_id, seq=seq, t_send_s=t, p_m=p, v_mps=v,
+                           a_mps2=a, reply_to=reply_to, changed=changed)
+    remaining = traj.split(t)[1] if traj.t0 < t < traj.t1 else traj
+    # One datagram holds about ten degree-9 segments; the give-way plans over a horizon,
+    # so the segments starting within it (at most MAX_SEGMENTS_SENT) are enough.
+    segs = [s for s in remaining.segments if s.t0 < t + cfg.send_horizon_s]
+    segs = segs[:MAX_SEGMENTS_SENT]
+    return StandOnData(sender_id=cfg.agent_id, seq=seq, t_send_s=t, p_m=p, v_mps=v, a_mps2=a,
+                       segments=StandOnData.segments_from(_Segments(tuple(segs))),
+                       reply_to=reply_to, changed=changed)
+
+
+def standon_step(cfg: StandOnConfig, state: StandOnState, t: float, local: LocalState,
+                 inbox: Sequence[Any]) -> tuple[StandOnState, StepOutput]:
+    """One step of ``A_S``: apply due trajectory changes, answer requests."""
+    traj, seq, nxt = state.trajectory, state.seq, state.next_change
+    events: list[Event] = []
+    out: list = []
+    changed = False
+    while nxt < len(cfg.changes) and cfg.changes[nxt][0] <= t:
+        t_c, desired = cfg.changes[nxt]
+        new = cfg.planner.rejoin(t, traj, desired) if cfg.planner is not None else desired
+        if new is not None:
+            traj, changed = new, True
+            events.append(Event(t, EventType.DESIRED_CHANGE, {"t_change_s": t_c}))
+        nxt += 1
+    if changed and cfg.push_on_change:
+        seq += 1
+        out.append(_standon_data(cfg, traj, t, seq, 0, True))
+    for item in inbox:
+        msg = item.msg
+        if isinstance(msg, Request):
+            seq += 1
+            out.append(_standon_data(cfg, traj, t, seq, msg.seq, changed))
+    new_state = StandOnState(traj, nxt, seq)
+    return new_state, StepOutput(tuple(out), traj, changed, tuple(events))
+
+
+class StandOnUnit:
+    """``A_S`` as an object: holds :class:`StandOnState`, calls :func:`standon_step`."""
+
+    role = "stand_on"
+
+    def __init__(self, cfg: StandOnConfig) -> None:
+        self.cfg = cfg
+        self.state = standon_init(cfg)
+
+    def step(self, t: float, local: LocalState, inbox: Sequence[Any]) -> StepOutput:
+        self.state, out = standon_step(self.cfg, self.state, t, local, inbox)
+        return out

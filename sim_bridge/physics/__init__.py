@@ -1,0 +1,2 @@
+"""Vehicle physics: the rotor-level quadrotor (``quadrotor``) and wind and gusts (``wind``).
+"""

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from offboard.analysis import metrics as analysis
+from offboard.analysis.cli import add_cli
 from offboard.analysis.metrics import PERIODIC_BASELINE_RATE_HZ, analyze
 from offboard.analysis.report import write_outputs
 from offboard.analysis.series import bezier_eval, phase_difference_deg, tilt_deg
@@ -29,7 +29,7 @@ SEPARATION_TOL_M = 1e-12
 def main(argv: list[str]) -> int:
     """``giveway analyze ...`` through this module's own ``add_cli`` (the CLI contract)."""
     parser = argparse.ArgumentParser(prog="giveway")
-    analysis.add_cli(parser.add_subparsers())
+    add_cli(parser.add_subparsers())
     args = parser.parse_args(argv)
     return args.func(args)
 

@@ -46,7 +46,7 @@ COMMANDS = {
     "/opt/giveway/.venv/bin/pip install /path/to/giveway": "skip: .ci/run installs it",
     "/opt/giveway/.venv/bin/giveway onboard --help": "run",
     'sudo install -d -m 700 -o "$USER" /etc/giveway': "run",
-    "/opt/giveway/.venv/bin/python -c \"from onboard.link.messages import generate_psk, write_psk; "
+    "/opt/giveway/.venv/bin/python -c \"from onboard.config.keys import generate_psk, write_psk; "
     "write_psk('/etc/giveway/link.psk', generate_psk())\"": "run",
     "/opt/giveway/.venv/bin/python -c \"from onboard.link.messages import load_psk; "
     "load_psk('/etc/giveway/link.psk'); print('key ok')\"": "run",

@@ -48,7 +48,7 @@ COMMANDS = {
     'sudo install -d -m 700 -o "$USER" /etc/giveway': "run",
     "/opt/giveway/.venv/bin/python -c \"from onboard.config.keys import generate_psk, write_psk; "
     "write_psk('/etc/giveway/link.psk', generate_psk())\"": "run",
-    "/opt/giveway/.venv/bin/python -c \"from onboard.link.messages import load_psk; "
+    "/opt/giveway/.venv/bin/python -c \"from onboard.config.keys import load_psk; "
     "load_psk('/etc/giveway/link.psk'); print('key ok')\"": "run",
     "scp -p /etc/giveway/link.psk pi@10.42.0.2:/etc/giveway/link.psk":
         "skip: needs the second companion computer",

@@ -1,1 +1,1 @@
-"""giveway offboard: the ground side (scenarios, bench launcher, campaigns, analysis, CLI)."""
+"""giveway offboard: the ground side (bench launcher, campaigns, acceptance, analysis, CLI)."""

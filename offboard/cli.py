@@ -32,14 +32,9 @@ SUBCOMMANDS: dict[str, str] = {
 def add_subcommands(sub: argparse._SubParsersAction, table: dict[str, str]) -> None:
     """Let each module of ``table`` (name -> module) add its subcommand to ``sub``."""
     for name, module_name in table.items():
-        try:
-            module = importlib.import_module(module_name)
-        except ModuleNotFoundError as exc:
-            # Only a missing *job module* is tolerated (a partial checkout); a missing
-            # dependency inside it is a real error and must surface.
-            if exc.name != module_name:
-                raise
-            continue
+        # A missing job module is an error, not a missing subcommand: a deleted module must
+        # fail the CLI tests rather than quietly shrink --help.
+        module = importlib.import_module(module_name)
         module.add_cli(sub)
         if name not in sub.choices:
             # The table is what --help and the docs promise: a module that registers under

@@ -2,14 +2,16 @@
 
 ``run(scenario, seed)`` steps, at the scenario's control rate, for each agent: the radio
 (``onboard.runtime.radio.RadioCore`` with real ``onboard.link.messages.Codec`` bytes: encoded,
-authenticated and counted), the control unit (``onboard.control_unit``), the estimator and
-controller, and the vehicle: the full quadrotor physics of ``sim_bridge.physics.quadrotor`` at the
-physics rate (default), or a kinematic stand-in (``vehicle_model="kinematic"``: the reference
-plus a seeded, smooth tracking error within the controller's stated bound) fast enough for
-safety campaigns of hundreds of runs. Datagrams cross the seeded Gilbert-Elliott link of
-``sim_bridge.radio.channel_sim`` (distance- and speed-dependent, with the scenario's loss, burst,
-delay and outage overrides). Everything random comes from one ``numpy.random.SeedSequence``
-of the seed, so a run is reproducible bit for bit.
+authenticated and counted), the control unit (built by ``onboard.units.build``: the stand-on
+``onboard.units.standon``, the give-way ``onboard.units.giveway``, its baselines or the formation
+unit), the estimator and controller, and the vehicle: the full quadrotor physics of
+``sim_bridge.physics.quadrotor`` at the physics rate (default), or a kinematic stand-in
+(``vehicle_model="kinematic"``: the reference plus a seeded, smooth tracking error within the
+controller's stated bound) fast enough for safety campaigns of hundreds of runs. Datagrams
+cross the seeded Gilbert-Elliott link of ``sim_bridge.radio.channel_sim`` (distance- and
+speed-dependent, with the scenario's loss, burst, delay and outage overrides). Everything
+random comes from one ``numpy.random.SeedSequence`` of the seed, so a run is reproducible bit
+for bit.
 
 With ``out_dir`` the run folder of docs/run-folder.md is written (one MCAP per agent and
 ``summary.json``); the summary returned is computed from in-memory data, independently of

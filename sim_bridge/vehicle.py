@@ -12,8 +12,8 @@ ephemeral port, and answers whoever talks to it. ``--mavlink`` overrides:
 * ``udpin:HOST:PORT`` / ``udpin://HOST:PORT`` / ``udp://HOST:PORT``: bind HOST:PORT and
   talk to whoever sends to it.
 
-For tests and the bench, :func:`start_vehicle` (``sim_bridge/vehicle_launcher.py``,
-re-exported here) runs the vehicle as a real subprocess in a context manager
+For tests and the bench, :func:`sim_bridge.vehicle_launcher.start_vehicle` (import it from
+there) runs the vehicle as a real subprocess in a context manager
 (``python -m sim_bridge.vehicle`` is ``giveway sim-bridge`` without the dispatcher).
 """
 
@@ -128,7 +128,8 @@ class MavlinkShell:
     speed : float
         Vehicle seconds per wall second (> 0).
     truth_to : (host, port) or None
-        Where to send true position/velocity datagrams at 50 Hz (``radio_emulator.pack_truth``).
+        Where to send true position/velocity datagrams at 50 Hz
+        (``sim_bridge.radio.emulator.pack_truth``).
     clock : callable
         Monotonic wall clock (s); the shell is the only place that reads it.
 

@@ -96,9 +96,10 @@ def start_vehicle(
         How long to wait for the vehicle to report its socket open.
     via_cli : bool
         Start through the ``giveway`` dispatcher (``python -m offboard.cli sim-bridge``)
-        instead of ``python -m sim_bridge.vehicle``. Both run :func:`add_cli` and
-        :func:`run`; the direct form does not import every other subcommand's module, so
-        a bench vehicle starts faster and does not depend on unrelated code.
+        instead of ``python -m sim_bridge.vehicle``. Both run
+        :func:`sim_bridge.vehicle.add_cli` and :func:`sim_bridge.vehicle.run`; the direct form
+        does not import every other subcommand's module, so a bench vehicle starts faster and
+        does not depend on unrelated code.
 
     Yields
     ------

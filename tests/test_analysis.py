@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import struct
 from pathlib import Path
@@ -281,7 +280,6 @@ def test_ulog_is_aligned_and_overlaid(band_run, tmp_path: Path) -> None:
 
 # ------------------------------------------------------------ a real lockstep run
 
-HAVE_LOCKSTEP = importlib.util.find_spec("sim_bridge.lockstep") is not None
 # 20 s of the relay with the kinematic vehicle keeps this under ~10 s on the shared CI box;
 # the log format and the summary code paths are those of a full run.
 SIM_DURATION_S = 20.0
@@ -289,8 +287,6 @@ SIM_DURATION_S = 20.0
 
 @pytest.fixture(scope="module")
 def sim_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
-    if not HAVE_LOCKSTEP:
-        pytest.skip("sim_bridge.lockstep (engineer E) not there yet")
     from onboard.config.scenarios import apply_overrides, load_scenario
     from sim_bridge.lockstep import run as simulate
 

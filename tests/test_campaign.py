@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 from pathlib import Path
 
@@ -12,10 +11,6 @@ import pytest
 from offboard import campaign
 from offboard.campaign import CampaignConfig, aggregate, plan_runs, read_results, run_campaign
 from onboard.config.scenarios import campaign_ranges, load_scenario
-
-HAVE_LOCKSTEP = importlib.util.find_spec("sim_bridge.lockstep") is not None
-needs_lockstep = pytest.mark.skipif(not HAVE_LOCKSTEP,
-                                    reason="sim_bridge.lockstep (engineer E) not there yet")
 
 
 def _config(scenario: str = "relay", seed: int = 5) -> CampaignConfig:
@@ -114,7 +109,6 @@ def _strip_wall(records: list[dict]) -> list[dict]:
     return out
 
 
-@needs_lockstep
 @pytest.mark.slow
 def test_same_results_whatever_the_jobs_count_and_resume(short_relay: str, tmp_path: Path):
     cfg = CampaignConfig(short_relay, 11, _fast_ranges(), **FAST)
@@ -131,7 +125,6 @@ def test_same_results_whatever_the_jobs_count_and_resume(short_relay: str, tmp_p
     assert _strip_wall(more[:2]) == _strip_wall(one)
 
 
-@needs_lockstep
 def test_cli_runs_and_aggregates(short_relay: str, tmp_path: Path, capsys) -> None:
     parser = argparse.ArgumentParser()
     campaign.add_cli(parser.add_subparsers())
@@ -144,9 +137,8 @@ def test_cli_runs_and_aggregates(short_relay: str, tmp_path: Path, capsys) -> No
     assert (tmp_path / "min_separation_hist.png").exists()
 
 
-@needs_lockstep
 def test_ray_engine_gives_the_same_results(short_relay: str, tmp_path: Path) -> None:
-    pytest.importorskip("ray", reason="ray is an optional extra, not installed here")
+    import ray  # noqa: F401 (in the test extra: a missing install fails, it is not skipped)
     cfg = CampaignConfig(short_relay, 11, _fast_ranges(), **FAST)
     local = run_campaign(cfg, 2, tmp_path / "l", progress=False)
     ray_ = run_campaign(cfg, 2, tmp_path / "r", engine="ray", jobs=2, progress=False)

@@ -11,18 +11,16 @@ import asyncio
 import socket
 
 import pytest
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+from mavsdk.asyncio.plugins.action import ActionAsync
+from mavsdk.asyncio.plugins.offboard import OffboardAsync
+from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+from mavsdk.plugins.action import ActionError
+from mavsdk.plugins.offboard import Attitude
+from mavsdk.plugins.telemetry import FlightMode
 
-mavsdk = pytest.importorskip("mavsdk")
-from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
-from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
-from mavsdk.asyncio.plugins.offboard import OffboardAsync  # noqa: E402
-from mavsdk.asyncio.plugins.telemetry import TelemetryAsync  # noqa: E402
-from mavsdk.plugins.action import ActionError  # noqa: E402
-from mavsdk.plugins.offboard import Attitude  # noqa: E402
-from mavsdk.plugins.telemetry import FlightMode  # noqa: E402
-
-from onboard.config.keys import write_psk  # noqa: E402
-from sim_bridge.vehicle_launcher import start_vehicle  # noqa: E402
+from onboard.config.keys import write_psk
+from sim_bridge.vehicle_launcher import start_vehicle
 
 pytestmark = pytest.mark.bench
 

@@ -1,12 +1,12 @@
-"""Post-flight analysis of a run folder: metrics, plots, report (``giveway analyze``).
+"""Post-flight analysis of a run folder: the metrics of ``giveway analyze``.
 
 ``analyze(run_dir)`` reads the run (``onboard.logs.flightlog.read_run``), recomputes every
 ``summary.json`` quantity from the MCAP logs alone and checks it against the summary, and
 adds what the summary does not hold: violations with their times, messages against the
 10 Hz periodic baseline, the event timeline, the delay estimate ``tau_max`` against the
 measured delays and losses, tracking error, tilt and thrust use against the limits, loop
-timing. ``write_outputs`` adds PNG figures (``offboard.analysis.plots``), a Markdown report
-(``offboard.analysis.report``) and ``metrics.json``. PX4 ULogs of the same flight are read and
+timing. ``offboard.analysis.report.write_outputs`` adds PNG figures (``offboard.analysis.plots``),
+a Markdown report and ``metrics.json``. PX4 ULogs of the same flight are read and
 aligned to the run by ``offboard.analysis.ulog``.
 
 The metric functions are pure: arrays in, numbers out. A damaged log is analysed as far as

@@ -1,18 +1,20 @@
 """MAVLink link from the companion computer to a PX4 autopilot.
 
-Three layers, from pure to I/O, in three modules; every public name of the first two is
-re-exported here, so ``from onboard import autopilot as ap`` reaches all of them:
+Three layers, from pure to I/O, in three modules of :mod:`onboard.autopilot`; import each name
+from the module that defines it:
 
 1. Pure translation at the frame boundary (:mod:`onboard.autopilot.translate`): PX4 mode
-   words, telemetry messages -> frozen ENU/FLU dataclasses, :class:`ControlOutput`-like
-   setpoints -> NED/FRD ``SET_ATTITUDE_TARGET`` fields.  No sockets, no clock.
-2. :func:`supervise` (:mod:`onboard.autopilot.supervisor`), a pure, time-explicit state machine
+   words, telemetry messages -> frozen ENU/FLU dataclasses,
+   :class:`onboard.control.controller.ControlOutput`-like setpoints -> NED/FRD
+   ``SET_ATTITUDE_TARGET`` fields.  No sockets, no clock.
+2. :func:`onboard.autopilot.supervisor.supervise`, a pure, time-explicit state machine
    that takes the vehicle from "nothing heard" through arming, setpoint pre-streaming and
    the OFFBOARD request to OFFBOARD, and detects the failsafes: autopilot heartbeat lost,
    OFFBOARD taken away by someone else (it never grabs control back), a rejected or
    unanswered mode change.
 3. :class:`AutopilotLink` (this module), the socket/serial shell: URL adapters
-   (``udp://:14540`` listen, ``udpout://host:port``, ``serial:///dev/ttyACM0:921600``),
+   (``udp://:14540`` listen, ``udpout://host:port``, ``serial:///dev/ttyACM0:921600``; parsed
+   by :func:`onboard.config.urls.parse_link_url`),
    companion source id (vehicle sysid, compid 191), non-blocking reads and writes.  It
    opens nothing in ``__init__``.
 
@@ -205,7 +207,7 @@ class AutopilotLink:
     Parameters
     ----------
     url : str
-        See :func:`parse_link_url`.
+        See :func:`onboard.config.urls.parse_link_url`.
     sysid : int
         The vehicle's MAVLink system id (1..254); the companion uses it as its own sysid
         and only listens to the autopilot (compid 1) of that system.

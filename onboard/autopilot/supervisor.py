@@ -6,7 +6,7 @@ heartbeat lost, OFFBOARD taken away by someone else (it never grabs control back
 rejected or unanswered mode change.  It reads no clock and no socket: telemetry comes in
 already parsed (:mod:`onboard.autopilot.translate`), commands go out as
 :class:`~onboard.autopilot.translate.CommandRequest` for the link shell
-(:class:`onboard.autopilot.link.AutopilotLink`, which re-exports every name here) to send.
+(:class:`onboard.autopilot.link.AutopilotLink`) to send.
 
 PX4 facts (``design/mavlink-vehicle.md``): OFFBOARD is accepted only after setpoints have
 been arriving; clients declare a link lost after ~3 s without heartbeat.

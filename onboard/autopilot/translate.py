@@ -3,7 +3,7 @@
 PX4 mode words, telemetry messages -> frozen ENU/FLU dataclasses, controller setpoints
 (ENU/FLU) -> NED/FRD ``SET_ATTITUDE_TARGET`` fields, and the COMMAND_LONG builders the
 supervisor (:mod:`onboard.autopilot.supervisor`) issues.  No sockets, no clock: the link shell is
-:class:`onboard.autopilot.link.AutopilotLink`, which re-exports every name here.
+:class:`onboard.autopilot.link.AutopilotLink`.
 
 PX4 facts used here are collected in ``design/mavlink-vehicle.md``: custom_mode is
 ``(main << 16) | (sub << 24)``; DO_SET_MODE takes the main/sub modes as small floats in

@@ -1,7 +1,7 @@
 """Scenario files: TOML -> validated, frozen :class:`Scenario` (schema: ``docs/scenarios.md``).
 
-Onboard so that the onboard process can load its scenario without importing ``offboard``
-(``offboard.scenarios`` re-exports every public name).
+Onboard so that the onboard process can load its scenario without importing ``offboard``; the
+ground side (``offboard``, ``sim_bridge.lockstep``) imports it from here too.
 
 A scenario fixes everything a run needs except the seed's randomness: the two agents'
 desired trajectories (waypoints with times, or circles for the formation), the stand-on's

@@ -3,8 +3,9 @@
 Feedforward is the exact differential-flatness map of the reference (position through snap,
 yaw through yaw acceleration) to attitude, collective thrust, body rates and angular
 accelerations (Mellinger & Kumar, ICRA 2011; the yaw rate without Mellinger's
-simplification, see /work/shared/design/quadrotor.md); it lives in :mod:`onboard.control.flatness`,
-whose :func:`flat_map` and :class:`FlatState` are re-exported here. Feedback closes
+simplification, see /work/shared/design/quadrotor.md); it lives in :mod:`onboard.control.flatness`
+(:func:`onboard.control.flatness.flat_map`, :class:`onboard.control.flatness.FlatState`).
+Feedback closes
 position/velocity with a PID on the desired acceleration (integral action, so a constant
 wind (A3) leaves no steady error) and attitude/rate with Lee's geometric law on SO(3) (Lee,
 Leok & McClamroch, CDC 2010). With ``g e3`` gravity (ENU, z up)::

@@ -13,7 +13,7 @@ and the angular accelerations by differentiating once more (snap). Pure function
 arguments; scalar Python on purpose, because :class:`onboard.control.controller.FlatnessController`
 calls :func:`_flat_map_scalar` at 250 Hz (small numpy calls cost ~1 us each).
 
-``flat_map`` and ``FlatState`` are re-exported by :mod:`onboard.control.controller`.
+:func:`flat_map` and :class:`FlatState` are defined here only; import them from this module.
 """
 
 from __future__ import annotations

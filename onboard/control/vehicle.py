@@ -1,8 +1,9 @@
 """Vehicle parameters (a vehicle is data, not code) and the X-layout rotor allocation.
 
 A quadrotor is described by a TOML file in ``onboard/data/vehicles`` (see docs/vehicle.md for
-each field). :func:`load_vehicle` reads and validates it into a frozen :class:`VehicleParams`;
-a bad file raises :class:`VehicleParamsError` naming the field and its allowed range.
+each field). :func:`onboard.config.vehicles.load_vehicle` reads and validates it into a frozen
+:class:`VehicleParams`; a bad file raises :class:`VehicleParamsError` naming the field and its
+allowed range.
 
 Rotor layout (body FLU, x forward, y left, z up), numbered as PX4's quad-X mixer::
 

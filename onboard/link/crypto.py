@@ -1,9 +1,10 @@
-"""Link cryptography of the inter-agent messages: pre-shared keys, per-direction keys, the
-anti-replay window (reliability.md, "Inter-agent authentication").
+"""Link cryptography of the inter-agent messages: per-direction keys from a pre-shared key,
+the anti-replay window (reliability.md, "Inter-agent authentication").
 
-Split from :mod:`onboard.link.messages` (which re-exports every name here) so the wire format and
-the key handling can each be read in one sitting. Pure: no clock, no socket; only
-:func:`generate_psk` reads the OS CSPRNG and the key-file functions touch the file system.
+Split from :mod:`onboard.link.messages` (which imports what it needs from here) so the wire
+format and the key handling can each be read in one sitting. Pure: no clock, no socket, no file,
+no RNG. Generating, writing and loading pre-shared key files is in :mod:`onboard.config.keys`
+(:func:`onboard.config.keys.generate_psk` reads the OS CSPRNG).
 """
 
 from __future__ import annotations

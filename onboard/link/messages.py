@@ -16,8 +16,9 @@ The stand-on agent ``P_S`` and the give-way agent ``P_G`` exchange four kinds of
 ``header (27 B, associated data) || ChaCha20-Poly1305(payload) || tag (16 B)``
 
 with a 96-bit nonce ``sender id (4 B) || counter (8 B)`` that is never reused: the counter
-starts at a value the shell supplies (:func:`counter_start_from_unix_ns` of the boot time,
-so a reboot never restarts it) and increments per datagram, retransmissions included.
+starts at a value the shell supplies (:func:`onboard.link.crypto.counter_start_from_unix_ns`
+of the boot time, so a reboot never restarts it) and increments per datagram, retransmissions
+included.
 Keys are per direction (HKDF-SHA256 from one pre-shared key), so a datagram reflected to
 its sender cannot authenticate; a 64-entry sliding window refuses duplicates but accepts
 reordering. Without a key nothing is accepted. docs/messages.md has the field tables.
@@ -42,7 +43,7 @@ import numpy as np
 from cryptography.exceptions import InvalidTag
 from cryptography.hazmat.primitives.ciphers.aead import ChaCha20Poly1305
 
-# The keys and the window are part of this module's link API (listed in __all__ below).
+# The keys and the window are defined in onboard.link.crypto; import them from there.
 from onboard.link.crypto import (
     MAX_COUNTER,
     MAX_ID,
@@ -477,8 +478,8 @@ class Codec:
     keys : LinkKeys
         Local and peer ids and the direction keys (closed keys: nothing accepted or sent).
     counter_start : int
-        First AEAD counter; see :func:`counter_start_from_unix_ns`. Never reuse a start
-        with the same key.
+        First AEAD counter; see :func:`onboard.link.crypto.counter_start_from_unix_ns`. Never
+        reuse a start with the same key.
     max_clock_offset_s : float or None
         When the agents share a time base, refuse (``stale``) datagrams whose ``t_send_s``
         differs from the receive time by more than this [s]; this also closes the replay of

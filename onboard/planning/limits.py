@@ -7,8 +7,8 @@ ball are convex, so a Bézier curve whose control points lie in them stays in th
 ``t``; ``f_z >= f_min`` (a half-space) is the sufficient check for the lower thrust bound.
 The hull is tightened by subdividing the hodograph (8 pieces) when a check fails.
 
-:func:`onboard.planning.planner.plan` verifies every candidate with these checks; the public names
-are re-exported by :mod:`onboard.planning.planner`, where most callers import them.
+:func:`onboard.planning.planner.plan` verifies every candidate with these checks; import
+:class:`Limits` and the checks from this module.
 """
 
 from __future__ import annotations

@@ -15,8 +15,8 @@ and bisect. A candidate is only ever returned after verification, so a result wi
 Segments are degree 9 (thesis Assumption 1.4), built in :mod:`onboard.trajectories.segments`; every
 candidate starts with the current derivatives at ``t0`` (C4 join with the current
 trajectory). Candidates are verified against :class:`Limits` (thesis (1.8)-(1.10)) by the
-convex-hull checks of :mod:`onboard.planning.limits`. Both modules' public names are
-re-exported here.
+convex-hull checks of :mod:`onboard.planning.limits`. Import those names from the two modules
+that define them.
 """
 
 from __future__ import annotations

@@ -6,10 +6,11 @@ it gets back a :class:`GuidanceStep`.  Adapters:
 
 * :class:`SoloGuidance` flies one desired trajectory alone (``role = "solo"``);
 * :class:`UnitGuidance` wraps the thesis' control unit ``A_S`` or ``A_G``
-  (``onboard.control_unit``), the very object the lockstep simulator steps;
+  (:class:`onboard.units.standon.StandOnUnit`, :class:`onboard.units.giveway.GiveWayUnit`),
+  the very object the lockstep simulator steps;
 * :class:`ThreadedGuidance` runs either in a worker thread, for the process shell only.
 
-Everything here is re-exported by :mod:`onboard.runtime.process`.
+The process shell (:mod:`onboard.runtime.process`) imports these from here.
 """
 
 from __future__ import annotations
@@ -84,7 +85,8 @@ class SoloGuidance:
 
 
 class UnitGuidance:
-    """The thesis' control unit ``A_S`` or ``A_G`` (``onboard.control_unit``) as guidance.
+    """The thesis' control unit ``A_S`` or ``A_G`` (``onboard.units.standon``,
+    ``onboard.units.giveway``) as guidance.
 
     The unit is the very object the lockstep simulator steps; this adapter only changes
     the shapes: our :class:`LocalState` to the unit's, received datagrams without the

@@ -9,7 +9,8 @@ simulated clock, the process shell (:class:`onboard.runtime.process.Runtime`) wi
 :mod:`onboard.runtime.process`); pre-flight (arm, OFFBOARD, take-off) happens at ``t < 0``.
 
 :class:`FlightTracker` is the :class:`Tracker` of the real vehicle: position filter plus
-flatness controller.  Everything here is re-exported by :mod:`onboard.runtime.process`.
+flatness controller.  The process shell (:mod:`onboard.runtime.process`) imports these from
+here.
 """
 
 from __future__ import annotations
@@ -183,7 +184,8 @@ class OnboardCore:
         self._last_delay: Any = None
         self.guidance_error: str | None = None  # set when the control unit raised
         # Retry spacing of the radio, 2 tau_max as in the lockstep simulator (method.md
-        # section 8), capped by control_unit.TAU_CAP_S; None until the unit estimates.
+        # section 8), capped by onboard.units.interfaces.TAU_CAP_S; None until the unit
+        # estimates.
         self.radio_spacing_s: float | None = None
 
     # -- helpers -------------------------------------------------------------------------

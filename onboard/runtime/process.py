@@ -6,7 +6,7 @@ then runs, at a fixed rate, telemetry -> filter -> control unit -> controller ->
 SET_ATTITUDE_TARGET, talking to the peer agent over the radio and writing the run
 folder (the same MCAP topics as the lockstep simulator).
 
-Split in three modules; every public name of the first two is re-exported here:
+Split in three modules (import each name from the module that defines it):
 
 * :class:`OnboardCore` (:mod:`onboard.runtime.loop`) is the loop body as a deterministic
   object over injected inputs: ``step(t, telemetry, inbox, stop_requested) -> CoreOutput``.
@@ -61,8 +61,8 @@ from onboard.runtime.loop import (
     OnboardCore,
 )
 
-# BezierCurve and Trajectory stay reachable as runtime.BezierCurve / runtime.Trajectory
-# (explicit re-exports; the tests build references that way).
+# Not used in this module; BezierCurve and Trajectory are defined in onboard.trajectories.bezier
+# and onboard.trajectories.trajectory, import them from there.
 from onboard.trajectories.bezier import BezierCurve as BezierCurve
 from onboard.trajectories.trajectory import Trajectory as Trajectory
 
@@ -420,8 +420,8 @@ class Parts:
 def load_parts(cfg: AgentConfig) -> Parts:
     """Load scenario, vehicle and keys named by ``cfg``; raise ValueError/OSError naming them.
 
-    The scenario loader is :mod:`onboard.config.scenarios` (``offboard.scenarios`` re-exports it):
-    the onboard process reads the very scenario file the ground side wrote.
+    The scenario loader is :func:`onboard.config.scenarios.load_scenario`, the one the ground
+    side uses too: the onboard process reads the very scenario file the ground side wrote.
     """
     from onboard.config.scenarios import load_scenario
     from onboard.config.vehicles import load_vehicle

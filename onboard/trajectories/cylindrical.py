@@ -6,7 +6,7 @@
 a position (:func:`phase_of`, (2.3)) and the angle between two agents
 (:func:`phase_difference_deg`, (2.4)) follow.
 
-Every name here is also importable from :mod:`onboard.trajectories.trajectory`, which re-exports it.
+It builds on :mod:`onboard.trajectories.trajectory`; import its names from this module.
 """
 
 from __future__ import annotations

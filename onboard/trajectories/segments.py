@@ -7,7 +7,7 @@ trajectory at its start; joins between planned segments are at rest in accelerat
 and snap as in (1.12) (:func:`rest_segment`), or take the full derivatives of the trajectory
 they rejoin.
 
-These names are re-exported by :mod:`onboard.planning.planner`, where most callers import them.
+:mod:`onboard.planning.planner` builds its candidates with them; import them from this module.
 """
 
 from __future__ import annotations

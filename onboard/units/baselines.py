@@ -1,7 +1,7 @@
 """Baseline give-way units behind the same interface as ``A_G`` (for comparisons):
 periodic requests, and continuous exact knowledge of the stand-on (no radio).
 
-Re-exported by :mod:`onboard.control_unit`.
+``A_G`` itself is :class:`onboard.units.giveway.GiveWayUnit`.
 """
 
 from __future__ import annotations

@@ -14,9 +14,9 @@ Chain of computations (``docs/channel.md`` has the formulas and the worked examp
     (pi_B, N_R, T) --ge_params_lcr--> GilbertElliott     (valid for f_D T <~ 0.02)
     (K, rho, J0(2 pi f_D T)) --ge_params_exact--> GilbertElliott   (any f_D T)
 
-The channel file (:class:`ChannelParams`, :func:`load_channel`) is read by
-:mod:`onboard.units.channel_params` and re-exported here. Every function here is pure: parameters
-in, numbers out; no clock, file or RNG. The attempt-count
+The channel file's dataclass :class:`ChannelParams` is in :mod:`onboard.units.channel_params`;
+the file is read by :func:`onboard.config.channels.load_channel`. Every function here is pure:
+parameters in, numbers out; no clock, file or RNG. The attempt-count
 distribution and the delay bound built on this chain are in :mod:`onboard.units.delay`.
 """
 

@@ -1,9 +1,10 @@
-"""The channel file: :class:`ChannelParams` and :func:`load_channel`.
+"""The channel file's parameters: :class:`ChannelParams` (read from a file by
+:func:`onboard.config.channels.load_channel`).
 
 One TOML file describes one radio link: link budget, fading, ARQ timing and the delay bound's
 ``epsilon`` and distance band (``docs/channel.md`` lists every field with its unit and range).
 A bad file raises :class:`ChannelParamsError` naming the field and the allowed range. The maths
-on these parameters is in :mod:`onboard.units.channel_model` (which re-exports this module's names).
+on these parameters is in :mod:`onboard.units.channel_model`.
 """
 
 from __future__ import annotations
@@ -98,7 +99,8 @@ class ChannelParams:
         Smallest relative speed used for Doppler [m/s]: scatterers and hover motion keep the
         channel from freezing when the agents are still relative to each other.
     ge_model : {"exact", "lcr"}
-        How the per-slot Gilbert-Elliott chain is computed (:func:`ge_params`).
+        How the per-slot Gilbert-Elliott chain is computed
+        (:func:`onboard.units.channel_model.ge_params`).
     slot_s : float
         Slot ``T`` [s]: the airtime of one transmission attempt, the chain's time step.
     retry_limit : int
@@ -220,7 +222,8 @@ class ChannelParams:
         return dataclasses.replace(self, **changes)
 
     def to_toml(self) -> str:
-        """The channel file text of these parameters (what :func:`load_channel` reads)."""
+        """The channel file text of these parameters (what
+        :func:`onboard.config.channels.load_channel` reads)."""
         lines = [f"format_version = {CHANNEL_FORMAT_VERSION}"]
         for f in dataclasses.fields(self):
             lines.append(f"{f.name} = {_toml_value(getattr(self, f.name))}")

@@ -22,8 +22,9 @@ loss statistics moved away from the ones used. The pure functions :func:`estimat
 :func:`observe_attempt`, :func:`observe_round_trip` on :class:`EstimatorState` are the core;
 the class only holds the state (``tests/test_delay.py`` pins the two together).
 
-The channel maths is re-exported here, so ``from onboard.units.delay import tau_max, load_channel``
-is the one import the rest of the stack needs.
+The channel maths is in :mod:`onboard.units.channel_model`, the channel file's dataclass in
+:mod:`onboard.units.channel_params` and its loader in :func:`onboard.config.channels.load_channel`;
+import each name from there.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """The give-way on a circle (formation scenario, thesis (1.3)-(1.7), method-notes section 9):
 phase-interval event times, phase correction by speed change, height change.
 
-Re-exported by :mod:`onboard.control_unit`.
+:mod:`onboard.units.build` builds it from a scenario.
 """
 
 from __future__ import annotations

@@ -1,7 +1,8 @@
 """The event-based give-way control unit ``A_G`` (method.md section 4): delay estimator D,
 prediction G, event generator E and planning unit T wired in one pure step.
 
-Re-exported by :mod:`onboard.control_unit`; the baselines are in :mod:`onboard.units.baselines`.
+The baselines are in :mod:`onboard.units.baselines`; :mod:`onboard.units.build` builds the
+units from a scenario.
 """
 
 from __future__ import annotations

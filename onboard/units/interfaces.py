@@ -1,7 +1,8 @@
 """Interfaces shared by the control units (thesis Fig. 1.5): the step's input and output,
 the planner and delay-estimator protocols, the null and channel-model delay sources.
 
-Re-exported by :mod:`onboard.control_unit`.
+The units that implement them are in :mod:`onboard.units.standon`,
+:mod:`onboard.units.giveway`, :mod:`onboard.units.baselines` and :mod:`onboard.units.formation`.
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 waypoints, and :class:`PlanningT` / :class:`CircularStandOnPlanner` over
 ``onboard.planning.planner``.
 
-Re-exported by :mod:`onboard.control_unit`.
+The planning algorithm itself is :func:`onboard.planning.planner.plan`.
 """
 
 from __future__ import annotations
@@ -66,9 +66,10 @@ SHADOW_MARGIN = 0.3
 class PlanningT:
     """The planning unit T over ``onboard.planning.planner`` (tasks + the one planning algorithm).
 
-    Implements :class:`GiveWayPlanner` and :class:`StandOnPlanner`; every result starts
-    from the current plan's full state at ``t0`` (C4 join); the slower changes keep the
-    plan's past (``splice``), the escape starts at ``t0``.
+    Implements the :mod:`onboard.units.interfaces` protocols :class:`GiveWayPlanner` and
+    :class:`StandOnPlanner`; every result starts from the current plan's full state at ``t0``
+    (C4 join); the slower changes keep the plan's past (``splice``), the escape starts at
+    ``t0``.
 
     Attributes
     ----------

@@ -1,7 +1,8 @@
 """The stand-on control unit ``A_S`` (method.md section 3): follows ``w_S,d``, replans on
 its changes, pushes and answers ``S_S`` with its reference state and remaining ``w_S``.
 
-Re-exported by :mod:`onboard.control_unit`.
+Its interfaces are in :mod:`onboard.units.interfaces`; :mod:`onboard.units.build` builds it
+from a scenario.
 """
 
 from __future__ import annotations

@@ -10,7 +10,8 @@
 It never reads a clock or a socket: the shell in ``sim_bridge/vehicle.py`` passes the
 time and moves the bytes, and tests drive it on a simulated clock. The object holds the
 state (commander, parameters, quadrotor, stream schedule); every decision is made by the
-pure functions of ``px4_modes``, ``px4_control``, ``mavlink_io`` and ``px4_telemetry``.
+pure functions of the other modules of :mod:`sim_bridge.px4`: ``modes``, ``control``,
+``mavlink_io`` and ``telemetry``.
 """
 
 from __future__ import annotations
@@ -184,7 +185,7 @@ class Px4Vehicle:
         )
 
     def build(self, name: str) -> mavlink2.MAVLink_message:
-        """Telemetry message ``name`` (a key of ``px4_telemetry.BUILDERS``) for now."""
+        """Telemetry message ``name`` (a key of ``sim_bridge.px4.telemetry.BUILDERS``) for now."""
         return BUILDERS[name](self.snapshot(), self.ctx)
 
     # --- the control loop ---------------------------------------------------------------------

@@ -1,4 +1,3 @@
 """The radio between agents on the bench and in the lockstep: the channel simulation
-(``channel_sim``)
-and the UDP radio emulator (``emulator``).
+(``channel_sim``) and the UDP radio emulator (``emulator``).
 """

@@ -29,6 +29,9 @@ CONFIG = ("config",)
 IO_MODULES = {"socket", "select", "selectors", "time", "threading", "asyncio", "subprocess",
               "signal", "multiprocessing", "concurrent", "termios", "tty", "serial",
               "pymavlink", "mavsdk", "datetime"}
+#: Randomness is injected into the core (a seeded numpy Generator), never drawn from a global
+#: or the OS there; config draws fresh keys from the OS (``secrets``), as it must.
+RANDOM_MODULES = {"random", "secrets", "uuid"}
 #: What touches the file system: allowed in config (it parses files), never in the core.
 FILE_MODULES = {"os", "pathlib", "io", "shutil", "tempfile", "tomllib", "glob"}
 
@@ -97,7 +100,7 @@ def test_onboard_imports_no_ground_or_simulation_code():
 
 @pytest.mark.parametrize("path", _files(CORE), ids=lambda p: f"{p.parent.name}/{p.name}")
 def test_core_is_pure(path):
-    assert violations(path, IO_MODULES | FILE_MODULES | FORBIDDEN, SHELL) == []
+    assert violations(path, IO_MODULES | FILE_MODULES | RANDOM_MODULES | FORBIDDEN, SHELL) == []
     assert calls_open(path) == []
 
 

@@ -61,11 +61,6 @@ from onboard.runtime.loop import (
     OnboardCore,
 )
 
-# Not used in this module; BezierCurve and Trajectory are defined in onboard.trajectories.bezier
-# and onboard.trajectories.trajectory, import them from there.
-from onboard.trajectories.bezier import BezierCurve as BezierCurve
-from onboard.trajectories.trajectory import Trajectory as Trajectory
-
 __all__ = [
     "PREFLIGHT_DEFAULT_S",
     "RunClock",

@@ -34,9 +34,6 @@ STANDON_ID, GIVEWAY_ID = 1, 2
 #: reactive cap.
 REACTIVE_FACTOR = 1.5
 
-if TYPE_CHECKING:  # a Scenario comes in as data; units never read files
-    from onboard.config.scenarios import Scenario
-
 
 def planning_limits(lim: Any, reactive_factor: float = 1.0) -> Any:
     """``onboard.planning.limits.Limits`` from a scenario agent's limits.

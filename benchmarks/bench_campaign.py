@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -28,12 +29,11 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=4)
     ap.add_argument("--jobs", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--vehicle-model", default="quadrotor")
-    ap.add_argument("--skip-ranges", nargs="*", default=[], metavar="PREFIX",
-                    help="leave out the [campaign] ranges whose field starts with PREFIX")
     args = ap.parse_args()
     scen = load_scenario(args.scenario)
-    ranges = {k: list(v) for k, v in campaign_ranges(scen).items()
-              if not any(k.startswith(p) for p in args.skip_ranges)}
+    # The scenario's own ranges, all of them: a benchmark that leaves out the ranges that fail
+    # measures a campaign nobody runs.
+    ranges = {k: list(v) for k, v in campaign_ranges(scen).items()}
     config = CampaignConfig(args.scenario, scen.seed, ranges,
                             runner_kwargs={"vehicle_model": args.vehicle_model})
     root = Path(tempfile.mkdtemp(prefix="bench_campaign_"))
@@ -63,8 +63,11 @@ def main() -> None:
     for jobs, wall, rpm, speed, per_run, failed, load in rows:
         print(f"{jobs:>4} {wall:>9.1f} {rpm:>9.2f} {speed:>9.2f} {per_run:>7.2f} {failed:>6} "
               f"{load:>5.1f}")
-    for e in sorted(errors):
-        print(f"FAILED RUNS (figures above are not throughput): {e}")
+    if errors:
+        # A rate over runs that failed is not a throughput: say so and exit non-zero.
+        for e in sorted(errors):
+            print(f"FAILED RUNS: {e}", file=sys.stderr)
+        raise SystemExit(1)
 
 
 if __name__ == "__main__":

@@ -15,9 +15,11 @@ from onboard.control.estimation import (
 )
 from onboard.trajectories.trajectory import Trajectory
 
-# Same equations in a different association order: round-off ~1e-15 relative per step;
-# 1e-10 after thousands of steps leaves room for accumulation (measured 5e-13).
-PROCEDURE_TOL = 1e-10
+# Same equations in a different association order: round-off ~1e-15 relative per step, which
+# accumulates over the 3,000 steps. Measured on this suite: passes at 1e-11, fails at 1e-12 (the
+# allclose metric, rtol = atol = tol). The tolerance is the tightest decade that passes, so a
+# change of the filter's arithmetic that loses one more digit fails here.
+PROCEDURE_TOL = 1e-11
 DT = 0.004  # 250 Hz, the controller rate
 POS_SIGMA = 0.02  # m, a motion-capture-class fix
 

@@ -35,7 +35,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from onboard.autopilot.signing import signature_ok, signing_timestamp
-from onboard.config.vehicles import load_vehicle
+from onboard.config.vehicles import DEFAULT_VEHICLE, load_vehicle
 from sim_bridge.physics.quadrotor import Quadrotor, SensorNoise
 from sim_bridge.physics.wind import ConstantWind, TurbulentWind, Wind
 from sim_bridge.px4.mavlink_io import GeoOrigin, split_frames
@@ -379,8 +379,8 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
         ),
     )
     p.add_argument("--sysid", type=int, required=True, help="MAVLink system id, 1..254")
-    p.add_argument("--vehicle", default="crazyflie",
-                   help="vehicle file: crazyflie, px4_sih_quad or a TOML path (default crazyflie)")
+    p.add_argument("--vehicle", default=DEFAULT_VEHICLE,
+                   help="vehicle file: crazyflie (default), px4_sih_quad or a TOML path")
     p.add_argument("--mavlink", default=None, metavar="URL",
                    help="udpout:HOST:PORT (default udpout:127.0.0.1:14539+SYSID), "
                         "udpin:HOST:PORT or udp://HOST:PORT")

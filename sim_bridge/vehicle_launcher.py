@@ -20,6 +20,8 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from onboard.config.vehicles import DEFAULT_VEHICLE
+
 __all__ = ["READY_PREFIX", "VehicleProcess", "default_url", "start_vehicle"]
 
 READY_PREFIX = "sim-bridge ready"  # first stdout line of a vehicle whose socket is open
@@ -73,7 +75,7 @@ def start_vehicle(
     port: int | None = None,
     *,
     url: str | None = None,
-    vehicle: str = "crazyflie",
+    vehicle: str = DEFAULT_VEHICLE,
     extra_args: Sequence[str] = (),
     ready_timeout_s: float = 20.0,
     via_cli: bool = False,

@@ -123,7 +123,7 @@ def test_fuzz_100k_malformed_datagrams_no_crash_still_answering():
         sock.bind(("127.0.0.1", 0))
         sock.settimeout(0.05)
         port = sock.getsockname()[1]
-        with start_vehicle(1, port) as v:
+        with start_vehicle(1, port, vehicle="crazyflie") as v:
             target = v.local_addr if v.local_addr[0] != "0.0.0.0" else ("127.0.0.1",
                                                                         v.local_addr[1])
             sent = 0

@@ -112,7 +112,7 @@ class Client:
 @pytest.fixture()
 def vehicle1():
     port = free_port()
-    with start_vehicle(1, port) as v:
+    with start_vehicle(1, port, vehicle="crazyflie") as v:
         client = Client(port)
         try:
             assert client.heartbeat() is not None, v.stderr_text()
@@ -265,7 +265,7 @@ def test_rotor_commands_over_the_wire_fly_in_offboard(vehicle1):
 
 def test_two_vehicles_with_distinct_sysids():
     p1, p2 = free_port(), free_port()
-    with start_vehicle(1, p1), start_vehicle(2, p2, vehicle="px4_sih_quad"):
+    with start_vehicle(1, p1, vehicle="crazyflie"), start_vehicle(2, p2, vehicle="px4_sih_quad"):
         c1, c2 = Client(p1), Client(p2)
         try:
             assert c1.heartbeat(1) is not None and c2.heartbeat(2) is not None
@@ -287,7 +287,7 @@ def test_signing_required_ignores_unsigned_commands(tmp_path):
     write_psk(key_path, key)
     port = free_port()
     args = ("--signing-key", str(key_path), "--require-signing")
-    with start_vehicle(1, port, extra_args=args):
+    with start_vehicle(1, port, extra_args=args, vehicle="crazyflie"):
         unsigned = Client(port)
         try:
             hb = unsigned.heartbeat()
@@ -309,7 +309,8 @@ def test_signing_required_ignores_unsigned_commands(tmp_path):
 
 def test_sigterm_stops_cleanly_with_a_final_statustext():
     port = free_port()
-    with start_vehicle(1, port, via_cli=True) as v:  # the real `giveway sim-bridge` entry
+    # the real `giveway sim-bridge` entry
+    with start_vehicle(1, port, via_cli=True, vehicle="crazyflie") as v:
         c = Client(port)
         try:
             assert c.heartbeat() is not None
@@ -328,7 +329,8 @@ def test_taken_port_is_a_clear_error():
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
         with pytest.raises(RuntimeError, match="cannot open udpin"):
-            with start_vehicle(1, url=f"udpin:127.0.0.1:{port}", ready_timeout_s=20.0):
+            with start_vehicle(1, url=f"udpin:127.0.0.1:{port}", ready_timeout_s=20.0,
+                               vehicle="crazyflie"):
                 pass
 
 
@@ -349,7 +351,7 @@ def test_truth_datagrams_are_in_the_shared_world_frame():
         truth_sock.settimeout(WAIT_S)
         truth_port = truth_sock.getsockname()[1]
         args = ("--truth-to", f"127.0.0.1:{truth_port}", "--spawn-enu", "10,-5")
-        with start_vehicle(3, port, extra_args=args):
+        with start_vehicle(3, port, extra_args=args, vehicle="crazyflie"):
             c = Client(port)
             try:
                 truth = unpack_truth(truth_sock.recvfrom(1024)[0])

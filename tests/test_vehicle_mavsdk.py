@@ -91,7 +91,7 @@ async def _offboard_flight(port: int) -> dict:
 
 def test_mavsdk_connects_arms_flies_offboard_attitude_and_disarms():
     port = free_port()
-    with start_vehicle(1, port) as v:
+    with start_vehicle(1, port, vehicle="crazyflie") as v:
         seen = asyncio.run(_offboard_flight(port))
         code, summary = v.stop()
     assert seen["sysid"] == 1
@@ -123,7 +123,7 @@ def test_mavsdk_commands_go_unanswered_when_signing_is_required(tmp_path):
     write_psk(key_path, bytes(range(32)))
     port = free_port()
     args = ("--signing-key", str(key_path), "--require-signing")
-    with start_vehicle(1, port, extra_args=args) as v:
+    with start_vehicle(1, port, extra_args=args, vehicle="crazyflie") as v:
         armed, error = asyncio.run(_arm_unsigned(port))
         _, summary = v.stop()
     assert not armed and "TIMEOUT" in error
@@ -153,7 +153,7 @@ async def _takeoff_and_land(port: int) -> dict:
 
 def test_mavsdk_takeoff_to_its_parameter_altitude_then_land_and_auto_disarm():
     port = free_port()
-    with start_vehicle(1, port):
+    with start_vehicle(1, port, vehicle="crazyflie"):
         seen = asyncio.run(_takeoff_and_land(port))
     assert seen["takeoff_alt"] == pytest.approx(TAKEOFF_ALT_M, abs=1e-6)
     assert seen["hold"] == FlightMode.HOLD  # PX4 goes to Hold when takeoff is done

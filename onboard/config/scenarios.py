@@ -27,6 +27,8 @@ from typing import Any
 
 import numpy as np
 
+from onboard.config.vehicles import DEFAULT_VEHICLE
+
 #: Directory that scenario names resolve to (``<repo>/scenarios/NAME.toml``).
 SCENARIO_DIR = Path(__file__).resolve().parents[2] / "scenarios"
 
@@ -389,7 +391,7 @@ def _agent(d: Mapping, role: str, kind: str, duration: float, form: Formation | 
     if role == "standon":
         allowed.add("changes")
     _no_extra(d, path, allowed)
-    vehicle = _str(d, "vehicle", path, "crazyflie")
+    vehicle = _str(d, "vehicle", path, DEFAULT_VEHICLE)
     limits = _limits(_table(d, "limits", path), f"{path}.limits")
     wp, circ = None, None
     if kind == "relay":

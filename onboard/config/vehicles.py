@@ -14,6 +14,12 @@ from onboard.control.vehicle import (
     VehicleParamsError,
 )
 
+#: The vehicle a scenario, ``giveway sim-bridge`` and the launcher fly when none is named. Still
+#: the small ``crazyflie`` class: on the bench (attitude setpoints, wall clock, a loaded 2-core
+#: host) ``px4_sih_quad`` tracked the acceptance mission to 0.18-0.24 m, beyond the 0.2-m margin
+#: of the separation argument, and a per-vehicle declared bound (issue 12) is not there yet.
+DEFAULT_VEHICLE = "crazyflie"
+
 VEHICLE_DIR = Path(__file__).resolve().parents[1] / "data" / "vehicles"
 
 

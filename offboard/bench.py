@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import ctypes
 import json
+import math
 import os
 import signal
 import socket
@@ -38,11 +39,12 @@ from typing import Any
 
 import numpy as np
 
-from onboard.config.agent import dump_agent_config
+from onboard.config.agent import LOOP_RATE_RANGE_HZ, dump_agent_config
 
 # Process start (imports, unit construction: ~5 s on a loaded 2-core machine) + connect +
 # arm + 1 s pre-stream + OFFBOARD + take-off to ~2 m (3.5 s).
 PREFLIGHT_S = 20.0
+PREFLIGHT_RANGE_S = (5.0, 600.0)  # below 5 s no vehicle is airborne by t = 0
 SHUTDOWN_GRACE_S = 8.0      # onboard lands and closes its log within this after SIGTERM
 MAVLINK_BASE_PORT = 14540   # vehicle N sends to MAVLINK_BASE_PORT + N - 1 (PX4 SITL ports)
 RADIO_BASE_PORT = 15100
@@ -166,20 +168,27 @@ def _start_xy(spec: Any, t: float = 0.0) -> np.ndarray:
     return np.asarray(path.points_m[0], dtype=float)
 
 
-def write_configs(run_dir: Path, scenario_arg: str, scenario: Any, ports: BenchPorts,
-                  epoch: float, loop_rate_hz: float, duration_s: float) -> dict[str, Path]:
-    """Agent configs, emulator config and the shared key, in ``run_dir/bench/``."""
-    from onboard.config.keys import generate_psk, write_psk
+_ROLES = (("stand_on", STAND_ON_SYSID, GIVE_WAY_SYSID, "standon", 0),
+          ("give_way", GIVE_WAY_SYSID, STAND_ON_SYSID, "giveway", 1))
+
+
+def agent_values(run_dir: Path, scenario_arg: str, scenario: Any, ports: BenchPorts,
+                 epoch: float, loop_rate_hz: float, duration_s: float
+                 ) -> dict[str, dict[str, Any]]:
+    """The two agent configs' tables (role -> table), validated as the onboard process will
+    read them (``onboard.config.agent.parse_agent_config``); nothing is written.
+
+    Raises
+    ------
+    ValueError
+        A value the onboard process would refuse (the message names the field).
+    """
+    from onboard.config.agent import ConfigError, parse_agent_config
 
     cfg_dir = run_dir / "bench"
-    cfg_dir.mkdir(parents=True, exist_ok=True)
-    key = cfg_dir / "link.psk"
-    if not key.exists():
-        write_psk(key, generate_psk())
-    paths: dict[str, Path] = {}
-    roles = (("stand_on", STAND_ON_SYSID, GIVE_WAY_SYSID, scenario.standon, 0),
-             ("give_way", GIVE_WAY_SYSID, STAND_ON_SYSID, scenario.giveway, 1))
-    for role, sysid, peer, spec, i in roles:
+    out: dict[str, dict[str, Any]] = {}
+    for role, sysid, peer, which, i in _ROLES:
+        spec = getattr(scenario, which)
         start = _start_xy(spec)
         values = {
             "role": role, "sysid": sysid, "scenario": scenario_arg, "vehicle": spec.vehicle,
@@ -189,8 +198,30 @@ def write_configs(run_dir: Path, scenario_arg: str, scenario: Any, ports: BenchP
                           "origin_enu_m": [float(start[0]), float(start[1]), 0.0]},
             "radio": {"local": f"127.0.0.1:{ports.radio[i]}",
                       "peer": f"127.0.0.1:{ports.emulator_in[i]}", "peer_sysid": peer,
-                      "key_file": str(key)},
+                      "key_file": str(cfg_dir / "link.psk")},
         }
+        try:
+            parse_agent_config(values, cfg_dir / f"{role}.toml")
+        except ConfigError as exc:
+            raise ValueError(f"{role} agent config: {exc}") from None
+        out[role] = values
+    return out
+
+
+def write_configs(run_dir: Path, scenario_arg: str, scenario: Any, ports: BenchPorts,
+                  epoch: float, loop_rate_hz: float, duration_s: float) -> dict[str, Path]:
+    """Agent configs, emulator config and the shared key, in ``run_dir/bench/``."""
+    from onboard.config.keys import generate_psk, write_psk
+
+    agents = agent_values(run_dir, scenario_arg, scenario, ports, epoch, loop_rate_hz,
+                          duration_s)
+    cfg_dir = run_dir / "bench"
+    cfg_dir.mkdir(parents=True, exist_ok=True)
+    key = cfg_dir / "link.psk"
+    if not key.exists():
+        write_psk(key, generate_psk())
+    paths: dict[str, Path] = {}
+    for role, values in agents.items():
         paths[role] = cfg_dir / f"{role}.toml"
         paths[role].write_text(dump_agent_config(values))
     emulator = {
@@ -204,7 +235,7 @@ def write_configs(run_dir: Path, scenario_arg: str, scenario: Any, ports: BenchP
         # The scenario studies force a loss rate; the emulator applies it like the lockstep.
         lines.append(f"loss_override = {{ p_loss = {float(scenario.channel.loss)!r}, "
                      f"mean_burst_len = {float(scenario.channel.burst_len_mean)!r} }}")
-    for role, sysid, _, _, i in roles:
+    for role, sysid, _, _, i in _ROLES:
         lines += ["", "[[agents]]", f'name = "{role}"', f"sysid = {sysid}",
                   f"listen_port = {ports.emulator_in[i]}",
                   f'forward_to = "127.0.0.1:{ports.radio[i]}"']
@@ -217,28 +248,58 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
               duration_s: float | None = None, loop_rate_hz: float = 100.0,
               mavlink_base_port: int = MAVLINK_BASE_PORT,
               radio_base_port: int = RADIO_BASE_PORT, preflight_s: float = PREFLIGHT_S,
-              kill: tuple[str, float] | None = None, echo: Any = print) -> dict[str, Any]:
+              kill: tuple[str, float] | None = None, echo: Any = print,
+              force: bool = False) -> dict[str, Any]:
     """Fly one bench run; return the summary written to ``summary.json``.
 
     ``kill = (role, t)`` SIGKILLs that agent's onboard process at mission time ``t`` [s]
-    (the kill test).  Raises :class:`PortTaken` before starting anything if a port is in
-    use, ``RuntimeError`` if a vehicle or the radio emulator dies.
+    (the kill test).  Raises, before starting anything or making a folder, ``ValueError``
+    for a bad argument (``RunDirTaken`` for an ``out`` holding a run without ``force``) and
+    :class:`PortTaken` if a port is in use; ``RuntimeError`` if a vehicle or the radio
+    emulator dies.
     """
+    from offboard.run_checks import claim_run_dir
     from onboard.config.scenarios import load_scenario
+    from onboard.config.vehicles import load_vehicle
 
+    # Every argument is checked before anything starts or any folder is made: a refusal
+    # after launch leaves empty run folders and processes to clean up.
     if speed != 1.0:
         raise ValueError("--speed: the onboard processes and the radio emulator run on the "
                          "wall clock, so the bench runs in real time only (speed 1)")
     scenario = load_scenario(scenario_arg)
     duration = float(duration_s if duration_s is not None else scenario.duration_s)
+    if not (math.isfinite(duration) and 0.0 < duration <= scenario.duration_s):
+        raise ValueError(f"--duration must be in (0, {scenario.duration_s:g}] s (the "
+                         f"scenario's duration_s), got {duration:g}")
+    lo, hi = LOOP_RATE_RANGE_HZ
+    if not (math.isfinite(loop_rate_hz) and lo <= loop_rate_hz <= hi):
+        raise ValueError(f"--loop-rate must be in [{lo:g}, {hi:g}] Hz, got {loop_rate_hz:g}")
+    if not (math.isfinite(preflight_s) and PREFLIGHT_RANGE_S[0] <= preflight_s
+            <= PREFLIGHT_RANGE_S[1]):
+        raise ValueError(f"--preflight must be in [{PREFLIGHT_RANGE_S[0]:g}, "
+                         f"{PREFLIGHT_RANGE_S[1]:g}] s (process start, arming and take-off "
+                         f"happen in it), got {preflight_s:g}")
+    for name, base, n in (("--mavlink-base-port", mavlink_base_port, 2),
+                          ("--radio-base-port", radio_base_port, 5)):
+        if not 1024 <= base <= 65535 - (n - 1):
+            raise ValueError(f"{name} must be in [1024, {65535 - (n - 1)}] (it and the next "
+                             f"{n - 1} ports are used), got {base}")
+    for which in ("standon", "giveway"):
+        vehicle = getattr(scenario, which).vehicle
+        try:
+            load_vehicle(vehicle)
+        except (FileNotFoundError, ValueError) as exc:
+            raise ValueError(f"{which}.vehicle {vehicle!r}: {exc}") from None
     ports = BenchPorts.from_bases(mavlink_base_port, radio_base_port)
-    check_ports_free(ports)
     run_dir = out or Path("flight_logs") / (time.strftime("%Y%m%d-%H%M%S", time.gmtime())
                                              + f"-bench-{scenario.name}")
-    run_dir = Path(run_dir).resolve()
+    run_dir = claim_run_dir(Path(run_dir), force)
+    epoch = time.time() + preflight_s
+    agent_values(run_dir, scenario_arg, scenario, ports, epoch, loop_rate_hz, duration)
+    check_ports_free(ports)
     run_dir.mkdir(parents=True, exist_ok=True)
     wall0 = time.monotonic()
-    epoch = time.time() + preflight_s
     paths = write_configs(run_dir, scenario_arg, scenario, ports, epoch, loop_rate_hz, duration)
     launcher = Launcher(run_dir / "bench")
     stopped: list[str] = []
@@ -334,11 +395,14 @@ def summarize(run_dir: Path, scenario: Any, duration_s: float, wall_s: float) ->
 
 
 def add_cli(sub: Any) -> None:
+    from offboard.run_checks import add_force_argument
+
     p = sub.add_parser("bench", help="fly a scenario on loopback: 2 sim vehicles, radio "
                        "emulator, 2 onboard processes",
                        description="Fly a scenario on loopback with the flight code: two "
                        "sim_bridge vehicles, the radio emulator and two onboard processes; "
-                       "write the run folder and print its analysis (docs/bench.md).")
+                       "write the run folder, print its analysis and the verdict of `giveway accept` "
+                       "(exit 0 PASS, 1 FAIL, 2 bad input, 3 port taken; docs/bench.md).")
     p.add_argument("scenario", nargs="?", default="relay", help="scenario name or path")
     p.add_argument("--out", type=Path, default=None, help="run folder")
     p.add_argument("--speed", type=float, default=1.0,
@@ -356,15 +420,19 @@ def add_cli(sub: Any) -> None:
                    help="onboard MAVLink ports: this (stand-on) and the next (give-way)")
     p.add_argument("--radio-base-port", type=int, default=RADIO_BASE_PORT,
                    help="first of the 5 radio/emulator ports")
+    add_force_argument(p)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from offboard.run_checks import EXIT_FAIL, print_verdict
+
     try:
         summary = run_bench(args.scenario, args.out, speed=args.speed,
                             duration_s=args.duration, loop_rate_hz=args.loop_rate,
                             mavlink_base_port=args.mavlink_base_port,
-                            radio_base_port=args.radio_base_port, preflight_s=args.preflight)
+                            radio_base_port=args.radio_base_port, preflight_s=args.preflight,
+                            force=args.force)
     except PortTaken as exc:
         print(f"giveway bench: {exc}", file=sys.stderr)
         return 3
@@ -386,9 +454,6 @@ def run(args: argparse.Namespace) -> int:
     report = write_outputs(metrics, run_dir / "analysis", plots=not args.no_plots)
     for note in metrics.notes:
         print(f"note: {note}")
-    bad = [c.name for c in metrics.checks if not c.ok]
-    if bad:
-        print(f"summary and logs disagree on: {', '.join(bad)}")
     print(f"report: {report}")
-    ok = summary.get("violations_min") == 0 and summary.get("min_separation_m") is not None
-    return 0 if ok and not bad else 1
+    # The verdict of `giveway accept RUN_DIR` (summary/log agreement is one of its items).
+    return 0 if print_verdict(run_dir) else EXIT_FAIL

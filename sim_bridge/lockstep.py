@@ -429,22 +429,41 @@ def _jsonable(d: Any) -> Any:
 
 
 def add_cli(sub: Any) -> None:
-    """``giveway sim SCENARIO --out DIR [--seed N] [--baseline periodic|ideal]``."""
+    """``giveway sim SCENARIO --out DIR [--seed N] [--baseline periodic|ideal] [--force]``."""
+    from offboard.run_checks import add_force_argument
+
     p = sub.add_parser("sim", help="lockstep simulation of one scenario",
-                       description="Run both agents, the channel and the radio in lockstep.")
+                       description="Run both agents, the channel and the radio in lockstep; "
+                       "write the run folder and judge it as `giveway accept` does (exit 0 "
+                       "on PASS, 1 on FAIL, 2 on bad input).")
     p.add_argument("scenario", help="scenario name (scenarios/NAME.toml) or path")
-    p.add_argument("--out", required=True, help="run folder to write")
+    p.add_argument("--out", required=True, type=Path, help="run folder to write (must not "
+                   "hold a run yet, unless --force)")
     p.add_argument("--seed", type=int, default=None, help="RNG seed (default: the scenario's)")
     p.add_argument("--baseline", choices=("periodic", "ideal"), default=None,
                    help="run a baseline give-way instead of the event-based one")
     p.add_argument("--vehicle-model", choices=VEHICLE_MODELS, default="quadrotor")
+    add_force_argument(p)
     p.set_defaults(func=_cli_run)
 
 
 def _cli_run(args: argparse.Namespace) -> int:
-    s = run(args.scenario, args.seed, args.out, vehicle_model=args.vehicle_model,
+    import sys
+
+    from offboard.run_checks import EXIT_FAIL, claim_run_dir, print_verdict
+
+    # Everything the user typed is checked before the run starts: one line, exit 2.
+    try:
+        if args.seed is not None and not 0 <= args.seed < 2**63:
+            raise ValueError(f"--seed must be in [0, 2^63), got {args.seed}")
+        out = claim_run_dir(args.out, args.force)
+        scen = load_scenario(args.scenario)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"giveway sim: {exc}", file=sys.stderr)
+        return 2
+    s = run(scen, args.seed, out, vehicle_model=args.vehicle_model,
             baseline=args.baseline or "event")
     keys = ("scenario", "seed", "baseline", "min_separation_m", "max_separation_m",
             "violations_min", "violations_max", "messages_total", "events", "wall_s")
     print(json.dumps({k: s[k] for k in keys}, indent=1))
-    return 0 if s["violations_min"] == 0 else 1
+    return 0 if print_verdict(out) else EXIT_FAIL

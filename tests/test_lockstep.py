@@ -99,8 +99,10 @@ def test_cli_prints_summary_and_writes_folder(tmp_path):
         [sys.executable, "-m", "offboard.cli", "sim", "relay", "--out", str(out), "--seed", "3",
          "--vehicle-model", "kinematic"], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
-    printed = json.loads(proc.stdout)
+    # The summary as JSON, then the verdict of `giveway accept` on the folder written.
+    printed, end = json.JSONDecoder().raw_decode(proc.stdout)
     assert printed["seed"] == 3 and printed["violations_min"] == 0
+    assert proc.stdout[end:].strip().splitlines()[-1] == "verdict: PASS", proc.stdout
     assert (out / "summary.json").is_file() and (out / "give_way.mcap").is_file()
 
 

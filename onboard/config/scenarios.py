@@ -540,11 +540,13 @@ def scenario_from_dict(raw: Mapping[str, Any], *, check_campaign: bool = True) -
                                      lo_open=True))
     standon = _agent(_table(d, "standon", ""), "standon", kind, duration, form)
     giveway = _agent(_table(d, "giveway", ""), "giveway", kind, duration, form)
-    # Assumption 1.2/1.3: the give-way can outrun the stand-on (reactive plans at 1.5 v_max).
-    if giveway.limits.v_max_mps < standon.limits.v_max_mps:
+    # Assumption 1.2: v_S,max < v_G,max (reactive plans at 1.5 v_max): a give-way that
+    # cannot outrun the stand-on has no escape the method can rely on.
+    if giveway.limits.v_max_mps <= standon.limits.v_max_mps:
         raise ScenarioError("giveway.limits.v_max_mps",
-                            f"must be >= standon.limits.v_max_mps="
-                            f"{standon.limits.v_max_mps}, got {giveway.limits.v_max_mps}")
+                            f"must be > standon.limits.v_max_mps="
+                            f"{standon.limits.v_max_mps} (thesis Assumption 1.2: the give-way "
+                            f"is faster), got {giveway.limits.v_max_mps}")
     wd = _table(d, "wind", "", {})
     _no_extra(wd, "wind", {"mean_mps", "gust_std_mps"})
     sn = _table(d, "sensors", "", {})
@@ -565,12 +567,108 @@ def scenario_from_dict(raw: Mapping[str, Any], *, check_campaign: bool = True) -
         campaign={},
         raw=d,
     )
+    _check_start(scen)
+    _check_channel(scen.channel)
+    _check_flyable(scen)
     table = _table(d, "campaign", "", {})
     if check_campaign:
         ranges = _campaign(table, scen)
     else:
         ranges = {k: (float(v[0]), float(v[1])) for k, v in table.items()}
     return dataclasses.replace(scen, campaign=ranges)
+
+
+def _start_positions(scen: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """Both agents' desired positions at their first instant [m, ENU]."""
+    if scen.kind == "relay":
+        return scen.standon.path.points_m[0], scen.giveway.path.points_m[0]
+    form = scen.formation
+    out = []
+    for circ in (scen.standon.circle, scen.giveway.circle):
+        ph = math.radians(circ.phase0_deg)
+        out.append(np.array([form.center_m[0] + form.radius_m * math.cos(ph),
+                             form.center_m[1] + form.radius_m * math.sin(ph), circ.z_m]))
+    return out[0], out[1]
+
+
+#: Speed [m/s] below which a waypoint path counts as starting at rest (the spawn hover).
+START_AT_REST_MPS = 1e-9
+
+
+def _check_start(scen: Scenario) -> None:
+    """The run must begin inside (1.1) and, for waypoints, at rest like the spawned vehicle."""
+    p_s, p_g = _start_positions(scen)
+    d0 = float(np.linalg.norm(np.asarray(p_s) - np.asarray(p_g)))
+    s_min = scen.separation.s_min_m
+    if d0 < s_min:
+        field = "giveway.waypoints" if scen.kind == "relay" else "giveway.circle.phase0_deg"
+        raise ScenarioError(field, f"the agents start {d0:.3f} m apart, closer than "
+                                   f"separation s_min_m = {s_min} m: (1.1) is broken at t = 0")
+    if scen.kind != "relay":
+        return
+    for role, spec in (("standon", scen.standon), ("giveway", scen.giveway)):
+        t, p = spec.path.times_s, spec.path.points_m
+        # timed_trajectory starts with the chord velocity of the first two waypoints; every
+        # vehicle spawns (and takes off) to a hover, so a moving start is a step in velocity.
+        v0 = float(np.linalg.norm(p[1] - p[0]) / (t[1] - t[0]))
+        if v0 > START_AT_REST_MPS:
+            raise ScenarioError(f"{role}.waypoints",
+                                f"the path starts in motion ({v0:.3f} m/s from t = {t[0]} s) "
+                                f"but the vehicle spawns at hover: repeat the first point "
+                                f"(a hold) before moving")
+
+
+def _check_channel(ch: ChannelSpec) -> None:
+    """The channel file exists and every override names a valid channel parameter."""
+    from onboard.config.channels import load_channel
+    from onboard.units.channel_params import ChannelParamsError
+
+    try:
+        params = load_channel(ch.file)
+    except FileNotFoundError as exc:
+        raise ScenarioError("channel.file", str(exc)) from None
+    except ChannelParamsError as exc:
+        raise ScenarioError("channel.file", f"{ch.file!r}: {exc}") from None
+    for key, value in ch.overrides.items():
+        try:
+            params.replace(**{key: value})
+        except (ChannelParamsError, TypeError, ValueError) as exc:
+            raise ScenarioError(f"channel.overrides.{key}", str(exc)) from None
+
+
+def _check_flyable(scen: Scenario) -> None:
+    """Build the desired trajectories and replay the stand-on's changes as the units will.
+
+    Without this a waypoint speed over the cap, or a change the stand-on cannot join, shows
+    only once the run has started (a traceback in ``sim``, a dead onboard process on the
+    bench, a change silently skipped).
+    """
+    if scen.kind != "relay":
+        return
+    from onboard.units.build import REACTIVE_FACTOR, planning_limits
+    from onboard.units.planning_unit import PlanningT, timed_trajectory
+
+    lim_s = planning_limits(scen.standon.limits)
+    lim_g = planning_limits(scen.giveway.limits, REACTIVE_FACTOR)
+
+    def build(path: WaypointPath, lim: Any, field: str) -> Any:
+        try:
+            return timed_trajectory(path.times_s, path.points_m, lim)
+        except ValueError as exc:
+            raise ScenarioError(field, str(exc)) from None
+
+    traj = build(scen.standon.path, lim_s, "standon.waypoints")
+    build(scen.giveway.path, lim_g, "giveway.waypoints")
+    planner = PlanningT(lim_s)
+    for i, change in enumerate(scen.standon.changes):
+        desired = build(change.path, lim_s, f"standon.changes.{i}.waypoints")
+        # The unit applies a change at the first control step at or after t_s.
+        t_apply = math.ceil(change.t_s * scen.control_hz - 1e-9) / scen.control_hz
+        joined = planner.rejoin(t_apply, traj, desired)
+        if joined is None:
+            raise ScenarioError(f"standon.changes.{i}", f"cannot be joined within the "
+                                f"stand-on's limits from its trajectory at t = {t_apply} s")
+        traj = joined
 
 
 def _campaign(d: Mapping, scen: Scenario) -> dict[str, tuple[float, float]]:

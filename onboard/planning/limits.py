@@ -135,14 +135,25 @@ def _judge(speed: float, tilt: float, f_lo: float, f_hi: float, limits: Limits,
     cap = limits.speed_cap_mps(reactive)
     reason = ""
     if speed > cap:
-        reason = f"speed bound {speed:.3f} m/s exceeds cap {cap:.3f} m/s"
+        reason = _beyond("speed bound", speed, "exceeds cap", cap, "m/s")
     elif tilt > limits.tilt_max_deg:
-        reason = f"tilt bound {tilt:.2f} deg exceeds tilt_max_deg {limits.tilt_max_deg}"
+        reason = _beyond("tilt bound", tilt, "exceeds tilt_max_deg", limits.tilt_max_deg, "deg")
     elif f_hi > limits.thrust_max_mps2:
-        reason = f"thrust bound {f_hi:.3f} m/s^2 exceeds thrust_max {limits.thrust_max_mps2}"
+        reason = _beyond("thrust bound", f_hi, "exceeds thrust_max", limits.thrust_max_mps2,
+                         "m/s^2")
     elif f_lo < limits.thrust_min_mps2:
-        reason = f"thrust bound {f_lo:.3f} m/s^2 below thrust_min {limits.thrust_min_mps2}"
+        reason = _beyond("thrust bound", f_lo, "below thrust_min", limits.thrust_min_mps2,
+                         "m/s^2")
     return LimitReport(not reason, reason or "ok", speed, tilt, f_lo, f_hi)
+
+
+def _beyond(what: str, value: float, relation: str, bound: float, unit: str) -> str:
+    """``what value relation bound (by excess)``: the excess is stated on its own because a
+    bound a hair over its limit (a waypoint speed equal to the cap, whose Bezier hull sits
+    just above it) would otherwise print as two equal numbers."""
+    digits = next((d for d in range(3, 10) if f"{value:.{d}f}" != f"{bound:.{d}f}"), 10)
+    return (f"{what} {value:.{digits}f} {unit} {relation} {bound:.{digits}f} {unit} "
+            f"(by {abs(value - bound):.2g} {unit})")
 
 
 def _hover_report(limits: Limits, reactive: bool) -> LimitReport:

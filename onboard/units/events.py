@@ -11,7 +11,8 @@ Events (the ``/events`` topic's ``type``):
 5. ``delay_update``: the distance left the band of the current channel statistics;
 
 plus ``return`` (back to ``w_G,d``), and on the stand-on ``desired_change`` (its desired
-trajectory changed and it replanned).
+trajectory changed and it replanned) or ``desired_change_refused`` (a change it could not
+join within its limits: it keeps its trajectory).
 
 **Scheduling** (:func:`schedule_next`). From the last data, ``t_k`` is the latest time at
 which (a) the give-way's planned ``w_G`` keeps ``dist_min(w_G, P_S) > s_min + e_G +
@@ -58,6 +59,9 @@ class EventType(enum.StrEnum):
     RETURN = "return"
     #: The stand-on's own desired trajectory changed and it replanned (its only event).
     DESIRED_CHANGE = "desired_change"
+    #: A change of the stand-on's desired trajectory it could not join within its limits:
+    #: it keeps its current trajectory (scenario loading refuses such a change up front).
+    DESIRED_CHANGE_REFUSED = "desired_change_refused"
 
 
 @dataclass(frozen=True, slots=True)

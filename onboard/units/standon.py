@@ -102,6 +102,9 @@ def standon_step(cfg: StandOnConfig, state: StandOnState, t: float, local: Local
         if new is not None:
             traj, changed = new, True
             events.append(Event(t, EventType.DESIRED_CHANGE, {"t_change_s": t_c}))
+        else:
+            events.append(Event(t, EventType.DESIRED_CHANGE_REFUSED,
+                                {"t_change_s": t_c, "reason": "no join within the limits"}))
         nxt += 1
     if changed and cfg.push_on_change:
         seq += 1

@@ -23,6 +23,9 @@ REPO = Path(__file__).resolve().parent.parent
 # (hover, then the start of the eastward leg) after a shortened pre-flight.
 MISSION_S = 7.0
 PREFLIGHT_S = 15.0  # process start ~8 s on a loaded CI machine + arm + OFFBOARD + take-off
+# The relay run the bench judges must reach the first swerve (14 s) and the give-way's
+# proactive change: before it the acceptance criterion's method_exercised cannot pass.
+RELAY_MISSION_S = 16.0
 
 
 def _free_base(n: int = 5) -> int:
@@ -72,6 +75,47 @@ def test_speed_other_than_one_is_refused_with_the_reason(tmp_path):
         bench.run_bench("relay", tmp_path / "run", speed=4.0)
 
 
+def _bench_cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "offboard.cli", "bench", *args],
+                          capture_output=True, text=True, cwd=REPO, timeout=timeout)
+
+
+@pytest.mark.parametrize(("args", "text"), [
+    (["--loop-rate", "300"], "--loop-rate must be in [20, 250] Hz, got 300"),
+    (["--duration", "0"], "--duration must be in (0, 60] s"),
+    (["--duration", "61"], "--duration must be in (0, 60] s"),
+    (["--preflight", "1"], "--preflight must be in [5, 600] s"),
+    (["--mavlink-base-port", "70000"], "--mavlink-base-port must be in [1024, 65534]"),
+])
+def test_bad_arguments_are_refused_before_anything_starts(tmp_path, args, text):
+    # `bench --loop-rate 300` used to start all five processes, then fail and leave an
+    # empty run folder behind.
+    run_dir = tmp_path / "run"
+    res = _bench_cli("relay", "--out", str(run_dir), *args)
+    assert res.returncode == 2, res.stdout + res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("giveway bench: "), res.stderr
+    assert text in res.stderr, res.stderr
+    assert not run_dir.exists()
+    assert res.stdout == ""  # nothing was launched, nothing announced
+
+
+def test_an_existing_run_is_never_overwritten_without_force(tmp_path):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "stand_on.mcap").write_bytes(b"a 60-s flight")
+    res = _bench_cli("relay", "--out", str(run_dir))
+    assert res.returncode == 2
+    assert "already holds a run (stand_on.mcap)" in res.stderr and "--force" in res.stderr
+    assert (run_dir / "stand_on.mcap").read_bytes() == b"a 60-s flight"
+    assert sorted(p.name for p in run_dir.iterdir()) == ["stand_on.mcap"]
+    # --force lets the same folder through the check (here the next check, a bad loop
+    # rate, stops it: still nothing is written).
+    res = _bench_cli("relay", "--out", str(run_dir), "--force", "--loop-rate", "300")
+    assert res.returncode == 2 and "--loop-rate" in res.stderr, res.stderr
+    assert (run_dir / "stand_on.mcap").read_bytes() == b"a 60-s flight"
+
+
 @pytest.mark.slow
 @pytest.mark.bench
 def test_relay_bench_run_keeps_separation_and_writes_the_run_folder(tmp_path):
@@ -83,11 +127,13 @@ def test_relay_bench_run_keeps_separation_and_writes_the_run_folder(tmp_path):
     run_dir = tmp_path / "run"
     res = subprocess.run(
         [sys.executable, "-m", "offboard.cli", "bench", "relay", "--out", str(run_dir),
-         "--duration", str(MISSION_S), "--preflight", str(PREFLIGHT_S), "--no-plots",
+         "--duration", str(RELAY_MISSION_S), "--preflight", str(PREFLIGHT_S), "--no-plots",
          "--mavlink-base-port", str(base), "--radio-base-port", str(base + 2)],
-        capture_output=True, text=True, cwd=REPO, timeout=180)
+        capture_output=True, text=True, cwd=REPO, timeout=240)
     assert res.returncode == 0, res.stdout + res.stderr
     assert "violations_min: 0" in res.stdout and "report:" in res.stdout
+    # The verdict of `giveway accept` on the same folder, printed by the bench itself.
+    assert res.stdout.strip().splitlines()[-1] == "verdict: PASS", res.stdout
     assert (run_dir / "analysis" / "report.md").exists()
     _no_children_left(run_dir, base)
     summary = json.loads((run_dir / "summary.json").read_text())
@@ -112,6 +158,31 @@ def test_relay_bench_run_keeps_separation_and_writes_the_run_folder(tmp_path):
     res = subprocess.run([sys.executable, "-m", "offboard.cli", "analyze", str(run_dir)],
                          capture_output=True, text=True, cwd=REPO, timeout=120)
     assert res.returncode == 0, res.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.bench
+def test_a_bench_run_that_breaks_the_band_fails_with_the_reason(tmp_path):
+    """The bench judges its own run: s_max 6 m with the agents starting 6.52 m apart."""
+    from test_scenario_checks import relay_with
+
+    scenario = relay_with(tmp_path, "s_max_m = 13.0", "s_max_m = 6.0", "tight.toml")
+    base = _free_base()
+    run_dir = tmp_path / "run"
+    res = subprocess.run(
+        [sys.executable, "-m", "offboard.cli", "bench", str(scenario), "--out", str(run_dir),
+         "--duration", str(MISSION_S), "--preflight", str(PREFLIGHT_S), "--no-plots",
+         "--mavlink-base-port", str(base), "--radio-base-port", str(base + 2)],
+        capture_output=True, text=True, cwd=REPO, timeout=180)
+    assert res.returncode == 1, res.stdout + res.stderr
+    verdict = res.stdout.strip().splitlines()[-1]
+    assert verdict.startswith("verdict: FAIL: ") and "s_max_kept" in verdict, res.stdout
+    assert "s_min_kept" not in verdict, verdict
+    # `giveway accept` reads the same folder the same way.
+    acc = subprocess.run([sys.executable, "-m", "offboard.cli", "accept", str(run_dir)],
+                         capture_output=True, text=True, cwd=REPO, timeout=120)
+    assert acc.returncode == 1 and "verdict: FAIL" in acc.stdout
+    _no_children_left(run_dir, base)
 
 
 @pytest.mark.slow

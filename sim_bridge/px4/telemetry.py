@@ -302,8 +302,35 @@ def autopilot_version(ctx: TelemetryContext) -> mavlink2.MAVLink_autopilot_versi
     )
 
 
+#: Characters in one STATUSTEXT's ``text`` field.
+STATUSTEXT_CHUNK = 50
+
+
 def statustext(severity: int, text: str) -> mavlink2.MAVLink_statustext_message:
-    """STATUSTEXT (text cut to the field's 50 characters, ASCII)."""
-    return _M.MAVLink_statustext_message(
-        int(severity), text.encode("ascii", "replace")[:50], 0, 0
-    )
+    """One STATUSTEXT of at most 50 ASCII characters (``id`` 0: the only chunk)."""
+    data = text.encode("ascii", "replace")
+    if len(data) > STATUSTEXT_CHUNK:
+        raise ValueError(f"statustext of {len(data)} characters: send it with "
+                         f"statustext_chunks")
+    return _M.MAVLink_statustext_message(int(severity), data, 0, 0)
+
+
+def statustext_chunks(severity: int, text: str, msg_id: int
+                      ) -> list[mavlink2.MAVLink_statustext_message]:
+    """STATUSTEXT of any length, as PX4's STATUSTEXT stream sends it.
+
+    Up to 50 characters: one message with ``id`` 0 (the MAVLink "only chunk" value).
+    Longer: 50-character chunks sharing ``msg_id`` (1..65535) with ``chunk_seq`` 0, 1, ...;
+    the receiver knows the end by a chunk shorter than 50 characters (NUL-terminated), so a
+    text of an exact multiple of 50 gets an empty last chunk.
+    """
+    data = text.encode("ascii", "replace")
+    if len(data) <= STATUSTEXT_CHUNK:
+        return [statustext(severity, text)]
+    if not 1 <= msg_id <= 0xFFFF:
+        raise ValueError(f"msg_id of a chunked STATUSTEXT must be in 1..65535, got {msg_id}")
+    parts = [data[i:i + STATUSTEXT_CHUNK] for i in range(0, len(data), STATUSTEXT_CHUNK)]
+    if len(parts[-1]) == STATUSTEXT_CHUNK:
+        parts.append(b"")
+    return [_M.MAVLink_statustext_message(int(severity), part, msg_id, seq)
+            for seq, part in enumerate(parts)]

@@ -41,6 +41,7 @@ from sim_bridge.px4.control import (
     navigator_setpoint,
     position_control,
 )
+from sim_bridge.px4.ftp import ftp_reply
 from sim_bridge.px4.mavlink_io import (
     GeoOrigin,
     attitude_setpoint_from_wire,
@@ -52,11 +53,13 @@ from sim_bridge.px4.mavlink_io import (
 from sim_bridge.px4.params import commander_config, pack_param, px4_param_store, unpack_param
 from sim_bridge.px4.telemetry import (
     BUILDERS,
+    STATUSTEXT_CHUNK,
     AttitudeTarget,
     Snapshot,
     TelemetryContext,
     autopilot_version,
     statustext,
+    statustext_chunks,
 )
 
 __all__ = ["VehicleCounters", "Px4Vehicle", "FORCE_ARM_MAGIC", "UNSIGNED_ALLOWED_MSG_IDS"]
@@ -151,6 +154,7 @@ class Px4Vehicle:
         self.target = AttitudeTarget()
         self._last_thrust = self.store["MPC_THR_HOVER"]
         self.counters = VehicleCounters()
+        self._text_id = 0  # id of the last chunked STATUSTEXT
         if noise is not None and rng is None:
             raise ValueError("noise needs an injected rng (numpy.random.Generator)")
         self.noise = noise
@@ -193,8 +197,16 @@ class Px4Vehicle:
         self.commander = tr.state
         if (tr.state.armed, tr.state.mode) != before:
             self.ctrl = ControllerState()  # a new flight phase starts without old windup
-        out.extend(statustext(t.severity, t.text) for t in tr.texts)
+        for text in tr.texts:
+            out.extend(self.texts(text.severity, text.text))
         return tr.result
+
+    def texts(self, severity: int, text: str) -> list[mavlink2.MAVLink_message]:
+        """STATUSTEXT of any length: chunks with this vehicle's next id when over 50
+        characters (PX4 numbers its long texts so a receiver can join the chunks)."""
+        if len(text) > STATUSTEXT_CHUNK:
+            self._text_id = self._text_id % 0xFFFF + 1
+        return statustext_chunks(severity, text, self._text_id)
 
     def _command(self) -> AttitudeCommand | RotorCommand:
         sp, takeoff = navigator_setpoint(self.commander, self.offboard, self.store)
@@ -371,11 +383,22 @@ class Px4Vehicle:
             self._configure()
         except ValueError as exc:
             # The param protocol answers a refused set with the unchanged value.
-            out.append(statustext(pm.Severity.WARNING, f"{d.name}: {exc}"[:50]))
+            text = str(exc) if d.name in str(exc) else f"{d.name}: {exc}"
+            out.extend(self.texts(pm.Severity.WARNING, text))
         out.insert(0, self.param_value(i))
         return out
 
     # --- commands -----------------------------------------------------------------------------
+    def _on_ftp(self, msg: _Msg, t: float) -> list[_Msg]:
+        if not self._for_us(msg):
+            self.counters.rx_not_for_us += 1
+            return []
+        reply = ftp_reply(msg.payload)
+        if reply is None:
+            return []
+        return [_M.MAVLink_file_transfer_protocol_message(
+            0, msg.get_srcSystem(), msg.get_srcComponent(), list(reply))]
+
     def _on_command(self, msg: _Msg, t: float) -> list[_Msg]:
         if not self._for_us(msg):
             self.counters.rx_not_for_us += 1
@@ -417,10 +440,7 @@ class Px4Vehicle:
             res = self._apply(pm.transition(self.commander, pm.ModeCommand(mode), t, cfg), out)
             return res, [self.build("HEARTBEAT")]
         if cmd == _M.MAV_CMD_NAV_TAKEOFF:
-            # param7 is AMSL altitude; nan means "MIS_TAKEOFF_ALT above home" (MAVSDK).
-            alt = (float(self.store["MIS_TAKEOFF_ALT"]) if not math.isfinite(p[6])
-                   else p[6] - self.ctx.origin.alt_m)
-            ev = pm.TakeoffCommand(alt)
+            ev = pm.TakeoffCommand(self._takeoff_alt_m(p[6], out))
             return self._apply(pm.transition(self.commander, ev, t, cfg), out), [
                 self.build("HEARTBEAT")
             ]
@@ -447,6 +467,23 @@ class Px4Vehicle:
             return R.ACCEPTED, []
         self.counters.unsupported_commands += 1
         return R.UNSUPPORTED, []
+
+    def _takeoff_alt_m(self, param7: float, out: list) -> float:
+        """NAV_TAKEOFF's target height above home [m], as PX4's navigator (takeoff.cpp)
+        picks it: param7 is an AMSL altitude; nan, or one below home + MIS_TAKEOFF_ALT,
+        gives MIS_TAKEOFF_ALT (with the same STATUSTEXT: MAVProxy's ``takeoff 3`` sends
+        3 m AMSL, which PX4 flies as the minimum take-off altitude, not a refusal)."""
+        min_alt = float(self.store["MIS_TAKEOFF_ALT"])
+        note = f"Using minimum takeoff altitude: {min_alt:.2f} m"
+        if not math.isfinite(param7):
+            out.extend(self.texts(pm.Severity.INFO, note))
+            return min_alt
+        alt = param7 - self.ctx.origin.alt_m
+        if alt < min_alt:
+            if alt < min_alt - 0.1:  # PX4 does not complain about less than 10 cm
+                out.extend(self.texts(pm.Severity.CRITICAL, note))
+            return min_alt
+        return alt
 
     def _requested(self, msg_id: int, param2: float) -> list:
         if msg_id == _M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
@@ -478,4 +515,5 @@ _HANDLERS = {
     "PARAM_SET": Px4Vehicle._on_param_set,
     "COMMAND_LONG": Px4Vehicle._on_command,
     "COMMAND_INT": Px4Vehicle._on_command,
+    "FILE_TRANSFER_PROTOCOL": Px4Vehicle._on_ftp,
 }

@@ -401,8 +401,9 @@ def add_cli(sub: Any) -> None:
                        "emulator, 2 onboard processes",
                        description="Fly a scenario on loopback with the flight code: two "
                        "sim_bridge vehicles, the radio emulator and two onboard processes; "
-                       "write the run folder, print its analysis and the verdict of `giveway accept` "
-                       "(exit 0 PASS, 1 FAIL, 2 bad input, 3 port taken; docs/bench.md).")
+                       "write the run folder, print its analysis and the verdict of "
+                       "`giveway accept` (exit 0 PASS, 1 FAIL, 2 bad input, 3 port taken; "
+                       "docs/bench.md).")
     p.add_argument("scenario", nargs="?", default="relay", help="scenario name or path")
     p.add_argument("--out", type=Path, default=None, help="run folder")
     p.add_argument("--speed", type=float, default=1.0,

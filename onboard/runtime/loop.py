@@ -179,6 +179,9 @@ class OnboardCore:
         self._was_saturated = False
         self._preflight: dict[str, float] = {}
         self._preflight_logged = False
+        #: Every pre-flight event ``(t, kind, details)`` in order: the shell reports from it
+        #: why a run that never reached ``t = 0`` stopped (its log has no ``/events`` yet).
+        self.preflight_events: list[tuple[float, str, dict[str, Any]]] = []
         self._events: list[LogRecord] = []
         self._last_delay: Any = None
         self.guidance_error: str | None = None  # set when the control unit raised
@@ -193,6 +196,7 @@ class OnboardCore:
             # Before the mission: keep the first time of each milestone for the preflight
             # record (the run folder starts at t = 0).
             self._preflight.setdefault(kind, round(t, 3))
+            self.preflight_events.append((t, kind, details))
         else:
             self._events.append(LogRecord("/events", t, {"type": kind, "details": details}))
 

@@ -39,7 +39,7 @@ import signal
 import socket
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -180,6 +180,8 @@ class Runtime:
             # open the sockets, so nothing queues up unread meanwhile.
             core = core_factory(clock(), cfg.radio is not None)
             link.open(time.time())
+            print(f"giveway onboard: {cfg.agent}: waiting for heartbeat on "
+                  f"{cfg.autopilot.url}", file=sys.stderr, flush=True)
             if cfg.radio is not None:
                 radio = _open_radio(cfg, clock, logger)
             return self._loop(core, clock, link, radio, logger, wake_r)
@@ -208,6 +210,7 @@ class Runtime:
         t_next_stats = math.floor(t_first) + 1.0
         boot_mono = time.monotonic()
         fds = [wake]
+        mission_started = False
         while True:
             deadline = t_first + k * period
             # Sleep until the deadline; the wake-up socket makes a signal end the wait.
@@ -216,6 +219,7 @@ class Runtime:
                 if ready:
                     _drain(wake)
             t = clock()
+            mission_started = mission_started or t >= 0.0
             tick_start = time.perf_counter()
             telemetry = link.poll(t)
             inbox = radio.poll(t) if radio is not None else []
@@ -267,16 +271,60 @@ class Runtime:
                     print(f"giveway onboard: control unit failed: {core.guidance_error}",
                           file=sys.stderr)
                     return 5
-                return _exit_code(out.phase, self._stop_signals)
+                code = _exit_code(out.phase, self._stop_signals, mission_started)
+                _report_stop(cfg.agent, core, t, code, mission_started, logger)
+                return code
             # Deadline scheduling: the next deadline is the next multiple of the period
             # after now, so an overrun skips ticks instead of bursting to catch up.
             k = max(k + 1, math.ceil((clock() - t_first) / period))
 
 
-def _exit_code(phase: Phase, signals: int) -> int:
-    if phase is Phase.DONE or signals:
+def _exit_code(phase: Phase, signals: int, mission_started: bool = True) -> int:
+    if signals:
         return 0
+    if phase is Phase.DONE:
+        # Landed before the mission began: OFFBOARD was refused, nothing was flown.
+        return 0 if mission_started else 2
     return {Phase.CONTROL_TAKEN: 3, Phase.LINK_LOST: 4}.get(phase, 2)
+
+
+#: Supervisor events that end a pre-flight early; their detail is the reason to report.
+_PREFLIGHT_ENDS = ("autopilot.failed", "autopilot.control_taken", "autopilot.link_lost",
+                   "autopilot.landing", "autopilot.done")
+
+
+def _report_stop(agent: str, core: OnboardCore, t: float, code: int, mission_started: bool,
+                 logger: Any) -> None:
+    """One line on stderr saying why the agent stopped; a pre-flight failure also goes into
+    the log as a ``preflight_failed`` event (details: phase, reason, the autopilot's last
+    STATUSTEXT, the milestones so far), since its log would otherwise be empty.
+
+    The run folder holds ``t >= 0`` (MCAP times are unsigned), so that event is stamped
+    ``t = 0`` and carries the pre-flight time of the failure in ``t_s``."""
+    if mission_started and code == 0:
+        return
+    phase, reason = core.sup.phase.value, core.sup.reason
+    said = ""
+    if not mission_started:
+        ends = [(te, kind, d) for te, kind, d in core.preflight_events if kind in _PREFLIGHT_ENDS]
+        if ends:
+            _, kind, details = ends[0]
+            phase, reason = kind.removeprefix("autopilot."), str(details.get("detail", reason))
+        texts = [d.get("text", "") for _, kind, d in core.preflight_events
+                 if kind == "autopilot.statustext"]
+        said = texts[-1] if texts else ""
+    where = "pre-flight" if not mission_started else f"t = {t:.1f} s"
+    line = f"giveway onboard: {agent}: stopped in {where}: {phase}: {reason or 'no reason given'}"
+    if said:
+        line += f" (autopilot: {said!r})"
+    print(line + f"; exit code {code}", file=sys.stderr, flush=True)
+    if not mission_started:
+        milestones: dict[str, float] = {}
+        for te, kind, _ in core.preflight_events:
+            if kind != "autopilot.statustext":
+                milestones.setdefault(kind, round(te, 3))
+        logger.event(0.0, "preflight_failed", phase=phase, reason=reason, t_s=round(t, 3),
+                     statustext=said, milestones=milestones, exit_code=code)
 
 
 def _drain(sock: socket.socket) -> None:
@@ -357,18 +405,29 @@ def add_cli(sub: Any) -> None:
                    help="override run_epoch_unix_s: UNIX time of t = 0 (the mission start)")
     p.add_argument("--check", action="store_true",
                    help="validate the config, key files, scenario and vehicle, then exit")
+    p.add_argument("--connect-timeout", type=float, default=None, metavar="S",
+                   help="give up when no autopilot heartbeat came within S seconds "
+                        f"(default {SupervisorConfig().connect_timeout_s:g}; "
+                        f"{CONNECT_TIMEOUT_RANGE_S[0]:g}..{CONNECT_TIMEOUT_RANGE_S[1]:g})")
     p.set_defaults(func=run)
 
 
+CONNECT_TIMEOUT_RANGE_S = (0.5, 600.0)
+
+
 def run(args: argparse.Namespace) -> int:
+    timeout = args.connect_timeout
+    lo, hi = CONNECT_TIMEOUT_RANGE_S
+    if timeout is not None and not (math.isfinite(timeout) and lo <= timeout <= hi):
+        print(f"giveway onboard: --connect-timeout must be in [{lo:g}, {hi:g}] s, got "
+              f"{timeout:g}", file=sys.stderr)
+        return 2
     try:
         cfg = load_agent_config(args.config)
     except ConfigError as exc:
         print(f"giveway onboard: {exc}", file=sys.stderr)
         return 2
     if args.epoch is not None:
-        from dataclasses import replace
-
         cfg = replace(cfg, run_epoch_unix_s=float(args.epoch))
     try:
         parts = load_parts(cfg)
@@ -397,7 +456,8 @@ def run(args: argparse.Namespace) -> int:
     # 1 ms instead of CPython's 5 ms switch interval bounds the jitter this adds.
     sys.setswitchinterval(0.001)
     try:
-        code = rt.run(lambda t0, _radio: build_core(cfg, parts, t0, threaded=True))
+        code = rt.run(lambda t0, _radio: build_core(cfg, parts, t0, threaded=True,
+                                                    connect_timeout_s=timeout))
     except (ValueError, OSError) as exc:  # bad wiring or a port taken: say which, no trace
         print(f"giveway onboard: {args.config}: {exc}", file=sys.stderr)
         return 2
@@ -440,9 +500,10 @@ def load_parts(cfg: AgentConfig) -> Parts:
 
 
 def build_core(cfg: AgentConfig, parts: Parts, t_start: float,
-               threaded: bool = False) -> OnboardCore:
+               threaded: bool = False, connect_timeout_s: float | None = None) -> OnboardCore:
     """Wire guidance, tracker and supervisor for ``cfg.role``; ``threaded`` runs the
-    control unit in a worker thread (:class:`ThreadedGuidance`, the process shell)."""
+    control unit in a worker thread (:class:`ThreadedGuidance`, the process shell);
+    ``connect_timeout_s`` replaces the supervisor's wait for a first heartbeat."""
     spec = parts.role_spec
     if cfg.role == "solo":
         # The stand-on's desired trajectory w_S,d, built as the lockstep builds it, flown
@@ -453,6 +514,8 @@ def build_core(cfg: AgentConfig, parts: Parts, t_start: float,
     if threaded and cfg.role != "solo":
         guidance = ThreadedGuidance(guidance, budget_s=0.5 * cfg.period_s)
     sup = SupervisorConfig(heartbeat_timeout_s=cfg.autopilot.heartbeat_timeout_s)
+    if connect_timeout_s is not None:
+        sup = replace(sup, connect_timeout_s=float(connect_timeout_s))
     params = CoreParams(supervisor=sup, origin_enu_m=cfg.autopilot.origin_enu_m,
                         duration_s=parts.duration_s)
     tracker = FlightTracker(parts.vehicle, cfg.period_s, spec.limits.tilt_max_deg)

@@ -1,0 +1,93 @@
+"""`giveway onboard` says why it stopped before the mission: a real onboard process, once with
+no autopilot on its port, once against a real sim_bridge vehicle that refuses to arm.
+
+docs/deploy.md promises a reason line (stderr, so journalctl shows it) and the details in
+the run folder's ``/events``; before this the process was silent and its log empty.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from test_runtime import _solo_config
+from test_vehicle_mavlink import _M, Client, free_port
+
+from onboard.logs.flightlog import read_agent_log
+from sim_bridge.vehicle_launcher import start_vehicle
+
+REPO = Path(__file__).resolve().parent.parent
+#: The mission starts long after every failure below: they all happen in pre-flight.
+EPOCH_AHEAD_S = 120.0
+
+
+def _onboard(tmp_path: Path, port: int, *extra: str, timeout_s: float) -> tuple:
+    cfg = _solo_config(tmp_path, port, duration_s=30.0)
+    run_dir = tmp_path / "run"
+    res = subprocess.run(
+        [sys.executable, "-m", "offboard.cli", "onboard", "--config", str(cfg), "--run-dir",
+         str(run_dir), "--epoch", repr(time.time() + EPOCH_AHEAD_S), *extra],
+        capture_output=True, text=True, cwd=REPO, timeout=timeout_s)
+    return res, run_dir / "solo.mcap"
+
+
+def _reason_lines(stderr: str) -> list[str]:
+    return [line for line in stderr.splitlines() if "stopped in pre-flight" in line]
+
+
+def _failure_event(log_path: Path) -> dict:
+    log = read_agent_log(log_path)
+    assert log.lost.complete
+    events = [r for r in log.topics["/events"] if r["type"] == "preflight_failed"]
+    assert len(events) == 1, log.topics.get("/events")
+    return events[0]
+
+
+def test_no_autopilot_on_the_port_is_reported_on_stderr_and_in_the_log(tmp_path):
+    port = free_port()
+    res, log_path = _onboard(tmp_path, port, "--connect-timeout", "2", timeout_s=90)
+    assert res.returncode == 2, res.stderr
+    assert f"waiting for heartbeat on udp://127.0.0.1:{port}" in res.stderr, res.stderr
+    lines = _reason_lines(res.stderr)
+    assert len(lines) == 1, res.stderr
+    assert "failed: no autopilot heartbeat within 2 s" in lines[0] and "exit code 2" in lines[0]
+    ev = _failure_event(log_path)
+    assert ev["t"] == 0.0 and ev["details"]["phase"] == "failed"
+    assert ev["details"]["reason"] == "no autopilot heartbeat within 2 s"
+    assert -EPOCH_AHEAD_S < ev["details"]["t_s"] < 0.0
+
+
+def test_connect_timeout_out_of_range_is_one_line(tmp_path):
+    res, _ = _onboard(tmp_path, free_port(), "--connect-timeout", "0", timeout_s=60)
+    assert res.returncode == 2
+    assert res.stderr.strip() == ("giveway onboard: --connect-timeout must be in [0.5, 600] s, "
+                                  "got 0")
+
+
+@pytest.mark.slow
+@pytest.mark.bench
+def test_a_vehicle_that_refuses_to_arm_is_reported_with_its_words(tmp_path):
+    port = free_port()
+    with start_vehicle(1, port) as vehicle:
+        # Put the vehicle in AUTO.LAND on the ground, where PX4 denies arming, then hand its
+        # MAVLink port to the onboard process.
+        client = Client(port)
+        try:
+            assert client.heartbeat() is not None, vehicle.stderr_text()
+            ack = client.command(1, _M.MAV_CMD_DO_SET_MODE,
+                                 _M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 6)
+            assert ack is not None and ack.result == _M.MAV_RESULT_ACCEPTED
+        finally:
+            client.close()
+        res, log_path = _onboard(tmp_path, port, timeout_s=120)
+    assert res.returncode == 2, res.stderr
+    lines = _reason_lines(res.stderr)
+    assert len(lines) == 1, res.stderr
+    assert "failed: not armed within" in lines[0], lines[0]
+    assert "(autopilot: 'Arming denied: not in LAND')" in lines[0], lines[0]
+    ev = _failure_event(log_path)
+    assert ev["details"]["statustext"] == "Arming denied: not in LAND"
+    assert "autopilot.arming" in ev["details"]["milestones"]

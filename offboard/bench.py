@@ -320,9 +320,10 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
                 "--spawn-enu", f"{start[0]},{start[1]}",
                 "--truth-to", f"127.0.0.1:{ports.truth}"), critical=True)
         for role in ("stand_on", "give_way"):
+            # --force only when the user forced the folder: it then holds the old logs.
             launcher.start(f"onboard_{role}", _cli(
-                "onboard", "--config", str(paths[role]), "--run-dir", str(run_dir)),
-                critical=False)
+                "onboard", "--config", str(paths[role]), "--run-dir", str(run_dir),
+                *(["--force"] if force else [])), critical=False)
         echo(f"bench: {scenario.name}, {duration:g} s mission after {preflight_s:g} s "
              f"pre-flight; run folder {run_dir}")
         _supervise(launcher, epoch, duration, kill, echo)

@@ -91,3 +91,18 @@ def test_a_vehicle_that_refuses_to_arm_is_reported_with_its_words(tmp_path):
     ev = _failure_event(log_path)
     assert ev["details"]["statustext"] == "Arming denied: not in LAND"
     assert "autopilot.arming" in ev["details"]["milestones"]
+
+
+def test_an_existing_flight_log_is_never_overwritten_without_force(tmp_path):
+    cfg = _solo_config(tmp_path, free_port(), duration_s=30.0)
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "solo.mcap").write_bytes(b"yesterday's flight")
+    res = subprocess.run([sys.executable, "-m", "offboard.cli", "onboard", "--config", str(cfg),
+                          "--run-dir", str(run_dir)], capture_output=True, text=True, cwd=REPO,
+                         timeout=60)
+    assert res.returncode == 2
+    assert res.stderr.strip().splitlines() == [
+        f"giveway onboard: {run_dir / 'solo.mcap'} exists (an earlier run); choose another "
+        f"--run-dir or pass --force to overwrite it"]
+    assert (run_dir / "solo.mcap").read_bytes() == b"yesterday's flight"

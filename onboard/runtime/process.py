@@ -405,6 +405,8 @@ def add_cli(sub: Any) -> None:
                    help="override run_epoch_unix_s: UNIX time of t = 0 (the mission start)")
     p.add_argument("--check", action="store_true",
                    help="validate the config, key files, scenario and vehicle, then exit")
+    p.add_argument("--force", action="store_true",
+                   help="write <agent>.mcap even if the run folder already holds one")
     p.add_argument("--connect-timeout", type=float, default=None, metavar="S",
                    help="give up when no autopilot heartbeat came within S seconds "
                         f"(default {SupervisorConfig().connect_timeout_s:g}; "
@@ -446,6 +448,12 @@ def run(args: argparse.Namespace) -> int:
         return 0
     run_dir = args.run_dir or (cfg.log_dir / (cfg.run_name or time.strftime(
         "%Y%m%d-%H%M%S", time.gmtime()) + f"-{parts.scenario_name}"))
+    log_path = Path(run_dir) / f"{cfg.agent}.mcap"
+    if log_path.exists() and not args.force:
+        # A flight log is never overwritten by the next start (one 60-s log was lost so).
+        print(f"giveway onboard: {log_path} exists (an earlier run); choose another "
+              f"--run-dir or pass --force to overwrite it", file=sys.stderr)
+        return 2
     sc = parts.scenario
     rt = Runtime(cfg, run_dir, metadata={
         "s_min_m": repr(float(sc.separation.s_min_m)),

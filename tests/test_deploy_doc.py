@@ -121,6 +121,7 @@ def test_key_provisioning_and_config_check_run_as_written(root):
             assert "key ok" in res.stdout
         if "--check" in cmd:
             assert "ok: role give_way" in res.stdout
+            assert "warning" not in res.stderr, res.stderr  # the example's origin is right
     assert (root / "etc/giveway/link.psk").stat().st_mode & 0o077 == 0
     assert len(ran) == sum(how == "run" for how in COMMANDS.values())
 

@@ -106,3 +106,33 @@ def test_an_existing_flight_log_is_never_overwritten_without_force(tmp_path):
         f"giveway onboard: {run_dir / 'solo.mcap'} exists (an earlier run); choose another "
         f"--run-dir or pass --force to overwrite it"]
     assert (run_dir / "solo.mcap").read_bytes() == b"yesterday's flight"
+
+
+def test_check_warns_about_an_origin_50_m_from_the_start_point(tmp_path):
+    # docs/deploy.md's give-way example, its home moved 50 m east of its start (0, 6.5).
+    import tomllib
+
+    from onboard.config import agent as agent_config
+    from onboard.config.keys import generate_psk, write_psk
+
+    doc = (REPO / "docs" / "deploy.md").read_text()
+    data = tomllib.loads(doc.split("```toml\n", 1)[1].split("```", 1)[0])
+    write_psk(tmp_path / "link.psk", generate_psk())
+    data["radio"]["key_file"] = str(tmp_path / "link.psk")
+    data["log_dir"] = str(tmp_path / "logs")
+
+    def check(origin):
+        data["autopilot"]["origin_enu_m"] = origin
+        path = tmp_path / "agent.toml"
+        path.write_text(agent_config.dump_agent_config(data))
+        return subprocess.run([sys.executable, "-m", "offboard.cli", "onboard", "--config",
+                               str(path), "--check"], capture_output=True, text=True,
+                              cwd=REPO, timeout=120)
+
+    res = check([50.0, 6.5, 0.0])
+    assert res.returncode == 0 and "ok: role give_way" in res.stdout, res.stderr
+    warning = [line for line in res.stderr.splitlines() if "warning" in line]
+    assert len(warning) == 1, res.stderr
+    assert "is 50.0 m (horizontally) from the give_way's start point (0, 6.5)" in warning[0]
+    res = check([1.0, 6.0, 0.0])
+    assert res.returncode == 0 and "warning" not in res.stderr, res.stderr

@@ -578,7 +578,7 @@ def scenario_from_dict(raw: Mapping[str, Any], *, check_campaign: bool = True) -
     return dataclasses.replace(scen, campaign=ranges)
 
 
-def _start_positions(scen: Scenario) -> tuple[np.ndarray, np.ndarray]:
+def start_positions(scen: Scenario) -> tuple[np.ndarray, np.ndarray]:
     """Both agents' desired positions at their first instant [m, ENU]."""
     if scen.kind == "relay":
         return scen.standon.path.points_m[0], scen.giveway.path.points_m[0]
@@ -597,7 +597,7 @@ START_AT_REST_MPS = 1e-9
 
 def _check_start(scen: Scenario) -> None:
     """The run must begin inside (1.1) and, for waypoints, at rest like the spawned vehicle."""
-    p_s, p_g = _start_positions(scen)
+    p_s, p_g = start_positions(scen)
     d0 = float(np.linalg.norm(np.asarray(p_s) - np.asarray(p_g)))
     s_min = scen.separation.s_min_m
     if d0 < s_min:

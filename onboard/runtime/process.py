@@ -436,6 +436,9 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, OSError) as exc:
         print(f"giveway onboard: {args.config}: {exc}", file=sys.stderr)
         return 2
+    warning = origin_warning(cfg, parts)
+    if warning is not None:
+        print(f"giveway onboard: {args.config}: warning: {warning}", file=sys.stderr)
     if args.check:
         try:
             build_core(cfg, parts, 0.0)  # pure: builds the units and the controller too
@@ -472,6 +475,32 @@ def run(args: argparse.Namespace) -> int:
     print(f"giveway onboard: {cfg.agent}: finished with code {code}; log in {run_dir}",
           file=sys.stderr)
     return code
+
+
+#: Horizontal distance [m] between ``origin_enu_m`` and the agent's scenario start point
+#: above which the config is probably wrong: the vehicles are placed at their start points
+#: (docs/deploy.md), so the two differ by the placement error only.
+ORIGIN_WARN_M = 2.0
+
+
+def origin_warning(cfg: AgentConfig, parts: Parts) -> str | None:
+    """Why ``cfg.autopilot.origin_enu_m`` looks wrong for its scenario, or ``None``.
+
+    PX4 puts the local origin at the vehicle's home, where it stands before take-off; the
+    config says where that is in the scenario frame. Far from the agent's start point, the
+    take-off would fly there first, or the two agents would not share one frame."""
+    from onboard.config.scenarios import start_positions
+
+    p_s, p_g = start_positions(parts.scenario)
+    start = np.asarray(p_g if cfg.role == "give_way" else p_s, dtype=float)
+    origin = np.asarray(cfg.autopilot.origin_enu_m, dtype=float)
+    offset = float(np.hypot(*(origin[:2] - start[:2])))
+    if offset <= ORIGIN_WARN_M:
+        return None
+    return (f"autopilot.origin_enu_m {origin.tolist()} is {offset:.1f} m (horizontally) "
+            f"from the {cfg.role}'s start point ({start[0]:g}, {start[1]:g}) in scenario "
+            f"{parts.scenario_name}: place the vehicle at its start point and write that "
+            f"point here (more than {ORIGIN_WARN_M:g} m apart looks like a wrong origin)")
 
 
 @dataclass(frozen=True, slots=True)

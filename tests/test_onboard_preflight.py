@@ -136,3 +136,37 @@ def test_check_warns_about_an_origin_50_m_from_the_start_point(tmp_path):
     assert "is 50.0 m (horizontally) from the give_way's start point (0, 6.5)" in warning[0]
     res = check([1.0, 6.0, 0.0])
     assert res.returncode == 0 and "warning" not in res.stderr, res.stderr
+
+
+def test_control_taken_before_the_mission_is_one_line_and_an_event(tmp_path, capsys):
+    # A ground station switches the vehicle to AUTO.LOITER while the agent is in OFFBOARD
+    # taking off (t < 0): the core hands off; the shell's report is what the process prints
+    # and logs.
+    from pymavlink.dialects.v20 import common as mavlink
+    from test_runtime import WireHarness, _solo_core
+
+    from onboard.autopilot.supervisor import Phase
+    from onboard.logs.flightlog import RunLogger
+    from onboard.runtime.process import _exit_code, _report_stop
+    from sim_bridge.px4.vehicle import Px4Vehicle
+
+    core, params = _solo_core(t_start=-20.0, duration_s=8.0)
+    vehicle = Px4Vehicle(1, params)
+    harness = WireHarness(core, vehicle)
+    harness.run(-12.0)
+    assert core.sup.phase is Phase.OFFBOARD
+    gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    cmd = mavlink.MAVLink_command_long_message(1, 1, 176, 0, 1, 4, 3, 0, 0, 0, 0)
+    vehicle.receive(mavlink.MAVLink(None).parse_buffer(cmd.pack(gcs))[0], -12.0 - harness.t0)
+    out = harness.run(-6.0)
+    assert out.phase is Phase.CONTROL_TAKEN and harness.t < 0.0
+    code = _exit_code(out.phase, 0, mission_started=False)
+    logger = RunLogger(tmp_path, "solo")
+    _report_stop("solo", core, harness.t, code, False, logger)
+    logger.close()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(
+        "giveway onboard: solo: stopped in pre-flight: control_taken: mode changed to "), err
+    assert err[0].endswith("; exit code 3"), err
+    ev = _failure_event(tmp_path / "solo.mcap")
+    assert ev["details"]["phase"] == "control_taken" and ev["details"]["exit_code"] == 3

@@ -32,7 +32,11 @@ def _ssd() -> StandOnData:
 
 
 def _codecs() -> tuple[Codec, Codec]:
-    return (Codec(LinkKeys.from_psk(PSK, 1, 2)), Codec(LinkKeys.from_psk(PSK, 2, 1)))
+    tx = Codec(LinkKeys.from_psk(PSK, 1, 2), session_id=1)
+    rx = Codec(LinkKeys.from_psk(PSK, 2, 1), session_id=2)
+    tx.trust_peer_session(2)
+    rx.trust_peer_session(1)
+    return tx, rx
 
 
 def test_encode_authenticate(benchmark):

@@ -168,14 +168,12 @@ def _start_xy(spec: Any, t: float = 0.0) -> np.ndarray:
 
 def write_configs(run_dir: Path, scenario_arg: str, scenario: Any, ports: BenchPorts,
                   epoch: float, loop_rate_hz: float, duration_s: float) -> dict[str, Path]:
-    """Agent configs, emulator config and the shared key, in ``run_dir/bench/``."""
-    from onboard.config.keys import generate_psk, write_psk
-
+    """Agent configs, emulator config and the run's keys, in ``run_dir/bench/``: the
+    inter-agent PSK and one MAVLink signing key per vehicle (:func:`write_run_keys`)."""
     cfg_dir = run_dir / "bench"
     cfg_dir.mkdir(parents=True, exist_ok=True)
-    key = cfg_dir / "link.psk"
-    if not key.exists():
-        write_psk(key, generate_psk())
+    keys = write_run_keys(cfg_dir)
+    key = keys["psk"]
     paths: dict[str, Path] = {}
     roles = (("stand_on", STAND_ON_SYSID, GIVE_WAY_SYSID, scenario.standon, 0),
              ("give_way", GIVE_WAY_SYSID, STAND_ON_SYSID, scenario.giveway, 1))
@@ -186,7 +184,8 @@ def write_configs(run_dir: Path, scenario_arg: str, scenario: Any, ports: BenchP
             "loop_rate_hz": float(loop_rate_hz), "log_dir": str(run_dir),
             "run_epoch_unix_s": float(epoch), "duration_s": float(duration_s),
             "autopilot": {"url": f"udp://127.0.0.1:{ports.mavlink[i]}",
-                          "origin_enu_m": [float(start[0]), float(start[1]), 0.0]},
+                          "origin_enu_m": [float(start[0]), float(start[1]), 0.0],
+                          "signing_key_file": str(keys[role])},
             "radio": {"local": f"127.0.0.1:{ports.radio[i]}",
                       "peer": f"127.0.0.1:{ports.emulator_in[i]}", "peer_sysid": peer,
                       "key_file": str(key)},
@@ -208,9 +207,38 @@ def write_configs(run_dir: Path, scenario_arg: str, scenario: Any, ports: BenchP
         lines += ["", "[[agents]]", f'name = "{role}"', f"sysid = {sysid}",
                   f"listen_port = {ports.emulator_in[i]}",
                   f'forward_to = "127.0.0.1:{ports.radio[i]}"']
+    paths.update({f"mavlink_{r}": keys[r] for r in ("stand_on", "give_way")})
     paths["emulator"] = cfg_dir / "emulator.toml"
     paths["emulator"].write_text("\n".join(lines) + "\n")
     return paths
+
+
+def write_run_keys(cfg_dir: Path) -> dict[str, Path]:
+    """Fresh keys of one bench run (mode 0600; kept if already there): ``psk`` for the
+    radio, ``stand_on`` / ``give_way`` the MAVLink 2 signing keys of each vehicle link, so
+    the bench flies signed as a fleet does (docs/deploy.md, section 4)."""
+    from onboard.config.keys import generate_psk, write_psk
+
+    paths = {"psk": cfg_dir / "link.psk", "stand_on": cfg_dir / "mavlink_stand_on.key",
+             "give_way": cfg_dir / "mavlink_give_way.key"}
+    for path in paths.values():
+        if not path.exists():
+            write_psk(path, generate_psk())
+    return paths
+
+
+def vehicle_argv(sysid: int, spec: Any, ports: BenchPorts, i: int,
+                 signing_key: Path) -> list[str]:
+    """``giveway sim-bridge`` of one bench vehicle: signed (unsigned commands ignored, as
+    PX4 with signing) and with docs/deploy.md's PX4 parameters."""
+    from sim_bridge.px4.params import DEPLOY_PARAMS
+
+    start = _start_xy(spec)
+    params = [a for name, value in DEPLOY_PARAMS for a in ("--param", f"{name}={value:g}")]
+    return _cli("sim-bridge", "--sysid", str(sysid), "--vehicle", spec.vehicle,
+                "--mavlink", f"udpout:127.0.0.1:{ports.mavlink[i]}",
+                "--spawn-enu", f"{start[0]},{start[1]}", "--truth-to", f"127.0.0.1:{ports.truth}",
+                "--signing-key", str(signing_key), "--require-signing", *params)
 
 
 def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
@@ -252,12 +280,8 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
                                           "--config", str(paths["emulator"])], critical=True)
         for role, sysid, spec, i in (("stand_on", STAND_ON_SYSID, scenario.standon, 0),
                                      ("give_way", GIVE_WAY_SYSID, scenario.giveway, 1)):
-            start = _start_xy(spec)
-            launcher.start(f"vehicle_{role}", _cli(
-                "sim-bridge", "--sysid", str(sysid), "--vehicle", spec.vehicle,
-                "--mavlink", f"udpout:127.0.0.1:{ports.mavlink[i]}",
-                "--spawn-enu", f"{start[0]},{start[1]}",
-                "--truth-to", f"127.0.0.1:{ports.truth}"), critical=True)
+            launcher.start(f"vehicle_{role}", vehicle_argv(
+                sysid, spec, ports, i, paths[f"mavlink_{role}"]), critical=True)
         for role in ("stand_on", "give_way"):
             launcher.start(f"onboard_{role}", _cli(
                 "onboard", "--config", str(paths[role]), "--run-dir", str(run_dir)),

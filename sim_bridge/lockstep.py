@@ -287,11 +287,16 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
     from onboard.link.messages import Codec
 
     spacing = RADIO_SPACING_MIN_S
+    # One process holds both agents, so each knows the other's session (its id, which
+    # is fixed: no draw from the seeded streams) and no handshake runs.
     radios = {
-        a: RadioCore(Codec(LinkKeys.from_psk(SIM_PSK, ids[a], ids[peer[a]])),
+        a: RadioCore(Codec(LinkKeys.from_psk(SIM_PSK, ids[a], ids[peer[a]]),
+                           session_id=ids[a]),
                      RetryPolicy(spacing_s=spacing, max_attempts=4),
                      rng=r, on_packet=on_packet(a))
         for a, r in (("stand_on", rng_radio_s), ("give_way", rng_radio_g))}
+    for a in AGENTS:
+        radios[a].codec.trust_peer_session(ids[peer[a]])
 
     dt = 1.0 / scen.control_hz
     spacing_every = max(int(scen.control_hz), 1)  # refresh the retry spacing once a second

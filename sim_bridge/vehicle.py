@@ -340,6 +340,17 @@ def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
     return values
 
 
+def _param(text: str) -> tuple[str, float]:
+    name, eq, value = text.partition("=")
+    try:
+        number = float(value)
+    except ValueError:
+        number = math.nan
+    if not eq or not name.strip() or not math.isfinite(number):
+        raise argparse.ArgumentTypeError(f"--param: expected NAME=NUMBER, got {text!r}")
+    return name.strip(), number
+
+
 def _host_port(text: str) -> tuple[str, int]:
     host, _, port = text.rpartition(":")
     if not host or not port.isdigit() or not 1 <= int(port) <= 65535:
@@ -393,6 +404,8 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
                    help="32-byte MAVLink 2 signing key file (64 hex digits, mode 0600)")
     p.add_argument("--require-signing", action="store_true",
                    help="ignore unsigned messages except HEARTBEAT/RADIO_STATUS/ADSB/COLLISION")
+    p.add_argument("--param", action="append", default=[], type=_param, metavar="NAME=VALUE",
+                   help="set a PX4 parameter before flight (repeatable), e.g. COM_OF_LOSS_T=0.5")
     p.add_argument("--truth-to", default=None, type=_host_port, metavar="HOST:PORT",
                    help="send true position/velocity at 50 Hz (radio emulator's truth datagrams)")
     p.add_argument("--speed", type=float, default=1.0,
@@ -440,6 +453,11 @@ def run(args: argparse.Namespace) -> int:
                              unix_time_at_boot_s=time.time(),
                              quadrotor=Quadrotor(params, wind=wind), noise=noise,
                              rng=np.random.default_rng([args.seed, args.sysid]))
+        for name, value in args.param:
+            try:
+                vehicle.set_param(name, value)
+            except KeyError as exc:
+                raise ValueError(f"--param {name}: {exc.args[0]}") from None
         shell = MavlinkShell(vehicle, link, key, args.require_signing, args.speed, args.truth_to)
     except (ValueError, OSError, argparse.ArgumentTypeError) as exc:
         print(f"giveway sim-bridge: {exc}", file=sys.stderr)

@@ -371,7 +371,7 @@ def _poll_until(link, predicate, timeout=2.0):
 
 def test_link_talks_to_a_real_mavlink_endpoint_with_companion_ids():
     port = _free_udp_port()
-    link = AutopilotLink(f"udp://127.0.0.1:{port}", sysid=1)
+    link = AutopilotLink(f"udp://127.0.0.1:{port}", sysid=1, insecure=True)
     link.open(time.time())
     peer = Px4Endpoint(port)
     foreign = Px4Endpoint(port, sysid=7)
@@ -384,9 +384,11 @@ def test_link_talks_to_a_real_mavlink_endpoint_with_companion_ids():
         assert len(hbs) == 1 and hbs[0].offboard and hbs[0].armed  # sysid 7 ignored
         pos = [g for g in got if isinstance(g, LocalPosition)]
         np.testing.assert_allclose(pos[0].p_enu_m, [2.0, 1.0, 3.0])
-        assert link.counters.foreign_in == 1
+        # the foreign system is dropped: as foreign before the link is pinned, unparsed
+        # (another address) once our autopilot's first frame pinned it
+        assert link.counters.foreign_in + link.counters.unpinned_in == 1
         # Garbage and foreign systems from other addresses must not redirect the replies:
-        # they go to where our autopilot's last valid frame came from.
+        # they go to where our autopilot's first valid frame came from.
         foreign.sock.sendto(b"\xfd garbage", peer.dest)
         foreign.send(foreign.mav.heartbeat_encode(2, 12, 129, POSCTL, 4))
         _poll_until(link, lambda g: False, timeout=0.2)
@@ -475,7 +477,7 @@ def test_bad_urls_are_rejected_with_the_reason(url):
 
 def test_link_opens_nothing_in_init():
     port = _free_udp_port()
-    AutopilotLink(f"udp://127.0.0.1:{port}", sysid=1)
+    AutopilotLink(f"udp://127.0.0.1:{port}", sysid=1, insecure=True)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", port))  # would fail with EADDRINUSE if __init__ had bound it
 
@@ -488,7 +490,7 @@ def test_fuzzed_datagrams_never_crash_the_link():
     heartbeat after each batch must still get through (the parser is not wedged)."""
     rng = np.random.default_rng(20261213)
     port = _free_udp_port()
-    link = AutopilotLink(f"udp://127.0.0.1:{port}", sysid=1)
+    link = AutopilotLink(f"udp://127.0.0.1:{port}", sysid=1, insecure=True)
     link.open(time.time())
     peer = Px4Endpoint(port)
     valid = [peer.mav.heartbeat_encode(2, 12, 129, OFFBOARD, 4).pack(peer.mav),
@@ -569,6 +571,6 @@ def test_taken_port_is_reported_with_the_address():
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-        link = AutopilotLink(f"udp://127.0.0.1:{port}", sysid=1)
+        link = AutopilotLink(f"udp://127.0.0.1:{port}", sysid=1, insecure=True)
         with pytest.raises(OSError, match=f"127.0.0.1:{port}"):
             link.open(time.time())

@@ -17,8 +17,7 @@ from onboard.link.crypto import (
     REPLAY_WINDOW,
     LinkKeys,
     ReplayWindow,
-    counter_start_from_unix_ns,
-    derive_direction_key,
+    derive_session_key,
 )
 from onboard.link.messages import (
     FLOAT32_REL_ERROR,
@@ -45,10 +44,17 @@ F32_REL = 4 * FLOAT32_REL_ERROR
 F32_TINY = float(np.finfo(np.float32).tiny)
 
 
-def pair(counter_start: int = 0, **kw) -> tuple[Codec, Codec]:
-    """Codecs of the stand-on and give-way agents sharing PSK."""
-    return (Codec(LinkKeys.from_psk(PSK, SO, GW), counter_start=counter_start, **kw),
-            Codec(LinkKeys.from_psk(PSK, GW, SO), **kw))
+SO_SESSION, GW_SESSION = 0x1111, 0x2222
+
+
+def pair(**kw) -> tuple[Codec, Codec]:
+    """Codecs of the stand-on and give-way agents sharing PSK, each trusting the other's
+    session (the handshake has its own tests in test_link_sessions.py)."""
+    tx = Codec(LinkKeys.from_psk(PSK, SO, GW), session_id=SO_SESSION, **kw)
+    rx = Codec(LinkKeys.from_psk(PSK, GW, SO), session_id=GW_SESSION, **kw)
+    tx.trust_peer_session(GW_SESSION)
+    rx.trust_peer_session(SO_SESSION)
+    return tx, rx
 
 
 def degree9_segments(rng: np.random.Generator, n: int, t0: float = 100.0,
@@ -120,8 +126,8 @@ def test_position_state_is_float64_exact_and_joins_stay_equal():
 def test_stand_on_data_with_five_degree9_segments_fits_one_datagram():
     tx, _ = pair()
     data = tx.encode(stand_on_data(np.random.default_rng(3)))
-    # 27 header + 54 state + 5 * (17 + 120) segments + 16 tag
-    assert len(data) == HEADER_BYTES + 54 + 5 * 137 + 16 == 782
+    # 35 header + 54 state + 5 * (17 + 120) segments + 16 tag
+    assert len(data) == HEADER_BYTES + 54 + 5 * 137 + 16 == 790
 
 
 def test_oversized_message_is_refused_at_encode():
@@ -165,7 +171,7 @@ def test_message_arrays_are_copies_and_read_only():
 
 
 def test_forged_with_another_key_is_rejected_and_counted():
-    forger = Codec(LinkKeys.from_psk(bytes(range(2, 34)), SO, GW))
+    forger = Codec(LinkKeys.from_psk(bytes(range(2, 34)), SO, GW), session_id=SO_SESSION)
     _, rx = pair()
     res = rx.decode(forger.encode(Heartbeat(SO, 1, 0.0)), 0.0)
     assert res.error is DecodeError.AUTH_FAILED and res.msg is None
@@ -176,7 +182,7 @@ def test_forged_high_counter_does_not_advance_the_window():
     tx, rx = pair()
     good = tx.encode(Heartbeat(SO, 1, 0.0))
     forged = bytearray(good)
-    struct.pack_into("<Q", forged, 11, 2**60)  # counter field of the header
+    struct.pack_into("<Q", forged, 19, 2**60)  # counter field of the header
     assert rx.decode(bytes(forged), 0.0).error is DecodeError.AUTH_FAILED
     assert rx.decode(good, 0.0).ok  # a window moved by the forgery would call this a replay
 
@@ -201,9 +207,10 @@ def test_reflected_datagram_fails_at_its_sender():
     assert tx.accepted == 0
 
 
-def test_direction_keys_differ_and_depend_on_both_ids():
-    keys = {derive_direction_key(PSK, a, b) for a, b in [(1, 2), (2, 1), (1, 3), (3, 1)]}
-    assert len(keys) == 4
+def test_session_keys_depend_on_ids_direction_session_and_mission():
+    keys = {derive_session_key(PSK, m, a, b, s) for a, b in [(1, 2), (2, 1), (1, 3), (3, 1)]
+            for s in (1, 2) for m in ("", "relay@1765630000")}
+    assert len(keys) == 16
 
 
 def test_truncated_datagrams_are_rejected():
@@ -243,7 +250,7 @@ def test_bad_version_and_type_are_typed():
     tx, rx = pair()
     data = bytearray(tx.encode(Heartbeat(SO, 1, 0.0)))
     v = bytearray(data)
-    v[0] = 2
+    v[0] = 1  # the previous wire version (no session id) is refused, not misparsed
     assert rx.decode(bytes(v), 0.0).error is DecodeError.BAD_VERSION
     k = bytearray(data)
     k[1] = 200
@@ -251,7 +258,7 @@ def test_bad_version_and_type_are_typed():
 
 
 def test_unknown_source_is_rejected():
-    third = Codec(LinkKeys.from_psk(PSK, 3, GW))
+    third = Codec(LinkKeys.from_psk(PSK, 3, GW), session_id=3)
     _, rx = pair()
     assert rx.decode(third.encode(Heartbeat(3, 1, 0.0)), 0.0).error is DecodeError.UNKNOWN_SOURCE
 
@@ -280,22 +287,12 @@ def test_stale_datagrams_are_refused_when_clocks_are_shared():
     assert rx.decode(tx.encode(Heartbeat(SO, 2, 10.0)), 10.6).error is DecodeError.STALE
 
 
-def test_counter_continues_after_a_reboot_from_the_boot_time():
-    psk_keys = LinkKeys.from_psk(PSK, SO, GW)
-    _, rx = pair()
-    boot1 = Codec(psk_keys, counter_start=counter_start_from_unix_ns(1_700_000_000_000_000_000))
-    for i in range(3):
-        assert rx.decode(boot1.encode(Heartbeat(SO, i, 0.0)), 0.0).ok
-    boot2 = Codec(psk_keys, counter_start=counter_start_from_unix_ns(1_700_000_000_500_000_000))
-    assert rx.decode(boot2.encode(Heartbeat(SO, 0, 0.0)), 0.0).ok
-
-
 # ------------------------------------------------------------------- fail closed
 
 
 def test_codec_without_key_accepts_and_sends_nothing():
     tx, _ = pair()
-    closed = Codec(LinkKeys.closed(GW, SO))
+    closed = Codec(LinkKeys.closed(GW, SO), session_id=GW_SESSION)
     res = closed.decode(tx.encode(Heartbeat(SO, 1, 0.0)), 0.0)
     assert res.error is DecodeError.NO_KEY and closed.accepted == 0
     with pytest.raises(NoKeyError):
@@ -305,8 +302,8 @@ def test_codec_without_key_accepts_and_sends_nothing():
 def test_all_zero_key_is_refused():
     with pytest.raises(ValueError, match="all zero"):
         LinkKeys.from_psk(bytes(32), SO, GW)
-    with pytest.raises(ValueError, match="not all zero"):
-        LinkKeys(SO, GW, bytes(32), bytes(32))
+    with pytest.raises(ValueError, match="all zero"):
+        LinkKeys(SO, GW, bytes(32))
 
 
 def test_equal_ids_are_refused():
@@ -316,7 +313,7 @@ def test_equal_ids_are_refused():
 
 def test_key_repr_hides_key_bytes():
     text = repr(LinkKeys.from_psk(PSK, SO, GW))
-    assert "tx_key" not in text and PSK.hex() not in text
+    assert "psk=" not in text and PSK.hex() not in text
 
 
 def test_wrong_sender_id_is_refused_at_encode():

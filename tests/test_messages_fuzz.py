@@ -83,10 +83,18 @@ def mutate(rng: np.random.Generator, data: bytes, others: list[bytes]) -> bytes:
     return bytes(b)
 
 
+def codecs() -> tuple[Codec, Codec]:
+    """Sender and receiver that trust each other's session (ids as session ids)."""
+    tx = Codec(LinkKeys.from_psk(PSK, SO, GW), session_id=SO)
+    rx = Codec(LinkKeys.from_psk(PSK, GW, SO), session_id=GW)
+    tx.trust_peer_session(GW)
+    rx.trust_peer_session(SO)
+    return tx, rx
+
+
 def test_mutated_datagrams_never_raise_and_never_pass():
     rng = np.random.default_rng(2024)
-    tx = Codec(LinkKeys.from_psk(PSK, SO, GW))
-    rx = Codec(LinkKeys.from_psk(PSK, GW, SO))
+    tx, rx = codecs()
     originals = [tx.encode(m, ack_requested=bool(i % 2)) for i, m in enumerate(seeds(rng) * 4)]
     valid = set(originals)
     accepted_forgeries = 0
@@ -126,8 +134,7 @@ def random_payload(rng: np.random.Generator, valid_payloads: list[bytes]) -> byt
 
 def test_authenticated_random_payloads_never_raise():
     rng = np.random.default_rng(7)
-    tx = Codec(LinkKeys.from_psk(PSK, SO, GW))
-    rx = Codec(LinkKeys.from_psk(PSK, GW, SO))
+    tx, rx = codecs()
     msgs = seeds(rng)
     valid_payloads = [encode_payload(m) for m in msgs]
     outcomes: Counter[str] = Counter()
@@ -156,6 +163,7 @@ def test_authenticated_random_payloads_never_raise():
 @settings(max_examples=3000, deadline=None)
 @given(st.binary(max_size=1600), st.floats(allow_nan=True, allow_infinity=True))
 def test_arbitrary_bytes_any_time(data, now_s):
-    rx = Codec(LinkKeys.from_psk(PSK, GW, SO), max_clock_offset_s=1.0)
+    rx = Codec(LinkKeys.from_psk(PSK, GW, SO), session_id=GW, max_clock_offset_s=1.0)
+    rx.trust_peer_session(SO)
     res = rx.decode(data, now_s)
     assert not res.ok and res.error is not DecodeError.INTERNAL

@@ -29,9 +29,17 @@ BUDGET = 15
 def cores(policy: RetryPolicy | None = None, seed: int = 0, records: list | None = None):
     rng = np.random.default_rng(seed)
     cb = records.append if records is not None else None
-    a = RadioCore(Codec(LinkKeys.from_psk(PSK, SO, GW)), policy, rng, cb)
-    b = RadioCore(Codec(LinkKeys.from_psk(PSK, GW, SO)), policy, rng)
+    a = RadioCore(trusting_codec(SO, GW), policy, rng, cb)
+    b = RadioCore(trusting_codec(GW, SO), policy, rng)
     return a, b
+
+
+def trusting_codec(local: int, peer: int) -> Codec:
+    """A codec whose session is its id and which trusts the peer's (no handshake: that has
+    its own tests in test_link_sessions.py)."""
+    codec = Codec(LinkKeys.from_psk(PSK, local, peer), session_id=local)
+    codec.trust_peer_session(peer)
+    return codec
 
 
 def ssd(seq: int, t: float = 0.0) -> StandOnData:
@@ -224,9 +232,9 @@ def test_advised_spacing_follows_tau_max_and_coherence():
 def udp_pair(policy: RetryPolicy, peer_of_a=None, peer_of_b=None):
     """Two radios on ephemeral loopback ports; peers default to each other."""
     clock = time.monotonic
-    a = UdpRadio(("127.0.0.1", 0), ("127.0.0.1", 9), Codec(LinkKeys.from_psk(PSK, SO, GW)),
+    a = UdpRadio(("127.0.0.1", 0), ("127.0.0.1", 9), trusting_codec(SO, GW),
                  clock, np.random.default_rng(1), policy)
-    b = UdpRadio(("127.0.0.1", 0), ("127.0.0.1", 9), Codec(LinkKeys.from_psk(PSK, GW, SO)),
+    b = UdpRadio(("127.0.0.1", 0), ("127.0.0.1", 9), trusting_codec(GW, SO),
                  clock, np.random.default_rng(2), policy)
     a.peer_addr = peer_of_a or b.local_addr
     b.peer_addr = peer_of_b or a.local_addr

@@ -396,9 +396,13 @@ def test_udp_radios_through_a_half_loss_emulator_deliver_within_budget():
     link = GilbertElliottLink(params, np.random.default_rng(4), include_computation_delay=False,
                               override=LossOverride(0.5, 2.0, replace=True))
     policy = RetryPolicy(spacing_s=0.02, max_attempts=budget, max_pending=64, supersede=False)
-    so = UdpRadio(("127.0.0.1", 0), ("127.0.0.1", 9), Codec(LinkKeys.from_psk(psk, 1, 2)),
+    # Each trusts the other's session (id as session id): the handshake is not under test.
+    codecs = [Codec(LinkKeys.from_psk(psk, a, b), session_id=a) for a, b in ((1, 2), (2, 1))]
+    codecs[0].trust_peer_session(2)
+    codecs[1].trust_peer_session(1)
+    so = UdpRadio(("127.0.0.1", 0), ("127.0.0.1", 9), codecs[0],
                   rng=np.random.default_rng(1), policy=policy)
-    gw = UdpRadio(("127.0.0.1", 0), ("127.0.0.1", 9), Codec(LinkKeys.from_psk(psk, 2, 1)),
+    gw = UdpRadio(("127.0.0.1", 0), ("127.0.0.1", 9), codecs[1],
                   rng=np.random.default_rng(2), policy=policy)
     cfg = EmulatorConfig(agents=(AgentPort("stand_on", 1, 0, so.local_addr),
                                  AgentPort("give_way", 2, 0, gw.local_addr)), truth_port=0)

@@ -40,7 +40,7 @@ def test_example_configs_load(name):
 
 
 BASE = {"role": "give_way", "sysid": 2, "scenario": "relay",
-        "autopilot": {"url": "udp://:14541"},
+        "autopilot": {"url": "udp://:14541", "insecure": True},
         "radio": {"local": "127.0.0.1:15002", "peer": "127.0.0.1:15001", "peer_sysid": 1,
                   "key_file": "k.psk"}}
 
@@ -345,7 +345,7 @@ def _give_way_config(tmp_path, port, radio_port, peer_port, duration_s):
     path.write_text(cfgmod.dump_agent_config({
         "role": "give_way", "sysid": 2, "scenario": "relay", "vehicle": "crazyflie",
         "loop_rate_hz": 100, "log_dir": str(tmp_path / "logs"), "duration_s": duration_s,
-        "autopilot": {"url": f"udp://127.0.0.1:{port}"},
+        "autopilot": {"url": f"udp://127.0.0.1:{port}", "insecure": True},
         "radio": {"local": f"127.0.0.1:{radio_port}", "peer": f"127.0.0.1:{peer_port}",
                   "peer_sysid": 1, "key_file": str(key)}}))
     return path
@@ -388,7 +388,7 @@ def test_garbage_datagrams_at_the_onboard_process_do_not_crash_it(tmp_path, proc
                  mav.local_position_ned_encode(1, 50.0, 50.0, -50.0, 0, 0, 0).pack(foreign),
                  mav.command_ack_encode(176, 2, 0, 0, 2, 191).pack(foreign)]
     # Sealed under a key the agent does not have: valid framing, wrong authentication.
-    forger = Codec(LinkKeys.from_psk(bytes(32 * [7]), 1, 2))
+    forger = Codec(LinkKeys.from_psk(bytes(32 * [7]), 1, 2), session_id=1)
     radio_valid = [forger.encode(Heartbeat(sender_id=1, seq=k, t_send_s=1.0))
                    for k in range(4)]
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:

@@ -184,6 +184,7 @@ class LinkCounters:
     frames_in: int = 0
     malformed_in: int = 0
     foreign_in: int = 0
+    unpinned_in: int = 0
     frames_out: int = 0
     extra: dict = field(default_factory=dict)
 
@@ -212,17 +213,31 @@ class AutopilotLink:
     signing_key : bytes, optional
         32-byte MAVLink 2 signing key: outgoing frames are signed (PX4 with signing
         enabled ignores unsigned commands) and incoming frames must carry a valid signature
-        (checked by :class:`onboard.autopilot.signing.VerifyFirstMAVLink`).
+        (checked by :class:`onboard.autopilot.signing.VerifyFirstMAVLink`). Required on a
+        network (udp) link unless ``insecure``.
+    insecure : bool
+        Allow a network link without signing (PX4 SITL): anyone who can reach the port can
+        then fake telemetry until the link pins the first sender.
+
+    The first frame of the autopilot (our sysid, compid 1) that authenticates pins the
+    link: from then on only datagrams from that address are read, and replies go there.
+    Serial links need no key: the wire has one peer (docs/deploy.md, section 2).
 
     Nothing is opened in ``__init__``; call :meth:`open`.
     """
 
-    def __init__(self, url: str, sysid: int, signing_key: bytes | None = None) -> None:
+    def __init__(self, url: str, sysid: int, signing_key: bytes | None = None, *,
+                 insecure: bool = False) -> None:
         if not 1 <= sysid <= 254:
             raise ValueError(f"sysid must be in 1..254, got {sysid}")
         if signing_key is not None and len(signing_key) != 32:
             raise ValueError(f"signing_key must be 32 bytes, got {len(signing_key)}")
         self.url = parse_link_url(url)
+        if self.url.kind != "serial" and signing_key is None and not insecure:
+            raise ValueError(f"autopilot link {url}: a network link needs a MAVLink 2 "
+                             f"signing key (or insecure=True)")
+        self.pinned_source: object = None
+        self._pinned = False
         self.sysid = sysid
         self._signing_key = signing_key
         self._sink = _Sink()
@@ -263,6 +278,11 @@ class AutopilotLink:
             raise RuntimeError("AutopilotLink.open() has not been called")
         out: list[Telemetry] = []
         for chunk, source in self._transport.read(self.max_chunks_per_poll):
+            if self._pinned and source != self.pinned_source:
+                # Not the autopilot's address: dropped unparsed (a spoofer on another port
+                # can neither feed telemetry nor redirect our setpoints).
+                self.counters.unpinned_in += 1
+                continue
             ours = False
             for msg in self._decode(chunk):
                 if msg.get_srcSystem() != self.sysid or msg.get_srcComponent() != AUTOPILOT_COMPID:
@@ -275,7 +295,9 @@ class AutopilotLink:
                 item = parse_message(msg, t)
                 if item is not None:
                     out.append(item)
-            if ours:
+            if ours and not self._pinned:
+                self._pinned = True
+                self.pinned_source = source
                 self._transport.reply_to(source)
         return out
 

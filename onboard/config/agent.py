@@ -16,13 +16,18 @@ flight uses the same format, so what was benched is what flies.  Example
     [autopilot]
     url = "udp://:14541"         # udp://[host]:port | udpout://host:port | serial:///dev/X:BAUD
     origin_enu_m = [0, 0, 0]     # the autopilot's local origin in the scenario frame [m, ENU]
-    signing_key_file = ""        # optional 32-byte MAVLink 2 signing key (hex or raw)
+    signing_key_file = ""        # 32-byte MAVLink 2 signing key (giveway keygen), mode 0600;
+                                 # required on udp links unless insecure = true
+    insecure = false             # true: allow an unsigned udp link (warned and logged)
 
     [radio]
     local = "0.0.0.0:15002"      # where this agent receives inter-agent packets
     peer = "10.0.0.1:15001"      # where the other agent receives them
     peer_sysid = 1               # the other agent's id (its MAVLink sysid)
     key_file = "/etc/giveway/link.psk"
+    mission_id = ""              # bound into the session keys; empty: scenario name, plus
+                                 # "@run_epoch_unix_s" when that is set
+    max_clock_offset_s = 0.0     # > 0: refuse datagrams whose send time is further off [s]
 
 Paths are resolved relative to the config file's folder.  Every error names the field
 and the allowed values.
@@ -44,8 +49,9 @@ ROLES = ("stand_on", "give_way", "solo")
 LOOP_RATE_RANGE_HZ = (20.0, 250.0)  # PX4 needs >= 2 Hz; >= 20 Hz is the design floor
 _KNOWN_TOP = {"role", "sysid", "agent", "scenario", "vehicle", "loop_rate_hz", "log_dir",
               "run_name", "run_epoch_unix_s", "autopilot", "radio", "duration_s"}
-_KNOWN_AUTOPILOT = {"url", "origin_enu_m", "signing_key_file", "heartbeat_timeout_s"}
-_KNOWN_RADIO = {"local", "peer", "peer_sysid", "key_file"}
+_KNOWN_AUTOPILOT = {"url", "origin_enu_m", "signing_key_file", "heartbeat_timeout_s",
+                    "insecure"}
+_KNOWN_RADIO = {"local", "peer", "peer_sysid", "key_file", "mission_id", "max_clock_offset_s"}
 
 
 class ConfigError(ValueError):
@@ -65,16 +71,21 @@ class AutopilotSection:
     origin_enu_m: np.ndarray
     signing_key_file: Path | None
     heartbeat_timeout_s: float
+    insecure: bool = False
 
 
 @dataclass(frozen=True, slots=True)
 class RadioSection:
-    """``[radio]``: UDP addresses (host, port) of this agent and its peer, peer id, key."""
+    """``[radio]``: UDP addresses (host, port) of this agent and its peer, peer id, key,
+    mission id (``""``: :meth:`AgentConfig.mission_id` derives it) and the clock-offset
+    bound (``None``: off)."""
 
     local: tuple[str, int]
     peer: tuple[str, int]
     peer_sysid: int
     key_file: Path
+    mission_id: str = ""
+    max_clock_offset_s: float | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -98,6 +109,14 @@ class AgentConfig:
     @property
     def period_s(self) -> float:
         return 1.0 / self.loop_rate_hz
+
+    @property
+    def mission_id(self) -> str:
+        """The mission the inter-agent session keys are bound to: ``radio.mission_id``, else
+        the scenario, with ``@run_epoch_unix_s`` when both agents are given one (the bench)."""
+        if self.radio is not None and self.radio.mission_id:
+            return self.radio.mission_id
+        return self.scenario + (f"@{self.run_epoch_unix_s!r}" if self.run_epoch_unix_s else "")
 
 
 def parse_host_port(text: Any, field: str) -> tuple[str, int]:
@@ -190,10 +209,17 @@ def parse_agent_config(data: dict, path: Path) -> AgentConfig:
     if not (math.isfinite(hb_timeout) and 0.5 <= hb_timeout <= 30.0):
         raise ConfigError(f"autopilot.heartbeat_timeout_s must be in [0.5, 30] s, "
                           f"got {hb_timeout}")
+    insecure = _take(ap_table, "insecure", bool, "autopilot.insecure", False)
+    if parse_link_url(url).kind != "serial" and not key_text and not insecure:
+        # A network link reaches whoever can send to the port: unsigned, any host could
+        # command the vehicle or fake its telemetry (a serial line has one peer: the wire).
+        raise ConfigError(f"autopilot.signing_key_file is required on the network link "
+                          f"{url!r} (make one with giveway keygen), or set "
+                          f"autopilot.insecure = true to fly it unsigned")
     autopilot = AutopilotSection(
         url=url, origin_enu_m=np.array(origin, dtype=float),
         signing_key_file=_path(base, key_text) if key_text else None,
-        heartbeat_timeout_s=hb_timeout)
+        heartbeat_timeout_s=hb_timeout, insecure=insecure)
     autopilot.origin_enu_m.setflags(write=False)
 
     radio = None
@@ -207,11 +233,21 @@ def parse_agent_config(data: dict, path: Path) -> AgentConfig:
         if not 1 <= peer_sysid <= 254 or peer_sysid == sysid:
             raise ConfigError(f"radio.peer_sysid must be in 1..254 and differ from sysid "
                               f"{sysid}, got {peer_sysid}")
+        mission_id = _take(radio_table, "mission_id", str, "radio.mission_id", "")
+        if len(mission_id) > 255:
+            raise ConfigError(f"radio.mission_id must have at most 255 characters, "
+                              f"got {len(mission_id)}")
+        offset = float(_take(radio_table, "max_clock_offset_s", (int, float),
+                             "radio.max_clock_offset_s", 0.0))
+        if not (math.isfinite(offset) and 0.0 <= offset <= 3600.0):
+            raise ConfigError(f"radio.max_clock_offset_s must be in [0, 3600] s "
+                              f"(0: no check), got {offset}")
         radio = RadioSection(
             local=parse_host_port(_take(radio_table, "local", str, "radio.local"), "radio.local"),
             peer=parse_host_port(_take(radio_table, "peer", str, "radio.peer"), "radio.peer"),
             peer_sysid=peer_sysid,
-            key_file=_path(base, _take(radio_table, "key_file", str, "radio.key_file")))
+            key_file=_path(base, _take(radio_table, "key_file", str, "radio.key_file")),
+            mission_id=mission_id, max_clock_offset_s=offset or None)
     return AgentConfig(path=path, role=role, agent=agent, sysid=sysid, scenario=scenario,
                        vehicle=vehicle, loop_rate_hz=rate, log_dir=log_dir, run_name=run_name,
                        run_epoch_unix_s=epoch,

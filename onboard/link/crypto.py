@@ -1,13 +1,14 @@
-"""Link cryptography of the inter-agent messages: pre-shared keys, per-direction keys, the
+"""Link cryptography of the inter-agent messages: pre-shared keys, per-session keys, the
 anti-replay window (reliability.md, "Inter-agent authentication").
 
-Split from :mod:`onboard.link.messages` (which re-exports every name here) so the wire format and
-the key handling can each be read in one sitting. Pure: no clock, no socket; only
-:func:`generate_psk` reads the OS CSPRNG and the key-file functions touch the file system.
+Split from :mod:`onboard.link.messages` so the wire format and the key handling can each be
+read in one sitting. Pure: no clock, no socket, no randomness (session ids and challenges
+are drawn by the shell and passed in).
 """
 
 from __future__ import annotations
 
+import hashlib
 import struct
 from dataclasses import dataclass, field
 from typing import Any
@@ -20,9 +21,10 @@ KEY_BYTES = 32
 REPLAY_WINDOW = 64
 MAX_ID = 0xFFFF
 MAX_COUNTER = 0xFFFFFFFFFFFFFFFF
-_HKDF_SALT = b"giveway inter-agent link v1"
-
-
+_HKDF_SALT = b"giveway inter-agent link v2"
+MAX_SESSION = 0xFFFFFFFFFFFFFFFF
+"""Session ids are 64-bit, never 0 (0 stands for \"none\" in a Hello)."""
+MAX_MISSION_ID = 255
 
 
 def check_int(name: str, value: Any, lo: int, hi: int) -> int:
@@ -69,23 +71,32 @@ class ReplayWindow:
 # ------------------------------------------------------------------------------ keys
 
 
-def derive_direction_key(psk: bytes, src_id: int, dst_id: int) -> bytes:
-    """HKDF-SHA256 key for datagrams from ``src_id`` to ``dst_id`` (32 bytes)."""
-    info = b"direction" + struct.pack(">HH", src_id, dst_id)
+def derive_session_key(psk: bytes, mission_id: str, src_id: int, dst_id: int,
+                       session_id: int) -> bytes:
+    """HKDF-SHA256 key of the datagrams ``src_id`` sends to ``dst_id`` in its boot session
+    ``session_id`` of mission ``mission_id`` (32 bytes).
+
+    Binding the key to the session makes every boot's nonces fresh whatever its clock
+    says; binding it to the mission makes a recording of another mission fail the tag.
+    """
+    info = (b"session" + struct.pack(">HHQ", src_id, dst_id, session_id)
+            + hashlib.sha256(mission_id.encode("utf-8")).digest())
     return HKDF(algorithm=hashes.SHA256(), length=KEY_BYTES, salt=_HKDF_SALT, info=info).derive(psk)
 
 
 @dataclass(frozen=True, slots=True)
 class LinkKeys:
-    """The two direction keys of one agent; ``None`` keys mean the link is closed.
+    """The pre-shared key of one agent towards its peer, bound to a mission.
 
-    Build with :meth:`from_psk` (or :meth:`closed`); ``repr`` never shows key bytes.
+    ``psk = None`` means the link is closed. Build with :meth:`from_psk` (or
+    :meth:`closed`); ``repr`` never shows key bytes. Session keys come from
+    :meth:`tx_key` / :meth:`rx_key`.
     """
 
     local_id: int
     peer_id: int
-    tx_key: bytes | None = field(default=None, repr=False)
-    rx_key: bytes | None = field(default=None, repr=False)
+    psk: bytes | None = field(default=None, repr=False)
+    mission_id: str = ""
 
     def __post_init__(self) -> None:
         check_int("local_id", self.local_id, 0, MAX_ID)
@@ -93,21 +104,21 @@ class LinkKeys:
         if self.local_id == self.peer_id:
             # Equal ids would give both directions the same key and reopen reflection.
             raise ValueError(f"local_id and peer_id must differ, both are {self.local_id}")
-        for name in ("tx_key", "rx_key"):
-            key = getattr(self, name)
-            if key is not None and (len(key) != KEY_BYTES or not any(key)):
-                raise ValueError(f"{name} must be {KEY_BYTES} bytes and not all zero")
+        if self.psk is not None:
+            if not isinstance(self.psk, bytes | bytearray) or len(self.psk) != KEY_BYTES:
+                raise ValueError(f"pre-shared key must be {KEY_BYTES} bytes")
+            if not any(self.psk):
+                raise ValueError("pre-shared key is all zero: refused (fail closed)")
+            object.__setattr__(self, "psk", bytes(self.psk))
+        if not isinstance(self.mission_id, str) or len(self.mission_id) > MAX_MISSION_ID:
+            raise ValueError(f"mission_id must be a string of at most {MAX_MISSION_ID} "
+                             f"characters, got {self.mission_id!r}")
 
     @classmethod
-    def from_psk(cls, psk: bytes, local_id: int, peer_id: int) -> LinkKeys:
-        """Direction keys from the pre-shared key; an all-zero key is refused (ValueError)."""
-        if not isinstance(psk, bytes | bytearray) or len(psk) != KEY_BYTES:
-            raise ValueError(f"pre-shared key must be {KEY_BYTES} bytes")
-        if not any(psk):
-            raise ValueError("pre-shared key is all zero: refused (fail closed)")
-        psk = bytes(psk)
-        return cls(local_id, peer_id, derive_direction_key(psk, local_id, peer_id),
-                   derive_direction_key(psk, peer_id, local_id))
+    def from_psk(cls, psk: bytes, local_id: int, peer_id: int,
+                 mission_id: str = "") -> LinkKeys:
+        """Keys from the pre-shared key; an all-zero key is refused (ValueError)."""
+        return cls(local_id, peer_id, psk, mission_id)
 
     @classmethod
     def closed(cls, local_id: int, peer_id: int) -> LinkKeys:
@@ -116,22 +127,18 @@ class LinkKeys:
 
     @property
     def is_open(self) -> bool:
-        return self.tx_key is not None and self.rx_key is not None
+        return self.psk is not None
 
+    def tx_key(self, session_id: int) -> bytes:
+        """Key of this agent's datagrams in its own session ``session_id``."""
+        return self._key(self.local_id, self.peer_id, session_id)
 
+    def rx_key(self, session_id: int) -> bytes:
+        """Key of the peer's datagrams in the peer's session ``session_id``."""
+        return self._key(self.peer_id, self.local_id, session_id)
 
-
-
-
-
-
-
-
-def counter_start_from_unix_ns(unix_time_ns: int) -> int:
-    """Initial AEAD counter for a boot at ``unix_time_ns`` (e.g. ``time.time_ns()``).
-
-    Counting on from the boot time in nanoseconds never reuses a nonce across reboots as
-    long as the wall clock does not step back and fewer than 1e9 datagrams are sent per
-    second; the receiver's window sees the jump as a forward slide.
-    """
-    return check_int("unix_time_ns", unix_time_ns, 0, MAX_COUNTER // 2)
+    def _key(self, src: int, dst: int, session_id: int) -> bytes:
+        if self.psk is None:
+            raise ValueError("closed link keys have no session keys")
+        check_int("session_id", session_id, 1, MAX_SESSION)
+        return derive_session_key(self.psk, self.mission_id, src, dst, session_id)

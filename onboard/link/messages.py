@@ -34,7 +34,7 @@ import enum
 import math
 import struct
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from itertools import pairwise
 from typing import TYPE_CHECKING, Any
 
@@ -42,10 +42,10 @@ import numpy as np
 from cryptography.exceptions import InvalidTag
 from cryptography.hazmat.primitives.ciphers.aead import ChaCha20Poly1305
 
-# The keys and the window are part of this module's link API (listed in __all__ below).
 from onboard.link.crypto import (
     MAX_COUNTER,
     MAX_ID,
+    MAX_SESSION,
     LinkKeys,
     ReplayWindow,
 )
@@ -58,7 +58,9 @@ __all__ = [
     "DecodeResult",
     "FLOAT32_REL_ERROR",
     "HEADER_BYTES",
+    "Degraded",
     "Heartbeat",
+    "Hello",
     "MAX_ATTEMPT",
     "MAX_DATAGRAM_BYTES",
     "MAX_DEGREE",
@@ -81,7 +83,7 @@ __all__ = [
 if TYPE_CHECKING:  # only for annotations; see StandOnData.trajectory for the runtime import
     from onboard.trajectories.trajectory import Trajectory
 
-WIRE_VERSION = 1
+WIRE_VERSION = 2
 """Wire format version; a receiver refuses any other (``bad_version``)."""
 
 TAG_BYTES = 16
@@ -96,7 +98,8 @@ FLOAT32_REL_ERROR = 2.0**-24
 """Relative rounding error of a float32 field (half an ulp): positions sent relative to
 ``p_m`` are exact to ``|x - p_m| * 2**-24`` (60 um at 1 km)."""
 
-_HEADER = struct.Struct("<BBBHHIQd")  # version, kind, flags, src, dst, seq, counter, t_send_s
+# version, kind, flags, src, dst, session, seq, counter, t_send_s
+_HEADER = struct.Struct("<BBBHHQIQd")
 HEADER_BYTES = _HEADER.size
 MIN_DATAGRAM_BYTES = HEADER_BYTES + TAG_BYTES
 _NONCE = struct.Struct(">IQ")  # sender id (4 B) || counter (8 B), the reliability.md nonce
@@ -107,6 +110,8 @@ _SSD_HEAD = struct.Struct("<IB3d3f3fB")  # reply_to, flags, p_m, v_mps, a_mps2, 
 _SEG_HEAD = struct.Struct("<ddB")  # t0_s, t1_s, degree
 _ACK = struct.Struct("<BIQ")  # acked kind, acked seq, acked counter
 _HEARTBEAT = struct.Struct("<H")  # status bits
+_HELLO = struct.Struct("<QQQ")  # challenge, to_session, echo
+_DEGRADED = struct.Struct("<H")  # reason
 _F32_MAX = float(np.finfo(np.float32).max)
 
 
@@ -117,6 +122,8 @@ class MessageKind(enum.IntEnum):
     REQUEST = 2
     ACK = 3
     HEARTBEAT = 4
+    HELLO = 5
+    DEGRADED = 6
 
 
 class DecodeError(enum.Enum):
@@ -132,6 +139,9 @@ class DecodeError(enum.Enum):
     REPLAY = "replay"
     AUTH_FAILED = "auth_failed"
     STALE = "stale"
+    UNVERIFIED_SESSION = "unverified_session"
+    """Authentic, but of a peer session no handshake has confirmed yet (a reboot of the
+    peer, or a recording of an earlier boot): held back, answered with a challenge."""
     MALFORMED_PAYLOAD = "malformed_payload"
     INTERNAL = "internal_error"
     """A bug in the decoder (or input that is not bytes): counted apart so it cannot hide
@@ -368,7 +378,53 @@ class Heartbeat:
         _set(self, "status", _check_int("status", self.status, 0, 0xFFFF))
 
 
-Message = StandOnData | Request | Ack | Heartbeat
+@dataclass(frozen=True, slots=True, eq=False)
+class Hello:
+    """Session handshake (docs/messages.md, "Sessions"); handled by the codec itself.
+
+    Attributes
+    ----------
+    challenge : int
+        Fresh random challenge (1..2**64-1) for the peer session ``to_session``; 0: none.
+    to_session : int
+        The peer session being challenged (0: none, a plain announcement).
+    echo : int
+        The challenge the peer put to the sender's session, answered (0: none).
+    """
+
+    sender_id: int
+    seq: int
+    t_send_s: float
+    challenge: int = 0
+    to_session: int = 0
+    echo: int = 0
+
+    kind = MessageKind.HELLO
+
+    def __post_init__(self) -> None:
+        _check_common(self)
+        for name in ("challenge", "to_session", "echo"):
+            _set(self, name, _check_int(name, getattr(self, name), 0, MAX_COUNTER))
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Degraded:
+    """The sender gave up control (``reason``: its onboard exit code); from now on its peer
+    treats the link as a blackout."""
+
+    sender_id: int
+    seq: int
+    t_send_s: float
+    reason: int = 0
+
+    kind = MessageKind.DEGRADED
+
+    def __post_init__(self) -> None:
+        _check_common(self)
+        _set(self, "reason", _check_int("reason", self.reason, 0, 0xFFFF))
+
+
+Message = StandOnData | Request | Ack | Heartbeat | Hello | Degraded
 
 
 # --------------------------------------------------------------------- payload format
@@ -397,6 +453,10 @@ def encode_payload(msg: Message) -> bytes:
         return _ACK.pack(int(msg.acked_kind), msg.acked_seq, msg.acked_counter)
     if isinstance(msg, Heartbeat):
         return _HEARTBEAT.pack(msg.status)
+    if isinstance(msg, Hello):
+        return _HELLO.pack(msg.challenge, msg.to_session, msg.echo)
+    if isinstance(msg, Degraded):
+        return _DEGRADED.pack(msg.reason)
     raise TypeError(f"not a message: {type(msg).__name__}")
 
 
@@ -438,9 +498,12 @@ def decode_payload(kind: MessageKind, sender_id: int, seq: int, t_send_s: float,
         if len(payload) != _ACK.size:
             raise ValueError("Ack payload size")
         return Ack(sender_id, seq, t_send_s, *_ACK.unpack(payload))
-    if len(payload) != _HEARTBEAT.size:
-        raise ValueError("Heartbeat payload size")
-    return Heartbeat(sender_id, seq, t_send_s, *_HEARTBEAT.unpack(payload))
+    fixed = {MessageKind.HEARTBEAT: (Heartbeat, _HEARTBEAT), MessageKind.HELLO: (Hello, _HELLO),
+             MessageKind.DEGRADED: (Degraded, _DEGRADED)}
+    cls, layout = fixed[kind]
+    if len(payload) != layout.size:
+        raise ValueError(f"{cls.__name__} payload size")
+    return cls(sender_id, seq, t_send_s, *layout.unpack(payload))
 
 
 # ------------------------------------------------------------------------------ codec
@@ -451,7 +514,8 @@ class DecodeResult:
     """Outcome of :meth:`Codec.decode`: exactly one of ``msg`` and ``error`` is set.
 
     Header fields are filled when they could be parsed (authenticated only when ``ok``).
-    ``attempt`` is the sender's transmission attempt (0 first, saturating at 15).
+    ``attempt`` is the sender's transmission attempt (0 first, saturating at 15);
+    ``session`` the sender's session id.
     """
 
     msg: Message | None
@@ -463,10 +527,23 @@ class DecodeResult:
     counter: int = -1
     ack_requested: bool = False
     attempt: int = 0
+    session: int = 0
 
     @property
     def ok(self) -> bool:
         return self.error is None
+
+
+@dataclass(slots=True)
+class _PeerSession:
+    """What a receiver keeps about one session of its peer (mutable: internal to Codec)."""
+
+    cipher: ChaCha20Poly1305
+    window: ReplayWindow = field(default_factory=ReplayWindow)
+    challenge: int = 0            # our challenge to it (candidates only), 0: none yet
+    t_seen_s: float = -math.inf   # last authentic datagram of it
+    t_challenged_s: float = -math.inf
+    challenges_left: int = 0      # re-sent while the answer may have been lost
 
 
 class Codec:
@@ -475,32 +552,60 @@ class Codec:
     Parameters
     ----------
     keys : LinkKeys
-        Local and peer ids and the direction keys (closed keys: nothing accepted or sent).
-    counter_start : int
-        First AEAD counter; see :func:`counter_start_from_unix_ns`. Never reuse a start
-        with the same key.
+        Local and peer ids, pre-shared key and mission id (closed keys: nothing accepted
+        or sent).
+    session_id : int
+        This boot's session id, 1..2**64-1, drawn at random by the shell
+        (:func:`onboard.runtime.radio.new_session_id`). The send key is derived from it,
+        so the AEAD counter starts at 0 and no clock is involved in nonce uniqueness.
+    rng : numpy.random.Generator, optional
+        Draws the handshake challenges; needed unless the peer session is only ever set
+        with :meth:`trust_peer_session`.
     max_clock_offset_s : float or None
         When the agents share a time base, refuse (``stale``) datagrams whose ``t_send_s``
-        differs from the receive time by more than this [s]; this also closes the replay of
-        old datagrams after the receiver reboots (its window starts empty). ``None``
-        disables the check (clock-free operation).
+        differs from the receive time by more than this [s]. ``None`` disables the check
+        (clock-free operation).
+    hello_interval_s : float
+        Least time between two Hellos of one kind (announcement, challenge of one
+        session) [s]: bounds the handshake traffic a flood of replays can cause.
+    max_candidates : int
+        Unconfirmed peer sessions remembered at once (the oldest is forgotten).
+
+    Sessions: datagrams are delivered only from the peer's *current* session, one a
+    handshake confirmed: the codec challenges every new authentic session with a random
+    number and promotes it when a Hello of that session echoes it. :meth:`hellos` returns
+    the Hello datagrams to send (announcements while no peer session is confirmed,
+    challenges, echoes). One replay window is kept per session.
     """
 
-    def __init__(self, keys: LinkKeys, *, counter_start: int = 0,
-                 max_clock_offset_s: float | None = None) -> None:
+    def __init__(self, keys: LinkKeys, *, session_id: int,
+                 rng: np.random.Generator | None = None,
+                 max_clock_offset_s: float | None = None, hello_interval_s: float = 0.2,
+                 max_candidates: int = 4) -> None:
         if not isinstance(keys, LinkKeys):
             raise ValueError("keys must be a LinkKeys")
         if max_clock_offset_s is not None and not max_clock_offset_s > 0:
             raise ValueError(f"max_clock_offset_s must be > 0 or None, got {max_clock_offset_s}")
+        if not (hello_interval_s > 0 and math.isfinite(hello_interval_s)):
+            raise ValueError(f"hello_interval_s must be finite and > 0, got {hello_interval_s}")
         self.keys = keys
+        self.session_id = _check_int("session_id", session_id, 1, MAX_SESSION)
         self.max_clock_offset_s = max_clock_offset_s
-        self._counter = _check_int("counter_start", counter_start, 0, MAX_COUNTER)
-        self._tx = ChaCha20Poly1305(keys.tx_key) if keys.is_open else None
-        self._rx = ChaCha20Poly1305(keys.rx_key) if keys.is_open else None
-        self.window = ReplayWindow()
+        self.hello_interval_s = float(hello_interval_s)
+        self.max_candidates = _check_int("max_candidates", max_candidates, 1, 64)
+        self._rng = rng
+        self._counter = 0
+        self._tx = ChaCha20Poly1305(keys.tx_key(session_id)) if keys.is_open else None
+        self._sessions: dict[int, _PeerSession] = {}
+        self.peer_session: int | None = None
+        """The peer's confirmed session id (None until a handshake succeeded)."""
+        self._owed_echo = 0
+        self._t_announced_s = -math.inf
+        self._hello_seq = 0
         self.error_counts: Counter[str] = Counter()
         self.accepted = 0
         self.encoded = 0
+        self.sessions_confirmed = 0
 
     @property
     def local_id(self) -> int:
@@ -513,6 +618,20 @@ class Codec:
     @property
     def next_counter(self) -> int:
         return self._counter
+
+    @property
+    def window(self) -> ReplayWindow:
+        """Replay window of the peer's current session (empty while there is none)."""
+        s = self._sessions.get(self.peer_session) if self.peer_session else None
+        return s.window if s is not None else ReplayWindow()
+
+    def trust_peer_session(self, session_id: int) -> None:
+        """Take ``session_id`` as the peer's current session without a handshake: for two
+        codecs in one process (the lockstep simulator, tests) that know each other."""
+        if self._tx is None:
+            raise NoKeyError("codec has no key")
+        self._confirm(_check_int("session_id", session_id, 1, MAX_SESSION),
+                      self._session_state(session_id))
 
     def encode(self, msg: Message, *, ack_requested: bool = False, attempt: int = 0) -> bytes:
         """Authenticated datagram for ``msg`` (a fresh counter each call, also on retries).
@@ -535,7 +654,7 @@ class Codec:
         if self._tx is None:
             raise NoKeyError("codec has no key: refusing to send (fail closed)")
         if self._counter > MAX_COUNTER:
-            raise NoKeyError("AEAD counter exhausted: re-key the link")
+            raise NoKeyError("AEAD counter exhausted: restart to open a new session")
         if len(payload) + MIN_DATAGRAM_BYTES > MAX_DATAGRAM_BYTES:
             raise MessageTooLarge(
                 f"{MessageKind(kind).name} of {len(payload) + MIN_DATAGRAM_BYTES} B exceeds "
@@ -544,11 +663,73 @@ class Codec:
         flags = (_FLAG_ACK_REQUESTED if ack_requested else 0) | (
             min(max(int(attempt), 0), MAX_ATTEMPT) << _ATTEMPT_SHIFT)
         header = _HEADER.pack(WIRE_VERSION, int(kind), flags, self.local_id, self.peer_id,
-                              seq, self._counter, t_send_s)
+                              self.session_id, seq, self._counter, t_send_s)
         nonce = _NONCE.pack(self.local_id, self._counter)
         self._counter += 1
         self.encoded += 1
         return header + self._tx.encrypt(nonce, payload, header)
+
+    def hellos(self, now_s: float) -> list[bytes]:
+        """Hello datagrams due at ``now_s``: a challenge per unconfirmed peer session seen
+        since its last challenge (at most one per ``hello_interval_s`` each), the echo owed
+        to the peer, and an announcement every ``hello_interval_s`` while no peer session
+        is confirmed. Call after every :meth:`decode` and periodically."""
+        if self._tx is None:
+            return []
+        out: list[Hello] = []
+        for sid, s in self._sessions.items():
+            if sid == self.peer_session or s.challenges_left <= 0:
+                continue
+            if now_s - s.t_challenged_s >= self.hello_interval_s:
+                if not s.challenge:
+                    s.challenge = self._draw_challenge()
+                s.t_challenged_s = now_s
+                s.challenges_left -= 1
+                out.append(self._hello(now_s, s.challenge, sid))
+        if self._owed_echo:
+            if out:
+                out[0] = self._hello(now_s, out[0].challenge, out[0].to_session,
+                                     self._owed_echo)
+            else:
+                out.append(self._hello(now_s, 0, 0, self._owed_echo))
+            self._owed_echo = 0
+        if not out and self.peer_session is None and (
+                now_s - self._t_announced_s >= self.hello_interval_s):
+            out.append(self._hello(now_s, 0, 0, 0))
+        if out:
+            self._t_announced_s = now_s
+        return [self.encode(h) for h in out]
+
+    def _hello(self, now_s: float, challenge: int, to_session: int, echo: int = 0) -> Hello:
+        self._hello_seq = (self._hello_seq + 1) & MAX_SEQ
+        return Hello(self.local_id, self._hello_seq, now_s, challenge, to_session, echo)
+
+    def _draw_challenge(self) -> int:
+        if self._rng is None:
+            raise ValueError("Codec needs an rng to challenge a new peer session")
+        return int(self._rng.integers(1, 2**63, dtype=np.int64))
+
+    def _session_state(self, session_id: int) -> _PeerSession:
+        s = self._sessions.get(session_id)
+        if s is None:
+            s = _PeerSession(ChaCha20Poly1305(self.keys.rx_key(session_id)))
+        return s
+
+    def _remember_candidate(self, session_id: int, s: _PeerSession) -> None:
+        if session_id in self._sessions:
+            return
+        candidates = [k for k in self._sessions if k != self.peer_session]
+        if len(candidates) >= self.max_candidates:
+            oldest = min(candidates, key=lambda k: self._sessions[k].t_seen_s)
+            del self._sessions[oldest]
+        self._sessions[session_id] = s
+
+    def _confirm(self, session_id: int, s: _PeerSession) -> None:
+        # One current session: an earlier boot's datagrams are of a session no longer
+        # known, so they start (and fail) a new handshake instead of being delivered.
+        self._sessions = {session_id: s}
+        self.peer_session = session_id
+        self.sessions_confirmed += 1
 
     def _fail(self, reason: DecodeError, now_s: float, n: int, **hdr: Any) -> DecodeResult:
         self.error_counts[reason.value] += 1
@@ -558,7 +739,7 @@ class Codec:
         """Verify and decode one datagram received at ``now_s`` [s, receiver clock].
 
         Never raises; checks run in the order of :class:`DecodeError`, cheap ones first, and
-        the replay window advances only for datagrams that authenticate.
+        a replay window advances only for datagrams that authenticate.
         """
         try:
             return self._decode(data, now_s)
@@ -567,33 +748,38 @@ class Codec:
 
     def _decode(self, data: bytes, now_s: float) -> DecodeResult:
         n = len(data)
-        if self._rx is None:
+        if self._tx is None:
             return self._fail(DecodeError.NO_KEY, now_s, n)
         if n < MIN_DATAGRAM_BYTES:
             return self._fail(DecodeError.TOO_SHORT, now_s, n)
         if n > MAX_DATAGRAM_BYTES:
             return self._fail(DecodeError.TOO_LONG, now_s, n)
-        version, kind, flags, src, dst, seq, counter, t_send = _HEADER.unpack_from(data, 0)
-        hdr = {"src": src, "kind": kind, "counter": counter}
+        (version, kind, flags, src, dst, session, seq, counter,
+         t_send) = _HEADER.unpack_from(data, 0)
+        hdr = {"src": src, "kind": kind, "counter": counter, "session": session}
         if version != WIRE_VERSION:
             return self._fail(DecodeError.BAD_VERSION, now_s, n, **hdr)
         if kind not in _KINDS:
             return self._fail(DecodeError.BAD_TYPE, now_s, n, **hdr)
         if dst != self.local_id:
             return self._fail(DecodeError.WRONG_DESTINATION, now_s, n, **hdr)
-        if src != self.peer_id:
+        if src != self.peer_id or session == 0:
             return self._fail(DecodeError.UNKNOWN_SOURCE, now_s, n, **hdr)
-        if not self.window.accepts(counter):
+        state = self._session_state(session)
+        if not state.window.accepts(counter):
             return self._fail(DecodeError.REPLAY, now_s, n, **hdr)
         header = bytes(data[:HEADER_BYTES])
         try:
-            payload = self._rx.decrypt(_NONCE.pack(src, counter), bytes(data[HEADER_BYTES:]),
-                                       header)
+            payload = state.cipher.decrypt(_NONCE.pack(src, counter),
+                                           bytes(data[HEADER_BYTES:]), header)
         except InvalidTag:
             return self._fail(DecodeError.AUTH_FAILED, now_s, n, **hdr)
         # Authentic from here on: consume the counter whatever the payload holds, so the
         # same datagram is never processed twice.
-        self.window = self.window.update(counter)
+        state.window = state.window.update(counter)
+        state.t_seen_s = now_s
+        state.challenges_left = CHALLENGE_ATTEMPTS
+        self._remember_candidate(session, state)
         if self.max_clock_offset_s is not None and not (
                 abs(now_s - t_send) <= self.max_clock_offset_s):
             return self._fail(DecodeError.STALE, now_s, n, **hdr)
@@ -601,9 +787,19 @@ class Codec:
             msg = decode_payload(MessageKind(kind), src, seq, t_send, payload)
         except (ValueError, struct.error, IndexError):
             return self._fail(DecodeError.MALFORMED_PAYLOAD, now_s, n, **hdr)
+        if isinstance(msg, Hello):
+            if msg.challenge and msg.to_session == self.session_id:
+                self._owed_echo = msg.challenge
+            if session != self.peer_session and state.challenge and msg.echo == state.challenge:
+                self._confirm(session, state)
+        if session != self.peer_session:
+            return self._fail(DecodeError.UNVERIFIED_SESSION, now_s, n, **hdr)
         self.accepted += 1
         return DecodeResult(msg, None, now_s, n, src, kind, counter,
-                            bool(flags & _FLAG_ACK_REQUESTED), flags >> _ATTEMPT_SHIFT)
+                            bool(flags & _FLAG_ACK_REQUESTED), flags >> _ATTEMPT_SHIFT, session)
 
 
 _KINDS = frozenset(int(k) for k in MessageKind)
+CHALLENGE_ATTEMPTS = 10
+"""Challenges sent to an unconfirmed session after each of its authentic datagrams (one
+per ``hello_interval_s``): a lost Hello is re-sent, a one-off replay costs a bounded few."""

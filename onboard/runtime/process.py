@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import secrets
 import select
 import signal
 import socket
@@ -81,6 +82,12 @@ __all__ = [
 ]
 
 PREFLIGHT_DEFAULT_S = 15.0
+STALL_MIN_S = 0.1
+"""A loop step later than this and than 5 periods after the previous one is logged as a
+``companion_stall`` event (a frozen companion shows as one long ``/loop`` dt)."""
+DEGRADED_COPIES = 3
+"""Copies of the ``Degraded`` message sent on giving up control (it is not ACKed: the
+process is on its way out; three copies ride out a short fade)."""
 
 
 # --------------------------------------------------------------------------- the shell
@@ -161,9 +168,16 @@ class Runtime:
         cfg = self.config
         epoch = cfg.run_epoch_unix_s or (time.time() + PREFLIGHT_DEFAULT_S)
         clock = RunClock(epoch)
-        link = AutopilotLink(cfg.autopilot.url, cfg.sysid,
-                                signing_key=_read_signing_key(cfg.autopilot.signing_key_file))
+        signing_key = _read_signing_key(cfg.autopilot.signing_key_file)
+        insecure = signing_key is None and cfg.autopilot.url.split(":", 1)[0] != "serial"
+        if insecure:
+            print(f"giveway onboard: WARNING: autopilot link {cfg.autopilot.url} is not "
+                  f"signed (autopilot.insecure = true): anyone who reaches the port can "
+                  f"fake telemetry", file=sys.stderr)
+        link = AutopilotLink(cfg.autopilot.url, cfg.sysid, signing_key=signing_key,
+                             insecure=cfg.autopilot.insecure)
         logger = RunLogger(self.run_dir, cfg.agent, metadata={
+            "autopilot_signed": "false" if signing_key is None else "true",
             "role": cfg.role, "sysid": str(cfg.sysid), "scenario": cfg.scenario,
             "run_epoch_unix_s": repr(epoch), "loop_rate_hz": repr(cfg.loop_rate_hz),
             "shell": "bench" if cfg.autopilot.url.startswith("udp") else "flight",
@@ -208,6 +222,8 @@ class Runtime:
         t_next_stats = math.floor(t_first) + 1.0
         boot_mono = time.monotonic()
         fds = [wake]
+        rejected_before: dict[str, int] = {}
+        peer_degraded_logged = False
         while True:
             deadline = t_first + k * period
             # Sleep until the deadline; the wake-up socket makes a signal end the wait.
@@ -241,6 +257,11 @@ class Runtime:
             overrun = clock() > deadline + period
             dt = t - t_last_tick if t_last_tick is not None else period
             t_last_tick = t
+            if t >= 0.0 and dt > max(STALL_MIN_S, 5.0 * period):
+                logger.event(t, "companion_stall", stall_s=dt, period_s=period)
+            if radio is not None and not peer_degraded_logged and radio.core.peer_degraded:
+                peer_degraded_logged = True
+                logger.event(max(t, 0.0), "peer_degraded")
             stats.ticks += 1
             stats.jitter_s.append(t - deadline)
             stats.compute_s.append(compute)
@@ -256,18 +277,30 @@ class Runtime:
                                phase=out.phase.value)
                 if radio is not None:
                     rs = radio.stats()
+                    # Rejections of the last second by reason: a flood, a lock-out or a
+                    # key mismatch each have their own signature.
+                    by_reason = {k: v - rejected_before.get(k, 0)
+                                 for k, v in rs.decode_errors.items()
+                                 if v != rejected_before.get(k, 0)}
+                    rejected_before = dict(rs.decode_errors)
                     summary.update(radio_received=rs.received, radio_sent=rs.datagrams_sent,
-                                   radio_rejected=sum(rs.decode_errors.values()))
+                                   radio_rejected=sum(rs.decode_errors.values()),
+                                   radio_rejected_by_reason=by_reason,
+                                   autopilot_unpinned_in=link.counters.unpinned_in)
                 if t >= 0.0:
                     logger.log("/loop_stats", t, summary)
                 stats = LoopStats(period, cpu_s0=time.process_time(), wall_s0=time.monotonic())
                 t_next_stats += 1.0
             if out.done or self._stop_signals > 1:
+                code = 5 if core.guidance_error is not None else _exit_code(
+                    out.phase, self._stop_signals)
                 if core.guidance_error is not None:
                     print(f"giveway onboard: control unit failed: {core.guidance_error}",
                           file=sys.stderr)
-                    return 5
-                return _exit_code(out.phase, self._stop_signals)
+                if radio is not None and out.phase is not Phase.DONE:
+                    _send_degraded(radio, cfg.sysid, clock(), code)
+                    logger.event(max(clock(), 0.0), "degraded_sent", code=code)
+                return code
             # Deadline scheduling: the next deadline is the next multiple of the period
             # after now, so an overrun skips ticks instead of bursting to catch up.
             k = max(k + 1, math.ceil((clock() - t_first) / period))
@@ -277,6 +310,14 @@ def _exit_code(phase: Phase, signals: int) -> int:
     if phase is Phase.DONE or signals:
         return 0
     return {Phase.CONTROL_TAKEN: 3, Phase.LINK_LOST: 4}.get(phase, 2)
+
+
+def _send_degraded(radio: Any, sysid: int, t: float, code: int) -> None:
+    """Tell the peer this agent gives up control: it flies on as in a blackout."""
+    from onboard.link.messages import Degraded
+
+    for k in range(DEGRADED_COPIES):
+        radio.send(Degraded(sysid, k, t, code), reliable=False)
 
 
 def _drain(sock: socket.socket) -> None:
@@ -321,12 +362,17 @@ def _read_signing_key(path: Path | None) -> bytes | None:
 
 def _open_radio(cfg: AgentConfig, clock: RunClock, logger: Any) -> Any:
     from onboard.config.keys import load_psk
-    from onboard.link.crypto import LinkKeys, counter_start_from_unix_ns
+    from onboard.link.crypto import LinkKeys
     from onboard.link.messages import Codec
-    from onboard.runtime.radio import UdpRadio
+    from onboard.runtime.radio import UdpRadio, new_session_id
 
-    keys = LinkKeys.from_psk(load_psk(cfg.radio.key_file), cfg.sysid, cfg.radio.peer_sysid)
-    codec = Codec(keys, counter_start=counter_start_from_unix_ns(time.time_ns()))
+    keys = LinkKeys.from_psk(load_psk(cfg.radio.key_file), cfg.sysid, cfg.radio.peer_sysid,
+                             cfg.mission_id)
+    # A random session per boot: fresh keys and nonces whatever the clock says; the
+    # challenges must be unpredictable too, so both come from the OS CSPRNG.
+    codec = Codec(keys, session_id=new_session_id(),
+                  rng=np.random.default_rng(secrets.randbits(128)),
+                  max_clock_offset_s=cfg.radio.max_clock_offset_s)
 
     def on_packet(record: dict) -> None:
         # Datagrams that fail authentication are counted (radio_rejected in /loop_stats),

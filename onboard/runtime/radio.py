@@ -28,6 +28,7 @@ were not acknowledged; unreliable datagrams and ACKs are reported at once with
 from __future__ import annotations
 
 import math
+import secrets
 import socket
 import time
 from collections import deque
@@ -37,13 +38,29 @@ from typing import Any
 
 import numpy as np
 
-from onboard.link.messages import MAX_DATAGRAM_BYTES, Ack, Codec, Message, MessageKind
+from onboard.link.crypto import MAX_SESSION
+from onboard.link.messages import (
+    MAX_DATAGRAM_BYTES,
+    Ack,
+    Codec,
+    Degraded,
+    Hello,
+    Message,
+    MessageKind,
+    StandOnData,
+)
 
 PacketRecord = dict[str, Any]
 PacketCallback = Callable[[PacketRecord], None]
 
 SPEED_OF_LIGHT_MPS = 299_792_458.0
 RELIABLE_BY_DEFAULT = frozenset({MessageKind.STAND_ON_DATA, MessageKind.REQUEST})
+
+
+def new_session_id() -> int:
+    """A random 64-bit session id for this boot (never 0), from the OS CSPRNG: nonce
+    uniqueness across reboots rests on it, not on a clock that may boot stale."""
+    return 1 + secrets.randbelow(MAX_SESSION)
 
 
 def advised_spacing_s(tau_max_s: float, v_rel_mps: float, *, carrier_hz: float = 2.4e9,
@@ -169,6 +186,9 @@ class RadioStats:
     tx_errors: int = 0
     tx_queue_drops: int = 0
     rx_errors: int = 0
+    hellos_sent: int = 0
+    older_data: int = 0
+    peer_degraded: bool = False
 
     def as_dict(self) -> dict[str, Any]:
         return {name: getattr(self, name) for name in self.__slots__}
@@ -219,7 +239,11 @@ class RadioCore:
         self._n: dict[str, int] = dict.fromkeys(
             ("datagrams_sent", "bytes_sent", "messages_sent", "reliable_sent", "retries",
              "acked", "gave_up", "superseded", "queue_drops", "late_acks", "acks_sent",
-             "received", "duplicates"), 0)
+             "received", "duplicates", "hellos_sent", "older_data"), 0)
+        # Newest S_S send time applied per peer session (monotone data) and the session
+        # that said it gave up control (blacked out from then on).
+        self._newest_data_s: dict[int, float] = {}
+        self._degraded_session: int | None = None
 
     # ------------------------------------------------------------------ public API
 
@@ -286,6 +310,21 @@ class RadioCore:
             self._n["retries"] += 1
             self._count_tx(data)
             out.append(data)
+        return out + self._hellos(t)
+
+    @property
+    def peer_degraded(self) -> bool:
+        """The peer's current session sent :class:`Degraded`: it gave up control."""
+        return (self._degraded_session is not None
+                and self._degraded_session == self.codec.peer_session)
+
+    def _hellos(self, t: float) -> list[bytes]:
+        out = self.codec.hellos(t)
+        for data in out:
+            self._n["hellos_sent"] += 1
+            self._count_tx(data)
+            self._record({"t": t, "direction": "tx", "kind": "hello", "seq": -1,
+                          "nbytes": len(data), "delivered": None})
         return out
 
     def receive(self, t: float, data: bytes) -> tuple[list[Received], list[bytes]]:
@@ -298,8 +337,19 @@ class RadioCore:
         if not res.ok:
             self._record({"t": t, "direction": "rx", "kind": "rejected", "seq": -1,
                           "nbytes": res.nbytes, "reason": res.error.value})
-            return [], []
+            return [], self._hellos(t)
         msg = res.msg
+        if isinstance(msg, Hello):  # the codec's handshake: nothing for the application
+            self._emit(t, "rx", msg, res.nbytes, None, attempt=res.attempt)
+            return [], self._hellos(t)
+        if res.session == self._degraded_session:
+            # The peer gave up control: a blackout from then on (no delivery, no ACK).
+            self.codec.error_counts["peer_degraded"] += 1
+            return [], []
+        if isinstance(msg, Degraded):
+            self._degraded_session = res.session
+            self._emit(t, "rx", msg, res.nbytes, None, attempt=res.attempt, reason=msg.reason)
+            return [], []
         acks: list[bytes] = []
         if res.ack_requested and msg.kind is not MessageKind.ACK:
             acks.append(self._ack(t, msg, res.counter))
@@ -312,13 +362,23 @@ class RadioCore:
                 self._emit(t, "rx", msg, res.nbytes, None, attempt=res.attempt, duplicate=True)
                 return [], acks
             self._remember(key)
+        if isinstance(msg, StandOnData):
+            # Monotone data: an S_S older than one already applied (held back in the
+            # channel, or a retry overtaken by its successor) would replace newer w_S.
+            newest = self._newest_data_s.get(res.session, -math.inf)
+            if msg.t_send_s < newest:
+                self._n["older_data"] += 1
+                self._emit(t, "rx", msg, res.nbytes, None, attempt=res.attempt,
+                           older_than_applied=True)
+                return [], acks
+            self._newest_data_s = {res.session: msg.t_send_s}
         self._n["received"] += 1
         self._emit(t, "rx", msg, res.nbytes, None, attempt=res.attempt)
         return [Received(msg, t, res.src, res.attempt, res.nbytes)], acks
 
     def stats(self) -> RadioStats:
         return RadioStats(**self._n, decode_errors=dict(self.codec.error_counts),
-                          rtt_samples_s=tuple(self._rtt))
+                          rtt_samples_s=tuple(self._rtt), peer_degraded=self.peer_degraded)
 
     def abandon_pending(self) -> int:
         """Forget every unacknowledged message (end of a run), reporting its datagrams

@@ -24,6 +24,7 @@ __all__ = [
     "ParamDef",
     "ParamStore",
     "PX4_PARAM_DEFS",
+    "DEPLOY_PARAMS",
     "px4_param_store",
     "pack_param",
     "unpack_param",
@@ -98,6 +99,17 @@ PX4_PARAM_DEFS: tuple[ParamDef, ...] = (
     _f("MPC_LAND_SPEED", 0.7, 0.6, 3.0, "landing descent rate (m/s)"),
     _f("MPC_TILTMAX_AIR", 45.0, 20.0, 89.0, "tilt limit in position modes (deg)"),
 )
+
+
+DEPLOY_PARAMS: tuple[tuple[str, float], ...] = (
+    ("COM_OF_LOSS_T", 0.5),
+    ("COM_OBL_RC_ACT", 4),
+    ("COM_DISARM_PRFLT", 10.0),
+)
+"""What docs/deploy.md section 2 sets on a companion-flown PX4 (offboard loss: land after
+0.5 s): the bench vehicles fly with it, so the bench rehearses the flight's failsafes.
+NAV_DLL_ACT stays at PX4's 0: without a ground station a GCS-heartbeat failsafe would be
+armed by anyone's unsigned HEARTBEAT (PX4 accepts HEARTBEAT unsigned)."""
 
 
 def _f32(x: float) -> float:

@@ -357,6 +357,12 @@ class Px4Vehicle:
         i = self._param_index(msg.param_id, msg.param_index)
         return [] if i is None else [self.param_value(i)]  # PX4 stays silent on unknown names
 
+    def set_param(self, name: str, value: float) -> None:
+        """Set a parameter before flight (the shell's ``--param``); raises KeyError or
+        ValueError naming it, as :meth:`ParamStore.set`."""
+        self.store = self.store.set(name, value)
+        self._configure()
+
     def _on_param_set(self, msg: _Msg, t: float) -> list[_Msg]:
         if not self._for_us(msg):
             return []

@@ -26,6 +26,7 @@ SUBCOMMANDS: dict[str, str] = {
     "onboard": "onboard.runtime.process",
     "sim-bridge": "sim_bridge.vehicle",
     "plan": "offboard.plan_cli",
+    "keygen": "onboard.config.keys",
 }
 
 

@@ -574,3 +574,58 @@ def test_taken_port_is_reported_with_the_address():
         link = AutopilotLink(f"udp://127.0.0.1:{port}", sysid=1, insecure=True)
         with pytest.raises(OSError, match=f"127.0.0.1:{port}"):
             link.open(time.time())
+
+
+def test_insecure_udp_link_is_pinned_to_the_first_sender_of_our_autopilot():
+    """Issue 13, attack 1: a HEARTBEAT in AUTO.LAND and a LOCAL_POSITION_NED at (40, 40)
+    from another port, once the genuine autopilot has spoken, are neither taken as the
+    autopilot's nor do they redirect the companion's output."""
+    port = _free_udp_port()
+    link = AutopilotLink(f"udp://127.0.0.1:{port}", sysid=1, insecure=True)
+    link.open(time.time())
+    genuine, spoofer = Px4Endpoint(port), Px4Endpoint(port)  # same ids, other port
+    try:
+        genuine.send(genuine.mav.heartbeat_encode(2, 12, 129, OFFBOARD, 4))
+        assert [g.custom_mode for g in _poll_until(link, lambda g: len(g) >= 1)] == [OFFBOARD]
+        spoofer.send(spoofer.mav.heartbeat_encode(2, 12, 129, LAND, 4))
+        spoofer.send(spoofer.mav.local_position_ned_encode(100, 40.0, 40.0, -2.0, 0, 0, 0))
+        assert _poll_until(link, lambda g: False, timeout=0.3) == []
+        assert link.counters.unpinned_in == 2
+        link.send_heartbeat()
+        assert [m.get_type() for m in genuine.recv_all(0.3)] == ["HEARTBEAT"]
+        assert spoofer.recv_all(0.3) == []  # our output still goes to the autopilot
+    finally:
+        link.close()
+        genuine.sock.close()
+        spoofer.sock.close()
+
+
+def test_signed_link_is_not_pinned_by_unsigned_frames_sent_first():
+    key = bytes(range(5, 37))
+    port = _free_udp_port()
+    link = AutopilotLink(f"udp://127.0.0.1:{port}", sysid=2, signing_key=key)
+    link.open(time.time())
+    spoofer, genuine = Px4Endpoint(port, sysid=2), Px4Endpoint(port, sysid=2, key=key)
+    try:
+        spoofer.send(spoofer.mav.heartbeat_encode(2, 12, 129, LAND, 4))
+        spoofer.send(spoofer.mav.local_position_ned_encode(100, 40.0, 40.0, -2.0, 0, 0, 0))
+        assert _poll_until(link, lambda g: False, timeout=0.3) == []
+        assert link.pinned_source is None
+        genuine.send(genuine.mav.heartbeat_encode(2, 12, 129, OFFBOARD, 4))
+        assert [g.custom_mode for g in _poll_until(link, lambda g: len(g) >= 1)] == [OFFBOARD]
+        assert link.pinned_source == genuine.sock.getsockname()
+        link.send_heartbeat()
+        assert [m.get_type() for m in genuine.recv_all(0.3)] == ["HEARTBEAT"]
+        assert spoofer.recv_all(0.3) == []
+    finally:
+        link.close()
+        genuine.sock.close()
+        spoofer.sock.close()
+
+
+@pytest.mark.parametrize("url", ["udp://:14540", "udpout://10.0.0.2:14580"])
+def test_network_link_without_a_key_needs_insecure(url):
+    with pytest.raises(ValueError, match="signing key"):
+        AutopilotLink(url, sysid=1)
+    AutopilotLink(url, sysid=1, insecure=True)
+    AutopilotLink("serial:///dev/ttyAMA0:921600", sysid=1)  # one peer on the wire

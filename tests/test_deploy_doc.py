@@ -46,11 +46,10 @@ COMMANDS = {
     "/opt/giveway/.venv/bin/pip install /path/to/giveway": "skip: .ci/run installs it",
     "/opt/giveway/.venv/bin/giveway onboard --help": "run",
     'sudo install -d -m 700 -o "$USER" /etc/giveway': "run",
-    "/opt/giveway/.venv/bin/python -c \"from onboard.config.keys import generate_psk, write_psk; "
-    "write_psk('/etc/giveway/link.psk', generate_psk())\"": "run",
+    "/opt/giveway/.venv/bin/giveway keygen /etc/giveway --sysids 1,2": "run",
     "/opt/giveway/.venv/bin/python -c \"from onboard.config.keys import load_psk; "
     "load_psk('/etc/giveway/link.psk'); print('key ok')\"": "run",
-    "scp -p /etc/giveway/link.psk pi@10.42.0.2:/etc/giveway/link.psk":
+    "scp -p /etc/giveway/link.psk /etc/giveway/mavlink_2.key pi@10.42.0.2:/etc/giveway/":
         "skip: needs the second companion computer",
     "/opt/giveway/.venv/bin/giveway onboard --config /etc/giveway/agent.toml --check": "run",
     "giveway bench relay --out /tmp/bench-relay": 'test:tests/test_bench.py:"bench", "relay"',
@@ -121,12 +120,13 @@ def test_key_provisioning_and_config_check_run_as_written(root):
             assert "key ok" in res.stdout
         if "--check" in cmd:
             assert "ok: role give_way" in res.stdout
-    assert (root / "etc/giveway/link.psk").stat().st_mode & 0o077 == 0
+    for name in ("link.psk", "mavlink_1.key", "mavlink_2.key"):  # giveway keygen's fleet
+        assert (root / "etc/giveway" / name).stat().st_mode & 0o077 == 0
     assert len(ran) == sum(how == "run" for how in COMMANDS.values())
 
 
 def test_key_generation_refuses_to_overwrite(root):
-    gen = next(c for c in COMMANDS if "write_psk" in c)
+    gen = next(c for c in COMMANDS if "keygen" in c)
     run(next(c for c in COMMANDS if c.startswith("sudo install")), root)
     assert run(gen, root).returncode == 0
     assert run(gen, root).returncode != 0

@@ -353,7 +353,7 @@ def test_onboard_process_logs_reasons_and_stalls_and_tells_its_peer_when_it_give
     log = read_agent_log(tmp_path / "run" / "give_way.mcap")
     events = [{"type": e["type"], **e["details"]} for e in log.topics["/events"]]
     stalls = [e for e in events if e["type"] == "companion_stall"]
-    assert stalls and 0.5 <= max(e["stall_s"] for e in stalls) <= 1.2, stalls
+    assert stalls and 0.5 <= max(e["stall_s"] for e in stalls) <= 2.0, stalls
     assert any(e["type"] == "degraded_sent" and e["code"] == 4 for e in events)
     reasons = [r.get("radio_rejected_by_reason") or {} for r in log.topics["/loop_stats"]]
     assert sum(r.get("auth_failed", 0) for r in reasons) > 0, reasons

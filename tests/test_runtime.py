@@ -322,6 +322,8 @@ def test_solo_process_flies_sim_bridge_and_stops_cleanly_on_sigterm(tmp_path, pr
     assert onboard.poll() is None, (tmp_path / "onboard.log").read_text()
     os.killpg(onboard.pid, signal.SIGTERM)
     assert onboard.wait(timeout=15) == 0, (tmp_path / "onboard.log").read_text()
+    # solo_sitl.toml flies an unsigned udp link on purpose (insecure = true): warned.
+    assert "WARNING: autopilot link" in (tmp_path / "onboard.log").read_text()
     log = read_agent_log(tmp_path / "run" / "solo.mcap")
     assert log.lost.complete  # closed cleanly: summary section and close record present
     events = [r["type"] for r in log.topics["/events"]]
@@ -408,8 +410,10 @@ def test_garbage_datagrams_at_the_onboard_process_do_not_crash_it(tmp_path, proc
     stats = log.topics["/loop_stats"][-1]
     # The flood arrived (UDP on loopback may still drop a little under load) and was
     # counted as malformed or rejected, never as telemetry or peer data.
-    assert stats["chunks_in"] > FUZZ_DATAGRAMS // 2
-    assert stats["malformed_in"] > FUZZ_DATAGRAMS // 4
+    # The link is pinned to the vehicle's address once it spoke, so the MAVLink garbage
+    # (from another port) is dropped unread; the parser's own fuzzing is in test_autopilot.
+    assert stats["chunks_in"] + stats["autopilot_unpinned_in"] > FUZZ_DATAGRAMS // 2
+    assert stats["autopilot_unpinned_in"] > FUZZ_DATAGRAMS // 4
     assert stats["radio_rejected"] > FUZZ_DATAGRAMS // 2 and stats["radio_received"] == 0
     types = [r["type"] for r in log.topics["/events"]]
     assert "autopilot.control_taken" not in types and "autopilot.failed" not in types

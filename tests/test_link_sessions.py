@@ -194,3 +194,10 @@ def test_degraded_peer_is_a_blackout_from_then_on():
         got, acks = gw.receive(6.2 + k, data)
         assert got == [] and acks == []  # neither delivered nor ACKed
     assert gw.codec.error_counts["peer_degraded"] == 2
+
+
+def test_a_codec_without_rng_admits_no_new_session_and_does_not_raise():
+    rx = Codec(LinkKeys.from_psk(PSK, GW, SO, MISSION), session_id=0xB2)
+    tx = codec(SO, GW, 0xA1, 22)
+    exchange(tx, rx)
+    assert rx.peer_session is None and rx.error_counts["unverified_session"] > 0

@@ -559,8 +559,8 @@ class Codec:
         (:func:`onboard.runtime.radio.new_session_id`). The send key is derived from it,
         so the AEAD counter starts at 0 and no clock is involved in nonce uniqueness.
     rng : numpy.random.Generator, optional
-        Draws the handshake challenges; needed unless the peer session is only ever set
-        with :meth:`trust_peer_session`.
+        Draws the handshake challenges. Without one, no new peer session is admitted
+        (only :meth:`trust_peer_session` sets one): for codecs in one process.
     max_clock_offset_s : float or None
         When the agents share a time base, refuse (``stale``) datagrams whose ``t_send_s``
         differs from the receive time by more than this [s]. ``None`` disables the check
@@ -678,8 +678,8 @@ class Codec:
             return []
         out: list[Hello] = []
         for sid, s in self._sessions.items():
-            if sid == self.peer_session or s.challenges_left <= 0:
-                continue
+            if sid == self.peer_session or s.challenges_left <= 0 or self._rng is None:
+                continue  # (without an rng no new session is ever admitted: fail closed)
             if now_s - s.t_challenged_s >= self.hello_interval_s:
                 if not s.challenge:
                     s.challenge = self._draw_challenge()
@@ -705,8 +705,6 @@ class Codec:
         return Hello(self.local_id, self._hello_seq, now_s, challenge, to_session, echo)
 
     def _draw_challenge(self) -> int:
-        if self._rng is None:
-            raise ValueError("Codec needs an rng to challenge a new peer session")
         return int(self._rng.integers(1, 2**63, dtype=np.int64))
 
     def _session_state(self, session_id: int) -> _PeerSession:

@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from onboard.link.crypto import LinkKeys, ReplayWindow
+from onboard.link.crypto import LinkKeys
 from onboard.link.messages import (
     Codec,
     StandOnData,
@@ -49,13 +49,13 @@ def test_encode_authenticate(benchmark):
 
 def test_verify_decode(benchmark):
     tx, rx = _codecs()
-    data = tx.encode(_ssd(), ack_requested=True)
+    # One datagram per round (each with its own counter), else the second is a replay.
+    stream = iter([tx.encode(_ssd(), ack_requested=True) for _ in range(5100)])
 
-    def reset():  # a fresh window per round, else the second round is a replay
-        rx.window = ReplayWindow()
-        return (data, 0.0), {}
+    def next_datagram():
+        return (next(stream), 0.0), {}
 
-    res = benchmark.pedantic(rx.decode, setup=reset, rounds=5000, warmup_rounds=100)
+    res = benchmark.pedantic(rx.decode, setup=next_datagram, rounds=5000, warmup_rounds=100)
     assert res.ok
 
 
@@ -74,16 +74,17 @@ def main() -> None:
     data = tx.encode(msg)
     payload = encode_payload(msg)
 
+    stream = iter([tx.encode(msg) for _ in range(5000)])
+
     def decode_fresh():
-        rx.window = ReplayWindow()
-        rx.decode(data, 0.0)
+        rx.decode(next(stream), 0.0)
 
     rows = [
         ("encode_payload (struct/numpy only)", _median_us(lambda: encode_payload(msg))),
         ("decode_payload (struct/numpy only)",
          _median_us(lambda: decode_payload(msg.kind, 1, 17, 10.0, payload))),
         ("encode + authenticate", _median_us(lambda: tx.encode(msg))),
-        ("verify + decode (incl. window reset)", _median_us(decode_fresh)),
+        ("verify + decode (a fresh counter each)", _median_us(decode_fresh)),
     ]
     print(f"S_S, 5 degree-9 segments, {len(data)} bytes on the wire")
     for name, us in rows:

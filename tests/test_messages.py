@@ -200,7 +200,7 @@ def test_reflected_datagram_fails_at_its_sender():
     tx, _ = pair()
     data = tx.encode(Heartbeat(SO, 1, 0.0))
     assert tx.decode(data, 0.0).error is DecodeError.WRONG_DESTINATION
-    # Rewriting src/dst to look like it came from the peer breaks the tag: direction keys.
+    # Rewriting src/dst to look like it came from the peer breaks the tag (keys per direction).
     swapped = bytearray(data)
     struct.pack_into("<HH", swapped, 3, GW, SO)
     assert tx.decode(bytes(swapped), 0.0).error is DecodeError.AUTH_FAILED

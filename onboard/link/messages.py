@@ -1,6 +1,6 @@
 """Inter-agent messages: types, binary wire format, authentication, replay protection, keys.
 
-The stand-on agent ``P_S`` and the give-way agent ``P_G`` exchange four kinds of message
+The stand-on agent ``P_S`` and the give-way agent ``P_G`` exchange these messages
 (method.md sections 4 and 8):
 
 * :class:`StandOnData` -- ``S_S``: the stand-on's state at its send time and its remaining
@@ -9,23 +9,28 @@ The stand-on agent ``P_S`` and the give-way agent ``P_G`` exchange four kinds of
 * :class:`Request` -- ``R_G``: the give-way's request, carrying the schedule of future
   communication times ``t_c,k+j``;
 * :class:`Ack` -- acknowledges one message (kind and sequence number);
-* :class:`Heartbeat` -- liveness.
+* :class:`Heartbeat` -- liveness;
+* :class:`Hello` -- the session handshake (the codec's own business);
+* :class:`Degraded` -- the sender gave up control.
 
 :class:`Codec` turns them into authenticated datagrams and back. Every datagram is
 
-``header (27 B, associated data) || ChaCha20-Poly1305(payload) || tag (16 B)``
+``header (35 B, associated data) || ChaCha20-Poly1305(payload) || tag (16 B)``
 
-with a 96-bit nonce ``sender id (4 B) || counter (8 B)`` that is never reused: the counter
-starts at a value the shell supplies (:func:`counter_start_from_unix_ns` of the boot time,
-so a reboot never restarts it) and increments per datagram, retransmissions included.
-Keys are per direction (HKDF-SHA256 from one pre-shared key), so a datagram reflected to
-its sender cannot authenticate; a 64-entry sliding window refuses duplicates but accepts
-reordering. Without a key nothing is accepted. docs/messages.md has the field tables.
+with a 96-bit nonce ``sender id (4 B) || counter (8 B)`` under the key of the sender's
+*session*: each boot draws a random 64-bit session id (the shell does), the key is
+HKDF-SHA256 of the pre-shared key, both ids, the session id and the mission id, and the
+counter counts from 0 per datagram, retransmissions included. So no nonce repeats across
+reboots whatever the clock says, a datagram reflected to its sender cannot authenticate,
+and a recording of another mission fails the tag. A receiver delivers only datagrams of
+the peer session a challenge handshake confirmed (:meth:`Codec.hellos`), with one 64-entry
+sliding window per session (duplicates refused, reordering accepted). Without a key
+nothing is accepted. docs/messages.md has the field tables.
 
 :meth:`Codec.decode` never raises: every failure is a :class:`DecodeResult` carrying a
 :class:`DecodeError` reason, counted in :attr:`Codec.error_counts`. The codec holds state
-(its counter, the window) but never reads a clock, a socket or an RNG: the receive time is
-an argument.
+(its counter, the sessions and their windows) but never reads a clock, a socket or the OS
+RNG: the receive time is an argument and the challenges come from an injected generator.
 """
 
 from __future__ import annotations

@@ -371,7 +371,7 @@ def _poll_until(link, predicate, timeout=2.0):
 
 def test_link_talks_to_a_real_mavlink_endpoint_with_companion_ids():
     port = _free_udp_port()
-    link = AutopilotLink(f"udp://127.0.0.1:{port}", sysid=1)
+    link = AutopilotLink(f"udp://127.0.0.1:{port}", sysid=1, insecure=True)
     link.open(time.time())
     peer = Px4Endpoint(port)
     foreign = Px4Endpoint(port, sysid=7)
@@ -384,9 +384,11 @@ def test_link_talks_to_a_real_mavlink_endpoint_with_companion_ids():
         assert len(hbs) == 1 and hbs[0].offboard and hbs[0].armed  # sysid 7 ignored
         pos = [g for g in got if isinstance(g, LocalPosition)]
         np.testing.assert_allclose(pos[0].p_enu_m, [2.0, 1.0, 3.0])
-        assert link.counters.foreign_in == 1
+        # the foreign system is dropped: as foreign before the link is pinned, unparsed
+        # (another address) once our autopilot's first frame pinned it
+        assert link.counters.foreign_in + link.counters.unpinned_in == 1
         # Garbage and foreign systems from other addresses must not redirect the replies:
-        # they go to where our autopilot's last valid frame came from.
+        # they go to where our autopilot's first valid frame came from.
         foreign.sock.sendto(b"\xfd garbage", peer.dest)
         foreign.send(foreign.mav.heartbeat_encode(2, 12, 129, POSCTL, 4))
         _poll_until(link, lambda g: False, timeout=0.2)
@@ -475,7 +477,7 @@ def test_bad_urls_are_rejected_with_the_reason(url):
 
 def test_link_opens_nothing_in_init():
     port = _free_udp_port()
-    AutopilotLink(f"udp://127.0.0.1:{port}", sysid=1)
+    AutopilotLink(f"udp://127.0.0.1:{port}", sysid=1, insecure=True)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", port))  # would fail with EADDRINUSE if __init__ had bound it
 
@@ -488,7 +490,7 @@ def test_fuzzed_datagrams_never_crash_the_link():
     heartbeat after each batch must still get through (the parser is not wedged)."""
     rng = np.random.default_rng(20261213)
     port = _free_udp_port()
-    link = AutopilotLink(f"udp://127.0.0.1:{port}", sysid=1)
+    link = AutopilotLink(f"udp://127.0.0.1:{port}", sysid=1, insecure=True)
     link.open(time.time())
     peer = Px4Endpoint(port)
     valid = [peer.mav.heartbeat_encode(2, 12, 129, OFFBOARD, 4).pack(peer.mav),
@@ -569,6 +571,61 @@ def test_taken_port_is_reported_with_the_address():
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-        link = AutopilotLink(f"udp://127.0.0.1:{port}", sysid=1)
+        link = AutopilotLink(f"udp://127.0.0.1:{port}", sysid=1, insecure=True)
         with pytest.raises(OSError, match=f"127.0.0.1:{port}"):
             link.open(time.time())
+
+
+def test_insecure_udp_link_is_pinned_to_the_first_sender_of_our_autopilot():
+    """Issue 13, attack 1: a HEARTBEAT in AUTO.LAND and a LOCAL_POSITION_NED at (40, 40)
+    from another port, once the genuine autopilot has spoken, are neither taken as the
+    autopilot's nor do they redirect the companion's output."""
+    port = _free_udp_port()
+    link = AutopilotLink(f"udp://127.0.0.1:{port}", sysid=1, insecure=True)
+    link.open(time.time())
+    genuine, spoofer = Px4Endpoint(port), Px4Endpoint(port)  # same ids, other port
+    try:
+        genuine.send(genuine.mav.heartbeat_encode(2, 12, 129, OFFBOARD, 4))
+        assert [g.custom_mode for g in _poll_until(link, lambda g: len(g) >= 1)] == [OFFBOARD]
+        spoofer.send(spoofer.mav.heartbeat_encode(2, 12, 129, LAND, 4))
+        spoofer.send(spoofer.mav.local_position_ned_encode(100, 40.0, 40.0, -2.0, 0, 0, 0))
+        assert _poll_until(link, lambda g: False, timeout=0.3) == []
+        assert link.counters.unpinned_in == 2
+        link.send_heartbeat()
+        assert [m.get_type() for m in genuine.recv_all(0.3)] == ["HEARTBEAT"]
+        assert spoofer.recv_all(0.3) == []  # our output still goes to the autopilot
+    finally:
+        link.close()
+        genuine.sock.close()
+        spoofer.sock.close()
+
+
+def test_signed_link_is_not_pinned_by_unsigned_frames_sent_first():
+    key = bytes(range(5, 37))
+    port = _free_udp_port()
+    link = AutopilotLink(f"udp://127.0.0.1:{port}", sysid=2, signing_key=key)
+    link.open(time.time())
+    spoofer, genuine = Px4Endpoint(port, sysid=2), Px4Endpoint(port, sysid=2, key=key)
+    try:
+        spoofer.send(spoofer.mav.heartbeat_encode(2, 12, 129, LAND, 4))
+        spoofer.send(spoofer.mav.local_position_ned_encode(100, 40.0, 40.0, -2.0, 0, 0, 0))
+        assert _poll_until(link, lambda g: False, timeout=0.3) == []
+        assert link.pinned_source is None
+        genuine.send(genuine.mav.heartbeat_encode(2, 12, 129, OFFBOARD, 4))
+        assert [g.custom_mode for g in _poll_until(link, lambda g: len(g) >= 1)] == [OFFBOARD]
+        assert link.pinned_source == genuine.sock.getsockname()
+        link.send_heartbeat()
+        assert [m.get_type() for m in genuine.recv_all(0.3)] == ["HEARTBEAT"]
+        assert spoofer.recv_all(0.3) == []
+    finally:
+        link.close()
+        genuine.sock.close()
+        spoofer.sock.close()
+
+
+@pytest.mark.parametrize("url", ["udp://:14540", "udpout://10.0.0.2:14580"])
+def test_network_link_without_a_key_needs_insecure(url):
+    with pytest.raises(ValueError, match="signing key"):
+        AutopilotLink(url, sysid=1)
+    AutopilotLink(url, sysid=1, insecure=True)
+    AutopilotLink("serial:///dev/ttyAMA0:921600", sysid=1)  # one peer on the wire

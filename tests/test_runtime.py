@@ -40,7 +40,7 @@ def test_example_configs_load(name):
 
 
 BASE = {"role": "give_way", "sysid": 2, "scenario": "relay",
-        "autopilot": {"url": "udp://:14541"},
+        "autopilot": {"url": "udp://:14541", "insecure": True},
         "radio": {"local": "127.0.0.1:15002", "peer": "127.0.0.1:15001", "peer_sysid": 1,
                   "key_file": "k.psk"}}
 
@@ -322,6 +322,8 @@ def test_solo_process_flies_sim_bridge_and_stops_cleanly_on_sigterm(tmp_path, pr
     assert onboard.poll() is None, (tmp_path / "onboard.log").read_text()
     os.killpg(onboard.pid, signal.SIGTERM)
     assert onboard.wait(timeout=15) == 0, (tmp_path / "onboard.log").read_text()
+    # solo_sitl.toml flies an unsigned udp link on purpose (insecure = true): warned.
+    assert "WARNING: autopilot link" in (tmp_path / "onboard.log").read_text()
     log = read_agent_log(tmp_path / "run" / "solo.mcap")
     assert log.lost.complete  # closed cleanly: summary section and close record present
     events = [r["type"] for r in log.topics["/events"]]
@@ -345,7 +347,7 @@ def _give_way_config(tmp_path, port, radio_port, peer_port, duration_s):
     path.write_text(cfgmod.dump_agent_config({
         "role": "give_way", "sysid": 2, "scenario": "relay", "vehicle": "crazyflie",
         "loop_rate_hz": 100, "log_dir": str(tmp_path / "logs"), "duration_s": duration_s,
-        "autopilot": {"url": f"udp://127.0.0.1:{port}"},
+        "autopilot": {"url": f"udp://127.0.0.1:{port}", "insecure": True},
         "radio": {"local": f"127.0.0.1:{radio_port}", "peer": f"127.0.0.1:{peer_port}",
                   "peer_sysid": 1, "key_file": str(key)}}))
     return path
@@ -388,7 +390,7 @@ def test_garbage_datagrams_at_the_onboard_process_do_not_crash_it(tmp_path, proc
                  mav.local_position_ned_encode(1, 50.0, 50.0, -50.0, 0, 0, 0).pack(foreign),
                  mav.command_ack_encode(176, 2, 0, 0, 2, 191).pack(foreign)]
     # Sealed under a key the agent does not have: valid framing, wrong authentication.
-    forger = Codec(LinkKeys.from_psk(bytes(32 * [7]), 1, 2))
+    forger = Codec(LinkKeys.from_psk(bytes(32 * [7]), 1, 2), session_id=1)
     radio_valid = [forger.encode(Heartbeat(sender_id=1, seq=k, t_send_s=1.0))
                    for k in range(4)]
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
@@ -408,8 +410,10 @@ def test_garbage_datagrams_at_the_onboard_process_do_not_crash_it(tmp_path, proc
     stats = log.topics["/loop_stats"][-1]
     # The flood arrived (UDP on loopback may still drop a little under load) and was
     # counted as malformed or rejected, never as telemetry or peer data.
-    assert stats["chunks_in"] > FUZZ_DATAGRAMS // 2
-    assert stats["malformed_in"] > FUZZ_DATAGRAMS // 4
+    # The link is pinned to the vehicle's address once it spoke, so the MAVLink garbage
+    # (from another port) is dropped unread; the parser's own fuzzing is in test_autopilot.
+    assert stats["chunks_in"] + stats["autopilot_unpinned_in"] > FUZZ_DATAGRAMS // 2
+    assert stats["autopilot_unpinned_in"] > FUZZ_DATAGRAMS // 4
     assert stats["radio_rejected"] > FUZZ_DATAGRAMS // 2 and stats["radio_received"] == 0
     types = [r["type"] for r in log.topics["/events"]]
     assert "autopilot.control_taken" not in types and "autopilot.failed" not in types

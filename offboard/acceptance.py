@@ -13,7 +13,8 @@ The criterion (each item a :class:`Criterion` in the report):
 2. ``summary_consistent`` -- the summary the shell wrote agrees with the logs;
 3. ``s_min_kept`` -- ``s(t) >= s_min`` at every logged step (thesis (1.1), never relaxed);
 4. ``s_max_kept`` -- ``s(t) <= s_max`` at every logged step ((1.2): the mission is built so
-   that it is physically possible);
+   that it is physically possible); for a formation ``phase_kept`` instead -- the phase
+   difference stays within ``180 +- gamma`` at every logged step ((1.3));
 5. ``method_exercised`` -- the give-way changed its trajectory at least once (proactive or
    reactive): a run where nothing had to happen proves nothing;
 6. ``few_messages`` -- the give-way's requests are at most ``max_request_share`` of what a
@@ -131,9 +132,17 @@ def check_run(run_dir: str | Path, *, scenario: str | None = None,
         crit.append(Criterion("s_min_kept", n_min == 0, n_min, 0,
                               f"steps below; min separation {series.min():.3f} m, "
                               f"s_min {s_min} m"))
-        crit.append(Criterion("s_max_kept", n_max == 0, n_max, 0,
-                              f"steps above; max separation {series.max():.3f} m, "
-                              f"s_max {s_max} m"))
+        if "violations_phase" in sep:
+            # A formation's s_max is the geometric maximum at exact opposition, exceeded by
+            # any tracking error (docs/scenarios.md); its upper constraint is the phase (1.3).
+            n_phase = int(sep["violations_phase"])
+            crit.append(Criterion("phase_kept", n_phase == 0, n_phase, 0,
+                                  f"steps outside 180 +- {sep['gamma_deg']:g} deg; largest "
+                                  f"|phase - 180| {sep['max_phase_error_deg']:.2f} deg"))
+        else:
+            crit.append(Criterion("s_max_kept", n_max == 0, n_max, 0,
+                                  f"steps above; max separation {series.max():.3f} m, "
+                                  f"s_max {s_max} m"))
     by_type = (metrics.events or {}).get("by_type", {})
     changes = sum(int(by_type.get(k, 0)) for k in CHANGE_EVENTS)
     crit.append(Criterion("method_exercised", changes >= 1, changes, ">= 1",

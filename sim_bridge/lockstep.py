@@ -5,11 +5,14 @@
 authenticated and counted), the control unit (``onboard.control_unit``), the estimator and
 controller, and the vehicle: the full quadrotor physics of ``sim_bridge.physics.quadrotor`` at the
 physics rate (default), or a kinematic stand-in (``vehicle_model="kinematic"``: the reference
-plus a seeded, smooth tracking error within the controller's stated bound) fast enough for
-safety campaigns of hundreds of runs. Datagrams cross the seeded Gilbert-Elliott link of
-``sim_bridge.radio.channel_sim`` (distance- and speed-dependent, with the scenario's loss, burst,
-delay and outage overrides). Everything random comes from one ``numpy.random.SeedSequence``
-of the seed, so a run is reproducible bit for bit.
+plus a seeded, smooth tracking error within the controller's stated bound, plus the closed
+loop's response to the scenario's wind) fast enough for safety campaigns of hundreds of runs.
+The scenario's ``[wind]`` (steady ``mean_mps``, turbulence ``gust_std_mps``) acts on both
+models (``sim_bridge.physics.wind.wind_model``), one air mass for both agents.
+Datagrams cross the seeded Gilbert-Elliott link of ``sim_bridge.radio.channel_sim``
+(distance- and speed-dependent, with the scenario's loss, burst, delay and outage overrides).
+Everything random comes from one ``numpy.random.SeedSequence`` of the seed, so a run is
+reproducible bit for bit.
 
 With ``out_dir`` the run folder of docs/run-folder.md is written (one MCAP per agent and
 ``summary.json``); the summary returned is computed from in-memory data, independently of
@@ -81,10 +84,14 @@ class KinematicVehicle:
     ``e(t) = bound/sqrt(3) * sum_i a_i sin(w_i t + phi_i)`` per axis with ``sum_i a_i = 1``,
     so each axis stays within ``bound/sqrt(3)`` and the norm within ``bound``. Frequencies
     0.2-2 Hz mimic the closed loop's error spectrum; measured state = truth + sensor noise.
+
+    With ``wind`` (a ``sim_bridge.physics.wind`` model), the error also holds the closed
+    loop's response to it (:class:`_WindResponse`), so wind is applied, never ignored.
     """
 
     def __init__(self, bound_m: float, pos_std_m: float, vel_std_mps: float,
-                 rng: np.random.Generator, n_terms: int = 3) -> None:
+                 rng: np.random.Generator, n_terms: int = 3,
+                 wind: _WindResponse | None = None) -> None:
         amp = rng.dirichlet(np.ones(n_terms), size=3) * bound_m / math.sqrt(3.0)
         w = rng.uniform(2 * math.pi * 0.2, 2 * math.pi * 2.0, size=(3, n_terms))
         phi = rng.uniform(0, 2 * math.pi, size=(3, n_terms))
@@ -94,6 +101,7 @@ class KinematicVehicle:
                        for i in range(3)]
         self._std = (pos_std_m, vel_std_mps)
         self._rng = rng
+        self._wind = wind
 
     def error(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """Tracking error ``e(t)`` [m] and its rate [m/s] (ENU)."""
@@ -103,6 +111,9 @@ class KinematicVehicle:
                 x = w * t + ph
                 e[i] += a * math.sin(x)
                 de[i] += a * w * math.cos(x)
+        if self._wind is not None:
+            e_w, de_w = self._wind.error()
+            return np.array(e) + e_w, np.array(de) + de_w
         return np.array(e), np.array(de)
 
     def sense(self, t: float, traj: Any) -> _Truth:
@@ -114,20 +125,66 @@ class KinematicVehicle:
         return _Truth(p, v, p + self._std[0] * n[:3], v + self._std[1] * n[3:], p_ref, v_ref)
 
     def act(self, t: float, traj: Any, dt: float) -> dict:
+        if self._wind is not None:
+            self._wind.advance(t, dt)
         return {}
+
+
+class _WindResponse:
+    """Position error of the closed loop under a wind: the kinematic model's wind.
+
+    Per axis, the controller's PID on the desired acceleration
+    (``onboard.control.controller.ControllerGains``) closes ``e'' = a_w - kd e' - kp e -
+    ki int(e)`` around the disturbance ``a_w = k w(t) / m`` (the wind model's drag ``k``
+    [N/(m/s)] on the air velocity ``w`` [m/s], mass ``m`` [kg]); the still-air drag on the
+    vehicle's own speed is part of the seeded error. The linear system is stepped exactly
+    with the disturbance held over each control step (zero-order hold), from rest. A steady
+    wind thus gives a transient the integrator removes; gusts a lasting error.
+    """
+
+    def __init__(self, wind: Any, mass_kg: float, dt_s: float) -> None:
+        from scipy.linalg import expm
+
+        from onboard.control.controller import ControllerGains
+
+        g = ControllerGains()
+        self._wind = wind
+        self._scale = float(wind.drag_n_per_mps) / float(mass_kg)
+        self._x = np.zeros((3, 3))  # per axis: int(e), e, e'
+        ad, bd = [], []
+        for kp, kd, ki in ((g.kp_xy, g.kd_xy, g.ki_xy),) * 2 + ((g.kp_z, g.kd_z, g.ki_z),):
+            aug = np.zeros((4, 4))
+            aug[:3, :3] = [[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [-ki, -kp, -kd]]
+            aug[2, 3] = 1.0
+            m = expm(aug * dt_s)
+            ad.append(m[:3, :3])
+            bd.append(m[:3, 3])
+        self._ad, self._bd = np.array(ad), np.array(bd)
+        self._dt = dt_s
+
+    def error(self) -> tuple[np.ndarray, np.ndarray]:
+        """Wind part of the error [m] and its rate [m/s] (ENU) at the current step."""
+        return self._x[:, 1].copy(), self._x[:, 2].copy()
+
+    def advance(self, t: float, dt_s: float) -> None:
+        if not math.isclose(dt_s, self._dt):
+            raise ValueError(f"wind response built for steps of {self._dt} s, got {dt_s} s")
+        a_w = self._scale * np.asarray(self._wind.air_velocity_mps(t, np.zeros(3)), float)
+        self._x = np.einsum("aij,aj->ai", self._ad, self._x) + self._bd * a_w[:, None]
 
 
 class QuadrotorVehicle:
     """Full physics: ``sim_bridge.physics.quadrotor`` at the physics rate, filter and controller."""
 
     def __init__(self, vehicle: str, traj: Any, scen: Scenario, tilt_max_deg: float,
-                 rng: np.random.Generator, wind: Any) -> None:
+                 rng: np.random.Generator, wind_seed: int) -> None:
         from onboard.config.vehicles import load_vehicle
         from onboard.control.controller import FlatnessController
         from onboard.control.estimation import PositionFilter
         from sim_bridge.physics.quadrotor import Quadrotor, QuadState, SensorNoise
 
         params = load_vehicle(vehicle)
+        wind = scenario_wind(scen, params.drag_n_per_mps, wind_seed)
         self._quad = Quadrotor(params, wind=wind, dt_s=1.0 / scen.physics_hz)
         self._ctrl = FlatnessController(params, tilt_max_deg=tilt_max_deg)
         pos_std = max(scen.sensors.position_std_m, 1e-4)
@@ -239,8 +296,12 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
     seed = scen.seed if seed is None else int(seed)
     wall0 = time.perf_counter()
     ss = np.random.SeedSequence(seed)
+    children = ss.spawn(6)
     rng_chan, rng_radio_s, rng_radio_g, rng_veh_s, rng_veh_g = (
-        np.random.default_rng(s) for s in ss.spawn(5))
+        np.random.default_rng(s) for s in children[:5])
+    # One air mass for both agents (the turbulence is uniform in space); a sixth child, so
+    # the first five streams, hence every calm run, are those of before wind existed.
+    wind_seed = int(children[5].generate_state(1)[0])
 
     from onboard.control.controller import TRACKING_ERROR_BOUND_M
 
@@ -256,10 +317,12 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         if vehicle_model == "kinematic":
             vehicles[name] = KinematicVehicle(KINEMATIC_ERROR_SHARE * track_m,
                                               scen.sensors.position_std_m,
-                                              scen.sensors.velocity_std_mps, rng)
+                                              scen.sensors.velocity_std_mps, rng,
+                                              wind=_kinematic_wind(scen, spec.vehicle,
+                                                                   wind_seed))
         else:
             vehicles[name] = QuadrotorVehicle(spec.vehicle, trajs[name], scen,
-                                              spec.limits.tilt_max_deg, rng, _wind(scen))
+                                              spec.limits.tilt_max_deg, rng, wind_seed)
 
     ids = {"stand_on": STANDON_ID, "give_way": GIVEWAY_ID}
     peer = {"stand_on": "give_way", "give_way": "stand_on"}
@@ -403,12 +466,26 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
     return summary
 
 
-def _wind(scen: Scenario) -> Any:
-    from sim_bridge.physics import wind as w
+def scenario_wind(scen: Scenario, drag_n_per_mps: Any, seed: int) -> Any:
+    """The scenario's ``[wind]`` acting on a vehicle with the given rotor drag (None: calm).
+
+    The wind's linear drag is the mean of the vehicle file's per-axis ``drag_n_per_mps``,
+    as ``giveway sim-bridge`` uses it (``sim_bridge.physics.wind.wind_model``).
+    """
+    from sim_bridge.physics.wind import wind_model
+
+    return wind_model(tuple(float(x) for x in scen.wind.mean_mps), scen.wind.gust_std_mps,
+                      seed, float(np.mean(drag_n_per_mps)))
+
+
+def _kinematic_wind(scen: Scenario, vehicle: str, seed: int) -> _WindResponse | None:
+    from onboard.config.vehicles import load_vehicle
 
     if not np.any(scen.wind.mean_mps) and scen.wind.gust_std_mps == 0.0:
-        return None
-    return w.ConstantWind(np.asarray(scen.wind.mean_mps, dtype=float))
+        return None  # calm: no vehicle file to read, the run is as before wind existed
+    params = load_vehicle(vehicle)
+    wind = scenario_wind(scen, params.drag_n_per_mps, seed)
+    return _WindResponse(wind, params.mass_kg, 1.0 / scen.control_hz)
 
 
 def _jsonable(d: Any) -> Any:

@@ -37,7 +37,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from onboard.autopilot.signing import signature_ok, signing_timestamp
 from onboard.config.vehicles import load_vehicle
 from sim_bridge.physics.quadrotor import Quadrotor, SensorNoise
-from sim_bridge.physics.wind import ConstantWind, TurbulentWind, Wind
+from sim_bridge.physics.wind import wind_model
 from sim_bridge.px4.mavlink_io import GeoOrigin, split_frames
 from sim_bridge.px4.vehicle import UNSIGNED_ALLOWED_MSG_IDS, Px4Vehicle
 from sim_bridge.vehicle_launcher import READY_PREFIX, default_url
@@ -47,7 +47,6 @@ __all__ = [
     "parse_mavlink_url",
     "LinkCounters",
     "MavlinkShell",
-    "wind_model",
     "add_cli",
     "run",
     "main",
@@ -345,25 +344,6 @@ def _host_port(text: str) -> tuple[str, int]:
     if not host or not port.isdigit() or not 1 <= int(port) <= 65535:
         raise argparse.ArgumentTypeError(f"expected HOST:PORT with port 1..65535, got {text!r}")
     return host, int(port)
-
-
-def wind_model(mean_mps: Sequence[float], gust_std_mps: float, seed: int,
-               drag_n_per_mps: float) -> Wind | None:
-    """The wind of a scenario's ``[wind]`` table: ``None`` when calm, steady
-    (:class:`ConstantWind`) without gusts, else :class:`TurbulentWind` with ``gust_std_mps``
-    horizontally and half of it vertically (low-altitude turbulence is weaker vertically).
-    """
-    if not (math.isfinite(gust_std_mps) and 0.0 <= gust_std_mps <= 10.0):
-        raise ValueError(f"--gust-std-mps must be in [0, 10] m/s, got {gust_std_mps}")
-    if not all(math.isfinite(x) and abs(x) <= 20.0 for x in mean_mps):
-        raise ValueError(f"--wind-mps components must be in [-20, 20] m/s, got {mean_mps}")
-    if gust_std_mps == 0.0 and not any(mean_mps):
-        return None
-    if gust_std_mps == 0.0:
-        return ConstantWind(np.asarray(mean_mps, dtype=float), drag_n_per_mps)
-    sigma = (gust_std_mps, gust_std_mps, 0.5 * gust_std_mps)
-    return TurbulentWind(seed, drag_n_per_mps, np.asarray(mean_mps, dtype=float),
-                         np.asarray(sigma))
 
 
 def add_cli(subparsers: argparse._SubParsersAction) -> None:

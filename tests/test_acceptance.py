@@ -101,3 +101,25 @@ def test_a_flight_folder_needs_the_scenario_and_is_judged_the_same(tmp_path):
             assert c.value == values[c.name], c.name
     with pytest.raises(ValueError, match="different mission"):
         check_run(full, scenario="study_infeasible")  # s_max 6.5 m, not the run's 13 m
+
+
+def test_the_formation_is_judged_by_its_phase(tmp_path):
+    """A formation's upper constraint is the phase (1.3), not the geometric s_max: the
+    formation runs, logs, passes on its phase, and fails once the logged phase breaks it."""
+    import json
+
+    from onboard.config.scenarios import apply_overrides, load_scenario
+    from sim_bridge.lockstep import run
+
+    scen = apply_overrides(load_scenario("formation"), {"duration_s": 20.0})
+    run(scen, 1, out_dir=tmp_path, vehicle_model="kinematic")
+    report = check_run(tmp_path)
+    names = [c.name for c in report.criteria]
+    assert "phase_kept" in names and "s_max_kept" not in names
+    assert report.passed, report.table()
+    # The same logs against a 1-deg tolerance: the logged phase error (several degrees)
+    # breaks it, and the criterion says so.
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    (tmp_path / "summary.json").write_text(json.dumps(summary | {"gamma_deg": 1.0}))
+    phase = {c.name: c for c in check_run(tmp_path).criteria}["phase_kept"]
+    assert not phase.ok and phase.value > 0

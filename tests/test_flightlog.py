@@ -350,3 +350,30 @@ def test_sigkill_while_writing_flat_out(tmp_path: Path) -> None:
     # The child may have run on after the line we read, so t_seen is a lower bound on t_kill.
     assert got.lost.last_t is not None and got.lost.last_t >= t_seen - KILL_LOSS_BOUND_S
     assert got.lost.chunks_corrupt == 0
+
+
+def test_cylindrical_trajectory_is_logged_and_evaluates_back(tmp_path: Path) -> None:
+    """The formation's trajectories (phi, z on a circle) are logged in the documented
+    cylindrical form and the analysis evaluates them back to the same ENU positions."""
+    from offboard.analysis.series import reference_from_trajectories
+    from onboard.trajectories.cylindrical import CylindricalTrajectory
+    from onboard.trajectories.trajectory import Trajectory
+
+    # phi from 0 to 3 rad over two cubic segments, z 1 -> 1.6 m, on r = 2 m about (0.5, -1).
+    phase_z = Trajectory.from_points(
+        [[[0.0, 1.0], [0.3, 1.0], [0.7, 1.1], [1.0, 1.2]],
+         [[1.0, 1.2], [1.6, 1.3], [2.4, 1.6], [3.0, 1.6]]], [0.0, 2.0, 5.0])
+    cyl = CylindricalTrajectory(phase_z, 2.0, [0.5, -1.0])
+    with RunLogger(tmp_path, "stand_on") as log:
+        log.trajectory(0.0, cyl)
+    rec = read_agent_log(tmp_path / "stand_on.mcap").records("/trajectory")[0]
+    assert rec["kind"] == "cylindrical" and rec["radius_m"] == 2.0
+    assert rec["center_m"] == [0.5, -1.0] and len(rec["segments"]) == len(phase_z.segments)
+    t = np.linspace(-1.0, 6.0, 71)  # outside the span the ends hold
+    np.testing.assert_allclose(reference_from_trajectories([rec], t),
+                               cyl.eval(np.clip(t, 0.0, 5.0)), atol=1e-12)
+
+
+def test_unknown_trajectory_kind_is_refused(tmp_path: Path) -> None:
+    with RunLogger(tmp_path, "stand_on") as log, pytest.raises(ValueError, match="kind"):
+        log.trajectory(0.0, {"kind": "spline", "segments": []})

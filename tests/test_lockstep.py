@@ -117,3 +117,37 @@ def test_formation_keeps_phase_and_height_difference():
     # The stand-on changed speed and height; the give-way adapted with few messages.
     assert s["events"]["desired_change"] == 2
     assert s["messages_total"] < 0.2 * 3 * s["duration_s"] * 10
+
+
+@pytest.mark.parametrize("model", ["quadrotor", "kinematic"])
+def test_wind_and_gusts_act_on_both_vehicle_models(model):
+    """Steady wind and gusts (wind.gust_std_mps) reach the vehicle: the tracking error grows
+    with them, and the same seed gives the same gusts."""
+    calm = run(_short(duration_s=6.0), 1, vehicle_model=model)
+    steady = run(_short(duration_s=6.0, **{"wind.mean_mps.0": 1.0}), 1, vehicle_model=model)
+    gusty = _short(duration_s=6.0, **{"wind.mean_mps.0": 1.0, "wind.gust_std_mps": 1.5})
+    g1, g2 = (run(gusty, 1, vehicle_model=model) for _ in range(2))
+    err = [s["max_tracking_error_m"] for s in (calm, steady, g1)]
+    assert err[0] < err[1] < err[2], err
+    assert g1["max_tracking_error_m"] == g2["max_tracking_error_m"]
+
+
+def test_kinematic_wind_is_the_closed_loops_response():
+    """Under a steady wind the controller's integrator holds ``int(e) = a / ki`` and the error
+    returns to zero; a_w = k w / m with the vehicle file's drag and mass."""
+    from onboard.config.vehicles import load_vehicle
+    from onboard.control.controller import ControllerGains
+    from sim_bridge.lockstep import _WindResponse
+    from sim_bridge.physics.wind import ConstantWind
+
+    params = load_vehicle("crazyflie")
+    wind = ConstantWind(np.array([2.0, -1.0, 0.5]), float(np.mean(params.drag_n_per_mps)))
+    resp = _WindResponse(wind, params.mass_kg, 1.0 / 250.0)
+    peak = 0.0
+    for k in range(250 * 40):
+        resp.advance(k / 250.0, 1.0 / 250.0)
+        peak = max(peak, float(np.abs(resp.error()[0]).max()))
+    a = wind.drag_n_per_mps * wind.velocity_mps / params.mass_kg
+    g = ControllerGains()
+    np.testing.assert_allclose(resp._x[:, 0], a / [g.ki_xy, g.ki_xy, g.ki_z], rtol=1e-6)
+    assert np.abs(resp.error()[0]).max() < 1e-6 < peak

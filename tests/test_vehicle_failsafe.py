@@ -462,7 +462,7 @@ def test_rotor_commands_only_act_in_offboard(crazyflie):
 
 def test_hold_rejects_steady_wind_with_its_integrator(crazyflie):
     from sim_bridge.physics.quadrotor import Quadrotor
-    from sim_bridge.vehicle import wind_model
+    from sim_bridge.physics.wind import wind_model
 
     # 2 m/s east on the crazyflie's rotor drag: 0.45 m/s^2 of disturbance, 4.6 % of g.
     wind = wind_model((2.0, 0.0, 0.0), 0.0, 0, float(np.mean(crazyflie.drag_n_per_mps)))

@@ -448,6 +448,8 @@ def _checks(ctx: _Context, m: dict[str, Any]) -> list[Check]:
         for key in ("min_phase_diff_deg", "max_phase_diff_deg"):
             if key in sep:
                 close(key, sep[key])
+        if "violations_phase" in sep:
+            equal("violations_phase", sep["violations_phase"], summ.get("violations_phase"))
     if m["tracking"] is not None:
         close("max_tracking_error_m", m["tracking"]["max_tracking_error_m"])
     if m["messages"] is not None:

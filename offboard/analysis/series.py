@@ -121,7 +121,8 @@ def reference_from_trajectories(records: Sequence[Mapping[str, Any]], t: np.ndar
 
     The record in force is the last one logged at or before ``t``; before the first, the
     first. Times outside all segments hold the nearest end (``onboard.trajectories.trajectory``'s
-    rule).
+    rule). Cylindrical records (``kind`` ``"cylindrical"``, docs/run-folder.md) are mapped from
+    ``(phi, z)`` to ENU.
     """
     out = np.full((len(t), 3), np.nan)
     starts = np.array([r["t"] for r in records])
@@ -136,8 +137,20 @@ def reference_from_trajectories(records: Sequence[Mapping[str, Any]], t: np.ndar
         for j in np.unique(seg_idx):
             s = segs[j]
             rows = sel[seg_idx == j]
-            out[rows] = bezier_eval(np.asarray(s["points"], float)[:, :3], s["t0"], s["t1"],
-                                    t[rows])
+            if rec.get("kind") == "cylindrical":
+                out[rows] = _cylinder_point(rec, bezier_eval(np.asarray(s["points"], float)[:, :2],
+                                                             s["t0"], s["t1"], t[rows]))
+            else:
+                out[rows] = bezier_eval(np.asarray(s["points"], float)[:, :3], s["t0"], s["t1"],
+                                        t[rows])
     return out
+
+
+def _cylinder_point(rec: Mapping[str, Any], phi_z: np.ndarray) -> np.ndarray:
+    """``(phi [rad], z [m])`` rows of a cylindrical ``/trajectory`` record to ENU [m]."""
+    cx, cy = (float(x) for x in rec["center_m"][:2])
+    r = float(rec["radius_m"])
+    return np.column_stack([cx + r * np.cos(phi_z[:, 0]), cy + r * np.sin(phi_z[:, 0]),
+                            phi_z[:, 1]])
 
 

@@ -78,6 +78,8 @@ META_CLOSE = "giveway.close"
 _TOPIC_RE = re.compile(r"^/[a-z0-9_]+(/[a-z0-9_]+)*$")
 _AGENT_RE = re.compile(r"^[A-Za-z0-9_-]+$")
 _RADIO_DIRECTIONS = ("tx", "rx")
+#: ``kind`` of a ``/trajectory`` record: Bézier in ENU (the default when absent) or (phi, z).
+TRAJECTORY_KINDS = ("cartesian", "cylindrical")
 
 # --------------------------------------------------------------------------- schemas
 
@@ -126,7 +128,10 @@ TOPIC_SCHEMAS: dict[str, dict[str, Any]] = {
                     },
                     "required": ["t0", "t1", "points"],
                 },
-            }
+            },
+            "kind": {"enum": list(TRAJECTORY_KINDS)},
+            "radius_m": {"type": "number", "exclusiveMinimum": 0},
+            "center_m": {"type": "array", "items": _NUM, "minItems": 2, "maxItems": 2},
         },
         ["segments"],
     ),
@@ -193,29 +198,40 @@ def _ellipsoid_record(e: Any) -> dict[str, Any]:
             "shape": _array("ellipsoid shape", shape, (3, 3))}
 
 
-def _trajectory_record(traj: Any) -> dict[str, Any]:
-    """A trajectory as ``{"segments": [{"t0", "t1", "points"}]}``.
+def _segment_records(segments: Iterable[Any]) -> list[dict[str, Any]]:
+    return [{"t0": float(s.t0), "t1": float(s.t1), "points": np.asarray(s.points).tolist()}
+            for s in segments]
 
-    Accepts the dict itself or an ``onboard.trajectories.trajectory.Trajectory`` (duck-typed on
-    ``.segments`` whose items have ``.t0``, ``.t1``, ``.points``), so callers do not each
-    write the conversion.
+
+def _trajectory_record(traj: Any) -> dict[str, Any]:
+    """A trajectory as its ``/trajectory`` record (docs/run-folder.md).
+
+    Cartesian: ``{"segments": [{"t0", "t1", "points"}]}``, Bézier control points in ENU [m].
+    Cylindrical (``onboard.trajectories.cylindrical.CylindricalTrajectory``, the formation):
+    ``{"kind": "cylindrical", "radius_m", "center_m": [x, y], "segments"}`` whose control
+    points are ``(phi [rad], z [m])``; the position is ``center + r (cos phi, sin phi), z``.
+    Accepts the dict itself or either trajectory (duck-typed on ``.segments``, resp.
+    ``.phase_z``, ``.radius_m``, ``.center_m``), so callers do not each write the conversion.
     """
     if isinstance(traj, Mapping):
         if "segments" not in traj:
             raise ValueError("trajectory record needs a 'segments' list")
+        if traj.get("kind", "cartesian") not in TRAJECTORY_KINDS:
+            raise ValueError(f"trajectory record kind must be one of {TRAJECTORY_KINDS}, "
+                             f"got {traj.get('kind')!r}")
         return dict(traj)
+    phase_z = getattr(traj, "phase_z", None)
+    if phase_z is not None and hasattr(traj, "radius_m") and hasattr(traj, "center_m"):
+        return {"kind": "cylindrical", "radius_m": float(traj.radius_m),
+                "center_m": [float(x) for x in np.asarray(traj.center_m).reshape(-1)[:2]],
+                "segments": _segment_records(phase_z.segments)}
     segments = getattr(traj, "segments", None)
     if segments is None:
         raise ValueError(
-            f"trajectory must be a mapping with 'segments' or have .segments, got "
-            f"{type(traj).__name__}"
+            f"trajectory must be a mapping with 'segments', have .segments or be cylindrical "
+            f"(.phase_z, .radius_m, .center_m), got {type(traj).__name__}"
         )
-    return {
-        "segments": [
-            {"t0": float(s.t0), "t1": float(s.t1), "points": np.asarray(s.points).tolist()}
-            for s in segments
-        ]
-    }
+    return {"segments": _segment_records(segments)}
 
 
 # --------------------------------------------------------------------------- writer

@@ -17,13 +17,14 @@ once from a seed at construction, so ``air_velocity_mps(t, p)`` is a determinist
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["Wind", "ConstantWind", "GustWind", "TurbulentWind", "drag_force_n"]
+__all__ = ["Wind", "ConstantWind", "GustWind", "TurbulentWind", "drag_force_n", "wind_model"]
 
 
 @runtime_checkable
@@ -213,3 +214,25 @@ class TurbulentWind:
 
     def force_n(self, t: float, p_m: ArrayLike, v_mps: ArrayLike) -> NDArray[np.float64]:
         return drag_force_n(self.drag_n_per_mps, self.air_velocity_mps(t, p_m), v_mps)
+
+
+def wind_model(mean_mps: Sequence[float], gust_std_mps: float, seed: int,
+               drag_n_per_mps: float) -> Wind | None:
+    """The wind of a scenario's ``[wind]`` table (or ``giveway sim-bridge``'s ``--wind-mps``,
+    ``--gust-std-mps``): ``None`` when calm, steady (:class:`ConstantWind`) without gusts,
+    else :class:`TurbulentWind` with ``gust_std_mps`` horizontally and half of it vertically
+    (low-altitude turbulence is weaker vertically), seeded by ``seed``.
+    """
+    if not (math.isfinite(gust_std_mps) and 0.0 <= gust_std_mps <= 10.0):
+        raise ValueError(f"wind.gust_std_mps (--gust-std-mps) must be in [0, 10] m/s, "
+                         f"got {gust_std_mps}")
+    if not all(math.isfinite(x) and abs(x) <= 20.0 for x in mean_mps):
+        raise ValueError(f"wind.mean_mps (--wind-mps) components must be in [-20, 20] m/s, "
+                         f"got {mean_mps}")
+    if gust_std_mps == 0.0 and not any(mean_mps):
+        return None
+    if gust_std_mps == 0.0:
+        return ConstantWind(np.asarray(mean_mps, dtype=float), drag_n_per_mps)
+    sigma = (gust_std_mps, gust_std_mps, 0.5 * gust_std_mps)
+    return TurbulentWind(seed, drag_n_per_mps, np.asarray(mean_mps, dtype=float),
+                         np.asarray(sigma))

@@ -9,7 +9,8 @@ the bench and a pass in flight mean the same thing.
 
 The criterion (each item a :class:`Criterion` in the report):
 
-1. ``logs_complete`` -- both agents' logs read to the end (no lost chunk);
+1. ``logs_complete`` -- both agents' logs read to the end (no lost chunk) and cover the
+   span flown (``Metrics.coverage``: a process killed early fails it);
 2. ``summary_consistent`` -- the summary the shell wrote agrees with the logs;
 3. ``s_min_kept`` -- ``s(t) >= s_min`` at every logged step (thesis (1.1), never relaxed);
 4. ``s_max_kept`` -- ``s(t) <= s_max`` at every logged step ((1.2): the mission is built so
@@ -106,9 +107,14 @@ def check_run(run_dir: str | Path, *, scenario: str | None = None,
     metrics = analyze(run_dir)
     crit: list[Criterion] = []
     incomplete = [name for name, loss in metrics.losses.items() if not loss.get("complete")]
-    crit.append(Criterion("logs_complete", not incomplete and len(metrics.losses) == 2,
-                          len(metrics.losses) - len(incomplete), 2,
-                          "lost: " + ", ".join(incomplete) if incomplete else ""))
+    short = [a for a, c in (metrics.coverage or {}).get("agents", {}).items()
+             if a not in incomplete and not metrics.complete and c["share"] < 1.0]
+    detail = "; ".join(x for x in ("lost: " + ", ".join(incomplete) if incomplete else "",
+                                   "short of the flown span: " + ", ".join(short)
+                                   if short else "") if x)
+    ok = not incomplete and metrics.complete and len(metrics.losses) == 2
+    crit.append(Criterion("logs_complete", ok,
+                          len(metrics.losses) - len(set(incomplete) | set(short)), 2, detail))
     has_summary = (Path(run_dir) / "summary.json").exists()
     bad = [c.name for c in metrics.checks if not c.ok]
     if has_summary:

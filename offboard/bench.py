@@ -310,6 +310,7 @@ def _supervise(launcher: Launcher, epoch: float, duration: float,
 def summarize(run_dir: Path, scenario: Any, duration_s: float, wall_s: float) -> dict:
     """``summary.json`` from the MCAP logs via ``offboard.analysis.metrics.analyze``."""
     from offboard.analysis.metrics import analyze
+    from onboard.logs.flightlog import SUMMARY_FILE
 
     m = analyze(run_dir)
     sep = m.separation or {}
@@ -328,8 +329,12 @@ def summarize(run_dir: Path, scenario: Any, duration_s: float, wall_s: float) ->
         "violations_min": sep.get("violations_min"), "violations_max": sep.get("violations_max"),
         "messages": msgs, "events": (m.events or {}).get("by_type", {}),
         "max_tracking_error_m": max((v for v in track_max if v is not None), default=None),
-        "wall_s": wall_s, "shell": "bench", "notes": m.notes,
+        "wall_s": wall_s, "shell": "bench",
+        # summary.json is written from this dict: its absence now is no news.
+        "notes": [n for n in m.notes if not n.startswith(f"{SUMMARY_FILE} missing")],
         "loop": m.loop,
+        # Span each agent logged against the mission flown (a killed onboard logs less).
+        "coverage": m.coverage,
     }
 
 

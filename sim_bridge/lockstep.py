@@ -332,8 +332,9 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         from onboard.logs.flightlog import RunLogger
 
         Path(out_dir).mkdir(parents=True, exist_ok=True)
+        # duration_s: the span flown, so a log cut short says so even without summary.json.
         meta = {"scenario": scen.name, "seed": str(seed), "baseline": baseline,
-                "vehicle_model": vehicle_model}
+                "vehicle_model": vehicle_model, "duration_s": repr(float(scen.duration_s))}
         loggers = {a: RunLogger(out_dir, a, metadata=meta) for a in AGENTS}
 
     def on_packet(agent: str):

@@ -168,7 +168,9 @@ def test_missing_topics_are_named_not_raised(tmp_path: Path) -> None:
     assert m.separation is None and m.tracking is None
     assert any("no stand_on log" in n for n in m.notes)
     assert any("topic /state missing" in n for n in m.notes)
-    assert main(["analyze", str(tmp_path), "--out", str(tmp_path / "a")]) == 0
+    # Analysed and reported, but a run with no /state at all is not a complete run: exit 1.
+    assert main(["analyze", str(tmp_path), "--out", str(tmp_path / "a")]) == 1
+    assert (tmp_path / "a" / "report.md").is_file()
 
 
 def test_analyze_of_nothing_is_a_clean_error(tmp_path: Path, capsys) -> None:
@@ -270,8 +272,9 @@ def test_ulog_is_aligned_and_overlaid(band_run, tmp_path: Path) -> None:
     u = m.ulog[0]
     assert u["offset_s"] == pytest.approx(-boot_offset_s, abs=0.05)
     assert any("vehicle_attitude_setpoint missing" in n for n in m.notes)
+    # Exit 1: the folder holds the give-way's log only, so the run is incomplete.
     assert main(["analyze", str(tmp_path), "--ulog", str(ulog), "--out",
-                 str(tmp_path / "out")]) == 0
+                 str(tmp_path / "out")]) == 1
     assert (tmp_path / "out" / "ulog_0.png").exists()
     # Not a ULog at all: named, not raised.
     junk = tmp_path / "junk.ulg"

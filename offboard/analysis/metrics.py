@@ -49,6 +49,10 @@ PERIODIC_BASELINE_RATE_HZ = 10.0
 SUMMARY_ABS_TOL = 1e-9
 SUMMARY_REL_TOL = 1e-9
 STAND_ON, GIVE_WAY = "stand_on", "give_way"
+#: An agent's ``/state`` covers the flown span if it starts and ends within this of its
+#: ends [s]: the shells log from the first control step to (past) the mission's end; a bench
+#: process stopping at the end may miss a few 10-ms steps, a killed one misses seconds.
+COVERAGE_TOL_S = 0.5
 
 
 # --------------------------------------------------------------------------- results
@@ -86,6 +90,8 @@ class Metrics:
     tracking: dict[str, Any] | None
     actuation: dict[str, Any] | None
     loop: dict[str, Any] | None
+    coverage: dict[str, Any] | None = None
+    """Span logged per agent against the span flown (:func:`coverage`); None without /state."""
     checks: list[Check] = field(default_factory=list)
     ulog: list[dict[str, Any]] = field(default_factory=list)
     series: dict[str, Any] = field(default_factory=dict)
@@ -94,6 +100,11 @@ class Metrics:
     @property
     def summary_consistent(self) -> bool:
         return all(c.ok for c in self.checks)
+
+    @property
+    def complete(self) -> bool:
+        """Every agent's log covers the span flown (False when that is unknown)."""
+        return bool(self.coverage and self.coverage["complete"])
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -116,6 +127,69 @@ class Metrics:
 
 
 
+
+
+def coverage(logged_s: Mapping[str, tuple[float, float] | None],
+             flown_s: tuple[float, float] | None, tol_s: float = COVERAGE_TOL_S
+             ) -> dict[str, Any]:
+    """Span logged by each agent against the span flown (issue 11: runs cut short say so).
+
+    Parameters
+    ----------
+    logged_s : mapping
+        ``{agent: (first, last)}`` times of its ``/state`` [s], None for an agent without.
+    flown_s : (start, end) or None
+        The mission span [s]; None when unknown, then the union of the logged spans.
+    tol_s : float
+        Slack at either end before a log counts as short [s].
+
+    Returns
+    -------
+    dict
+        ``flown_s``, ``flown_known``, ``agents`` (``{agent: {logged_s, covered_s, share}}``),
+        ``common_s`` (the span all agents logged, which the separation covers, or None) and
+        ``complete`` (every agent covers ``flown_s`` within ``tol_s``, and it is known).
+    """
+    spans = [v for v in logged_s.values() if v is not None]
+    known = flown_s is not None
+    if flown_s is None:
+        flown_s = (min(a for a, _ in spans), max(b for _, b in spans)) if spans else (0.0, 0.0)
+    t0, t1 = float(flown_s[0]), float(flown_s[1])
+    agents: dict[str, Any] = {}
+    complete = known and bool(logged_s)
+    for agent, span in logged_s.items():
+        if span is None:
+            agents[agent] = {"logged_s": None, "covered_s": 0.0, "share": 0.0}
+            complete = False
+            continue
+        a, b = float(span[0]), float(span[1])
+        covered = max(0.0, min(b, t1) - max(a, t0))
+        agents[agent] = {"logged_s": [a, b], "covered_s": covered,
+                         "share": covered / (t1 - t0) if t1 > t0 else 1.0}
+        complete = complete and a <= t0 + tol_s and b >= t1 - tol_s
+    common = None
+    if spans and len(spans) == len(logged_s):
+        lo, hi = max(a for a, _ in spans), min(b for _, b in spans)
+        common = [float(lo), float(hi)] if hi >= lo else None
+    return {"flown_s": [t0, t1], "flown_known": known, "agents": agents, "common_s": common,
+            "complete": bool(complete)}
+
+
+def describe_coverage(cov: Mapping[str, Any]) -> str:
+    """One line: which agent logged what of the flown span (for notes and headlines)."""
+    t0, t1 = cov["flown_s"]
+    parts = []
+    for agent, c in cov["agents"].items():
+        if c["logged_s"] is None:
+            parts.append(f"{agent} logged nothing")
+        else:
+            a, b = c["logged_s"]
+            parts.append(f"{agent} logged {a:.1f}-{b:.1f} s ({100 * c['share']:.0f} %)")
+    flown = f"{t0:.1f}-{t1:.1f} s flown" + ("" if cov["flown_known"] else " (span unknown)")
+    common = cov["common_s"]
+    tail = (f"; separation covers {common[0]:.1f}-{common[1]:.1f} s only" if common
+            else "; no common span: no separation")
+    return f"{', '.join(parts)} of {flown}{tail}"
 
 
 def _quantiles(x: np.ndarray, qs: Iterable[float] = (0.5, 0.95, 0.99)) -> dict[str, float]:
@@ -422,6 +496,24 @@ def _duration(ctx: _Context) -> float | None:
     return max(b for _, b in spans) - min(a for a, _ in spans)
 
 
+def _coverage(ctx: _Context) -> dict[str, Any] | None:
+    """:func:`coverage` of this run: the flown span is the mission, ``[0, mission_s]`` (bench
+    summary) or ``[0, duration_s]`` (lockstep summary, onboard log metadata)."""
+    if not ctx.logs():
+        return None
+    logged = {log.agent: ((float(log.records("/state")[0]["t"]),
+                           float(log.records("/state")[-1]["t"])) if log.has("/state") else None)
+              for log in ctx.logs()}
+    for role, log in ((STAND_ON, ctx.stand_on), (GIVE_WAY, ctx.give_way)):
+        if log is None:
+            logged[role] = None
+    mission = ctx.param("mission_s") or ctx.param("duration_s")
+    cov = coverage(logged, (0.0, float(mission)) if mission else None)
+    if not cov["complete"]:
+        ctx.notes.append("incomplete run: " + describe_coverage(cov))
+    return cov
+
+
 def _checks(ctx: _Context, m: dict[str, Any]) -> list[Check]:
     """Compare each summary quantity present with its recomputation from the logs."""
     checks: list[Check] = []
@@ -523,6 +615,7 @@ def _analyze(run_dir: str | Path, ulogs: Sequence[str | Path]) -> Metrics:
     ctx = _Context(run, run.summary or {}, stand_on, give_way, notes)
     m: dict[str, Any] = {"separation": _separation(ctx)}
     m["duration_s"] = _duration(ctx)
+    m["coverage"] = _coverage(ctx)
     duration = ctx.param("duration_s") or m["duration_s"]
     m |= {"messages": _messages(ctx, duration), "events": _events(ctx), "delay": _delay(ctx),
           "tracking": _tracking(ctx), "actuation": _actuation(ctx), "loop": _loop(ctx)}
@@ -552,6 +645,7 @@ def _analyze(run_dir: str | Path, ulogs: Sequence[str | Path]) -> Metrics:
         tracking=m["tracking"],
         actuation=m["actuation"],
         loop=m["loop"],
+        coverage=m["coverage"],
         checks=checks,
         ulog=ulog_results,
         series=series,

@@ -65,9 +65,22 @@ def _blocks(m: Metrics, figures: list[Path]) -> list[tuple[str, Any]]:
                                        f" (seed {m.seed})")]
     b.append(("p", f"Run folder `{m.run_dir}`; roles: {_fmt(m.roles) or 'unknown'}."))
     b.append(("h2", "Logs"))
-    b.append(("table", (["agent", "state", "chunks", "bytes"],
-                        [[a, lost["describe"], lost["chunks_read"], lost["file_bytes"]]
-                         for a, lost in m.losses.items()])))
+    cov = m.coverage
+    if cov is not None:
+        t0, t1 = cov["flown_s"]
+        verdict = "complete" if cov["complete"] else "**INCOMPLETE**"
+        b.append(("p", f"Coverage: {verdict}; flown {t0:.2f}-{t1:.2f} s"
+                       + ("" if cov["flown_known"] else " (unknown: the union of the logs)")
+                       + (f", all agents logged {cov['common_s'][0]:.2f}-{cov['common_s'][1]:.2f}"
+                          " s (the separation's span)" if cov["common_s"] else
+                          ", no span logged by all agents") + "."))
+    rows = []
+    for a, lost in m.losses.items():
+        c = (cov or {}).get("agents", {}).get(a)
+        span = ("n/a" if not c or c["logged_s"] is None
+                else f"{c['logged_s'][0]:.2f}-{c['logged_s'][1]:.2f} s ({100 * c['share']:.0f} %)")
+        rows.append([a, lost["describe"], span, lost["chunks_read"], lost["file_bytes"]])
+    b.append(("table", (["agent", "state", "logged span (of flown)", "chunks", "bytes"], rows)))
     if m.notes:
         b.append(("h2", "Notes (missing or damaged data)"))
         b.append(("list", m.notes))

@@ -337,3 +337,39 @@ def test_the_shipped_example_run_is_consistent(tmp_path: Path) -> None:
     assert all(v["describe"] == "complete" for v in m.losses.values())
     assert m.actuation["give_way"]["thrust_norm"]["max"] < 1.0
     assert main(["analyze", str(EXAMPLE_RUN), "--out", str(tmp_path), "--no-plots"]) == 0
+
+
+def test_separation_figure_reads_for_a_flight_engineer(band_run) -> None:
+    """Events as a compact raster under the curve (not a vertical line each), a legend in
+    words with units, the breach shading in the legend, the run in the title."""
+    from matplotlib.collections import LineCollection
+
+    from offboard.analysis.plots import separation_figure
+
+    run_dir, summary = band_run
+    m = analyze(run_dir)
+    fig = separation_figure(m)
+    ax, raster = fig.axes
+    legend = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert f"s_min = {S_MIN_M:g} m" in legend and f"s_max = {S_MAX_M:g} m" in legend
+    n_out = summary["violations_min"] + summary["violations_max"]
+    assert n_out > 0 and f"outside the band ({n_out} steps)" in legend
+    assert not any(isinstance(c, LineCollection) for c in ax.collections)
+    rows = [t.get_text() for t in raster.get_yticklabels()]
+    assert rows == [f"giveway: request ({summary['events']['request']})",
+                    f"giveway: reception ({summary['events']['reception']})"]
+    assert ax.get_title() == "Separation against the band (closed_form, seed 3)"
+
+
+def test_titles_name_scenario_seed_and_shell(sim_run, tmp_path: Path) -> None:
+    from matplotlib.image import imread
+
+    from offboard.analysis.plots import make_figures, title
+
+    run_dir, _ = sim_run
+    m = analyze(run_dir)
+    assert m.shell == "lockstep (kinematic)"
+    assert title(m, "Tracking error") == "Tracking error (relay, seed 3, lockstep (kinematic))"
+    figures = make_figures(m, tmp_path)
+    assert {p.name for p in figures} >= {"separation.png", "top_view.png", "tracking.png"}
+    assert all(imread(p).shape[0] > 100 for p in figures)

@@ -80,6 +80,8 @@ class Metrics:
     run_dir: str
     scenario: str | None
     seed: int | None
+    shell: str | None
+    """What flew the run: ``lockstep (kinematic)``, ``bench``, ``flight``, ... (None: unknown)."""
     roles: dict[str, str]
     losses: dict[str, dict[str, Any]]
     notes: list[str]
@@ -496,6 +498,15 @@ def _duration(ctx: _Context) -> float | None:
     return max(b for _, b in spans) - min(a for a, _ in spans)
 
 
+def _shell(ctx: _Context) -> str | None:
+    """The summary's or the logs' ``shell`` (bench, flight); the lockstep's vehicle model."""
+    shell = ctx.param("shell")
+    if shell is not None:
+        return str(shell)
+    model = ctx.param("vehicle_model")
+    return f"lockstep ({model})" if model is not None else None
+
+
 def _coverage(ctx: _Context) -> dict[str, Any] | None:
     """:func:`coverage` of this run: the flown span is the mission, ``[0, mission_s]`` (bench
     summary) or ``[0, duration_s]`` (lockstep summary, onboard log metadata)."""
@@ -634,6 +645,7 @@ def _analyze(run_dir: str | Path, ulogs: Sequence[str | Path]) -> Metrics:
         run_dir=str(run.path),
         scenario=ctx.param("scenario"),
         seed=ctx.param("seed"),
+        shell=_shell(ctx),
         roles=roles,
         losses={a: dataclasses.asdict(log.lost) | {"describe": log.lost.describe()}
                 for a, log in run.agents.items()},

@@ -17,7 +17,7 @@ from matplotlib.patches import Ellipse
 
 from offboard.analysis.metrics import Metrics
 
-__all__ = ["make_figures"]
+__all__ = ["make_figures", "phase_figure", "separation_figure", "title"]
 
 MAX_POINTS = 20_000  # per line: beyond this a PNG shows nothing more, only draws slower
 DPI = 110
@@ -43,46 +43,92 @@ def _save(fig: Figure, path: Path) -> Path:
     return path
 
 
-def _event_marks(ax: Any, metrics: Metrics) -> None:
-    """One vertical line per event, coloured by type (one ``vlines`` call per type)."""
-    if not metrics.events:
-        return
-    by_kind: dict[str, list[float]] = {}
-    for t, _, kind in metrics.events["timeline"]:
-        by_kind.setdefault(kind, []).append(t)
-    for kind, ts in by_kind.items():
-        ax.vlines(ts, 0, 1, transform=ax.get_xaxis_transform(), lw=0.6, alpha=0.6,
-                  color=_EVENT_COLOURS.get(kind, "black"), label=kind)
+def title(metrics: Metrics, what: str) -> str:
+    """``what`` and the run it shows: scenario, seed and shell, in every figure's title."""
+    run = ", ".join(x for x in (metrics.scenario or "unknown scenario",
+                                f"seed {metrics.seed}" if metrics.seed is not None else "",
+                                metrics.shell or "") if x)
+    return f"{what} ({run})"
+
+
+def _event_raster(ax: Any, metrics: Metrics) -> None:
+    """Events as a raster: one row of ticks per agent and event type, under the curve."""
+    rows: dict[tuple[str, str], list[float]] = {}
+    for t, agent, kind in (metrics.events or {}).get("timeline", []):
+        rows.setdefault((agent, kind), []).append(t)
+    keys = sorted(rows, reverse=True)  # top to bottom in name order
+    for y, key in enumerate(keys):
+        ax.plot(rows[key], [y] * len(rows[key]), "|", ms=7, mew=0.8,
+                color=_EVENT_COLOURS.get(key[1], "black"))
+    ax.set_yticks(range(len(keys)), [f"{a}: {k} ({len(rows[(a, k)])})" for a, k in keys],
+                  fontsize=7)
+    ax.set_ylim(-0.6, len(keys) - 0.4)
+    ax.set(xlabel="t [s]")
+    ax.grid(axis="x", lw=0.3, alpha=0.5)
+
+
+def _with_raster(metrics: Metrics, height: float) -> tuple[Figure, Any, Any | None]:
+    """A figure with the main axes and, if there are events, a compact raster below it."""
+    n_kinds = len({(agent, kind) for _, agent, kind in (metrics.events or {}).get("timeline",
+                                                                                  [])})
+    fig = Figure(figsize=(9, height + (0.25 * n_kinds + 0.3 if n_kinds else 0.0)),
+                 layout="constrained")
+    if not n_kinds:
+        return fig, fig.add_subplot(), None
+    ax, raster = fig.subplots(2, 1, sharex=True, gridspec_kw={
+        "height_ratios": [height, 0.25 * n_kinds + 0.3]})
+    _event_raster(raster, metrics)
+    return fig, ax, raster
+
+
+def separation_figure(metrics: Metrics) -> Figure | None:
+    """Separation against the band: legend in words with units, breach shading, events."""
+    sep = metrics.separation
+    if sep is None:
+        return None
+    t, s = _thin(sep["series"]["t_s"], sep["series"]["separation_m"])
+    fig, ax, raster = _with_raster(metrics, 3.5)
+    ax.plot(t, s, color="black", lw=1.0, label="separation s(t) [m]")
+    for key, name, style in (("s_min_m", "s_min", "--"), ("s_max_m", "s_max", ":")):
+        if sep.get(key) is not None:
+            ax.axhline(sep[key], color="tab:red", ls=style, lw=1.0,
+                       label=f"{name} = {sep[key]:.3g} m")
+    breaches = sep["violation_intervals_min_s"] + sep["violation_intervals_max_s"]
+    n_steps = (sep.get("violations_min") or 0) + (sep.get("violations_max") or 0)
+    for k, (a, b) in enumerate(breaches):
+        ax.axvspan(a, b, color="tab:red", alpha=0.2,
+                   label=f"outside the band ({n_steps} steps)" if k == 0 else None)
+    ax.set(ylabel="separation [m]", title=title(metrics, "Separation against the band"))
+    if raster is None:
+        ax.set(xlabel="t [s]")
+    ax.legend(loc="best", fontsize=7)
+    return fig
+
+
+def phase_figure(metrics: Metrics) -> Figure | None:
+    """Formation phase difference against ``180 +- gamma`` (1.3), events below."""
+    sep = metrics.separation
+    if sep is None or "phase_difference_deg" not in sep["series"]:
+        return None
+    t, d = _thin(sep["series"]["t_s"], sep["series"]["phase_difference_deg"])
+    fig, ax, raster = _with_raster(metrics, 3.0)
+    ax.plot(t, d, color="black", lw=1.0, label="phase difference [deg]")
+    g = sep["gamma_deg"]
+    ax.axhspan(180.0 - g, 180.0 + g, color="tab:green", alpha=0.15,
+               label=f"180 ± gamma = 180 ± {g:g} deg")
+    ax.set(ylabel="phase difference [deg]", title=title(metrics, "Formation phase"))
+    if raster is None:
+        ax.set(xlabel="t [s]")
+    ax.legend(loc="best", fontsize=7)
+    return fig
 
 
 def _separation(metrics: Metrics, out: Path) -> list[Path]:
-    sep = metrics.separation
-    if sep is None:
-        return []
-    t, s = _thin(sep["series"]["t_s"], sep["series"]["separation_m"])
-    fig = Figure(figsize=(9, 4), layout="constrained")
-    ax = fig.add_subplot()
-    ax.plot(t, s, color="black", lw=1.0, label="separation s(t)")
-    for key, style in (("s_min_m", "--"), ("s_max_m", ":")):
-        if sep.get(key) is not None:
-            ax.axhline(sep[key], color="tab:red", ls=style, lw=1.0, label=key)
-    for a, b in sep["violation_intervals_min_s"] + sep["violation_intervals_max_s"]:
-        ax.axvspan(a, b, color="tab:red", alpha=0.2)
-    _event_marks(ax, metrics)
-    ax.set(xlabel="t [s]", ylabel="separation [m]", title="Separation against the band")
-    ax.legend(loc="best", fontsize=7)
-    paths = [_save(fig, out / "separation.png")]
-    if "phase_difference_deg" in sep["series"]:
-        t, d = _thin(sep["series"]["t_s"], sep["series"]["phase_difference_deg"])
-        fig = Figure(figsize=(9, 3.5), layout="constrained")
-        ax = fig.add_subplot()
-        ax.plot(t, d, color="black", lw=1.0, label="phase difference")
-        g = sep["gamma_deg"]
-        ax.axhspan(180.0 - g, 180.0 + g, color="tab:green", alpha=0.15, label="180 ± gamma")
-        _event_marks(ax, metrics)
-        ax.set(xlabel="t [s]", ylabel="phase difference [deg]", title="Formation phase")
-        ax.legend(loc="best", fontsize=7)
-        paths.append(_save(fig, out / "phase.png"))
+    paths = []
+    for fig, name in ((separation_figure(metrics), "separation.png"),
+                      (phase_figure(metrics), "phase.png")):
+        if fig is not None:
+            paths.append(_save(fig, out / name))
     return paths
 
 
@@ -107,7 +153,7 @@ def _paths(metrics: Metrics, out: Path) -> list[Path]:
             ax.add_patch(Ellipse(c[:2], 2 * w[1], 2 * w[0], angle=angle, fill=False,
                                  color="tab:purple", lw=0.7, alpha=0.7,
                                  label="P_S at events" if k == 0 else None))
-    ax.set(xlabel="x east [m]", ylabel="y north [m]", title="Top view (ENU)")
+    ax.set(xlabel="x east [m]", ylabel="y north [m]", title=title(metrics, "Top view (ENU)"))
     ax.set_aspect("equal", adjustable="datalim")
     ax.legend(loc="best", fontsize=7)
     result = [_save(fig, out / "top_view.png")]
@@ -127,7 +173,8 @@ def _paths(metrics: Metrics, out: Path) -> list[Path]:
             xyz = sphere @ a.T + c
             ax.plot_wireframe(xyz[..., 0], xyz[..., 1], xyz[..., 2], color="tab:purple",
                               lw=0.3, alpha=0.4)
-    ax.set(xlabel="x [m]", ylabel="y [m]", zlabel="z [m]", title="Trajectories (ENU)")
+    ax.set(xlabel="x [m]", ylabel="y [m]", zlabel="z [m]",
+           title=title(metrics, "Trajectories (ENU)"))
     ax.legend(loc="best", fontsize=7)
     result.append(_save(fig, out / "trajectories_3d.png"))
     return result
@@ -147,7 +194,8 @@ def _delay(metrics: Metrics, out: Path) -> list[Path]:
     if "tau_t_s" in ser:
         ax.step(ser["tau_t_s"], ser["tau_max_s"], where="post", color="tab:red",
                 label="tau_max estimate")
-    ax.set(xlabel="t [s]", ylabel="delay [s]", title="Delay estimate against measured delays")
+    ax.set(xlabel="t [s]", ylabel="delay [s]",
+           title=title(metrics, "Delay estimate against measured delays"))
     ax.legend(loc="best", fontsize=7)
     return [_save(fig, out / "delay.png")]
 
@@ -165,8 +213,9 @@ def _messages(metrics: Metrics, out: Path) -> list[Path]:
         ax.plot(ts, [y] * len(ts), "|", color="tab:blue", ms=8)
         ax.plot(lost, [y] * len(lost), "x", color="tab:red", ms=5)
     ax.set_yticks(range(len(rows)), [" ".join(r) for r in rows], fontsize=7)
-    ax.set(xlabel="t [s]", title=f"Messages (x = lost); {m['tx_total']} sent against "
-           f"{m['baseline_count'] or 0:.0f} for the {m['baseline_rate_hz']:.0f} Hz baseline")
+    ax.set(xlabel="t [s]", title=title(
+        metrics, f"Messages (x = lost); {m['tx_total']} sent against "
+                 f"{m['baseline_count'] or 0:.0f} for the {m['baseline_rate_hz']:.0f} Hz baseline"))
     return [_save(fig, out / "messages.png")]
 
 
@@ -180,7 +229,7 @@ def _tracking(metrics: Metrics, out: Path) -> list[Path]:
         if isinstance(entry, dict):
             t, e = _thin(entry["series"]["t_s"], entry["series"]["error_m"])
             ax.plot(t, e, lw=1.0, label=f"{role} ({entry['reference']})")
-    ax.set(xlabel="t [s]", ylabel="|p - p_ref| [m]", title="Tracking error")
+    ax.set(xlabel="t [s]", ylabel="|p - p_ref| [m]", title=title(metrics, "Tracking error"))
     ax.legend(loc="best", fontsize=7)
     return [_save(fig, out / "tracking.png")]
 
@@ -206,7 +255,7 @@ def _ulog(metrics: Metrics, out: Path) -> list[Path]:
         pos = ser["position"]
         ax.plot(*_thin(pos["t_s"], pos["p_enu_m"][:, 2]), lw=1.0, ls="--",
                 label=f"ULog altitude (offset {u['offset_s']:+.3f} s)")
-        ax.set(ylabel="z up [m]", title=f"ULog {Path(u['path']).name} aligned")
+        ax.set(ylabel="z up [m]", title=title(metrics, f"ULog {Path(u['path']).name} aligned"))
         ax.legend(loc="best", fontsize=7)
         q_ours = metrics.series.get("attitude", {}).get(u["agent"])
         if q_ours is not None:

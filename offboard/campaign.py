@@ -299,6 +299,10 @@ class Aggregate:
     failed: int
     runs_violating_min: int
     runs_violating_max: int
+    runs_violating_phase: int | None
+    """Formation campaigns: runs with the phase outside ``180 +- gamma`` (1.3), the
+    formation's upper constraint (its geometric s_max is exceeded by any tracking error);
+    None when no run is a formation."""
     failure_rate_upper_95: float | None
     min_separation_m: dict[str, float] | None
     messages_per_run: dict[str, float] | None
@@ -321,6 +325,8 @@ def aggregate(records: list[dict[str, Any]]) -> Aggregate:
     n = len(ok)
     v_min = sum(1 for s in sums if (s.get("violations_min") or 0) > 0)
     v_max = sum(1 for s in sums if (s.get("violations_max") or 0) > 0)
+    phase = [s["violations_phase"] for s in sums if s.get("violations_phase") is not None]
+    v_phase = sum(1 for v in phase if v > 0) if phase else None
     upper = float(beta.ppf(0.95, v_min + 1, n - v_min)) if n and v_min < n else (
         1.0 if n else None)
     events: dict[str, list[int]] = {}
@@ -338,6 +344,7 @@ def aggregate(records: list[dict[str, Any]]) -> Aggregate:
         failed=len(records) - n,
         runs_violating_min=v_min,
         runs_violating_max=v_max,
+        runs_violating_phase=v_phase,
         failure_rate_upper_95=upper,
         min_separation_m=_q(s.get("min_separation_m") for s in sums),
         messages_per_run=_q(_tx_total(s) for s in sums),
@@ -361,6 +368,8 @@ def write_aggregate(agg: Aggregate, out: Path, *, plots: bool = True) -> Path:
              f"| runs (failed) | {agg.runs} ({agg.failed}) |",
              f"| runs with s < s_min | {agg.runs_violating_min} |",
              f"| runs with s > s_max | {agg.runs_violating_max} |",
+             *([f"| runs with the phase outside 180 ± gamma | {agg.runs_violating_phase} |"]
+               if agg.runs_violating_phase is not None else []),
              f"| 95 % upper bound, rate of s < s_min | {agg.failure_rate_upper_95} |",
              f"| min separation [m] | {f(agg.min_separation_m)} |",
              f"| messages sent per run | {f(agg.messages_per_run)} |",

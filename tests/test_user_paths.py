@@ -91,3 +91,8 @@ def test_campaign_with_wind(scenario: Path, tmp_path: Path, capsys) -> None:
     config = json.loads((out_dir / "campaign.json").read_text(encoding="utf-8"))
     assert config["fixed"]["wind.gust_std_mps"] == 0.5
     assert all(r["summary"]["vehicle_model"] == "quadrotor" for r in records)
+    agg = json.loads((out_dir / "aggregate.json").read_text(encoding="utf-8"))
+    assert agg["runs"] == 2 and agg["failed"] == 0
+    # A formation is judged by its phase, in the aggregate too.
+    is_formation = load_scenario(scenario).formation is not None
+    assert (agg["runs_violating_phase"] is not None) == is_formation

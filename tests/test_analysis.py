@@ -373,3 +373,25 @@ def test_titles_name_scenario_seed_and_shell(sim_run, tmp_path: Path) -> None:
     figures = make_figures(m, tmp_path)
     assert {p.name for p in figures} >= {"separation.png", "top_view.png", "tracking.png"}
     assert all(imread(p).shape[0] > 100 for p in figures)
+
+
+def test_top_and_3d_views_read_for_a_flight_engineer(sim_run) -> None:
+    """Top view: ticks every 5 s along both paths, start and end markers, equal aspect, one
+    legend entry per kind. 3-D view: equal aspect (box proportional to the data's extent)."""
+    from offboard.analysis.plots import TOP_VIEW_TICK_S, top_view_figure, trajectories_3d_figure
+
+    run_dir, _ = sim_run
+    m = analyze(run_dir)
+    ax = top_view_figure(m).axes[0]
+    legend = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert sorted(legend) == sorted(["stand_on path", "give_way path", "every 5 s", "start",
+                                     "end", "P_S at events"])
+    n_ticks = int(SIM_DURATION_S // TOP_VIEW_TICK_S) + 1  # 0, 5, ... on each path
+    assert sorted(t.get_text() for t in ax.texts) == sorted(
+        [f"{TOP_VIEW_TICK_S * i:g}" for i in range(n_ticks)] * 2)
+    assert ax.get_aspect() == 1.0
+    ax3 = trajectories_3d_figure(m).axes[0]
+    spans = np.array([np.diff(ax3.get_xlim())[0], np.diff(ax3.get_ylim())[0],
+                      np.diff(ax3.get_zlim())[0]])
+    box = np.asarray(ax3.get_box_aspect())
+    np.testing.assert_allclose(box / box[0], spans / spans[0], rtol=1e-9)

@@ -17,7 +17,14 @@ from matplotlib.patches import Ellipse
 
 from offboard.analysis.metrics import Metrics
 
-__all__ = ["make_figures", "phase_figure", "separation_figure", "title"]
+__all__ = [
+    "make_figures",
+    "phase_figure",
+    "separation_figure",
+    "title",
+    "top_view_figure",
+    "trajectories_3d_figure",
+]
 
 MAX_POINTS = 20_000  # per line: beyond this a PNG shows nothing more, only draws slower
 DPI = 110
@@ -132,18 +139,36 @@ def _separation(metrics: Metrics, out: Path) -> list[Path]:
     return paths
 
 
-def _paths(metrics: Metrics, out: Path) -> list[Path]:
+#: Time ticks along the paths of the top view [s].
+TOP_VIEW_TICK_S = 5.0
+
+
+def top_view_figure(metrics: Metrics) -> Figure | None:
+    """Top view: both paths with time ticks every :data:`TOP_VIEW_TICK_S`, start and end
+    markers, prediction sets at events; equal aspect, one legend entry per kind."""
     paths = metrics.series.get("paths", {})
     if not paths:
-        return []
+        return None
     preds = metrics.series.get("prediction_at_events", [])
     fig = Figure(figsize=(7, 7), layout="constrained")
     ax = fig.add_subplot()
-    for agent, (_, p) in paths.items():
-        (p,) = _thin(p)
-        ax.plot(p[:, 0], p[:, 1], lw=1.0, label=agent)
+    for k, (agent, (t, p)) in enumerate(paths.items()):
+        (line,) = ax.plot(*_thin(p[:, 0], p[:, 1]), lw=1.0, color=f"C{k}",
+                          label=f"{agent} path")  # C{k}: the same colour in the 3-D view
+        ticks = np.arange(np.ceil(t[0] / TOP_VIEW_TICK_S), np.floor(t[-1] / TOP_VIEW_TICK_S) + 1)
+        ticks = ticks * TOP_VIEW_TICK_S
+        i = np.clip(np.searchsorted(t, ticks), 0, len(t) - 1)
+        ax.plot(p[i, 0], p[i, 1], ".", ms=5, color=line.get_color(),
+                label=f"every {TOP_VIEW_TICK_S:g} s" if k == 0 else None)
+        for ti, j in zip(ticks, i, strict=True):
+            ax.annotate(f"{ti:g}", (p[j, 0], p[j, 1]), fontsize=6, xytext=(2, 2),
+                        textcoords="offset points", color=line.get_color())
+        ax.plot(p[0, 0], p[0, 1], "o", mfc="none", mec="black", ms=8,
+                label="start" if k == 0 else None)
+        ax.plot(p[-1, 0], p[-1, 1], "s", mfc="none", mec="black", ms=8,
+                label="end" if k == 0 else None)
     for k, (_, ellipsoids) in enumerate(preds):
-        for e in ellipsoids:
+        for j, e in enumerate(ellipsoids):
             c, q = np.asarray(e["center"], float), np.asarray(e["shape"], float)
             # The top-view shadow of {x: (x-c)^T Q^-1 (x-c) <= 1} is the ellipse of Q's
             # horizontal 2x2 block (projection of an ellipsoid = ellipse of the sub-matrix).
@@ -152,31 +177,56 @@ def _paths(metrics: Metrics, out: Path) -> list[Path]:
             angle = np.degrees(np.arctan2(v[1, 1], v[0, 1]))
             ax.add_patch(Ellipse(c[:2], 2 * w[1], 2 * w[0], angle=angle, fill=False,
                                  color="tab:purple", lw=0.7, alpha=0.7,
-                                 label="P_S at events" if k == 0 else None))
+                                 label="P_S at events" if k == j == 0 else None))
     ax.set(xlabel="x east [m]", ylabel="y north [m]", title=title(metrics, "Top view (ENU)"))
     ax.set_aspect("equal", adjustable="datalim")
     ax.legend(loc="best", fontsize=7)
-    result = [_save(fig, out / "top_view.png")]
+    return fig
 
+
+def trajectories_3d_figure(metrics: Metrics) -> Figure | None:
+    """Both paths in 3-D with the prediction sets at events, at equal aspect (a metre is a
+    metre on every axis, so a flat relay looks flat)."""
+    paths = metrics.series.get("paths", {})
+    if not paths:
+        return None
+    preds = metrics.series.get("prediction_at_events", [])
     fig = Figure(figsize=(7, 6), layout="constrained")
     ax = fig.add_subplot(projection="3d")
-    for agent, (_, p) in paths.items():
+    points = []
+    for k, (agent, (_, p)) in enumerate(paths.items()):
         (p,) = _thin(p)
-        ax.plot(p[:, 0], p[:, 1], p[:, 2], lw=1.0, label=agent)
+        ax.plot(p[:, 0], p[:, 1], p[:, 2], lw=1.0, color=f"C{k}", label=f"{agent} path")
+        points.append(p)
     u, v = np.meshgrid(np.linspace(0, 2 * np.pi, 16), np.linspace(0, np.pi, 9))
     sphere = np.stack([np.cos(u) * np.sin(v), np.sin(u) * np.sin(v), np.cos(v)], axis=-1)
-    for _, ellipsoids in preds:
-        for e in ellipsoids:
+    for k, (_, ellipsoids) in enumerate(preds):
+        for j, e in enumerate(ellipsoids):
             c, q = np.asarray(e["center"], float), np.asarray(e["shape"], float)
             w, vecs = np.linalg.eigh(q)
             a = vecs * np.sqrt(np.clip(w, 0.0, None))  # maps the unit sphere onto the set
             xyz = sphere @ a.T + c
             ax.plot_wireframe(xyz[..., 0], xyz[..., 1], xyz[..., 2], color="tab:purple",
-                              lw=0.3, alpha=0.4)
+                              lw=0.3, alpha=0.4, label="P_S at events" if k == j == 0 else None)
+            points.append(xyz.reshape(-1, 3))
+    allp = np.concatenate(points)
+    lo, hi = allp.min(axis=0), allp.max(axis=0)
+    mid, half = (lo + hi) / 2.0, np.maximum((hi - lo) / 2.0, 0.05)  # 5 cm: a hover is a dot
+    ax.set(xlim=(mid[0] - half[0], mid[0] + half[0]), ylim=(mid[1] - half[1], mid[1] + half[1]),
+           zlim=(mid[2] - half[2], mid[2] + half[2]))
+    ax.set_box_aspect(tuple(half))
     ax.set(xlabel="x [m]", ylabel="y [m]", zlabel="z [m]",
            title=title(metrics, "Trajectories (ENU)"))
     ax.legend(loc="best", fontsize=7)
-    result.append(_save(fig, out / "trajectories_3d.png"))
+    return fig
+
+
+def _paths(metrics: Metrics, out: Path) -> list[Path]:
+    result = []
+    for fig, name in ((top_view_figure(metrics), "top_view.png"),
+                      (trajectories_3d_figure(metrics), "trajectories_3d.png")):
+        if fig is not None:
+            result.append(_save(fig, out / name))
     return result
 
 

@@ -333,8 +333,14 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
 
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         # duration_s: the span flown, so a log cut short says so even without summary.json.
+        # answer_latency_s, epsilon: what the analysis compares measured round trips with
+        # (2 tau_max + latency, late share against epsilon).
         meta = {"scenario": scen.name, "seed": str(seed), "baseline": baseline,
-                "vehicle_model": vehicle_model, "duration_s": repr(float(scen.duration_s))}
+                "vehicle_model": vehicle_model, "duration_s": repr(float(scen.duration_s)),
+                "epsilon": repr(float(chan.params.epsilon))}
+        latency = _answer_latency_s(units["give_way"].cfg)
+        if latency is not None:
+            meta["answer_latency_s"] = repr(latency)
         loggers = {a: RunLogger(out_dir, a, metadata=meta) for a in AGENTS}
 
     def on_packet(agent: str):
@@ -487,6 +493,14 @@ def _kinematic_wind(scen: Scenario, vehicle: str, seed: int) -> _WindResponse | 
     params = load_vehicle(vehicle)
     wind = scenario_wind(scen, params.drag_n_per_mps, seed)
     return _WindResponse(wind, params.mass_kg, 1.0 / scen.control_hz)
+
+
+def _answer_latency_s(cfg: Any) -> float | None:
+    """The give-way's processing latency of a request-answer exchange [s] (relay units keep
+    it in their ``EventConfig``, the formation's in its own config; baselines may have none)."""
+    events = getattr(cfg, "events", None)
+    latency = getattr(events if events is not None else cfg, "latency_s", None)
+    return None if latency is None else float(latency)
 
 
 def _jsonable(d: Any) -> Any:

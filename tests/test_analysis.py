@@ -395,3 +395,25 @@ def test_top_and_3d_views_read_for_a_flight_engineer(sim_run) -> None:
                       np.diff(ax3.get_zlim())[0]])
     box = np.asarray(ax3.get_box_aspect())
     np.testing.assert_allclose(box / box[0], spans / spans[0], rtol=1e-9)
+
+
+def test_round_trips_are_judged_against_the_round_trip_bound(sim_run) -> None:
+    """Round trips against 2 tau_max + latency (what the event generator plans with), not a
+    one-way bound that every one exceeds; the late share against epsilon; plotted in ms."""
+    from offboard.analysis.plots import delay_figure
+    from onboard.config.channels import load_channel
+
+    run_dir, _ = sim_run
+    m = analyze(run_dir)
+    rt = m.delay["round_trip_s"]
+    assert rt["bound"] == "2 tau_max + latency"
+    assert rt["latency_s"] == pytest.approx(2.0 / 250.0 + 0.002)  # relay: 250-Hz control
+    assert rt["epsilon"] == load_channel("default").epsilon
+    assert rt["compared"] > 10 and rt["share_later"] <= rt["epsilon"] and rt["within_epsilon"]
+    ax = delay_figure(m).axes[0]
+    legend = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert "bound 2 tau_max + latency [ms]" in legend
+    assert any(t.startswith("measured round trip [ms], 0 % late (epsilon") for t in legend)
+    assert ax.get_ylabel() == "delay [ms]"
+    rtt_ms = ax.get_lines()[0].get_ydata()
+    assert np.max(rtt_ms) == pytest.approx(1e3 * rt["max"])

@@ -376,9 +376,11 @@ def _delay(ctx: _Context) -> dict[str, Any] | None:
 
     Measured: one-way ``delay_s`` on rx records (shells that know it), compared with the
     ``tau_max`` in force (method.md 6.4: the share later than ``tau_max`` is at most
-    ``epsilon``); and round trips ``rtt_s`` on acknowledged tx records, compared with
-    ``2 tau_max`` (``onboard.units.events.answer_time`` without its latency term: a round trip
-    also holds the peer's processing, one control step in lockstep).
+    ``epsilon``); and round trips ``rtt_s`` on acknowledged tx records, compared with the
+    round-trip bound ``2 tau_max + latency`` (``onboard.units.events.answer_time``; the
+    latency, the peer's and our processing, from the logs' ``answer_latency_s`` metadata,
+    else 0 and the bound is named ``2 tau_max``). Each late share is set against ``epsilon``
+    (the ``epsilon`` metadata, the channel file's) when known.
     """
     tau = sorted((r["t"], r.get("tau_max_s")) for log in ctx.logs()
                  for r in log.topics.get("/delay", []))
@@ -400,17 +402,26 @@ def _delay(ctx: _Context) -> dict[str, Any] | None:
     if len(tau):
         out["tau_max_s"] = _quantiles(tau_v, (0.5,)) | {"final": float(tau_v[-1])}
         out["series"].update(tau_t_s=tau_t, tau_max_s=tau_v)
-    for (name, (t, x)), legs in zip(measured.items(), (1.0, 2.0), strict=True):
+    latency = ctx.param("answer_latency_s")
+    epsilon = ctx.param("epsilon")
+    bounds = {"one_way_delay_s": (1.0, 0.0, "tau_max"),
+              "round_trip_s": (2.0, float(latency or 0.0),
+                               "2 tau_max + latency" if latency is not None else "2 tau_max")}
+    for name, (t, x) in measured.items():
         if not len(t):
             continue
+        legs, extra_s, bound_name = bounds[name]
         entry: dict[str, Any] = _quantiles(x)
         if len(tau):
             k = np.searchsorted(tau_t, t, side="right") - 1
             ok = k >= 0
-            late = int((x[ok] > legs * tau_v[k[ok]]).sum())
-            entry |= {"bound": "tau_max" if legs == 1.0 else "2 tau_max", "later_than_bound":
-                      late, "compared": int(ok.sum()),
-                      "share_later": late / int(ok.sum()) if ok.any() else None}
+            late = int((x[ok] > legs * tau_v[k[ok]] + extra_s).sum())
+            share = late / int(ok.sum()) if ok.any() else None
+            entry |= {"bound": bound_name, "latency_s": extra_s, "later_than_bound": late,
+                      "compared": int(ok.sum()), "share_later": share,
+                      "epsilon": None if epsilon is None else float(epsilon),
+                      "within_epsilon": (None if epsilon is None or share is None
+                                         else share <= float(epsilon))}
         out[name] = entry
         out["series"][name] = (t, x)
     if tx:

@@ -18,6 +18,7 @@ from matplotlib.patches import Ellipse
 from offboard.analysis.metrics import Metrics
 
 __all__ = [
+    "delay_figure",
     "make_figures",
     "phase_figure",
     "separation_figure",
@@ -230,24 +231,42 @@ def _paths(metrics: Metrics, out: Path) -> list[Path]:
     return result
 
 
-def _delay(metrics: Metrics, out: Path) -> list[Path]:
+def delay_figure(metrics: Metrics) -> Figure | None:
+    """Measured delays against their bounds in ms: round trips against ``2 tau_max +
+    latency`` (what the event generator plans with), one-way delays against ``tau_max``;
+    the late shares against ``epsilon`` in the legend."""
     d = metrics.delay
     if d is None or not d["series"]:
-        return []
+        return None
     fig = Figure(figsize=(9, 3.5), layout="constrained")
     ax = fig.add_subplot()
     ser = d["series"]
-    for name, marker in (("one_way_delay_s", "."), ("round_trip_s", "x")):
-        if name in ser:
-            t, x = _thin(*ser[name])
-            ax.plot(t, x, marker, ms=3, color="tab:gray", label=f"measured {name}")
-    if "tau_t_s" in ser:
-        ax.step(ser["tau_t_s"], ser["tau_max_s"], where="post", color="tab:red",
-                label="tau_max estimate")
-    ax.set(xlabel="t [s]", ylabel="delay [s]",
-           title=title(metrics, "Delay estimate against measured delays"))
+    styles = {"one_way_delay_s": (".", "tab:gray", "one-way delay", 1.0, ":"),
+              "round_trip_s": ("x", "tab:blue", "round trip", 2.0, "-")}
+    for name, (marker, colour, what, legs, ls) in styles.items():
+        if name not in ser:
+            continue
+        entry = d.get(name, {})
+        share = entry.get("share_later")
+        eps = entry.get("epsilon")
+        late = "" if share is None else f", {100 * share:.2g} % late" + (
+            "" if eps is None else f" (epsilon {100 * eps:.2g} %)")
+        t, x = _thin(*ser[name])
+        ax.plot(t, 1e3 * np.asarray(x), marker, ms=3, color=colour,
+                label=f"measured {what} [ms]{late}")
+        if "tau_t_s" in ser and entry.get("bound"):
+            bound_ms = 1e3 * (legs * np.asarray(ser["tau_max_s"]) + entry.get("latency_s", 0.0))
+            ax.step(ser["tau_t_s"], bound_ms, where="post", color="tab:red", ls=ls,
+                    label=f"bound {entry['bound']} [ms]")
+    ax.set(xlabel="t [s]", ylabel="delay [ms]",
+           title=title(metrics, "Measured delays against the delay bound"))
     ax.legend(loc="best", fontsize=7)
-    return [_save(fig, out / "delay.png")]
+    return fig
+
+
+def _delay(metrics: Metrics, out: Path) -> list[Path]:
+    fig = delay_figure(metrics)
+    return [] if fig is None else [_save(fig, out / "delay.png")]
 
 
 def _messages(metrics: Metrics, out: Path) -> list[Path]:

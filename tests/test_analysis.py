@@ -417,3 +417,36 @@ def test_round_trips_are_judged_against_the_round_trip_bound(sim_run) -> None:
     assert ax.get_ylabel() == "delay [ms]"
     rtt_ms = ax.get_lines()[0].get_ydata()
     assert np.max(rtt_ms) == pytest.approx(1e3 * rt["max"])
+
+
+def test_state_against_setpoint_and_loop_figures(sim_run, tmp_path: Path) -> None:
+    """Per-axis position and velocity against the reference, attitude and thrust against
+    the setpoint (full physics), and the loop timing of a shell that logs /loop."""
+    from offboard.analysis.plots import attitude_thrust_figure, loop_figure, reference_figure
+    from onboard.config.scenarios import apply_overrides, load_scenario
+    from sim_bridge.lockstep import run as simulate
+
+    run_dir, _ = sim_run
+    m = analyze(run_dir)
+    axes = reference_figure(m).axes
+    assert len(axes) == 6 and [a.get_ylabel() for a in axes[:2]] == ["east [m]", "east [m/s]"]
+    t, p = m.series["paths"]["give_way"]
+    # The dashed reference line is the logged p_ref, the solid one the logged state.
+    solid, dashed = axes[0].get_lines()[:2]
+    np.testing.assert_allclose(solid.get_ydata(), p[:, 0][:: max(1, len(t) // 20_000)])
+    assert dashed.get_linestyle() == "--"
+    assert attitude_thrust_figure(m) is None and loop_figure(m) is None  # kinematic: neither
+
+    quad = tmp_path / "quad"
+    simulate(apply_overrides(load_scenario("relay"), {"duration_s": 2.0}), 1, out_dir=quad)
+    ax, ax2 = attitude_thrust_figure(analyze(quad)).axes
+    assert {"give_way tilt", "give_way tilt setpoint"} <= {
+        t.get_text() for t in ax.get_legend().get_texts()}
+    assert ax2.get_ylabel() == "thrust command [0, 1]"
+
+    with RunLogger(tmp_path / "bench", "give_way") as gw:
+        for k in range(50):
+            gw.state(k * 0.01, np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3))
+            gw.log("/loop", k * 0.01, {"dt_s": 0.01, "compute_s": 0.002, "overrun": False})
+    (line, compute) = loop_figure(analyze(tmp_path / "bench")).axes[0].get_lines()
+    assert np.allclose(line.get_ydata(), 10.0) and np.allclose(compute.get_ydata(), 2.0)

@@ -651,7 +651,15 @@ def _analyze(run_dir: str | Path, ulogs: Sequence[str | Path]) -> Metrics:
                         for a, log in run.agents.items() if log.has("/state")},
               "attitude": {a: (ctx.column(log, "/state", "t"), ctx.column(log, "/state", "q"))
                            for a, log in run.agents.items() if _has_field(log, "/state", "q")},
-              "prediction_at_events": _predictions_at_events(give_way, m["events"])}
+              "prediction_at_events": _predictions_at_events(give_way, m["events"]),
+              "velocity": {a: (ctx.column(log, "/state", "t"), ctx.column(log, "/state", "v"))
+                           for a, log in run.agents.items() if log.has("/state")},
+              "loop": {a: (ctx.column(log, "/loop", "t"), ctx.column(log, "/loop", "dt_s"),
+                           ctx.column(log, "/loop", "compute_s"))
+                       for a, log in run.agents.items()
+                       if all(_has_field(log, "/loop", f) for f in ("dt_s", "compute_s"))},
+              "setpoint": {a: _setpoint_columns(ctx, log) for a, log in run.agents.items()
+                           if log.has("/setpoint")}}
     return Metrics(
         run_dir=str(run.path),
         scenario=ctx.param("scenario"),
@@ -673,6 +681,19 @@ def _analyze(run_dir: str | Path, ulogs: Sequence[str | Path]) -> Metrics:
         ulog=ulog_results,
         series=series,
     )
+
+
+#: ``/setpoint`` fields drawn against the state (those a shell logged; docs/run-folder.md).
+SETPOINT_FIELDS = ("p_ref", "v_ref", "q_sp", "thrust_norm", "thrust_n")
+
+
+def _setpoint_columns(ctx: _Context, log: AgentLog) -> dict[str, np.ndarray]:
+    """``t`` and every :data:`SETPOINT_FIELDS` column the agent's ``/setpoint`` holds."""
+    cols = {"t": ctx.column(log, "/setpoint", "t")}
+    for name in SETPOINT_FIELDS:
+        if _has_field(log, "/setpoint", name):
+            cols[name] = ctx.column(log, "/setpoint", name)
+    return cols
 
 
 #: At most this many prediction sets are drawn, at events spread evenly over the run.

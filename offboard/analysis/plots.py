@@ -19,7 +19,10 @@ from offboard.analysis.metrics import Metrics
 
 __all__ = [
     "delay_figure",
+    "attitude_thrust_figure",
+    "loop_figure",
     "make_figures",
+    "reference_figure",
     "phase_figure",
     "separation_figure",
     "title",
@@ -303,6 +306,94 @@ def _tracking(metrics: Metrics, out: Path) -> list[Path]:
     return [_save(fig, out / "tracking.png")]
 
 
+def reference_figure(metrics: Metrics) -> Figure | None:
+    """Per axis (east, north, up), position and velocity of each agent against the
+    reference it tracked (``/setpoint`` ``p_ref``, ``v_ref``)."""
+    refs = {a: sp for a, sp in metrics.series.get("setpoint", {}).items() if "p_ref" in sp}
+    if not refs:
+        return None
+    fig = Figure(figsize=(11, 7), layout="constrained")
+    axes = fig.subplots(3, 2, sharex=True)
+    for k, (agent, sp) in enumerate(sorted(refs.items())):
+        t, p = metrics.series["paths"][agent]
+        _, v = metrics.series["velocity"][agent]
+        for col, (state, ref, unit) in enumerate(((p, "p_ref", "m"), (v, "v_ref", "m/s"))):
+            if ref not in sp:
+                continue
+            for i, axis in enumerate(("east", "north", "up")):
+                ax = axes[i, col]
+                ax.plot(*_thin(t, state[:, i]), lw=1.0, color=f"C{k}", label=agent)
+                ax.plot(*_thin(sp["t"], sp[ref][:, i]), lw=0.8, ls="--", color=f"C{k}",
+                        label=f"{agent} reference")
+                ax.set(ylabel=f"{axis} [{unit}]")
+    axes[0, 0].set(title="position [m] against the reference")
+    axes[0, 1].set(title="velocity [m/s] against the reference")
+    for ax in axes[-1]:
+        ax.set(xlabel="t [s]")
+    axes[0, 0].legend(loc="best", fontsize=7)
+    fig.suptitle(title(metrics, "Tracking per axis"))
+    return fig
+
+
+def attitude_thrust_figure(metrics: Metrics) -> Figure | None:
+    """Tilt against the attitude setpoint's tilt, and the thrust command, per agent."""
+    from offboard.analysis.series import tilt_deg
+
+    sps = {a: sp for a, sp in metrics.series.get("setpoint", {}).items()
+           if "q_sp" in sp or "thrust_norm" in sp or "thrust_n" in sp}
+    if not sps:
+        return None
+    fig = Figure(figsize=(9, 5.5), layout="constrained")
+    ax, ax2 = fig.subplots(2, 1, sharex=True)
+    thrust_unit = None
+    for k, (agent, sp) in enumerate(sorted(sps.items())):
+        q = metrics.series.get("attitude", {}).get(agent)
+        if q is not None:
+            ax.plot(*_thin(q[0], tilt_deg(q[1])), lw=1.0, color=f"C{k}", label=f"{agent} tilt")
+        if "q_sp" in sp:
+            ax.plot(*_thin(sp["t"], tilt_deg(sp["q_sp"])), lw=0.8, ls="--", color=f"C{k}",
+                    label=f"{agent} tilt setpoint")
+        # Normalised thrust (SET_ATTITUDE_TARGET, [0, 1]) where logged, else newtons; one
+        # unit per axis, so a run mixing both shows the normalised one.
+        name = "thrust_norm" if "thrust_norm" in sp else "thrust_n" if "thrust_n" in sp else None
+        if name is not None and (thrust_unit is None or name == thrust_unit):
+            thrust_unit = name
+            ax2.plot(*_thin(sp["t"], sp[name]), lw=0.8, color=f"C{k}", label=f"{agent} {name}")
+    ax.set(ylabel="tilt [deg]", title=title(metrics, "Attitude and thrust against the setpoint"))
+    ax2.set(xlabel="t [s]", ylabel={"thrust_norm": "thrust command [0, 1]",
+                                    "thrust_n": "thrust command [N]"}.get(thrust_unit, ""))
+    for a in (ax, ax2):
+        if a.get_legend_handles_labels()[0]:
+            a.legend(loc="best", fontsize=7)
+    return fig
+
+
+def loop_figure(metrics: Metrics) -> Figure | None:
+    """Control loop timing per agent (``/loop``: bench and flight): period and compute time."""
+    loops = metrics.series.get("loop", {})
+    if not loops:
+        return None
+    fig = Figure(figsize=(9, 3.5), layout="constrained")
+    ax = fig.add_subplot()
+    for k, (agent, (t, dt, compute)) in enumerate(sorted(loops.items())):
+        ax.plot(*_thin(t, 1e3 * dt), ".", ms=2, color=f"C{k}", label=f"{agent} period [ms]")
+        ax.plot(*_thin(t, 1e3 * compute), ".", ms=2, color=f"C{k}", alpha=0.4,
+                label=f"{agent} compute [ms]")
+    ax.set(xlabel="t [s]", ylabel="time [ms]", title=title(metrics, "Control loop timing"))
+    ax.legend(loc="best", fontsize=7)
+    return fig
+
+
+def _extra(metrics: Metrics, out: Path) -> list[Path]:
+    paths = []
+    for fig, name in ((reference_figure(metrics), "tracking_axes.png"),
+                      (attitude_thrust_figure(metrics), "attitude_thrust.png"),
+                      (loop_figure(metrics), "loop.png")):
+        if fig is not None:
+            paths.append(_save(fig, out / name))
+    return paths
+
+
 def _ulog(metrics: Metrics, out: Path) -> list[Path]:
     """Per ULog: altitude (the alignment signal) and tilt, ours against the autopilot's.
 
@@ -345,6 +436,6 @@ def make_figures(metrics: Metrics, out_dir: str | Path) -> list[Path]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     figures: list[Path] = []
-    for draw in (_separation, _paths, _delay, _messages, _tracking, _ulog):
+    for draw in (_separation, _paths, _delay, _messages, _tracking, _extra, _ulog):
         figures += draw(metrics, out)
     return figures

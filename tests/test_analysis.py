@@ -167,7 +167,9 @@ def test_missing_topics_are_named_not_raised(tmp_path: Path) -> None:
     assert m.separation is None and m.tracking is None
     assert any("no stand_on log" in n for n in m.notes)
     assert any("topic /state missing" in n for n in m.notes)
-    assert main(["analyze", str(tmp_path), "--out", str(tmp_path / "a")]) == 0
+    # Analysed and reported, but a run with no /state at all is not a complete run: exit 1.
+    assert main(["analyze", str(tmp_path), "--out", str(tmp_path / "a")]) == 1
+    assert (tmp_path / "a" / "report.md").is_file()
 
 
 def test_analyze_of_nothing_is_a_clean_error(tmp_path: Path, capsys) -> None:
@@ -269,8 +271,9 @@ def test_ulog_is_aligned_and_overlaid(band_run, tmp_path: Path) -> None:
     u = m.ulog[0]
     assert u["offset_s"] == pytest.approx(-boot_offset_s, abs=0.05)
     assert any("vehicle_attitude_setpoint missing" in n for n in m.notes)
+    # Exit 1: the folder holds the give-way's log only, so the run is incomplete.
     assert main(["analyze", str(tmp_path), "--ulog", str(ulog), "--out",
-                 str(tmp_path / "out")]) == 0
+                 str(tmp_path / "out")]) == 1
     assert (tmp_path / "out" / "ulog_0.png").exists()
     # Not a ULog at all: named, not raised.
     junk = tmp_path / "junk.ulg"
@@ -330,3 +333,116 @@ def test_the_shipped_example_run_is_consistent(tmp_path: Path) -> None:
     assert all(v["describe"] == "complete" for v in m.losses.values())
     assert m.actuation["give_way"]["thrust_norm"]["max"] < 1.0
     assert main(["analyze", str(EXAMPLE_RUN), "--out", str(tmp_path), "--no-plots"]) == 0
+
+
+def test_separation_figure_reads_for_a_flight_engineer(band_run) -> None:
+    """Events as a compact raster under the curve (not a vertical line each), a legend in
+    words with units, the breach shading in the legend, the run in the title."""
+    from matplotlib.collections import LineCollection
+
+    from offboard.analysis.plots import separation_figure
+
+    run_dir, summary = band_run
+    m = analyze(run_dir)
+    fig = separation_figure(m)
+    ax, raster = fig.axes
+    legend = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert f"s_min = {S_MIN_M:g} m" in legend and f"s_max = {S_MAX_M:g} m" in legend
+    n_out = summary["violations_min"] + summary["violations_max"]
+    assert n_out > 0 and f"outside the band ({n_out} steps)" in legend
+    assert not any(isinstance(c, LineCollection) for c in ax.collections)
+    rows = [t.get_text() for t in raster.get_yticklabels()]
+    assert rows == [f"giveway: request ({summary['events']['request']})",
+                    f"giveway: reception ({summary['events']['reception']})"]
+    assert ax.get_title() == "Separation against the band (closed_form, seed 3)"
+
+
+def test_titles_name_scenario_seed_and_shell(sim_run, tmp_path: Path) -> None:
+    from matplotlib.image import imread
+
+    from offboard.analysis.plots import make_figures, title
+
+    run_dir, _ = sim_run
+    m = analyze(run_dir)
+    assert m.shell == "lockstep (kinematic)"
+    assert title(m, "Tracking error") == "Tracking error (relay, seed 3, lockstep (kinematic))"
+    figures = make_figures(m, tmp_path)
+    assert {p.name for p in figures} >= {"separation.png", "top_view.png", "tracking.png"}
+    assert all(imread(p).shape[0] > 100 for p in figures)
+
+
+def test_top_and_3d_views_read_for_a_flight_engineer(sim_run) -> None:
+    """Top view: ticks every 5 s along both paths, start and end markers, equal aspect, one
+    legend entry per kind. 3-D view: equal aspect (box proportional to the data's extent)."""
+    from offboard.analysis.plots import TOP_VIEW_TICK_S, top_view_figure, trajectories_3d_figure
+
+    run_dir, _ = sim_run
+    m = analyze(run_dir)
+    ax = top_view_figure(m).axes[0]
+    legend = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert sorted(legend) == sorted(["stand_on path", "give_way path", "every 5 s", "start",
+                                     "end", "P_S at events"])
+    n_ticks = int(SIM_DURATION_S // TOP_VIEW_TICK_S) + 1  # 0, 5, ... on each path
+    assert sorted(t.get_text() for t in ax.texts) == sorted(
+        [f"{TOP_VIEW_TICK_S * i:g}" for i in range(n_ticks)] * 2)
+    assert ax.get_aspect() == 1.0
+    ax3 = trajectories_3d_figure(m).axes[0]
+    spans = np.array([np.diff(ax3.get_xlim())[0], np.diff(ax3.get_ylim())[0],
+                      np.diff(ax3.get_zlim())[0]])
+    box = np.asarray(ax3.get_box_aspect())
+    np.testing.assert_allclose(box / box[0], spans / spans[0], rtol=1e-9)
+
+
+def test_round_trips_are_judged_against_the_round_trip_bound(sim_run) -> None:
+    """Round trips against 2 tau_max + latency (what the event generator plans with), not a
+    one-way bound that every one exceeds; the late share against epsilon; plotted in ms."""
+    from offboard.analysis.plots import delay_figure
+    from onboard.config.channels import load_channel
+
+    run_dir, _ = sim_run
+    m = analyze(run_dir)
+    rt = m.delay["round_trip_s"]
+    assert rt["bound"] == "2 tau_max + latency"
+    assert rt["latency_s"] == pytest.approx(2.0 / 250.0 + 0.002)  # relay: 250-Hz control
+    assert rt["epsilon"] == load_channel("default").epsilon
+    assert rt["compared"] > 10 and rt["share_later"] <= rt["epsilon"] and rt["within_epsilon"]
+    ax = delay_figure(m).axes[0]
+    legend = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert "bound 2 tau_max + latency [ms]" in legend
+    assert any(t.startswith("measured round trip [ms], 0 % late (epsilon") for t in legend)
+    assert ax.get_ylabel() == "delay [ms]"
+    rtt_ms = ax.get_lines()[0].get_ydata()
+    assert np.max(rtt_ms) == pytest.approx(1e3 * rt["max"])
+
+
+def test_state_against_setpoint_and_loop_figures(sim_run, tmp_path: Path) -> None:
+    """Per-axis position and velocity against the reference, attitude and thrust against
+    the setpoint (full physics), and the loop timing of a shell that logs /loop."""
+    from offboard.analysis.plots import attitude_thrust_figure, loop_figure, reference_figure
+    from onboard.config.scenarios import apply_overrides, load_scenario
+    from sim_bridge.lockstep import run as simulate
+
+    run_dir, _ = sim_run
+    m = analyze(run_dir)
+    axes = reference_figure(m).axes
+    assert len(axes) == 6 and [a.get_ylabel() for a in axes[:2]] == ["east [m]", "east [m/s]"]
+    t, p = m.series["paths"]["give_way"]
+    # The dashed reference line is the logged p_ref, the solid one the logged state.
+    solid, dashed = axes[0].get_lines()[:2]
+    np.testing.assert_allclose(solid.get_ydata(), p[:, 0][:: max(1, len(t) // 20_000)])
+    assert dashed.get_linestyle() == "--"
+    assert attitude_thrust_figure(m) is None and loop_figure(m) is None  # kinematic: neither
+
+    quad = tmp_path / "quad"
+    simulate(apply_overrides(load_scenario("relay"), {"duration_s": 2.0}), 1, out_dir=quad)
+    ax, ax2 = attitude_thrust_figure(analyze(quad)).axes
+    assert {"give_way tilt", "give_way tilt setpoint"} <= {
+        t.get_text() for t in ax.get_legend().get_texts()}
+    assert ax2.get_ylabel() == "thrust command [0, 1]"
+
+    with RunLogger(tmp_path / "bench", "give_way") as gw:
+        for k in range(50):
+            gw.state(k * 0.01, np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3))
+            gw.log("/loop", k * 0.01, {"dt_s": 0.01, "compute_s": 0.002, "overrun": False})
+    (line, compute) = loop_figure(analyze(tmp_path / "bench")).axes[0].get_lines()
+    assert np.allclose(line.get_ydata(), 10.0) and np.allclose(compute.get_ydata(), 2.0)

@@ -49,6 +49,10 @@ PERIODIC_BASELINE_RATE_HZ = 10.0
 SUMMARY_ABS_TOL = 1e-9
 SUMMARY_REL_TOL = 1e-9
 STAND_ON, GIVE_WAY = "stand_on", "give_way"
+#: An agent's ``/state`` covers the flown span if it starts and ends within this of its
+#: ends [s]: the shells log from the first control step to (past) the mission's end; a bench
+#: process stopping at the end may miss a few 10-ms steps, a killed one misses seconds.
+COVERAGE_TOL_S = 0.5
 
 
 # --------------------------------------------------------------------------- results
@@ -76,6 +80,8 @@ class Metrics:
     run_dir: str
     scenario: str | None
     seed: int | None
+    shell: str | None
+    """What flew the run: ``lockstep (kinematic)``, ``bench``, ``flight``, ... (None: unknown)."""
     roles: dict[str, str]
     losses: dict[str, dict[str, Any]]
     notes: list[str]
@@ -86,6 +92,8 @@ class Metrics:
     tracking: dict[str, Any] | None
     actuation: dict[str, Any] | None
     loop: dict[str, Any] | None
+    coverage: dict[str, Any] | None = None
+    """Span logged per agent against the span flown (:func:`coverage`); None without /state."""
     checks: list[Check] = field(default_factory=list)
     ulog: list[dict[str, Any]] = field(default_factory=list)
     series: dict[str, Any] = field(default_factory=dict)
@@ -94,6 +102,11 @@ class Metrics:
     @property
     def summary_consistent(self) -> bool:
         return all(c.ok for c in self.checks)
+
+    @property
+    def complete(self) -> bool:
+        """Every agent's log covers the span flown (False when that is unknown)."""
+        return bool(self.coverage and self.coverage["complete"])
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -116,6 +129,69 @@ class Metrics:
 
 
 
+
+
+def coverage(logged_s: Mapping[str, tuple[float, float] | None],
+             flown_s: tuple[float, float] | None, tol_s: float = COVERAGE_TOL_S
+             ) -> dict[str, Any]:
+    """Span logged by each agent against the span flown (issue 11: runs cut short say so).
+
+    Parameters
+    ----------
+    logged_s : mapping
+        ``{agent: (first, last)}`` times of its ``/state`` [s], None for an agent without.
+    flown_s : (start, end) or None
+        The mission span [s]; None when unknown, then the union of the logged spans.
+    tol_s : float
+        Slack at either end before a log counts as short [s].
+
+    Returns
+    -------
+    dict
+        ``flown_s``, ``flown_known``, ``agents`` (``{agent: {logged_s, covered_s, share}}``),
+        ``common_s`` (the span all agents logged, which the separation covers, or None) and
+        ``complete`` (every agent covers ``flown_s`` within ``tol_s``, and it is known).
+    """
+    spans = [v for v in logged_s.values() if v is not None]
+    known = flown_s is not None
+    if flown_s is None:
+        flown_s = (min(a for a, _ in spans), max(b for _, b in spans)) if spans else (0.0, 0.0)
+    t0, t1 = float(flown_s[0]), float(flown_s[1])
+    agents: dict[str, Any] = {}
+    complete = known and bool(logged_s)
+    for agent, span in logged_s.items():
+        if span is None:
+            agents[agent] = {"logged_s": None, "covered_s": 0.0, "share": 0.0}
+            complete = False
+            continue
+        a, b = float(span[0]), float(span[1])
+        covered = max(0.0, min(b, t1) - max(a, t0))
+        agents[agent] = {"logged_s": [a, b], "covered_s": covered,
+                         "share": covered / (t1 - t0) if t1 > t0 else 1.0}
+        complete = complete and a <= t0 + tol_s and b >= t1 - tol_s
+    common = None
+    if spans and len(spans) == len(logged_s):
+        lo, hi = max(a for a, _ in spans), min(b for _, b in spans)
+        common = [float(lo), float(hi)] if hi >= lo else None
+    return {"flown_s": [t0, t1], "flown_known": known, "agents": agents, "common_s": common,
+            "complete": bool(complete)}
+
+
+def describe_coverage(cov: Mapping[str, Any]) -> str:
+    """One line: which agent logged what of the flown span (for notes and headlines)."""
+    t0, t1 = cov["flown_s"]
+    parts = []
+    for agent, c in cov["agents"].items():
+        if c["logged_s"] is None:
+            parts.append(f"{agent} logged nothing")
+        else:
+            a, b = c["logged_s"]
+            parts.append(f"{agent} logged {a:.1f}-{b:.1f} s ({100 * c['share']:.0f} %)")
+    flown = f"{t0:.1f}-{t1:.1f} s flown" + ("" if cov["flown_known"] else " (span unknown)")
+    common = cov["common_s"]
+    tail = (f"; separation covers {common[0]:.1f}-{common[1]:.1f} s only" if common
+            else "; no common span: no separation")
+    return f"{', '.join(parts)} of {flown}{tail}"
 
 
 def _quantiles(x: np.ndarray, qs: Iterable[float] = (0.5, 0.95, 0.99)) -> dict[str, float]:
@@ -300,9 +376,11 @@ def _delay(ctx: _Context) -> dict[str, Any] | None:
 
     Measured: one-way ``delay_s`` on rx records (shells that know it), compared with the
     ``tau_max`` in force (method.md 6.4: the share later than ``tau_max`` is at most
-    ``epsilon``); and round trips ``rtt_s`` on acknowledged tx records, compared with
-    ``2 tau_max`` (``onboard.units.events.answer_time`` without its latency term: a round trip
-    also holds the peer's processing, one control step in lockstep).
+    ``epsilon``); and round trips ``rtt_s`` on acknowledged tx records, compared with the
+    round-trip bound ``2 tau_max + latency`` (``onboard.units.events.answer_time``; the
+    latency, the peer's and our processing, from the logs' ``answer_latency_s`` metadata,
+    else 0 and the bound is named ``2 tau_max``). Each late share is set against ``epsilon``
+    (the ``epsilon`` metadata, the channel file's) when known.
     """
     tau = sorted((r["t"], r.get("tau_max_s")) for log in ctx.logs()
                  for r in log.topics.get("/delay", []))
@@ -324,17 +402,26 @@ def _delay(ctx: _Context) -> dict[str, Any] | None:
     if len(tau):
         out["tau_max_s"] = _quantiles(tau_v, (0.5,)) | {"final": float(tau_v[-1])}
         out["series"].update(tau_t_s=tau_t, tau_max_s=tau_v)
-    for (name, (t, x)), legs in zip(measured.items(), (1.0, 2.0), strict=True):
+    latency = ctx.param("answer_latency_s")
+    epsilon = ctx.param("epsilon")
+    bounds = {"one_way_delay_s": (1.0, 0.0, "tau_max"),
+              "round_trip_s": (2.0, float(latency or 0.0),
+                               "2 tau_max + latency" if latency is not None else "2 tau_max")}
+    for name, (t, x) in measured.items():
         if not len(t):
             continue
+        legs, extra_s, bound_name = bounds[name]
         entry: dict[str, Any] = _quantiles(x)
         if len(tau):
             k = np.searchsorted(tau_t, t, side="right") - 1
             ok = k >= 0
-            late = int((x[ok] > legs * tau_v[k[ok]]).sum())
-            entry |= {"bound": "tau_max" if legs == 1.0 else "2 tau_max", "later_than_bound":
-                      late, "compared": int(ok.sum()),
-                      "share_later": late / int(ok.sum()) if ok.any() else None}
+            late = int((x[ok] > legs * tau_v[k[ok]] + extra_s).sum())
+            share = late / int(ok.sum()) if ok.any() else None
+            entry |= {"bound": bound_name, "latency_s": extra_s, "later_than_bound": late,
+                      "compared": int(ok.sum()), "share_later": share,
+                      "epsilon": None if epsilon is None else float(epsilon),
+                      "within_epsilon": (None if epsilon is None or share is None
+                                         else share <= float(epsilon))}
         out[name] = entry
         out["series"][name] = (t, x)
     if tx:
@@ -422,6 +509,33 @@ def _duration(ctx: _Context) -> float | None:
     return max(b for _, b in spans) - min(a for a, _ in spans)
 
 
+def _shell(ctx: _Context) -> str | None:
+    """The summary's or the logs' ``shell`` (bench, flight); the lockstep's vehicle model."""
+    shell = ctx.param("shell")
+    if shell is not None:
+        return str(shell)
+    model = ctx.param("vehicle_model")
+    return f"lockstep ({model})" if model is not None else None
+
+
+def _coverage(ctx: _Context) -> dict[str, Any] | None:
+    """:func:`coverage` of this run: the flown span is the mission, ``[0, mission_s]`` (bench
+    summary) or ``[0, duration_s]`` (lockstep summary, onboard log metadata)."""
+    if not ctx.logs():
+        return None
+    logged = {log.agent: ((float(log.records("/state")[0]["t"]),
+                           float(log.records("/state")[-1]["t"])) if log.has("/state") else None)
+              for log in ctx.logs()}
+    for role, log in ((STAND_ON, ctx.stand_on), (GIVE_WAY, ctx.give_way)):
+        if log is None:
+            logged[role] = None
+    mission = ctx.param("mission_s") or ctx.param("duration_s")
+    cov = coverage(logged, (0.0, float(mission)) if mission else None)
+    if not cov["complete"]:
+        ctx.notes.append("incomplete run: " + describe_coverage(cov))
+    return cov
+
+
 def _checks(ctx: _Context, m: dict[str, Any]) -> list[Check]:
     """Compare each summary quantity present with its recomputation from the logs."""
     checks: list[Check] = []
@@ -448,6 +562,8 @@ def _checks(ctx: _Context, m: dict[str, Any]) -> list[Check]:
         for key in ("min_phase_diff_deg", "max_phase_diff_deg"):
             if key in sep:
                 close(key, sep[key])
+        if "violations_phase" in sep:
+            equal("violations_phase", sep["violations_phase"], summ.get("violations_phase"))
     if m["tracking"] is not None:
         close("max_tracking_error_m", m["tracking"]["max_tracking_error_m"])
     if m["messages"] is not None:
@@ -521,6 +637,7 @@ def _analyze(run_dir: str | Path, ulogs: Sequence[str | Path]) -> Metrics:
     ctx = _Context(run, run.summary or {}, stand_on, give_way, notes)
     m: dict[str, Any] = {"separation": _separation(ctx)}
     m["duration_s"] = _duration(ctx)
+    m["coverage"] = _coverage(ctx)
     duration = ctx.param("duration_s") or m["duration_s"]
     m |= {"messages": _messages(ctx, duration), "events": _events(ctx), "delay": _delay(ctx),
           "tracking": _tracking(ctx), "actuation": _actuation(ctx), "loop": _loop(ctx)}
@@ -534,11 +651,20 @@ def _analyze(run_dir: str | Path, ulogs: Sequence[str | Path]) -> Metrics:
                         for a, log in run.agents.items() if log.has("/state")},
               "attitude": {a: (ctx.column(log, "/state", "t"), ctx.column(log, "/state", "q"))
                            for a, log in run.agents.items() if _has_field(log, "/state", "q")},
-              "prediction_at_events": _predictions_at_events(give_way, m["events"])}
+              "prediction_at_events": _predictions_at_events(give_way, m["events"]),
+              "velocity": {a: (ctx.column(log, "/state", "t"), ctx.column(log, "/state", "v"))
+                           for a, log in run.agents.items() if log.has("/state")},
+              "loop": {a: (ctx.column(log, "/loop", "t"), ctx.column(log, "/loop", "dt_s"),
+                           ctx.column(log, "/loop", "compute_s"))
+                       for a, log in run.agents.items()
+                       if all(_has_field(log, "/loop", f) for f in ("dt_s", "compute_s"))},
+              "setpoint": {a: _setpoint_columns(ctx, log) for a, log in run.agents.items()
+                           if log.has("/setpoint")}}
     return Metrics(
         run_dir=str(run.path),
         scenario=ctx.param("scenario"),
         seed=ctx.param("seed"),
+        shell=_shell(ctx),
         roles=roles,
         losses={a: dataclasses.asdict(log.lost) | {"describe": log.lost.describe()}
                 for a, log in run.agents.items()},
@@ -550,10 +676,24 @@ def _analyze(run_dir: str | Path, ulogs: Sequence[str | Path]) -> Metrics:
         tracking=m["tracking"],
         actuation=m["actuation"],
         loop=m["loop"],
+        coverage=m["coverage"],
         checks=checks,
         ulog=ulog_results,
         series=series,
     )
+
+
+#: ``/setpoint`` fields drawn against the state (those a shell logged; docs/run-folder.md).
+SETPOINT_FIELDS = ("p_ref", "v_ref", "q_sp", "thrust_norm", "thrust_n")
+
+
+def _setpoint_columns(ctx: _Context, log: AgentLog) -> dict[str, np.ndarray]:
+    """``t`` and every :data:`SETPOINT_FIELDS` column the agent's ``/setpoint`` holds."""
+    cols = {"t": ctx.column(log, "/setpoint", "t")}
+    for name in SETPOINT_FIELDS:
+        if _has_field(log, "/setpoint", name):
+            cols[name] = ctx.column(log, "/setpoint", name)
+    return cols
 
 
 #: At most this many prediction sets are drawn, at events spread evenly over the run.

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import ctypes
-import json
 import os
 import signal
 import socket
@@ -38,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from offboard.bench_config import check_flyable, emulator_toml, vehicle_argv
 from onboard.config.agent import dump_agent_config
 
 # Process start (imports, unit construction: ~5 s on a loaded 2-core machine) + connect +
@@ -193,23 +193,12 @@ def write_configs(run_dir: Path, scenario_arg: str, scenario: Any, ports: BenchP
         }
         paths[role] = cfg_dir / f"{role}.toml"
         paths[role].write_text(dump_agent_config(values))
-    emulator = {
-        "host": "127.0.0.1", "truth_port": ports.truth, "seed": int(scenario.seed),
-        "channel": scenario.channel.file, "out_dir": str(cfg_dir),
-        "extra_delay_s": float(scenario.channel.extra_delay_s),
-        "run_epoch_unix_s": float(epoch),  # the trace's t on the agents' time base
-    }
-    lines = [f"{k} = {json.dumps(v)}" for k, v in emulator.items()]
-    if scenario.channel.loss > 0.0:
-        # The scenario studies force a loss rate; the emulator applies it like the lockstep.
-        lines.append(f"loss_override = {{ p_loss = {float(scenario.channel.loss)!r}, "
-                     f"mean_burst_len = {float(scenario.channel.burst_len_mean)!r} }}")
-    for role, sysid, _, _, i in roles:
-        lines += ["", "[[agents]]", f'name = "{role}"', f"sysid = {sysid}",
-                  f"listen_port = {ports.emulator_in[i]}",
-                  f'forward_to = "127.0.0.1:{ports.radio[i]}"']
     paths["emulator"] = cfg_dir / "emulator.toml"
-    paths["emulator"].write_text("\n".join(lines) + "\n")
+    paths["emulator"].write_text(emulator_toml(
+        scenario, host="127.0.0.1", truth_port=ports.truth, out_dir=cfg_dir,
+        epoch_unix_s=epoch,
+        agents=[(role, sysid, ports.emulator_in[i], ports.radio[i])
+                for role, sysid, _, _, i in roles]))
     return paths
 
 
@@ -230,6 +219,7 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
         raise ValueError("--speed: the onboard processes and the radio emulator run on the "
                          "wall clock, so the bench runs in real time only (speed 1)")
     scenario = load_scenario(scenario_arg)
+    check_flyable(scenario)
     duration = float(duration_s if duration_s is not None else scenario.duration_s)
     ports = BenchPorts.from_bases(mavlink_base_port, radio_base_port)
     check_ports_free(ports)
@@ -253,11 +243,9 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
         for role, sysid, spec, i in (("stand_on", STAND_ON_SYSID, scenario.standon, 0),
                                      ("give_way", GIVE_WAY_SYSID, scenario.giveway, 1)):
             start = _start_xy(spec)
-            launcher.start(f"vehicle_{role}", _cli(
-                "sim-bridge", "--sysid", str(sysid), "--vehicle", spec.vehicle,
-                "--mavlink", f"udpout:127.0.0.1:{ports.mavlink[i]}",
-                "--spawn-enu", f"{start[0]},{start[1]}",
-                "--truth-to", f"127.0.0.1:{ports.truth}"), critical=True)
+            launcher.start(f"vehicle_{role}", _cli(*vehicle_argv(
+                scenario, spec.vehicle, sysid, ports.mavlink[i], (start[0], start[1]),
+                ports.truth)), critical=True)
         for role in ("stand_on", "give_way"):
             launcher.start(f"onboard_{role}", _cli(
                 "onboard", "--config", str(paths[role]), "--run-dir", str(run_dir)),

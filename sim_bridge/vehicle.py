@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
 import select
 import signal
@@ -48,6 +49,8 @@ __all__ = [
     "LinkCounters",
     "MavlinkShell",
     "wind_model",
+    "APPLIED_PREFIX",
+    "applied_environment",
     "add_cli",
     "run",
     "main",
@@ -367,6 +370,27 @@ def wind_model(mean_mps: Sequence[float], gust_std_mps: float, seed: int,
                          np.asarray(sigma))
 
 
+APPLIED_PREFIX = "sim-bridge applied"  # second stdout line: the environment in use
+
+
+def applied_environment(vehicle: Px4Vehicle) -> dict[str, object]:
+    """Wind, gusts, telemetry noise and physics rate as the vehicle's objects hold them."""
+    wind = vehicle.quad.wind
+    mean = getattr(wind, "mean_mps", getattr(wind, "velocity_mps", np.zeros(3)))
+    sigma = getattr(wind, "sigma_mps", np.zeros(3))
+    noise = vehicle.noise
+    return {
+        "wind_model": None if wind is None else type(wind).__name__,
+        "wind_mean_mps": [float(x) for x in mean],
+        "gust_sigma_mps": [float(x) for x in sigma],
+        "wind_drag_n_per_mps": None if wind is None else float(wind.drag_n_per_mps),
+        "wind_seed": getattr(wind, "seed", None),
+        "pos_noise_m": 0.0 if noise is None else noise.pos_sigma_m,
+        "vel_noise_mps": 0.0 if noise is None else noise.vel_sigma_mps,
+        "physics_hz": 1.0 / vehicle.quad.dt_s,
+    }
+
+
 def add_cli(subparsers: argparse._SubParsersAction) -> None:
     """Add ``giveway sim-bridge``."""
     p = subparsers.add_parser(
@@ -465,6 +489,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"{READY_PREFIX} sysid={vehicle.sysid} local={host}:{port} "
               f"mode={link.mode} remote={link.host}:{link.port} vehicle={params.name}",
               flush=True)
+        # Read back from the objects the physics and telemetry use, so a launcher (the
+        # bench) can check what was applied rather than what it asked for.
+        print(f"{APPLIED_PREFIX} {json.dumps(applied_environment(vehicle))}", flush=True)
         shell.serve(lambda: stop["signal"] is not None)
     finally:
         shell.close()

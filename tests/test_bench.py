@@ -1,8 +1,14 @@
 """The bench: real processes on loopback (two sim_bridge vehicles, the radio emulator, two
-onboard processes), shortened scenario durations so CI stays within its budget."""
+onboard processes), shortened scenario durations so CI stays within its budget.
+
+Safety is judged from the radio emulator's trace (``packets.jsonl``): its distances come
+from the vehicles' truth datagrams, not from either agent's estimate. What each safety
+assertion guards was checked by disabling the mechanism locally (docs/bench.md, "What the
+tests check")."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -16,12 +22,21 @@ import numpy as np
 import pytest
 
 from offboard import bench
+from offboard.bench_config import SCENARIO_FIELDS, BenchRefused, emulator_toml, vehicle_argv
+from onboard.config.channels import load_channel
+from onboard.config.scenarios import Scenario, load_scenario
+from sim_bridge.vehicle import APPLIED_PREFIX
 
 REPO = Path(__file__).resolve().parent.parent
 
-# CI budget: the relay scenario is 60 s; the bench tests fly its first MISSION_S seconds
-# (hover, then the start of the eastward leg) after a shortened pre-flight.
-MISSION_S = 7.0
+# The relay's stand-on swerves towards the give-way at 14-34 s (closest at 22-26 s) and
+# away at 34-50 s: flying 52 s covers both swerves and the return to the lanes.
+MISSION_S = 52.0
+# Kill the stand-on during the swerve towards the give-way, and fly on long enough for the
+# give-way to react to the silence (its t_k comes within ~1 s of the last data).
+KILL_T_S, KILL_MISSION_S = 18.0, 24.0
+# study_infeasible's blackout is 20-26 s; 28 s shows the first reception after it.
+BLACKOUT_MISSION_S = 28.0
 PREFLIGHT_S = 15.0  # process start ~8 s on a loaded CI machine + arm + OFFBOARD + take-off
 
 
@@ -38,12 +53,63 @@ def _free_base(n: int = 5) -> int:
     raise RuntimeError("no free ports")
 
 
-def _run(tmp_path, **kw):
+def _run(tmp_path, scenario="relay", duration_s=MISSION_S, **kw):
     base = _free_base()
-    summary = bench.run_bench("relay", tmp_path / "run", duration_s=MISSION_S,
+    summary = bench.run_bench(scenario, tmp_path / "run", duration_s=duration_s,
                               mavlink_base_port=base, radio_base_port=base + 2,
                               preflight_s=PREFLIGHT_S, echo=lambda *_: None, **kw)
     return summary, base
+
+
+def _trace(run_dir: Path) -> list[dict]:
+    """The emulator's per-datagram trace: true distance ``d_m`` at each send time ``t``."""
+    return [json.loads(line) for line in
+            (run_dir / "bench" / "packets.jsonl").read_text().splitlines()]
+
+
+def _applied_vehicles(run_dir: Path) -> dict[str, dict]:
+    """What each vehicle process reported it uses (its ``sim-bridge applied`` line)."""
+    out = {}
+    for role in ("stand_on", "give_way"):
+        text = (run_dir / "bench" / f"vehicle_{role}.log").read_text()
+        line = next(ln for ln in text.splitlines() if ln.startswith(APPLIED_PREFIX))
+        out[role] = json.loads(line[len(APPLIED_PREFIX):])
+    return out
+
+
+def _assert_vehicle_applied(applied: dict, scen) -> None:
+    """The vehicle's reported environment is the scenario's ``[wind]`` and ``[sensors]``."""
+    assert applied["wind_mean_mps"] == pytest.approx(list(scen.wind.mean_mps), abs=0.0)
+    gust = scen.wind.gust_std_mps
+    # wind_model: vertical turbulence is half the horizontal (sim_bridge.vehicle.wind_model)
+    assert applied["gust_sigma_mps"] == pytest.approx([gust, gust, 0.5 * gust], abs=0.0)
+    if gust > 0.0:
+        assert applied["wind_model"] == "TurbulentWind" and applied["wind_seed"] == scen.seed
+    assert applied["pos_noise_m"] == scen.sensors.position_std_m
+    assert applied["vel_noise_mps"] == scen.sensors.velocity_std_mps
+    assert applied["physics_hz"] == pytest.approx(scen.physics_hz, rel=1e-12)
+
+
+def _assert_emulator_applied(applied: dict, scen) -> None:
+    """The emulator's ``emulator_applied.json`` is the scenario's ``[channel]``."""
+    ch = scen.channel
+    assert applied["channel"] == ch.file and applied["seed"] == scen.seed
+    base = dataclasses.asdict(load_channel(ch.file))
+    for name, value in base.items():
+        want = ch.overrides.get(name, value)
+        got = applied["params"][name]
+        assert (list(got) if isinstance(got, list) else got) == (
+            list(want) if isinstance(want, tuple | list) else want), name
+    assert applied["channel_overrides"] == dict(ch.overrides)
+    if ch.loss > 0.0:
+        assert applied["loss_override"] == {"p_loss": ch.loss,
+                                            "mean_burst_len": ch.burst_len_mean,
+                                            "replace": False}
+    else:
+        assert applied["loss_override"] is None
+    assert applied["extra_delay_s"] == ch.extra_delay_s
+    assert applied["outages"] == [{"t0_s": o.t0_s, "t1_s": o.t1_s, "loss": o.loss}
+                                  for o in ch.outages]
 
 
 def _no_children_left(run_dir: Path, base: int) -> None:
@@ -72,10 +138,138 @@ def test_speed_other_than_one_is_refused_with_the_reason(tmp_path):
         bench.run_bench("relay", tmp_path / "run", speed=4.0)
 
 
+def _scenario_file(tmp_path: Path, physics_hz: int = 1000) -> Path:
+    """study_infeasible with every environment field set away from its default: channel
+    overrides, extra delay, a second (partial) outage, wind, gusts and telemetry noise."""
+    text = (REPO / "scenarios" / "study_infeasible.toml").read_text()
+    edits = [
+        ('file = "default"\nloss = 0.1\n', 'file = "default"\nloss = 0.1\nburst_len_mean = 3.0\n'
+         'extra_delay_s = 0.05\noverrides = { rice_k_db = 6.0, path_loss_exponent = 2.2 }\n'),
+        ("[wind]\nmean_mps = [0.0, 0.0, 0.0]\ngust_std_mps = 0.0",
+         "[[channel.outages]]\nt0_s = 40.0\nt1_s = 41.5\nloss = 0.5\n\n"
+         "[wind]\nmean_mps = [1.0, -0.5, 0.25]\ngust_std_mps = 0.4"),
+        ("position_std_m = 0.01\nvelocity_std_mps = 0.02",
+         "position_std_m = 0.03\nvelocity_std_mps = 0.05"),
+        ("physics_hz = 1000", f"physics_hz = {physics_hz}"),
+    ]
+    for old, new in edits:
+        assert old in text, old
+        text = text.replace(old, new)
+    path = tmp_path / "windy.toml"
+    path.write_text(text)
+    return path
+
+
+def test_every_scenario_field_has_a_bench_destination():
+    """A field added to Scenario must be routed by the bench or refused, never dropped."""
+    assert {f.name for f in dataclasses.fields(Scenario)} == set(SCENARIO_FIELDS)
+
+
+def _first_line(proc: subprocess.Popen, prefix: str, timeout_s: float = 30.0) -> str:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if line.startswith(prefix):
+            return line[len(prefix):]
+        if not line and proc.poll() is not None:
+            break
+    raise AssertionError(f"no {prefix!r} line from {proc.args}")
+
+
+def test_emulator_and_vehicles_apply_the_scenario_field_by_field(tmp_path):
+    """The emulator and vehicle processes, started from what the bench writes and passes,
+    report the scenario's channel, outages, wind, gusts and noise as they use them."""
+    path = _scenario_file(tmp_path)
+    scen = load_scenario(path)
+    base = _free_base()
+    ports = bench.BenchPorts.from_bases(base, base + 2)
+    paths = bench.write_configs(tmp_path / "run", str(path), scen, ports, time.time(), 100.0,
+                                30.0)
+    emu = subprocess.Popen([sys.executable, "-m", "sim_bridge.radio.emulator", "--config",
+                            str(paths["emulator"])], cwd=REPO, stdout=subprocess.PIPE,
+                           stderr=subprocess.STDOUT, text=True)
+    vehicles = {}
+    try:
+        _first_line(emu, "radio emulator ready")
+        applied = json.loads((tmp_path / "run" / "bench" / "emulator_applied.json").read_text())
+        _assert_emulator_applied(applied, scen)
+        assert applied["params"]["rice_k_db"] == 6.0 and len(applied["outages"]) == 2
+        for role, sysid, spec, i in (("stand_on", 1, scen.standon, 0),
+                                     ("give_way", 2, scen.giveway, 1)):
+            start = spec.path.points_m[0]
+            vehicles[role] = subprocess.Popen(
+                bench._cli(*vehicle_argv(scen, spec.vehicle, sysid, ports.mavlink[i],
+                                         (start[0], start[1]), ports.truth)),
+                cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        for proc in vehicles.values():
+            got = json.loads(_first_line(proc, APPLIED_PREFIX))
+            _assert_vehicle_applied(got, scen)
+            assert got["wind_mean_mps"] == [1.0, -0.5, 0.25] and got["pos_noise_m"] == 0.03
+    finally:
+        for proc in (emu, *vehicles.values()):
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(timeout=20)
+            proc.stdout.close()
+
+
+def test_emulator_config_carries_every_outage_window():
+    scen = load_scenario("study_infeasible")
+    text = emulator_toml(scen, host="127.0.0.1", truth_port=1, out_dir=Path("/tmp"),
+                         epoch_unix_s=0.0, agents=[("a", 1, 2, 3), ("b", 2, 4, 5)])
+    assert "[[outages]]\nt0_s = 20.0\nt1_s = 26.0\nloss = 1.0" in text
+
+
+def test_what_the_bench_cannot_fly_is_refused_by_field(tmp_path):
+    with pytest.raises(BenchRefused, match="kind = 'formation'"):
+        bench.run_bench("formation", tmp_path / "f")
+    path = _scenario_file(tmp_path, physics_hz=2000)
+    res = subprocess.run([sys.executable, "-m", "offboard.cli", "bench", str(path), "--out",
+                          str(tmp_path / "run")], capture_output=True, text=True, cwd=REPO,
+                         timeout=60)
+    assert res.returncode == 2
+    assert res.stderr.startswith("giveway bench: physics_hz = 2000:"), res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1, res.stderr  # one line, no traceback
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.bench
+def test_study_infeasible_bench_flies_its_blackout(tmp_path):
+    """`giveway bench study_infeasible`: the 20-26 s blackout is in the emulator's trace,
+    the 10 % loss, the noise reach the processes, and the give-way escapes on the silence."""
+    from onboard.logs.flightlog import read_agent_log
+
+    scen = load_scenario("study_infeasible")
+    (o,) = scen.channel.outages
+    summary, base = _run(tmp_path, "study_infeasible", BLACKOUT_MISSION_S)
+    run_dir = tmp_path / "run"
+    _no_children_left(run_dir, base)
+    _assert_emulator_applied(json.loads((run_dir / "bench" / "emulator_applied.json")
+                                        .read_text()), scen)
+    for applied in _applied_vehicles(run_dir).values():
+        _assert_vehicle_applied(applied, scen)
+    trace = _trace(run_dir)
+    inside = [r for r in trace if o.t0_s <= r["t"] < o.t1_s]
+    outside = [r for r in trace if not o.t0_s <= r["t"] < o.t1_s]
+    # The give-way keeps requesting into the blackout (~10 per second): all are lost to it.
+    assert len(inside) >= 20, len(inside)
+    assert all(not r["delivered"] and r["outage"] for r in inside)
+    assert not any(r["outage"] for r in outside)
+    assert any(r["delivered"] for r in outside if r["t"] >= o.t1_s)
+    gw = read_agent_log(run_dir / "give_way.mcap")
+    ev = [(r["t"], r["type"]) for r in gw.topics["/events"]]
+    # Nothing received between the last datagram in flight and the blackout's end, and the
+    # contingency takes over within the request-answer bound of the blackout's start.
+    assert not [t for t, k in ev if k == "reception" and o.t0_s + 0.5 < t < o.t1_s], ev
+    assert [t for t, k in ev if k == "reactive_change" and o.t0_s <= t < o.t0_s + 1.5], ev
+    assert min(r["d_m"] for r in trace) >= summary["s_min_m"]
+
+
 @pytest.mark.slow
 @pytest.mark.bench
 def test_relay_bench_run_keeps_separation_and_writes_the_run_folder(tmp_path):
-    """`giveway bench relay` as a user types it (shortened), then its run folder."""
+    """`giveway bench relay` as a user types it, through both swerves of the stand-on (14 s
+    towards the give-way, 34 s away), then its run folder."""
     from offboard.analysis.metrics import analyze
     from onboard.logs.flightlog import read_run
 
@@ -85,7 +279,7 @@ def test_relay_bench_run_keeps_separation_and_writes_the_run_folder(tmp_path):
         [sys.executable, "-m", "offboard.cli", "bench", "relay", "--out", str(run_dir),
          "--duration", str(MISSION_S), "--preflight", str(PREFLIGHT_S), "--no-plots",
          "--mavlink-base-port", str(base), "--radio-base-port", str(base + 2)],
-        capture_output=True, text=True, cwd=REPO, timeout=180)
+        capture_output=True, text=True, cwd=REPO, timeout=PREFLIGHT_S + MISSION_S + 120)
     assert res.returncode == 0, res.stdout + res.stderr
     assert "violations_min: 0" in res.stdout and "report:" in res.stdout
     assert (run_dir / "analysis" / "report.md").exists()
@@ -106,6 +300,18 @@ def test_relay_bench_run_keeps_separation_and_writes_the_run_folder(tmp_path):
         # The logs share one time base: both start at the mission start t = 0.
         assert 0.0 <= log.topics["/state"][0]["t"] < 0.1
     assert run.agents["give_way"].has("/prediction")
+    # Both swerves were flown and the give-way answered each with a proactive change (the
+    # stand-on's change reached it in time); the true distance stayed in the band.
+    so_ev = [(r["t"], r["type"]) for r in run.agents["stand_on"].topics["/events"]]
+    gw_ev = [(r["t"], r["type"]) for r in run.agents["give_way"].topics["/events"]]
+    changes = [t for t, k in so_ev if k == "desired_change"]
+    assert [round(t) for t in changes] == [14, 34], so_ev
+    for t0, t1 in ((14.0, 34.0), (34.0, 50.0)):
+        assert [t for t, k in gw_ev if k == "proactive_change" and t0 <= t < t1], (t0, gw_ev)
+    trace = _trace(run_dir)
+    assert trace[-1]["t"] > 50.0
+    d = [r["d_m"] for r in trace if r["t"] >= 0.0]
+    assert summary["s_min_m"] <= min(d) and max(d) <= summary["s_max_m"], (min(d), max(d))
     metrics = analyze(run_dir)
     assert metrics.summary_consistent, metrics.checks
     # The command line reads the same folder (docs/deploy.md section 6).
@@ -117,10 +323,12 @@ def test_relay_bench_run_keeps_separation_and_writes_the_run_folder(tmp_path):
 @pytest.mark.slow
 @pytest.mark.bench
 def test_killing_the_stand_on_leaves_the_give_way_safe(tmp_path):
+    """SIGKILL the stand-on's onboard process during its swerve towards the give-way: the
+    give-way must notice the silence and switch to its verified contingency, and the true
+    distance (emulator trace) must stay above s_min."""
     from onboard.logs.flightlog import read_agent_log
 
-    kill_t = 3.0
-    summary, base = _run(tmp_path, kill=("stand_on", kill_t))
+    summary, base = _run(tmp_path, duration_s=KILL_MISSION_S, kill=("stand_on", KILL_T_S))
     run_dir = tmp_path / "run"
     _no_children_left(run_dir, base)
     assert "onboard_stand_on=-9" in summary["processes"]
@@ -129,15 +337,19 @@ def test_killing_the_stand_on_leaves_the_give_way_safe(tmp_path):
     so = read_agent_log(run_dir / "stand_on.mcap")
     assert gw.lost.complete
     # The killed log reads up to its last closed chunk (at most ~1 s before the kill).
-    assert so.topics["/state"] and so.lost.last_t >= kill_t - 1.5
-    # The give-way noticed the silence and fell back on its contingency.
-    types = {r["type"] for r in gw.topics["/events"] if r["t"] > kill_t}
-    assert types & {"reactive_change", "request"}, types
-    # True separation, from the emulator's trace (its distances come from the vehicles'
-    # truth datagrams, not from either agent): never below s_min.
-    trace = [json.loads(line) for line in
-             (run_dir / "bench" / "packets.jsonl").read_text().splitlines()]
-    assert trace and min(r["d_m"] for r in trace) >= summary["s_min_m"]
+    assert so.topics["/state"] and so.lost.last_t >= KILL_T_S - 1.5
+    ev = [(r["t"], r["type"]) for r in gw.topics["/events"]]
+    # The swerve was under way: the stand-on's change reached the give-way before the kill.
+    assert [t for t, k in ev if k == "proactive_change" and 14.0 <= t < KILL_T_S], ev
+    # After the kill nothing more is received (the last answer in flight aside), and the
+    # give-way falls back on its contingency: a reactive change, not just more requests.
+    after = [(t, k) for t, k in ev if t > KILL_T_S + 0.5]
+    assert not [t for t, k in after if k == "reception"], ev
+    reactive = [t for t, k in ev if k == "reactive_change" and t > KILL_T_S]
+    assert reactive and reactive[0] < KILL_T_S + 3.0, ev
+    trace = _trace(run_dir)
+    assert trace[-1]["t"] > KILL_MISSION_S - 1.0
+    assert min(r["d_m"] for r in trace if r["t"] >= 0.0) >= summary["s_min_m"]
     p = np.array([r["p"] for r in gw.topics["/state"]])
     assert np.all(np.isfinite(p))
 

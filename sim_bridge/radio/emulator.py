@@ -8,9 +8,12 @@ after ``delay_s``, or drops it. The distance ``d`` and relative speed that drive
 come from "truth" datagrams that the simulated vehicles send to the truth port
 (:func:`pack_truth`), extrapolated with their velocity to the moment of each packet.
 
-Outputs, in ``out_dir``: ``packets.jsonl`` -- one record per relayed datagram in the packet
+Outputs, in ``out_dir``: ``emulator_applied.json`` -- written before the first datagram,
+the channel as the links use it (parameters after ``channel_overrides``, loss override,
+outages, extra delay, seed, epoch), so a bench can check what it asked for --
+``packets.jsonl`` -- one record per relayed datagram in the packet
 trace format of docs/channel.md (``t, d_m, delivered, delay_s`` plus ``direction``,
-``v_rel_mps``, ``attempts``, ``bytes``), flushed every second -- and, on exit,
+``v_rel_mps``, ``attempts``, ``bytes``, ``outage``), flushed every second -- and, on exit,
 ``emulator_stats.json`` (per direction: sent, delivered, dropped, loss rate, model delay
 quantiles and how late the relay forwarded against the model time).
 
@@ -160,6 +163,13 @@ class EmulatorConfig:
     loss_override : (p_loss, mean_burst_len, replace) or None
         Forced per-attempt loss of the scenario studies, passed to the link as
         ``sim_bridge.radio.channel_sim.LossOverride`` (``replace``: ignore the physical channel).
+    channel_overrides : tuple of (field, value)
+        Channel-parameter fields replaced by value (a scenario's ``channel.overrides``),
+        applied with ``ChannelParams.replace``; an unknown field is refused at start.
+    outages : tuple of (t0_s, t1_s, loss)
+        Forced loss windows on the run's time base (a scenario's ``channel.outages``): a
+        datagram sent at ``t0_s <= t < t1_s`` that the link delivers is dropped with
+        probability ``loss``, as in the lockstep simulator.
     reciprocal : bool
         One link for both directions (see :func:`default_links`).
     max_in_flight : int
@@ -181,6 +191,8 @@ class EmulatorConfig:
     reciprocal: bool = True
     max_in_flight: int = 4096
     run_epoch_unix_s: float | None = None
+    channel_overrides: tuple[tuple[str, float], ...] = ()
+    outages: tuple[tuple[float, float, float], ...] = ()
 
     def __post_init__(self) -> None:
         if len(self.agents) != 2:
@@ -208,6 +220,18 @@ class EmulatorConfig:
                 raise EmulatorConfigError(
                     f"loss_override needs p_loss in [0, 1) and mean_burst_len >= 1, "
                     f"got {self.loss_override}")
+        for i, (t0, t1, loss) in enumerate(self.outages):
+            if not (0.0 <= t0 < t1 <= 3600.0 and 0.0 <= loss <= 1.0):
+                raise EmulatorConfigError(
+                    f"outages[{i}] needs 0 <= t0_s < t1_s <= 3600 and loss in [0, 1], got "
+                    f"t0_s={t0!r}, t1_s={t1!r}, loss={loss!r}")
+        for name, value in self.channel_overrides:
+            if not (isinstance(value, int | float) and math.isfinite(value)):
+                raise EmulatorConfigError(f"channel_overrides.{name} must be a finite number, "
+                                          f"got {value!r}")
+            if self.channel == "ideal":
+                raise EmulatorConfigError(f"channel_overrides.{name}: the ideal channel has "
+                                          f"no parameters to override")
         if not 1 <= self.max_in_flight <= 1_000_000:
             raise EmulatorConfigError(f"max_in_flight must be in [1, 1e6], got "
                                       f"{self.max_in_flight}")
@@ -229,7 +253,8 @@ def _host_port(text: Any, name: str) -> tuple[str, int]:
 
 
 _KNOWN = {"agents", "host", "truth_port", "channel", "seed", "out_dir", "default_distance_m",
-          "extra_delay_s", "loss_override", "reciprocal", "max_in_flight", "run_epoch_unix_s"}
+          "extra_delay_s", "loss_override", "reciprocal", "max_in_flight", "run_epoch_unix_s",
+          "channel_overrides", "outages"}
 
 
 def config_from_dict(data: dict[str, Any], base: Path | None = None) -> EmulatorConfig:
@@ -259,6 +284,20 @@ def config_from_dict(data: dict[str, Any], base: Path | None = None) -> Emulator
         except (KeyError, TypeError, ValueError, AttributeError):
             raise EmulatorConfigError("loss_override must be a table with p_loss (and "
                                       "mean_burst_len, replace)") from None
+    if "channel_overrides" in data:
+        table = data["channel_overrides"]
+        if not isinstance(table, dict):
+            raise EmulatorConfigError("channel_overrides must be a table of field = number")
+        kw["channel_overrides"] = tuple(sorted(table.items()))
+    if "outages" in data:
+        outages = []
+        for i, o in enumerate(data["outages"]):
+            try:
+                outages.append((float(o["t0_s"]), float(o["t1_s"]), float(o.get("loss", 1.0))))
+            except (KeyError, TypeError, ValueError, AttributeError):
+                raise EmulatorConfigError(f"outages[{i}] must be a table with t0_s, t1_s "
+                                          f"(and loss, default 1)") from None
+        kw["outages"] = tuple(outages)
     return EmulatorConfig(tuple(agents), **kw)
 
 
@@ -270,6 +309,54 @@ def load_config(path: str | os.PathLike[str]) -> EmulatorConfig:
     except (OSError, tomllib.TOMLDecodeError) as exc:
         raise EmulatorConfigError(f"{p}: {exc}") from exc
     return config_from_dict(data, p.parent)
+
+
+def channel_params(config: EmulatorConfig) -> Any:
+    """The ``ChannelParams`` the links use: the channel file with ``channel_overrides``
+    applied (``None`` for the ideal channel). Raises :class:`EmulatorConfigError` naming a
+    bad file or override field."""
+    if config.channel == "ideal":
+        return None
+    from onboard.config.channels import load_channel
+    from onboard.units.channel_params import ChannelParamsError
+
+    try:
+        params = load_channel(config.channel)
+        if config.channel_overrides:
+            params = params.replace(**dict(config.channel_overrides))
+    except (ChannelParamsError, TypeError, ValueError, OSError) as exc:
+        raise EmulatorConfigError(f"channel {config.channel!r} / channel_overrides: {exc}"
+                                  ) from None
+    return params
+
+
+def applied_channel(config: EmulatorConfig) -> dict[str, Any]:
+    """What the relay applies, as written to ``emulator_applied.json``."""
+    import dataclasses
+
+    params = channel_params(config)
+    return {
+        "channel": config.channel, "seed": config.seed,
+        "params": None if params is None else _jsonable(dataclasses.asdict(params)),
+        "channel_overrides": dict(config.channel_overrides),
+        "loss_override": None if config.loss_override is None else dict(
+            zip(("p_loss", "mean_burst_len", "replace"), config.loss_override, strict=True)),
+        "extra_delay_s": config.extra_delay_s,
+        "outages": [{"t0_s": a, "t1_s": b, "loss": p} for a, b, p in config.outages],
+        "reciprocal": config.reciprocal, "run_epoch_unix_s": config.run_epoch_unix_s,
+    }
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
 
 
 def default_links(config: EmulatorConfig) -> tuple[Link, Link]:
@@ -285,10 +372,9 @@ def default_links(config: EmulatorConfig) -> tuple[Link, Link]:
         return link, link
     # Imported here: the truth helpers above are used by the vehicles and should not need
     # the channel stack.
-    from onboard.config.channels import load_channel
     from sim_bridge.radio.channel_sim import GilbertElliottLink, LossOverride
 
-    params = load_channel(config.channel)
+    params = channel_params(config)
     override = LossOverride(*config.loss_override) if config.loss_override is not None else None
 
     def make(rng: np.random.Generator) -> Link:
@@ -377,6 +463,12 @@ class RadioEmulator:
         self._heap: list[tuple[float, int, int, bytes]] = []  # (due, tie, to agent, data)
         self._tie = 0
         self._trace = None
+        if config.out_dir is not None:
+            # before the ready line: whoever waits for it can read what is applied
+            config.out_dir.mkdir(parents=True, exist_ok=True)
+            _write_json_atomic(config.out_dir / "emulator_applied.json", applied_channel(config))
+        # Outages draw from their own stream, so adding one leaves the link's draws alone.
+        self._outage_rng = np.random.default_rng((config.seed, 1))
         # the epoch is read off the wall clock once, then time runs on the monotonic clock
         # (an NTP step during the run does not move t), as onboard.runtime.process.RunClock does
         epoch = config.run_epoch_unix_s
@@ -482,6 +574,9 @@ class RadioEmulator:
         delivery = self.links[src].transmit(t, d_m, v_rel)
         delay = float(delivery.delay_s) + self.config.extra_delay_s
         delivered = bool(delivery.delivered)
+        outage = delivered and self._in_outage(t)
+        if outage:
+            delivered = False
         if delivered and len(self._heap) >= self.config.max_in_flight:
             delivered = False
             direction.overflow += 1
@@ -497,7 +592,13 @@ class RadioEmulator:
                 "t": t, "d_m": d_m, "delivered": delivered,
                 "delay_s": delay if delivered else None, "direction": direction.name,
                 "v_rel_mps": v_rel, "attempts": int(delivery.attempts), "bytes": len(data),
+                "outage": outage,
             }) + "\n")
+
+    def _in_outage(self, t: float) -> bool:
+        """Is a datagram sent at ``t`` lost to one of the config's outages?"""
+        return any(t0 <= t < t1 and (loss >= 1.0 or self._outage_rng.random() < loss)
+                   for t0, t1, loss in self.config.outages)
 
     def _forward_due(self, now: float) -> None:
         while self._heap and self._heap[0][0] <= now:
@@ -543,6 +644,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         overrides = {k: v for k, v in (("seed", args.seed), ("out_dir", args.out),
                                        ("run_epoch_unix_s", args.epoch)) if v is not None}
         config = replace(config, **overrides)
+        channel_params(config)  # a bad channel file or override: exit 2, not a traceback
     except EmulatorConfigError as exc:
         print(f"radio emulator: {exc}", file=sys.stderr)
         return 2

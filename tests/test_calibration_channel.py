@@ -1,7 +1,13 @@
 """Channel calibration recovers known parameters from synthetic traces; files and CLI work.
 
+The traces come from generators written here, independent of the module under test
+(``calibration.channel.synthetic_trace`` is not used): Rice fading as Clarke's
+sum-of-sinusoids (random arrival angles, so the scattered part has Jakes' correlation
+``J0(2 pi f_D tau)`` by construction rather than by an AR(1) recursion), the link budget
+from the textbook log-distance law, and Gilbert's chain sampled directly.
+
 Tolerances are 5 standard deviations of the estimate measured over 8 seeded repetitions of
-the same experiment (numbers in the constants' comments and docs/channel.md), so each
+the same experiment with these generators (numbers in the constants' comments), so each
 single-seed test has a wide margin yet fails if the estimator is biased by more than that.
 """
 
@@ -24,7 +30,6 @@ from calibration.channel import (
     fit_link_budget,
     read_run_radio,
     read_trace,
-    synthetic_trace,
     write_trace,
 )
 from onboard.config.channels import load_channel
@@ -33,20 +38,22 @@ from sim_bridge.radio.channel_sim import GilbertElliottLink
 
 BASE = load_channel()
 TRUTH = BASE.replace(path_loss_exponent=2.3, path_loss_excess_db=4.0, rice_k_db=8.0)
+SPEED_OF_LIGHT_MPS = 299_792_458.0
 
 # Link budget, 5000 records at 30-450 m, 0.1 s apart (beyond the 25 ms coherence time at
-# 5 m/s), with RSSI: sd over 8 seeds 0.017 (exponent), 0.40 dB (excess), 0.11 dB (K).
+# 5 m/s), with RSSI: sd over 8 seeds 0.012 (exponent), 0.25 dB (excess), 0.15 dB (K).
 LINK_N = 5000
-EXPONENT_TOL = 0.09
-EXCESS_TOL_DB = 2.0
-K_TOL_DB = 0.55
-# K from losses only (path loss known), 5000 records at 200-600 m: sd 0.21 dB.
-K_LOSS_ONLY_TOL_DB = 1.05
+EXPONENT_TOL = 0.06
+EXCESS_TOL_DB = 1.3
+K_TOL_DB = 0.75
+# K from losses only (path loss known), 5000 records at 200-600 m: sd 0.30 dB.
+K_LOSS_ONLY_TOL_DB = 1.5
 # Counting on a Rice-fading trace (1 ms records, 450 m, 5 m/s) vs the exact chain: 200 000
-# records (200 s) give a relative sd of 6 % (p) and 5 % (r): the fading is not Markov and its
-# bursts are long-range correlated, so it needs long traces.
+# records (200 s); over 4 seeds the fitted p, r and loss rate were within 4.7 % of the
+# chain (sd ~2 %): the fading is not Markov and its bursts are long-range correlated, so it
+# needs long traces. 15 % is ~5 sd and 3x the largest deviation seen.
 FADING_N = 200_000
-FADING_RTOL = 0.3
+FADING_RTOL = 0.15
 # Gilbert's three-parameter fit on a Gilbert chain (p 0.02, r 0.25, h 0.3), 100 000 records:
 # sd 0.0004 (p), 0.0055 (r), 0.006 (h).
 GILBERT_N = 100_000
@@ -54,9 +61,38 @@ GILBERT_TOL = {"p_gb": 0.002, "p_bg": 0.028, "h": 0.03}
 MC_SIGMAS = 4.0
 
 
+def _clarke_trace(params, d_m, v_rel_mps: float, dt_s: float, rng: np.random.Generator,
+                  rssi: bool = True, paths: int = 64, block_s: float = 10.0) -> list:
+    """Independent reference trace: Rice fading ``h = sqrt(K/(K+1)) + z/sqrt(K+1)`` with the
+    scattered part ``z`` a sum of ``paths`` unit-power sinusoids at Doppler shifts
+    ``f_D cos(alpha)`` (Clarke's model; angles and phases redrawn every ``block_s`` so long
+    traces average over many geometries), delivered iff the received level ``P_t - PL(d) +
+    20 log10 |h|`` reaches the sensitivity; RSSI = that level."""
+    d = np.asarray(d_m, dtype=float)
+    n = d.size
+    k = 10.0 ** (params.rice_k_db / 10.0)
+    f_d = v_rel_mps * params.carrier_hz / SPEED_OF_LIGHT_MPS
+    t = np.arange(n) * dt_s
+    z = np.empty(n, dtype=complex)
+    per = max(1, round(block_s / dt_s))
+    for i0 in range(0, n, per):
+        alpha, phase = rng.uniform(0.0, 2 * np.pi, (2, paths))
+        arg = 2 * np.pi * f_d * np.outer(t[i0:i0 + per], np.cos(alpha)) + phase
+        z[i0:i0 + per] = np.exp(1j * arg).sum(axis=1) / math.sqrt(paths)
+    h = math.sqrt(k / (k + 1.0)) + z / math.sqrt(k + 1.0)
+    d0 = params.path_loss_ref_m
+    loss_db = (20 * math.log10(4 * math.pi * d0 * params.carrier_hz / SPEED_OF_LIGHT_MPS)
+               + params.path_loss_excess_db
+               + 10 * params.path_loss_exponent * np.log10(np.maximum(d, d0) / d0))
+    level = params.tx_power_dbm - loss_db + 20 * np.log10(np.abs(h))
+    ok = level >= params.sensitivity_dbm
+    return [TraceRecord(float(t[i]), float(d[i]), bool(ok[i]), None,
+                        float(level[i]) if (rssi and ok[i]) else None) for i in range(n)]
+
+
 def test_link_budget_recovered_with_rssi():
     rng = np.random.default_rng(0)
-    tr = synthetic_trace(TRUTH, rng.uniform(30, 450, LINK_N), 5.0, 0.1, rng)
+    tr = _clarke_trace(TRUTH, rng.uniform(30, 450, LINK_N), 5.0, 0.1, rng)
     fit = fit_link_budget(tr, BASE)
     assert fit.fitted == ("path_loss_exponent", "path_loss_excess_db", "rice_k_db")
     assert fit.path_loss_exponent == pytest.approx(2.3, abs=EXPONENT_TOL)
@@ -68,7 +104,7 @@ def test_link_budget_recovered_with_rssi():
 def test_rice_k_from_losses_only():
     truth = BASE.replace(rice_k_db=6.0)
     rng = np.random.default_rng(1)
-    tr = synthetic_trace(truth, rng.uniform(200, 600, LINK_N), 5.0, 0.1, rng, rssi=False)
+    tr = _clarke_trace(truth, rng.uniform(200, 600, LINK_N), 5.0, 0.1, rng, rssi=False)
     fit = fit_link_budget(tr, BASE)
     assert fit.fitted == ("rice_k_db",)
     assert fit.rice_k_db == pytest.approx(6.0, abs=K_LOSS_ONLY_TOL_DB)
@@ -77,7 +113,7 @@ def test_rice_k_from_losses_only():
 
 def test_counting_on_fading_trace_recovers_the_exact_chain():
     rng = np.random.default_rng(2)
-    tr = synthetic_trace(BASE, np.full(FADING_N, 450.0), 5.0, BASE.slot_s, rng, rssi=False)
+    tr = _clarke_trace(BASE, np.full(FADING_N, 450.0), 5.0, BASE.slot_s, rng, rssi=False)
     fit = fit_ge_counting([not r.delivered for r in tr])
     ref = ge_params_exact(450.0, 5.0, BASE)
     assert fit.p_gb == pytest.approx(ref.p_gb, rel=FADING_RTOL)
@@ -187,7 +223,7 @@ def test_run_folder_radio_topic(tmp_path):
 
 def test_cli_writes_a_channel_file_load_channel_reads(tmp_path):
     rng = np.random.default_rng(6)
-    tr = synthetic_trace(TRUTH, rng.uniform(30, 450, 3000), 5.0, 0.1, rng)
+    tr = _clarke_trace(TRUTH, rng.uniform(30, 450, 3000), 5.0, 0.1, rng)
     trace = tmp_path / "trace.jsonl"
     write_trace(trace, tr)
     out, report = tmp_path / "fitted.toml", tmp_path / "report.json"

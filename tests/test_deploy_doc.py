@@ -1,8 +1,13 @@
-"""docs/deploy.md: every fenced command is run here, checked here, or named with the test
-that exercises it (or the reason it cannot run on a CI machine); config snippets parse.
+"""docs/deploy.md is executed: every command of its ```bash blocks, parsed out of the guide
+so an edited guide is what runs, is run here, except those a marker in the guide declares
+not runnable on one machine with the reason:
 
-The table below is exhaustive on purpose: a command added to the guide without an entry
-fails ``test_every_command_is_accounted_for``.
+    <!-- not-runnable: COMMAND-PREFIX | REASON -->
+
+The guide's absolute paths are moved into a temporary folder, the benches get free ports, a
+15-s pre-flight and (relay) a shorter mission; :data:`SUBSTITUTIONS` lists each change,
+and the guide's ``<!-- test-substitutes: ... -->`` markers say so next to the commands.
+Config snippets parse.
 """
 
 from __future__ import annotations
@@ -10,7 +15,6 @@ from __future__ import annotations
 import configparser
 import os
 import re
-import shlex
 import shutil
 import struct
 import subprocess
@@ -20,11 +24,14 @@ from pathlib import Path
 
 import pytest
 
+from offboard import bench
 from onboard.config import agent as agent_config
 
 REPO = Path(__file__).resolve().parent.parent
 DOC = REPO / "docs" / "deploy.md"
 FENCE = re.compile(r"^```(\w+)\n(.*?)^```", re.S | re.M)
+NOT_RUNNABLE = re.compile(r"<!--\s*not-runnable:\s*(.+?)\s*\|\s*(.+?)\s*-->", re.S)
+SUBSTITUTES = re.compile(r"<!--\s*test-substitutes:\s*(.+?)\s*-->", re.S)
 
 
 def blocks(lang):
@@ -38,98 +45,149 @@ def commands():
     return out
 
 
-# How each command of the guide is exercised. "run": executed below (paths moved into a
-# temporary folder); "test:<file>:<code>": a test file that runs the same command, with the
-# code fragment that does it; "skip:<reason>".
-COMMANDS = {
-    "python3 -m venv /opt/giveway/.venv": "skip: .ci/run creates the venv the same way",
-    "/opt/giveway/.venv/bin/pip install /path/to/giveway": "skip: .ci/run installs it",
-    "/opt/giveway/.venv/bin/giveway onboard --help": "run",
-    'sudo install -d -m 700 -o "$USER" /etc/giveway': "run",
-    "/opt/giveway/.venv/bin/python -c \"from onboard.config.keys import generate_psk, write_psk; "
-    "write_psk('/etc/giveway/link.psk', generate_psk())\"": "run",
-    "/opt/giveway/.venv/bin/python -c \"from onboard.config.keys import load_psk; "
-    "load_psk('/etc/giveway/link.psk'); print('key ok')\"": "run",
-    "scp -p /etc/giveway/link.psk pi@10.42.0.2:/etc/giveway/link.psk":
-        "skip: needs the second companion computer",
-    "/opt/giveway/.venv/bin/giveway onboard --config /etc/giveway/agent.toml --check": "run",
-    "giveway bench relay --out /tmp/bench-relay": 'test:tests/test_bench.py:"bench", "relay"',
-    "giveway analyze /tmp/bench-relay": 'test:tests/test_bench.py:"analyze", str(run_dir)',
-    "giveway bench acceptance --out /tmp/bench-acceptance":
-        'test:tests/test_acceptance.py:"bench", "acceptance"',
-    "giveway accept /tmp/bench-acceptance": 'test:tests/test_acceptance.py:"accept", str(run_dir)',
-    "giveway sim-bridge --sysid 1 &": 'test:tests/test_runtime.py:"sim-bridge", "--sysid", "1"',
-    "giveway onboard --config configs/solo_sitl.toml":
-        'test:tests/test_runtime.py:"configs" / "solo_sitl.toml"',
-    "sudo systemctl daemon-reload": "skip: needs root and systemd",
-    "sudo systemctl start giveway-onboard": "skip: needs root and systemd",
-    "journalctl -u giveway-onboard -f": "skip: needs systemd",
-}
+def not_runnable() -> dict[str, str]:
+    """Command prefix -> reason, from the guide's markers."""
+    return {prefix: " ".join(reason.split()) for prefix, reason in
+            NOT_RUNNABLE.findall(DOC.read_text())}
 
 
-def test_every_command_is_accounted_for():
-    documented = commands()
-    assert set(documented) == set(COMMANDS), (
-        f"not in the table: {sorted(set(documented) - set(COMMANDS))}; "
-        f"gone from the guide: {sorted(set(COMMANDS) - set(documented))}")
+def _reason(cmd: str) -> str | None:
+    hits = [r for prefix, r in not_runnable().items() if cmd.startswith(prefix)]
+    assert len(hits) <= 1, f"{cmd!r} matches several not-runnable markers"
+    return hits[0] if hits else None
 
 
-@pytest.mark.parametrize("cmd", [c for c, how in COMMANDS.items() if how.startswith("test:")])
-def test_commands_exercised_elsewhere_really_are(cmd):
-    _, path, fragment = COMMANDS[cmd].split(":", 2)
-    text = (REPO / path).read_text()
-    assert fragment in text, f"{path} does not contain {fragment!r}"
-    sub = shlex.split(cmd.rstrip("&"))[1]  # the giveway subcommand
-    assert f'"{sub}"' in text, f"{path} does not run `giveway {sub}`"
+# (what the guide says, what runs here): applied to every runnable command; each must apply
+# at least once, so a changed guide command is noticed rather than run unmoved.
+SUBSTITUTIONS = (
+    ("/opt/giveway/.venv", "{venv}"),
+    ("/etc/giveway", "{root}/etc/giveway"),
+    ('sudo install -d -m 700 -o "$USER"', "install -d -m 700"),
+    ("giveway bench relay --out /tmp/bench-relay",
+     "giveway bench relay --out {root}/bench-relay --duration 8 --preflight 15 --no-plots "
+     "--mavlink-base-port {base} --radio-base-port {base2}"),
+    ("/tmp/bench-relay", "{root}/bench-relay"),
+    ("giveway bench acceptance --out /tmp/bench-acceptance",
+     "giveway bench acceptance --out {root}/bench-acceptance --preflight 15 --no-plots "
+     "--mavlink-base-port {base} --radio-base-port {base2}"),
+    ("/tmp/bench-acceptance", "{root}/bench-acceptance"),
+    ("giveway sim-bridge --sysid 1 &",
+     "giveway sim-bridge --sysid 1 --mavlink udpout:127.0.0.1:{base} &"),
+    ("configs/solo_sitl.toml", "{root}/solo_sitl.toml"),
+)
 
 
-@pytest.fixture
-def root(tmp_path):
-    """The guide's absolute paths mapped into a temporary tree."""
-    return tmp_path
-
-
-def localise(cmd, root):
-    venv = REPO / ".venv"
-    cmd = cmd.replace("/opt/giveway/.venv", str(venv)).replace("/etc/giveway",
-                                                                  str(root / "etc/giveway"))
-    cmd = cmd.replace('sudo install -d -m 700 -o "$USER"', "install -d -m 700")
-    return cmd
-
-
-def run(cmd, root):
-    env = dict(os.environ, PYTHONPATH=str(REPO))
-    return subprocess.run(localise(cmd, root), shell=True, cwd=REPO, env=env,
-                          capture_output=True, text=True, timeout=120)
-
-
-def test_key_provisioning_and_config_check_run_as_written(root):
-    ran = []
-    config_toml = blocks("toml")[0]
-    for cmd, how in COMMANDS.items():
-        if how != "run":
+def _free_base() -> int:
+    for base in range(31000, 60000, 37):
+        try:
+            bench.check_ports_free(bench.BenchPorts.from_bases(base, base + 2))
+            return base
+        except bench.PortTaken:
             continue
-        if "--check" in cmd:
-            # The guide's agent file, with its key path moved like the commands'.
-            cfg = root / "etc/giveway/agent.toml"
-            cfg.write_text(localise(config_toml, root).replace(
-                "/var/lib/giveway/flight_logs", str(root / "logs")))
-        res = run(cmd, root)
-        assert res.returncode == 0, f"{cmd}\n{res.stdout}\n{res.stderr}"
-        ran.append(cmd)
-        if "load_psk" in cmd:
+    raise RuntimeError("no free ports")
+
+
+def localise(cmd: str, root: Path, base: int = 0) -> tuple[str, set[int]]:
+    """The command as run here, and which SUBSTITUTIONS applied."""
+    used = set()
+    values = {"venv": str(REPO / ".venv"), "root": str(root), "base": base,
+              "base2": base + 2}
+    for i, (old, new) in enumerate(SUBSTITUTIONS):
+        if old in cmd:
+            cmd = cmd.replace(old, new.format(**values))
+            used.add(i)
+    return cmd, used
+
+
+def _prepare(root: Path, base: int) -> None:
+    """Files the commands read: the guide's agent file, the solo example on a free port."""
+    cfg_dir = root / "etc/giveway"
+    cfg_dir.mkdir(parents=True, exist_ok=True)
+    text, _ = localise(blocks("toml")[0], root)
+    (cfg_dir / "agent.toml").write_text(
+        text.replace("/var/lib/giveway/flight_logs", str(root / "logs")))
+    solo = (REPO / "configs" / "solo_sitl.toml").read_text()
+    solo = solo.replace('url = "udp://:14540"', f'url = "udp://:{base}"')
+    solo = solo.replace('log_dir = "../flight_logs"', f'log_dir = "{root / "logs"}"')
+    # the example flies the whole 60-s relay; 6 s show it connects, takes off and lands
+    solo = solo.replace('loop_rate_hz = 100', 'loop_rate_hz = 100\nduration_s = 6.0\n'
+                        'run_epoch_unix_s = 0.0')
+    (root / "solo_sitl.toml").write_text(solo)
+
+
+def run_block(body: str, root: Path) -> tuple[subprocess.CompletedProcess, set[int], list]:
+    """One ```bash block as one script (background jobs are stopped at its end)."""
+    base = _free_base()
+    _prepare(root, base)
+    lines, used, skipped = [], set(), []
+    for cmd in (ln.strip() for ln in body.splitlines() if ln.strip()):
+        if _reason(cmd) is not None:
+            skipped.append(cmd)
+            continue
+        local, u = localise(cmd, root, base)
+        lines.append(local)
+        used |= u
+    script = "set -e\ntrap 'kill $(jobs -p) 2>/dev/null || true' EXIT\n" + "\n".join(lines)
+    env = dict(os.environ, PYTHONPATH=str(REPO),
+               PATH=f"{REPO / '.venv' / 'bin'}:{os.environ['PATH']}")
+    res = subprocess.run(["bash", "-c", script], cwd=REPO, env=env, capture_output=True,
+                         text=True, timeout=240)
+    return res, used, lines
+
+
+def _block_ids():
+    return [f"block{i}" for i in range(len(blocks("bash")))]
+
+
+def test_every_not_runnable_marker_names_a_command_and_a_reason():
+    cmds = commands()
+    for prefix, reason in not_runnable().items():
+        assert [c for c in cmds if c.startswith(prefix)], f"marker for no command: {prefix!r}"
+        assert len(reason) > 10, (prefix, reason)
+    # the guide announces the substitutions next to the commands they change
+    assert SUBSTITUTES.search(DOC.read_text())
+
+
+@pytest.mark.slow
+@pytest.mark.bench
+def test_every_runnable_command_of_the_guide_runs(tmp_path):
+    """Each ```bash block runs as a script; all substitutions were used on the way."""
+    used_all: set[int] = set()
+    ran = 0
+    for i, body in enumerate(blocks("bash")):
+        root = tmp_path / f"b{i}"
+        res, used, lines = run_block(body, root)
+        assert res.returncode == 0, f"block {i}: {lines}\n{res.stdout[-3000:]}\n{res.stderr}"
+        used_all |= used
+        ran += len(lines)
+        text = " ".join(lines)
+        if "load_psk" in text:
             assert "key ok" in res.stdout
-        if "--check" in cmd:
+            assert (root / "etc/giveway/link.psk").stat().st_mode & 0o077 == 0
+        if "--check" in text:
             assert "ok: role give_way" in res.stdout
-    assert (root / "etc/giveway/link.psk").stat().st_mode & 0o077 == 0
-    assert len(ran) == sum(how == "run" for how in COMMANDS.values())
+        if "bench relay" in text:
+            assert "violations_min: 0" in res.stdout and (root / "bench-relay/summary.json"
+                                                          ).exists()
+        if "solo_sitl" in text:
+            assert list((root / "logs").rglob("*.mcap")), res.stdout
+    assert used_all == set(range(len(SUBSTITUTIONS))), (
+        f"substitutions that matched no command of the guide: "
+        f"{[SUBSTITUTIONS[i][0] for i in set(range(len(SUBSTITUTIONS))) - used_all]}")
+    assert ran == len([c for c in commands() if _reason(c) is None]) > 0
 
 
-def test_key_generation_refuses_to_overwrite(root):
-    gen = next(c for c in COMMANDS if "write_psk" in c)
-    run(next(c for c in COMMANDS if c.startswith("sudo install")), root)
-    assert run(gen, root).returncode == 0
-    assert run(gen, root).returncode != 0
+def test_key_generation_refuses_to_overwrite(tmp_path):
+    gen = next(c for c in commands() if "write_psk" in c)
+    mk = next(c for c in commands() if c.startswith("sudo install"))
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+
+    def sh(cmd):
+        return subprocess.run(localise(cmd, tmp_path)[0], shell=True, cwd=REPO, env=env,
+                              capture_output=True, text=True, timeout=120)
+    assert sh(mk).returncode == 0
+    assert sh(gen).returncode == 0
+    assert sh(gen).returncode != 0
 
 
 def test_agent_config_snippet_is_a_valid_config(tmp_path):
@@ -209,7 +267,7 @@ def test_systemd_unit_is_well_formed_and_runs_the_documented_command():
     unit.read_string(blocks("ini")[0])
     assert set(unit.sections()) == {"Unit", "Service", "Install"}
     # The service runs the config that the guide's --check command validated.
-    check = next(c for c in COMMANDS if c.endswith("--check"))
+    check = next(c for c in commands() if c.endswith("--check"))
     assert unit["Service"]["ExecStart"] + " --check" == check
     assert unit["Service"]["KillSignal"] == "SIGINT"  # the runtime lands on SIGINT
     if shutil.which("systemd-analyze"):

@@ -49,11 +49,11 @@ K_TOL_DB = 0.75
 # K from losses only (path loss known), 5000 records at 200-600 m: sd 0.30 dB.
 K_LOSS_ONLY_TOL_DB = 1.5
 # Counting on a Rice-fading trace (1 ms records, 450 m, 5 m/s) vs the exact chain: 200 000
-# records (200 s); over 4 seeds the fitted p, r and loss rate were within 4.7 % of the
-# chain (sd ~2 %): the fading is not Markov and its bursts are long-range correlated, so it
-# needs long traces. 15 % is ~5 sd and 3x the largest deviation seen.
+# records (200 s): relative sd over 8 seeds 3.0 % (p), 2.0 % (r), 3.8 % (loss rate), largest
+# deviation 6.7 %: the fading is not Markov and its bursts are long-range correlated, so it
+# needs long traces. 20 % is 5 sd of the loss rate.
 FADING_N = 200_000
-FADING_RTOL = 0.15
+FADING_RTOL = 0.2
 # Gilbert's three-parameter fit on a Gilbert chain (p 0.02, r 0.25, h 0.3), 100 000 records:
 # sd 0.0004 (p), 0.0055 (r), 0.006 (h).
 GILBERT_N = 100_000

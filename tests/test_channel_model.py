@@ -205,23 +205,51 @@ def test_exact_and_lcr_agree_in_the_slow_fading_limit():
         assert b.p_bg == pytest.approx(a.p_bg, rel=1e-3)
 
 
+def _lcr_over_exact_reference(k: float, rho: float, fdt: float) -> float:
+    """Independent ``p_BG(lcr) / p_BG(exact)``: Stüber's Rice level-crossing rate with
+    scipy's ``iv`` (times T, clipped to a probability as a p_BG must be) over the dblquad
+    joint mass, both divided by scipy.stats.rice's ``pi_B``."""
+    s = math.sqrt(1 / (2 * (k + 1)))
+    pi_b = stats.rice.cdf(rho / s, math.sqrt(k / (k + 1)) / s)
+    n_r_t = (math.sqrt(2 * math.pi * (k + 1)) * fdt * rho * math.exp(-k - (k + 1) * rho * rho)
+             * special.iv(0, 2 * rho * math.sqrt(k * (k + 1))))
+    joint = _dblquad_joint(k, rho, float(special.j0(2 * math.pi * fdt)))
+    return min(1.0, n_r_t / pi_b) / (joint / pi_b)
+
+
+# The implementation's ratio against the reference: the joint masses agree to QUAD_RTOL
+# (2e-6); measured agreement 6e-9 relative. 1e-5 = 5x QUAD_RTOL.
+LCR_RATIO_RTOL = 1e-5
+# docs/channel.md's table of the ratio at 300 m, T = 1 ms, printed to 3 decimals:
+# (K dB, f_D T, printed value), checked against the reference to half a unit.
+LCR_TABLE = [(10, 0.02, 1.003), (10, 0.08, 1.054), (10, 0.16, 1.220), (15, 0.02, 1.009),
+             (15, 0.08, 1.141), (15, 0.16, 1.059)]
+PRINTED_ATOL = 0.0005
+
+
+# dblquad reports that roundoff limits it near epsrel 1e-10; still far below QUAD_RTOL.
+@pytest.mark.filterwarnings("ignore::scipy.integrate.IntegrationWarning")
 def test_where_the_level_crossing_approximation_breaks():
-    """LCR vs exact over f_D T at K = 10 dB, F = 8.4 dB (300 m of the worked example).
-
-    Measured ratios p_BG(lcr)/p_BG(exact): 1.0033 at 0.02, 1.054 at 0.08, 1.22 at 0.16, and
-    the raw N_R T / pi_B exceeds 1 (clipped) by 0.4. The error grows with K: at 15 dB it is
-    14 % at 0.08, channel.md's "10-20 %" (docs/channel.md has the K sweep).
-    """
-    p = _params(slot_s=1e-3)
+    """LCR vs exact over f_D T at 300 m (F = 8.4 dB at K = 10 dB), against an independent
+    reference (:func:`_lcr_over_exact_reference`) rather than the implementation's own
+    ratios: docs/channel.md's table and its claims (within 1 % at 0.02, 3-8 % at 0.08 and
+    beyond 15 % at 0.16 for K = 10 dB; "10-20 % at 0.08" is the K = 15 dB row)."""
+    base = _params(slot_s=1e-3)
+    ref = {}
+    for k_db, fdt, printed in LCR_TABLE:
+        p = base.replace(rice_k_db=float(k_db))
+        k, rho = p.rice_k, rho_threshold(float(fade_margin_db(300.0, p)))
+        ref[k_db, fdt] = _lcr_over_exact_reference(k, rho, fdt)
+        v = fdt * p.wavelength_m / p.slot_s
+        impl = ge_params_lcr(300.0, v, p).p_bg / ge_params_exact(300.0, v, p).p_bg
+        assert impl == pytest.approx(ref[k_db, fdt], rel=LCR_RATIO_RTOL), (k_db, fdt)
+        assert ref[k_db, fdt] == pytest.approx(printed, abs=PRINTED_ATOL), (k_db, fdt)
+    assert ref[10, 0.02] < 1.01
+    assert 1.03 < ref[10, 0.08] < 1.08
+    assert ref[10, 0.16] > 1.15
+    assert 1.10 < ref[15, 0.08] < 1.20
+    p = base
     lam = p.wavelength_m
-
-    def ratio(fdt):
-        v = fdt * lam / p.slot_s
-        return ge_params_lcr(300.0, v, p).p_bg / ge_params_exact(300.0, v, p).p_bg
-
-    assert ratio(0.02) < 1.01
-    assert 1.03 < ratio(0.08) < 1.08
-    assert ratio(0.16) > 1.15
     k, rho = p.rice_k, rho_threshold(float(fade_margin_db(300.0, p)))
     raw = level_crossing_rate(k, rho, 0.4 / p.slot_s) * p.slot_s / pi_bad(k, rho)
     assert raw > 1.0  # not a probability: the approximation has broken down

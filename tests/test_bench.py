@@ -338,6 +338,12 @@ def test_killing_the_stand_on_leaves_the_give_way_safe(tmp_path):
     assert gw.lost.complete
     # The killed log reads up to its last closed chunk (at most ~1 s before the kill).
     assert so.topics["/state"] and so.lost.last_t >= KILL_T_S - 1.5
+    trace = _trace(run_dir)
+    assert trace[-1]["t"] > KILL_MISSION_S - 1.0
+    # The escape is seen in the truth: the give-way leaves the silent stand-on's reachable
+    # set, beyond s_max (s_min has priority). Measured: 18.3 m with the contingency, 9.6 m
+    # with the reactive change disabled (the give-way flies on in its lane).
+    assert max(r["d_m"] for r in trace if r["t"] > KILL_T_S) > 13.0
     ev = [(r["t"], r["type"]) for r in gw.topics["/events"]]
     # The swerve was under way: the stand-on's change reached the give-way before the kill.
     assert [t for t, k in ev if k == "proactive_change" and 14.0 <= t < KILL_T_S], ev
@@ -347,8 +353,9 @@ def test_killing_the_stand_on_leaves_the_give_way_safe(tmp_path):
     assert not [t for t, k in after if k == "reception"], ev
     reactive = [t for t, k in ev if k == "reactive_change" and t > KILL_T_S]
     assert reactive and reactive[0] < KILL_T_S + 3.0, ev
-    trace = _trace(run_dir)
-    assert trace[-1]["t"] > KILL_MISSION_S - 1.0
+    # Regression check only: the killed stand-on's vehicle brakes into PX4's hold
+    # (COM_OF_LOSS_T 1 s), 5 m from the give-way's lane, so s_min is not threatened here
+    # even without the contingency (measured 5.12 m with it, 5.18 m without).
     assert min(r["d_m"] for r in trace if r["t"] >= 0.0) >= summary["s_min_m"]
     p = np.array([r["p"] for r in gw.topics["/state"]])
     assert np.all(np.isfinite(p))

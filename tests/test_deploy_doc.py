@@ -151,11 +151,12 @@ def test_every_not_runnable_marker_names_a_command_and_a_reason():
 @pytest.mark.slow
 @pytest.mark.bench
 def test_every_runnable_command_of_the_guide_runs(tmp_path):
-    """Each ```bash block runs as a script; all substitutions were used on the way."""
+    """Each ```bash block runs as a script, in the guide's order and in one folder (a later
+    step uses what an earlier one made, e.g. the key); all substitutions were used."""
     used_all: set[int] = set()
     ran = 0
+    root = tmp_path
     for i, body in enumerate(blocks("bash")):
-        root = tmp_path / f"b{i}"
         res, used, lines = run_block(body, root)
         assert res.returncode == 0, f"block {i}: {lines}\n{res.stdout[-3000:]}\n{res.stderr}"
         used_all |= used

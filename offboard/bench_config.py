@@ -58,6 +58,19 @@ def check_flyable(scenario: Any) -> None:
     if scenario.kind != "relay":
         raise BenchRefused(f"kind = {scenario.kind!r}: the bench flies waypoint (relay) "
                            f"scenarios only; fly formations with `giveway sim`")
+    # The emulator would refuse these at its start, after the vehicles: refuse them here.
+    from onboard.config.channels import load_channel
+    from onboard.units.channel_params import ChannelParamsError
+
+    try:
+        params = load_channel(scenario.channel.file)
+    except (ChannelParamsError, OSError) as exc:
+        raise BenchRefused(f"channel.file = {scenario.channel.file!r}: {exc}") from None
+    for name, value in scenario.channel.overrides.items():
+        try:
+            params.replace(**{name: value})
+        except (ChannelParamsError, TypeError, ValueError) as exc:
+            raise BenchRefused(f"channel.overrides.{name}: {exc}") from None
     if int(scenario.physics_hz) != VEHICLE_PHYSICS_HZ:
         raise BenchRefused(f"physics_hz = {scenario.physics_hz}: the sim-bridge vehicles "
                            f"integrate at {VEHICLE_PHYSICS_HZ} Hz only; fly it with "

@@ -230,6 +230,11 @@ def test_what_the_bench_cannot_fly_is_refused_by_field(tmp_path):
     assert res.stderr.startswith("giveway bench: physics_hz = 2000:"), res.stderr
     assert len(res.stderr.strip().splitlines()) == 1, res.stderr  # one line, no traceback
     assert not (tmp_path / "run").exists()
+    bad = tmp_path / "bad_override.toml"
+    bad.write_text(_scenario_file(tmp_path).read_text().replace("rice_k_db = 6.0",
+                                                                "rice_k = 6.0"))
+    with pytest.raises(BenchRefused, match=r"channel\.overrides\.rice_k: .*not a channel"):
+        bench.run_bench(str(bad), tmp_path / "run")
 
 
 @pytest.mark.slow

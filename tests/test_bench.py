@@ -32,9 +32,10 @@ REPO = Path(__file__).resolve().parent.parent
 # The relay's stand-on swerves towards the give-way at 14-34 s (closest at 22-26 s) and
 # away at 34-50 s: flying 52 s covers both swerves and the return to the lanes.
 MISSION_S = 52.0
-# Kill the stand-on during the swerve towards the give-way, and fly on long enough for the
-# give-way to react to the silence (its t_k comes within ~1 s of the last data).
-KILL_T_S, KILL_MISSION_S = 18.0, 24.0
+# Kill the stand-on once it has cut into the give-way's lane (on it from 15 s), and fly on
+# past the time the give-way would reach the held stand-on without its contingency (~21 s).
+KILL_SCENARIO = REPO / "tests" / "data" / "kill_cut_in.toml"
+KILL_T_S, KILL_MISSION_S = 15.5, 23.0
 # study_infeasible's blackout is 20-26 s; 28 s shows the first reception after it.
 BLACKOUT_MISSION_S = 28.0
 PREFLIGHT_S = 15.0  # process start ~8 s on a loaded CI machine + arm + OFFBOARD + take-off
@@ -328,12 +329,15 @@ def test_relay_bench_run_keeps_separation_and_writes_the_run_folder(tmp_path):
 @pytest.mark.slow
 @pytest.mark.bench
 def test_killing_the_stand_on_leaves_the_give_way_safe(tmp_path):
-    """SIGKILL the stand-on's onboard process during its swerve towards the give-way: the
-    give-way must notice the silence and switch to its verified contingency, and the true
-    distance (emulator trace) must stay above s_min."""
+    """SIGKILL the stand-on's onboard process during its swerve into the give-way's lane
+    (tests/data/kill_cut_in.toml): its vehicle brakes into a hold on that lane, 6 m ahead of
+    the give-way. The give-way must notice the silence and switch to its verified
+    contingency; the true distance (emulator trace) must stay above s_min. With the reactive
+    change disabled the give-way flies on into the held stand-on: 0.63 m measured."""
     from onboard.logs.flightlog import read_agent_log
 
-    summary, base = _run(tmp_path, duration_s=KILL_MISSION_S, kill=("stand_on", KILL_T_S))
+    summary, base = _run(tmp_path, str(KILL_SCENARIO), KILL_MISSION_S,
+                         kill=("stand_on", KILL_T_S))
     run_dir = tmp_path / "run"
     _no_children_left(run_dir, base)
     assert "onboard_stand_on=-9" in summary["processes"]
@@ -341,27 +345,21 @@ def test_killing_the_stand_on_leaves_the_give_way_safe(tmp_path):
     gw = read_agent_log(run_dir / "give_way.mcap")
     so = read_agent_log(run_dir / "stand_on.mcap")
     assert gw.lost.complete
-    # The killed log reads up to its last closed chunk (at most ~1 s before the kill).
+    # The killed log reads up to its last closed chunk (at most ~1 s before the kill), and
+    # by then the stand-on was on the give-way's lane (y = 4 m).
     assert so.topics["/state"] and so.lost.last_t >= KILL_T_S - 1.5
+    assert so.topics["/state"][-1]["p"][1] > 3.0, so.topics["/state"][-1]
     trace = _trace(run_dir)
+    # Flown past the moment the give-way would reach the held stand-on (~21 s).
     assert trace[-1]["t"] > KILL_MISSION_S - 1.0
-    # The escape is seen in the truth: the give-way leaves the silent stand-on's reachable
-    # set, beyond s_max (s_min has priority). Measured: 18.3 m with the contingency, 9.6 m
-    # with the reactive change disabled (the give-way flies on in its lane).
-    assert max(r["d_m"] for r in trace if r["t"] > KILL_T_S) > 13.0
+    # Safety from the truth: measured 6.0 m with the contingency, 0.63 m without.
+    assert min(r["d_m"] for r in trace if r["t"] >= 0.0) >= summary["s_min_m"]
     ev = [(r["t"], r["type"]) for r in gw.topics["/events"]]
-    # The swerve was under way: the stand-on's change reached the give-way before the kill.
-    assert [t for t, k in ev if k == "proactive_change" and 14.0 <= t < KILL_T_S], ev
     # After the kill nothing more is received (the last answer in flight aside), and the
-    # give-way falls back on its contingency: a reactive change, not just more requests.
-    after = [(t, k) for t, k in ev if t > KILL_T_S + 0.5]
-    assert not [t for t, k in after if k == "reception"], ev
+    # give-way falls back on its contingency: a reactive change (measured 0.3 s after).
+    assert not [t for t, k in ev if k == "reception" and t > KILL_T_S + 0.5], ev
     reactive = [t for t, k in ev if k == "reactive_change" and t > KILL_T_S]
     assert reactive and reactive[0] < KILL_T_S + 3.0, ev
-    # Regression check only: the killed stand-on's vehicle brakes into PX4's hold
-    # (COM_OF_LOSS_T 1 s), 5 m from the give-way's lane, so s_min is not threatened here
-    # even without the contingency (measured 5.12 m with it, 5.18 m without).
-    assert min(r["d_m"] for r in trace if r["t"] >= 0.0) >= summary["s_min_m"]
     p = np.array([r["p"] for r in gw.topics["/state"]])
     assert np.all(np.isfinite(p))
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import signal
 import socket
@@ -404,3 +405,34 @@ def test_sigkill_of_the_bench_itself_leaves_no_orphans(tmp_path):
             if time.monotonic() > deadline:
                 raise
             time.sleep(0.5)
+
+
+def test_emulator_outages_drop_at_their_rate_and_only_inside(tmp_path):
+    """The emulator's outage windows on its own: loss 1 drops everything inside, loss 0.5
+    half (binomial, 4 sigma), nothing outside; the trace marks each such drop."""
+    from sim_bridge.radio.emulator import AgentPort, EmulatorConfig, IdealLink, RadioEmulator
+
+    now = [0.0]
+    cfg = EmulatorConfig(
+        (AgentPort("a", 1, 0, ("127.0.0.1", 9)), AgentPort("b", 2, 0, ("127.0.0.1", 9))),
+        truth_port=0, channel="ideal", out_dir=tmp_path, seed=4,
+        outages=((10.0, 20.0, 1.0), (30.0, 40.0, 0.5)), max_in_flight=100_000)
+    emu = RadioEmulator(cfg, links=(IdealLink(), IdealLink()), clock=lambda: now[0])
+    emu._trace = open(tmp_path / "packets.jsonl", "w")
+    n = 2000
+    try:
+        for i in range(4 * n):
+            now[0] = 50.0 * i / (4 * n) + emu._t0
+            emu._on_packet(i % 2, b"x")
+    finally:
+        emu._trace.close()
+        emu.close()
+    trace = [json.loads(line) for line in (tmp_path / "packets.jsonl").read_text().splitlines()]
+    full = [r for r in trace if 10.0 <= r["t"] < 20.0]
+    half = [r for r in trace if 30.0 <= r["t"] < 40.0]
+    rest = [r for r in trace if not (10.0 <= r["t"] < 20.0 or 30.0 <= r["t"] < 40.0)]
+    assert full and all(r["outage"] and not r["delivered"] for r in full)
+    assert all(r["delivered"] and not r["outage"] for r in rest)
+    lost = sum(r["outage"] for r in half)
+    assert abs(lost / len(half) - 0.5) < 4.0 * math.sqrt(0.25 / len(half)), lost
+    assert all(r["outage"] != r["delivered"] for r in half)

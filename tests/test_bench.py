@@ -310,8 +310,8 @@ def test_relay_bench_run_keeps_separation_and_writes_the_run_folder(tmp_path):
     assert run.agents["give_way"].has("/prediction")
     # Both swerves were flown. The first (towards, s_min) needs a change of the give-way
     # (proactive at 14.2 s measured). The second (away, s_max) came within 0.1 m of needing
-    # none: in 2 of 4 runs under load average 5-6 the give-way made no change and the true
-    # distance peaked at 12.86 m of s_max = 13 m, in the others a proactive change at ~35.4 s
+    # none: in 3 of 5 runs under load average 5-6 the give-way made no change and the true
+    # distance peaked at 12.85-12.86 m of s_max = 13 m, in the others a proactive change at ~35.4 s
     # kept it below 9.9 m; so only the band is asserted there. The band is what fails
     # without the proactive change (the give-way escaped reactively and drifted to 57 m).
     so_ev = [(r["t"], r["type"]) for r in run.agents["stand_on"].topics["/events"]]

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import ctypes
-import json
 import math
 import os
 import signal
@@ -39,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from offboard.bench_config import check_flyable, emulator_toml, vehicle_argv
 from onboard.config.agent import LOOP_RATE_RANGE_HZ, dump_agent_config
 
 # Process start (imports, unit construction: ~5 s on a loaded 2-core machine) + connect +
@@ -223,24 +223,13 @@ def write_configs(run_dir: Path, scenario_arg: str, scenario: Any, ports: BenchP
     for role, values in agents.items():
         paths[role] = cfg_dir / f"{role}.toml"
         paths[role].write_text(dump_agent_config(values))
-    emulator = {
-        "host": "127.0.0.1", "truth_port": ports.truth, "seed": int(scenario.seed),
-        "channel": scenario.channel.file, "out_dir": str(cfg_dir),
-        "extra_delay_s": float(scenario.channel.extra_delay_s),
-        "run_epoch_unix_s": float(epoch),  # the trace's t on the agents' time base
-    }
-    lines = [f"{k} = {json.dumps(v)}" for k, v in emulator.items()]
-    if scenario.channel.loss > 0.0:
-        # The scenario studies force a loss rate; the emulator applies it like the lockstep.
-        lines.append(f"loss_override = {{ p_loss = {float(scenario.channel.loss)!r}, "
-                     f"mean_burst_len = {float(scenario.channel.burst_len_mean)!r} }}")
-    for role, sysid, _, _, i in _ROLES:
-        lines += ["", "[[agents]]", f'name = "{role}"', f"sysid = {sysid}",
-                  f"listen_port = {ports.emulator_in[i]}",
-                  f'forward_to = "127.0.0.1:{ports.radio[i]}"']
     paths.update({f"mavlink_{r}": keys[r] for r in ("stand_on", "give_way")})
     paths["emulator"] = cfg_dir / "emulator.toml"
-    paths["emulator"].write_text("\n".join(lines) + "\n")
+    paths["emulator"].write_text(emulator_toml(
+        scenario, host="127.0.0.1", truth_port=ports.truth, out_dir=cfg_dir,
+        epoch_unix_s=epoch,
+        agents=[(role, sysid, ports.emulator_in[i], ports.radio[i])
+                for role, sysid, _, _, i in _ROLES]))
     return paths
 
 
@@ -263,18 +252,13 @@ def write_run_keys(cfg_dir: Path) -> dict[str, Path]:
     return paths
 
 
-def vehicle_argv(sysid: int, spec: Any, ports: BenchPorts, i: int,
-                 signing_key: Path) -> list[str]:
-    """``giveway sim-bridge`` of one bench vehicle: signed (unsigned commands ignored, as
-    PX4 with signing) and with docs/deploy.md's PX4 parameters."""
+def signing_argv(signing_key: Path) -> list[str]:
+    """What makes a bench vehicle fly as a fleet's does: signed (unsigned commands ignored,
+    as PX4 with signing) and with docs/deploy.md's PX4 parameters."""
     from sim_bridge.px4.params import DEPLOY_PARAMS
 
-    start = _start_xy(spec)
     params = [a for name, value in DEPLOY_PARAMS for a in ("--param", f"{name}={value:g}")]
-    return _cli("sim-bridge", "--sysid", str(sysid), "--vehicle", spec.vehicle,
-                "--mavlink", f"udpout:127.0.0.1:{ports.mavlink[i]}",
-                "--spawn-enu", f"{start[0]},{start[1]}", "--truth-to", f"127.0.0.1:{ports.truth}",
-                "--signing-key", str(signing_key), "--require-signing", *params)
+    return ["--signing-key", str(signing_key), "--require-signing", *params]
 
 
 def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
@@ -301,6 +285,7 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
         raise ValueError("--speed: the onboard processes and the radio emulator run on the "
                          "wall clock, so the bench runs in real time only (speed 1)")
     scenario = load_scenario(scenario_arg)
+    check_flyable(scenario)
     duration = float(duration_s if duration_s is not None else scenario.duration_s)
     if not (math.isfinite(duration) and 0.0 < duration <= scenario.duration_s):
         raise ValueError(f"--duration must be in (0, {scenario.duration_s:g}] s (the "
@@ -346,8 +331,10 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
                                           "--config", str(paths["emulator"])], critical=True)
         for role, sysid, spec, i in (("stand_on", STAND_ON_SYSID, scenario.standon, 0),
                                      ("give_way", GIVE_WAY_SYSID, scenario.giveway, 1)):
-            launcher.start(f"vehicle_{role}", vehicle_argv(
-                sysid, spec, ports, i, paths[f"mavlink_{role}"]), critical=True)
+            start = _start_xy(spec)
+            launcher.start(f"vehicle_{role}", _cli(*vehicle_argv(
+                scenario, spec.vehicle, sysid, ports.mavlink[i], (start[0], start[1]),
+                ports.truth), *signing_argv(paths[f"mavlink_{role}"])), critical=True)
         for role in ("stand_on", "give_way"):
             # --force only when the user forced the folder: it then holds the old logs.
             launcher.start(f"onboard_{role}", _cli(

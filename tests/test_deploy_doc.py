@@ -64,7 +64,7 @@ SUBSTITUTIONS = (
     ("/etc/giveway", "{root}/etc/giveway"),
     ('sudo install -d -m 700 -o "$USER"', "install -d -m 700"),
     ("giveway bench relay --out /tmp/bench-relay",
-     "giveway bench relay --out {root}/bench-relay --duration 8 --preflight 15 --no-plots "
+     "giveway bench relay --out {root}/bench-relay --duration 16 --preflight 15 --no-plots "
      "--mavlink-base-port {base} --radio-base-port {base2}"),
     ("/tmp/bench-relay", "{root}/bench-relay"),
     ("giveway bench acceptance --out /tmp/bench-acceptance",

@@ -301,6 +301,7 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
     seps = np.empty(n_steps + 1)
     track_err = 0.0
     events = Counter()
+    unverified = 0
     truth: dict[str, _Truth] = {}
     form = scen.formation
     phase_diffs, z_diffs, level = [], [], []
@@ -344,6 +345,9 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
                 transmit(t, a, radios[a].send(t, msg, reliable=reliable))
             for ev in out.events:
                 events[str(ev.type)] += 1
+                # Times the give-way flew on without a verified contingency (issue 12).
+                unverified += (str(ev.type) == "no_verified_contingency" or (
+                    str(ev.type) == "reactive_change" and not ev.details.get("verified", True)))
                 if a in loggers:
                     loggers[a].event(t, str(ev.type), **_jsonable(ev.details))
             if out.trajectory_changed or k == 0:
@@ -379,6 +383,7 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         "messages": {d: dict(sorted(c.items())) for d, c in msg_count.items()},
         "messages_total": int(sum(msg_count["tx"].values())),
         "events": dict(sorted(events.items())),
+        "unverified_contingencies": unverified,
         "max_tracking_error_m": track_err,
         "baseline": baseline, "vehicle_model": vehicle_model, "steps": n_steps + 1,
     }

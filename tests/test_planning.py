@@ -353,7 +353,9 @@ def test_evade_moves_away_within_the_reactive_cap():
 def test_infeasible_start_is_reported_not_raised():
     start = state([0.0, 0.0, 2.0], [10.0, 0.0, 0.0])  # already above every speed cap
     r = plan(GoTo(start, 0.0, [5.0, 0.0, 2.0]), LIMITS)
-    assert not r.feasible and "speed bound" in r.reason and r.trajectory is not None
+    assert not r.feasible and "speed bound" in r.reason
+    # The failed candidate is kept for diagnosis only, never where a plan is expected.
+    assert r.trajectory is None and r.last_candidate is not None
 
 
 @pytest.mark.parametrize(

@@ -571,8 +571,9 @@ class PlanResult:
     Attributes
     ----------
     trajectory : Trajectory, CylindricalTrajectory or None
-        The verified plan if ``feasible``; otherwise the last candidate tried (violating
-        ``reason``), or ``None`` if none could be built.
+        The verified plan if ``feasible``, else ``None``: a candidate that failed its checks
+        is never handed out where a plan is expected (an escape beyond the limits was once
+        flown and logged as if verified).
     feasible : bool
     reason : str
         ``"ok"`` or why no candidate passed.
@@ -584,6 +585,9 @@ class PlanResult:
         Hull bounds of the accepted (or last) candidate's planned part.
     stretch : float or None
         Stretch of the accepted candidate (1 = the task's physical lower bound).
+    last_candidate : Trajectory, CylindricalTrajectory or None
+        If not ``feasible``: the last candidate tried (violating ``reason``), for diagnosis
+        only; ``None`` if none could be built.
     """
 
     trajectory: Trajectory | CylindricalTrajectory | None
@@ -593,6 +597,7 @@ class PlanResult:
     t_rejoin: float | None = None
     report: LimitReport | None = field(default=None, repr=False)
     stretch: float | None = None
+    last_candidate: Trajectory | CylindricalTrajectory | None = field(default=None, repr=False)
 
 
 def _verify(task: PlanningTask, cand: Candidate, limits: Limits):
@@ -664,9 +669,10 @@ def plan(task: PlanningTask, limits: Limits, *, growth: float = 1.25,
             return PlanResult(cand.trajectory, True, "ok", count[0], cand.t_rejoin, rep, x)
         last = last_f if last_f is not None else last
         failures.append(reason)
-    return PlanResult(last[0].trajectory if last else None, False,
+    return PlanResult(None, False,
                       f"infeasible after {count[0]} candidates: {'; '.join(failures)}", count[0],
-                      None, last[1] if last else None)
+                      None, last[1] if last else None,
+                      last_candidate=last[0].trajectory if last else None)
 
 
 def _search(task: PlanningTask, limits: Limits, family: int, growth: float,

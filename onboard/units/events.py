@@ -58,6 +58,10 @@ class EventType(enum.StrEnum):
     RETURN = "return"
     #: The stand-on's own desired trajectory changed and it replanned (its only event).
     DESIRED_CHANGE = "desired_change"
+    #: ``t_k`` came and no verified contingency was in force (issue 12): the separation
+    #: guarantee does not hold from here and the aircraft says so (counted in summary.json
+    #: as ``unverified_contingencies`` with reactive changes onto unverified escapes).
+    NO_VERIFIED_CONTINGENCY = "no_verified_contingency"
 
 
 @dataclass(frozen=True, slots=True)
@@ -226,6 +230,9 @@ class Schedule:
         True if ``contingency`` passed :func:`check_plan` over ``verify_horizon_s``.
     margin_bound_s : float
         :func:`margin_time_bound` at the time of scheduling (for the MIET report).
+    kept : bool
+        True if new data verified no contingency and the previous schedule's verified one
+        (and its ``t_k``) stays in force: the set it was checked against is still sound.
     """
 
     t_event_s: float
@@ -234,6 +241,7 @@ class Schedule:
     contingency: Any
     verified: bool
     margin_bound_s: float
+    kept: bool = False
 
 
 ContingencyPlanner = Callable[[float, Any], Any]

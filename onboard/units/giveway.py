@@ -6,6 +6,7 @@ Re-exported by :mod:`onboard.control_unit`; the baselines are in :mod:`onboard.u
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -107,6 +108,11 @@ class GiveWayState:
         Last observed request-to-answer times [s] (own clock), newest last.
     reacted_t_s, reacted_on_s : float
         Time of the last reactive change and the sample it reacted on.
+    verified_until_s : float
+        The current plan is verified against a sound ``P_S`` up to this time [s] (an
+        escape: its verification horizon from its start, renewed while data confirms it).
+    push_t_s : float
+        Time of the last push used [s] (pushes are rate-limited to ``T_min``).
     """
 
     trajectory: Any
@@ -122,6 +128,8 @@ class GiveWayState:
     rtts_s: tuple[float, ...] = ()
     reacted_t_s: float = -math.inf
     reacted_on_s: float = -math.inf
+    verified_until_s: float = -math.inf
+    push_t_s: float = -math.inf
 
 
 _REQUEST_MEMORY = 32
@@ -145,12 +153,24 @@ def _contingency_planner(cfg: GiveWayConfig, sample: StandOnSample):
 
 
 def _schedule(cfg: GiveWayConfig, sample: StandOnSample, requests: tuple, answer_s: float,
-              t: float, traj: Any) -> Schedule:
+              t: float, traj: Any, prev: Schedule | None = None) -> Schedule:
+    """The schedule of ``traj`` from ``sample``; ``prev`` is the schedule in force for the
+    same ``traj`` (``None`` after a plan change).
+
+    If the new data verifies no contingency, ``prev``'s verified one stays in force with its
+    ``t_k``: it was checked against a set that is still sound (new data never invalidates
+    an old inclusion), whereas an unverified escape guarantees nothing. The request is
+    still timed from the new data (as early as ``T_min`` allows).
+    """
     t_last = requests[-1][1] if requests else -math.inf
     # schedule_next leads by 2 tau + latency; express the answer bound in that form.
     tau_eff = max(0.5 * (answer_s - cfg.events.latency_s), 0.0)
-    return schedule_next(sample, cfg.standon_limits, traj, t, tau_eff, t_last,
-                         cfg.events, _contingency_planner(cfg, sample))
+    new = schedule_next(sample, cfg.standon_limits, traj, t, tau_eff, t_last,
+                        cfg.events, _contingency_planner(cfg, sample))
+    if new.verified or prev is None or not prev.verified or prev.t_event_s < t:
+        return new
+    return dataclasses.replace(prev, t_request_s=min(new.t_request_s, prev.t_request_s),
+                               margin_bound_s=new.margin_bound_s, kept=True)
 
 
 def _band_ok(cfg: GiveWayConfig, traj: Any, other: Any, t0: float, t1: float) -> bool:
@@ -207,10 +227,20 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
     new_data = False
 
     # (2) receptions
+    push_t, t_min = st.push_t_s, min_inter_event_time(cfg.events, _tau(est))
     for item in inbox:
         msg = item.msg
         if not isinstance(msg, StandOnData):
             continue
+        is_push = msg.reply_to not in dict(requests)
+        if is_push and t - push_t < t_min - 1e-9:
+            # Pushes are unasked: at most one per T_min is acted upon, so that the event
+            # rate (section 7) does not depend on the stand-on behaving.
+            events.append(Event(t, EventType.RECEPTION, {
+                "seq": msg.seq, "reply_to": msg.reply_to, "changed": msg.changed,
+                "used_for_set": False, "rate_limited": True}))
+            continue
+        push_t = t if is_push else push_t
         if msg.segments:
             req = dict(requests)
             # Stand-on clock -> own clock: its stamp lies in [t_req, t_rx] of our clock.
@@ -271,38 +301,45 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
             cand = cfg.planner.keep_separation(t, traj, cfg.desired, w_s, lo, hi, h)
             if cand is None:
                 cand = cfg.planner.rejoin(t, traj, cfg.desired, reactive=True)
-            if cand is not None and _safe_now(cfg, sample, answer_s, t, cand):
-                traj, mode, returned = cand, "desired", True
+            adopted = _adopt(cfg, sample, requests, answer_s, t, cand)
+            if adopted is not None:
+                traj, mode, returned, sched = cand, "desired", True, adopted
                 events.append(Event(t, EventType.RETURN, {}))
         # An escape ends on the first data that allows it, whether or not w_G,d is clear:
         # the escape serves s_min only and would otherwise run on, away from the band.
         if not returned and (mode == "reactive" or not _band_ok(cfg, traj, w_s, t, t + h)):
             cause = "end_escape" if mode == "reactive" else "conflict_with_w_S"
             cand = cfg.planner.keep_separation(t, traj, cfg.desired, w_s, lo, hi, h)
-            if cand is not None and _safe_now(cfg, sample, answer_s, t, cand):
-                traj, mode = cand, "proactive"
+            adopted = _adopt(cfg, sample, requests, answer_s, t, cand)
+            if adopted is not None:
+                traj, mode, sched = cand, "proactive", adopted
                 events.append(Event(t, EventType.PROACTIVE, {"cause": cause, "horizon_s": h}))
             elif mode == "reactive":
                 # No plan into the band yet (too far or too fast): stop escaping once data
                 # says it is safe to, so that the way back stays short.
                 cand = cfg.planner.brake(t, traj)
-                if cand is not None and _safe_now(cfg, sample, answer_s, t, cand):
-                    traj, mode = cand, "proactive"
+                adopted = _adopt(cfg, sample, requests, answer_s, t, cand)
+                if adopted is not None:
+                    traj, mode, sched = cand, "proactive", adopted
                     events.append(Event(t, EventType.PROACTIVE, {"cause": "end_escape"}))
-    if need_schedule or traj is not traj0:
-        sched = _schedule(cfg, sample, requests, answer_s, t, traj)
+    verified_until = st.verified_until_s
+    if traj is not traj0:
+        verified_until = -math.inf  # a new plan: its own schedule says how far it is safe
+    elif need_schedule:
+        sched = _schedule(cfg, sample, requests, answer_s, t, traj, sched)
 
     # (4) reactive change: t_k reached without data. Once per data, or again after half
     # the contingency's verified horizon (a long blackout): this bounds the event rate.
     reacted_t, reacted_on = st.reacted_t_s, st.reacted_on_s
     may_react = (sample.t_lo_s != reacted_on
                  or t >= reacted_t + 0.5 * cfg.events.verify_horizon_s)
-    if t >= sched.t_event_s and sched.contingency is not None and may_react:
-        traj, mode = sched.contingency, "reactive"
+    if t >= sched.t_event_s and may_react:
         reacted_t, reacted_on = t, sample.t_lo_s
-        events.append(Event(t, EventType.REACTIVE, {"verified": sched.verified,
-                                                    "cause": sched.cause}))
-        sched = _schedule(cfg, sample, requests, answer_s, t, traj)
+        switch, verified_until = _react(cfg, sample, t, traj, mode, sched, verified_until,
+                                        events)
+        if switch is not None:
+            traj, mode = switch, "reactive"
+            sched = _schedule(cfg, sample, requests, answer_s, t, traj)
 
     # (1) requests: event-based at t_c,k, or periodic; retry when the answer is overdue.
     tau = _tau(est)
@@ -329,16 +366,69 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
     new = GiveWayState(trajectory=traj, mode=mode, sample=sample, standon_traj=w_s,
                        schedule=sched, seq=seq, requests=requests, outstanding=outstanding,
                        delay=est, delay_state=dstate, rtts_s=rtts, reacted_t_s=reacted_t,
-                       reacted_on_s=reacted_on)
+                       reacted_on_s=reacted_on, verified_until_s=verified_until,
+                       push_t_s=push_t)
     p_set = predict(sample, cfg.standon_limits, t) if cfg.emit_prediction else None
     return new, StepOutput(tuple(out), traj, traj is not traj0, tuple(events), p_set, est)
 
 
-def _safe_now(cfg: GiveWayConfig, sample: StandOnSample, answer_s: float, t: float,
-              cand: Any) -> bool:
-    """A new plan is taken only if the set cannot reach it before data could be renewed."""
+def _react(cfg: GiveWayConfig, sample: StandOnSample, t: float, traj: Any, mode: str,
+           sched: Schedule, verified_until: float, events: list[Event]
+           ) -> tuple[Any, float]:
+    """At ``t_k``: the trajectory to switch to (``None``: keep ``traj``) and how far the
+    flown plan is verified.
+
+    An escape in flight is kept while it verifies against the current set (re-planning it
+    from the current state restarted its acceleration on every reply: 22 restarts in 2.6 s
+    left it at 1 m/s^2 against 6, issue 12), and replaced only by a contingency that is
+    provably better, i.e. verified when it is not; while neither holds, the escape flies on
+    inside its verified horizon. Otherwise the verified contingency is taken. Whenever no
+    verified plan is in force, a ``no_verified_contingency`` event says so.
+    """
+    horizon = cfg.events.verify_horizon_s
+    if mode == "reactive":
+        if check_plan(sample, cfg.standon_limits, traj, t, t + horizon, cfg.events) is None:
+            return None, t + horizon
+        if sched.verified:
+            events.append(Event(t, EventType.REACTIVE, {"verified": True, "cause": sched.cause,
+                                                        "replaces_escape": True}))
+            return sched.contingency, sched.t_event_s + horizon
+        if t < verified_until:
+            return None, verified_until
+        events.append(Event(t, EventType.NO_VERIFIED_CONTINGENCY, {"mode": mode}))
+        return None, verified_until
+    if sched.contingency is None:
+        events.append(Event(t, EventType.NO_VERIFIED_CONTINGENCY, {"mode": mode}))
+        return None, verified_until
+    # An unverified escape is still flyable (the planner returns no other) and better than
+    # flying on into the set; the event says it is unverified and the summary counts it.
+    events.append(Event(t, EventType.REACTIVE, {"verified": sched.verified,
+                                                "cause": sched.cause}))
+    return sched.contingency, (sched.t_event_s + horizon) if sched.verified else -math.inf
+
+
+def _adopt(cfg: GiveWayConfig, sample: StandOnSample, requests: tuple, answer_s: float,
+           t: float, cand: Any) -> Schedule | None:
+    """The schedule of ``cand`` if ``cand`` may be taken, else ``None``.
+
+    A new plan is taken only as a verified pair (method-notes section 6): it is flyable (the
+    planner's hull checks, repeated here on everything ahead of ``t`` that the event
+    generator looks at), the set cannot reach it before data could be renewed, and a
+    contingency leaving it is verified against ``P_S`` over the whole verification horizon.
+    Otherwise the current plan and its verified contingency stay in force.
+    """
+    from onboard.planning.limits import check_limits
+
+    if cand is None:
+        return None
+    t_end = min(cand.t1, t + cfg.events.horizon_s + cfg.events.verify_horizon_s)
+    if t_end > t and not check_limits(cand, cfg.planner.limits, t, t_end, True).ok:
+        return None
     hold = answer_s + min_inter_event_time(cfg.events, 0.5 * answer_s)
-    return check_plan(sample, cfg.standon_limits, cand, t, t + hold, cfg.events) is None
+    if check_plan(sample, cfg.standon_limits, cand, t, t + hold, cfg.events) is not None:
+        return None
+    sched = _schedule(cfg, sample, requests, answer_s, t, cand)
+    return sched if sched.verified else None
 
 
 class GiveWayUnit:

@@ -94,9 +94,10 @@ class PlanningT:
         # escape is verified against P_S anyway. Not spliced: it is only followed from t0 on
         # (the event generator switches to it at t0), and a splice costs a Trajectory build.
         res = plan(task, self.limits, refine_steps=0)
-        # An escape beyond the limits is still the best fallback there is (best effort; the
-        # event generator reports it as unverified).
-        return res.trajectory
+        # Only a flyable escape is a contingency: one beyond the limits (thrust tilts of
+        # 58-72 deg against 30 were flown, issue 12) cannot be tracked, so no guarantee
+        # rests on it. ``None`` makes the event generator look for another switch time.
+        return res.trajectory if res.feasible else None
 
     def keep_separation(self, t0: float, traj: Any, desired: Any, other: Any, s_lo_m: float,
                         s_hi_m: float, horizon_s: float) -> Any:

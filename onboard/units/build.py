@@ -97,12 +97,14 @@ def build_units(scen: Scenario, baseline: str, channel_params: Any, track_m: flo
     changes = tuple((c.t_s, timed_trajectory(c.path.times_s, c.path.points_m, lim_s))
                     for c in scen.standon.changes)
     w_g = timed_trajectory(scen.giveway.path.times_s, scen.giveway.path.points_m, lim_g)
-    standon = StandOnUnit(StandOnConfig(standon_id, giveway_id, w_s, changes, PlanningT(lim_s)))
     # The stand-on answers at its next control step and we read the answer at ours.
     latency = 2.0 / scen.control_hz + 0.002
     ev = EventConfig(s_min_m=scen.separation.s_min_m, s_max_m=scen.separation.s_max_m,
                      own_error_m=track_m, v_own_max_mps=lim_g.speed_cap_mps(True),
                      latency_s=latency)
+    # Pushes keep the give-way's T_min at the stand-on too (the give-way enforces it again).
+    standon = StandOnUnit(StandOnConfig(standon_id, giveway_id, w_s, changes, PlanningT(lim_s),
+                                        push_min_interval_s=ev.t_min_s))
     p0 = np.asarray(w_s.eval(w_s.t0), dtype=float)
     v0 = np.asarray(w_s.eval(w_s.t0, 1), dtype=float)
     cfg = GiveWayConfig(giveway_id, standon_id, w_g, motion_limits(lim_s), track_m, ev,

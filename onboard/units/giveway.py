@@ -414,7 +414,8 @@ def _adopt(cfg: GiveWayConfig, sample: StandOnSample, requests: tuple, answer_s:
     A new plan is taken only as a verified pair (method-notes section 6): it is flyable (the
     planner's hull checks, repeated here on everything ahead of ``t`` that the event
     generator looks at), the set cannot reach it before data could be renewed, and a
-    contingency leaving it is verified against ``P_S`` over the whole verification horizon.
+    contingency leaving it at ``t_k`` (not before data could be renewed) is verified
+    against ``P_S`` over the whole verification horizon.
     Otherwise the current plan and its verified contingency stay in force.
     """
     from onboard.planning.limits import check_limits
@@ -428,7 +429,10 @@ def _adopt(cfg: GiveWayConfig, sample: StandOnSample, requests: tuple, answer_s:
     if check_plan(sample, cfg.standon_limits, cand, t, t + hold, cfg.events) is not None:
         return None
     sched = _schedule(cfg, sample, requests, answer_s, t, cand)
-    return sched if sched.verified else None
+    # t_k no earlier than the next data could come: a plan whose contingency is due at once
+    # is no better than the escape it would end (one was taken 80 ms before t_k, and the
+    # escape that followed restarted from a brake).
+    return sched if sched.verified and sched.t_event_s >= t + hold else None
 
 
 class GiveWayUnit:

@@ -6,6 +6,7 @@ Re-exported by :mod:`onboard.control_unit`.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -37,6 +38,10 @@ class StandOnConfig:
         Push ``S_S`` unasked when the trajectory changes (helps; never relied upon).
     send_horizon_s : float
         Segments of ``w_S`` starting within this horizon are sent [s].
+    push_min_interval_s : float
+        Pushes are at least this far apart [s] (``T_min`` of the event generator): a change
+        within it is pushed once the interval has passed, with the trajectory then in
+        force, so that the give-way's event rate never depends on the stand-on's changes.
     """
 
     agent_id: int
@@ -46,15 +51,19 @@ class StandOnConfig:
     planner: Any = None
     push_on_change: bool = True
     send_horizon_s: float = 30.0
+    push_min_interval_s: float = 0.1
 
 
 @dataclass(frozen=True, slots=True)
 class StandOnState:
-    """State of ``A_S``: its trajectory ``w_S``, next change index, message sequence."""
+    """State of ``A_S``: its trajectory ``w_S``, next change index, message sequence, the
+    time of the last push [s] and whether a change still waits to be pushed."""
 
     trajectory: Any
     next_change: int = 0
     seq: int = 0
+    push_t_s: float = -math.inf
+    push_pending: bool = False
 
 
 #: Segments of ``w_S`` sent in one ``S_S`` (fits one datagram, docs/messages.md).
@@ -91,7 +100,7 @@ def _standon_data(cfg: StandOnConfig, traj: Any, t: float, seq: int, reply_to: i
 
 def standon_step(cfg: StandOnConfig, state: StandOnState, t: float, local: LocalState,
                  inbox: Sequence[Any]) -> tuple[StandOnState, StepOutput]:
-    """One step of ``A_S``: apply due trajectory changes, answer requests."""
+    """One step of ``A_S``: apply due trajectory changes, push (rate-limited), answer."""
     traj, seq, nxt = state.trajectory, state.seq, state.next_change
     events: list[Event] = []
     out: list = []
@@ -103,15 +112,18 @@ def standon_step(cfg: StandOnConfig, state: StandOnState, t: float, local: Local
             traj, changed = new, True
             events.append(Event(t, EventType.DESIRED_CHANGE, {"t_change_s": t_c}))
         nxt += 1
-    if changed and cfg.push_on_change:
+    pending = state.push_pending or (changed and cfg.push_on_change)
+    push_t = state.push_t_s
+    if pending and t - push_t >= cfg.push_min_interval_s - 1e-9:
         seq += 1
         out.append(_standon_data(cfg, traj, t, seq, 0, True))
+        pending, push_t = False, t
     for item in inbox:
         msg = item.msg
         if isinstance(msg, Request):
             seq += 1
             out.append(_standon_data(cfg, traj, t, seq, msg.seq, changed))
-    new_state = StandOnState(traj, nxt, seq)
+    new_state = StandOnState(traj, nxt, seq, push_t, pending)
     return new_state, StepOutput(tuple(out), traj, changed, tuple(events))
 
 

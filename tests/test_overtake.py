@@ -1,0 +1,103 @@
+"""Issue 12's overtaking encounter (tests/scenarios/overtake.toml): s_min holds on every seed
+tried, no verified contingency is ever missing, and no adopted trajectory exceeds its limits.
+
+The limit check is independent of the planner: it reads the ``/trajectory`` records of the
+run folder (Bézier control points as logged), forms the hodographs' control points itself
+(``n (P_i+1 - P_i) / T`` and ``n (n-1) (P_i+2 - 2 P_i+1 + P_i) / T^2``) and evaluates them
+densely over the part of each record that was in force (from its log time to the next
+record's); speed, thrust tilt and thrust per mass must stay within the scenario's limits.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing
+from math import comb
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from onboard.config.scenarios import load_scenario
+from onboard.logs.flightlog import read_run
+from sim_bridge.lockstep import run
+
+SCENARIO = Path(__file__).parent / "scenarios" / "overtake.toml"
+G_MPS2 = 9.80665
+#: Seeds 4 and 14 lost s_min (1.414 m and 0.865 m) before issue 12 was fixed.
+KINEMATIC_SEEDS = tuple(range(1, 17))
+QUADROTOR_SEEDS = (4, 14)
+
+
+def _bernstein(points: np.ndarray, u: np.ndarray) -> np.ndarray:
+    n = len(points) - 1
+    basis = np.array([comb(n, i) * u**i * (1 - u) ** (n - i) for i in range(n + 1)])
+    return basis.T @ points
+
+
+def _worst(run_dir: Path, agent: str, t_end: float) -> dict[str, float]:
+    """Largest speed, tilt and thrust extremes of the trajectories ``agent`` flew."""
+    recs = read_run(run_dir).agents[agent].records("/trajectory")
+    worst = {"speed_mps": 0.0, "tilt_deg": 0.0, "thrust_min_mps2": math.inf,
+             "thrust_max_mps2": 0.0}
+    for k, rec in enumerate(recs):
+        t_a = rec["t"]
+        t_b = recs[k + 1]["t"] if k + 1 < len(recs) else t_end
+        for seg in rec["segments"]:
+            t0, t1 = seg["t0"], seg["t1"]
+            lo, hi = max(t0, t_a), min(t1, t_b)
+            if hi <= lo:
+                continue
+            p = np.asarray(seg["points"], dtype=float)[:, :3]
+            n, dur = len(p) - 1, t1 - t0
+            vel = n * np.diff(p, axis=0) / dur
+            acc = n * (n - 1) * np.diff(p, 2, axis=0) / dur**2
+            u = (np.linspace(lo, hi, 400) - t0) / dur
+            v, a = _bernstein(vel, u), _bernstein(acc, u)
+            lift = a + [0.0, 0.0, G_MPS2]
+            c = np.linalg.norm(lift, axis=1)
+            tilt = np.degrees(np.arctan2(np.linalg.norm(lift[:, :2], axis=1), lift[:, 2]))
+            worst["speed_mps"] = max(worst["speed_mps"], float(np.linalg.norm(v, axis=1).max()))
+            worst["tilt_deg"] = max(worst["tilt_deg"], float(tilt.max()))
+            worst["thrust_min_mps2"] = min(worst["thrust_min_mps2"], float(c.min()))
+            worst["thrust_max_mps2"] = max(worst["thrust_max_mps2"], float(c.max()))
+    return worst
+
+
+def _one(job: tuple[int, str]) -> tuple[int, str, dict]:
+    seed, model = job
+    s = run(load_scenario(SCENARIO), seed, vehicle_model=model)
+    return seed, model, s
+
+
+@pytest.mark.slow
+def test_overtake_keeps_s_min_on_every_seed():
+    jobs = [(s, "kinematic") for s in KINEMATIC_SEEDS] + [(s, "quadrotor")
+                                                          for s in QUADROTOR_SEEDS]
+    with multiprocessing.get_context("fork").Pool(2) as pool:
+        results = pool.map(_one, jobs, chunksize=1)
+    s_min = load_scenario(SCENARIO).separation.s_min_m
+    bad = [(seed, m, s["min_separation_m"]) for seed, m, s in results
+           if s["violations_min"] or s["min_separation_m"] < s_min]
+    assert not bad, bad
+    assert [s["unverified_contingencies"] for *_, s in results] == [0] * len(results)
+    # The encounter is a real one: every run needed a reactive change.
+    assert all(s["events"].get("reactive_change", 0) > 0 for *_, s in results)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed, model", [(14, "kinematic"), (4, "quadrotor")])
+def test_no_adopted_trajectory_exceeds_its_limits(tmp_path, seed, model):
+    from onboard.units.build import REACTIVE_FACTOR, planning_limits
+
+    scen = load_scenario(SCENARIO)
+    run(scen, seed, tmp_path, vehicle_model=model)
+    for agent, spec, factor in (("give_way", scen.giveway, REACTIVE_FACTOR),
+                                ("stand_on", scen.standon, 1.0)):
+        lim = planning_limits(spec.limits, factor)
+        w = _worst(tmp_path, agent, scen.duration_s)
+        tol = 1e-6
+        assert w["speed_mps"] <= lim.speed_cap_mps(factor > 1.0) + tol, (agent, w)
+        assert w["tilt_deg"] <= lim.tilt_max_deg + tol, (agent, w)
+        assert lim.thrust_min_mps2 - tol <= w["thrust_min_mps2"], (agent, w)
+        assert w["thrust_max_mps2"] <= lim.thrust_max_mps2 + tol, (agent, w)

@@ -307,3 +307,130 @@ def test_an_escape_ends_on_data_even_while_w_G_d_is_still_in_conflict():
     ends = [ev for ev in out.events if ev.type is EventType.PROACTIVE]
     assert [ev.details["cause"] for ev in ends] == ["end_escape"]
     assert st.mode == "proactive" and out.trajectory_changed
+
+
+# ------------------------------------------------- runtime assurance (issue 12, section 6)
+
+
+def _threat_behind(gw, t, d_m, v_mps=2.1):
+    """A stand-on sample ``d_m`` ahead of the give-way's w_G,d at ``t``, coming at it."""
+    from onboard.units.prediction import StandOnSample
+
+    p = gw.cfg.desired.eval(t)
+    return StandOnSample(p + np.array([d_m, 0.0, 0.0]), np.array([-v_mps, 0.0, 0.0]), t, t,
+                         TRACK_M, 0.0)
+
+
+def test_a_plan_is_adopted_only_with_a_verified_contingency():
+    from onboard.units.events import check_plan
+    from onboard.units.giveway import _adopt, _answer_bound, _schedule
+
+    gw = _units()["give_way"]
+    cfg, t, w = gw.cfg, 8.0, gw.cfg.desired
+    ans = _answer_bound(cfg, gw.state.delay, ())
+    hold = ans + min_inter_event_time(cfg.events, 0.5 * ans)
+    near = _threat_behind(gw, t, 3.0)
+    # The set cannot reach the plan before data could come (all the old check asked) ...
+    assert check_plan(near, cfg.standon_limits, w, t, t + hold, cfg.events) is None
+    # ... but no contingency leaving it verifies: it is not adopted.
+    assert not _schedule(cfg, near, (), ans, t, w).verified
+    assert _adopt(cfg, near, (), ans, t, w) is None
+    # A verified contingency due before data could come is no pair either.
+    closer_in_time = _schedule(cfg, _threat_behind(gw, t, 6.0), (), ans, t, w)
+    assert closer_in_time.verified and closer_in_time.t_event_s < t + hold
+    assert _adopt(cfg, _threat_behind(gw, t, 6.0), (), ans, t, w) is None
+    far = _adopt(cfg, _threat_behind(gw, t, 7.0), (), ans, t, w)
+    assert far is not None and far.verified and far.t_event_s >= t + hold
+
+
+def test_new_data_without_a_verified_contingency_keeps_the_previous_one():
+    from onboard.units.giveway import _answer_bound, _schedule
+
+    gw = _units()["give_way"]
+    cfg, t, w = gw.cfg, 8.0, gw.cfg.desired
+    ans = _answer_bound(cfg, gw.state.delay, ())
+    prev = _schedule(cfg, _threat_behind(gw, t, 7.0), (), ans, t, w)
+    assert prev.verified
+    new = _schedule(cfg, _threat_behind(gw, t, 3.0), (), ans, t, w, prev)
+    assert new.kept and new.verified
+    assert new.contingency is prev.contingency and new.t_event_s == prev.t_event_s
+    # Not once the previous t_k has passed (the reactive change acts on it then).
+    late = _schedule(cfg, _threat_behind(gw, t, 3.0), (), ans, prev.t_event_s + 0.1, w, prev)
+    assert not late.kept and not late.verified
+
+
+def test_an_escape_that_still_verifies_is_kept_not_restarted():
+    from onboard.units.giveway import _answer_bound, _react, _schedule
+
+    gw = _units()["give_way"]
+    cfg, t = gw.cfg, 8.0
+    threat = _threat_behind(gw, t, 6.0)
+    escape = cfg.planner.evade(t, cfg.desired, threat.position_m, threat.velocity_mps)
+    assert escape is not None
+    ans = _answer_bound(cfg, gw.state.delay, ())
+    t1 = t + 0.1  # the next reply: the stand-on 0.21 m nearer, as the set allowed
+    data = _threat_behind(gw, t1, 6.0 - 2.1 * 0.1 - (cfg.desired.eval(t1)[0]
+                                                    - cfg.desired.eval(t)[0]))
+    sched = _schedule(cfg, data, (), ans, t1, escape)
+    events: list = []
+    switch, until = _react(cfg, data, t1, escape, "reactive", sched, t + 8.0, events)
+    assert switch is None and until == pytest.approx(t1 + cfg.events.verify_horizon_s)
+    assert events == []
+    # An escape that no longer verifies is replaced, by a verified contingency only.
+    close = _threat_behind(gw, t1, 0.0)
+    close = dataclasses.replace(close, position_m=escape.eval(t1) + [1.0, 0.0, 0.0])
+    sched = _schedule(cfg, close, (), ans, t1, escape)
+    switch, _ = _react(cfg, close, t1, escape, "reactive", sched, t + 8.0, events)
+    if sched.verified:
+        assert switch is sched.contingency and events[-1].details["replaces_escape"]
+    else:  # inside its verified horizon the escape flies on
+        assert switch is None and events == []
+
+
+def test_an_escape_beyond_the_limits_is_no_contingency():
+    from onboard.trajectories.bezier import BezierCurve
+    from onboard.trajectories.trajectory import Trajectory
+
+    planner = _units()["give_way"].cfg.planner
+    # Flying at 10 m/s (far above every cap): no escape from there keeps the limits, and
+    # none is returned (before, the last candidate tried was, and flown as if verified).
+    p0 = np.array([0.0, 6.5, 2.5])
+    traj = Trajectory([BezierCurve(p0 + np.outer(np.linspace(0.0, 10.0, 10), [1, 0, 0]),
+                                   0.0, 1.0)])
+    assert planner.evade(0.5, traj, traj.eval(0.5) - [3.0, 0.0, 0.0], np.zeros(3)) is None
+
+
+def test_stand_on_pushes_are_at_least_t_min_apart():
+    so = _units()["stand_on"]
+    t_c, new = so.cfg.changes[0]
+    # A second change 40 ms after the first: its push waits until T_min has passed.
+    cfg = dataclasses.replace(so.cfg, changes=((t_c, new), (t_c + 0.04, so.cfg.desired)))
+    st = standon_init(cfg)
+    pushes = []
+    for k in range(10):
+        t = t_c + k * DT_S
+        st, out = standon_step(cfg, st, t, _local(st.trajectory, t), [])
+        pushes += [(t, m, st.trajectory) for m in out.outbox if m.reply_to == 0]
+    times = [p[0] for p in pushes]
+    assert len(times) == 2 and np.diff(times).min() >= cfg.push_min_interval_s - 1e-9
+    # The late push carries the trajectory in force when it is sent (after both changes).
+    t2, msg, traj = pushes[1]
+    np.testing.assert_allclose(msg.p_m, traj.eval(t2), atol=1e-5)
+
+
+def test_give_way_acts_on_at_most_one_push_per_t_min():
+    from onboard.units.standon import _standon_data
+
+    units = _units()
+    so, gw = units["stand_on"], units["give_way"]
+    st = giveway_init(gw.cfg)
+    used = []
+    for k in range(30):  # a push every control step (a misbehaving stand-on)
+        t = 4.0 + k * DT_S
+        push = _standon_data(so.cfg, so.cfg.desired, t, k + 1, 0, True)
+        st, out = giveway_step(gw.cfg, st, t, _local(gw.cfg.desired, t),
+                               [SimpleNamespace(msg=push, t_rx_s=t)])
+        used += [t for e in out.events if e.type == EventType.RECEPTION
+                 and not e.details.get("rate_limited")]
+    t_min = min_inter_event_time(gw.cfg.events, 0.0)
+    assert len(used) >= 2 and np.diff(used).min() >= t_min - 1e-9

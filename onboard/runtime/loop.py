@@ -123,7 +123,13 @@ class TrackOutput:
 
 
 class Tracker(Protocol):
-    """Estimation and control of one vehicle: telemetry in, attitude/thrust out."""
+    """Estimation and control of one vehicle: telemetry in, attitude/thrust out.
+
+    ``hover_thrust_norm`` (0..1) is the normalised thrust that holds the vehicle's weight:
+    the level setpoint flown while telemetry is stale.
+    """
+
+    hover_thrust_norm: float
 
     def observe(self, position: LocalPosition | None,
                 attitude: Attitude | None) -> None:
@@ -141,12 +147,20 @@ class CoreParams:
     """Fixed parameters of :class:`OnboardCore`.
 
     ``origin_enu_m`` (3,) offsets the autopilot's local frame into the world;
-    ``duration_s`` ends the mission (land) at ``t >= duration_s``.
+    ``duration_s`` ends the mission (land) at ``t >= duration_s``; a position older than
+    ``stale_after_s`` [s] (receive time, a few 30-Hz periods) is *stale*: the controller
+    neither extrapolates it nor tracks with it (see :meth:`OnboardCore.step`).
     """
 
     supervisor: SupervisorConfig
     origin_enu_m: np.ndarray
     duration_s: float
+    stale_after_s: float = 0.1
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.stale_after_s) and self.stale_after_s > 0.0):
+            raise ValueError(f"CoreParams.stale_after_s must be finite and > 0, got "
+                             f"{self.stale_after_s}")
 
 
 class OnboardCore:
@@ -182,6 +196,7 @@ class OnboardCore:
         self._events: list[LogRecord] = []
         self._last_delay: Any = None
         self.guidance_error: str | None = None  # set when the control unit raised
+        self._stale_since: float | None = None  # receive time of the last fix while stale
         # Retry spacing of the radio, 2 tau_max as in the lockstep simulator (method.md
         # section 8), capped by control_unit.TAU_CAP_S; None until the unit estimates.
         self.radio_spacing_s: float | None = None
@@ -241,7 +256,13 @@ class OnboardCore:
         for ev in sup_out.events:
             self._event(t, ev.kind, detail=ev.detail)
         self.tracker.observe(self._position, self._attitude)
-        state = self.tracker.estimate(t)
+        stale = self._staleness(t)
+        # Stale: the state at the last fix, not extrapolated (a 0.45-s stall extrapolated to
+        # v = +2.4 m/s, the controller cut thrust and the vehicle hit the ground, issue 12).
+        state = self.tracker.estimate(self._position.t if stale else t)
+        if stale and state is not None:
+            state = LocalState(t, state.p_enu_m, state.v_enu_mps, state.a_enu_mps2,
+                               state.q_wxyz)
 
         records: list[LogRecord] = []
         outbox: tuple[Any, ...] = ()
@@ -251,7 +272,7 @@ class OnboardCore:
                 setpoint = self._idle_setpoint()
             else:
                 ref, outbox, records = self._reference(t, state)
-                track = self.tracker.control(t, ref, state)
+                track = self._level_hover() if stale else self.tracker.control(t, ref, state)
                 setpoint = attitude_target(track.q_sp_wxyz, track.thrust_norm,
                                               track.body_rates_ff_radps)
                 flagged = track.saturated or not track.feasible or setpoint.clamped
@@ -281,6 +302,31 @@ class OnboardCore:
         return CoreOutput(commands=sup_out.commands, setpoint=setpoint, outbox=outbox,
                           records=tuple(self._events + records), done=done,
                           phase=self.sup.phase)
+
+    def _staleness(self, t: float) -> bool:
+        """Whether the last position is older than ``stale_after_s``; events on the change."""
+        pos = self._position
+        if pos is None:
+            return False
+        age = t - pos.t
+        stale = age > self.params.stale_after_s
+        if stale and self._stale_since is None:
+            self._stale_since = pos.t
+            self._event(t, "telemetry_stale", age_s=age, bound_s=self.params.stale_after_s)
+        elif not stale and self._stale_since is not None:
+            self._event(t, "telemetry_fresh", stale_for_s=pos.t - self._stale_since)
+            self._stale_since = None
+        return stale
+
+    def _level_hover(self) -> TrackOutput:
+        """Level attitude (current yaw) at hover thrust: holds the height without a state."""
+        from onboard.control import frames
+
+        yaw = frames.yaw_from_quat(self._attitude.q_wxyz) if self._attitude is not None else 0.0
+        return TrackOutput(q_sp_wxyz=frames.quat_from_yaw(yaw),
+                           thrust_norm=float(self.tracker.hover_thrust_norm),
+                           body_rates_ff_radps=np.zeros(3), saturated=False, feasible=True,
+                           fields={"tilt_deg": 0.0})
 
     def _reference(self, t: float, state: LocalState
                    ) -> tuple[np.ndarray, tuple[Any, ...], list[LogRecord]]:
@@ -372,6 +418,7 @@ class FlightTracker:
         self.controller = FlatnessController(vehicle, ControllerGains(control_period_s=dt_s),
                                              tilt_max_deg=tilt_max_deg)
         self.ctrl_state = ControllerState()
+        self.hover_thrust_norm = float(vehicle.hover_thrust_norm)
         self.filter = PositionFilter(dt_s, accel_noise, pos_sigma_m, vel_sigma_mps)
         self._pos: LocalPosition | None = None
         self._att: Attitude | None = None

@@ -27,6 +27,7 @@ import json
 import math
 import time
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -46,6 +47,7 @@ from onboard.units.build import (
     build_units,
 )
 from onboard.units.interfaces import LocalState
+from sim_bridge.faults import Fault, any_active, parse_fault
 
 AGENTS = ("stand_on", "give_way")
 BASELINES = ("event", "periodic", "ideal")
@@ -210,7 +212,8 @@ class _Channel:
 
 
 def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path | None = None,
-        *, vehicle_model: str = "quadrotor", baseline: str = "event") -> dict:
+        *, vehicle_model: str = "quadrotor", baseline: str = "event",
+        faults: Sequence[Fault] = ()) -> dict:
     """Simulate one scenario; returns the summary (and writes the run folder if asked).
 
     Parameters
@@ -224,6 +227,8 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
     vehicle_model : {"quadrotor", "kinematic"}
     baseline : {"event", "periodic", "ideal"}
         The give-way's communication policy.
+    faults : sequence of sim_bridge.faults.Fault
+        Injected faults (``--fault``): radio blackouts and compute stalls.
 
     Returns
     -------
@@ -309,6 +314,9 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
     def transmit(t: float, src: str, datagrams: list[bytes]) -> None:
         d = float(np.linalg.norm(truth["stand_on"].p - truth["give_way"].p))
         vr = float(np.linalg.norm(truth["stand_on"].v - truth["give_way"].v))
+        if any_active(faults, "radio_blackout", src, t) or any_active(
+                faults, "radio_blackout", peer[src], t):
+            return
         for data in datagrams:
             chan.send(t, peer[src], data, d, vr)
 
@@ -317,12 +325,16 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         for a in AGENTS:
             truth[a] = vehicles[a].sense(t, trajs[a])
         for ta, dst, data in chan.arrivals(t):
+            if any_active(faults, "radio_blackout", dst, t):
+                continue  # a dead radio also loses what was in flight to it
             got, acks = radios[dst].receive(ta, data)
             inbox[dst].extend(got)
             transmit(t, dst, acks)
         for a in AGENTS:
             transmit(t, a, radios[a].due(t))
         for a in AGENTS:
+            if any_active(faults, "compute_delay", a, t):
+                continue  # stalled: the inbox waits, the vehicle flies its trajectory on
             o = peer[a]
             local = LocalState(truth[a].p_est, truth[a].v_est, peer_p_m=truth[o].p,
                                peer_v_mps=truth[o].v, peer_trajectory=trajs[o])
@@ -443,12 +455,19 @@ def add_cli(sub: Any) -> None:
     p.add_argument("--baseline", choices=("periodic", "ideal"), default=None,
                    help="run a baseline give-way instead of the event-based one")
     p.add_argument("--vehicle-model", choices=VEHICLE_MODELS, default="quadrotor")
+    p.add_argument("--fault", action="append", default=[], metavar="KIND:AGENT@T:DURATION",
+                   help="inject a fault (repeatable): radio_blackout or compute_delay, "
+                        "on stand_on or give_way, from T for DURATION [s]")
     p.set_defaults(func=_cli_run)
 
 
 def _cli_run(args: argparse.Namespace) -> int:
+    try:
+        faults = [parse_fault(f) for f in args.fault]
+    except ValueError as exc:
+        raise SystemExit(f"giveway sim: {exc}") from None
     s = run(args.scenario, args.seed, args.out, vehicle_model=args.vehicle_model,
-            baseline=args.baseline or "event")
+            baseline=args.baseline or "event", faults=faults)
     keys = ("scenario", "seed", "baseline", "min_separation_m", "max_separation_m",
             "violations_min", "violations_max", "messages_total", "events", "wall_s")
     print(json.dumps({k: s[k] for k in keys}, indent=1))

@@ -354,8 +354,14 @@ def test_new_data_without_a_verified_contingency_keeps_the_previous_one():
     new = _schedule(cfg, _threat_behind(gw, t, 3.0), (), ans, t, w, prev)
     assert new.kept and new.verified
     assert new.contingency is prev.contingency and new.t_event_s == prev.t_event_s
-    # Not once the previous t_k has passed (the reactive change acts on it then).
-    late = _schedule(cfg, _threat_behind(gw, t, 3.0), (), ans, prev.t_event_s + 0.1, w, prev)
+    # Also when its t_k passed since the previous step (the data came in the step that
+    # switches) ...
+    t_now = prev.t_event_s + 0.01
+    due = _schedule(cfg, _threat_behind(gw, t_now, 3.0), (), ans, t_now, w, prev, t)
+    assert due.kept and due.contingency is prev.contingency
+    # ... but not once it had passed at the previous step (the reactive change acted then).
+    late = _schedule(cfg, _threat_behind(gw, t_now, 3.0), (), ans, t_now, w, prev,
+                     prev.t_event_s)
     assert not late.kept and not late.verified
 
 
@@ -434,3 +440,62 @@ def test_give_way_acts_on_at_most_one_push_per_t_min():
                  and not e.details.get("rate_limited")]
     t_min = min_inter_event_time(gw.cfg.events, 0.0)
     assert len(used) >= 2 and np.diff(used).min() >= t_min - 1e-9
+
+
+def test_tracking_error_is_measured_and_widens_the_give_ways_margin():
+    gw = _units()["give_way"]
+    cfg, t = gw.cfg, 8.0
+    st0 = dataclasses.replace(giveway_init(cfg), sample=_threat_behind(gw, t, 12.0))
+    exact = _local(cfg.desired, t)
+    off = dataclasses.replace(exact, p_m=exact.p_m + [0.0, 0.0, 0.5])  # 0.5 m off its plan
+    st_a, out_a = giveway_step(cfg, st0, t, exact, [])
+    st_b, out_b = giveway_step(cfg, st0, t, off, [])
+    assert not [e for e in out_a.events if e.type == EventType.TRACKING_BOUND_EXCEEDED]
+    (ev,) = [e for e in out_b.events if e.type == EventType.TRACKING_BOUND_EXCEEDED]
+    assert ev.details["error_m"] == pytest.approx(0.5) and ev.details["bound_m"] == TRACK_M
+    assert st_b.observed_error_m == pytest.approx(0.5)
+    # The larger observed error moves t_k earlier: the set is kept 0.5 m away, not 0.15 m.
+    assert st_b.schedule.t_event_s < st_a.schedule.t_event_s
+    # Raised once per exceedance, not every step.
+    _, out_c = giveway_step(cfg, st_b, t + DT_S, off, [])
+    assert not [e for e in out_c.events if e.type == EventType.TRACKING_BOUND_EXCEEDED]
+
+
+def test_stand_on_reports_a_tracking_error_beyond_its_declared_bound():
+    so = _units()["stand_on"]
+    st = standon_init(so.cfg)
+    here = _local(so.cfg.desired, 3.0)
+    st, out = standon_step(so.cfg, st, 3.0, here, [])
+    assert not out.events
+    away = dataclasses.replace(here, p_m=here.p_m + [0.0, 0.3, 0.0])
+    st, out = standon_step(so.cfg, st, 3.02, away, [])
+    assert [e.type for e in out.events] == [EventType.TRACKING_BOUND_EXCEEDED]
+    st, out = standon_step(so.cfg, st, 3.04, away, [])
+    assert not out.events
+
+
+def test_a_new_plans_t_k_is_acted_on_even_after_a_reaction_on_the_same_data():
+    _, units = _acceptance_units()
+    so, gw = units["stand_on"], units["give_way"]
+    t_req, t_rx = 8.0, 8.02
+    so.step(6.0, _local(so.cfg.desired, 6.0), [])
+    reply = so.step(t_req, _local(so.state.trajectory, t_req),
+                    [SimpleNamespace(msg=Request(sender_id=2, seq=1, t_send_s=t_req),
+                                     t_rx_s=t_req)]).outbox[-1]
+    w_s = so.state.trajectory
+    escape = gw.cfg.planner.evade(t_req, gw.cfg.desired, w_s.eval(t_req), w_s.eval(t_req, 1))
+    # The give-way already reacted on the data this reply brings (same t_lo).
+    st = dataclasses.replace(giveway_init(gw.cfg), mode="reactive", trajectory=escape,
+                             requests=((1, t_req),), outstanding=True, reacted_t_s=t_rx,
+                             reacted_on_s=t_req)
+    st, out = giveway_step(gw.cfg, st, t_rx, _local(escape, t_rx),
+                           [SimpleNamespace(msg=reply, t_rx_s=t_rx)])
+    assert st.mode == "proactive" and out.trajectory_changed and st.sample.t_lo_s == t_req
+    # Silence from here: the new plan's t_k comes, and its contingency is taken then.
+    t_k, t = st.schedule.t_event_s, t_rx
+    reacted = []
+    while t < t_k + 2 * DT_S:
+        t = round(t + DT_S, 9)
+        st, out = giveway_step(gw.cfg, st, t, _local(st.trajectory, t), [])
+        reacted += [t for e in out.events if e.type == EventType.REACTIVE]
+    assert reacted and t_k <= reacted[0] < t_k + DT_S + 1e-9

@@ -143,7 +143,8 @@ def test_margin_time_bound_closed_form():
 def test_event_type_names_match_run_folder_doc():
     assert {str(e) for e in EventType} == {"request", "reception", "proactive_change",
                                            "reactive_change", "delay_update", "return",
-                                           "desired_change", "no_verified_contingency"}
+                                           "desired_change", "no_verified_contingency",
+                                           "tracking_bound_exceeded"}
 
 
 def test_bad_config_rejected():

@@ -87,7 +87,8 @@ def campaign(n_runs: int, master_seed: int):
 def _one(job):
     scen, seed = job
     s = run(scen, seed, vehicle_model="kinematic")
-    return seed, scen.channel.loss, s["violations_min"], s["min_separation_m"]
+    return (seed, scen.channel.loss, s["violations_min"], s["min_separation_m"],
+            s["unverified_contingencies"])
 
 
 @pytest.mark.slow
@@ -100,6 +101,10 @@ def test_s_min_kept_in_every_random_run():
         results = pool.map(_one, jobs, chunksize=4)
     bad = [r for r in results if r[2] != 0]
     assert not bad, bad
+    # Never without a verified contingency in force (issue 12): s_min held by construction,
+    # not by luck.
+    unverified = [r for r in results if r[4] != 0]
+    assert not unverified, unverified
     s_min = jobs[0][0].separation.s_min_m
     assert min(r[3] for r in results) >= s_min
     # The campaign must actually have covered the heavy-loss corner it claims to.

@@ -104,7 +104,8 @@ def build_units(scen: Scenario, baseline: str, channel_params: Any, track_m: flo
                      latency_s=latency)
     # Pushes keep the give-way's T_min at the stand-on too (the give-way enforces it again).
     standon = StandOnUnit(StandOnConfig(standon_id, giveway_id, w_s, changes, PlanningT(lim_s),
-                                        push_min_interval_s=ev.t_min_s))
+                                        push_min_interval_s=ev.t_min_s,
+                                        tracking_bound_m=track_m))
     p0 = np.asarray(w_s.eval(w_s.t0), dtype=float)
     v0 = np.asarray(w_s.eval(w_s.t0, 1), dtype=float)
     cfg = GiveWayConfig(giveway_id, standon_id, w_g, motion_limits(lim_s), track_m, ev,

@@ -62,6 +62,9 @@ class EventType(enum.StrEnum):
     #: guarantee does not hold from here and the aircraft says so (counted in summary.json
     #: as ``unverified_contingencies`` with reactive changes onto unverified escapes).
     NO_VERIFIED_CONTINGENCY = "no_verified_contingency"
+    #: The agent's measured tracking error exceeds its declared bound (issue 12): the
+    #: give-way's margins use the observed error from then on.
+    TRACKING_BOUND_EXCEEDED = "tracking_bound_exceeded"
 
 
 @dataclass(frozen=True, slots=True)

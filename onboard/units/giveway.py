@@ -25,7 +25,13 @@ from onboard.units.events import (
     min_inter_event_time,
     schedule_next,
 )
-from onboard.units.interfaces import LocalState, StepOutput, _tau, shift_trajectory
+from onboard.units.interfaces import (
+    LocalState,
+    StepOutput,
+    _tau,
+    shift_trajectory,
+    tracking_error_m,
+)
 from onboard.units.prediction import MotionLimits, StandOnSample, predict, speed_ball
 
 # ------------------------------------------------------------------------------ give-way
@@ -113,6 +119,10 @@ class GiveWayState:
         escape: its verification horizon from its start, renewed while data confirms it).
     push_t_s : float
         Time of the last push used [s] (pushes are rate-limited to ``T_min``).
+    observed_error_m : float
+        Largest tracking error measured so far, ``||p_est - w_G(t)||`` [m].
+    t_step_s : float
+        Time of the last step [s].
     """
 
     trajectory: Any
@@ -130,6 +140,8 @@ class GiveWayState:
     reacted_on_s: float = -math.inf
     verified_until_s: float = -math.inf
     push_t_s: float = -math.inf
+    observed_error_m: float = 0.0
+    t_step_s: float = -math.inf
 
 
 _REQUEST_MEMORY = 32
@@ -153,21 +165,24 @@ def _contingency_planner(cfg: GiveWayConfig, sample: StandOnSample):
 
 
 def _schedule(cfg: GiveWayConfig, sample: StandOnSample, requests: tuple, answer_s: float,
-              t: float, traj: Any, prev: Schedule | None = None) -> Schedule:
+              t: float, traj: Any, prev: Schedule | None = None,
+              t_prev: float = -math.inf) -> Schedule:
     """The schedule of ``traj`` from ``sample``; ``prev`` is the schedule in force for the
-    same ``traj`` (``None`` after a plan change).
+    same ``traj`` (``None`` after a plan change), ``t_prev`` the time of the previous step.
 
     If the new data verifies no contingency, ``prev``'s verified one stays in force with its
     ``t_k``: it was checked against a set that is still sound (new data never invalidates
-    an old inclusion), whereas an unverified escape guarantees nothing. The request is
-    still timed from the new data (as early as ``T_min`` allows).
+    an old inclusion), whereas an unverified escape guarantees nothing. That includes a
+    ``t_k`` passed since the previous step (data arriving in the step that is due to switch:
+    the switch is then as late as any, one step at most). The request is still timed from
+    the new data (as early as ``T_min`` allows).
     """
     t_last = requests[-1][1] if requests else -math.inf
     # schedule_next leads by 2 tau + latency; express the answer bound in that form.
     tau_eff = max(0.5 * (answer_s - cfg.events.latency_s), 0.0)
     new = schedule_next(sample, cfg.standon_limits, traj, t, tau_eff, t_last,
                         cfg.events, _contingency_planner(cfg, sample))
-    if new.verified or prev is None or not prev.verified or prev.t_event_s < t:
+    if new.verified or prev is None or not prev.verified or prev.t_event_s <= t_prev:
         return new
     return dataclasses.replace(prev, t_request_s=min(new.t_request_s, prev.t_request_s),
                                margin_bound_s=new.margin_bound_s, kept=True)
@@ -219,6 +234,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
                  inbox: Sequence[Any]) -> tuple[GiveWayState, StepOutput]:
     """One step of ``A_G``: receptions, delay update, proactive/return, reactive, requests."""
     events: list[Event] = []
+    observed, cfg = _tracking_monitor(cfg, st, t, local, events)
     out: list = []
     traj0 = traj = st.trajectory
     mode, sample, w_s = st.mode, st.sample, st.standon_traj
@@ -323,14 +339,18 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
                     traj, mode, sched = cand, "proactive", adopted
                     events.append(Event(t, EventType.PROACTIVE, {"cause": "end_escape"}))
     verified_until = st.verified_until_s
+    reacted_t, reacted_on = st.reacted_t_s, st.reacted_on_s
     if traj is not traj0:
         verified_until = -math.inf  # a new plan: its own schedule says how far it is safe
+        # Its t_k must be acted on even if the data it came with was reacted on already
+        # (a return on a push, whose t_k then passed unheeded). Plans change only on data,
+        # so this keeps reactive changes bounded by receptions.
+        reacted_on = -math.inf
     elif need_schedule:
-        sched = _schedule(cfg, sample, requests, answer_s, t, traj, sched)
+        sched = _schedule(cfg, sample, requests, answer_s, t, traj, sched, st.t_step_s)
 
     # (4) reactive change: t_k reached without data. Once per data, or again after half
     # the contingency's verified horizon (a long blackout): this bounds the event rate.
-    reacted_t, reacted_on = st.reacted_t_s, st.reacted_on_s
     may_react = (sample.t_lo_s != reacted_on
                  or t >= reacted_t + 0.5 * cfg.events.verify_horizon_s)
     if t >= sched.t_event_s and may_react:
@@ -367,9 +387,30 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
                        schedule=sched, seq=seq, requests=requests, outstanding=outstanding,
                        delay=est, delay_state=dstate, rtts_s=rtts, reacted_t_s=reacted_t,
                        reacted_on_s=reacted_on, verified_until_s=verified_until,
-                       push_t_s=push_t)
+                       push_t_s=push_t, observed_error_m=observed, t_step_s=t)
     p_set = predict(sample, cfg.standon_limits, t) if cfg.emit_prediction else None
     return new, StepOutput(tuple(out), traj, traj is not traj0, tuple(events), p_set, est)
+
+
+def _tracking_monitor(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalState,
+                      events: list[Event]) -> tuple[float, GiveWayConfig]:
+    """The largest measured tracking error, and the configuration this step runs with.
+
+    ``e_G`` (``EventConfig.own_error_m``) is a declared bound; the argument of section 6
+    needs the true one. Once the measured error exceeds it, the margins use the largest
+    error observed (never smaller than declared), and ``tracking_bound_exceeded`` is raised
+    when the error first rises above the declared bound.
+    """
+    err = tracking_error_m(local, st.trajectory, t)
+    observed = max(st.observed_error_m, err)
+    declared = cfg.events.own_error_m
+    if err > declared >= st.observed_error_m:
+        events.append(Event(t, EventType.TRACKING_BOUND_EXCEEDED, {
+            "error_m": err, "bound_m": declared}))
+    if observed <= declared:
+        return observed, cfg
+    return observed, dataclasses.replace(
+        cfg, events=dataclasses.replace(cfg.events, own_error_m=observed))
 
 
 def _react(cfg: GiveWayConfig, sample: StandOnSample, t: float, traj: Any, mode: str,

@@ -66,6 +66,12 @@ class StepOutput:
     delay_estimate: Any = None
 
 
+def tracking_error_m(local: LocalState, traj: Any, t: float) -> float:
+    """Measured tracking error [m]: the estimated position against the plan in force
+    (what each agent monitors against its declared bound, issue 12)."""
+    return float(np.linalg.norm(np.asarray(local.p_m, dtype=float) - traj.eval(t)))
+
+
 @runtime_checkable
 class ControlUnit(Protocol):
     """A control unit: ``role`` and the pure-by-contract ``step``."""

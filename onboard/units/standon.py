@@ -15,7 +15,7 @@ import numpy as np
 
 from onboard.link.messages import Request, StandOnData
 from onboard.units.events import Event, EventType
-from onboard.units.interfaces import LocalState, StepOutput
+from onboard.units.interfaces import LocalState, StepOutput, tracking_error_m
 
 # ------------------------------------------------------------------------------ stand-on
 
@@ -38,6 +38,9 @@ class StandOnConfig:
         Push ``S_S`` unasked when the trajectory changes (helps; never relied upon).
     send_horizon_s : float
         Segments of ``w_S`` starting within this horizon are sent [s].
+    tracking_bound_m : float
+        Declared bound on the tracking error ``e_S`` [m] (what the give-way's set assumes);
+        the measured error is monitored against it.
     push_min_interval_s : float
         Pushes are at least this far apart [s] (``T_min`` of the event generator): a change
         within it is pushed once the interval has passed, with the trajectory then in
@@ -52,18 +55,21 @@ class StandOnConfig:
     push_on_change: bool = True
     send_horizon_s: float = 30.0
     push_min_interval_s: float = 0.1
+    tracking_bound_m: float = math.inf
 
 
 @dataclass(frozen=True, slots=True)
 class StandOnState:
     """State of ``A_S``: its trajectory ``w_S``, next change index, message sequence, the
-    time of the last push [s] and whether a change still waits to be pushed."""
+    time of the last push [s], whether a change still waits to be pushed, and whether the
+    tracking error is above its declared bound."""
 
     trajectory: Any
     next_change: int = 0
     seq: int = 0
     push_t_s: float = -math.inf
     push_pending: bool = False
+    tracking_exceeded: bool = False
 
 
 #: Segments of ``w_S`` sent in one ``S_S`` (fits one datagram, docs/messages.md).
@@ -103,6 +109,13 @@ def standon_step(cfg: StandOnConfig, state: StandOnState, t: float, local: Local
     """One step of ``A_S``: apply due trajectory changes, push (rate-limited), answer."""
     traj, seq, nxt = state.trajectory, state.seq, state.next_change
     events: list[Event] = []
+    err = tracking_error_m(local, traj, t)
+    exceeded = err > cfg.tracking_bound_m
+    if exceeded and not state.tracking_exceeded:
+        # The give-way's set assumes e_S: say so when it no longer holds (the peer is not
+        # told yet: the message carries no such field, issue 12 item 2 is open).
+        events.append(Event(t, EventType.TRACKING_BOUND_EXCEEDED, {
+            "error_m": err, "bound_m": cfg.tracking_bound_m}))
     out: list = []
     changed = False
     while nxt < len(cfg.changes) and cfg.changes[nxt][0] <= t:
@@ -123,7 +136,7 @@ def standon_step(cfg: StandOnConfig, state: StandOnState, t: float, local: Local
         if isinstance(msg, Request):
             seq += 1
             out.append(_standon_data(cfg, traj, t, seq, msg.seq, changed))
-    new_state = StandOnState(traj, nxt, seq, push_t, pending)
+    new_state = StandOnState(traj, nxt, seq, push_t, pending, exceeded)
     return new_state, StepOutput(tuple(out), traj, changed, tuple(events))
 
 

@@ -1,0 +1,69 @@
+"""Fault injection in the lockstep simulator (``giveway sim --fault KIND:AGENT@T:DURATION``)."""
+
+from __future__ import annotations
+
+import pytest
+
+from offboard.cli import main
+from onboard.config.scenarios import apply_overrides, load_scenario
+from onboard.logs.flightlog import read_run
+from sim_bridge.faults import Fault, parse_fault
+from sim_bridge.lockstep import run
+
+WINDOW = (8.0, 11.0)
+
+
+def _short():
+    return apply_overrides(load_scenario("acceptance"), {"duration_s": 14.0, "control_hz": 50})
+
+
+@pytest.mark.parametrize("text, match", [
+    ("radio_blackout", "KIND:AGENT@T:DURATION"),
+    ("telepathy:give_way@1:2", "kind 'telepathy'"),
+    ("radio_blackout:pilot@1:2", "agent 'pilot'"),
+    ("radio_blackout:give_way@soon:2", "numbers"),
+    ("radio_blackout:give_way@1:0", "DURATION > 0"),
+    ("compute_delay:stand_on@-1:2", "T >= 0"),
+])
+def test_bad_faults_are_named_in_one_line(text, match):
+    with pytest.raises(ValueError, match=match) as exc:
+        parse_fault(text)
+    assert text in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_cli_rejects_a_bad_fault_without_a_traceback(tmp_path):
+    with pytest.raises(SystemExit, match="giveway sim: --fault 'radio_blackout:x@1:2'"):
+        main(["sim", "acceptance", "--out", str(tmp_path), "--fault", "radio_blackout:x@1:2"])
+
+
+def _rx_times(run_dir, agent):
+    return [r["t"] for r in read_run(run_dir).agents[agent].records("/radio")
+            if r["direction"] == "rx"]
+
+
+def test_radio_blackout_silences_the_agents_radio(tmp_path):
+    assert parse_fault("radio_blackout:stand_on@8:3") == Fault("radio_blackout", "stand_on",
+                                                                8.0, 3.0)
+    run(_short(), 1, tmp_path / "ok", vehicle_model="kinematic")
+    run(_short(), 1, tmp_path / "fault", vehicle_model="kinematic",
+        faults=[parse_fault("radio_blackout:stand_on@8:3")])
+    inside = lambda ts: [t for t in ts if WINDOW[0] <= t < WINDOW[1]]  # noqa: E731
+    for agent in ("stand_on", "give_way"):
+        assert inside(_rx_times(tmp_path / "ok", agent))
+        assert not inside(_rx_times(tmp_path / "fault", agent))
+        assert [t for t in _rx_times(tmp_path / "fault", agent) if t >= WINDOW[1]]
+
+
+def test_compute_delay_stalls_the_unit_and_it_resumes(tmp_path):
+    run(_short(), 1, tmp_path / "ok", vehicle_model="kinematic")
+    ok = [r["t"] for r in read_run(tmp_path / "ok").agents["give_way"].records("/events")]
+    assert [t for t in ok if WINDOW[0] <= t < WINDOW[1]]
+    run(_short(), 1, tmp_path, vehicle_model="kinematic",
+        faults=[parse_fault("compute_delay:give_way@8:3")])
+    gw = read_run(tmp_path).agents["give_way"]
+    events = [r["t"] for r in gw.records("/events")]
+    assert not [t for t in events if WINDOW[0] <= t < WINDOW[1]]
+    assert [t for t in events if t >= WINDOW[1]]  # requests again once it runs
+    # The vehicle flew on meanwhile (its state is logged every step).
+    states = [r["t"] for r in gw.records("/state") if WINDOW[0] <= r["t"] < WINDOW[1]]
+    assert len(states) >= 3.0 * 50 - 1

@@ -31,6 +31,7 @@ import json
 import math
 import time
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -50,6 +51,7 @@ from onboard.units.build import (
     build_units,
 )
 from onboard.units.interfaces import LocalState
+from sim_bridge.faults import Fault, any_active, parse_fault
 
 AGENTS = ("stand_on", "give_way")
 BASELINES = ("event", "periodic", "ideal")
@@ -268,7 +270,8 @@ class _Channel:
 
 
 def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path | None = None,
-        *, vehicle_model: str = "quadrotor", baseline: str = "event") -> dict:
+        *, vehicle_model: str = "quadrotor", baseline: str = "event",
+        faults: Sequence[Fault] = ()) -> dict:
     """Simulate one scenario; returns the summary (and writes the run folder if asked).
 
     Parameters
@@ -282,6 +285,8 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
     vehicle_model : {"quadrotor", "kinematic"}
     baseline : {"event", "periodic", "ideal"}
         The give-way's communication policy.
+    faults : sequence of sim_bridge.faults.Fault
+        Injected faults (``--fault``): radio blackouts and compute stalls.
 
     Returns
     -------
@@ -377,6 +382,7 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
     seps = np.empty(n_steps + 1)
     track_err = 0.0
     events = Counter()
+    unverified = 0
     truth: dict[str, _Truth] = {}
     form = scen.formation
     phase_diffs, z_diffs, level = [], [], []
@@ -384,6 +390,9 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
     def transmit(t: float, src: str, datagrams: list[bytes]) -> None:
         d = float(np.linalg.norm(truth["stand_on"].p - truth["give_way"].p))
         vr = float(np.linalg.norm(truth["stand_on"].v - truth["give_way"].v))
+        if any_active(faults, "radio_blackout", src, t) or any_active(
+                faults, "radio_blackout", peer[src], t):
+            return
         for data in datagrams:
             chan.send(t, peer[src], data, d, vr)
 
@@ -392,12 +401,16 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         for a in AGENTS:
             truth[a] = vehicles[a].sense(t, trajs[a])
         for ta, dst, data in chan.arrivals(t):
+            if any_active(faults, "radio_blackout", dst, t):
+                continue  # a dead radio also loses what was in flight to it
             got, acks = radios[dst].receive(ta, data)
             inbox[dst].extend(got)
             transmit(t, dst, acks)
         for a in AGENTS:
             transmit(t, a, radios[a].due(t))
         for a in AGENTS:
+            if any_active(faults, "compute_delay", a, t):
+                continue  # stalled: the inbox waits, the vehicle flies its trajectory on
             o = peer[a]
             local = LocalState(truth[a].p_est, truth[a].v_est, peer_p_m=truth[o].p,
                                peer_v_mps=truth[o].v, peer_trajectory=trajs[o])
@@ -420,6 +433,9 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
                 transmit(t, a, radios[a].send(t, msg, reliable=reliable))
             for ev in out.events:
                 events[str(ev.type)] += 1
+                # Times the give-way flew on without a verified contingency (issue 12).
+                unverified += (str(ev.type) == "no_verified_contingency" or (
+                    str(ev.type) == "reactive_change" and not ev.details.get("verified", True)))
                 if a in loggers:
                     loggers[a].event(t, str(ev.type), **_jsonable(ev.details))
             if out.trajectory_changed or k == 0:
@@ -455,6 +471,7 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         "messages": {d: dict(sorted(c.items())) for d, c in msg_count.items()},
         "messages_total": int(sum(msg_count["tx"].values())),
         "events": dict(sorted(events.items())),
+        "unverified_contingencies": unverified,
         "max_tracking_error_m": track_err,
         "baseline": baseline, "vehicle_model": vehicle_model, "steps": n_steps + 1,
     }
@@ -542,6 +559,9 @@ def add_cli(sub: Any) -> None:
                    help="run a baseline give-way instead of the event-based one")
     p.add_argument("--vehicle-model", choices=VEHICLE_MODELS, default="quadrotor")
     add_force_argument(p)
+    p.add_argument("--fault", action="append", default=[], metavar="KIND:AGENT@T:DURATION",
+                   help="inject a fault (repeatable): radio_blackout or compute_delay, "
+                        "on stand_on or give_way, from T for DURATION [s]")
     p.set_defaults(func=_cli_run)
 
 
@@ -554,13 +574,14 @@ def _cli_run(args: argparse.Namespace) -> int:
     try:
         if args.seed is not None and not 0 <= args.seed < 2**63:
             raise ValueError(f"--seed must be in [0, 2^63), got {args.seed}")
+        faults = [parse_fault(f) for f in args.fault]
         out = claim_run_dir(args.out, args.force)
         scen = load_scenario(args.scenario)
     except (FileNotFoundError, ValueError) as exc:
         print(f"giveway sim: {exc}", file=sys.stderr)
         return 2
     s = run(scen, args.seed, out, vehicle_model=args.vehicle_model,
-            baseline=args.baseline or "event")
+            baseline=args.baseline or "event", faults=faults)
     keys = ("scenario", "seed", "baseline", "min_separation_m", "max_separation_m",
             "violations_min", "violations_max", "messages_total", "events", "wall_s")
     print(json.dumps({k: s[k] for k in keys}, indent=1))

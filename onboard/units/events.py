@@ -62,6 +62,13 @@ class EventType(enum.StrEnum):
     #: A change of the stand-on's desired trajectory it could not join within its limits:
     #: it keeps its current trajectory (scenario loading refuses such a change up front).
     DESIRED_CHANGE_REFUSED = "desired_change_refused"
+    #: ``t_k`` came and no verified contingency was in force (issue 12): the separation
+    #: guarantee does not hold from here and the aircraft says so (counted in summary.json
+    #: as ``unverified_contingencies`` with reactive changes onto unverified escapes).
+    NO_VERIFIED_CONTINGENCY = "no_verified_contingency"
+    #: The agent's measured tracking error exceeds its declared bound (issue 12): the
+    #: give-way's margins use the observed error from then on.
+    TRACKING_BOUND_EXCEEDED = "tracking_bound_exceeded"
 
 
 @dataclass(frozen=True, slots=True)
@@ -230,6 +237,9 @@ class Schedule:
         True if ``contingency`` passed :func:`check_plan` over ``verify_horizon_s``.
     margin_bound_s : float
         :func:`margin_time_bound` at the time of scheduling (for the MIET report).
+    kept : bool
+        True if new data verified no contingency and the previous schedule's verified one
+        (and its ``t_k``) stays in force: the set it was checked against is still sound.
     """
 
     t_event_s: float
@@ -238,6 +248,7 @@ class Schedule:
     contingency: Any
     verified: bool
     margin_bound_s: float
+    kept: bool = False
 
 
 ContingencyPlanner = Callable[[float, Any], Any]

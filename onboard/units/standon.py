@@ -7,6 +7,7 @@ from a scenario.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -15,7 +16,7 @@ import numpy as np
 
 from onboard.link.messages import Request, StandOnData
 from onboard.units.events import Event, EventType
-from onboard.units.interfaces import LocalState, StepOutput
+from onboard.units.interfaces import LocalState, StepOutput, tracking_error_m
 
 # ------------------------------------------------------------------------------ stand-on
 
@@ -38,6 +39,13 @@ class StandOnConfig:
         Push ``S_S`` unasked when the trajectory changes (helps; never relied upon).
     send_horizon_s : float
         Segments of ``w_S`` starting within this horizon are sent [s].
+    tracking_bound_m : float
+        Declared bound on the tracking error ``e_S`` [m] (what the give-way's set assumes);
+        the measured error is monitored against it.
+    push_min_interval_s : float
+        Pushes are at least this far apart [s] (``T_min`` of the event generator): a change
+        within it is pushed once the interval has passed, with the trajectory then in
+        force, so that the give-way's event rate never depends on the stand-on's changes.
     """
 
     agent_id: int
@@ -47,15 +55,22 @@ class StandOnConfig:
     planner: Any = None
     push_on_change: bool = True
     send_horizon_s: float = 30.0
+    push_min_interval_s: float = 0.1
+    tracking_bound_m: float = math.inf
 
 
 @dataclass(frozen=True, slots=True)
 class StandOnState:
-    """State of ``A_S``: its trajectory ``w_S``, next change index, message sequence."""
+    """State of ``A_S``: its trajectory ``w_S``, next change index, message sequence, the
+    time of the last push [s], whether a change still waits to be pushed, and whether the
+    tracking error is above its declared bound."""
 
     trajectory: Any
     next_change: int = 0
     seq: int = 0
+    push_t_s: float = -math.inf
+    push_pending: bool = False
+    tracking_exceeded: bool = False
 
 
 #: Segments of ``w_S`` sent in one ``S_S`` (fits one datagram, docs/messages.md).
@@ -92,9 +107,16 @@ def _standon_data(cfg: StandOnConfig, traj: Any, t: float, seq: int, reply_to: i
 
 def standon_step(cfg: StandOnConfig, state: StandOnState, t: float, local: LocalState,
                  inbox: Sequence[Any]) -> tuple[StandOnState, StepOutput]:
-    """One step of ``A_S``: apply due trajectory changes, answer requests."""
+    """One step of ``A_S``: apply due trajectory changes, push (rate-limited), answer."""
     traj, seq, nxt = state.trajectory, state.seq, state.next_change
     events: list[Event] = []
+    err = tracking_error_m(local, traj, t)
+    exceeded = err > cfg.tracking_bound_m
+    if exceeded and not state.tracking_exceeded:
+        # The give-way's set assumes e_S: say so when it no longer holds (the peer is not
+        # told yet: the message carries no such field, issue 12 item 2 is open).
+        events.append(Event(t, EventType.TRACKING_BOUND_EXCEEDED, {
+            "error_m": err, "bound_m": cfg.tracking_bound_m}))
     out: list = []
     changed = False
     while nxt < len(cfg.changes) and cfg.changes[nxt][0] <= t:
@@ -107,15 +129,18 @@ def standon_step(cfg: StandOnConfig, state: StandOnState, t: float, local: Local
             events.append(Event(t, EventType.DESIRED_CHANGE_REFUSED,
                                 {"t_change_s": t_c, "reason": "no join within the limits"}))
         nxt += 1
-    if changed and cfg.push_on_change:
+    pending = state.push_pending or (changed and cfg.push_on_change)
+    push_t = state.push_t_s
+    if pending and t - push_t >= cfg.push_min_interval_s - 1e-9:
         seq += 1
         out.append(_standon_data(cfg, traj, t, seq, 0, True))
+        pending, push_t = False, t
     for item in inbox:
         msg = item.msg
         if isinstance(msg, Request):
             seq += 1
             out.append(_standon_data(cfg, traj, t, seq, msg.seq, changed))
-    new_state = StandOnState(traj, nxt, seq)
+    new_state = StandOnState(traj, nxt, seq, push_t, pending, exceeded)
     return new_state, StepOutput(tuple(out), traj, changed, tuple(events))
 
 

@@ -177,14 +177,21 @@ def _ray(config: CampaignConfig, specs: list[RunSpec], jobs: int, runner: str
     except ImportError:
         raise ValueError("engine 'ray' needs the optional dependency: pip install "
                          "'giveway[ray]'") from None
-    if not ray.is_initialized():
+    started_here = not ray.is_initialized()
+    if started_here:
         ray.init(num_cpus=jobs if "RAY_ADDRESS" not in os.environ else None,
                  include_dashboard=False, log_to_driver=False)
-    remote = ray.remote(_execute_packed)
-    pending = [remote.remote((config, s, runner)) for s in specs]
-    while pending:
-        done, pending = ray.wait(pending, num_returns=1)
-        yield ray.get(done[0])
+    try:
+        remote = ray.remote(_execute_packed)
+        pending = [remote.remote((config, s, runner)) for s in specs]
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            yield ray.get(done[0])
+    finally:
+        # A Ray this campaign started is its own to stop: a caller's later fork would
+        # otherwise inherit Ray's threads (and maybe a held lock) with the process.
+        if started_here:
+            ray.shutdown()
 
 
 # --------------------------------------------------------------------------- campaign

@@ -45,17 +45,8 @@ PREFLIGHT_S = 15.0  # process start ~8 s on a loaded CI machine + arm + OFFBOARD
 RELAY_MISSION_S = 16.0
 
 
-def _free_base(n: int = 5) -> int:
-    """A base port with ``n`` consecutive free UDP ports (the bench checks them again)."""
-    for base in range(21000, 60000, 37):
-        try:
-            bench.check_ports_free(bench.BenchPorts(
-                mavlink=(base, base + 1), emulator_in=(base + 2, base + 3),
-                radio=(base + 4, base + 5), truth=base + 6))
-            return base
-        except bench.PortTaken:
-            continue
-    raise RuntimeError("no free ports")
+def _free_base() -> int:
+    return bench.free_port_base(21000, 37)
 
 
 def _run(tmp_path, scenario="relay", duration_s=MISSION_S, **kw):

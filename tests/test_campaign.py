@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -137,9 +139,27 @@ def test_cli_runs_and_aggregates(short_relay: str, tmp_path: Path, capsys) -> No
     assert (tmp_path / "min_separation_hist.png").exists()
 
 
-def test_ray_engine_gives_the_same_results(short_relay: str, tmp_path: Path) -> None:
+def test_ray_engine_gives_the_same_results(tmp_path: Path) -> None:
+    """``giveway campaign --engine ray`` on a local Ray cluster gives the local engine's
+    records, through the command line a user runs.
+
+    Each engine runs in its own process: Ray leaves threads in the process that started it,
+    and a later ``fork`` of that process (the campaign's and the tests' worker pools) can
+    inherit one of their locks held and hang.
+    """
     import ray  # noqa: F401 (in the test extra: a missing install fails, it is not skipped)
-    cfg = CampaignConfig(short_relay, 11, _fast_ranges(), **FAST)
-    local = run_campaign(cfg, 2, tmp_path / "l", progress=False)
-    ray_ = run_campaign(cfg, 2, tmp_path / "r", engine="ray", jobs=2, progress=False)
-    assert _strip_wall(local) == _strip_wall(ray_)
+
+    def campaign_cli(engine: str, out: Path) -> list[dict]:
+        res = subprocess.run(
+            [sys.executable, "-m", "offboard.cli", "campaign", "relay", "--runs", "2",
+             "--jobs", "2", "--engine", engine, "--seed", "11", "--out", str(out),
+             "--set", "duration_s=10", "--vehicle-model", "kinematic", "--no-progress",
+             "--no-plots"], capture_output=True, text=True, timeout=600)
+        assert res.returncode == 0, res.stdout + res.stderr
+        return read_results(out)
+
+    local = campaign_cli("local", tmp_path / "l")
+    ray_ = campaign_cli("ray", tmp_path / "r")
+    assert [r["error"] for r in local] == [None, None]
+    assert _strip_wall(sorted(local, key=lambda r: r["index"])) == _strip_wall(
+        sorted(ray_, key=lambda r: r["index"]))

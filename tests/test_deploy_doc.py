@@ -78,13 +78,7 @@ SUBSTITUTIONS = (
 
 
 def _free_base() -> int:
-    for base in range(31000, 60000, 37):
-        try:
-            bench.check_ports_free(bench.BenchPorts.from_bases(base, base + 2))
-            return base
-        except bench.PortTaken:
-            continue
-    raise RuntimeError("no free ports")
+    return bench.free_port_base(31000, 37)
 
 
 def localise(cmd: str, root: Path, base: int = 0) -> tuple[str, set[int]]:

@@ -32,13 +32,7 @@ MAV_CMD_COMPONENT_ARM_DISARM, MAV_CMD_DO_SET_MODE, FORCE = 400, 176, 21196
 
 
 def _free_base() -> int:
-    for base in range(31000, 60000, 41):
-        try:
-            bench.check_ports_free(bench.BenchPorts.from_bases(base, base + 2))
-            return base
-        except bench.PortTaken:
-            continue
-    raise RuntimeError("no free ports")
+    return bench.free_port_base(31000, 41)
 
 
 def _ready_port(log: Path, timeout_s: float) -> int | None:

@@ -74,7 +74,9 @@ def _one(job: tuple[int, str]) -> tuple[int, str, dict]:
 def test_overtake_keeps_s_min_on_every_seed():
     jobs = [(s, "kinematic") for s in KINEMATIC_SEEDS] + [(s, "quadrotor")
                                                           for s in QUADROTOR_SEEDS]
-    with multiprocessing.get_context("fork").Pool(2) as pool:
+    # forkserver, not fork: a parent that has started threads (Ray, earlier in the suite) can
+    # leave a forked child deadlocked on a lock one of them held.
+    with multiprocessing.get_context("forkserver").Pool(2) as pool:
         results = pool.map(_one, jobs, chunksize=1)
     s_min = load_scenario(SCENARIO).separation.s_min_m
     bad = [(seed, m, s["min_separation_m"]) for seed, m, s in results

@@ -96,7 +96,9 @@ def test_s_min_kept_in_every_random_run():
     jobs = campaign(N_RUNS, 20261213)
     # Two worker processes (the CI machine has two cores); each run is seeded on its own,
     # so the outcome does not depend on the split.
-    ctx = multiprocessing.get_context("fork")
+    # forkserver, not fork: a parent that has started threads (Ray, earlier in the suite) can
+    # leave a forked child deadlocked on a lock one of them held.
+    ctx = multiprocessing.get_context("forkserver")
     with ctx.Pool(2) as pool:
         results = pool.map(_one, jobs, chunksize=4)
     bad = [r for r in results if r[2] != 0]

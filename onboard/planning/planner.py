@@ -104,12 +104,16 @@ class Candidate:
         Verify against the reactive speed cap.
     t_rejoin : float or None
         Time [s] from which the trajectory equals the desired one (KeepSeparation).
+    t_enter : float or None
+        Time [s] from which the band's upper edge holds (KeepSeparation from outside the
+        band, ``enter_by_s > 0``); ``None``: from ``t0``.
     """
 
     trajectory: Trajectory | CylindricalTrajectory
     planned_until: float
     reactive: bool = False
     t_rejoin: float | None = None
+    t_enter: float | None = None
 
 
 class PlanningTask(Protocol):
@@ -403,6 +407,14 @@ class KeepSeparation(_Task):
     edges) and rejoin ``desired`` with its full derivatives at ``t_rejoin``; the stretch
     pushes the rejoin time later. The band is verified with
     :func:`~onboard.trajectories.trajectory.distance_extrema_bounds` (rigorous bounds, ``tol_m``).
+
+    A return from outside the band (after an escape) sets ``enter_by_s > 0``: the candidate
+    flies one segment from the start to the band projection at an entry time ``t_enter``
+    (first guess from the excess distance, scaled by the stretch, at most ``t0 +
+    enter_by_s``: the deadline), then shadows and rejoins as above; ``s_lo_m`` holds
+    throughout, ``s_hi_m`` from ``t_enter`` on. With ``enter_by_s = 0`` the band holds from
+    ``t0`` (a start outside it can never pass). ``reactive`` verifies the planned part
+    against the reactive speed cap (a start at an escape's speed is above the nominal one).
     """
 
     start: FloatArray
@@ -415,6 +427,8 @@ class KeepSeparation(_Task):
     via_step_s: float = 1.0
     band_margin: float = 0.3
     tol_m: float = 1e-3
+    enter_by_s: float = 0.0
+    reactive: bool = False
 
     def __post_init__(self) -> None:
         _init(self)
@@ -431,6 +445,9 @@ class KeepSeparation(_Task):
         _check_time("tol_m", self.tol_m, positive=True)
         if not 0.0 <= self.band_margin < 0.5:
             raise ValueError(f"band_margin must be in [0, 0.5), got {self.band_margin}")
+        if not (math.isfinite(self.enter_by_s) and 0.0 <= self.enter_by_s <= self.horizon_s):
+            raise ValueError(f"enter_by_s must be in [0, horizon_s={self.horizon_s}], "
+                             f"got {self.enter_by_s}")
 
     def _tail(self, t: float) -> tuple[BezierCurve, ...]:
         d = self.desired
@@ -448,11 +465,15 @@ class KeepSeparation(_Task):
         return Candidate(traj, self.t0, False, self.t0)
 
     def constraint(self, cand: Candidate) -> str | None:
-        r = distance_extrema_bounds(cand.trajectory, self.other, self.t0,
-                                    self.t0 + self.horizon_s, self.tol_m)
+        t_end = self.t0 + self.horizon_s
+        r = distance_extrema_bounds(cand.trajectory, self.other, self.t0, t_end, self.tol_m)
         if r.d_min_lower_m < self.s_lo_m:
             return (f"separation {r.d_min_m:.3f} m at t={r.t_min:.3f} s below "
                     f"s_lo_m={self.s_lo_m}")
+        if cand.t_enter is not None and cand.t_enter > self.t0:
+            # Outside the band at t0: its upper edge binds from the entry time on only.
+            r = distance_extrema_bounds(cand.trajectory, self.other, cand.t_enter, t_end,
+                                        self.tol_m)
         if r.d_max_upper_m > self.s_hi_m:
             return (f"separation {r.d_max_m:.3f} m at t={r.t_max:.3f} s above "
                     f"s_hi_m={self.s_hi_m}")
@@ -471,25 +492,62 @@ class KeepSeparation(_Task):
                         away / np.maximum(np.linalg.norm(away, axis=1), 1e-9)[:, None])
         return o + target[:, None] * unit
 
+    def families(self) -> int:
+        # A return from an escape may brake first (family 1): one segment from the escape's
+        # speed back into the band loops out ~4/9 v0 T first, beyond the speed cap.
+        moving = float(np.linalg.norm(self.start[1])) > 1e-3
+        return 2 if self.enter_by_s > 0.0 and moving else 1
+
+    def _entry_s(self, start: FloatArray, t_start: float, stretch: float, cap: float) -> float:
+        """Time from ``t_start`` (at ``start``) to the band projection [s], 0 without
+        ``enter_by_s``; raises :class:`Infeasible` past the deadline ``t0 + enter_by_s``."""
+        if self.enter_by_s <= 0.0:
+            return 0.0
+        gap = float(np.linalg.norm(self._shadow(np.array([t_start]))[0] - start[0]))
+        # A rest-to-rest move's duration relative to the band: a first guess only (the
+        # search shrinks it while candidates pass).
+        entry = max(0.5, PEAK_SPEED_RATIO * gap / cap) * stretch
+        if t_start + entry > self.t0 + self.enter_by_s:
+            raise Infeasible(f"no entry into the band by enter_by_s={self.enter_by_s}")
+        return entry
+
     def candidate(self, stretch: float, limits: Limits, family: int = 0) -> Candidate:
-        cap = limits.speed_cap_mps(False)
+        cap = limits.speed_cap_mps(self.reactive)
+        segs, t_s, prev = [], self.t0, self.start
+        if family == 1:
+            # Match the band projection's velocity first (an escape's speed away from the
+            # band is shed, its speed along the band kept): the entry is then a move
+            # relative to a point that moves with the band, not a chase from rest.
+            dt = 0.05
+            q = self._shadow(np.array([self.t0, self.t0 + dt]))
+            v1 = (q[1] - q[0]) / dt
+            dv = float(np.linalg.norm(v1 - self.start[1]))
+            t_s = self.t0 + max(MIN_SEGMENT_S, PEAK_SPEED_RATIO * dv / _a_ref(limits)) * stretch
+            prev = _rest(self.start[0] + 0.5 * (self.start[1] + v1) * (t_s - self.t0), v1)
+            segs = [_segment(self.start, prev, self.t0, t_s)]
+        entry = self._entry_s(prev, t_s, stretch, cap)
         gap = float(np.linalg.norm(self.desired.eval(self.t0) - self.start[0]))
         span = max(0.5, gap / cap) * stretch
-        if span > self.horizon_s + self.via_step_s:
+        t_e = t_s + entry
+        t_r = t_e + span
+        if t_r - self.t0 > self.horizon_s + self.via_step_s:
             raise Infeasible(f"no rejoin with desired within horizon_s={self.horizon_s}")
-        t_r = self.t0 + span
         n_via = max(0, math.ceil(span / self.via_step_s) - 1)
-        tau = self.t0 + span * np.arange(1, n_via + 1) / (n_via + 1)
+        tau = t_e + span * np.arange(1, n_via + 1) / (n_via + 1)
+        if entry > 0.0:
+            tau = np.concatenate([[t_e], tau])  # the entry point heads the via points
+            n_via += 1
         h = 0.05 * min(self.via_step_s, span)  # central-difference step for via velocities
         q = self._shadow(np.concatenate([tau, tau - h, tau + h])).reshape(3, n_via, 3)
         ends = [_rest(q[0, i], (q[2, i] - q[1, i]) / (2 * h)) for i in range(n_via)]
         ends.append(self.desired.flat_outputs(t_r))
-        segs, t, prev = [], self.t0, self.start
+        t = t_s
         for i, end in enumerate(ends):
             t_next = tau[i] if i < n_via else t_r
             segs.append(_segment(prev, end, t, t_next))
             prev, t = end, t_next
-        return Candidate(Trajectory(segs + list(self._tail(t_r))), t_r, False, t_r)
+        return Candidate(Trajectory(segs + list(self._tail(t_r))), t_r, self.reactive, t_r,
+                         t_e if self.enter_by_s > 0.0 else None)
 
 
 @dataclass(frozen=True, slots=True)

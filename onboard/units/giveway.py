@@ -201,6 +201,33 @@ def _band_ok(cfg: GiveWayConfig, traj: Any, other: Any, t0: float, t1: float) ->
     return d_min >= cfg.events.s_min_m + 0.5 * e and d_max <= cfg.events.s_max_m - 0.5 * e
 
 
+#: Deadline of an entry into the band [s after the data]: an escape at ~3 m/s first matches
+#: the band's velocity (~0.5-1.5 s), then closes an excess of several metres relative to it
+#: (relay, seed 1: entry 6.2 s after the data at 32.77 s; 6 s found none). Later entries
+#: are not worth the longer time outside the band.
+RETURN_ENTER_BY_S = 8.0
+
+
+def _band_plan(cfg: GiveWayConfig, t: float, traj: Any, mode: str, w_s: Any, lo: float,
+               hi: float, h: float) -> Any:
+    """A plan that keeps the band ``[lo, hi]`` from ``w_s`` and rejoins ``w_G,d``, or ``None``.
+
+    From an escape, or faster than the nominal cap (on the way back from one), the plan is
+    verified against the reactive speed cap. If none keeps the band from ``t`` on (the
+    give-way is outside it, or too far from the band projection to reach its next via point
+    within a via step), a plan that enters the band by ``RETURN_ENTER_BY_S`` is sought
+    (``s_lo`` held throughout, ``s_hi`` from the entry on): without it the give-way flew
+    on, out of the band, until w_G,d itself was clear (relay: 2337 steps beyond s_max).
+    """
+    fast = float(np.linalg.norm(traj.eval(t, 1))) > cfg.planner.limits.speed_cap_mps(False)
+    cand = cfg.planner.keep_separation(t, traj, cfg.desired, w_s, lo, hi, h,
+                                       reactive=mode == "reactive" or fast)
+    if cand is None:
+        cand = cfg.planner.keep_separation(t, traj, cfg.desired, w_s, lo, hi, h,
+                                           enter_by_s=RETURN_ENTER_BY_S, reactive=True)
+    return cand
+
+
 def _accept_sample(cfg: GiveWayConfig, current: StandOnSample, requests: tuple,
                    msg: StandOnData, t_rx: float) -> StandOnSample | None:
     req = dict(requests)
@@ -314,8 +341,8 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
         returned = False
         if mode != "desired" and _band_ok(cfg, cfg.desired, w_s, t, t + h):
             # Back to w_G,d: within the band by a proactive rejoin; from outside it (after
-            # an escape) by a plain join, s_max being restored on the way.
-            cand = cfg.planner.keep_separation(t, traj, cfg.desired, w_s, lo, hi, h)
+            # an escape) by a return into the band, else a plain join.
+            cand = _band_plan(cfg, t, traj, mode, w_s, lo, hi, h)
             if cand is None:
                 cand = cfg.planner.rejoin(t, traj, cfg.desired, reactive=True)
             adopted = _adopt(cfg, sample, requests, answer_s, t, cand)
@@ -326,7 +353,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
         # the escape serves s_min only and would otherwise run on, away from the band.
         if not returned and (mode == "reactive" or not _band_ok(cfg, traj, w_s, t, t + h)):
             cause = "end_escape" if mode == "reactive" else "conflict_with_w_S"
-            cand = cfg.planner.keep_separation(t, traj, cfg.desired, w_s, lo, hi, h)
+            cand = _band_plan(cfg, t, traj, mode, w_s, lo, hi, h)
             adopted = _adopt(cfg, sample, requests, answer_s, t, cand)
             if adopted is not None:
                 traj, mode, sched = cand, "proactive", adopted

@@ -101,13 +101,18 @@ class PlanningT:
         return res.trajectory if res.feasible else None
 
     def keep_separation(self, t0: float, traj: Any, desired: Any, other: Any, s_lo_m: float,
-                        s_hi_m: float, horizon_s: float) -> Any:
+                        s_hi_m: float, horizon_s: float, *, enter_by_s: float = 0.0,
+                        reactive: bool = False) -> Any:
+        """A plan that keeps ``[s_lo_m, s_hi_m]`` from ``other`` (``KeepSeparation``) and
+        rejoins ``desired``, else follows its band projection; ``None`` if neither verifies.
+        ``enter_by_s`` and ``reactive`` as in ``KeepSeparation`` (a return from an escape)."""
         from onboard.planning.planner import KeepSeparation, plan
 
         if not s_lo_m < s_hi_m:
             return None
+        enter_by_s = min(enter_by_s, horizon_s)
         task = KeepSeparation(traj.flat_outputs(t0), t0, desired, other, s_lo_m, s_hi_m,
-                              horizon_s)
+                              horizon_s, enter_by_s=enter_by_s, reactive=reactive)
         res = plan(task, self.limits)
         if res.feasible:
             return traj.splice(res.trajectory)
@@ -119,7 +124,8 @@ class PlanningT:
         if shadow is None:
             return None
         res = plan(KeepSeparation(traj.flat_outputs(t0), t0, shadow, other, s_lo_m, s_hi_m,
-                                  horizon_s), self.limits)
+                                  horizon_s, enter_by_s=enter_by_s, reactive=reactive),
+                   self.limits)
         return traj.splice(res.trajectory) if res.feasible else None
 
     def band_shadow(self, t0: float, desired: Any, other: Any, s_lo_m: float, s_hi_m: float,

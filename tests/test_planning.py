@@ -330,6 +330,49 @@ def test_keep_separation_far_off_desired_is_reported_not_raised():
     assert "no rejoin with desired within horizon_s" in r.reason
 
 
+def _escape_outside_the_band(enter_by_s):
+    """A give-way 9 m from the other (band [2, 5] m), still flying away at an escape's speed
+    (above the nominal cap): the state an escape leaves behind (relay, seed 1)."""
+    desired = _line([0.0, 0.0, 2.0], [1.0, 0.0, 0.0], 0.0, 30.0)
+    other = _line([0.0, -3.0, 2.0], [1.0, 0.0, 0.0], 0.0, 30.0)
+    start = state([0.0, 6.0, 2.0], [1.0, 3.0, 0.0])
+    task = KeepSeparation(start, 0.0, desired, other, 2.0, 5.0, horizon_s=25.0,
+                          enter_by_s=enter_by_s, reactive=True)
+    return task, plan(task, LIMITS), other
+
+
+def test_keep_separation_returns_into_the_band_by_its_deadline():
+    task, r, other = _escape_outside_the_band(10.0)
+    assert r.feasible, r.reason
+    assert_c4_start(r, task.start, 0.0)
+    traj = r.trajectory
+    t = np.arange(0.0, 25.0, SAMPLE_DT)
+    s = np.linalg.norm(traj.eval(t) - other.eval(t), axis=1)
+    assert s.min() >= 2.0  # s_lo holds throughout, also on the way in
+    outside = t[s > 5.0]
+    assert outside.size and outside.max() <= 10.0  # in the band by the deadline, and stays
+    assert traj.is_c4(C4_TOL)
+    assert_within_limits(traj, 0.0, r.t_rejoin, reactive=True)
+    np.testing.assert_allclose(traj.eval(t[t >= r.t_rejoin]),
+                               task.desired.eval(t[t >= r.t_rejoin]), atol=1e-9)
+
+
+def test_keep_separation_from_outside_the_band_needs_an_entry_deadline():
+    # Without enter_by_s the band binds from t0, where the start is outside it: no candidate
+    # can pass (the give-way drifted back for ~16 s in relay); a deadline too short for the
+    # way in is reported, not raised.
+    assert not _escape_outside_the_band(0.0)[1].feasible
+    r = _escape_outside_the_band(1.0)[1]
+    assert not r.feasible and "no entry into the band by enter_by_s=1.0" in r.reason
+
+
+def test_keep_separation_rejects_an_entry_deadline_beyond_the_horizon():
+    desired = _line([0.0, 0.0, 2.0], [1.0, 0.0, 0.0], 0.0, 20.0)
+    with pytest.raises(ValueError, match="enter_by_s must be in"):
+        KeepSeparation(desired.flat_outputs(0.0), 0.0, desired, desired, 2.0, 5.0, 10.0,
+                       enter_by_s=11.0)
+
+
 def test_evade_moves_away_within_the_reactive_cap():
     start = state([0.0, 0.0, 2.0], [1.0, 0.0, 0.0])
     center = np.array([1.0, 0.5, 2.0])

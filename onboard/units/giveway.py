@@ -201,10 +201,10 @@ def _band_ok(cfg: GiveWayConfig, traj: Any, other: Any, t0: float, t1: float) ->
     return d_min >= cfg.events.s_min_m + 0.5 * e and d_max <= cfg.events.s_max_m - 0.5 * e
 
 
-#: Deadline of an entry into the band [s after the data]: an escape at ~3 m/s first matches
-#: the band's velocity (~0.5-1.5 s), then closes an excess of several metres relative to it
-#: (relay, seed 1: entry 6.2 s after the data at 32.77 s; 6 s found none). Later entries
-#: are not worth the longer time outside the band.
+#: Deadline of a return into the band [s after the data that ends an escape]: the escape
+#: first matches the band's velocity (~0.5-1.5 s), then closes an excess of several metres
+#: relative to it (relay, seed 1: in the band 6.2 s after the data at 32.77 s; a 6-s
+#: deadline found no plan). Later entries are not worth the longer time outside the band.
 RETURN_ENTER_BY_S = 8.0
 
 
@@ -213,16 +213,19 @@ def _band_plan(cfg: GiveWayConfig, t: float, traj: Any, mode: str, w_s: Any, lo:
     """A plan that keeps the band ``[lo, hi]`` from ``w_s`` and rejoins ``w_G,d``, or ``None``.
 
     From an escape, or faster than the nominal cap (on the way back from one), the plan is
-    verified against the reactive speed cap. If none keeps the band from ``t`` on (the
-    give-way is outside it, or too far from the band projection to reach its next via point
-    within a via step), a plan that enters the band by ``RETURN_ENTER_BY_S`` is sought
-    (``s_lo`` held throughout, ``s_hi`` from the entry on): without it the give-way flew
-    on, out of the band, until w_G,d itself was clear (relay: 2337 steps beyond s_max).
+    verified against the reactive speed cap. If an escape is in flight and no plan keeps
+    the band from ``t`` on (it is outside the band, or too far from the band projection to
+    reach a via point within a via step), a return that enters the band by
+    ``RETURN_ENTER_BY_S`` is sought (``s_lo`` held throughout, ``s_hi`` from the entry on):
+    without it the escape was followed by a drift back (relay: 2337 steps beyond s_max).
+    Only after an escape: in every mode, the entry form made study_infeasible worse (9528
+    steps beyond s_max instead of 7042: the earlier return on the join met the stand-on's
+    stop, further escapes followed, the last cruising away to 36 m).
     """
     fast = float(np.linalg.norm(traj.eval(t, 1))) > cfg.planner.limits.speed_cap_mps(False)
     cand = cfg.planner.keep_separation(t, traj, cfg.desired, w_s, lo, hi, h,
                                        reactive=mode == "reactive" or fast)
-    if cand is None:
+    if cand is None and mode == "reactive":
         cand = cfg.planner.keep_separation(t, traj, cfg.desired, w_s, lo, hi, h,
                                            enter_by_s=RETURN_ENTER_BY_S, reactive=True)
     return cand

@@ -11,12 +11,12 @@ record's); speed, thrust tilt and thrust per mass must stay within the scenario'
 from __future__ import annotations
 
 import math
-import multiprocessing
 from math import comb
 from pathlib import Path
 
 import numpy as np
 import pytest
+from _pools import worker_pool
 
 from onboard.config.scenarios import load_scenario
 from onboard.logs.flightlog import read_run
@@ -74,10 +74,8 @@ def _one(job: tuple[int, str]) -> tuple[int, str, dict]:
 def test_overtake_keeps_s_min_on_every_seed():
     jobs = [(s, "kinematic") for s in KINEMATIC_SEEDS] + [(s, "quadrotor")
                                                           for s in QUADROTOR_SEEDS]
-    # forkserver, not fork: a parent that has started threads (Ray, earlier in the suite) can
-    # leave a forked child deadlocked on a lock one of them held.
-    with multiprocessing.get_context("forkserver").Pool(2) as pool:
-        results = pool.map(_one, jobs, chunksize=1)
+    with worker_pool() as pool:
+        results = list(pool.map(_one, jobs, chunksize=1))
     s_min = load_scenario(SCENARIO).separation.s_min_m
     bad = [(seed, m, s["min_separation_m"]) for seed, m, s in results
            if s["violations_min"] or s["min_separation_m"] < s_min]

@@ -10,11 +10,11 @@ runs fit CI. The full-physics model is exercised by tests/test_lockstep.py.
 
 from __future__ import annotations
 
-import multiprocessing
 import os
 
 import numpy as np
 import pytest
+from _pools import worker_pool
 
 from onboard.config.scenarios import apply_overrides, load_scenario
 from sim_bridge.lockstep import run
@@ -96,11 +96,8 @@ def test_s_min_kept_in_every_random_run():
     jobs = campaign(N_RUNS, 20261213)
     # Two worker processes (the CI machine has two cores); each run is seeded on its own,
     # so the outcome does not depend on the split.
-    # forkserver, not fork: a parent that has started threads (Ray, earlier in the suite) can
-    # leave a forked child deadlocked on a lock one of them held.
-    ctx = multiprocessing.get_context("forkserver")
-    with ctx.Pool(2) as pool:
-        results = pool.map(_one, jobs, chunksize=4)
+    with worker_pool() as pool:
+        results = list(pool.map(_one, jobs, chunksize=4))
     bad = [r for r in results if r[2] != 0]
     assert not bad, bad
     # Never without a verified contingency in force (issue 12): s_min held by construction,

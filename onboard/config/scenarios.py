@@ -47,6 +47,12 @@ class ScenarioError(ValueError):
     def __init__(self, field: str, message: str) -> None:
         super().__init__(f"{field}: {message}")
         self.field = field
+        self.message = message
+
+    def __reduce__(self):
+        # Picklable, so a worker process's refusal reaches the campaign as this error (the
+        # default reduce calls __init__ with the formatted text alone and fails).
+        return (type(self), (self.field, self.message))
 
 
 # ------------------------------------------------------------------------ field readers

@@ -265,6 +265,15 @@ def write_run_keys(cfg_dir: Path) -> dict[str, Path]:
     return paths
 
 
+def bench_vehicle_argv(scenario: Any, sysid: int, spec: Any, ports: BenchPorts, i: int,
+                       signing_key: Path) -> list[str]:
+    """The whole command line of bench vehicle ``i``: the scenario's environment
+    (:func:`offboard.bench_config.vehicle_argv`), signed, with the deploy parameters."""
+    start = _start_xy(spec)
+    return _cli(*vehicle_argv(scenario, spec.vehicle, sysid, ports.mavlink[i],
+                              (start[0], start[1]), ports.truth), *signing_argv(signing_key))
+
+
 def signing_argv(signing_key: Path) -> list[str]:
     """What makes a bench vehicle fly as a fleet's does: signed (unsigned commands ignored,
     as PX4 with signing) and with docs/deploy.md's PX4 parameters."""
@@ -344,10 +353,8 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
                                           "--config", str(paths["emulator"])], critical=True)
         for role, sysid, spec, i in (("stand_on", STAND_ON_SYSID, scenario.standon, 0),
                                      ("give_way", GIVE_WAY_SYSID, scenario.giveway, 1)):
-            start = _start_xy(spec)
-            launcher.start(f"vehicle_{role}", _cli(*vehicle_argv(
-                scenario, spec.vehicle, sysid, ports.mavlink[i], (start[0], start[1]),
-                ports.truth), *signing_argv(paths[f"mavlink_{role}"])), critical=True)
+            launcher.start(f"vehicle_{role}", bench_vehicle_argv(
+                scenario, sysid, spec, ports, i, paths[f"mavlink_{role}"]), critical=True)
         for role in ("stand_on", "give_way"):
             # --force only when the user forced the folder: it then holds the old logs.
             launcher.start(f"onboard_{role}", _cli(

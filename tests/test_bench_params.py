@@ -47,8 +47,8 @@ def test_bench_vehicle_takes_the_deploy_params_and_signs(tmp_path):
     write_psk(key_path, generate_psk())
     port = _udp_port()
     ports = bench.BenchPorts((port, _udp_port()), (0, 0), (0, 0), _udp_port())
-    spec = load_scenario("relay").standon
-    argv = bench.vehicle_argv(1, spec, ports, 0, key_path)
+    scenario = load_scenario("relay")
+    argv = bench.bench_vehicle_argv(scenario, 1, scenario.standon, ports, 0, key_path)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", port))
     sock.settimeout(0.2)

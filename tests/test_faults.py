@@ -31,9 +31,14 @@ def test_bad_faults_are_named_in_one_line(text, match):
     assert text in str(exc.value) and "\n" not in str(exc.value)
 
 
-def test_cli_rejects_a_bad_fault_without_a_traceback(tmp_path):
-    with pytest.raises(SystemExit, match="giveway sim: --fault 'radio_blackout:x@1:2'"):
-        main(["sim", "acceptance", "--out", str(tmp_path), "--fault", "radio_blackout:x@1:2"])
+def test_cli_rejects_a_bad_fault_without_a_traceback(tmp_path, capsys):
+    code = main(["sim", "acceptance", "--out", str(tmp_path / "run"), "--fault",
+                 "radio_blackout:x@1:2"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err.startswith("giveway sim: --fault 'radio_blackout:x@1:2'"), err
+    assert len(err.strip().splitlines()) == 1, err  # one line, no traceback
+    assert not (tmp_path / "run").exists()  # refused before anything was written
 
 
 def _rx_times(run_dir, agent):

@@ -351,7 +351,7 @@ class RadioPairMachine(RuleBasedStateMachine):
     """A network that drops, duplicates, reorders and replays datagrams at will.
 
     Invariants: the application never sees a message twice; an acknowledged message was
-    delivered; the sender's memory stays bounded.
+    delivered or superseded by a newer one applied; the sender's memory stays bounded.
     """
 
     def __init__(self) -> None:
@@ -411,7 +411,9 @@ class RadioPairMachine(RuleBasedStateMachine):
 
     @invariant()
     def acked_were_delivered(self) -> None:
-        assert self.a.stats().acked <= len(self.delivered)
+        # An ACK answers a delivered message, or an S_S older than one already applied,
+        # which is acknowledged (so the sender stops) but never applied (monotone data).
+        assert self.a.stats().acked <= len(self.delivered) + self.b.stats().older_data
 
     @invariant()
     def bounded(self) -> None:

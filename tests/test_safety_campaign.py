@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from _pools import worker_pool
 
-from onboard.config.scenarios import apply_overrides, load_scenario
+from onboard.config.scenarios import ScenarioError, apply_overrides, load_scenario
 from sim_bridge.lockstep import run
 
 #: Runs in CI; GIVEWAY_CAMPAIGN_RUNS overrides (benchmarks/bench_lockstep.py runs 1,000).
@@ -78,7 +78,12 @@ def campaign(n_runs: int, master_seed: int):
     rng = np.random.default_rng(master_seed)
     out = []
     while len(out) < n_runs:
-        scen = random_scenario(rng, base)
+        try:
+            scen = random_scenario(rng, base)
+        except ScenarioError:
+            # The loader refuses a stand-on change that cannot be joined within its limits
+            # (issue 11): like a swerve beyond them, that is no encounter.
+            continue
         if _kept_limits_ok(scen):  # a swerve beyond the stand-on's own limits is no encounter
             out.append((scen, int(rng.integers(0, 2**31))))
     return out

@@ -40,8 +40,6 @@ KILL_T_S, KILL_MISSION_S = 15.5, 23.0
 # study_infeasible's blackout is 20-26 s; 28 s shows the first reception after it.
 BLACKOUT_MISSION_S = 28.0
 PREFLIGHT_S = 15.0  # process start ~8 s on a loaded CI machine + arm + OFFBOARD + take-off
-#: How far the relay may leave s_max in its second swerve (tests/test_relay_return.py) [m].
-S_MAX_MARGIN_M = 0.15
 
 
 def _free_base() -> int:
@@ -322,12 +320,12 @@ def test_relay_bench_run_keeps_separation_and_writes_the_run_folder(tmp_path):
          "--mavlink-base-port", str(base), "--radio-base-port", str(base + 2)],
         capture_output=True, text=True, cwd=REPO, timeout=PREFLIGHT_S + MISSION_S + 120)
     assert "violations_min: 0" in res.stdout and "report:" in res.stdout, res.stdout + res.stderr
-    # The bench prints `giveway accept`'s verdict on its own folder and exits by it. Through the
-    # second swerve the relay may leave s_max for about a second (the known limit of
-    # tests/test_relay_return.py); that is the only criterion allowed to fail here.
+    # The bench prints `giveway accept`'s verdict on its own folder and exits by it. The band
+    # is kept through both swerves (tests/test_relay_return.py); only the tracking bound may
+    # fail, on a host so loaded that the vehicles' telemetry lags (measured 0.207-0.214 m).
     verdict = res.stdout.strip().splitlines()[-1]
-    assert verdict == "verdict: PASS" or verdict.startswith("verdict: FAIL: s_max_kept ("), (
-        res.stdout + res.stderr)
+    assert verdict == "verdict: PASS" or verdict.startswith(
+        "verdict: FAIL: tracking_within_bound (") and "," not in verdict, res.stdout + res.stderr
     assert res.returncode == (0 if verdict == "verdict: PASS" else 1), res.stderr
     assert (run_dir / "analysis" / "report.md").exists()
     _no_children_left(run_dir, base)
@@ -362,9 +360,7 @@ def test_relay_bench_run_keeps_separation_and_writes_the_run_folder(tmp_path):
     trace = _trace(run_dir)
     assert trace[-1]["t"] > 50.0
     d = [r["d_m"] for r in trace if r["t"] >= 0.0]
-    # s_max: within the margin tests/test_relay_return.py allows the lockstep (0.15 m).
-    assert summary["s_min_m"] <= min(d) and max(d) <= summary["s_max_m"] + S_MAX_MARGIN_M, (
-        min(d), max(d))
+    assert summary["s_min_m"] <= min(d) and max(d) <= summary["s_max_m"], (min(d), max(d))
     metrics = analyze(run_dir)
     assert metrics.summary_consistent, metrics.checks
     # The command line reads the same folder (docs/deploy.md section 6).

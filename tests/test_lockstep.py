@@ -99,9 +99,7 @@ def test_cli_prints_summary_and_writes_folder(tmp_path):
         [sys.executable, "-m", "offboard.cli", "sim", "acceptance", "--out", str(out), "--seed",
          "3", "--vehicle-model", "kinematic"], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    # The summary as JSON, then the verdict of `giveway accept` on the folder written. (The
-    # relay, seed 3, leaves s_max for 194 steps in its second swerve: the known limit of
-    # tests/test_relay_return.py, so its verdict is FAIL and the exit code 1.)
+    # The summary as JSON, then the verdict of `giveway accept` on the folder written.
     printed, end = json.JSONDecoder().raw_decode(proc.stdout)
     assert printed["seed"] == 3 and printed["violations_min"] == 0
     assert proc.stdout[end:].strip().splitlines()[-1] == "verdict: PASS", proc.stdout

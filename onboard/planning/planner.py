@@ -397,6 +397,24 @@ class HeightChange(_Task):
         return _circular_candidate(self, float(self.start[1, 0]), self.z_to_m, stretch, limits)
 
 
+#: Largest margin kept off the band's upper edge by a shadow [m]. The lower edge keeps the
+#: full ``band_margin`` share (there ``P_S`` soon reaches a plan that sits near it); the
+#: upper one need not scale with the band: in the relay (a 10-m band) 30 % of it pulled the
+#: shadow 3 m inside, and the rejoin, one via step long, then had to cover those 3 m
+#: sideways (tilt 57 deg against 26, or 19 m/s): no plan passed, and the give-way flew the
+#: stand-on's second swerve on ``w_G,d``, 194-252 steps beyond ``s_max`` (issue 11).
+UPPER_SHADOW_MARGIN_M = 1.0
+
+
+def shadow_distance_m(dist_m: FloatArray, s_lo_m: float, s_hi_m: float,
+                      band_margin: float) -> FloatArray:
+    """Distances ``dist_m`` clipped into the band's inner part, as the shadows use it:
+    ``band_margin`` of the width off the lower edge, at most ``UPPER_SHADOW_MARGIN_M`` off
+    the upper one."""
+    m = band_margin * (s_hi_m - s_lo_m)
+    return np.clip(dist_m, s_lo_m + m, s_hi_m - min(m, UPPER_SHADOW_MARGIN_M))
+
+
 @dataclass(frozen=True, slots=True)
 class KeepSeparation(_Task):
     """Proactive change: keep ``s_lo_m <= ||w(t) - other(t)|| <= s_hi_m`` on
@@ -484,9 +502,7 @@ class KeepSeparation(_Task):
         o = self.other.eval(t)
         rel = self.desired.eval(t) - o
         dist = np.linalg.norm(rel, axis=1)
-        width = self.s_hi_m - self.s_lo_m
-        target = np.clip(dist, self.s_lo_m + self.band_margin * width,
-                         self.s_hi_m - self.band_margin * width)
+        target = shadow_distance_m(dist, self.s_lo_m, self.s_hi_m, self.band_margin)
         away = self.start[0] - o  # fallback direction where desired meets other
         unit = np.where(dist[:, None] > 1e-9, rel / np.maximum(dist, 1e-9)[:, None],
                         away / np.maximum(np.linalg.norm(away, axis=1), 1e-9)[:, None])

@@ -55,10 +55,10 @@ def timed_trajectory(times_s: Sequence[float], points_m: np.ndarray, limits: Any
 
 #: Sampling step [s] of the band projection of ``w_G,d`` (:meth:`PlanningT.band_shadow`).
 SHADOW_STEP_S = 1.0
-#: Share of the band width kept off each edge by the band projection, as KeepSeparation's own
-#: ``band_margin``: nearer the lower edge the plan sits where ``P_S`` (which dead-reckons the
-#: stand-on and knows nothing of ``w_S``) soon reaches, and requests and a reactive change
-#: follow (0.15 did so in the acceptance mission).
+#: Share of the band width kept off the lower edge by the band projection, as
+#: KeepSeparation's own ``band_margin``: nearer the lower edge the plan sits where ``P_S``
+#: (which dead-reckons the stand-on and knows nothing of ``w_S``) soon reaches, and requests
+#: and a reactive change follow (0.15 did so in the acceptance mission).
 SHADOW_MARGIN = 0.3
 
 
@@ -133,17 +133,19 @@ class PlanningT:
         """``desired`` projected into the band around ``other`` on ``[t0, t0 + horizon_s]``.
 
         Radial projection of ``desired(t)`` onto ``[s_lo + m, s_hi - m]`` around
-        ``other(t)`` at ``SHADOW_STEP_S`` (``m = SHADOW_MARGIN`` of the band width: the
-        interpolation between samples may cut corners), ending at rest: a timed path
-        through those points (:func:`timed_trajectory`). ``None`` if it breaks the limits.
+        ``other(t)`` at ``SHADOW_STEP_S`` (margins as ``shadow_distance_m`` with
+        ``SHADOW_MARGIN``: the interpolation between samples may cut corners), ending at
+        rest: a timed path through those points (:func:`timed_trajectory`). ``None`` if it
+        breaks the limits.
         """
+        from onboard.planning.planner import shadow_distance_m
+
         n = max(int(math.ceil(horizon_s / SHADOW_STEP_S)), 1)
         times = t0 + np.linspace(0.0, horizon_s, n + 1)
         o = np.asarray(other.eval(times), dtype=float)
         rel = np.asarray(desired.eval(times), dtype=float) - o
         dist = np.linalg.norm(rel, axis=1)
-        m = SHADOW_MARGIN * (s_hi_m - s_lo_m)
-        target = np.clip(dist, s_lo_m + m, s_hi_m - m)
+        target = shadow_distance_m(dist, s_lo_m, s_hi_m, SHADOW_MARGIN)
         # Where desired meets other the direction is undefined: keep the previous one.
         unit = np.empty_like(rel)
         last = np.array([0.0, 1.0, 0.0])

@@ -360,7 +360,8 @@ def test_separation_figure_reads_for_a_flight_engineer(band_run) -> None:
 def test_titles_name_scenario_seed_and_shell(sim_run, tmp_path: Path) -> None:
     from matplotlib.image import imread
 
-    from offboard.analysis.plots import make_figures, title
+    from offboard.analysis.figure_base import title
+    from offboard.analysis.plots import make_figures
 
     run_dir, _ = sim_run
     m = analyze(run_dir)
@@ -417,8 +418,9 @@ def test_round_trips_are_judged_against_the_round_trip_bound(sim_run) -> None:
 
 def test_state_against_setpoint_and_loop_figures(sim_run, tmp_path: Path) -> None:
     """Per-axis position and velocity against the reference, attitude and thrust against
-    the setpoint (full physics), and the loop timing of a shell that logs /loop."""
-    from offboard.analysis.plots import attitude_thrust_figure, loop_figure, reference_figure
+    the setpoint (full physics); the lockstep logs no /loop (loop timing of a real onboard
+    process: tests/test_analysis_flight.py)."""
+    from offboard.analysis.vehicle_plots import attitude_thrust_figure, loop_figure, reference_figure
     from onboard.config.scenarios import apply_overrides, load_scenario
     from sim_bridge.lockstep import run as simulate
 
@@ -439,10 +441,3 @@ def test_state_against_setpoint_and_loop_figures(sim_run, tmp_path: Path) -> Non
     assert {"give_way tilt", "give_way tilt setpoint"} <= {
         t.get_text() for t in ax.get_legend().get_texts()}
     assert ax2.get_ylabel() == "thrust command [0, 1]"
-
-    with RunLogger(tmp_path / "bench", "give_way") as gw:
-        for k in range(50):
-            gw.state(k * 0.01, np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3))
-            gw.log("/loop", k * 0.01, {"dt_s": 0.01, "compute_s": 0.002, "overrun": False})
-    (line, compute) = loop_figure(analyze(tmp_path / "bench")).axes[0].get_lines()
-    assert np.allclose(line.get_ydata(), 10.0) and np.allclose(compute.get_ydata(), 2.0)

@@ -58,6 +58,12 @@ def test_no_autopilot_on_the_port_is_reported_on_stderr_and_in_the_log(tmp_path)
     assert ev["t"] == 0.0 and ev["details"]["phase"] == "failed"
     assert ev["details"]["reason"] == "no autopilot heartbeat within 2 s"
     assert -EPOCH_AHEAD_S < ev["details"]["t_s"] < 0.0
+    # How far it got, for the mode timeline: waited for a heartbeat, then failed; written
+    # at t = 0 with the pre-flight times in t_s.
+    modes = read_agent_log(log_path).topics["/mode"]
+    assert [(r["phase"], r["mode"], r["armed"]) for r in modes] == [
+        ("wait_heartbeat", None, None), ("failed", None, None)]
+    assert all(r["t"] == 0.0 and -EPOCH_AHEAD_S < r["t_s"] < 0.0 for r in modes)
 
 
 def test_connect_timeout_out_of_range_is_one_line(tmp_path):

@@ -96,6 +96,10 @@ class Metrics:
     """Span logged per agent against the span flown (:func:`coverage`); None without /state."""
     checks: list[Check] = field(default_factory=list)
     ulog: list[dict[str, Any]] = field(default_factory=list)
+    mode: dict[str, Any] | None = None
+    """Per agent (bench and flight): the ``/mode`` changes in time order, each ``{t_s,
+    phase, mode, armed}`` (pre-flight ones at ``t_s < 0``), and ``t_end_s``, the end of its
+    log; None when no agent logged ``/mode`` (the lockstep has no autopilot)."""
     series: dict[str, Any] = field(default_factory=dict)
     """Plot data (positions per agent, prediction sets at event times); not in the JSON."""
 
@@ -228,10 +232,11 @@ class _Context:
         return self._columns[key]
 
     def param(self, key: str) -> Any:
-        """A run parameter from the summary, else from either log's format metadata."""
+        """A run parameter from the summary, else from a log's format metadata (the
+        give-way's first, then the stand-on's, then any other agent's: a solo flight)."""
         if self.summary.get(key) is not None:
             return self.summary[key]
-        for log in (self.give_way, self.stand_on):
+        for log in (self.give_way, self.stand_on, *self.run.agents.values()):
             if log is not None:
                 v = log.metadata.get(META_FORMAT, {}).get(key)
                 if v is not None:
@@ -497,7 +502,26 @@ def _loop(ctx: _Context) -> dict[str, Any] | None:
                 x = ctx.column(log, "/loop", name)
                 entry[name] = _quantiles(x) | {"mean": float(np.nanmean(x))}
         entry["overruns"] = sum(1 for r in recs if r.get("overrun"))
+        rate_hz = log.metadata.get(META_FORMAT, {}).get("loop_rate_hz")
+        if rate_hz is not None:
+            entry["nominal_period_s"] = 1.0 / float(rate_hz)
         out[log.agent] = entry
+    return out or None
+
+
+def _mode(ctx: _Context) -> dict[str, Any] | None:
+    """Mode and arming timeline per agent from ``/mode`` (docs/run-folder.md)."""
+    out: dict[str, Any] = {}
+    for log in ctx.logs():
+        recs = log.topics.get("/mode")
+        if not recs:
+            continue
+        changes = sorted(({"t_s": float(r.get("t_s", r["t"])), "phase": r.get("phase"),
+                           "mode": r.get("mode"), "armed": r.get("armed")} for r in recs),
+                         key=lambda c: c["t_s"])
+        ends = [changes[-1]["t_s"]] + [float(log.topics[topic][-1]["t"])
+                                       for topic in ("/state", "/loop") if log.has(topic)]
+        out[log.agent] = {"changes": changes, "t_end_s": max(ends)}
     return out or None
 
 
@@ -640,7 +664,8 @@ def _analyze(run_dir: str | Path, ulogs: Sequence[str | Path]) -> Metrics:
     m["coverage"] = _coverage(ctx)
     duration = ctx.param("duration_s") or m["duration_s"]
     m |= {"messages": _messages(ctx, duration), "events": _events(ctx), "delay": _delay(ctx),
-          "tracking": _tracking(ctx), "actuation": _actuation(ctx), "loop": _loop(ctx)}
+          "tracking": _tracking(ctx), "actuation": _actuation(ctx), "loop": _loop(ctx),
+          "mode": _mode(ctx)}
     checks = _checks(ctx, m)
     ulog_results = []
     if ulogs:
@@ -655,7 +680,8 @@ def _analyze(run_dir: str | Path, ulogs: Sequence[str | Path]) -> Metrics:
               "velocity": {a: (ctx.column(log, "/state", "t"), ctx.column(log, "/state", "v"))
                            for a, log in run.agents.items() if log.has("/state")},
               "loop": {a: (ctx.column(log, "/loop", "t"), ctx.column(log, "/loop", "dt_s"),
-                           ctx.column(log, "/loop", "compute_s"))
+                           ctx.column(log, "/loop", "compute_s"),
+                           np.array([bool(r.get("overrun")) for r in log.topics["/loop"]]))
                        for a, log in run.agents.items()
                        if all(_has_field(log, "/loop", f) for f in ("dt_s", "compute_s"))},
               "setpoint": {a: _setpoint_columns(ctx, log) for a, log in run.agents.items()
@@ -676,6 +702,7 @@ def _analyze(run_dir: str | Path, ulogs: Sequence[str | Path]) -> Metrics:
         tracking=m["tracking"],
         actuation=m["actuation"],
         loop=m["loop"],
+        mode=m["mode"],
         coverage=m["coverage"],
         checks=checks,
         ulog=ulog_results,

@@ -1,8 +1,7 @@
-"""Figures of a run's analysis (PNG), drawn from ``offboard.analysis.metrics.Metrics``.
-
-Uses matplotlib's object API with the Agg canvas (``Figure`` + ``FigureCanvasAgg``), so it
-never touches pyplot's global state or needs a display. Long series are decimated for
-drawing only (``MAX_POINTS``); every metric is computed on the full data.
+"""Figures of a run's analysis (PNG), drawn from ``offboard.analysis.metrics.Metrics``: the
+method's (separation, phase, paths, delays, messages, tracking error) here, each vehicle's
+(state against setpoint, loop timing, mode and arming, ULog) in
+``offboard.analysis.vehicle_plots``. :func:`make_figures` draws them all.
 """
 
 from __future__ import annotations
@@ -11,27 +10,21 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Ellipse
 
+from offboard.analysis.figure_base import save_png, thin, title
 from offboard.analysis.metrics import Metrics
 
 __all__ = [
     "delay_figure",
-    "attitude_thrust_figure",
-    "loop_figure",
     "make_figures",
-    "reference_figure",
     "phase_figure",
     "separation_figure",
-    "title",
     "top_view_figure",
     "trajectories_3d_figure",
 ]
 
-MAX_POINTS = 20_000  # per line: beyond this a PNG shows nothing more, only draws slower
-DPI = 110
 _EVENT_COLOURS = {
     "request": "tab:blue",
     "reception": "tab:green",
@@ -40,26 +33,6 @@ _EVENT_COLOURS = {
     "delay_update": "tab:purple",
     "return": "tab:gray",
 }
-
-
-def _thin(*arrays: np.ndarray) -> tuple[np.ndarray, ...]:
-    n = len(arrays[0])
-    step = max(1, n // MAX_POINTS)
-    return tuple(a[::step] for a in arrays)
-
-
-def _save(fig: Figure, path: Path) -> Path:
-    FigureCanvasAgg(fig)
-    fig.savefig(path, dpi=DPI)  # constrained layout: one draw, not two as with "tight"
-    return path
-
-
-def title(metrics: Metrics, what: str) -> str:
-    """``what`` and the run it shows: scenario, seed and shell, in every figure's title."""
-    run = ", ".join(x for x in (metrics.scenario or "unknown scenario",
-                                f"seed {metrics.seed}" if metrics.seed is not None else "",
-                                metrics.shell or "") if x)
-    return f"{what} ({run})"
 
 
 def _event_raster(ax: Any, metrics: Metrics) -> None:
@@ -97,7 +70,7 @@ def separation_figure(metrics: Metrics) -> Figure | None:
     sep = metrics.separation
     if sep is None:
         return None
-    t, s = _thin(sep["series"]["t_s"], sep["series"]["separation_m"])
+    t, s = thin(sep["series"]["t_s"], sep["series"]["separation_m"])
     fig, ax, raster = _with_raster(metrics, 3.5)
     ax.plot(t, s, color="black", lw=1.0, label="separation s(t) [m]")
     for key, name, style in (("s_min_m", "s_min", "--"), ("s_max_m", "s_max", ":")):
@@ -121,7 +94,7 @@ def phase_figure(metrics: Metrics) -> Figure | None:
     sep = metrics.separation
     if sep is None or "phase_difference_deg" not in sep["series"]:
         return None
-    t, d = _thin(sep["series"]["t_s"], sep["series"]["phase_difference_deg"])
+    t, d = thin(sep["series"]["t_s"], sep["series"]["phase_difference_deg"])
     fig, ax, raster = _with_raster(metrics, 3.0)
     ax.plot(t, d, color="black", lw=1.0, label="phase difference [deg]")
     g = sep["gamma_deg"]
@@ -139,7 +112,7 @@ def _separation(metrics: Metrics, out: Path) -> list[Path]:
     for fig, name in ((separation_figure(metrics), "separation.png"),
                       (phase_figure(metrics), "phase.png")):
         if fig is not None:
-            paths.append(_save(fig, out / name))
+            paths.append(save_png(fig, out / name))
     return paths
 
 
@@ -157,7 +130,7 @@ def top_view_figure(metrics: Metrics) -> Figure | None:
     fig = Figure(figsize=(7, 7), layout="constrained")
     ax = fig.add_subplot()
     for k, (agent, (t, p)) in enumerate(paths.items()):
-        (line,) = ax.plot(*_thin(p[:, 0], p[:, 1]), lw=1.0, color=f"C{k}",
+        (line,) = ax.plot(*thin(p[:, 0], p[:, 1]), lw=1.0, color=f"C{k}",
                           label=f"{agent} path")  # C{k}: the same colour in the 3-D view
         ticks = np.arange(np.ceil(t[0] / TOP_VIEW_TICK_S), np.floor(t[-1] / TOP_VIEW_TICK_S) + 1)
         ticks = ticks * TOP_VIEW_TICK_S
@@ -199,7 +172,7 @@ def trajectories_3d_figure(metrics: Metrics) -> Figure | None:
     ax = fig.add_subplot(projection="3d")
     points = []
     for k, (agent, (_, p)) in enumerate(paths.items()):
-        (p,) = _thin(p)
+        (p,) = thin(p)
         ax.plot(p[:, 0], p[:, 1], p[:, 2], lw=1.0, color=f"C{k}", label=f"{agent} path")
         points.append(p)
     u, v = np.meshgrid(np.linspace(0, 2 * np.pi, 16), np.linspace(0, np.pi, 9))
@@ -230,7 +203,7 @@ def _paths(metrics: Metrics, out: Path) -> list[Path]:
     for fig, name in ((top_view_figure(metrics), "top_view.png"),
                       (trajectories_3d_figure(metrics), "trajectories_3d.png")):
         if fig is not None:
-            result.append(_save(fig, out / name))
+            result.append(save_png(fig, out / name))
     return result
 
 
@@ -254,7 +227,7 @@ def delay_figure(metrics: Metrics) -> Figure | None:
         eps = entry.get("epsilon")
         late = "" if share is None else f", {100 * share:.2g} % late" + (
             "" if eps is None else f" (epsilon {100 * eps:.2g} %)")
-        t, x = _thin(*ser[name])
+        t, x = thin(*ser[name])
         ax.plot(t, 1e3 * np.asarray(x), marker, ms=3, color=colour,
                 label=f"measured {what} [ms]{late}")
         if "tau_t_s" in ser and entry.get("bound"):
@@ -269,7 +242,7 @@ def delay_figure(metrics: Metrics) -> Figure | None:
 
 def _delay(metrics: Metrics, out: Path) -> list[Path]:
     fig = delay_figure(metrics)
-    return [] if fig is None else [_save(fig, out / "delay.png")]
+    return [] if fig is None else [save_png(fig, out / "delay.png")]
 
 
 def _messages(metrics: Metrics, out: Path) -> list[Path]:
@@ -288,7 +261,7 @@ def _messages(metrics: Metrics, out: Path) -> list[Path]:
     ax.set(xlabel="t [s]", title=title(
         metrics, f"Messages (x = lost); {m['tx_total']} sent against "
                  f"{m['baseline_count'] or 0:.0f} for the {m['baseline_rate_hz']:.0f} Hz baseline"))
-    return [_save(fig, out / "messages.png")]
+    return [save_png(fig, out / "messages.png")]
 
 
 def _tracking(metrics: Metrics, out: Path) -> list[Path]:
@@ -299,143 +272,20 @@ def _tracking(metrics: Metrics, out: Path) -> list[Path]:
     ax = fig.add_subplot()
     for role, entry in tr.items():
         if isinstance(entry, dict):
-            t, e = _thin(entry["series"]["t_s"], entry["series"]["error_m"])
+            t, e = thin(entry["series"]["t_s"], entry["series"]["error_m"])
             ax.plot(t, e, lw=1.0, label=f"{role} ({entry['reference']})")
     ax.set(xlabel="t [s]", ylabel="|p - p_ref| [m]", title=title(metrics, "Tracking error"))
     ax.legend(loc="best", fontsize=7)
-    return [_save(fig, out / "tracking.png")]
-
-
-def reference_figure(metrics: Metrics) -> Figure | None:
-    """Per axis (east, north, up), position and velocity of each agent against the
-    reference it tracked (``/setpoint`` ``p_ref``, ``v_ref``)."""
-    refs = {a: sp for a, sp in metrics.series.get("setpoint", {}).items() if "p_ref" in sp}
-    if not refs:
-        return None
-    fig = Figure(figsize=(11, 7), layout="constrained")
-    axes = fig.subplots(3, 2, sharex=True)
-    for k, (agent, sp) in enumerate(sorted(refs.items())):
-        t, p = metrics.series["paths"][agent]
-        _, v = metrics.series["velocity"][agent]
-        for col, (state, ref, unit) in enumerate(((p, "p_ref", "m"), (v, "v_ref", "m/s"))):
-            if ref not in sp:
-                continue
-            for i, axis in enumerate(("east", "north", "up")):
-                ax = axes[i, col]
-                ax.plot(*_thin(t, state[:, i]), lw=1.0, color=f"C{k}", label=agent)
-                ax.plot(*_thin(sp["t"], sp[ref][:, i]), lw=0.8, ls="--", color=f"C{k}",
-                        label=f"{agent} reference")
-                ax.set(ylabel=f"{axis} [{unit}]")
-    axes[0, 0].set(title="position [m] against the reference")
-    axes[0, 1].set(title="velocity [m/s] against the reference")
-    for ax in axes[-1]:
-        ax.set(xlabel="t [s]")
-    axes[0, 0].legend(loc="best", fontsize=7)
-    fig.suptitle(title(metrics, "Tracking per axis"))
-    return fig
-
-
-def attitude_thrust_figure(metrics: Metrics) -> Figure | None:
-    """Tilt against the attitude setpoint's tilt, and the thrust command, per agent."""
-    from offboard.analysis.series import tilt_deg
-
-    sps = {a: sp for a, sp in metrics.series.get("setpoint", {}).items()
-           if "q_sp" in sp or "thrust_norm" in sp or "thrust_n" in sp}
-    if not sps:
-        return None
-    fig = Figure(figsize=(9, 5.5), layout="constrained")
-    ax, ax2 = fig.subplots(2, 1, sharex=True)
-    thrust_unit = None
-    for k, (agent, sp) in enumerate(sorted(sps.items())):
-        q = metrics.series.get("attitude", {}).get(agent)
-        if q is not None:
-            ax.plot(*_thin(q[0], tilt_deg(q[1])), lw=1.0, color=f"C{k}", label=f"{agent} tilt")
-        if "q_sp" in sp:
-            ax.plot(*_thin(sp["t"], tilt_deg(sp["q_sp"])), lw=0.8, ls="--", color=f"C{k}",
-                    label=f"{agent} tilt setpoint")
-        # Normalised thrust (SET_ATTITUDE_TARGET, [0, 1]) where logged, else newtons; one
-        # unit per axis, so a run mixing both shows the normalised one.
-        name = "thrust_norm" if "thrust_norm" in sp else "thrust_n" if "thrust_n" in sp else None
-        if name is not None and (thrust_unit is None or name == thrust_unit):
-            thrust_unit = name
-            ax2.plot(*_thin(sp["t"], sp[name]), lw=0.8, color=f"C{k}", label=f"{agent} {name}")
-    ax.set(ylabel="tilt [deg]", title=title(metrics, "Attitude and thrust against the setpoint"))
-    ax2.set(xlabel="t [s]", ylabel={"thrust_norm": "thrust command [0, 1]",
-                                    "thrust_n": "thrust command [N]"}.get(thrust_unit, ""))
-    for a in (ax, ax2):
-        if a.get_legend_handles_labels()[0]:
-            a.legend(loc="best", fontsize=7)
-    return fig
-
-
-def loop_figure(metrics: Metrics) -> Figure | None:
-    """Control loop timing per agent (``/loop``: bench and flight): period and compute time."""
-    loops = metrics.series.get("loop", {})
-    if not loops:
-        return None
-    fig = Figure(figsize=(9, 3.5), layout="constrained")
-    ax = fig.add_subplot()
-    for k, (agent, (t, dt, compute)) in enumerate(sorted(loops.items())):
-        ax.plot(*_thin(t, 1e3 * dt), ".", ms=2, color=f"C{k}", label=f"{agent} period [ms]")
-        ax.plot(*_thin(t, 1e3 * compute), ".", ms=2, color=f"C{k}", alpha=0.4,
-                label=f"{agent} compute [ms]")
-    ax.set(xlabel="t [s]", ylabel="time [ms]", title=title(metrics, "Control loop timing"))
-    ax.legend(loc="best", fontsize=7)
-    return fig
-
-
-def _extra(metrics: Metrics, out: Path) -> list[Path]:
-    paths = []
-    for fig, name in ((reference_figure(metrics), "tracking_axes.png"),
-                      (attitude_thrust_figure(metrics), "attitude_thrust.png"),
-                      (loop_figure(metrics), "loop.png")):
-        if fig is not None:
-            paths.append(_save(fig, out / name))
-    return paths
-
-
-def _ulog(metrics: Metrics, out: Path) -> list[Path]:
-    """Per ULog: altitude (the alignment signal) and tilt, ours against the autopilot's.
-
-    Tilt is the angle between body z and the vertical, the same in NED/FRD and ENU/FLU,
-    so the ULog quaternions need no frame change for it.
-    """
-    from offboard.analysis.series import tilt_deg
-
-    result = []
-    paths = metrics.series.get("paths", {})
-    for k, u in enumerate(metrics.ulog):
-        ser = u.get("series")
-        if not ser or u.get("agent") not in paths:
-            continue
-        t, p = paths[u["agent"]]
-        fig = Figure(figsize=(9, 6), layout="constrained")
-        ax, ax2 = fig.subplots(2, 1, sharex=True)
-        ax.plot(*_thin(t, p[:, 2]), lw=1.0, label=f"{u['agent']} /state z")
-        pos = ser["position"]
-        ax.plot(*_thin(pos["t_s"], pos["p_enu_m"][:, 2]), lw=1.0, ls="--",
-                label=f"ULog altitude (offset {u['offset_s']:+.3f} s)")
-        ax.set(ylabel="z up [m]", title=title(metrics, f"ULog {Path(u['path']).name} aligned"))
-        ax.legend(loc="best", fontsize=7)
-        q_ours = metrics.series.get("attitude", {}).get(u["agent"])
-        if q_ours is not None:
-            ax2.plot(*_thin(q_ours[0], tilt_deg(q_ours[1])), lw=1.0, label="ours (/state q)")
-        for name, label in (("vehicle_attitude", "ULog attitude"),
-                            ("vehicle_attitude_setpoint", "ULog setpoint")):
-            if name in ser:
-                ax2.plot(*_thin(ser[name]["t_s"], tilt_deg(ser[name]["q_ned_frd"])), lw=1.0,
-                         ls="--", label=label)
-        ax2.set(xlabel="t [s]", ylabel="tilt [deg]")
-        ax2.legend(loc="best", fontsize=7)
-        result.append(_save(fig, out / f"ulog_{k}.png"))
-    return result
+    return [save_png(fig, out / "tracking.png")]
 
 
 def make_figures(metrics: Metrics, out_dir: str | Path) -> list[Path]:
     """Draw every figure the metrics support into ``out_dir``; returns the PNG paths."""
+    from offboard.analysis.vehicle_plots import vehicle_figures
+
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     figures: list[Path] = []
-    for draw in (_separation, _paths, _delay, _messages, _tracking, _extra, _ulog):
+    for draw in (_separation, _paths, _delay, _messages, _tracking, vehicle_figures):
         figures += draw(metrics, out)
     return figures

@@ -133,6 +133,15 @@ def _blocks(m: Metrics, figures: list[Path]) -> list[tuple[str, Any]]:
         if ev["timeline"]:
             b.append(("table", (["t [s]", "agent", "type"],
                                 [[f"{t:.3f}", a, k] for t, a, k in ev["timeline"][:50]])))
+    if m.mode:
+        b.append(("h2", "Mode and arming"))
+        b.append(("p", "Every change of the onboard supervisor's phase, the autopilot's mode or "
+                       "its arming (/mode); negative times are pre-flight."))
+        b.append(("table", (["t [s]", "agent", "supervisor phase", "autopilot mode", "armed"],
+                            [[f"{c['t_s']:.3f}", a, c["phase"], _fmt(c["mode"]),
+                              _fmt(c["armed"])]
+                             for a, entry in sorted(m.mode.items())
+                             for c in entry["changes"]])))
     for title, group in (("Delay estimate", m.delay), ("Tracking error", m.tracking),
                          ("Tilt and thrust", m.actuation), ("Loop timing", m.loop)):
         if group:

@@ -168,6 +168,16 @@ TOPIC_SCHEMAS: dict[str, dict[str, Any]] = {
     ),
     "/delay": _object("giveway.Delay", {"tau_max_s": _NUM}, []),
     "/loop": _object("giveway.Loop", {}, []),
+    "/mode": _object(
+        "giveway.Mode",
+        {
+            "t_s": {**_T, "description": "time of the change [s] (< 0 before the mission)"},
+            "phase": {"type": "string", "description": "the onboard supervisor's phase"},
+            "mode": {"type": ["string", "null"], "description": "the autopilot's mode"},
+            "armed": {"type": ["boolean", "null"]},
+        },
+        ["t_s", "phase"],
+    ),
     "/estimate": _object("giveway.Estimate", {}, []),
 }
 _GENERIC_SCHEMA = _object("giveway.Record", {}, [])

@@ -194,6 +194,10 @@ class OnboardCore:
         self._was_saturated = False
         self._preflight: dict[str, float] = {}
         self._preflight_logged = False
+        self._mode: tuple[str, str | None, bool | None] | None = None
+        #: ``/mode`` records of changes before the mission (t < 0): the run folder starts at
+        #: t = 0, so they are written there with their own time in ``t_s``.
+        self.preflight_mode_records: list[LogRecord] = []
         #: Every pre-flight event ``(t, kind, details)`` in order: the shell reports from it
         #: why a run that never reached ``t = 0`` stopped (its log has no ``/events`` yet).
         self.preflight_events: list[tuple[float, str, dict[str, Any]]] = []
@@ -216,6 +220,22 @@ class OnboardCore:
             self.preflight_events.append((t, kind, details))
         else:
             self._events.append(LogRecord("/events", t, {"type": kind, "details": details}))
+
+    def _mode_change(self, t: float) -> None:
+        """A ``/mode`` record when the supervisor phase, the autopilot's mode or its arming
+        changed: the mode-and-arming timeline of a flight (docs/run-folder.md)."""
+        hb = self.sup.heartbeat
+        mode = (self.sup.phase.value, None if hb is None else hb.mode,
+                None if hb is None else hb.armed)
+        if mode == self._mode:
+            return
+        self._mode = mode
+        rec = LogRecord("/mode", max(t, 0.0), {"t_s": t, "phase": mode[0], "mode": mode[1],
+                                               "armed": mode[2]})
+        if t < 0.0:
+            self.preflight_mode_records.append(rec)
+        else:
+            self._events.append(rec)
 
     def _to_world(self, item: Telemetry) -> Telemetry:
         if isinstance(item, LocalPosition):
@@ -261,6 +281,7 @@ class OnboardCore:
         self.sup, sup_out = supervise(self.sup, t, telemetry, stop, self.params.supervisor)
         for ev in sup_out.events:
             self._event(t, ev.kind, detail=ev.detail)
+        self._mode_change(t)
         self.tracker.observe(self._position, self._attitude)
         stale = self._staleness(t)
         # Stale: the state at the last fix, not extrapolated (a 0.45-s stall extrapolated to
@@ -304,6 +325,8 @@ class OnboardCore:
             self._preflight_logged = True
             self._events.insert(0, LogRecord("/events", t, {"type": "preflight",
                                                             "details": dict(self._preflight)}))
+            self._events[1:1] = self.preflight_mode_records
+            self.preflight_mode_records = []
         done = self.sup.phase in TERMINAL_PHASES
         return CoreOutput(commands=sup_out.commands, setpoint=setpoint, outbox=outbox,
                           records=tuple(self._events + records), done=done,

@@ -353,6 +353,8 @@ def _report_stop(agent: str, core: OnboardCore, t: float, code: int, mission_sta
                 milestones.setdefault(kind, round(te, 3))
         logger.event(0.0, "preflight_failed", phase=phase, reason=reason, t_s=round(t, 3),
                      statustext=said, milestones=milestones, exit_code=code)
+        for rec in core.preflight_mode_records:  # how far it got: mode and arming
+            _write(logger, rec)
 def _send_degraded(radio: Any, sysid: int, t: float, code: int) -> None:
     """Tell the peer this agent gives up control: it flies on as in a blackout."""
     from onboard.link.messages import Degraded

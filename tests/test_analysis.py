@@ -394,6 +394,40 @@ def test_top_and_3d_views_read_for_a_flight_engineer(sim_run) -> None:
     np.testing.assert_allclose(box / box[0], spans / spans[0], rtol=1e-9)
 
 
+def test_messages_figure_has_a_row_per_agent_direction_and_kind(sim_run) -> None:
+    """One row of ticks per agent, direction and kind, as many ticks as the simulator's
+    summary counts datagrams; the comparison with broadcasting on its own title line."""
+    from offboard.analysis.plots import messages_figure
+
+    run_dir, summary = sim_run
+    ax = messages_figure(analyze(run_dir)).axes[0]
+    rows = [t.get_text() for t in ax.get_yticklabels()]
+    ticks = [line for line in ax.get_lines() if line.get_marker() == "|"]
+    per_row = {}
+    for row, line in zip(rows, ticks, strict=True):
+        _, direction, kind = row.split(" ")
+        per_row.setdefault((direction, kind), 0)
+        per_row[(direction, kind)] += len(line.get_xdata())
+    assert per_row == {(d, k): n for d, kinds in summary["messages"].items()
+                       for k, n in kinds.items() if n}
+    first, second = ax.get_title().split("\n")
+    assert first == "Messages (relay, seed 3, lockstep (kinematic))"
+    assert second.endswith("for periodic broadcasting at 10 Hz")
+
+
+def test_top_view_labels_a_hover_once(tmp_path: Path) -> None:
+    """Ticks of a vehicle hovering in place share one label ("10-20"), not six labels
+    printed over each other."""
+    from offboard.analysis.plots import top_view_figure
+
+    with RunLogger(tmp_path, "stand_on") as so:
+        for k in range(201):  # 1 m/s east for 10 s, then a hover at x = 10 m (1-cm wobble)
+            p = np.array([min(k * 0.1, 10.0), 0.01 * np.sin(k), 2.0])
+            so.state(k * 0.1, p, np.zeros(3), p, np.zeros(3))
+    ax = top_view_figure(analyze(tmp_path)).axes[0]
+    assert [t.get_text() for t in ax.texts] == ["0", "5", "10-20"]
+
+
 def test_round_trips_are_judged_against_the_round_trip_bound(sim_run) -> None:
     """Round trips against 2 tau_max + latency (what the event generator plans with), not a
     one-way bound that every one exceeds; the late share against epsilon; plotted in ms."""
@@ -420,7 +454,11 @@ def test_state_against_setpoint_and_loop_figures(sim_run, tmp_path: Path) -> Non
     """Per-axis position and velocity against the reference, attitude and thrust against
     the setpoint (full physics); the lockstep logs no /loop (loop timing of a real onboard
     process: tests/test_analysis_flight.py)."""
-    from offboard.analysis.vehicle_plots import attitude_thrust_figure, loop_figure, reference_figure
+    from offboard.analysis.vehicle_plots import (
+        attitude_thrust_figure,
+        loop_figure,
+        reference_figure,
+    )
     from onboard.config.scenarios import apply_overrides, load_scenario
     from sim_bridge.lockstep import run as simulate
 

@@ -7,6 +7,7 @@ drawing only (:data:`MAX_POINTS`); every metric is computed on the full data.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +16,7 @@ from matplotlib.figure import Figure
 
 from offboard.analysis.metrics import Metrics
 
-__all__ = ["DPI", "MAX_POINTS", "save_png", "thin", "title"]
+__all__ = ["DPI", "MAX_POINTS", "save_figures", "save_png", "thin", "title"]
 
 MAX_POINTS = 20_000  # per line: beyond this a PNG shows nothing more, only draws slower
 DPI = 110
@@ -32,6 +33,11 @@ def save_png(fig: Figure, path: Path) -> Path:
     FigureCanvasAgg(fig)
     fig.savefig(path, dpi=DPI)  # constrained layout: one draw, not two as with "tight"
     return path
+
+
+def save_figures(out: Path, figures: Iterable[tuple[Figure | None, str]]) -> list[Path]:
+    """Save each ``(figure, file name)`` whose figure is not None into ``out``."""
+    return [save_png(fig, out / name) for fig, name in figures if fig is not None]
 
 
 def title(metrics: Metrics, what: str) -> str:

@@ -13,15 +13,17 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Ellipse
 
-from offboard.analysis.figure_base import save_png, thin, title
+from offboard.analysis.figure_base import save_figures, thin, title
 from offboard.analysis.metrics import Metrics
 
 __all__ = [
     "delay_figure",
     "make_figures",
+    "messages_figure",
     "phase_figure",
     "separation_figure",
     "top_view_figure",
+    "tracking_figure",
     "trajectories_3d_figure",
 ]
 
@@ -107,17 +109,27 @@ def phase_figure(metrics: Metrics) -> Figure | None:
     return fig
 
 
-def _separation(metrics: Metrics, out: Path) -> list[Path]:
-    paths = []
-    for fig, name in ((separation_figure(metrics), "separation.png"),
-                      (phase_figure(metrics), "phase.png")):
-        if fig is not None:
-            paths.append(save_png(fig, out / name))
-    return paths
-
-
 #: Time ticks along the paths of the top view [s].
 TOP_VIEW_TICK_S = 5.0
+
+
+#: Time ticks closer than this share of the paths' extent share one label ("50-60": it
+#: hovered there), so the labels of a hover do not print over each other.
+TOP_VIEW_LABEL_GAP = 0.02
+
+
+def _tick_labels(ticks: np.ndarray, xy: np.ndarray, gap_m: float) -> list[tuple[str, int]]:
+    """``(label, index)`` per group of consecutive ticks within ``gap_m`` of the group's
+    first one: ``"50"`` alone, ``"50-60"`` for a group, placed at the first."""
+    out: list[tuple[str, int]] = []
+    first = 0
+    for j in range(1, len(ticks) + 1):
+        if j == len(ticks) or np.linalg.norm(xy[j] - xy[first]) > gap_m:
+            last = j - 1
+            text = f"{ticks[first]:g}" if last == first else f"{ticks[first]:g}-{ticks[last]:g}"
+            out.append((text, first))
+            first = j
+    return out
 
 
 def top_view_figure(metrics: Metrics) -> Figure | None:
@@ -129,6 +141,8 @@ def top_view_figure(metrics: Metrics) -> Figure | None:
     preds = metrics.series.get("prediction_at_events", [])
     fig = Figure(figsize=(7, 7), layout="constrained")
     ax = fig.add_subplot()
+    allp = np.concatenate([p[:, :2] for _, p in paths.values()])
+    gap_m = TOP_VIEW_LABEL_GAP * float(np.ptp(allp, axis=0).max())
     for k, (agent, (t, p)) in enumerate(paths.items()):
         (line,) = ax.plot(*thin(p[:, 0], p[:, 1]), lw=1.0, color=f"C{k}",
                           label=f"{agent} path")  # C{k}: the same colour in the 3-D view
@@ -137,8 +151,8 @@ def top_view_figure(metrics: Metrics) -> Figure | None:
         i = np.clip(np.searchsorted(t, ticks), 0, len(t) - 1)
         ax.plot(p[i, 0], p[i, 1], ".", ms=5, color=line.get_color(),
                 label=f"every {TOP_VIEW_TICK_S:g} s" if k == 0 else None)
-        for ti, j in zip(ticks, i, strict=True):
-            ax.annotate(f"{ti:g}", (p[j, 0], p[j, 1]), fontsize=6, xytext=(2, 2),
+        for text, j in _tick_labels(ticks, p[i, :2], gap_m):
+            ax.annotate(text, (p[i[j], 0], p[i[j], 1]), fontsize=6, xytext=(2, 2),
                         textcoords="offset points", color=line.get_color())
         ax.plot(p[0, 0], p[0, 1], "o", mfc="none", mec="black", ms=8,
                 label="start" if k == 0 else None)
@@ -198,15 +212,6 @@ def trajectories_3d_figure(metrics: Metrics) -> Figure | None:
     return fig
 
 
-def _paths(metrics: Metrics, out: Path) -> list[Path]:
-    result = []
-    for fig, name in ((top_view_figure(metrics), "top_view.png"),
-                      (trajectories_3d_figure(metrics), "trajectories_3d.png")):
-        if fig is not None:
-            result.append(save_png(fig, out / name))
-    return result
-
-
 def delay_figure(metrics: Metrics) -> Figure | None:
     """Measured delays against their bounds in ms: round trips against ``2 tau_max +
     latency`` (what the event generator plans with), one-way delays against ``tau_max``;
@@ -240,34 +245,38 @@ def delay_figure(metrics: Metrics) -> Figure | None:
     return fig
 
 
-def _delay(metrics: Metrics, out: Path) -> list[Path]:
-    fig = delay_figure(metrics)
-    return [] if fig is None else [save_png(fig, out / "delay.png")]
-
-
-def _messages(metrics: Metrics, out: Path) -> list[Path]:
+def messages_figure(metrics: Metrics) -> Figure | None:
+    """Every datagram as a tick, one row per agent, direction and kind; the ones sent and
+    not delivered as crosses; the count against periodic broadcasting in the title."""
     m = metrics.messages
     if m is None:
-        return []
+        return None
     rows = sorted({(agent, direction, kind) for _, agent, direction, kind, _ in m["timeline"]})
     fig = Figure(figsize=(9, 0.8 + 0.35 * len(rows)), layout="constrained")
     ax = fig.add_subplot()
+    any_lost = False
     for y, row in enumerate(rows):
         ts = [t for t, *rest in m["timeline"] if tuple(rest[:3]) == row and rest[3] is not False]
         lost = [t for t, *rest in m["timeline"] if tuple(rest[:3]) == row and rest[3] is False]
-        ax.plot(ts, [y] * len(ts), "|", color="tab:blue", ms=8)
-        ax.plot(lost, [y] * len(lost), "x", color="tab:red", ms=5)
+        ax.plot(ts, [y] * len(ts), "|", color="tab:blue", ms=8,
+                label="sent or received" if y == 0 else None)
+        ax.plot(lost, [y] * len(lost), "x", color="tab:red", ms=5,
+                label=None if any_lost or not lost else "sent, not delivered")
+        any_lost = any_lost or bool(lost)
     ax.set_yticks(range(len(rows)), [" ".join(r) for r in rows], fontsize=7)
-    ax.set(xlabel="t [s]", title=title(
-        metrics, f"Messages (x = lost); {m['tx_total']} sent against "
-                 f"{m['baseline_count'] or 0:.0f} for the {m['baseline_rate_hz']:.0f} Hz baseline"))
-    return [save_png(fig, out / "messages.png")]
+    # Two lines: the comparison with the baseline does not fit beside the run's name.
+    ax.set(xlabel="t [s]", title=title(metrics, "Messages") + (
+        f"\n{m['tx_total']} sent against {m['baseline_count'] or 0:.0f} for periodic "
+        f"broadcasting at {m['baseline_rate_hz']:.0f} Hz"))
+    ax.legend(loc="upper right", fontsize=7)
+    return fig
 
 
-def _tracking(metrics: Metrics, out: Path) -> list[Path]:
+def tracking_figure(metrics: Metrics) -> Figure | None:
+    """Tracking error of each agent against the reference it tracked."""
     tr = metrics.tracking
     if tr is None:
-        return []
+        return None
     fig = Figure(figsize=(9, 3.5), layout="constrained")
     ax = fig.add_subplot()
     for role, entry in tr.items():
@@ -276,7 +285,7 @@ def _tracking(metrics: Metrics, out: Path) -> list[Path]:
             ax.plot(t, e, lw=1.0, label=f"{role} ({entry['reference']})")
     ax.set(xlabel="t [s]", ylabel="|p - p_ref| [m]", title=title(metrics, "Tracking error"))
     ax.legend(loc="best", fontsize=7)
-    return [save_png(fig, out / "tracking.png")]
+    return fig
 
 
 def make_figures(metrics: Metrics, out_dir: str | Path) -> list[Path]:
@@ -285,7 +294,9 @@ def make_figures(metrics: Metrics, out_dir: str | Path) -> list[Path]:
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    figures: list[Path] = []
-    for draw in (_separation, _paths, _delay, _messages, _tracking, vehicle_figures):
-        figures += draw(metrics, out)
-    return figures
+    return save_figures(out, (
+        (separation_figure(metrics), "separation.png"), (phase_figure(metrics), "phase.png"),
+        (top_view_figure(metrics), "top_view.png"),
+        (trajectories_3d_figure(metrics), "trajectories_3d.png"),
+        (delay_figure(metrics), "delay.png"), (messages_figure(metrics), "messages.png"),
+        (tracking_figure(metrics), "tracking.png"))) + vehicle_figures(metrics, out)

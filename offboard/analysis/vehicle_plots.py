@@ -9,11 +9,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
-from offboard.analysis.figure_base import save_png, thin, title
+from offboard.analysis.figure_base import save_figures, save_png, thin, title
 from offboard.analysis.metrics import Metrics
 from offboard.analysis.series import tilt_deg
 
@@ -234,11 +233,7 @@ def mode_figure(metrics: Metrics) -> Figure | None:
 
 def vehicle_figures(metrics: Metrics, out: Path) -> list[Path]:
     """Draw each vehicle figure the metrics support into ``out``; returns the PNG paths."""
-    paths = []
-    for fig, name in ((reference_figure(metrics), "tracking_axes.png"),
-                      (attitude_thrust_figure(metrics), "attitude_thrust.png"),
-                      (loop_figure(metrics), "loop.png"),
-                      (mode_figure(metrics), "mode.png")):
-        if fig is not None:
-            paths.append(save_png(fig, out / name))
-    return paths + _ulog(metrics, out)
+    return save_figures(out, ((reference_figure(metrics), "tracking_axes.png"),
+                              (attitude_thrust_figure(metrics), "attitude_thrust.png"),
+                              (loop_figure(metrics), "loop.png"),
+                              (mode_figure(metrics), "mode.png"))) + _ulog(metrics, out)

@@ -61,6 +61,10 @@ def main() -> None:
     print(f"{'jobs':>4} {'wall [s]':>9} {'runs/min':>9} {'speed-up':>9} {'s/run':>7} "
           f"{'failed':>6} {'load':>5}")
     for jobs, wall, rpm, speed, per_run, failed, load in rows:
+        if failed:  # no rate over runs that failed: a crash is quicker than a flight
+            print(f"{jobs:>4} {wall:>9.1f} {'n/a':>9} {'n/a':>9} {'n/a':>7} {failed:>6} "
+                  f"{load:>5.1f}")
+            continue
         print(f"{jobs:>4} {wall:>9.1f} {rpm:>9.2f} {speed:>9.2f} {per_run:>7.2f} {failed:>6} "
               f"{load:>5.1f}")
     if errors:

@@ -35,6 +35,9 @@ from onboard.logs.flightlog import read_agent_log  # noqa: E402
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 PREFLIGHT_S = 8.0
+#: Fewer logged ticks than this share of rate x seconds: the loop did not fly the span (a
+#: late start or a stall), and its statistics would describe another run than asked for.
+MIN_TICK_SHARE = 0.9
 
 
 def _cpu_s(pid: int) -> float:
@@ -54,16 +57,17 @@ def measure(rate_hz: float, seconds: float, tmp: Path) -> dict:
     cfg.write_text(dump_agent_config({
         "role": "solo", "sysid": 1, "scenario": "relay", "vehicle": "crazyflie",
         "loop_rate_hz": float(rate_hz), "log_dir": str(tmp), "duration_s": 3600.0,
-        "autopilot": {"url": f"udp://127.0.0.1:{port}"}}))
+        "autopilot": {"url": f"udp://127.0.0.1:{port}", "insecure": True}}))  # unsigned
     cli = [sys.executable, "-m", "offboard.cli"]
     veh = subprocess.Popen(cli + ["sim-bridge", "--sysid", "1", "--mavlink",
                                   f"udpout:127.0.0.1:{port}"], stdout=subprocess.DEVNULL,
                            stderr=subprocess.DEVNULL, start_new_session=True, cwd=REPO)
     epoch = time.time() + PREFLIGHT_S
     run_dir = tmp / f"run_{rate_hz:g}"
+    onb_log = tmp / f"onboard_{rate_hz:g}.log"
     onb = subprocess.Popen(cli + ["onboard", "--config", str(cfg), "--epoch", repr(epoch),
                                   "--run-dir", str(run_dir)], stdout=subprocess.DEVNULL,
-                           stderr=subprocess.DEVNULL, start_new_session=True, cwd=REPO)
+                           stderr=open(onb_log, "wb"), start_new_session=True, cwd=REPO)
     try:
         time.sleep(max(epoch - time.time(), 0.0) + 1.0)  # skip take-off transients
         c0 = {p.pid: _cpu_s(p.pid) for p in (onb, veh)}
@@ -71,13 +75,24 @@ def measure(rate_hz: float, seconds: float, tmp: Path) -> dict:
         time.sleep(seconds)
         wall = time.monotonic() - w0
         share = {p.pid: (_cpu_s(p.pid) - c0[p.pid]) / wall for p in (onb, veh)}
+        died = {name: p.poll() for name, p in (("onboard", onb), ("sim-bridge", veh))
+                if p.poll() is not None}
     finally:
-        os.killpg(onb.pid, signal.SIGTERM)
-        onb.wait(timeout=20)
-        os.killpg(veh.pid, signal.SIGTERM)
+        for proc in (onb, veh):
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGTERM)
+        code = onb.wait(timeout=20)
         veh.wait(timeout=20)
+    # Timing of a process that stopped flying is no loop timing: fail loudly instead.
+    if died or code != 0:
+        raise SystemExit(f"FAILED RUN at {rate_hz:g} Hz: exited during the measurement "
+                         f"{died or {}}, onboard exit code {code}; onboard said: "
+                         + onb_log.read_text(errors="replace").strip()[-500:])
     log = read_agent_log(run_dir / "solo.mcap")
-    loop = [r for r in log.topics["/loop"] if 1.0 <= r["t"] <= 1.0 + seconds]
+    loop = [r for r in log.topics.get("/loop", []) if 1.0 <= r["t"] <= 1.0 + seconds]
+    if len(loop) < MIN_TICK_SHARE * rate_hz * seconds:
+        raise SystemExit(f"FAILED RUN at {rate_hz:g} Hz: {len(loop)} loop ticks logged in "
+                         f"{seconds:g} s, expected about {rate_hz * seconds:.0f}")
     jit = np.abs([r["jitter_s"] for r in loop])
     dt = np.array([r["dt_s"] for r in loop])
     comp = np.array([r["compute_s"] for r in loop])

@@ -115,3 +115,71 @@ def test_the_checker_sees_every_kind_of_reference():
 @pytest.mark.parametrize("doc", doc_files(), ids=lambda p: str(p.relative_to(REPO)))
 def test_docs_name_only_existing_paths_and_modules(doc):
     assert missing_references(doc.read_text(encoding="utf-8")) == []
+
+
+# --------------------------------------------------------- quoted figures name their source
+
+#: A line quoting a measured speed or cost (issue 18, item 8): microseconds, medians and
+#: p99s of times, real-time factors, rates, CPU shares, "N x faster" ratios, wall times.
+FIGURE_RE = re.compile(
+    r"\d\s?(?:us|µs)\b"
+    r"|\b(?:median|p99|p50)\b[^|]*\d\s?(?:ms|s)\b|\b(?:jitter|compute) p\d\d\b"
+    r"|real[- ]time factor|\bRTF\b|\d\s?x real time"
+    r"|runs/min|packets/s|% of one core|\bCPU\b[^|]*\d\s?%|\bCPU s\b"
+    r"|\d\s?x (?:faster|cheaper|more)|\bfaster by\b|\bwall time \d", re.IGNORECASE)
+#: Where a section's figures come from: a script (a benchmark, a test, a ``giveway``
+#: command) and the commit it ran at.
+SOURCE_RE = re.compile(r"(?:benchmarks/\w+\.py|tests/test_\w+\.py|\bgiveway \w+)"
+                       r".*\bcommit `?([0-9a-f]{7,40})\b")
+
+
+def _sections(text: str) -> list[tuple[int, list[str]]]:
+    """``(first line number, lines)`` of each part of a Markdown text between headings
+    (a fenced block's ``#`` comments are not headings)."""
+    out: list[tuple[int, list[str]]] = [(1, [])]
+    fenced = False
+    for n, line in enumerate(text.splitlines(), 1):
+        fenced ^= line.startswith("```")
+        if line.startswith("#") and not fenced:
+            out.append((n, []))
+        out[-1][1].append(line)
+    return out
+
+
+def unsourced_figures(text: str) -> list[str]:
+    """``"line N: ..."`` for each quoted figure in a section that names no script and
+    commit (:data:`SOURCE_RE`) it was measured with."""
+    bad = []
+    for first, lines in _sections(text):
+        if any(SOURCE_RE.search(line) for line in lines):
+            continue
+        bad += [f"line {first + k}: {line.strip()[:80]}" for k, line in enumerate(lines)
+                if FIGURE_RE.search(line)]
+    return bad
+
+
+def named_commits(text: str) -> list[str]:
+    return [m.group(1) for line in text.splitlines() if (m := SOURCE_RE.search(line))]
+
+
+def test_the_figure_checker_wants_a_script_and_a_commit_per_section():
+    text = ("# A\n| controller step, median / p99 | 37 / 1080 us |\n"
+            "# B\n| step | 37 us |\nMeasured by `benchmarks/bench_quadrotor.py` at commit "
+            "8d5c791.\n# C\nabout 10x faster (no script named)\n"
+            "# D\nretries every 50 ms, a control period of 4 ms: parameters, not figures\n")
+    assert unsourced_figures(text) == [
+        "line 2: | controller step, median / p99 | 37 / 1080 us |",
+        "line 7: about 10x faster (no script named)"]
+    assert named_commits(text) == ["8d5c791"]
+
+
+@pytest.mark.parametrize("doc", doc_files(), ids=lambda p: str(p.relative_to(REPO)))
+def test_every_quoted_figure_names_its_script_and_commit(doc):
+    text = doc.read_text(encoding="utf-8")
+    assert unsourced_figures(text) == []
+    if (REPO / ".git").exists():  # a worktree or clone: the commits must be real ones
+        import subprocess
+
+        for commit in named_commits(text):
+            assert subprocess.run(["git", "-C", str(REPO), "cat-file", "-e",
+                                   f"{commit}^{{commit}}"]).returncode == 0, commit

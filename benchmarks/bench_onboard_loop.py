@@ -106,6 +106,20 @@ def measure(rate_hz: float, seconds: float, tmp: Path) -> dict:
             "cpu_onboard": share[onb.pid], "cpu_vehicle": share[veh.pid]}
 
 
+def _agent_row(log) -> str:
+    """One agent of a bench run: jitter and overruns from its ``/loop``, CPU share from
+    its ``/loop_stats`` (the mean of the per-second shares)."""
+    loop = log.topics.get("/loop", [])
+    if not loop:
+        raise SystemExit(f"FAILED RUN: {log.agent} logged no /loop")
+    jit = np.abs([r["jitter_s"] for r in loop])
+    cpu = [r["cpu_share"] for r in log.topics.get("/loop_stats", []) if "cpu_share" in r]
+    return (f"  {log.agent}: jitter p50 {1e3 * np.percentile(jit, 50):.2f} ms, p99 "
+            f"{1e3 * np.percentile(jit, 99):.2f} ms, overruns "
+            f"{sum(r['overrun'] for r in loop)} / {len(loop)} ticks, CPU "
+            + (f"{100 * np.mean(cpu):.0f} %" if cpu else "n/a"))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=20.0)
@@ -127,9 +141,16 @@ def main() -> None:
             s = bench.run_bench("relay", tmp / "bench", duration_s=args.bench,
                                 echo=lambda *_: None)
             wall = time.monotonic() - w0
+            cov = s.get("coverage") or {}
+            if cov.get("complete") is False:  # an agent stopped early: not the run asked for
+                raise SystemExit(f"FAILED RUN: bench relay logs incomplete: {cov}")
             print(f"bench relay: mission {args.bench:g} s, wall {wall:.1f} s "
-                  f"(pre-flight {bench.PREFLIGHT_S:g} s + shutdown), min separation "
-                  f"{s['min_separation_m']}")
+                  f"(pre-flight {bench.PREFLIGHT_S:g} s + shutdown), separation "
+                  f"{s['min_separation_m']:.2f}..{s['max_separation_m']:.2f} m, violations "
+                  f"min/max {s['violations_min']}/{s['violations_max']}, max tracking error "
+                  f"{s['max_tracking_error_m']:.3f} m")
+            for path in sorted((tmp / "bench").glob("*.mcap")):
+                print(_agent_row(read_agent_log(path)))
 
 
 if __name__ == "__main__":

@@ -4,8 +4,10 @@ Runs ``giveway onboard`` (role solo, hovering) against a ``giveway sim-bridge`` 
 loopback at each loop rate for ``--seconds`` of mission time, then reads the run's
 ``/loop`` records (jitter = tick time - deadline, measured by the runtime itself with the
 monotonic clock) and the processes' CPU time from ``/proc/<pid>/stat`` (utime + stime over
-the wall time of the mission). Optionally (``--bench``) one shortened ``giveway bench``
-relay run: wall time against mission duration.
+the wall time of the mission). Optionally (``--bench``) one ``giveway bench`` relay run:
+wall time against mission duration, separation and tracking, and per agent the jitter,
+overruns and CPU share from its ``/loop`` and ``/loop_stats``. A run that did not fly
+(a process that stopped, a log that does not span the window) fails loudly, exit 1.
 
     .venv/bin/python benchmarks/bench_onboard_loop.py --seconds 20 --bench 20
 
@@ -35,9 +37,9 @@ from onboard.logs.flightlog import read_agent_log  # noqa: E402
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 PREFLIGHT_S = 8.0
-#: Fewer logged ticks than this share of rate x seconds: the loop did not fly the span (a
-#: late start or a stall), and its statistics would describe another run than asked for.
-MIN_TICK_SHARE = 0.9
+#: A /loop log starting later or ending earlier than this within the measured window did
+#: not fly it (a late start, a crash): its statistics would describe another run [s].
+SPAN_SLACK_S = 0.5
 
 
 def _cpu_s(pid: int) -> float:
@@ -90,13 +92,17 @@ def measure(rate_hz: float, seconds: float, tmp: Path) -> dict:
                          + onb_log.read_text(errors="replace").strip()[-500:])
     log = read_agent_log(run_dir / "solo.mcap")
     loop = [r for r in log.topics.get("/loop", []) if 1.0 <= r["t"] <= 1.0 + seconds]
-    if len(loop) < MIN_TICK_SHARE * rate_hz * seconds:
-        raise SystemExit(f"FAILED RUN at {rate_hz:g} Hz: {len(loop)} loop ticks logged in "
-                         f"{seconds:g} s, expected about {rate_hz * seconds:.0f}")
+    # Ticks skipped after overruns are a result (the ticks column against expected); a log
+    # that does not span the window is a run that did not fly it.
+    t_lo, t_hi = 1.0 + SPAN_SLACK_S, 1.0 + seconds - SPAN_SLACK_S
+    if not loop or loop[0]["t"] > t_lo or loop[-1]["t"] < t_hi:
+        span = f"{loop[0]['t']:.2f}-{loop[-1]['t']:.2f} s" if loop else "nothing"
+        raise SystemExit(f"FAILED RUN at {rate_hz:g} Hz: /loop spans {span} of the "
+                         f"{1.0:g}-{1.0 + seconds:g} s window")
     jit = np.abs([r["jitter_s"] for r in loop])
     dt = np.array([r["dt_s"] for r in loop])
     comp = np.array([r["compute_s"] for r in loop])
-    return {"rate_hz": rate_hz, "ticks": len(loop),
+    return {"rate_hz": rate_hz, "ticks": len(loop), "expected": round(rate_hz * seconds),
             "jitter_p50_ms": 1e3 * np.percentile(jit, 50),
             "jitter_p99_ms": 1e3 * np.percentile(jit, 99),
             "period_p99_ms": 1e3 * np.percentile(dt, 99),
@@ -129,7 +135,7 @@ def main() -> None:
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        cols = ("rate_hz", "ticks", "jitter_p50_ms", "jitter_p99_ms", "period_p99_ms",
+        cols = ("rate_hz", "ticks", "expected", "jitter_p50_ms", "jitter_p99_ms", "period_p99_ms",
                 "compute_p50_ms", "compute_p99_ms", "overruns", "cpu_onboard", "cpu_vehicle")
         print(" | ".join(cols))
         for rate in args.rates:

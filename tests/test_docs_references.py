@@ -123,7 +123,7 @@ def test_docs_name_only_existing_paths_and_modules(doc):
 #: p99s of times, real-time factors, rates, CPU shares, "N x faster" ratios, wall times.
 FIGURE_RE = re.compile(
     r"\d\s?(?:us|µs)\b"
-    r"|\b(?:median|p99|p50)\b[^|]*\d\s?(?:ms|s)\b|\b(?:jitter|compute) p\d\d\b"
+    r"|\b(?:median|p99|p50)\b[^|]*\d\s?(?:ms|s)\b|\|\s*(?:jitter|compute) p\d\d\s*\|"
     r"|real[- ]time factor|\bRTF\b|\d\s?x real time"
     r"|runs/min|packets/s|% of one core|\bCPU\b[^|]*\d\s?%|\bCPU s\b"
     r"|\d\s?x (?:faster|cheaper|more)|\bfaster by\b|\bwall time \d", re.IGNORECASE)

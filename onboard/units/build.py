@@ -16,7 +16,7 @@ import numpy as np
 from onboard.control.vehicle import GRAVITY_MPS2
 from onboard.units.baselines import IdealGiveWayUnit, PeriodicGiveWayUnit
 from onboard.units.events import EventConfig
-from onboard.units.formation import FormationConfig, FormationGiveWayUnit, _circle_sample
+from onboard.units.formation import FormationConfig, FormationGiveWayUnit, circle_sample
 from onboard.units.giveway import GiveWayConfig, GiveWayUnit
 from onboard.units.interfaces import ChannelDelay
 from onboard.units.planning_unit import CircularStandOnPlanner, PlanningT, timed_trajectory
@@ -156,5 +156,5 @@ def _formation_units(scen: Scenario, track_m: float, standon_id: int, giveway_id
     cfg = FormationConfig(giveway_id, standon_id, w_g, circ_lim, form.gamma_deg, lim_g,
                           *_omega_range(scen.giveway.limits, form), standon_error_m=track_m,
                           latency_s=2.0 / scen.control_hz + 0.002)
-    s0 = _circle_sample(cfg, w_s.eval(0.0), w_s.eval(0.0, 1), 0.0, 0.0)
+    s0 = circle_sample(cfg, w_s.eval(0.0), w_s.eval(0.0, 1), 0.0, 0.0)
     return {"stand_on": standon, "give_way": FormationGiveWayUnit(cfg, s0)}

@@ -79,8 +79,11 @@ class FormationState:
     rtts_s: tuple[float, ...] = ()
 
 
-def _circle_sample(cfg: FormationConfig, p: np.ndarray, v: np.ndarray, t_lo: float,
-                   t_hi: float) -> Any:
+def circle_sample(cfg: FormationConfig, p: np.ndarray, v: np.ndarray, t_lo: float,
+                  t_hi: float) -> Any:
+    """The stand-on's state ``p``, ``v`` (ENU) as a sample on the formation's circle (phase
+    about the centre, horizontal speed, height) for the prediction unit, valid over
+    ``[t_lo, t_hi]`` [s]; shared with ``onboard.units.build``, which seeds the unit with it."""
     from onboard.units.prediction import CircularSample
 
     c = cfg.desired.center_m
@@ -152,7 +155,7 @@ def formation_step(cfg: FormationConfig, st: FormationState, t: float, local: Lo
         if isinstance(msg, StandOnData) and msg.reply_to in req:
             t_req = req[msg.reply_to]
             if t_req >= sample.t_lo_s:
-                sample = _circle_sample(cfg, msg.p_m, msg.v_mps, t_req, item.t_rx_s)
+                sample = circle_sample(cfg, msg.p_m, msg.v_mps, t_req, item.t_rx_s)
                 rtts = (rtts + (item.t_rx_s - t_req,))[-_RTT_MEMORY:]
                 outstanding, new_data = False, True
                 events.append(Event(t, EventType.RECEPTION, {"seq": msg.seq,

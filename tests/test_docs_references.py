@@ -130,7 +130,7 @@ FIGURE_RE = re.compile(
 #: Where a section's figures come from: a script (a benchmark, a test, a ``giveway``
 #: command) and the commit it ran at.
 SOURCE_RE = re.compile(r"(?:benchmarks/\w+\.py|tests/test_\w+\.py|\bgiveway \w+)"
-                       r".*\bcommit `?([0-9a-f]{7,40})\b")
+                       r".*?\bcommit `?([0-9a-f]{7,40})\b")
 
 
 def _sections(text: str) -> list[tuple[int, list[str]]]:
@@ -151,7 +151,7 @@ def unsourced_figures(text: str) -> list[str]:
     commit (:data:`SOURCE_RE`) it was measured with."""
     bad = []
     for first, lines in _sections(text):
-        if any(SOURCE_RE.search(line) for line in lines):
+        if SOURCE_RE.search(" ".join(lines)):  # a source line may wrap
             continue
         bad += [f"line {first + k}: {line.strip()[:80]}" for k, line in enumerate(lines)
                 if FIGURE_RE.search(line)]
@@ -159,17 +159,18 @@ def unsourced_figures(text: str) -> list[str]:
 
 
 def named_commits(text: str) -> list[str]:
-    return [m.group(1) for line in text.splitlines() if (m := SOURCE_RE.search(line))]
+    return [m.group(1) for _, lines in _sections(text)
+            for m in SOURCE_RE.finditer(" ".join(lines))]
 
 
 def test_the_figure_checker_wants_a_script_and_a_commit_per_section():
     text = ("# A\n| controller step, median / p99 | 37 / 1080 us |\n"
-            "# B\n| step | 37 us |\nMeasured by `benchmarks/bench_quadrotor.py` at commit "
+            "# B\n| step | 37 us |\nMeasured by `benchmarks/bench_quadrotor.py` at\ncommit "
             "8d5c791.\n# C\nabout 10x faster (no script named)\n"
             "# D\nretries every 50 ms, a control period of 4 ms: parameters, not figures\n")
     assert unsourced_figures(text) == [
         "line 2: | controller step, median / p99 | 37 / 1080 us |",
-        "line 7: about 10x faster (no script named)"]
+        "line 8: about 10x faster (no script named)"]
     assert named_commits(text) == ["8d5c791"]
 
 

@@ -374,8 +374,14 @@ def test_titles_name_scenario_seed_and_shell(sim_run, tmp_path: Path) -> None:
 
 def test_top_and_3d_views_read_for_a_flight_engineer(sim_run) -> None:
     """Top view: ticks every 5 s along both paths, start and end markers, equal aspect, one
-    legend entry per kind. 3-D view: equal aspect (box proportional to the data's extent)."""
-    from offboard.analysis.plots import TOP_VIEW_TICK_S, top_view_figure, trajectories_3d_figure
+    legend entry per kind. 3-D view: equal aspect (box proportional to the data's extent), on
+    the paths."""
+    from offboard.analysis.plots import (
+        TOP_VIEW_TICK_S,
+        TRAJECTORIES_3D_MARGIN_M,
+        top_view_figure,
+        trajectories_3d_figure,
+    )
 
     run_dir, _ = sim_run
     m = analyze(run_dir)
@@ -392,6 +398,12 @@ def test_top_and_3d_views_read_for_a_flight_engineer(sim_run) -> None:
                       np.diff(ax3.get_zlim())[0]])
     box = np.asarray(ax3.get_box_aspect())
     np.testing.assert_allclose(box / box[0], spans / spans[0], rtol=1e-9)
+    # The view is the paths' box plus the margin: prediction sets grown over a delay are
+    # clipped to it rather than shrinking the paths.
+    allp = np.concatenate([p for _, p in m.series["paths"].values()])
+    lims = np.array([ax3.get_xlim(), ax3.get_ylim(), ax3.get_zlim()])
+    np.testing.assert_allclose(lims[:, 0], allp.min(axis=0) - TRAJECTORIES_3D_MARGIN_M)
+    np.testing.assert_allclose(lims[:, 1], allp.max(axis=0) + TRAJECTORIES_3D_MARGIN_M)
 
 
 def test_messages_figure_has_a_row_per_agent_direction_and_kind(sim_run) -> None:

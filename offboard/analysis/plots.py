@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Ellipse
+from matplotlib.ticker import MaxNLocator
 
 from offboard.analysis.figure_base import save_figures, thin, title
 from offboard.analysis.metrics import Metrics
@@ -175,14 +176,18 @@ def top_view_figure(metrics: Metrics) -> Figure | None:
     return fig
 
 
+#: The 3-D view shows the paths' box widened by this much on every side [m].
+TRAJECTORIES_3D_MARGIN_M = 1.0
+
+
 def trajectories_3d_figure(metrics: Metrics) -> Figure | None:
     """Both paths in 3-D with the prediction sets at events, at equal aspect (a metre is a
-    metre on every axis, so a flat relay looks flat)."""
+    metre on every axis, so a flat relay looks flat), the view on the paths."""
     paths = metrics.series.get("paths", {})
     if not paths:
         return None
     preds = metrics.series.get("prediction_at_events", [])
-    fig = Figure(figsize=(7, 6), layout="constrained")
+    fig = Figure(figsize=(9, 6), layout="constrained")
     ax = fig.add_subplot(projection="3d")
     points = []
     for k, (agent, (_, p)) in enumerate(paths.items()):
@@ -197,16 +202,23 @@ def trajectories_3d_figure(metrics: Metrics) -> Figure | None:
             w, vecs = np.linalg.eigh(q)
             a = vecs * np.sqrt(np.clip(w, 0.0, None))  # maps the unit sphere onto the set
             xyz = sphere @ a.T + c
+            # Clipped to the paths' box: a set grown over a long delay (tens of metres)
+            # would otherwise shrink both paths to a few pixels.
             ax.plot_wireframe(xyz[..., 0], xyz[..., 1], xyz[..., 2], color="tab:purple",
-                              lw=0.3, alpha=0.4, label="P_S at events" if k == j == 0 else None)
-            points.append(xyz.reshape(-1, 3))
+                              lw=0.3, alpha=0.4, axlim_clip=True,
+                              label="P_S at events (clipped to the view)" if k == j == 0
+                              else None)
     allp = np.concatenate(points)
-    lo, hi = allp.min(axis=0), allp.max(axis=0)
-    mid, half = (lo + hi) / 2.0, np.maximum((hi - lo) / 2.0, 0.05)  # 5 cm: a hover is a dot
+    margin = TRAJECTORIES_3D_MARGIN_M
+    lo, hi = allp.min(axis=0) - margin, allp.max(axis=0) + margin
+    mid, half = (lo + hi) / 2.0, (hi - lo) / 2.0
     ax.set(xlim=(mid[0] - half[0], mid[0] + half[0]), ylim=(mid[1] - half[1], mid[1] + half[1]),
            zlim=(mid[2] - half[2], mid[2] + half[2]))
     ax.set_box_aspect(tuple(half))
-    ax.set(xlabel="x [m]", ylabel="y [m]", zlabel="z [m]",
+    # Few ticks on the short axes: at equal aspect a flat one would print them as a smear.
+    for axis, n in ((ax.xaxis, 6), (ax.yaxis, 4), (ax.zaxis, 3)):
+        axis.set_major_locator(MaxNLocator(n))
+    ax.set(xlabel="x east [m]", ylabel="y north [m]", zlabel="z up [m]",
            title=title(metrics, "Trajectories (ENU)"))
     ax.legend(loc="best", fontsize=7)
     return fig

@@ -75,7 +75,8 @@ def attitude_thrust_figure(metrics: Metrics) -> Figure | None:
         name = "thrust_norm" if "thrust_norm" in sp else "thrust_n" if "thrust_n" in sp else None
         if name is not None and (thrust_unit is None or name == thrust_unit):
             thrust_unit = name
-            ax2.plot(*thin(sp["t"], sp[name]), lw=0.8, color=f"C{k}", label=f"{agent} {name}")
+            ax2.plot(*thin(sp["t"], sp[name]), lw=0.8, color=f"C{k}",
+                     label=f"{agent} thrust command")
     ax.set(ylabel="tilt [deg]", title=title(metrics, "Attitude and thrust against the setpoint"))
     ax2.set(xlabel="t [s]", ylabel={"thrust_norm": "thrust command [0, 1]",
                                     "thrust_n": "thrust command [N]"}.get(thrust_unit, ""))

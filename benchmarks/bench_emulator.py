@@ -78,8 +78,13 @@ forward_to = "127.0.0.1:{rx.getsockname()[1]}"
                 time.sleep(0.0005)  # pacing: keep the emulator's socket buffer from overflowing
         send_s = time.perf_counter() - t0
         th.join()
+        died = proc.poll()
         proc.terminate()
         proc.wait(5)
+        # No throughput of an emulator that stopped, or of a relay nothing came through.
+        if died is not None or len(arrivals) < 2:
+            raise SystemExit(f"FAILED RUN ({channel}): emulator exit code {died} during the "
+                             f"run, {len(arrivals)} of {n} datagrams arrived")
         stats = json.loads((Path(tmp) / "emulator_stats.json").read_text())
     rx.close()
     tx.close()

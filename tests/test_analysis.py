@@ -427,6 +427,43 @@ def test_messages_figure_has_a_row_per_agent_direction_and_kind(sim_run) -> None
     assert second.endswith("for periodic broadcasting at 10 Hz")
 
 
+def test_tracking_figure_draws_each_agents_error_up_to_the_summarys_maximum(sim_run) -> None:
+    from offboard.analysis.plots import tracking_figure
+
+    run_dir, summary = sim_run
+    ax = tracking_figure(analyze(run_dir)).axes[0]
+    lines = {line.get_label(): line for line in ax.get_lines()}
+    assert set(lines) == {"stand_on (/setpoint p_ref)", "give_way (/setpoint p_ref)"}
+    # The simulator's own maximum over both agents: the figure recomputes it from the logs.
+    top = max(float(np.max(line.get_ydata())) for line in lines.values())
+    assert top == pytest.approx(summary["max_tracking_error_m"], rel=1e-9)
+    assert ax.get_ylabel() == "|p - p_ref| [m]"
+
+
+def test_phase_figure_of_a_formation_run(tmp_path: Path) -> None:
+    """The formation's phase difference against 180 +- gamma (the scenario's gamma), the
+    run's extremes in the line, events below."""
+    from offboard.analysis.plots import phase_figure
+    from onboard.config.scenarios import apply_overrides, load_scenario
+    from sim_bridge.lockstep import run as simulate
+
+    scen = apply_overrides(load_scenario("formation"), {"duration_s": 6.0})
+    summary = simulate(scen, 2, out_dir=tmp_path, vehicle_model="kinematic")
+    fig = phase_figure(analyze(tmp_path))
+    ax, raster = fig.axes
+    (line,) = ax.get_lines()
+    d = line.get_ydata()
+    assert np.min(d) == pytest.approx(summary["min_phase_diff_deg"], abs=1e-9)
+    assert np.max(d) == pytest.approx(summary["max_phase_diff_deg"], abs=1e-9)
+    g = summary["gamma_deg"]
+    legend = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert f"180 ± gamma = 180 ± {g:g} deg" in legend
+    (band,) = ax.patches  # a rectangle in data y (axes x)
+    assert (band.get_y(), band.get_y() + band.get_height()) == (180.0 - g, 180.0 + g)
+    assert ax.get_title() == "Formation phase (formation, seed 2, lockstep (kinematic))"
+    assert any("request" in t.get_text() for t in raster.get_yticklabels())
+
+
 def test_top_view_labels_a_hover_once(tmp_path: Path) -> None:
     """Ticks of a vehicle hovering in place share one label ("10-20"), not six labels
     printed over each other."""

@@ -120,13 +120,16 @@ def test_docs_name_only_existing_paths_and_modules(doc):
 # --------------------------------------------------------- quoted figures name their source
 
 #: A line quoting a measured speed or cost (issue 18, item 8): microseconds, medians and
-#: p99s of times, real-time factors, rates, CPU shares, "N x faster" ratios, wall times.
+#: p99s of times, real-time factors, rates, CPU shares, "N x faster" ratios, wall times;
+#: or a value a run measured.
 FIGURE_RE = re.compile(
     r"\d\s?(?:us|µs)\b"
     r"|\b(?:median|p99|p50)\b[^|]*\d\s?(?:ms|s)\b|\|\s*(?:jitter|compute) p\d\d\s*\|"
     r"|real[- ]time factor|\bRTF\b|\d\s?x real time"
     r"|runs/min|packets/s|% of one core|\bCPU\b[^|]*\d\s?%|\bCPU s\b"
-    r"|\d\s?x (?:faster|cheaper|more)|\bfaster by\b|\bwall time \d", re.IGNORECASE)
+    r"|\d\s?x (?:faster|cheaper|more)|\bfaster by\b|\bwall time \d"
+    # a value a run measured: "(0.3 s measured)", "measured 1.2-2.8 cm"
+    r"|\d\s?(?:m|cm|mm|s|ms|%)\s+measured\b|\bmeasured\s+\d", re.IGNORECASE)
 #: Where a section's figures come from: a script (a benchmark, a test, a ``giveway``
 #: command) and the commit it ran at.
 SOURCE_RE = re.compile(r"(?:benchmarks/\w+\.py|tests/test_\w+\.py|\bgiveway \w+)"
@@ -167,10 +170,12 @@ def test_the_figure_checker_wants_a_script_and_a_commit_per_section():
     text = ("# A\n| controller step, median / p99 | 37 / 1080 us |\n"
             "# B\n| step | 37 us |\nMeasured by `benchmarks/bench_quadrotor.py` at\ncommit "
             "8d5c791.\n# C\nabout 10x faster (no script named)\n"
-            "# D\nretries every 50 ms, a control period of 4 ms: parameters, not figures\n")
+            "# D\nretries every 50 ms, a control period of 4 ms: parameters, not figures\n"
+            "# E\na reactive change within 3 s (0.3 s measured)\n")
     assert unsourced_figures(text) == [
         "line 2: | controller step, median / p99 | 37 / 1080 us |",
-        "line 8: about 10x faster (no script named)"]
+        "line 8: about 10x faster (no script named)",
+        "line 12: a reactive change within 3 s (0.3 s measured)"]
     assert named_commits(text) == ["8d5c791"]
 
 

@@ -76,7 +76,8 @@ def test_mode_timeline_shows_arming_offboard_and_landing(flight, tmp_path: Path)
     t_arming = next(r["t_s"] for r in raw if r["phase"] == "arming")
     assert any(np.array_equal(line.get_xdata(), [t_arming]) for line in ax.get_lines())
     report = write_outputs(m, tmp_path, plots=False).read_text()
-    assert "## Mode and arming" in report and f"| {t_offboard:.3f} | solo | offboard" in report
+    assert "## Mode and arming" in report
+    assert f"| {t_offboard:.3f} | solo | offboard | OFFBOARD | armed |" in report
 
 
 def test_loop_timing_shows_period_overruns_and_compute(flight) -> None:

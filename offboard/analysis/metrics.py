@@ -509,6 +509,16 @@ def _loop(ctx: _Context) -> dict[str, Any] | None:
     return out or None
 
 
+def mode_value_name(key: str, value: Any) -> str:
+    """A ``/mode`` field's value in words: ``"armed"``/``"disarmed"``, ``"no heartbeat"``
+    before the autopilot's first heartbeat, else the value (phase or PX4 mode name)."""
+    if value is None:
+        return "no heartbeat"
+    if key == "armed":
+        return "armed" if value else "disarmed"
+    return str(value)
+
+
 def _mode(ctx: _Context) -> dict[str, Any] | None:
     """Mode and arming timeline per agent from ``/mode`` (docs/run-folder.md)."""
     out: dict[str, Any] = {}

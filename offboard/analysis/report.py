@@ -13,7 +13,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from offboard.analysis.metrics import Metrics
+from offboard.analysis.metrics import Metrics, mode_value_name
 from onboard.logs.mcap_io import jsonable
 
 __all__ = ["to_json_ready", "write_outputs", "write_report"]
@@ -137,9 +137,9 @@ def _blocks(m: Metrics, figures: list[Path]) -> list[tuple[str, Any]]:
         b.append(("h2", "Mode and arming"))
         b.append(("p", "Every change of the onboard supervisor's phase, the autopilot's mode or "
                        "its arming (/mode); negative times are pre-flight."))
-        b.append(("table", (["t [s]", "agent", "supervisor phase", "autopilot mode", "armed"],
-                            [[f"{c['t_s']:.3f}", a, c["phase"], _fmt(c["mode"]),
-                              _fmt(c["armed"])]
+        b.append(("table", (["t [s]", "agent", "supervisor phase", "autopilot mode", "arming"],
+                            [[f"{c['t_s']:.3f}", a, c["phase"], mode_value_name("mode", c["mode"]),
+                              mode_value_name("armed", c["armed"])]
                              for a, entry in sorted(m.mode.items())
                              for c in entry["changes"]])))
     for title, group in (("Delay estimate", m.delay), ("Tracking error", m.tracking),

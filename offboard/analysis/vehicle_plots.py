@@ -13,7 +13,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
 from offboard.analysis.figure_base import save_figures, save_png, thin, title
-from offboard.analysis.metrics import Metrics
+from offboard.analysis.metrics import Metrics, mode_value_name
 from offboard.analysis.series import tilt_deg
 
 __all__ = [
@@ -167,14 +167,6 @@ MODE_ROWS = (("phase", "supervisor phase"), ("mode", "autopilot mode"), ("armed"
 _LABEL_MIN_SHARE = 0.08
 
 
-def _value_name(key: str, value: Any) -> str:
-    if value is None:
-        return "no heartbeat"
-    if key == "armed":
-        return "armed" if value else "disarmed"
-    return str(value)
-
-
 def mode_spans(changes: list[dict[str, Any]], key: str,
                t_end_s: float) -> list[tuple[str, float, float]]:
     """``(name, t0, t1)`` [s] of each run of one ``/mode`` field's value, from its changes
@@ -182,7 +174,7 @@ def mode_spans(changes: list[dict[str, Any]], key: str,
     spans: list[tuple[str, float, float]] = []
     for c, nxt in zip(changes, [*changes[1:], None], strict=True):
         t1 = t_end_s if nxt is None else nxt["t_s"]
-        name = _value_name(key, c[key])
+        name = mode_value_name(key, c[key])
         if spans and spans[-1][0] == name:
             spans[-1] = (name, spans[-1][1], t1)
         else:

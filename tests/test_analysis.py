@@ -360,7 +360,8 @@ def test_separation_figure_reads_for_a_flight_engineer(band_run) -> None:
 def test_titles_name_scenario_seed_and_shell(sim_run, tmp_path: Path) -> None:
     from matplotlib.image import imread
 
-    from offboard.analysis.plots import make_figures, title
+    from offboard.analysis.figure_base import title
+    from offboard.analysis.plots import make_figures
 
     run_dir, _ = sim_run
     m = analyze(run_dir)
@@ -373,8 +374,14 @@ def test_titles_name_scenario_seed_and_shell(sim_run, tmp_path: Path) -> None:
 
 def test_top_and_3d_views_read_for_a_flight_engineer(sim_run) -> None:
     """Top view: ticks every 5 s along both paths, start and end markers, equal aspect, one
-    legend entry per kind. 3-D view: equal aspect (box proportional to the data's extent)."""
-    from offboard.analysis.plots import TOP_VIEW_TICK_S, top_view_figure, trajectories_3d_figure
+    legend entry per kind. 3-D view: equal aspect (box proportional to the data's extent), on
+    the paths."""
+    from offboard.analysis.plots import (
+        TOP_VIEW_TICK_S,
+        TRAJECTORIES_3D_MARGIN_M,
+        top_view_figure,
+        trajectories_3d_figure,
+    )
 
     run_dir, _ = sim_run
     m = analyze(run_dir)
@@ -391,6 +398,83 @@ def test_top_and_3d_views_read_for_a_flight_engineer(sim_run) -> None:
                       np.diff(ax3.get_zlim())[0]])
     box = np.asarray(ax3.get_box_aspect())
     np.testing.assert_allclose(box / box[0], spans / spans[0], rtol=1e-9)
+    # The view is the paths' box plus the margin: prediction sets grown over a delay are
+    # clipped to it rather than shrinking the paths.
+    allp = np.concatenate([p for _, p in m.series["paths"].values()])
+    lims = np.array([ax3.get_xlim(), ax3.get_ylim(), ax3.get_zlim()])
+    np.testing.assert_allclose(lims[:, 0], allp.min(axis=0) - TRAJECTORIES_3D_MARGIN_M)
+    np.testing.assert_allclose(lims[:, 1], allp.max(axis=0) + TRAJECTORIES_3D_MARGIN_M)
+
+
+def test_messages_figure_has_a_row_per_agent_direction_and_kind(sim_run) -> None:
+    """One row of ticks per agent, direction and kind, as many ticks as the simulator's
+    summary counts datagrams; the comparison with broadcasting on its own title line."""
+    from offboard.analysis.plots import messages_figure
+
+    run_dir, summary = sim_run
+    ax = messages_figure(analyze(run_dir)).axes[0]
+    rows = [t.get_text() for t in ax.get_yticklabels()]
+    ticks = [line for line in ax.get_lines() if line.get_marker() == "|"]
+    per_row = {}
+    for row, line in zip(rows, ticks, strict=True):
+        _, direction, kind = row.split(" ")
+        per_row.setdefault((direction, kind), 0)
+        per_row[(direction, kind)] += len(line.get_xdata())
+    assert per_row == {(d, k): n for d, kinds in summary["messages"].items()
+                       for k, n in kinds.items() if n}
+    first, second = ax.get_title().split("\n")
+    assert first == "Messages (relay, seed 3, lockstep (kinematic))"
+    assert second.endswith("for periodic broadcasting at 10 Hz")
+
+
+def test_tracking_figure_draws_each_agents_error_up_to_the_summarys_maximum(sim_run) -> None:
+    from offboard.analysis.plots import tracking_figure
+
+    run_dir, summary = sim_run
+    ax = tracking_figure(analyze(run_dir)).axes[0]
+    lines = {line.get_label(): line for line in ax.get_lines()}
+    assert set(lines) == {"stand_on (/setpoint p_ref)", "give_way (/setpoint p_ref)"}
+    # The simulator's own maximum over both agents: the figure recomputes it from the logs.
+    top = max(float(np.max(line.get_ydata())) for line in lines.values())
+    assert top == pytest.approx(summary["max_tracking_error_m"], rel=1e-9)
+    assert ax.get_ylabel() == "|p - p_ref| [m]"
+
+
+def test_phase_figure_of_a_formation_run(tmp_path: Path) -> None:
+    """The formation's phase difference against 180 +- gamma (the scenario's gamma), the
+    run's extremes in the line, events below."""
+    from offboard.analysis.plots import phase_figure
+    from onboard.config.scenarios import apply_overrides, load_scenario
+    from sim_bridge.lockstep import run as simulate
+
+    scen = apply_overrides(load_scenario("formation"), {"duration_s": 6.0})
+    summary = simulate(scen, 2, out_dir=tmp_path, vehicle_model="kinematic")
+    fig = phase_figure(analyze(tmp_path))
+    ax, raster = fig.axes
+    (line,) = ax.get_lines()
+    d = line.get_ydata()
+    assert np.min(d) == pytest.approx(summary["min_phase_diff_deg"], abs=1e-9)
+    assert np.max(d) == pytest.approx(summary["max_phase_diff_deg"], abs=1e-9)
+    g = summary["gamma_deg"]
+    legend = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert f"180 ± gamma = 180 ± {g:g} deg" in legend
+    (band,) = ax.patches  # a rectangle in data y (axes x)
+    assert (band.get_y(), band.get_y() + band.get_height()) == (180.0 - g, 180.0 + g)
+    assert ax.get_title() == "Formation phase (formation, seed 2, lockstep (kinematic))"
+    assert any("request" in t.get_text() for t in raster.get_yticklabels())
+
+
+def test_top_view_labels_a_hover_once(tmp_path: Path) -> None:
+    """Ticks of a vehicle hovering in place share one label ("10-20"), not six labels
+    printed over each other."""
+    from offboard.analysis.plots import top_view_figure
+
+    with RunLogger(tmp_path, "stand_on") as so:
+        for k in range(201):  # 1 m/s east for 10 s, then a hover at x = 10 m (1-cm wobble)
+            p = np.array([min(k * 0.1, 10.0), 0.01 * np.sin(k), 2.0])
+            so.state(k * 0.1, p, np.zeros(3), p, np.zeros(3))
+    ax = top_view_figure(analyze(tmp_path)).axes[0]
+    assert [t.get_text() for t in ax.texts] == ["0", "5", "10-20"]
 
 
 def test_round_trips_are_judged_against_the_round_trip_bound(sim_run) -> None:
@@ -417,8 +501,13 @@ def test_round_trips_are_judged_against_the_round_trip_bound(sim_run) -> None:
 
 def test_state_against_setpoint_and_loop_figures(sim_run, tmp_path: Path) -> None:
     """Per-axis position and velocity against the reference, attitude and thrust against
-    the setpoint (full physics), and the loop timing of a shell that logs /loop."""
-    from offboard.analysis.plots import attitude_thrust_figure, loop_figure, reference_figure
+    the setpoint (full physics); the lockstep logs no /loop (loop timing of a real onboard
+    process: tests/test_analysis_flight.py)."""
+    from offboard.analysis.vehicle_plots import (
+        attitude_thrust_figure,
+        loop_figure,
+        reference_figure,
+    )
     from onboard.config.scenarios import apply_overrides, load_scenario
     from sim_bridge.lockstep import run as simulate
 
@@ -439,10 +528,3 @@ def test_state_against_setpoint_and_loop_figures(sim_run, tmp_path: Path) -> Non
     assert {"give_way tilt", "give_way tilt setpoint"} <= {
         t.get_text() for t in ax.get_legend().get_texts()}
     assert ax2.get_ylabel() == "thrust command [0, 1]"
-
-    with RunLogger(tmp_path / "bench", "give_way") as gw:
-        for k in range(50):
-            gw.state(k * 0.01, np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3))
-            gw.log("/loop", k * 0.01, {"dt_s": 0.01, "compute_s": 0.002, "overrun": False})
-    (line, compute) = loop_figure(analyze(tmp_path / "bench")).axes[0].get_lines()
-    assert np.allclose(line.get_ydata(), 10.0) and np.allclose(compute.get_ydata(), 2.0)

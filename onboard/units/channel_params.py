@@ -50,7 +50,13 @@ _RANGES: dict[str, tuple[float, float]] = {
     "tau_c_s": (0.0, 10.0),
     "epsilon": (1e-12, 0.5),
     "distance_band_m": (1e-3, 1e5),
+    "mtu_bytes": (16, 65507),
+    "air_rate_bps": (0.0, 1e11),
+    "tdm_window_s": (0.0, 10.0),
+    "bit_error_rate": (0.0, 1e-2),
 }
+#: Integer-valued fields among ``_RANGES``.
+_INTEGER_FIELDS = ("retry_limit", "mtu_bytes")
 _GE_MODELS = ("exact", "lcr")
 _TEXT_FIELDS = ("name", "description", "source")
 
@@ -122,6 +128,19 @@ class ChannelParams:
     distance_band_m : float
         ``delta_d`` [m] of Assumption 8.1: the statistics are taken as constant while the
         distance stays within this of the distance of the last estimate.
+    mtu_bytes : int
+        Largest datagram the radio carries in one packet [B] (SiK 252, ESP-NOW 250,
+        Crazyradio P2P 60, UDP over Wi-Fi 1472); the transport fragments larger messages.
+    air_rate_bps : float
+        Air data rate [bit/s] that limits throughput: a packet occupies the air for
+        ``8 nbytes / air_rate_bps`` and packets queue behind each other (0: no limit, the
+        airtime is in ``T_succ``).
+    tdm_window_s : float
+        TDM half-frame [s]: each of the two radios may transmit only in its own window, the
+        windows alternating (SiK MAX_WINDOW; 0: no TDM).
+    bit_error_rate : float
+        Independent bit errors on top of fading [1/bit]: an attempt of ``n`` bytes is lost
+        with ``1 - (1 - ber)^(8 n)`` (size-dependent loss, ESP-NOW long range).
     rates_bps : tuple of float
         PHY rates [bit/s], increasing, for the authors' rate-based bound.
     rate_sensitivities_dbm : tuple of float
@@ -147,6 +166,10 @@ class ChannelParams:
     tau_c_s: float = 4e-3
     epsilon: float = 1e-3
     distance_band_m: float = 10.0
+    mtu_bytes: int = 1472
+    air_rate_bps: float = 0.0
+    tdm_window_s: float = 0.0
+    bit_error_rate: float = 0.0
     rates_bps: tuple[float, ...] = _RATES_80211G_BPS
     rate_sensitivities_dbm: tuple[float, ...] = _SENS_80211G_DBM
     name: str = "default"
@@ -156,7 +179,7 @@ class ChannelParams:
     def __post_init__(self) -> None:
         for name in _RANGES:
             value = _check_number(name, getattr(self, name))
-            if name == "retry_limit":
+            if name in _INTEGER_FIELDS:
                 if not float(getattr(self, name)).is_integer():
                     raise ChannelParamsError(name, f"must be an integer, got {value!r}")
                 value = int(value)
@@ -202,6 +225,14 @@ class ChannelParams:
             raise ChannelParamsError(
                 name, f"must be a non-empty list of numbers in [{lo:g}, {hi:g}], got {value!r}")
         return vals
+
+    def airtime_s(self, nbytes: int) -> float:
+        """Air occupancy [s] of one packet of ``nbytes`` at ``air_rate_bps`` (0 if unlimited)."""
+        return 8.0 * nbytes / self.air_rate_bps if self.air_rate_bps > 0.0 else 0.0
+
+    def size_loss(self, nbytes: int) -> float:
+        """Probability that bit errors lose one attempt of ``nbytes`` (fading aside)."""
+        return -math.expm1(8.0 * nbytes * math.log1p(-self.bit_error_rate))
 
     @property
     def rice_k(self) -> float:

@@ -42,7 +42,8 @@ import numpy as np
 from onboard.units.channel_model import GilbertElliott, ge_params
 from onboard.units.channel_params import ChannelParams
 
-__all__ = ["Delivery", "GilbertElliottLink", "LinkState", "LossOverride", "transmit"]
+__all__ = ["Delivery", "GilbertElliottLink", "LinkState", "LossOverride", "air_start_s",
+           "transmit"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -117,10 +118,14 @@ class LinkState:
         the first packet.
     override_bad : bool
         The extra loss process (if any) in its losing state.
+    busy_until_s : (float, float)
+        When each of the two radios' transmitters is free again [s] (rate-limited radios
+        queue packets behind each other).
     """
 
     samples: tuple[tuple[float, bool], ...] = ()
     override_bad: bool = False
+    busy_until_s: tuple[float, float] = (-math.inf, -math.inf)
 
     @property
     def t_s(self) -> float | None:
@@ -157,6 +162,26 @@ def _sample(
     return _step(bad_near, ge.advanced(abs(t - t_near) / slot_s), u)
 
 
+def air_start_s(t: float, busy_until_s: float, airtime_s: float, sender: int,
+                params: ChannelParams) -> float:
+    """When a packet queued at ``t`` starts on the air [s].
+
+    Behind the sender's previous packet (``busy_until_s``); with TDM (``tdm_window_s`` = W)
+    only inside the sender's own windows ``[(2k + sender) W, (2k + sender + 1) W)``, and
+    only if the whole packet fits in what is left of the window (else the next own window),
+    as the SiK firmware does. A packet longer than a window starts at a window's start.
+    """
+    t0 = max(t, busy_until_s)
+    w = params.tdm_window_s
+    if w <= 0.0:
+        return t0
+    k = math.floor(t0 / w)
+    if (k - sender) % 2 == 0 and t0 + airtime_s <= (k + 1) * w + 1e-12:
+        return t0
+    k_own = k + 1 if (k + 1 - sender) % 2 == 0 else k + 2
+    return k_own * w
+
+
 def transmit(
     state: LinkState,
     t: float,
@@ -166,8 +191,15 @@ def transmit(
     override: LossOverride | None = None,
     extra_delay_s: float = 0.0,
     include_computation_delay: bool = True,
+    nbytes: int = 0,
+    sender: int = 0,
 ) -> tuple[LinkState, Delivery]:
     """Send one packet at ``t`` over a channel whose per-slot chain is ``ge_slot`` (pure core).
+
+    With a rate-limited radio (``air_rate_bps``) the packet first waits for the sender's
+    transmitter and its TDM window (:func:`air_start_s`) and is on the air for
+    ``8 nbytes / air_rate_bps``; every attempt is also lost to bit errors with
+    ``params.size_loss(nbytes)`` (``bit_error_rate``), independently of the fading.
 
     Parameters
     ----------
@@ -186,6 +218,10 @@ def transmit(
         Constant latency added to every delivery [s].
     include_computation_delay : bool
         Add ``tau_c`` to the delay (lockstep: yes; emulator with real computation: no).
+    nbytes : int
+        Size of the packet [B] (airtime and bit-error loss).
+    sender : int
+        Which of the two radios sends (0 or 1): its transmitter queue and TDM window.
 
     Returns
     -------
@@ -195,7 +231,12 @@ def transmit(
         raise ValueError(f"t must be a finite time in s, got {t!r}")
     if not (math.isfinite(extra_delay_s) and extra_delay_s >= 0.0):
         raise ValueError(f"extra_delay_s must be >= 0 s, got {extra_delay_s!r}")
+    if sender not in (0, 1):
+        raise ValueError(f"sender must be 0 or 1, got {sender!r}")
     ov_chain = override.chain if override is not None else None
+    airtime = params.airtime_s(nbytes)
+    size_loss = params.size_loss(nbytes) if params.bit_error_rate > 0.0 else 0.0
+    t_air = air_start_s(t, state.busy_until_s[sender], airtime, sender, params)
     samples = list(state.samples)
     ov_bad = state.override_bad
     physical = override is None or not override.replace
@@ -204,22 +245,31 @@ def transmit(
     t_attempt = t
     bad = False
     for attempts in range(1, params.retry_limit + 1):
-        t_attempt = t + (attempts - 1) * params.retry_spacing_s
+        t_attempt = t_air + (attempts - 1) * params.retry_spacing_s
         bad = _sample(samples, t_attempt, ge_slot, params.slot_s, rng.random())
+        # Bit errors (independent of the fade; no draw without them, so runs without
+        # bit errors keep their random streams).
+        bit_lost = size_loss > 0.0 and rng.random() < size_loss
         bisect.insort(samples, (t_attempt, bad))
         if ov_chain is not None:
             # The override is time-free: one step per attempt (a burst is counted in attempts).
             ov_bad = (rng.random() < ov_chain.pi_b if state.t_s is None and attempts == 1
                       else _step(ov_bad, ov_chain, rng.random()))
-        if not ((physical and bad) or ov_bad):
+        if not ((physical and bad) or ov_bad or bit_lost):
             delivered = True
             break
     latest_t = samples[-1][0]
     kept = tuple(x for x in samples[-HISTORY_SAMPLES:] if x[0] >= latest_t - HISTORY_S)
-    new_state = LinkState(kept, ov_bad)
+    busy = list(state.busy_until_s)
+    if params.air_rate_bps > 0.0:
+        busy[sender] = t_attempt + airtime
+    new_state = LinkState(kept, ov_bad, (busy[0], busy[1]))
     if not delivered:
         return new_state, Delivery(False, math.inf, attempts)
-    delay = (attempts - 1) * params.retry_spacing_s + params.t_success_s + extra_delay_s
+    # Rate-limited radios: the wait for the air and the airtime replace T_succ (which then
+    # bounds them, for the delay bound); others keep T_succ.
+    last = airtime if params.air_rate_bps > 0.0 else params.t_success_s
+    delay = (t_air - t) + (attempts - 1) * params.retry_spacing_s + last + extra_delay_s
     if include_computation_delay:
         delay += params.tau_c_s
     return new_state, Delivery(True, delay, attempts)
@@ -292,10 +342,12 @@ class GilbertElliottLink:
             self._cached = c
         return c[2]
 
-    def transmit(self, t: float, d_m: float, v_rel_mps: float) -> Delivery:
-        """Send one packet at ``t`` [s], antennas ``d_m`` [m] apart, relative speed [m/s]."""
+    def transmit(self, t: float, d_m: float, v_rel_mps: float, nbytes: int = 0,
+                 sender: int = 0) -> Delivery:
+        """Send one packet of ``nbytes`` from radio ``sender`` (0/1) at ``t`` [s], antennas
+        ``d_m`` [m] apart, relative speed [m/s]."""
         self._state, out = transmit(
             self._state, t, self.chain(d_m, v_rel_mps), self.params, self._rng,
-            self.override, self.extra_delay_s, self.include_computation_delay,
+            self.override, self.extra_delay_s, self.include_computation_delay, nbytes, sender,
         )
         return out

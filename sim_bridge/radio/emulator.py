@@ -96,8 +96,10 @@ def unpack_truth(data: bytes) -> Truth:
 class Link(Protocol):
     """One direction of the channel: ``GilbertElliottLink`` or :class:`IdealLink`."""
 
-    def transmit(self, t: float, d_m: float, v_rel_mps: float) -> Any:
-        """Returns an object with ``delivered: bool``, ``delay_s: float``, ``attempts``."""
+    def transmit(self, t: float, d_m: float, v_rel_mps: float, nbytes: int = 0,
+                 sender: int = 0) -> Any:
+        """Returns an object with ``delivered: bool``, ``delay_s: float``, ``attempts``
+        (``nbytes`` and ``sender``: airtime, TDM window and size-dependent loss)."""
         ...
 
 
@@ -114,7 +116,8 @@ class IdealLink:
 
     delay_s: float = 0.0
 
-    def transmit(self, t: float, d_m: float, v_rel_mps: float) -> IdealDelivery:
+    def transmit(self, t: float, d_m: float, v_rel_mps: float, nbytes: int = 0,
+                 sender: int = 0) -> IdealDelivery:
         return IdealDelivery(True, self.delay_s, 1)
 
 
@@ -571,7 +574,7 @@ class RadioEmulator:
         d_m, v_rel = self.geometry(t)
         direction = self.directions[src]
         direction.sent += 1
-        delivery = self.links[src].transmit(t, d_m, v_rel)
+        delivery = self.links[src].transmit(t, d_m, v_rel, len(data), src)
         delay = float(delivery.delay_s) + self.config.extra_delay_s
         delivered = bool(delivery.delivered)
         outage = delivered and self._in_outage(t)

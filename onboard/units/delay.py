@@ -42,8 +42,11 @@ from scipy import special
 from onboard.units.channel_model import (
     GilbertElliott,
     check_nonnegative,
+    fade_margin_db,
     ge_params,
+    pi_bad,
     received_power_dbm,
+    rho_threshold,
 )
 from onboard.units.channel_params import ChannelParams
 
@@ -56,6 +59,7 @@ __all__ = [
     "attempts_sf",
     "delay_bound",
     "estimate",
+    "learned_offset_db",
     "max_rate_bps",
     "mean_attempts",
     "observe_attempt",
@@ -305,6 +309,19 @@ class EstimatorConfig:
         trigger it by chance).
     speed_factor : float
         Recompute when the relative speed falls below ``v_ref / speed_factor`` (``> 1``).
+    offset_prior_db : float
+        Standard deviation [dB] of the Gaussian prior (mean 0) on the link-budget offset
+        learned from distance-tagged attempts: how far the channel file may be off.
+    offset_max_db : float
+        Largest offset [dB] searched (the offset is ``>= 0``: observations only ever make
+        the link worse than its file, as slow round trips only lengthen the bound).
+    offset_change_db : float
+        Recompute when the learned offset moved by more than this [dB] from the one in use
+        (and the move is a ``surprise_sigmas`` surprise: twice the log-posterior ratio above
+        ``surprise_sigmas^2``).
+    offset_batch : int
+        Distance-tagged attempts between two evaluations of the offset (each costs a
+        bounded 1-D search, ~1 ms).
     """
 
     forget_s: float = 60.0
@@ -314,10 +331,19 @@ class EstimatorConfig:
     change_factor: float = 1.5
     speed_factor: float = 2.0
     surprise_sigmas: float = 3.0
+    offset_prior_db: float = 6.0
+    offset_max_db: float = 40.0
+    offset_change_db: float = 1.0
+    offset_batch: int = 10
 
     def __post_init__(self) -> None:
+        if isinstance(self.offset_batch, bool) or not isinstance(self.offset_batch, int) \
+                or self.offset_batch < 1:
+            raise ValueError(f"EstimatorConfig.offset_batch must be an integer >= 1, got "
+                             f"{self.offset_batch!r}")
         for name in ("forget_s", "prior_attempts", "prior_retries", "prior_rtts",
-                     "surprise_sigmas"):
+                     "surprise_sigmas", "offset_prior_db", "offset_max_db",
+                     "offset_change_db"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0.0):
                 raise ValueError(f"EstimatorConfig.{name} must be finite and > 0, got {v!r}")
@@ -359,6 +385,9 @@ class DelayEstimate:
         Probability that a packet is lost after all attempts.
     latency_excess_s : float
         Added to the model's delays because observed round trips were slower [s].
+    offset_db : float
+        Link-budget offset [dB] learned from distance-tagged attempts and applied (extra
+        path loss over the channel file's).
     """
 
     t: float
@@ -373,6 +402,7 @@ class DelayEstimate:
     v_ref_mps: float = 0.0
     p_loss: float = 0.0
     latency_excess_s: float = 0.0
+    offset_db: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -395,6 +425,11 @@ class EstimatorState:
     used_model: GilbertElliott | None = None  # model per-retry chain of ``current``
     used_pi_b: float = 0.0  # blended statistics of ``current``
     used_r: float = 0.0
+    # First attempts tagged with the distance, per distance bin (bin index = round(d / bin
+    # width), weight, lost weight): the learned link-budget offset generalises across them.
+    bins: tuple[tuple[int, float, float], ...] = ()
+    new_tagged: int = 0  # tagged attempts since the offset was last evaluated
+    offset_db: float = 0.0  # last evaluated MAP offset [dB]
 
 
 def _check_time(t: float) -> float:
@@ -415,7 +450,12 @@ def _forgotten(state: EstimatorState, t: float, cfg: EstimatorConfig) -> Estimat
         state, t_obs=t, first_w=state.first_w * f, first_lost_w=state.first_lost_w * f,
         retry_w=state.retry_w * f, retry_ok_w=state.retry_ok_w * f,
         rtt_w=state.rtt_w * f, rtt_sum_s=state.rtt_sum_s * f,
+        bins=tuple((k, w * f, lw * f) for k, w, lw in state.bins if w * f > _BIN_DROP_W),
     )
+
+
+#: A distance bin whose forgotten weight fell below this is dropped (it no longer informs).
+_BIN_DROP_W = 1e-3
 
 
 def observe_attempt(
@@ -424,6 +464,7 @@ def observe_attempt(
     lost: bool,
     params: ChannelParams,
     cfg: EstimatorConfig = EstimatorConfig(),
+    d_m: float | None = None,
 ) -> EstimatorState:
     """Count one transmission attempt seen by the sender (``lost``: no ACK in ``T_to``).
 
@@ -431,8 +472,15 @@ def observe_attempt(
     towards ``r`` over one retry interval (threshold model: lost means Bad). Any other attempt
     is a first attempt and counts towards ``pi_B``. Those are exactly the two numbers of
     ``P(N > n) = pi_B (1 - r)^(n-1)``.
+
+    With ``d_m`` (the distance [m] the sender believes the agents were apart), a first
+    attempt is also counted in its distance bin (width ``distance_band_m``): from those the
+    estimator learns a link-budget offset (:func:`learned_offset_db`) that moves the model's
+    ``pi_B`` at every distance, instead of blending a distance-blind loss rate.
     """
     t = _check_time(t)
+    if d_m is not None:
+        d_m = check_nonnegative("d_m", d_m, "distance >= 0 m")
     s = _forgotten(state, t, cfg)
     lost_f = 1.0 if lost else 0.0
     is_retry = (
@@ -446,7 +494,77 @@ def observe_attempt(
         s = dataclasses.replace(
             s, first_w=s.first_w + 1.0, first_lost_w=s.first_lost_w + lost_f
         )
+        if d_m is not None:
+            s = dataclasses.replace(s, bins=_add_to_bin(s.bins, round(d_m / params.distance_band_m),
+                                                        lost_f),
+                                    new_tagged=s.new_tagged + 1)
     return dataclasses.replace(s, t_last_attempt=t, last_lost=bool(lost))
+
+
+def _add_to_bin(bins: tuple[tuple[int, float, float], ...], key: int, lost_f: float
+                ) -> tuple[tuple[int, float, float], ...]:
+    out = dict((k, (w, lw)) for k, w, lw in bins)
+    w, lw = out.get(key, (0.0, 0.0))
+    out[key] = (w + 1.0, lw + lost_f)
+    return tuple(sorted((k, w, lw) for k, (w, lw) in out.items()))
+
+
+def _log_posterior(offset_db: float, bins: tuple[tuple[int, float, float], ...],
+                   params: ChannelParams, cfg: EstimatorConfig) -> float:
+    """Weighted Bernoulli log-likelihood of the binned first attempts under the model with
+    ``offset_db`` of extra path loss, plus the Gaussian prior on the offset."""
+    d = np.array([max(k, 0.5) * params.distance_band_m for k, _, _ in bins])
+    w = np.array([b[1] for b in bins])
+    lw = np.array([b[2] for b in bins])
+    f = np.asarray(fade_margin_db(d, params), dtype=float) - offset_db
+    pb = np.clip(np.asarray(pi_bad(params.rice_k, rho_threshold(f)), dtype=float),
+                 1e-12, 1.0 - 1e-12)
+    ll = float(np.sum(lw * np.log(pb) + (w - lw) * np.log1p(-pb)))
+    return ll - 0.5 * (offset_db / cfg.offset_prior_db) ** 2
+
+
+def learned_offset_db(bins: tuple[tuple[int, float, float], ...], params: ChannelParams,
+                      cfg: EstimatorConfig = EstimatorConfig()) -> float:
+    """MAP link-budget offset [dB] in ``[0, offset_max_db]`` from binned first attempts.
+
+    Each bin (centre ``k * distance_band_m``) holds forgotten counts of first attempts and
+    of those lost; under the threshold model a first attempt is lost with the stationary
+    ``pi_B(d)`` of the fade margin ``F(d) - offset``. The offset is the posterior mode with
+    a Gaussian prior of sd ``offset_prior_db``: no data, or data that fits the file, gives
+    0. The posterior is unimodal in practice (a monotone Bernoulli link); a bounded scalar
+    search finds its mode.
+    """
+    if not bins:
+        return 0.0
+    from scipy.optimize import minimize_scalar
+
+    res = minimize_scalar(lambda x: -_log_posterior(x, bins, params, cfg),
+                          bounds=(0.0, cfg.offset_max_db), method="bounded",
+                          options={"xatol": 0.05})
+    best = float(res.x)
+    # The bounded search never evaluates the bound itself: compare with 0 explicitly.
+    if _log_posterior(0.0, bins, params, cfg) >= _log_posterior(best, bins, params, cfg):
+        return 0.0
+    return best
+
+
+def _offset_changed(s: EstimatorState, new_db: float, used_db: float, params: ChannelParams,
+                    cfg: EstimatorConfig) -> bool:
+    """The offset moved by ``offset_change_db``: back towards the file (the evidence for the
+    offset in use has been forgotten or contradicted), or away from it by a surprise."""
+    if abs(new_db - used_db) <= cfg.offset_change_db:
+        return False
+    if new_db < used_db:
+        return True
+    gain = _log_posterior(new_db, s.bins, params, cfg) - _log_posterior(used_db, s.bins, params,
+                                                                        cfg)
+    return 2.0 * gain > cfg.surprise_sigmas ** 2
+
+
+def _offset_params(params: ChannelParams, offset_db: float) -> ChannelParams:
+    if offset_db == 0.0:
+        return params
+    return params.replace(path_loss_excess_db=min(params.path_loss_excess_db + offset_db, 80.0))
 
 
 def observe_round_trip(
@@ -522,18 +640,25 @@ def estimate(
     cur = s.current
     v_eff = max(float(v_rel_mps), params.v_rel_floor_mps)
     reason = ""
+    offset_db = s.offset_db
+    if s.new_tagged >= cfg.offset_batch or (cur is None and s.bins):
+        offset_db = learned_offset_db(s.bins, params, cfg)
+        state = s = dataclasses.replace(s, offset_db=offset_db, new_tagged=0)
+    used_offset = cur.offset_db if cur is not None else 0.0
     if cur is None:
         reason = "initial"
     elif not cur.band_m[0] <= d_max_m <= cur.band_m[1]:
         reason = "band_exit"
     elif v_eff < cur.v_ref_mps / cfg.speed_factor:
         reason = "speed"
+    elif s.bins and _offset_changed(s, offset_db, used_offset, params, cfg):
+        reason = "model_change"
     elif s.first_w > 0.0 or s.retry_w > 0.0:
         assert s.used_model is not None
         pi_b, r = _blend(s, s.used_model, cfg)
-        if _changed(pi_b, s.used_pi_b, s.first_lost_w, s.first_w, cfg) or _changed(
-            r, s.used_r, s.retry_ok_w, s.retry_w, cfg
-        ):
+        first_changed = not s.bins and _changed(pi_b, s.used_pi_b, s.first_lost_w, s.first_w,
+                                                cfg)
+        if first_changed or _changed(r, s.used_r, s.retry_ok_w, s.retry_w, cfg):
             reason = "model_change"
     if not reason:
         assert cur is not None
@@ -544,15 +669,17 @@ def estimate(
         assert cur is not None
         d_ref, v_ref = cur.d_ref_m, min(v_eff, cur.v_ref_mps)
     band = (max(0.0, d_ref - params.distance_band_m), d_ref + params.distance_band_m)
-    model = retry_chain(band[1], v_ref, params)
+    model = retry_chain(band[1], v_ref, _offset_params(params, offset_db))
     pi_b, r = _blend(s, model, cfg)
+    if s.bins:
+        pi_b = model.pi_b  # the distance-tagged first attempts are in the offset already
     bound = bound_from_chain(GilbertElliott.from_pi_b(pi_b, r), params)
     excess = _latency_excess(s, bound.tau_mean_s, cfg)
     est = DelayEstimate(
         t=t, d_ref_m=d_ref, band_m=band, tau_max_s=bound.tau_max_s + excess,
         tau_mean_s=bound.tau_mean_s + excess, ge=bound.ge_retry, recomputed=True,
         reason=reason, t_computed=t, v_ref_mps=v_ref, p_loss=bound.p_loss,
-        latency_excess_s=excess,
+        latency_excess_s=excess, offset_db=offset_db,
     )
     return dataclasses.replace(
         state, current=est, used_model=model, used_pi_b=pi_b, used_r=r
@@ -608,9 +735,9 @@ class DelayEstimator:
         self._state, est = estimate(self._state, t, d_max_m, v_rel_mps, self.params, self.config)
         return est
 
-    def observe_attempt(self, t: float, lost: bool) -> None:
+    def observe_attempt(self, t: float, lost: bool, d_m: float | None = None) -> None:
         """See :func:`observe_attempt`."""
-        self._state = observe_attempt(self._state, t, lost, self.params, self.config)
+        self._state = observe_attempt(self._state, t, lost, self.params, self.config, d_m)
 
     def observe_round_trip(self, t: float, rtt_s: float) -> None:
         """See :func:`observe_round_trip`."""
@@ -631,6 +758,6 @@ class DelayEstimator:
                 band_lo_m=cur.band_m[0], band_hi_m=cur.band_m[1], v_ref_mps=cur.v_ref_mps,
                 p_loss=cur.p_loss, pi_b=cur.ge.pi_b, r_retry=cur.ge.p_bg,
                 latency_excess_s=cur.latency_excess_s, t_computed=cur.t_computed,
-                reason=cur.reason,
+                reason=cur.reason, offset_db=cur.offset_db,
             )
         return out

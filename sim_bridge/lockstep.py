@@ -50,7 +50,7 @@ from onboard.units.build import (
     STANDON_ID,
     build_units,
 )
-from onboard.units.interfaces import LocalState
+from onboard.units.interfaces import LocalState, link_attempts, per_try_tau_s
 from sim_bridge.faults import Fault, any_active, parse_fault
 
 AGENTS = ("stand_on", "give_way")
@@ -247,8 +247,10 @@ class _Channel:
         self._queue: list[tuple[float, int, str, bytes]] = []
         self._n = 0
 
-    def send(self, t: float, dst: str, data: bytes, d_m: float, v_rel_mps: float) -> bool:
-        dl = self._link.transmit(t, max(d_m, 0.1), v_rel_mps)
+    def send(self, t: float, dst: str, data: bytes, d_m: float, v_rel_mps: float) -> Any:
+        """Send ``data`` to ``dst``; the radio's report: ``(attempts, delivered)``."""
+        sender = AGENTS.index(dst) ^ 1
+        dl = self._link.transmit(t, max(d_m, 0.1), v_rel_mps, len(data), sender)
         ok = dl.delivered
         for o in self._outages:
             if o.t0_s <= t < o.t1_s and self._rng.random() < o.loss:
@@ -256,7 +258,7 @@ class _Channel:
         if ok:
             self._n += 1
             heapq.heappush(self._queue, (t + dl.delay_s, self._n, dst, data))
-        return ok
+        return dl.attempts, ok
 
     def arrivals(self, t: float) -> list[tuple[float, str, bytes]]:
         out = []
@@ -378,6 +380,7 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
     spacing_every = max(int(scen.control_hz), 1)  # refresh the retry spacing once a second
     n_steps = int(round(scen.duration_s * scen.control_hz))
     inbox: dict[str, list] = {a: [] for a in AGENTS}
+    reports: dict[str, list] = {a: [] for a in AGENTS}
     s_min, s_max = scen.separation.s_min_m, scen.separation.s_max_m
     seps = np.empty(n_steps + 1)
     track_err = 0.0
@@ -387,14 +390,24 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
     form = scen.formation
     phase_diffs, z_diffs, level = [], [], []
 
-    def transmit(t: float, src: str, datagrams: list[bytes]) -> None:
+    def transmit(t: float, src: str, datagrams: list[bytes], kind: str) -> None:
         d = float(np.linalg.norm(truth["stand_on"].p - truth["give_way"].p))
         vr = float(np.linalg.norm(truth["stand_on"].v - truth["give_way"].v))
         if any_active(faults, "radio_blackout", src, t) or any_active(
                 faults, "radio_blackout", peer[src], t):
             return
         for data in datagrams:
-            chan.send(t, peer[src], data, d, vr)
+            attempts, ok = chan.send(t, peer[src], data, d, vr)
+            if src in loggers:
+                # The radio's own report per datagram: MAC attempts and the outcome.
+                loggers[src].log("/link", t, {"kind": kind, "bytes": len(data),
+                                              "attempts": attempts, "delivered": ok,
+                                              "d_m": d})
+            if src == "give_way":
+                # The radio's tx status of each attempt feeds the give-way's estimator D
+                # (an outage's loss looks like the last attempt lost, as on a real radio).
+                reports["give_way"].extend(link_attempts(t, attempts, ok,
+                                                         chan.params.retry_spacing_s))
 
     for k in range(n_steps + 1):
         t = k * dt
@@ -405,23 +418,25 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
                 continue  # a dead radio also loses what was in flight to it
             got, acks = radios[dst].receive(ta, data)
             inbox[dst].extend(got)
-            transmit(t, dst, acks)
+            transmit(t, dst, acks, "ack")
         for a in AGENTS:
-            transmit(t, a, radios[a].due(t))
+            transmit(t, a, radios[a].due(t), "retry")
         for a in AGENTS:
             if any_active(faults, "compute_delay", a, t):
                 continue  # stalled: the inbox waits, the vehicle flies its trajectory on
             o = peer[a]
             local = LocalState(truth[a].p_est, truth[a].v_est, peer_p_m=truth[o].p,
                                peer_v_mps=truth[o].v, peer_trajectory=trajs[o])
-            items = [r for r in inbox[a] if r.msg.kind is not MessageKind.ACK]
-            inbox[a] = []
+            items = reports[a] + [r for r in inbox[a] if r.msg.kind is not MessageKind.ACK]
+            inbox[a], reports[a] = [], []
             out = units[a].step(t, local, items)
+            if a in loggers and any(ev.type == "delay_update" for ev in out.events):
+                loggers[a].log("/delay", t, delay_record(out.delay_estimate))
             if a == "give_way" and out.delay_estimate is not None and (
                     k % spacing_every == 0 or any(ev.type == "reception" for ev in out.events)):
                 # Radio retries ``2 tau_max`` apart (method.md), or slower when the observed
                 # round trips say the link is slower than the model knows.
-                tau = min(float(out.delay_estimate.tau_max_s), 1.0)
+                tau = per_try_tau_s(out.delay_estimate)
                 for r in radios.values():
                     rtts = r.stats().rtt_samples_s[-16:]
                     slow = 1.25 * max(rtts) if rtts else 0.0
@@ -430,7 +445,7 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
                 # Requests are retried by the event generator itself (new seq, 2 tau_max);
                 # S_S is retried by the radio until the give-way ACKs it.
                 reliable = msg.kind is MessageKind.STAND_ON_DATA
-                transmit(t, a, radios[a].send(t, msg, reliable=reliable))
+                transmit(t, a, radios[a].send(t, msg, reliable=reliable), msg.kind.name.lower())
             for ev in out.events:
                 events[str(ev.type)] += 1
                 # Times the give-way flew on without a verified contingency (issue 12).
@@ -494,6 +509,19 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
             lg.close()
         write_summary(out_dir, summary)
     return summary
+
+
+def delay_record(est: Any) -> dict:
+    """The ``/delay`` record of a delay estimate (docs/run-folder.md): the bound and what it
+    was computed from. ``inf`` (no finite bound meets epsilon) is logged as null."""
+    fields = {"tau_max_s": est.tau_max_s, "tau_mean_s": getattr(est, "tau_mean_s", None),
+              "distance_m": getattr(est, "d_ref_m", None),
+              "band_hi_m": getattr(est, "band_m", (None, None))[1],
+              "p_loss": getattr(est, "p_loss", None), "offset_db": getattr(est, "offset_db", None),
+              "latency_excess_s": getattr(est, "latency_excess_s", None),
+              "tau_try_s": getattr(est, "tau_try_s", None), "tries": getattr(est, "tries", 1),
+              "reason": getattr(est, "reason", "")}
+    return _jsonable(fields)
 
 
 def scenario_wind(scen: Scenario, drag_n_per_mps: Any, seed: int) -> Any:

@@ -87,7 +87,7 @@ def build_units(scen: Scenario, baseline: str, channel_params: Any, track_m: flo
     if baseline not in ("event", "periodic", "ideal"):
         raise ValueError(f"baseline must be 'event', 'periodic' or 'ideal', got {baseline!r}")
     if scen.kind == "formation":
-        return _formation_units(scen, track_m, standon_id, giveway_id)
+        return _formation_units(scen, track_m, standon_id, giveway_id, channel_params)
     lim_s = planning_limits(scen.standon.limits)
     lim_g = planning_limits(scen.giveway.limits, REACTIVE_FACTOR)
     w_s = timed_trajectory(scen.standon.path.times_s, scen.standon.path.points_m, lim_s)
@@ -136,7 +136,8 @@ def _omega_range(lim: Any, form: Any) -> tuple[float, float]:
     return lo, hi
 
 
-def _formation_units(scen: Scenario, track_m: float, standon_id: int, giveway_id: int) -> dict:
+def _formation_units(scen: Scenario, track_m: float, standon_id: int, giveway_id: int,
+                     channel_params: Any) -> dict:
     """Stand-on and give-way on the formation circle (Fig. 1.4)."""
     form = scen.formation
     t_end = scen.duration_s + 600.0
@@ -155,6 +156,7 @@ def _formation_units(scen: Scenario, track_m: float, standon_id: int, giveway_id
                               form.z_l_m, form.z_h_m, form.direction)
     cfg = FormationConfig(giveway_id, standon_id, w_g, circ_lim, form.gamma_deg, lim_g,
                           *_omega_range(scen.giveway.limits, form), standon_error_m=track_m,
-                          latency_s=2.0 / scen.control_hz + 0.002)
+                          latency_s=2.0 / scen.control_hz + 0.002,
+                          delay=ChannelDelay(channel_params))
     s0 = _circle_sample(cfg, w_s.eval(0.0), w_s.eval(0.0, 1), 0.0, 0.0)
     return {"stand_on": standon, "give_way": FormationGiveWayUnit(cfg, s0)}

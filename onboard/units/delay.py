@@ -60,6 +60,7 @@ __all__ = [
     "delay_bound",
     "estimate",
     "learned_offset_db",
+    "resend_plan",
     "max_rate_bps",
     "mean_attempts",
     "observe_attempt",
@@ -388,6 +389,15 @@ class DelayEstimate:
     offset_db : float
         Link-budget offset [dB] learned from distance-tagged attempts and applied (extra
         path loss over the channel file's).
+    tau_try_s : float
+        Bound [s] on the delay of one try of a message that arrives: ``tau_max`` when it is
+        finite, else the slowest delivery within the retry budget, ``tau_c + (M-1) Delta +
+        T_succ``. The application resends after ``2 tau_try + latency`` (the article's
+        resend at ``2 tau_max``).
+    tries : int
+        Tries (sends of the request, each answered with probability ``(1 - P(N > M))^2``)
+        after which an answer has come with probability ``>= 1 - epsilon``; 1 when
+        ``tau_max`` is finite.
     """
 
     t: float
@@ -403,6 +413,34 @@ class DelayEstimate:
     p_loss: float = 0.0
     latency_excess_s: float = 0.0
     offset_db: float = 0.0
+    tau_try_s: float = math.nan
+    tries: int = 1
+
+
+#: Most application-level tries a bound counts (beyond, the link is as good as down: the
+#: event generator relies on its contingency).
+MAX_TRIES = 20
+
+
+def resend_plan(bound: DelayBound, params: ChannelParams, excess_s: float = 0.0
+                ) -> tuple[float, int]:
+    """``(tau_try_s, tries)`` of a bound: see :class:`DelayEstimate`.
+
+    With ``tau_max`` finite one try suffices. Otherwise each try (request and answer) gets
+    through with ``q = (1 - P(N > M))^2`` (tries ``2 tau_try`` apart are taken as
+    independent: a retry budget spans several coherence times) and ``tries`` is the least
+    ``k`` with ``(1 - q)^k <= epsilon``, at most :data:`MAX_TRIES`.
+    """
+    if math.isfinite(bound.tau_max_s):
+        return bound.tau_max_s + excess_s, 1
+    tau_try = (params.tau_c_s + (params.retry_limit - 1) * params.retry_spacing_s
+               + params.t_success_s + excess_s)
+    fail = 1.0 - (1.0 - bound.p_loss) ** 2
+    if fail <= params.epsilon:
+        return tau_try, 1
+    if fail >= 1.0:
+        return tau_try, MAX_TRIES
+    return tau_try, min(MAX_TRIES, math.ceil(math.log(params.epsilon) / math.log(fail)))
 
 
 @dataclass(frozen=True, slots=True)
@@ -675,11 +713,12 @@ def estimate(
         pi_b = model.pi_b  # the distance-tagged first attempts are in the offset already
     bound = bound_from_chain(GilbertElliott.from_pi_b(pi_b, r), params)
     excess = _latency_excess(s, bound.tau_mean_s, cfg)
+    tau_try, tries = resend_plan(bound, params, excess)
     est = DelayEstimate(
         t=t, d_ref_m=d_ref, band_m=band, tau_max_s=bound.tau_max_s + excess,
         tau_mean_s=bound.tau_mean_s + excess, ge=bound.ge_retry, recomputed=True,
         reason=reason, t_computed=t, v_ref_mps=v_ref, p_loss=bound.p_loss,
-        latency_excess_s=excess, offset_db=offset_db,
+        latency_excess_s=excess, offset_db=offset_db, tau_try_s=tau_try, tries=tries,
     )
     return dataclasses.replace(
         state, current=est, used_model=model, used_pi_b=pi_b, used_r=r
@@ -758,6 +797,7 @@ class DelayEstimator:
                 band_lo_m=cur.band_m[0], band_hi_m=cur.band_m[1], v_ref_mps=cur.v_ref_mps,
                 p_loss=cur.p_loss, pi_b=cur.ge.pi_b, r_retry=cur.ge.p_bg,
                 latency_excess_s=cur.latency_excess_s, t_computed=cur.t_computed,
-                reason=cur.reason, offset_db=cur.offset_db,
+                reason=cur.reason, offset_db=cur.offset_db, tau_try_s=cur.tau_try_s,
+                tries=cur.tries,
             )
         return out

@@ -15,8 +15,19 @@ import numpy as np
 
 from onboard.link.messages import Request, StandOnData
 from onboard.units.events import Event, EventType
-from onboard.units.giveway import _REQUEST_MEMORY, _RTT_MEMORY, RTT_BOUND_FACTOR
-from onboard.units.interfaces import LocalState, StepOutput
+from onboard.units.giveway import (
+    _REQUEST_MEMORY,
+    _RTT_MEMORY,
+    DELAY_REFRESH_S,
+    RTT_BOUND_FACTOR,
+)
+from onboard.units.interfaces import (
+    FixedDelay,
+    LinkAttempt,
+    LocalState,
+    StepOutput,
+    _tau,
+)
 
 
 @dataclass(frozen=True, slots=True)
@@ -46,6 +57,9 @@ class FormationConfig:
         Phase correction rate: ``omega = omega_S + gain * phase error``.
     horizon_s : float
         Look-ahead of the phase-interval search [s].
+    delay : DelaySource
+        The delay estimator D (``onboard.units.interfaces.ChannelDelay``), as the relay's
+        give-way uses it: the answer bound is ``2 tau_max + latency``.
     """
 
     agent_id: int
@@ -64,6 +78,7 @@ class FormationConfig:
     horizon_s: float = 10.0
     hold_s: float = 600.0
     emit_prediction: bool = True
+    delay: Any = FixedDelay(0.005)
 
 
 @dataclass(frozen=True, slots=True)
@@ -77,6 +92,8 @@ class FormationState:
     outstanding: bool = False
     t_event_s: float = -math.inf
     rtts_s: tuple[float, ...] = ()
+    delay_state: Any = None
+    delay: Any = None  # last delay estimate (``tau_max_s``); None before the first step
 
 
 def _circle_sample(cfg: FormationConfig, p: np.ndarray, v: np.ndarray, t_lo: float,
@@ -136,6 +153,36 @@ def _formation_replan(cfg: FormationConfig, sample: Any, traj: Any, t: float) ->
     return res.trajectory if res.feasible else None
 
 
+def _standon_position(cfg: FormationConfig, sample: Any, t: float) -> np.ndarray:
+    """Where the give-way believes the stand-on is at ``t``: the sample carried on along the
+    circle at its speed (tags the radio's attempts for the delay estimator)."""
+    lim, c = cfg.standon_limits, cfg.desired.center_m
+    tm = 0.5 * (sample.t_lo_s + sample.t_hi_s)
+    phi = sample.phase_rad + lim.direction * sample.speed_mps / lim.radius_m * (t - tm)
+    return np.array([float(c[0]) + lim.radius_m * math.cos(phi),
+                     float(c[1]) + lim.radius_m * math.sin(phi), sample.z_m])
+
+
+def _formation_delay(cfg: FormationConfig, st: FormationState, t: float, local: LocalState,
+                     sample: Any, dstate: Any, new_data: bool, events: list[Event]
+                     ) -> tuple[Any, Any]:
+    """The delay estimate, refreshed on data and every ``DELAY_REFRESH_S``. The largest
+    distance on the circle is its diameter plus the height band (triangle inequality)."""
+    est = st.delay
+    if est is not None and not new_data and t - getattr(est, "t", -math.inf) < DELAY_REFRESH_S:
+        return dstate, est
+    lim = cfg.standon_limits
+    d_max = 2.0 * lim.radius_m + abs(lim.z_h_m - lim.z_l_m) + 2.0 * cfg.standon_error_m
+    v_s = lim.direction * sample.speed_mps  # tangential: opposite sides move oppositely
+    v_rel = abs(float(np.linalg.norm(np.asarray(local.v_mps, dtype=float)[:2])) + abs(v_s))
+    dstate, est = cfg.delay.estimate(dstate, t, d_max, v_rel)
+    if getattr(est, "recomputed", False):
+        events.append(Event(t, EventType.DELAY_UPDATE, {
+            "tau_max_s": float(est.tau_max_s), "distance_m": d_max,
+            "reason": getattr(est, "reason", "")}))
+    return dstate, est
+
+
 def formation_step(cfg: FormationConfig, st: FormationState, t: float, local: LocalState,
                    inbox: Sequence[Any]) -> tuple[FormationState, StepOutput]:
     """One step of the circular give-way: receptions -> phase/height plan, requests at
@@ -145,15 +192,22 @@ def formation_step(cfg: FormationConfig, st: FormationState, t: float, local: Lo
     traj0 = traj = st.trajectory
     sample, seq, requests, outstanding = st.sample, st.seq, st.requests, st.outstanding
     t_event, rtts = st.t_event_s, st.rtts_s
+    dstate = st.delay_state if st.delay is not None else cfg.delay.init()
     req = dict(requests)
     new_data = False
     for item in inbox:
+        if isinstance(item, LinkAttempt):
+            d_est = float(np.linalg.norm(np.asarray(local.p_m, dtype=float)
+                                         - _standon_position(cfg, sample, item.t_s)))
+            dstate = cfg.delay.observe_attempt(dstate, item.t_s, item.lost, d_est)
+            continue
         msg = item.msg
         if isinstance(msg, StandOnData) and msg.reply_to in req:
             t_req = req[msg.reply_to]
             if t_req >= sample.t_lo_s:
                 sample = _circle_sample(cfg, msg.p_m, msg.v_mps, t_req, item.t_rx_s)
                 rtts = (rtts + (item.t_rx_s - t_req,))[-_RTT_MEMORY:]
+                dstate = cfg.delay.observe_round_trip(dstate, item.t_rx_s, item.t_rx_s - t_req)
                 outstanding, new_data = False, True
                 events.append(Event(t, EventType.RECEPTION, {"seq": msg.seq,
                                                              "reply_to": msg.reply_to}))
@@ -164,7 +218,10 @@ def formation_step(cfg: FormationConfig, st: FormationState, t: float, local: Lo
             events.append(Event(t, EventType.PROACTIVE, {"cause": "phase_or_height"}))
     if new_data or traj is not traj0 or t_event == -math.inf:
         t_event = _phase_event_time(cfg, sample, traj, t)
-    answer = max(2.0 * 0.005 + cfg.latency_s, RTT_BOUND_FACTOR * max(rtts) if rtts else 0.0)
+    dstate, est = _formation_delay(cfg, st, t, local, sample, dstate, new_data, events)
+    # One try's bound, as the relay's give-way (resent after it while unanswered).
+    answer = max(2.0 * _tau(est) + cfg.latency_s,
+                 RTT_BOUND_FACTOR * max(rtts) if rtts else 0.0)
     t_last = requests[-1][1] if requests else -math.inf
     spacing = max(cfg.t_min_s, answer) if outstanding else cfg.t_min_s
     if t >= t_event - answer and t - t_last >= spacing - 1e-9:
@@ -174,8 +231,8 @@ def formation_step(cfg: FormationConfig, st: FormationState, t: float, local: Lo
                                                    "t_event_s": t_event, "answer_s": answer}))
         requests = (requests + ((seq, t),))[-_REQUEST_MEMORY:]
         outstanding = True
-    new = FormationState(traj, sample, seq, requests, outstanding, t_event, rtts)
-    return new, StepOutput(tuple(out), traj, traj is not traj0, tuple(events), None, None)
+    new = FormationState(traj, sample, seq, requests, outstanding, t_event, rtts, dstate, est)
+    return new, StepOutput(tuple(out), traj, traj is not traj0, tuple(events), None, est)
 
 
 class FormationGiveWayUnit:

@@ -27,11 +27,13 @@ from onboard.units.events import (
     schedule_next,
 )
 from onboard.units.interfaces import (
+    LinkAttempt,
     LocalState,
     StepOutput,
     _tau,
     shift_trajectory,
     tracking_error_m,
+    tries,
 )
 from onboard.units.prediction import MotionLimits, StandOnSample, predict, speed_ball
 
@@ -250,8 +252,10 @@ RTT_BOUND_FACTOR = 1.25
 
 
 def _answer_bound(cfg: GiveWayConfig, est: Any, rtts: tuple[float, ...]) -> float:
-    """Request-to-answer bound [s]: the model's ``2 tau_max + latency`` or, if the link was
-    slower lately (delays the model does not know of), the observed round trips."""
+    """Request-to-answer bound of one try [s]: the model's ``2 tau_try + latency`` or, if
+    the link was slower lately (delays the model does not know of), the observed round
+    trips. An unanswered request is resent after it; the answer is due within
+    ``tries(est)`` of them (:func:`onboard.units.delay.resend_plan`)."""
     model = answer_time(cfg.events, _tau(est))
     return max(model, RTT_BOUND_FACTOR * max(rtts)) if rtts else model
 
@@ -273,9 +277,13 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
     dstate, est, rtts = st.delay_state, st.delay, st.rtts_s
     new_data = False
 
-    # (2) receptions
+    # (2) receptions; the radio's reports of our own attempts refine D
     push_t, t_min = st.push_t_s, min_inter_event_time(cfg.events, _tau(est))
     for item in inbox:
+        if isinstance(item, LinkAttempt):
+            d_est = believed_distance_m(local.p_m, sample, w_s, item.t_s)
+            dstate = cfg.delay.observe_attempt(dstate, item.t_s, item.lost, d_est)
+            continue
         msg = item.msg
         if not isinstance(msg, StandOnData):
             continue
@@ -333,7 +341,12 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
                 "tau_max_s": float(est.tau_max_s), "distance_m": d_max,
                 "reason": getattr(est, "reason", "")}))
     need_schedule = sched is None or new_data or recomputed
-    answer_s = _answer_bound(cfg, est, rtts)
+    # One try's bound spaces the resends and the hold of new plans; the request leads t_k
+    # by all the tries epsilon needs (``est.tries``), so that resends still land before it.
+    # The tries in the hold too were tried: on study_loss (30 % bursty loss, learned by D)
+    # plans held that long were refused and s_max was lost for 5558 steps against none.
+    answer_s = resend_s = _answer_bound(cfg, est, rtts)
+    lead_s = tries(est) * resend_s
 
     # (3) proactive change / return, only on new data, over the span where w_S is known
     # (beyond its end a trajectory holds its end point, which the stand-on need not do).
@@ -378,7 +391,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
         # so this keeps reactive changes bounded by receptions.
         reacted_on = -math.inf
     elif need_schedule:
-        sched = _schedule(cfg, sample, requests, answer_s, t, traj, sched, st.t_step_s)
+        sched = _schedule(cfg, sample, requests, lead_s, t, traj, sched, st.t_step_s)
 
     # (4) reactive change: t_k reached without data. Once per data, or again after half
     # the contingency's verified horizon (a long blackout): this bounds the event rate.
@@ -390,7 +403,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
                                         events)
         if switch is not None:
             traj, mode = switch, "reactive"
-            sched = _schedule(cfg, sample, requests, answer_s, t, traj)
+            sched = _schedule(cfg, sample, requests, lead_s, t, traj)
 
     # (1) requests: event-based at t_c,k, or periodic; retry when the answer is overdue.
     tau = _tau(est)
@@ -401,7 +414,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
         due = t - t_last >= cfg.request_period_s - 1e-9
     elif outstanding:
         # A retry is a request like any other: it also keeps the minimum spacing T_min.
-        due = t - t_last >= max(answer_s, min_inter_event_time(cfg.events, tau)) - 1e-9
+        due = t - t_last >= max(resend_s, min_inter_event_time(cfg.events, tau)) - 1e-9
     else:
         due = t >= sched.t_request_s and t - t_last >= min_inter_event_time(cfg.events, tau)
     if due:
@@ -410,6 +423,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
         events.append(Event(t, EventType.REQUEST, {"seq": seq, "retry": outstanding,
                                                    "t_event_s": sched.t_event_s,
                                                    "tau_max_s": tau, "answer_s": answer_s,
+                                                   "lead_s": lead_s,
                                                    "cause": sched.cause}))
         requests = (requests + ((seq, t),))[-_REQUEST_MEMORY:]
         outstanding = True
@@ -421,6 +435,18 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
                        push_t_s=push_t, observed_error_m=observed, t_step_s=t)
     p_set = predict(sample, cfg.standon_limits, t) if cfg.emit_prediction else None
     return new, StepOutput(tuple(out), traj, traj is not traj0, tuple(events), p_set, est)
+
+
+def believed_distance_m(p_own_m: Any, sample: StandOnSample, w_s: Any, t: float) -> float:
+    """Where the give-way believes the stand-on is at ``t``, as a distance from ``p_own_m``
+    [m]: on the communicated ``w_S`` within its span, else the last sample carried on at its
+    velocity. It tags the radio's attempts for the delay estimator (a radio does not know
+    the distance), so it needs the distance band's accuracy only (10 m by default)."""
+    if w_s is not None and w_s.t0 <= t <= w_s.t1:
+        p_s = np.asarray(w_s.eval(t), dtype=float)
+    else:
+        p_s = sample.position_m + sample.velocity_mps * (t - sample.t_hi_s)
+    return float(np.linalg.norm(np.asarray(p_own_m, dtype=float) - p_s))
 
 
 def _tracking_monitor(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalState,

@@ -7,6 +7,7 @@ The units that implement them are in :mod:`onboard.units.standon`,
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
@@ -67,6 +68,32 @@ class StepOutput:
     delay_estimate: Any = None
 
 
+@dataclass(frozen=True, slots=True)
+class LinkAttempt:
+    """One transmission attempt of this agent's radio and its outcome, as the radio reports
+    it (a Wi-Fi driver's tx status: ACKed or not). It travels in the unit's inbox next to
+    the received messages, so the delay estimator learns from every attempt.
+
+    Attributes
+    ----------
+    t_s : float
+        Time of the attempt [s] (own clock).
+    lost : bool
+        No acknowledgement came back within the ACK timeout.
+    """
+
+    t_s: float
+    lost: bool
+
+
+def link_attempts(t_s: float, attempts: int, delivered: bool, spacing_s: float
+                  ) -> tuple[LinkAttempt, ...]:
+    """The attempts of one packet sent at ``t_s``: all lost but the last, which is lost only
+    if the packet was (retries ``spacing_s`` apart)."""
+    return tuple(LinkAttempt(t_s + i * spacing_s, i < attempts - 1 or not delivered)
+                 for i in range(attempts))
+
+
 def tracking_error_m(local: LocalState, traj: Any, t: float) -> float:
     """Measured tracking error [m]: the estimated position against the plan in force
     (what each agent monitors against its declared bound, issue 12)."""
@@ -110,7 +137,8 @@ class DelaySource(Protocol):
     """The delay estimator D in pure form (``onboard.units.delay``): state in, state out.
 
     ``estimate`` returns ``(state, estimate)`` where the estimate has ``tau_max_s`` and
-    ``recomputed`` (event type 5); ``observe_round_trip`` refines the model online.
+    ``recomputed`` (event type 5); ``observe_round_trip`` and ``observe_attempt`` refine the
+    model online.
     """
 
     def init(self) -> Any: ...
@@ -119,6 +147,8 @@ class DelaySource(Protocol):
                  ) -> tuple[Any, Any]: ...
 
     def observe_round_trip(self, state: Any, t: float, rtt_s: float) -> Any: ...
+
+    def observe_attempt(self, state: Any, t: float, lost: bool, d_m: float | None) -> Any: ...
 
 
 @dataclass(frozen=True, slots=True)
@@ -143,6 +173,9 @@ class FixedDelay:
         return None, FixedDelayEstimate(self.tau_max_s)
 
     def observe_round_trip(self, state: Any, t: float, rtt_s: float) -> Any:
+        return None
+
+    def observe_attempt(self, state: Any, t: float, lost: bool, d_m: float | None) -> Any:
         return None
 
 
@@ -174,6 +207,11 @@ class ChannelDelay:
 
         return observe_round_trip(state, t, rtt_s, self._cfg())
 
+    def observe_attempt(self, state: Any, t: float, lost: bool, d_m: float | None) -> Any:
+        from onboard.units.delay import observe_attempt
+
+        return observe_attempt(state, t, lost, self.params, self._cfg(), d_m)
+
 
 #: Cap [s] on the delay bound used for retry spacing and ``T_min`` when the estimator
 #: reports that no finite bound meets epsilon (``tau_max = inf``): requests keep going, and
@@ -181,8 +219,23 @@ class ChannelDelay:
 TAU_CAP_S = 1.0
 
 
+def per_try_tau_s(est: Any) -> float:
+    """The delay bound of one try [s] (``tau_try_s``, else ``tau_max_s``), capped at
+    :data:`TAU_CAP_S`: what retry spacing and ``T_min`` use. A link that cannot meet
+    epsilon in one try is met by resending after ``2 tau_try + latency`` (the estimate's
+    ``tries`` says how many resends epsilon needs), not by waiting longer."""
+    tau = getattr(est, "tau_try_s", math.nan)
+    return min(float(est.tau_max_s) if math.isnan(tau) else float(tau), TAU_CAP_S)
+
+
+def tries(est: Any) -> int:
+    """Tries (sends of a request) within which an answer comes with probability
+    ``>= 1 - epsilon`` (``est.tries``; 1 for estimates that do not say)."""
+    return int(getattr(est, "tries", 1))
+
+
 def _tau(est: Any) -> float:
-    return min(float(est.tau_max_s), TAU_CAP_S)
+    return per_try_tau_s(est)
 
 
 def shift_trajectory(traj: Any, offset_s: float) -> Any:

@@ -371,7 +371,7 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         a: RadioCore(Codec(LinkKeys.from_psk(SIM_PSK, ids[a], ids[peer[a]]),
                            session_id=ids[a]),
                      RetryPolicy(spacing_s=spacing, max_attempts=4),
-                     rng=r, on_packet=on_packet(a))
+                     rng=r, on_packet=on_packet(a), mtu_bytes=chan.params.mtu_bytes)
         for a, r in (("stand_on", rng_radio_s), ("give_way", rng_radio_g))}
     for a in AGENTS:
         radios[a].codec.trust_peer_session(ids[peer[a]])

@@ -127,3 +127,33 @@ def test_unlimited_radios_keep_their_delays():
     for i in range(200):
         dl = link.transmit(0.01 * i, 100.0, 5.0, 1000, i % 2)
         assert dl.delay_s == (dl.attempts - 1) * p.retry_spacing_s + p.t_success_s + p.tau_c_s
+
+
+def _five_segment_data() -> object:
+    from onboard.link.messages import StandOnData, TrajectorySegment
+
+    segs = tuple(TrajectorySegment(float(i), float(i + 1), np.zeros((10, 3)) + i)
+                 for i in range(5))
+    return StandOnData(1, 1, 0.0, [0, 0, 2], [1, 0, 0], [0, 0, 0], segs)
+
+
+def test_a_message_over_the_radio_mtu_is_refused_in_the_open():
+    """An S_S with five degree-9 segments does not fit SiK's 252-B packets: the transport
+    refuses it with a record and a counter, never hands it to the radio to be dropped."""
+    from onboard.link.crypto import LinkKeys
+    from onboard.link.messages import Codec
+    from onboard.runtime.radio import RadioCore
+
+    records: list[dict] = []
+    codec = Codec(LinkKeys.from_psk(bytes(range(32)), 1, 2), session_id=1)
+    mtu = load_channel("sik433").mtu_bytes
+    core = RadioCore(codec, rng=np.random.default_rng(0), on_packet=records.append, mtu_bytes=mtu)
+    assert core.send(0.0, _five_segment_data(), reliable=True) == []
+    assert core.stats().refused_mtu == 1
+    (rec,) = records
+    assert rec["outcome"] == "refused_mtu" and rec["nbytes"] > mtu and rec["delivered"] is False
+    # Without the MTU (or with Wi-Fi's 1472 B) the same message goes out.
+    wide = RadioCore(Codec(LinkKeys.from_psk(bytes(range(32)), 1, 2), session_id=1),
+                     rng=np.random.default_rng(0),
+                     mtu_bytes=load_channel("wifi_a2a").mtu_bytes)
+    assert len(wide.send(0.0, _five_segment_data(), reliable=True)) == 1

@@ -188,6 +188,7 @@ class RadioStats:
     rx_errors: int = 0
     hellos_sent: int = 0
     older_data: int = 0
+    refused_mtu: int = 0
     peer_degraded: bool = False
 
     def as_dict(self) -> dict[str, Any]:
@@ -223,7 +224,10 @@ class RadioCore:
 
     def __init__(self, codec: Codec, policy: RetryPolicy | None = None,
                  rng: np.random.Generator | None = None,
-                 on_packet: PacketCallback | None = None) -> None:
+                 on_packet: PacketCallback | None = None, mtu_bytes: int | None = None) -> None:
+        if mtu_bytes is not None and not (isinstance(mtu_bytes, int) and mtu_bytes > 0):
+            raise ValueError(f"mtu_bytes must be a positive integer or None, got {mtu_bytes!r}")
+        self.mtu_bytes = mtu_bytes
         self.codec = codec
         self.policy = policy or RetryPolicy()
         if self.policy.jitter_frac > 0 and rng is None:
@@ -239,7 +243,7 @@ class RadioCore:
         self._n: dict[str, int] = dict.fromkeys(
             ("datagrams_sent", "bytes_sent", "messages_sent", "reliable_sent", "retries",
              "acked", "gave_up", "superseded", "queue_drops", "late_acks", "acks_sent",
-             "received", "duplicates", "hellos_sent", "older_data"), 0)
+             "received", "duplicates", "hellos_sent", "older_data", "refused_mtu"), 0)
         # Newest S_S send time applied per peer session (monotone data) and the session
         # that said it gave up control (blacked out from then on).
         self._newest_data_s: dict[int, float] = {}
@@ -270,13 +274,22 @@ class RadioCore:
         """Datagrams to transmit now for ``msg`` (one); reliable ones are kept for retry.
 
         ``reliable=None`` uses the kind's default (:data:`RELIABLE_BY_DEFAULT`). Encoding
-        errors (too large, no key, foreign sender id) raise as in :meth:`Codec.encode`.
+        errors (too large, no key, foreign sender id) raise as in :meth:`Codec.encode`. A
+        datagram larger than the radio's ``mtu_bytes`` is refused: no datagram, the
+        ``refused_mtu`` counter, and a tx record with ``outcome="refused_mtu"``.
         """
         if reliable is None:
             reliable = msg.kind in RELIABLE_BY_DEFAULT
         if reliable and msg.kind is MessageKind.ACK:
             raise ValueError("an Ack cannot be sent reliably (ACKs are not acknowledged)")
         data = self.codec.encode(msg, ack_requested=reliable)
+        if self.mtu_bytes is not None and len(data) > self.mtu_bytes:
+            # No fragmentation: refused in the open (counted, and a /radio record with
+            # outcome refused_mtu), never handed to a radio that would drop it silently.
+            self._n["refused_mtu"] += 1
+            self._emit(t, "tx", msg, len(data), False, attempt=0, outcome="refused_mtu",
+                       mtu_bytes=self.mtu_bytes)
+            return []
         self._n["messages_sent"] += 1
         self._count_tx(data)
         if not reliable:

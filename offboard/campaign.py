@@ -317,6 +317,10 @@ class Aggregate:
     events_per_run: dict[str, float]
     wall_s: dict[str, float] | None
     rows: list[dict[str, Any]] = field(default_factory=list)
+    answers_by_distance: dict[str, Any] | None = None
+    """Request-answer exchanges and late ones per distance band, summed over the runs and
+    set against epsilon (``offboard.analysis.late_share.merge_bands``); None when no run's
+    summary has them."""
 
 
 def aggregate(records: list[dict[str, Any]]) -> Aggregate:
@@ -360,7 +364,26 @@ def aggregate(records: list[dict[str, Any]]) -> Aggregate:
         events_per_run={k: float(np.sum(v)) / n for k, v in sorted(events.items())} if n else {},
         wall_s=_q(r.get("wall_s") for r in ok),
         rows=rows,
+        answers_by_distance=_answers_by_distance(sums),
     )
+
+
+def _answers_by_distance(sums: list[dict[str, Any]]) -> dict[str, Any] | None:
+    from offboard.analysis.late_share import merge_bands
+
+    with_bands = [s for s in sums if s.get("answers_by_distance") is not None]
+    if not with_bands:
+        return None
+    return merge_bands((s["answers_by_distance"] for s in with_bands),
+                       with_bands[0].get("epsilon"))
+
+
+def _late_rows(late: dict[str, Any] | None) -> list[str]:
+    if not late:
+        return []
+    return [f"| late answers, {b['band_lo_m']:g}-{b['band_hi_m']:g} m | {b['late']} of "
+            f"{b['exchanges']} ({b['share_late']:.3g}; epsilon {late['epsilon']}) |"
+            for b in late["bands"]]
 
 
 def write_aggregate(agg: Aggregate, out: Path, *, plots: bool = True) -> Path:
@@ -382,7 +405,8 @@ def write_aggregate(agg: Aggregate, out: Path, *, plots: bool = True) -> Path:
              f"| messages sent per run | {f(agg.messages_per_run)} |",
              f"| periodic 10 Hz baseline per run | {agg.baseline_messages_per_run} |",
              f"| events per run | {f(agg.events_per_run)} |",
-             f"| wall time per run [s] | {f(agg.wall_s)} |", ""]
+             f"| wall time per run [s] | {f(agg.wall_s)} |",
+             *_late_rows(agg.answers_by_distance), ""]
     if plots and agg.rows:
         lines += [f"![{p.stem}]({p.name})" for p in _plots(agg, out)]
     path = out / "aggregate.md"

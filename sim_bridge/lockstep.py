@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from offboard.analysis.late_share import by_distance, late_exchanges
 from onboard.config.scenarios import Scenario, load_scenario
 from onboard.link.crypto import LinkKeys
 from onboard.link.messages import MessageKind
@@ -381,6 +382,8 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
     n_steps = int(round(scen.duration_s * scen.control_hz))
     inbox: dict[str, list] = {a: [] for a in AGENTS}
     reports: dict[str, list] = {a: [] for a in AGENTS}
+    gw_requests: list[tuple[float, bool, float]] = []
+    gw_answers: list[float] = []
     s_min, s_max = scen.separation.s_min_m, scen.separation.s_max_m
     seps = np.empty(n_steps + 1)
     track_err = 0.0
@@ -448,6 +451,8 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
                 transmit(t, a, radios[a].send(t, msg, reliable=reliable), msg.kind.name.lower())
             for ev in out.events:
                 events[str(ev.type)] += 1
+                if a == "give_way":
+                    _note_exchange(ev, t, gw_requests, gw_answers)
                 # Times the give-way flew on without a verified contingency (issue 12).
                 unverified += (str(ev.type) == "no_verified_contingency" or (
                     str(ev.type) == "reactive_change" and not ev.details.get("verified", True)))
@@ -489,6 +494,10 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         "unverified_contingencies": unverified,
         "max_tracking_error_m": track_err,
         "baseline": baseline, "vehicle_model": vehicle_model, "steps": n_steps + 1,
+        "epsilon": float(chan.params.epsilon),
+        "answers_by_distance": by_distance(
+            late_exchanges(gw_requests, gw_answers, n_steps * dt),
+            lambda tq: float(seps[min(int(round(tq / dt)), n_steps)])),
     }
     if form is not None:
         pd, zd, lv = np.asarray(phase_diffs), np.asarray(z_diffs), np.asarray(level)
@@ -509,6 +518,16 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
             lg.close()
         write_summary(out_dir, summary)
     return summary
+
+
+def _note_exchange(ev: Any, t: float, requests: list, answers: list) -> None:
+    """Keep the give-way's requests ``(t, retry, lead_s)`` and accepted answers ``t`` for
+    ``answers_by_distance`` (``offboard.analysis.late_share``)."""
+    d = ev.details
+    if ev.type == "request":
+        requests.append((t, bool(d.get("retry")), float(d.get("lead_s", d.get("answer_s")))))
+    elif ev.type == "reception" and d.get("used_for_set", True):
+        answers.append(t)
 
 
 def delay_record(est: Any) -> dict:

@@ -426,7 +426,35 @@ def _delay(ctx: _Context) -> dict[str, Any] | None:
         out["series"][name] = (t, x)
     if tx:
         out["not_delivered_rate"] = sum(1 for r in tx if r["delivered"] is False) / len(tx)
+    late = _answers_by_distance(ctx)
+    if late is not None:
+        out["answers_by_distance"] = late
     return out
+
+
+def _answers_by_distance(ctx: _Context) -> dict[str, Any] | None:
+    """Late request-answer exchanges per distance band (``offboard.analysis.late_share``),
+    from the give-way's request and reception events and both agents' ``/state``."""
+    from offboard.analysis.late_share import by_distance, late_exchanges, merge_bands
+
+    gw, so = ctx.give_way, ctx.stand_on
+    if gw is None or so is None or not gw.has("/state") or not so.has("/state"):
+        return None
+    ev = [r for r in gw.topics.get("/events", []) if isinstance(r.get("details"), dict)]
+    requests = [(r["t"], bool(r["details"].get("retry")),
+                 float(r["details"].get("lead_s", r["details"].get("answer_s", 0.0))))
+                for r in ev if r["type"] == "request"]
+    if not requests:
+        return None
+    answers = [r["t"] for r in ev if r["type"] == "reception"
+               and r["details"].get("used_for_set", True)]
+    t_g, p_g = ctx.column(gw, "/state", "t"), ctx.column(gw, "/state", "p")
+    p_s = on_times(t_g, ctx.column(so, "/state", "t"), ctx.column(so, "/state", "p"))
+    sep = np.linalg.norm(p_g - p_s, axis=1)
+    bands = by_distance(late_exchanges(requests, answers, float(t_g[-1])),
+                        lambda t: float(np.interp(t, t_g, sep)))
+    eps = ctx.param("epsilon")
+    return merge_bands([bands], None if eps is None else float(eps))
 
 
 def _tracking(ctx: _Context) -> dict[str, Any] | None:

@@ -102,14 +102,17 @@ class UnitGuidance:
     def step(self, t: float, local: LocalState, inbox: Sequence[Any]) -> GuidanceStep:
         from onboard.link.messages import MessageKind
         from onboard.units.interfaces import LocalState as UnitLocal
+        from onboard.units.interfaces import per_try_tau_s
 
         items = [r for r in inbox if r.msg.kind is not MessageKind.ACK]
         out = self.unit.step(t, UnitLocal(local.p_enu_m, local.v_enu_mps), items)
         events = tuple((str(ev.type), _plain(ev.details)) for ev in out.events)
         tau = getattr(out.delay_estimate, "tau_max_s", None)
+        delay = None if tau is None else {
+            "tau_max_s": tau, "tau_try_s": per_try_tau_s(out.delay_estimate)}
         return GuidanceStep(
             trajectory=out.trajectory, outbox=tuple(out.outbox), events=events,
-            prediction=out.prediction, delay=None if tau is None else {"tau_max_s": tau},
+            prediction=out.prediction, delay=delay,
             trajectory_changed=bool(out.trajectory_changed))
 
 

@@ -372,7 +372,10 @@ class OnboardCore:
             self._last_traj = step.trajectory
             records.append(LogRecord("/trajectory", t, {"trajectory": step.trajectory}))
         if step.delay is not None:
-            self.radio_spacing_s = max(2.0 * min(float(step.delay["tau_max_s"]), 1.0), 0.02)
+            # One try's bound (capped): with no finite tau_max the radio resends at
+            # 2 tau_try, not at the 1-s cap (docs/channel.md section 3).
+            tau = step.delay.get("tau_try_s", step.delay["tau_max_s"])
+            self.radio_spacing_s = max(2.0 * min(float(tau), 1.0), 0.02)
         for kind, details in step.events:
             self._event(t, kind, **details)
         if step.prediction is not None:

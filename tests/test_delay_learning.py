@@ -115,3 +115,26 @@ def test_learned_offset_is_the_posterior_mode():
     # The prior pulls it a little below the likelihood's 10 %.
     assert 0.07 <= ge_params(50.0, V_MPS, p).pi_b <= 0.1
     assert learned_offset_db((), FILE) == 0.0
+
+
+def test_the_formation_runs_its_delay_estimator_and_learns():
+    """The formation's give-way asks its estimator (not a fixed 5 ms) and learns from the
+    radio's attempts: lost attempts raise the bound it answers with."""
+    from onboard.config.scenarios import load_scenario
+    from onboard.units.build import build_units
+    from onboard.units.interfaces import LinkAttempt, LocalState
+
+    gw = build_units(load_scenario("formation"), "event", FILE, 0.2)["give_way"]
+    w = gw.cfg.desired
+
+    def step(t, inbox=()):
+        return gw.step(t, LocalState(w.eval(t), w.eval(t, 1)), list(inbox))
+
+    first = step(0.0).delay_estimate
+    assert first.tau_max_s == pytest.approx(FILE.tau_c_s + FILE.t_success_s)
+    # Half the first attempts lost for 30 s (the file says none at a few metres).
+    for k in range(1, 300):
+        t = 0.1 * k
+        step(t, [LinkAttempt(t, k % 2 == 0)])
+    later = step(30.0).delay_estimate
+    assert later.offset_db > 10.0 and later.tau_max_s > 3.0 * first.tau_max_s

@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from onboard.control.jit import kernel
 from onboard.control.vehicle import GRAVITY_MPS2, VehicleParams, _allocate_scalar
 from sim_bridge.physics.wind import Wind
 
@@ -308,6 +309,10 @@ class Quadrotor:
         self._e_half = math.exp(-0.5 * self.dt_s / float(params.tau_m_s))
         self._e_full = math.exp(-self.dt_s / float(params.tau_m_s))
         self._wind_k = float(wind.drag_n_per_mps) if wind is not None else 0.0
+        self._consts = (self._k_eta, self._lever, self._kappa, self._mass, self._weight,
+                        *self._inertia, *self._drag, self._wind_k, 1.0 if self.drag else 0.0,
+                        self.crash_speed_mps, self._cos_crash_tilt,
+                        float(params.rotor_min_radps), self._e_half, self._e_full)
 
     # ---- public API ----------------------------------------------------------------------
     def step(self, state: QuadState, command: Command, t: float) -> QuadState:
@@ -346,172 +351,43 @@ class Quadrotor:
             return state
         p = self.params
         n_lo, n_hi = p.rotor_min_radps, p.rotor_max_radps
-        rotor_fixed = None
-        if isinstance(command, RotorCommand):
-            c1, c2, c3, c4 = command.rotor_radps.tolist()
-            rotor_fixed = (min(max(c1, n_lo), n_hi), min(max(c2, n_lo), n_hi),
-                           min(max(c3, n_lo), n_hi), min(max(c4, n_lo), n_hi))
-        elif not isinstance(command, AttitudeCommand):
+        if not isinstance(command, RotorCommand | AttitudeCommand):
             raise TypeError(f"command must be RotorCommand or AttitudeCommand, got {command!r}")
-        px, py, pz = state.p_m.tolist()
-        vx, vy, vz = state.v_mps.tolist()
-        qw, qx, qy, qz = state.q_wxyz.tolist()
-        wx, wy, wz = state.w_radps.tolist()
-        n1, n2, n3, n4 = state.rotor_radps.tolist()
-        n1, n2 = min(max(n1, n_lo), n_hi), min(max(n2, n_lo), n_hi)
-        n3, n4 = min(max(n3, n_lo), n_hi), min(max(n4, n_lo), n_hi)
-        on_ground = state.on_ground
-        crashed = False
+        x = tuple(_to_list(state))
+        # The kernel starts from rotor speeds within the limits (the exact lag solution then
+        # stays between them and the saturated command).
+        x = x[:13] + tuple(min(max(c, n_lo), n_hi) for c in x[13:17])
+        on_ground, crashed = state.on_ground, False
         dt = self.dt_s
-        h = 0.5 * dt
-        c = dt / 6.0
-        e_half, e_full = self._e_half, self._e_full
-        rates, wrench = self._rates, self._wrench
-        wind = self.wind
-        w_air = (0.0, 0.0, 0.0)
-        # The wrench of the rotor speeds at the start of a step is the one of the exact lag
-        # solution at the end of the previous step: computed once, carried over.
-        w0 = wrench(n1, n2, n3, n4)
-        for k in range(n):
-            if rotor_fixed is not None:
-                u1, u2, u3, u4 = rotor_fixed
-            else:
-                u1, u2, u3, u4 = self._rotor_cmd(
-                    [px, py, pz, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, n1, n2, n3, n4],
-                    command)
-            if wind is not None:
-                w_air = self._air(t + k * dt, [px, py, pz])
-            d1, d2, d3, d4 = n1 - u1, n2 - u2, n3 - u3, n4 - u4
-            n1, n2, n3, n4 = (u1 + d1 * e_full, u2 + d2 * e_full, u3 + d3 * e_full,
-                              u4 + d4 * e_full)
-            w_half = wrench(u1 + d1 * e_half, u2 + d2 * e_half, u3 + d3 * e_half,
-                            u4 + d4 * e_half)
-            w_full = wrench(n1, n2, n3, n4)
-            # Classic RK4 on (p, v, q, w); a stage's position rate is its velocity.
-            a1 = rates(vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, w0, w_air)
-            s2 = (vx + h * a1[0], vy + h * a1[1], vz + h * a1[2], qw + h * a1[3],
-                  qx + h * a1[4], qy + h * a1[5], qz + h * a1[6], wx + h * a1[7],
-                  wy + h * a1[8], wz + h * a1[9])
-            a2 = rates(*s2, w_half, w_air)
-            s3 = (vx + h * a2[0], vy + h * a2[1], vz + h * a2[2], qw + h * a2[3],
-                  qx + h * a2[4], qy + h * a2[5], qz + h * a2[6], wx + h * a2[7],
-                  wy + h * a2[8], wz + h * a2[9])
-            a3 = rates(*s3, w_half, w_air)
-            s4 = (vx + dt * a3[0], vy + dt * a3[1], vz + dt * a3[2], qw + dt * a3[3],
-                  qx + dt * a3[4], qy + dt * a3[5], qz + dt * a3[6], wx + dt * a3[7],
-                  wy + dt * a3[8], wz + dt * a3[9])
-            a4 = rates(*s4, w_full, w_air)
-            px += c * (vx + 2.0 * (s2[0] + s3[0]) + s4[0])
-            py += c * (vy + 2.0 * (s2[1] + s3[1]) + s4[1])
-            pz += c * (vz + 2.0 * (s2[2] + s3[2]) + s4[2])
-            vx += c * (a1[0] + 2.0 * (a2[0] + a3[0]) + a4[0])
-            vy += c * (a1[1] + 2.0 * (a2[1] + a3[1]) + a4[1])
-            vz += c * (a1[2] + 2.0 * (a2[2] + a3[2]) + a4[2])
-            qw += c * (a1[3] + 2.0 * (a2[3] + a3[3]) + a4[3])
-            qx += c * (a1[4] + 2.0 * (a2[4] + a3[4]) + a4[4])
-            qy += c * (a1[5] + 2.0 * (a2[5] + a3[5]) + a4[5])
-            qz += c * (a1[6] + 2.0 * (a2[6] + a3[6]) + a4[6])
-            wx += c * (a1[7] + 2.0 * (a2[7] + a3[7]) + a4[7])
-            wy += c * (a1[8] + 2.0 * (a2[8] + a3[8]) + a4[8])
-            wz += c * (a1[9] + 2.0 * (a2[9] + a3[9]) + a4[9])
-            qn = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-            qw, qx, qy, qz = qw * qn, qx * qn, qy * qn, qz * qn
-            # The exact lag solution lies between n0 and u, both within the limits.
-            w0 = w_full
-            if pz <= 0.0:
-                x = [px, py, pz, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, n1, n2, n3, n4]
-                crashed = self._touch_down(x, on_ground)
-                on_ground = True
-                (px, py, pz, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, n1, n2, n3, n4) = x
-                w0 = wrench(n1, n2, n3, n4)
+        if isinstance(command, RotorCommand):
+            u = tuple(min(max(c, n_lo), n_hi) for c in command.rotor_radps.tolist())
+            x, crashed, on_ground = _hold(x, u, self._air_steps(t, x, n), n, dt, on_ground,
+                                          self._consts)
+        else:
+            # The built-in autopilot recomputes the rotor command every physics step.
+            for k in range(n):
+                u = tuple(self._rotor_cmd(list(x), command))
+                x, crashed, on_ground = _hold(x, u, self._air_steps(t + k * dt, x, 1), 1, dt,
+                                              on_ground, self._consts)
                 if crashed:
                     break
-            else:
-                on_ground = False
-        return _from_list([px, py, pz, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, n1, n2, n3, n4],
-                          crashed, on_ground)
+        return _from_list(list(x), crashed, on_ground)
 
-    def _touch_down(self, x: list[float], was_on_ground: bool) -> bool:
-        """Put the vehicle on the ground plane; True if this touchdown is a crash."""
-        qw, qx, qy, qz = x[6:10]
-        cos_tilt = 1.0 - 2.0 * (qx * qx + qy * qy)
-        speed = math.sqrt(x[3] * x[3] + x[4] * x[4] + x[5] * x[5])
-        crashed = (not was_on_ground) and (
-            speed > self.crash_speed_mps or cos_tilt < self._cos_crash_tilt
-        )
-        # Resting on its legs: level with the heading kept, no motion (friction holds it).
-        yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-        if not crashed:
-            x[6:10] = [math.cos(0.5 * yaw), 0.0, 0.0, math.sin(0.5 * yaw)]
-        x[2] = 0.0
-        x[3:6] = [0.0, 0.0, 0.0]
-        x[10:13] = [0.0, 0.0, 0.0]
-        if crashed:
-            x[13:17] = [self.params.rotor_min_radps] * 4
-        return crashed
+    def _air_steps(self, t: float, x: tuple[float, ...], n: int) -> np.ndarray:
+        """Air velocity (n, 3) [m/s] at the ``n`` step starts from ``t`` (empty when calm).
 
-    def _wrench(self, n1: float, n2: float, n3: float,
-                n4: float) -> tuple[float, float, float, float]:
-        """Collective thrust [N] and body torque [N m] of rotor speeds (allocation, FLU)."""
-        k_eta = self._k_eta
-        f1, f2, f3, f4 = k_eta * n1 * n1, k_eta * n2 * n2, k_eta * n3 * n3, k_eta * n4 * n4
-        d = self._lever
-        return (f1 + f2 + f3 + f4, d * (-f1 + f2 + f3 - f4), d * (-f1 + f2 - f3 + f4),
-                self._kappa * (-f1 - f2 + f3 + f4))
-
-    def _rates(self, vx: float, vy: float, vz: float, qw: float, qx: float, qy: float,
-               qz: float, wx: float, wy: float, wz: float,
-               wrench: tuple[float, float, float, float],
-               w_air: tuple[float, float, float]) -> tuple[float, ...]:
-        """Rigid-body right-hand side without the position rate (which is ``v``).
-
-        Returns the 10 rates ``(dv (3), dq (4), dw (3))`` at one RK4 stage. Plain floats
-        in and out, no containers built but the result: this is the hot path.
-        """
-        thrust, tx, ty, tz = wrench
-        # Rotation matrix entries; the third column is the body z axis in the world.
-        r02 = 2.0 * (qx * qz + qw * qy)
-        r12 = 2.0 * (qy * qz - qw * qx)
-        r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
-        fx, fy, fz = thrust * r02, thrust * r12, thrust * r22 - self._weight
-        k = self._wind_k
-        if k > 0.0:
-            fx += k * (w_air[0] - vx)
-            fy += k * (w_air[1] - vy)
-            fz += k * (w_air[2] - vz)
-        if self.drag:
-            r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
-            r01 = 2.0 * (qx * qy - qw * qz)
-            r10 = 2.0 * (qx * qy + qw * qz)
-            r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
-            r20 = 2.0 * (qx * qz - qw * qy)
-            r21 = 2.0 * (qy * qz + qw * qx)
-            ax_, ay_, az_ = vx - w_air[0], vy - w_air[1], vz - w_air[2]
-            dx, dy, dz = self._drag
-            bx = dx * (r00 * ax_ + r10 * ay_ + r20 * az_)
-            by = dy * (r01 * ax_ + r11 * ay_ + r21 * az_)
-            bz = dz * (r02 * ax_ + r12 * ay_ + r22 * az_)
-            fx -= r00 * bx + r01 * by + r02 * bz
-            fy -= r10 * bx + r11 * by + r12 * bz
-            fz -= r20 * bx + r21 * by + r22 * bz
-        jx, jy, jz = self._inertia
-        m = self._mass
-        # Euler's equation: J dw/dt = tau - w x (J w).
-        return (
-            fx / m, fy / m, fz / m,
-            0.5 * (-qx * wx - qy * wy - qz * wz),
-            0.5 * (qw * wx + qy * wz - qz * wy),
-            0.5 * (qw * wy - qx * wz + qz * wx),
-            0.5 * (qw * wz + qx * wy - qy * wx),
-            (tx - (wy * jz * wz - wz * jy * wy)) / jx,
-            (ty - (wz * jx * wx - wx * jz * wz)) / jy,
-            (tz - (wx * jy * wy - wy * jx * wx)) / jz,
-        )
+        Sampled at the position of the hold's start: every wind model here is uniform in
+        space (``sim_bridge.physics.wind``), so this is the wind at the vehicle."""
+        if self.wind is None:
+            return _CALM
+        p = x[0:3]
+        dt = self.dt_s
+        return np.array([self._air(t + k * dt, p) for k in range(n)])
 
     def _f(self, x: list[float], u: list[float], w_air: tuple[float, float, float]) -> list[float]:
         """Full 17-state right-hand side (rigid body and rotor lag), for :meth:`derivative`."""
-        inv_tau = self._inv_tau
-        return [*x[3:6], *self._rates(*x[3:13], self._wrench(*x[13:17]), w_air)] + [
+        inv_tau, cs = self._inv_tau, self._consts
+        return [*x[3:6], *_rates(*x[3:13], _wrench(*x[13:17], cs), *w_air, cs)] + [
             (u[i] - x[13 + i]) * inv_tau for i in range(4)]
 
     def _rotor_cmd(self, x: list[float], command: Command) -> list[float]:
@@ -577,3 +453,170 @@ def _from_list(x: list[float], crashed: bool, on_ground: bool) -> QuadState:
     object.__setattr__(s, "crashed", crashed)
     object.__setattr__(s, "on_ground", on_ground)
     return s
+
+
+# ---- compiled kernels (onboard.control.jit: numba if installed, else this very Python) -----
+# Plain floats in and out. ``cs`` packs the vehicle's constants (Quadrotor._consts):
+# k_eta, lever, kappa, mass, weight, jx, jy, jz, drag x/y/z, wind drag k, drag on (1/0),
+# crash speed, cos(crash tilt), n_min, e^(-dt/2 tau_m), e^(-dt/tau_m).
+
+_CALM = np.zeros((0, 3))
+
+
+@kernel
+def _wrench(n1: float, n2: float, n3: float, n4: float,
+            cs: tuple[float, ...]) -> tuple[float, float, float, float]:
+    """Collective thrust [N] and body torque [N m] of rotor speeds (allocation, FLU)."""
+    k_eta = cs[0]
+    f1, f2, f3, f4 = k_eta * n1 * n1, k_eta * n2 * n2, k_eta * n3 * n3, k_eta * n4 * n4
+    d = cs[1]
+    return (f1 + f2 + f3 + f4, d * (-f1 + f2 + f3 - f4), d * (-f1 + f2 - f3 + f4),
+            cs[2] * (-f1 - f2 + f3 + f4))
+
+
+@kernel
+def _rates(vx: float, vy: float, vz: float, qw: float, qx: float, qy: float, qz: float,
+           wx: float, wy: float, wz: float, wrench: tuple[float, float, float, float],
+           ax: float, ay: float, az: float, cs: tuple[float, ...]) -> tuple[float, ...]:
+    """Rigid-body right-hand side without the position rate (which is ``v``).
+
+    Returns the 10 rates ``(dv (3), dq (4), dw (3))`` at one RK4 stage; ``(ax, ay, az)``
+    is the air velocity [m/s, ENU].
+    """
+    thrust, tx, ty, tz = wrench
+    # Rotation matrix entries; the third column is the body z axis in the world.
+    r02 = 2.0 * (qx * qz + qw * qy)
+    r12 = 2.0 * (qy * qz - qw * qx)
+    r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+    fx, fy, fz = thrust * r02, thrust * r12, thrust * r22 - cs[4]
+    k = cs[11]
+    if k > 0.0:
+        fx += k * (ax - vx)
+        fy += k * (ay - vy)
+        fz += k * (az - vz)
+    if cs[12] > 0.0:
+        r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
+        r01 = 2.0 * (qx * qy - qw * qz)
+        r10 = 2.0 * (qx * qy + qw * qz)
+        r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
+        r20 = 2.0 * (qx * qz - qw * qy)
+        r21 = 2.0 * (qy * qz + qw * qx)
+        ax_, ay_, az_ = vx - ax, vy - ay, vz - az
+        bx = cs[8] * (r00 * ax_ + r10 * ay_ + r20 * az_)
+        by = cs[9] * (r01 * ax_ + r11 * ay_ + r21 * az_)
+        bz = cs[10] * (r02 * ax_ + r12 * ay_ + r22 * az_)
+        fx -= r00 * bx + r01 * by + r02 * bz
+        fy -= r10 * bx + r11 * by + r12 * bz
+        fz -= r20 * bx + r21 * by + r22 * bz
+    jx, jy, jz = cs[5], cs[6], cs[7]
+    m = cs[3]
+    # Euler's equation: J dw/dt = tau - w x (J w).
+    return (
+        fx / m, fy / m, fz / m,
+        0.5 * (-qx * wx - qy * wy - qz * wz),
+        0.5 * (qw * wx + qy * wz - qz * wy),
+        0.5 * (qw * wy - qx * wz + qz * wx),
+        0.5 * (qw * wz + qx * wy - qy * wx),
+        (tx - (wy * jz * wz - wz * jy * wy)) / jx,
+        (ty - (wz * jx * wx - wx * jz * wz)) / jy,
+        (tz - (wx * jy * wy - wy * jx * wx)) / jz,
+    )
+
+
+@kernel
+def _touch_down(x: tuple[float, ...], was_on_ground: bool,
+                cs: tuple[float, ...]) -> tuple[tuple[float, ...], bool]:
+    """``x`` put on the ground plane, and whether this touchdown is a crash."""
+    qw, qx, qy, qz = x[6], x[7], x[8], x[9]
+    cos_tilt = 1.0 - 2.0 * (qx * qx + qy * qy)
+    speed = math.sqrt(x[3] * x[3] + x[4] * x[4] + x[5] * x[5])
+    crashed = (not was_on_ground) and (speed > cs[13] or cos_tilt < cs[14])
+    # Resting on its legs: level with the heading kept, no motion (friction holds it).
+    yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+    if not crashed:
+        qw, qx, qy, qz = math.cos(0.5 * yaw), 0.0, 0.0, math.sin(0.5 * yaw)
+    n1, n2, n3, n4 = x[13], x[14], x[15], x[16]
+    if crashed:
+        n1 = n2 = n3 = n4 = cs[15]
+    return ((x[0], x[1], 0.0, 0.0, 0.0, 0.0, qw, qx, qy, qz, 0.0, 0.0, 0.0, n1, n2, n3, n4),
+            crashed)
+
+
+@kernel
+def _hold(x: tuple[float, ...], u: tuple[float, float, float, float], air: np.ndarray,
+          n: int, dt: float, on_ground: bool, cs: tuple[float, ...]
+          ) -> tuple[tuple[float, ...], bool, bool]:
+    """``n`` steps of ``dt`` from state ``x`` (17) under the held rotor command ``u``.
+
+    ``air`` is the air velocity (n, 3) at each step's start, or (0, 3) in calm air. Returns
+    the state, crashed and on_ground.
+    """
+    px, py, pz, vx, vy, vz = x[0], x[1], x[2], x[3], x[4], x[5]
+    qw, qx, qy, qz, wx, wy, wz = x[6], x[7], x[8], x[9], x[10], x[11], x[12]
+    n1, n2, n3, n4 = x[13], x[14], x[15], x[16]
+    u1, u2, u3, u4 = u
+    crashed = False
+    h = 0.5 * dt
+    c = dt / 6.0
+    e_half, e_full = cs[16], cs[17]
+    ax = ay = az = 0.0
+    # The wrench of the rotor speeds at the start of a step is the one of the exact lag
+    # solution at the end of the previous step: computed once, carried over.
+    w0 = _wrench(n1, n2, n3, n4, cs)
+    for k in range(n):
+        if air.shape[0] > 0:
+            ax, ay, az = air[k, 0], air[k, 1], air[k, 2]
+        d1, d2, d3, d4 = n1 - u1, n2 - u2, n3 - u3, n4 - u4
+        n1, n2, n3, n4 = (u1 + d1 * e_full, u2 + d2 * e_full, u3 + d3 * e_full,
+                          u4 + d4 * e_full)
+        w_half = _wrench(u1 + d1 * e_half, u2 + d2 * e_half, u3 + d3 * e_half,
+                         u4 + d4 * e_half, cs)
+        w_full = _wrench(n1, n2, n3, n4, cs)
+        # Classic RK4 on (p, v, q, w); a stage's position rate is its velocity.
+        a1 = _rates(vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, w0, ax, ay, az, cs)
+        s2 = (vx + h * a1[0], vy + h * a1[1], vz + h * a1[2], qw + h * a1[3],
+              qx + h * a1[4], qy + h * a1[5], qz + h * a1[6], wx + h * a1[7],
+              wy + h * a1[8], wz + h * a1[9])
+        a2 = _rates(s2[0], s2[1], s2[2], s2[3], s2[4], s2[5], s2[6], s2[7], s2[8], s2[9],
+                    w_half, ax, ay, az, cs)
+        s3 = (vx + h * a2[0], vy + h * a2[1], vz + h * a2[2], qw + h * a2[3],
+              qx + h * a2[4], qy + h * a2[5], qz + h * a2[6], wx + h * a2[7],
+              wy + h * a2[8], wz + h * a2[9])
+        a3 = _rates(s3[0], s3[1], s3[2], s3[3], s3[4], s3[5], s3[6], s3[7], s3[8], s3[9],
+                    w_half, ax, ay, az, cs)
+        s4 = (vx + dt * a3[0], vy + dt * a3[1], vz + dt * a3[2], qw + dt * a3[3],
+              qx + dt * a3[4], qy + dt * a3[5], qz + dt * a3[6], wx + dt * a3[7],
+              wy + dt * a3[8], wz + dt * a3[9])
+        a4 = _rates(s4[0], s4[1], s4[2], s4[3], s4[4], s4[5], s4[6], s4[7], s4[8], s4[9],
+                    w_full, ax, ay, az, cs)
+        px += c * (vx + 2.0 * (s2[0] + s3[0]) + s4[0])
+        py += c * (vy + 2.0 * (s2[1] + s3[1]) + s4[1])
+        pz += c * (vz + 2.0 * (s2[2] + s3[2]) + s4[2])
+        vx += c * (a1[0] + 2.0 * (a2[0] + a3[0]) + a4[0])
+        vy += c * (a1[1] + 2.0 * (a2[1] + a3[1]) + a4[1])
+        vz += c * (a1[2] + 2.0 * (a2[2] + a3[2]) + a4[2])
+        qw += c * (a1[3] + 2.0 * (a2[3] + a3[3]) + a4[3])
+        qx += c * (a1[4] + 2.0 * (a2[4] + a3[4]) + a4[4])
+        qy += c * (a1[5] + 2.0 * (a2[5] + a3[5]) + a4[5])
+        qz += c * (a1[6] + 2.0 * (a2[6] + a3[6]) + a4[6])
+        wx += c * (a1[7] + 2.0 * (a2[7] + a3[7]) + a4[7])
+        wy += c * (a1[8] + 2.0 * (a2[8] + a3[8]) + a4[8])
+        wz += c * (a1[9] + 2.0 * (a2[9] + a3[9]) + a4[9])
+        qn = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        qw, qx, qy, qz = qw * qn, qx * qn, qy * qn, qz * qn
+        # The exact lag solution lies between n0 and u, both within the limits.
+        w0 = w_full
+        if pz <= 0.0:
+            xg, crashed = _touch_down((px, py, pz, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz,
+                                       n1, n2, n3, n4), on_ground, cs)
+            on_ground = True
+            px, py, pz, vx, vy, vz = xg[0], xg[1], xg[2], xg[3], xg[4], xg[5]
+            qw, qx, qy, qz, wx, wy, wz = xg[6], xg[7], xg[8], xg[9], xg[10], xg[11], xg[12]
+            n1, n2, n3, n4 = xg[13], xg[14], xg[15], xg[16]
+            w0 = _wrench(n1, n2, n3, n4, cs)
+            if crashed:
+                break
+        else:
+            on_ground = False
+    return ((px, py, pz, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, n1, n2, n3, n4), crashed,
+            on_ground)

@@ -48,7 +48,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from onboard.control.flatness import _body_axes, _flat_map_scalar, _floats
-from onboard.control.vehicle import GRAVITY_MPS2, VehicleParams, _allocate_scalar
+from onboard.control.jit import kernel
+from onboard.control.vehicle import GRAVITY_MPS2, VehicleParams, _allocate_kernel
 
 __all__ = [
     "TRACKING_ERROR_BOUND_M",
@@ -282,6 +283,7 @@ class ControlOutput:
 
 
 
+@kernel
 def _rotmat_to_quat(r00, r01, r02, r10, r11, r12, r20, r21, r22):
     """Shepperd's method on scalars, w >= 0 (onboard.control.frames.quat_from_rotmat without
     checks)."""
@@ -298,7 +300,7 @@ def _rotmat_to_quat(r00, r01, r02, r10, r11, r12, r20, r21, r22):
     else:
         s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
         q = ((r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s)
-    return tuple(-c for c in q) if q[0] < 0.0 else q
+    return (-q[0], -q[1], -q[2], -q[3]) if q[0] < 0.0 else q
 
 
 class FlatnessController:
@@ -357,6 +359,18 @@ class FlatnessController:
         self._cos_tilt_tol = math.cos(math.radians(self.tilt_max_deg)) - 1e-12
         self._thrust_min_n = params.thrust_min_n
         self._thrust_max_n = params.thrust_max_n
+        lp_on = g.accel_fb_cutoff_hz is not None
+        self._consts = tuple(float(c) for c in (
+            g.e_p_max_xy_m, g.e_v_max_xy_mps, g.e_p_max_z_m, g.e_v_max_z_mps, *self._ki,
+            g.dt_max_s, g.int_zone_m, g.int_max_mps2, *self._kp, *self._kd,
+            1.0 if lp_on else 0.0, self._lp_rate if lp_on else 0.0, self._c_min,
+            self._tan_tilt, self._c_max, m, self._thrust_min_n, self._thrust_max_n,
+            self._cos_tilt_tol, g.rate_max_rp_radps, g.rate_max_yaw_radps, self._alpha_avail,
+            *self._inertia, self._att_rate_rp, self._att_rate_yaw, g.k_rate_rp, g.k_rate_yaw,
+            params.tau_m_s, params.rotor_min_radps, params.rotor_max_radps, self._lag_gain))
+        self._vehicle_consts = tuple(float(c) for c in (
+            params.k_eta, params.rotor_min_radps, params.rotor_max_radps, params.arm_m,
+            params.k_m))
         self._state = ControllerState()
 
     # ---- stateful convenience --------------------------------------------------------------
@@ -420,160 +434,20 @@ class FlatnessController:
 
     def _step(self, t, pr, vr, ar, jr, sr, est, ctrl_state, yaw_rad, yaw_rate_radps,
               yaw_acc_radps2):
-        """:meth:`step` after validation: plain floats, every per-step constant precomputed."""
-        g, prm = self.gains, self.params
-        px, py, pz = est.p_m.tolist()
-        vx, vy, vz = est.v_mps.tolist()
-        qw, qx, qy, qz = est.q_wxyz.tolist()
-        wx, wy, wz = est.w_radps.tolist()
+        """:meth:`step` after validation: the control law kernel on plain floats."""
         dt = 0.0 if ctrl_state.t_s is None else t - ctrl_state.t_s
-
-        # -- position loop -------------------------------------------------------------------
-        ep = [pr[0] - px, pr[1] - py, pr[2] - pz]
-        ev = [vr[0] - vx, vr[1] - vy, vr[2] - vz]
-        _clamp_xy(ep, g.e_p_max_xy_m)
-        _clamp_xy(ev, g.e_v_max_xy_mps)
-        ep[2] = min(max(ep[2], -g.e_p_max_z_m), g.e_p_max_z_m)
-        ev[2] = min(max(ev[2], -g.e_v_max_z_mps), g.e_v_max_z_mps)
-        integ = list(ctrl_state.int_e_p_ms)
-        ki = self._ki
-        if 0.0 < dt <= g.dt_max_s:
-            for i in range(3):
-                grow = integ[i] * ep[i] > 0.0
-                # Conditional integration: while the output is limited, only unwinding.
-                if (not (ctrl_state.limited and grow) and ki[i] > 0.0
-                        and abs(ep[i]) < g.int_zone_m):
-                    lim = g.int_max_mps2 / ki[i]
-                    integ[i] = min(max(integ[i] + ep[i] * dt, -lim), lim)
-        kp, kd = self._kp, self._kd
-        a_fb = (kp[0] * ep[0] + kd[0] * ev[0] + ki[0] * integ[0],
-                kp[1] * ep[1] + kd[1] * ev[1] + ki[1] * integ[1],
-                kp[2] * ep[2] + kd[2] * ev[2] + ki[2] * integ[2])
-        prev = ctrl_state.a_fb_mps2
-        if g.accel_fb_cutoff_hz is not None and prev is not None:
-            # Exact first-order response over dt (a zero-order-held input).
-            lp = 1.0 - math.exp(self._lp_rate * dt)
-            a_fb = (prev[0] + lp * (a_fb[0] - prev[0]), prev[1] + lp * (a_fb[1] - prev[1]),
-                    prev[2] + lp * (a_fb[2] - prev[2]))
-        t0, t1, t2 = ar[0] + a_fb[0], ar[1] + a_fb[1], ar[2] + a_fb[2] + GRAVITY_MPS2
-
-        # -- thrust cone (1.8) and thrust range, vertical first ------------------------------
-        tilt_limited = False
-        if t2 < self._c_min:
-            t2 = self._c_min
-            tilt_limited = True
-        h = math.hypot(t0, t1)
-        h_max = t2 * self._tan_tilt
-        if t2 > self._c_max:
-            t2, h_max = self._c_max, 0.0
-            tilt_limited = True
-        else:
-            h_max = min(h_max, math.sqrt(self._c_max**2 - t2 ** 2))
-        if h > h_max:
-            s = h_max / h
-            t0 *= s
-            t1 *= s
-            tilt_limited = True
-        c_cmd = math.sqrt(t0 ** 2 + t1 ** 2 + t2 ** 2)
-        zd = (t0 / c_cmd, t1 / c_cmd, t2 / c_cmd)
-        xd, yd, _, _ = _body_axes(zd, yaw_rad)
-
-        # -- feedforward: the reference's own flat map ---------------------------------------
-        _, _, zr, c_ref, w_ff, dw_ff, defined = _flat_map_scalar(
-            ar, jr, sr, yaw_rad, yaw_rate_radps, yaw_acc_radps2)
-        m = prm.mass_kg
-        feasible = (defined and self._thrust_min_n <= m * c_ref <= self._thrust_max_n
-                    and zr[2] >= self._cos_tilt_tol
-                    and math.hypot(w_ff[0], w_ff[1]) <= g.rate_max_rp_radps
-                    and abs(w_ff[2]) <= g.rate_max_yaw_radps
-                    and math.hypot(dw_ff[0], dw_ff[1]) <= self._alpha_avail)
-        if not feasible or tilt_limited:
-            # The reference's rates belong to an attitude we are not flying: feeding them
-            # forward would rotate the vehicle past the tilt cone. Keep the heading only.
-            w_ff, dw_ff = (0.0, 0.0, yaw_rate_radps), (0.0, 0.0, yaw_acc_radps2)
-
-        # -- attitude loop (Lee et al.) ------------------------------------------------------
-        r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
-        r01 = 2.0 * (qx * qy - qw * qz)
-        r02 = 2.0 * (qx * qz + qw * qy)
-        r10 = 2.0 * (qx * qy + qw * qz)
-        r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
-        r12 = 2.0 * (qy * qz - qw * qx)
-        r20 = 2.0 * (qx * qz - qw * qy)
-        r21 = 2.0 * (qy * qz + qw * qx)
-        r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
-        # M = R^T R_d, M_ij = b_i . d_j (b_i the actual body axes, the columns of R): maps
-        # desired-frame vectors into the body frame.
-        xd0, xd1, xd2 = xd
-        yd0, yd1, yd2 = yd
-        zd0, zd1, zd2 = zd
-        m00 = r00 * xd0 + r10 * xd1 + r20 * xd2
-        m01 = r00 * yd0 + r10 * yd1 + r20 * yd2
-        m02 = r00 * zd0 + r10 * zd1 + r20 * zd2
-        m10 = r01 * xd0 + r11 * xd1 + r21 * xd2
-        m11 = r01 * yd0 + r11 * yd1 + r21 * yd2
-        m12 = r01 * zd0 + r11 * zd1 + r21 * zd2
-        m20 = r02 * xd0 + r12 * xd1 + r22 * xd2
-        m21 = r02 * yd0 + r12 * yd1 + r22 * yd2
-        m22 = r02 * zd0 + r12 * zd1 + r22 * zd2
-        # e_R = (R_d^T R - R^T R_d)^vee / 2 = (M^T - M)^vee / 2.
-        e_rx = 0.5 * (m12 - m21)
-        e_ry = 0.5 * (m20 - m02)
-        e_rz = 0.5 * (m01 - m10)
-        w0, w1, w2 = w_ff
-        wd0 = m00 * w0 + m01 * w1 + m02 * w2
-        wd1 = m10 * w0 + m11 * w1 + m12 * w2
-        wd2 = m20 * w0 + m21 * w1 + m22 * w2
-        a0, a1, a2 = dw_ff
-        dwd0 = m00 * a0 + m01 * a1 + m02 * a2
-        dwd1 = m10 * a0 + m11 * a1 + m12 * a2
-        dwd2 = m20 * a0 + m21 * a1 + m22 * a2
-        # w^ R^T R_d w_d
-        cw0, cw1, cw2 = wy * wd2 - wz * wd1, wz * wd0 - wx * wd2, wx * wd1 - wy * wd0
-        jx, jy, jz = self._inertia
-        # Lee's law written as a cascade, alpha = K_w (w_sp - w) with the rate setpoint
-        # w_sp = w_d - (K_R / K_w) e_R, so that the rate setpoint can be limited.
-        rmax, ymax = g.rate_max_rp_radps, g.rate_max_yaw_radps
-        sp_x = wd0 - self._att_rate_rp * e_rx
-        sp_y = wd1 - self._att_rate_rp * e_ry
-        sp_n = math.hypot(sp_x, sp_y)
-        if sp_n > rmax:
-            sp_x, sp_y = sp_x * rmax / sp_n, sp_y * rmax / sp_n
-        sp_z = min(max(wd2 - self._att_rate_yaw * e_rz, -ymax), ymax)
-        alpha0 = g.k_rate_rp * (sp_x - wx) - cw0 + dwd0
-        alpha1 = g.k_rate_rp * (sp_y - wy) - cw1 + dwd1
-        alpha2 = g.k_rate_yaw * (sp_z - wz) - cw2 + dwd2
-        jw0, jw1, jw2 = jx * wx, jy * wy, jz * wz
-        # Gyroscopic term w x J w.
-        gy0, gy1, gy2 = wy * jw2 - wz * jw1, wz * jw0 - wx * jw2, wx * jw1 - wy * jw0
-        # Thrust along the actual body z: no push in a direction the vehicle is not facing yet.
-        c_body = max(t0 * r02 + t1 * r12 + t2 * r22, self._c_min)
-        thrust_n = m * c_body
-        n_des, saturated = _allocate_scalar(prm, thrust_n, jx * alpha0 + gy0,
-                                            jy * alpha1 + gy1, jz * alpha2 + gy2)
-
-        # -- rotor-lag compensation with a model of our own rotors ---------------------------
-        n_lo, n_hi = prm.rotor_min_radps, prm.rotor_max_radps
-        if ctrl_state.rotor_model_radps is None:
-            n_model = tuple(n_des)
-        else:
-            decay = math.exp(-dt / prm.tau_m_s)
-            x0, x1, x2, x3 = ctrl_state.rotor_model_radps
-            c0, c1, c2, c3 = ctrl_state.rotor_cmd_radps
-            n_model = (c0 + (x0 - c0) * decay, c1 + (x1 - c1) * decay,
-                       c2 + (x2 - c2) * decay, c3 + (x3 - c3) * decay)
-        lag = self._lag_gain
-        x0, x1, x2, x3 = n_model
-        d0, d1, d2, d3 = n_des
-        n_cmd = (min(max(x0 + (d0 - x0) * lag, n_lo), n_hi),
-                 min(max(x1 + (d1 - x1) * lag, n_lo), n_hi),
-                 min(max(x2 + (d2 - x2) * lag, n_lo), n_hi),
-                 min(max(x3 + (d3 - x3) * lag, n_lo), n_hi))
-
-        q_sp = _rotmat_to_quat(xd0, yd0, zd0, xd1, yd1, zd1, xd2, yd2, zd2)
-        tilt_deg = math.degrees(math.acos(min(1.0, max(-1.0, zd2))))
-        new_state = ControllerState(t, tuple(integ), n_model, n_cmd,
-                                    saturated or tilt_limited, a_fb)
+        prev, model = ctrl_state.a_fb_mps2, ctrl_state.rotor_model_radps
+        (integ, n_model, n_cmd, a_fb, q_sp, w_ff, thrust_n, tilt_deg, saturated, tilt_limited,
+         feasible) = _control_law(
+            dt, tuple(pr), tuple(vr), tuple(ar), tuple(jr), tuple(sr),
+            tuple(est.p_m.tolist() + est.v_mps.tolist() + est.q_wxyz.tolist()
+                  + est.w_radps.tolist()),
+            ctrl_state.int_e_p_ms, ctrl_state.limited, prev is not None,
+            prev if prev is not None else _ZERO3, model is not None,
+            model if model is not None else _ZERO4,
+            ctrl_state.rotor_cmd_radps if model is not None else _ZERO4,
+            yaw_rad, yaw_rate_radps, yaw_acc_radps2, self._consts, self._vehicle_consts)
+        new_state = ControllerState(t, integ, n_model, n_cmd, saturated or tilt_limited, a_fb)
         # One read-only array for the three vector outputs, handed out as views of it.
         arr = np.array((*n_cmd, *q_sp, *w_ff), dtype=float)
         arr.setflags(write=False)
@@ -591,8 +465,173 @@ class FlatnessController:
         return new_state, out
 
 
-def _clamp_xy(e: list[float], limit: float) -> None:
-    n = math.hypot(e[0], e[1])
+_ZERO3 = (0.0, 0.0, 0.0)
+_ZERO4 = (0.0, 0.0, 0.0, 0.0)
+
+
+@kernel
+def _control_law(dt, pr, vr, ar, jr, sr, x, int_e_p, limited, has_prev, prev, has_model,
+                 model, cmd, yaw_rad, yaw_rate_radps, yaw_acc_radps2, cs, vc):
+    """One step of the control law on plain floats (the module docstring's equations).
+
+    ``x`` is the estimate (p, v, q, w: 13 floats), ``int_e_p``, ``prev`` (the low-passed
+    feedback, if ``has_prev``), ``model`` and ``cmd`` (rotor model and last commands, if
+    ``has_model``) the controller's memory; ``cs`` the per-step constants
+    (``FlatnessController._consts``), ``vc`` the allocation's (``_allocate_kernel``).
+    Returns integral, rotor model, rotor commands, feedback acceleration, attitude
+    setpoint, rate feed-forward, thrust [N], tilt [deg], saturated, tilt_limited, feasible.
+    """
+    px, py, pz, vx, vy, vz = x[0], x[1], x[2], x[3], x[4], x[5]
+    qw, qx, qy, qz, wx, wy, wz = x[6], x[7], x[8], x[9], x[10], x[11], x[12]
+
+    # -- position loop -------------------------------------------------------------------
+    ep0, ep1 = _clamp_xy(pr[0] - px, pr[1] - py, cs[0])
+    ev0, ev1 = _clamp_xy(vr[0] - vx, vr[1] - vy, cs[1])
+    ep = (ep0, ep1, min(max(pr[2] - pz, -cs[2]), cs[2]))
+    ev = (ev0, ev1, min(max(vr[2] - vz, -cs[3]), cs[3]))
+    integ = [int_e_p[0], int_e_p[1], int_e_p[2]]
+    ki = (cs[4], cs[5], cs[6])
+    if 0.0 < dt <= cs[7]:
+        for i in range(3):
+            grow = integ[i] * ep[i] > 0.0
+            # Conditional integration: while the output is limited, only unwinding.
+            if not (limited and grow) and ki[i] > 0.0 and abs(ep[i]) < cs[8]:
+                lim = cs[9] / ki[i]
+                integ[i] = min(max(integ[i] + ep[i] * dt, -lim), lim)
+    a_fb = (cs[10] * ep[0] + cs[13] * ev[0] + ki[0] * integ[0],
+            cs[11] * ep[1] + cs[14] * ev[1] + ki[1] * integ[1],
+            cs[12] * ep[2] + cs[15] * ev[2] + ki[2] * integ[2])
+    if cs[16] > 0.0 and has_prev:
+        # Exact first-order response over dt (a zero-order-held input).
+        lp = 1.0 - math.exp(cs[17] * dt)
+        a_fb = (prev[0] + lp * (a_fb[0] - prev[0]), prev[1] + lp * (a_fb[1] - prev[1]),
+                prev[2] + lp * (a_fb[2] - prev[2]))
+    t0, t1, t2 = ar[0] + a_fb[0], ar[1] + a_fb[1], ar[2] + a_fb[2] + GRAVITY_MPS2
+
+    # -- thrust cone (1.8) and thrust range, vertical first ------------------------------
+    c_min, c_max = cs[18], cs[20]
+    tilt_limited = False
+    if t2 < c_min:
+        t2 = c_min
+        tilt_limited = True
+    h = math.hypot(t0, t1)
+    h_max = t2 * cs[19]
+    if t2 > c_max:
+        t2, h_max = c_max, 0.0
+        tilt_limited = True
+    else:
+        h_max = min(h_max, math.sqrt(c_max**2 - t2 ** 2))
+    if h > h_max:
+        s = h_max / h
+        t0 *= s
+        t1 *= s
+        tilt_limited = True
+    c_cmd = math.sqrt(t0 ** 2 + t1 ** 2 + t2 ** 2)
+    zd = (t0 / c_cmd, t1 / c_cmd, t2 / c_cmd)
+    xd, yd, _, _ = _body_axes(zd, yaw_rad)
+
+    # -- feedforward: the reference's own flat map ---------------------------------------
+    _, _, zr, c_ref, w_ff, dw_ff, defined = _flat_map_scalar(
+        ar, jr, sr, yaw_rad, yaw_rate_radps, yaw_acc_radps2)
+    m = cs[21]
+    feasible = (defined and cs[22] <= m * c_ref <= cs[23]
+                and zr[2] >= cs[24]
+                and math.hypot(w_ff[0], w_ff[1]) <= cs[25]
+                and abs(w_ff[2]) <= cs[26]
+                and math.hypot(dw_ff[0], dw_ff[1]) <= cs[27])
+    if not feasible or tilt_limited:
+        # The reference's rates belong to an attitude we are not flying: feeding them
+        # forward would rotate the vehicle past the tilt cone. Keep the heading only.
+        w_ff, dw_ff = (0.0, 0.0, yaw_rate_radps), (0.0, 0.0, yaw_acc_radps2)
+
+    # -- attitude loop (Lee et al.) ------------------------------------------------------
+    r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
+    r01 = 2.0 * (qx * qy - qw * qz)
+    r02 = 2.0 * (qx * qz + qw * qy)
+    r10 = 2.0 * (qx * qy + qw * qz)
+    r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
+    r12 = 2.0 * (qy * qz - qw * qx)
+    r20 = 2.0 * (qx * qz - qw * qy)
+    r21 = 2.0 * (qy * qz + qw * qx)
+    r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+    # M = R^T R_d, M_ij = b_i . d_j (b_i the actual body axes, the columns of R): maps
+    # desired-frame vectors into the body frame.
+    xd0, xd1, xd2 = xd
+    yd0, yd1, yd2 = yd
+    zd0, zd1, zd2 = zd
+    m00 = r00 * xd0 + r10 * xd1 + r20 * xd2
+    m01 = r00 * yd0 + r10 * yd1 + r20 * yd2
+    m02 = r00 * zd0 + r10 * zd1 + r20 * zd2
+    m10 = r01 * xd0 + r11 * xd1 + r21 * xd2
+    m11 = r01 * yd0 + r11 * yd1 + r21 * yd2
+    m12 = r01 * zd0 + r11 * zd1 + r21 * zd2
+    m20 = r02 * xd0 + r12 * xd1 + r22 * xd2
+    m21 = r02 * yd0 + r12 * yd1 + r22 * yd2
+    m22 = r02 * zd0 + r12 * zd1 + r22 * zd2
+    # e_R = (R_d^T R - R^T R_d)^vee / 2 = (M^T - M)^vee / 2.
+    e_rx = 0.5 * (m12 - m21)
+    e_ry = 0.5 * (m20 - m02)
+    e_rz = 0.5 * (m01 - m10)
+    w0, w1, w2 = w_ff
+    wd0 = m00 * w0 + m01 * w1 + m02 * w2
+    wd1 = m10 * w0 + m11 * w1 + m12 * w2
+    wd2 = m20 * w0 + m21 * w1 + m22 * w2
+    a0, a1, a2 = dw_ff
+    dwd0 = m00 * a0 + m01 * a1 + m02 * a2
+    dwd1 = m10 * a0 + m11 * a1 + m12 * a2
+    dwd2 = m20 * a0 + m21 * a1 + m22 * a2
+    # w^ R^T R_d w_d
+    cw0, cw1, cw2 = wy * wd2 - wz * wd1, wz * wd0 - wx * wd2, wx * wd1 - wy * wd0
+    jx, jy, jz = cs[28], cs[29], cs[30]
+    # Lee's law written as a cascade, alpha = K_w (w_sp - w) with the rate setpoint
+    # w_sp = w_d - (K_R / K_w) e_R, so that the rate setpoint can be limited.
+    rmax, ymax = cs[25], cs[26]
+    sp_x = wd0 - cs[31] * e_rx
+    sp_y = wd1 - cs[31] * e_ry
+    sp_n = math.hypot(sp_x, sp_y)
+    if sp_n > rmax:
+        sp_x, sp_y = sp_x * rmax / sp_n, sp_y * rmax / sp_n
+    sp_z = min(max(wd2 - cs[32] * e_rz, -ymax), ymax)
+    alpha0 = cs[33] * (sp_x - wx) - cw0 + dwd0
+    alpha1 = cs[33] * (sp_y - wy) - cw1 + dwd1
+    alpha2 = cs[34] * (sp_z - wz) - cw2 + dwd2
+    jw0, jw1, jw2 = jx * wx, jy * wy, jz * wz
+    # Gyroscopic term w x J w.
+    gy0, gy1, gy2 = wy * jw2 - wz * jw1, wz * jw0 - wx * jw2, wx * jw1 - wy * jw0
+    # Thrust along the actual body z: no push in a direction the vehicle is not facing yet.
+    c_body = max(t0 * r02 + t1 * r12 + t2 * r22, c_min)
+    thrust_n = m * c_body
+    n_des, saturated = _allocate_kernel(vc, thrust_n, jx * alpha0 + gy0, jy * alpha1 + gy1,
+                                        jz * alpha2 + gy2)
+
+    # -- rotor-lag compensation with a model of our own rotors ---------------------------
+    n_lo, n_hi = cs[36], cs[37]
+    if not has_model:
+        n_model = n_des
+    else:
+        decay = math.exp(-dt / cs[35])
+        x0, x1, x2, x3 = model
+        c0, c1, c2, c3 = cmd
+        n_model = (c0 + (x0 - c0) * decay, c1 + (x1 - c1) * decay,
+                   c2 + (x2 - c2) * decay, c3 + (x3 - c3) * decay)
+    lag = cs[38]
+    x0, x1, x2, x3 = n_model
+    d0, d1, d2, d3 = n_des
+    n_cmd = (min(max(x0 + (d0 - x0) * lag, n_lo), n_hi),
+             min(max(x1 + (d1 - x1) * lag, n_lo), n_hi),
+             min(max(x2 + (d2 - x2) * lag, n_lo), n_hi),
+             min(max(x3 + (d3 - x3) * lag, n_lo), n_hi))
+
+    q_sp = _rotmat_to_quat(xd0, yd0, zd0, xd1, yd1, zd1, xd2, yd2, zd2)
+    tilt_deg = math.degrees(math.acos(min(1.0, max(-1.0, zd2))))
+    return ((integ[0], integ[1], integ[2]), n_model, n_cmd, a_fb, q_sp, w_ff, thrust_n,
+            tilt_deg, saturated, tilt_limited, feasible)
+
+
+@kernel
+def _clamp_xy(e0: float, e1: float, limit: float) -> tuple[float, float]:
+    n = math.hypot(e0, e1)
     if n > limit:
-        e[0] *= limit / n
-        e[1] *= limit / n
+        e0 *= limit / n
+        e1 *= limit / n
+    return e0, e1

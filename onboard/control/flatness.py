@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from onboard.control.jit import kernel
 from onboard.control.vehicle import GRAVITY_MPS2
 
 __all__ = ["FlatState", "flat_map"]
@@ -71,14 +72,17 @@ class FlatState:
 
 
 # ---- scalar vector helpers (tuples of 3 floats) -------------------------------------------
+@kernel
 def _dot(a, b) -> float:
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
+@kernel
 def _cross(a, b):
     return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
 
 
+@kernel
 def _body_axes(zb, psi: float):
     """Mellinger's x_B, y_B for body z ``zb`` and yaw ``psi``; also x_C, y_C."""
     cps, sps = math.cos(psi), math.sin(psi)
@@ -94,6 +98,7 @@ def _body_axes(zb, psi: float):
     return _cross(yb, zb), yb, xc, yc
 
 
+@kernel
 def _flat_map_scalar(acc, jerk, snap, psi: float, dpsi: float, ddpsi: float):
     """Scalar flat map: (xb, yb, zb, c, (p, q, r), (dp, dq, dr), defined)."""
     tx, ty, tz = acc[0], acc[1], acc[2] + GRAVITY_MPS2
@@ -165,7 +170,8 @@ def flat_map(
     """
     a, j, s = (_vec(n, v, 3) for n, v in (("acc_mps2", acc_mps2), ("jerk_mps3", jerk_mps3),
                                           ("snap_mps4", snap_mps4)))
-    xb, yb, zb, c, w, dw, ok = _flat_map_scalar(a.tolist(), j.tolist(), s.tolist(),
+    xb, yb, zb, c, w, dw, ok = _flat_map_scalar(tuple(a.tolist()), tuple(j.tolist()),
+                                                tuple(s.tolist()),
                                                 float(yaw_rad), float(yaw_rate_radps),
                                                 float(yaw_acc_radps2))
     return FlatState(np.array([xb, yb, zb]).T, c, np.array(w), np.array(dw), ok)

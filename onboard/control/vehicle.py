@@ -36,6 +36,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from onboard.control.jit import kernel
+
 __all__ = [
     "GRAVITY_MPS2",
     "VehicleParams",
@@ -285,19 +287,28 @@ def allocate(params: VehicleParams, thrust_n: float, torque_nm: ArrayLike) -> Mi
 def _allocate_scalar(
     params: VehicleParams, thrust_n: float, tx: float, ty: float, tz: float
 ) -> tuple[list[float], bool]:
+    """Scalar core of :func:`allocate` (the vehicle's numbers taken from ``params``)."""
+    rotor, saturated = _allocate_kernel(
+        (float(params.k_eta), float(params.rotor_min_radps), float(params.rotor_max_radps),
+         float(params.arm_m), float(params.k_m)), thrust_n, tx, ty, tz)
+    return list(rotor), saturated
+
+
+@kernel
+def _allocate_kernel(vc: tuple[float, ...], thrust_n: float, tx: float, ty: float, tz: float
+                     ) -> tuple[tuple[float, float, float, float], bool]:
     """Scalar core of :func:`allocate`: no numpy and no loops, it runs in the 1 kHz loop.
 
-    Per-rotor thrust = collective/4 + roll/pitch part + yaw part, with the signs of the
-    allocation rows (module docstring): roll/pitch parts (-a-b, a+b, a-b, -a+b) for
-    ``a = tau_x/(4d)``, ``b = tau_y/(4d)``; yaw parts (-y, -y, y, y) for
-    ``y = tau_z/(4 kappa)``.
+    ``vc`` is ``(k_eta, n_min, n_max, arm_m, k_m)`` of the vehicle. Per-rotor thrust =
+    collective/4 + roll/pitch part + yaw part, with the signs of the allocation rows (module
+    docstring): roll/pitch parts (-a-b, a+b, a-b, -a+b) for ``a = tau_x/(4d)``,
+    ``b = tau_y/(4d)``; yaw parts (-y, -y, y, y) for ``y = tau_z/(4 kappa)``.
     """
-    k_eta = params.k_eta
-    n_lo, n_hi = params.rotor_min_radps, params.rotor_max_radps
+    k_eta, n_lo, n_hi, arm_m, k_m = vc
     f_lo, f_hi = k_eta * n_lo * n_lo, k_eta * n_hi * n_hi
-    d4 = 4.0 * params.arm_m * _SQRT_HALF
+    d4 = 4.0 * arm_m * _SQRT_HALF
     a, b = tx / d4, ty / d4
-    y = tz * k_eta / (4.0 * params.k_m) if params.k_m > 0.0 else 0.0
+    y = tz * k_eta / (4.0 * k_m) if k_m > 0.0 else 0.0
     # The roll/pitch parts come in +- pairs, so their spread is twice the larger magnitude.
     half = max(abs(a + b), abs(a - b))
     saturated = False
@@ -314,7 +325,8 @@ def _allocate_scalar(
     # Largest share lam of the yaw part that keeps every rotor in range.
     lam = 1.0
     if y != 0.0:
-        for bi, yi in ((base[0], -y), (base[1], -y), (base[2], y), (base[3], y)):
+        for i in range(4):
+            bi, yi = base[i], (-y if i < 2 else y)
             if bi + yi > f_hi:
                 lam = min(lam, max(0.0, (f_hi - bi) / yi))
             elif bi + yi < f_lo:
@@ -322,13 +334,14 @@ def _allocate_scalar(
         if lam < 1.0:
             saturated = True
     ly = lam * y
-    out = []
-    for f in (base[0] - ly, base[1] - ly, base[2] + ly, base[3] + ly):
-        n = math.sqrt(f / k_eta) if f > 0.0 else 0.0
-        # Rounding can land a hair outside the range; clamp silently.
-        out.append(n_lo if n < n_lo else (n_hi if n > n_hi else n))
-    return out, saturated
+    return (_rotor_speed(base[0] - ly, k_eta, n_lo, n_hi),
+            _rotor_speed(base[1] - ly, k_eta, n_lo, n_hi),
+            _rotor_speed(base[2] + ly, k_eta, n_lo, n_hi),
+            _rotor_speed(base[3] + ly, k_eta, n_lo, n_hi)), saturated
 
 
-
-
+@kernel
+def _rotor_speed(f: float, k_eta: float, n_lo: float, n_hi: float) -> float:
+    n = math.sqrt(f / k_eta) if f > 0.0 else 0.0
+    # Rounding can land a hair outside the range; clamp silently.
+    return n_lo if n < n_lo else (n_hi if n > n_hi else n)

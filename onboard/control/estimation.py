@@ -43,6 +43,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from onboard.control.jit import kernel
+
 __all__ = [
     "Estimate",
     "UpdateReport",
@@ -147,6 +149,7 @@ def process_noise(dt_s: float, accel_noise: float) -> NDArray[np.float64]:
     return np.kron(np.array(_q1(dt_s, accel_noise**2)).reshape(3, 3), _I3)
 
 
+@kernel
 def _apat(a, p) -> tuple[float, ...]:
     """``A P A^T`` for row-major 3x3 9-tuples (unrolled: this runs every filter step)."""
     a0, a1, a2, a3, a4, a5, a6, a7, a8 = a
@@ -297,15 +300,9 @@ class PositionFilter:
             q = self._q_nom
         else:
             q = _q1(dt, self._q)
-        h = 0.5 * dt * dt
-        (p0, p1, p2), (v0, v1, v2), xa = self._x
-        a0, a1, a2 = xa
-        self._x = [[p0 + dt * v0 + h * a0, p1 + dt * v1 + h * a1, p2 + dt * v2 + h * a2],
-                   [v0 + dt * a0, v1 + dt * a1, v2 + dt * a2], xa]
-        c0, c1, c2, c3, c4, c5, c6, c7, c8 = _apat((1.0, dt, h, 0.0, 1.0, dt, 0.0, 0.0, 1.0),
-                                                   self._P)
-        self._P = (c0 + q[0], c1 + q[1], c2 + q[2], c3 + q[3], c4 + q[4], c5 + q[5],
-                   c6 + q[6], c7 + q[7], c8 + q[8])
+        (p0, p1, p2), (v0, v1, v2), (a0, a1, a2) = self._x
+        x, self._P = _kf_predict((p0, p1, p2, v0, v1, v2, a0, a1, a2), self._P, dt, q)
+        self._x = [[x[0], x[1], x[2]], [x[3], x[4], x[5]], [x[6], x[7], x[8]]]
         self._t = t
 
     def predict(self, t: float) -> Estimate:
@@ -345,41 +342,11 @@ class PositionFilter:
         if self._t is None:
             return self.reset(t, zp, zv), UpdateReport(True, "initialised")
         self._predict_to(t)
-        P = self._P
-        xp, xv, xa = self._x
-        yp0, yp1, yp2 = zp[0] - xp[0], zp[1] - xp[1], zp[2] - xp[2]
-        r_p = self._r_p
-        if zv is None:
-            # H1 = [1 0 0]: S = P00 + r_p (scalar, the same for every axis).
-            s = P[0] + r_p
-            d = math.sqrt((yp0 ** 2 + yp1 ** 2 + yp2 ** 2) / s)
-            g00, g10, g20 = P[0] / s, P[3] / s, P[6] / s
-            g01 = g11 = g21 = 0.0
-            yv0 = yv1 = yv2 = 0.0
-            # K R K^T, symmetric (a product commutes exactly in floating point).
-            k01, k02, k12 = (g00 * g10) * r_p, (g00 * g20) * r_p, (g10 * g20) * r_p
-            kr = ((g00 * g00) * r_p, k01, k02, k01, (g10 * g10) * r_p, k12,
-                  k02, k12, (g20 * g20) * r_p)
-        else:
-            yv0, yv1, yv2 = zv[0] - xv[0], zv[1] - xv[1], zv[2] - xv[2]
-            r_v = self._r_v
-            # H1 = [[1 0 0], [0 1 0]]: S is 2x2, inverted in closed form.
-            s00, s01, s11 = P[0] + r_p, P[1], P[4] + r_v
-            det = s00 * s11 - s01 * s01
-            i00, i01, i11 = s11 / det, -s01 / det, s00 / det
-            d = math.sqrt((i00 * yp0 ** 2 + 2.0 * i01 * yp0 * yv0 + i11 * yv0 ** 2)
-                          + (i00 * yp1 ** 2 + 2.0 * i01 * yp1 * yv1 + i11 * yv1 ** 2)
-                          + (i00 * yp2 ** 2 + 2.0 * i01 * yp2 * yv2 + i11 * yv2 ** 2))
-            g00, g01 = P[0] * i00 + P[1] * i01, P[0] * i01 + P[1] * i11
-            g10, g11 = P[3] * i00 + P[4] * i01, P[3] * i01 + P[4] * i11
-            g20, g21 = P[6] * i00 + P[7] * i01, P[6] * i01 + P[7] * i11
-            # K R K^T, symmetric (a product commutes exactly in floating point).
-            k01 = g00 * g10 * r_p + g01 * g11 * r_v
-            k02 = g00 * g20 * r_p + g01 * g21 * r_v
-            k12 = g10 * g20 * r_p + g11 * g21 * r_v
-            kr = (g00 * g00 * r_p + g01 * g01 * r_v, k01, k02, k01,
-                  g10 * g10 * r_p + g11 * g11 * r_v, k12, k02, k12,
-                  g20 * g20 * r_p + g21 * g21 * r_v)
+        (p0, p1, p2), (v0, v1, v2), (a0, a1, a2) = self._x
+        d, x, P = _kf_update((p0, p1, p2, v0, v1, v2, a0, a1, a2), self._P,
+                             (zp[0], zp[1], zp[2]), zv is not None,
+                             _ZERO3 if zv is None else (zv[0], zv[1], zv[2]), self._r_p,
+                             0.0 if self._r_v is None else self._r_v)
         if self.gate_sigma is not None and d > self.gate_sigma:
             self._rejects += 1
             if self._rejects >= self.max_rejects:
@@ -389,17 +356,8 @@ class PositionFilter:
                     True, f"reinitialised: {n} consecutive gated measurements", d)
             return self.estimate(), UpdateReport(
                 False, f"gated: mahalanobis {d:.2f} > {self.gate_sigma:g}", d)
-        self._x = [[xp[0] + g00 * yp0 + g01 * yv0, xp[1] + g00 * yp1 + g01 * yv1,
-                    xp[2] + g00 * yp2 + g01 * yv2],
-                   [xv[0] + g10 * yp0 + g11 * yv0, xv[1] + g10 * yp1 + g11 * yv1,
-                    xv[2] + g10 * yp2 + g11 * yv2],
-                   [xa[0] + g20 * yp0 + g21 * yv0, xa[1] + g20 * yp1 + g21 * yv1,
-                    xa[2] + g20 * yp2 + g21 * yv2]]
-        # Joseph form (I - K H) P (I - K H)^T + K R K^T, as filterpy: stays symmetric PSD.
-        c0, c1, c2, c3, c4, c5, c6, c7, c8 = _apat(
-            (1.0 - g00, -g01, 0.0, -g10, 1.0 - g11, 0.0, -g20, -g21, 1.0), P)
-        self._P = (c0 + kr[0], c1 + kr[1], c2 + kr[2], c3 + kr[3], c4 + kr[4], c5 + kr[5],
-                   c6 + kr[6], c7 + kr[7], c8 + kr[8])
+        self._x = [[x[0], x[1], x[2]], [x[3], x[4], x[5]], [x[6], x[7], x[8]]]
+        self._P = P
         self._rejects = 0
         self._t_meas = self._t
         return self.estimate(), UpdateReport(True, "accepted", d)
@@ -410,3 +368,69 @@ def _vec3(name: str, value: ArrayLike) -> NDArray[np.float64]:
     if arr.shape != (3,) or not np.all(np.isfinite(arr)):
         raise ValueError(f"{name} must be 3 finite numbers, got {value!r}")
     return arr
+
+
+_ZERO3 = (0.0, 0.0, 0.0)
+
+
+@kernel
+def _kf_predict(x: tuple[float, ...], P: tuple[float, ...], dt: float,
+                q: tuple[float, ...]) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """State (p, v, a per axis, 9) and per-axis covariance (row-major 3x3) after ``dt``."""
+    h = 0.5 * dt * dt
+    p0, p1, p2, v0, v1, v2, a0, a1, a2 = x
+    c0, c1, c2, c3, c4, c5, c6, c7, c8 = _apat((1.0, dt, h, 0.0, 1.0, dt, 0.0, 0.0, 1.0), P)
+    return ((p0 + dt * v0 + h * a0, p1 + dt * v1 + h * a1, p2 + dt * v2 + h * a2,
+             v0 + dt * a0, v1 + dt * a1, v2 + dt * a2, a0, a1, a2),
+            (c0 + q[0], c1 + q[1], c2 + q[2], c3 + q[3], c4 + q[4], c5 + q[5],
+             c6 + q[6], c7 + q[7], c8 + q[8]))
+
+
+@kernel
+def _kf_update(x: tuple[float, ...], P: tuple[float, ...], zp: tuple[float, float, float],
+               has_v: bool, zv: tuple[float, float, float], r_p: float, r_v: float
+               ) -> tuple[float, tuple[float, ...], tuple[float, ...]]:
+    """Mahalanobis distance of the fix, and state and covariance after fusing it."""
+    xp, xv, xa = (x[0], x[1], x[2]), (x[3], x[4], x[5]), (x[6], x[7], x[8])
+    yp0, yp1, yp2 = zp[0] - xp[0], zp[1] - xp[1], zp[2] - xp[2]
+    if not has_v:
+        # H1 = [1 0 0]: S = P00 + r_p (scalar, the same for every axis).
+        s = P[0] + r_p
+        d = math.sqrt((yp0 ** 2 + yp1 ** 2 + yp2 ** 2) / s)
+        g00, g10, g20 = P[0] / s, P[3] / s, P[6] / s
+        g01 = g11 = g21 = 0.0
+        yv0 = yv1 = yv2 = 0.0
+        # K R K^T, symmetric (a product commutes exactly in floating point).
+        k01, k02, k12 = (g00 * g10) * r_p, (g00 * g20) * r_p, (g10 * g20) * r_p
+        kr = ((g00 * g00) * r_p, k01, k02, k01, (g10 * g10) * r_p, k12,
+              k02, k12, (g20 * g20) * r_p)
+    else:
+        yv0, yv1, yv2 = zv[0] - xv[0], zv[1] - xv[1], zv[2] - xv[2]
+        # H1 = [[1 0 0], [0 1 0]]: S is 2x2, inverted in closed form.
+        s00, s01, s11 = P[0] + r_p, P[1], P[4] + r_v
+        det = s00 * s11 - s01 * s01
+        i00, i01, i11 = s11 / det, -s01 / det, s00 / det
+        d = math.sqrt((i00 * yp0 ** 2 + 2.0 * i01 * yp0 * yv0 + i11 * yv0 ** 2)
+                      + (i00 * yp1 ** 2 + 2.0 * i01 * yp1 * yv1 + i11 * yv1 ** 2)
+                      + (i00 * yp2 ** 2 + 2.0 * i01 * yp2 * yv2 + i11 * yv2 ** 2))
+        g00, g01 = P[0] * i00 + P[1] * i01, P[0] * i01 + P[1] * i11
+        g10, g11 = P[3] * i00 + P[4] * i01, P[3] * i01 + P[4] * i11
+        g20, g21 = P[6] * i00 + P[7] * i01, P[6] * i01 + P[7] * i11
+        # K R K^T, symmetric (a product commutes exactly in floating point).
+        k01 = g00 * g10 * r_p + g01 * g11 * r_v
+        k02 = g00 * g20 * r_p + g01 * g21 * r_v
+        k12 = g10 * g20 * r_p + g11 * g21 * r_v
+        kr = (g00 * g00 * r_p + g01 * g01 * r_v, k01, k02, k01,
+              g10 * g10 * r_p + g11 * g11 * r_v, k12, k02, k12,
+              g20 * g20 * r_p + g21 * g21 * r_v)
+    x_new = (xp[0] + g00 * yp0 + g01 * yv0, xp[1] + g00 * yp1 + g01 * yv1,
+             xp[2] + g00 * yp2 + g01 * yv2,
+             xv[0] + g10 * yp0 + g11 * yv0, xv[1] + g10 * yp1 + g11 * yv1,
+             xv[2] + g10 * yp2 + g11 * yv2,
+             xa[0] + g20 * yp0 + g21 * yv0, xa[1] + g20 * yp1 + g21 * yv1,
+             xa[2] + g20 * yp2 + g21 * yv2)
+    # Joseph form (I - K H) P (I - K H)^T + K R K^T, as filterpy: stays symmetric PSD.
+    c0, c1, c2, c3, c4, c5, c6, c7, c8 = _apat(
+        (1.0 - g00, -g01, 0.0, -g10, 1.0 - g11, 0.0, -g20, -g21, 1.0), P)
+    return d, x_new, (c0 + kr[0], c1 + kr[1], c2 + kr[2], c3 + kr[3], c4 + kr[4],
+                      c5 + kr[5], c6 + kr[6], c7 + kr[7], c8 + kr[8])

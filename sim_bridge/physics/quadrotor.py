@@ -34,6 +34,7 @@ vehicle stays where it is with its rotors at ``n_min`` (the state is sticky).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -353,14 +354,18 @@ class Quadrotor:
         n_lo, n_hi = p.rotor_min_radps, p.rotor_max_radps
         if not isinstance(command, RotorCommand | AttitudeCommand):
             raise TypeError(f"command must be RotorCommand or AttitudeCommand, got {command!r}")
-        x = tuple(_to_list(state))
+        n1, n2, n3, n4 = state.rotor_radps.tolist()
         # The kernel starts from rotor speeds within the limits (the exact lag solution then
         # stays between them and the saturated command).
-        x = x[:13] + tuple(min(max(c, n_lo), n_hi) for c in x[13:17])
+        x = (*state.p_m.tolist(), *state.v_mps.tolist(), *state.q_wxyz.tolist(),
+             *state.w_radps.tolist(), min(max(n1, n_lo), n_hi), min(max(n2, n_lo), n_hi),
+             min(max(n3, n_lo), n_hi), min(max(n4, n_lo), n_hi))
         on_ground, crashed = state.on_ground, False
         dt = self.dt_s
         if isinstance(command, RotorCommand):
-            u = tuple(min(max(c, n_lo), n_hi) for c in command.rotor_radps.tolist())
+            c1, c2, c3, c4 = command.rotor_radps.tolist()
+            u = (min(max(c1, n_lo), n_hi), min(max(c2, n_lo), n_hi),
+                 min(max(c3, n_lo), n_hi), min(max(c4, n_lo), n_hi))
             x, crashed, on_ground = _hold(x, u, self._air_steps(t, x, n), n, dt, on_ground,
                                           self._consts)
         else:
@@ -371,7 +376,7 @@ class Quadrotor:
                                               on_ground, self._consts)
                 if crashed:
                     break
-        return _from_list(list(x), crashed, on_ground)
+        return _from_list(x, crashed, on_ground)
 
     def _air_steps(self, t: float, x: tuple[float, ...], n: int) -> np.ndarray:
         """Air velocity (n, 3) [m/s] at the ``n`` step starts from ``t`` (empty when calm).
@@ -436,7 +441,7 @@ def _to_list(s: QuadState) -> list[float]:
             *s.rotor_radps.tolist()]
 
 
-def _from_list(x: list[float], crashed: bool, on_ground: bool) -> QuadState:
+def _from_list(x: Sequence[float], crashed: bool, on_ground: bool) -> QuadState:
     """QuadState from the integrator's floats, skipping validation (values are its own).
 
     One read-only (17,) array and five views of it: a fifth of the numpy calls of five

@@ -13,7 +13,9 @@ configuration, and a rerun with a different one is refused. At the end, an aggre
 table (``aggregate.json``, ``aggregate.md``) and plots are written.
 
 Engines: ``local`` (a process pool; in-process for one job) and ``ray`` (imported only
-when asked; ``ray.init()`` joins the cluster named by ``RAY_ADDRESS`` or starts a local one).
+when asked; joins the cluster of ``--address`` or ``RAY_ADDRESS``, or starts a local one of
+``--jobs`` CPUs). Both feed the same loop here, so results, progress and resume are the
+same whichever runs them (multi-node use: docs/campaigns.md).
 """
 
 from __future__ import annotations
@@ -170,8 +172,12 @@ def _local(config: CampaignConfig, specs: list[RunSpec], jobs: int, runner: str
             yield f.result()
 
 
-def _ray(config: CampaignConfig, specs: list[RunSpec], jobs: int, runner: str
-         ) -> Iterator[dict]:
+def _ray(config: CampaignConfig, specs: list[RunSpec], jobs: int, runner: str,
+         address: str | None = None) -> Iterator[dict]:
+    """Runs as Ray tasks: on the cluster at ``address`` (or ``RAY_ADDRESS``), else on a
+    local one of ``jobs`` CPUs. Workers import giveway themselves (it must be installed on
+    every node, see docs/campaigns.md); only the config, the spec and the runner's name are
+    shipped, and each record comes back here to be written."""
     try:
         import ray
     except ImportError:
@@ -179,7 +185,8 @@ def _ray(config: CampaignConfig, specs: list[RunSpec], jobs: int, runner: str
                          "'giveway[ray]'") from None
     started_here = not ray.is_initialized()
     if started_here:
-        ray.init(num_cpus=jobs if "RAY_ADDRESS" not in os.environ else None,
+        joining = address is not None or "RAY_ADDRESS" in os.environ
+        ray.init(address=address, num_cpus=None if joining else jobs,
                  include_dashboard=False, log_to_driver=False)
     try:
         remote = ray.remote(_execute_packed)
@@ -236,6 +243,7 @@ def run_campaign(
     engine: str = "local",
     runner: str = DEFAULT_RUNNER,
     progress: bool = True,
+    address: str | None = None,
 ) -> list[dict[str, Any]]:
     """Run (or resume) a campaign; returns every record of runs ``0 .. n_runs-1`` by index.
 
@@ -253,11 +261,16 @@ def run_campaign(
         ``module:function`` with the lockstep signature (default the simulator).
     progress : bool
         Show a tqdm progress bar with ETA on stderr.
+    address : str, optional
+        ``HOST:PORT`` of a running Ray cluster (engine ``ray`` only).
     """
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
     if not (isinstance(jobs, int) and jobs >= 1):
         raise ValueError(f"jobs must be an integer >= 1, got {jobs!r}")
+    if address is not None and engine != "ray":
+        raise ValueError(f"--address is the Ray cluster to join: it needs --engine ray "
+                         f"(got --engine {engine})")
     out = Path(out)
     _check_config(out, config)
     done = {r["index"]: r for r in read_results(out) if r.get("error") is None}
@@ -266,9 +279,10 @@ def run_campaign(
 
     bar = tqdm(total=n_runs, initial=n_runs - len(specs), unit="run", disable=not progress,
                desc=f"campaign {Path(config.scenario).stem}", file=sys.stderr)
-    source = _local if engine == "local" else _ray
+    source = _local(config, specs, jobs, runner) if engine == "local" else _ray(
+        config, specs, jobs, runner, address)
     with open(out / RESULTS_FILE, "a", encoding="utf-8") as f, bar:
-        for rec in source(config, specs, jobs, runner):
+        for rec in source:
             f.write(json.dumps(rec, allow_nan=False) + "\n")
             f.flush()  # a killed campaign keeps every finished run
             done[rec["index"]] = rec
@@ -427,6 +441,9 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--runs", type=int, required=True, help="number of runs (>= 1)")
     p.add_argument("--jobs", type=int, default=1, help="parallel workers (default 1)")
     p.add_argument("--engine", choices=ENGINES, default="local")
+    p.add_argument("--address", default=None, metavar="HOST:PORT",
+                   help="Ray cluster to join (--engine ray; default RAY_ADDRESS, else a local "
+                        "cluster of --jobs CPUs); see docs/campaigns.md")
     p.add_argument("--seed", type=int, default=None,
                    help="base seed (default the scenario's seed); run i uses seed + i")
     p.add_argument("--out", type=Path, default=None,
@@ -469,7 +486,7 @@ def run(args: argparse.Namespace) -> int:
             runner_kwargs=runner_kwargs)
         out = args.out or Path("flight_logs") / f"campaign_{Path(args.scenario).stem}"
         records = run_campaign(config, args.runs, out, jobs=args.jobs, engine=args.engine,
-                               progress=not args.no_progress)
+                               progress=not args.no_progress, address=args.address)
     except (FileNotFoundError, ValueError) as exc:
         print(f"giveway campaign: {exc}", file=sys.stderr)
         return 2

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -140,8 +141,11 @@ def test_cli_runs_and_aggregates(short_relay: str, tmp_path: Path, capsys) -> No
 
 
 def test_ray_engine_gives_the_same_results(tmp_path: Path) -> None:
-    """``giveway campaign --engine ray`` on a local Ray cluster gives the local engine's
-    records, through the command line a user runs.
+    """``giveway campaign --engine ray`` on a local Ray cluster (``ray.init(num_cpus=2)``:
+    ``--jobs 2``) gives the local engine's records, through the command line a user runs:
+    full physics (the compiled kernels in Ray's workers), the scenario's own ranges (wind
+    on), the same progress bar, and a resume across engines (Ray extends a local campaign
+    by its new index only).
 
     Each engine runs in its own process: Ray leaves threads in the process that started it,
     and a later ``fork`` of that process (the campaign's and the tests' worker pools) can
@@ -149,17 +153,34 @@ def test_ray_engine_gives_the_same_results(tmp_path: Path) -> None:
     """
     import ray  # noqa: F401 (in the test extra: a missing install fails, it is not skipped)
 
-    def campaign_cli(engine: str, out: Path) -> list[dict]:
+    def campaign_cli(engine: str, out: Path, runs: int) -> tuple[list[dict], str]:
         res = subprocess.run(
-            [sys.executable, "-m", "offboard.cli", "campaign", "relay", "--runs", "2",
+            [sys.executable, "-m", "offboard.cli", "campaign", "relay", "--runs", str(runs),
              "--jobs", "2", "--engine", engine, "--seed", "11", "--out", str(out),
-             "--set", "duration_s=10", "--vehicle-model", "kinematic", "--no-progress",
-             "--no-plots"], capture_output=True, text=True, timeout=600)
+             "--set", "duration_s=6", "--vehicle-model", "quadrotor", "--no-plots"],
+            capture_output=True, text=True, timeout=600)
         assert res.returncode == 0, res.stdout + res.stderr
-        return read_results(out)
+        return sorted(read_results(out), key=lambda r: r["index"]), res.stderr
 
-    local = campaign_cli("local", tmp_path / "l")
-    ray_ = campaign_cli("ray", tmp_path / "r")
-    assert [r["error"] for r in local] == [None, None]
-    assert _strip_wall(sorted(local, key=lambda r: r["index"])) == _strip_wall(
-        sorted(ray_, key=lambda r: r["index"]))
+    local, local_err = campaign_cli("local", tmp_path / "l", 3)
+    assert [r["error"] for r in local] == [None] * 3
+    assert all(r["overrides"]["wind.mean_mps.0"] != 0.0 for r in local)  # wind on
+    # Resume across engines: Ray takes over a campaign whose first run the local engine
+    # did, and runs the other two only (one Ray start: it is the slow part of this test).
+    (tmp_path / "r").mkdir()
+    shutil.copy(tmp_path / "l" / "campaign.json", tmp_path / "r")
+    first = (tmp_path / "l" / "results.jsonl").read_text().splitlines()
+    first = next(line for line in first if json.loads(line)["index"] == 0)
+    (tmp_path / "r" / "results.jsonl").write_text(first + "\n")
+    ray_, ray_err = campaign_cli("ray", tmp_path / "r", 3)
+    assert len(read_results(tmp_path / "r")) == 3
+    assert _strip_wall(local) == _strip_wall(ray_)
+    # The same progress bar: the resumed one starts at the run already done.
+    assert "campaign relay: 100%" in local_err and "3/3" in local_err, local_err
+    assert "campaign relay: 100%" in ray_err and "3/3" in ray_err, ray_err
+    assert "campaign relay:  33%" in ray_err, ray_err
+
+
+def test_address_needs_the_ray_engine(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="--engine ray"):
+        run_campaign(_config(), 1, tmp_path, address="127.0.0.1:6379")

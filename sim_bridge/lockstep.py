@@ -388,6 +388,8 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
     phase_diffs, z_diffs, level = [], [], []
 
     def transmit(t: float, src: str, datagrams: list[bytes]) -> None:
+        if not datagrams:
+            return  # most steps send nothing: no geometry to compute
         d = float(np.linalg.norm(truth["stand_on"].p - truth["give_way"].p))
         vr = float(np.linalg.norm(truth["stand_on"].v - truth["give_way"].v))
         if any_active(faults, "radio_blackout", src, t) or any_active(

@@ -120,7 +120,7 @@ class Trajectory:
 
     __slots__ = (
         "_segments", "_bp", "_bp_list", "_dur", "_m", "_n", "_ctrl", "_taylor", "_exps",
-        "_start", "_end",
+        "_start", "_end", "_memo",
     )
 
     def __init__(self, segments: Sequence[BezierCurve]) -> None:
@@ -163,6 +163,10 @@ class Trajectory:
         self._exps = np.arange(m + 1, dtype=float)
         self._start = elevated[0, 0].copy()
         self._end = elevated[-1, -1].copy()
+        # Last scalar evaluation per order (-1: flat outputs), {order: (t, value)}: in a
+        # control step the estimator, the unit and the controller ask for the same plan at
+        # the same time. Values are handed out as copies, the memo never changes a result.
+        self._memo: dict[int, tuple[float, FloatArray]] = {}
 
     def _hodo(self, k: int) -> FloatArray:
         """Hodograph control points of order ``k`` of every segment, (S, m - k + 1, n)."""
@@ -365,11 +369,16 @@ class Trajectory:
             if order > 0:
                 return np.zeros(self._n)
             return (self._start if t < bp[0] else self._end).copy()
+        hit = self._memo.get(order)
+        if hit is not None and hit[0] == t:
+            return hit[1].copy()
         i = bisect_right(bp, t) - 1
         if i == len(bp) - 1:
             i -= 1
         x = (t - bp[i]) / (bp[i + 1] - bp[i]) - 0.5
-        return self._rows()[i, order * self._n : (order + 1) * self._n] @ (x**self._exps)
+        out = self._rows()[i, order * self._n : (order + 1) * self._n] @ (x**self._exps)
+        self._memo[order] = (t, out)
+        return out.copy()
 
     def flat_outputs(self, t: float) -> FloatArray:
         """Flat outputs at one time: rows position, velocity, acceleration, jerk, snap.
@@ -394,12 +403,17 @@ class Trajectory:
             out = np.zeros((FLAT_ORDER + 1, self._n))
             out[0] = self._start if t < bp[0] else self._end
             return out
+        hit = self._memo.get(-1)
+        if hit is not None and hit[0] == t:
+            return hit[1].copy()
         i = bisect_right(bp, t) - 1
         if i == len(bp) - 1:
             i -= 1
         x = (t - bp[i]) / (bp[i + 1] - bp[i]) - 0.5
         rows = self._rows()[i, : (FLAT_ORDER + 1) * self._n]
-        return (rows @ (x**self._exps)).reshape(FLAT_ORDER + 1, self._n)
+        out = (rows @ (x**self._exps)).reshape(FLAT_ORDER + 1, self._n)
+        self._memo[-1] = (t, out)
+        return out.copy()
 
     # -- structure ------------------------------------------------------------------------
     def split(self, t: float) -> tuple[Trajectory, Trajectory]:

@@ -19,27 +19,37 @@ from dataclasses import dataclass, field
 from sim_bridge.px4.modes import CommanderConfig
 
 __all__ = [
+    "MAV_PARAM_TYPE_INT8",
+    "MAV_PARAM_TYPE_INT16",
     "MAV_PARAM_TYPE_INT32",
     "MAV_PARAM_TYPE_REAL32",
     "ParamDef",
     "ParamStore",
     "PX4_PARAM_DEFS",
     "DEPLOY_PARAMS",
+    "INTEGER_PARAM_TYPES",
+    "default_store",
     "px4_param_store",
     "pack_param",
     "unpack_param",
     "commander_config",
 ]
 
+MAV_PARAM_TYPE_INT8 = 2
+MAV_PARAM_TYPE_INT16 = 4
 MAV_PARAM_TYPE_INT32 = 6
 MAV_PARAM_TYPE_REAL32 = 9
+# ArduPilot also keeps INT8/INT16 parameters (AP_Int8/AP_Int16); PX4 only INT32 and REAL32.
+INTEGER_PARAM_TYPES = frozenset({MAV_PARAM_TYPE_INT8, MAV_PARAM_TYPE_INT16, MAV_PARAM_TYPE_INT32})
+_TYPE_NAMES = {MAV_PARAM_TYPE_INT8: "INT8", MAV_PARAM_TYPE_INT16: "INT16",
+               MAV_PARAM_TYPE_INT32: "INT32", MAV_PARAM_TYPE_REAL32: "REAL32"}
 _F32 = struct.Struct("<f")
 _I32 = struct.Struct("<i")
 
 
 @dataclass(frozen=True, slots=True)
 class ParamDef:
-    """One parameter: PX4 name (<= 16 chars), MAV_PARAM_TYPE, default, allowed range, meaning."""
+    """One parameter: name (<= 16 chars), MAV_PARAM_TYPE, default, allowed range, meaning."""
 
     name: str
     param_type: int
@@ -51,8 +61,9 @@ class ParamDef:
     def __post_init__(self) -> None:
         if not 0 < len(self.name) <= 16:
             raise ValueError(f"parameter name must have 1..16 characters, got {self.name!r}")
-        if self.param_type not in (MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32):
-            raise ValueError(f"{self.name}: param_type must be INT32 (6) or REAL32 (9)")
+        if self.param_type not in INTEGER_PARAM_TYPES | {MAV_PARAM_TYPE_REAL32}:
+            raise ValueError(f"{self.name}: param_type must be INT8 (2), INT16 (4), INT32 (6) "
+                             f"or REAL32 (9)")
         if not self.min_value <= self.default <= self.max_value:
             raise ValueError(f"{self.name}: default {self.default} outside its range")
 
@@ -187,9 +198,9 @@ class ParamStore:
         d = self.defs[i]
         if not math.isfinite(value):
             raise ValueError(f"{name} must be finite, got {value}")
-        if d.param_type == MAV_PARAM_TYPE_INT32:
+        if d.param_type in INTEGER_PARAM_TYPES:
             if value != int(value):
-                raise ValueError(f"{name} is an INT32, got {value}")
+                raise ValueError(f"{name} is an integer ({_TYPE_NAMES[d.param_type]}), got {value}")
             value = int(value)
         else:
             value = _f32(float(value))
@@ -198,15 +209,16 @@ class ParamStore:
         return ParamStore(self.defs, self.values[:i] + (value,) + self.values[i + 1 :])
 
 
+def default_store(defs: tuple[ParamDef, ...]) -> ParamStore:
+    """Every parameter of ``defs`` at its default (integers as int, REAL32 as float32)."""
+    return ParamStore(defs, tuple(
+        int(d.default) if d.param_type in INTEGER_PARAM_TYPES else _f32(d.default) for d in defs
+    ))
+
+
 def px4_param_store(sysid: int, hover_thrust: float) -> ParamStore:
     """The default store of a vehicle with MAVLink ``sysid`` and hover thrust (0.1..0.8)."""
-    store = ParamStore(
-        PX4_PARAM_DEFS,
-        tuple(
-            int(d.default) if d.param_type == MAV_PARAM_TYPE_INT32 else _f32(d.default)
-            for d in PX4_PARAM_DEFS
-        ),
-    )
+    store = default_store(PX4_PARAM_DEFS)
     return store.set("MAV_SYS_ID", sysid).set("MPC_THR_HOVER", hover_thrust)
 
 

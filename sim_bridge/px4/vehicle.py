@@ -144,22 +144,49 @@ class Px4Vehicle:
         self.dt_ctrl_s = steps * self.quad.dt_s
         self.spawn_enu_m = (float(spawn_enu_m[0]), float(spawn_enu_m[1]), 0.0)
         self.ctx = TelemetryContext(self.sysid, origin, float(unix_time_at_boot_s))
-        self.store = px4_param_store(self.sysid, min(max(params.hover_thrust_norm, 0.1), 0.8))
+        self.store = self._initial_store(params)
         self._configure()
-        self.commander = pm.initial_state()
+        self.commander = self._initial_commander()
         self.state = QuadState.landed_at(self.spawn_enu_m, params)
         self.schedule = default_schedule(0.0)
         self.t_s = 0.0
         self.offboard: Setpoint | None = None
         self.ctrl = ControllerState()
         self.target = AttitudeTarget()
-        self._last_thrust = self.store["MPC_THR_HOVER"]
+        self._last_thrust = self._gains.thr_hover
         self.counters = VehicleCounters()
         self._text_id = 0  # id of the last chunked STATUSTEXT
         if noise is not None and rng is None:
             raise ValueError("noise needs an injected rng (numpy.random.Generator)")
         self.noise = noise
         self.rng = rng
+
+    # --- what a personality changes (sim_bridge.ardupilot.vehicle overrides these) -------------
+    builders = BUILDERS  # stream name -> telemetry builder
+    handlers: dict[str, str] = {}  # MAVLink message type -> handler method name (set below)
+
+    def _initial_store(self, params: VehicleParams):
+        return px4_param_store(self.sysid, min(max(params.hover_thrust_norm, 0.1), 0.8))
+
+    def _initial_commander(self):
+        return pm.initial_state()
+
+    def _transition(self, event: object, t: float) -> pm.Transition:
+        return pm.transition(self.commander, event, t, self.config)
+
+    def _navigate(self) -> tuple[Setpoint | None, bool]:
+        """The setpoint of the current mode and whether the take-off climb rate applies."""
+        return navigator_setpoint(self.commander, self.offboard, self.store)
+
+    def pack_value(self, value: float, param_type: int) -> float:
+        """A parameter value -> PARAM_VALUE's float (PX4: bytewise)."""
+        return pack_param(value, param_type)
+
+    def unpack_value(self, wire: float, param_type: int) -> float:
+        return unpack_param(wire, param_type)
+
+    def autopilot_version(self) -> mavlink2.MAVLink_autopilot_version_message:
+        return autopilot_version(self.ctx)
 
     def _configure(self) -> None:
         """Derive what the loop reads from the parameters (once per PARAM_SET, not per tick)."""
@@ -190,7 +217,7 @@ class Px4Vehicle:
 
     def build(self, name: str) -> mavlink2.MAVLink_message:
         """Telemetry message ``name`` (a key of ``sim_bridge.px4.telemetry.BUILDERS``) for now."""
-        return BUILDERS[name](self.snapshot(), self.ctx)
+        return self.builders[name](self.snapshot(), self.ctx)
 
     # --- the control loop ---------------------------------------------------------------------
     def _apply(self, tr: pm.Transition, out: list) -> pm.MavResult | None:
@@ -210,7 +237,11 @@ class Px4Vehicle:
         return statustext_chunks(severity, text, self._text_id)
 
     def _command(self) -> AttitudeCommand | RotorCommand:
-        sp, takeoff = navigator_setpoint(self.commander, self.offboard, self.store)
+        sp, takeoff = self._navigate()
+        return self._fly(sp, takeoff)
+
+    def _fly(self, sp: Setpoint | None, takeoff: bool) -> AttitudeCommand | RotorCommand:
+        """The quadrotor command that flies ``sp`` now (rotors off for ``None``)."""
         st = self.state
         if sp is None:
             self.target = AttitudeTarget(tuple(float(c) for c in st.q_wxyz), (0.0, 0.0, 0.0), 0.0)
@@ -243,7 +274,7 @@ class Px4Vehicle:
         st = self.state
         tick = pm.Tick(self.local_p_m(), landed=bool(st.on_ground or st.crashed),
                        healthy=not st.crashed)
-        self._apply(pm.transition(self.commander, tick, self.t_s, self.config), out)
+        self._apply(self._transition(tick, self.t_s), out)
         command = self._command()
         self.state = self.quad.advance(self.state, command, self.t_s, self.dt_ctrl_s)
         self.t_s += self.dt_ctrl_s
@@ -273,8 +304,8 @@ class Px4Vehicle:
         self.counters.rx_messages += 1
         if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == 1:
             return []  # our own traffic looped back (broadcast or a mirrored port)
-        handler = _HANDLERS.get(msg.get_type())
-        if handler is None:
+        name = self.handlers.get(msg.get_type())
+        if name is None:
             rotor = None
             try:
                 rotor = decode_rotor_command(msg)
@@ -288,18 +319,18 @@ class Px4Vehicle:
                 self.counters.rx_not_for_us += 1
                 return []
             return self._setpoint(RotorSetpoint(rotor.rotor_radps), t)
-        return handler(self, msg, t)
+        return getattr(self, name)(msg, t)
 
     def _setpoint(self, sp: Setpoint, t: float) -> list[mavlink2.MAVLink_message]:
         self.offboard = sp
         out: list = []
-        self._apply(pm.transition(self.commander, pm.SetpointArrived(), t, self.config), out)
+        self._apply(self._transition(pm.SetpointArrived(), t), out)
         return out
 
     def _on_heartbeat(self, msg: _Msg, t: float) -> list[_Msg]:
         if msg.type == _M.MAV_TYPE_GCS:
             out: list = []
-            self._apply(pm.transition(self.commander, pm.GcsHeartbeat(), t, self.config), out)
+            self._apply(self._transition(pm.GcsHeartbeat(), t), out)
             return out
         return []
 
@@ -346,7 +377,7 @@ class Px4Vehicle:
     def param_value(self, index: int) -> mavlink2.MAVLink_param_value_message:
         d = self.store.defs[index]
         return _M.MAVLink_param_value_message(
-            d.name.encode(), pack_param(self.store.values[index], d.param_type), d.param_type,
+            d.name.encode(), self.pack_value(self.store.values[index], d.param_type), d.param_type,
             len(self.store), index,
         )
 
@@ -385,7 +416,7 @@ class Px4Vehicle:
         d = self.store.defs[i]
         out = []
         try:
-            value = unpack_param(msg.param_value, d.param_type)
+            value = self.unpack_value(msg.param_value, d.param_type)
             self.store = self.store.set(d.name, value)
             self._configure()
         except ValueError as exc:
@@ -428,12 +459,11 @@ class Px4Vehicle:
     def _dispatch(self, cmd: int, p: tuple, t: float, out: list
                   ) -> tuple[pm.MavResult, list]:
         R = pm.MavResult
-        cfg = self.config
         if cmd == _M.MAV_CMD_COMPONENT_ARM_DISARM:
             if p[0] not in (0.0, 1.0):
                 return R.DENIED, []
             ev = pm.ArmCommand(arm=p[0] == 1.0, force=_int(p[1]) == FORCE_ARM_MAGIC)
-            return self._apply(pm.transition(self.commander, ev, t, cfg), out), [
+            return self._apply(self._transition(ev, t), out), [
                 self.build("HEARTBEAT")
             ]
         if cmd == _M.MAV_CMD_DO_SET_MODE:
@@ -444,23 +474,23 @@ class Px4Vehicle:
             if mode is None:
                 out.append(statustext(pm.Severity.WARNING, f"Unknown mode {main}/{sub}"))
                 return R.DENIED, []
-            res = self._apply(pm.transition(self.commander, pm.ModeCommand(mode), t, cfg), out)
+            res = self._apply(self._transition(pm.ModeCommand(mode), t), out)
             return res, [self.build("HEARTBEAT")]
         if cmd == _M.MAV_CMD_NAV_TAKEOFF:
             ev = pm.TakeoffCommand(self._takeoff_alt_m(p[6], out))
-            return self._apply(pm.transition(self.commander, ev, t, cfg), out), [
+            return self._apply(self._transition(ev, t), out), [
                 self.build("HEARTBEAT")
             ]
         if cmd in (_M.MAV_CMD_NAV_LAND, _M.MAV_CMD_NAV_RETURN_TO_LAUNCH):
             ev = pm.LandCommand() if cmd == _M.MAV_CMD_NAV_LAND else pm.ReturnCommand()
-            return self._apply(pm.transition(self.commander, ev, t, cfg), out), [
+            return self._apply(self._transition(ev, t), out), [
                 self.build("HEARTBEAT")
             ]
         if cmd == _M.MAV_CMD_REQUEST_MESSAGE:
             reply = self._requested(_int(p[0]), p[1])
             return (R.ACCEPTED, reply) if reply else (R.DENIED, [])
         if cmd in (_M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,):
-            return R.ACCEPTED, [autopilot_version(self.ctx)]
+            return R.ACCEPTED, [self.autopilot_version()]
         if cmd == _M.MAV_CMD_GET_HOME_POSITION:
             return R.ACCEPTED, [self.build("HOME_POSITION")]
         if cmd == _M.MAV_CMD_SET_MESSAGE_INTERVAL:
@@ -494,7 +524,7 @@ class Px4Vehicle:
 
     def _requested(self, msg_id: int, param2: float) -> list:
         if msg_id == _M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
-            return [autopilot_version(self.ctx)]
+            return [self.autopilot_version()]
         if msg_id == _M.MAVLINK_MSG_ID_PARAM_VALUE:
             i = _int(param2)
             return [self.param_value(i)] if 0 <= i < len(self.store) else []
@@ -511,16 +541,16 @@ def _int(x: float, default: int = -1) -> int:
     return int(x) if math.isfinite(x) and abs(x) < 2**31 else default
 
 
-_HANDLERS = {
-    "HEARTBEAT": Px4Vehicle._on_heartbeat,
-    "PING": Px4Vehicle._on_ping,
-    "TIMESYNC": Px4Vehicle._on_timesync,
-    "SET_ATTITUDE_TARGET": Px4Vehicle._on_attitude_target,
-    "SET_POSITION_TARGET_LOCAL_NED": Px4Vehicle._on_position_target,
-    "PARAM_REQUEST_LIST": Px4Vehicle._on_param_request_list,
-    "PARAM_REQUEST_READ": Px4Vehicle._on_param_request_read,
-    "PARAM_SET": Px4Vehicle._on_param_set,
-    "COMMAND_LONG": Px4Vehicle._on_command,
-    "COMMAND_INT": Px4Vehicle._on_command,
-    "FILE_TRANSFER_PROTOCOL": Px4Vehicle._on_ftp,
+Px4Vehicle.handlers = {
+    "HEARTBEAT": "_on_heartbeat",
+    "PING": "_on_ping",
+    "TIMESYNC": "_on_timesync",
+    "SET_ATTITUDE_TARGET": "_on_attitude_target",
+    "SET_POSITION_TARGET_LOCAL_NED": "_on_position_target",
+    "PARAM_REQUEST_LIST": "_on_param_request_list",
+    "PARAM_REQUEST_READ": "_on_param_request_read",
+    "PARAM_SET": "_on_param_set",
+    "COMMAND_LONG": "_on_command",
+    "COMMAND_INT": "_on_command",
+    "FILE_TRANSFER_PROTOCOL": "_on_ftp",
 }

@@ -1,4 +1,4 @@
-"""``giveway sim-bridge``: the software quadrotor as a MAVLink 2 vehicle with a PX4 personality.
+"""``giveway sim-bridge``: the software quadrotor as a MAVLink 2 vehicle, PX4 or ArduCopter.
 
 This is the socket shell around :class:`sim_bridge.px4.vehicle.Px4Vehicle`: it owns the UDP
 socket, the wall clock, MAVLink 2 framing and signing, and the process lifetime; every
@@ -11,6 +11,11 @@ ephemeral port, and answers whoever talks to it. ``--mavlink`` overrides:
 * ``udpout:HOST:PORT`` / ``udpout://HOST:PORT``: send to HOST:PORT (the default form);
 * ``udpin:HOST:PORT`` / ``udpin://HOST:PORT`` / ``udp://HOST:PORT``: bind HOST:PORT and
   talk to whoever sends to it.
+
+``--personality ardupilot`` makes it an ArduCopter
+(:class:`sim_bridge.ardupilot.vehicle.CopterVehicle`) listening as ArduPilot SITL does:
+TCP 5760 (SERIAL0), 5762 and 5763, plus 10 per ``-I/--instance`` (default sysid - 1);
+``tcpin:HOST:PORT`` listens on one port of one's choice.
 
 For tests and the bench, :func:`sim_bridge.vehicle_launcher.start_vehicle` (import it from
 there) runs the vehicle as a real subprocess in a context manager
@@ -37,14 +42,17 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from onboard.autopilot.signing import signature_ok, signing_timestamp
 from onboard.config.vehicles import DEFAULT_VEHICLE, load_vehicle
+from sim_bridge.ardupilot.vehicle import CopterVehicle
 from sim_bridge.physics.quadrotor import Quadrotor, SensorNoise
 from sim_bridge.physics.wind import wind_model
-from sim_bridge.px4.mavlink_io import GeoOrigin, split_frames
+from sim_bridge.px4.mavlink_io import GeoOrigin, split_frames, split_stream
 from sim_bridge.px4.vehicle import UNSIGNED_ALLOWED_MSG_IDS, Px4Vehicle
 from sim_bridge.vehicle_launcher import READY_PREFIX, default_url
 
 __all__ = [
     "LinkSpec",
+    "SITL_BASE_PORT",
+    "sitl_link",
     "parse_mavlink_url",
     "LinkCounters",
     "MavlinkShell",
@@ -65,11 +73,26 @@ _MAX_LOGGED_ERRORS = 20  # handler errors written to stderr; all are counted
 
 @dataclass(frozen=True, slots=True)
 class LinkSpec:
-    """A parsed ``--mavlink`` URL: ``mode`` "udpout" (send to host:port) or "udpin" (bind)."""
+    """A parsed ``--mavlink`` URL: ``mode`` "udpout" (send to host:port), "udpin" (bind) or
+    "tcpin" (listen on ``port`` and ``extra_ports``, as ArduPilot SITL's SERIAL0..2)."""
 
     mode: str
     host: str
     port: int
+    extra_ports: tuple[int, ...] = ()
+
+
+SITL_BASE_PORT = 5760  # ArduPilot SITL: SERIAL0 tcp:5760, SERIAL1 5762, SERIAL2 5763
+SITL_PORT_OFFSETS = (0, 2, 3)
+SITL_INSTANCE_STRIDE = 10  # sim_vehicle.py -I N adds 10 * N to every port
+
+
+def sitl_link(instance: int, host: str = "0.0.0.0") -> LinkSpec:
+    """The TCP ports ArduPilot SITL instance ``instance`` (``-I N``) listens on."""
+    if not 0 <= instance <= 500:
+        raise ValueError(f"--instance must be in 0..500, got {instance}")
+    ports = tuple(SITL_BASE_PORT + SITL_INSTANCE_STRIDE * instance + k for k in SITL_PORT_OFFSETS)
+    return LinkSpec("tcpin", host, ports[0], ports[1:])
 
 
 def parse_mavlink_url(url: str) -> LinkSpec:
@@ -83,16 +106,17 @@ def parse_mavlink_url(url: str) -> LinkSpec:
     scheme, sep, rest = url.partition("://")
     if not sep:
         scheme, sep, rest = url.partition(":")
-    if not sep or scheme not in ("udp", "udpin", "udpout"):
+    if not sep or scheme not in ("udp", "udpin", "udpout", "tcpin"):
         raise ValueError(
-            f"--mavlink {url!r}: expected udpout:HOST:PORT, udpin:HOST:PORT or udp://HOST:PORT"
+            f"--mavlink {url!r}: expected udpout:HOST:PORT, udpin:HOST:PORT, udp://HOST:PORT "
+            f"or tcpin:HOST:PORT"
         )
     host, _, port_text = rest.rpartition(":")
     try:
         port = int(port_text)
     except ValueError:
         raise ValueError(f"--mavlink {url!r}: port {port_text!r} is not an integer") from None
-    mode = "udpout" if scheme == "udpout" else "udpin"
+    mode = scheme if scheme in ("udpout", "tcpin") else "udpin"
     if not 0 <= port <= 65535 or (mode == "udpout" and port == 0):
         raise ValueError(f"--mavlink {url!r}: port must be in 1..65535, got {port}")
     if mode == "udpout" and not host:
@@ -173,6 +197,8 @@ class MavlinkShell:
                 sg.allow_unsigned_callback = _allow_any
         self.peers: OrderedDict[tuple[str, int], None] = OrderedDict()
         self.sock: socket.socket | None = None
+        self.listeners: list[socket.socket] = []
+        self.streams: dict[socket.socket, bytearray] = {}  # TCP clients and their unread bytes
         self.truth_sock: socket.socket | None = None
         self._pack_truth: Callable | None = None
         self._next_truth_s = 0.0
@@ -181,6 +207,8 @@ class MavlinkShell:
     # --- lifetime -----------------------------------------------------------------------------
     def open(self) -> tuple[str, int]:
         """Bind the socket(s); returns the local address. ``OSError`` if the port is taken."""
+        if self.link.mode == "tcpin":
+            return self._open_tcp()
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         # A large receive buffer rides out bursts while a control period runs (the kernel
         # caps it at net.core.rmem_max).
@@ -201,10 +229,38 @@ class MavlinkShell:
         self._wall0 = self.clock()
         return sock.getsockname()
 
+    def _open_tcp(self) -> tuple[str, int]:
+        for port in (self.link.port, *self.link.extra_ports):
+            lsock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            lsock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                lsock.bind((self.link.host, port))
+                lsock.listen(4)
+            except OSError:
+                lsock.close()
+                for other in self.listeners:
+                    other.close()
+                self.listeners = []
+                raise
+            lsock.setblocking(False)
+            self.listeners.append(lsock)
+        self._wall0 = self.clock()
+        return self.listeners[0].getsockname()
+
+    def _drop_stream(self, conn: socket.socket) -> None:
+        self.streams.pop(conn, None)
+        conn.close()
+
     def close(self) -> None:
         """Say goodbye on the link and close the sockets (idempotent)."""
-        if self.sock is not None:
+        if self.sock is not None or self.streams:
             self._send([self.vehicle.goodbye(), self.vehicle.build("HEARTBEAT")])
+        for conn in list(self.streams):
+            self._drop_stream(conn)
+        for lsock in self.listeners:
+            lsock.close()
+        self.listeners = []
+        if self.sock is not None:
             self.sock.close()
             self.sock = None
         if self.truth_sock is not None:
@@ -213,11 +269,19 @@ class MavlinkShell:
 
     # --- bytes --------------------------------------------------------------------------------
     def _send(self, msgs: Sequence[mavlink2.MAVLink_message]) -> None:
-        if not msgs or self.sock is None:
+        if not msgs or (self.sock is None and not self.streams):
             return
         for msg in msgs:
             buf = msg.pack(self.mav)
             self.mav.seq = (self.mav.seq + 1) % 256
+            for conn in list(self.streams):
+                try:
+                    conn.send(buf)  # a full send buffer drops this message, as a UART would
+                    self.counters.sent += 1
+                except BlockingIOError:
+                    self.counters.send_errors += 1
+                except OSError:
+                    self._drop_stream(conn)
             for peer in self.peers:
                 try:
                     self.sock.sendto(buf, peer)
@@ -228,9 +292,23 @@ class MavlinkShell:
 
     def handle_datagram(self, data: bytes, addr: tuple[str, int]) -> None:
         """Decode one datagram, feed its messages to the vehicle, send the replies."""
-        c = self.counters
-        c.datagrams += 1
+        self.counters.datagrams += 1
         frames, skipped = split_frames(data)
+        self._handle_frames(frames, skipped, addr)
+
+    def handle_stream(self, conn: socket.socket, data: bytes) -> None:
+        """Feed bytes read from TCP client ``conn``; a frame cut by the read waits for the rest."""
+        buf = self.streams[conn]
+        buf += data
+        frames, skipped, tail = split_stream(bytes(buf))
+        del buf[:tail]
+        self._handle_frames(frames, skipped, None)
+
+    def _handle_frames(self, frames: list[bytearray], skipped: int,
+                       addr: tuple[str, int] | None) -> None:
+        """Decode frames, feed their messages to the vehicle, send the replies; ``addr``
+        is the UDP sender to remember as a peer (None on TCP: every client is one)."""
+        c = self.counters
         c.garbage_bytes += skipped
         t = self.vehicle.t_s
         valid = False
@@ -272,12 +350,12 @@ class MavlinkShell:
                     print(f"sim-bridge: error handling {msg.get_type()}: {exc!r}",
                           file=sys.stderr, flush=True)
                 continue
-            if addr not in self.peers:
+            if addr is not None and addr not in self.peers:
                 self.peers[addr] = None
                 while len(self.peers) > _MAX_PEERS:
                     self.peers.popitem(last=False)
             self._send(replies)
-        if valid and addr in self.peers:
+        if valid and addr is not None and addr in self.peers:
             self.peers.move_to_end(addr)
 
     def _send_truth(self) -> None:
@@ -305,6 +383,9 @@ class MavlinkShell:
             self._send(v.control_step())
             self._send_truth()
         wait = (v.next_step_time() / self.speed + self._wall0) - self.clock()
+        if self.listeners:
+            self._serve_tcp(max(0.0, wait))
+            return
         ready, _, _ = select.select([self.sock], [], [], max(0.0, wait))
         if not ready:
             return
@@ -317,6 +398,29 @@ class MavlinkShell:
                 # Linux reports an earlier ICMP "port unreachable" on the next recvfrom.
                 continue
             self.handle_datagram(data, addr)
+
+    def _serve_tcp(self, wait_s: float) -> None:
+        ready, _, _ = select.select([*self.listeners, *self.streams], [], [], wait_s)
+        for sock in ready:
+            if sock in self.listeners:
+                try:
+                    conn, _ = sock.accept()
+                except OSError:
+                    continue
+                conn.setblocking(False)
+                conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                self.streams[conn] = bytearray()
+                continue
+            try:
+                data = sock.recv(65536)
+            except (BlockingIOError, InterruptedError):
+                continue
+            except OSError:
+                data = b""
+            if not data:
+                self._drop_stream(sock)  # the client hung up
+                continue
+            self.handle_stream(sock, data)
 
     def serve(self, should_stop: Callable[[], bool]) -> None:
         """Run turns until ``should_stop()``."""
@@ -386,19 +490,27 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
     """Add ``giveway sim-bridge``."""
     p = subparsers.add_parser(
         "sim-bridge",
-        help="run a software quadrotor as a MAVLink vehicle with a PX4 personality",
+        help="run a software quadrotor as a MAVLink vehicle with a PX4 or ArduCopter personality",
         description=(
-            "A MAVLink 2 vehicle with a PX4 personality around the software quadrotor, in real "
-            "time (or --speed X). Sends to 127.0.0.1:(14539+SYSID) like PX4 SITL and answers "
-            "whoever talks to it. Stop with Ctrl-C / SIGTERM."
+            "A MAVLink 2 vehicle with a PX4 (default) or ArduCopter personality around the "
+            "software quadrotor, in real time (or --speed X). PX4: sends to "
+            "127.0.0.1:(14539+SYSID) like PX4 SITL and answers whoever talks to it. ArduPilot: "
+            "listens on tcp:5760/5762/5763 + 10*INSTANCE like ArduPilot SITL. "
+            "Stop with Ctrl-C / SIGTERM."
         ),
     )
     p.add_argument("--sysid", type=int, required=True, help="MAVLink system id, 1..254")
+    p.add_argument("--personality", choices=("px4", "ardupilot"), default="px4",
+                   help="autopilot the vehicle behaves as (default px4); ardupilot = ArduCopter")
+    p.add_argument("-I", "--instance", type=int, default=None, metavar="N",
+                   help="ArduPilot SITL instance: listen on tcp 5760/5762/5763 + 10*N "
+                        "(default SYSID-1, so sysid 1 is on 5760); ignored with --mavlink")
     p.add_argument("--vehicle", default=DEFAULT_VEHICLE,
                    help="vehicle file: crazyflie (default), px4_sih_quad or a TOML path")
     p.add_argument("--mavlink", default=None, metavar="URL",
-                   help="udpout:HOST:PORT (default udpout:127.0.0.1:14539+SYSID), "
-                        "udpin:HOST:PORT or udp://HOST:PORT")
+                   help="udpout:HOST:PORT (px4 default udpout:127.0.0.1:14539+SYSID), "
+                        "udpin:HOST:PORT, udp://HOST:PORT or tcpin:HOST:PORT (ardupilot "
+                        "default: tcpin on the SITL ports of --instance)")
     p.add_argument("--home", default="47.397742,8.545594,488.0", metavar="LAT,LON,ALT",
                    help="geodetic position (deg, deg, m AMSL) of the vehicle's home/local origin "
                         "(default PX4 SITL's Zurich home)")
@@ -410,7 +522,8 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--require-signing", action="store_true",
                    help="ignore unsigned messages except HEARTBEAT/RADIO_STATUS/ADSB/COLLISION")
     p.add_argument("--param", action="append", default=[], type=_param, metavar="NAME=VALUE",
-                   help="set a PX4 parameter before flight (repeatable), e.g. COM_OF_LOSS_T=0.5")
+                   help="set a parameter of the personality before flight (repeatable), e.g. "
+                        "COM_OF_LOSS_T=0.5 (px4) or GUID_OPTIONS=8 (ardupilot)")
     p.add_argument("--truth-to", default=None, type=_host_port, metavar="HOST:PORT",
                    help="send true position/velocity at 50 Hz (radio emulator's truth datagrams)")
     p.add_argument("--speed", type=float, default=1.0,
@@ -439,7 +552,12 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--sysid must be in 1..254, got {args.sysid}")
         lat, lon, alt = _floats(args.home, 3, "--home")
         east, north = _floats(args.spawn_enu, 2, "--spawn-enu")
-        link = parse_mavlink_url(args.mavlink or default_url(args.sysid))
+        if args.mavlink:
+            link = parse_mavlink_url(args.mavlink)
+        elif args.personality == "ardupilot":
+            link = sitl_link(args.sysid - 1 if args.instance is None else args.instance)
+        else:
+            link = parse_mavlink_url(default_url(args.sysid))
         key = None
         if args.signing_key:
             from onboard.config.keys import load_psk
@@ -454,7 +572,8 @@ def run(args: argparse.Namespace) -> int:
         noise = None
         if args.pos_noise_m or args.vel_noise_mps:
             noise = SensorNoise(args.pos_noise_m, args.vel_noise_mps)
-        vehicle = Px4Vehicle(args.sysid, params, GeoOrigin(lat, lon, alt), (east, north),
+        kind = CopterVehicle if args.personality == "ardupilot" else Px4Vehicle
+        vehicle = kind(args.sysid, params, GeoOrigin(lat, lon, alt), (east, north),
                              unix_time_at_boot_s=time.time(),
                              quadrotor=Quadrotor(params, wind=wind), noise=noise,
                              rng=np.random.default_rng([args.seed, args.sysid]))
@@ -481,11 +600,15 @@ def run(args: argparse.Namespace) -> int:
         try:
             host, port = shell.open()
         except OSError as exc:
-            print(f"giveway sim-bridge: cannot open {link.mode} {link.host}:{link.port}: {exc}",
+            ports = ",".join(str(x) for x in (link.port, *link.extra_ports))
+            print(f"giveway sim-bridge: cannot open {link.mode} {link.host}:{ports}: {exc}",
                   file=sys.stderr)
             return 2
         print(f"{READY_PREFIX} sysid={vehicle.sysid} local={host}:{port} "
-              f"mode={link.mode} remote={link.host}:{link.port} vehicle={params.name}",
+              f"mode={link.mode} remote={link.host}:{link.port} vehicle={params.name} "
+              f"personality={args.personality}"
+              + (f" ports={','.join(str(x) for x in (port, *link.extra_ports))}"
+                 if link.mode == "tcpin" else ""),
               flush=True)
         # Read back from the objects the physics and telemetry use, so a launcher (the
         # bench) can check what was applied rather than what it asked for.

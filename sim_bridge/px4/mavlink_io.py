@@ -20,6 +20,7 @@ __all__ = [
     "MAVLINK_V1_MAGIC",
     "MAVLINK_V2_MAGIC",
     "split_frames",
+    "split_stream",
     "DEFAULT_STREAM_RATES_HZ",
     "StreamSchedule",
     "default_schedule",
@@ -57,6 +58,15 @@ def split_frames(data: bytes) -> tuple[list[bytearray], int]:
         Candidate frames in order, and how many bytes were skipped as garbage (including a
         truncated frame at the end).
     """
+    frames, skipped, tail = split_stream(data)
+    return frames, skipped + len(data) - tail
+
+
+def split_stream(data: bytes) -> tuple[list[bytearray], int, int]:
+    """:func:`split_frames` for a byte stream (TCP), where a frame may continue in the next
+    read: returns ``(frames, skipped, tail)`` with ``data[tail:]`` the unfinished frame at
+    the end (``tail == len(data)`` when there is none), to be kept for the next read.
+    """
     frames: list[bytearray] = []
     skipped = 0
     i, n = 0, len(data)
@@ -68,16 +78,17 @@ def split_frames(data: bytes) -> tuple[list[bytearray], int]:
                 length += _V2_SIGNATURE_LEN
         elif magic == MAVLINK_V1_MAGIC and i + 2 <= n:
             length = _V1_OVERHEAD + data[i + 1]
+        elif magic in (MAVLINK_V1_MAGIC, MAVLINK_V2_MAGIC):
+            break  # a header cut short: the rest of it is in the next read
         else:
             i += 1
             skipped += 1
             continue
         if i + length > n:
-            skipped += n - i
             break
         frames.append(bytearray(data[i : i + length]))
         i += length
-    return frames, skipped
+    return frames, skipped, i
 
 
 # PX4's onboard-link stream rates (mavlink_main.cpp, MAVLINK_MODE_ONBOARD), Hz. HEARTBEAT 1 Hz.

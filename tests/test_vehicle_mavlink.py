@@ -40,11 +40,13 @@ def free_port() -> int:
 
 
 class Client:
-    """A pymavlink companion-style client (sysid 200, compid 191) listening on a udpin port."""
+    """A pymavlink companion-style client (sysid 200, compid 191) listening on a udpin port
+    (PX4 SITL style) or, with ``tcp``, connecting to a TCP port (ArduPilot SITL style)."""
 
-    def __init__(self, port: int, key: bytes | None = None, sysid: int = 200) -> None:
-        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=sysid,
-                                               source_component=191)
+    def __init__(self, port: int, key: bytes | None = None, sysid: int = 200,
+                 tcp: bool = False) -> None:
+        url = f"tcp:127.0.0.1:{port}" if tcp else f"udpin:127.0.0.1:{port}"
+        self.conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=191)
         if key is not None:
             self.conn.setup_signing(key, sign_outgoing=True)
         self.received: list = []
@@ -202,13 +204,21 @@ def test_parameters_list_read_set_with_int32_packing(vehicle1):
     assert read.param_value == pytest.approx(1.0)
 
 
-def _fly_up(c: Client, sysid: int = 1):
-    """Stream attitude setpoints, OFFBOARD, arm, climb until 0.5 m; returns the setpoint fn."""
+# Mode the companion flies attitude setpoints in, as DO_SET_MODE (p2, p3) and HEARTBEAT
+# custom_mode: PX4 OFFBOARD, ArduCopter GUIDED_NOGPS (20).
+_ATTITUDE_MODE = {"px4": ((6, 0), FlightMode.OFFBOARD.custom_mode), "ardupilot": ((20, 0), 20)}
+
+
+def _fly_up(c: Client, sysid: int = 1, personality: str = "px4"):
+    """Stream attitude setpoints, OFFBOARD (PX4) or GUIDED_NOGPS (ArduCopter), arm, climb
+    until 0.5 m; returns the setpoint fn. CLIMB_THRUST is thrust on PX4 and, without
+    GUID_OPTIONS = 8, a 0.75 m/s climb-rate demand on ArduCopter: both climb."""
     sp = partial(c.attitude, sysid, 0.0)
     c.pump(0.3, sp)
-    ack = c.command(sysid, _M.MAV_CMD_DO_SET_MODE, 1, 6, 0, setpoint=sp)
+    (main, sub), custom = _ATTITUDE_MODE[personality]
+    ack = c.command(sysid, _M.MAV_CMD_DO_SET_MODE, 1, main, sub, setpoint=sp)
     assert ack.result == _M.MAV_RESULT_ACCEPTED
-    assert c.heartbeat(sysid, setpoint=sp).custom_mode == FlightMode.OFFBOARD.custom_mode
+    assert c.heartbeat(sysid, setpoint=sp).custom_mode == custom
     ack = c.command(sysid, _M.MAV_CMD_COMPONENT_ARM_DISARM, 1, setpoint=sp)
     assert ack.result == _M.MAV_RESULT_ACCEPTED
     climb = partial(c.attitude, sysid, CLIMB_THRUST)
@@ -218,9 +228,25 @@ def _fly_up(c: Client, sysid: int = 1):
     return climb
 
 
-def test_pymavlink_offboard_attitude_climb_land_disarm(vehicle1):
-    _, c = vehicle1
-    _fly_up(c)
+@pytest.fixture(params=["px4", "ardupilot"])
+def any_vehicle(request):
+    """Vehicle 1 with either personality and a client on its SITL-style transport."""
+    port = free_port()
+    tcp = request.param == "ardupilot"
+    kwargs = ({"url": f"tcpin:127.0.0.1:{port}", "extra_args": ("--personality", "ardupilot")}
+              if tcp else {"port": port})
+    with start_vehicle(1, vehicle="crazyflie", **kwargs) as v:
+        client = Client(port, tcp=tcp)
+        try:
+            assert client.heartbeat() is not None, v.stderr_text()
+            yield request.param, client
+        finally:
+            client.close()
+
+
+def test_pymavlink_offboard_attitude_climb_land_disarm(any_vehicle):
+    personality, c = any_vehicle
+    _fly_up(c, personality=personality)
     hover = partial(c.attitude, 1, 0.5)
     c.pump(0.2, hover)
     ack = c.command(1, _M.MAV_CMD_NAV_LAND, setpoint=hover)

@@ -8,6 +8,7 @@ gRPC server because it is what ``pip install mavsdk`` gives and needs no extra b
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import socket
 
 import pytest
@@ -46,8 +47,10 @@ async def _first(agen, pred=lambda _x: True):
     return None
 
 
-async def _connect(m: Mavsdk, port: int):
-    await m.add_any_connection(f"udpin://127.0.0.1:{port}")
+async def _connect(m: Mavsdk, port: int, personality: str = "px4"):
+    # PX4 SITL sends to a UDP port the client listens on; ArduPilot SITL listens on TCP.
+    scheme = "tcpout" if personality == "ardupilot" else "udpin"
+    await m.add_any_connection(f"{scheme}://127.0.0.1:{port}")
     system = await m.first_autopilot(timeout_s=DEADLINE_S)
     assert system is not None, "MAVSDK did not discover the autopilot"
     return system
@@ -57,10 +60,22 @@ def _config() -> Configuration:
     return Configuration.create_with_component_type(ComponentType.GROUND_STATION)
 
 
-async def _offboard_flight(port: int) -> dict:
+@contextlib.contextmanager
+def _vehicle(personality: str, port: int):
+    """Vehicle 1 (crazyflie) with ``personality``, reachable on ``port`` as its SITL would be."""
+    if personality == "ardupilot":
+        with start_vehicle(1, url=f"tcpin:127.0.0.1:{port}", vehicle="crazyflie",
+                           extra_args=("--personality", "ardupilot")) as v:
+            yield v
+    else:
+        with start_vehicle(1, port, vehicle="crazyflie") as v:
+            yield v
+
+
+async def _offboard_flight(port: int, personality: str = "px4") -> dict:
     seen: dict = {}
     async with Mavsdk(_config()) as m:
-        system = await _connect(m, port)
+        system = await _connect(m, port, personality)
         seen["sysid"] = await system.get_system_id()
         tel, act, off = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
         wait = asyncio.wait_for
@@ -68,6 +83,11 @@ async def _offboard_flight(port: int) -> dict:
             _first(tel.subscribe_health(), lambda h: h.is_armable and h.is_global_position_ok),
             DEADLINE_S)
         seen["position"] = await wait(_first(tel.subscribe_position()), DEADLINE_S)
+        if personality == "ardupilot":
+            # ArduCopter boots in STABILIZE, which needs RC to arm; MAVSDK's offboard.start()
+            # is its GUIDED, where a companion arms (docs/deploy.md, ArduPilot section).
+            await off.set_attitude(Attitude(0.0, 0.0, 0.0, 0.0))
+            await off.start()
         await act.arm()
         seen["armed"] = await wait(_first(tel.subscribe_armed(), bool), DEADLINE_S)
         await off.set_attitude(Attitude(0.0, 0.0, 0.0, 0.0))
@@ -89,10 +109,13 @@ async def _offboard_flight(port: int) -> dict:
     return seen
 
 
-def test_mavsdk_connects_arms_flies_offboard_attitude_and_disarms():
+@pytest.mark.parametrize("personality", ["px4", "ardupilot"])
+def test_mavsdk_connects_arms_flies_offboard_attitude_and_disarms(personality):
+    """On ArduCopter MAVSDK's OFFBOARD is GUIDED and CLIMB_THRUST a climb-rate demand
+    (0.75 m/s without GUID_OPTIONS = 8): the same script climbs on both."""
     port = free_port()
-    with start_vehicle(1, port, vehicle="crazyflie") as v:
-        seen = asyncio.run(_offboard_flight(port))
+    with _vehicle(personality, port) as v:
+        seen = asyncio.run(_offboard_flight(port, personality))
         code, summary = v.stop()
     assert seen["sysid"] == 1
     h = seen["health"]
@@ -130,19 +153,42 @@ def test_mavsdk_commands_go_unanswered_when_signing_is_required(tmp_path):
     assert "unsigned_rejected=0" not in summary, summary
 
 
-async def _takeoff_and_land(port: int) -> dict:
+# Mode MAVSDK reports once take-off is done: PX4 switches to Hold; ArduCopter stays in
+# GUIDED, which MAVSDK calls Offboard.
+_AFTER_TAKEOFF = {"px4": FlightMode.HOLD, "ardupilot": FlightMode.OFFBOARD}
+
+
+async def _takeoff_and_land(port: int, personality: str = "px4") -> dict:
     seen: dict = {}
     async with Mavsdk(_config()) as m:
-        system = await _connect(m, port)
+        system = await _connect(m, port, personality)
         tel, act = TelemetryAsync(system), ActionAsync(system)
         wait = asyncio.wait_for
         await wait(_first(tel.subscribe_health(), lambda h: h.is_armable), DEADLINE_S)
-        await act.set_takeoff_altitude(TAKEOFF_ALT_M)  # PARAM_SET MIS_TAKEOFF_ALT
+        # PX4: PARAM_SET MIS_TAKEOFF_ALT; ArduPilot: MAVSDK keeps it for NAV_TAKEOFF's param7.
+        await act.set_takeoff_altitude(TAKEOFF_ALT_M)
         seen["takeoff_alt"] = await act.get_takeoff_altitude()
-        await act.arm()
+        if personality == "ardupilot":
+            # STABILIZE needs RC to arm and MAVSDK's hold() is BRAKE, which ArduCopter does
+            # not arm in: its only way into GUIDED before take-off is offboard.start().
+            off = OffboardAsync(system)
+            await off.set_attitude(Attitude(0.0, 0.0, 0.0, 0.5))
+            await off.start()
+            await act.arm()
+            await off.stop()  # the setpoint stream would otherwise override the take-off
+            # MAVSDK decides from the last mode it saw whether take-off must select GUIDED.
+            await wait(_first(tel.subscribe_flight_mode(), lambda f: f == FlightMode.HOLD),
+                       DEADLINE_S)
+        else:
+            await act.arm()
         await act.takeoff()
-        seen["hold"] = await wait(
-            _first(tel.subscribe_flight_mode(), lambda f: f == FlightMode.HOLD), DEADLINE_S)
+        after = _AFTER_TAKEOFF[personality]
+        seen["hold"] = await wait(_first(tel.subscribe_flight_mode(), lambda f: f == after),
+                                  DEADLINE_S)
+        if personality == "ardupilot":  # GUIDED was entered before the climb: wait for it
+            await wait(_first(tel.subscribe_position(),
+                              lambda p: p.relative_altitude_m > TAKEOFF_ALT_M - 0.1),
+                       DEADLINE_S)
         seen["alt"] = (await wait(_first(tel.subscribe_position()), DEADLINE_S)
                        ).relative_altitude_m
         await act.land()
@@ -151,11 +197,12 @@ async def _takeoff_and_land(port: int) -> dict:
     return seen
 
 
-def test_mavsdk_takeoff_to_its_parameter_altitude_then_land_and_auto_disarm():
+@pytest.mark.parametrize("personality", ["px4", "ardupilot"])
+def test_mavsdk_takeoff_to_its_parameter_altitude_then_land_and_auto_disarm(personality):
     port = free_port()
-    with start_vehicle(1, port, vehicle="crazyflie"):
-        seen = asyncio.run(_takeoff_and_land(port))
+    with _vehicle(personality, port):
+        seen = asyncio.run(_takeoff_and_land(port, personality))
     assert seen["takeoff_alt"] == pytest.approx(TAKEOFF_ALT_M, abs=1e-6)
-    assert seen["hold"] == FlightMode.HOLD  # PX4 goes to Hold when takeoff is done
+    assert seen["hold"] == _AFTER_TAKEOFF[personality]
     assert seen["alt"] == pytest.approx(TAKEOFF_ALT_M, abs=TAKEOFF_TOL_M)
     assert seen["disarmed"] is False  # COM_DISARM_LAND after touchdown

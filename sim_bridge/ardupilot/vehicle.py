@@ -151,6 +151,7 @@ class CopterVehicle(Px4Vehicle):
         return [*out, self.build("HEARTBEAT")]
 
     def _dispatch(self, cmd: int, p: tuple, t: float, out: list) -> tuple[pm.MavResult, list]:
+
         if cmd == _M.MAV_CMD_COMPONENT_ARM_DISARM:
             if p[0] not in (0.0, 1.0):
                 return pm.MavResult.DENIED, []

@@ -468,7 +468,7 @@ def test_signed_link_accepts_only_authentic_fresh_telemetry():
             ep.sock.close()
 
 
-@pytest.mark.parametrize("url", ["tcp://x:1", "udp://:0", "udp://:99999", "udpout://:14540",
+@pytest.mark.parametrize("url", ["tcp://:5760", "ftp://x:1", "udp://:0", "udp://:99999", "udpout://:14540",
                                  "serial://ttyS0:57600", "serial:///dev/ttyS0:1234", "14540"])
 def test_bad_urls_are_rejected_with_the_reason(url):
     with pytest.raises(ValueError, match="autopilot url"):

@@ -42,10 +42,12 @@ from onboard.autopilot.translate import (
     COMPANION_COMPID,
     AttitudeTarget,
     CommandRequest,
+    ParamSetRequest,
     Telemetry,
     attitude_target_message,
     command_long_message,
     companion_heartbeat_message,
+    param_set_message,
     parse_message,
 )
 from onboard.config.urls import LinkUrl, parse_link_url
@@ -129,6 +131,57 @@ class _UdpTransport:
             self._sock.sendto(data, self._peer)
         except OSError:
             self.send_errors += 1  # full buffer or ICMP unreachable: the stream is lossy anyway
+
+    def close(self) -> None:
+        self._sock.close()
+
+
+class _TcpTransport:
+    """TCP client (ArduPilot SITL's tcp:5760/5762/5763, a mavlink-router TCP server): a
+    byte stream like the serial line. A hang-up reads as silence, so the heartbeat timeout
+    reports the link lost."""
+
+    datagrams = False
+    _CONNECT_TIMEOUT_S = 5.0
+
+    def __init__(self, url: LinkUrl) -> None:
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        try:
+            self._sock.settimeout(self._CONNECT_TIMEOUT_S)
+            self._sock.connect((url.host, url.port))
+            self._sock.setblocking(False)
+            self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        except OSError as exc:
+            self._sock.close()
+            raise OSError(exc.errno, f"autopilot link tcp {url.host}:{url.port}: "
+                          f"{exc.strerror or exc}") from None
+        self.send_errors = 0
+
+    def fileno(self) -> int:
+        return self._sock.fileno()
+
+    def read(self, max_chunks: int) -> list[tuple[bytes, object]]:
+        chunks: list[tuple[bytes, object]] = []
+        while len(chunks) < max_chunks:
+            try:
+                data = self._sock.recv(65536)
+            except (BlockingIOError, InterruptedError):
+                return chunks
+            except OSError:
+                return chunks
+            if not data:
+                return chunks
+            chunks.append((data, None))
+        return chunks
+
+    def reply_to(self, source: object) -> None:
+        pass  # a connection has one peer
+
+    def write(self, data: bytes) -> None:
+        try:
+            self._sock.send(data)
+        except OSError:
+            self.send_errors += 1  # full buffer or hang-up: drop, as on the other links
 
     def close(self) -> None:
         self._sock.close()
@@ -254,8 +307,8 @@ class AutopilotLink:
 
     def open(self, unix_time_s: float) -> None:
         """Open the socket or device; ``unix_time_s`` seeds the signing timestamp."""
-        self._transport = (_SerialTransport(self.url) if self.url.kind == "serial"
-                           else _UdpTransport(self.url))
+        kinds = {"serial": _SerialTransport, "tcp": _TcpTransport}
+        self._transport = kinds.get(self.url.kind, _UdpTransport)(self.url)
         self._sink.transport = self._transport
         if self._signing_key is not None:
             self._tx.signing.secret_key = self._signing_key
@@ -348,8 +401,11 @@ class AutopilotLink:
     def send_attitude_target(self, time_boot_ms: int, target: AttitudeTarget) -> None:
         self._send(attitude_target_message(time_boot_ms, self.sysid, target))
 
-    def send_command(self, request: CommandRequest) -> None:
-        self._send(command_long_message(self.sysid, request))
+    def send_command(self, request: CommandRequest | ParamSetRequest) -> None:
+        if isinstance(request, ParamSetRequest):
+            self._send(param_set_message(self.sysid, request))
+        else:
+            self._send(command_long_message(self.sysid, request))
 
     def close(self) -> None:
         if self._transport is not None:

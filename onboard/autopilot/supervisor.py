@@ -1,4 +1,5 @@
-"""Supervisor of the companion's hold on a PX4 autopilot: a pure, time-explicit state machine.
+"""Supervisor of the companion's hold on a PX4 or ArduCopter autopilot: a pure, time-explicit
+state machine.
 
 :func:`supervise` takes the vehicle from "nothing heard" through arming, setpoint
 pre-streaming and the OFFBOARD request to OFFBOARD, and detects the failsafes: autopilot
@@ -10,6 +11,13 @@ already parsed (:mod:`onboard.autopilot.translate`), commands go out as
 
 PX4 facts (``design/mavlink-vehicle.md``): OFFBOARD is accepted only after setpoints have
 been arriving; clients declare a link lost after ~3 s without heartbeat.
+
+ArduCopter (``SupervisorConfig.firmware = "ardupilot"``, :mod:`onboard.autopilot.ardupilot`):
+"OFFBOARD" is GUIDED_NOGPS and "AUTO.LAND" is LAND. Two phases come before arming, because
+ArduCopter arms in GUIDED_NOGPS but not in its boot mode STABILIZE without RC, and because
+its thrust convention is a parameter: CONFIGURE sets GUID_OPTIONS = 8 and waits for the
+PARAM_VALUE that confirms it, SELECT_MODE selects GUIDED_NOGPS and waits for the heartbeat.
+A heartbeat from the other firmware than the configured one fails the start.
 """
 
 from __future__ import annotations
@@ -21,6 +29,7 @@ from dataclasses import dataclass, replace
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from onboard.autopilot.ardupilot import COPTER_GUIDED_NOGPS, COPTER_LAND, REQUIRED_COPTER_PARAMS
 from onboard.autopilot.translate import (
     PX4_MAIN_AUTO,
     PX4_MAIN_OFFBOARD,
@@ -28,8 +37,11 @@ from onboard.autopilot.translate import (
     AutopilotHeartbeat,
     CommandAck,
     CommandRequest,
+    ParamSetRequest,
+    ParamValue,
     Telemetry,
     arm_command,
+    copter_mode_command,
     set_mode_command,
 )
 
@@ -42,11 +54,38 @@ __all__ = [
     "SupervisorOutput",
     "initial_supervisor_state",
     "supervise",
+    "FIRMWARES",
+    "control_command",
+    "land_command",
 ]
+
+
+FIRMWARES = frozenset({"px4", "ardupilot"})
+
+
+def control_command(cfg: SupervisorConfig) -> CommandRequest:
+    """The mode our attitude setpoints fly in: PX4 OFFBOARD, ArduCopter GUIDED_NOGPS."""
+    if cfg.firmware == "ardupilot":
+        return copter_mode_command(COPTER_GUIDED_NOGPS)
+    return set_mode_command(PX4_MAIN_OFFBOARD)
+
+
+def land_command(cfg: SupervisorConfig) -> CommandRequest:
+    """The autopilot's own landing: PX4 AUTO.LAND, ArduCopter LAND."""
+    if cfg.firmware == "ardupilot":
+        return copter_mode_command(COPTER_LAND)
+    return set_mode_command(PX4_MAIN_AUTO, PX4_SUB_LAND)
+
+
+def _param_request(i: int) -> ParamSetRequest:
+    name, value, ptype = REQUIRED_COPTER_PARAMS[i]
+    return ParamSetRequest(name, float(value), ptype, f"set {name}={value:g}")
 
 
 class Phase(enum.Enum):
     WAIT_HEARTBEAT = "wait_heartbeat"
+    CONFIGURE = "configure"           # ArduCopter: required parameters set and confirmed
+    SELECT_MODE = "select_mode"       # ArduCopter: GUIDED_NOGPS selected before arming
     ARMING = "arming"
     PRESTREAM = "prestream"
     REQUEST_OFFBOARD = "request_offboard"
@@ -82,8 +121,12 @@ class SupervisorConfig:
     prestream_s: float = 1.0
     offboard_timeout_s: float = 5.0
     land_timeout_s: float = 5.0
+    firmware: str = "px4"  # "px4" | "ardupilot" (ArduCopter)
 
     def __post_init__(self) -> None:
+        if self.firmware not in FIRMWARES:
+            raise ValueError(f"SupervisorConfig.firmware must be one of {sorted(FIRMWARES)}, "
+                             f"got {self.firmware!r}")
         for name in ("heartbeat_timeout_s", "connect_timeout_s", "command_retry_s",
                      "arm_timeout_s", "prestream_s", "offboard_timeout_s", "land_timeout_s"):
             value = getattr(self, name)
@@ -183,10 +226,12 @@ def supervise(state: SupervisorState, t: float, telemetry: Sequence[Telemetry],
                 armed = "armed" if item.armed else "disarmed"
                 events.append(LinkEvent(t, "autopilot.heartbeat", f"mode {item.mode}, {armed}"))
             state = replace(state, heartbeat=item)
-            state = _on_heartbeat(state, item, enter)
+            state = _on_heartbeat(state, item, cfg, enter)
         elif isinstance(item, CommandAck) and state.pending is not None \
                 and item.command == state.pending.request.command:
             state = _on_ack(state, item, cfg, enter, events)
+        elif isinstance(item, ParamValue) and state.phase is Phase.CONFIGURE:
+            state = _on_param(state, item, cfg, enter)
 
     if state.phase in TERMINAL_PHASES:
         return state, SupervisorOutput(tuple(commands), tuple(events))
@@ -198,7 +243,7 @@ def supervise(state: SupervisorState, t: float, telemetry: Sequence[Telemetry],
         # case only the downlink died.
         state = enter(state, Phase.LINK_LOST,
                       f"no autopilot heartbeat for {t - hb.t:.1f} s")
-        commands.append(set_mode_command(PX4_MAIN_AUTO, PX4_SUB_LAND))
+        commands.append(land_command(cfg))
         return state, SupervisorOutput(tuple(commands), tuple(events))
 
     if stop_requested and state.phase in (Phase.WAIT_HEARTBEAT,):
@@ -206,19 +251,24 @@ def supervise(state: SupervisorState, t: float, telemetry: Sequence[Telemetry],
     elif stop_requested and state.phase in (Phase.ARMING, Phase.PRESTREAM,
                                             Phase.REQUEST_OFFBOARD, Phase.OFFBOARD):
         state = enter(state, Phase.LANDING, "stop requested",
-                      set_mode_command(PX4_MAIN_AUTO, PX4_SUB_LAND))
+                      land_command(cfg))
 
     phase, elapsed = state.phase, t - state.t_phase
     if phase is Phase.WAIT_HEARTBEAT and elapsed > cfg.connect_timeout_s:
         state = enter(state, Phase.FAILED, f"no autopilot heartbeat within {elapsed:.0f} s")
+    elif phase is Phase.CONFIGURE and elapsed > cfg.arm_timeout_s:
+        state = enter(state, Phase.FAILED, "required parameters not confirmed within "
+                      f"{cfg.arm_timeout_s:.0f} s")
+    elif phase is Phase.SELECT_MODE and elapsed > cfg.offboard_timeout_s:
+        state = enter(state, Phase.FAILED, f"{control_command(cfg).label[9:]} not confirmed "
+                      f"within {cfg.offboard_timeout_s:.0f} s")
     elif phase is Phase.ARMING and elapsed > cfg.arm_timeout_s:
         state = enter(state, Phase.FAILED, f"not armed within {cfg.arm_timeout_s:.0f} s")
     elif phase is Phase.PRESTREAM and elapsed >= cfg.prestream_s:
-        state = enter(state, Phase.REQUEST_OFFBOARD, "setpoints streaming",
-                      set_mode_command(PX4_MAIN_OFFBOARD))
+        state = enter(state, Phase.REQUEST_OFFBOARD, "setpoints streaming", control_command(cfg))
     elif phase is Phase.REQUEST_OFFBOARD and elapsed > cfg.offboard_timeout_s:
         state = enter(state, Phase.LANDING, "OFFBOARD not confirmed in time",
-                      set_mode_command(PX4_MAIN_AUTO, PX4_SUB_LAND))
+                      land_command(cfg))
     elif phase is Phase.LANDING and elapsed > cfg.land_timeout_s:
         state = enter(state, Phase.DONE, "landing not confirmed; autopilot failsafe remains")
 
@@ -226,15 +276,27 @@ def supervise(state: SupervisorState, t: float, telemetry: Sequence[Telemetry],
     return state, SupervisorOutput(tuple(commands), tuple(events))
 
 
-def _on_heartbeat(state: SupervisorState, hb: AutopilotHeartbeat, enter) -> SupervisorState:
+def _on_heartbeat(state: SupervisorState, hb: AutopilotHeartbeat, cfg: SupervisorConfig,
+                  enter) -> SupervisorState:
     phase = state.phase
     if phase is Phase.WAIT_HEARTBEAT:
+        if hb.ardupilot != (cfg.firmware == "ardupilot"):
+            seen = "ArduPilot" if hb.ardupilot else f"autopilot type {hb.autopilot}"
+            return enter(state, Phase.FAILED, f"autopilot.firmware is {cfg.firmware!r} but "
+                         f"the heartbeat is {seen}")
         if hb.armed and hb.offboard:
             return enter(state, Phase.CONTROL_TAKEN,
-                         "vehicle already armed in OFFBOARD: another controller owns it")
+                         f"vehicle already armed in {hb.mode}: another controller owns it")
+        if cfg.firmware == "ardupilot":
+            return enter(state, Phase.CONFIGURE, f"autopilot {hb.sysid} found (ArduPilot)",
+                         _param_request(0))
         if hb.armed:
             return enter(state, Phase.PRESTREAM, "autopilot found, already armed")
         return enter(state, Phase.ARMING, f"autopilot {hb.sysid} found", arm_command(True))
+    if phase is Phase.SELECT_MODE and hb.offboard:
+        if hb.armed:
+            return enter(state, Phase.PRESTREAM, f"{hb.mode} selected, already armed")
+        return enter(state, Phase.ARMING, f"{hb.mode} selected", arm_command(True))
     if phase is Phase.ARMING and hb.armed:
         return enter(state, Phase.PRESTREAM, "armed")
     if phase in (Phase.PRESTREAM, Phase.REQUEST_OFFBOARD) and not hb.armed:
@@ -245,9 +307,26 @@ def _on_heartbeat(state: SupervisorState, hb: AutopilotHeartbeat, enter) -> Supe
         # Someone else (RC, GCS, an autopilot failsafe) took the vehicle: never grab it back.
         armed = "" if hb.armed else ", disarmed"
         return enter(state, Phase.CONTROL_TAKEN, f"mode changed to {hb.mode}{armed}")
-    if phase is Phase.LANDING and (not hb.armed or hb.mode == "AUTO.LAND"):
+    if phase is Phase.LANDING and (not hb.armed or hb.landing):
         return enter(state, Phase.DONE, f"autopilot in {hb.mode}")
     return state
+
+
+def _on_param(state: SupervisorState, pv: ParamValue, cfg: SupervisorConfig, enter
+              ) -> SupervisorState:
+    """CONFIGURE: the PARAM_VALUE echo of the required parameter being set, in order."""
+    request = state.pending.request if state.pending is not None else None
+    if not isinstance(request, ParamSetRequest) or pv.name != request.name:
+        return state
+    if pv.value != request.value:  # C-cast: the echo is the value itself
+        return enter(state, Phase.FAILED, f"{pv.name} is {pv.value:g} after setting "
+                     f"{request.value:g}")
+    names = [name for name, _, _ in REQUIRED_COPTER_PARAMS]
+    i = names.index(request.name) + 1
+    confirmed = f"{request.name}={request.value:g} confirmed"
+    if i < len(names):
+        return enter(state, Phase.CONFIGURE, confirmed, _param_request(i))
+    return enter(state, Phase.SELECT_MODE, confirmed, control_command(cfg))
 
 
 def _on_ack(state: SupervisorState, ack: CommandAck, cfg: SupervisorConfig, enter,
@@ -266,9 +345,11 @@ def _on_ack(state: SupervisorState, ack: CommandAck, cfg: SupervisorConfig, ente
     events.append(LinkEvent(ack.t, "autopilot.rejected", f"{label}: result {ack.result}"))
     if state.phase is Phase.ARMING:
         return enter(state, Phase.FAILED, f"arming refused (MAV_RESULT {ack.result})")
+    if state.phase is Phase.SELECT_MODE:
+        return enter(state, Phase.FAILED, f"{label} refused (MAV_RESULT {ack.result})")
     if state.phase is Phase.REQUEST_OFFBOARD:
         return enter(state, Phase.LANDING, f"OFFBOARD refused (MAV_RESULT {ack.result})",
-                     set_mode_command(PX4_MAIN_AUTO, PX4_SUB_LAND))
+                     land_command(cfg))
     if state.phase is Phase.LANDING:
         return enter(state, Phase.DONE, f"landing refused (MAV_RESULT {ack.result})")
     return replace(state, pending=None)

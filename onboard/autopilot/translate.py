@@ -1,6 +1,7 @@
-"""Pure MAVLink translation at the frame boundary between PX4 and this stack.
+"""Pure MAVLink translation at the frame boundary between the autopilot (PX4 or ArduCopter)
+and this stack.
 
-PX4 mode words, telemetry messages -> frozen ENU/FLU dataclasses, controller setpoints
+PX4 and ArduCopter mode words, telemetry messages -> frozen ENU/FLU dataclasses, controller setpoints
 (ENU/FLU) -> NED/FRD ``SET_ATTITUDE_TARGET`` fields, and the COMMAND_LONG builders the
 supervisor (:mod:`onboard.autopilot.supervisor`) issues.  No sockets, no clock: the link shell is
 :class:`onboard.autopilot.link.AutopilotLink`.
@@ -18,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from onboard.autopilot.ardupilot import COPTER_GUIDED_NOGPS, COPTER_MODES, decode_copter_mode
 from onboard.control import frames
 
 __all__ = [
@@ -37,16 +39,20 @@ __all__ = [
     "Attitude",
     "CommandAck",
     "StatusText",
+    "ParamValue",
     "Telemetry",
     "parse_message",
     "AttitudeTarget",
     "attitude_target",
     "CommandRequest",
+    "ParamSetRequest",
+    "param_set_message",
     "command_long_message",
     "attitude_target_message",
     "companion_heartbeat_message",
     "arm_command",
     "set_mode_command",
+    "copter_mode_command",
 ]
 
 COMPANION_COMPID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
@@ -99,14 +105,28 @@ class AutopilotHeartbeat:
     armed: bool
     custom_mode: int
     system_status: int
+    autopilot: int = mavlink.MAV_AUTOPILOT_PX4  # HEARTBEAT.autopilot: which mode encoding
+
+    @property
+    def ardupilot(self) -> bool:
+        return self.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
 
     @property
     def mode(self) -> str:
+        if self.ardupilot:
+            return decode_copter_mode(self.custom_mode)
         return decode_px4_mode(self.custom_mode)
 
     @property
     def offboard(self) -> bool:
+        """In the mode our attitude setpoints fly in: PX4 OFFBOARD, ArduCopter GUIDED_NOGPS."""
+        if self.ardupilot:
+            return self.custom_mode == COPTER_GUIDED_NOGPS
         return (self.custom_mode >> 16) & 0xFF == PX4_MAIN_OFFBOARD
+
+    @property
+    def landing(self) -> bool:
+        return self.mode == ("LAND" if self.ardupilot else "AUTO.LAND")
 
 
 @dataclass(frozen=True, slots=True)
@@ -160,7 +180,18 @@ class StatusText:
     text: str
 
 
-Telemetry = AutopilotHeartbeat | LocalPosition | Attitude | CommandAck | StatusText
+@dataclass(frozen=True, slots=True)
+class ParamValue:
+    """PARAM_VALUE: ``name``, the raw ``param_value`` float (C-cast on ArduPilot, bytewise
+    on PX4: the reader knows which) and its MAV_PARAM_TYPE."""
+
+    t: float
+    name: str
+    value: float
+    param_type: int
+
+
+Telemetry = AutopilotHeartbeat | LocalPosition | Attitude | CommandAck | StatusText | ParamValue
 
 
 def parse_message(msg: mavlink.MAVLink_message, t: float) -> Telemetry | None:
@@ -182,7 +213,8 @@ def parse_message(msg: mavlink.MAVLink_message, t: float) -> Telemetry | None:
         return AutopilotHeartbeat(
             t=t, sysid=msg.get_srcSystem(),
             armed=bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED),
-            custom_mode=int(msg.custom_mode), system_status=int(msg.system_status))
+            custom_mode=int(msg.custom_mode), system_status=int(msg.system_status),
+            autopilot=int(msg.autopilot))
     if kind == "LOCAL_POSITION_NED":
         p_ned = np.array([msg.x, msg.y, msg.z], dtype=float)
         v_ned = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
@@ -201,6 +233,11 @@ def parse_message(msg: mavlink.MAVLink_message, t: float) -> Telemetry | None:
                         rates_flu_radps=frames.frd_to_flu(rates_frd))
     if kind == "COMMAND_ACK":
         return CommandAck(t=t, command=int(msg.command), result=int(msg.result))
+    if kind == "PARAM_VALUE":
+        name = msg.param_id if isinstance(msg.param_id, str) else bytes(msg.param_id).decode(
+            "ascii", "replace")
+        return ParamValue(t=t, name=name.rstrip("\x00"), value=float(msg.param_value),
+                          param_type=int(msg.param_type))
     if kind == "STATUSTEXT":
         text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("utf-8", "replace")
         return StatusText(t=t, severity=int(msg.severity), text=text.rstrip("\x00"))
@@ -274,6 +311,24 @@ class CommandRequest:
     label: str
 
 
+@dataclass(frozen=True, slots=True)
+class ParamSetRequest:
+    """A PARAM_SET to send, C-cast (ArduPilot): the autopilot answers with PARAM_VALUE.
+    ``command`` -1 so that no COMMAND_ACK is ever taken for its answer."""
+
+    name: str
+    value: float
+    param_type: int
+    label: str
+    command: int = -1
+
+
+def param_set_message(sysid: int, request: ParamSetRequest) -> mavlink.MAVLink_message:
+    """PARAM_SET addressed to the autopilot of ``sysid``, the value cast to float."""
+    return mavlink.MAVLink_param_set_message(sysid, AUTOPILOT_COMPID, request.name.encode(),
+                                             float(request.value), request.param_type)
+
+
 def command_long_message(sysid: int, request: CommandRequest) -> mavlink.MAVLink_message:
     """COMMAND_LONG addressed to the autopilot (compid 1) of system ``sysid``."""
     return mavlink.MAVLink_command_long_message(sysid, AUTOPILOT_COMPID, request.command, 0,
@@ -302,6 +357,15 @@ def arm_command(arm: bool = True) -> CommandRequest:
     return CommandRequest(mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
                           (1.0 if arm else 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
                           "arm" if arm else "disarm")
+
+
+def copter_mode_command(number: int) -> CommandRequest:
+    """MAV_CMD_DO_SET_MODE (176) with an ArduCopter mode number in p2."""
+    if number not in COPTER_MODES:
+        raise ValueError(f"ArduCopter has no mode number {number}")
+    return CommandRequest(mavlink.MAV_CMD_DO_SET_MODE,
+                          (float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(number),
+                           0.0, 0.0, 0.0, 0.0, 0.0), f"set mode {COPTER_MODES[number]}")
 
 
 def set_mode_command(main: int, sub: int = 0) -> CommandRequest:

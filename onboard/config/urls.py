@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True, slots=True)
 class LinkUrl:
-    """A parsed autopilot URL: ``kind`` is ``udpin``, ``udpout`` or ``serial``."""
+    """A parsed autopilot URL: ``kind`` is ``udpin``, ``udpout``, ``tcp`` or ``serial``."""
 
     kind: str
     host: str = ""
@@ -27,7 +27,8 @@ def parse_link_url(url: str) -> LinkUrl:
     ``udp://[host]:port`` (also ``udpin://``) listens on the port and answers the address
     the autopilot's frames come from (PX4 SITL and the bench vehicles send first);
     ``udpout://host:port`` sends to a fixed
-    address; ``serial:///dev/ttyACM0:921600`` opens a serial device at that baud rate.
+    address; ``tcp://host:port`` connects to a TCP server (ArduPilot SITL listens on
+    tcp:5760, 5762, 5763); ``serial:///dev/ttyACM0:921600`` opens a serial device at that baud rate.
     """
     scheme, sep, rest = url.partition("://")
     if not sep:
@@ -39,13 +40,16 @@ def parse_link_url(url: str) -> LinkUrl:
         if not baud_text.isdigit() or int(baud_text) not in SERIAL_BAUDS:
             raise ValueError(f"autopilot url {url!r}: baud must be one of {sorted(SERIAL_BAUDS)}")
         return LinkUrl("serial", device=device, baud=int(baud_text))
-    if scheme not in ("udp", "udpin", "udpout"):
-        raise ValueError(f"autopilot url {url!r}: scheme must be udp, udpin, udpout or serial")
+    if scheme not in ("udp", "udpin", "udpout", "tcp"):
+        raise ValueError(f"autopilot url {url!r}: scheme must be udp, udpin, udpout, tcp or "
+                         f"serial")
     host, colon, port_text = rest.rpartition(":")
     if not colon or not port_text.isdigit() or not 1 <= int(port_text) <= 65535:
         raise ValueError(f"autopilot url {url!r}: port must be in 1..65535")
-    if scheme == "udpout" and not host:
-        raise ValueError(f"autopilot url {url!r}: udpout needs a host")
+    if scheme in ("udpout", "tcp") and not host:
+        raise ValueError(f"autopilot url {url!r}: {scheme} needs a host")
+    if scheme == "tcp":
+        return LinkUrl("tcp", host=host, port=int(port_text))
     kind = "udpout" if scheme == "udpout" else "udpin"
     return LinkUrl(kind, host=host or ("0.0.0.0" if kind == "udpin" else ""), port=int(port_text))
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from onboard.autopilot.supervisor import Phase, SupervisorConfig
-from onboard.autopilot.translate import attitude_target_message, command_long_message, parse_message
+from onboard.autopilot.translate import attitude_target_message, parse_message, request_message
 from onboard.config import agent as cfgmod
 from onboard.runtime.guidance import GuidanceStep, LocalState, SoloGuidance, ThreadedGuidance
 from onboard.runtime.loop import (
@@ -159,7 +159,7 @@ class WireHarness:
             telemetry = [x for x in (parse_message(m, t) for m in replies) if x is not None]
             out = self.core.step(t, telemetry, [], stop_at is not None and t >= stop_at)
             self.outputs.append((t, out))
-            wire = [command_long_message(1, c) for c in out.commands]
+            wire = [request_message(1, c) for c in out.commands]
             if out.setpoint is not None:
                 wire.append(attitude_target_message(int(t * 1e3), 1, out.setpoint))
             for msg in wire:
@@ -172,12 +172,12 @@ class WireHarness:
         return out
 
 
-def _solo_core(t_start, duration_s, hover_m=(0.0, 0.0, 2.0)):
+def _solo_core(t_start, duration_s, hover_m=(0.0, 0.0, 2.0), firmware="px4"):
     from onboard.config.vehicles import load_vehicle
 
     vehicle = load_vehicle("crazyflie")
     traj = Trajectory.hover(np.array(hover_m), 0.0, duration_s)
-    params = CoreParams(supervisor=SupervisorConfig(), origin_enu_m=np.zeros(3),
+    params = CoreParams(supervisor=SupervisorConfig(firmware=firmware), origin_enu_m=np.zeros(3),
                                 duration_s=duration_s)
     tracker = FlightTracker(vehicle, 0.01)
     return OnboardCore(params, SoloGuidance(traj), tracker, t_start), vehicle

@@ -273,3 +273,89 @@ def test_a_frame_split_across_tcp_reads_is_joined():
     assert (frames, skipped, tail) == ([], 1, 1)
     frames, skipped, tail = split_stream(frame + frame[:3])
     assert len(frames) == 1 and tail == len(frame) and skipped == 0
+
+
+# --- the onboard stack flying the ArduCopter personality -------------------------------------
+def test_onboard_core_flies_arducopter_in_guided_nogps_from_ground_to_hover():
+    """The companion's own supervisor, controller and wire codec against CopterVehicle on a
+    simulated clock: GUID_OPTIONS = 8 set and confirmed, GUIDED_NOGPS, arm, attitude
+    setpoints up to a 2 m hover, LAND on stop and ArduCopter's auto-disarm."""
+    import numpy as np
+    from test_runtime import HOVER_TOL_M, WireHarness, _solo_core
+
+    from onboard.autopilot.supervisor import Phase
+
+    core, params = _solo_core(t_start=-12.0, duration_s=8.0, firmware="ardupilot")
+    vehicle = CopterVehicle(1, params)
+    harness = WireHarness(core, vehicle)
+    errors = []
+
+    def check(t, out):
+        if t > 4.0 and out.phase is Phase.OFFBOARD:
+            errors.append(np.linalg.norm(np.array(vehicle.local_p_m()) - [0, 0, 2.0]))
+
+    out = harness.run(22.0, on_step=check)
+    phases = [o.phase for _, o in harness.outputs]
+    order = [Phase.CONFIGURE, Phase.SELECT_MODE, Phase.ARMING, Phase.OFFBOARD, Phase.LANDING]
+    assert all(p in phases for p in order), set(phases)
+    assert [phases.index(p) for p in order] == sorted(phases.index(p) for p in order)
+    assert vehicle.store["GUID_OPTIONS"] == 8 and vehicle.thrust_is_thrust
+    assert errors and max(errors) < HOVER_TOL_M
+    assert out.phase is Phase.DONE
+    vehicle.advance(vehicle.t_s + 8.0)  # LAND at 0.5 m/s from 2 m, disarm 1 s after touchdown
+    assert vehicle.commander.mode is am.CopterMode.LAND and not vehicle.commander.armed
+
+
+def test_onboard_refuses_an_autopilot_of_the_other_firmware():
+    from test_runtime import WireHarness, _solo_core
+
+    from onboard.autopilot.supervisor import Phase
+
+    core, params = _solo_core(t_start=-12.0, duration_s=8.0, firmware="px4")
+    harness = WireHarness(core, CopterVehicle(1, params))
+    out = harness.run(3.0)
+    assert out.phase is Phase.FAILED and "ArduPilot" in core.sup.reason
+
+
+@pytest.mark.bench
+def test_onboard_process_flies_the_sim_bridge_arducopter_over_tcp(tmp_path):
+    """``giveway onboard`` (firmware = "ardupilot", tcp:// URL) against ``giveway sim-bridge
+    --personality ardupilot``: hovers at 2 m in GUIDED_NOGPS and lands on SIGTERM."""
+    import os
+    import signal
+    import tomllib
+
+    import numpy as np
+    from test_runtime import HOVER_TOL_M, PREFLIGHT_S, REPO, Procs, _cli
+
+    from onboard.config import agent as cfgmod
+    from onboard.logs.flightlog import read_agent_log
+
+    port = free_tcp_port()
+    data = tomllib.loads((REPO / "configs" / "solo_sitl.toml").read_text())
+    data["autopilot"].update(url=f"tcp://127.0.0.1:{port}", firmware="ardupilot")
+    data.update(log_dir=str(tmp_path / "logs"), duration_s=60.0)
+    cfg = tmp_path / "solo.toml"
+    cfg.write_text(cfgmod.dump_agent_config(data))
+    procs = Procs()
+    try:
+        procs.start(_cli("sim-bridge", "--sysid", "1", "--personality", "ardupilot",
+                         "--mavlink", f"tcpin:127.0.0.1:{port}"), tmp_path / "vehicle.log")
+        time.sleep(3.0)  # the onboard connects once: the vehicle must be listening
+        epoch = time.time() + PREFLIGHT_S
+        onboard = procs.start(_cli("onboard", "--config", str(cfg), "--epoch", repr(epoch),
+                                   "--run-dir", str(tmp_path / "run")), tmp_path / "onboard.log")
+        time.sleep(max(epoch + 3.0 - time.time(), 0.0))
+        assert onboard.poll() is None, (tmp_path / "onboard.log").read_text()
+        os.killpg(onboard.pid, signal.SIGTERM)
+        assert onboard.wait(timeout=15) == 0, (tmp_path / "onboard.log").read_text()
+    finally:
+        procs.stop()
+    log = read_agent_log(tmp_path / "run" / "solo.mcap")
+    events = [r["type"] for r in log.topics["/events"]]
+    assert events[0] == "preflight" and "autopilot.landing" in events
+    milestones = log.topics["/events"][0]["details"]  # pre-flight phases, at t < 0
+    assert {"autopilot.configure", "autopilot.select_mode",
+            "autopilot.offboard"} <= set(milestones), milestones
+    p = np.array([r["p"] for r in log.topics["/state"] if r["t"] >= 1.0])
+    assert len(p) and np.all(np.linalg.norm(p - [0.0, 0.0, 2.0], axis=1) < HOVER_TOL_M)

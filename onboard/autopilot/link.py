@@ -45,10 +45,9 @@ from onboard.autopilot.translate import (
     ParamSetRequest,
     Telemetry,
     attitude_target_message,
-    command_long_message,
     companion_heartbeat_message,
-    param_set_message,
     parse_message,
+    request_message,
 )
 from onboard.config.urls import LinkUrl, parse_link_url
 
@@ -402,10 +401,7 @@ class AutopilotLink:
         self._send(attitude_target_message(time_boot_ms, self.sysid, target))
 
     def send_command(self, request: CommandRequest | ParamSetRequest) -> None:
-        if isinstance(request, ParamSetRequest):
-            self._send(param_set_message(self.sysid, request))
-        else:
-            self._send(command_long_message(self.sysid, request))
+        self._send(request_message(self.sysid, request))
 
     def close(self) -> None:
         if self._transport is not None:

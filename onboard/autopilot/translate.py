@@ -47,6 +47,7 @@ __all__ = [
     "CommandRequest",
     "ParamSetRequest",
     "param_set_message",
+    "request_message",
     "command_long_message",
     "attitude_target_message",
     "companion_heartbeat_message",
@@ -327,6 +328,14 @@ def param_set_message(sysid: int, request: ParamSetRequest) -> mavlink.MAVLink_m
     """PARAM_SET addressed to the autopilot of ``sysid``, the value cast to float."""
     return mavlink.MAVLink_param_set_message(sysid, AUTOPILOT_COMPID, request.name.encode(),
                                              float(request.value), request.param_type)
+
+
+def request_message(sysid: int, request: CommandRequest | ParamSetRequest
+                    ) -> mavlink.MAVLink_message:
+    """The message a supervisor request goes out as: PARAM_SET or COMMAND_LONG."""
+    if isinstance(request, ParamSetRequest):
+        return param_set_message(sysid, request)
+    return command_long_message(sysid, request)
 
 
 def command_long_message(sysid: int, request: CommandRequest) -> mavlink.MAVLink_message:

@@ -14,7 +14,9 @@ flight uses the same format, so what was benched is what flies.  Example
     run_epoch_unix_s = 0.0       # common time base t = 0 (UNIX s); 0: when the process starts
 
     [autopilot]
-    url = "udp://:14541"         # udp://[host]:port | udpout://host:port | serial:///dev/X:BAUD
+    firmware = "px4"             # px4 | ardupilot (ArduCopter: GUIDED_NOGPS, GUID_OPTIONS = 8)
+    url = "udp://:14541"         # udp://[host]:port | udpout://host:port | tcp://host:port |
+                                 # serial:///dev/X:BAUD
     origin_enu_m = [0, 0, 0]     # the autopilot's local origin in the scenario frame [m, ENU]
     signing_key_file = ""        # 32-byte MAVLink 2 signing key (giveway keygen), mode 0600;
                                  # required on udp links unless insecure = true
@@ -50,7 +52,8 @@ LOOP_RATE_RANGE_HZ = (20.0, 250.0)  # PX4 needs >= 2 Hz; >= 20 Hz is the design 
 _KNOWN_TOP = {"role", "sysid", "agent", "scenario", "vehicle", "loop_rate_hz", "log_dir",
               "run_name", "run_epoch_unix_s", "autopilot", "radio", "duration_s"}
 _KNOWN_AUTOPILOT = {"url", "origin_enu_m", "signing_key_file", "heartbeat_timeout_s",
-                    "insecure"}
+                    "insecure", "firmware"}
+FIRMWARES = ("px4", "ardupilot")
 _KNOWN_RADIO = {"local", "peer", "peer_sysid", "key_file", "mission_id", "max_clock_offset_s"}
 
 
@@ -72,6 +75,7 @@ class AutopilotSection:
     signing_key_file: Path | None
     heartbeat_timeout_s: float
     insecure: bool = False
+    firmware: str = "px4"
 
 
 @dataclass(frozen=True, slots=True)
@@ -210,6 +214,10 @@ def parse_agent_config(data: dict, path: Path) -> AgentConfig:
         raise ConfigError(f"autopilot.heartbeat_timeout_s must be in [0.5, 30] s, "
                           f"got {hb_timeout}")
     insecure = _take(ap_table, "insecure", bool, "autopilot.insecure", False)
+    firmware = _take(ap_table, "firmware", str, "autopilot.firmware", "px4")
+    if firmware not in FIRMWARES:
+        raise ConfigError(f"autopilot.firmware must be one of {', '.join(FIRMWARES)}, "
+                          f"got {firmware!r}")
     if parse_link_url(url).kind != "serial" and not key_text and not insecure:
         # A network link reaches whoever can send to the port: unsigned, any host could
         # command the vehicle or fake its telemetry (a serial line has one peer: the wire).
@@ -219,7 +227,7 @@ def parse_agent_config(data: dict, path: Path) -> AgentConfig:
     autopilot = AutopilotSection(
         url=url, origin_enu_m=np.array(origin, dtype=float),
         signing_key_file=_path(base, key_text) if key_text else None,
-        heartbeat_timeout_s=hb_timeout, insecure=insecure)
+        heartbeat_timeout_s=hb_timeout, insecure=insecure, firmware=firmware)
     autopilot.origin_enu_m.setflags(write=False)
 
     radio = None

@@ -589,7 +589,8 @@ def build_core(cfg: AgentConfig, parts: Parts, t_start: float,
         guidance = unit_guidance(cfg, parts)
     if threaded and cfg.role != "solo":
         guidance = ThreadedGuidance(guidance, budget_s=0.5 * cfg.period_s)
-    sup = SupervisorConfig(heartbeat_timeout_s=cfg.autopilot.heartbeat_timeout_s)
+    sup = SupervisorConfig(heartbeat_timeout_s=cfg.autopilot.heartbeat_timeout_s,
+                           firmware=cfg.autopilot.firmware)
     if connect_timeout_s is not None:
         sup = replace(sup, connect_timeout_s=float(connect_timeout_s))
     params = CoreParams(supervisor=sup, origin_enu_m=cfg.autopilot.origin_enu_m,

@@ -275,3 +275,37 @@ def test_systemd_unit_is_well_formed_and_runs_the_documented_command():
             assert "Unknown" not in res.stderr and "Invalid" not in res.stderr, res.stderr
         finally:
             path.unlink()
+
+
+# ArduCopter parameters section 9 sets that the bench vehicle does not model (serial ports
+# and the RC failsafe belong to the hardware); all others must exist on it.
+ARDUPILOT_HARDWARE_PARAMS = {"SERIAL2_PROTOCOL", "SERIAL2_BAUD", "FS_THR_ENABLE"}
+
+
+def test_ardupilot_parameters_take_effect_on_the_sim_arducopter_c_cast():
+    """Section 9's ``param set`` lines, sent as PARAM_SET with the value cast to float (as
+    ArduPilot wants), are echoed with the value by sim_bridge's ArduCopter; GUID_OPTIONS 8
+    makes its attitude thrust a thrust."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from onboard.config.vehicles import load_vehicle
+    from sim_bridge.ardupilot.vehicle import CopterVehicle
+
+    vehicle = CopterVehicle(1, load_vehicle("crazyflie"))
+    gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    lines = [line.split() for body in blocks("ardupilot") for line in body.splitlines()
+             if line.strip()]
+    assert lines
+    checked = 0
+    for words in lines:
+        assert words[:2] == ["param", "set"] and len(words) == 4, words
+        name, value = words[2], float(words[3])
+        if name in ARDUPILOT_HARDWARE_PARAMS:
+            continue
+        ptype = vehicle.store.defs[vehicle.store.index(name)].param_type
+        msg = mavlink.MAVLink_param_set_message(1, 1, name.encode(), value, ptype)
+        parsed = mavlink.MAVLink(None).parse_buffer(msg.pack(gcs))[0]
+        echo = [r for r in vehicle.receive(parsed, 1.0) if r.get_type() == "PARAM_VALUE"]
+        assert echo and echo[0].param_value == pytest.approx(value, rel=1e-6), name
+        checked += 1
+    assert checked >= 6 and vehicle.thrust_is_thrust

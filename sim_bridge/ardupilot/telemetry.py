@@ -14,7 +14,12 @@ import math
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sim_bridge.ardupilot.modes import CopterMode
-from sim_bridge.px4.telemetry import BUILDERS, Snapshot, TelemetryContext
+from sim_bridge.px4.telemetry import (
+    BUILDERS,
+    Snapshot,
+    TelemetryContext,
+    landed_state_message,
+)
 
 __all__ = ["ARDUCOPTER_SW_VERSION", "COPTER_CAPABILITIES", "COPTER_BUILDERS",
            "copter_autopilot_version"]
@@ -51,15 +56,9 @@ def _heartbeat(s: Snapshot, ctx: TelemetryContext) -> mavlink2.MAVLink_heartbeat
 
 def _extended_sys_state(s: Snapshot, ctx: TelemetryContext) -> mavlink2.MAVLink_message:
     c = s.commander
-    if c.landed or not c.armed:
-        state = _M.MAV_LANDED_STATE_ON_GROUND
-    elif math.isfinite(c.takeoff_alt_m):
-        state = _M.MAV_LANDED_STATE_TAKEOFF
-    elif c.mode is CopterMode.LAND or (c.mode is CopterMode.RTL and c.rtl_descending):
-        state = _M.MAV_LANDED_STATE_LANDING
-    else:
-        state = _M.MAV_LANDED_STATE_IN_AIR
-    return _M.MAVLink_extended_sys_state_message(_M.MAV_VTOL_STATE_UNDEFINED, state)
+    return landed_state_message(
+        c.landed or not c.armed, math.isfinite(c.takeoff_alt_m),
+        c.mode is CopterMode.LAND or (c.mode is CopterMode.RTL and c.rtl_descending))
 
 
 COPTER_BUILDERS = {**BUILDERS, "HEARTBEAT": _heartbeat, "EXTENDED_SYS_STATE": _extended_sys_state}

@@ -603,7 +603,7 @@ def transition(
     if isinstance(event, TakeoffCommand):
         if not (math.isfinite(event.alt_m) and event.alt_m > 0):
             return Transition(
-                state, MavResult.DENIED, (_crit(f"Takeoff denied: altitude {event.alt_m} m"),)
+                state, MavResult.DENIED, (_crit(f"Takeoff denied: altitude {event.alt_m:.3g} m"),)
             )
         if state.mode is FlightMode.TAKEOFF and state.takeoff_alt_m == event.alt_m:
             return Transition(state, MavResult.ACCEPTED)

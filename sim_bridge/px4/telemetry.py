@@ -30,6 +30,7 @@ __all__ = [
     "AttitudeTarget",
     "Snapshot",
     "heartbeat",
+    "landed_state_message",
     "BUILDERS",
     "autopilot_version",
     "statustext",
@@ -213,17 +214,26 @@ def _sys_status(s: Snapshot, ctx: TelemetryContext) -> mavlink2.MAVLink_message:
     )
 
 
-def _extended_sys_state(s: Snapshot, ctx: TelemetryContext) -> mavlink2.MAVLink_message:
-    c = s.commander
-    if c.landed or not c.armed:
+def landed_state_message(on_ground: bool, taking_off: bool, landing: bool
+                         ) -> mavlink2.MAVLink_extended_sys_state_message:
+    """EXTENDED_SYS_STATE of a multicopter: on the ground (or disarmed), taking off, landing
+    or in the air, in that order of precedence."""
+    if on_ground:
         state = _M.MAV_LANDED_STATE_ON_GROUND
-    elif c.mode is FlightMode.TAKEOFF:
+    elif taking_off:
         state = _M.MAV_LANDED_STATE_TAKEOFF
-    elif c.mode is FlightMode.LAND or (c.mode is FlightMode.RTL and c.rtl_descending):
+    elif landing:
         state = _M.MAV_LANDED_STATE_LANDING
     else:
         state = _M.MAV_LANDED_STATE_IN_AIR
     return _M.MAVLink_extended_sys_state_message(_M.MAV_VTOL_STATE_UNDEFINED, state)
+
+
+def _extended_sys_state(s: Snapshot, ctx: TelemetryContext) -> mavlink2.MAVLink_message:
+    c = s.commander
+    return landed_state_message(
+        c.landed or not c.armed, c.mode is FlightMode.TAKEOFF,
+        c.mode is FlightMode.LAND or (c.mode is FlightMode.RTL and c.rtl_descending))
 
 
 def _origin_int(ctx: TelemetryContext) -> tuple[int, int, int]:

@@ -1,9 +1,9 @@
 """Pure MAVLink translation at the frame boundary between the autopilot (PX4 or ArduCopter)
 and this stack.
 
-PX4 and ArduCopter mode words, telemetry messages -> frozen ENU/FLU dataclasses, controller setpoints
-(ENU/FLU) -> NED/FRD ``SET_ATTITUDE_TARGET`` fields, and the COMMAND_LONG builders the
-supervisor (:mod:`onboard.autopilot.supervisor`) issues.  No sockets, no clock: the link shell is
+PX4 and ArduCopter mode words, telemetry messages -> frozen ENU/FLU dataclasses,
+controller setpoints (ENU/FLU) -> NED/FRD ``SET_ATTITUDE_TARGET`` fields, and the
+COMMAND_LONG / PARAM_SET builders the supervisor (:mod:`onboard.autopilot.supervisor`) issues.  No sockets, no clock: the link shell is
 :class:`onboard.autopilot.link.AutopilotLink`.
 
 PX4 facts used here are collected in ``design/mavlink-vehicle.md``: custom_mode is

@@ -128,9 +128,11 @@ class CopterConfig:
 
     def __post_init__(self) -> None:
         if not 0 <= self.gcs_failsafe <= 7:
-            raise ValueError(f"gcs_failsafe (FS_GCS_ENABLE) must be in 0..7, got {self.gcs_failsafe}")
+            raise ValueError(f"gcs_failsafe (FS_GCS_ENABLE) must be in 0..7, "
+                             f"got {self.gcs_failsafe}")
         if not (math.isfinite(self.gcs_timeout_s) and self.gcs_timeout_s > 0):
-            raise ValueError(f"gcs_timeout_s (FS_GCS_TIMEOUT) must be > 0, got {self.gcs_timeout_s}")
+            raise ValueError(f"gcs_timeout_s (FS_GCS_TIMEOUT) must be > 0, "
+                             f"got {self.gcs_timeout_s}")
 
 
 @dataclass(frozen=True, slots=True)

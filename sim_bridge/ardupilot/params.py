@@ -61,7 +61,8 @@ COPTER_PARAM_DEFS: tuple[ParamDef, ...] = (
        "thrust is thrust, not a climb rate"),
     _p("GUID_TIMEOUT", _F, 3.0, 0.1, 5.0, "GUIDED attitude/velocity setpoint timeout (s): then "
        "level and hold altitude"),
-    _p("DISARM_DELAY", _I8, 10, 0, 127, "auto-disarm after this long landed while armed (s, 0 off)"),
+    _p("DISARM_DELAY", _I8, 10, 0, 127, "auto-disarm after this long landed while armed "
+       "(s, 0 off)"),
     _p("LAND_SPEED", _I16, 50, 30, 200, "LAND descent rate (cm/s)"),
     _p("RTL_ALT", _I32, 1500, 200, 300000, "RTL return altitude above home (cm)"),
     _p("WPNAV_SPEED", _F, 1000.0, 20.0, 2000.0, "horizontal speed limit in GUIDED/RTL (cm/s)"),

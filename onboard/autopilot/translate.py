@@ -3,8 +3,8 @@ and this stack.
 
 PX4 and ArduCopter mode words, telemetry messages -> frozen ENU/FLU dataclasses,
 controller setpoints (ENU/FLU) -> NED/FRD ``SET_ATTITUDE_TARGET`` fields, and the
-COMMAND_LONG / PARAM_SET builders the supervisor (:mod:`onboard.autopilot.supervisor`) issues.  No sockets, no clock: the link shell is
-:class:`onboard.autopilot.link.AutopilotLink`.
+COMMAND_LONG / PARAM_SET builders the supervisor (:mod:`onboard.autopilot.supervisor`)
+issues.  No sockets, no clock: the link shell is :class:`onboard.autopilot.link.AutopilotLink`.
 
 PX4 facts used here are collected in ``design/mavlink-vehicle.md``: custom_mode is
 ``(main << 16) | (sub << 24)``; DO_SET_MODE takes the main/sub modes as small floats in

@@ -141,6 +141,8 @@ async def _arm_unsigned(port: int) -> tuple[bool, str]:
         return True, ""
 
 
+# PX4 only: the shell checks signatures with PX4's list of messages accepted unsigned for
+# both personalities; ArduPilot's own rules are not modelled, so this stays a PX4 test.
 def test_mavsdk_commands_go_unanswered_when_signing_is_required(tmp_path):
     key_path = tmp_path / "mavlink.key"
     write_psk(key_path, bytes(range(32)))

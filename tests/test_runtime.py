@@ -32,11 +32,13 @@ REPO = Path(__file__).resolve().parent.parent
 
 # ------------------------------------------------------------------------ agent config
 
-@pytest.mark.parametrize("name", ["give_way.toml", "stand_on.toml", "solo_sitl.toml"])
+@pytest.mark.parametrize("name", ["give_way.toml", "stand_on.toml", "solo_sitl.toml",
+                                  "solo_ardupilot_sitl.toml"])
 def test_example_configs_load(name):
     cfg = cfgmod.load_agent_config(REPO / "configs" / name)
     assert cfg.role in cfgmod.ROLES and 1 <= cfg.sysid <= 254
     assert (cfg.radio is None) == (cfg.role == "solo")
+    assert cfg.autopilot.firmware == ("ardupilot" if "ardupilot" in name else "px4")
 
 
 BASE = {"role": "give_way", "sysid": 2, "scenario": "relay",

@@ -319,7 +319,7 @@ def test_onboard_refuses_an_autopilot_of_the_other_firmware():
 
 @pytest.mark.bench
 def test_onboard_process_flies_the_sim_bridge_arducopter_over_tcp(tmp_path):
-    """``giveway onboard`` (firmware = "ardupilot", tcp:// URL) against ``giveway sim-bridge
+    """``giveway onboard`` (configs/solo_ardupilot_sitl.toml) against ``giveway sim-bridge
     --personality ardupilot``: hovers at 2 m in GUIDED_NOGPS and lands on SIGTERM."""
     import os
     import signal
@@ -332,8 +332,9 @@ def test_onboard_process_flies_the_sim_bridge_arducopter_over_tcp(tmp_path):
     from onboard.logs.flightlog import read_agent_log
 
     port = free_tcp_port()
-    data = tomllib.loads((REPO / "configs" / "solo_sitl.toml").read_text())
-    data["autopilot"].update(url=f"tcp://127.0.0.1:{port}", firmware="ardupilot")
+    # The shipped example, moved from SITL's 5762 to a free port.
+    data = tomllib.loads((REPO / "configs" / "solo_ardupilot_sitl.toml").read_text())
+    data["autopilot"]["url"] = f"tcp://127.0.0.1:{port}"
     data.update(log_dir=str(tmp_path / "logs"), duration_s=60.0)
     cfg = tmp_path / "solo.toml"
     cfg.write_text(cfgmod.dump_agent_config(data))

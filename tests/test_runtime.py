@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from onboard.autopilot.supervisor import Phase, SupervisorConfig
-from onboard.autopilot.translate import attitude_target_message, command_long_message, parse_message
+from onboard.autopilot.translate import attitude_target_message, parse_message, request_message
 from onboard.config import agent as cfgmod
 from onboard.runtime.guidance import GuidanceStep, LocalState, SoloGuidance, ThreadedGuidance
 from onboard.runtime.loop import (
@@ -32,11 +32,13 @@ REPO = Path(__file__).resolve().parent.parent
 
 # ------------------------------------------------------------------------ agent config
 
-@pytest.mark.parametrize("name", ["give_way.toml", "stand_on.toml", "solo_sitl.toml"])
+@pytest.mark.parametrize("name", ["give_way.toml", "stand_on.toml", "solo_sitl.toml",
+                                  "solo_ardupilot_sitl.toml"])
 def test_example_configs_load(name):
     cfg = cfgmod.load_agent_config(REPO / "configs" / name)
     assert cfg.role in cfgmod.ROLES and 1 <= cfg.sysid <= 254
     assert (cfg.radio is None) == (cfg.role == "solo")
+    assert cfg.autopilot.firmware == ("ardupilot" if "ardupilot" in name else "px4")
 
 
 BASE = {"role": "give_way", "sysid": 2, "scenario": "relay",
@@ -65,7 +67,8 @@ def _with(path, value):
     ("sysid", True, "sysid"),
     ("loop_rate_hz", 1000, "loop_rate_hz"),
     ("loop_rate_hz", 10, "loop_rate_hz"),
-    ("autopilot.url", "tcp://x:1", "autopilot.url"),
+    ("autopilot.url", "tcp://:5760", "autopilot.url"),
+    ("autopilot.firmware", "apm", "autopilot.firmware"),
     ("autopilot.origin_enu_m", [0, 0], "autopilot.origin_enu_m"),
     ("autopilot.heartbeat_timeout_s", 0.1, "autopilot.heartbeat_timeout_s"),
     ("radio.peer_sysid", 2, "radio.peer_sysid"),
@@ -159,7 +162,7 @@ class WireHarness:
             telemetry = [x for x in (parse_message(m, t) for m in replies) if x is not None]
             out = self.core.step(t, telemetry, [], stop_at is not None and t >= stop_at)
             self.outputs.append((t, out))
-            wire = [command_long_message(1, c) for c in out.commands]
+            wire = [request_message(1, c) for c in out.commands]
             if out.setpoint is not None:
                 wire.append(attitude_target_message(int(t * 1e3), 1, out.setpoint))
             for msg in wire:
@@ -172,12 +175,12 @@ class WireHarness:
         return out
 
 
-def _solo_core(t_start, duration_s, hover_m=(0.0, 0.0, 2.0)):
+def _solo_core(t_start, duration_s, hover_m=(0.0, 0.0, 2.0), firmware="px4"):
     from onboard.config.vehicles import load_vehicle
 
     vehicle = load_vehicle("crazyflie")
     traj = Trajectory.hover(np.array(hover_m), 0.0, duration_s)
-    params = CoreParams(supervisor=SupervisorConfig(), origin_enu_m=np.zeros(3),
+    params = CoreParams(supervisor=SupervisorConfig(firmware=firmware), origin_enu_m=np.zeros(3),
                                 duration_s=duration_s)
     tracker = FlightTracker(vehicle, 0.01)
     return OnboardCore(params, SoloGuidance(traj), tracker, t_start), vehicle

@@ -1,8 +1,11 @@
 """Every shipped scenario's ``summary.json`` (seed 1, both vehicle models) against a golden.
 
 The goldens pin behaviour across refactors (issue 10: a layout change must not change a
-single figure). Wall-clock fields are dropped; everything else must match exactly, floats
-included, because the lockstep shell is deterministic for a given seed.
+single figure). Wall-clock fields are dropped; counts, names and structure must match
+exactly, floats to ``FLOAT_REL_TOL``: the lockstep shell is deterministic for a given seed,
+but numpy's vectorised kernels differ in the last bit between builds and CPUs (three
+goldens differed by 1 ulp, e.g. max_separation_m 6.648671931769823 against ...824, between
+two venvs made a session apart on this machine).
 
 A deliberate behaviour change regenerates them, and the commit says why::
 
@@ -12,6 +15,7 @@ A deliberate behaviour change regenerates them, and the commit says why::
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 
@@ -25,6 +29,21 @@ SCENARIOS = sorted(p.stem for p in (ROOT / "scenarios").glob("*.toml"))
 MODELS = ("kinematic", "quadrotor")
 #: Fields that measure the machine, not the run.
 WALL_CLOCK_FIELDS = {"wall_s"}
+
+
+#: Relative tolerance on floats: a few ulp grown over a run's steps, far below any figure
+#: a behaviour change moves (the smallest seen: a count of one step, or 1e-3 m).
+FLOAT_REL_TOL = 1e-9
+
+
+def _same(got, want) -> bool:
+    if isinstance(want, float) and isinstance(got, float):
+        return math.isclose(got, want, rel_tol=FLOAT_REL_TOL, abs_tol=1e-12)
+    if isinstance(want, dict) and isinstance(got, dict):
+        return got.keys() == want.keys() and all(_same(got[k], want[k]) for k in want)
+    if isinstance(want, list) and isinstance(got, list):
+        return len(got) == len(want) and all(_same(g, w) for g, w in zip(got, want))
+    return type(got) is type(want) and got == want
 
 
 def _comparable(summary: dict) -> dict:
@@ -44,4 +63,14 @@ def test_summary_matches_golden(scenario, model, tmp_path, capsys):
         GOLDENS.mkdir(parents=True, exist_ok=True)
         golden.write_text(json.dumps(got, indent=1, sort_keys=True) + "\n")
     assert golden.exists(), f"no golden for {scenario}/{model}: regenerate (see module doc)"
-    assert got == json.loads(golden.read_text())
+    want = json.loads(golden.read_text())
+    assert _same(got, want), (got, want)
+
+
+def test_comparison_is_exact_but_for_float_rounding():
+    want = {"a": 1.0, "n": 3, "e": {"x": [1.5, 2]}, "s": "relay"}
+    assert _same({"a": 1.0 + 1e-15, "n": 3, "e": {"x": [1.5, 2]}, "s": "relay"}, want)
+    assert not _same({"a": 1.001, "n": 3, "e": {"x": [1.5, 2]}, "s": "relay"}, want)
+    assert not _same({"a": 1.0, "n": 4, "e": {"x": [1.5, 2]}, "s": "relay"}, want)
+    assert not _same({"a": 1.0, "n": 3, "e": {"x": [1.5]}, "s": "relay"}, want)
+    assert not _same({"a": 1.0, "n": 3.0, "e": {"x": [1.5, 2]}, "s": "relay"}, want)

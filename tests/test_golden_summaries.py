@@ -42,7 +42,7 @@ def _same(got, want) -> bool:
     if isinstance(want, dict) and isinstance(got, dict):
         return got.keys() == want.keys() and all(_same(got[k], want[k]) for k in want)
     if isinstance(want, list) and isinstance(got, list):
-        return len(got) == len(want) and all(_same(g, w) for g, w in zip(got, want))
+        return len(got) == len(want) and all(_same(g, w) for g, w in zip(got, want, strict=True))
     return type(got) is type(want) and got == want
 
 

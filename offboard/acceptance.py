@@ -20,8 +20,10 @@ The criterion (each item a :class:`Criterion` in the report):
    reactive): a run where nothing had to happen proves nothing;
 6. ``few_messages`` -- the give-way's requests are at most ``max_request_share`` of what a
    10 Hz periodic scheme would send over the mission (constraint (C2));
-7. ``tracking_within_bound`` -- the tracking error stays below the bound the prediction
-   unit's margin assumes (:data:`onboard.control.controller.TRACKING_ERROR_BOUND_M`).
+7. ``tracking_within_bound`` -- each agent's tracking error stays below the bound the
+   margins assumed for it: its vehicle's declared ``tracking_bound_m`` (docs/vehicle.md),
+   which the shell records in the agent log's format metadata; for a log without it, the
+   vehicles of ``scenario`` (or the scenario's ``tracking_error_m`` override).
 
 ``giveway accept RUN_DIR`` prints the table and exits 0 on a pass, 1 on a fail.
 """
@@ -34,8 +36,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
-from onboard.control.controller import TRACKING_ERROR_BOUND_M
 
 PERIODIC_RATE_HZ = 10.0
 """The periodic baseline of issue 5 (requests at 10 Hz)."""
@@ -79,7 +79,7 @@ class AcceptanceReport:
 
 
 def check_run(run_dir: str | Path, *, scenario: str | None = None,
-              tracking_bound_m: float = TRACKING_ERROR_BOUND_M,
+              tracking_bound_m: float | None = None,
               max_request_share: float = MAX_REQUEST_SHARE) -> AcceptanceReport:
     """Apply the acceptance criterion to a run folder.
 
@@ -92,8 +92,9 @@ def check_run(run_dir: str | Path, *, scenario: str | None = None,
     scenario : str, optional
         Scenario name or path whose ``[separation]`` band judges the logged separation;
         required when the folder has no ``summary.json``, and it must agree with one.
-    tracking_bound_m : float
-        Largest tracking error accepted [m].
+    tracking_bound_m : float, optional
+        Largest tracking error accepted for either agent [m]; default: each agent's declared
+        bound (log metadata, else ``scenario``'s vehicles).
     max_request_share : float
         Largest ratio of the give-way's requests to the periodic baseline's count.
 
@@ -160,12 +161,37 @@ def check_run(run_dir: str | Path, *, scenario: str | None = None,
     crit.append(Criterion("few_messages", requests <= allowed, requests, round(allowed, 1),
                           f"give-way requests vs {max_request_share:.0%} of "
                           f"{PERIODIC_RATE_HZ:g} Hz over {duration:.1f} s"))
-    tracking = (metrics.tracking or {}).get("max_tracking_error_m")
-    crit.append(Criterion("tracking_within_bound",
-                          tracking is not None and tracking <= tracking_bound_m,
-                          float(tracking) if tracking is not None else "missing",
-                          tracking_bound_m, "m, onboard.control.controller.TRACKING_ERROR_BOUND_M"))
+    crit.append(_tracking_criterion(metrics.tracking or {}, tracking_bound_m, scenario))
     return AcceptanceReport(str(run_dir), tuple(crit))
+
+
+def _tracking_criterion(tracking: dict, bound_m: float | None,
+                        scenario: str | None) -> Criterion:
+    """Each agent's largest error against its own declared bound; the worst ratio is shown."""
+    declared: dict[str, float] = {}
+    if scenario is not None:
+        from onboard.config.scenarios import load_scenario
+        from onboard.config.vehicles import declared_tracking_bounds_m
+
+        declared = dict(zip(("stand_on", "give_way"),
+                            declared_tracking_bounds_m(load_scenario(scenario)), strict=True))
+    rows, missing = [], []
+    for role in ("stand_on", "give_way"):
+        entry = tracking.get(role)
+        bound = bound_m if bound_m is not None else (
+            (entry or {}).get("bound_m") or declared.get(role))
+        if entry is None or bound is None:
+            missing.append(role if entry is None else f"{role} (no declared bound: "
+                           "pass --scenario)")
+            continue
+        rows.append((entry["max_m"] / bound, role, entry["max_m"], bound))
+    if missing or not rows:
+        return Criterion("tracking_within_bound", False, "missing", "-",
+                         "no tracking error for " + ", ".join(missing))
+    ratio, role, worst, bound = max(rows)
+    return Criterion("tracking_within_bound", ratio <= 1.0, float(worst), bound,
+                     f"m, {role}'s declared tracking_bound_m (worst of "
+                     + ", ".join(f"{r} {e:.3f}/{b:.3f}" for _, r, e, b in rows) + ")")
 
 
 def _band(sep: dict | None, scenario: str | None) -> tuple[float, float] | None:

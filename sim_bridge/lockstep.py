@@ -309,19 +309,19 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
     # the first five streams, hence every calm run, are those of before wind existed.
     wind_seed = int(children[5].generate_state(1)[0])
 
-    from onboard.control.controller import TRACKING_ERROR_BOUND_M
+    from onboard.config.vehicles import declared_tracking_bounds_m
 
-    track_m = scen.tracking_error_m if scen.tracking_error_m is not None \
-        else TRACKING_ERROR_BOUND_M
+    track = dict(zip(AGENTS, declared_tracking_bounds_m(scen), strict=True))
     chan = _Channel(scen, rng_chan)
-    units = build_units(scen, baseline, chan.params, track_m, emit_prediction=out_dir is not None)
+    units = build_units(scen, baseline, chan.params, (track["stand_on"], track["give_way"]),
+                        emit_prediction=out_dir is not None)
     trajs = {a: units[a].cfg.desired for a in AGENTS}
 
     vehicles: dict[str, Any] = {}
     for name, spec, rng in (("stand_on", scen.standon, rng_veh_s),
                             ("give_way", scen.giveway, rng_veh_g)):
         if vehicle_model == "kinematic":
-            vehicles[name] = KinematicVehicle(KINEMATIC_ERROR_SHARE * track_m,
+            vehicles[name] = KinematicVehicle(KINEMATIC_ERROR_SHARE * track[name],
                                               scen.sensors.position_std_m,
                                               scen.sensors.velocity_std_mps, rng,
                                               wind=_kinematic_wind(scen, spec.vehicle,
@@ -347,7 +347,9 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         latency = _answer_latency_s(units["give_way"].cfg)
         if latency is not None:
             meta["answer_latency_s"] = repr(latency)
-        loggers = {a: RunLogger(out_dir, a, metadata=meta) for a in AGENTS}
+        # Each log says which tracking bound its agent was declared to keep (accept reads it).
+        loggers = {a: RunLogger(out_dir, a, metadata=meta | {
+            "tracking_bound_m": repr(track[a])}) for a in AGENTS}
 
     def on_packet(agent: str):
         def cb(rec: dict) -> None:
@@ -483,8 +485,8 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
             center_m=[float(form.center_m[0]), float(form.center_m[1]), 0.0],
             min_phase_diff_deg=float(pd.min()), max_phase_diff_deg=float(pd.max()),
             violations_phase=int(np.sum(np.abs(pd - 180.0) > form.gamma_deg)),
-            # Height difference off z_h - z_l by more than both tracking bounds, while level.
-            violations_height=int(np.sum(lv & (np.abs(zd - z_bar) > 2.0 * track_m))),
+            # Height difference off z_h - z_l by more than the two tracking bounds, while level.
+            violations_height=int(np.sum(lv & (np.abs(zd - z_bar) > sum(track.values())))),
             level_steps=int(lv.sum()))
     summary["wall_s"] = time.perf_counter() - wall0
     if out_dir is not None:

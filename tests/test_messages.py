@@ -70,8 +70,12 @@ def degree9_segments(rng: np.random.Generator, n: int, t0: float = 100.0,
 
 
 def stand_on_data(rng: np.random.Generator, n_segments: int = 5) -> StandOnData:
-    return StandOnData(SO, 42, 99.25, rng.uniform(-300, 300, 3), rng.normal(size=3),
-                       rng.normal(size=3), degree9_segments(rng, n_segments), 7, True)
+    p = rng.uniform(-300, 300, 3)
+    # the measured state off the reference by a push of up to a metre, 8 ms older
+    return StandOnData(SO, 42, 99.25, p, rng.normal(size=3), rng.normal(size=3),
+                       degree9_segments(rng, n_segments), 7, True,
+                       p_meas_m=p + rng.uniform(-1.0, 1.0, 3), v_meas_mps=rng.normal(size=3),
+                       t_meas_s=99.242, tracking_bound_m=0.375)
 
 
 def all_messages(rng: np.random.Generator) -> list:
@@ -126,8 +130,33 @@ def test_position_state_is_float64_exact_and_joins_stay_equal():
 def test_stand_on_data_with_five_degree9_segments_fits_one_datagram():
     tx, _ = pair()
     data = tx.encode(stand_on_data(np.random.default_rng(3)))
-    # 35 header + 54 state + 5 * (17 + 120) segments + 16 tag
-    assert len(data) == HEADER_BYTES + 54 + 5 * 137 + 16 == 790
+    # 35 header + 54 state + 36 measured state + 5 * (17 + 120) segments + 16 tag
+    assert len(data) == HEADER_BYTES + 54 + 36 + 5 * 137 + 16 == 826
+
+
+def test_measured_state_and_tracking_bound_travel_and_default_to_the_reference():
+    rng = np.random.default_rng(4)
+    tx, rx = pair()
+    msg = stand_on_data(rng)
+    got = rx.decode(tx.encode(msg), 0.0).msg
+    # relative to p_m in float32: exact to |p_meas - p_m| * 2**-24 (under a micrometre here)
+    np.testing.assert_allclose(got.p_meas_m, msg.p_meas_m, rtol=0, atol=1e-6)
+    assert (got.t_meas_s, got.tracking_bound_m) == (99.242, 0.375)
+    bare = StandOnData(SO, 1, 5.0, [1, 2, 3], [0, 1, 0], [0, 0, 0])
+    back = rx.decode(tx.encode(bare), 0.0).msg
+    np.testing.assert_array_equal(back.p_meas_m, bare.p_m)
+    assert back.t_meas_s == 5.0 and back.tracking_bound_m == 0.0
+
+
+@pytest.mark.parametrize(("field", "value", "match"), [
+    ("t_meas_s", 5.5, "t_meas_s must not be after"),
+    ("tracking_bound_m", -0.1, "tracking_bound_m"),
+    ("tracking_bound_m", float("nan"), "tracking_bound_m"),
+    ("p_meas_m", [0.0, float("inf"), 0.0], "p_meas_m"),
+])
+def test_bad_measured_state_is_refused_naming_the_field(field, value, match):
+    with pytest.raises(ValueError, match=match):
+        StandOnData(SO, 1, 5.0, [1, 2, 3], [0, 1, 0], [0, 0, 0], **{field: value})
 
 
 def test_oversized_message_is_refused_at_encode():

@@ -43,7 +43,9 @@ def seeds(rng: np.random.Generator) -> list:
     segs = tuple(TrajectorySegment(float(i), i + 1.0, rng.normal(size=(10, 3)) * 50)
                  for i in range(5))
     return [
-        StandOnData(SO, 1, 3.0, [1, 2, 3], [0, 1, 0], [0, 0, 1], segs, 4, True),
+        StandOnData(SO, 1, 3.0, [1, 2, 3], [0, 1, 0], [0, 0, 1], segs, 4, True,
+                    p_meas_m=[1.5, 2, 3], v_meas_mps=[0, 1.2, 0], t_meas_s=2.99,
+                    tracking_bound_m=0.3),
         StandOnData(SO, 2, 3.0, [1, 2, 3], [0, 1, 0], [0, 0, 1]),
         Request(SO, 3, 3.0, (4.0, 5.0, 6.0)),
         Ack(SO, 4, 3.0, MessageKind.STAND_ON_DATA, 9, 12345),

@@ -62,6 +62,7 @@ k_m = 1e-7
 tau_m_s = 0.05
 rotor_min_radps = 0.0
 rotor_max_radps = 1000.0
+tracking_bound_m = 0.2
 """
 
 
@@ -76,6 +77,8 @@ rotor_max_radps = 1000.0
         (("rotor_max_radps = 1000.0", "rotor_max_radps = 500.0"), "rotor_max_radps"),
         (("arm_m = 0.2", "arm_m = 0.2\nspeed_mps = 3"), "speed_mps"),
         (("k_m = 1e-7\n", ""), "k_m"),
+        (("tracking_bound_m = 0.2\n", ""), "tracking_bound_m"),
+        (("tracking_bound_m = 0.2", "tracking_bound_m = 200.0"), "tracking_bound_m"),
     ],
 )
 def test_bad_vehicle_file_names_the_field(tmp_path, change, field):

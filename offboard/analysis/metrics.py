@@ -448,8 +448,11 @@ def _tracking(ctx: _Context) -> dict[str, Any] | None:
             continue
         err = np.linalg.norm(p - ref, axis=1)
         i = int(np.nanargmax(err))
+        # The vehicle's declared bound the shell flew with (absent in logs before issue 12).
+        bound = log.metadata.get(META_FORMAT, {}).get("tracking_bound_m")
         out[role] = {"reference": source, "max_m": float(err[i]), "t_max_s": float(t[i]),
                      "rms_m": float(np.sqrt(np.nanmean(err**2))),
+                     "bound_m": None if bound is None else float(bound),
                      "series": {"t_s": t, "error_m": err}}
     if not out:
         return None

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import tomllib
 from pathlib import Path
+from typing import Any
 
 from onboard.control.vehicle import (
     _RANGES,
@@ -14,11 +15,11 @@ from onboard.control.vehicle import (
     VehicleParamsError,
 )
 
-#: The vehicle a scenario, ``giveway sim-bridge`` and the launcher fly when none is named. Still
-#: the small ``crazyflie`` class: on the bench (attitude setpoints, wall clock, a loaded 2-core
-#: host) ``px4_sih_quad`` tracked the acceptance mission to 0.18-0.24 m, beyond the 0.2-m margin
-#: of the separation argument, and a per-vehicle declared bound (issue 12) is not there yet.
-DEFAULT_VEHICLE = "crazyflie"
+#: The vehicle a scenario, ``giveway sim-bridge`` and the launcher fly when none is named: the
+#: class this stack is deployed on, a 1-2 kg PX4 quadrotor with a companion computer (issue
+#: 11). Its declared tracking bound is fitted from its bench runs (docs/vehicle.md); the
+#: small ``crazyflie`` stays available by name.
+DEFAULT_VEHICLE = "px4_sih_quad"
 
 VEHICLE_DIR = Path(__file__).resolve().parents[1] / "data" / "vehicles"
 
@@ -70,3 +71,19 @@ def load_vehicle(name_or_path: str | Path) -> VehicleParams:
         raise VehicleParamsError(exc.field, str(exc).split(": ", 1)[1], str(p)) from exc
 
 
+
+
+def declared_tracking_bounds_m(scen: Any) -> tuple[float, float]:
+    """``(e_S, e_G)`` [m]: the declared tracking bounds of the stand-on's and the give-way's
+    vehicles, or the scenario's ``tracking_error_m`` for both when it sets one (an explicit
+    override: studies of the margin, tests).
+
+    Raises
+    ------
+    FileNotFoundError, VehicleParamsError
+        A vehicle of the scenario does not load (the message names the file and field).
+    """
+    if scen.tracking_error_m is not None:
+        return float(scen.tracking_error_m), float(scen.tracking_error_m)
+    return (load_vehicle(scen.standon.vehicle).tracking_bound_m,
+            load_vehicle(scen.giveway.vehicle).tracking_bound_m)

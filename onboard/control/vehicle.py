@@ -62,6 +62,8 @@ _RANGES: dict[str, tuple[float, float]] = {
     "tau_m_s": (1e-4, 1.0),
     "rotor_min_radps": (0.0, 1e5),
     "rotor_max_radps": (1.0, 1e5),
+    # A declared tracking bound of a millimetre or of ten metres is a unit slip, not a vehicle.
+    "tracking_bound_m": (1e-3, 10.0),
 }
 _VEC_RANGES: dict[str, tuple[float, float]] = {
     "inertia_kgm2": (1e-9, 100.0),
@@ -126,6 +128,10 @@ class VehicleParams:
         Rotor first-order time constant ``tau_m`` [s].
     rotor_min_radps, rotor_max_radps : float
         Rotor speed limits ``n_min``, ``n_max`` of thesis (1.9) [rad/s].
+    tracking_bound_m : float
+        Declared bound on this vehicle's position tracking error ``||p - p_ref||`` [m]: the
+        ``e_S`` / ``e_G`` of the separation margins when it flies that role (fitted by
+        ``giveway calibrate tracking``; docs/vehicle.md). Monitored in flight.
     drag_n_per_mps : ndarray, shape (3,)
         Linear rotor-drag coefficients along body x, y, z [N/(m/s)] (Faessler et al. 2018:
         ``F_drag = -R diag(drag) R^T v_air``); only used when the simulator enables drag.
@@ -142,6 +148,7 @@ class VehicleParams:
     tau_m_s: float
     rotor_min_radps: float
     rotor_max_radps: float
+    tracking_bound_m: float
     drag_n_per_mps: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
     description: str = ""
     source: str = ""

@@ -88,7 +88,7 @@ __all__ = [
 if TYPE_CHECKING:  # only for annotations; see StandOnData.trajectory for the runtime import
     from onboard.trajectories.trajectory import Trajectory
 
-WIRE_VERSION = 2
+WIRE_VERSION = 3
 """Wire format version; a receiver refuses any other (``bad_version``)."""
 
 TAG_BYTES = 16
@@ -112,6 +112,7 @@ _FLAG_ACK_REQUESTED = 0x01
 _ATTEMPT_SHIFT = 4
 
 _SSD_HEAD = struct.Struct("<IB3d3f3fB")  # reply_to, flags, p_m, v_mps, a_mps2, n_segments
+_SSD_MEAS = struct.Struct("<d3f3ff")  # t_meas_s, p_meas_m - p_m, v_meas_mps, tracking_bound_m
 _SEG_HEAD = struct.Struct("<ddB")  # t0_s, t1_s, degree
 _ACK = struct.Struct("<BIQ")  # acked kind, acked seq, acked counter
 _HEARTBEAT = struct.Struct("<H")  # status bits
@@ -244,13 +245,22 @@ class StandOnData:
     t_send_s : float
         Time the state refers to and the message was sent [s, sender clock].
     p_m, v_mps, a_mps2 : numpy.ndarray, shape (3,)
-        Position [m], velocity [m/s], acceleration [m/s^2], ENU world frame.
+        Reference position [m], velocity [m/s], acceleration [m/s^2] at ``t_send_s``
+        (``w_S(t_send_s)``), ENU world frame.
     segments : tuple of TrajectorySegment
         Remaining trajectory ``w_S`` (may be empty), in time order.
     reply_to : int
         Sequence number of the :class:`Request` this answers, 0 for a push.
     changed : bool
         True when the stand-on changed its trajectory since its last ``S_S``.
+    p_meas_m, v_meas_mps : numpy.ndarray, shape (3,), optional
+        The stand-on's measured (estimated) position [m] and velocity [m/s], ENU, at
+        ``t_meas_s``; default the reference ``p_m`` / ``v_mps`` (nothing measured).
+    t_meas_s : float, optional
+        Time of that estimate [s, sender clock], at most ``t_send_s``; default ``t_send_s``.
+    tracking_bound_m : float
+        The stand-on's current tracking bound [m]: its declared bound, or the largest error
+        it measured when that is larger (issue 12); 0 when the sender states none.
     """
 
     sender_id: int
@@ -262,6 +272,10 @@ class StandOnData:
     segments: tuple[TrajectorySegment, ...] = ()
     reply_to: int = 0
     changed: bool = False
+    p_meas_m: np.ndarray | None = None
+    v_meas_mps: np.ndarray | None = None
+    t_meas_s: float | None = None
+    tracking_bound_m: float = 0.0
 
     kind = MessageKind.STAND_ON_DATA
 
@@ -281,6 +295,19 @@ class StandOnData:
         if not isinstance(self.changed, bool | np.bool_):
             raise ValueError(f"changed must be a bool, got {self.changed!r}")
         _set(self, "changed", bool(self.changed))
+        for name, ref in (("p_meas_m", self.p_m), ("v_meas_mps", self.v_mps)):
+            value = getattr(self, name)
+            _set(self, name, ref if value is None else _frozen_array(name, value, (3,)))
+        t_meas = self.t_send_s if self.t_meas_s is None else _check_time("t_meas_s",
+                                                                          self.t_meas_s)
+        if t_meas > self.t_send_s:
+            raise ValueError(f"t_meas_s must not be after t_send_s={self.t_send_s!r}, "
+                             f"got {t_meas!r}")
+        _set(self, "t_meas_s", t_meas)
+        bound = float(self.tracking_bound_m)
+        if not 0.0 <= bound <= _F32_MAX:  # NaN fails too
+            raise ValueError(f"tracking_bound_m must be finite and >= 0 m, got {bound!r}")
+        _set(self, "tracking_bound_m", bound)
 
     @staticmethod
     def segments_from(trajectory: Any) -> tuple[TrajectorySegment, ...]:
@@ -443,7 +470,11 @@ def encode_payload(msg: Message) -> bytes:
             _SSD_HEAD.pack(
                 msg.reply_to, int(msg.changed), *p.tolist(),
                 *msg.v_mps.tolist(), *msg.a_mps2.tolist(), len(msg.segments),
-            )
+            ),
+            # The measured position relative to p_m, as the control points: it is within
+            # metres of the reference, so float32 keeps it to well below a millimetre.
+            _SSD_MEAS.pack(msg.t_meas_s, *(msg.p_meas_m - p).tolist(),
+                           *msg.v_meas_mps.tolist(), msg.tracking_bound_m),
         ]
         for s in msg.segments:
             parts.append(_SEG_HEAD.pack(s.t0_s, s.t1_s, s.degree))
@@ -477,6 +508,11 @@ def decode_payload(kind: MessageKind, sender_id: int, seq: int, t_send_s: float,
         if not np.all(np.isfinite(p)):
             raise ValueError("p_m not finite")
         off = _SSD_HEAD.size
+        meas = _SSD_MEAS.unpack_from(payload, off)
+        off += _SSD_MEAS.size
+        rel_meas = np.array(meas[1:4])
+        if not (np.all(np.isfinite(rel_meas)) and math.isfinite(meas[0])):
+            raise ValueError("measured state not finite")
         segs = []
         for _ in range(n_seg):
             t0, t1, degree = _SEG_HEAD.unpack_from(payload, off)
@@ -493,7 +529,8 @@ def decode_payload(kind: MessageKind, sender_id: int, seq: int, t_send_s: float,
         if off != len(payload):
             raise ValueError("trailing bytes after the last segment")
         return StandOnData(sender_id, seq, t_send_s, p, head[5:8], head[8:11],
-                           tuple(segs), reply_to, bool(flags & 1))
+                           tuple(segs), reply_to, bool(flags & 1), rel_meas + p, meas[4:7],
+                           meas[0], meas[7])
     if kind is MessageKind.REQUEST:
         n = payload[0]
         if len(payload) != 1 + 8 * n:

@@ -49,6 +49,7 @@ import numpy as np
 from onboard.autopilot.link import AutopilotLink
 from onboard.autopilot.supervisor import Phase, SupervisorConfig
 from onboard.config.agent import AgentConfig, ConfigError, load_agent_config
+from onboard.config.vehicles import declared_tracking_bounds_m
 from onboard.runtime.guidance import (
     Guidance,
     SoloGuidance,
@@ -497,7 +498,9 @@ def run(args: argparse.Namespace) -> int:
               f"--run-dir or pass --force to overwrite it", file=sys.stderr)
         return 2
     sc = parts.scenario
+    e_s, e_g = declared_tracking_bounds_m(sc)
     rt = Runtime(cfg, run_dir, metadata={
+        "tracking_bound_m": repr(e_s if cfg.role == "stand_on" else e_g),
         "s_min_m": repr(float(sc.separation.s_min_m)),
         "s_max_m": repr(float(sc.separation.s_max_m)),
         "seed": str(int(sc.seed)), "duration_s": repr(parts.duration_s),
@@ -625,10 +628,8 @@ def load_channel_params(scen: Any) -> Any:
 
 
 def _lockstep_units(parts: Parts) -> dict:
-    from onboard.control.controller import TRACKING_ERROR_BOUND_M
     from onboard.units.build import build_units
 
     scen = parts.scenario
-    track_m = (scen.tracking_error_m if scen.tracking_error_m is not None
-               else TRACKING_ERROR_BOUND_M)
-    return build_units(scen, "event", load_channel_params(scen), track_m)
+    return build_units(scen, "event", load_channel_params(scen),
+                       declared_tracking_bounds_m(scen))

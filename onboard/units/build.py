@@ -64,9 +64,9 @@ def motion_limits(lim: Any) -> Any:
                         lim.thrust_max_mps2 - GRAVITY_MPS2)
 
 
-def build_units(scen: Scenario, baseline: str, channel_params: Any, track_m: float,
-                emit_prediction: bool = True, *, standon_id: int = STANDON_ID,
-                giveway_id: int = GIVEWAY_ID) -> dict:
+def build_units(scen: Scenario, baseline: str, channel_params: Any,
+                track_m: float | tuple[float, float], emit_prediction: bool = True, *,
+                standon_id: int = STANDON_ID, giveway_id: int = GIVEWAY_ID) -> dict:
     """The two control units of a scenario: ``{"stand_on": ..., "give_way": ...}``.
 
     Parameters
@@ -77,8 +77,10 @@ def build_units(scen: Scenario, baseline: str, channel_params: Any, track_m: flo
         The give-way's communication policy (relay only; the formation is event-based).
     channel_params : onboard.units.channel_params.ChannelParams
         Channel model of the delay estimator D.
-    track_m : float
-        Tracking-error bound of both agents [m] (``e_S``, ``e_G``).
+    track_m : float or (float, float)
+        Declared tracking-error bounds ``(e_S, e_G)`` [m] of the stand-on's and the
+        give-way's vehicles (``onboard.config.vehicles.declared_tracking_bounds_m``); one
+        number for both.
     emit_prediction : bool
         Give-way emits ``P_S(t)`` every step (for ``/prediction``).
     standon_id, giveway_id : int
@@ -86,8 +88,9 @@ def build_units(scen: Scenario, baseline: str, channel_params: Any, track_m: flo
     """
     if baseline not in ("event", "periodic", "ideal"):
         raise ValueError(f"baseline must be 'event', 'periodic' or 'ideal', got {baseline!r}")
+    e_s, e_g = (track_m, track_m) if isinstance(track_m, int | float) else track_m
     if scen.kind == "formation":
-        return _formation_units(scen, track_m, standon_id, giveway_id)
+        return _formation_units(scen, e_s, standon_id, giveway_id)
     lim_s = planning_limits(scen.standon.limits)
     lim_g = planning_limits(scen.giveway.limits, REACTIVE_FACTOR)
     w_s = timed_trajectory(scen.standon.path.times_s, scen.standon.path.points_m, lim_s)
@@ -97,17 +100,17 @@ def build_units(scen: Scenario, baseline: str, channel_params: Any, track_m: flo
     # The stand-on answers at its next control step and we read the answer at ours.
     latency = 2.0 / scen.control_hz + 0.002
     ev = EventConfig(s_min_m=scen.separation.s_min_m, s_max_m=scen.separation.s_max_m,
-                     own_error_m=track_m, v_own_max_mps=lim_g.speed_cap_mps(True),
+                     own_error_m=e_g, v_own_max_mps=lim_g.speed_cap_mps(True),
                      latency_s=latency)
     # Pushes keep the give-way's T_min at the stand-on too (the give-way enforces it again).
     standon = StandOnUnit(StandOnConfig(standon_id, giveway_id, w_s, changes, PlanningT(lim_s),
                                         push_min_interval_s=ev.t_min_s,
-                                        tracking_bound_m=track_m))
+                                        tracking_bound_m=e_s))
     p0 = np.asarray(w_s.eval(w_s.t0), dtype=float)
     v0 = np.asarray(w_s.eval(w_s.t0, 1), dtype=float)
-    cfg = GiveWayConfig(giveway_id, standon_id, w_g, motion_limits(lim_s), track_m, ev,
+    cfg = GiveWayConfig(giveway_id, standon_id, w_g, motion_limits(lim_s), e_s, ev,
                         PlanningT(lim_g), ChannelDelay(channel_params),
-                        StandOnSample(p0, v0, w_s.t0, w_s.t0, track_m, 0.0),
+                        StandOnSample(p0, v0, w_s.t0, w_s.t0, e_s, 0.0),
                         emit_prediction=emit_prediction)
     gw_cls = {"event": GiveWayUnit, "periodic": PeriodicGiveWayUnit,
               "ideal": IdealGiveWayUnit}[baseline]

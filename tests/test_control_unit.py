@@ -433,7 +433,8 @@ def test_give_way_acts_on_at_most_one_push_per_t_min():
     used = []
     for k in range(30):  # a push every control step (a misbehaving stand-on)
         t = 4.0 + k * DT_S
-        push = _standon_data(so.cfg, so.cfg.desired, t, k + 1, 0, True)
+        push = _standon_data(so.cfg, so.cfg.desired, t, k + 1, 0, True,
+                             _local(so.cfg.desired, t), so.cfg.tracking_bound_m)
         st, out = giveway_step(gw.cfg, st, t, _local(gw.cfg.desired, t),
                                [SimpleNamespace(msg=push, t_rx_s=t)])
         used += [t for e in out.events if e.type == EventType.RECEPTION

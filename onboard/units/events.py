@@ -69,6 +69,9 @@ class EventType(enum.StrEnum):
     #: The agent's measured tracking error exceeds its declared bound (issue 12): the
     #: give-way's margins use the observed error from then on.
     TRACKING_BOUND_EXCEEDED = "tracking_bound_exceeded"
+    #: The give-way was told (``S_S``) of a stand-on tracking error above the declared
+    #: ``e_S``, or of a larger one than before: its margins use the larger from then on.
+    PEER_TRACKING_BOUND = "peer_tracking_bound"
 
 
 @dataclass(frozen=True, slots=True)

@@ -122,6 +122,9 @@ class GiveWayState:
         Time of the last push used [s] (pushes are rate-limited to ``T_min``).
     observed_error_m : float
         Largest tracking error measured so far, ``||p_est - w_G(t)||`` [m].
+    standon_observed_m : float
+        Largest tracking error of the stand-on it was told of [m]: the bound its ``S_S``
+        stated, or the distance of its measured position from its reference.
     t_step_s : float
         Time of the last step [s].
     """
@@ -142,6 +145,7 @@ class GiveWayState:
     verified_until_s: float = -math.inf
     push_t_s: float = -math.inf
     observed_error_m: float = 0.0
+    standon_observed_m: float = 0.0
     t_step_s: float = -math.inf
 
 
@@ -266,6 +270,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
     """One step of ``A_G``: receptions, delay update, proactive/return, reactive, requests."""
     events: list[Event] = []
     observed, cfg = _tracking_monitor(cfg, st, t, local, events)
+    standon_observed, cfg = _standon_bound(cfg, st, t, inbox, events)
     out: list = []
     traj0 = traj = st.trajectory
     mode, sample, w_s = st.mode, st.sample, st.standon_traj
@@ -308,6 +313,11 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
             "seq": msg.seq, "reply_to": msg.reply_to, "changed": msg.changed,
             "used_for_set": acc is not None,
             "t_data_lo_s": sample.t_lo_s, "t_data_hi_s": sample.t_hi_s}))
+    if sample.position_error_m < cfg.standon_error_m:
+        # Told of a larger stand-on error (a push, too): the set grows from the same data
+        # with the larger radius at once (a superset, so still sound), not at the next reply.
+        sample = dataclasses.replace(sample, position_error_m=cfg.standon_error_m)
+        new_data = True
     if cfg.ideal and local.peer_p_m is not None:
         # Continuous exact knowledge: fresh data whenever the event generator would ask.
         sample = StandOnSample(local.peer_p_m, local.peer_v_mps, t, t, 0.0, 0.0)
@@ -418,7 +428,8 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
                        schedule=sched, seq=seq, requests=requests, outstanding=outstanding,
                        delay=est, delay_state=dstate, rtts_s=rtts, reacted_t_s=reacted_t,
                        reacted_on_s=reacted_on, verified_until_s=verified_until,
-                       push_t_s=push_t, observed_error_m=observed, t_step_s=t)
+                       push_t_s=push_t, observed_error_m=observed,
+                       standon_observed_m=standon_observed, t_step_s=t)
     p_set = predict(sample, cfg.standon_limits, t) if cfg.emit_prediction else None
     return new, StepOutput(tuple(out), traj, traj is not traj0, tuple(events), p_set, est)
 
@@ -442,6 +453,36 @@ def _tracking_monitor(cfg: GiveWayConfig, st: GiveWayState, t: float, local: Loc
         return observed, cfg
     return observed, dataclasses.replace(
         cfg, events=dataclasses.replace(cfg.events, own_error_m=observed))
+
+
+def _standon_bound(cfg: GiveWayConfig, st: GiveWayState, t: float, inbox: Sequence[Any],
+                   events: list[Event]) -> tuple[float, GiveWayConfig]:
+    """The largest stand-on tracking error told so far, and the configuration this step
+    runs with: ``e_S`` is the larger of the declared and the observed (issue 12).
+
+    Every ``S_S`` (a rate-limited push as well: the bound is a fact, not an event) states
+    the stand-on's current bound and carries its measured state; the set ``P_S`` stays
+    centred on the reference (only the reference obeys the limits the set assumes) and its
+    radius grows to cover the measured deviation. The margins of every plan, schedule and
+    contingency from this step on use it, so the give-way re-plans with the larger margin.
+    """
+    told = st.standon_observed_m
+    for item in inbox:
+        msg = item.msg
+        if isinstance(msg, StandOnData):
+            deviation = (float(np.linalg.norm(msg.p_meas_m - msg.p_m))
+                         if msg.t_meas_s == msg.t_send_s else 0.0)
+            told = max(told, msg.tracking_bound_m, deviation)
+    declared = cfg.standon_error_m
+    # Once above the declared bound, and again for each growth by a fifth (not for every
+    # millimetre a disturbance adds).
+    if told > declared and (st.standon_observed_m <= declared
+                            or told > 1.2 * st.standon_observed_m):
+        events.append(Event(t, EventType.PEER_TRACKING_BOUND, {
+            "error_m": told, "bound_m": declared}))
+    if told <= declared:
+        return told, cfg
+    return told, dataclasses.replace(cfg, standon_error_m=told)
 
 
 def _react(cfg: GiveWayConfig, sample: StandOnSample, t: float, traj: Any, mode: str,

@@ -1,5 +1,6 @@
 """The stand-on control unit ``A_S`` (method.md section 3): follows ``w_S,d``, replans on
-its changes, pushes and answers ``S_S`` with its reference state and remaining ``w_S``.
+its changes, pushes and answers ``S_S`` with its reference state, its measured state, its
+current tracking bound and the remaining ``w_S``.
 
 Its interfaces are in :mod:`onboard.units.interfaces`; :mod:`onboard.units.build` builds it
 from a scenario.
@@ -41,7 +42,8 @@ class StandOnConfig:
         Segments of ``w_S`` starting within this horizon are sent [s].
     tracking_bound_m : float
         Declared bound on the tracking error ``e_S`` [m] (what the give-way's set assumes);
-        the measured error is monitored against it.
+        the measured error is monitored against it, and every ``S_S`` carries the larger of
+        the two (infinite: nothing declared, only the measured error is sent).
     push_min_interval_s : float
         Pushes are at least this far apart [s] (``T_min`` of the event generator): a change
         within it is pushed once the interval has passed, with the trajectory then in
@@ -62,8 +64,9 @@ class StandOnConfig:
 @dataclass(frozen=True, slots=True)
 class StandOnState:
     """State of ``A_S``: its trajectory ``w_S``, next change index, message sequence, the
-    time of the last push [s], whether a change still waits to be pushed, and whether the
-    tracking error is above its declared bound."""
+    time of the last push [s], whether a change waits to be pushed, whether the tracking
+    error is above its declared bound, the largest error measured [m], the bound last sent
+    [m] and whether a larger bound waits to be pushed."""
 
     trajectory: Any
     next_change: int = 0
@@ -71,6 +74,15 @@ class StandOnState:
     push_t_s: float = -math.inf
     push_pending: bool = False
     tracking_exceeded: bool = False
+    observed_error_m: float = 0.0
+    bound_sent_m: float = 0.0
+    bound_pending: bool = False
+
+
+#: Beyond its declared bound, the stand-on pushes again when its error has grown by this
+#: share over the bound it last sent: a disturbance that keeps pushing it off is reported
+#: while it grows (at most once per ``T_min``), not only at the next request.
+BOUND_GROWTH_PUSH = 0.2
 
 
 #: Segments of ``w_S`` sent in one ``S_S`` (fits one datagram, docs/messages.md).
@@ -88,13 +100,23 @@ def standon_init(cfg: StandOnConfig) -> StandOnState:
     return StandOnState(trajectory=cfg.desired)
 
 
+def current_bound_m(cfg: StandOnConfig, observed_error_m: float) -> float:
+    """The tracking bound the stand-on states: declared, or the largest error measured."""
+    declared = cfg.tracking_bound_m if math.isfinite(cfg.tracking_bound_m) else 0.0
+    return max(declared, observed_error_m)
+
+
 def _standon_data(cfg: StandOnConfig, traj: Any, t: float, seq: int, reply_to: int,
-                  changed: bool) -> StandOnData:
+                  changed: bool, local: LocalState, bound_m: float) -> StandOnData:
     p, v, a = (np.asarray(traj.eval(t, k), dtype=float) for k in (0, 1, 2))
+    # The estimate the step ran on is the measured state at t (issue 12: the thesis sends
+    # measured data; the reference alone hid every deviation from the give-way).
+    meas = {"p_meas_m": local.p_m, "v_meas_mps": local.v_mps, "t_meas_s": t,
+            "tracking_bound_m": bound_m}
     if not hasattr(traj, "segments"):
         # A circle movement is Bezier in (phi, z), not in ENU: send the state only.
         return StandOnData(sender_id=cfg.agent_id, seq=seq, t_send_s=t, p_m=p, v_mps=v,
-                           a_mps2=a, reply_to=reply_to, changed=changed)
+                           a_mps2=a, reply_to=reply_to, changed=changed, **meas)
     remaining = traj.split(t)[1] if traj.t0 < t < traj.t1 else traj
     # One datagram holds about ten degree-9 segments; the give-way plans over a horizon,
     # so the segments starting within it (at most MAX_SEGMENTS_SENT) are enough.
@@ -102,7 +124,7 @@ def _standon_data(cfg: StandOnConfig, traj: Any, t: float, seq: int, reply_to: i
     segs = segs[:MAX_SEGMENTS_SENT]
     return StandOnData(sender_id=cfg.agent_id, seq=seq, t_send_s=t, p_m=p, v_mps=v, a_mps2=a,
                        segments=StandOnData.segments_from(_Segments(tuple(segs))),
-                       reply_to=reply_to, changed=changed)
+                       reply_to=reply_to, changed=changed, **meas)
 
 
 def standon_step(cfg: StandOnConfig, state: StandOnState, t: float, local: LocalState,
@@ -112,9 +134,13 @@ def standon_step(cfg: StandOnConfig, state: StandOnState, t: float, local: Local
     events: list[Event] = []
     err = tracking_error_m(local, traj, t)
     exceeded = err > cfg.tracking_bound_m
+    observed = max(state.observed_error_m, err)
+    bound = current_bound_m(cfg, observed)
+    # The give-way's set assumes e_S: when it no longer holds, say so and tell the give-way
+    # at once (a push), and again while the error keeps growing past what it was told.
+    tell = exceeded and (not state.tracking_exceeded
+                         or bound > (1.0 + BOUND_GROWTH_PUSH) * state.bound_sent_m)
     if exceeded and not state.tracking_exceeded:
-        # The give-way's set assumes e_S: say so when it no longer holds (the peer is not
-        # told yet: the message carries no such field, issue 12 item 2 is open).
         events.append(Event(t, EventType.TRACKING_BOUND_EXCEEDED, {
             "error_m": err, "bound_m": cfg.tracking_bound_m}))
     out: list = []
@@ -130,17 +156,19 @@ def standon_step(cfg: StandOnConfig, state: StandOnState, t: float, local: Local
                                 {"t_change_s": t_c, "reason": "no join within the limits"}))
         nxt += 1
     pending = state.push_pending or (changed and cfg.push_on_change)
-    push_t = state.push_t_s
-    if pending and t - push_t >= cfg.push_min_interval_s - 1e-9:
+    tell = state.bound_pending or tell
+    push_t, sent = state.push_t_s, state.bound_sent_m
+    if (pending or tell) and t - push_t >= cfg.push_min_interval_s - 1e-9:
         seq += 1
-        out.append(_standon_data(cfg, traj, t, seq, 0, True))
-        pending, push_t = False, t
+        out.append(_standon_data(cfg, traj, t, seq, 0, pending, local, bound))
+        pending, tell, push_t, sent = False, False, t, bound
     for item in inbox:
         msg = item.msg
         if isinstance(msg, Request):
             seq += 1
-            out.append(_standon_data(cfg, traj, t, seq, msg.seq, changed))
-    new_state = StandOnState(traj, nxt, seq, push_t, pending, exceeded)
+            out.append(_standon_data(cfg, traj, t, seq, msg.seq, changed, local, bound))
+            sent, tell = bound, False
+    new_state = StandOnState(traj, nxt, seq, push_t, pending, exceeded, observed, sent, tell)
     return new_state, StepOutput(tuple(out), traj, changed, tuple(events))
 
 

@@ -1,0 +1,141 @@
+"""Tracking error measured, declared and shared (issue 12, item 2).
+
+The stand-on states its measured state and current tracking bound in every ``S_S``; beyond
+its declared bound it says so (``tracking_bound_exceeded``) and pushes. The give-way's margins
+use the larger of the declared and the told bound. The closed loop here steps the real units
+over a one-step link with the stand-on pushed off its reference (the flown position is the
+reference plus the disturbance, as in the lockstep's kinematic model).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from onboard.config.channels import load_channel
+from onboard.config.scenarios import load_scenario
+from onboard.config.vehicles import declared_tracking_bounds_m
+from onboard.link.messages import Request, StandOnData
+from onboard.units.build import build_units
+from onboard.units.events import EventType
+from onboard.units.interfaces import LocalState
+from onboard.units.standon import standon_init, standon_step
+
+SCENARIO = Path(__file__).resolve().parent / "scenarios" / "pushed_off.toml"
+PUSH_T_S = 8.0  # from t = 8 s the stand-on is pushed towards the give-way
+#: The push ends this far from where the give-way was when it began [m]: below s_min = 1.5 m.
+PUSH_END_GAP_M = 1.0
+RAMP_S, HOLD_S, BACK_S = 4.0, 3.0, 2.0  # peak push speed 1.96 m/s: within v_max 2.1
+
+
+def _units():
+    scen = load_scenario(SCENARIO)
+    return scen, build_units(scen, "event", load_channel(scen.channel.file),
+                             declared_tracking_bounds_m(scen), emit_prediction=False)
+
+
+def _push(t: float) -> tuple[float, float]:
+    """Share of the push [0..1] and its rate [1/s]: a smooth ramp, held, then a smooth
+    return (what a gust does to a controller)."""
+    def ramp(u: float, span: float) -> tuple[float, float]:
+        u = min(max(u / span, 0.0), 1.0)
+        return 0.5 - 0.5 * math.cos(math.pi * u), 0.5 * math.pi * math.sin(math.pi * u) / span
+    up, dup = ramp(t - PUSH_T_S, RAMP_S)
+    down, ddown = ramp(t - PUSH_T_S - RAMP_S - HOLD_S, BACK_S)
+    return up - down, dup - ddown
+
+
+def _untold(msg):
+    """``S_S`` as before issue 12: the reference only, no measured state, no bound."""
+    if not isinstance(msg, StandOnData):
+        return msg
+    return dataclasses.replace(msg, p_meas_m=None, v_meas_mps=None, t_meas_s=None,
+                               tracking_bound_m=0.0)
+
+
+def _fly(tell: bool = True, t_end: float = 20.0):
+    """Both units over a lossless one-step link; the separation is between the flown
+    positions. Returns (min separation [m], give-way events, stand-on events)."""
+    scen, units = _units()
+    so, gw = units["stand_on"], units["give_way"]
+    dt = 1.0 / scen.control_hz
+    trajs = {"stand_on": so.cfg.desired, "give_way": gw.cfg.desired}
+    in_flight: list = []
+    s_min = math.inf
+    ev_g, ev_s = [], []
+    push = np.zeros(3)  # the full push [m], set when it begins
+    for k in range(int(round(t_end / dt)) + 1):
+        t = k * dt
+        box = {"stand_on": [], "give_way": []}
+        for dst, msg in in_flight:
+            box[dst].append(SimpleNamespace(msg=msg, t_rx_s=t))
+        in_flight = []
+        w_s, w_g = trajs["stand_on"], trajs["give_way"]
+        if not push.any() and t >= PUSH_T_S:
+            # Straight at the give-way, to PUSH_END_GAP_M from where it is now.
+            gap = w_g.eval(t) - w_s.eval(t)
+            d = float(np.linalg.norm(gap))
+            push = gap * (d - PUSH_END_GAP_M) / d
+        share, rate = _push(t)
+        p_s = w_s.eval(t) + share * push
+        v_s = w_s.eval(t, 1) + rate * push
+        o_s = so.step(t, LocalState(p_s, v_s), box["stand_on"])
+        o_g = gw.step(t, LocalState(w_g.eval(t), w_g.eval(t, 1)), box["give_way"])
+        trajs["stand_on"], trajs["give_way"] = o_s.trajectory, o_g.trajectory
+        in_flight += [("give_way", m if tell else _untold(m)) for m in o_s.outbox]
+        in_flight += [("stand_on", m) for m in o_g.outbox]
+        ev_s += [(t, e) for e in o_s.events]
+        ev_g += [(t, e) for e in o_g.events]
+        s_min = min(s_min, float(np.linalg.norm(p_s - trajs["give_way"].eval(t))))
+    return s_min, ev_g, ev_s
+
+
+def test_give_way_replans_with_the_told_bound_and_keeps_s_min():
+    s_min_m = load_scenario(SCENARIO).separation.s_min_m
+    told, ev_g, ev_s = _fly(tell=True)
+    untold, ev_g0, _ = _fly(tell=False)
+    # The stand-on noticed and said so once; the give-way heard it and changed its plan.
+    (t_exceeded,) = [t for t, e in ev_s if e.type == EventType.TRACKING_BOUND_EXCEEDED]
+    assert PUSH_T_S < t_exceeded < PUSH_T_S + 0.5 * RAMP_S
+    heard = [t for t, e in ev_g if e.type == EventType.PEER_TRACKING_BOUND]
+    assert heard and heard[0] > PUSH_T_S
+    changes = [t for t, e in ev_g if e.type in (EventType.PROACTIVE, EventType.REACTIVE)
+               and t >= heard[0]]
+    assert changes, "the give-way did not re-plan on the larger margin"
+    assert told >= s_min_m, f"s_min lost with the bound shared: {told:.3f} m"
+    # The same push with the give-way not told (the old S_S): it flies on and loses s_min.
+    assert not [e for _, e in ev_g0 if e.type == EventType.PEER_TRACKING_BOUND]
+    assert untold < s_min_m, f"the push is not a threat without the bound: {untold:.3f} m"
+
+
+def test_stand_on_sends_measured_state_and_pushes_a_growing_bound():
+    _, units = _units()
+    so = units["stand_on"]
+    cfg, st = so.cfg, standon_init(so.cfg)
+    w = cfg.desired
+    here = LocalState(w.eval(3.0), w.eval(3.0, 1))
+    req = SimpleNamespace(msg=Request(sender_id=2, seq=1, t_send_s=3.0), t_rx_s=3.0)
+    st, out = standon_step(cfg, st, 3.0, here, [req])
+    (reply,) = out.outbox
+    assert reply.tracking_bound_m == cfg.tracking_bound_m == 0.2  # crazyflie's declared
+    np.testing.assert_array_equal(reply.p_meas_m, here.p_m)
+    pushes = []
+    for k, off in enumerate((0.1, 0.3, 0.32, 0.5, 0.9)):  # off its reference by off m
+        t = 3.2 + 0.2 * k
+        local = LocalState(w.eval(t) + [0.0, off, 0.0], w.eval(t, 1))
+        st, out = standon_step(cfg, st, t, local, [])
+        pushes += [(off, m) for m in out.outbox]
+        assert [e.type for e in out.events] == (
+            [EventType.TRACKING_BOUND_EXCEEDED] if off == 0.3 else [])
+    # Pushed when the error first passed 0.2 m, then on each growth by a fifth of the bound
+    # sent (0.32 is not), each with the measured position and the bound as it stood.
+    assert [off for off, _ in pushes] == [0.3, 0.5, 0.9]
+    for off, m in pushes:
+        assert m.reply_to == 0 and not m.changed
+        assert m.tracking_bound_m == pytest.approx(off)
+        assert float(np.linalg.norm(m.p_meas_m - m.p_m)) == pytest.approx(off)

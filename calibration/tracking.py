@@ -1,0 +1,195 @@
+"""A vehicle's declared tracking bound from run folders (``giveway calibrate tracking``).
+
+The tracking error is ``||p - p_ref||``, the logged position against the trajectory in force,
+computed exactly as ``giveway analyze`` and ``giveway accept`` compute it
+(:func:`offboard.analysis.metrics.analyze`), so a lockstep, bench or real-flight run folder
+(docs/run-folder.md) is read the same way.
+
+Samples. Errors one control step apart are strongly correlated, so single steps are not
+independent draws. Each agent log is cut into windows of ``window_s`` (default 5 s, many
+times the position loop's ~0.3-s time constant, docs/vehicle.md) and each window's largest
+error is one sample; windows are taken as independent draws of one distribution (a
+stated assumption: runs of the same vehicle in the same conditions).
+
+Bound. The fitted bound is a distribution-free upper confidence bound on the ``quantile``
+``q`` of the window maxima: the order statistic ``x_(k)`` with the smallest ``k`` such that
+``P(Binomial(n, q) <= k - 1) >= confidence``; then ``P(x_(k) >= x_q) >= confidence`` for any
+continuous distribution. It reads: "a window of ``window_s`` of flight exceeds the bound with
+probability at most ``1 - q``, stated with ``confidence``". Too few windows for the asked
+``q`` and confidence is an error saying how many are needed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import re
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.stats import binom
+
+from onboard.config.vehicles import load_vehicle
+
+__all__ = ["TrackingFit", "fit_tracking_bound", "window_maxima", "write_bound", "add_cli"]
+
+ROLES = ("stand_on", "give_way")
+
+
+@dataclass(frozen=True, slots=True)
+class TrackingFit:
+    """The fitted bound and what it rests on.
+
+    Attributes
+    ----------
+    bound_m : float
+        Upper confidence bound on the ``quantile`` of the window maxima [m].
+    quantile, confidence : float
+    window_s : float
+        Window length [s].
+    n_windows : int
+        Samples used.
+    order : int
+        Rank ``k`` (1-based, ascending) of the order statistic taken.
+    max_m, median_m : float
+        Largest and median window maximum [m] (for the report).
+    """
+
+    bound_m: float
+    quantile: float
+    confidence: float
+    window_s: float
+    n_windows: int
+    order: int
+    max_m: float
+    median_m: float
+
+
+def window_maxima(t_s: np.ndarray, error_m: np.ndarray, window_s: float) -> np.ndarray:
+    """Largest error of each complete window of ``window_s`` from the first sample on."""
+    t = np.asarray(t_s, dtype=float)
+    e = np.asarray(error_m, dtype=float)
+    ok = np.isfinite(t) & np.isfinite(e)
+    t, e = t[ok], e[ok]
+    if t.size == 0:
+        return np.empty(0)
+    idx = np.floor((t - t[0]) / window_s).astype(int)
+    n_full = int(math.floor((t[-1] - t[0]) / window_s))  # the last, partial window is dropped
+    return np.array([e[idx == i].max() for i in range(n_full) if np.any(idx == i)])
+
+
+def min_windows(quantile: float, confidence: float) -> int:
+    """Fewest samples for which the largest one bounds ``quantile`` with ``confidence``."""
+    return int(math.ceil(math.log(1.0 - confidence) / math.log(quantile)))
+
+
+def fit_tracking_bound(samples: Sequence[float], quantile: float = 0.95,
+                       confidence: float = 0.95, window_s: float = 5.0) -> TrackingFit:
+    """Order-statistic upper confidence bound on the ``quantile`` of ``samples``.
+
+    Raises
+    ------
+    ValueError
+        ``quantile`` or ``confidence`` outside (0, 1), or too few samples (the message
+        says how many the pair needs).
+    """
+    for name, v in (("quantile", quantile), ("confidence", confidence)):
+        if not 0.0 < v < 1.0:
+            raise ValueError(f"{name} must be in (0, 1), got {v!r}")
+    x = np.sort(np.asarray(samples, dtype=float))
+    n = x.size
+    need = min_windows(quantile, confidence)
+    if n < need:
+        raise ValueError(f"{n} windows of {window_s:g} s; the {quantile:g} quantile at "
+                         f"{confidence:g} confidence needs at least {need} (more runs, "
+                         f"shorter --window-s, or a lower --quantile/--confidence)")
+    # smallest k with P(Bin(n, q) <= k - 1) >= confidence
+    ks = np.arange(1, n + 1)
+    k = int(ks[binom.cdf(ks - 1, n, quantile) >= confidence][0])
+    return TrackingFit(float(x[k - 1]), quantile, confidence, window_s, n, k,
+                       float(x[-1]), float(np.median(x)))
+
+
+def run_samples(run_dir: Path, agent: str | None, window_s: float) -> np.ndarray:
+    """Window maxima of the run folder's agents (or one agent)."""
+    from offboard.analysis.metrics import analyze
+
+    tracking = analyze(run_dir).tracking or {}
+    roles = [agent] if agent is not None else [r for r in ROLES if r in tracking]
+    out = []
+    for role in roles:
+        if role not in tracking:
+            raise ValueError(f"{run_dir}: no tracking error for {role} (no /state with "
+                             f"/setpoint p_ref or /trajectory)")
+        series = tracking[role]["series"]
+        out.append(window_maxima(series["t_s"], series["error_m"], window_s))
+    if not out:
+        raise ValueError(f"{run_dir}: no agent log with a tracking error")
+    return np.concatenate(out)
+
+
+_LINE = re.compile(r"^tracking_bound_m\s*=.*$", re.MULTILINE)
+
+
+def write_bound(vehicle: str | Path, fit: TrackingFit, source: str) -> Path:
+    """Set ``tracking_bound_m`` in a vehicle file (name or path), rounded up to the cm, with
+    the fit as its comment; the file is checked by loading it."""
+    path = Path(vehicle)
+    if not path.suffix and not path.exists():
+        from onboard.config.vehicles import VEHICLE_DIR
+
+        path = VEHICLE_DIR / f"{path.name}.toml"
+    text = path.read_text(encoding="utf-8")
+    value = math.ceil(fit.bound_m * 100.0 - 1e-9) / 100.0
+    line = (f"tracking_bound_m = {value:.2f}  # giveway calibrate tracking: q{fit.quantile:g} "
+            f"of {fit.window_s:g}-s window maxima at {fit.confidence:g} confidence, "
+            f"{fit.n_windows} windows (max {fit.max_m:.3f} m) of {source}")
+    if _LINE.search(text):
+        text = _LINE.sub(lambda _m: line, text, count=1)
+    else:
+        text = text.rstrip("\n") + "\n" + line + "\n"
+    path.write_text(text, encoding="utf-8")
+    load_vehicle(path)  # what we write must load
+    return path
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def add_cli(kinds: argparse._SubParsersAction) -> None:
+    p = kinds.add_parser("tracking", help="a vehicle's declared tracking bound from run folders")
+    p.add_argument("runs", nargs="+", type=Path, metavar="RUN_DIR",
+                   help="run folders (lockstep, bench or flight; docs/run-folder.md)")
+    p.add_argument("--agent", choices=ROLES, default=None,
+                   help="only this agent's log (default both)")
+    p.add_argument("--quantile", type=float, default=0.95,
+                   help="quantile of the window maxima to bound (default 0.95)")
+    p.add_argument("--confidence", type=float, default=0.95,
+                   help="confidence of the bound (default 0.95)")
+    p.add_argument("--window-s", type=float, default=5.0,
+                   help="window length [s] of one sample (default 5)")
+    p.add_argument("--write", default=None, metavar="VEHICLE",
+                   help="vehicle file (name or path) whose tracking_bound_m to set")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        if not (math.isfinite(args.window_s) and args.window_s > 0.0):
+            raise ValueError(f"--window-s must be > 0 s, got {args.window_s!r}")
+        samples = np.concatenate([run_samples(d, args.agent, args.window_s)
+                                  for d in args.runs])
+        fit = fit_tracking_bound(samples, args.quantile, args.confidence, args.window_s)
+        written = (write_bound(args.write, fit, ", ".join(str(d) for d in args.runs))
+                   if args.write is not None else None)
+    except (FileNotFoundError, KeyError, ValueError) as exc:
+        print(f"giveway calibrate tracking: {exc}", file=sys.stderr)
+        return 2
+    print(f"tracking bound {fit.bound_m:.4f} m: q{fit.quantile:g} of {fit.window_s:g}-s window "
+          f"maxima at {fit.confidence:g} confidence (order statistic {fit.order} of "
+          f"{fit.n_windows}); median {fit.median_m:.4f} m, max {fit.max_m:.4f} m"
+          + (f" -> {written}" if written is not None else ""))
+    return 0

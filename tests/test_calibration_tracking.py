@@ -1,0 +1,64 @@
+"""``giveway calibrate tracking``: a declared bound from run folders (issue 12, item 2)."""
+
+from __future__ import annotations
+
+import shutil
+import tomllib
+
+import numpy as np
+import pytest
+from scipy.stats import binom
+
+from calibration.tracking import fit_tracking_bound, min_windows, window_maxima
+from offboard.cli import main
+from onboard.config.vehicles import VEHICLE_DIR, load_vehicle
+
+
+def test_order_statistic_bound_covers_the_quantile_at_the_stated_confidence():
+    # Distribution-free: over many draws of 100 exponential samples, the bound lies above
+    # the true 0.9 quantile in at least the stated 90 % of the draws (binomial sampling
+    # error of 2000 draws: +-1.4 % at 2 sigma, so 0.88 cannot fail by chance).
+    rng = np.random.default_rng(5)
+    q_true = -np.log(1.0 - 0.9)
+    covered = [fit_tracking_bound(rng.exponential(size=100), 0.9, 0.9).bound_m >= q_true
+               for _ in range(2000)]
+    assert np.mean(covered) >= 0.88
+    fit = fit_tracking_bound(np.arange(1.0, 101.0), 0.9, 0.9)
+    # smallest k with P(Bin(100, 0.9) <= k - 1) >= 0.9, computed here independently
+    k = next(k for k in range(1, 101) if binom.cdf(k - 1, 100, 0.9) >= 0.9)
+    assert (fit.order, fit.bound_m) == (k, float(k))
+
+
+def test_too_few_windows_is_a_clear_error():
+    assert min_windows(0.95, 0.95) == 59
+    with pytest.raises(ValueError, match="needs at least 59"):
+        fit_tracking_bound(np.ones(58), 0.95, 0.95)
+
+
+def test_window_maxima_drop_the_partial_window():
+    t = np.arange(0.0, 10.5, 0.5)
+    e = np.where(t == 7.0, 3.0, 0.1)
+    np.testing.assert_array_equal(window_maxima(t, e, 5.0), [0.1, 3.0])
+
+
+@pytest.mark.slow
+def test_calibrate_tracking_on_lockstep_runs_and_write_the_vehicle(tmp_path, capsys):
+    runs = []
+    for seed in (1, 2):
+        out = tmp_path / f"run{seed}"
+        main(["sim", "relay", "--out", str(out), "--seed", str(seed),
+              "--vehicle-model", "kinematic"])
+        runs.append(str(out))
+    capsys.readouterr()
+    vehicle = tmp_path / "v.toml"
+    shutil.copy(VEHICLE_DIR / "crazyflie.toml", vehicle)
+    code = main(["calibrate", "tracking", *runs, "--window-s", "2", "--write", str(vehicle)])
+    printed = capsys.readouterr().out
+    assert code == 0, printed
+    # 2 runs x 2 agents x 30 windows of 2 s; the kinematic error stays within its share of
+    # the declared bound the runs flew with (sim_bridge.lockstep.KINEMATIC_ERROR_SHARE).
+    assert "of 120)" in printed
+    fitted = load_vehicle(vehicle).tracking_bound_m
+    assert 0.0 < fitted <= load_vehicle("px4_sih_quad").tracking_bound_m
+    assert "giveway calibrate tracking" in vehicle.read_text()
+    assert tomllib.loads(vehicle.read_text())["vehicle"]["mass_kg"] == 0.03  # rest kept

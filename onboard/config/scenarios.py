@@ -314,8 +314,8 @@ class Scenario:
     wind : WindSpec
     sensors : SensorSpec
     tracking_error_m : float or None
-        Assumed bound of the trajectory tracking error [m]; ``None`` uses the controller's
-        ``TRACKING_ERROR_BOUND_M``.
+        Assumed bound of the trajectory tracking error of both agents [m]; ``None`` uses
+        each vehicle's declared ``tracking_bound_m``.
     campaign : Mapping[str, tuple[float, float]]
         Parameter ranges ``{"dotted.path": (lo, hi)}``.
     """

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from onboard.link.messages import Request, StandOnData
+from onboard.link.messages import FLOAT32_REL_ERROR, Request, StandOnData
 from onboard.units.events import (
     Event,
     EventConfig,
@@ -472,7 +472,9 @@ def _standon_bound(cfg: GiveWayConfig, st: GiveWayState, t: float, inbox: Sequen
         if isinstance(msg, StandOnData):
             deviation = (float(np.linalg.norm(msg.p_meas_m - msg.p_m))
                          if msg.t_meas_s == msg.t_send_s else 0.0)
-            told = max(told, msg.tracking_bound_m, deviation)
+            # float32 on the wire rounds a declared 0.2 m up by 3 nm: not an exceedance.
+            stated = msg.tracking_bound_m * (1.0 - 2.0 * FLOAT32_REL_ERROR)
+            told = max(told, stated, deviation)
     declared = cfg.standon_error_m
     # Once above the declared bound, and again for each growth by a fifth (not for every
     # millimetre a disturbance adds).

@@ -11,6 +11,12 @@ times the position loop's ~0.3-s time constant, docs/vehicle.md) and each window
 error is one sample; windows are taken as independent draws of one distribution (a
 stated assumption: runs of the same vehicle in the same conditions).
 
+Domain. By default every window counts, as ``giveway accept`` judges every step. With
+``--exclude-flagged`` a window in which the controller flagged any step of its ``/setpoint``
+infeasible or saturated is left out and counted: it measures a reference the vehicle cannot
+fly (docs/vehicle.md), not the vehicle. Logs without those fields (the kinematic lockstep)
+count as unflagged.
+
 Bound. The fitted bound is a distribution-free upper confidence bound on the ``quantile``
 ``q`` of the window maxima: the order statistic ``x_(k)`` with the smallest ``k`` such that
 ``P(Binomial(n, q) <= k - 1) >= confidence``; then ``P(x_(k) >= x_q) >= confidence`` for any
@@ -68,17 +74,24 @@ class TrackingFit:
     median_m: float
 
 
-def window_maxima(t_s: np.ndarray, error_m: np.ndarray, window_s: float) -> np.ndarray:
-    """Largest error of each complete window of ``window_s`` from the first sample on."""
+def window_maxima(t_s: np.ndarray, error_m: np.ndarray, window_s: float,
+                  flagged_t_s: np.ndarray | None = None) -> tuple[np.ndarray, int]:
+    """Largest error of each complete window of ``window_s`` from the first sample on, and
+    how many windows were left out for holding one of ``flagged_t_s``."""
     t = np.asarray(t_s, dtype=float)
     e = np.asarray(error_m, dtype=float)
     ok = np.isfinite(t) & np.isfinite(e)
     t, e = t[ok], e[ok]
     if t.size == 0:
-        return np.empty(0)
+        return np.empty(0), 0
     idx = np.floor((t - t[0]) / window_s).astype(int)
     n_full = int(math.floor((t[-1] - t[0]) / window_s))  # the last, partial window is dropped
-    return np.array([e[idx == i].max() for i in range(n_full) if np.any(idx == i)])
+    bad: set[int] = set()
+    if flagged_t_s is not None and len(flagged_t_s):
+        bad = set(np.floor((np.asarray(flagged_t_s, dtype=float) - t[0]) / window_s)
+                  .astype(int).tolist())
+    keep = [i for i in range(n_full) if np.any(idx == i) and i not in bad]
+    return np.array([e[idx == i].max() for i in keep]), len(bad & set(range(n_full)))
 
 
 def min_windows(quantile: float, confidence: float) -> int:
@@ -113,22 +126,37 @@ def fit_tracking_bound(samples: Sequence[float], quantile: float = 0.95,
                        float(x[-1]), float(np.median(x)))
 
 
-def run_samples(run_dir: Path, agent: str | None, window_s: float) -> np.ndarray:
-    """Window maxima of the run folder's agents (or one agent)."""
+def _flagged_times(log, exclude_flagged: bool) -> np.ndarray | None:
+    """Times of ``/setpoint`` steps the controller flagged infeasible or saturated."""
+    if not exclude_flagged or not log.has("/setpoint"):
+        return None
+    recs = log.records("/setpoint")
+    return np.array([r["t"] for r in recs
+                     if r.get("feasible") is False or r.get("saturated") is True])
+
+
+def run_samples(run_dir: Path, agent: str | None, window_s: float,
+                exclude_flagged: bool = False) -> tuple[np.ndarray, int]:
+    """Window maxima of the run folder's agents (or one agent), and the windows left out."""
     from offboard.analysis.metrics import analyze
+    from onboard.logs.flightlog import read_run
 
     tracking = analyze(run_dir).tracking or {}
+    logs = {a.agent: a for a in read_run(run_dir).agents.values()}
     roles = [agent] if agent is not None else [r for r in ROLES if r in tracking]
-    out = []
+    out, dropped = [], 0
     for role in roles:
         if role not in tracking:
             raise ValueError(f"{run_dir}: no tracking error for {role} (no /state with "
                              f"/setpoint p_ref or /trajectory)")
         series = tracking[role]["series"]
-        out.append(window_maxima(series["t_s"], series["error_m"], window_s))
+        flagged = _flagged_times(logs[role], exclude_flagged) if role in logs else None
+        x, n = window_maxima(series["t_s"], series["error_m"], window_s, flagged)
+        out.append(x)
+        dropped += n
     if not out:
         raise ValueError(f"{run_dir}: no agent log with a tracking error")
-    return np.concatenate(out)
+    return np.concatenate(out), dropped
 
 
 _LINE = re.compile(r"^tracking_bound_m\s*=.*$", re.MULTILINE)
@@ -171,6 +199,9 @@ def add_cli(kinds: argparse._SubParsersAction) -> None:
                    help="confidence of the bound (default 0.95)")
     p.add_argument("--window-s", type=float, default=5.0,
                    help="window length [s] of one sample (default 5)")
+    p.add_argument("--exclude-flagged", action="store_true",
+                   help="leave out (and count) windows where the controller flagged the "
+                        "reference infeasible or saturated (default: every window counts)")
     p.add_argument("--write", default=None, metavar="VEHICLE",
                    help="vehicle file (name or path) whose tracking_bound_m to set")
     p.set_defaults(func=run)
@@ -180,8 +211,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         if not (math.isfinite(args.window_s) and args.window_s > 0.0):
             raise ValueError(f"--window-s must be > 0 s, got {args.window_s!r}")
-        samples = np.concatenate([run_samples(d, args.agent, args.window_s)
-                                  for d in args.runs])
+        parts = [run_samples(d, args.agent, args.window_s, args.exclude_flagged)
+                 for d in args.runs]
+        samples = np.concatenate([x for x, _ in parts])
+        dropped = sum(n for _, n in parts)
         fit = fit_tracking_bound(samples, args.quantile, args.confidence, args.window_s)
         written = (write_bound(args.write, fit, ", ".join(str(d) for d in args.runs))
                    if args.write is not None else None)
@@ -191,5 +224,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"tracking bound {fit.bound_m:.4f} m: q{fit.quantile:g} of {fit.window_s:g}-s window "
           f"maxima at {fit.confidence:g} confidence (order statistic {fit.order} of "
           f"{fit.n_windows}); median {fit.median_m:.4f} m, max {fit.max_m:.4f} m"
+          + (f"; {dropped} window(s) with references the controller flagged left out"
+             if args.exclude_flagged else "")
           + (f" -> {written}" if written is not None else ""))
     return 0

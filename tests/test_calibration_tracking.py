@@ -35,10 +35,15 @@ def test_too_few_windows_is_a_clear_error():
         fit_tracking_bound(np.ones(58), 0.95, 0.95)
 
 
-def test_window_maxima_drop_the_partial_window():
+def test_window_maxima_drop_the_partial_window_and_flagged_ones():
     t = np.arange(0.0, 10.5, 0.5)
     e = np.where(t == 7.0, 3.0, 0.1)
-    np.testing.assert_array_equal(window_maxima(t, e, 5.0), [0.1, 3.0])
+    x, dropped = window_maxima(t, e, 5.0)
+    np.testing.assert_array_equal(x, [0.1, 3.0])
+    # a flagged step (an infeasible reference) at 7 s takes its window out, and is counted
+    x, dropped = window_maxima(t, e, 5.0, flagged_t_s=np.array([7.0]))
+    np.testing.assert_array_equal(x, [0.1])
+    assert dropped == 1
 
 
 @pytest.mark.slow

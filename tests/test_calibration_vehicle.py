@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from calibration import vehicle as cal
-from onboard.config.vehicles import load_vehicle
+from onboard.config.vehicles import DEFAULT_VEHICLE, load_vehicle
 from onboard.control.frames import enu_to_ned, quat_enu_flu_to_ned_frd
 from onboard.logs.flightlog import RunLogger, read_agent_log
 from sim_bridge.physics.quadrotor import AttitudeCommand, Quadrotor, QuadState
@@ -106,8 +106,9 @@ EXAMPLE_RUN = Path(__file__).resolve().parents[1] / "flight_logs" / "examples" /
 
 @pytest.mark.skipif(not EXAMPLE_RUN.is_dir(), reason="example run not in this checkout")
 def test_recovers_the_lockstep_vehicle_from_its_rotor_commands() -> None:
-    """The shipped lockstep run flies crazyflie by rotor-speed commands (RotorCommand)."""
-    params = load_vehicle("crazyflie")
+    """The shipped lockstep run flies the default vehicle by rotor-speed commands
+    (RotorCommand)."""
+    params = load_vehicle(DEFAULT_VEHICLE)
     fit = cal.fit_vehicle(cal.load_flight_data(EXAMPLE_RUN, "give_way", params.rotor_max_radps))
     assert fit.hover_thrust_norm == pytest.approx(params.hover_thrust_norm, rel=HOVER_REL_TOL)
     assert fit.tau_m_s == pytest.approx(params.tau_m_s, rel=TAU_REL_TOL)

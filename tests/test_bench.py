@@ -322,12 +322,17 @@ def test_relay_bench_run_keeps_separation_and_writes_the_run_folder(tmp_path):
          "--mavlink-base-port", str(base), "--radio-base-port", str(base + 2)],
         capture_output=True, text=True, cwd=REPO, timeout=PREFLIGHT_S + MISSION_S + 120)
     assert "violations_min: 0" in res.stdout and "report:" in res.stdout, res.stdout + res.stderr
-    # The bench prints `giveway accept`'s verdict on its own folder and exits by it. Through the
-    # second swerve the relay may leave s_max for about a second (the known limit of
-    # tests/test_relay_return.py); that is the only criterion allowed to fail here.
+    # The bench prints `giveway accept`'s verdict on its own folder and exits by it. Two known
+    # limits may fail it, nothing else: through the second swerve the relay may leave s_max
+    # for about a second (tests/test_relay_return.py), and the default px4_sih_quad's escapes
+    # saturate it beyond its declared 0.19-m tracking bound (0.28-4.4 m measured on a loaded
+    # 2-core host, docs/bench.md; the agent says tracking_bound_exceeded and widens margins).
     verdict = res.stdout.strip().splitlines()[-1]
-    assert verdict == "verdict: PASS" or verdict.startswith("verdict: FAIL: s_max_kept ("), (
-        res.stdout + res.stderr)
+    failed = [row.split()[0] for row in res.stdout.splitlines()
+              if len(row.split()) > 1 and row.split()[1] == "NO"]  # the verdict table's rows
+    assert verdict == "verdict: PASS" or (
+        verdict.startswith("verdict: FAIL: ") and failed
+        and set(failed) <= {"s_max_kept", "tracking_within_bound"}), res.stdout + res.stderr
     assert res.returncode == (0 if verdict == "verdict: PASS" else 1), res.stderr
     assert (run_dir / "analysis" / "report.md").exists()
     _no_children_left(run_dir, base)

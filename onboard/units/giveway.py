@@ -34,6 +34,7 @@ from onboard.units.interfaces import (
     tracking_error_m,
 )
 from onboard.units.prediction import MotionLimits, StandOnSample, predict, speed_ball
+from onboard.units.standon import BOUND_GROWTH_PUSH
 
 # ------------------------------------------------------------------------------ give-way
 
@@ -476,10 +477,10 @@ def _standon_bound(cfg: GiveWayConfig, st: GiveWayState, t: float, inbox: Sequen
             stated = msg.tracking_bound_m * (1.0 - 2.0 * FLOAT32_REL_ERROR)
             told = max(told, stated, deviation)
     declared = cfg.standon_error_m
-    # Once above the declared bound, and again for each growth by a fifth (not for every
-    # millimetre a disturbance adds).
+    # Once above the declared bound, and again for each growth by the share the stand-on
+    # pushes on (not for every millimetre a disturbance adds).
     if told > declared and (st.standon_observed_m <= declared
-                            or told > 1.2 * st.standon_observed_m):
+                            or told > (1.0 + BOUND_GROWTH_PUSH) * st.standon_observed_m):
         events.append(Event(t, EventType.PEER_TRACKING_BOUND, {
             "error_m": told, "bound_m": declared}))
     if told <= declared:

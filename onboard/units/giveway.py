@@ -495,6 +495,8 @@ def _standon_bound(cfg: GiveWayConfig, st: GiveWayState, t: float, inbox: Sequen
     """
     told = st.standon_observed_m
     for item in inbox:
+        if isinstance(item, LinkAttempt):
+            continue  # the radio's report of an attempt, not a message
         msg = item.msg
         if isinstance(msg, StandOnData):
             deviation = (float(np.linalg.norm(msg.p_meas_m - msg.p_m))

@@ -71,7 +71,8 @@ def degree9_segments(rng: np.random.Generator, n: int, t0: float = 100.0,
 
 def stand_on_data(rng: np.random.Generator, n_segments: int = 5) -> StandOnData:
     return StandOnData(SO, 42, 99.25, rng.uniform(-300, 300, 3), rng.normal(size=3),
-                       rng.normal(size=3), degree9_segments(rng, n_segments), 7, True)
+                       rng.normal(size=3), degree9_segments(rng, n_segments), 7, True,
+                       t_request_rx_s=99.2)
 
 
 def all_messages(rng: np.random.Generator) -> list:
@@ -80,6 +81,7 @@ def all_messages(rng: np.random.Generator) -> list:
         StandOnData(SO, 1, 0.0, [0, 0, 10], [0, 0, 0], [0, 0, 0]),  # no trajectory, push
         Request(SO, 3, 12.5, (13.0, 14.25, 20.0)),
         Request(SO, 4, 12.5, ()),
+        Request(SO, 7, 12.5, (), echo_t_sent_s=12.0, echo_t_rx_s=12.25),  # clock stamps
         Ack(SO, 5, 1.0, MessageKind.REQUEST, 77, 2**63 + 5),
         Heartbeat(SO, 6, 2.0, 0xBEEF),
     ]
@@ -97,7 +99,7 @@ def assert_same(a, b, scale_m: float = 1.0) -> None:
         elif isinstance(x, np.ndarray):
             np.testing.assert_allclose(x, y, rtol=F32_REL)
         else:
-            assert x == y, name
+            assert x == y or (x != x and y != y), name  # NaN: a clock stamp meaning "none"
 
 
 def test_round_trip_every_kind():
@@ -126,8 +128,8 @@ def test_position_state_is_float64_exact_and_joins_stay_equal():
 def test_stand_on_data_with_five_degree9_segments_fits_one_datagram():
     tx, _ = pair()
     data = tx.encode(stand_on_data(np.random.default_rng(3)))
-    # 35 header + 54 state + 5 * (17 + 120) segments + 16 tag
-    assert len(data) == HEADER_BYTES + 54 + 5 * 137 + 16 == 790
+    # 35 header + 54 state + 5 * (17 + 120) segments + 8 clock stamp + 16 tag
+    assert len(data) == HEADER_BYTES + 54 + 5 * 137 + 8 + 16 == 798
 
 
 def test_oversized_message_is_refused_at_encode():

@@ -88,8 +88,9 @@ __all__ = [
 if TYPE_CHECKING:  # only for annotations; see StandOnData.trajectory for the runtime import
     from onboard.trajectories.trajectory import Trajectory
 
-WIRE_VERSION = 2
-"""Wire format version; a receiver refuses any other (``bad_version``)."""
+WIRE_VERSION = 3
+"""Wire format version; a receiver refuses any other (``bad_version``). 3: the clock
+stamps of ``StandOnData`` and ``Request`` (issue 12)."""
 
 TAG_BYTES = 16
 # Ethernet/Wi-Fi MTU 1500 minus IPv4 (20) and UDP (8) headers: a larger datagram would be
@@ -113,6 +114,8 @@ _ATTEMPT_SHIFT = 4
 
 _SSD_HEAD = struct.Struct("<IB3d3f3fB")  # reply_to, flags, p_m, v_mps, a_mps2, n_segments
 _SEG_HEAD = struct.Struct("<ddB")  # t0_s, t1_s, degree
+_SSD_TAIL = struct.Struct("<d")  # t_request_rx_s, after the segments
+_REQ_TAIL = struct.Struct("<dd")  # echo_t_sent_s, echo_t_rx_s, after the schedule
 _ACK = struct.Struct("<BIQ")  # acked kind, acked seq, acked counter
 _HEARTBEAT = struct.Struct("<H")  # status bits
 _HELLO = struct.Struct("<QQQ")  # challenge, to_session, echo
@@ -171,6 +174,17 @@ def _check_time(name: str, value: Any) -> float:
         raise ValueError(f"{name} must be a finite float in seconds, got {value!r}") from exc
     if not math.isfinite(t):
         raise ValueError(f"{name} must be a finite float in seconds, got {value!r}")
+    return t
+
+
+def _check_stamp(name: str, value: Any) -> float:
+    """A clock stamp: a finite time [s], or NaN for "none"."""
+    try:
+        t = float(value)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a float in seconds or NaN, got {value!r}") from exc
+    if math.isinf(t):
+        raise ValueError(f"{name} must be finite or NaN, got {value!r}")
     return t
 
 
@@ -251,6 +265,9 @@ class StandOnData:
         Sequence number of the :class:`Request` this answers, 0 for a push.
     changed : bool
         True when the stand-on changed its trajectory since its last ``S_S``.
+    t_request_rx_s : float
+        When the request ``reply_to`` arrived [s, sender clock] (``t2`` of the clock
+        exchange, ``t_send_s`` is its ``t3``); NaN for a push.
     """
 
     sender_id: int
@@ -262,6 +279,7 @@ class StandOnData:
     segments: tuple[TrajectorySegment, ...] = ()
     reply_to: int = 0
     changed: bool = False
+    t_request_rx_s: float = math.nan
 
     kind = MessageKind.STAND_ON_DATA
 
@@ -281,6 +299,7 @@ class StandOnData:
         if not isinstance(self.changed, bool | np.bool_):
             raise ValueError(f"changed must be a bool, got {self.changed!r}")
         _set(self, "changed", bool(self.changed))
+        _set(self, "t_request_rx_s", _check_stamp("t_request_rx_s", self.t_request_rx_s))
 
     @staticmethod
     def segments_from(trajectory: Any) -> tuple[TrajectorySegment, ...]:
@@ -313,12 +332,18 @@ class Request:
     schedule_s : tuple of float
         Future communication times ``t_c,k+j, j = 1..N`` [s, give-way clock] at which the
         stand-on sends ``S_S`` unasked; increasing, at most 64, may be empty.
+    echo_t_sent_s, echo_t_rx_s : float
+        The last ``S_S`` reply received: its ``t_send_s`` [s, stand-on clock] and when it
+        arrived [s, give-way clock]; with this request's ``t_send_s`` and its arrival they
+        are the stand-on's four clock stamps. NaN when there is none yet.
     """
 
     sender_id: int
     seq: int
     t_send_s: float
     schedule_s: tuple[float, ...] = ()
+    echo_t_sent_s: float = math.nan
+    echo_t_rx_s: float = math.nan
 
     kind = MessageKind.REQUEST
 
@@ -330,6 +355,8 @@ class Request:
         if any(b <= a for a, b in pairwise(sched)):
             raise ValueError("schedule_s must be strictly increasing")
         _set(self, "schedule_s", sched)
+        for name in ("echo_t_sent_s", "echo_t_rx_s"):
+            _set(self, name, _check_stamp(name, getattr(self, name)))
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -450,10 +477,12 @@ def encode_payload(msg: Message) -> bytes:
             # Relative to p_m so float32 keeps ~1e-7 of the distance, not of the coordinate,
             # and two equal float64 join points stay exactly equal after decoding.
             parts.append((s.points_m - p).astype("<f4").tobytes())
+        parts.append(_SSD_TAIL.pack(msg.t_request_rx_s))
         return b"".join(parts)
     if isinstance(msg, Request):
         n = len(msg.schedule_s)
-        return struct.pack(f"<B{n}d", n, *msg.schedule_s)
+        return struct.pack(f"<B{n}d", n, *msg.schedule_s) + _REQ_TAIL.pack(
+            msg.echo_t_sent_s, msg.echo_t_rx_s)
     if isinstance(msg, Ack):
         return _ACK.pack(int(msg.acked_kind), msg.acked_seq, msg.acked_counter)
     if isinstance(msg, Heartbeat):
@@ -490,15 +519,17 @@ def decode_payload(kind: MessageKind, sender_id: int, seq: int, t_send_s: float,
             if not np.isfinite(rel).all():
                 raise ValueError("segment points not finite")
             segs.append(TrajectorySegment(t0, t1, rel + p))
-        if off != len(payload):
-            raise ValueError("trailing bytes after the last segment")
+        if off + _SSD_TAIL.size != len(payload):
+            raise ValueError("payload size does not match the segments and the clock stamp")
+        (t_rx_req,) = _SSD_TAIL.unpack_from(payload, off)
         return StandOnData(sender_id, seq, t_send_s, p, head[5:8], head[8:11],
-                           tuple(segs), reply_to, bool(flags & 1))
+                           tuple(segs), reply_to, bool(flags & 1), t_rx_req)
     if kind is MessageKind.REQUEST:
         n = payload[0]
-        if len(payload) != 1 + 8 * n:
+        if len(payload) != 1 + 8 * n + _REQ_TAIL.size:
             raise ValueError("schedule length does not match the payload size")
-        return Request(sender_id, seq, t_send_s, struct.unpack_from(f"<{n}d", payload, 1))
+        return Request(sender_id, seq, t_send_s, struct.unpack_from(f"<{n}d", payload, 1),
+                       *_REQ_TAIL.unpack_from(payload, 1 + 8 * n))
     if kind is MessageKind.ACK:
         if len(payload) != _ACK.size:
             raise ValueError("Ack payload size")

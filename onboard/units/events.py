@@ -69,6 +69,9 @@ class EventType(enum.StrEnum):
     #: The agent's measured tracking error exceeds its declared bound (issue 12): the
     #: give-way's margins use the observed error from then on.
     TRACKING_BOUND_EXCEEDED = "tracking_bound_exceeded"
+    #: A clock exchange contradicted the window of earlier ones (a clock stepped or drifted
+    #: beyond the allowance: the estimate restarts), or its stamps were impossible.
+    CLOCK_STEP = "clock_step"
 
 
 @dataclass(frozen=True, slots=True)

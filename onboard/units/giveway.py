@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from onboard.link.messages import Request, StandOnData
+from onboard.units.clock import ClockConfig, ClockEstimate, ClockState, clock_estimate, clock_observe
 from onboard.units.events import (
     Event,
     EventConfig,
@@ -68,6 +69,11 @@ class GiveWayConfig:
     emit_prediction : bool
         Put ``P_S(t)`` into every :class:`StepOutput` (for ``/prediction``); off saves
         ~40 us per step when nothing logs it.
+    clock : ClockConfig or None
+        The stand-on's clock offset is estimated from the request/reply stamps and its
+        bound widens every use of ``w_S`` (:mod:`onboard.units.clock`). ``None``: one
+        common clock is assumed (a reply's ``w_S`` is moved by the midpoint of its own
+        exchange, a push's not at all), what the code did before issue 12.
     """
 
     agent_id: int
@@ -84,6 +90,7 @@ class GiveWayConfig:
     proactive_margin_m: float = 0.3
     proactive_horizon_s: float = 25.0
     emit_prediction: bool = True
+    clock: ClockConfig | None = ClockConfig()
 
 
 @dataclass(frozen=True, slots=True)
@@ -124,6 +131,11 @@ class GiveWayState:
         Largest tracking error measured so far, ``||p_est - w_G(t)||`` [m].
     t_step_s : float
         Time of the last step [s].
+    clock : ClockState
+        Clock exchanges with the stand-on (its offset and bound).
+    last_reply_s : tuple of float
+        ``(t_send_s, t_rx_s)`` of the last reply received (stand-on clock, own clock),
+        echoed in the next request for the stand-on's estimate; NaN before any.
     """
 
     trajectory: Any
@@ -143,6 +155,8 @@ class GiveWayState:
     push_t_s: float = -math.inf
     observed_error_m: float = 0.0
     t_step_s: float = -math.inf
+    clock: ClockState = ClockState()
+    last_reply_s: tuple[float, float] = (math.nan, math.nan)
 
 
 _REQUEST_MEMORY = 32
@@ -189,14 +203,22 @@ def _schedule(cfg: GiveWayConfig, sample: StandOnSample, requests: tuple, answer
                                margin_bound_s=new.margin_bound_s, kept=True)
 
 
-def _band_ok(cfg: GiveWayConfig, traj: Any, other: Any, t0: float, t1: float) -> bool:
-    """``traj`` keeps the band (with the proactive margin) against ``other`` on ``[t0, t1]``."""
+def standon_margin_m(cfg: GiveWayConfig, clock_bound_s: float) -> float:
+    """Margin of plans against the communicated ``w_S`` [m]: both tracking bounds, the
+    proactive margin, and how far ``w_S`` can move within the clock offset's bound (it is
+    evaluated at a time known to ``+- clock_bound_s`` only, at most ``v_S,max`` fast)."""
+    return (cfg.events.own_error_m + cfg.standon_error_m + cfg.proactive_margin_m
+            + cfg.standon_limits.v_max_mps * clock_bound_s)
+
+
+def _band_ok(cfg: GiveWayConfig, traj: Any, other: Any, t0: float, t1: float,
+             e: float) -> bool:
+    """``traj`` keeps the band (with the margin ``e`` [m]) against ``other`` on ``[t0, t1]``."""
     from onboard.trajectories.trajectory import distance_extrema
 
     if other is None or t1 <= t0:
         return True
     d_min, _, d_max, _ = distance_extrema(traj, other, t0, t1, 1e-3)
-    e = cfg.events.own_error_m + cfg.standon_error_m + cfg.proactive_margin_m
     # Half the margin as hysteresis: a plan made for the band is not re-planned at once.
     return d_min >= cfg.events.s_min_m + 0.5 * e and d_max <= cfg.events.s_max_m - 0.5 * e
 
@@ -271,6 +293,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
     mode, sample, w_s = st.mode, st.sample, st.standon_traj
     outstanding, requests, seq, sched = st.outstanding, st.requests, st.seq, st.schedule
     dstate, est, rtts = st.delay_state, st.delay, st.rtts_s
+    clock, last_reply = st.clock, st.last_reply_s
     new_data = False
 
     # (2) receptions
@@ -288,13 +311,11 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
                 "used_for_set": False, "rate_limited": True}))
             continue
         push_t = t if is_push else push_t
+        if not is_push:
+            clock, last_reply = _observe_clock(cfg, clock, dict(requests)[msg.reply_to], msg,
+                                               item.t_rx_s, last_reply, events)
         if msg.segments:
-            req = dict(requests)
-            # Stand-on clock -> own clock: its stamp lies in [t_req, t_rx] of our clock.
-            off = 0.0
-            if msg.reply_to in req:
-                off = 0.5 * (req[msg.reply_to] + item.t_rx_s) - msg.t_send_s
-            w_s = shift_trajectory(msg.trajectory(), off)
+            w_s = _own_clock_w_s(cfg, clock, requests, msg, item.t_rx_s, w_s)
         acc = _accept_sample(cfg, sample, requests, msg, item.t_rx_s)
         if acc is not None:
             sample = acc
@@ -334,15 +355,16 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
                 "reason": getattr(est, "reason", "")}))
     need_schedule = sched is None or new_data or recomputed
     answer_s = _answer_bound(cfg, est, rtts)
+    clock_now = _clock_now(cfg, clock, t)
+    e_w_s = standon_margin_m(cfg, clock_now.bound_s if cfg.clock is not None else 0.0)
 
     # (3) proactive change / return, only on new data, over the span where w_S is known
     # (beyond its end a trajectory holds its end point, which the stand-on need not do).
     if new_data and w_s is not None and w_s.t1 > t + cfg.events.t_min_s:
         h = min(cfg.proactive_horizon_s, w_s.t1 - t)
-        e = cfg.events.own_error_m + cfg.standon_error_m + cfg.proactive_margin_m
-        lo, hi = cfg.events.s_min_m + e, cfg.events.s_max_m - e
+        lo, hi = cfg.events.s_min_m + e_w_s, cfg.events.s_max_m - e_w_s
         returned = False
-        if mode != "desired" and _band_ok(cfg, cfg.desired, w_s, t, t + h):
+        if mode != "desired" and _band_ok(cfg, cfg.desired, w_s, t, t + h, e_w_s):
             # Back to w_G,d: within the band by a proactive rejoin; from outside it (after
             # an escape) by a return into the band, else a plain join.
             cand = _band_plan(cfg, t, traj, mode, w_s, lo, hi, h)
@@ -354,7 +376,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
                 events.append(Event(t, EventType.RETURN, {}))
         # An escape ends on the first data that allows it, whether or not w_G,d is clear:
         # the escape serves s_min only and would otherwise run on, away from the band.
-        if not returned and (mode == "reactive" or not _band_ok(cfg, traj, w_s, t, t + h)):
+        if not returned and (mode == "reactive" or not _band_ok(cfg, traj, w_s, t, t + h, e_w_s)):
             cause = "end_escape" if mode == "reactive" else "conflict_with_w_S"
             cand = _band_plan(cfg, t, traj, mode, w_s, lo, hi, h)
             adopted = _adopt(cfg, sample, requests, answer_s, t, cand)
@@ -406,7 +428,8 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
         due = t >= sched.t_request_s and t - t_last >= min_inter_event_time(cfg.events, tau)
     if due:
         seq += 1
-        out.append(Request(sender_id=cfg.agent_id, seq=seq, t_send_s=t))
+        out.append(Request(sender_id=cfg.agent_id, seq=seq, t_send_s=t,
+                           echo_t_sent_s=last_reply[0], echo_t_rx_s=last_reply[1]))
         events.append(Event(t, EventType.REQUEST, {"seq": seq, "retry": outstanding,
                                                    "t_event_s": sched.t_event_s,
                                                    "tau_max_s": tau, "answer_s": answer_s,
@@ -418,9 +441,47 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
                        schedule=sched, seq=seq, requests=requests, outstanding=outstanding,
                        delay=est, delay_state=dstate, rtts_s=rtts, reacted_t_s=reacted_t,
                        reacted_on_s=reacted_on, verified_until_s=verified_until,
-                       push_t_s=push_t, observed_error_m=observed, t_step_s=t)
+                       push_t_s=push_t, observed_error_m=observed, t_step_s=t,
+                       clock=clock, last_reply_s=last_reply)
     p_set = predict(sample, cfg.standon_limits, t) if cfg.emit_prediction else None
-    return new, StepOutput(tuple(out), traj, traj is not traj0, tuple(events), p_set, est)
+    return new, StepOutput(tuple(out), traj, traj is not traj0, tuple(events), p_set, est,
+                           clock_now if clock is not st.clock else None)
+
+
+def _clock_now(cfg: GiveWayConfig, clock: ClockState, t: float) -> ClockEstimate:
+    return clock_estimate(cfg.clock or ClockConfig(), clock, t)
+
+
+def _observe_clock(cfg: GiveWayConfig, clock: ClockState, t_req: float, msg: StandOnData,
+                   t_rx: float, last_reply: tuple[float, float], events: list[Event]
+                   ) -> tuple[ClockState, tuple[float, float]]:
+    """The clock state with the exchange of ``msg`` (a reply to the request sent at
+    ``t_req``), and the stamps the next request echoes."""
+    if math.isnan(msg.t_request_rx_s):
+        return clock, (msg.t_send_s, t_rx)
+    try:
+        new = clock_observe(cfg.clock or ClockConfig(), clock, t_req, msg.t_request_rx_s,
+                            msg.t_send_s, t_rx)
+    except ValueError as exc:  # stamps no exchange can produce: not used, said once here
+        events.append(Event(t_rx, EventType.CLOCK_STEP, {"error": str(exc)}))
+        return clock, last_reply
+    if new.restarts != clock.restarts:
+        events.append(Event(t_rx, EventType.CLOCK_STEP, {"restarts": new.restarts}))
+    return new, (msg.t_send_s, t_rx)
+
+
+def _own_clock_w_s(cfg: GiveWayConfig, clock: ClockState, requests: tuple, msg: StandOnData,
+                   t_rx: float, w_s: Any) -> Any:
+    """The communicated ``w_S`` moved onto the own clock (``w_s`` kept if it cannot be)."""
+    if cfg.clock is None:
+        req = dict(requests)
+        # Common clock assumed: a reply's stamp is put at the middle of [t_req, t_rx].
+        off = 0.5 * (req[msg.reply_to] + t_rx) - msg.t_send_s if msg.reply_to in req else 0.0
+        return shift_trajectory(msg.trajectory(), off)
+    est = clock_estimate(cfg.clock, clock, t_rx)
+    if not math.isfinite(est.bound_s):
+        return w_s  # a push before any exchange: its times mean nothing on our clock yet
+    return shift_trajectory(msg.trajectory(), -est.offset_s)
 
 
 def _tracking_monitor(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalState,

@@ -57,6 +57,9 @@ class StepOutput:
         ``P_S(t)`` (give-way only).
     delay_estimate : object or None
         Current delay estimate (give-way only; has ``tau_max_s``).
+    clock : ClockEstimate or None
+        The peer's clock offset and bound, when a clock exchange renewed it this step
+        (for ``/clock``).
     """
 
     outbox: tuple
@@ -65,6 +68,7 @@ class StepOutput:
     events: tuple[Event, ...]
     prediction: InclusionSet | None = None
     delay_estimate: Any = None
+    clock: Any = None
 
 
 def tracking_error_m(local: LocalState, traj: Any, t: float) -> float:

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from onboard.link.messages import Request, StandOnData
+from onboard.units.clock import ClockConfig, ClockState, clock_estimate, clock_observe
 from onboard.units.events import Event, EventType
 from onboard.units.interfaces import LocalState, StepOutput, tracking_error_m
 
@@ -57,13 +58,15 @@ class StandOnConfig:
     send_horizon_s: float = 30.0
     push_min_interval_s: float = 0.1
     tracking_bound_m: float = math.inf
+    clock: ClockConfig = ClockConfig()
 
 
 @dataclass(frozen=True, slots=True)
 class StandOnState:
     """State of ``A_S``: its trajectory ``w_S``, next change index, message sequence, the
-    time of the last push [s], whether a change still waits to be pushed, and whether the
-    tracking error is above its declared bound."""
+    time of the last push [s], whether a change still waits to be pushed, whether the
+    tracking error is above its declared bound, and the clock exchanges with the give-way
+    (from the stamps its requests echo)."""
 
     trajectory: Any
     next_change: int = 0
@@ -71,6 +74,7 @@ class StandOnState:
     push_t_s: float = -math.inf
     push_pending: bool = False
     tracking_exceeded: bool = False
+    clock: ClockState = ClockState()
 
 
 #: Segments of ``w_S`` sent in one ``S_S`` (fits one datagram, docs/messages.md).
@@ -89,12 +93,13 @@ def standon_init(cfg: StandOnConfig) -> StandOnState:
 
 
 def _standon_data(cfg: StandOnConfig, traj: Any, t: float, seq: int, reply_to: int,
-                  changed: bool) -> StandOnData:
+                  changed: bool, t_request_rx_s: float = math.nan) -> StandOnData:
     p, v, a = (np.asarray(traj.eval(t, k), dtype=float) for k in (0, 1, 2))
     if not hasattr(traj, "segments"):
         # A circle movement is Bezier in (phi, z), not in ENU: send the state only.
         return StandOnData(sender_id=cfg.agent_id, seq=seq, t_send_s=t, p_m=p, v_mps=v,
-                           a_mps2=a, reply_to=reply_to, changed=changed)
+                           a_mps2=a, reply_to=reply_to, changed=changed,
+                           t_request_rx_s=t_request_rx_s)
     remaining = traj.split(t)[1] if traj.t0 < t < traj.t1 else traj
     # One datagram holds about ten degree-9 segments; the give-way plans over a horizon,
     # so the segments starting within it (at most MAX_SEGMENTS_SENT) are enough.
@@ -102,7 +107,7 @@ def _standon_data(cfg: StandOnConfig, traj: Any, t: float, seq: int, reply_to: i
     segs = segs[:MAX_SEGMENTS_SENT]
     return StandOnData(sender_id=cfg.agent_id, seq=seq, t_send_s=t, p_m=p, v_mps=v, a_mps2=a,
                        segments=StandOnData.segments_from(_Segments(tuple(segs))),
-                       reply_to=reply_to, changed=changed)
+                       reply_to=reply_to, changed=changed, t_request_rx_s=t_request_rx_s)
 
 
 def standon_step(cfg: StandOnConfig, state: StandOnState, t: float, local: LocalState,
@@ -135,13 +140,32 @@ def standon_step(cfg: StandOnConfig, state: StandOnState, t: float, local: Local
         seq += 1
         out.append(_standon_data(cfg, traj, t, seq, 0, True))
         pending, push_t = False, t
+    clock = state.clock
     for item in inbox:
         msg = item.msg
         if isinstance(msg, Request):
             seq += 1
-            out.append(_standon_data(cfg, traj, t, seq, msg.seq, changed))
-    new_state = StandOnState(traj, nxt, seq, push_t, pending, exceeded)
-    return new_state, StepOutput(tuple(out), traj, changed, tuple(events))
+            out.append(_standon_data(cfg, traj, t, seq, msg.seq, changed, item.t_rx_s))
+            clock = standon_clock(cfg.clock, clock, msg, item.t_rx_s)
+    new_state = StandOnState(traj, nxt, seq, push_t, pending, exceeded, clock)
+    est = clock_estimate(cfg.clock, clock, t) if clock is not state.clock else None
+    return new_state, StepOutput(tuple(out), traj, changed, tuple(events), clock=est)
+
+
+def standon_clock(cfg: ClockConfig, clock: ClockState, msg: Request, t_rx: float
+                  ) -> ClockState:
+    """The stand-on's side of the clock exchange: its reply sent at ``echo_t_sent_s``
+    (own clock) arrived at ``echo_t_rx_s`` (give-way clock), this request left at
+    ``t_send_s`` (give-way clock) and arrived at ``t_rx`` (own): the four stamps of one
+    exchange seen from here. Impossible stamps are ignored (the give-way's own estimate,
+    from its side, is what margins use)."""
+    if math.isnan(msg.echo_t_sent_s) or math.isnan(msg.echo_t_rx_s):
+        return clock
+    try:
+        return clock_observe(cfg, clock, msg.echo_t_sent_s, msg.echo_t_rx_s, msg.t_send_s,
+                             t_rx)
+    except ValueError:
+        return clock
 
 
 class StandOnUnit:

@@ -31,14 +31,14 @@ import json
 import math
 import time
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from onboard.config.scenarios import Scenario, load_scenario
+from onboard.config.scenarios import Scenario, load_scenario, start_positions
 from onboard.link.crypto import LinkKeys
 from onboard.link.messages import MessageKind
 from onboard.runtime.radio import RadioCore, RetryPolicy
@@ -271,7 +271,8 @@ class _Channel:
 
 def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path | None = None,
         *, vehicle_model: str = "quadrotor", baseline: str = "event",
-        faults: Sequence[Fault] = ()) -> dict:
+        faults: Sequence[Fault] = (), clock_offsets_s: Mapping[str, float] | None = None
+        ) -> dict:
     """Simulate one scenario; returns the summary (and writes the run folder if asked).
 
     Parameters
@@ -287,6 +288,9 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         The give-way's communication policy.
     faults : sequence of sim_bridge.faults.Fault
         Injected faults (``--fault``): radio blackouts and compute stalls.
+    clock_offsets_s : mapping of agent to float, optional
+        Each agent's clock reads true time plus this [s]: its control unit, radio and
+        controller run on it (its desired trajectory too). Logs stay on true time.
 
     Returns
     -------
@@ -315,6 +319,8 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         else TRACKING_ERROR_BOUND_M
     chan = _Channel(scen, rng_chan)
     units = build_units(scen, baseline, chan.params, track_m, emit_prediction=out_dir is not None)
+    offsets = _clock_offsets(clock_offsets_s)
+    pre = _preflight(scen, units, ss, offsets, 1.0 / scen.control_hz)
     trajs = {a: units[a].cfg.desired for a in AGENTS}
 
     vehicles: dict[str, Any] = {}
@@ -396,18 +402,28 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         for data in datagrams:
             chan.send(t, peer[src], data, d, vr)
 
+    if pre is not None:
+        # Before t = 0: stamped 0 in the log (MCAP times are unsigned), ``t_s`` says when.
+        for t_ev, ev in pre.events:
+            events[str(ev.type)] += 1
+            if "give_way" in loggers:
+                loggers["give_way"].event(0.0, str(ev.type), t_s=t_ev, **_jsonable(ev.details))
+        if not pre.ready:
+            n_steps = -1  # refused: nothing is flown (the summary says why)
+            seps = np.array([float(np.linalg.norm(np.subtract(*start_positions(scen))))])
     for k in range(n_steps + 1):
         t = k * dt
+        tl = {a: t + offsets[a] for a in AGENTS}
         for a in AGENTS:
-            truth[a] = vehicles[a].sense(t, trajs[a])
+            truth[a] = vehicles[a].sense(tl[a], trajs[a])
         for ta, dst, data in chan.arrivals(t):
             if any_active(faults, "radio_blackout", dst, t):
                 continue  # a dead radio also loses what was in flight to it
-            got, acks = radios[dst].receive(ta, data)
+            got, acks = radios[dst].receive(ta + offsets[dst], data)
             inbox[dst].extend(got)
             transmit(t, dst, acks)
         for a in AGENTS:
-            transmit(t, a, radios[a].due(t))
+            transmit(t, a, radios[a].due(tl[a]))
         for a in AGENTS:
             if any_active(faults, "compute_delay", a, t):
                 continue  # stalled: the inbox waits, the vehicle flies its trajectory on
@@ -416,7 +432,7 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
                                peer_v_mps=truth[o].v, peer_trajectory=trajs[o])
             items = [r for r in inbox[a] if r.msg.kind is not MessageKind.ACK]
             inbox[a] = []
-            out = units[a].step(t, local, items)
+            out = units[a].step(tl[a], local, items)
             if a == "give_way" and out.delay_estimate is not None and (
                     k % spacing_every == 0 or any(ev.type == "reception" for ev in out.events)):
                 # Radio retries ``2 tau_max`` apart (method.md), or slower when the observed
@@ -430,7 +446,7 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
                 # Requests are retried by the event generator itself (new seq, 2 tau_max);
                 # S_S is retried by the radio until the give-way ACKs it.
                 reliable = msg.kind is MessageKind.STAND_ON_DATA
-                transmit(t, a, radios[a].send(t, msg, reliable=reliable))
+                transmit(t, a, radios[a].send(tl[a], msg, reliable=reliable))
             for ev in out.events:
                 events[str(ev.type)] += 1
                 # Times the give-way flew on without a verified contingency (issue 12).
@@ -442,6 +458,8 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
                 trajs[a] = out.trajectory
                 if a in loggers:
                     loggers[a].trajectory(t, out.trajectory)
+            if a in loggers and out.clock is not None:
+                loggers[a].log("/clock", t, out.clock.to_log())
             if a in loggers and out.prediction is not None:
                 loggers[a].prediction(t, out.prediction.to_log(), t_data=out.prediction.t_s)
         sep = float(np.linalg.norm(truth["stand_on"].p - truth["give_way"].p))
@@ -450,7 +468,7 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
             tr = truth[a]
             e = tr.p - tr.p_ref
             track_err = max(track_err, math.sqrt(float(e @ e)))
-            sp = vehicles[a].act(t, trajs[a], dt) if k < n_steps else {}
+            sp = vehicles[a].act(tl[a], trajs[a], dt) if k < n_steps else {}
             if a in loggers:
                 loggers[a].state(t, tr.p, tr.v, tr.p_est, tr.v_est, **tr.extra)
                 loggers[a].setpoint(t, p_ref=tr.p_ref.tolist(), v_ref=tr.v_ref.tolist(), **sp)
@@ -475,6 +493,12 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         "max_tracking_error_m": track_err,
         "baseline": baseline, "vehicle_model": vehicle_model, "steps": n_steps + 1,
     }
+    if pre is not None:
+        summary["preflight"] = pre.summary()
+        if not pre.ready:
+            summary["mission_refused"] = pre.reason
+    if any(offsets.values()):
+        summary["clock_offsets_s"] = dict(offsets)
     if form is not None:
         pd, zd, lv = np.asarray(phase_diffs), np.asarray(z_diffs), np.asarray(level)
         z_bar = form.z_h_m - form.z_l_m
@@ -494,6 +518,51 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
             lg.close()
         write_summary(out_dir, summary)
     return summary
+
+
+def _clock_offsets(offsets: Mapping[str, float] | None) -> dict[str, float]:
+    out = dict.fromkeys(AGENTS, 0.0)
+    for a, v in (offsets or {}).items():
+        if a not in AGENTS or not math.isfinite(float(v)):
+            raise ValueError(f"clock_offsets_s: need agents {AGENTS} with finite offsets [s], "
+                             f"got {a!r}: {v!r}")
+        out[a] = float(v)
+    return out
+
+
+def _preflight(scen: Scenario, units: dict, ss: np.random.SeedSequence,
+               offsets: Mapping[str, float], dt: float) -> Any:
+    """The pre-flight start confirmation and clock measurement (relay scenarios), on a
+    link and radios of its own; at a go, the give-way's unit starts on its own clock."""
+    from onboard.units.build import preflight_config
+    from onboard.units.preflight import giveway_at_start
+    from sim_bridge.preflight import preflight_radios, run_preflight
+
+    cfg = preflight_config(scen, GIVEWAY_ID)
+    if cfg is None:
+        return None
+    # Streams of their own (spawned after the run's six): the mission's are untouched.
+    s_chan, s_radio, s_noise = ss.spawn(3)
+    chan = _Channel(scen, np.random.default_rng(s_chan))
+    radios = preflight_radios(SIM_PSK, {"stand_on": STANDON_ID, "give_way": GIVEWAY_ID},
+                              s_radio)
+    noise = np.random.default_rng(s_noise)
+    w_s = units["stand_on"].cfg.desired
+    p_s, p_g = start_positions(scen)
+    # Where the stand-on spawned (its own plan's start), as its sensors measure it.
+    p0 = np.asarray(w_s.eval(w_s.t0), dtype=float)
+    pos_std, vel_std = scen.sensors.position_std_m, scen.sensors.velocity_std_mps
+
+    def measured() -> tuple[np.ndarray, np.ndarray]:
+        n = noise.standard_normal(6)
+        return p0 + pos_std * n[:3], vel_std * n[3:]
+
+    out = run_preflight(cfg, radios, chan, dt, offsets, STANDON_ID, w_s, measured,
+                        float(np.linalg.norm(np.subtract(p_s, p_g))))
+    gw = units["give_way"]
+    if out.ready and gw.cfg.clock is not None:
+        gw.cfg, gw.state = giveway_at_start(gw.cfg, cfg, out.state, offsets["give_way"])
+    return out
 
 
 def scenario_wind(scen: Scenario, drag_n_per_mps: Any, seed: int) -> Any:

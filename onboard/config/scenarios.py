@@ -294,6 +294,22 @@ class SensorSpec:
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
+class PreflightSpec:
+    """``[preflight]``: the start confirmation and clock gate (docs/scenarios.md).
+
+    ``clock_bound_max_s`` [s]: the mission does not start while the stand-on's clock
+    offset is known worse than this; ``start_tolerance_m`` [m]: largest disagreement of the
+    stand-on's answer with the briefed start; ``briefed_standon_start_m``: what the
+    give-way was told (``None``: the stand-on's first waypoint); ``clock_sync``: false
+    assumes one common clock (no estimate, no gate: to show what the mechanism buys)."""
+
+    clock_bound_max_s: float = 0.1
+    start_tolerance_m: float = 1.0
+    briefed_standon_start_m: np.ndarray | None = None
+    clock_sync: bool = True
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
 class Scenario:
     """A validated scenario. ``raw`` is the normalised source table used by overrides.
 
@@ -318,6 +334,7 @@ class Scenario:
         ``TRACKING_ERROR_BOUND_M``.
     campaign : Mapping[str, tuple[float, float]]
         Parameter ranges ``{"dotted.path": (lo, hi)}``.
+    preflight : PreflightSpec
     """
 
     name: str
@@ -337,6 +354,7 @@ class Scenario:
     tracking_error_m: float | None
     campaign: Mapping[str, tuple[float, float]]
     raw: Mapping[str, Any]
+    preflight: PreflightSpec = PreflightSpec()
 
 
 # ------------------------------------------------------------------------------- parsing
@@ -507,7 +525,7 @@ def _channel(d: Mapping, duration: float) -> ChannelSpec:
 
 TOP_LEVEL = {"name", "kind", "description", "seed", "duration_s", "physics_hz", "control_hz",
              "separation", "formation", "standon", "giveway", "channel", "wind", "sensors",
-             "tracking_error_m", "campaign"}
+             "tracking_error_m", "campaign", "preflight"}
 
 
 def scenario_from_dict(raw: Mapping[str, Any], *, check_campaign: bool = True) -> Scenario:
@@ -574,6 +592,7 @@ def scenario_from_dict(raw: Mapping[str, Any], *, check_campaign: bool = True) -
         tracking_error_m=track,
         campaign={},
         raw=d,
+        preflight=_preflight(_table(d, "preflight", "", {})),
     )
     _check_start(scen)
     _check_channel(scen.channel)
@@ -584,6 +603,22 @@ def scenario_from_dict(raw: Mapping[str, Any], *, check_campaign: bool = True) -
     else:
         ranges = {k: (float(v[0]), float(v[1])) for k, v in table.items()}
     return dataclasses.replace(scen, campaign=ranges)
+
+
+def _preflight(d: Mapping) -> PreflightSpec:
+    _no_extra(d, "preflight", {"clock_bound_max_s", "start_tolerance_m",
+                               "briefed_standon_start_m", "clock_sync"})
+    sync = d.get("clock_sync", True)
+    if not isinstance(sync, bool):
+        raise ScenarioError("preflight.clock_sync", f"must be true or false, got {sync!r}")
+    brief = d.get("briefed_standon_start_m")
+    if brief is not None:
+        brief = _vec(d, "briefed_standon_start_m", "preflight", 3, -1e5, 1e5)
+    return PreflightSpec(_num(d, "clock_bound_max_s", "preflight", 0.0, 10.0, 0.1,
+                              lo_open=True),
+                         _num(d, "start_tolerance_m", "preflight", 0.0, 1000.0, 1.0,
+                              lo_open=True),
+                         brief, sync)
 
 
 def start_positions(scen: Scenario) -> tuple[np.ndarray, np.ndarray]:

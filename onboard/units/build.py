@@ -15,6 +15,7 @@ import numpy as np
 
 from onboard.control.vehicle import GRAVITY_MPS2
 from onboard.units.baselines import IdealGiveWayUnit, PeriodicGiveWayUnit
+from onboard.units.clock import ClockConfig
 from onboard.units.events import EventConfig
 from onboard.units.formation import FormationConfig, FormationGiveWayUnit, _circle_sample
 from onboard.units.giveway import GiveWayConfig, GiveWayUnit
@@ -103,12 +104,16 @@ def build_units(scen: Scenario, baseline: str, channel_params: Any, track_m: flo
     standon = StandOnUnit(StandOnConfig(standon_id, giveway_id, w_s, changes, PlanningT(lim_s),
                                         push_min_interval_s=ev.t_min_s,
                                         tracking_bound_m=track_m))
-    p0 = np.asarray(w_s.eval(w_s.t0), dtype=float)
+    # What the give-way was briefed (the stand-on's own plan, unless the scenario says
+    # the briefing differs: the pre-flight check must then refuse the mission).
+    brief = scen.preflight.briefed_standon_start_m
+    p0 = np.asarray(w_s.eval(w_s.t0) if brief is None else brief, dtype=float)
     v0 = np.asarray(w_s.eval(w_s.t0, 1), dtype=float)
     cfg = GiveWayConfig(giveway_id, standon_id, w_g, motion_limits(lim_s), track_m, ev,
                         PlanningT(lim_g), ChannelDelay(channel_params),
                         StandOnSample(p0, v0, w_s.t0, w_s.t0, track_m, 0.0),
-                        emit_prediction=emit_prediction)
+                        emit_prediction=emit_prediction,
+                        clock=ClockConfig() if scen.preflight.clock_sync else None)
     gw_cls = {"event": GiveWayUnit, "periodic": PeriodicGiveWayUnit,
               "ideal": IdealGiveWayUnit}[baseline]
     return {"stand_on": standon, "give_way": gw_cls(cfg)}
@@ -158,3 +163,18 @@ def _formation_units(scen: Scenario, track_m: float, standon_id: int, giveway_id
                           latency_s=2.0 / scen.control_hz + 0.002)
     s0 = _circle_sample(cfg, w_s.eval(0.0), w_s.eval(0.0, 1), 0.0, 0.0)
     return {"stand_on": standon, "give_way": FormationGiveWayUnit(cfg, s0)}
+
+
+def preflight_config(scen: Scenario, giveway_id: int = GIVEWAY_ID) -> Any:
+    """The give-way's pre-flight check of a relay scenario (``None`` for a formation,
+    whose give-way unit has no briefed start sample to confirm)."""
+    from onboard.units.preflight import PreflightConfig
+
+    if scen.kind == "formation":
+        return None
+    pf = scen.preflight
+    w_s0 = scen.standon.path.points_m[0]
+    brief = pf.briefed_standon_start_m if pf.briefed_standon_start_m is not None else w_s0
+    bound = pf.clock_bound_max_s if pf.clock_sync else math.inf
+    return PreflightConfig(giveway_id, np.asarray(brief, dtype=float), bound,
+                           pf.start_tolerance_m)

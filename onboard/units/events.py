@@ -72,6 +72,13 @@ class EventType(enum.StrEnum):
     #: A clock exchange contradicted the window of earlier ones (a clock stepped or drifted
     #: beyond the allowance: the estimate restarts), or its stamps were impossible.
     CLOCK_STEP = "clock_step"
+    #: Before take-off: the stand-on's answer agrees with the briefed start state.
+    START_CONFIRMED = "start_confirmed"
+    #: Before take-off: the stand-on's answer contradicts the briefed start state.
+    START_CONTRADICTED = "start_contradicted"
+    #: The mission does not start (start state contradicted or unconfirmed, or the clock
+    #: offset's bound above the limit when the mission was due): ``reason`` says which.
+    MISSION_REFUSED = "mission_refused"
 
 
 @dataclass(frozen=True, slots=True)

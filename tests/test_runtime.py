@@ -343,9 +343,14 @@ def _give_way_config(tmp_path, port, radio_port, peer_port, duration_s):
 
     key = tmp_path / "link.psk"
     write_psk(key, generate_psk())
+    # Flown alone: no stand-on answers the pre-flight start confirmation, which would
+    # refuse the mission (tests/test_preflight.py); this test is about the flight.
+    scenario = tmp_path / "relay_alone.toml"
+    scenario.write_text((REPO / "scenarios" / "relay.toml").read_text()
+                        + "\n[preflight]\nrequired = false\n")
     path = tmp_path / "give_way.toml"
     path.write_text(cfgmod.dump_agent_config({
-        "role": "give_way", "sysid": 2, "scenario": "relay", "vehicle": "crazyflie",
+        "role": "give_way", "sysid": 2, "scenario": str(scenario), "vehicle": "crazyflie",
         "loop_rate_hz": 100, "log_dir": str(tmp_path / "logs"), "duration_s": duration_s,
         "autopilot": {"url": f"udp://127.0.0.1:{port}", "insecure": True},
         "radio": {"local": f"127.0.0.1:{radio_port}", "peer": f"127.0.0.1:{peer_port}",

@@ -301,12 +301,14 @@ class PreflightSpec:
     offset is known worse than this; ``start_tolerance_m`` [m]: largest disagreement of the
     stand-on's answer with the briefed start; ``briefed_standon_start_m``: what the
     give-way was told (``None``: the stand-on's first waypoint); ``clock_sync``: false
-    assumes one common clock (no estimate, no gate: to show what the mechanism buys)."""
+    assumes one common clock (no estimate, no gate: to show what the mechanism buys);
+    ``required`` false: no check at all (a give-way flown alone, with no stand-on to ask)."""
 
     clock_bound_max_s: float = 0.1
     start_tolerance_m: float = 1.0
     briefed_standon_start_m: np.ndarray | None = None
     clock_sync: bool = True
+    required: bool = True
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -607,10 +609,11 @@ def scenario_from_dict(raw: Mapping[str, Any], *, check_campaign: bool = True) -
 
 def _preflight(d: Mapping) -> PreflightSpec:
     _no_extra(d, "preflight", {"clock_bound_max_s", "start_tolerance_m",
-                               "briefed_standon_start_m", "clock_sync"})
-    sync = d.get("clock_sync", True)
-    if not isinstance(sync, bool):
-        raise ScenarioError("preflight.clock_sync", f"must be true or false, got {sync!r}")
+                               "briefed_standon_start_m", "clock_sync", "required"})
+    sync, required = d.get("clock_sync", True), d.get("required", True)
+    for name, v in (("clock_sync", sync), ("required", required)):
+        if not isinstance(v, bool):
+            raise ScenarioError(f"preflight.{name}", f"must be true or false, got {v!r}")
     brief = d.get("briefed_standon_start_m")
     if brief is not None:
         brief = _vec(d, "briefed_standon_start_m", "preflight", 3, -1e5, 1e5)
@@ -618,7 +621,7 @@ def _preflight(d: Mapping) -> PreflightSpec:
                               lo_open=True),
                          _num(d, "start_tolerance_m", "preflight", 0.0, 1000.0, 1.0,
                               lo_open=True),
-                         brief, sync)
+                         brief, sync, required)
 
 
 def start_positions(scen: Scenario) -> tuple[np.ndarray, np.ndarray]:

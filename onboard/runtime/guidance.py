@@ -69,6 +69,7 @@ class GuidanceStep:
     prediction: Any = None
     delay: Any = None
     trajectory_changed: bool = False
+    clock: dict | None = None  # the peer's clock offset, when an exchange renewed it
 
 
 class SoloGuidance:
@@ -110,7 +111,8 @@ class UnitGuidance:
         return GuidanceStep(
             trajectory=out.trajectory, outbox=tuple(out.outbox), events=events,
             prediction=out.prediction, delay=None if tau is None else {"tau_max_s": tau},
-            trajectory_changed=bool(out.trajectory_changed))
+            trajectory_changed=bool(out.trajectory_changed),
+            clock=None if out.clock is None else out.clock.to_log())
 
 
 def _plain(details: Any) -> dict:
@@ -203,4 +205,5 @@ class ThreadedGuidance:
             outbox=tuple(m for d in done for m in d.outbox),
             events=tuple(e for d in done for e in d.events),
             prediction=done[-1].prediction, delay=done[-1].delay,
-            trajectory_changed=any(d.trajectory_changed for d in done))
+            trajectory_changed=any(d.trajectory_changed for d in done),
+            clock=next((d.clock for d in reversed(done) if d.clock is not None), None))

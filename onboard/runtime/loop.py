@@ -176,13 +176,23 @@ class OnboardCore:
         Filter + flatness controller.
     t_start : float
         Time [s] of the first step (negative: before the mission start).
+    check : GiveWayPreflight or StandOnPreflight, optional
+        The pre-flight start confirmation (:mod:`onboard.runtime.preflight`), stepped from
+        the first tick on. A give-way's check keeps the vehicle on the ground until it
+        passes, and refuses the mission (``mission_refused``, :attr:`refusal`) when the
+        stand-on contradicts the briefing or the check has not passed by ``t = 0``.
     """
 
     def __init__(self, params: CoreParams, guidance: Guidance, tracker: Tracker,
-                 t_start: float) -> None:
+                 t_start: float, check: Any = None) -> None:
         self.params = params
         self.guidance = guidance
         self.tracker = tracker
+        self.check = check
+        self._check_inbox: list[Any] = []
+        #: Why the mission was refused before it started (None: it was not).
+        self.refusal: str | None = None
+        self.refusal_t_s = math.nan
         self.sup = initial_supervisor_state(t_start)
         self._position: LocalPosition | None = None
         self._attitude: Attitude | None = None
@@ -200,6 +210,8 @@ class OnboardCore:
         self._events: list[LogRecord] = []
         self._last_delay: Any = None
         self.guidance_error: str | None = None  # set when the control unit raised
+        #: The clock estimate when the gate opened (logged as ``/clock`` at ``t = 0``).
+        self.clock_at_start: dict | None = None
         self._stale_since: float | None = None  # receive time of the last fix while stale
         # Retry spacing of the radio, 2 tau_max as in the lockstep simulator (method.md
         # section 8), capped by onboard.units.interfaces.TAU_CAP_S; None until the unit
@@ -257,7 +269,8 @@ class OnboardCore:
                 self._attitude = item
             elif isinstance(item, StatusText):
                 self._event(t, "autopilot.statustext", text=item.text, severity=item.severity)
-        stop = stop_requested or t >= self.params.duration_s or self.guidance_error is not None
+        stop = (stop_requested or t >= self.params.duration_s or self.guidance_error is not None
+                or self.refusal is not None)
         self.sup, sup_out = supervise(self.sup, t, telemetry, stop, self.params.supervisor)
         for ev in sup_out.events:
             self._event(t, ev.kind, detail=ev.detail)
@@ -271,10 +284,12 @@ class OnboardCore:
                                state.q_wxyz)
 
         records: list[LogRecord] = []
+        check_out = self._check_step(t, state)
         outbox: tuple[Any, ...] = ()
         setpoint: AttitudeTarget | None = None
         if self.sup.streaming:
-            if state is None or not (self.sup.in_control or self.sup.phase is Phase.LANDING):
+            if state is None or not (self.sup.in_control or self.sup.phase is Phase.LANDING) or (
+                    self._grounded()):
                 setpoint = self._idle_setpoint()
             else:
                 ref, outbox, records = self._reference(t, state)
@@ -302,12 +317,40 @@ class OnboardCore:
                 "phase": self.sup.phase.value}))
         if t >= 0.0 and not self._preflight_logged:
             self._preflight_logged = True
+            if self.clock_at_start is not None:
+                records.append(LogRecord("/clock", t, self.clock_at_start))
             self._events.insert(0, LogRecord("/events", t, {"type": "preflight",
                                                             "details": dict(self._preflight)}))
         done = self.sup.phase in TERMINAL_PHASES
+        outbox = check_out + outbox
         return CoreOutput(commands=sup_out.commands, setpoint=setpoint, outbox=outbox,
                           records=tuple(self._events + records), done=done,
                           phase=self.sup.phase)
+
+    def _grounded(self) -> bool:
+        """The give-way waits on the ground (idle setpoints) until its check passes."""
+        return (self.check is not None and self.check.gates and not self.check.started
+                and self.sup.phase is not Phase.LANDING)
+
+    def _check_step(self, t: float, state: LocalState | None) -> tuple[Any, ...]:
+        """Step the pre-flight check; open its gate, or refuse the mission."""
+        if self.check is None:
+            return ()
+        inbox, self._check_inbox = self._check_inbox, []
+        out, events = self.check.step(t, state, inbox)
+        for kind, details in events:
+            self._event(t, kind, **details)
+        if self.check.gates and not self.check.started and self.refusal is None:
+            ready, why, clock = self.check.verdict(t)
+            if ready:
+                self.check.start(t)
+                self._event(t, "start_gate_open", clock_offset_s=clock.offset_s,
+                            clock_bound_s=clock.bound_s)
+                self.clock_at_start = clock.to_log()
+            elif self.check.contradicted or t >= 0.0:
+                self.refusal, self.refusal_t_s = why, t
+                self._event(t, "mission_refused", reason=why)
+        return tuple(out)
 
     def _staleness(self, t: float) -> bool:
         """Whether the last position is older than ``stale_after_s``; events on the change."""
@@ -377,6 +420,8 @@ class OnboardCore:
             self._event(t, kind, **details)
         if step.prediction is not None:
             records.append(LogRecord("/prediction", t, {"prediction": step.prediction}))
+        if step.clock is not None:
+            records.append(LogRecord("/clock", t, step.clock))
         if step.delay is not None and step.delay != self._last_delay:
             self._last_delay = step.delay
             records.append(LogRecord("/delay", t, {"delay": step.delay}))
@@ -386,6 +431,13 @@ class OnboardCore:
     def receive(self, messages: Sequence[Any]) -> None:
         """Queue received peer messages (``onboard.runtime.radio.Received``, with ``.msg`` and
         ``.t_rx_s``) for the guidance; kept until the mission starts."""
+        if self.check is not None:
+            from onboard.units.preflight import is_preflight
+
+            # Pre-flight exchanges are the check's, at any time: the unit never sees them.
+            self._check_inbox.extend(m for m in messages if is_preflight(m.msg))
+            del self._check_inbox[:-64]
+            messages = [m for m in messages if not is_preflight(m.msg)]
         self._inbox.extend(messages)
         del self._inbox[:-256]  # bounded: a flood before the mission must not grow memory
 

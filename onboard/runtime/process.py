@@ -296,7 +296,9 @@ class Runtime:
                           file=sys.stderr)
                     code = 5
                 else:
-                    code = _exit_code(out.phase, self._stop_signals, mission_started)
+                    refused = core.refusal is not None
+                    code = _exit_code(out.phase, self._stop_signals,
+                                      mission_started and not refused)
                     _report_stop(cfg.agent, core, t, code, mission_started, logger)
                 if radio is not None and out.phase is not Phase.DONE:
                     _send_degraded(radio, cfg.sysid, clock(), code)
@@ -329,6 +331,13 @@ def _report_stop(agent: str, core: OnboardCore, t: float, code: int, mission_sta
 
     The run folder holds ``t >= 0`` (MCAP times are unsigned), so that event is stamped
     ``t = 0`` and carries the pre-flight time of the failure in ``t_s``."""
+    if core.refusal is not None:
+        print(f"giveway onboard: {agent}: mission refused before take-off: {core.refusal}; "
+              f"exit code {code}", file=sys.stderr, flush=True)
+        if core.refusal_t_s < 0.0:  # (from t = 0 on, the core's /events hold it)
+            logger.event(0.0, "mission_refused", reason=core.refusal, t_s=core.refusal_t_s,
+                         exit_code=code)
+        return
     if mission_started and code == 0:
         return
     phase, reason = core.sup.phase.value, core.sup.reason
@@ -581,12 +590,14 @@ def build_core(cfg: AgentConfig, parts: Parts, t_start: float,
     control unit in a worker thread (:class:`ThreadedGuidance`, the process shell);
     ``connect_timeout_s`` replaces the supervisor's wait for a first heartbeat."""
     spec = parts.role_spec
+    check = None
     if cfg.role == "solo":
         # The stand-on's desired trajectory w_S,d, built as the lockstep builds it, flown
         # without peer and radio (its scenario changes are the stand-on unit's business).
         guidance: Any = SoloGuidance(_lockstep_units(parts)["stand_on"].cfg.desired)
     else:
         guidance = unit_guidance(cfg, parts)
+        check = preflight_check(cfg, parts, guidance.unit)
     if threaded and cfg.role != "solo":
         guidance = ThreadedGuidance(guidance, budget_s=0.5 * cfg.period_s)
     sup = SupervisorConfig(heartbeat_timeout_s=cfg.autopilot.heartbeat_timeout_s)
@@ -595,7 +606,20 @@ def build_core(cfg: AgentConfig, parts: Parts, t_start: float,
     params = CoreParams(supervisor=sup, origin_enu_m=cfg.autopilot.origin_enu_m,
                         duration_s=parts.duration_s)
     tracker = FlightTracker(parts.vehicle, cfg.period_s, spec.limits.tilt_max_deg)
-    return OnboardCore(params, guidance, tracker, t_start)
+    return OnboardCore(params, guidance, tracker, t_start, check)
+
+
+def preflight_check(cfg: AgentConfig, parts: Parts, unit: Any) -> Any:
+    """The pre-flight start confirmation of ``cfg.role`` (None for a formation)."""
+    from onboard.runtime.preflight import GiveWayPreflight, StandOnPreflight
+    from onboard.units.build import preflight_config
+
+    pre = preflight_config(parts.scenario, cfg.sysid)
+    if pre is None:
+        return None
+    if cfg.role == "give_way":
+        return GiveWayPreflight(pre, unit)
+    return StandOnPreflight(cfg.sysid, unit.cfg.desired)
 
 
 def unit_guidance(cfg: AgentConfig, parts: Parts) -> Guidance:

@@ -167,10 +167,11 @@ def _formation_units(scen: Scenario, track_m: float, standon_id: int, giveway_id
 
 def preflight_config(scen: Scenario, giveway_id: int = GIVEWAY_ID) -> Any:
     """The give-way's pre-flight check of a relay scenario (``None`` for a formation,
-    whose give-way unit has no briefed start sample to confirm)."""
+    whose give-way unit has no briefed start sample to confirm, or when the scenario says
+    ``preflight.required = false``)."""
     from onboard.units.preflight import PreflightConfig
 
-    if scen.kind == "formation":
+    if scen.kind == "formation" or not scen.preflight.required:
         return None
     pf = scen.preflight
     w_s0 = scen.standon.path.points_m[0]

@@ -1,0 +1,88 @@
+"""The onboard process' side of the pre-flight check (:mod:`onboard.units.preflight`).
+
+:class:`GiveWayPreflight` asks the stand-on for its start state until the gate opens, and
+at the go moves the give-way unit onto its own clock; :class:`StandOnPreflight` answers
+with the measured state. :class:`onboard.runtime.loop.OnboardCore` steps either one from
+the first tick on (before take-off) and keeps the give-way on the ground while the gate is
+closed. Both hold state between ticks; neither reads a clock or a socket.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+from onboard.units.preflight import (
+    PreflightConfig,
+    PreflightState,
+    giveway_at_start,
+    preflight_step,
+    preflight_verdict,
+    standon_preflight_reply,
+)
+
+__all__ = ["GiveWayPreflight", "StandOnPreflight"]
+
+
+class GiveWayPreflight:
+    """The give-way's check; ``unit`` is its ``GiveWayUnit`` (retimed at the go)."""
+
+    gates = True
+
+    def __init__(self, cfg: PreflightConfig, unit: Any) -> None:
+        self.cfg = cfg
+        self.unit = unit
+        self.state = PreflightState()
+        self.started = False
+
+    def step(self, t: float, local: Any, inbox: Sequence[Any]
+             ) -> tuple[tuple, tuple[tuple[str, dict], ...]]:
+        """Requests to send and events ``(type, details)`` of this tick."""
+        if self.started:
+            return (), ()
+        self.state, out, events = preflight_step(self.cfg, self.state, t, inbox)
+        return out, tuple((str(e.type), dict(e.details)) for e in events)
+
+    def verdict(self, t: float) -> tuple[bool, str | None, Any]:
+        return preflight_verdict(self.cfg, self.state, t)
+
+    @property
+    def contradicted(self) -> bool:
+        return self.state.contradiction is not None
+
+    def start(self, t: float) -> None:
+        """The go: the unit's mission times move onto the own clock (once)."""
+        if not self.started and self.unit.cfg.clock is not None:
+            self.unit.cfg, self.unit.state = giveway_at_start(self.unit.cfg, self.cfg,
+                                                              self.state, t)
+        self.started = True
+
+
+class StandOnPreflight:
+    """The stand-on's answers: its measured state and the start of its plan ``w_S``."""
+
+    gates = False
+
+    def __init__(self, agent_id: int, desired: Any) -> None:
+        self.agent_id = agent_id
+        self.desired = desired
+        self._seq = 0
+
+    def step(self, t: float, local: Any, inbox: Sequence[Any]
+             ) -> tuple[tuple, tuple[tuple[str, dict], ...]]:
+        if local is None:
+            return (), ()  # no fix yet: the give-way asks again
+        out = []
+        for item in inbox:
+            self._seq += 1
+            out.append(standon_preflight_reply(self.agent_id, self._seq, t, local.p_enu_m,
+                                               local.v_enu_mps, self.desired, item))
+        return tuple(out), ()
+
+    def verdict(self, t: float) -> tuple[bool, str | None, Any]:
+        return True, None, None
+
+    contradicted = False
+
+    def start(self, t: float) -> None:
+        pass

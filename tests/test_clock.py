@@ -96,3 +96,18 @@ def test_a_clock_step_restarts_the_window():
 def test_impossible_stamps_are_refused(stamps):
     with pytest.raises(ValueError, match="clock stamps"):
         exchange_interval(*stamps)
+
+
+def test_drift_within_the_allowance_stays_inside_the_bound_long_after_the_last_exchange():
+    # Fast exchanges (bound ~1 ms) on clocks drifting at 95 ppm: a minute later the offset
+    # has moved 5.7 ms, which only the drift allowance (100 ppm) covers.
+    rng = np.random.default_rng(3)
+    cfg = ClockConfig()
+    st = ClockState()
+    ex, peer = _exchanges(rng, 0.5, 9.5e-5, 8, (0.0005, 0.001), (0.0005, 0.001))
+    for t1, t2, t3, t4 in ex:
+        st = clock_observe(cfg, st, t1, t2, t3, t4)
+    for dt in (0.0, 10.0, 60.0, 600.0):
+        t = ex[-1][3] + dt
+        est = clock_estimate(cfg, st, t)
+        assert abs(est.offset_s - (peer(t) - t)) <= est.bound_s + 1e-9

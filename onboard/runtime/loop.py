@@ -26,6 +26,7 @@ from onboard.autopilot.supervisor import (
     TERMINAL_PHASES,
     Phase,
     SupervisorConfig,
+    SupervisorOutput,
     initial_supervisor_state,
     supervise,
 )
@@ -271,7 +272,13 @@ class OnboardCore:
                 self._event(t, "autopilot.statustext", text=item.text, severity=item.severity)
         stop = (stop_requested or t >= self.params.duration_s or self.guidance_error is not None
                 or self.refusal is not None)
-        self.sup, sup_out = supervise(self.sup, t, telemetry, stop, self.params.supervisor)
+        if self._grounded() and self.refusal is None:
+            # Not armed before the check passed: PX4 disarms a vehicle left idle on the
+            # ground in OFFBOARD after ~10 s (COM_DISARM_PRFLT), which would end the flight
+            # as control_taken instead of a clear refusal. The supervisor starts at the go.
+            sup_out = SupervisorOutput()
+        else:
+            self.sup, sup_out = supervise(self.sup, t, telemetry, stop, self.params.supervisor)
         for ev in sup_out.events:
             self._event(t, ev.kind, detail=ev.detail)
         self.tracker.observe(self._position, self._attitude)
@@ -344,6 +351,7 @@ class OnboardCore:
             ready, why, clock = self.check.verdict(t)
             if ready:
                 self.check.start(t)
+                self.sup = initial_supervisor_state(t)
                 self._event(t, "start_gate_open", clock_offset_s=clock.offset_s,
                             clock_bound_s=clock.bound_s)
                 self.clock_at_start = clock.to_log()

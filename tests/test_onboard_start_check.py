@@ -1,0 +1,104 @@
+"""The onboard give-way's pre-flight start confirmation (issue 12, item 7), on the software
+PX4: the core built as ``giveway onboard`` builds it, the stand-on's answers made by the
+stand-on's own answer code (``onboard.runtime.preflight.StandOnPreflight``) from where the
+test puts the stand-on.
+
+An answer that agrees with the briefing opens the gate and the give-way takes off; one
+that contradicts it refuses the mission on the ground; no answer at all refuses it when
+the mission is due. Either refusal says why, and the vehicle never leaves the ground.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_runtime import WireHarness
+
+from onboard.config import agent as cfgmod
+from onboard.config.agent import load_agent_config
+from onboard.config.keys import generate_psk, write_psk
+from onboard.link.messages import Request
+from onboard.runtime.guidance import LocalState
+from onboard.runtime.preflight import GiveWayPreflight, StandOnPreflight
+from onboard.runtime.process import build_core, load_parts
+from onboard.runtime.radio import Received
+from onboard.units.build import build_units
+from onboard.units.preflight import is_preflight
+
+T_START_S = -12.0
+LINK_DELAY_S = 0.005  # each way, both agents on one clock (the offset is tested elsewhere)
+
+
+def _core(tmp_path):
+    key = tmp_path / "link.psk"
+    write_psk(key, generate_psk())
+    path = tmp_path / "give_way.toml"
+    path.write_text(cfgmod.dump_agent_config({
+        "role": "give_way", "sysid": 2, "scenario": "relay", "vehicle": "crazyflie",
+        "loop_rate_hz": 100, "log_dir": str(tmp_path / "logs"), "duration_s": 2.0,
+        # PX4's local origin is its home, where it stands: the give-way's start (0, 6.5).
+        "autopilot": {"url": "udp://127.0.0.1:14999", "insecure": True,
+                      "origin_enu_m": [0.0, 6.5, 0.0]},
+        "radio": {"local": "127.0.0.1:15002", "peer": "127.0.0.1:15001", "peer_sysid": 1,
+                  "key_file": str(key)}}))
+    cfg = load_agent_config(path)
+    parts = load_parts(cfg)
+    return build_core(cfg, parts, T_START_S), parts
+
+
+def _fly(tmp_path, standon_at_m):
+    """Fly the give-way core with a stand-on standing at ``standon_at_m`` (None: silent)."""
+    from onboard.config.channels import load_channel
+    from onboard.config.vehicles import load_vehicle
+    from sim_bridge.px4.vehicle import Px4Vehicle
+
+    core, parts = _core(tmp_path)
+    assert isinstance(core.check, GiveWayPreflight)
+    scen = parts.scenario
+    desired_s = build_units(scen, "event", load_channel(scen.channel.file),
+                            0.2)["stand_on"].cfg.desired
+    standon = StandOnPreflight(1, desired_s)
+    # (The harness speaks to system 1 whatever the agent's sysid: the vehicle is system 1.)
+    vehicle = Px4Vehicle(1, load_vehicle("crazyflie"))
+    harness = WireHarness(core, vehicle)
+    alt = []
+
+    def on_step(t, out):
+        alt.append((t, vehicle.local_p_m()[2]))
+        asked = [Received(m, t + LINK_DELAY_S, 2) for m in out.outbox
+                 if isinstance(m, Request) and is_preflight(m)]
+        if standon_at_m is None or not asked:
+            return
+        here = LocalState(t, np.asarray(standon_at_m, float), np.zeros(3), np.zeros(3),
+                          np.array([1.0, 0.0, 0.0, 0.0]))
+        replies, _ = standon.step(t + LINK_DELAY_S, here, asked)
+        core.receive([Received(r, r.t_send_s + LINK_DELAY_S, 1) for r in replies])
+
+    harness.run(2.0, on_step=on_step)
+    kinds = [k for _, k, _ in core.preflight_events] + [
+        r.fields["type"] for _, o in harness.outputs for r in o.records if r.topic == "/events"]
+    return core, np.array(alt), kinds
+
+
+def test_a_confirmed_start_opens_the_gate_and_the_give_way_takes_off(tmp_path):
+    core, alt, kinds = _fly(tmp_path, [0.05, -0.03, 0.0])  # below its start point (0, 0, 2)
+    assert core.refusal is None
+    assert kinds.index("start_confirmed") < kinds.index("start_gate_open") < kinds.index(
+        "takeoff")
+    assert core.clock_at_start is not None and core.clock_at_start["bound_s"] <= 0.0051
+    assert alt[:, 1].max() > 1.5  # flew to its start point at 2 m
+
+
+@pytest.mark.parametrize("standon_at_m, words", [
+    ([4.0, 0.0, 0.0], "from its briefed start"),  # the briefing is wrong: refused at once
+    (None, "no answer"),                           # nobody answered: refused at t = 0
+])
+def test_an_unconfirmed_start_is_refused_on_the_ground(tmp_path, standon_at_m, words):
+    core, alt, kinds = _fly(tmp_path, standon_at_m)
+    assert core.refusal is not None and words in core.refusal
+    assert "mission_refused" in kinds and "takeoff" not in kinds
+    if standon_at_m is None:
+        assert core.refusal_t_s == pytest.approx(0.0, abs=0.011)
+    else:
+        assert core.refusal_t_s < T_START_S + 0.5
+    assert alt[:, 1].max() < 0.05  # never left the ground

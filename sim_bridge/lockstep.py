@@ -651,6 +651,10 @@ def _cli_run(args: argparse.Namespace) -> int:
         return 2
     s = run(scen, args.seed, out, vehicle_model=args.vehicle_model,
             baseline=args.baseline or "event", faults=faults)
+    if "mission_refused" in s:
+        print(f"giveway sim: mission refused before take-off: {s['mission_refused']}",
+              file=sys.stderr)
+        return EXIT_FAIL
     keys = ("scenario", "seed", "baseline", "min_separation_m", "max_separation_m",
             "violations_min", "violations_max", "messages_total", "events", "wall_s")
     print(json.dumps({k: s[k] for k in keys}, indent=1))

@@ -201,3 +201,19 @@ def test_push_before_any_clock_exchange_is_not_placed_on_the_own_clock():
                                                            np.zeros(3)),
                          (Received(sd, 0.1, 1, 0, 0, None),))
     assert st.standon_traj is None
+
+
+def test_giveway_sim_says_why_a_mission_was_refused(tmp_path, capsys):
+    from offboard.cli import main
+
+    root = __import__("pathlib").Path(__file__).resolve().parent.parent
+    scen = tmp_path / "misbriefed.toml"
+    scen.write_text((root / "scenarios" / "relay.toml").read_text()
+                    + "\n[preflight]\nbriefed_standon_start_m = [0.0, 3.0, 2.0]\n")
+    rc = main(["sim", str(scen), "--out", str(tmp_path / "run"), "--vehicle-model",
+               "kinematic"])
+    err = capsys.readouterr().err
+    assert rc == 1
+    # 3 m less the measured position's 1-cm sensor noise
+    assert "mission refused before take-off: the stand-on stands 2.9" in err
+    assert "from its briefed start [0.0, 3.0, 2.0], more than 1 m" in err

@@ -217,3 +217,14 @@ def test_giveway_sim_says_why_a_mission_was_refused(tmp_path, capsys):
     # 3 m less the measured position's 1-cm sensor noise
     assert "mission refused before take-off: the stand-on stands 2.9" in err
     assert "from its briefed start [0.0, 3.0, 2.0], more than 1 m" in err
+
+
+def test_the_onboard_run_clock_can_be_given_an_offset():
+    import time
+
+    from onboard.runtime.process import RunClock
+
+    epoch = time.time() + 5.0
+    a, b = RunClock(epoch), RunClock(epoch, offset_s=0.75)
+    # both read within microseconds of each other: 1 ms covers the scheduler
+    assert b() - a() == pytest.approx(0.75, abs=1e-3)

@@ -90,10 +90,12 @@ process is on its way out; three copies ride out a short fade)."""
 
 class RunClock:
     """Common time base: ``t = 0`` at the UNIX time ``epoch_unix_s``, read from the
-    monotonic clock (offset once here, so NTP steps during the run do not move ``t``)."""
+    monotonic clock (offset once here, so NTP steps during the run do not move ``t``).
+    ``offset_s`` makes this agent's clock read that much ahead (fault injection: a clock
+    that is off, what the clock estimate must measure)."""
 
-    def __init__(self, epoch_unix_s: float) -> None:
-        self._mono_at_epoch = time.monotonic() - (time.time() - epoch_unix_s)
+    def __init__(self, epoch_unix_s: float, offset_s: float = 0.0) -> None:
+        self._mono_at_epoch = time.monotonic() - (time.time() - epoch_unix_s) - offset_s
 
     def __call__(self) -> float:
         return time.monotonic() - self._mono_at_epoch
@@ -141,8 +143,9 @@ class Runtime:
     """
 
     def __init__(self, config: AgentConfig, run_dir: Path,
-                 metadata: dict[str, str] | None = None) -> None:
+                 metadata: dict[str, str] | None = None, clock_offset_s: float = 0.0) -> None:
         self.config = config
+        self.clock_offset_s = float(clock_offset_s)
         self.run_dir = Path(run_dir)
         self.metadata = dict(metadata or {})
         self._stop_signals = 0
@@ -162,7 +165,7 @@ class Runtime:
 
         cfg = self.config
         epoch = cfg.run_epoch_unix_s or (time.time() + PREFLIGHT_DEFAULT_S)
-        clock = RunClock(epoch)
+        clock = RunClock(epoch, self.clock_offset_s)
         signing_key = _read_signing_key(cfg.autopilot.signing_key_file)
         insecure = signing_key is None and cfg.autopilot.url.split(":", 1)[0] != "serial"
         if insecure:
@@ -451,6 +454,9 @@ def add_cli(sub: Any) -> None:
                    help="run folder (default: <log_dir>/<run_name or date-time>)")
     p.add_argument("--epoch", type=float, default=None,
                    help="override run_epoch_unix_s: UNIX time of t = 0 (the mission start)")
+    p.add_argument("--clock-offset", type=float, default=0.0, metavar="S",
+                   help="make this agent's clock read S seconds ahead (fault injection; "
+                        f"|S| <= {CLOCK_OFFSET_MAX_S:g})")
     p.add_argument("--check", action="store_true",
                    help="validate the config, key files, scenario and vehicle, then exit")
     p.add_argument("--force", action="store_true",
@@ -463,6 +469,7 @@ def add_cli(sub: Any) -> None:
 
 
 CONNECT_TIMEOUT_RANGE_S = (0.5, 600.0)
+CLOCK_OFFSET_MAX_S = 3600.0
 
 
 def run(args: argparse.Namespace) -> int:
@@ -471,6 +478,10 @@ def run(args: argparse.Namespace) -> int:
     if timeout is not None and not (math.isfinite(timeout) and lo <= timeout <= hi):
         print(f"giveway onboard: --connect-timeout must be in [{lo:g}, {hi:g}] s, got "
               f"{timeout:g}", file=sys.stderr)
+        return 2
+    if not (math.isfinite(args.clock_offset) and abs(args.clock_offset) <= CLOCK_OFFSET_MAX_S):
+        print(f"giveway onboard: --clock-offset must be within +-{CLOCK_OFFSET_MAX_S:g} s, "
+              f"got {args.clock_offset:g}", file=sys.stderr)
         return 2
     try:
         cfg = load_agent_config(args.config)
@@ -510,7 +521,7 @@ def run(args: argparse.Namespace) -> int:
         "s_min_m": repr(float(sc.separation.s_min_m)),
         "s_max_m": repr(float(sc.separation.s_max_m)),
         "seed": str(int(sc.seed)), "duration_s": repr(parts.duration_s),
-        "scenario": json.dumps(sc.name)})
+        "scenario": json.dumps(sc.name)}, clock_offset_s=args.clock_offset)
     # The loop thread must get the interpreter back quickly from the guidance worker:
     # 1 ms instead of CPython's 5 ms switch interval bounds the jitter this adds.
     sys.setswitchinterval(0.001)

@@ -46,6 +46,8 @@ SCENARIO_FIELDS: dict[str, str] = {
     "wind": "vehicles: --wind-mps, --gust-std-mps",
     "sensors": "vehicles: --pos-noise-m, --vel-noise-mps (white noise on the telemetry)",
     "tracking_error_m": "onboard processes (they load the scenario)",
+    "preflight": "onboard processes: the give-way's start confirmation and clock gate "
+                 "before arming (they load the scenario)",
 }
 
 

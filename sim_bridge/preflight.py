@@ -26,9 +26,10 @@ from onboard.units.preflight import (
     standon_preflight_reply,
 )
 
-#: Pre-flight phase of the lockstep [s before t = 0]: ten exchanges at the default 0.2 s
-#: request interval, enough to fill the clock window through a lossy link.
-PREFLIGHT_S = 2.0
+#: Pre-flight phase of the lockstep [s before t = 0]: 25 requests at the default 0.2 s
+#: interval, so that a loss burst (study_loss: 30 % in bursts of 16 datagrams) cannot take
+#: every exchange and refuse a mission a real pre-flight would have confirmed by asking on.
+PREFLIGHT_S = 5.0
 
 
 @dataclass(frozen=True, slots=True)

@@ -304,7 +304,7 @@ class PreflightSpec:
     assumes one common clock (no estimate, no gate: to show what the mechanism buys);
     ``required`` false: no check at all (a give-way flown alone, with no stand-on to ask)."""
 
-    clock_bound_max_s: float = 0.1
+    clock_bound_max_s: float = 1.0
     start_tolerance_m: float = 1.0
     briefed_standon_start_m: np.ndarray | None = None
     clock_sync: bool = True
@@ -617,7 +617,7 @@ def _preflight(d: Mapping) -> PreflightSpec:
     brief = d.get("briefed_standon_start_m")
     if brief is not None:
         brief = _vec(d, "briefed_standon_start_m", "preflight", 3, -1e5, 1e5)
-    return PreflightSpec(_num(d, "clock_bound_max_s", "preflight", 0.0, 10.0, 0.1,
+    return PreflightSpec(_num(d, "clock_bound_max_s", "preflight", 0.0, 10.0, 1.0,
                               lo_open=True),
                          _num(d, "start_tolerance_m", "preflight", 0.0, 1000.0, 1.0,
                               lo_open=True),

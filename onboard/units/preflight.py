@@ -87,7 +87,7 @@ class PreflightConfig:
 
     agent_id: int
     briefed_p_m: np.ndarray
-    clock_bound_max_s: float = 0.1
+    clock_bound_max_s: float = 1.0
     start_tolerance_m: float = 1.0
     request_interval_s: float = 0.2
     clock: ClockConfig = ClockConfig()

@@ -167,7 +167,8 @@ TOPIC_SCHEMAS: dict[str, dict[str, Any]] = {
         ["ellipsoids"],
     ),
     "/delay": _object("giveway.Delay", {"tau_max_s": _NUM}, []),
-    "/clock": _object("giveway.Clock", {"offset_s": _NUM, "bound_s": _NUM}, ["offset_s", "bound_s"]),
+    "/clock": _object("giveway.Clock", {"offset_s": _NUM, "bound_s": _NUM},
+                      ["offset_s", "bound_s"]),
     "/loop": _object("giveway.Loop", {}, []),
     "/estimate": _object("giveway.Estimate", {}, []),
 }

@@ -16,7 +16,13 @@ from typing import Any
 import numpy as np
 
 from onboard.link.messages import Request, StandOnData
-from onboard.units.clock import ClockConfig, ClockEstimate, ClockState, clock_estimate, clock_observe
+from onboard.units.clock import (
+    ClockConfig,
+    ClockEstimate,
+    ClockState,
+    clock_estimate,
+    clock_observe,
+)
 from onboard.units.events import (
     Event,
     EventConfig,

@@ -67,6 +67,10 @@ IDLE_THRUST_NORM = 0.05
 _REST_TO_REST_PEAK_V = 9 * 70 / 256
 _REST_TO_REST_PEAK_A = 9.372
 TAKEOFF_V_MAX_MPS = 1.5
+#: A give-way whose start check has not passed is armed no earlier than this before the
+#: mission start [s]: arming, OFFBOARD and the take-off (~6 s for the relay) overlap the
+#: check, and a refusal at t = 0 comes before PX4's 10-s auto-disarm (COM_DISARM_PRFLT).
+ARM_LEAD_S = 8.0
 TAKEOFF_A_MAX_MPS2 = 1.5
 
 
@@ -194,6 +198,7 @@ class OnboardCore:
         #: Why the mission was refused before it started (None: it was not).
         self.refusal: str | None = None
         self.refusal_t_s = math.nan
+        self._sup_held = False
         self.sup = initial_supervisor_state(t_start)
         self._position: LocalPosition | None = None
         self._attitude: Attitude | None = None
@@ -272,12 +277,15 @@ class OnboardCore:
                 self._event(t, "autopilot.statustext", text=item.text, severity=item.severity)
         stop = (stop_requested or t >= self.params.duration_s or self.guidance_error is not None
                 or self.refusal is not None)
-        if self._grounded() and self.refusal is None:
-            # Not armed before the check passed: PX4 disarms a vehicle left idle on the
-            # ground in OFFBOARD after ~10 s (COM_DISARM_PRFLT), which would end the flight
-            # as control_taken instead of a clear refusal. The supervisor starts at the go.
+        if self._grounded() and self.refusal is None and t < -ARM_LEAD_S:
+            # Not armed long before the check can pass: PX4 disarms a vehicle left idle on
+            # the ground after 10 s (COM_DISARM_PRFLT), which would end the flight as
+            # control_taken instead of a clear refusal at t = 0 at the latest.
             sup_out = SupervisorOutput()
+            self._sup_held = True
         else:
+            if self._sup_held:
+                self.sup, self._sup_held = initial_supervisor_state(t), False
             self.sup, sup_out = supervise(self.sup, t, telemetry, stop, self.params.supervisor)
         for ev in sup_out.events:
             self._event(t, ev.kind, detail=ev.detail)
@@ -351,7 +359,6 @@ class OnboardCore:
             ready, why, clock = self.check.verdict(t)
             if ready:
                 self.check.start(t)
-                self.sup = initial_supervisor_state(t)
                 self._event(t, "start_gate_open", clock_offset_s=clock.offset_s,
                             clock_bound_s=clock.bound_s)
                 self.clock_at_start = clock.to_log()

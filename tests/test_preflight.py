@@ -228,3 +228,21 @@ def test_the_onboard_run_clock_can_be_given_an_offset():
     a, b = RunClock(epoch), RunClock(epoch, offset_s=0.75)
     # both read within microseconds of each other: 1 ms covers the scheduler
     assert b() - a() == pytest.approx(0.75, abs=1e-3)
+
+
+def test_a_stand_on_clock_behind_ours_starts_the_set_at_our_first_step():
+    # The stand-on's t0 comes 1 s after our first step: the briefed sample may not lie in
+    # our future (the set cannot grow backwards); it waits at rest at its start till then.
+    scen = load_scenario("relay")
+    gw = _units()["give_way"]
+    cfg = preflight_config(scen)
+    st, _ = _exchange(cfg, PreflightState(), -3.0, BRIEFED, offset_s=-1.0)
+    new_cfg, state = giveway_at_start(gw.cfg, cfg, st, 0.0)
+    assert new_cfg.initial_sample.t_hi_s == 0.0 and new_cfg.initial_sample.t_lo_s <= 0.0
+
+
+def test_lockstep_with_the_stand_on_clock_behind_flies_and_measures_it():
+    s = run(_relay(), seed=1, vehicle_model="kinematic", clock_offsets_s={"stand_on": -1.0})
+    pre = s["preflight"]
+    assert abs(pre["clock_offset_s"] + 1.0) <= pre["clock_bound_s"]
+    assert s["violations_min"] == 0 and s["unverified_contingencies"] == 0

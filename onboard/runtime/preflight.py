@@ -51,10 +51,11 @@ class GiveWayPreflight:
         return self.state.contradiction is not None
 
     def start(self, t: float) -> None:
-        """The go: the unit's mission times move onto the own clock (once)."""
+        """The go at ``t``: the unit's mission times move onto the own clock (once); its
+        first step comes at the mission start ``t = 0`` at the earliest."""
         if not self.started and self.unit.cfg.clock is not None:
             self.unit.cfg, self.unit.state = giveway_at_start(self.unit.cfg, self.cfg,
-                                                              self.state, t)
+                                                              self.state, max(t, 0.0))
         self.started = True
 
 

@@ -180,16 +180,20 @@ def preflight_verdict(cfg: PreflightConfig, st: PreflightState, t: float
 
 def giveway_at_start(cfg: GiveWayConfig, pre: PreflightConfig, st: PreflightState, t: float
                      ) -> tuple[GiveWayConfig, GiveWayState]:
-    """The give-way's configuration and state at the mission start, on its own clock.
+    """The give-way's configuration and state for its first step at ``t`` [s, own clock].
 
     The mission's times (``w_G,d``, the briefed sample) are the stand-on's: they move by
     ``-offset``; the briefed sample's time widens by the bound and its position error by
-    the confirmed start's distance from the briefing. The clock window carries on."""
+    the confirmed start's distance from the briefing. A sample instant after ``t`` (the
+    stand-on's clock is behind) becomes ``t``: a relay starts at rest at its first
+    waypoint (the scenario loader checks it), where the stand-on waits until its own
+    start. The clock window carries on."""
     est = clock_estimate(pre.clock, st.clock, t)
     off, b = -est.offset_s, est.bound_s
     s0 = cfg.initial_sample
     gap = float(np.linalg.norm(np.asarray(st.confirmed_p_m) - np.asarray(pre.briefed_p_m)))
-    sample = dataclasses.replace(s0, t_lo_s=s0.t_lo_s + off - b, t_hi_s=s0.t_hi_s + off + b,
+    sample = dataclasses.replace(s0, t_lo_s=min(s0.t_lo_s + off - b, t),
+                                 t_hi_s=min(s0.t_hi_s + off + b, t),
                                  position_error_m=s0.position_error_m + gap)
     new = dataclasses.replace(cfg, desired=shift_trajectory(cfg.desired, off),
                               initial_sample=sample)

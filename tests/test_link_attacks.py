@@ -280,7 +280,12 @@ def test_onboard_process_logs_reasons_and_stalls_and_tells_its_peer_when_it_give
     keys = write_fleet_keys(tmp_path / "keys", [1, 2])
     mav_port, gw_port, so_port = _udp_port(), _udp_port(), _udp_port()
     epoch = time.time() + 14.0
-    common = {"scenario": "relay", "vehicle": "crazyflie", "run_epoch_unix_s": epoch,
+    # The peer here is a radio, not a stand-on: nothing answers the pre-flight start
+    # confirmation, which would refuse the mission (tests/test_preflight.py).
+    scenario = tmp_path / "relay_alone.toml"
+    scenario.write_text((REPO / "scenarios" / "relay.toml").read_text()
+                        + "\n[preflight]\nrequired = false\n")
+    common = {"scenario": str(scenario), "vehicle": "crazyflie", "run_epoch_unix_s": epoch,
               "log_dir": str(tmp_path / "logs"), "duration_s": 60.0}
     gw_cfg = tmp_path / "give_way.toml"
     gw_cfg.write_text(dump_agent_config({

@@ -146,7 +146,9 @@ def test_event_type_names_match_run_folder_doc():
                                            "desired_change", "desired_change_refused",
                                            "no_verified_contingency",
                                            "tracking_bound_exceeded",
-                                           "peer_tracking_bound"}
+                                           "peer_tracking_bound", "clock_step",
+                                           "start_confirmed", "start_contradicted",
+                                           "mission_refused"}
 
 
 def test_bad_config_rejected():

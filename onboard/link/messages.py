@@ -89,7 +89,9 @@ if TYPE_CHECKING:  # only for annotations; see StandOnData.trajectory for the ru
     from onboard.trajectories.trajectory import Trajectory
 
 WIRE_VERSION = 3
-"""Wire format version; a receiver refuses any other (``bad_version``)."""
+"""Wire format version; a receiver refuses any other (``bad_version``). 3: the
+stand-on's measured state and tracking bound in ``StandOnData``, and the clock stamps of
+``StandOnData`` and ``Request`` (issue 12)."""
 
 TAG_BYTES = 16
 # Ethernet/Wi-Fi MTU 1500 minus IPv4 (20) and UDP (8) headers: a larger datagram would be
@@ -114,6 +116,8 @@ _ATTEMPT_SHIFT = 4
 _SSD_HEAD = struct.Struct("<IB3d3f3fB")  # reply_to, flags, p_m, v_mps, a_mps2, n_segments
 _SSD_MEAS = struct.Struct("<d3f3ff")  # t_meas_s, p_meas_m - p_m, v_meas_mps, tracking_bound_m
 _SEG_HEAD = struct.Struct("<ddB")  # t0_s, t1_s, degree
+_SSD_TAIL = struct.Struct("<d")  # t_request_rx_s, after the segments
+_REQ_TAIL = struct.Struct("<dd")  # echo_t_sent_s, echo_t_rx_s, after the schedule
 _ACK = struct.Struct("<BIQ")  # acked kind, acked seq, acked counter
 _HEARTBEAT = struct.Struct("<H")  # status bits
 _HELLO = struct.Struct("<QQQ")  # challenge, to_session, echo
@@ -172,6 +176,17 @@ def _check_time(name: str, value: Any) -> float:
         raise ValueError(f"{name} must be a finite float in seconds, got {value!r}") from exc
     if not math.isfinite(t):
         raise ValueError(f"{name} must be a finite float in seconds, got {value!r}")
+    return t
+
+
+def _check_stamp(name: str, value: Any) -> float:
+    """A clock stamp: a finite time [s], or NaN for "none"."""
+    try:
+        t = float(value)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a float in seconds or NaN, got {value!r}") from exc
+    if math.isinf(t):
+        raise ValueError(f"{name} must be finite or NaN, got {value!r}")
     return t
 
 
@@ -261,6 +276,9 @@ class StandOnData:
     tracking_bound_m : float
         The stand-on's current tracking bound [m]: its declared bound, or the largest error
         it measured when that is larger (issue 12); 0 when the sender states none.
+    t_request_rx_s : float
+        When the request ``reply_to`` arrived [s, sender clock] (``t2`` of the clock
+        exchange, ``t_send_s`` is its ``t3``); NaN for a push.
     """
 
     sender_id: int
@@ -276,6 +294,7 @@ class StandOnData:
     v_meas_mps: np.ndarray | None = None
     t_meas_s: float | None = None
     tracking_bound_m: float = 0.0
+    t_request_rx_s: float = math.nan
 
     kind = MessageKind.STAND_ON_DATA
 
@@ -308,6 +327,7 @@ class StandOnData:
         if not 0.0 <= bound <= _F32_MAX:  # NaN fails too
             raise ValueError(f"tracking_bound_m must be finite and >= 0 m, got {bound!r}")
         _set(self, "tracking_bound_m", bound)
+        _set(self, "t_request_rx_s", _check_stamp("t_request_rx_s", self.t_request_rx_s))
 
     @staticmethod
     def segments_from(trajectory: Any) -> tuple[TrajectorySegment, ...]:
@@ -340,12 +360,18 @@ class Request:
     schedule_s : tuple of float
         Future communication times ``t_c,k+j, j = 1..N`` [s, give-way clock] at which the
         stand-on sends ``S_S`` unasked; increasing, at most 64, may be empty.
+    echo_t_sent_s, echo_t_rx_s : float
+        The last ``S_S`` reply received: its ``t_send_s`` [s, stand-on clock] and when it
+        arrived [s, give-way clock]; with this request's ``t_send_s`` and its arrival they
+        are the stand-on's four clock stamps. NaN when there is none yet.
     """
 
     sender_id: int
     seq: int
     t_send_s: float
     schedule_s: tuple[float, ...] = ()
+    echo_t_sent_s: float = math.nan
+    echo_t_rx_s: float = math.nan
 
     kind = MessageKind.REQUEST
 
@@ -357,6 +383,8 @@ class Request:
         if any(b <= a for a, b in pairwise(sched)):
             raise ValueError("schedule_s must be strictly increasing")
         _set(self, "schedule_s", sched)
+        for name in ("echo_t_sent_s", "echo_t_rx_s"):
+            _set(self, name, _check_stamp(name, getattr(self, name)))
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -481,10 +509,12 @@ def encode_payload(msg: Message) -> bytes:
             # Relative to p_m so float32 keeps ~1e-7 of the distance, not of the coordinate,
             # and two equal float64 join points stay exactly equal after decoding.
             parts.append((s.points_m - p).astype("<f4").tobytes())
+        parts.append(_SSD_TAIL.pack(msg.t_request_rx_s))
         return b"".join(parts)
     if isinstance(msg, Request):
         n = len(msg.schedule_s)
-        return struct.pack(f"<B{n}d", n, *msg.schedule_s)
+        return struct.pack(f"<B{n}d", n, *msg.schedule_s) + _REQ_TAIL.pack(
+            msg.echo_t_sent_s, msg.echo_t_rx_s)
     if isinstance(msg, Ack):
         return _ACK.pack(int(msg.acked_kind), msg.acked_seq, msg.acked_counter)
     if isinstance(msg, Heartbeat):
@@ -526,16 +556,18 @@ def decode_payload(kind: MessageKind, sender_id: int, seq: int, t_send_s: float,
             if not np.isfinite(rel).all():
                 raise ValueError("segment points not finite")
             segs.append(TrajectorySegment(t0, t1, rel + p))
-        if off != len(payload):
-            raise ValueError("trailing bytes after the last segment")
+        if off + _SSD_TAIL.size != len(payload):
+            raise ValueError("payload size does not match the segments and the clock stamp")
+        (t_rx_req,) = _SSD_TAIL.unpack_from(payload, off)
         return StandOnData(sender_id, seq, t_send_s, p, head[5:8], head[8:11],
                            tuple(segs), reply_to, bool(flags & 1), rel_meas + p, meas[4:7],
-                           meas[0], meas[7])
+                           meas[0], meas[7], t_rx_req)
     if kind is MessageKind.REQUEST:
         n = payload[0]
-        if len(payload) != 1 + 8 * n:
+        if len(payload) != 1 + 8 * n + _REQ_TAIL.size:
             raise ValueError("schedule length does not match the payload size")
-        return Request(sender_id, seq, t_send_s, struct.unpack_from(f"<{n}d", payload, 1))
+        return Request(sender_id, seq, t_send_s, struct.unpack_from(f"<{n}d", payload, 1),
+                       *_REQ_TAIL.unpack_from(payload, 1 + 8 * n))
     if kind is MessageKind.ACK:
         if len(payload) != _ACK.size:
             raise ValueError("Ack payload size")

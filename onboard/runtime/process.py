@@ -91,10 +91,12 @@ process is on its way out; three copies ride out a short fade)."""
 
 class RunClock:
     """Common time base: ``t = 0`` at the UNIX time ``epoch_unix_s``, read from the
-    monotonic clock (offset once here, so NTP steps during the run do not move ``t``)."""
+    monotonic clock (offset once here, so NTP steps during the run do not move ``t``).
+    ``offset_s`` makes this agent's clock read that much ahead (fault injection: a clock
+    that is off, what the clock estimate must measure)."""
 
-    def __init__(self, epoch_unix_s: float) -> None:
-        self._mono_at_epoch = time.monotonic() - (time.time() - epoch_unix_s)
+    def __init__(self, epoch_unix_s: float, offset_s: float = 0.0) -> None:
+        self._mono_at_epoch = time.monotonic() - (time.time() - epoch_unix_s) - offset_s
 
     def __call__(self) -> float:
         return time.monotonic() - self._mono_at_epoch
@@ -142,8 +144,9 @@ class Runtime:
     """
 
     def __init__(self, config: AgentConfig, run_dir: Path,
-                 metadata: dict[str, str] | None = None) -> None:
+                 metadata: dict[str, str] | None = None, clock_offset_s: float = 0.0) -> None:
         self.config = config
+        self.clock_offset_s = float(clock_offset_s)
         self.run_dir = Path(run_dir)
         self.metadata = dict(metadata or {})
         self._stop_signals = 0
@@ -163,7 +166,7 @@ class Runtime:
 
         cfg = self.config
         epoch = cfg.run_epoch_unix_s or (time.time() + PREFLIGHT_DEFAULT_S)
-        clock = RunClock(epoch)
+        clock = RunClock(epoch, self.clock_offset_s)
         signing_key = _read_signing_key(cfg.autopilot.signing_key_file)
         insecure = signing_key is None and cfg.autopilot.url.split(":", 1)[0] != "serial"
         if insecure:
@@ -297,7 +300,9 @@ class Runtime:
                           file=sys.stderr)
                     code = 5
                 else:
-                    code = _exit_code(out.phase, self._stop_signals, mission_started)
+                    refused = core.refusal is not None
+                    code = _exit_code(out.phase, self._stop_signals,
+                                      mission_started and not refused)
                     _report_stop(cfg.agent, core, t, code, mission_started, logger)
                 if radio is not None and out.phase is not Phase.DONE:
                     _send_degraded(radio, cfg.sysid, clock(), code)
@@ -330,6 +335,13 @@ def _report_stop(agent: str, core: OnboardCore, t: float, code: int, mission_sta
 
     The run folder holds ``t >= 0`` (MCAP times are unsigned), so that event is stamped
     ``t = 0`` and carries the pre-flight time of the failure in ``t_s``."""
+    if core.refusal is not None:
+        print(f"giveway onboard: {agent}: mission refused before take-off: {core.refusal}; "
+              f"exit code {code}", file=sys.stderr, flush=True)
+        if core.refusal_t_s < 0.0:  # (from t = 0 on, the core's /events hold it)
+            logger.event(0.0, "mission_refused", reason=core.refusal, t_s=core.refusal_t_s,
+                         exit_code=code)
+        return
     if mission_started and code == 0:
         return
     phase, reason = core.sup.phase.value, core.sup.reason
@@ -445,6 +457,9 @@ def add_cli(sub: Any) -> None:
                    help="run folder (default: <log_dir>/<run_name or date-time>)")
     p.add_argument("--epoch", type=float, default=None,
                    help="override run_epoch_unix_s: UNIX time of t = 0 (the mission start)")
+    p.add_argument("--clock-offset", type=float, default=0.0, metavar="S",
+                   help="make this agent's clock read S seconds ahead (fault injection; "
+                        f"|S| <= {CLOCK_OFFSET_MAX_S:g})")
     p.add_argument("--check", action="store_true",
                    help="validate the config, key files, scenario and vehicle, then exit")
     p.add_argument("--force", action="store_true",
@@ -457,6 +472,7 @@ def add_cli(sub: Any) -> None:
 
 
 CONNECT_TIMEOUT_RANGE_S = (0.5, 600.0)
+CLOCK_OFFSET_MAX_S = 3600.0
 
 
 def run(args: argparse.Namespace) -> int:
@@ -465,6 +481,10 @@ def run(args: argparse.Namespace) -> int:
     if timeout is not None and not (math.isfinite(timeout) and lo <= timeout <= hi):
         print(f"giveway onboard: --connect-timeout must be in [{lo:g}, {hi:g}] s, got "
               f"{timeout:g}", file=sys.stderr)
+        return 2
+    if not (math.isfinite(args.clock_offset) and abs(args.clock_offset) <= CLOCK_OFFSET_MAX_S):
+        print(f"giveway onboard: --clock-offset must be within +-{CLOCK_OFFSET_MAX_S:g} s, "
+              f"got {args.clock_offset:g}", file=sys.stderr)
         return 2
     try:
         cfg = load_agent_config(args.config)
@@ -506,7 +526,7 @@ def run(args: argparse.Namespace) -> int:
         "s_min_m": repr(float(sc.separation.s_min_m)),
         "s_max_m": repr(float(sc.separation.s_max_m)),
         "seed": str(int(sc.seed)), "duration_s": repr(parts.duration_s),
-        "scenario": json.dumps(sc.name)})
+        "scenario": json.dumps(sc.name)}, clock_offset_s=args.clock_offset)
     # The loop thread must get the interpreter back quickly from the guidance worker:
     # 1 ms instead of CPython's 5 ms switch interval bounds the jitter this adds.
     sys.setswitchinterval(0.001)
@@ -586,12 +606,14 @@ def build_core(cfg: AgentConfig, parts: Parts, t_start: float,
     control unit in a worker thread (:class:`ThreadedGuidance`, the process shell);
     ``connect_timeout_s`` replaces the supervisor's wait for a first heartbeat."""
     spec = parts.role_spec
+    check = None
     if cfg.role == "solo":
         # The stand-on's desired trajectory w_S,d, built as the lockstep builds it, flown
         # without peer and radio (its scenario changes are the stand-on unit's business).
         guidance: Any = SoloGuidance(_lockstep_units(parts)["stand_on"].cfg.desired)
     else:
         guidance = unit_guidance(cfg, parts)
+        check = preflight_check(cfg, parts, guidance.unit)
     if threaded and cfg.role != "solo":
         guidance = ThreadedGuidance(guidance, budget_s=0.5 * cfg.period_s)
     sup = SupervisorConfig(heartbeat_timeout_s=cfg.autopilot.heartbeat_timeout_s,
@@ -601,7 +623,20 @@ def build_core(cfg: AgentConfig, parts: Parts, t_start: float,
     params = CoreParams(supervisor=sup, origin_enu_m=cfg.autopilot.origin_enu_m,
                         duration_s=parts.duration_s)
     tracker = FlightTracker(parts.vehicle, cfg.period_s, spec.limits.tilt_max_deg)
-    return OnboardCore(params, guidance, tracker, t_start)
+    return OnboardCore(params, guidance, tracker, t_start, check)
+
+
+def preflight_check(cfg: AgentConfig, parts: Parts, unit: Any) -> Any:
+    """The pre-flight start confirmation of ``cfg.role`` (None for a formation)."""
+    from onboard.runtime.preflight import GiveWayPreflight, StandOnPreflight
+    from onboard.units.build import preflight_config
+
+    pre = preflight_config(parts.scenario, cfg.sysid)
+    if pre is None:
+        return None
+    if cfg.role == "give_way":
+        return GiveWayPreflight(pre, unit)
+    return StandOnPreflight(cfg.sysid, unit.cfg.desired)
 
 
 def unit_guidance(cfg: AgentConfig, parts: Parts) -> Guidance:

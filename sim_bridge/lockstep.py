@@ -19,13 +19,18 @@ With ``out_dir`` the run folder of docs/run-folder.md is written (one MCAP per a
 ``summary.json``); the summary returned is computed from in-memory data, independently of
 the logs (``giveway analyze`` recomputes it from them).
 
+Faults (``sim_bridge.faults``, docs/faults.md) are injected where they happen: a frozen
+telemetry in :class:`Telemetry`, a stalled or slow control unit and a shifted clock in the
+loop of :func:`run`, a push as a force on the vehicle, a blackout at the radios.
+
 CLI: ``giveway sim SCENARIO --out DIR [--seed N] [--baseline periodic|ideal]
-[--vehicle-model quadrotor|kinematic]``.
+[--vehicle-model quadrotor|kinematic] [--fault SPEC]... [--disable-monitor NAME]...``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import heapq
 import json
 import math
@@ -51,7 +56,17 @@ from onboard.units.build import (
     build_units,
 )
 from onboard.units.interfaces import LocalState
-from sim_bridge.faults import Fault, any_active, parse_fault
+from sim_bridge.faults import (
+    MONITORS,
+    Fault,
+    PushWind,
+    amount_at,
+    any_active,
+    clock_offset_s,
+    of_agent,
+    parse_faults,
+    push_direction,
+)
 
 AGENTS = ("stand_on", "give_way")
 BASELINES = ("event", "periodic", "ideal")
@@ -79,6 +94,48 @@ class _Truth:
     p_ref: np.ndarray
     v_ref: np.ndarray
     extra: dict = field(default_factory=dict)
+
+
+class Telemetry:
+    """The position fixes that reach one agent, under its ``telemetry_freeze`` faults.
+
+    While a freeze is active no fix arrives. With the ``stale_telemetry`` monitor on, a
+    last fix older than ``stale_after_s`` is stale (``onboard.runtime.loop.CoreParams``'s
+    rule): its state is held, not extrapolated, and the vehicle flies level at hover
+    thrust; before that bound, or with the monitor off, the state is predicted on.
+    """
+
+    def __init__(self, faults: Sequence[Fault], agent: str, stale_after_s: float,
+                 monitor: bool) -> None:
+        self._faults = of_agent(faults, agent, ("telemetry_freeze",))
+        self._agent = agent
+        self._bound = float(stale_after_s)
+        self._monitor = monitor
+        self._fix: tuple[float, np.ndarray, np.ndarray] | None = None
+
+    def fresh(self, t: float, p_m: np.ndarray, v_mps: np.ndarray) -> bool:
+        """Whether a fix arrives at ``t`` (then it is the last fix)."""
+        if self._fix is not None and any_active(self._faults, "telemetry_freeze",
+                                                self._agent, t):
+            return False
+        self._fix = (t, p_m, v_mps)
+        return True
+
+    def stale(self, t: float) -> bool:
+        return (self._monitor and self._fix is not None
+                and t - self._fix[0] > self._bound + 1e-9)
+
+    def age_s(self, t: float) -> float:
+        return 0.0 if self._fix is None else t - self._fix[0]
+
+    def estimate(self, t: float, p_m: np.ndarray, v_mps: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """The kinematic model's estimate: the measurement, or the last fix held (stale)
+        or extrapolated at its velocity."""
+        if self.fresh(t, p_m, v_mps):
+            return p_m, v_mps
+        t_fix, p_fix, v_fix = self._fix
+        return (p_fix, v_fix) if self.stale(t) else (p_fix + (t - t_fix) * v_fix, v_fix)
 
 
 class KinematicVehicle:
@@ -119,15 +176,21 @@ class KinematicVehicle:
             return np.array(e) + e_w, np.array(de) + de_w
         return np.array(e), np.array(de)
 
-    def sense(self, t: float, traj: Any) -> _Truth:
+    def sense(self, t: float, traj: Any, t_ref: float | None = None,
+              fix: Telemetry | None = None) -> _Truth:
+        """The state at ``t``; the reference is read at ``t_ref`` (the agent's clock, default
+        ``t``). ``fix`` withholds the measurement during a telemetry freeze."""
         e, de = self.error(t)
-        flat = traj.flat_outputs(t)
+        flat = traj.flat_outputs(t if t_ref is None else t_ref)
         p_ref, v_ref = flat[0], flat[1]
         p, v = p_ref + e, v_ref + de
         n = self._rng.standard_normal(6)
-        return _Truth(p, v, p + self._std[0] * n[:3], v + self._std[1] * n[3:], p_ref, v_ref)
+        p_est, v_est = p + self._std[0] * n[:3], v + self._std[1] * n[3:]
+        if fix is not None:
+            p_est, v_est = fix.estimate(t, p_est, v_est)
+        return _Truth(p, v, p_est, v_est, p_ref, v_ref)
 
-    def act(self, t: float, traj: Any, dt: float) -> dict:
+    def act(self, t: float, traj: Any, dt: float, t_ref: float | None = None) -> dict:
         if self._wind is not None:
             self._wind.advance(t, dt)
         return {}
@@ -180,7 +243,8 @@ class QuadrotorVehicle:
     """Full physics: ``sim_bridge.physics.quadrotor`` at the physics rate, filter and controller."""
 
     def __init__(self, vehicle: str, traj: Any, scen: Scenario, tilt_max_deg: float,
-                 rng: np.random.Generator, wind_seed: int) -> None:
+                 rng: np.random.Generator, wind_seed: int,
+                 push: tuple[Sequence[Fault], np.ndarray] | None = None) -> None:
         from onboard.config.vehicles import load_vehicle
         from onboard.control.controller import FlatnessController
         from onboard.control.estimation import PositionFilter
@@ -188,6 +252,9 @@ class QuadrotorVehicle:
 
         params = load_vehicle(vehicle)
         wind = scenario_wind(scen, params.drag_n_per_mps, wind_seed)
+        if push is not None:
+            wind = PushWind(wind, push[0], push[1], params.mass_kg,
+                            float(np.mean(params.drag_n_per_mps)))
         self._quad = Quadrotor(params, wind=wind, dt_s=1.0 / scen.physics_hz)
         self._ctrl = FlatnessController(params, tilt_max_deg=tilt_max_deg)
         pos_std = max(scen.sensors.position_std_m, 1e-4)
@@ -200,23 +267,42 @@ class QuadrotorVehicle:
         self._filter.reset(traj.t0, p0, np.zeros(3))
         self._rng = rng
         self._est = None
+        self._level = False  # stale telemetry: fly level at hover thrust
 
-    def sense(self, t: float, traj: Any) -> _Truth:
+    def sense(self, t: float, traj: Any, t_ref: float | None = None,
+              fix: Telemetry | None = None) -> _Truth:
+        """As :meth:`KinematicVehicle.sense`; without a fix the filter only predicts, or,
+        past the stale bound with the monitor on, holds the state of the last fix."""
         s = self._state
+        t_ref = t if t_ref is None else t_ref
         p_meas, v_meas = self._noise.measure(s, self._rng)
-        est, _ = self._filter.update(t, p_meas, v_meas)
-        self._est = est
+        if fix is None or fix.fresh(t, p_meas, v_meas):
+            est, _ = self._filter.update(t, p_meas, v_meas)
+            self._est, self._level = est, False
+        elif fix.stale(t):
+            self._level = True  # self._est stays the estimate of the last fix
+        else:
+            self._est, self._level = self._filter.predict(t), False
+        est = self._est
         return _Truth(np.array(s.p_m), np.array(s.v_mps), np.array(est.p_m),
-                      np.array(est.v_mps), traj.eval(t), traj.eval(t, 1),
+                      np.array(est.v_mps), traj.eval(t_ref), traj.eval(t_ref, 1),
                       {"q": s.q_wxyz.tolist()})
 
-    def act(self, t: float, traj: Any, dt: float) -> dict:
+    def act(self, t: float, traj: Any, dt: float, t_ref: float | None = None) -> dict:
         from onboard.control.controller import VehicleEstimate
         from sim_bridge.physics.quadrotor import RotorCommand
 
         s = self._state
-        est = VehicleEstimate(self._est.p_m, self._est.v_mps, s.q_wxyz, s.w_radps)
-        out = self._ctrl.update(t, traj.flat_outputs(t), est)
+        if self._level:
+            # What onboard.runtime.loop flies on stale telemetry: level at hover thrust
+            # (a hover reference at the held position, with no velocity to correct).
+            ref = np.zeros((5, 3))
+            ref[0] = self._est.p_m
+            est = VehicleEstimate(self._est.p_m, np.zeros(3), s.q_wxyz, s.w_radps)
+            out = self._ctrl.update(t, ref, est)
+        else:
+            est = VehicleEstimate(self._est.p_m, self._est.v_mps, s.q_wxyz, s.w_radps)
+            out = self._ctrl.update(t, traj.flat_outputs(t if t_ref is None else t_ref), est)
         self._state = self._quad.advance(s, RotorCommand(out.rotor_radps), t, dt)
         return {"rotor_radps": out.rotor_radps.tolist(), "thrust_n": out.thrust_n,
                 "thrust_norm": out.thrust_norm, "q_sp": out.q_sp_wxyz.tolist(),
@@ -271,7 +357,7 @@ class _Channel:
 
 def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path | None = None,
         *, vehicle_model: str = "quadrotor", baseline: str = "event",
-        faults: Sequence[Fault] = ()) -> dict:
+        faults: Sequence[Fault] = (), disable_monitors: Sequence[str] = ()) -> dict:
     """Simulate one scenario; returns the summary (and writes the run folder if asked).
 
     Parameters
@@ -286,7 +372,10 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
     baseline : {"event", "periodic", "ideal"}
         The give-way's communication policy.
     faults : sequence of sim_bridge.faults.Fault
-        Injected faults (``--fault``): radio blackouts and compute stalls.
+        Injected faults (``--fault``, every kind of ``sim_bridge.faults``).
+    disable_monitors : sequence of str
+        Run-time monitors to switch off (``sim_bridge.faults.MONITORS``; tests and
+        campaigns only: they show that the monitor is what keeps a faulted run safe).
 
     Returns
     -------
@@ -299,6 +388,10 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         raise ValueError(f"vehicle_model must be one of {VEHICLE_MODELS}, got {vehicle_model!r}")
     if baseline not in BASELINES:
         raise ValueError(f"baseline must be one of {BASELINES}, got {baseline!r}")
+    off = set(disable_monitors)
+    if off - set(MONITORS):
+        raise ValueError(f"disable_monitors: {sorted(off - set(MONITORS))} not among "
+                         f"{', '.join(MONITORS)}")
     seed = scen.seed if seed is None else int(seed)
     wall0 = time.perf_counter()
     ss = np.random.SeedSequence(seed)
@@ -315,20 +408,35 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         else TRACKING_ERROR_BOUND_M
     chan = _Channel(scen, rng_chan)
     units = build_units(scen, baseline, chan.params, track_m, emit_prediction=out_dir is not None)
+    if "tracking_bound" in off and hasattr(units["give_way"].cfg, "track_monitor"):
+        units["give_way"].cfg = dataclasses.replace(units["give_way"].cfg, track_monitor=False)
     trajs = {a: units[a].cfg.desired for a in AGENTS}
+    starts = {a: np.asarray(trajs[a].eval(trajs[a].t0), dtype=float) for a in AGENTS}
 
     vehicles: dict[str, Any] = {}
     for name, spec, rng in (("stand_on", scen.standon, rng_veh_s),
                             ("give_way", scen.giveway, rng_veh_g)):
+        pushes = of_agent(faults, name, ("tracking_disturbance",))
+        other = "give_way" if name == "stand_on" else "stand_on"
+        push = (pushes, push_direction(starts[name], starts[other])) if pushes else None
         if vehicle_model == "kinematic":
             vehicles[name] = KinematicVehicle(KINEMATIC_ERROR_SHARE * track_m,
                                               scen.sensors.position_std_m,
                                               scen.sensors.velocity_std_mps, rng,
                                               wind=_kinematic_wind(scen, spec.vehicle,
-                                                                   wind_seed))
+                                                                   wind_seed, push))
         else:
             vehicles[name] = QuadrotorVehicle(spec.vehicle, trajs[name], scen,
-                                              spec.limits.tilt_max_deg, rng, wind_seed)
+                                              spec.limits.tilt_max_deg, rng, wind_seed, push)
+    from onboard.runtime.guidance import StepTimes
+    from onboard.runtime.loop import CoreParams
+
+    stale_after_s = CoreParams.__dataclass_fields__["stale_after_s"].default
+    fixes = {a: Telemetry(faults, a, stale_after_s, "stale_telemetry" not in off)
+             for a in AGENTS}
+    step_times = {a: StepTimes() for a in AGENTS}
+    pending: dict[str, tuple[float, Any] | None] = {a: None for a in AGENTS}
+    was_stale = {a: False for a in AGENTS}
 
     ids = {"stand_on": STANDON_ID, "give_way": GIVEWAY_ID}
     peer = {"stand_on": "give_way", "give_way": "stand_on"}
@@ -347,6 +455,9 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         latency = _answer_latency_s(units["give_way"].cfg)
         if latency is not None:
             meta["answer_latency_s"] = repr(latency)
+        if faults or off:
+            meta["faults"] = json.dumps([f.record() for f in faults])
+            meta["monitors_disabled"] = json.dumps(sorted(off))
         loggers = {a: RunLogger(out_dir, a, metadata=meta) for a in AGENTS}
 
     def on_packet(agent: str):
@@ -396,61 +507,95 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         for data in datagrams:
             chan.send(t, peer[src], data, d, vr)
 
+    def log_event(a: str, t: float, kind: str, details: dict) -> None:
+        events[kind] += 1
+        if a in loggers:
+            loggers[a].event(t, kind, **_jsonable(details))
+
+    def apply(a: str, k: int, t: float, tl: float, out: Any) -> None:
+        """Hand one step's output of ``a``'s unit (computed at its clock's ``tl``) on."""
+        nonlocal unverified
+        if a == "give_way" and out.delay_estimate is not None and (
+                k % spacing_every == 0 or any(ev.type == "reception" for ev in out.events)):
+            # Radio retries ``2 tau_max`` apart (method.md), or slower when the observed
+            # round trips say the link is slower than the model knows.
+            tau = min(float(out.delay_estimate.tau_max_s), 1.0)
+            for r in radios.values():
+                rtts = r.stats().rtt_samples_s[-16:]
+                slow = 1.25 * max(rtts) if rtts else 0.0
+                r.set_spacing(min(max(2.0 * tau, slow, RADIO_SPACING_MIN_S), 1.0))
+        for msg in out.outbox:
+            # Requests are retried by the event generator itself (new seq, 2 tau_max);
+            # S_S is retried by the radio until the give-way ACKs it.
+            reliable = msg.kind is MessageKind.STAND_ON_DATA
+            transmit(t, a, radios[a].send(tl, msg, reliable=reliable))
+        for ev in out.events:
+            # Times the give-way flew on without a verified contingency (issue 12).
+            unverified += (str(ev.type) == "no_verified_contingency" or (
+                str(ev.type) == "reactive_change" and not ev.details.get("verified", True)))
+            log_event(a, t, str(ev.type), ev.details)
+        if out.trajectory_changed or k == 0:
+            trajs[a] = out.trajectory
+            if a in loggers:
+                loggers[a].trajectory(t, out.trajectory)
+        if a in loggers and out.prediction is not None:
+            loggers[a].prediction(t, out.prediction.to_log(), t_data=out.prediction.t_s)
+
     for k in range(n_steps + 1):
         t = k * dt
+        # Each agent's own clock (a clock_offset fault shifts it): its unit, radio and
+        # reference run on it; the physics, the channel and the logs on mission time.
+        tl = {a: t + clock_offset_s(faults, a, t) for a in AGENTS}
         for a in AGENTS:
-            truth[a] = vehicles[a].sense(t, trajs[a])
+            truth[a] = vehicles[a].sense(t, trajs[a], tl[a], fixes[a])
+            stale = fixes[a].stale(t)
+            if stale != was_stale[a]:
+                was_stale[a] = stale
+                log_event(a, t, "telemetry_stale" if stale else "telemetry_fresh",
+                          {"age_s": fixes[a].age_s(t), "bound_s": stale_after_s})
         for ta, dst, data in chan.arrivals(t):
             if any_active(faults, "radio_blackout", dst, t):
                 continue  # a dead radio also loses what was in flight to it
-            got, acks = radios[dst].receive(ta, data)
+            got, acks = radios[dst].receive(ta + clock_offset_s(faults, dst, ta), data)
             inbox[dst].extend(got)
             transmit(t, dst, acks)
         for a in AGENTS:
-            transmit(t, a, radios[a].due(t))
+            transmit(t, a, radios[a].due(tl[a]))
         for a in AGENTS:
-            if any_active(faults, "compute_delay", a, t):
+            if any_active(faults, "companion_freeze", a, t):
                 continue  # stalled: the inbox waits, the vehicle flies its trajectory on
+            if pending[a] is not None:
+                # A slow step (compute_delay): its output is handed on when it is done,
+                # and the unit takes no new step before.
+                t_done, tl_done, out = pending[a]
+                if t < t_done - 1e-9:
+                    continue
+                pending[a] = None
+                apply(a, k, t, tl_done, out)
+                continue
             o = peer[a]
+            delay_s = amount_at(faults, "compute_delay", a, t)
+            # The measured step time (here: the injected one; the lockstep's own compute
+            # takes no simulated time) whose p99 the request timing includes.
+            measured = 0.0 if "compute_delay" in off else step_times[a].p99_s()
             local = LocalState(truth[a].p_est, truth[a].v_est, peer_p_m=truth[o].p,
-                               peer_v_mps=truth[o].v, peer_trajectory=trajs[o])
+                               peer_v_mps=truth[o].v, peer_trajectory=trajs[o],
+                               compute_delay_s=measured)
             items = [r for r in inbox[a] if r.msg.kind is not MessageKind.ACK]
             inbox[a] = []
-            out = units[a].step(t, local, items)
-            if a == "give_way" and out.delay_estimate is not None and (
-                    k % spacing_every == 0 or any(ev.type == "reception" for ev in out.events)):
-                # Radio retries ``2 tau_max`` apart (method.md), or slower when the observed
-                # round trips say the link is slower than the model knows.
-                tau = min(float(out.delay_estimate.tau_max_s), 1.0)
-                for r in radios.values():
-                    rtts = r.stats().rtt_samples_s[-16:]
-                    slow = 1.25 * max(rtts) if rtts else 0.0
-                    r.set_spacing(min(max(2.0 * tau, slow, RADIO_SPACING_MIN_S), 1.0))
-            for msg in out.outbox:
-                # Requests are retried by the event generator itself (new seq, 2 tau_max);
-                # S_S is retried by the radio until the give-way ACKs it.
-                reliable = msg.kind is MessageKind.STAND_ON_DATA
-                transmit(t, a, radios[a].send(t, msg, reliable=reliable))
-            for ev in out.events:
-                events[str(ev.type)] += 1
-                # Times the give-way flew on without a verified contingency (issue 12).
-                unverified += (str(ev.type) == "no_verified_contingency" or (
-                    str(ev.type) == "reactive_change" and not ev.details.get("verified", True)))
-                if a in loggers:
-                    loggers[a].event(t, str(ev.type), **_jsonable(ev.details))
-            if out.trajectory_changed or k == 0:
-                trajs[a] = out.trajectory
-                if a in loggers:
-                    loggers[a].trajectory(t, out.trajectory)
-            if a in loggers and out.prediction is not None:
-                loggers[a].prediction(t, out.prediction.to_log(), t_data=out.prediction.t_s)
+            out = units[a].step(tl[a], local, items)
+            step_times[a].add(delay_s)
+            if delay_s > 0.0:
+                pending[a] = (t + delay_s, tl[a] + delay_s, out)
+            else:
+                apply(a, k, t, tl[a], out)
         sep = float(np.linalg.norm(truth["stand_on"].p - truth["give_way"].p))
         seps[k] = sep
         for a in AGENTS:
             tr = truth[a]
             e = tr.p - tr.p_ref
             track_err = max(track_err, math.sqrt(float(e @ e)))
-            sp = vehicles[a].act(t, trajs[a], dt) if k < n_steps else {}
+            sp = vehicles[a].act(t, trajs[a], dt, tl[a]) if k < n_steps else {}
             if a in loggers:
                 loggers[a].state(t, tr.p, tr.v, tr.p_est, tr.v_est, **tr.extra)
                 loggers[a].setpoint(t, p_ref=tr.p_ref.tolist(), v_ref=tr.v_ref.tolist(), **sp)
@@ -475,6 +620,9 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         "max_tracking_error_m": track_err,
         "baseline": baseline, "vehicle_model": vehicle_model, "steps": n_steps + 1,
     }
+    if faults or off:
+        summary["faults"] = [f.record() for f in faults]
+        summary["monitors_disabled"] = sorted(off)
     if form is not None:
         pd, zd, lv = np.asarray(phase_diffs), np.asarray(z_diffs), np.asarray(level)
         z_bar = form.z_h_m - form.z_l_m
@@ -508,13 +656,20 @@ def scenario_wind(scen: Scenario, drag_n_per_mps: Any, seed: int) -> Any:
                       seed, float(np.mean(drag_n_per_mps)))
 
 
-def _kinematic_wind(scen: Scenario, vehicle: str, seed: int) -> _WindResponse | None:
+def _kinematic_wind(scen: Scenario, vehicle: str, seed: int,
+                    push: tuple[Sequence[Fault], np.ndarray] | None = None
+                    ) -> _WindResponse | None:
+    """The kinematic model's wind response (with the agent's pushes, if any)."""
     from onboard.config.vehicles import load_vehicle
 
-    if not np.any(scen.wind.mean_mps) and scen.wind.gust_std_mps == 0.0:
+    calm = not np.any(scen.wind.mean_mps) and scen.wind.gust_std_mps == 0.0
+    if calm and push is None:
         return None  # calm: no vehicle file to read, the run is as before wind existed
     params = load_vehicle(vehicle)
     wind = scenario_wind(scen, params.drag_n_per_mps, seed)
+    if push is not None:
+        wind = PushWind(wind, push[0], push[1], params.mass_kg,
+                        float(np.mean(params.drag_n_per_mps)))
     return _WindResponse(wind, params.mass_kg, 1.0 / scen.control_hz)
 
 
@@ -559,10 +714,23 @@ def add_cli(sub: Any) -> None:
                    help="run a baseline give-way instead of the event-based one")
     p.add_argument("--vehicle-model", choices=VEHICLE_MODELS, default="quadrotor")
     add_force_argument(p)
-    p.add_argument("--fault", action="append", default=[], metavar="KIND:AGENT@T:DURATION",
-                   help="inject a fault (repeatable): radio_blackout or compute_delay, "
-                        "on stand_on or give_way, from T for DURATION [s]")
+    add_fault_arguments(p)
     p.set_defaults(func=_cli_run)
+
+
+def add_fault_arguments(p: argparse.ArgumentParser) -> None:
+    """``--fault`` and ``--disable-monitor``, the same in ``giveway sim``, ``bench`` and
+    ``campaign`` (docs/faults.md)."""
+    from sim_bridge.faults import KINDS
+
+    p.add_argument("--fault", action="append", default=[],
+                   metavar="KIND:AGENT@T:DURATION[:AMOUNT]",
+                   help=f"inject a fault (repeatable): {', '.join(KINDS)} on stand_on or "
+                        f"give_way from mission time T [s] for DURATION [s] "
+                        f"(clock_offset: KIND:AGENT@T:OFFSET); docs/faults.md")
+    p.add_argument("--disable-monitor", action="append", default=[], choices=tuple(MONITORS),
+                   metavar="NAME", help="switch a run-time monitor off (tests and campaigns "
+                   f"only, to show what it does): {', '.join(MONITORS)}")
 
 
 def _cli_run(args: argparse.Namespace) -> int:
@@ -574,14 +742,15 @@ def _cli_run(args: argparse.Namespace) -> int:
     try:
         if args.seed is not None and not 0 <= args.seed < 2**63:
             raise ValueError(f"--seed must be in [0, 2^63), got {args.seed}")
-        faults = [parse_fault(f) for f in args.fault]
+        faults = parse_faults(args.fault)
         out = claim_run_dir(args.out, args.force)
         scen = load_scenario(args.scenario)
     except (FileNotFoundError, ValueError) as exc:
         print(f"giveway sim: {exc}", file=sys.stderr)
         return 2
     s = run(scen, args.seed, out, vehicle_model=args.vehicle_model,
-            baseline=args.baseline or "event", faults=faults)
+            baseline=args.baseline or "event", faults=faults,
+            disable_monitors=args.disable_monitor)
     keys = ("scenario", "seed", "baseline", "min_separation_m", "max_separation_m",
             "violations_min", "violations_max", "messages_total", "events", "wall_s")
     print(json.dumps({k: s[k] for k in keys}, indent=1))

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from offboard.cli import main
@@ -24,6 +26,11 @@ def _short():
     ("radio_blackout:give_way@soon:2", "numbers"),
     ("radio_blackout:give_way@1:0", "DURATION > 0"),
     ("compute_delay:stand_on@-1:2", "T >= 0"),
+    ("radio_blackout:give_way@1:2:3", "takes no AMOUNT"),
+    ("compute_delay:give_way@1:2:0", "AMOUNT of compute_delay"),
+    ("tracking_disturbance:give_way@1:2:99", "AMOUNT of tracking_disturbance"),
+    ("clock_offset:give_way@1:0", "nonzero"),
+    ("clock_offset:give_way@1:0.05:1", "no AMOUNT"),
 ])
 def test_bad_faults_are_named_in_one_line(text, match):
     with pytest.raises(ValueError, match=match) as exc:
@@ -59,12 +66,21 @@ def test_radio_blackout_silences_the_agents_radio(tmp_path):
         assert [t for t in _rx_times(tmp_path / "fault", agent) if t >= WINDOW[1]]
 
 
-def test_compute_delay_stalls_the_unit_and_it_resumes(tmp_path):
+def test_every_kind_parses_with_its_defaults():
+    assert parse_fault("clock_offset:give_way@10:0.05") == Fault(
+        "clock_offset", "give_way", 10.0, math.inf, 0.05)
+    assert parse_fault("compute_delay:stand_on@1:2").amount == 0.05
+    assert parse_fault("tracking_disturbance:give_way@1:0.5:2.5").amount == 2.5
+    for kind in ("telemetry_freeze", "companion_freeze", "radio_blackout"):
+        assert parse_fault(f"{kind}:stand_on@20:0.6") == Fault(kind, "stand_on", 20.0, 0.6)
+
+
+def test_companion_freeze_stalls_the_unit_and_it_resumes(tmp_path):
     run(_short(), 1, tmp_path / "ok", vehicle_model="kinematic")
     ok = [r["t"] for r in read_run(tmp_path / "ok").agents["give_way"].records("/events")]
     assert [t for t in ok if WINDOW[0] <= t < WINDOW[1]]
     run(_short(), 1, tmp_path, vehicle_model="kinematic",
-        faults=[parse_fault("compute_delay:give_way@8:3")])
+        faults=[parse_fault("companion_freeze:give_way@8:3")])
     gw = read_run(tmp_path).agents["give_way"]
     events = [r["t"] for r in gw.records("/events")]
     assert not [t for t in events if WINDOW[0] <= t < WINDOW[1]]

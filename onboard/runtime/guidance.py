@@ -8,15 +8,21 @@ it gets back a :class:`GuidanceStep`.  Adapters:
 * :class:`UnitGuidance` wraps the thesis' control unit ``A_S`` or ``A_G``
   (:class:`onboard.units.standon.StandOnUnit`, :class:`onboard.units.giveway.GiveWayUnit`),
   the very object the lockstep simulator steps;
-* :class:`ThreadedGuidance` runs either in a worker thread, for the process shell only.
+* :class:`ThreadedGuidance` runs either in a worker thread, for the process shell only,
+  and measures how long each step takes (:class:`StepTimes`): the p99 goes to the unit
+  with the next step (``LocalState.compute_delay_s``), into the request timing;
+* :class:`SlowGuidance` injects ``compute_delay`` faults (``--fault``) on the bench.
 
 The process shell (:mod:`onboard.runtime.process`) imports these from here.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import threading
-from collections.abc import Sequence
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -29,19 +35,23 @@ __all__ = [
     "SoloGuidance",
     "UnitGuidance",
     "ThreadedGuidance",
+    "StepTimes",
+    "SlowGuidance",
 ]
 
 
 @dataclass(frozen=True, slots=True)
 class LocalState:
     """The agent's own estimated state, world frame: position [m, ENU], velocity [m/s],
-    acceleration [m/s^2], attitude ``q_wxyz`` (FLU -> ENU) at time ``t`` [s]."""
+    acceleration [m/s^2], attitude ``q_wxyz`` (FLU -> ENU) at time ``t`` [s]; and the p99
+    of the measured guidance step time ``compute_delay_s`` [s] (0 when not measured)."""
 
     t: float
     p_enu_m: np.ndarray
     v_enu_mps: np.ndarray
     a_enu_mps2: np.ndarray
     q_wxyz: np.ndarray
+    compute_delay_s: float = 0.0
 
 
 class Guidance(Protocol):
@@ -104,7 +114,8 @@ class UnitGuidance:
         from onboard.units.interfaces import LocalState as UnitLocal
 
         items = [r for r in inbox if r.msg.kind is not MessageKind.ACK]
-        out = self.unit.step(t, UnitLocal(local.p_enu_m, local.v_enu_mps), items)
+        out = self.unit.step(t, UnitLocal(local.p_enu_m, local.v_enu_mps,
+                                          compute_delay_s=local.compute_delay_s), items)
         events = tuple((str(ev.type), _plain(ev.details)) for ev in out.events)
         tau = getattr(out.delay_estimate, "tau_max_s", None)
         return GuidanceStep(
@@ -121,6 +132,47 @@ def _plain(details: Any) -> dict:
             for k, v in details.items()}
 
 
+class StepTimes:
+    """The last ``window`` measured step times [s] and their 99th percentile.
+
+    256 steps: 2.5 s at 100 Hz, so a slow spell shows within three slow steps (1 % of the
+    window) and is forgotten a few seconds after it ends.
+    """
+
+    def __init__(self, window: int = 256) -> None:
+        self._times: deque[float] = deque(maxlen=window)
+        self._p99: float | None = 0.0
+
+    def add(self, step_s: float) -> None:
+        self._times.append(float(step_s))
+        self._p99 = None
+
+    def p99_s(self) -> float:
+        if self._p99 is None:
+            self._p99 = float(np.percentile(np.fromiter(self._times, float), 99))
+        return self._p99
+
+
+class SlowGuidance:
+    """``inner`` with the ``compute_delay`` faults of this agent: a step that starts at a
+    mission time ``t`` inside a fault's window takes ``extra_s(t)`` [s] longer (it sleeps:
+    the worker thread is late as a loaded companion is)."""
+
+    def __init__(self, inner: Guidance, extra_s: Callable[[float], float]) -> None:
+        self.inner = inner
+        self._extra_s = extra_s
+
+    def start_point(self) -> np.ndarray:
+        return self.inner.start_point()
+
+    def step(self, t: float, local: Any, inbox: Sequence[Any]) -> GuidanceStep:
+        out = self.inner.step(t, local, inbox)
+        extra = self._extra_s(t)
+        if extra > 0.0:
+            time.sleep(extra)
+        return out
+
+
 class ThreadedGuidance:
     """Runs a :class:`Guidance` in a worker thread, so that a slow step (a planning or
     prediction event can take tens of milliseconds in Python) never stalls the 100-250 Hz
@@ -131,7 +183,9 @@ class ThreadedGuidance:
     slow one is picked up at a later tick while the controller keeps tracking the last
     trajectory.  Every finished step's outbox and events are handed out exactly once.
     The unit runs on the times it was given, so a late result is a computation delay,
-    which the thesis' delay bound includes.  Peer messages arriving while the worker is
+    which the thesis' delay bound includes: each step's time from submission to result
+    is measured (``step_times``), and its p99 is handed to the next step in
+    ``LocalState.compute_delay_s``, from which the give-way times its requests.  Peer messages arriving while the worker is
     busy are queued for its next step.  The first step is always waited for.  The
     lockstep and the tests use guidance synchronously (deterministic); only the process
     shell wraps it.
@@ -154,6 +208,7 @@ class ThreadedGuidance:
         self._last: GuidanceStep | None = None
         self._thread: threading.Thread | None = None
         self.late_steps = 0  # steps not finished within their tick's budget
+        self.step_times = StepTimes()
 
     def start_point(self) -> np.ndarray:
         return self.inner.start_point()
@@ -164,6 +219,7 @@ class ThreadedGuidance:
                 while self._request is None:
                     self._cv.wait()
                 t, local, inbox = self._request
+            t0 = time.perf_counter()
             try:
                 result = self.inner.step(t, local, inbox)
             except BaseException as exc:  # re-raised in the loop thread, never swallowed
@@ -172,6 +228,7 @@ class ThreadedGuidance:
                     self._cv.notify_all()
                 return
             with self._cv:
+                self.step_times.add(time.perf_counter() - t0)
                 self._done.append(result)
                 self._request = None
                 self._cv.notify_all()
@@ -184,6 +241,8 @@ class ThreadedGuidance:
             self._queued.extend(inbox)
             submitted = self._request is None and self._error is None
             if submitted:
+                if isinstance(local, LocalState):
+                    local = dataclasses.replace(local, compute_delay_s=self.step_times.p99_s())
                 self._request, self._queued = (t, local, self._queued), []
                 self._cv.notify_all()
                 budget = None if self._last is None else self.budget_s

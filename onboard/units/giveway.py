@@ -68,6 +68,9 @@ class GiveWayConfig:
     emit_prediction : bool
         Put ``P_S(t)`` into every :class:`StepOutput` (for ``/prediction``); off saves
         ~40 us per step when nothing logs it.
+    track_monitor : bool
+        Margins use the measured tracking error once it exceeds the declared one. Off only
+        in tests and campaigns (``--disable-monitor tracking_bound``), never in flight.
     """
 
     agent_id: int
@@ -84,6 +87,7 @@ class GiveWayConfig:
     proactive_margin_m: float = 0.3
     proactive_horizon_s: float = 25.0
     emit_prediction: bool = True
+    track_monitor: bool = True
 
 
 @dataclass(frozen=True, slots=True)
@@ -266,6 +270,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
     """One step of ``A_G``: receptions, delay update, proactive/return, reactive, requests."""
     events: list[Event] = []
     observed, cfg = _tracking_monitor(cfg, st, t, local, events)
+    cfg = _with_compute_delay(cfg, local)
     out: list = []
     traj0 = traj = st.trajectory
     mode, sample, w_s = st.mode, st.sample, st.standon_traj
@@ -438,10 +443,25 @@ def _tracking_monitor(cfg: GiveWayConfig, st: GiveWayState, t: float, local: Loc
     if err > declared >= st.observed_error_m:
         events.append(Event(t, EventType.TRACKING_BOUND_EXCEEDED, {
             "error_m": err, "bound_m": declared}))
-    if observed <= declared:
+    if observed <= declared or not cfg.track_monitor:
         return observed, cfg
     return observed, dataclasses.replace(
         cfg, events=dataclasses.replace(cfg.events, own_error_m=observed))
+
+
+def _with_compute_delay(cfg: GiveWayConfig, local: LocalState) -> GiveWayConfig:
+    """The configuration with the measured compute delay in the request-answer latency.
+
+    ``latency_s`` counts two control periods (the stand-on answers at its next step, we
+    read the answer at ours); a step that takes ``c`` sends the request ``c`` late and acts
+    on the answer ``c`` late, so the p99 step time enters twice (threaded guidance on a
+    loaded companion finishes steps tens of ms late, issue 12).
+    """
+    c = float(local.compute_delay_s)
+    if not c > 0.0:
+        return cfg
+    return dataclasses.replace(cfg, events=dataclasses.replace(
+        cfg.events, latency_s=cfg.events.latency_s + 2.0 * c))
 
 
 def _react(cfg: GiveWayConfig, sample: StandOnSample, t: float, traj: Any, mode: str,

@@ -31,6 +31,9 @@ class LocalState:
         The other agent's *true* state; only the ideal baseline reads it (lockstep only).
     peer_trajectory : object or None
         The other agent's current trajectory; ideal baseline only.
+    compute_delay_s : float
+        p99 of the agent's measured control-step time [s] (issue 12, item 5): how late a
+        step's outputs leave; the give-way's request timing includes it.
     """
 
     p_m: np.ndarray
@@ -38,6 +41,7 @@ class LocalState:
     peer_p_m: np.ndarray | None = None
     peer_v_mps: np.ndarray | None = None
     peer_trajectory: Any = None
+    compute_delay_s: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)

@@ -18,6 +18,14 @@ control unit's reactive fallback is what the kill test checks).
 Time base: one epoch (UNIX time of ``t = 0``, the mission start) is passed to both
 onboard processes, so their logs align; pre-flight (arm, OFFBOARD, take-off) uses the
 ``PREFLIGHT_S`` before it.
+
+Faults (``--fault``, ``onboard.config.faults``, docs/faults.md) go to the process where they
+happen (:func:`fault_routes`): ``telemetry_freeze`` and ``tracking_disturbance`` to the
+agent's vehicle (``giveway sim-bridge --fault``, on the same epoch), ``radio_blackout`` to
+the radio emulator (a full-loss outage), ``clock_offset`` and ``compute_delay`` to the
+agent's onboard process (``giveway onboard --fault``), and ``companion_freeze`` is the
+bench itself stopping the onboard process (SIGSTOP, SIGCONT after the duration).
+``summary.json`` lists every fault with the process it was given to.
 """
 
 from __future__ import annotations
@@ -150,6 +158,7 @@ class Launcher:
         chosen = [c for c in self.children if names is None or c.name in names]
         for c in chosen:
             _signal_group(c.proc, signal.SIGTERM)
+            _signal_group(c.proc, signal.SIGCONT)  # a process a fault stopped must land too
         deadline = time.monotonic() + grace_s
         for c in chosen:
             try:
@@ -224,7 +233,8 @@ def agent_values(run_dir: Path, scenario_arg: str, scenario: Any, ports: BenchPo
 
 
 def write_configs(run_dir: Path, scenario_arg: str, scenario: Any, ports: BenchPorts,
-                  epoch: float, loop_rate_hz: float, duration_s: float) -> dict[str, Path]:
+                  epoch: float, loop_rate_hz: float, duration_s: float,
+                  blackouts: Sequence[tuple[float, float]] = ()) -> dict[str, Path]:
     """Agent configs, emulator config and the run's keys, in ``run_dir/bench/``: the
     inter-agent PSK and one MAVLink signing key per vehicle (:func:`write_run_keys`)."""
     agents = agent_values(run_dir, scenario_arg, scenario, ports, epoch, loop_rate_hz,
@@ -242,7 +252,7 @@ def write_configs(run_dir: Path, scenario_arg: str, scenario: Any, ports: BenchP
         scenario, host="127.0.0.1", truth_port=ports.truth, out_dir=cfg_dir,
         epoch_unix_s=epoch,
         agents=[(role, sysid, ports.emulator_in[i], ports.radio[i])
-                for role, sysid, _, _, i in _ROLES]))
+                for role, sysid, _, _, i in _ROLES], blackouts=blackouts))
     return paths
 
 
@@ -266,12 +276,29 @@ def write_run_keys(cfg_dir: Path) -> dict[str, Path]:
 
 
 def bench_vehicle_argv(scenario: Any, sysid: int, spec: Any, ports: BenchPorts, i: int,
-                       signing_key: Path) -> list[str]:
+                       signing_key: Path, faults: Sequence[Any] = (),
+                       epoch: float | None = None) -> list[str]:
     """The whole command line of bench vehicle ``i``: the scenario's environment
-    (:func:`offboard.bench_config.vehicle_argv`), signed, with the deploy parameters."""
+    (:func:`offboard.bench_config.vehicle_argv`), signed, with the deploy parameters, and
+    the faults of its agent that act on the vehicle (pushed towards the peer's start)."""
     start = _start_xy(spec)
-    return _cli(*vehicle_argv(scenario, spec.vehicle, sysid, ports.mavlink[i],
+    argv = _cli(*vehicle_argv(scenario, spec.vehicle, sysid, ports.mavlink[i],
                               (start[0], start[1]), ports.truth), *signing_argv(signing_key))
+    role = _ROLES[i][0]
+    mine = [f for f in faults if f.agent == role and fault_routes()[f.kind] == "vehicle"]
+    if mine:
+        peer = _start_xy(getattr(scenario, _ROLES[1 - i][3]))
+        argv += [a for f in mine for a in ("--fault", f.spec)]
+        argv += ["--epoch", repr(float(epoch)), "--push-toward",
+                 f"{peer[0] - start[0]!r},{peer[1] - start[1]!r}"]
+    return argv
+
+
+def fault_routes() -> dict[str, str]:
+    """Fault kind -> the bench process that injects it."""
+    return {"telemetry_freeze": "vehicle", "tracking_disturbance": "vehicle",
+            "radio_blackout": "radio_emulator", "clock_offset": "onboard",
+            "compute_delay": "onboard", "companion_freeze": "bench"}
 
 
 def signing_argv(signing_key: Path) -> list[str]:
@@ -288,12 +315,14 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
               mavlink_base_port: int = MAVLINK_BASE_PORT,
               radio_base_port: int = RADIO_BASE_PORT, preflight_s: float = PREFLIGHT_S,
               kill: tuple[str, float] | None = None, echo: Any = print,
-              force: bool = False) -> dict[str, Any]:
+              force: bool = False, faults: Sequence[Any] = ()) -> dict[str, Any]:
     """Fly one bench run; return the summary written to ``summary.json``.
 
     ``kill = (role, t)`` SIGKILLs that agent's onboard process at mission time ``t`` [s]
-    (the kill test).  Raises, before starting anything or making a folder, ``ValueError``
-    for a bad argument (``RunDirTaken`` for an ``out`` holding a run without ``force``) and
+    (the kill test); ``faults`` (``onboard.config.faults.Fault``) are routed to the process
+    each acts in (:func:`fault_routes`).  Raises, before starting anything or making a
+    folder, ``ValueError`` for a bad argument (``RunDirTaken`` for an ``out`` holding a run
+    without ``force``) and
     :class:`PortTaken` if a port is in use; ``RuntimeError`` if a vehicle or the radio
     emulator dies.
     """
@@ -340,7 +369,9 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
     check_ports_free(ports)
     run_dir.mkdir(parents=True, exist_ok=True)
     wall0 = time.monotonic()
-    paths = write_configs(run_dir, scenario_arg, scenario, ports, epoch, loop_rate_hz, duration)
+    paths = write_configs(run_dir, scenario_arg, scenario, ports, epoch, loop_rate_hz, duration,
+                          blackouts=[(f.t0_s, f.t0_s + f.duration_s) for f in faults
+                                     if f.kind == "radio_blackout"])
     launcher = Launcher(run_dir / "bench")
     stopped: list[str] = []
 
@@ -354,15 +385,19 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
         for role, sysid, spec, i in (("stand_on", STAND_ON_SYSID, scenario.standon, 0),
                                      ("give_way", GIVE_WAY_SYSID, scenario.giveway, 1)):
             launcher.start(f"vehicle_{role}", bench_vehicle_argv(
-                scenario, sysid, spec, ports, i, paths[f"mavlink_{role}"]), critical=True)
+                scenario, sysid, spec, ports, i, paths[f"mavlink_{role}"], faults, epoch),
+                critical=True)
         for role in ("stand_on", "give_way"):
+            mine = [a for f in faults if f.agent == role and fault_routes()[f.kind] == "onboard"
+                    for a in ("--fault", f.spec)]
             # --force only when the user forced the folder: it then holds the old logs.
             launcher.start(f"onboard_{role}", _cli(
                 "onboard", "--config", str(paths[role]), "--run-dir", str(run_dir),
-                *(["--force"] if force else [])), critical=False)
+                *(["--force"] if force else []), *mine), critical=False)
         echo(f"bench: {scenario.name}, {duration:g} s mission after {preflight_s:g} s "
              f"pre-flight; run folder {run_dir}")
-        _supervise(launcher, epoch, duration, kill, echo)
+        _supervise(launcher, epoch, duration, kill, echo,
+                   [f for f in faults if f.kind == "companion_freeze"])
     finally:
         signal.signal(signal.SIGTERM, old_term)
         # Onboard first (they land and close their logs), then vehicles and emulator.
@@ -372,6 +407,9 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
     summary = summarize(run_dir, scenario, duration, time.monotonic() - wall0)
     summary["processes"] = stopped
     summary["run_dir"] = str(run_dir)
+    if faults:
+        summary["faults"] = [{**f.record(), "injected_by": fault_routes()[f.kind]}
+                             for f in faults]
     from onboard.logs.flightlog import write_summary
 
     write_summary(run_dir, summary)
@@ -379,12 +417,28 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
 
 
 def _supervise(launcher: Launcher, epoch: float, duration: float,
-               kill: tuple[str, float] | None, echo: Any) -> None:
-    """Wait for both onboard processes to finish; abort when a critical part dies."""
+               kill: tuple[str, float] | None, echo: Any,
+               freezes: Sequence[Any] = ()) -> None:
+    """Wait for both onboard processes to finish; abort when a critical part dies.
+
+    ``freezes`` (``companion_freeze`` faults) stop an onboard process's group with SIGSTOP
+    for their window (the supervisor looks every 0.1 s, so to within 0.1 s)."""
     end = epoch + duration + SHUTDOWN_GRACE_S + 10.0
     onboard = [c for c in launcher.children if c.name.startswith("onboard")]
     reported: set[str] = set()
+    frozen: set[int] = set()
     while time.time() < end:
+        t_now = time.time() - epoch
+        for n, f in enumerate(freezes):
+            victim = next(c for c in onboard if c.name == f"onboard_{f.agent}")
+            if n not in frozen and f.active(f.kind, f.agent, t_now):
+                frozen.add(n)
+                _signal_group(victim.proc, signal.SIGSTOP)
+                echo(f"bench: {f.spec}: onboard_{f.agent} stopped at t = {t_now:.2f} s")
+            elif n in frozen and not f.active(f.kind, f.agent, t_now):
+                frozen.discard(n)
+                _signal_group(victim.proc, signal.SIGCONT)
+                echo(f"bench: {f.spec}: onboard_{f.agent} continued at t = {t_now:.2f} s")
         for c in launcher.children:
             if c.critical and not c.alive():
                 raise RuntimeError(f"{c.name} exited with code {c.proc.returncode}; see "
@@ -464,18 +518,28 @@ def add_cli(sub: Any) -> None:
     p.add_argument("--radio-base-port", type=int, default=RADIO_BASE_PORT,
                    help="first of the 5 radio/emulator ports")
     add_force_argument(p)
+    p.add_argument("--fault", action="append", default=[],
+                   metavar="KIND:AGENT@T:DURATION[:AMOUNT]",
+                   help="inject a fault (repeatable), as `giveway sim --fault`; routed to the "
+                        "vehicle, onboard process or radio emulator (docs/faults.md)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from offboard.run_checks import EXIT_FAIL, print_verdict
+    from onboard.config.faults import parse_faults
 
+    try:
+        faults = parse_faults(args.fault)
+    except ValueError as exc:
+        print(f"giveway bench: {exc}", file=sys.stderr)
+        return 2
     try:
         summary = run_bench(args.scenario, args.out, speed=args.speed,
                             duration_s=args.duration, loop_rate_hz=args.loop_rate,
                             mavlink_base_port=args.mavlink_base_port,
                             radio_base_port=args.radio_base_port, preflight_s=args.preflight,
-                            force=args.force)
+                            force=args.force, faults=faults)
     except PortTaken as exc:
         print(f"giveway bench: {exc}", file=sys.stderr)
         return 3

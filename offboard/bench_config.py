@@ -78,10 +78,13 @@ def check_flyable(scenario: Any) -> None:
 
 
 def emulator_toml(scenario: Any, *, host: str, truth_port: int, out_dir: Path,
-                  epoch_unix_s: float, agents: list[tuple[str, int, int, int]]) -> str:
+                  epoch_unix_s: float, agents: list[tuple[str, int, int, int]],
+                  blackouts: Any = ()) -> str:
     """The radio emulator's config (docs/messages.md) for ``scenario``'s ``[channel]``.
 
-    ``agents``: ``(name, sysid, listen_port, forward_port)`` for each agent.
+    ``agents``: ``(name, sysid, listen_port, forward_port)`` for each agent;
+    ``blackouts``: ``(t0_s, t1_s)`` windows of ``radio_blackout`` faults, full-loss outages
+    (with two agents, one agent's dead radio silences the link both ways).
     """
     ch = scenario.channel
     emulator: dict[str, Any] = {
@@ -98,9 +101,11 @@ def emulator_toml(scenario: Any, *, host: str, truth_port: int, out_dir: Path,
     if ch.overrides:
         pairs = ", ".join(f"{k} = {float(v)!r}" for k, v in sorted(ch.overrides.items()))
         lines.append(f"channel_overrides = {{ {pairs} }}")
-    for o in ch.outages:
-        lines += ["", "[[outages]]", f"t0_s = {float(o.t0_s)!r}", f"t1_s = {float(o.t1_s)!r}",
-                  f"loss = {float(o.loss)!r}"]
+    windows = [(o.t0_s, o.t1_s, o.loss) for o in ch.outages]
+    windows += [(t0, t1, 1.0) for t0, t1 in blackouts]
+    for t0, t1, loss in windows:
+        lines += ["", "[[outages]]", f"t0_s = {float(t0)!r}", f"t1_s = {float(t1)!r}",
+                  f"loss = {float(loss)!r}"]
     for name, sysid, listen, forward in agents:
         lines += ["", "[[agents]]", f'name = "{name}"', f"sysid = {sysid}",
                   f"listen_port = {listen}", f'forward_to = "{host}:{forward}"']

@@ -12,6 +12,12 @@ line cut by a kill is ignored and its run redone). ``OUT/campaign.json`` records
 configuration, and a rerun with a different one is refused. At the end, an aggregate
 table (``aggregate.json``, ``aggregate.md``) and plots are written.
 
+Faults (issue 12): with ``faults = {"kinds": [...], "t_window_s": [lo, hi]}`` each run also
+flies one fault drawn by ``onboard.config.faults.sample_fault`` from its own generator
+(``SeedSequence([base_seed, i, 1])``: the parameter draws stay those of a campaign without
+faults); the run's record holds its spec and the aggregate counts s_min losses per kind.
+``runner_kwargs = {"disable_monitors": [...]}`` flies the same campaign with monitors off.
+
 Engines: ``local`` (a process pool; in-process for one job) and ``ray`` (imported only
 when asked; ``ray.init()`` joins the cluster named by ``RAY_ADDRESS`` or starts a local one).
 """
@@ -76,6 +82,9 @@ class CampaignConfig:
         Overrides applied to every run (``{"duration_s": 20.0}``), before the sampled ones.
     runner_kwargs : dict
         Keyword arguments of the simulator (``{"vehicle_model": "kinematic"}``).
+    faults : dict
+        ``{"kinds": [...], "t_window_s": [lo, hi]}``: one sampled fault per run (empty:
+        none).
     """
 
     scenario: str
@@ -84,16 +93,19 @@ class CampaignConfig:
     keep_runs: bool = False
     fixed: dict[str, Any] = field(default_factory=dict)
     runner_kwargs: dict[str, Any] = field(default_factory=dict)
+    faults: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, slots=True)
 class RunSpec:
-    """One run: index, simulator seed, parameter overrides, output folder (or None)."""
+    """One run: index, simulator seed, parameter overrides, output folder (or None), the
+    ``--fault`` specs it flies."""
 
     index: int
     seed: int
     overrides: dict[str, float]
     out_dir: str | None = None
+    faults: tuple[str, ...] = ()
 
 
 def plan_runs(config: CampaignConfig, n_runs: int, out: Path | None = None) -> list[RunSpec]:
@@ -105,8 +117,36 @@ def plan_runs(config: CampaignConfig, n_runs: int, out: Path | None = None) -> l
         rng = np.random.default_rng(np.random.SeedSequence([config.base_seed, i]))
         overrides = {k: float(rng.uniform(lo, hi)) for k, (lo, hi) in sorted(config.ranges.items())}
         run_dir = str(out / "runs" / f"run_{i:05d}") if (out and config.keep_runs) else None
-        specs.append(RunSpec(i, config.base_seed + i, overrides, run_dir))
+        specs.append(RunSpec(i, config.base_seed + i, overrides, run_dir,
+                             sampled_faults(config.faults, config.base_seed, i)))
     return specs
+
+
+def sampled_faults(faults: Mapping[str, Any], base_seed: int, index: int) -> tuple[str, ...]:
+    """The fault spec of run ``index`` (``()`` without ``faults``), from its own stream."""
+    if not faults:
+        return ()
+    from onboard.config.faults import sample_fault
+
+    rng = np.random.default_rng(np.random.SeedSequence([base_seed, index, 1]))
+    lo, hi = faults["t_window_s"]
+    return (sample_fault(rng, list(faults["kinds"]), (float(lo), float(hi))),)
+
+
+def check_faults(faults: Mapping[str, Any]) -> None:
+    """Raise ``ValueError`` (one line) for a bad ``CampaignConfig.faults``."""
+    from onboard.config.faults import KINDS
+
+    if not faults:
+        return
+    kinds = list(faults.get("kinds") or [])
+    bad = [k for k in kinds if k not in KINDS]
+    if not kinds or bad:
+        raise ValueError(f"fault kinds must be some of {', '.join(KINDS)}, got {kinds}")
+    window = faults.get("t_window_s")
+    if not (isinstance(window, list | tuple) and len(window) == 2
+            and 0.0 <= float(window[0]) < float(window[1])):
+        raise ValueError(f"fault window must be [lo, hi] with 0 <= lo < hi [s], got {window!r}")
 
 
 # --------------------------------------------------------------------------- one run
@@ -133,10 +173,15 @@ def execute(config: CampaignConfig, spec: RunSpec, runner: str = DEFAULT_RUNNER
         base = _SCENARIO_CACHE[config.scenario] = load_scenario(config.scenario)
     wall0 = time.perf_counter()  # shell code: timing the run is the point here
     record: dict[str, Any] = {"index": spec.index, "seed": spec.seed, "overrides": spec.overrides}
+    kwargs = dict(config.runner_kwargs)
+    if spec.faults:
+        from onboard.config.faults import parse_faults
+
+        record["faults"] = list(spec.faults)
+        kwargs["faults"] = parse_faults(spec.faults)
     try:
         scen = apply_overrides(base, {**config.fixed, **spec.overrides})
-        summary = _resolve(runner)(scen, spec.seed, out_dir=spec.out_dir,
-                                   **config.runner_kwargs)
+        summary = _resolve(runner)(scen, spec.seed, out_dir=spec.out_dir, **kwargs)
         record["summary"] = jsonable(dict(summary))
         record["error"] = None
     except Exception as exc:  # noqa: BLE001 - one failing run must not end the campaign
@@ -216,6 +261,8 @@ def read_results(out: Path) -> list[dict[str, Any]]:
 def _check_config(out: Path, config: CampaignConfig) -> None:
     path = out / CONFIG_FILE
     mine = json.loads(json.dumps(asdict(config)))
+    if not mine["faults"]:
+        del mine["faults"]  # a campaign without faults reads as it did before they existed
     if path.exists():
         theirs = json.loads(path.read_text(encoding="utf-8"))
         if theirs != mine:
@@ -317,6 +364,34 @@ class Aggregate:
     events_per_run: dict[str, float]
     wall_s: dict[str, float] | None
     rows: list[dict[str, Any]] = field(default_factory=list)
+    by_fault_kind: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """Fault campaigns: per kind, runs, runs with s < s_min and the Clopper-Pearson bound."""
+
+
+def clopper_pearson_upper(k: int, n: int, confidence: float = 0.95) -> float | None:
+    """Exact one-sided upper bound on a rate seen ``k`` times in ``n`` runs (None if n = 0);
+    ``1 - (1 - confidence)^(1/n)`` for ``k = 0`` (the "3/N" rule)."""
+    from scipy.stats import beta
+
+    if n == 0:
+        return None
+    return 1.0 if k >= n else float(beta.ppf(confidence, k + 1, n - k))
+
+
+def fault_kind_table(records: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per fault kind (of each record's ``faults``): runs, s_min losses, their 95 % bound."""
+    table: dict[str, list[int]] = {}
+    for r in records:
+        if r.get("error") is not None or not r.get("summary"):
+            continue
+        lost = int((r["summary"].get("violations_min") or 0) > 0)
+        for spec in r.get("faults") or []:
+            n_k = table.setdefault(spec.split(":", 1)[0], [0, 0])
+            n_k[0] += 1
+            n_k[1] += lost
+    return {k: {"runs": n, "runs_violating_min": v,
+                "failure_rate_upper_95": clopper_pearson_upper(v, n)}
+            for k, (n, v) in sorted(table.items())}
 
 
 def aggregate(records: list[dict[str, Any]]) -> Aggregate:
@@ -325,8 +400,6 @@ def aggregate(records: list[dict[str, Any]]) -> Aggregate:
     ``failure_rate_upper_95`` is the exact one-sided 95 % Clopper-Pearson bound on the rate
     of runs with ``s < s_min`` (``1 - 0.05^(1/N)`` when none is seen: the "3/N" rule).
     """
-    from scipy.stats import beta
-
     ok = [r for r in records if r.get("error") is None and r.get("summary")]
     sums = [r["summary"] for r in ok]
     n = len(ok)
@@ -334,8 +407,7 @@ def aggregate(records: list[dict[str, Any]]) -> Aggregate:
     v_max = sum(1 for s in sums if (s.get("violations_max") or 0) > 0)
     phase = [s["violations_phase"] for s in sums if s.get("violations_phase") is not None]
     v_phase = sum(1 for v in phase if v > 0) if phase else None
-    upper = float(beta.ppf(0.95, v_min + 1, n - v_min)) if n and v_min < n else (
-        1.0 if n else None)
+    upper = clopper_pearson_upper(v_min, n)
     events: dict[str, list[int]] = {}
     for s in sums:
         for k, v in (s.get("events") or {}).items():
@@ -360,6 +432,7 @@ def aggregate(records: list[dict[str, Any]]) -> Aggregate:
         events_per_run={k: float(np.sum(v)) / n for k, v in sorted(events.items())} if n else {},
         wall_s=_q(r.get("wall_s") for r in ok),
         rows=rows,
+        by_fault_kind=fault_kind_table(records),
     )
 
 
@@ -382,7 +455,10 @@ def write_aggregate(agg: Aggregate, out: Path, *, plots: bool = True) -> Path:
              f"| messages sent per run | {f(agg.messages_per_run)} |",
              f"| periodic 10 Hz baseline per run | {agg.baseline_messages_per_run} |",
              f"| events per run | {f(agg.events_per_run)} |",
-             f"| wall time per run [s] | {f(agg.wall_s)} |", ""]
+             f"| wall time per run [s] | {f(agg.wall_s)} |",
+             *[f"| fault {k}: runs, with s < s_min, 95 % upper bound | {v['runs']}, "
+               f"{v['runs_violating_min']}, {v['failure_rate_upper_95']:.4g} |"
+               for k, v in agg.by_fault_kind.items()], ""]
     if plots and agg.rows:
         lines += [f"![{p.stem}]({p.name})" for p in _plots(agg, out)]
     path = out / "aggregate.md"
@@ -436,6 +512,13 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
                    help="override a scenario field in every run (repeatable; VALUE as JSON)")
     p.add_argument("--vehicle-model", default=None, help="simulator vehicle model")
     p.add_argument("--baseline", default=None, help="give-way policy (event|periodic|ideal)")
+    p.add_argument("--fault-kinds", default=None, metavar="KIND,...",
+                   help="fly one sampled fault per run, of these kinds (docs/faults.md)")
+    p.add_argument("--fault-window", default="0,10", metavar="T0,T1",
+                   help="mission-time window [s] of the sampled faults' start (default 0,10)")
+    p.add_argument("--disable-monitor", action="append", default=[], metavar="NAME",
+                   help="switch a run-time monitor off in every run (campaigns and tests "
+                        "only: shows what the monitor does); docs/faults.md")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--no-plots", action="store_true")
     p.set_defaults(func=run)
@@ -462,11 +545,28 @@ def run(args: argparse.Namespace) -> int:
         base_seed = args.seed if args.seed is not None else int(getattr(scen, "seed", 0))
         runner_kwargs = {k: v for k, v in (("vehicle_model", args.vehicle_model),
                                            ("baseline", args.baseline)) if v is not None}
+        if args.disable_monitor:
+            from onboard.config.faults import MONITORS
+
+            bad = [m for m in args.disable_monitor if m not in MONITORS]
+            if bad:
+                raise ValueError(f"--disable-monitor {bad[0]!r}: not one of "
+                                 f"{', '.join(MONITORS)}")
+            runner_kwargs["disable_monitors"] = sorted(set(args.disable_monitor))
+        faults: dict[str, Any] = {}
+        if args.fault_kinds:
+            try:
+                lo, hi = (float(x) for x in args.fault_window.split(","))
+            except ValueError:
+                raise ValueError(f"--fault-window needs T0,T1 [s], got "
+                                 f"{args.fault_window!r}") from None
+            faults = {"kinds": args.fault_kinds.split(","), "t_window_s": [lo, hi]}
+            check_faults(faults)
         config = CampaignConfig(
             scenario=str(args.scenario), base_seed=base_seed,
             ranges={k: [float(lo), float(hi)] for k, (lo, hi) in campaign_ranges(scen).items()},
             keep_runs=bool(args.keep_runs), fixed=_parse_sets(args.set),
-            runner_kwargs=runner_kwargs)
+            runner_kwargs=runner_kwargs, faults=faults)
         out = args.out or Path("flight_logs") / f"campaign_{Path(args.scenario).stem}"
         records = run_campaign(config, args.runs, out, jobs=args.jobs, engine=args.engine,
                                progress=not args.no_progress)

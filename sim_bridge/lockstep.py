@@ -19,7 +19,7 @@ With ``out_dir`` the run folder of docs/run-folder.md is written (one MCAP per a
 ``summary.json``); the summary returned is computed from in-memory data, independently of
 the logs (``giveway analyze`` recomputes it from them).
 
-Faults (``sim_bridge.faults``, docs/faults.md) are injected where they happen: a frozen
+Faults (``onboard.config.faults``, docs/faults.md) are injected where they happen: a frozen
 telemetry in :class:`Telemetry`, a stalled or slow control unit and a shifted clock in the
 loop of :func:`run`, a push as a force on the vehicle, a blackout at the radios.
 
@@ -43,6 +43,15 @@ from typing import Any
 
 import numpy as np
 
+from onboard.config.faults import (
+    MONITORS,
+    Fault,
+    amount_at,
+    any_active,
+    clock_offset_s,
+    of_agent,
+    parse_faults,
+)
 from onboard.config.scenarios import Scenario, load_scenario
 from onboard.link.crypto import LinkKeys
 from onboard.link.messages import MessageKind
@@ -56,17 +65,7 @@ from onboard.units.build import (
     build_units,
 )
 from onboard.units.interfaces import LocalState
-from sim_bridge.faults import (
-    MONITORS,
-    Fault,
-    PushWind,
-    amount_at,
-    any_active,
-    clock_offset_s,
-    of_agent,
-    parse_faults,
-    push_direction,
-)
+from sim_bridge.faults import PushWind, push_direction
 
 AGENTS = ("stand_on", "give_way")
 BASELINES = ("event", "periodic", "ideal")
@@ -371,10 +370,10 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
     vehicle_model : {"quadrotor", "kinematic"}
     baseline : {"event", "periodic", "ideal"}
         The give-way's communication policy.
-    faults : sequence of sim_bridge.faults.Fault
-        Injected faults (``--fault``, every kind of ``sim_bridge.faults``).
+    faults : sequence of onboard.config.faults.Fault
+        Injected faults (``--fault``, every kind of ``onboard.config.faults``).
     disable_monitors : sequence of str
-        Run-time monitors to switch off (``sim_bridge.faults.MONITORS``; tests and
+        Run-time monitors to switch off (``onboard.config.faults.MONITORS``; tests and
         campaigns only: they show that the monitor is what keeps a faulted run safe).
 
     Returns
@@ -721,7 +720,7 @@ def add_cli(sub: Any) -> None:
 def add_fault_arguments(p: argparse.ArgumentParser) -> None:
     """``--fault`` and ``--disable-monitor``, the same in ``giveway sim``, ``bench`` and
     ``campaign`` (docs/faults.md)."""
-    from sim_bridge.faults import KINDS
+    from onboard.config.faults import KINDS
 
     p.add_argument("--fault", action="append", default=[],
                    metavar="KIND:AGENT@T:DURATION[:AMOUNT]",

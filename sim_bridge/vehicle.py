@@ -61,6 +61,11 @@ _MAX_CATCH_UP_S = 0.1  # at most this much vehicle time per loop turn, so input 
 _MAX_DATAGRAMS_PER_TURN = 256
 _RCVBUF_BYTES = 1 << 20
 _MAX_LOGGED_ERRORS = 20  # handler errors written to stderr; all are counted
+#: What a ``telemetry_freeze`` fault withholds: the vehicle's state streams (the onboard
+#: filter's position and the attitude); heartbeats, acks and status still flow, as when a
+#: host stall froze the estimator's output but not the link (issue 12).
+FROZEN_TELEMETRY = frozenset({"LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "ATTITUDE",
+                              "GLOBAL_POSITION_INT", "ODOMETRY"})
 
 
 @dataclass(frozen=True, slots=True)
@@ -147,6 +152,7 @@ class MavlinkShell:
         speed: float = 1.0,
         truth_to: tuple[str, int] | None = None,
         clock: Callable[[], float] = time.monotonic,
+        frozen: Callable[[], bool] | None = None,
     ) -> None:
         if not (math.isfinite(speed) and 0.0 < speed <= 1000.0):
             raise ValueError(f"speed must be in (0, 1000], got {speed}")
@@ -177,6 +183,9 @@ class MavlinkShell:
         self._pack_truth: Callable | None = None
         self._next_truth_s = 0.0
         self._wall0 = 0.0
+        # telemetry_freeze (onboard.config.faults): True while the state streams are withheld.
+        self._frozen = frozen
+        self.withheld = 0
 
     # --- lifetime -----------------------------------------------------------------------------
     def open(self) -> tuple[str, int]:
@@ -215,6 +224,10 @@ class MavlinkShell:
     def _send(self, msgs: Sequence[mavlink2.MAVLink_message]) -> None:
         if not msgs or self.sock is None:
             return
+        if self._frozen is not None and self._frozen():
+            kept = [m for m in msgs if m.get_type() not in FROZEN_TELEMETRY]
+            self.withheld += len(msgs) - len(kept)
+            msgs = kept
         for msg in msgs:
             buf = msg.pack(self.mav)
             self.mav.seq = (self.mav.seq + 1) % 256
@@ -429,6 +442,14 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
                    help="white noise sigma on reported velocities, m/s (default 0: truth)")
     p.add_argument("--seed", type=int, default=0,
                    help="seed of the turbulence and the telemetry noise (default 0)")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="bench fault injection (docs/faults.md): telemetry_freeze or "
+                        "tracking_disturbance specs of this vehicle, on the mission time of "
+                        "--epoch")
+    p.add_argument("--epoch", type=float, default=None, metavar="UNIX_S",
+                   help="UNIX time of the mission start t = 0 (needed with --fault)")
+    p.add_argument("--push-toward", default=None, metavar="E,N",
+                   help="horizontal direction of tracking_disturbance pushes (ENU, m)")
     p.set_defaults(func=run)
 
 
@@ -451,11 +472,13 @@ def run(args: argparse.Namespace) -> int:
             args.gust_std_mps, args.seed,
             float(np.mean(params.drag_n_per_mps)) if args.wind_drag is None else args.wind_drag,
         )
+        boot_unix_s = time.time()
+        faults, frozen, wind = _vehicle_faults(args, params, wind, boot_unix_s)
         noise = None
         if args.pos_noise_m or args.vel_noise_mps:
             noise = SensorNoise(args.pos_noise_m, args.vel_noise_mps)
         vehicle = Px4Vehicle(args.sysid, params, GeoOrigin(lat, lon, alt), (east, north),
-                             unix_time_at_boot_s=time.time(),
+                             unix_time_at_boot_s=boot_unix_s,
                              quadrotor=Quadrotor(params, wind=wind), noise=noise,
                              rng=np.random.default_rng([args.seed, args.sysid]))
         for name, value in args.param:
@@ -463,7 +486,8 @@ def run(args: argparse.Namespace) -> int:
                 vehicle.set_param(name, value)
             except KeyError as exc:
                 raise ValueError(f"--param {name}: {exc.args[0]}") from None
-        shell = MavlinkShell(vehicle, link, key, args.require_signing, args.speed, args.truth_to)
+        shell = MavlinkShell(vehicle, link, key, args.require_signing, args.speed, args.truth_to,
+                             frozen=frozen)
     except (ValueError, OSError, argparse.ArgumentTypeError) as exc:
         print(f"giveway sim-bridge: {exc}", file=sys.stderr)
         return 2
@@ -494,8 +518,41 @@ def run(args: argparse.Namespace) -> int:
     finally:
         shell.close()
     counts = dataclasses.asdict(shell.counters) | dataclasses.asdict(vehicle.counters)
+    if faults:
+        counts["telemetry_withheld"] = shell.withheld
     print("sim-bridge stopped " + " ".join(f"{k}={v}" for k, v in counts.items()), flush=True)
     return 0
+
+
+def _vehicle_faults(args: argparse.Namespace, params: object, wind: object,
+                    boot_unix_s: float) -> tuple[list, Callable[[], bool] | None, object]:
+    """The vehicle's ``--fault`` specs: a telemetry-freeze test on the wall clock and the
+    wind with the pushes added (on the vehicle's clock, which starts at ``boot_unix_s``)."""
+    from onboard.config.faults import any_active, of_agent, parse_faults
+    from sim_bridge.faults import PushWind
+
+    faults = parse_faults(args.fault)
+    if not faults:
+        return [], None, wind
+    other = [f.spec for f in faults if f.kind not in ("telemetry_freeze", "tracking_disturbance")]
+    if other:
+        raise ValueError(f"--fault {other[0]!r}: a vehicle injects telemetry_freeze and "
+                         f"tracking_disturbance only")
+    if args.epoch is None:
+        raise ValueError("--fault needs --epoch (the UNIX time of mission time 0)")
+    # Normalised to one agent: the bench passes each vehicle its own faults only.
+    faults = [dataclasses.replace(f, agent="stand_on") for f in faults]
+    epoch = float(args.epoch)
+    freezes = of_agent(faults, "stand_on", ("telemetry_freeze",))
+    frozen = (lambda: any_active(freezes, "telemetry_freeze", "stand_on", time.time() - epoch)
+              ) if freezes else None
+    pushes = of_agent(faults, "stand_on", ("tracking_disturbance",))
+    if pushes:
+        e, n = _floats(args.push_toward or "1,0", 2, "--push-toward")
+        wind = PushWind(wind, pushes, np.array([e, n, 0.0]), params.mass_kg,
+                        float(np.mean(params.drag_n_per_mps)) if args.wind_drag is None
+                        else args.wind_drag, t_offset_s=boot_unix_s - epoch)
+    return faults, frozen, wind
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -7,9 +7,9 @@ import math
 import pytest
 
 from offboard.cli import main
+from onboard.config.faults import Fault, parse_fault
 from onboard.config.scenarios import apply_overrides, load_scenario
 from onboard.logs.flightlog import read_run
-from sim_bridge.faults import Fault, parse_fault
 from sim_bridge.lockstep import run
 
 WINDOW = (8.0, 11.0)

@@ -1,11 +1,13 @@
 """Safety campaign: s >= s_min in every run of random scenarios and channels (method.md 6.2).
 
 Each run is the relay with the give-way's lane 3-4.5 m beside the stand-on's and a random
-stand-on swerve into it (time, depth and speed), a random channel (extra loss up to 50 % in
-bursts of 1-20 packets, extra delay up to 0.3 s, in half the runs a blackout over the whole
-swerve) and the kinematic vehicle model (the reference plus
-a seeded tracking error within the controller's bound), 10 s at 25 Hz so that a few hundred
-runs fit CI. The full-physics model is exercised by tests/test_lockstep.py.
+stand-on swerve into it (time, depth and speed), one sampled fault of issue 12 (every kind
+of ``onboard.config.faults``, on either agent, in the swerve's first seconds), a random
+channel (extra loss up to 50 % in bursts of 1-20 packets, extra delay up to 0.3 s, in half
+the runs a blackout over the whole swerve) and the kinematic vehicle model (the reference
+plus a seeded tracking error within the controller's bound), 10 s at 25 Hz so that a few
+hundred runs fit CI. The full-physics model is exercised by tests/test_lockstep.py.
+
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ import numpy as np
 import pytest
 from _pools import worker_pool
 
+from offboard.campaign import sampled_faults
+from onboard.config.faults import KINDS, parse_fault
 from onboard.config.scenarios import ScenarioError, apply_overrides, load_scenario
 from sim_bridge.lockstep import run
 
@@ -23,6 +27,15 @@ from sim_bridge.lockstep import run
 N_RUNS = int(os.environ.get("GIVEWAY_CAMPAIGN_RUNS", "200"))
 DURATION_S = 10.0
 CONTROL_HZ = 25
+MASTER_SEED = 20261213
+#: The faults the campaign samples (offboard.campaign.sampled_faults): every kind, starting
+#: within the swerve's first seconds (it starts at 0.5-1.5 s, the closest approach follows).
+FAULTS = {"kinds": list(KINDS), "t_window_s": [0.5, 4.0]}
+
+
+def fault_of(index: int) -> str:
+    """The fault spec run ``index`` of the campaign flies."""
+    return sampled_faults(FAULTS, MASTER_SEED, index)[0]
 
 
 def x(t: float) -> float:
@@ -35,7 +48,10 @@ def random_scenario(rng: np.random.Generator, base):
     y_g = float(rng.uniform(3.0, 4.5))  # the give-way's lane (the stand-on's is y = 0)
     t_sw = float(rng.uniform(0.5, 1.5))  # from rest (the relay starts moving at 2 s)
     depth = y_g + float(rng.uniform(-1.5, 1.0))  # into (or past) the give-way's lane
-    ramp = depth / float(rng.uniform(1.0, 1.5))  # time to reach it [s]: 1-1.5 m/s sideways
+    # Time to reach it [s]: 0.6-1 m/s sideways. (At 1-1.5 m/s the loader's limit check of
+    # issue 11 refused 98 % of the draws, 300 loads and ~50 s per valid encounter: the
+    # change's own hull bound exceeded the stand-on's 2.1-m/s cap.)
+    ramp = depth / float(rng.uniform(0.6, 1.0))
     t_back = t_sw + 2 * ramp + 3.0
     rows = [[t_sw, x(t_sw), 0.0, 2.0], [t_sw + ramp, x(t_sw + ramp), depth, 2.0],
             [t_sw + ramp + 3.0, x(t_sw + ramp + 3.0), depth, 2.0], [t_back, x(t_back), 0.0, 2.0]]
@@ -90,19 +106,25 @@ def campaign(n_runs: int, master_seed: int):
 
 
 def _one(job):
-    scen, seed = job
-    s = run(scen, seed, vehicle_model="kinematic")
+    scen, seed, spec, off = job
+    s = run(scen, seed, vehicle_model="kinematic", faults=[parse_fault(spec)],
+            disable_monitors=off)
     return (seed, scen.channel.loss, s["violations_min"], s["min_separation_m"],
-            s["unverified_contingencies"])
+            s["unverified_contingencies"], spec)
+
+
+def _fly(jobs, off=()):
+    # Two worker processes (the CI machine has two cores); each run is seeded on its own,
+    # so the outcome does not depend on the split.
+    with worker_pool() as pool:
+        return list(pool.map(_one, [(scen, seed, fault_of(i), off)
+                                    for i, (scen, seed) in enumerate(jobs)], chunksize=4))
 
 
 @pytest.mark.slow
 def test_s_min_kept_in_every_random_run():
-    jobs = campaign(N_RUNS, 20261213)
-    # Two worker processes (the CI machine has two cores); each run is seeded on its own,
-    # so the outcome does not depend on the split.
-    with worker_pool() as pool:
-        results = list(pool.map(_one, jobs, chunksize=4))
+    jobs = campaign(N_RUNS, MASTER_SEED)
+    results = _fly(jobs)
     bad = [r for r in results if r[2] != 0]
     assert not bad, bad
     # Never without a verified contingency in force (issue 12): s_min held by construction,
@@ -111,5 +133,7 @@ def test_s_min_kept_in_every_random_run():
     assert not unverified, unverified
     s_min = jobs[0][0].separation.s_min_m
     assert min(r[3] for r in results) >= s_min
-    # The campaign must actually have covered the heavy-loss corner it claims to.
+    # The campaign must actually have covered the heavy-loss corner it claims to, and
+    # every fault kind.
     assert max(r[1] for r in results) > 0.45
+    assert {r[5].split(":")[0] for r in results} == set(KINDS)

@@ -178,17 +178,18 @@ class ThreadedGuidance:
     prediction event can take tens of milliseconds in Python) never stalls the 100-250 Hz
     tracking loop.
 
-    Each loop tick submits ``(t, local, inbox)`` when the worker is idle and waits for it
-    at most ``budget_s``: a fast step (the usual case, ~1 ms) is used in the same tick; a
-    slow one is picked up at a later tick while the controller keeps tracking the last
-    trajectory.  Every finished step's outbox and events are handed out exactly once.
-    The unit runs on the times it was given, so a late result is a computation delay,
-    which the thesis' delay bound includes: each step's time from submission to result
-    is measured (``step_times``), and its p99 is handed to the next step in
-    ``LocalState.compute_delay_s``, from which the give-way times its requests.  Peer messages arriving while the worker is
-    busy are queued for its next step.  The first step is always waited for.  The
-    lockstep and the tests use guidance synchronously (deterministic); only the process
-    shell wraps it.
+    Each loop tick submits ``(t, local, inbox)`` when the worker is idle and waits for it at
+    most ``budget_s``: a fast step (the usual case, ~1 ms) is used in the same tick; a slow
+    one is picked up at a later tick while the controller keeps tracking the last
+    trajectory. Every finished step's outbox and events are handed out exactly once. The
+    unit runs on the times it was given, so a late result is a computation delay, which the
+    thesis' delay bound includes: each step's time from submission to result is measured
+    (``step_times``), and its p99 is handed to the next step in
+    ``LocalState.compute_delay_s``, from which the give-way times its requests. Peer
+    messages arriving while the worker is busy are queued for its next step. The first step
+    is always waited for. The lockstep and the tests use guidance synchronously
+    (deterministic); only the process shell wraps it.
+
 
     Parameters
     ----------

@@ -40,6 +40,7 @@ import signal
 import socket
 import sys
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -49,8 +50,10 @@ import numpy as np
 from onboard.autopilot.link import AutopilotLink
 from onboard.autopilot.supervisor import Phase, SupervisorConfig
 from onboard.config.agent import AgentConfig, ConfigError, load_agent_config
+from onboard.config.faults import amount_at, clock_offset_s, parse_faults
 from onboard.runtime.guidance import (
     Guidance,
+    SlowGuidance,
     SoloGuidance,
     ThreadedGuidance,
     UnitGuidance,
@@ -90,13 +93,20 @@ process is on its way out; three copies ride out a short fade)."""
 
 class RunClock:
     """Common time base: ``t = 0`` at the UNIX time ``epoch_unix_s``, read from the
-    monotonic clock (offset once here, so NTP steps during the run do not move ``t``)."""
+    monotonic clock (offset once here, so NTP steps during the run do not move ``t``).
 
-    def __init__(self, epoch_unix_s: float) -> None:
+    ``offset_s(t)`` [s] is added to what it reads: the ``clock_offset`` fault of a bench
+    run (``giveway onboard --fault``), a clock that is wrong by that much from some time on.
+    """
+
+    def __init__(self, epoch_unix_s: float,
+                 offset_s: Callable[[float], float] | None = None) -> None:
         self._mono_at_epoch = time.monotonic() - (time.time() - epoch_unix_s)
+        self._offset_s = offset_s
 
     def __call__(self) -> float:
-        return time.monotonic() - self._mono_at_epoch
+        t = time.monotonic() - self._mono_at_epoch
+        return t if self._offset_s is None else t + self._offset_s(t)
 
     def monotonic_of(self, t: float) -> float:
         return t + self._mono_at_epoch
@@ -141,10 +151,11 @@ class Runtime:
     """
 
     def __init__(self, config: AgentConfig, run_dir: Path,
-                 metadata: dict[str, str] | None = None) -> None:
+                 metadata: dict[str, str] | None = None, faults: Sequence[Any] = ()) -> None:
         self.config = config
         self.run_dir = Path(run_dir)
         self.metadata = dict(metadata or {})
+        self.faults = tuple(faults)  # bench fault injection (onboard.config.faults)
         self._stop_signals = 0
         self._wake_r: socket.socket | None = None
 
@@ -162,7 +173,9 @@ class Runtime:
 
         cfg = self.config
         epoch = cfg.run_epoch_unix_s or (time.time() + PREFLIGHT_DEFAULT_S)
-        clock = RunClock(epoch)
+        offsets = [f for f in self.faults if f.kind == "clock_offset"]
+        clock = RunClock(epoch, (lambda t: clock_offset_s(offsets, cfg.agent, t))
+                         if offsets else None)
         signing_key = _read_signing_key(cfg.autopilot.signing_key_file)
         insecure = signing_key is None and cfg.autopilot.url.split(":", 1)[0] != "serial"
         if insecure:
@@ -176,6 +189,8 @@ class Runtime:
             "role": cfg.role, "sysid": str(cfg.sysid), "scenario": cfg.scenario,
             "run_epoch_unix_s": repr(epoch), "loop_rate_hz": repr(cfg.loop_rate_hz),
             "shell": "bench" if cfg.autopilot.url.startswith("udp") else "flight",
+            **({"faults": json.dumps([f.record() for f in self.faults])} if self.faults
+               else {}),
             **self.metadata})
         radio = None
         wake_r, wake_w = socket.socketpair()
@@ -450,7 +465,14 @@ def add_cli(sub: Any) -> None:
                    help="give up when no autopilot heartbeat came within S seconds "
                         f"(default {SupervisorConfig().connect_timeout_s:g}; "
                         f"{CONNECT_TIMEOUT_RANGE_S[0]:g}..{CONNECT_TIMEOUT_RANGE_S[1]:g})")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="bench fault injection, not for flight (docs/faults.md): the "
+                        "clock_offset and compute_delay specs of this agent")
     p.set_defaults(func=run)
+
+
+#: The fault kinds an onboard process injects itself (the bench routes the others).
+ONBOARD_FAULTS = ("clock_offset", "compute_delay")
 
 
 CONNECT_TIMEOUT_RANGE_S = (0.5, 600.0)
@@ -466,6 +488,16 @@ def run(args: argparse.Namespace) -> int:
     try:
         cfg = load_agent_config(args.config)
     except ConfigError as exc:
+        print(f"giveway onboard: {exc}", file=sys.stderr)
+        return 2
+    try:
+        faults = parse_faults(args.fault)
+        for f in faults:
+            if f.kind not in ONBOARD_FAULTS or f.agent != cfg.agent:
+                raise ValueError(f"--fault {f.spec!r}: an onboard process injects only "
+                                 f"{' and '.join(ONBOARD_FAULTS)} of its own agent "
+                                 f"({cfg.agent})")
+    except ValueError as exc:
         print(f"giveway onboard: {exc}", file=sys.stderr)
         return 2
     if args.epoch is not None:
@@ -501,13 +533,13 @@ def run(args: argparse.Namespace) -> int:
         "s_min_m": repr(float(sc.separation.s_min_m)),
         "s_max_m": repr(float(sc.separation.s_max_m)),
         "seed": str(int(sc.seed)), "duration_s": repr(parts.duration_s),
-        "scenario": json.dumps(sc.name)})
+        "scenario": json.dumps(sc.name)}, faults=faults)
     # The loop thread must get the interpreter back quickly from the guidance worker:
     # 1 ms instead of CPython's 5 ms switch interval bounds the jitter this adds.
     sys.setswitchinterval(0.001)
     try:
         code = rt.run(lambda t0, _radio: build_core(cfg, parts, t0, threaded=True,
-                                                    connect_timeout_s=timeout))
+                                                    connect_timeout_s=timeout, faults=faults))
     except (ValueError, OSError) as exc:  # bad wiring or a port taken: say which, no trace
         print(f"giveway onboard: {args.config}: {exc}", file=sys.stderr)
         return 2
@@ -576,10 +608,12 @@ def load_parts(cfg: AgentConfig) -> Parts:
 
 
 def build_core(cfg: AgentConfig, parts: Parts, t_start: float,
-               threaded: bool = False, connect_timeout_s: float | None = None) -> OnboardCore:
+               threaded: bool = False, connect_timeout_s: float | None = None,
+               faults: Sequence[Any] = ()) -> OnboardCore:
     """Wire guidance, tracker and supervisor for ``cfg.role``; ``threaded`` runs the
     control unit in a worker thread (:class:`ThreadedGuidance`, the process shell);
-    ``connect_timeout_s`` replaces the supervisor's wait for a first heartbeat."""
+    ``connect_timeout_s`` replaces the supervisor's wait for a first heartbeat;
+    ``compute_delay`` faults slow the unit's steps (:class:`SlowGuidance`)."""
     spec = parts.role_spec
     if cfg.role == "solo":
         # The stand-on's desired trajectory w_S,d, built as the lockstep builds it, flown
@@ -587,6 +621,10 @@ def build_core(cfg: AgentConfig, parts: Parts, t_start: float,
         guidance: Any = SoloGuidance(_lockstep_units(parts)["stand_on"].cfg.desired)
     else:
         guidance = unit_guidance(cfg, parts)
+    slow = [f for f in faults if f.kind == "compute_delay"]
+    if slow:
+        guidance = SlowGuidance(guidance, lambda t: amount_at(slow, "compute_delay",
+                                                              cfg.agent, t))
     if threaded and cfg.role != "solo":
         guidance = ThreadedGuidance(guidance, budget_s=0.5 * cfg.period_s)
     sup = SupervisorConfig(heartbeat_timeout_s=cfg.autopilot.heartbeat_timeout_s)

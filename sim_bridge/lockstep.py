@@ -491,6 +491,7 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
     s_min, s_max = scen.separation.s_min_m, scen.separation.s_max_m
     seps = np.empty(n_steps + 1)
     track_err = 0.0
+    z_min = math.inf  # lowest true altitude of either vehicle (faulted runs report it)
     events = Counter()
     unverified = 0
     truth: dict[str, _Truth] = {}
@@ -594,6 +595,7 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
             tr = truth[a]
             e = tr.p - tr.p_ref
             track_err = max(track_err, math.sqrt(float(e @ e)))
+            z_min = min(z_min, float(tr.p[2]))
             sp = vehicles[a].act(t, trajs[a], dt, tl[a]) if k < n_steps else {}
             if a in loggers:
                 loggers[a].state(t, tr.p, tr.v, tr.p_est, tr.v_est, **tr.extra)
@@ -620,8 +622,11 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         "baseline": baseline, "vehicle_model": vehicle_model, "steps": n_steps + 1,
     }
     if faults or off:
+        # What was injected, and whether both vehicles stayed airborne through it (a
+        # telemetry freeze brought one down on the bench, issue 12).
         summary["faults"] = [f.record() for f in faults]
         summary["monitors_disabled"] = sorted(off)
+        summary["min_altitude_m"] = z_min
     if form is not None:
         pd, zd, lv = np.asarray(phase_diffs), np.asarray(z_diffs), np.asarray(level)
         z_bar = form.z_h_m - form.z_l_m

@@ -186,7 +186,7 @@ SAMPLE_RANGES: dict[str, tuple[tuple[float, float], tuple[float, float] | None]]
     "companion_freeze": ((0.2, 1.0), None),
     "radio_blackout": ((0.5, 3.0), None),
     "compute_delay": ((1.0, 4.0), (0.02, 0.2)),
-    "tracking_disturbance": ((0.3, 1.0), (1.0, 3.0)),
+    "tracking_disturbance": ((0.3, 1.0), (2.0, 5.0)),
     "clock_offset": ((-0.1, 0.1), None),  # the offset [s] itself (no duration)
 }
 

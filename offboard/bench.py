@@ -290,7 +290,7 @@ def bench_vehicle_argv(scenario: Any, sysid: int, spec: Any, ports: BenchPorts, 
         peer = _start_xy(getattr(scenario, _ROLES[1 - i][3]))
         argv += [a for f in mine for a in ("--fault", f.spec)]
         argv += ["--epoch", repr(float(epoch)), "--push-toward",
-                 f"{peer[0] - start[0]!r},{peer[1] - start[1]!r}"]
+                 f"{float(peer[0] - start[0])!r},{float(peer[1] - start[1])!r}"]
     return argv
 
 

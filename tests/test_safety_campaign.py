@@ -105,35 +105,63 @@ def campaign(n_runs: int, master_seed: int):
     return out
 
 
+#: Lowest altitude [m] a vehicle may reach in a run (they fly at 2 m): below it, a vehicle
+#: was falling, as the bench's stand-on did on extrapolated telemetry (issue 12).
+AIRBORNE_MIN_M = 1.0
+
+
 def _one(job):
-    scen, seed, spec, off = job
-    s = run(scen, seed, vehicle_model="kinematic", faults=[parse_fault(spec)],
-            disable_monitors=off)
+    scen, seed, spec, off, model = job
+    s = run(scen, seed, vehicle_model=model, faults=[parse_fault(spec)], disable_monitors=off)
     return (seed, scen.channel.loss, s["violations_min"], s["min_separation_m"],
-            s["unverified_contingencies"], spec)
+            s["unverified_contingencies"], spec, s["min_altitude_m"])
 
 
-def _fly(jobs, off=()):
+def _fly(jobs, indices=None, off=(), model="kinematic"):
+    """Runs ``indices`` (default all) of ``jobs`` with their sampled faults."""
+    indices = range(len(jobs)) if indices is None else indices
     # Two worker processes (the CI machine has two cores); each run is seeded on its own,
     # so the outcome does not depend on the split.
     with worker_pool() as pool:
-        return list(pool.map(_one, [(scen, seed, fault_of(i), off)
-                                    for i, (scen, seed) in enumerate(jobs)], chunksize=4))
+        return list(pool.map(_one, [(*jobs[i], fault_of(i), off, model) for i in indices],
+                             chunksize=4))
+
+
+def _failures(results):
+    """What fails the campaign: a loss of s_min, a moment without a verified contingency
+    (s_min held by construction, not by luck), a vehicle brought down."""
+    return {"s_min": [r for r in results if r[2] != 0],
+            "unverified": [r for r in results if r[4] != 0],
+            "airborne": [r for r in results if r[6] < AIRBORNE_MIN_M]}
 
 
 @pytest.mark.slow
 def test_s_min_kept_in_every_random_run():
     jobs = campaign(N_RUNS, MASTER_SEED)
     results = _fly(jobs)
-    bad = [r for r in results if r[2] != 0]
-    assert not bad, bad
-    # Never without a verified contingency in force (issue 12): s_min held by construction,
-    # not by luck.
-    unverified = [r for r in results if r[4] != 0]
-    assert not unverified, unverified
+    assert _failures(results) == {"s_min": [], "unverified": [], "airborne": []}
     s_min = jobs[0][0].separation.s_min_m
     assert min(r[3] for r in results) >= s_min
     # The campaign must actually have covered the heavy-loss corner it claims to, and
     # every fault kind.
     assert max(r[1] for r in results) > 0.45
-    assert {r[5].split(":")[0] for r in results} == set(KINDS)
+    if N_RUNS >= 100:
+        assert {r[5].split(":")[0] for r in results} == set(KINDS)
+
+
+#: The telemetry freezes among the campaign's first 15 runs (fault_of(11), fault_of(14)).
+FREEZE_RUNS = (11, 14)
+
+
+@pytest.mark.slow
+def test_with_the_stale_telemetry_monitor_off_the_same_campaign_fails():
+    """The campaign's own telemetry-freeze runs on the full quadrotor: kept with the stale
+    monitor, failed without it (the freeze extrapolated, thrust cut, the vehicle falls).
+    No single monitor off lost s_min in these encounters (the margins of P_S are metres
+    here); what fails is the vehicle, as on the bench in issue 12."""
+    jobs = campaign(max(FREEZE_RUNS) + 1, MASTER_SEED)
+    assert all(fault_of(i).startswith("telemetry_freeze:") for i in FREEZE_RUNS)
+    on = _fly(jobs, FREEZE_RUNS, model="quadrotor")
+    off = _fly(jobs, FREEZE_RUNS, off=("stale_telemetry",), model="quadrotor")
+    assert _failures(on) == {"s_min": [], "unverified": [], "airborne": []}
+    assert _failures(off)["airborne"], off

@@ -88,3 +88,41 @@ def test_companion_freeze_stalls_the_unit_and_it_resumes(tmp_path):
     # The vehicle flew on meanwhile (its state is logged every step).
     states = [r["t"] for r in gw.records("/state") if WINDOW[0] <= r["t"] < WINDOW[1]]
     assert len(states) >= 3.0 * 50 - 1
+
+
+def test_a_fault_campaign_samples_records_and_counts_per_kind(tmp_path, capsys):
+    import argparse
+
+    from offboard import campaign
+    from offboard.campaign import read_results, sampled_faults
+
+    parser = argparse.ArgumentParser()
+    campaign.add_cli(parser.add_subparsers())
+    args = parser.parse_args(["campaign", "acceptance", "--runs", "3", "--out", str(tmp_path),
+                              "--no-progress", "--no-plots", "--set", "duration_s=6",
+                              "--set", "control_hz=25", "--vehicle-model", "kinematic",
+                              "--fault-kinds", "radio_blackout,telemetry_freeze",
+                              "--fault-window", "1,4", "--disable-monitor", "compute_delay"])
+    assert args.func(args) == 0
+    out = capsys.readouterr().out
+    records = read_results(tmp_path)
+    # Each run flies the fault its own stream drew, and its summary says so.
+    for r in records:
+        spec = sampled_faults({"kinds": ["radio_blackout", "telemetry_freeze"],
+                               "t_window_s": [1.0, 4.0]}, r["seed"] - r["index"], r["index"])
+        assert r["faults"] == list(spec)
+        assert r["summary"]["faults"][0]["spec"] == spec[0]
+        assert r["summary"]["monitors_disabled"] == ["compute_delay"]
+        f = parse_fault(spec[0])
+        assert f.kind in ("radio_blackout", "telemetry_freeze") and 1.0 <= f.t0_s <= 4.0
+    kinds = {s.split(":")[0] for r in records for s in r["faults"]}
+    for kind in kinds:
+        assert f"| fault {kind}: runs, with s < s_min, 95 % upper bound |" in out
+
+
+def test_a_bad_fault_campaign_is_refused_in_one_line(tmp_path, capsys):
+    code = main(["campaign", "acceptance", "--runs", "1", "--out", str(tmp_path / "c"),
+                 "--fault-kinds", "telepathy"])
+    err = capsys.readouterr().err
+    assert code == 2 and err.startswith("giveway campaign: fault kinds must be") and \
+        len(err.strip().splitlines()) == 1, err

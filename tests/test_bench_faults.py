@@ -73,12 +73,65 @@ def test_onboard_refuses_a_fault_it_does_not_inject(tmp_path):
     assert "an onboard process injects only clock_offset and compute_delay" in out.stderr
 
 
+def test_onboard_takes_its_own_clock_and_compute_faults(tmp_path):
+    import time
+
+    scen = load_scenario("relay")
+    paths = bench.write_configs(tmp_path, "relay", scen, bench.BenchPorts.from_bases(
+        21000, 21002), time.time() + 60.0, 100.0, 10.0)
+    cfg = paths["stand_on"]
+    out = subprocess.run([sys.executable, "-m", "offboard.cli", "onboard", "--config", str(cfg),
+                          "--check", "--fault", "compute_delay:stand_on@1:2:0.1", "--fault",
+                          "clock_offset:stand_on@3:0.05"], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+
+
+def test_a_clock_offset_fault_shifts_the_run_clock_from_its_time_on():
+    import time
+
+    from onboard.runtime.process import RunClock
+
+    f = parse_fault("clock_offset:stand_on@0:0.25")
+    epoch = time.time()
+    plain = RunClock(epoch)
+    shifted = RunClock(epoch, lambda t: 0.25 if f.active(f.kind, f.agent, t) else 0.0)
+    assert shifted() - plain() == pytest.approx(0.25, abs=0.01)
+    before = RunClock(epoch + 100.0, lambda t: 0.25 if f.active(f.kind, f.agent, t) else 0.0)
+    assert before() == pytest.approx(RunClock(epoch + 100.0)(), abs=0.01)  # t < 0: not yet
+
+
+def test_a_companion_freeze_stops_the_onboard_process_for_its_window(tmp_path):
+    """The bench's supervisor SIGSTOPs the onboard process group for the window and lets
+    it go on after: a process ticking every 20 ms shows one gap of the freeze's length."""
+    import time
+
+    ticks = tmp_path / "ticks.txt"
+    launcher = bench.Launcher(tmp_path)
+    epoch = time.time() + 0.5
+    launcher.start("onboard_stand_on", [sys.executable, "-c",
+                   "import time, sys\nf = open(sys.argv[1], 'w')\n"
+                   "for _ in range(150):\n    f.write(f'{time.time()}\\n'); f.flush(); "
+                   "time.sleep(0.02)\n", str(ticks)], critical=False)
+    try:
+        bench._supervise(launcher, epoch, 6.0, None, lambda *_: None,
+                         [parse_fault("companion_freeze:stand_on@0.5:1.0")])
+    finally:
+        launcher.stop(grace_s=1.0)
+    t = np.array([float(x) for x in ticks.read_text().split()])
+    gaps = np.diff(t)
+    # One gap of the 1-s window (the supervisor looks every 0.1 s), the rest ticks.
+    assert 0.8 <= gaps.max() <= 1.3, gaps.max()
+    assert np.sum(gaps > 0.3) == 1
+    i = int(np.argmax(gaps))
+    assert epoch + 0.5 - 0.15 <= t[i] <= epoch + 0.5 + 0.15
+
+
 def test_a_pushed_vehicle_leaves_its_bound_in_the_lockstep_wind_model():
     """The push is a force ``m a``: the kinematic closed loop's response to 5 m/s^2 for 1 s
     leaves the 0.2-m bound (kp 6.5: the steady offset a / kp is 0.77 m)."""
-    from sim_bridge.lockstep import run
-
     from onboard.config.scenarios import apply_overrides
+    from sim_bridge.lockstep import run
 
     scen = apply_overrides(load_scenario("relay"), {"duration_s": 8.0, "control_hz": 25})
     calm = run(scen, 1, vehicle_model="kinematic", faults=[])

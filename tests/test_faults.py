@@ -126,3 +126,26 @@ def test_a_bad_fault_campaign_is_refused_in_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 2 and err.startswith("giveway campaign: fault kinds must be") and \
         len(err.strip().splitlines()) == 1, err
+
+
+def test_a_clock_offset_shifts_the_agents_own_time(tmp_path):
+    """From T on, the give-way flies (and stamps) on its clock: its reference at mission time
+    t is its plan at t + offset; before T, and the stand-on's throughout, are unshifted."""
+    from onboard.config.channels import load_channel
+    from onboard.units.build import build_units
+
+    scen = _short()
+    run(scen, 1, tmp_path, vehicle_model="kinematic",
+        faults=[parse_fault("clock_offset:give_way@5:0.5")])
+    units = build_units(scen, "event", load_channel(scen.channel.file), 0.2)
+    desired = units["give_way"].cfg.desired
+    gw = read_run(tmp_path).agents["give_way"]
+    # Up to the first plan change the desired trajectory is in force.
+    t_plan = min([r["t"] for r in gw.records("/trajectory") if r["t"] > 0.0] + [8.0])
+    assert t_plan > 5.5, t_plan
+    for r in gw.records("/setpoint"):
+        if 1.0 <= r["t"] < t_plan:
+            t_own = r["t"] + (0.5 if r["t"] >= 5.0 else 0.0)
+            assert r["p_ref"] == pytest.approx(list(desired.eval(t_own)), abs=1e-9)
+    sent = [r for r in gw.records("/radio") if r["direction"] == "tx" and r["t"] >= 5.0]
+    assert sent  # (the radio runs on the shifted clock too: its stamps are checked by RTTs)

@@ -512,7 +512,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"giveway onboard: {args.config}: warning: {warning}", file=sys.stderr)
     if args.check:
         try:
-            build_core(cfg, parts, 0.0)  # pure: builds the units and the controller too
+            build_core(cfg, parts, 0.0, faults=faults)  # pure: the units and controller too
         except (ValueError, NotImplementedError) as exc:
             print(f"giveway onboard: {args.config}: {exc}", file=sys.stderr)
             return 2

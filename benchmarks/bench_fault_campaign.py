@@ -46,8 +46,26 @@ def _one(job: tuple) -> dict:
             "summary": summary, "error": error, "wall_s": time.perf_counter() - t0}
 
 
+def _encounters(out: Path, n: int) -> list:
+    """The first ``n`` encounters of the safety campaign, cached in ``OUT/encounters.pkl``
+    (drawing them costs ~0.2 s each: the loader checks every swerve), so a resumed
+    campaign does not draw them again."""
+    import pickle
+
+    from test_safety_campaign import MASTER_SEED, campaign
+
+    cache = out / "encounters.pkl"
+    if cache.exists():
+        cached = pickle.loads(cache.read_bytes())
+        if len(cached) >= n:
+            return cached[:n]
+    encounters = campaign(n, MASTER_SEED)
+    cache.write_bytes(pickle.dumps(encounters))
+    return encounters
+
+
 def main() -> int:
-    from test_safety_campaign import MASTER_SEED, campaign, fault_of
+    from test_safety_campaign import fault_of
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", type=int, default=1000, help="kinematic runs")
@@ -68,7 +86,7 @@ def main() -> int:
             if r.get("error") is None:
                 done.add((r["index"], r["model"]))
     off = tuple(sorted(set(args.disable_monitor)))
-    encounters = campaign(max(args.runs, args.quadrotor_runs), MASTER_SEED)
+    encounters = _encounters(args.out, max(args.runs, args.quadrotor_runs))
     jobs = [(i, m, *encounters[i], fault_of(i), off)
             for m, n in (("kinematic", args.runs), ("quadrotor", args.quadrotor_runs))
             for i in range(n) if (i, m) not in done]

@@ -93,7 +93,7 @@ def volume_ratio(n_mc: int = 200_000) -> list[tuple[str, str]]:
 def _one(job):
     from tests.test_safety_campaign import _one as one
 
-    return one(job)
+    return one((*job, None, (), "kinematic"))  # the encounters without faults
 
 
 def min_separation_distribution(n_runs: int) -> list[tuple[str, str]]:

@@ -12,6 +12,7 @@ hundred runs fit CI. The full-physics model is exercised by tests/test_lockstep.
 
 from __future__ import annotations
 
+import math
 import os
 
 import numpy as np
@@ -111,10 +112,12 @@ AIRBORNE_MIN_M = 1.0
 
 
 def _one(job):
+    """``(scen, seed, spec or None, monitors off, model)`` -> the run's figures."""
     scen, seed, spec, off, model = job
-    s = run(scen, seed, vehicle_model=model, faults=[parse_fault(spec)], disable_monitors=off)
+    s = run(scen, seed, vehicle_model=model, faults=[parse_fault(spec)] if spec else [],
+            disable_monitors=off)
     return (seed, scen.channel.loss, s["violations_min"], s["min_separation_m"],
-            s["unverified_contingencies"], spec, s["min_altitude_m"])
+            s["unverified_contingencies"], spec, s.get("min_altitude_m", math.inf))
 
 
 def _fly(jobs, indices=None, off=(), model="kinematic"):

@@ -434,7 +434,7 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
     fixes = {a: Telemetry(faults, a, stale_after_s, "stale_telemetry" not in off)
              for a in AGENTS}
     step_times = {a: StepTimes() for a in AGENTS}
-    pending: dict[str, tuple[float, Any] | None] = {a: None for a in AGENTS}
+    pending: dict[str, tuple[float, float, Any] | None] = {a: None for a in AGENTS}
     was_stale = {a: False for a in AGENTS}
 
     ids = {"stand_on": STANDON_ID, "give_way": GIVEWAY_ID}

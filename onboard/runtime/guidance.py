@@ -183,13 +183,13 @@ class ThreadedGuidance:
     one is picked up at a later tick while the controller keeps tracking the last
     trajectory. Every finished step's outbox and events are handed out exactly once. The
     unit runs on the times it was given, so a late result is a computation delay, which the
-    thesis' delay bound includes: each step's time from submission to result is measured
-    (``step_times``), and its p99 is handed to the next step in
+    thesis' delay bound includes: each step's wall time in the worker is measured
+    (``step_times``; waits for the interpreter lock included), and its p99 is handed to the
+    next step in
     ``LocalState.compute_delay_s``, from which the give-way times its requests. Peer
     messages arriving while the worker is busy are queued for its next step. The first step
     is always waited for. The lockstep and the tests use guidance synchronously
     (deterministic); only the process shell wraps it.
-
 
     Parameters
     ----------

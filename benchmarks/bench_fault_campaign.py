@@ -38,7 +38,7 @@ def _one(job: tuple) -> dict:
                 disable_monitors=off)
         summary = {k: s[k] for k in ("min_separation_m", "violations_min", "violations_max",
                                      "unverified_contingencies", "max_tracking_error_m",
-                                     "events")}
+                                     "min_altitude_m", "events")}
         error = None
     except Exception as exc:  # noqa: BLE001 - counted, the campaign goes on
         summary, error = None, f"{type(exc).__name__}: {exc}"

@@ -1,68 +1,55 @@
-"""Fault injection for the lockstep simulator (issue 12, item 8): ``KIND:AGENT@T:DURATION``.
-
-Kinds implemented here:
-
-* ``radio_blackout``: the agent's radio sends and receives nothing (datagrams to or from it
-  are dropped, those in flight included);
-* ``compute_delay``: the agent's control unit is not stepped (a stalled companion
-  computer); received messages wait for it, its vehicle flies the last trajectory on.
-
-The other kinds of the issue (``telemetry_freeze``, ``companion_freeze``, ``clock_offset``,
-``tracking_disturbance``) are not implemented; asking for one is an error naming it.
+"""The simulated side of fault injection (issue 12): the ``tracking_disturbance`` push as a
+wind force, shared by the lockstep and the bench vehicle. The specs, their parser and the
+fault model are in ``onboard.config.faults`` (docs/faults.md).
 """
 
 from __future__ import annotations
 
-import math
-import re
 from collections.abc import Sequence
-from dataclasses import dataclass
+from typing import Any
 
-KINDS = ("radio_blackout", "compute_delay")
-AGENTS = ("stand_on", "give_way")
-_SYNTAX = re.compile(r"^(?P<kind>[a-z_]+):(?P<agent>[a-z_]+)@(?P<t>[^:]+):(?P<d>.+)$")
+import numpy as np
 
-
-@dataclass(frozen=True, slots=True)
-class Fault:
-    """One fault: ``kind`` on ``agent`` during ``[t0_s, t0_s + duration_s)``."""
-
-    kind: str
-    agent: str
-    t0_s: float
-    duration_s: float
-
-    def active(self, kind: str, agent: str, t: float) -> bool:
-        return (kind == self.kind and agent == self.agent
-                and self.t0_s <= t < self.t0_s + self.duration_s)
+from onboard.config.faults import Fault
 
 
-def parse_fault(text: str) -> Fault:
-    """``"radio_blackout:give_way@12:1.5"`` -> :class:`Fault`.
+class PushWind:
+    """A wind model with the ``tracking_disturbance`` pushes of one agent added.
 
-    Raises
-    ------
-    ValueError
-        One line naming the fault and what is wrong with it.
+    A push of ``a`` [m/s^2] on a vehicle of mass ``m`` with the linear drag ``k``
+    [N/(m/s)] of ``sim_bridge.physics.wind`` is an air velocity of ``a m / k`` along
+    ``direction``: the vehicle feels the force ``m a`` (plus the drag of its own speed,
+    which the wind model always has). ``base`` is the scenario's wind (None: calm);
+    ``t_offset_s`` turns the physics' time into mission time (the bench vehicle's clock
+    starts at its boot).
     """
-    m = _SYNTAX.match(text.strip())
-    if m is None:
-        raise ValueError(f"--fault {text!r}: expected KIND:AGENT@T:DURATION, e.g. "
-                         f"radio_blackout:give_way@12:1.5")
-    kind, agent = m["kind"], m["agent"]
-    if kind not in KINDS:
-        raise ValueError(f"--fault {text!r}: kind {kind!r} is not one of {', '.join(KINDS)}")
-    if agent not in AGENTS:
-        raise ValueError(f"--fault {text!r}: agent {agent!r} is not one of {', '.join(AGENTS)}")
-    try:
-        t0, dur = float(m["t"]), float(m["d"])
-    except ValueError:
-        raise ValueError(f"--fault {text!r}: T and DURATION must be numbers [s]") from None
-    if not (math.isfinite(t0) and t0 >= 0.0 and math.isfinite(dur) and dur > 0.0):
-        raise ValueError(f"--fault {text!r}: need T >= 0 and DURATION > 0 [s]")
-    return Fault(kind, agent, t0, dur)
+
+    def __init__(self, base: Any, pushes: Sequence[Fault], direction: np.ndarray,
+                 mass_kg: float, drag_n_per_mps: float, t_offset_s: float = 0.0) -> None:
+        d = np.asarray(direction, dtype=float)
+        n = float(np.linalg.norm(d))
+        if not n > 0.0:
+            raise ValueError("PushWind needs a nonzero push direction")
+        self._base = base
+        self._pushes = [p for p in pushes if p.kind == "tracking_disturbance"]
+        self._dir = d / n
+        self.drag_n_per_mps = float(drag_n_per_mps if base is None else base.drag_n_per_mps)
+        self._scale = float(mass_kg) / self.drag_n_per_mps
+        self._t_offset = float(t_offset_s)  # mission time - the physics' time
+
+    def air_velocity_mps(self, t: float, p: Any) -> np.ndarray:
+        w = np.zeros(3) if self._base is None else np.asarray(
+            self._base.air_velocity_mps(t, p), dtype=float)
+        tm = t + self._t_offset
+        a = sum(float(f.amount) for f in self._pushes if f.t0_s <= tm < f.t0_s + f.duration_s)
+        return w + (self._scale * a) * self._dir if a else w
 
 
-def any_active(faults: Sequence[Fault], kind: str, agent: str, t: float) -> bool:
-    """Whether a fault of ``kind`` affects ``agent`` at ``t``."""
-    return any(f.active(kind, agent, t) for f in faults)
+def push_direction(own_start_m: Any, peer_start_m: Any) -> np.ndarray:
+    """Horizontal unit vector from the agent's start point towards the peer's."""
+    d = np.asarray(peer_start_m, dtype=float)[:3] - np.asarray(own_start_m, dtype=float)[:3]
+    d[2] = 0.0
+    n = float(np.linalg.norm(d))
+    return d / n if n > 0.0 else np.array([1.0, 0.0, 0.0])
+
+

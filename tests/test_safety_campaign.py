@@ -1,21 +1,26 @@
 """Safety campaign: s >= s_min in every run of random scenarios and channels (method.md 6.2).
 
 Each run is the relay with the give-way's lane 3-4.5 m beside the stand-on's and a random
-stand-on swerve into it (time, depth and speed), a random channel (extra loss up to 50 % in
-bursts of 1-20 packets, extra delay up to 0.3 s, in half the runs a blackout over the whole
-swerve) and the kinematic vehicle model (the reference plus
-a seeded tracking error within the controller's bound), 10 s at 25 Hz so that a few hundred
-runs fit CI. The full-physics model is exercised by tests/test_lockstep.py.
+stand-on swerve into it (time, depth and speed), one sampled fault of issue 12 (every kind
+of ``onboard.config.faults``, on either agent, in the swerve's first seconds), a random
+channel (extra loss up to 50 % in bursts of 1-20 packets, extra delay up to 0.3 s, in half
+the runs a blackout over the whole swerve) and the kinematic vehicle model (the reference
+plus a seeded tracking error within the controller's bound), 10 s at 25 Hz so that a few
+hundred runs fit CI. The full-physics model is exercised by tests/test_lockstep.py.
+
 """
 
 from __future__ import annotations
 
+import math
 import os
 
 import numpy as np
 import pytest
 from _pools import worker_pool
 
+from offboard.campaign import sampled_faults
+from onboard.config.faults import KINDS, parse_fault
 from onboard.config.scenarios import ScenarioError, apply_overrides, load_scenario
 from sim_bridge.lockstep import run
 
@@ -23,6 +28,15 @@ from sim_bridge.lockstep import run
 N_RUNS = int(os.environ.get("GIVEWAY_CAMPAIGN_RUNS", "200"))
 DURATION_S = 10.0
 CONTROL_HZ = 25
+MASTER_SEED = 20261213
+#: The faults the campaign samples (offboard.campaign.sampled_faults): every kind, starting
+#: within the swerve's first seconds (it starts at 0.5-1.5 s, the closest approach follows).
+FAULTS = {"kinds": list(KINDS), "t_window_s": [0.5, 4.0]}
+
+
+def fault_of(index: int) -> str:
+    """The fault spec run ``index`` of the campaign flies."""
+    return sampled_faults(FAULTS, MASTER_SEED, index)[0]
 
 
 def x(t: float) -> float:
@@ -35,7 +49,10 @@ def random_scenario(rng: np.random.Generator, base):
     y_g = float(rng.uniform(3.0, 4.5))  # the give-way's lane (the stand-on's is y = 0)
     t_sw = float(rng.uniform(0.5, 1.5))  # from rest (the relay starts moving at 2 s)
     depth = y_g + float(rng.uniform(-1.5, 1.0))  # into (or past) the give-way's lane
-    ramp = depth / float(rng.uniform(1.0, 1.5))  # time to reach it [s]: 1-1.5 m/s sideways
+    # Time to reach it [s]: 0.6-1 m/s sideways. (At 1-1.5 m/s the loader's limit check of
+    # issue 11 refused 98 % of the draws, 300 loads and ~50 s per valid encounter: the
+    # change's own hull bound exceeded the stand-on's 2.1-m/s cap.)
+    ramp = depth / float(rng.uniform(0.6, 1.0))
     t_back = t_sw + 2 * ramp + 3.0
     rows = [[t_sw, x(t_sw), 0.0, 2.0], [t_sw + ramp, x(t_sw + ramp), depth, 2.0],
             [t_sw + ramp + 3.0, x(t_sw + ramp + 3.0), depth, 2.0], [t_back, x(t_back), 0.0, 2.0]]
@@ -89,27 +106,65 @@ def campaign(n_runs: int, master_seed: int):
     return out
 
 
+#: Lowest altitude [m] a vehicle may reach in a run (they fly at 2 m): below it, a vehicle
+#: was falling, as the bench's stand-on did on extrapolated telemetry (issue 12).
+AIRBORNE_MIN_M = 1.0
+
+
 def _one(job):
-    scen, seed = job
-    s = run(scen, seed, vehicle_model="kinematic")
+    """``(scen, seed, spec or None, monitors off, model)`` -> the run's figures."""
+    scen, seed, spec, off, model = job
+    s = run(scen, seed, vehicle_model=model, faults=[parse_fault(spec)] if spec else [],
+            disable_monitors=off)
     return (seed, scen.channel.loss, s["violations_min"], s["min_separation_m"],
-            s["unverified_contingencies"])
+            s["unverified_contingencies"], spec, s.get("min_altitude_m", math.inf))
+
+
+def _fly(jobs, indices=None, off=(), model="kinematic"):
+    """Runs ``indices`` (default all) of ``jobs`` with their sampled faults."""
+    indices = range(len(jobs)) if indices is None else indices
+    # Two worker processes (the CI machine has two cores); each run is seeded on its own,
+    # so the outcome does not depend on the split.
+    with worker_pool() as pool:
+        return list(pool.map(_one, [(*jobs[i], fault_of(i), off, model) for i in indices],
+                             chunksize=4))
+
+
+def _failures(results):
+    """What fails the campaign: a loss of s_min, a moment without a verified contingency
+    (s_min held by construction, not by luck), a vehicle brought down."""
+    return {"s_min": [r for r in results if r[2] != 0],
+            "unverified": [r for r in results if r[4] != 0],
+            "airborne": [r for r in results if r[6] < AIRBORNE_MIN_M]}
 
 
 @pytest.mark.slow
 def test_s_min_kept_in_every_random_run():
-    jobs = campaign(N_RUNS, 20261213)
-    # Two worker processes (the CI machine has two cores); each run is seeded on its own,
-    # so the outcome does not depend on the split.
-    with worker_pool() as pool:
-        results = list(pool.map(_one, jobs, chunksize=4))
-    bad = [r for r in results if r[2] != 0]
-    assert not bad, bad
-    # Never without a verified contingency in force (issue 12): s_min held by construction,
-    # not by luck.
-    unverified = [r for r in results if r[4] != 0]
-    assert not unverified, unverified
+    jobs = campaign(N_RUNS, MASTER_SEED)
+    results = _fly(jobs)
+    assert _failures(results) == {"s_min": [], "unverified": [], "airborne": []}
     s_min = jobs[0][0].separation.s_min_m
     assert min(r[3] for r in results) >= s_min
-    # The campaign must actually have covered the heavy-loss corner it claims to.
+    # The campaign must actually have covered the heavy-loss corner it claims to, and
+    # every fault kind.
     assert max(r[1] for r in results) > 0.45
+    if N_RUNS >= 100:
+        assert {r[5].split(":")[0] for r in results} == set(KINDS)
+
+
+#: The telemetry freezes among the campaign's first 15 runs (fault_of(11), fault_of(14)).
+FREEZE_RUNS = (11, 14)
+
+
+@pytest.mark.slow
+def test_with_the_stale_telemetry_monitor_off_the_same_campaign_fails():
+    """The campaign's own telemetry-freeze runs on the full quadrotor: kept with the stale
+    monitor, failed without it (the freeze extrapolated, thrust cut, the vehicle falls).
+    No single monitor off lost s_min in these encounters (the margins of P_S are metres
+    here); what fails is the vehicle, as on the bench in issue 12."""
+    jobs = campaign(max(FREEZE_RUNS) + 1, MASTER_SEED)
+    assert all(fault_of(i).startswith("telemetry_freeze:") for i in FREEZE_RUNS)
+    on = _fly(jobs, FREEZE_RUNS, model="quadrotor")
+    off = _fly(jobs, FREEZE_RUNS, off=("stale_telemetry",), model="quadrotor")
+    assert _failures(on) == {"s_min": [], "unverified": [], "airborne": []}
+    assert _failures(off)["airborne"], off

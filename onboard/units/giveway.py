@@ -83,6 +83,9 @@ class GiveWayConfig:
         bound widens every use of ``w_S`` (:mod:`onboard.units.clock`). ``None``: one
         common clock is assumed (a reply's ``w_S`` is moved by the midpoint of its own
         exchange, a push's not at all), what the code did before issue 12.
+    track_monitor : bool
+        Margins use the measured tracking error once it exceeds the declared one. Off only
+        in tests and campaigns (``--disable-monitor tracking_bound``), never in flight.
     """
 
     agent_id: int
@@ -100,6 +103,7 @@ class GiveWayConfig:
     proactive_horizon_s: float = 25.0
     emit_prediction: bool = True
     clock: ClockConfig | None = ClockConfig()
+    track_monitor: bool = True
 
 
 @dataclass(frozen=True, slots=True)
@@ -304,6 +308,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
     events: list[Event] = []
     observed, cfg = _tracking_monitor(cfg, st, t, local, events)
     standon_observed, cfg = _standon_bound(cfg, st, t, inbox, events)
+    cfg = _with_compute_delay(cfg, local)
     out: list = []
     traj0 = traj = st.trajectory
     mode, sample, w_s = st.mode, st.sample, st.standon_traj
@@ -543,7 +548,7 @@ def _tracking_monitor(cfg: GiveWayConfig, st: GiveWayState, t: float, local: Loc
     if err > declared >= st.observed_error_m:
         events.append(Event(t, EventType.TRACKING_BOUND_EXCEEDED, {
             "error_m": err, "bound_m": declared}))
-    if observed <= declared:
+    if observed <= declared or not cfg.track_monitor:
         return observed, cfg
     return observed, dataclasses.replace(
         cfg, events=dataclasses.replace(cfg.events, own_error_m=observed))
@@ -581,6 +586,21 @@ def _standon_bound(cfg: GiveWayConfig, st: GiveWayState, t: float, inbox: Sequen
     if told <= declared:
         return told, cfg
     return told, dataclasses.replace(cfg, standon_error_m=told)
+
+
+def _with_compute_delay(cfg: GiveWayConfig, local: LocalState) -> GiveWayConfig:
+    """The configuration with the measured compute delay in the request-answer latency.
+
+    ``latency_s`` counts two control periods (the stand-on answers at its next step, we
+    read the answer at ours); a step that takes ``c`` sends the request ``c`` late and acts
+    on the answer ``c`` late, so the p99 step time enters twice (threaded guidance on a
+    loaded companion finishes steps tens of ms late, issue 12).
+    """
+    c = float(local.compute_delay_s)
+    if not c > 0.0:
+        return cfg
+    return dataclasses.replace(cfg, events=dataclasses.replace(
+        cfg.events, latency_s=cfg.events.latency_s + 2.0 * c))
 
 
 def _react(cfg: GiveWayConfig, sample: StandOnSample, t: float, traj: Any, mode: str,

@@ -50,8 +50,8 @@ import numpy as np
 from onboard.autopilot.link import AutopilotLink
 from onboard.autopilot.supervisor import Phase, SupervisorConfig
 from onboard.config.agent import AgentConfig, ConfigError, load_agent_config
-from onboard.config.vehicles import declared_tracking_bounds_m
 from onboard.config.faults import amount_at, clock_offset_s, parse_faults
+from onboard.config.vehicles import declared_tracking_bounds_m
 from onboard.runtime.guidance import (
     Guidance,
     SlowGuidance,

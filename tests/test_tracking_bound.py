@@ -139,3 +139,56 @@ def test_stand_on_sends_measured_state_and_pushes_a_growing_bound():
         assert m.reply_to == 0 and not m.changed
         assert m.tracking_bound_m == pytest.approx(off)
         assert float(np.linalg.norm(m.p_meas_m - m.p_m)) == pytest.approx(off)
+
+
+def test_the_formation_give_way_widens_its_stand_on_bound_when_told():
+    """The circular give-way reads the stated bound as the relay's does: its stand-on
+    sample (phase interval and height) grows with it, and it says so once."""
+    from onboard.units.formation import formation_step
+
+    scen = load_scenario("formation")
+    units = build_units(scen, "event", load_channel(scen.channel.file),
+                        declared_tracking_bounds_m(scen), emit_prediction=False)
+    gw = units["give_way"]
+    cfg, st = gw.cfg, gw.state
+    declared = cfg.standon_error_m
+    so = units["stand_on"].cfg.desired
+    here = LocalState(np.asarray(cfg.desired.eval(0.0)), np.asarray(cfg.desired.eval(0.0, 1)))
+    st, _ = formation_step(cfg, st, 0.0, here, [])
+    st = dataclasses.replace(st, requests=((7, 0.0),), outstanding=True)
+    told = 4.0 * declared
+    reply = StandOnData(1, 3, 0.02, so.eval(0.02), so.eval(0.02, 1), [0.0, 0.0, 0.0],
+                        reply_to=7, tracking_bound_m=told)
+    st2, out = formation_step(cfg, st, 0.02, here, [SimpleNamespace(msg=reply, t_rx_s=0.02)])
+    kinds = [ev.type for ev in out.events]
+    assert kinds.count(EventType.PEER_TRACKING_BOUND) == 1
+    assert st2.standon_observed_m == pytest.approx(told, rel=1e-6)
+    assert st2.sample.z_error_m == pytest.approx(told, rel=1e-6) and told > declared
+    # Told again the same: no second event, the bound stays.
+    st3, out3 = formation_step(cfg, st2, 0.04, here, [])
+    assert EventType.PEER_TRACKING_BOUND not in [ev.type for ev in out3.events]
+    assert st3.standon_observed_m == st2.standon_observed_m
+
+
+def test_the_give_way_tells_the_stand_on_its_own_bound_in_every_request():
+    """The give-way's requests state its current bound; the stand-on records once when it
+    rises past the first one stated (the give-way's declared bound), then per growth by a
+    fifth. Decoded from the wire, so the field travels."""
+    from test_messages import GW, pair
+
+    scen, units = _units()
+    so = units["stand_on"]
+    cfg, st = so.cfg, standon_init(so.cfg)
+    so_codec, gw_codec = pair()
+    here = LocalState(np.asarray(cfg.desired.eval(0.0)), np.asarray(cfg.desired.eval(0.0, 1)))
+    seen = []
+    for k, bound in enumerate((0.19, 0.19, 0.30, 0.33, 0.40)):
+        wire = gw_codec.encode(Request(GW, k + 1, 0.1 * k, tracking_bound_m=bound))
+        req = so_codec.decode(wire, 0.0).msg
+        assert req.tracking_bound_m == pytest.approx(bound, rel=1e-6)
+        item = SimpleNamespace(msg=req, t_rx_s=0.1 * k)
+        st, out = standon_step(cfg, st, 0.1 * k, here, [item])
+        seen += [ev.details["error_m"] for ev in out.events
+                 if ev.type == EventType.PEER_TRACKING_BOUND]
+    # 0.30 is beyond 0.19; 0.33 is within a fifth of 0.30; 0.40 is beyond it.
+    assert seen == [pytest.approx(0.30, rel=1e-6), pytest.approx(0.40, rel=1e-6)]

@@ -117,7 +117,8 @@ _SSD_HEAD = struct.Struct("<IB3d3f3fB")  # reply_to, flags, p_m, v_mps, a_mps2, 
 _SSD_MEAS = struct.Struct("<d3f3ff")  # t_meas_s, p_meas_m - p_m, v_meas_mps, tracking_bound_m
 _SEG_HEAD = struct.Struct("<ddB")  # t0_s, t1_s, degree
 _SSD_TAIL = struct.Struct("<d")  # t_request_rx_s, after the segments
-_REQ_TAIL = struct.Struct("<dd")  # echo_t_sent_s, echo_t_rx_s, after the schedule
+# echo_t_sent_s, echo_t_rx_s, tracking_bound_m, after the schedule
+_REQ_TAIL = struct.Struct("<ddf")
 _ACK = struct.Struct("<BIQ")  # acked kind, acked seq, acked counter
 _HEARTBEAT = struct.Struct("<H")  # status bits
 _HELLO = struct.Struct("<QQQ")  # challenge, to_session, echo
@@ -188,6 +189,17 @@ def _check_stamp(name: str, value: Any) -> float:
     if math.isinf(t):
         raise ValueError(f"{name} must be finite or NaN, got {value!r}")
     return t
+
+
+def _check_bound(value: Any) -> float:
+    """A stated tracking bound [m]: finite, >= 0 and within float32 (it travels as f32)."""
+    try:
+        bound = float(value)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"tracking_bound_m must be a float in metres, got {value!r}") from exc
+    if not 0.0 <= bound <= _F32_MAX:  # NaN fails too
+        raise ValueError(f"tracking_bound_m must be finite and >= 0 m, got {bound!r}")
+    return bound
 
 
 def _frozen_array(name: str, value: Any, shape: tuple[int | None, ...]) -> np.ndarray:
@@ -323,10 +335,7 @@ class StandOnData:
             raise ValueError(f"t_meas_s must not be after t_send_s={self.t_send_s!r}, "
                              f"got {t_meas!r}")
         _set(self, "t_meas_s", t_meas)
-        bound = float(self.tracking_bound_m)
-        if not 0.0 <= bound <= _F32_MAX:  # NaN fails too
-            raise ValueError(f"tracking_bound_m must be finite and >= 0 m, got {bound!r}")
-        _set(self, "tracking_bound_m", bound)
+        _set(self, "tracking_bound_m", _check_bound(self.tracking_bound_m))
         _set(self, "t_request_rx_s", _check_stamp("t_request_rx_s", self.t_request_rx_s))
 
     @staticmethod
@@ -364,6 +373,10 @@ class Request:
         The last ``S_S`` reply received: its ``t_send_s`` [s, stand-on clock] and when it
         arrived [s, give-way clock]; with this request's ``t_send_s`` and its arrival they
         are the stand-on's four clock stamps. NaN when there is none yet.
+    tracking_bound_m : float
+        The give-way's current tracking bound [m]: its declared bound, or the largest error
+        it measured when that is larger (issue 12: an agent beyond its bound tells its
+        peer); 0 when the sender states none.
     """
 
     sender_id: int
@@ -372,6 +385,7 @@ class Request:
     schedule_s: tuple[float, ...] = ()
     echo_t_sent_s: float = math.nan
     echo_t_rx_s: float = math.nan
+    tracking_bound_m: float = 0.0
 
     kind = MessageKind.REQUEST
 
@@ -385,6 +399,7 @@ class Request:
         _set(self, "schedule_s", sched)
         for name in ("echo_t_sent_s", "echo_t_rx_s"):
             _set(self, name, _check_stamp(name, getattr(self, name)))
+        _set(self, "tracking_bound_m", _check_bound(self.tracking_bound_m))
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -514,7 +529,7 @@ def encode_payload(msg: Message) -> bytes:
     if isinstance(msg, Request):
         n = len(msg.schedule_s)
         return struct.pack(f"<B{n}d", n, *msg.schedule_s) + _REQ_TAIL.pack(
-            msg.echo_t_sent_s, msg.echo_t_rx_s)
+            msg.echo_t_sent_s, msg.echo_t_rx_s, msg.tracking_bound_m)
     if isinstance(msg, Ack):
         return _ACK.pack(int(msg.acked_kind), msg.acked_seq, msg.acked_counter)
     if isinstance(msg, Heartbeat):

@@ -6,6 +6,7 @@ phase-interval event times, phase correction by speed change, height change.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -27,6 +28,7 @@ from onboard.units.interfaces import (
     LocalState,
     StepOutput,
     _tau,
+    told_standon_bound_m,
 )
 
 
@@ -94,6 +96,7 @@ class FormationState:
     rtts_s: tuple[float, ...] = ()
     delay_state: Any = None
     delay: Any = None  # last delay estimate (``tau_max_s``); None before the first step
+    standon_observed_m: float = 0.0  # largest stand-on tracking error told [m] (issue 12)
 
 
 def circle_sample(cfg: FormationConfig, p: np.ndarray, v: np.ndarray, t_lo: float,
@@ -192,6 +195,11 @@ def formation_step(cfg: FormationConfig, st: FormationState, t: float, local: Lo
     ``t_k - answer bound`` where ``t_k`` is when the phase interval may leave the band."""
     events: list[Event] = []
     out: list = []
+    # e_S is the larger of the declared and the told bound, as for the relay's give-way:
+    # the next sample, the phase margins and the delay's distance bound use it.
+    told = told_standon_bound_m(st.standon_observed_m, cfg.standon_error_m, t, inbox, events)
+    if told > cfg.standon_error_m:
+        cfg = dataclasses.replace(cfg, standon_error_m=told)
     traj0 = traj = st.trajectory
     sample, seq, requests, outstanding = st.sample, st.seq, st.requests, st.outstanding
     t_event, rtts = st.t_event_s, st.rtts_s
@@ -234,7 +242,8 @@ def formation_step(cfg: FormationConfig, st: FormationState, t: float, local: Lo
                                                    "t_event_s": t_event, "answer_s": answer}))
         requests = (requests + ((seq, t),))[-_REQUEST_MEMORY:]
         outstanding = True
-    new = FormationState(traj, sample, seq, requests, outstanding, t_event, rtts, dstate, est)
+    new = FormationState(traj, sample, seq, requests, outstanding, t_event, rtts, dstate, est,
+                         told)
     return new, StepOutput(tuple(out), traj, traj is not traj0, tuple(events), None, est)
 
 

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from onboard.link.messages import FLOAT32_REL_ERROR, Request, StandOnData
+from onboard.link.messages import Request, StandOnData
 from onboard.units.clock import (
     ClockConfig,
     ClockEstimate,
@@ -39,11 +39,11 @@ from onboard.units.interfaces import (
     StepOutput,
     _tau,
     shift_trajectory,
+    told_standon_bound_m,
     tracking_error_m,
     tries,
 )
 from onboard.units.prediction import MotionLimits, StandOnSample, predict, speed_ball
-from onboard.units.standon import BOUND_GROWTH_PUSH
 
 # ------------------------------------------------------------------------------ give-way
 
@@ -463,8 +463,12 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
         due = t >= sched.t_request_s and t - t_last >= min_inter_event_time(cfg.events, tau)
     if due:
         seq += 1
+        # Its own bound goes with every request: beyond the declared one, the stand-on hears
+        # of it at the next request (the event generator asks often enough that no extra
+        # message is spent on telling it).
         out.append(Request(sender_id=cfg.agent_id, seq=seq, t_send_s=t,
-                           echo_t_sent_s=last_reply[0], echo_t_rx_s=last_reply[1]))
+                           echo_t_sent_s=last_reply[0], echo_t_rx_s=last_reply[1],
+                           tracking_bound_m=max(cfg.events.own_error_m, observed)))
         events.append(Event(t, EventType.REQUEST, {"seq": seq, "retry": outstanding,
                                                    "t_event_s": sched.t_event_s,
                                                    "tau_max_s": tau, "answer_s": answer_s,
@@ -565,24 +569,8 @@ def _standon_bound(cfg: GiveWayConfig, st: GiveWayState, t: float, inbox: Sequen
     radius grows to cover the measured deviation. The margins of every plan, schedule and
     contingency from this step on use it, so the give-way re-plans with the larger margin.
     """
-    told = st.standon_observed_m
-    for item in inbox:
-        if isinstance(item, LinkAttempt):
-            continue  # the radio's report of an attempt, not a message
-        msg = item.msg
-        if isinstance(msg, StandOnData):
-            deviation = (float(np.linalg.norm(msg.p_meas_m - msg.p_m))
-                         if msg.t_meas_s == msg.t_send_s else 0.0)
-            # float32 on the wire rounds a declared 0.2 m up by 3 nm: not an exceedance.
-            stated = msg.tracking_bound_m * (1.0 - 2.0 * FLOAT32_REL_ERROR)
-            told = max(told, stated, deviation)
     declared = cfg.standon_error_m
-    # Once above the declared bound, and again for each growth by the share the stand-on
-    # pushes on (not for every millimetre a disturbance adds).
-    if told > declared and (st.standon_observed_m <= declared
-                            or told > (1.0 + BOUND_GROWTH_PUSH) * st.standon_observed_m):
-        events.append(Event(t, EventType.PEER_TRACKING_BOUND, {
-            "error_m": told, "bound_m": declared}))
+    told = told_standon_bound_m(st.standon_observed_m, declared, t, inbox, events)
     if told <= declared:
         return told, cfg
     return told, dataclasses.replace(cfg, standon_error_m=told)

@@ -102,6 +102,42 @@ def link_attempts(t_s: float, attempts: int, delivered: bool, spacing_s: float
                  for i in range(attempts))
 
 
+#: Beyond its declared bound, the stand-on pushes again when its error has grown by this
+#: share over the bound it last sent, and the give-way says so again (``peer_tracking_bound``):
+#: a disturbance that keeps pushing it off is reported while it grows (at most once per
+#: ``T_min``), not for every millimetre it adds.
+BOUND_GROWTH_PUSH = 0.2
+
+
+def told_standon_bound_m(told_m: float, declared_m: float, t: float, inbox: Sequence[Any],
+                         events: list) -> float:
+    """The largest stand-on tracking error told so far [m], from ``told_m`` and the
+    ``S_S`` in ``inbox``: the bound each states, or the distance of its measured position
+    from its reference (issue 12). A ``peer_tracking_bound`` event goes into ``events`` when
+    it first passes ``declared_m`` and again per growth by ``BOUND_GROWTH_PUSH``.
+
+    Every ``S_S`` counts (a rate-limited push as well: the bound is a fact, not an event).
+    Both give-way units (relay and formation) use the larger of declared and told as ``e_S``.
+    """
+    from onboard.link.messages import FLOAT32_REL_ERROR, StandOnData
+    from onboard.units.events import EventType
+
+    told = told_m
+    for item in inbox:
+        msg = getattr(item, "msg", None)  # a LinkAttempt is the radio's report, no message
+        if isinstance(msg, StandOnData):
+            deviation = (float(np.linalg.norm(msg.p_meas_m - msg.p_m))
+                         if msg.t_meas_s == msg.t_send_s else 0.0)
+            # float32 on the wire rounds a declared 0.2 m up by 3 nm: not an exceedance.
+            stated = msg.tracking_bound_m * (1.0 - 2.0 * FLOAT32_REL_ERROR)
+            told = max(told, stated, deviation)
+    if told > declared_m and (told_m <= declared_m
+                              or told > (1.0 + BOUND_GROWTH_PUSH) * told_m):
+        events.append(Event(t, EventType.PEER_TRACKING_BOUND, {
+            "error_m": told, "bound_m": declared_m}))
+    return told
+
+
 def tracking_error_m(local: LocalState, traj: Any, t: float) -> float:
     """Measured tracking error [m]: the estimated position against the plan in force
     (what each agent monitors against its declared bound, issue 12)."""

@@ -18,7 +18,12 @@ import numpy as np
 from onboard.link.messages import Request, StandOnData
 from onboard.units.clock import ClockConfig, ClockState, clock_estimate, clock_observe
 from onboard.units.events import Event, EventType
-from onboard.units.interfaces import LocalState, StepOutput, tracking_error_m
+from onboard.units.interfaces import (
+    BOUND_GROWTH_PUSH,
+    LocalState,
+    StepOutput,
+    tracking_error_m,
+)
 
 # ------------------------------------------------------------------------------ stand-on
 
@@ -68,8 +73,9 @@ class StandOnState:
     """State of ``A_S``: its trajectory ``w_S``, next change index, message sequence, the
     time of the last push [s], whether a change waits to be pushed, whether the tracking
     error is above its declared bound, the largest error measured [m], the bound last sent
-    [m], whether a larger bound waits to be pushed, and the clock exchanges with the
-    give-way (from the stamps its requests echo)."""
+    [m], whether a larger bound waits to be pushed, the clock exchanges with the give-way
+    (from the stamps its requests echo), and the give-way's tracking bound as its requests
+    state it (first stated, largest) [m]."""
 
     trajectory: Any
     next_change: int = 0
@@ -81,12 +87,7 @@ class StandOnState:
     bound_sent_m: float = 0.0
     bound_pending: bool = False
     clock: ClockState = ClockState()
-
-
-#: Beyond its declared bound, the stand-on pushes again when its error has grown by this
-#: share over the bound it last sent: a disturbance that keeps pushing it off is reported
-#: while it grows (at most once per ``T_min``), not only at the next request.
-BOUND_GROWTH_PUSH = 0.2
+    peer_bound_m: tuple[float, float] = (0.0, 0.0)
 
 
 #: Segments of ``w_S`` sent in one ``S_S`` (fits one datagram, docs/messages.md).
@@ -169,19 +170,39 @@ def standon_step(cfg: StandOnConfig, state: StandOnState, t: float, local: Local
         seq += 1
         out.append(_standon_data(cfg, traj, t, seq, 0, pending, local, bound))
         pending, tell, push_t, sent = False, False, t, bound
-    clock = state.clock
+    clock, peer_bound = state.clock, state.peer_bound_m
     for item in inbox:
         msg = item.msg
         if isinstance(msg, Request):
+            peer_bound = _peer_bound(peer_bound, msg, t, events)
             seq += 1
             out.append(_standon_data(cfg, traj, t, seq, msg.seq, changed, local, bound,
                                      item.t_rx_s))
             sent, tell = bound, False
             clock = standon_clock(cfg.clock, clock, msg, item.t_rx_s)
     new_state = StandOnState(traj, nxt, seq, push_t, pending, exceeded, observed, sent, tell,
-                             clock)
+                             clock, peer_bound)
     est = clock_estimate(cfg.clock, clock, t) if clock is not state.clock else None
     return new_state, StepOutput(tuple(out), traj, changed, tuple(events), clock=est)
+
+
+def _peer_bound(peer: tuple[float, float], msg: Request, t: float, events: list[Event]
+                ) -> tuple[float, float]:
+    """The give-way's stated bound ``(first, largest)`` after ``msg``: the first one stated
+    is its declared bound (the stand-on is not briefed on the give-way's vehicle); a larger
+    one means it is beyond it, which ``peer_tracking_bound`` records, once and again per
+    growth by ``BOUND_GROWTH_PUSH``. The stand-on has right of way and plans against
+    nobody, so knowing is all it can do; the event is the record for the flight review."""
+    first, largest = peer
+    told = msg.tracking_bound_m
+    if told <= 0.0:
+        return peer
+    if first == 0.0:
+        return told, told
+    if told > max(first, largest) * (1.0 + BOUND_GROWTH_PUSH if largest > first else 1.0):
+        events.append(Event(t, EventType.PEER_TRACKING_BOUND, {"error_m": told,
+                                                               "bound_m": first}))
+    return first, max(largest, told)
 
 
 def standon_clock(cfg: ClockConfig, clock: ClockState, msg: Request, t_rx: float

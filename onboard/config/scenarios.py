@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from onboard.config.vehicles import DEFAULT_VEHICLE
+from onboard.planning.airspace import Airspace
 
 #: Directory that scenario names resolve to (``<repo>/scenarios/NAME.toml``).
 SCENARIO_DIR = Path(__file__).resolve().parents[2] / "scenarios"
@@ -318,6 +319,9 @@ class Scenario:
         ``TRACKING_ERROR_BOUND_M``.
     campaign : Mapping[str, tuple[float, float]]
         Parameter ranges ``{"dotted.path": (lo, hi)}``.
+    airspace : Airspace
+        ``[[obstacles]]`` and ``[flight_volume]`` (:mod:`onboard.config.airspace`): every
+        plan keeps its clearance from them. ``None`` only in a Scenario built by hand.
     """
 
     name: str
@@ -337,6 +341,7 @@ class Scenario:
     tracking_error_m: float | None
     campaign: Mapping[str, tuple[float, float]]
     raw: Mapping[str, Any]
+    airspace: Airspace | None = None
 
 
 # ------------------------------------------------------------------------------- parsing
@@ -507,7 +512,7 @@ def _channel(d: Mapping, duration: float) -> ChannelSpec:
 
 TOP_LEVEL = {"name", "kind", "description", "seed", "duration_s", "physics_hz", "control_hz",
              "separation", "formation", "standon", "giveway", "channel", "wind", "sensors",
-             "tracking_error_m", "campaign"}
+             "tracking_error_m", "campaign", "obstacles", "flight_volume"}
 
 
 def scenario_from_dict(raw: Mapping[str, Any], *, check_campaign: bool = True) -> Scenario:
@@ -575,6 +580,7 @@ def scenario_from_dict(raw: Mapping[str, Any], *, check_campaign: bool = True) -
         campaign={},
         raw=d,
     )
+    scen = dataclasses.replace(scen, airspace=_airspace(d, scen))
     _check_start(scen)
     _check_channel(scen.channel)
     _check_flyable(scen)
@@ -626,6 +632,36 @@ def _check_start(scen: Scenario) -> None:
                                 f"(a hold) before moving")
 
 
+def _named_points(scen: Scenario) -> np.ndarray:
+    """Every position the scenario names (waypoints; the formation circle's extremes)."""
+    if scen.kind == "relay":
+        paths = [scen.standon.path, scen.giveway.path] + [c.path for c in scen.standon.changes]
+        return np.vstack([w.points_m for w in paths])
+    form = scen.formation
+    c, r = form.center_m, form.radius_m
+    return np.array([[c[0] + sx * r, c[1] + sy * r, z] for sx in (-1, 1) for sy in (-1, 1)
+                     for z in (form.z_l_m, form.z_h_m)])
+
+
+def _airspace(d: Mapping, scen: Scenario) -> Airspace:
+    """Parse the airspace and refuse a start (or a formation circle) it does not allow."""
+    from onboard.config.airspace import check_clear, parse_airspace
+    from onboard.control.controller import TRACKING_ERROR_BOUND_M
+
+    track = TRACKING_ERROR_BOUND_M if scen.tracking_error_m is None else scen.tracking_error_m
+    space = parse_airspace(d, _named_points(scen), track)
+    if scen.kind == "formation":
+        if space.obstacles:
+            raise ScenarioError("obstacles", "only for kind='relay' (circular plans are not "
+                                             "checked against obstacles)")
+        for p in _named_points(scen):  # the circle's bounding box at both heights
+            check_clear(space, p, "formation", "the formation circle reaches")
+        return space
+    for role, spec in (("standon", scen.standon), ("giveway", scen.giveway)):
+        check_clear(space, spec.path.points_m[0], f"{role}.waypoints", f"the {role} starts")
+    return space
+
+
 def _check_channel(ch: ChannelSpec) -> None:
     """The channel file exists and every override names a valid channel parameter."""
     from onboard.config.channels import load_channel
@@ -656,8 +692,8 @@ def _check_flyable(scen: Scenario) -> None:
     from onboard.units.build import REACTIVE_FACTOR, planning_limits
     from onboard.units.planning_unit import PlanningT, timed_trajectory
 
-    lim_s = planning_limits(scen.standon.limits)
-    lim_g = planning_limits(scen.giveway.limits, REACTIVE_FACTOR)
+    lim_s = planning_limits(scen.standon.limits, airspace=scen.airspace)
+    lim_g = planning_limits(scen.giveway.limits, REACTIVE_FACTOR, airspace=scen.airspace)
 
     def build(path: WaypointPath, lim: Any, field: str) -> Any:
         try:

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from onboard.control.vehicle import GRAVITY_MPS2
+from onboard.planning.airspace import Airspace, airspace_violation
 from onboard.trajectories.bezier import FloatArray, subdivide_points
 from onboard.trajectories.cylindrical import CylindricalTrajectory
 from onboard.trajectories.trajectory import Trajectory
@@ -56,6 +57,10 @@ class Limits:
     reactive_speed_factor : float
         Reactive plans may fly at ``reactive_speed_factor * v_max_mps`` (1.5 in the thesis),
         >= 1.
+    airspace : Airspace or None
+        Obstacles and flight volume every planned 3-D trajectory keeps clear of
+        (:mod:`onboard.planning.airspace`); ``None``: no such constraint. Circular
+        trajectories are not checked against it (the loader checks the formation circle).
     """
 
     v_max_mps: float
@@ -63,6 +68,7 @@ class Limits:
     thrust_min_mps2: float
     thrust_max_mps2: float
     reactive_speed_factor: float = 1.5
+    airspace: Airspace | None = None
 
     def __post_init__(self) -> None:
         for name in ("v_max_mps", "tilt_max_deg", "thrust_min_mps2", "thrust_max_mps2",
@@ -181,6 +187,7 @@ def check_limits(
     convex limit sets (tilt: ``atan2(||a_xy||, a_z + g)`` is quasi-convex, so its maximum
     over the hull is at a control point). If a bound fails, all pieces are subdivided
     (``HULL_PARTS``) before it is declared violated. ``reactive`` selects the reactive cap.
+    With ``limits.airspace`` the position hull must keep its clearance too.
     """
     if traj.dim != 3:
         raise ValueError(f"check_limits needs a 3-D trajectory, got dim {traj.dim}")
@@ -198,6 +205,11 @@ def check_limits(
                      limits, reactive)
         if rep.ok:
             break
+    if rep.ok and limits.airspace is not None:
+        why = airspace_violation(limits.airspace, traj.hodograph_pieces(0, t_a, t_b))
+        if why is not None:
+            return LimitReport(False, why, rep.speed_max_mps, rep.tilt_max_deg,
+                               rep.thrust_min_mps2, rep.thrust_max_mps2)
     return rep
 
 

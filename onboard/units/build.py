@@ -35,11 +35,12 @@ STANDON_ID, GIVEWAY_ID = 1, 2
 REACTIVE_FACTOR = 1.5
 
 
-def planning_limits(lim: Any, reactive_factor: float = 1.0) -> Any:
+def planning_limits(lim: Any, reactive_factor: float = 1.0, *, airspace: Any = None) -> Any:
     """``onboard.planning.limits.Limits`` from a scenario agent's limits.
 
     The thrust range is ``g + [a_z_min, a_z_max]``; the tilt is capped so that the
-    horizontal acceleration ``c_max sin(tilt)`` stays within ``a_h_max_mps2``.
+    horizontal acceleration ``c_max sin(tilt)`` stays within ``a_h_max_mps2``. ``airspace``
+    (the scenario's obstacles and volume) is kept clear of by every plan.
     """
     from onboard.planning.limits import Limits
 
@@ -47,7 +48,7 @@ def planning_limits(lim: Any, reactive_factor: float = 1.0) -> Any:
     tilt = min(lim.tilt_max_deg, math.degrees(math.asin(min(lim.a_h_max_mps2 / c_max, 1.0))))
     return Limits(v_max_mps=lim.v_max_mps / reactive_factor, tilt_max_deg=tilt,
                   thrust_min_mps2=c_min, thrust_max_mps2=c_max,
-                  reactive_speed_factor=reactive_factor)
+                  reactive_speed_factor=reactive_factor, airspace=airspace)
 
 
 def motion_limits(lim: Any) -> Any:
@@ -88,8 +89,8 @@ def build_units(scen: Scenario, baseline: str, channel_params: Any, track_m: flo
         raise ValueError(f"baseline must be 'event', 'periodic' or 'ideal', got {baseline!r}")
     if scen.kind == "formation":
         return _formation_units(scen, track_m, standon_id, giveway_id)
-    lim_s = planning_limits(scen.standon.limits)
-    lim_g = planning_limits(scen.giveway.limits, REACTIVE_FACTOR)
+    lim_s = planning_limits(scen.standon.limits, airspace=scen.airspace)
+    lim_g = planning_limits(scen.giveway.limits, REACTIVE_FACTOR, airspace=scen.airspace)
     w_s = timed_trajectory(scen.standon.path.times_s, scen.standon.path.points_m, lim_s)
     changes = tuple((c.t_s, timed_trajectory(c.path.times_s, c.path.points_m, lim_s))
                     for c in scen.standon.changes)

@@ -1,0 +1,219 @@
+"""Static obstacles and the flight volume, and the hull checks that keep plans clear of them.
+
+A Bézier piece lies in the convex hull of its control points, so it keeps a clearance ``c``
+from an obstacle if the control points all lie in one convex set at distance ``>= c`` from
+it: for a box a half-space beyond one face (``x <= x_min - c``, ...), for a vertical
+cylinder a half-space above or below it, or a vertical half-space ``n . (p - centre) >=
+r + c`` with ``n`` towards the piece's mean point. Inside the volume shrunk by ``c`` is a
+box containment, exact for the hull. Pieces that fail are halved (de Casteljau) up to
+``HULL_DEPTH`` times: the hull then shrinks onto the curve, so a curve that truly keeps the
+clearance with some room passes, and one that does not is reported with the first obstacle
+(or volume face) it may come nearer than ``c`` to.
+
+Pure: the scenario loader builds an :class:`Airspace`, :class:`onboard.planning.limits.Limits`
+carries it into every planning check.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from onboard.trajectories.bezier import FloatArray, subdivide_points
+
+__all__ = [
+    "HULL_DEPTH",
+    "Airspace",
+    "Box",
+    "Cylinder",
+    "airspace_violation",
+    "free_distance_m",
+    "obstacle_distance_m",
+    "volume_distance_m",
+]
+
+#: Halvings of a failing piece before a clearance is declared violated: 2^6 = 64 pieces
+#: per segment bring a degree-9 hull within a few centimetres of a 2-s, 5-m segment.
+HULL_DEPTH = 6
+
+
+@dataclass(frozen=True, slots=True)
+class Box:
+    """An axis-aligned box obstacle ``[min_m, max_m]`` [m, ENU] (tuples keep it hashable)."""
+
+    min_m: tuple[float, float, float]
+    max_m: tuple[float, float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class Cylinder:
+    """A vertical cylinder obstacle: ``centre_m`` (x, y), ``radius_m``, ``z_min_m..z_max_m``."""
+
+    center_m: tuple[float, float]
+    radius_m: float
+    z_min_m: float
+    z_max_m: float
+
+
+@dataclass(frozen=True, slots=True)
+class Airspace:
+    """Where an agent may fly: inside the volume, ``clearance_m`` from its faces and from
+    every obstacle [m].
+
+    Attributes
+    ----------
+    volume_min_m, volume_max_m : tuple of 3 floats
+        The flight volume (a box, ENU [m]).
+    obstacles : tuple of Box or Cylinder
+    clearance_m : float
+        Least distance of every planned trajectory to every obstacle and face [m]; it
+        covers the tracking error, so the flown position stays clear too.
+    """
+
+    volume_min_m: tuple[float, float, float]
+    volume_max_m: tuple[float, float, float]
+    obstacles: tuple[Box | Cylinder, ...] = ()
+    clearance_m: float = 0.5
+
+    def __post_init__(self) -> None:
+        lo, hi = np.asarray(self.volume_min_m, float), np.asarray(self.volume_max_m, float)
+        if lo.shape != (3,) or hi.shape != (3,) or not np.all(hi - lo > 2 * self.clearance_m):
+            raise ValueError(f"Airspace needs a volume wider than twice the clearance "
+                             f"{self.clearance_m} m on every axis, got {self.volume_min_m}.."
+                             f"{self.volume_max_m}")
+        if not (math.isfinite(self.clearance_m) and self.clearance_m >= 0.0):
+            raise ValueError(f"Airspace.clearance_m must be >= 0, got {self.clearance_m}")
+
+
+# ------------------------------------------------------------------ point distances
+
+
+def obstacle_distance_m(obs: Box | Cylinder, points_m: FloatArray) -> FloatArray:
+    """Euclidean distance of each point (shape (N, 3)) to ``obs`` [m]; < 0 inside it (the
+    depth to its nearest face)."""
+    p = np.asarray(points_m, dtype=float).reshape(-1, 3)
+    if isinstance(obs, Box):
+        q = np.maximum(np.asarray(obs.min_m) - p, p - np.asarray(obs.max_m))
+    else:
+        r = np.linalg.norm(p[:, :2] - np.asarray(obs.center_m), axis=1) - obs.radius_m
+        z = np.maximum(obs.z_min_m - p[:, 2], p[:, 2] - obs.z_max_m)
+        q = np.stack([r, z], axis=1)
+    outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
+    return np.where(q.max(axis=1) > 0.0, outside, q.max(axis=1))
+
+
+def volume_distance_m(space: Airspace, points_m: FloatArray) -> FloatArray:
+    """Distance of each point to the nearest volume face [m]; < 0 outside the volume."""
+    p = np.asarray(points_m, dtype=float).reshape(-1, 3)
+    return np.minimum(p - np.asarray(space.volume_min_m),
+                      np.asarray(space.volume_max_m) - p).min(axis=1)
+
+
+# ------------------------------------------------------------------ hull checks
+
+
+def _separated(obs: Box | Cylinder, pts: FloatArray, c: float) -> np.ndarray:
+    """Per piece (``pts`` shape (P, K, 3)): its control points lie in one half-space at
+    distance ``>= c`` from ``obs`` (so the curve piece does too)."""
+    lo, hi = pts.min(axis=1), pts.max(axis=1)
+    if isinstance(obs, Box):
+        return (np.any(hi <= np.asarray(obs.min_m) - c, axis=1)
+                | np.any(lo >= np.asarray(obs.max_m) + c, axis=1))
+    ok = (hi[:, 2] <= obs.z_min_m - c) | (lo[:, 2] >= obs.z_max_m + c)
+    rel = pts[:, :, :2] - np.asarray(obs.center_m)
+    n = rel.mean(axis=1)
+    n = n / np.maximum(np.linalg.norm(n, axis=1), 1e-12)[:, None]
+    return ok | (np.einsum("pkj,pj->pk", rel, n).min(axis=1) >= obs.radius_m + c)
+
+
+def _inside(space: Airspace, pts: FloatArray) -> np.ndarray:
+    c = space.clearance_m
+    return (np.all(pts.min(axis=1) >= np.asarray(space.volume_min_m) + c, axis=1)
+            & np.all(pts.max(axis=1) <= np.asarray(space.volume_max_m) - c, axis=1))
+
+
+def _describe(obs: Box | Cylinder) -> str:
+    if isinstance(obs, Box):
+        return f"box {list(obs.min_m)}..{list(obs.max_m)}"
+    return f"cylinder at {list(obs.center_m)} r={obs.radius_m}"
+
+
+def airspace_violation(space: Airspace, pieces: FloatArray) -> str | None:
+    """``None`` if every curve piece (position control points, shape (P, K, 3)) keeps the
+    airspace's clearance from every obstacle and stays inside its volume, else the reason.
+    """
+    pts = np.asarray(pieces, dtype=float)
+    c = space.clearance_m
+    for depth in range(HULL_DEPTH + 1):
+        if pts.shape[0] == 0:
+            return None
+        ok = _inside(space, pts)
+        for obs in space.obstacles:
+            ok &= _separated(obs, pts, c)
+        if depth == HULL_DEPTH or ok.all():
+            break
+        pts = subdivide_points(pts[~ok], 2).reshape(-1, pts.shape[1], 3)
+    if ok.all():
+        return None
+    bad = pts[~ok][:1]
+    if not _inside(space, bad)[0]:
+        lo, hi = bad[0].min(axis=0), bad[0].max(axis=0)
+        return (f"airspace: may come within {c} m of the flight volume's faces "
+                f"(piece spans {np.round(lo, 2).tolist()}..{np.round(hi, 2).tolist()})")
+    i = next(i for i, o in enumerate(space.obstacles) if not _separated(o, bad, c)[0])
+    return f"airspace: may come within {c} m of obstacle {i} ({_describe(space.obstacles[i])})"
+
+
+# ------------------------------------------------------------------ ray casts
+
+
+def _slab(p: FloatArray, e: FloatArray, lo: FloatArray, hi: FloatArray) -> tuple[float, float]:
+    """Entry and exit parameters of the ray ``p + s e`` through the box ``[lo, hi]``."""
+    s0, s1 = -math.inf, math.inf
+    for a in range(3):
+        if abs(e[a]) < 1e-12:
+            if not lo[a] <= p[a] <= hi[a]:
+                return math.inf, -math.inf
+            continue
+        u, v = (lo[a] - p[a]) / e[a], (hi[a] - p[a]) / e[a]
+        s0, s1 = max(s0, min(u, v)), min(s1, max(u, v))
+    return s0, s1
+
+
+def _cylinder_hit(p: FloatArray, e: FloatArray, obs: Cylinder, c: float) -> tuple[float, float]:
+    z0, z1 = _slab(p, e, np.array([-math.inf, -math.inf, obs.z_min_m - c]),
+                   np.array([math.inf, math.inf, obs.z_max_m + c]))
+    d, exy = p[:2] - np.asarray(obs.center_m), e[:2]
+    a, b, r = float(exy @ exy), float(d @ exy), obs.radius_m + c
+    k = float(d @ d) - r * r
+    if a < 1e-12:
+        r0, r1 = (-math.inf, math.inf) if k <= 0.0 else (math.inf, -math.inf)
+    else:
+        disc = b * b - a * k
+        if disc < 0.0:
+            return math.inf, -math.inf
+        r0, r1 = (-b - math.sqrt(disc)) / a, (-b + math.sqrt(disc)) / a
+    return max(z0, r0), min(z1, r1)
+
+
+def free_distance_m(space: Airspace, p_m: FloatArray, direction: FloatArray) -> float:
+    """How far [m] ``p_m`` can move along ``direction`` before it comes within the clearance
+    of an obstacle or of a volume face (0 if it already is)."""
+    p = np.asarray(p_m, dtype=float)
+    e = np.asarray(direction, dtype=float)
+    e = e / max(float(np.linalg.norm(e)), 1e-12)
+    c = space.clearance_m
+    lo, hi = np.asarray(space.volume_min_m) + c, np.asarray(space.volume_max_m) - c
+    if np.any(p < lo) or np.any(p > hi):
+        return 0.0
+    free = _slab(p, e, lo, hi)[1]
+    for obs in space.obstacles:
+        if isinstance(obs, Box):
+            s0, s1 = _slab(p, e, np.asarray(obs.min_m) - c, np.asarray(obs.max_m) + c)
+        else:
+            s0, s1 = _cylinder_hit(p, e, obs, c)
+        if s0 <= s1 and s1 >= 0.0:
+            free = min(free, max(s0, 0.0))
+    return max(float(free), 0.0)

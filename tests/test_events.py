@@ -145,7 +145,7 @@ def test_event_type_names_match_run_folder_doc():
                                            "reactive_change", "delay_update", "return",
                                            "desired_change", "desired_change_refused",
                                            "no_verified_contingency",
-                                           "tracking_bound_exceeded"}
+                                           "tracking_bound_exceeded", "boxed_in"}
 
 
 def test_bad_config_rejected():

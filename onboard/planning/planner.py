@@ -558,6 +558,9 @@ class Evade(_Task):
     direction (away from ``threat_center_m``, horizontal by default) with ``||v||`` at
     ``ESCAPE_SPEED_FRACTION`` of the cap; the plan accelerates to it, cruises ``cruise_s``
     and brakes to hover. ``speed_factor=None`` uses ``limits.reactive_speed_factor``.
+    ``direction`` (a 3-D vector) replaces the direction away from the threat: the escape
+    search along a wall, up or down (``PlanningT.escapes``); the threat's horizontal
+    velocity is still matched.
     """
 
     start: FloatArray
@@ -567,9 +570,15 @@ class Evade(_Task):
     speed_factor: float | None = None
     cruise_s: float = 2.0
     horizontal: bool = True
+    direction: FloatArray | None = None
 
     def __post_init__(self) -> None:
         _init(self, threat_center_m=3, threat_velocity_mps=3)
+        if self.direction is not None:
+            d = _check_vec("direction", self.direction)
+            if not float(np.linalg.norm(d)) > 1e-9:
+                raise ValueError(f"direction must be a non-zero vector, got {self.direction!r}")
+            object.__setattr__(self, "direction", d)
         if self.speed_factor is not None and not (
                 math.isfinite(self.speed_factor) and self.speed_factor > 0.0):
             raise ValueError(f"speed_factor must be finite and > 0, got {self.speed_factor}")
@@ -584,7 +593,10 @@ class Evade(_Task):
         speed = ESCAPE_SPEED_FRACTION * factor * limits.v_max_mps
         e = self.start[0] - self.threat_center_m
         vt = self.threat_velocity_mps.copy()
-        if self.horizontal:
+        if self.direction is not None:
+            e = self.direction.copy()
+            vt[2] = 0.0
+        elif self.horizontal:
             e = e * [1.0, 1.0, 0.0]
             vt[2] = 0.0
         n = float(np.linalg.norm(e))

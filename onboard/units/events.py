@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import enum
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -69,6 +69,11 @@ class EventType(enum.StrEnum):
     #: The agent's measured tracking error exceeds its declared bound (issue 12): the
     #: give-way's margins use the observed error from then on.
     TRACKING_BOUND_EXCEEDED = "tracking_bound_exceeded"
+    #: No escape verifies and the airspace (obstacles, flight volume) has closed some
+    #: escape directions (issue 19): the give-way is cornered. Its requests lead by the
+    #: closed share; if ``t_k`` still comes without data, ``no_verified_contingency``
+    #: follows and it keeps its plan, which is clear of the airspace, never a wall.
+    BOXED_IN = "boxed_in"
 
 
 @dataclass(frozen=True, slots=True)
@@ -240,6 +245,9 @@ class Schedule:
     kept : bool
         True if new data verified no contingency and the previous schedule's verified one
         (and its ``t_k``) stays in force: the set it was checked against is still sound.
+    escape_room : float
+        Share of the escape directions the airspace leaves room in at ``t_k`` (1: open
+        space); the request leads by ``(2 - escape_room)`` answer bounds.
     """
 
     t_event_s: float
@@ -249,15 +257,32 @@ class Schedule:
     verified: bool
     margin_bound_s: float
     kept: bool = False
+    escape_room: float = 1.0
+
+    @property
+    def boxed_in(self) -> bool:
+        """No verified escape, and the airspace has closed some directions."""
+        return not self.verified and self.escape_room < 1.0
 
 
 ContingencyPlanner = Callable[[float, Any], Any]
-"""``plan(t_switch, w_G) -> trajectory`` leaving ``w_G`` at ``t_switch`` (or None)."""
+"""``plan(t_switch, w_G)``: a trajectory leaving ``w_G`` at ``t_switch``, ``None``, or an
+iterable of such trajectories, preferred first (the escape search in a bounded airspace)."""
+
+EscapeRoom = Callable[[float, Any], float]
+"""``room(t_switch, w_G)``: share in [0, 1] of escape directions the airspace leaves open."""
+
+
+def _options(found: Any) -> Iterable[Any]:
+    if found is None:
+        return ()
+    return found if isinstance(found, Iterator | list | tuple) else (found,)
 
 
 def schedule_next(sample: StandOnSample, limits: MotionLimits, traj: PathLike, t_now: float,
                   tau_max_s: float, t_last_request_s: float, cfg: EventConfig,
-                  plan_contingency: ContingencyPlanner) -> Schedule:
+                  plan_contingency: ContingencyPlanner,
+                  escape_room: EscapeRoom | None = None) -> Schedule:
     """Compute ``t_k``, ``t_c,k`` and the verified contingency from the current data.
 
     Parameters
@@ -274,8 +299,12 @@ def schedule_next(sample: StandOnSample, limits: MotionLimits, traj: PathLike, t
         Send time of the last request [s] (``-inf`` if none), for ``T_min``.
     cfg : EventConfig
     plan_contingency : callable
-        ``plan(t_switch, traj) -> trajectory or None``: the evasive plan from ``traj``'s state
-        at ``t_switch``.
+        ``plan(t_switch, traj)``: the evasive plan from ``traj``'s state at ``t_switch``
+        (``None``, one trajectory, or several preferred first: the first verified is taken).
+    escape_room : callable or None
+        ``room(t_switch, traj)`` in [0, 1]; a cornered give-way (room < 1) requests
+        ``(1 - room)`` answer bounds earlier, so that one more request fits before ``t_k``
+        when few escapes remain. ``None``: open space.
     """
     t_end = t_now + cfg.horizon_s
     path = _path_fn(traj, cfg.v_own_max_mps, t_now, t_end)
@@ -298,13 +327,13 @@ def schedule_next(sample: StandOnSample, limits: MotionLimits, traj: PathLike, t
     t_sw = t_end if t_lo is None else t_lo
     contingency, verified = None, False
     while True:
-        cand = plan_contingency(t_sw, traj)
-        if cand is not None:
-            contingency = cand
+        for i, cand in enumerate(_options(plan_contingency(t_sw, traj))):
+            if i == 0:
+                contingency = cand  # the preferred escape, should none verify
             if check_plan(sample, limits, cand, t_sw, t_sw + cfg.verify_horizon_s, cfg) is None:
-                verified = True
+                contingency, verified = cand, True
                 break
-        if t_sw <= t_now:
+        if verified or t_sw <= t_now:
             break
         t_sw = max(t_sw - cfg.backoff_s, t_now)
     cause = "horizon" if t_lo is None else "s_min"
@@ -315,6 +344,8 @@ def schedule_next(sample: StandOnSample, limits: MotionLimits, traj: PathLike, t
         cause = "s_max"
     t_comm = min(t_event, t_hi) if t_hi is not None else t_event
     t_min = min_inter_event_time(cfg, tau_max_s)
-    t_req = max(t_comm - answer_time(cfg, tau_max_s), t_now, t_last_request_s + t_min)
+    room = 1.0 if escape_room is None else float(escape_room(t_sw, traj))
+    lead = (2.0 - room) * answer_time(cfg, tau_max_s)
+    t_req = max(t_comm - lead, t_now, t_last_request_s + t_min)
     return Schedule(t_event_s=t_event, t_request_s=t_req, cause=cause, contingency=contingency,
-                    verified=verified, margin_bound_s=bound)
+                    verified=verified, margin_bound_s=bound, escape_room=room)

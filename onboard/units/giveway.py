@@ -156,13 +156,25 @@ def giveway_init(cfg: GiveWayConfig, t0: float = 0.0) -> GiveWayState:
 
 
 def _contingency_planner(cfg: GiveWayConfig, sample: StandOnSample):
+    """``(plan, room)`` for :func:`schedule_next`: the escapes leaving a plan at a switch
+    time, best first (every direction the planner's search offers, when it offers one),
+    and the share of escape directions the airspace leaves open there."""
     lim = cfg.standon_limits
+    search = getattr(cfg.planner, "escapes", None)
+    room_of = getattr(cfg.planner, "escape_room", None)
+
+    def centre(t_sw: float) -> np.ndarray:
+        return predict(sample, lim, t_sw).ellipsoids[0].center
 
     def plan(t_sw: float, traj: Any) -> Any:
-        s = predict(sample, lim, t_sw)
-        return cfg.planner.evade(t_sw, traj, s.ellipsoids[0].center, sample.velocity_mps)
+        if search is None:
+            return cfg.planner.evade(t_sw, traj, centre(t_sw), sample.velocity_mps)
+        return search(t_sw, traj, centre(t_sw), sample.velocity_mps)
 
-    return plan
+    def room(t_sw: float, traj: Any) -> float:
+        return 1.0 if room_of is None else room_of(t_sw, traj, centre(t_sw))
+
+    return plan, room
 
 
 def _schedule(cfg: GiveWayConfig, sample: StandOnSample, requests: tuple, answer_s: float,
@@ -182,7 +194,7 @@ def _schedule(cfg: GiveWayConfig, sample: StandOnSample, requests: tuple, answer
     # schedule_next leads by 2 tau + latency; express the answer bound in that form.
     tau_eff = max(0.5 * (answer_s - cfg.events.latency_s), 0.0)
     new = schedule_next(sample, cfg.standon_limits, traj, t, tau_eff, t_last,
-                        cfg.events, _contingency_planner(cfg, sample))
+                        cfg.events, *_contingency_planner(cfg, sample))
     if new.verified or prev is None or not prev.verified or prev.t_event_s <= t_prev:
         return new
     return dataclasses.replace(prev, t_request_s=min(new.t_request_s, prev.t_request_s),
@@ -391,6 +403,13 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
         if switch is not None:
             traj, mode = switch, "reactive"
             sched = _schedule(cfg, sample, requests, answer_s, t, traj)
+
+    if sched.boxed_in and (st.schedule is None or not st.schedule.boxed_in):
+        # Cornered: the airspace closed escape directions and none left verifies. Said
+        # once per episode; the request already leads by the closed share (schedule_next).
+        events.append(Event(t, EventType.BOXED_IN, {
+            "escape_room": sched.escape_room, "t_event_s": sched.t_event_s,
+            "t_request_s": sched.t_request_s, "has_escape": sched.contingency is not None}))
 
     # (1) requests: event-based at t_c,k, or periodic; retry when the answer is overdue.
     tau = _tau(est)

@@ -8,11 +8,13 @@ The planning algorithm itself is :func:`onboard.planning.planner.plan`.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from onboard.planning.airspace import free_distance_m
 
 # ------------------------------------------------------------------- planning unit T
 
@@ -62,6 +64,16 @@ SHADOW_STEP_S = 1.0
 SHADOW_MARGIN = 0.3
 
 
+#: Horizontal turns [deg] from the direction away from the threat that the escape search
+#: tries, nearest first (along a wall at 90 deg); never towards the threat (180 deg).
+ESCAPE_TURNS_DEG = (45.0, -45.0, 90.0, -90.0, 135.0, -135.0)
+#: Room an escape needs, relative to its first-guess acceleration and braking distance: the
+#: planner may stretch both (x1.25 steps), so some room beyond the first guess is kept.
+ESCAPE_ROOM_FACTOR = 1.5
+#: Slowest escape tried [share of the nominal cap]: slower ones barely move off the threat.
+ESCAPE_MIN_FACTOR = 0.3
+
+
 @dataclass(frozen=True, slots=True)
 class PlanningT:
     """The planning unit T over ``onboard.planning.planner`` (tasks + the one planning algorithm).
@@ -87,17 +99,96 @@ class PlanningT:
 
     def evade(self, t0: float, traj: Any, threat_center_m: np.ndarray,
               threat_velocity_mps: np.ndarray) -> Any:
+        """The preferred flyable escape (the first of :meth:`escapes`), or ``None``."""
+        return next(self.escapes(t0, traj, threat_center_m, threat_velocity_mps), None)
+
+    def escapes(self, t0: float, traj: Any, threat_center_m: np.ndarray,
+                threat_velocity_mps: np.ndarray) -> Iterator[Any]:
+        """Flyable escapes from ``traj``'s state at ``t0``, best first (lazily planned).
+
+        First straight away from the threat for ``evade_cruise_s``. Where the airspace has
+        obstacles, or blocks that escape, then every direction of
+        :meth:`escape_directions`, each cruising only as long as the free distance along it
+        allows (:func:`onboard.planning.airspace.free_distance_m`), slower where even a
+        stop at full speed does not fit. Each is verified by the planner, the airspace
+        included; the caller verifies them against ``P_S`` in this order.
+        """
+        primary = self._escape(t0, traj, threat_center_m, threat_velocity_mps, None,
+                               self.evade_cruise_s, None)
+        if primary is not None:
+            yield primary
+        space = self.limits.airspace
+        if space is None or (primary is not None and not space.obstacles):
+            return
+        start = np.asarray(traj.eval(t0), dtype=float)
+        dirs = self.escape_directions(start, threat_center_m)
+        for e in dirs[1:] if primary is not None else dirs:
+            fit = self._fit(free_distance_m(space, start, e))
+            if fit is None:
+                continue
+            cand = self._escape(t0, traj, threat_center_m, threat_velocity_mps, e, *fit)
+            if cand is not None:
+                yield cand
+
+    def escape_directions(self, p_m: np.ndarray, threat_center_m: np.ndarray
+                          ) -> list[np.ndarray]:
+        """Unit escape directions, preferred first: horizontally away from the threat (east
+        when on top of it), turned by ``ESCAPE_TURNS_DEG``, then straight up and down."""
+        e = (np.asarray(p_m, dtype=float) - np.asarray(threat_center_m, dtype=float))[:2]
+        n = float(np.linalg.norm(e))
+        e = e / n if n > 1e-9 else np.array([1.0, 0.0])
+        out = []
+        for turn in (0.0,) + ESCAPE_TURNS_DEG:
+            c, s = math.cos(math.radians(turn)), math.sin(math.radians(turn))
+            out.append(np.array([c * e[0] - s * e[1], s * e[0] + c * e[1], 0.0]))
+        return out + [np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, -1.0])]
+
+    def _stop_distance_m(self, factor: float) -> float:
+        """Room [m] an escape at ``factor`` of the speed cap needs without cruising: its
+        acceleration and braking at the planner's first-guess durations, times
+        ``ESCAPE_ROOM_FACTOR`` for the stretches the search may take."""
+        from onboard.planning.planner import ESCAPE_SPEED_FRACTION, PEAK_SPEED_RATIO, _a_ref
+
+        speed = ESCAPE_SPEED_FRACTION * factor * self.limits.v_max_mps
+        return ESCAPE_ROOM_FACTOR * PEAK_SPEED_RATIO * speed * speed / _a_ref(self.limits)
+
+    def _fit(self, free_m: float) -> tuple[float, float] | None:
+        """``(cruise_s, speed_factor)`` of an escape that fits ``free_m`` metres, or ``None``."""
+        from onboard.planning.planner import ESCAPE_SPEED_FRACTION, MIN_SEGMENT_S
+
+        factor = self.limits.reactive_speed_factor
+        stop = self._stop_distance_m(factor)
+        if free_m >= stop:
+            speed = ESCAPE_SPEED_FRACTION * factor * self.limits.v_max_mps
+            return min(self.evade_cruise_s, max((free_m - stop) / speed, MIN_SEGMENT_S)), factor
+        slow = factor * math.sqrt(free_m / stop)  # the stop distance grows as speed^2
+        return (MIN_SEGMENT_S, slow) if slow >= ESCAPE_MIN_FACTOR else None
+
+    def escape_room(self, t0: float, traj: Any, threat_center_m: np.ndarray) -> float:
+        """Share of :meth:`escape_directions` with room for a full-speed escape (1 without
+        an airspace): the event generator requests earlier the less room is left."""
+        space = self.limits.airspace
+        if space is None:
+            return 1.0
+        start = np.asarray(traj.eval(t0), dtype=float)
+        dirs = self.escape_directions(start, threat_center_m)
+        stop = self._stop_distance_m(self.limits.reactive_speed_factor)
+        return sum(free_distance_m(space, start, e) >= stop for e in dirs) / len(dirs)
+
+    def _escape(self, t0: float, traj: Any, threat_center_m: np.ndarray,
+                threat_velocity_mps: np.ndarray, direction: np.ndarray | None,
+                cruise_s: float, speed_factor: float | None) -> Any:
         from onboard.planning.planner import Evade, plan
 
         task = Evade(traj.flat_outputs(t0), t0, threat_center_m, threat_velocity_mps,
-                     cruise_s=self.evade_cruise_s)
+                     speed_factor=speed_factor, cruise_s=cruise_s, direction=direction)
         # No refinement: the shortest escape matters less than planning it in time, and the
         # escape is verified against P_S anyway. Not spliced: it is only followed from t0 on
         # (the event generator switches to it at t0), and a splice costs a Trajectory build.
         res = plan(task, self.limits, refine_steps=0)
         # Only a flyable escape is a contingency: one beyond the limits (thrust tilts of
-        # 58-72 deg against 30 were flown, issue 12) cannot be tracked, so no guarantee
-        # rests on it. ``None`` makes the event generator look for another switch time.
+        # 58-72 deg against 30 were flown, issue 12), or into an obstacle, cannot be flown,
+        # so no guarantee rests on it. ``None`` makes the event generator look further.
         return res.trajectory if res.feasible else None
 
     def keep_separation(self, t0: float, traj: Any, desired: Any, other: Any, s_lo_m: float,

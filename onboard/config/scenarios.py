@@ -689,23 +689,24 @@ def _check_flyable(scen: Scenario) -> None:
     """
     if scen.kind != "relay":
         return
-    from onboard.units.build import REACTIVE_FACTOR, planning_limits
+    from onboard.units.build import REACTIVE_FACTOR, planning_limits, standon_spans
     from onboard.units.planning_unit import PlanningT, timed_trajectory
 
     lim_s = planning_limits(scen.standon.limits, airspace=scen.airspace)
     lim_g = planning_limits(scen.giveway.limits, REACTIVE_FACTOR, airspace=scen.airspace)
+    spans = standon_spans(scen)
 
-    def build(path: WaypointPath, lim: Any, field: str) -> Any:
+    def build(path: WaypointPath, lim: Any, field: str, span: Any = None) -> Any:
         try:
-            return timed_trajectory(path.times_s, path.points_m, lim)
+            return timed_trajectory(path.times_s, path.points_m, lim, span)
         except ValueError as exc:
             raise ScenarioError(field, str(exc)) from None
 
-    traj = build(scen.standon.path, lim_s, "standon.waypoints")
+    traj = build(scen.standon.path, lim_s, "standon.waypoints", spans[0])
     build(scen.giveway.path, lim_g, "giveway.waypoints")
     planner = PlanningT(lim_s)
     for i, change in enumerate(scen.standon.changes):
-        desired = build(change.path, lim_s, f"standon.changes.{i}.waypoints")
+        desired = build(change.path, lim_s, f"standon.changes.{i}.waypoints", spans[i + 1])
         # The unit applies a change at the first control step at or after t_s.
         t_apply = math.ceil(change.t_s * scen.control_hz - 1e-9) / scen.control_hz
         joined = planner.rejoin(t_apply, traj, desired)

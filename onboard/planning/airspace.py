@@ -16,6 +16,7 @@ carries it into every planning check.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -114,56 +115,89 @@ def volume_distance_m(space: Airspace, points_m: FloatArray) -> FloatArray:
 # ------------------------------------------------------------------ hull checks
 
 
-def _separated(obs: Box | Cylinder, pts: FloatArray, c: float) -> np.ndarray:
-    """Per piece (``pts`` shape (P, K, 3)): its control points lie in one half-space at
-    distance ``>= c`` from ``obs`` (so the curve piece does too)."""
-    lo, hi = pts.min(axis=1), pts.max(axis=1)
-    if isinstance(obs, Box):
-        return (np.any(hi <= np.asarray(obs.min_m) - c, axis=1)
-                | np.any(lo >= np.asarray(obs.max_m) + c, axis=1))
-    ok = (hi[:, 2] <= obs.z_min_m - c) | (lo[:, 2] >= obs.z_max_m + c)
-    rel = pts[:, :, :2] - np.asarray(obs.center_m)
-    n = rel.mean(axis=1)
-    n = n / np.maximum(np.linalg.norm(n, axis=1), 1e-12)[:, None]
-    return ok | (np.einsum("pkj,pj->pk", rel, n).min(axis=1) >= obs.radius_m + c)
-
-
-def _inside(space: Airspace, pts: FloatArray) -> np.ndarray:
+@functools.lru_cache(maxsize=64)
+def _arrays(space: Airspace) -> tuple[FloatArray, ...]:
+    """The airspace as arrays (built once per airspace): volume shrunk by the clearance,
+    boxes and cylinders grown by it."""
     c = space.clearance_m
-    return (np.all(pts.min(axis=1) >= np.asarray(space.volume_min_m) + c, axis=1)
-            & np.all(pts.max(axis=1) <= np.asarray(space.volume_max_m) - c, axis=1))
+    boxes = [o for o in space.obstacles if isinstance(o, Box)]
+    cyls = [o for o in space.obstacles if isinstance(o, Cylinder)]
+    b_lo = np.array([o.min_m for o in boxes], dtype=float).reshape(-1, 3) - c
+    b_hi = np.array([o.max_m for o in boxes], dtype=float).reshape(-1, 3) + c
+    cyl = np.array([(*o.center_m, o.radius_m + c, o.z_min_m - c, o.z_max_m + c)
+                    for o in cyls], dtype=float).reshape(-1, 5)
+    return (np.asarray(space.volume_min_m) + c, np.asarray(space.volume_max_m) - c,
+            b_lo, b_hi, cyl)
 
 
-def _describe(obs: Box | Cylinder) -> str:
-    if isinstance(obs, Box):
-        return f"box {list(obs.min_m)}..{list(obs.max_m)}"
-    return f"cylinder at {list(obs.center_m)} r={obs.radius_m}"
+def _clear(space: Airspace, pts: FloatArray) -> np.ndarray:
+    """Per piece (``pts`` shape (P, K, 3)): its control points lie inside the shrunk volume
+    and, for every obstacle, in one half-space at least the clearance away from it (so the
+    curve piece does too)."""
+    v_lo, v_hi, b_lo, b_hi, cyl = _arrays(space)
+    lo, hi = pts.min(axis=1), pts.max(axis=1)
+    ok = np.all(lo >= v_lo, axis=1) & np.all(hi <= v_hi, axis=1)
+    if len(b_lo):
+        ok &= np.all(np.any(hi[:, None, :] <= b_lo, axis=2)
+                     | np.any(lo[:, None, :] >= b_hi, axis=2), axis=1)
+    for cx, cy, r, z_lo, z_hi in cyl:
+        sep = (hi[:, 2] <= z_lo) | (lo[:, 2] >= z_hi)
+        rel = pts[:, :, :2] - (cx, cy)
+        n = rel.mean(axis=1)
+        n /= np.maximum(np.linalg.norm(n, axis=1), 1e-12)[:, None]
+        ok &= sep | (np.einsum("pkj,pj->pk", rel, n).min(axis=1) >= r)
+    return ok
+
+
+def _describe(space: Airspace, p_m: FloatArray) -> str:
+    """The nearest reason a point is not clear (volume face or obstacle)."""
+    c = space.clearance_m
+    if float(volume_distance_m(space, p_m)[0]) < c:
+        return f"airspace: may come within {c} m of the flight volume's faces"
+    d = [float(obstacle_distance_m(o, p_m)[0]) for o in space.obstacles]
+    i = int(np.argmin(d))
+    o = space.obstacles[i]
+    what = (f"box {list(o.min_m)}..{list(o.max_m)}" if isinstance(o, Box)
+            else f"cylinder at {list(o.center_m)} r={o.radius_m}")
+    return f"airspace: may come within {c} m of obstacle {i} ({what})"
+
+
+def _point_clear(space: Airspace, p_m: FloatArray) -> np.ndarray:
+    """Exact test of points (N, 3) on the curve: at least the clearance from everything."""
+    c = space.clearance_m
+    ok = volume_distance_m(space, p_m) >= c
+    for o in space.obstacles:
+        ok &= obstacle_distance_m(o, p_m) >= c
+    return ok
 
 
 def airspace_violation(space: Airspace, pieces: FloatArray) -> str | None:
     """``None`` if every curve piece (position control points, shape (P, K, 3)) keeps the
     airspace's clearance from every obstacle and stays inside its volume, else the reason.
+
+    A piece's end points lie on the curve: one that is not clear is a true violation and
+    ends the check at once (most failing candidates, e.g. an escape into a wall).
     """
     pts = np.asarray(pieces, dtype=float)
-    c = space.clearance_m
+    if pts.shape[0] == 0:
+        return None
+    ends = np.concatenate([pts[:, 0], pts[-1:, -1]])
+    bad_end = ~_point_clear(space, ends)
+    if bad_end.any():
+        return _describe(space, ends[np.argmax(bad_end)][None])
     for depth in range(HULL_DEPTH + 1):
-        if pts.shape[0] == 0:
+        ok = _clear(space, pts)
+        if ok.all():
             return None
-        ok = _inside(space, pts)
-        for obs in space.obstacles:
-            ok &= _separated(obs, pts, c)
-        if depth == HULL_DEPTH or ok.all():
+        if depth == HULL_DEPTH:
             break
         pts = subdivide_points(pts[~ok], 2).reshape(-1, pts.shape[1], 3)
-    if ok.all():
-        return None
-    bad = pts[~ok][:1]
-    if not _inside(space, bad)[0]:
-        lo, hi = bad[0].min(axis=0), bad[0].max(axis=0)
-        return (f"airspace: may come within {c} m of the flight volume's faces "
-                f"(piece spans {np.round(lo, 2).tolist()}..{np.round(hi, 2).tolist()})")
-    i = next(i for i, o in enumerate(space.obstacles) if not _separated(o, bad, c)[0])
-    return f"airspace: may come within {c} m of obstacle {i} ({_describe(space.obstacles[i])})"
+        mids = pts[1::2, 0]  # the halving points, on the curve
+        bad_mid = ~_point_clear(space, mids)
+        if bad_mid.any():
+            return _describe(space, mids[np.argmax(bad_mid)][None])
+    bad = pts[~ok][0]
+    return _describe(space, bad.mean(axis=0)[None]) + " (hull bound)"
 
 
 # ------------------------------------------------------------------ ray casts

@@ -51,6 +51,14 @@ def planning_limits(lim: Any, reactive_factor: float = 1.0, *, airspace: Any = N
                   reactive_speed_factor=reactive_factor, airspace=airspace)
 
 
+def standon_spans(scen: Scenario) -> list[tuple[float, float]]:
+    """When each stand-on path (the first, then each change) is flown: from the control step
+    its change applies at (the first at or after ``t_s``) to the next change's [s]."""
+    starts = [math.ceil(c.t_s * scen.control_hz - 1e-9) / scen.control_hz
+              for c in scen.standon.changes]
+    return list(zip([-math.inf] + starts, starts + [math.inf], strict=True))
+
+
 def motion_limits(lim: Any) -> Any:
     """The prediction unit's cylinder of reference accelerations allowed by ``Limits``.
 
@@ -91,9 +99,11 @@ def build_units(scen: Scenario, baseline: str, channel_params: Any, track_m: flo
         return _formation_units(scen, track_m, standon_id, giveway_id)
     lim_s = planning_limits(scen.standon.limits, airspace=scen.airspace)
     lim_g = planning_limits(scen.giveway.limits, REACTIVE_FACTOR, airspace=scen.airspace)
-    w_s = timed_trajectory(scen.standon.path.times_s, scen.standon.path.points_m, lim_s)
-    changes = tuple((c.t_s, timed_trajectory(c.path.times_s, c.path.points_m, lim_s))
-                    for c in scen.standon.changes)
+    spans = standon_spans(scen)
+    w_s = timed_trajectory(scen.standon.path.times_s, scen.standon.path.points_m, lim_s,
+                           spans[0])
+    changes = tuple((c.t_s, timed_trajectory(c.path.times_s, c.path.points_m, lim_s, span))
+                    for c, span in zip(scen.standon.changes, spans[1:], strict=True))
     w_g = timed_trajectory(scen.giveway.path.times_s, scen.giveway.path.points_m, lim_g)
     # The stand-on answers at its next control step and we read the answer at ours.
     latency = 2.0 / scen.control_hz + 0.002

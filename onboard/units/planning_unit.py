@@ -7,6 +7,7 @@ The planning algorithm itself is :func:`onboard.planning.planner.plan`.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -19,12 +20,15 @@ from onboard.planning.airspace import free_distance_m
 # ------------------------------------------------------------------- planning unit T
 
 
-def timed_trajectory(times_s: Sequence[float], points_m: np.ndarray, limits: Any) -> Any:
+def timed_trajectory(times_s: Sequence[float], points_m: np.ndarray, limits: Any,
+                     flown_s: tuple[float, float] | None = None) -> Any:
     """Desired trajectory through timed waypoints: degree-9 segments at rest in a, j, s (1.12).
 
     Via velocities are Catmull-Rom (``(p_{i+1} - p_{i-1}) / (t_{i+1} - t_{i-1})``), the end
     velocities one-sided chords (zero where the path starts or ends with a hold, i.e. a
     repeated point); the limits are verified by ``onboard.planning.limits.check_limits``.
+    ``flown_s = (t_a, t_b)``: the path is flown only then (a stand-on path replaced by its
+    next change at ``t_b``), so ``limits.airspace`` is checked on that window alone.
 
     Raises
     ------
@@ -48,7 +52,11 @@ def timed_trajectory(times_s: Sequence[float], points_m: np.ndarray, limits: Any
     segs = [rest_segment(p[i], vel[i], p[i + 1], vel[i + 1], t[i], t[i + 1])
             for i in range(len(t) - 1)]
     traj = Trajectory(segs)
-    rep = check_limits(traj, limits)
+    if flown_s is None or limits.airspace is None:
+        rep = check_limits(traj, limits)
+    else:
+        rep = check_limits(traj, dataclasses.replace(limits, airspace=None))
+        rep = check_limits(traj, limits, *flown_s) if rep.ok else rep
     if not rep.ok:
         raise ValueError(f"waypoints {t[0]}..{t[-1]} s: desired trajectory violates the limits "
                          f"({rep.reason})")
@@ -107,11 +115,11 @@ class PlanningT:
         """Flyable escapes from ``traj``'s state at ``t0``, best first (lazily planned).
 
         First straight away from the threat for ``evade_cruise_s``. Where the airspace has
-        obstacles, or blocks that escape, then every direction of
-        :meth:`escape_directions`, each cruising only as long as the free distance along it
-        allows (:func:`onboard.planning.airspace.free_distance_m`), slower where even a
-        stop at full speed does not fit. Each is verified by the planner, the airspace
-        included; the caller verifies them against ``P_S`` in this order.
+        obstacles, or blocks that escape, the directions of :meth:`escape_directions`
+        follow (along a wall, up, down), each cruising only as long as the free distance
+        along it allows (:func:`onboard.planning.airspace.free_distance_m`), slower where
+        even a stop at full speed does not fit. Each is verified by the planner, the airspace included; the caller verifies them against
+        ``P_S`` in this order and takes the first that passes.
         """
         primary = self._escape(t0, traj, threat_center_m, threat_velocity_mps, None,
                                self.evade_cruise_s, None)
@@ -119,14 +127,13 @@ class PlanningT:
             yield primary
         space = self.limits.airspace
         if space is None or (primary is not None and not space.obstacles):
-            return
+            return  # open space: the escape of the thesis alone
         start = np.asarray(traj.eval(t0), dtype=float)
         dirs = self.escape_directions(start, threat_center_m)
-        for e in dirs[1:] if primary is not None else dirs:
+        for e in dirs[int(primary is not None):]:
             fit = self._fit(free_distance_m(space, start, e))
-            if fit is None:
-                continue
-            cand = self._escape(t0, traj, threat_center_m, threat_velocity_mps, e, *fit)
+            cand = None if fit is None else self._escape(t0, traj, threat_center_m,
+                                                         threat_velocity_mps, e, *fit)
             if cand is not None:
                 yield cand
 

@@ -433,6 +433,9 @@ def summarize(run_dir: Path, scenario: Any, duration_s: float, wall_s: float) ->
         "loop": m.loop,
         # Span each agent logged against the mission flown (a killed onboard logs less).
         "coverage": m.coverage,
+        **({"obstacle_violations": m.airspace["obstacle_violations"],
+            "volume_violations": m.airspace["volume_violations"],
+            "airspace": m.airspace["record"]} if m.airspace else {}),
     }
 
 

@@ -344,6 +344,10 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         meta = {"scenario": scen.name, "seed": str(seed), "baseline": baseline,
                 "vehicle_model": vehicle_model, "duration_s": repr(float(scen.duration_s)),
                 "epsilon": repr(float(chan.params.epsilon))}
+        if scen.airspace is not None:
+            from onboard.planning.airspace import airspace_record
+
+            meta["airspace"] = json.dumps(airspace_record(scen.airspace))
         latency = _answer_latency_s(units["give_way"].cfg)
         if latency is not None:
             meta["answer_latency_s"] = repr(latency)
@@ -380,6 +384,7 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
     inbox: dict[str, list] = {a: [] for a in AGENTS}
     s_min, s_max = scen.separation.s_min_m, scen.separation.s_max_m
     seps = np.empty(n_steps + 1)
+    flown = np.empty((len(AGENTS), n_steps + 1, 3))  # true positions, for the airspace counts
     track_err = 0.0
     events = Counter()
     unverified = 0
@@ -446,6 +451,8 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
                 loggers[a].prediction(t, out.prediction.to_log(), t_data=out.prediction.t_s)
         sep = float(np.linalg.norm(truth["stand_on"].p - truth["give_way"].p))
         seps[k] = sep
+        for i, a in enumerate(AGENTS):
+            flown[i, k] = truth[a].p
         for a in AGENTS:
             tr = truth[a]
             e = tr.p - tr.p_ref
@@ -475,6 +482,12 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         "max_tracking_error_m": track_err,
         "baseline": baseline, "vehicle_model": vehicle_model, "steps": n_steps + 1,
     }
+    if scen.airspace is not None:
+        from onboard.planning.airspace import airspace_record, violation_counts
+
+        n_obst, n_vol = violation_counts(scen.airspace, flown)
+        summary.update(obstacle_violations=n_obst, volume_violations=n_vol,
+                       airspace=airspace_record(scen.airspace))
     if form is not None:
         pd, zd, lv = np.asarray(phase_diffs), np.asarray(z_diffs), np.asarray(level)
         z_bar = form.z_h_m - form.z_l_m

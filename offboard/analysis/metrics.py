@@ -94,6 +94,9 @@ class Metrics:
     loop: dict[str, Any] | None
     coverage: dict[str, Any] | None = None
     """Span logged per agent against the span flown (:func:`coverage`); None without /state."""
+    airspace: dict[str, Any] | None = None
+    """Obstacles and flight volume against the flown positions (:func:`_airspace`); None
+    when the run records no airspace."""
     checks: list[Check] = field(default_factory=list)
     ulog: list[dict[str, Any]] = field(default_factory=list)
     series: dict[str, Any] = field(default_factory=dict)
@@ -536,6 +539,37 @@ def _coverage(ctx: _Context) -> dict[str, Any] | None:
     return cov
 
 
+def _airspace(ctx: _Context) -> dict[str, Any] | None:
+    """Flown positions (``/state`` ``p`` of both agents) against the run's airspace (the
+    ``airspace`` record of summary.json or of the log metadata): positions inside an
+    obstacle or outside the volume, and the least distances [m]."""
+    from onboard.planning.airspace import (
+        airspace_from_record,
+        obstacle_distance_m,
+        violation_counts,
+        volume_distance_m,
+    )
+
+    rec = ctx.param("airspace")
+    if rec is None:
+        return None
+    try:
+        space = airspace_from_record(json.loads(rec) if isinstance(rec, str) else rec)
+    except (KeyError, TypeError, ValueError) as exc:
+        ctx.notes.append(f"airspace record unreadable ({exc}): no obstacle counts")
+        return None
+    pts = [ctx.column(log, "/state", "p") for log in ctx.logs() if log.has("/state")]
+    p = np.concatenate([np.asarray(x, dtype=float).reshape(-1, 3) for x in pts]) if pts \
+        else np.zeros((0, 3))
+    n_obst, n_vol = violation_counts(space, p)
+    d_obst = [float(obstacle_distance_m(o, p).min()) for o in space.obstacles if len(p)]
+    return {"obstacle_violations": n_obst, "volume_violations": n_vol,
+            "min_obstacle_distance_m": min(d_obst) if d_obst else None,
+            "min_volume_distance_m": float(volume_distance_m(space, p).min()) if len(p)
+            else None,
+            "record": rec if isinstance(rec, dict) else json.loads(rec)}
+
+
 def _checks(ctx: _Context, m: dict[str, Any]) -> list[Check]:
     """Compare each summary quantity present with its recomputation from the logs."""
     checks: list[Check] = []
@@ -573,6 +607,9 @@ def _checks(ctx: _Context, m: dict[str, Any]) -> list[Check]:
         want = summ.get("events")
         equal("events", m["events"]["by_type"],
               {k: v for k, v in want.items() if v} if isinstance(want, dict) else want)
+    if m["airspace"] is not None:
+        for key in ("obstacle_violations", "volume_violations"):
+            equal(key, m["airspace"][key], summ.get(key))
     dt = _state_step(ctx)
     if m["duration_s"] is not None and dt is not None:
         # The logs hold samples, not the end time: the span can fall short of the scenario
@@ -640,7 +677,8 @@ def _analyze(run_dir: str | Path, ulogs: Sequence[str | Path]) -> Metrics:
     m["coverage"] = _coverage(ctx)
     duration = ctx.param("duration_s") or m["duration_s"]
     m |= {"messages": _messages(ctx, duration), "events": _events(ctx), "delay": _delay(ctx),
-          "tracking": _tracking(ctx), "actuation": _actuation(ctx), "loop": _loop(ctx)}
+          "tracking": _tracking(ctx), "actuation": _actuation(ctx), "loop": _loop(ctx),
+          "airspace": _airspace(ctx)}
     checks = _checks(ctx, m)
     ulog_results = []
     if ulogs:
@@ -677,6 +715,7 @@ def _analyze(run_dir: str | Path, ulogs: Sequence[str | Path]) -> Metrics:
         actuation=m["actuation"],
         loop=m["loop"],
         coverage=m["coverage"],
+        airspace=m["airspace"],
         checks=checks,
         ulog=ulog_results,
         series=series,

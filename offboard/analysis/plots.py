@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
-from matplotlib.patches import Ellipse
+from matplotlib.patches import Circle, Ellipse, Rectangle
 
 from offboard.analysis.metrics import Metrics
 
@@ -182,10 +182,35 @@ def top_view_figure(metrics: Metrics) -> Figure | None:
             ax.add_patch(Ellipse(c[:2], 2 * w[1], 2 * w[0], angle=angle, fill=False,
                                  color="tab:purple", lw=0.7, alpha=0.7,
                                  label="P_S at events" if k == j == 0 else None))
+    _draw_airspace(ax, metrics.airspace, paths)
     ax.set(xlabel="x east [m]", ylabel="y north [m]", title=title(metrics, "Top view (ENU)"))
     ax.set_aspect("equal", adjustable="datalim")
     ax.legend(loc="best", fontsize=7)
     return fig
+
+
+def _draw_airspace(ax: Any, airspace: dict | None, paths: dict) -> None:
+    """Obstacles (grey) and the flight volume (dashed) in the top view. A default volume
+    (100 m beyond the waypoints) would dwarf the paths: it is drawn only when it reaches
+    within a tenth of the paths' span of them."""
+    if not airspace:
+        return
+    rec = airspace["record"]
+    for k, o in enumerate(rec["obstacles"]):
+        label = "obstacles" if k == 0 else None
+        if o["kind"] == "box":
+            (x0, y0, _), (x1, y1, _) = o["min_m"], o["max_m"]
+            ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, color="0.6", alpha=0.6,
+                                   label=label))
+        else:
+            ax.add_patch(Circle(o["center_m"], o["radius_m"], color="0.6", alpha=0.6,
+                                label=label))
+    pts = np.concatenate([p[:, :2] for _, p in paths.values()])
+    lo, hi = np.asarray(rec["volume_min_m"][:2]), np.asarray(rec["volume_max_m"][:2])
+    span = float(np.ptp(pts, axis=0).max()) if len(pts) else 0.0
+    if np.min(np.concatenate([pts.min(axis=0) - lo, hi - pts.max(axis=0)])) <= 0.1 * span:
+        ax.add_patch(Rectangle(lo, *(hi - lo), fill=False, ls="--", color="0.3",
+                               label="flight volume"))
 
 
 def trajectories_3d_figure(metrics: Metrics) -> Figure | None:

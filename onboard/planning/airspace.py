@@ -29,9 +29,12 @@ __all__ = [
     "Airspace",
     "Box",
     "Cylinder",
+    "airspace_from_record",
+    "airspace_record",
     "airspace_violation",
     "free_distance_m",
     "obstacle_distance_m",
+    "violation_counts",
     "volume_distance_m",
 ]
 
@@ -251,3 +254,36 @@ def free_distance_m(space: Airspace, p_m: FloatArray, direction: FloatArray) -> 
         if s0 <= s1 and s1 >= 0.0:
             free = min(free, max(s0, 0.0))
     return max(float(free), 0.0)
+
+
+# ------------------------------------------------------------------ flown positions
+
+
+def violation_counts(space: Airspace, points_m: FloatArray) -> tuple[int, int]:
+    """``(inside an obstacle, outside the volume)``: how many of the positions (N, 3) are
+    (no clearance: these are the positions flown, not plans)."""
+    p = np.asarray(points_m, dtype=float).reshape(-1, 3)
+    inside = np.zeros(len(p), dtype=bool)
+    for obs in space.obstacles:
+        inside |= obstacle_distance_m(obs, p) < 0.0
+    return int(inside.sum()), int((volume_distance_m(space, p) < 0.0).sum())
+
+
+def airspace_record(space: Airspace) -> dict:
+    """JSON form of an airspace (``summary.json`` and log metadata ``airspace``)."""
+    obstacles = [{"kind": "box", "min_m": list(o.min_m), "max_m": list(o.max_m)}
+                 if isinstance(o, Box) else
+                 {"kind": "cylinder", "center_m": list(o.center_m), "radius_m": o.radius_m,
+                  "z_min_m": o.z_min_m, "z_max_m": o.z_max_m} for o in space.obstacles]
+    return {"volume_min_m": list(space.volume_min_m), "volume_max_m": list(space.volume_max_m),
+            "clearance_m": space.clearance_m, "obstacles": obstacles}
+
+
+def airspace_from_record(rec: dict) -> Airspace:
+    """Inverse of :func:`airspace_record` (``ValueError``/``KeyError`` on a bad record)."""
+    obstacles = tuple(
+        Box(tuple(o["min_m"]), tuple(o["max_m"])) if o["kind"] == "box" else
+        Cylinder(tuple(o["center_m"]), float(o["radius_m"]), float(o["z_min_m"]),
+                 float(o["z_max_m"])) for o in rec["obstacles"])
+    return Airspace(tuple(rec["volume_min_m"]), tuple(rec["volume_max_m"]), obstacles,
+                    float(rec["clearance_m"]))

@@ -49,6 +49,7 @@ import numpy as np
 from onboard.autopilot.link import AutopilotLink
 from onboard.autopilot.supervisor import Phase, SupervisorConfig
 from onboard.config.agent import AgentConfig, ConfigError, load_agent_config
+from onboard.planning.airspace import airspace_record
 from onboard.runtime.guidance import (
     Guidance,
     SoloGuidance,
@@ -501,7 +502,8 @@ def run(args: argparse.Namespace) -> int:
         "s_min_m": repr(float(sc.separation.s_min_m)),
         "s_max_m": repr(float(sc.separation.s_max_m)),
         "seed": str(int(sc.seed)), "duration_s": repr(parts.duration_s),
-        "scenario": json.dumps(sc.name)})
+        "scenario": json.dumps(sc.name),
+        **({"airspace": json.dumps(airspace_record(sc.airspace))} if sc.airspace else {})})
     # The loop thread must get the interpreter back quickly from the guidance worker:
     # 1 ms instead of CPython's 5 ms switch interval bounds the jitter this adds.
     sys.setswitchinterval(0.001)

@@ -118,8 +118,9 @@ class PlanningT:
         obstacles, or blocks that escape, the directions of :meth:`escape_directions`
         follow (along a wall, up, down), each cruising only as long as the free distance
         along it allows (:func:`onboard.planning.airspace.free_distance_m`), slower where
-        even a stop at full speed does not fit. Each is verified by the planner, the airspace included; the caller verifies them against
-        ``P_S`` in this order and takes the first that passes.
+        even a stop at full speed does not fit. Each is verified by the planner, the
+        airspace included; the caller verifies them against ``P_S`` in this order and
+        takes the first that passes.
         """
         primary = self._escape(t0, traj, threat_center_m, threat_velocity_mps, None,
                                self.evade_cruise_s, None)

@@ -33,6 +33,7 @@ from onboard.units.interfaces import (
     shift_trajectory,
     tracking_error_m,
 )
+from onboard.units.planning_unit import ESCAPE_SEARCH_BUDGET
 from onboard.units.prediction import MotionLimits, StandOnSample, predict, speed_ball
 
 # ------------------------------------------------------------------------------ give-way
@@ -166,10 +167,12 @@ def _contingency_planner(cfg: GiveWayConfig, sample: StandOnSample):
     def centre(t_sw: float) -> np.ndarray:
         return predict(sample, lim, t_sw).ellipsoids[0].center
 
+    budget = [ESCAPE_SEARCH_BUDGET]  # shared by every switch time of this schedule
+
     def plan(t_sw: float, traj: Any) -> Any:
         if search is None:
             return cfg.planner.evade(t_sw, traj, centre(t_sw), sample.velocity_mps)
-        return search(t_sw, traj, centre(t_sw), sample.velocity_mps)
+        return search(t_sw, traj, centre(t_sw), sample.velocity_mps, budget)
 
     def room(t_sw: float, traj: Any) -> float:
         return 1.0 if room_of is None else room_of(t_sw, traj, centre(t_sw))

@@ -80,6 +80,12 @@ ESCAPE_TURNS_DEG = (45.0, -45.0, 90.0, -90.0, 135.0, -135.0)
 ESCAPE_ROOM_FACTOR = 1.5
 #: Slowest escape tried [share of the nominal cap]: slower ones barely move off the threat.
 ESCAPE_MIN_FACTOR = 0.3
+#: Stretches an escape of the search tries upwards (1.25^5 = 3x its first guess): one fitted
+#: to the free distance that needs more does not fit it, and a failing plan costs them all.
+ESCAPE_SEARCH_ITERATIONS = 6
+#: Escapes of the search planned per schedule (over all its switch times): bounds the cost
+#: of a cornered give-way's schedule to about that many plans beyond the open-space one.
+ESCAPE_SEARCH_BUDGET = 24
 
 
 @dataclass(frozen=True, slots=True)
@@ -111,7 +117,8 @@ class PlanningT:
         return next(self.escapes(t0, traj, threat_center_m, threat_velocity_mps), None)
 
     def escapes(self, t0: float, traj: Any, threat_center_m: np.ndarray,
-                threat_velocity_mps: np.ndarray) -> Iterator[Any]:
+                threat_velocity_mps: np.ndarray, budget: list[int] | None = None
+                ) -> Iterator[Any]:
         """Flyable escapes from ``traj``'s state at ``t0``, best first (lazily planned).
 
         First straight away from the threat for ``evade_cruise_s``. Where the airspace has
@@ -120,7 +127,9 @@ class PlanningT:
         along it allows (:func:`onboard.planning.airspace.free_distance_m`), slower where
         even a stop at full speed does not fit. Each is verified by the planner, the
         airspace included; the caller verifies them against ``P_S`` in this order and
-        takes the first that passes.
+        takes the first that passes. ``budget`` (a one-element list the caller shares
+        between the switch times of one schedule) caps the other directions planned: a
+        cornered give-way would otherwise plan nine escapes at every switch time tried.
         """
         primary = self._escape(t0, traj, threat_center_m, threat_velocity_mps, None,
                                self.evade_cruise_s, None)
@@ -133,8 +142,14 @@ class PlanningT:
         dirs = self.escape_directions(start, threat_center_m)
         for e in dirs[int(primary is not None):]:
             fit = self._fit(free_distance_m(space, start, e))
-            cand = None if fit is None else self._escape(t0, traj, threat_center_m,
-                                                         threat_velocity_mps, e, *fit)
+            if fit is None:
+                continue
+            if budget is not None:
+                if budget[0] <= 0:
+                    return
+                budget[0] -= 1
+            cand = self._escape(t0, traj, threat_center_m, threat_velocity_mps, e, *fit,
+                                max_iterations=ESCAPE_SEARCH_ITERATIONS)
             if cand is not None:
                 yield cand
 
@@ -185,7 +200,7 @@ class PlanningT:
 
     def _escape(self, t0: float, traj: Any, threat_center_m: np.ndarray,
                 threat_velocity_mps: np.ndarray, direction: np.ndarray | None,
-                cruise_s: float, speed_factor: float | None) -> Any:
+                cruise_s: float, speed_factor: float | None, max_iterations: int = 32) -> Any:
         from onboard.planning.planner import Evade, plan
 
         task = Evade(traj.flat_outputs(t0), t0, threat_center_m, threat_velocity_mps,
@@ -193,7 +208,7 @@ class PlanningT:
         # No refinement: the shortest escape matters less than planning it in time, and the
         # escape is verified against P_S anyway. Not spliced: it is only followed from t0 on
         # (the event generator switches to it at t0), and a splice costs a Trajectory build.
-        res = plan(task, self.limits, refine_steps=0)
+        res = plan(task, self.limits, refine_steps=0, max_iterations=max_iterations)
         # Only a flyable escape is a contingency: one beyond the limits (thrust tilts of
         # 58-72 deg against 30 were flown, issue 12), or into an obstacle, cannot be flown,
         # so no guarantee rests on it. ``None`` makes the event generator look further.

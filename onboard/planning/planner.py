@@ -756,6 +756,9 @@ def _search(task: PlanningTask, limits: Limits, family: int, growth: float,
     reason = "no candidate"
 
     past_range = [False]
+    # An obstacle in the way is named in the reason even when the last candidates (shorter
+    # stretches) failed on speed instead: the airspace is what longer stretches met.
+    blocked: list[str] = []
 
     def attempt(x: float):
         # Infeasible (no candidate at this stretch, e.g. beyond the horizon) is a failed
@@ -772,6 +775,8 @@ def _search(task: PlanningTask, limits: Limits, family: int, growth: float,
         why, rep = _verify(task, cand, limits)
         if why is not None:
             last, reason = (cand, rep), why
+            if why.startswith("airspace") and not blocked:
+                blocked.append(why)
         return (cand, rep) if why is None else None
 
     def shrink(x_pass: float, start: int, best):
@@ -809,6 +814,8 @@ def _search(task: PlanningTask, limits: Limits, family: int, growth: float,
                 lo, hi, best = shrink(x, i + 1, best)
                 break
     if best is None:
+        if blocked and blocked[0] not in reason:
+            reason = f"{reason}; earlier: {blocked[0]}"
         return None, last, reason, last[1] if last else None
     if lo is not None:
         for _ in range(refine_steps):

@@ -227,11 +227,11 @@ LIM_G = {"v_max_mps": 3.15, "a_h_max_mps2": 6.0, "a_z_min_mps2": -4.0, "a_z_max_
          "tilt_max_deg": 30.0}
 #: A give-way hovering at the closed end of a 2-m dead-end corridor (0.5 m clearance each
 #: side, floor and ceiling 1 m away), the stand-on flying in towards it.
-BOXED = {"name": "boxed", "kind": "relay", "duration_s": 2.5, "seed": 1,
+BOXED = {"name": "boxed", "kind": "relay", "duration_s": 3.0, "seed": 1,
          "separation": {"s_min_m": 1.5, "s_max_m": 30.0},
          "standon": {"limits": LIM_S, "waypoints": [[0, 7, 0, 2], [1, 7, 0, 2],
-                                                    [4, 3.5, 0, 2], [6, 3.5, 0, 2]]},
-         "giveway": {"limits": LIM_G, "waypoints": [[0, 0, 0, 2], [6, 0, 0, 2]]},
+                                                    [6, 3.5, 0, 2], [8, 3.5, 0, 2]]},
+         "giveway": {"limits": LIM_G, "waypoints": [[0, 0, 0, 2], [8, 0, 0, 2]]},
          "flight_volume": {"min_m": [-1.0, -1.0, 1.0], "max_m": [30.0, 1.0, 3.0]},
          "obstacles": [{"kind": "box", "min_m": [20, -1, 1], "max_m": [21, 1, 3]}]}
 

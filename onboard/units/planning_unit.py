@@ -136,10 +136,13 @@ class PlanningT:
         if primary is not None:
             yield primary
         space = self.limits.airspace
-        if space is None or (primary is not None and not space.obstacles):
-            return  # open space: the escape of the thesis alone
+        if space is None:
+            return
         start = np.asarray(traj.eval(t0), dtype=float)
         dirs = self.escape_directions(start, threat_center_m)
+        full = (self.evade_cruise_s, self.limits.reactive_speed_factor)
+        if not space.obstacles and self._fit(free_distance_m(space, start, dirs[0])) == full:
+            return  # open space: the escape of the thesis alone, whether or not it was found
         for e in dirs[int(primary is not None):]:
             fit = self._fit(free_distance_m(space, start, e))
             if fit is None:
@@ -188,13 +191,15 @@ class PlanningT:
         return (MIN_SEGMENT_S, slow) if slow >= ESCAPE_MIN_FACTOR else None
 
     def escape_room(self, t0: float, traj: Any, threat_center_m: np.ndarray) -> float:
-        """Share of :meth:`escape_directions` with room for a full-speed escape (1 without
-        an airspace): the event generator requests earlier the less room is left."""
+        """Share of the horizontal :meth:`escape_directions` with room for a full-speed
+        escape (1 without an airspace): the event generator requests earlier the less room
+        is left. Up and down are extras, not counted: near the floor "down" is always
+        closed, and open space must count as open."""
         space = self.limits.airspace
         if space is None:
             return 1.0
         start = np.asarray(traj.eval(t0), dtype=float)
-        dirs = self.escape_directions(start, threat_center_m)
+        dirs = self.escape_directions(start, threat_center_m)[:-2]
         stop = self._stop_distance_m(self.limits.reactive_speed_factor)
         return sum(free_distance_m(space, start, e) >= stop for e in dirs) / len(dirs)
 

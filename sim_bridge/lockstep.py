@@ -460,6 +460,10 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         meta = {"scenario": scen.name, "seed": str(seed), "baseline": baseline,
                 "vehicle_model": vehicle_model, "duration_s": repr(float(scen.duration_s)),
                 "epsilon": repr(float(chan.params.epsilon))}
+        if scen.airspace is not None:
+            from onboard.planning.airspace import airspace_record
+
+            meta["airspace"] = json.dumps(airspace_record(scen.airspace))
         latency = _answer_latency_s(units["give_way"].cfg)
         if latency is not None:
             meta["answer_latency_s"] = repr(latency)
@@ -504,6 +508,7 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
     gw_answers: list[float] = []
     s_min, s_max = scen.separation.s_min_m, scen.separation.s_max_m
     seps = np.empty(n_steps + 1)
+    flown = np.empty((len(AGENTS), n_steps + 1, 3))  # true positions, for the airspace counts
     track_err = 0.0
     z_min = math.inf  # lowest true altitude of either vehicle (faulted runs report it)
     events = Counter()
@@ -633,6 +638,8 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
                 apply(a, k, t, tl[a], out)
         sep = float(np.linalg.norm(truth["stand_on"].p - truth["give_way"].p))
         seps[k] = sep
+        for i, a in enumerate(AGENTS):
+            flown[i, k] = truth[a].p
         for a in AGENTS:
             tr = truth[a]
             e = tr.p - tr.p_ref
@@ -679,6 +686,12 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         summary["faults"] = [f.record() for f in faults]
         summary["monitors_disabled"] = sorted(off)
         summary["min_altitude_m"] = z_min
+    if scen.airspace is not None:
+        from onboard.planning.airspace import airspace_record, violation_counts
+
+        n_obst, n_vol = violation_counts(scen.airspace, flown)
+        summary.update(obstacle_violations=n_obst, volume_violations=n_vol,
+                       airspace=airspace_record(scen.airspace))
     if form is not None:
         pd, zd, lv = np.asarray(phase_diffs), np.asarray(z_diffs), np.asarray(level)
         z_bar = form.z_h_m - form.z_l_m

@@ -148,7 +148,7 @@ def test_event_type_names_match_run_folder_doc():
                                            "tracking_bound_exceeded",
                                            "peer_tracking_bound", "clock_step",
                                            "start_confirmed", "start_contradicted",
-                                           "mission_refused"}
+                                           "mission_refused", "boxed_in"}
 
 
 def test_bad_config_rejected():

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from onboard.config.vehicles import DEFAULT_VEHICLE
+from onboard.planning.airspace import Airspace
 
 #: Directory that scenario names resolve to (``<repo>/scenarios/NAME.toml``).
 SCENARIO_DIR = Path(__file__).resolve().parents[2] / "scenarios"
@@ -337,6 +338,9 @@ class Scenario:
     campaign : Mapping[str, tuple[float, float]]
         Parameter ranges ``{"dotted.path": (lo, hi)}``.
     preflight : PreflightSpec
+    airspace : Airspace
+        ``[[obstacles]]`` and ``[flight_volume]`` (:mod:`onboard.config.airspace`): every
+        plan keeps its clearance from them. ``None`` only in a Scenario built by hand.
     """
 
     name: str
@@ -357,6 +361,7 @@ class Scenario:
     campaign: Mapping[str, tuple[float, float]]
     raw: Mapping[str, Any]
     preflight: PreflightSpec = PreflightSpec()
+    airspace: Airspace | None = None
 
 
 # ------------------------------------------------------------------------------- parsing
@@ -527,7 +532,8 @@ def _channel(d: Mapping, duration: float) -> ChannelSpec:
 
 TOP_LEVEL = {"name", "kind", "description", "seed", "duration_s", "physics_hz", "control_hz",
              "separation", "formation", "standon", "giveway", "channel", "wind", "sensors",
-             "tracking_error_m", "campaign", "preflight"}
+             "tracking_error_m", "campaign", "preflight",
+             "obstacles", "flight_volume"}
 
 
 def scenario_from_dict(raw: Mapping[str, Any], *, check_campaign: bool = True) -> Scenario:
@@ -596,6 +602,7 @@ def scenario_from_dict(raw: Mapping[str, Any], *, check_campaign: bool = True) -
         raw=d,
         preflight=_preflight(_table(d, "preflight", "", {})),
     )
+    scen = dataclasses.replace(scen, airspace=_airspace(d, scen))
     _check_start(scen)
     _check_channel(scen.channel)
     _check_flyable(scen)
@@ -664,6 +671,36 @@ def _check_start(scen: Scenario) -> None:
                                 f"(a hold) before moving")
 
 
+def _named_points(scen: Scenario) -> np.ndarray:
+    """Every position the scenario names (waypoints; the formation circle's extremes)."""
+    if scen.kind == "relay":
+        paths = [scen.standon.path, scen.giveway.path] + [c.path for c in scen.standon.changes]
+        return np.vstack([w.points_m for w in paths])
+    form = scen.formation
+    c, r = form.center_m, form.radius_m
+    return np.array([[c[0] + sx * r, c[1] + sy * r, z] for sx in (-1, 1) for sy in (-1, 1)
+                     for z in (form.z_l_m, form.z_h_m)])
+
+
+def _airspace(d: Mapping, scen: Scenario) -> Airspace:
+    """Parse the airspace and refuse a start (or a formation circle) it does not allow."""
+    from onboard.config.airspace import check_clear, parse_airspace
+    from onboard.control.controller import TRACKING_ERROR_BOUND_M
+
+    track = TRACKING_ERROR_BOUND_M if scen.tracking_error_m is None else scen.tracking_error_m
+    space = parse_airspace(d, _named_points(scen), track)
+    if scen.kind == "formation":
+        if space.obstacles:
+            raise ScenarioError("obstacles", "only for kind='relay' (circular plans are not "
+                                             "checked against obstacles)")
+        for p in _named_points(scen):  # the circle's bounding box at both heights
+            check_clear(space, p, "formation", "the formation circle reaches")
+        return space
+    for role, spec in (("standon", scen.standon), ("giveway", scen.giveway)):
+        check_clear(space, spec.path.points_m[0], f"{role}.waypoints", f"the {role} starts")
+    return space
+
+
 def _check_channel(ch: ChannelSpec) -> None:
     """The channel file exists and every override names a valid channel parameter."""
     from onboard.config.channels import load_channel
@@ -691,23 +728,24 @@ def _check_flyable(scen: Scenario) -> None:
     """
     if scen.kind != "relay":
         return
-    from onboard.units.build import REACTIVE_FACTOR, planning_limits
+    from onboard.units.build import REACTIVE_FACTOR, planning_limits, standon_spans
     from onboard.units.planning_unit import PlanningT, timed_trajectory
 
-    lim_s = planning_limits(scen.standon.limits)
-    lim_g = planning_limits(scen.giveway.limits, REACTIVE_FACTOR)
+    lim_s = planning_limits(scen.standon.limits, airspace=scen.airspace)
+    lim_g = planning_limits(scen.giveway.limits, REACTIVE_FACTOR, airspace=scen.airspace)
+    spans = standon_spans(scen)
 
-    def build(path: WaypointPath, lim: Any, field: str) -> Any:
+    def build(path: WaypointPath, lim: Any, field: str, span: Any = None) -> Any:
         try:
-            return timed_trajectory(path.times_s, path.points_m, lim)
+            return timed_trajectory(path.times_s, path.points_m, lim, span)
         except ValueError as exc:
             raise ScenarioError(field, str(exc)) from None
 
-    traj = build(scen.standon.path, lim_s, "standon.waypoints")
+    traj = build(scen.standon.path, lim_s, "standon.waypoints", spans[0])
     build(scen.giveway.path, lim_g, "giveway.waypoints")
     planner = PlanningT(lim_s)
     for i, change in enumerate(scen.standon.changes):
-        desired = build(change.path, lim_s, f"standon.changes.{i}.waypoints")
+        desired = build(change.path, lim_s, f"standon.changes.{i}.waypoints", spans[i + 1])
         # The unit applies a change at the first control step at or after t_s.
         t_apply = math.ceil(change.t_s * scen.control_hz - 1e-9) / scen.control_hz
         joined = planner.rejoin(t_apply, traj, desired)

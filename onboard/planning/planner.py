@@ -574,6 +574,9 @@ class Evade(_Task):
     direction (away from ``threat_center_m``, horizontal by default) with ``||v||`` at
     ``ESCAPE_SPEED_FRACTION`` of the cap; the plan accelerates to it, cruises ``cruise_s``
     and brakes to hover. ``speed_factor=None`` uses ``limits.reactive_speed_factor``.
+    ``direction`` (a 3-D vector) replaces the direction away from the threat: the escape
+    search along a wall, up or down (``PlanningT.escapes``); the threat's horizontal
+    velocity is still matched.
     """
 
     start: FloatArray
@@ -583,9 +586,15 @@ class Evade(_Task):
     speed_factor: float | None = None
     cruise_s: float = 2.0
     horizontal: bool = True
+    direction: FloatArray | None = None
 
     def __post_init__(self) -> None:
         _init(self, threat_center_m=3, threat_velocity_mps=3)
+        if self.direction is not None:
+            d = _check_vec("direction", self.direction)
+            if not float(np.linalg.norm(d)) > 1e-9:
+                raise ValueError(f"direction must be a non-zero vector, got {self.direction!r}")
+            object.__setattr__(self, "direction", d)
         if self.speed_factor is not None and not (
                 math.isfinite(self.speed_factor) and self.speed_factor > 0.0):
             raise ValueError(f"speed_factor must be finite and > 0, got {self.speed_factor}")
@@ -600,7 +609,10 @@ class Evade(_Task):
         speed = ESCAPE_SPEED_FRACTION * factor * limits.v_max_mps
         e = self.start[0] - self.threat_center_m
         vt = self.threat_velocity_mps.copy()
-        if self.horizontal:
+        if self.direction is not None:
+            e = self.direction.copy()
+            vt[2] = 0.0
+        elif self.horizontal:
             e = e * [1.0, 1.0, 0.0]
             vt[2] = 0.0
         n = float(np.linalg.norm(e))
@@ -760,6 +772,9 @@ def _search(task: PlanningTask, limits: Limits, family: int, growth: float,
     reason = "no candidate"
 
     past_range = [False]
+    # An obstacle in the way is named in the reason even when the last candidates (shorter
+    # stretches) failed on speed instead: the airspace is what longer stretches met.
+    blocked: list[str] = []
 
     def attempt(x: float):
         # Infeasible (no candidate at this stretch, e.g. beyond the horizon) is a failed
@@ -776,6 +791,8 @@ def _search(task: PlanningTask, limits: Limits, family: int, growth: float,
         why, rep = _verify(task, cand, limits)
         if why is not None:
             last, reason = (cand, rep), why
+            if why.startswith("airspace") and not blocked:
+                blocked.append(why)
         return (cand, rep) if why is None else None
 
     def shrink(x_pass: float, start: int, best):
@@ -813,6 +830,8 @@ def _search(task: PlanningTask, limits: Limits, family: int, growth: float,
                 lo, hi, best = shrink(x, i + 1, best)
                 break
     if best is None:
+        if blocked and blocked[0] not in reason:
+            reason = f"{reason}; earlier: {blocked[0]}"
         return None, last, reason, last[1] if last else None
     if lo is not None:
         for _ in range(refine_steps):

@@ -52,6 +52,7 @@ from onboard.autopilot.supervisor import Phase, SupervisorConfig
 from onboard.config.agent import AgentConfig, ConfigError, load_agent_config
 from onboard.config.faults import amount_at, clock_offset_s, parse_faults
 from onboard.config.vehicles import declared_tracking_bounds_m
+from onboard.planning.airspace import airspace_record
 from onboard.runtime.guidance import (
     Guidance,
     SlowGuidance,
@@ -560,8 +561,9 @@ def run(args: argparse.Namespace) -> int:
         "s_min_m": repr(float(sc.separation.s_min_m)),
         "s_max_m": repr(float(sc.separation.s_max_m)),
         "seed": str(int(sc.seed)), "duration_s": repr(parts.duration_s),
-        "scenario": json.dumps(sc.name)}, clock_offset_s=args.clock_offset,
-        faults=faults)
+        "scenario": json.dumps(sc.name),
+        **({"airspace": json.dumps(airspace_record(sc.airspace))} if sc.airspace else {})},
+        clock_offset_s=args.clock_offset, faults=faults)
     # The loop thread must get the interpreter back quickly from the guidance worker:
     # 1 ms instead of CPython's 5 ms switch interval bounds the jitter this adds.
     sys.setswitchinterval(0.001)

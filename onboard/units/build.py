@@ -36,11 +36,12 @@ STANDON_ID, GIVEWAY_ID = 1, 2
 REACTIVE_FACTOR = 1.5
 
 
-def planning_limits(lim: Any, reactive_factor: float = 1.0) -> Any:
+def planning_limits(lim: Any, reactive_factor: float = 1.0, *, airspace: Any = None) -> Any:
     """``onboard.planning.limits.Limits`` from a scenario agent's limits.
 
     The thrust range is ``g + [a_z_min, a_z_max]``; the tilt is capped so that the
-    horizontal acceleration ``c_max sin(tilt)`` stays within ``a_h_max_mps2``.
+    horizontal acceleration ``c_max sin(tilt)`` stays within ``a_h_max_mps2``. ``airspace``
+    (the scenario's obstacles and volume) is kept clear of by every plan.
     """
     from onboard.planning.limits import Limits
 
@@ -48,7 +49,15 @@ def planning_limits(lim: Any, reactive_factor: float = 1.0) -> Any:
     tilt = min(lim.tilt_max_deg, math.degrees(math.asin(min(lim.a_h_max_mps2 / c_max, 1.0))))
     return Limits(v_max_mps=lim.v_max_mps / reactive_factor, tilt_max_deg=tilt,
                   thrust_min_mps2=c_min, thrust_max_mps2=c_max,
-                  reactive_speed_factor=reactive_factor)
+                  reactive_speed_factor=reactive_factor, airspace=airspace)
+
+
+def standon_spans(scen: Scenario) -> list[tuple[float, float]]:
+    """When each stand-on path (the first, then each change) is flown: from the control step
+    its change applies at (the first at or after ``t_s``) to the next change's [s]."""
+    starts = [math.ceil(c.t_s * scen.control_hz - 1e-9) / scen.control_hz
+              for c in scen.standon.changes]
+    return list(zip([-math.inf] + starts, starts + [math.inf], strict=True))
 
 
 def motion_limits(lim: Any) -> Any:
@@ -92,11 +101,13 @@ def build_units(scen: Scenario, baseline: str, channel_params: Any,
     e_s, e_g = (track_m, track_m) if isinstance(track_m, int | float) else track_m
     if scen.kind == "formation":
         return _formation_units(scen, e_s, standon_id, giveway_id, channel_params)
-    lim_s = planning_limits(scen.standon.limits)
-    lim_g = planning_limits(scen.giveway.limits, REACTIVE_FACTOR)
-    w_s = timed_trajectory(scen.standon.path.times_s, scen.standon.path.points_m, lim_s)
-    changes = tuple((c.t_s, timed_trajectory(c.path.times_s, c.path.points_m, lim_s))
-                    for c in scen.standon.changes)
+    lim_s = planning_limits(scen.standon.limits, airspace=scen.airspace)
+    lim_g = planning_limits(scen.giveway.limits, REACTIVE_FACTOR, airspace=scen.airspace)
+    spans = standon_spans(scen)
+    w_s = timed_trajectory(scen.standon.path.times_s, scen.standon.path.points_m, lim_s,
+                           spans[0])
+    changes = tuple((c.t_s, timed_trajectory(c.path.times_s, c.path.points_m, lim_s, span))
+                    for c, span in zip(scen.standon.changes, spans[1:], strict=True))
     w_g = timed_trajectory(scen.giveway.path.times_s, scen.giveway.path.points_m, lim_g)
     # The stand-on answers at its next control step and we read the answer at ours.
     latency = 2.0 / scen.control_hz + 0.002

@@ -320,11 +320,11 @@ def test_relay_bench_run_keeps_separation_and_writes_the_run_folder(tmp_path):
          "--mavlink-base-port", str(base), "--radio-base-port", str(base + 2)],
         capture_output=True, text=True, cwd=REPO, timeout=PREFLIGHT_S + MISSION_S + 120)
     assert "violations_min: 0" in res.stdout and "report:" in res.stdout, res.stdout + res.stderr
-    # The bench prints `giveway accept`'s verdict on its own folder and exits by it. Two known
-    # limits may fail it, nothing else: through the second swerve the relay may leave s_max
-    # for about a second (tests/test_relay_return.py), and the default px4_sih_quad's escapes
-    # saturate it beyond its declared 0.19-m tracking bound (0.28-4.4 m measured on a loaded
-    # 2-core host, docs/bench.md; the agent says tracking_bound_exceeded and widens margins).
+    # The bench prints `giveway accept`'s verdict on its own folder and exits by it. One known
+    # limit may fail it, nothing else: on a loaded host the vehicles' telemetry lags and the
+    # tracking error passes its declared bound (0.207-0.214 m against 0.2 measured, issue 11);
+    # the agent then says tracking_bound_exceeded and widens its margins, which can cost
+    # s_max (the band plan needs the margins it had), never s_min.
     verdict = res.stdout.strip().splitlines()[-1]
     failed = [row.split()[0] for row in res.stdout.splitlines()
               if len(row.split()) > 1 and row.split()[1] == "NO"]  # the verdict table's rows

@@ -48,6 +48,10 @@ SCENARIO_FIELDS: dict[str, str] = {
     "tracking_error_m": "onboard processes (they load the scenario)",
     "preflight": "onboard processes: the give-way's start confirmation and clock gate "
                  "before arming (they load the scenario)",
+    "airspace": "onboard processes: every plan keeps its clearance from the obstacles and "
+                "inside the flight volume (they load the scenario); the vehicles' geofence "
+                "stays PX4's circle around home, and the analysis counts positions outside "
+                "the volume (docs/scenarios.md)",
 }
 
 

@@ -32,7 +32,6 @@ import struct
 import termios
 import tty
 from dataclasses import dataclass, field
-from typing import Protocol
 
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -71,17 +70,41 @@ _BAUDS = {9600: termios.B9600, 19200: termios.B19200, 38400: termios.B38400,
           3000000: termios.B3000000}
 
 
-class _Transport(Protocol):
+class _Transport:
+    """One non-blocking transport: subclasses give ``_recv`` (one chunk, or None when
+    nothing more is waiting), the read loop is shared."""
+
     datagrams: bool
 
-    def fileno(self) -> int: ...
-    def read(self, max_chunks: int) -> list[tuple[bytes, object]]: ...
-    def reply_to(self, source: object) -> None: ...
-    def write(self, data: bytes) -> None: ...
-    def close(self) -> None: ...
+    def fileno(self) -> int:
+        raise NotImplementedError
+
+    def _recv(self) -> tuple[bytes, object] | None:
+        raise NotImplementedError
+
+    def read(self, max_chunks: int) -> list[tuple[bytes, object]]:
+        chunks: list[tuple[bytes, object]] = []
+        while len(chunks) < max_chunks:
+            try:
+                chunk = self._recv()
+            except (BlockingIOError, InterruptedError):
+                return chunks
+            if chunk is None or not chunk[0]:
+                return chunks  # an empty read is a hang-up on a stream: silence from now on
+            chunks.append(chunk)
+        return chunks
+
+    def reply_to(self, source: object) -> None:
+        pass  # a connection or a serial line has one peer
+
+    def write(self, data: bytes) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        raise NotImplementedError
 
 
-class _UdpTransport:
+class _UdpTransport(_Transport):
     """Non-blocking UDP; in listen mode replies go to the autopilot's address, learnt
     from the last datagram that carried a valid frame of our autopilot (never from
     garbage: a datagram from anyone must not redirect our setpoints)."""
@@ -107,17 +130,13 @@ class _UdpTransport:
     def fileno(self) -> int:
         return self._sock.fileno()
 
-    def read(self, max_chunks: int) -> list[tuple[bytes, object]]:
-        chunks: list[tuple[bytes, object]] = []
-        while len(chunks) < max_chunks:
-            try:
-                data, addr = self._sock.recvfrom(65535)
-            except (BlockingIOError, InterruptedError):
-                return chunks
-            except OSError:  # e.g. ECONNREFUSED surfaced by an ICMP error: nothing to read
-                return chunks
-            chunks.append((data, addr))
-        return chunks
+    def _recv(self) -> tuple[bytes, object] | None:
+        try:
+            return self._sock.recvfrom(65535)
+        except (BlockingIOError, InterruptedError):
+            raise  # nothing waiting: the read loop stops here
+        except OSError:  # e.g. ECONNREFUSED surfaced by an ICMP error: nothing to read
+            return None
 
     def reply_to(self, source: object) -> None:
         if not self._fixed_peer:
@@ -135,7 +154,7 @@ class _UdpTransport:
         self._sock.close()
 
 
-class _TcpTransport:
+class _TcpTransport(_Transport):
     """TCP client (ArduPilot SITL's tcp:5760/5762/5763, a mavlink-router TCP server): a
     byte stream like the serial line. A hang-up reads as silence, so the heartbeat timeout
     reports the link lost."""
@@ -159,22 +178,13 @@ class _TcpTransport:
     def fileno(self) -> int:
         return self._sock.fileno()
 
-    def read(self, max_chunks: int) -> list[tuple[bytes, object]]:
-        chunks: list[tuple[bytes, object]] = []
-        while len(chunks) < max_chunks:
-            try:
-                data = self._sock.recv(65536)
-            except (BlockingIOError, InterruptedError):
-                return chunks
-            except OSError:
-                return chunks
-            if not data:
-                return chunks
-            chunks.append((data, None))
-        return chunks
-
-    def reply_to(self, source: object) -> None:
-        pass  # a connection has one peer
+    def _recv(self) -> tuple[bytes, object] | None:
+        try:
+            return self._sock.recv(65536), None
+        except (BlockingIOError, InterruptedError):
+            raise  # nothing waiting: the read loop stops here
+        except OSError:  # reset or hang-up: silence, which the heartbeat timeout reports
+            return None
 
     def write(self, data: bytes) -> None:
         try:
@@ -186,7 +196,7 @@ class _TcpTransport:
         self._sock.close()
 
 
-class _SerialTransport:
+class _SerialTransport(_Transport):
     """Raw non-blocking serial port configured with termios (no pyserial needed)."""
 
     datagrams = False
@@ -205,20 +215,8 @@ class _SerialTransport:
     def fileno(self) -> int:
         return self._fd
 
-    def read(self, max_chunks: int) -> list[tuple[bytes, object]]:
-        chunks: list[tuple[bytes, object]] = []
-        while len(chunks) < max_chunks:
-            try:
-                data = os.read(self._fd, 4096)
-            except (BlockingIOError, InterruptedError):
-                return chunks
-            if not data:
-                return chunks
-            chunks.append((data, None))
-        return chunks
-
-    def reply_to(self, source: object) -> None:
-        pass  # a serial line has one peer
+    def _recv(self) -> tuple[bytes, object] | None:
+        return os.read(self._fd, 4096), None
 
     def write(self, data: bytes) -> None:
         try:

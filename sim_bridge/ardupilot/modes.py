@@ -27,6 +27,7 @@ from enum import IntEnum
 
 from sim_bridge.px4.modes import (
     ArmCommand,
+    AutopilotState,
     LandCommand,
     MavResult,
     ReturnCommand,
@@ -136,31 +137,17 @@ class CopterConfig:
 
 
 @dataclass(frozen=True, slots=True)
-class CopterState:
-    """What ArduCopter's mode logic, arming and failsafes remember (times in s; -inf never).
+class CopterState(AutopilotState):
+    """What ArduCopter's mode logic remembers besides :class:`AutopilotState`.
 
-    ``terminated`` and ``geofence_breached`` are always False (no termination, no fence
-    here) and exist because the shared SYS_STATUS builder reads them. ``takeoff_alt_m`` is
-    the GUIDED take-off height while one is under way (``nan`` otherwise); ``nav_target_m``
-    the ENU hold target of GUIDED/LOITER/BRAKE/LAND/RTL, latched at the first tick.
+    ``terminated`` and ``geofence_breached`` stay False (no termination, no fence here).
+    ``takeoff_alt_m`` is the GUIDED take-off height while one is under way (``nan``
+    otherwise); ``nav_target_m`` the ENU hold target of GUIDED/LOITER/BRAKE/LAND/RTL.
     """
 
-    armed: bool = False
     mode: CopterMode = CopterMode.STABILIZE
-    t_armed_s: float = math.nan
-    t_setpoint_s: float = -math.inf
-    t_gcs_heartbeat_s: float = -math.inf
-    airborne_since_arming: bool = False
-    landed: bool = True
-    t_landed_s: float = math.nan
-    healthy: bool = True
-    failsafe: str = ""
     gcs_lost: bool = False
-    nav_target_m: tuple[float, float, float] | None = None
     takeoff_alt_m: float = math.nan
-    rtl_descending: bool = False
-    terminated: bool = False
-    geofence_breached: bool = False
 
 
 def initial_copter_state() -> CopterState:

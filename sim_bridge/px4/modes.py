@@ -211,15 +211,15 @@ class CommanderConfig:
 
 
 @dataclass(frozen=True, slots=True)
-class CommanderState:
-    """What PX4's commander and navigator remember, in one immutable value.
+class AutopilotState:
+    """What every autopilot personality's arming, land detector and failsafes remember,
+    in one immutable value (the shared SYS_STATUS and telemetry builders read it).
 
     Times are seconds on the vehicle's clock; ``-inf`` means "never".
 
     Attributes
     ----------
     armed : bool
-    mode : FlightMode
     t_armed_s : float
         When the vehicle was armed (``nan`` while disarmed).
     t_setpoint_s : float
@@ -236,21 +236,18 @@ class CommanderState:
         Pre-arm checks pass (estimate valid, not crashed).
     failsafe : str
         Name of the active failsafe ("" none); cleared by a mode a user selects.
-    datalink_lost, geofence_breached : bool
-        Latched conditions, so each failsafe fires once per occurrence.
+    geofence_breached : bool
+        Latched, so the geofence failsafe fires once per occurrence.
     terminated : bool
         Flight termination: rotors off until restart, arming refused.
     nav_target_m : tuple of float or None
-        ENU target of the position-holding modes (HOLD/POSCTL/ALTCTL/LAND/TAKEOFF/RTL),
-        latched at the first :class:`Tick` after the mode was entered.
-    takeoff_alt_m : float
-        TAKEOFF target height above home (m).
+        ENU target of the position-holding modes, latched at the first tick after the mode
+        was entered.
     rtl_descending : bool
         RTL reached home horizontally and is landing.
     """
 
     armed: bool = False
-    mode: FlightMode = FlightMode.HOLD
     t_armed_s: float = math.nan
     t_setpoint_s: float = -math.inf
     t_gcs_heartbeat_s: float = -math.inf
@@ -259,12 +256,28 @@ class CommanderState:
     t_landed_s: float = math.nan
     healthy: bool = True
     failsafe: str = ""
-    datalink_lost: bool = False
     geofence_breached: bool = False
     terminated: bool = False
     nav_target_m: tuple[float, float, float] | None = None
-    takeoff_alt_m: float = 2.5
     rtl_descending: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class CommanderState(AutopilotState):
+    """What PX4's commander and navigator remember (:class:`AutopilotState` and these).
+
+    Attributes
+    ----------
+    mode : FlightMode
+    datalink_lost : bool
+        Latched, so the data-link failsafe fires once per occurrence.
+    takeoff_alt_m : float
+        TAKEOFF target height above home (m).
+    """
+
+    mode: FlightMode = FlightMode.HOLD
+    datalink_lost: bool = False
+    takeoff_alt_m: float = 2.5
 
     def offboard_signal_fresh(self, t: float, config: CommanderConfig) -> bool:
         """Setpoints younger than COM_OF_LOSS_T at time ``t`` (s)?"""

@@ -14,7 +14,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from onboard.units.events import Event
+from onboard.link.messages import FLOAT32_REL_ERROR, StandOnData
+from onboard.units.events import Event, EventType
 from onboard.units.prediction import InclusionSet
 
 # --------------------------------------------------------------------------- interfaces
@@ -119,9 +120,6 @@ def told_standon_bound_m(told_m: float, declared_m: float, t: float, inbox: Sequ
     Every ``S_S`` counts (a rate-limited push as well: the bound is a fact, not an event).
     Both give-way units (relay and formation) use the larger of declared and told as ``e_S``.
     """
-    from onboard.link.messages import FLOAT32_REL_ERROR, StandOnData
-    from onboard.units.events import EventType
-
     told = told_m
     for item in inbox:
         msg = getattr(item, "msg", None)  # a LinkAttempt is the radio's report, no message

@@ -8,6 +8,8 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from onboard.config.channels import load_channel
 from onboard.config.faults import parse_fault
@@ -43,13 +45,26 @@ def test_the_measured_compute_delay_moves_the_request_earlier():
 
 
 def test_step_times_p99_follows_a_slow_spell_within_three_steps():
-    st = StepTimes(window=256)
+    steps = StepTimes(window=256)
     for _ in range(200):
-        st.add(0.001)
-    assert st.p99_s() == pytest.approx(0.001)
+        steps.add(0.001)
+    assert steps.p99_s() == pytest.approx(0.001)
     for _ in range(3):
-        st.add(0.08)
-    assert st.p99_s() > 0.05  # 3 of 203 samples: above the 99th percentile's rank
+        steps.add(0.08)
+    assert steps.p99_s() > 0.05  # 3 of 203 samples: above the 99th percentile's rank
+
+
+@settings(max_examples=200, deadline=None)
+@given(window=st.sampled_from([1, 2, 7, 256]),
+       times=st.lists(st.one_of(st.just(0.0), st.floats(0.0, 0.5)), min_size=1, max_size=600))
+def test_step_times_p99_is_numpys_percentile_to_the_bit(window, times):
+    """The sorted window must give np.percentile's value exactly: the golden summaries and
+    the request times of the compute_delay faults depend on it."""
+    steps, recent = StepTimes(window=window), []
+    for v in times:
+        steps.add(v)
+        recent = (recent + [v])[-window:]
+        assert steps.p99_s() == float(np.percentile(recent, 99))
 
 
 class _Recording(SoloGuidance):

@@ -18,6 +18,7 @@ The process shell (:mod:`onboard.runtime.process`) imports these from here.
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import threading
 import time
@@ -142,20 +143,34 @@ class StepTimes:
 
     256 steps: 2.5 s at 100 Hz, so a slow spell shows within three slow steps (1 % of the
     window) and is forgotten a few seconds after it ends.
+
+    The window is also kept sorted (one insertion and one removal per step), so the p99 is
+    an index, not a sort: the lockstep asks for it at every step of every agent, and
+    ``np.percentile`` there was a fifth of a campaign's CPU. The interpolation is numpy's
+    default ("linear", with its two-sided lerp), so the value is the same to the bit.
     """
 
     def __init__(self, window: int = 256) -> None:
         self._times: deque[float] = deque(maxlen=window)
-        self._p99: float | None = 0.0
+        self._sorted: list[float] = []
 
     def add(self, step_s: float) -> None:
-        self._times.append(float(step_s))
-        self._p99 = None
+        step_s = float(step_s)
+        if len(self._times) == self._times.maxlen:
+            del self._sorted[bisect.bisect_left(self._sorted, self._times[0])]
+        self._times.append(step_s)
+        bisect.insort(self._sorted, step_s)
 
     def p99_s(self) -> float:
-        if self._p99 is None:
-            self._p99 = float(np.percentile(np.fromiter(self._times, float), 99))
-        return self._p99
+        a = self._sorted
+        if not a:
+            return 0.0
+        virtual = 0.99 * (len(a) - 1)
+        lo = int(virtual)
+        hi = min(lo + 1, len(a) - 1)
+        frac = virtual - lo
+        diff = a[hi] - a[lo]
+        return a[hi] - diff * (1.0 - frac) if frac >= 0.5 else a[lo] + diff * frac
 
 
 class SlowGuidance:

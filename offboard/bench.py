@@ -56,6 +56,7 @@ PREFLIGHT_RANGE_S = (5.0, 600.0)  # below 5 s no vehicle is airborne by t = 0
 SHUTDOWN_GRACE_S = 8.0      # onboard lands and closes its log within this after SIGTERM
 MAVLINK_BASE_PORT = 14540   # vehicle N sends to MAVLINK_BASE_PORT + N - 1 (PX4 SITL ports)
 RADIO_BASE_PORT = 15100
+GCS_BASE_PORT = 14550       # vehicle i mirrors to GCS_BASE_PORT + i (QGroundControl's 14550)
 STAND_ON_SYSID, GIVE_WAY_SYSID = 1, 2
 _PR_SET_PDEATHSIG = 1
 
@@ -315,7 +316,9 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
               mavlink_base_port: int = MAVLINK_BASE_PORT,
               radio_base_port: int = RADIO_BASE_PORT, preflight_s: float = PREFLIGHT_S,
               kill: tuple[str, float] | None = None, echo: Any = print,
-              force: bool = False, faults: Sequence[Any] = ()) -> dict[str, Any]:
+              force: bool = False, faults: Sequence[Any] = (), quiet: bool = False,
+              foxglove_port: int | None = None, gcs_base_port: int | None = GCS_BASE_PORT
+              ) -> dict[str, Any]:
     """Fly one bench run; return the summary written to ``summary.json``.
 
     ``kill = (role, t)`` SIGKILLs that agent's onboard process at mission time ``t`` [s]
@@ -350,7 +353,8 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
                          f"{PREFLIGHT_RANGE_S[1]:g}] s (process start, arming and take-off "
                          f"happen in it), got {preflight_s:g}")
     for name, base, n in (("--mavlink-base-port", mavlink_base_port, 2),
-                          ("--radio-base-port", radio_base_port, 5)):
+                          ("--radio-base-port", radio_base_port, 5),
+                          *((("--gcs-base-port", gcs_base_port, 2),) if gcs_base_port else ())):
         if not 1024 <= base <= 65535 - (n - 1):
             raise ValueError(f"{name} must be in [1024, {65535 - (n - 1)}] (it and the next "
                              f"{n - 1} ports are used), got {base}")
@@ -360,6 +364,8 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
             load_vehicle(vehicle)
         except (FileNotFoundError, ValueError) as exc:
             raise ValueError(f"{which}.vehicle {vehicle!r}: {exc}") from None
+    if foxglove_port is not None and not 0 <= foxglove_port <= 65535:
+        raise ValueError(f"--foxglove: port must be in 0..65535, got {foxglove_port}")
     ports = BenchPorts.from_bases(mavlink_base_port, radio_base_port)
     run_dir = out or Path("flight_logs") / (time.strftime("%Y%m%d-%H%M%S", time.gmtime())
                                              + f"-bench-{scenario.name}")
@@ -367,11 +373,17 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
     epoch = time.time() + preflight_s
     agent_values(run_dir, scenario_arg, scenario, ports, epoch, loop_rate_hz, duration)
     check_ports_free(ports)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    wall0 = time.monotonic()
-    paths = write_configs(run_dir, scenario_arg, scenario, ports, epoch, loop_rate_hz, duration,
-                          blackouts=[(f.t0_s, f.t0_s + f.duration_s) for f in faults
-                                     if f.kind == "radio_blackout"])
+    # A Foxglove port taken is refused here, before any folder is made.
+    live = _live_collector(scenario, quiet, foxglove_port)
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        wall0 = time.monotonic()
+        paths = write_configs(run_dir, scenario_arg, scenario, ports, epoch, loop_rate_hz,
+                              duration, blackouts=[(f.t0_s, f.t0_s + f.duration_s)
+                                                   for f in faults if f.kind == "radio_blackout"])
+    except BaseException:
+        live.close()
+        raise
     launcher = Launcher(run_dir / "bench")
     stopped: list[str] = []
 
@@ -384,22 +396,24 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
                                           "--config", str(paths["emulator"])], critical=True)
         for role, sysid, spec, i in (("stand_on", STAND_ON_SYSID, scenario.standon, 0),
                                      ("give_way", GIVE_WAY_SYSID, scenario.giveway, 1)):
-            launcher.start(f"vehicle_{role}", bench_vehicle_argv(
+            launcher.start(f"vehicle_{role}", [*bench_vehicle_argv(
                 scenario, sysid, spec, ports, i, paths[f"mavlink_{role}"], faults, epoch),
-                critical=True)
+                *gcs_mirror_argv(gcs_base_port, i)], critical=True)
         for role in ("stand_on", "give_way"):
             mine = [a for f in faults if f.agent == role and fault_routes()[f.kind] == "onboard"
                     for a in ("--fault", f.spec)]
             # --force only when the user forced the folder: it then holds the old logs.
             launcher.start(f"onboard_{role}", _cli(
                 "onboard", "--config", str(paths[role]), "--run-dir", str(run_dir),
-                *(["--force"] if force else []), *mine), critical=False)
+                *(["--force"] if force else []), *mine, "--quiet",
+                "--live-to", f"{live.address[0]}:{live.address[1]}"), critical=False)
         echo(f"bench: {scenario.name}, {duration:g} s mission after {preflight_s:g} s "
              f"pre-flight; run folder {run_dir}")
         _supervise(launcher, epoch, duration, kill, echo,
-                   [f for f in faults if f.kind == "companion_freeze"])
+                   [f for f in faults if f.kind == "companion_freeze"], live)
     finally:
         signal.signal(signal.SIGTERM, old_term)
+        live.close()
         # Onboard first (they land and close their logs), then vehicles and emulator.
         launcher.stop([c.name for c in launcher.children if c.name.startswith("onboard")])
         launcher.stop()
@@ -418,7 +432,7 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
 
 def _supervise(launcher: Launcher, epoch: float, duration: float,
                kill: tuple[str, float] | None, echo: Any,
-               freezes: Sequence[Any] = ()) -> None:
+               freezes: Sequence[Any] = (), live: Any = None) -> None:
     """Wait for both onboard processes to finish; abort when a critical part dies.
 
     ``freezes`` (``companion_freeze`` faults) stop an onboard process's group with SIGSTOP
@@ -453,10 +467,36 @@ def _supervise(launcher: Launcher, epoch: float, duration: float,
             victim = next(c for c in onboard if c.name == f"onboard_{kill[0]}")
             _signal_group(victim.proc, signal.SIGKILL)
             kill = None
+        if live is not None:
+            live.poll(t_now)
         if all(not c.alive() for c in onboard):
             return
         time.sleep(0.1)
     echo("bench: onboard processes did not finish in time; stopping them")
+
+
+def _live_collector(scenario: Any, quiet: bool, foxglove_port: int | None) -> Any:
+    """The bench's live view (progress line, Foxglove); ``ValueError`` if the Foxglove
+    server cannot start."""
+    from offboard.live.collector import LiveCollector
+
+    band = (float(scenario.separation.s_min_m), float(scenario.separation.s_max_m))
+    publisher = None
+    if foxglove_port is not None:
+        from onboard.runtime.live_foxglove import open_publisher
+
+        publisher = open_publisher(foxglove_port, band)
+        print(f"bench: Foxglove live stream on ws://127.0.0.1:{publisher.port} (layout "
+              f"offboard/foxglove/giveway_layout.json)", file=sys.stderr, flush=True)
+    return LiveCollector(band, quiet=quiet, foxglove=publisher)
+
+
+def gcs_mirror_argv(gcs_base_port: int | None, i: int) -> list[str]:
+    """Vehicle ``i``'s ground-station mirror (``giveway sim-bridge --gcs``): UDP to
+    ``gcs_base_port + i``, where QGroundControl or MAVProxy listens (docs/sim-bridge.md)."""
+    if gcs_base_port is None:
+        return []
+    return ["--gcs", f"udpout:127.0.0.1:{gcs_base_port + i}"]
 
 
 def summarize(run_dir: Path, scenario: Any, duration_s: float, wall_s: float) -> dict:
@@ -525,6 +565,14 @@ def add_cli(sub: Any) -> None:
                    metavar="KIND:AGENT@T:DURATION[:AMOUNT]",
                    help="inject a fault (repeatable), as `giveway sim --fault`; routed to the "
                         "vehicle, onboard process or radio emulator (docs/faults.md)")
+    p.add_argument("--quiet", action="store_true",
+                   help="no progress line (t, separation, modes, messages: once a second)")
+    p.add_argument("--foxglove", type=int, nargs="?", const=8765, default=None,
+                   metavar="PORT", help="serve a live Foxglove stream on ws://127.0.0.1:PORT "
+                   "(default 8765; needs giveway[live]; docs/bench.md)")
+    p.add_argument("--gcs-base-port", type=int, default=GCS_BASE_PORT, metavar="P",
+                   help="each vehicle mirrors its MAVLink stream to UDP P + i (i = 0 "
+                   "stand-on, 1 give-way) for QGroundControl/MAVProxy; 0 = no mirror")
     p.set_defaults(func=run)
 
 
@@ -542,7 +590,9 @@ def run(args: argparse.Namespace) -> int:
                             duration_s=args.duration, loop_rate_hz=args.loop_rate,
                             mavlink_base_port=args.mavlink_base_port,
                             radio_base_port=args.radio_base_port, preflight_s=args.preflight,
-                            force=args.force, faults=faults)
+                            force=args.force, faults=faults, quiet=args.quiet,
+                            foxglove_port=args.foxglove,
+                            gcs_base_port=args.gcs_base_port or None)
     except PortTaken as exc:
         print(f"giveway bench: {exc}", file=sys.stderr)
         return 3

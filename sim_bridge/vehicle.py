@@ -43,6 +43,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from onboard.autopilot.signing import signature_ok, signing_timestamp
 from onboard.config.vehicles import DEFAULT_VEHICLE, load_vehicle
 from sim_bridge.ardupilot.vehicle import CopterVehicle
+from sim_bridge.gcs_mirror import GcsMirror, parse_gcs_url
 from sim_bridge.physics.quadrotor import Quadrotor, SensorNoise
 from sim_bridge.physics.wind import wind_model
 from sim_bridge.px4.mavlink_io import GeoOrigin, split_frames, split_stream
@@ -177,6 +178,7 @@ class MavlinkShell:
         truth_to: tuple[str, int] | None = None,
         clock: Callable[[], float] = time.monotonic,
         frozen: Callable[[], bool] | None = None,
+        mirror: GcsMirror | None = None,
     ) -> None:
         if not (math.isfinite(speed) and 0.0 < speed <= 1000.0):
             raise ValueError(f"speed must be in (0, 1000], got {speed}")
@@ -212,10 +214,13 @@ class MavlinkShell:
         # telemetry_freeze (onboard.config.faults): True while the state streams are withheld.
         self._frozen = frozen
         self.withheld = 0
+        self.mirror = mirror  # ground-station copy of every frame sent (sim_bridge.gcs_mirror)
 
     # --- lifetime -----------------------------------------------------------------------------
     def open(self) -> tuple[str, int]:
         """Bind the socket(s); returns the local address. ``OSError`` if the port is taken."""
+        if self.mirror is not None:
+            self.mirror.open()
         if self.link.mode == "tcpin":
             return self._open_tcp()
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -275,6 +280,8 @@ class MavlinkShell:
         if self.truth_sock is not None:
             self.truth_sock.close()
             self.truth_sock = None
+        if self.mirror is not None:
+            self.mirror.close()
 
     # --- bytes --------------------------------------------------------------------------------
     def _send(self, msgs: Sequence[mavlink2.MAVLink_message]) -> None:
@@ -287,6 +294,8 @@ class MavlinkShell:
         for msg in msgs:
             buf = msg.pack(self.mav)
             self.mav.seq = (self.mav.seq + 1) % 256
+            if self.mirror is not None:
+                self.mirror.send(buf)
             for conn in list(self.streams):
                 try:
                     conn.send(buf)  # a full send buffer drops this message, as a UART would
@@ -396,6 +405,8 @@ class MavlinkShell:
             self._send(v.control_step())
             self._send_truth()
         wait = (v.next_step_time() / self.speed + self._wall0) - self.clock()
+        if self.mirror is not None:
+            self.mirror.drain()
         if self.listeners:
             self._serve_tcp(max(0.0, wait))
             return
@@ -537,6 +548,9 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--param", action="append", default=[], type=_param, metavar="NAME=VALUE",
                    help="set a parameter of the personality before flight (repeatable), e.g. "
                         "COM_OF_LOSS_T=0.5 (px4) or GUID_OPTIONS=8 (ardupilot)")
+    p.add_argument("--gcs", default=None, metavar="udpout:HOST:PORT",
+                   help="mirror every frame sent to a ground station's UDP port too "
+                        "(QGroundControl 14550; watch-only: what it sends is dropped)")
     p.add_argument("--truth-to", default=None, type=_host_port, metavar="HOST:PORT",
                    help="send true position/velocity at 50 Hz (radio emulator's truth datagrams)")
     p.add_argument("--speed", type=float, default=1.0,
@@ -605,8 +619,9 @@ def run(args: argparse.Namespace) -> int:
                 vehicle.set_param(name, value)
             except KeyError as exc:
                 raise ValueError(f"--param {name}: {exc.args[0]}") from None
+        mirror = GcsMirror(parse_gcs_url(args.gcs)) if args.gcs else None
         shell = MavlinkShell(vehicle, link, key, args.require_signing, args.speed, args.truth_to,
-                             frozen=frozen)
+                             frozen=frozen, mirror=mirror)
     except (ValueError, OSError, argparse.ArgumentTypeError) as exc:
         print(f"giveway sim-bridge: {exc}", file=sys.stderr)
         return 2
@@ -632,7 +647,8 @@ def run(args: argparse.Namespace) -> int:
               f"mode={link.mode} remote={link.host}:{link.port} vehicle={params.name} "
               f"personality={args.personality}"
               + (f" ports={','.join(str(x) for x in (port, *link.extra_ports))}"
-                 if link.mode == "tcpin" else ""),
+                 if link.mode == "tcpin" else "")
+              + (f" gcs={args.gcs}" if args.gcs else ""),
               flush=True)
         # Read back from the objects the physics and telemetry use, so a launcher (the
         # bench) can check what was applied rather than what it asked for.
@@ -643,6 +659,8 @@ def run(args: argparse.Namespace) -> int:
     counts = dataclasses.asdict(shell.counters) | dataclasses.asdict(vehicle.counters)
     if faults:
         counts["telemetry_withheld"] = shell.withheld
+    if mirror is not None:
+        counts.update(gcs_sent=mirror.sent, gcs_ignored_in=mirror.ignored_in)
     print("sim-bridge stopped " + " ".join(f"{k}={v}" for k, v in counts.items()), flush=True)
     return 0
 

@@ -61,6 +61,7 @@ from onboard.runtime.guidance import (
     UnitGuidance,
 )
 from onboard.runtime.loop import (
+    CoreOutput,
     CoreParams,
     FlightTracker,
     LogRecord,
@@ -156,8 +157,9 @@ class Runtime:
 
     def __init__(self, config: AgentConfig, run_dir: Path,
                  metadata: dict[str, str] | None = None, clock_offset_s: float = 0.0,
-                 faults: Sequence[Any] = ()) -> None:
+                 faults: Sequence[Any] = (), live: Any = None) -> None:
         self.config = config
+        self.live = live  # onboard.runtime.live.LiveView: progress line, live datagrams
         self.clock_offset_s = float(clock_offset_s)
         self.run_dir = Path(run_dir)
         self.metadata = dict(metadata or {})
@@ -225,6 +227,8 @@ class Runtime:
             link.close()
             if radio is not None:
                 radio.close()
+            if self.live is not None:
+                self.live.close()
             logger.close()
 
     def _loop(self, core: OnboardCore, clock: RunClock, link: AutopilotLink, radio: Any,
@@ -274,6 +278,8 @@ class Runtime:
                     radio.send(msg, reliable=msg.kind is MessageKind.STAND_ON_DATA)
             for rec in out.records:
                 _write(logger, rec)
+            if self.live is not None:
+                _live_tick(self.live, t, out, radio)
             compute = time.perf_counter() - tick_start
             overrun = clock() > deadline + period
             dt = t - t_last_tick if t_last_tick is not None else period
@@ -329,6 +335,15 @@ class Runtime:
             # Deadline scheduling: the next deadline is the next multiple of the period
             # after now, so an overrun skips ticks instead of bursting to catch up.
             k = max(k + 1, math.ceil((clock() - t_first) / period))
+
+
+def _live_tick(live: Any, t: float, out: CoreOutput, radio: Any) -> None:
+    """Hand the step's records to the live view (after the log has them) and let it print,
+    send or publish what is due."""
+    for rec in out.records:
+        live.record(rec.topic, rec.t, rec.fields)
+    rs = radio.core.stats() if radio is not None else None
+    live.tick(t, out.phase.value, rs.datagrams_sent if rs else 0, rs.received if rs else 0)
 
 
 def _exit_code(phase: Phase, signals: int, mission_started: bool = True) -> int:
@@ -489,6 +504,15 @@ def add_cli(sub: Any) -> None:
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="bench fault injection, not for flight (docs/faults.md): the "
                         "clock_offset and compute_delay specs of this agent")
+    p.add_argument("--quiet", action="store_true",
+                   help="no progress line (t, phase and mode, peer distance, radio counts, "
+                        "events: once a second on stderr)")
+    p.add_argument("--live-to", default=None, metavar="HOST:PORT",
+                   help="send live datagrams (10 Hz, JSON; docs/bench.md) to HOST:PORT: the "
+                        "bench's collector")
+    p.add_argument("--foxglove", type=int, default=None, metavar="PORT",
+                   help="serve a live Foxglove stream on ws://127.0.0.1:PORT (docs/bench.md; "
+                        "needs giveway[live])")
     p.set_defaults(func=run)
 
 
@@ -564,6 +588,12 @@ def run(args: argparse.Namespace) -> int:
         "scenario": json.dumps(sc.name),
         **({"airspace": json.dumps(airspace_record(sc.airspace))} if sc.airspace else {})},
         clock_offset_s=args.clock_offset, faults=faults)
+    try:
+        rt.live = _live_view(args, cfg.agent, (float(sc.separation.s_min_m),
+                                               float(sc.separation.s_max_m)))
+    except ValueError as exc:
+        print(f"giveway onboard: {exc}", file=sys.stderr)
+        return 2
     # The loop thread must get the interpreter back quickly from the guidance worker:
     # 1 ms instead of CPython's 5 ms switch interval bounds the jitter this adds.
     sys.setswitchinterval(0.001)
@@ -576,6 +606,30 @@ def run(args: argparse.Namespace) -> int:
     print(f"giveway onboard: {cfg.agent}: finished with code {code}; log in {run_dir}",
           file=sys.stderr)
     return code
+
+
+def _live_view(args: argparse.Namespace, agent: str, band_m: tuple[float, float]) -> Any:
+    """The process's :class:`onboard.runtime.live.LiveView` from ``--quiet``, ``--live-to``
+    and ``--foxglove``; ``ValueError`` (one line) for a bad address or port."""
+    from onboard.runtime.live import LiveView
+
+    live_to = None
+    if args.live_to is not None:
+        host, _, port = args.live_to.rpartition(":")
+        if not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+            raise ValueError(f"--live-to: expected HOST:PORT with port 1..65535, got "
+                             f"{args.live_to!r}")
+        live_to = (host, int(port))
+    publisher = None
+    if args.foxglove is not None:
+        from onboard.runtime.live_foxglove import open_publisher
+
+        if not 0 <= args.foxglove <= 65535:
+            raise ValueError(f"--foxglove: port must be in 0..65535, got {args.foxglove}")
+        publisher = open_publisher(args.foxglove, band_m)
+        print(f"giveway onboard: {agent}: Foxglove live stream on ws://127.0.0.1:"
+              f"{publisher.port}", file=sys.stderr, flush=True)
+    return LiveView(agent, quiet=args.quiet, live_to=live_to, foxglove=publisher)
 
 
 #: Horizontal distance [m] between ``origin_enu_m`` and the agent's scenario start point

@@ -86,7 +86,11 @@ def pack_live(s: LiveSnapshot) -> bytes:
             "events": s.events[-_MAX_EVENTS:]}
     data = json.dumps(body, separators=(",", ":"), allow_nan=False, default=_plain).encode()
     while len(data) > _MAX_DATAGRAM_BYTES and (body["ellipsoids"] or body["events"]):
-        body["ellipsoids" if body["ellipsoids"] else "events"].pop()
+        # One ellipsoid is what the view needs most; then the events (events_total
+        # still counts those left out); the last ellipsoid goes last.
+        cut = ("ellipsoids" if len(body["ellipsoids"]) > 1 else
+               "events" if body["events"] else "ellipsoids")
+        body[cut].pop()
         data = json.dumps(body, separators=(",", ":"), allow_nan=False,
                           default=_plain).encode()
     return data
@@ -177,14 +181,17 @@ class LiveView:
         self._next_datagram = -math.inf
         self.send_errors = 0
         self.lines = 0
+        self._p: Any = None
+        self._prediction: Any = None
 
     def record(self, topic: str, t: float, fields: dict) -> None:
         """One record the loop wrote (``LogRecord`` topic, time, fields)."""
         s = self.snapshot
+        # Kept as given and converted when a datagram is due (10 Hz, not every step).
         if topic == "/state":
-            s.p_enu_m = [float(x) for x in np.asarray(fields["p"], dtype=float)]
+            self._p = fields["p"]
         elif topic == "/prediction":
-            s.ellipsoids = _finite_or_none(fields["prediction"].to_log())
+            self._prediction = fields["prediction"]
         elif topic == "/mode":
             s.phase = str(fields.get("phase", s.phase))
             s.mode, s.armed = fields.get("mode", s.mode), fields.get("armed", s.armed)
@@ -198,13 +205,19 @@ class LiveView:
         """End of one loop step at run time ``t`` [s]: print, send, publish when due."""
         s = self.snapshot
         s.t, s.phase, s.radio_tx, s.radio_rx = t, phase, radio_tx, radio_rx
+        due_line = not self.quiet and t >= self._next_progress
+        if t >= self._next_datagram or due_line:
+            if self._p is not None:
+                s.p_enu_m = [float(x) for x in np.asarray(self._p, dtype=float)]
+            if self._prediction is not None:
+                s.ellipsoids = _finite_or_none(self._prediction.to_log())
         if t >= self._next_datagram:
             self._next_datagram = t + self.datagram_period_s
             self._send()
             if self.foxglove is not None:
                 self._publish(t)
             s.events = []
-        if not self.quiet and t >= self._next_progress:
+        if due_line:
             self._next_progress = t + self.progress_period_s
             (printer or self._print)(format_progress(s))
 

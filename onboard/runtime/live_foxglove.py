@@ -28,6 +28,10 @@ import numpy as np
 __all__ = ["FoxglovePublisher", "open_publisher", "ellipsoid_pose_size", "separation_m"]
 
 _VEHICLE_DIAMETER_M = 0.3
+_LIVE_SCHEMA = json.dumps({
+    "type": "object", "properties": {
+        "t": {"type": "number"}, "separation_m": {"type": ["number", "null"]},
+        "agents": {"type": "object"}}}).encode()
 _COLORS = {"stand_on": (0.2, 0.45, 1.0), "give_way": (1.0, 0.55, 0.1)}
 
 
@@ -88,7 +92,9 @@ class FoxglovePublisher:
         self._scene = channels.SceneUpdateChannel("/scene", context=self._ctx)
         self._log = channels.LogChannel("/events", context=self._ctx)
         self._live = foxglove.Channel("/live", message_encoding="json", context=self._ctx,
-                                      schema={"type": "object"})
+                                      schema=foxglove.Schema(name="giveway.Live",
+                                                             encoding="jsonschema",
+                                                             data=_LIVE_SCHEMA))
         self._poses: dict[str, Any] = {}
         self._pose_channel = channels.PoseInFrameChannel
 

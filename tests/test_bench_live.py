@@ -170,3 +170,47 @@ def test_clients_watch_a_bench_run_live(tmp_path, capsys):
               and "give_way offboard OFFBOARD" in ln]
     assert len(flying) >= MISSION_S - 2, lines[-5:]
     assert "separation " in flying[-1] and " m (band 1.5..13)" in flying[-1], flying[-1]
+
+
+def test_a_solo_onboard_process_prints_its_progress_and_streams_to_foxglove(tmp_path):
+    """`giveway onboard` alone against a sim-bridge vehicle (docs/deploy.md section 6):
+    plain progress lines on stderr, and its own Foxglove stream with ``--foxglove``. No
+    epoch: the mission starts 15 s after the process has started (however slowly)."""
+    pytest.importorskip("foxglove")
+    import subprocess
+    import sys
+
+    from test_runtime import _solo_config
+    from test_vehicle_mavlink import free_port
+
+    from sim_bridge.vehicle_launcher import start_vehicle
+
+    port, fox = free_port(), _free_tcp()
+    cfg = _solo_config(tmp_path, port, duration_s=4.0)
+    stop = threading.Event()
+    client = _FoxgloveClient(fox, stop)
+    client.start()
+    try:
+        with start_vehicle(1, port):
+            res = subprocess.run(
+                [sys.executable, "-m", "offboard.cli", "onboard", "--config", str(cfg),
+                 "--run-dir", str(tmp_path / "run"), "--foxglove", str(fox)],
+                capture_output=True, text=True, timeout=120,
+                cwd=bench.Path(__file__).resolve().parent.parent)
+    finally:
+        stop.set()
+        client.join(timeout=5)
+    assert res.returncode == 0, res.stderr[-2000:]
+    lines = [ln for ln in res.stderr.splitlines() if ln.startswith("solo      t=")]
+    # Once a second from the loop's start (pre-flight, t < 0) to the landing.
+    ts = [float(ln.split("t=")[1].split(" s")[0]) for ln in lines]
+    assert sum(t >= 0.0 for t in ts) >= 3 and min(ts) < 0.0, res.stderr[-2000:]
+    gaps = sorted(b - a for a, b in zip(ts, ts[1:], strict=False))
+    # Never two in one second; a loop stalled by the load may leave a longer gap.
+    assert gaps[0] > 0.5 and 0.9 < gaps[len(gaps) // 2] < 1.2, ts
+    assert any(" offboard OFFBOARD armed  peer -  radio tx 0 rx 0" in ln for ln in lines), lines
+    assert f"Foxglove live stream on ws://127.0.0.1:{fox}" in res.stderr
+    assert client.error is None, client.error
+    assert client.schemas.get("/solo/pose") == "foxglove.PoseInFrame", client.schemas
+    counts = {k: len(v) for k, v in client.payloads.items()}
+    assert counts.get("/solo/pose", 0) >= 20, counts

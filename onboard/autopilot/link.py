@@ -403,6 +403,12 @@ class AutopilotLink:
     def send_command(self, request: CommandRequest | ParamSetRequest) -> None:
         self._send(request_message(self.sysid, request))
 
+    def send_param_read(self, name: str) -> None:
+        """PARAM_REQUEST_READ of ``name``; the autopilot answers with PARAM_VALUE
+        (``giveway fleet check`` reads the required parameters so)."""
+        self._send(mavlink.MAVLink_param_request_read_message(
+            self.sysid, AUTOPILOT_COMPID, name.encode("ascii"), -1))
+
     def close(self) -> None:
         if self._transport is not None:
             self._transport.close()

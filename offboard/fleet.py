@@ -446,3 +446,16 @@ def run_keygen(args: argparse.Namespace) -> int:
     for key, path in paths.items():
         print(f"{key}: {path}")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m offboard.fleet ARGS`` = ``giveway fleet ARGS``, without importing every
+    other subcommand's module (a companion starts the check faster)."""
+    parser = argparse.ArgumentParser(prog="giveway")
+    add_cli(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["fleet", *(sys.argv[1:] if argv is None else argv)])
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -52,15 +52,18 @@ def _vehicle_args(tmp_path: Path, sysid: int, params: dict[str, float]) -> list[
 
 
 def _check_both(tmp_path: Path, *, params_b: dict[str, float] | None = None,
-                psk_b: Path | None = None, offset_b: float = 0.0) -> dict[str, tuple]:
+                psk_b: Path | None = None, offset_b: float = 0.0, timeout_s: float = 20.0
+                ) -> dict[str, tuple]:
     """Two vehicles and both agents' checks at once; (exit code, stdout) per agent."""
     ports = (free_port(), free_port())
     fleet = _fleet(tmp_path, ports, psk_b)
     with start_vehicle(1, ports[0], extra_args=_vehicle_args(tmp_path, 1, {})), \
             start_vehicle(2, ports[1], extra_args=_vehicle_args(tmp_path, 2, params_b or {})):
         procs = {name: subprocess.Popen(
-            [sys.executable, "-m", "offboard.cli", "fleet", "check", str(fleet), "--agent",
-             name, "--timeout", "20",
+            # python -m offboard.fleet is `giveway fleet` without importing every other
+            # subcommand (10 s less per start on a loaded machine).
+            [sys.executable, "-m", "offboard.fleet", "check", str(fleet), "--agent",
+             name, "--timeout", repr(timeout_s),
              *(["--clock-offset", repr(offset_b)] if name == "give_way" and offset_b else [])],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
             for name in ("stand_on", "give_way")}
@@ -88,8 +91,8 @@ def test_a_healthy_fleet_passes_every_check(tmp_path):
 def test_fleet_check_catches_a_wrong_key(tmp_path):
     other = tmp_path / "other"
     write_fleet_keys(other, [9])  # another fleet's link.psk on the give-way's companion
-    out = _check_both(tmp_path, psk_b=other / "link.psk")
-    for name, (code, text) in out.items():
+    out = _check_both(tmp_path, psk_b=other / "link.psk", timeout_s=10.0)
+    for code, text in out.values():
         assert code == 1, text
         fails = _fails(text)
         assert len(fails) == 1, text

@@ -116,7 +116,7 @@ def test_the_bench_collects_both_agents_and_prints_their_separation():
 
 
 def test_an_ellipsoid_becomes_the_sphere_primitive_that_is_it():
-    from onboard.runtime.live_foxglove import ellipsoid_pose_size
+    from onboard.logs.foxglove_json import ellipsoid_pose_size
 
     rng = np.random.default_rng(3)
     a = rng.normal(size=(3, 3))

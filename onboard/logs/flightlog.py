@@ -42,6 +42,12 @@ from typing import Any
 
 import numpy as np
 
+from onboard.logs.foxglove_json import (
+    FOXGLOVE_PERIOD_S,
+    FOXGLOVE_SCHEMAS,
+    pose_in_frame,
+    prediction_scene,
+)
 from onboard.logs.mcap_io import (
     LossReport,
     McapWriter,
@@ -182,6 +188,7 @@ TOPIC_SCHEMAS: dict[str, dict[str, Any]] = {
     ),
     "/estimate": _object("giveway.Estimate", {}, []),
 }
+TOPIC_SCHEMAS.update(FOXGLOVE_SCHEMAS)
 _GENERIC_SCHEMA = _object("giveway.Record", {}, [])
 
 
@@ -298,6 +305,8 @@ class RunLogger:
         self._channels: dict[str, int] = {}
         self._t_last_close = 0.0
         self._t_max = 0.0
+        # Next log time of each /foxglove topic (docs/run-folder.md: 10 Hz beside its source).
+        self._foxglove_due = {"/foxglove/pose": 0.0, "/foxglove/p_s": 0.0}
         self._closed = False
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")  # noqa: SIM115 - owned until close()
@@ -384,6 +393,8 @@ class RunLogger:
                 **extra,
             },
         )
+        if self._foxglove_is_due("/foxglove/pose", t):
+            self.log("/foxglove/pose", t, pose_in_frame(t, _array("p", p, (3,))))
 
     def setpoint(self, t: float, **fields: Any) -> None:
         """``/setpoint``: the command sent to the vehicle (attitude/thrust or rotor speeds).
@@ -434,8 +445,19 @@ class RunLogger:
         Each item is ``{"center": (3,), "shape": (3, 3)}``, a ``(center, Q)`` pair or an
         object with ``.center`` and ``.shape``; the set is ``(x - c)^T Q^-1 (x - c) <= 1`` [m].
         """
-        self.log("/prediction", t, {"ellipsoids": [_ellipsoid_record(e) for e in ellipsoids],
-                                    **extra})
+        records = [_ellipsoid_record(e) for e in ellipsoids]
+        self.log("/prediction", t, {"ellipsoids": records, **extra})
+        if self._foxglove_is_due("/foxglove/p_s", t) and all(
+                math.isfinite(x) for e in records for x in np.ravel(e["shape"])):
+            self.log("/foxglove/p_s", t, prediction_scene(t, records))
+
+    def _foxglove_is_due(self, topic: str, t: float) -> bool:
+        if t < self._foxglove_due[topic]:
+            return False
+        # On the grid k * period (a late step does not shift the later ones).
+        self._foxglove_due[topic] = (math.floor(t / FOXGLOVE_PERIOD_S + 1e-6) + 1
+                                     ) * FOXGLOVE_PERIOD_S - 1e-9
+        return True
 
     # -- lifetime -----------------------------------------------------------------------
 

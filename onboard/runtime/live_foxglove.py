@@ -19,13 +19,14 @@ topics.  The SDK is an optional dependency (``pip install 'giveway[live]'``):
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
-__all__ = ["FoxglovePublisher", "open_publisher", "ellipsoid_pose_size", "separation_m"]
+from onboard.logs.foxglove_json import ellipsoid_pose_size
+
+__all__ = ["FoxglovePublisher", "open_publisher", "separation_m"]
 
 _VEHICLE_DIAMETER_M = 0.3
 _LIVE_SCHEMA = json.dumps({
@@ -33,35 +34,6 @@ _LIVE_SCHEMA = json.dumps({
         "t": {"type": "number"}, "separation_m": {"type": ["number", "null"]},
         "agents": {"type": "object"}}}).encode()
 _COLORS = {"stand_on": (0.2, 0.45, 1.0), "give_way": (1.0, 0.55, 0.1)}
-
-
-def ellipsoid_pose_size(center: Sequence[float], shape: Sequence[Sequence[float]]
-                        ) -> tuple[list[float], list[float], list[float]]:
-    """Position, orientation ``(x, y, z, w)`` and diameters of the sphere primitive that is
-    the ellipsoid ``{x : (x - c)^T Q^-1 (x - c) <= 1}``: Q's eigenvectors are its axes,
-    twice the square roots of its eigenvalues the diameters."""
-    q = np.asarray(shape, dtype=float)
-    w, v = np.linalg.eigh(0.5 * (q + q.T))
-    if np.linalg.det(v) < 0.0:
-        v[:, 0] = -v[:, 0]  # a rotation, not a reflection
-    diam = 2.0 * np.sqrt(np.clip(w, 0.0, None))
-    return [float(x) for x in center], _quat_xyzw(v), [float(x) for x in diam]
-
-
-def _quat_xyzw(r: np.ndarray) -> list[float]:
-    """Unit quaternion of the rotation matrix ``r`` (Shepperd's method, stable branch)."""
-    tr = float(np.trace(r))
-    if tr > 0.0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = [(r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s, s / 4]
-    else:
-        i = int(np.argmax(np.diag(r)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * math.sqrt(max(1.0 + r[i, i] - r[j, j] - r[k, k], 1e-12))
-        q = [0.0, 0.0, 0.0, (r[k, j] - r[j, k]) / s]
-        q[i], q[j], q[k] = s / 4, (r[j, i] + r[i, j]) / s, (r[k, i] + r[i, k]) / s
-    n = math.sqrt(sum(x * x for x in q))
-    return [float(x / n) for x in q]
 
 
 def separation_m(snapshots: Sequence[Any]) -> float | None:

@@ -247,6 +247,11 @@ class _Probe:
     rtts_s: list[float]
     answered_peer: int = 0
     probes: int = 0
+    seq: int = 0  # of every heartbeat sent: the receiver drops a repeated (kind, seq)
+
+    def next_seq(self) -> int:
+        self.seq = (self.seq + 1) % 2**31
+        return self.seq
 
 
 def check_agent(fleet: Fleet, name: str, timeout_s: float = 15.0, clock_offset_s: float = 0.0,
@@ -325,15 +330,14 @@ def check_agent(fleet: Fleet, name: str, timeout_s: float = 15.0, clock_offset_s
                         cst = clock_observe(cfg, cst, t1, t3, t3, t4)
                 else:
                     probe.answered_peer += 1
-                    radio.send(Heartbeat(me.sysid, (probe.probes + probe.answered_peer) % 2**31,
-                                         clock(), _REPLY | (rx.msg.status & 0x7FFF)),
-                               reliable=False)
+                    radio.send(Heartbeat(me.sysid, probe.next_seq(), clock(),
+                                         _REPLY | (rx.msg.status & 0x7FFF)), reliable=False)
             if now >= next_probe and len(probe.rtts_s) < EXCHANGES:
                 n = probe.probes % 0x8000
                 t1 = clock()
                 probe.sent[n] = t1
                 probe.probes += 1
-                radio.send(Heartbeat(me.sysid, probe.probes % 2**31, t1, n), reliable=False)
+                radio.send(Heartbeat(me.sysid, probe.next_seq(), t1, n), reliable=False)
                 next_probe = now + PROBE_PERIOD_S
             if t_done is None and len(probe.rtts_s) >= EXCHANGES and heartbeat is not None \
                     and len(params) == len(wanted):

@@ -138,8 +138,9 @@ def _five_segment_data() -> object:
 
 
 def test_a_message_over_the_radio_mtu_is_refused_in_the_open():
-    """An S_S with five degree-9 segments does not fit SiK's 252-B packets: the transport
-    refuses it with a record and a counter, never hands it to the radio to be dropped."""
+    """An S_S with five degree-9 segments does not fit SiK's 252-B packets: with
+    fragmentation off the transport refuses it with a record and a counter, never hands it
+    to the radio to be dropped (fragmentation: tests/test_fragments.py)."""
     from onboard.link.crypto import LinkKeys
     from onboard.link.messages import Codec
     from onboard.runtime.radio import RadioCore
@@ -147,7 +148,8 @@ def test_a_message_over_the_radio_mtu_is_refused_in_the_open():
     records: list[dict] = []
     codec = Codec(LinkKeys.from_psk(bytes(range(32)), 1, 2), session_id=1)
     mtu = load_channel("sik433").mtu_bytes
-    core = RadioCore(codec, rng=np.random.default_rng(0), on_packet=records.append, mtu_bytes=mtu)
+    core = RadioCore(codec, rng=np.random.default_rng(0), on_packet=records.append, mtu_bytes=mtu,
+                     fragment=False)
     assert core.send(0.0, _five_segment_data(), reliable=True) == []
     assert core.stats().refused_mtu == 1
     (rec,) = records

@@ -115,7 +115,9 @@ class UnitGuidance:
         from onboard.units.interfaces import LocalState as UnitLocal
         from onboard.units.interfaces import per_try_tau_s
 
-        items = [r for r in inbox if r.msg.kind is not MessageKind.ACK]
+        # the radio's attempt reports (no .msg) go to the unit with the messages
+        items = [r for r in inbox
+                 if getattr(r, "msg", None) is None or r.msg.kind is not MessageKind.ACK]
         out = self.unit.step(t, UnitLocal(local.p_enu_m, local.v_enu_mps,
                                           compute_delay_s=local.compute_delay_s), items)
         events = tuple((str(ev.type), _plain(ev.details)) for ev in out.events)

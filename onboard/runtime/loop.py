@@ -476,9 +476,12 @@ class OnboardCore:
             from onboard.units.preflight import is_preflight
 
             # Pre-flight exchanges are the check's, at any time: the unit never sees them.
-            self._check_inbox.extend(m for m in messages if is_preflight(m.msg))
+            def pre(m: Any) -> bool:  # attempt reports (no .msg) are the unit's
+                return hasattr(m, "msg") and is_preflight(m.msg)
+
+            self._check_inbox.extend(m for m in messages if pre(m))
             del self._check_inbox[:-64]
-            messages = [m for m in messages if not is_preflight(m.msg)]
+            messages = [m for m in messages if not pre(m)]
         self._inbox.extend(messages)
         del self._inbox[:-256]  # bounded: a flood before the mission must not grow memory
 

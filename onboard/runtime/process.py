@@ -149,6 +149,8 @@ class Runtime:
     config : AgentConfig
     run_dir : Path
         Where ``<agent>.mcap`` goes (the bench passes the shared run folder).
+    mtu_bytes : int, optional
+        The scenario radio's MTU: larger datagrams go as fragments (docs/channel.md).
 
     Opens nothing in ``__init__``; :meth:`run` owns every socket and file and closes them
     on the way out (normal end, failsafe, signal or exception).
@@ -156,8 +158,9 @@ class Runtime:
 
     def __init__(self, config: AgentConfig, run_dir: Path,
                  metadata: dict[str, str] | None = None, clock_offset_s: float = 0.0,
-                 faults: Sequence[Any] = ()) -> None:
+                 faults: Sequence[Any] = (), mtu_bytes: int | None = None) -> None:
         self.config = config
+        self.mtu_bytes = mtu_bytes
         self.clock_offset_s = float(clock_offset_s)
         self.run_dir = Path(run_dir)
         self.metadata = dict(metadata or {})
@@ -214,7 +217,7 @@ class Runtime:
             print(f"giveway onboard: {cfg.agent}: waiting for heartbeat on "
                   f"{cfg.autopilot.url}", file=sys.stderr, flush=True)
             if cfg.radio is not None:
-                radio = _open_radio(cfg, clock, logger)
+                radio = _open_radio(cfg, clock, logger, self.mtu_bytes)
             return self._loop(core, clock, link, radio, logger, wake_r)
         finally:
             signal.set_wakeup_fd(old_wakeup)
@@ -256,6 +259,10 @@ class Runtime:
             tick_start = time.perf_counter()
             telemetry = link.poll(t)
             inbox = radio.poll(t) if radio is not None else []
+            if radio is not None and cfg.role == "give_way":
+                # The radio's report of each of our attempts feeds estimator D, as the
+                # lockstep's sampled link does (the stand-on's unit keeps none).
+                inbox = radio.core.take_attempts() + inbox
             out = core.step(t, telemetry, inbox, self._stop_signals > 0)
             for cmd in out.commands:
                 link.send_command(cmd)
@@ -434,7 +441,8 @@ def _read_signing_key(path: Path | None) -> bytes | None:
     return load_psk(path)
 
 
-def _open_radio(cfg: AgentConfig, clock: RunClock, logger: Any) -> Any:
+def _open_radio(cfg: AgentConfig, clock: RunClock, logger: Any,
+                mtu_bytes: int | None = None) -> Any:
     from onboard.config.keys import load_psk
     from onboard.link.crypto import LinkKeys
     from onboard.link.messages import Codec
@@ -460,7 +468,7 @@ def _open_radio(cfg: AgentConfig, clock: RunClock, logger: Any) -> Any:
     # secret, but two agents must not share it.
     rng = np.random.default_rng([cfg.sysid, time.time_ns()])
     return UdpRadio(cfg.radio.local, cfg.radio.peer, codec, clock=clock, rng=rng,
-                    on_packet=on_packet)
+                    on_packet=on_packet, mtu_bytes=mtu_bytes)
 
 
 # ----------------------------------------------------------------------- the wiring
@@ -563,7 +571,8 @@ def run(args: argparse.Namespace) -> int:
         "seed": str(int(sc.seed)), "duration_s": repr(parts.duration_s),
         "scenario": json.dumps(sc.name),
         **({"airspace": json.dumps(airspace_record(sc.airspace))} if sc.airspace else {})},
-        clock_offset_s=args.clock_offset, faults=faults)
+        clock_offset_s=args.clock_offset, faults=faults,
+        mtu_bytes=load_channel_params(sc).mtu_bytes)
     # The loop thread must get the interpreter back quickly from the guidance worker:
     # 1 ms instead of CPython's 5 ms switch interval bounds the jitter this adds.
     sys.setswitchinterval(0.001)

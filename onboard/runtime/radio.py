@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from onboard.link.crypto import MAX_SESSION
+from onboard.link.fragments import Reassembler, is_fragment, split
 from onboard.link.messages import (
     MAX_DATAGRAM_BYTES,
     Ack,
@@ -47,13 +48,17 @@ from onboard.link.messages import (
     Hello,
     Message,
     MessageKind,
+    Request,
     StandOnData,
 )
+from onboard.units.interfaces import LinkAttempt
 
 PacketRecord = dict[str, Any]
 PacketCallback = Callable[[PacketRecord], None]
 
 SPEED_OF_LIGHT_MPS = 299_792_458.0
+#: A request unanswered this long is reported lost even if no newer one was sent [s].
+REQUEST_ANSWER_TIMEOUT_S = 5.0
 RELIABLE_BY_DEFAULT = frozenset({MessageKind.STAND_ON_DATA, MessageKind.REQUEST})
 
 
@@ -189,6 +194,10 @@ class RadioStats:
     hellos_sent: int = 0
     older_data: int = 0
     refused_mtu: int = 0
+    fragments_sent: int = 0
+    fragments_received: int = 0
+    reassembled: int = 0
+    fragment_errors: dict[str, int] = field(default_factory=dict)
     peer_degraded: bool = False
 
     def as_dict(self) -> dict[str, Any]:
@@ -201,10 +210,15 @@ class _Pending:
 
     msg: Message
     next_t: float
-    attempts: list[tuple[int, float, int]]  # (AEAD counter, send time, bytes) per attempt
+    attempts: list[tuple[int, float, int, int]]  # (AEAD counter, send time, bytes, fragments)
 
 
 _KIND_NAMES = {k: k.name.lower() for k in MessageKind}
+
+
+def _frag(wire: list[bytes]) -> dict[str, int]:
+    """The /radio record's ``fragments`` field: only for a datagram sent in pieces."""
+    return {"fragments": len(wire)} if len(wire) > 1 else {}
 
 
 class RadioCore:
@@ -220,14 +234,27 @@ class RadioCore:
         For the retry jitter; required when ``policy.jitter_frac > 0``.
     on_packet : callable, optional
         Receives one ``/radio`` record per datagram (module docstring).
+    mtu_bytes : int, optional
+        Largest datagram the radio carries; None: no limit.
+    fragment : bool
+        A datagram above ``mtu_bytes`` goes as fragments (``onboard.link.fragments``),
+        reassembled by the peer before decoding; False refuses it (``refused_mtu``).
+    reassembly_timeout_s : float
+        An incomplete group of received fragments is dropped this long after its first.
     """
 
     def __init__(self, codec: Codec, policy: RetryPolicy | None = None,
                  rng: np.random.Generator | None = None,
-                 on_packet: PacketCallback | None = None, mtu_bytes: int | None = None) -> None:
+                 on_packet: PacketCallback | None = None, mtu_bytes: int | None = None,
+                 *, fragment: bool = True, reassembly_timeout_s: float = 2.0) -> None:
         if mtu_bytes is not None and not (isinstance(mtu_bytes, int) and mtu_bytes > 0):
             raise ValueError(f"mtu_bytes must be a positive integer or None, got {mtu_bytes!r}")
         self.mtu_bytes = mtu_bytes
+        self.fragment = fragment
+        self._reasm = Reassembler(reassembly_timeout_s)
+        # Group numbers start from the session id, so a reboot's groups do not meet the
+        # previous boot's partial ones at the receiver.
+        self._group = codec.session_id & 0xFFFFFFFF
         self.codec = codec
         self.policy = policy or RetryPolicy()
         if self.policy.jitter_frac > 0 and rng is None:
@@ -243,11 +270,16 @@ class RadioCore:
         self._n: dict[str, int] = dict.fromkeys(
             ("datagrams_sent", "bytes_sent", "messages_sent", "reliable_sent", "retries",
              "acked", "gave_up", "superseded", "queue_drops", "late_acks", "acks_sent",
-             "received", "duplicates", "hellos_sent", "older_data", "refused_mtu"), 0)
+             "received", "duplicates", "hellos_sent", "older_data", "refused_mtu",
+             "fragments_sent", "fragments_received"), 0)
         # Newest S_S send time applied per peer session (monotone data) and the session
         # that said it gave up control (blacked out from then on).
         self._newest_data_s: dict[int, float] = {}
         self._degraded_session: int | None = None
+        # Outcomes of this agent's own attempts, for its delay estimator (take_attempts),
+        # and the unanswered requests (seq -> send time) whose reply is their tx status.
+        self._reports: deque[LinkAttempt] = deque(maxlen=1024)
+        self._asked: dict[int, float] = {}
 
     # ------------------------------------------------------------------ public API
 
@@ -283,18 +315,21 @@ class RadioCore:
         if reliable and msg.kind is MessageKind.ACK:
             raise ValueError("an Ack cannot be sent reliably (ACKs are not acknowledged)")
         data = self.codec.encode(msg, ack_requested=reliable)
-        if self.mtu_bytes is not None and len(data) > self.mtu_bytes:
-            # No fragmentation: refused in the open (counted, and a /radio record with
-            # outcome refused_mtu), never handed to a radio that would drop it silently.
+        wire = self._wire(data)
+        if wire is None:
+            # Refused in the open (counted, and a /radio record with outcome
+            # refused_mtu), never handed to a radio that would drop it silently.
             self._n["refused_mtu"] += 1
             self._emit(t, "tx", msg, len(data), False, attempt=0, outcome="refused_mtu",
                        mtu_bytes=self.mtu_bytes)
             return []
         self._n["messages_sent"] += 1
-        self._count_tx(data)
+        self._count_tx(wire)
+        if isinstance(msg, Request) and not reliable:
+            self._ask(t, msg.seq)
         if not reliable:
-            self._emit(t, "tx", msg, len(data), None, attempt=0)
-            return [data]
+            self._emit(t, "tx", msg, len(data), None, attempt=0, **_frag(wire))
+            return wire
         self._n["reliable_sent"] += 1
         if self.policy.supersede:
             for key in [k for k in self._pending if k[0] == msg.kind]:
@@ -306,23 +341,27 @@ class RadioCore:
         if key in self._pending:  # the application reused a seq: the new message wins
             self._resolve(key, "superseded")
         self._pending[key] = _Pending(msg, self._after(t),
-                                      [(self.codec.next_counter - 1, t, len(data))])
-        return [data]
+                                      [(self.codec.next_counter - 1, t, len(data), len(wire))])
+        return wire
 
     def due(self, t: float) -> list[bytes]:
         """Retransmissions due at ``t``; gives up on messages whose budget is spent."""
         out: list[bytes] = []
+        self._expire_fragments(t)
+        for seq in [q for q, ts in self._asked.items() if t - ts > REQUEST_ANSWER_TIMEOUT_S]:
+            self._reports.append(LinkAttempt(self._asked.pop(seq), True))
         for key in [k for k, p in self._pending.items() if p.next_t <= t]:
             p = self._pending[key]
             if len(p.attempts) >= self.policy.max_attempts:
                 self._resolve(key, "gave_up")
                 continue
             data = self.codec.encode(p.msg, ack_requested=True, attempt=len(p.attempts))
-            p.attempts.append((self.codec.next_counter - 1, t, len(data)))
+            wire = self._wire(data) or []  # it fitted the first time: the same size now
+            p.attempts.append((self.codec.next_counter - 1, t, len(data), len(wire)))
             p.next_t = self._after(t)
             self._n["retries"] += 1
-            self._count_tx(data)
-            out.append(data)
+            self._count_tx(wire)
+            out.extend(wire)
         return out + self._hellos(t)
 
     @property
@@ -332,12 +371,14 @@ class RadioCore:
                 and self._degraded_session == self.codec.peer_session)
 
     def _hellos(self, t: float) -> list[bytes]:
-        out = self.codec.hellos(t)
-        for data in out:
+        out = []
+        for data in self.codec.hellos(t):
+            wire = self._wire(data) or []
             self._n["hellos_sent"] += 1
-            self._count_tx(data)
+            self._count_tx(wire)
             self._record({"t": t, "direction": "tx", "kind": "hello", "seq": -1,
-                          "nbytes": len(data), "delivered": None})
+                          "nbytes": len(data), "delivered": None, **_frag(wire)})
+            out.extend(wire)
         return out
 
     def receive(self, t: float, data: bytes) -> tuple[list[Received], list[bytes]]:
@@ -345,7 +386,20 @@ class RadioCore:
 
         Never raises on the datagram's content; rejected datagrams are counted by reason in
         ``codec.error_counts`` and reported with ``kind="rejected"`` and their ``reason``.
+        A fragment is held until its datagram is whole (then decoded as one); rejected
+        fragments and timed-out groups are reported the same way (``fragment_*`` reasons,
+        counted in ``RadioStats.fragment_errors``).
         """
+        nfrag = 1
+        if is_fragment(data):
+            self._n["fragments_received"] += 1
+            got = self._reasm.accept(t, data)
+            self._report_fragment_errors(t, got.expired, len(data))
+            if got.error is not None:
+                self._report_fragment_errors(t, (got.error,), len(data))
+            if got.data is None:
+                return [], []
+            data, nfrag = got.data, -1  # -1: this datagram came in fragments
         res = self.codec.decode(data, t)
         if not res.ok:
             self._record({"t": t, "direction": "rx", "kind": "rejected", "seq": -1,
@@ -365,7 +419,7 @@ class RadioCore:
             return [], []
         acks: list[bytes] = []
         if res.ack_requested and msg.kind is not MessageKind.ACK:
-            acks.append(self._ack(t, msg, res.counter))
+            acks.extend(self._ack(t, msg, res.counter))
         if isinstance(msg, Ack):
             self._on_ack(t, msg)
         else:
@@ -375,6 +429,10 @@ class RadioCore:
                 self._emit(t, "rx", msg, res.nbytes, None, attempt=res.attempt, duplicate=True)
                 return [], acks
             self._remember(key)
+        if isinstance(msg, StandOnData) and msg.reply_to in self._asked:
+            # The reply is the request's tx status: it got through, half the round trip.
+            t_req = self._asked.pop(msg.reply_to)
+            self._reports.append(LinkAttempt(t_req, False, max(t - t_req, 0.0) / 2.0))
         if isinstance(msg, StandOnData):
             # Monotone data: an S_S older than one already applied (held back in the
             # channel, or a retry overtaken by its successor) would replace newer w_S.
@@ -386,12 +444,32 @@ class RadioCore:
                 return [], acks
             self._newest_data_s = {res.session: msg.t_send_s}
         self._n["received"] += 1
-        self._emit(t, "rx", msg, res.nbytes, None, attempt=res.attempt)
+        self._emit(t, "rx", msg, res.nbytes, None, attempt=res.attempt,
+                   **({"reassembled": True} if nfrag < 0 else {}))
         return [Received(msg, t, res.src, res.attempt, res.nbytes)], acks
 
+    def take_attempts(self) -> list[LinkAttempt]:
+        """The outcomes of this agent's attempts resolved since the last call, oldest
+        resolution first (``onboard.units.interfaces.LinkAttempt``, for the estimator D).
+
+        A UDP socket has no tx status, so an attempt is one datagram through the radio, its
+        outcome what came back: a reliable message's attempt is delivered when its ACK
+        names it (its delay half the round trip) and lost when the message was given up or
+        another attempt was ACKed; an unreliable request is delivered when a reply names
+        it and lost when the next request goes out unanswered (the control unit resent
+        it: the article's ``2 tau`` rule) or after ``REQUEST_ANSWER_TIMEOUT_S``. Superseded
+        and pending messages are not reported (their outcome is unknown).
+        """
+        out = list(self._reports)
+        self._reports.clear()
+        return out
+
     def stats(self) -> RadioStats:
+        errors = {k: v for k, v in self._reasm.counts.items() if k != "reassembled"}
         return RadioStats(**self._n, decode_errors=dict(self.codec.error_counts),
-                          rtt_samples_s=tuple(self._rtt), peer_degraded=self.peer_degraded)
+                          rtt_samples_s=tuple(self._rtt), peer_degraded=self.peer_degraded,
+                          reassembled=self._reasm.counts["reassembled"],
+                          fragment_errors=errors)
 
     def abandon_pending(self) -> int:
         """Forget every unacknowledged message (end of a run), reporting its datagrams
@@ -409,19 +487,48 @@ class RadioCore:
         u = self._rng.uniform(-1.0, 1.0) if jitter > 0 else 0.0
         return t + self._spacing_s * (1.0 + jitter * u)
 
-    def _count_tx(self, data: bytes) -> None:
-        self._n["datagrams_sent"] += 1
-        self._n["bytes_sent"] += len(data)
+    def _wire(self, data: bytes) -> list[bytes] | None:
+        """``data`` as datagrams that fit the MTU, or None when it must be refused."""
+        if self.mtu_bytes is None or len(data) <= self.mtu_bytes:
+            return [data]
+        if not self.fragment:
+            return None
+        try:
+            wire = split(data, self.mtu_bytes, self.codec.local_id, self._group)
+        except ValueError:
+            return None  # more than 255 fragments, or an MTU below the fragment header
+        self._group = (self._group + 1) & 0xFFFFFFFF
+        return wire
 
-    def _ack(self, t: float, msg: Message, counter: int) -> bytes:
+    def _ask(self, t: float, seq: int) -> None:
+        for q in list(self._asked):  # sent again or superseded unanswered: lost
+            self._reports.append(LinkAttempt(self._asked.pop(q), True))
+        self._asked[seq] = t
+
+    def _count_tx(self, wire: list[bytes]) -> None:
+        self._n["datagrams_sent"] += len(wire)
+        self._n["bytes_sent"] += sum(map(len, wire))
+        if len(wire) > 1:
+            self._n["fragments_sent"] += len(wire)
+
+    def _expire_fragments(self, t: float) -> None:
+        self._report_fragment_errors(t, self._reasm.expire(t), 0)
+
+    def _report_fragment_errors(self, t: float, errors: tuple, nbytes: int) -> None:
+        for e in errors:
+            self._record({"t": t, "direction": "rx", "kind": "rejected", "seq": -1,
+                          "nbytes": nbytes, "reason": e.value})
+
+    def _ack(self, t: float, msg: Message, counter: int) -> list[bytes]:
         ack = Ack(self.codec.local_id, self._ack_seq, t, msg.kind, msg.seq, counter)
         self._ack_seq = (self._ack_seq + 1) & 0xFFFFFFFF
         data = self.codec.encode(ack)
+        wire = self._wire(data) or []  # an ACK above 255 fragments: no MTU is that small
         self._n["acks_sent"] += 1
-        self._count_tx(data)
+        self._count_tx(wire)
         self._emit(t, "tx", ack, len(data), None, attempt=0, acked_kind=_KIND_NAMES[msg.kind],
-                   acked_seq=msg.seq)
-        return data
+                   acked_seq=msg.seq, **_frag(wire))
+        return wire
 
     def _on_ack(self, t: float, ack: Ack) -> None:
         key = (int(ack.acked_kind), ack.acked_seq)
@@ -429,7 +536,7 @@ class RadioCore:
         if p is None:
             self._n["late_acks"] += 1  # resolved already: a duplicate ACK, or one after giving up
             return
-        sent = {c: ts for c, ts, _ in p.attempts}
+        sent = {c: ts for c, ts, _, _ in p.attempts}
         rtt = t - sent[ack.acked_counter] if ack.acked_counter in sent else None
         if rtt is not None:
             self._rtt.append(rtt)
@@ -442,12 +549,17 @@ class RadioCore:
                         "dropped": "queue_drops"}.get(outcome)
         if counter_name is not None:
             self._n[counter_name] += 1
-        for i, (counter, ts, nbytes) in enumerate(p.attempts):
+        for i, (counter, ts, nbytes, nfrag) in enumerate(p.attempts):
             if outcome in ("acked", "gave_up"):
                 delivered: bool | None = counter == acked_counter
             else:
                 delivered = None  # its ACK may still be on the way: unknown
             extra = {"rtt_s": rtt_s} if delivered else {}
+            if nfrag > 1:
+                extra["fragments"] = nfrag
+            if delivered is not None:
+                half = rtt_s / 2.0 if delivered and rtt_s is not None else None
+                self._reports.append(LinkAttempt(ts, not delivered, half))
             self._emit(ts, "tx", p.msg, nbytes, delivered, attempt=i, outcome=outcome, **extra)
 
     def _remember(self, key: tuple[int, int]) -> None:
@@ -489,17 +601,19 @@ class UdpRadio:
         Datagrams held while the socket buffer is full; beyond it the oldest is dropped.
     max_rx_per_poll : int
         Datagrams read per :meth:`poll`, so a flood cannot hold the caller's loop.
+    mtu_bytes : int, optional
+        The radio's MTU (the scenario channel's): larger datagrams go as fragments.
     """
 
     def __init__(self, local_addr: tuple[str, int], peer_addr: tuple[str, int], codec: Codec,
                  clock: Callable[[], float] = time.monotonic,
                  rng: np.random.Generator | None = None, policy: RetryPolicy | None = None,
                  on_packet: PacketCallback | None = None, *, max_tx_queue: int = 64,
-                 max_rx_per_poll: int = 256) -> None:
+                 max_rx_per_poll: int = 256, mtu_bytes: int | None = None) -> None:
         policy = policy or RetryPolicy()
         if rng is None and policy.jitter_frac > 0:
             rng = np.random.default_rng()
-        self.core = RadioCore(codec, policy, rng, on_packet)
+        self.core = RadioCore(codec, policy, rng, on_packet, mtu_bytes)
         self.peer_addr = peer_addr
         self._clock = clock
         self._tx: deque[bytes] = deque()

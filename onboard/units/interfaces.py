@@ -88,10 +88,14 @@ class LinkAttempt:
         Time of the attempt [s] (own clock).
     lost : bool
         No acknowledgement came back within the ACK timeout.
+    delay_s : float or None
+        One-way delay of a delivered attempt [s] when the radio knows it (the bench's UDP
+        radio: half the round trip); None otherwise.
     """
 
     t_s: float
     lost: bool
+    delay_s: float | None = None
 
 
 def link_attempts(t_s: float, attempts: int, delivered: bool, spacing_s: float

@@ -403,13 +403,14 @@ class _Direction:
     delivered: int = 0
     dropped: int = 0
     overflow: int = 0
+    oversize: int = 0
     delays_s: list[float] = field(default_factory=list)
     late_s: list[float] = field(default_factory=list)
 
     def summary(self) -> dict[str, Any]:
         return {
             "sent": self.sent, "delivered": self.delivered, "dropped": self.dropped,
-            "overflow": self.overflow,
+            "overflow": self.overflow, "oversize": self.oversize,
             "loss_rate": self.dropped / self.sent if self.sent else None,
             "delay_s": _quantiles(self.delays_s),
             "forward_late_s": _quantiles(self.late_s),
@@ -448,6 +449,9 @@ class RadioEmulator:
         self.config = config
         self._clock = clock
         self.links = links if links is not None else default_links(config)
+        params = channel_params(config)
+        # The radio carries nothing above its MTU (SiK's 252 B): the agents must fragment.
+        self.mtu_bytes = None if params is None else params.mtu_bytes
         self._socks: list[socket.socket] = []
         try:
             for ag in config.agents:
@@ -574,6 +578,15 @@ class RadioEmulator:
         d_m, v_rel = self.geometry(t)
         direction = self.directions[src]
         direction.sent += 1
+        if self.mtu_bytes is not None and len(data) > self.mtu_bytes:
+            direction.oversize += 1
+            direction.dropped += 1
+            if self._trace is not None:
+                self._trace.write(json.dumps({
+                    "t": t, "d_m": d_m, "delivered": False, "delay_s": None,
+                    "direction": direction.name, "v_rel_mps": v_rel, "attempts": 0,
+                    "bytes": len(data), "outage": False, "oversize": True}) + "\n")
+            return
         delivery = self.links[src].transmit(t, d_m, v_rel, len(data), src)
         delay = float(delivery.delay_s) + self.config.extra_delay_s
         delivered = bool(delivery.delivered)

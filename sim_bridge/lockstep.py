@@ -674,6 +674,10 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
             late_exchanges(gw_requests, gw_answers, n_steps * dt),
             lambda tq: float(seps[min(int(round(tq / dt)), n_steps)])),
     }
+    frags = {a: radios[a].stats().fragments_sent for a in AGENTS}
+    if any(frags.values()):  # a radio whose MTU is below the S_S (SiK, ESP-NOW, Crazyradio)
+        summary["fragments_sent"] = frags
+        summary["fragment_errors"] = {a: radios[a].stats().fragment_errors for a in AGENTS}
     if pre is not None:
         summary["preflight"] = pre.summary()
         if not pre.ready:

@@ -191,10 +191,9 @@ def test_acks_and_hellos_fit_a_crazyradio_packet():
 def test_udp_radios_over_the_sik_emulator_exchange_large_s_s():
     """On the bench: the emulator carries nothing above SiK's 252 B (counted as oversize),
     the UDP radios fragment, and every S_S arrives whole."""
+    from onboard.runtime.radio import UdpRadio
     from sim_bridge.radio.emulator import AgentPort, EmulatorConfig
     from tests.test_radio_emulator import emulator
-
-    from onboard.runtime.radio import UdpRadio
 
     policy = RetryPolicy(spacing_s=0.8, max_attempts=6, jitter_frac=0.0)
     radios = {}

@@ -41,6 +41,7 @@ __all__ = [
     "Reassembled",
     "Reassembler",
     "is_fragment",
+    "fragments_needed",
     "split",
 ]
 
@@ -60,6 +61,13 @@ class FragmentError(enum.Enum):
     LATE = "fragment_late"  # its group was completed or dropped already
     TIMEOUT = "fragment_timeout"  # a group still incomplete after timeout_s (a lost piece)
     EVICTED = "fragment_evicted"  # dropped for a newer group (memory bound)
+
+
+def fragments_needed(nbytes: int, mtu_bytes: int) -> int:
+    """Radio packets a datagram of ``nbytes`` takes at ``mtu_bytes`` (1 if it fits)."""
+    if nbytes <= mtu_bytes:
+        return 1
+    return -(-nbytes // max(mtu_bytes - FRAGMENT_HEADER_BYTES, 1))
 
 
 def is_fragment(data: bytes) -> bool:

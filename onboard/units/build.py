@@ -124,7 +124,7 @@ def build_units(scen: Scenario, baseline: str, channel_params: Any,
     p0 = np.asarray(w_s.eval(w_s.t0) if brief is None else brief, dtype=float)
     v0 = np.asarray(w_s.eval(w_s.t0, 1), dtype=float)
     cfg = GiveWayConfig(giveway_id, standon_id, w_g, motion_limits(lim_s), e_s, ev,
-                        PlanningT(lim_g), ChannelDelay(channel_params),
+                        PlanningT(lim_g), _channel_delay(channel_params),
                         StandOnSample(p0, v0, w_s.t0, w_s.t0, e_s, 0.0),
                         emit_prediction=emit_prediction,
                         clock=ClockConfig() if scen.preflight.clock_sync else None)
@@ -176,7 +176,7 @@ def _formation_units(scen: Scenario, track_m: float, standon_id: int, giveway_id
     cfg = FormationConfig(giveway_id, standon_id, w_g, circ_lim, form.gamma_deg, lim_g,
                           *_omega_range(scen.giveway.limits, form), standon_error_m=track_m,
                           latency_s=2.0 / scen.control_hz + 0.002,
-                          delay=ChannelDelay(channel_params))
+                          delay=_channel_delay(channel_params))
     s0 = circle_sample(cfg, w_s.eval(0.0), w_s.eval(0.0, 1), 0.0, 0.0)
     return {"stand_on": standon, "give_way": FormationGiveWayUnit(cfg, s0)}
 
@@ -195,3 +195,14 @@ def preflight_config(scen: Scenario, giveway_id: int = GIVEWAY_ID) -> Any:
     bound = pf.clock_bound_max_s if pf.clock_sync else math.inf
     return PreflightConfig(giveway_id, np.asarray(brief, dtype=float), bound,
                            pf.start_tolerance_m)
+
+
+def _channel_delay(channel_params: Any) -> ChannelDelay:
+    """Estimator D of the give-way; its bound covers the largest S_S, which a radio with a
+    small MTU (SiK's 252 B) carries in several packets."""
+    from onboard.link.fragments import fragments_needed
+    from onboard.units.delay import EstimatorConfig
+    from onboard.units.standon import largest_standon_data_bytes
+
+    n = fragments_needed(largest_standon_data_bytes(), channel_params.mtu_bytes)
+    return ChannelDelay(channel_params, EstimatorConfig(message_fragments=n) if n > 1 else None)

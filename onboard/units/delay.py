@@ -200,19 +200,47 @@ def retry_chain(d_m: float, v_rel_mps: float, params: ChannelParams) -> GilbertE
     return ge_params(d_m, v_rel_mps, params).advanced(params.retry_spacing_s / params.slot_s)
 
 
+def fragment_spread_s(params: ChannelParams, fragments: int) -> float:
+    """Extra time [s] a message of ``fragments`` radio packets of the MTU takes over one.
+
+    With an air rate every further packet takes ``8 mtu / air_rate`` of air; with TDM only
+    ``floor(W / airtime)`` fit the sender's window, and each further window costs a frame
+    ``2 W``. Without an air rate the packets go back to back in slots of ``slot_s``.
+    """
+    if fragments <= 1:
+        return 0.0
+    if params.air_rate_bps <= 0.0:
+        return (fragments - 1) * params.slot_s
+    air = params.airtime_s(params.mtu_bytes)
+    w = params.tdm_window_s
+    if w <= 0.0:
+        return (fragments - 1) * air
+    per_window = max(int(w // air), 1)
+    frames, rest = divmod(fragments - 1, per_window)
+    return frames * 2.0 * w + rest * air
+
+
 def bound_from_chain(
     ge_retry: GilbertElliott,
     params: ChannelParams,
     e_g: float = 0.0,
     e_b: float = 1.0,
     pi0: tuple[float, float] | None = None,
+    fragments: int = 1,
 ) -> DelayBound:
-    """:class:`DelayBound` of a per-retry chain with the ARQ timing of ``params``."""
+    """:class:`DelayBound` of a per-retry chain with the ARQ timing of ``params``.
+
+    ``fragments`` > 1: the bound of a message sent as that many packets, which arrives
+    only when all do (union bound: each packet gets ``epsilon / fragments``, the message
+    is lost with at most ``fragments P(N > M)``) and whose last packet leaves
+    :func:`fragment_spread_s` after the first.
+    """
     _check_loss(e_g, e_b)
     m = params.retry_limit
     sf = _sf_table(m, ge_retry, e_g, e_b, _start(ge_retry, pi0)).tolist()
-    n_eps = next((n for n in range(1, m + 1) if sf[n] <= params.epsilon), 0)
-    base = params.tau_c_s + params.t_success_s
+    eps = params.epsilon / fragments
+    n_eps = next((n for n in range(1, m + 1) if sf[n] <= eps), 0)
+    base = params.tau_c_s + params.t_success_s + fragment_spread_s(params, fragments)
     delta = params.retry_spacing_s
     tau_max_s = base + (n_eps - 1) * delta if n_eps else math.inf
     delivered = 1.0 - sf[m]
@@ -222,7 +250,7 @@ def bound_from_chain(
         tau_mean_s = base + mean_retries * delta
     else:
         tau_mean_s = math.inf
-    return DelayBound(tau_max_s, tau_mean_s, n_eps, sf[m], ge_retry)
+    return DelayBound(tau_max_s, tau_mean_s, n_eps, min(1.0, fragments * sf[m]), ge_retry)
 
 
 def delay_bound(d_m: float, v_rel_mps: float, params: ChannelParams) -> DelayBound:
@@ -323,6 +351,9 @@ class EstimatorConfig:
     offset_batch : int
         Distance-tagged attempts between two evaluations of the offset (each costs a
         bounded 1-D search, ~1 ms).
+    message_fragments : int
+        Radio packets of the largest message the bound must cover (an ``S_S`` above the
+        radio's MTU goes in fragments: ``onboard.link.fragments``); 1: one packet.
     """
 
     forget_s: float = 60.0
@@ -336,12 +367,13 @@ class EstimatorConfig:
     offset_max_db: float = 40.0
     offset_change_db: float = 1.0
     offset_batch: int = 10
+    message_fragments: int = 1
 
     def __post_init__(self) -> None:
-        if isinstance(self.offset_batch, bool) or not isinstance(self.offset_batch, int) \
-                or self.offset_batch < 1:
-            raise ValueError(f"EstimatorConfig.offset_batch must be an integer >= 1, got "
-                             f"{self.offset_batch!r}")
+        for name in ("offset_batch", "message_fragments"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"EstimatorConfig.{name} must be an integer >= 1, got {v!r}")
         for name in ("forget_s", "prior_attempts", "prior_retries", "prior_rtts",
                      "surprise_sigmas", "offset_prior_db", "offset_max_db",
                      "offset_change_db"):
@@ -422,8 +454,8 @@ class DelayEstimate:
 MAX_TRIES = 20
 
 
-def resend_plan(bound: DelayBound, params: ChannelParams, excess_s: float = 0.0
-                ) -> tuple[float, int]:
+def resend_plan(bound: DelayBound, params: ChannelParams, excess_s: float = 0.0,
+                fragments: int = 1) -> tuple[float, int]:
     """``(tau_try_s, tries)`` of a bound: see :class:`DelayEstimate`.
 
     With ``tau_max`` finite one try suffices. Otherwise each try (request and answer) gets
@@ -434,7 +466,7 @@ def resend_plan(bound: DelayBound, params: ChannelParams, excess_s: float = 0.0
     if math.isfinite(bound.tau_max_s):
         return bound.tau_max_s + excess_s, 1
     tau_try = (params.tau_c_s + (params.retry_limit - 1) * params.retry_spacing_s
-               + params.t_success_s + excess_s)
+               + params.t_success_s + excess_s + fragment_spread_s(params, fragments))
     fail = 1.0 - (1.0 - bound.p_loss) ** 2
     if fail <= params.epsilon:
         return tau_try, 1
@@ -711,9 +743,10 @@ def estimate(
     pi_b, r = _blend(s, model, cfg)
     if s.bins:
         pi_b = model.pi_b  # the distance-tagged first attempts are in the offset already
-    bound = bound_from_chain(GilbertElliott.from_pi_b(pi_b, r), params)
+    bound = bound_from_chain(GilbertElliott.from_pi_b(pi_b, r), params,
+                             fragments=cfg.message_fragments)
     excess = _latency_excess(s, bound.tau_mean_s, cfg)
-    tau_try, tries = resend_plan(bound, params, excess)
+    tau_try, tries = resend_plan(bound, params, excess, cfg.message_fragments)
     est = DelayEstimate(
         t=t, d_ref_m=d_ref, band_m=band, tau_max_s=bound.tau_max_s + excess,
         tau_mean_s=bound.tau_mean_s + excess, ge=bound.ge_retry, recomputed=True,

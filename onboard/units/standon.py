@@ -94,6 +94,18 @@ class StandOnState:
 MAX_SEGMENTS_SENT = 8
 
 
+def largest_standon_data_bytes() -> int:
+    """Datagram size [B] of the largest ``S_S`` sent: ``MAX_SEGMENTS_SENT`` segments of the
+    trajectories' degree (what a radio with a small MTU must fragment)."""
+    from onboard.link.messages import HEADER_BYTES, TAG_BYTES, TrajectorySegment, encode_payload
+    from onboard.trajectories.segments import SEGMENT_DEGREE
+
+    segs = tuple(TrajectorySegment(float(i), float(i + 1), np.zeros((SEGMENT_DEGREE + 1, 3)))
+                 for i in range(MAX_SEGMENTS_SENT))
+    msg = StandOnData(1, 1, 0.0, [0, 0, 0], [0, 0, 0], [0, 0, 0], segs)
+    return HEADER_BYTES + len(encode_payload(msg)) + TAG_BYTES
+
+
 @dataclass(frozen=True, slots=True)
 class _Segments:
     """Just ``.segments``, what ``StandOnData.segments_from`` reads."""

@@ -237,3 +237,21 @@ def test_udp_radios_over_the_sik_emulator_exchange_large_s_s():
             assert peer.poll() == []
             time.sleep(0.005)
     assert result["stats"]["directions"]["stand_on->give_way"]["oversize"] >= 1
+
+
+def test_the_relay_over_sik_flies_end_to_end_in_the_lockstep():
+    """The relay on SiK 433 (252-B packets): every S_S goes in fragments and arrives, s_min
+    holds. (s_max does not hold at SiK's 0.3-0.6 s delays: docs/channel.md section 9.)"""
+    import dataclasses
+
+    from sim_bridge.lockstep import load_scenario, run
+
+    sc = load_scenario("relay")
+    sc = dataclasses.replace(sc, duration_s=30.0,
+                             channel=dataclasses.replace(sc.channel, file="sik433"))
+    s = run(sc, vehicle_model="kinematic")
+    tx, rx = s["messages"]["tx"], s["messages"]["rx"]
+    assert tx["stand_on_data"] >= 20 and rx["stand_on_data"] == tx["stand_on_data"]
+    assert s["fragments_sent"]["stand_on"] >= 4 * tx["stand_on_data"]
+    assert s["fragment_errors"] == {"stand_on": {}, "give_way": {}}
+    assert s["violations_min"] == 0 and s["min_separation_m"] > sc.separation.s_min_m

@@ -102,3 +102,24 @@ def test_an_unconfirmed_start_is_refused_on_the_ground(tmp_path, standon_at_m, w
     else:
         assert core.refusal_t_s < T_START_S + 0.5
     assert alt[:, 1].max() < 0.05  # never left the ground
+
+
+def test_the_onboard_give_way_hands_the_radio_attempts_to_its_estimator(tmp_path):
+    """The bench radio's attempt reports (``RadioCore.take_attempts``, fed by the onboard
+    loop) pass the pre-flight sorting and the guidance to the unit's estimator D."""
+    from onboard.units.interfaces import LinkAttempt
+
+    core, _ = _core(tmp_path)
+    attempts = [LinkAttempt(0.01 * i, i % 2 == 0, None if i % 2 == 0 else 0.004)
+                for i in range(6)]
+    core.receive(attempts)
+    inbox = list(core._inbox)
+    assert inbox == attempts and not core._check_inbox
+    unit = core.guidance.unit
+    before = unit.state.delay_state.first_w
+    here = LocalState(0.1, np.array([0.0, 6.5, 2.5]), np.zeros(3), np.zeros(3),
+                      np.array([1.0, 0.0, 0.0, 0.0]))
+    core.guidance.step(0.1, here, inbox)
+    # six first attempts, three lost (forgetting over 50 ms takes off a few per mille)
+    assert unit.state.delay_state.first_w > before + 5.9
+    assert unit.state.delay_state.first_lost_w > 2.9

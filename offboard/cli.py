@@ -27,6 +27,7 @@ SUBCOMMANDS: dict[str, str] = {
     "sim-bridge": "sim_bridge.vehicle",
     "plan": "offboard.plan_cli",
     "keygen": "onboard.config.keys",
+    "mocap-forward": "onboard.mocap.service",
 }
 
 

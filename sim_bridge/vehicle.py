@@ -43,6 +43,8 @@ from pymavlink.dialects.v20 import common as mavlink2
 from onboard.autopilot.signing import signature_ok, signing_timestamp
 from onboard.config.vehicles import DEFAULT_VEHICLE, load_vehicle
 from sim_bridge.ardupilot.vehicle import CopterVehicle
+from sim_bridge.mocap.emulator import MocapEmulatorConfig
+from sim_bridge.mocap.sender import MocapSender
 from sim_bridge.physics.quadrotor import Quadrotor, SensorNoise
 from sim_bridge.physics.wind import wind_model
 from sim_bridge.px4.mavlink_io import GeoOrigin, split_frames, split_stream
@@ -177,6 +179,7 @@ class MavlinkShell:
         truth_to: tuple[str, int] | None = None,
         clock: Callable[[], float] = time.monotonic,
         frozen: Callable[[], bool] | None = None,
+        mocap: MocapSender | None = None,
     ) -> None:
         if not (math.isfinite(speed) and 0.0 < speed <= 1000.0):
             raise ValueError(f"speed must be in (0, 1000], got {speed}")
@@ -212,6 +215,7 @@ class MavlinkShell:
         # telemetry_freeze (onboard.config.faults): True while the state streams are withheld.
         self._frozen = frozen
         self.withheld = 0
+        self.mocap = mocap  # the bench's emulated motion capture (--mocap-to)
 
     # --- lifetime -----------------------------------------------------------------------------
     def open(self) -> tuple[str, int]:
@@ -236,6 +240,8 @@ class MavlinkShell:
             self._pack_truth = pack_truth
             self.truth_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._wall0 = self.clock()
+        if self.mocap is not None:
+            self.mocap.open()
         return sock.getsockname()
 
     def _open_tcp(self) -> tuple[str, int]:
@@ -275,6 +281,8 @@ class MavlinkShell:
         if self.truth_sock is not None:
             self.truth_sock.close()
             self.truth_sock = None
+        if self.mocap is not None:
+            self.mocap.close()
 
     # --- bytes --------------------------------------------------------------------------------
     def _send(self, msgs: Sequence[mavlink2.MAVLink_message]) -> None:
@@ -395,6 +403,8 @@ class MavlinkShell:
         while v.next_step_time() <= target + 1e-12:
             self._send(v.control_step())
             self._send_truth()
+            if self.mocap is not None:
+                self.mocap.step(v.t_s, v.state.p_m, v.state.q_wxyz)
         wait = (v.next_step_time() / self.speed + self._wall0) - self.clock()
         if self.listeners:
             self._serve_tcp(max(0.0, wait))
@@ -555,6 +565,7 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
                    help="white noise sigma on reported velocities, m/s (default 0: truth)")
     p.add_argument("--seed", type=int, default=0,
                    help="seed of the turbulence and the telemetry noise (default 0)")
+    add_mocap_cli(p)
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="bench fault injection (docs/faults.md): telemetry_freeze or "
                         "tracking_disturbance specs of this vehicle, on the mission time of "
@@ -605,8 +616,9 @@ def run(args: argparse.Namespace) -> int:
                 vehicle.set_param(name, value)
             except KeyError as exc:
                 raise ValueError(f"--param {name}: {exc.args[0]}") from None
+        mocap = mocap_sender(args)
         shell = MavlinkShell(vehicle, link, key, args.require_signing, args.speed, args.truth_to,
-                             frozen=frozen)
+                             frozen=frozen, mocap=mocap)
     except (ValueError, OSError, argparse.ArgumentTypeError) as exc:
         print(f"giveway sim-bridge: {exc}", file=sys.stderr)
         return 2
@@ -643,8 +655,48 @@ def run(args: argparse.Namespace) -> int:
     counts = dataclasses.asdict(shell.counters) | dataclasses.asdict(vehicle.counters)
     if faults:
         counts["telemetry_withheld"] = shell.withheld
+    if mocap is not None:
+        counts |= {"mocap_captured": mocap.state.captured, "mocap_dropped": mocap.state.dropped,
+                   "mocap_sent": mocap.sent}
     print("sim-bridge stopped " + " ".join(f"{k}={v}" for k, v in counts.items()), flush=True)
     return 0
+
+
+def add_mocap_cli(p: argparse.ArgumentParser) -> None:
+    """The emulated motion capture's flags (``sim_bridge.mocap``, docs/sim-bridge.md)."""
+    d = MocapEmulatorConfig()
+    p.add_argument("--mocap-to", default=None, type=_host_port, metavar="HOST:PORT",
+                   help="emulate a motion-capture system: send this vehicle's poses there "
+                        "(giveway mocap-forward --source emulated://HOST:PORT)")
+    p.add_argument("--mocap-rate-hz", type=float, default=d.rate_hz,
+                   help=f"capture rate (default {d.rate_hz:g})")
+    p.add_argument("--mocap-latency-ms", type=float, default=1e3 * d.latency_mean_s,
+                   help=f"mean capture-to-delivery latency (default {1e3 * d.latency_mean_s:g})")
+    p.add_argument("--mocap-jitter-ms", type=float, default=1e3 * d.latency_jitter_s,
+                   help=f"latency standard deviation (default {1e3 * d.latency_jitter_s:g})")
+    p.add_argument("--mocap-noise-m", type=float, default=d.pos_noise_m,
+                   help=f"position noise sigma per axis (default {d.pos_noise_m:g})")
+    p.add_argument("--mocap-dropout", type=float, default=d.dropout,
+                   help=f"long-run fraction of lost frames (default {d.dropout:g})")
+    p.add_argument("--mocap-frame", default=d.frame.axes, metavar="AXES",
+                   help="mocap axes: 3 letters of N/S/E/W/U/D for x, y, z, or z_up, y_up, ned "
+                        f"(default {d.frame.axes}: OptiTrack's Y-up with x east)")
+
+
+def mocap_sender(args: argparse.Namespace) -> MocapSender | None:
+    """The emulated mocap of ``--mocap-to`` (None without it); ValueError names the flag."""
+    if args.mocap_to is None:
+        return None
+    from onboard.mocap.frames import MocapFrame
+
+    try:
+        frame = MocapFrame(args.mocap_frame)
+    except ValueError as exc:
+        raise ValueError(f"--mocap-frame: {exc}") from None
+    cfg = MocapEmulatorConfig(args.mocap_rate_hz, args.mocap_latency_ms / 1e3,
+                              args.mocap_jitter_ms / 1e3, min(0.002, args.mocap_latency_ms / 1e3),
+                              args.mocap_noise_m, args.mocap_dropout, frame=frame)
+    return MocapSender(cfg, args.mocap_to, args.sysid, args.seed)
 
 
 def _vehicle_faults(args: argparse.Namespace, params: object, wind: object,

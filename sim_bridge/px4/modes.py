@@ -236,7 +236,7 @@ class CommanderState:
         Pre-arm checks pass (estimate valid, not crashed).
     failsafe : str
         Name of the active failsafe ("" none); cleared by a mode a user selects.
-    datalink_lost, geofence_breached : bool
+    datalink_lost, geofence_breached, position_lost : bool
         Latched conditions, so each failsafe fires once per occurrence.
     terminated : bool
         Flight termination: rotors off until restart, arming refused.
@@ -261,6 +261,7 @@ class CommanderState:
     failsafe: str = ""
     datalink_lost: bool = False
     geofence_breached: bool = False
+    position_lost: bool = False
     terminated: bool = False
     nav_target_m: tuple[float, float, float] | None = None
     takeoff_alt_m: float = 2.5
@@ -331,11 +332,15 @@ class Tick:
         Land detector output (on the ground, not moving).
     healthy : bool
         Pre-arm checks pass (estimate valid, vehicle not crashed).
+    position_valid : bool
+        The local position estimate is valid (False: external vision lost for
+        EKF2_NOAID_TOUT, ``sim_bridge.px4.vision``).
     """
 
     p_m: tuple[float, float, float]
     landed: bool
     healthy: bool = True
+    position_valid: bool = True
 
 
 Event = (
@@ -512,6 +517,8 @@ def _tick(s: CommanderState, ev: Tick, t: float, config: CommanderConfig) -> Tra
             )
         texts.extend(more)
 
+    s = _position_loss(s, ev, texts)
+
     gcs_lost = t - s.t_gcs_heartbeat_s > config.datalink_loss_timeout_s
     if s.datalink_lost and not gcs_lost:
         s = replace(s, datalink_lost=False)
@@ -566,6 +573,21 @@ def _tick(s: CommanderState, ev: Tick, t: float, config: CommanderConfig) -> Tra
             s = _disarm(s)
             texts.append(_info("Disarmed after landing"))
     return Transition(s, None, tuple(texts))
+
+
+def _position_loss(s: CommanderState, ev: Tick, texts: list[StatusText]) -> CommanderState:
+    """PX4's mode fallback when the local position becomes invalid in flight: every mode
+    this vehicle flies needs it, so ``checkModeFallback`` asks for RTL, which needs it too,
+    and the failsafe degrades to Land and then to Descend (land on the IMU alone). Descend
+    reports the AUTO/LAND custom mode; here it is LAND flown on the dead-reckoned estimate."""
+    if s.position_lost and ev.position_valid:
+        texts.append(_info("Local position regained"))
+        return replace(s, position_lost=False)
+    if not ev.position_valid and not s.position_lost and s.armed and not s.landed:
+        s, more = _failsafe(replace(s, position_lost=True), FlightMode.LAND, False,
+                            "position_loss", "Local position lost (vision)")
+        texts.extend(more)
+    return s
 
 
 def transition(

@@ -109,6 +109,17 @@ PX4_PARAM_DEFS: tuple[ParamDef, ...] = (
     _f("MPC_TKO_SPEED", 1.5, 1.0, 5.0, "takeoff climb rate (m/s)"),
     _f("MPC_LAND_SPEED", 0.7, 0.6, 3.0, "landing descent rate (m/s)"),
     _f("MPC_TILTMAX_AIR", 45.0, 20.0, 89.0, "tilt limit in position modes (deg)"),
+    # External vision (params_external_vision.yaml). EV_CTRL 0 (PX4's default): the vehicle's
+    # estimate is the truth, as if GNSS were perfect; bits 0/1 make it fuse mocap poses
+    # (sim_bridge.px4.vision). PX4 needs a reboot after EV_DELAY; here it acts at once.
+    _i("EKF2_EV_CTRL", 0, 0, 15, "external vision aiding: 1 hor pos 2 vert pos 4 vel 8 yaw"),
+    _f("EKF2_EV_DELAY", 0.0, 0.0, 300.0, "vision delay relative to the IMU (ms)"),
+    _i("EKF2_EV_NOISE_MD", 0, 0, 1, "vision noise: 0 message (params lower bound) 1 params"),
+    _f("EKF2_EVP_NOISE", 0.1, 0.01, 10.0, "vision position noise (m)"),
+    _f("EKF2_EVP_GATE", 5.0, 1.0, 100.0, "vision position innovation gate (SD)"),
+    _i("EKF2_HGT_REF", 1, 0, 3, "height reference: 0 baro 1 GNSS 2 range 3 vision"),
+    _i("EKF2_NOAID_TOUT", 5000000, 500000, 50000000,
+       "time without aiding before the position is invalid (us)"),
 )
 
 

@@ -33,6 +33,7 @@ from sim_bridge.physics.quadrotor import (
     SensorNoise,
 )
 from sim_bridge.px4 import modes as pm
+from sim_bridge.px4 import vision as ev
 from sim_bridge.px4.control import (
     AttitudeSetpoint,
     ControllerState,
@@ -87,6 +88,8 @@ class VehicleCounters:
     rx_ignored: int = 0
     commands: int = 0
     unsupported_commands: int = 0
+    vision_fused: int = 0
+    vision_rejected: int = 0  # stale, jump, wrong frame or non-finite (sim_bridge.px4.vision)
 
 
 class Px4Vehicle:
@@ -160,6 +163,7 @@ class Px4Vehicle:
             raise ValueError("noise needs an injected rng (numpy.random.Generator)")
         self.noise = noise
         self.rng = rng
+        self.vision: ev.VisionEstimate | None = None  # None: the estimate is the truth
 
     # --- what a personality changes (sim_bridge.ardupilot.vehicle overrides these) -------------
     builders = BUILDERS  # stream name -> telemetry builder
@@ -193,6 +197,10 @@ class Px4Vehicle:
         self.config = commander_config(self.store)
         self._gains = gains_from_params(self.store)
         self._gains_takeoff = gains_from_params(self.store, float(self.store["MPC_TKO_SPEED"]))
+        try:
+            self.vision_cfg: ev.VisionConfig | None = ev.vision_config(self.store)
+        except KeyError:
+            self.vision_cfg = None  # a personality without EKF2 (ArduPilot): truth
 
     # --- views --------------------------------------------------------------------------------
     def local_p_m(self) -> tuple[float, float, float]:
@@ -201,10 +209,18 @@ class Px4Vehicle:
         s = self.spawn_enu_m
         return (float(p[0]) - s[0], float(p[1]) - s[1], float(p[2]))
 
+    def estimate(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """The vehicle's own position (local ENU, m) and velocity (ENU, m/s): the external-
+        vision estimate when EKF2_EV_CTRL fuses it, the truth otherwise."""
+        if self.vision is not None:
+            return self.vision.p_enu_m, self.vision.v_enu_mps
+        v = self.state.v_mps
+        return self.local_p_m(), (float(v[0]), float(v[1]), float(v[2]))
+
     def snapshot(self) -> Snapshot:
         """What telemetry reports now; position/velocity carry the measurement noise if any."""
         st = self.state
-        p, v = self.local_p_m(), tuple(float(c) for c in st.v_mps)
+        p, v = self.estimate()
         if self.noise is not None:
             n = self.rng.standard_normal(6)
             ps, vs = self.noise.pos_sigma_m, self.noise.vel_sigma_mps
@@ -257,10 +273,9 @@ class Px4Vehicle:
             return AttitudeCommand(np.asarray(q), thrust, np.asarray(sp.body_rates_radps),
                                    sp.q_wxyz is None)
         gains = self._gains_takeoff if takeoff else self._gains
-        v = st.v_mps
+        p, v = self.estimate()
         self.ctrl, out = position_control(
-            self.ctrl, sp, self.local_p_m(), (float(v[0]), float(v[1]), float(v[2])),
-            yaw_from_quat(st.q_wxyz), gains, self.dt_ctrl_s,
+            self.ctrl, sp, p, v, yaw_from_quat(st.q_wxyz), gains, self.dt_ctrl_s,
         )
         self._last_thrust = out.thrust_norm
         self.target = AttitudeTarget(out.q_wxyz, (0.0, 0.0, out.yaw_rate_ff_radps),
@@ -272,15 +287,30 @@ class Px4Vehicle:
         """One control period: commander tick, setpoint, physics for ``dt_ctrl_s``, telemetry."""
         out: list[mavlink2.MAVLink_message] = []
         st = self.state
-        tick = pm.Tick(self.local_p_m(), landed=bool(st.on_ground or st.crashed),
-                       healthy=not st.crashed)
+        self._select_estimator()
+        valid = self.vision is None or self.vision.valid
+        tick = pm.Tick(self.estimate()[0], landed=bool(st.on_ground or st.crashed),
+                       healthy=not st.crashed and valid, position_valid=valid)
         self._apply(self._transition(tick, self.t_s), out)
         command = self._command()
         self.state = self.quad.advance(self.state, command, self.t_s, self.dt_ctrl_s)
         self.t_s += self.dt_ctrl_s
+        if self.vision is not None:
+            accel = (self.state.v_mps - st.v_mps) / self.dt_ctrl_s  # what the IMU measures
+            self.vision = ev.predict(self.vision, accel, self.t_s, self.dt_ctrl_s,
+                                     self.vision_cfg)
         self.schedule, names = due_streams(self.schedule, self.t_s)
         out.extend(self.build(n) for n in names)
         return out
+
+    def _select_estimator(self) -> None:
+        """Switch between truth and external vision as EKF2_EV_CTRL says, on the ground
+        only (PX4 applies estimator changes at the next boot)."""
+        want = self.vision_cfg is not None and self.vision_cfg.enabled
+        if want == (self.vision is not None) or self.commander.armed:
+            return
+        v = self.state.v_mps
+        self.vision = ev.initial(self.local_p_m(), v) if want else None
 
     def advance(self, t: float) -> list[mavlink2.MAVLink_message]:
         """Run control periods while the next one ends at or before ``t`` (s)."""
@@ -344,6 +374,22 @@ class Px4Vehicle:
         if msg.tc1 != 0:
             return []  # an answer to our own request
         return [_M.MAVLink_timesync_message(int(t * 1e9), msg.ts1)]
+
+    def _on_vision(self, msg: _Msg, t: float) -> list[_Msg]:
+        """ODOMETRY / VISION_POSITION_ESTIMATE into the external-vision fusion."""
+        if self.vision is None:
+            self.counters.rx_ignored += 1  # EKF2_EV_CTRL = 0: PX4 ignores them too
+            return []
+        sample = vision_sample_from_wire(msg)
+        if sample is None:
+            self.counters.vision_rejected += 1
+            return []
+        self.vision, verdict = ev.fuse(self.vision, sample, t, self.vision_cfg)
+        if verdict in ("fused", "reset"):
+            self.counters.vision_fused += 1
+        else:
+            self.counters.vision_rejected += 1
+        return []
 
     def _on_attitude_target(self, msg: _Msg, t: float) -> list[_Msg]:
         if not self._for_us(msg):
@@ -536,6 +582,31 @@ class Px4Vehicle:
         return statustext(pm.Severity.NOTICE, "sim_bridge vehicle shutting down")
 
 
+_VISION_FRAMES = (_M.MAV_FRAME_LOCAL_NED, _M.MAV_FRAME_LOCAL_FRD)
+
+
+def vision_sample_from_wire(msg: _Msg) -> ev.VisionSample | None:
+    """The pose of an ODOMETRY (frame LOCAL_NED or LOCAL_FRD, as PX4 accepts; FRD is taken
+    as aligned with NED, i.e. the mocap frame's N axis is north) or VISION_POSITION_ESTIMATE
+    (NED), in local ENU; ``None`` for another frame or a non-finite position."""
+    if msg.get_type() == "ODOMETRY":
+        if msg.frame_id not in _VISION_FRAMES:
+            return None
+        cov = msg.pose_covariance
+        var_ned = (cov[0], cov[6], cov[11])
+        stamp, reset = int(msg.time_usec), int(getattr(msg, "reset_counter", 0))
+    else:
+        cov = msg.covariance
+        var_ned = (cov[0], cov[6], cov[11])
+        stamp, reset = int(msg.usec), int(getattr(msg, "reset_counter", 0))
+    x, y, z = float(msg.x), float(msg.y), float(msg.z)
+    if not all(math.isfinite(c) for c in (x, y, z)):
+        return None
+    var = tuple(float(c) if math.isfinite(c) and c >= 0 else math.nan for c in var_ned)
+    # NED -> ENU: swap north/east, flip down.
+    return ev.VisionSample((y, x, -z), (var[1], var[0], var[2]), stamp, reset)
+
+
 def _int(x: float, default: int = -1) -> int:
     """A command parameter as an integer; clients send nan for "unused" (MAVSDK does)."""
     return int(x) if math.isfinite(x) and abs(x) < 2**31 else default
@@ -553,4 +624,6 @@ Px4Vehicle.handlers = {
     "COMMAND_LONG": "_on_command",
     "COMMAND_INT": "_on_command",
     "FILE_TRANSFER_PROTOCOL": "_on_ftp",
+    "ODOMETRY": "_on_vision",
+    "VISION_POSITION_ESTIMATE": "_on_vision",
 }

@@ -88,9 +88,10 @@ class BenchPorts:
                 ("radio emulator truth", self.truth)]
 
 
-def check_ports_free(ports: BenchPorts, host: str = "127.0.0.1") -> None:
+def check_ports_free(ports: BenchPorts, host: str = "127.0.0.1",
+                     extra: Sequence[tuple[str, int]] = ()) -> None:
     """Raise :class:`PortTaken` naming the first UDP port that cannot be bound."""
-    for what, port in ports.all():
+    for what, port in [*ports.all(), *extra]:
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             try:
                 s.bind((host, port))
@@ -315,8 +316,12 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
               mavlink_base_port: int = MAVLINK_BASE_PORT,
               radio_base_port: int = RADIO_BASE_PORT, preflight_s: float = PREFLIGHT_S,
               kill: tuple[str, float] | None = None, echo: Any = print,
-              force: bool = False, faults: Sequence[Any] = ()) -> dict[str, Any]:
+              force: bool = False, faults: Sequence[Any] = (),
+              position_source: str = "truth") -> dict[str, Any]:
     """Fly one bench run; return the summary written to ``summary.json``.
+
+    ``position_source = "mocap"`` flies the vehicles on emulated motion capture
+    (:mod:`offboard.bench_mocap`): poses enter through ODOMETRY and their latency is logged.
 
     ``kill = (role, t)`` SIGKILLs that agent's onboard process at mission time ``t`` [s]
     (the kill test); ``faults`` (``onboard.config.faults.Fault``) are routed to the process
@@ -335,6 +340,12 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
     if speed != 1.0:
         raise ValueError("--speed: the onboard processes and the radio emulator run on the "
                          "wall clock, so the bench runs in real time only (speed 1)")
+    from offboard import bench_mocap as bm
+
+    if position_source not in bm.POSITION_SOURCES:
+        raise ValueError(f"--position-source must be one of {', '.join(bm.POSITION_SOURCES)}, "
+                         f"got {position_source!r}")
+    mocap = position_source == "mocap"
     scenario = load_scenario(scenario_arg)
     check_flyable(scenario)
     duration = float(duration_s if duration_s is not None else scenario.duration_s)
@@ -367,6 +378,10 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
     epoch = time.time() + preflight_s
     agent_values(run_dir, scenario_arg, scenario, ports, epoch, loop_rate_hz, duration)
     check_ports_free(ports)
+    mocap_ports = bm.mocap_ports(radio_base_port)
+    if mocap:
+        check_ports_free(ports, extra=[(f"emulated mocap ({r})", q) for r, q in
+                                       zip(("stand-on", "give-way"), mocap_ports, strict=True)])
     run_dir.mkdir(parents=True, exist_ok=True)
     wall0 = time.monotonic()
     paths = write_configs(run_dir, scenario_arg, scenario, ports, epoch, loop_rate_hz, duration,
@@ -384,9 +399,12 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
                                           "--config", str(paths["emulator"])], critical=True)
         for role, sysid, spec, i in (("stand_on", STAND_ON_SYSID, scenario.standon, 0),
                                      ("give_way", GIVE_WAY_SYSID, scenario.giveway, 1)):
-            launcher.start(f"vehicle_{role}", bench_vehicle_argv(
-                scenario, sysid, spec, ports, i, paths[f"mavlink_{role}"], faults, epoch),
-                critical=True)
+            argv = bench_vehicle_argv(scenario, sysid, spec, ports, i, paths[f"mavlink_{role}"],
+                                      faults, epoch)
+            launcher.start(f"vehicle_{role}", argv + (bm.mocap_vehicle_args(mocap_ports[i])
+                                                      if mocap else []), critical=True)
+        forwarders = (_start_forwarders(launcher, scenario, mocap_ports, paths, run_dir, epoch)
+                      if mocap else [])
         for role in ("stand_on", "give_way"):
             mine = [a for f in faults if f.agent == role and fault_routes()[f.kind] == "onboard"
                     for a in ("--fault", f.spec)]
@@ -394,6 +412,8 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
             launcher.start(f"onboard_{role}", _cli(
                 "onboard", "--config", str(paths[role]), "--run-dir", str(run_dir),
                 *(["--force"] if force else []), *mine), critical=False)
+        for child in forwarders:  # a forwarder that cannot stream stops the run here
+            bm.wait_for_line(child.log_path, bm.STREAMING_PREFIX, child.proc)
         echo(f"bench: {scenario.name}, {duration:g} s mission after {preflight_s:g} s "
              f"pre-flight; run folder {run_dir}")
         _supervise(launcher, epoch, duration, kill, echo,
@@ -407,6 +427,9 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
     summary = summarize(run_dir, scenario, duration, time.monotonic() - wall0)
     summary["processes"] = stopped
     summary["run_dir"] = str(run_dir)
+    summary["position_source"] = position_source
+    if mocap:
+        summary["mocap"] = bm.latency_summary(run_dir, scenario)
     if faults:
         summary["faults"] = [{**f.record(), "injected_by": fault_routes()[f.kind]}
                              for f in faults]
@@ -414,6 +437,27 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
 
     write_summary(run_dir, summary)
     return summary
+
+
+def _start_forwarders(launcher: Launcher, scenario: Any, mocap_ports: tuple[int, int],
+                      paths: dict[str, Path], run_dir: Path, epoch: float) -> list[Child]:
+    """One ``giveway mocap-forward`` per vehicle, to the port the vehicle printed (started
+    directly, ``python -m onboard.mocap.service``: it streams in ~1 s, well before an
+    onboard process, which starts at the same time, asks to arm)."""
+    from offboard import bench_mocap as bm
+    from sim_bridge.vehicle_launcher import READY_PREFIX
+
+    forwarders = []
+    for role, sysid, which, i in (("stand_on", STAND_ON_SYSID, "standon", 0),
+                                  ("give_way", GIVE_WAY_SYSID, "giveway", 1)):
+        vehicle = next(c for c in launcher.children if c.name == f"vehicle_{role}")
+        ready = bm.wait_for_line(vehicle.log_path, READY_PREFIX, vehicle.proc)
+        forwarders.append(launcher.start(f"mocap_{role}", [
+            sys.executable, "-m", "onboard.mocap.service", *bm.forwarder_argv(
+                port=mocap_ports[i], sysid=sysid, start_enu_m=_start_xy(getattr(scenario, which)),
+                vehicle_ready_line=ready, signing_key=paths[f"mavlink_{role}"],
+                run_dir=run_dir, role=role, epoch=epoch)[1:]], critical=True))
+    return forwarders
 
 
 def _supervise(launcher: Launcher, epoch: float, duration: float,
@@ -521,6 +565,9 @@ def add_cli(sub: Any) -> None:
     p.add_argument("--radio-base-port", type=int, default=RADIO_BASE_PORT,
                    help="first of the 5 radio/emulator ports")
     add_force_argument(p)
+    p.add_argument("--position-source", choices=("truth", "mocap"), default="truth",
+                   help="where the vehicles' position estimate comes from: truth (default) or "
+                        "mocap (emulated motion capture through ODOMETRY, docs/bench.md)")
     p.add_argument("--fault", action="append", default=[],
                    metavar="KIND:AGENT@T:DURATION[:AMOUNT]",
                    help="inject a fault (repeatable), as `giveway sim --fault`; routed to the "
@@ -542,7 +589,8 @@ def run(args: argparse.Namespace) -> int:
                             duration_s=args.duration, loop_rate_hz=args.loop_rate,
                             mavlink_base_port=args.mavlink_base_port,
                             radio_base_port=args.radio_base_port, preflight_s=args.preflight,
-                            force=args.force, faults=faults)
+                            force=args.force, faults=faults,
+                            position_source=args.position_source)
     except PortTaken as exc:
         print(f"giveway bench: {exc}", file=sys.stderr)
         return 3

@@ -26,7 +26,7 @@ __all__ = ["add_cli", "run", "MOCAP_COMPID", "LOG_DIR"]
 
 MOCAP_COMPID = 197  # MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY
 LOG_DIR = "mocap"   # RUN/mocap/<agent>.mcap: not an agent log, so not in RUN/*.mcap
-_TUNE_AFTER = 200   # poses measured before EKF2_EV_DELAY is set (4 s at 50 Hz)
+_TUNE_AFTER = 100   # poses measured before EKF2_EV_DELAY is set (2 s at 50 Hz)
 
 
 def _floats3(text: str, what: str) -> tuple[float, float, float]:
@@ -182,6 +182,8 @@ def run(args: argparse.Namespace) -> int:
                 if go:
                     t_sent = _send(conn, poses[-1], frame, args)
                     sent += 1
+                    if sent == 1:
+                        print("mocap-forward: streaming", flush=True)
             for n, pose in enumerate(poses):
                 received += 1
                 out = go and n == len(poses) - 1
@@ -216,3 +218,16 @@ def run(args: argparse.Namespace) -> int:
           f"latency_p50_ms={1e3 * window.quantile(0.5):.1f} "
           f"latency_p99_ms={1e3 * window.quantile(0.99):.1f}", flush=True)
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m onboard.mocap.service ARGS`` = ``giveway mocap-forward ARGS``, without
+    importing every other subcommand (a companion service starts in a second, not ten)."""
+    parser = argparse.ArgumentParser(prog="giveway")
+    add_cli(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["mocap-forward", *(sys.argv[1:] if argv is None else argv)])
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

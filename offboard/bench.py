@@ -193,6 +193,7 @@ def _start_xy(spec: Any, t: float = 0.0) -> np.ndarray:
 
 _ROLES = (("stand_on", STAND_ON_SYSID, GIVE_WAY_SYSID, "standon", 0),
           ("give_way", GIVE_WAY_SYSID, STAND_ON_SYSID, "giveway", 1))
+_ROLE_NAMES = ("stand-on", "give-way")
 
 
 def agent_values(run_dir: Path, scenario_arg: str, scenario: Any, ports: BenchPorts,
@@ -378,10 +379,12 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
     epoch = time.time() + preflight_s
     agent_values(run_dir, scenario_arg, scenario, ports, epoch, loop_rate_hz, duration)
     check_ports_free(ports)
-    mocap_ports = bm.mocap_ports(radio_base_port)
+    mocap_ports, forwarder_ports = bm.mocap_ports(radio_base_port)
     if mocap:
-        check_ports_free(ports, extra=[(f"emulated mocap ({r})", q) for r, q in
-                                       zip(("stand-on", "give-way"), mocap_ports, strict=True)])
+        check_ports_free(ports, extra=[
+            *((f"emulated mocap ({r})", q) for r, q in zip(_ROLE_NAMES, mocap_ports, strict=True)),
+            *((f"mocap forwarder ({r})", q) for r, q in zip(_ROLE_NAMES, forwarder_ports,
+                                                           strict=True))])
     run_dir.mkdir(parents=True, exist_ok=True)
     wall0 = time.monotonic()
     paths = write_configs(run_dir, scenario_arg, scenario, ports, epoch, loop_rate_hz, duration,
@@ -401,10 +404,10 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
                                      ("give_way", GIVE_WAY_SYSID, scenario.giveway, 1)):
             argv = bench_vehicle_argv(scenario, sysid, spec, ports, i, paths[f"mavlink_{role}"],
                                       faults, epoch)
-            launcher.start(f"vehicle_{role}", argv + (bm.mocap_vehicle_args(mocap_ports[i])
-                                                      if mocap else []), critical=True)
-        forwarders = (_start_forwarders(launcher, scenario, mocap_ports, paths, run_dir, epoch)
-                      if mocap else [])
+            launcher.start(f"vehicle_{role}", argv + (bm.mocap_vehicle_args(
+                mocap_ports[i], forwarder_ports[i]) if mocap else []), critical=True)
+        forwarders = (_start_forwarders(launcher, scenario, (mocap_ports, forwarder_ports),
+                                        paths, run_dir, epoch) if mocap else [])
         for role in ("stand_on", "give_way"):
             mine = [a for f in faults if f.agent == role and fault_routes()[f.kind] == "onboard"
                     for a in ("--fault", f.spec)]
@@ -439,25 +442,22 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
     return summary
 
 
-def _start_forwarders(launcher: Launcher, scenario: Any, mocap_ports: tuple[int, int],
-                      paths: dict[str, Path], run_dir: Path, epoch: float) -> list[Child]:
-    """One ``giveway mocap-forward`` per vehicle, to the port the vehicle printed (started
-    directly, ``python -m onboard.mocap.service``: it streams in ~1 s, well before an
-    onboard process, which starts at the same time, asks to arm)."""
+def _start_forwarders(launcher: Launcher, scenario: Any,
+                      ports: tuple[tuple[int, int], tuple[int, int]], paths: dict[str, Path],
+                      run_dir: Path, epoch: float) -> list[Child]:
+    """One ``giveway mocap-forward`` per vehicle, started directly (``python -m
+    onboard.mocap.service``: it streams within a second or two of its vehicle, before an
+    onboard process, started after it, asks to arm)."""
     from offboard import bench_mocap as bm
-    from sim_bridge.vehicle_launcher import READY_PREFIX
 
-    forwarders = []
-    for role, sysid, which, i in (("stand_on", STAND_ON_SYSID, "standon", 0),
-                                  ("give_way", GIVE_WAY_SYSID, "giveway", 1)):
-        vehicle = next(c for c in launcher.children if c.name == f"vehicle_{role}")
-        ready = bm.wait_for_line(vehicle.log_path, READY_PREFIX, vehicle.proc)
-        forwarders.append(launcher.start(f"mocap_{role}", [
-            sys.executable, "-m", "onboard.mocap.service", *bm.forwarder_argv(
-                port=mocap_ports[i], sysid=sysid, start_enu_m=_start_xy(getattr(scenario, which)),
-                vehicle_ready_line=ready, signing_key=paths[f"mavlink_{role}"],
-                run_dir=run_dir, role=role, epoch=epoch)[1:]], critical=True))
-    return forwarders
+    mocap_ports, forwarder_ports = ports
+    return [launcher.start(f"mocap_{role}", [
+        sys.executable, "-m", "onboard.mocap.service", *bm.forwarder_argv(
+            mocap_port=mocap_ports[i], forwarder_port=forwarder_ports[i], sysid=sysid,
+            start_enu_m=_start_xy(getattr(scenario, which)),
+            signing_key=paths[f"mavlink_{role}"], run_dir=run_dir, role=role,
+            epoch=epoch)[1:]], critical=True)
+        for role, sysid, _, which, i in _ROLES]
 
 
 def _supervise(launcher: Launcher, epoch: float, duration: float,

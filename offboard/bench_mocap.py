@@ -4,7 +4,9 @@ Each vehicle runs its emulated mocap (``giveway sim-bridge --mocap-to``, OptiTra
 Y-up frame, latency, noise, dropouts) and fuses external vision instead of the truth
 (EKF2_EV_CTRL = 3, EKF2_HGT_REF = 3 vision); one ``giveway mocap-forward`` per vehicle reads
 the poses, converts them to the vehicle's local NED frame and sends ODOMETRY, signed with the
-vehicle's key, to the vehicle's port, logging every pose in ``RUN/mocap/<agent>.mcap``.
+vehicle's key, logging every pose in ``RUN/mocap/<agent>.mcap``. The forwarder listens on a
+port of its own that the vehicle also sends to (``--mavlink-peer``, as PX4 SITL's second
+MAVLink instance), so it starts with the vehicles and streams before the onboard arms.
 
 The measured latency feeds the estimator: each forwarder sets EKF2_EV_DELAY to the median
 latency it measured (``--tune-ev-delay``) before the onboard process arms, so the vehicle
@@ -21,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["POSITION_SOURCES", "MOCAP_FRAME", "mocap_ports", "mocap_vehicle_args",
-           "wait_for_line", "forwarder_argv", "latency_summary"]
+           "wait_for_line", "forwarder_argv", "latency_summary", "STREAMING_PREFIX"]
 
 POSITION_SOURCES = ("truth", "mocap")
 MOCAP_FRAME = "y_up"  # what the emulator streams and the forwarders convert
@@ -30,15 +32,18 @@ FORWARD_RATE_HZ = 50.0  # PX4's 30-50 Hz
 STREAMING_PREFIX = "mocap-forward: streaming"
 
 
-def mocap_ports(radio_base: int) -> tuple[int, int]:
-    """The emulated mocap's UDP ports (stand-on, give-way): after the 5 radio ports."""
-    return radio_base + 5, radio_base + 6
+def mocap_ports(radio_base: int) -> tuple[tuple[int, int], tuple[int, int]]:
+    """UDP ports after the 5 radio ports: the emulated mocap streams (stand-on, give-way)
+    and the forwarders' MAVLink ports (stand-on, give-way)."""
+    return (radio_base + 5, radio_base + 6), (radio_base + 7, radio_base + 8)
 
 
-def mocap_vehicle_args(port: int) -> list[str]:
-    """What a bench vehicle adds in mocap mode: its emulator and EKF2's vision fusion."""
+def mocap_vehicle_args(mocap_port: int, forwarder_port: int) -> list[str]:
+    """What a bench vehicle adds in mocap mode: its emulator, EKF2's vision fusion and its
+    forwarder as a second MAVLink peer."""
     params = [a for name, value in MOCAP_VEHICLE_PARAMS for a in ("--param", f"{name}={value}")]
-    return ["--mocap-to", f"127.0.0.1:{port}", "--mocap-frame", MOCAP_FRAME, *params]
+    return ["--mocap-to", f"127.0.0.1:{mocap_port}", "--mocap-frame", MOCAP_FRAME,
+            "--mavlink-peer", f"127.0.0.1:{forwarder_port}", *params]
 
 
 def wait_for_line(path: Path, prefix: str, proc: Any, timeout_s: float = 60.0) -> str:
@@ -58,15 +63,14 @@ def wait_for_line(path: Path, prefix: str, proc: Any, timeout_s: float = 60.0) -
                        f"see {path}")
 
 
-def forwarder_argv(*, port: int, sysid: int, start_enu_m: Any, vehicle_ready_line: str,
+def forwarder_argv(*, mocap_port: int, forwarder_port: int, sysid: int, start_enu_m: Any,
                    signing_key: Path, run_dir: Path, role: str, epoch: float) -> list[str]:
-    """``giveway mocap-forward`` of one vehicle (its home is its spawn point, in NED)."""
-    local = vehicle_ready_line.split("local=", 1)[1].split()[0]
-    vport = int(local.rpartition(":")[2])
+    """``giveway mocap-forward`` of one vehicle (its home is its spawn point, in NED),
+    listening on ``forwarder_port``, which the vehicle sends its telemetry to."""
     e, n = float(start_enu_m[0]), float(start_enu_m[1])
-    return ["mocap-forward", "--source", f"emulated://127.0.0.1:{port}", "--body", str(sysid),
-            "--frame", MOCAP_FRAME, "--home-ned", f"{n!r},{e!r},0",
-            "--autopilot", f"udpout://127.0.0.1:{vport}", "--sysid", str(sysid),
+    return ["mocap-forward", "--source", f"emulated://127.0.0.1:{mocap_port}",
+            "--body", str(sysid), "--frame", MOCAP_FRAME, "--home-ned", f"{n!r},{e!r},0",
+            "--autopilot", f"udp://127.0.0.1:{forwarder_port}", "--sysid", str(sysid),
             "--signing-key", str(signing_key), "--rate-hz", f"{FORWARD_RATE_HZ:g}",
             "--tune-ev-delay", "--run-dir", str(run_dir), "--agent", role,
             "--epoch", repr(float(epoch))]

@@ -180,6 +180,7 @@ class MavlinkShell:
         clock: Callable[[], float] = time.monotonic,
         frozen: Callable[[], bool] | None = None,
         mocap: MocapSender | None = None,
+        extra_peers: Sequence[tuple[str, int]] = (),
     ) -> None:
         if not (math.isfinite(speed) and 0.0 < speed <= 1000.0):
             raise ValueError(f"speed must be in (0, 1000], got {speed}")
@@ -216,6 +217,7 @@ class MavlinkShell:
         self._frozen = frozen
         self.withheld = 0
         self.mocap = mocap  # the bench's emulated motion capture (--mocap-to)
+        self.extra_peers = tuple(extra_peers)  # --mavlink-peer: more udpout destinations
 
     # --- lifetime -----------------------------------------------------------------------------
     def open(self) -> tuple[str, int]:
@@ -232,6 +234,8 @@ class MavlinkShell:
             sock.bind(("0.0.0.0" if self.link.host not in ("127.0.0.1", "localhost")
                        else "127.0.0.1", 0))
             self.peers[(self.link.host, self.link.port)] = None
+        for peer in self.extra_peers:
+            self.peers[peer] = None
         sock.setblocking(False)
         self.sock = sock
         if self.truth_to is not None:
@@ -565,6 +569,11 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
                    help="white noise sigma on reported velocities, m/s (default 0: truth)")
     p.add_argument("--seed", type=int, default=0,
                    help="seed of the turbulence and the telemetry noise (default 0)")
+    p.add_argument("--mavlink-peer", action="append", default=[], type=_host_port,
+                   metavar="HOST:PORT",
+                   help="also send to HOST:PORT from the start (repeatable), as PX4 SITL's "
+                        "second MAVLink instance: a companion service such as giveway "
+                        "mocap-forward listening there finds the vehicle by its telemetry")
     add_mocap_cli(p)
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="bench fault injection (docs/faults.md): telemetry_freeze or "
@@ -618,7 +627,7 @@ def run(args: argparse.Namespace) -> int:
                 raise ValueError(f"--param {name}: {exc.args[0]}") from None
         mocap = mocap_sender(args)
         shell = MavlinkShell(vehicle, link, key, args.require_signing, args.speed, args.truth_to,
-                             frozen=frozen, mocap=mocap)
+                             frozen=frozen, mocap=mocap, extra_peers=args.mavlink_peer)
     except (ValueError, OSError, argparse.ArgumentTypeError) as exc:
         print(f"giveway sim-bridge: {exc}", file=sys.stderr)
         return 2

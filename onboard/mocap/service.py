@@ -168,6 +168,7 @@ def run(args: argparse.Namespace) -> int:
     window = LatencyWindow()
     tuned = not args.tune_ev_delay
     sent = received = 0
+    heard = streaming = False  # an autopilot message arrived / "streaming" was printed
     print(f"mocap-forward: {args.source} body {args.body} -> {args.autopilot} sysid "
           f"{args.sysid} at {args.rate_hz:g} Hz", flush=True)
     try:
@@ -182,7 +183,8 @@ def run(args: argparse.Namespace) -> int:
                 if go:
                     t_sent = _send(conn, poses[-1], frame, args)
                     sent += 1
-                    if sent == 1:
+                    if heard and not streaming:
+                        streaming = True  # sent after the vehicle was heard: it arrives
                         print("mocap-forward: streaming", flush=True)
             for n, pose in enumerate(poses):
                 received += 1
@@ -208,7 +210,7 @@ def run(args: argparse.Namespace) -> int:
                                {"ev_delay_ms": delay, "p50_s": window.quantile(0.5),
                                 "p99_s": window.quantile(0.99), "n": len(window.values_s)})
             while conn.recv_msg() is not None:
-                pass  # telemetry the vehicle sends every peer: drained, not used
+                heard = True  # telemetry the vehicle sends every peer: drained, not used
     finally:
         source.close()
         conn.close()

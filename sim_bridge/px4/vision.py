@@ -159,7 +159,11 @@ def fuse(est: VisionEstimate, sample: VisionSample, t: float,
     if not est.valid:
         # EKF2 starts (or restarts) EV fusion by resetting to the measurement.
         p = tuple(sample.p_enu_m[i] if i in axes else est.p_enu_m[i] for i in range(3))
-        return replace(est, p_enu_m=p, var_m2=_obs_var(sample, 0, cfg), t_last_fused_s=t,
+        # The first start is at rest on the ground (EKF2 aligns there): the bias integrated
+        # before it is not a velocity. A restart in flight keeps the dead-reckoned one.
+        v = est.v_enu_mps if est.fused else (0.0, 0.0, 0.0)
+        return replace(est, p_enu_m=p, v_enu_mps=v, var_m2=_obs_var(sample, 0, cfg),
+                       t_last_fused_s=t,
                        last_time_usec=sample.time_usec, last_reset=sample.reset_counter,
                        history=((t, p),), valid=True, fused=est.fused + 1), "reset"
     past = _at(est, t - cfg.delay_s)

@@ -23,7 +23,9 @@ ONBOARD_DIR = Path(__file__).resolve().parent.parent / "onboard"
 #: Packages of the ground station, the simulator and the calibration tools.
 FORBIDDEN = {"sim_bridge", "offboard", "calibration"}
 CORE = ("trajectories", "planning", "units", "control", "link")
-SHELL = ("autopilot", "logs", "runtime")
+SHELL = ("autopilot", "logs", "runtime", "mocap")
+#: Pure modules inside a shell package: the decisions its service makes.
+PURE_IN_SHELL = ("mocap/frames.py", "mocap/forward.py", "mocap/wire.py")
 CONFIG = ("config",)
 #: What reads a clock, moves bytes or talks MAVLink: never in the core or in config.
 IO_MODULES = {"socket", "select", "selectors", "time", "threading", "asyncio", "subprocess",
@@ -101,6 +103,16 @@ def test_onboard_imports_no_ground_or_simulation_code():
 @pytest.mark.parametrize("path", _files(CORE), ids=lambda p: f"{p.parent.name}/{p.name}")
 def test_core_is_pure(path):
     assert violations(path, IO_MODULES | FILE_MODULES | RANDOM_MODULES | FORBIDDEN, SHELL) == []
+    assert calls_open(path) == []
+
+
+@pytest.mark.parametrize("name", PURE_IN_SHELL)
+def test_pure_modules_of_shell_packages_are_pure(name):
+    path = ONBOARD_DIR / name
+    others = tuple(s for s in SHELL if s != "mocap")
+    assert violations(path, IO_MODULES | FILE_MODULES | RANDOM_MODULES | FORBIDDEN, others) == []
+    assert not [m for _, m in imports_of(path) if m.startswith("onboard.mocap.")
+                and m.split(".")[2] not in {Path(n).stem for n in PURE_IN_SHELL}]
     assert calls_open(path) == []
 
 

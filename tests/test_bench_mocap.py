@@ -19,7 +19,9 @@ REPO = Path(__file__).resolve().parent.parent
 # The relay's first swerve (stand-on towards the give-way from 14 s) and the give-way's
 # change for it (~14.2 s) are inside 26 s.
 MISSION_S = 26.0
-PREFLIGHT_S = 20.0
+# Two more processes than a truth-mode bench start with the vehicles: on a loaded host the
+# onboard processes need the extra seconds to be airborne by t = 0.
+PREFLIGHT_S = 30.0
 
 
 def test_mocap_arguments_wire_each_vehicle_to_its_forwarder(tmp_path):

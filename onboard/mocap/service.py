@@ -209,8 +209,11 @@ def run(args: argparse.Namespace) -> int:
                     logger.log("/mocap/tuning", max(time.time() - epoch, 0.0),
                                {"ev_delay_ms": delay, "p50_s": window.quantile(0.5),
                                 "p99_s": window.quantile(0.99), "n": len(window.values_s)})
-            while conn.recv_msg() is not None:
-                heard = True  # telemetry the vehicle sends every peer: drained, not used
+            # The telemetry the vehicle sends every peer is drained unparsed: decoding and
+            # verifying ~300 signed messages a second would cost the companion a third of
+            # a core for nothing. Reading it is what tells a listening link the address.
+            while conn.recv():
+                heard = True
     finally:
         source.close()
         conn.close()

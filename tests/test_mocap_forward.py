@@ -115,3 +115,25 @@ def test_the_motioncapture_library_source_reads_its_mock_system():
     assert np.allclose(quat_to_rotmat(o.q_ned_frd_wxyz)[:, 0], (0.0, -1.0, 0.0), atol=1e-6)
     with pytest.raises(ValueError, match="Unknown motion capture type|not one of"):
         open_source("mocap://vicon_x/1.2.3.4", "cf1", time.time)
+
+
+@pytest.mark.parametrize("args, text", [
+    (["--source", "gopro://x"], "pose source 'gopro://x'"),
+    (["--frame", "END"], "--frame/--home-ned: frame 'END': left-handed"),
+    (["--home-ned", "1,2"], "--home-ned: expected 3"),
+    (["--rate-hz", "0"], "rate_hz must be in [1, 500]"),
+    (["--sysid", "0"], "--sysid must be in 1..254"),
+])
+def test_bad_forwarder_arguments_exit_2_with_one_line(args, text):
+    import subprocess
+    import sys
+
+    base = {"--source": "emulated://127.0.0.1:0", "--body": "1",
+            "--autopilot": "udpout://127.0.0.1:9", "--sysid": "1"}
+    base.update(dict(zip(args[::2], args[1::2], strict=True)))
+    argv = [a for kv in base.items() for a in kv]
+    res = subprocess.run([sys.executable, "-m", "onboard.mocap.service", *argv],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and text in lines[0], res.stderr

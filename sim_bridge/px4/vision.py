@@ -175,7 +175,9 @@ def fuse(est: VisionEstimate, sample: VisionSample, t: float,
             return replace(est, rejected_gate=est.rejected_gate + 1, last_time_usec=sample
                            .time_usec, last_reject="jump"), "jump"
     lo, hi = _FUSE_DT_RANGE_S
-    dt = min(max(t - est.t_last_fused_s, lo), hi)
+    # The samples' own spacing, not their arrivals': poses that arrive in a burst (a loaded
+    # link, a vehicle catching up) would otherwise each kick the velocity as if fast.
+    dt = min(max((sample.time_usec - est.last_time_usec) / 1e6, lo), hi)
     t_fuse = t - cfg.delay_s
     dp = [_ALPHA * innov[i] if i in axes else 0.0 for i in range(3)]
     dv = [_BETA / dt * innov[i] if i in axes else 0.0 for i in range(3)]

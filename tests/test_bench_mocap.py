@@ -24,6 +24,20 @@ MISSION_S = 26.0
 PREFLIGHT_S = 30.0
 
 
+def _free_mocap_base() -> int:
+    """A bench base port whose mocap ports (radio base + 5..8) are free too."""
+    first = 21000
+    while True:
+        base = bench.free_port_base(first, 37)
+        (m0, m1), (f0, f1) = mocap_ports(base + 2)
+        try:
+            bench.check_ports_free(bench.BenchPorts.from_bases(base, base + 2),
+                                   extra=[("mocap", p) for p in (m0, m1, f0, f1)])
+            return base
+        except bench.PortTaken:
+            first = base + 37
+
+
 def test_mocap_arguments_wire_each_vehicle_to_its_forwarder(tmp_path):
     (m0, m1), (f0, f1) = mocap_ports(15102)
     assert len({m0, m1, f0, f1, *range(15102, 15107)}) == 9  # no port shared
@@ -53,7 +67,7 @@ def test_an_unknown_position_source_is_refused_before_anything_starts(tmp_path):
 def test_relay_bench_flies_on_motion_capture(tmp_path):
     from onboard.logs.flightlog import read_agent_log, read_run
 
-    base = bench.free_port_base(21000, 37)
+    base = _free_mocap_base()
     run_dir = tmp_path / "run"
     res = subprocess.run(
         [sys.executable, "-m", "offboard.cli", "bench", "relay", "--out", str(run_dir),
@@ -62,6 +76,7 @@ def test_relay_bench_flies_on_motion_capture(tmp_path):
          "--mavlink-base-port", str(base), "--radio-base-port", str(base + 2)],
         capture_output=True, text=True, cwd=REPO, timeout=PREFLIGHT_S + MISSION_S + 150)
     out = res.stdout + res.stderr
+    assert res.stdout.strip(), out
     # The verdict of `giveway accept`, with the one known load limit of test_bench.py:
     # tracking past its declared bound on a loaded host (issue 11), which can cost s_max.
     verdict = res.stdout.strip().splitlines()[-1]

@@ -409,13 +409,21 @@ class MavlinkShell:
             self._send_truth()
             if self.mocap is not None:
                 self.mocap.step(v.t_s, v.state.p_m, v.state.q_wxyz)
+            if v.vision is not None and self.sock is not None and v.next_step_time() <= target:
+                # Catching up on a loaded host: poses are fused when they came, not at the
+                # end of up to 0.1 s of vehicle time (they would be that much older than
+                # EKF2_EV_DELAY says, and the estimate would lag the truth).
+                self._read_datagrams()
         wait = (v.next_step_time() / self.speed + self._wall0) - self.clock()
         if self.listeners:
             self._serve_tcp(max(0.0, wait))
             return
         ready, _, _ = select.select([self.sock], [], [], max(0.0, wait))
-        if not ready:
-            return
+        if ready:
+            self._read_datagrams()
+
+    def _read_datagrams(self) -> None:
+        """Handle the datagrams waiting on the UDP socket (at most a turn's worth)."""
         for _ in range(_MAX_DATAGRAMS_PER_TURN):
             try:
                 data, addr = self.sock.recvfrom(65535)

@@ -167,6 +167,9 @@ class Px4Vehicle:
 
     # --- what a personality changes (sim_bridge.ardupilot.vehicle overrides these) -------------
     builders = BUILDERS  # stream name -> telemetry builder
+    # External vision as EKF2 fuses it (set by _configure); a personality whose _configure
+    # does not set it (ArduCopter) keeps the truth as its estimate.
+    vision_cfg: ev.VisionConfig | None = None
     handlers: dict[str, str] = {}  # MAVLink message type -> handler method name (set below)
 
     def _initial_store(self, params: VehicleParams):
@@ -198,7 +201,7 @@ class Px4Vehicle:
         self._gains = gains_from_params(self.store)
         self._gains_takeoff = gains_from_params(self.store, float(self.store["MPC_TKO_SPEED"]))
         try:
-            self.vision_cfg: ev.VisionConfig | None = ev.vision_config(self.store)
+            self.vision_cfg = ev.vision_config(self.store)
         except KeyError:
             self.vision_cfg = None  # a personality without EKF2 (ArduPilot): truth
 

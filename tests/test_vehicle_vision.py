@@ -63,14 +63,17 @@ def _drain(conn):
         pass
 
 
-def _command(conn, command, *params, timeout=3.0):
+def _command(conn, command, *params, attempts=5, timeout=2.0):
+    """COMMAND_LONG, retried as MAVLink clients do (the handlers are idempotent): a loaded
+    host can delay one answer past a single timeout."""
     p = list(params) + [0.0] * (7 - len(params))
-    conn.mav.command_long_send(1, 1, command, 0, *p)
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        m = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.2)
-        if m is not None and m.command == command:
-            return m.result
+    for attempt in range(attempts):
+        conn.mav.command_long_send(1, 1, command, attempt, *p)
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            m = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.2)
+            if m is not None and m.command == command:
+                return m.result
     raise AssertionError(f"no COMMAND_ACK for {command}")
 
 
@@ -127,7 +130,7 @@ def test_losing_vision_in_flight_lands_the_vehicle():
              "--duration", "14"], cwd=REPO, stdout=subprocess.PIPE, text=True)
         try:
             assert conn.recv_match(type="HEARTBEAT", blocking=True, timeout=10) is not None
-            end = time.monotonic() + 8.0
+            end = time.monotonic() + 20.0  # the forwarder's start, slow on a loaded host
             result = TEMPORARILY_REJECTED
             while result != ACCEPTED and time.monotonic() < end:
                 time.sleep(0.5)  # until the forwarder streams

@@ -28,6 +28,7 @@ SUBCOMMANDS: dict[str, str] = {
     "plan": "offboard.plan_cli",
     "keygen": "onboard.config.keys",
     "fleet": "offboard.fleet",
+    "mocap-forward": "onboard.mocap.service",
 }
 
 

@@ -44,6 +44,8 @@ from onboard.autopilot.signing import signature_ok, signing_timestamp
 from onboard.config.vehicles import DEFAULT_VEHICLE, load_vehicle
 from sim_bridge.ardupilot.vehicle import CopterVehicle
 from sim_bridge.gcs_mirror import GcsMirror, parse_gcs_url
+from sim_bridge.mocap.emulator import MocapEmulatorConfig
+from sim_bridge.mocap.sender import MocapSender
 from sim_bridge.physics.quadrotor import Quadrotor, SensorNoise
 from sim_bridge.physics.wind import wind_model
 from sim_bridge.px4.mavlink_io import GeoOrigin, split_frames, split_stream
@@ -179,6 +181,8 @@ class MavlinkShell:
         clock: Callable[[], float] = time.monotonic,
         frozen: Callable[[], bool] | None = None,
         mirror: GcsMirror | None = None,
+        mocap: MocapSender | None = None,
+        extra_peers: Sequence[tuple[str, int]] = (),
     ) -> None:
         if not (math.isfinite(speed) and 0.0 < speed <= 1000.0):
             raise ValueError(f"speed must be in (0, 1000], got {speed}")
@@ -215,6 +219,8 @@ class MavlinkShell:
         self._frozen = frozen
         self.withheld = 0
         self.mirror = mirror  # ground-station copy of every frame sent (sim_bridge.gcs_mirror)
+        self.mocap = mocap  # the bench's emulated motion capture (--mocap-to)
+        self.extra_peers = tuple(extra_peers)  # --mavlink-peer: more udpout destinations
 
     # --- lifetime -----------------------------------------------------------------------------
     def open(self) -> tuple[str, int]:
@@ -233,6 +239,8 @@ class MavlinkShell:
             sock.bind(("0.0.0.0" if self.link.host not in ("127.0.0.1", "localhost")
                        else "127.0.0.1", 0))
             self.peers[(self.link.host, self.link.port)] = None
+        for peer in self.extra_peers:
+            self.peers[peer] = None
         sock.setblocking(False)
         self.sock = sock
         if self.truth_to is not None:
@@ -241,6 +249,8 @@ class MavlinkShell:
             self._pack_truth = pack_truth
             self.truth_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._wall0 = self.clock()
+        if self.mocap is not None:
+            self.mocap.open()
         return sock.getsockname()
 
     def _open_tcp(self) -> tuple[str, int]:
@@ -282,6 +292,8 @@ class MavlinkShell:
             self.truth_sock = None
         if self.mirror is not None:
             self.mirror.close()
+        if self.mocap is not None:
+            self.mocap.close()
 
     # --- bytes --------------------------------------------------------------------------------
     def _send(self, msgs: Sequence[mavlink2.MAVLink_message]) -> None:
@@ -404,6 +416,13 @@ class MavlinkShell:
         while v.next_step_time() <= target + 1e-12:
             self._send(v.control_step())
             self._send_truth()
+            if self.mocap is not None:
+                self.mocap.step(v.t_s, v.state.p_m, v.state.q_wxyz)
+            if v.vision is not None and self.sock is not None and v.next_step_time() <= target:
+                # Catching up on a loaded host: poses are fused when they came, not at the
+                # end of up to 0.1 s of vehicle time (they would be that much older than
+                # EKF2_EV_DELAY says, and the estimate would lag the truth).
+                self._read_datagrams()
         wait = (v.next_step_time() / self.speed + self._wall0) - self.clock()
         if self.mirror is not None:
             self.mirror.drain()
@@ -411,8 +430,11 @@ class MavlinkShell:
             self._serve_tcp(max(0.0, wait))
             return
         ready, _, _ = select.select([self.sock], [], [], max(0.0, wait))
-        if not ready:
-            return
+        if ready:
+            self._read_datagrams()
+
+    def _read_datagrams(self) -> None:
+        """Handle the datagrams waiting on the UDP socket (at most a turn's worth)."""
         for _ in range(_MAX_DATAGRAMS_PER_TURN):
             try:
                 data, addr = self.sock.recvfrom(65535)
@@ -569,6 +591,12 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
                    help="white noise sigma on reported velocities, m/s (default 0: truth)")
     p.add_argument("--seed", type=int, default=0,
                    help="seed of the turbulence and the telemetry noise (default 0)")
+    p.add_argument("--mavlink-peer", action="append", default=[], type=_host_port,
+                   metavar="HOST:PORT",
+                   help="also send to HOST:PORT from the start (repeatable), as PX4 SITL's "
+                        "second MAVLink instance: a companion service such as giveway "
+                        "mocap-forward listening there finds the vehicle by its telemetry")
+    add_mocap_cli(p)
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="bench fault injection (docs/faults.md): telemetry_freeze or "
                         "tracking_disturbance specs of this vehicle, on the mission time of "
@@ -622,6 +650,9 @@ def run(args: argparse.Namespace) -> int:
         mirror = GcsMirror(parse_gcs_url(args.gcs)) if args.gcs else None
         shell = MavlinkShell(vehicle, link, key, args.require_signing, args.speed, args.truth_to,
                              frozen=frozen, mirror=mirror)
+        mocap = mocap_sender(args)
+        shell = MavlinkShell(vehicle, link, key, args.require_signing, args.speed, args.truth_to,
+                             frozen=frozen, mocap=mocap, extra_peers=args.mavlink_peer)
     except (ValueError, OSError, argparse.ArgumentTypeError) as exc:
         print(f"giveway sim-bridge: {exc}", file=sys.stderr)
         return 2
@@ -661,8 +692,48 @@ def run(args: argparse.Namespace) -> int:
         counts["telemetry_withheld"] = shell.withheld
     if mirror is not None:
         counts.update(gcs_sent=mirror.sent, gcs_ignored_in=mirror.ignored_in)
+    if mocap is not None:
+        counts |= {"mocap_captured": mocap.state.captured, "mocap_dropped": mocap.state.dropped,
+                   "mocap_sent": mocap.sent}
     print("sim-bridge stopped " + " ".join(f"{k}={v}" for k, v in counts.items()), flush=True)
     return 0
+
+
+def add_mocap_cli(p: argparse.ArgumentParser) -> None:
+    """The emulated motion capture's flags (``sim_bridge.mocap``, docs/sim-bridge.md)."""
+    d = MocapEmulatorConfig()
+    p.add_argument("--mocap-to", default=None, type=_host_port, metavar="HOST:PORT",
+                   help="emulate a motion-capture system: send this vehicle's poses there "
+                        "(giveway mocap-forward --source emulated://HOST:PORT)")
+    p.add_argument("--mocap-rate-hz", type=float, default=d.rate_hz,
+                   help=f"capture rate (default {d.rate_hz:g})")
+    p.add_argument("--mocap-latency-ms", type=float, default=1e3 * d.latency_mean_s,
+                   help=f"mean capture-to-delivery latency (default {1e3 * d.latency_mean_s:g})")
+    p.add_argument("--mocap-jitter-ms", type=float, default=1e3 * d.latency_jitter_s,
+                   help=f"latency standard deviation (default {1e3 * d.latency_jitter_s:g})")
+    p.add_argument("--mocap-noise-m", type=float, default=d.pos_noise_m,
+                   help=f"position noise sigma per axis (default {d.pos_noise_m:g})")
+    p.add_argument("--mocap-dropout", type=float, default=d.dropout,
+                   help=f"long-run fraction of lost frames (default {d.dropout:g})")
+    p.add_argument("--mocap-frame", default=d.frame.axes, metavar="AXES",
+                   help="mocap axes: 3 letters of N/S/E/W/U/D for x, y, z, or z_up, y_up, ned "
+                        f"(default {d.frame.axes}: OptiTrack's Y-up with x east)")
+
+
+def mocap_sender(args: argparse.Namespace) -> MocapSender | None:
+    """The emulated mocap of ``--mocap-to`` (None without it); ValueError names the flag."""
+    if args.mocap_to is None:
+        return None
+    from onboard.mocap.frames import MocapFrame
+
+    try:
+        frame = MocapFrame(args.mocap_frame)
+    except ValueError as exc:
+        raise ValueError(f"--mocap-frame: {exc}") from None
+    cfg = MocapEmulatorConfig(args.mocap_rate_hz, args.mocap_latency_ms / 1e3,
+                              args.mocap_jitter_ms / 1e3, min(0.002, args.mocap_latency_ms / 1e3),
+                              args.mocap_noise_m, args.mocap_dropout, frame=frame)
+    return MocapSender(cfg, args.mocap_to, args.sysid, args.seed)
 
 
 def _vehicle_faults(args: argparse.Namespace, params: object, wind: object,

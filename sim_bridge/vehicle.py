@@ -513,8 +513,10 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
         ),
     )
     p.add_argument("--sysid", type=int, required=True, help="MAVLink system id, 1..254")
-    p.add_argument("--personality", choices=("px4", "ardupilot"), default="px4",
-                   help="autopilot the vehicle behaves as (default px4); ardupilot = ArduCopter")
+    p.add_argument("--personality", choices=PERSONALITIES, default=None,
+                   help="autopilot the vehicle behaves as: px4, ardupilot (ArduCopter) or "
+                        "px4_rover (PX4 rover offboard); default by the vehicle file's type "
+                        "(px4 for a quadrotor, px4_rover for a diff_drive robot)")
     p.add_argument("-I", "--instance", type=int, default=None, metavar="N",
                    help="ArduPilot SITL instance: listen on tcp 5760/5762/5763 + 10*N "
                         "(default SYSID-1, so sysid 1 is on 5760); ignored with --mavlink")
@@ -530,6 +532,9 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--spawn-enu", default="0,0", metavar="E,N",
                    help="home in the shared world ENU frame, m (for --truth-to and multi-vehicle "
                         "benches; the onboard's autopilot.origin_enu_m)")
+    p.add_argument("--spawn-yaw-deg", type=float, default=0.0, metavar="DEG",
+                   help="px4_rover: heading at power-on, degrees ENU (from east, counter-"
+                        "clockwise; default 0)")
     p.add_argument("--signing-key", default=None, metavar="FILE",
                    help="32-byte MAVLink 2 signing key file (64 hex digits, mode 0600)")
     p.add_argument("--require-signing", action="store_true",
@@ -585,21 +590,15 @@ def run(args: argparse.Namespace) -> int:
 
             key = load_psk(args.signing_key)
         params = load_vehicle(args.vehicle)
-        wind = wind_model(
-            _floats(args.wind_mps, 3, "--wind-mps") if args.wind_mps else (0.0, 0.0, 0.0),
-            args.gust_std_mps, args.seed,
-            float(np.mean(params.drag_n_per_mps)) if args.wind_drag is None else args.wind_drag,
-        )
+        personality = resolve_personality(args.personality, params, args.vehicle)
+        args.personality = personality
         boot_unix_s = time.time()
-        faults, frozen, wind = _vehicle_faults(args, params, wind, boot_unix_s)
-        noise = None
-        if args.pos_noise_m or args.vel_noise_mps:
-            noise = SensorNoise(args.pos_noise_m, args.vel_noise_mps)
-        kind = CopterVehicle if args.personality == "ardupilot" else Px4Vehicle
-        vehicle = kind(args.sysid, params, GeoOrigin(lat, lon, alt), (east, north),
-                             unix_time_at_boot_s=boot_unix_s,
-                             quadrotor=Quadrotor(params, wind=wind), noise=noise,
-                             rng=np.random.default_rng([args.seed, args.sysid]))
+        if personality == "px4_rover":
+            vehicle, faults, frozen = _rover_vehicle(args, params, GeoOrigin(lat, lon, alt),
+                                                     (east, north), boot_unix_s)
+        else:
+            vehicle, faults, frozen = _quad_vehicle(args, params, GeoOrigin(lat, lon, alt),
+                                                    (east, north), boot_unix_s)
         for name, value in args.param:
             try:
                 vehicle.set_param(name, value)
@@ -610,7 +609,33 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, OSError, argparse.ArgumentTypeError) as exc:
         print(f"giveway sim-bridge: {exc}", file=sys.stderr)
         return 2
+    return _serve(args, vehicle, link, shell, faults, params)
 
+
+def _quad_vehicle(args: argparse.Namespace, params: object, origin: GeoOrigin,
+                  spawn: tuple[float, float], boot_unix_s: float) -> tuple[Px4Vehicle, list,
+                                                                            object]:
+    """The quadrotor of ``params`` with the PX4 or ArduCopter personality, in its wind."""
+    wind = wind_model(
+        _floats(args.wind_mps, 3, "--wind-mps") if args.wind_mps else (0.0, 0.0, 0.0),
+        args.gust_std_mps, args.seed,
+        float(np.mean(params.drag_n_per_mps)) if args.wind_drag is None else args.wind_drag,
+    )
+    faults, frozen, wind = _vehicle_faults(args, params, wind, boot_unix_s)
+    noise = None
+    if args.pos_noise_m or args.vel_noise_mps:
+        noise = SensorNoise(args.pos_noise_m, args.vel_noise_mps)
+    kind = CopterVehicle if args.personality == "ardupilot" else Px4Vehicle
+    vehicle = kind(args.sysid, params, origin, spawn, unix_time_at_boot_s=boot_unix_s,
+                   quadrotor=Quadrotor(params, wind=wind), noise=noise,
+                   rng=np.random.default_rng([args.seed, args.sysid]))
+    return vehicle, faults, frozen
+
+
+def _serve(args: argparse.Namespace, vehicle: Px4Vehicle, link: LinkSpec,
+           shell: MavlinkShell, faults: list, params: object) -> int:
+    """Open the link and serve ``vehicle`` until SIGINT/SIGTERM (exit 0; 2 for a port
+    that cannot be opened)."""
     stop = {"signal": None}
 
     def _on_signal(signum: int, _frame: object) -> None:
@@ -645,6 +670,49 @@ def run(args: argparse.Namespace) -> int:
         counts["telemetry_withheld"] = shell.withheld
     print("sim-bridge stopped " + " ".join(f"{k}={v}" for k, v in counts.items()), flush=True)
     return 0
+
+
+PERSONALITIES = ("px4", "ardupilot", "px4_rover")
+
+
+def resolve_personality(asked: str | None, params: object, vehicle: str) -> str:
+    """The personality for ``--personality`` (None: by vehicle type) and the loaded vehicle
+    file; a rover personality with a quadrotor (or the reverse) is a clear error."""
+    planar = bool(getattr(params, "planar", False))
+    if asked is None:
+        return "px4_rover" if planar else "px4"
+    if planar and asked != "px4_rover":
+        raise ValueError(f"--vehicle {vehicle} is a diff_drive robot: it needs --personality "
+                         f"px4_rover, not {asked}")
+    if not planar and asked == "px4_rover":
+        raise ValueError(f"--vehicle {vehicle} is a quadrotor: --personality px4_rover needs "
+                         f"a diff_drive robot file")
+    return asked
+
+
+def _rover_vehicle(args: argparse.Namespace, params: object, origin: GeoOrigin,
+                   spawn: tuple[float, float], boot_unix_s: float) -> tuple[Px4Vehicle, list,
+                                                                             object]:
+    """The PX4 rover around the robot of ``params``: no wind; telemetry noise and the
+    telemetry-freeze fault as for the quadrotor (a tracking-disturbance push is a wind gust,
+    which a ground robot does not feel here)."""
+    from sim_bridge.rover.vehicle import RoverPhysics, RoverVehicle, drive_params
+
+    faults, frozen = [], None
+    if args.fault:
+        if any(f.startswith("tracking_disturbance") for f in args.fault):
+            raise ValueError("--fault tracking_disturbance: not available for a rover")
+        faults, frozen, _ = _vehicle_faults(args, params, None, boot_unix_s)
+    noise = None
+    if args.pos_noise_m or args.vel_noise_mps:
+        noise = SensorNoise(args.pos_noise_m, args.vel_noise_mps)
+    drive = drive_params(params)
+    physics = RoverPhysics(drive, rng=np.random.default_rng([args.seed, args.sysid, 1]))
+    vehicle = RoverVehicle(args.sysid, drive, origin, spawn, unix_time_at_boot_s=boot_unix_s,
+                           physics=physics, noise=noise,
+                           rng=np.random.default_rng([args.seed, args.sysid]),
+                           spawn_yaw_rad=math.radians(args.spawn_yaw_deg))
+    return vehicle, faults, frozen
 
 
 def _vehicle_faults(args: argparse.Namespace, params: object, wind: object,

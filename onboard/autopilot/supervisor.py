@@ -34,6 +34,7 @@ from onboard.autopilot.translate import (
     PX4_MAIN_AUTO,
     PX4_MAIN_OFFBOARD,
     PX4_SUB_LAND,
+    PX4_SUB_LOITER,
     AutopilotHeartbeat,
     CommandAck,
     CommandRequest,
@@ -61,17 +62,21 @@ __all__ = [
 
 
 FIRMWARES = frozenset({"px4", "ardupilot"})
+STREAM_RULE_S = 1.0  # PX4 rover: the setpoint stream must run this long before OFFBOARD
 
 
 def control_command(cfg: SupervisorConfig) -> CommandRequest:
-    """The mode our attitude setpoints fly in: PX4 OFFBOARD, ArduCopter GUIDED_NOGPS."""
+    """The mode our setpoints fly in: PX4 OFFBOARD (rovers too), ArduCopter GUIDED_NOGPS."""
     if cfg.firmware == "ardupilot":
         return copter_mode_command(COPTER_GUIDED_NOGPS)
     return set_mode_command(PX4_MAIN_OFFBOARD)
 
 
 def land_command(cfg: SupervisorConfig) -> CommandRequest:
-    """The autopilot's own landing: PX4 AUTO.LAND, ArduCopter LAND."""
+    """The autopilot's own landing: PX4 AUTO.LAND, ArduCopter LAND; a PX4 rover, which has
+    no LAND, stops in HOLD (AUTO.LOITER)."""
+    if cfg.ground:
+        return set_mode_command(PX4_MAIN_AUTO, PX4_SUB_LOITER)
     if cfg.firmware == "ardupilot":
         return copter_mode_command(COPTER_LAND)
     return set_mode_command(PX4_MAIN_AUTO, PX4_SUB_LAND)
@@ -122,11 +127,19 @@ class SupervisorConfig:
     offboard_timeout_s: float = 5.0
     land_timeout_s: float = 5.0
     firmware: str = "px4"  # "px4" | "ardupilot" (ArduCopter)
+    ground: bool = False  # a PX4 rover: velocity setpoints, HOLD instead of LAND
 
     def __post_init__(self) -> None:
         if self.firmware not in FIRMWARES:
             raise ValueError(f"SupervisorConfig.firmware must be one of {sorted(FIRMWARES)}, "
                              f"got {self.firmware!r}")
+        if self.ground and self.firmware != "px4":
+            raise ValueError("SupervisorConfig.ground: ground robots are driven through a PX4 "
+                             f"rover (firmware 'px4'), got firmware {self.firmware!r}")
+        if self.ground and not self.prestream_s > STREAM_RULE_S:
+            raise ValueError(f"SupervisorConfig.prestream_s must exceed {STREAM_RULE_S:g} s "
+                             f"for a rover (PX4 wants setpoints at >= 2 Hz for over 1 s before "
+                             f"OFFBOARD), got {self.prestream_s}")
         for name in ("heartbeat_timeout_s", "connect_timeout_s", "command_retry_s",
                      "arm_timeout_s", "prestream_s", "offboard_timeout_s", "land_timeout_s"):
             value = getattr(self, name)
@@ -284,6 +297,10 @@ def _on_heartbeat(state: SupervisorState, hb: AutopilotHeartbeat, cfg: Superviso
             seen = "ArduPilot" if hb.ardupilot else f"autopilot type {hb.autopilot}"
             return enter(state, Phase.FAILED, f"autopilot.firmware is {cfg.firmware!r} but "
                          f"the heartbeat is {seen}")
+        if hb.ground_rover != cfg.ground:
+            want = "a ground rover" if cfg.ground else "a multicopter"
+            return enter(state, Phase.FAILED, f"the agent's vehicle is {want} but the "
+                         f"autopilot's heartbeat has MAV_TYPE {hb.vehicle_type}")
         if hb.armed and hb.offboard:
             return enter(state, Phase.CONTROL_TAKEN,
                          f"vehicle already armed in {hb.mode}: another controller owns it")
@@ -307,7 +324,8 @@ def _on_heartbeat(state: SupervisorState, hb: AutopilotHeartbeat, cfg: Superviso
         # Someone else (RC, GCS, an autopilot failsafe) took the vehicle: never grab it back.
         armed = "" if hb.armed else ", disarmed"
         return enter(state, Phase.CONTROL_TAKEN, f"mode changed to {hb.mode}{armed}")
-    if phase is Phase.LANDING and (not hb.armed or hb.landing):
+    stopped = hb.mode == "AUTO.LOITER" if cfg.ground else hb.landing
+    if phase is Phase.LANDING and (not hb.armed or stopped):
         return enter(state, Phase.DONE, f"autopilot in {hb.mode}")
     return state
 

@@ -107,6 +107,11 @@ class AutopilotHeartbeat:
     custom_mode: int
     system_status: int
     autopilot: int = mavlink.MAV_AUTOPILOT_PX4  # HEARTBEAT.autopilot: which mode encoding
+    vehicle_type: int = mavlink.MAV_TYPE_QUADROTOR  # HEARTBEAT.type (10: ground rover)
+
+    @property
+    def ground_rover(self) -> bool:
+        return self.vehicle_type == mavlink.MAV_TYPE_GROUND_ROVER
 
     @property
     def ardupilot(self) -> bool:
@@ -215,7 +220,7 @@ def parse_message(msg: mavlink.MAVLink_message, t: float) -> Telemetry | None:
             t=t, sysid=msg.get_srcSystem(),
             armed=bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED),
             custom_mode=int(msg.custom_mode), system_status=int(msg.system_status),
-            autopilot=int(msg.autopilot))
+            autopilot=int(msg.autopilot), vehicle_type=int(msg.type))
     if kind == "LOCAL_POSITION_NED":
         p_ned = np.array([msg.x, msg.y, msg.z], dtype=float)
         v_ned = np.array([msg.vx, msg.vy, msg.vz], dtype=float)

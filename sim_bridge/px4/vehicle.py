@@ -131,7 +131,7 @@ class Px4Vehicle:
     ) -> None:
         if not 1 <= int(sysid) <= 254:
             raise ValueError(f"sysid must be in 1..254, got {sysid}")
-        self.quad = quadrotor if quadrotor is not None else Quadrotor(params)
+        self.quad = quadrotor if quadrotor is not None else self._default_physics(params)
         dt = 1.0 / control_rate_hz
         steps = round(dt / self.quad.dt_s)
         if steps < 1 or abs(steps * self.quad.dt_s - dt) > 1e-9:
@@ -147,13 +147,12 @@ class Px4Vehicle:
         self.store = self._initial_store(params)
         self._configure()
         self.commander = self._initial_commander()
-        self.state = QuadState.landed_at(self.spawn_enu_m, params)
+        self.state = self._initial_physics_state(params)
         self.schedule = default_schedule(0.0)
         self.t_s = 0.0
         self.offboard: Setpoint | None = None
         self.ctrl = ControllerState()
         self.target = AttitudeTarget()
-        self._last_thrust = self._gains.thr_hover
         self.counters = VehicleCounters()
         self._text_id = 0  # id of the last chunked STATUSTEXT
         if noise is not None and rng is None:
@@ -164,6 +163,15 @@ class Px4Vehicle:
     # --- what a personality changes (sim_bridge.ardupilot.vehicle overrides these) -------------
     builders = BUILDERS  # stream name -> telemetry builder
     handlers: dict[str, str] = {}  # MAVLink message type -> handler method name (set below)
+
+    def _default_physics(self, params: VehicleParams) -> Quadrotor:
+        return Quadrotor(params)
+
+    def _initial_physics_state(self, params: VehicleParams) -> QuadState:
+        """The vehicle at power-on (on the ground at its spawn point); sets what the
+        cascade starts from."""
+        self._last_thrust = self._gains.thr_hover
+        return QuadState.landed_at(self.spawn_enu_m, params)
 
     def _initial_store(self, params: VehicleParams):
         return px4_param_store(self.sysid, min(max(params.hover_thrust_norm, 0.1), 0.8))

@@ -22,6 +22,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from onboard.autopilot.rover import VelocityTarget, velocity_target
 from onboard.autopilot.supervisor import (
     TERMINAL_PHASES,
     Phase,
@@ -40,6 +41,7 @@ from onboard.autopilot.translate import (
     attitude_target,
 )
 from onboard.runtime.guidance import Guidance, LocalState
+from onboard.runtime.rover import VelocityTrackOutput
 from onboard.trajectories.bezier import BezierCurve
 from onboard.trajectories.trajectory import Trajectory
 
@@ -105,7 +107,7 @@ class CoreOutput:
     """
 
     commands: tuple[CommandRequest, ...]
-    setpoint: AttitudeTarget | None
+    setpoint: AttitudeTarget | VelocityTarget | None
     outbox: tuple[Any, ...]
     records: tuple[LogRecord, ...]
     done: bool
@@ -261,7 +263,9 @@ class OnboardCore:
                                     + self.params.origin_enu_m, item.v_enu_mps)
         return item
 
-    def _idle_setpoint(self) -> AttitudeTarget:
+    def _idle_setpoint(self) -> AttitudeTarget | VelocityTarget:
+        if self._ground:
+            return velocity_target(np.zeros(3))  # a rover's proof of life: stand still
         q = np.array([1.0, 0.0, 0.0, 0.0])
         if self._attitude is not None:
             from onboard.control import frames
@@ -322,7 +326,7 @@ class OnboardCore:
         records: list[LogRecord] = []
         check_out = self._check_step(t, state)
         outbox: tuple[Any, ...] = ()
-        setpoint: AttitudeTarget | None = None
+        setpoint: AttitudeTarget | VelocityTarget | None = None
         if self.sup.streaming:
             if state is None or not (self.sup.in_control or self.sup.phase is Phase.LANDING) or (
                     self._grounded()):
@@ -330,8 +334,7 @@ class OnboardCore:
             else:
                 ref, outbox, records = self._reference(t, state)
                 track = self._level_hover() if stale else self.tracker.control(t, ref, state)
-                setpoint = attitude_target(track.q_sp_wxyz, track.thrust_norm,
-                                              track.body_rates_ff_radps)
+                setpoint, commanded = _wire_setpoint(track)
                 flagged = track.saturated or not track.feasible or setpoint.clamped
                 if flagged and not self._was_saturated:
                     self._event(t, "setpoint_clamped", saturated=track.saturated,
@@ -339,8 +342,7 @@ class OnboardCore:
                 self._was_saturated = flagged
                 if t >= 0.0:
                     records.append(LogRecord("/setpoint", t, {
-                        "q_sp": track.q_sp_wxyz, "thrust_norm": setpoint.thrust_norm,
-                        "rates_radps": track.body_rates_ff_radps, "p_ref": ref[0],
+                        **commanded, "p_ref": ref[0],
                         "v_ref": ref[1], "a_ref": ref[2], "saturated": track.saturated,
                         "feasible": track.feasible, "clamped": setpoint.clamped,
                         **track.fields}))
@@ -405,9 +407,18 @@ class OnboardCore:
             self._stale_since = None
         return stale
 
-    def _level_hover(self) -> TrackOutput:
-        """Level attitude (current yaw) at hover thrust: holds the height without a state."""
+    @property
+    def _ground(self) -> bool:
+        """The tracker drives a ground robot (velocity setpoints, no attitude)."""
+        return bool(getattr(self.tracker, "ground", False))
+
+    def _level_hover(self) -> TrackOutput | VelocityTrackOutput:
+        """Level attitude (current yaw) at hover thrust: holds the height without a state;
+        a rover stands still."""
         from onboard.control import frames
+
+        if self._ground:
+            return VelocityTrackOutput(np.zeros(3), saturated=False, feasible=True, fields={})
 
         yaw = frames.yaw_from_quat(self._attitude.q_wxyz) if self._attitude is not None else 0.0
         return TrackOutput(q_sp_wxyz=frames.quat_from_yaw(yaw),
@@ -481,6 +492,18 @@ class OnboardCore:
             messages = [m for m in messages if not is_preflight(m.msg)]
         self._inbox.extend(messages)
         del self._inbox[:-256]  # bounded: a flood before the mission must not grow memory
+
+
+def _wire_setpoint(track: TrackOutput | VelocityTrackOutput
+                   ) -> tuple[AttitudeTarget | VelocityTarget, dict]:
+    """The autopilot setpoint of a controller output and the ``/setpoint`` fields it adds:
+    attitude and thrust for a multicopter, a velocity for a rover."""
+    if isinstance(track, VelocityTrackOutput):
+        sp = velocity_target(track.v_sp_enu_mps)
+        return sp, {"v_sp_mps": track.v_sp_enu_mps}
+    sp = attitude_target(track.q_sp_wxyz, track.thrust_norm, track.body_rates_ff_radps)
+    return sp, {"q_sp": track.q_sp_wxyz, "thrust_norm": sp.thrust_norm,
+                "rates_radps": track.body_rates_ff_radps}
 
 
 class FlightTracker:

@@ -48,6 +48,7 @@ from typing import Any
 import numpy as np
 
 from onboard.autopilot.link import AutopilotLink
+from onboard.autopilot.rover import ROVER_PRESTREAM_S
 from onboard.autopilot.supervisor import Phase, SupervisorConfig
 from onboard.config.agent import AgentConfig, ConfigError, load_agent_config
 from onboard.config.faults import amount_at, clock_offset_s, parse_faults
@@ -66,6 +67,7 @@ from onboard.runtime.loop import (
     LogRecord,
     OnboardCore,
 )
+from onboard.runtime.rover import RoverTracker
 
 __all__ = [
     "PREFLIGHT_DEFAULT_S",
@@ -260,8 +262,7 @@ class Runtime:
             for cmd in out.commands:
                 link.send_command(cmd)
             if out.setpoint is not None:
-                link.send_attitude_target(int((time.monotonic() - boot_mono) * 1e3),
-                                          out.setpoint)
+                link.send_setpoint(int((time.monotonic() - boot_mono) * 1e3), out.setpoint)
             if t >= t_next_heartbeat:
                 link.send_heartbeat()
                 t_next_heartbeat = t + 1.0
@@ -659,13 +660,16 @@ def build_core(cfg: AgentConfig, parts: Parts, t_start: float,
                                                               cfg.agent, t))
     if threaded and cfg.role != "solo":
         guidance = ThreadedGuidance(guidance, budget_s=0.5 * cfg.period_s)
+    ground = bool(getattr(parts.vehicle, "planar", False))
     sup = SupervisorConfig(heartbeat_timeout_s=cfg.autopilot.heartbeat_timeout_s,
-                           firmware=cfg.autopilot.firmware)
+                           firmware=cfg.autopilot.firmware, ground=ground,
+                           prestream_s=ROVER_PRESTREAM_S if ground else 1.0)
     if connect_timeout_s is not None:
         sup = replace(sup, connect_timeout_s=float(connect_timeout_s))
     params = CoreParams(supervisor=sup, origin_enu_m=cfg.autopilot.origin_enu_m,
                         duration_s=parts.duration_s)
-    tracker = FlightTracker(parts.vehicle, cfg.period_s, spec.limits.tilt_max_deg)
+    tracker: Any = (RoverTracker(parts.vehicle, cfg.period_s) if ground else
+                    FlightTracker(parts.vehicle, cfg.period_s, spec.limits.tilt_max_deg))
     return OnboardCore(params, guidance, tracker, t_start, check)
 
 

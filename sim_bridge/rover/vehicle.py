@@ -227,3 +227,6 @@ class RoverVehicle(Px4Vehicle):
             self._told_attitude = True
             out.append(statustext(pm.Severity.WARNING, _ATTITUDE_TEXT))
         return out
+
+    def _takeoff_alt_m(self, param7: float, out: list) -> float:
+        return math.nan  # no take-off height for a rover: the commander refuses the command

@@ -7,6 +7,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+from onboard.control.robot import ROBOT_OPTIONAL, ROBOT_RANGES, ROBOT_TEXT_FIELDS, RobotParams
 from onboard.control.vehicle import (
     _RANGES,
     _TEXT_FIELDS,
@@ -30,8 +31,9 @@ def vehicle_names() -> list[str]:
     return sorted(p.stem for p in VEHICLE_DIR.glob("*.toml"))
 
 
-def load_vehicle(name_or_path: str | Path) -> VehicleParams:
-    """Read and validate a vehicle TOML file.
+def load_vehicle(name_or_path: str | Path) -> VehicleParams | RobotParams:
+    """Read and validate a vehicle TOML file: a quadrotor, or with ``type = "diff_drive"`` a
+    ground robot (:class:`onboard.control.robot.RobotParams`).
 
     Parameters
     ----------
@@ -58,6 +60,13 @@ def load_vehicle(name_or_path: str | Path) -> VehicleParams:
     except tomllib.TOMLDecodeError as exc:
         raise VehicleParamsError("<file>", f"not valid TOML: {exc}", str(p)) from exc
     table = data.get("vehicle", data)
+    kind = table.get("type", "quadrotor")
+    if kind == "diff_drive":
+        return _robot(table, str(p))
+    if kind != "quadrotor":
+        raise VehicleParamsError("type", f"must be 'quadrotor' or 'diff_drive', got {kind!r}",
+                                 str(p))
+    table = {k: v for k, v in table.items() if k != "type"}
     allowed = set(_TEXT_FIELDS) | set(_RANGES) | set(_VEC_RANGES)
     for key in table:
         if key not in allowed:
@@ -72,6 +81,24 @@ def load_vehicle(name_or_path: str | Path) -> VehicleParams:
         raise VehicleParamsError(exc.field, str(exc).split(": ", 1)[1], str(p)) from exc
 
 
+def _robot(table: dict, path: str) -> RobotParams:
+    allowed = set(ROBOT_TEXT_FIELDS) | set(ROBOT_RANGES)
+    for key in table:
+        if key not in allowed:
+            raise VehicleParamsError(key, f"unknown field of a diff_drive vehicle (allowed: "
+                                          f"{sorted(allowed)})", path)
+    for key in sorted((set(ROBOT_RANGES) - set(ROBOT_OPTIONAL)) | {"name"}):
+        if key not in table:
+            raise VehicleParamsError(key, "missing", path)
+    try:
+        return RobotParams(**table)
+    except VehicleParamsError as exc:
+        raise VehicleParamsError(exc.field, str(exc).split(": ", 1)[1], path) from exc
+
+
+def is_planar(name_or_path: str | Path) -> bool:
+    """Whether the vehicle of this name or file moves on its ground plane (a robot)."""
+    return isinstance(load_vehicle(name_or_path), RobotParams)
 
 
 def declared_tracking_bounds_m(scen: Any) -> tuple[float, float]:

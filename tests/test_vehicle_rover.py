@@ -15,8 +15,8 @@ import time
 
 import numpy as np
 import pytest
-from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
+from test_vehicle_mavlink import Client, free_port
 
 from sim_bridge.physics.diffdrive import DiffDriveParams
 from sim_bridge.px4 import modes as pm
@@ -29,7 +29,6 @@ ROBOT = DiffDriveParams(track_width_m=0.3, wheel_speed_max_mps=1.0, wheel_accel_
                         wheel_time_constant_s=0.05)
 OFFBOARD = (1, 6)  # DO_SET_MODE p1 custom flag, p2 main mode OFFBOARD
 VEL_MASK = 0b110111000111  # 3527: velocity only (position, acceleration, yaw, yaw rate ignored)
-WAIT_S = 20.0  # any expected reply on a loaded 2-core machine
 
 
 def _msg(msg, src: int = 255):
@@ -185,3 +184,54 @@ def test_offboard_loss_stops_the_rover_in_the_loss_mode():
     v.advance(v.t_s + 3.0)
     assert v.commander.mode is pm.FlightMode.HOLD and v.commander.failsafe == "offboard_loss"
     assert float(np.hypot(*v.state.v_mps[:2])) < 1e-3
+
+
+# --- a real vehicle process, pymavlink as a user ---------------------------------------------
+def _yaw_ned_deg(client: Client) -> float:
+    att = client.wait(lambda m: m.get_type() == "ATTITUDE")
+    return math.degrees(att.yaw)
+
+
+def test_pymavlink_user_drives_the_rover_process_by_px4_rover_rules():
+    port = free_port()
+    with start_vehicle(1, port, vehicle="turtlebot3_burger",
+                       extra_args=("--param", "RO_YAW_P=5")) as v:
+        c = Client(port)
+        try:
+            hb = c.heartbeat()
+            assert hb is not None, v.stderr_text()
+            assert (hb.type, hb.autopilot) == (_M.MAV_TYPE_GROUND_ROVER, _M.MAV_AUTOPILOT_PX4)
+            assert c.command(1, _M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == 0
+
+            def west():  # 0.2 m/s west, with z, vz, accelerations and yaw all "set"
+                c.conn.mav.set_position_target_local_ned_send(
+                    0, 1, 1, _M.MAV_FRAME_LOCAL_NED, 0, 0.0, 0.0, -3.0, 0.0, -0.2, -1.0,
+                    5.0, 5.0, 5.0, 0.0, 0.0)
+
+            t0 = time.monotonic()
+            c.pump(0.5, west)
+            early = c.command(1, _M.MAV_CMD_DO_SET_MODE, 1, 6, setpoint=west)
+            if time.monotonic() - t0 < 0.95:  # the ACK came before 1 s of setpoints
+                assert early.result == _M.MAV_RESULT_TEMPORARILY_REJECTED
+            c.pump(1.2, west)
+            assert c.command(1, _M.MAV_CMD_DO_SET_MODE, 1, 6, setpoint=west).result == 0
+            c.pump(4.0, west)
+            pos = c.wait(lambda m: m.get_type() == "LOCAL_POSITION_NED", setpoint=west)
+            # A spot turn from east to west (~2 s at 90 deg/s), then 0.2 m/s west.
+            assert pos.y < -0.25 and abs(pos.x) < 0.1 and pos.z == 0.0  # east negative: west
+            assert abs(abs(_yaw_ned_deg(c)) - 90.0) < 5.0 and _yaw_ned_deg(c) < 0  # heading west
+
+            def pitch():
+                c.attitude(1, 1.0)
+
+            c.pump(2.0, pitch)  # attitude setpoints: no motion, still OFFBOARD
+            a = c.wait(lambda m: m.get_type() == "LOCAL_POSITION_NED", setpoint=pitch)
+            c.pump(1.0, pitch)
+            b = c.wait(lambda m: m.get_type() == "LOCAL_POSITION_NED", setpoint=pitch)
+            assert math.hypot(b.x - a.x, b.y - a.y) < 0.01 and b.z == 0.0
+            hb = c.heartbeat(setpoint=pitch)
+            assert (hb.custom_mode >> 16) & 0xFF == 6  # OFFBOARD
+            texts = [m.text for m in c.received if m.get_type() == "STATUSTEXT"]
+            assert "SET_ATTITUDE_TARGET not supported for rovers" in texts
+        finally:
+            c.close()

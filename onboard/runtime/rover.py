@@ -1,10 +1,11 @@
 """The :class:`~onboard.runtime.loop.Tracker` of a ground robot driven through a PX4 rover.
 
 A PX4 rover takes velocity setpoints and flies its own heading and speed loops
-(:mod:`onboard.autopilot.rover`), so the companion closes only the position loop: the
-reference velocity plus a proportional correction of the position error, both horizontal,
-capped at the robot's top speed. The reference comes from the same core and control units
-as a quadrotor's (the flat outputs, of which a planar agent uses x and y).
+(:mod:`onboard.autopilot.rover`), so the companion closes only the position loop, with the
+ground controller's velocity-setpoint form (:func:`onboard.control.ground.velocity_setpoint`:
+reference velocity plus a proportional position correction, capped at the robot's top
+speed). The reference comes from the same core and control units as a quadrotor's (the
+flat outputs, of which a planar agent uses x and y).
 """
 
 from __future__ import annotations
@@ -16,12 +17,11 @@ from typing import Any
 import numpy as np
 
 from onboard.autopilot.translate import Attitude, LocalPosition
+from onboard.control.frames import yaw_from_quat
+from onboard.control.ground import GroundEstimate, GroundGains, velocity_setpoint
 from onboard.runtime.guidance import LocalState
 
-__all__ = ["VelocityTrackOutput", "RoverTracker", "POSITION_GAIN_PER_S"]
-
-#: Position error -> velocity correction [1/s]: a 10 cm error asks for 0.15 m/s more.
-POSITION_GAIN_PER_S = 1.5
+__all__ = ["VelocityTrackOutput", "RoverTracker"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -38,13 +38,13 @@ class VelocityTrackOutput:
 
 
 class RoverTracker:
-    """Position filter plus the velocity law above, for a robot of ``vehicle`` (its
-    ``wheel_speed_max_mps`` is the top speed).
+    """Position filter plus the velocity-setpoint law, for the robot ``vehicle``.
 
     Parameters
     ----------
-    vehicle : robot vehicle params (``onboard.config.vehicles.load_vehicle`` of a diff_drive
-        file)
+    vehicle : RobotParams
+        A diff_drive vehicle file (``onboard.config.vehicles.load_vehicle``): its body
+        limits cap the setpoint.
     dt_s : float
         Control period [s] (the filter's nominal step).
     pos_sigma_m, vel_sigma_mps : float
@@ -61,10 +61,9 @@ class RoverTracker:
                  vel_sigma_mps: float = 0.05, accel_noise: float = 2.0) -> None:
         from onboard.control.estimation import PositionFilter
 
-        self.speed_max_mps = float(vehicle.wheel_speed_max_mps)
-        if not (math.isfinite(self.speed_max_mps) and self.speed_max_mps > 0.0):
-            raise ValueError(f"RoverTracker: wheel_speed_max_mps must be > 0, got "
-                             f"{self.speed_max_mps}")
+        v_max, omega_max = vehicle.body_limits()
+        self.gains = GroundGains(v_max_mps=v_max, omega_max_radps=omega_max,
+                                 a_max_mps2=float(vehicle.wheel_accel_max_mps2))
         self.filter = PositionFilter(dt_s, accel_noise, pos_sigma_m, vel_sigma_mps)
         self._pos: LocalPosition | None = None
         self._att: Attitude | None = None
@@ -89,16 +88,19 @@ class RoverTracker:
     def control(self, t: float, ref: np.ndarray, state: LocalState) -> VelocityTrackOutput:
         """Track ``ref`` (5, 3) = position, velocity, ... [ENU]; only x and y are used."""
         ref = np.asarray(ref, dtype=float)
-        err = ref[0, :2] - np.asarray(state.p_enu_m, dtype=float)[:2]
-        v = ref[1, :2] + POSITION_GAIN_PER_S * err
-        feasible = bool(np.all(np.isfinite(v)))
+        p, v = np.asarray(state.p_enu_m, dtype=float), np.asarray(state.v_enu_mps, dtype=float)
+        est = GroundEstimate(float(p[0]), float(p[1]), float(v[0]), float(v[1]),
+                             yaw_from_quat(state.q_wxyz))
+        rows = tuple(tuple(float(c) for c in row[:2]) for row in ref[:3])
+        sp = velocity_setpoint(rows, est, self.gains)
+        v_sp = np.array([sp.vx_enu_mps, sp.vy_enu_mps, 0.0])
+        feasible = bool(np.all(np.isfinite(v_sp)))
         if not feasible:
-            v = np.zeros(2)
-        speed = float(np.hypot(v[0], v[1]))
-        saturated = speed > self.speed_max_mps
-        if saturated:
-            v = v * (self.speed_max_mps / speed)
-        return VelocityTrackOutput(v_sp_enu_mps=np.array([v[0], v[1], 0.0]),
-                                   saturated=saturated, feasible=feasible,
-                                   fields={"speed_sp_mps": min(speed, self.speed_max_mps),
-                                           "e_xy_m": float(np.hypot(err[0], err[1]))})
+            v_sp = np.zeros(3)
+        # velocity_setpoint caps the speed at v_max: asking for more is saturation.
+        wanted = rows[1][0] + self.gains.kp_vel_per_s * (rows[0][0] - est.x_m), \
+            rows[1][1] + self.gains.kp_vel_per_s * (rows[0][1] - est.y_m)
+        saturated = math.hypot(*wanted) > self.gains.v_max_mps * (1.0 + 1e-9)
+        err = math.hypot(rows[0][0] - est.x_m, rows[0][1] - est.y_m)
+        return VelocityTrackOutput(v_sp_enu_mps=v_sp, saturated=saturated, feasible=feasible,
+                                   fields={"yaw_sp_rad": sp.yaw_enu_rad, "e_xy_m": err})

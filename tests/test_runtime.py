@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from onboard.autopilot.rover import setpoint_message
 from onboard.autopilot.supervisor import Phase, SupervisorConfig
-from onboard.autopilot.translate import attitude_target_message, parse_message, request_message
+from onboard.autopilot.translate import parse_message, request_message
 from onboard.config import agent as cfgmod
 from onboard.runtime.guidance import GuidanceStep, LocalState, SoloGuidance, ThreadedGuidance
 from onboard.runtime.loop import (
@@ -164,7 +165,7 @@ class WireHarness:
             self.outputs.append((t, out))
             wire = [request_message(1, c) for c in out.commands]
             if out.setpoint is not None:
-                wire.append(attitude_target_message(int(t * 1e3), 1, out.setpoint))
+                wire.append(setpoint_message(int(t * 1e3), 1, out.setpoint))
             for msg in wire:
                 for parsed in self._through(msg, self.to_vehicle, self.rx_vehicle):
                     self.pending += self.vehicle.receive(parsed, t - self.t0)

@@ -36,7 +36,7 @@ from typing import Protocol
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from onboard.autopilot.rover import VelocityTarget, velocity_target_message
+from onboard.autopilot.rover import VelocityTarget, setpoint_message
 from onboard.autopilot.signing import VerifyFirstMAVLink, signing_timestamp
 from onboard.autopilot.translate import (
     AUTOPILOT_COMPID,
@@ -404,10 +404,7 @@ class AutopilotLink:
     def send_setpoint(self, time_boot_ms: int, target: AttitudeTarget | VelocityTarget) -> None:
         """SET_ATTITUDE_TARGET for a multicopter, SET_POSITION_TARGET_LOCAL_NED velocity
         for a rover (:mod:`onboard.autopilot.rover`)."""
-        if isinstance(target, VelocityTarget):
-            self._send(velocity_target_message(time_boot_ms, self.sysid, target))
-        else:
-            self.send_attitude_target(time_boot_ms, target)
+        self._send(setpoint_message(time_boot_ms, self.sysid, target))
 
     def send_command(self, request: CommandRequest | ParamSetRequest) -> None:
         self._send(request_message(self.sysid, request))

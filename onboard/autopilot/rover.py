@@ -15,10 +15,10 @@ from dataclasses import dataclass
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from onboard.autopilot.translate import AUTOPILOT_COMPID
+from onboard.autopilot.translate import AUTOPILOT_COMPID, AttitudeTarget, attitude_target_message
 
 __all__ = ["VELOCITY_TYPE_MASK", "ROVER_PRESTREAM_S", "VelocityTarget", "velocity_target",
-           "velocity_target_message"]
+           "velocity_target_message", "setpoint_message"]
 
 #: SET_POSITION_TARGET_LOCAL_NED type_mask for "velocity only": position (1|2|4),
 #: acceleration (64|128|256), yaw (1024) and yaw rate (2048) ignored.
@@ -61,3 +61,12 @@ def velocity_target_message(time_boot_ms: int, sysid: int,
     return mavlink.MAVLink_set_position_target_local_ned_message(
         time_boot_ms & 0xFFFFFFFF, sysid, AUTOPILOT_COMPID, mavlink.MAV_FRAME_LOCAL_NED,
         target.type_mask, 0.0, 0.0, 0.0, vn, ve, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+def setpoint_message(time_boot_ms: int, sysid: int, target: AttitudeTarget | VelocityTarget
+                     ) -> mavlink.MAVLink_message:
+    """The message a core setpoint goes out as: SET_ATTITUDE_TARGET for a multicopter,
+    SET_POSITION_TARGET_LOCAL_NED velocity for a rover."""
+    if isinstance(target, VelocityTarget):
+        return velocity_target_message(time_boot_ms, sysid, target)
+    return attitude_target_message(time_boot_ms, sysid, target)

@@ -48,6 +48,7 @@ import numpy as np
 
 from offboard.bench_config import check_flyable, emulator_toml, vehicle_argv
 from onboard.config.agent import LOOP_RATE_RANGE_HZ, dump_agent_config
+from onboard.config.vehicles import is_planar
 
 # Process start (imports, unit construction: ~5 s on a loaded 2-core machine) + connect +
 # arm + 1 s pre-stream + OFFBOARD + take-off to ~2 m (3.5 s).
@@ -190,6 +191,17 @@ def _start_xy(spec: Any, t: float = 0.0) -> np.ndarray:
     return np.asarray(path.points_m[0], dtype=float)
 
 
+def _start_heading_deg(spec: Any) -> float:
+    """Direction [deg, ENU from east] from the first waypoint to the first one apart from
+    it (0 for a plan that never moves)."""
+    points = np.asarray(spec.path.points_m, dtype=float)
+    for p in points[1:]:
+        d = p[:2] - points[0][:2]
+        if float(np.hypot(d[0], d[1])) > 1e-6:
+            return float(np.degrees(np.arctan2(d[1], d[0])))
+    return 0.0
+
+
 _ROLES = (("stand_on", STAND_ON_SYSID, GIVE_WAY_SYSID, "standon", 0),
           ("give_way", GIVE_WAY_SYSID, STAND_ON_SYSID, "giveway", 1))
 
@@ -282,8 +294,12 @@ def bench_vehicle_argv(scenario: Any, sysid: int, spec: Any, ports: BenchPorts, 
     (:func:`offboard.bench_config.vehicle_argv`), signed, with the deploy parameters, and
     the faults of its agent that act on the vehicle (pushed towards the peer's start)."""
     start = _start_xy(spec)
+    rover = is_planar(spec.vehicle)
     argv = _cli(*vehicle_argv(scenario, spec.vehicle, sysid, ports.mavlink[i],
-                              (start[0], start[1]), ports.truth), *signing_argv(signing_key))
+                              (start[0], start[1]), ports.truth),
+                *signing_argv(signing_key, rover))
+    if rover:  # a robot starts facing along its plan: no spot turn before the mission
+        argv += ["--spawn-yaw-deg", repr(_start_heading_deg(spec))]
     role = _ROLES[i][0]
     mine = [f for f in faults if f.agent == role and fault_routes()[f.kind] == "vehicle"]
     if mine:
@@ -301,12 +317,15 @@ def fault_routes() -> dict[str, str]:
             "compute_delay": "onboard", "companion_freeze": "bench"}
 
 
-def signing_argv(signing_key: Path) -> list[str]:
+def signing_argv(signing_key: Path, rover: bool = False) -> list[str]:
     """What makes a bench vehicle fly as a fleet's does: signed (unsigned commands ignored,
-    as PX4 with signing) and with docs/deploy.md's PX4 parameters."""
+    as PX4 with signing) and with docs/deploy.md's PX4 parameters (its rover section's for
+    a ground robot)."""
     from sim_bridge.px4.params import DEPLOY_PARAMS
+    from sim_bridge.rover.params import ROVER_DEPLOY_PARAMS
 
-    params = [a for name, value in DEPLOY_PARAMS for a in ("--param", f"{name}={value:g}")]
+    deploy = ROVER_DEPLOY_PARAMS if rover else DEPLOY_PARAMS
+    params = [a for name, value in deploy for a in ("--param", f"{name}={value:g}")]
     return ["--signing-key", str(signing_key), "--require-signing", *params]
 
 

@@ -43,7 +43,8 @@ SCENARIO_FIELDS: dict[str, str] = {
                "first waypoint -> --spawn-enu and origin_enu_m",
     "giveway": "onboard give-way; vehicle file and spawn as for the stand-on",
     "channel": "emulator: channel, channel_overrides, loss_override, extra_delay_s, outages",
-    "wind": "vehicles: --wind-mps, --gust-std-mps",
+    "wind": "vehicles: --wind-mps, --gust-std-mps (a ground robot feels no wind: refused "
+            "unless calm, check_flyable)",
     "sensors": "vehicles: --pos-noise-m, --vel-noise-mps (white noise on the telemetry)",
     "tracking_error_m": "onboard processes (they load the scenario)",
     "preflight": "onboard processes: the give-way's start confirmation and clock gate "
@@ -77,6 +78,13 @@ def check_flyable(scenario: Any) -> None:
             params.replace(**{name: value})
         except (ChannelParamsError, TypeError, ValueError) as exc:
             raise BenchRefused(f"channel.overrides.{name}: {exc}") from None
+    from onboard.config.vehicles import is_planar
+
+    robots = [w for w in ("standon", "giveway") if is_planar(getattr(scenario, w).vehicle)]
+    wind = scenario.wind
+    if robots and (any(float(x) != 0.0 for x in wind.mean_mps) or wind.gust_std_mps > 0.0):
+        raise BenchRefused(f"wind: the {robots[0]} is a ground robot, and the bench's rovers "
+                           f"feel no wind; fly it calm or with `giveway sim`")
     if int(scenario.physics_hz) != VEHICLE_PHYSICS_HZ:
         raise BenchRefused(f"physics_hz = {scenario.physics_hz}: the sim-bridge vehicles "
                            f"integrate at {VEHICLE_PHYSICS_HZ} Hz only; fly it with "

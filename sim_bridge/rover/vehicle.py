@@ -92,12 +92,13 @@ class RoverTruth:
 
 
 class RoverPhysics:
-    """:func:`sim_bridge.physics.diffdrive.step` at ``dt_s``, with the seeded wheel noise
-    source the model asks for. ``wind`` is None: a ground robot is not blown about here."""
+    """:func:`sim_bridge.physics.diffdrive.step` at ``dt_s`` (1 kHz, as the quadrotor and the
+    lockstep), with the seeded wheel-noise source the model asks for. ``wind`` is None: a
+    ground robot is not blown about here."""
 
     wind = None
 
-    def __init__(self, params: DiffDriveParams, dt_s: float = 0.004,
+    def __init__(self, params: DiffDriveParams, dt_s: float = 0.001,
                  rng: np.random.Generator | None = None) -> None:
         self.params = params
         self.dt_s = float(dt_s)

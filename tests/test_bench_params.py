@@ -33,7 +33,8 @@ def _udp_port() -> int:
 
 
 def test_deploy_params_are_the_deploy_guides():
-    text = (REPO / "docs" / "deploy.md").read_text()
+    # Sections 2-9 are the multicopter's; section 10 (rovers) has its own values.
+    text = (REPO / "docs" / "deploy.md").read_text().split("\n## 10. ")[0]
     guide = {m.group(1): float(m.group(2))
              for m in re.finditer(r"^param set (\w+) ([\d.]+)$", text, re.M)}
     assert dict(DEPLOY_PARAMS) == {k: guide[k] for k, _ in DEPLOY_PARAMS}

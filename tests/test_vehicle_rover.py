@@ -11,7 +11,9 @@ stream has run at >= 2 Hz for more than a second.
 from __future__ import annotations
 
 import math
+import re
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,7 +22,9 @@ from test_vehicle_mavlink import Client, free_port
 
 from sim_bridge.physics.diffdrive import DiffDriveParams
 from sim_bridge.px4 import modes as pm
+from sim_bridge.px4.params import MAV_PARAM_TYPE_INT32, pack_param, unpack_param
 from sim_bridge.rover.control import StreamState, stream_arrival, stream_established
+from sim_bridge.rover.params import ROVER_DEPLOY_PARAMS
 from sim_bridge.rover.vehicle import RoverVehicle
 from sim_bridge.vehicle_launcher import start_vehicle
 
@@ -235,3 +239,18 @@ def test_pymavlink_user_drives_the_rover_process_by_px4_rover_rules():
             assert "SET_ATTITUDE_TARGET not supported for rovers" in texts
         finally:
             c.close()
+
+
+def test_deploy_guides_rover_parameters_are_the_benchs_and_take_effect():
+    text = (Path(__file__).resolve().parent.parent / "docs" / "deploy.md").read_text()
+    block = re.search(r"```px4-rover\n(.*?)```", text, re.S).group(1)
+    guide = [(w[2], float(w[3])) for w in (line.split() for line in block.splitlines())]
+    assert guide == [(n, float(v)) for n, v in ROVER_DEPLOY_PARAMS]
+    v = RoverVehicle(1, ROBOT)
+    for name, value in guide:  # as a ground station's PARAM_SET, PX4 bytewise
+        ptype = v.store.defs[v.store.index(name)].param_type
+        echo = v.receive(_msg(_M.MAVLink_param_set_message(
+            1, 1, name.encode(), pack_param(value, ptype), ptype)), 0.0)[0]
+        assert unpack_param(echo.param_value, ptype) == pytest.approx(value)
+    assert v.store.defs[v.store.index("COM_OBL_RC_ACT")].param_type == MAV_PARAM_TYPE_INT32
+    assert v.config.offboard_loss_action == 5 and v.config.offboard_loss_timeout_s == 0.5

@@ -151,8 +151,11 @@ class KinematicVehicle:
 
     def __init__(self, bound_m: float, pos_std_m: float, vel_std_mps: float,
                  rng: np.random.Generator, n_terms: int = 3,
-                 wind: _WindResponse | None = None) -> None:
+                 wind: _WindResponse | None = None, planar: bool = False) -> None:
         amp = rng.dirichlet(np.ones(n_terms), size=3) * bound_m / math.sqrt(3.0)
+        if planar:  # a ground robot: its error is in the plane, the norm still within bound
+            amp = amp * math.sqrt(1.5)
+            amp[2] = 0.0
         w = rng.uniform(2 * math.pi * 0.2, 2 * math.pi * 2.0, size=(3, n_terms))
         phi = rng.uniform(0, 2 * math.pi, size=(3, n_terms))
         # (amplitude, rate, phase) per axis as Python floats: scalar math is ~10x faster
@@ -162,6 +165,7 @@ class KinematicVehicle:
         self._std = (pos_std_m, vel_std_mps)
         self._rng = rng
         self._wind = wind
+        self._planar = planar
 
     def error(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """Tracking error ``e(t)`` [m] and its rate [m/s] (ENU)."""
@@ -185,6 +189,8 @@ class KinematicVehicle:
         p_ref, v_ref = flat[0], flat[1]
         p, v = p_ref + e, v_ref + de
         n = self._rng.standard_normal(6)
+        if self._planar:
+            n[2] = n[5] = 0.0
         p_est, v_est = p + self._std[0] * n[:3], v + self._std[1] * n[3:]
         if fix is not None:
             p_est, v_est = fix.estimate(t, p_est, v_est)
@@ -427,7 +433,10 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         pushes = of_agent(faults, name, ("tracking_disturbance",))
         other = "give_way" if name == "stand_on" else "stand_on"
         push = (pushes, push_direction(starts[name], starts[other])) if pushes else None
-        if vehicle_model == "kinematic":
+        if spec.limits.planar:
+            vehicles[name] = _ground_vehicle(vehicle_model, spec, trajs[name], scen, rng,
+                                             KINEMATIC_ERROR_SHARE * track[name], push)
+        elif vehicle_model == "kinematic":
             vehicles[name] = KinematicVehicle(KINEMATIC_ERROR_SHARE * track[name],
                                               scen.sensors.position_std_m,
                                               scen.sensors.velocity_std_mps, rng,
@@ -808,6 +817,21 @@ def _kinematic_wind(scen: Scenario, vehicle: str, seed: int,
         wind = PushWind(wind, push[0], push[1], params.mass_kg,
                         float(np.mean(params.drag_n_per_mps)))
     return _WindResponse(wind, params.mass_kg, 1.0 / scen.control_hz)
+
+
+def _ground_vehicle(vehicle_model: str, spec: Any, traj: Any, scen: Scenario,
+                    rng: np.random.Generator, bound_m: float, push: Any) -> Any:
+    """A ground robot: the kinematic stand-in with its error in the plane, or the
+    diff-drive dynamics (``sim_bridge.ground_vehicle``). Wind does not move it."""
+    if vehicle_model == "kinematic":
+        if push is not None:
+            raise ValueError("tracking_disturbance: not supported for ground robots")
+        return KinematicVehicle(bound_m, scen.sensors.position_std_m,
+                                scen.sensors.velocity_std_mps, rng, planar=True)
+    from onboard.config.vehicles import load_vehicle
+    from sim_bridge.ground_vehicle import GroundVehicle
+
+    return GroundVehicle(load_vehicle(spec.vehicle), traj, scen, rng, push)
 
 
 def _answer_latency_s(cfg: Any) -> float | None:

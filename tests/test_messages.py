@@ -132,8 +132,8 @@ def test_stand_on_data_with_five_degree9_segments_fits_one_datagram():
     tx, _ = pair()
     data = tx.encode(stand_on_data(np.random.default_rng(3)))
     # 35 header + 54 state + 36 measured state + 5 * (17 + 120) segments + 8 clock stamp
-    # + 16 tag
-    assert len(data) == HEADER_BYTES + 54 + 36 + 5 * 137 + 8 + 16 == 834
+    # + 33 agent type and motion limits + 16 tag
+    assert len(data) == HEADER_BYTES + 54 + 36 + 5 * 137 + 8 + 33 + 16 == 867
 
 
 def test_measured_state_and_tracking_bound_travel_and_default_to_the_reference():

@@ -199,6 +199,12 @@ class AgentLimits:
         Tilt limit ``phi_max`` [deg] (1.8).
     v_min_mps : float
         Circular movement only: minimum path speed [m/s] (1.11).
+    planar : bool
+        A ground robot (a ``diff_drive`` vehicle): it moves on its ground plane only; its
+        vertical fields are those of :data:`PLANAR_AZ_MPS2`, the tilt stands for its
+        horizontal acceleration bound (docs/scenarios.md).
+    omega_max_radps : float
+        Ground robots: turn-rate bound of planned trajectories [rad/s] (inf for aircraft).
     """
 
     v_max_mps: float
@@ -207,6 +213,14 @@ class AgentLimits:
     a_z_max_mps2: float
     tilt_max_deg: float
     v_min_mps: float
+    planar: bool = False
+    omega_max_radps: float = math.inf
+
+
+#: Vertical acceleration range [m/s^2] a ground robot's limits carry: the planning limits
+#: need a thrust range around g, and the planar check (``onboard.planning.limits``) keeps
+#: every plan on the ground plane anyway.
+PLANAR_AZ_MPS2 = 0.5
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -405,6 +419,31 @@ def _limits(d: Mapping, path: str) -> AgentLimits:
     return lim
 
 
+def _robot_limits(d: Mapping, path: str, vehicle: str) -> AgentLimits:
+    """A ground robot's limits: speed, acceleration and turn rate, within its wheels'."""
+    from onboard.config.vehicles import load_vehicle
+
+    _no_extra(d, path, {"v_max_mps", "a_h_max_mps2", "omega_max_radps", "v_min_mps"})
+    v_wheel, w_wheel = load_vehicle(vehicle).body_limits()
+    v_max = _num(d, "v_max_mps", path, 0.0, v_wheel, lo_open=True)
+    a_h = _num(d, "a_h_max_mps2", path, 0.0, 5.0, lo_open=True)
+    return AgentLimits(
+        v_max_mps=v_max, a_h_max_mps2=a_h, a_z_min_mps2=-PLANAR_AZ_MPS2,
+        a_z_max_mps2=PLANAR_AZ_MPS2,
+        tilt_max_deg=math.degrees(math.asin(a_h / (9.80665 + PLANAR_AZ_MPS2))),
+        v_min_mps=_num(d, "v_min_mps", path, 0.0, v_max, 0.0), planar=True,
+        omega_max_radps=_num(d, "omega_max_radps", path, 0.0, w_wheel, lo_open=True))
+
+
+def _vehicle_planar(vehicle: str, field: str) -> bool:
+    from onboard.config.vehicles import is_planar
+
+    try:
+        return is_planar(vehicle)
+    except (FileNotFoundError, ValueError) as exc:
+        raise ScenarioError(field, str(exc)) from exc
+
+
 def _circle(d: Mapping, path: str, form: Formation) -> CirclePath:
     _no_extra(d, path, {"phase0_deg", "speed_mps", "z_m"})
     z = _num(d, "z_m", path, *Z_RANGE_M)
@@ -423,10 +462,15 @@ def _agent(d: Mapping, role: str, kind: str, duration: float, form: Formation | 
         allowed.add("changes")
     _no_extra(d, path, allowed)
     vehicle = _str(d, "vehicle", path, DEFAULT_VEHICLE)
-    limits = _limits(_table(d, "limits", path), f"{path}.limits")
+    planar = _vehicle_planar(vehicle, f"{path}.vehicle")
+    lim_table = _table(d, "limits", path)
+    limits = (_robot_limits(lim_table, f"{path}.limits", vehicle) if planar
+              else _limits(lim_table, f"{path}.limits"))
     wp, circ = None, None
     if kind == "relay":
         wp = _waypoints(_get(d, "waypoints", path), f"{path}.waypoints", 0.0, DURATION_MAX_S)
+        if planar:
+            _on_one_plane(wp, f"{path}.waypoints")
     else:
         assert form is not None
         circ = _circle(_table(d, "circle", path), f"{path}.circle", form)
@@ -449,6 +493,8 @@ def _agent(d: Mapping, role: str, kind: str, duration: float, form: Formation | 
         if kind == "relay":
             _no_extra(c, cp, {"t_s", "waypoints"})
             wpc = _waypoints(_get(c, "waypoints", cp), f"{cp}.waypoints", 0.0, DURATION_MAX_S)
+            if planar:
+                _on_one_plane(wpc, f"{cp}.waypoints", float(wp.points_m[0, 2]))
             # Waypoints up to t_s are ignored (the stand-on joins the new path from its
             # state at t_s), but one must lie ahead or there is nothing to join.
             if wpc.times_s[-1] <= t_c:
@@ -469,11 +515,22 @@ def _agent(d: Mapping, role: str, kind: str, duration: float, form: Formation | 
     return AgentSpec(role, vehicle, limits, wp, circ, tuple(changes))
 
 
+def _on_one_plane(wp: WaypointPath, field: str, z_m: float | None = None) -> None:
+    """A ground robot's waypoints share one z (its ground plane)."""
+    z = wp.points_m[:, 2]
+    z0 = float(z[0]) if z_m is None else z_m
+    if np.any(z != z0):
+        raise ScenarioError(field, f"a ground robot's waypoints must all have z_m = {z0} "
+                                   f"(its ground plane), got {sorted(set(z.tolist()))}")
+
+
 def _formation(d: Mapping) -> Formation:
     p = "formation"
     _no_extra(d, p, {"gamma_deg", "z_l_m", "z_h_m", "radius_m", "center_m", "direction"})
     z_l = _num(d, "z_l_m", p, *Z_RANGE_M)
-    z_h = _num(d, "z_h_m", p, z_l, Z_RANGE_M[1], lo_open=True)
+    # z_h = z_l: one height, for ground robots only (checked once the agents are read).
+    z_h = z_l if d.get("z_h_m") == z_l else _num(d, "z_h_m", p, z_l, Z_RANGE_M[1],
+                                                  lo_open=True)
     direction = _num(d, "direction", p, -1, 1, 1, integer=True)
     if direction == 0:
         raise ScenarioError(f"{p}.direction", "must be +1 or -1, got 0")
@@ -574,6 +631,10 @@ def scenario_from_dict(raw: Mapping[str, Any], *, check_campaign: bool = True) -
                                      lo_open=True))
     standon = _agent(_table(d, "standon", ""), "standon", kind, duration, form)
     giveway = _agent(_table(d, "giveway", ""), "giveway", kind, duration, form)
+    if form is not None and form.z_h_m == form.z_l_m and not (
+            standon.limits.planar and giveway.limits.planar):
+        raise ScenarioError("formation.z_h_m", f"must be > z_l_m={form.z_l_m} (one height "
+                                               f"is for two ground robots only)")
     # Assumption 1.2: v_S,max < v_G,max (reactive plans at 1.5 v_max): a give-way that
     # cannot outrun the stand-on has no escape the method can rely on.
     if giveway.limits.v_max_mps <= standon.limits.v_max_mps:

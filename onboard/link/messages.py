@@ -81,6 +81,9 @@ __all__ = [
     "TAG_BYTES",
     "TrajectorySegment",
     "WIRE_VERSION",
+    "AGENT_GROUND",
+    "AGENT_QUADROTOR",
+    "AGENT_UNSTATED",
     "decode_payload",
     "encode_payload",
 ]
@@ -88,10 +91,15 @@ __all__ = [
 if TYPE_CHECKING:  # only for annotations; see StandOnData.trajectory for the runtime import
     from onboard.trajectories.trajectory import Trajectory
 
-WIRE_VERSION = 3
+WIRE_VERSION = 4
 """Wire format version; a receiver refuses any other (``bad_version``). 3: the
 stand-on's measured state and tracking bound in ``StandOnData``, and the clock stamps of
-``StandOnData`` and ``Request`` (issue 12)."""
+``StandOnData`` and ``Request`` (issue 12). 4: the stand-on's agent type and motion limits
+in ``StandOnData`` (issue 16: the give-way's set of a ground robot is planar)."""
+
+#: ``StandOnData.agent_type`` values: limits not stated (the give-way keeps its briefing),
+#: an aircraft (quadrotor), a ground robot (moves in its plane only).
+AGENT_UNSTATED, AGENT_QUADROTOR, AGENT_GROUND = 0, 1, 2
 
 TAG_BYTES = 16
 # Ethernet/Wi-Fi MTU 1500 minus IPv4 (20) and UDP (8) headers: a larger datagram would be
@@ -117,6 +125,9 @@ _SSD_HEAD = struct.Struct("<IB3d3f3fB")  # reply_to, flags, p_m, v_mps, a_mps2, 
 _SSD_MEAS = struct.Struct("<d3f3ff")  # t_meas_s, p_meas_m - p_m, v_meas_mps, tracking_bound_m
 _SEG_HEAD = struct.Struct("<ddB")  # t0_s, t1_s, degree
 _SSD_TAIL = struct.Struct("<d")  # t_request_rx_s, after the segments
+# agent_type, v_max_mps, a_h_max_mps2, a_z_min_mps2, a_z_max_mps2: last (wire 4). Doubles,
+# so the bounds arrive exactly (a float32 could round a bound below the true one).
+_SSD_MOTION = struct.Struct("<B4d")
 # echo_t_sent_s, echo_t_rx_s, tracking_bound_m, after the schedule
 _REQ_TAIL = struct.Struct("<ddf")
 _ACK = struct.Struct("<BIQ")  # acked kind, acked seq, acked counter
@@ -219,6 +230,23 @@ def _set(obj: object, name: str, value: Any) -> None:
     object.__setattr__(obj, name, value)  # normalising fields of a frozen dataclass
 
 
+def _check_motion(msg: Any) -> None:
+    """The stated agent type and limits: none (all zero) or a usable set of bounds."""
+    _set(msg, "agent_type", _check_int("agent_type", msg.agent_type, 0, AGENT_GROUND))
+    names = ("v_max_mps", "a_h_max_mps2", "a_z_min_mps2", "a_z_max_mps2")
+    vals = [float(getattr(msg, n)) for n in names]
+    if not all(math.isfinite(v) for v in vals):
+        raise ValueError(f"motion limits must be finite, got {dict(zip(names, vals, strict=True))}")
+    if msg.agent_type == AGENT_UNSTATED:
+        if any(vals):
+            raise ValueError("motion limits need an agent_type (they are 0 when unstated)")
+    elif not (vals[0] > 0.0 and vals[1] > 0.0 and vals[2] < vals[3]):
+        raise ValueError(f"motion limits need v_max_mps > 0, a_h_max_mps2 > 0 and "
+                         f"a_z_min_mps2 < a_z_max_mps2, got {dict(zip(names, vals, strict=True))}")
+    for n, v in zip(names, vals, strict=True):
+        _set(msg, n, v)
+
+
 def _check_common(msg: Any) -> None:
     _set(msg, "sender_id", _check_int("sender_id", msg.sender_id, 0, MAX_ID))
     _set(msg, "seq", _check_int("seq", msg.seq, 0, MAX_SEQ))
@@ -291,6 +319,12 @@ class StandOnData:
     t_request_rx_s : float
         When the request ``reply_to`` arrived [s, sender clock] (``t2`` of the clock
         exchange, ``t_send_s`` is its ``t3``); NaN for a push.
+    agent_type : int
+        ``AGENT_UNSTATED`` (0, the limits below are 0 and unused), ``AGENT_QUADROTOR`` (1)
+        or ``AGENT_GROUND`` (2).
+    v_max_mps, a_h_max_mps2, a_z_min_mps2, a_z_max_mps2 : float
+        The stand-on's motion limits (``onboard.units.prediction.MotionLimits``) the
+        give-way's prediction set uses: speed cap, horizontal acceleration, vertical range.
     """
 
     sender_id: int
@@ -307,6 +341,11 @@ class StandOnData:
     t_meas_s: float | None = None
     tracking_bound_m: float = 0.0
     t_request_rx_s: float = math.nan
+    agent_type: int = AGENT_UNSTATED
+    v_max_mps: float = 0.0
+    a_h_max_mps2: float = 0.0
+    a_z_min_mps2: float = 0.0
+    a_z_max_mps2: float = 0.0
 
     kind = MessageKind.STAND_ON_DATA
 
@@ -337,6 +376,7 @@ class StandOnData:
         _set(self, "t_meas_s", t_meas)
         _set(self, "tracking_bound_m", _check_bound(self.tracking_bound_m))
         _set(self, "t_request_rx_s", _check_stamp("t_request_rx_s", self.t_request_rx_s))
+        _check_motion(self)
 
     @staticmethod
     def segments_from(trajectory: Any) -> tuple[TrajectorySegment, ...]:
@@ -525,6 +565,8 @@ def encode_payload(msg: Message) -> bytes:
             # and two equal float64 join points stay exactly equal after decoding.
             parts.append((s.points_m - p).astype("<f4").tobytes())
         parts.append(_SSD_TAIL.pack(msg.t_request_rx_s))
+        parts.append(_SSD_MOTION.pack(msg.agent_type, msg.v_max_mps, msg.a_h_max_mps2,
+                                      msg.a_z_min_mps2, msg.a_z_max_mps2))
         return b"".join(parts)
     if isinstance(msg, Request):
         n = len(msg.schedule_s)
@@ -571,12 +613,14 @@ def decode_payload(kind: MessageKind, sender_id: int, seq: int, t_send_s: float,
             if not np.isfinite(rel).all():
                 raise ValueError("segment points not finite")
             segs.append(TrajectorySegment(t0, t1, rel + p))
-        if off + _SSD_TAIL.size != len(payload):
-            raise ValueError("payload size does not match the segments and the clock stamp")
+        if off + _SSD_TAIL.size + _SSD_MOTION.size != len(payload):
+            raise ValueError("payload size does not match the segments, the clock stamp "
+                             "and the motion limits")
         (t_rx_req,) = _SSD_TAIL.unpack_from(payload, off)
+        motion = _SSD_MOTION.unpack_from(payload, off + _SSD_TAIL.size)
         return StandOnData(sender_id, seq, t_send_s, p, head[5:8], head[8:11],
                            tuple(segs), reply_to, bool(flags & 1), rel_meas + p, meas[4:7],
-                           meas[0], meas[7], t_rx_req)
+                           meas[0], meas[7], t_rx_req, *motion)
     if kind is MessageKind.REQUEST:
         n = payload[0]
         if len(payload) != 1 + 8 * n + _REQ_TAIL.size:

@@ -22,6 +22,7 @@ import numpy as np
 
 from onboard.control.vehicle import GRAVITY_MPS2
 from onboard.planning.airspace import Airspace, airspace_violation
+from onboard.planning.planar import PlanarLimits, planar_violation, planar_violation_circle
 from onboard.trajectories.bezier import FloatArray, subdivide_points
 from onboard.trajectories.cylindrical import CylindricalTrajectory
 from onboard.trajectories.trajectory import Trajectory
@@ -61,6 +62,10 @@ class Limits:
         Obstacles and flight volume every planned 3-D trajectory keeps clear of
         (:mod:`onboard.planning.airspace`); ``None``: no such constraint. Circular
         trajectories are not checked against it (the loader checks the formation circle).
+    planar : PlanarLimits or None
+        A ground robot's plans also stay on its ground plane within these acceleration,
+        turn-rate and curvature bounds (:mod:`onboard.planning.planar`); ``None``: an
+        aircraft.
     """
 
     v_max_mps: float
@@ -69,6 +74,7 @@ class Limits:
     thrust_max_mps2: float
     reactive_speed_factor: float = 1.5
     airspace: Airspace | None = None
+    planar: PlanarLimits | None = None
 
     def __post_init__(self) -> None:
         for name in ("v_max_mps", "tilt_max_deg", "thrust_min_mps2", "thrust_max_mps2",
@@ -205,12 +211,32 @@ def check_limits(
                      limits, reactive)
         if rep.ok:
             break
+    if rep.ok and limits.planar is not None:
+        why = _planar(vel, acc, limits.planar)
+        if why is not None:
+            return _failed(rep, why)
     if rep.ok and limits.airspace is not None:
         why = airspace_violation(limits.airspace, traj.hodograph_pieces(0, t_a, t_b))
         if why is not None:
-            return LimitReport(False, why, rep.speed_max_mps, rep.tilt_max_deg,
-                               rep.thrust_min_mps2, rep.thrust_max_mps2)
+            return _failed(rep, why)
     return rep
+
+
+def _failed(rep: LimitReport, why: str) -> LimitReport:
+    return LimitReport(False, why, rep.speed_max_mps, rep.tilt_max_deg, rep.thrust_min_mps2,
+                       rep.thrust_max_mps2)
+
+
+def _planar(vel: FloatArray, acc: FloatArray, planar: PlanarLimits) -> str | None:
+    """The planar checks, on finer hulls before a bound is declared violated."""
+    why = None
+    for parts in HULL_PARTS:
+        v = subdivide_points(vel, parts).reshape(-1, vel.shape[1], 3)
+        a = subdivide_points(acc, parts).reshape(-1, acc.shape[1], 3)
+        why = planar_violation(v, a, planar)
+        if why is None:
+            return None
+    return why
 
 
 def check_limits_cylindrical(
@@ -243,5 +269,9 @@ def check_limits_cylindrical(
                      limits, reactive)
         if rep.ok:
             break
+    if rep.ok and limits.planar is not None:
+        why = planar_violation_circle(vel[:, :, 0] / r, vel[:, :, 1], r, limits.planar)
+        if why is not None:
+            return _failed(rep, why)
     return rep
 

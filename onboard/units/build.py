@@ -44,12 +44,15 @@ def planning_limits(lim: Any, reactive_factor: float = 1.0, *, airspace: Any = N
     (the scenario's obstacles and volume) is kept clear of by every plan.
     """
     from onboard.planning.limits import Limits
+    from onboard.planning.planar import PlanarLimits
 
     c_min, c_max = GRAVITY_MPS2 + lim.a_z_min_mps2, GRAVITY_MPS2 + lim.a_z_max_mps2
     tilt = min(lim.tilt_max_deg, math.degrees(math.asin(min(lim.a_h_max_mps2 / c_max, 1.0))))
+    planar = (PlanarLimits(lim.a_h_max_mps2, lim.omega_max_radps)
+              if getattr(lim, "planar", False) else None)
     return Limits(v_max_mps=lim.v_max_mps / reactive_factor, tilt_max_deg=tilt,
                   thrust_min_mps2=c_min, thrust_max_mps2=c_max,
-                  reactive_speed_factor=reactive_factor, airspace=airspace)
+                  reactive_speed_factor=reactive_factor, airspace=airspace, planar=planar)
 
 
 def standon_spans(scen: Scenario) -> list[tuple[float, float]]:
@@ -68,6 +71,8 @@ def motion_limits(lim: Any) -> Any:
     """
     from onboard.units.prediction import MotionLimits
 
+    if lim.planar is not None:
+        return MotionLimits.planar(lim.v_max_mps, lim.planar.a_max_mps2)
     phi = math.radians(lim.tilt_max_deg)
     return MotionLimits(lim.v_max_mps, lim.thrust_max_mps2 * math.sin(phi),
                         lim.thrust_min_mps2 * math.cos(phi) - GRAVITY_MPS2,

@@ -144,6 +144,8 @@ class PlanningT:
         if not space.obstacles and self._fit(free_distance_m(space, start, dirs[0])) == full:
             return  # open space: the escape of the thesis alone, whether or not it was found
         for e in dirs[int(primary is not None):]:
+            if e[2] != 0.0 and getattr(self.limits, "planar", None) is not None:
+                continue  # a ground robot has no up or down
             fit = self._fit(free_distance_m(space, start, e))
             if fit is None:
                 continue

@@ -38,6 +38,8 @@ from onboard.control.vehicle import GRAVITY_MPS2
 # `Ellipsoid.min_distance`), so the cap only bounds the work.
 _NEWTON_MAX_ITER = 40
 _NEWTON_REL_TOL = 1e-12
+#: Half the vertical acceleration range of a ground robot's MotionLimits [m/s^2].
+PLANAR_AZ_MPS2 = 1e-6
 
 
 def _check_vec3(name: str, x) -> np.ndarray:
@@ -245,6 +247,17 @@ class MotionLimits:
             raise ValueError(f"tilt_max_deg must be in (0, 90), got {tilt_max_deg!r}")
         a_h = GRAVITY_MPS2 * math.tan(math.radians(tilt_max_deg))
         return MotionLimits(v_max_mps, a_h, a_z_min_mps2, a_z_max_mps2)
+
+    @staticmethod
+    def planar(v_max_mps: float, a_max_mps2: float) -> MotionLimits:
+        """A ground robot's bounds: ``|a| <= a_max`` in its plane and (as good as) none out of
+        it; the vertical range is ``PLANAR_AZ_MPS2`` wide, not zero, so every set keeps a
+        positive-definite shape (its height after 10 s: ~1e-4 m)."""
+        return MotionLimits(v_max_mps, a_max_mps2, -PLANAR_AZ_MPS2, PLANAR_AZ_MPS2)
+
+    @property
+    def is_planar(self) -> bool:
+        return self.a_z_max_mps2 <= PLANAR_AZ_MPS2 and self.a_z_min_mps2 >= -PLANAR_AZ_MPS2
 
     @property
     def a_z_center_mps2(self) -> float:
@@ -658,8 +671,10 @@ class CircularLimits:
         for name in ("a_t_max_mps2", "v_z_max_mps", "a_z_max_mps2"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"CircularLimits.{name} must be > 0, got {getattr(self, name)}")
-        if not self.z_l_m < self.z_h_m:
-            raise ValueError(f"CircularLimits needs z_l_m < z_h_m, got {self.z_l_m}, {self.z_h_m}")
+        # z_l = z_h: one height (ground robots, whose formation has no height change)
+        if not self.z_l_m <= self.z_h_m:
+            raise ValueError(f"CircularLimits needs z_l_m <= z_h_m, got {self.z_l_m}, "
+                             f"{self.z_h_m}")
         if self.direction not in (1, -1):
             raise ValueError(f"CircularLimits.direction must be +1 or -1, got {self.direction}")
 

@@ -72,7 +72,7 @@ def _stream(v: RoverVehicle, make, duration_s: float, rate_hz: float = 10.0) -> 
 
 def _rover() -> RoverVehicle:
     v = RoverVehicle(1, ROBOT)
-    v.set_param("RO_YAW_P", 5.0)  # docs/deploy.md's rover tuning: turns in about a second
+    v.set_param("RO_YAW_P", 5.0)  # five times PX4's default: turns in about a second
     return v
 
 

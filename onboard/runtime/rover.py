@@ -94,6 +94,10 @@ class RoverTracker:
         rows = tuple(tuple(float(c) for c in row[:2]) for row in ref[:3])
         sp = velocity_setpoint(rows, est, self.gains)
         v_sp = np.array([sp.vx_enu_mps, sp.vy_enu_mps, 0.0])
+        if float(np.hypot(v_sp[0], v_sp[1])) < self.gains.xi_min_mps:
+            # A PX4 rover steers onto any velocity's direction: millimetre-per-second
+            # corrections of sensor noise would spin it on the spot at rest. Stand still.
+            v_sp = np.zeros(3)
         feasible = bool(np.all(np.isfinite(v_sp)))
         if not feasible:
             v_sp = np.zeros(3)

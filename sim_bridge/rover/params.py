@@ -56,14 +56,16 @@ ROVER_DEPLOY_PARAMS: tuple[tuple[str, float], ...] = (
     ("COM_OF_LOSS_T", 0.5),
     ("COM_OBL_RC_ACT", 5),
     ("COM_DISARM_PRFLT", 10.0),
-    ("RO_YAW_P", 5.0),
+    ("RO_YAW_P", 10.0),
+    ("RO_YAW_RATE_LIM", 180.0),
     ("RO_SPEED_LIM", 1.0),
 )
 """What docs/deploy.md's rover section sets on a companion-driven PX4 rover: offboard loss
 after 0.5 s goes to HOLD (5; LAND, the multicopter's choice, does not exist for rovers), and
-a yaw gain that keeps the heading error of a turning velocity setpoint under
+a heading loop that keeps the heading error of a turning velocity setpoint under
 RD_TRANS_DRV_TRN (at gain 1 a 0.3 rad/s turn lags 0.3 rad and the rover would stop to spot
-turn every few steps). The bench rovers drive with it."""
+turn every few steps) and turns as fast as small robots' wheels allow (a TurtleBot3 Burger's
+2.75 rad/s = 158 deg/s). The bench rovers drive with it."""
 
 
 def rover_param_store(sysid: int) -> ParamStore:

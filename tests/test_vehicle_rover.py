@@ -254,3 +254,12 @@ def test_deploy_guides_rover_parameters_are_the_benchs_and_take_effect():
         assert unpack_param(echo.param_value, ptype) == pytest.approx(value)
     assert v.store.defs[v.store.index("COM_OBL_RC_ACT")].param_type == MAV_PARAM_TYPE_INT32
     assert v.config.offboard_loss_action == 5 and v.config.offboard_loss_timeout_s == 0.5
+
+
+def test_telemetry_noise_on_a_rover_is_horizontal_only():
+    from sim_bridge.physics.quadrotor import SensorNoise
+
+    v = RoverVehicle(1, ROBOT, noise=SensorNoise(0.01, 0.01), rng=np.random.default_rng(3))
+    msgs = [v.build("LOCAL_POSITION_NED") for _ in range(50)]
+    assert np.std([m.x for m in msgs]) > 0.005 and np.std([m.y for m in msgs]) > 0.005
+    assert all(m.z == 0.0 and m.vz == 0.0 for m in msgs)  # ground plane, as the logs must be

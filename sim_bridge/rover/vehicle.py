@@ -177,6 +177,14 @@ class RoverVehicle(Px4Vehicle):
                 pm.Severity.CRITICAL, "OFFBOARD denied: setpoints not at 2 Hz for 1 s"),))
         return pm.transition(s, event, t, self.config)
 
+    def snapshot(self):
+        """As the PX4 vehicle's, with the reported height and climb rate the ground plane's:
+        telemetry noise on a rover is horizontal only (the issue's "ground agents stay on
+        the ground plane in the logs")."""
+        s = super().snapshot()
+        return replace(s, p_m=(s.p_m[0], s.p_m[1], self.state.drive.z_m),
+                       v_mps=(s.v_mps[0], s.v_mps[1], 0.0))
+
     def _command(self) -> DriveCommand:
         p = self.local_p_m()
         sp = rover_navigator(self.commander, self.offboard, (p[0], p[1]), self.store)

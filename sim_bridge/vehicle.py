@@ -17,6 +17,10 @@ ephemeral port, and answers whoever talks to it. ``--mavlink`` overrides:
 TCP 5760 (SERIAL0), 5762 and 5763, plus 10 per ``-I/--instance`` (default sysid - 1);
 ``tcpin:HOST:PORT`` listens on one port of one's choice.
 
+A ``type = "diff_drive"`` vehicle file runs as a PX4 rover
+(:class:`sim_bridge.rover.vehicle.RoverVehicle`, ``--personality px4_rover``, the default for
+such a file) on the PX4 ports.
+
 For tests and the bench, :func:`sim_bridge.vehicle_launcher.start_vehicle` (import it from
 there) runs the vehicle as a real subprocess in a context manager
 (``python -m sim_bridge.vehicle`` is ``giveway sim-bridge`` without the dispatcher).
@@ -503,7 +507,8 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
     """Add ``giveway sim-bridge``."""
     p = subparsers.add_parser(
         "sim-bridge",
-        help="run a software quadrotor as a MAVLink vehicle with a PX4 or ArduCopter personality",
+        help="run a software quadrotor (PX4 or ArduCopter personality) or ground robot (PX4 "
+             "rover) as a MAVLink vehicle",
         description=(
             "A MAVLink 2 vehicle with a PX4 (default) or ArduCopter personality around the "
             "software quadrotor, in real time (or --speed X). PX4: sends to "

@@ -110,3 +110,25 @@ def test_velocity_target_is_ned_and_never_nan():
     assert sp.v_ned_mps.tolist() == [-0.2, 0.3] and not sp.clamped
     bad = velocity_target(np.array([math.nan, 0.1, 0.0]))
     assert bad.v_ned_mps.tolist() == [0.0, 0.0] and bad.clamped
+
+
+def test_a_late_drive_to_the_start_point_keeps_to_the_robots_speed():
+    """OFFBOARD comes too late to reach the start point 0.5 m away by t = 0 at leisure: the
+    drive then takes the robot's own caps (the multicopter's take-off caps, 1.5 m/s, would
+    ask seven times its top speed and saturate)."""
+    robot = load_vehicle(ROBOT)
+    sup = SupervisorConfig(ground=True, prestream_s=ROVER_PRESTREAM_S)
+    core = OnboardCore(CoreParams(supervisor=sup, origin_enu_m=np.zeros(3), duration_s=14.0),
+                       SoloGuidance(Trajectory.hover(np.array((0.5, 0.0, 0.0)), 0.0, 14.0)),
+                       RoverTracker(robot, 0.01), -4.0)
+    vehicle = RoverVehicle(1, drive_params(robot))
+    for name, value in ROVER_DEPLOY_PARAMS:
+        vehicle.set_param(name, value)
+    harness = WireHarness(core, vehicle)
+    harness.run(12.0)
+    kinds = [e[1] for e in core.preflight_events] + [
+        r.fields["type"] for _, out in harness.outputs for r in out.records
+        if r.topic == "/events"]
+    assert "late_start" in kinds
+    assert "setpoint_clamped" not in kinds  # the plan never asked for more than the robot has
+    assert math.hypot(vehicle.local_p_m()[0] - 0.5, vehicle.local_p_m()[1]) < 0.03

@@ -82,10 +82,12 @@ def rest_to_rest(p0: np.ndarray, p1: np.ndarray, t0: float, t1: float) -> Trajec
     return Trajectory([BezierCurve(pts, t0, t1)])
 
 
-def takeoff_duration_s(distance_m: float) -> float:
-    """Shortest rest-to-rest duration [s] within the take-off speed and acceleration caps."""
-    by_v = _REST_TO_REST_PEAK_V * distance_m / TAKEOFF_V_MAX_MPS
-    by_a = math.sqrt(_REST_TO_REST_PEAK_A * distance_m / TAKEOFF_A_MAX_MPS2)
+def takeoff_duration_s(distance_m: float, v_max_mps: float = TAKEOFF_V_MAX_MPS,
+                       a_max_mps2: float = TAKEOFF_A_MAX_MPS2) -> float:
+    """Shortest rest-to-rest duration [s] within the take-off speed and acceleration caps
+    (a ground robot's drive to its start point passes its own, smaller caps)."""
+    by_v = _REST_TO_REST_PEAK_V * distance_m / v_max_mps
+    by_a = math.sqrt(_REST_TO_REST_PEAK_A * distance_m / a_max_mps2)
     return max(by_v, by_a, 1.0)
 
 
@@ -439,7 +441,8 @@ class OnboardCore:
             distance = float(np.linalg.norm(start - state.p_enu_m))
             # Arrive at the mission start t = 0; when OFFBOARD came too late for that,
             # arrive as soon as the take-off caps allow and start the mission then.
-            t_arrive = max(0.0, t + takeoff_duration_s(distance))
+            caps = getattr(self.tracker, "start_caps", None)
+            t_arrive = max(0.0, t + takeoff_duration_s(distance, *(caps or ())))
             if t_arrive > 0.0:
                 self._event(t, "late_start", arrive_s=t_arrive, distance_m=distance)
             self._takeoff = rest_to_rest(state.p_enu_m, start, t, t_arrive)

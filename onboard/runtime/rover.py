@@ -64,6 +64,9 @@ class RoverTracker:
         v_max, omega_max = vehicle.body_limits()
         self.gains = GroundGains(v_max_mps=v_max, omega_max_radps=omega_max,
                                  a_max_mps2=float(vehicle.wheel_accel_max_mps2))
+        # The drive to the start point (the multicopter's take-off) at half the robot's
+        # top speed and acceleration: room for the position correction on top.
+        self.start_caps = (0.5 * v_max, 0.5 * self.gains.a_max_mps2)
         self.filter = PositionFilter(dt_s, accel_noise, pos_sigma_m, vel_sigma_mps)
         self._pos: LocalPosition | None = None
         self._att: Attitude | None = None

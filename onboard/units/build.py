@@ -79,6 +79,14 @@ def motion_limits(lim: Any) -> Any:
                         lim.thrust_max_mps2 - GRAVITY_MPS2)
 
 
+def _stated_motion(lim_s: Any) -> dict:
+    """The stand-on's type and motion limits as its ``S_S`` states them."""
+    from onboard.link.messages import AGENT_GROUND, AGENT_QUADROTOR
+
+    kind = AGENT_GROUND if lim_s.planar is not None else AGENT_QUADROTOR
+    return {"agent_type": kind, "motion": motion_limits(lim_s)}
+
+
 def build_units(scen: Scenario, baseline: str, channel_params: Any,
                 track_m: float | tuple[float, float], emit_prediction: bool = True, *,
                 standon_id: int = STANDON_ID, giveway_id: int = GIVEWAY_ID) -> dict:
@@ -122,7 +130,7 @@ def build_units(scen: Scenario, baseline: str, channel_params: Any,
     # Pushes keep the give-way's T_min at the stand-on too (the give-way enforces it again).
     standon = StandOnUnit(StandOnConfig(standon_id, giveway_id, w_s, changes, PlanningT(lim_s),
                                         push_min_interval_s=ev.t_min_s,
-                                        tracking_bound_m=e_s))
+                                        tracking_bound_m=e_s, **_stated_motion(lim_s)))
     # What the give-way was briefed (the stand-on's own plan, unless the scenario says
     # the briefing differs: the pre-flight check must then refuse the mission).
     brief = scen.preflight.briefed_standon_start_m

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from onboard.link.messages import Request, StandOnData
+from onboard.link.messages import AGENT_UNSTATED, Request, StandOnData
 from onboard.units.clock import (
     ClockConfig,
     ClockEstimate,
@@ -153,6 +153,9 @@ class GiveWayState:
     last_reply_s : tuple of float
         ``(t_send_s, t_rx_s)`` of the last reply received (stand-on clock, own clock),
         echoed in the next request for the stand-on's estimate; NaN before any.
+    standon_limits : MotionLimits or None
+        The motion limits (and so the type: planar for a ground robot) the stand-on stated
+        in its last ``S_S``; ``None`` before any: the briefed ``cfg.standon_limits`` hold.
     """
 
     trajectory: Any
@@ -175,6 +178,7 @@ class GiveWayState:
     t_step_s: float = -math.inf
     clock: ClockState = ClockState()
     last_reply_s: tuple[float, float] = (math.nan, math.nan)
+    standon_limits: MotionLimits | None = None
 
 
 _REQUEST_MEMORY = 32
@@ -323,6 +327,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
     events: list[Event] = []
     observed, cfg = _tracking_monitor(cfg, st, t, local, events)
     standon_observed, cfg = _standon_bound(cfg, st, t, inbox, events)
+    told_limits, cfg = _standon_motion(cfg, st, inbox)
     cfg = _with_compute_delay(cfg, local)
     out: list = []
     traj0 = traj = st.trajectory
@@ -505,7 +510,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
                        reacted_on_s=reacted_on, verified_until_s=verified_until,
                        push_t_s=push_t, observed_error_m=observed,
                        standon_observed_m=standon_observed, t_step_s=t,
-                       clock=clock, last_reply_s=last_reply)
+                       clock=clock, last_reply_s=last_reply, standon_limits=told_limits)
     p_set = predict(sample, cfg.standon_limits, t) if cfg.emit_prediction else None
     return new, StepOutput(tuple(out), traj, traj is not traj0, tuple(events), p_set, est,
                            clock_now if clock is not st.clock else None)
@@ -596,6 +601,23 @@ def _standon_bound(cfg: GiveWayConfig, st: GiveWayState, t: float, inbox: Sequen
     if told <= declared:
         return told, cfg
     return told, dataclasses.replace(cfg, standon_error_m=told)
+
+
+def _standon_motion(cfg: GiveWayConfig, st: GiveWayState, inbox: Sequence[Any]
+                    ) -> tuple[MotionLimits | None, GiveWayConfig]:
+    """The stand-on's stated motion limits (the newest ``S_S`` stating any), and the
+    configuration this step runs with: ``P_S`` is built for the agent type and limits the
+    stand-on tells (issue 16: a ground robot's set is planar), the briefed ones until then.
+    The stand-on is authenticated and knows its own limits; a push states them too."""
+    told = st.standon_limits
+    for item in inbox:
+        msg = getattr(item, "msg", None)
+        if isinstance(msg, StandOnData) and msg.agent_type != AGENT_UNSTATED:
+            told = MotionLimits(msg.v_max_mps, msg.a_h_max_mps2, msg.a_z_min_mps2,
+                                msg.a_z_max_mps2)
+    if told is None or told == cfg.standon_limits:
+        return told, cfg
+    return told, dataclasses.replace(cfg, standon_limits=told)
 
 
 def _with_compute_delay(cfg: GiveWayConfig, local: LocalState) -> GiveWayConfig:

@@ -50,6 +50,9 @@ class StandOnConfig:
         Declared bound on the tracking error ``e_S`` [m] (what the give-way's set assumes);
         the measured error is monitored against it, and every ``S_S`` carries the larger of
         the two (infinite: nothing declared, only the measured error is sent).
+    agent_type, motion : int, MotionLimits or None
+        This agent's type (``onboard.link.messages.AGENT_*``) and motion limits, stated in
+        every ``S_S`` so the give-way's set fits this agent (issue 16); ``None``: unstated.
     push_min_interval_s : float
         Pushes are at least this far apart [s] (``T_min`` of the event generator): a change
         within it is pushed once the interval has passed, with the trajectory then in
@@ -66,6 +69,8 @@ class StandOnConfig:
     push_min_interval_s: float = 0.1
     tracking_bound_m: float = math.inf
     clock: ClockConfig = ClockConfig()
+    agent_type: int = 0
+    motion: Any = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -119,6 +124,11 @@ def _standon_data(cfg: StandOnConfig, traj: Any, t: float, seq: int, reply_to: i
     # measured data; the reference alone hid every deviation from the give-way).
     meas = {"p_meas_m": local.p_m, "v_meas_mps": local.v_mps, "t_meas_s": t,
             "tracking_bound_m": bound_m}
+    if cfg.motion is not None:  # the give-way's set uses our type and limits (issue 16)
+        m = cfg.motion
+        meas.update(agent_type=cfg.agent_type, v_max_mps=m.v_max_mps,
+                    a_h_max_mps2=m.a_h_max_mps2, a_z_min_mps2=m.a_z_min_mps2,
+                    a_z_max_mps2=m.a_z_max_mps2)
     if not hasattr(traj, "segments"):
         # A circle movement is Bezier in (phi, z), not in ENU: send the state only.
         return StandOnData(sender_id=cfg.agent_id, seq=seq, t_send_s=t, p_m=p, v_mps=v,

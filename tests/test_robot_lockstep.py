@@ -32,8 +32,8 @@ def test_planar_checks_on_hulls():
     assert check_limits(_traj([0, 0, 0], [0.1, 0, 0], [0, 0, 0], [-0.1, 0, 0]), ROBOT).ok
     rep = check_limits(_traj([0, 0, 0], [0, 0, 0], [1, 0, 0.2], [0, 0, 0]), ROBOT)
     assert not rep.ok and "ground plane" in rep.reason
-    rep = check_limits(_traj([0, 0, 0], [0, 0, 0], [0.5, 0.5, 0], [0.1, 0, 0]), ROBOT)
-    assert not rep.ok and "through rest" in rep.reason
+    # a curve out of rest is a turn on the spot first: no turn-rate bound through rest
+    assert check_limits(_traj([0, 0, 0], [0, 0, 0], [0.5, 0.5, 0], [0.1, 0, 0]), ROBOT).ok
     rep = check_limits(_traj([0, 0, 0], [0.1, 0, 0], [0.3, 0.3, 0], [0, 0.1, 0], 3.0), ROBOT)
     assert not rep.ok and "turn rate" in rep.reason
     gentle = _traj([0, 0, 0], [0.1, 0, 0], [2.0, 1.0, 0], [0, 0.1, 0], 20.0)

@@ -14,8 +14,13 @@ checks are hull bounds on the Bézier pieces, as the quadrotor's in
   ``|c| <= max |c_k|`` on a piece; a lower speed bound ``v_lo`` is the least projection of
   the velocity control points on their mean direction (the hull lies beyond that line).
   Then ``|omega| <= max |c_k| / v_lo^2`` and ``kappa <= max |c_k| / v_lo^3``. A piece with
-  ``c = 0`` (a straight line, also through rest: the robot reverses) needs no speed bound;
-  a curved piece whose hull reaches zero speed cannot be bounded and fails.
+  ``c = 0`` (a straight line, also through rest: the robot reverses) needs no speed bound.
+  A curved piece whose hull reaches zero speed (a start or stop, an escape's brake and the
+  return from it) has no finite bound by hulls: there the robot turns on the spot, which a
+  differential drive can (its wheels' turn rate at rest is ``2 v_wheel / b``) and the
+  ground controller does (``onboard.control.ground``: ``omega`` clipped, ``|xi| >=
+  xi_min``); what that costs in tracking is in the declared tracking bound
+  (``tests/test_ground_control.py``), not in the planned turn rate.
 
 Circles (the formation) have ``omega = phi'`` and ``kappa = 1 / r`` exactly.
 """
@@ -86,9 +91,8 @@ def planar_violation(vel: np.ndarray, acc: np.ndarray, lim: PlanarLimits) -> str
     norm = np.sqrt((mean**2).sum(axis=1))
     u = mean / np.maximum(norm, 1e-300)[:, None]
     v_lo = np.maximum(np.einsum("pmi,pi->pm", vel[:, :, :2], u).min(axis=1), 0.0)
-    curved = cross > STRAIGHT_TOL
-    if np.any(curved & (v_lo <= 0.0)):
-        return "turn rate unbounded: a curved piece passes through rest"
+    # Pieces through rest are turned on the spot (module doc): only moving ones are bounded.
+    curved = (cross > STRAIGHT_TOL) & (v_lo > 0.0)
     if not np.any(curved):
         return None
     omega = float((cross[curved] / v_lo[curved] ** 2).max())

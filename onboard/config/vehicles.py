@@ -15,12 +15,11 @@ from onboard.control.vehicle import (
     VehicleParamsError,
 )
 
-#: The vehicle a scenario, ``giveway sim-bridge`` and the launcher fly when none is named.
-#: Not yet the class this stack is deployed on (a 1-2 kg PX4 quadrotor, ``px4_sih_quad``,
-#: issue 11): on the bench that vehicle tracked to 0.20-1.06 m in windows its controller did
-#: not flag, against the 0.2-m class of bound the shipped scenarios' margins are built for
-#: (docs/vehicle.md). It is flown by name.
-DEFAULT_VEHICLE = "crazyflie"
+#: The vehicle a scenario, ``giveway sim-bridge`` and the launcher fly when none is named: the
+#: class this stack is deployed on, a 1-2 kg PX4 quadrotor with a companion computer (issue
+#: 11). Its declared tracking bound is a bound on a mission's maximum fitted from its bench
+#: runs (docs/vehicle.md); the small ``crazyflie`` stays available by name.
+DEFAULT_VEHICLE = "px4_sih_quad"
 
 VEHICLE_DIR = Path(__file__).resolve().parents[1] / "data" / "vehicles"
 

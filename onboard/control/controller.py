@@ -42,7 +42,7 @@ companion computer (see benchmarks/bench_quadrotor.py).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -54,6 +54,8 @@ from onboard.control.vehicle import GRAVITY_MPS2, VehicleParams, _allocate_kerne
 __all__ = [
     "TRACKING_ERROR_BOUND_M",
     "ControllerGains",
+    "gains_for",
+    "alpha_available_radps2",
     "ControllerState",
     "VehicleEstimate",
     "ControlOutput",
@@ -168,6 +170,52 @@ class ControllerGains:
                                  "(Routh: the PID loop on a double integrator is unstable)")
 
 
+
+
+#: Tilt step [rad] the attitude loop must turn through without asking more angular
+#: acceleration than the rotors give around hover (:func:`gains_for`): 20 degrees, about the
+#: largest attitude change one control period of the position loop commands on the
+#: scenarios' escapes (a_h 6 m/s^2 is 31 degrees of tilt, reached over several periods).
+ATTITUDE_STEP_RAD = math.radians(20.0)
+#: Attitude natural frequency per unit of the compensated rotor bandwidth ``1 / tau``:
+#: 0.3 keeps the rotor pole well outside the attitude loop (20 rad/s at 15 ms).
+ATTITUDE_PER_ROTOR_BANDWIDTH = 0.3
+#: Damping ratio of the attitude loop (``k_rate = 2 zeta omega``), that of the defaults.
+ATTITUDE_DAMPING = 0.9
+
+
+def alpha_available_radps2(params: VehicleParams) -> float:
+    """Roll/pitch angular acceleration the rotors give around hover [rad/s^2]: two rotors up,
+    two down by the smaller of the margins to ``n_max`` and ``n_min``."""
+    f_hover = params.mass_kg * GRAVITY_MPS2 / 4.0
+    margin = min(params.rotor_thrust_max_n - f_hover, f_hover - params.rotor_thrust_min_n)
+    return 4.0 * params.lever_m * margin / max(float(params.inertia_kgm2[0]),
+                                               float(params.inertia_kgm2[1]))
+
+
+def gains_for(params: VehicleParams, **overrides: float | None) -> ControllerGains:
+    """The default gains with the roll/pitch attitude loop placed for this vehicle.
+
+    Rule: attitude natural frequency ``omega = min(0.3 / tau_lag, sqrt(alpha / 20 deg))``,
+    ``k_att_rp = omega^2``, ``k_rate_rp = 2 * 0.9 * omega``, where ``tau_lag`` is the
+    compensated rotor time constant (``rotor_lag_target_s``, else ``tau_m``) and ``alpha``
+    the roll/pitch angular acceleration available around hover
+    (:func:`alpha_available_radps2`). The first term keeps the attitude loop a factor of 3
+    below the rotors; the second keeps a 20-degree attitude error within the rotors'
+    authority, so the loop is linear where the position loop flies it. On a Crazyflie
+    (alpha 595 rad/s^2) the first binds: 20 rad/s, exactly the defaults 400 / 36. On the
+    1-kg PX4 SIH quad (alpha 78 rad/s^2, a seventh: inertia 0.025 kg m^2 on 0.2-m levers)
+    the second binds: 15.0 rad/s, 224 / 26.9. The position loop (2.55 rad/s) stays a factor
+    of 5.9 below it, so its gains, in acceleration units, are the same for every vehicle.
+    ``overrides`` are ``ControllerGains`` fields set as given (e.g. ``control_period_s``).
+    """
+    base = ControllerGains(**overrides)
+    lag = base.rotor_lag_target_s if base.rotor_lag_target_s is not None else params.tau_m_s
+    omega = min(ATTITUDE_PER_ROTOR_BANDWIDTH / lag,
+                math.sqrt(alpha_available_radps2(params) / ATTITUDE_STEP_RAD))
+    placed = {"k_att_rp": omega * omega, "k_rate_rp": 2.0 * ATTITUDE_DAMPING * omega}
+    placed = {k: v for k, v in placed.items() if k not in overrides}
+    return replace(base, **placed)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -310,6 +358,7 @@ class FlatnessController:
     ----------
     params : VehicleParams
     gains : ControllerGains, optional
+        Default: :func:`gains_for` this vehicle.
     tilt_max_deg : float
         Tilt limit ``phi_max`` of thesis (1.8) for the commanded thrust vector, in (0, 89].
     """
@@ -325,7 +374,7 @@ class FlatnessController:
         if not (isinstance(tilt_max_deg, (int, float)) and 0.0 < tilt_max_deg <= 89.0):
             raise ValueError(f"tilt_max_deg must be in (0, 89] deg, got {tilt_max_deg!r}")
         self.params = params
-        self.gains = gains or ControllerGains()
+        self.gains = gains or gains_for(params)
         self.tilt_max_deg = float(tilt_max_deg)
         g = self.gains
         m = params.mass_kg
@@ -336,12 +385,7 @@ class FlatnessController:
             raise ValueError("min_thrust_accel_mps2 leaves no thrust range below the headroom")
         self._inertia = tuple(float(j) for j in params.inertia_kgm2)
         self._decay = math.exp(-g.control_period_s / params.tau_m_s)
-        # Roll/pitch angular acceleration the rotors give around hover: two rotors up, two
-        # down by the smaller of the margins to n_max and n_min.
-        f_hover = params.mass_kg * GRAVITY_MPS2 / 4.0
-        margin = min(params.rotor_thrust_max_n - f_hover, f_hover - params.rotor_thrust_min_n)
-        self._alpha_avail = 4.0 * params.lever_m * margin / max(self._inertia[0],
-                                                               self._inertia[1])
+        self._alpha_avail = alpha_available_radps2(params)
         if g.rotor_lag_target_s is None:
             self._lag_gain = 1.0
         else:

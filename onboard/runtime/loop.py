@@ -511,10 +511,10 @@ class FlightTracker:
     def __init__(self, vehicle: Any, dt_s: float, tilt_max_deg: float = 35.0,
                  pos_sigma_m: float = 0.02, vel_sigma_mps: float = 0.05,
                  accel_noise: float = 5.0) -> None:
-        from onboard.control.controller import ControllerGains, ControllerState, FlatnessController
+        from onboard.control.controller import ControllerState, FlatnessController, gains_for
         from onboard.control.estimation import PositionFilter
 
-        self.controller = FlatnessController(vehicle, ControllerGains(control_period_s=dt_s),
+        self.controller = FlatnessController(vehicle, gains_for(vehicle, control_period_s=dt_s),
                                              tilt_max_deg=tilt_max_deg)
         self.ctrl_state = ControllerState()
         self.hover_thrust_norm = float(vehicle.hover_thrust_norm)

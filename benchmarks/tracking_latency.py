@@ -42,9 +42,12 @@ PHYSICS_DT = 1e-3
 FIX_HZ = 30.0
 NOISE = SensorNoise(pos_sigma_m=0.01, vel_sigma_mps=0.02)  # the shipped scenarios' [sensors]
 
-#: (name, probability per tick that the loop stalls, stall length [s]).
-STALLS = (("on time", 0.0, 0.0), ("20 ms stalls, 5 %", 0.05, 0.02),
-          ("40 ms stalls, 5 %", 0.05, 0.04), ("100 ms stalls, 1 %", 0.01, 0.1))
+#: (name, probability per tick that the loop stalls, stall length [s], telemetry age [s]).
+#: The last row is what a bench run at load 16 logged (docs/vehicle.md): ticks 15-30 ms
+#: apart instead of 10, and telemetry that is one vehicle turn plus a UDP hop old.
+STALLS = (("on time", 0.0, 0.0, 0.0), ("20 ms stalls, 5 %", 0.05, 0.02, 0.0),
+          ("100 ms stalls, 1 %", 0.01, 0.1, 0.0), ("telemetry 30 ms old", 0.0, 0.0, 0.03),
+          ("loaded: 50 % stalls + 30 ms", 0.5, 0.015, 0.03))
 
 
 def logged_references(run_dir: Path, agent: str) -> list[tuple[float, Trajectory]]:
@@ -64,12 +67,14 @@ def _in_force(refs: list[tuple[float, Trajectory]], t: float) -> Trajectory:
 
 
 def fly(vehicle: str, refs: list[tuple[float, Trajectory]], t_end_s: float, seed: int,
-        stall_p: float, stall_s: float, loop_hz: float = 100.0, tuned: bool = True) -> dict:
+        stall_p: float, stall_s: float, age_s: float = 0.0, loop_hz: float = 100.0,
+        tuned: bool = True, gains: ControllerGains | None = None) -> dict:
     """Largest and RMS tracking error [m] after 1 s, and how often the output saturated."""
     params = load_vehicle(vehicle)
     dt = 1.0 / loop_hz
-    gains = (gains_for(params, control_period_s=dt) if tuned
-             else ControllerGains(control_period_s=dt))
+    if gains is None:
+        gains = (gains_for(params, control_period_s=dt) if tuned
+                 else ControllerGains(control_period_s=dt))
     ctrl = FlatnessController(params, gains, tilt_max_deg=30.0)
     quad = Quadrotor(params, dt_s=PHYSICS_DT)
     filt = PositionFilter(dt, 5.0, NOISE.pos_sigma_m, NOISE.vel_sigma_mps)
@@ -81,10 +86,13 @@ def fly(vehicle: str, refs: list[tuple[float, Trajectory]], t_end_s: float, seed
     n_steps = int(round(t_end_s / PHYSICS_DT))
     cmd = AttitudeCommand(x.q_wxyz, params.hover_thrust_norm)
     busy_until, errs, sat = 0.0, [], 0
+    lag = int(round(age_s / PHYSICS_DT))
+    past: list[QuadState] = [x] * (lag + 1)  # past[0] is the state telemetry reports now
     for k in range(n_steps):
         t = k * PHYSICS_DT
+        seen = past[0]
         if k % steps_per_fix == 0:
-            p_meas, v_meas = NOISE.measure(x, rng)
+            p_meas, v_meas = NOISE.measure(seen, rng)
             filt.update(t, p_meas, v_meas)
         if k % steps_per_tick == 0 and t >= busy_until:
             if stall_p and rng.random() < stall_p:
@@ -93,12 +101,13 @@ def fly(vehicle: str, refs: list[tuple[float, Trajectory]], t_end_s: float, seed
                 est = filt.predict(t)
                 ref = _in_force(refs, t)
                 out = ctrl.update(t, ref.flat_outputs(t),
-                                  VehicleEstimate(est.p_m, est.v_mps, x.q_wxyz, x.w_radps))
+                                  VehicleEstimate(est.p_m, est.v_mps, seen.q_wxyz, seen.w_radps))
                 cmd = AttitudeCommand(out.q_sp_wxyz, out.thrust_norm, out.body_rates_ff_radps)
                 sat += bool(out.saturated or out.tilt_limited)
             if t >= 1.0:
                 errs.append(float(np.linalg.norm(x.p_m - _in_force(refs, t).eval(t))))
         x = quad.step(x, cmd, t)
+        past = past[1:] + [x]
     e = np.asarray(errs)
     return {"max_m": float(e.max()), "rms_m": float(np.sqrt(np.mean(e ** 2))), "saturated": sat,
             "crashed": bool(x.crashed)}
@@ -125,8 +134,8 @@ def main(argv: list[str] | None = None) -> int:
           f"fixes {FIX_HZ:g} Hz, attitude setpoints; max / RMS error [m] over {args.seeds} seeds")
     for vehicle in args.vehicle:
         for tuned in ((True, False) if args.untuned else (True,)):
-            for name, p, s in STALLS:
-                res = [fly(vehicle, refs, t_end, seed, p, s, tuned=tuned)
+            for name, p, s, age in STALLS:
+                res = [fly(vehicle, refs, t_end, seed, p, s, age, tuned=tuned)
                        for seed in range(args.seeds)]
                 label = f"{vehicle}{'' if tuned else ' (default gains)'}"
                 print(f"{label:34s} {name:20s} max {max(r['max_m'] for r in res):.3f}  "

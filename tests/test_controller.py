@@ -11,6 +11,8 @@ from onboard.control.controller import (
     ControllerState,
     FlatnessController,
     VehicleEstimate,
+    alpha_available_radps2,
+    gains_for,
 )
 from onboard.control.flatness import flat_map
 from onboard.control.frames import quat_from_rotmat, quat_to_rotmat
@@ -225,3 +227,36 @@ def test_bad_input_raises():
         FlatnessController(CF, tilt_max_deg=95.0)
     with pytest.raises(ValueError, match="p_m"):
         VehicleEstimate(np.zeros(2), np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3))
+
+
+def test_attitude_gains_are_placed_for_the_vehicle():
+    # The rule of gains_for, computed here from the vehicle files: omega = min(0.3 / 15 ms,
+    # sqrt(alpha / 20 deg)). The Crazyflie keeps the defaults (the rotor term binds); the
+    # 1-kg quad, with a seventh of the roll authority, gets a slower attitude loop.
+    assert gains_for(CF) == ControllerGains()
+    alpha = alpha_available_radps2(SIH)
+    # two rotors up, two down by the hover thrust (2.45 N, the smaller margin to 0 and 5 N)
+    assert alpha == pytest.approx(4 * 0.2 * (9.80665 / 4) / 0.025)
+    omega = math.sqrt(alpha / math.radians(20.0))
+    g = gains_for(SIH)
+    assert (g.k_att_rp, g.k_rate_rp) == pytest.approx((omega**2, 1.8 * omega))
+    assert 14.0 < omega < 16.0
+    assert gains_for(SIH, control_period_s=0.01).control_period_s == 0.01
+    assert gains_for(SIH, k_att_rp=300.0).k_att_rp == 300.0
+    assert FlatnessController(SIH).gains == g  # the default of a controller
+
+
+@pytest.mark.parametrize("tilt_deg", [15.0, 20.0])
+def test_a_20_degree_attitude_step_stays_within_the_1kg_quads_rotor_authority(tilt_deg):
+    # From level, a reference asking for tilt_deg of horizontal thrust: with the placed
+    # gains the attitude law asks for no more angular acceleration than the rotors give, so
+    # the allocation is not saturated; the vehicle-independent defaults saturate it.
+    ref = np.zeros((5, 3))
+    ref[0] = [0.0, 0.0, 2.0]
+    ref[2] = [GRAVITY_MPS2 * math.tan(math.radians(tilt_deg)), 0.0, 0.0]
+    est = VehicleEstimate(ref[0], np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3))
+    _, placed = FlatnessController(SIH, tilt_max_deg=35.0).step(0.0, ref, est, ControllerState())
+    _, default = FlatnessController(SIH, ControllerGains(), tilt_max_deg=35.0).step(
+        0.0, ref, est, ControllerState())
+    assert placed.feasible and not placed.saturated
+    assert default.saturated

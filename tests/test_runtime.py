@@ -650,3 +650,31 @@ def test_wrong_sysids_for_the_units_are_refused_with_the_reason():
     cfg = cfgmod.parse_agent_config({**BASE, "sysid": 7}, REPO / "configs" / "x.toml")
     with pytest.raises(ValueError, match="needs sysid 2"):
         unit_guidance(cfg, parts)
+
+
+def test_a_late_fix_is_moved_to_its_receive_time_along_its_velocity():
+    """Fixes delivered 65 ms late (a loaded host: the vehicle process and the loop run late)
+    are fused where the vehicle is when they arrive, not where it was when measured: at
+    3 m/s the estimate stays within 2 cm of the truth instead of falling 0.2 m behind."""
+    from onboard.autopilot.translate import LocalPosition
+    from onboard.config.vehicles import load_vehicle
+
+    tracker = FlightTracker(load_vehicle("px4_sih_quad"), 0.01)
+    offset_s, speed = 100.0, 3.0  # runtime clock = autopilot boot clock + 100 s
+    t_recv = 0.0
+    for k in range(90):  # 3 s of 30-Hz fixes; the first ones arrive at once
+        tb = k / 30.0
+        delay = 0.002 if k < 5 else 0.065
+        t_recv = tb + offset_s + delay
+        fix = LocalPosition(t_recv, tb, np.array([speed * tb, 0.0, 2.0]),
+                            np.array([speed, 0.0, 0.0]))
+        tracker.observe(fix, None)
+        if k >= 5:
+            assert tracker.fix_age_s(fix) == pytest.approx(0.063, abs=1e-3)  # drift allowance
+    est = tracker.estimate(t_recv)
+    truth = speed * (t_recv - offset_s)
+    assert abs(est.p_enu_m[0] - truth) < 0.02
+    # An autopilot clock that jumps (a reboot) restarts the estimate instead of ageing
+    # every later fix by the jump.
+    jumped = LocalPosition(t_recv + 0.03, 0.0, np.array([truth, 0.0, 2.0]), np.zeros(3))
+    assert tracker.fix_age_s(jumped) == 0.0

@@ -483,6 +483,13 @@ class OnboardCore:
         del self._inbox[:-256]  # bounded: a flood before the mission must not grow memory
 
 
+#: Largest fix age [s] taken as delivery delay; a larger jump of the autopilot's clock
+#: against ours is a reboot or a clock step, and restarts the age estimate.
+FIX_AGE_MAX_S = 0.5
+#: Drift [s/s] allowed between the autopilot's clock and ours (crystals: 20-50 ppm).
+FIX_CLOCK_DRIFT = 1e-4
+
+
 class FlightTracker:
     """:class:`Tracker` from autopilot telemetry, the position filter and the flatness
     controller.
@@ -522,14 +529,39 @@ class FlightTracker:
         self._pos: LocalPosition | None = None
         self._att: Attitude | None = None
         self.rejected = 0
+        self._lag_min: float | None = None  # smallest receive - time_boot seen [s]
+        self._lag_t: float | None = None
 
     def observe(self, position: LocalPosition | None, attitude: Attitude | None) -> None:
         if position is not None and position is not self._pos:
             if self.filter.t is None or position.t >= self.filter.t:
-                _, report = self.filter.update(position.t, position.p_enu_m, position.v_enu_mps)
+                age = self.fix_age_s(position)
+                # The fix is fused at its receive time, so it is moved there along its own
+                # velocity: a fix 60 ms old at 3 m/s would otherwise put the vehicle 0.18 m
+                # behind where it is (what a loaded host's late vehicle and loop cost on the
+                # bench, docs/vehicle.md); 1/2 a age^2 is the error left (1 cm at 6 m/s^2).
+                p = position.p_enu_m + position.v_enu_mps * age
+                _, report = self.filter.update(position.t, p, position.v_enu_mps)
                 self.rejected += not report.accepted
             self._pos = position
         self._att = attitude
+
+    def fix_age_s(self, position: LocalPosition) -> float:
+        """Age [s] of a fix at its receive time, from the autopilot's own timestamps.
+
+        ``receive time - time_boot`` is the clock offset plus the delivery delay; its
+        smallest value seen is the offset plus the fastest delivery, so a fix is that much
+        older than the fastest. The smallest value may grow by ``FIX_CLOCK_DRIFT`` per
+        second (crystal drift between the two clocks); a jump of more than
+        ``FIX_AGE_MAX_S`` (an autopilot reboot) restarts the estimate.
+        """
+        lag = position.t - position.time_boot_s
+        if self._lag_min is not None and self._lag_t is not None:
+            self._lag_min += FIX_CLOCK_DRIFT * max(position.t - self._lag_t, 0.0)
+        if self._lag_min is None or lag < self._lag_min or lag - self._lag_min > FIX_AGE_MAX_S:
+            self._lag_min = lag
+        self._lag_t = position.t
+        return lag - self._lag_min
 
     def estimate(self, t: float) -> LocalState | None:
         if self._pos is None:

@@ -519,7 +519,7 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
                    help="ArduPilot SITL instance: listen on tcp 5760/5762/5763 + 10*N "
                         "(default SYSID-1, so sysid 1 is on 5760); ignored with --mavlink")
     p.add_argument("--vehicle", default=DEFAULT_VEHICLE,
-                   help="vehicle file: crazyflie (default), px4_sih_quad or a TOML path")
+                   help="vehicle file: px4_sih_quad (default), crazyflie or a TOML path")
     p.add_argument("--mavlink", default=None, metavar="URL",
                    help="udpout:HOST:PORT (px4 default udpout:127.0.0.1:14539+SYSID), "
                         "udpin:HOST:PORT, udp://HOST:PORT or tcpin:HOST:PORT (ardupilot "

@@ -49,9 +49,10 @@ SCENARIO_FIELDS: dict[str, str] = {
     "preflight": "onboard processes: the give-way's start confirmation and clock gate "
                  "before arming (they load the scenario)",
     "airspace": "onboard processes: every plan keeps its clearance from the obstacles and "
-                "inside the flight volume (they load the scenario); the vehicles' geofence "
-                "stays PX4's circle around home, and the analysis counts positions outside "
-                "the volume (docs/scenarios.md)",
+                "inside the flight volume (they load the scenario); vehicles: the flight "
+                "volume is each vehicle's geofence (--geofence-box), leaving it triggers "
+                "GF_ACTION (HOLD); the analysis counts positions outside the volume and in "
+                "obstacles (docs/scenarios.md)",
 }
 
 
@@ -122,8 +123,10 @@ def vehicle_argv(scenario: Any, vehicle: str, sysid: int, mavlink_port: int,
                  spawn_enu_m: tuple[float, float], truth_port: int) -> list[str]:
     """``giveway sim-bridge`` arguments of one bench vehicle: its link, spawn point and truth
     port, and the scenario's wind, gusts, telemetry noise and seed (the same for both
-    vehicles: they fly in one wind field)."""
+    vehicles: they fly in one wind field), and the flight volume as its geofence."""
     mean = ",".join(repr(float(x)) for x in scenario.wind.mean_mps)
+    space = scenario.airspace
+    fence = ",".join(repr(float(x)) for x in (*space.volume_min_m, *space.volume_max_m))
     return ["sim-bridge", "--sysid", str(sysid), "--vehicle", vehicle,
             "--mavlink", f"udpout:127.0.0.1:{mavlink_port}",
             "--spawn-enu", f"{spawn_enu_m[0]},{spawn_enu_m[1]}",
@@ -131,4 +134,4 @@ def vehicle_argv(scenario: Any, vehicle: str, sysid: int, mavlink_port: int,
             "--wind-mps", mean, "--gust-std-mps", repr(float(scenario.wind.gust_std_mps)),
             "--pos-noise-m", repr(float(scenario.sensors.position_std_m)),
             "--vel-noise-mps", repr(float(scenario.sensors.velocity_std_mps)),
-            "--seed", str(int(scenario.seed))]
+            "--seed", str(int(scenario.seed)), "--geofence-box", fence]

@@ -496,6 +496,8 @@ def applied_environment(vehicle: Px4Vehicle) -> dict[str, object]:
         "pos_noise_m": 0.0 if noise is None else noise.pos_sigma_m,
         "vel_noise_mps": 0.0 if noise is None else noise.vel_sigma_mps,
         "physics_hz": 1.0 / vehicle.quad.dt_s,
+        "geofence_box_enu_m": None if getattr(vehicle, "fence_box_enu_m", None) is None
+        else [list(c) for c in vehicle.fence_box_enu_m],
     }
 
 
@@ -530,6 +532,10 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--spawn-enu", default="0,0", metavar="E,N",
                    help="home in the shared world ENU frame, m (for --truth-to and multi-vehicle "
                         "benches; the onboard's autopilot.origin_enu_m)")
+    p.add_argument("--geofence-box", default=None, metavar="E0,N0,U0,E1,N1,U1",
+                   help="px4: inclusion fence, the box from (E0,N0,U0) to (E1,N1,U1) in the "
+                        "world ENU frame of --spawn-enu, m (a scenario's flight volume); "
+                        "leaving it triggers GF_ACTION (default 2: HOLD)")
     p.add_argument("--signing-key", default=None, metavar="FILE",
                    help="32-byte MAVLink 2 signing key file (64 hex digits, mode 0600)")
     p.add_argument("--require-signing", action="store_true",
@@ -605,6 +611,14 @@ def run(args: argparse.Namespace) -> int:
                 vehicle.set_param(name, value)
             except KeyError as exc:
                 raise ValueError(f"--param {name}: {exc.args[0]}") from None
+        if args.geofence_box:
+            if args.personality != "px4":
+                raise ValueError("--geofence-box: the ardupilot personality has no fence")
+            box = _floats(args.geofence_box, 6, "--geofence-box")
+            try:
+                vehicle.set_fence_box(box[:3], box[3:])
+            except ValueError as exc:
+                raise ValueError(f"--geofence-box: {exc}") from None
         shell = MavlinkShell(vehicle, link, key, args.require_signing, args.speed, args.truth_to,
                              frozen=frozen)
     except (ValueError, OSError, argparse.ArgumentTypeError) as exc:

@@ -32,8 +32,10 @@ __all__ = [
     "airspace_from_record",
     "airspace_record",
     "airspace_violation",
+    "clear_turns",
     "free_distance_m",
     "obstacle_distance_m",
+    "points_clear",
     "violation_counts",
     "volume_distance_m",
 ]
@@ -165,13 +167,20 @@ def _describe(space: Airspace, p_m: FloatArray) -> str:
     return f"airspace: may come within {c} m of obstacle {i} ({what})"
 
 
-def _point_clear(space: Airspace, p_m: FloatArray) -> np.ndarray:
-    """Exact test of points (N, 3) on the curve: at least the clearance from everything."""
-    c = space.clearance_m
+def _point_clear(space: Airspace, p_m: FloatArray, extra_m: float = 0.0) -> np.ndarray:
+    """Exact test of points (N, 3) on the curve: at least the clearance (plus ``extra_m``)
+    from everything."""
+    c = space.clearance_m + extra_m
     ok = volume_distance_m(space, p_m) >= c
     for o in space.obstacles:
         ok &= obstacle_distance_m(o, p_m) >= c
     return ok
+
+
+def points_clear(space: Airspace, p_m: FloatArray, extra_m: float = 0.0) -> np.ndarray:
+    """Per point (N, 3): at least the clearance plus ``extra_m`` from every obstacle and
+    volume face."""
+    return _point_clear(space, np.asarray(p_m, dtype=float).reshape(-1, 3), extra_m)
 
 
 def airspace_violation(space: Airspace, pieces: FloatArray) -> str | None:
@@ -201,6 +210,72 @@ def airspace_violation(space: Airspace, pieces: FloatArray) -> str | None:
             return _describe(space, mids[np.argmax(bad_mid)][None])
     bad = pts[~ok][0]
     return _describe(space, bad.mean(axis=0)[None]) + " (hull bound)"
+
+
+#: Turns [deg] about the vertical and elevations [deg] that :func:`clear_turns` tries.
+TURNS_DEG = np.arange(0.0, 180.1, 5.0)
+ELEVATIONS_DEG = np.arange(-60.0, 60.1, 10.0)
+
+
+def clear_turns(space: Airspace, centres_m: FloatArray, rel_m: FloatArray, margin_m: float,
+                max_step_deg: float = 180.0, from_m: FloatArray | None = None,
+                max_stretch_m: float = math.inf) -> FloatArray | None:
+    """``centres_m + rel_m`` (both (N, 3), a path's samples in time order), each offset
+    turned (its length kept) by the least angle that puts the point ``clearance +
+    margin_m`` clear of the airspace, or ``None`` if some cannot be.
+
+    The turns tried are about the vertical (``TURNS_DEG``) with the elevation also moved
+    (``ELEVATIONS_DEG``); one sense of turn about the vertical serves all points (the one
+    with the least total turn), so that points of a path do not alternate from one side of
+    a wall to the other, and a point's direction differs from the previous one's by at
+    most ``max_step_deg`` where a clear one that near exists (it comes back from a turn
+    gradually, too); ``from_m``, where the path starts (clear), replaces the first point,
+    and the lengths move from its distance towards the offsets' by at most
+    ``max_stretch_m`` per point. A band projection (distances from ``centres_m`` kept)
+    that would lie in a wall or above the ceiling goes along the wall instead.
+    """
+    c = np.asarray(centres_m, dtype=float).reshape(-1, 3)
+    rel = np.asarray(rel_m, dtype=float).reshape(-1, 3)
+    r = np.maximum(np.linalg.norm(rel, axis=1), 1e-12)
+    u0 = rel / r[:, None]
+    if from_m is not None:
+        r_prev = float(np.linalg.norm(np.asarray(from_m, dtype=float) - c[0]))
+        for i in range(1, len(r)):
+            r_prev = r[i] = r_prev + min(max(r[i] - r_prev, -max_stretch_m), max_stretch_m)
+        rel = u0 * r[:, None]
+    elif _point_clear(space, c + rel, margin_m).all():
+        return c + rel
+    turns = np.radians(TURNS_DEG)
+    turn, elev = (g.ravel() for g in np.meshgrid(turns, np.radians(ELEVATIONS_DEG)))
+    step = math.radians(max_step_deg)
+    best, best_cost = None, math.inf
+    for sense in (1.0, -1.0):
+        out, cost, prev, first = (c + rel).copy(), 0.0, None, 0
+        if from_m is not None:
+            out[0] = np.asarray(from_m, dtype=float)
+            prev, first = (out[0] - c[0]) / max(float(np.linalg.norm(out[0] - c[0])), 1e-12), 1
+        for i in range(first, len(c)):
+            az0 = math.atan2(rel[i, 1], rel[i, 0])
+            el0 = math.asin(min(max(rel[i, 2] / r[i], -1.0), 1.0))
+            # The offset itself, turns at its own elevation, then every elevation.
+            az = az0 + sense * np.concatenate([turns, turn])
+            el = np.concatenate([np.full(len(turns), el0), elev])
+            u = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], 1)
+            ok = _point_clear(space, c[i] + r[i] * u, margin_m)
+            if not ok.any():
+                cost = math.inf
+                break
+            ang = np.arccos(np.clip(u @ u0[i], -1.0, 1.0))
+            if prev is not None:
+                moved = np.arccos(np.clip(u @ prev, -1.0, 1.0))
+                near = ok & (moved <= step)
+                ok, ang = (near, ang) if near.any() else (ok, moved)
+            j = int(np.argmin(np.where(ok, ang, np.inf)))
+            out[i], prev = c[i] + r[i] * u[j], u[j]
+            cost += float(np.arccos(np.clip(u[j] @ u0[i], -1.0, 1.0)))
+        if cost < best_cost:
+            best, best_cost = out, cost
+    return best
 
 
 # ------------------------------------------------------------------ ray casts

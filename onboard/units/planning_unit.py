@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from onboard.planning.airspace import free_distance_m
+from onboard.planning.airspace import clear_turns, free_distance_m, points_clear
 
 # ------------------------------------------------------------------- planning unit T
 
@@ -70,6 +70,21 @@ SHADOW_STEP_S = 1.0
 #: (which dead-reckons the stand-on and knows nothing of ``w_S``) soon reaches, and requests
 #: and a reactive change follow (0.15 did so in the acceptance mission).
 SHADOW_MARGIN = 0.3
+#: Room [m] beyond the airspace's clearance kept by the band projection's samples: the
+#: path through them may bulge between samples (and the planned via points follow it).
+SHADOW_AIRSPACE_MARGIN_M = 0.3
+#: Fastest turn [deg/s] of the band projection's direction around the stand-on where the
+#: airspace turns it: 8 deg/s moves it ~0.5 m/s sideways at a 4-m distance, within the cap
+#: on top of the stand-on's own speed (corridor: 15 deg/s still reached 2.7 m/s, an unlimited
+#: turn 3.3 m/s, against the nominal 2.1).
+SHADOW_TURN_STEP_DEG = 8.0
+#: Fastest change [m/s] of the turned projection's distance from the stand-on, from the
+#: give-way's own distance at the start to the band projection's.
+SHADOW_STRETCH_MPS = 0.5
+#: Band margins of the turned projection, tried in turn: along a wall the band's inner part
+#: may not fit beside the stand-on (corridor: 0.3 of the band, 3.7 m, needed 3 m ahead of it
+#: and broke the speed cap on the way; 0.05 fits).
+SHADOW_TURN_MARGINS = (SHADOW_MARGIN, 0.05)
 
 
 #: Horizontal turns [deg] from the direction away from the threat that the escape search
@@ -239,7 +254,8 @@ class PlanningT:
         # horizon's end (the stand-on takes the give-way's path or destination). Keep the
         # band by following w_G,d's projection into it instead, the closest path to w_G,d
         # the band allows; the return to w_G,d itself follows once data shows it is clear.
-        shadow = self.band_shadow(t0, desired, other, s_lo_m, s_hi_m, horizon_s)
+        shadow = self.band_shadow(t0, desired, other, s_lo_m, s_hi_m, horizon_s,
+                                  np.asarray(traj.eval(t0), dtype=float))
         if shadow is None:
             return None
         res = plan(KeepSeparation(traj.flat_outputs(t0), t0, shadow, other, s_lo_m, s_hi_m,
@@ -248,14 +264,19 @@ class PlanningT:
         return traj.splice(res.trajectory) if res.feasible else None
 
     def band_shadow(self, t0: float, desired: Any, other: Any, s_lo_m: float, s_hi_m: float,
-                    horizon_s: float) -> Any:
+                    horizon_s: float, from_m: np.ndarray | None = None) -> Any:
         """``desired`` projected into the band around ``other`` on ``[t0, t0 + horizon_s]``.
 
         Radial projection of ``desired(t)`` onto ``[s_lo + m, s_hi - m]`` around
         ``other(t)`` at ``SHADOW_STEP_S`` (margins as ``shadow_distance_m`` with
         ``SHADOW_MARGIN``: the interpolation between samples may cut corners), ending at
-        rest: a timed path through those points (:func:`timed_trajectory`). ``None`` if it
-        breaks the limits.
+        rest: a timed path through those points (:func:`timed_trajectory`). A point the
+        airspace does not leave clear (the band's side where a wall is), where that path
+        breaks the limits, turns about the
+        vertical through ``other(t)`` until it is (:func:`clear_turns`): the give-way keeps
+        its distance ahead of or behind the stand-on, along the wall, turning from the
+        direction of ``from_m`` (the give-way's position at ``t0``: the plan's via points
+        start there). ``None`` if it breaks the limits.
         """
         from onboard.planning.planner import shadow_distance_m
 
@@ -264,7 +285,6 @@ class PlanningT:
         o = np.asarray(other.eval(times), dtype=float)
         rel = np.asarray(desired.eval(times), dtype=float) - o
         dist = np.linalg.norm(rel, axis=1)
-        target = shadow_distance_m(dist, s_lo_m, s_hi_m, SHADOW_MARGIN)
         # Where desired meets other the direction is undefined: keep the previous one.
         unit = np.empty_like(rel)
         last = np.array([0.0, 1.0, 0.0])
@@ -272,12 +292,27 @@ class PlanningT:
             if dist[i] > 1e-6:
                 last = rel[i] / dist[i]
             unit[i] = last
-        pts = o + target[:, None] * unit
         # Repeat the last point: the shadow ends at rest and holds there.
         times = np.append(times, times[-1] + SHADOW_STEP_S)
-        pts = np.vstack([pts, pts[-1]])
+        space = self.limits.airspace
+        rel = shadow_distance_m(dist, s_lo_m, s_hi_m, SHADOW_MARGIN)[:, None] * unit
+        plain = self._timed(times, o + rel)
+        if plain is not None or space is None or points_clear(space, o + rel).all():
+            return plain
+        for margin in SHADOW_TURN_MARGINS:
+            rel = shadow_distance_m(dist, s_lo_m, s_hi_m, margin)[:, None] * unit
+            pts = clear_turns(space, o, rel, SHADOW_AIRSPACE_MARGIN_M,
+                              SHADOW_TURN_STEP_DEG * SHADOW_STEP_S, from_m,
+                              SHADOW_STRETCH_MPS * SHADOW_STEP_S)
+            shadow = None if pts is None else self._timed(times, pts)
+            if shadow is not None:
+                return shadow
+        return None
+
+    def _timed(self, times: np.ndarray, pts: np.ndarray) -> Any:
+        """The shadow through ``pts`` at ``times[:-1]``, held at rest until ``times[-1]``."""
         try:
-            return timed_trajectory(times, pts, self.limits)
+            return timed_trajectory(times, np.vstack([pts, pts[-1]]), self.limits)
         except ValueError:
             return None
 

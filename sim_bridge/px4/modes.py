@@ -173,6 +173,11 @@ class CommanderConfig:
         GF_ACTION: 0 none, 1 warning, 2 hold, 3 return, 4 terminate, 5 land.
     geofence_max_hor_m, geofence_max_ver_m : float
         GF_MAX_HOR_DIST / GF_MAX_VER_DIST from home (m; 0 disables that limit).
+    geofence_box_m : ((x, y, z), (x, y, z)) or None
+        An inclusion fence: the box (ENU relative to home, as :class:`Tick` positions) the
+        vehicle must stay in, the scenario's flight volume on the bench (PX4 takes it as an
+        uploaded inclusion polygon with its altitude range; the same GF_ACTION applies).
+        ``None``: none.
     """
 
     offboard_loss_timeout_s: float = 1.0
@@ -184,6 +189,7 @@ class CommanderConfig:
     geofence_action: int = 2
     geofence_max_hor_m: float = 0.0
     geofence_max_ver_m: float = 0.0
+    geofence_box_m: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.offboard_loss_timeout_s) and self.offboard_loss_timeout_s > 0):
@@ -208,6 +214,22 @@ class CommanderConfig:
         for name in ("geofence_max_hor_m", "geofence_max_ver_m"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0 (0 disables), got {getattr(self, name)}")
+        if self.geofence_box_m is not None:
+            lo, hi = self.geofence_box_m
+            if len(lo) != 3 or len(hi) != 3 or not all(a < b for a, b in zip(lo, hi, strict=True)):
+                raise ValueError(f"geofence_box_m needs min < max on 3 axes, got "
+                                 f"{self.geofence_box_m}")
+
+    def outside_fence(self, p_m: tuple[float, float, float]) -> bool:
+        """``p_m`` (ENU from home) is beyond the circle, the height or the box fence."""
+        x, y, z = p_m
+        if self.geofence_max_hor_m > 0 and math.hypot(x, y) > self.geofence_max_hor_m:
+            return True
+        if self.geofence_max_ver_m > 0 and z > self.geofence_max_ver_m:
+            return True
+        box = self.geofence_box_m
+        return box is not None and not all(
+            lo <= q <= hi for lo, hi, q in zip(*box, p_m, strict=True))
 
 
 @dataclass(frozen=True, slots=True)
@@ -533,9 +555,7 @@ def _tick(s: CommanderState, ev: Tick, t: float, config: CommanderConfig) -> Tra
         )
         texts.extend(more)
 
-    outside = (config.geofence_max_hor_m > 0 and math.hypot(x, y) > config.geofence_max_hor_m) or (
-        config.geofence_max_ver_m > 0 and z > config.geofence_max_ver_m
-    )
+    outside = config.outside_fence((x, y, z))
     if s.geofence_breached and not outside:
         s = replace(s, geofence_breached=False)
     elif outside and not s.geofence_breached and s.armed and config.geofence_action != 0:

@@ -17,7 +17,7 @@ pure functions of the other modules of :mod:`sim_bridge.px4`: ``modes``, ``contr
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
@@ -145,6 +145,7 @@ class Px4Vehicle:
         self.spawn_enu_m = (float(spawn_enu_m[0]), float(spawn_enu_m[1]), 0.0)
         self.ctx = TelemetryContext(self.sysid, origin, float(unix_time_at_boot_s))
         self.store = self._initial_store(params)
+        self.fence_box_enu_m: tuple[tuple[float, ...], tuple[float, ...]] | None = None
         self._configure()
         self.commander = self._initial_commander()
         self.state = QuadState.landed_at(self.spawn_enu_m, params)
@@ -191,6 +192,12 @@ class Px4Vehicle:
     def _configure(self) -> None:
         """Derive what the loop reads from the parameters (once per PARAM_SET, not per tick)."""
         self.config = commander_config(self.store)
+        if self.fence_box_enu_m is not None:
+            # The fence is uploaded in the world frame; the commander checks home-relative
+            # positions (local_p_m: x and y from the spawn point, z from the ground).
+            s = self.spawn_enu_m
+            lo, hi = (tuple(q - o for q, o in zip(c, s, strict=True)) for c in self.fence_box_enu_m)
+            self.config = replace(self.config, geofence_box_m=(lo, hi))
         self._gains = gains_from_params(self.store)
         self._gains_takeoff = gains_from_params(self.store, float(self.store["MPC_TKO_SPEED"]))
 
@@ -400,6 +407,18 @@ class Px4Vehicle:
             return []
         i = self._param_index(msg.param_id, msg.param_index)
         return [] if i is None else [self.param_value(i)]  # PX4 stays silent on unknown names
+
+    def set_fence_box(self, min_enu_m: tuple[float, float, float],
+                      max_enu_m: tuple[float, float, float]) -> None:
+        """Upload an inclusion fence: the box [world ENU, m] (the scenario's flight volume)
+        the commander keeps the vehicle in by ``GF_ACTION`` (``ValueError`` if empty)."""
+        box = (tuple(float(x) for x in min_enu_m), tuple(float(x) for x in max_enu_m))
+        old, self.fence_box_enu_m = self.fence_box_enu_m, box
+        try:
+            self._configure()
+        except ValueError:
+            self.fence_box_enu_m = old
+            raise
 
     def set_param(self, name: str, value: float) -> None:
         """Set a parameter before flight (the shell's ``--param``); raises KeyError or

@@ -269,3 +269,40 @@ def test_obstacle_scenarios_keep_clear_and_s_min(name):
         g = json.loads((GOLDENS / f"{name}__{model}.json").read_text())
         assert g["obstacle_violations"] == 0 and g["volume_violations"] == 0, model
         assert g["violations_min"] == 0, model
+
+
+def test_band_projection_goes_along_the_wall_where_the_radial_one_is_blocked():
+    """corridor at 16 s: the stand-on's swerve leaves no room beside the give-way (the
+    radial band projection lies in the north wall and above the ceiling); the projection
+    turns ahead of or behind the stand-on instead, clear of the airspace, and a
+    KeepSeparation plan follows it (before: no shadow and no plan, so the give-way waited
+    for its t_k and escaped)."""
+    from onboard.config.channels import load_channel
+    from onboard.planning.airspace import points_clear
+    from onboard.planning.planner import shadow_distance_m
+    from onboard.units.build import build_units
+    from onboard.units.giveway import standon_margin_m
+    from onboard.units.planning_unit import SHADOW_MARGIN
+
+    scen = load_scenario("corridor")
+    units = build_units(scen, "event", load_channel(scen.channel.file), (0.2, 0.2))
+    cfg = units["give_way"].cfg
+    w_s = units["stand_on"].cfg.changes[0][1]
+    e = standon_margin_m(cfg, 0.0)
+    lo, hi = cfg.events.s_min_m + e, cfg.events.s_max_m - e
+    t, h = 16.0, 25.0
+    space = cfg.planner.limits.airspace
+    times = np.linspace(t, t + h, 200)
+    rel = cfg.desired.eval(times) - w_s.eval(times)
+    dist = np.linalg.norm(rel, axis=1)
+    radial = w_s.eval(times) + rel * (shadow_distance_m(dist, lo, hi, SHADOW_MARGIN)
+                                      / dist)[:, None]
+    assert not points_clear(space, radial).all()  # the radial projection is not clear
+    shadow = cfg.planner.band_shadow(t, cfg.desired, w_s, lo, hi, h, cfg.desired.eval(t))
+    assert shadow is not None and check_limits(shadow, cfg.planner.limits).ok
+    assert points_clear(space, shadow.eval(times)).all()
+    d = np.linalg.norm(shadow.eval(times) - w_s.eval(times), axis=1)
+    assert d.min() >= lo and d.max() <= hi
+    plan_ = cfg.planner.keep_separation(t, cfg.desired, cfg.desired, w_s, lo, hi, h)
+    assert plan_ is not None
+    assert check_limits(plan_, cfg.planner.limits, t, t + h).ok

@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -306,3 +307,26 @@ def test_band_projection_goes_along_the_wall_where_the_radial_one_is_blocked():
     plan_ = cfg.planner.keep_separation(t, cfg.desired, cfg.desired, w_s, lo, hi, h)
     assert plan_ is not None
     assert check_limits(plan_, cfg.planner.limits, t, t + h).ok
+
+
+#: Runs of each obstacle scenario's [campaign] ranges (kinematic, 25 Hz, 20 s: the swerve
+#: at 12-16 s and what follows); GIVEWAY_OBSTACLE_CAMPAIGN_RUNS overrides.
+OBSTACLE_CAMPAIGN_RUNS = int(os.environ.get("GIVEWAY_OBSTACLE_CAMPAIGN_RUNS", "2"))
+
+
+@pytest.mark.slow  # minutes of lockstep
+@pytest.mark.parametrize("name", ["relay_obstacles", "corridor"])
+def test_obstacle_campaigns_keep_zero_obstacle_and_volume_violations(name):
+    from offboard.campaign import CampaignConfig, execute, plan_runs
+
+    scen = load_scenario(name)
+    assert scen.campaign, f"{name} has no [campaign] ranges"
+    cfg = CampaignConfig(name, 19, {k: list(v) for k, v in scen.campaign.items()},
+                         fixed={"duration_s": 20.0, "control_hz": 25},
+                         runner_kwargs={"vehicle_model": "kinematic"})
+    for spec in plan_runs(cfg, OBSTACLE_CAMPAIGN_RUNS):
+        rec = execute(cfg, spec)
+        assert rec["error"] is None, rec["error"]
+        s = rec["summary"]
+        assert s["obstacle_violations"] == 0 and s["volume_violations"] == 0, spec.overrides
+        assert s["violations_min"] == 0, spec.overrides

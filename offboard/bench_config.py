@@ -126,7 +126,10 @@ def vehicle_argv(scenario: Any, vehicle: str, sysid: int, mavlink_port: int,
     vehicles: they fly in one wind field), and the flight volume as its geofence."""
     mean = ",".join(repr(float(x)) for x in scenario.wind.mean_mps)
     space = scenario.airspace
-    fence = ",".join(repr(float(x)) for x in (*space.volume_min_m, *space.volume_max_m))
+    # PX4's fences have no floor (an inclusion polygon up to a height): the vehicle takes off
+    # from the ground below a volume that starts higher.
+    lo = (*space.volume_min_m[:2], min(space.volume_min_m[2], 0.0))
+    fence = ",".join(repr(float(x)) for x in (*lo, *space.volume_max_m))
     return ["sim-bridge", "--sysid", str(sysid), "--vehicle", vehicle,
             "--mavlink", f"udpout:127.0.0.1:{mavlink_port}",
             "--spawn-enu", f"{spawn_enu_m[0]},{spawn_enu_m[1]}",

@@ -77,11 +77,19 @@ def test_a_vehicle_climbing_out_of_the_volume_holds_at_its_ceiling():
     assert texts[0] == "Geofence breached: switching to HOLD"
 
 
+def _fence(scen):
+    argv = vehicle_argv(scen, "crazyflie", 2, 14541, (0.0, 1.5), 15000)
+    return [float(x) for x in argv[argv.index("--geofence-box") + 1].split(",")]
+
+
 def test_bench_vehicles_get_the_flight_volume_as_their_geofence():
     scen = load_scenario("corridor")
-    argv = vehicle_argv(scen, "crazyflie", 2, 14541, (0.0, 1.5), 15000)
-    box = [float(x) for x in argv[argv.index("--geofence-box") + 1].split(",")]
-    assert box == [*scen.airspace.volume_min_m, *scen.airspace.volume_max_m]
+    assert _fence(scen) == [*scen.airspace.volume_min_m, *scen.airspace.volume_max_m]
+    # A volume above the ground: the fence has no floor (as PX4's), the vehicle takes off.
+    from onboard.config.scenarios import apply_overrides
+
+    high = apply_overrides(scen, {"flight_volume.min_m.2": 1.0})
+    assert high.airspace.volume_min_m[2] == 1.0 and _fence(high)[2] == 0.0
 
 
 def test_sim_bridge_refuses_a_bad_box_naming_the_flag():

@@ -330,3 +330,27 @@ def test_obstacle_campaigns_keep_zero_obstacle_and_volume_violations(name):
         s = rec["summary"]
         assert s["obstacle_violations"] == 0 and s["volume_violations"] == 0, spec.overrides
         assert s["violations_min"] == 0, spec.overrides
+
+
+#: The stand-on flies north at a give-way hovering 1.5 m south of a long wall (1 m of room
+#: with the clearance) under a 3-m ceiling, and stops 1.2 m from it: straight away is the
+#: wall, the escapes go along it (east, west) or nowhere.
+WALL_ENCOUNTER = {
+    "name": "wall_escape", "kind": "relay", "duration_s": 18.0, "seed": 1,
+    "separation": {"s_min_m": 1.5, "s_max_m": 30.0},
+    "standon": {"limits": LIM_S, "waypoints": [[0, 0, -10, 2], [1, 0, -10, 2], [5, 0, -8, 2],
+                                               [9, 0, -5, 2], [13, 0, -2.5, 2],
+                                               [16, 0, -1.2, 2], [18, 0, -1.2, 2]]},
+    "giveway": {"limits": LIM_G, "waypoints": [[0, 0, 0, 2], [18, 0, 0, 2]]},
+    "flight_volume": {"min_m": [-30.0, -20.0, 0.0], "max_m": [30.0, 5.0, 3.0]},
+    "obstacles": [{"kind": "box", "min_m": [-25, 1.5, 0], "max_m": [25, 2.0, 3]}]}
+
+
+@pytest.mark.slow  # ~70 s of lockstep
+def test_a_wall_beside_the_give_way_limits_its_escape_and_it_stays_clear():
+    from sim_bridge.lockstep import run
+
+    s = run(scenario_from_dict(WALL_ENCOUNTER), vehicle_model="kinematic")
+    assert s["obstacle_violations"] == 0 and s["volume_violations"] == 0
+    assert s["violations_min"] == 0 and s["min_separation_m"] >= 1.5
+    assert s["events"].get("boxed_in", 0) >= 1  # the wall closed the way away

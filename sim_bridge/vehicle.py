@@ -533,6 +533,8 @@ def applied_environment(vehicle: Px4Vehicle) -> dict[str, object]:
         "pos_noise_m": 0.0 if noise is None else noise.pos_sigma_m,
         "vel_noise_mps": 0.0 if noise is None else noise.vel_sigma_mps,
         "physics_hz": 1.0 / vehicle.quad.dt_s,
+        "geofence_box_enu_m": None if getattr(vehicle, "fence_box_enu_m", None) is None
+        else [list(c) for c in vehicle.fence_box_enu_m],
     }
 
 
@@ -573,6 +575,11 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--spawn-yaw-deg", type=float, default=0.0, metavar="DEG",
                    help="px4_rover: heading at power-on, degrees ENU (from east, counter-"
                         "clockwise; default 0)")
+    p.add_argument("--geofence-box", default=None, metavar="E0,N0,U0,E1,N1,U1",
+                   help="px4, px4_rover: inclusion fence, the box from (E0,N0,U0) to "
+                        "(E1,N1,U1) in the "
+                        "world ENU frame of --spawn-enu, m (a scenario's flight volume); "
+                        "leaving it triggers GF_ACTION (default 2: HOLD)")
     p.add_argument("--signing-key", default=None, metavar="FILE",
                    help="32-byte MAVLink 2 signing key file (64 hex digits, mode 0600)")
     p.add_argument("--require-signing", action="store_true",
@@ -651,6 +658,14 @@ def run(args: argparse.Namespace) -> int:
                 vehicle.set_param(name, value)
             except KeyError as exc:
                 raise ValueError(f"--param {name}: {exc.args[0]}") from None
+        if args.geofence_box:
+            if args.personality == "ardupilot":
+                raise ValueError("--geofence-box: the ardupilot personality has no fence")
+            box = _floats(args.geofence_box, 6, "--geofence-box")
+            try:
+                vehicle.set_fence_box(box[:3], box[3:])
+            except ValueError as exc:
+                raise ValueError(f"--geofence-box: {exc}") from None
         mirror = GcsMirror(parse_gcs_url(args.gcs)) if args.gcs else None
         shell = MavlinkShell(vehicle, link, key, args.require_signing, args.speed, args.truth_to,
                              frozen=frozen, mirror=mirror, mocap=mocap_sender(args),

@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -269,3 +270,87 @@ def test_obstacle_scenarios_keep_clear_and_s_min(name):
         g = json.loads((GOLDENS / f"{name}__{model}.json").read_text())
         assert g["obstacle_violations"] == 0 and g["volume_violations"] == 0, model
         assert g["violations_min"] == 0, model
+
+
+def test_band_projection_goes_along_the_wall_where_the_radial_one_is_blocked():
+    """corridor at 16 s: the stand-on's swerve leaves no room beside the give-way (the
+    radial band projection lies in the north wall and above the ceiling); the projection
+    turns ahead of or behind the stand-on instead, clear of the airspace, and a
+    KeepSeparation plan follows it (before: no shadow and no plan, so the give-way waited
+    for its t_k and escaped)."""
+    from onboard.config.channels import load_channel
+    from onboard.planning.airspace import points_clear
+    from onboard.planning.planner import shadow_distance_m
+    from onboard.units.build import build_units
+    from onboard.units.giveway import standon_margin_m
+    from onboard.units.planning_unit import SHADOW_MARGIN
+
+    scen = load_scenario("corridor")
+    units = build_units(scen, "event", load_channel(scen.channel.file), (0.2, 0.2))
+    cfg = units["give_way"].cfg
+    w_s = units["stand_on"].cfg.changes[0][1]
+    e = standon_margin_m(cfg, 0.0)
+    lo, hi = cfg.events.s_min_m + e, cfg.events.s_max_m - e
+    t, h = 16.0, 25.0
+    space = cfg.planner.limits.airspace
+    times = np.linspace(t, t + h, 200)
+    rel = cfg.desired.eval(times) - w_s.eval(times)
+    dist = np.linalg.norm(rel, axis=1)
+    radial = w_s.eval(times) + rel * (shadow_distance_m(dist, lo, hi, SHADOW_MARGIN)
+                                      / dist)[:, None]
+    assert not points_clear(space, radial).all()  # the radial projection is not clear
+    shadow = cfg.planner.band_shadow(t, cfg.desired, w_s, lo, hi, h, cfg.desired.eval(t))
+    assert shadow is not None and check_limits(shadow, cfg.planner.limits).ok
+    assert points_clear(space, shadow.eval(times)).all()
+    d = np.linalg.norm(shadow.eval(times) - w_s.eval(times), axis=1)
+    assert d.min() >= lo and d.max() <= hi
+    plan_ = cfg.planner.keep_separation(t, cfg.desired, cfg.desired, w_s, lo, hi, h)
+    assert plan_ is not None
+    assert check_limits(plan_, cfg.planner.limits, t, t + h).ok
+
+
+#: Runs of each obstacle scenario's [campaign] ranges (kinematic, 25 Hz, 20 s: the swerve
+#: at 12-16 s and what follows); GIVEWAY_OBSTACLE_CAMPAIGN_RUNS overrides.
+OBSTACLE_CAMPAIGN_RUNS = int(os.environ.get("GIVEWAY_OBSTACLE_CAMPAIGN_RUNS", "2"))
+
+
+@pytest.mark.slow  # minutes of lockstep
+@pytest.mark.parametrize("name", ["relay_obstacles", "corridor"])
+def test_obstacle_campaigns_keep_zero_obstacle_and_volume_violations(name):
+    from offboard.campaign import CampaignConfig, execute, plan_runs
+
+    scen = load_scenario(name)
+    assert scen.campaign, f"{name} has no [campaign] ranges"
+    cfg = CampaignConfig(name, 19, {k: list(v) for k, v in scen.campaign.items()},
+                         fixed={"duration_s": 20.0, "control_hz": 25},
+                         runner_kwargs={"vehicle_model": "kinematic"})
+    for spec in plan_runs(cfg, OBSTACLE_CAMPAIGN_RUNS):
+        rec = execute(cfg, spec)
+        assert rec["error"] is None, rec["error"]
+        s = rec["summary"]
+        assert s["obstacle_violations"] == 0 and s["volume_violations"] == 0, spec.overrides
+        assert s["violations_min"] == 0, spec.overrides
+
+
+#: The stand-on flies north at a give-way hovering 1.5 m south of a long wall (1 m of room
+#: with the clearance) under a 3-m ceiling, and stops 1.2 m from it: straight away is the
+#: wall, the escapes go along it (east, west) or nowhere.
+WALL_ENCOUNTER = {
+    "name": "wall_escape", "kind": "relay", "duration_s": 18.0, "seed": 1,
+    "separation": {"s_min_m": 1.5, "s_max_m": 30.0},
+    "standon": {"limits": LIM_S, "waypoints": [[0, 0, -10, 2], [1, 0, -10, 2], [5, 0, -8, 2],
+                                               [9, 0, -5, 2], [13, 0, -2.5, 2],
+                                               [16, 0, -1.2, 2], [18, 0, -1.2, 2]]},
+    "giveway": {"limits": LIM_G, "waypoints": [[0, 0, 0, 2], [18, 0, 0, 2]]},
+    "flight_volume": {"min_m": [-30.0, -20.0, 0.0], "max_m": [30.0, 5.0, 3.0]},
+    "obstacles": [{"kind": "box", "min_m": [-25, 1.5, 0], "max_m": [25, 2.0, 3]}]}
+
+
+@pytest.mark.slow  # ~70 s of lockstep
+def test_a_wall_beside_the_give_way_limits_its_escape_and_it_stays_clear():
+    from sim_bridge.lockstep import run
+
+    s = run(scenario_from_dict(WALL_ENCOUNTER), vehicle_model="kinematic")
+    assert s["obstacle_violations"] == 0 and s["volume_violations"] == 0
+    assert s["violations_min"] == 0 and s["min_separation_m"] >= 1.5
+    assert s["events"].get("boxed_in", 0) >= 1  # the wall closed the way away

@@ -415,7 +415,8 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
     units = build_units(scen, baseline, chan.params, (track["stand_on"], track["give_way"]),
                         emit_prediction=out_dir is not None)
     offsets = _clock_offsets(clock_offsets_s)
-    pre = _preflight(scen, units, ss, offsets, 1.0 / scen.control_hz)
+    pre = _preflight(scen, units, ss, offsets, 1.0 / scen.control_hz,
+                     gate="start_gate" not in off)
     if "tracking_bound" in off and hasattr(units["give_way"].cfg, "track_monitor"):
         units["give_way"].cfg = dataclasses.replace(units["give_way"].cfg, track_monitor=False)
     trajs = {a: units[a].cfg.desired for a in AGENTS}
@@ -747,11 +748,13 @@ def _clock_offsets(offsets: Mapping[str, float] | None) -> dict[str, float]:
 
 
 def _preflight(scen: Scenario, units: dict, ss: np.random.SeedSequence,
-               offsets: Mapping[str, float], dt: float) -> Any:
+               offsets: Mapping[str, float], dt: float, gate: bool = True) -> Any:
     """The pre-flight start confirmation and clock measurement (relay scenarios), on a
-    link and radios of its own; at a go, the give-way's unit starts on its own clock."""
+    link and radios of its own; at a go, the give-way's unit starts on its own clock,
+    if it has a verified contingency there (``gate``; off: ``--disable-monitor
+    start_gate``)."""
     from onboard.units.build import preflight_config
-    from onboard.units.preflight import giveway_at_start
+    from onboard.units.preflight import giveway_at_start, giveway_start
     from sim_bridge.preflight import preflight_radios, run_preflight
 
     cfg = preflight_config(scen, GIVEWAY_ID)
@@ -776,7 +779,13 @@ def _preflight(scen: Scenario, units: dict, ss: np.random.SeedSequence,
     out = run_preflight(cfg, radios, chan, dt, offsets, STANDON_ID, w_s, measured,
                         float(np.linalg.norm(np.subtract(p_s, p_g))))
     gw = units["give_way"]
-    if out.ready and gw.cfg.clock is not None:
+    if out.ready and gate:
+        why, (gw_cfg, gw_state) = giveway_start(cfg, out.state, gw.cfg, gw.state,
+                                                offsets["give_way"])
+        if why is not None:
+            return out.refused(why)
+        gw.cfg, gw.state = gw_cfg, gw_state
+    elif out.ready and gw.cfg.clock is not None:
         gw.cfg, gw.state = giveway_at_start(gw.cfg, cfg, out.state, offsets["give_way"])
     return out
 

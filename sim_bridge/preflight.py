@@ -10,6 +10,7 @@ Each agent reads its own clock: ``t + clock_offsets_s[agent]``.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -43,6 +44,12 @@ class PreflightOutcome:
     events: tuple[tuple[float, Event], ...]
     clock: Any
     answered: int
+
+    def refused(self, reason: str) -> PreflightOutcome:
+        """This outcome refused after the check itself passed (the start gate's last
+        item, ``onboard.units.preflight.giveway_start``), with its event at ``t = 0``."""
+        ev = (0.0, Event(0.0, EventType.MISSION_REFUSED, {"reason": reason}))
+        return dataclasses.replace(self, ready=False, reason=reason, events=self.events + (ev,))
 
     def summary(self) -> dict:
         return {"ready": self.ready, "refused": self.reason,

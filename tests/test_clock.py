@@ -111,3 +111,24 @@ def test_drift_within_the_allowance_stays_inside_the_bound_long_after_the_last_e
         t = ex[-1][3] + dt
         est = clock_estimate(cfg, st, t)
         assert abs(est.offset_s - (peer(t) - t)) <= est.bound_s + 1e-9
+
+
+def test_the_best_exchange_bounds_the_offset_after_many_slow_ones():
+    # NTP's rule, kept soundly: one fast exchange (round trip 20 ms), then twenty slow ones
+    # (retries and queues: 0.2-0.6 s each way, more than the 8-exchange window holds). The
+    # bound stays half the fast round trip plus the drift since, and holds the true offset.
+    rng = np.random.default_rng(11)
+    cfg = ClockConfig()
+    fast, peer = _exchanges(rng, 0.8, 5e-5, 1, (0.009, 0.0095), (0.009, 0.0095))
+    slow, _ = _exchanges(rng, 0.8, 5e-5, 20, (0.2, 0.6), (0.2, 0.6), t0=12.0)
+    st = ClockState()
+    for stamps in fast + slow:
+        st = clock_observe(cfg, st, *stamps)
+    t1, t2, t3, t4 = fast[0]
+    t = slow[-1][3]
+    est = clock_estimate(cfg, st, t)
+    best = 0.5 * ((t4 - t1) - (t3 - t2))
+    assert est.bound_s <= best + cfg.drift_max * (t - t4) + 1e-12
+    assert est.bound_s < 0.02  # the slow exchanges alone know it to 0.2 s at best
+    assert abs(est.offset_s - (peer(t) - t)) <= est.bound_s + 1e-9
+    assert st.restarts == 0

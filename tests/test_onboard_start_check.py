@@ -29,16 +29,16 @@ T_START_S = -12.0
 LINK_DELAY_S = 0.005  # each way, both agents on one clock (the offset is tested elsewhere)
 
 
-def _core(tmp_path):
+def _core(tmp_path, scenario="relay", y_m=6.5):
     key = tmp_path / "link.psk"
     write_psk(key, generate_psk())
     path = tmp_path / "give_way.toml"
     path.write_text(cfgmod.dump_agent_config({
-        "role": "give_way", "sysid": 2, "scenario": "relay", "vehicle": "crazyflie",
+        "role": "give_way", "sysid": 2, "scenario": scenario, "vehicle": "crazyflie",
         "loop_rate_hz": 100, "log_dir": str(tmp_path / "logs"), "duration_s": 2.0,
         # PX4's local origin is its home, where it stands: the give-way's start (0, 6.5).
         "autopilot": {"url": "udp://127.0.0.1:14999", "insecure": True,
-                      "origin_enu_m": [0.0, 6.5, 0.0]},
+                      "origin_enu_m": [0.0, y_m, 0.0]},
         "radio": {"local": "127.0.0.1:15002", "peer": "127.0.0.1:15001", "peer_sysid": 1,
                   "key_file": str(key)}}))
     cfg = load_agent_config(path)
@@ -46,13 +46,14 @@ def _core(tmp_path):
     return build_core(cfg, parts, T_START_S), parts
 
 
-def _fly(tmp_path, standon_at_m):
-    """Fly the give-way core with a stand-on standing at ``standon_at_m`` (None: silent)."""
+def _fly(tmp_path, standon_at_m, delay_s=LINK_DELAY_S, **scenario):
+    """Fly the give-way core with a stand-on standing at ``standon_at_m`` (None: silent),
+    ``delay_s`` each way on the link."""
     from onboard.config.channels import load_channel
     from onboard.config.vehicles import load_vehicle
     from sim_bridge.px4.vehicle import Px4Vehicle
 
-    core, parts = _core(tmp_path)
+    core, parts = _core(tmp_path, **scenario)
     assert isinstance(core.check, GiveWayPreflight)
     scen = parts.scenario
     desired_s = build_units(scen, "event", load_channel(scen.channel.file),
@@ -65,14 +66,14 @@ def _fly(tmp_path, standon_at_m):
 
     def on_step(t, out):
         alt.append((t, vehicle.local_p_m()[2]))
-        asked = [Received(m, t + LINK_DELAY_S, 2) for m in out.outbox
+        asked = [Received(m, t + delay_s, 2) for m in out.outbox
                  if isinstance(m, Request) and is_preflight(m)]
         if standon_at_m is None or not asked:
             return
         here = LocalState(t, np.asarray(standon_at_m, float), np.zeros(3), np.zeros(3),
                           np.array([1.0, 0.0, 0.0, 0.0]))
-        replies, _ = standon.step(t + LINK_DELAY_S, here, asked)
-        core.receive([Received(r, r.t_send_s + LINK_DELAY_S, 1) for r in replies])
+        replies, _ = standon.step(t + delay_s, here, asked)
+        core.receive([Received(r, r.t_send_s + delay_s, 1) for r in replies])
 
     harness.run(2.0, on_step=on_step)
     kinds = [k for _, k, _ in core.preflight_events] + [
@@ -102,3 +103,29 @@ def test_an_unconfirmed_start_is_refused_on_the_ground(tmp_path, standon_at_m, w
     else:
         assert core.refusal_t_s < T_START_S + 0.5
     assert alt[:, 1].max() < 0.05  # never left the ground
+
+
+def test_the_gate_opens_after_several_exchanges_not_at_the_first(tmp_path):
+    core, _, kinds = _fly(tmp_path, [0.05, -0.03, 0.0])
+    n = core.check.cfg.min_exchanges
+    assert kinds.index("start_gate_open") > kinds.index("start_confirmed")
+    assert core.clock_at_start["samples"] >= n
+
+
+@pytest.mark.parametrize("delay_s, refused", [(0.3, True), (LINK_DELAY_S, False)])
+def test_a_start_without_a_verified_contingency_is_refused_on_the_ground(tmp_path, delay_s,
+                                                                        refused):
+    # The give-way 3 m beside the stand-on and the stand-on's clock known to +-0.3 s only
+    # (0.3 s each way: NTP cannot tell that from an offset): no verified escape at t = 0.
+    from test_preflight import tight_relay
+
+    scen = tight_relay(tmp_path / "tight_start.toml")
+    core, alt, kinds = _fly(tmp_path, [0.05, -0.03, 0.0], delay_s, scenario=str(scen),
+                            y_m=3.0)
+    if refused:
+        assert "no verified contingency" in core.refusal and "+-0.30" in core.refusal
+        assert "mission_refused" in kinds and "takeoff" not in kinds
+        assert "start_gate_open" not in kinds
+        assert alt[:, 1].max() < 0.05  # never left the ground
+    else:
+        assert core.refusal is None and "takeoff" in kinds and alt[:, 1].max() > 1.5

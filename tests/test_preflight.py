@@ -19,12 +19,15 @@ from onboard.config.scenarios import ScenarioError, apply_overrides, load_scenar
 from onboard.link.messages import Request, StandOnData
 from onboard.runtime.radio import Received
 from onboard.units.build import build_units, preflight_config
-from onboard.units.giveway import standon_margin_m
+from onboard.units.events import EventType
+from onboard.units.giveway import giveway_step, standon_margin_m
+from onboard.units.interfaces import LocalState
 from onboard.units.preflight import (
     PREFLIGHT_SEQ0,
     PreflightConfig,
     PreflightState,
     giveway_at_start,
+    giveway_start,
     is_preflight,
     preflight_step,
     preflight_verdict,
@@ -246,3 +249,70 @@ def test_lockstep_with_the_stand_on_clock_behind_flies_and_measures_it():
     pre = s["preflight"]
     assert abs(pre["clock_offset_s"] + 1.0) <= pre["clock_bound_s"]
     assert s["violations_min"] == 0 and s["unverified_contingencies"] == 0
+
+
+def test_the_gate_waits_for_several_exchanges_and_keeps_the_fastest():
+    # One slow first answer (0.3 s each way, a queue) and then fast ones: before the
+    # deadline the gate waits for min_exchanges answers, and the bound is the fastest's.
+    cfg = PreflightConfig(2, BRIEFED)
+    st, _ = _exchange(cfg, PreflightState(), -6.0, BRIEFED, delay_s=0.3)
+    ready, why, clock = preflight_verdict(cfg, st, -5.0, final=False)
+    assert not ready and f"1 of {cfg.min_exchanges} clock exchanges" in why
+    assert clock.bound_s > 0.3
+    assert preflight_verdict(cfg, st, -5.0, final=True)[0]  # at the deadline one will do
+    for k in range(1, cfg.min_exchanges):
+        st, _ = _exchange(cfg, st, -6.0 + k, BRIEFED, delay_s=0.005 if k == 1 else 0.2)
+    ready, _, clock = preflight_verdict(cfg, st, -1.0, final=False)
+    # half the fast round trip (5 ms) and 4 s of drift allowance since (0.4 ms)
+    assert ready and abs(clock.offset_s - 0.3) <= clock.bound_s <= 0.0055
+
+
+def tight_relay(path, extra_delay_s: float | None = None):
+    """The relay with the give-way's lane 3 m beside the stand-on's (the safety campaign's
+    tightest), written to ``path`` (the onboard shell reads scenario files)."""
+    root = __import__("pathlib").Path(__file__).resolve().parent.parent
+    text = (root / "scenarios" / "relay.toml").read_text().replace(
+        "6.50, 2.50]", "3.00, 2.50]").replace('name = "relay"', 'name = "tight_start"')
+    if extra_delay_s is not None:
+        text = text.replace('file = "default"',
+                            f'file = "default"\nextra_delay_s = {extra_delay_s}')
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize("delay_s, starts", [(0.005, True), (0.3, False)])
+def test_a_start_without_a_verified_contingency_is_refused(tmp_path, delay_s, starts):
+    # Known to +-0.3 s, the stand-on's start time lets P_S grow for 0.3 s more before the
+    # give-way's first step, 3 m away: no escape verifies, and the unit's first step would
+    # take an unverified one. Known to +-5 ms, the same start verifies.
+    from onboard.config.channels import load_channel
+
+    scen = load_scenario(tight_relay(tmp_path / "tight.toml"))
+    gw = build_units(scen, "event", load_channel(scen.channel.file), 0.2)["give_way"]
+    cfg = preflight_config(scen)
+    st = PreflightState()
+    for k in range(cfg.min_exchanges):
+        st, _ = _exchange(cfg, st, -6.0 + k, BRIEFED, offset_s=0.0, delay_s=delay_s)
+    why, (new_cfg, state) = giveway_start(cfg, st, gw.cfg, gw.state, 0.0)
+    assert (why is None) == starts
+    if not starts:
+        assert "no verified contingency for the give-way at its start" in why
+        assert "+-0.30" in why  # the clock bound that makes it so
+    # What the gate foresees is what the first step does.
+    _, out = giveway_step(new_cfg, state, 0.0, LocalState(new_cfg.desired.eval(0.0),
+                                                          np.zeros(3)), ())
+    unverified = [e for e in out.events if e.type == EventType.NO_VERIFIED_CONTINGENCY or (
+        e.type == EventType.REACTIVE and not e.details["verified"])]
+    assert bool(unverified) == (not starts)
+
+
+def test_lockstep_refuses_a_start_without_a_verified_contingency(tmp_path):
+    scen = apply_overrides(load_scenario(tight_relay(tmp_path / "t.toml", 0.3)),
+                           {"duration_s": 2.0, "control_hz": 25})
+    s = run(scen, seed=1, vehicle_model="kinematic")
+    assert s["steps"] == 0 and s["unverified_contingencies"] == 0
+    assert "no verified contingency" in s["mission_refused"]
+    assert s["events"]["mission_refused"] == 1 and s["preflight"]["ready"] is False
+    # Without the gate the same mission flies its first escape unverified.
+    s = run(scen, seed=1, vehicle_model="kinematic", disable_monitors=("start_gate",))
+    assert "mission_refused" not in s and s["unverified_contingencies"] >= 1

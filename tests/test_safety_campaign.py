@@ -117,7 +117,8 @@ def _one(job):
     s = run(scen, seed, vehicle_model=model, faults=[parse_fault(spec)] if spec else [],
             disable_monitors=off)
     return (seed, scen.channel.loss, s["violations_min"], s["min_separation_m"],
-            s["unverified_contingencies"], spec, s.get("min_altitude_m", math.inf))
+            s["unverified_contingencies"], spec, s.get("min_altitude_m", math.inf),
+            s.get("mission_refused"))
 
 
 def _fly(jobs, indices=None, off=(), model="kinematic"):
@@ -138,36 +139,53 @@ def _failures(results):
             "airborne": [r for r in results if r[6] < AIRBORNE_MIN_M]}
 
 
-@pytest.mark.slow
-def test_s_min_kept_in_every_random_run():
+#: Largest share of the campaign's missions the start gate may refuse: a refusal is safe,
+#: but a gate that refused most encounters would make the campaign say little (it refuses
+#: 21 of 200 here, all with the stand-on's start time known to +-0.17..0.30 s only).
+REFUSED_SHARE_MAX = 0.2
+
+
+@pytest.fixture(scope="module")
+def flown():
+    """The campaign, flown once for the tests of this module that need all of it."""
     jobs = campaign(N_RUNS, MASTER_SEED)
-    results = _fly(jobs)
+    return jobs, _fly(jobs)
+
+
+@pytest.mark.slow
+def test_s_min_kept_in_every_random_run(flown):
+    jobs, results = flown
     failures = _failures(results)
     assert failures["s_min"] == [] and failures["airborne"] == [], failures
     s_min = jobs[0][0].separation.s_min_m
     assert min(r[3] for r in results) >= s_min
     # The campaign must actually have covered the heavy-loss corner it claims to, and
-    # every fault kind.
-    assert max(r[1] for r in results) > 0.45
+    # every fault kind, in missions that flew.
+    started = [r for r in results if r[7] is None]
+    assert max(r[1] for r in started) > 0.45
     if N_RUNS >= 100:
-        assert {r[5].split(":")[0] for r in results} == set(KINDS)
+        assert {r[5].split(":")[0] for r in started} == set(KINDS)
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "known, issue 12 open: 21 of 200 runs take one unverified escape at t = 0. The start "
-    "state's sample is widened by the clock-offset bound (about the link's extra delay, "
-    "up to 0.3 s here, since NTP cannot tell a symmetric delay from an offset), and in "
-    "these tight starts no escape verifies against the larger P_S; with "
-    "preflight.clock_sync = false the same runs verify. Missing: a start gate that refuses "
-    "a mission with no verified contingency at t = 0, in every shell."))
-def test_no_unverified_contingency_in_any_random_run():
-    results = _fly(campaign(N_RUNS, MASTER_SEED))
-    assert _failures(results)["unverified"] == []
+def test_no_unverified_contingency_in_any_random_run(flown):
+    """0 unverified contingencies in the missions that started; the start gate refused the
+    rest (``mission_refused``, nothing flown), few of them, and each of those would have
+    flown an unverified escape at t = 0 without the gate."""
+    jobs, results = flown
+    started = [r for r in results if r[7] is None]
+    refused = [i for i, r in enumerate(results) if r[7] is not None]
+    assert _failures(started)["unverified"] == []
+    assert len(refused) <= REFUSED_SHARE_MAX * len(results), (len(refused), len(results))
+    assert all("no verified contingency" in results[i][7] for i in refused)
+    if refused:
+        ungated = _fly(jobs, refused, off=("start_gate",))
+        assert all(r[7] is None and r[4] > 0 for r in ungated), ungated
 
 
-#: The telemetry freezes among the campaign's first 15 runs (fault_of(11), fault_of(14)).
-FREEZE_RUNS = (11, 14)
+#: Telemetry freezes among the campaign's first 30 runs that start (fault_of(14), fault_of(28);
+#: the start gate refuses run 11).
+FREEZE_RUNS = (14, 28)
 
 
 @pytest.mark.slow
@@ -180,6 +198,6 @@ def test_with_the_stale_telemetry_monitor_off_the_same_campaign_fails():
     assert all(fault_of(i).startswith("telemetry_freeze:") for i in FREEZE_RUNS)
     on = _fly(jobs, FREEZE_RUNS, model="quadrotor")
     off = _fly(jobs, FREEZE_RUNS, off=("stale_telemetry",), model="quadrotor")
-    # (Unverified contingencies at t = 0: test_no_unverified_contingency_in_any_random_run.)
+    assert [r[7] for r in on + off] == [None] * 4  # all flew
     assert _failures(on)["s_min"] == [] and _failures(on)["airborne"] == [], on
     assert _failures(off)["airborne"], off

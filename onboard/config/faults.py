@@ -75,6 +75,8 @@ MONITORS: dict[str, str] = {
                      "(onboard.units.giveway)",
     "tracking_bound": "the give-way's margins use the larger of its declared and its "
                       "measured tracking error (onboard.units.giveway)",
+    "start_gate": "a mission whose give-way has no verified contingency at its start is "
+                  "refused (onboard.units.preflight.giveway_start)",
 }
 _SYNTAX = re.compile(r"^(?P<kind>[a-z_]+):(?P<agent>[a-z_]+)@(?P<t>[^:]+):(?P<v>[^:]+)"
                      r"(?::(?P<a>[^:]+))?$")

@@ -379,7 +379,9 @@ class OnboardCore:
         for kind, details in events:
             self._event(t, kind, **details)
         if self.check.gates and not self.check.started and self.refusal is None:
-            ready, why, clock = self.check.verdict(t)
+            # More exchanges while the vehicle can wait (a smaller clock bound), until it
+            # must arm and take off to start on time.
+            ready, why, clock = self.check.verdict(t, final=t >= -ARM_LEAD_S)
             if ready:
                 self.check.start(t)
                 self._event(t, "start_gate_open", clock_offset_s=clock.offset_s,

@@ -1,8 +1,10 @@
 """The onboard process' side of the pre-flight check (:mod:`onboard.units.preflight`).
 
-:class:`GiveWayPreflight` asks the stand-on for its start state until the gate opens, and
-at the go moves the give-way unit onto its own clock; :class:`StandOnPreflight` answers
-with the measured state. :class:`onboard.runtime.loop.OnboardCore` steps either one from
+:class:`GiveWayPreflight` asks the stand-on for its start state until the gate opens (with
+``min_exchanges`` answers, or fewer once ``final`` says the vehicle must take off), checks
+that the give-way unit, moved onto its own clock, has a verified contingency at its start
+(``giveway_start``), and hands that unit state over at the go; :class:`StandOnPreflight`
+answers with the measured state. :class:`onboard.runtime.loop.OnboardCore` steps either one from
 the first tick on (before take-off) and keeps the give-way on the ground while the gate is
 closed. Both hold state between ticks; neither reads a clock or a socket.
 """
@@ -15,7 +17,7 @@ from typing import Any
 from onboard.units.preflight import (
     PreflightConfig,
     PreflightState,
-    giveway_at_start,
+    giveway_start,
     preflight_step,
     preflight_verdict,
     standon_preflight_reply,
@@ -34,6 +36,9 @@ class GiveWayPreflight:
         self.unit = unit
         self.state = PreflightState()
         self.started = False
+        #: Why the start gate refused once the check itself passed (None: it did not).
+        self.no_contingency: str | None = None
+        self._start: Any = None
 
     def step(self, t: float, local: Any, inbox: Sequence[Any]
              ) -> tuple[tuple, tuple[tuple[str, dict], ...]]:
@@ -43,19 +48,31 @@ class GiveWayPreflight:
         self.state, out, events = preflight_step(self.cfg, self.state, t, inbox)
         return out, tuple((str(e.type), dict(e.details)) for e in events)
 
-    def verdict(self, t: float) -> tuple[bool, str | None, Any]:
-        return preflight_verdict(self.cfg, self.state, t)
+    def verdict(self, t: float, final: bool = True) -> tuple[bool, str | None, Any]:
+        """``(ready, why_not, clock)``; ready only with a verified contingency at the
+        mission start (its first step comes at ``t = 0`` at the earliest)."""
+        if self.no_contingency is not None:
+            return False, self.no_contingency, None
+        ready, why, clock = preflight_verdict(self.cfg, self.state, t, final)
+        if ready:
+            why, self._start = giveway_start(self.cfg, self.state, self.unit.cfg,
+                                             self.unit.state, max(t, 0.0))
+            if why is not None:
+                self.no_contingency = why
+                return False, why, clock
+        return ready, why, clock
 
     @property
     def contradicted(self) -> bool:
-        return self.state.contradiction is not None
+        """The check failed for good: the briefing is contradicted, or the start has no
+        verified contingency (asking on cannot change either)."""
+        return self.state.contradiction is not None or self.no_contingency is not None
 
     def start(self, t: float) -> None:
-        """The go at ``t``: the unit's mission times move onto the own clock (once); its
-        first step comes at the mission start ``t = 0`` at the earliest."""
-        if not self.started and self.unit.cfg.clock is not None:
-            self.unit.cfg, self.unit.state = giveway_at_start(self.unit.cfg, self.cfg,
-                                                              self.state, max(t, 0.0))
+        """The go at ``t``, after a ready :meth:`verdict`: the unit takes the start state
+        that verdict checked (its mission times on the own clock, once)."""
+        if not self.started and self._start is not None:
+            self.unit.cfg, self.unit.state = self._start
         self.started = True
 
 
@@ -80,7 +97,7 @@ class StandOnPreflight:
                                                local.v_enu_mps, self.desired, item))
         return tuple(out), ()
 
-    def verdict(self, t: float) -> tuple[bool, str | None, Any]:
+    def verdict(self, t: float, final: bool = True) -> tuple[bool, str | None, Any]:
         return True, None, None
 
     contradicted = False

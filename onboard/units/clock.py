@@ -14,9 +14,12 @@ Over a window of exchanges the intervals are combined as NTP's clock filter pref
 sample of least delay, but soundly: each interval is widened by the drift allowance
 ``drift_max * age`` (the two clocks may have run apart since), and the estimate is their
 intersection (it holds every sample's constraint, so it is at most as wide as the best
-one). An empty intersection means a clock stepped or drifted beyond the allowance; the
-window then restarts from the newest sample, and the estimate says ``consistent=False``
-once.
+one). Besides the window the state keeps the *best* exchange seen, the one whose interval,
+widened by its drift since, is narrowest now: the bound is then never more than half the
+smallest round trip (minus processing) plus ``drift_max`` times its age, however many slow
+exchanges (retries, queues, a congested link) followed it. An empty intersection means a
+clock stepped or drifted beyond the allowance; the window and the best exchange then
+restart from the newest sample, and the estimate says ``consistent=False`` once.
 
 Pure: the stamps and ``t`` come in as arguments, nothing reads a clock.
 """
@@ -67,10 +70,13 @@ class ClockConfig:
 @dataclass(frozen=True, slots=True)
 class ClockState:
     """Recent exchanges as ``(t4_s, lo_s, hi_s)``: own receive time and the offset
-    interval of that exchange [s]; oldest first."""
+    interval of that exchange [s]; oldest first. ``best``: the exchange whose interval,
+    widened by the drift since, was narrowest when the newest one came (None before any),
+    kept after it leaves the window."""
 
     samples: tuple[tuple[float, float, float], ...] = ()
     restarts: int = 0
+    best: tuple[float, float, float] | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -102,6 +108,15 @@ def exchange_interval(t1: float, t2: float, t3: float, t4: float) -> tuple[float
     return t3 - t4, t2 - t1
 
 
+def _width_at(cfg: ClockConfig, sample: tuple[float, float, float], t: float) -> float:
+    t4, lo, hi = sample
+    return hi - lo + 2.0 * cfg.drift_max * max(t - t4, 0.0)
+
+
+def _with_best(samples: tuple, best: tuple | None) -> tuple:
+    return samples if best is None or best in samples else (best, *samples)
+
+
 def _window_interval(cfg: ClockConfig, samples: tuple, t: float) -> tuple[float, float]:
     lo, hi = -math.inf, math.inf
     for t4, s_lo, s_hi in samples:
@@ -114,21 +129,24 @@ def clock_observe(cfg: ClockConfig, st: ClockState, t1: float, t2: float, t3: fl
                   t4: float) -> ClockState:
     """``st`` with the exchange ``(t1, t2, t3, t4)`` added (ValueError on impossible stamps)."""
     lo, hi = exchange_interval(t1, t2, t3, t4)
-    samples = (st.samples + ((t4, lo, hi),))[-cfg.window:]
-    w_lo, w_hi = _window_interval(cfg, samples, t4)
+    new = (t4, lo, hi)
+    samples = (st.samples + (new,))[-cfg.window:]
+    w_lo, w_hi = _window_interval(cfg, _with_best(samples, st.best), t4)
     if w_lo > w_hi:
         # A step or a drift beyond the allowance: the old intervals no longer hold.
-        return ClockState(((t4, lo, hi),), st.restarts + 1)
-    return ClockState(samples, st.restarts)
+        return ClockState((new,), st.restarts + 1, new)
+    best = new if st.best is None or _width_at(cfg, new, t4) <= _width_at(
+        cfg, st.best, t4) else st.best
+    return ClockState(samples, st.restarts, best)
 
 
 def clock_estimate(cfg: ClockConfig, st: ClockState, t: float,
                    restarts_seen: int | None = None) -> ClockEstimate:
-    """The offset interval at ``t`` [s, own clock]: the window's intersection, each sample
-    widened by the drift since it was taken. ``restarts_seen``: the restart count the
-    caller saw last; a higher one makes ``consistent`` False."""
+    """The offset interval at ``t`` [s, own clock]: the intersection of the window and the
+    best exchange, each widened by the drift since it was taken. ``restarts_seen``: the
+    restart count the caller saw last; a higher one makes ``consistent`` False."""
     if not st.samples:
         return ClockEstimate(t, 0.0, math.inf, 0)
-    lo, hi = _window_interval(cfg, st.samples, t)
+    lo, hi = _window_interval(cfg, _with_best(st.samples, st.best), t)
     consistent = restarts_seen is None or st.restarts <= restarts_seen
     return ClockEstimate(t, 0.5 * (lo + hi), 0.5 * (hi - lo), len(st.samples), consistent)

@@ -187,6 +187,13 @@ def giveway_init(cfg: GiveWayConfig, t0: float = 0.0) -> GiveWayState:
                         outstanding=False, delay=est, delay_state=ds)
 
 
+def start_schedule(cfg: GiveWayConfig, st: GiveWayState, t: float) -> Schedule:
+    """The schedule the first step at ``t`` computes from ``st`` before any data (what the
+    start gate, ``onboard.units.preflight.giveway_start``, needs verified)."""
+    lead_s = tries(st.delay) * _answer_bound(cfg, st.delay, ())
+    return _schedule(cfg, st.sample, (), lead_s, t, st.trajectory)
+
+
 def _contingency_planner(cfg: GiveWayConfig, sample: StandOnSample):
     """``(plan, room)`` for :func:`schedule_next`: the escapes leaving a plan at a switch
     time, best first (every direction the planner's search offers, when it offers one),

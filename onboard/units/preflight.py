@@ -11,7 +11,14 @@ The mission may start only when
   each within ``start_tolerance_m`` -- otherwise the briefing is wrong and the mission
   is refused at once (``start_contradicted``, ``mission_refused``), and
 * the stand-on's clock offset is known to within ``clock_bound_max_s`` -- until then the
-  gate stays closed, and a mission whose start time comes first is refused.
+  gate stays closed, and a mission whose start time comes first is refused. The gate waits
+  for ``min_exchanges`` answers while there is time (the bound is half the smallest round
+  trip seen, :mod:`onboard.units.clock`, so one slow first answer does not set it), and
+* the give-way, retimed by that estimate, has a verified contingency at its first step
+  (:func:`giveway_start`): a start the set ``P_S`` of the confirmed start state leaves no
+  verified escape from would fly its first escape unverified (the safety campaign: 21 of
+  200 tight starts, the start time known to +-0.3 s only), so it is refused
+  (``mission_refused``, the give-way is never launched).
 
 :func:`giveway_at_start` then moves the give-way's desired trajectory and briefed sample
 onto its own clock by the measured offset (the mission's times are the stand-on's), so
@@ -39,7 +46,7 @@ from onboard.units.clock import (
     clock_observe,
 )
 from onboard.units.events import Event, EventType
-from onboard.units.giveway import GiveWayConfig, GiveWayState, giveway_init
+from onboard.units.giveway import GiveWayConfig, GiveWayState, giveway_init, start_schedule
 from onboard.units.interfaces import shift_trajectory
 
 __all__ = [
@@ -47,6 +54,7 @@ __all__ = [
     "PreflightConfig",
     "PreflightState",
     "giveway_at_start",
+    "giveway_start",
     "is_preflight",
     "preflight_step",
     "preflight_verdict",
@@ -82,6 +90,9 @@ class PreflightConfig:
     request_interval_s : float
         Requests this far apart [s] until the gate opens (lost ones are simply re-asked;
         each answered one narrows the clock bound).
+    min_exchanges : int
+        Answered exchanges (since the last clock step) the gate waits for while there is
+        time (``preflight_verdict(final=False)``); at the deadline fewer do.
     clock : ClockConfig
     """
 
@@ -90,6 +101,7 @@ class PreflightConfig:
     clock_bound_max_s: float = 1.0
     start_tolerance_m: float = 1.0
     request_interval_s: float = 0.2
+    min_exchanges: int = 5
     clock: ClockConfig = ClockConfig()
 
 
@@ -163,9 +175,13 @@ def preflight_step(cfg: PreflightConfig, st: PreflightState, t: float,
             out, tuple(events))
 
 
-def preflight_verdict(cfg: PreflightConfig, st: PreflightState, t: float
+def preflight_verdict(cfg: PreflightConfig, st: PreflightState, t: float, final: bool = True
                       ) -> tuple[bool, str | None, ClockEstimate]:
-    """``(ready, why_not, clock)``: the mission may start; else the reason, in words."""
+    """``(ready, why_not, clock)``: the mission may start; else the reason, in words.
+
+    ``final``: no time is left to ask on (the mission is due); before that, the gate also
+    waits for ``cfg.min_exchanges`` answered exchanges, each a chance of a shorter round
+    trip and so of a smaller bound."""
     est = clock_estimate(cfg.clock, st.clock, t)
     if st.contradiction is not None:
         return False, st.contradiction, est
@@ -175,6 +191,9 @@ def preflight_verdict(cfg: PreflightConfig, st: PreflightState, t: float
         return False, (f"the stand-on's clock offset is known to +-{est.bound_s:.3f} s only, "
                        f"the limit is {cfg.clock_bound_max_s:g} s "
                        f"(preflight.clock_bound_max_s)"), est
+    if not final and est.samples < cfg.min_exchanges:
+        return False, (f"{est.samples} of {cfg.min_exchanges} clock exchanges answered "
+                       f"(the offset bound is +-{est.bound_s:.3f} s so far)"), est
     return True, None, est
 
 
@@ -200,6 +219,29 @@ def giveway_at_start(cfg: GiveWayConfig, pre: PreflightConfig, st: PreflightStat
     state = dataclasses.replace(giveway_init(new, t), clock=st.clock,
                                 last_reply_s=st.last_reply_s)
     return new, state
+
+
+def giveway_start(pre: PreflightConfig, st: PreflightState, cfg: GiveWayConfig,
+                  state: GiveWayState, t: float
+                  ) -> tuple[str | None, tuple[GiveWayConfig, GiveWayState]]:
+    """The start gate's last item: the give-way unit for its first step at ``t`` [s, own
+    clock] (retimed by :func:`giveway_at_start` when it estimates the clock), and why it
+    may not start (``None``: it may).
+
+    It may not when the schedule of that first step has no verified contingency: with no
+    data before it, the unit would take an unverified escape at once (a start too tight
+    for the set ``P_S`` of the confirmed start state, whose time the clock bound widens).
+    Refusing is safe; flying on an unverified escape is what the argument of
+    method-notes section 6 excludes."""
+    if cfg.clock is not None:
+        cfg, state = giveway_at_start(cfg, pre, st, t)
+    sched = start_schedule(cfg, state, t)
+    if sched.verified:
+        return None, (cfg, state)
+    b = clock_estimate(pre.clock, st.clock, t).bound_s if cfg.clock is not None else 0.0
+    return (f"no verified contingency for the give-way at its start (t = {t:g} s): no escape "
+            f"keeps s_min from the stand-on's confirmed start state, its time known to "
+            f"+-{b:.3f} s (clock offset bound)"), (cfg, state)
 
 
 def standon_preflight_reply(agent_id: int, seq: int, t: float, p_m: Any, v_mps: Any,

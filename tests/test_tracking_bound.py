@@ -33,8 +33,8 @@ PUSH_END_GAP_M = 1.0
 RAMP_S, HOLD_S, BACK_S = 4.0, 3.0, 2.0  # peak push speed 1.96 m/s: within v_max 2.1
 
 
-def _units():
-    scen = load_scenario(SCENARIO)
+def _units(path=SCENARIO):
+    scen = load_scenario(path)
     return scen, build_units(scen, "event", load_channel(scen.channel.file),
                              declared_tracking_bounds_m(scen), emit_prediction=False)
 
@@ -58,10 +58,16 @@ def _untold(msg):
                                tracking_bound_m=0.0)
 
 
-def _fly(tell: bool = True, t_end: float = 20.0):
+def _fly(tell: bool = True, t_end: float = 20.0, path=SCENARIO, standon_pushed=True,
+         gw_off=None, setup=None):
     """Both units over a lossless one-step link; the separation is between the flown
-    positions. Returns (min separation [m], give-way events, stand-on events)."""
-    scen, units = _units()
+    positions. ``standon_pushed``: the stand-on's push of this module; ``gw_off(t)``: the
+    give-way's flown position off its plan [m] (None: on it); ``setup(units)`` runs
+    before the first step. Returns (min separation [m], give-way events, stand-on
+    events); with ``gw_off`` also the give-way's last state."""
+    scen, units = _units(path)
+    if setup is not None:
+        setup(units)
     so, gw = units["stand_on"], units["give_way"]
     dt = 1.0 / scen.control_hz
     trajs = {"stand_on": so.cfg.desired, "give_way": gw.cfg.desired}
@@ -76,7 +82,7 @@ def _fly(tell: bool = True, t_end: float = 20.0):
             box[dst].append(SimpleNamespace(msg=msg, t_rx_s=t))
         in_flight = []
         w_s, w_g = trajs["stand_on"], trajs["give_way"]
-        if not push.any() and t >= PUSH_T_S:
+        if standon_pushed and not push.any() and t >= PUSH_T_S:
             # Straight at the give-way, to PUSH_END_GAP_M from where it is now.
             gap = w_g.eval(t) - w_s.eval(t)
             d = float(np.linalg.norm(gap))
@@ -85,14 +91,15 @@ def _fly(tell: bool = True, t_end: float = 20.0):
         p_s = w_s.eval(t) + share * push
         v_s = w_s.eval(t, 1) + rate * push
         o_s = so.step(t, LocalState(p_s, v_s), box["stand_on"])
-        o_g = gw.step(t, LocalState(w_g.eval(t), w_g.eval(t, 1)), box["give_way"])
+        off_g = np.zeros(3) if gw_off is None else gw_off(t)
+        o_g = gw.step(t, LocalState(w_g.eval(t) + off_g, w_g.eval(t, 1)), box["give_way"])
         trajs["stand_on"], trajs["give_way"] = o_s.trajectory, o_g.trajectory
         in_flight += [("give_way", m if tell else _untold(m)) for m in o_s.outbox]
         in_flight += [("stand_on", m) for m in o_g.outbox]
         ev_s += [(t, e) for e in o_s.events]
         ev_g += [(t, e) for e in o_g.events]
-        s_min = min(s_min, float(np.linalg.norm(p_s - trajs["give_way"].eval(t))))
-    return s_min, ev_g, ev_s
+        s_min = min(s_min, float(np.linalg.norm(p_s - trajs["give_way"].eval(t) - off_g)))
+    return (s_min, ev_g, ev_s) if gw_off is None else (s_min, ev_g, ev_s, gw.state)
 
 
 def test_give_way_replans_with_the_told_bound_and_keeps_s_min():
@@ -192,3 +199,69 @@ def test_the_give_way_tells_the_stand_on_its_own_bound_in_every_request():
                  if ev.type == EventType.PEER_TRACKING_BOUND]
     # 0.30 is beyond 0.19; 0.33 is within a fifth of 0.30; 0.40 is beyond it.
     assert seen == [pytest.approx(0.30, rel=1e-6), pytest.approx(0.40, rel=1e-6)]
+
+
+
+
+#: Two vehicles holding station 12.4 m apart (s_max = 13 m): ``w_G,d`` keeps the band with
+#: the declared margin (0.2 m), not with a 1-m one.
+STATION = """name = "station"
+kind = "relay"
+description = "Both hold station, 12.4 m apart"
+seed = 1
+duration_s = 30.0
+physics_hz = 1000
+control_hz = 50
+[separation]
+s_min_m = 1.5
+s_max_m = 13.0
+[standon]
+vehicle = "crazyflie"
+limits = { v_max_mps = 2.1, a_h_max_mps2 = 2.0, a_z_min_mps2 = -1.5, a_z_max_mps2 = 1.5, \
+tilt_max_deg = 30.0 }
+waypoints = [[0.0, 0.0, 0.0, 2.0], [30.0, 0.0, 0.0, 2.0]]
+[giveway]
+vehicle = "crazyflie"
+limits = { v_max_mps = 3.15, a_h_max_mps2 = 6.0, a_z_min_mps2 = -4.0, a_z_max_mps2 = 4.0, \
+tilt_max_deg = 30.0 }
+waypoints = [[0.0, 0.0, 12.4, 2.0], [30.0, 0.0, 12.4, 2.0]]
+[channel]
+file = "default"
+"""
+
+
+def test_the_own_margin_returns_to_the_declared_bound_and_the_give_way_to_its_plan(tmp_path):
+    """The give-way holds a hover 1.4 m inside its plan (where an escape's brake left it)
+    and is pushed 1 m off it, then recovers. While the 1-m error is in its margin,
+    ``w_G,d`` does not keep the band and the hover stays; once the window
+    (``TRACK_WINDOW_S``) holds no error beyond the declared bound, the margin is the
+    declared one again, the give-way re-plans and returns to ``w_G,d``. Before, the
+    largest error ever seen stayed the margin and it hovered on for good."""
+    from onboard.trajectories.trajectory import Trajectory
+    from onboard.units.giveway import TRACK_WINDOW_S
+
+    path = tmp_path / "station.toml"
+    path.write_text(STATION.replace("\\\n", ""))
+    t_up, t_hold, t_down = 0.5, 1.0, 1.0  # the push: ramp to 1 m, held, back [s]
+
+    def gw_off(t: float) -> np.ndarray:
+        share = min(t / t_up, 1.0) if t < t_up + t_hold else max(
+            1.0 - (t - t_up - t_hold) / t_down, 0.0)
+        return np.array([0.0, share, 0.0])
+
+    def in_hover(units):
+        gw = units["give_way"]
+        hover = Trajectory.hover(np.array([0.0, 11.0, 2.0]), 0.0, 30.0)
+        gw.state = dataclasses.replace(gw.state, mode="proactive", trajectory=hover)
+
+    # The last error beyond the declared 0.2 m comes 0.8 s into the push's way down; the
+    # hold's 1-m errors leave the window TRACK_WINDOW_S after it ends.
+    t_last = t_up + t_hold + 0.8 * t_down
+    _, ev_g, _, st = _fly(t_end=t_last + TRACK_WINDOW_S + 2.0, path=path,
+                          standon_pushed=False, gw_off=gw_off, setup=in_hover)
+    exceeded = [t for t, e in ev_g if e.type == EventType.TRACKING_BOUND_EXCEEDED]
+    assert len(exceeded) == 1 and exceeded[0] < t_up
+    back = [t for t, e in ev_g if e.type == EventType.RETURN]
+    assert back, "the give-way stayed in its hover"
+    assert t_up + t_hold + TRACK_WINDOW_S < back[0] < t_last + TRACK_WINDOW_S + 0.5, back
+    assert st.mode == "desired" and st.observed_error_m == 0.0 and st.track_window == ()

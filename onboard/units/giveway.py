@@ -142,7 +142,11 @@ class GiveWayState:
     push_t_s : float
         Time of the last push used [s] (pushes are rate-limited to ``T_min``).
     observed_error_m : float
-        Largest tracking error measured so far, ``||p_est - w_G(t)||`` [m].
+        Largest tracking error beyond the declared bound measured in the last
+        ``TRACK_WINDOW_S`` [m] (0: none), ``||p_est - w_G(t)||``.
+    track_window : tuple of (float, float)
+        Those errors as ``(t_s, error_m)``, a running maximum: times increasing, errors
+        decreasing (each one is the largest since it was measured).
     standon_observed_m : float
         Largest tracking error of the stand-on it was told of [m]: the bound its ``S_S``
         stated, or the distance of its measured position from its reference.
@@ -171,6 +175,7 @@ class GiveWayState:
     verified_until_s: float = -math.inf
     push_t_s: float = -math.inf
     observed_error_m: float = 0.0
+    track_window: tuple[tuple[float, float], ...] = ()
     standon_observed_m: float = 0.0
     t_step_s: float = -math.inf
     clock: ClockState = ClockState()
@@ -328,7 +333,8 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
                  inbox: Sequence[Any]) -> tuple[GiveWayState, StepOutput]:
     """One step of ``A_G``: receptions, delay update, proactive/return, reactive, requests."""
     events: list[Event] = []
-    observed, cfg = _tracking_monitor(cfg, st, t, local, events)
+    track, cfg, margin_changed = _tracking_monitor(cfg, st, t, local, events)
+    observed = track[0][1] if track else 0.0
     standon_observed, cfg = _standon_bound(cfg, st, t, inbox, events)
     cfg = _with_compute_delay(cfg, local)
     out: list = []
@@ -337,7 +343,10 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
     outstanding, requests, seq, sched = st.outstanding, st.requests, st.seq, st.schedule
     dstate, est, rtts = st.delay_state, st.delay, st.rtts_s
     clock, last_reply = st.clock, st.last_reply_s
-    new_data = False
+    # A new own margin (larger, or back down) re-plans as new data would: the schedule,
+    # its contingency and the band plans are checked with it, and the way back to w_G,d
+    # is tried again (a hover kept by a stale large margin never ended).
+    new_data = margin_changed
 
     # (2) receptions; the radio's reports of our own attempts refine D
     push_t, t_min = st.push_t_s, min_inter_event_time(cfg.events, _tau(est))
@@ -510,7 +519,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
                        schedule=sched, seq=seq, requests=requests, outstanding=outstanding,
                        delay=est, delay_state=dstate, rtts_s=rtts, reacted_t_s=reacted_t,
                        reacted_on_s=reacted_on, verified_until_s=verified_until,
-                       push_t_s=push_t, observed_error_m=observed,
+                       push_t_s=push_t, observed_error_m=observed, track_window=track,
                        standon_observed_m=standon_observed, t_step_s=t,
                        clock=clock, last_reply_s=last_reply)
     p_set = predict(sample, cfg.standon_limits, t) if cfg.emit_prediction else None
@@ -566,25 +575,55 @@ def believed_distance_m(p_own_m: Any, sample: StandOnSample, w_s: Any, t: float)
     return float(np.linalg.norm(np.asarray(p_own_m, dtype=float) - p_s))
 
 
+#: Window of the give-way's own tracking monitor [s]: the margin is the largest error
+#: measured in it (never below the declared bound). As long as an escape's verified horizon
+#: (``EventConfig.verify_horizon_s``, 8 s), so that a contingency taken during or because of
+#: an excursion is re-checked with a margin covering it for as long as its guarantee runs;
+#: after that much tracking within the declared bound the vehicle is back to the nominal
+#: flight its bound was calibrated on (method-notes section 11).
+TRACK_WINDOW_S = 8.0
+#: The margin is the windowed maximum rounded up to this [m]: larger, so still covering it,
+#: and it changes (and re-plans) once per 5 cm of rise or fall, not every step.
+TRACK_MARGIN_STEP_M = 0.05
+
+
+def _track_margin_m(declared: float, window: tuple) -> float:
+    if not window:
+        return declared
+    steps = math.ceil(window[0][1] / TRACK_MARGIN_STEP_M - 1e-9)
+    return max(declared, steps * TRACK_MARGIN_STEP_M)
+
+
 def _tracking_monitor(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalState,
-                      events: list[Event]) -> tuple[float, GiveWayConfig]:
-    """The largest measured tracking error, and the configuration this step runs with.
+                      events: list[Event]) -> tuple[tuple, GiveWayConfig, bool]:
+    """The window of errors beyond the declared bound, the configuration this step runs
+    with, and whether its margin changed since the previous step.
 
     ``e_G`` (``EventConfig.own_error_m``) is a declared bound; the argument of section 6
-    needs the true one. Once the measured error exceeds it, the margins use the largest
-    error observed (never smaller than declared), and ``tracking_bound_exceeded`` is raised
-    when the error first rises above the declared bound.
+    needs the true one. While errors beyond it were measured in the last
+    ``TRACK_WINDOW_S``, the margins use the largest of them (rounded up to
+    ``TRACK_MARGIN_STEP_M``); when the window has no such error left, the declared bound
+    again (before, the largest error ever seen stayed the margin for good, and one
+    saturated escape could keep the give-way in its hover). ``tracking_bound_exceeded``
+    is raised when an excursion starts (the window was empty).
     """
     err = tracking_error_m(local, st.trajectory, t)
-    observed = max(st.observed_error_m, err)
     declared = cfg.events.own_error_m
-    if err > declared >= st.observed_error_m:
+    recent = tuple(w for w in st.track_window if w[0] > t - TRACK_WINDOW_S)
+    if err > declared and not recent:
         events.append(Event(t, EventType.TRACKING_BOUND_EXCEEDED, {
             "error_m": err, "bound_m": declared}))
-    if observed <= declared or not cfg.track_monitor:
-        return observed, cfg
-    return observed, dataclasses.replace(
-        cfg, events=dataclasses.replace(cfg.events, own_error_m=observed))
+    window = tuple(w for w in recent if w[1] > err)
+    if err > declared:
+        window += ((t, err),)
+    if not cfg.track_monitor:
+        return window, cfg, False
+    margin = _track_margin_m(declared, window)
+    changed = margin != _track_margin_m(declared, st.track_window)
+    if margin == declared:
+        return window, cfg, changed
+    return window, dataclasses.replace(
+        cfg, events=dataclasses.replace(cfg.events, own_error_m=margin)), changed
 
 
 def _standon_bound(cfg: GiveWayConfig, st: GiveWayState, t: float, inbox: Sequence[Any],

@@ -39,6 +39,8 @@ def _one(job: tuple) -> dict:
         summary = {k: s[k] for k in ("min_separation_m", "violations_min", "violations_max",
                                      "unverified_contingencies", "max_tracking_error_m",
                                      "min_altitude_m", "events")}
+        # A mission the start gate refused flew nothing (a safe outcome, counted apart).
+        summary["mission_refused"] = s.get("mission_refused")
         error = None
     except Exception as exc:  # noqa: BLE001 - counted, the campaign goes on
         summary, error = None, f"{type(exc).__name__}: {exc}"
@@ -105,26 +107,35 @@ def main() -> int:
                       file=sys.stderr, flush=True)
     records = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
     lines = [f"# Fault campaign ({', '.join(off) or 'all monitors on'})", "",
+             "Runs, losses and bounds count the missions that flew; `refused`: missions the "
+             "start gate refused before take-off (no verified contingency at t = 0).", "",
              "| model | fault kind | runs | runs with s < s_min | 95 % upper bound (CP) "
-             "| min separation [m] | unverified contingencies |", "|---|---|---|---|---|---|---|"]
+             "| min separation [m] | unverified contingencies | refused |",
+             "|---|---|---|---|---|---|---|---|"]
     for model in ("kinematic", "quadrotor"):
-        recs = [r for r in records if r["model"] == model]
+        every = [r for r in records if r["model"] == model]
+        refused = [r for r in every if r["error"] is None
+                   and r["summary"].get("mission_refused") is not None]
+        recs = [r for r in every if r not in refused]
         ok = [r for r in recs if r["error"] is None]
         for kind, row in fault_kind_table(recs).items():
             mine = [r for r in ok if r["faults"][0].startswith(kind + ":")]
+            n_ref = sum(r["faults"][0].startswith(kind + ":") for r in refused)
             lines.append(f"| {model} | {kind} | {row['runs']} | {row['runs_violating_min']} | "
                          f"{row['failure_rate_upper_95']:.4f} | "
                          f"{min(r['summary']['min_separation_m'] for r in mine):.3f} | "
-                         f"{sum(r['summary']['unverified_contingencies'] for r in mine)} |")
+                         f"{sum(r['summary']['unverified_contingencies'] for r in mine)} | "
+                         f"{n_ref} |")
         lost = sum((r["summary"]["violations_min"] or 0) > 0 for r in ok)
         if ok:
             up = clopper_pearson_upper(lost, len(ok))
             lines.append(f"| {model} | all | {len(ok)} | {lost} | {up:.4f} | "
                          f"{min(r['summary']['min_separation_m'] for r in ok):.3f} | "
-                         f"{sum(r['summary']['unverified_contingencies'] for r in ok)} |")
+                         f"{sum(r['summary']['unverified_contingencies'] for r in ok)} | "
+                         f"{len(refused)} |")
         errors = [r for r in recs if r["error"] is not None]
         if errors:
-            lines.append(f"| {model} | errors | {len(errors)} | | | | |")
+            lines.append(f"| {model} | errors | {len(errors)} | | | | | |")
     table = "\n".join(lines) + "\n"
     (args.out / "aggregate.md").write_text(table)
     print(table)

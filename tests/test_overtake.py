@@ -64,40 +64,58 @@ def _worst(run_dir: Path, agent: str, t_end: float) -> dict[str, float]:
     return worst
 
 
-def _one(job: tuple[int, str]) -> tuple[int, str, dict]:
-    seed, model = job
-    s = run(load_scenario(SCENARIO), seed, vehicle_model=model)
-    return seed, model, s
-
-
-@pytest.mark.slow
-def test_overtake_keeps_s_min_on_every_seed():
-    jobs = [(s, "kinematic") for s in KINEMATIC_SEEDS] + [(s, "quadrotor")
-                                                          for s in QUADROTOR_SEEDS]
-    with worker_pool() as pool:
-        results = list(pool.map(_one, jobs, chunksize=1))
-    s_min = load_scenario(SCENARIO).separation.s_min_m
-    bad = [(seed, m, s["min_separation_m"]) for seed, m, s in results
-           if s["violations_min"] or s["min_separation_m"] < s_min]
-    assert not bad, bad
-    assert [s["unverified_contingencies"] for *_, s in results] == [0] * len(results)
-    # The encounter is a real one: every run needed a reactive change.
-    assert all(s["events"].get("reactive_change", 0) > 0 for *_, s in results)
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("seed, model", [(14, "kinematic"), (4, "quadrotor")])
-def test_no_adopted_trajectory_exceeds_its_limits(tmp_path, seed, model):
+def limit_violations(run_dir: Path, scen) -> list[tuple[str, str, float, float]]:
+    """Every way the trajectories each agent adopted (its ``/trajectory`` records) exceed
+    the planning limits of the scenario: ``(agent, quantity, worst, limit)``."""
     from onboard.units.build import REACTIVE_FACTOR, planning_limits
 
-    scen = load_scenario(SCENARIO)
-    run(scen, seed, tmp_path, vehicle_model=model)
+    tol = 1e-6
+    out = []
     for agent, spec, factor in (("give_way", scen.giveway, REACTIVE_FACTOR),
                                 ("stand_on", scen.standon, 1.0)):
         lim = planning_limits(spec.limits, factor)
-        w = _worst(tmp_path, agent, scen.duration_s)
-        tol = 1e-6
-        assert w["speed_mps"] <= lim.speed_cap_mps(factor > 1.0) + tol, (agent, w)
-        assert w["tilt_deg"] <= lim.tilt_max_deg + tol, (agent, w)
-        assert lim.thrust_min_mps2 - tol <= w["thrust_min_mps2"], (agent, w)
-        assert w["thrust_max_mps2"] <= lim.thrust_max_mps2 + tol, (agent, w)
+        w = _worst(run_dir, agent, scen.duration_s)
+        for name, worst, limit, over in (
+                ("speed_mps", w["speed_mps"], lim.speed_cap_mps(factor > 1.0), 1),
+                ("tilt_deg", w["tilt_deg"], lim.tilt_max_deg, 1),
+                ("thrust_min_mps2", w["thrust_min_mps2"], lim.thrust_min_mps2, -1),
+                ("thrust_max_mps2", w["thrust_max_mps2"], lim.thrust_max_mps2, 1)):
+            if over * (worst - limit) > tol:
+                out.append((agent, name, worst, limit))
+    return out
+
+
+def _one(job: tuple[int, str, Path]) -> tuple[int, str, dict, list]:
+    seed, model, out_dir = job
+    scen = load_scenario(SCENARIO)
+    s = run(scen, seed, out_dir, vehicle_model=model)
+    return seed, model, s, limit_violations(out_dir, scen)
+
+
+@pytest.fixture(scope="module")
+def flown(tmp_path_factory):
+    """Every seed tried, with its run folder checked for the adopted trajectories' limits."""
+    root = tmp_path_factory.mktemp("overtake")
+    jobs = [(s, "kinematic", root / f"k{s}") for s in KINEMATIC_SEEDS] + [
+        (s, "quadrotor", root / f"q{s}") for s in QUADROTOR_SEEDS]
+    with worker_pool() as pool:
+        return list(pool.map(_one, jobs, chunksize=1))
+
+
+@pytest.mark.slow
+def test_overtake_keeps_s_min_on_every_seed(flown):
+    s_min = load_scenario(SCENARIO).separation.s_min_m
+    bad = [(seed, m, s["min_separation_m"]) for seed, m, s, _ in flown
+           if s["violations_min"] or s["min_separation_m"] < s_min]
+    assert not bad, bad
+    assert [s["unverified_contingencies"] for _, _, s, _ in flown] == [0] * len(flown)
+    # The encounter is a real one: every run needed a reactive change.
+    assert all(s["events"].get("reactive_change", 0) > 0 for _, _, s, _ in flown)
+
+
+@pytest.mark.slow
+def test_no_adopted_trajectory_exceeds_its_limits(flown):
+    """Every seed of the encounter, both agents (before issue 12: 62.8 deg tilt against
+    25.8 deg at seed 14)."""
+    bad = [(seed, m, v) for seed, m, _, v in flown if v]
+    assert not bad, bad

@@ -14,10 +14,12 @@ from __future__ import annotations
 
 import math
 import os
+import shutil
 
 import numpy as np
 import pytest
 from _pools import worker_pool
+from test_overtake import limit_violations
 
 from offboard.campaign import sampled_faults
 from onboard.config.faults import KINDS, parse_fault
@@ -112,23 +114,31 @@ AIRBORNE_MIN_M = 1.0
 
 
 def _one(job):
-    """``(scen, seed, spec or None, monitors off, model)`` -> the run's figures."""
-    scen, seed, spec, off, model = job
-    s = run(scen, seed, vehicle_model=model, faults=[parse_fault(spec)] if spec else [],
-            disable_monitors=off)
+    """``(scen, seed, spec or None, monitors off, model, run folder or None)`` -> the run's
+    figures; with a folder, also the limits its adopted trajectories exceed (the folder is
+    removed after the check)."""
+    scen, seed, spec, off, model, out_dir = job
+    s = run(scen, seed, out_dir, vehicle_model=model,
+            faults=[parse_fault(spec)] if spec else [], disable_monitors=off)
+    over = None
+    if out_dir is not None:
+        over = [] if "mission_refused" in s else limit_violations(out_dir, scen)
+        shutil.rmtree(out_dir)
     return (seed, scen.channel.loss, s["violations_min"], s["min_separation_m"],
             s["unverified_contingencies"], spec, s.get("min_altitude_m", math.inf),
-            s.get("mission_refused"))
+            s.get("mission_refused"), over)
 
 
-def _fly(jobs, indices=None, off=(), model="kinematic"):
-    """Runs ``indices`` (default all) of ``jobs`` with their sampled faults."""
+def _fly(jobs, indices=None, off=(), model="kinematic", logs=None):
+    """Runs ``indices`` (default all) of ``jobs`` with their sampled faults; ``logs``: a
+    folder for their run folders (each checked for its trajectories' limits)."""
     indices = range(len(jobs)) if indices is None else indices
     # Two worker processes (the CI machine has two cores); each run is seeded on its own,
     # so the outcome does not depend on the split.
     with worker_pool() as pool:
-        return list(pool.map(_one, [(*jobs[i], fault_of(i), off, model) for i in indices],
-                             chunksize=4))
+        return list(pool.map(_one, [(*jobs[i], fault_of(i), off, model,
+                                     None if logs is None else logs / f"run{i}")
+                                    for i in indices], chunksize=4))
 
 
 def _failures(results):
@@ -146,10 +156,11 @@ REFUSED_SHARE_MAX = 0.2
 
 
 @pytest.fixture(scope="module")
-def flown():
-    """The campaign, flown once for the tests of this module that need all of it."""
+def flown(tmp_path_factory):
+    """The campaign, flown once for the tests of this module that need all of it, each run
+    logged and its adopted trajectories checked against the limits."""
     jobs = campaign(N_RUNS, MASTER_SEED)
-    return jobs, _fly(jobs)
+    return jobs, _fly(jobs, logs=tmp_path_factory.mktemp("campaign"))
 
 
 @pytest.mark.slow
@@ -165,6 +176,16 @@ def test_s_min_kept_in_every_random_run(flown):
     assert max(r[1] for r in started) > 0.45
     if N_RUNS >= 100:
         assert {r[5].split(":")[0] for r in started} == set(KINDS)
+
+
+@pytest.mark.slow
+def test_no_adopted_trajectory_exceeds_its_limits_in_any_random_run(flown):
+    """The independent check of tests/test_overtake.py (the logged ``/trajectory`` Bézier
+    segments' hodographs, evaluated densely where each was in force) on every run."""
+    _, results = flown
+    assert all(r[8] is not None for r in results)
+    bad = [(r[0], r[5], r[8]) for r in results if r[8]]
+    assert not bad, bad
 
 
 @pytest.mark.slow

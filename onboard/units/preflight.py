@@ -228,15 +228,19 @@ def giveway_start(pre: PreflightConfig, st: PreflightState, cfg: GiveWayConfig,
     clock] (retimed by :func:`giveway_at_start` when it estimates the clock), and why it
     may not start (``None``: it may).
 
-    It may not when the schedule of that first step has no verified contingency: with no
-    data before it, the unit would take an unverified escape at once (a start too tight
-    for the set ``P_S`` of the confirmed start state, whose time the clock bound widens).
+    It may not when the schedule of that first step has no verified contingency in open
+    space: with no data before it, the unit would take an unverified escape at once (a
+    start too tight for the set ``P_S`` of the confirmed start state, whose time the clock
+    bound widens). A boxed-in start (``Schedule.boxed_in``) is let through.
     Refusing is safe; flying on an unverified escape is what the argument of
     method-notes section 6 excludes."""
     if cfg.clock is not None:
         cfg, state = giveway_at_start(cfg, pre, st, t)
     sched = start_schedule(cfg, state, t)
-    if sched.verified:
+    if sched.verified or sched.boxed_in:
+        # Boxed in (obstacles or the flight volume closed escape directions): the
+        # airspace's own degraded mode (method-notes section 14), which no refusal here
+        # can mend; corridor and relay_obstacles start so and fly on it (known, section 11).
         return None, (cfg, state)
     b = clock_estimate(pre.clock, st.clock, t).bound_s if cfg.clock is not None else 0.0
     return (f"no verified contingency for the give-way at its start (t = {t:g} s): no escape "

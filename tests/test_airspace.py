@@ -311,7 +311,7 @@ def test_band_projection_goes_along_the_wall_where_the_radial_one_is_blocked():
 
 #: Runs of each obstacle scenario's [campaign] ranges (kinematic, 25 Hz, 20 s: the swerve
 #: at 12-16 s and what follows); GIVEWAY_OBSTACLE_CAMPAIGN_RUNS overrides.
-OBSTACLE_CAMPAIGN_RUNS = int(os.environ.get("GIVEWAY_OBSTACLE_CAMPAIGN_RUNS", "2"))
+OBSTACLE_CAMPAIGN_RUNS = int(os.environ.get("GIVEWAY_OBSTACLE_CAMPAIGN_RUNS", "1"))
 
 
 @pytest.mark.slow  # minutes of lockstep

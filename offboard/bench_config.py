@@ -140,9 +140,11 @@ def vehicle_argv(scenario: Any, vehicle: str, sysid: int, mavlink_port: int,
     fence = ",".join(repr(float(x)) for x in (*lo, *space.volume_max_m))
     return ["sim-bridge", "--sysid", str(sysid), "--vehicle", vehicle,
             "--mavlink", f"udpout:127.0.0.1:{mavlink_port}",
-            "--spawn-enu", f"{spawn_enu_m[0]},{spawn_enu_m[1]}",
+            # Comma lists go as --flag=VALUE: a first value below zero ("-100.0,...") would
+            # read as an option to argparse and the vehicle would not start.
+            f"--spawn-enu={spawn_enu_m[0]},{spawn_enu_m[1]}",
             "--truth-to", f"127.0.0.1:{truth_port}",
-            "--wind-mps", mean, "--gust-std-mps", repr(float(scenario.wind.gust_std_mps)),
+            f"--wind-mps={mean}", "--gust-std-mps", repr(float(scenario.wind.gust_std_mps)),
             "--pos-noise-m", repr(float(scenario.sensors.position_std_m)),
             "--vel-noise-mps", repr(float(scenario.sensors.velocity_std_mps)),
-            "--seed", str(int(scenario.seed)), "--geofence-box", fence]
+            "--seed", str(int(scenario.seed)), f"--geofence-box={fence}"]

@@ -69,7 +69,7 @@ def forwarder_argv(*, mocap_port: int, forwarder_port: int, sysid: int, start_en
     listening on ``forwarder_port``, which the vehicle sends its telemetry to."""
     e, n = float(start_enu_m[0]), float(start_enu_m[1])
     return ["mocap-forward", "--source", f"emulated://127.0.0.1:{mocap_port}",
-            "--body", str(sysid), "--frame", MOCAP_FRAME, "--home-ned", f"{n!r},{e!r},0",
+            "--body", str(sysid), "--frame", MOCAP_FRAME, f"--home-ned={n!r},{e!r},0",
             "--autopilot", f"udp://127.0.0.1:{forwarder_port}", "--sysid", str(sysid),
             "--signing-key", str(signing_key), "--rate-hz", f"{FORWARD_RATE_HZ:g}",
             "--tune-ev-delay", "--run-dir", str(run_dir), "--agent", role,

@@ -50,7 +50,7 @@ def test_mocap_arguments_wire_each_vehicle_to_its_forwarder(tmp_path):
                        epoch=1.0)
     assert a[a.index("--source") + 1] == f"emulated://127.0.0.1:{m0}"
     assert a[a.index("--autopilot") + 1] == f"udp://127.0.0.1:{f0}"
-    assert a[a.index("--home-ned") + 1] == "4.0,3.0,0"  # (N, E, D) of the ENU start
+    assert "--home-ned=4.0,3.0,0" in a  # (N, E, D) of the ENU start; "=": N may be < 0
     assert a[a.index("--frame") + 1] == v[v.index("--mocap-frame") + 1]
 
 

@@ -77,9 +77,31 @@ def test_a_vehicle_climbing_out_of_the_volume_holds_at_its_ceiling():
     assert texts[0] == "Geofence breached: switching to HOLD"
 
 
+def _sim_bridge_args(argv):
+    """``argv`` as the sim-bridge's own parser reads it (what the vehicle process gets)."""
+    import argparse
+
+    from sim_bridge.vehicle import add_cli
+
+    parser = argparse.ArgumentParser()
+    add_cli(parser.add_subparsers(dest="cmd"))
+    return parser.parse_args(argv)
+
+
 def _fence(scen):
     argv = vehicle_argv(scen, "crazyflie", 2, 14541, (0.0, 1.5), 15000)
-    return [float(x) for x in argv[argv.index("--geofence-box") + 1].split(",")]
+    return [float(x) for x in _sim_bridge_args(argv).geofence_box.split(",")]
+
+
+def test_bench_vehicle_argv_parses_with_values_below_zero():
+    # A volume, a spawn point and a wind whose first value is negative: as separate words
+    # argparse took "-100.0,..." for an option and no bench vehicle started (found by CI).
+    from onboard.config.scenarios import apply_overrides
+
+    scen = apply_overrides(load_scenario("relay"), {"wind.mean_mps": [-1.0, 0.5, 0.0]})
+    args = _sim_bridge_args(vehicle_argv(scen, "px4_sih_quad", 1, 14540, (-3.0, -2.0), 15000))
+    assert args.spawn_enu == "-3.0,-2.0" and args.wind_mps.startswith("-1.0")
+    assert args.geofence_box.startswith(repr(float(scen.airspace.volume_min_m[0])))
 
 
 def test_bench_vehicles_get_the_flight_volume_as_their_geofence():

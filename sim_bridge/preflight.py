@@ -20,6 +20,7 @@ import numpy as np
 from onboard.link.messages import Codec, MessageKind
 from onboard.units.events import Event, EventType
 from onboard.units.preflight import (
+    PREFLIGHT_SEQ0,
     PreflightConfig,
     PreflightState,
     preflight_step,
@@ -69,7 +70,9 @@ def run_preflight(cfg: PreflightConfig, radios: Mapping[str, Any], channel: Any,
     the phase at once."""
     peer = {"stand_on": "give_way", "give_way": "stand_on"}
     inbox: dict[str, list] = {"stand_on": [], "give_way": []}
-    st, events, seq_s, answered = PreflightState(), [], 0, 0
+    # The stand-on's answers are numbered in the pre-flight range, as onboard
+    # (onboard.runtime.preflight.StandOnPreflight): never the mission's S_S numbers.
+    st, events, seq_s, answered = PreflightState(), [], PREFLIGHT_SEQ0 - 1, 0
 
     def send(t: float, src: str, datagrams: list[bytes]) -> None:
         for data in datagrams:

@@ -15,6 +15,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from onboard.units.preflight import (
+    PREFLIGHT_SEQ0,
     PreflightConfig,
     PreflightState,
     giveway_start,
@@ -84,7 +85,11 @@ class StandOnPreflight:
     def __init__(self, agent_id: int, desired: Any) -> None:
         self.agent_id = agent_id
         self.desired = desired
-        self._seq = 0
+        # Answers are numbered in the pre-flight range too: numbered 1, 2, ... they took the
+        # mission's first S_S numbers, and the give-way's radio dropped those S_S as
+        # duplicates (5 lost replies and a reactive change at 1.5 s on the bench, once the
+        # gate waited for 5 exchanges).
+        self._seq = PREFLIGHT_SEQ0 - 1
 
     def step(self, t: float, local: Any, inbox: Sequence[Any]
              ) -> tuple[tuple, tuple[tuple[str, dict], ...]]:

@@ -150,3 +150,20 @@ def test_a_start_without_a_verified_contingency_is_refused_on_the_ground(tmp_pat
         assert alt[:, 1].max() < 0.05  # never left the ground
     else:
         assert core.refusal is None and "takeoff" in kinds and alt[:, 1].max() > 1.5
+
+
+def test_standon_preflight_answers_are_numbered_apart_from_the_missions_data():
+    """Answers numbered 1, 2, ... took the mission's first S_S numbers, and the give-way's
+    radio dropped those S_S as duplicates of pre-flight answers (bench relay: five lost
+    replies and a reactive change at 1.5 s once the gate waited for five exchanges)."""
+    from onboard.units.preflight import PREFLIGHT_SEQ0
+
+    standon = StandOnPreflight(1, None)
+    here = LocalState(-5.0, np.zeros(3), np.zeros(3), np.zeros(3),
+                      np.array([1.0, 0.0, 0.0, 0.0]))
+    seqs = []
+    for k in range(8):
+        asked = Received(Request(2, PREFLIGHT_SEQ0 + k, -5.0 + 0.2 * k), -5.0 + 0.2 * k, 2)
+        out, _ = standon.step(-5.0 + 0.2 * k, here, [asked])
+        seqs += [m.seq for m in out]
+    assert len(seqs) == 8 and min(seqs) >= PREFLIGHT_SEQ0 and len(set(seqs)) == 8

@@ -127,6 +127,10 @@ def emulator_toml(scenario: Any, *, host: str, truth_port: int, out_dir: Path,
     return "\n".join(lines) + "\n"
 
 
+#: How far below the ground [m] the bench's fence box reaches (PX4's fence has no floor).
+FENCE_BELOW_GROUND_M = 10.0
+
+
 def vehicle_argv(scenario: Any, vehicle: str, sysid: int, mavlink_port: int,
                  spawn_enu_m: tuple[float, float], truth_port: int) -> list[str]:
     """``giveway sim-bridge`` arguments of one bench vehicle: its link, spawn point and truth
@@ -135,8 +139,9 @@ def vehicle_argv(scenario: Any, vehicle: str, sysid: int, mavlink_port: int,
     mean = ",".join(repr(float(x)) for x in scenario.wind.mean_mps)
     space = scenario.airspace
     # PX4's fences have no floor (an inclusion polygon up to a height): the vehicle takes off
-    # from the ground below a volume that starts higher.
-    lo = (*space.volume_min_m[:2], min(space.volume_min_m[2], 0.0))
+    # from the ground below a volume that starts higher, and an estimate a few cm below the
+    # ground (vision fusion on the pad, --position-source mocap) must not breach it.
+    lo = (*space.volume_min_m[:2], min(space.volume_min_m[2], 0.0) - FENCE_BELOW_GROUND_M)
     fence = ",".join(repr(float(x)) for x in (*lo, *space.volume_max_m))
     return ["sim-bridge", "--sysid", str(sysid), "--vehicle", vehicle,
             "--mavlink", f"udpout:127.0.0.1:{mavlink_port}",

@@ -81,9 +81,13 @@ def _assert_vehicle_applied(applied: dict, scen) -> None:
     assert applied["pos_noise_m"] == scen.sensors.position_std_m
     assert applied["vel_noise_mps"] == scen.sensors.velocity_std_mps
     assert applied["physics_hz"] == pytest.approx(scen.physics_hz, rel=1e-12)
-    # The flight volume is the vehicle's geofence (issue 19).
+    # The flight volume is the vehicle's geofence (issue 19), with no floor (as PX4's).
+    from offboard.bench_config import FENCE_BELOW_GROUND_M
+
     space = scen.airspace
-    assert applied["geofence_box_enu_m"] == [list(space.volume_min_m), list(space.volume_max_m)]
+    floor = min(space.volume_min_m[2], 0.0) - FENCE_BELOW_GROUND_M
+    assert applied["geofence_box_enu_m"] == [[*space.volume_min_m[:2], floor],
+                                             list(space.volume_max_m)]
 
 
 def _assert_emulator_applied(applied: dict, scen) -> None:

@@ -105,13 +105,17 @@ def test_bench_vehicle_argv_parses_with_values_below_zero():
 
 
 def test_bench_vehicles_get_the_flight_volume_as_their_geofence():
+    from offboard.bench_config import FENCE_BELOW_GROUND_M
+
     scen = load_scenario("corridor")
-    assert _fence(scen) == [*scen.airspace.volume_min_m, *scen.airspace.volume_max_m]
-    # A volume above the ground: the fence has no floor (as PX4's), the vehicle takes off.
+    lo, hi = scen.airspace.volume_min_m, scen.airspace.volume_max_m
+    assert _fence(scen) == [lo[0], lo[1], min(lo[2], 0.0) - FENCE_BELOW_GROUND_M, *hi]
+    # A volume above the ground: the fence has no floor (as PX4's), the vehicle takes off,
+    # and an estimate just below the ground (vision fusion on the pad) does not breach it.
     from onboard.config.scenarios import apply_overrides
 
     high = apply_overrides(scen, {"flight_volume.min_m.2": 1.0})
-    assert high.airspace.volume_min_m[2] == 1.0 and _fence(high)[2] == 0.0
+    assert high.airspace.volume_min_m[2] == 1.0 and _fence(high)[2] < -1.0
 
 
 def test_sim_bridge_refuses_a_bad_box_naming_the_flag():

@@ -37,6 +37,7 @@ from sim_bridge.px4 import vision as ev
 from sim_bridge.px4.control import (
     AttitudeSetpoint,
     ControllerState,
+    PositionSetpoint,
     RotorSetpoint,
     Setpoint,
     gains_from_params,
@@ -435,6 +436,10 @@ class Px4Vehicle:
         except ValueError:
             self.counters.rx_bad_setpoints += 1
             return []
+        return self._position_target(sp, t)
+
+    def _position_target(self, sp: PositionSetpoint, t: float) -> list[_Msg]:
+        """A valid SET_POSITION_TARGET_LOCAL_NED's setpoint (a rover takes only x, y)."""
         return self._setpoint(sp, t)
 
     # --- parameters ---------------------------------------------------------------------------

@@ -29,7 +29,8 @@ from pymavlink.dialects.v20 import common as mavlink2
 from onboard.control.frames import quat_from_yaw
 from sim_bridge.physics.diffdrive import DiffDriveParams, DiffDriveState, step
 from sim_bridge.px4 import modes as pm
-from sim_bridge.px4.mavlink_io import GeoOrigin, position_setpoint_from_wire
+from sim_bridge.px4.control import PositionSetpoint
+from sim_bridge.px4.mavlink_io import GeoOrigin
 from sim_bridge.px4.params import commander_config
 from sim_bridge.px4.telemetry import AttitudeTarget, statustext
 from sim_bridge.px4.vehicle import Px4Vehicle
@@ -204,18 +205,7 @@ class RoverVehicle(Px4Vehicle):
         self.stream = stream_arrival(self.stream, t)
         return super()._setpoint(sp, t)
 
-    def _on_position_target(self, msg: _Msg, t: float) -> list[_Msg]:
-        if not self._for_us(msg):
-            self.counters.rx_not_for_us += 1
-            return []
-        try:
-            sp = position_setpoint_from_wire(
-                msg.coordinate_frame, msg.type_mask, (msg.x, msg.y, msg.z),
-                (msg.vx, msg.vy, msg.vz), (msg.afx, msg.afy, msg.afz), msg.yaw, msg.yaw_rate,
-            )
-        except ValueError:
-            self.counters.rx_bad_setpoints += 1
-            return []
+    def _position_target(self, sp: PositionSetpoint, t: float) -> list[_Msg]:
         rover: RoverSetpoint | None = None
         if all(map(math.isfinite, sp.v_mps[:2])):
             rover = RoverVelocity((float(sp.v_mps[0]), float(sp.v_mps[1])))

@@ -140,6 +140,15 @@ def _plain(details: Any) -> dict:
             for k, v in details.items()}
 
 
+def filtered_state(position_filter: Any, attitude: Any, t: float) -> LocalState:
+    """The position filter predicted to ``t`` (never back before its last fix) with the
+    last attitude (level without one), as the trackers hand it to the guidance."""
+    est = position_filter.predict(max(t, position_filter.t))
+    q = attitude.q_wxyz if attitude is not None else np.array([1.0, 0.0, 0.0, 0.0])
+    return LocalState(t=t, p_enu_m=est.p_m, v_enu_mps=est.v_mps, a_enu_mps2=est.a_mps2,
+                      q_wxyz=q)
+
+
 class StepTimes:
     """The last ``window`` measured step times [s] and their 99th percentile.
 

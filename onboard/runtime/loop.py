@@ -40,7 +40,7 @@ from onboard.autopilot.translate import (
     Telemetry,
     attitude_target,
 )
-from onboard.runtime.guidance import Guidance, LocalState
+from onboard.runtime.guidance import Guidance, LocalState, filtered_state
 from onboard.runtime.rover import VelocityTrackOutput
 from onboard.trajectories.bezier import BezierCurve
 from onboard.trajectories.trajectory import Trajectory
@@ -595,12 +595,7 @@ class FlightTracker:
         return lag - self._lag_min
 
     def estimate(self, t: float) -> LocalState | None:
-        if self._pos is None:
-            return None
-        est = self.filter.predict(max(t, self.filter.t))
-        q = self._att.q_wxyz if self._att is not None else np.array([1.0, 0.0, 0.0, 0.0])
-        return LocalState(t=t, p_enu_m=est.p_m, v_enu_mps=est.v_mps, a_enu_mps2=est.a_mps2,
-                          q_wxyz=q)
+        return None if self._pos is None else filtered_state(self.filter, self._att, t)
 
     def control(self, t: float, ref: np.ndarray, state: LocalState) -> TrackOutput:
         from onboard.control.controller import VehicleEstimate

@@ -19,7 +19,7 @@ import numpy as np
 from onboard.autopilot.translate import Attitude, LocalPosition
 from onboard.control.frames import yaw_from_quat
 from onboard.control.ground import GroundEstimate, GroundGains, velocity_setpoint
-from onboard.runtime.guidance import LocalState
+from onboard.runtime.guidance import LocalState, filtered_state
 
 __all__ = ["VelocityTrackOutput", "RoverTracker"]
 
@@ -81,12 +81,7 @@ class RoverTracker:
         self._att = attitude
 
     def estimate(self, t: float) -> LocalState | None:
-        if self._pos is None:
-            return None
-        est = self.filter.predict(max(t, self.filter.t))
-        q = self._att.q_wxyz if self._att is not None else np.array([1.0, 0.0, 0.0, 0.0])
-        return LocalState(t=t, p_enu_m=est.p_m, v_enu_mps=est.v_mps, a_enu_mps2=est.a_mps2,
-                          q_wxyz=q)
+        return None if self._pos is None else filtered_state(self.filter, self._att, t)
 
     def control(self, t: float, ref: np.ndarray, state: LocalState) -> VelocityTrackOutput:
         """Track ``ref`` (5, 3) = position, velocity, ... [ENU]; only x and y are used."""

@@ -60,6 +60,13 @@ RADIO_BASE_PORT = 15100
 GCS_BASE_PORT = 14550       # vehicle i mirrors to GCS_BASE_PORT + i (QGroundControl's 14550)
 STAND_ON_SYSID, GIVE_WAY_SYSID = 1, 2
 _PR_SET_PDEATHSIG = 1
+#: Niceness the bench adds to its children (vehicles, emulator, onboard processes): below
+#: the rest of the host's, as the deployed unit runs (docs/deploy.md, section 7) and as an
+#: autopilot on its own processor is. On a host loaded beyond its cores the planning steps
+#: of the give-way took 0.2-0.5 s instead of 0.03-0.1 and its plans came late (CI of
+#: b516e0c: tracking 0.55 m against 0.2); at -10 the same load left them at 0.08 s. Raising
+#: priority needs CAP_SYS_NICE (root); without it the children run at the bench's own.
+BENCH_NICE_INCREMENT = -10
 
 
 class PortTaken(RuntimeError):
@@ -118,12 +125,30 @@ def free_port_base(first: int = 21000, step: int = 37, last: int = 60000) -> int
 
 
 def _set_pdeathsig() -> None:
-    """In the child before exec: die with SIGTERM when the bench process dies."""
+    """In the child before exec: die with SIGTERM when the bench process dies, and run
+    :data:`BENCH_NICE_INCREMENT` nicer than the bench (if permitted)."""
     try:
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
         libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
     except OSError:
         pass  # not Linux: the process-group cleanup in the bench still applies
+    try:
+        os.nice(BENCH_NICE_INCREMENT)
+    except OSError:
+        pass  # no CAP_SYS_NICE: Launcher.start reports the niceness the child got
+
+
+def niceness_note(pid: int) -> str:
+    """One line on the scheduling priority a child runs at, against the bench's own."""
+    own = os.getpriority(os.PRIO_PROCESS, 0)
+    try:
+        got = os.getpriority(os.PRIO_PROCESS, pid)
+    except OSError:
+        return "priority of the bench processes unknown (the child has exited)"
+    if got < own:
+        return f"bench processes at nice {got} (the bench's own: {own})"
+    return (f"bench processes at nice {got}, not raised (needs CAP_SYS_NICE): on a loaded "
+            "host their planning steps come late")
 
 
 @dataclass
@@ -451,6 +476,7 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
             bm.wait_for_line(child.log_path, bm.STREAMING_PREFIX, child.proc)
         echo(f"bench: {scenario.name}, {duration:g} s mission after {preflight_s:g} s "
              f"pre-flight; run folder {run_dir}")
+        echo(f"bench: {niceness_note(launcher.children[-1].proc.pid)}")
         _supervise(launcher, epoch, duration, kill, echo,
                    [f for f in faults if f.kind == "companion_freeze"], live)
     finally:

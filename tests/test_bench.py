@@ -120,6 +120,26 @@ def _no_children_left(run_dir: Path, base: int) -> None:
     assert f"127.0.0.1:{base} " not in out + " " and f"127.0.0.1:{base + 1} " not in out, out
 
 
+def test_bench_children_run_at_raised_priority_or_say_they_do_not(tmp_path):
+    """The launcher's children run BENCH_NICE_INCREMENT below the bench when the host lets
+    it (root, CAP_SYS_NICE), and the note says which (a loaded host starved the give-way's
+    planning steps at equal priority: CI of b516e0c)."""
+    launcher = bench.Launcher(tmp_path)
+    child = launcher.start("sleeper", [sys.executable, "-c", "import time; time.sleep(30)"],
+                           critical=False)
+    try:
+        own = os.getpriority(os.PRIO_PROCESS, 0)
+        got = os.getpriority(os.PRIO_PROCESS, child.proc.pid)
+        note = bench.niceness_note(child.proc.pid)
+        if os.geteuid() == 0:  # CI's case
+            assert got == own + bench.BENCH_NICE_INCREMENT, (own, got)
+            assert note == f"bench processes at nice {got} (the bench's own: {own})"
+        else:
+            assert got < own or "not raised" in note
+    finally:
+        launcher.stop(grace_s=1.0)
+
+
 def test_port_taken_is_reported_before_anything_starts(tmp_path):
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))

@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from onboard.config.channels import load_channel
 from onboard.config.faults import parse_fault
 from onboard.config.scenarios import apply_overrides, load_scenario
+from onboard.config.vehicles import declared_tracking_bounds_m
 from onboard.runtime.guidance import (
     LocalState,
     SlowGuidance,
@@ -124,3 +125,22 @@ def test_lockstep_injects_compute_delay_and_the_request_moves_earlier(tmp_path):
     # Twice the 0.1-s step on top of the model's bound (1e-9: float sums of the same terms).
     assert on and all(a >= base + 0.2 - 1e-9 for t, a in on if t < 12.0)
     assert off[0][1] == pytest.approx(base)
+
+
+@pytest.mark.slow
+def test_plans_made_late_continue_the_reference_instead_of_jumping(tmp_path):
+    """Every give-way step 0.25 s late (a loaded companion): a plan branched at the step's
+    own time was adopted 0.25 s later and jumped the reference by what the two plans
+    differ in meanwhile, 0.55 m against the 0.2-m tracking bound (the bench's failure on a
+    loaded CI host, b516e0c). Branched ``plan_lead_s`` ahead, with the reactive change
+    decided that early and the request leading by it, the reference continues; with the
+    measurement off (the mechanism reverted) the jumps come back."""
+    fault = parse_fault("compute_delay:give_way@0:22:0.25")
+    scen = load_scenario("acceptance")
+    errs = {}
+    for name, off in (("on", ()), ("off", ("compute_delay",))):
+        summary = run(scen, 7, tmp_path / name, faults=[fault], disable_monitors=off)
+        errs[name] = summary["max_tracking_error_m"]
+        assert summary["violations_min"] == 0
+    bound = declared_tracking_bounds_m(scen)[1]  # the give-way's (0.2 m)
+    assert errs["on"] < 0.5 * bound < bound < errs["off"], errs

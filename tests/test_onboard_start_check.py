@@ -111,6 +111,8 @@ def test_the_onboard_give_way_hands_the_radio_attempts_to_its_estimator(tmp_path
     from onboard.units.interfaces import LinkAttempt
 
     core, _ = _core(tmp_path)
+    core.receive([_preflight_answer(core)])  # the peer was heard: its process runs
+    core._check_inbox.clear()
     attempts = [LinkAttempt(0.01 * i, i % 2 == 0, None if i % 2 == 0 else 0.004)
                 for i in range(6)]
     core.receive(attempts)
@@ -124,6 +126,37 @@ def test_the_onboard_give_way_hands_the_radio_attempts_to_its_estimator(tmp_path
     # six first attempts, three lost (forgetting over 50 ms takes off a few per mille)
     assert unit.state.delay_state.first_w > before + 5.9
     assert unit.state.delay_state.first_lost_w > 2.9
+
+
+def _preflight_answer(core):
+    """The stand-on's answer to the give-way core's first pre-flight request."""
+    from onboard.units.preflight import PREFLIGHT_SEQ0
+
+    desired_s = core.guidance.unit.cfg.desired
+    here = LocalState(T_START_S, np.asarray(desired_s.eval(0.0), float) * [1, 1, 0],
+                      np.zeros(3), np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))
+    ask = Request(sender_id=2, seq=PREFLIGHT_SEQ0 + 1, t_send_s=T_START_S)
+    assert is_preflight(ask)
+    replies, _ = StandOnPreflight(1, desired_s).step(T_START_S, here,
+                                                     [Received(ask, T_START_S, 2)])
+    return Received(replies[0], T_START_S + LINK_DELAY_S, 1)
+
+
+def test_losses_before_the_peer_was_ever_heard_are_not_the_channels(tmp_path):
+    """The bench starts both agents at once: the first pre-flight request went unanswered
+    because the stand-on's process was not up yet. Counted as a lost attempt, that one of
+    six made D plan 20 tries and request 4-5 s ahead; so a loss reported before any datagram
+    of the peer's is dropped, a delivery kept, and after the first datagram all count."""
+    from onboard.units.interfaces import LinkAttempt
+
+    core, _ = _core(tmp_path)
+    early = [LinkAttempt(-15.4, True), LinkAttempt(-15.0, False, 0.004)]
+    core.receive(early)
+    assert core._inbox == [early[1]]
+    core.receive([_preflight_answer(core)])
+    late = [LinkAttempt(-14.0, True), LinkAttempt(-13.8, False, 0.004)]
+    core.receive(late)
+    assert core._inbox == [early[1]] + late
 
 
 def test_the_gate_opens_after_several_exchanges_not_at_the_first(tmp_path):

@@ -210,6 +210,7 @@ class OnboardCore:
         self._hold: Trajectory | None = None
         self._t_mission: float | None = None
         self._inbox: list[Any] = []
+        self._peer_heard = False  # any datagram of the peer's received yet
         self._last_traj: Any = None
         self._was_saturated = False
         self._preflight: dict[str, float] = {}
@@ -498,6 +499,14 @@ class OnboardCore:
             self._check_inbox.extend(m for m in messages if pre(m))
             del self._check_inbox[:-64]
             messages = [m for m in messages if not pre(m)]
+        self._peer_heard = self._peer_heard or any(hasattr(m, "msg") for m in messages) or (
+            self.check is not None and bool(self._check_inbox))
+        if not self._peer_heard:
+            # Lost before the peer was ever heard: its process may not have been running
+            # (the bench starts both at once; the first pre-flight request went unanswered),
+            # which says nothing of the channel. Fed to D, that one loss of six made it
+            # count on 20 tries and request 4-5 s ahead (bench, issue 12).
+            messages = [m for m in messages if not getattr(m, "lost", False)]
         self._inbox.extend(messages)
         del self._inbox[:-256]  # bounded: a flood before the mission must not grow memory
 

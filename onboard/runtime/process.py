@@ -702,6 +702,32 @@ def load_parts(cfg: AgentConfig) -> Parts:
                  duration_s=duration, role_spec=spec)
 
 
+#: The packages whose code a control unit runs in flight: all imported before the mission.
+FLIGHT_PACKAGES = ("onboard.units", "onboard.planning", "onboard.trajectories",
+                   "onboard.control", "onboard.link")
+
+
+def warm_up_flight_code() -> None:
+    """Import every module of :data:`FLIGHT_PACKAGES` now, then freeze the start-up heap.
+
+    The core imports some modules where it first needs them; in flight such a first import
+    stalls the guidance step it happens in (the delay estimator's first model update
+    imported scipy.optimize: 0.13-0.3 s, several times that on a loaded host, while the
+    answer it was processing waited). ``gc.freeze`` moves what start-up allocated out of the
+    collector's view, so collections in flight scan only what the flight allocates.
+    """
+    import gc
+    import importlib
+    import pkgutil
+
+    for name in FLIGHT_PACKAGES:
+        pkg = importlib.import_module(name)
+        for mod in pkgutil.walk_packages(pkg.__path__, name + "."):
+            importlib.import_module(mod.name)
+    gc.collect()
+    gc.freeze()
+
+
 def build_core(cfg: AgentConfig, parts: Parts, t_start: float,
                threaded: bool = False, connect_timeout_s: float | None = None,
                faults: Sequence[Any] = ()) -> OnboardCore:
@@ -711,6 +737,8 @@ def build_core(cfg: AgentConfig, parts: Parts, t_start: float,
     ``compute_delay`` faults slow the unit's steps (:class:`SlowGuidance`)."""
     spec = parts.role_spec
     check = None
+    if threaded:
+        warm_up_flight_code()
     if cfg.role == "solo":
         # The stand-on's desired trajectory w_S,d, built as the lockstep builds it, flown
         # without peer and radio (its scenario changes are the stand-on unit's business).

@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import special
+from scipy.optimize import minimize_scalar  # at import: its first import took 0.3 s in flight
 
 from onboard.units.channel_model import (
     GilbertElliott,
@@ -606,8 +607,6 @@ def learned_offset_db(bins: tuple[tuple[int, float, float], ...], params: Channe
     """
     if not bins:
         return 0.0
-    from scipy.optimize import minimize_scalar
-
     res = minimize_scalar(lambda x: -_log_posterior(x, bins, params, cfg),
                           bounds=(0.0, cfg.offset_max_db), method="bounded",
                           options={"xatol": 0.05})

@@ -685,8 +685,7 @@ def _with_compute_delay(cfg: GiveWayConfig, local: LocalState) -> GiveWayConfig:
     ``p`` (``plan_lead_s``): the answer may wait that long behind one, and the reactive
     change is decided ``p`` before ``t_k``; so ``p`` enters twice as well.
     """
-    extra = 2.0 * max(float(local.compute_delay_s), 0.0) + 2.0 * max(float(local.plan_lead_s),
-                                                                      0.0)
+    extra = 2.0 * max(float(local.compute_delay_s), 0.0) + max(float(local.plan_lead_s), 0.0)
     if not extra > 0.0:
         return cfg
     return dataclasses.replace(cfg, events=dataclasses.replace(

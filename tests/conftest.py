@@ -6,6 +6,9 @@ vehicles, onboard processes, ``ThreadedGuidance``, radio timing) share one xdist
 compete for the CPU; only CPU-bound lockstep tests run beside them. A test is real-time if
 it is marked ``bench`` or its module uses one of :data:`REALTIME_SOURCE` (so a new bench
 or process test lands in the group without an edit here).
+
+The kinematic tests that check one shared golden run (tests/_shared_runs.py) are a group per
+scenario, so the run is flown once.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from functools import cache
 from pathlib import Path
 
 import pytest
+from _shared_runs import KinematicGoldenRuns, shared_run_group
 
 REALTIME_GROUP = "realtime"
 #: What in a test module's source means it depends on wall-clock timing or starts processes.
@@ -37,4 +41,13 @@ def is_realtime(item: pytest.Item) -> bool:
 def pytest_itemcollected(item: pytest.Item) -> None:
     if is_realtime(item):
         item.add_marker(pytest.mark.xdist_group(REALTIME_GROUP))
+    elif "kinematic_golden_run" in getattr(item, "fixturenames", ()):
+        params = item.callspec.params
+        if params.get("model") == "kinematic":
+            item.add_marker(pytest.mark.xdist_group(shared_run_group(Path(params["scenario"]).stem)))
+
+
+@pytest.fixture(scope="session")
+def kinematic_golden_run(tmp_path_factory: pytest.TempPathFactory) -> KinematicGoldenRuns:
+    return KinematicGoldenRuns(tmp_path_factory.mktemp("kinematic-golden"))
 

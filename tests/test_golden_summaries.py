@@ -20,6 +20,7 @@ import os
 from pathlib import Path
 
 import pytest
+from _shared_runs import GOLDEN_SEED
 
 from offboard.cli import main
 
@@ -53,10 +54,14 @@ def _comparable(summary: dict) -> dict:
 @pytest.mark.slow
 @pytest.mark.parametrize("model", MODELS)
 @pytest.mark.parametrize("scenario", SCENARIOS)
-def test_summary_matches_golden(scenario, model, tmp_path, capsys):
-    out = tmp_path / "run"
-    main(["sim", scenario, "--out", str(out), "--seed", "1", "--vehicle-model", model])
-    capsys.readouterr()
+def test_summary_matches_golden(scenario, model, tmp_path, capsys, kinematic_golden_run):
+    if model == "kinematic":  # the same run tests/test_user_paths.py analyses (_shared_runs)
+        out = kinematic_golden_run(scenario).run_dir
+    else:
+        out = tmp_path / "run"
+        main(["sim", scenario, "--out", str(out), "--seed", str(GOLDEN_SEED),
+              "--vehicle-model", model])
+        capsys.readouterr()
     got = _comparable(json.loads((out / "summary.json").read_text()))
     golden = GOLDENS / f"{scenario}__{model}.json"
     if os.environ.get("GIVEWAY_REGEN_GOLDENS"):

@@ -9,6 +9,8 @@ scenario is covered without editing this file (issue 11: the unit suite was gree
   physics over the first :data:`QUADROTOR_S` seconds. ``giveway sim`` has no duration
   option, so the shortened run flies a copy of the scenario file whose only change is
   ``duration_s`` (a scenario file is the documented input, docs/scenarios.md);
+  the kinematic run of a scenario whose seed is 1 is the one its golden summary pins,
+  ``giveway sim NAME --seed 1`` flown once for both tests (tests/_shared_runs.py);
 - ``giveway analyze RUN``: exit 0, no summary mismatch, no incomplete coverage;
 - ``giveway accept RUN``: a verdict (PASS or FAIL: the studies are built to fail some
   criteria), never an error.
@@ -25,6 +27,7 @@ import re
 from pathlib import Path
 
 import pytest
+from _shared_runs import GOLDEN_SEED
 
 from offboard.cli import main
 from onboard.config.scenarios import campaign_ranges, load_scenario
@@ -66,12 +69,19 @@ def _analyze_and_accept(run_dir: Path, capsys: pytest.CaptureFixture) -> None:
 
 @pytest.mark.parametrize("model", ["kinematic", "quadrotor"])
 @pytest.mark.parametrize("scenario", SCENARIOS, ids=[p.stem for p in SCENARIOS])
-def test_sim_analyze_accept(scenario: Path, model: str, tmp_path: Path, capsys) -> None:
+def test_sim_analyze_accept(scenario: Path, model: str, tmp_path: Path, capsys,
+                            kinematic_golden_run) -> None:
     source = scenario if model == "kinematic" else _shortened(scenario, QUADROTOR_S, tmp_path)
-    run_dir = tmp_path / "run"
-    code = main(["sim", str(source), "--out", str(run_dir), "--vehicle-model", model])
-    out = capsys.readouterr()
-    assert code in (0, 1), out.out + out.err  # 1: s_min broken, a verdict, not a crash
+    if model == "kinematic" and load_scenario(scenario).seed == GOLDEN_SEED:
+        # The golden's run of this scenario is this one (its default seed is the golden's).
+        shared = kinematic_golden_run(scenario.stem)
+        run_dir, code, printed = shared.run_dir, shared.code, shared.out + shared.err
+    else:
+        run_dir = tmp_path / "run"
+        code = main(["sim", str(source), "--out", str(run_dir), "--vehicle-model", model])
+        out = capsys.readouterr()
+        printed = out.out + out.err
+    assert code in (0, 1), printed  # 1: s_min broken, a verdict, not a crash
     summary = json.loads((run_dir / "summary.json").read_text(encoding="utf-8"))
     assert summary["vehicle_model"] == model
     assert summary["duration_s"] == load_scenario(source).duration_s

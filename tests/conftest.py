@@ -47,6 +47,27 @@ def pytest_itemcollected(item: pytest.Item) -> None:
             item.add_marker(pytest.mark.xdist_group(shared_run_group(Path(params["scenario"]).stem)))
 
 
+@pytest.hookimpl(tryfirst=True)
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Fill numba's on-disk cache once, in the controlling process, before any test runs.
+
+    On a fresh clone the cache is empty: the first processes to call the compiled kernels
+    (controller, filter, flatness map, vehicle physics) compile them for seconds each. Run
+    serially, a lockstep test happened to do that first; spread over workers, the first
+    bench test's five processes compiled them at once, in pre-flight, and took off late
+    (a 6.6-m tracking error at t = 3.5 s and the band lost). A 0.5-s quadrotor flight calls
+    every kernel with the types the bench and the lockstep use."""
+    if hasattr(session.config, "workerinput"):
+        return  # an xdist worker: the controller has done it
+    from onboard.config.scenarios import apply_overrides, load_scenario
+    from onboard.control.jit import COMPILED
+    from sim_bridge.lockstep import run
+
+    if COMPILED:
+        run(apply_overrides(load_scenario("acceptance"), {"duration_s": 0.5}), 7,
+            vehicle_model="quadrotor")
+
+
 @pytest.fixture(scope="session")
 def kinematic_golden_run(tmp_path_factory: pytest.TempPathFactory) -> KinematicGoldenRuns:
     return KinematicGoldenRuns(tmp_path_factory.mktemp("kinematic-golden"))

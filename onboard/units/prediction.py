@@ -432,6 +432,29 @@ def _acceleration_members(sample: StandOnSample, limits: MotionLimits, t: float,
                           alphas: tuple[float, ...]) -> list[Ellipsoid]:
     """:func:`acceleration_ellipsoid` for several ``alpha``, sharing the common terms."""
     tau_lo, tau_hi = _elapsed(sample, t)
+    c, members = _member_terms(sample, limits, tau_lo, tau_hi, alphas)
+    center = np.array(c)
+    return [_member_ellipsoid(center, m) for m in members]
+
+
+def _member_ellipsoid(center: np.ndarray, m: tuple) -> Ellipsoid:
+    """The ellipsoid ``E(center, diag(d) + w w^T)`` of one :func:`_member_terms` member."""
+    d0, d1, d2, wx, wy, wz, lo, hi = m
+    q = np.array([[d0 + wx * wx, wx * wy, wx * wz],
+                  [wx * wy, d1 + wy * wy, wy * wz],
+                  [wx * wz, wy * wz, d2 + wz * wz]])
+    return Ellipsoid(center, q, (lo, hi))
+
+
+def _member_terms(sample: StandOnSample, limits: MotionLimits, tau_lo: float, tau_hi: float,
+                  alphas: tuple[float, ...]) -> tuple[tuple[float, float, float], list[tuple]]:
+    """Centre ``(x, y, z)`` and, per ``alpha``, ``(d0, d1, d2, wx, wy, wz, a_lo, a_hi)``.
+
+    Plain floats, no arrays: the crossing searches decide most windows from the centre and
+    the semi-axis bounds alone, and only build the shape matrix where Newton's distance is
+    needed (:func:`_member_ellipsoid`); both paths share these numbers, so they agree bit
+    for bit.
+    """
     p, v = sample.position_m, sample.velocity_mps
     az = limits.a_z_center_mps2
     px, py, pz = float(p[0]), float(p[1]), float(p[2])
@@ -441,8 +464,8 @@ def _acceleration_members(sample: StandOnSample, limits: MotionLimits, t: float,
     hx, hy = vx * dtau, vy * dtau
     hz = vz * dtau + 0.5 * az * (tau_hi * tau_hi - tau_lo * tau_lo)
     tm = 0.5 * (tau_lo + tau_hi)
-    center = np.array([px + vx * tm, py + vy * tm,
-                       pz + vz * tm + 0.25 * az * (tau_lo * tau_lo + tau_hi * tau_hi)])
+    center = (px + vx * tm, py + vy * tm,
+              pz + vz * tm + 0.25 * az * (tau_lo * tau_lo + tau_hi * tau_hi))
     s2 = (0.5 * tau_hi * tau_hi) ** 2
     r_h2 = limits.a_h_max_mps2 ** 2
     h_z = 0.5 * (limits.a_z_max_mps2 - limits.a_z_min_mps2)
@@ -479,13 +502,10 @@ def _acceleration_members(sample: StandOnSample, limits: MotionLimits, t: float,
         if d0 + d1 + d2 + wx * wx + wy * wy + wz * wz <= 0.0:
             # tau_hi = 0 and no error: the set is the point itself; keep Q invertible.
             d0 = d1 = d2 = 1e-18
-        q = np.array([[d0 + wx * wx, wx * wy, wx * wz],
-                      [wx * wy, d1 + wy * wy, wy * wz],
-                      [wx * wz, wy * wz, d2 + wz * wz]])
         lo = math.sqrt(min(d0, d1, d2))
         hi = math.sqrt(max(d0, d1, d2) + wx * wx + wy * wy + wz * wz)
-        out.append(Ellipsoid(center, q, (lo, hi)))
-    return out
+        out.append((d0, d1, d2, wx, wy, wz, lo, hi))
+    return center, out
 
 
 def predict(sample: StandOnSample, limits: MotionLimits, t: float) -> InclusionSet:
@@ -588,23 +608,24 @@ def first_crossing(sample: StandOnSample, limits: MotionLimits, path, t0: float,
     t = t0
     while t < t1 - 1e-12:
         w, v_path, err = _path_at(path, t)
-        s = predict(sample, limits, t)
+        s = _light_set(sample, limits, *_elapsed(sample, t))
+        wf = (float(w[0]), float(w[1]), float(w[2]))
         # The margin guess uses the cheap member bounds (speed ball and outer radius).
         margin = math.inf
         if check_lo:
-            margin = max(e.min_distance_lower(w) for e in s.ellipsoids) - lower_m
+            margin = max(max(_dist(c, wf) - hi, 0.0) for c, _, hi, _ in s) - lower_m
         if check_hi:
-            margin = min(margin, upper_m - s.max_distance(w))
+            margin = min(margin, upper_m - min(_dist(c, wf) + hi for c, _, hi, _ in s))
         # Rough rate at which the margin can shrink now, for the step-size guess only.
         rate = limits.v_max_mps + v0 + limits.a_norm_max_mps2 * (t - sample.t_lo_s)
         length = min(max(margin / (rate + v_path), dt_s), dt_max, t1 - t)
         while True:
             tb = t + length
             w, v_path, err = _path_at(path, 0.5 * (t + tb))
-            sw = predict_over(sample, limits, t, tb)
+            sw = _light_set(sample, limits, *_elapsed_over(sample, t, tb))
             slack = 0.5 * length * v_path + err
-            ok = ((not check_lo or sw.min_distance_exceeds(w, lower_m + slack))
-                  and (not check_hi or sw.max_distance(w) + slack < upper_m))
+            ok = ((not check_lo or _light_exceeds(sw, w, lower_m + slack))
+                  and (not check_hi or _light_max_distance(sw, w) + slack < upper_m))
             if ok:
                 break
             if length <= dt_s * (1.0 + 1e-9):
@@ -612,6 +633,55 @@ def first_crossing(sample: StandOnSample, limits: MotionLimits, path, t0: float,
             length = max(0.5 * length, dt_s)
         t = tb
     return None
+
+
+# The crossing search's sets as plain floats: ``(centre, a_lo, a_hi, terms)`` per member of
+# predict's set (same order, same arithmetic). The cheap bounds decide most windows; the
+# shape matrix is only built for Newton's distance.
+
+
+def _light_set(sample: StandOnSample, limits: MotionLimits, tau_lo: float, tau_hi: float
+               ) -> list[tuple]:
+    c, members = _member_terms(sample, limits, tau_lo, tau_hi, (MIN_VOLUME_ALPHA, FLAT_ALPHA))
+    p = sample.position_m
+    r = max(limits.v_max_mps * tau_hi + sample.position_error_m, 1e-9)
+    out = [(c, m[6], m[7], m) for m in members]
+    rr = r * r
+    ball = (rr, rr, rr, 0.0, 0.0, 0.0, r, r)
+    out.append(((float(p[0]), float(p[1]), float(p[2])), r, r, ball))
+    return out
+
+
+def _elapsed_over(sample: StandOnSample, t_a: float, t_b: float) -> tuple[float, float]:
+    """:func:`_elapsed` at ``t_b`` of :func:`predict_over`'s widened sample."""
+    if t_b < t_a:
+        raise ValueError(f"predict_over needs t_a <= t_b, got [{t_a}, {t_b}]")
+    return _elapsed(_widened(sample, t_b - t_a), t_b)
+
+
+def _dist(c: tuple, x: tuple) -> float:
+    dx, dy, dz = x[0] - c[0], x[1] - c[1], x[2] - c[2]
+    return math.sqrt(dx * dx + dy * dy + dz * dz)
+
+
+def _light_exceeds(members: list[tuple], x, threshold_m: float) -> bool:
+    """:meth:`InclusionSet.min_distance_exceeds` of a :func:`_light_set`."""
+    xf = (float(x[0]), float(x[1]), float(x[2]))
+    for c, lo, hi, terms in reversed(members):
+        n = _dist(c, xf)
+        if n - hi > threshold_m:
+            return True
+        if n - lo <= threshold_m:
+            continue
+        if _member_ellipsoid(np.array(c), terms).min_distance(x) > threshold_m:
+            return True
+    return False
+
+
+def _light_max_distance(members: list[tuple], x) -> float:
+    """:meth:`InclusionSet.max_distance` of a :func:`_light_set`."""
+    xf = (float(x[0]), float(x[1]), float(x[2]))
+    return min(_dist(c, xf) + hi for c, _, hi, _ in members)
 
 
 def _path_at(path, t: float) -> tuple:

@@ -448,64 +448,81 @@ def _member_ellipsoid(center: np.ndarray, m: tuple) -> Ellipsoid:
 
 def _member_terms(sample: StandOnSample, limits: MotionLimits, tau_lo: float, tau_hi: float,
                   alphas: tuple[float, ...]) -> tuple[tuple[float, float, float], list[tuple]]:
-    """Centre ``(x, y, z)`` and, per ``alpha``, ``(d0, d1, d2, wx, wy, wz, a_lo, a_hi)``.
+    """Centre ``(x, y, z)`` and, per ``alpha``, ``(d0, d1, d2, wx, wy, wz, a_lo, a_hi)``."""
+    return _terms_builder(sample, limits, alphas)(tau_lo, tau_hi)
+
+
+def _terms_builder(sample: StandOnSample, limits: MotionLimits, alphas: tuple[float, ...]):
+    """``terms(tau_lo, tau_hi)`` of :func:`_member_terms`, with the sample's and the limits'
+    constants taken out once (a crossing search evaluates the set in ~40 windows).
 
     Plain floats, no arrays: the crossing searches decide most windows from the centre and
     the semi-axis bounds alone, and only build the shape matrix where Newton's distance is
-    needed (:func:`_member_ellipsoid`); both paths share these numbers, so they agree bit
-    for bit.
+    needed (:func:`_member_ellipsoid`). Every constant is a left-most factor of the product
+    it replaces, so the evaluation order, hence every bit, is that of the formulas in
+    :func:`acceleration_ellipsoid`'s derivation.
     """
     p, v = sample.position_m, sample.velocity_mps
     az = limits.a_z_center_mps2
+    half_az, quarter_az, abs_az = 0.5 * az, 0.25 * az, abs(az)
     px, py, pz = float(p[0]), float(p[1]), float(p[2])
     vx, vy, vz = float(v[0]), float(v[1]), float(v[2])
-    dtau = tau_hi - tau_lo
-    # Chord from c(tau_lo) to c(tau_hi) and its midpoint.
-    hx, hy = vx * dtau, vy * dtau
-    hz = vz * dtau + 0.5 * az * (tau_hi * tau_hi - tau_lo * tau_lo)
-    tm = 0.5 * (tau_lo + tau_hi)
-    center = (px + vx * tm, py + vy * tm,
-              pz + vz * tm + 0.25 * az * (tau_lo * tau_lo + tau_hi * tau_hi))
-    s2 = (0.5 * tau_hi * tau_hi) ** 2
+    e_p, e_v = sample.position_error_m, sample.velocity_error_mps
     r_h2 = limits.a_h_max_mps2 ** 2
     h_z = 0.5 * (limits.a_z_max_mps2 - limits.a_z_min_mps2)
-    tr2 = 0.25 * (hx * hx + hy * hy + hz * hz)
-    r = (abs(az) * dtau * dtau / 8.0 + sample.position_error_m
-         + sample.velocity_error_mps * tau_hi)
-    out = []
-    for alpha in alphas:
-        a2 = alpha * alpha
-        d0 = d1 = a2 * r_h2 * s2
-        d2 = h_z * h_z / (1.0 - 1.0 / a2) * s2
-        wx = wy = wz = 0.0
-        tr1 = d0 + d1 + d2
-        if tr2 > 0.0:
-            if tr1 > 0.0:
-                beta = math.sqrt(tr1 / tr2)
-                f1, f2 = 1.0 + 1.0 / beta, 1.0 + beta
-            else:
-                f1, f2 = 0.0, 1.0
-            d0, d1, d2 = f1 * d0, f1 * d1, f1 * d2
-            k = math.sqrt(0.25 * f2)
-            wx, wy, wz = k * hx, k * hy, k * hz
-        if r > 0.0:
-            tr = d0 + d1 + d2 + wx * wx + wy * wy + wz * wz
-            rr = r * r
-            if tr > 0.0:
-                beta = math.sqrt(tr / (3.0 * rr))
-                f1, f2 = 1.0 + 1.0 / beta, 1.0 + beta
-            else:
-                f1, f2 = 0.0, 1.0
-            d0, d1, d2 = f1 * d0 + f2 * rr, f1 * d1 + f2 * rr, f1 * d2 + f2 * rr
-            k = math.sqrt(f1)
-            wx, wy, wz = k * wx, k * wy, k * wz
-        if d0 + d1 + d2 + wx * wx + wy * wy + wz * wz <= 0.0:
-            # tau_hi = 0 and no error: the set is the point itself; keep Q invertible.
-            d0 = d1 = d2 = 1e-18
-        lo = math.sqrt(min(d0, d1, d2))
-        hi = math.sqrt(max(d0, d1, d2) + wx * wx + wy * wy + wz * wz)
-        out.append((d0, d1, d2, wx, wy, wz, lo, hi))
-    return center, out
+    # d0 = d1 = alpha^2 r_h^2 s2 and d2 = h_z^2 / (1 - 1/alpha^2) s2, per alpha.
+    factors = [(alpha * alpha * r_h2, h_z * h_z / (1.0 - 1.0 / (alpha * alpha)))
+               for alpha in alphas]
+
+    def terms(tau_lo: float, tau_hi: float):
+        dtau = tau_hi - tau_lo
+        # Chord from c(tau_lo) to c(tau_hi) and its midpoint.
+        hx, hy = vx * dtau, vy * dtau
+        hz = vz * dtau + half_az * (tau_hi * tau_hi - tau_lo * tau_lo)
+        tm = 0.5 * (tau_lo + tau_hi)
+        center = (px + vx * tm, py + vy * tm,
+                  pz + vz * tm + quarter_az * (tau_lo * tau_lo + tau_hi * tau_hi))
+        s2 = (0.5 * tau_hi * tau_hi) ** 2
+        tr2 = 0.25 * (hx * hx + hy * hy + hz * hz)
+        r = abs_az * dtau * dtau / 8.0 + e_p + e_v * tau_hi
+        return center, [_sum_terms(k_h * s2, k_z * s2, hx, hy, hz, tr2, r)
+                        for k_h, k_z in factors]
+
+    return terms
+
+
+def _sum_terms(d_h: float, d2: float, hx: float, hy: float, hz: float, tr2: float,
+               r: float) -> tuple:
+    """``diag(d_h, d_h, d2)`` + chord ``(hx, hy, hz)`` + ball ``r`` (trace-optimal sums)."""
+    d0 = d1 = d_h
+    wx = wy = wz = 0.0
+    tr1 = d0 + d1 + d2
+    if tr2 > 0.0:
+        if tr1 > 0.0:
+            beta = math.sqrt(tr1 / tr2)
+            f1, f2 = 1.0 + 1.0 / beta, 1.0 + beta
+        else:
+            f1, f2 = 0.0, 1.0
+        d0, d1, d2 = f1 * d0, f1 * d1, f1 * d2
+        k = math.sqrt(0.25 * f2)
+        wx, wy, wz = k * hx, k * hy, k * hz
+    if r > 0.0:
+        tr = d0 + d1 + d2 + wx * wx + wy * wy + wz * wz
+        rr = r * r
+        if tr > 0.0:
+            beta = math.sqrt(tr / (3.0 * rr))
+            f1, f2 = 1.0 + 1.0 / beta, 1.0 + beta
+        else:
+            f1, f2 = 0.0, 1.0
+        d0, d1, d2 = f1 * d0 + f2 * rr, f1 * d1 + f2 * rr, f1 * d2 + f2 * rr
+        k = math.sqrt(f1)
+        wx, wy, wz = k * wx, k * wy, k * wz
+    if d0 + d1 + d2 + wx * wx + wy * wy + wz * wz <= 0.0:
+        # tau_hi = 0 and no error: the set is the point itself; keep Q invertible.
+        d0 = d1 = d2 = 1e-18
+    lo = math.sqrt(min(d0, d1, d2))
+    hi = math.sqrt(max(d0, d1, d2) + wx * wx + wy * wy + wz * wz)
+    return (d0, d1, d2, wx, wy, wz, lo, hi)
 
 
 def predict(sample: StandOnSample, limits: MotionLimits, t: float) -> InclusionSet:
@@ -605,10 +622,11 @@ def first_crossing(sample: StandOnSample, limits: MotionLimits, path, t0: float,
     dt_max = dt_s if dt_max_s is None else max(dt_max_s, dt_s)
     v0 = float(np.linalg.norm(sample.velocity_mps))
     check_lo, check_hi = math.isfinite(lower_m), math.isfinite(upper_m)
+    light_set = _light_set_builder(sample, limits)
     t = t0
     while t < t1 - 1e-12:
         w, v_path, err = _path_at(path, t)
-        s = _light_set(sample, limits, *_elapsed(sample, t))
+        s = light_set(*_elapsed(sample, t))
         wf = (float(w[0]), float(w[1]), float(w[2]))
         # The margin guess uses the cheap member bounds (speed ball and outer radius).
         margin = math.inf
@@ -622,7 +640,7 @@ def first_crossing(sample: StandOnSample, limits: MotionLimits, path, t0: float,
         while True:
             tb = t + length
             w, v_path, err = _path_at(path, 0.5 * (t + tb))
-            sw = _light_set(sample, limits, *_elapsed_over(sample, t, tb))
+            sw = light_set(*_elapsed_over(sample, t, tb))
             slack = 0.5 * length * v_path + err
             ok = ((not check_lo or _light_exceeds(sw, w, lower_m + slack))
                   and (not check_hi or _light_max_distance(sw, w) + slack < upper_m))
@@ -640,23 +658,29 @@ def first_crossing(sample: StandOnSample, limits: MotionLimits, path, t0: float,
 # shape matrix is only built for Newton's distance.
 
 
-def _light_set(sample: StandOnSample, limits: MotionLimits, tau_lo: float, tau_hi: float
-               ) -> list[tuple]:
-    c, members = _member_terms(sample, limits, tau_lo, tau_hi, (MIN_VOLUME_ALPHA, FLAT_ALPHA))
+def _light_set_builder(sample: StandOnSample, limits: MotionLimits):
+    terms = _terms_builder(sample, limits, (MIN_VOLUME_ALPHA, FLAT_ALPHA))
     p = sample.position_m
-    r = max(limits.v_max_mps * tau_hi + sample.position_error_m, 1e-9)
-    out = [(c, m[6], m[7], m) for m in members]
-    rr = r * r
-    ball = (rr, rr, rr, 0.0, 0.0, 0.0, r, r)
-    out.append(((float(p[0]), float(p[1]), float(p[2])), r, r, ball))
-    return out
+    ball_center = (float(p[0]), float(p[1]), float(p[2]))
+    v_max, e_p = limits.v_max_mps, sample.position_error_m
+
+    def light_set(tau_lo: float, tau_hi: float) -> list[tuple]:
+        c, members = terms(tau_lo, tau_hi)
+        r = max(v_max * tau_hi + e_p, 1e-9)
+        rr = r * r
+        ball = (rr, rr, rr, 0.0, 0.0, 0.0, r, r)
+        return [(c, m[6], m[7], m) for m in members] + [(ball_center, r, r, ball)]
+
+    return light_set
 
 
 def _elapsed_over(sample: StandOnSample, t_a: float, t_b: float) -> tuple[float, float]:
-    """:func:`_elapsed` at ``t_b`` of :func:`predict_over`'s widened sample."""
+    """:func:`_elapsed` at ``t_b`` of :func:`predict_over`'s widened sample (not built)."""
     if t_b < t_a:
         raise ValueError(f"predict_over needs t_a <= t_b, got [{t_a}, {t_b}]")
-    return _elapsed(_widened(sample, t_b - t_a), t_b)
+    if t_b < sample.t_lo_s:
+        raise ValueError(f"t={t_b} precedes the sample interval start t_lo_s={sample.t_lo_s}")
+    return max(t_b - (sample.t_hi_s + (t_b - t_a)), 0.0), t_b - sample.t_lo_s
 
 
 def _dist(c: tuple, x: tuple) -> float:

@@ -1,0 +1,133 @@
+"""The crossing search's plain-float sets: the same numbers as predict's, built only when used.
+
+first_crossing decides its windows from centres and semi-axis bounds held as floats and
+builds an Ellipsoid only where Newton's distance is needed (issue 14, reception steps).
+These tests pin that its sets are predict's bit for bit, that its answers are those of the
+search written with predict/predict_over, and that far windows build no ellipsoid at all.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from onboard.units import prediction as pred
+from onboard.units.prediction import (
+    MotionLimits,
+    StandOnSample,
+    first_crossing,
+    predict,
+    predict_over,
+)
+
+
+def _cases(n: int, seed: int = 3):
+    rng = np.random.default_rng(seed)
+    for k in range(n):
+        if k % 7 == 0:
+            limits = MotionLimits.planar(2.0, 1.5)
+        else:
+            limits = MotionLimits(rng.uniform(1, 5), rng.uniform(1, 6), -rng.uniform(0.5, 4),
+                                  rng.uniform(0.5, 4))
+        t_lo, t_hi = sorted(rng.uniform(0.0, 0.5, 2))
+        sample = StandOnSample(rng.normal(0, 5, 3), rng.normal(0, 2, 3), t_lo, t_hi,
+                               rng.uniform(0, 0.3) * (k % 3 > 0), rng.uniform(0, 0.3) * (k % 5 > 0))
+        yield k, rng, limits, sample
+
+
+def test_light_sets_are_predicts_bit_for_bit():
+    for _, rng, limits, sample in _cases(300):
+        t = sample.t_hi_s + rng.uniform(0.0, 5.0)
+        for light, ref in ((pred._light_set_builder(sample, limits)(*pred._elapsed(sample, t)),
+                            predict(sample, limits, t)),
+                           (pred._light_set_builder(sample, limits)(
+                               *pred._elapsed_over(sample, t, t + 0.3)),
+                            predict_over(sample, limits, t, t + 0.3))):
+            assert len(light) == len(ref.ellipsoids)
+            for (c, lo, hi, terms), e in zip(light, ref.ellipsoids, strict=True):
+                built = pred._member_ellipsoid(np.array(c), terms)
+                assert np.array_equal(built.center, e.center)
+                assert np.array_equal(built.shape, e.shape)
+                assert (lo, hi) == e._bounds()
+
+
+def _reference_first_crossing(sample, limits, path, t0, t1, dt_s, lower_m, upper_m, dt_max_s):
+    """The search on predict/predict_over's InclusionSets (as first written)."""
+    dt_max = max(dt_max_s, dt_s)
+    v0 = float(np.linalg.norm(sample.velocity_mps))
+    check_lo, check_hi = math.isfinite(lower_m), math.isfinite(upper_m)
+    t = t0
+    while t < t1 - 1e-12:
+        w, v_path, err = path(t)
+        s = predict(sample, limits, t)
+        margin = math.inf
+        if check_lo:
+            margin = max(e.min_distance_lower(w) for e in s.ellipsoids) - lower_m
+        if check_hi:
+            margin = min(margin, upper_m - s.max_distance(w))
+        rate = limits.v_max_mps + v0 + limits.a_norm_max_mps2 * (t - sample.t_lo_s)
+        length = min(max(margin / (rate + v_path), dt_s), dt_max, t1 - t)
+        while True:
+            tb = t + length
+            w, v_path, err = path(0.5 * (t + tb))
+            sw = predict_over(sample, limits, t, tb)
+            slack = 0.5 * length * v_path + err
+            if ((not check_lo or sw.min_distance_exceeds(w, lower_m + slack))
+                    and (not check_hi or sw.max_distance(w) + slack < upper_m)):
+                break
+            if length <= dt_s * (1.0 + 1e-9):
+                return t
+            length = max(0.5 * length, dt_s)
+        t = tb
+    return None
+
+
+def test_first_crossing_answers_are_the_reference_searchs():
+    found = 0
+    for k, rng, limits, sample in _cases(400, seed=11):
+        p0, v = rng.normal(0, 6, 3), rng.normal(0, 1, 3)
+
+        def path(t, p0=p0, v=v):
+            return p0 + v * t, float(np.linalg.norm(v)), 0.01
+
+        lower = rng.uniform(0.5, 4.0) if k % 4 != 1 else -math.inf
+        upper = rng.uniform(6.0, 30.0) if k % 4 != 0 else math.inf
+        dt_max = float(rng.choice([0.05, 0.5, 2.0]))
+        t0 = sample.t_hi_s
+        got = first_crossing(sample, limits, path, t0, t0 + 10.0, 0.05, lower, upper, dt_max)
+        ref = _reference_first_crossing(sample, limits, path, t0, t0 + 10.0, 0.05, lower,
+                                        upper, dt_max)
+        assert got == ref, k
+        found += got is not None
+    assert 0 < found < 400  # both outcomes are exercised
+
+
+def test_far_windows_build_no_ellipsoid(monkeypatch):
+    built = []
+
+    class Counting(pred.Ellipsoid):
+        __slots__ = ()
+
+        def __init__(self, *a, **kw):
+            built.append(1)
+            super().__init__(*a, **kw)
+
+    monkeypatch.setattr(pred, "Ellipsoid", Counting)
+    sample = StandOnSample.clock_free([0, 0, 10], [0.5, 0, 0], 0.0, 0.1)
+    limits = MotionLimits.from_tilt(3.0, 25.0, -3.0, 4.0)
+
+    def path(t):  # give-way hovering 60 m away: every window is decided by the radii
+        return np.array([60.0, 0, 10]), 0.0
+
+    assert first_crossing(sample, limits, path, 0.2, 5.0, 0.05, lower_m=2.0,
+                          upper_m=200.0, dt_max_s=1.0) is None
+    assert built == []
+
+
+@pytest.mark.parametrize("t_b", [-1.0])
+def test_window_before_the_sample_is_refused(t_b):
+    sample = StandOnSample.clock_free([0, 0, 10], [0, 0, 0], 0.0, 0.1)
+    with pytest.raises(ValueError, match="precedes the sample"):
+        pred._elapsed_over(sample, -2.0, t_b)

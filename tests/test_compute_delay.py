@@ -144,3 +144,27 @@ def test_plans_made_late_continue_the_reference_instead_of_jumping(tmp_path):
         assert summary["violations_min"] == 0
     bound = declared_tracking_bounds_m(scen)[1]  # the give-way's (0.2 m)
     assert errs["on"] < 0.5 * bound < bound < errs["off"], errs
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("amount_s", [0.02, 0.05])
+def test_no_reactive_change_comes_before_its_request(tmp_path, amount_s):
+    """The reactive change is decided ``plan_lead_s`` before t_k and the request leads by
+    that much more; a schedule made before a slower step was measured timed its request
+    for the shorter lead, and the reactive change came with no request since the last data
+    (bench acceptance: at 14.08 s, the data at 13.29 s; here 1 and 4 such changes at these
+    steady delays). A longer latency now re-times the schedule: every reactive change
+    follows a request made since the last reception."""
+    from onboard.logs.flightlog import read_run
+
+    fault = parse_fault(f"compute_delay:give_way@0:22:{amount_s}")
+    run(load_scenario("acceptance"), 7, tmp_path / "run", faults=[fault])
+    asked, alone = False, []
+    for r in read_run(tmp_path / "run").agents["give_way"].records("/events"):
+        if r["type"] == "reception":
+            asked = False
+        elif r["type"] == "request":
+            asked = True
+        elif r["type"] == "reactive_change" and not asked:
+            alone.append(r["t"])
+    assert not alone, alone

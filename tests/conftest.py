@@ -18,6 +18,7 @@ from functools import cache
 from pathlib import Path
 
 import pytest
+from _cpu_lock import cpu_held, lock_dir
 from _shared_runs import KinematicGoldenRuns, shared_run_group
 
 REALTIME_GROUP = "realtime"
@@ -66,6 +67,19 @@ def pytest_sessionstart(session: pytest.Session) -> None:
     if COMPILED:
         run(apply_overrides(load_scenario("acceptance"), {"duration_s": 0.5}), 7,
             vehicle_model="quadrotor")
+
+
+@pytest.fixture(autouse=True)
+def _bench_runs_alone(request: pytest.FixtureRequest) -> object:
+    """Under xdist a bench-marked test runs with no other test beside it (tests/_cpu_lock.py);
+    serially there is nothing to wait for."""
+    worker = getattr(request.config, "workerinput", None)
+    if worker is None:
+        yield
+        return
+    with cpu_held(lock_dir(worker["testrunuid"]),
+                  request.node.get_closest_marker("bench") is not None):
+        yield
 
 
 @pytest.fixture(scope="session")

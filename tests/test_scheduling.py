@@ -65,3 +65,46 @@ def test_xdist_runs_a_group_on_one_worker(tmp_path):
     assert res.returncode == 0, res.stdout + res.stderr
     workers = {(tmp_path / f"w{i}").read_text() for i in range(6)}
     assert len(workers) == 1, workers
+
+
+def test_a_bench_test_runs_with_no_other_test_beside_it(tmp_path):
+    """Two workers, one bench-marked test and seven others that each take 0.6 s: the
+    bench's interval overlaps none of theirs (tests/_cpu_lock.py), while the others do
+    overlap each other (the lock is shared among them)."""
+    (tmp_path / "conftest.py").write_text(
+        f"import sys; sys.path.insert(0, {str(TESTS)!r})\n"
+        "import pytest\n"
+        "from _cpu_lock import cpu_held, lock_dir\n"
+        "def pytest_configure(config):\n"
+        "    config.addinivalue_line('markers', 'bench: alone')\n"
+        "@pytest.fixture(autouse=True)\n"
+        "def _alone(request):\n"
+        "    w = request.config.workerinput\n"
+        "    with cpu_held(lock_dir(w['testrunuid']),\n"
+        "                  request.node.get_closest_marker('bench') is not None):\n"
+        "        yield\n")
+    (tmp_path / "test_t.py").write_text(
+        "import time, pytest\n"
+        "def _span(name):\n"
+        "    t0 = time.time(); time.sleep(0.6); open(name, 'w').write(f'{t0} {time.time()}')\n"
+        "@pytest.mark.parametrize('i', range(7))\n"
+        "def test_other(i):\n"
+        "    _span(f'o{i}')\n"
+        "@pytest.mark.bench\n"
+        "@pytest.mark.parametrize('i', [0])\n"  # after two others in each worker's queue
+        "def test_bench(i):\n"
+        "    _span('b')\n")
+    (tmp_path / "pytest.ini").write_text("[pytest]\n")  # not the repo's addopts
+    res = subprocess.run([sys.executable, "-m", "pytest", "-q", "-n", "2", "-p",
+                          "no:cacheprovider", "test_t.py"], cwd=tmp_path,
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stdout + res.stderr
+
+    def span(name):
+        return tuple(map(float, (tmp_path / name).read_text().split()))
+
+    b0, b1 = span("b")
+    others = [span(f"o{i}") for i in range(7)]
+    assert all(t1 <= b0 or t0 >= b1 for t0, t1 in others), (b0, b1, others)
+    assert any(max(a[0], c[0]) < min(a[1], c[1])
+               for i, a in enumerate(others) for c in others[i + 1:]), others

@@ -634,12 +634,10 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
             delay_s = amount_at(faults, "compute_delay", a, t)
             # The measured step time (here: the injected one; the lockstep's own compute
             # takes no simulated time) whose p99 the request timing includes.
-            # Every step is late by the same injected delay, planning or not: it is the lead
-            # of new plans as well.
             measured = 0.0 if "compute_delay" in off else step_times[a].p99_s()
             local = LocalState(truth[a].p_est, truth[a].v_est, peer_p_m=truth[o].p,
                                peer_v_mps=truth[o].v, peer_trajectory=trajs[o],
-                               compute_delay_s=measured, plan_lead_s=measured)
+                               compute_delay_s=measured)
             items = reports[a] + [r for r in inbox[a] if r.msg.kind is not MessageKind.ACK]
             inbox[a], reports[a] = [], []
             out = units[a].step(tl[a], local, items)

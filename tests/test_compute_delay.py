@@ -14,7 +14,6 @@ from hypothesis import strategies as st
 from onboard.config.channels import load_channel
 from onboard.config.faults import parse_fault
 from onboard.config.scenarios import apply_overrides, load_scenario
-from onboard.config.vehicles import declared_tracking_bounds_m
 from onboard.runtime.guidance import (
     LocalState,
     SlowGuidance,
@@ -43,6 +42,24 @@ def test_the_measured_compute_delay_moves_the_request_earlier():
     # (1e-9: the two schedules are computed with the same floats but for the latency).
     assert base.t_request_s - slow.t_request_s == pytest.approx(0.2, abs=1e-9)
     assert slow.t_request_s > 0.0  # not clamped to "now": the lead is what moved it
+
+
+def test_a_longer_measured_delay_re_times_the_schedule_in_force():
+    """No new data, but the step time measured grew: the request of the schedule in force
+    moves earlier at once, not at the next data (kept, it was timed for the shorter
+    latency: in the lockstep at steady 20-50 ms steps, reactive changes came with no
+    request since the last data)."""
+    scen = load_scenario("relay")
+    gw = build_units(scen, "event", load_channel(scen.channel.file), 0.2)["give_way"]
+    p0 = np.asarray(gw.cfg.desired.eval(0.0), dtype=float)
+    gw.step(0.0, UnitLocal(p0, np.zeros(3)), [])
+    before = gw.state.schedule
+    p1 = np.asarray(gw.cfg.desired.eval(0.01), dtype=float)
+    gw.step(0.01, UnitLocal(p1, np.zeros(3), compute_delay_s=0.1), [])
+    after = gw.state.schedule
+    assert after is not before
+    assert before.t_request_s - after.t_request_s == pytest.approx(0.2, abs=0.02)
+    assert after.t_request_s > 0.01  # moved by the latency, not clamped to "now"
 
 
 def test_step_times_p99_follows_a_slow_spell_within_three_steps():
@@ -125,46 +142,3 @@ def test_lockstep_injects_compute_delay_and_the_request_moves_earlier(tmp_path):
     # Twice the 0.1-s step on top of the model's bound (1e-9: float sums of the same terms).
     assert on and all(a >= base + 0.2 - 1e-9 for t, a in on if t < 12.0)
     assert off[0][1] == pytest.approx(base)
-
-
-@pytest.mark.slow
-def test_plans_made_late_continue_the_reference_instead_of_jumping(tmp_path):
-    """Every give-way step 0.25 s late (a loaded companion): a plan branched at the step's
-    own time was adopted 0.25 s later and jumped the reference by what the two plans
-    differ in meanwhile, 0.55 m against the 0.2-m tracking bound (the bench's failure on a
-    loaded CI host, b516e0c). Branched ``plan_lead_s`` ahead, with the reactive change
-    decided that early and the request leading by it, the reference continues; with the
-    measurement off (the mechanism reverted) the jumps come back."""
-    fault = parse_fault("compute_delay:give_way@0:22:0.25")
-    scen = load_scenario("acceptance")
-    errs = {}
-    for name, off in (("on", ()), ("off", ("compute_delay",))):
-        summary = run(scen, 7, tmp_path / name, faults=[fault], disable_monitors=off)
-        errs[name] = summary["max_tracking_error_m"]
-        assert summary["violations_min"] == 0
-    bound = declared_tracking_bounds_m(scen)[1]  # the give-way's (0.2 m)
-    assert errs["on"] < 0.5 * bound < bound < errs["off"], errs
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("amount_s", [0.02, 0.05])
-def test_no_reactive_change_comes_before_its_request(tmp_path, amount_s):
-    """The reactive change is decided ``plan_lead_s`` before t_k and the request leads by
-    that much more; a schedule made before a slower step was measured timed its request
-    for the shorter lead, and the reactive change came with no request since the last data
-    (bench acceptance: at 14.08 s, the data at 13.29 s; here 1 and 4 such changes at these
-    steady delays). A longer latency now re-times the schedule: every reactive change
-    follows a request made since the last reception."""
-    from onboard.logs.flightlog import read_run
-
-    fault = parse_fault(f"compute_delay:give_way@0:22:{amount_s}")
-    run(load_scenario("acceptance"), 7, tmp_path / "run", faults=[fault])
-    asked, alone = False, []
-    for r in read_run(tmp_path / "run").agents["give_way"].records("/events"):
-        if r["type"] == "reception":
-            asked = False
-        elif r["type"] == "request":
-            asked = True
-        elif r["type"] == "reactive_change" and not asked:
-            alone.append(r["t"])
-    assert not alone, alone

@@ -10,8 +10,7 @@ it gets back a :class:`GuidanceStep`.  Adapters:
   the very object the lockstep simulator steps;
 * :class:`ThreadedGuidance` runs either in a worker thread, for the process shell only,
   and measures how long each step takes (:class:`StepTimes`): the p99 goes to the unit
-  with the next step (``LocalState.compute_delay_s``), into the request timing, and the
-  longest recent planning step (``LocalState.plan_lead_s``) into where new plans branch;
+  with the next step (``LocalState.compute_delay_s``), into the request timing;
 * :class:`SlowGuidance` injects ``compute_delay`` faults (``--fault``) on the bench.
 
 The process shell (:mod:`onboard.runtime.process`) imports these from here.
@@ -45,9 +44,8 @@ __all__ = [
 @dataclass(frozen=True, slots=True)
 class LocalState:
     """The agent's own estimated state, world frame: position [m, ENU], velocity [m/s],
-    acceleration [m/s^2], attitude ``q_wxyz`` (FLU -> ENU) at time ``t`` [s]; the p99 of
-    the measured guidance step time ``compute_delay_s`` [s] and how long the recent planning
-    steps took, ``plan_lead_s`` [s] (0 when not measured)."""
+    acceleration [m/s^2], attitude ``q_wxyz`` (FLU -> ENU) at time ``t`` [s]; and the p99
+    of the measured guidance step time ``compute_delay_s`` [s] (0 when not measured)."""
 
     t: float
     p_enu_m: np.ndarray
@@ -55,7 +53,6 @@ class LocalState:
     a_enu_mps2: np.ndarray
     q_wxyz: np.ndarray
     compute_delay_s: float = 0.0
-    plan_lead_s: float = 0.0
 
 
 class Guidance(Protocol):
@@ -123,8 +120,7 @@ class UnitGuidance:
         items = [r for r in inbox
                  if getattr(r, "msg", None) is None or r.msg.kind is not MessageKind.ACK]
         out = self.unit.step(t, UnitLocal(local.p_enu_m, local.v_enu_mps,
-                                          compute_delay_s=local.compute_delay_s,
-                                          plan_lead_s=local.plan_lead_s), items)
+                                          compute_delay_s=local.compute_delay_s), items)
         events = tuple((str(ev.type), _plain(ev.details)) for ev in out.events)
         tau = getattr(out.delay_estimate, "tau_max_s", None)
         delay = None if tau is None else {
@@ -176,9 +172,6 @@ class StepTimes:
         self._times.append(step_s)
         bisect.insort(self._sorted, step_s)
 
-    def max_s(self) -> float:
-        return self._sorted[-1] if self._sorted else 0.0
-
     def p99_s(self) -> float:
         a = self._sorted
         if not a:
@@ -209,11 +202,6 @@ class SlowGuidance:
         if extra > 0.0:
             time.sleep(extra)
         return out
-
-
-#: Planning steps whose longest sets the plan lead: a stall (a first import, a collection)
-#: is forgotten after this many plans.
-PLAN_WINDOW = 16
 
 
 class ThreadedGuidance:
@@ -253,10 +241,6 @@ class ThreadedGuidance:
         self._thread: threading.Thread | None = None
         self.late_steps = 0  # steps not finished within their tick's budget
         self.step_times = StepTimes()
-        # Planning steps (those with received data, or that changed the trajectory: new
-        # schedules and plans) are ~1 % of the steps and the slow ones, so the p99 of all
-        # misses them: their own window gives the plan lead.
-        self.plan_times = StepTimes(window=PLAN_WINDOW)
 
     def start_point(self) -> np.ndarray:
         return self.inner.start_point()
@@ -276,10 +260,7 @@ class ThreadedGuidance:
                     self._cv.notify_all()
                 return
             with self._cv:
-                took = time.perf_counter() - t0
-                self.step_times.add(took)
-                if inbox or getattr(result, "trajectory_changed", False):
-                    self.plan_times.add(took)
+                self.step_times.add(time.perf_counter() - t0)
                 self._done.append(result)
                 self._request = None
                 self._cv.notify_all()
@@ -293,9 +274,7 @@ class ThreadedGuidance:
             submitted = self._request is None and self._error is None
             if submitted:
                 if isinstance(local, LocalState):
-                    p99 = self.step_times.p99_s()
-                    local = dataclasses.replace(local, compute_delay_s=p99,
-                                                plan_lead_s=max(self.plan_times.max_s(), p99))
+                    local = dataclasses.replace(local, compute_delay_s=self.step_times.p99_s())
                 self._request, self._queued = (t, local, self._queued), []
                 self._cv.notify_all()
                 budget = None if self._last is None else self.budget_s

@@ -162,7 +162,7 @@ class GiveWayState:
         in its last ``S_S``; ``None`` before any: the briefed ``cfg.standon_limits`` hold.
     latency_s : float
         The request-answer latency (``EventConfig.latency_s`` with the measured compute
-        delay and plan lead) the schedule in force was computed with [s].
+        delay) the schedule in force was computed with [s].
     """
 
     trajectory: Any
@@ -424,9 +424,9 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
                 "tau_max_s": float(est.tau_max_s), "distance_m": d_max,
                 "reason": getattr(est, "reason", "")}))
     # A longer latency than the schedule was made with (a slower step was measured) moves
-    # its request earlier, and the reactive change is decided that much earlier too: kept,
-    # a request timed for the shorter one came after that decision (bench acceptance: a
-    # reactive change at 14.08 s with no request since the data at 13.29 s).
+    # its request earlier: kept, the request was timed for the shorter one and came too
+    # late for t_k (lockstep, steady 20-50-ms steps: 1-4 reactive changes with no request
+    # since the last data).
     need_schedule = (sched is None or new_data or recomputed
                      or cfg.events.latency_s > st.latency_s + 1e-9)
     # One try's bound spaces the resends and the hold of new plans; the request leads t_k
@@ -438,34 +438,27 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
     clock_now = _clock_now(cfg, clock, t)
     e_w_s = standon_margin_m(cfg, clock_now.bound_s if cfg.clock is not None else 0.0)
 
-    # A new plan branches off the flown one where this step's result takes effect,
-    # ``plan_lead_s`` (how long recent planning steps took) from now: adopted late, a plan
-    # branched at ``t`` jumped the reference by what the two differ in meanwhile (0.25-s
-    # steps: 0.55 m against the 0.2-m tracking bound); branched ahead it continues it.
-    t_plan = t + max(float(local.plan_lead_s), 0.0)
-
     # (3) proactive change / return, only on new data, over the span where w_S is known
     # (beyond its end a trajectory holds its end point, which the stand-on need not do).
-    if new_data and w_s is not None and w_s.t1 > t_plan + cfg.events.t_min_s:
-        h = min(cfg.proactive_horizon_s, w_s.t1 - t_plan)
+    if new_data and w_s is not None and w_s.t1 > t + cfg.events.t_min_s:
+        h = min(cfg.proactive_horizon_s, w_s.t1 - t)
         lo, hi = cfg.events.s_min_m + e_w_s, cfg.events.s_max_m - e_w_s
         returned = False
-        if mode != "desired" and _band_ok(cfg, cfg.desired, w_s, t_plan, t_plan + h, e_w_s):
+        if mode != "desired" and _band_ok(cfg, cfg.desired, w_s, t, t + h, e_w_s):
             # Back to w_G,d: within the band by a proactive rejoin; from outside it (after
             # an escape) by a return into the band, else a plain join.
-            cand = _band_plan(cfg, t_plan, traj, mode, w_s, lo, hi, h)
+            cand = _band_plan(cfg, t, traj, mode, w_s, lo, hi, h)
             if cand is None:
-                cand = cfg.planner.rejoin(t_plan, traj, cfg.desired, reactive=True)
+                cand = cfg.planner.rejoin(t, traj, cfg.desired, reactive=True)
             adopted = _adopt(cfg, sample, requests, answer_s, t, cand)
             if adopted is not None:
                 traj, mode, returned, sched = cand, "desired", True, adopted
                 events.append(Event(t, EventType.RETURN, {}))
         # An escape ends on the first data that allows it, whether or not w_G,d is clear:
         # the escape serves s_min only and would otherwise run on, away from the band.
-        if not returned and (mode == "reactive"
-                             or not _band_ok(cfg, traj, w_s, t_plan, t_plan + h, e_w_s)):
+        if not returned and (mode == "reactive" or not _band_ok(cfg, traj, w_s, t, t + h, e_w_s)):
             cause = "end_escape" if mode == "reactive" else "conflict_with_w_S"
-            cand = _band_plan(cfg, t_plan, traj, mode, w_s, lo, hi, h)
+            cand = _band_plan(cfg, t, traj, mode, w_s, lo, hi, h)
             adopted = _adopt(cfg, sample, requests, answer_s, t, cand)
             if adopted is not None:
                 traj, mode, sched = cand, "proactive", adopted
@@ -473,7 +466,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
             elif mode == "reactive":
                 # No plan into the band yet (too far or too fast): stop escaping once data
                 # says it is safe to, so that the way back stays short.
-                cand = cfg.planner.brake(t_plan, traj)
+                cand = cfg.planner.brake(t, traj)
                 adopted = _adopt(cfg, sample, requests, answer_s, t, cand)
                 if adopted is not None:
                     traj, mode, sched = cand, "proactive", adopted
@@ -491,11 +484,9 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
 
     # (4) reactive change: t_k reached without data. Once per data, or again after half
     # the contingency's verified horizon (a long blackout): this bounds the event rate.
-    # Decided ``plan_lead_s`` early, so that the switch takes effect by t_k, where the
-    # contingency branches off (the request leads by that much more: _with_compute_delay).
     may_react = (sample.t_lo_s != reacted_on
                  or t >= reacted_t + 0.5 * cfg.events.verify_horizon_s)
-    if t_plan >= sched.t_event_s and may_react:
+    if t >= sched.t_event_s and may_react:
         reacted_t, reacted_on = t, sample.t_lo_s
         switch, verified_until = _react(cfg, sample, t, traj, mode, sched, verified_until,
                                         events)
@@ -692,15 +683,13 @@ def _with_compute_delay(cfg: GiveWayConfig, local: LocalState) -> GiveWayConfig:
     ``latency_s`` counts two control periods (the stand-on answers at its next step, we
     read the answer at ours); a step that takes ``c`` sends the request ``c`` late and acts
     on the answer ``c`` late, so the p99 step time enters twice (threaded guidance on a
-    loaded companion finishes steps tens of ms late, issue 12). A planning step takes
-    ``p`` (``plan_lead_s``): the answer may wait that long behind one, and the reactive
-    change is decided ``p`` before ``t_k``; so ``p`` enters twice as well.
+    loaded companion finishes steps tens of ms late, issue 12).
     """
-    extra = 2.0 * max(float(local.compute_delay_s), 0.0) + max(float(local.plan_lead_s), 0.0)
-    if not extra > 0.0:
+    c = float(local.compute_delay_s)
+    if not c > 0.0:
         return cfg
     return dataclasses.replace(cfg, events=dataclasses.replace(
-        cfg.events, latency_s=cfg.events.latency_s + extra))
+        cfg.events, latency_s=cfg.events.latency_s + 2.0 * c))
 
 
 def _react(cfg: GiveWayConfig, sample: StandOnSample, t: float, traj: Any, mode: str,

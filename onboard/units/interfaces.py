@@ -36,11 +36,6 @@ class LocalState:
     compute_delay_s : float
         p99 of the agent's measured control-step time [s] (issue 12, item 5): how late a
         step's outputs leave; the give-way's request timing includes it.
-    plan_lead_s : float
-        How long the agent's recent planning steps (with received data, or that changed
-        its trajectory) took [s]: the give-way branches a new plan off that far ahead,
-        where it takes effect, and decides a reactive change that early, so that a plan
-        adopted late continues the reference instead of jumping.
     """
 
     p_m: np.ndarray
@@ -49,7 +44,6 @@ class LocalState:
     peer_v_mps: np.ndarray | None = None
     peer_trajectory: Any = None
     compute_delay_s: float = 0.0
-    plan_lead_s: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)

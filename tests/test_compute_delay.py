@@ -44,24 +44,6 @@ def test_the_measured_compute_delay_moves_the_request_earlier():
     assert slow.t_request_s > 0.0  # not clamped to "now": the lead is what moved it
 
 
-def test_a_longer_measured_delay_re_times_the_schedule_in_force():
-    """No new data, but the step time measured grew: the request of the schedule in force
-    moves earlier at once, not at the next data (kept, it was timed for the shorter
-    latency: in the lockstep at steady 20-50 ms steps, reactive changes came with no
-    request since the last data)."""
-    scen = load_scenario("relay")
-    gw = build_units(scen, "event", load_channel(scen.channel.file), 0.2)["give_way"]
-    p0 = np.asarray(gw.cfg.desired.eval(0.0), dtype=float)
-    gw.step(0.0, UnitLocal(p0, np.zeros(3)), [])
-    before = gw.state.schedule
-    p1 = np.asarray(gw.cfg.desired.eval(0.01), dtype=float)
-    gw.step(0.01, UnitLocal(p1, np.zeros(3), compute_delay_s=0.1), [])
-    after = gw.state.schedule
-    assert after is not before
-    assert before.t_request_s - after.t_request_s == pytest.approx(0.2, abs=0.02)
-    assert after.t_request_s > 0.01  # moved by the latency, not clamped to "now"
-
-
 def test_step_times_p99_follows_a_slow_spell_within_three_steps():
     steps = StepTimes(window=256)
     for _ in range(200):

@@ -160,9 +160,6 @@ class GiveWayState:
     standon_limits : MotionLimits or None
         The motion limits (and so the type: planar for a ground robot) the stand-on stated
         in its last ``S_S``; ``None`` before any: the briefed ``cfg.standon_limits`` hold.
-    latency_s : float
-        The request-answer latency (``EventConfig.latency_s`` with the measured compute
-        delay) the schedule in force was computed with [s].
     """
 
     trajectory: Any
@@ -187,7 +184,6 @@ class GiveWayState:
     clock: ClockState = ClockState()
     last_reply_s: tuple[float, float] = (math.nan, math.nan)
     standon_limits: MotionLimits | None = None
-    latency_s: float = 0.0
 
 
 _REQUEST_MEMORY = 32
@@ -423,12 +419,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
             events.append(Event(t, EventType.DELAY_UPDATE, {
                 "tau_max_s": float(est.tau_max_s), "distance_m": d_max,
                 "reason": getattr(est, "reason", "")}))
-    # A longer latency than the schedule was made with (a slower step was measured) moves
-    # its request earlier: kept, the request was timed for the shorter one and came too
-    # late for t_k (lockstep, steady 20-50-ms steps: 1-4 reactive changes with no request
-    # since the last data).
-    need_schedule = (sched is None or new_data or recomputed
-                     or cfg.events.latency_s > st.latency_s + 1e-9)
+    need_schedule = sched is None or new_data or recomputed
     # One try's bound spaces the resends and the hold of new plans; the request leads t_k
     # by all the tries epsilon needs (``est.tries``), so that resends still land before it.
     # The tries in the hold too were tried: on study_loss (30 % bursty loss, learned by D)
@@ -535,9 +526,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
                        reacted_on_s=reacted_on, verified_until_s=verified_until,
                        push_t_s=push_t, observed_error_m=observed, track_window=track,
                        standon_observed_m=standon_observed, t_step_s=t,
-                       clock=clock, last_reply_s=last_reply, standon_limits=told_limits,
-                       latency_s=cfg.events.latency_s if need_schedule or traj is not traj0
-                       else st.latency_s)
+                       clock=clock, last_reply_s=last_reply, standon_limits=told_limits)
     p_set = predict(sample, cfg.standon_limits, t) if cfg.emit_prediction else None
     return new, StepOutput(tuple(out), traj, traj is not traj0, tuple(events), p_set, est,
                            clock_now if clock is not st.clock else None)

@@ -489,6 +489,7 @@ class OnboardCore:
     def receive(self, messages: Sequence[Any]) -> None:
         """Queue received peer messages (``onboard.runtime.radio.Received``, with ``.msg`` and
         ``.t_rx_s``) for the guidance; kept until the mission starts."""
+        self._peer_heard = self._peer_heard or any(hasattr(m, "msg") for m in messages)
         if self.check is not None:
             from onboard.units.preflight import is_preflight
 
@@ -499,8 +500,6 @@ class OnboardCore:
             self._check_inbox.extend(m for m in messages if pre(m))
             del self._check_inbox[:-64]
             messages = [m for m in messages if not pre(m)]
-        self._peer_heard = self._peer_heard or any(hasattr(m, "msg") for m in messages) or (
-            self.check is not None and bool(self._check_inbox))
         if not self._peer_heard:
             # Lost before the peer was ever heard: its process may not have been running
             # (the bench starts both at once; the first pre-flight request went unanswered),

@@ -148,6 +148,51 @@ def test_stand_on_sends_measured_state_and_pushes_a_growing_bound():
         assert float(np.linalg.norm(m.p_meas_m - m.p_m)) == pytest.approx(off)
 
 
+def test_the_stated_bound_falls_back_once_the_window_forgets_the_excursion():
+    """The stand-on states its largest error of the last ``TRACK_WINDOW_S``, not of the
+    whole mission: 0.5 m off for 1 s, then on its reference again, it states 0.5 m until
+    the window has forgotten the excursion and its declared bound from then on; the
+    give-way's ``e_S`` follows the newest S_S down (an older one, reordered, changes
+    nothing). With the largest error ever kept (as before) the last assertions fail."""
+    from onboard.units.interfaces import TRACK_WINDOW_S, told_standon_bound_m
+
+    _, units = _units()
+    so = units["stand_on"]
+    cfg, st = so.cfg, standon_init(so.cfg)
+    w = cfg.desired
+    declared = cfg.tracking_bound_m
+
+    def reply_at(t, off):
+        nonlocal st
+        local = LocalState(w.eval(t) + [0.0, off, 0.0], w.eval(t, 1))
+        req = SimpleNamespace(msg=Request(sender_id=2, seq=int(t * 100), t_send_s=t),
+                              t_rx_s=t)
+        st, out = standon_step(cfg, st, t, local, [req])
+        return [m for m in out.outbox if m.reply_to == int(t * 100)][0]
+
+    stated = {t: reply_at(t, 0.5 if 3.0 <= t < 4.0 else 0.0).tracking_bound_m
+              for t in np.arange(2.0, 4.0 + TRACK_WINDOW_S + 2.0, 0.5)}
+    assert stated[2.0] == pytest.approx(declared)
+    assert stated[3.5] == pytest.approx(0.5)
+    assert stated[3.5 + TRACK_WINDOW_S - 0.5] == pytest.approx(0.5)  # still remembered
+    last = max(stated)
+    assert stated[last] == pytest.approx(declared) and last > 3.5 + TRACK_WINDOW_S
+
+    # The give-way side: the newest S_S's bound, whichever way it went.
+    def s_s(t, bound):
+        msg = StandOnData(1, int(t * 10), t, w.eval(t), w.eval(t, 1), [0.0, 0.0, 0.0],
+                          tracking_bound_m=bound)
+        return SimpleNamespace(msg=msg, t_rx_s=t)
+
+    events: list = []
+    told = told_standon_bound_m((-math.inf, 0.0), declared, 5.0, [s_s(5.0, 0.5)], events)
+    assert told[1] == pytest.approx(0.5, rel=1e-6) and len(events) == 1
+    told = told_standon_bound_m(told, declared, 13.0, [s_s(13.0, declared)], events)
+    assert told[1] == pytest.approx(declared, rel=1e-6)
+    reordered = told_standon_bound_m(told, declared, 13.1, [s_s(4.0, 0.9)], events)
+    assert reordered == told and len(events) == 1
+
+
 def test_the_formation_give_way_widens_its_stand_on_bound_when_told():
     """The circular give-way reads the stated bound as the relay's does: its stand-on
     sample (phase interval and height) grows with it, and it says so once."""

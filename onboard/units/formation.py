@@ -96,7 +96,13 @@ class FormationState:
     rtts_s: tuple[float, ...] = ()
     delay_state: Any = None
     delay: Any = None  # last delay estimate (``tau_max_s``); None before the first step
-    standon_observed_m: float = 0.0  # largest stand-on tracking error told [m] (issue 12)
+    #: ``(t_send_s, bound_m)`` of the newest stand-on tracking bound told (issue 12).
+    standon_told: tuple[float, float] = (-math.inf, 0.0)
+
+    @property
+    def standon_observed_m(self) -> float:
+        """The stand-on tracking error the newest ``S_S`` told [m]."""
+        return self.standon_told[1]
 
 
 def circle_sample(cfg: FormationConfig, p: np.ndarray, v: np.ndarray, t_lo: float,
@@ -197,9 +203,9 @@ def formation_step(cfg: FormationConfig, st: FormationState, t: float, local: Lo
     out: list = []
     # e_S is the larger of the declared and the told bound, as for the relay's give-way:
     # the next sample, the phase margins and the delay's distance bound use it.
-    told = told_standon_bound_m(st.standon_observed_m, cfg.standon_error_m, t, inbox, events)
-    if told > cfg.standon_error_m:
-        cfg = dataclasses.replace(cfg, standon_error_m=told)
+    told = told_standon_bound_m(st.standon_told, cfg.standon_error_m, t, inbox, events)
+    if told[1] > cfg.standon_error_m:
+        cfg = dataclasses.replace(cfg, standon_error_m=told[1])
     traj0 = traj = st.trajectory
     sample, seq, requests, outstanding = st.sample, st.seq, st.requests, st.outstanding
     t_event, rtts = st.t_event_s, st.rtts_s

@@ -33,11 +33,14 @@ from onboard.units.events import (
     min_inter_event_time,
     schedule_next,
 )
-from onboard.units.interfaces import (
+from onboard.units.interfaces import (  # TRACK_WINDOW_S: read here by tests and docs
+    TRACK_WINDOW_S,  # noqa: F401
     LinkAttempt,
     LocalState,
     StepOutput,
     _tau,
+    excess_window,
+    in_excursion,
     shift_trajectory,
     told_standon_bound_m,
     tracking_error_m,
@@ -147,9 +150,10 @@ class GiveWayState:
     track_window : tuple of (float, float)
         Those errors as ``(t_s, error_m)``, a running maximum: times increasing, errors
         decreasing (each one is the largest since it was measured).
-    standon_observed_m : float
-        Largest tracking error of the stand-on it was told of [m]: the bound its ``S_S``
-        stated, or the distance of its measured position from its reference.
+    standon_told : (float, float)
+        ``(t_send_s, bound_m)`` of the newest stand-on tracking error told: the bound its
+        ``S_S`` stated (its largest error of the last ``TRACK_WINDOW_S``), or the distance
+        of its measured position from its reference (``standon_observed_m``: the bound).
     t_step_s : float
         Time of the last step [s].
     clock : ClockState
@@ -179,11 +183,16 @@ class GiveWayState:
     push_t_s: float = -math.inf
     observed_error_m: float = 0.0
     track_window: tuple[tuple[float, float], ...] = ()
-    standon_observed_m: float = 0.0
+    standon_told: tuple[float, float] = (-math.inf, 0.0)
     t_step_s: float = -math.inf
     clock: ClockState = ClockState()
     last_reply_s: tuple[float, float] = (math.nan, math.nan)
     standon_limits: MotionLimits | None = None
+
+    @property
+    def standon_observed_m(self) -> float:
+        """The stand-on tracking error the newest ``S_S`` told [m]."""
+        return self.standon_told[1]
 
 
 _REQUEST_MEMORY = 32
@@ -339,7 +348,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
     events: list[Event] = []
     track, cfg, margin_changed = _tracking_monitor(cfg, st, t, local, events)
     observed = track[0][1] if track else 0.0
-    standon_observed, cfg = _standon_bound(cfg, st, t, inbox, events)
+    standon_told, cfg = _standon_bound(cfg, st, t, inbox, events)
     told_limits, cfg = _standon_motion(cfg, st, inbox)
     cfg = _with_compute_delay(cfg, local)
     out: list = []
@@ -525,7 +534,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
                        delay=est, delay_state=dstate, rtts_s=rtts, reacted_t_s=reacted_t,
                        reacted_on_s=reacted_on, verified_until_s=verified_until,
                        push_t_s=push_t, observed_error_m=observed, track_window=track,
-                       standon_observed_m=standon_observed, t_step_s=t,
+                       standon_told=standon_told, t_step_s=t,
                        clock=clock, last_reply_s=last_reply, standon_limits=told_limits)
     p_set = predict(sample, cfg.standon_limits, t) if cfg.emit_prediction else None
     return new, StepOutput(tuple(out), traj, traj is not traj0, tuple(events), p_set, est,
@@ -580,13 +589,6 @@ def believed_distance_m(p_own_m: Any, sample: StandOnSample, w_s: Any, t: float)
     return float(np.linalg.norm(np.asarray(p_own_m, dtype=float) - p_s))
 
 
-#: Window of the give-way's own tracking monitor [s]: the margin is the largest error
-#: measured in it (never below the declared bound). As long as an escape's verified horizon
-#: (``EventConfig.verify_horizon_s``, 8 s), so that a contingency taken during or because of
-#: an excursion is re-checked with a margin covering it for as long as its guarantee runs;
-#: after that much tracking within the declared bound the vehicle is back to the nominal
-#: flight its bound was calibrated on (method-notes section 11).
-TRACK_WINDOW_S = 8.0
 #: The margin is the windowed maximum rounded up to this [m]: larger, so still covering it,
 #: and it changes (and re-plans) once per 5 cm of rise or fall, not every step.
 TRACK_MARGIN_STEP_M = 0.05
@@ -614,13 +616,10 @@ def _tracking_monitor(cfg: GiveWayConfig, st: GiveWayState, t: float, local: Loc
     """
     err = tracking_error_m(local, st.trajectory, t)
     declared = cfg.events.own_error_m
-    recent = tuple(w for w in st.track_window if w[0] > t - TRACK_WINDOW_S)
-    if err > declared and not recent:
+    if err > declared and not in_excursion(st.track_window, t):
         events.append(Event(t, EventType.TRACKING_BOUND_EXCEEDED, {
             "error_m": err, "bound_m": declared}))
-    window = tuple(w for w in recent if w[1] > err)
-    if err > declared:
-        window += ((t, err),)
+    window = excess_window(st.track_window, t, err, declared)
     if not cfg.track_monitor:
         return window, cfg, False
     margin = _track_margin_m(declared, window)
@@ -632,9 +631,10 @@ def _tracking_monitor(cfg: GiveWayConfig, st: GiveWayState, t: float, local: Loc
 
 
 def _standon_bound(cfg: GiveWayConfig, st: GiveWayState, t: float, inbox: Sequence[Any],
-                   events: list[Event]) -> tuple[float, GiveWayConfig]:
-    """The largest stand-on tracking error told so far, and the configuration this step
-    runs with: ``e_S`` is the larger of the declared and the observed (issue 12).
+                   events: list[Event]) -> tuple[tuple[float, float], GiveWayConfig]:
+    """The newest stand-on tracking error told (``told_standon_bound_m``), and the
+    configuration this step runs with: ``e_S`` is the larger of the declared and the
+    observed (issue 12).
 
     Every ``S_S`` (a rate-limited push as well: the bound is a fact, not an event) states
     the stand-on's current bound and carries its measured state; the set ``P_S`` stays
@@ -643,10 +643,10 @@ def _standon_bound(cfg: GiveWayConfig, st: GiveWayState, t: float, inbox: Sequen
     contingency from this step on use it, so the give-way re-plans with the larger margin.
     """
     declared = cfg.standon_error_m
-    told = told_standon_bound_m(st.standon_observed_m, declared, t, inbox, events)
-    if told <= declared:
+    told = told_standon_bound_m(st.standon_told, declared, t, inbox, events)
+    if told[1] <= declared:
         return told, cfg
-    return told, dataclasses.replace(cfg, standon_error_m=told)
+    return told, dataclasses.replace(cfg, standon_error_m=told[1])
 
 
 def _standon_motion(cfg: GiveWayConfig, st: GiveWayState, inbox: Sequence[Any]

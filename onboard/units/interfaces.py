@@ -114,30 +114,59 @@ def link_attempts(t_s: float, attempts: int, delivered: bool, spacing_s: float
 BOUND_GROWTH_PUSH = 0.2
 
 
-def told_standon_bound_m(told_m: float, declared_m: float, t: float, inbox: Sequence[Any],
-                         events: list) -> float:
-    """The largest stand-on tracking error told so far [m], from ``told_m`` and the
-    ``S_S`` in ``inbox``: the bound each states, or the distance of its measured position
-    from its reference (issue 12). A ``peer_tracking_bound`` event goes into ``events`` when
-    it first passes ``declared_m`` and again per growth by ``BOUND_GROWTH_PUSH``.
+#: Errors beyond an agent's declared tracking bound are remembered this long [s]: the
+#: give-way's contingency guarantee (``EventConfig.verify_horizon_s``, 8 s), so that a
+#: contingency taken during or because of an excursion is checked with a margin covering it
+#: for as long as its guarantee runs; after that much tracking within the declared bound the
+#: vehicle is back to the nominal flight its bound was calibrated on (method-notes
+#: section 11). Both agents window their errors the same way.
+TRACK_WINDOW_S = 8.0
+
+
+def excess_window(window: tuple, t: float, err_m: float, declared_m: float) -> tuple:
+    """The errors beyond ``declared_m`` measured in the last ``TRACK_WINDOW_S`` after one at
+    ``t`` of ``err_m``, as ``(t_s, error_m)`` pairs with times increasing and errors
+    decreasing (a running maximum: ``window[0][1]`` is the largest)."""
+    kept = tuple(w for w in window if w[0] > t - TRACK_WINDOW_S and w[1] > err_m)
+    return kept + ((t, err_m),) if err_m > declared_m else kept
+
+
+def in_excursion(window: tuple, t: float) -> bool:
+    """Whether ``window`` still holds an error beyond the bound measured within
+    ``TRACK_WINDOW_S`` of ``t`` (an excursion in progress, or not yet forgotten)."""
+    return any(w[0] > t - TRACK_WINDOW_S for w in window)
+
+
+def told_standon_bound_m(told: tuple[float, float], declared_m: float, t: float,
+                         inbox: Sequence[Any], events: list) -> tuple[float, float]:
+    """``(t_send_s, bound_m)``: the stand-on tracking error told by the newest ``S_S`` so far,
+    from ``told`` and the ``S_S`` in ``inbox``: the bound it states (its windowed largest
+    error, ``standon_step``), or the distance of its measured position from its reference,
+    whichever is larger (issue 12). An older ``S_S`` than one applied (reordered) changes
+    nothing. A ``peer_tracking_bound`` event goes into ``events`` when it first passes
+    ``declared_m`` and again per growth by ``BOUND_GROWTH_PUSH``.
 
     Every ``S_S`` counts (a rate-limited push as well: the bound is a fact, not an event).
-    Both give-way units (relay and formation) use the larger of declared and told as ``e_S``.
+    The newest, not the largest ever: the stand-on states what its last ``TRACK_WINDOW_S``
+    measured, so the bound falls back once an excursion is over (before, one gust kept the
+    give-way's set wide for the rest of the mission). Both give-way units (relay and
+    formation) use the larger of declared and told as ``e_S``.
     """
-    told = told_m
+    t_told, before = told
+    bound = before
     for item in inbox:
         msg = getattr(item, "msg", None)  # a LinkAttempt is the radio's report, no message
-        if isinstance(msg, StandOnData):
+        if isinstance(msg, StandOnData) and msg.t_send_s >= t_told:
             deviation = (float(np.linalg.norm(msg.p_meas_m - msg.p_m))
                          if msg.t_meas_s == msg.t_send_s else 0.0)
             # float32 on the wire rounds a declared 0.2 m up by 3 nm: not an exceedance.
             stated = msg.tracking_bound_m * (1.0 - 2.0 * FLOAT32_REL_ERROR)
-            told = max(told, stated, deviation)
-    if told > declared_m and (told_m <= declared_m
-                              or told > (1.0 + BOUND_GROWTH_PUSH) * told_m):
+            t_told, bound = float(msg.t_send_s), max(stated, deviation)
+    if bound > declared_m and (before <= declared_m
+                               or bound > (1.0 + BOUND_GROWTH_PUSH) * before):
         events.append(Event(t, EventType.PEER_TRACKING_BOUND, {
-            "error_m": told, "bound_m": declared_m}))
-    return told
+            "error_m": bound, "bound_m": declared_m}))
+    return t_told, bound
 
 
 def tracking_error_m(local: LocalState, traj: Any, t: float) -> float:

@@ -22,6 +22,7 @@ from onboard.units.interfaces import (
     BOUND_GROWTH_PUSH,
     LocalState,
     StepOutput,
+    excess_window,
     tracking_error_m,
 )
 
@@ -77,7 +78,8 @@ class StandOnConfig:
 class StandOnState:
     """State of ``A_S``: its trajectory ``w_S``, next change index, message sequence, the
     time of the last push [s], whether a change waits to be pushed, whether the tracking
-    error is above its declared bound, the largest error measured [m], the bound last sent
+    error is above its declared bound, the largest error measured [m], the errors beyond
+    the declared bound of the last ``TRACK_WINDOW_S`` (``excess_window``), the bound last sent
     [m], whether a larger bound waits to be pushed, the clock exchanges with the give-way
     (from the stamps its requests echo), and the give-way's tracking bound as its requests
     state it (first stated, largest) [m]."""
@@ -89,6 +91,7 @@ class StandOnState:
     push_pending: bool = False
     tracking_exceeded: bool = False
     observed_error_m: float = 0.0
+    track_window: tuple[tuple[float, float], ...] = ()
     bound_sent_m: float = 0.0
     bound_pending: bool = False
     clock: ClockState = ClockState()
@@ -122,10 +125,14 @@ def standon_init(cfg: StandOnConfig) -> StandOnState:
     return StandOnState(trajectory=cfg.desired)
 
 
-def current_bound_m(cfg: StandOnConfig, observed_error_m: float) -> float:
-    """The tracking bound the stand-on states: declared, or the largest error measured."""
+def current_bound_m(cfg: StandOnConfig, window: tuple) -> float:
+    """The tracking bound the stand-on states: declared, or the largest error beyond it
+    measured in the last ``TRACK_WINDOW_S`` (``window``, from ``excess_window``). Windowed
+    as the give-way's own margin is: before, one excursion (a gust, a push) made the
+    stand-on state its largest error for the rest of the mission, and the give-way's set
+    stayed that much wider."""
     declared = cfg.tracking_bound_m if math.isfinite(cfg.tracking_bound_m) else 0.0
-    return max(declared, observed_error_m)
+    return max(declared, window[0][1]) if window else declared
 
 
 def _standon_data(cfg: StandOnConfig, traj: Any, t: float, seq: int, reply_to: int,
@@ -165,7 +172,8 @@ def standon_step(cfg: StandOnConfig, state: StandOnState, t: float, local: Local
     err = tracking_error_m(local, traj, t)
     exceeded = err > cfg.tracking_bound_m
     observed = max(state.observed_error_m, err)
-    bound = current_bound_m(cfg, observed)
+    window = excess_window(state.track_window, t, err, cfg.tracking_bound_m)
+    bound = current_bound_m(cfg, window)
     # The give-way's set assumes e_S: when it no longer holds, say so and tell the give-way
     # at once (a push), and again while the error keeps growing past what it was told.
     tell = exceeded and (not state.tracking_exceeded
@@ -202,8 +210,8 @@ def standon_step(cfg: StandOnConfig, state: StandOnState, t: float, local: Local
                                      item.t_rx_s))
             sent, tell = bound, False
             clock = standon_clock(cfg.clock, clock, msg, item.t_rx_s)
-    new_state = StandOnState(traj, nxt, seq, push_t, pending, exceeded, observed, sent, tell,
-                             clock, peer_bound)
+    new_state = StandOnState(traj, nxt, seq, push_t, pending, exceeded, observed, window,
+                             sent, tell, clock, peer_bound)
     est = clock_estimate(cfg.clock, clock, t) if clock is not state.clock else None
     return new_state, StepOutput(tuple(out), traj, changed, tuple(events), clock=est)
 

@@ -60,3 +60,32 @@ def test_the_full_share_off_the_upper_edge_finds_none(monkeypatch):
 def test_shadow_distance_margins(dist, want):
     # Band [2, 12]: 30 % (3 m) off the lower edge, at most 1 m off the upper one.
     assert shadow_distance_m(dist, 2.0, 12.0, 0.3) == pytest.approx(want)
+
+
+def _acceptance_shadows(t0s):
+    """The band projection of the acceptance mission's ``w_G,d`` around the stand-on's
+    changed ``w_S`` (from 6 s), from each data time in ``t0s``."""
+    scen = load_scenario("acceptance")
+    units = build_units(scen, "event", load_channel(scen.channel.file), 0.2)
+    gw, so = units["give_way"].cfg, units["stand_on"].cfg
+    t_c, changed = so.changes[0]
+    other = so.planner.rejoin(t_c, so.desired, changed)  # as the stand-on flies it
+    e = gw.events.own_error_m + gw.standon_error_m + gw.proactive_margin_m
+    lo, hi = gw.events.s_min_m + e, gw.events.s_max_m - e
+    return [gw.planner.band_shadow(t0, gw.desired, other, lo, hi,
+                                   min(gw.proactive_horizon_s, other.t1 - t0),
+                                   gw.desired.eval(t0)) for t0 in t0s]
+
+
+def test_a_band_projection_exists_whatever_the_data_time(monkeypatch):
+    """Whether the 1-s samples of the projection give a path within the limits depends on
+    where they fall (acceptance: from 6.048 s 2.131 m/s against the 2.1-m/s cap, from
+    6.008 s within): on the bench a reply 40 ms later left the give-way with no proactive
+    plan, chasing its ``t_k`` into an escape (0.243 m of tracking against 0.2). The coarser
+    sampling, tried next, gives one from every data time; without it some have none."""
+    import onboard.units.planning_unit as pu
+
+    t0s = [6.0 + 0.02 * i for i in range(81)]
+    assert all(s is not None for s in _acceptance_shadows(t0s))
+    monkeypatch.setattr(pu, "SHADOW_COARSE_STEP_S", pu.SHADOW_STEP_S)
+    assert any(s is None for s in _acceptance_shadows(t0s))

@@ -65,6 +65,10 @@ def timed_trajectory(times_s: Sequence[float], points_m: np.ndarray, limits: Any
 
 #: Sampling step [s] of the band projection of ``w_G,d`` (:meth:`PlanningT.band_shadow`).
 SHADOW_STEP_S = 1.0
+#: Sampling step [s] of the band projection tried when the one at ``SHADOW_STEP_S`` breaks
+#: the limits: smoother (it cuts the stand-on's corners more; the plan that follows it is
+#: verified against the band and ``P_S`` as any other).
+SHADOW_COARSE_STEP_S = 2.0
 #: Share of the band width kept off the lower edge by the band projection, as
 #: KeepSeparation's own ``band_margin``: nearer the lower edge the plan sits where ``P_S``
 #: (which dead-reckons the stand-on and knows nothing of ``w_S``) soon reaches, and requests
@@ -101,6 +105,26 @@ ESCAPE_SEARCH_ITERATIONS = 6
 #: Escapes of the search planned per schedule (over all its switch times): bounds the cost
 #: of a cornered give-way's schedule to about that many plans beyond the open-space one.
 ESCAPE_SEARCH_BUDGET = 24
+
+
+def _projection(t0: float, desired: Any, other: Any, horizon_s: float, step_s: float
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``desired`` seen from ``other`` at ``step_s`` on ``[t0, t0 + horizon_s]``: the times
+    (with one more, for the hold at the end), ``other``'s positions, the distances and the
+    unit directions (where ``desired`` meets ``other``, the previous direction)."""
+    n = max(int(math.ceil(horizon_s / step_s)), 1)
+    times = t0 + np.linspace(0.0, horizon_s, n + 1)
+    o = np.asarray(other.eval(times), dtype=float)
+    rel = np.asarray(desired.eval(times), dtype=float) - o
+    dist = np.linalg.norm(rel, axis=1)
+    unit = np.empty_like(rel)
+    last = np.array([0.0, 1.0, 0.0])
+    for i in range(len(times)):
+        if dist[i] > 1e-6:
+            last = rel[i] / dist[i]
+        unit[i] = last
+    # Repeat the last point: the shadow ends at rest and holds there.
+    return np.append(times, times[-1] + step_s), o, dist, unit
 
 
 @dataclass(frozen=True, slots=True)
@@ -282,25 +306,25 @@ class PlanningT:
         """
         from onboard.planning.planner import shadow_distance_m
 
-        n = max(int(math.ceil(horizon_s / SHADOW_STEP_S)), 1)
-        times = t0 + np.linspace(0.0, horizon_s, n + 1)
-        o = np.asarray(other.eval(times), dtype=float)
-        rel = np.asarray(desired.eval(times), dtype=float) - o
-        dist = np.linalg.norm(rel, axis=1)
-        # Where desired meets other the direction is undefined: keep the previous one.
-        unit = np.empty_like(rel)
-        last = np.array([0.0, 1.0, 0.0])
-        for i in range(len(times)):
-            if dist[i] > 1e-6:
-                last = rel[i] / dist[i]
-            unit[i] = last
-        # Repeat the last point: the shadow ends at rest and holds there.
-        times = np.append(times, times[-1] + SHADOW_STEP_S)
+        times, o, dist, unit = _projection(t0, desired, other, horizon_s, SHADOW_STEP_S)
         space = self.limits.airspace
         rel = shadow_distance_m(dist, s_lo_m, s_hi_m, SHADOW_MARGIN)[:, None] * unit
         plain = self._timed(times, o + rel)
-        if plain is not None or space is None or points_clear(space, o + rel).all():
+        if plain is not None:
             return plain
+        if space is None or points_clear(space, o + rel).all():
+            # Within the limits only between the samples' bulges (the rest-in-a segments
+            # through them overshoot the speed a little, and by how much depends on where
+            # the samples fall: acceptance, data at 6.048 s: 2.131 m/s against 2.1, at
+            # 6.008 s within): the coarser sampling, smoother, before giving up. Without
+            # it a data time 40 ms off left the give-way without a proactive plan and in
+            # a chase of its t_k into an escape (bench CI, and the lockstep with a 0.05-s
+            # compute delay).
+            times, o, dist, unit = _projection(t0, desired, other, horizon_s,
+                                               SHADOW_COARSE_STEP_S)
+            pts = o + shadow_distance_m(dist, s_lo_m, s_hi_m, SHADOW_MARGIN)[:, None] * unit
+            clear = space is None or points_clear(space, pts).all()
+            return self._timed(times, pts) if clear else None
         for margin in SHADOW_TURN_MARGINS:
             rel = shadow_distance_m(dist, s_lo_m, s_hi_m, margin)[:, None] * unit
             pts = clear_turns(space, o, rel, SHADOW_AIRSPACE_MARGIN_M,

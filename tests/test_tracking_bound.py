@@ -283,7 +283,7 @@ def test_the_own_margin_returns_to_the_declared_bound_and_the_give_way_to_its_pl
     declared one again, the give-way re-plans and returns to ``w_G,d``. Before, the
     largest error ever seen stayed the margin and it hovered on for good."""
     from onboard.trajectories.trajectory import Trajectory
-    from onboard.units.giveway import TRACK_WINDOW_S
+    from onboard.units.interfaces import TRACK_WINDOW_S
 
     path = tmp_path / "station.toml"
     path.write_text(STATION.replace("\\\n", ""))

@@ -33,8 +33,7 @@ from onboard.units.events import (
     min_inter_event_time,
     schedule_next,
 )
-from onboard.units.interfaces import (  # TRACK_WINDOW_S: read here by tests and docs
-    TRACK_WINDOW_S,  # noqa: F401
+from onboard.units.interfaces import (
     LinkAttempt,
     LocalState,
     StepOutput,

@@ -78,8 +78,8 @@ class StandOnConfig:
 class StandOnState:
     """State of ``A_S``: its trajectory ``w_S``, next change index, message sequence, the
     time of the last push [s], whether a change waits to be pushed, whether the tracking
-    error is above its declared bound, the largest error measured [m], the errors beyond
-    the declared bound of the last ``TRACK_WINDOW_S`` (``excess_window``), the bound last sent
+    error is above its declared bound, the errors beyond the declared bound of the last
+    ``TRACK_WINDOW_S`` (``excess_window``; the largest is the bound stated), the bound last sent
     [m], whether a larger bound waits to be pushed, the clock exchanges with the give-way
     (from the stamps its requests echo), and the give-way's tracking bound as its requests
     state it (first stated, largest) [m]."""
@@ -90,7 +90,6 @@ class StandOnState:
     push_t_s: float = -math.inf
     push_pending: bool = False
     tracking_exceeded: bool = False
-    observed_error_m: float = 0.0
     track_window: tuple[tuple[float, float], ...] = ()
     bound_sent_m: float = 0.0
     bound_pending: bool = False
@@ -171,7 +170,6 @@ def standon_step(cfg: StandOnConfig, state: StandOnState, t: float, local: Local
     events: list[Event] = []
     err = tracking_error_m(local, traj, t)
     exceeded = err > cfg.tracking_bound_m
-    observed = max(state.observed_error_m, err)
     window = excess_window(state.track_window, t, err, cfg.tracking_bound_m)
     bound = current_bound_m(cfg, window)
     # The give-way's set assumes e_S: when it no longer holds, say so and tell the give-way
@@ -210,8 +208,8 @@ def standon_step(cfg: StandOnConfig, state: StandOnState, t: float, local: Local
                                      item.t_rx_s))
             sent, tell = bound, False
             clock = standon_clock(cfg.clock, clock, msg, item.t_rx_s)
-    new_state = StandOnState(traj, nxt, seq, push_t, pending, exceeded, observed, window,
-                             sent, tell, clock, peer_bound)
+    new_state = StandOnState(traj, nxt, seq, push_t, pending, exceeded, window, sent, tell,
+                             clock, peer_bound)
     est = clock_estimate(cfg.clock, clock, t) if clock is not state.clock else None
     return new_state, StepOutput(tuple(out), traj, changed, tuple(events), clock=est)
 

@@ -111,19 +111,6 @@ def check_ports_free(ports: BenchPorts, host: str = "127.0.0.1",
                     f"--mavlink-base-port / --radio-base-port") from None
 
 
-def free_port_base(first: int = 21000, step: int = 37, last: int = 60000) -> int:
-    """A MAVLink base port ``b`` with every port of ``BenchPorts.from_bases(b, b + 2)`` free
-    now: for benches (and their tests) that run side by side. The bench checks them again
-    when it starts, so a port taken in between is still reported."""
-    for base in range(first, last, step):
-        try:
-            check_ports_free(BenchPorts.from_bases(base, base + 2))
-            return base
-        except PortTaken:
-            continue
-    raise PortTaken(f"no free bench ports between {first} and {last}")
-
-
 def _set_pdeathsig() -> None:
     """In the child before exec: die with SIGTERM when the bench process dies, and run
     :data:`BENCH_NICE_INCREMENT` nicer than the bench (if permitted)."""

@@ -10,7 +10,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_runtime import PREFLIGHT_S, Procs, _cli, _free_udp_port, _solo_config
+from _ports import free_port
+from test_runtime import PREFLIGHT_S, Procs, _cli, _solo_config
 
 from offboard.analysis.metrics import analyze
 from offboard.analysis.report import write_outputs
@@ -27,7 +28,7 @@ def flight(tmp_path_factory: pytest.TempPathFactory):
     tmp = tmp_path_factory.mktemp("flight")
     procs = Procs()
     try:
-        port = _free_udp_port()
+        port = free_port()
         procs.start(_cli("sim-bridge", "--sysid", "1", "--mavlink", f"udpout:127.0.0.1:{port}"),
                     tmp / "vehicle.log")
         epoch = time.time() + PREFLIGHT_S

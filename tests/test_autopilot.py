@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 import pytest
+from _ports import free_port
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, invariant, rule
@@ -322,10 +323,6 @@ TestSupervisorMachine.settings = settings(max_examples=150, stateful_step_count=
 
 # ----------------------------------------------------------- the UDP link, for real
 
-def _free_udp_port():
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Px4Endpoint:
@@ -370,7 +367,7 @@ def _poll_until(link, predicate, timeout=2.0):
 
 
 def test_link_talks_to_a_real_mavlink_endpoint_with_companion_ids():
-    port = _free_udp_port()
+    port = free_port()
     link = AutopilotLink(f"udp://127.0.0.1:{port}", sysid=1, insecure=True)
     link.open(time.time())
     peer = Px4Endpoint(port)
@@ -411,7 +408,7 @@ def test_link_talks_to_a_real_mavlink_endpoint_with_companion_ids():
 
 def test_signed_link_produces_frames_a_keyed_receiver_accepts():
     key = bytes(range(32))
-    port = _free_udp_port()
+    port = free_port()
     link = AutopilotLink(f"udp://127.0.0.1:{port}", sysid=3, signing_key=key)
     link.open(time.time())
     peer = Px4Endpoint(port, sysid=3, key=key)
@@ -436,7 +433,7 @@ def test_signed_link_accepts_only_authentic_fresh_telemetry():
     # must not lock out the genuine autopilot (pymavlink 2.4.50 records the timestamp
     # before checking the signature; onboard.autopilot.signing checks first).
     key = bytes(range(1, 33))
-    port = _free_udp_port()
+    port = free_port()
     link = AutopilotLink(f"udp://127.0.0.1:{port}", sysid=3, signing_key=key)
     link.open(time.time())
     genuine = Px4Endpoint(port, sysid=3, key=key)
@@ -476,7 +473,7 @@ def test_bad_urls_are_rejected_with_the_reason(url):
 
 
 def test_link_opens_nothing_in_init():
-    port = _free_udp_port()
+    port = free_port()
     AutopilotLink(f"udp://127.0.0.1:{port}", sysid=1, insecure=True)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", port))  # would fail with EADDRINUSE if __init__ had bound it
@@ -489,7 +486,7 @@ def test_fuzzed_datagrams_never_crash_the_link():
     """100,000 datagrams: random bytes, truncated and bit-flipped valid frames; a valid
     heartbeat after each batch must still get through (the parser is not wedged)."""
     rng = np.random.default_rng(20261213)
-    port = _free_udp_port()
+    port = free_port()
     link = AutopilotLink(f"udp://127.0.0.1:{port}", sysid=1, insecure=True)
     link.open(time.time())
     peer = Px4Endpoint(port)
@@ -580,7 +577,7 @@ def test_insecure_udp_link_is_pinned_to_the_first_sender_of_our_autopilot():
     """Issue 13, attack 1: a HEARTBEAT in AUTO.LAND and a LOCAL_POSITION_NED at (40, 40)
     from another port, once the genuine autopilot has spoken, are neither taken as the
     autopilot's nor do they redirect the companion's output."""
-    port = _free_udp_port()
+    port = free_port()
     link = AutopilotLink(f"udp://127.0.0.1:{port}", sysid=1, insecure=True)
     link.open(time.time())
     genuine, spoofer = Px4Endpoint(port), Px4Endpoint(port)  # same ids, other port
@@ -602,7 +599,7 @@ def test_insecure_udp_link_is_pinned_to_the_first_sender_of_our_autopilot():
 
 def test_signed_link_is_not_pinned_by_unsigned_frames_sent_first():
     key = bytes(range(5, 37))
-    port = _free_udp_port()
+    port = free_port()
     link = AutopilotLink(f"udp://127.0.0.1:{port}", sysid=2, signing_key=key)
     link.open(time.time())
     spoofer, genuine = Px4Endpoint(port, sysid=2), Px4Endpoint(port, sysid=2, key=key)

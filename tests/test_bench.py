@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _ports import free_bench_base
 
 from offboard import bench
 from offboard.bench_config import SCENARIO_FIELDS, BenchRefused, emulator_toml, vehicle_argv
@@ -42,12 +43,9 @@ BLACKOUT_MISSION_S = 28.0
 PREFLIGHT_S = 15.0  # process start ~8 s on a loaded CI machine + arm + OFFBOARD + take-off
 
 
-def _free_base() -> int:
-    return bench.free_port_base(21000, 37)
-
 
 def _run(tmp_path, scenario="relay", duration_s=MISSION_S, **kw):
-    base = _free_base()
+    base = free_bench_base()
     summary = bench.run_bench(scenario, tmp_path / "run", duration_s=duration_s,
                               mavlink_base_port=base, radio_base_port=base + 2,
                               preflight_s=PREFLIGHT_S, echo=lambda *_: None, **kw)
@@ -240,7 +238,7 @@ def test_emulator_and_vehicles_apply_the_scenario_field_by_field(tmp_path):
     report the scenario's channel, outages, wind, gusts and noise as they use them."""
     path = _scenario_file(tmp_path)
     scen = load_scenario(path)
-    base = _free_base()
+    base = free_bench_base()
     ports = bench.BenchPorts.from_bases(base, base + 2)
     paths = bench.write_configs(tmp_path / "run", str(path), scen, ports, time.time(), 100.0,
                                 30.0)
@@ -339,7 +337,7 @@ def test_relay_bench_run_keeps_separation_and_writes_the_run_folder(tmp_path):
     from offboard.analysis.metrics import analyze
     from onboard.logs.flightlog import read_run
 
-    base = _free_base()
+    base = free_bench_base()
     run_dir = tmp_path / "run"
     res = subprocess.run(
         [sys.executable, "-m", "offboard.cli", "bench", "relay", "--out", str(run_dir),
@@ -408,7 +406,7 @@ def test_a_bench_run_that_breaks_the_band_fails_with_the_reason(tmp_path):
     from test_scenario_checks import relay_with
 
     scenario = relay_with(tmp_path, "s_max_m = 13.0", "s_max_m = 6.0", "tight.toml")
-    base = _free_base()
+    base = free_bench_base()
     run_dir = tmp_path / "run"
     res = subprocess.run(
         [sys.executable, "-m", "offboard.cli", "bench", str(scenario), "--out", str(run_dir),
@@ -467,7 +465,7 @@ def test_killing_the_stand_on_leaves_the_give_way_safe(tmp_path):
 @pytest.mark.slow
 @pytest.mark.bench
 def test_ctrl_c_stops_every_part(tmp_path):
-    base = _free_base()
+    base = free_bench_base()
     run_dir = tmp_path / "run"
     proc = subprocess.Popen(
         [sys.executable, "-m", "offboard.cli", "bench", "relay", "--out", str(run_dir),
@@ -483,7 +481,7 @@ def test_ctrl_c_stops_every_part(tmp_path):
 @pytest.mark.bench
 def test_sigkill_of_the_bench_itself_leaves_no_orphans(tmp_path):
     """PR_SET_PDEATHSIG: the kernel SIGTERMs every part when the bench dies uncleanly."""
-    base = _free_base()
+    base = free_bench_base()
     run_dir = tmp_path / "run"
     proc = subprocess.Popen(
         [sys.executable, "-m", "offboard.cli", "bench", "relay", "--out", str(run_dir),

@@ -13,11 +13,11 @@ it flies, as a user's would.
 from __future__ import annotations
 
 import json
-import socket
 import threading
 import time
 
 import pytest
+from _ports import free_bench_base, free_block, free_port, free_tcp_port
 
 from offboard import bench
 
@@ -27,26 +27,8 @@ PREFLIGHT_S = 25.0  # process start takes 10-15 s on this loaded 2-core machine
 MISSION_S = 6.0
 
 
-def _free_udp_pair() -> int:
-    """A port P with P and P + 1 free for UDP now."""
-    for _ in range(50):
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            s.bind(("127.0.0.1", 0))
-            p = s.getsockname()[1]
-        if p < 65535:
-            try:
-                with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s2:
-                    s2.bind(("127.0.0.1", p + 1))
-                return p
-            except OSError:
-                continue
-    raise RuntimeError("no free UDP port pair")
 
 
-def _free_tcp() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class _GcsListener(threading.Thread):
@@ -125,8 +107,8 @@ class _FoxgloveClient(threading.Thread):
 def test_clients_watch_a_bench_run_live(tmp_path, capsys):
     pytest.importorskip("foxglove")
     pytest.importorskip("websockets")
-    base = bench.free_port_base(21000, 37)
-    gcs, fox = _free_udp_pair(), _free_tcp()
+    base = free_bench_base()
+    gcs, fox = free_block(2), free_tcp_port()
     stop = threading.Event()
     gcs_clients = [_GcsListener(gcs, stop), _GcsListener(gcs + 1, stop)]
     fox_client = _FoxgloveClient(fox, stop)
@@ -181,11 +163,10 @@ def test_a_solo_onboard_process_prints_its_progress_and_streams_to_foxglove(tmp_
     import sys
 
     from test_runtime import _solo_config
-    from test_vehicle_mavlink import free_port
 
     from sim_bridge.vehicle_launcher import start_vehicle
 
-    port, fox = free_port(), _free_tcp()
+    port, fox = free_port(), free_tcp_port()
     cfg = _solo_config(tmp_path, port, duration_s=4.0)
     stop = threading.Event()
     client = _FoxgloveClient(fox, stop)

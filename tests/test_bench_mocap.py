@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _ports import free_bench_base
 
-from offboard import bench
 from offboard.bench_mocap import forwarder_argv, mocap_ports, mocap_vehicle_args
 
 REPO = Path(__file__).resolve().parent.parent
@@ -24,18 +24,6 @@ MISSION_S = 26.0
 PREFLIGHT_S = 30.0
 
 
-def _free_mocap_base() -> int:
-    """A bench base port whose mocap ports (radio base + 5..8) are free too."""
-    first = 21000
-    while True:
-        base = bench.free_port_base(first, 37)
-        (m0, m1), (f0, f1) = mocap_ports(base + 2)
-        try:
-            bench.check_ports_free(bench.BenchPorts.from_bases(base, base + 2),
-                                   extra=[("mocap", p) for p in (m0, m1, f0, f1)])
-            return base
-        except bench.PortTaken:
-            first = base + 37
 
 
 def test_mocap_arguments_wire_each_vehicle_to_its_forwarder(tmp_path):
@@ -67,7 +55,7 @@ def test_an_unknown_position_source_is_refused_before_anything_starts(tmp_path):
 def test_relay_bench_flies_on_motion_capture(tmp_path):
     from onboard.logs.flightlog import read_agent_log, read_run
 
-    base = _free_mocap_base()
+    base = free_bench_base()
     run_dir = tmp_path / "run"
     res = subprocess.run(
         [sys.executable, "-m", "offboard.cli", "bench", "relay", "--out", str(run_dir),

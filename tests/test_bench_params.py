@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
+from _ports import free_port
 from pymavlink.dialects.v20 import common as _M
 
 from offboard import bench
@@ -26,10 +27,6 @@ from sim_bridge.vehicle import LinkSpec, MavlinkShell
 REPO = Path(__file__).resolve().parent.parent
 
 
-def _udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_deploy_params_are_the_deploy_guides():
@@ -47,8 +44,8 @@ def test_bench_vehicle_takes_the_deploy_params_and_signs(tmp_path):
     MAVLink, as a ground station would."""
     key_path = tmp_path / "mavlink.key"
     write_psk(key_path, generate_psk())
-    port = _udp_port()
-    ports = bench.BenchPorts((port, _udp_port()), (0, 0), (0, 0), _udp_port())
+    port = free_port()
+    ports = bench.BenchPorts((port, free_port()), (0, 0), (0, 0), free_port())
     scenario = load_scenario("relay")
     argv = bench.bench_vehicle_argv(scenario, 1, scenario.standon, ports, 0, key_path)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -85,7 +82,7 @@ def test_a_bad_param_on_the_vehicle_command_line_is_one_line():
     for arg, what in (("NOPE=1", "NOPE"), ("COM_OF_LOSS_T=99", "COM_OF_LOSS_T"),
                       ("COM_OF_LOSS_T", "NAME=NUMBER")):
         res = subprocess.run([sys.executable, "-m", "offboard.cli", "sim-bridge", "--sysid",
-                              "1", "--mavlink", f"udpout:127.0.0.1:{_udp_port()}",
+                              "1", "--mavlink", f"udpout:127.0.0.1:{free_port()}",
                               "--param", arg], capture_output=True, text=True, cwd=REPO,
                              timeout=60)
         assert res.returncode == 2 and what in res.stderr and "Traceback" not in res.stderr

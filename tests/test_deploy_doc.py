@@ -23,8 +23,8 @@ import tomllib
 from pathlib import Path
 
 import pytest
+from _ports import free_bench_base
 
-from offboard import bench
 from onboard.config import agent as agent_config
 
 REPO = Path(__file__).resolve().parent.parent
@@ -77,9 +77,6 @@ SUBSTITUTIONS = (
 )
 
 
-def _free_base() -> int:
-    return bench.free_port_base(31000, 37)
-
 
 def localise(cmd: str, root: Path, base: int = 0) -> tuple[str, set[int]]:
     """The command as run here, and which SUBSTITUTIONS applied."""
@@ -111,7 +108,7 @@ def _prepare(root: Path, base: int) -> None:
 
 def run_block(body: str, root: Path) -> tuple[subprocess.CompletedProcess, set[int], list]:
     """One ```bash block as one script (background jobs are stopped at its end)."""
-    base = _free_base()
+    base = free_bench_base()
     _prepare(root, base)
     lines, used, skipped = [], set(), []
     for cmd in (ln.strip() for ln in body.splitlines() if ln.strip()):

@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from test_vehicle_mavlink import free_port
+from _ports import free_port
 
 from offboard.fleet import FleetError, load_fleet, param_verdicts
 from onboard.config.keys import write_fleet_keys

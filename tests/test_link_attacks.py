@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 import pytest
+from _ports import free_bench_base, free_port
 from pymavlink.dialects.v20 import common as mavlink
 
 from offboard import bench
@@ -30,9 +31,6 @@ REPO = Path(__file__).resolve().parent.parent
 LAND = (4 << 16) | (6 << 24)  # PX4 custom mode AUTO.LAND
 MAV_CMD_COMPONENT_ARM_DISARM, MAV_CMD_DO_SET_MODE, FORCE = 400, 176, 21196
 
-
-def _free_base() -> int:
-    return bench.free_port_base(31000, 41)
 
 
 def _ready_port(log: Path, timeout_s: float) -> int | None:
@@ -89,7 +87,7 @@ class Attacker(threading.Thread):
 @pytest.mark.bench
 def test_bench_under_attack_flies_both_agents_to_the_end_with_s_min_kept(tmp_path):
     """Issue 13, attack 1: on main (bench unsigned) this ended both flights early."""
-    mission_s, base = 15.0, _free_base()
+    mission_s, base = 15.0, free_bench_base()
     run_dir = tmp_path / "run"
     ports = bench.BenchPorts.from_bases(base, base + 2)
     attacker = Attacker(run_dir, ports.mavlink)
@@ -159,10 +157,6 @@ def _agent_config(tmp_path: Path, role: str, sysid: int, peer: int, local: int, 
     return path
 
 
-def _udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 _HDR = struct.Struct("<BBBHHQIQd")  # docs/messages.md, table 1
@@ -181,8 +175,8 @@ def test_restart_with_the_clock_stepped_back_1h_no_nonce_reuse_no_lock_out(tmp_p
     psk = tmp_path / "link.psk"
     write_psk(psk, generate_psk())
     epoch = time.time() - 10.0
-    gw_port, tap_port = _udp_port(), _udp_port()
-    so_cfg = _agent_config(tmp_path, "stand_on", 1, 2, _udp_port(), tap_port, psk, epoch)
+    gw_port, tap_port = free_port(), free_port()
+    so_cfg = _agent_config(tmp_path, "stand_on", 1, 2, free_port(), tap_port, psk, epoch)
     gw_cfg = _agent_config(tmp_path, "give_way", 2, 1, gw_port, tap_port, psk, epoch)
     cfg = load_agent_config(gw_cfg)
     logger = RunLogger(tmp_path / "gw", "give_way")
@@ -278,7 +272,7 @@ def test_onboard_process_logs_reasons_and_stalls_and_tells_its_peer_when_it_give
     from onboard.runtime.process import RunClock, _open_radio
 
     keys = write_fleet_keys(tmp_path / "keys", [1, 2])
-    mav_port, gw_port, so_port = _udp_port(), _udp_port(), _udp_port()
+    mav_port, gw_port, so_port = free_port(), free_port(), free_port()
     epoch = time.time() + 14.0
     # The peer here is a radio, not a stand-on: nothing answers the pre-flight start
     # confirmation, which would refuse the mission (tests/test_preflight.py).

@@ -13,8 +13,9 @@ import time
 from pathlib import Path
 
 import pytest
+from _ports import free_port
 from test_runtime import _solo_config
-from test_vehicle_mavlink import _M, Client, free_port
+from test_vehicle_mavlink import _M, Client
 
 from onboard.logs.flightlog import read_agent_log
 from sim_bridge.vehicle_launcher import start_vehicle

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _ports import free_port
 
 from onboard.autopilot.rover import setpoint_message
 from onboard.autopilot.supervisor import Phase, SupervisorConfig
@@ -252,12 +253,6 @@ import sys  # noqa: E402
 import time  # noqa: E402
 
 
-def _free_udp_port():
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _cli(*args):
     return [sys.executable, "-m", "offboard.cli", *args]
 
@@ -315,7 +310,7 @@ PREFLIGHT_S = 12.0
 def test_solo_process_flies_sim_bridge_and_stops_cleanly_on_sigterm(tmp_path, procs):
     from onboard.logs.flightlog import read_agent_log
 
-    port = _free_udp_port()
+    port = free_port()
     procs.start(_cli("sim-bridge", "--sysid", "1", "--mavlink", f"udpout:127.0.0.1:{port}"),
                 tmp_path / "vehicle.log")
     cfg = _solo_config(tmp_path, port, duration_s=60.0)
@@ -384,7 +379,7 @@ def test_garbage_datagrams_at_the_onboard_process_do_not_crash_it(tmp_path, proc
     from onboard.link.messages import Codec, Heartbeat
     from onboard.logs.flightlog import read_agent_log
 
-    port, radio_port, peer_port = _free_udp_port(), _free_udp_port(), _free_udp_port()
+    port, radio_port, peer_port = free_port(), free_port(), free_port()
     procs.start(_cli("sim-bridge", "--sysid", "2", "--mavlink", f"udpout:127.0.0.1:{port}",
                      "--spawn-enu", "0,6.5"), tmp_path / "vehicle.log")
     cfg = _give_way_config(tmp_path, port, radio_port, peer_port, duration_s=60.0)

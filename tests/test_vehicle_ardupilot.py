@@ -5,12 +5,12 @@ users drive SITL (``tcp:`` connection, ``set_mode('GUIDED')`` by name, ``arducop
 
 from __future__ import annotations
 
-import socket
 import subprocess
 import sys
 import time
 
 import pytest
+from _ports import free_tcp_port
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -176,10 +176,6 @@ def test_state_machine_answers_every_command_event():
 
 
 # --- a real process, as ArduPilot users talk to SITL -----------------------------------------
-def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _wait(conn, pred, timeout_s: float = WAIT_S):

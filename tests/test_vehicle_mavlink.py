@@ -16,6 +16,7 @@ from collections.abc import Callable
 from functools import partial
 
 import pytest
+from _ports import free_port
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -33,10 +34,6 @@ CLIMB_THRUST = 0.65  # crazyflie hover is ~0.51 of max thrust (thrust-to-weight 
 RATE_TOL = 0.05  # counted messages vs rate x vehicle time over >= 2 s: +-1 message slack
 
 
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Client:

@@ -17,8 +17,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _ports import free_port
 from pymavlink.dialects.v20 import common as mavlink2
-from test_vehicle_mavlink import Client, free_port
+from test_vehicle_mavlink import Client
 
 from sim_bridge.physics.diffdrive import DiffDriveParams
 from sim_bridge.px4 import modes as pm

@@ -438,7 +438,10 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
     def on_signal(signum: int, _frame: Any) -> None:
         raise KeyboardInterrupt(f"signal {signum}")
 
-    old_term = signal.signal(signal.SIGTERM, on_signal)
+    # SIGINT too, explicitly: a bench started in the background of a script inherits SIGINT
+    # ignored (POSIX, without job control), and Ctrl-C or kill -INT must still stop it
+    # (fresh-clone CI of 48ca690 run with '&': a SIGINT 6 s in went unheard for the mission).
+    old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
         launcher.start("radio_emulator", [sys.executable, "-m", "sim_bridge.radio.emulator",
                                           "--config", str(paths["emulator"])], critical=True)
@@ -467,7 +470,8 @@ def run_bench(scenario_arg: str, out: Path | None, *, speed: float = 1.0,
         _supervise(launcher, epoch, duration, kill, echo,
                    [f for f in faults if f.kind == "companion_freeze"], live)
     finally:
-        signal.signal(signal.SIGTERM, old_term)
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
         live.close()
         # Onboard first (they land and close their logs), then vehicles and emulator.
         launcher.stop([c.name for c in launcher.children if c.name.startswith("onboard")])

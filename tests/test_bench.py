@@ -464,13 +464,20 @@ def test_killing_the_stand_on_leaves_the_give_way_safe(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.bench
+def _sigint_ignored() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def test_ctrl_c_stops_every_part(tmp_path):
+    """Started as a script's background job is (SIGINT inherited ignored), the bench still
+    stops on SIGINT: it installs its own handler rather than rely on Python's default."""
     base = free_bench_base()
     run_dir = tmp_path / "run"
     proc = subprocess.Popen(
         [sys.executable, "-m", "offboard.cli", "bench", "relay", "--out", str(run_dir),
          "--mavlink-base-port", str(base), "--radio-base-port", str(base + 2)],
-        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True,
+        preexec_fn=_sigint_ignored)
     time.sleep(6.0)
     os.killpg(proc.pid, signal.SIGINT)
     proc.wait(timeout=60)

@@ -337,18 +337,52 @@ def schedule_next(sample: StandOnSample, limits: MotionLimits, traj: PathLike, t
         t_hi = None
 
     # Latest switch time with a verified contingency, searching back from the crossing.
-    t_sw = t_end if t_lo is None else t_lo
-    contingency, verified = None, False
-    while True:
+    t_first = t_end if t_lo is None else t_lo
+
+    tried: dict[float, tuple[Any, bool]] = {}
+
+    def attempt(t_sw: float) -> tuple[Any, bool]:
+        """The escape leaving at ``t_sw``: the first that verifies, else the preferred."""
+        if t_sw not in tried:
+            tried[t_sw] = _attempt(t_sw)
+        return tried[t_sw]
+
+    def _attempt(t_sw: float) -> tuple[Any, bool]:
+        preferred = None
         for i, cand in enumerate(_options(plan_contingency(t_sw, traj))):
             if i == 0:
-                contingency = cand  # the preferred escape, should none verify
+                preferred = cand  # the preferred escape, should none verify
             if check_plan(sample, limits, cand, t_sw, t_sw + cfg.verify_horizon_s, cfg) is None:
-                contingency, verified = cand, True
-                break
-        if verified or t_sw <= t_now:
-            break
+                return cand, True
+        return preferred, False
+
+    t_sw = t_first
+    contingency, verified = attempt(t_sw)
+    cornered = escape_room is not None and float(escape_room(t_first, traj)) < 1.0
+    degraded = False
+    if not verified and cornered and t_sw > t_now:
+        # Cornered (the airspace closed directions): try leaving now before backing off
+        # step by step. A later switch meets a larger set grown from the same data, so
+        # where leaving now does not verify, leaving later rarely does (corridor: 50 switch
+        # times of 15-24 escapes each, every step, and none verified). The search stops
+        # there, and the plan in force is flown on until it is itself due (t_k at its own
+        # crossing), with the preferred escape, unverified, should no data come by then:
+        # escaping at once, unverified, bought a few metres along the wall and ran the
+        # give-way 40 m down the corridor, beyond s_max for good.
+        degraded = not attempt(t_now)[1]
+        # Leaving now verifies: bisect between now and the crossing for the latest switch
+        # that does (to backoff_s), assuming as above that verification is lost once with
+        # the switch time; ~6 attempts instead of the back-off's up to 50.
+        lo, hi = t_now, t_sw
+        while not degraded and hi - lo > cfg.backoff_s:
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if attempt(mid)[1] else (lo, mid)
+        if not degraded:
+            t_sw = lo
+            contingency, verified = attempt(lo)
+    while not (verified or degraded or t_sw <= t_now):
         t_sw = max(t_sw - cfg.backoff_s, t_now)
+        contingency, verified = attempt(t_sw)
     cause = "horizon" if t_lo is None else "s_min"
     t_event = t_sw
     if t_hi is not None and t_hi < t_event:

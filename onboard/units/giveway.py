@@ -437,10 +437,15 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
     clock_now = _clock_now(cfg, clock, t)
     e_w_s = standon_margin_m(cfg, clock_now.bound_s if cfg.clock is not None else 0.0)
 
+    fresh = None  # the schedule of the plan in force from this step's data, once computed
     # (3) proactive change / return, only on new data, over the span where w_S is known
     # (beyond its end a trajectory holds its end point, which the stand-on need not do).
     if new_data and w_s is not None and w_s.t1 > t + cfg.events.t_min_s:
         h = min(cfg.proactive_horizon_s, w_s.t1 - t)
+        if sched is not None and sched.boxed_in and t >= st.verified_until_s:
+            # Cornered by the last schedule: is the plan in force still, with this data?
+            fresh = _schedule(cfg, sample, requests, lead_s, t, traj, sched, st.t_step_s)
+        cornered = fresh is not None and fresh.boxed_in
         lo, hi = cfg.events.s_min_m + e_w_s, cfg.events.s_max_m - e_w_s
         returned = False
         if mode != "desired" and _band_ok(cfg, cfg.desired, w_s, t, t + h, e_w_s):
@@ -449,7 +454,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
             cand = _band_plan(cfg, t, traj, mode, w_s, lo, hi, h)
             if cand is None:
                 cand = cfg.planner.rejoin(t, traj, cfg.desired, reactive=True)
-            adopted = _adopt(cfg, sample, requests, answer_s, t, cand)
+            adopted = _adopt(cfg, sample, requests, answer_s, t, cand, cornered)
             if adopted is not None:
                 traj, mode, returned, sched = cand, "desired", True, adopted
                 events.append(Event(t, EventType.RETURN, {}))
@@ -458,7 +463,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
         if not returned and (mode == "reactive" or not _band_ok(cfg, traj, w_s, t, t + h, e_w_s)):
             cause = "end_escape" if mode == "reactive" else "conflict_with_w_S"
             cand = _band_plan(cfg, t, traj, mode, w_s, lo, hi, h)
-            adopted = _adopt(cfg, sample, requests, answer_s, t, cand)
+            adopted = _adopt(cfg, sample, requests, answer_s, t, cand, cornered)
             if adopted is not None:
                 traj, mode, sched = cand, "proactive", adopted
                 events.append(Event(t, EventType.PROACTIVE, {"cause": cause, "horizon_s": h}))
@@ -466,7 +471,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
                 # No plan into the band yet (too far or too fast): stop escaping once data
                 # says it is safe to, so that the way back stays short.
                 cand = cfg.planner.brake(t, traj)
-                adopted = _adopt(cfg, sample, requests, answer_s, t, cand)
+                adopted = _adopt(cfg, sample, requests, answer_s, t, cand, cornered)
                 if adopted is not None:
                     traj, mode, sched = cand, "proactive", adopted
                     events.append(Event(t, EventType.PROACTIVE, {"cause": "end_escape"}))
@@ -479,7 +484,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
         # so this keeps reactive changes bounded by receptions.
         reacted_on = -math.inf
     elif need_schedule:
-        sched = _schedule(cfg, sample, requests, lead_s, t, traj, sched, st.t_step_s)
+        sched = fresh or _schedule(cfg, sample, requests, lead_s, t, traj, sched, st.t_step_s)
 
     # (4) reactive change: t_k reached without data. Once per data, or again after half
     # the contingency's verified horizon (a long blackout): this bounds the event rate.
@@ -716,7 +721,7 @@ def _react(cfg: GiveWayConfig, sample: StandOnSample, t: float, traj: Any, mode:
 
 
 def _adopt(cfg: GiveWayConfig, sample: StandOnSample, requests: tuple, answer_s: float,
-           t: float, cand: Any) -> Schedule | None:
+           t: float, cand: Any, cornered: bool = False) -> Schedule | None:
     """The schedule of ``cand`` if ``cand`` may be taken, else ``None``.
 
     A new plan is taken only as a verified pair (method-notes section 6): it is flyable (the
@@ -725,6 +730,13 @@ def _adopt(cfg: GiveWayConfig, sample: StandOnSample, requests: tuple, answer_s:
     contingency leaving it at ``t_k`` (not before data could be renewed) is verified
     against ``P_S`` over the whole verification horizon.
     Otherwise the current plan and its verified contingency stay in force.
+
+    ``cornered``: the plan in force has no verified contingency either, because the
+    airspace closed escape directions (its schedule is boxed in). A plan whose schedule is
+    boxed in as well is then no worse, and it is taken on the same conditions but the
+    contingency: flyable, clear of the set until data could be renewed, its own ``t_k``
+    not before then. Without it a cornered give-way kept the plan it had (corridor: the
+    desired lane into the stand-on's swerve, or an escape 40 m down the corridor).
     """
     from onboard.planning.limits import check_limits
 
@@ -740,7 +752,8 @@ def _adopt(cfg: GiveWayConfig, sample: StandOnSample, requests: tuple, answer_s:
     # t_k no earlier than the next data could come: a plan whose contingency is due at once
     # is no better than the escape it would end (one was taken 80 ms before t_k, and the
     # escape that followed restarted from a brake).
-    return sched if sched.verified and sched.t_event_s >= t + hold else None
+    taken = sched.verified or (cornered and sched.boxed_in)
+    return sched if taken and sched.t_event_s >= t + hold else None
 
 
 class GiveWayUnit:

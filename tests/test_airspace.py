@@ -222,6 +222,63 @@ def test_cornered_request_leads_by_the_closed_share():
     assert boxed.boxed_in and not none.boxed_in and not cornered.boxed_in
 
 
+def _closing_encounter():
+    """The stand-on 15 m away flying at a give-way hovering at the origin."""
+    cfg = EventConfig(s_min_m=1.5, s_max_m=30.0, own_error_m=0.2, v_own_max_mps=3.15)
+    lim = MotionLimits(2.1, 1.0, -1.0, 1.0)
+    sample = StandOnSample(np.array([15.0, 0.0, 2.0]), np.array([-2.0, 0.0, 0.0]), 0.0, 0.0,
+                           0.2, 0.0)
+    return cfg, lim, sample, _hover([0.0, 0.0, 2.0], 0.0, 60.0)
+
+
+def _counted(verifies_until_s: float):
+    """A contingency planner whose escape verifies when it leaves by ``verifies_until_s``
+    (it is far away) and not later (it stays where the set arrives), counting its calls."""
+    calls = []
+
+    def plan(t, tr):
+        calls.append(t)
+        if t <= verifies_until_s:
+            return _hover([-80.0, 0.0, 2.0], t, t + 30.0)
+        return _hover([0.0, 0.0, 2.0], t, t + 30.0)
+
+    return plan, calls
+
+
+def test_a_cornered_give_way_without_any_escape_flies_its_plan_until_it_is_due():
+    """Nothing verifies, not even leaving now, and the airspace closed directions: t_k is
+    the plan's own crossing (what a verified escape would give), found in two switch times;
+    in open space the unverified escape stays due at once, as before."""
+    cfg, lim, sample, traj = _closing_encounter()
+    far = lambda t, tr: _hover([-80.0, 0.0, 2.0], t, t + 30.0)  # noqa: E731
+    crossing = schedule_next(sample, lim, traj, 0.1, 0.3, -math.inf, cfg, far).t_event_s
+    never, calls = _counted(-math.inf)
+    boxed = schedule_next(sample, lim, traj, 0.1, 0.3, -math.inf, cfg, never,
+                          lambda t, tr: 0.25)
+    assert boxed.boxed_in and not boxed.verified and boxed.contingency is not None
+    assert boxed.t_event_s == crossing > 1.0
+    assert sorted(set(calls)) == [0.1, crossing]
+    never, calls = _counted(-math.inf)
+    open_ = schedule_next(sample, lim, traj, 0.1, 0.3, -math.inf, cfg, never)
+    assert not open_.verified and open_.t_event_s == 0.1 and len(calls) > 2
+
+
+@pytest.mark.parametrize("until_s", [0.1, 0.35, 0.6, 0.97])
+def test_a_cornered_give_way_finds_the_latest_verified_switch_by_bisection(until_s):
+    cfg, lim, sample, traj = _closing_encounter()
+    plan, calls = _counted(until_s)
+    sched = schedule_next(sample, lim, traj, 0.1, 0.3, -math.inf, cfg, plan,
+                          lambda t, tr: 0.5)
+    assert sched.verified and until_s - cfg.backoff_s <= sched.t_event_s <= until_s
+    crossing = schedule_next(sample, lim, traj, 0.1, 0.3, -math.inf, cfg,
+                             _counted(math.inf)[0]).t_event_s
+    # The crossing, now, and halvings of the span between them to backoff_s.
+    assert len(set(calls)) <= 2 + math.ceil(math.log2((crossing - 0.1) / cfg.backoff_s))
+    linear, _ = _counted(until_s)
+    open_ = schedule_next(sample, lim, traj, 0.1, 0.3, -math.inf, cfg, linear)
+    assert until_s - cfg.backoff_s <= open_.t_event_s <= until_s  # the same switch, linearly
+
+
 LIM_S = {"v_max_mps": 2.1, "a_h_max_mps2": 2.0, "a_z_min_mps2": -1.5, "a_z_max_mps2": 1.5,
          "tilt_max_deg": 30.0}
 LIM_G = {"v_max_mps": 3.15, "a_h_max_mps2": 6.0, "a_z_min_mps2": -4.0, "a_z_max_mps2": 4.0,

@@ -85,6 +85,13 @@ def test_sim_analyze_accept(scenario: Path, model: str, tmp_path: Path, capsys,
     summary = json.loads((run_dir / "summary.json").read_text(encoding="utf-8"))
     assert summary["vehicle_model"] == model
     assert summary["duration_s"] == load_scenario(source).duration_s
+    # Issue 19: whatever else a run shows, no flown position enters an obstacle or leaves
+    # the volume; and a scenario with obstacles is a mission, not a study: flown whole, it
+    # passes (the shortened runs end before its changes, so method_exercised cannot hold).
+    assert summary["obstacle_violations"] == 0 and summary["volume_violations"] == 0, printed
+    space = load_scenario(source).airspace
+    if model == "kinematic" and space is not None and space.obstacles:
+        assert code == 0, printed
     _analyze_and_accept(run_dir, capsys)
 
 

@@ -33,15 +33,18 @@ def _ephemeral_first(default: int = 32768) -> int:
 
 
 def _worker_slice() -> range:
-    worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0")
-    index = int(worker[2:]) if worker[2:].isdigit() else 0
-    span = (_ephemeral_first() - FIRST_PORT) // _SLICES
-    start = FIRST_PORT + (index % _SLICES) * span
+    """xdist worker gwN scans slice N mod 8; a pytest without xdist (``-n 0``, or a second
+    suite beside CI) scans a ninth slice of its own."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+    index = int(worker[2:]) % _SLICES if worker[2:].isdigit() else _SLICES
+    span = (_ephemeral_first() - FIRST_PORT) // (_SLICES + 1)
+    start = FIRST_PORT + index * span
     return range(start, start + span)
 
 
 _SLICE = _worker_slice()
-_cursor = _SLICE.start
+# Two processes in one slice (two suites side by side) start apart, by their pids.
+_cursor = _SLICE.start + (os.getpid() * BENCH_BLOCK) % (len(_SLICE) - BENCH_BLOCK)
 
 
 def _bindable(port: int, kind: int) -> bool:

@@ -500,3 +500,29 @@ def test_a_new_plans_t_k_is_acted_on_even_after_a_reaction_on_the_same_data():
         st, out = giveway_step(gw.cfg, st, t, _local(st.trajectory, t), [])
         reacted += [t for e in out.events if e.type == EventType.REACTIVE]
     assert reacted and t_k <= reacted[0] < t_k + DT_S + 1e-9
+
+
+def test_a_cornered_plan_is_replaced_only_by_one_as_degraded_and_safe_until_data():
+    """corridor at its start: no escape verifies leaving the desired lane (boxed in). A
+    move 2 m along the lane, boxed in as well and clear of the set until data could come,
+    is taken only when the plan in force is cornered; a plan into the stand-on never."""
+    from onboard.planning.planner import GoTo, plan
+    from onboard.units.giveway import _adopt, _answer_bound, _schedule
+
+    scen = apply_overrides(load_scenario("corridor"), {"control_hz": 50})
+    gw = build_units(scen, "event", load_channel(scen.channel.file), TRACK_M)["give_way"]
+    cfg, t, w = gw.cfg, 0.0, gw.cfg.desired
+    sample = cfg.initial_sample
+    ans = _answer_bound(cfg, gw.state.delay, ())
+    in_force = _schedule(cfg, sample, (), ans, t, w)
+    assert in_force.boxed_in and in_force.t_event_s > t  # t_k at the lane's own crossing
+    along = plan(GoTo(w.flat_outputs(t), t, w.eval(t) + np.array([2.0, 0.0, 0.0])),
+                 cfg.planner.limits).trajectory
+    assert _schedule(cfg, sample, (), ans, t, along).boxed_in
+    assert _adopt(cfg, sample, (), ans, t, along) is None  # not a verified pair
+    taken = _adopt(cfg, sample, (), ans, t, along, in_force)
+    assert taken is not None and taken.boxed_in and not taken.verified
+    # Towards the stand-on: the set reaches it before data could come, cornered or not.
+    at_it = plan(GoTo(w.flat_outputs(t), t, sample.position_m + np.array([0.0, 1.0, 0.5])),
+                 cfg.planner.limits).trajectory
+    assert _adopt(cfg, sample, (), ans, t, at_it, in_force) is None

@@ -442,10 +442,11 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
     # (beyond its end a trajectory holds its end point, which the stand-on need not do).
     if new_data and w_s is not None and w_s.t1 > t + cfg.events.t_min_s:
         h = min(cfg.proactive_horizon_s, w_s.t1 - t)
-        if sched is not None and sched.boxed_in and t >= st.verified_until_s:
+        if (sched is not None and sched.boxed_in and t >= st.verified_until_s
+                and not _escape_verifies(cfg, sample, t, traj, mode)):
             # Cornered by the last schedule: is the plan in force still, with this data?
             fresh = _schedule(cfg, sample, requests, lead_s, t, traj, sched, st.t_step_s)
-        cornered = fresh is not None and fresh.boxed_in
+        cornered = fresh if fresh is not None and fresh.boxed_in else None
         lo, hi = cfg.events.s_min_m + e_w_s, cfg.events.s_max_m - e_w_s
         returned = False
         if mode != "desired" and _band_ok(cfg, cfg.desired, w_s, t, t + h, e_w_s):
@@ -720,8 +721,17 @@ def _react(cfg: GiveWayConfig, sample: StandOnSample, t: float, traj: Any, mode:
     return sched.contingency, (sched.t_event_s + horizon) if sched.verified else -math.inf
 
 
+def _escape_verifies(cfg: GiveWayConfig, sample: StandOnSample, t: float, traj: Any,
+                     mode: str) -> bool:
+    """An escape is in flight and this data verifies it over the whole horizon (``_react``
+    would keep it): no plan without a verified contingency may replace it."""
+    return mode == "reactive" and check_plan(sample, cfg.standon_limits, traj, t,
+                                             t + cfg.events.verify_horizon_s,
+                                             cfg.events) is None
+
+
 def _adopt(cfg: GiveWayConfig, sample: StandOnSample, requests: tuple, answer_s: float,
-           t: float, cand: Any, cornered: bool = False) -> Schedule | None:
+           t: float, cand: Any, cornered: Schedule | None = None) -> Schedule | None:
     """The schedule of ``cand`` if ``cand`` may be taken, else ``None``.
 
     A new plan is taken only as a verified pair (method-notes section 6): it is flyable (the
@@ -731,12 +741,16 @@ def _adopt(cfg: GiveWayConfig, sample: StandOnSample, requests: tuple, answer_s:
     against ``P_S`` over the whole verification horizon.
     Otherwise the current plan and its verified contingency stay in force.
 
-    ``cornered``: the plan in force has no verified contingency either, because the
-    airspace closed escape directions (its schedule is boxed in). A plan whose schedule is
-    boxed in as well is then no worse, and it is taken on the same conditions but the
-    contingency: flyable, clear of the set until data could be renewed, its own ``t_k``
-    not before then. Without it a cornered give-way kept the plan it had (corridor: the
-    desired lane into the stand-on's swerve, or an escape 40 m down the corridor).
+    ``cornered``: the schedule of the plan in force from this data, when it has no verified
+    contingency either because the airspace closed escape directions (boxed in), and no
+    escape in flight verifies. A plan whose schedule is boxed in as well is equally
+    degraded, and it is taken on the same conditions but the verified contingency:
+    flyable, clear of the set until data could be renewed, its own ``t_k`` not before
+    then nor before the plan in force's (the set reaches it no sooner: no worse in the one
+    figure a degraded plan has), and an escape (unverified) at that ``t_k`` if the plan in
+    force had one. Without
+    it a cornered give-way kept the plan it had (corridor: the desired lane into the
+    stand-on's swerve, or an escape 40 m down the corridor).
     """
     from onboard.planning.limits import check_limits
 
@@ -752,7 +766,9 @@ def _adopt(cfg: GiveWayConfig, sample: StandOnSample, requests: tuple, answer_s:
     # t_k no earlier than the next data could come: a plan whose contingency is due at once
     # is no better than the escape it would end (one was taken 80 ms before t_k, and the
     # escape that followed restarted from a brake).
-    taken = sched.verified or (cornered and sched.boxed_in)
+    taken = sched.verified or (
+        cornered is not None and sched.boxed_in and sched.t_event_s >= cornered.t_event_s
+        and (sched.contingency is not None or cornered.contingency is None))
     return sched if taken and sched.t_event_s >= t + hold else None
 
 

@@ -31,9 +31,9 @@ def _lockstep(run_dir: Path) -> None:
 
 
 def _bench(run_dir: Path) -> None:
-    import test_bench  # the bench tests' free-port search
+    from _ports import free_bench_base
 
-    base = test_bench._free_base()
+    base = free_bench_base()
     res = subprocess.run(
         [sys.executable, "-m", "offboard.cli", "bench", "acceptance", "--out", str(run_dir),
          "--preflight", str(PREFLIGHT_S), "--no-plots",

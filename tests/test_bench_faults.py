@@ -11,7 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_bench import PREFLIGHT_S, _free_base, _no_children_left
+from _ports import free_bench_base
+from test_bench import PREFLIGHT_S, _no_children_left
 
 from offboard import bench
 from offboard.bench_config import emulator_toml
@@ -147,7 +148,7 @@ def test_a_pushed_vehicle_leaves_its_bound_in_the_lockstep_wind_model():
 def test_a_telemetry_freeze_on_the_bench_is_noticed_and_flown_through(tmp_path):
     from onboard.logs.flightlog import read_agent_log
 
-    base = _free_base()
+    base = free_bench_base()
     summary = bench.run_bench("relay", tmp_path / "run", duration_s=FREEZE_MISSION_S,
                               mavlink_base_port=base, radio_base_port=base + 2,
                               preflight_s=PREFLIGHT_S, echo=lambda *_: None,

@@ -25,7 +25,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_bench import _free_base, _no_children_left
+from _ports import free_bench_base
+from test_bench import _no_children_left
 
 REPO = Path(__file__).resolve().parent.parent
 SCENARIO = REPO / "tests" / "scenarios" / "robots_bench.toml"
@@ -42,7 +43,7 @@ def test_bench_flies_a_robot_pair_through_px4_rovers_and_only_planner_limits_fai
     from onboard.config.vehicles import load_vehicle
     from onboard.logs.flightlog import read_run
 
-    base = _free_base()
+    base = free_bench_base()
     run_dir = tmp_path / "run"
     res = subprocess.run(
         [sys.executable, "-m", "offboard.cli", "bench", str(SCENARIO), "--out", str(run_dir),

@@ -196,32 +196,6 @@ def dataclasses_replace(obj, **kw):
     return dataclasses.replace(obj, **kw)
 
 
-def test_cornered_request_leads_by_the_closed_share():
-    """No escape at all (boxed in): the request leads by two answer bounds, not one."""
-    cfg = EventConfig(s_min_m=1.5, s_max_m=30.0, own_error_m=0.2, v_own_max_mps=3.15)
-    lim = MotionLimits(2.1, 1.0, -1.0, 1.0)
-    sample = StandOnSample(np.array([15.0, 0.0, 2.0]), np.array([-2.0, 0.0, 0.0]), 0.0, 0.0,
-                           0.2, 0.0)
-    traj = _hover([0.0, 0.0, 2.0], 0.0, 60.0)
-    tau = 0.3
-
-    def far(t, tr):  # a contingency the set cannot reach: t_k is the crossing itself
-        return _hover([-80.0, 0.0, 2.0], t, t + 30.0)
-
-    open_ = schedule_next(sample, lim, traj, 0.1, tau, -math.inf, cfg, far)
-    cornered = schedule_next(sample, lim, traj, 0.1, tau, -math.inf, cfg, far,
-                             lambda t, tr: 0.25)
-    assert open_.verified and cornered.verified and open_.t_event_s > 1.0
-    assert cornered.t_event_s == open_.t_event_s and cornered.escape_room == 0.25
-    assert open_.t_request_s - cornered.t_request_s == pytest.approx(
-        0.75 * answer_time(cfg, tau))
-    # No verified escape and the airspace closed directions: boxed in (the event's cause).
-    boxed = schedule_next(sample, lim, traj, 0.1, tau, -math.inf, cfg, lambda t, tr: None,
-                          lambda t, tr: 0.0)
-    none = schedule_next(sample, lim, traj, 0.1, tau, -math.inf, cfg, lambda t, tr: None)
-    assert boxed.boxed_in and not none.boxed_in and not cornered.boxed_in
-
-
 def _closing_encounter():
     """The stand-on 15 m away flying at a give-way hovering at the origin."""
     cfg = EventConfig(s_min_m=1.5, s_max_m=30.0, own_error_m=0.2, v_own_max_mps=3.15)
@@ -245,13 +219,33 @@ def _counted(verifies_until_s: float):
     return plan, calls
 
 
+def test_cornered_request_leads_by_the_closed_share():
+    """No escape at all (boxed in): the request leads by two answer bounds, not one."""
+    cfg, lim, sample, traj = _closing_encounter()
+    tau = 0.3
+    far, _ = _counted(math.inf)  # a contingency the set cannot reach: t_k is the crossing
+
+    open_ = schedule_next(sample, lim, traj, 0.1, tau, -math.inf, cfg, far)
+    cornered = schedule_next(sample, lim, traj, 0.1, tau, -math.inf, cfg, far,
+                             lambda t, tr: 0.25)
+    assert open_.verified and cornered.verified and open_.t_event_s > 1.0
+    assert cornered.t_event_s == open_.t_event_s and cornered.escape_room == 0.25
+    assert open_.t_request_s - cornered.t_request_s == pytest.approx(
+        0.75 * answer_time(cfg, tau))
+    # No verified escape and the airspace closed directions: boxed in (the event's cause).
+    boxed = schedule_next(sample, lim, traj, 0.1, tau, -math.inf, cfg, lambda t, tr: None,
+                          lambda t, tr: 0.0)
+    none = schedule_next(sample, lim, traj, 0.1, tau, -math.inf, cfg, lambda t, tr: None)
+    assert boxed.boxed_in and not none.boxed_in and not cornered.boxed_in
+
+
 def test_a_cornered_give_way_without_any_escape_flies_its_plan_until_it_is_due():
     """Nothing verifies, not even leaving now, and the airspace closed directions: t_k is
     the plan's own crossing (what a verified escape would give), found in two switch times;
     in open space the unverified escape stays due at once, as before."""
     cfg, lim, sample, traj = _closing_encounter()
-    far = lambda t, tr: _hover([-80.0, 0.0, 2.0], t, t + 30.0)  # noqa: E731
-    crossing = schedule_next(sample, lim, traj, 0.1, 0.3, -math.inf, cfg, far).t_event_s
+    crossing = schedule_next(sample, lim, traj, 0.1, 0.3, -math.inf, cfg,
+                             _counted(math.inf)[0]).t_event_s
     never, calls = _counted(-math.inf)
     boxed = schedule_next(sample, lim, traj, 0.1, 0.3, -math.inf, cfg, never,
                           lambda t, tr: 0.25)

@@ -324,7 +324,6 @@ TestSupervisorMachine.settings = settings(max_examples=150, stateful_step_count=
 # ----------------------------------------------------------- the UDP link, for real
 
 
-
 class Px4Endpoint:
     """A bare pymavlink endpoint speaking as an autopilot (sysid 1, compid 1)."""
 

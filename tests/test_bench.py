@@ -43,7 +43,6 @@ BLACKOUT_MISSION_S = 28.0
 PREFLIGHT_S = 15.0  # process start ~8 s on a loaded CI machine + arm + OFFBOARD + take-off
 
 
-
 def _run(tmp_path, scenario="relay", duration_s=MISSION_S, **kw):
     base = free_bench_base()
     summary = bench.run_bench(scenario, tmp_path / "run", duration_s=duration_s,

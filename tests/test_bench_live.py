@@ -27,10 +27,6 @@ PREFLIGHT_S = 25.0  # process start takes 10-15 s on this loaded 2-core machine
 MISSION_S = 6.0
 
 
-
-
-
-
 class _GcsListener(threading.Thread):
     """pymavlink listening where a ground station listens; counts messages per sysid."""
 

@@ -24,8 +24,6 @@ MISSION_S = 26.0
 PREFLIGHT_S = 30.0
 
 
-
-
 def test_mocap_arguments_wire_each_vehicle_to_its_forwarder(tmp_path):
     (m0, m1), (f0, f1) = mocap_ports(15102)
     assert len({m0, m1, f0, f1, *range(15102, 15107)}) == 9  # no port shared

@@ -27,8 +27,6 @@ from sim_bridge.vehicle import LinkSpec, MavlinkShell
 REPO = Path(__file__).resolve().parent.parent
 
 
-
-
 def test_deploy_params_are_the_deploy_guides():
     # Sections 2-9 are the multicopter's; from section 10 on (fleet, radios, SITL, mocap,
     # rovers) each has its own values.

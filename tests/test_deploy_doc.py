@@ -77,7 +77,6 @@ SUBSTITUTIONS = (
 )
 
 
-
 def localise(cmd: str, root: Path, base: int = 0) -> tuple[str, set[int]]:
     """The command as run here, and which SUBSTITUTIONS applied."""
     used = set()

@@ -32,7 +32,6 @@ LAND = (4 << 16) | (6 << 24)  # PX4 custom mode AUTO.LAND
 MAV_CMD_COMPONENT_ARM_DISARM, MAV_CMD_DO_SET_MODE, FORCE = 400, 176, 21196
 
 
-
 def _ready_port(log: Path, timeout_s: float) -> int | None:
     """The UDP port a sim-bridge vehicle sends from, read from its ready line."""
     end = time.monotonic() + timeout_s
@@ -155,8 +154,6 @@ def _agent_config(tmp_path: Path, role: str, sysid: int, peer: int, local: int, 
         "radio": {"local": f"127.0.0.1:{local}", "peer": f"127.0.0.1:{peer_port}",
                   "peer_sysid": peer, "key_file": str(psk)}}))
     return path
-
-
 
 
 _HDR = struct.Struct("<BBBHHQIQd")  # docs/messages.md, table 1

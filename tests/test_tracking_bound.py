@@ -246,8 +246,6 @@ def test_the_give_way_tells_the_stand_on_its_own_bound_in_every_request():
     assert seen == [pytest.approx(0.30, rel=1e-6), pytest.approx(0.40, rel=1e-6)]
 
 
-
-
 #: Two vehicles holding station 12.4 m apart (s_max = 13 m): ``w_G,d`` keeps the band with
 #: the declared margin (0.2 m), not with a 1-m one.
 STATION = """name = "station"

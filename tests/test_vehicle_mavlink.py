@@ -34,8 +34,6 @@ CLIMB_THRUST = 0.65  # crazyflie hover is ~0.51 of max thrust (thrust-to-weight 
 RATE_TOL = 0.05  # counted messages vs rate x vehicle time over >= 2 s: +-1 message slack
 
 
-
-
 class Client:
     """A pymavlink companion-style client (sysid 200, compid 191) listening on a udpin port
     (PX4 SITL style) or, with ``tcp``, connecting to a TCP port (ArduPilot SITL style)."""

@@ -34,8 +34,6 @@ TAKEOFF_ALT_M = 1.2
 TAKEOFF_TOL_M = 0.2
 
 
-
-
 async def _first(agen, pred=lambda _x: True):
     async for item in agen:
         if pred(item):

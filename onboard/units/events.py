@@ -339,22 +339,21 @@ def schedule_next(sample: StandOnSample, limits: MotionLimits, traj: PathLike, t
     # Latest switch time with a verified contingency, searching back from the crossing.
     t_first = t_end if t_lo is None else t_lo
 
-    tried: dict[float, tuple[Any, bool]] = {}
+    tried: dict[float, tuple[Any, bool]] = {}  # each switch time planned once
 
     def attempt(t_sw: float) -> tuple[Any, bool]:
         """The escape leaving at ``t_sw``: the first that verifies, else the preferred."""
         if t_sw not in tried:
-            tried[t_sw] = _attempt(t_sw)
+            preferred, ok = None, False
+            for i, cand in enumerate(_options(plan_contingency(t_sw, traj))):
+                if i == 0:
+                    preferred = cand  # the preferred escape, should none verify
+                if check_plan(sample, limits, cand, t_sw, t_sw + cfg.verify_horizon_s,
+                              cfg) is None:
+                    preferred, ok = cand, True
+                    break
+            tried[t_sw] = (preferred, ok)
         return tried[t_sw]
-
-    def _attempt(t_sw: float) -> tuple[Any, bool]:
-        preferred = None
-        for i, cand in enumerate(_options(plan_contingency(t_sw, traj))):
-            if i == 0:
-                preferred = cand  # the preferred escape, should none verify
-            if check_plan(sample, limits, cand, t_sw, t_sw + cfg.verify_horizon_s, cfg) is None:
-                return cand, True
-        return preferred, False
 
     t_sw = t_first
     contingency, verified = attempt(t_sw)
@@ -370,14 +369,14 @@ def schedule_next(sample: StandOnSample, limits: MotionLimits, traj: PathLike, t
         # escaping at once, unverified, bought a few metres along the wall and ran the
         # give-way 40 m down the corridor, beyond s_max for good.
         degraded = not attempt(t_now)[1]
-        # Leaving now verifies: bisect between now and the crossing for the latest switch
-        # that does (to backoff_s), assuming as above that verification is lost once with
-        # the switch time; ~6 attempts instead of the back-off's up to 50.
-        lo, hi = t_now, t_sw
-        while not degraded and hi - lo > cfg.backoff_s:
-            mid = 0.5 * (lo + hi)
-            lo, hi = (mid, hi) if attempt(mid)[1] else (lo, mid)
         if not degraded:
+            # Leaving now verifies: bisect between now and the crossing for the latest
+            # switch that does (to backoff_s), assuming as above that verification is lost
+            # once with the switch time; ~6 attempts instead of the back-off's up to 50.
+            lo, hi = t_now, t_sw
+            while hi - lo > cfg.backoff_s:
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if attempt(mid)[1] else (lo, mid)
             t_sw = lo
             contingency, verified = attempt(lo)
     while not (verified or degraded or t_sw <= t_now):

@@ -485,7 +485,8 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
         # so this keeps reactive changes bounded by receptions.
         reacted_on = -math.inf
     elif need_schedule:
-        sched = fresh or _schedule(cfg, sample, requests, lead_s, t, traj, sched, st.t_step_s)
+        sched = fresh if fresh is not None else _schedule(cfg, sample, requests, lead_s, t,
+                                                          traj, sched, st.t_step_s)
 
     # (4) reactive change: t_k reached without data. Once per data, or again after half
     # the contingency's verified horizon (a long blackout): this bounds the event rate.
@@ -701,7 +702,7 @@ def _react(cfg: GiveWayConfig, sample: StandOnSample, t: float, traj: Any, mode:
     """
     horizon = cfg.events.verify_horizon_s
     if mode == "reactive":
-        if check_plan(sample, cfg.standon_limits, traj, t, t + horizon, cfg.events) is None:
+        if _escape_verifies(cfg, sample, t, traj, mode):
             return None, t + horizon
         if sched.verified:
             events.append(Event(t, EventType.REACTIVE, {"verified": True, "cause": sched.cause,
@@ -748,9 +749,8 @@ def _adopt(cfg: GiveWayConfig, sample: StandOnSample, requests: tuple, answer_s:
     flyable, clear of the set until data could be renewed, its own ``t_k`` not before
     then nor before the plan in force's (the set reaches it no sooner: no worse in the one
     figure a degraded plan has), and an escape (unverified) at that ``t_k`` if the plan in
-    force had one. Without
-    it a cornered give-way kept the plan it had (corridor: the desired lane into the
-    stand-on's swerve, or an escape 40 m down the corridor).
+    force had one. Without it a cornered give-way kept the plan it had (corridor: the
+    desired lane into the stand-on's swerve, or an escape 40 m down the corridor).
     """
     from onboard.planning.limits import check_limits
 

@@ -43,7 +43,12 @@ from typing import Any
 
 import numpy as np
 
-from offboard.analysis.late_share import by_distance, late_exchanges
+from offboard.analysis.late_share import (
+    by_distance,
+    exchange_starts,
+    late_exchanges,
+    request_details,
+)
 from onboard.config.faults import (
     MONITORS,
     Fault,
@@ -542,11 +547,9 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
                 loggers[src].log("/link", t, {"kind": kind, "bytes": len(data),
                                               "attempts": attempts, "delivered": ok,
                                               "d_m": d})
-            if src == "give_way":
-                # The radio's tx status of each attempt feeds the give-way's estimator D
-                # (an outage's loss looks like the last attempt lost, as on a real radio).
-                reports["give_way"].extend(link_attempts(t, attempts, ok,
-                                                         chan.params.retry_spacing_s))
+            # The radio's tx status of each attempt feeds its agent's estimator D (an
+            # outage's loss looks like the last attempt lost, as on a real radio).
+            reports[src].extend(link_attempts(t, attempts, ok, chan.params.retry_spacing_s))
 
     def log_event(a: str, t: float, kind: str, details: dict) -> None:
         events[kind] += 1
@@ -558,15 +561,15 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         nonlocal unverified
         if a in loggers and any(ev.type == "delay_update" for ev in out.events):
             loggers[a].log("/delay", t, delay_record(out.delay_estimate))
-        if a == "give_way" and out.delay_estimate is not None and (
+        if out.delay_estimate is not None and (
                 k % spacing_every == 0 or any(ev.type == "reception" for ev in out.events)):
-            # Radio retries ``2 tau_max`` apart (method.md), or slower when the observed
-            # round trips say the link is slower than the model knows.
+            # Each radio retries ``2 tau_max`` of its own agent's estimator apart (method.md
+            # section 8: the stand-on has one too), or slower when its observed round
+            # trips say the link is slower than the model knows.
             tau = per_try_tau_s(out.delay_estimate)
-            for r in radios.values():
-                rtts = r.stats().rtt_samples_s[-16:]
-                slow = 1.25 * max(rtts) if rtts else 0.0
-                r.set_spacing(min(max(2.0 * tau, slow, RADIO_SPACING_MIN_S), 1.0))
+            rtts = radios[a].stats().rtt_samples_s[-16:]
+            slow = 1.25 * max(rtts) if rtts else 0.0
+            radios[a].set_spacing(min(max(2.0 * tau, slow, RADIO_SPACING_MIN_S), 1.0))
         for msg in out.outbox:
             # Requests are retried by the event generator itself (new seq, 2 tau_max);
             # S_S is retried by the radio until the give-way ACKs it.
@@ -681,7 +684,7 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         "baseline": baseline, "vehicle_model": vehicle_model, "steps": n_steps + 1,
         "epsilon": float(chan.params.epsilon),
         "answers_by_distance": by_distance(
-            late_exchanges(gw_requests, gw_answers, n_steps * dt),
+            late_exchanges(exchange_starts(gw_requests), gw_answers, n_steps * dt),
             lambda tq: float(seps[min(int(round(tq / dt)), n_steps)])),
     }
     frags = {a: radios[a].stats().fragments_sent for a in AGENTS}
@@ -728,11 +731,11 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
 
 
 def _note_exchange(ev: Any, t: float, requests: list, answers: list) -> None:
-    """Keep the give-way's requests ``(t, retry, lead_s)`` and accepted answers ``t`` for
-    ``answers_by_distance`` (``offboard.analysis.late_share``)."""
+    """Keep the give-way's requests ``(t, retry, lead_s, schedule_s)`` and accepted
+    answers ``t`` for ``answers_by_distance`` (``offboard.analysis.late_share``)."""
     d = ev.details
     if ev.type == "request":
-        requests.append((t, bool(d.get("retry")), float(d.get("lead_s", d.get("answer_s")))))
+        requests.append(request_details(t, d))
     elif ev.type == "reception" and d.get("used_for_set", True):
         answers.append(t)
 

@@ -9,6 +9,11 @@ lead has passed. By the delay estimator's definition (losses count as later than
 the share of late exchanges is at most epsilon, and Assumption 8.1 makes that a claim per
 distance band: the shares are counted per band of the distance at the request.
 
+In the article's message flow a request also schedules communication times at which the
+stand-on sends unasked: each is an exchange of its own, opened at its time with the
+request's lead, until a later request replaces the times not yet come
+(:func:`exchange_starts`).
+
 The lockstep simulator fills ``summary.json``'s ``answers_by_distance`` with it, the
 analysis recomputes it from the logs, the campaign sums it over runs.
 """
@@ -22,6 +27,27 @@ from typing import Any
 #: Width of a distance band [m]: the channel file's default ``distance_band_m`` (the width
 #: of Assumption 8.1's bands in which the estimator takes the link as constant).
 BAND_M = 10.0
+
+
+def request_details(t_s: float, details: dict) -> tuple[float, bool, float, tuple]:
+    """``(t_s, retry, lead_s, schedule_s)`` of one ``request`` event (its details as
+    logged; ``answer_s`` where an older log has no ``lead_s``)."""
+    return (float(t_s), bool(details.get("retry")),
+            float(details.get("lead_s", details.get("answer_s", 0.0))),
+            tuple(float(x) for x in details.get("schedule_s", ())))
+
+
+def exchange_starts(requests: Iterable[tuple[float, bool, float, tuple]]
+                    ) -> list[tuple[float, bool, float]]:
+    """The exchanges' starts ``(t_s, retry, lead_s)`` in time order, from the requests
+    ``(t_s, retry, lead_s, schedule_s)`` (:func:`request_details`): each request, and each
+    communication time it scheduled that no later request replaced before it came."""
+    out: list[tuple[float, bool, float]] = []
+    for t, retry, lead, schedule in sorted(requests, key=lambda r: r[0]):
+        out = [x for x in out if x[0] <= t]  # scheduled times still to come are replaced
+        out.append((t, retry, lead))
+        out.extend((t_c, False, lead) for t_c in schedule if t_c > t)
+    return out
 
 
 def late_exchanges(requests: Iterable[tuple[float, bool, float]], answers: Iterable[float],

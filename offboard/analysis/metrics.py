@@ -443,15 +443,20 @@ def _delay(ctx: _Context) -> dict[str, Any] | None:
 def _answers_by_distance(ctx: _Context) -> dict[str, Any] | None:
     """Late request-answer exchanges per distance band (``offboard.analysis.late_share``),
     from the give-way's request and reception events and both agents' ``/state``."""
-    from offboard.analysis.late_share import by_distance, late_exchanges, merge_bands
+    from offboard.analysis.late_share import (
+        by_distance,
+        exchange_starts,
+        late_exchanges,
+        merge_bands,
+        request_details,
+    )
 
     gw, so = ctx.give_way, ctx.stand_on
     if gw is None or so is None or not gw.has("/state") or not so.has("/state"):
         return None
     ev = [r for r in gw.topics.get("/events", []) if isinstance(r.get("details"), dict)]
-    requests = [(r["t"], bool(r["details"].get("retry")),
-                 float(r["details"].get("lead_s", r["details"].get("answer_s", 0.0))))
-                for r in ev if r["type"] == "request"]
+    requests = exchange_starts(request_details(r["t"], r["details"])
+                               for r in ev if r["type"] == "request")
     if not requests:
         return None
     answers = [r["t"] for r in ev if r["type"] == "reception"

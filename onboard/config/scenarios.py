@@ -326,6 +326,22 @@ class PreflightSpec:
     required: bool = True
 
 
+#: The message flows of ``[messages] flow`` (docs/messages.md compares them).
+MESSAGE_FLOWS = ("schedule", "request")
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class MessagesSpec:
+    """``[messages]``: how the give-way asks for data (docs/scenarios.md).
+
+    ``flow = "schedule"``: the article's flow, each request carries the next
+    ``schedule_entries`` communication times and the stand-on sends ``S_S`` at them unasked;
+    ``"request"``: the thesis' flow, one request per ``S_S``."""
+
+    flow: str = "schedule"
+    schedule_entries: int = 4
+
+
 @dataclasses.dataclass(frozen=True, slots=True)
 class Scenario:
     """A validated scenario. ``raw`` is the normalised source table used by overrides.
@@ -352,6 +368,7 @@ class Scenario:
     campaign : Mapping[str, tuple[float, float]]
         Parameter ranges ``{"dotted.path": (lo, hi)}``.
     preflight : PreflightSpec
+    messages : MessagesSpec
     airspace : Airspace
         ``[[obstacles]]`` and ``[flight_volume]`` (:mod:`onboard.config.airspace`): every
         plan keeps its clearance from them. ``None`` only in a Scenario built by hand.
@@ -376,6 +393,7 @@ class Scenario:
     raw: Mapping[str, Any]
     preflight: PreflightSpec = PreflightSpec()
     airspace: Airspace | None = None
+    messages: MessagesSpec = MessagesSpec()
 
 
 # ------------------------------------------------------------------------------- parsing
@@ -589,7 +607,7 @@ def _channel(d: Mapping, duration: float) -> ChannelSpec:
 
 TOP_LEVEL = {"name", "kind", "description", "seed", "duration_s", "physics_hz", "control_hz",
              "separation", "formation", "standon", "giveway", "channel", "wind", "sensors",
-             "tracking_error_m", "campaign", "preflight",
+             "tracking_error_m", "campaign", "preflight", "messages",
              "obstacles", "flight_volume"}
 
 
@@ -662,6 +680,7 @@ def scenario_from_dict(raw: Mapping[str, Any], *, check_campaign: bool = True) -
         campaign={},
         raw=d,
         preflight=_preflight(_table(d, "preflight", "", {})),
+        messages=_messages(_table(d, "messages", "", {})),
     )
     scen = dataclasses.replace(scen, airspace=_airspace(d, scen))
     _check_start(scen)
@@ -673,6 +692,16 @@ def scenario_from_dict(raw: Mapping[str, Any], *, check_campaign: bool = True) -
     else:
         ranges = {k: (float(v[0]), float(v[1])) for k, v in table.items()}
     return dataclasses.replace(scen, campaign=ranges)
+
+
+def _messages(d: Mapping) -> MessagesSpec:
+    from onboard.link.messages import MAX_SCHEDULE
+
+    _no_extra(d, "messages", {"flow", "schedule_entries"})
+    default = MessagesSpec()
+    return MessagesSpec(_str(d, "flow", "messages", default.flow, MESSAGE_FLOWS),
+                        _num(d, "schedule_entries", "messages", 1, MAX_SCHEDULE,
+                             default.schedule_entries, integer=True))
 
 
 def _preflight(d: Mapping) -> PreflightSpec:

@@ -266,9 +266,9 @@ class Runtime:
             tick_start = time.perf_counter()
             telemetry = link.poll(t)
             inbox = radio.poll(t) if radio is not None else []
-            if radio is not None and cfg.role == "give_way":
-                # The radio's report of each of our attempts feeds estimator D, as the
-                # lockstep's sampled link does (the stand-on's unit keeps none).
+            if radio is not None:
+                # The radio's report of each of our attempts feeds this agent's estimator D
+                # (both agents keep one), as the lockstep's sampled link does.
                 inbox = radio.core.take_attempts() + inbox
             out = core.step(t, telemetry, inbox, self._stop_signals > 0)
             for cmd in out.commands:

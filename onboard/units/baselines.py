@@ -12,14 +12,16 @@ from onboard.units.giveway import GiveWayConfig, GiveWayUnit
 
 
 class PeriodicGiveWayUnit(GiveWayUnit):
-    """Baseline: requests ``S_S`` every ``period_s`` (10 Hz default), same safety logic."""
+    """Baseline: requests ``S_S`` every ``period_s`` (10 Hz default), same safety logic; one
+    request per ``S_S`` (no scheduled communication times)."""
 
     def __init__(self, cfg: GiveWayConfig, period_s: float = 0.1, t0: float = 0.0) -> None:
-        super().__init__(dataclasses.replace(cfg, request_period_s=period_s), t0)
+        super().__init__(dataclasses.replace(cfg, request_period_s=period_s,
+                                             schedule_entries=0), t0)
 
 
 class IdealGiveWayUnit(GiveWayUnit):
     """Baseline: continuous exact knowledge of the stand-on (``LocalState.peer_*``), no radio."""
 
     def __init__(self, cfg: GiveWayConfig, t0: float = 0.0) -> None:
-        super().__init__(dataclasses.replace(cfg, ideal=True), t0)
+        super().__init__(dataclasses.replace(cfg, ideal=True, schedule_entries=0), t0)

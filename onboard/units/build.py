@@ -130,7 +130,8 @@ def build_units(scen: Scenario, baseline: str, channel_params: Any,
     # Pushes keep the give-way's T_min at the stand-on too (the give-way enforces it again).
     standon = StandOnUnit(StandOnConfig(standon_id, giveway_id, w_s, changes, PlanningT(lim_s),
                                         push_min_interval_s=ev.t_min_s,
-                                        tracking_bound_m=e_s, **_stated_motion(lim_s)))
+                                        tracking_bound_m=e_s, **_stated_motion(lim_s),
+                                        **_standon_delay(scen, channel_params)))
     # What the give-way was briefed (the stand-on's own plan, unless the scenario says
     # the briefing differs: the pre-flight check must then refuse the mission).
     brief = scen.preflight.briefed_standon_start_m
@@ -140,7 +141,9 @@ def build_units(scen: Scenario, baseline: str, channel_params: Any,
                         PlanningT(lim_g), _channel_delay(channel_params),
                         StandOnSample(p0, v0, w_s.t0, w_s.t0, e_s, 0.0),
                         emit_prediction=emit_prediction,
-                        clock=ClockConfig() if scen.preflight.clock_sync else None)
+                        clock=ClockConfig() if scen.preflight.clock_sync else None,
+                        schedule_entries=(scen.messages.schedule_entries
+                                          if scen.messages.flow == "schedule" else 0))
     gw_cls = {"event": GiveWayUnit, "periodic": PeriodicGiveWayUnit,
               "ideal": IdealGiveWayUnit}[baseline]
     return {"stand_on": standon, "give_way": gw_cls(cfg)}
@@ -181,7 +184,8 @@ def _formation_units(scen: Scenario, track_m: float, standon_id: int, giveway_id
     standon = StandOnUnit(StandOnConfig(standon_id, giveway_id, w_s, changes,
                                         CircularStandOnPlanner(lim_s,
                                                                *_omega_range(scen.standon.limits,
-                                                                             form))))
+                                                                             form)),
+                                        **_standon_delay(scen, channel_params)))
     sl = scen.standon.limits
     circ_lim = CircularLimits(form.radius_m, sl.v_min_mps, sl.v_max_mps, sl.a_h_max_mps2,
                               sl.v_max_mps, max(-sl.a_z_min_mps2, sl.a_z_max_mps2),
@@ -208,6 +212,13 @@ def preflight_config(scen: Scenario, giveway_id: int = GIVEWAY_ID) -> Any:
     bound = pf.clock_bound_max_s if pf.clock_sync else math.inf
     return PreflightConfig(giveway_id, np.asarray(brief, dtype=float), bound,
                            pf.start_tolerance_m)
+
+
+def _standon_delay(scen: Scenario, channel_params: Any) -> dict:
+    """The stand-on's own estimator D (the article's flow: it resends an unacknowledged
+    ``S_S`` at ``2 tau_max``), made for the distance the give-way keeps within."""
+    return {"delay": _channel_delay(channel_params),
+            "delay_distance_m": scen.separation.s_max_m}
 
 
 def _channel_delay(channel_params: Any) -> ChannelDelay:

@@ -261,6 +261,11 @@ class Schedule:
     escape_room : float
         Share of the escape directions the airspace leaves room in at ``t_k`` (1: open
         space); the request leads by ``(2 - escape_room)`` answer bounds.
+    t_crossing_s : float
+        The first crossing of a request threshold that ``t_k`` was searched back from
+        (``t_now + horizon_s`` if none): ``t_crossing_s - t_request_s`` is how far this
+        schedule's request leads it, which the article's flow applies to its future
+        communication times. NaN when not computed.
     """
 
     t_event_s: float
@@ -271,6 +276,7 @@ class Schedule:
     margin_bound_s: float
     kept: bool = False
     escape_room: float = 1.0
+    t_crossing_s: float = math.nan
 
     @property
     def boxed_in(self) -> bool:
@@ -290,6 +296,27 @@ def _options(found: Any) -> Iterable[Any]:
     if found is None:
         return ()
     return found if isinstance(found, Iterator | list | tuple) else (found,)
+
+
+def _crossings(sample: StandOnSample, limits: MotionLimits, traj: PathLike, t0: float,
+               t1: float, cfg: EventConfig) -> tuple[float | None, float | None]:
+    """First times on ``[t0, t1]`` at which ``P_S`` may come within the request threshold
+    of ``traj`` (lower side) and reach beyond it (upper side); ``None``: not on it."""
+    path = _path_fn(traj, cfg.v_own_max_mps, t0, t1)
+    return (first_crossing(sample, limits, path, t0, t1, cfg.scan_dt_s, cfg.request_lower_m,
+                           math.inf, cfg.scan_dt_max_s),
+            first_crossing(sample, limits, path, t0, t1, cfg.scan_dt_s, -math.inf,
+                           cfg.request_upper_m, cfg.scan_dt_max_s))
+
+
+def request_crossing(sample: StandOnSample, limits: MotionLimits, traj: PathLike, t0: float,
+                     cfg: EventConfig) -> float:
+    """The first time after ``t0`` at which ``P_S`` from ``sample`` reaches either request
+    threshold of ``traj`` (``t0 + horizon_s`` if none does): what the next communication
+    time is counted back from, without the contingency search (the article's schedule
+    of future communication times, ``onboard.units.giveway``)."""
+    t_lo, t_hi = _crossings(sample, limits, traj, t0, t0 + cfg.horizon_s, cfg)
+    return min(t for t in (t_lo, t_hi, t0 + cfg.horizon_s) if t is not None)
 
 
 def schedule_next(sample: StandOnSample, limits: MotionLimits, traj: PathLike, t_now: float,
@@ -320,11 +347,7 @@ def schedule_next(sample: StandOnSample, limits: MotionLimits, traj: PathLike, t
         when few escapes remain. ``None``: open space.
     """
     t_end = t_now + cfg.horizon_s
-    path = _path_fn(traj, cfg.v_own_max_mps, t_now, t_end)
-    t_lo = first_crossing(sample, limits, path, t_now, t_end, cfg.scan_dt_s,
-                          cfg.request_lower_m, math.inf, cfg.scan_dt_max_s)
-    t_hi = first_crossing(sample, limits, path, t_now, t_end, cfg.scan_dt_s,
-                          -math.inf, cfg.request_upper_m, cfg.scan_dt_max_s)
+    t_lo, t_hi = _crossings(sample, limits, traj, t_now, t_end, cfg)
     s_now = predict(sample, limits, t_now)
     w_now = np.asarray(traj.eval(t_now), dtype=float)
     margin = min(s_now.min_distance(w_now) - cfg.request_lower_m,
@@ -394,4 +417,5 @@ def schedule_next(sample: StandOnSample, limits: MotionLimits, traj: PathLike, t
     lead = (2.0 - room) * answer_time(cfg, tau_max_s)
     t_req = max(t_comm - lead, t_now, t_last_request_s + t_min)
     return Schedule(t_event_s=t_event, t_request_s=t_req, cause=cause, contingency=contingency,
-                    verified=verified, margin_bound_s=bound, escape_room=room)
+                    verified=verified, margin_bound_s=bound, escape_room=room,
+                    t_crossing_s=t_first if t_hi is None else min(t_first, t_hi))

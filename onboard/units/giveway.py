@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from onboard.link.messages import AGENT_UNSTATED, Request, StandOnData
+from onboard.link.messages import AGENT_UNSTATED, MAX_SCHEDULE, Request, StandOnData
 from onboard.units.clock import (
     ClockConfig,
     ClockEstimate,
@@ -89,6 +89,12 @@ class GiveWayConfig:
     track_monitor : bool
         Margins use the measured tracking error once it exceeds the declared one. Off only
         in tests and campaigns (``--disable-monitor tracking_bound``), never in flight.
+    schedule_entries : int
+        The article's message flow (method.md section 8) when > 0: every request carries
+        this many future communication times ``t_c,k+j`` at which the stand-on sends
+        ``S_S`` unasked, and a request is sent only when the next of them is too late for
+        the data or its ``S_S`` is overdue by one answer bound (lost). 0: a request for
+        every ``S_S`` (the thesis' flow). ``docs/messages.md`` compares the two.
     """
 
     agent_id: int
@@ -107,6 +113,13 @@ class GiveWayConfig:
     emit_prediction: bool = True
     clock: ClockConfig | None = ClockConfig()
     track_monitor: bool = True
+    schedule_entries: int = 0
+
+    def __post_init__(self) -> None:
+        n = self.schedule_entries
+        if not (isinstance(n, int) and 0 <= n <= MAX_SCHEDULE):
+            raise ValueError(f"GiveWayConfig.schedule_entries must be an integer in "
+                             f"[0, {MAX_SCHEDULE}], got {n!r}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -163,6 +176,11 @@ class GiveWayState:
     standon_limits : MotionLimits or None
         The motion limits (and so the type: planar for a ground robot) the stand-on stated
         in its last ``S_S``; ``None`` before any: the briefed ``cfg.standon_limits`` hold.
+    armed : tuple of (int, float, float)
+        The communication times the last request scheduled (``schedule_entries`` > 0):
+        ``(reply_to, t_c, t_request)``, the ``reply_to`` the stand-on's unasked ``S_S``
+        will carry, the time it is sent no earlier than, and when the request that
+        scheduled it was sent [s, own clock].
     """
 
     trajectory: Any
@@ -187,6 +205,7 @@ class GiveWayState:
     clock: ClockState = ClockState()
     last_reply_s: tuple[float, float] = (math.nan, math.nan)
     standon_limits: MotionLimits | None = None
+    armed: tuple[tuple[int, float, float], ...] = ()
 
     @property
     def standon_observed_m(self) -> float:
@@ -309,12 +328,25 @@ def _band_plan(cfg: GiveWayConfig, t: float, traj: Any, mode: str, w_s: Any, lo:
     return cand
 
 
-def _accept_sample(cfg: GiveWayConfig, current: StandOnSample, requests: tuple,
+def _asked(requests: tuple, armed: tuple) -> tuple[dict[int, float], dict[int, float]]:
+    """``reply_to -> t`` for the ``S_S`` we asked for: the earliest its data can be (the
+    request's send time, or the scheduled communication time an unasked ``S_S`` is sent
+    no earlier than), and when the request behind it left (its clock exchange)."""
+    lower, sent = dict(requests), dict(requests)
+    for reply_to, t_c, t_req in armed:
+        lower[reply_to], sent[reply_to] = t_c, t_req
+    return lower, sent
+
+
+def _accept_sample(cfg: GiveWayConfig, current: StandOnSample, asked: dict[int, float],
                    msg: StandOnData, t_rx: float) -> StandOnSample | None:
-    req = dict(requests)
-    if msg.reply_to not in req:
+    if msg.reply_to not in asked:
         return None  # a push or a reply to a forgotten request: no lower time bound
-    cand = StandOnSample.clock_free(msg.p_m, msg.v_mps, req[msg.reply_to], t_rx,
+    if asked[msg.reply_to] > t_rx:
+        # A scheduled S_S that arrived before its time: the stand-on's clock ran fast, and
+        # its data may be older than the schedule says. Used as a push (no lower bound).
+        return None
+    cand = StandOnSample.clock_free(msg.p_m, msg.v_mps, asked[msg.reply_to], t_rx,
                                     cfg.standon_error_m, 0.0)
     # Reordered replies: keep the sample whose interval starts later (the smaller set).
     return cand if cand.t_lo_s >= current.t_lo_s else None
@@ -355,7 +387,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
     mode, sample, w_s = st.mode, st.sample, st.standon_traj
     outstanding, requests, seq, sched = st.outstanding, st.requests, st.seq, st.schedule
     dstate, est, rtts = st.delay_state, st.delay, st.rtts_s
-    clock, last_reply = st.clock, st.last_reply_s
+    clock, last_reply, armed = st.clock, st.last_reply_s, st.armed
     # A new own margin (larger, or back down) re-plans as new data would: the schedule,
     # its contingency and the band plans are checked with it, and the way back to w_G,d
     # is tried again (a hover kept by a stale large margin never ended).
@@ -363,6 +395,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
 
     # (2) receptions; the radio's reports of our own attempts refine D
     push_t, t_min = st.push_t_s, min_inter_event_time(cfg.events, _tau(est))
+    asked, sent_at = _asked(requests, armed)
     for item in inbox:
         if isinstance(item, LinkAttempt):
             d_est = believed_distance_m(local.p_m, sample, w_s, item.t_s)
@@ -371,7 +404,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
         msg = item.msg
         if not isinstance(msg, StandOnData):
             continue
-        is_push = msg.reply_to not in dict(requests)
+        is_push = msg.reply_to not in asked
         if is_push and t - push_t < t_min - 1e-9:
             # Pushes are unasked: at most one per T_min is acted upon, so that the event
             # rate (section 7) does not depend on the stand-on behaving.
@@ -381,11 +414,11 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
             continue
         push_t = t if is_push else push_t
         if not is_push:
-            clock, last_reply = _observe_clock(cfg, clock, dict(requests)[msg.reply_to], msg,
+            clock, last_reply = _observe_clock(cfg, clock, sent_at[msg.reply_to], msg,
                                                item.t_rx_s, last_reply, events)
         if msg.segments:
-            w_s = _own_clock_w_s(cfg, clock, requests, msg, item.t_rx_s, w_s)
-        acc = _accept_sample(cfg, sample, requests, msg, item.t_rx_s)
+            w_s = _own_clock_w_s(cfg, clock, asked, msg, item.t_rx_s, w_s)
+        acc = _accept_sample(cfg, sample, asked, msg, item.t_rx_s)
         if acc is not None:
             sample = acc
             outstanding = False
@@ -519,20 +552,31 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
         due = t - t_last >= max(resend_s, min_inter_event_time(cfg.events, tau)) - 1e-9
     else:
         due = t >= sched.t_request_s and t - t_last >= min_inter_event_time(cfg.events, tau)
+    lost = False
+    nxt = _next_armed(armed, sample)
+    if due and not outstanding and nxt is not None and nxt[1] <= sched.t_request_s + 1e-9:
+        # The article's flow: the stand-on sends S_S unasked at the scheduled time, soon
+        # enough for this schedule; a request only once that S_S is overdue (lost).
+        lost = due = t >= nxt[1] + resend_s - 1e-9
     if due:
         seq += 1
+        req_seq = seq
+        times = _future_requests(cfg, sched, w_s, traj, t, lead_s, answer_s)
+        armed = tuple((req_seq + j, t_c, t) for j, t_c in enumerate(times, start=1))
+        seq += len(times)
         # Its own bound goes with every request: beyond the declared one, the stand-on hears
         # of it at the next request (the event generator asks often enough that no extra
         # message is spent on telling it).
-        out.append(Request(sender_id=cfg.agent_id, seq=seq, t_send_s=t,
+        out.append(Request(sender_id=cfg.agent_id, seq=req_seq, t_send_s=t, schedule_s=times,
                            echo_t_sent_s=last_reply[0], echo_t_rx_s=last_reply[1],
                            tracking_bound_m=max(cfg.events.own_error_m, observed)))
-        events.append(Event(t, EventType.REQUEST, {"seq": seq, "retry": outstanding,
-                                                   "t_event_s": sched.t_event_s,
-                                                   "tau_max_s": tau, "answer_s": answer_s,
-                                                   "lead_s": lead_s,
-                                                   "cause": sched.cause}))
-        requests = (requests + ((seq, t),))[-_REQUEST_MEMORY:]
+        details = {"seq": req_seq, "retry": outstanding or lost, "t_event_s": sched.t_event_s,
+                   "tau_max_s": tau, "answer_s": answer_s, "lead_s": lead_s,
+                   "cause": "schedule_lost" if lost else sched.cause}
+        if cfg.schedule_entries:
+            details["schedule_s"] = list(times)
+        events.append(Event(t, EventType.REQUEST, details))
+        requests = (requests + ((req_seq, t),))[-_REQUEST_MEMORY:]
         outstanding = True
 
     new = GiveWayState(trajectory=traj, mode=mode, sample=sample, standon_traj=w_s,
@@ -541,10 +585,60 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
                        reacted_on_s=reacted_on, verified_until_s=verified_until,
                        push_t_s=push_t, observed_error_m=observed, track_window=track,
                        standon_told=standon_told, t_step_s=t,
-                       clock=clock, last_reply_s=last_reply, standon_limits=told_limits)
+                       clock=clock, last_reply_s=last_reply, standon_limits=told_limits,
+                       armed=armed)
     p_set = predict(sample, cfg.standon_limits, t) if cfg.emit_prediction else None
     return new, StepOutput(tuple(out), traj, traj is not traj0, tuple(events), p_set, est,
                            clock_now if clock is not st.clock else None)
+
+
+def _next_armed(armed: tuple, sample: StandOnSample) -> tuple[int, float, float] | None:
+    """The first scheduled communication newer than the data in hand (``None``: none)."""
+    return next((e for e in armed if e[1] > sample.t_lo_s + 1e-9), None)
+
+
+#: How much earlier than forecast the scheduled communication times are [s] (relay,
+#: kinematic, seed 1: the forecast was 0.3-3 ms later than the schedule the data then gave).
+FORECAST_MARGIN_S = 0.02
+
+
+def _future_requests(cfg: GiveWayConfig, sched: Schedule, w_s: Any, traj: Any, t: float,
+                     lead_s: float, answer_s: float) -> tuple[float, ...]:
+    """The communication times ``t_c,k+j, j = 1..N`` a request sent at ``t`` schedules
+    (the article's flow; ``()`` when ``cfg.schedule_entries`` is 0).
+
+    Each is computed as the event generator would from the data it expects: the stand-on
+    on the communicated ``w_S`` at the previous time (the reply to this request, then each
+    scheduled ``S_S``), answered within one answer bound. The request leads the crossing
+    as this schedule's does (``t_crossing_s - t_request_s``: the contingency's back-off and
+    the tries), never less than ``lead_s``. They are a forecast, never relied upon: each
+    ``S_S`` that arrives is scheduled from anew, and a request goes out at once when the
+    next scheduled time is later than that schedule's own (or its ``S_S`` is lost).
+    Each time is ``FORECAST_MARGIN_S`` early: the data comes a little later than
+    forecast (the stand-on sends once the request has arrived) and its set is then a
+    little smaller, so the forecast ran a few ms late and every such time cost a request.
+    Stops at the end of ``w_S`` (beyond it a trajectory holds its end point, which the
+    stand-on need not do).
+    """
+    from onboard.units.events import request_crossing
+
+    if not cfg.schedule_entries or w_s is None:
+        return ()
+    lead = lead_s
+    if math.isfinite(sched.t_crossing_s):
+        lead = max(sched.t_crossing_s - sched.t_request_s, lead_s)
+    t_min = min_inter_event_time(cfg.events, 0.5 * answer_s)
+    times: list[float] = []
+    t_c = t
+    while len(times) < cfg.schedule_entries and w_s.t0 <= t_c <= w_s.t1:
+        data = StandOnSample.clock_free(w_s.eval(t_c), w_s.eval(t_c, 1), t_c, t_c + answer_s,
+                                        cfg.standon_error_m, 0.0)
+        t_c = max(request_crossing(data, cfg.standon_limits, traj, t_c + answer_s,
+                                   cfg.events) - lead - FORECAST_MARGIN_S, t_c + t_min)
+        if t_c > w_s.t1:
+            break
+        times.append(float(t_c))
+    return tuple(times)
 
 
 def _clock_now(cfg: GiveWayConfig, clock: ClockState, t: float) -> ClockEstimate:
@@ -569,13 +663,13 @@ def _observe_clock(cfg: GiveWayConfig, clock: ClockState, t_req: float, msg: Sta
     return new, (msg.t_send_s, t_rx)
 
 
-def _own_clock_w_s(cfg: GiveWayConfig, clock: ClockState, requests: tuple, msg: StandOnData,
-                   t_rx: float, w_s: Any) -> Any:
+def _own_clock_w_s(cfg: GiveWayConfig, clock: ClockState, asked: dict[int, float],
+                   msg: StandOnData, t_rx: float, w_s: Any) -> Any:
     """The communicated ``w_S`` moved onto the own clock (``w_s`` kept if it cannot be)."""
     if cfg.clock is None:
-        req = dict(requests)
         # Common clock assumed: a reply's stamp is put at the middle of [t_req, t_rx].
-        off = 0.5 * (req[msg.reply_to] + t_rx) - msg.t_send_s if msg.reply_to in req else 0.0
+        off = (0.5 * (asked[msg.reply_to] + t_rx) - msg.t_send_s if msg.reply_to in asked
+               else 0.0)
         return shift_trajectory(msg.trajectory(), off)
     est = clock_estimate(cfg.clock, clock, t_rx)
     if not math.isfinite(est.bound_s):

@@ -58,6 +58,15 @@ class StandOnConfig:
         Pushes are at least this far apart [s] (``T_min`` of the event generator): a change
         within it is pushed once the interval has passed, with the trajectory then in
         force, so that the give-way's event rate never depends on the stand-on's changes.
+    delay : DelaySource or None
+        The stand-on's own delay estimator (the article's flow): it learns from this
+        radio's attempt reports, and its ``tau_max`` spaces this radio's resends of an
+        unacknowledged ``S_S`` (``2 tau_max``). ``None``: no estimate, the radio keeps its
+        configured spacing.
+    delay_distance_m : float
+        The distance the estimate is made for [m]: the give-way's ``s_max`` (the
+        stand-on is told no position of the give-way; the aim keeps it within ``s_max``,
+        and the attempts it learns from carry the real distance's losses).
     """
 
     agent_id: int
@@ -72,6 +81,8 @@ class StandOnConfig:
     clock: ClockConfig = ClockConfig()
     agent_type: int = 0
     motion: Any = None
+    delay: Any = None
+    delay_distance_m: float = math.nan
 
 
 @dataclass(frozen=True, slots=True)
@@ -81,8 +92,10 @@ class StandOnState:
     error is above its declared bound, the errors beyond the declared bound of the last
     ``TRACK_WINDOW_S`` (``excess_window``; the largest is the bound stated), the bound last sent
     [m], whether a larger bound waits to be pushed, the clock exchanges with the give-way
-    (from the stamps its requests echo), and the give-way's tracking bound as its requests
-    state it (first stated, largest) [m]."""
+    (from the stamps its requests echo), the give-way's tracking bound as its requests
+    state it (first stated, largest) [m], the communication times the newest request
+    scheduled as ``(reply_to, t_send_s, t_request_rx_s)`` [s, own clock] and that request's
+    seq, and the own delay estimator's state and estimate."""
 
     trajectory: Any
     next_change: int = 0
@@ -95,6 +108,10 @@ class StandOnState:
     bound_pending: bool = False
     clock: ClockState = ClockState()
     peer_bound_m: tuple[float, float] = (0.0, 0.0)
+    armed: tuple[tuple[int, float, float], ...] = ()
+    armed_by: int = 0
+    delay_state: Any = None
+    delay: Any = None
 
 
 #: Segments of ``w_S`` sent in one ``S_S`` (fits one datagram, docs/messages.md).
@@ -120,8 +137,44 @@ class _Segments:
     segments: tuple
 
 
-def standon_init(cfg: StandOnConfig) -> StandOnState:
-    return StandOnState(trajectory=cfg.desired)
+def standon_init(cfg: StandOnConfig, t0: float = 0.0) -> StandOnState:
+    if cfg.delay is None:
+        return StandOnState(trajectory=cfg.desired)
+    ds, est = cfg.delay.estimate(cfg.delay.init(), t0, cfg.delay_distance_m, 0.0)
+    return StandOnState(trajectory=cfg.desired, delay_state=ds, delay=est)
+
+
+#: The stand-on's delay estimate is refreshed at least this often [s], and on every
+#: attempt report (the give-way's DELAY_REFRESH_S).
+DELAY_REFRESH_S = 1.0
+
+
+def _own_delay(cfg: StandOnConfig, state: StandOnState, t: float, inbox: Sequence[Any]
+               ) -> tuple[Any, Any, list]:
+    """The delay estimator's state and estimate after this step's attempt reports, and the
+    inbox's messages (the reports are the radio's, not the give-way's)."""
+    msgs = [item for item in inbox if hasattr(item, "msg")]
+    if cfg.delay is None:
+        return state.delay_state, state.delay, msgs
+    ds, est = state.delay_state, state.delay
+    reports = [item for item in inbox if not hasattr(item, "msg")]
+    for rep in reports:
+        ds = cfg.delay.observe_attempt(ds, rep.t_s, rep.lost, cfg.delay_distance_m)
+    if reports or t - getattr(est, "t", -math.inf) >= DELAY_REFRESH_S:
+        ds, est = cfg.delay.estimate(ds, t, cfg.delay_distance_m, 0.0)
+    return ds, est, msgs
+
+
+def _arm(state_armed: tuple, armed_by: int, msg: Request, t_rx: float
+         ) -> tuple[tuple[tuple[int, float, float], ...], int]:
+    """The schedule after request ``msg`` (received at ``t_rx``, own clock): its times as
+    delays after its send time, counted from its arrival, so that each ``S_S`` leaves no
+    earlier than scheduled on the give-way's clock whatever the clocks' offset (it needs
+    only their rates to agree). An older request (reordered) leaves the schedule as is."""
+    if msg.seq <= armed_by:
+        return state_armed, armed_by
+    return tuple((msg.seq + j, t_rx + (t_c - msg.t_send_s), t_rx)
+                 for j, t_c in enumerate(msg.schedule_s, start=1)), msg.seq
 
 
 def current_bound_m(cfg: StandOnConfig, window: tuple) -> float:
@@ -199,7 +252,9 @@ def standon_step(cfg: StandOnConfig, state: StandOnState, t: float, local: Local
         out.append(_standon_data(cfg, traj, t, seq, 0, pending, local, bound))
         pending, tell, push_t, sent = False, False, t, bound
     clock, peer_bound = state.clock, state.peer_bound_m
-    for item in inbox:
+    dstate, delay, msgs = _own_delay(cfg, state, t, inbox)
+    armed, armed_by = state.armed, state.armed_by
+    for item in msgs:
         msg = item.msg
         if isinstance(msg, Request):
             peer_bound = _peer_bound(peer_bound, msg, t, events)
@@ -208,10 +263,20 @@ def standon_step(cfg: StandOnConfig, state: StandOnState, t: float, local: Local
                                      item.t_rx_s))
             sent, tell = bound, False
             clock = standon_clock(cfg.clock, clock, msg, item.t_rx_s)
+            armed, armed_by = _arm(armed, armed_by, msg, item.t_rx_s)
+    due = [e for e in armed if e[1] <= t + 1e-9]
+    if due:
+        # The scheduled S_S (the article's flow), unasked; of several due at once (a
+        # stalled step) only the newest: the give-way needs the newest data, not a queue.
+        armed = armed[len(due):]
+        seq += 1
+        out.append(_standon_data(cfg, traj, t, seq, due[-1][0], changed, local, bound))
+        sent, tell = bound, False
     new_state = StandOnState(traj, nxt, seq, push_t, pending, exceeded, window, sent, tell,
-                             clock, peer_bound)
+                             clock, peer_bound, armed, armed_by, dstate, delay)
     est = clock_estimate(cfg.clock, clock, t) if clock is not state.clock else None
-    return new_state, StepOutput(tuple(out), traj, changed, tuple(events), clock=est)
+    return new_state, StepOutput(tuple(out), traj, changed, tuple(events), clock=est,
+                                 delay_estimate=delay)
 
 
 def _peer_bound(peer: tuple[float, float], msg: Request, t: float, events: list[Event]

@@ -91,7 +91,7 @@ __all__ = [
 if TYPE_CHECKING:  # only for annotations; see StandOnData.trajectory for the runtime import
     from onboard.trajectories.trajectory import Trajectory
 
-WIRE_VERSION = 4
+WIRE_VERSION = 5
 """Wire format version; a receiver refuses any other (``bad_version``). 3: the
 stand-on's measured state and tracking bound in ``StandOnData``, and the clock stamps of
 ``StandOnData`` and ``Request`` (issue 12). 4: the stand-on's agent type and motion limits

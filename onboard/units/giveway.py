@@ -328,13 +328,16 @@ def _band_plan(cfg: GiveWayConfig, t: float, traj: Any, mode: str, w_s: Any, lo:
     return cand
 
 
-def _asked(requests: tuple, armed: tuple) -> tuple[dict[int, float], dict[int, float]]:
+def _asked(cfg: GiveWayConfig, requests: tuple, armed: tuple
+           ) -> tuple[dict[int, float], dict[int, float]]:
     """``reply_to -> t`` for the ``S_S`` we asked for: the earliest its data can be (the
     request's send time, or the scheduled communication time an unasked ``S_S`` is sent
-    no earlier than), and when the request behind it left (its clock exchange)."""
+    no earlier than, less the clocks' drift over the delay the stand-on counted), and when
+    the request behind it left (its clock exchange)."""
+    drift = (cfg.clock or ClockConfig()).drift_max
     lower, sent = dict(requests), dict(requests)
     for reply_to, t_c, t_req in armed:
-        lower[reply_to], sent[reply_to] = t_c, t_req
+        lower[reply_to], sent[reply_to] = t_c - drift * (t_c - t_req), t_req
     return lower, sent
 
 
@@ -395,7 +398,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
 
     # (2) receptions; the radio's reports of our own attempts refine D
     push_t, t_min = st.push_t_s, min_inter_event_time(cfg.events, _tau(est))
-    asked, sent_at = _asked(requests, armed)
+    asked, sent_at = _asked(cfg, requests, armed)
     for item in inbox:
         if isinstance(item, LinkAttempt):
             d_est = believed_distance_m(local.p_m, sample, w_s, item.t_s)

@@ -95,7 +95,8 @@ class StandOnState:
     (from the stamps its requests echo), the give-way's tracking bound as its requests
     state it (first stated, largest) [m], the communication times the newest request
     scheduled as ``(reply_to, t_send_s, t_request_rx_s)`` [s, own clock] and that request's
-    seq, and the own delay estimator's state and estimate."""
+    seq, the own delay estimator's state and estimate, and the time of the previous step
+    and the step period before it [s] (a clock that jumps cancels the schedule)."""
 
     trajectory: Any
     next_change: int = 0
@@ -112,6 +113,8 @@ class StandOnState:
     armed_by: int = 0
     delay_state: Any = None
     delay: Any = None
+    t_prev_s: float = math.nan
+    period_s: float = math.nan
 
 
 #: Segments of ``w_S`` sent in one ``S_S`` (fits one datagram, docs/messages.md).
@@ -163,6 +166,27 @@ def _own_delay(cfg: StandOnConfig, state: StandOnState, t: float, inbox: Sequenc
     if reports or t - getattr(est, "t", -math.inf) >= DELAY_REFRESH_S:
         ds, est = cfg.delay.estimate(ds, t, cfg.delay_distance_m, 0.0)
     return ds, est, msgs
+
+
+#: A step that moves the clock back, or on by more than this many of the previous step's
+#: periods, is taken for a clock step (section 15 of docs/method-notes.md).
+CLOCK_JUMP_PERIODS = 1.5
+
+
+def _clock_jump(state: StandOnState, t: float) -> float | None:
+    """How far the clock jumped at this step [s] beyond the previous period, or ``None``.
+
+    The schedule counts its delays on this clock; a step of it would send the scheduled
+    ``S_S`` early, with data older than the give-way's set assumes. A forward step of at
+    least half a period shows here; each ``S_S`` leaves one period after its time, which
+    covers a smaller one. A stalled or slow step (a loop overrun) shows too: the schedule
+    is then cancelled for nothing, and the give-way asks when its answer is overdue."""
+    dt = t - state.t_prev_s
+    if not (math.isfinite(dt) and math.isfinite(state.period_s)):
+        return None
+    if dt < 0.0 or dt > CLOCK_JUMP_PERIODS * state.period_s:
+        return dt - state.period_s
+    return None
 
 
 def _arm(state_armed: tuple, armed_by: int, msg: Request, t_rx: float
@@ -254,6 +278,12 @@ def standon_step(cfg: StandOnConfig, state: StandOnState, t: float, local: Local
     clock, peer_bound = state.clock, state.peer_bound_m
     dstate, delay, msgs = _own_delay(cfg, state, t, inbox)
     armed, armed_by = state.armed, state.armed_by
+    jump = _clock_jump(state, t)
+    if jump is not None and armed:
+        events.append(Event(t, EventType.CLOCK_STEP, {"jump_s": jump,
+                                                      "schedule_cancelled": len(armed)}))
+        armed = ()
+    period = t - state.t_prev_s if jump is None and t > state.t_prev_s else state.period_s
     for item in msgs:
         msg = item.msg
         if isinstance(msg, Request):
@@ -264,7 +294,8 @@ def standon_step(cfg: StandOnConfig, state: StandOnState, t: float, local: Local
             sent, tell = bound, False
             clock = standon_clock(cfg.clock, clock, msg, item.t_rx_s)
             armed, armed_by = _arm(armed, armed_by, msg, item.t_rx_s)
-    due = [e for e in armed if e[1] <= t + 1e-9]
+    late = period if math.isfinite(period) else 0.0
+    due = [e for e in armed if e[1] + late <= t + 1e-9]
     if due:
         # The scheduled S_S (the article's flow), unasked; of several due at once (a
         # stalled step) only the newest: the give-way needs the newest data, not a queue.
@@ -273,7 +304,7 @@ def standon_step(cfg: StandOnConfig, state: StandOnState, t: float, local: Local
         out.append(_standon_data(cfg, traj, t, seq, due[-1][0], changed, local, bound))
         sent, tell = bound, False
     new_state = StandOnState(traj, nxt, seq, push_t, pending, exceeded, window, sent, tell,
-                             clock, peer_bound, armed, armed_by, dstate, delay)
+                             clock, peer_bound, armed, armed_by, dstate, delay, t, period)
     est = clock_estimate(cfg.clock, clock, t) if clock is not state.clock else None
     return new_state, StepOutput(tuple(out), traj, changed, tuple(events), clock=est,
                                  delay_estimate=delay)

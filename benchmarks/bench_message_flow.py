@@ -32,7 +32,6 @@ from offboard.campaign import CampaignConfig, aggregate, run_campaign
 from onboard.config.scenarios import MESSAGE_FLOWS, apply_overrides, campaign_ranges, load_scenario
 from sim_bridge.lockstep import run
 
-
 #: Ranges of a scenario without ``[campaign]`` (acceptance): relay's link ranges.
 LINK_RANGES = {"channel.loss": [0.0, 0.5], "channel.burst_len_mean": [1.0, 10.0],
                "channel.extra_delay_s": [0.0, 0.3]}

@@ -8,6 +8,7 @@ exchange) and in the lockstep, where the two flows are compared on the same run.
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -52,17 +53,16 @@ def test_a_request_schedules_the_times_the_stand_on_then_sends_at_unasked():
     assert scheduled, "no request carried a schedule"
     for r in scheduled:
         assert 1 <= len(r.schedule_s) <= n
-        assert all(b > a for a, b in zip((r.t_send_s, *r.schedule_s), r.schedule_s))
+        assert all(b > a for a, b in itertools.pairwise((r.t_send_s, *r.schedule_s)))
     # Every scheduled S_S answers one time of one request (reply_to = seq + j) and leaves
-    # once that time has come: here both units share a clock, the request takes a step,
-    # and the stand-on sends one step period late (on the step grid).
+    # once that time has come: here both units share a clock and the request takes a step.
     times = {r.seq + j: (t_c, r.t_send_s) for r in scheduled
              for j, t_c in enumerate(r.schedule_s, start=1)}
     unasked = [(t, m) for t, m, _ in sent if isinstance(m, StandOnData) and m.reply_to in times]
     assert len(unasked) >= 5
     for t, m in unasked:
         t_c, _ = times[m.reply_to]
-        assert t_c + 2 * DT_S - 1e-9 <= t <= t_c + 3 * DT_S + 1e-9, (t, t_c)
+        assert t_c + DT_S - 1e-9 <= t <= t_c + 2 * DT_S + 1e-9, (t, t_c)
     # ... and the give-way builds its set from them: [t_c, t_rx] like a reply's.
     assert len(_requests(sent)) < len([m for _, m, _ in sent if isinstance(m, StandOnData)])
 
@@ -154,9 +154,10 @@ def test_an_unasked_answer_counts_from_its_scheduled_time_and_not_before_it(t_rx
     assert rec and rec[0].details["used_for_set"] is used
     if used:
         # The set grows from the scheduled time less the clocks' drift over the 1 s the
-        # stand-on counted (no earlier data time can be claimed).
-        drift = gw.cfg.clock.drift_max
-        assert new.sample.t_lo_s == pytest.approx(5.0 - drift * 1.0, abs=1e-12)
+        # stand-on counted and a clock step too small for it to see (one control period).
+        drift, step = gw.cfg.clock.drift_max, gw.cfg.schedule_clock_step_s
+        assert step == pytest.approx(DT_S)
+        assert new.sample.t_lo_s == pytest.approx(5.0 - drift * 1.0 - step, abs=1e-12)
         assert new.sample.t_hi_s == t_rx
     else:
         # A stand-on clock running fast sent it early: its data may be older than 5.0.
@@ -185,14 +186,13 @@ def test_the_stand_on_sends_at_delays_after_the_request_and_ignores_an_older_one
 
     units = _schedule_units()
     # A request sent at 1.0 (give-way clock) that arrives at 1.2 (own clock, 0.2 s ahead
-    # plus its delay): its times 2.0 and 3.0 are 1.0 and 2.0 s after it, so 2.2 and 3.2 here,
-    # each sent one step period later (the cover for a clock step too small to see).
+    # plus its delay): its times 2.0 and 3.0 are 1.0 and 2.0 s after it, so 2.2 and 3.2 here.
     new = SimpleNamespace(msg=_req(10, 1.0, (2.0, 3.0)), t_rx_s=1.2)
     old = SimpleNamespace(msg=_req(4, 0.5, (1.5,)), t_rx_s=1.4)  # reordered: arrives later
     _, sent = _standon_run(units, {60: [new], 70: [old]}, 4.0)
     unasked = [(t, m.reply_to) for t, m in sent if m.reply_to in (11, 12, 5)]
     assert [r for _, r in unasked] == [11, 12]
-    assert [t for t, _ in unasked] == pytest.approx([2.2 + DT_S, 3.2 + DT_S], abs=1e-9)
+    assert [t for t, _ in unasked] == pytest.approx([2.2, 3.2], abs=1e-9)
     # the older request is still answered at once
     assert [m.reply_to for _, m in sent].count(4) == 1
 

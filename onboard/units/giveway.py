@@ -95,6 +95,11 @@ class GiveWayConfig:
         ``S_S`` unasked, and a request is sent only when the next of them is too late for
         the data or its ``S_S`` is overdue by one answer bound (lost). 0: a request for
         every ``S_S`` (the thesis' flow). ``docs/messages.md`` compares the two.
+    schedule_clock_step_s : float
+        The stand-on counts the delays of a schedule on its clock and cancels the schedule
+        when that clock jumps by half its control period or more; the lower time bound of
+        a scheduled ``S_S`` allows this much for a smaller step [s] (one stand-on control
+        period).
     """
 
     agent_id: int
@@ -114,12 +119,16 @@ class GiveWayConfig:
     clock: ClockConfig | None = ClockConfig()
     track_monitor: bool = True
     schedule_entries: int = 0
+    schedule_clock_step_s: float = 0.0
 
     def __post_init__(self) -> None:
         n = self.schedule_entries
         if not (isinstance(n, int) and 0 <= n <= MAX_SCHEDULE):
             raise ValueError(f"GiveWayConfig.schedule_entries must be an integer in "
                              f"[0, {MAX_SCHEDULE}], got {n!r}")
+        if not (math.isfinite(self.schedule_clock_step_s) and self.schedule_clock_step_s >= 0):
+            raise ValueError(f"GiveWayConfig.schedule_clock_step_s must be >= 0, got "
+                             f"{self.schedule_clock_step_s!r}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -332,12 +341,13 @@ def _asked(cfg: GiveWayConfig, requests: tuple, armed: tuple
            ) -> tuple[dict[int, float], dict[int, float]]:
     """``reply_to -> t`` for the ``S_S`` we asked for: the earliest its data can be (the
     request's send time, or the scheduled communication time an unasked ``S_S`` is sent
-    no earlier than, less the clocks' drift over the delay the stand-on counted), and when
-    the request behind it left (its clock exchange)."""
-    drift = (cfg.clock or ClockConfig()).drift_max
+    no earlier than, less the clocks' drift over the delay the stand-on counted and a
+    clock step too small for it to see), and when the request behind it left (its clock
+    exchange)."""
+    drift, step = (cfg.clock or ClockConfig()).drift_max, cfg.schedule_clock_step_s
     lower, sent = dict(requests), dict(requests)
     for reply_to, t_c, t_req in armed:
-        lower[reply_to], sent[reply_to] = t_c - drift * (t_c - t_req), t_req
+        lower[reply_to], sent[reply_to] = t_c - drift * (t_c - t_req) - step, t_req
     return lower, sent
 
 

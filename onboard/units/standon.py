@@ -178,9 +178,10 @@ def _clock_jump(state: StandOnState, t: float) -> float | None:
 
     The schedule counts its delays on this clock; a step of it would send the scheduled
     ``S_S`` early, with data older than the give-way's set assumes. A forward step of at
-    least half a period shows here; each ``S_S`` leaves one period after its time, which
-    covers a smaller one. A stalled or slow step (a loop overrun) shows too: the schedule
-    is then cancelled for nothing, and the give-way asks when its answer is overdue."""
+    least half a period shows here; the give-way's lower time bound allows one period for
+    a smaller one (``GiveWayConfig.schedule_clock_step_s``). A stalled or slow step (a loop
+    overrun) shows too: the schedule is then cancelled for nothing, and the give-way asks
+    when its answer is overdue."""
     dt = t - state.t_prev_s
     if not (math.isfinite(dt) and math.isfinite(state.period_s)):
         return None
@@ -294,8 +295,7 @@ def standon_step(cfg: StandOnConfig, state: StandOnState, t: float, local: Local
             sent, tell = bound, False
             clock = standon_clock(cfg.clock, clock, msg, item.t_rx_s)
             armed, armed_by = _arm(armed, armed_by, msg, item.t_rx_s)
-    late = period if math.isfinite(period) else 0.0
-    due = [e for e in armed if e[1] + late <= t + 1e-9]
+    due = [e for e in armed if e[1] <= t + 1e-9]
     if due:
         # The scheduled S_S (the article's flow), unasked; of several due at once (a
         # stalled step) only the newest: the give-way needs the newest data, not a queue.

@@ -344,11 +344,17 @@ def _asked(cfg: GiveWayConfig, requests: tuple, armed: tuple
     no earlier than, less the clocks' drift over the delay the stand-on counted and a
     clock step too small for it to see), and when the request behind it left (its clock
     exchange)."""
-    drift, step = (cfg.clock or ClockConfig()).drift_max, cfg.schedule_clock_step_s
     lower, sent = dict(requests), dict(requests)
     for reply_to, t_c, t_req in armed:
-        lower[reply_to], sent[reply_to] = t_c - drift * (t_c - t_req) - step, t_req
+        lower[reply_to], sent[reply_to] = _scheduled_lower(cfg, t_c, t_req), t_req
     return lower, sent
+
+
+def _scheduled_lower(cfg: GiveWayConfig, t_c: float, t_req: float) -> float:
+    """The earliest the data of the ``S_S`` scheduled at ``t_c`` by the request sent at
+    ``t_req`` can be [s, own clock] (``_asked``)."""
+    drift = (cfg.clock or ClockConfig()).drift_max
+    return t_c - drift * (t_c - t_req) - cfg.schedule_clock_step_s
 
 
 def _accept_sample(cfg: GiveWayConfig, current: StandOnSample, asked: dict[int, float],
@@ -566,7 +572,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
     else:
         due = t >= sched.t_request_s and t - t_last >= min_inter_event_time(cfg.events, tau)
     lost = False
-    nxt = _next_armed(armed, sample)
+    nxt = _next_armed(cfg, armed, sample)
     if due and not outstanding and nxt is not None and nxt[1] <= sched.t_request_s + 1e-9:
         # The article's flow: the stand-on sends S_S unasked at the scheduled time, soon
         # enough for this schedule; a request only once that S_S is overdue (lost).
@@ -575,7 +581,10 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
         seq += 1
         req_seq = seq
         times = _future_requests(cfg, sched, w_s, traj, t, lead_s, answer_s)
-        armed = tuple((req_seq + j, t_c, t) for j, t_c in enumerate(times, start=1))
+        # The times already come stay known (their S_S may be on the way); those to come
+        # are replaced, as the stand-on replaces them when this request arrives.
+        armed = tuple(e for e in armed if t - ARMED_MEMORY_S < e[1] <= t) + tuple(
+            (req_seq + j, t_c, t) for j, t_c in enumerate(times, start=1))
         seq += len(times)
         # Its own bound goes with every request: beyond the declared one, the stand-on hears
         # of it at the next request (the event generator asks often enough that no extra
@@ -605,9 +614,17 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
                            clock_now if clock is not st.clock else None)
 
 
-def _next_armed(armed: tuple, sample: StandOnSample) -> tuple[int, float, float] | None:
-    """The first scheduled communication newer than the data in hand (``None``: none)."""
-    return next((e for e in armed if e[1] > sample.t_lo_s + 1e-9), None)
+def _next_armed(cfg: GiveWayConfig, armed: tuple, sample: StandOnSample
+                ) -> tuple[int, float, float] | None:
+    """The first scheduled communication whose data would be newer than the data in hand
+    (``None``: none); compared by the lower time bound its data gets."""
+    return next((e for e in armed if _scheduled_lower(cfg, e[1], e[2]) > sample.t_lo_s + 1e-9),
+                None)
+
+
+#: Scheduled times kept after a newer request replaced them [s]: an S_S of theirs still in
+#: flight (or resent by the radio) is still data from its time, not a push.
+ARMED_MEMORY_S = 5.0
 
 
 #: How much earlier than forecast the scheduled communication times are [s] (relay,

@@ -54,6 +54,8 @@ SCENARIO_FIELDS: dict[str, str] = {
                 "volume is each vehicle's geofence (--geofence-box), leaving it triggers "
                 "GF_ACTION (HOLD); the analysis counts positions outside the volume and in "
                 "obstacles (docs/scenarios.md)",
+    "messages": "onboard processes: the give-way's message flow and the stand-on serving "
+                "its schedule (they load the scenario)",
 }
 
 

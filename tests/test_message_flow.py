@@ -20,7 +20,7 @@ from onboard.link.messages import Request, StandOnData
 from onboard.units.events import EventType
 from onboard.units.giveway import GiveWayUnit, giveway_step
 from onboard.units.interfaces import LinkAttempt, LocalState
-from onboard.units.standon import standon_init, standon_step
+from onboard.units.standon import SCHEDULE_CLOCK_STEP_S, standon_init, standon_step
 
 
 def _recorded(units, t_end, drop=lambda t, msg: False):
@@ -154,9 +154,9 @@ def test_an_unasked_answer_counts_from_its_scheduled_time_and_not_before_it(t_rx
     assert rec and rec[0].details["used_for_set"] is used
     if used:
         # The set grows from the scheduled time less the clocks' drift over the 1 s the
-        # stand-on counted and a clock step too small for it to see (one control period).
+        # stand-on counted and a clock step too small for it to see.
         drift, step = gw.cfg.clock.drift_max, gw.cfg.schedule_clock_step_s
-        assert step == pytest.approx(DT_S)
+        assert step == SCHEDULE_CLOCK_STEP_S
         assert new.sample.t_lo_s == pytest.approx(5.0 - drift * 1.0 - step, abs=1e-12)
         assert new.sample.t_hi_s == t_rx
     else:

@@ -143,8 +143,7 @@ def build_units(scen: Scenario, baseline: str, channel_params: Any,
                         emit_prediction=emit_prediction,
                         clock=ClockConfig() if scen.preflight.clock_sync else None,
                         schedule_entries=(scen.messages.schedule_entries
-                                          if scen.messages.flow == "schedule" else 0),
-                        schedule_clock_step_s=1.0 / scen.control_hz)
+                                          if scen.messages.flow == "schedule" else 0))
     gw_cls = {"event": GiveWayUnit, "periodic": PeriodicGiveWayUnit,
               "ideal": IdealGiveWayUnit}[baseline]
     return {"stand_on": standon, "give_way": gw_cls(cfg)}

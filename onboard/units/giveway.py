@@ -47,6 +47,7 @@ from onboard.units.interfaces import (
 )
 from onboard.units.planning_unit import ESCAPE_SEARCH_BUDGET
 from onboard.units.prediction import MotionLimits, StandOnSample, predict, speed_ball
+from onboard.units.standon import SCHEDULE_CLOCK_STEP_S
 
 # ------------------------------------------------------------------------------ give-way
 
@@ -97,9 +98,9 @@ class GiveWayConfig:
         every ``S_S`` (the thesis' flow). ``docs/messages.md`` compares the two.
     schedule_clock_step_s : float
         The stand-on counts the delays of a schedule on its clock and cancels the schedule
-        when that clock jumps by half its control period or more; the lower time bound of
-        a scheduled ``S_S`` allows this much for a smaller step [s] (one stand-on control
-        period).
+        when that clock jumps by more than half of this [s]; the lower time bound of a
+        scheduled ``S_S`` allows all of it for a smaller step
+        (``onboard.units.standon.SCHEDULE_CLOCK_STEP_S``).
     """
 
     agent_id: int
@@ -119,7 +120,7 @@ class GiveWayConfig:
     clock: ClockConfig | None = ClockConfig()
     track_monitor: bool = True
     schedule_entries: int = 0
-    schedule_clock_step_s: float = 0.0
+    schedule_clock_step_s: float = SCHEDULE_CLOCK_STEP_S
 
     def __post_init__(self) -> None:
         n = self.schedule_entries
@@ -573,9 +574,11 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
         due = t >= sched.t_request_s and t - t_last >= min_inter_event_time(cfg.events, tau)
     lost = False
     nxt = _next_armed(cfg, armed, sample)
-    if due and not outstanding and nxt is not None and nxt[1] <= sched.t_request_s + 1e-9:
-        # The article's flow: the stand-on sends S_S unasked at the scheduled time, soon
-        # enough for this schedule; a request only once that S_S is overdue (lost).
+    if due and not outstanding and nxt is not None and nxt[1] <= t + 1e-9:
+        # The article's flow: the stand-on sends S_S unasked at the scheduled time, which
+        # has come: its data is no older than a request's sent now would be. A request
+        # only once that S_S is overdue (lost); one for a time still to come, which is too
+        # late for this schedule (the request is due), goes out at once.
         lost = due = t >= nxt[1] + resend_s - 1e-9
     if due:
         seq += 1
@@ -639,7 +642,8 @@ def _future_requests(cfg: GiveWayConfig, sched: Schedule, w_s: Any, traj: Any, t
 
     Each is computed as the event generator would from the data it expects: the stand-on
     on the communicated ``w_S`` at the previous time (the reply to this request, then each
-    scheduled ``S_S``), answered within one answer bound. The request leads the crossing
+    scheduled ``S_S``, with the lower time bound it will get), answered within one answer
+    bound. The request leads the crossing
     as this schedule's does (``t_crossing_s - t_request_s``: the contingency's back-off and
     the tries), never less than ``lead_s``. They are a forecast, never relied upon: each
     ``S_S`` that arrives is scheduled from anew, and a request goes out at once when the
@@ -659,15 +663,16 @@ def _future_requests(cfg: GiveWayConfig, sched: Schedule, w_s: Any, traj: Any, t
         lead = max(sched.t_crossing_s - sched.t_request_s, lead_s)
     t_min = min_inter_event_time(cfg.events, 0.5 * answer_s)
     times: list[float] = []
-    t_c = t
+    t_c = t_lo = t  # the reply to this request, then each scheduled S_S (_scheduled_lower)
     while len(times) < cfg.schedule_entries and w_s.t0 <= t_c <= w_s.t1:
-        data = StandOnSample.clock_free(w_s.eval(t_c), w_s.eval(t_c, 1), t_c, t_c + answer_s,
+        data = StandOnSample.clock_free(w_s.eval(t_c), w_s.eval(t_c, 1), t_lo, t_c + answer_s,
                                         cfg.standon_error_m, 0.0)
         t_c = max(request_crossing(data, cfg.standon_limits, traj, t_c + answer_s,
                                    cfg.events) - lead - FORECAST_MARGIN_S, t_c + t_min)
         if t_c > w_s.t1:
             break
         times.append(float(t_c))
+        t_lo = _scheduled_lower(cfg, t_c, t)
     return tuple(times)
 
 

@@ -168,24 +168,27 @@ def _own_delay(cfg: StandOnConfig, state: StandOnState, t: float, inbox: Sequenc
     return ds, est, msgs
 
 
-#: A step that moves the clock back, or on by more than this many of the previous step's
-#: periods, is taken for a clock step (section 15 of docs/method-notes.md).
-CLOCK_JUMP_PERIODS = 1.5
+#: The largest step of the stand-on's clock a schedule may go unwarned of [s]: the
+#: stand-on cancels its schedule when a step takes more than half of it beyond the previous
+#: step's period (or moves back), and the give-way's lower time bound of a scheduled
+#: ``S_S`` allows all of it (``GiveWayConfig.schedule_clock_step_s``). Half is left for
+#: the loop's jitter (the lockstep has none; a loaded companion's loop, up to 5 ms).
+SCHEDULE_CLOCK_STEP_S = 0.01
 
 
 def _clock_jump(state: StandOnState, t: float) -> float | None:
     """How far the clock jumped at this step [s] beyond the previous period, or ``None``.
 
     The schedule counts its delays on this clock; a step of it would send the scheduled
-    ``S_S`` early, with data older than the give-way's set assumes. A forward step of at
-    least half a period shows here; the give-way's lower time bound allows one period for
-    a smaller one (``GiveWayConfig.schedule_clock_step_s``). A stalled or slow step (a loop
-    overrun) shows too: the schedule is then cancelled for nothing, and the give-way asks
-    when its answer is overdue."""
+    ``S_S`` early, with data older than the give-way's set assumes. A forward step of more
+    than half ``SCHEDULE_CLOCK_STEP_S`` shows here; the give-way's lower time bound allows
+    the whole of it for a smaller one. A stalled or slow step (a loop overrun) shows too:
+    the schedule is then cancelled for nothing, and the give-way asks when its answer is
+    overdue."""
     dt = t - state.t_prev_s
     if not (math.isfinite(dt) and math.isfinite(state.period_s)):
         return None
-    if dt < 0.0 or dt > CLOCK_JUMP_PERIODS * state.period_s:
+    if dt < 0.0 or dt > state.period_s + 0.5 * SCHEDULE_CLOCK_STEP_S:
         return dt - state.period_s
     return None
 

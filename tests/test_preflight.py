@@ -173,21 +173,29 @@ def test_lockstep_refuses_while_the_clock_bound_exceeds_the_limit():
 OFFSET_S = 1.0
 
 
-def test_lockstep_clock_offset_is_measured_and_its_mechanism_keeps_the_band():
-    with_it = run(_relay(), seed=1, vehicle_model="kinematic",
-                  clock_offsets_s={"stand_on": OFFSET_S})
-    without = run(_relay(clock_sync=False), seed=1, vehicle_model="kinematic",
-                  clock_offsets_s={"stand_on": OFFSET_S})
+@pytest.mark.parametrize("flow", ["schedule", "request"])
+def test_lockstep_clock_offset_is_measured_and_its_mechanism_keeps_the_band(flow):
+    def fly(offset_s, **over):
+        scen = apply_overrides(_relay(**over), {"messages.flow": flow})
+        return run(scen, seed=1, vehicle_model="kinematic",
+                   clock_offsets_s={"stand_on": offset_s} if offset_s else None)
+
+    with_it, without = fly(OFFSET_S), fly(OFFSET_S, clock_sync=False)
     pre = with_it["preflight"]
     assert abs(pre["clock_offset_s"] - OFFSET_S) <= pre["clock_bound_s"] < 0.1
     assert with_it["violations_min"] == 0 and with_it["unverified_contingencies"] == 0
     # Without it the give-way flies its desired trajectory a second off the stand-on's
-    # (and takes pushed w_S a second off): it loses margin towards s_min and leaves the
-    # band far more often. Measured: 5.08 m vs 4.51 m, 236 vs 1981 steps beyond s_max.
+    # (and takes pushed w_S a second off): it loses margin towards s_min (measured, both
+    # flows: 5.07 m vs 4.52 m). In the thesis' flow it also leaves the band far more often
+    # (0 vs 1932 steps beyond s_max); the article's flow times its data by delays, not
+    # stamps, and keeps the band, at 52 % more datagrams (132 vs 200).
     assert without["min_separation_m"] < with_it["min_separation_m"] - 0.3
-    assert without["violations_max"] > 4 * with_it["violations_max"]
-    base = run(_relay(), seed=1, vehicle_model="kinematic")
-    # With the estimate the offset costs little against no offset at all (252 steps).
+    if flow == "request":
+        assert without["violations_max"] > 4 * with_it["violations_max"] + 100
+    else:
+        assert without["messages_total"] > 1.3 * with_it["messages_total"]
+    base = fly(0.0)
+    # With the estimate the offset costs little against no offset at all.
     assert with_it["violations_max"] <= 1.2 * base["violations_max"]
     assert math.isclose(base["preflight"]["clock_offset_s"], 0.0, abs_tol=0.01)
 

@@ -110,6 +110,23 @@ def test_retry_budget_is_spent_then_given_up_with_records():
     np.testing.assert_allclose(gaps, SPACING_S, atol=1.5e-3)
 
 
+def test_an_ack_after_giving_up_still_gives_a_round_trip():
+    """A link slower than the retries' span: every message is given up before its ACK
+    comes. The late ACK is still a round trip (before, none was ever recorded, so a
+    spacing set from the observed round trips never grew and every S_S went out
+    max_attempts times)."""
+    policy = RetryPolicy(spacing_s=SPACING_S, max_attempts=2, jitter_frac=0.0)
+    a, b = cores(policy)
+    one_way = 2.0 * SPACING_S + 0.05  # the ACK of the first attempt comes after the last
+    wire = LossyWire(a, b, loss=0.0, delay_s=one_way, seed=1)
+    wire.put(0.0, "b", a.send(0.0, ssd(1)))
+    wire.run_until(1.0)
+    s = a.stats()
+    assert s.gave_up == 1 and s.acked == 0 and s.late_acks >= 1
+    # the first attempt's ACK: two one-way delays (1 ms wire steps)
+    assert min(s.rtt_samples_s) == pytest.approx(2.0 * one_way, abs=3e-3)
+
+
 def test_jittered_spacing_stays_within_its_band():
     policy = RetryPolicy(spacing_s=0.1, max_attempts=15, jitter_frac=0.2)
     a, _ = cores(policy, seed=3)

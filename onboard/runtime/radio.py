@@ -221,6 +221,10 @@ def _frag(wire: list[bytes]) -> dict[str, int]:
     return {"fragments": len(wire)} if len(wire) > 1 else {}
 
 
+#: Attempts of given-up messages remembered for their late ACKs (about 16 messages).
+GIVEN_UP_MEMORY = 64
+
+
 class RadioCore:
     """ACK/retry state machine of one agent, pure and time-explicit.
 
@@ -267,6 +271,11 @@ class RadioCore:
         self._seen_order: deque[tuple[int, int]] = deque()
         self._ack_seq = 0
         self._rtt: deque[float] = deque(maxlen=256)
+        # Send times of the attempts of messages given up on, by AEAD counter: an ACK that
+        # comes after giving up is still a round trip. Without it a link slower than the
+        # retries' span (4 x 0.1 s against 0.57 s with 0.29 s of unknown delay) never gave
+        # a sample, the spacing never grew, and every S_S went out four times.
+        self._given_up_sent: dict[int, float] = {}
         self._n: dict[str, int] = dict.fromkeys(
             ("datagrams_sent", "bytes_sent", "messages_sent", "reliable_sent", "retries",
              "acked", "gave_up", "superseded", "queue_drops", "late_acks", "acks_sent",
@@ -535,6 +544,9 @@ class RadioCore:
         p = self._pending.get(key)
         if p is None:
             self._n["late_acks"] += 1  # resolved already: a duplicate ACK, or one after giving up
+            t_sent = self._given_up_sent.pop(ack.acked_counter, None)
+            if t_sent is not None:
+                self._rtt.append(t - t_sent)
             return
         sent = {c: ts for c, ts, _, _ in p.attempts}
         rtt = t - sent[ack.acked_counter] if ack.acked_counter in sent else None
@@ -545,6 +557,10 @@ class RadioCore:
     def _resolve(self, key: tuple[int, int], outcome: str, acked_counter: int | None = None,
                  rtt_s: float | None = None) -> None:
         p = self._pending.pop(key)
+        if outcome == "gave_up":
+            self._given_up_sent.update((c, ts) for c, ts, _, _ in p.attempts)
+            while len(self._given_up_sent) > GIVEN_UP_MEMORY:
+                self._given_up_sent.pop(next(iter(self._given_up_sent)))
         counter_name = {"acked": "acked", "gave_up": "gave_up", "superseded": "superseded",
                         "dropped": "queue_drops"}.get(outcome)
         if counter_name is not None:

@@ -261,11 +261,11 @@ class Schedule:
     escape_room : float
         Share of the escape directions the airspace leaves room in at ``t_k`` (1: open
         space); the request leads by ``(2 - escape_room)`` answer bounds.
-    t_crossing_s : float
-        The first crossing of a request threshold that ``t_k`` was searched back from
-        (``t_now + horizon_s`` if none): ``t_crossing_s - t_request_s`` is how far this
-        schedule's request leads it, which the article's flow applies to its future
-        communication times. NaN when not computed.
+    request_lead_s : float
+        How far the request time, before it is held to ``now`` and ``T_min``, leads the
+        first crossing of a request threshold that ``t_k`` was searched back from (the
+        contingency's back-off, and the lead of the tries): what the article's flow
+        applies to its forecast communication times. NaN when not computed.
     """
 
     t_event_s: float
@@ -276,7 +276,7 @@ class Schedule:
     margin_bound_s: float
     kept: bool = False
     escape_room: float = 1.0
-    t_crossing_s: float = math.nan
+    request_lead_s: float = math.nan
 
     @property
     def boxed_in(self) -> bool:
@@ -416,6 +416,7 @@ def schedule_next(sample: StandOnSample, limits: MotionLimits, traj: PathLike, t
     room = 1.0 if escape_room is None else float(escape_room(t_sw, traj))
     lead = (2.0 - room) * answer_time(cfg, tau_max_s)
     t_req = max(t_comm - lead, t_now, t_last_request_s + t_min)
+    t_cross = t_first if t_hi is None else min(t_first, t_hi)
     return Schedule(t_event_s=t_event, t_request_s=t_req, cause=cause, contingency=contingency,
                     verified=verified, margin_bound_s=bound, escape_room=room,
-                    t_crossing_s=t_first if t_hi is None else min(t_first, t_hi))
+                    request_lead_s=t_cross - (t_comm - lead))

@@ -47,7 +47,7 @@ from onboard.units.interfaces import (
 )
 from onboard.units.planning_unit import ESCAPE_SEARCH_BUDGET
 from onboard.units.prediction import MotionLimits, StandOnSample, predict, speed_ball
-from onboard.units.standon import SCHEDULE_CLOCK_STEP_S
+from onboard.units.standon import SCHEDULE_CLOCK_STEP_S, clock_jump
 
 # ------------------------------------------------------------------------------ give-way
 
@@ -191,6 +191,9 @@ class GiveWayState:
         ``(reply_to, t_c, t_request)``, the ``reply_to`` the stand-on's unasked ``S_S``
         will carry, the time it is sent no earlier than, and when the request that
         scheduled it was sent [s, own clock].
+    step_period_s : float
+        The period before the last step [s]: a jump of the own clock cancels ``armed``
+        (its times are on the clock before the jump).
     """
 
     trajectory: Any
@@ -216,6 +219,7 @@ class GiveWayState:
     last_reply_s: tuple[float, float] = (math.nan, math.nan)
     standon_limits: MotionLimits | None = None
     armed: tuple[tuple[int, float, float], ...] = ()
+    step_period_s: float = math.nan
 
     @property
     def standon_observed_m(self) -> float:
@@ -414,6 +418,15 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
     new_data = margin_changed
 
     # (2) receptions; the radio's reports of our own attempts refine D
+    jump = clock_jump(st.t_step_s, st.step_period_s, t)
+    if jump is not None and armed:
+        # Our clock jumped: the scheduled times (and the data's lower bounds from them) were
+        # counted on the clock before it, a step back would make them too late. Cancelled;
+        # the request logic asks when data is next needed.
+        events.append(Event(t, EventType.CLOCK_STEP, {"jump_s": jump,
+                                                      "schedule_cancelled": len(armed)}))
+        armed = ()
+    period = t - st.t_step_s if jump is None and t > st.t_step_s else st.step_period_s
     push_t, t_min = st.push_t_s, min_inter_event_time(cfg.events, _tau(est))
     asked, sent_at = _asked(cfg, requests, armed)
     for item in inbox:
@@ -583,7 +596,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
     if due:
         seq += 1
         req_seq = seq
-        times = _future_requests(cfg, sched, w_s, traj, t, lead_s, answer_s)
+        times = _future_requests(cfg, sched, w_s, traj, t, lead_s, answer_s, tau)
         # The times already come stay known (their S_S may be on the way); those to come
         # are replaced, as the stand-on replaces them when this request arrives.
         armed = tuple(e for e in armed if t - ARMED_MEMORY_S < e[1] <= t) + tuple(
@@ -611,7 +624,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
                        push_t_s=push_t, observed_error_m=observed, track_window=track,
                        standon_told=standon_told, t_step_s=t,
                        clock=clock, last_reply_s=last_reply, standon_limits=told_limits,
-                       armed=armed)
+                       armed=armed, step_period_s=period)
     p_set = predict(sample, cfg.standon_limits, t) if cfg.emit_prediction else None
     return new, StepOutput(tuple(out), traj, traj is not traj0, tuple(events), p_set, est,
                            clock_now if clock is not st.clock else None)
@@ -636,18 +649,18 @@ FORECAST_MARGIN_S = 0.02
 
 
 def _future_requests(cfg: GiveWayConfig, sched: Schedule, w_s: Any, traj: Any, t: float,
-                     lead_s: float, answer_s: float) -> tuple[float, ...]:
+                     lead_s: float, answer_s: float, tau_s: float) -> tuple[float, ...]:
     """The communication times ``t_c,k+j, j = 1..N`` a request sent at ``t`` schedules
     (the article's flow; ``()`` when ``cfg.schedule_entries`` is 0).
 
     Each is computed as the event generator would from the data it expects: the stand-on
     on the communicated ``w_S`` at the previous time (the reply to this request, then each
     scheduled ``S_S``, with the lower time bound it will get), answered within one answer
-    bound. The request leads the crossing
-    as this schedule's does (``t_crossing_s - t_request_s``: the contingency's back-off and
-    the tries), never less than ``lead_s``. They are a forecast, never relied upon: each
-    ``S_S`` that arrives is scheduled from anew, and a request goes out at once when the
-    next scheduled time is later than that schedule's own (or its ``S_S`` is lost).
+    bound. The request leads the crossing as this schedule's does (``request_lead_s``: the
+    contingency's back-off and the tries), never less than ``lead_s``. They are a forecast,
+    never relied upon: each ``S_S`` that arrives is scheduled from anew, and a request goes
+    out at once when the next scheduled time is later than that schedule's own (or its
+    ``S_S`` is lost).
     Each time is ``FORECAST_MARGIN_S`` early: the data comes a little later than
     forecast (the stand-on sends once the request has arrived) and its set is then a
     little smaller, so the forecast ran a few ms late and every such time cost a request.
@@ -659,9 +672,12 @@ def _future_requests(cfg: GiveWayConfig, sched: Schedule, w_s: Any, traj: Any, t
     if not cfg.schedule_entries or w_s is None:
         return ()
     lead = lead_s
-    if math.isfinite(sched.t_crossing_s):
-        lead = max(sched.t_crossing_s - sched.t_request_s, lead_s)
-    t_min = min_inter_event_time(cfg.events, 0.5 * answer_s)
+    if math.isfinite(sched.request_lead_s):
+        lead = max(sched.request_lead_s, lead_s)
+    # Spaced as requests are (T_min = max(t_min_s, tau_max)): unasked data comes no more
+    # often than asked-for data could (an S_S every 0.33 s against one request per 6.7 s
+    # on a link with 46 % bursty loss).
+    t_min = min_inter_event_time(cfg.events, tau_s)
     times: list[float] = []
     t_c = t_lo = t  # the reply to this request, then each scheduled S_S (_scheduled_lower)
     while len(times) < cfg.schedule_entries and w_s.t0 <= t_c <= w_s.t1:

@@ -176,6 +176,18 @@ def _own_delay(cfg: StandOnConfig, state: StandOnState, t: float, inbox: Sequenc
 SCHEDULE_CLOCK_STEP_S = 0.01
 
 
+def clock_jump(t_prev: float, period: float, t: float) -> float | None:
+    """How far an agent's clock jumped at a step at ``t`` [s] beyond the previous step's
+    ``period`` (the step before at ``t_prev``), or ``None``: back, or on by more than half
+    ``SCHEDULE_CLOCK_STEP_S`` (either agent's schedule is counted on its clock)."""
+    dt = t - t_prev
+    if not (math.isfinite(dt) and math.isfinite(period)):
+        return None
+    if dt < 0.0 or dt > period + 0.5 * SCHEDULE_CLOCK_STEP_S:
+        return dt - period
+    return None
+
+
 def _clock_jump(state: StandOnState, t: float) -> float | None:
     """How far the clock jumped at this step [s] beyond the previous period, or ``None``.
 
@@ -185,12 +197,7 @@ def _clock_jump(state: StandOnState, t: float) -> float | None:
     the whole of it for a smaller one. A stalled or slow step (a loop overrun) shows too:
     the schedule is then cancelled for nothing, and the give-way asks when its answer is
     overdue."""
-    dt = t - state.t_prev_s
-    if not (math.isfinite(dt) and math.isfinite(state.period_s)):
-        return None
-    if dt < 0.0 or dt > state.period_s + 0.5 * SCHEDULE_CLOCK_STEP_S:
-        return dt - state.period_s
-    return None
+    return clock_jump(state.t_prev_s, state.period_s, t)
 
 
 def _arm(state_armed: tuple, armed_by: int, msg: Request, t_rx: float

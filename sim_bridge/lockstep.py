@@ -309,10 +309,11 @@ class QuadrotorVehicle:
             # (a hover reference at the held position, with no velocity to correct).
             ref = np.zeros((5, 3))
             ref[0] = self._est.p_m
-            est = VehicleEstimate(self._est.p_m, np.zeros(3), s.q_wxyz, s.w_radps)
+            est = VehicleEstimate.of_simulator(self._est.p_m, np.zeros(3), s.q_wxyz, s.w_radps)
             out = self._ctrl.update(t, ref, est)
         else:
-            est = VehicleEstimate(self._est.p_m, self._est.v_mps, s.q_wxyz, s.w_radps)
+            est = VehicleEstimate.of_simulator(self._est.p_m, self._est.v_mps, s.q_wxyz,
+                                               s.w_radps)
             out = self._ctrl.update(t, traj.flat_outputs(t if t_ref is None else t_ref), est)
         self._state = self._quad.advance(s, RotorCommand(out.rotor_radps), t, dt)
         return {"rotor_radps": out.rotor_radps.tolist(), "thrust_n": out.thrust_n,
@@ -649,7 +650,8 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
                 pending[a] = (t + delay_s, tl[a] + delay_s, out)
             else:
                 apply(a, k, t, tl[a], out)
-        sep = float(np.linalg.norm(truth["stand_on"].p - truth["give_way"].p))
+        gap = truth["stand_on"].p - truth["give_way"].p
+        sep = math.sqrt(gap.dot(gap))  # np.linalg.norm's own sum, without its dispatch
         seps[k] = sep
         for i, a in enumerate(AGENTS):
             flown[i, k] = truth[a].p

@@ -260,3 +260,17 @@ def test_a_20_degree_attitude_step_stays_within_the_1kg_quads_rotor_authority(ti
         0.0, ref, est, ControllerState())
     assert placed.feasible and not placed.saturated
     assert default.saturated
+
+
+def test_the_simulators_unchecked_estimate_is_the_checked_one_bit_for_bit():
+    """``VehicleEstimate.of_simulator`` (the lockstep's, unchecked) builds the very numbers
+    of the checked constructor, the quaternion normalised alike."""
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        p, v, w = rng.normal(size=3) * 50, rng.normal(size=3) * 5, rng.normal(size=3)
+        q = rng.normal(size=4)
+        q = q / np.linalg.norm(q) * (1.0 + 1e-9 * rng.normal())  # unit to integrator drift
+        a, b = VehicleEstimate(p, v, q, w), VehicleEstimate.of_simulator(p, v, q, w)
+        for name in ("p_m", "v_mps", "q_wxyz", "w_radps"):
+            x, y = getattr(a, name), getattr(b, name)
+            assert x.tobytes() == y.tobytes() and not y.flags.writeable

@@ -243,19 +243,36 @@ class VehicleEstimate:
         n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         if n < 0.5:
             raise ValueError(f"q_wxyz must be a (near-)unit quaternion, got {self.q_wxyz!r}")
-        # One read-only copy of all 13 numbers, the fields are views of it (one numpy
-        # allocation instead of five: this is built at the control rate).
-        arr = np.array((*p, *v, qw / n, qx / n, qy / n, qz / n, *w))
-        arr.setflags(write=False)
-        object.__setattr__(self, "p_m", arr[0:3])
-        object.__setattr__(self, "v_mps", arr[3:6])
-        object.__setattr__(self, "q_wxyz", arr[6:10])
-        object.__setattr__(self, "w_radps", arr[10:13])
+        _pack(self, p, v, (qw / n, qx / n, qy / n, qz / n), w)
 
     @classmethod
     def from_state(cls, state) -> VehicleEstimate:
         """Perfect estimate from anything with ``p_m, v_mps, q_wxyz, w_radps`` (a QuadState)."""
         return cls(state.p_m, state.v_mps, state.q_wxyz, state.w_radps)
+
+    @classmethod
+    def of_simulator(cls, p_m, v_mps, q_wxyz, w_radps) -> VehicleEstimate:
+        """An estimate from a simulator's own finite arrays (p (3,), v (3,), unit q (4,),
+        w (3,)), unchecked: the lockstep builds one per vehicle and control step, and the
+        checks were a fifth of its controller's time. The quaternion is normalised as the
+        checked constructor does. Anything from outside (telemetry) takes the constructor."""
+        est = object.__new__(cls)
+        qw, qx, qy, qz = q_wxyz.tolist()
+        n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        _pack(est, p_m.tolist(), v_mps.tolist(), (qw / n, qx / n, qy / n, qz / n),
+              w_radps.tolist())
+        return est
+
+
+def _pack(est: VehicleEstimate, p, v, q, w) -> None:
+    """One read-only copy of all 13 numbers, the fields views of it (one numpy allocation
+    instead of five: this is built at the control rate)."""
+    arr = np.array((*p, *v, *q, *w))
+    arr.setflags(write=False)
+    object.__setattr__(est, "p_m", arr[0:3])
+    object.__setattr__(est, "v_mps", arr[3:6])
+    object.__setattr__(est, "q_wxyz", arr[6:10])
+    object.__setattr__(est, "w_radps", arr[10:13])
 
 
 @dataclass(frozen=True, slots=True, eq=False)

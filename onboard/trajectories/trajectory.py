@@ -322,7 +322,7 @@ class Trajectory:
         """
         if order < 0:
             raise ValueError(f"order must be >= 0, got {order}")
-        if np.ndim(t) == 0:
+        if isinstance(t, float | int) or np.ndim(t) == 0:  # np.ndim alone: 4 us a call
             return self._eval_scalar(float(t), order)
         t_arr = np.asarray(t, dtype=float)
         tt = t_arr.reshape(-1)

@@ -428,7 +428,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
         armed = ()
     period = t - st.t_step_s if jump is None and t > st.t_step_s else st.step_period_s
     push_t, t_min = st.push_t_s, min_inter_event_time(cfg.events, _tau(est))
-    asked, sent_at = _asked(cfg, requests, armed)
+    asked, sent_at = _asked(cfg, requests, armed) if inbox else ({}, {})
     for item in inbox:
         if isinstance(item, LinkAttempt):
             d_est = believed_distance_m(local.p_m, sample, w_s, item.t_s)
@@ -500,13 +500,15 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
     # plans held that long were refused and s_max was lost for 5558 steps against none.
     answer_s = resend_s = _answer_bound(cfg, est, rtts)
     lead_s = tries(est) * resend_s
-    clock_now = _clock_now(cfg, clock, t)
-    e_w_s = standon_margin_m(cfg, clock_now.bound_s if cfg.clock is not None else 0.0)
 
     fresh = None  # the schedule of the plan in force from this step's data, once computed
     # (3) proactive change / return, only on new data, over the span where w_S is known
     # (beyond its end a trajectory holds its end point, which the stand-on need not do).
     if new_data and w_s is not None and w_s.t1 > t + cfg.events.t_min_s:
+        # The clock's bound widens the margins against w_S (computed only where used: the
+        # steps without data, nearly all, need no estimate).
+        bound_s = _clock_now(cfg, clock, t).bound_s if cfg.clock is not None else 0.0
+        e_w_s = standon_margin_m(cfg, bound_s)
         h = min(cfg.proactive_horizon_s, w_s.t1 - t)
         if (sched is not None and sched.boxed_in and t >= st.verified_until_s
                 and not _escape_verifies(cfg, sample, t, traj, mode)):
@@ -627,7 +629,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
                        armed=armed, step_period_s=period)
     p_set = predict(sample, cfg.standon_limits, t) if cfg.emit_prediction else None
     return new, StepOutput(tuple(out), traj, traj is not traj0, tuple(events), p_set, est,
-                           clock_now if clock is not st.clock else None)
+                           _clock_now(cfg, clock, t) if clock is not st.clock else None)
 
 
 def _next_armed(cfg: GiveWayConfig, armed: tuple, sample: StandOnSample

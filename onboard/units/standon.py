@@ -156,11 +156,11 @@ def _own_delay(cfg: StandOnConfig, state: StandOnState, t: float, inbox: Sequenc
                ) -> tuple[Any, Any, list]:
     """The delay estimator's state and estimate after this step's attempt reports, and the
     inbox's messages (the reports are the radio's, not the give-way's)."""
-    msgs = [item for item in inbox if hasattr(item, "msg")]
+    msgs = [item for item in inbox if hasattr(item, "msg")] if inbox else inbox
     if cfg.delay is None:
         return state.delay_state, state.delay, msgs
     ds, est = state.delay_state, state.delay
-    reports = [item for item in inbox if not hasattr(item, "msg")]
+    reports = [item for item in inbox if not hasattr(item, "msg")] if inbox else ()
     for rep in reports:
         ds = cfg.delay.observe_attempt(ds, rep.t_s, rep.lost, cfg.delay_distance_m)
     if reports or t - getattr(est, "t", -math.inf) >= DELAY_REFRESH_S:

@@ -521,7 +521,7 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
     inbox: dict[str, list] = {a: [] for a in AGENTS}
     reports: dict[str, list] = {a: [] for a in AGENTS}
     gw_requests: list[tuple[float, bool, float]] = []
-    gw_answers: list[float] = []
+    gw_answers: list[tuple[float, Any]] = []
     s_min, s_max = scen.separation.s_min_m, scen.separation.s_max_m
     seps = np.empty(n_steps + 1)
     flown = np.empty((len(AGENTS), n_steps + 1, 3))  # true positions, for the airspace counts
@@ -733,13 +733,13 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
 
 
 def _note_exchange(ev: Any, t: float, requests: list, answers: list) -> None:
-    """Keep the give-way's requests ``(t, retry, lead_s, schedule_s)`` and accepted
-    answers ``t`` for ``answers_by_distance`` (``offboard.analysis.late_share``)."""
+    """Keep the give-way's requests ``(t, retry, lead_s, schedule_s, seq)`` and accepted
+    answers ``(t, reply_to)`` for ``answers_by_distance`` (``offboard.analysis.late_share``)."""
     d = ev.details
     if ev.type == "request":
         requests.append(request_details(t, d))
     elif ev.type == "reception" and d.get("used_for_set", True):
-        answers.append(t)
+        answers.append((t, d.get("reply_to")))
 
 
 def delay_record(est: Any) -> dict:

@@ -53,3 +53,24 @@ def test_sim_summary_has_the_bands_within_epsilon():
     assert sum(b["exchanges"] for b in bands) > 20
     # The default link at the relay's 1.5-13 m: every answer within its bound.
     assert all(b["share_late"] <= s["epsilon"] for b in bands)
+
+
+def test_overlapping_scheduled_exchanges_are_matched_by_reply_to():
+    """The article's flow: times closer together than a round trip are open at once; each
+    answer closes its own (by reply_to), and an answer to a later one closes the earlier
+    ones as late (lost). A later request replaces the times not yet come."""
+    from offboard.analysis.late_share import exchange_starts
+
+    reqs = [(0.0, False, 0.6, (1.0, 1.1, 1.2, 5.0), 10),  # times 1.0, 1.1, 1.2: 11, 12, 13
+            (2.0, False, 0.6, (), 20)]                      # replaces 5.0 (14) before it came
+    starts = exchange_starts(reqs)
+    assert [(t, k) for t, _, _, k in starts] == [(0.0, 10), (1.0, 11), (1.1, 12), (1.2, 13),
+                                                 (2.0, 20)]
+    # Each 0.58 s after its time (in time); 12's answer lost, so 13's closes it as late;
+    # 20 answered after 0.7 s (late).
+    answers = [(0.58, 10), (1.58, 11), (1.78, 13), (2.7, 20)]
+    assert late_exchanges(starts, answers, 10.0) == [(0.0, False), (1.0, False), (1.1, True),
+                                                     (1.2, False), (2.0, True)]
+    # Matched by time alone (the newest open exchange), 11 would have been closed by 10's
+    # successor and counted late: the keys are what makes pipelined exchanges right.
+    assert late_exchanges(starts, [t for t, _ in answers], 10.0)[1] == (1.0, True)

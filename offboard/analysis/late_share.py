@@ -29,56 +29,73 @@ from typing import Any
 BAND_M = 10.0
 
 
-def request_details(t_s: float, details: dict) -> tuple[float, bool, float, tuple]:
-    """``(t_s, retry, lead_s, schedule_s)`` of one ``request`` event (its details as
+def request_details(t_s: float, details: dict) -> tuple[float, bool, float, tuple, Any]:
+    """``(t_s, retry, lead_s, schedule_s, seq)`` of one ``request`` event (its details as
     logged; ``answer_s`` where an older log has no ``lead_s``)."""
     return (float(t_s), bool(details.get("retry")),
             float(details.get("lead_s", details.get("answer_s", 0.0))),
-            tuple(float(x) for x in details.get("schedule_s", ())))
+            tuple(float(x) for x in details.get("schedule_s", ())), details.get("seq"))
 
 
-def exchange_starts(requests: Iterable[tuple[float, bool, float, tuple]]
-                    ) -> list[tuple[float, bool, float]]:
-    """The exchanges' starts ``(t_s, retry, lead_s)`` in time order, from the requests
-    ``(t_s, retry, lead_s, schedule_s)`` (:func:`request_details`): each request, and each
-    communication time it scheduled that no later request replaced before it came."""
-    out: list[tuple[float, bool, float]] = []
-    for t, retry, lead, schedule in sorted(requests, key=lambda r: r[0]):
+def exchange_starts(requests: Iterable[tuple[float, bool, float, tuple, Any]]
+                    ) -> list[tuple[float, bool, float, Any]]:
+    """The exchanges' starts ``(t_s, retry, lead_s, key)`` in time order, from the requests
+    ``(t_s, retry, lead_s, schedule_s, seq)`` (:func:`request_details`): each request (key:
+    its seq), and each communication time it scheduled (key: ``seq + j``, the ``reply_to``
+    of its ``S_S``) that no later request replaced before it came."""
+    out: list[tuple[float, bool, float, Any]] = []
+    for t, retry, lead, schedule, seq in sorted(requests, key=lambda r: r[0]):
         out = [x for x in out if x[0] <= t]  # scheduled times still to come are replaced
-        out.append((t, retry, lead))
-        out.extend((t_c, False, lead) for t_c in schedule if t_c > t)
+        out.append((t, retry, lead, seq))
+        out.extend((t_c, False, lead, None if seq is None else seq + j)
+                   for j, t_c in enumerate(schedule, start=1) if t_c > t)
     return out
 
 
-def late_exchanges(requests: Iterable[tuple[float, bool, float]], answers: Iterable[float],
+def late_exchanges(starts: Iterable[tuple], answers: Iterable[float | tuple[float, Any]],
                    t_end_s: float) -> list[tuple[float, bool]]:
-    """``(t_request_s, late)`` per exchange.
+    """``(t_start_s, late)`` per exchange.
 
     Parameters
     ----------
-    requests : iterable of (t_s, retry, lead_s)
-        The give-way's requests in time order; ``retry`` marks a resend of the open exchange.
-    answers : iterable of float
-        Times [s] of the answers the give-way accepted.
+    starts : iterable of (t_s, retry, lead_s) or (t_s, retry, lead_s, key)
+        Exchange starts (:func:`exchange_starts`); ``retry`` marks a resend, which joins the
+        newest open exchange.
+    answers : iterable of float or (float, key)
+        Times [s] of the answers the give-way accepted, with the ``reply_to`` they carried.
     t_end_s : float
         End of the run [s]: an exchange still open then counts only if its lead has passed.
+
+    An answer closes its own exchange (by key; without one, the newest open exchange), on
+    time if it came within that exchange's lead, and every exchange opened before it as
+    late: data newer than theirs came, theirs never did. Exchanges may overlap (scheduled
+    times closer together than a round trip); in the thesis' flow one is open at a time.
     """
-    timeline = sorted([(t, 0, retry, lead) for t, retry, lead in requests]
-                      + [(t, 1, False, 0.0) for t in answers])
+    timeline = sorted([(x[0], 0, x[1], x[2], x[3] if len(x) > 3 else None) for x in starts]
+                      + [(a, 1, False, 0.0, None) if isinstance(a, int | float)
+                         else (a[0], 1, False, 0.0, a[1]) for a in answers],
+                      key=lambda e: (e[0], e[1]))
     out: list[tuple[float, bool]] = []
-    open_: tuple[float, float] | None = None
-    for t, is_answer, retry, lead in timeline:
-        if is_answer:
-            if open_ is not None:
-                out.append((open_[0], t - open_[0] > open_[1] + 1e-9))
-                open_ = None
-        elif not retry or open_ is None:
-            if open_ is not None:  # a new exchange while one was open: that one was lost
-                out.append((open_[0], True))
-            open_ = (t, lead)
-    if open_ is not None and t_end_s - open_[0] > open_[1]:
-        out.append((open_[0], True))
-    return out
+    open_: dict[Any, tuple[float, float]] = {}  # key -> (start, lead), oldest first
+    alias: dict[Any, Any] = {}
+    for n, (t, is_answer, retry, lead, key) in enumerate(timeline):
+        if not is_answer:
+            if retry and open_:
+                alias[key] = next(reversed(open_))  # a resend of the newest open exchange
+                continue
+            open_[key if key is not None else ("_", n)] = (t, lead)
+            continue
+        k = alias.get(key, key) if key is not None else (next(reversed(open_)) if open_
+                                                           else None)
+        if k not in open_:
+            continue  # an answer to an exchange closed already
+        t_k = open_[k][0]
+        for other in [o for o, (t_o, _) in open_.items() if t_o < t_k]:
+            out.append((open_.pop(other)[0], True))
+        t0, lead0 = open_.pop(k)
+        out.append((t0, t - t0 > lead0 + 1e-9))
+    out += [(t0, True) for t0, lead in open_.values() if t_end_s - t0 > lead]
+    return sorted(out)
 
 
 def by_distance(exchanges: Iterable[tuple[float, bool]], distance_m: Callable[[float], float],

@@ -459,7 +459,7 @@ def _answers_by_distance(ctx: _Context) -> dict[str, Any] | None:
                                for r in ev if r["type"] == "request")
     if not requests:
         return None
-    answers = [r["t"] for r in ev if r["type"] == "reception"
+    answers = [(r["t"], r["details"].get("reply_to")) for r in ev if r["type"] == "reception"
                and r["details"].get("used_for_set", True)]
     t_g, p_g = ctx.column(gw, "/state", "t"), ctx.column(gw, "/state", "p")
     p_s = on_times(t_g, ctx.column(so, "/state", "t"), ctx.column(so, "/state", "p"))

@@ -598,7 +598,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
     if due:
         seq += 1
         req_seq = seq
-        times = _future_requests(cfg, sched, w_s, traj, t, lead_s, answer_s, tau)
+        times = _future_requests(cfg, sched, w_s, traj, t, lead_s, answer_s, tau, rtts)
         # The times already come stay known (their S_S may be on the way); those to come
         # are replaced, as the stand-on replaces them when this request arrives.
         armed = tuple(e for e in armed if t - ARMED_MEMORY_S < e[1] <= t) + tuple(
@@ -651,23 +651,29 @@ FORECAST_MARGIN_S = 0.02
 
 
 def _future_requests(cfg: GiveWayConfig, sched: Schedule, w_s: Any, traj: Any, t: float,
-                     lead_s: float, answer_s: float, tau_s: float) -> tuple[float, ...]:
+                     lead_s: float, answer_s: float, tau_s: float,
+                     rtts: tuple[float, ...] = ()) -> tuple[float, ...]:
     """The communication times ``t_c,k+j, j = 1..N`` a request sent at ``t`` schedules
     (the article's flow; ``()`` when ``cfg.schedule_entries`` is 0).
 
-    Each is computed as the event generator would from the data it expects: the stand-on
-    on the communicated ``w_S`` at the previous time (the reply to this request, then each
-    scheduled ``S_S``, with the lower time bound it will get), answered within one answer
-    bound. The request leads the crossing as this schedule's does (``request_lead_s``: the
-    contingency's back-off and the tries), never less than ``lead_s``. They are a forecast,
-    never relied upon: each ``S_S`` that arrives is scheduled from anew, and a request goes
-    out at once when the next scheduled time is later than that schedule's own (or its
-    ``S_S`` is lost).
-    Each time is ``FORECAST_MARGIN_S`` early: the data comes a little later than
-    forecast (the stand-on sends once the request has arrived) and its set is then a
-    little smaller, so the forecast ran a few ms late and every such time cost a request.
-    Stops at the end of ``w_S`` (beyond it a trajectory holds its end point, which the
-    stand-on need not do).
+    They are a forecast, never relied upon: each ``S_S`` that arrives is scheduled from
+    anew, and a request goes out at once when the next scheduled time is later than that
+    schedule's own (or its ``S_S`` is lost). Each is computed as the event generator would
+    from the data it expects:
+
+    - the stand-on on the communicated ``w_S`` where it will be when that data leaves,
+      half the mean observed round trip after the previous time (the reply to this
+      request, then each scheduled ``S_S``). Taken at the previous time itself, the
+      forecast ran late by the stand-on's way over the request's delay: with 0.29 s of
+      delay the model does not know, every scheduled time came 17 ms after the
+      schedule's own, and each cost a request;
+    - with the lower time bound that data will get, answered within one answer bound;
+    - the request leading the crossing as this schedule's does (``request_lead_s``: the
+      contingency's back-off and the tries), never less than ``lead_s``;
+    - ``FORECAST_MARGIN_S`` early: the data comes a little later than forecast and its set
+      is then a little smaller, so the forecast ran a few ms late;
+    - spaced ``T_min`` apart, and no later than the end of ``w_S`` (beyond it a trajectory
+      holds its end point, which the stand-on need not do).
     """
     from onboard.units.events import request_crossing
 
@@ -682,9 +688,11 @@ def _future_requests(cfg: GiveWayConfig, sched: Schedule, w_s: Any, traj: Any, t
     t_min = min_inter_event_time(cfg.events, tau_s)
     times: list[float] = []
     t_c = t_lo = t  # the reply to this request, then each scheduled S_S (_scheduled_lower)
+    way = 0.5 * sum(rtts) / len(rtts) if rtts else 0.0  # the request's way to the stand-on
     while len(times) < cfg.schedule_entries and w_s.t0 <= t_c <= w_s.t1:
-        data = StandOnSample.clock_free(w_s.eval(t_c), w_s.eval(t_c, 1), t_lo, t_c + answer_s,
-                                        cfg.standon_error_m, 0.0)
+        t_send = min(t_c + way, w_s.t1)
+        data = StandOnSample.clock_free(w_s.eval(t_send), w_s.eval(t_send, 1), t_lo,
+                                        t_c + answer_s, cfg.standon_error_m, 0.0)
         t_c = max(request_crossing(data, cfg.standon_limits, traj, t_c + answer_s,
                                    cfg.events) - lead - FORECAST_MARGIN_S, t_c + t_min)
         if t_c > w_s.t1:

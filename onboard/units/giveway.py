@@ -682,10 +682,11 @@ def _future_requests(cfg: GiveWayConfig, sched: Schedule, w_s: Any, traj: Any, t
     lead = lead_s
     if math.isfinite(sched.request_lead_s):
         lead = max(sched.request_lead_s, lead_s)
-    # Spaced as requests are (T_min = max(t_min_s, tau_max)): unasked data comes no more
-    # often than asked-for data could (an S_S every 0.33 s against one request per 6.7 s
-    # on a link with 46 % bursty loss).
-    t_min = min_inter_event_time(cfg.events, tau_s)
+    # Spaced as asked-for data can come: T_min = max(t_min_s, tau_max) apart, and one
+    # answer bound (a request is answered, or resent, before the next goes out). Closer
+    # times pipelined data the give-way's lead asked for at once: on the relay's lossy
+    # campaign 2.4 times the S_S of one request per S_S (an S_S every 0.1-0.3 s).
+    t_min = max(min_inter_event_time(cfg.events, tau_s), answer_s)
     times: list[float] = []
     t_c = t_lo = t  # the reply to this request, then each scheduled S_S (_scheduled_lower)
     way = 0.5 * sum(rtts) / len(rtts) if rtts else 0.0  # the request's way to the stand-on

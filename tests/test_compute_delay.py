@@ -108,8 +108,8 @@ def _answer_bounds(summary_dir):
 
 
 def test_lockstep_injects_compute_delay_and_the_request_moves_earlier(tmp_path):
-    """100-ms steps from t = 4 s: once the p99 of the last 256 step times has seen them (3
-    slow steps, 0.3 s; a request at 4.34 s still left on the bare bound), every request of
+    """100-ms steps from t = 4 s: once the p99 of the last 256 step times has seen them (4
+    slow steps, 0.4 s; a request at 4.34 s still left on the bare bound), every request of
     the spell carries twice the step on its answer bound; with the monitor off (the
     mechanism reverted) the first request after that point carries the bare bound."""
     fault = parse_fault("compute_delay:give_way@4:8:0.1")
@@ -118,7 +118,10 @@ def test_lockstep_injects_compute_delay_and_the_request_moves_earlier(tmp_path):
         run(_short(), 1, tmp_path / name, vehicle_model="kinematic", faults=[fault],
             disable_monitors=off)
     base = max(a for _, a in _answer_bounds(tmp_path / "ok"))
-    seen_s = 4.0 + 3 * 0.1 + 0.1  # three slow steps measured, and the step they delay
+    # The p99 of 256 step times (virtual index 252.45) is the full step once four slow
+    # steps are in the window: three give most of it (a request of the article's flow at
+    # 4.46 s carried 2 x 0.098 s), four all of it.
+    seen_s = 4.0 + 4 * 0.1 + 0.1  # four slow steps measured, and the step they delay
     on = [(t, a) for t, a in _answer_bounds(tmp_path / "on") if t >= seen_s]
     off = [(t, a) for t, a in _answer_bounds(tmp_path / "off") if t >= seen_s]
     # Twice the 0.1-s step on top of the model's bound (1e-9: float sums of the same terms).

@@ -19,10 +19,10 @@ from onboard.units.events import Event, EventType
 from onboard.units.giveway import (
     _REQUEST_MEMORY,
     _RTT_MEMORY,
-    DELAY_REFRESH_S,
     RTT_BOUND_FACTOR,
 )
 from onboard.units.interfaces import (
+    DELAY_REFRESH_S,
     FixedDelay,
     LinkAttempt,
     LocalState,

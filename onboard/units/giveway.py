@@ -34,6 +34,7 @@ from onboard.units.events import (
     schedule_next,
 )
 from onboard.units.interfaces import (
+    DELAY_REFRESH_S,
     LinkAttempt,
     LocalState,
     StepOutput,
@@ -47,7 +48,7 @@ from onboard.units.interfaces import (
 )
 from onboard.units.planning_unit import ESCAPE_SEARCH_BUDGET
 from onboard.units.prediction import MotionLimits, StandOnSample, predict, speed_ball
-from onboard.units.standon import SCHEDULE_CLOCK_STEP_S, clock_jump
+from onboard.units.standon import SCHEDULE_CLOCK_STEP_S, schedule_after_jump
 
 # ------------------------------------------------------------------------------ give-way
 
@@ -392,10 +393,6 @@ def _answer_bound(cfg: GiveWayConfig, est: Any, rtts: tuple[float, ...]) -> floa
     return max(model, RTT_BOUND_FACTOR * max(rtts)) if rtts else model
 
 
-#: The delay estimate is refreshed at least this often [s] (and on every reception and
-#: whenever the distance leaves its band): its cost is ~0.1 ms and it changes slowly.
-DELAY_REFRESH_S = 1.0
-
 
 def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalState,
                  inbox: Sequence[Any]) -> tuple[GiveWayState, StepOutput]:
@@ -418,15 +415,10 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
     new_data = margin_changed
 
     # (2) receptions; the radio's reports of our own attempts refine D
-    jump = clock_jump(st.t_step_s, st.step_period_s, t)
-    if jump is not None and armed:
-        # Our clock jumped: the scheduled times (and the data's lower bounds from them) were
-        # counted on the clock before it, a step back would make them too late. Cancelled;
-        # the request logic asks when data is next needed.
-        events.append(Event(t, EventType.CLOCK_STEP, {"jump_s": jump,
-                                                      "schedule_cancelled": len(armed)}))
-        armed = ()
-    period = t - st.t_step_s if jump is None and t > st.t_step_s else st.step_period_s
+    # Our clock jumped: the scheduled times (and the data's lower bounds from them) were
+    # counted on the clock before it, a step back would make them too late. Cancelled; the
+    # request logic asks when data is next needed.
+    armed, period = schedule_after_jump(armed, st.t_step_s, st.step_period_s, t, events)
     push_t, t_min = st.push_t_s, min_inter_event_time(cfg.events, _tau(est))
     asked, sent_at = _asked(cfg, requests, armed) if inbox else ({}, {})
     for item in inbox:

@@ -255,6 +255,11 @@ class FixedDelay:
         return None
 
 
+#: A delay estimate (estimator D) is refreshed at least this often [s], and on every
+#: reception, attempt report or departure from its distance band: its cost is ~0.1 ms and
+#: it changes slowly. The give-way's, the formation's and the stand-on's alike.
+DELAY_REFRESH_S = 1.0
+
 @dataclass(frozen=True, slots=True)
 class ChannelDelay:
     """The channel-model estimator D of ``onboard.units.delay`` (pure functions on its state)."""

@@ -20,6 +20,8 @@ from onboard.units.clock import ClockConfig, ClockState, clock_estimate, clock_o
 from onboard.units.events import Event, EventType
 from onboard.units.interfaces import (
     BOUND_GROWTH_PUSH,
+    DELAY_REFRESH_S,
+    LinkAttempt,
     LocalState,
     StepOutput,
     excess_window,
@@ -94,7 +96,7 @@ class StandOnState:
     [m], whether a larger bound waits to be pushed, the clock exchanges with the give-way
     (from the stamps its requests echo), the give-way's tracking bound as its requests
     state it (first stated, largest) [m], the communication times the newest request
-    scheduled as ``(reply_to, t_send_s, t_request_rx_s)`` [s, own clock] and that request's
+    scheduled as ``(reply_to, t_send_s)`` [s, own clock] and that request's
     seq, the own delay estimator's state and estimate, and the time of the previous step
     and the step period before it [s] (a clock that jumps cancels the schedule)."""
 
@@ -109,7 +111,7 @@ class StandOnState:
     bound_pending: bool = False
     clock: ClockState = ClockState()
     peer_bound_m: tuple[float, float] = (0.0, 0.0)
-    armed: tuple[tuple[int, float, float], ...] = ()
+    armed: tuple[tuple[int, float], ...] = ()
     armed_by: int = 0
     delay_state: Any = None
     delay: Any = None
@@ -147,20 +149,15 @@ def standon_init(cfg: StandOnConfig, t0: float = 0.0) -> StandOnState:
     return StandOnState(trajectory=cfg.desired, delay_state=ds, delay=est)
 
 
-#: The stand-on's delay estimate is refreshed at least this often [s], and on every
-#: attempt report (the give-way's DELAY_REFRESH_S).
-DELAY_REFRESH_S = 1.0
-
-
 def _own_delay(cfg: StandOnConfig, state: StandOnState, t: float, inbox: Sequence[Any]
                ) -> tuple[Any, Any, list]:
     """The delay estimator's state and estimate after this step's attempt reports, and the
     inbox's messages (the reports are the radio's, not the give-way's)."""
-    msgs = [item for item in inbox if hasattr(item, "msg")] if inbox else inbox
+    reports = [item for item in inbox if isinstance(item, LinkAttempt)] if inbox else ()
+    msgs = [item for item in inbox if not isinstance(item, LinkAttempt)] if reports else inbox
     if cfg.delay is None:
         return state.delay_state, state.delay, msgs
     ds, est = state.delay_state, state.delay
-    reports = [item for item in inbox if not hasattr(item, "msg")] if inbox else ()
     for rep in reports:
         ds = cfg.delay.observe_attempt(ds, rep.t_s, rep.lost, cfg.delay_distance_m)
     if reports or t - getattr(est, "t", -math.inf) >= DELAY_REFRESH_S:
@@ -176,39 +173,38 @@ def _own_delay(cfg: StandOnConfig, state: StandOnState, t: float, inbox: Sequenc
 SCHEDULE_CLOCK_STEP_S = 0.01
 
 
-def clock_jump(t_prev: float, period: float, t: float) -> float | None:
-    """How far an agent's clock jumped at a step at ``t`` [s] beyond the previous step's
-    ``period`` (the step before at ``t_prev``), or ``None``: back, or on by more than half
-    ``SCHEDULE_CLOCK_STEP_S`` (either agent's schedule is counted on its clock)."""
+def schedule_after_jump(armed: tuple, t_prev: float, period: float, t: float,
+                        events: list[Event]) -> tuple[tuple, float]:
+    """The schedule ``armed`` and the step period after a step at ``t`` (the step before at
+    ``t_prev``, ``period`` after the one before it): cancelled, with a ``clock_step`` event,
+    when the clock moved back or on by more than ``period + SCHEDULE_CLOCK_STEP_S / 2``.
+
+    Either agent counts its schedule on its clock; a step of it would send (stand-on) or
+    expect (give-way) the scheduled ``S_S`` early, with data older than the give-way's set
+    assumes. A forward step of more than half ``SCHEDULE_CLOCK_STEP_S`` shows here; the
+    give-way's lower time bound allows the whole of it for a smaller one. A stalled or slow
+    step (a loop overrun) shows too: the schedule is then cancelled for nothing, and the
+    give-way asks when its answer is overdue. A jump leaves the period as it was."""
     dt = t - t_prev
     if not (math.isfinite(dt) and math.isfinite(period)):
-        return None
-    if dt < 0.0 or dt > period + 0.5 * SCHEDULE_CLOCK_STEP_S:
-        return dt - period
-    return None
-
-
-def _clock_jump(state: StandOnState, t: float) -> float | None:
-    """How far the clock jumped at this step [s] beyond the previous period, or ``None``.
-
-    The schedule counts its delays on this clock; a step of it would send the scheduled
-    ``S_S`` early, with data older than the give-way's set assumes. A forward step of more
-    than half ``SCHEDULE_CLOCK_STEP_S`` shows here; the give-way's lower time bound allows
-    the whole of it for a smaller one. A stalled or slow step (a loop overrun) shows too:
-    the schedule is then cancelled for nothing, and the give-way asks when its answer is
-    overdue."""
-    return clock_jump(state.t_prev_s, state.period_s, t)
+        return armed, dt if dt > 0.0 and math.isfinite(dt) else period
+    if 0.0 <= dt <= period + 0.5 * SCHEDULE_CLOCK_STEP_S:
+        return armed, dt if dt > 0.0 else period
+    if armed:
+        events.append(Event(t, EventType.CLOCK_STEP, {"jump_s": dt - period,
+                                                      "schedule_cancelled": len(armed)}))
+    return (), period
 
 
 def _arm(state_armed: tuple, armed_by: int, msg: Request, t_rx: float
-         ) -> tuple[tuple[tuple[int, float, float], ...], int]:
+         ) -> tuple[tuple[tuple[int, float], ...], int]:
     """The schedule after request ``msg`` (received at ``t_rx``, own clock): its times as
     delays after its send time, counted from its arrival, so that each ``S_S`` leaves no
     earlier than scheduled on the give-way's clock whatever the clocks' offset (it needs
     only their rates to agree). An older request (reordered) leaves the schedule as is."""
     if msg.seq <= armed_by:
         return state_armed, armed_by
-    return tuple((msg.seq + j, t_rx + (t_c - msg.t_send_s), t_rx)
+    return tuple((msg.seq + j, t_rx + (t_c - msg.t_send_s))
                  for j, t_c in enumerate(msg.schedule_s, start=1)), msg.seq
 
 
@@ -289,12 +285,7 @@ def standon_step(cfg: StandOnConfig, state: StandOnState, t: float, local: Local
     clock, peer_bound = state.clock, state.peer_bound_m
     dstate, delay, msgs = _own_delay(cfg, state, t, inbox)
     armed, armed_by = state.armed, state.armed_by
-    jump = _clock_jump(state, t)
-    if jump is not None and armed:
-        events.append(Event(t, EventType.CLOCK_STEP, {"jump_s": jump,
-                                                      "schedule_cancelled": len(armed)}))
-        armed = ()
-    period = t - state.t_prev_s if jump is None and t > state.t_prev_s else state.period_s
+    armed, period = schedule_after_jump(armed, state.t_prev_s, state.period_s, t, events)
     for item in msgs:
         msg = item.msg
         if isinstance(msg, Request):

@@ -70,7 +70,7 @@ from onboard.units.build import (
     STANDON_ID,
     build_units,
 )
-from onboard.units.interfaces import LocalState, link_attempts, per_try_tau_s
+from onboard.units.interfaces import ClockStep, LocalState, link_attempts, per_try_tau_s
 from sim_bridge.faults import PushWind, push_direction
 
 AGENTS = ("stand_on", "give_way")
@@ -520,6 +520,7 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
     n_steps = int(round(scen.duration_s * scen.control_hz))
     inbox: dict[str, list] = {a: [] for a in AGENTS}
     reports: dict[str, list] = {a: [] for a in AGENTS}
+    clock_at = {a: math.nan for a in AGENTS}  # each agent clock's offset from mission time
     gw_requests: list[tuple[float, bool, float]] = []
     gw_answers: list[tuple[float, Any]] = []
     s_min, s_max = scen.separation.s_min_m, scen.separation.s_max_m
@@ -605,7 +606,13 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         t = k * dt
         # Each agent's own clock (a clock_offset fault shifts it): its unit, radio and
         # reference run on it; the physics, the channel and the logs on mission time.
-        tl = {a: t + offsets[a] + clock_offset_s(faults, a, t) for a in AGENTS}
+        ahead = {a: offsets[a] + clock_offset_s(faults, a, t) for a in AGENTS}
+        tl = {a: t + ahead[a] for a in AGENTS}
+        for a in AGENTS:
+            if ahead[a] != clock_at[a]:  # the fault stepped it: the agent's shell knows
+                if k:
+                    reports[a].append(ClockStep(tl[a], ahead[a] - clock_at[a]))
+                clock_at[a] = ahead[a]
         for a in AGENTS:
             truth[a] = vehicles[a].sense(t, trajs[a], tl[a], fixes[a])
             stale = fixes[a].stale(t)

@@ -102,6 +102,30 @@ def test_a_clock_offset_fault_shifts_the_run_clock_from_its_time_on():
     assert before() == pytest.approx(RunClock(epoch + 100.0)(), abs=0.01)  # t < 0: not yet
 
 
+def test_the_run_clock_reports_each_step_of_its_offset_once_and_no_late_read():
+    """The onboard loop hands these to the unit (``ClockStep``): a step cancels the
+    article's schedule, a loop that reads the clock late is no step."""
+    import time
+
+    from onboard.runtime.process import RunClock
+    from onboard.units.interfaces import ClockStep
+
+    epoch = time.time()
+    stepped = RunClock(epoch, lambda t: 0.25 if t >= 0.05 else 0.0)
+    stepped()
+    assert stepped.take_steps() == []
+    time.sleep(0.08)
+    t = stepped()
+    stepped(), stepped()
+    steps = stepped.take_steps()
+    assert len(steps) == 1 and isinstance(steps[0], ClockStep)
+    assert steps[0].jump_s == 0.25 and steps[0].t_s == pytest.approx(t, abs=0.01)
+    assert stepped.take_steps() == []
+    constant = RunClock(epoch, 1.5)  # --clock-offset: wrong from the start, never stepped
+    constant(), time.sleep(0.02), constant()
+    assert constant.take_steps() == []
+
+
 def test_a_companion_freeze_stops_the_onboard_process_for_its_window(tmp_path):
     """The bench's supervisor SIGSTOPs the onboard process group for the window and lets
     it go on after: a process ticking every 20 ms shows one gap of the freeze's length."""

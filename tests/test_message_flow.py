@@ -19,7 +19,7 @@ from onboard.config.scenarios import ScenarioError, apply_overrides, load_scenar
 from onboard.link.messages import Request, StandOnData
 from onboard.units.events import EventType
 from onboard.units.giveway import GiveWayUnit, giveway_step
-from onboard.units.interfaces import LinkAttempt, LocalState
+from onboard.units.interfaces import ClockStep, LinkAttempt, LocalState
 from onboard.units.standon import SCHEDULE_CLOCK_STEP_S, standon_init, standon_step
 
 
@@ -209,7 +209,8 @@ def test_times_due_together_send_one_answer_the_newest():
     assert [e[0] for e in st.armed] == [24]
 
 
-def test_a_clock_step_of_the_stand_on_cancels_its_schedule_and_says_so():
+@pytest.mark.parametrize("jump_s", [0.5, -0.5, 0.003])
+def test_a_reported_step_of_the_stand_on_clock_cancels_its_schedule_and_says_so(jump_s):
     from types import SimpleNamespace
 
     units = _schedule_units()
@@ -218,16 +219,37 @@ def test_a_clock_step_of_the_stand_on_cancels_its_schedule_and_says_so():
     req = SimpleNamespace(msg=_req(30, 1.0, (2.0, 3.0)), t_rx_s=1.0)
     sent, events = [], []
     for k in range(200):
-        # The stand-on's clock steps 0.5 s forward at step 75 (a clock_offset fault).
-        t = k * DT_S + (0.5 if k >= 75 else 0.0)
+        # The stand-on's clock steps at step 75 (a clock_offset fault); its shell says so.
+        t = k * DT_S + (jump_s if k >= 75 else 0.0)
+        inbox = [req] if k == 50 else [ClockStep(t, jump_s)] if k == 75 else []
         p = so.cfg.desired.eval(t)
-        st, out = standon_step(so.cfg, st, t, LocalState(p, so.cfg.desired.eval(t, 1)),
-                               [req] if k == 50 else [])
+        st, out = standon_step(so.cfg, st, t, LocalState(p, so.cfg.desired.eval(t, 1)), inbox)
         sent += [m.reply_to for m in out.outbox]
         events += [e for e in out.events if e.type == EventType.CLOCK_STEP]
     assert 31 not in sent and 32 not in sent  # neither time is served on the stepped clock
     assert len(events) == 1 and events[0].details["schedule_cancelled"] == 2
-    assert events[0].details["jump_s"] == pytest.approx(0.5)
+    assert events[0].details["jump_s"] == pytest.approx(jump_s)
+
+
+def test_late_steps_are_not_clock_steps_the_schedule_is_served():
+    """A loaded companion's loop runs late (0.05-0.3 s between steps): both clocks moved
+    alike, so the schedule stands (on the bench, every overrun used to cancel it)."""
+    from types import SimpleNamespace
+
+    units = _schedule_units()
+    so = units["stand_on"]
+    st = standon_init(so.cfg)
+    req = SimpleNamespace(msg=_req(40, 1.0, (2.0, 3.0)), t_rx_s=1.0)
+    times = [k * DT_S for k in range(51)] + [1.05, 1.35, 1.4, 1.9, 2.25, 2.3, 3.1, 3.2]
+    sent, events = [], []
+    for t in times:
+        p = so.cfg.desired.eval(t)
+        st, out = standon_step(so.cfg, st, t, LocalState(p, so.cfg.desired.eval(t, 1)),
+                               [req] if t == 1.0 else [])
+        sent += [(t, m.reply_to) for m in out.outbox]
+        events += [e for e in out.events if e.type == EventType.CLOCK_STEP]
+    assert not events
+    assert [(t, r) for t, r in sent if r in (41, 42)] == [(2.25, 41), (3.1, 42)]
 
 
 def test_the_stand_on_estimator_learns_lost_attempts_and_spaces_its_resends():

@@ -39,6 +39,7 @@ import select
 import signal
 import socket
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -102,7 +103,9 @@ class RunClock:
     ``offset_s`` [s] is added to what it reads, a number or a function of the run time:
     a clock that is off (``giveway onboard --clock-offset``, what the clock estimate must
     measure), or the ``clock_offset`` fault of a bench run (``giveway onboard --fault``), a
-    clock that is wrong by that much from some time on.
+    clock that is wrong by that much from some time on. A change of that offset is a step
+    of the agent's clock, which the agent's OS would know of; :meth:`take_steps` hands the
+    steps since the last call to the loop, which gives them to the unit (``ClockStep``).
     """
 
     def __init__(self, epoch_unix_s: float,
@@ -110,10 +113,29 @@ class RunClock:
         self._mono_at_epoch = time.monotonic() - (time.time() - epoch_unix_s)
         self._offset_s = (None if offset_s is None or offset_s == 0.0 else
                           offset_s if callable(offset_s) else (lambda _t, c=float(offset_s): c))
+        self._offset_now: float | None = None
+        self._steps: list[Any] = []
+        self._lock = threading.Lock()  # the radio's thread reads the clock too
 
     def __call__(self) -> float:
         t = time.monotonic() - self._mono_at_epoch
-        return t if self._offset_s is None else t + self._offset_s(t)
+        if self._offset_s is None:
+            return t
+        off = self._offset_s(t)
+        if off != self._offset_now:
+            with self._lock:
+                if self._offset_now is not None and off != self._offset_now:
+                    from onboard.units.interfaces import ClockStep
+
+                    self._steps.append(ClockStep(t + off, off - self._offset_now))
+                self._offset_now = off
+        return t + off
+
+    def take_steps(self) -> list[Any]:
+        """The steps of this clock (``ClockStep``) since the last call."""
+        with self._lock:
+            steps, self._steps = self._steps, []
+        return steps
 
     def monotonic_of(self, t: float) -> float:
         return t + self._mono_at_epoch
@@ -265,7 +287,7 @@ class Runtime:
             mission_started = mission_started or t >= 0.0
             tick_start = time.perf_counter()
             telemetry = link.poll(t)
-            inbox = radio.poll(t) if radio is not None else []
+            inbox = clock.take_steps() + (radio.poll(t) if radio is not None else [])
             if radio is not None:
                 # The radio's report of each of our attempts feeds this agent's estimator D
                 # (both agents keep one), as the lockstep's sampled link does.

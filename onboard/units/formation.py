@@ -218,7 +218,7 @@ def formation_step(cfg: FormationConfig, st: FormationState, t: float, local: Lo
                                          - _standon_position(cfg, sample, item.t_s)))
             dstate = cfg.delay.observe_attempt(dstate, item.t_s, item.lost, d_est)
             continue
-        msg = item.msg
+        msg = getattr(item, "msg", None)  # a ClockStep: the formation schedules nothing
         if isinstance(msg, StandOnData) and msg.reply_to in req:
             t_req = req[msg.reply_to]
             if t_req >= sample.t_lo_s:

@@ -35,20 +35,21 @@ from onboard.units.events import (
 )
 from onboard.units.interfaces import (
     DELAY_REFRESH_S,
-    LinkAttempt,
     LocalState,
     StepOutput,
     _tau,
     excess_window,
     in_excursion,
+    schedule_after_clock_steps,
     shift_trajectory,
+    split_inbox,
     told_standon_bound_m,
     tracking_error_m,
     tries,
 )
 from onboard.units.planning_unit import ESCAPE_SEARCH_BUDGET
 from onboard.units.prediction import MotionLimits, StandOnSample, predict, speed_ball
-from onboard.units.standon import SCHEDULE_CLOCK_STEP_S, schedule_after_jump
+from onboard.units.standon import SCHEDULE_CLOCK_STEP_S
 
 # ------------------------------------------------------------------------------ give-way
 
@@ -99,8 +100,8 @@ class GiveWayConfig:
         every ``S_S`` (the thesis' flow). ``docs/messages.md`` compares the two.
     schedule_clock_step_s : float
         The stand-on counts the delays of a schedule on its clock and cancels the schedule
-        when that clock jumps by more than half of this [s]; the lower time bound of a
-        scheduled ``S_S`` allows all of it for a smaller step
+        when its shell reports a step of that clock (``ClockStep``); the lower time bound
+        of a scheduled ``S_S`` allows a step this large [s] that nobody reported
         (``onboard.units.standon.SCHEDULE_CLOCK_STEP_S``).
     """
 
@@ -192,9 +193,6 @@ class GiveWayState:
         ``(reply_to, t_c, t_request)``, the ``reply_to`` the stand-on's unasked ``S_S``
         will carry, the time it is sent no earlier than, and when the request that
         scheduled it was sent [s, own clock].
-    step_period_s : float
-        The period before the last step [s]: a jump of the own clock cancels ``armed``
-        (its times are on the clock before the jump).
     """
 
     trajectory: Any
@@ -220,7 +218,6 @@ class GiveWayState:
     last_reply_s: tuple[float, float] = (math.nan, math.nan)
     standon_limits: MotionLimits | None = None
     armed: tuple[tuple[int, float, float], ...] = ()
-    step_period_s: float = math.nan
 
     @property
     def standon_observed_m(self) -> float:
@@ -415,17 +412,17 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
     new_data = margin_changed
 
     # (2) receptions; the radio's reports of our own attempts refine D
-    # Our clock jumped: the scheduled times (and the data's lower bounds from them) were
-    # counted on the clock before it, a step back would make them too late. Cancelled; the
-    # request logic asks when data is next needed.
-    armed, period = schedule_after_jump(armed, st.t_step_s, st.step_period_s, t, events)
+    attempts, steps, msgs = split_inbox(inbox)
+    for item in attempts:
+        d_est = believed_distance_m(local.p_m, sample, w_s, item.t_s)
+        dstate = cfg.delay.observe_attempt(dstate, item.t_s, item.lost, d_est)
+    # Our clock stepped: the scheduled times (and the data's lower bounds from them) were
+    # counted on the clock before it. Cancelled; the request logic asks when data is next
+    # needed.
+    armed = schedule_after_clock_steps(armed, steps, t, events)
     push_t, t_min = st.push_t_s, min_inter_event_time(cfg.events, _tau(est))
-    asked, sent_at = _asked(cfg, requests, armed) if inbox else ({}, {})
-    for item in inbox:
-        if isinstance(item, LinkAttempt):
-            d_est = believed_distance_m(local.p_m, sample, w_s, item.t_s)
-            dstate = cfg.delay.observe_attempt(dstate, item.t_s, item.lost, d_est)
-            continue
+    asked, sent_at = _asked(cfg, requests, armed) if msgs else ({}, {})
+    for item in msgs:
         msg = item.msg
         if not isinstance(msg, StandOnData):
             continue
@@ -618,7 +615,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
                        push_t_s=push_t, observed_error_m=observed, track_window=track,
                        standon_told=standon_told, t_step_s=t,
                        clock=clock, last_reply_s=last_reply, standon_limits=told_limits,
-                       armed=armed, step_period_s=period)
+                       armed=armed)
     p_set = predict(sample, cfg.standon_limits, t) if cfg.emit_prediction else None
     return new, StepOutput(tuple(out), traj, traj is not traj0, tuple(events), p_set, est,
                            _clock_now(cfg, clock, t) if clock is not st.clock else None)

@@ -78,6 +78,53 @@ class StepOutput:
 
 
 @dataclass(frozen=True, slots=True)
+class ClockStep:
+    """A step of this agent's own clock, as the shell knows it: the clock the unit runs on
+    moved by ``jump_s`` against the monotonic one at ``t_s`` (the onboard ``RunClock``
+    when its offset changes, the lockstep's ``clock_offset`` fault; a Linux process sees
+    it as ``CLOCK_REALTIME`` against ``CLOCK_MONOTONIC``). It travels in the unit's inbox
+    next to the messages. A loop that is late is not a step: both clocks moved alike.
+
+    Attributes
+    ----------
+    t_s : float
+        Own time after the step [s].
+    jump_s : float
+        How far the clock moved [s]; positive forward.
+    """
+
+    t_s: float
+    jump_s: float
+
+
+def split_inbox(inbox: Sequence[Any]) -> tuple[list, list, Sequence[Any]]:
+    """A unit's inbox as ``(attempts, clock_steps, messages)``: the radio's
+    :class:`LinkAttempt` reports, the shell's :class:`ClockStep` reports, the received
+    messages (the inbox itself when it holds nothing else, the common step)."""
+    if not inbox:
+        return [], [], inbox
+    attempts = [i for i in inbox if isinstance(i, LinkAttempt)]
+    steps = [i for i in inbox if isinstance(i, ClockStep)]
+    if not attempts and not steps:
+        return attempts, steps, inbox
+    return attempts, steps, [i for i in inbox if not isinstance(i, (LinkAttempt, ClockStep))]
+
+
+def schedule_after_clock_steps(armed: tuple, steps: Sequence[ClockStep], t: float,
+                               events: list[Event]) -> tuple:
+    """The schedule ``armed`` (the article's flow) after this step's ``steps`` of the own
+    clock: cancelled with a ``clock_step`` event when there is one. Either agent counts its
+    schedule on its clock; a step would send (stand-on) or expect (give-way) a scheduled
+    ``S_S`` early, with data older than the give-way's set assumes. Without a schedule the
+    give-way asks when its data is next needed, so nothing else is lost."""
+    if not steps:
+        return armed
+    events.append(Event(t, EventType.CLOCK_STEP, {
+        "jump_s": float(sum(s.jump_s for s in steps)), "schedule_cancelled": len(armed)}))
+    return ()
+
+
+@dataclass(frozen=True, slots=True)
 class LinkAttempt:
     """One transmission attempt of this agent's radio and its outcome, as the radio reports
     it (a Wi-Fi driver's tx status: ACKed or not). It travels in the unit's inbox next to

@@ -21,10 +21,11 @@ from onboard.units.events import Event, EventType
 from onboard.units.interfaces import (
     BOUND_GROWTH_PUSH,
     DELAY_REFRESH_S,
-    LinkAttempt,
     LocalState,
     StepOutput,
     excess_window,
+    schedule_after_clock_steps,
+    split_inbox,
     tracking_error_m,
 )
 
@@ -97,8 +98,8 @@ class StandOnState:
     (from the stamps its requests echo), the give-way's tracking bound as its requests
     state it (first stated, largest) [m], the communication times the newest request
     scheduled as ``(reply_to, t_send_s)`` [s, own clock] and that request's
-    seq, the own delay estimator's state and estimate, and the time of the previous step
-    and the step period before it [s] (a clock that jumps cancels the schedule)."""
+    seq, and the own delay estimator's state and estimate (a step of the own clock,
+    reported as ``ClockStep``, cancels the schedule)."""
 
     trajectory: Any
     next_change: int = 0
@@ -115,8 +116,6 @@ class StandOnState:
     armed_by: int = 0
     delay_state: Any = None
     delay: Any = None
-    t_prev_s: float = math.nan
-    period_s: float = math.nan
 
 
 #: Segments of ``w_S`` sent in one ``S_S`` (fits one datagram, docs/messages.md).
@@ -150,50 +149,26 @@ def standon_init(cfg: StandOnConfig, t0: float = 0.0) -> StandOnState:
 
 
 def _own_delay(cfg: StandOnConfig, state: StandOnState, t: float, inbox: Sequence[Any]
-               ) -> tuple[Any, Any, list]:
-    """The delay estimator's state and estimate after this step's attempt reports, and the
-    inbox's messages (the reports are the radio's, not the give-way's)."""
-    reports = [item for item in inbox if isinstance(item, LinkAttempt)] if inbox else ()
-    msgs = [item for item in inbox if not isinstance(item, LinkAttempt)] if reports else inbox
+               ) -> tuple[Any, Any, list, list]:
+    """The delay estimator's state and estimate after this step's attempt reports, the
+    inbox's messages and its reports of steps of the own clock (the reports are the
+    shell's and the radio's, not the give-way's)."""
+    reports, steps, msgs = split_inbox(inbox)
     if cfg.delay is None:
-        return state.delay_state, state.delay, msgs
+        return state.delay_state, state.delay, msgs, steps
     ds, est = state.delay_state, state.delay
     for rep in reports:
         ds = cfg.delay.observe_attempt(ds, rep.t_s, rep.lost, cfg.delay_distance_m)
     if reports or t - getattr(est, "t", -math.inf) >= DELAY_REFRESH_S:
         ds, est = cfg.delay.estimate(ds, t, cfg.delay_distance_m, 0.0)
-    return ds, est, msgs
+    return ds, est, msgs, steps
 
 
-#: The largest step of the stand-on's clock a schedule may go unwarned of [s]: the
-#: stand-on cancels its schedule when a step takes more than half of it beyond the previous
-#: step's period (or moves back), and the give-way's lower time bound of a scheduled
-#: ``S_S`` allows all of it (``GiveWayConfig.schedule_clock_step_s``). Half is left for
-#: the loop's jitter (the lockstep has none; a loaded companion's loop, up to 5 ms).
+#: The largest step of the stand-on's clock the give-way's lower time bound of a scheduled
+#: ``S_S`` allows without being told of it [s] (``GiveWayConfig.schedule_clock_step_s``).
+#: The shells report every step of the clocks they run (``ClockStep``), which cancels the
+#: schedule; this is slack for a clock adapter that steps below what its shell watches.
 SCHEDULE_CLOCK_STEP_S = 0.01
-
-
-def schedule_after_jump(armed: tuple, t_prev: float, period: float, t: float,
-                        events: list[Event]) -> tuple[tuple, float]:
-    """The schedule ``armed`` and the step period after a step at ``t`` (the step before at
-    ``t_prev``, ``period`` after the one before it): cancelled, with a ``clock_step`` event,
-    when the clock moved back or on by more than ``period + SCHEDULE_CLOCK_STEP_S / 2``.
-
-    Either agent counts its schedule on its clock; a step of it would send (stand-on) or
-    expect (give-way) the scheduled ``S_S`` early, with data older than the give-way's set
-    assumes. A forward step of more than half ``SCHEDULE_CLOCK_STEP_S`` shows here; the
-    give-way's lower time bound allows the whole of it for a smaller one. A stalled or slow
-    step (a loop overrun) shows too: the schedule is then cancelled for nothing, and the
-    give-way asks when its answer is overdue. A jump leaves the period as it was."""
-    dt = t - t_prev
-    if not (math.isfinite(dt) and math.isfinite(period)):
-        return armed, dt if dt > 0.0 and math.isfinite(dt) else period
-    if 0.0 <= dt <= period + 0.5 * SCHEDULE_CLOCK_STEP_S:
-        return armed, dt if dt > 0.0 else period
-    if armed:
-        events.append(Event(t, EventType.CLOCK_STEP, {"jump_s": dt - period,
-                                                      "schedule_cancelled": len(armed)}))
-    return (), period
 
 
 def _arm(state_armed: tuple, armed_by: int, msg: Request, t_rx: float
@@ -283,9 +258,9 @@ def standon_step(cfg: StandOnConfig, state: StandOnState, t: float, local: Local
         out.append(_standon_data(cfg, traj, t, seq, 0, pending, local, bound))
         pending, tell, push_t, sent = False, False, t, bound
     clock, peer_bound = state.clock, state.peer_bound_m
-    dstate, delay, msgs = _own_delay(cfg, state, t, inbox)
-    armed, armed_by = state.armed, state.armed_by
-    armed, period = schedule_after_jump(armed, state.t_prev_s, state.period_s, t, events)
+    dstate, delay, msgs, steps = _own_delay(cfg, state, t, inbox)
+    armed = schedule_after_clock_steps(state.armed, steps, t, events)
+    armed_by = state.armed_by
     for item in msgs:
         msg = item.msg
         if isinstance(msg, Request):
@@ -305,7 +280,7 @@ def standon_step(cfg: StandOnConfig, state: StandOnState, t: float, local: Local
         out.append(_standon_data(cfg, traj, t, seq, due[-1][0], changed, local, bound))
         sent, tell = bound, False
     new_state = StandOnState(traj, nxt, seq, push_t, pending, exceeded, window, sent, tell,
-                             clock, peer_bound, armed, armed_by, dstate, delay, t, period)
+                             clock, peer_bound, armed, armed_by, dstate, delay)
     est = clock_estimate(cfg.clock, clock, t) if clock is not state.clock else None
     return new_state, StepOutput(tuple(out), traj, changed, tuple(events), clock=est,
                                  delay_estimate=delay)

@@ -388,6 +388,10 @@ def test_relay_bench_run_keeps_separation_and_writes_the_run_folder(tmp_path):
     assert [round(t) for t in changes] == [14, 34], so_ev
     assert [t for t, k in gw_ev if k in ("proactive_change", "reactive_change")
             and 14.0 <= t < 34.0], gw_ev
+    # The article's flow is flown: no clock steps, so no schedule is cancelled (late loop
+    # ticks cancelled it 20-30 times a run before 8372a37; the give-way then asked 48 times
+    # in 52 s instead of 15).
+    assert not [t for t, k in so_ev + gw_ev if k == "clock_step"], so_ev + gw_ev
     trace = _trace(run_dir)
     assert trace[-1]["t"] > 50.0
     d = [r["d_m"] for r in trace if r["t"] >= 0.0]
@@ -398,7 +402,8 @@ def test_relay_bench_run_keeps_separation_and_writes_the_run_folder(tmp_path):
     # the margins assumed (the known limit above). CI of f380d2c: 13.02 m of 13 with the
     # article's flow and no change at the second swerve; a loaded run here had 0.389 m of
     # tracking error against 0.2 declared.
-    beyond = sum(max(0.0, e["max_m"] - e["bound_m"]) for e in metrics.tracking.values())
+    beyond = sum(max(0.0, metrics.tracking[a]["max_m"] - metrics.tracking[a]["bound_m"])
+                 for a in ("stand_on", "give_way"))
     assert summary["s_min_m"] <= min(d), min(d)
     assert max(d) <= summary["s_max_m"] + beyond, (max(d), beyond)
     # The command line reads the same folder (docs/deploy.md section 6).

@@ -275,7 +275,10 @@ class QuadrotorVehicle:
                                       vel_sigma_mps=vel_std)
         p0 = np.asarray(traj.eval(traj.t0), dtype=float)
         self._state = QuadState.hover_at(p0, params)
-        self._filter.reset(traj.t0, p0, np.zeros(3))
+        # On mission time, where sense() runs from t = 0: not at traj.t0, which is on the
+        # agent's clock (the give-way's plan moves by the pre-flight's offset estimate; a
+        # lossy start measured 10 us and the first step was "before the estimate").
+        self._filter.reset(0.0, p0, np.zeros(3))
         self._rng = rng
         self._est = None
         self._level = False  # stale telemetry: fly level at hover thrust

@@ -64,6 +64,17 @@ def test_full_physics_run_folder_and_containment_from_logs(tmp_path):
     assert s["max_tracking_error_m"] <= TRACKING_ERROR_BOUND_M
 
 
+def test_full_physics_flies_from_t0_when_the_preflight_moved_the_give_way_plan_later():
+    """A lossy pre-flight measures a clock offset of some microseconds and moves the
+    give-way's plan onto its own clock by it. The quadrotor's filter is on mission time:
+    it used to start at the moved plan's t0 (10 us) and the first step at t = 0 raised
+    "before the current estimate time" (relay, loss 0.3, seed 3: any campaign with loss)."""
+    scen = apply_overrides(load_scenario("relay"), {"channel.loss": 0.3, "duration_s": 2.0})
+    s = run(scen, 3)
+    assert s["preflight"]["ready"] and s["preflight"]["clock_offset_s"] != 0.0
+    assert s["duration_s"] == 2.0 and s["violations_min"] == 0
+
+
 def test_event_based_far_fewer_messages_than_periodic_at_equal_safety():
     scen = _short(duration_s=20.0, control_hz=50)
     ev = run(scen, 1, vehicle_model="kinematic")

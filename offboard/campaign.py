@@ -33,7 +33,7 @@ import math
 import os
 import sys
 import time
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import BrokenExecutor, ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -114,30 +114,40 @@ def plan_runs(config: CampaignConfig, n_runs: int, out: Path | None = None) -> l
     """The first ``n_runs`` runs of ``config`` (pure: same inputs, same specs)."""
     if not (isinstance(n_runs, int) and n_runs >= 1):
         raise ValueError(f"runs must be an integer >= 1, got {n_runs!r}")
+    robots = ground_robots(_base_scenario(config)) if config.faults else ()
     specs = []
     for i in range(n_runs):
         rng = np.random.default_rng(np.random.SeedSequence([config.base_seed, i]))
         overrides = {k: float(rng.uniform(lo, hi)) for k, (lo, hi) in sorted(config.ranges.items())}
         run_dir = str(out / "runs" / f"run_{i:05d}") if (out and config.keep_runs) else None
         specs.append(RunSpec(i, config.base_seed + i, overrides, run_dir,
-                             sampled_faults(config.faults, config.base_seed, i)))
+                             sampled_faults(config.faults, config.base_seed, i, robots)))
     return specs
 
 
-def sampled_faults(faults: Mapping[str, Any], base_seed: int, index: int) -> tuple[str, ...]:
-    """The fault spec of run ``index`` (``()`` without ``faults``), from its own stream."""
+def sampled_faults(faults: Mapping[str, Any], base_seed: int, index: int,
+                   robots: Sequence[str] = ()) -> tuple[str, ...]:
+    """The fault spec of run ``index`` (``()`` without ``faults``), from its own stream, on
+    an agent its kind can act on (``robots``: the scenario's ground robots)."""
     if not faults:
         return ()
     from onboard.config.faults import sample_fault
 
     rng = np.random.default_rng(np.random.SeedSequence([base_seed, index, 1]))
     lo, hi = faults["t_window_s"]
-    return (sample_fault(rng, list(faults["kinds"]), (float(lo), float(hi))),)
+    return (sample_fault(rng, list(faults["kinds"]), (float(lo), float(hi)), robots),)
 
 
-def check_faults(faults: Mapping[str, Any]) -> None:
-    """Raise ``ValueError`` (one line) for a bad ``CampaignConfig.faults``."""
-    from onboard.config.faults import KINDS
+def ground_robots(scen: Any) -> tuple[str, ...]:
+    """The agents of ``scen`` that are ground robots (planar limits)."""
+    return tuple(a for a, spec in (("stand_on", scen.standon), ("give_way", scen.giveway))
+                 if spec.limits.planar)
+
+
+def check_faults(faults: Mapping[str, Any], robots: Sequence[str] = ()) -> None:
+    """Raise ``ValueError`` (one line) for a bad ``CampaignConfig.faults``, or a kind that
+    acts on no agent of the scenario (``robots``: its ground robots)."""
+    from onboard.config.faults import KINDS, fault_agents
 
     if not faults:
         return
@@ -145,6 +155,11 @@ def check_faults(faults: Mapping[str, Any]) -> None:
     bad = [k for k in kinds if k not in KINDS]
     if not kinds or bad:
         raise ValueError(f"fault kinds must be some of {', '.join(KINDS)}, got {kinds}")
+    idle = [k for k in kinds if not fault_agents(k, robots)]
+    if idle:
+        raise ValueError(f"fault kind {idle[0]} acts on no agent of this scenario (both are "
+                         f"ground robots: a push is a force of the air on an aircraft); "
+                         f"leave it out of --fault-kinds")
     window = faults.get("t_window_s")
     if not (isinstance(window, list | tuple) and len(window) == 2
             and 0.0 <= float(window[0]) < float(window[1])):
@@ -154,6 +169,16 @@ def check_faults(faults: Mapping[str, Any]) -> None:
 # --------------------------------------------------------------------------- one run
 
 _SCENARIO_CACHE: dict[str, Any] = {}
+
+
+def _base_scenario(config: CampaignConfig) -> Any:
+    """The campaign's scenario file as loaded (once per process)."""
+    from onboard.config.scenarios import load_scenario
+
+    base = _SCENARIO_CACHE.get(config.scenario)
+    if base is None:
+        base = _SCENARIO_CACHE[config.scenario] = load_scenario(config.scenario)
+    return base
 
 
 def _resolve(ref: str) -> Callable[..., Any]:
@@ -168,11 +193,9 @@ def execute(config: CampaignConfig, spec: RunSpec, runner: str = DEFAULT_RUNNER
     A run that raises is recorded with ``error`` (type and message) so the campaign goes
     on and the failure is counted; its index is redone on resume.
     """
-    from onboard.config.scenarios import apply_overrides, load_scenario
+    from onboard.config.scenarios import apply_overrides
 
-    base = _SCENARIO_CACHE.get(config.scenario)
-    if base is None:
-        base = _SCENARIO_CACHE[config.scenario] = load_scenario(config.scenario)
+    base = _base_scenario(config)
     wall0 = time.perf_counter()  # shell code: timing the run is the point here
     record: dict[str, Any] = {"index": spec.index, "seed": spec.seed, "overrides": spec.overrides}
     kwargs = dict(config.runner_kwargs)
@@ -602,7 +625,7 @@ def run(args: argparse.Namespace) -> int:
                 raise ValueError(f"--fault-window needs T0,T1 [s], got "
                                  f"{args.fault_window!r}") from None
             faults = {"kinds": args.fault_kinds.split(","), "t_window_s": [lo, hi]}
-            check_faults(faults)
+            check_faults(faults, ground_robots(scen))
         config = CampaignConfig(
             scenario=str(args.scenario), base_seed=base_seed,
             ranges={k: [float(lo), float(hi)] for k, (lo, hi) in campaign_ranges(scen).items()},

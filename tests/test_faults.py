@@ -128,6 +128,34 @@ def test_a_bad_fault_campaign_is_refused_in_one_line(tmp_path, capsys):
         len(err.strip().splitlines()) == 1, err
 
 
+def test_a_push_is_sampled_only_on_an_aircraft_and_refused_for_two_robots(tmp_path, capsys):
+    """A sampled tracking_disturbance on a ground robot failed its run ("not supported for
+    ground robot"; 1 of 4 runs of a formation_robots campaign with every kind). The sampler
+    now draws only agents a kind acts on, with as many draws, so an aircraft pair's faults
+    are the same as before."""
+    from offboard.campaign import CampaignConfig, plan_runs, sampled_faults
+
+    window = {"kinds": ["tracking_disturbance", "radio_blackout"], "t_window_s": [1.0, 4.0]}
+    cfg = CampaignConfig(scenario="mixed_pair", base_seed=7, ranges={}, keep_runs=False,
+                         fixed={}, runner_kwargs={}, faults=window)
+    specs = [parse_fault(s.faults[0]) for s in plan_runs(cfg, 40)]
+    pushes = {f.agent for f in specs if f.kind == "tracking_disturbance"}
+    blackouts = {f.agent for f in specs if f.kind == "radio_blackout"}
+    robot = "stand_on" if load_scenario("mixed_pair").standon.limits.planar else "give_way"
+    assert pushes and robot not in pushes
+    assert blackouts == {"stand_on", "give_way"}
+    # An aircraft pair draws what it drew before the rule (these three from ff96cb3).
+    assert [sampled_faults(window, 7, i)[0] for i in range(3)] == [
+        "radio_blackout:give_way@2.453:2.3142",
+        "tracking_disturbance:give_way@2.872:0.3790:4.4082",
+        "tracking_disturbance:give_way@1.351:0.3622:3.7831"]
+    code = main(["campaign", "formation_robots", "--runs", "2", "--out", str(tmp_path / "c"),
+                 "--no-progress", "--fault-kinds", "radio_blackout,tracking_disturbance"])
+    err = capsys.readouterr().err
+    assert code == 2 and "tracking_disturbance acts on no agent" in err, err
+    assert "Traceback" not in err and not (tmp_path / "c" / "results.jsonl").exists()
+
+
 def test_a_clock_offset_shifts_the_agents_own_time(tmp_path):
     """From T on, the give-way flies (and stamps) on its clock: its reference at mission time
     t is its plan at t + offset; before T, and the stand-on's throughout, are unshifted."""

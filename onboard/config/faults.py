@@ -193,12 +193,26 @@ SAMPLE_RANGES: dict[str, tuple[tuple[float, float], tuple[float, float] | None]]
 }
 
 
-def sample_fault(rng: np.random.Generator, kinds: Sequence[str], t_window_s: tuple[float, float]
-                 ) -> str:
-    """One random fault spec: a kind of ``kinds``, an agent, a start in ``t_window_s``
-    and the kind's :data:`SAMPLE_RANGES` (a spec string, so a run records what it flew)."""
+def fault_agents(kind: str, ground_robots: Sequence[str] = ()) -> tuple[str, ...]:
+    """The agents a fault of ``kind`` can act on, given which are ``ground_robots``: a push
+    (``tracking_disturbance``) is a force of the air on an aircraft; every other kind acts
+    on any agent."""
+    if kind == "tracking_disturbance":
+        return tuple(a for a in AGENTS if a not in ground_robots)
+    return AGENTS
+
+
+def sample_fault(rng: np.random.Generator, kinds: Sequence[str], t_window_s: tuple[float, float],
+                 ground_robots: Sequence[str] = ()) -> str:
+    """One random fault spec: a kind of ``kinds``, an agent it can act on
+    (:func:`fault_agents`), a start in ``t_window_s`` and the kind's :data:`SAMPLE_RANGES`
+    (a spec string, so a run records what it flew). The draws are the same in number
+    whatever the agents, so an aircraft pair's stream is what it was before robots."""
     kind = str(kinds[int(rng.integers(len(kinds)))])
-    agent = AGENTS[int(rng.integers(2))]
+    agents = fault_agents(kind, ground_robots)
+    if not agents:
+        raise ValueError(f"fault kind {kind}: acts on no agent here (both are ground robots)")
+    agent = agents[int(rng.integers(len(agents)))]
     t0 = float(rng.uniform(*t_window_s))
     (lo, hi), amount = SAMPLE_RANGES[kind]
     value = float(rng.uniform(lo, hi))

@@ -140,8 +140,8 @@ def check_run(run_dir: str | Path, *, scenario: str | None = None,
                               f"steps below; min separation {series.min():.3f} m, "
                               f"s_min {s_min} m"))
         if "violations_phase" in sep:
-            # A formation's s_max is the geometric maximum at exact opposition, exceeded by
-            # any tracking error (docs/scenarios.md); its upper constraint is the phase (1.3).
+            # A formation's upper constraint is the phase (1.3); its s_max (the distance at
+            # exact opposition plus both tracking bounds, docs/scenarios.md) is implied.
             n_phase = int(sep["violations_phase"])
             crit.append(Criterion("phase_kept", n_phase == 0, n_phase, 0,
                                   f"steps outside 180 +- {sep['gamma_deg']:g} deg; largest "

@@ -44,13 +44,33 @@ def test_unknown_name_lists_shipped():
         load_scenario("no_such_scenario")
 
 
-def test_formation_band_matches_chord_geometry():
+def test_formation_band_matches_chord_geometry_less_the_tracking_bounds():
+    from onboard.config.vehicles import declared_tracking_bounds_m
+
     s = load_scenario("formation")
     f = s.formation
+    e_s, e_g = declared_tracking_bounds_m(s)
     # Closed form: two points opposite within gamma on a circle of radius r are at least
-    # 2 r cos(gamma/2) apart (same height); gamma = 30 deg, r = 2 m.
-    assert math.isclose(s.separation.s_min_m, 4.0 * math.cos(math.radians(15.0)), rel_tol=1e-12)
-    assert formation_separation(f) == s.separation
+    # 2 r cos(gamma/2) apart (same height); gamma = 30 deg, r = 2 m. The agents fly within
+    # their tracking bounds of such points.
+    assert e_s > 0.0 and e_g > 0.0
+    assert math.isclose(s.separation.s_min_m, 4.0 * math.cos(math.radians(15.0)) - e_s - e_g,
+                        rel_tol=1e-12)
+    assert math.isclose(s.separation.s_max_m,
+                        math.hypot(4.0, f.z_h_m - f.z_l_m) + e_s + e_g, rel_tol=1e-12)
+    assert formation_separation(f, (e_s, e_g)) == s.separation
+
+
+def test_two_robots_in_formation_keep_the_band_their_phase_implies():
+    """formation_robots (one height, 0.05-m bounds): the kinematic run's distance dipped
+    to 1.148 m under the bare chord 2 r cos(gamma/2) = 1.159 m with the phase 7 degrees
+    off at most, and `giveway accept` said FAIL: s_min_kept. Less both bounds, the band
+    holds: what the phase guarantees for positions within their bounds."""
+    from sim_bridge.lockstep import run
+
+    s = run("formation_robots", None, vehicle_model="kinematic")
+    assert s["violations_phase"] == 0
+    assert s["violations_min"] == 0 and s["min_separation_m"] >= s["s_min_m"]
 
 
 def test_overrides_reach_nested_lists_and_revalidate():

@@ -561,17 +561,22 @@ def _formation(d: Mapping) -> Formation:
     )
 
 
-def formation_separation(form: Formation) -> Separation:
-    """Distance band equivalent to (1.3) and (1.7) for two agents on the same circle.
+def formation_separation(form: Formation, tracking_m: tuple[float, float] = (0.0, 0.0)
+                         ) -> Separation:
+    """Distance band the formation's aims (1.3) and (1.7) imply for the flown positions.
 
     Two points on a circle of radius ``r`` with phase difference ``Phi`` and height
     difference ``z`` are ``sqrt((2 r sin(Phi/2))^2 + z^2)`` apart; ``Phi in
     [180 - gamma, 180 + gamma]`` is ``sin(Phi/2) >= cos(gamma/2)``, i.e. a *minimum*
-    distance, with ``z = 0`` the conservative case (during height changes).
+    distance, with ``z = 0`` the conservative case (during height changes). The agents
+    fly within their tracking bounds ``tracking_m = (e_S, e_G)`` [m] of references on the
+    circle, so the band is wider by ``e_S + e_G`` on both sides: the distance the method
+    guarantees (on the circle alone, two robots at one height 0.6 m out with 0.05-m bounds
+    were "below s_min" with the phase 7 degrees from its limit).
     """
-    r = form.radius_m
-    s_min = 2.0 * r * math.cos(math.radians(form.gamma_deg) / 2.0)
-    s_max = math.hypot(2.0 * r, form.z_h_m - form.z_l_m)
+    r, e = form.radius_m, float(tracking_m[0]) + float(tracking_m[1])
+    s_min = 2.0 * r * math.cos(math.radians(form.gamma_deg) / 2.0) - e
+    s_max = math.hypot(2.0 * r, form.z_h_m - form.z_l_m) + e
     return Separation(s_min, s_max)
 
 
@@ -682,6 +687,11 @@ def scenario_from_dict(raw: Mapping[str, Any], *, check_campaign: bool = True) -
         preflight=_preflight(_table(d, "preflight", "", {})),
         messages=_messages(_table(d, "messages", "", {})),
     )
+    if form is not None:
+        from onboard.config.vehicles import declared_tracking_bounds_m
+
+        scen = dataclasses.replace(scen, separation=formation_separation(
+            form, declared_tracking_bounds_m(scen)))
     scen = dataclasses.replace(scen, airspace=_airspace(d, scen))
     _check_start(scen)
     _check_channel(scen.channel)

@@ -389,8 +389,8 @@ def test_relay_bench_run_keeps_separation_and_writes_the_run_folder(tmp_path):
     assert [t for t, k in gw_ev if k in ("proactive_change", "reactive_change")
             and 14.0 <= t < 34.0], gw_ev
     # The article's flow is flown: no clock steps, so no schedule is cancelled (late loop
-    # ticks cancelled it 20-30 times a run before 8372a37; the give-way then asked 48 times
-    # in 52 s instead of 15).
+    # ticks cancelled it 47-63 times a run before 8372a37; the give-way then asked 48-64
+    # times in 52 s instead of 15).
     assert not [t for t, k in so_ev + gw_ev if k == "clock_step"], so_ev + gw_ev
     trace = _trace(run_dir)
     assert trace[-1]["t"] > 50.0

@@ -164,6 +164,31 @@ def test_an_unasked_answer_counts_from_its_scheduled_time_and_not_before_it(t_rx
         assert new.sample.t_lo_s < 4.0
 
 
+@pytest.mark.parametrize("reply_to, t_rx, rtt", [(9, 5.02, None), (8, 4.09, 0.09)])
+def test_only_an_asked_for_answer_is_a_round_trip(reply_to, t_rx, rtt):
+    """A scheduled S_S (reply_to 9, due at 5.0) left at its time, not at the request's:
+    counted as a round trip from 5.0 it said 20 ms, and the answer bound of the next real
+    request stayed under the bench's 40-120-ms round trips (false reactive changes). The
+    answer to request 8, sent at 4.0, is one."""
+    from types import SimpleNamespace
+
+    units = _schedule_units()
+    gw, so = units["give_way"], units["stand_on"]
+    st = _armed_state(units, 5.0, 4.0)
+    w_s = so.cfg.desired
+    msg = StandOnData(sender_id=so.cfg.agent_id, seq=3, t_send_s=t_rx - 0.01,
+                      p_m=w_s.eval(t_rx), v_mps=w_s.eval(t_rx, 1), a_mps2=[0, 0, 0],
+                      reply_to=reply_to)
+    local = LocalState(gw.cfg.desired.eval(t_rx), gw.cfg.desired.eval(t_rx, 1))
+    new, out = giveway_step(gw.cfg, st, t_rx, local, [SimpleNamespace(msg=msg, t_rx_s=t_rx)])
+    assert [e.details["used_for_set"] for e in out.events
+            if e.type == EventType.RECEPTION] == [True]
+    if rtt is None:
+        assert new.rtts_s == st.rtts_s == ()
+    else:
+        assert new.rtts_s == pytest.approx((rtt,), abs=1e-9)
+
+
 def _req(seq, t_send, schedule):
     return Request(sender_id=2, seq=seq, t_send_s=t_send, schedule_s=schedule)
 

@@ -185,14 +185,16 @@ def test_lockstep_clock_offset_is_measured_and_its_mechanism_keeps_the_band(flow
     assert abs(pre["clock_offset_s"] - OFFSET_S) <= pre["clock_bound_s"] < 0.1
     assert with_it["violations_min"] == 0 and with_it["unverified_contingencies"] == 0
     # Without it the give-way flies its desired trajectory a second off the stand-on's
-    # (and takes pushed w_S a second off): it loses margin towards s_min (measured, both
-    # flows: 5.07 m vs 4.52 m). In the thesis' flow it also leaves the band far more often
-    # (0 vs 1932 steps beyond s_max); the article's flow times its data by delays, not
-    # stamps, and keeps the band, at 52 % more datagrams (132 vs 200).
-    assert without["min_separation_m"] < with_it["min_separation_m"] - 0.3
+    # (and takes pushed w_S a second off). In the thesis' flow it loses margin towards
+    # s_min (5.07 m vs 4.52 m) and leaves the band far more often (0 vs 1932 steps beyond
+    # s_max). The article's flow times its data by delays, not stamps: it keeps the band
+    # and the margin (5.07 m vs 5.09 m), at 68 % more datagrams (128 vs 215, measured once
+    # scheduled answers stopped counting as round trips).
     if flow == "request":
+        assert without["min_separation_m"] < with_it["min_separation_m"] - 0.3
         assert without["violations_max"] > 4 * with_it["violations_max"] + 100
     else:
+        assert without["violations_min"] == 0 and without["violations_max"] == 0
         assert without["messages_total"] > 1.3 * with_it["messages_total"]
     base = fly(0.0)
     # With the estimate the offset costs little against no offset at all.

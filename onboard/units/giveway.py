@@ -422,6 +422,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
     armed = schedule_after_clock_steps(armed, steps, t, events)
     push_t, t_min = st.push_t_s, min_inter_event_time(cfg.events, _tau(est))
     asked, sent_at = _asked(cfg, requests, armed) if msgs else ({}, {})
+    requested = {q for q, _ in requests} if msgs else set()
     for item in msgs:
         msg = item.msg
         if not isinstance(msg, StandOnData):
@@ -444,10 +445,14 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
         if acc is not None:
             sample = acc
             outstanding = False
-            # Request sent to reply received: a round trip on our clock (refines D).
-            rtt = item.t_rx_s - acc.t_lo_s
-            dstate = cfg.delay.observe_round_trip(dstate, item.t_rx_s, rtt)
-            rtts = (rtts + (rtt,))[-_RTT_MEMORY:]
+            if msg.reply_to in requested:
+                # Request sent to reply received: a round trip on our clock (refines D).
+                # Not a scheduled S_S: from its time it took one way and a loop tick, and
+                # counted as a round trip it held the answer bound at 25-40 ms while the
+                # bench's requests took 40-120 ms (false reactive changes; 0.49 m tracking).
+                rtt = item.t_rx_s - acc.t_lo_s
+                dstate = cfg.delay.observe_round_trip(dstate, item.t_rx_s, rtt)
+                rtts = (rtts + (rtt,))[-_RTT_MEMORY:]
         new_data = True
         events.append(Event(t, EventType.RECEPTION, {
             "seq": msg.seq, "reply_to": msg.reply_to, "changed": msg.changed,

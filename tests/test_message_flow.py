@@ -137,19 +137,26 @@ def _armed_state(units, t_c, t_req):
                                requests=((8, t_req),), outstanding=False)
 
 
-@pytest.mark.parametrize("t_rx, used", [(4.5, False), (5.02, True)])
-def test_an_unasked_answer_counts_from_its_scheduled_time_and_not_before_it(t_rx, used):
+def _answer_to_armed(reply_to, t_rx):
+    """The give-way armed for 5.0 by request 8 (sent at 4.0), stepped at ``t_rx`` with
+    an ``S_S`` for ``reply_to`` received then: (gw unit, state before, state, output)."""
+    from types import SimpleNamespace
+
     units = _schedule_units()
     gw, so = units["give_way"], units["stand_on"]
     st = _armed_state(units, 5.0, 4.0)
     w_s = so.cfg.desired
     msg = StandOnData(sender_id=so.cfg.agent_id, seq=3, t_send_s=t_rx - 0.01,
                       p_m=w_s.eval(t_rx), v_mps=w_s.eval(t_rx, 1), a_mps2=[0, 0, 0],
-                      reply_to=9)
-    from types import SimpleNamespace
-
+                      reply_to=reply_to)
     local = LocalState(gw.cfg.desired.eval(t_rx), gw.cfg.desired.eval(t_rx, 1))
     new, out = giveway_step(gw.cfg, st, t_rx, local, [SimpleNamespace(msg=msg, t_rx_s=t_rx)])
+    return gw, st, new, out
+
+
+@pytest.mark.parametrize("t_rx, used", [(4.5, False), (5.02, True)])
+def test_an_unasked_answer_counts_from_its_scheduled_time_and_not_before_it(t_rx, used):
+    gw, _, new, out = _answer_to_armed(9, t_rx)
     rec = [e for e in out.events if e.type == EventType.RECEPTION]
     assert rec and rec[0].details["used_for_set"] is used
     if used:
@@ -170,17 +177,7 @@ def test_only_an_asked_for_answer_is_a_round_trip(reply_to, t_rx, rtt):
     counted as a round trip from 5.0 it said 20 ms, and the answer bound of the next real
     request stayed under the bench's 40-120-ms round trips (false reactive changes). The
     answer to request 8, sent at 4.0, is one."""
-    from types import SimpleNamespace
-
-    units = _schedule_units()
-    gw, so = units["give_way"], units["stand_on"]
-    st = _armed_state(units, 5.0, 4.0)
-    w_s = so.cfg.desired
-    msg = StandOnData(sender_id=so.cfg.agent_id, seq=3, t_send_s=t_rx - 0.01,
-                      p_m=w_s.eval(t_rx), v_mps=w_s.eval(t_rx, 1), a_mps2=[0, 0, 0],
-                      reply_to=reply_to)
-    local = LocalState(gw.cfg.desired.eval(t_rx), gw.cfg.desired.eval(t_rx, 1))
-    new, out = giveway_step(gw.cfg, st, t_rx, local, [SimpleNamespace(msg=msg, t_rx_s=t_rx)])
+    _, st, new, out = _answer_to_armed(reply_to, t_rx)
     assert [e.details["used_for_set"] for e in out.events
             if e.type == EventType.RECEPTION] == [True]
     if rtt is None:

@@ -118,8 +118,10 @@ class Telemetry:
         self._monitor = monitor
         self._fix: tuple[float, np.ndarray, np.ndarray] | None = None
 
-    def fresh(self, t: float, p_m: np.ndarray, v_mps: np.ndarray) -> bool:
-        """Whether a fix arrives at ``t`` (then it is the last fix)."""
+    def fresh(self, t: float, p_m: np.ndarray | None = None,
+              v_mps: np.ndarray | None = None) -> bool:
+        """Whether a fix arrives at ``t`` (then it is the last fix; its measured state, if
+        given, is what :meth:`estimate` holds or extrapolates)."""
         if self._fix is not None and any_active(self._faults, "telemetry_freeze",
                                                 self._agent, t):
             return False
@@ -251,7 +253,10 @@ class _WindResponse:
 
 
 class QuadrotorVehicle:
-    """Full physics: ``sim_bridge.physics.quadrotor`` at the physics rate, filter and controller."""
+    """Full physics: ``sim_bridge.physics.quadrotor`` at the physics rate, filter and controller.
+
+    The three run as the compiled step of ``sim_bridge.physics.closed_loop`` on one buffer;
+    the objects are built for their constants (and their checks of them)."""
 
     def __init__(self, vehicle: str, traj: Any, scen: Scenario, tilt_max_deg: float,
                  rng: np.random.Generator, wind_seed: int,
@@ -259,6 +264,7 @@ class QuadrotorVehicle:
         from onboard.config.vehicles import load_vehicle
         from onboard.control.controller import FlatnessController
         from onboard.control.estimation import PositionFilter
+        from sim_bridge.physics.closed_loop import new_buffer
         from sim_bridge.physics.quadrotor import Quadrotor, QuadState, SensorNoise
 
         params = load_vehicle(vehicle)
@@ -267,61 +273,78 @@ class QuadrotorVehicle:
             wind = PushWind(wind, push[0], push[1], params.mass_kg,
                             float(np.mean(params.drag_n_per_mps)))
         self._quad = Quadrotor(params, wind=wind, dt_s=1.0 / scen.physics_hz)
-        self._ctrl = FlatnessController(params, tilt_max_deg=tilt_max_deg)
+        ctrl = FlatnessController(params, tilt_max_deg=tilt_max_deg)
         pos_std = max(scen.sensors.position_std_m, 1e-4)
         vel_std = max(scen.sensors.velocity_std_mps, 1e-4)
-        self._noise = SensorNoise(pos_std, vel_std)
-        self._filter = PositionFilter(1.0 / scen.control_hz, accel_noise=5.0, pos_sigma_m=pos_std,
-                                      vel_sigma_mps=vel_std)
+        noise = SensorNoise(pos_std, vel_std)
+        filt = PositionFilter(1.0 / scen.control_hz, accel_noise=5.0, pos_sigma_m=pos_std,
+                              vel_sigma_mps=vel_std)
         p0 = np.asarray(traj.eval(traj.t0), dtype=float)
-        self._state = QuadState.hover_at(p0, params)
+        state = QuadState.hover_at(p0, params)
         # On mission time, where sense() runs from t = 0: not at traj.t0, which is on the
         # agent's clock (the give-way's plan moves by the pre-flight's offset estimate; a
         # lossy start measured 10 us and the first step was "before the estimate").
-        self._filter.reset(0.0, p0, np.zeros(3))
+        filt.reset(0.0, p0, np.zeros(3))
+        self._buf = new_buffer(np.concatenate([state.p_m, state.v_mps, state.q_wxyz,
+                                               state.w_radps, state.rotor_radps]),
+                               *filt.kernel_state())
+        self._kc = np.array(filt.kernel_consts(True))
+        self._sigma = (noise.pos_sigma_m, noise.vel_sigma_mps)
+        self._cs, self._vc = (np.array(c) for c in ctrl.kernel_consts)
+        self._qc = np.array(self._quad.kernel_consts)
+        self._thrust_max_n = float(params.thrust_max_n)
+        self._dt_control = 1.0 / scen.control_hz
+        self._n_physics = round(self._dt_control * scen.physics_hz)
         self._rng = rng
-        self._est = None
         self._level = False  # stale telemetry: fly level at hover thrust
 
     def sense(self, t: float, traj: Any, t_ref: float | None = None,
               fix: Telemetry | None = None) -> _Truth:
         """As :meth:`KinematicVehicle.sense`; without a fix the filter only predicts, or,
         past the stale bound with the monitor on, holds the state of the last fix."""
-        s = self._state
+        from sim_bridge.physics.closed_loop import (
+            F_X,
+            SENSE_FIX,
+            SENSE_HOLD,
+            SENSE_PREDICT,
+            X,
+            sense_kernel,
+        )
+
         t_ref = t if t_ref is None else t_ref
-        p_meas, v_meas = self._noise.measure(s, self._rng)
-        if fix is None or fix.fresh(t, p_meas, v_meas):
-            est, _ = self._filter.update(t, p_meas, v_meas)
-            self._est, self._level = est, False
+        z = self._rng.standard_normal(6)  # SensorNoise.measure's draw, fix or not
+        if fix is None or fix.fresh(t):
+            mode, self._level = SENSE_FIX, False
         elif fix.stale(t):
-            self._level = True  # self._est stays the estimate of the last fix
+            mode, self._level = SENSE_HOLD, True  # the estimate stays that of the last fix
         else:
-            self._est, self._level = self._filter.predict(t), False
-        est = self._est
-        return _Truth(np.array(s.p_m), np.array(s.v_mps), np.array(est.p_m),
-                      np.array(est.v_mps), traj.eval(t_ref), traj.eval(t_ref, 1),
-                      {"q": s.q_wxyz.tolist()})
+            mode, self._level = SENSE_PREDICT, False
+        b = self._buf
+        sense_kernel(b, z, t, mode, self._kc, *self._sigma)
+        return _Truth(b[X:X + 3].copy(), b[X + 3:X + 6].copy(), b[F_X:F_X + 3].copy(),
+                      b[F_X + 3:F_X + 6].copy(), traj.eval(t_ref), traj.eval(t_ref, 1),
+                      {"q": b[X + 6:X + 10].tolist()})
 
     def act(self, t: float, traj: Any, dt: float, t_ref: float | None = None) -> dict:
-        from onboard.control.controller import VehicleEstimate
-        from sim_bridge.physics.quadrotor import RotorCommand
+        from sim_bridge.physics.closed_loop import O_QSP, O_ROTOR, O_THRUST, O_TILT, act_kernel
 
-        s = self._state
-        if self._level:
-            # What onboard.runtime.loop flies on stale telemetry: level at hover thrust
-            # (a hover reference at the held position, with no velocity to correct).
-            ref = np.zeros((5, 3))
-            ref[0] = self._est.p_m
-            est = VehicleEstimate.of_simulator(self._est.p_m, np.zeros(3), s.q_wxyz, s.w_radps)
-            out = self._ctrl.update(t, ref, est)
-        else:
-            est = VehicleEstimate.of_simulator(self._est.p_m, self._est.v_mps, s.q_wxyz,
-                                               s.w_radps)
-            out = self._ctrl.update(t, traj.flat_outputs(t if t_ref is None else t_ref), est)
-        self._state = self._quad.advance(s, RotorCommand(out.rotor_radps), t, dt)
-        return {"rotor_radps": out.rotor_radps.tolist(), "thrust_n": out.thrust_n,
-                "thrust_norm": out.thrust_norm, "q_sp": out.q_sp_wxyz.tolist(),
-                "tilt_deg": out.tilt_deg}
+        if abs(dt - self._dt_control) > 1e-12:
+            raise ValueError(f"the vehicle steps {self._dt_control} s, got {dt} s")
+        b = self._buf
+        # What onboard.runtime.loop flies on stale telemetry: level at hover thrust (a
+        # hover reference at the held position, with no velocity to correct).
+        ref = _NO_REF if self._level else traj.flat_outputs(t if t_ref is None else t_ref)
+        air = self._quad.air_steps(t, tuple(b[0:3].tolist()), self._n_physics)
+        if not act_kernel(b, ref, t, self._level, air, self._n_physics, self._quad.dt_s,
+                          self._cs, self._vc, self._qc):
+            raise ValueError(f"t={t} and the reference must be finite")
+        thrust_n = float(b[O_THRUST])
+        return {"rotor_radps": b[O_ROTOR:O_ROTOR + 4].tolist(), "thrust_n": thrust_n,
+                "thrust_norm": min(1.0, thrust_n / self._thrust_max_n),
+                "q_sp": b[O_QSP:O_QSP + 4].tolist(), "tilt_deg": float(b[O_TILT])}
+
+
+_NO_REF = np.zeros((5, 3))  # the level flight's reference is built in the kernel
 
 
 # ------------------------------------------------------------------------------ channel

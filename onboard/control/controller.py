@@ -434,6 +434,12 @@ class FlatnessController:
             params.k_m))
         self._state = ControllerState()
 
+    @property
+    def kernel_consts(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """``(cs, vc)``: the control law's and the allocation's constants, for a simulator
+        that runs :func:`_control_law` itself (``sim_bridge.physics.closed_loop``)."""
+        return self._consts, self._vehicle_consts
+
     # ---- stateful convenience --------------------------------------------------------------
     @property
     def state(self) -> ControllerState:

@@ -129,6 +129,7 @@ def _positive(name: str, value: float, allow_zero: bool = False) -> float:
     return v
 
 
+@kernel
 def _q1(dt: float, q: float) -> tuple[float, ...]:
     """Per-axis ``Q`` (row-major 3x3) of continuous white jerk of PSD ``q`` over ``dt``."""
     d2 = dt * dt
@@ -227,6 +228,7 @@ class PositionFilter:
         # x: rows p, v, a (3 floats each, one per axis); P1: the shared per-axis covariance.
         self._x: list[list[float]] = [[0.0] * 3 for _ in range(3)]
         self._P: tuple[float, ...] = (0.0,) * 9
+        self._kc = {has_v: self._kernel_consts(has_v) for has_v in (False, True)}
         self._t: float | None = None
         self._t_meas: float | None = None
         self._rejects = 0
@@ -288,22 +290,19 @@ class PositionFilter:
         return self.estimate()
 
     # ---- filtering -----------------------------------------------------------------------
-    def _predict_to(self, t: float) -> None:
+    def _check_time(self, t: float) -> None:
         if self._t is None:
             raise FilterNotInitialisedError("predict() needs a measurement or reset() first")
         dt = t - self._t
         if not math.isfinite(dt) or dt < -_DT_TOL_S:
             raise ValueError(f"t={t!r} is before the current estimate time {self._t}")
-        if dt <= _DT_TOL_S:
-            return
-        if abs(dt - self.dt_s) <= _DT_TOL_S:
-            q = self._q_nom
-        else:
-            q = _q1(dt, self._q)
+
+    def _predict_to(self, t: float) -> None:
+        self._check_time(t)
         (p0, p1, p2), (v0, v1, v2), (a0, a1, a2) = self._x
-        x, self._P = _kf_predict((p0, p1, p2, v0, v1, v2, a0, a1, a2), self._P, dt, q)
+        x, self._P, self._t = _kf_predict_to((p0, p1, p2, v0, v1, v2, a0, a1, a2), self._P,
+                                             self._t, t, self._kc[False])
         self._x = [[x[0], x[1], x[2]], [x[3], x[4], x[5]], [x[6], x[7], x[8]]]
-        self._t = t
 
     def predict(self, t: float) -> Estimate:
         """Propagate to time ``t`` [s] (>= the current time) and return the estimate."""
@@ -341,26 +340,44 @@ class PositionFilter:
             return self.predict(t), UpdateReport(False, "rejected: non-finite measurement")
         if self._t is None:
             return self.reset(t, zp, zv), UpdateReport(True, "initialised")
-        self._predict_to(t)
+        self._check_time(t)
         (p0, p1, p2), (v0, v1, v2), (a0, a1, a2) = self._x
-        d, x, P = _kf_update((p0, p1, p2, v0, v1, v2, a0, a1, a2), self._P,
-                             (zp[0], zp[1], zp[2]), zv is not None,
-                             _ZERO3 if zv is None else (zv[0], zv[1], zv[2]), self._r_p,
-                             0.0 if self._r_v is None else self._r_v)
-        if self.gate_sigma is not None and d > self.gate_sigma:
-            self._rejects += 1
-            if self._rejects >= self.max_rejects:
-                n = self._rejects
-                est = self.reset(t, zp, zv)
-                return est, UpdateReport(
-                    True, f"reinitialised: {n} consecutive gated measurements", d)
+        status, d, x, P, t_x, t_meas, rejects = _kf_measure(
+            (p0, p1, p2, v0, v1, v2, a0, a1, a2), self._P, self._t, self._t_meas, t,
+            (zp[0], zp[1], zp[2]), zv is not None, _ZERO3 if zv is None else (zv[0], zv[1], zv[2]),
+            self._kc[zv is not None], self._rejects)
+        self._x = [[x[0], x[1], x[2]], [x[3], x[4], x[5]], [x[6], x[7], x[8]]]
+        self._P, self._t, self._t_meas, self._rejects = P, t_x, t_meas, rejects
+        if status == KF_GATED:
             return self.estimate(), UpdateReport(
                 False, f"gated: mahalanobis {d:.2f} > {self.gate_sigma:g}", d)
-        self._x = [[x[0], x[1], x[2]], [x[3], x[4], x[5]], [x[6], x[7], x[8]]]
-        self._P = P
-        self._rejects = 0
-        self._t_meas = self._t
+        if status == KF_REINITIALISED:
+            return self.estimate(), UpdateReport(
+                True, f"reinitialised: {self.max_rejects} consecutive gated measurements", d)
         return self.estimate(), UpdateReport(True, "accepted", d)
+
+    def kernel_state(self) -> tuple[tuple[float, ...], tuple[float, ...], float, float, int]:
+        """``(x (9), P (9), t, t_meas, rejects)``: the memory :func:`_kf_measure` works on,
+        for a simulator that runs the kernel itself (``sim_bridge.physics.closed_loop``)."""
+        if self._t is None:
+            raise FilterNotInitialisedError("no measurement or reset yet")
+        return (tuple(self._x[0] + self._x[1] + self._x[2]), self._P, self._t, self._t_meas,
+                self._rejects)
+
+    def kernel_consts(self, has_v: bool) -> tuple[float, ...]:
+        """The constants :func:`_kf_measure` takes, for fixes with or without velocity."""
+        return self._kc[has_v]
+
+    def _kernel_consts(self, has_v: bool) -> tuple[float, ...]:
+        """What :func:`_kf_measure` needs of this filter, for a fix with or without velocity:
+        ``(dt_s, q, q_nom (9), r_p, r_v, gate, max_rejects, reset velocity variance,
+        reset acceleration variance)``."""
+        v_sig = (self.vel_sigma_mps if (has_v and self.vel_sigma_mps is not None)
+                 else self.init_vel_sigma_mps)
+        return (self.dt_s, self._q, *self._q_nom, self._r_p,
+                0.0 if self._r_v is None else self._r_v,
+                math.inf if self.gate_sigma is None else self.gate_sigma,
+                float(self.max_rejects), v_sig**2, self.init_acc_sigma_mps2**2)
 
 
 def _vec3(name: str, value: ArrayLike) -> NDArray[np.float64]:
@@ -371,6 +388,52 @@ def _vec3(name: str, value: ArrayLike) -> NDArray[np.float64]:
 
 
 _ZERO3 = (0.0, 0.0, 0.0)
+
+
+#: :func:`_kf_measure` outcomes.
+KF_ACCEPTED, KF_GATED, KF_REINITIALISED = 0, 1, 2
+
+
+@kernel
+def _kf_predict_to(x: tuple[float, ...], P: tuple[float, ...], t_x: float, t: float,
+                   kc: tuple[float, ...]) -> tuple[tuple[float, ...], tuple[float, ...], float]:
+    """State, covariance and time of the estimate propagated from ``t_x`` to ``t`` (a step
+    within ``_DT_TOL_S`` of now is none; one within it of ``dt_s`` reuses the nominal Q).
+    ``kc`` is :meth:`PositionFilter._kernel_consts`."""
+    dt = t - t_x
+    if dt <= _DT_TOL_S:
+        return x, P, t_x
+    if abs(dt - kc[0]) <= _DT_TOL_S:
+        q = (kc[2], kc[3], kc[4], kc[5], kc[6], kc[7], kc[8], kc[9], kc[10])
+    else:
+        q = _q1(dt, kc[1])
+    x2, P2 = _kf_predict(x, P, dt, q)
+    return x2, P2, t
+
+
+@kernel
+def _kf_measure(x: tuple[float, ...], P: tuple[float, ...], t_x: float, t_meas: float,
+                t: float, zp: tuple[float, float, float], has_v: bool,
+                zv: tuple[float, float, float], kc: tuple[float, ...], rejects: int):
+    """One fix through the filter: predict to ``t``, gate, fuse or re-initialise.
+
+    The whole of :meth:`PositionFilter.update` after its input checks, on plain floats, so
+    a simulator can run it compiled without the object. Returns ``(status, mahalanobis,
+    x, P, t_x, t_meas, rejects)`` with status one of ``KF_ACCEPTED``, ``KF_GATED`` (the
+    predicted estimate stands) or ``KF_REINITIALISED`` (on the fix, after ``max_rejects``
+    gated ones in a row).
+    """
+    x, P, t_x = _kf_predict_to(x, P, t_x, t, kc)
+    d, x_new, P_new = _kf_update(x, P, zp, has_v, zv, kc[11], kc[12])
+    if d > kc[13]:
+        rejects += 1
+        if rejects >= kc[14]:
+            # reset(t, zp, zv): the fix, at rest if it has no velocity, the prior covariance.
+            v0, v1, v2 = zv if has_v else (0.0, 0.0, 0.0)
+            return (KF_REINITIALISED, d, (zp[0], zp[1], zp[2], v0, v1, v2, 0.0, 0.0, 0.0),
+                    (kc[11], 0.0, 0.0, 0.0, kc[15], 0.0, 0.0, 0.0, kc[16]), t, t, 0)
+        return KF_GATED, d, x, P, t_x, t_meas, rejects
+    return KF_ACCEPTED, d, x_new, P_new, t_x, t_x, 0
 
 
 @kernel

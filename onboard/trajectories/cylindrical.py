@@ -20,13 +20,17 @@ from onboard.trajectories.trajectory import FLAT_ORDER, Trajectory
 __all__ = ["CylindricalTrajectory", "phase_difference_deg", "phase_of"]
 
 
-def _circle_derivatives(phi: FloatArray, radius_m: float) -> FloatArray:
+def _circle_derivatives(phi: FloatArray, radius_m: float, upto: int = FLAT_ORDER) -> FloatArray:
     """Derivatives of ``r e^{i phi(t)}`` given ``phi`` and its time derivatives.
 
     Parameters
     ----------
     phi : ndarray, shape (5, N)
         ``phi, phi', phi'', phi''', phi''''`` [rad, rad/s, ...].
+
+    upto : int
+        Highest derivative wanted; the rows above it are left unset (each derivative
+        needs ``phi``'s up to its own order only).
 
     Returns
     -------
@@ -37,15 +41,19 @@ def _circle_derivatives(phi: FloatArray, radius_m: float) -> FloatArray:
         ``q'''' = (i f4 - 3 f2^2 - 4 f1 f3 - 6 i f1^2 f2 + f1^4) q`` (chain rule).
     """
     f0, f1, f2, f3, f4 = phi
-    re = [np.ones_like(f0), np.zeros_like(f0), -f1 * f1, -3.0 * f1 * f2,
-          f1**4 - 3.0 * f2 * f2 - 4.0 * f1 * f3]
-    im = [np.zeros_like(f0), f1, f2, f3 - f1**3, f4 - 6.0 * f1 * f1 * f2]
     c = radius_m * np.cos(f0)
     s = radius_m * np.sin(f0)
     out = np.empty((FLAT_ORDER + 1,) + f0.shape + (2,))
-    for k in range(FLAT_ORDER + 1):
-        out[k, ..., 0] = re[k] * c - im[k] * s
-        out[k, ..., 1] = re[k] * s + im[k] * c
+    out[0, ..., 0], out[0, ..., 1] = c, s  # re 1, im 0: the same products, exactly
+    for k in range(1, upto + 1):
+        re, im = ((None, f1), (-f1 * f1, f2), (-3.0 * f1 * f2, f3 - f1**3),
+                  (f1**4 - 3.0 * f2 * f2 - 4.0 * f1 * f3, f4 - 6.0 * f1 * f1 * f2))[k - 1]
+        if re is None:  # re 0
+            out[k, ..., 0] = -(im * s)
+            out[k, ..., 1] = im * c
+        else:
+            out[k, ..., 0] = re * c - im * s
+            out[k, ..., 1] = re * s + im * c
     return out
 
 
@@ -101,10 +109,11 @@ class CylindricalTrajectory:
 
     dim = 3
 
-    def _cartesian(self, pz: FloatArray) -> FloatArray:
-        """``pz`` of shape (5, N, 2) (phi, z derivatives) to (5, N, 3) cartesian."""
+    def _cartesian(self, pz: FloatArray, upto: int = FLAT_ORDER) -> FloatArray:
+        """``pz`` of shape (5, N, 2) (phi, z derivatives) to (5, N, 3) cartesian (the rows
+        through ``upto``; the others unset)."""
         out = np.empty(pz.shape[:2] + (3,))
-        out[..., :2] = _circle_derivatives(pz[..., 0], self._r)
+        out[..., :2] = _circle_derivatives(pz[..., 0], self._r, upto)
         out[0, :, :2] += self._c
         out[..., 2] = pz[..., 1]
         return out
@@ -119,8 +128,12 @@ class CylindricalTrajectory:
             raise ValueError(f"order must be in 0..{FLAT_ORDER}, got {order}")
         t_arr = np.asarray(t, dtype=float)
         tt = t_arr.reshape(-1)
-        pz = np.stack([self._pz.eval(tt, k) for k in range(FLAT_ORDER + 1)])
-        out = self._cartesian(pz)[order]
+        # Derivative k of the circle needs phi's derivatives up to k only: the higher ones
+        # are left zero, not evaluated (the lockstep asks for p and v at every step).
+        pz = np.zeros((FLAT_ORDER + 1, tt.shape[0], 2))
+        for k in range(order + 1):
+            pz[k] = self._pz.eval(tt, k)
+        out = self._cartesian(pz, order)[order]
         return out[0] if t_arr.ndim == 0 else out
 
     def to_dict(self) -> dict:

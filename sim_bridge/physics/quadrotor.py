@@ -329,6 +329,16 @@ class Quadrotor:
             )
         return self._run(state, command, float(t), n)
 
+    @property
+    def kernel_consts(self) -> tuple[float, ...]:
+        """The constants ``_hold`` takes (the list above the kernels)."""
+        return self._consts
+
+    def air_steps(self, t: float, p_m: tuple[float, float, float], n: int) -> np.ndarray:
+        """Air velocity (n, 3) [m/s] at the starts of ``n`` steps from ``t``, as ``_hold``
+        takes it ((0, 3) in calm air)."""
+        return self._air_steps(t, p_m, n)
+
     def rotor_command_for(self, state: QuadState, command: Command) -> NDArray[np.float64]:
         """Rotor speed commands (4,) [rad/s] the vehicle would apply to ``command`` now."""
         x = _to_list(state)

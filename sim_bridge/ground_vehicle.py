@@ -93,7 +93,8 @@ class GroundVehicle:
         return _Truth(p, v, p_est, v_est, traj.eval(t_ref), traj.eval(t_ref, 1),
                       {"yaw_rad": self._state.yaw_rad})
 
-    def act(self, t: float, traj: Any, dt: float, t_ref: float | None = None) -> dict:
+    def act(self, t: float, traj: Any, dt: float, t_ref: float | None = None,
+            setpoint: bool = True) -> dict:
         if self._stop:
             self._ctrl = GroundControllerState()
             v_cmd, w_cmd = 0.0, 0.0

@@ -72,6 +72,7 @@ from onboard.units.build import (
 )
 from onboard.units.interfaces import ClockStep, LocalState, link_attempts, per_try_tau_s
 from sim_bridge.faults import PushWind, push_direction
+from sim_bridge.physics import closed_loop as _cl
 
 AGENTS = ("stand_on", "give_way")
 BASELINES = ("event", "periodic", "ideal")
@@ -203,7 +204,8 @@ class KinematicVehicle:
             p_est, v_est = fix.estimate(t, p_est, v_est)
         return _Truth(p, v, p_est, v_est, p_ref, v_ref)
 
-    def act(self, t: float, traj: Any, dt: float, t_ref: float | None = None) -> dict:
+    def act(self, t: float, traj: Any, dt: float, t_ref: float | None = None,
+            setpoint: bool = True) -> dict:
         if self._wind is not None:
             self._wind.advance(t, dt)
         return {}
@@ -302,32 +304,25 @@ class QuadrotorVehicle:
               fix: Telemetry | None = None) -> _Truth:
         """As :meth:`KinematicVehicle.sense`; without a fix the filter only predicts, or,
         past the stale bound with the monitor on, holds the state of the last fix."""
-        from sim_bridge.physics.closed_loop import (
-            F_X,
-            SENSE_FIX,
-            SENSE_HOLD,
-            SENSE_PREDICT,
-            X,
-            sense_kernel,
-        )
-
         t_ref = t if t_ref is None else t_ref
         z = self._rng.standard_normal(6)  # SensorNoise.measure's draw, fix or not
         if fix is None or fix.fresh(t):
-            mode, self._level = SENSE_FIX, False
+            mode, self._level = _cl.SENSE_FIX, False
         elif fix.stale(t):
-            mode, self._level = SENSE_HOLD, True  # the estimate stays that of the last fix
+            mode, self._level = _cl.SENSE_HOLD, True  # the estimate stays that of the last fix
         else:
-            mode, self._level = SENSE_PREDICT, False
+            mode, self._level = _cl.SENSE_PREDICT, False
         b = self._buf
-        sense_kernel(b, z, t, mode, self._kc, *self._sigma)
-        return _Truth(b[X:X + 3].copy(), b[X + 3:X + 6].copy(), b[F_X:F_X + 3].copy(),
-                      b[F_X + 3:F_X + 6].copy(), traj.eval(t_ref), traj.eval(t_ref, 1),
-                      {"q": b[X + 6:X + 10].tolist()})
+        _cl.sense_kernel(b, z, t, mode, self._kc, *self._sigma)
+        # The flat outputs at t_ref: act() asks for the same (memoised by the trajectory).
+        flat = traj.flat_outputs(t_ref)
+        x, f = _cl.X, _cl.F_X
+        return _Truth(b[x:x + 3].copy(), b[x + 3:x + 6].copy(), b[f:f + 3].copy(),
+                      b[f + 3:f + 6].copy(), flat[0], flat[1], {"q": b[x + 6:x + 10].tolist()})
 
-    def act(self, t: float, traj: Any, dt: float, t_ref: float | None = None) -> dict:
-        from sim_bridge.physics.closed_loop import O_QSP, O_ROTOR, O_THRUST, O_TILT, act_kernel
-
+    def act(self, t: float, traj: Any, dt: float, t_ref: float | None = None,
+            setpoint: bool = True) -> dict:
+        """One control period from ``t``; the setpoint flown (for the log) if asked."""
         if abs(dt - self._dt_control) > 1e-12:
             raise ValueError(f"the vehicle steps {self._dt_control} s, got {dt} s")
         b = self._buf
@@ -335,13 +330,15 @@ class QuadrotorVehicle:
         # hover reference at the held position, with no velocity to correct).
         ref = _NO_REF if self._level else traj.flat_outputs(t if t_ref is None else t_ref)
         air = self._quad.air_steps(t, tuple(b[0:3].tolist()), self._n_physics)
-        if not act_kernel(b, ref, t, self._level, air, self._n_physics, self._quad.dt_s,
+        if not _cl.act_kernel(b, ref, t, self._level, air, self._n_physics, self._quad.dt_s,
                           self._cs, self._vc, self._qc):
             raise ValueError(f"t={t} and the reference must be finite")
-        thrust_n = float(b[O_THRUST])
-        return {"rotor_radps": b[O_ROTOR:O_ROTOR + 4].tolist(), "thrust_n": thrust_n,
+        if not setpoint:
+            return {}
+        thrust_n, r, q = float(b[_cl.O_THRUST]), _cl.O_ROTOR, _cl.O_QSP
+        return {"rotor_radps": b[r:r + 4].tolist(), "thrust_n": thrust_n,
                 "thrust_norm": min(1.0, thrust_n / self._thrust_max_n),
-                "q_sp": b[O_QSP:O_QSP + 4].tolist(), "tilt_deg": float(b[O_TILT])}
+                "q_sp": b[q:q + 4].tolist(), "tilt_deg": float(b[_cl.O_TILT])}
 
 
 _NO_REF = np.zeros((5, 3))  # the level flight's reference is built in the kernel
@@ -693,7 +690,8 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
             e = tr.p - tr.p_ref
             track_err = max(track_err, math.sqrt(float(e @ e)))
             z_min = min(z_min, float(tr.p[2]))
-            sp = vehicles[a].act(t, trajs[a], dt, tl[a]) if k < n_steps else {}
+            sp = (vehicles[a].act(t, trajs[a], dt, tl[a], setpoint=a in loggers)
+                  if k < n_steps else {})
             if a in loggers:
                 loggers[a].state(t, tr.p, tr.v, tr.p_est, tr.v_est, **tr.extra)
                 loggers[a].setpoint(t, p_ref=tr.p_ref.tolist(), v_ref=tr.v_ref.tolist(), **sp)

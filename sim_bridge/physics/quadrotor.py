@@ -397,6 +397,9 @@ class Quadrotor:
             return _CALM
         p = x[0:3]
         dt = self.dt_s
+        many = getattr(self.wind, "air_velocities_mps", None)
+        if many is not None:  # one numpy evaluation for the n times (the same numbers)
+            return many(t + np.arange(n) * dt)
         return np.array([self._air(t + k * dt, p) for k in range(n)])
 
     def _f(self, x: list[float], u: list[float], w_air: tuple[float, float, float]) -> list[float]:

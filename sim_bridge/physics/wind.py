@@ -29,7 +29,11 @@ __all__ = ["Wind", "ConstantWind", "GustWind", "TurbulentWind", "drag_force_n", 
 
 @runtime_checkable
 class Wind(Protocol):
-    """What the simulator needs from a wind model."""
+    """What the simulator needs from a wind model.
+
+    A model may also offer ``air_velocities_mps(t_s) -> (N, 3)``, the same numbers at N
+    times in one call (every model here is uniform in space); the physics then takes one
+    call per control period instead of one per physics step."""
 
     drag_n_per_mps: float
 
@@ -83,6 +87,9 @@ class ConstantWind:
 
     def air_velocity_mps(self, t: float, p_m: ArrayLike) -> NDArray[np.float64]:
         return self.velocity_mps
+
+    def air_velocities_mps(self, t_s: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.tile(self.velocity_mps, (len(t_s), 1))
 
     def force_n(self, t: float, p_m: ArrayLike, v_mps: ArrayLike) -> NDArray[np.float64]:
         return drag_force_n(self.drag_n_per_mps, self.velocity_mps, v_mps)
@@ -211,6 +218,13 @@ class TurbulentWind:
     def air_velocity_mps(self, t: float, p_m: ArrayLike) -> NDArray[np.float64]:
         gust = np.sum(self._amp * np.cos(self._omega * float(t) + self._phase), axis=1)
         return self.mean_mps + gust
+
+    def air_velocities_mps(self, t_s: NDArray[np.float64]) -> NDArray[np.float64]:
+        """:meth:`air_velocity_mps` at the times ``t_s`` (N,) at once, (N, 3), to the bit:
+        the modes stay the last, contiguous axis of the sum (its pairwise order)."""
+        arg = self._omega[:, None, :] * t_s[None, :, None] + self._phase[:, None, :]
+        gust = np.sum(self._amp[:, None, :] * np.cos(arg), axis=2)
+        return self.mean_mps[None, :] + gust.T
 
     def force_n(self, t: float, p_m: ArrayLike, v_mps: ArrayLike) -> NDArray[np.float64]:
         return drag_force_n(self.drag_n_per_mps, self.air_velocity_mps(t, p_m), v_mps)

@@ -364,3 +364,17 @@ def test_every_wind_model_honours_the_protocol(wind):
     s = QuadState.hover_at(p, CF)
     d = Quadrotor(CF, wind=wind).derivative(s, RotorCommand(s.rotor_radps), 0.7)
     assert d[3:6] == pytest.approx(wind.force_n(0.7, p, s.v_mps) / CF.mass_kg, abs=1e-12)
+
+
+@pytest.mark.parametrize("wind", [TurbulentWind(5, 0.01, np.array([1.0, -0.5, 0.0])),
+                                  ConstantWind(np.array([2.0, 0.0, 0.5]), 0.01)])
+def test_a_wind_at_many_times_is_the_same_as_at_each(wind):
+    """The physics asks for a control period's air velocities in one call: they must be the
+    per-time numbers to the bit (a run's summary is pinned to them), at any time."""
+    rng = np.random.default_rng(3)
+    quad = Quadrotor(load_vehicle("crazyflie"), wind=wind, dt_s=1e-3)
+    for t0 in rng.uniform(0.0, 600.0, 200):
+        many = quad.air_steps(float(t0), (0.0, 0.0, 1.0), 4)
+        each = np.array([wind.air_velocity_mps(float(t0) + k * 1e-3, np.zeros(3))
+                         for k in range(4)])
+        assert many.shape == (4, 3) and np.array_equal(many, each), t0

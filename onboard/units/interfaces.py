@@ -219,7 +219,8 @@ def told_standon_bound_m(told: tuple[float, float], declared_m: float, t: float,
 def tracking_error_m(local: LocalState, traj: Any, t: float) -> float:
     """Measured tracking error [m]: the estimated position against the plan in force
     (what each agent monitors against its declared bound, issue 12)."""
-    d = np.asarray(local.p_m, dtype=float) - traj.eval(t)
+    # The flat outputs' position: the controller just asked for them at t (memoised).
+    d = np.asarray(local.p_m, dtype=float) - traj.flat_outputs(t)[0]
     return math.sqrt(d.dot(d))  # np.linalg.norm's own sum, without its dispatch
 
 

@@ -313,7 +313,9 @@ class QuadrotorVehicle:
         else:
             mode, self._level = _cl.SENSE_PREDICT, False
         b = self._buf
-        _cl.sense_kernel(b, z, t, mode, self._kc, *self._sigma)
+        if _cl.sense_kernel(b, z, t, mode, self._kc, *self._sigma) == _cl.SENSE_REFUSED:
+            raise ValueError(f"t={t} must be finite and not before the estimate at "
+                             f"{b[_cl.F_T]} s")
         # The flat outputs at t_ref: act() asks for the same (memoised by the trajectory).
         flat = traj.flat_outputs(t_ref)
         x, f = _cl.X, _cl.F_X
@@ -332,7 +334,8 @@ class QuadrotorVehicle:
         air = self._quad.air_steps(t, tuple(b[0:3].tolist()), self._n_physics)
         if not _cl.act_kernel(b, ref, t, self._level, air, self._n_physics, self._quad.dt_s,
                           self._cs, self._vc, self._qc):
-            raise ValueError(f"t={t} and the reference must be finite")
+            raise ValueError(f"t={t} and the reference must be finite, t not before the "
+                             f"controller's last step")
         if not setpoint:
             return {}
         thrust_n, r, q = float(b[_cl.O_THRUST]), _cl.O_ROTOR, _cl.O_QSP

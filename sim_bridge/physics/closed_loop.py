@@ -26,6 +26,7 @@ import math
 import numpy as np
 
 from onboard.control.controller import _control_law
+from onboard.control.estimation import _DT_TOL_S as DT_TOL_S
 from onboard.control.estimation import _kf_measure, _kf_predict_to
 from onboard.control.jit import kernel
 from sim_bridge.physics.quadrotor import _hold
@@ -35,6 +36,8 @@ __all__ = ["SENSE_FIX", "SENSE_PREDICT", "SENSE_HOLD", "BUFFER_SIZE", "new_buffe
 
 #: Modes of :func:`sense_kernel`: a fix arrives; none arrives (predict on); stale (hold).
 SENSE_FIX, SENSE_PREDICT, SENSE_HOLD = 0, 1, 2
+#: :func:`sense_kernel`'s answer to a time the filter cannot take.
+SENSE_REFUSED = -2
 
 # Buffer layout. Flags are 0.0/1.0; "no controller step yet" is a NaN time.
 X = 0            # physics state (17): p, v, q (w, x, y, z), body rates, rotor speeds
@@ -65,11 +68,14 @@ def new_buffer(state: np.ndarray, filter_x: tuple[float, ...], filter_P: tuple[f
 def sense_kernel(b, z, t, mode, kc, sigma_p, sigma_v):
     """Update the buffer's filter at ``t``: the fix ``truth + sigma z`` (z: 6 standard
     normals), a prediction, or nothing, by ``mode``. Returns the ``_kf_measure`` status
-    (``-1`` without a fix)."""
+    (``-1`` without a fix), or ``SENSE_REFUSED``, touching nothing, for a ``t`` that is not
+    finite or is before the estimate."""
     x = (b[F_X], b[F_X + 1], b[F_X + 2], b[F_X + 3], b[F_X + 4], b[F_X + 5], b[F_X + 6],
          b[F_X + 7], b[F_X + 8])
     P = (b[F_P], b[F_P + 1], b[F_P + 2], b[F_P + 3], b[F_P + 4], b[F_P + 5], b[F_P + 6],
          b[F_P + 7], b[F_P + 8])
+    if not (math.isfinite(t) and t >= b[F_T] - DT_TOL_S):
+        return SENSE_REFUSED  # PositionFilter raises here: the caller does
     if mode == SENSE_HOLD:
         return -1
     status = -1
@@ -97,8 +103,9 @@ def act_kernel(b, ref, t, level, air, n, dt, cs, vc, qc):
     hold the estimated position, level at hover, as on stale telemetry), then ``n`` physics
     steps of ``dt`` under its rotor command (``air``: (n, 3) air velocity, or (0, 3) calm).
     ``cs``, ``vc``, ``qc``: the controller's, the allocation's and the physics' constants.
-    Returns False, touching nothing, if ``t`` or the reference is not finite."""
-    if not math.isfinite(t):
+    Returns False, touching nothing, if ``t`` or the reference is not finite, or ``t`` is
+    before the controller's last step."""
+    if not math.isfinite(t) or t < b[C_T]:  # (False while C_T is NaN: no step yet)
         return False
     for i in range(5):
         for j in range(3):
@@ -141,10 +148,10 @@ def act_kernel(b, ref, t, level, air, n, dt, cs, vc, qc):
         b[O_QSP + i] = q_sp[i]
     b[O_THRUST], b[O_TILT] = thrust_n, tilt_deg
     # Quadrotor._run under the RotorCommand n_cmd: both the state's rotor speeds and the
-    # command within [n_min, n_max] (vc[1], vc[2]).
+    # command within the physics' [n_min, n_max] (qc[15], qc[18]).
     if b[CRASHED] > 0.5 or n == 0:
         return True
-    lo, hi = vc[1], vc[2]
+    lo, hi = qc[15], qc[18]
     x = (b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7], b[8], b[9], b[10], b[11], b[12],
          min(max(b[13], lo), hi), min(max(b[14], lo), hi), min(max(b[15], lo), hi),
          min(max(b[16], lo), hi))

@@ -313,7 +313,8 @@ class Quadrotor:
         self._consts = (self._k_eta, self._lever, self._kappa, self._mass, self._weight,
                         *self._inertia, *self._drag, self._wind_k, 1.0 if self.drag else 0.0,
                         self.crash_speed_mps, self._cos_crash_tilt,
-                        float(params.rotor_min_radps), self._e_half, self._e_full)
+                        float(params.rotor_min_radps), self._e_half, self._e_full,
+                        float(params.rotor_max_radps))
 
     # ---- public API ----------------------------------------------------------------------
     def step(self, state: QuadState, command: Command, t: float) -> QuadState:
@@ -476,7 +477,7 @@ def _from_list(x: Sequence[float], crashed: bool, on_ground: bool) -> QuadState:
 # ---- compiled kernels (onboard.control.jit: numba if installed, else this very Python) -----
 # Plain floats in and out. ``cs`` packs the vehicle's constants (Quadrotor._consts):
 # k_eta, lever, kappa, mass, weight, jx, jy, jz, drag x/y/z, wind drag k, drag on (1/0),
-# crash speed, cos(crash tilt), n_min, e^(-dt/2 tau_m), e^(-dt/tau_m).
+# crash speed, cos(crash tilt), n_min, e^(-dt/2 tau_m), e^(-dt/tau_m), n_max.
 
 _CALM = np.zeros((0, 3))
 

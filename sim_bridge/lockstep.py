@@ -628,11 +628,16 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         if not pre.ready:
             n_steps = -1  # refused: nothing is flown (the summary says why)
             seps = np.array([float(np.linalg.norm(np.subtract(*start_positions(scen))))])
+    # Each agent's faults by kind, once: most runs have none, and the loop asks every step.
+    faulted = {(kind, a): of_agent(faults, a, (kind,)) for kind in
+               ("clock_offset", "companion_freeze", "compute_delay", "radio_blackout")
+               for a in AGENTS}
     for k in range(n_steps + 1):
         t = k * dt
         # Each agent's own clock (a clock_offset fault shifts it): its unit, radio and
         # reference run on it; the physics, the channel and the logs on mission time.
-        ahead = {a: offsets[a] + clock_offset_s(faults, a, t) for a in AGENTS}
+        ahead = {a: offsets[a] + clock_offset_s(faulted["clock_offset", a], a, t)
+                 for a in AGENTS}
         tl = {a: t + ahead[a] for a in AGENTS}
         for a in AGENTS:
             if ahead[a] != clock_at[a]:  # the fault stepped it: the agent's shell knows
@@ -647,16 +652,16 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
                 log_event(a, t, "telemetry_stale" if stale else "telemetry_fresh",
                           {"age_s": fixes[a].age_s(t), "bound_s": stale_after_s})
         for ta, dst, data in chan.arrivals(t):
-            if any_active(faults, "radio_blackout", dst, t):
+            if any_active(faulted["radio_blackout", dst], "radio_blackout", dst, t):
                 continue  # a dead radio also loses what was in flight to it
-            got, acks = radios[dst].receive(ta + offsets[dst] + clock_offset_s(faults, dst, ta),
-                                            data)
+            got, acks = radios[dst].receive(
+                ta + offsets[dst] + clock_offset_s(faulted["clock_offset", dst], dst, ta), data)
             inbox[dst].extend(got)
             transmit(t, dst, acks, "ack")
         for a in AGENTS:
             transmit(t, a, radios[a].due(tl[a]), "retry")
         for a in AGENTS:
-            if any_active(faults, "companion_freeze", a, t):
+            if any_active(faulted["companion_freeze", a], "companion_freeze", a, t):
                 continue  # stalled: the inbox waits, the vehicle flies its trajectory on
             if pending[a] is not None:
                 # A slow step (compute_delay): its output is handed on when it is done,
@@ -668,17 +673,21 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
                 apply(a, k, t, tl_done, out)
                 continue
             o = peer[a]
-            delay_s = amount_at(faults, "compute_delay", a, t)
+            slowed = faulted["compute_delay", a]
+            delay_s = amount_at(slowed, "compute_delay", a, t) if slowed else 0.0
             # The measured step time (here: the injected one; the lockstep's own compute
-            # takes no simulated time) whose p99 the request timing includes.
-            measured = 0.0 if "compute_delay" in off else step_times[a].p99_s()
+            # takes no simulated time) whose p99 the request timing includes (never a
+            # fault: every step took 0 s, and so does their p99).
+            measured = (0.0 if "compute_delay" in off or not slowed
+                        else step_times[a].p99_s())
             local = LocalState(truth[a].p_est, truth[a].v_est, peer_p_m=truth[o].p,
                                peer_v_mps=truth[o].v, peer_trajectory=trajs[o],
                                compute_delay_s=measured)
             items = reports[a] + [r for r in inbox[a] if r.msg.kind is not MessageKind.ACK]
             inbox[a], reports[a] = [], []
             out = units[a].step(tl[a], local, items)
-            step_times[a].add(delay_s)
+            if slowed:
+                step_times[a].add(delay_s)
             if delay_s > 0.0:
                 pending[a] = (t + delay_s, tl[a] + delay_s, out)
             else:

@@ -378,3 +378,22 @@ def test_a_wind_at_many_times_is_the_same_as_at_each(wind):
         each = np.array([wind.air_velocity_mps(float(t0) + k * 1e-3, np.zeros(3))
                          for k in range(4)])
         assert many.shape == (4, 3) and np.array_equal(many, each), t0
+
+
+def test_winds_of_one_air_share_a_batch_and_others_do_not():
+    """The batched turbulence is remembered for the next model of the same air (the other
+    vehicle): what it returns must be that model's own numbers, and a model of other air
+    (seed, sigma, modes) or other times must not be handed the remembered batch."""
+    t = 12.0 + np.arange(4) * 1e-3
+    a = TurbulentWind(5, 0.01, np.array([1.0, 0.0, 0.0]))
+    same_air = TurbulentWind(5, 0.03, np.array([-1.0, 2.0, 0.0]))  # other drag, other mean
+    others = [TurbulentWind(6, 0.01), TurbulentWind(5, 0.01, sigma_mps=np.array([2.0, 1.0, 0.5])),
+              TurbulentWind(5, 0.01, n_modes=32), TurbulentWind(5, 0.01, correlation_time_s=1.0)]
+    for w in [same_air, *others]:
+        a.air_velocities_mps(t)  # remembered
+        each = np.array([w.air_velocity_mps(float(x), np.zeros(3)) for x in t])
+        assert np.array_equal(w.air_velocities_mps(t), each)
+    a.air_velocities_mps(t)
+    later = t + 1e-3
+    assert np.array_equal(a.air_velocities_mps(later),
+                          [a.air_velocity_mps(float(x), np.zeros(3)) for x in later])

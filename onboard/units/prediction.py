@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from onboard.control.jit import kernel
 from onboard.control.vehicle import GRAVITY_MPS2
 
 # Newton's iteration on the point-ellipsoid secular equation converges quadratically; 40 steps
@@ -491,6 +492,7 @@ def _terms_builder(sample: StandOnSample, limits: MotionLimits, alphas: tuple[fl
     return terms
 
 
+@kernel
 def _sum_terms(d_h: float, d2: float, hx: float, hy: float, hz: float, tr2: float,
                r: float) -> tuple:
     """``diag(d_h, d_h, d2)`` + chord ``(hx, hy, hz)`` + ball ``r`` (trace-optimal sums)."""

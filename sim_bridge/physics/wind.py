@@ -152,6 +152,10 @@ class GustWind:
         return drag_force_n(self.drag_n_per_mps, self.air_velocity_mps(t, p_m), v_mps)
 
 
+#: ``(key, gust (N, 3))`` of the last batched turbulence evaluation (TurbulentWind).
+_LAST_GUST: tuple | None = None
+
+
 @dataclass(frozen=True, slots=True, eq=False)
 class TurbulentWind:
     """Steady wind plus Dryden-like turbulence, uniform in space.
@@ -221,10 +225,22 @@ class TurbulentWind:
 
     def air_velocities_mps(self, t_s: NDArray[np.float64]) -> NDArray[np.float64]:
         """:meth:`air_velocity_mps` at the times ``t_s`` (N,) at once, (N, 3), to the bit:
-        the modes stay the last, contiguous axis of the sum (its pairwise order)."""
+        the modes stay the last, contiguous axis of the sum (its pairwise order).
+
+        The last call's turbulence is remembered for every model of the same air (seed,
+        sigma, correlation time, modes): two vehicles in one air mass (the lockstep's pair)
+        ask for the same times each control period, and the cosines are most of the cost."""
+        global _LAST_GUST
+        key = (self.seed, self.sigma_mps.tobytes(), self.correlation_time_s, self.n_modes,
+               t_s.tobytes())
+        last = _LAST_GUST  # one read: another thread may replace it
+        if last is not None and last[0] == key:
+            return self.mean_mps[None, :] + last[1]
         arg = self._omega[:, None, :] * t_s[None, :, None] + self._phase[:, None, :]
-        gust = np.sum(self._amp[:, None, :] * np.cos(arg), axis=2)
-        return self.mean_mps[None, :] + gust.T
+        gust = np.sum(self._amp[:, None, :] * np.cos(arg), axis=2).T
+        gust.setflags(write=False)
+        _LAST_GUST = (key, gust)
+        return self.mean_mps[None, :] + gust
 
     def force_n(self, t: float, p_m: ArrayLike, v_mps: ArrayLike) -> NDArray[np.float64]:
         return drag_force_n(self.drag_n_per_mps, self.air_velocity_mps(t, p_m), v_mps)

@@ -249,6 +249,26 @@ def test_cylindrical_chain_rule_matches_central_differences():
             np.testing.assert_allclose(cyl.eval(t, k), fd, rtol=0, atol=1e-6)
 
 
+def test_cylindrical_flat_outputs_at_one_time_are_the_array_path_to_the_bit():
+    """flat_outputs(t) runs the circle's chain rule on floats (the lockstep's hot path) and
+    eval(t, k) only the orders up to k: both must give the numbers of the array path (every
+    order at once) on the same phase rows, bit for bit, in and outside the span and on a
+    memoised repeat. (The phase rows themselves differ in the last bit between
+    Trajectory.flat_outputs and Trajectory.eval on arrays: x**j against repeated products.)"""
+    rng = np.random.default_rng(11)
+    pts = np.column_stack([np.cumsum(rng.uniform(-0.6, 0.9, 12)), rng.uniform(1.0, 3.0, 12)])
+    cyl = CylindricalTrajectory(Trajectory([BezierCurve(pts, 0.0, 4.0)]), 1.7, [0.3, -2.0])
+    ts = np.concatenate([rng.uniform(-1.0, 5.0, 400), [0.0, 4.0]])
+    for t in ts.tolist():
+        # Per time: a batched matrix product's sums need not be a single one's.
+        full = cyl._cartesian(np.stack([cyl.phase_z.eval([t], k) for k in range(5)]))
+        rows = cyl._cartesian(cyl.phase_z.flat_outputs(t)[:, None, :])[:, 0, :]
+        for _ in range(2):  # the second call is the memo's
+            assert np.array_equal(cyl.flat_outputs(t), rows), t
+        for k in range(5):
+            assert np.array_equal(cyl.eval(t, k), full[k, 0]), (t, k)
+
+
 def test_phase_of_follows_the_cases_of_2_3():
     c = [1.0, 1.0, 0.0]
     assert phase_of([2.0, 1.0, 0.0], c) == 0.0

@@ -11,6 +11,8 @@ It builds on :mod:`onboard.trajectories.trajectory`; import its names from this 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -57,6 +59,19 @@ def _circle_derivatives(phi: FloatArray, radius_m: float, upto: int = FLAT_ORDER
     return out
 
 
+def _circle_derivatives_at(phi: tuple[float, ...], radius_m: float) -> list[tuple[float, float]]:
+    """:func:`_circle_derivatives` at one time, on Python floats (the lockstep asks at every
+    control step, where numpy's per-call cost was 85 us a time): the very operations, in
+    the same order, so the same numbers (tests/test_trajectory.py compares them)."""
+    f0, f1, f2, f3, f4 = phi
+    c, s = radius_m * math.cos(f0), radius_m * math.sin(f0)
+    out = [(c, s), (-(f1 * s), f1 * c)]
+    for re, im in ((-f1 * f1, f2), (-3.0 * f1 * f2, f3 - f1**3),
+                   (f1**4 - 3.0 * f2 * f2 - 4.0 * f1 * f3, f4 - 6.0 * f1 * f1 * f2)):
+        out.append((re * c - im * s, re * s + im * c))
+    return out
+
+
 class CylindricalTrajectory:
     """Circular movement ``p(t) = (x_m + r cos phi(t), y_m + r sin phi(t), z(t))``.
 
@@ -71,7 +86,7 @@ class CylindricalTrajectory:
         Centre ``p_m`` [m]; only ``x_m, y_m`` are used (the height comes from ``z(t)``).
     """
 
-    __slots__ = ("_pz", "_r", "_c")
+    __slots__ = ("_pz", "_r", "_c", "_memo")
 
     def __init__(self, phase_z: Trajectory, radius_m: float, center_m: ArrayLike) -> None:
         if not isinstance(phase_z, Trajectory) or phase_z.dim != 2:
@@ -85,6 +100,9 @@ class CylindricalTrajectory:
         self._pz = phase_z
         self._r = r
         self._c = c[:2].copy()
+        # The last flat outputs (t, rows): sense, act and the tracking monitor of one control
+        # step ask for the same time, and the circle's derivatives are small-array numpy.
+        self._memo: tuple[float, FloatArray] | None = None
 
     @property
     def phase_z(self) -> Trajectory:
@@ -120,7 +138,17 @@ class CylindricalTrajectory:
 
     def flat_outputs(self, t: float) -> FloatArray:
         """Rows p, v, a, j, s in ENU at one time ``t`` [s], shape ``(5, 3)``."""
-        return self._cartesian(self._pz.flat_outputs(t)[:, None, :])[:, 0, :]
+        t = float(t)
+        hit = self._memo
+        if hit is not None and hit[0] == t:
+            return hit[1].copy()
+        pz = self._pz.flat_outputs(t).tolist()
+        xy = _circle_derivatives_at(tuple(row[0] for row in pz), self._r)
+        cx, cy = self._c.tolist()
+        out = np.array([(x + cx, y + cy, pz[0][1]) if k == 0 else (x, y, pz[k][1])
+                        for k, (x, y) in enumerate(xy)])
+        self._memo = (t, out)
+        return out.copy()
 
     def eval(self, t: ArrayLike, order: int = 0) -> FloatArray:
         """Cartesian derivative of order 0..4 at ``t``: shape ``(3,)`` or ``(N, 3)``."""

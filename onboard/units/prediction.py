@@ -463,33 +463,50 @@ def _terms_builder(sample: StandOnSample, limits: MotionLimits, alphas: tuple[fl
     it replaces, so the evaluation order, hence every bit, is that of the formulas in
     :func:`acceleration_ellipsoid`'s derivation.
     """
-    p, v = sample.position_m, sample.velocity_mps
-    az = limits.a_z_center_mps2
-    half_az, quarter_az, abs_az = 0.5 * az, 0.25 * az, abs(az)
-    px, py, pz = float(p[0]), float(p[1]), float(p[2])
-    vx, vy, vz = float(v[0]), float(v[1]), float(v[2])
-    e_p, e_v = sample.position_error_m, sample.velocity_error_mps
-    r_h2 = limits.a_h_max_mps2 ** 2
-    h_z = 0.5 * (limits.a_z_max_mps2 - limits.a_z_min_mps2)
-    # d0 = d1 = alpha^2 r_h^2 s2 and d2 = h_z^2 / (1 - 1/alpha^2) s2, per alpha.
-    factors = [(alpha * alpha * r_h2, h_z * h_z / (1.0 - 1.0 / (alpha * alpha)))
-               for alpha in alphas]
+    k = _terms_consts(sample, limits, alphas)
+    factors = [(k[11 + 2 * i], k[12 + 2 * i]) for i in range(len(alphas))]
 
     def terms(tau_lo: float, tau_hi: float):
-        dtau = tau_hi - tau_lo
-        # Chord from c(tau_lo) to c(tau_hi) and its midpoint.
-        hx, hy = vx * dtau, vy * dtau
-        hz = vz * dtau + half_az * (tau_hi * tau_hi - tau_lo * tau_lo)
-        tm = 0.5 * (tau_lo + tau_hi)
-        center = (px + vx * tm, py + vy * tm,
-                  pz + vz * tm + quarter_az * (tau_lo * tau_lo + tau_hi * tau_hi))
-        s2 = (0.5 * tau_hi * tau_hi) ** 2
-        tr2 = 0.25 * (hx * hx + hy * hy + hz * hz)
-        r = abs_az * dtau * dtau / 8.0 + e_p + e_v * tau_hi
+        center, hx, hy, hz, s2, tr2, r = _chord_terms(k, tau_lo, tau_hi)
         return center, [_sum_terms(k_h * s2, k_z * s2, hx, hy, hz, tr2, r)
                         for k_h, k_z in factors]
 
     return terms
+
+
+def _terms_consts(sample: StandOnSample, limits: MotionLimits, alphas: tuple[float, ...]
+                  ) -> tuple[float, ...]:
+    """The sample's and the limits' constants of :func:`_chord_terms` and the members:
+    ``(px, py, pz, vx, vy, vz, a_z/2, a_z/4, |a_z|, e_p, e_v, k_h, k_z per alpha...)``."""
+    p, v = sample.position_m, sample.velocity_mps
+    az = limits.a_z_center_mps2
+    r_h2 = limits.a_h_max_mps2 ** 2
+    h_z = 0.5 * (limits.a_z_max_mps2 - limits.a_z_min_mps2)
+    # d0 = d1 = alpha^2 r_h^2 s2 and d2 = h_z^2 / (1 - 1/alpha^2) s2, per alpha.
+    factors = [f for alpha in alphas
+               for f in (alpha * alpha * r_h2, h_z * h_z / (1.0 - 1.0 / (alpha * alpha)))]
+    return tuple(float(x) for x in (p[0], p[1], p[2], v[0], v[1], v[2], 0.5 * az, 0.25 * az,
+                                    abs(az), sample.position_error_m,
+                                    sample.velocity_error_mps, *factors))
+
+
+@kernel
+def _chord_terms(k: tuple[float, ...], tau_lo: float, tau_hi: float):
+    """Centre, chord ``(hx, hy, hz)``, ``s2``, ``tr2`` and error radius of the members at
+    ``[tau_lo, tau_hi]`` (``k``: :func:`_terms_consts`)."""
+    px, py, pz, vx, vy, vz = k[0], k[1], k[2], k[3], k[4], k[5]
+    half_az, quarter_az, abs_az, e_p, e_v = k[6], k[7], k[8], k[9], k[10]
+    dtau = tau_hi - tau_lo
+    # Chord from c(tau_lo) to c(tau_hi) and its midpoint.
+    hx, hy = vx * dtau, vy * dtau
+    hz = vz * dtau + half_az * (tau_hi * tau_hi - tau_lo * tau_lo)
+    tm = 0.5 * (tau_lo + tau_hi)
+    center = (px + vx * tm, py + vy * tm,
+              pz + vz * tm + quarter_az * (tau_lo * tau_lo + tau_hi * tau_hi))
+    s2 = (0.5 * tau_hi * tau_hi) ** 2
+    tr2 = 0.25 * (hx * hx + hy * hy + hz * hz)
+    r = abs_az * dtau * dtau / 8.0 + e_p + e_v * tau_hi
+    return center, hx, hy, hz, s2, tr2, r
 
 
 @kernel
@@ -624,28 +641,25 @@ def first_crossing(sample: StandOnSample, limits: MotionLimits, path, t0: float,
     dt_max = dt_s if dt_max_s is None else max(dt_max_s, dt_s)
     v0 = float(np.linalg.norm(sample.velocity_mps))
     check_lo, check_hi = math.isfinite(lower_m), math.isfinite(upper_m)
-    light_set = _light_set_builder(sample, limits)
+    k = _light_consts(sample, limits)
     t = t0
     while t < t1 - 1e-12:
         w, v_path, err = _path_at(path, t)
-        s = light_set(*_elapsed(sample, t))
         wf = (float(w[0]), float(w[1]), float(w[2]))
         # The margin guess uses the cheap member bounds (speed ball and outer radius).
-        margin = math.inf
-        if check_lo:
-            margin = max(max(_dist(c, wf) - hi, 0.0) for c, _, hi, _ in s) - lower_m
-        if check_hi:
-            margin = min(margin, upper_m - min(_dist(c, wf) + hi for c, _, hi, _ in s))
+        margin = _light_margin(k, *_elapsed(sample, t), wf, lower_m, upper_m, check_lo,
+                               check_hi)
         # Rough rate at which the margin can shrink now, for the step-size guess only.
         rate = limits.v_max_mps + v0 + limits.a_norm_max_mps2 * (t - sample.t_lo_s)
         length = min(max(margin / (rate + v_path), dt_s), dt_max, t1 - t)
         while True:
             tb = t + length
             w, v_path, err = _path_at(path, 0.5 * (t + tb))
-            sw = light_set(*_elapsed_over(sample, t, tb))
+            tau = _elapsed_over(sample, t, tb)
             slack = 0.5 * length * v_path + err
-            ok = ((not check_lo or _light_exceeds(sw, w, lower_m + slack))
-                  and (not check_hi or _light_max_distance(sw, w) + slack < upper_m))
+            ok = ((not check_lo or _light_exceeds(k, *tau, w, lower_m + slack))
+                  and (not check_hi or _light_max_distance(
+                      k, *tau, (float(w[0]), float(w[1]), float(w[2]))) + slack < upper_m))
             if ok:
                 break
             if length <= dt_s * (1.0 + 1e-9):
@@ -660,20 +674,110 @@ def first_crossing(sample: StandOnSample, limits: MotionLimits, path, t0: float,
 # shape matrix is only built for Newton's distance.
 
 
+def _light_consts(sample: StandOnSample, limits: MotionLimits) -> tuple[float, ...]:
+    """:func:`_terms_consts` of predict's two members, then ``v_max``."""
+    return (*_terms_consts(sample, limits, (MIN_VOLUME_ALPHA, FLAT_ALPHA)),
+            float(limits.v_max_mps))
+
+
 def _light_set_builder(sample: StandOnSample, limits: MotionLimits):
-    terms = _terms_builder(sample, limits, (MIN_VOLUME_ALPHA, FLAT_ALPHA))
-    p = sample.position_m
-    ball_center = (float(p[0]), float(p[1]), float(p[2]))
-    v_max, e_p = limits.v_max_mps, sample.position_error_m
+    k = _light_consts(sample, limits)
 
     def light_set(tau_lo: float, tau_hi: float) -> list[tuple]:
-        c, members = terms(tau_lo, tau_hi)
-        r = max(v_max * tau_hi + e_p, 1e-9)
-        rr = r * r
-        ball = (rr, rr, rr, 0.0, 0.0, 0.0, r, r)
-        return [(c, m[6], m[7], m) for m in members] + [(ball_center, r, r, ball)]
+        c, m0, m1, ball = _light_members(k, tau_lo, tau_hi)
+        return [(c, m0[6], m0[7], m0), (c, m1[6], m1[7], m1), (k[0:3], ball[6], ball[7], ball)]
 
     return light_set
+
+
+@kernel
+def _light_members(k: tuple[float, ...], tau_lo: float, tau_hi: float):
+    """Predict's members as floats: the acceleration members' centre and terms, and the
+    speed ball's terms (centred on the sample's position ``k[0:3]``)."""
+    c, hx, hy, hz, s2, tr2, r = _chord_terms(k, tau_lo, tau_hi)
+    m0 = _sum_terms(k[11] * s2, k[12] * s2, hx, hy, hz, tr2, r)
+    m1 = _sum_terms(k[13] * s2, k[14] * s2, hx, hy, hz, tr2, r)
+    rb = max(k[15] * tau_hi + k[9], 1e-9)
+    rr = rb * rb
+    return c, m0, m1, (rr, rr, rr, 0.0, 0.0, 0.0, rb, rb)
+
+
+@kernel
+def _member_dist(k: tuple[float, ...], c: tuple[float, float, float], i: int,
+                 x: tuple[float, float, float]) -> float:
+    """Distance from ``x`` to member ``i``'s centre (0, 1: ``c``; 2: the ball's)."""
+    if i == 2:
+        c = (k[0], k[1], k[2])
+    dx, dy, dz = x[0] - c[0], x[1] - c[1], x[2] - c[2]
+    return math.sqrt(dx * dx + dy * dy + dz * dz)
+
+
+@kernel
+def _light_margin(k: tuple[float, ...], tau_lo: float, tau_hi: float,
+                  x: tuple[float, float, float], lower_m: float, upper_m: float,
+                  check_lo: bool, check_hi: bool) -> float:
+    """The crossing search's margin guess from the members' cheap bounds: how far the set
+    is from coming within ``lower_m`` of ``x`` or reaching beyond ``upper_m``."""
+    c, m0, m1, ball = _light_members(k, tau_lo, tau_hi)
+    his = (m0[7], m1[7], ball[7])
+    margin = math.inf
+    if check_lo:
+        far = max(max(_member_dist(k, c, 0, x) - his[0], _member_dist(k, c, 1, x) - his[1],
+                      _member_dist(k, c, 2, x) - his[2]), 0.0)
+        margin = far - lower_m
+    if check_hi:
+        near = min(_member_dist(k, c, 0, x) + his[0], _member_dist(k, c, 1, x) + his[1],
+                   _member_dist(k, c, 2, x) + his[2])
+        margin = min(margin, upper_m - near)
+    return margin
+
+
+@kernel
+def _light_max_distance(k: tuple[float, ...], tau_lo: float, tau_hi: float,
+                        x: tuple[float, float, float]) -> float:
+    """:meth:`InclusionSet.max_distance` of the light set at ``[tau_lo, tau_hi]``."""
+    c, m0, m1, ball = _light_members(k, tau_lo, tau_hi)
+    return min(_member_dist(k, c, 0, x) + m0[7], _member_dist(k, c, 1, x) + m1[7],
+               _member_dist(k, c, 2, x) + ball[7])
+
+
+#: :func:`_light_exceeds_from` answers: the set is farther; it is not; Newton must decide.
+_LIGHT_NO, _LIGHT_YES, _LIGHT_NEWTON = 0, 1, 2
+
+
+@kernel
+def _light_exceeds_from(k: tuple[float, ...], tau_lo: float, tau_hi: float,
+                        x: tuple[float, float, float], threshold_m: float, start: int):
+    """:meth:`InclusionSet.min_distance_exceeds` from the members' bounds, members taken
+    ball first (the cheapest to decide), from the ``start``-th on. Returns ``(answer, i,
+    centre, terms)``; for ``_LIGHT_NEWTON``, member ``i``'s centre and terms, whose exact
+    distance the caller computes before going on from ``i + 1``."""
+    c, m0, m1, ball = _light_members(k, tau_lo, tau_hi)
+    for j in range(start, 3):
+        i = 2 - j
+        m = ball if i == 2 else (m1 if i == 1 else m0)
+        n = _member_dist(k, c, i, x)
+        if n - m[7] > threshold_m:
+            return _LIGHT_YES, j, c, m
+        if n - m[6] <= threshold_m:
+            continue
+        cc = (k[0], k[1], k[2]) if i == 2 else c
+        return _LIGHT_NEWTON, j, cc, m
+    return _LIGHT_NO, 3, c, m0
+
+
+def _light_exceeds(k: tuple[float, ...], tau_lo: float, tau_hi: float, x,
+                   threshold_m: float) -> bool:
+    """:meth:`InclusionSet.min_distance_exceeds` of the light set at ``[tau_lo, tau_hi]``."""
+    xf = (float(x[0]), float(x[1]), float(x[2]))
+    start = 0
+    while True:
+        answer, j, c, m = _light_exceeds_from(k, tau_lo, tau_hi, xf, threshold_m, start)
+        if answer != _LIGHT_NEWTON:
+            return answer == _LIGHT_YES
+        if _member_ellipsoid(np.array(c), m).min_distance(x) > threshold_m:
+            return True
+        start = j + 1
 
 
 def _elapsed_over(sample: StandOnSample, t_a: float, t_b: float) -> tuple[float, float]:
@@ -683,31 +787,6 @@ def _elapsed_over(sample: StandOnSample, t_a: float, t_b: float) -> tuple[float,
     if t_b < sample.t_lo_s:
         raise ValueError(f"t={t_b} precedes the sample interval start t_lo_s={sample.t_lo_s}")
     return max(t_b - (sample.t_hi_s + (t_b - t_a)), 0.0), t_b - sample.t_lo_s
-
-
-def _dist(c: tuple, x: tuple) -> float:
-    dx, dy, dz = x[0] - c[0], x[1] - c[1], x[2] - c[2]
-    return math.sqrt(dx * dx + dy * dy + dz * dz)
-
-
-def _light_exceeds(members: list[tuple], x, threshold_m: float) -> bool:
-    """:meth:`InclusionSet.min_distance_exceeds` of a :func:`_light_set`."""
-    xf = (float(x[0]), float(x[1]), float(x[2]))
-    for c, lo, hi, terms in reversed(members):
-        n = _dist(c, xf)
-        if n - hi > threshold_m:
-            return True
-        if n - lo <= threshold_m:
-            continue
-        if _member_ellipsoid(np.array(c), terms).min_distance(x) > threshold_m:
-            return True
-    return False
-
-
-def _light_max_distance(members: list[tuple], x) -> float:
-    """:meth:`InclusionSet.max_distance` of a :func:`_light_set`."""
-    xf = (float(x[0]), float(x[1]), float(x[2]))
-    return min(_dist(c, xf) + hi for c, _, hi, _ in members)
 
 
 def _path_at(path, t: float) -> tuple:

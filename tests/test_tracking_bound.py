@@ -308,3 +308,26 @@ def test_the_own_margin_returns_to_the_declared_bound_and_the_give_way_to_its_pl
     assert back, "the give-way stayed in its hover"
     assert t_up + t_hold + TRACK_WINDOW_S < back[0] < t_last + TRACK_WINDOW_S + 0.5, back
     assert st.mode == "desired" and st.observed_error_m == 0.0 and st.track_window == ()
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_error_window_is_the_filtered_running_maximum(seed: int) -> None:
+    """``excess_window`` keeps its pairs by bisection on the window's two orders: it must
+    keep exactly the pairs a plain filter keeps (within TRACK_WINDOW_S, above the new
+    error), over errors that rise, fall slowly (long windows), repeat exactly and stay
+    below the bound; ``in_excursion`` likewise."""
+    from onboard.units.interfaces import TRACK_WINDOW_S, excess_window, in_excursion
+
+    rng = np.random.default_rng(seed)
+    window: tuple = ()
+    period = rng.uniform(20, 600)
+    for k in range(6000):
+        t = k * 0.004
+        err = max(0.0, 0.2 + 0.15 * math.sin(k / period) + rng.normal(0.0, 0.01))
+        if k % 97 == 0 and window:
+            err = window[len(window) // 2][1]  # an error equal to one kept
+        want = tuple(w for w in window if w[0] > t - TRACK_WINDOW_S and w[1] > err)
+        want += ((t, err),) if err > 0.2 else ()
+        assert in_excursion(window, t) == any(w[0] > t - TRACK_WINDOW_S for w in window)
+        window = excess_window(window, t, err, 0.2)
+        assert window == want, k

@@ -7,6 +7,7 @@ The units that implement them are in :mod:`onboard.units.standon`,
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -173,15 +174,30 @@ TRACK_WINDOW_S = 8.0
 def excess_window(window: tuple, t: float, err_m: float, declared_m: float) -> tuple:
     """The errors beyond ``declared_m`` measured in the last ``TRACK_WINDOW_S`` after one at
     ``t`` of ``err_m``, as ``(t_s, error_m)`` pairs with times increasing and errors
-    decreasing (a running maximum: ``window[0][1]`` is the largest)."""
-    kept = tuple(w for w in window if w[0] > t - TRACK_WINDOW_S and w[1] > err_m)
+    decreasing (a running maximum: ``window[0][1]`` is the largest).
+
+    Both orders hold by construction, so the pairs kept (within the window's time, above
+    ``err_m``) are one slice, found by bisection: a window of a slowly falling error holds
+    up to 2,000 pairs, and both units update theirs every step."""
+    lo = bisect.bisect_right(window, t - TRACK_WINDOW_S, key=_time_of)
+    hi = bisect.bisect_left(window, -err_m, key=_minus_error_of)
+    kept = window[lo:max(lo, hi)]
     return kept + ((t, err_m),) if err_m > declared_m else kept
+
+
+def _time_of(pair: tuple[float, float]) -> float:
+    return pair[0]
+
+
+def _minus_error_of(pair: tuple[float, float]) -> float:
+    return -pair[1]
 
 
 def in_excursion(window: tuple, t: float) -> bool:
     """Whether ``window`` still holds an error beyond the bound measured within
-    ``TRACK_WINDOW_S`` of ``t`` (an excursion in progress, or not yet forgotten)."""
-    return any(w[0] > t - TRACK_WINDOW_S for w in window)
+    ``TRACK_WINDOW_S`` of ``t`` (an excursion in progress, or not yet forgotten): its
+    newest pair, times increasing."""
+    return bool(window) and window[-1][0] > t - TRACK_WINDOW_S
 
 
 def told_standon_bound_m(told: tuple[float, float], declared_m: float, t: float,

@@ -331,3 +331,18 @@ def test_the_error_window_is_the_filtered_running_maximum(seed: int) -> None:
         assert in_excursion(window, t) == any(w[0] > t - TRACK_WINDOW_S for w in window)
         window = excess_window(window, t, err, 0.2)
         assert window == want, k
+
+
+def test_the_margin_config_is_reused_only_for_its_own_config_and_margin() -> None:
+    from onboard.units.giveway import _with_own_margin
+
+    _, units = _units()
+    cfg = units["give_way"].cfg
+    a = _with_own_margin(cfg, 0.35)
+    assert a.events.own_error_m == 0.35 and a == dataclasses.replace(
+        cfg, events=dataclasses.replace(cfg.events, own_error_m=0.35))
+    assert _with_own_margin(cfg, 0.35) is a
+    assert _with_own_margin(cfg, 0.4).events.own_error_m == 0.4
+    other = dataclasses.replace(cfg, standon_error_m=cfg.standon_error_m + 0.1)
+    b = _with_own_margin(other, 0.4)
+    assert b.standon_error_m == other.standon_error_m and b.events.own_error_m == 0.4

@@ -782,8 +782,24 @@ def _tracking_monitor(cfg: GiveWayConfig, st: GiveWayState, t: float, local: Loc
     changed = margin != _track_margin_m(declared, st.track_window)
     if margin == declared:
         return window, cfg, changed
-    return window, dataclasses.replace(
-        cfg, events=dataclasses.replace(cfg.events, own_error_m=margin)), changed
+    return window, _with_own_margin(cfg, margin), changed
+
+
+_LAST_MARGIN_CFG: tuple | None = None  # (cfg, margin, derived) of the last call
+
+
+def _with_own_margin(cfg: GiveWayConfig, margin_m: float) -> GiveWayConfig:
+    """``cfg`` with ``own_error_m = margin_m``: the same object as the last time for the same
+    ``cfg`` and margin (a windy run needs it at every step of an excursion, and a replace
+    re-validates the whole configuration). Frozen, so sharing it changes nothing."""
+    global _LAST_MARGIN_CFG
+    last = _LAST_MARGIN_CFG  # one read: another thread may replace it
+    if last is not None and last[0] is cfg and last[1] == margin_m:
+        return last[2]
+    derived = dataclasses.replace(cfg, events=dataclasses.replace(cfg.events,
+                                                                  own_error_m=margin_m))
+    _LAST_MARGIN_CFG = (cfg, margin_m, derived)
+    return derived
 
 
 def _standon_bound(cfg: GiveWayConfig, st: GiveWayState, t: float, inbox: Sequence[Any],

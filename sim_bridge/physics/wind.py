@@ -89,7 +89,9 @@ class ConstantWind:
         return self.velocity_mps
 
     def air_velocities_mps(self, t_s: NDArray[np.float64]) -> NDArray[np.float64]:
-        return np.tile(self.velocity_mps, (len(t_s), 1))
+        out = np.empty((len(t_s), 3))
+        out[:] = self.velocity_mps
+        return out
 
     def force_n(self, t: float, p_m: ArrayLike, v_mps: ArrayLike) -> NDArray[np.float64]:
         return drag_force_n(self.drag_n_per_mps, self.velocity_mps, v_mps)

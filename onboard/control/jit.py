@@ -19,14 +19,15 @@ the old callee after the callee's file was edited: the sim silently flew the old
 or control law. numba documents this limitation ("cache invalidation fails to recognize
 changes in symbols defined in a different file"; numba issue #1833, unmerged fix PR
 #8396) and has no public option against it. So each kernel gets a cache of its own class
-(:func:`_kernel_cache_class`), stamped with numba's stamp plus a sha256 of every source
-file its compiled code reads: its own, its callees' (followed through their calls), and
-those its global names are imported from (``from x import C``: constants are frozen into
-the machine code too). The files are found from the code's global names at the first
-compile or cache load, when the module's kernels are all defined. An edit of any of them
-recompiles the kernel once; unchanged, it loads from the cache as before (a cold compile
-of the closed-loop kernels takes ~14 s). Not followed: a kernel reached other than by a
-global name (an argument), a constant re-exported through a third module.
+(:func:`_kernel_cache_class`), stamped with numba's stamp plus a sha256 of what its
+compiled code reads (:func:`_dependencies_digest`): its bytecode and its callees'
+(followed through their calls), and the numbers, strings and tuples they read as
+globals, wherever those are defined (``from x import C``: constants are frozen into the
+machine code too). All of it from the live code objects, at the first compile or cache
+load (when the module's kernels are all defined): no source file is read, as the core does
+no file I/O. A change to any of them recompiles the kernel once; unchanged, it loads from
+the cache as before (a cold compile of the closed-loop kernels takes ~14 s). Not followed:
+a kernel reached other than by a global name (an argument), global arrays.
 
 This uses numba internals (``numba.core.caching.FunctionCache``, ``IndexDataCacheFile``,
 the dispatcher's ``_cache``). Should they move or fail, :func:`kernel` warns in one line
@@ -35,12 +36,8 @@ and falls back to numba's plain ``cache=True``.
 
 from __future__ import annotations
 
-import ast
 import functools
 import hashlib
-import importlib.util
-import os
-import sys
 import types
 import warnings
 from collections.abc import Callable
@@ -76,17 +73,10 @@ def kernel(fn: Callable[..., Any]) -> Callable[..., Any]:
     return dispatcher
 
 
-# --- the files a kernel's compiled code depends on --------------------------------------
+# --- what a kernel's compiled code depends on -------------------------------------------
 
-#: sha256 of each source file, as first read in this process.
-_FILE_DIGESTS: dict[str, str] = {}
-
-
-def _file_digest(path: str) -> str:
-    if path not in _FILE_DIGESTS:
-        with open(path, "rb") as f:
-            _FILE_DIGESTS[path] = hashlib.sha256(f.read()).hexdigest()
-    return _FILE_DIGESTS[path]
+#: Constant types numba freezes into machine code when a kernel reads them as globals.
+_FROZEN = (bool, int, float, complex, str, bytes, type(None))
 
 
 def _names(code: types.CodeType) -> set[str]:
@@ -98,71 +88,68 @@ def _names(code: types.CodeType) -> set[str]:
     return names
 
 
-@functools.cache
-def _imported_from(module_name: str) -> dict[str, str]:
-    """``{name: module}`` of the module's top-level ``from module import name`` statements."""
-    path = getattr(sys.modules.get(module_name), "__file__", None) or ""
-    if not path.endswith(".py"):
-        return {}
-    package = sys.modules[module_name].__package__
-    with open(path, "rb") as f:
-        tree = ast.parse(f.read(), path)
-    out = {}
-    nodes = list(tree.body)
-    while nodes:  # the statements run at import: not those in functions or classes
-        node = nodes.pop()
-        if isinstance(node, ast.ImportFrom):
-            source = importlib.util.resolve_name("." * node.level + (node.module or ""),
-                                                 package)
-            out.update({a.asname or a.name: source for a in node.names})
-        elif not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
-            nodes.extend(ast.iter_child_nodes(node))
-    return out
+def _code_text(code: types.CodeType) -> str:
+    """What a compile of ``code`` reads of it: bytecode, names and constants, nested code
+    too (not its file name or line numbers, which an edit elsewhere in the file moves)."""
+    consts = ",".join(_const_text(c) for c in code.co_consts)
+    return (f"{code.co_name}|{code.co_argcount}|{code.co_code.hex()}|{code.co_names}|"
+            f"{code.co_varnames}|{code.co_freevars}|{consts}")
 
 
-def _source_files(fn: Callable[..., Any]) -> dict[str, str]:
-    """``{module name: source path}`` of every module whose source a compile of ``fn`` reads:
-    its own, its callees' (numba dispatchers, transitively), and its global names' origins."""
+def _const_text(c: Any) -> str:
+    """A code constant, the same in every process (a frozenset's repr follows the hash seed)."""
+    if isinstance(c, types.CodeType):
+        return _code_text(c)
+    if isinstance(c, frozenset):
+        return "{" + ",".join(sorted(_const_text(v) for v in c)) + "}"
+    if isinstance(c, tuple):
+        return "(" + ",".join(_const_text(v) for v in c) + ")"
+    return repr(c)
+
+
+def _value_text(value: Any) -> str | None:
+    """A global's value as numba freezes it (numbers, strings, tuples of them), else None."""
+    if isinstance(value, _FROZEN):
+        return repr(value)
+    if isinstance(value, tuple) and all(isinstance(v, _FROZEN) for v in value):
+        return repr(value)
+    return None
+
+
+def _dependencies_digest(fn: Callable[..., Any]) -> str:
+    """sha256 of what a compile of ``fn`` reads: its code and its callees' (numba
+    dispatchers, transitively, also as ``module.kernel``), and the constants they read as
+    globals (``from x import C``, ``module.C``), by value. All of it from the live objects:
+    no source file is read (the core does no file I/O)."""
     from numba.core.dispatcher import Dispatcher
 
-    files: dict[str, str] = {}
-
-    def add(module_name: str) -> None:
-        path = getattr(sys.modules.get(module_name), "__file__", None) or ""
-        if path.endswith(".py") and os.path.isfile(path):
-            files[module_name] = path
-
+    parts: list[str] = []
     todo, done = [fn], set()
     while todo:
         f = todo.pop()
         if f in done:
             continue
         done.add(f)
-        add(f.__module__)
+        parts.append(f"{f.__module__}.{f.__qualname__}:{_code_text(f.__code__)}")
         names = _names(f.__code__)
-        imported = _imported_from(f.__module__)
-        for name in names & imported.keys():
-            add(imported[name])
-        values = [f.__globals__[n] for n in names if n in f.__globals__]
-        values += [cell.cell_contents for cell in f.__closure__ or ()]
+        values = [(n, f.__globals__[n]) for n in sorted(names) if n in f.__globals__]
+        values += [(f"<cell {i}>", c.cell_contents) for i, c in enumerate(f.__closure__ or ())]
         seen_modules: set[str] = set()
         while values:
-            value = values.pop()
+            name, value = values.pop()
             if isinstance(value, Dispatcher):
                 todo.append(value.py_func)
-            elif isinstance(value, types.ModuleType) and value.__name__ not in seen_modules:
-                # ``module.kernel(...)``, ``module.CONSTANT``: the module's file and the
-                # attributes the code names.
-                seen_modules.add(value.__name__)
-                add(value.__name__)
-                values += [getattr(value, n) for n in names if hasattr(value, n)]
-    return files
-
-
-def _sources_digest(fn: Callable[..., Any]) -> str:
-    files = _source_files(fn)
-    lines = "".join(f"{name} {_file_digest(files[name])}\n" for name in sorted(files))
-    return hashlib.sha256(lines.encode()).hexdigest()
+            elif isinstance(value, types.ModuleType):
+                if value.__name__ not in seen_modules:
+                    # ``module.kernel(...)``, ``module.CONSTANT``: the attributes the code names.
+                    seen_modules.add(value.__name__)
+                    values += [(f"{value.__name__}.{n}", getattr(value, n))
+                               for n in sorted(names) if hasattr(value, n)]
+            else:
+                text = _value_text(value)
+                if text is not None:
+                    parts.append(f"{f.__module__} {name}={text}")
+    return hashlib.sha256("\n".join(sorted(parts)).encode()).hexdigest()
 
 
 # --- the cache --------------------------------------------------------------------------
@@ -170,7 +157,7 @@ def _sources_digest(fn: Callable[..., Any]) -> str:
 @functools.cache
 def _kernel_cache_class() -> type:
     """numba's ``FunctionCache`` (locator, index and data files unchanged) with the index
-    stamped by :func:`_sources_digest` as well as by numba's stamp of the defining file. A
+    stamped by :func:`_dependencies_digest` as well as by numba's stamp of the defining file. A
     stamp mismatch empties the index, as numba does for an edit of that file."""
     from numba.core.caching import FunctionCache, IndexDataCacheFile
 
@@ -179,20 +166,13 @@ def _kernel_cache_class() -> type:
         # be defined after it.
         _stamped = False
 
-        def __init__(self, py_func: Callable[..., Any]) -> None:
-            super().__init__(py_func)
-            # The kernel's own file hashed as it was imported, not as at the first compile.
-            try:
-                _file_digest(py_func.__code__.co_filename)
-            except OSError:
-                pass
-
         def _restamp(self) -> None:
             if self._stamped:
                 return
             self._stamped = True
             try:
-                stamp = (self._impl.locator.get_source_stamp(), _sources_digest(self._py_func))
+                stamp = (self._impl.locator.get_source_stamp(),
+                         _dependencies_digest(self._py_func))
                 self._cache_file = IndexDataCacheFile(
                     cache_path=self._cache_path, filename_base=self._impl.filename_base,
                     source_stamp=stamp)

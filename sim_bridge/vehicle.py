@@ -50,7 +50,13 @@ from sim_bridge.ardupilot.vehicle import CopterVehicle
 from sim_bridge.gcs_mirror import GcsMirror, parse_gcs_url
 from sim_bridge.mocap.emulator import MocapEmulatorConfig
 from sim_bridge.mocap.sender import MocapSender
-from sim_bridge.physics.quadrotor import Quadrotor, SensorNoise
+from sim_bridge.physics.quadrotor import (
+    AttitudeCommand,
+    Quadrotor,
+    QuadState,
+    RotorCommand,
+    SensorNoise,
+)
 from sim_bridge.physics.wind import wind_model
 from sim_bridge.px4.mavlink_io import GeoOrigin, split_frames, split_stream
 from sim_bridge.px4.vehicle import UNSIGNED_ALLOWED_MSG_IDS, Px4Vehicle
@@ -690,8 +696,14 @@ def _quad_vehicle(args: argparse.Namespace, params: object, origin: GeoOrigin,
     if args.pos_noise_m or args.vel_noise_mps:
         noise = SensorNoise(args.pos_noise_m, args.vel_noise_mps)
     kind = CopterVehicle if args.personality == "ardupilot" else Px4Vehicle
+    quad = Quadrotor(params, wind=wind)
+    # The physics kernels compiled (a fresh install) or loaded now, on a throwaway state,
+    # with both command types: not in the first steps the autopilot owes its clients.
+    rest = QuadState.hover_at(np.array([0.0, 0.0, 1.0]), params)
+    quad.step(rest, RotorCommand(rest.rotor_radps), 0.0)
+    quad.step(rest, AttitudeCommand(rest.q_wxyz, 0.5), 0.0)
     vehicle = kind(args.sysid, params, origin, spawn, unix_time_at_boot_s=boot_unix_s,
-                   quadrotor=Quadrotor(params, wind=wind), noise=noise,
+                   quadrotor=quad, noise=noise,
                    rng=np.random.default_rng([args.seed, args.sysid]))
     return vehicle, faults, frozen
 

@@ -57,16 +57,26 @@ def pytest_sessionstart(session: pytest.Session) -> None:
     serially, a lockstep test happened to do that first; spread over workers, the first
     bench test's five processes compiled them at once, in pre-flight, and took off late
     (a 6.6-m tracking error at t = 3.5 s and the band lost). A 0.5-s quadrotor flight calls
-    every kernel with the types the bench and the lockstep use."""
+    every kernel with the types the lockstep uses; the lockstep's quadrotors run the compiled
+    closed-loop step (sim_bridge.physics.closed_loop) on arrays, so the objects the bench's
+    processes fly (PositionFilter, FlatnessController, Quadrotor on tuples, both command
+    types) are flown too, by test_kernels' short closed loop and a filter prediction."""
     if hasattr(session.config, "workerinput"):
         return  # an xdist worker: the controller has done it
+    from test_kernels import _fly
+
     from onboard.config.scenarios import apply_overrides, load_scenario
+    from onboard.control.estimation import PositionFilter
     from onboard.control.jit import COMPILED
     from sim_bridge.lockstep import run
 
     if COMPILED:
         run(apply_overrides(load_scenario("acceptance"), {"duration_s": 0.5}), 7,
             vehicle_model="quadrotor")
+        _fly()
+        filt = PositionFilter(0.004, 5.0, 0.01, 0.02)
+        filt.reset(0.0, [0.0, 0.0, 1.0])
+        filt.predict(0.004)
 
 
 @pytest.fixture(autouse=True)

@@ -750,6 +750,34 @@ def warm_up_flight_code() -> None:
     gc.freeze()
 
 
+def warm_up_kernels(vehicle: Any, dt_s: float) -> None:
+    """Call the filter's and the flatness controller's compiled kernels once, on throwaway
+    objects, with the types the flight calls them with: on a fresh install numba compiles
+    them (seconds each) here, before the mission, not in the first control steps; with
+    its cache filled this loads the machine code. A ground robot's tracker has the filter
+    only."""
+    from onboard.control.controller import (
+        ControllerState,
+        FlatnessController,
+        VehicleEstimate,
+        gains_for,
+    )
+    from onboard.control.estimation import PositionFilter
+
+    filt = PositionFilter(dt_s, 5.0, 0.02, 0.05)
+    filt.reset(0.0, np.zeros(3))
+    filt.update(dt_s, np.zeros(3), np.zeros(3))
+    filt.predict(2.0 * dt_s)
+    if getattr(vehicle, "planar", False):
+        return
+    ctrl = FlatnessController(vehicle, gains_for(vehicle, control_period_s=dt_s))
+    ref = np.zeros((5, 3))
+    est = VehicleEstimate(np.zeros(3), np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]),
+                          np.zeros(3))
+    state, _ = ctrl.step(0.0, ref, est, ControllerState())
+    ctrl.step(dt_s, ref, est, state)
+
+
 def build_core(cfg: AgentConfig, parts: Parts, t_start: float,
                threaded: bool = False, connect_timeout_s: float | None = None,
                faults: Sequence[Any] = ()) -> OnboardCore:
@@ -761,6 +789,7 @@ def build_core(cfg: AgentConfig, parts: Parts, t_start: float,
     check = None
     if threaded:
         warm_up_flight_code()
+        warm_up_kernels(parts.vehicle, cfg.period_s)
     if cfg.role == "solo":
         # The stand-on's desired trajectory w_S,d, built as the lockstep builds it, flown
         # without peer and radio (its scenario changes are the stand-on unit's business).

@@ -37,13 +37,19 @@ def _cases(n: int, seed: int = 3):
         yield k, rng, limits, sample
 
 
+def _light_set(sample, limits, tau_lo, tau_hi) -> list[tuple]:
+    """The crossing search's members as ``(centre, a_lo, a_hi, terms)``, predict's order."""
+    k = pred._light_consts(sample, limits)
+    c, m0, m1, ball = pred._light_members(k, tau_lo, tau_hi)
+    return [(c, m0[6], m0[7], m0), (c, m1[6], m1[7], m1), (k[0:3], ball[6], ball[7], ball)]
+
+
 def test_light_sets_are_predicts_bit_for_bit():
     for _, rng, limits, sample in _cases(300):
         t = sample.t_hi_s + rng.uniform(0.0, 5.0)
-        for light, ref in ((pred._light_set_builder(sample, limits)(*pred._elapsed(sample, t)),
+        for light, ref in ((_light_set(sample, limits, *pred._elapsed(sample, t)),
                             predict(sample, limits, t)),
-                           (pred._light_set_builder(sample, limits)(
-                               *pred._elapsed_over(sample, t, t + 0.3)),
+                           (_light_set(sample, limits, *pred._elapsed_over(sample, t, t + 0.3)),
                             predict_over(sample, limits, t, t + 0.3))):
             assert len(light) == len(ref.ellipsoids)
             for (c, lo, hi, terms), e in zip(light, ref.ellipsoids, strict=True):

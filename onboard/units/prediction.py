@@ -680,16 +680,6 @@ def _light_consts(sample: StandOnSample, limits: MotionLimits) -> tuple[float, .
             float(limits.v_max_mps))
 
 
-def _light_set_builder(sample: StandOnSample, limits: MotionLimits):
-    k = _light_consts(sample, limits)
-
-    def light_set(tau_lo: float, tau_hi: float) -> list[tuple]:
-        c, m0, m1, ball = _light_members(k, tau_lo, tau_hi)
-        return [(c, m0[6], m0[7], m0), (c, m1[6], m1[7], m1), (k[0:3], ball[6], ball[7], ball)]
-
-    return light_set
-
-
 @kernel
 def _light_members(k: tuple[float, ...], tau_lo: float, tau_hi: float):
     """Predict's members as floats: the acceleration members' centre and terms, and the
@@ -719,16 +709,12 @@ def _light_margin(k: tuple[float, ...], tau_lo: float, tau_hi: float,
     """The crossing search's margin guess from the members' cheap bounds: how far the set
     is from coming within ``lower_m`` of ``x`` or reaching beyond ``upper_m``."""
     c, m0, m1, ball = _light_members(k, tau_lo, tau_hi)
-    his = (m0[7], m1[7], ball[7])
+    n0, n1, n2 = _member_dist(k, c, 0, x), _member_dist(k, c, 1, x), _member_dist(k, c, 2, x)
     margin = math.inf
     if check_lo:
-        far = max(max(_member_dist(k, c, 0, x) - his[0], _member_dist(k, c, 1, x) - his[1],
-                      _member_dist(k, c, 2, x) - his[2]), 0.0)
-        margin = far - lower_m
+        margin = max(max(n0 - m0[7], n1 - m1[7], n2 - ball[7]), 0.0) - lower_m
     if check_hi:
-        near = min(_member_dist(k, c, 0, x) + his[0], _member_dist(k, c, 1, x) + his[1],
-                   _member_dist(k, c, 2, x) + his[2])
-        margin = min(margin, upper_m - near)
+        margin = min(margin, upper_m - min(n0 + m0[7], n1 + m1[7], n2 + ball[7]))
     return margin
 
 

@@ -42,34 +42,33 @@ def _circle_derivatives(phi: FloatArray, radius_m: float, upto: int = FLAT_ORDER
         ``q''' = (i f3 - 3 f1 f2 - i f1^3) q``,
         ``q'''' = (i f4 - 3 f2^2 - 4 f1 f3 - 6 i f1^2 f2 + f1^4) q`` (chain rule).
     """
-    f0, f1, f2, f3, f4 = phi
-    c = radius_m * np.cos(f0)
-    s = radius_m * np.sin(f0)
+    f0 = phi[0]
     out = np.empty((FLAT_ORDER + 1,) + f0.shape + (2,))
-    out[0, ..., 0], out[0, ..., 1] = c, s  # re 1, im 0: the same products, exactly
+    rows = _circle_rows(phi, radius_m * np.cos(f0), radius_m * np.sin(f0), upto)
+    for k, (x, y) in enumerate(rows):
+        out[k, ..., 0], out[k, ..., 1] = x, y
+    return out
+
+
+def _circle_rows(phi, c, s, upto: int) -> list[tuple]:
+    """``(x, y)`` of the circle's derivatives 0..``upto`` from ``phi``'s derivatives and
+    ``c, s = r cos(phi), r sin(phi)``, on floats (one time, the lockstep's hot path, where
+    numpy on 1-element arrays cost 85 us a call) or arrays alike: one formula, so the same
+    numbers either way (tests/test_trajectory.py compares them)."""
+    f1, f2, f3, f4 = phi[1], phi[2], phi[3], phi[4]
+    rows = [(c, s)]
     for k in range(1, upto + 1):
-        re, im = ((None, f1), (-f1 * f1, f2), (-3.0 * f1 * f2, f3 - f1**3),
-                  (f1**4 - 3.0 * f2 * f2 - 4.0 * f1 * f3, f4 - 6.0 * f1 * f1 * f2))[k - 1]
-        if re is None:  # re 0
-            out[k, ..., 0] = -(im * s)
-            out[k, ..., 1] = im * c
+        if k == 1:  # re 0
+            rows.append((-(f1 * s), f1 * c))
+            continue
+        if k == 2:
+            re, im = -f1 * f1, f2
+        elif k == 3:
+            re, im = -3.0 * f1 * f2, f3 - f1**3
         else:
-            out[k, ..., 0] = re * c - im * s
-            out[k, ..., 1] = re * s + im * c
-    return out
-
-
-def _circle_derivatives_at(phi: tuple[float, ...], radius_m: float) -> list[tuple[float, float]]:
-    """:func:`_circle_derivatives` at one time, on Python floats (the lockstep asks at every
-    control step, where numpy's per-call cost was 85 us a time): the very operations, in
-    the same order, so the same numbers (tests/test_trajectory.py compares them)."""
-    f0, f1, f2, f3, f4 = phi
-    c, s = radius_m * math.cos(f0), radius_m * math.sin(f0)
-    out = [(c, s), (-(f1 * s), f1 * c)]
-    for re, im in ((-f1 * f1, f2), (-3.0 * f1 * f2, f3 - f1**3),
-                   (f1**4 - 3.0 * f2 * f2 - 4.0 * f1 * f3, f4 - 6.0 * f1 * f1 * f2)):
-        out.append((re * c - im * s, re * s + im * c))
-    return out
+            re, im = f1**4 - 3.0 * f2 * f2 - 4.0 * f1 * f3, f4 - 6.0 * f1 * f1 * f2
+        rows.append((re * c - im * s, re * s + im * c))
+    return rows
 
 
 class CylindricalTrajectory:
@@ -143,7 +142,9 @@ class CylindricalTrajectory:
         if hit is not None and hit[0] == t:
             return hit[1].copy()
         pz = self._pz.flat_outputs(t).tolist()
-        xy = _circle_derivatives_at(tuple(row[0] for row in pz), self._r)
+        phi = [row[0] for row in pz]
+        xy = _circle_rows(phi, self._r * math.cos(phi[0]), self._r * math.sin(phi[0]),
+                          FLAT_ORDER)
         cx, cy = self._c.tolist()
         out = np.array([(x + cx, y + cy, pz[0][1]) if k == 0 else (x, y, pz[k][1])
                         for k, (x, y) in enumerate(xy)])

@@ -60,23 +60,23 @@ def pytest_sessionstart(session: pytest.Session) -> None:
     every kernel with the types the lockstep uses; the lockstep's quadrotors run the compiled
     closed-loop step (sim_bridge.physics.closed_loop) on arrays, so the objects the bench's
     processes fly (PositionFilter, FlatnessController, Quadrotor on tuples, both command
-    types) are flown too, by test_kernels' short closed loop and a filter prediction."""
+    types) are flown too: by test_kernels' short closed loop in wind, and by the onboard
+    process's own pre-mission warm-up (``warm_up_kernels``: the filter's prediction)."""
     if hasattr(session.config, "workerinput"):
         return  # an xdist worker: the controller has done it
     from test_kernels import _fly
 
     from onboard.config.scenarios import apply_overrides, load_scenario
-    from onboard.control.estimation import PositionFilter
+    from onboard.config.vehicles import load_vehicle
     from onboard.control.jit import COMPILED
+    from onboard.runtime.process import warm_up_kernels
     from sim_bridge.lockstep import run
 
     if COMPILED:
         run(apply_overrides(load_scenario("acceptance"), {"duration_s": 0.5}), 7,
             vehicle_model="quadrotor")
         _fly()
-        filt = PositionFilter(0.004, 5.0, 0.01, 0.02)
-        filt.reset(0.0, [0.0, 0.0, 1.0])
-        filt.predict(0.004)
+        warm_up_kernels(load_vehicle("px4_sih_quad"), 0.004)
 
 
 @pytest.fixture(autouse=True)

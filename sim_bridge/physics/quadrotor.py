@@ -335,11 +335,6 @@ class Quadrotor:
         """The constants ``_hold`` takes (the list above the kernels)."""
         return self._consts
 
-    def air_steps(self, t: float, p_m: tuple[float, float, float], n: int) -> np.ndarray:
-        """Air velocity (n, 3) [m/s] at the starts of ``n`` steps from ``t``, as ``_hold``
-        takes it ((0, 3) in calm air)."""
-        return self._air_steps(t, p_m, n)
-
     def rotor_command_for(self, state: QuadState, command: Command) -> NDArray[np.float64]:
         """Rotor speed commands (4,) [rad/s] the vehicle would apply to ``command`` now."""
         x = _to_list(state)
@@ -377,20 +372,21 @@ class Quadrotor:
             c1, c2, c3, c4 = command.rotor_radps.tolist()
             u = (min(max(c1, n_lo), n_hi), min(max(c2, n_lo), n_hi),
                  min(max(c3, n_lo), n_hi), min(max(c4, n_lo), n_hi))
-            x, crashed, on_ground = _hold(x, u, self._air_steps(t, x, n), n, dt, on_ground,
+            x, crashed, on_ground = _hold(x, u, self.air_steps(t, x, n), n, dt, on_ground,
                                           self._consts)
         else:
             # The built-in autopilot recomputes the rotor command every physics step.
             for k in range(n):
                 u = tuple(self._rotor_cmd(list(x), command))
-                x, crashed, on_ground = _hold(x, u, self._air_steps(t + k * dt, x, 1), 1, dt,
+                x, crashed, on_ground = _hold(x, u, self.air_steps(t + k * dt, x, 1), 1, dt,
                                               on_ground, self._consts)
                 if crashed:
                     break
         return _from_list(x, crashed, on_ground)
 
-    def _air_steps(self, t: float, x: tuple[float, ...], n: int) -> np.ndarray:
-        """Air velocity (n, 3) [m/s] at the ``n`` step starts from ``t`` (empty when calm).
+    def air_steps(self, t: float, x: Sequence[float], n: int) -> np.ndarray:
+        """Air velocity (n, 3) [m/s] at the ``n`` step starts from ``t``, as ``_hold`` takes
+        it ((0, 3) when calm); ``x`` is the state or just its position (3).
 
         Sampled at the position of the hold's start: every wind model here is uniform in
         space (``sim_bridge.physics.wind``), so this is the wind at the vehicle."""

@@ -108,6 +108,28 @@ def test_split_join_splice_round_trip():
         head.join(Trajectory.hover([0, 0, 0], 4.0, 5.0))
 
 
+def test_pieces_are_the_segments_of_split_and_array_eval_matches_scalar_eval():
+    rng = np.random.default_rng(5)
+    traj = random_trajectory(rng, 14, t0=0.0, t1=14.0)
+    for t in (0.5, 3.0, 9.25, 13.999):
+        head, tail = traj.pieces(t)
+        h, tl = traj.split(t)
+        for mine, theirs in ((head, h.segments), (tail, tl.segments)):
+            assert len(mine) == len(theirs)
+            for a, b in zip(mine, theirs, strict=True):
+                assert (a.t0, a.t1) == (b.t0, b.t1)
+                assert np.array_equal(a.points, b.points)
+    with pytest.raises(ValueError, match="split time"):
+        traj.pieces(14.0)
+    # A few unsorted times in a long trajectory (the planner's shadows), each segment's
+    # run of times one product: every time as its own scalar evaluation gives.
+    ts = np.array([9.3, 0.2, 9.31, 13.9, 0.2, -1.0, 15.0, 4.0])
+    for order in (0, 1, 2):
+        got = traj.eval(ts, order)
+        want = np.array([traj.eval(float(t), order) for t in ts])
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+
+
 def test_is_c4_detects_a_kink_in_each_order():
     rng = np.random.default_rng(4)
     traj = random_trajectory(rng, 1, t0=0.0, t1=2.0)

@@ -471,7 +471,7 @@ class KeepSeparation(_Task):
         d = self.desired
         if t < d.t0 or t >= d.t1:
             return ()
-        return d.segments if t == d.t0 else d.split(t)[1].segments
+        return d.segments if t == d.t0 else d.pieces(t)[1]
 
     def direct(self, limits: Limits) -> Candidate | None:
         here = self.desired.flat_outputs(self.t0)

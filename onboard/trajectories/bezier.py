@@ -23,7 +23,7 @@ arrays, which :mod:`onboard.trajectories.trajectory` calls directly in its batch
 from __future__ import annotations
 
 from functools import lru_cache
-from math import comb, sqrt
+from math import comb, isfinite, sqrt
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -395,10 +395,10 @@ class BezierCurve:
         p = np.array(points, dtype=float)
         if p.ndim != 2 or p.shape[0] < 1 or p.shape[1] < 1:
             raise ValueError(f"points must have shape (m + 1, n), m >= 0, n >= 1; got {p.shape}")
-        if not np.all(np.isfinite(p)):
+        if not np.isfinite(p).all():
             raise ValueError("points must be finite (no NaN/inf)")
         t0, t1 = float(t0), float(t1)
-        if not (np.isfinite(t0) and np.isfinite(t1)):
+        if not (isfinite(t0) and isfinite(t1)):
             raise ValueError(f"t0, t1 must be finite, got t0={t0}, t1={t1}")
         if not t1 > t0:
             raise ValueError(f"t1 must be > t0, got t0={t0}, t1={t1}")

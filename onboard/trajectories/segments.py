@@ -93,8 +93,11 @@ def _newton_points(derivs: FloatArray, duration: float) -> FloatArray:
     A negative ``duration`` gives the last five points in reverse order from derivatives
     at the end (``nabla^i b_9 = (-1)^i ...`` is the forward rule with ``T -> -T``).
     """
-    powers = duration ** np.arange(5.0)
-    return _NEWTON @ (powers[:, None] * derivs)
+    powers = duration ** _ORDERS
+    return _NEWTON @ (powers * derivs)
+
+
+_ORDERS = np.arange(5.0)[:, None]
 
 
 def _rest(p: ArrayLike, v: ArrayLike) -> FloatArray:

@@ -60,7 +60,7 @@ CONTIGUITY_TOL_S = 1e-9
 
 
 def _validate_times(t: FloatArray, name: str = "t") -> None:
-    if not np.all(np.isfinite(t)):
+    if not np.isfinite(t).all():
         raise ValueError(f"{name} must be finite (no NaN/inf)")
 
 
@@ -127,32 +127,41 @@ class Trajectory:
         segs = tuple(segments)
         if not segs:
             raise ValueError("segments must hold at least one BezierCurve")
+        # One pass over the segments: the planner builds a trajectory per candidate, most
+        # of them the desired trajectory's tail behind a few new segments.
+        pts = []
+        n = m = None
+        t_prev = None
         for i, s in enumerate(segs):
             if not isinstance(s, BezierCurve):
                 raise ValueError(f"segments[{i}] must be a BezierCurve, got {type(s).__name__}")
-        n = segs[0].dim
-        for i, s in enumerate(segs):
-            if s.dim != n:
-                raise ValueError(f"segments[{i}] has dimension {s.dim}, segments[0] has {n}")
-        for i in range(len(segs) - 1):
-            gap = segs[i + 1].t0 - segs[i].t1
-            if abs(gap) > CONTIGUITY_TOL_S:
+            p = s._points
+            k, d = p.shape
+            if n is None:
+                n, m = d, k - 1
+            elif d != n:
+                raise ValueError(f"segments[{i}] has dimension {d}, segments[0] has {n}")
+            elif k - 1 > m:
+                m = k - 1
+            if t_prev is not None and abs(s._t0 - t_prev) > CONTIGUITY_TOL_S:
                 raise ValueError(
-                    f"segments must be contiguous: segments[{i}].t1={segs[i].t1} but "
-                    f"segments[{i + 1}].t0={segs[i + 1].t0}"
+                    f"segments must be contiguous: segments[{i - 1}].t1={t_prev} but "
+                    f"segments[{i}].t0={s._t0}"
                 )
+            t_prev = s._t1
+            pts.append(p)
         self._segments = segs
         self._n = n
-        self._m = m = max(s.degree for s in segs)
-        bp = np.array([s.t0 for s in segs] + [segs[-1].t1])
+        self._m = m
+        bp = np.array([s._t0 for s in segs] + [t_prev])
         self._dur = bp[1:] - bp[:-1]
-        if np.any(self._dur <= 0.0):
+        if (self._dur <= 0.0).any():
             raise ValueError("segment start times must be strictly increasing")
         self._bp = bp
         self._bp_list = bp.tolist()
-        elevated = np.stack(
-            [s.points if s.degree == m else elevation_matrix(s.degree, m - s.degree) @ s.points
-             for s in segs]
+        elevated = np.array(
+            [p if p.shape[0] == m + 1 else elevation_matrix(p.shape[0] - 1, m + 1 - p.shape[0])
+             @ p for p in pts]
         )
         elevated.setflags(write=False)
         # Hodograph control points per derivative order, extended on demand by _hodo(k):
@@ -331,7 +340,7 @@ class Trajectory:
         out = np.zeros((n, tt.shape[0]))
         if order <= self._m and tt.shape[0]:
             order_idx = None
-            if tt.shape[0] > 1 and np.any(tt[1:] < tt[:-1]):
+            if tt.shape[0] > 1 and (tt[1:] < tt[:-1]).any():
                 order_idx = np.argsort(tt, kind="stable")
                 tt = tt[order_idx]
             cuts = np.searchsorted(tt, self._bp, side="left")
@@ -339,19 +348,21 @@ class Trajectory:
             x = np.empty(tt.shape[0])
             rows = slice(order * n, (order + 1) * n)
             taylor = self._rows()
-            for i in range(len(self._segments)):
-                lo, hi = int(cuts[i]), int(cuts[i + 1])
-                if hi > lo:
-                    x[lo:hi] = (tt[lo:hi] - self._bp[i]) / self._dur[i] - 0.5
+            # Only the segments holding times: a candidate's shadow asks a long desired
+            # trajectory for a few times, and a Python loop over all its segments cost more
+            # than the products.
+            counts = cuts[1:] - cuts[:-1]
+            busy = np.flatnonzero(counts > 0).tolist()
             span = slice(int(cuts[0]), int(cuts[-1]))
+            seg = np.repeat(np.arange(len(counts)), counts)
+            x[span] = (tt[span] - self._bp[seg]) / self._dur[seg] - 0.5
             powers = np.empty((self._m + 1, tt.shape[0]))
             powers[0, span] = 1.0
             for j in range(1, self._m + 1):
                 np.multiply(powers[j - 1, span], x[span], out=powers[j, span])
-            for i in range(len(self._segments)):
+            for i in busy:
                 lo, hi = int(cuts[i]), int(cuts[i + 1])
-                if hi > lo:
-                    np.matmul(taylor[i, rows], powers[:, lo:hi], out=out[:, lo:hi])
+                np.matmul(taylor[i, rows], powers[:, lo:hi], out=out[:, lo:hi])
             if order == 0:
                 out[:, : cuts[0]] = self._start[:, None]
                 out[:, cuts[-1] :] = self._end[:, None]
@@ -421,12 +432,21 @@ class Trajectory:
         t = float(t)
         if not self.t0 < t < self.t1:
             raise ValueError(f"split time t must be in ({self.t0}, {self.t1}), got {t}")
+        head, tail = self.pieces(t)
+        return Trajectory(head), Trajectory(tail)
+
+    def pieces(self, t: float) -> tuple[tuple[BezierCurve, ...], tuple[BezierCurve, ...]]:
+        """The segments of :meth:`split`'s two parts, without building either trajectory:
+        the planner joins the desired trajectory's tail to every candidate it builds."""
+        t = float(t)
+        if not self.t0 < t < self.t1:
+            raise ValueError(f"split time t must be in ({self.t0}, {self.t1}), got {t}")
         i = self.segment_index(t)
         segs = self._segments
         if t == self._bp_list[i]:
-            return Trajectory(segs[:i]), Trajectory(segs[i:])
+            return segs[:i], segs[i:]
         left, right = segs[i].split(t)
-        return Trajectory(segs[:i] + (left,)), Trajectory((right,) + segs[i + 1 :])
+        return segs[:i] + (left,), (right,) + segs[i + 1 :]
 
     def join(self, other: Trajectory) -> Trajectory:
         """Concatenation ``self`` then ``other``; needs ``other.t0 == self.t1``.
@@ -450,7 +470,7 @@ class Trajectory:
             if other.t0 > self.t1 + CONTIGUITY_TOL_S:
                 head = self.join(Trajectory.hover(self._end, self.t1, other.t0, self._m))
             return Trajectory(head._segments + other._segments)
-        return self.split(other.t0)[0].join(other)
+        return Trajectory(self.pieces(other.t0)[0] + other._segments)
 
     def join_mismatch(self) -> FloatArray:
         """``||w^(k)(t_i^-) - w^(k)(t_i^+)||`` at every interior join, shape ``(S - 1, 5)``.

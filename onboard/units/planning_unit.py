@@ -379,7 +379,7 @@ class PlanningT:
             cands.append(max(desired.t1, t0 + self.join_min_s))
         for tj in cands:
             seg = segment_from_derivatives(start, desired.flat_outputs(tj), t0, tj)
-            tail = desired.split(tj)[1].segments if desired.t0 < tj < desired.t1 else ()
+            tail = desired.pieces(tj)[1] if desired.t0 < tj < desired.t1 else ()
             new = Trajectory((seg,) + tuple(tail))
             if check_limits(new, self.limits, t0, tj, reactive).ok:
                 return traj.splice(new)

@@ -202,8 +202,16 @@ class Trajectory:
         Exact (no Taylor rows needed): the planner's C4 check on candidates it may discard.
         """
         out = np.zeros((FLAT_ORDER + 1, self._n))
-        for k in range(min(FLAT_ORDER, self._m) + 1):
-            out[k] = self._hodo(k)[0, 0]
+        top = min(FLAT_ORDER, self._m)
+        ctrl = self._ctrl
+        for k in range(min(top, max(2, len(ctrl) - 1)) + 1):
+            out[k] = self._hodo(k)[0, 0]  # orders 1-2: check_limits reuses them
+        first = ctrl[-1][:1]
+        for k in range(len(ctrl), top + 1):
+            # Jerk and snap of the first segment only, by _hodo's own differences: a
+            # candidate's tail behind it never needs them.
+            first = (self._m - k + 1) * (first[:, 1:] - first[:, :-1]) / self._dur[:1, None, None]
+            out[k] = first[0, 0]
         return out
 
     def hodograph_pieces(

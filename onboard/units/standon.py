@@ -211,10 +211,10 @@ def _standon_data(cfg: StandOnConfig, traj: Any, t: float, seq: int, reply_to: i
         return StandOnData(sender_id=cfg.agent_id, seq=seq, t_send_s=t, p_m=p, v_mps=v,
                            a_mps2=a, reply_to=reply_to, changed=changed,
                            t_request_rx_s=t_request_rx_s, **meas)
-    remaining = traj.split(t)[1] if traj.t0 < t < traj.t1 else traj
+    remaining = traj.pieces(t)[1] if traj.t0 < t < traj.t1 else traj.segments
     # One datagram holds about ten degree-9 segments; the give-way plans over a horizon,
     # so the segments starting within it (at most MAX_SEGMENTS_SENT) are enough.
-    segs = [s for s in remaining.segments if s.t0 < t + cfg.send_horizon_s]
+    segs = [s for s in remaining if s.t0 < t + cfg.send_horizon_s]
     segs = segs[:MAX_SEGMENTS_SENT]
     return StandOnData(sender_id=cfg.agent_id, seq=seq, t_send_s=t, p_m=p, v_mps=v, a_mps2=a,
                        segments=StandOnData.segments_from(_Segments(tuple(segs))),

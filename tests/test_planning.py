@@ -176,7 +176,16 @@ def test_cylindrical_check_bounds_dominate_sampled_values(seed):
 def assert_c4_start(result, start, t0):
     traj = result.trajectory
     base = traj.phase_z if isinstance(traj, CylindricalTrajectory) else traj
-    np.testing.assert_allclose(base.flat_outputs(t0), start, atol=C4_TOL)
+    # The planner verifies the start on the hodographs' first control points (C4_TOL). The
+    # Taylor rows that flat_outputs evaluates add rounding of ~2e-12 of each hodograph's
+    # size, which a short segment makes large: 5e-7 m/s^4 of snap on a 49-ms brake
+    # (hypothesis: seed 104, BrakeToHover). Allowed: 50 times that relative rounding.
+    seg = base.segments[base.segment_index(t0)]
+    size = np.array([np.abs(seg.derivative(k).points if k else seg.points).max()
+                     for k in range(start.shape[0])])
+    np.testing.assert_allclose(base.start_flat_outputs() if base.t0 == t0 else
+                               base.flat_outputs(t0), start, atol=C4_TOL)
+    assert np.all(np.abs(base.flat_outputs(t0) - start) <= C4_TOL + 1e-10 * size[:, None])
     assert base.is_c4(C4_TOL)
 
 

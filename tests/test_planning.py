@@ -27,6 +27,7 @@ from onboard.planning.planner import (
     HeightChange,
     KeepSeparation,
     ViaPoints,
+    _search,
     _verify,
     plan,
 )
@@ -322,9 +323,41 @@ def test_keep_separation_reports_an_impossible_band():
     desired = _line([0.0, 0.0, 2.0], [1.0, 0.0, 0.0], 0.0, 10.0)
     other = _line([10.0, 0.0, 2.0], [-1.0, 0.0, 0.0], 0.0, 10.0)
     start = desired.flat_outputs(0.0)
-    r = plan(KeepSeparation(start, 0.0, desired, other, 4.0, 4.2, 10.0), LIMITS)
-    assert not r.feasible
-    assert "infeasible" in r.reason and ("separation" in r.reason or "bound" in r.reason)
+    task = KeepSeparation(start, 0.0, desired, other, 4.0, 4.2, 10.0)
+    r = plan(task, LIMITS)
+    # 10 m apart at t0, outside [4, 4.2]: said before any candidate is built...
+    assert not r.feasible and r.iterations == 0
+    assert "infeasible" in r.reason and "outside" in r.reason and "10.000 m" in r.reason
+    # ... and the search, asked anyway, finds none either (every candidate fails, with a
+    # reason): the shortcut is sound here.
+    found, _, reason, _ = _search(task, LIMITS, 0, 1.25, 32, 3, [0])
+    assert found is None and ("separation" in reason or "bound" in reason)
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_keep_separation_futile_only_when_no_candidate_can_pass(seed):
+    """futile() is a sound shortcut: whenever it fires, the full search (direct candidate,
+    every family, every stretch) finds no plan; it never fires with an entry time."""
+    rng = np.random.default_rng(seed)
+    desired = _line([0.0, 0.0, 2.0], [rng.uniform(0.5, 1.5), 0.0, 0.0], 0.0, 20.0)
+    other = _line([rng.uniform(-2, 8), rng.uniform(-6, 6), 2.0],
+                  [rng.uniform(-1, 1), rng.uniform(-1, 1), 0.0], 0.0, 20.0)
+    t0 = rng.uniform(0.0, 5.0)
+    start = desired.flat_outputs(t0)
+    start[0] += rng.normal(size=3) * [2.0, 2.0, 0.2]  # off desired: a plan in force
+    lo, hi = sorted(rng.uniform(1.0, 9.0, 2))
+    task = KeepSeparation(start, t0, desired, other, lo, hi, 10.0)
+    entry = KeepSeparation(start, t0, desired, other, lo, hi, 10.0, enter_by_s=3.0)
+    assert entry.futile() is None
+    d = float(np.linalg.norm(start[0] - other.eval(t0)))
+    assert (task.futile() is not None) == (not lo - 1e-5 <= d <= hi + 1e-5)
+    if task.futile() is None:
+        return
+    assert plan(task, LIMITS).iterations == 0
+    direct = task.direct(LIMITS)
+    assert direct is None or _verify(task, direct, LIMITS)[0] is not None
+    for family in range(task.families()):
+        assert _search(task, LIMITS, family, 1.25, 32, 3, [0])[0] is None
 
 
 def test_keep_separation_far_off_desired_is_reported_not_raised():
@@ -334,9 +367,11 @@ def test_keep_separation_far_off_desired_is_reported_not_raised():
     desired = _line([0.0, 0.0, 2.0], [1.0, 0.0, 0.0], 0.0, 20.0)
     other = _line([0.0, 3.0, 2.0], [1.0, 0.0, 0.0], 0.0, 20.0)
     start = state([400.0, 0.0, 2.0], [0.0, 0.0, 0.0])
-    r = plan(KeepSeparation(start, 0.0, desired, other, 2.0, 5.0, horizon_s=1.0), LIMITS)
-    assert not r.feasible
-    assert "no rejoin with desired within horizon_s" in r.reason
+    task = KeepSeparation(start, 0.0, desired, other, 2.0, 5.0, horizon_s=1.0)
+    assert not plan(task, LIMITS).feasible  # 400 m off the band: futile at once
+    # The search itself (what plan() runs when futile() cannot decide) reports it too.
+    found, _, reason, _ = _search(task, LIMITS, 0, 1.25, 32, 3, [0])
+    assert found is None and "no rejoin with desired within horizon_s" in reason
 
 
 def _escape_outside_the_band(enter_by_s):
@@ -477,7 +512,7 @@ def test_every_task_meets_the_planning_contract():
     assert tasks == set(EXAMPLES), "every task needs an example here"
     for name in sorted(tasks):
         task = EXAMPLES[name]()
-        for method in ("start_derivatives", "candidate", "constraint", "direct"):
+        for method in ("start_derivatives", "candidate", "constraint", "direct", "futile"):
             assert callable(getattr(task, method))
         r = plan(task, LIMITS)
         assert r.feasible, (name, r.reason)

@@ -137,6 +137,11 @@ class PlanningTask(Protocol):
     def direct(self, limits: Limits) -> Candidate | None:
         """A candidate to try before the search (e.g. keep following), or ``None``."""
 
+    def futile(self) -> str | None:
+        """Why no candidate of any stretch or family can meet the task (its constraint
+        fails at ``t0`` for every trajectory that starts at the start state), or ``None``
+        if the search must decide. A sound shortcut only: ``None`` is always correct."""
+
 
 class _Task:
     """Defaults for the optional parts of :class:`PlanningTask`."""
@@ -153,6 +158,9 @@ class _Task:
         return None
 
     def direct(self, limits: Limits) -> Candidate | None:
+        return None
+
+    def futile(self) -> str | None:
         return None
 
 
@@ -404,6 +412,9 @@ class HeightChange(_Task):
 #: sideways (tilt 57 deg against 26, or 19 m/s): no plan passed, and the give-way flew the
 #: stand-on's second swerve on ``w_G,d``, 194-252 steps beyond ``s_max`` (issue 11).
 UPPER_SHADOW_MARGIN_M = 1.0
+#: How far outside the band a start must be for KeepSeparation.futile [m]: ten times the
+#: C4_TOL by which a candidate's start may differ from it.
+BAND_START_SLACK_M = 10.0 * C4_TOL
 
 
 def shadow_distance_m(dist_m: FloatArray, s_lo_m: float, s_hi_m: float,
@@ -481,6 +492,19 @@ class KeepSeparation(_Task):
         traj = Trajectory(tail) if tail else Trajectory.hover(self.start[0], self.t0,
                                                               self.t0 + self.horizon_s)
         return Candidate(traj, self.t0, False, self.t0)
+
+    def futile(self) -> str | None:
+        # Without enter_by_s the band binds from t0, where every candidate is at the start
+        # (within C4_TOL, which _verify allows): outside the band by more, none can pass.
+        # The give-way asked this after every escape, 15 candidates each (relay campaign:
+        # 151 of 291 plans, 40 % of the planning time of those runs).
+        if self.enter_by_s > 0.0:
+            return None
+        d = float(np.linalg.norm(self.start[0] - self.other.eval(self.t0)))
+        if self.s_lo_m - BAND_START_SLACK_M <= d <= self.s_hi_m + BAND_START_SLACK_M:
+            return None
+        return (f"start {d:.3f} m from the other, outside [s_lo_m={self.s_lo_m:.3f}, "
+                f"s_hi_m={self.s_hi_m:.3f}], with no entry time (enter_by_s=0)")
 
     def constraint(self, cand: Candidate) -> str | None:
         t_end = self.t0 + self.horizon_s
@@ -707,6 +731,7 @@ def plan(task: PlanningTask, limits: Limits, *, growth: float = 1.25,
          max_iterations: int = 32, refine_steps: int = 3) -> PlanResult:
     """Turn any planning task into a verified trajectory (the one planning algorithm).
 
+    0. If ``task.futile()`` says no candidate can pass, return infeasible at once.
     1. Try ``task.direct`` (e.g. keep following the desired trajectory).
     2. For each family in order: stretch ``x = 1`` (the task's first guess), then
        ``growth^-i`` down while candidates pass, or ``growth^i`` up until one passes (and,
@@ -739,6 +764,9 @@ def plan(task: PlanningTask, limits: Limits, *, growth: float = 1.25,
     if max_iterations < 1 or refine_steps < 0:
         raise ValueError("max_iterations must be >= 1 and refine_steps >= 0")
     count = [0]
+    why_not = task.futile()
+    if why_not is not None:
+        return PlanResult(None, False, f"infeasible before any candidate: {why_not}", 0)
     direct = task.direct(limits)
     if direct is not None:
         count[0] += 1

@@ -48,7 +48,12 @@ from onboard.units.interfaces import (
     tries,
 )
 from onboard.units.planning_unit import ESCAPE_SEARCH_BUDGET
-from onboard.units.prediction import MotionLimits, StandOnSample, predict, speed_ball
+from onboard.units.prediction import (
+    MotionLimits,
+    StandOnSample,
+    predict,
+    speed_ball_max_distance,
+)
 from onboard.units.standon import SCHEDULE_CLOCK_STEP_S
 
 # ------------------------------------------------------------------------------ give-way
@@ -353,10 +358,14 @@ def _asked(cfg: GiveWayConfig, requests: tuple, armed: tuple
     return lower, sent
 
 
+#: The clock settings of a unit without clock estimation (built once: asked every step).
+_DEFAULT_CLOCK = ClockConfig()
+
+
 def _scheduled_lower(cfg: GiveWayConfig, t_c: float, t_req: float) -> float:
     """The earliest the data of the ``S_S`` scheduled at ``t_c`` by the request sent at
     ``t_req`` can be [s, own clock] (``_asked``)."""
-    drift = (cfg.clock or ClockConfig()).drift_max
+    drift = (cfg.clock or _DEFAULT_CLOCK).drift_max
     return t_c - drift * (t_c - t_req) - cfg.schedule_clock_step_s
 
 
@@ -474,7 +483,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
     # far side bounds it), refreshed on data, on leaving the band, and periodically.
     flat = traj.flat_outputs(t)
     w_now = flat[0]
-    d_max = max(speed_ball(sample, cfg.standon_limits, t).max_distance_bound(w_now),
+    d_max = max(speed_ball_max_distance(sample, cfg.standon_limits, t, w_now),
                 cfg.events.s_min_m)
     band = getattr(est, "band_m", None)
     recomputed = False
@@ -698,7 +707,7 @@ def _future_requests(cfg: GiveWayConfig, sched: Schedule, w_s: Any, traj: Any, t
 
 
 def _clock_now(cfg: GiveWayConfig, clock: ClockState, t: float) -> ClockEstimate:
-    return clock_estimate(cfg.clock or ClockConfig(), clock, t)
+    return clock_estimate(cfg.clock or _DEFAULT_CLOCK, clock, t)
 
 
 def _observe_clock(cfg: GiveWayConfig, clock: ClockState, t_req: float, msg: StandOnData,
@@ -709,7 +718,7 @@ def _observe_clock(cfg: GiveWayConfig, clock: ClockState, t_req: float, msg: Sta
     if math.isnan(msg.t_request_rx_s):
         return clock, (msg.t_send_s, t_rx)
     try:
-        new = clock_observe(cfg.clock or ClockConfig(), clock, t_req, msg.t_request_rx_s,
+        new = clock_observe(cfg.clock or _DEFAULT_CLOCK, clock, t_req, msg.t_request_rx_s,
                             msg.t_send_s, t_rx)
     except ValueError as exc:  # stamps no exchange can produce: not used, said once here
         events.append(Event(t_rx, EventType.CLOCK_STEP, {"error": str(exc)}))

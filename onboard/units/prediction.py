@@ -96,9 +96,7 @@ class Ellipsoid:
         distance: ``||x - c|| - a_max <= dist <= ||x - c|| - a_min``; only in between is the
         exact (Newton) distance computed.
         """
-        c = self.center
-        dx, dy, dz = float(x[0]) - float(c[0]), float(x[1]) - float(c[1]), float(x[2]) - float(c[2])
-        n = math.sqrt(dx * dx + dy * dy + dz * dz)
+        n = _dist3(x, self.center)
         lo, hi = self._bounds()
         if n - hi > threshold_m:
             return True
@@ -159,15 +157,11 @@ class Ellipsoid:
 
     def min_distance_lower(self, x) -> float:
         """Cheap lower bound [m] on :meth:`min_distance`: ``||x - c|| - a_max`` (>= 0)."""
-        c = self.center
-        dx, dy, dz = float(x[0]) - float(c[0]), float(x[1]) - float(c[1]), float(x[2]) - float(c[2])
-        return max(math.sqrt(dx * dx + dy * dy + dz * dz) - self._bounds()[1], 0.0)
+        return max(_dist3(x, self.center) - self._bounds()[1], 0.0)
 
     def max_distance_bound(self, x) -> float:
         """Upper bound [m] on the farthest point from ``x``: ``||x - c|| + a_max``."""
-        c = self.center
-        dx, dy, dz = float(x[0]) - float(c[0]), float(x[1]) - float(c[1]), float(x[2]) - float(c[2])
-        return math.sqrt(dx * dx + dy * dy + dz * dz) + self._bounds()[1]
+        return _dist3(x, self.center) + self._bounds()[1]
 
     def to_dict(self) -> dict:
         """The log form of ``/prediction``: ``{"center": [x, y, z], "shape": 3x3 row-major Q}``."""
@@ -388,16 +382,33 @@ def _elapsed(sample: StandOnSample, t: float) -> tuple[float, float]:
     return max(t - sample.t_hi_s, 0.0), t - sample.t_lo_s
 
 
+def _dist3(x, c) -> float:
+    """``||x - c||`` of two 3-vectors on floats (no numpy dispatch: asked every step)."""
+    dx, dy, dz = float(x[0]) - float(c[0]), float(x[1]) - float(c[1]), float(x[2]) - float(c[2])
+    return math.sqrt(dx * dx + dy * dy + dz * dz)
+
+
 _EYE3 = np.eye(3)
 _EYE3.setflags(write=False)
 
 
 def speed_ball(sample: StandOnSample, limits: MotionLimits, t: float) -> Ellipsoid:
     """Baseline ``B(p, v_max tau_hi + e_p)``: nested in ``tau``, so its largest member covers."""
-    _, tau_hi = _elapsed(sample, t)
+    r = _speed_ball_radius(sample, limits, t)
     # Sample fields are validated on construction; skip Ellipsoid.ball's checks (hot path).
-    r = max(limits.v_max_mps * tau_hi + sample.position_error_m, 1e-9)
     return Ellipsoid(sample.position_m, _EYE3 * (r * r), (r, r))
+
+
+def speed_ball_max_distance(sample: StandOnSample, limits: MotionLimits, t: float,
+                            x) -> float:
+    """``speed_ball(sample, limits, t).max_distance_bound(x)`` without building the ball
+    (the give-way's delay band asks every control step)."""
+    return _dist3(x, sample.position_m) + _speed_ball_radius(sample, limits, t)
+
+
+def _speed_ball_radius(sample: StandOnSample, limits: MotionLimits, t: float) -> float:
+    _, tau_hi = _elapsed(sample, t)
+    return max(limits.v_max_mps * tau_hi + sample.position_error_m, 1e-9)
 
 
 #: Horizontal semi-axis of the "flat" cylinder cover as a multiple of the radius ``R``: its

@@ -39,6 +39,7 @@ from onboard.units.interfaces import (
     StepOutput,
     _tau,
     excess_window,
+    fast_init,
     in_excursion,
     schedule_after_clock_steps,
     shift_trajectory,
@@ -139,6 +140,7 @@ class GiveWayConfig:
                              f"{self.schedule_clock_step_s!r}")
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class GiveWayState:
     """State of ``A_G``.

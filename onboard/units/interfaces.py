@@ -8,10 +8,11 @@ The units that implement them are in :mod:`onboard.units.standon`,
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 
@@ -19,9 +20,59 @@ from onboard.link.messages import FLOAT32_REL_ERROR, StandOnData
 from onboard.units.events import Event, EventType
 from onboard.units.prediction import InclusionSet
 
+# ------------------------------------------------------------------- per-step records
+# The control units build a new state and a step output every control step, and the shell a
+# local state per agent: six records per step at 250 Hz, 15,000 steps a relay, 10,000 relays
+# a campaign (issue 14). A frozen dataclass's generated __init__ stores each field through
+# object.__setattr__ looked up by name (4.3 us for 24 fields here); fast_init generates one
+# that calls each slot's own descriptor (2.3 us). The signature, the defaults, the frozen
+# instance and what is built on __init__ (dataclasses.replace, equality, pickling) are the
+# dataclass's own.
+
+_Cls = TypeVar("_Cls", bound=type)
+
+
+def fast_init(cls: _Cls) -> _Cls:
+    """Replace the generated ``__init__`` of a frozen slotted dataclass (apply below
+    ``@dataclass``). Fields must be plain: positional or with a default value, no
+    ``default_factory``, no ``InitVar`` or ``kw_only``, and no ``__post_init__``.
+
+    The generated ``__init__`` stays reachable as ``cls.__dataclass_init__``: the contract
+    test builds every record both ways.
+    """
+    params = getattr(cls, "__dataclass_params__", None)
+    if params is None or not params.frozen or "__slots__" not in cls.__dict__:
+        raise TypeError(f"{cls.__name__} must be a frozen dataclass with slots=True")
+    if hasattr(cls, "__post_init__"):
+        raise TypeError(f"{cls.__name__} has __post_init__, which fast_init does not call")
+    args, body = [], []
+    scope: dict[str, object] = {}
+    for f in dataclasses.fields(cls):
+        if not f.init or f.kw_only or f.default_factory is not dataclasses.MISSING:
+            raise TypeError(f"{cls.__name__}.{f.name}: only plain fields (no init=False, "
+                            "kw_only or default_factory)")
+        if f.default is dataclasses.MISSING:
+            args.append(f.name)
+        else:
+            scope[f"_d_{f.name}"] = f.default
+            args.append(f"{f.name}=_d_{f.name}")
+        slot = next(k.__dict__[f.name] for k in cls.__mro__ if f.name in k.__dict__)
+        scope[f"_s_{f.name}"] = slot.__set__
+        body.append(f"    _s_{f.name}(self, {f.name})")
+    source = f"def __init__(self, {', '.join(args)}):\n" + ("\n".join(body) or "    pass")
+    exec(source, scope)  # noqa: S102 - generated from the dataclass's own field names
+    init = scope["__init__"]
+    init.__qualname__ = f"{cls.__qualname__}.__init__"
+    init.__doc__ = cls.__init__.__doc__
+    cls.__dataclass_init__ = cls.__init__
+    cls.__init__ = init
+    return cls
+
+
 # --------------------------------------------------------------------------- interfaces
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class LocalState:
     """What an agent knows about itself at ``t`` (thesis Assumption 1.1).
@@ -47,6 +98,7 @@ class LocalState:
     compute_delay_s: float = 0.0
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class StepOutput:
     """Result of one control step.

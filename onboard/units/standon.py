@@ -24,6 +24,7 @@ from onboard.units.interfaces import (
     LocalState,
     StepOutput,
     excess_window,
+    fast_init,
     schedule_after_clock_steps,
     split_inbox,
     tracking_error_m,
@@ -88,6 +89,7 @@ class StandOnConfig:
     delay_distance_m: float = math.nan
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class StandOnState:
     """State of ``A_S``: its trajectory ``w_S``, next change index, message sequence, the

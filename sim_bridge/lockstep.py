@@ -323,9 +323,13 @@ class QuadrotorVehicle:
                              f"{b[_cl.F_T]} s")
         # The flat outputs at t_ref: act() asks for the same (memoised by the trajectory).
         flat = traj.flat_outputs(t_ref)
+        # One copy of the buffer's head (physics state, then the filter's p and v), handed
+        # out as read-only views (a write into one would raise, not change the others).
+        c = b[:_cl.F_X + 6].copy()
+        c.setflags(write=False)
         x, f = _cl.X, _cl.F_X
-        return _Truth(b[x:x + 3].copy(), b[x + 3:x + 6].copy(), b[f:f + 3].copy(),
-                      b[f + 3:f + 6].copy(), flat[0], flat[1], {"q": b[x + 6:x + 10].tolist()})
+        return _Truth(c[x:x + 3], c[x + 3:x + 6], c[f:f + 3], c[f + 3:f + 6], flat[0], flat[1],
+                      {"q": c[x + 6:x + 10].tolist()})
 
     def act(self, t: float, traj: Any, dt: float, t_ref: float | None = None,
             setpoint: bool = True) -> dict:

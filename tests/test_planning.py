@@ -546,3 +546,33 @@ def test_feasible_means_within_limits_for_random_starts(seed, kind):
         assert_within_limits(r.trajectory, 0.0, r.trajectory.t1, reactive=reactive)
     else:
         assert r.reason.startswith("infeasible") and r.iterations > 0
+
+
+def test_a_task_without_futile_still_plans():
+    """``PlanningTask.futile`` is optional: a task class written against the protocol
+    before it (no ``_Task`` base) is searched as before."""
+
+    class Hold:
+        def __init__(self, start, t0):
+            self.start, self.t0 = start, t0
+
+        def start_derivatives(self):
+            return self.start
+
+        def families(self):
+            return 1
+
+        def candidate(self, stretch, limits, family=0):
+            from onboard.planning.planner import Candidate
+
+            return Candidate(Trajectory.hover(self.start[0], self.t0, self.t0 + stretch),
+                             self.t0, False)
+
+        def constraint(self, cand):
+            return None
+
+        def direct(self, limits):
+            return None
+
+    r = plan(Hold(state([0.0, 0.0, 2.0]), 1.0), LIMITS)
+    assert r.feasible and r.iterations >= 1

@@ -138,9 +138,10 @@ class PlanningTask(Protocol):
         """A candidate to try before the search (e.g. keep following), or ``None``."""
 
     def futile(self) -> str | None:
-        """Why no candidate of any stretch or family can meet the task (its constraint
-        fails at ``t0`` for every trajectory that starts at the start state), or ``None``
-        if the search must decide. A sound shortcut only: ``None`` is always correct."""
+        """Optional. Why no candidate of any stretch or family can meet the task (its
+        constraint fails at ``t0`` for every trajectory that starts at the start state), or
+        ``None`` if the search must decide. A sound shortcut only: ``None`` is always
+        correct, and a task without the method is searched."""
 
 
 class _Task:
@@ -764,7 +765,9 @@ def plan(task: PlanningTask, limits: Limits, *, growth: float = 1.25,
     if max_iterations < 1 or refine_steps < 0:
         raise ValueError("max_iterations must be >= 1 and refine_steps >= 0")
     count = [0]
-    why_not = task.futile()
+    # Optional (the _Task default says None): a task written before it still plans.
+    futile = getattr(task, "futile", None)
+    why_not = futile() if futile is not None else None
     if why_not is not None:
         return PlanResult(None, False, f"infeasible before any candidate: {why_not}", 0)
     direct = task.direct(limits)

@@ -216,6 +216,10 @@ def test_restart_with_the_clock_stepped_back_1h_no_nonce_reuse_no_lock_out(tmp_p
             pump(6.0, boot)
             out, err = proc.communicate(timeout=30)
             assert proc.returncode == 0, err
+            # What this boot sent after the pump (a loaded machine starts the sender late)
+            # still waits at the tap: it is this boot's, not the next one's (CI on d4385de,
+            # load average 4: boot 1's session was among boot 2's recorded datagrams).
+            pump(0.3, boot)
         # No lock-out: the second boot (clock 1 h behind) is heard, most of what it sent.
         assert heard.get(1, 0) > 100 and heard.get(2, 0) > 100, (heard, gw.stats())
         # No (key, nonce) pair twice: the key is the session's, the nonce src || counter.

@@ -102,11 +102,6 @@ class _Truth:
     extra: dict = field(default_factory=dict)
 
 
-def _amount(faults: Sequence[Fault], of: Any, agent: str, t: float) -> float:
-    """``of(faults, agent, t)``, or 0 without faults (most runs have none; asked every step)."""
-    return of(faults, agent, t) if faults else 0.0
-
-
 class Telemetry:
     """The position fixes that reach one agent, under its ``telemetry_freeze`` faults.
 
@@ -645,7 +640,7 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
         t = k * dt
         # Each agent's own clock (a clock_offset fault shifts it): its unit, radio and
         # reference run on it; the physics, the channel and the logs on mission time.
-        ahead = {a: offsets[a] + _amount(faulted["clock_offset", a], clock_offset_s, a, t)
+        ahead = {a: offsets[a] + clock_offset_s(faulted["clock_offset", a], a, t)
                  for a in AGENTS}
         tl = {a: t + ahead[a] for a in AGENTS}
         for a in AGENTS:
@@ -661,19 +656,16 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
                 log_event(a, t, "telemetry_stale" if stale else "telemetry_fresh",
                           {"age_s": fixes[a].age_s(t), "bound_s": stale_after_s})
         for ta, dst, data in chan.arrivals(t):
-            if faulted["radio_blackout", dst] and any_active(
-                    faulted["radio_blackout", dst], "radio_blackout", dst, t):
+            if any_active(faulted["radio_blackout", dst], "radio_blackout", dst, t):
                 continue  # a dead radio also loses what was in flight to it
             got, acks = radios[dst].receive(
-                ta + offsets[dst] + _amount(faulted["clock_offset", dst], clock_offset_s, dst, ta),
-                data)
+                ta + offsets[dst] + clock_offset_s(faulted["clock_offset", dst], dst, ta), data)
             inbox[dst].extend(got)
             transmit(t, dst, acks, "ack")
         for a in AGENTS:
             transmit(t, a, radios[a].due(tl[a]), "retry")
         for a in AGENTS:
-            if faulted["companion_freeze", a] and any_active(
-                    faulted["companion_freeze", a], "companion_freeze", a, t):
+            if any_active(faulted["companion_freeze", a], "companion_freeze", a, t):
                 continue  # stalled: the inbox waits, the vehicle flies its trajectory on
             if pending[a] is not None:
                 # A slow step (compute_delay): its output is handed on when it is done,

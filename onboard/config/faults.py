@@ -162,11 +162,14 @@ def parse_faults(texts: Sequence[str]) -> list[Fault]:
 
 def any_active(faults: Sequence[Fault], kind: str, agent: str, t: float) -> bool:
     """Whether a fault of ``kind`` affects ``agent`` at ``t``."""
-    return any(f.active(kind, agent, t) for f in faults)
+    # Most runs have no faults and the lockstep asks every step: no generator for none.
+    return bool(faults) and any(f.active(kind, agent, t) for f in faults)
 
 
 def amount_at(faults: Sequence[Fault], kind: str, agent: str, t: float) -> float:
     """Sum of the amounts of the ``kind`` faults active on ``agent`` at ``t`` (0 if none)."""
+    if not faults:
+        return 0.0
     return sum(float(f.amount or 0.0) for f in faults if f.active(kind, agent, t))
 
 

@@ -65,6 +65,12 @@ def _validate_times(t: FloatArray, name: str = "t") -> None:
 
 
 
+def _hodograph_step(points: FloatArray, degree: int, durations: FloatArray) -> FloatArray:
+    """Control points of the next derivative of curves of ``degree`` (S, degree + 1, n),
+    each of its segment's duration (S,)."""
+    return degree * (points[:, 1:] - points[:, :-1]) / durations[:, None, None]
+
+
 @lru_cache(maxsize=32)
 def _taylor_tensor(m: int, orders: int) -> FloatArray:
     """``W`` of shape ``(orders, m + 1, m + 1)`` mapping control points to midpoint Taylor
@@ -181,9 +187,7 @@ class Trajectory:
         """Hodograph control points of order ``k`` of every segment, (S, m - k + 1, n)."""
         ctrl, m = self._ctrl, self._m
         while len(ctrl) <= k:
-            j = len(ctrl) - 1
-            prev = ctrl[-1]
-            nxt = (m - j) * (prev[:, 1:] - prev[:, :-1]) / self._dur[:, None, None]
+            nxt = _hodograph_step(ctrl[-1], m - len(ctrl) + 1, self._dur)
             nxt.setflags(write=False)
             ctrl.append(nxt)
         return ctrl[k]
@@ -210,7 +214,7 @@ class Trajectory:
         for k in range(len(ctrl), top + 1):
             # Jerk and snap of the first segment only, by _hodo's own differences: a
             # candidate's tail behind it never needs them.
-            first = (self._m - k + 1) * (first[:, 1:] - first[:, :-1]) / self._dur[:1, None, None]
+            first = _hodograph_step(first, self._m - k + 1, self._dur[:1])
             out[k] = first[0, 0]
         return out
 
@@ -437,9 +441,6 @@ class Trajectory:
     # -- structure ------------------------------------------------------------------------
     def split(self, t: float) -> tuple[Trajectory, Trajectory]:
         """Split at ``t`` with ``t0 < t < t1`` into trajectories on ``[t0, t]`` and ``[t, t1]``."""
-        t = float(t)
-        if not self.t0 < t < self.t1:
-            raise ValueError(f"split time t must be in ({self.t0}, {self.t1}), got {t}")
         head, tail = self.pieces(t)
         return Trajectory(head), Trajectory(tail)
 

@@ -402,9 +402,85 @@ def _answer_bound(cfg: GiveWayConfig, est: Any, rtts: tuple[float, ...]) -> floa
 
 
 
+def _delay_stale(cfg: GiveWayConfig, est: Any, sample: StandOnSample, limits: MotionLimits,
+                 t: float, w_now: Any) -> tuple[float, bool]:
+    """The largest distance expected now (the speed ball's far side bounds it, never below
+    ``s_min``) and whether D's estimate must be recomputed for it: it left the estimate's
+    distance band, or the estimate is ``DELAY_REFRESH_S`` old."""
+    d_max = max(speed_ball_max_distance(sample, limits, t, w_now), cfg.events.s_min_m)
+    band = getattr(est, "band_m", None)
+    return d_max, (band is None or not band[0] <= d_max <= band[1]
+                   or t - getattr(est, "t", -math.inf) >= DELAY_REFRESH_S)
+
+
+def _react_due(cfg: GiveWayConfig, sched: Schedule, sample: StandOnSample, reacted_t: float,
+               reacted_on: float, t: float) -> bool:
+    """``t_k`` reached without data: once per data, or again after half the contingency's
+    verified horizon (a long blackout): this bounds the event rate."""
+    return t >= sched.t_event_s and (sample.t_lo_s != reacted_on
+                                     or t >= reacted_t + 0.5 * cfg.events.verify_horizon_s)
+
+
+def _request_due(cfg: GiveWayConfig, t: float, sched: Schedule, requests: tuple,
+                 outstanding: bool, tau: float, resend_s: float) -> bool:
+    """A request is due: event-based at ``t_c,k``, or periodic; a retry when the answer is
+    overdue. Every request keeps the minimum spacing ``T_min``."""
+    t_last = requests[-1][1] if requests else -math.inf
+    if cfg.ideal:
+        return False
+    if cfg.request_period_s is not None:
+        return t - t_last >= cfg.request_period_s - 1e-9
+    if outstanding:
+        return t - t_last >= max(resend_s, min_inter_event_time(cfg.events, tau)) - 1e-9
+    return t >= sched.t_request_s and t - t_last >= min_inter_event_time(cfg.events, tau)
+
+
+def _quiet_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalState,
+                inbox: Sequence[Any]) -> tuple[GiveWayState, StepOutput] | None:
+    """The step when nothing is new but the own tracking error, or ``None`` when the full
+    step is needed: an empty inbox, the same margins, D's estimate still valid, ``t_k`` and
+    the next request not yet reached. Nearly every step is such a step (the unit is event
+    based); the full step would compute the same state from the same predicates
+    (``_delay_stale``, ``_react_due``, ``_request_due``), which
+    ``tests/test_giveway_quiet.py`` checks step by step on every shipped scenario."""
+    sched = st.schedule
+    if inbox or sched is None or cfg.ideal or float(local.compute_delay_s) > 0.0:
+        return None
+    events: list[Event] = []
+    track, cfg, margin_changed = _tracking_monitor(cfg, st, t, local, events)
+    told = st.standon_told[1]
+    sample, est = st.sample, st.delay
+    if margin_changed or sample.position_error_m < max(told, cfg.standon_error_m):
+        return None
+    limits = cfg.standon_limits if st.standon_limits is None else st.standon_limits
+    traj = st.trajectory
+    if (_delay_stale(cfg, est, sample, limits, t, traj.flat_outputs(t)[0])[1]
+            or _react_due(cfg, sched, sample, st.reacted_t_s, st.reacted_on_s, t)
+            or _request_due(cfg, t, sched, st.requests, st.outstanding, _tau(est),
+                            _answer_bound(cfg, est, st.rtts_s))):
+        return None
+    new = GiveWayState(
+        trajectory=traj, mode=st.mode, sample=sample, standon_traj=st.standon_traj,
+        schedule=sched, seq=st.seq, requests=st.requests, outstanding=st.outstanding,
+        delay=est, delay_state=st.delay_state, rtts_s=st.rtts_s, reacted_t_s=st.reacted_t_s,
+        reacted_on_s=st.reacted_on_s, verified_until_s=st.verified_until_s,
+        push_t_s=st.push_t_s, observed_error_m=track[0][1] if track else 0.0,
+        track_window=track, standon_told=st.standon_told, t_step_s=t, clock=st.clock,
+        last_reply_s=st.last_reply_s, standon_limits=st.standon_limits, armed=st.armed)
+    p_set = predict(sample, limits, t) if cfg.emit_prediction else None
+    return new, StepOutput((), traj, False, tuple(events), p_set, est, None)
+
+
 def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalState,
                  inbox: Sequence[Any]) -> tuple[GiveWayState, StepOutput]:
     """One step of ``A_G``: receptions, delay update, proactive/return, reactive, requests."""
+    quiet = _quiet_step(cfg, st, t, local, inbox)
+    return quiet if quiet is not None else full_step(cfg, st, t, local, inbox)
+
+
+def full_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalState,
+              inbox: Sequence[Any]) -> tuple[GiveWayState, StepOutput]:
+    """:func:`giveway_step` without the quiet step's shortcut (what it must equal)."""
     events: list[Event] = []
     track, cfg, margin_changed = _tracking_monitor(cfg, st, t, local, events)
     observed = track[0][1] if track else 0.0
@@ -484,13 +560,9 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
     # (5) delay-estimate update from the largest distance expected now (the speed ball's
     # far side bounds it), refreshed on data, on leaving the band, and periodically.
     flat = traj.flat_outputs(t)
-    w_now = flat[0]
-    d_max = max(speed_ball_max_distance(sample, cfg.standon_limits, t, w_now),
-                cfg.events.s_min_m)
-    band = getattr(est, "band_m", None)
+    d_max, stale = _delay_stale(cfg, est, sample, cfg.standon_limits, t, flat[0])
     recomputed = False
-    if (new_data or band is None or not band[0] <= d_max <= band[1]
-            or t - getattr(est, "t", -math.inf) >= DELAY_REFRESH_S):
+    if new_data or stale:
         v_rel = float(np.linalg.norm(flat[1] - sample.velocity_mps))
         dstate, est = cfg.delay.estimate(dstate, t, d_max, v_rel)
         recomputed = bool(est.recomputed)
@@ -563,9 +635,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
 
     # (4) reactive change: t_k reached without data. Once per data, or again after half
     # the contingency's verified horizon (a long blackout): this bounds the event rate.
-    may_react = (sample.t_lo_s != reacted_on
-                 or t >= reacted_t + 0.5 * cfg.events.verify_horizon_s)
-    if t >= sched.t_event_s and may_react:
+    if _react_due(cfg, sched, sample, reacted_t, reacted_on, t):
         reacted_t, reacted_on = t, sample.t_lo_s
         switch, verified_until = _react(cfg, sample, t, traj, mode, sched, verified_until,
                                         events)
@@ -582,16 +652,7 @@ def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalSta
 
     # (1) requests: event-based at t_c,k, or periodic; retry when the answer is overdue.
     tau = _tau(est)
-    t_last = requests[-1][1] if requests else -math.inf
-    if cfg.ideal:
-        due = False
-    elif cfg.request_period_s is not None:
-        due = t - t_last >= cfg.request_period_s - 1e-9
-    elif outstanding:
-        # A retry is a request like any other: it also keeps the minimum spacing T_min.
-        due = t - t_last >= max(resend_s, min_inter_event_time(cfg.events, tau)) - 1e-9
-    else:
-        due = t >= sched.t_request_s and t - t_last >= min_inter_event_time(cfg.events, tau)
+    due = _request_due(cfg, t, sched, requests, outstanding, tau, resend_s)
     lost = False
     nxt = _next_armed(cfg, armed, sample)
     if due and not outstanding and nxt is not None and nxt[1] <= t + 1e-9:

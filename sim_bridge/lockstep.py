@@ -254,6 +254,49 @@ class _WindResponse:
         self._x = np.einsum("aij,aj->ai", self._ad, self._x) + self._bd * a_w[:, None]
 
 
+class NoiseStream:
+    """A vehicle's sensor noise: six standard normals per sense from its own numpy stream,
+    drawn in blocks. numpy's ``Generator`` fills an array one number after the other, so a
+    block holds the very numbers that one draw of six per step gave, in order; a quiet span
+    (``sim_bridge.quiet_spans``) reads the next steps' rows before it knows how many it
+    takes (:meth:`peek`, then :meth:`take`)."""
+
+    BLOCK_STEPS = 512
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        self._rng = rng
+        self._rows = np.empty((0, 6))
+        self._i = 0
+
+    def peek(self, m: int) -> np.ndarray:
+        """The next ``m`` steps' rows (m, 6), not consumed."""
+        if self._i + m > len(self._rows):
+            rest = self._rows[self._i:]
+            more = self._rng.standard_normal((max(self.BLOCK_STEPS, m - len(rest)), 6))
+            self._rows, self._i = np.concatenate([rest, more]), 0
+        return self._rows[self._i:self._i + m]
+
+    def take(self, m: int) -> np.ndarray:
+        """The next ``m`` steps' rows (m, 6), consumed."""
+        rows = self.peek(m)
+        self._i += m
+        return rows
+
+
+@dataclass(frozen=True)
+class SpanConsts:
+    """A quadrotor's buffer and kernel constants, and its physics ``(steps per control
+    period, step [s])``, for ``sim_bridge.quiet_spans``."""
+
+    buffer: np.ndarray
+    kc: np.ndarray
+    sigma: tuple[float, float]
+    cs: np.ndarray
+    vc: np.ndarray
+    qc: np.ndarray
+    physics: tuple[int, float]
+
+
 class QuadrotorVehicle:
     """Full physics: ``sim_bridge.physics.quadrotor`` at the physics rate, filter and controller.
 
@@ -297,15 +340,37 @@ class QuadrotorVehicle:
         self._thrust_max_n = float(params.thrust_max_n)
         self._dt_control = 1.0 / scen.control_hz
         self._n_physics = round(self._dt_control * scen.physics_hz)
-        self._rng = rng
+        self.noise = NoiseStream(rng)
         self._level = False  # stale telemetry: fly level at hover thrust
+
+    def span_consts(self) -> SpanConsts:
+        """What ``sim_bridge.quiet_spans`` flies this vehicle with (its buffer, in place)."""
+        return SpanConsts(self._buf, self._kc, self._sigma, self._cs, self._vc, self._qc,
+                          (self._n_physics, self._quad.dt_s))
+
+    def air_span(self, t: np.ndarray, out: np.ndarray) -> int:
+        """The air velocity of the physics steps of the control periods from the times ``t``
+        (m,) into ``out`` (m, n, 3), as :meth:`act` asks for each; the rows used per period
+        (0: calm, ``out`` untouched)."""
+        n = self._n_physics
+        first = self._quad.air_steps(float(t[0]), (0.0, 0.0, 0.0), n)
+        if not len(first):
+            return 0
+        many = getattr(self._quad.wind, "air_velocities_mps", None)
+        if many is None:  # one call per period, as act makes them
+            for j, tj in enumerate(t.tolist()):
+                out[j] = self._quad.air_steps(tj, (0.0, 0.0, 0.0), n)
+        else:  # the wind's own vector form, whose numbers are the per-period ones
+            out[:] = many((t[:, None] + np.arange(n) * self._quad.dt_s).ravel()).reshape(
+                len(t), n, 3)
+        return n
 
     def sense(self, t: float, traj: Any, t_ref: float | None = None,
               fix: Telemetry | None = None) -> _Truth:
         """As :meth:`KinematicVehicle.sense`; without a fix the filter only predicts, or,
         past the stale bound with the monitor on, holds the state of the last fix."""
         t_ref = t if t_ref is None else t_ref
-        z = self._rng.standard_normal(6)  # SensorNoise.measure's draw, fix or not
+        z = self.noise.take(1)[0]  # SensorNoise.measure's draw, fix or not
         if fix is None or fix.fresh(t):
             mode, self._level = _cl.SENSE_FIX, False
         elif fix.stale(t):
@@ -387,6 +452,10 @@ class _Channel:
             self._n += 1
             heapq.heappush(self._queue, (t + dl.delay_s, self._n, dst, data))
         return dl.attempts, ok
+
+    def next_arrival_s(self) -> float:
+        """When the next datagram in flight arrives [s] (``inf``: none is)."""
+        return self._queue[0][0] if self._queue else math.inf
 
     def arrivals(self, t: float) -> list[tuple[float, str, bytes]]:
         out = []
@@ -554,10 +623,10 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
     gw_requests: list[tuple[float, bool, float]] = []
     gw_answers: list[tuple[float, Any]] = []
     s_min, s_max = scen.separation.s_min_m, scen.separation.s_max_m
-    seps = np.empty(n_steps + 1)
-    flown = np.empty((len(AGENTS), n_steps + 1, 3))  # true positions, for the airspace counts
-    track_err = 0.0
-    z_min = math.inf  # lowest true altitude of either vehicle (faulted runs report it)
+    # True positions and the references tracked, per agent and step: the separations, the
+    # tracking errors, the lowest altitude and the airspace counts are computed from them.
+    flown = np.empty((len(AGENTS), n_steps + 1, 3))
+    p_ref = np.empty((len(AGENTS), n_steps + 1, 3))
     events = Counter()
     unverified = 0
     truth: dict[str, _Truth] = {}
@@ -631,12 +700,27 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
                 loggers["give_way"].event(0.0, str(ev.type), t_s=t_ev, **_jsonable(ev.details))
         if not pre.ready:
             n_steps = -1  # refused: nothing is flown (the summary says why)
-            seps = np.array([float(np.linalg.norm(np.subtract(*start_positions(scen))))])
     # Each agent's faults by kind, once: most runs have none, and the loop asks every step.
     faulted = {(kind, a): of_agent(faults, a, (kind,)) for kind in
                ("clock_offset", "companion_freeze", "compute_delay", "radio_blackout")
                for a in AGENTS}
-    for k in range(n_steps + 1):
+    spans = None
+    if (not loggers and not faults and form is None and (pre is None or pre.ready)
+            and all(isinstance(v, QuadrotorVehicle) for v in vehicles.values())
+            and all(hasattr(u, "quiet_until") for u in units.values())):
+        from sim_bridge.quiet_spans import QuietSpans
+
+        spans = QuietSpans(AGENTS, vehicles, units, radios, chan, offsets, dt, n_steps,
+                           spacing_every)
+    k = -1
+    while k < n_steps:
+        k += 1
+        if (spans is not None and k > 0 and not any(reports.values())
+                and not any(inbox.values())):
+            done = spans.fly(k, trajs, fixes, flown, p_ref)
+            if done:
+                k += done - 1
+                continue
         t = k * dt
         # Each agent's own clock (a clock_offset fault shifts it): its unit, radio and
         # reference run on it; the physics, the channel and the logs on mission time.
@@ -696,16 +780,11 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
                 pending[a] = (t + delay_s, tl[a] + delay_s, out)
             else:
                 apply(a, k, t, tl[a], out)
-        gap = truth["stand_on"].p - truth["give_way"].p
-        sep = math.sqrt(gap.dot(gap))  # np.linalg.norm's own sum, without its dispatch
-        seps[k] = sep
         for i, a in enumerate(AGENTS):
             flown[i, k] = truth[a].p
+            p_ref[i, k] = truth[a].p_ref
         for a in AGENTS:
             tr = truth[a]
-            e = tr.p - tr.p_ref
-            track_err = max(track_err, math.sqrt(float(e @ e)))
-            z_min = min(z_min, float(tr.p[2]))
             sp = (vehicles[a].act(t, trajs[a], dt, tl[a], setpoint=a in loggers)
                   if k < n_steps else {})
             if a in loggers:
@@ -720,6 +799,13 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
             # (1.7) applies while neither agent changes height: both references level.
             level.append(all(abs(float(truth[a].v_ref[2])) < 1e-6 for a in AGENTS))
 
+    if n_steps < 0:  # refused: the separation at the start positions
+        seps = np.array([float(np.linalg.norm(np.subtract(*start_positions(scen))))])
+        track_err, z_min = 0.0, math.inf
+    else:
+        seps = _norms(flown[0] - flown[1])
+        track_err = float(_norms(flown - p_ref).max())
+        z_min = float(flown[:, :, 2].min())
     summary = {
         "scenario": scen.name, "seed": seed, "duration_s": scen.duration_s,
         "s_min_m": s_min, "s_max_m": s_max,
@@ -777,6 +863,11 @@ def run(scenario: Scenario | str, seed: int | None = None, out_dir: str | Path |
             lg.close()
         write_summary(out_dir, summary)
     return summary
+
+
+def _norms(x: np.ndarray) -> np.ndarray:
+    """Euclidean norms along the last axis (of 3), summed in one fixed order."""
+    return np.sqrt(x[..., 0] * x[..., 0] + x[..., 1] * x[..., 1] + x[..., 2] * x[..., 2])
 
 
 def _note_exchange(ev: Any, t: float, requests: list, answers: list) -> None:

@@ -155,19 +155,22 @@ GROUND = {
 
 
 class _Normals:
-    """A numpy Generator's standard normals, plus the case's offsets at its steps (one draw
-    of 6 per control step, on either path: counted, so a path drawing otherwise desyncs)."""
+    """A numpy Generator's standard normals, plus the case's offsets at its steps (6 per
+    control step, on either path, drawn one step at a time (the objects) or in blocks of
+    steps (``lockstep.NoiseStream``): counted by rows of 6, so a path drawing otherwise
+    desyncs)."""
 
     def __init__(self, dz: tuple[tuple[int, tuple[float, ...]], ...]) -> None:
         self._rng = np.random.default_rng(NOISE_SEED)
         self._dz = dict(dz)
         self._k = 0
 
-    def standard_normal(self, n: int) -> np.ndarray:
-        z = self._rng.standard_normal(n)
-        if self._k in self._dz:
-            z = z + np.array(self._dz[self._k])
-        self._k += 1
+    def standard_normal(self, size: int | tuple[int, ...]) -> np.ndarray:
+        z = self._rng.standard_normal(size)
+        for row in z.reshape(-1, 6):  # views: the offsets land in z
+            if self._k in self._dz:
+                row += np.array(self._dz[self._k])
+            self._k += 1
         return z
 
 

@@ -29,6 +29,7 @@ received bytes: every rejection is a :class:`FragmentError` reason, counted.
 from __future__ import annotations
 
 import enum
+import math
 import struct
 from collections import Counter
 from dataclasses import dataclass, field
@@ -143,6 +144,11 @@ class Reassembler:
     @property
     def partial(self) -> int:
         return len(self._groups)
+
+    def next_expiry_s(self) -> float:
+        """The earliest time [s] after which :meth:`expire` drops a group (``inf``: none)."""
+        return min((g.t_first_s for g in self._groups.values()), default=math.inf) \
+            + self.timeout_s
 
     def expire(self, t: float) -> tuple[FragmentError, ...]:
         """Drop the groups older than ``timeout_s`` at ``t``; one TIMEOUT per group."""

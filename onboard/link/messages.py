@@ -833,6 +833,23 @@ class Codec:
             self._t_announced_s = now_s
         return [self.encode(h) for h in out]
 
+    def hellos_due_s(self) -> float:
+        """The earliest time [s] :meth:`hellos` may send or change anything (``inf``: not
+        before a datagram is decoded): an owed echo at once, a challenge or an announcement
+        ``hello_interval_s`` after the last."""
+        if self._tx is None:
+            return math.inf
+        if self._owed_echo:
+            return -math.inf
+        due = math.inf
+        if self._rng is not None:
+            for sid, s in self._sessions.items():
+                if sid != self.peer_session and s.challenges_left > 0:
+                    due = min(due, s.t_challenged_s + self.hello_interval_s)
+        if self.peer_session is None:
+            due = min(due, self._t_announced_s + self.hello_interval_s)
+        return due
+
     def _hello(self, now_s: float, challenge: int, to_session: int, echo: int = 0) -> Hello:
         self._hello_seq = (self._hello_seq + 1) & MAX_SEQ
         return Hello(self.local_id, self._hello_seq, now_s, challenge, to_session, echo)

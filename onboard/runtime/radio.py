@@ -311,6 +311,15 @@ class RadioCore:
         """Earliest time :meth:`due` has work, or None."""
         return min((p.next_t for p in self._pending.values()), default=None)
 
+    def quiet_until(self) -> float:
+        """The earliest time [s] at which :meth:`due` may send, report or change anything:
+        a retry, a request's answer timeout, a fragment group's expiry, a hello. Before
+        it, with nothing received or sent, :meth:`due` returns ``[]`` and changes nothing
+        (a shell that knows that, the lockstep, need not call it)."""
+        return min(self.next_due_s() or math.inf,
+                   min(self._asked.values(), default=math.inf) + REQUEST_ANSWER_TIMEOUT_S,
+                   self._reasm.next_expiry_s(), self.codec.hellos_due_s())
+
     def send(self, t: float, msg: Message, reliable: bool | None = None) -> list[bytes]:
         """Datagrams to transmit now for ``msg`` (one); reliable ones are kept for retry.
 

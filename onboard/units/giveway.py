@@ -35,6 +35,7 @@ from onboard.units.events import (
 )
 from onboard.units.interfaces import (
     DELAY_REFRESH_S,
+    QUIET_MARGIN_S,
     LocalState,
     StepOutput,
     _tau,
@@ -469,6 +470,52 @@ def _quiet_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalStat
         last_reply_s=st.last_reply_s, standon_limits=st.standon_limits, armed=st.armed)
     p_set = predict(sample, limits, t) if cfg.emit_prediction else None
     return new, StepOutput((), traj, False, tuple(events), p_set, est, None)
+
+
+def quiet_until(cfg: GiveWayConfig, st: GiveWayState, speed_bound_mps: float) -> float:
+    """The time [s, own clock] before which every step after ``st``'s is quiet
+    (:func:`_quiet_step` takes it, and it changes nothing but the step time) provided its
+    inbox is empty, its measured compute delay 0 and its tracking error within the declared
+    ``cfg.events.own_error_m``; ``-inf`` when the next step may not be quiet.
+
+    From the thresholds of :func:`_react_due` and :func:`_request_due`, the estimate's
+    ``DELAY_REFRESH_S``, and the distance band: the largest expected distance (the speed
+    ball's far side) moves at most at ``v_S,max`` (the ball's growth; its centre is the data)
+    plus the own plan's speed, bounded by ``speed_bound_mps``. A shell that knows its
+    inputs for a span of steps (the lockstep) takes them at once (:func:`skip_quiet`).
+    """
+    sched, sample, est = st.schedule, st.sample, st.delay
+    band = getattr(est, "band_m", None)
+    if (sched is None or cfg.ideal or st.track_window or band is None
+            or sample.position_error_m < max(st.standon_told[1], cfg.standon_error_m)):
+        return -math.inf
+    t = st.t_step_s
+    limits = cfg.standon_limits if st.standon_limits is None else st.standon_limits
+    d_max, stale = _delay_stale(cfg, est, sample, limits, t, st.trajectory.flat_outputs(t)[0])
+    if stale:
+        return -math.inf
+    until = min(getattr(est, "t", -math.inf) + DELAY_REFRESH_S,
+                t + min(d_max - band[0], band[1] - d_max) / (limits.v_max_mps
+                                                             + speed_bound_mps + 1e-9))
+    react = sched.t_event_s
+    if sample.t_lo_s == st.reacted_on_s:
+        react = max(react, st.reacted_t_s + 0.5 * cfg.events.verify_horizon_s)
+    tau = _tau(est)
+    t_last = st.requests[-1][1] if st.requests else -math.inf
+    t_min = min_inter_event_time(cfg.events, tau)
+    if cfg.request_period_s is not None:
+        request = t_last + cfg.request_period_s - 1e-9
+    elif st.outstanding:
+        request = t_last + max(_answer_bound(cfg, est, st.rtts_s), t_min) - 1e-9
+    else:
+        request = max(sched.t_request_s, t_last + t_min)
+    return min(until, react, request) - QUIET_MARGIN_S
+
+
+def skip_quiet(st: GiveWayState, t: float) -> GiveWayState:
+    """The state after quiet steps up to ``t`` (:func:`quiet_until`): only the step time
+    changes (the tracking window was empty and stays so)."""
+    return dataclasses.replace(st, t_step_s=t)
 
 
 def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalState,
@@ -1018,7 +1065,21 @@ class GiveWayUnit:
     def __init__(self, cfg: GiveWayConfig, t0: float = 0.0) -> None:
         self.cfg = cfg
         self.state = giveway_init(cfg, t0)
+        self._speed_bound: tuple[Any, float] = (None, math.inf)
 
     def step(self, t: float, local: LocalState, inbox: Sequence[Any]) -> StepOutput:
         self.state, out = giveway_step(self.cfg, self.state, t, local, inbox)
         return out
+
+    def quiet_until(self) -> tuple[float, float]:
+        """``(t_s, error_bound_m)``: the steps after the last one and before ``t_s`` (own
+        clock) are quiet if their inbox is empty and the tracking error within
+        ``error_bound_m`` (:func:`quiet_until`); :meth:`skip_quiet` takes them."""
+        traj = self.state.trajectory
+        if self._speed_bound[0] is not traj:  # one bound per plan: plans change on events
+            self._speed_bound = (traj, traj.max_norm_bound(1))
+        return quiet_until(self.cfg, self.state, self._speed_bound[1]), \
+            self.cfg.events.own_error_m
+
+    def skip_quiet(self, t: float) -> None:
+        self.state = skip_quiet(self.state, t)

@@ -375,6 +375,10 @@ class FixedDelay:
 #: reception, attempt report or departure from its distance band: its cost is ~0.1 ms and
 #: it changes slowly. The give-way's, the formation's and the stand-on's alike.
 DELAY_REFRESH_S = 1.0
+#: A span of quiet steps (a unit's ``quiet_until``) ends this long before the first time at
+#: which a predicate of the full step could hold [s]: far above the rounding of the steps'
+#: time comparisons (1e-9 s), far below a control period.
+QUIET_MARGIN_S = 1e-6
 
 @dataclass(frozen=True, slots=True)
 class ChannelDelay:

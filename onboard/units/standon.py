@@ -21,6 +21,7 @@ from onboard.units.events import Event, EventType
 from onboard.units.interfaces import (
     BOUND_GROWTH_PUSH,
     DELAY_REFRESH_S,
+    QUIET_MARGIN_S,
     LocalState,
     StepOutput,
     excess_window,
@@ -288,6 +289,26 @@ def standon_step(cfg: StandOnConfig, state: StandOnState, t: float, local: Local
                                  delay_estimate=delay)
 
 
+def quiet_until(cfg: StandOnConfig, state: StandOnState) -> float:
+    """The time [s, own clock] before which every step after ``state``'s leaves it as it is
+    and sends nothing, provided its inbox is empty and its tracking error within the
+    declared ``cfg.tracking_bound_m``; ``-inf`` when the next step may do more. From the
+    thresholds of :func:`standon_step`: the next desired change, a push waiting for
+    ``push_min_interval_s``, the scheduled ``S_S``, and ``DELAY_REFRESH_S`` of its estimate."""
+    if state.tracking_exceeded or state.track_window:
+        return -math.inf
+    until = math.inf
+    if state.next_change < len(cfg.changes):
+        until = cfg.changes[state.next_change][0]
+    if state.push_pending or state.bound_pending:
+        until = min(until, state.push_t_s + cfg.push_min_interval_s - 1e-9)
+    if state.armed:
+        until = min(until, min(e[1] for e in state.armed) - 1e-9)
+    if cfg.delay is not None:
+        until = min(until, getattr(state.delay, "t", -math.inf) + DELAY_REFRESH_S)
+    return until - QUIET_MARGIN_S
+
+
 def _peer_bound(peer: tuple[float, float], msg: Request, t: float, events: list[Event]
                 ) -> tuple[float, float]:
     """The give-way's stated bound ``(first, largest)`` after ``msg``: the first one stated
@@ -335,3 +356,10 @@ class StandOnUnit:
     def step(self, t: float, local: LocalState, inbox: Sequence[Any]) -> StepOutput:
         self.state, out = standon_step(self.cfg, self.state, t, local, inbox)
         return out
+
+    def quiet_until(self) -> tuple[float, float]:
+        """``(t_s, error_bound_m)``: as ``GiveWayUnit.quiet_until`` (:func:`quiet_until`)."""
+        return quiet_until(self.cfg, self.state), self.cfg.tracking_bound_m
+
+    def skip_quiet(self, t: float) -> None:
+        """Quiet steps up to ``t``: the state holds no step time, nothing changes."""

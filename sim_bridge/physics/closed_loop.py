@@ -12,7 +12,9 @@ functions on one float64 buffer that holds the vehicle's whole memory:
   the vehicle's own numpy stream in the order ``SensorNoise.measure`` draws them) through
   ``_kf_measure``, or a prediction (``_kf_predict_to``), or nothing (stale telemetry: hold);
 * :func:`act_kernel`: ``_control_law`` on the estimate and the reference, then ``_hold``
-  (the RK4 physics under the rotor command) for one control period.
+  (the RK4 physics under the rotor command) for one control period;
+* :func:`span_kernel`: both vehicles of the lockstep through both for a span of control
+  periods in which nothing else happens (``sim_bridge.quiet_spans``).
 
 The arithmetic is the objects' own, operation for operation, so the results are bit for bit
 those of the object path (tests/test_closed_loop_kernels.py flies both and compares), and,
@@ -32,7 +34,7 @@ from onboard.control.jit import kernel
 from sim_bridge.physics.quadrotor import _hold
 
 __all__ = ["SENSE_FIX", "SENSE_PREDICT", "SENSE_HOLD", "BUFFER_SIZE", "new_buffer",
-           "sense_kernel", "act_kernel"]
+           "sense_kernel", "act_kernel", "span_kernel"]
 
 #: Modes of :func:`sense_kernel`: a fix arrives; none arrives (predict on); stale (hold).
 SENSE_FIX, SENSE_PREDICT, SENSE_HOLD = 0, 1, 2
@@ -164,3 +166,50 @@ def act_kernel(b, ref, t, level, air, n, dt, cs, vc, qc):
     b[ON_GROUND] = 1.0 if on_ground else 0.0
     return True
 
+
+
+@kernel
+def span_kernel(b0, b1, z, t, ref, air, n_air, n, dt, kc, sigma, cs, vc, qc, bound, p_out,
+                save):
+    """Both vehicles (buffers ``b0``, ``b1``) through :func:`sense_kernel` (a fix) and
+    :func:`act_kernel` at the times ``t`` (m,), as the lockstep's steps would in turn; per
+    step and vehicle ``z`` (m, 2, 6) standard normals, ``ref`` (m, 2, 5, 3) the reference,
+    ``air`` (m, 2, n, 3) the air velocity, of which the first ``n_air[a]`` rows are used
+    (0: calm). Per vehicle (leading axis 2): the filter's, controller's, allocation's and
+    physics' constants and ``bound`` [m], the tracking error (the estimate against the
+    reference) the span holds to. ``p_out`` (m, 2, 3) receives the true positions sensed.
+
+    Returns the steps taken: fewer than m when a step's tracking error passes its bound, a
+    fix is refused or a reference is not finite; that step is then undone (both buffers as
+    before it, via ``save`` (2, BUFFER_SIZE)) for the caller to take the long way."""
+    for j in range(t.shape[0]):
+        for i in range(BUFFER_SIZE):
+            save[0, i] = b0[i]
+            save[1, i] = b1[i]
+        ok = True
+        for a in range(2):
+            b = b0 if a == 0 else b1
+            if sense_kernel(b, z[j, a], t[j], SENSE_FIX, kc[a], sigma[a, 0],
+                            sigma[a, 1]) == SENSE_REFUSED:
+                ok = False
+                break
+            e0 = b[F_X] - ref[j, a, 0, 0]
+            e1 = b[F_X + 1] - ref[j, a, 0, 1]
+            e2 = b[F_X + 2] - ref[j, a, 0, 2]
+            if not math.sqrt(e0 * e0 + e1 * e1 + e2 * e2) <= bound[a]:
+                ok = False
+                break
+            for i in range(3):
+                p_out[j, a, i] = b[i]
+        for a in range(2):
+            if not ok:
+                break
+            b = b0 if a == 0 else b1
+            ok = act_kernel(b, ref[j, a], t[j], False, air[j, a, :n_air[a]], n, dt, cs[a],
+                            vc[a], qc[a])
+        if not ok:
+            for i in range(BUFFER_SIZE):
+                b0[i] = save[0, i]
+                b1[i] = save[1, i]
+            return j
+    return t.shape[0]

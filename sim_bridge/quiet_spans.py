@@ -127,19 +127,20 @@ class QuietSpans:
             n_air[a] = veh.air_span(t, air[:, a])
             z[:, a] = veh.noise.peek(m)
             bound[a] = unit.quiet_until()[1] * BOUND_SHARE
-        p_out = np.empty((m, 2, 3))
+        p_out, e_out = np.empty((m, 2, 3)), np.empty((m, 2, 3))
         done = _cl.span_kernel(*self._bufs, z, t, ref, air, n_air, n, self._dt_physics,
                                self._kc, self._sigma, self._cs, self._vc, self._qc, bound,
-                               p_out, self._save)
+                               p_out, e_out, self._save)
         if done == 0:
             return 0
-        t_last = tj[done - 1]
+        t_last = tj[done - 1]  # the fixes' time
         for a, (name, veh, unit, ahead) in enumerate(zip(self._agents, self._veh, self._units,
                                                          self._ahead, strict=True)):
             veh.noise.take(done)
             flown[a, k:k + done] = p_out[:done, a]
             p_ref[a, k:k + done] = ref[:done, a, 0]
-            unit.skip_quiet(t_last + ahead)
+            unit.skip_quiet([tt + ahead for tt in tj[:done]], e_out[:done, a],
+                            ref[:done, a, 0])
             fixes[name].fresh(t_last)
         self.spans += 1
         self.steps += done

@@ -103,18 +103,35 @@ def test_quiet_until_is_sound(monkeypatch):
     """Flown step by step: each step that a unit's quiet_until (from its state after the
     step before) calls quiet, given its empty inbox and tracking within the bound, is
     quiet: the give-way's quiet step takes it, the stand-on's state and output say nothing
-    new; and a radio's due() sends nothing and changes nothing before its quiet_until."""
+    new, and skip_quiet leaves the state that step left (in an excursion too: the gusts
+    push the errors past the bound); and a radio's due() sends nothing and changes nothing
+    before its quiet_until."""
     monkeypatch.setattr(qs, "MIN_SPAN_STEPS", 10**9)
-    checked = {"give_way": 0, "stand_on": 0, "radio": 0}
+    checked = {"give_way": 0, "stand_on": 0, "radio": 0, "excursion": 0}
     gw_step, so_step, due = GiveWayUnit.step, StandOnUnit.step, RadioCore.due
+
+    def skipped(unit, before, t, local):
+        """The state skip_quiet makes of this one step (what a span would leave)."""
+        after = unit.state
+        unit.state = before
+        unit.skip_quiet([t], np.array([local.p_m]), np.array(
+            [before.trajectory.flat_outputs(t)[0]]))
+        unit.state, state = after, unit.state
+        return state
 
     def gw_checked(self, t, local, inbox):
         until, bound = self.quiet_until()
-        err = tracking_error_m(local, self.state.trajectory, t)
-        if t < until and not inbox and err <= bound and local.compute_delay_s == 0.0:
-            assert gw._quiet_step(self.cfg, self.state, t, local, inbox) is not None, t
+        before = self.state
+        err = tracking_error_m(local, before.trajectory, t)
+        quiet = t < until and not inbox and err <= bound and local.compute_delay_s == 0.0
+        if quiet:
+            assert gw._quiet_step(self.cfg, before, t, local, inbox) is not None, t
+        out = gw_step(self, t, local, inbox)
+        if quiet:
+            assert same(skipped(self, before, t, local), self.state), t
             checked["give_way"] += 1
-        return gw_step(self, t, local, inbox)
+            checked["excursion"] += bool(before.track_window)
+        return out
 
     def so_checked(self, t, local, inbox):
         until, bound = self.quiet_until()
@@ -123,7 +140,7 @@ def test_quiet_until_is_sound(monkeypatch):
         out = so_step(self, t, local, inbox)
         if t < until and not inbox and err <= bound:
             assert not out.outbox and not out.events and not out.trajectory_changed, t
-            assert same(self.state, before), t
+            assert same(skipped(self, before, t, local), self.state), t
             checked["stand_on"] += 1
         return out
 
@@ -179,7 +196,7 @@ def test_span_kernel_stops_at_the_bound():
                           np.array([x.sigma for x in c]),
                           *(np.stack([getattr(x, f) for x in c]) for f in ("cs", "vc", "qc")),
                           np.array([0.2, math.inf]), np.empty((4, 2, 3)),
-                          np.empty((2, cl.BUFFER_SIZE)))
+                          np.empty((4, 2, 3)), np.empty((2, cl.BUFFER_SIZE)))
     assert done == 0
     assert all(np.array_equal(x.buffer, k, equal_nan=True) for x, k in zip(c, keep, strict=True))
     ref[:, :, 0] = (0.0, 0.0, 2.0)  # on the estimate: all four steps flown
@@ -189,4 +206,5 @@ def test_span_kernel_stops_at_the_bound():
                           np.stack([x.kc for x in c]), np.array([x.sigma for x in c]),
                           np.stack([x.cs for x in c]), np.stack([x.vc for x in c]),
                           np.stack([x.qc for x in c]), np.array([0.2, 0.2]),
-                          np.empty((4, 2, 3)), np.empty((2, cl.BUFFER_SIZE))) == 4
+                          np.empty((4, 2, 3)), np.empty((4, 2, 3)),
+                          np.empty((2, cl.BUFFER_SIZE))) == 4

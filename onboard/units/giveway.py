@@ -36,6 +36,7 @@ from onboard.units.events import (
 from onboard.units.interfaces import (
     DELAY_REFRESH_S,
     QUIET_MARGIN_S,
+    TRACK_WINDOW_S,
     LocalState,
     StepOutput,
     _tau,
@@ -48,6 +49,7 @@ from onboard.units.interfaces import (
     told_standon_bound_m,
     tracking_error_m,
     tries,
+    window_after_quiet_steps,
 )
 from onboard.units.planning_unit import ESCAPE_SEARCH_BUDGET
 from onboard.units.prediction import (
@@ -486,7 +488,7 @@ def quiet_until(cfg: GiveWayConfig, st: GiveWayState, speed_bound_mps: float) ->
     """
     sched, sample, est = st.schedule, st.sample, st.delay
     band = getattr(est, "band_m", None)
-    if (sched is None or cfg.ideal or st.track_window or band is None
+    if (sched is None or cfg.ideal or band is None
             or sample.position_error_m < max(st.standon_told[1], cfg.standon_error_m)):
         return -math.inf
     t = st.t_step_s
@@ -509,13 +511,27 @@ def quiet_until(cfg: GiveWayConfig, st: GiveWayState, speed_bound_mps: float) ->
         request = t_last + max(_answer_bound(cfg, est, st.rtts_s), t_min) - 1e-9
     else:
         request = max(sched.t_request_s, t_last + t_min)
+    if st.track_window:  # its largest error leaves the window: the margin may fall
+        until = min(until, st.track_window[0][0] + TRACK_WINDOW_S)
     return min(until, react, request) - QUIET_MARGIN_S
 
 
-def skip_quiet(st: GiveWayState, t: float) -> GiveWayState:
-    """The state after quiet steps up to ``t`` (:func:`quiet_until`): only the step time
-    changes (the tracking window was empty and stays so)."""
-    return dataclasses.replace(st, t_step_s=t)
+def quiet_error_bound_m(cfg: GiveWayConfig, st: GiveWayState) -> float:
+    """The tracking error a quiet step may measure [m]: the margin in force (the declared
+    bound, or the window's largest error rounded up); beyond it the margin changes."""
+    return _track_margin_m(cfg.events.own_error_m, st.track_window)
+
+
+def skip_quiet(cfg: GiveWayConfig, st: GiveWayState, t_s: Sequence[float], p_m: Any,
+               p_ref_m: Any) -> GiveWayState:
+    """The state after quiet steps (:func:`quiet_until`, errors within
+    :func:`quiet_error_bound_m`) at the times ``t_s``, with the estimated positions ``p_m``
+    and references ``p_ref_m`` (n, 3) they measured: the step time and the tracking window
+    (and the error observed from it), as the quiet steps leave them."""
+    window = window_after_quiet_steps(st.track_window, t_s, p_m, p_ref_m,
+                                      cfg.events.own_error_m)
+    return dataclasses.replace(st, t_step_s=t_s[-1], track_window=window,
+                               observed_error_m=window[0][1] if window else 0.0)
 
 
 def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalState,
@@ -1078,8 +1094,10 @@ class GiveWayUnit:
         traj = self.state.trajectory
         if self._speed_bound[0] is not traj:  # one bound per plan: plans change on events
             self._speed_bound = (traj, traj.max_norm_bound(1))
-        return quiet_until(self.cfg, self.state, self._speed_bound[1]), \
-            self.cfg.events.own_error_m
+        return (quiet_until(self.cfg, self.state, self._speed_bound[1]),
+                quiet_error_bound_m(self.cfg, self.state))
 
-    def skip_quiet(self, t: float) -> None:
-        self.state = skip_quiet(self.state, t)
+    def skip_quiet(self, t_s: Sequence[float], p_m: Any, p_ref_m: Any) -> None:
+        """The quiet steps at the times ``t_s`` (own clock) taken at once, from what they
+        measured: estimated positions ``p_m``, references ``p_ref_m`` (n, 3)."""
+        self.state = skip_quiet(self.cfg, self.state, t_s, p_m, p_ref_m)

@@ -288,8 +288,25 @@ def tracking_error_m(local: LocalState, traj: Any, t: float) -> float:
     """Measured tracking error [m]: the estimated position against the plan in force
     (what each agent monitors against its declared bound, issue 12)."""
     # The flat outputs' position: the controller just asked for them at t (memoised).
-    d = np.asarray(local.p_m, dtype=float) - traj.flat_outputs(t)[0]
+    return _norm(np.asarray(local.p_m, dtype=float) - traj.flat_outputs(t)[0])
+
+
+def _norm(d: np.ndarray) -> float:
     return math.sqrt(d.dot(d))  # np.linalg.norm's own sum, without its dispatch
+
+
+def window_after_quiet_steps(window: tuple, t_s: Sequence[float], p_m: np.ndarray,
+                             p_ref_m: np.ndarray, declared_m: float) -> tuple:
+    """The excess window (:func:`excess_window`) after steps at the times ``t_s`` whose
+    estimated positions ``p_m`` and references ``p_ref_m`` (each (len(t_s), 3)) were what
+    :func:`tracking_error_m` measures. Only a step whose error passes ``declared_m`` adds
+    to the window (each computed as :func:`tracking_error_m` does); the others only age it,
+    which the last step does for all of them."""
+    d = p_m - p_ref_m
+    near = np.sqrt(np.einsum("ij,ij->i", d, d)) > declared_m * (1.0 - 1e-6)
+    for j in np.flatnonzero(near).tolist():
+        window = excess_window(window, t_s[j], _norm(d[j]), declared_m)
+    return excess_window(window, t_s[-1], 0.0, declared_m)
 
 
 @runtime_checkable

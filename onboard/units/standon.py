@@ -8,6 +8,7 @@ from a scenario.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -29,6 +30,7 @@ from onboard.units.interfaces import (
     schedule_after_clock_steps,
     split_inbox,
     tracking_error_m,
+    window_after_quiet_steps,
 )
 
 # ------------------------------------------------------------------------------ stand-on
@@ -294,8 +296,9 @@ def quiet_until(cfg: StandOnConfig, state: StandOnState) -> float:
     and sends nothing, provided its inbox is empty and its tracking error within the
     declared ``cfg.tracking_bound_m``; ``-inf`` when the next step may do more. From the
     thresholds of :func:`standon_step`: the next desired change, a push waiting for
-    ``push_min_interval_s``, the scheduled ``S_S``, and ``DELAY_REFRESH_S`` of its estimate."""
-    if state.tracking_exceeded or state.track_window:
+    ``push_min_interval_s``, the scheduled ``S_S``, and ``DELAY_REFRESH_S`` of its estimate.
+    Errors beyond the bound stay in its window (``track_window``), which only ages."""
+    if state.tracking_exceeded:
         return -math.inf
     until = math.inf
     if state.next_change < len(cfg.changes):
@@ -361,5 +364,8 @@ class StandOnUnit:
         """``(t_s, error_bound_m)``: as ``GiveWayUnit.quiet_until`` (:func:`quiet_until`)."""
         return quiet_until(self.cfg, self.state), self.cfg.tracking_bound_m
 
-    def skip_quiet(self, t: float) -> None:
-        """Quiet steps up to ``t``: the state holds no step time, nothing changes."""
+    def skip_quiet(self, t_s: Sequence[float], p_m: Any, p_ref_m: Any) -> None:
+        """The quiet steps at the times ``t_s`` taken at once: the state holds no step time,
+        only the window ages (``GiveWayUnit.skip_quiet`` for the arguments)."""
+        self.state = dataclasses.replace(self.state, track_window=window_after_quiet_steps(
+            self.state.track_window, t_s, p_m, p_ref_m, self.cfg.tracking_bound_m))

@@ -170,14 +170,15 @@ def act_kernel(b, ref, t, level, air, n, dt, cs, vc, qc):
 
 @kernel
 def span_kernel(b0, b1, z, t, ref, air, n_air, n, dt, kc, sigma, cs, vc, qc, bound, p_out,
-                save):
+                e_out, save):
     """Both vehicles (buffers ``b0``, ``b1``) through :func:`sense_kernel` (a fix) and
     :func:`act_kernel` at the times ``t`` (m,), as the lockstep's steps would in turn; per
     step and vehicle ``z`` (m, 2, 6) standard normals, ``ref`` (m, 2, 5, 3) the reference,
     ``air`` (m, 2, n, 3) the air velocity, of which the first ``n_air[a]`` rows are used
     (0: calm). Per vehicle (leading axis 2): the filter's, controller's, allocation's and
     physics' constants and ``bound`` [m], the tracking error (the estimate against the
-    reference) the span holds to. ``p_out`` (m, 2, 3) receives the true positions sensed.
+    reference) the span holds to. ``p_out`` and ``e_out`` (m, 2, 3) receive the true and
+    the estimated positions sensed.
 
     Returns the steps taken: fewer than m when a step's tracking error passes its bound, a
     fix is refused or a reference is not finite; that step is then undone (both buffers as
@@ -201,6 +202,7 @@ def span_kernel(b0, b1, z, t, ref, air, n_air, n, dt, kc, sigma, cs, vc, qc, bou
                 break
             for i in range(3):
                 p_out[j, a, i] = b[i]
+                e_out[j, a, i] = b[F_X + i]
         for a in range(2):
             if not ok:
                 break

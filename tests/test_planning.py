@@ -576,3 +576,22 @@ def test_a_task_without_futile_still_plans():
 
     r = plan(Hold(state([0.0, 0.0, 2.0]), 1.0), LIMITS)
     assert r.feasible and r.iterations >= 1
+
+
+_coord = st.floats(allow_nan=True, allow_infinity=True, width=64)
+
+
+@settings(max_examples=400, deadline=None)
+@given(a=st.lists(_coord, min_size=3, max_size=3),
+       d=st.lists(st.sampled_from([0.0, 1e-12, -3e-9, 1e-8, 2e-8, 1e-5, -1e-3, 1.0]),
+                  min_size=3, max_size=3),
+       scale=st.sampled_from([0.0, 1e-9, 1.0, 1e3]))
+def test_timed_trajectory_hold_test_is_numpys_allclose(a, d, scale):
+    """The waypoint hold test of timed_trajectory is np.allclose, to the bit of each
+    comparison (near the tolerance too), non-finite points included."""
+    from onboard.units.planning_unit import _allclose
+
+    b = [x + dx * max(abs(x), 1.0) * scale if math.isfinite(x) else x
+         for x, dx in zip(a, d, strict=True)]
+    assert _allclose(a, b) == bool(np.allclose(a, b))
+    assert _allclose(b, a) == bool(np.allclose(b, a))

@@ -46,8 +46,9 @@ def timed_trajectory(times_s: Sequence[float], points_m: np.ndarray, limits: Any
     vel[0] = (p[1] - p[0]) / (t[1] - t[0])
     vel[-1] = (p[-1] - p[-2]) / (t[-1] - t[-2])
     # A waypoint repeated (a hold) must be passed at rest, or the path overshoots it.
+    rows = p.tolist()
     for i in range(1, len(p) - 1):
-        if np.allclose(p[i], p[i - 1]) or np.allclose(p[i], p[i + 1]):
+        if _allclose(rows[i], rows[i - 1]) or _allclose(rows[i], rows[i + 1]):
             vel[i] = 0.0
     segs = [rest_segment(p[i], vel[i], p[i + 1], vel[i + 1], t[i], t[i + 1])
             for i in range(len(t) - 1)]
@@ -61,6 +62,15 @@ def timed_trajectory(times_s: Sequence[float], points_m: np.ndarray, limits: Any
         raise ValueError(f"waypoints {t[0]}..{t[-1]} s: desired trajectory violates the limits "
                          f"({rep.reason})")
     return traj
+
+
+def _allclose(a: list[float], b: list[float]) -> bool:
+    """``np.allclose(a, b)`` (its default tolerances, its arithmetic) for two points as
+    lists: the band projection's paths have dozens of waypoints, and numpy's call costs
+    ~50 us where this costs 1."""
+    if not all(map(math.isfinite, a + b)):
+        return bool(np.allclose(a, b))
+    return all(abs(x - y) <= 1e-8 + 1e-5 * abs(y) for x, y in zip(a, b, strict=True))
 
 
 #: Sampling step [s] of the band projection of ``w_G,d`` (:meth:`PlanningT.band_shadow`).

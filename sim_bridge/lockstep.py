@@ -19,6 +19,10 @@ With ``out_dir`` the run folder of docs/run-folder.md is written (one MCAP per a
 ``summary.json``); the summary returned is computed from in-memory data, independently of
 the logs (``giveway analyze`` recomputes it from them).
 
+Between events, without a run folder, faults or a formation, the quadrotors fly spans of
+quiet steps in one compiled call (``sim_bridge.quiet_spans``: no datagram due or in flight,
+both units quiet by their own ``quiet_until``), bit for bit as step by step.
+
 Faults (``onboard.config.faults``, docs/faults.md) are injected where they happen: a frozen
 telemetry in :class:`Telemetry`, a stalled or slow control unit and a shifted clock in the
 loop of :func:`run`, a push as a force on the vehicle, a blackout at the radios.

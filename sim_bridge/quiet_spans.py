@@ -119,11 +119,17 @@ class QuietSpans:
         n_air = np.zeros(2, dtype=np.int64)
         z = np.empty((m, 2, 6))
         bound = np.empty(2)
+        tls = []  # each agent's clock at the span's steps
         for a, (name, veh, unit, ahead) in enumerate(zip(self._agents, self._veh, self._units,
                                                          self._ahead, strict=True)):
-            traj = trajs[name]
-            for j, tt in enumerate(tj):
-                ref[j, a] = traj.flat_outputs(tt + ahead)
+            traj, tl = trajs[name], [tt + ahead for tt in tj]
+            tls.append(tl)
+            many = getattr(traj, "flat_outputs_many", None)
+            if many is not None:
+                many(tl, ref[:, a])
+            else:
+                for j, tt in enumerate(tl):
+                    ref[j, a] = traj.flat_outputs(tt)
             n_air[a] = veh.air_span(t, air[:, a])
             z[:, a] = veh.noise.peek(m)
             bound[a] = unit.quiet_until()[1] * BOUND_SHARE
@@ -134,13 +140,12 @@ class QuietSpans:
         if done == 0:
             return 0
         t_last = tj[done - 1]  # the fixes' time
-        for a, (name, veh, unit, ahead) in enumerate(zip(self._agents, self._veh, self._units,
-                                                         self._ahead, strict=True)):
+        for a, (name, veh, unit) in enumerate(zip(self._agents, self._veh, self._units,
+                                                  strict=True)):
             veh.noise.take(done)
             flown[a, k:k + done] = p_out[:done, a]
             p_ref[a, k:k + done] = ref[:done, a, 0]
-            unit.skip_quiet([tt + ahead for tt in tj[:done]], e_out[:done, a],
-                            ref[:done, a, 0])
+            unit.skip_quiet(tls[a][:done], e_out[:done, a], ref[:done, a, 0])
             fixes[name].fresh(t_last)
         self.spans += 1
         self.steps += done

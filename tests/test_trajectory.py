@@ -332,3 +332,18 @@ def test_hodograph_pieces_cover_exactly_the_window():
     # a window ending on a breakpoint takes the left segment only (its left limit)
     assert traj.hodograph_pieces(1, 2.0, 6.0).shape[0] == 2
     np.testing.assert_allclose(traj.start_flat_outputs(), traj.flat_outputs(0.0), atol=1e-9)
+
+
+def test_flat_outputs_many_is_flat_outputs_at_each_time():
+    """The many-times form gives each time's flat outputs to the bit, holds included."""
+    rng = np.random.default_rng(3)
+    bp = np.cumsum(rng.uniform(0.5, 2.0, size=7)) - 1.0
+    traj = Trajectory([BezierCurve(rng.normal(size=(10, 3)) * 4.0, a, b)
+                       for a, b in zip(bp[:-1], bp[1:], strict=True)])
+    ts = np.concatenate([[traj.t0 - 1.0, traj.t0, traj.t1, traj.t1 + 2.0],
+                         rng.uniform(traj.t0, traj.t1, size=300), traj.breakpoints]).tolist()
+    got = traj.flat_outputs_many(ts, np.empty((len(ts), 5, 3)))
+    for t, g in zip(ts, got, strict=True):
+        assert np.array_equal(g, traj.flat_outputs(t)), t
+    with pytest.raises(ValueError, match="finite"):
+        traj.flat_outputs_many([0.0, math.nan], np.empty((2, 5, 3)))

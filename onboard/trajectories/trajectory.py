@@ -439,6 +439,22 @@ class Trajectory:
         return out.copy()
 
     # -- structure ------------------------------------------------------------------------
+    def flat_outputs_many(self, t_s: Sequence[float], out: FloatArray) -> FloatArray:
+        """:meth:`flat_outputs` at each of the times ``t_s`` into ``out`` (len(t_s), 5, n):
+        the same arithmetic per time (one matrix-vector product each, as the single call's),
+        without its memo and copies; for a shell that flies many control periods at once."""
+        bp = self._bp_list
+        t0, t1, last = bp[0], bp[-1], len(bp) - 2
+        rows_all, exps, width = self._rows(), self._exps, (FLAT_ORDER + 1) * self._n
+        for j, t in enumerate(t_s):
+            if not t0 <= t <= t1:
+                out[j] = self.flat_outputs(t)  # holds (or refuses a non-finite time)
+                continue
+            i = min(bisect_right(bp, t) - 1, last)
+            x = (t - bp[i]) / (bp[i + 1] - bp[i]) - 0.5
+            out[j] = (rows_all[i, :width] @ (x**exps)).reshape(FLAT_ORDER + 1, self._n)
+        return out
+
     def split(self, t: float) -> tuple[Trajectory, Trajectory]:
         """Split at ``t`` with ``t0 < t < t1`` into trajectories on ``[t0, t]`` and ``[t, t1]``."""
         head, tail = self.pieces(t)

@@ -10,7 +10,8 @@ the kernels' numba compilation, or loading them from the cache). In the same run
 alternating with it so that the machine's load hits both alike:
 
 * ``--compare-src DIR``: the same measurement in a subprocess importing giveway from another
-  checkout (``git archive COMMIT | tar -x -C DIR``), e.g. the commit before a change;
+  checkout (``git archive COMMIT | tar -x -C DIR``), e.g. the commit before a change, its
+  timed run after an untimed one (kernels loaded);
 * rotorpy 3.0's own circle example at 100 Hz (benchmarks/rotorpy_ratio.py has the set-up),
   if its interpreter exists.
 
@@ -31,9 +32,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
+# The other tree's run is timed after one untimed run in the same process, as this tree's
+# repeats are: the first call of each kernel loads its machine code from the cache.
 _ONE = r"""
 import json, sys, time
 from sim_bridge.lockstep import run
+run(sys.argv[1], 1)
 c0, w0 = time.process_time(), time.perf_counter()
 s = run(sys.argv[1], 1)
 print(json.dumps({"cpu_s": time.process_time() - c0, "wall_s": time.perf_counter() - w0,

@@ -8,7 +8,9 @@ The scenario's own ``[campaign]`` ranges (for ``relay``: loss, bursts, extra del
 first swerve's time and the steady wind), every run full length, summaries only (no run
 folders). The campaign folder (default ``flight_logs/campaign_10k_<scenario>_<model>``) is
 resumable: run the same command again after a stop and only the missing indices run, so
-the 10,000 runs can be spread over several sittings or machines (docs/campaigns.md).
+the 10,000 runs can be spread over several sittings or machines (docs/campaigns.md). Before
+resuming, ``--recheck N`` (default 8) finished runs drawn at random fly again: a folder begun
+by code that flies differently is refused (``offboard.campaign.recheck``).
 
 Prints the throughput of this sitting (runs per minute of wall time), the runs with
 ``s < s_min`` and ``s > s_max``, and the exact one-sided 95 % Clopper-Pearson upper bound on
@@ -25,7 +27,13 @@ import sys
 import time
 from pathlib import Path
 
-from offboard.campaign import CampaignConfig, aggregate, read_results, run_campaign
+from offboard.campaign import (
+    CampaignConfig,
+    aggregate,
+    read_results,
+    recheck,
+    run_campaign,
+)
 from onboard.config.scenarios import campaign_ranges, load_scenario
 
 
@@ -38,6 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--engine", default="local", choices=("local", "ray"))
     ap.add_argument("--address", default=None)
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--recheck", type=int, default=8,
+                    help="finished runs to fly again before resuming (0: none)")
     args = ap.parse_args(argv)
     scen = load_scenario(args.scenario)
     ranges = {k: list(v) for k, v in campaign_ranges(scen).items()}
@@ -45,6 +55,13 @@ def main(argv: list[str] | None = None) -> int:
                             runner_kwargs={"vehicle_model": args.vehicle_model})
     out = args.out or Path("flight_logs") / f"campaign_10k_{args.scenario}_{args.vehicle_model}"
     before = len(read_results(out))
+    if before and args.recheck > 0:
+        n, differ = recheck(config, out, args.recheck, seed=before)
+        print(f"recheck: {n - len(differ)} of {n} finished runs flown again identically")
+        if differ:
+            print(f"REFUSED: this code flies runs {differ} of {out} differently; its results "
+                  "are not this code's (start a new folder)", file=sys.stderr)
+            return 1
     load0 = os.getloadavg()[0]
     w0 = time.perf_counter()
     records = run_campaign(config, args.runs, out, jobs=args.jobs, engine=args.engine,

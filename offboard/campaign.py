@@ -362,6 +362,35 @@ def run_campaign(
     return [done[i] for i in sorted(done) if i < n_runs]
 
 
+def recheck(config: CampaignConfig, out: str | Path, n_runs: int, *, seed: int = 0,
+            runner: str = DEFAULT_RUNNER) -> tuple[int, list[int]]:
+    """Fly again, in this process, ``n_runs`` finished runs of the campaign folder ``out``
+    drawn at random (``seed``); ``(runs flown, indices whose summary differs)``.
+
+    A campaign folder may be resumed by other code than the one that began it (another
+    sitting, machine or commit): its results still count only if that code flies them the
+    same. Summaries are compared field for field, the wall clock aside.
+    """
+    import random
+
+    out = Path(out)
+    _check_config(out, config)
+    done = [r for r in read_results(out) if r.get("error") is None]
+    pick = random.Random(seed).sample(done, min(n_runs, len(done)))
+    if not pick:
+        return 0, []
+    specs = {s.index: s for s in plan_runs(config, max(r["index"] for r in pick) + 1)}
+
+    def comparable(summary: Mapping[str, Any]) -> dict[str, Any]:
+        return {k: v for k, v in jsonable(dict(summary)).items() if k != "wall_s"}
+
+    differ = [r["index"] for r in pick
+              if (got := execute(config, specs[r["index"]], runner))["summary"] is None
+              or json.loads(json.dumps(comparable(got["summary"])))
+              != comparable(r["summary"])]
+    return len(pick), sorted(differ)
+
+
 # --------------------------------------------------------------------------- aggregate
 
 

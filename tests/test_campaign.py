@@ -184,3 +184,21 @@ def test_ray_engine_gives_the_same_results(tmp_path: Path) -> None:
 def test_address_needs_the_ray_engine(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="--engine ray"):
         run_campaign(_config(), 1, tmp_path, address="127.0.0.1:6379")
+
+
+def test_recheck_flies_finished_runs_again_and_names_those_that_differ(tmp_path: Path):
+    """A folder resumed by other code: its finished runs, flown again, must match; a
+    summary this code does not reproduce is named (here one edited by hand)."""
+    cfg = CampaignConfig("relay", 11, _fast_ranges(), **FAST)
+    out = tmp_path / "c"
+    run_campaign(cfg, 3, out, jobs=1, progress=False)
+    assert campaign.recheck(cfg, out, 3) == (3, [])
+    lines = (out / campaign.RESULTS_FILE).read_text().splitlines()
+    rec = json.loads(lines[1])
+    rec["summary"]["min_separation_m"] += 1e-9
+    lines[1] = json.dumps(rec)
+    (out / campaign.RESULTS_FILE).write_text("\n".join(lines) + "\n")
+    assert campaign.recheck(cfg, out, 3) == (3, [rec["index"]])
+    assert campaign.recheck(cfg, out, 1, seed=4)[0] == 1
+    with pytest.raises(ValueError):
+        campaign.recheck(_config(), out, 1)  # another campaign's folder

@@ -357,8 +357,7 @@ class QuadrotorVehicle:
         (m,) into ``out`` (m, n, 3), as :meth:`act` asks for each; the rows used per period
         (0: calm, ``out`` untouched)."""
         n = self._n_physics
-        first = self._quad.air_steps(float(t[0]), (0.0, 0.0, 0.0), n)
-        if not len(first):
+        if self._quad.wind is None:  # calm: air_steps gives no rows
             return 0
         many = getattr(self._quad.wind, "air_velocities_mps", None)
         if many is None:  # one call per period, as act makes them

@@ -67,18 +67,20 @@ class QuietSpans:
             (c0.kc, c0.cs, c0.vc, c0.qc), (c1.kc, c1.cs, c1.vc, c1.qc), strict=True))
         self._sigma = np.array([c0.sigma, c1.sigma])
         self._save = np.empty((2, _cl.BUFFER_SIZE))
-        self.spans = self.steps = 0  # flown at once (for the benchmarks' accounting)
 
-    def _thresholds(self) -> list[tuple[float, float]] | None:
+    def _thresholds(self) -> tuple[list[tuple[float, float]], list[float]] | None:
         """Per agent: its clock offset and the time (its clock) before which its unit and
-        radio stay quiet; ``None`` when either agent's next step may not be quiet."""
-        out = []
+        radio stay quiet, and the tracking error its unit's quiet steps may measure;
+        ``None`` when either agent's next step may not be quiet."""
+        until, bounds = [], []
         for unit, radio, ahead in zip(self._units, self._radios, self._ahead, strict=True):
-            t_until = min(unit.quiet_until()[0], radio.quiet_until() - QUIET_MARGIN_S)
+            t_unit, bound = unit.quiet_until()
+            t_until = min(t_unit, radio.quiet_until() - QUIET_MARGIN_S)
             if t_until == -math.inf:
                 return None
-            out.append((ahead, t_until))
-        return out
+            until.append((ahead, t_until))
+            bounds.append(bound)
+        return until, bounds
 
     def _last_step(self, k: int, until: list[tuple[float, float]]) -> int:
         """The last step from ``k`` on that may be flown quietly (``< k``: none)."""
@@ -107,8 +109,8 @@ class QuietSpans:
             ) -> int:
         """Fly the quiet steps from ``k`` at once; the steps flown (0: take step ``k`` the
         long way). Fills ``flown`` and ``p_ref`` (agents, steps, 3) for them, as the loop."""
-        until = self._thresholds()
-        m = 0 if until is None else self._last_step(k, until) - k + 1
+        quiet = self._thresholds()
+        m = 0 if quiet is None else self._last_step(k, quiet[0]) - k + 1
         if m < MIN_SPAN_STEPS:
             return 0
         dt, n = self._dt, self._n
@@ -118,10 +120,10 @@ class QuietSpans:
         air = np.zeros((m, 2, n, 3))
         n_air = np.zeros(2, dtype=np.int64)
         z = np.empty((m, 2, 6))
-        bound = np.empty(2)
+        bound = np.array(quiet[1]) * BOUND_SHARE
         tls = []  # each agent's clock at the span's steps
-        for a, (name, veh, unit, ahead) in enumerate(zip(self._agents, self._veh, self._units,
-                                                         self._ahead, strict=True)):
+        for a, (name, veh, ahead) in enumerate(zip(self._agents, self._veh, self._ahead,
+                                                   strict=True)):
             traj, tl = trajs[name], [tt + ahead for tt in tj]
             tls.append(tl)
             many = getattr(traj, "flat_outputs_many", None)
@@ -132,7 +134,6 @@ class QuietSpans:
                     ref[j, a] = traj.flat_outputs(tt)
             n_air[a] = veh.air_span(t, air[:, a])
             z[:, a] = veh.noise.peek(m)
-            bound[a] = unit.quiet_until()[1] * BOUND_SHARE
         p_out, e_out = np.empty((m, 2, 3)), np.empty((m, 2, 3))
         done = _cl.span_kernel(*self._bufs, z, t, ref, air, n_air, n, self._dt_physics,
                                self._kc, self._sigma, self._cs, self._vc, self._qc, bound,
@@ -147,6 +148,4 @@ class QuietSpans:
             p_ref[a, k:k + done] = ref[:done, a, 0]
             unit.skip_quiet(tls[a][:done], e_out[:done, a], ref[:done, a, 0])
             fixes[name].fresh(t_last)
-        self.spans += 1
-        self.steps += done
         return done

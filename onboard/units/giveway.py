@@ -438,6 +438,12 @@ def _request_due(cfg: GiveWayConfig, t: float, sched: Schedule, requests: tuple,
     return t >= sched.t_request_s and t - t_last >= min_inter_event_time(cfg.events, tau)
 
 
+def _standon_limits_now(cfg: GiveWayConfig, st: GiveWayState) -> MotionLimits:
+    """The stand-on's limits ``P_S`` is built for: those it stated, else the briefed ones
+    (what ``_standon_motion`` puts into the step's configuration without an ``S_S``)."""
+    return cfg.standon_limits if st.standon_limits is None else st.standon_limits
+
+
 def _quiet_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalState,
                 inbox: Sequence[Any]) -> tuple[GiveWayState, StepOutput] | None:
     """The step when nothing is new but the own tracking error, or ``None`` when the full
@@ -455,23 +461,31 @@ def _quiet_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalStat
     sample, est = st.sample, st.delay
     if margin_changed or sample.position_error_m < max(told, cfg.standon_error_m):
         return None
-    limits = cfg.standon_limits if st.standon_limits is None else st.standon_limits
+    limits = _standon_limits_now(cfg, st)
     traj = st.trajectory
     if (_delay_stale(cfg, est, sample, limits, t, traj.flat_outputs(t)[0])[1]
             or _react_due(cfg, sched, sample, st.reacted_t_s, st.reacted_on_s, t)
             or _request_due(cfg, t, sched, st.requests, st.outstanding, _tau(est),
                             _answer_bound(cfg, est, st.rtts_s))):
         return None
-    new = GiveWayState(
-        trajectory=traj, mode=st.mode, sample=sample, standon_traj=st.standon_traj,
-        schedule=sched, seq=st.seq, requests=st.requests, outstanding=st.outstanding,
-        delay=est, delay_state=st.delay_state, rtts_s=st.rtts_s, reacted_t_s=st.reacted_t_s,
-        reacted_on_s=st.reacted_on_s, verified_until_s=st.verified_until_s,
-        push_t_s=st.push_t_s, observed_error_m=track[0][1] if track else 0.0,
-        track_window=track, standon_told=st.standon_told, t_step_s=t, clock=st.clock,
-        last_reply_s=st.last_reply_s, standon_limits=st.standon_limits, armed=st.armed)
     p_set = predict(sample, limits, t) if cfg.emit_prediction else None
-    return new, StepOutput((), traj, False, tuple(events), p_set, est, None)
+    return _quiet_state(st, t, track), StepOutput((), traj, False, tuple(events), p_set, est,
+                                                  None)
+
+
+def _quiet_state(st: GiveWayState, t: float, window: tuple) -> GiveWayState:
+    """``st`` after quiet steps up to ``t``: the step time, the tracking window and the error
+    observed from it (built field by field: ``dataclasses.replace`` costs ~9 us, about half
+    of a quiet step)."""
+    return GiveWayState(
+        trajectory=st.trajectory, mode=st.mode, sample=st.sample, standon_traj=st.standon_traj,
+        schedule=st.schedule, seq=st.seq, requests=st.requests, outstanding=st.outstanding,
+        delay=st.delay, delay_state=st.delay_state, rtts_s=st.rtts_s,
+        reacted_t_s=st.reacted_t_s, reacted_on_s=st.reacted_on_s,
+        verified_until_s=st.verified_until_s, push_t_s=st.push_t_s,
+        observed_error_m=window[0][1] if window else 0.0, track_window=window,
+        standon_told=st.standon_told, t_step_s=t, clock=st.clock,
+        last_reply_s=st.last_reply_s, standon_limits=st.standon_limits, armed=st.armed)
 
 
 def quiet_until(cfg: GiveWayConfig, st: GiveWayState, speed_bound_mps: float) -> float:
@@ -492,7 +506,7 @@ def quiet_until(cfg: GiveWayConfig, st: GiveWayState, speed_bound_mps: float) ->
             or sample.position_error_m < max(st.standon_told[1], cfg.standon_error_m)):
         return -math.inf
     t = st.t_step_s
-    limits = cfg.standon_limits if st.standon_limits is None else st.standon_limits
+    limits = _standon_limits_now(cfg, st)
     d_max, stale = _delay_stale(cfg, est, sample, limits, t, st.trajectory.flat_outputs(t)[0])
     if stale:
         return -math.inf
@@ -528,10 +542,8 @@ def skip_quiet(cfg: GiveWayConfig, st: GiveWayState, t_s: Sequence[float], p_m: 
     :func:`quiet_error_bound_m`) at the times ``t_s``, with the estimated positions ``p_m``
     and references ``p_ref_m`` (n, 3) they measured: the step time and the tracking window
     (and the error observed from it), as the quiet steps leave them."""
-    window = window_after_quiet_steps(st.track_window, t_s, p_m, p_ref_m,
-                                      cfg.events.own_error_m)
-    return dataclasses.replace(st, t_step_s=t_s[-1], track_window=window,
-                               observed_error_m=window[0][1] if window else 0.0)
+    return _quiet_state(st, t_s[-1], window_after_quiet_steps(
+        st.track_window, t_s, p_m, p_ref_m, cfg.events.own_error_m))
 
 
 def giveway_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalState,

@@ -18,10 +18,11 @@ from _same import same
 
 import onboard.units.giveway as gw
 import sim_bridge.quiet_spans as qs
-from onboard.config.scenarios import load_scenario
+from onboard.config.scenarios import apply_overrides, load_scenario
 from onboard.runtime.radio import RadioCore
 from onboard.units.giveway import GiveWayUnit
-from onboard.units.interfaces import tracking_error_m
+from onboard.link.messages import Request
+from onboard.units.interfaces import LocalState, tracking_error_m
 from onboard.units.standon import StandOnUnit
 from sim_bridge.lockstep import NoiseStream, run
 
@@ -99,6 +100,13 @@ def test_no_spans_with_a_run_folder_or_faults(tmp_path, spans_seen):
     assert spans_seen["steps"] == 0
 
 
+def _slow_link():
+    """The relay on a link slower than its model (the campaign's extra delay and loss):
+    scheduled S_S come late or are lost."""
+    return apply_overrides(load_scenario("relay"), {"channel.extra_delay_s": 0.18,
+                                                     "channel.loss": 0.25})
+
+
 def test_quiet_until_is_sound(monkeypatch):
     """Flown step by step: each step that a unit's quiet_until (from its state after the
     step before) calls quiet, given its empty inbox and tracking within the bound, is
@@ -108,6 +116,10 @@ def test_quiet_until_is_sound(monkeypatch):
     before its quiet_until."""
     monkeypatch.setattr(qs, "MIN_SPAN_STEPS", 10**9)
     checked = {"give_way": 0, "stand_on": 0, "radio": 0, "excursion": 0}
+    # The give-way's quiet steps of two kinds the thresholds must get exactly right: a
+    # request due but held back while the scheduled S_S may still come, and an excursion
+    # whose largest error has left the window without lowering the margin.
+    held = {"request_held": 0, "margin_kept": 0}
     gw_step, so_step, due = GiveWayUnit.step, StandOnUnit.step, RadioCore.due
 
     def skipped(unit, before, t, local):
@@ -131,6 +143,11 @@ def test_quiet_until_is_sound(monkeypatch):
             assert same(skipped(self, before, t, local), self.state), t
             checked["give_way"] += 1
             checked["excursion"] += bool(before.track_window)
+            held["request_held"] += gw._request_due(
+                self.cfg, t, before.schedule, before.requests, before.outstanding,
+                gw._tau(before.delay), gw._answer_bound(self.cfg, before.delay, before.rtts_s))
+            held["margin_kept"] += bool(before.track_window) and (
+                t >= before.track_window[0][0] + gw.TRACK_WINDOW_S)
         return out
 
     def so_checked(self, t, local, inbox):
@@ -158,7 +175,10 @@ def test_quiet_until_is_sound(monkeypatch):
     monkeypatch.setattr(RadioCore, "due", due_checked)
     run("relay", 5)
     run(_windy(0.6), 6)
+    # Scheduled S_S late or lost: the request held back while each may still come.
+    run(_slow_link(), 2)
     assert min(checked.values()) > 1000
+    assert min(held.values()) > 100, held
 
 
 def test_noise_stream_is_the_vehicles_own_draws():
@@ -208,3 +228,52 @@ def test_span_kernel_stops_at_the_bound():
                           np.stack([x.qc for x in c]), np.array([0.2, 0.2]),
                           np.empty((4, 2, 3)), np.empty((4, 2, 3)),
                           np.empty((2, cl.BUFFER_SIZE))) == 4
+
+
+def test_held_request_is_quiet_until_the_scheduled_data_is_overdue(monkeypatch):
+    """A request due while the scheduled S_S may still come is held back, quietly, until
+    that S_S is overdue: from held steps of a slow link's run, with the S_S then never
+    coming (empty inboxes, tracking on the plan), every step before quiet_until is quiet,
+    the first from it on is not (quiet_until is neither late nor a step early), and the
+    request goes out."""
+    captured = []
+    step = GiveWayUnit.step
+
+    def held(unit: GiveWayUnit, t: float) -> bool:
+        b = unit.state
+        args = (unit.cfg, t, b.schedule, b.requests, b.outstanding, gw._tau(b.delay),
+                gw._answer_bound(unit.cfg, b.delay, b.rtts_s))
+        return (b.schedule is not None and gw._request_due(*args)
+                and not gw._request_sent(*args, b.armed, b.sample)[0])
+
+    def capture(self, t, local, inbox):
+        if len(captured) < 3 and not inbox and held(self, t):
+            captured.append((self.cfg, self.state, self._speed_bound))
+        return step(self, t, local, inbox)
+
+    monkeypatch.setattr(GiveWayUnit, "step", capture)
+    scen = _slow_link()
+    run(scen, 2)
+    monkeypatch.setattr(GiveWayUnit, "step", step)
+    assert len(captured) == 3
+    dt = 1.0 / scen.control_hz
+    requested = []
+    for cfg, state, _ in captured:
+        unit = GiveWayUnit(cfg)
+        unit.state = state
+        until, _ = unit.quiet_until()
+        assert until > state.t_step_s + dt  # the hold is quiet, where it was not before
+        t = state.t_step_s
+        while True:
+            t += dt
+            traj = unit.state.trajectory
+            local = LocalState(traj.flat_outputs(t)[0].copy(), traj.eval(t, 1))
+            quiet = gw._quiet_step(cfg, unit.state, t, local, ()) is not None
+            out = unit.step(t, local, ())
+            if t < until:
+                assert quiet and not out.outbox, t
+            else:
+                assert not quiet, (t, until)
+                requested.append(any(isinstance(m, Request) for m in out.outbox))
+                break
+    assert any(requested)  # the held request went out, the scheduled S_S being overdue

@@ -7,6 +7,7 @@ units from a scenario.
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import math
 from collections.abc import Sequence
@@ -438,6 +439,24 @@ def _request_due(cfg: GiveWayConfig, t: float, sched: Schedule, requests: tuple,
     return t >= sched.t_request_s and t - t_last >= min_inter_event_time(cfg.events, tau)
 
 
+def _request_sent(cfg: GiveWayConfig, t: float, sched: Schedule, requests: tuple,
+                  outstanding: bool, tau: float, resend_s: float, armed: tuple,
+                  sample: StandOnSample) -> tuple[bool, bool]:
+    """``(sent, lost)``: a request goes out (:func:`_request_due`, unless the scheduled
+    ``S_S`` it would duplicate is on its way), and whether that is because the scheduled
+    ``S_S`` is overdue (lost)."""
+    due = _request_due(cfg, t, sched, requests, outstanding, tau, resend_s)
+    nxt = _next_armed(cfg, armed, sample)
+    if due and not outstanding and nxt is not None and nxt[1] <= t + 1e-9:
+        # The article's flow: the stand-on sends S_S unasked at the scheduled time, which
+        # has come: its data is no older than a request's sent now would be. A request
+        # only once that S_S is overdue (lost); one for a time still to come, which is too
+        # late for this schedule (the request is due), goes out at once.
+        due = t >= nxt[1] + resend_s - 1e-9
+        return due, due
+    return due, False
+
+
 def _standon_limits_now(cfg: GiveWayConfig, st: GiveWayState) -> MotionLimits:
     """The stand-on's limits ``P_S`` is built for: those it stated, else the briefed ones
     (what ``_standon_motion`` puts into the step's configuration without an ``S_S``)."""
@@ -465,8 +484,8 @@ def _quiet_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalStat
     traj = st.trajectory
     if (_delay_stale(cfg, est, sample, limits, t, traj.flat_outputs(t)[0])[1]
             or _react_due(cfg, sched, sample, st.reacted_t_s, st.reacted_on_s, t)
-            or _request_due(cfg, t, sched, st.requests, st.outstanding, _tau(est),
-                            _answer_bound(cfg, est, st.rtts_s))):
+            or _request_sent(cfg, t, sched, st.requests, st.outstanding, _tau(est),
+                             _answer_bound(cfg, est, st.rtts_s), st.armed, sample)[0]):
         return None
     p_set = predict(sample, limits, t) if cfg.emit_prediction else None
     return _quiet_state(st, t, track), StepOutput((), traj, False, tuple(events), p_set, est,
@@ -519,15 +538,31 @@ def quiet_until(cfg: GiveWayConfig, st: GiveWayState, speed_bound_mps: float) ->
     tau = _tau(est)
     t_last = st.requests[-1][1] if st.requests else -math.inf
     t_min = min_inter_event_time(cfg.events, tau)
+    resend_s = _answer_bound(cfg, est, st.rtts_s)
     if cfg.request_period_s is not None:
         request = t_last + cfg.request_period_s - 1e-9
     elif st.outstanding:
-        request = t_last + max(_answer_bound(cfg, est, st.rtts_s), t_min) - 1e-9
+        request = t_last + max(resend_s, t_min) - 1e-9
     else:
         request = max(sched.t_request_s, t_last + t_min)
-    if st.track_window:  # its largest error leaves the window: the margin may fall
-        until = min(until, st.track_window[0][0] + TRACK_WINDOW_S)
+    nxt = None if st.outstanding else _next_armed(cfg, st.armed, sample)
+    if nxt is not None and request >= nxt[1] - 1e-9:
+        # Due once the scheduled S_S's time has come: held back until it is overdue
+        # (_request_sent), for up to an answer bound of steps with nothing to do.
+        request = max(request, nxt[1] + resend_s - 1e-9)
+    if st.track_window:  # its largest errors leave the window: the margin may fall
+        until = min(until, _margin_kept_until(cfg.events.own_error_m, st.track_window))
     return min(until, react, request) - QUIET_MARGIN_S
+
+
+def _margin_kept_until(declared: float, window: tuple) -> float:
+    """The time [s] up to which ``window``'s errors alone keep the margin in force
+    (:func:`_track_margin_m`): when the last of its leading errors that round to that
+    margin leaves the window (errors decrease along it). A quiet step's error stays below
+    the margin, so it cannot raise it, nor lower it before then."""
+    margin = _track_margin_m(declared, window)
+    k = bisect.bisect_right(window, -margin, key=lambda e: -_track_margin_m(declared, (e,)))
+    return window[max(k, 1) - 1][0] + TRACK_WINDOW_S
 
 
 def quiet_error_bound_m(cfg: GiveWayConfig, st: GiveWayState) -> float:
@@ -727,15 +762,8 @@ def full_step(cfg: GiveWayConfig, st: GiveWayState, t: float, local: LocalState,
 
     # (1) requests: event-based at t_c,k, or periodic; retry when the answer is overdue.
     tau = _tau(est)
-    due = _request_due(cfg, t, sched, requests, outstanding, tau, resend_s)
-    lost = False
-    nxt = _next_armed(cfg, armed, sample)
-    if due and not outstanding and nxt is not None and nxt[1] <= t + 1e-9:
-        # The article's flow: the stand-on sends S_S unasked at the scheduled time, which
-        # has come: its data is no older than a request's sent now would be. A request
-        # only once that S_S is overdue (lost); one for a time still to come, which is too
-        # late for this schedule (the request is due), goes out at once.
-        lost = due = t >= nxt[1] + resend_s - 1e-9
+    due, lost = _request_sent(cfg, t, sched, requests, outstanding, tau, resend_s, armed,
+                              sample)
     if due:
         seq += 1
         req_seq = seq

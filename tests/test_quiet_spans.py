@@ -19,9 +19,9 @@ from _same import same
 import onboard.units.giveway as gw
 import sim_bridge.quiet_spans as qs
 from onboard.config.scenarios import apply_overrides, load_scenario
+from onboard.link.messages import Request
 from onboard.runtime.radio import RadioCore
 from onboard.units.giveway import GiveWayUnit
-from onboard.link.messages import Request
 from onboard.units.interfaces import LocalState, tracking_error_m
 from onboard.units.standon import StandOnUnit
 from sim_bridge.lockstep import NoiseStream, run

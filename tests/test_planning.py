@@ -595,3 +595,43 @@ def test_timed_trajectory_hold_test_is_numpys_allclose(a, d, scale):
          for x, dx in zip(a, d, strict=True)]
     assert _allclose(a, b) == bool(np.allclose(a, b))
     assert _allclose(b, a) == bool(np.allclose(b, a))
+
+
+def _check_every_level(traj, limits, reactive):
+    """check_limits judged in full at every hull level (no shortcut): the reference."""
+    import onboard.planning.limits as lim
+    from onboard.trajectories.bezier import subdivide_points
+
+    vel, acc = traj.hodograph_pieces(1), traj.hodograph_pieces(2)
+    for parts in lim.HULL_PARTS:
+        v = subdivide_points(vel, parts).reshape(-1, 3)
+        a = subdivide_points(acc, parts).reshape(-1, 3)
+        lift = a[:, 2] + GRAVITY_MPS2
+        a_h2 = a[:, 0] ** 2 + a[:, 1] ** 2
+        rep = lim._judge(math.sqrt(float((v * v).sum(axis=1).max())),
+                         lim._tilt_bound(np.sqrt(a_h2), lift), float(lift.min()),
+                         math.sqrt(float((a_h2 + lift * lift).max())), limits, reactive)
+        if rep.ok:
+            return rep, parts
+    return rep, parts
+
+
+def test_check_limits_reports_what_every_level_judged_in_full_reports():
+    """check_limits skips the rest of a coarse hull once its speed fails, and formats no
+    reason for a coarse hull that fails: its report is still the full judgement's, field
+    for field, for rest-to-rest moves passing at once, only on the finer hull, or never
+    (speed, tilt and thrust violations alike)."""
+    rng = np.random.default_rng(3)
+    limits = Limits(v_max_mps=2.0, tilt_max_deg=25.0, thrust_min_mps2=8.0,
+                    thrust_max_mps2=11.5)
+    seen = set()
+    for _ in range(300):
+        d = rng.uniform(-1.0, 1.0, 3) * rng.uniform(0.2, 6.0)
+        v0, v1 = rng.uniform(-1.0, 1.0, (2, 3)) * rng.uniform(0.0, 1.2)
+        traj = Trajectory([rest_segment(np.zeros(3), v0, d, v1, 0.0, rng.uniform(0.8, 8.0))])
+        reactive = bool(rng.integers(2))
+        got = check_limits(traj, limits, reactive=reactive)
+        want, parts = _check_every_level(traj, limits, reactive)
+        assert got == want
+        seen.add(f"ok on {parts}" if got.ok else got.reason.split(" ")[0])
+    assert seen == {"ok on 1", "ok on 8", "speed", "tilt", "thrust"}, seen

@@ -143,20 +143,22 @@ class LimitReport:
 
 
 def _judge(speed: float, tilt: float, f_lo: float, f_hi: float, limits: Limits,
-           reactive: bool) -> LimitReport:
+           reactive: bool, explain: bool = True) -> LimitReport | None:
+    """The report of these hull bounds; ``None`` for a violated one if not ``explain``
+    (a finer hull decides, and only its reason is ever read: the planner tries thousands
+    of candidates, most of which fail the first hull)."""
     cap = limits.speed_cap_mps(reactive)
-    reason = ""
     if speed > cap:
-        reason = _beyond("speed bound", speed, "exceeds cap", cap, "m/s")
+        why = ("speed bound", speed, "exceeds cap", cap, "m/s")
     elif tilt > limits.tilt_max_deg:
-        reason = _beyond("tilt bound", tilt, "exceeds tilt_max_deg", limits.tilt_max_deg, "deg")
+        why = ("tilt bound", tilt, "exceeds tilt_max_deg", limits.tilt_max_deg, "deg")
     elif f_hi > limits.thrust_max_mps2:
-        reason = _beyond("thrust bound", f_hi, "exceeds thrust_max", limits.thrust_max_mps2,
-                         "m/s^2")
+        why = ("thrust bound", f_hi, "exceeds thrust_max", limits.thrust_max_mps2, "m/s^2")
     elif f_lo < limits.thrust_min_mps2:
-        reason = _beyond("thrust bound", f_lo, "below thrust_min", limits.thrust_min_mps2,
-                         "m/s^2")
-    return LimitReport(not reason, reason or "ok", speed, tilt, f_lo, f_hi)
+        why = ("thrust bound", f_lo, "below thrust_min", limits.thrust_min_mps2, "m/s^2")
+    else:
+        return LimitReport(True, "ok", speed, tilt, f_lo, f_hi)
+    return LimitReport(False, _beyond(*why), speed, tilt, f_lo, f_hi) if explain else None
 
 
 def _beyond(what: str, value: float, relation: str, bound: float, unit: str) -> str:
@@ -201,15 +203,19 @@ def check_limits(
     acc = traj.hodograph_pieces(2, t_a, t_b)
     if vel.shape[0] == 0:
         return _hover_report(limits, reactive)
+    finest = HULL_PARTS[-1]
     for parts in HULL_PARTS:
         v = subdivide_points(vel, parts).reshape(-1, 3)
+        speed = math.sqrt(float((v * v).sum(axis=1).max()))
+        if parts != finest and speed > limits.speed_cap_mps(reactive):
+            continue  # the speed bound is judged first: a finer hull decides
         a = subdivide_points(acc, parts).reshape(-1, 3)
         lift = a[:, 2] + GRAVITY_MPS2
         a_h2 = a[:, 0] ** 2 + a[:, 1] ** 2
-        rep = _judge(math.sqrt(float((v * v).sum(axis=1).max())), _tilt_bound(np.sqrt(a_h2), lift),
-                     float(lift.min()), math.sqrt(float((a_h2 + lift * lift).max())),
-                     limits, reactive)
-        if rep.ok:
+        rep = _judge(speed, _tilt_bound(np.sqrt(a_h2), lift), float(lift.min()),
+                     math.sqrt(float((a_h2 + lift * lift).max())), limits, reactive,
+                     explain=parts == finest)
+        if rep is not None and rep.ok:
             break
     if rep.ok and limits.planar is not None:
         why = _planar(vel, acc, limits.planar)

@@ -12,6 +12,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from onboard.units import prediction as pred
 from onboard.units.prediction import (
@@ -137,3 +139,78 @@ def test_window_before_the_sample_is_refused(t_b):
     sample = StandOnSample.clock_free([0, 0, 10], [0, 0, 0], 0.0, 0.1)
     with pytest.raises(ValueError, match="precedes the sample"):
         pred._elapsed_over(sample, -2.0, t_b)
+
+
+def _grid_cases(n: int, seed: int = 5):
+    """Searches on GridPaths of rest-to-rest moves: ``(args, grid points, grid)``."""
+    from onboard.trajectories.segments import rest_segment
+    from onboard.trajectories.trajectory import Trajectory
+
+    for k, rng, limits, sample in _cases(n, seed):
+        t0 = sample.t_hi_s
+        p0, p1 = rng.normal(0, 6, (2, 3))
+        traj = Trajectory([rest_segment(p0, rng.normal(0, 1, 3), p1, np.zeros(3), t0,
+                                        t0 + rng.uniform(3.0, 12.0))])
+        step, v_bound = 0.02, float(traj.max_norm_bound(1))
+        t_grid = t0 + (10.0 if k % 3 else 6.0)  # a third end before the search does
+        n_pts = int(math.ceil((t_grid - t0) / step))
+        points = traj.eval(t0 + step * np.arange(n_pts + 1))
+        grid = pred.GridPath(traj, points, t0, t_grid, step, v_bound)
+        lower = rng.uniform(0.5, 4.0) if k % 4 != 1 else -math.inf
+        upper = rng.uniform(6.0, 30.0) if k % 4 != 0 else math.inf
+        dt_max = float(rng.choice([0.05, 0.5, 2.0]))
+        yield k, rng, (sample, limits, grid, t0, t0 + 10.0, 0.04, lower, upper, dt_max), points
+
+
+def _grid_answers() -> list:
+    """The answers of the grid searches, as hex floats (for a run without compilation)."""
+    return [None if t is None else float(t).hex() for t in (
+        first_crossing(*args) for _, _, args, _ in _grid_cases(120))]
+
+
+def test_grid_paths_are_read_in_the_kernel_as_the_path_reads_them():
+    """A GridPath's positions are read inside the search's kernel (nearest point, ties to
+    even); off its grid the kernel asks the path. The answers equal the reference search
+    calling the same path, on and off the grid."""
+    found = 0
+    for k, rng, args, points in _grid_cases(200):
+        sample, limits, grid, t0, t1 = args[:5]
+        n = points.shape[0] - 1
+        for t in t0 + rng.uniform(-0.01, 0.02 * n + 0.01, 20):  # the nearest grid point
+            i = min(max(int(round((t - t0) / 0.02)), 0), n)
+            assert np.array_equal(grid(t)[0], points[i])
+        got = first_crossing(*args)
+        ref = _reference_first_crossing(sample, limits, grid.__call__, *args[3:])
+        assert got == ref, k
+        found += got is not None
+    assert 0 < found < 200
+
+
+def test_the_search_kernel_answers_alike_compiled_and_interpreted():
+    """The search's kernel run by numba and by the interpreter (NUMBA_DISABLE_JIT=1, what a
+    companion computer without numba runs) gives the same answers, bit for bit."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from onboard.control import jit
+
+    assert jit.COMPILED
+    code = (f"import json, sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
+            "from test_prediction_search import _grid_answers; print(json.dumps(_grid_answers()))")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env={**os.environ, "NUMBA_DISABLE_JIT": "1"}, timeout=600)
+    assert res.returncode == 0, res.stderr
+    compiled = _grid_answers()
+    assert json.loads(res.stdout.strip().splitlines()[-1]) == compiled
+    assert 0 < sum(a is None for a in compiled) < len(compiled)
+
+
+@given(st.integers(-10**6, 10**6), st.sampled_from([0.0, 0.5, 0.25, 0.75, 0.4999999999,
+                                                     0.5000000001]))
+def test_round_half_even_is_pythons_round(i, frac):
+    x = i + frac
+    assert pred._round_half_even(x) == round(x)
+    assert pred._round_half_even.py_func(x) == round(x)

@@ -45,7 +45,13 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from onboard.units.prediction import MotionLimits, StandOnSample, first_crossing, predict
+from onboard.units.prediction import (
+    GridPath,
+    MotionLimits,
+    StandOnSample,
+    first_crossing,
+    predict,
+)
 
 
 class EventType(enum.StrEnum):
@@ -203,8 +209,7 @@ def margin_time_bound(margin_m: float, v_own_mps: float, v_other_mps: float) -> 
 PATH_GRID_S = 0.02
 
 
-def _path_fn(traj: PathLike, v_bound: float, t0: float, t1: float
-             ) -> Callable[[float], tuple[np.ndarray, float, float]]:
+def _path_fn(traj: PathLike, v_bound: float, t0: float, t1: float) -> GridPath:
     """``path(t) -> (p, v_bound, err)`` read from a grid evaluated in one vectorised call.
 
     The nearest grid point is at most ``PATH_GRID_S / 2`` away in time, so at most
@@ -213,15 +218,7 @@ def _path_fn(traj: PathLike, v_bound: float, t0: float, t1: float
     """
     n = max(int(math.ceil((t1 - t0) / PATH_GRID_S)), 1)
     grid = traj.eval(t0 + PATH_GRID_S * np.arange(n + 1))
-    err = 0.5 * PATH_GRID_S * v_bound
-
-    def path(t: float) -> tuple[np.ndarray, float, float]:
-        i = min(max(int(round((t - t0) / PATH_GRID_S)), 0), n)
-        if t < t0 - 0.5 * PATH_GRID_S or t > t1 + 0.5 * PATH_GRID_S:
-            return np.asarray(traj.eval(t), dtype=float), v_bound, 0.0
-        return grid[i], v_bound, err
-
-    return path
+    return GridPath(traj, grid, t0, t1, PATH_GRID_S, v_bound)
 
 
 def check_plan(sample: StandOnSample, limits: MotionLimits, traj: PathLike, t0: float,

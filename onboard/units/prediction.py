@@ -646,38 +646,161 @@ def first_crossing(sample: StandOnSample, limits: MotionLimits, path, t0: float,
     default ``dt_s``): a window of length ``L`` is tried with ``L`` set by the current
     margin and halved down to ``dt_s`` when its check fails. Step sizes are a heuristic;
     only checked windows are ever skipped, which keeps the answer sound.
+
+    The search is the kernel :func:`_scan`; it hands back to this loop for a path position
+    it cannot read itself (``path`` is not a :class:`GridPath`, or the time is off its grid)
+    and for a member's exact (Newton) distance, which needs numpy's ``eigh``.
     """
     if not (dt_s > 0.0 and t1 >= t0):
         raise ValueError(f"need dt_s > 0 and t1 >= t0, got dt_s={dt_s}, [{t0}, {t1}]")
+    if t0 < sample.t_lo_s and t0 < t1 - 1e-12:
+        raise ValueError(f"t={t0} precedes the sample interval start t_lo_s={sample.t_lo_s}")
     dt_max = dt_s if dt_max_s is None else max(dt_max_s, dt_s)
-    v0 = float(np.linalg.norm(sample.velocity_mps))
-    check_lo, check_hi = math.isfinite(lower_m), math.isfinite(upper_m)
+    grid = path.consts() if isinstance(path, GridPath) else _NO_GRID
+    c = (*grid[1:], float(np.linalg.norm(sample.velocity_mps)), float(limits.a_norm_max_mps2),
+         sample.t_lo_s, sample.t_hi_s, float(t1), float(dt_s), float(dt_max), float(lower_m),
+         float(upper_m), float(math.isfinite(lower_m)), float(math.isfinite(upper_m)))
     k = _light_consts(sample, limits)
-    t = t0
-    while t < t1 - 1e-12:
-        w, v_path, err = _path_at(path, t)
-        wf = (float(w[0]), float(w[1]), float(w[2]))
-        # The margin guess uses the cheap member bounds (speed ball and outer radius).
-        margin = _light_margin(k, *_elapsed(sample, t), wf, lower_m, upper_m, check_lo,
-                               check_hi)
-        # Rough rate at which the margin can shrink now, for the step-size guess only.
-        rate = limits.v_max_mps + v0 + limits.a_norm_max_mps2 * (t - sample.t_lo_s)
-        length = min(max(margin / (rate + v_path), dt_s), dt_max, t1 - t)
-        while True:
-            tb = t + length
-            w, v_path, err = _path_at(path, 0.5 * (t + tb))
-            tau = _elapsed_over(sample, t, tb)
-            slack = 0.5 * length * v_path + err
-            ok = ((not check_lo or _light_exceeds(k, *tau, w, lower_m + slack))
-                  and (not check_hi or _light_max_distance(
-                      k, *tau, (float(w[0]), float(w[1]), float(w[2]))) + slack < upper_m))
-            if ok:
-                break
-            if length <= dt_s * (1.0 + 1e-9):
-                return t
-            length = max(0.5 * length, dt_s)
-        t = tb
-    return None
+    state = (float(t0), -1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0)  # t, length, path there, start
+    given = False
+    while True:
+        code, state, q, centre, terms = _scan(k, c, grid[0], state, given)
+        given = True
+        if code == _SCAN_DONE:
+            return None
+        if code == _SCAN_CROSSED:
+            return state[0]
+        if code == _SCAN_PATH:
+            w, v_path, err = _path_at(path, q)
+            state = (*state[:2], float(w[0]), float(w[1]), float(w[2]), float(v_path),
+                     float(err), state[7])
+        elif _member_ellipsoid(np.array(centre), terms).min_distance(state[2:5]) > q:
+            state = (*state[:7], _SCAN_EXCEEDS)  # Newton: this member is far enough
+        else:
+            state = (*state[:7], state[7] + 1)  # Newton: not this one; on to the next
+
+
+class GridPath:
+    """``path(t) -> (p, v_bound, err)`` from positions on a grid of times (the event
+    generator's sampled plans): the nearest grid point, at most ``step_s / 2`` away in time,
+    so within ``err = v_bound * step_s / 2`` of the planned position (the searches add it to
+    their slack and stay sound); off the grid, the trajectory itself. :func:`first_crossing`
+    reads the grid in its kernel."""
+
+    __slots__ = ("_traj", "_grid", "_t0", "_step", "_n", "_v", "_err", "_lo", "_hi")
+
+    def __init__(self, traj, grid: np.ndarray, t0: float, t1: float, step_s: float,
+                 v_bound: float) -> None:
+        """``grid[i]``: ``traj`` at ``t0 + i step_s``, covering ``[t0, t1]``."""
+        self._traj, self._grid = traj, np.ascontiguousarray(grid, dtype=float)
+        self._t0, self._step, self._n = float(t0), float(step_s), grid.shape[0] - 1
+        self._v, self._err = float(v_bound), 0.5 * float(step_s) * float(v_bound)
+        self._lo, self._hi = t0 - 0.5 * step_s, t1 + 0.5 * step_s
+
+    def __call__(self, t: float) -> tuple[np.ndarray, float, float]:
+        if t < self._lo or t > self._hi:
+            return np.asarray(self._traj.eval(t), dtype=float), self._v, 0.0
+        return self._grid[_grid_index(self._t0, self._step, self._n, t)], self._v, self._err
+
+    def consts(self) -> tuple:
+        """``(grid, t0, step, n, v_bound, err, lo, hi)`` for :func:`_scan`."""
+        return (self._grid, self._t0, self._step, float(self._n), self._v, self._err,
+                self._lo, self._hi)
+
+
+#: :func:`_scan`'s grid constants without a grid (every position asked of the path).
+_NO_GRID = (np.zeros((1, 3)), 0.0, 1.0, -1.0, 0.0, 0.0, math.inf, -math.inf)
+#: :func:`_scan`'s answers: no crossing; a crossing at ``state[0]``; a path position
+#: wanted at ``q``; a member's Newton distance wanted (``centre``, ``terms``; threshold ``q``).
+_SCAN_DONE, _SCAN_CROSSED, _SCAN_PATH, _SCAN_NEWTON = 0, 1, 2, 3
+#: ``state[7]`` once the lower threshold's test has passed (members are 0-2, and 3 means
+#: none is left to decide).
+_SCAN_EXCEEDS = 4
+
+
+@kernel
+def _round_half_even(x: float) -> int:
+    """``round(x)`` as Python rounds a float (ties to even), compiled or not."""
+    r = math.floor(x)
+    d = x - r
+    if d > 0.5 or (d == 0.5 and r - 2.0 * math.floor(0.5 * r) != 0.0):
+        r += 1.0
+    return int(r)
+
+
+@kernel
+def _grid_index(t0: float, step: float, n: int, t: float) -> int:
+    """The grid point nearest ``t`` (clamped to the grid)."""
+    return min(max(_round_half_even((t - t0) / step), 0), n)
+
+
+@kernel
+def _pymin(a: float, b: float) -> float:
+    return b if b < a else a  # Python's min(a, b), NaN included
+
+
+@kernel
+def _pymax(a: float, b: float) -> float:
+    return b if b > a else a  # Python's max(a, b), NaN included
+
+
+@kernel
+def _scan(k: tuple, c: tuple, grid, state: tuple, given: bool):
+    """:func:`first_crossing`'s windows from ``state`` = ``(t, length, wx, wy, wz, v_path,
+    err, start)`` (``length < 0``: a window still to size at ``t``; ``w, v_path, err``: the
+    path at the point asked for when ``given``; ``start``: the member of the lower test to
+    go on from, ``_SCAN_EXCEEDS`` once it passed) until an answer or something only the
+    caller can compute. Returns ``(code, state, q, centre, terms)``; ``c`` holds the grid's
+    constants (:meth:`GridPath.consts` without the array), the sample's and the limits'
+    rates, and the search's parameters (:func:`first_crossing`)."""
+    g_t0, g_step, g_n, g_v, g_err, g_lo, g_hi = c[0], c[1], c[2], c[3], c[4], c[5], c[6]
+    v0, a_norm, t_lo, t_hi, t1, dt_s, dt_max = c[7], c[8], c[9], c[10], c[11], c[12], c[13]
+    lower_m, upper_m, check_lo, check_hi = c[14], c[15], c[16] != 0.0, c[17] != 0.0
+    t, length, wx, wy, wz, v_path, err, start = state
+    none3 = (0.0, 0.0, 0.0)
+    none8 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    while True:
+        if length < 0.0 and not t < t1 - 1e-12:
+            return _SCAN_DONE, (t, length, wx, wy, wz, v_path, err, start), 0.0, none3, none8
+        tb = t + length
+        q = t if length < 0.0 else 0.5 * (t + tb)
+        if not given:
+            if not g_lo <= q <= g_hi:
+                return (_SCAN_PATH, (t, length, wx, wy, wz, v_path, err, start), q, none3,
+                        none8)
+            i = _grid_index(g_t0, g_step, int(g_n), q)
+            wx, wy, wz = float(grid[i, 0]), float(grid[i, 1]), float(grid[i, 2])
+            v_path, err = g_v, g_err
+        given = False
+        x = (wx, wy, wz)
+        if length < 0.0:
+            # The margin guess uses the cheap member bounds (speed ball and outer radius).
+            margin = _light_margin(k, _pymax(t - t_hi, 0.0), t - t_lo, x, lower_m, upper_m,
+                                   check_lo, check_hi)
+            # Rough rate at which the margin can shrink now, for the step-size guess only.
+            rate = k[15] + v0 + a_norm * (t - t_lo)
+            length = _pymin(_pymin(_pymax(margin / (rate + v_path), dt_s), dt_max), t1 - t)
+            start = 0
+            continue
+        tau_lo, tau_hi = _pymax(tb - (t_hi + (tb - t)), 0.0), tb - t_lo
+        slack = 0.5 * length * v_path + err
+        ok = True
+        if check_lo and start != _SCAN_EXCEEDS:
+            answer, j, centre, terms = _light_exceeds_from(k, tau_lo, tau_hi, x,
+                                                           lower_m + slack, start)
+            if answer == _LIGHT_NEWTON:
+                return (_SCAN_NEWTON, (t, length, wx, wy, wz, v_path, err, j),
+                        lower_m + slack, centre, terms)
+            ok = answer == _LIGHT_YES
+        if ok and check_hi:
+            ok = _light_max_distance(k, tau_lo, tau_hi, x) + slack < upper_m
+        start = 0
+        if ok:
+            t, length = tb, -1.0
+        elif length <= dt_s * (1.0 + 1e-9):
+            return _SCAN_CROSSED, (t, length, wx, wy, wz, v_path, err, start), 0.0, none3, none8
+        else:
+            length = _pymax(0.5 * length, dt_s)
 
 
 # The crossing search's sets as plain floats: ``(centre, a_lo, a_hi, terms)`` per member of
@@ -761,20 +884,6 @@ def _light_exceeds_from(k: tuple[float, ...], tau_lo: float, tau_hi: float,
         cc = (k[0], k[1], k[2]) if i == 2 else c
         return _LIGHT_NEWTON, j, cc, m
     return _LIGHT_NO, 3, c, m0
-
-
-def _light_exceeds(k: tuple[float, ...], tau_lo: float, tau_hi: float, x,
-                   threshold_m: float) -> bool:
-    """:meth:`InclusionSet.min_distance_exceeds` of the light set at ``[tau_lo, tau_hi]``."""
-    xf = (float(x[0]), float(x[1]), float(x[2]))
-    start = 0
-    while True:
-        answer, j, c, m = _light_exceeds_from(k, tau_lo, tau_hi, xf, threshold_m, start)
-        if answer != _LIGHT_NEWTON:
-            return answer == _LIGHT_YES
-        if _member_ellipsoid(np.array(c), m).min_distance(x) > threshold_m:
-            return True
-        start = j + 1
 
 
 def _elapsed_over(sample: StandOnSample, t_a: float, t_b: float) -> tuple[float, float]:

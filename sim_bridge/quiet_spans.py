@@ -85,8 +85,12 @@ class QuietSpans:
     def _last_step(self, k: int, until: list[tuple[float, float]]) -> int:
         """The last step from ``k`` on that may be flown quietly (``< k``: none)."""
         dt = self._dt
-        # The run's last step acts on nothing; a step at a multiple of the spacing refresh
-        # may change the radios' retry spacing (the loop takes it).
+        if k % self._every == 0:
+            # The loop refreshes the radios' retry spacing at this step (a span that began
+            # here skipped it: campaign run 1188 retried 0.1 s apart, where the long way
+            # retried 0.245 s apart).
+            return k - 1
+        # The run's last step acts on nothing; nor may a span reach the next refresh step.
         last = min(self._n_steps - 1, (k // self._every + 1) * self._every - 1,
                    k + MAX_SPAN_STEPS - 1)
         nxt = self._chan.next_arrival_s()

@@ -277,3 +277,37 @@ def test_held_request_is_quiet_until_the_scheduled_data_is_overdue(monkeypatch):
                 requested.append(any(isinstance(m, Request) for m in out.outbox))
                 break
     assert any(requested)  # the held request went out, the scheduled S_S being overdue
+
+
+def _campaign_runs():
+    """One sampled run of every shipped scenario's own campaign (a new scenario with
+    ``[campaign]`` ranges is covered without editing this file), and the relay campaign's
+    run 1188, whose spans once skipped the radios' retry-spacing refresh."""
+    from onboard.config.scenarios import campaign_ranges
+
+    for name in SCENARIOS:
+        ranges = campaign_ranges(load_scenario(name))
+        if ranges:
+            yield name, 1
+    yield "relay", 1188
+
+
+@pytest.mark.parametrize(("scenario", "index"), list(_campaign_runs()))
+def test_spans_equal_steps_on_campaign_runs(scenario, index, monkeypatch):
+    """A campaign's runs (sampled loss, bursts, delay, wind, swerve times, path loss)
+    flown span by span and step by step give the same summary."""
+    from offboard.campaign import CampaignConfig, execute, plan_runs
+    from onboard.config.scenarios import campaign_ranges
+
+    scen = load_scenario(scenario)
+    config = CampaignConfig(scenario, scen.seed,
+                            {k: list(v) for k, v in campaign_ranges(scen).items()},
+                            runner_kwargs={"vehicle_model": "quadrotor"})
+    spec = plan_runs(config, index + 1)[index]
+    with_spans = execute(config, spec)["summary"]
+    with monkeypatch.context() as m:
+        m.setattr(qs, "MIN_SPAN_STEPS", 10**9)
+        step_by_step = execute(config, spec)["summary"]
+    for s in (with_spans, step_by_step):
+        s.pop("wall_s")
+    assert with_spans == step_by_step

@@ -85,14 +85,12 @@ class QuietSpans:
     def _last_step(self, k: int, until: list[tuple[float, float]]) -> int:
         """The last step from ``k`` on that may be flown quietly (``< k``: none)."""
         dt = self._dt
-        if k % self._every == 0:
-            # The loop refreshes the radios' retry spacing at this step (a span that began
-            # here skipped it: campaign run 1188 retried 0.1 s apart, where the long way
-            # retried 0.245 s apart).
-            return k - 1
-        # The run's last step acts on nothing; nor may a span reach the next refresh step.
-        last = min(self._n_steps - 1, (k // self._every + 1) * self._every - 1,
-                   k + MAX_SPAN_STEPS - 1)
+        # The run's last step acts on nothing, and the loop refreshes the radios' retry
+        # spacing at every multiple of the refresh period: a span ends before the first
+        # such step from k on, k itself included (one that began there skipped it, and
+        # campaign run 1188 retried 0.1 s apart where the long way retried 0.245 s apart).
+        refresh = -(-k // self._every) * self._every
+        last = min(self._n_steps - 1, refresh - 1, k + MAX_SPAN_STEPS - 1)
         nxt = self._chan.next_arrival_s()
         if nxt < math.inf:
             last = min(last, math.floor((nxt - QUIET_MARGIN_S) / dt))

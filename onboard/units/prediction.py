@@ -653,8 +653,8 @@ def first_crossing(sample: StandOnSample, limits: MotionLimits, path, t0: float,
     """
     if not (dt_s > 0.0 and t1 >= t0):
         raise ValueError(f"need dt_s > 0 and t1 >= t0, got dt_s={dt_s}, [{t0}, {t1}]")
-    if t0 < sample.t_lo_s and t0 < t1 - 1e-12:
-        raise ValueError(f"t={t0} precedes the sample interval start t_lo_s={sample.t_lo_s}")
+    if t0 < t1 - 1e-12:
+        _elapsed(sample, t0)  # refuses a search from before the sample, as the windows would
     dt_max = dt_s if dt_max_s is None else max(dt_max_s, dt_s)
     grid = path.consts() if isinstance(path, GridPath) else _NO_GRID
     c = (*grid[1:], float(np.linalg.norm(sample.velocity_mps)), float(limits.a_norm_max_mps2),

@@ -345,5 +345,11 @@ def test_flat_outputs_many_is_flat_outputs_at_each_time():
     got = traj.flat_outputs_many(ts, np.empty((len(ts), 5, 3)))
     for t, g in zip(ts, got, strict=True):
         assert np.array_equal(g, traj.flat_outputs(t)), t
+    # Into a strided view (the spans' per-agent slice) and into rows that reshape only as
+    # a copy (time-major transposed): the same bits, written where they were asked for.
+    for out in (np.full((len(ts), 2, 5, 3), np.nan)[:, 1],
+                np.full((3, 5, len(ts)), np.nan).transpose(2, 1, 0)):
+        assert np.array_equal(traj.flat_outputs_many(ts, out), got)
+        assert np.array_equal(out, got)
     with pytest.raises(ValueError, match="finite"):
         traj.flat_outputs_many([0.0, math.nan], np.empty((2, 5, 3)))

@@ -459,6 +459,8 @@ class KeepSeparation(_Task):
     tol_m: float = 1e-3
     enter_by_s: float = 0.0
     reactive: bool = False
+    # Values the candidates of several stretches share, computed once (see _once).
+    _memo: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         _init(self)
@@ -533,6 +535,14 @@ class KeepSeparation(_Task):
                         away / np.maximum(np.linalg.norm(away, axis=1), 1e-9)[:, None])
         return o + target[:, None] * unit
 
+    def _once(self, key: Any, compute: Any) -> Any:
+        """``compute()``, evaluated once per ``key`` for this task: what candidates of
+        different stretches ask alike (the same call, so the same values)."""
+        memo = self._memo
+        if key not in memo:
+            memo[key] = compute()
+        return memo[key]
+
     def families(self) -> int:
         # A return from an escape may brake first (family 1): one segment from the escape's
         # speed back into the band loops out ~4/9 v0 T first, beyond the speed cap.
@@ -544,13 +554,23 @@ class KeepSeparation(_Task):
         ``enter_by_s``; raises :class:`Infeasible` past the deadline ``t0 + enter_by_s``."""
         if self.enter_by_s <= 0.0:
             return 0.0
-        gap = float(np.linalg.norm(self._shadow(np.array([t_start]))[0] - start[0]))
+        point = self._once(("shadow", t_start),
+                           lambda: self._shadow(np.array([t_start]))[0])
+        gap = float(np.linalg.norm(point - start[0]))
         # A rest-to-rest move's duration relative to the band: a first guess only (the
         # search shrinks it while candidates pass).
         entry = max(0.5, PEAK_SPEED_RATIO * gap / cap) * stretch
         if t_start + entry > self.t0 + self.enter_by_s:
             raise Infeasible(f"no entry into the band by enter_by_s={self.enter_by_s}")
         return entry
+
+    def _band_velocity(self, dt: float) -> tuple[FloatArray, float]:
+        """The band projection's velocity at ``t0`` (a forward difference over ``dt``) and
+        its difference from the start velocity [m/s]."""
+        q = self._shadow(np.array([self.t0, self.t0 + dt]))
+        v1 = (q[1] - q[0]) / dt
+        v1.setflags(write=False)
+        return v1, float(np.linalg.norm(v1 - self.start[1]))
 
     def candidate(self, stretch: float, limits: Limits, family: int = 0) -> Candidate:
         cap = limits.speed_cap_mps(self.reactive)
@@ -560,14 +580,13 @@ class KeepSeparation(_Task):
             # band is shed, its speed along the band kept): the entry is then a move
             # relative to a point that moves with the band, not a chase from rest.
             dt = 0.05
-            q = self._shadow(np.array([self.t0, self.t0 + dt]))
-            v1 = (q[1] - q[0]) / dt
-            dv = float(np.linalg.norm(v1 - self.start[1]))
+            v1, dv = self._once("match", lambda: self._band_velocity(dt))
             t_s = self.t0 + max(MIN_SEGMENT_S, PEAK_SPEED_RATIO * dv / _a_ref(limits)) * stretch
             prev = _rest(self.start[0] + 0.5 * (self.start[1] + v1) * (t_s - self.t0), v1)
             segs = [_segment(self.start, prev, self.t0, t_s)]
         entry = self._entry_s(prev, t_s, stretch, cap)
-        gap = float(np.linalg.norm(self.desired.eval(self.t0) - self.start[0]))
+        gap = self._once("gap", lambda: float(np.linalg.norm(self.desired.eval(self.t0)
+                                                             - self.start[0])))
         span = max(0.5, gap / cap) * stretch
         t_e = t_s + entry
         t_r = t_e + span
@@ -612,6 +631,9 @@ class Evade(_Task):
     cruise_s: float = 2.0
     horizontal: bool = True
     direction: FloatArray | None = None
+    # What every stretch's candidate shares, per limits (see _motion): the search builds
+    # ~3 candidates per escape, ~1,800 escapes per campaign run.
+    _motion_memo: list = field(default_factory=list, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         _init(self, threat_center_m=3, threat_velocity_mps=3)
@@ -653,11 +675,19 @@ class Evade(_Task):
         lam = -ev + math.sqrt(disc) if disc > 0.0 else 0.0
         return vt + lam * e if lam > 0.0 else speed * e
 
+    def _motion(self, limits: Limits) -> tuple[FloatArray, float, float, float]:
+        """``(v, a_ref, ||v||, ||v - v_0||)`` for ``limits``: none of it depends on the
+        stretch, so it is computed once per task and limits (the same values every time)."""
+        memo = self._motion_memo
+        if not memo or memo[0] is not limits:
+            v = self.escape_velocity(limits)
+            v.setflags(write=False)
+            memo[:] = [limits, (v, _a_ref(limits), float(np.linalg.norm(v)),
+                                float(np.linalg.norm(v - self.start[1])))]
+        return memo[1]
+
     def candidate(self, stretch: float, limits: Limits, family: int = 0) -> Candidate:
-        v = self.escape_velocity(limits)
-        a = _a_ref(limits)
-        speed = float(np.linalg.norm(v))
-        dv = float(np.linalg.norm(v - self.start[1]))
+        v, a, speed, dv = self._motion(limits)
         t1 = self.t0 + max(MIN_SEGMENT_S, PEAK_SPEED_RATIO * dv / a) * stretch
         p1 = self.start[0] + 0.5 * (self.start[1] + v) * (t1 - self.t0)
         t2 = t1 + self.cruise_s

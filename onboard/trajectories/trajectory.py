@@ -65,6 +65,14 @@ def _validate_times(t: FloatArray, name: str = "t") -> None:
 
 
 
+@lru_cache(maxsize=32)
+def _exponents(m: int) -> FloatArray:
+    """``0, 1, ..., m`` as read-only floats: the powers ``x^j`` of the Taylor rows."""
+    e = np.arange(m + 1, dtype=float)
+    e.setflags(write=False)
+    return e
+
+
 def _hodograph_step(points: FloatArray, degree: int, durations: FloatArray) -> FloatArray:
     """Control points of the next derivative of curves of ``degree`` (S, degree + 1, n),
     each of its segment's duration (S,)."""
@@ -159,12 +167,15 @@ class Trajectory:
         self._segments = segs
         self._n = n
         self._m = m
-        bp = np.array([s._t0 for s in segs] + [t_prev])
-        self._dur = bp[1:] - bp[:-1]
-        if (self._dur <= 0.0).any():
+        bp_list = [s._t0 for s in segs] + [t_prev]
+        # b <= a exactly where b - a <= 0 (a difference of doubles is 0 only between
+        # equal ones): checked on the list, one numpy call fewer per candidate.
+        if any(b <= a for a, b in zip(bp_list, bp_list[1:])):
             raise ValueError("segment start times must be strictly increasing")
+        bp = np.array(bp_list)
+        self._dur = bp[1:] - bp[:-1]
         self._bp = bp
-        self._bp_list = bp.tolist()
+        self._bp_list = bp_list
         elevated = np.array(
             [p if p.shape[0] == m + 1 else elevation_matrix(p.shape[0] - 1, m + 1 - p.shape[0])
              @ p for p in pts]
@@ -175,7 +186,7 @@ class Trajectory:
         self._ctrl = [elevated]
         # Midpoint Taylor rows for eval/flat_outputs, built on first evaluation.
         self._taylor = None
-        self._exps = np.arange(m + 1, dtype=float)
+        self._exps = _exponents(m)
         self._start = elevated[0, 0].copy()
         self._end = elevated[-1, -1].copy()
         # Last scalar evaluation per order (-1: flat outputs), {order: (t, value)}: in a
@@ -445,14 +456,27 @@ class Trajectory:
         without its memo and copies; for a shell that flies many control periods at once."""
         bp = self._bp_list
         t0, t1, last = bp[0], bp[-1], len(bp) - 2
-        rows_all, exps, width = self._rows(), self._exps, (FLAT_ORDER + 1) * self._n
+        rows_all, width = self._rows(), (FLAT_ORDER + 1) * self._n
+        inside, segs, xs = [], [], []
         for j, t in enumerate(t_s):
             if not t0 <= t <= t1:
                 out[j] = self.flat_outputs(t)  # holds (or refuses a non-finite time)
                 continue
             i = min(bisect_right(bp, t) - 1, last)
-            x = (t - bp[i]) / (bp[i + 1] - bp[i]) - 0.5
-            out[j] = (rows_all[i, :width] @ (x**exps)).reshape(FLAT_ORDER + 1, self._n)
+            inside.append(j)
+            segs.append(i)
+            xs.append((t - bp[i]) / (bp[i + 1] - bp[i]) - 0.5)
+        if inside:
+            # x**exps of every time in one call: element by element the same power as the
+            # single call's (a broadcast scalar base either way), then its product per time.
+            powers = np.power(np.array(xs)[:, None], self._exps)
+            flat = out.reshape(len(out), width)
+            if np.may_share_memory(flat, out):  # a view: each product written in place
+                for j, i, pw in zip(inside, segs, powers, strict=True):
+                    np.matmul(rows_all[i, :width], pw, out=flat[j])
+            else:  # an ``out`` whose rows reshape only as a copy
+                for j, i, pw in zip(inside, segs, powers, strict=True):
+                    out[j] = (rows_all[i, :width] @ pw).reshape(FLAT_ORDER + 1, self._n)
         return out
 
     def split(self, t: float) -> tuple[Trajectory, Trajectory]:

@@ -261,8 +261,13 @@ def _contingency_planner(cfg: GiveWayConfig, sample: StandOnSample):
     search = getattr(cfg.planner, "escapes", None)
     room_of = getattr(cfg.planner, "escape_room", None)
 
+    centres: dict[float, np.ndarray] = {}
+    rooms: dict[tuple[float, int], tuple[Any, float]] = {}
+
     def centre(t_sw: float) -> np.ndarray:
-        return predict(sample, lim, t_sw).ellipsoids[0].center
+        if t_sw not in centres:  # the plan and the room at one switch time share it
+            centres[t_sw] = predict(sample, lim, t_sw).ellipsoids[0].center
+        return centres[t_sw]
 
     budget = [ESCAPE_SEARCH_BUDGET]  # shared by every switch time of this schedule
 
@@ -272,7 +277,13 @@ def _contingency_planner(cfg: GiveWayConfig, sample: StandOnSample):
         return search(t_sw, traj, centre(t_sw), sample.velocity_mps, budget)
 
     def room(t_sw: float, traj: Any) -> float:
-        return 1.0 if room_of is None else room_of(t_sw, traj, centre(t_sw))
+        if room_of is None:
+            return 1.0
+        # schedule_next asks at the first crossing and at the switch time: often the same.
+        hit = rooms.get((t_sw, id(traj)))
+        if hit is None or hit[0] is not traj:
+            hit = rooms[(t_sw, id(traj))] = (traj, room_of(t_sw, traj, centre(t_sw)))
+        return hit[1]
 
     return plan, room
 

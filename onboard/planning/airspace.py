@@ -318,7 +318,7 @@ def free_distance_m(space: Airspace, p_m: FloatArray, direction: FloatArray) -> 
     e = e / max(float(np.linalg.norm(e)), 1e-12)
     c = space.clearance_m
     lo, hi = np.asarray(space.volume_min_m) + c, np.asarray(space.volume_max_m) - c
-    if np.any(p < lo) or np.any(p > hi):
+    if np.logical_or.reduce(p < lo) or np.logical_or.reduce(p > hi):  # np.any, unwrapped
         return 0.0
     free = _slab(p, e, lo, hi)[1]
     for obs in space.obstacles:

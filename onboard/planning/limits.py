@@ -27,6 +27,8 @@ from onboard.trajectories.bezier import FloatArray, subdivide_points
 from onboard.trajectories.cylindrical import CylindricalTrajectory
 from onboard.trajectories.trajectory import Trajectory
 
+_add, _max, _min = np.add.reduce, np.maximum.reduce, np.minimum.reduce
+
 __all__ = [
     "HULL_PARTS",
     "LimitReport",
@@ -174,15 +176,16 @@ def _hover_report(limits: Limits, reactive: bool) -> LimitReport:
     return _judge(0.0, 0.0, GRAVITY_MPS2, GRAVITY_MPS2, limits, reactive)
 
 
-def _tilt_bound(a_h: FloatArray, lift: FloatArray) -> float:
-    """``max atan2(a_h, lift)`` [deg], or 180 if any lift is <= 0.
+def _tilt_bound(a_h: FloatArray, lift: FloatArray, lift_min: float | None = None) -> float:
+    """``max atan2(a_h, lift)`` [deg], or 180 if any lift is <= 0 (``lift_min``: its
+    minimum, if the caller has it).
 
     The tilt cone argument needs the thrust to point upwards: with ``lift <= 0`` somewhere
     in the hull the vertex maximum is no bound, so report the worst case (always violated).
     """
-    if float(lift.min()) <= 0.0:
+    if (float(_min(lift)) if lift_min is None else lift_min) <= 0.0:
         return 180.0
-    return math.degrees(float(np.arctan2(a_h, lift).max()))
+    return math.degrees(float(_max(np.arctan2(a_h, lift))))
 
 
 def check_limits(
@@ -206,14 +209,17 @@ def check_limits(
     finest = HULL_PARTS[-1]
     for parts in HULL_PARTS:
         v = subdivide_points(vel, parts).reshape(-1, 3)
-        speed = math.sqrt(float((v * v).sum(axis=1).max()))
+        # The reductions as the ufuncs' own (.sum/.max/.min without numpy's Python
+        # wrappers: the same C loops, ~1 us less each on ~5,000 checks a campaign run).
+        speed = math.sqrt(float(_max(_add(v * v, axis=1))))
         if parts != finest and speed > limits.speed_cap_mps(reactive):
             continue  # the speed bound is judged first: a finer hull decides
         a = subdivide_points(acc, parts).reshape(-1, 3)
         lift = a[:, 2] + GRAVITY_MPS2
         a_h2 = a[:, 0] ** 2 + a[:, 1] ** 2
-        rep = _judge(speed, _tilt_bound(np.sqrt(a_h2), lift), float(lift.min()),
-                     math.sqrt(float((a_h2 + lift * lift).max())), limits, reactive,
+        lift_min = float(_min(lift))
+        rep = _judge(speed, _tilt_bound(np.sqrt(a_h2), lift, lift_min), lift_min,
+                     math.sqrt(float(_max(a_h2 + lift * lift))), limits, reactive,
                      explain=parts == finest)
         if rep is not None and rep.ok:
             break

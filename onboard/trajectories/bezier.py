@@ -395,7 +395,7 @@ class BezierCurve:
         p = np.array(points, dtype=float)
         if p.ndim != 2 or p.shape[0] < 1 or p.shape[1] < 1:
             raise ValueError(f"points must have shape (m + 1, n), m >= 0, n >= 1; got {p.shape}")
-        if not np.isfinite(p).all():
+        if not np.logical_and.reduce(np.isfinite(p), axis=None):  # .all(), less wrapping
             raise ValueError("points must be finite (no NaN/inf)")
         t0, t1 = float(t0), float(t1)
         if not (isfinite(t0) and isfinite(t1)):

@@ -32,7 +32,7 @@ def _check_derivs(name: str, value: ArrayLike, dim: int | None = None) -> FloatA
         want = f"(5, {dim})" if dim is not None else "(5, n)"
         raise ValueError(f"{name} must have shape {want} (rows p, v, a, jerk, snap), "
                          f"got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if not np.logical_and.reduce(np.isfinite(arr), axis=None):  # np.all, less wrapping
         raise ValueError(f"{name} must be finite (no NaN/inf)")
     arr.setflags(write=False)
     return arr

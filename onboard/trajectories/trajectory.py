@@ -23,6 +23,7 @@ from bisect import bisect_right
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
+from itertools import pairwise
 from math import comb, factorial, isfinite
 
 import numpy as np
@@ -60,7 +61,7 @@ CONTIGUITY_TOL_S = 1e-9
 
 
 def _validate_times(t: FloatArray, name: str = "t") -> None:
-    if not np.isfinite(t).all():
+    if not np.logical_and.reduce(np.isfinite(t), axis=None):  # .all(), less wrapping
         raise ValueError(f"{name} must be finite (no NaN/inf)")
 
 
@@ -170,7 +171,7 @@ class Trajectory:
         bp_list = [s._t0 for s in segs] + [t_prev]
         # b <= a exactly where b - a <= 0 (a difference of doubles is 0 only between
         # equal ones): checked on the list, one numpy call fewer per candidate.
-        if any(b <= a for a, b in zip(bp_list, bp_list[1:])):
+        if any(b <= a for a, b in pairwise(bp_list)):
             raise ValueError("segment start times must be strictly increasing")
         bp = np.array(bp_list)
         self._dur = bp[1:] - bp[:-1]

@@ -405,3 +405,22 @@ def test_a_wall_beside_the_give_way_limits_its_escape_and_it_stays_clear():
     assert s["obstacle_violations"] == 0 and s["volume_violations"] == 0
     assert s["violations_min"] == 0 and s["min_separation_m"] >= 1.5
     assert s["events"].get("boxed_in", 0) >= 1  # the wall closed the way away
+
+
+def test_a_schedules_escape_room_is_each_plans_own():
+    """The contingency planner of one schedule keeps the room it found per switch time
+    and plan: asked again, or for another plan at the same time, it answers as a fresh
+    one does (a room kept per time alone would give the wall's plan the open one's)."""
+    from types import SimpleNamespace
+
+    from onboard.units.giveway import _contingency_planner
+
+    planner = PlanningT(dataclasses_replace(LIMITS, airspace=SPACE))
+    cfg = SimpleNamespace(standon_limits=MotionLimits(2.1, 1.0, -1.0, 1.0), planner=planner)
+    sample = StandOnSample(np.array([0.0, -4.0, 2.0]), np.zeros(3), 0.0, 0.0, 0.2, 0.0)
+    walled, open_ = _hover([0.0, 0.0, 2.0]), _hover([0.0, -10.0, 2.0])
+    _, room = _contingency_planner(cfg, sample)
+    asks = [(1.0, walled), (1.0, open_), (1.0, walled), (2.0, open_), (1.0, open_)]
+    got = [room(t, tr) for t, tr in asks]
+    assert got == [_contingency_planner(cfg, sample)[1](t, tr) for t, tr in asks]
+    assert got[0] < got[1]

@@ -25,6 +25,7 @@ from onboard.planning.planner import (
     Evade,
     GoTo,
     HeightChange,
+    Infeasible,
     KeepSeparation,
     ViaPoints,
     _search,
@@ -635,3 +636,39 @@ def test_check_limits_reports_what_every_level_judged_in_full_reports():
         assert got == want
         seen.add(f"ok on {parts}" if got.ok else got.reason.split(" ")[0])
     assert seen == {"ok on 1", "ok on 8", "speed", "tilt", "thrust"}, seen
+
+
+def _same_candidate(a, b):
+    return (a.planned_until == b.planned_until and a.t_enter == b.t_enter
+            and np.array_equal(a.trajectory.breakpoints, b.trajectory.breakpoints)
+            and all(np.array_equal(x.points, y.points)
+                    for x, y in zip(a.trajectory.segments, b.trajectory.segments, strict=True)))
+
+
+@pytest.mark.parametrize("make", [
+    lambda: _escape_outside_the_band(10.0)[0],  # two families, entry from outside the band
+    lambda: KeepSeparation(state([0.0, 7.0, 2.0], [1.5, 2.0, 0.5]), 0.0,  # a swerving band
+                           _line([0, 0, 2], [1, 0, 0], 0, 20), _swerving_other(), 2.0, 5.0,
+                           20.0, enter_by_s=12.0, reactive=True),
+    EXAMPLES["KeepSeparation"],
+    EXAMPLES["Evade"],
+    lambda: Evade(state([0, 0, 2], [1, 2, 0]), 1.0, [1, 0, 2], [0.5, 0, 0],
+                  direction=[0.0, 0.0, 1.0], cruise_s=3.0),
+])
+def test_a_tasks_candidates_do_not_depend_on_what_was_asked_before(make):
+    """Tasks keep what candidates of different stretches share: a candidate is the same,
+    to the bit, as the one a fresh task builds, whichever stretches, families and limits
+    were asked before it (a memo that ignored the limits or the stretch would fail)."""
+    other_limits = Limits(v_max_mps=2.0, tilt_max_deg=20.0, thrust_min_mps2=3.0,
+                          thrust_max_mps2=16.0)
+    shared = make()
+    asks = [(x, fam, lim) for lim in (LIMITS, other_limits, LIMITS)
+            for fam in range(shared.families()) for x in (1.0, 0.8, 1.25**3, 1.0)]
+    for x, fam, lim in asks:
+        try:
+            want = make().candidate(x, lim, fam)
+        except Infeasible:
+            with pytest.raises(Infeasible):
+                shared.candidate(x, lim, fam)
+            continue
+        assert _same_candidate(shared.candidate(x, lim, fam), want), (x, fam)

@@ -56,11 +56,15 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out or Path("flight_logs") / f"campaign_10k_{args.scenario}_{args.vehicle_model}"
     before = len(read_results(out))
     if before and args.recheck > 0:
-        n, differ = recheck(config, out, args.recheck, seed=before)
+        n, differ, rel = found = recheck(config, out, args.recheck, seed=before)
         print(f"recheck: {n - len(differ)} of {n} finished runs flown again identically")
         if differ:
-            print(f"REFUSED: this code flies runs {differ} of {out} differently; its results "
-                  "are not this code's (start a new folder)", file=sys.stderr)
+            why = (f"they differ by at most {rel:.1e} (relative): rounding, as the same code "
+                   "rounds on another CPU's SIMD paths; docs/campaigns.md says how to resume "
+                   "bit for bit" if found.rounding_only else
+                   f"they differ by up to {rel:.3g} (relative): this code behaves otherwise")
+            print(f"REFUSED: this code flies runs {differ} of {out} differently; {why}. "
+                  "Their results are not this code's (start a new folder)", file=sys.stderr)
             return 1
     load0 = os.getloadavg()[0]
     w0 = time.perf_counter()

@@ -37,7 +37,7 @@ from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import BrokenExecutor, ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -48,11 +48,14 @@ __all__ = [
     "DEFAULT_RUNNER",
     "Aggregate",
     "CampaignConfig",
+    "Recheck",
     "RunSpec",
     "add_cli",
     "aggregate",
+    "largest_rel_diff",
     "plan_runs",
     "read_results",
+    "recheck",
     "run",
     "run_campaign",
     "write_aggregate",
@@ -63,6 +66,11 @@ DEFAULT_RUNNER = "sim_bridge.lockstep:run"
 RESULTS_FILE = "results.jsonl"
 CONFIG_FILE = "campaign.json"
 ENGINES = ("local", "ray")
+#: Below this relative difference a summary field differs by rounding alone: a double's last
+#: few bits (2**-52 is 2.2e-16). Seen here: 1e-15 between an AVX2 and an AVX-512 machine on
+#: the same code and packages (campaign_10k run 179's largest separation, 12.331311450489556
+#: against ...544), and none with NPY_DISABLE_CPU_FEATURES=X86_V4 OPENBLAS_CORETYPE=Haswell.
+ROUNDING_REL = 1e-12
 
 
 @dataclass(frozen=True, slots=True)
@@ -362,14 +370,53 @@ def run_campaign(
     return [done[i] for i in sorted(done) if i < n_runs]
 
 
+class Recheck(NamedTuple):
+    """What :func:`recheck` found: runs flown, indices whose summary differs, and the
+    largest relative difference of a numeric field among them (``inf`` where a field that
+    is not a number differs, or a run failed; 0 when none differs)."""
+
+    flown: int
+    differ: list[int]
+    largest_rel_diff: float
+
+    @property
+    def rounding_only(self) -> bool:
+        """Runs differ, each field by no more than rounding (:data:`ROUNDING_REL`)."""
+        return bool(self.differ) and self.largest_rel_diff < ROUNDING_REL
+
+
+def largest_rel_diff(a: Any, b: Any) -> float:
+    """The largest ``|a - b| / max(|a|, |b|)`` over the numbers of two JSON values of the
+    same shape; ``inf`` where they differ in anything but a number's value."""
+    if isinstance(a, bool) or isinstance(b, bool) or not (
+            isinstance(a, (int, float)) and isinstance(b, (int, float))):
+        if isinstance(a, Mapping) and isinstance(b, Mapping):
+            if a.keys() != b.keys():
+                return math.inf
+            return max((largest_rel_diff(a[k], b[k]) for k in a), default=0.0)
+        if isinstance(a, list) and isinstance(b, list):
+            if len(a) != len(b):
+                return math.inf
+            return max((largest_rel_diff(x, y) for x, y in zip(a, b, strict=True)), default=0.0)
+        return 0.0 if a == b else math.inf
+    if a == b:
+        return 0.0
+    if not (math.isfinite(a) and math.isfinite(b)):
+        return math.inf
+    return abs(a - b) / max(abs(a), abs(b))
+
+
 def recheck(config: CampaignConfig, out: str | Path, n_runs: int, *, seed: int = 0,
-            runner: str = DEFAULT_RUNNER) -> tuple[int, list[int]]:
+            runner: str = DEFAULT_RUNNER) -> Recheck:
     """Fly again, in this process, ``n_runs`` finished runs of the campaign folder ``out``
-    drawn at random (``seed``); ``(runs flown, indices whose summary differs)``.
+    drawn at random (``seed``), and compare their summaries field for field, the wall clock
+    aside (:class:`Recheck`).
 
     A campaign folder may be resumed by other code than the one that began it (another
     sitting, machine or commit): its results still count only if that code flies them the
-    same. Summaries are compared field for field, the wall clock aside.
+    same, to the bit. The largest relative difference tells a behaviour change (large) from
+    the same code rounding otherwise on another CPU (numpy's and OpenBLAS's SIMD paths are
+    chosen per CPU: about 1e-15; docs/campaigns.md says how to resume bit for bit).
     """
     import random
 
@@ -378,17 +425,21 @@ def recheck(config: CampaignConfig, out: str | Path, n_runs: int, *, seed: int =
     done = [r for r in read_results(out) if r.get("error") is None]
     pick = random.Random(seed).sample(done, min(n_runs, len(done)))
     if not pick:
-        return 0, []
+        return Recheck(0, [], 0.0)
     specs = {s.index: s for s in plan_runs(config, max(r["index"] for r in pick) + 1)}
 
     def comparable(summary: Mapping[str, Any]) -> dict[str, Any]:
         return {k: v for k, v in jsonable(dict(summary)).items() if k != "wall_s"}
 
-    differ = [r["index"] for r in pick
-              if (got := execute(config, specs[r["index"]], runner))["summary"] is None
-              or json.loads(json.dumps(comparable(got["summary"])))
-              != comparable(r["summary"])]
-    return len(pick), sorted(differ)
+    differ, largest = [], 0.0
+    for r in pick:
+        got = execute(config, specs[r["index"]], runner)["summary"]
+        got = None if got is None else json.loads(json.dumps(comparable(got)))
+        was = comparable(r["summary"])
+        if got != was:
+            differ.append(r["index"])
+            largest = max(largest, math.inf if got is None else largest_rel_diff(got, was))
+    return Recheck(len(pick), sorted(differ), largest)
 
 
 # --------------------------------------------------------------------------- aggregate

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import shutil
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from offboard import campaign
@@ -192,13 +194,38 @@ def test_recheck_flies_finished_runs_again_and_names_those_that_differ(tmp_path:
     cfg = CampaignConfig("relay", 11, _fast_ranges(), **FAST)
     out = tmp_path / "c"
     run_campaign(cfg, 3, out, jobs=1, progress=False)
-    assert campaign.recheck(cfg, out, 3) == (3, [])
+    assert campaign.recheck(cfg, out, 3) == (3, [], 0.0)
     lines = (out / campaign.RESULTS_FILE).read_text().splitlines()
     rec = json.loads(lines[1])
-    rec["summary"]["min_separation_m"] += 1e-9
-    lines[1] = json.dumps(rec)
-    (out / campaign.RESULTS_FILE).write_text("\n".join(lines) + "\n")
-    assert campaign.recheck(cfg, out, 3) == (3, [rec["index"]])
+    sep = rec["summary"]["min_separation_m"]
+
+    def edited(value) -> campaign.Recheck:
+        rec["summary"]["min_separation_m"] = value
+        lines[1] = json.dumps(rec)
+        (out / campaign.RESULTS_FILE).write_text("\n".join(lines) + "\n")
+        return campaign.recheck(cfg, out, 3)
+
+    # A last bit, as another CPU's vector loops round: still refused, but said to be rounding.
+    last_bit = edited(float(np.nextafter(sep, np.inf)))
+    assert last_bit[:2] == (3, [rec["index"]]) and last_bit.rounding_only
+    assert 0 < last_bit.largest_rel_diff <= 2 * np.finfo(float).eps
+    wrong = edited(sep + 1e-6)
+    assert wrong[:2] == (3, [rec["index"]]) and not wrong.rounding_only
+    assert wrong.largest_rel_diff == pytest.approx(1e-6 / (sep + 1e-6))
     assert campaign.recheck(cfg, out, 1, seed=4)[0] == 1
     with pytest.raises(ValueError):
         campaign.recheck(_config(), out, 1)  # another campaign's folder
+
+
+@pytest.mark.parametrize(("a", "b", "rel"), [
+    ({"x": 2.0, "n": [1, 4.0]}, {"x": 2.0, "n": [1, 4.0]}, 0.0),
+    ({"x": 2.0, "n": [1, 4.0]}, {"x": 2.0, "n": [1, 5.0]}, 0.2),
+    ({"x": 2.0}, {"x": 2.0, "y": 1.0}, math.inf),
+    ({"x": [1.0]}, {"x": [1.0, 2.0]}, math.inf),
+    ({"x": "a"}, {"x": "b"}, math.inf),
+    ({"x": None}, {"x": 0.0}, math.inf),
+    ({"x": math.nan}, {"x": 1.0}, math.inf),
+])
+def test_largest_rel_diff_is_relative_for_numbers_and_infinite_for_anything_else(a, b, rel):
+    assert campaign.largest_rel_diff(a, b) == pytest.approx(rel)
+    assert campaign.largest_rel_diff(b, a) == pytest.approx(rel)

@@ -54,7 +54,10 @@ def _circle_rows(phi, c, s, upto: int) -> list[tuple]:
     """``(x, y)`` of the circle's derivatives 0..``upto`` from ``phi``'s derivatives and
     ``c, s = r cos(phi), r sin(phi)``, on floats (one time, the lockstep's hot path, where
     numpy on 1-element arrays cost 85 us a call) or arrays alike: one formula, so the same
-    numbers either way (tests/test_trajectory.py compares them)."""
+    numbers either way (tests/test_trajectory.py compares them). Powers are products: a
+    product rounds the same on floats and arrays, but numpy's ``power`` on arrays is its own
+    SIMD loop where the CPU has AVX-512, and differs from the C ``pow`` of a float ``**`` in
+    the last bit for about 3 % of arguments."""
     f1, f2, f3, f4 = phi[1], phi[2], phi[3], phi[4]
     rows = [(c, s)]
     for k in range(1, upto + 1):
@@ -64,9 +67,9 @@ def _circle_rows(phi, c, s, upto: int) -> list[tuple]:
         if k == 2:
             re, im = -f1 * f1, f2
         elif k == 3:
-            re, im = -3.0 * f1 * f2, f3 - f1**3
+            re, im = -3.0 * f1 * f2, f3 - f1 * f1 * f1
         else:
-            re, im = f1**4 - 3.0 * f2 * f2 - 4.0 * f1 * f3, f4 - 6.0 * f1 * f1 * f2
+            re, im = f1 * f1 * f1 * f1 - 3.0 * f2 * f2 - 4.0 * f1 * f3, f4 - 6.0 * f1 * f1 * f2
         rows.append((re * c - im * s, re * s + im * c))
     return rows
 

@@ -59,6 +59,9 @@ class _FoxgloveClient(threading.Thread):
         self.port, self.stop = port, stop
         self.schemas: dict[str, str] = {}
         self.payloads: dict[str, list[bytes]] = {}
+        # What else the server said (status messages, unadvertisements, subscriptions
+        # refused): shown when a channel stays silent, which a loaded CI run saw once.
+        self.said: list[dict] = []
         self.error: Exception | None = None
 
     def run(self) -> None:
@@ -93,6 +96,8 @@ class _FoxgloveClient(threading.Thread):
                                 by_sub[c["id"]] = c["topic"]
                                 subs.append({"id": c["id"], "channelId": c["id"]})
                             ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                        elif body["op"] != "serverInfo":
+                            self.said.append(body)
                     elif msg[0] == 0x01:  # message data: op, subscription id, log time, payload
                         topic = by_sub[int.from_bytes(msg[1:5], "little")]
                         self.payloads.setdefault(topic, []).append(bytes(msg[13:]))
@@ -133,7 +138,8 @@ def test_clients_watch_a_bench_run_live(tmp_path, capsys):
     assert s.get("/stand_on/pose") == s.get("/give_way/pose") == "foxglove.PoseInFrame", s
     assert s.get("/events") == "foxglove.Log", s
     got = fox_client.payloads
-    assert len(got.get("/stand_on/pose", [])) >= 20 and len(got.get("/give_way/pose", [])) >= 20
+    assert len(got.get("/stand_on/pose", [])) >= 20 and len(got.get("/give_way/pose", [])) >= 20, (
+        {k: len(v) for k, v in got.items()}, fox_client.said)
     scene = got.get("/scene", [])
     assert any(b"band" in p for p in scene) and any(b"p_s" in p for p in scene)
     # The give-way's pre-flight milestones are an event at its first step.
@@ -190,4 +196,4 @@ def test_a_solo_onboard_process_prints_its_progress_and_streams_to_foxglove(tmp_
     assert client.error is None, client.error
     assert client.schemas.get("/solo/pose") == "foxglove.PoseInFrame", client.schemas
     counts = {k: len(v) for k, v in client.payloads.items()}
-    assert counts.get("/solo/pose", 0) >= 20, counts
+    assert counts.get("/solo/pose", 0) >= 20, (counts, client.said)

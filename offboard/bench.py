@@ -565,7 +565,7 @@ def _live_collector(scenario: Any, quiet: bool, foxglove_port: int | None) -> An
     if foxglove_port is not None:
         from onboard.runtime.live_foxglove import open_publisher
 
-        publisher = open_publisher(foxglove_port, band)
+        publisher = open_publisher(foxglove_port, band, agents=[r[0] for r in _ROLES])
         print(f"bench: Foxglove live stream on ws://127.0.0.1:{publisher.port} (layout "
               f"offboard/foxglove/giveway_layout.json)", file=sys.stderr, flush=True)
     return LiveCollector(band, quiet=quiet, foxglove=publisher)

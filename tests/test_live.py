@@ -149,6 +149,22 @@ def _advertised(port: int, timeout_s: float = 3.0) -> dict[str, str]:
     return topics
 
 
+def test_named_agents_pose_channels_are_advertised_before_any_frame():
+    """A client that connects before the first frame is told of every named agent's pose
+    channel at once, so it never subscribes to a channel advertised mid-connection: that
+    subscription foxglove-sdk 0.30 may refuse ("Unknown channel ID"), and the channel stays
+    silent for that client (tests/test_bench_live.py saw it on a loaded machine)."""
+    pytest.importorskip("foxglove")
+    from onboard.runtime.live_foxglove import open_publisher
+
+    pub = open_publisher(0, (1.5, 13.0), agents=["stand_on", "give_way"])
+    try:
+        topics = _advertised(pub.port)
+    finally:
+        pub.close()
+    assert topics.get("/stand_on/pose") == topics.get("/give_way/pose") == "foxglove.PoseInFrame"
+
+
 def test_the_shipped_layout_shows_only_topics_the_stream_has():
     pytest.importorskip("foxglove")
     from onboard.runtime.live_foxglove import FoxglovePublisher

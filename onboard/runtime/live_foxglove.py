@@ -48,18 +48,24 @@ class FoxglovePublisher:
     """The server and its channels; :meth:`publish` sends one frame of every channel.
 
     ``port`` 0 takes a free port (read it back from :attr:`port`); ``band_m`` is the
-    scenario's ``(s_min, s_max)``, drawn round the agent named ``stand_on``.
+    scenario's ``(s_min, s_max)``, drawn round the agent named ``stand_on``; ``agents``
+    names the agents whose pose channels exist from the start.
+
+    Every channel is made before the server starts. foxglove-sdk 0.30 advertises a channel
+    made while a client is connected before it can take that client's subscription, and
+    refuses a quick one ("Unknown channel ID"): the client then never gets the channel's
+    messages (1 of 30 tries here, and the loaded CI run's silent pose channels). An agent
+    not named in ``agents`` still gets its channel at its first snapshot, with that risk.
     """
 
     def __init__(self, port: int, band_m: tuple[float, float] | None = None,
-                 host: str = "127.0.0.1", name: str = "giveway") -> None:
+                 host: str = "127.0.0.1", name: str = "giveway",
+                 agents: Sequence[str] = ()) -> None:
         import foxglove
         from foxglove import channels
 
         self._fg = foxglove
         self._ctx = foxglove.Context()
-        self.server = foxglove.start_server(name=name, host=host, port=port, context=self._ctx)
-        self.port = int(self.server.port)
         self.band_m = band_m
         self._scene = channels.SceneUpdateChannel("/scene", context=self._ctx)
         self._log = channels.LogChannel("/events", context=self._ctx)
@@ -67,8 +73,11 @@ class FoxglovePublisher:
                                       schema=foxglove.Schema(name="giveway.Live",
                                                              encoding="jsonschema",
                                                              data=_LIVE_SCHEMA))
-        self._poses: dict[str, Any] = {}
         self._pose_channel = channels.PoseInFrameChannel
+        self._poses: dict[str, Any] = {
+            a: self._pose_channel(f"/{a}/pose", context=self._ctx) for a in agents}
+        self.server = foxglove.start_server(name=name, host=host, port=port, context=self._ctx)
+        self.port = int(self.server.port)
 
     def publish(self, snapshots: Sequence[Any], t: float) -> None:
         """One frame of the agents in ``snapshots`` (:class:`onboard.runtime.live.LiveSnapshot`)
@@ -128,7 +137,7 @@ def _entity(m: Any, stamp: Any, entity_id: str, spheres: list) -> Any:
 
 
 def open_publisher(port: int, band_m: tuple[float, float] | None = None,
-                   host: str = "127.0.0.1") -> FoxglovePublisher:
+                   host: str = "127.0.0.1", agents: Sequence[str] = ()) -> FoxglovePublisher:
     """The publisher; ``ValueError`` (one line) when the SDK is missing or the port taken."""
     try:
         import foxglove  # noqa: F401
@@ -136,6 +145,6 @@ def open_publisher(port: int, band_m: tuple[float, float] | None = None,
         raise ValueError("--foxglove needs the foxglove-sdk package: pip install "
                          "'giveway[live]'") from None
     try:
-        return FoxglovePublisher(port, band_m, host)
+        return FoxglovePublisher(port, band_m, host, agents=agents)
     except Exception as exc:  # noqa: BLE001 - the SDK raises its own error types
         raise ValueError(f"--foxglove {port}: cannot start the server ({exc})") from None

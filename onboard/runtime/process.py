@@ -659,7 +659,7 @@ def _live_view(args: argparse.Namespace, agent: str, band_m: tuple[float, float]
 
         if not 0 <= args.foxglove <= 65535:
             raise ValueError(f"--foxglove: port must be in 0..65535, got {args.foxglove}")
-        publisher = open_publisher(args.foxglove, band_m)
+        publisher = open_publisher(args.foxglove, band_m, agents=[agent])
         print(f"giveway onboard: {agent}: Foxglove live stream on ws://127.0.0.1:"
               f"{publisher.port}", file=sys.stderr, flush=True)
     return LiveView(agent, quiet=args.quiet, live_to=live_to, foxglove=publisher)

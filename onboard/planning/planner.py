@@ -158,6 +158,15 @@ class _Task:
     def constraint(self, cand: Candidate) -> str | None:
         return None
 
+    def _once(self, key: Any, compute: Any) -> Any:
+        """``compute()``, evaluated once per ``key`` for this task (in its ``_memo`` dict):
+        what candidates of different stretches ask alike (the same call, so the same
+        values)."""
+        memo = self._memo  # type: ignore[attr-defined]
+        if key not in memo:
+            memo[key] = compute()
+        return memo[key]
+
     def direct(self, limits: Limits) -> Candidate | None:
         return None
 
@@ -535,14 +544,6 @@ class KeepSeparation(_Task):
                         away / np.maximum(np.linalg.norm(away, axis=1), 1e-9)[:, None])
         return o + target[:, None] * unit
 
-    def _once(self, key: Any, compute: Any) -> Any:
-        """``compute()``, evaluated once per ``key`` for this task: what candidates of
-        different stretches ask alike (the same call, so the same values)."""
-        memo = self._memo
-        if key not in memo:
-            memo[key] = compute()
-        return memo[key]
-
     def families(self) -> int:
         # A return from an escape may brake first (family 1): one segment from the escape's
         # speed back into the band loops out ~4/9 v0 T first, beyond the speed cap.
@@ -631,9 +632,9 @@ class Evade(_Task):
     cruise_s: float = 2.0
     horizontal: bool = True
     direction: FloatArray | None = None
-    # What every stretch's candidate shares, per limits (see _motion): the search builds
-    # ~3 candidates per escape, ~1,800 escapes per campaign run.
-    _motion_memo: list = field(default_factory=list, init=False, repr=False, compare=False)
+    # What every stretch's candidate shares, per limits (see _motion and _once): the search
+    # builds ~3 candidates per escape, ~1,800 escapes per campaign run.
+    _memo: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         _init(self, threat_center_m=3, threat_velocity_mps=3)
@@ -678,13 +679,13 @@ class Evade(_Task):
     def _motion(self, limits: Limits) -> tuple[FloatArray, float, float, float]:
         """``(v, a_ref, ||v||, ||v - v_0||)`` for ``limits``: none of it depends on the
         stretch, so it is computed once per task and limits (the same values every time)."""
-        memo = self._motion_memo
-        if not memo or memo[0] is not limits:
+        def compute() -> tuple[FloatArray, float, float, float]:
             v = self.escape_velocity(limits)
             v.setflags(write=False)
-            memo[:] = [limits, (v, _a_ref(limits), float(np.linalg.norm(v)),
-                                float(np.linalg.norm(v - self.start[1])))]
-        return memo[1]
+            return (v, _a_ref(limits), float(np.linalg.norm(v)),
+                    float(np.linalg.norm(v - self.start[1])))
+
+        return self._once(("motion", limits), compute)
 
     def candidate(self, stretch: float, limits: Limits, family: int = 0) -> Candidate:
         v, a, speed, dv = self._motion(limits)
